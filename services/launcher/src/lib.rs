@@ -1,0 +1,2 @@
+//! The `backdrive` launcher.
+pub mod hostcheck;

@@ -1,0 +1,2 @@
+//! Loopback plant: simulated joint hardware for backdrive.
+pub mod joint_a;

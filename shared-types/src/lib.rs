@@ -1,0 +1,264 @@
+//! Fixed-size samples exchanged by backdrive's processes over iceoryx2 shared memory.
+//!
+//! Topics (pub/sub service + event service of the same name):
+//!
+//! | topic | type | producer → consumer |
+//! |---|---|---|
+//! | [`topic::REGISTERS`] | [`SensorRegisters`] | plant (or hardware) → sensor-reader |
+//! | [`topic::SENSOR`] | [`SensorRegisters`] | sensor-reader → estimator (validated, SI units) |
+//! | [`topic::ESTIMATE`] | [`Estimate`] | estimator → controller |
+//! | [`topic::COMMAND`] | [`Command`] | controller → actuator-writer |
+//! | [`topic::ACTUATOR`] | [`Command`] | actuator-writer → plant (or hardware) |
+//! | [`topic::TRUTH`] | [`PlantTruth`] | plant → recorder (non-RT) |
+//!
+//! Every sample starts with a [`CycleHeader`]: cycle number k, the cycle's scheduled release
+//! `T0 + k·P` (CLOCK_MONOTONIC ns), the producer's generation (estimator hot-swap), validity
+//! and fault [`flags`], and per-stage timestamps.
+
+pub mod layout;
+
+/// Service names.
+pub mod topic {
+    pub const REGISTERS: &str = "backdrive/plant/registers";
+    pub const SENSOR: &str = "backdrive/joint/sensor";
+    pub const ESTIMATE: &str = "backdrive/joint/estimate";
+    pub const COMMAND: &str = "backdrive/joint/command";
+    pub const ACTUATOR: &str = "backdrive/plant/actuator";
+    pub const TRUTH: &str = "backdrive/plant/truth";
+}
+
+/// Index of each stage in [`CycleHeader::stamps_ns`] and in reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(usize)]
+pub enum StageId {
+    Plant = 0,
+    SensorReader = 1,
+    Estimator = 2,
+    Controller = 3,
+    ActuatorWriter = 4,
+    Recorder = 5,
+}
+
+pub const STAGE_COUNT: usize = 6;
+
+impl StageId {
+    pub const ALL: [StageId; STAGE_COUNT] = [
+        StageId::Plant,
+        StageId::SensorReader,
+        StageId::Estimator,
+        StageId::Controller,
+        StageId::ActuatorWriter,
+        StageId::Recorder,
+    ];
+    /// The five real-time stages, in pipeline (start-up) order.
+    pub const RT: [StageId; 5] = [
+        StageId::Plant,
+        StageId::SensorReader,
+        StageId::Estimator,
+        StageId::Controller,
+        StageId::ActuatorWriter,
+    ];
+    pub const fn name(self) -> &'static str {
+        match self {
+            StageId::Plant => "plant",
+            StageId::SensorReader => "sensor-reader",
+            StageId::Estimator => "estimator",
+            StageId::Controller => "controller",
+            StageId::ActuatorWriter => "actuator-writer",
+            StageId::Recorder => "recorder",
+        }
+    }
+    pub fn from_name(s: &str) -> Option<StageId> {
+        StageId::ALL.into_iter().find(|id| id.name() == s)
+    }
+}
+
+/// Bits of [`CycleHeader::flags`].
+pub mod flags {
+    /// The payload is valid and may be used.
+    pub const VALID: u32 = 1 << 0;
+    /// A value was NaN or infinite.
+    pub const FAULT_NAN: u32 = 1 << 1;
+    /// A value was outside its configured range.
+    pub const FAULT_RANGE: u32 = 1 << 2;
+    /// The producer's input was not from this cycle (it used an older sample).
+    pub const STALE_INPUT: u32 = 1 << 3;
+    /// The command is a safe zero output (fault, lost input or shutdown).
+    pub const SAFE_OUTPUT: u32 = 1 << 4;
+    /// The command was clipped at the motor torque limit.
+    pub const SATURATED: u32 = 1 << 5;
+    /// The plant did not receive the command of this cycle in time.
+    pub const MISSED: u32 = 1 << 6;
+    /// The pipeline is shutting down: the final zero command.
+    pub const STOPPING: u32 = 1 << 7;
+    /// The consumer is holding a fallback (extrapolated) value.
+    pub const FALLBACK: u32 = 1 << 8;
+    /// The plant's actuator watchdog zeroed the motor.
+    pub const WATCHDOG: u32 = 1 << 9;
+    /// Any fault bit.
+    pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE;
+}
+
+sample_type! {
+    /// Common header of every sample.
+    pub struct CycleHeader (abi 1) {
+        /// Cycle number k (0 = first cycle after the start).
+        pub cycle: u64,
+        /// Scheduled release of the cycle, `T0 + k·P` on CLOCK_MONOTONIC (ns); `k·P` in sim.
+        pub release_ns: u64,
+        /// Generation of the producer (incremented by an estimator hot-swap).
+        pub generation: u32,
+        /// Validity and fault bits, see [`flags`].
+        pub flags: u32,
+        /// CLOCK_MONOTONIC time (ns) at which each stage handled this cycle, indexed by
+        /// [`StageId`]; 0 where not (yet) handled. The sensor-reader stamps its register read,
+        /// the actuator-writer its actuator write, the others their publish.
+        pub stamps_ns: [u64; 6],
+    }
+}
+
+impl CycleHeader {
+    pub fn new(cycle: u64, release_ns: u64) -> Self {
+        CycleHeader { cycle, release_ns, ..Default::default() }
+    }
+    pub fn is_valid(&self) -> bool {
+        self.flags & flags::VALID != 0 && self.flags & flags::ANY_FAULT == 0
+    }
+    pub fn stamp(&mut self, stage: StageId, t_ns: u64) {
+        self.stamps_ns[stage as usize] = t_ns;
+    }
+}
+
+sample_type! {
+    /// Sensor registers: raw counts as the interface card exposes them (filled by the plant or
+    /// driver) plus their SI conversion and validation (filled by the sensor-reader).
+    pub struct SensorRegisters (abi 1) {
+        pub header: CycleHeader,
+        /// Time the physical state was sampled (ns, CLOCK_MONOTONIC; sim: k·P).
+        pub sampled_ns: u64,
+        /// Motor encoder, counts (paper 000: 1000 counts/rev).
+        pub motor_encoder_counts: i64,
+        /// Torque Encoder, incremental channel (RGH24), counts of its torque resolution.
+        pub te_incremental_counts: i64,
+        /// Torque Encoder, absolute channel (SAL-40A), counts of its torque resolution.
+        pub te_absolute_counts: i64,
+        /// Further channels (e.g. ADC counts of an optical torque sensor), device specific.
+        pub aux_counts: [i64; 4],
+        /// Motor angle (rad, motor side), from the encoder.
+        pub theta_m_rad: f64,
+        /// Joint torque from the incremental channel (Nm, link side).
+        pub tau_t_inc_nm: f64,
+        /// Joint torque from the absolute channel (Nm, link side).
+        pub tau_t_abs_nm: f64,
+    }
+}
+
+sample_type! {
+    /// State estimate of the joint (paper 000: velocity by encoder difference, joint torque,
+    /// friction estimate of eq. 6–7).
+    pub struct Estimate (abi 1) {
+        pub header: CycleHeader,
+        pub theta_m_rad: f64,
+        pub omega_m_rad_s: f64,
+        /// Joint torque τ_t (Nm, link side).
+        pub tau_t_nm: f64,
+        /// Friction estimate τ̂_f (Nm, motor side), 0 without a friction observer.
+        pub tau_f_hat_nm: f64,
+        /// Link angle estimate θ_m/N (rad).
+        pub theta_l_rad: f64,
+        /// Observer-specific diagnostics (e.g. θ̂̇_m), for the trace.
+        pub diag: [f64; 4],
+    }
+}
+
+sample_type! {
+    /// Motor command (controller → actuator-writer, and actuator-writer → plant).
+    pub struct Command (abi 1) {
+        pub header: CycleHeader,
+        /// Motor torque command τ_m (Nm, motor side), saturated.
+        pub tau_m_nm: f64,
+        /// Motor angle reference θ_m^ref (rad).
+        pub ref_rad: f64,
+        /// The controller's output u_m before friction compensation (Nm).
+        pub u_m_nm: f64,
+        /// Friction compensation used, τ̂_f (Nm).
+        pub tau_f_hat_nm: f64,
+        /// Controller mode (see the controller crate).
+        pub mode: u32,
+        pub _pad: u32,
+    }
+}
+
+sample_type! {
+    /// Ground truth of the loopback plant for cycle k (for the recorder and tests).
+    pub struct PlantTruth (abi 1) {
+        pub header: CycleHeader,
+        /// Simulated time of the start of cycle k (s).
+        pub t_s: f64,
+        pub theta_m_rad: f64,
+        pub omega_m_rad_s: f64,
+        pub theta_l_rad: f64,
+        pub omega_l_rad_s: f64,
+        /// Motor torque applied during the cycle (after saturation and watchdog) (Nm).
+        pub tau_m_nm: f64,
+        /// True joint torque (Nm).
+        pub tau_t_nm: f64,
+        /// True friction torque (Nm, motor side).
+        pub tau_f_nm: f64,
+        /// External torque on the link (Nm).
+        pub tau_ext_nm: f64,
+        /// Gravity torque on the link (Nm).
+        pub tau_g_nm: f64,
+        /// Fields copied from the command applied in this cycle.
+        pub ref_rad: f64,
+        pub tau_f_hat_nm: f64,
+        pub cmd_cycle: u64,
+        pub cmd_flags: u32,
+        pub _pad: u32,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn type_names_carry_layout_hashes() {
+        for name in [
+            CycleHeader::TYPE_NAME,
+            SensorRegisters::TYPE_NAME,
+            Estimate::TYPE_NAME,
+            Command::TYPE_NAME,
+            PlantTruth::TYPE_NAME,
+        ] {
+            assert!(name.starts_with("backdrive::"), "{name}");
+            let hash = name.rsplit('_').next().unwrap();
+            assert_eq!(hash.len(), 16, "{name}");
+            assert!(hash.chars().all(|c| c.is_ascii_hexdigit()), "{name}");
+        }
+    }
+
+    #[test]
+    fn samples_are_small_and_fixed_size() {
+        assert_eq!(core::mem::size_of::<CycleHeader>(), 8 + 8 + 4 + 4 + 6 * 8);
+        assert!(core::mem::size_of::<SensorRegisters>() <= 256);
+        assert!(core::mem::size_of::<PlantTruth>() <= 256);
+    }
+
+    #[test]
+    fn stage_names_round_trip() {
+        for id in StageId::ALL {
+            assert_eq!(StageId::from_name(id.name()), Some(id));
+        }
+    }
+
+    #[test]
+    fn validity() {
+        let mut h = CycleHeader::new(3, 0);
+        assert!(!h.is_valid());
+        h.flags = flags::VALID;
+        assert!(h.is_valid());
+        h.flags |= flags::FAULT_NAN;
+        assert!(!h.is_valid());
+    }
+}
