@@ -1,1 +1,14 @@
-//! rt
+//! Machinery every backdrive real-time process shares: the absolute clock, RT set-up, the TLSF
+//! allocator, HDR histograms, iceoryx2 wiring, the launch configuration, signal handling, the
+//! launcher ↔ child protocol, and the generic stage loop.
+
+pub mod alloc;
+pub mod child;
+pub mod clock;
+pub mod config;
+pub mod histo;
+pub mod ipc;
+pub mod rtsetup;
+pub mod signals;
+pub mod stage;
+pub mod stats;

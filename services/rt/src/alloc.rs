@@ -1,0 +1,179 @@
+//! The real-time global allocator: O(1) TLSF (`rlsf`) over one preallocated static pool, with
+//! allocation counters.
+//!
+//! iceoryx2 0.10 allocates once per `loan_uninit()` (an `Rc`), so a publishing stage cannot be
+//! literally allocation-free; every such allocation is served here in bounded time from memory
+//! that is mapped, prefaulted and locked (`mlockall`) before the loop starts, and the heap can
+//! never grow: the pool is a fixed static array, exhaustion is an allocation failure, not a
+//! `brk`/`mmap`. Our own cycle code allocates nothing; `tests/alloc_free.rs` proves it with
+//! [`thread_allocations`].
+//!
+//! Install in a binary with
+//! `#[global_allocator] static ALLOC: backdrive_rt::alloc::RtAllocator = backdrive_rt::alloc::RtAllocator;`
+
+use core::alloc::{GlobalAlloc, Layout};
+use core::cell::{Cell, UnsafeCell};
+use core::mem::MaybeUninit;
+use core::ptr::NonNull;
+use core::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+/// Size of the pool backing every allocation of the process.
+pub const POOL_BYTES: usize = 48 << 20;
+
+type Tlsf = rlsf::Tlsf<'static, u32, u32, 24, 16>;
+
+struct Pool {
+    tlsf: UnsafeCell<Tlsf>,
+    memory: UnsafeCell<[MaybeUninit<u8>; POOL_BYTES]>,
+    initialised: UnsafeCell<bool>,
+    lock: AtomicBool,
+}
+
+// SAFETY: all access to the cells happens under `lock`.
+unsafe impl Sync for Pool {}
+
+static POOL: Pool = Pool {
+    tlsf: UnsafeCell::new(Tlsf::new()),
+    memory: UnsafeCell::new([MaybeUninit::uninit(); POOL_BYTES]),
+    initialised: UnsafeCell::new(false),
+    lock: AtomicBool::new(false),
+};
+
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+static FREES: AtomicU64 = AtomicU64::new(0);
+static IN_USE: AtomicU64 = AtomicU64::new(0);
+static PEAK: AtomicU64 = AtomicU64::new(0);
+static FAILURES: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    static THREAD_ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+/// Process-wide allocation statistics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub struct AllocStats {
+    /// Allocations (including reallocations) since start.
+    pub allocations: u64,
+    pub frees: u64,
+    /// Bytes currently allocated.
+    pub in_use_bytes: u64,
+    /// Highest `in_use_bytes` since start (or since [`reset_peak`]).
+    pub peak_bytes: u64,
+    /// Allocation requests the pool could not serve.
+    pub failures: u64,
+    /// Pool size.
+    pub pool_bytes: u64,
+}
+
+/// Current process-wide statistics (reads a few atomics; allocation-free).
+pub fn stats() -> AllocStats {
+    AllocStats {
+        allocations: ALLOCS.load(Ordering::Relaxed),
+        frees: FREES.load(Ordering::Relaxed),
+        in_use_bytes: IN_USE.load(Ordering::Relaxed),
+        peak_bytes: PEAK.load(Ordering::Relaxed),
+        failures: FAILURES.load(Ordering::Relaxed),
+        pool_bytes: POOL_BYTES as u64,
+    }
+}
+
+/// Restarts peak tracking from the current use (call when the loop starts).
+pub fn reset_peak() {
+    PEAK.store(IN_USE.load(Ordering::Relaxed), Ordering::Relaxed);
+}
+
+/// Allocations made by the calling thread through [`RtAllocator`] (for tests).
+pub fn thread_allocations() -> u64 {
+    THREAD_ALLOCS.with(|c| c.get())
+}
+
+/// Touches every page of the pool so no allocation in the loop page-faults (call before
+/// `mlockall`, which then keeps it resident).
+pub fn prefault_pool() {
+    with_pool(|_| ());
+    let base = POOL.memory.get() as *mut u8;
+    let mut off = 0;
+    while off < POOL_BYTES {
+        // SAFETY: in-bounds volatile read of the pool; reading uninitialised bytes through a
+        // raw pointer as u8 is only used to fault the page in.
+        unsafe { core::ptr::read_volatile(base.add(off)) };
+        off += 4096;
+    }
+}
+
+fn with_pool<R>(f: impl FnOnce(&mut Tlsf) -> R) -> R {
+    while POOL
+        .lock
+        .compare_exchange_weak(false, true, Ordering::Acquire, Ordering::Relaxed)
+        .is_err()
+    {
+        core::hint::spin_loop();
+    }
+    // SAFETY: exclusive access under the lock.
+    let r = unsafe {
+        let tlsf = &mut *POOL.tlsf.get();
+        let init = &mut *POOL.initialised.get();
+        if !*init {
+            let mem: &'static mut [MaybeUninit<u8>; POOL_BYTES] = &mut *POOL.memory.get();
+            tlsf.insert_free_block(&mut mem[..]);
+            *init = true;
+        }
+        f(tlsf)
+    };
+    POOL.lock.store(false, Ordering::Release);
+    r
+}
+
+fn count_alloc(size: usize) {
+    ALLOCS.fetch_add(1, Ordering::Relaxed);
+    let now = IN_USE.fetch_add(size as u64, Ordering::Relaxed) + size as u64;
+    PEAK.fetch_max(now, Ordering::Relaxed);
+    let _ = THREAD_ALLOCS.try_with(|c| c.set(c.get() + 1));
+}
+
+/// The TLSF global allocator (see the module docs).
+pub struct RtAllocator;
+
+unsafe impl GlobalAlloc for RtAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        match with_pool(|t| t.allocate(layout)) {
+            Some(p) => {
+                count_alloc(layout.size());
+                p.as_ptr()
+            }
+            None => {
+                FAILURES.fetch_add(1, Ordering::Relaxed);
+                core::ptr::null_mut()
+            }
+        }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if let Some(p) = NonNull::new(ptr) {
+            // SAFETY: `p` came from this pool with this alignment.
+            with_pool(|t| unsafe { t.deallocate(p, layout.align()) });
+            FREES.fetch_add(1, Ordering::Relaxed);
+            IN_USE.fetch_sub(layout.size() as u64, Ordering::Relaxed);
+        }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let Some(p) = NonNull::new(ptr) else { return core::ptr::null_mut() };
+        let Ok(new_layout) = Layout::from_size_align(new_size, layout.align()) else {
+            return core::ptr::null_mut();
+        };
+        // SAFETY: `p` came from this pool with `layout`.
+        match with_pool(|t| unsafe { t.reallocate(p, new_layout) }) {
+            Some(q) => {
+                count_alloc(new_size);
+                FREES.fetch_add(1, Ordering::Relaxed);
+                IN_USE.fetch_sub(layout.size() as u64, Ordering::Relaxed);
+                q.as_ptr()
+            }
+            None => {
+                FAILURES.fetch_add(1, Ordering::Relaxed);
+                core::ptr::null_mut()
+            }
+        }
+    }
+}

@@ -1,0 +1,650 @@
+//! `launch.toml`: the static, validated configuration of a pipeline run.
+//!
+//! Parsing rejects unknown keys and wrong types; [`LaunchConfig::validate`] checks ranges and
+//! cross-field rules. Every error names the key (`stages.plant.core`) and the line it is on.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// A configuration error: which key, on which line, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigError {
+    pub file: String,
+    pub line: Option<usize>,
+    pub key: String,
+    pub message: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.line {
+            Some(l) => write!(f, "{}:{}: key `{}`: {}", self.file, l, self.key, self.message),
+            None => write!(f, "{}: key `{}`: {}", self.file, self.key, self.message),
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockMode {
+    /// CLOCK_MONOTONIC absolute deadlines.
+    Realtime,
+    /// The plant drives time: lock-step, deterministic, as fast as the processes allow.
+    Sim,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RtPolicy {
+    /// Run anyway when SCHED_FIFO, mlockall or affinity fail or the kernel is not RT; the
+    /// report is stamped "untuned".
+    Warn,
+    /// Refuse to start in those cases.
+    Strict,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Trigger {
+    /// The stage's own absolute schedule at its phase offset; reads the newest input.
+    Time,
+    /// Woken by the upstream stage's iceoryx2 event.
+    Event,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pipeline {
+    /// Control period (µs). 500 = 2 kHz (both papers).
+    #[serde(default = "default_period_us")]
+    pub period_us: u64,
+    #[serde(default = "default_clock")]
+    pub clock: ClockMode,
+    /// Run length (s) when `--duration` is not given.
+    #[serde(default = "default_duration_s")]
+    pub duration_s: f64,
+    #[serde(default = "default_rt_policy")]
+    pub rt_policy: RtPolicy,
+    /// Default trigger of the estimator, controller and actuator-writer.
+    #[serde(default = "default_trigger")]
+    pub trigger: Trigger,
+    /// Where run folders go when `--out` is not given.
+    #[serde(default = "default_out_dir")]
+    pub out_dir: String,
+    /// Root of the per-run iceoryx2 folders.
+    #[serde(default = "default_ipc_root")]
+    pub ipc_root: String,
+}
+
+fn default_period_us() -> u64 {
+    500
+}
+fn default_clock() -> ClockMode {
+    ClockMode::Realtime
+}
+fn default_duration_s() -> f64 {
+    10.0
+}
+fn default_rt_policy() -> RtPolicy {
+    RtPolicy::Warn
+}
+fn default_trigger() -> Trigger {
+    Trigger::Time
+}
+fn default_out_dir() -> String {
+    "runs".into()
+}
+fn default_ipc_root() -> String {
+    "/tmp/backdrive".into()
+}
+
+impl Default for Pipeline {
+    fn default() -> Self {
+        Pipeline {
+            period_us: default_period_us(),
+            clock: default_clock(),
+            duration_s: default_duration_s(),
+            rt_policy: default_rt_policy(),
+            trigger: default_trigger(),
+            out_dir: default_out_dir(),
+            ipc_root: default_ipc_root(),
+        }
+    }
+}
+
+/// Scheduling of one process.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageConfig {
+    /// CPU to pin to.
+    pub core: Option<usize>,
+    /// SCHED_FIFO priority 1–99; absent = SCHED_OTHER.
+    pub priority: Option<i32>,
+    /// Phase offset within the period (µs), for time-triggered stages and the plant.
+    /// Defaults: sensor-reader 0, estimator 100, controller 200, actuator-writer 300, plant 450.
+    pub phase_us: Option<u64>,
+    /// Overrides `pipeline.trigger` (estimator, controller, actuator-writer only).
+    pub trigger: Option<Trigger>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stages {
+    #[serde(default)]
+    pub plant: StageConfig,
+    #[serde(default, rename = "sensor-reader")]
+    pub sensor_reader: StageConfig,
+    #[serde(default)]
+    pub estimator: StageConfig,
+    #[serde(default)]
+    pub controller: StageConfig,
+    #[serde(default, rename = "actuator-writer")]
+    pub actuator_writer: StageConfig,
+    #[serde(default)]
+    pub recorder: StageConfig,
+}
+
+impl Stages {
+    pub fn get(&self, id: backdrive_types::StageId) -> &StageConfig {
+        use backdrive_types::StageId::*;
+        match id {
+            Plant => &self.plant,
+            SensorReader => &self.sensor_reader,
+            Estimator => &self.estimator,
+            Controller => &self.controller,
+            ActuatorWriter => &self.actuator_writer,
+            Recorder => &self.recorder,
+        }
+    }
+}
+
+/// The loopback plant (paper 000 joint; defaults from the reading notes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantConfig {
+    /// Initial link angle (rad), at rest in static equilibrium.
+    #[serde(default)]
+    pub initial_link_rad: f64,
+    #[serde(default = "yes")]
+    pub friction: bool,
+    #[serde(default = "yes")]
+    pub gravity: bool,
+    /// Integration substeps per period.
+    #[serde(default = "default_substeps")]
+    pub substeps: u32,
+    /// Joint stiffness K (Nm/rad); absent = series HD + sensor, 1.246e4.
+    pub stiffness_nm_per_rad: Option<f64>,
+    /// Cycles without a new command after which the plant's amplifier zeroes the motor.
+    #[serde(default = "default_watchdog")]
+    pub watchdog_cycles: u32,
+    /// Constant external torque on the link (Nm), applied from `external_from_s`.
+    #[serde(default)]
+    pub external_torque_nm: f64,
+    #[serde(default)]
+    pub external_from_s: f64,
+    /// External torque duration (s); 0 = until the end.
+    #[serde(default)]
+    pub external_for_s: f64,
+}
+
+fn yes() -> bool {
+    true
+}
+fn default_substeps() -> u32 {
+    20
+}
+fn default_watchdog() -> u32 {
+    4
+}
+
+impl Default for PlantConfig {
+    fn default() -> Self {
+        PlantConfig {
+            initial_link_rad: 0.0,
+            friction: true,
+            gravity: true,
+            substeps: default_substeps(),
+            stiffness_nm_per_rad: None,
+            watchdog_cycles: default_watchdog(),
+            external_torque_nm: 0.0,
+            external_from_s: 0.0,
+            external_for_s: 0.0,
+        }
+    }
+}
+
+/// Sensor-reader validation limits and conversion constants (paper 000 joint).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    #[serde(default = "default_counts")]
+    pub encoder_counts_per_rev: u32,
+    #[serde(default = "default_te_inc")]
+    pub te_incremental_resolution_nm: f64,
+    #[serde(default = "default_te_abs")]
+    pub te_absolute_resolution_nm: f64,
+    /// |τ_t| above this is out of range (the Torque Encoder's range is 200 Nm).
+    #[serde(default = "default_max_tau_t")]
+    pub max_abs_tau_t_nm: f64,
+    /// |θ_m| above this is out of range (rad, motor side).
+    #[serde(default = "default_max_theta")]
+    pub max_abs_theta_m_rad: f64,
+}
+
+fn default_counts() -> u32 {
+    1000
+}
+fn default_te_inc() -> f64 {
+    6.3e-2
+}
+fn default_te_abs() -> f64 {
+    3.2e-1
+}
+fn default_max_tau_t() -> f64 {
+    200.0
+}
+fn default_max_theta() -> f64 {
+    1.0e4
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        SensorConfig {
+            encoder_counts_per_rev: default_counts(),
+            te_incremental_resolution_nm: default_te_inc(),
+            te_absolute_resolution_nm: default_te_abs(),
+            max_abs_tau_t_nm: default_max_tau_t(),
+            max_abs_theta_m_rad: default_max_theta(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase", deny_unknown_fields, tag = "kind")]
+pub enum Reference {
+    /// Constant `value_rad`.
+    Constant { value_rad: f64 },
+    /// `initial_rad` until `at_s`, then `final_rad`.
+    Step { initial_rad: f64, final_rad: f64, at_s: f64 },
+    /// Triangle between ±`amplitude_rad` with `period_s`, starting at 0 rising.
+    Triangle { amplitude_rad: f64, period_s: f64 },
+}
+
+/// Controller: paper 000 eq. (12) without friction compensation (PD on the motor angle plus
+/// gravity feed-forward) for this stage of the project.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    /// K_p (Nm/rad, motor side).
+    #[serde(default = "default_kp")]
+    pub kp_nm_per_rad: f64,
+    /// K_d (Nm·s/rad, motor side).
+    #[serde(default = "default_kd")]
+    pub kd_nms_per_rad: f64,
+    /// Motor torque limit (Nm).
+    #[serde(default = "default_tau_max")]
+    pub tau_m_max_nm: f64,
+    /// Gravity feed-forward τ_g/N.
+    #[serde(default = "yes")]
+    pub gravity_compensation: bool,
+    /// m·g·l_c of the link (Nm) for τ_g = m·g·l_c·sin θ_L.
+    #[serde(default = "default_mgl")]
+    pub mgl_nm: f64,
+    /// Reduction ratio N.
+    #[serde(default = "default_n")]
+    pub gear_ratio: f64,
+    /// Cycles the controller holds its last output on a stale or invalid estimate before it
+    /// drops to a safe zero output.
+    #[serde(default = "default_hold")]
+    pub hold_cycles: u32,
+    #[serde(default = "default_reference")]
+    pub reference: Reference,
+}
+
+fn default_kp() -> f64 {
+    0.12
+}
+fn default_kd() -> f64 {
+    2.0e-3
+}
+fn default_tau_max() -> f64 {
+    1.0
+}
+fn default_mgl() -> f64 {
+    0.765
+}
+fn default_n() -> f64 {
+    100.0
+}
+fn default_hold() -> u32 {
+    3
+}
+fn default_reference() -> Reference {
+    Reference::Step { initial_rad: 0.0, final_rad: std::f64::consts::TAU, at_s: 0.1 }
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig {
+            kp_nm_per_rad: default_kp(),
+            kd_nms_per_rad: default_kd(),
+            tau_m_max_nm: default_tau_max(),
+            gravity_compensation: true,
+            mgl_nm: default_mgl(),
+            gear_ratio: default_n(),
+            hold_cycles: default_hold(),
+            reference: default_reference(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorConfig {
+    /// Consecutive stale or invalid commands after which the actuator writes zero.
+    #[serde(default = "default_hold")]
+    pub max_stale_cycles: u32,
+    /// Motor torque limit enforced at the actuator (Nm).
+    #[serde(default = "default_tau_max")]
+    pub tau_m_max_nm: f64,
+}
+
+impl Default for ActuatorConfig {
+    fn default() -> Self {
+        ActuatorConfig { max_stale_cycles: default_hold(), tau_m_max_nm: default_tau_max() }
+    }
+}
+
+/// The whole `launch.toml`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LaunchConfig {
+    #[serde(default)]
+    pub pipeline: Pipeline,
+    #[serde(default)]
+    pub stages: Stages,
+    #[serde(default)]
+    pub plant: PlantConfig,
+    #[serde(default)]
+    pub sensor: SensorConfig,
+    #[serde(default)]
+    pub estimator: EstimatorConfig,
+    #[serde(default)]
+    pub controller: ControllerConfig,
+    #[serde(default)]
+    pub actuator: ActuatorConfig,
+}
+
+/// A range/consistency violation found by [`LaunchConfig::validate`], before line lookup.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Violation {
+    pub key: String,
+    pub message: String,
+}
+
+fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+}
+
+/// Finds the line of a dotted key path (`stages.plant.core`) in the document, or of its
+/// deepest existing parent.
+fn line_of_key(text: &str, key: &str) -> Option<usize> {
+    let doc = toml_edit::ImDocument::parse(text.to_string()).ok()?;
+    let mut item: &toml_edit::Item = doc.as_item();
+    let mut best: Option<usize> = None;
+    for part in key.split('.') {
+        let table = item.as_table_like()?;
+        let (k, v) = table.get_key_value(part)?;
+        if let Some(span) = k.span().or_else(|| v.span()) {
+            best = Some(line_of(text, span.start));
+        }
+        item = v;
+    }
+    best
+}
+
+impl LaunchConfig {
+    /// Parses and validates `text` (named `file` in messages).
+    pub fn parse(text: &str, file: &str) -> Result<LaunchConfig, ConfigError> {
+        let de = toml::Deserializer::new(text);
+        let cfg: LaunchConfig = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let line = inner.span().map(|s| line_of(text, s.start));
+            let message = inner.message().to_string();
+            // serde_path_to_error's path already ends in the offending key.
+            let key = match path.as_str() {
+                "." | "" => match message.strip_prefix("unknown field `") {
+                    Some(rest) => rest.split('`').next().unwrap_or("").to_string(),
+                    None => "(document)".to_string(),
+                },
+                p => p.to_string(),
+            };
+            ConfigError { file: file.into(), line, key, message }
+        })?;
+        if let Some(v) = cfg.validate().into_iter().next() {
+            return Err(ConfigError {
+                file: file.into(),
+                line: line_of_key(text, &v.key),
+                key: v.key,
+                message: v.message,
+            });
+        }
+        Ok(cfg)
+    }
+
+    /// Reads and validates a file.
+    pub fn load(path: &std::path::Path) -> Result<LaunchConfig, ConfigError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            file: file.clone(),
+            line: None,
+            key: "(file)".into(),
+            message: e.to_string(),
+        })?;
+        Self::parse(&text, &file)
+    }
+
+    pub fn period_ns(&self) -> u64 {
+        self.pipeline.period_us * 1000
+    }
+
+    /// A stage's phase offset (µs): the configured one or the stage's default.
+    pub fn phase_us_of(&self, id: backdrive_types::StageId) -> u64 {
+        use backdrive_types::StageId::*;
+        self.stages.get(id).phase_us.unwrap_or(match id {
+            SensorReader | Recorder => 0,
+            Estimator => 100,
+            Controller => 200,
+            ActuatorWriter => 300,
+            Plant => 450,
+        })
+    }
+
+    /// The trigger a stage actually runs with (the plant and sensor-reader are always
+    /// time-triggered in real time; everything is event-driven on the simulated clock).
+    pub fn trigger_of(&self, id: backdrive_types::StageId) -> Trigger {
+        use backdrive_types::StageId::*;
+        if self.pipeline.clock == ClockMode::Sim {
+            return Trigger::Event;
+        }
+        match id {
+            Plant | SensorReader => Trigger::Time,
+            Recorder => Trigger::Event,
+            _ => self.stages.get(id).trigger.unwrap_or(self.pipeline.trigger),
+        }
+    }
+
+    /// Range and consistency checks. Returns every violation, in document order of checks.
+    pub fn validate(&self) -> Vec<Violation> {
+        use backdrive_types::StageId;
+        let mut v = Vec::new();
+        let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
+        let p = &self.pipeline;
+        if !(100..=100_000).contains(&p.period_us) {
+            bad("pipeline.period_us", format!("{} is out of range (100..=100000 µs)", p.period_us));
+        }
+        if !(p.duration_s.is_finite() && p.duration_s > 0.0 && p.duration_s <= 86_400.0) {
+            bad("pipeline.duration_s", format!("{} is out of range (0 < duration ≤ 86400 s)", p.duration_s));
+        }
+        let ncpu = core_affinity::get_core_ids().map(|c| c.len()).unwrap_or(1);
+        for id in StageId::ALL {
+            let s = self.stages.get(id);
+            let base = format!("stages.{}", id.name());
+            if let Some(c) = s.core {
+                if c >= ncpu {
+                    bad(&format!("{base}.core"), format!("core {c} does not exist (this host has {ncpu} CPUs: 0..={})", ncpu - 1));
+                }
+            }
+            if let Some(pr) = s.priority {
+                if !(1..=99).contains(&pr) {
+                    bad(&format!("{base}.priority"), format!("{pr} is out of range (SCHED_FIFO 1..=99)"));
+                }
+            }
+            let phase = self.phase_us_of(id);
+            if phase >= p.period_us {
+                bad(&format!("{base}.phase_us"), format!("{phase} must be below the period ({} µs)", p.period_us));
+            }
+            if s.trigger.is_some() && matches!(id, StageId::Plant | StageId::SensorReader | StageId::Recorder) {
+                bad(&format!("{base}.trigger"), "only the estimator, controller and actuator-writer have a trigger".into());
+            }
+        }
+        // Time-triggered stages must be phased in pipeline order, before the plant applies.
+        let order = [StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter];
+        let mut prev = self.phase_us_of(StageId::SensorReader);
+        if self.pipeline.clock == ClockMode::Realtime {
+            for id in order[1..].iter().copied().chain([StageId::Plant]) {
+                let phase = self.phase_us_of(id);
+                if id == StageId::Plant || self.trigger_of(id) == Trigger::Time {
+                    if phase <= prev {
+                        bad(
+                            &format!("stages.{}.phase_us", id.name()),
+                            format!("{phase} must be after the upstream stage's phase ({prev} µs)"),
+                        );
+                    }
+                    prev = phase;
+                }
+            }
+        }
+        let pl = &self.plant;
+        if !(1..=1000).contains(&pl.substeps) {
+            bad("plant.substeps", format!("{} is out of range (1..=1000)", pl.substeps));
+        }
+        if let Some(k) = pl.stiffness_nm_per_rad {
+            if !(k.is_finite() && k > 0.0) {
+                bad("plant.stiffness_nm_per_rad", format!("{k} must be positive"));
+            }
+        }
+        if pl.watchdog_cycles == 0 {
+            bad("plant.watchdog_cycles", "must be at least 1".into());
+        }
+        let c = &self.controller;
+        for (key, val) in [
+            ("controller.kp_nm_per_rad", c.kp_nm_per_rad),
+            ("controller.kd_nms_per_rad", c.kd_nms_per_rad),
+        ] {
+            if !(val.is_finite() && val >= 0.0) {
+                bad(key, format!("{val} must be finite and non-negative"));
+            }
+        }
+        if !(c.tau_m_max_nm.is_finite() && c.tau_m_max_nm > 0.0) {
+            bad("controller.tau_m_max_nm", format!("{} must be positive", c.tau_m_max_nm));
+        }
+        if !(c.gear_ratio.is_finite() && c.gear_ratio >= 1.0) {
+            bad("controller.gear_ratio", format!("{} must be at least 1", c.gear_ratio));
+        }
+        if let Reference::Triangle { period_s, .. } = c.reference {
+            if !(period_s.is_finite() && period_s > 0.0) {
+                bad("controller.reference.period_s", format!("{period_s} must be positive"));
+            }
+        }
+        if !(self.actuator.tau_m_max_nm.is_finite() && self.actuator.tau_m_max_nm > 0.0) {
+            bad("actuator.tau_m_max_nm", format!("{} must be positive", self.actuator.tau_m_max_nm));
+        }
+        v
+    }
+
+    /// Serialises the effective configuration (what every child process reads).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> ConfigError {
+        LaunchConfig::parse(text, "launch.toml").unwrap_err()
+    }
+
+    #[test]
+    fn empty_file_gives_the_defaults() {
+        let c = LaunchConfig::parse("", "launch.toml").unwrap();
+        assert_eq!(c.period_ns(), 500_000);
+        assert_eq!(c, LaunchConfig::default());
+    }
+
+    #[test]
+    fn shipped_launch_toml_is_valid() {
+        let text = include_str!("../../../launch.toml");
+        LaunchConfig::parse(text, "launch.toml").unwrap();
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_its_line() {
+        let e = err("[pipeline]\nperiod_us = 500\n\n[stages.plant]\ncore = 0\nbogus = 3\n");
+        assert_eq!(e.key, "stages.plant.bogus", "{e}");
+        assert_eq!(e.line, Some(6), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_named_with_its_line() {
+        let e = err("[pipeline]\nperiod_us = \"fast\"\n");
+        assert_eq!(e.key, "pipeline.period_us", "{e}");
+        assert_eq!(e.line, Some(2), "{e}");
+    }
+
+    #[test]
+    fn period_out_of_range() {
+        let e = err("[pipeline]\n\nperiod_us = 5\n");
+        assert_eq!(e.key, "pipeline.period_us");
+        assert_eq!(e.line, Some(3));
+        assert!(e.message.contains("out of range"));
+    }
+
+    #[test]
+    fn core_that_does_not_exist() {
+        let e = err("[stages.estimator]\ncore = 4096\n");
+        assert_eq!(e.key, "stages.estimator.core");
+        assert_eq!(e.line, Some(2));
+        assert!(e.message.contains("does not exist"), "{e}");
+    }
+
+    #[test]
+    fn unknown_stage_is_refused() {
+        let e = err("[stages.planner]\ncore = 0\n");
+        assert_eq!(e.key, "stages.planner", "{e}");
+    }
+
+    #[test]
+    fn phases_must_follow_the_pipeline() {
+        let e = err("[stages.estimator]\nphase_us = 100\n[stages.controller]\nphase_us = 50\n");
+        assert_eq!(e.key, "stages.controller.phase_us", "{e}");
+        assert_eq!(e.line, Some(4));
+    }
+
+    #[test]
+    fn effective_config_round_trips() {
+        let mut c = LaunchConfig::default();
+        c.pipeline.clock = ClockMode::Sim;
+        let back = LaunchConfig::parse(&c.to_toml(), "x").unwrap();
+        assert_eq!(back, c);
+    }
+}

@@ -1,0 +1,366 @@
+//! iceoryx2 wiring shared by every process: node, topics (pub/sub + event service of the same
+//! name), and the two QoS profiles the pipeline uses.
+//!
+//! All ports are created before the real-time loop. In the loop a publish is
+//! `loan_uninit → write_payload → send` (one TLSF allocation inside iceoryx2) plus `notify()`,
+//! and a receive drains the queue keeping the newest sample (allocation-free).
+
+use backdrive_types::{CycleHeader, Estimate, PlantTruth, SensorRegisters, Command};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use std::fmt;
+use std::time::Duration;
+
+/// Access to the [`CycleHeader`] every sample starts with.
+pub trait Sample: Copy + fmt::Debug + Default + ZeroCopySend + 'static {
+    const TYPE_NAME: &'static str;
+    fn header(&self) -> &CycleHeader;
+    fn header_mut(&mut self) -> &mut CycleHeader;
+}
+
+macro_rules! impl_sample {
+    ($($t:ty),*) => {$(
+        impl Sample for $t {
+            const TYPE_NAME: &'static str = <$t>::TYPE_NAME;
+            #[inline] fn header(&self) -> &CycleHeader { &self.header }
+            #[inline] fn header_mut(&mut self) -> &mut CycleHeader { &mut self.header }
+        }
+    )*};
+}
+impl_sample!(SensorRegisters, Estimate, Command, PlantTruth);
+
+/// A failure to set up IPC, with the topic and a message for the operator.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IpcError {
+    pub what: String,
+    pub detail: String,
+}
+
+impl fmt::Display for IpcError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.what, self.detail)
+    }
+}
+impl std::error::Error for IpcError {}
+
+fn ipc_err(what: impl Into<String>, detail: impl fmt::Debug) -> IpcError {
+    IpcError { what: what.into(), detail: format!("{detail:?}") }
+}
+
+/// Queueing behaviour of a topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Qos {
+    /// Control data: latest value wins, the producer never blocks (safe overflow), history 1
+    /// for late joiners, queue 2, two publishers for a make-before-break hand-over.
+    Control,
+    /// Lossless trace to a non-RT consumer: a deep queue without overflow. The publisher
+    /// discards when the queue is full in real time (counted), and waits in sim (lossless).
+    Trace { depth: usize, block_when_full: bool },
+}
+
+/// The process's iceoryx2 node.
+pub struct Ipc {
+    node: Node<ipc::Service>,
+}
+
+impl Ipc {
+    /// Loads the run's iceoryx2 config (its own prefix and root path) as the global config,
+    /// and creates the node. Signal handling is ours (`SignalHandlingMode::Disabled`).
+    pub fn new(node_name: &str, iceoryx2_toml: &std::path::Path) -> Result<Ipc, IpcError> {
+        let path = iceoryx2_toml.to_string_lossy().to_string();
+        let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
+        let cfg = Config::setup_global_config_from_file(&fp)
+            .map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
+        let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", e))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(cfg)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| ipc_err(format!("node {node_name}"), e))?;
+        Ok(Ipc { node })
+    }
+
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    fn pubsub<T: Sample>(
+        &self,
+        topic: &str,
+        qos: Qos,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
+        let name: ServiceName = topic.try_into().map_err(|e| ipc_err(topic, e))?;
+        // open_or_create can race a concurrent creator or a cleanup; retry briefly (start-up only).
+        let mut last = None;
+        for _ in 0..200 {
+            let b = self.node.service_builder(&name).publish_subscribe::<T>();
+            let b = match qos {
+                Qos::Control => b
+                    .history_size(1)
+                    .subscriber_max_buffer_size(2)
+                    .subscriber_max_borrowed_samples(1)
+                    .enable_safe_overflow(true)
+                    .max_publishers(2)
+                    .max_subscribers(4)
+                    .max_nodes(8),
+                Qos::Trace { depth, .. } => b
+                    .history_size(0)
+                    .subscriber_max_buffer_size(depth)
+                    .subscriber_max_borrowed_samples(1)
+                    .enable_safe_overflow(false)
+                    .max_publishers(1)
+                    .max_subscribers(2)
+                    .max_nodes(4),
+            };
+            match b.open_or_create() {
+                Ok(f) => return Ok(f),
+                Err(e) => {
+                    let s = format!("{e:?}");
+                    if s.contains("IncompatibleTypes") {
+                        return Err(IpcError {
+                            what: format!("topic {topic}"),
+                            detail: format!(
+                                "the service exists with a different sample layout than this build's `{}`: \
+                                 the processes come from different builds; rebuild all of them (cargo build --release) \
+                                 and restart the pipeline",
+                                T::TYPE_NAME
+                            ),
+                        });
+                    }
+                    if s.contains("Incompatible") || s.contains("DoesNotSupport") {
+                        return Err(ipc_err(format!("topic {topic} (QoS mismatch)"), e));
+                    }
+                    last = Some(s);
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+        }
+        Err(IpcError { what: format!("topic {topic}"), detail: last.unwrap_or_default() })
+    }
+
+    fn event(&self, topic: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+        let name: ServiceName = topic.try_into().map_err(|e| ipc_err(topic, e))?;
+        let mut last = None;
+        for _ in 0..200 {
+            match self
+                .node
+                .service_builder(&name)
+                .event()
+                .max_notifiers(4)
+                .max_listeners(4)
+                .max_nodes(10)
+                .notifier_created_event(EventId::new(EVENT_NOTIFIER_CREATED))
+                .notifier_dropped_event(EventId::new(EVENT_NOTIFIER_DROPPED))
+                .notifier_dead_event(EventId::new(EVENT_NOTIFIER_DEAD))
+                .open_or_create()
+            {
+                Ok(f) => return Ok(f),
+                Err(e) => {
+                    last = Some(format!("{e:?}"));
+                    std::thread::sleep(Duration::from_millis(5));
+                }
+            }
+        }
+        Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
+    }
+
+    /// A publisher (plus notifier) on `topic`.
+    pub fn publisher<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Pub<T>, IpcError> {
+        let ps = self.pubsub::<T>(topic, qos)?;
+        let strategy = match qos {
+            Qos::Trace { block_when_full: true, .. } => BackpressureStrategy::RetryUntilDelivered,
+            _ => BackpressureStrategy::DiscardData,
+        };
+        let publisher = ps
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .backpressure_strategy(strategy)
+            .create()
+            .map_err(|e| ipc_err(format!("publisher {topic}"), e))?;
+        let ev = self.event(topic)?;
+        let notifier = ev
+            .notifier_builder()
+            .default_event_id(EventId::new(EVENT_DATA))
+            .create()
+            .map_err(|e| ipc_err(format!("notifier {topic}"), e))?;
+        Ok(Pub { publisher, notifier, dropped: 0 })
+    }
+
+    /// A subscriber (plus listener) on `topic`.
+    pub fn subscriber<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Sub<T>, IpcError> {
+        let ps = self.pubsub::<T>(topic, qos)?;
+        let depth = match qos {
+            Qos::Control => 2,
+            Qos::Trace { depth, .. } => depth,
+        };
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(depth)
+            .create()
+            .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
+        let ev = self.event(topic)?;
+        let listener = ev.listener_builder().create().map_err(|e| ipc_err(format!("listener {topic}"), e))?;
+        Ok(Sub { subscriber, listener, producer_events: 0 })
+    }
+}
+
+/// Event id of a data notification.
+pub const EVENT_DATA: usize = 0;
+pub const EVENT_NOTIFIER_CREATED: usize = 1;
+pub const EVENT_NOTIFIER_DROPPED: usize = 2;
+pub const EVENT_NOTIFIER_DEAD: usize = 3;
+
+/// Publishing side of a topic.
+pub struct Pub<T: Sample> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    /// Samples that reached no queue (lossless trace topic full in real time).
+    pub dropped: u64,
+}
+
+impl<T: Sample> Pub<T> {
+    /// Sends `value` and notifies listeners. Returns false if the sample could not be sent.
+    #[inline]
+    pub fn publish(&mut self, value: &T) -> bool {
+        let Ok(sample) = self.publisher.loan_uninit() else { return false };
+        let sample = sample.write_payload(*value);
+        let ok = sample.send().is_ok();
+        // The event service has no deadline, so notify() only fails on a broken connection;
+        // the data is already in shared memory either way.
+        let _ = self.notifier.notify();
+        ok
+    }
+
+    /// Sends without notifying (for topics nobody waits on).
+    #[inline]
+    pub fn send(&mut self, value: &T) -> bool {
+        let Ok(sample) = self.publisher.loan_uninit() else { return false };
+        match sample.write_payload(*value).send() {
+            Ok(0) => {
+                self.dropped += 1;
+                true
+            }
+            Ok(_) => true,
+            Err(_) => false,
+        }
+    }
+
+    /// Forces discovery of new subscribers (call during start-up).
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let _ = self.publisher.update_connections();
+    }
+}
+
+/// What a wait on a topic's event returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one data notification.
+    Data,
+    /// Only producer lifecycle events (created, dropped, dead).
+    Lifecycle,
+    /// Nothing before the timeout (or a signal).
+    Timeout,
+}
+
+/// Subscribing side of a topic.
+pub struct Sub<T: Sample> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    /// Producer lifecycle events seen (created, dropped, dead).
+    pub producer_events: u64,
+}
+
+impl<T: Sample> Sub<T> {
+    /// Drains the queue and returns the newest sample (by cycle number), if any.
+    #[inline]
+    pub fn latest(&self) -> Option<T> {
+        let mut best: Option<T> = None;
+        while let Ok(Some(s)) = self.subscriber.receive() {
+            let v = *s.payload();
+            if best.is_none_or(|b| v.header().cycle >= b.header().cycle) {
+                best = Some(v);
+            }
+        }
+        best
+    }
+
+    /// Takes the oldest queued sample (lossless consumers).
+    #[inline]
+    pub fn next(&self) -> Option<T> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Some(*s.payload()),
+            _ => None,
+        }
+    }
+
+    /// Waits for the topic's event. The timeout is for supervision only (stop requests, dead
+    /// producers), never a clock: iceoryx2 timeouts are jiffy-granular (≥ 1 ms, ~8 ms here).
+    #[inline]
+    pub fn wait(&mut self, timeout: Duration) -> Wake {
+        let mut data = false;
+        let mut life = 0u64;
+        let r = self.listener.timed_wait(
+            |ev| {
+                if ev.id.as_value() == EVENT_DATA {
+                    data = true;
+                } else {
+                    life += 1;
+                }
+            },
+            timeout,
+        );
+        self.producer_events += life;
+        match r {
+            _ if data => Wake::Data,
+            _ if life > 0 => Wake::Lifecycle,
+            _ => Wake::Timeout,
+        }
+    }
+
+    /// Consumes pending events without blocking.
+    #[inline]
+    pub fn drain_events(&mut self) {
+        let mut life = 0;
+        let _ = self.listener.try_wait(|ev| {
+            if ev.id.as_value() != EVENT_DATA {
+                life += 1;
+            }
+        });
+        self.producer_events += life;
+    }
+
+    /// Whether a sample is waiting.
+    pub fn has_samples(&self) -> bool {
+        self.subscriber.has_samples().unwrap_or(false)
+    }
+}
+
+/// Removes the resources of dead nodes of this run's iceoryx2 domain. Returns how many.
+pub fn cleanup_dead_nodes(iceoryx2_toml: &std::path::Path) -> Result<usize, IpcError> {
+    let path = iceoryx2_toml.to_string_lossy().to_string();
+    let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err("iceoryx2 config path", e))?;
+    let cfg = Config::from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
+    let mut n = 0;
+    let _ = Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                n += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    Ok(n)
+}
+
+/// The run's iceoryx2 configuration file: the project's template with this run's own prefix
+/// and root path, so two pipelines on one host never cross-talk.
+pub fn iceoryx2_toml(prefix: &str, root_path: &str) -> String {
+    include_str!("../iceoryx2.toml")
+        .replace("@PREFIX@", prefix)
+        .replace("@ROOT@", root_path)
+}

@@ -1,0 +1,180 @@
+//! Real-time set-up of a stage process, LinuxCNC/cyclictest style: prefault, `mlockall`,
+//! CPU affinity, SCHED_FIFO, and `/dev/cpu_dma_latency` held at 0 for the process lifetime.
+//!
+//! Each step reports its own outcome; the caller decides (per `rt_policy`) whether a failure
+//! is fatal ("strict") or a warning that stamps the run "untuned" ("warn").
+
+use std::fs::File;
+use std::io::Write;
+
+/// What a stage asks for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RtRequest {
+    /// CPU to pin to.
+    pub core: Option<usize>,
+    /// SCHED_FIFO priority (1–99); `None` = stay SCHED_OTHER.
+    pub priority: Option<i32>,
+    /// Lock all current and future memory.
+    pub lock_memory: bool,
+    /// Hold `/dev/cpu_dma_latency` at 0.
+    pub dma_latency_zero: bool,
+    /// Bytes of stack to prefault.
+    pub prefault_stack_bytes: usize,
+}
+
+/// Outcome of each set-up step: `Ok(())`, `Err(reason)`, or not requested (`None`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RtOutcome {
+    pub affinity: Option<Result<(), String>>,
+    pub sched_fifo: Option<Result<(), String>>,
+    pub mlockall: Option<Result<(), String>>,
+    pub dma_latency: Option<Result<(), String>>,
+}
+
+impl RtOutcome {
+    /// The failures, as "step: reason".
+    pub fn failures(&self) -> Vec<String> {
+        let mut v = Vec::new();
+        for (name, r) in [
+            ("affinity", &self.affinity),
+            ("SCHED_FIFO", &self.sched_fifo),
+            ("mlockall", &self.mlockall),
+            ("cpu_dma_latency", &self.dma_latency),
+        ] {
+            if let Some(Err(e)) = r {
+                v.push(format!("{name}: {e}"));
+            }
+        }
+        v
+    }
+    /// Failures of the steps `rt_policy = "strict"` requires (affinity, SCHED_FIFO, mlockall).
+    pub fn strict_failures(&self) -> Vec<String> {
+        self.failures().into_iter().filter(|f| !f.starts_with("cpu_dma_latency")).collect()
+    }
+}
+
+/// Keeps `/dev/cpu_dma_latency` open (the constraint lasts as long as the file is open).
+pub struct RtGuard {
+    _dma: Option<File>,
+}
+
+fn errno_text() -> String {
+    std::io::Error::last_os_error().to_string()
+}
+
+/// Touches `bytes` of stack so the loop never faults on it (call before `mlockall`).
+#[inline(never)]
+pub fn prefault_stack(bytes: usize) {
+    const CHUNK: usize = 16 * 1024;
+    fn touch(remaining: usize) {
+        let mut buf = [0u8; CHUNK];
+        // SAFETY: volatile write into a local buffer keeps it from being optimised away.
+        unsafe { core::ptr::write_volatile(buf.as_mut_ptr(), 1) };
+        if remaining > CHUNK {
+            touch(remaining - CHUNK);
+        }
+        core::hint::black_box(&buf);
+    }
+    touch(bytes);
+}
+
+/// Pins the calling thread to `core`.
+pub fn set_affinity(core: usize) -> Result<(), String> {
+    let n = core_affinity::get_core_ids().map(|v| v.len()).unwrap_or(0);
+    if core >= n {
+        return Err(format!("core {core} does not exist (this host has {n} CPUs)"));
+    }
+    if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
+        Ok(())
+    } else {
+        Err(format!("sched_setaffinity: {}", errno_text()))
+    }
+}
+
+/// Sets SCHED_FIFO at `priority` for the calling thread.
+pub fn set_sched_fifo(priority: i32) -> Result<(), String> {
+    let p = libc::sched_param { sched_priority: priority };
+    // SAFETY: valid sched_param; 0 = calling thread.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
+        Ok(())
+    } else {
+        Err(format!(
+            "sched_setscheduler(SCHED_FIFO, {priority}): {} (needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority})",
+            errno_text()
+        ))
+    }
+}
+
+/// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
+pub fn lock_memory() -> Result<(), String> {
+    // SAFETY: plain syscall.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+        Ok(())
+    } else {
+        Err(format!("mlockall: {} (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)", errno_text()))
+    }
+}
+
+/// Opens `/dev/cpu_dma_latency` and writes a 32-bit 0 (what cyclictest does by default).
+pub fn hold_dma_latency_zero() -> Result<File, String> {
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
+    f.write_all(&0i32.to_ne_bytes()).map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
+    Ok(f)
+}
+
+/// Applies `req` to the calling thread, in the order: prefault, mlockall, affinity, SCHED_FIFO.
+pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
+    let mut out = RtOutcome::default();
+    prefault_stack(req.prefault_stack_bytes);
+    crate::alloc::prefault_pool();
+    if req.lock_memory {
+        out.mlockall = Some(lock_memory());
+    }
+    if let Some(c) = req.core {
+        out.affinity = Some(set_affinity(c));
+    }
+    if let Some(p) = req.priority {
+        out.sched_fifo = Some(set_sched_fifo(p));
+    }
+    let mut dma = None;
+    if req.dma_latency_zero {
+        match hold_dma_latency_zero() {
+            Ok(f) => {
+                dma = Some(f);
+                out.dma_latency = Some(Ok(()));
+            }
+            Err(e) => out.dma_latency = Some(Err(e)),
+        }
+    }
+    (RtGuard { _dma: dma }, out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_core_that_does_not_exist_is_refused() {
+        let e = set_affinity(100_000).unwrap_err();
+        assert!(e.contains("does not exist"), "{e}");
+    }
+
+    #[test]
+    fn failures_are_named() {
+        let o = RtOutcome {
+            sched_fifo: Some(Err("EPERM".into())),
+            dma_latency: Some(Err("ENOENT".into())),
+            ..Default::default()
+        };
+        assert_eq!(o.failures().len(), 2);
+        assert_eq!(o.strict_failures(), vec!["SCHED_FIFO: EPERM".to_string()]);
+    }
+
+    #[test]
+    fn prefault_does_not_crash() {
+        prefault_stack(256 * 1024);
+    }
+}

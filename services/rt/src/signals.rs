@@ -1,0 +1,49 @@
+//! SIGTERM/SIGINT handling of our own (iceoryx2 runs with `SignalHandlingMode::Disabled`):
+//! the handler only sets a flag, which every loop polls once per cycle. Handlers are installed
+//! without `SA_RESTART`, so a blocking sleep or wait returns early with EINTR.
+
+use core::sync::atomic::{AtomicBool, AtomicI32, Ordering};
+
+static STOP: AtomicBool = AtomicBool::new(false);
+static LAST_SIGNAL: AtomicI32 = AtomicI32::new(0);
+
+extern "C" fn on_signal(sig: libc::c_int) {
+    LAST_SIGNAL.store(sig, Ordering::Relaxed);
+    STOP.store(true, Ordering::Release);
+}
+
+/// Installs the SIGTERM and SIGINT handlers.
+pub fn install() {
+    for sig in [libc::SIGTERM, libc::SIGINT] {
+        // SAFETY: a zeroed sigaction with a plain handler that only touches atomics.
+        unsafe {
+            let mut sa: libc::sigaction = core::mem::zeroed();
+            sa.sa_sigaction = on_signal as *const () as usize;
+            sa.sa_flags = 0;
+            libc::sigemptyset(&mut sa.sa_mask);
+            libc::sigaction(sig, &sa, core::ptr::null_mut());
+        }
+    }
+}
+
+/// Whether a stop was requested.
+#[inline]
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::Acquire)
+}
+
+/// Requests a stop from inside the process.
+pub fn request_stop() {
+    STOP.store(true, Ordering::Release);
+}
+
+/// The last signal received (0 = none).
+pub fn last_signal() -> i32 {
+    LAST_SIGNAL.load(Ordering::Relaxed)
+}
+
+/// Asks the kernel to send SIGTERM to this process when its parent (the launcher) dies.
+pub fn die_with_parent() {
+    // SAFETY: plain prctl.
+    unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) };
+}

@@ -1,0 +1,262 @@
+//! The generic real-time loop of a pipeline stage (sensor-reader, estimator, controller,
+//! actuator-writer): set-up, readiness handshake, the time- or event-triggered cycle with its
+//! timing and miss accounting, and the stats written on exit.
+//!
+//! A stage implements [`Stage::cycle`] as plain computation on its input sample; the loop
+//! does the IPC and bookkeeping around it. The cycle must not allocate, lock, print or do I/O.
+
+use crate::child::RunContext;
+use crate::clock::{now_ns, sleep_until_ns, Schedule};
+use crate::config::{ClockMode, RtPolicy, Trigger};
+use crate::histo::{Counters, Histo, StageTiming};
+use crate::ipc::{Ipc, Pub, Qos, Sample, Sub};
+use crate::rtsetup::{self, RtGuard, RtOutcome, RtRequest};
+use crate::stats::{LoopAllocations, StageStats};
+use crate::{alloc, signals};
+use backdrive_types::StageId;
+use std::time::Duration;
+
+/// Supervision timeout of event waits: how often a blocked stage re-checks for a stop
+/// request. Not a clock.
+pub const SUPERVISION_TIMEOUT: Duration = Duration::from_millis(10);
+
+/// One pipeline stage: pure computation from input sample to output sample.
+pub trait Stage {
+    type In: Sample;
+    type Out: Sample;
+    const ID: StageId;
+    const UPSTREAM: StageId;
+    const IN_TOPIC: &'static str;
+    const OUT_TOPIC: &'static str;
+
+    /// Computes cycle `k`. `input` is the newest input sample (None before the first one);
+    /// `fresh` is false when it is not from cycle k. The loop fills in the header's cycle,
+    /// release and stamps; the stage sets the flags.
+    fn cycle(&mut self, k: u64, input: Option<&Self::In>, fresh: bool, counters: &mut Counters) -> Self::Out;
+
+    /// Published once when the stage stops (the actuator-writer's safe zero).
+    fn final_output(&mut self, _k: u64) -> Option<Self::Out> {
+        None
+    }
+
+    /// Stage-specific figures for the report.
+    fn extra_stats(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+}
+
+/// Allocation and heap accounting around the loop.
+pub struct LoopMeter {
+    before: alloc::AllocStats,
+    brk_before: usize,
+    total: u64,
+    max_per_cycle: u64,
+    cycles: u64,
+    peak_at_warmup: u64,
+    cycle_start_allocs: u64,
+}
+
+fn brk_now() -> usize {
+    // SAFETY: sbrk(0) only reads the current break.
+    unsafe { libc::sbrk(0) as usize }
+}
+
+impl LoopMeter {
+    pub fn start() -> Self {
+        alloc::reset_peak();
+        let before = alloc::stats();
+        LoopMeter {
+            before,
+            brk_before: brk_now(),
+            total: 0,
+            max_per_cycle: 0,
+            cycles: 0,
+            peak_at_warmup: 0,
+            cycle_start_allocs: before.allocations,
+        }
+    }
+    #[inline]
+    pub fn cycle_begin(&mut self) {
+        self.cycle_start_allocs = alloc::stats().allocations;
+    }
+    #[inline]
+    pub fn cycle_end(&mut self) {
+        let s = alloc::stats();
+        let d = s.allocations - self.cycle_start_allocs;
+        self.total += d;
+        self.max_per_cycle = self.max_per_cycle.max(d);
+        self.cycles += 1;
+        if self.cycles == 100 {
+            self.peak_at_warmup = s.peak_bytes;
+        }
+    }
+    pub fn finish(&self) -> LoopAllocations {
+        let after = alloc::stats();
+        LoopAllocations {
+            before_loop: self.before,
+            after_loop: after,
+            total: self.total,
+            max_per_cycle: self.max_per_cycle,
+            cycles: self.cycles,
+            peak_growth_after_warmup_bytes: if self.cycles >= 100 {
+                after.peak_bytes.saturating_sub(self.peak_at_warmup)
+            } else {
+                0
+            },
+            brk_growth_bytes: brk_now().saturating_sub(self.brk_before) as u64,
+        }
+    }
+}
+
+/// RT set-up of a stage process per its `[stages.<name>]` entry; refuses to continue under
+/// `rt_policy = "strict"` when a required step failed.
+pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
+    let cfg = &ctx.config;
+    let sc = cfg.stages.get(ctx.stage);
+    if cfg.pipeline.clock == ClockMode::Sim {
+        // Lock-step simulation: no real-time scheduling needed (and none wanted: a FIFO
+        // stage waiting on a SCHED_OTHER recorder could starve it).
+        return (rtsetup::apply(&RtRequest { core: None, priority: None, lock_memory: false, dma_latency_zero: false, prefault_stack_bytes: 0 }).0, RtOutcome::default());
+    }
+    let req = RtRequest {
+        core: sc.core,
+        priority: sc.priority,
+        lock_memory: true,
+        dma_latency_zero: sc.priority.is_some(),
+        prefault_stack_bytes: 256 * 1024,
+    };
+    let (guard, out) = rtsetup::apply(&req);
+    let fails = out.strict_failures();
+    if !fails.is_empty() {
+        if cfg.pipeline.rt_policy == RtPolicy::Strict {
+            ctx.fail(&format!("rt_policy = \"strict\" and real-time set-up failed: {}", fails.join("; ")));
+        }
+        eprintln!("{}: warning: real-time set-up incomplete (run is untuned): {}", ctx.stage.name(), fails.join("; "));
+    }
+    (guard, out)
+}
+
+/// Runs a stage process to completion and exits.
+pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> ! {
+    let name = ctx.stage.name();
+    let ipc = Ipc::new(name, &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut sub: Sub<S::In> = ipc.subscriber(S::IN_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut publ: Pub<S::Out> = ipc.publisher(S::OUT_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let cfg = &ctx.config;
+    let period_ns = cfg.period_ns();
+    let trigger = cfg.trigger_of(S::ID);
+    let mut timing = StageTiming::new(period_ns);
+    let mut e2e = Histo::new();
+    let (_guard, rt) = setup_rt(&ctx);
+    ctx.ready(&rt);
+    let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
+    let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
+
+    let mut meter = LoopMeter::start();
+    let mut last_in: Option<u64> = None;
+    let mut k: u64 = 0;
+    let mut last_k: Option<u64> = None;
+    while !signals::stop_requested() {
+        // Wait for the release (time) or the upstream sample (event).
+        let (release_ns, input) = match trigger {
+            Trigger::Time => {
+                let rel = sched.release_ns(k);
+                if sleep_until_ns(rel) == crate::clock::Sleep::Interrupted {
+                    continue;
+                }
+                (rel, sub.latest())
+            }
+            Trigger::Event => {
+                let Some(s) = sub.latest() else {
+                    sub.wait(SUPERVISION_TIMEOUT);
+                    continue;
+                };
+                k = s.header().cycle;
+                if last_k.is_some_and(|p| k <= p) {
+                    continue; // an older sample (e.g. history on reconnect)
+                }
+                (s.header().stamps_ns[S::UPSTREAM as usize], Some(s))
+            }
+        };
+        let wake_ns = now_ns();
+        meter.cycle_begin();
+        timing.on_wake(k, release_ns, wake_ns);
+        if trigger == Trigger::Event {
+            if let Some(p) = last_k {
+                timing.counters.miss(k - p - 1);
+            }
+        }
+        let fresh = input.is_some_and(|s| s.header().cycle == k);
+        if let Some(s) = &input {
+            let c = s.header().cycle;
+            if last_in.is_some_and(|p| c > p + 1) {
+                timing.counters.sequence_gaps += 1;
+            }
+            last_in = Some(c);
+        }
+        if !fresh {
+            timing.counters.stale_inputs += 1;
+        }
+        let mut out = stage.cycle(k, input.as_ref(), fresh, &mut timing.counters);
+        let h = out.header_mut();
+        h.cycle = k;
+        h.release_ns = match (&input, trigger) {
+            (Some(s), Trigger::Event) => s.header().release_ns,
+            _ => sched.cycle_start_ns(k),
+        };
+        if let Some(s) = &input {
+            h.stamps_ns = s.header().stamps_ns;
+        }
+        let done_ns = now_ns();
+        h.stamps_ns[S::ID as usize] = done_ns;
+        if S::ID == StageId::ActuatorWriter && fresh {
+            e2e.record(done_ns.saturating_sub(h.stamps_ns[StageId::SensorReader as usize]));
+        }
+        publ.publish(&out);
+        timing.on_done(release_ns, wake_ns, done_ns);
+        meter.cycle_end();
+        last_k = Some(k);
+        // Overrun policy: skip to the next release, counting every skipped one.
+        if trigger == Trigger::Time {
+            let next = k + 1;
+            let now = now_ns();
+            k = if sched.release_ns(next) <= now {
+                let n = sched.next_cycle_after(now);
+                timing.counters.miss(n - next);
+                n
+            } else {
+                next
+            };
+        }
+    }
+    if let Some(mut out) = stage.final_output(k + 1) {
+        let h = out.header_mut();
+        h.cycle = k + 1;
+        h.stamps_ns[S::ID as usize] = now_ns();
+        publ.publish(&out);
+    }
+    let sc = cfg.stages.get(S::ID);
+    let stats = StageStats {
+        stage: name.to_string(),
+        pid: std::process::id(),
+        core: sc.core,
+        priority: sc.priority,
+        trigger: Some(trigger),
+        clock: Some(cfg.pipeline.clock),
+        rt,
+        timing: timing.summaries(),
+        counters: timing.counters,
+        alloc: meter.finish(),
+        end_to_end_ns: (S::ID == StageId::ActuatorWriter).then(|| e2e.summary()),
+        extra: stage.extra_stats(),
+    };
+    let mut hgrm: Vec<(&str, &Histo)> = timing.histograms().to_vec();
+    if S::ID == StageId::ActuatorWriter {
+        hgrm.push(("end_to_end", &e2e));
+    }
+    ctx.write_stats(&stats, &hgrm);
+    drop(publ);
+    drop(sub);
+    drop(ipc);
+    std::process::exit(0);
+}

@@ -1,0 +1,42 @@
+//! What each stage writes when it exits, and the launcher reads into `report.json`.
+
+use crate::alloc::AllocStats;
+use crate::config::{ClockMode, Trigger};
+use crate::histo::{Counters, Summary, TimingSummary};
+use crate::rtsetup::RtOutcome;
+
+/// Allocations during the real-time loop.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LoopAllocations {
+    pub before_loop: AllocStats,
+    pub after_loop: AllocStats,
+    /// Allocations made inside the loop (all of them iceoryx2's, one per `loan_uninit`).
+    pub total: u64,
+    /// Most allocations in any one cycle.
+    pub max_per_cycle: u64,
+    pub cycles: u64,
+    /// Growth of the pool's high-water mark after the first 100 cycles (0 = the heap did not
+    /// grow in steady state).
+    pub peak_growth_after_warmup_bytes: u64,
+    /// Growth of the process break (`sbrk(0)`) over the loop: 0, the pool is static.
+    pub brk_growth_bytes: u64,
+}
+
+/// One stage's figures.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StageStats {
+    pub stage: String,
+    pub pid: u32,
+    pub core: Option<usize>,
+    pub priority: Option<i32>,
+    pub trigger: Option<Trigger>,
+    pub clock: Option<ClockMode>,
+    pub rt: RtOutcome,
+    pub timing: TimingSummary,
+    pub counters: Counters,
+    pub alloc: LoopAllocations,
+    /// End-to-end latency, sensor read → actuator write of the same cycle (actuator-writer).
+    pub end_to_end_ns: Option<Summary>,
+    /// Stage-specific figures.
+    pub extra: serde_json::Value,
+}
