@@ -137,7 +137,7 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
 }
 
 /// Runs a stage process to completion and exits.
-pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> ! {
+pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();
     let ipc = Ipc::new(name, &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut sub: Sub<S::In> = ipc.subscriber(S::IN_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
