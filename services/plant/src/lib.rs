@@ -1,2 +1,5 @@
-//! Loopback plant: simulated joint hardware for backdrive.
+//! Loopback plant: simulated joint hardware for backdrive, and the pipeline's miss oracle.
 pub mod joint_a;
+pub mod process;
+
+pub use process::run;

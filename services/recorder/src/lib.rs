@@ -1,1 +1,91 @@
-//! recorder
+//! recorder: the non-real-time process that writes `trace.csv`, one row per control cycle,
+//! from the plant's truth topic. It runs at SCHED_OTHER and never touches an RT loop; the
+//! plant publishes into a deep lossless queue (and, on the simulated clock, waits for it).
+
+use backdrive_rt::child::RunContext;
+use backdrive_rt::ipc::{Ipc, Qos, Sub};
+use backdrive_rt::signals;
+use backdrive_rt::stage::SUPERVISION_TIMEOUT;
+use backdrive_types::{topic, PlantTruth};
+use std::io::Write;
+
+/// Column header of `trace.csv`.
+pub const HEADER: &str =
+    "t_s,ref_rad,theta_m_rad,theta_l_rad,omega_m_rad_s,tau_m_nm,tau_t_nm,tau_f_hat_nm,tau_ext_nm,cycle,cmd_cycle,flags";
+
+/// One CSV row (shortest round-trip float formatting: deterministic).
+pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "{},{},{},{},{},{},{},{},{},{},{},{}",
+        t.t_s,
+        t.ref_rad,
+        t.theta_m_rad,
+        t.theta_l_rad,
+        t.omega_m_rad_s,
+        t.tau_m_nm,
+        t.tau_t_nm,
+        t.tau_f_hat_nm,
+        t.tau_ext_nm,
+        t.header.cycle,
+        t.cmd_cycle,
+        t.header.flags
+    )
+}
+
+/// The recorder process.
+pub fn run(ctx: RunContext) -> std::convert::Infallible {
+    let ipc = Ipc::new("recorder", &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut sub: Sub<PlantTruth> = ipc
+        .subscriber(topic::TRUTH, Qos::Trace { depth: backdrive_rt::ipc::TRACE_DEPTH, block_when_full: false })
+        .unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let path = ctx.run_dir.join("trace.csv");
+    let file = std::fs::File::create(&path).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+    let _ = writeln!(w, "{HEADER}");
+    if let Some(c) = ctx.config.stages.recorder.core {
+        let _ = backdrive_rt::rtsetup::set_affinity(c);
+    }
+    ctx.ready(&Default::default());
+    let _ = ctx.await_start();
+    let (mut rows, mut gaps, mut last): (u64, u64, Option<u64>) = (0, 0, None);
+    let mut drain = |sub: &Sub<PlantTruth>, w: &mut std::io::BufWriter<std::fs::File>| {
+        while let Some(t) = sub.next() {
+            if last.is_some_and(|l| t.header.cycle != l + 1) {
+                gaps += 1;
+            }
+            last = Some(t.header.cycle);
+            let _ = row(&t, w);
+            rows += 1;
+        }
+    };
+    while !signals::stop_requested() {
+        drain(&sub, &mut w);
+        sub.wait(SUPERVISION_TIMEOUT);
+    }
+    drain(&sub, &mut w);
+    let _ = w.flush();
+    let stats = backdrive_rt::stats::StageStats {
+        stage: "recorder".into(),
+        pid: std::process::id(),
+        core: ctx.config.stages.recorder.core,
+        extra: serde_json::json!({"rows": rows, "gaps": gaps, "last_cycle": last}),
+        ..Default::default()
+    };
+    ctx.write_stats(&stats, &[]);
+    std::process::exit(0);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn row_has_every_column() {
+        let mut buf = Vec::new();
+        row(&PlantTruth { t_s: 0.5, theta_m_rad: 1.25, ..Default::default() }, &mut buf).unwrap();
+        let s = String::from_utf8(buf).unwrap();
+        assert_eq!(s.trim().split(',').count(), HEADER.split(',').count());
+        assert!(s.starts_with("0.5,0,1.25,"));
+    }
+}

@@ -208,6 +208,9 @@ impl Ipc {
     }
 }
 
+/// Depth of the lossless trace queue (plant → recorder): 2 s at 2 kHz.
+pub const TRACE_DEPTH: usize = 4096;
+
 /// Event id of a data notification.
 pub const EVENT_DATA: usize = 0;
 pub const EVENT_NOTIFIER_CREATED: usize = 1;

@@ -1,0 +1,171 @@
+//! `backdrive launch`: the whole run, from `launch.toml` to the report.
+
+use crate::hostcheck::{check_host, HostCheckRequest};
+use crate::report::{self, RunInfo};
+use crate::runfolder::{clean_stale_runs, RunFolder};
+use crate::supervisor::{Pipeline, StopReason, START_ORDER};
+use backdrive_rt::config::{ClockMode, LaunchConfig, RtPolicy};
+use backdrive_types::StageId;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// Exit codes of `backdrive launch`.
+pub mod exit {
+    pub const OK: i32 = 0;
+    /// A stage died or failed during the run.
+    pub const PIPELINE_FAILED: i32 = 1;
+    /// `launch.toml` (or the command line) is invalid.
+    pub const BAD_CONFIG: i32 = 2;
+    /// Refused to start: `rt_policy = "strict"` and the host is not real-time capable, or a
+    /// stage failed to start.
+    pub const REFUSED: i32 = 3;
+}
+
+pub struct LaunchArgs {
+    pub config: PathBuf,
+    pub duration_s: Option<f64>,
+    pub out: Option<PathBuf>,
+    pub sim: bool,
+}
+
+/// Loads and validates the config with the command-line overrides.
+pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
+    let mut cfg = LaunchConfig::load(&args.config).map_err(|e| e.to_string())?;
+    if args.sim {
+        cfg.pipeline.clock = ClockMode::Sim;
+    }
+    if let Some(d) = args.duration_s {
+        cfg.pipeline.duration_s = d;
+    }
+    if let Some(v) = cfg.validate().into_iter().next() {
+        return Err(format!("command line: {}: {}", v.key.replace("pipeline.duration_s", "--duration"), v.message));
+    }
+    Ok(cfg)
+}
+
+/// The CPUs and top priority the host check tests.
+pub fn rt_request(cfg: &LaunchConfig) -> (Vec<usize>, i32) {
+    let mut cpus: Vec<usize> = StageId::RT.iter().filter_map(|id| cfg.stages.get(*id).core).collect();
+    cpus.sort_unstable();
+    cpus.dedup();
+    let prio = StageId::RT.iter().filter_map(|id| cfg.stages.get(*id).priority).max().unwrap_or(80);
+    (cpus, prio)
+}
+
+pub fn launch(args: LaunchArgs) -> i32 {
+    let cfg = match effective_config(&args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("backdrive: invalid configuration: {e}");
+            return exit::BAD_CONFIG;
+        }
+    };
+    backdrive_rt::signals::install();
+    let realtime = cfg.pipeline.clock == ClockMode::Realtime;
+    let (cpus, prio) = rt_request(&cfg);
+    let host = check_host(&HostCheckRequest { rt_cpus: &cpus, max_priority: prio });
+    if realtime {
+        eprint!("{}", host.render());
+    }
+    if realtime && cfg.pipeline.rt_policy == RtPolicy::Strict {
+        if host.preempt_rt != Some(true) {
+            eprintln!("backdrive: rt_policy = \"strict\": refusing to start on a kernel without PREEMPT_RT ({})", host.uname);
+            return exit::REFUSED;
+        }
+        if let Some(f) = host.failures().next() {
+            eprintln!("backdrive: rt_policy = \"strict\": refusing to start: [{}] {}: {} ({})", f.id, f.name, f.value, f.detail);
+            return exit::REFUSED;
+        }
+    }
+    for c in clean_stale_runs(std::path::Path::new(&cfg.pipeline.ipc_root)) {
+        eprintln!("backdrive: removed stale iceoryx2 resources of an earlier run: {c}");
+    }
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(&cfg.pipeline.out_dir));
+    let run = match RunFolder::create(&cfg, &out) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("backdrive: cannot create the run folder under {}: {e}", out.display());
+            return exit::REFUSED;
+        }
+    };
+    let _ = std::fs::write(run.dir.join("host.txt"), host.render());
+    let _ = std::fs::write(run.dir.join("host.json"), serde_json::to_string_pretty(&host.to_json()).unwrap_or_default());
+    let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("backdrive"));
+    let mut pipe = Pipeline::new();
+    let mut failure = None;
+    for id in START_ORDER {
+        if let Err(e) = pipe.spawn(id, &exe, &run.dir, Duration::from_secs(30)) {
+            failure = Some(e);
+            break;
+        }
+    }
+    let reason = if let Some(f) = &failure {
+        eprintln!("backdrive: {f}; stopping");
+        StopReason::ChildDied { stage: StageId::Recorder, pid: 0, how: f.clone() }
+    } else {
+        let period = cfg.period_ns();
+        let t0 = backdrive_rt::clock::choose_epoch_ns(period, 50_000_000);
+        pipe.start(t0);
+        let start = Instant::now();
+        let mode = if realtime { "real time" } else { "simulated clock" };
+        eprintln!(
+            "backdrive: {} stages running ({mode}, {} µs period, {} s); run folder {}",
+            pipe.procs.len(),
+            cfg.pipeline.period_us,
+            cfg.pipeline.duration_s,
+            run.dir.display()
+        );
+        let reason = if realtime {
+            let until = Instant::now() + Duration::from_millis(50) + Duration::from_secs_f64(cfg.pipeline.duration_s);
+            pipe.supervise(Some(until), &[])
+        } else {
+            pipe.supervise(None, &[StageId::Plant])
+        };
+        if !realtime && reason == StopReason::Finished {
+            let wall = start.elapsed().as_secs_f64();
+            eprintln!(
+                "backdrive: simulated {} s in {wall:.2} s wall time ({:.2} simulated seconds per second)",
+                cfg.pipeline.duration_s,
+                cfg.pipeline.duration_s / wall
+            );
+        }
+        reason
+    };
+    let settle = Duration::from_nanos(cfg.period_ns() * 20);
+    pipe.stop(Duration::from_secs(3), settle);
+    let (failure, stop_reason) = match &reason {
+        StopReason::Finished => (None, "finished".to_string()),
+        StopReason::Signal(s) => (None, format!("signal {s}")),
+        StopReason::ChildDied { stage, pid, how } if *pid != 0 => {
+            (Some(format!("{} (pid {pid}) died: {how}", stage.name())), format!("{} died", stage.name()))
+        }
+        StopReason::ChildDied { how, .. } => (Some(how.clone()), "start-up failed".to_string()),
+    };
+    let stats = report::load_stats(&run.dir);
+    let info = RunInfo {
+        period_ns: cfg.period_ns(),
+        clock: if realtime { "realtime" } else { "sim" },
+        duration_s: cfg.pipeline.duration_s,
+        host: host.to_json(),
+        untuned: host.untuned() || stats.iter().any(|s| !s.rt.failures().is_empty()),
+        failure: failure.clone(),
+        stop_reason,
+        config_file: args.config.display().to_string(),
+    };
+    let rep = report::build(&info, &stats);
+    let _ = std::fs::write(run.dir.join("report.json"), serde_json::to_string_pretty(&rep).unwrap_or_default());
+    print!("{}", report::render(&rep));
+    println!("run folder: {}", run.dir.display());
+    run.remove_ipc();
+    match (&reason, failure) {
+        (_, Some(f)) => {
+            eprintln!("backdrive: pipeline stopped: {f}");
+            if matches!(reason, StopReason::ChildDied { pid: 0, .. }) {
+                exit::REFUSED
+            } else {
+                exit::PIPELINE_FAILED
+            }
+        }
+        _ => exit::OK,
+    }
+}

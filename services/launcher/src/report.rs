@@ -1,0 +1,232 @@
+//! The run report: collects every stage's stats, writes `report.json`, prints the table and
+//! a one-line verdict.
+
+use backdrive_rt::histo::Summary;
+use backdrive_rt::stats::StageStats;
+use backdrive_types::StageId;
+use serde_json::{json, Value};
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// Reads `stats/<stage>.json` for every stage that wrote one.
+pub fn load_stats(run_dir: &Path) -> Vec<StageStats> {
+    let mut v = Vec::new();
+    for id in StageId::ALL {
+        let p = run_dir.join("stats").join(format!("{}.json", id.name()));
+        if let Ok(s) = std::fs::read_to_string(&p) {
+            if let Ok(st) = serde_json::from_str::<StageStats>(&s) {
+                v.push(st);
+            }
+        }
+    }
+    v
+}
+
+fn summary_json(s: &Summary) -> Value {
+    json!({"count": s.count, "min": s.min, "p50": s.p50, "p90": s.p90, "p99": s.p99, "p999": s.p999,
+           "p9999": s.p9999, "max": s.max, "mean": s.mean, "saturated": s.saturated})
+}
+
+/// Inputs of the report that do not come from the stages.
+pub struct RunInfo<'a> {
+    pub period_ns: u64,
+    pub clock: &'a str,
+    pub duration_s: f64,
+    pub host: Value,
+    pub untuned: bool,
+    pub failure: Option<String>,
+    pub stop_reason: String,
+    pub config_file: String,
+}
+
+/// Builds `report.json`.
+pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
+    let mut stages = serde_json::Map::new();
+    let mut seq_gaps = 0;
+    let mut e2e = Value::Null;
+    let mut plant_misses = Value::Null;
+    let mut cycles = 0u64;
+    let mut extra_plant = Value::Null;
+    for s in stats {
+        seq_gaps += s.counters.sequence_gaps;
+        if let Some(e) = &s.end_to_end_ns {
+            e2e = summary_json(e);
+        }
+        if s.stage == "plant" {
+            plant_misses = s.extra.get("plant_observed_misses").cloned().unwrap_or(Value::Null);
+            cycles = s.extra.get("cycles").and_then(Value::as_u64).unwrap_or(0);
+            extra_plant = s.extra.clone();
+        }
+        let t = &s.timing;
+        stages.insert(
+            s.stage.clone(),
+            json!({
+                "pid": s.pid, "core": s.core, "priority": s.priority, "trigger": s.trigger, "rt_setup": s.rt,
+                "wakeup_latency_ns": summary_json(&t.wakeup_latency_ns),
+                "wakeup_latency_corrected_ns": summary_json(&t.wakeup_latency_corrected_ns),
+                "period_jitter_ns": summary_json(&t.period_jitter_ns),
+                "period_jitter_signed_min_ns": t.period_jitter_signed_min_ns,
+                "period_jitter_signed_max_ns": t.period_jitter_signed_max_ns,
+                "compute_ns": summary_json(&t.compute_ns),
+                "response_ns": summary_json(&t.response_ns),
+                "missed_releases": s.counters.missed_releases,
+                "counters": s.counters,
+                "alloc": s.alloc,
+                "extra": s.extra,
+            }),
+        );
+    }
+    let verdict = verdict(info, cycles, plant_misses.as_u64(), &extra_plant);
+    json!({
+        "period_ns": info.period_ns,
+        "clock": info.clock,
+        "cycles": cycles,
+        "duration_s": info.duration_s,
+        "config": info.config_file,
+        "host": info.host,
+        "untuned": info.untuned,
+        "stages": stages,
+        "end_to_end_ns": e2e,
+        "plant_observed_misses": plant_misses,
+        "plant": extra_plant,
+        "sequence_gaps": seq_gaps,
+        "stop_reason": info.stop_reason,
+        "failure": info.failure,
+        "verdict": verdict,
+    })
+}
+
+fn verdict(info: &RunInfo, cycles: u64, misses: Option<u64>, plant: &Value) -> String {
+    let tuned = if info.untuned { " (untuned host: not a tuned PREEMPT_RT machine)" } else { "" };
+    if let Some(f) = &info.failure {
+        return format!("FAILED: {f}; motor command at stop {} Nm", plant.get("final_applied_nm").unwrap_or(&Value::Null));
+    }
+    match misses {
+        Some(0) => format!("OK: {cycles} cycles, no cycle missed by the plant{tuned}"),
+        Some(m) => {
+            let ev = plant.get("plant_observed_miss_events").and_then(Value::as_u64).unwrap_or(0);
+            let burst = plant.get("plant_observed_longest_burst").and_then(Value::as_u64).unwrap_or(0);
+            format!(
+                "MISSES: {m} of {cycles} cycles ({:.3} %) missed at the plant in {ev} events, longest {burst} cycles{tuned}",
+                100.0 * m as f64 / cycles.max(1) as f64
+            )
+        }
+        None => "INCOMPLETE: the plant wrote no stats".into(),
+    }
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1000.0)
+}
+
+/// The human-readable report.
+pub fn render(report: &Value) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "\nbackdrive run: clock {}, period {} µs, {} cycles, {} s",
+        report["clock"].as_str().unwrap_or("?"),
+        report["period_ns"].as_u64().unwrap_or(0) / 1000,
+        report["cycles"],
+        report["duration_s"]
+    );
+    let _ = writeln!(
+        s,
+        "{:<16} {:<16} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}   (µs)",
+        "stage", "figure", "count", "min", "p50", "p90", "p99", "p99.9", "p99.99", "max"
+    );
+    let figures = [
+        ("wakeup_latency_ns", "wake-up latency"),
+        ("wakeup_latency_corrected_ns", "wake-up (CO-corr)"),
+        ("period_jitter_ns", "|period jitter|"),
+        ("compute_ns", "compute"),
+        ("response_ns", "response"),
+    ];
+    let line = |s: &mut String, stage: &str, fig: &str, v: &Value| {
+        let g = |k: &str| v[k].as_u64().unwrap_or(0);
+        let _ = writeln!(
+            s,
+            "{:<16} {:<16} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}",
+            stage,
+            fig,
+            g("count"),
+            us(g("min")),
+            us(g("p50")),
+            us(g("p90")),
+            us(g("p99")),
+            us(g("p999")),
+            us(g("p9999")),
+            us(g("max"))
+        );
+    };
+    for id in StageId::RT {
+        let Some(st) = report["stages"].get(id.name()) else { continue };
+        for (key, label) in figures {
+            line(&mut s, id.name(), label, &st[key]);
+        }
+        let c = &st["counters"];
+        let _ = writeln!(
+            s,
+            "{:<16} missed releases {} in {} events (longest {}), stale inputs {}, sequence gaps {}, saturations {}, faults {}, safe outputs {}, allocations/cycle ≤ {}",
+            "",
+            c["missed_releases"],
+            c["miss_events"],
+            c["longest_burst"],
+            c["stale_inputs"],
+            c["sequence_gaps"],
+            c["saturations"],
+            c["faults"],
+            c["safe_outputs"],
+            st["alloc"]["max_per_cycle"]
+        );
+    }
+    if report["end_to_end_ns"].is_object() {
+        line(&mut s, "end-to-end", "sensor→actuator", &report["end_to_end_ns"]);
+    }
+    let p = &report["plant"];
+    let _ = writeln!(
+        s,
+        "plant (oracle): {} cycles without their command in time ({} events, longest {}), watchdog trips {}, final motor command {} Nm",
+        report["plant_observed_misses"],
+        p["plant_observed_miss_events"],
+        p["plant_observed_longest_burst"],
+        p["watchdog_trips"],
+        p["final_applied_nm"]
+    );
+    let _ = writeln!(s, "{}", report["verdict"].as_str().unwrap_or(""));
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn report_has_the_required_keys() {
+        let mut plant = StageStats { stage: "plant".into(), ..Default::default() };
+        plant.extra = json!({"plant_observed_misses": 3, "cycles": 100, "plant_observed_miss_events": 1, "plant_observed_longest_burst": 3});
+        let info = RunInfo {
+            period_ns: 500_000,
+            clock: "realtime",
+            duration_s: 0.05,
+            host: json!({"preempt_rt": false}),
+            untuned: true,
+            failure: None,
+            stop_reason: "finished".into(),
+            config_file: "launch.toml".into(),
+        };
+        let r = build(&info, &[plant]);
+        for k in ["period_ns", "clock", "cycles", "duration_s", "host", "stages", "end_to_end_ns", "plant_observed_misses", "sequence_gaps"] {
+            assert!(r.get(k).is_some(), "{k}");
+        }
+        let st = &r["stages"]["plant"];
+        for k in ["pid", "core", "priority", "wakeup_latency_ns", "period_jitter_ns", "compute_ns", "response_ns", "missed_releases"] {
+            assert!(st.get(k).is_some(), "{k}");
+        }
+        for k in ["count", "min", "p50", "p90", "p99", "p999", "p9999", "max"] {
+            assert!(st["wakeup_latency_ns"].get(k).is_some(), "{k}");
+        }
+        assert!(r["verdict"].as_str().unwrap().starts_with("MISSES: 3 of 100"));
+        assert!(render(&r).contains("plant (oracle)"));
+    }
+}

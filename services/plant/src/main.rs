@@ -1,0 +1,7 @@
+//! Standalone plant process (`plant --run-dir DIR`).
+#[global_allocator]
+static ALLOC: backdrive_rt::alloc::RtAllocator = backdrive_rt::alloc::RtAllocator;
+
+fn main() {
+    backdrive_rt::child::main_of(backdrive_types::StageId::Plant, plant::run)
+}

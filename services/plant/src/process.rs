@@ -1,0 +1,406 @@
+//! The loopback plant process: joint A behaving as hardware would, and the pipeline's
+//! independent miss oracle.
+//!
+//! Timing model, identical on both clocks: cycle k's sensor registers describe the state at
+//! `t_k = k·P`; the command of cycle k takes effect at `t_k + φ` (φ = the plant's phase, the
+//! actuation deadline, default 450 µs) and is held (ZOH) until the next one takes effect.
+//! Before that the previous command acts. So the plant integrates `[t_k, t_k + φ)` with
+//! u(k−1) and `[t_k + φ, t_k+1)` with u(k), then publishes the registers of cycle k+1.
+//!
+//! * Real time: the plant wakes at `T0 + k·P + φ`. If the command of cycle k has not arrived
+//!   it counts a miss (the oracle) and holds the previous one; after `watchdog_cycles`
+//!   without a fresh command its amplifier watchdog zeroes the motor.
+//! * Sim: it publishes cycle k's registers, waits for the command of cycle k, integrates,
+//!   and goes on: lock-step, deterministic, as fast as the processes allow.
+
+use crate::joint_a::{JointA, JointAParams};
+use backdrive_rt::child::RunContext;
+use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
+use backdrive_rt::config::{ClockMode, LaunchConfig};
+use backdrive_rt::histo::{Counters, StageTiming};
+use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, TRACE_DEPTH};
+use backdrive_rt::signals;
+use backdrive_rt::stage::{setup_rt, LoopMeter, SUPERVISION_TIMEOUT};
+use backdrive_rt::stats::StageStats;
+use backdrive_types::{flags, topic, Command, CycleHeader, PlantTruth, SensorRegisters, StageId};
+
+/// The simulated joint plus the command timing of the module docs (no IPC).
+pub struct LoopbackPlant {
+    pub joint: JointA,
+    period_s: f64,
+    substeps: u32,
+    /// Substeps of each period before the new command takes effect (φ / substep).
+    delay_substeps: u32,
+    u_prev_nm: f64,
+    ext_nm: f64,
+    ext_from_s: f64,
+    ext_until_s: f64,
+}
+
+impl LoopbackPlant {
+    pub fn from_config(cfg: &LaunchConfig) -> Self {
+        let p = &cfg.plant;
+        let mut params = JointAParams { friction: p.friction, gravity: p.gravity, substeps: 1, ..Default::default() };
+        if let Some(k) = p.stiffness_nm_per_rad {
+            params.k_nm_per_rad = k;
+            params.d_nms_per_rad =
+                JointAParams::damping_from_zeta(k, params.j_m_kgm2, params.n, params.j_l_kgm2, crate::joint_a::ZETA_JOINT);
+        }
+        let period_s = cfg.period_ns() as f64 * 1e-9;
+        let phase_s = cfg.phase_us_of(StageId::Plant) as f64 * 1e-6;
+        let substeps = p.substeps;
+        let delay_substeps = ((phase_s / period_s) * substeps as f64).round() as u32;
+        let joint = JointA::new_at_rest(params, p.initial_link_rad);
+        let ext_until_s = if p.external_for_s > 0.0 { p.external_from_s + p.external_for_s } else { f64::INFINITY };
+        LoopbackPlant {
+            joint,
+            period_s,
+            substeps,
+            delay_substeps: delay_substeps.min(substeps),
+            u_prev_nm: 0.0,
+            ext_nm: p.external_torque_nm,
+            ext_from_s: p.external_from_s,
+            ext_until_s,
+        }
+    }
+
+    fn tau_ext_at(&self, t_s: f64) -> f64 {
+        if t_s >= self.ext_from_s && t_s < self.ext_until_s {
+            self.ext_nm
+        } else {
+            0.0
+        }
+    }
+
+    /// Registers of cycle `k` (the current state, sampled at t_k).
+    pub fn registers(&self, k: u64, release_ns: u64) -> SensorRegisters {
+        let r = self.joint.registers();
+        SensorRegisters {
+            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID, ..Default::default() },
+            sampled_ns: release_ns,
+            motor_encoder_counts: r.motor_encoder_counts,
+            te_incremental_counts: r.te_incremental_counts,
+            te_absolute_counts: r.te_absolute_counts,
+            ..Default::default()
+        }
+    }
+
+    /// Truth of cycle k at t_k, with the command `u_nm` that takes effect in this cycle.
+    pub fn truth(&self, k: u64, release_ns: u64, u_nm: f64, cmd: &Command, cmd_flags: u32) -> PlantTruth {
+        let s = self.joint.state();
+        let t_s = k as f64 * self.period_s;
+        let max = self.joint.params().tau_m_max_nm;
+        PlantTruth {
+            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
+            t_s,
+            theta_m_rad: s.theta_m_rad,
+            omega_m_rad_s: s.omega_m_rad_s,
+            theta_l_rad: s.theta_l_rad,
+            omega_l_rad_s: s.omega_l_rad_s,
+            tau_m_nm: u_nm.clamp(-max, max),
+            tau_t_nm: self.joint.tau_t_nm(),
+            tau_f_nm: self.joint.tau_f_nm(),
+            tau_ext_nm: self.tau_ext_at(t_s),
+            tau_g_nm: self.joint.tau_g_nm(),
+            ref_rad: cmd.ref_rad,
+            tau_f_hat_nm: cmd.tau_f_hat_nm,
+            cmd_cycle: cmd.header.cycle,
+            cmd_flags: cmd.header.flags,
+            _pad: 0,
+        }
+    }
+
+    /// Integrates cycle k: `[t_k, t_k + φ)` with the previous command, the rest with `u_nm`.
+    pub fn advance(&mut self, k: u64, u_nm: f64) {
+        let h = self.period_s / self.substeps as f64;
+        let t0 = k as f64 * self.period_s;
+        for i in 0..self.substeps {
+            let u = if i < self.delay_substeps { self.u_prev_nm } else { u_nm };
+            let t = t0 + i as f64 * h;
+            self.joint.step(h, u, self.tau_ext_at(t));
+        }
+        self.u_prev_nm = u_nm;
+    }
+}
+
+/// The plant's view of the command stream: the miss oracle and the amplifier watchdog.
+#[derive(Debug, Default)]
+pub struct CommandSupervisor {
+    pub watchdog_cycles: u32,
+    held: Command,
+    since_fresh: u32,
+    /// Counters: `missed_releases` = cycles whose command had not arrived in time.
+    pub observed: Counters,
+    burst: u64,
+    pub watchdog_trips: u64,
+    pub watchdog_cycles_total: u64,
+    pub stop_seen: bool,
+    /// The torque applied in the last cycle.
+    pub last_applied_nm: f64,
+    tripped: bool,
+}
+
+impl CommandSupervisor {
+    pub fn new(watchdog_cycles: u32) -> Self {
+        CommandSupervisor { watchdog_cycles, ..Default::default() }
+    }
+
+    /// The torque to apply in cycle k, given the newest command received (if any).
+    /// Returns (torque, flags for the truth row).
+    pub fn apply(&mut self, k: u64, newest: Option<Command>) -> (f64, u32) {
+        if let Some(c) = newest {
+            if c.header.cycle >= self.held.header.cycle {
+                self.held = c;
+            }
+        }
+        if self.held.header.flags & flags::STOPPING != 0 {
+            self.stop_seen = true;
+        }
+        let on_time = self.held.header.cycle == k && self.held.header.is_valid() && self.held.tau_m_nm.is_finite();
+        let mut f = 0;
+        if on_time {
+            self.since_fresh = 0;
+            self.end_burst();
+        } else {
+            self.since_fresh = self.since_fresh.saturating_add(1);
+            if !self.stop_seen {
+                self.observed.missed_releases += 1;
+                self.burst += 1;
+                f |= flags::MISSED;
+            }
+        }
+        let u = if self.stop_seen {
+            0.0
+        } else if self.since_fresh > self.watchdog_cycles {
+            if !self.tripped {
+                self.watchdog_trips += 1;
+                self.tripped = true;
+            }
+            self.watchdog_cycles_total += 1;
+            f |= flags::WATCHDOG;
+            0.0
+        } else {
+            self.tripped = false;
+            if self.held.tau_m_nm.is_finite() && self.held.header.is_valid() {
+                self.held.tau_m_nm
+            } else {
+                0.0
+            }
+        };
+        self.observed.cycles += 1;
+        self.last_applied_nm = u;
+        (u, f)
+    }
+
+    fn end_burst(&mut self) {
+        if self.burst > 0 {
+            self.observed.miss_events += 1;
+            self.observed.longest_burst = self.observed.longest_burst.max(self.burst);
+            self.burst = 0;
+        }
+    }
+
+    pub fn held(&self) -> &Command {
+        &self.held
+    }
+
+    pub fn finish(&mut self) {
+        self.end_burst();
+    }
+}
+
+/// The plant process.
+pub fn run(ctx: RunContext) -> std::convert::Infallible {
+    let cfg = ctx.config.clone();
+    let sim = cfg.pipeline.clock == ClockMode::Sim;
+    let ipc = Ipc::new("plant", &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut regs_pub: Pub<SensorRegisters> =
+        ipc.publisher(topic::REGISTERS, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut act_sub: Sub<Command> = ipc.subscriber(topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut truth_pub: Pub<PlantTruth> = ipc
+        .publisher(topic::TRUTH, Qos::Trace { depth: TRACE_DEPTH, block_when_full: sim })
+        .unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut plant = LoopbackPlant::from_config(&cfg);
+    let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
+    let period_ns = cfg.period_ns();
+    let mut timing = StageTiming::new(period_ns);
+    let (_guard, rt) = setup_rt(&ctx);
+    ctx.ready(&rt);
+    let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
+    let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(StageId::Plant) * 1000 };
+    let n_cycles = (cfg.pipeline.duration_s / (period_ns as f64 * 1e-9)).round() as u64;
+    let release_of = |k: u64| if sim { k * period_ns } else { sched.cycle_start_ns(k) };
+
+    let mut meter = LoopMeter::start();
+    let mut k: u64 = 0;
+    let mut r = plant.registers(0, release_of(0));
+    r.header.stamp(StageId::Plant, now_ns());
+    regs_pub.publish(&r);
+    while !signals::stop_requested() && !(sim && k >= n_cycles) {
+        // Wait for the application time of cycle k (real time) or its command (sim).
+        let wake_ns;
+        let newest = if sim {
+            let mut got = None;
+            while got.is_none() && !signals::stop_requested() {
+                match act_sub.latest() {
+                    Some(c) if c.header.cycle >= k => got = Some(c),
+                    _ => {
+                        act_sub.wait(SUPERVISION_TIMEOUT);
+                    }
+                }
+            }
+            wake_ns = now_ns();
+            got
+        } else {
+            if sleep_until_ns(sched.release_ns(k)) == Sleep::Interrupted {
+                continue;
+            }
+            wake_ns = now_ns();
+            act_sub.latest()
+        };
+        if signals::stop_requested() {
+            break;
+        }
+        meter.cycle_begin();
+        timing.on_wake(k, if sim { wake_ns } else { sched.release_ns(k) }, wake_ns);
+        let (u, f) = sup.apply(k, newest);
+        truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
+        plant.advance(k, u);
+        let mut r = plant.registers(k + 1, release_of(k + 1));
+        r.header.stamp(StageId::Plant, now_ns());
+        regs_pub.publish(&r);
+        let done_ns = now_ns();
+        timing.on_done(if sim { wake_ns } else { sched.release_ns(k) }, wake_ns, done_ns);
+        meter.cycle_end();
+        k += 1;
+        // Overrun: time does not stop for the hardware. Integrate every skipped cycle with the
+        // held command (each one a miss) and resume at the next release.
+        if !sim && sched.release_ns(k) <= now_ns() {
+            let n = sched.next_cycle_after(now_ns());
+            timing.counters.miss(n - k);
+            while k < n {
+                let (u, f) = sup.apply(k, None);
+                truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
+                plant.advance(k, u);
+                k += 1;
+            }
+            let mut r = plant.registers(k, release_of(k));
+            r.header.stamp(StageId::Plant, now_ns());
+            regs_pub.publish(&r);
+        }
+    }
+    sup.finish();
+    let loop_alloc = meter.finish();
+    if sim {
+        ctx.done();
+        while !signals::stop_requested() {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    }
+    let sc = cfg.stages.get(StageId::Plant);
+    let stats = StageStats {
+        stage: "plant".into(),
+        pid: std::process::id(),
+        core: sc.core,
+        priority: sc.priority,
+        trigger: Some(cfg.trigger_of(StageId::Plant)),
+        clock: Some(cfg.pipeline.clock),
+        rt,
+        timing: timing.summaries(),
+        counters: timing.counters,
+        alloc: loop_alloc,
+        end_to_end_ns: None,
+        extra: serde_json::json!({
+            "cycles": k,
+            "plant_observed_misses": sup.observed.missed_releases,
+            "plant_observed_miss_events": sup.observed.miss_events,
+            "plant_observed_longest_burst": sup.observed.longest_burst,
+            "watchdog_trips": sup.watchdog_trips,
+            "watchdog_cycles": sup.watchdog_cycles_total,
+            "stop_seen": sup.stop_seen,
+            "final_command_nm": sup.held().tau_m_nm,
+            "final_command_flags": sup.held().header.flags,
+            "final_applied_nm": sup.last_applied_nm,
+            "truth_dropped": truth_pub.dropped,
+            "final_theta_l_rad": plant.joint.state().theta_l_rad,
+            "final_theta_m_rad": plant.joint.state().theta_m_rad,
+        }),
+    };
+    ctx.write_stats(&stats, &timing.histograms());
+    std::process::exit(0);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cmd(k: u64, tau: f64) -> Command {
+        let mut c = Command { tau_m_nm: tau, ..Default::default() };
+        c.header.cycle = k;
+        c.header.flags = flags::VALID;
+        c
+    }
+
+    #[test]
+    fn oracle_counts_late_commands_and_bursts() {
+        let mut s = CommandSupervisor::new(4);
+        assert_eq!(s.apply(0, Some(cmd(0, 0.1))).0, 0.1);
+        let (u, f) = s.apply(1, None);
+        assert_eq!(u, 0.1, "held (ZOH)");
+        assert_ne!(f & flags::MISSED, 0);
+        s.apply(2, Some(cmd(1, 0.2))); // late: cycle 1's command at cycle 2
+        s.apply(3, Some(cmd(3, 0.3)));
+        s.finish();
+        assert_eq!(s.observed.missed_releases, 2);
+        assert_eq!(s.observed.miss_events, 1);
+        assert_eq!(s.observed.longest_burst, 2);
+    }
+
+    #[test]
+    fn watchdog_zeroes_the_motor_when_commands_stop() {
+        let mut s = CommandSupervisor::new(2);
+        s.apply(0, Some(cmd(0, 0.5)));
+        assert_eq!(s.apply(1, None).0, 0.5);
+        assert_eq!(s.apply(2, None).0, 0.5);
+        let (u, f) = s.apply(3, None);
+        assert_eq!(u, 0.0);
+        assert_ne!(f & flags::WATCHDOG, 0);
+        assert_eq!(s.watchdog_trips, 1);
+    }
+
+    #[test]
+    fn stop_command_zeroes_and_ends_miss_counting() {
+        let mut s = CommandSupervisor::new(4);
+        s.apply(0, Some(cmd(0, 0.5)));
+        let mut stop = cmd(1, 0.0);
+        stop.header.flags |= flags::STOPPING | flags::SAFE_OUTPUT;
+        assert_eq!(s.apply(1, Some(stop)).0, 0.0);
+        for k in 2..10 {
+            assert_eq!(s.apply(k, None).0, 0.0);
+        }
+        assert_eq!(s.observed.missed_releases, 0);
+        assert!(s.stop_seen);
+    }
+
+    #[test]
+    fn nan_command_is_never_applied() {
+        let mut s = CommandSupervisor::new(4);
+        let (u, _) = s.apply(0, Some(cmd(0, f64::NAN)));
+        assert_eq!(u, 0.0);
+    }
+
+    #[test]
+    fn command_takes_effect_after_the_actuation_delay() {
+        let mut cfg = LaunchConfig::default();
+        cfg.plant.friction = false;
+        cfg.plant.gravity = false;
+        let mut p = LoopbackPlant::from_config(&cfg);
+        assert_eq!(p.delay_substeps, 18); // 450 µs of 500 µs at 20 substeps
+        p.advance(0, 0.5);
+        let s = p.joint.state();
+        // Only the last 50 µs were driven: ω ≈ τ·t / (J_m + J_L/N²) for a rigid joint, with
+        // J_m = 2.94e-5 dominating the short transient: well below the full-period value.
+        let full = 0.5 * 5e-4 / 2.94e-5;
+        assert!(s.omega_m_rad_s > 0.0 && s.omega_m_rad_s < 0.2 * full, "{}", s.omega_m_rad_s);
+    }
+}
