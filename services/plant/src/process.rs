@@ -3,7 +3,7 @@
 //!
 //! Timing model, identical on both clocks: cycle k's sensor registers describe the state at
 //! `t_k = k·P`; the command of cycle k takes effect at `t_k + φ` (φ = the plant's phase, the
-//! actuation deadline, default 450 µs) and is held (ZOH) until the next one takes effect.
+//! actuation deadline, default 400 µs) and is held (ZOH) until the next one takes effect.
 //! Before that the previous command acts. So the plant integrates `[t_k, t_k + φ)` with
 //! u(k−1) and `[t_k + φ, t_k+1)` with u(k), then publishes the registers of cycle k+1.
 //!
@@ -227,6 +227,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
+    regs_pub.update_connections();
+    truth_pub.update_connections();
+    act_sub.update_connections();
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(StageId::Plant) * 1000 };
     let n_cycles = (cfg.pipeline.duration_s / (period_ns as f64 * 1e-9)).round() as u64;
     let release_of = |k: u64| if sim { k * period_ns } else { sched.cycle_start_ns(k) };
@@ -395,7 +398,7 @@ mod tests {
         cfg.plant.friction = false;
         cfg.plant.gravity = false;
         let mut p = LoopbackPlant::from_config(&cfg);
-        assert_eq!(p.delay_substeps, 18); // 450 µs of 500 µs at 20 substeps
+        assert_eq!(p.delay_substeps, 16); // 400 µs of 500 µs at 20 substeps
         p.advance(0, 0.5);
         let s = p.joint.state();
         // Only the last 50 µs were driven: ω ≈ τ·t / (J_m + J_L/N²) for a rigid joint, with

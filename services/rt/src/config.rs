@@ -123,7 +123,7 @@ pub struct StageConfig {
     /// SCHED_FIFO priority 1–99; absent = SCHED_OTHER.
     pub priority: Option<i32>,
     /// Phase offset within the period (µs), for time-triggered stages and the plant.
-    /// Defaults: sensor-reader 0, estimator 100, controller 200, actuator-writer 300, plant 450.
+    /// Defaults: sensor-reader 0, estimator 100, controller 200, actuator-writer 300, plant 400.
     pub phase_us: Option<u64>,
     /// Overrides `pipeline.trigger` (estimator, controller, actuator-writer only).
     pub trigger: Option<Trigger>,
@@ -463,7 +463,7 @@ impl LaunchConfig {
             Estimator => 100,
             Controller => 200,
             ActuatorWriter => 300,
-            Plant => 450,
+            Plant => 400,
         })
     }
 

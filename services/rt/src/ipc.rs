@@ -337,6 +337,13 @@ impl<T: Sample> Sub<T> {
         self.producer_events += life;
     }
 
+    /// Connects to publishers that appeared since the last call (call before the loop: the
+    /// first connection maps memory and allocates).
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        let _ = self.subscriber.update_connections();
+    }
+
     /// Whether a sample is waiting.
     pub fn has_samples(&self) -> bool {
         self.subscriber.has_samples().unwrap_or(false)

@@ -53,8 +53,13 @@ pub struct LoopMeter {
     max_per_cycle: u64,
     cycles: u64,
     peak_at_warmup: u64,
+    warmup: u64,
     cycle_start_allocs: u64,
 }
+
+/// Cycles at the start of the loop whose allocations are counted as warm-up (the first
+/// samples through newly mapped connections), not steady state.
+pub const WARMUP_CYCLES: u64 = 100;
 
 fn brk_now() -> usize {
     // SAFETY: sbrk(0) only reads the current break.
@@ -72,6 +77,7 @@ impl LoopMeter {
             max_per_cycle: 0,
             cycles: 0,
             peak_at_warmup: 0,
+            warmup: 0,
             cycle_start_allocs: before.allocations,
         }
     }
@@ -84,9 +90,13 @@ impl LoopMeter {
         let s = alloc::stats();
         let d = s.allocations - self.cycle_start_allocs;
         self.total += d;
-        self.max_per_cycle = self.max_per_cycle.max(d);
         self.cycles += 1;
-        if self.cycles == 100 {
+        if self.cycles > WARMUP_CYCLES {
+            self.max_per_cycle = self.max_per_cycle.max(d);
+        } else {
+            self.warmup += d;
+        }
+        if self.cycles == WARMUP_CYCLES {
             self.peak_at_warmup = s.peak_bytes;
         }
     }
@@ -97,8 +107,9 @@ impl LoopMeter {
             after_loop: after,
             total: self.total,
             max_per_cycle: self.max_per_cycle,
+            warmup_allocations: self.warmup,
             cycles: self.cycles,
-            peak_growth_after_warmup_bytes: if self.cycles >= 100 {
+            peak_growth_after_warmup_bytes: if self.cycles >= WARMUP_CYCLES {
                 after.peak_bytes.saturating_sub(self.peak_at_warmup)
             } else {
                 0
@@ -150,6 +161,16 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
+    // Every process is up now: connect to all peers before the first release, so the
+    // loop sees no topology change (connection set-up maps memory and allocates).
+    publ.update_connections();
+    sub.update_connections();
+    if trigger == Trigger::Time {
+        // Once more shortly before T0, after every peer has done the same.
+        sleep_until_ns(t0_ns.saturating_sub(10_000_000));
+        publ.update_connections();
+        sub.update_connections();
+    }
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
 
     let mut meter = LoopMeter::start();

@@ -12,8 +12,10 @@ pub struct LoopAllocations {
     pub after_loop: AllocStats,
     /// Allocations made inside the loop (all of them iceoryx2's, one per `loan_uninit`).
     pub total: u64,
-    /// Most allocations in any one cycle.
+    /// Most allocations in any one cycle after the warm-up cycles.
     pub max_per_cycle: u64,
+    /// Allocations in the first `WARMUP_CYCLES` cycles.
+    pub warmup_allocations: u64,
     pub cycles: u64,
     /// Growth of the pool's high-water mark after the first 100 cycles (0 = the heap did not
     /// grow in steady state).
