@@ -1,1 +1,97 @@
-//! Helpers shared by the end-to-end tests in `tests/`.
+//! Helpers shared by the end-to-end tests in `tests/`: build and locate the `backdrive`
+//! binary, write configs, run the pipeline, read its run folder.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+/// The workspace root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Builds the `backdrive` binary (same profile as the tests) once and returns its path.
+pub fn backdrive() -> &'static Path {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let st = Command::new(cargo)
+            .current_dir(root())
+            .args(["build", "-q", "-p", "launcher", "--bin", "backdrive"])
+            .status()
+            .expect("run cargo build");
+        assert!(st.success(), "building backdrive failed");
+        // tests run from target/<profile>/deps/<test>-<hash>
+        let exe = std::env::current_exe().unwrap();
+        let dir = exe.parent().unwrap().parent().unwrap();
+        let bin = dir.join("backdrive");
+        assert!(bin.exists(), "{} missing", bin.display());
+        bin
+    })
+}
+
+/// A fresh temporary folder for one test.
+pub fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("backdrive-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The shipped `launch.toml` with `extra` appended (later keys in new tables only) or
+/// `replace` pairs substituted.
+pub fn config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBuf {
+    let mut text = std::fs::read_to_string(root().join("launch.toml")).unwrap();
+    for (a, b) in replace {
+        assert!(text.contains(a), "launch.toml has no `{a}`");
+        text = text.replace(a, b);
+    }
+    text.push_str(extra);
+    let p = dir.join("launch.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// Runs `backdrive launch` and returns its output and the run folder.
+pub fn launch(cfg: &Path, out: &Path, args: &[&str]) -> (Output, Option<PathBuf>) {
+    let o = Command::new(backdrive())
+        .current_dir(root())
+        .arg("launch")
+        .arg("--config")
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .output()
+        .expect("run backdrive");
+    (o, run_dir(out))
+}
+
+/// The (single) run folder under `out`.
+pub fn run_dir(out: &Path) -> Option<PathBuf> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(out).ok()?.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
+    dirs.sort();
+    dirs.pop()
+}
+
+pub fn report(run: &Path) -> serde_json::Value {
+    let s = std::fs::read_to_string(run.join("report.json")).expect("report.json");
+    serde_json::from_str(&s).expect("report.json parses")
+}
+
+/// `trace.csv` as (header, rows of numbers).
+pub fn trace(run: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let s = std::fs::read_to_string(run.join("trace.csv")).expect("trace.csv");
+    let mut lines = s.lines();
+    let header = lines.next().unwrap().split(',').map(String::from).collect();
+    let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    (header, rows)
+}
+
+pub fn col(header: &[String], name: &str) -> usize {
+    header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"))
+}
+
+pub fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}

@@ -106,6 +106,9 @@ pub fn launch(args: LaunchArgs) -> i32 {
         let period = cfg.period_ns();
         let t0 = backdrive_rt::clock::choose_epoch_ns(period, 50_000_000);
         pipe.start(t0);
+        let pids: serde_json::Map<String, serde_json::Value> =
+            pipe.procs.iter().map(|p| (p.id.name().to_string(), p.pid.into())).collect();
+        let _ = std::fs::write(run.dir.join("pids.json"), serde_json::Value::Object(pids).to_string());
         let start = Instant::now();
         let mode = if realtime { "real time" } else { "simulated clock" };
         eprintln!(
