@@ -1,1 +1,984 @@
-//! bench
+//! backdrive-bench: the pure parts of the benchmarks (no processes, no clocks, no I/O).
+//!
+//! The `jitter` binary compares a pipeline stage's wake-up latency with cyclictest running in
+//! the same window (rt-measurement.md §4.6). Both sides are brought to one representation,
+//! 1 µs floor bins, and every percentile uses ONE definition: the smallest `v` whose
+//! cumulative count is `≥ ⌈p·n⌉` (at least 1), overflow counted above the range.
+//!
+//! * [`UsHist`]: a histogram in 1 µs floor bins plus an overflow count (cyclictest's layout);
+//!   [`parse_cyclictest_json`] / [`parse_cyclictest_histfile`] read cyclictest's output into it.
+//! * [`Hgrm`]: the pipeline's `.hgrm` percentile-distribution text. It is a *sparse* CDF (one
+//!   row per quantile tick, 5 ticks per half-distance), exact at its rows only, so a percentile
+//!   taken from it is a bracket `[lo, hi]` in floor-µs ([`Hgrm::bracket_us`]).
+//! * [`resolve_app_quantile`]: picks the pipeline value: the full-resolution HDR summary value
+//!   from `report.json` (same rank definition, computed by `hdrhistogram`) when it lies inside
+//!   the hgrm bracket, else the bracket's upper end.
+//! * [`ratio`], [`excess`], [`median`], [`range`]: the comparison maths.
+//! * [`set_trigger`], [`toml_get_int`]: the config-variant text edits.
+//! * [`plan_windows`]: which trigger and which CPU each window gets.
+//! * [`PipelineReport::from_json`]: the fields of `report.json` the benchmark uses.
+
+use serde::Serialize;
+
+/// The percentiles reported, as (label, parts per million). `max` is p = 1.
+pub const PERCENTILES: [(&str, u32); 6] = [
+    ("p50", 500_000),
+    ("p90", 900_000),
+    ("p99", 990_000),
+    ("p99.9", 999_000),
+    ("p99.99", 999_900),
+    ("max", 1_000_000),
+];
+
+/// Rank (1-based) of the `ppm`/1e6 quantile among `n` samples: `max(1, ⌈ppm·n/1e6⌉)`,
+/// computed in integers (no float rounding at exact products). 0 for `n == 0`.
+pub fn rank(ppm: u32, n: u64) -> u64 {
+    if n == 0 {
+        return 0;
+    }
+    let num = ppm as u128 * n as u128;
+    let r = num.div_ceil(1_000_000) as u64;
+    r.clamp(1, n)
+}
+
+/// A percentile read from a histogram with a bounded range.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(tag = "kind", content = "us", rename_all = "snake_case")]
+pub enum Quantile {
+    /// The value in µs (floor).
+    Exact(u64),
+    /// The rank fell into the overflow: the value is at least this many µs.
+    AtLeast(u64),
+}
+
+impl Quantile {
+    /// The value if it is exact.
+    pub fn exact(self) -> Option<u64> {
+        match self {
+            Quantile::Exact(v) => Some(v),
+            Quantile::AtLeast(_) => None,
+        }
+    }
+    /// The value, or the lower bound.
+    pub fn value(self) -> u64 {
+        match self {
+            Quantile::Exact(v) | Quantile::AtLeast(v) => v,
+        }
+    }
+}
+
+impl std::fmt::Display for Quantile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Quantile::Exact(v) => write!(f, "{v}"),
+            Quantile::AtLeast(v) => write!(f, ">={v}"),
+        }
+    }
+}
+
+/// Latencies in 1 µs floor bins: `bins[i]` = samples with `⌊L/1 µs⌋ == i`, and `overflow` =
+/// samples `≥ bins.len()` µs. `max_us` is the exact maximum if known (cyclictest reports it).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct UsHist {
+    pub bins: Vec<u64>,
+    pub overflow: u64,
+    pub min_us: Option<u64>,
+    pub max_us: Option<u64>,
+}
+
+impl UsHist {
+    /// A histogram with `n_bins` empty bins.
+    pub fn with_bins(n_bins: usize) -> Self {
+        UsHist { bins: vec![0; n_bins], ..Default::default() }
+    }
+
+    /// Records one value (µs); for tests and synthetic data.
+    pub fn record(&mut self, us: u64) {
+        match self.bins.get_mut(us as usize) {
+            Some(b) => *b += 1,
+            None => self.overflow += 1,
+        }
+        self.min_us = Some(self.min_us.map_or(us, |m| m.min(us)));
+        self.max_us = Some(self.max_us.map_or(us, |m| m.max(us)));
+    }
+
+    /// All samples, overflow included.
+    pub fn total(&self) -> u64 {
+        self.bins.iter().sum::<u64>() + self.overflow
+    }
+
+    /// The percentile by the one definition (overflow counted above the range). `max` (ppm
+    /// 1e6) and any rank inside the overflow that is the last sample use `max_us` if known.
+    /// `None` for an empty histogram.
+    pub fn percentile(&self, ppm: u32) -> Option<Quantile> {
+        let n = self.total();
+        if n == 0 {
+            return None;
+        }
+        let r = rank(ppm, n);
+        let mut cum = 0u64;
+        for (v, c) in self.bins.iter().enumerate() {
+            cum += c;
+            if cum >= r {
+                return Some(Quantile::Exact(v as u64));
+            }
+        }
+        // In the overflow.
+        match self.max_us {
+            Some(m) if r == n => Some(Quantile::Exact(m)),
+            _ => Some(Quantile::AtLeast(self.bins.len() as u64)),
+        }
+    }
+
+    /// Samples `≥ us` µs. `None` if `us` lies beyond the range and the overflow is not empty
+    /// (the overflow samples cannot be split), unless `max_us` shows none can reach `us`.
+    pub fn count_at_least(&self, us: u64) -> Option<u64> {
+        let len = self.bins.len() as u64;
+        if us <= len {
+            let in_range: u64 = self.bins.iter().skip(us as usize).sum();
+            return Some(in_range + self.overflow);
+        }
+        if self.overflow == 0 || self.max_us.is_some_and(|m| m < us) {
+            Some(0)
+        } else {
+            None
+        }
+    }
+}
+
+/// One measurement thread of a cyclictest run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CtThread {
+    pub thread: u32,
+    pub cpu: Option<i64>,
+    /// Wake-ups measured (cyclictest's `cycles`, overflow included).
+    pub cycles: u64,
+    pub min_us: u64,
+    pub avg_us: f64,
+    pub max_us: u64,
+    pub hist: UsHist,
+}
+
+fn jerr(msg: impl Into<String>) -> String {
+    msg.into()
+}
+
+/// Parses cyclictest's `--json=FILE` output (rt-tests 2.x). Its `histogram` object lists the
+/// non-empty in-range bins only; `n_bins` is the `-h` value the run used. The overflow is
+/// `cycles − Σ bins`.
+pub fn parse_cyclictest_json(text: &str, n_bins: usize) -> Result<Vec<CtThread>, String> {
+    let v: serde_json::Value = serde_json::from_str(text).map_err(|e| jerr(format!("cyclictest json: {e}")))?;
+    let threads = v
+        .get("thread")
+        .and_then(|t| t.as_object())
+        .ok_or_else(|| jerr("cyclictest json: no \"thread\" object"))?;
+    let mut out = Vec::new();
+    for (k, t) in threads {
+        let thread: u32 = k.parse().map_err(|_| jerr(format!("cyclictest json: thread key {k:?}")))?;
+        let num = |name: &str| t.get(name).and_then(|x| x.as_f64());
+        let cycles = t
+            .get("cycles")
+            .and_then(|x| x.as_u64())
+            .ok_or_else(|| jerr(format!("cyclictest json: thread {k}: no cycles")))?;
+        let mut hist = UsHist::with_bins(n_bins);
+        if let Some(h) = t.get("histogram").and_then(|h| h.as_object()) {
+            for (bin, c) in h {
+                let b: usize = bin.parse().map_err(|_| jerr(format!("cyclictest json: bin {bin:?}")))?;
+                let c = c.as_u64().ok_or_else(|| jerr(format!("cyclictest json: bin {bin} count")))?;
+                if b >= n_bins {
+                    return Err(jerr(format!("cyclictest json: bin {b} outside -h {n_bins}")));
+                }
+                hist.bins[b] += c;
+            }
+        }
+        let in_range: u64 = hist.bins.iter().sum();
+        if in_range > cycles {
+            return Err(jerr(format!("cyclictest json: thread {k}: {in_range} binned > {cycles} cycles")));
+        }
+        hist.overflow = cycles - in_range;
+        let min_us = num("min").unwrap_or(0.0) as u64;
+        let max_us = num("max").unwrap_or(0.0) as u64;
+        if cycles > 0 {
+            hist.min_us = Some(min_us);
+            hist.max_us = Some(max_us);
+        }
+        out.push(CtThread {
+            thread,
+            cpu: t.get("cpu").and_then(|x| x.as_i64()),
+            cycles,
+            min_us,
+            avg_us: num("avg").unwrap_or(0.0),
+            max_us,
+            hist,
+        });
+    }
+    out.sort_by_key(|t| t.thread);
+    Ok(out)
+}
+
+/// Parses cyclictest's `-h` histogram text (stdout or `--histfile`): `NNNNNN c0 [c1 …]` rows
+/// and the `# Min/Max Latencies`, `# Histogram Overflows` footers. One [`UsHist`] per thread
+/// column. `-H` (histofall) adds a summary column, which is not a thread: pass
+/// `summary_column = true` to drop it.
+pub fn parse_cyclictest_histfile(text: &str, summary_column: bool) -> Result<Vec<UsHist>, String> {
+    let mut rows: Vec<(usize, Vec<u64>)> = Vec::new();
+    let footer = |line: &str, key: &str| -> Option<Vec<u64>> {
+        let rest = line.strip_prefix(key)?;
+        Some(rest.split_whitespace().filter_map(|s| s.parse().ok()).collect())
+    };
+    let (mut mins, mut maxs, mut ovf) = (None, None, None);
+    for line in text.lines() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        if line.starts_with('#') {
+            if let Some(v) = footer(line, "# Min Latencies:") {
+                mins = Some(v);
+            } else if let Some(v) = footer(line, "# Max Latencies:") {
+                maxs = Some(v);
+            } else if let Some(v) = footer(line, "# Histogram Overflows:") {
+                ovf = Some(v);
+            }
+            continue;
+        }
+        let mut it = line.split_whitespace();
+        let Some(bin) = it.next().and_then(|s| s.parse::<usize>().ok()) else {
+            continue;
+        };
+        let counts: Result<Vec<u64>, _> = it.map(|s| s.parse::<u64>()).collect();
+        let counts = counts.map_err(|_| jerr(format!("cyclictest histogram: bad row {line:?}")))?;
+        rows.push((bin, counts));
+    }
+    let Some(width) = rows.first().map(|r| r.1.len()) else {
+        return Err(jerr("cyclictest histogram: no rows"));
+    };
+    let threads = if summary_column { width.saturating_sub(1) } else { width };
+    if threads == 0 {
+        return Err(jerr("cyclictest histogram: no thread columns"));
+    }
+    let n_bins = rows.iter().map(|r| r.0 + 1).max().unwrap_or(0);
+    let mut out = vec![UsHist::with_bins(n_bins); threads];
+    for (bin, counts) in &rows {
+        if counts.len() != width {
+            return Err(jerr(format!("cyclictest histogram: row {bin} has {} columns, expected {width}", counts.len())));
+        }
+        for (t, h) in out.iter_mut().enumerate() {
+            h.bins[*bin] += counts[t];
+        }
+    }
+    for (t, h) in out.iter_mut().enumerate() {
+        h.overflow = ovf.as_ref().and_then(|v| v.get(t).copied()).unwrap_or(0);
+        h.min_us = mins.as_ref().and_then(|v| v.get(t).copied());
+        h.max_us = maxs.as_ref().and_then(|v| v.get(t).copied());
+    }
+    Ok(out)
+}
+
+/// One row of an `.hgrm` file.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct HgrmRow {
+    /// `value_iterated_to`: the highest equivalent value of the HDR bucket, ns.
+    pub value_ns: u64,
+    /// The quantile tick of this row.
+    pub quantile: f64,
+    /// Samples since the previous row (the file's "TotalCount" column holds this).
+    pub step: u64,
+    /// Samples `≤ value_ns` (exact).
+    pub cum: u64,
+}
+
+/// A parsed `.hgrm` percentile distribution: an exact CDF at its rows, nothing in between.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Hgrm {
+    pub rows: Vec<HgrmRow>,
+    /// `Total count` from the footer (if present).
+    pub total_count: Option<u64>,
+    /// `Max` from the footer, ns (if present).
+    pub max_ns: Option<u64>,
+}
+
+fn us_text_to_ns(s: &str) -> Option<u64> {
+    let v: f64 = s.trim_end_matches(',').parse().ok()?;
+    if !v.is_finite() || v < 0.0 {
+        return None;
+    }
+    Some((v * 1000.0).round() as u64)
+}
+
+/// Parses the pipeline's `.hgrm` text (values in µs with 3 decimals, i.e. exact ns). The
+/// third column is taken as the count since the previous row (what the pipeline writes);
+/// set `cumulative_column` for files whose third column is a running total (Java style).
+pub fn parse_hgrm(text: &str, cumulative_column: bool) -> Result<Hgrm, String> {
+    let mut rows = Vec::new();
+    let mut cum = 0u64;
+    let (mut total_count, mut max_ns) = (None, None);
+    for line in text.lines() {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        if line.starts_with('#') {
+            // #[Max     =     2344.959, Total count    =         4950]
+            let body = line.trim_start_matches('#').trim_matches(|c| c == '[' || c == ']');
+            for part in body.split(',') {
+                let mut kv = part.splitn(2, '=');
+                let (k, v) = (kv.next().unwrap_or("").trim(), kv.next().unwrap_or("").trim());
+                match k {
+                    "Max" => max_ns = us_text_to_ns(v),
+                    "Total count" => total_count = v.parse().ok(),
+                    _ => {}
+                }
+            }
+            continue;
+        }
+        let toks: Vec<&str> = line.split_whitespace().collect();
+        if toks.len() < 3 {
+            continue;
+        }
+        let (Some(value_ns), Ok(quantile), Ok(count)) = (us_text_to_ns(toks[0]), toks[1].parse::<f64>(), toks[2].parse::<u64>())
+        else {
+            continue; // the header line
+        };
+        let step = if cumulative_column {
+            count.checked_sub(cum).ok_or_else(|| jerr(format!("hgrm: running total decreases at {line:?}")))?
+        } else {
+            count
+        };
+        if let Some(prev) = rows.last().map(|r: &HgrmRow| r.value_ns) {
+            if value_ns < prev {
+                return Err(jerr(format!("hgrm: values decrease at {line:?}")));
+            }
+        }
+        cum += step;
+        rows.push(HgrmRow { value_ns, quantile, step, cum });
+    }
+    if rows.is_empty() && total_count.unwrap_or(0) > 0 {
+        return Err(jerr("hgrm: no rows"));
+    }
+    if let Some(t) = total_count {
+        if t != cum {
+            return Err(jerr(format!("hgrm: rows sum to {cum}, footer says {t}")));
+        }
+    }
+    Ok(Hgrm { rows, total_count, max_ns })
+}
+
+impl Hgrm {
+    /// Samples.
+    pub fn total(&self) -> u64 {
+        self.rows.last().map_or(0, |r| r.cum)
+    }
+
+    /// The one-definition percentile, bracketed in floor µs: the sample of rank ⌈p·n⌉ lies in
+    /// `(value[i−1], value[i]]` for the first row `i` with `cum ≥ rank`, so its floor-µs value
+    /// lies in `[⌊value[i−1]⌋, ⌊value[i]⌋]` (`lo = hi` when exact, e.g. at ticks p50, p90 and
+    /// at max). `None` for an empty file.
+    pub fn bracket_us(&self, ppm: u32) -> Option<(u64, u64)> {
+        let r = rank(ppm, self.total());
+        if r == 0 {
+            return None;
+        }
+        let i = self.rows.iter().position(|row| row.cum >= r)?;
+        let hi = self.rows[i].value_ns / 1000;
+        // Exact: the quantile is one of the file's ticks (its row is the first bucket reaching
+        // it), or the max, or the rank lies in the first row (the minimum's bucket).
+        let is_tick = self.rows.iter().any(|row| (row.quantile * 1e6).round() as u32 == ppm);
+        if is_tick || ppm == 1_000_000 || i == 0 {
+            return Some((hi, hi));
+        }
+        let lo = self.rows[..i].iter().rev().find(|row| row.cum < r).map_or(0, |row| row.value_ns / 1000);
+        Some((lo, hi))
+    }
+}
+
+/// Where a pipeline percentile came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AppSource {
+    /// `report.json`'s HDR summary (`value_at_quantile`, same rank definition, full HDR
+    /// resolution), floored to µs, inside the hgrm bracket.
+    HdrSummary,
+    /// The hgrm bracket's upper end (no summary value, or the summary fell outside).
+    HgrmUpper,
+}
+
+/// The pipeline's value for one percentile: the HDR summary value (ns, floored to µs) if it
+/// lies inside the hgrm bracket, otherwise the bracket's upper end.
+pub fn resolve_app_quantile(summary_ns: Option<u64>, bracket_us: (u64, u64)) -> (u64, AppSource) {
+    let (lo, hi) = bracket_us;
+    match summary_ns.map(|ns| ns / 1000) {
+        Some(v) if v >= lo && v <= hi => (v, AppSource::HdrSummary),
+        _ => (hi, AppSource::HgrmUpper),
+    }
+}
+
+/// `app / ct`; `None` when cyclictest's value is 0 (no ratio).
+pub fn ratio(app: u64, ct: u64) -> Option<f64> {
+    if ct == 0 {
+        None
+    } else {
+        Some(app as f64 / ct as f64)
+    }
+}
+
+/// `app − ct` (µs, signed).
+pub fn excess(app: u64, ct: u64) -> i64 {
+    app as i64 - ct as i64
+}
+
+/// The median (mean of the two middle values for an even count); NaNs are ignored.
+pub fn median(xs: &[f64]) -> Option<f64> {
+    let mut v: Vec<f64> = xs.iter().copied().filter(|x| !x.is_nan()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let m = v.len() / 2;
+    Some(if v.len() % 2 == 1 { v[m] } else { (v[m - 1] + v[m]) / 2.0 })
+}
+
+/// `(min, max)`; NaNs are ignored.
+pub fn range(xs: &[f64]) -> Option<(f64, f64)> {
+    let mut it = xs.iter().copied().filter(|x| !x.is_nan());
+    let first = it.next()?;
+    Some(it.fold((first, first), |(lo, hi), x| (lo.min(x), hi.max(x))))
+}
+
+/// Releases cyclictest should have had: `⌊duration / interval⌋`.
+pub fn ct_expected_cycles(duration_s: u64, interval_us: u64) -> u64 {
+    if interval_us == 0 {
+        0
+    } else {
+        duration_s * 1_000_000 / interval_us
+    }
+}
+
+/// cyclictest's missed (silently skipped) releases: `expected − cycles`. Signed: start-up and
+/// shut-down make it a few cycles off either way.
+pub fn ct_missed(expected: u64, cycles: u64) -> i64 {
+    expected as i64 - cycles as i64
+}
+
+/// Pipeline trigger of the estimator, controller and actuator-writer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, PartialOrd, Ord)]
+#[serde(rename_all = "snake_case")]
+pub enum Trigger {
+    Time,
+    Event,
+}
+
+impl Trigger {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Trigger::Time => "time",
+            Trigger::Event => "event",
+        }
+    }
+}
+
+/// Which stage cyclictest is compared with in a window (it runs on that stage's CPU).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Compared {
+    Plant,
+    SensorReader,
+}
+
+impl Compared {
+    pub fn stage(self) -> &'static str {
+        match self {
+            Compared::Plant => "plant",
+            Compared::SensorReader => "sensor-reader",
+        }
+    }
+}
+
+/// The windows' (trigger, compared stage). With both triggers, windows come in adjacent
+/// (time, event) pairs that share the compared stage/CPU, and the CPU swaps from pair to pair:
+/// (time, plant), (event, plant), (time, sensor), (event, sensor), … so neither trigger is
+/// tied to one CPU and both see the same machine phase. With one trigger the CPU swaps every
+/// window.
+pub fn plan_windows(windows: usize, triggers: &[Trigger]) -> Vec<(Trigger, Compared)> {
+    let cpu = |k: usize| if k % 2 == 0 { Compared::Plant } else { Compared::SensorReader };
+    (0..windows)
+        .map(|i| match triggers {
+            [] => (Trigger::Time, cpu(i)),
+            [t] => (*t, cpu(i)),
+            ts => (ts[i % ts.len()], cpu(i / ts.len())),
+        })
+        .collect()
+}
+
+fn section_of(line: &str) -> Option<&str> {
+    let l = line.trim();
+    if l.starts_with("[[") {
+        return Some(l.trim_start_matches('[').split(']').next().unwrap_or("").trim());
+    }
+    if l.starts_with('[') {
+        return Some(l[1..].split(']').next().unwrap_or("").trim());
+    }
+    None
+}
+
+fn key_of(line: &str) -> Option<&str> {
+    let l = line.trim_start();
+    if l.starts_with('#') || l.starts_with('[') {
+        return None;
+    }
+    let (k, _) = l.split_once('=')?;
+    Some(k.trim().trim_matches('"'))
+}
+
+/// Rewrites a launch.toml so every stage runs with `trigger`: sets (or inserts)
+/// `trigger = "…"` in `[pipeline]` and rewrites any per-stage `trigger` override in
+/// `[stages.*]`. Everything else is kept byte for byte. Adds a `[pipeline]` table if missing.
+pub fn set_trigger(config: &str, trigger: Trigger) -> String {
+    let new_line = format!("trigger = \"{}\"", trigger.as_str());
+    let mut out: Vec<String> = Vec::new();
+    let mut section = String::new();
+    let mut pipeline_seen = false;
+    let mut pipeline_set = false;
+    let mut pipeline_end: Option<usize> = None; // index in `out` after the last line of [pipeline]
+    for line in config.lines() {
+        if let Some(s) = section_of(line) {
+            if section == "pipeline" && !pipeline_set {
+                pipeline_end = Some(last_content(&out));
+            }
+            section = s.to_string();
+            if section == "pipeline" {
+                pipeline_seen = true;
+            }
+            out.push(line.to_string());
+            continue;
+        }
+        if key_of(line) == Some("trigger") && (section == "pipeline" || section.starts_with("stages.")) {
+            let indent: String = line.chars().take_while(|c| c.is_whitespace()).collect();
+            let comment = line.find('#').filter(|&i| !line[..i].contains('"') || line[..i].matches('"').count() % 2 == 0);
+            let tail = comment.map(|i| format!("  {}", &line[i..])).unwrap_or_default();
+            out.push(format!("{indent}{new_line}{tail}"));
+            if section == "pipeline" {
+                pipeline_set = true;
+            }
+            continue;
+        }
+        out.push(line.to_string());
+    }
+    if section == "pipeline" && !pipeline_set {
+        pipeline_end = Some(last_content(&out));
+    }
+    if !pipeline_set {
+        match (pipeline_seen, pipeline_end) {
+            (true, Some(at)) => out.insert(at, new_line),
+            _ => {
+                // No [pipeline] table: put one first (before any table, after leading comments).
+                let at = out.iter().position(|l| section_of(l).is_some()).unwrap_or(out.len());
+                out.insert(at, String::new());
+                out.insert(at, new_line);
+                out.insert(at, "[pipeline]".to_string());
+            }
+        }
+    }
+    let mut s = out.join("\n");
+    if config.ends_with('\n') || !config.contains('\n') {
+        s.push('\n');
+    }
+    s
+}
+
+/// Index just after the last non-blank, non-comment line of `out` (where a key can go).
+fn last_content(out: &[String]) -> usize {
+    out.iter()
+        .rposition(|l| {
+            let t = l.trim();
+            !t.is_empty() && !t.starts_with('#')
+        })
+        .map_or(out.len(), |i| i + 1)
+}
+
+/// Reads an integer `key` of table `[section]` from TOML text (a simple line reader: enough
+/// for launch.toml's `core = 0`, `priority = 85`, `period_us = 500`). `None` if absent.
+pub fn toml_get_int(config: &str, section: &str, key: &str) -> Option<i64> {
+    let mut cur = String::new();
+    for line in config.lines() {
+        if let Some(s) = section_of(line) {
+            cur = s.replace('"', "");
+            continue;
+        }
+        if cur == section && key_of(line) == Some(key) {
+            let v = line.split_once('=')?.1;
+            let v = v.split('#').next()?.trim().replace('_', "");
+            return v.parse().ok();
+        }
+    }
+    None
+}
+
+/// HDR summary of one histogram in `report.json` (ns).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct HdrSummary {
+    pub count: u64,
+    pub min: u64,
+    pub p50: u64,
+    pub p90: u64,
+    pub p99: u64,
+    pub p999: u64,
+    pub p9999: u64,
+    pub max: u64,
+}
+
+impl HdrSummary {
+    /// The summary's value for one of [`PERCENTILES`] (ns).
+    pub fn at_ppm(&self, ppm: u32) -> Option<u64> {
+        Some(match ppm {
+            500_000 => self.p50,
+            900_000 => self.p90,
+            990_000 => self.p99,
+            999_000 => self.p999,
+            999_900 => self.p9999,
+            1_000_000 => self.max,
+            _ => return None,
+        })
+    }
+}
+
+/// The per-stage fields of `report.json` the benchmark uses.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StageReport {
+    pub core: Option<i64>,
+    pub priority: Option<i64>,
+    pub trigger: Option<String>,
+    pub wakeup: Option<HdrSummary>,
+    pub cycles: u64,
+    pub missed_releases: u64,
+    pub miss_events: u64,
+    pub wakeups_over_100us: u64,
+    pub wakeups_over_period: u64,
+    /// `true` if every `rt_setup` step reported `Ok`.
+    pub rt_ok: bool,
+}
+
+/// The fields of `report.json` the benchmark uses.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct PipelineReport {
+    pub cycles: u64,
+    pub duration_s: f64,
+    pub period_ns: u64,
+    pub plant_observed_misses: u64,
+    pub plant_observed_miss_events: Option<u64>,
+    pub plant_observed_longest_burst: Option<u64>,
+    pub stages: std::collections::BTreeMap<String, StageReport>,
+}
+
+impl PipelineReport {
+    pub fn from_json(text: &str) -> Result<Self, String> {
+        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| jerr(format!("report.json: {e}")))?;
+        let u = |x: &serde_json::Value, k: &str| x.get(k).and_then(|y| y.as_u64());
+        let mut r = PipelineReport {
+            cycles: u(&v, "cycles").unwrap_or(0),
+            duration_s: v.get("duration_s").and_then(|x| x.as_f64()).unwrap_or(0.0),
+            period_ns: u(&v, "period_ns").unwrap_or(500_000),
+            plant_observed_misses: u(&v, "plant_observed_misses")
+                .or_else(|| v.get("plant").and_then(|p| u(p, "plant_observed_misses")))
+                .ok_or_else(|| jerr("report.json: no plant_observed_misses"))?,
+            plant_observed_miss_events: v.get("plant").and_then(|p| u(p, "plant_observed_miss_events")),
+            plant_observed_longest_burst: v.get("plant").and_then(|p| u(p, "plant_observed_longest_burst")),
+            stages: Default::default(),
+        };
+        let stages = v.get("stages").and_then(|s| s.as_object()).ok_or_else(|| jerr("report.json: no stages"))?;
+        for (name, s) in stages {
+            let c = s.get("counters");
+            let cu = |k: &str| c.and_then(|c| u(c, k)).unwrap_or(0);
+            let wakeup = s.get("wakeup_latency_ns").map(|w| HdrSummary {
+                count: u(w, "count").unwrap_or(0),
+                min: u(w, "min").unwrap_or(0),
+                p50: u(w, "p50").unwrap_or(0),
+                p90: u(w, "p90").unwrap_or(0),
+                p99: u(w, "p99").unwrap_or(0),
+                p999: u(w, "p999").unwrap_or(0),
+                p9999: u(w, "p9999").unwrap_or(0),
+                max: u(w, "max").unwrap_or(0),
+            });
+            let rt_ok = s
+                .get("rt_setup")
+                .and_then(|r| r.as_object())
+                .is_some_and(|m| m.values().all(|x| x.get("Ok").is_some()));
+            r.stages.insert(
+                name.clone(),
+                StageReport {
+                    core: s.get("core").and_then(|x| x.as_i64()),
+                    priority: s.get("priority").and_then(|x| x.as_i64()),
+                    trigger: s.get("trigger").and_then(|x| x.as_str()).map(str::to_string),
+                    wakeup,
+                    cycles: cu("cycles"),
+                    missed_releases: c
+                        .and_then(|c| u(c, "missed_releases"))
+                        .or_else(|| u(s, "missed_releases"))
+                        .unwrap_or(0),
+                    miss_events: cu("miss_events"),
+                    wakeups_over_100us: cu("wakeups_over_100us"),
+                    wakeups_over_period: cu("wakeups_over_period"),
+                    rt_ok,
+                },
+            );
+        }
+        Ok(r)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rank_is_integer_ceiling_at_least_one() {
+        assert_eq!(rank(500_000, 10), 5);
+        assert_eq!(rank(500_000, 11), 6);
+        assert_eq!(rank(990_000, 100), 99); // 0.99·100 in floats is 99.00000000000001
+        assert_eq!(rank(999_900, 40_000), 39_996);
+        assert_eq!(rank(999_900, 40_001), 39_997);
+        assert_eq!(rank(0, 7), 1);
+        assert_eq!(rank(1_000_000, 7), 7);
+        assert_eq!(rank(500_000, 0), 0);
+    }
+
+    #[test]
+    fn percentile_smallest_value_reaching_rank() {
+        let mut h = UsHist::with_bins(100);
+        for v in [10, 10, 11, 12, 12, 12, 13, 20, 50, 99] {
+            h.record(v);
+        }
+        assert_eq!(h.total(), 10);
+        assert_eq!(h.percentile(500_000), Some(Quantile::Exact(12))); // rank 5
+        assert_eq!(h.percentile(200_000), Some(Quantile::Exact(10))); // rank 2
+        assert_eq!(h.percentile(210_000), Some(Quantile::Exact(11))); // rank 3
+        assert_eq!(h.percentile(900_000), Some(Quantile::Exact(50))); // rank 9
+        assert_eq!(h.percentile(1_000_000), Some(Quantile::Exact(99)));
+        assert_eq!(UsHist::with_bins(5).percentile(500_000), None);
+    }
+
+    #[test]
+    fn percentile_counts_overflow_above_the_range() {
+        let mut h = UsHist::with_bins(100);
+        for _ in 0..90 {
+            h.record(20);
+        }
+        for v in [150, 200, 300, 400, 500, 600, 700, 800, 900, 5000] {
+            h.record(v);
+        }
+        assert_eq!(h.overflow, 10);
+        assert_eq!(h.percentile(900_000), Some(Quantile::Exact(20)));
+        assert_eq!(h.percentile(990_000), Some(Quantile::AtLeast(100)));
+        assert_eq!(h.percentile(1_000_000), Some(Quantile::Exact(5000)));
+        h.max_us = None;
+        assert_eq!(h.percentile(1_000_000), Some(Quantile::AtLeast(100)));
+    }
+
+    #[test]
+    fn count_at_least_includes_overflow() {
+        let mut h = UsHist::with_bins(600);
+        for v in [5, 99, 100, 101, 499, 500, 599, 600, 10_000] {
+            h.record(v);
+        }
+        assert_eq!(h.count_at_least(100), Some(7));
+        assert_eq!(h.count_at_least(500), Some(4));
+        assert_eq!(h.count_at_least(600), Some(2));
+        assert_eq!(h.count_at_least(700), None);
+        assert_eq!(h.count_at_least(20_000), Some(0)); // max 10 000
+    }
+
+    const CT_JSON: &str = r#"{
+  "file_version": 1,
+  "cmdline:": "cyclictest -m -p 85 -i 500 -h 50 -q -D 2 -a 0 --json=/tmp/ct.json",
+  "rt_test_version:": "2.40",
+  "num_threads": 1,
+  "resolution_in_ns": 0,
+  "thread": {
+    "0": {
+      "histogram": { "4": 2, "5": 15, "6": 251, "49": 2 },
+      "cycles": 290,
+      "min": 4,
+      "max": 6155,
+      "avg": 41.76,
+      "cpu": 0,
+      "node": 0
+    }
+  }
+}"#;
+
+    #[test]
+    fn cyclictest_json_overflow_is_cycles_minus_bins() {
+        let t = parse_cyclictest_json(CT_JSON, 50).unwrap();
+        assert_eq!(t.len(), 1);
+        let t = &t[0];
+        assert_eq!((t.cycles, t.min_us, t.max_us, t.cpu), (290, 4, 6155, Some(0)));
+        assert_eq!(t.hist.bins[6], 251);
+        assert_eq!(t.hist.overflow, 290 - 270);
+        assert_eq!(t.hist.total(), 290);
+        assert_eq!(t.hist.percentile(500_000), Some(Quantile::Exact(6)));
+        assert_eq!(t.hist.percentile(1_000_000), Some(Quantile::Exact(6155)));
+        assert_eq!(t.hist.percentile(990_000), Some(Quantile::AtLeast(50)));
+        assert!(parse_cyclictest_json(CT_JSON, 10).is_err()); // bin 49 outside -h 10
+        assert!(parse_cyclictest_json("{}", 10).is_err());
+    }
+
+    #[test]
+    fn cyclictest_histfile_two_threads() {
+        let text = "# Histogram\n000000 000000\t000000\n000001 000003\t000001\n000002 000001\t000004\n\
+                    # Total: 000000004 000000005\n# Min Latencies: 00001 00001\n# Avg Latencies: 00001 00002\n\
+                    # Max Latencies: 00002 00900\n# Histogram Overflows: 00000 00002\n\
+                    # Histogram Overflow at cycle number:\n# Thread 0:\n# Thread 1: 00010 00020\n";
+        let h = parse_cyclictest_histfile(text, false).unwrap();
+        assert_eq!(h.len(), 2);
+        assert_eq!(h[0].bins, vec![0, 3, 1]);
+        assert_eq!(h[1].bins, vec![0, 1, 4]);
+        assert_eq!((h[1].overflow, h[1].max_us, h[1].min_us), (2, Some(900), Some(1)));
+        assert_eq!(h[1].total(), 7);
+        assert_eq!(h[1].percentile(1_000_000), Some(Quantile::Exact(900)));
+        assert_eq!(h[0].percentile(500_000), Some(Quantile::Exact(1)));
+        let hs = parse_cyclictest_histfile(text, true).unwrap();
+        assert_eq!(hs.len(), 1);
+    }
+
+    const HGRM: &str = "       Value     Percentile TotalCount 1/(1-Percentile)
+
+       3.309 0.000000000000          1           1.00
+      41.023 0.100000000000          9           1.11
+      62.239 0.200000000000         10           1.25
+     213.119 0.500000000000         30           2.00
+     755.199 0.900000000000         40          10.00
+    1431.551 0.989062500000          8          91.43
+    1454.079 0.990625000000          1         106.67
+    2344.959 0.999804687500          1        5120.00
+    2344.959 1.000000000000          0 
+#[Mean    =      296.649, StdDeviation   =      312.820]
+#[Max     =     2344.959, Total count    =          100]
+#[Buckets =           24, SubBuckets     =        25600]
+";
+
+    #[test]
+    fn hgrm_rows_and_footer() {
+        let h = parse_hgrm(HGRM, false).unwrap();
+        assert_eq!(h.rows.len(), 9);
+        assert_eq!(h.rows[0].value_ns, 3309);
+        assert_eq!(h.rows[4].cum, 90);
+        assert_eq!(h.total(), 100);
+        assert_eq!(h.total_count, Some(100));
+        assert_eq!(h.max_ns, Some(2_344_959));
+        // a footer that disagrees with the rows is an error
+        assert!(parse_hgrm(&HGRM.replace("=          100]", "=          101]"), false).is_err());
+    }
+
+    #[test]
+    fn hgrm_cumulative_column_variant() {
+        let text = "1.000 0.0 1\n2.000 0.5 5\n3.000 1.0 10\n#[Max     =        3.000, Total count    =           10]\n";
+        let h = parse_hgrm(text, true).unwrap();
+        assert_eq!(h.rows.iter().map(|r| r.step).collect::<Vec<_>>(), vec![1, 4, 5]);
+        assert!(parse_hgrm("1.0 0.0 5\n2.0 0.5 3\n", true).is_err());
+    }
+
+    #[test]
+    fn hgrm_bracket_exact_at_ticks_bracketed_between() {
+        let h = parse_hgrm(HGRM, false).unwrap();
+        assert_eq!(h.bracket_us(500_000), Some((213, 213))); // the p50 tick, rank 50 = cum 50
+        assert_eq!(h.bracket_us(900_000), Some((755, 755)));
+        assert_eq!(h.bracket_us(1_000_000), Some((2344, 2344)));
+        // p99: rank 99, between the 0.989 row (cum 98) and the 0.9906 row (cum 99)
+        assert_eq!(h.bracket_us(990_000), Some((1431, 1454)));
+        // p99.9: rank 100 (ceil 99.9): the max row
+        assert_eq!(h.bracket_us(999_000), Some((1454, 2344)));
+        assert_eq!(parse_hgrm("", false).unwrap().bracket_us(500_000), None);
+    }
+
+    #[test]
+    fn app_quantile_prefers_summary_inside_bracket() {
+        assert_eq!(resolve_app_quantile(Some(1_449_983), (1431, 1454)), (1449, AppSource::HdrSummary));
+        assert_eq!(resolve_app_quantile(Some(2_000_000), (1431, 1454)), (1454, AppSource::HgrmUpper));
+        assert_eq!(resolve_app_quantile(None, (10, 12)), (12, AppSource::HgrmUpper));
+    }
+
+    #[test]
+    fn ratio_excess_median_range() {
+        assert_eq!(ratio(30, 20), Some(1.5));
+        assert_eq!(ratio(30, 0), None);
+        assert_eq!(excess(18, 20), -2);
+        assert_eq!(median(&[3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0]), Some(2.5));
+        assert_eq!(median(&[f64::NAN, 1.0]), Some(1.0));
+        assert_eq!(median(&[]), None);
+        assert_eq!(range(&[2.0, 0.5, 3.0]), Some((0.5, 3.0)));
+        assert_eq!(range(&[]), None);
+    }
+
+    #[test]
+    fn ct_missed_releases() {
+        assert_eq!(ct_expected_cycles(20, 500), 40_000);
+        assert_eq!(ct_missed(40_000, 39_400), 600);
+        assert_eq!(ct_missed(40_000, 40_002), -2);
+    }
+
+    #[test]
+    fn plan_interleaves_triggers_and_swaps_cpu_per_pair() {
+        use Compared::*;
+        use Trigger::*;
+        assert_eq!(
+            plan_windows(5, &[Time, Event]),
+            vec![(Time, Plant), (Event, Plant), (Time, SensorReader), (Event, SensorReader), (Time, Plant)]
+        );
+        assert_eq!(plan_windows(3, &[Event]), vec![(Event, Plant), (Event, SensorReader), (Event, Plant)]);
+    }
+
+    const CFG: &str = "# comment\n[pipeline]\nperiod_us = 500          # 2 kHz\ntrigger = \"time\"         # est\nout_dir = \"runs\"\n\n\
+                       [stages.plant]\ncore = 0\npriority = 85\n\n[stages.controller]\ncore = 1\npriority = 78\ntrigger = \"time\"\n";
+
+    #[test]
+    fn set_trigger_rewrites_pipeline_and_stage_overrides() {
+        let s = set_trigger(CFG, Trigger::Event);
+        assert!(s.contains("trigger = \"event\"  # est\n"), "{s}");
+        assert!(!s.contains("\"time\""), "{s}");
+        assert_eq!(s.matches("trigger = \"event\"").count(), 2);
+        assert!(s.contains("period_us = 500          # 2 kHz\n"));
+        assert_eq!(set_trigger(&s, Trigger::Time).replace("\"time\"  # est", "\"time\"         # est"), CFG);
+    }
+
+    #[test]
+    fn set_trigger_inserts_when_missing() {
+        let s = set_trigger("[pipeline]\nperiod_us = 500\n\n[stages.plant]\ncore = 0\n", Trigger::Event);
+        assert_eq!(s, "[pipeline]\nperiod_us = 500\ntrigger = \"event\"\n\n[stages.plant]\ncore = 0\n");
+        let s = set_trigger("# only\n[stages.plant]\ncore = 0\n", Trigger::Time);
+        assert_eq!(s, "# only\n[pipeline]\ntrigger = \"time\"\n\n[stages.plant]\ncore = 0\n");
+        let s = set_trigger("[stages.plant]\ncore = 0\n[pipeline]\n", Trigger::Time);
+        assert_eq!(s, "[stages.plant]\ncore = 0\n[pipeline]\ntrigger = \"time\"\n");
+    }
+
+    #[test]
+    fn toml_get_int_reads_section_keys() {
+        assert_eq!(toml_get_int(CFG, "stages.plant", "priority"), Some(85));
+        assert_eq!(toml_get_int(CFG, "stages.controller", "core"), Some(1));
+        assert_eq!(toml_get_int(CFG, "pipeline", "period_us"), Some(500));
+        assert_eq!(toml_get_int(CFG, "stages.sensor-reader", "core"), None);
+        assert_eq!(toml_get_int("[a]\nx = 1_000 # c\n", "a", "x"), Some(1000));
+    }
+
+    #[test]
+    fn report_json_fields() {
+        let text = r#"{"cycles": 6146, "duration_s": 3.0, "period_ns": 500000, "plant_observed_misses": 2932,
+            "plant": {"plant_observed_miss_events": 1188, "plant_observed_longest_burst": 18},
+            "stages": {"plant": {"core": 0, "priority": 85, "trigger": "time",
+                "counters": {"cycles": 4950, "missed_releases": 1196, "miss_events": 999,
+                             "wakeups_over_100us": 3293, "wakeups_over_period": 977},
+                "rt_setup": {"affinity": {"Ok": null}, "mlockall": {"Ok": null}},
+                "wakeup_latency_ns": {"count": 4950, "min": 3308, "p50": 213119, "p90": 755199,
+                    "p99": 1449983, "p999": 2289663, "p9999": 2344959, "max": 2344959}},
+              "recorder": {"rt_setup": {"sched_fifo": {"Err": "x"}}}}}"#;
+        let r = PipelineReport::from_json(text).unwrap();
+        assert_eq!((r.cycles, r.plant_observed_misses, r.plant_observed_miss_events), (6146, 2932, Some(1188)));
+        let p = &r.stages["plant"];
+        assert_eq!((p.core, p.priority, p.trigger.as_deref()), (Some(0), Some(85), Some("time")));
+        assert_eq!((p.missed_releases, p.wakeups_over_100us, p.wakeups_over_period), (1196, 3293, 977));
+        assert!(p.rt_ok);
+        assert!(!r.stages["recorder"].rt_ok);
+        assert_eq!(p.wakeup.unwrap().at_ppm(990_000), Some(1_449_983));
+        assert!(PipelineReport::from_json("{}").is_err());
+    }
+}

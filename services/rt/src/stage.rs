@@ -34,6 +34,14 @@ pub trait Stage {
     /// release and stamps; the stage sets the flags.
     fn cycle(&mut self, k: u64, input: Option<&Self::In>, fresh: bool, counters: &mut Counters) -> Self::Out;
 
+    /// Whether the stage also reads the command applied to the motor (`topic::ACTUATOR`): the
+    /// estimator's friction observer needs τ_m of the last period.
+    const READS_APPLIED_COMMAND: bool = false;
+
+    /// Called before [`Stage::cycle`] with the newest applied command, when
+    /// [`Stage::READS_APPLIED_COMMAND`] is set.
+    fn on_applied_command(&mut self, _cmd: &backdrive_types::Command) {}
+
     /// Published once when the stage stops (the actuator-writer's safe zero).
     fn final_output(&mut self, _k: u64) -> Option<Self::Out> {
         None
@@ -153,6 +161,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let ipc = Ipc::new(name, &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut sub: Sub<S::In> = ipc.subscriber(S::IN_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut publ: Pub<S::Out> = ipc.publisher(S::OUT_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let applied: Option<Sub<backdrive_types::Command>> = S::READS_APPLIED_COMMAND.then(|| {
+        ipc.subscriber(backdrive_types::topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()))
+    });
     let cfg = &ctx.config;
     let period_ns = cfg.period_ns();
     let trigger = cfg.trigger_of(S::ID);
@@ -163,13 +174,18 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
     // Every process is up now: connect to all peers before the first release, so the
     // loop sees no topology change (connection set-up maps memory and allocates).
-    publ.update_connections();
-    sub.update_connections();
+    let connect = || {
+        publ.update_connections();
+        sub.update_connections();
+        if let Some(a) = &applied {
+            a.update_connections();
+        }
+    };
+    connect();
     if trigger == Trigger::Time {
         // Once more shortly before T0, after every peer has done the same.
         sleep_until_ns(t0_ns.saturating_sub(10_000_000));
-        publ.update_connections();
-        sub.update_connections();
+        connect();
     }
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
 
@@ -217,6 +233,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         }
         if !fresh {
             timing.counters.stale_inputs += 1;
+        }
+        if let Some(c) = applied.as_ref().and_then(|a| a.latest()) {
+            stage.on_applied_command(&c);
         }
         let mut out = stage.cycle(k, input.as_ref(), fresh, &mut timing.counters);
         let h = out.header_mut();
