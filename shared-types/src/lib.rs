@@ -119,7 +119,11 @@ sample_type! {
 
 impl CycleHeader {
     pub fn new(cycle: u64, release_ns: u64) -> Self {
-        CycleHeader { cycle, release_ns, ..Default::default() }
+        CycleHeader {
+            cycle,
+            release_ns,
+            ..Default::default()
+        }
     }
     pub fn is_valid(&self) -> bool {
         self.flags & flags::VALID != 0 && self.flags & flags::ANY_FAULT == 0
@@ -183,6 +187,8 @@ sample_type! {
         pub u_m_nm: f64,
         /// Friction compensation used, τ̂_f (Nm).
         pub tau_f_hat_nm: f64,
+        /// The measured joint torque the controller used (Nm, link side).
+        pub tau_t_meas_nm: f64,
         /// Controller mode (see the controller crate).
         pub mode: u32,
         pub _pad: u32,
@@ -212,6 +218,7 @@ sample_type! {
         /// Fields copied from the command applied in this cycle.
         pub ref_rad: f64,
         pub tau_f_hat_nm: f64,
+        pub tau_t_meas_nm: f64,
         pub cmd_cycle: u64,
         pub cmd_flags: u32,
         pub _pad: u32,

@@ -3,5 +3,8 @@
 static ALLOC: backdrive_rt::alloc::RtAllocator = backdrive_rt::alloc::RtAllocator;
 
 fn main() {
-    backdrive_rt::child::main_of(backdrive_types::StageId::ActuatorWriter, actuator_writer::run)
+    backdrive_rt::child::main_of(
+        backdrive_types::StageId::ActuatorWriter,
+        actuator_writer::run,
+    )
 }

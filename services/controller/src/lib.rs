@@ -22,14 +22,21 @@ impl ReferenceGen {
     pub fn at(&self, t_s: f64) -> f64 {
         match self.0 {
             Reference::Constant { value_rad } => value_rad,
-            Reference::Step { initial_rad, final_rad, at_s } => {
+            Reference::Step {
+                initial_rad,
+                final_rad,
+                at_s,
+            } => {
                 if t_s >= at_s {
                     final_rad
                 } else {
                     initial_rad
                 }
             }
-            Reference::Triangle { amplitude_rad, period_s } => {
+            Reference::Triangle {
+                amplitude_rad,
+                period_s,
+            } => {
                 // 0 → +A over P/4, +A → −A over P/2, −A → 0 over P/4.
                 let ph = (t_s / period_s).rem_euclid(1.0);
                 let x = if ph < 0.25 {
@@ -62,12 +69,12 @@ pub struct PdGravity {
 }
 
 impl PdGravity {
-    pub fn from_config(c: &ControllerConfig) -> Self {
+    pub fn from_config(c: &ControllerConfig, j: &backdrive_rt::config::JointConfig) -> Self {
         PdGravity {
             kp_nm_per_rad: c.kp_nm_per_rad,
             kd_nms_per_rad: c.kd_nms_per_rad,
-            gear_ratio: c.gear_ratio,
-            mgl_nm: c.mgl_nm,
+            gear_ratio: j.gear_ratio,
+            mgl_nm: j.mgl_nm,
             gravity_compensation: c.gravity_compensation,
         }
     }
@@ -80,8 +87,13 @@ impl PdGravity {
 
 impl JointController for PdGravity {
     fn control(&mut self, e: &Estimate, ref_rad: f64) -> (f64, f64) {
-        let pd = self.kp_nm_per_rad * (ref_rad - e.theta_m_rad) - self.kd_nms_per_rad * e.omega_m_rad_s;
-        let g = if self.gravity_compensation { self.tau_g_nm(e.theta_m_rad / self.gear_ratio) / self.gear_ratio } else { 0.0 };
+        let pd =
+            self.kp_nm_per_rad * (ref_rad - e.theta_m_rad) - self.kd_nms_per_rad * e.omega_m_rad_s;
+        let g = if self.gravity_compensation {
+            self.tau_g_nm(e.theta_m_rad / self.gear_ratio) / self.gear_ratio
+        } else {
+            0.0
+        };
         (pd + g, pd)
     }
 }
@@ -112,13 +124,25 @@ impl<C: JointController> ControllerStage<C> {
     }
 
     /// One cycle for cycle number `k` (t = k·P).
-    pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
+    pub fn step(
+        &mut self,
+        k: u64,
+        input: Option<&Estimate>,
+        fresh: bool,
+        c: &mut Counters,
+    ) -> Command {
         let ref_rad = self.reference.at(k as f64 * self.period_s);
         match input {
             Some(e) if fresh && e.header.is_valid() => {
                 self.bad_cycles = 0;
                 let (tau, u) = self.law.control(e, ref_rad);
-                let mut cmd = Command { ref_rad, u_m_nm: u, tau_f_hat_nm: e.tau_f_hat_nm, ..Default::default() };
+                let mut cmd = Command {
+                    ref_rad,
+                    u_m_nm: u,
+                    tau_f_hat_nm: e.tau_f_hat_nm,
+                    tau_t_meas_nm: e.tau_t_nm,
+                    ..Default::default()
+                };
                 cmd.header.generation = e.header.generation;
                 cmd.header.flags = flags::VALID;
                 if !tau.is_finite() {
@@ -163,7 +187,13 @@ impl<C: JointController> Stage for ControllerStage<C> {
     const IN_TOPIC: &'static str = topic::ESTIMATE;
     const OUT_TOPIC: &'static str = topic::COMMAND;
 
-    fn cycle(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
+    fn cycle(
+        &mut self,
+        k: u64,
+        input: Option<&Estimate>,
+        fresh: bool,
+        c: &mut Counters,
+    ) -> Command {
         self.step(k, input, fresh, c)
     }
 }
@@ -171,7 +201,11 @@ impl<C: JointController> Stage for ControllerStage<C> {
 /// The controller process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     let c = &ctx.config.controller;
-    let stage = ControllerStage::new(PdGravity::from_config(c), c, ctx.config.period_ns() as f64 * 1e-9);
+    let stage = ControllerStage::new(
+        PdGravity::from_config(c, &ctx.config.joint),
+        c,
+        ctx.config.period_ns() as f64 * 1e-9,
+    );
     backdrive_rt::stage::run(ctx, stage)
 }
 
@@ -180,14 +214,25 @@ mod tests {
     use super::*;
 
     fn est(theta: f64, omega: f64) -> Estimate {
-        let mut e = Estimate { theta_m_rad: theta, omega_m_rad_s: omega, ..Default::default() };
+        let mut e = Estimate {
+            theta_m_rad: theta,
+            omega_m_rad_s: omega,
+            ..Default::default()
+        };
         e.header.flags = flags::VALID;
         e
     }
 
     fn stage() -> ControllerStage<PdGravity> {
-        let cfg = ControllerConfig { reference: Reference::Constant { value_rad: 1.0 }, ..Default::default() };
-        ControllerStage::new(PdGravity::from_config(&cfg), &cfg, 5e-4)
+        let cfg = ControllerConfig {
+            reference: Reference::Constant { value_rad: 1.0 },
+            ..Default::default()
+        };
+        ControllerStage::new(
+            PdGravity::from_config(&cfg, &Default::default()),
+            &cfg,
+            5e-4,
+        )
     }
 
     #[test]
@@ -231,7 +276,10 @@ mod tests {
 
     #[test]
     fn triangle_reference() {
-        let r = ReferenceGen(Reference::Triangle { amplitude_rad: 20.0, period_s: 2.0 });
+        let r = ReferenceGen(Reference::Triangle {
+            amplitude_rad: 20.0,
+            period_s: 2.0,
+        });
         assert_eq!(r.at(0.0), 0.0);
         assert!((r.at(0.5) - 20.0).abs() < 1e-12);
         assert!((r.at(1.5) + 20.0).abs() < 1e-12);

@@ -24,7 +24,10 @@ pub struct DifferenceEstimator {
 
 impl DifferenceEstimator {
     pub fn new(gear_ratio: f64) -> Self {
-        DifferenceEstimator { gear_ratio, last_theta_m_rad: None }
+        DifferenceEstimator {
+            gear_ratio,
+            last_theta_m_rad: None,
+        }
     }
 }
 
@@ -53,7 +56,13 @@ pub struct EstimatorStage<E: JointEstimator> {
 
 impl<E: JointEstimator> EstimatorStage<E> {
     pub fn new(algo: E, period_s: f64, generation: u32) -> Self {
-        EstimatorStage { algo, period_s, last_cycle: None, last: Estimate::default(), generation }
+        EstimatorStage {
+            algo,
+            period_s,
+            last_cycle: None,
+            last: Estimate::default(),
+            generation,
+        }
     }
 
     /// One cycle. An invalid input yields an invalid estimate carrying the fault bits; a stale
@@ -63,7 +72,9 @@ impl<E: JointEstimator> EstimatorStage<E> {
         out.header.generation = self.generation;
         match input {
             Some(s) if fresh && s.header.is_valid() => {
-                let gap = self.last_cycle.map_or(1, |c| s.header.cycle.saturating_sub(c).max(1));
+                let gap = self
+                    .last_cycle
+                    .map_or(1, |c| s.header.cycle.saturating_sub(c).max(1));
                 self.algo.update(s, gap as f64 * self.period_s, &mut out);
                 self.last_cycle = Some(s.header.cycle);
                 out.header.flags = flags::VALID;
@@ -86,7 +97,13 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     const IN_TOPIC: &'static str = topic::SENSOR;
     const OUT_TOPIC: &'static str = topic::ESTIMATE;
 
-    fn cycle(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
+    fn cycle(
+        &mut self,
+        _k: u64,
+        input: Option<&SensorRegisters>,
+        fresh: bool,
+        c: &mut Counters,
+    ) -> Estimate {
         let e = self.step(input, fresh);
         if e.header.flags & flags::ANY_FAULT != 0 {
             c.faults += 1;
@@ -98,7 +115,11 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
 /// The estimator process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     let period_s = ctx.config.period_ns() as f64 * 1e-9;
-    let stage = EstimatorStage::new(DifferenceEstimator::new(ctx.config.controller.gear_ratio), period_s, 1);
+    let stage = EstimatorStage::new(
+        DifferenceEstimator::new(ctx.config.joint.gear_ratio),
+        period_s,
+        1,
+    );
     backdrive_rt::stage::run(ctx, stage)
 }
 
@@ -107,7 +128,11 @@ mod tests {
     use super::*;
 
     fn sample(cycle: u64, theta: f64, tau: f64) -> SensorRegisters {
-        let mut s = SensorRegisters { theta_m_rad: theta, tau_t_inc_nm: tau, ..Default::default() };
+        let mut s = SensorRegisters {
+            theta_m_rad: theta,
+            tau_t_inc_nm: tau,
+            ..Default::default()
+        };
         s.header.cycle = cycle;
         s.header.flags = flags::VALID;
         s

@@ -8,7 +8,11 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "backdrive", version, about = "Real-time control pipeline for backdrivable robot joints")]
+#[command(
+    name = "backdrive",
+    version,
+    about = "Real-time control pipeline for backdrivable robot joints"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -48,9 +52,17 @@ enum Cmd {
 fn main() {
     let cli = Cli::parse();
     let code = match cli.cmd {
-        Cmd::Launch { config, duration, out, sim } => {
-            launcher::launch::launch(launcher::launch::LaunchArgs { config, duration_s: duration, out, sim })
-        }
+        Cmd::Launch {
+            config,
+            duration,
+            out,
+            sim,
+        } => launcher::launch::launch(launcher::launch::LaunchArgs {
+            config,
+            duration_s: duration,
+            out,
+            sim,
+        }),
         Cmd::CheckHost { config } => {
             let (cpus, prio) = match backdrive_rt::config::LaunchConfig::load(&config) {
                 Ok(c) => launcher::launch::rt_request(&c),
@@ -59,7 +71,10 @@ fn main() {
                     (Vec::new(), 80)
                 }
             };
-            let r = launcher::hostcheck::check_host(&launcher::hostcheck::HostCheckRequest { rt_cpus: &cpus, max_priority: prio });
+            let r = launcher::hostcheck::check_host(&launcher::hostcheck::HostCheckRequest {
+                rt_cpus: &cpus,
+                max_priority: prio,
+            });
             print!("{}", r.render());
             0
         }

@@ -66,7 +66,11 @@ pub enum StopReason {
     /// SIGINT/SIGTERM to the launcher.
     Signal(i32),
     /// A child exited on its own: its name, pid and how it ended.
-    ChildDied { stage: StageId, pid: u32, how: String },
+    ChildDied {
+        stage: StageId,
+        pid: u32,
+        how: String,
+    },
 }
 
 /// "exit status 3" / "killed by signal 9 (SIGKILL)".
@@ -90,11 +94,22 @@ pub fn describe_exit(s: &std::process::ExitStatus) -> String {
 impl Pipeline {
     pub fn new() -> Self {
         let (tx, rx) = mpsc::channel();
-        Pipeline { procs: Vec::new(), rx, tx, done: Vec::new() }
+        Pipeline {
+            procs: Vec::new(),
+            rx,
+            tx,
+            done: Vec::new(),
+        }
     }
 
     /// Starts `id` and waits for its readiness (or failure) up to `timeout`.
-    pub fn spawn(&mut self, id: StageId, exe: &std::path::Path, run_dir: &std::path::Path, timeout: Duration) -> Result<(), String> {
+    pub fn spawn(
+        &mut self,
+        id: StageId,
+        exe: &std::path::Path,
+        run_dir: &std::path::Path,
+        timeout: Duration,
+    ) -> Result<(), String> {
         use std::os::unix::process::CommandExt;
         let mut child = Command::new(exe)
             .args(["stage", id.name(), "--run-dir"])
@@ -113,7 +128,10 @@ impl Pipeline {
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 let msg = if let Some(rest) = line.strip_prefix(READY) {
-                    Line::Ready(id, serde_json::from_str(rest.trim()).unwrap_or(serde_json::Value::Null))
+                    Line::Ready(
+                        id,
+                        serde_json::from_str(rest.trim()).unwrap_or(serde_json::Value::Null),
+                    )
                 } else if line.starts_with(DONE) {
                     Line::Done(id)
                 } else if let Some(rest) = line.strip_prefix(FAIL) {
@@ -128,7 +146,14 @@ impl Pipeline {
             }
         });
         let stdin = child.stdin.take();
-        self.procs.push(Proc { id, child, pid, stdin, exit: None, ready: None });
+        self.procs.push(Proc {
+            id,
+            child,
+            pid,
+            stdin,
+            exit: None,
+            ready: None,
+        });
         let deadline = Instant::now() + timeout;
         loop {
             match self.rx.recv_timeout(Duration::from_millis(10)) {
@@ -140,15 +165,26 @@ impl Pipeline {
                         return Ok(());
                     }
                 }
-                Ok(Line::Fail(who, why)) => return Err(format!("{} failed to start: {why}", who.name())),
+                Ok(Line::Fail(who, why)) => {
+                    return Err(format!("{} failed to start: {why}", who.name()))
+                }
                 Ok(Line::Done(who)) => self.done.push(who),
                 Err(_) => {}
             }
             if let Some(dead) = self.reap().into_iter().next() {
-                return Err(format!("{} (pid {}) exited during start-up: {}", dead.0.name(), dead.1, dead.2));
+                return Err(format!(
+                    "{} (pid {}) exited during start-up: {}",
+                    dead.0.name(),
+                    dead.1,
+                    dead.2
+                ));
             }
             if Instant::now() > deadline {
-                return Err(format!("{} did not become ready within {:?}", id.name(), timeout));
+                return Err(format!(
+                    "{} did not become ready within {:?}",
+                    id.name(),
+                    timeout
+                ));
             }
         }
     }
@@ -206,7 +242,9 @@ impl Pipeline {
     /// After the actuator-writer the plant gets `settle` to apply the final zero.
     pub fn stop(&mut self, grace: Duration, settle: Duration) {
         for id in STOP_ORDER {
-            let Some(p) = self.procs.iter_mut().find(|p| p.id == id) else { continue };
+            let Some(p) = self.procs.iter_mut().find(|p| p.id == id) else {
+                continue;
+            };
             if p.exit.is_none() {
                 // SAFETY: signalling our own child.
                 unsafe { libc::kill(p.pid as i32, libc::SIGTERM) };
@@ -217,7 +255,11 @@ impl Pipeline {
                         break;
                     }
                     if Instant::now() > deadline {
-                        eprintln!("backdrive: {} (pid {}) ignored SIGTERM for {grace:?}; sending SIGKILL", id.name(), p.pid);
+                        eprintln!(
+                            "backdrive: {} (pid {}) ignored SIGTERM for {grace:?}; sending SIGKILL",
+                            id.name(),
+                            p.pid
+                        );
                         let _ = p.child.kill();
                         p.exit = p.child.wait().ok();
                         break;

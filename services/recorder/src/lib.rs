@@ -11,13 +11,13 @@ use std::io::Write;
 
 /// Column header of `trace.csv`.
 pub const HEADER: &str =
-    "t_s,ref_rad,theta_m_rad,theta_l_rad,omega_m_rad_s,tau_m_nm,tau_t_nm,tau_f_hat_nm,tau_ext_nm,cycle,cmd_cycle,flags";
+    "t_s,ref_rad,theta_m_rad,theta_l_rad,omega_m_rad_s,tau_m_nm,tau_t_nm,tau_f_hat_nm,tau_ext_nm,tau_g_nm,tau_f_nm,tau_t_meas_nm,omega_l_rad_s,cycle,cmd_cycle,flags";
 
 /// One CSV row (shortest round-trip float formatting: deterministic).
 pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
     writeln!(
         out,
-        "{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         t.t_s,
         t.ref_rad,
         t.theta_m_rad,
@@ -27,6 +27,10 @@ pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
         t.tau_t_nm,
         t.tau_f_hat_nm,
         t.tau_ext_nm,
+        t.tau_g_nm,
+        t.tau_f_nm,
+        t.tau_t_meas_nm,
+        t.omega_l_rad_s,
         t.header.cycle,
         t.cmd_cycle,
         t.header.flags
@@ -37,10 +41,17 @@ pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let ipc = Ipc::new("recorder", &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut sub: Sub<PlantTruth> = ipc
-        .subscriber(topic::TRUTH, Qos::Trace { depth: backdrive_rt::ipc::TRACE_DEPTH, block_when_full: false })
+        .subscriber(
+            topic::TRUTH,
+            Qos::Trace {
+                depth: backdrive_rt::ipc::TRACE_DEPTH,
+                block_when_full: false,
+            },
+        )
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let path = ctx.run_dir.join("trace.csv");
-    let file = std::fs::File::create(&path).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
+    let file = std::fs::File::create(&path)
+        .unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
     let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
     let _ = writeln!(w, "{HEADER}");
     if let Some(c) = ctx.config.stages.recorder.core {
@@ -83,7 +94,15 @@ mod tests {
     #[test]
     fn row_has_every_column() {
         let mut buf = Vec::new();
-        row(&PlantTruth { t_s: 0.5, theta_m_rad: 1.25, ..Default::default() }, &mut buf).unwrap();
+        row(
+            &PlantTruth {
+                t_s: 0.5,
+                theta_m_rad: 1.25,
+                ..Default::default()
+            },
+            &mut buf,
+        )
+        .unwrap();
         let s = String::from_utf8(buf).unwrap();
         assert_eq!(s.trim().split(',').count(), HEADER.split(',').count());
         assert!(s.starts_with("0.5,0,1.25,"));

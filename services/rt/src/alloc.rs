@@ -158,7 +158,9 @@ unsafe impl GlobalAlloc for RtAllocator {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let Some(p) = NonNull::new(ptr) else { return core::ptr::null_mut() };
+        let Some(p) = NonNull::new(ptr) else {
+            return core::ptr::null_mut();
+        };
         let Ok(new_layout) = Layout::from_size_align(new_size, layout.align()) else {
             return core::ptr::null_mut();
         };

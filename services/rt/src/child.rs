@@ -103,13 +103,21 @@ impl RunContext {
 
 /// Process entry of a stage: installs the signal handlers, arranges to die with the launcher,
 /// loads the run folder, and runs `f`.
-pub fn start_stage(stage: StageId, run_dir: &Path, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
+pub fn start_stage(
+    stage: StageId,
+    run_dir: &Path,
+    f: impl FnOnce(RunContext) -> std::convert::Infallible,
+) -> ! {
     crate::signals::install();
     crate::signals::die_with_parent();
     let ctx = match RunContext::load(stage, run_dir) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("{}: cannot load the run folder {}: {e}", stage.name(), run_dir.display());
+            eprintln!(
+                "{}: cannot load the run folder {}: {e}",
+                stage.name(),
+                run_dir.display()
+            );
             std::process::exit(2);
         }
     };
@@ -119,9 +127,15 @@ pub fn start_stage(stage: StageId, run_dir: &Path, f: impl FnOnce(RunContext) ->
 /// `main` of a standalone stage binary: `<binary> --run-dir DIR`.
 pub fn main_of(stage: StageId, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
     let args: Vec<String> = std::env::args().collect();
-    let dir = args.iter().position(|a| a == "--run-dir").and_then(|i| args.get(i + 1));
+    let dir = args
+        .iter()
+        .position(|a| a == "--run-dir")
+        .and_then(|i| args.get(i + 1));
     let Some(dir) = dir else {
-        eprintln!("usage: {} --run-dir DIR   (normally started by `backdrive launch`)", stage.name());
+        eprintln!(
+            "usage: {} --run-dir DIR   (normally started by `backdrive launch`)",
+            stage.name()
+        );
         std::process::exit(2);
     };
     start_stage(stage, Path::new(dir), f)

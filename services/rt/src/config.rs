@@ -18,7 +18,11 @@ pub struct ConfigError {
 impl fmt::Display for ConfigError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self.line {
-            Some(l) => write!(f, "{}:{}: key `{}`: {}", self.file, l, self.key, self.message),
+            Some(l) => write!(
+                f,
+                "{}:{}: key `{}`: {}",
+                self.file, l, self.key, self.message
+            ),
             None => write!(f, "{}: key `{}`: {}", self.file, self.key, self.message),
         }
     }
@@ -187,6 +191,87 @@ pub struct PlantConfig {
     /// External torque duration (s); 0 = until the end.
     #[serde(default)]
     pub external_for_s: f64,
+    /// Shape of the external torque: "constant" over the window, or a "half-sine" puff.
+    #[serde(default)]
+    pub external_shape: ExternalShape,
+    /// The Torque Encoder's imperfections (paper 000 II.C–II.E).
+    #[serde(default)]
+    pub torque_encoder: TorqueEncoderConfig,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExternalShape {
+    #[default]
+    Constant,
+    HalfSine,
+}
+
+/// Imperfections of the simulated Torque Encoder, each switchable (all on by default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TorqueEncoderConfig {
+    /// Seed of the run's random incremental zero and noise.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// The incremental channel powers up at an unknown zero.
+    #[serde(default = "yes")]
+    pub random_incremental_zero: bool,
+    #[serde(default = "yes")]
+    pub hysteresis: bool,
+    /// The incremental channel's installation-direction "wave".
+    #[serde(default = "yes")]
+    pub wave: bool,
+    /// The reproducible joint-angle-dependent torque offset (II.E).
+    #[serde(default = "yes")]
+    pub angle_offset: bool,
+    #[serde(default = "yes")]
+    pub noise: bool,
+    /// Test hooks: a slow drift of the incremental channel, a constant bias of the absolute
+    /// channel, and a one-off miscount of the incremental channel at `miscount_at_s`.
+    #[serde(default)]
+    pub inc_drift_nm_per_s: f64,
+    #[serde(default)]
+    pub abs_bias_nm: f64,
+    #[serde(default)]
+    pub miscount_counts: i64,
+    #[serde(default)]
+    pub miscount_at_s: f64,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+
+impl Default for TorqueEncoderConfig {
+    fn default() -> Self {
+        TorqueEncoderConfig {
+            seed: default_seed(),
+            random_incremental_zero: true,
+            hysteresis: true,
+            wave: true,
+            angle_offset: true,
+            noise: true,
+            inc_drift_nm_per_s: 0.0,
+            abs_bias_nm: 0.0,
+            miscount_counts: 0,
+            miscount_at_s: 0.0,
+        }
+    }
+}
+
+impl TorqueEncoderConfig {
+    /// All imperfections off.
+    pub fn ideal() -> Self {
+        TorqueEncoderConfig {
+            random_incremental_zero: false,
+            hysteresis: false,
+            wave: false,
+            angle_offset: false,
+            noise: false,
+            ..Default::default()
+        }
+    }
 }
 
 fn yes() -> bool {
@@ -211,6 +296,8 @@ impl Default for PlantConfig {
             external_torque_nm: 0.0,
             external_from_s: 0.0,
             external_for_s: 0.0,
+            external_shape: ExternalShape::Constant,
+            torque_encoder: TorqueEncoderConfig::default(),
         }
     }
 }
@@ -261,9 +348,109 @@ impl Default for SensorConfig {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+/// The nominal joint model the estimator and controller use (paper 000 joint A; the plant's
+/// true parameters are separate).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct EstimatorConfig {}
+pub struct JointConfig {
+    /// Identifies the joint; calibration files made for another joint are refused.
+    #[serde(default = "default_joint_id")]
+    pub id: String,
+    /// Reduction ratio N.
+    #[serde(default = "default_n")]
+    pub gear_ratio: f64,
+    /// Motor-side inertia J_m (kg·m²).
+    #[serde(default = "default_j_m")]
+    pub j_m_kgm2: f64,
+    /// Link inertia J_L (kg·m²).
+    #[serde(default = "default_j_l")]
+    pub j_l_kgm2: f64,
+    /// m·g·l_c of the link (Nm) for τ_g = m·g·l_c·sin θ_L.
+    #[serde(default = "default_mgl")]
+    pub mgl_nm: f64,
+}
+
+fn default_joint_id() -> String {
+    "joint-a".into()
+}
+fn default_j_m() -> f64 {
+    2.94e-5
+}
+fn default_j_l() -> f64 {
+    2.08e-2
+}
+
+impl Default for JointConfig {
+    fn default() -> Self {
+        JointConfig {
+            id: default_joint_id(),
+            gear_ratio: default_n(),
+            j_m_kgm2: default_j_m(),
+            j_l_kgm2: default_j_l(),
+            mgl_nm: default_mgl(),
+        }
+    }
+}
+
+/// Estimator: velocity by encoder difference, Torque Encoder fusion, friction observer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorConfig {
+    /// Friction observer, paper 000 eq. (6)–(7).
+    #[serde(default = "yes")]
+    pub friction_observer: bool,
+    /// Observer gain L (1/s), paper 000 IV.B: 30.
+    #[serde(default = "default_l")]
+    pub observer_gain_per_s: f64,
+    /// Torque Encoder fusion (incremental zero from the absolute channel, drift correction).
+    /// Off: the incremental channel alone.
+    #[serde(default = "yes")]
+    pub fusion: bool,
+    /// Calibrated angle-dependent torque offset map (`backdrive calibrate torque-offset`).
+    #[serde(default)]
+    pub offset_map: Option<String>,
+    /// Bounded drift-correction rate (Nm/s).
+    #[serde(default = "default_corr_rate")]
+    pub max_correction_nm_per_s: f64,
+    /// Channel disagreement that raises the flag (Nm): the absolute channel's accuracy.
+    #[serde(default = "default_disagree")]
+    pub disagreement_nm: f64,
+}
+
+fn default_l() -> f64 {
+    30.0
+}
+fn default_corr_rate() -> f64 {
+    0.5
+}
+fn default_disagree() -> f64 {
+    5.0
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            friction_observer: true,
+            observer_gain_per_s: default_l(),
+            fusion: true,
+            offset_map: None,
+            max_correction_nm_per_s: default_corr_rate(),
+            disagreement_nm: default_disagree(),
+        }
+    }
+}
+
+/// Controller mode (paper 000).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ControllerMode {
+    /// eq. (12): PD on the motor angle + gravity feed-forward + friction compensation.
+    Position,
+    /// eq. (13): joint-torque feedback + gravity + friction compensation (low impedance).
+    Torque,
+    /// eq. (4)–(5): everything.
+    Full,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase", deny_unknown_fields, tag = "kind")]
@@ -271,7 +458,11 @@ pub enum Reference {
     /// Constant `value_rad`.
     Constant { value_rad: f64 },
     /// `initial_rad` until `at_s`, then `final_rad`.
-    Step { initial_rad: f64, final_rad: f64, at_s: f64 },
+    Step {
+        initial_rad: f64,
+        final_rad: f64,
+        at_s: f64,
+    },
     /// Triangle between ±`amplitude_rad` with `period_s`, starting at 0 rising.
     Triangle { amplitude_rad: f64, period_s: f64 },
 }
@@ -281,6 +472,8 @@ pub enum Reference {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
+    #[serde(default = "default_mode")]
+    pub mode: ControllerMode,
     /// K_p (Nm/rad, motor side).
     #[serde(default = "default_kp")]
     pub kp_nm_per_rad: f64,
@@ -293,12 +486,14 @@ pub struct ControllerConfig {
     /// Gravity feed-forward τ_g/N.
     #[serde(default = "yes")]
     pub gravity_compensation: bool,
-    /// m·g·l_c of the link (Nm) for τ_g = m·g·l_c·sin θ_L.
-    #[serde(default = "default_mgl")]
-    pub mgl_nm: f64,
-    /// Reduction ratio N.
-    #[serde(default = "default_n")]
-    pub gear_ratio: f64,
+    /// Friction compensation with the observer's τ̂_f (eq. 5).
+    #[serde(default = "yes")]
+    pub friction_compensation: bool,
+    /// Joint-torque feedback gain K_t (dimensionless, eq. 4); mutually exclusive with
+    /// `inertia_ratio`.
+    pub torque_feedback_gain: Option<f64>,
+    /// Desired J̃_m/J_m: sets K_t = (1/ratio − 1)/N (eq. 10); refused outside the stable range.
+    pub inertia_ratio: Option<f64>,
     /// Cycles the controller holds its last output on a stale or invalid estimate before it
     /// drops to a safe zero output.
     #[serde(default = "default_hold")]
@@ -307,6 +502,9 @@ pub struct ControllerConfig {
     pub reference: Reference,
 }
 
+fn default_mode() -> ControllerMode {
+    ControllerMode::Position
+}
 fn default_kp() -> f64 {
     0.12
 }
@@ -326,18 +524,24 @@ fn default_hold() -> u32 {
     3
 }
 fn default_reference() -> Reference {
-    Reference::Step { initial_rad: 0.0, final_rad: std::f64::consts::TAU, at_s: 0.1 }
+    Reference::Step {
+        initial_rad: 0.0,
+        final_rad: std::f64::consts::TAU,
+        at_s: 0.1,
+    }
 }
 
 impl Default for ControllerConfig {
     fn default() -> Self {
         ControllerConfig {
+            mode: default_mode(),
             kp_nm_per_rad: default_kp(),
             kd_nms_per_rad: default_kd(),
             tau_m_max_nm: default_tau_max(),
             gravity_compensation: true,
-            mgl_nm: default_mgl(),
-            gear_ratio: default_n(),
+            friction_compensation: true,
+            torque_feedback_gain: None,
+            inertia_ratio: None,
             hold_cycles: default_hold(),
             reference: default_reference(),
         }
@@ -357,7 +561,10 @@ pub struct ActuatorConfig {
 
 impl Default for ActuatorConfig {
     fn default() -> Self {
-        ActuatorConfig { max_stale_cycles: default_hold(), tau_m_max_nm: default_tau_max() }
+        ActuatorConfig {
+            max_stale_cycles: default_hold(),
+            tau_m_max_nm: default_tau_max(),
+        }
     }
 }
 
@@ -374,6 +581,8 @@ pub struct LaunchConfig {
     #[serde(default)]
     pub sensor: SensorConfig,
     #[serde(default)]
+    pub joint: JointConfig,
+    #[serde(default)]
     pub estimator: EstimatorConfig,
     #[serde(default)]
     pub controller: ControllerConfig,
@@ -389,7 +598,11 @@ pub struct Violation {
 }
 
 fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+    text[..offset.min(text.len())]
+        .bytes()
+        .filter(|&b| b == b'\n')
+        .count()
+        + 1
 }
 
 /// Finds the line of a dotted key path (`stages.plant.core`) in the document, or of its
@@ -426,7 +639,12 @@ impl LaunchConfig {
                 },
                 p => p.to_string(),
             };
-            ConfigError { file: file.into(), line, key, message }
+            ConfigError {
+                file: file.into(),
+                line,
+                key,
+                message,
+            }
         })?;
         if let Some(v) = cfg.validate().into_iter().next() {
             return Err(ConfigError {
@@ -485,13 +703,24 @@ impl LaunchConfig {
     pub fn validate(&self) -> Vec<Violation> {
         use backdrive_types::StageId;
         let mut v = Vec::new();
-        let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
+        let mut bad = |key: &str, message: String| {
+            v.push(Violation {
+                key: key.into(),
+                message,
+            })
+        };
         let p = &self.pipeline;
         if !(100..=100_000).contains(&p.period_us) {
-            bad("pipeline.period_us", format!("{} is out of range (100..=100000 µs)", p.period_us));
+            bad(
+                "pipeline.period_us",
+                format!("{} is out of range (100..=100000 µs)", p.period_us),
+            );
         }
         if !(p.duration_s.is_finite() && p.duration_s > 0.0 && p.duration_s <= 86_400.0) {
-            bad("pipeline.duration_s", format!("{} is out of range (0 < duration ≤ 86400 s)", p.duration_s));
+            bad(
+                "pipeline.duration_s",
+                format!("{} is out of range (0 < duration ≤ 86400 s)", p.duration_s),
+            );
         }
         let ncpu = core_affinity::get_core_ids().map(|c| c.len()).unwrap_or(1);
         for id in StageId::ALL {
@@ -499,24 +728,49 @@ impl LaunchConfig {
             let base = format!("stages.{}", id.name());
             if let Some(c) = s.core {
                 if c >= ncpu {
-                    bad(&format!("{base}.core"), format!("core {c} does not exist (this host has {ncpu} CPUs: 0..={})", ncpu - 1));
+                    bad(
+                        &format!("{base}.core"),
+                        format!(
+                            "core {c} does not exist (this host has {ncpu} CPUs: 0..={})",
+                            ncpu - 1
+                        ),
+                    );
                 }
             }
             if let Some(pr) = s.priority {
                 if !(1..=99).contains(&pr) {
-                    bad(&format!("{base}.priority"), format!("{pr} is out of range (SCHED_FIFO 1..=99)"));
+                    bad(
+                        &format!("{base}.priority"),
+                        format!("{pr} is out of range (SCHED_FIFO 1..=99)"),
+                    );
                 }
             }
             let phase = self.phase_us_of(id);
             if phase >= p.period_us {
-                bad(&format!("{base}.phase_us"), format!("{phase} must be below the period ({} µs)", p.period_us));
+                bad(
+                    &format!("{base}.phase_us"),
+                    format!("{phase} must be below the period ({} µs)", p.period_us),
+                );
             }
-            if s.trigger.is_some() && matches!(id, StageId::Plant | StageId::SensorReader | StageId::Recorder) {
-                bad(&format!("{base}.trigger"), "only the estimator, controller and actuator-writer have a trigger".into());
+            if s.trigger.is_some()
+                && matches!(
+                    id,
+                    StageId::Plant | StageId::SensorReader | StageId::Recorder
+                )
+            {
+                bad(
+                    &format!("{base}.trigger"),
+                    "only the estimator, controller and actuator-writer have a trigger".into(),
+                );
             }
         }
         // Time-triggered stages must be phased in pipeline order, before the plant applies.
-        let order = [StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter];
+        let order = [
+            StageId::SensorReader,
+            StageId::Estimator,
+            StageId::Controller,
+            StageId::ActuatorWriter,
+        ];
         let mut prev = self.phase_us_of(StageId::SensorReader);
         if self.pipeline.clock == ClockMode::Realtime {
             for id in order[1..].iter().copied().chain([StageId::Plant]) {
@@ -534,11 +788,17 @@ impl LaunchConfig {
         }
         let pl = &self.plant;
         if !(1..=1000).contains(&pl.substeps) {
-            bad("plant.substeps", format!("{} is out of range (1..=1000)", pl.substeps));
+            bad(
+                "plant.substeps",
+                format!("{} is out of range (1..=1000)", pl.substeps),
+            );
         }
         if let Some(k) = pl.stiffness_nm_per_rad {
             if !(k.is_finite() && k > 0.0) {
-                bad("plant.stiffness_nm_per_rad", format!("{k} must be positive"));
+                bad(
+                    "plant.stiffness_nm_per_rad",
+                    format!("{k} must be positive"),
+                );
             }
         }
         if pl.watchdog_cycles == 0 {
@@ -554,18 +814,73 @@ impl LaunchConfig {
             }
         }
         if !(c.tau_m_max_nm.is_finite() && c.tau_m_max_nm > 0.0) {
-            bad("controller.tau_m_max_nm", format!("{} must be positive", c.tau_m_max_nm));
+            bad(
+                "controller.tau_m_max_nm",
+                format!("{} must be positive", c.tau_m_max_nm),
+            );
         }
-        if !(c.gear_ratio.is_finite() && c.gear_ratio >= 1.0) {
-            bad("controller.gear_ratio", format!("{} must be at least 1", c.gear_ratio));
+        let j = &self.joint;
+        if !(j.gear_ratio.is_finite() && j.gear_ratio >= 1.0) {
+            bad(
+                "joint.gear_ratio",
+                format!("{} must be at least 1", j.gear_ratio),
+            );
+        }
+        for (key, val) in [
+            ("joint.j_m_kgm2", j.j_m_kgm2),
+            ("joint.j_l_kgm2", j.j_l_kgm2),
+        ] {
+            if !(val.is_finite() && val > 0.0) {
+                bad(key, format!("{val} must be positive"));
+            }
+        }
+        if c.torque_feedback_gain.is_some() && c.inertia_ratio.is_some() {
+            bad(
+                "controller.inertia_ratio",
+                "set either torque_feedback_gain or inertia_ratio, not both".into(),
+            );
+        }
+        if let Some(r) = c.inertia_ratio {
+            if !(r.is_finite() && r > 0.0 && r <= 1.0) {
+                bad("controller.inertia_ratio", format!("{r} must be in (0, 1]"));
+            }
+        }
+        if let Some(kt) = c.torque_feedback_gain {
+            if !(kt.is_finite() && kt >= 0.0) {
+                bad(
+                    "controller.torque_feedback_gain",
+                    format!("{kt} must be finite and non-negative"),
+                );
+            }
+        }
+        let e = &self.estimator;
+        let ts = p.period_us as f64 * 1e-6;
+        if !(e.observer_gain_per_s.is_finite()
+            && e.observer_gain_per_s > 0.0
+            && e.observer_gain_per_s * ts < 2.0)
+        {
+            bad(
+                "estimator.observer_gain_per_s",
+                format!(
+                    "{} must be positive and below 2/Ts = {:.0} 1/s (forward-Euler stability)",
+                    e.observer_gain_per_s,
+                    2.0 / ts
+                ),
+            );
         }
         if let Reference::Triangle { period_s, .. } = c.reference {
             if !(period_s.is_finite() && period_s > 0.0) {
-                bad("controller.reference.period_s", format!("{period_s} must be positive"));
+                bad(
+                    "controller.reference.period_s",
+                    format!("{period_s} must be positive"),
+                );
             }
         }
         if !(self.actuator.tau_m_max_nm.is_finite() && self.actuator.tau_m_max_nm > 0.0) {
-            bad("actuator.tau_m_max_nm", format!("{} must be positive", self.actuator.tau_m_max_nm));
+            bad(
+                "actuator.tau_m_max_nm",
+                format!("{} must be positive", self.actuator.tau_m_max_nm),
+            );
         }
         v
     }

@@ -5,11 +5,11 @@
 //! `loan_uninit → write_payload → send` (one TLSF allocation inside iceoryx2) plus `notify()`,
 //! and a receive drains the queue keeping the newest sample (allocation-free).
 
-use backdrive_types::{CycleHeader, Estimate, PlantTruth, SensorRegisters, Command};
+use backdrive_types::{Command, CycleHeader, Estimate, PlantTruth, SensorRegisters};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use std::fmt;
 use std::time::Duration;
@@ -47,7 +47,10 @@ impl fmt::Display for IpcError {
 impl std::error::Error for IpcError {}
 
 fn ipc_err(what: impl Into<String>, detail: impl fmt::Debug) -> IpcError {
-    IpcError { what: what.into(), detail: format!("{detail:?}") }
+    IpcError {
+        what: what.into(),
+        detail: format!("{detail:?}"),
+    }
 }
 
 /// Queueing behaviour of a topic.
@@ -71,7 +74,8 @@ impl Ipc {
     /// and creates the node. Signal handling is ours (`SignalHandlingMode::Disabled`).
     pub fn new(node_name: &str, iceoryx2_toml: &std::path::Path) -> Result<Ipc, IpcError> {
         let path = iceoryx2_toml.to_string_lossy().to_string();
-        let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
+        let fp = FilePath::new(path.as_bytes())
+            .map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
         let cfg = Config::setup_global_config_from_file(&fp)
             .map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
         let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", e))?;
@@ -92,7 +96,10 @@ impl Ipc {
         &self,
         topic: &str,
         qos: Qos,
-    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+        IpcError,
+    > {
         let name: ServiceName = topic.try_into().map_err(|e| ipc_err(topic, e))?;
         // open_or_create can race a concurrent creator or a cleanup; retry briefly (start-up only).
         let mut last = None;
@@ -139,10 +146,16 @@ impl Ipc {
                 }
             }
         }
-        Err(IpcError { what: format!("topic {topic}"), detail: last.unwrap_or_default() })
+        Err(IpcError {
+            what: format!("topic {topic}"),
+            detail: last.unwrap_or_default(),
+        })
     }
 
-    fn event(&self, topic: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+    fn event(
+        &self,
+        topic: &str,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
         let name: ServiceName = topic.try_into().map_err(|e| ipc_err(topic, e))?;
         let mut last = None;
         for _ in 0..200 {
@@ -165,14 +178,20 @@ impl Ipc {
                 }
             }
         }
-        Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
+        Err(IpcError {
+            what: format!("event {topic}"),
+            detail: last.unwrap_or_default(),
+        })
     }
 
     /// A publisher (plus notifier) on `topic`.
     pub fn publisher<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Pub<T>, IpcError> {
         let ps = self.pubsub::<T>(topic, qos)?;
         let strategy = match qos {
-            Qos::Trace { block_when_full: true, .. } => BackpressureStrategy::RetryUntilDelivered,
+            Qos::Trace {
+                block_when_full: true,
+                ..
+            } => BackpressureStrategy::RetryUntilDelivered,
             _ => BackpressureStrategy::DiscardData,
         };
         let publisher = ps
@@ -187,7 +206,11 @@ impl Ipc {
             .default_event_id(EventId::new(EVENT_DATA))
             .create()
             .map_err(|e| ipc_err(format!("notifier {topic}"), e))?;
-        Ok(Pub { publisher, notifier, dropped: 0 })
+        Ok(Pub {
+            publisher,
+            notifier,
+            dropped: 0,
+        })
     }
 
     /// A subscriber (plus listener) on `topic`.
@@ -203,8 +226,15 @@ impl Ipc {
             .create()
             .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
         let ev = self.event(topic)?;
-        let listener = ev.listener_builder().create().map_err(|e| ipc_err(format!("listener {topic}"), e))?;
-        Ok(Sub { subscriber, listener, producer_events: 0 })
+        let listener = ev
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_err(format!("listener {topic}"), e))?;
+        Ok(Sub {
+            subscriber,
+            listener,
+            producer_events: 0,
+        })
     }
 }
 
@@ -229,7 +259,9 @@ impl<T: Sample> Pub<T> {
     /// Sends `value` and notifies listeners. Returns false if the sample could not be sent.
     #[inline]
     pub fn publish(&mut self, value: &T) -> bool {
-        let Ok(sample) = self.publisher.loan_uninit() else { return false };
+        let Ok(sample) = self.publisher.loan_uninit() else {
+            return false;
+        };
         let sample = sample.write_payload(*value);
         let ok = sample.send().is_ok();
         // The event service has no deadline, so notify() only fails on a broken connection;
@@ -241,7 +273,9 @@ impl<T: Sample> Pub<T> {
     /// Sends without notifying (for topics nobody waits on).
     #[inline]
     pub fn send(&mut self, value: &T) -> bool {
-        let Ok(sample) = self.publisher.loan_uninit() else { return false };
+        let Ok(sample) = self.publisher.loan_uninit() else {
+            return false;
+        };
         match sample.write_payload(*value).send() {
             Ok(0) => {
                 self.dropped += 1;

@@ -41,7 +41,9 @@ impl SensorReader {
             if r.theta_m_rad.abs() > self.cfg.max_abs_theta_m_rad {
                 f |= flags::FAULT_RANGE;
             }
-            if r.tau_t_inc_nm.abs() > self.cfg.max_abs_tau_t_nm || r.tau_t_abs_nm.abs() > self.cfg.max_abs_tau_t_nm {
+            if r.tau_t_inc_nm.abs() > self.cfg.max_abs_tau_t_nm
+                || r.tau_t_abs_nm.abs() > self.cfg.max_abs_tau_t_nm
+            {
                 f |= flags::FAULT_RANGE;
             }
         }
@@ -50,7 +52,9 @@ impl SensorReader {
 
     /// One cycle on the newest registers: the validated sample for the estimator.
     pub fn read(&self, regs: Option<&SensorRegisters>, fresh: bool) -> SensorRegisters {
-        let Some(regs) = regs else { return SensorRegisters::default() };
+        let Some(regs) = regs else {
+            return SensorRegisters::default();
+        };
         let mut s = *regs;
         self.convert(&mut s);
         let faults = self.validate(&s) | (regs.header.flags & flags::ANY_FAULT);
@@ -73,7 +77,13 @@ impl Stage for SensorReader {
     const IN_TOPIC: &'static str = topic::REGISTERS;
     const OUT_TOPIC: &'static str = topic::SENSOR;
 
-    fn cycle(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> SensorRegisters {
+    fn cycle(
+        &mut self,
+        _k: u64,
+        input: Option<&SensorRegisters>,
+        fresh: bool,
+        c: &mut Counters,
+    ) -> SensorRegisters {
         let s = self.read(input, fresh);
         if s.header.flags & flags::ANY_FAULT != 0 {
             c.faults += 1;
@@ -87,7 +97,12 @@ mod tests {
     use super::*;
 
     fn regs(enc: i64, inc: i64, abs: i64) -> SensorRegisters {
-        let mut r = SensorRegisters { motor_encoder_counts: enc, te_incremental_counts: inc, te_absolute_counts: abs, ..Default::default() };
+        let mut r = SensorRegisters {
+            motor_encoder_counts: enc,
+            te_incremental_counts: inc,
+            te_absolute_counts: abs,
+            ..Default::default()
+        };
         r.header.flags = flags::VALID;
         r
     }
@@ -115,7 +130,10 @@ mod tests {
         r.convert(&mut s);
         s.tau_t_inc_nm = f64::NAN;
         assert_ne!(r.validate(&s) & flags::FAULT_NAN, 0);
-        let bad = SensorConfig { te_incremental_resolution_nm: f64::INFINITY, ..Default::default() };
+        let bad = SensorConfig {
+            te_incremental_resolution_nm: f64::INFINITY,
+            ..Default::default()
+        };
         let s = SensorReader::new(bad).read(Some(&regs(0, 1, 0)), true);
         assert_ne!(s.header.flags & flags::FAULT_NAN, 0);
         assert!(!s.header.is_valid());
