@@ -45,6 +45,7 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
             k_cmd.header.cycle = k + 1;
             cmd = act.cycle(k + 1, Some(&k_cmd), true, &mut c);
             cmd.header.cycle = k + 1;
+            est.on_applied_command(&cmd);
             // also the fault paths
             let mut bad = s;
             bad.header.flags = flags::FAULT_NAN;

@@ -95,6 +95,12 @@ pub mod flags {
     pub const FALLBACK: u32 = 1 << 8;
     /// The plant's actuator watchdog zeroed the motor.
     pub const WATCHDOG: u32 = 1 << 9;
+    /// The Torque Encoder fusion has not found the incremental zero yet (start-up).
+    pub const TORQUE_NOT_READY: u32 = 1 << 10;
+    /// The Torque Encoder's channels disagree beyond the absolute channel's accuracy.
+    pub const TORQUE_DISAGREE: u32 = 1 << 11;
+    /// The fusion is correcting a drift or miscount of the incremental channel.
+    pub const TORQUE_CORRECTING: u32 = 1 << 12;
     /// Any fault bit.
     pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE;
 }

@@ -68,14 +68,20 @@ pub struct FrictionObserverParams {
 impl FrictionObserverParams {
     /// Joint A of paper 000: L = 30 1/s, J_m = 2.94e-5 kg·m², N = 100.
     pub fn joint_a() -> Self {
-        FrictionObserverParams { l_per_s: 30.0, j_m_kgm2: 2.94e-5, gear_ratio: 100.0 }
+        FrictionObserverParams {
+            l_per_s: 30.0,
+            j_m_kgm2: 2.94e-5,
+            gear_ratio: 100.0,
+        }
     }
 
     /// Checks the parameters for a control period `period_s`: L, J_m, N finite and > 0, and
     /// the forward-Euler stability condition `L·Ts < 2`.
     pub fn validate(&self, period_s: f64) -> Result<(), String> {
         if !(period_s.is_finite() && period_s > 0.0) {
-            return Err(format!("friction observer: period must be finite and > 0 s (got {period_s})"));
+            return Err(format!(
+                "friction observer: period must be finite and > 0 s (got {period_s})"
+            ));
         }
         if !(self.l_per_s.is_finite() && self.l_per_s > 0.0) {
             return Err(format!(
@@ -274,7 +280,11 @@ mod tests {
     const N: f64 = 100.0;
 
     fn obs(l: f64) -> FrictionObserver {
-        FrictionObserver::new(FrictionObserverParams { l_per_s: l, j_m_kgm2: J_M, gear_ratio: N })
+        FrictionObserver::new(FrictionObserverParams {
+            l_per_s: l,
+            j_m_kgm2: J_M,
+            gear_ratio: N,
+        })
     }
 
     /// Exact motor-side dynamics J_m·ω̇ = τ_m − τ_t/N − τ_f over one period with τ_m, τ_t held
@@ -310,7 +320,11 @@ mod tests {
                 assert!((est - y).abs() < 1e-12, "L={l} k={k}: {est} vs {y}");
                 // Continuous eq. (8) at t_{k+1} for a step at t_{k0}.
                 let t = (k + 1) as f64 * TS - k0 as f64 * TS;
-                let cont = if t > 0.0 { step * (1.0 - (-l * t).exp()) } else { 0.0 };
+                let cont = if t > 0.0 {
+                    step * (1.0 - (-l * t).exp())
+                } else {
+                    0.0
+                };
                 max_dev_cont = max_dev_cont.max((est - cont).abs());
                 if k == k0 {
                     // After one sample: g·step against (1 − e^{−g})·step, a g²/2 difference.
@@ -440,16 +454,31 @@ mod tests {
     fn validate_refuses_unstable_and_invalid_gains() {
         let p = FrictionObserverParams::joint_a();
         assert!(p.validate(TS).is_ok());
-        let ok = FrictionObserverParams { l_per_s: 3999.0, ..p };
+        let ok = FrictionObserverParams {
+            l_per_s: 3999.0,
+            ..p
+        };
         assert!(ok.validate(TS).is_ok());
-        let bad = FrictionObserverParams { l_per_s: 4000.0, ..p };
+        let bad = FrictionObserverParams {
+            l_per_s: 4000.0,
+            ..p
+        };
         let e = bad.validate(TS).unwrap_err();
         assert!(e.contains("L·Ts < 2") && e.contains("4000.0"), "{e}");
         for l in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(FrictionObserverParams { l_per_s: l, ..p }.validate(TS).is_err());
+            assert!(FrictionObserverParams { l_per_s: l, ..p }
+                .validate(TS)
+                .is_err());
         }
-        assert!(FrictionObserverParams { j_m_kgm2: 0.0, ..p }.validate(TS).is_err());
-        assert!(FrictionObserverParams { gear_ratio: f64::NAN, ..p }.validate(TS).is_err());
+        assert!(FrictionObserverParams { j_m_kgm2: 0.0, ..p }
+            .validate(TS)
+            .is_err());
+        assert!(FrictionObserverParams {
+            gear_ratio: f64::NAN,
+            ..p
+        }
+        .validate(TS)
+        .is_err());
         assert!(p.validate(0.0).is_err());
         assert!(p.validate(f64::NAN).is_err());
     }
@@ -561,7 +590,10 @@ mod tests {
         for k in 500..1000 {
             let tau_m = command(k, 5.0);
             omega = motor_step(omega, tau_m, 5.0, 0.03 * TS);
-            assert_eq!(a.update(tau_m, omega, 5.0, TS), b.update(tau_m, omega, 5.0, TS));
+            assert_eq!(
+                a.update(tau_m, omega, 5.0, TS),
+                b.update(tau_m, omega, 5.0, TS)
+            );
         }
         b.restore(&[f64::NAN, f64::INFINITY, f64::NAN, 1.0]);
         assert_eq!(b.tau_f_hat_nm(), 0.0);

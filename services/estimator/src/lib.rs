@@ -1,18 +1,30 @@
-//! estimator: the joint state estimate from the validated sensor sample.
+//! estimator: the joint state estimate from the validated sensor sample (paper 000).
 //!
-//! This stage of the project implements the paper 000 baseline (IV.A): motor velocity by
-//! encoder difference and the joint torque from the Torque Encoder's incremental channel.
-//! The friction observer (eq. 6–7) and the Torque Encoder fusion plug in behind
-//! [`JointEstimator`].
+//! - motor velocity by encoder difference (IV.A);
+//! - joint torque from the Torque Encoder: [`fusion::TorqueEncoderFusion`] finds the
+//!   incremental channel's zero from the absolute one at start-up, runs at the incremental
+//!   resolution, corrects drift at a bounded rate, flags disagreement, and subtracts the
+//!   calibrated angle-dependent offset map (II.D–II.E);
+//! - friction estimate τ̂_f by [`friction_observer::FrictionObserver`], eq. (6)–(7), from the
+//!   torque applied to the motor over the last period.
 
+pub mod friction_observer;
+pub mod fusion;
+
+use backdrive_rt::config::LaunchConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::Stage;
-use backdrive_types::{flags, topic, Estimate, SensorRegisters, StageId};
+use backdrive_types::{flags, topic, Command, Estimate, SensorRegisters, StageId};
+use friction_observer::{FrictionObserver, FrictionObserverParams};
+use fusion::{FusionParams, TorqueEncoderFusion, TorqueOffsetMap};
 
 /// Estimation algorithm of the estimator process (no IPC; one call per cycle).
 pub trait JointEstimator {
     /// Updates from a valid, fresh sensor sample; `dt_s` is the time since the previous one.
-    fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate);
+    /// Returns extra flag bits for the estimate (e.g. `TORQUE_NOT_READY`).
+    fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32;
+    /// The motor torque command applied by the actuator in cycle `cycle`.
+    fn on_applied_command(&mut self, _cycle: u64, _tau_m_nm: f64) {}
 }
 
 /// Velocity by encoder difference, joint torque from the incremental Torque Encoder channel.
@@ -24,15 +36,12 @@ pub struct DifferenceEstimator {
 
 impl DifferenceEstimator {
     pub fn new(gear_ratio: f64) -> Self {
-        DifferenceEstimator {
-            gear_ratio,
-            last_theta_m_rad: None,
-        }
+        DifferenceEstimator { gear_ratio, last_theta_m_rad: None }
     }
 }
 
 impl JointEstimator for DifferenceEstimator {
-    fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) {
+    fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32 {
         out.theta_m_rad = s.theta_m_rad;
         out.omega_m_rad_s = match self.last_theta_m_rad {
             Some(prev) if dt_s > 0.0 => (s.theta_m_rad - prev) / dt_s,
@@ -42,6 +51,107 @@ impl JointEstimator for DifferenceEstimator {
         out.tau_t_nm = s.tau_t_inc_nm;
         out.tau_f_hat_nm = 0.0;
         out.theta_l_rad = s.theta_m_rad / self.gear_ratio;
+        0
+    }
+}
+
+/// The paper 000 estimator: encoder difference + Torque Encoder fusion + friction observer.
+pub struct JointAEstimator {
+    diff: DifferenceEstimator,
+    pub fusion: Option<TorqueEncoderFusion>,
+    pub observer: Option<FrictionObserver>,
+    /// Fraction of a period before a new command takes effect (the actuation phase / P).
+    delay_fraction: f64,
+    /// Applied commands u(k−1) and u(k−2), with the cycle of u(k−1).
+    applied: (f64, f64),
+    applied_cycle: Option<u64>,
+}
+
+impl JointAEstimator {
+    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, String> {
+        let e = &cfg.estimator;
+        let j = &cfg.joint;
+        let fusion = if e.fusion {
+            let map = match &e.offset_map {
+                Some(path) => Some(TorqueOffsetMap::load_file(std::path::Path::new(path), &j.id)?),
+                None => None,
+            };
+            let p = FusionParams {
+                inc_resolution_nm: cfg.sensor.te_incremental_resolution_nm,
+                abs_resolution_nm: cfg.sensor.te_absolute_resolution_nm,
+                max_correction_nm_per_s: e.max_correction_nm_per_s,
+                disagreement_nm: e.disagreement_nm,
+                ..Default::default()
+            };
+            Some(TorqueEncoderFusion::new(p, map))
+        } else {
+            None
+        };
+        let observer = if e.friction_observer {
+            let p = FrictionObserverParams { l_per_s: e.observer_gain_per_s, j_m_kgm2: j.j_m_kgm2, gear_ratio: j.gear_ratio };
+            p.validate(cfg.period_ns() as f64 * 1e-9)?;
+            Some(FrictionObserver::new(p))
+        } else {
+            None
+        };
+        let delay_fraction = cfg.phase_us_of(StageId::Plant) as f64 / cfg.pipeline.period_us as f64;
+        Ok(JointAEstimator {
+            diff: DifferenceEstimator::new(j.gear_ratio),
+            fusion,
+            observer,
+            delay_fraction,
+            applied: (0.0, 0.0),
+            applied_cycle: None,
+        })
+    }
+
+    /// Mean motor torque over the last period: u(k−2) until the actuation delay, then u(k−1).
+    pub fn applied_torque_nm(&self) -> f64 {
+        self.delay_fraction * self.applied.1 + (1.0 - self.delay_fraction) * self.applied.0
+    }
+}
+
+impl JointEstimator for JointAEstimator {
+    fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32 {
+        self.diff.update(s, dt_s, out);
+        let mut f = 0;
+        let mut torque_ready = true;
+        if let Some(fu) = &mut self.fusion {
+            let (tau, st) = fu.update(s.tau_t_inc_nm, s.tau_t_abs_nm, out.theta_l_rad, dt_s);
+            out.tau_t_nm = tau;
+            torque_ready = st.ready;
+            if !st.ready {
+                f |= flags::TORQUE_NOT_READY;
+            }
+            if st.disagree {
+                f |= flags::TORQUE_DISAGREE;
+            }
+            if st.correcting {
+                f |= flags::TORQUE_CORRECTING;
+            }
+            out.diag[1] = fu.zero_nm();
+            out.diag[2] = fu.correction_total_nm();
+        }
+        let tau_m = self.applied_torque_nm();
+        if let Some(ob) = &mut self.observer {
+            if torque_ready {
+                out.tau_f_hat_nm = ob.update(tau_m, out.omega_m_rad_s, out.tau_t_nm, dt_s);
+            } else {
+                ob.reset(out.omega_m_rad_s);
+                out.tau_f_hat_nm = 0.0;
+            }
+            out.diag[0] = ob.omega_hat_rad_s();
+        }
+        f
+    }
+
+    fn on_applied_command(&mut self, cycle: u64, tau_m_nm: f64) {
+        if self.applied_cycle.is_some_and(|c| cycle <= c) {
+            return;
+        }
+        let tau = if tau_m_nm.is_finite() { tau_m_nm } else { 0.0 };
+        self.applied = (tau, self.applied.0);
+        self.applied_cycle = Some(cycle);
     }
 }
 
@@ -56,13 +166,7 @@ pub struct EstimatorStage<E: JointEstimator> {
 
 impl<E: JointEstimator> EstimatorStage<E> {
     pub fn new(algo: E, period_s: f64, generation: u32) -> Self {
-        EstimatorStage {
-            algo,
-            period_s,
-            last_cycle: None,
-            last: Estimate::default(),
-            generation,
-        }
+        EstimatorStage { algo, period_s, last_cycle: None, last: Estimate::default(), generation }
     }
 
     /// One cycle. An invalid input yields an invalid estimate carrying the fault bits; a stale
@@ -72,12 +176,10 @@ impl<E: JointEstimator> EstimatorStage<E> {
         out.header.generation = self.generation;
         match input {
             Some(s) if fresh && s.header.is_valid() => {
-                let gap = self
-                    .last_cycle
-                    .map_or(1, |c| s.header.cycle.saturating_sub(c).max(1));
-                self.algo.update(s, gap as f64 * self.period_s, &mut out);
+                let gap = self.last_cycle.map_or(1, |c| s.header.cycle.saturating_sub(c).max(1));
+                let extra = self.algo.update(s, gap as f64 * self.period_s, &mut out);
                 self.last_cycle = Some(s.header.cycle);
-                out.header.flags = flags::VALID;
+                out.header.flags = flags::VALID | extra;
                 self.last = out;
             }
             Some(s) if fresh => {
@@ -96,14 +198,13 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     const UPSTREAM: StageId = StageId::SensorReader;
     const IN_TOPIC: &'static str = topic::SENSOR;
     const OUT_TOPIC: &'static str = topic::ESTIMATE;
+    const READS_APPLIED_COMMAND: bool = true;
 
-    fn cycle(
-        &mut self,
-        _k: u64,
-        input: Option<&SensorRegisters>,
-        fresh: bool,
-        c: &mut Counters,
-    ) -> Estimate {
+    fn on_applied_command(&mut self, cmd: &Command) {
+        self.algo.on_applied_command(cmd.header.cycle, cmd.tau_m_nm);
+    }
+
+    fn cycle(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
         let e = self.step(input, fresh);
         if e.header.flags & flags::ANY_FAULT != 0 {
             c.faults += 1;
@@ -115,11 +216,8 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
 /// The estimator process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     let period_s = ctx.config.period_ns() as f64 * 1e-9;
-    let stage = EstimatorStage::new(
-        DifferenceEstimator::new(ctx.config.joint.gear_ratio),
-        period_s,
-        1,
-    );
+    let algo = JointAEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+    let stage = EstimatorStage::new(algo, period_s, 1);
     backdrive_rt::stage::run(ctx, stage)
 }
 
@@ -128,11 +226,7 @@ mod tests {
     use super::*;
 
     fn sample(cycle: u64, theta: f64, tau: f64) -> SensorRegisters {
-        let mut s = SensorRegisters {
-            theta_m_rad: theta,
-            tau_t_inc_nm: tau,
-            ..Default::default()
-        };
+        let mut s = SensorRegisters { theta_m_rad: theta, tau_t_inc_nm: tau, tau_t_abs_nm: tau, ..Default::default() };
         s.header.cycle = cycle;
         s.header.flags = flags::VALID;
         s
@@ -164,5 +258,44 @@ mod tests {
         let e = st.step(Some(&sample(1, 0.0, 0.0)), false);
         assert!(!e.header.is_valid());
         assert_ne!(e.header.flags & flags::STALE_INPUT, 0);
+    }
+
+    #[test]
+    fn applied_torque_is_the_period_mean_with_the_actuation_delay() {
+        let cfg = LaunchConfig::default(); // plant phase 400 of 500 µs
+        let mut e = JointAEstimator::from_config(&cfg).unwrap();
+        e.on_applied_command(0, 1.0);
+        e.on_applied_command(1, 0.5);
+        e.on_applied_command(1, 9.0); // repeated cycle: ignored
+        assert!((e.applied_torque_nm() - (0.8 * 1.0 + 0.2 * 0.5)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn torque_is_flagged_not_ready_until_the_fusion_found_the_zero() {
+        let cfg = LaunchConfig::default();
+        let mut st = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1);
+        let first = st.step(Some(&sample(0, 0.0, 3.0)), true);
+        assert_ne!(first.header.flags & flags::TORQUE_NOT_READY, 0);
+        assert!(first.header.is_valid(), "position and velocity are usable meanwhile");
+        let mut last = first;
+        for k in 1..400 {
+            last = st.step(Some(&sample(k, 0.0, 3.0)), true);
+        }
+        assert_eq!(last.header.flags & flags::TORQUE_NOT_READY, 0);
+        assert!((last.tau_t_nm - 3.0).abs() < 0.32, "{}", last.tau_t_nm);
+    }
+
+    #[test]
+    fn a_map_for_another_joint_is_refused() {
+        let dir = std::env::temp_dir().join(format!("bd-map-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let map = TorqueOffsetMap::fit("joint-b", &[(0.0, 1.0, 0.0), (1.0, 2.0, 0.0)], 2).unwrap();
+        let p = dir.join("map.txt");
+        std::fs::write(&p, map.to_text()).unwrap();
+        let mut cfg = LaunchConfig::default();
+        cfg.estimator.offset_map = Some(p.display().to_string());
+        let e = JointAEstimator::from_config(&cfg).err().unwrap();
+        assert!(e.contains("joint-a") && e.contains("joint-b"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -1,5 +1,6 @@
 //! Loopback plant: simulated joint hardware for backdrive, and the pipeline's miss oracle.
 pub mod joint_a;
 pub mod process;
+pub mod torque_encoder;
 
 pub use process::run;

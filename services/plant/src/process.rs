@@ -14,9 +14,10 @@
 //!   and goes on: lock-step, deterministic, as fast as the processes allow.
 
 use crate::joint_a::{JointA, JointAParams};
+use crate::torque_encoder::{TorqueEncoder, TorqueEncoderParams};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
-use backdrive_rt::config::{ClockMode, LaunchConfig};
+use backdrive_rt::config::{ClockMode, ExternalShape, LaunchConfig};
 use backdrive_rt::histo::{Counters, StageTiming};
 use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, TRACE_DEPTH};
 use backdrive_rt::signals;
@@ -27,6 +28,9 @@ use backdrive_types::{flags, topic, Command, CycleHeader, PlantTruth, SensorRegi
 /// The simulated joint plus the command timing of the module docs (no IPC).
 pub struct LoopbackPlant {
     pub joint: JointA,
+    /// The Torque Encoder (both channels with their imperfections).
+    pub torque_encoder: TorqueEncoder,
+    miscount: Option<(f64, i64)>,
     period_s: f64,
     substeps: u32,
     /// Substeps of each period before the new command takes effect (φ / substep).
@@ -35,6 +39,7 @@ pub struct LoopbackPlant {
     ext_nm: f64,
     ext_from_s: f64,
     ext_until_s: f64,
+    ext_shape: ExternalShape,
 }
 
 impl LoopbackPlant {
@@ -61,6 +66,21 @@ impl LoopbackPlant {
         let substeps = p.substeps;
         let delay_substeps = ((phase_s / period_s) * substeps as f64).round() as u32;
         let joint = JointA::new_at_rest(params, p.initial_link_rad);
+        let te = &p.torque_encoder;
+        let torque_encoder = TorqueEncoder::new(TorqueEncoderParams {
+            inc_resolution_nm: cfg.sensor.te_incremental_resolution_nm,
+            abs_resolution_nm: cfg.sensor.te_absolute_resolution_nm,
+            seed: te.seed,
+            random_incremental_zero: te.random_incremental_zero,
+            hysteresis: te.hysteresis,
+            wave: te.wave,
+            angle_offset: te.angle_offset,
+            noise: te.noise,
+            inc_drift_nm_per_s: te.inc_drift_nm_per_s,
+            abs_bias_nm: te.abs_bias_nm,
+            ..Default::default()
+        });
+        let miscount = (te.miscount_counts != 0).then_some((te.miscount_at_s, te.miscount_counts));
         let ext_until_s = if p.external_for_s > 0.0 {
             p.external_from_s + p.external_for_s
         } else {
@@ -68,6 +88,8 @@ impl LoopbackPlant {
         };
         LoopbackPlant {
             joint,
+            torque_encoder,
+            miscount,
             period_s,
             substeps,
             delay_substeps: delay_substeps.min(substeps),
@@ -75,31 +97,42 @@ impl LoopbackPlant {
             ext_nm: p.external_torque_nm,
             ext_from_s: p.external_from_s,
             ext_until_s,
+            ext_shape: p.external_shape,
         }
     }
 
     fn tau_ext_at(&self, t_s: f64) -> f64 {
         if t_s >= self.ext_from_s && t_s < self.ext_until_s {
-            self.ext_nm
+            match self.ext_shape {
+                ExternalShape::Constant => self.ext_nm,
+                ExternalShape::HalfSine => {
+                    let w = self.ext_until_s - self.ext_from_s;
+                    self.ext_nm * (std::f64::consts::PI * (t_s - self.ext_from_s) / w).sin()
+                }
+            }
         } else {
             0.0
         }
     }
 
-    /// Registers of cycle `k` (the current state, sampled at t_k).
-    pub fn registers(&self, k: u64, release_ns: u64) -> SensorRegisters {
+    /// Registers of cycle `k` (the current state, sampled at t_k): the motor encoder and both
+    /// Torque Encoder channels.
+    pub fn registers(&mut self, k: u64, release_ns: u64) -> SensorRegisters {
+        let t_s = k as f64 * self.period_s;
+        if let Some((at, counts)) = self.miscount {
+            if t_s >= at {
+                self.torque_encoder.inject_miscount(counts);
+                self.miscount = None;
+            }
+        }
         let r = self.joint.registers();
+        let (inc, abs) = self.torque_encoder.sample(self.joint.tau_t_nm(), self.joint.state().theta_l_rad, t_s);
         SensorRegisters {
-            header: CycleHeader {
-                cycle: k,
-                release_ns,
-                flags: flags::VALID,
-                ..Default::default()
-            },
+            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID, ..Default::default() },
             sampled_ns: release_ns,
             motor_encoder_counts: r.motor_encoder_counts,
-            te_incremental_counts: r.te_incremental_counts,
-            te_absolute_counts: r.te_absolute_counts,
+            te_incremental_counts: inc,
+            te_absolute_counts: abs,
             ..Default::default()
         }
     }
