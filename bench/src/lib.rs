@@ -21,14 +21,8 @@
 use serde::Serialize;
 
 /// The percentiles reported, as (label, parts per million). `max` is p = 1.
-pub const PERCENTILES: [(&str, u32); 6] = [
-    ("p50", 500_000),
-    ("p90", 900_000),
-    ("p99", 990_000),
-    ("p99.9", 999_000),
-    ("p99.99", 999_900),
-    ("max", 1_000_000),
-];
+pub const PERCENTILES: [(&str, u32); 6] =
+    [("p50", 500_000), ("p90", 900_000), ("p99", 990_000), ("p99.9", 999_000), ("p99.99", 999_900), ("max", 1_000_000)];
 
 /// Rank (1-based) of the `ppm`/1e6 quantile among `n` samples: `max(1, ⌈ppm·n/1e6⌉)`,
 /// computed in integers (no float rounding at exact products). 0 for `n == 0`.
@@ -168,10 +162,8 @@ fn jerr(msg: impl Into<String>) -> String {
 /// `cycles − Σ bins`.
 pub fn parse_cyclictest_json(text: &str, n_bins: usize) -> Result<Vec<CtThread>, String> {
     let v: serde_json::Value = serde_json::from_str(text).map_err(|e| jerr(format!("cyclictest json: {e}")))?;
-    let threads = v
-        .get("thread")
-        .and_then(|t| t.as_object())
-        .ok_or_else(|| jerr("cyclictest json: no \"thread\" object"))?;
+    let threads =
+        v.get("thread").and_then(|t| t.as_object()).ok_or_else(|| jerr("cyclictest json: no \"thread\" object"))?;
     let mut out = Vec::new();
     for (k, t) in threads {
         let thread: u32 = k.parse().map_err(|_| jerr(format!("cyclictest json: thread key {k:?}")))?;
@@ -261,7 +253,10 @@ pub fn parse_cyclictest_histfile(text: &str, summary_column: bool) -> Result<Vec
     let mut out = vec![UsHist::with_bins(n_bins); threads];
     for (bin, counts) in &rows {
         if counts.len() != width {
-            return Err(jerr(format!("cyclictest histogram: row {bin} has {} columns, expected {width}", counts.len())));
+            return Err(jerr(format!(
+                "cyclictest histogram: row {bin} has {} columns, expected {width}",
+                counts.len()
+            )));
         }
         for (t, h) in out.iter_mut().enumerate() {
             h.bins[*bin] += counts[t];
@@ -336,7 +331,8 @@ pub fn parse_hgrm(text: &str, cumulative_column: bool) -> Result<Hgrm, String> {
         if toks.len() < 3 {
             continue;
         }
-        let (Some(value_ns), Ok(quantile), Ok(count)) = (us_text_to_ns(toks[0]), toks[1].parse::<f64>(), toks[2].parse::<u64>())
+        let (Some(value_ns), Ok(quantile), Ok(count)) =
+            (us_text_to_ns(toks[0]), toks[1].parse::<f64>(), toks[2].parse::<u64>())
         else {
             continue; // the header line
         };
@@ -447,11 +443,7 @@ pub fn range(xs: &[f64]) -> Option<(f64, f64)> {
 
 /// Releases cyclictest should have had: `⌊duration / interval⌋`.
 pub fn ct_expected_cycles(duration_s: u64, interval_us: u64) -> u64 {
-    if interval_us == 0 {
-        0
-    } else {
-        duration_s * 1_000_000 / interval_us
-    }
+    (duration_s * 1_000_000).checked_div(interval_us).unwrap_or(0)
 }
 
 /// cyclictest's missed (silently skipped) releases: `expected − cycles`. Signed: start-up and
@@ -500,7 +492,13 @@ impl Compared {
 /// tied to one CPU and both see the same machine phase. With one trigger the CPU swaps every
 /// window.
 pub fn plan_windows(windows: usize, triggers: &[Trigger]) -> Vec<(Trigger, Compared)> {
-    let cpu = |k: usize| if k % 2 == 0 { Compared::Plant } else { Compared::SensorReader };
+    let cpu = |k: usize| {
+        if k.is_multiple_of(2) {
+            Compared::Plant
+        } else {
+            Compared::SensorReader
+        }
+    };
     (0..windows)
         .map(|i| match triggers {
             [] => (Trigger::Time, cpu(i)),
@@ -515,10 +513,7 @@ fn section_of(line: &str) -> Option<&str> {
     if l.starts_with("[[") {
         return Some(l.trim_start_matches('[').split(']').next().unwrap_or("").trim());
     }
-    if l.starts_with('[') {
-        return Some(l[1..].split(']').next().unwrap_or("").trim());
-    }
-    None
+    l.strip_prefix('[').map(|rest| rest.split(']').next().unwrap_or("").trim())
 }
 
 fn key_of(line: &str) -> Option<&str> {
@@ -554,7 +549,8 @@ pub fn set_trigger(config: &str, trigger: Trigger) -> String {
         }
         if key_of(line) == Some("trigger") && (section == "pipeline" || section.starts_with("stages.")) {
             let indent: String = line.chars().take_while(|c| c.is_whitespace()).collect();
-            let comment = line.find('#').filter(|&i| !line[..i].contains('"') || line[..i].matches('"').count() % 2 == 0);
+            let comment =
+                line.find('#').filter(|&i| !line[..i].contains('"') || line[..i].matches('"').count() % 2 == 0);
             let tail = comment.map(|i| format!("  {}", &line[i..])).unwrap_or_default();
             out.push(format!("{indent}{new_line}{tail}"));
             if section == "pipeline" {

@@ -126,6 +126,9 @@ struct Window {
     ct_expected_cycles: u64,
     ct_missed_releases: i64,
     missed_ratio_stage_over_ct: Option<f64>,
+    /// Plant-observed misses of the whole pipeline per cyclictest missed release, same window:
+    /// the machine phase divided out (cyclictest's misses measure how bad the window was).
+    plant_misses_per_ct_missed: Option<f64>,
     ct_min_us: u64,
     ct_avg_us: f64,
     ct_max_us: u64,
@@ -160,6 +163,8 @@ struct TriggerSummary {
     pipeline_cycles_total: u64,
     plant_observed_misses_per_1000_cycles: Option<f64>,
     ct_missed_releases_total: i64,
+    /// Median and range over windows of plant-observed misses / cyclictest missed releases.
+    plant_misses_per_ct_missed: MetricSummary,
 }
 
 #[derive(Serialize)]
@@ -212,7 +217,12 @@ fn unix_now() -> u64 {
 }
 
 /// Waits for `child` up to `deadline`; kills it (by its own pid) past the deadline.
-fn wait_until(child: &mut Child, deadline: Instant, what: &str, warnings: &mut Vec<String>) -> (Option<ExitStatus>, Instant) {
+fn wait_until(
+    child: &mut Child,
+    deadline: Instant,
+    what: &str,
+    warnings: &mut Vec<String>,
+) -> (Option<ExitStatus>, Instant) {
     loop {
         match child.try_wait() {
             Ok(Some(st)) => return (Some(st), Instant::now()),
@@ -273,10 +283,9 @@ fn run(args: &Args) -> Result<(), String> {
             t.lines().find(|l| l.contains("cyclictest V")).map(|l| l.trim().to_string())
         })?;
 
-    let work = args
-        .work_dir
-        .clone()
-        .unwrap_or_else(|| std::env::temp_dir().join(format!("backdrive-jitter-{}-{}", unix_now(), std::process::id())));
+    let work = args.work_dir.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("backdrive-jitter-{}-{}", unix_now(), std::process::id()))
+    });
     std::fs::create_dir_all(&work).map_err(|e| format!("{}: {e}", work.display()))?;
 
     let triggers: Vec<Trigger> = match args.trigger {
@@ -297,17 +306,23 @@ fn run(args: &Args) -> Result<(), String> {
     let schedule = plan_windows(args.windows, &triggers);
 
     println!(
-        "jitter: {} windows × {} s, trigger {:?}; cyclictest {} at the compared stage's priority{}; work dir {}",
+        "jitter: {} windows × {} s, trigger {}; cyclictest {} at the compared stage's priority{}; work dir {}",
         args.windows,
         args.duration,
-        args.trigger,
+        format!("{:?}", args.trigger).to_lowercase(),
         ct_version.as_deref().unwrap_or("(version unknown)"),
         if args.ct_prio_offset == 0 { String::new() } else { format!(" {:+}", args.ct_prio_offset) },
         work.display()
     );
     println!(
         "CPU plan: cyclictest on the plant's CPU vs. the plant, or on the sensor-reader's CPU vs. the sensor-reader \
-         (no spare CPU: it shares the stage's CPU)."
+         (no spare CPU: it shares the stage's CPU{}); with both triggers, (time, event) pairs share a CPU and the CPU \
+         swaps per pair.",
+        if args.ct_prio_offset == 0 {
+            ", at the same SCHED_FIFO priority; rt-measurement.md §4.6 suggests a higher one: --ct-prio-offset 1"
+        } else {
+            ""
+        }
     );
 
     let mut windows = Vec::new();
@@ -332,6 +347,7 @@ fn run(args: &Args) -> Result<(), String> {
     let summary: Vec<TriggerSummary> = triggers.iter().map(|&t| summarize(t, &windows)).collect();
     print_table(&windows);
     print_summary(&summary);
+    print_sample_note(args.duration, plan.period_us);
     let (verdict, pairs) = verdict(&summary, &windows);
     if let Some(v) = &verdict {
         println!("{v}");
@@ -346,7 +362,8 @@ fn run(args: &Args) -> Result<(), String> {
         cyclictest_version: ct_version,
         ct_bins: args.ct_bins,
         ct_prio_offset: args.ct_prio_offset,
-        percentile_definition: "smallest v (1 µs floor bins) with cumulative count >= ceil(p*n), overflow counted above the range",
+        percentile_definition:
+            "smallest v (1 µs floor bins) with cumulative count >= ceil(p*n), overflow counted above the range",
         windows,
         summary,
         fewer_plant_observed_misses: verdict,
@@ -442,17 +459,15 @@ fn run_window(
 
     // pipeline side
     let run_dir = find_run_dir(&out_dir)?;
-    let report_text =
-        std::fs::read_to_string(run_dir.join("report.json")).map_err(|e| format!("{}/report.json: {e}", run_dir.display()))?;
+    let report_text = std::fs::read_to_string(run_dir.join("report.json"))
+        .map_err(|e| format!("{}/report.json: {e}", run_dir.display()))?;
     let report = PipelineReport::from_json(&report_text)?;
     let stage = compared.stage();
     let sr = report.stages.get(stage).cloned().ok_or_else(|| format!("report.json: no stage {stage}"))?;
     let hgrm_path = run_dir.join("hgrm").join(format!("{stage}.wakeup_latency.hgrm"));
-    let hgrm: Hgrm = parse_hgrm(
-        &std::fs::read_to_string(&hgrm_path).map_err(|e| format!("{}: {e}", hgrm_path.display()))?,
-        false,
-    )
-    .map_err(|e| format!("{}: {e}", hgrm_path.display()))?;
+    let hgrm: Hgrm =
+        parse_hgrm(&std::fs::read_to_string(&hgrm_path).map_err(|e| format!("{}: {e}", hgrm_path.display()))?, false)
+            .map_err(|e| format!("{}: {e}", hgrm_path.display()))?;
     if let Some(w) = &sr.wakeup {
         if w.count != hgrm.total() {
             warnings.push(format!("{stage}: report count {} != hgrm count {}", w.count, hgrm.total()));
@@ -483,14 +498,23 @@ fn run_window(
         let bracket = hgrm.bracket_us(ppm).unwrap_or((0, 0));
         let (app_us, app_source) = resolve_app_quantile(sr.wakeup.and_then(|w| w.at_ppm(ppm)), bracket);
         if app_source == AppSource::HgrmUpper && sr.wakeup.is_some() {
-            warnings.push(format!("{stage} {label}: HDR summary outside the hgrm bracket {bracket:?}, used its upper end"));
+            warnings
+                .push(format!("{stage} {label}: HDR summary outside the hgrm bracket {bracket:?}, used its upper end"));
         }
         let ctq = ctt.hist.percentile(ppm).unwrap_or(Quantile::Exact(0));
         let (r, ex) = match ctq.exact() {
             Some(c) => (ratio(app_us, c), Some(excess(app_us, c))),
             None => (None, None),
         };
-        percentiles.push(PctRow { label, app_us, app_source, app_hgrm_bracket_us: bracket, ct: ctq, ratio: r, excess_us: ex });
+        percentiles.push(PctRow {
+            label,
+            app_us,
+            app_source,
+            app_hgrm_bracket_us: bracket,
+            ct: ctq,
+            ratio: r,
+            excess_us: ex,
+        });
     }
     let counts = |app: u64, ct: Option<u64>| Counts { app, ct, ratio: ct.and_then(|c| ratio(app, c)) };
     let ge_100us = counts(sr.wakeups_over_100us, ctt.hist.count_at_least(100));
@@ -521,6 +545,11 @@ fn run_window(
         ct_expected_cycles: ct_expected,
         ct_missed_releases,
         missed_ratio_stage_over_ct: missed_ratio,
+        plant_misses_per_ct_missed: if ct_missed_releases > 0 {
+            ratio(report.plant_observed_misses, ct_missed_releases as u64)
+        } else {
+            None
+        },
         ct_min_us: ctt.min_us,
         ct_avg_us: ctt.avg_us,
         ct_max_us: ctt.max_us,
@@ -615,14 +644,18 @@ fn print_window(w: &Window, total: usize) {
 fn print_table(ws: &[Window]) {
     println!();
     println!("windows: app/ct ratio per percentile (excess µs in brackets)");
-    let mut head = format!("{:>3} {:<6} {:<14}", "#", "trig", "vs (CPU)");
+    let mut head = format!("{:>3} {:<6} {:<17}", "#", "trig", "vs (CPU)");
     for (l, _) in PERCENTILES {
         head += &format!(" {:>15}", l);
     }
-    head += &format!(" {:>6} {:>6} {:>12} {:>9} {:>7}", "≥100", "≥P", "missed st/ct", "ct-miss", "plant");
+    head += &format!(
+        " {:>6} {:>6} {:>12} {:>9} {:>7} {:>13}",
+        "≥100", "≥P", "missed st/ct", "ct-miss", "plant", "plant/ct-miss"
+    );
     println!("{head}");
     for w in ws {
-        let mut line = format!("{:>3} {:<6} {:<14}", w.index, w.trigger.as_str(), format!("{} ({})", w.compared_stage, w.cpu));
+        let mut line =
+            format!("{:>3} {:<6} {:<17}", w.index, w.trigger.as_str(), format!("{} ({})", w.compared_stage, w.cpu));
         for p in &w.percentiles {
             line += &format!(
                 " {:>15}",
@@ -630,12 +663,13 @@ fn print_table(ws: &[Window]) {
             );
         }
         line += &format!(
-            " {:>6} {:>6} {:>12} {:>9} {:>7}",
+            " {:>6} {:>6} {:>12} {:>9} {:>7} {:>13}",
             fmt_ratio(w.ge_100us.ratio),
             fmt_ratio(w.ge_period.ratio),
             fmt_ratio(w.missed_ratio_stage_over_ct),
             w.ct_missed_releases,
-            w.plant_observed_misses
+            w.plant_observed_misses,
+            fmt_ratio(w.plant_misses_per_ct_missed)
         );
         println!("{line}");
     }
@@ -692,15 +726,28 @@ fn summarize(t: Trigger, ws: &[Window]) -> TriggerSummary {
         metrics,
         plant_observed_misses_total: misses,
         pipeline_cycles_total: cycles,
-        plant_observed_misses_per_1000_cycles: if cycles > 0 { Some(misses as f64 * 1000.0 / cycles as f64) } else { None },
+        plant_observed_misses_per_1000_cycles: if cycles > 0 {
+            Some(misses as f64 * 1000.0 / cycles as f64)
+        } else {
+            None
+        },
         ct_missed_releases_total: ws.iter().map(|w| w.ct_missed_releases).sum(),
+        plant_misses_per_ct_missed: metric(
+            "plant-observed / ct missed",
+            ws.iter().map(|w| w.plant_misses_per_ct_missed).collect(),
+            vec![],
+        ),
     }
 }
 
 fn print_summary(sum: &[TriggerSummary]) {
     for s in sum {
         println!();
-        println!("summary, trigger {} ({} windows): median app/ct ratio [range], median excess [range]", s.trigger.as_str(), s.windows);
+        println!(
+            "summary, trigger {} ({} windows): median app/ct ratio [range], median excess app−ct [range] (µs; counts for the n rows)",
+            s.trigger.as_str(),
+            s.windows
+        );
         for m in &s.metrics {
             let f = |x: Option<f64>, d: usize| x.map_or("-".into(), |x| format!("{x:.d$}"));
             println!(
@@ -722,10 +769,26 @@ fn print_summary(sum: &[TriggerSummary]) {
             s.plant_observed_misses_per_1000_cycles.map_or("-".into(), |x| format!("{x:.2}")),
             s.ct_missed_releases_total
         );
+        let m = &s.plant_misses_per_ct_missed;
+        let f = |x: Option<f64>| x.map_or("-".into(), |x| format!("{x:.2}"));
+        println!(
+            "  plant-observed misses per cyclictest missed release (same window): median {} [{} – {}] (n={})",
+            f(m.ratio_median),
+            f(m.ratio_min),
+            f(m.ratio_max),
+            m.windows
+        );
     }
+}
+
+fn print_sample_note(duration_s: u64, period_us: u64) {
+    let n = ct_expected_cycles(duration_s, period_us);
     println!();
     println!(
-        "note: at 2 kHz a 20 s window holds ~40 000 wake-ups, so p99.99 rests on ~4 samples and max on 1 (§4.7): indications only."
+        "note: a {duration_s} s window holds ~{n} wake-ups per side, so p99.9 rests on ~{} samples above it, p99.99 on ~{} \
+         and max on 1 (rt-measurement.md §4.7): tail ratios are indications, the medians over windows are the figures.",
+        n / 1000,
+        n / 10_000
     );
 }
 
@@ -748,7 +811,10 @@ fn verdict(sum: &[TriggerSummary], ws: &[Window]) -> (Option<String>, Option<(us
             }
         }
     }
-    let (rt, re) = (t.plant_observed_misses_per_1000_cycles.unwrap_or(0.0), e.plant_observed_misses_per_1000_cycles.unwrap_or(0.0));
+    let (rt, re) = (
+        t.plant_observed_misses_per_1000_cycles.unwrap_or(0.0),
+        e.plant_observed_misses_per_1000_cycles.unwrap_or(0.0),
+    );
     let winner = if t.windows == e.windows {
         match t.plant_observed_misses_total.cmp(&e.plant_observed_misses_total) {
             std::cmp::Ordering::Less => "time",
@@ -764,8 +830,15 @@ fn verdict(sum: &[TriggerSummary], ws: &[Window]) -> (Option<String>, Option<(us
     };
     let v = format!(
         "fewer plant-observed misses: {winner}  (time {} in {} windows = {rt:.2}/1000 cycles; event {} in {} windows = {re:.2}/1000 cycles; \
-         event fewer in {} of {} adjacent time/event pairs)",
-        t.plant_observed_misses_total, t.windows, e.plant_observed_misses_total, e.windows, pairs.0, pairs.1
+         event fewer in {} of {} adjacent time/event pairs; per cyclictest missed release: time {}, event {} (medians))",
+        t.plant_observed_misses_total,
+        t.windows,
+        e.plant_observed_misses_total,
+        e.windows,
+        pairs.0,
+        pairs.1,
+        t.plant_misses_per_ct_missed.ratio_median.map_or("-".into(), |x| format!("{x:.2}")),
+        e.plant_misses_per_ct_missed.ratio_median.map_or("-".into(), |x| format!("{x:.2}")),
     );
     (Some(v), Some(pairs))
 }

@@ -1,18 +1,23 @@
-//! controller: the joint's motor torque command.
+//! controller: the joint's motor torque command (paper 000).
 //!
-//! This stage of the project implements paper 000 eq. (12) without the friction term: PD on
-//! the motor angle plus gravity feed-forward,
-//! `τ_m = K_p(θ_m^ref − θ_m) − K_d θ̇_m + τ_g(θ_L)/N`, with `τ_g = m·g·l_c·sin θ_L` (eq. 1) and
-//! θ_L ≈ θ_m/N, saturated at τ_m max. Torque feedback, friction compensation and inertia
-//! scaling (eq. 4–5, 10, 13) plug in behind [`JointController`].
+//! [`torque_control::TorqueController`] implements eq. (4)–(5) in full and the modes of
+//! eq. (12) (position control, no torque feedback) and eq. (13) (torque feedback only: the
+//! low-impedance joint): `τ_m = K_p(θ_m^ref − θ_m) − K_d θ̇_m + K_t(τ_g − τ_t) + τ_g/N + τ̂_f`,
+//! τ_g = m·g·l_c·sin θ_L at θ_L = θ_m/N, saturated at τ_m max. Inertia scaling sets
+//! K_t = (1/ratio − 1)/N (eq. 10); a ratio (or K_t) outside the stable range of the
+//! sampled-data loop is refused at start-up with the bound in the message.
 //!
 //! Safety: on an invalid or stale estimate the last command is held for `hold_cycles`
-//! cycles, then the output drops to a safe zero (`SAFE_OUTPUT`).
+//! cycles, then the output drops to a safe zero (`SAFE_OUTPUT`). Until the Torque Encoder
+//! fusion has found its zero (`TORQUE_NOT_READY`), the torque feedback term is left out.
 
-use backdrive_rt::config::{ControllerConfig, Reference};
+pub mod torque_control;
+
+use backdrive_rt::config::{ControllerConfig, ControllerMode, LaunchConfig, Reference};
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::Stage;
 use backdrive_types::{flags, topic, Command, Estimate, StageId};
+use torque_control::{ControlMode, InertiaScaling, LoopModel, TorqueControlParams, TorqueController};
 
 /// Reference generator θ_m^ref(t).
 #[derive(Debug, Clone, Copy)]
@@ -22,21 +27,14 @@ impl ReferenceGen {
     pub fn at(&self, t_s: f64) -> f64 {
         match self.0 {
             Reference::Constant { value_rad } => value_rad,
-            Reference::Step {
-                initial_rad,
-                final_rad,
-                at_s,
-            } => {
+            Reference::Step { initial_rad, final_rad, at_s } => {
                 if t_s >= at_s {
                     final_rad
                 } else {
                     initial_rad
                 }
             }
-            Reference::Triangle {
-                amplitude_rad,
-                period_s,
-            } => {
+            Reference::Triangle { amplitude_rad, period_s } => {
                 // 0 → +A over P/4, +A → −A over P/2, −A → 0 over P/4.
                 let ph = (t_s / period_s).rem_euclid(1.0);
                 let x = if ph < 0.25 {
@@ -54,47 +52,85 @@ impl ReferenceGen {
 
 /// Control law of the controller process (no IPC; one call per cycle).
 pub trait JointController {
-    /// Motor torque command before saturation, and the PD part u_m, for reference `ref_rad`.
+    /// Motor torque command before the stage's own saturation check, and the controller
+    /// output u_m, for reference `ref_rad`.
     fn control(&mut self, e: &Estimate, ref_rad: f64) -> (f64, f64);
 }
 
-/// Paper 000 eq. (12) without friction compensation.
-#[derive(Debug, Clone)]
-pub struct PdGravity {
-    pub kp_nm_per_rad: f64,
-    pub kd_nms_per_rad: f64,
-    pub gear_ratio: f64,
-    pub mgl_nm: f64,
-    pub gravity_compensation: bool,
-}
-
-impl PdGravity {
-    pub fn from_config(c: &ControllerConfig, j: &backdrive_rt::config::JointConfig) -> Self {
-        PdGravity {
-            kp_nm_per_rad: c.kp_nm_per_rad,
-            kd_nms_per_rad: c.kd_nms_per_rad,
-            gear_ratio: j.gear_ratio,
-            mgl_nm: j.mgl_nm,
-            gravity_compensation: c.gravity_compensation,
-        }
-    }
-
-    /// Link-side gravity torque τ_g(θ_L) = m·g·l_c·sin θ_L (eq. 1, θ_L = 0 hanging down).
-    pub fn tau_g_nm(&self, theta_l_rad: f64) -> f64 {
-        self.mgl_nm * theta_l_rad.sin()
+/// The sampled-data loop model of the configured plant and timing, for the stability check.
+pub fn loop_model(cfg: &LaunchConfig) -> LoopModel {
+    let j = &cfg.joint;
+    let k = cfg.plant.stiffness_nm_per_rad.unwrap_or(1.246e4);
+    let period_s = cfg.period_ns() as f64 * 1e-9;
+    LoopModel {
+        j_m_kgm2: j.j_m_kgm2,
+        j_l_kgm2: j.j_l_kgm2,
+        k_nm_per_rad: k,
+        d_nms_per_rad: LoopModel::damping_for_zeta(k, j.j_m_kgm2, j.gear_ratio, j.j_l_kgm2, 0.05),
+        gear_ratio: j.gear_ratio,
+        period_s,
+        delay_s: cfg.phase_us_of(StageId::Plant) as f64 * 1e-6,
+        observer_l_per_s: cfg.estimator.friction_observer.then_some(cfg.estimator.observer_gain_per_s),
     }
 }
 
-impl JointController for PdGravity {
-    fn control(&mut self, e: &Estimate, ref_rad: f64) -> (f64, f64) {
-        let pd =
-            self.kp_nm_per_rad * (ref_rad - e.theta_m_rad) - self.kd_nms_per_rad * e.omega_m_rad_s;
-        let g = if self.gravity_compensation {
-            self.tau_g_nm(e.theta_m_rad / self.gear_ratio) / self.gear_ratio
-        } else {
-            0.0
+/// Paper 000 controller parameters from the configuration, with K_t from the inertia ratio
+/// (eq. 10) and the stability check of the sampled-data loop.
+pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, String> {
+    let c = &cfg.controller;
+    let j = &cfg.joint;
+    let mode = match c.mode {
+        ControllerMode::Position => ControlMode::Position,
+        ControllerMode::Torque => ControlMode::TorqueOnly,
+        ControllerMode::Full => ControlMode::Full,
+    };
+    let mut p = TorqueControlParams {
+        mode,
+        kp_nm_per_rad: c.kp_nm_per_rad,
+        kd_nms_per_rad: c.kd_nms_per_rad,
+        kt: c.torque_feedback_gain.unwrap_or(0.0),
+        gear_ratio: j.gear_ratio,
+        mgl_nm: j.mgl_nm,
+        gravity_compensation: c.gravity_compensation,
+        friction_compensation: c.friction_compensation && cfg.estimator.friction_observer,
+        tau_m_max_nm: c.tau_m_max_nm,
+    };
+    if mode != ControlMode::Position {
+        let ratio = match c.inertia_ratio {
+            Some(r) => r,
+            None => InertiaScaling::ratio_for_kt(p.kt, j.gear_ratio),
         };
-        (pd + g, pd)
+        let m = loop_model(cfg);
+        p.kt = torque_control::validate_ratio(ratio, &m, &p).map_err(|e| {
+            let key = if c.inertia_ratio.is_some() { "controller.inertia_ratio" } else { "controller.torque_feedback_gain" };
+            format!("{key}: {e}")
+        })?;
+    }
+    Ok(p)
+}
+
+/// [`TorqueController`] as the controller stage's law.
+pub struct PaperController {
+    pub law: TorqueController,
+    /// The same law without torque feedback, while the Torque Encoder is not ready.
+    no_tfb: TorqueController,
+}
+
+impl PaperController {
+    pub fn new(mut p: TorqueControlParams) -> Self {
+        // The stage saturates (and counts saturations).
+        p.tau_m_max_nm = f64::INFINITY;
+        let mut q = p;
+        q.kt = 0.0;
+        PaperController { law: TorqueController::new(p), no_tfb: TorqueController::new(q) }
+    }
+}
+
+impl JointController for PaperController {
+    fn control(&mut self, e: &Estimate, ref_rad: f64) -> (f64, f64) {
+        let law = if e.header.flags & flags::TORQUE_NOT_READY != 0 { &self.no_tfb } else { &self.law };
+        let o = law.control(ref_rad, e.theta_m_rad, e.omega_m_rad_s, e.tau_t_nm, e.tau_f_hat_nm);
+        (o.tau_m_nm, o.u_m_nm)
     }
 }
 
@@ -200,12 +236,9 @@ impl<C: JointController> Stage for ControllerStage<C> {
 
 /// The controller process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
+    let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
     let c = &ctx.config.controller;
-    let stage = ControllerStage::new(
-        PdGravity::from_config(c, &ctx.config.joint),
-        c,
-        ctx.config.period_ns() as f64 * 1e-9,
-    );
+    let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);
     backdrive_rt::stage::run(ctx, stage)
 }
 
@@ -214,37 +247,60 @@ mod tests {
     use super::*;
 
     fn est(theta: f64, omega: f64) -> Estimate {
-        let mut e = Estimate {
-            theta_m_rad: theta,
-            omega_m_rad_s: omega,
-            ..Default::default()
-        };
+        let mut e = Estimate { theta_m_rad: theta, omega_m_rad_s: omega, ..Default::default() };
         e.header.flags = flags::VALID;
         e
     }
 
-    fn stage() -> ControllerStage<PdGravity> {
-        let cfg = ControllerConfig {
-            reference: Reference::Constant { value_rad: 1.0 },
-            ..Default::default()
-        };
-        ControllerStage::new(
-            PdGravity::from_config(&cfg, &Default::default()),
-            &cfg,
-            5e-4,
-        )
+    fn stage() -> ControllerStage<PaperController> {
+        let mut cfg = LaunchConfig::default();
+        cfg.controller.reference = Reference::Constant { value_rad: 1.0 };
+        let p = params_from_config(&cfg).unwrap();
+        ControllerStage::new(PaperController::new(p), &cfg.controller, 5e-4)
     }
 
     #[test]
-    fn pd_plus_gravity_is_eq_12_without_friction() {
+    fn position_mode_is_eq_12() {
         let mut s = stage();
         let mut c = Counters::default();
         let theta = 50.0; // link at 0.5 rad
-        let cmd = s.step(0, Some(&est(theta, 2.0)), true, &mut c);
-        let expect = 0.12 * (1.0 - theta) - 2.0e-3 * 2.0 + 0.765 * (0.5f64).sin() / 100.0;
+        let mut e = est(theta, 2.0);
+        e.tau_f_hat_nm = 0.01;
+        let cmd = s.step(0, Some(&e), true, &mut c);
+        let expect = 0.12 * (1.0 - theta) - 2.0e-3 * 2.0 + 0.765 * (0.5f64).sin() / 100.0 + 0.01;
         assert!((cmd.tau_m_nm - expect.clamp(-1.0, 1.0)).abs() < 1e-12);
         assert_ne!(cmd.header.flags & flags::SATURATED, 0);
         assert_eq!(c.saturations, 1);
+    }
+
+    #[test]
+    fn inertia_ratio_sets_kt_by_eq_10_and_unstable_ratios_are_refused() {
+        let mut cfg = LaunchConfig::default();
+        cfg.controller.mode = ControllerMode::Torque;
+        cfg.controller.inertia_ratio = Some(0.25);
+        let p = params_from_config(&cfg).unwrap();
+        assert!((p.kt - 0.03).abs() < 1e-12);
+        cfg.controller.inertia_ratio = Some(0.005);
+        let e = params_from_config(&cfg).unwrap_err();
+        assert!(e.contains("controller.inertia_ratio") && e.contains("stable range is ratio ≥"), "{e}");
+        cfg.controller.inertia_ratio = None;
+        cfg.controller.torque_feedback_gain = Some(5.0);
+        let e = params_from_config(&cfg).unwrap_err();
+        assert!(e.contains("controller.torque_feedback_gain"), "{e}");
+    }
+
+    #[test]
+    fn torque_feedback_waits_for_the_torque_encoder() {
+        let mut cfg = LaunchConfig::default();
+        cfg.controller.mode = ControllerMode::Torque;
+        cfg.controller.torque_feedback_gain = Some(0.03);
+        let mut law = PaperController::new(params_from_config(&cfg).unwrap());
+        let mut e = est(0.0, 0.0);
+        e.tau_t_nm = 10.0;
+        let (with_tfb, _) = law.control(&e, 0.0);
+        assert!((with_tfb + 0.3).abs() < 1e-12, "{with_tfb}");
+        e.header.flags |= flags::TORQUE_NOT_READY;
+        assert_eq!(law.control(&e, 0.0).0, 0.0);
     }
 
     #[test]
@@ -262,7 +318,6 @@ mod tests {
         let cmd = s.step(4, Some(&bad), true, &mut c);
         assert_eq!(cmd.tau_m_nm, 0.0);
         assert_ne!(cmd.header.flags & flags::SAFE_OUTPUT, 0);
-        // never a non-finite torque
         assert!(cmd.tau_m_nm.is_finite());
     }
 
@@ -276,10 +331,7 @@ mod tests {
 
     #[test]
     fn triangle_reference() {
-        let r = ReferenceGen(Reference::Triangle {
-            amplitude_rad: 20.0,
-            period_s: 2.0,
-        });
+        let r = ReferenceGen(Reference::Triangle { amplitude_rad: 20.0, period_s: 2.0 });
         assert_eq!(r.at(0.0), 0.0);
         assert!((r.at(0.5) - 20.0).abs() < 1e-12);
         assert!((r.at(1.5) + 20.0).abs() < 1e-12);

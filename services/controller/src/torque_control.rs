@@ -44,14 +44,15 @@
 //!   Γ(Ts−φ)·u_k`, with Φ, Γ from the matrix exponential of `[[A, B], [0, 0]]·h`.
 //! * velocity by encoder difference, `ω_k = (θ_m(k) − θ_m(k−1))/Ts`.
 //! * the friction observer (estimator crate, `friction_observer.rs`) if `observer_l_per_s` is
-//!   `Some` and `friction_compensation` is on: `d_k = τ_m(k−1) − τ_t(k)/N −
-//!   J_m(ω_k − ω_{k−1})/Ts`, `τ̂_f(k) = τ̂_f(k−1) + g·(d_k − τ̂_f(k−1))`, `g = L·Ts` (1 if
-//!   `L·Ts ≥ 2`), where τ_m(k−1) is the previous command `u_{k−1}` (it acts only during
-//!   `[t_{k−1}+φ, t_k)`, the observer is not told about the delay, exactly as in the pipeline).
-//!   With the observer the compensation `+τ̂_f(k)` closes a second loop.
+//!   `Some` and `friction_compensation` is on: `d_k = τ̄_m − τ_t(k)/N − J_m(ω_k − ω_{k−1})/Ts`,
+//!   `τ̂_f(k) = τ̂_f(k−1) + g·(d_k − τ̂_f(k−1))`, `g = L·Ts` (1 if `L·Ts ≥ 2`), where
+//!   `τ̄_m = (φ/Ts)·u_{k−2} + (1 − φ/Ts)·u_{k−1}` is the mean torque applied over
+//!   `[t_{k−1}, t_k)`, as the estimator passes it (`JointAEstimator::applied_torque_nm`).
+//!   With the observer, the compensation `+τ̂_f(k)` closes a second loop. (Passing the bare
+//!   `u_{k−1}` instead changes the bounds below by < 0.001 in K_t.)
 //!
 //! Augmented state, in this order: `θ_m, ω_m, θ_L, ω_L` (plant at t_k), `u_{k−1}`,
-//! `θ_m(k−1)`, and with the observer `θ_m(k−2)`, `τ̂_f(k−1)` (6 or 8 states).
+//! `θ_m(k−1)`, and with the observer `θ_m(k−2)`, `τ̂_f(k−1)`, `u_{k−2}` (6 or 9 states).
 //!
 //! **Rigid-body modes.** Without position feedback (K_p = 0, always so in TorqueOnly) the
 //! loop does not see the absolute angle: "everything shifted by c" is an exact eigenvector with
@@ -62,6 +63,26 @@
 //! exactly by the similarity `T = I` with column i replaced by v (i = argmax |v_i|), dropping
 //! row and column i. Only the remaining (flexible, observer, delay) modes decide the returned
 //! spectral radius. With position feedback nothing is deflated.
+//!
+//! # Bounds for joint A (TorqueOnly, eq. 13; `stable_kt_range`, test `stability_bounds_regression`)
+//!
+//! | spring | φ | observer | kt_max | ratio_min |
+//! |---|---|---|---|---|
+//! | series 1.246e4 | 400 µs | L = 30 | 0.0367 | 0.2144 |
+//! | series 1.246e4 | 400 µs | none | 0.0374 | 0.2111 |
+//! | series 1.246e4 | 0 | L = 30 | 0.1477 | 0.0634 |
+//! | series 1.246e4 | 0 | none | 0.1531 | 0.0613 |
+//! | sensor 3.0e5 | 400 µs | L = 30 | 0.0231 | 0.3017 |
+//! | sensor 3.0e5 | 400 µs | none | 0.0232 | 0.3016 |
+//! | sensor 3.0e5 | 0 | L = 30 | 0.0238 | 0.2960 |
+//! | sensor 3.0e5 | 0 | none | 0.0240 | 0.2942 |
+//!
+//! With φ = 0 this reproduces the reading notes (series spring stable to K_t ≈ 0.15; sensor
+//! spring needs ζ ≳ 0.06 for K_t = 0.03). The pipeline's 400 µs actuation delay cuts the series
+//! bound to K_t ≈ 0.037: the paper's 1/4 (K_t = 0.03) stays stable (ρ = 0.9965) but with
+//! little margin, and K_t = 0.09 is unstable unless φ < ≈ 81 µs. With the sensor-only spring
+//! 1/4 is unstable at any φ (its torque mode sits near Nyquist, so its bound is not monotone
+//! in φ; the series bound is).
 
 use nalgebra::linalg::balancing::balance_parlett_reinsch;
 use nalgebra::linalg::Schur;
@@ -151,20 +172,15 @@ impl TorqueController {
         tau_f_hat_nm: f64,
     ) -> ControlOutput {
         let p = &self.p;
-        let tau_g = if p.gravity_compensation {
-            p.mgl_nm * (theta_m_rad / p.gear_ratio).sin()
-        } else {
-            0.0
-        };
+        let tau_g = if p.gravity_compensation { p.mgl_nm * (theta_m_rad / p.gear_ratio).sin() } else { 0.0 };
         let gravity_ff = if p.gravity_compensation { tau_g / p.gear_ratio } else { 0.0 };
-        let pd = |_: ()| {
-            p.kp_nm_per_rad * (theta_m_ref_rad - theta_m_rad) - p.kd_nms_per_rad * omega_m_rad_s
-        };
-        let torque_fb = |_: ()| p.kt * (tau_g - tau_t_nm);
+        // Only the active mode's terms are evaluated (an unused input cannot poison u_m).
+        let pd = || p.kp_nm_per_rad * (theta_m_ref_rad - theta_m_rad) - p.kd_nms_per_rad * omega_m_rad_s;
+        let torque_fb = || p.kt * (tau_g - tau_t_nm);
         let u = match p.mode {
-            ControlMode::Full => pd(()) + torque_fb(()) + gravity_ff,
-            ControlMode::Position => pd(()) + gravity_ff,
-            ControlMode::TorqueOnly => torque_fb(()) + gravity_ff,
+            ControlMode::Full => pd() + torque_fb() + gravity_ff,
+            ControlMode::Position => pd() + gravity_ff,
+            ControlMode::TorqueOnly => torque_fb() + gravity_ff,
         };
         let cmd = if p.friction_compensation { u + tau_f_hat_nm } else { u };
         let (tau_m, saturated) = saturate(cmd, p.tau_m_max_nm);
@@ -250,8 +266,7 @@ impl LoopModel {
     pub fn joint_a_sensor_only() -> Self {
         let mut m = Self::joint_a_default();
         m.k_nm_per_rad = 3.0e5;
-        m.d_nms_per_rad =
-            Self::damping_for_zeta(m.k_nm_per_rad, m.j_m_kgm2, m.gear_ratio, m.j_l_kgm2, 0.05);
+        m.d_nms_per_rad = Self::damping_for_zeta(m.k_nm_per_rad, m.j_m_kgm2, m.gear_ratio, m.j_l_kgm2, 0.05);
         m
     }
 
@@ -273,7 +288,10 @@ impl LoopModel {
             && pos(self.period_s)
             && nonneg(self.delay_s)
             && self.delay_s < self.period_s
-            && self.observer_l_per_s.map_or(true, |l| l.is_finite() && l >= 0.0)
+            && match self.observer_l_per_s {
+                Some(l) => nonneg(l),
+                None => true,
+            }
     }
 }
 
@@ -302,10 +320,11 @@ fn zoh(a: &SMatrix<f64, 4, 4>, b: &SVector<f64, 4>, h: f64) -> (SMatrix<f64, 4, 
 }
 
 /// The closed-loop transition matrix `s_{k+1} = M·s_k` on the augmented state
-/// `[θ_m, ω_m, θ_L, ω_L, u_{k−1}, θ_m(k−1)` (+ `θ_m(k−2), τ̂_f(k−1)` with the observer)`]`.
+/// `[θ_m, ω_m, θ_L, ω_L, u_{k−1}, θ_m(k−1)` (+ `θ_m(k−2), τ̂_f(k−1), u_{k−2}` with the
+/// observer)`]`.
 /// `None` for an invalid model or non-finite gains.
 pub fn closed_loop_matrix(m: &LoopModel, p: &TorqueControlParams) -> Option<DMatrix<f64>> {
-    if !m.is_valid() || !(p.kp_nm_per_rad.is_finite() && p.kd_nms_per_rad.is_finite() && p.kt.is_finite()) {
+    if !(m.is_valid() && p.kp_nm_per_rad.is_finite() && p.kd_nms_per_rad.is_finite() && p.kt.is_finite()) {
         return None;
     }
     let (jm, jl, k, d, n) = (m.j_m_kgm2, m.j_l_kgm2, m.k_nm_per_rad, m.d_nms_per_rad, m.gear_ratio);
@@ -331,12 +350,13 @@ pub fn closed_loop_matrix(m: &LoopModel, p: &TorqueControlParams) -> Option<DMat
         (true, Some(l)) => Some(l),
         _ => None,
     };
-    let ns = if observer.is_some() { 8 } else { 6 };
+    let ns = if observer.is_some() { 9 } else { 6 };
     const TH: usize = 0;
     const U_PREV: usize = 4;
     const Z1: usize = 5;
     const Z2: usize = 6;
     const F: usize = 7;
+    const U_PREV2: usize = 8;
 
     // Row vectors (over the augmented state) of the measured quantities at t_k.
     let mut tau_t_row = DVector::<f64>::zeros(ns);
@@ -354,7 +374,10 @@ pub fn closed_loop_matrix(m: &LoopModel, p: &TorqueControlParams) -> Option<DMat
         omega_prev_row[Z1] = 1.0 / ts;
         omega_prev_row[Z2] = -1.0 / ts;
         let mut d_row = -&tau_t_row / n - (&omega_row - &omega_prev_row) * (jm / ts);
-        d_row[U_PREV] += 1.0;
+        // τ_m over [t_{k−1}, t_k): u_{k−2} until t_{k−1} + φ, then u_{k−1}.
+        let w2 = phi / ts;
+        d_row[U_PREV] += 1.0 - w2;
+        d_row[U_PREV2] += w2;
         f_row = d_row * g;
         f_row[F] += 1.0 - g;
     }
@@ -392,6 +415,7 @@ pub fn closed_loop_matrix(m: &LoopModel, p: &TorqueControlParams) -> Option<DMat
     mm[(Z1, TH)] = 1.0;
     if observer.is_some() {
         mm[(Z2, Z1)] = 1.0;
+        mm[(U_PREV2, U_PREV)] = 1.0;
         for j in 0..ns {
             mm[(F, j)] = f_row[j];
         }
@@ -456,11 +480,12 @@ fn transform_for_deflation(v: &DVector<f64>, w: &DVector<f64>, i: usize) -> DVec
 /// Eigenvalues of the closed loop with the rigid-body modes deflated (see the module docs),
 /// and the number of rigid-body eigenvalues (each exactly 1 to [`RIGID_MODE_TOL`]) removed.
 /// `None` for an invalid model or if the eigen-solver does not converge.
-pub fn closed_loop_eigenvalues(
-    m: &LoopModel,
-    p: &TorqueControlParams,
-) -> Option<(Vec<Complex<f64>>, usize)> {
-    let mm = closed_loop_matrix(m, p)?;
+pub fn closed_loop_eigenvalues(m: &LoopModel, p: &TorqueControlParams) -> Option<(Vec<Complex<f64>>, usize)> {
+    deflated_eigenvalues(closed_loop_matrix(m, p)?, m)
+}
+
+/// Rigid-body deflation and eigenvalues of a closed-loop matrix of [`closed_loop_matrix`]'s layout.
+fn deflated_eigenvalues(mm: DMatrix<f64>, m: &LoopModel) -> Option<(Vec<Complex<f64>>, usize)> {
     let ns = mm.nrows();
     let n = m.gear_ratio;
     let ts = m.period_s;
@@ -474,7 +499,7 @@ pub fn closed_loop_eigenvalues(
     w_vel[1] = n;
     w_vel[3] = 1.0;
     w_vel[5] = -n * ts;
-    if ns == 8 {
+    if ns == 9 {
         v_pos[6] = n;
         w_vel[6] = -2.0 * n * ts;
     }
@@ -599,26 +624,25 @@ pub fn validate_ratio(ratio: f64, m: &LoopModel, p: &TorqueControlParams) -> Res
         return Ok(kt);
     }
     let (kt_max, ratio_min) = stable_kt_range(m, p);
-    let head = format!(
-        "inertia ratio {ratio} is unstable for this plant at {:.0} µs",
-        m.period_s * 1e6
-    );
+    let head = format!("inertia ratio {ratio} is unstable for this plant at {:.0} µs", m.period_s * 1e6);
+    let gains = match p.mode {
+        ControlMode::Full => format!("Full mode, K_p {:e}, K_d {:e}", p.kp_nm_per_rad, p.kd_nms_per_rad),
+        _ => format!("{:?} mode", p.mode),
+    };
+    let observer = match (p.friction_compensation, m.observer_l_per_s) {
+        (true, Some(l)) => format!("observer L = {l} 1/s"),
+        _ => "no observer".to_string(),
+    };
     let tail = format!(
-        "(K_t = {kt:.4} gives spectral radius {rho:.4}; {:?} mode, K_p {:e}, K_d {:e}, actuation \
-         delay {:.0} µs, K {:e} Nm/rad, observer L {:?})",
-        p.mode,
-        p.kp_nm_per_rad,
-        p.kd_nms_per_rad,
+        "(K_t = {kt:.4} gives spectral radius {rho:.4}; {gains}, actuation delay {:.0} µs, \
+         K = {:e} Nm/rad, {observer})",
         m.delay_s * 1e6,
         m.k_nm_per_rad,
-        if p.friction_compensation { m.observer_l_per_s } else { None }
     );
     if kt_max.is_nan() {
         Err(format!("{head}: no K_t ≥ 0 is stable for these gains {tail}"))
     } else {
-        Err(format!(
-            "{head}: the stable range is ratio ≥ {ratio_min:.4} (K_t ≤ {kt_max:.4}) {tail}"
-        ))
+        Err(format!("{head}: the stable range is ratio ≥ {ratio_min:.4} (K_t ≤ {kt_max:.4}) {tail}"))
     }
 }
 
@@ -689,8 +713,7 @@ mod tests {
         assert!(close(tor.u_m_nm, 0.05 * (tau_g - tt) + tau_g / N));
         assert!(close(tor.tau_m_nm, 0.05 * (tau_g - tt) + tau_g / N + tf));
         // The reference and the velocity do not enter eq. (13), not even as NaN.
-        let tor2 =
-            TorqueController::new(params(ControlMode::TorqueOnly)).control(f64::NAN, th, f64::NAN, tt, tf);
+        let tor2 = TorqueController::new(params(ControlMode::TorqueOnly)).control(f64::NAN, th, f64::NAN, tt, tf);
         assert_eq!(tor.tau_m_nm, tor2.tau_m_nm);
         // Compensations off.
         let mut p = params(ControlMode::Full);
@@ -791,27 +814,36 @@ mod tests {
         // The slow closed-loop pair of the full model should sit at ω_n ≈ 9.6 rad/s, ζ ≈ 1.
         let m = LoopModel { observer_l_per_s: None, delay_s: 0.0, ..LoopModel::joint_a_default() };
         let (ev, _) = closed_loop_eigenvalues(&m, &exp_gains(2.9e-3, 6.1e-4)).unwrap();
-        let slow: Vec<_> = ev
-            .iter()
-            .map(|z| z.ln() / m.period_s)
-            .filter(|s| s.norm() < 50.0 && s.norm() > 1.0)
-            .collect();
+        let slow: Vec<_> =
+            ev.iter().map(|z| z.ln() / m.period_s).filter(|s| s.norm() < 50.0 && s.norm() > 1.0).collect();
         assert_eq!(slow.len(), 2, "{ev:?}");
         let wn = (slow[0].norm() * slow[1].norm()).sqrt();
         assert!((wn - 9.6).abs() < 0.3, "{slow:?}");
     }
 
     #[test]
-    fn torque_only_kt_003_and_009_are_stable() {
+    fn torque_only_kt_003_stable_kt_009_only_with_small_delay() {
+        // K_t = 0.03 (ratio 1/4, the paper's result): stable at φ = 0 and φ = 400 µs, with and
+        // without the observer. K_t = 0.09 (ratio 0.1): stable with φ = 0 only — with the
+        // pipeline's φ = 400 µs it is unstable (spectral radius ≈ 1.027; the bound there is
+        // K_t ≈ 0.037) and it stays stable only for φ below ≈ 81 µs (86 µs without observer).
         let base = LoopModel::joint_a_default();
-        for m in [base, LoopModel { observer_l_per_s: None, ..base }, LoopModel { delay_s: 0.0, ..base }] {
-            for kt in [0.03, 0.09] {
-                let mut p = TorqueControlParams::joint_a(ControlMode::TorqueOnly);
-                p.kt = kt;
-                let (ev, deflated) = closed_loop_eigenvalues(&m, &p).unwrap();
+        let no_obs = LoopModel { observer_l_per_s: None, ..base };
+        let p = |kt: f64| TorqueControlParams { kt, ..TorqueControlParams::joint_a(ControlMode::TorqueOnly) };
+        for m in [base, no_obs] {
+            for (kt, delay) in [(0.03, 0.0), (0.03, 4.0e-4), (0.09, 0.0), (0.09, 7.0e-5)] {
+                let m = LoopModel { delay_s: delay, ..m };
+                let (ev, deflated) = closed_loop_eigenvalues(&m, &p(kt)).unwrap();
                 assert_eq!(deflated, 2, "the floating link's rigid-body pair");
-                let rho = spectral_radius(&m, &p);
+                let rho = spectral_radius(&m, &p(kt));
                 assert!(rho < 1.0, "kt {kt} {m:?}: {rho} {ev:?}");
+            }
+            let rho = spectral_radius(&m, &p(0.09));
+            assert!(rho > 1.02 && rho < 1.04, "kt 0.09 at 400 µs: {rho}");
+            // Every delay in [0, Ts) keeps the paper's 1/4 stable.
+            for i in 0..50 {
+                let m = LoopModel { delay_s: i as f64 * 1.0e-5, ..m };
+                assert!(spectral_radius(&m, &p(0.03)) < 1.0, "{m:?}");
             }
         }
     }
@@ -875,7 +907,8 @@ mod tests {
     #[test]
     fn ratio_min_increases_with_delay() {
         let p = TorqueControlParams::joint_a(ControlMode::TorqueOnly);
-        for base in [LoopModel::joint_a_default(), LoopModel { observer_l_per_s: None, ..LoopModel::joint_a_default() }] {
+        for base in [LoopModel::joint_a_default(), LoopModel { observer_l_per_s: None, ..LoopModel::joint_a_default() }]
+        {
             let mut last = 0.0;
             for us in [0.0, 100.0, 200.0, 300.0, 400.0, 450.0, 499.0] {
                 let m = LoopModel { delay_s: us * 1e-6, ..base };
@@ -918,7 +951,8 @@ mod tests {
             [x[1], (u - tt / n) / jm, x[3], tt / jl]
         };
         let rk4 = |x: [f64; 4], u: f64, h: f64| {
-            let add = |a: [f64; 4], b: [f64; 4], s: f64| [a[0] + s * b[0], a[1] + s * b[1], a[2] + s * b[2], a[3] + s * b[3]];
+            let add =
+                |a: [f64; 4], b: [f64; 4], s: f64| [a[0] + s * b[0], a[1] + s * b[1], a[2] + s * b[2], a[3] + s * b[3]];
             let k1 = deriv(x, u);
             let k2 = deriv(add(x, k1, h / 2.0), u);
             let k3 = deriv(add(x, k2, h / 2.0), u);
@@ -945,14 +979,17 @@ mod tests {
         let obs_l = if p.friction_compensation { m.observer_l_per_s } else { None };
         // Initial joint deflection (torque 1e-3 Nm), at rest.
         let mut x = [0.0, 0.0, -1.0e-3 / k, 0.0];
-        let (mut th_prev, mut w_prev, mut u_prev, mut f_hat) = (0.0, 0.0, 0.0, 0.0);
+        let (mut th_prev, mut w_prev, mut u_prev, mut u_prev2, mut f_hat) = (0.0, 0.0, 0.0, 0.0, 0.0);
         let mut env = Vec::new();
         for _ in 0..steps {
             let tt = k * (x[0] / n - x[2]) + d * (x[1] / n - x[3]);
             let w = (x[0] - th_prev) / ts;
             if let Some(l) = obs_l {
                 let g = step_gain(l, ts);
-                let dd = u_prev - tt / n - jm * (w - w_prev) / ts;
+                // Mean applied torque over the last period, as the estimator passes it.
+                let frac = m.delay_s / ts;
+                let tau_m_mean = frac * u_prev2 + (1.0 - frac) * u_prev;
+                let dd = tau_m_mean - tt / n - jm * (w - w_prev) / ts;
                 f_hat += g * (dd - f_hat);
             }
             let u = c.control(0.0, x[0], w, tt, f_hat).tau_m_nm;
@@ -960,10 +997,11 @@ mod tests {
             w_prev = w;
             x = integrate(x, u_prev, m.delay_s);
             x = integrate(x, u, ts - m.delay_s);
+            u_prev2 = u_prev;
             u_prev = u;
             env.push(tt.abs());
         }
-        // Envelope growth between the maxima of the first and last quarters.
+        // Envelope growth between the maxima of the second and last quarters.
         let q4 = steps / 4;
         let a = env[q4..2 * q4].iter().cloned().fold(0.0, f64::max);
         let b = env[3 * q4..].iter().cloned().fold(0.0, f64::max);
@@ -972,15 +1010,27 @@ mod tests {
 
     #[test]
     fn spectral_radius_matches_time_simulation_around_the_bound() {
-        for base in [LoopModel::joint_a_default(), LoopModel { observer_l_per_s: None, ..LoopModel::joint_a_default() }] {
+        let series = LoopModel::joint_a_default();
+        let sensor = LoopModel::joint_a_sensor_only();
+        for base in [
+            series,
+            LoopModel { observer_l_per_s: None, ..series },
+            LoopModel { delay_s: 0.0, ..series },
+            LoopModel { delay_s: 0.0, ..sensor },
+            sensor,
+        ] {
             let p = TorqueControlParams::joint_a(ControlMode::TorqueOnly);
             let (kt_max, _) = stable_kt_range(&base, &p);
             for kt in [0.9 * kt_max, 1.1 * kt_max] {
                 let q = TorqueControlParams { kt, ..p };
                 let rho = spectral_radius(&base, &q);
-                let growth = simulate_growth(&base, &q, 4000);
+                // Long enough to separate ρ from 1, short enough to stay above rounding
+                // (the envelope decays by ≈ e^-15 at most).
+                let steps = ((20.0 / rho.ln().abs()) as usize).clamp(400, 4000);
+                let growth = simulate_growth(&base, &q, steps);
                 // The torque envelope follows the dominant (flexible) mode.
-                assert!((growth - rho).abs() < 2e-3, "kt {kt}: sim {growth} vs rho {rho}");
+                // (Agreement is ≈ 1e-5: RK4 with 40 substeps against the exact ZOH model.)
+                assert!((growth - rho).abs() < 1e-4, "kt {kt}: sim {growth} vs rho {rho}");
                 assert_eq!(growth < 1.0, rho < 1.0);
             }
         }
@@ -988,32 +1038,40 @@ mod tests {
 
     #[test]
     fn stability_bounds_regression() {
-        // Values reported in the design notes (see the module docs for the model).
+        // TorqueOnly (eq. 13) bounds of this model: (K, φ, observer) → (kt_max, ratio_min).
         let p = TorqueControlParams::joint_a(ControlMode::TorqueOnly);
         let series = LoopModel::joint_a_default();
         let sensor = LoopModel::joint_a_sensor_only();
         let cases = [
-            (series, 4.0e-4, Some(30.0)),
-            (series, 4.0e-4, None),
-            (series, 0.0, Some(30.0)),
-            (series, 0.0, None),
-            (sensor, 4.0e-4, Some(30.0)),
-            (sensor, 4.0e-4, None),
-            (sensor, 0.0, Some(30.0)),
-            (sensor, 0.0, None),
+            (series, 4.0e-4, Some(30.0), 0.0367, 0.2144),
+            (series, 4.0e-4, None, 0.0374, 0.2111),
+            (series, 0.0, Some(30.0), 0.1477, 0.0634),
+            (series, 0.0, None, 0.1531, 0.0613),
+            (sensor, 4.0e-4, Some(30.0), 0.0231, 0.3017),
+            (sensor, 4.0e-4, None, 0.0232, 0.3016),
+            (sensor, 0.0, Some(30.0), 0.0238, 0.2960),
+            (sensor, 0.0, None, 0.0240, 0.2942),
         ];
-        for (base, delay, obs) in cases {
+        for (base, delay, obs, kt_ref, r_ref) in cases {
             let m = LoopModel { delay_s: delay, observer_l_per_s: obs, ..base };
             let (kt, r) = stable_kt_range(&m, &p);
-            assert!(kt.is_finite() && r.is_finite() && kt > 0.0, "{m:?}");
-            println!(
-                "K {:>8.0}  delay {:>3.0} µs  observer {:?}: kt_max {:.4}  ratio_min {:.4}",
-                m.k_nm_per_rad,
-                delay * 1e6,
-                obs,
-                kt,
-                r
-            );
+            assert!((kt - kt_ref).abs() < 1e-4 && (r - r_ref).abs() < 1e-4, "{m:?}: {kt} {r}");
         }
+        // Full mode (eq. 4) with the Exp. 2 gains, φ = 0, observer L = 30.
+        let mut q = TorqueControlParams::joint_a(ControlMode::Full);
+        q.kp_nm_per_rad = 1.2e-1;
+        q.kd_nms_per_rad = 1.5e-4;
+        let (kt, r) = stable_kt_range(&LoopModel { delay_s: 0.0, ..series }, &q);
+        assert!((kt - 0.1502).abs() < 1e-4 && (r - 0.0624).abs() < 1e-4, "{kt} {r}");
+        // Notes item 6: with the sensor-only spring, K_t = 0.03 needs ζ ≳ 0.06 (φ = 0).
+        let damped = |zeta: f64| LoopModel {
+            delay_s: 0.0,
+            observer_l_per_s: None,
+            d_nms_per_rad: LoopModel::damping_for_zeta(3.0e5, 2.94e-5, N, 2.08e-2, zeta),
+            ..sensor
+        };
+        let p03 = TorqueControlParams { kt: 0.03, ..p };
+        assert!(spectral_radius(&damped(0.060), &p03) > 1.0);
+        assert!(spectral_radius(&damped(0.062), &p03) < 1.0);
     }
 }

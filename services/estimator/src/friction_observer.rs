@@ -11,7 +11,8 @@
 //! # Discretisation
 //!
 //! One call of [`FrictionObserver::update`] per control sample `t_k`, with the torque `τ_m`
-//! applied over the last period `[t_{k−1}, t_k)` (the previous saturated command), the
+//! applied over the last period `[t_{k−1}, t_k)` (the saturated commands; with an actuation
+//! delay φ its mean `(φ·u_{k−2} + (Ts − φ)·u_{k−1})/Ts`, as `JointAEstimator` passes it), the
 //! current measured motor velocity `ω_k` and the current joint torque `τ_t(k)`. Forward Euler
 //! over that period:
 //!
@@ -68,26 +69,17 @@ pub struct FrictionObserverParams {
 impl FrictionObserverParams {
     /// Joint A of paper 000: L = 30 1/s, J_m = 2.94e-5 kg·m², N = 100.
     pub fn joint_a() -> Self {
-        FrictionObserverParams {
-            l_per_s: 30.0,
-            j_m_kgm2: 2.94e-5,
-            gear_ratio: 100.0,
-        }
+        FrictionObserverParams { l_per_s: 30.0, j_m_kgm2: 2.94e-5, gear_ratio: 100.0 }
     }
 
     /// Checks the parameters for a control period `period_s`: L, J_m, N finite and > 0, and
     /// the forward-Euler stability condition `L·Ts < 2`.
     pub fn validate(&self, period_s: f64) -> Result<(), String> {
         if !(period_s.is_finite() && period_s > 0.0) {
-            return Err(format!(
-                "friction observer: period must be finite and > 0 s (got {period_s})"
-            ));
+            return Err(format!("friction observer: period must be finite and > 0 s (got {period_s})"));
         }
         if !(self.l_per_s.is_finite() && self.l_per_s > 0.0) {
-            return Err(format!(
-                "friction observer: gain L must be finite and > 0 1/s (got {})",
-                self.l_per_s
-            ));
+            return Err(format!("friction observer: gain L must be finite and > 0 1/s (got {})", self.l_per_s));
         }
         if !(self.j_m_kgm2.is_finite() && self.j_m_kgm2 > 0.0) {
             return Err(format!(
@@ -96,10 +88,7 @@ impl FrictionObserverParams {
             ));
         }
         if !(self.gear_ratio.is_finite() && self.gear_ratio > 0.0) {
-            return Err(format!(
-                "friction observer: gear ratio N must be finite and > 0 (got {})",
-                self.gear_ratio
-            ));
+            return Err(format!("friction observer: gear ratio N must be finite and > 0 (got {})", self.gear_ratio));
         }
         let lt = self.l_per_s * period_s;
         if lt >= MAX_L_TIMES_PERIOD {
@@ -154,13 +143,7 @@ impl FrictionObserver {
     /// Parameters are not checked here: call [`FrictionObserverParams::validate`] first.
     /// With unusable parameters (non-finite, J_m ≤ 0, N ≤ 0, L < 0) `update` holds `τ̂_f`.
     pub fn new(p: FrictionObserverParams) -> Self {
-        FrictionObserver {
-            p,
-            tau_f_hat_nm: 0.0,
-            omega_hat_rad_s: 0.0,
-            omega_prev_rad_s: 0.0,
-            seeded: false,
-        }
+        FrictionObserver { p, tau_f_hat_nm: 0.0, omega_hat_rad_s: 0.0, omega_prev_rad_s: 0.0, seeded: false }
     }
 
     /// Parameters in use (L reflects the latest [`Self::set_gain`]).
@@ -175,8 +158,7 @@ impl FrictionObserver {
             self.seeded = false;
             return self.tau_f_hat_nm;
         }
-        let inputs_ok =
-            tau_m_nm.is_finite() && tau_t_nm.is_finite() && dt_s.is_finite() && dt_s > 0.0;
+        let inputs_ok = tau_m_nm.is_finite() && tau_t_nm.is_finite() && dt_s.is_finite() && dt_s > 0.0;
         if self.seeded && inputs_ok && self.p.usable() {
             let g = step_gain(self.p.l_per_s, dt_s);
             let d = tau_m_nm
@@ -234,12 +216,7 @@ impl FrictionObserver {
 
     /// State `[θ̂̇_m (rad/s), τ̂_f (Nm), ω_{k−1} (rad/s), seeded (1.0 or 0.0)]`.
     pub fn snapshot(&self) -> [f64; 4] {
-        [
-            self.omega_hat_rad_s,
-            self.tau_f_hat_nm,
-            self.omega_prev_rad_s,
-            if self.seeded { 1.0 } else { 0.0 },
-        ]
+        [self.omega_hat_rad_s, self.tau_f_hat_nm, self.omega_prev_rad_s, if self.seeded { 1.0 } else { 0.0 }]
     }
 
     /// Restores a [`Self::snapshot`]. Non-finite entries are sanitised: τ̂_f → 0, a non-finite
@@ -248,20 +225,12 @@ impl FrictionObserver {
         self.tau_f_hat_nm = if s[1].is_finite() { s[1] } else { 0.0 };
         self.seeded = s[3] != 0.0 && s[2].is_finite();
         self.omega_prev_rad_s = if s[2].is_finite() { s[2] } else { 0.0 };
-        self.omega_hat_rad_s = if s[0].is_finite() {
-            s[0]
-        } else {
-            self.omega_hat_from(self.omega_prev_rad_s)
-        };
+        self.omega_hat_rad_s = if s[0].is_finite() { s[0] } else { self.omega_hat_from(self.omega_prev_rad_s) };
     }
 
     fn omega_hat_from(&self, omega_m_rad_s: f64) -> f64 {
         let lj = self.p.l_per_s * self.p.j_m_kgm2;
-        let w = if lj > 0.0 && lj.is_finite() {
-            omega_m_rad_s + self.tau_f_hat_nm / lj
-        } else {
-            omega_m_rad_s
-        };
+        let w = if lj > 0.0 && lj.is_finite() { omega_m_rad_s + self.tau_f_hat_nm / lj } else { omega_m_rad_s };
         if w.is_finite() {
             w
         } else {
@@ -280,11 +249,7 @@ mod tests {
     const N: f64 = 100.0;
 
     fn obs(l: f64) -> FrictionObserver {
-        FrictionObserver::new(FrictionObserverParams {
-            l_per_s: l,
-            j_m_kgm2: J_M,
-            gear_ratio: N,
-        })
+        FrictionObserver::new(FrictionObserverParams { l_per_s: l, j_m_kgm2: J_M, gear_ratio: N })
     }
 
     /// Exact motor-side dynamics J_m·ω̇ = τ_m − τ_t/N − τ_f over one period with τ_m, τ_t held
@@ -320,11 +285,7 @@ mod tests {
                 assert!((est - y).abs() < 1e-12, "L={l} k={k}: {est} vs {y}");
                 // Continuous eq. (8) at t_{k+1} for a step at t_{k0}.
                 let t = (k + 1) as f64 * TS - k0 as f64 * TS;
-                let cont = if t > 0.0 {
-                    step * (1.0 - (-l * t).exp())
-                } else {
-                    0.0
-                };
+                let cont = if t > 0.0 { step * (1.0 - (-l * t).exp()) } else { 0.0 };
                 max_dev_cont = max_dev_cont.max((est - cont).abs());
                 if k == k0 {
                     // After one sample: g·step against (1 − e^{−g})·step, a g²/2 difference.
@@ -454,31 +415,16 @@ mod tests {
     fn validate_refuses_unstable_and_invalid_gains() {
         let p = FrictionObserverParams::joint_a();
         assert!(p.validate(TS).is_ok());
-        let ok = FrictionObserverParams {
-            l_per_s: 3999.0,
-            ..p
-        };
+        let ok = FrictionObserverParams { l_per_s: 3999.0, ..p };
         assert!(ok.validate(TS).is_ok());
-        let bad = FrictionObserverParams {
-            l_per_s: 4000.0,
-            ..p
-        };
+        let bad = FrictionObserverParams { l_per_s: 4000.0, ..p };
         let e = bad.validate(TS).unwrap_err();
         assert!(e.contains("L·Ts < 2") && e.contains("4000.0"), "{e}");
         for l in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            assert!(FrictionObserverParams { l_per_s: l, ..p }
-                .validate(TS)
-                .is_err());
+            assert!(FrictionObserverParams { l_per_s: l, ..p }.validate(TS).is_err());
         }
-        assert!(FrictionObserverParams { j_m_kgm2: 0.0, ..p }
-            .validate(TS)
-            .is_err());
-        assert!(FrictionObserverParams {
-            gear_ratio: f64::NAN,
-            ..p
-        }
-        .validate(TS)
-        .is_err());
+        assert!(FrictionObserverParams { j_m_kgm2: 0.0, ..p }.validate(TS).is_err());
+        assert!(FrictionObserverParams { gear_ratio: f64::NAN, ..p }.validate(TS).is_err());
         assert!(p.validate(0.0).is_err());
         assert!(p.validate(f64::NAN).is_err());
     }
@@ -530,11 +476,8 @@ mod tests {
         o.update(0.0, -1e308, 0.0, 1e-300);
         assert!(o.tau_f_hat_nm().is_finite() && o.omega_hat_rad_s().is_finite());
         // Unusable parameters hold the estimate.
-        let mut z = FrictionObserver::new(FrictionObserverParams {
-            l_per_s: 30.0,
-            j_m_kgm2: f64::NAN,
-            gear_ratio: 0.0,
-        });
+        let mut z =
+            FrictionObserver::new(FrictionObserverParams { l_per_s: 30.0, j_m_kgm2: f64::NAN, gear_ratio: 0.0 });
         z.reset(0.0);
         assert_eq!(z.update(1.0, 1.0, 1.0, TS), 0.0);
         // First sample after new() only seeds.
@@ -590,10 +533,7 @@ mod tests {
         for k in 500..1000 {
             let tau_m = command(k, 5.0);
             omega = motor_step(omega, tau_m, 5.0, 0.03 * TS);
-            assert_eq!(
-                a.update(tau_m, omega, 5.0, TS),
-                b.update(tau_m, omega, 5.0, TS)
-            );
+            assert_eq!(a.update(tau_m, omega, 5.0, TS), b.update(tau_m, omega, 5.0, TS));
         }
         b.restore(&[f64::NAN, f64::INFINITY, f64::NAN, 1.0]);
         assert_eq!(b.tau_f_hat_nm(), 0.0);

@@ -1,8 +1,11 @@
 //! The `backdrive` launcher: reads `launch.toml`, checks the host, starts the five real-time
 //! processes and the recorder with RT priority and affinity, supervises them, stops them
 //! safely, and reports loop timing from their HDR histograms.
+pub mod calibrate;
 pub mod hostcheck;
 pub mod launch;
+pub mod plot;
 pub mod report;
 pub mod runfolder;
+pub mod scenario;
 pub mod supervisor;

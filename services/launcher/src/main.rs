@@ -35,6 +35,25 @@ enum Cmd {
         #[arg(long)]
         sim: bool,
     },
+    /// Run one of the papers' experiments through the pipeline on the simulated clock.
+    Scenario {
+        /// a1-step, a2-triangle, a3-inertia, a4-blow.
+        name: String,
+        /// Base configuration.
+        #[arg(long, default_value = "launch.toml")]
+        config: PathBuf,
+        /// Output folder: writes OUT/<name>/<variant>.csv, summary.json and a PNG.
+        #[arg(long, default_value = "scenarios")]
+        out: PathBuf,
+        /// No friction, noise, quantisation or sensor imperfections.
+        #[arg(long)]
+        ideal: bool,
+    },
+    /// Calibration procedures run through the pipeline.
+    Calibrate {
+        #[command(subcommand)]
+        what: Calibration,
+    },
     /// Print the PREEMPT_RT host checklist.
     CheckHost {
         #[arg(long, default_value = "launch.toml")]
@@ -47,6 +66,32 @@ enum Cmd {
         #[arg(long)]
         run_dir: PathBuf,
     },
+}
+
+#[derive(Subcommand)]
+enum Calibration {
+    /// Paper 000 II.E Exp. 2: a slow joint-angle sweep; writes the angle-dependent torque
+    /// offset map the estimator loads (`estimator.offset_map`).
+    TorqueOffset {
+        #[arg(long, default_value = "launch.toml")]
+        config: PathBuf,
+        /// The map file to write.
+        #[arg(long, default_value = "calibration/torque-offset.map")]
+        out: PathBuf,
+        /// Sweep length (s): one triangle period, both directions.
+        #[arg(long, default_value_t = 40.0)]
+        sweep_s: f64,
+        /// Link amplitude of the sweep (rad).
+        #[arg(long, default_value_t = 1.2)]
+        amplitude_rad: f64,
+    },
+}
+
+fn load_or_exit(config: &std::path::Path) -> backdrive_rt::config::LaunchConfig {
+    backdrive_rt::config::LaunchConfig::load(config).unwrap_or_else(|e| {
+        eprintln!("backdrive: invalid configuration: {e}");
+        std::process::exit(launcher::launch::exit::BAD_CONFIG)
+    })
 }
 
 fn main() {
@@ -63,6 +108,10 @@ fn main() {
             out,
             sim,
         }),
+        Cmd::Scenario { name, config, out, ideal } => launcher::scenario::run(&name, &load_or_exit(&config), &out, ideal),
+        Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad } } => {
+            launcher::calibrate::torque_offset(&load_or_exit(&config), &out, sweep_s, amplitude_rad)
+        }
         Cmd::CheckHost { config } => {
             let (cpus, prio) = match backdrive_rt::config::LaunchConfig::load(&config) {
                 Ok(c) => launcher::launch::rt_request(&c),

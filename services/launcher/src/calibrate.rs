@@ -1,0 +1,86 @@
+//! `backdrive calibrate torque-offset`: paper 000 II.E, Exp. 2 through the pipeline.
+//!
+//! The joint is swept slowly over its angle range under position control (one triangle
+//! period, so both directions and the Torque Encoder's hysteresis average out), on the
+//! simulated clock with the estimator's fusion on and no map. The measured joint torque minus
+//! the ideal gravity torque m·g·l_c·sin θ_L is the reproducible angle-dependent offset; it is
+//! binned against θ_L and written as the map the estimator loads (`estimator.offset_map`),
+//! stamped with the joint id so another joint's estimator refuses it.
+
+use crate::launch::{run_pipeline, RunOptions};
+use crate::scenario::Trace;
+use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference};
+use estimator::fusion::TorqueOffsetMap;
+use std::path::Path;
+
+/// Angle bins of the map.
+pub const MAP_BINS: usize = 48;
+
+/// The sweep's configuration.
+pub fn sweep_config(base: &LaunchConfig, sweep_s: f64, amplitude_rad: f64) -> LaunchConfig {
+    let mut c = base.clone();
+    c.pipeline.clock = ClockMode::Sim;
+    c.pipeline.duration_s = sweep_s;
+    c.estimator.offset_map = None;
+    c.estimator.fusion = true;
+    c.controller.mode = ControllerMode::Position;
+    c.controller.torque_feedback_gain = None;
+    c.controller.inertia_ratio = None;
+    c.controller.reference = Reference::Triangle { amplitude_rad: amplitude_rad * c.joint.gear_ratio, period_s: sweep_s };
+    c
+}
+
+/// Fits the map from a sweep's trace (skipping the fusion's start-up).
+pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, String> {
+    let j = &cfg.joint;
+    let (ts, th, tau) = (t.col("t_s"), t.col("theta_m_rad"), t.col("tau_t_meas_nm"));
+    let samples: Vec<(f64, f64, f64)> = (0..ts.len())
+        .filter(|&i| ts[i] > 0.5 && th[i].is_finite() && tau[i].is_finite())
+        .map(|i| {
+            let theta_l = th[i] / j.gear_ratio;
+            (theta_l, tau[i], j.mgl_nm * theta_l.sin())
+        })
+        .collect();
+    TorqueOffsetMap::fit(&j.id, &samples, MAP_BINS)
+}
+
+pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_rad: f64) -> i32 {
+    let cfg = sweep_config(base, sweep_s, amplitude_rad);
+    if let Some(v) = cfg.validate().into_iter().next() {
+        eprintln!("backdrive: calibration sweep: {}: {}", v.key, v.message);
+        return crate::launch::exit::BAD_CONFIG;
+    }
+    eprintln!("backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)");
+    let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
+    let r = run_pipeline(cfg.clone(), &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true });
+    let Some(dir) = r.run_dir.filter(|_| r.code == 0) else {
+        eprintln!("backdrive: the calibration sweep failed (exit {})", r.code);
+        return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };
+    };
+    let map = match Trace::load(&dir.join("trace.csv")).and_then(|t| fit_from_trace(&t, &cfg)) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("backdrive: torque-offset fit: {e}");
+            return crate::launch::exit::PIPELINE_FAILED;
+        }
+    };
+    if let Some(p) = out.parent() {
+        let _ = std::fs::create_dir_all(p);
+    }
+    if let Err(e) = std::fs::write(out, map.to_text()) {
+        eprintln!("backdrive: {}: {e}", out.display());
+        return crate::launch::exit::PIPELINE_FAILED;
+    }
+    let pts = map.points();
+    let max = pts.iter().map(|p| p.1.abs()).fold(0.0, f64::max);
+    println!(
+        "torque-offset map for joint `{}`: {} points over θ_L ∈ [{:.3}, {:.3}] rad, |offset| ≤ {max:.3} Nm → {}",
+        map.joint(),
+        pts.len(),
+        pts.first().map_or(0.0, |p| p.0),
+        pts.last().map_or(0.0, |p| p.0),
+        out.display()
+    );
+    println!("use it with:  [estimator] offset_map = \"{}\"", out.display());
+    crate::launch::exit::OK
+}

@@ -1,0 +1,346 @@
+//! `backdrive scenario <name>`: the paper's experiments through the real five-process
+//! pipeline on the simulated clock, one run per variant, with a summary and a plot.
+//!
+//! Writes `DIR/<name>/<variant>.csv` (one row per control cycle; the first columns are
+//! `t_s, ref_rad, theta_m_rad, theta_l_rad, omega_m_rad_s, tau_m_nm, tau_t_nm, tau_f_hat_nm,
+//! tau_ext_nm`), `DIR/<name>/summary.json` and `DIR/<name>/<name>.png`.
+
+use crate::launch::{run_pipeline, RunOptions};
+use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
+use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
+use serde_json::{json, Value};
+use std::path::{Path, PathBuf};
+
+/// The scenarios, with a one-line description each.
+pub const SCENARIOS: [(&str, &str); 4] = [
+    ("a1-step", "paper 000 Exp. 1 (Fig. 10): eq. (12) step 0 → 20π rad, low gains, with/without friction compensation"),
+    ("a2-triangle", "paper 000 Exp. 2 (Fig. 11): eq. (12) triangle ±20 rad, period 2 s, with/without friction compensation"),
+    ("a3-inertia", "paper 000 Fig. 12: eq. (13) inertia scaling, K_t ∈ {0 … 0.09}, 0.2 Nm on the link for 1 s"),
+    ("a4-blow", "paper 000 Fig. 13 / eq. (14): eq. (13) K_t = 0.03, a 0.3 Nm puff for 0.4 s; the link moves like a passive joint"),
+];
+
+/// One run of a scenario.
+pub struct Variant {
+    pub name: String,
+    pub cfg: LaunchConfig,
+    /// K_t of the variant (a3, a4).
+    pub kt: Option<f64>,
+}
+
+/// a3's torque-feedback gains.
+pub const A3_KT: [f64; 6] = [0.0, 0.01, 0.02, 0.03, 0.05, 0.09];
+/// a3's external torque window (s).
+pub const A3_PUSH: (f64, f64) = (0.5, 1.0);
+/// a4's puff window (s).
+pub const A4_PUFF: (f64, f64) = (1.0, 0.4);
+
+/// Turns off friction, noise, quantisation and sensor imperfections: the case where eq. (10)
+/// and (14) hold exactly.
+pub fn make_ideal(cfg: &mut LaunchConfig) {
+    cfg.plant.friction = false;
+    cfg.plant.torque_encoder = TorqueEncoderConfig::ideal();
+    cfg.sensor.encoder_counts_per_rev = u32::MAX;
+    cfg.sensor.te_incremental_resolution_nm = 1e-9;
+    cfg.sensor.te_absolute_resolution_nm = 1e-9;
+}
+
+/// The variants of scenario `name` on top of `base`.
+pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Variant>, String> {
+    let mut b = base.clone();
+    b.pipeline.clock = ClockMode::Sim;
+    b.estimator.observer_gain_per_s = 30.0;
+    b.controller.torque_feedback_gain = None;
+    b.controller.inertia_ratio = None;
+    if ideal {
+        make_ideal(&mut b);
+    }
+    let mut v = Vec::new();
+    let with = |mut c: LaunchConfig, f: &dyn Fn(&mut LaunchConfig)| {
+        f(&mut c);
+        c
+    };
+    match name {
+        "a1-step" => {
+            for (vn, comp) in [("comp", true), ("nocomp", false)] {
+                let cfg = with(b.clone(), &|c| {
+                    c.pipeline.duration_s = 4.0;
+                    c.controller.mode = ControllerMode::Position;
+                    c.controller.kp_nm_per_rad = 2.9e-3;
+                    c.controller.kd_nms_per_rad = 6.1e-4;
+                    c.controller.friction_compensation = comp;
+                    c.controller.reference =
+                        Reference::Step { initial_rad: 0.0, final_rad: 20.0 * std::f64::consts::PI, at_s: 0.1 };
+                });
+                v.push(Variant { name: vn.into(), cfg, kt: None });
+            }
+        }
+        "a2-triangle" => {
+            for (vn, comp) in [("comp", true), ("nocomp", false)] {
+                let cfg = with(b.clone(), &|c| {
+                    c.pipeline.duration_s = 6.0;
+                    c.controller.mode = ControllerMode::Position;
+                    c.controller.kp_nm_per_rad = 1.2e-1;
+                    c.controller.kd_nms_per_rad = 1.5e-4;
+                    c.controller.friction_compensation = comp;
+                    c.controller.reference = Reference::Triangle { amplitude_rad: 20.0, period_s: 2.0 };
+                });
+                v.push(Variant { name: vn.into(), cfg, kt: None });
+            }
+        }
+        "a3-inertia" => {
+            for kt in A3_KT {
+                let cfg = with(b.clone(), &|c| {
+                    c.pipeline.duration_s = A3_PUSH.0 + A3_PUSH.1 + 0.25;
+                    c.controller.mode = ControllerMode::Torque;
+                    c.controller.torque_feedback_gain = Some(kt);
+                    c.controller.reference = Reference::Constant { value_rad: 0.0 };
+                    c.plant.external_torque_nm = 0.2;
+                    c.plant.external_from_s = A3_PUSH.0;
+                    c.plant.external_for_s = A3_PUSH.1;
+                });
+                v.push(Variant { name: format!("kt{kt}"), cfg, kt: Some(kt) });
+            }
+        }
+        "a4-blow" => {
+            for (vn, kt, comp) in [("kt0.03", 0.03, true), ("kt0", 0.0, true), ("nocomp", 0.03, false)] {
+                let cfg = with(b.clone(), &|c| {
+                    c.pipeline.duration_s = 3.0;
+                    c.controller.mode = ControllerMode::Torque;
+                    c.controller.torque_feedback_gain = Some(kt);
+                    c.controller.friction_compensation = comp;
+                    c.controller.reference = Reference::Constant { value_rad: 50.0 };
+                    c.plant.initial_link_rad = 0.5;
+                    c.plant.external_torque_nm = 0.3;
+                    c.plant.external_from_s = A4_PUFF.0;
+                    c.plant.external_for_s = A4_PUFF.1;
+                });
+                v.push(Variant { name: vn.into(), cfg, kt: Some(kt) });
+            }
+        }
+        other => {
+            let names: Vec<&str> = SCENARIOS.iter().map(|s| s.0).collect();
+            return Err(format!("unknown scenario `{other}`; known: {}", names.join(", ")));
+        }
+    }
+    Ok(v)
+}
+
+/// A loaded `trace.csv`.
+pub struct Trace {
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<f64>>,
+}
+
+impl Trace {
+    pub fn load(path: &Path) -> Result<Trace, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut lines = text.lines();
+        let header: Vec<String> = lines.next().unwrap_or("").split(',').map(String::from).collect();
+        let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect()).collect();
+        Ok(Trace { header, rows })
+    }
+    pub fn col(&self, name: &str) -> Vec<f64> {
+        let i = self.header.iter().position(|h| h == name).unwrap_or(usize::MAX);
+        self.rows.iter().map(|r| r.get(i).copied().unwrap_or(f64::NAN)).collect()
+    }
+}
+
+/// Mean |ref − θ_m| over the last 0.1 s (motor rad).
+pub fn final_error_rad(t: &Trace) -> f64 {
+    let (r, th, ts) = (t.col("ref_rad"), t.col("theta_m_rad"), t.col("t_s"));
+    let end = ts.last().copied().unwrap_or(0.0);
+    let e: Vec<f64> = (0..ts.len()).filter(|&i| ts[i] >= end - 0.1).map(|i| (r[i] - th[i]).abs()).collect();
+    e.iter().sum::<f64>() / e.len().max(1) as f64
+}
+
+/// RMS of ref − θ_m over [from, to] s (motor rad).
+pub fn rms_error_rad(t: &Trace, from: f64, to: f64) -> f64 {
+    let (r, th, ts) = (t.col("ref_rad"), t.col("theta_m_rad"), t.col("t_s"));
+    let e: Vec<f64> = (0..ts.len()).filter(|&i| ts[i] >= from && ts[i] <= to).map(|i| r[i] - th[i]).collect();
+    (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt()
+}
+
+/// Least-squares J in `J·a = f` over the rows where `window` holds, with `a` the central
+/// difference of `w` (the acceleration). Returns NaN without excitation.
+fn fit_inertia(ts: &[f64], w: &[f64], f: &[f64], window: (f64, f64)) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for i in 1..ts.len().saturating_sub(1) {
+        if ts[i] < window.0 || ts[i] > window.1 {
+            continue;
+        }
+        let a = (w[i + 1] - w[i - 1]) / (ts[i + 1] - ts[i - 1]);
+        num += a * f[i];
+        den += a * a;
+    }
+    if den > 0.0 {
+        num / den
+    } else {
+        f64::NAN
+    }
+}
+
+/// Apparent motor inertia by eq. (9), `J̃_m θ̈_m = ũ_m − τ_t/N` with ũ_m = τ_g/N (eq. 11 with
+/// no PD): fitted over the push, skipping its first 50 ms transient.
+pub fn apparent_motor_inertia(t: &Trace, n: f64, window: (f64, f64)) -> f64 {
+    let (ts, w, tg, tt) = (t.col("t_s"), t.col("omega_m_rad_s"), t.col("tau_g_nm"), t.col("tau_t_meas_nm"));
+    let f: Vec<f64> = tg.iter().zip(&tt).map(|(g, t)| (g - t) / n).collect();
+    fit_inertia(&ts, &w, &f, window)
+}
+
+/// Apparent link-side inertia by eq. (14), `(J̃_m N² + J_L) θ̈_L = τ_ext`, over the puff.
+pub fn apparent_link_inertia(t: &Trace, window: (f64, f64)) -> f64 {
+    let (ts, w, e) = (t.col("t_s"), t.col("omega_l_rad_s"), t.col("tau_ext_nm"));
+    fit_inertia(&ts, &w, &e, window)
+}
+
+fn series(name: &str, xs: &[f64], ys: &[f64], style: SeriesStyle) -> Series {
+    Series { name: name.into(), xs: xs.to_vec(), ys: ys.to_vec(), style }
+}
+
+fn panel(title: &str, y: &str, series: Vec<Series>) -> Panel {
+    Panel { title: title.into(), x_label: "t [s]".into(), y_label: y.into(), series }
+}
+
+/// Summary and plot of a finished scenario.
+fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> (Value, Figure) {
+    let j = &runs[0].0.cfg.joint;
+    let n = j.gear_ratio;
+    let mut s = serde_json::Map::new();
+    let mut panels = Vec::new();
+    match name {
+        "a1-step" | "a2-triangle" => {
+            let mut pos = Vec::new();
+            let mut err = Vec::new();
+            for (v, t) in runs {
+                let ts = t.col("t_s");
+                let e: Vec<f64> = t.col("ref_rad").iter().zip(t.col("theta_m_rad")).map(|(r, th)| r - th).collect();
+                let fig = if name == "a1-step" {
+                    json!({"final_error_rad": final_error_rad(t)})
+                } else {
+                    json!({"rms_error_2_6s_rad": rms_error_rad(t, 2.0, 6.0)})
+                };
+                s.insert(v.name.clone(), fig);
+                if pos.is_empty() {
+                    pos.push(series("reference", &ts, &t.col("ref_rad"), SeriesStyle::Dashed));
+                }
+                pos.push(series(&v.name, &ts, &t.col("theta_m_rad"), SeriesStyle::Line));
+                err.push(series(&v.name, &ts, &e, SeriesStyle::Line));
+            }
+            let key = if name == "a1-step" { "final_error_rad" } else { "rms_error_2_6s_rad" };
+            let c = s["comp"][key].as_f64().unwrap_or(f64::NAN);
+            let nc = s["nocomp"][key].as_f64().unwrap_or(f64::NAN);
+            s.insert("nocomp_over_comp".into(), json!(nc / c));
+            panels.push(panel("motor angle", "theta_m [rad]", pos));
+            panels.push(panel("position error", "ref - theta_m [rad]", err));
+        }
+        "a3-inertia" => {
+            let mut rows = Vec::new();
+            let (mut des, mut act) = (Vec::new(), Vec::new());
+            let mut pos = Vec::new();
+            for (v, t) in runs {
+                let kt = v.kt.unwrap_or(0.0);
+                let jt = apparent_motor_inertia(t, n, (A3_PUSH.0 + 0.05, A3_PUSH.0 + A3_PUSH.1));
+                let ratio = jt / j.j_m_kgm2;
+                let desired = 1.0 / (1.0 + n * kt);
+                rows.push(json!({"kt": kt, "desired_ratio": desired, "identified_ratio": ratio,
+                                 "identified_j_m_kgm2": jt, "rel_error": (ratio - desired) / desired}));
+                des.push(desired);
+                act.push(ratio);
+                pos.push(series(&v.name, &t.col("t_s"), &t.col("theta_l_rad"), SeriesStyle::Line));
+            }
+            s.insert("variants".into(), Value::Array(rows));
+            panels.push(Panel {
+                title: "inertia scaling (eq. 9/10)".into(),
+                x_label: "desired J~m/Jm".into(),
+                y_label: "identified J~m/Jm".into(),
+                series: vec![
+                    series("identified", &des, &act, SeriesStyle::Points),
+                    series("desired", &des, &des, SeriesStyle::Dashed),
+                ],
+            });
+            panels.push(panel("link angle under 0.2 Nm", "theta_L [rad]", pos));
+        }
+        "a4-blow" => {
+            let mut pos = Vec::new();
+            let expect_for = |kt: f64| j.j_m_kgm2 / (1.0 + n * kt) * n * n + j.j_l_kgm2;
+            for (v, t) in runs {
+                let kt = v.kt.unwrap_or(0.0);
+                let th = t.col("theta_l_rad");
+                let start = th.first().copied().unwrap_or(0.0);
+                let moved = th.iter().map(|x| (x - start).abs()).fold(0.0, f64::max);
+                let japp = apparent_link_inertia(t, (A4_PUFF.0 + 0.02, A4_PUFF.0 + A4_PUFF.1));
+                s.insert(
+                    v.name.clone(),
+                    json!({"kt": kt, "friction_compensation": v.cfg.controller.friction_compensation,
+                           "max_link_displacement_rad": moved, "apparent_inertia_kgm2": japp,
+                           "passive_joint_inertia_kgm2": expect_for(kt), "rel_error": (japp - expect_for(kt)) / expect_for(kt)}),
+                );
+                pos.push(series(&v.name, &t.col("t_s"), &th, SeriesStyle::Line));
+            }
+            let t0 = &runs[0].1;
+            panels.push(panel("link angle (blown at 1.0 s)", "theta_L [rad]", pos));
+            panels.push(panel("external torque", "tau_ext [Nm]", vec![series("puff", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line)]));
+        }
+        _ => {}
+    }
+    let _ = dir;
+    let summary = json!({"scenario": name, "ideal": ideal, "results": Value::Object(s)});
+    let title = SCENARIOS.iter().find(|x| x.0 == name).map(|x| x.1).unwrap_or(name);
+    let cols = panels.len().max(1);
+    let fig = Figure { title: format!("{name}{}: {title}", if ideal { " (ideal)" } else { "" }), panels, grid: (1, cols), size_px: (640 * cols as u32, 480) };
+    (summary, fig)
+}
+
+/// Runs scenario `name`; returns the process exit code.
+pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
+    let vs = match variants(name, base, ideal) {
+        Ok(v) => v,
+        Err(e) => {
+            eprintln!("backdrive: {e}");
+            return crate::launch::exit::BAD_CONFIG;
+        }
+    };
+    let dir = out.join(name);
+    if let Err(e) = std::fs::create_dir_all(&dir) {
+        eprintln!("backdrive: {}: {e}", dir.display());
+        return crate::launch::exit::REFUSED;
+    }
+    let runs_dir: PathBuf = dir.join("runs");
+    let mut runs = Vec::new();
+    for v in vs {
+        if let Some(viol) = v.cfg.validate().into_iter().next() {
+            eprintln!("backdrive: scenario {name}/{}: {}: {}", v.name, viol.key, viol.message);
+            return crate::launch::exit::BAD_CONFIG;
+        }
+        eprintln!("backdrive: scenario {name}: variant {} ({} s simulated)", v.name, v.cfg.pipeline.duration_s);
+        let opts = RunOptions { out: runs_dir.clone(), config_label: format!("scenario {name}/{}", v.name), quiet: true };
+        let r = run_pipeline(v.cfg.clone(), &opts);
+        let Some(run_dir) = r.run_dir.filter(|_| r.code == 0) else {
+            eprintln!("backdrive: scenario {name}: variant {} failed (exit {})", v.name, r.code);
+            return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };
+        };
+        let csv = dir.join(format!("{}.csv", v.name));
+        if let Err(e) = std::fs::copy(run_dir.join("trace.csv"), &csv) {
+            eprintln!("backdrive: {}: {e}", csv.display());
+            return crate::launch::exit::PIPELINE_FAILED;
+        }
+        match Trace::load(&csv) {
+            Ok(t) => runs.push((v, t)),
+            Err(e) => {
+                eprintln!("backdrive: {e}");
+                return crate::launch::exit::PIPELINE_FAILED;
+            }
+        }
+    }
+    let (summary, fig) = summarise(name, &runs, ideal, &dir);
+    let _ = std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary).unwrap_or_default());
+    let png = dir.join(format!("{name}.png"));
+    match render_png(&fig, &png) {
+        Ok(o) if !o.text_rendered => eprintln!("backdrive: no font found: {} has no text", png.display()),
+        Ok(_) => {}
+        Err(e) => eprintln!("backdrive: plot {}: {e}", png.display()),
+    }
+    println!("{}", serde_json::to_string_pretty(&summary).unwrap_or_default());
+    println!("scenario {name}: {} ({}), summary.json, {}", dir.display(), runs.len(), png.display());
+    crate::launch::exit::OK
+}
