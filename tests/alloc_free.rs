@@ -21,8 +21,7 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     let mut plant = plant::process::LoopbackPlant::from_config(&cfg);
     let mut sup = plant::process::CommandSupervisor::new(cfg.plant.watchdog_cycles);
     let mut sensor = sensor_reader::SensorReader::new(cfg.sensor.clone());
-    let mut est =
-        estimator::EstimatorStage::new(estimator::DifferenceEstimator::new(100.0), period_s, 1);
+    let mut est = estimator::EstimatorStage::new(estimator::DifferenceEstimator::new(100.0), period_s, 1);
     let mut ctl = controller::ControllerStage::new(
         controller::PdGravity::from_config(&cfg.controller, &cfg.joint),
         &cfg.controller,
@@ -61,11 +60,7 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     let before = thread_allocations();
     run(100, 10_100);
     let after = thread_allocations();
-    assert_eq!(
-        after - before,
-        0,
-        "allocations in 10 000 cycles of stage code"
-    );
+    assert_eq!(after - before, 0, "allocations in 10 000 cycles of stage code");
     // and the joint really moved: the loop was not optimised into nothing
     assert!(cmd.header.cycle == 10_100);
 }

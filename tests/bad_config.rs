@@ -8,15 +8,9 @@ fn refuse(name: &str, replace: &[(&str, &str)], extra: &str, key: &str, line_hin
     let (o, run) = launch(&cfg, &dir.join("out"), &[]);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(2), "{name}: {t}");
-    assert!(
-        t.contains(&format!("key `{key}`")),
-        "{name}: message must name `{key}`: {t}"
-    );
+    assert!(t.contains(&format!("key `{key}`")), "{name}: message must name `{key}`: {t}");
     if let Some(l) = line_hint {
-        assert!(
-            t.contains(l),
-            "{name}: message must give the line ({l}): {t}"
-        );
+        assert!(t.contains(l), "{name}: message must give the line ({l}): {t}");
     }
     assert!(run.is_none(), "{name}: nothing may start");
     let _ = std::fs::remove_dir_all(&dir);
@@ -24,11 +18,7 @@ fn refuse(name: &str, replace: &[(&str, &str)], extra: &str, key: &str, line_hin
 
 fn line_of(needle: &str) -> String {
     let text = std::fs::read_to_string(root().join("launch.toml")).unwrap();
-    let n = text
-        .lines()
-        .position(|l| l.starts_with(needle))
-        .expect(needle)
-        + 1;
+    let n = text.lines().position(|l| l.starts_with(needle)).expect(needle) + 1;
     format!("launch.toml:{n}:")
 }
 
@@ -45,23 +35,14 @@ fn wrong_type() {
 
 #[test]
 fn unknown_key() {
-    refuse(
-        "unknown-key",
-        &[("substeps = 20", "substeps = 20\nsubstep_count = 3")],
-        "",
-        "plant.substep_count",
-        None,
-    );
+    refuse("unknown-key", &[("substeps = 20", "substeps = 20\nsubstep_count = 3")], "", "plant.substep_count", None);
 }
 
 #[test]
 fn core_that_does_not_exist() {
     refuse(
         "bad-core",
-        &[(
-            "[stages.estimator]\ncore = 1",
-            "[stages.estimator]\ncore = 64",
-        )],
+        &[("[stages.estimator]\ncore = 1", "[stages.estimator]\ncore = 64")],
         "",
         "stages.estimator.core",
         None,

@@ -5,13 +5,7 @@ use backdrive_e2e::*;
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
-const STAGES: [&str; 5] = [
-    "plant",
-    "sensor-reader",
-    "estimator",
-    "controller",
-    "actuator-writer",
-];
+const STAGES: [&str; 5] = ["plant", "sensor-reader", "estimator", "controller", "actuator-writer"];
 
 #[test]
 fn smoke_five_processes_full_histograms_and_a_complete_report() {
@@ -42,47 +36,29 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     for s in STAGES {
         let st = &rep["stages"][s];
         pids.insert(st["pid"].as_u64().unwrap());
-        for fig in [
-            "wakeup_latency_ns",
-            "period_jitter_ns",
-            "compute_ns",
-            "response_ns",
-        ] {
+        for fig in ["wakeup_latency_ns", "period_jitter_ns", "compute_ns", "response_ns"] {
             for q in ["count", "min", "p50", "p90", "p99", "p999", "p9999", "max"] {
                 assert!(st[fig].get(q).is_some(), "{s}.{fig}.{q}");
             }
         }
         // Cycle numbers are continuous apart from counted misses: every release in the run
         // is either a recorded wake-up or a counted missed release.
-        let n = st["wakeup_latency_ns"]["count"].as_u64().unwrap()
-            + st["missed_releases"].as_u64().unwrap();
-        assert!(
-            (n as f64) > 0.9 * expected && (n as f64) < 1.1 * expected,
-            "{s}: {n} releases for {expected}"
-        );
+        let n = st["wakeup_latency_ns"]["count"].as_u64().unwrap() + st["missed_releases"].as_u64().unwrap();
+        assert!((n as f64) > 0.9 * expected && (n as f64) < 1.1 * expected, "{s}: {n} releases for {expected}");
         let a = &st["alloc"];
         assert_eq!(a["brk_growth_bytes"], 0, "{s}: {a}");
         assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{s}: {a}");
-        assert!(run
-            .join("hgrm")
-            .join(format!("{s}.wakeup_latency.hgrm"))
-            .exists());
+        assert!(run.join("hgrm").join(format!("{s}.wakeup_latency.hgrm")).exists());
     }
     assert_eq!(pids.len(), 5, "five distinct processes");
     assert!(!pids.contains(&(std::process::id() as u64)));
     assert!(rep["end_to_end_ns"]["count"].as_u64().unwrap() > 0);
-    assert!(run
-        .join("hgrm")
-        .join("actuator-writer.end_to_end.hgrm")
-        .exists());
+    assert!(run.join("hgrm").join("actuator-writer.end_to_end.hgrm").exists());
     // trace.csv: one row per plant cycle, written by the recorder.
     let (h, rows) = trace(&run);
     assert_eq!(rows.len() as u64, rep["cycles"].as_u64().unwrap());
     let cyc = col(&h, "cycle");
-    assert!(
-        rows.windows(2).all(|w| w[1][cyc] == w[0][cyc] + 1.0),
-        "trace rows are continuous"
-    );
+    assert!(rows.windows(2).all(|w| w[1][cyc] == w[0][cyc] + 1.0), "trace rows are continuous");
     for f in ["host.txt", "host.json", "launch.toml", "iceoryx2.toml"] {
         assert!(run.join(f).exists(), "{f}");
     }
@@ -96,13 +72,7 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
 /// non-zero, and the plant ends with the motor command at zero.
 #[test]
 fn kill_9_of_any_child_stops_the_pipeline_safely() {
-    for victim in [
-        "sensor-reader",
-        "estimator",
-        "controller",
-        "actuator-writer",
-        "recorder",
-    ] {
+    for victim in ["sensor-reader", "estimator", "controller", "actuator-writer", "recorder"] {
         let dir = tmpdir(&format!("kill-{victim}"));
         let cfg = config(&dir, &[], "");
         let out = dir.join("out");
@@ -132,16 +102,9 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
         let o = child.wait_with_output().unwrap();
         let t = text(&o);
         assert_eq!(o.status.code(), Some(1), "{victim}: {t}");
-        assert!(
-            t.contains(&format!("{victim} (pid {pid}) died: killed by signal 9")),
-            "{victim}: {t}"
-        );
+        assert!(t.contains(&format!("{victim} (pid {pid}) died: killed by signal 9")), "{victim}: {t}");
         let rep = report(&run_dir(&out).unwrap());
-        assert_eq!(
-            rep["plant"]["final_applied_nm"], 0.0,
-            "{victim}: the motor must end undriven: {}",
-            rep["plant"]
-        );
+        assert_eq!(rep["plant"]["final_applied_nm"], 0.0, "{victim}: the motor must end undriven: {}", rep["plant"]);
         assert!(rep["failure"].as_str().unwrap().contains(victim));
         let _ = std::fs::remove_dir_all(&dir);
     }

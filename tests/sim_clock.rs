@@ -26,10 +26,7 @@ fn step_reference_moves_the_link_to_the_target_and_runs_are_byte_identical() {
         let last = rows.last().unwrap();
         let target_l = std::f64::consts::TAU / 100.0;
         let theta_l = last[col(&h, "theta_l_rad")];
-        assert!(
-            (theta_l - target_l).abs() < 4e-3,
-            "link at {theta_l}, target {target_l}"
-        );
+        assert!((theta_l - target_l).abs() < 4e-3, "link at {theta_l}, target {target_l}");
         assert!(last[col(&h, "omega_m_rad_s")].abs() < 0.5, "settled");
         // before the step at 0.1 s the joint holds still under gravity compensation
         let before = &rows[150];
@@ -39,10 +36,7 @@ fn step_reference_moves_the_link_to_the_target_and_runs_are_byte_identical() {
         assert_eq!(rep["plant_observed_misses"], 0, "lock-step never misses");
         traces.push(std::fs::read(run.join("trace.csv")).unwrap());
     }
-    assert!(
-        traces[0] == traces[1],
-        "two sim runs must give byte-identical trace.csv"
-    );
+    assert!(traces[0] == traces[1], "two sim runs must give byte-identical trace.csv");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -55,19 +49,12 @@ fn allocations_per_cycle_are_bounded_and_the_heap_never_grows() {
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let rep = report(&run.unwrap());
-    for (stage, publishes) in [
-        ("plant", 2),
-        ("sensor-reader", 1),
-        ("estimator", 1),
-        ("controller", 1),
-        ("actuator-writer", 1),
-    ] {
+    for (stage, publishes) in
+        [("plant", 2), ("sensor-reader", 1), ("estimator", 1), ("controller", 1), ("actuator-writer", 1)]
+    {
         let a = &rep["stages"][stage]["alloc"];
         assert!(a["cycles"].as_u64().unwrap() >= 1900, "{stage}: {a}");
-        assert!(
-            a["max_per_cycle"].as_u64().unwrap() <= publishes,
-            "{stage}: {a}"
-        );
+        assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes, "{stage}: {a}");
         assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
         assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
         assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");

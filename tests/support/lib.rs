@@ -69,12 +69,8 @@ pub fn launch(cfg: &Path, out: &Path, args: &[&str]) -> (Output, Option<PathBuf>
 
 /// The (single) run folder under `out`.
 pub fn run_dir(out: &Path) -> Option<PathBuf> {
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(out)
-        .ok()?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
+    let mut dirs: Vec<PathBuf> =
+        std::fs::read_dir(out).ok()?.flatten().map(|e| e.path()).filter(|p| p.is_dir()).collect();
     dirs.sort();
     dirs.pop()
 }
@@ -89,23 +85,14 @@ pub fn trace(run: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     let s = std::fs::read_to_string(run.join("trace.csv")).expect("trace.csv");
     let mut lines = s.lines();
     let header = lines.next().unwrap().split(',').map(String::from).collect();
-    let rows = lines
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect();
+    let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
     (header, rows)
 }
 
 pub fn col(header: &[String], name: &str) -> usize {
-    header
-        .iter()
-        .position(|h| h == name)
-        .unwrap_or_else(|| panic!("no column {name}"))
+    header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"))
 }
 
 pub fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }

@@ -19,11 +19,7 @@ pub struct ActuatorWriter {
 
 impl ActuatorWriter {
     pub fn new(cfg: ActuatorConfig) -> Self {
-        ActuatorWriter {
-            cfg,
-            bad_cycles: 0,
-            last: Command::default(),
-        }
+        ActuatorWriter { cfg, bad_cycles: 0, last: Command::default() }
     }
 
     /// The command to write this cycle.
@@ -70,13 +66,7 @@ impl Stage for ActuatorWriter {
     const IN_TOPIC: &'static str = topic::COMMAND;
     const OUT_TOPIC: &'static str = topic::ACTUATOR;
 
-    fn cycle(
-        &mut self,
-        _k: u64,
-        input: Option<&Command>,
-        fresh: bool,
-        c: &mut Counters,
-    ) -> Command {
+    fn cycle(&mut self, _k: u64, input: Option<&Command>, fresh: bool, c: &mut Counters) -> Command {
         self.step(input, fresh, c)
     }
 
@@ -103,10 +93,7 @@ mod tests {
     use super::*;
 
     fn cmd(tau: f64) -> Command {
-        let mut c = Command {
-            tau_m_nm: tau,
-            ..Default::default()
-        };
+        let mut c = Command { tau_m_nm: tau, ..Default::default() };
         c.header.flags = flags::VALID;
         c
     }
@@ -134,10 +121,7 @@ mod tests {
 
     #[test]
     fn lost_commands_hold_then_zero_and_stop_is_zero() {
-        let mut a = ActuatorWriter::new(ActuatorConfig {
-            max_stale_cycles: 2,
-            ..Default::default()
-        });
+        let mut a = ActuatorWriter::new(ActuatorConfig { max_stale_cycles: 2, ..Default::default() });
         let mut c = Counters::default();
         a.step(Some(&cmd(0.4)), true, &mut c);
         assert_eq!(a.step(Some(&cmd(0.4)), false, &mut c).tau_m_nm, 0.4);

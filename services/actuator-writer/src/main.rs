@@ -3,8 +3,5 @@
 static ALLOC: backdrive_rt::alloc::RtAllocator = backdrive_rt::alloc::RtAllocator;
 
 fn main() {
-    backdrive_rt::child::main_of(
-        backdrive_types::StageId::ActuatorWriter,
-        actuator_writer::run,
-    )
+    backdrive_rt::child::main_of(backdrive_types::StageId::ActuatorWriter, actuator_writer::run)
 }

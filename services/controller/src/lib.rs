@@ -102,7 +102,8 @@ pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, Str
         };
         let m = loop_model(cfg);
         p.kt = torque_control::validate_ratio(ratio, &m, &p).map_err(|e| {
-            let key = if c.inertia_ratio.is_some() { "controller.inertia_ratio" } else { "controller.torque_feedback_gain" };
+            let key =
+                if c.inertia_ratio.is_some() { "controller.inertia_ratio" } else { "controller.torque_feedback_gain" };
             format!("{key}: {e}")
         })?;
     }
@@ -160,13 +161,7 @@ impl<C: JointController> ControllerStage<C> {
     }
 
     /// One cycle for cycle number `k` (t = k·P).
-    pub fn step(
-        &mut self,
-        k: u64,
-        input: Option<&Estimate>,
-        fresh: bool,
-        c: &mut Counters,
-    ) -> Command {
+    pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         let ref_rad = self.reference.at(k as f64 * self.period_s);
         match input {
             Some(e) if fresh && e.header.is_valid() => {
@@ -223,13 +218,7 @@ impl<C: JointController> Stage for ControllerStage<C> {
     const IN_TOPIC: &'static str = topic::ESTIMATE;
     const OUT_TOPIC: &'static str = topic::COMMAND;
 
-    fn cycle(
-        &mut self,
-        k: u64,
-        input: Option<&Estimate>,
-        fresh: bool,
-        c: &mut Counters,
-    ) -> Command {
+    fn cycle(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         self.step(k, input, fresh, c)
     }
 }

@@ -161,16 +161,8 @@ impl TorqueEncoderFusion {
     pub fn new(p: FusionParams, map: Option<TorqueOffsetMap>) -> Self {
         let deadband_nm = nonneg(p.deadband_nm);
         let half_abs = 0.5 * nonneg(p.abs_resolution_nm);
-        let release_nm = if half_abs > 0.0 {
-            half_abs.min(0.5 * deadband_nm)
-        } else {
-            0.5 * deadband_nm
-        };
-        let disagreement_nm = if p.disagreement_nm.is_nan() {
-            f64::INFINITY
-        } else {
-            p.disagreement_nm.abs()
-        };
+        let release_nm = if half_abs > 0.0 { half_abs.min(0.5 * deadband_nm) } else { 0.5 * deadband_nm };
+        let disagreement_nm = if p.disagreement_nm.is_nan() { f64::INFINITY } else { p.disagreement_nm.abs() };
         TorqueEncoderFusion {
             p,
             map,
@@ -197,13 +189,7 @@ impl TorqueEncoderFusion {
     /// One control cycle: incremental torque (counts × q_inc, unknown zero), absolute torque
     /// (true zero), link angle, time since the previous update. Returns the fused joint torque
     /// and the status.
-    pub fn update(
-        &mut self,
-        tau_inc_nm: f64,
-        tau_abs_nm: f64,
-        theta_l_rad: f64,
-        dt_s: f64,
-    ) -> (f64, FusionStatus) {
+    pub fn update(&mut self, tau_inc_nm: f64, tau_abs_nm: f64, theta_l_rad: f64, dt_s: f64) -> (f64, FusionStatus) {
         if theta_l_rad.is_finite() {
             self.last_theta_rad = theta_l_rad;
         }
@@ -217,11 +203,7 @@ impl TorqueEncoderFusion {
         }
         self.status.held = false;
         self.cycles = self.cycles.saturating_add(1);
-        let dt = if dt_s.is_finite() && dt_s > 0.0 {
-            dt_s.min(MAX_DT_S)
-        } else {
-            0.0
-        };
+        let dt = if dt_s.is_finite() && dt_s > 0.0 { dt_s.min(MAX_DT_S) } else { 0.0 };
 
         if !self.status.ready {
             self.startup_sum_nm += tau_abs_nm - tau_inc_nm;
@@ -233,11 +215,7 @@ impl TorqueEncoderFusion {
             }
         } else {
             let r = tau_abs_nm - (tau_inc_nm + self.zero_nm);
-            let alpha = if self.time_constant_s > 0.0 {
-                dt / (self.time_constant_s + dt)
-            } else {
-                1.0
-            };
+            let alpha = if self.time_constant_s > 0.0 { dt / (self.time_constant_s + dt) } else { 1.0 };
             self.residual_f_nm += alpha * (r - self.residual_f_nm);
 
             let mag = self.residual_f_nm.abs();
@@ -312,9 +290,8 @@ impl TorqueEncoderFusion {
     /// total, cycles, start-up sum, start-up count, disagreement count, flags]`, flags =
     /// ready·1 + correcting·2 + disagree·4. The map and parameters are not included.
     pub fn snapshot(&self) -> [f64; 8] {
-        let flags = u8::from(self.status.ready)
-            | u8::from(self.status.correcting) << 1
-            | u8::from(self.status.disagree) << 2;
+        let flags =
+            u8::from(self.status.ready) | u8::from(self.status.correcting) << 1 | u8::from(self.status.disagree) << 2;
         [
             self.zero_nm,
             self.residual_f_nm,
@@ -345,12 +322,8 @@ impl TorqueEncoderFusion {
         self.startup_n = count(s[5]).min(f64::from(u32::MAX)) as u32;
         self.disagree_count = count(s[6]).min(f64::from(u32::MAX)) as u32;
         let flags = count(s[7]).min(7.0) as u8;
-        self.status = FusionStatus {
-            ready: flags & 1 != 0,
-            correcting: flags & 2 != 0,
-            disagree: flags & 4 != 0,
-            held: false,
-        };
+        self.status =
+            FusionStatus { ready: flags & 1 != 0, correcting: flags & 2 != 0, disagree: flags & 4 != 0, held: false };
         if !self.status.ready && self.startup_n > 0 {
             self.zero_nm = self.startup_sum_nm / f64::from(self.startup_n);
         }
@@ -378,15 +351,11 @@ pub struct TorqueOffsetMap {
 fn check_joint_id(joint: &str) -> Result<(), String> {
     let ok = !joint.is_empty()
         && joint.len() <= 64
-        && joint
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'));
+        && joint.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'));
     if ok {
         Ok(())
     } else {
-        Err(format!(
-            "torque-offset map: invalid joint id {joint:?} (1-64 of [A-Za-z0-9_.-])"
-        ))
+        Err(format!("torque-offset map: invalid joint id {joint:?} (1-64 of [A-Za-z0-9_.-])"))
     }
 }
 
@@ -412,9 +381,7 @@ impl TorqueOffsetMap {
         }
         for (i, &(th, off)) in points.iter().enumerate() {
             if !th.is_finite() || !off.is_finite() {
-                return Err(format!(
-                    "torque-offset map for joint '{joint}': point {i} is not finite ({th}, {off})"
-                ));
+                return Err(format!("torque-offset map for joint '{joint}': point {i} is not finite ({th}, {off})"));
             }
             if i > 0 && th <= points[i - 1].0 {
                 return Err(format!(
@@ -424,18 +391,12 @@ impl TorqueOffsetMap {
                 ));
             }
         }
-        Ok(TorqueOffsetMap {
-            joint: joint.to_string(),
-            points,
-        })
+        Ok(TorqueOffsetMap { joint: joint.to_string(), points })
     }
 
     /// Parses the text format; refuses a map made for another joint than `expected_joint`.
     pub fn parse(text: &str, expected_joint: &str) -> Result<Self, String> {
-        let mut lines = text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty());
+        let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
         let (_, header) = lines.next().ok_or("torque-offset map: empty text")?;
         let header = header.trim();
         let rest = header.strip_prefix(MAP_HEADER_PREFIX).ok_or_else(|| {
@@ -456,15 +417,12 @@ impl TorqueOffsetMap {
             match tok.split_once('=') {
                 Some(("joint", v)) if joint.is_none() => joint = Some(v),
                 Some(("points", v)) if n_points.is_none() => {
-                    n_points = Some(v.parse::<usize>().map_err(|_| {
-                        format!("torque-offset map: invalid points count {v:?} in header")
-                    })?)
+                    n_points = Some(
+                        v.parse::<usize>()
+                            .map_err(|_| format!("torque-offset map: invalid points count {v:?} in header"))?,
+                    )
                 }
-                _ => {
-                    return Err(format!(
-                        "torque-offset map: unexpected header field {tok:?}"
-                    ))
-                }
+                _ => return Err(format!("torque-offset map: unexpected header field {tok:?}")),
             }
         }
         let joint = joint.ok_or("torque-offset map: header has no joint=<id>")?;
@@ -477,9 +435,7 @@ impl TorqueOffsetMap {
         }
         let n_points = n_points.ok_or("torque-offset map: header has no points=<n>")?;
         if n_points == 0 || n_points > MAX_MAP_POINTS {
-            return Err(format!(
-                "torque-offset map: points={n_points} in header, expected 1..={MAX_MAP_POINTS}"
-            ));
+            return Err(format!("torque-offset map: points={n_points} in header, expected 1..={MAX_MAP_POINTS}"));
         }
         let mut points = Vec::with_capacity(n_points);
         for (i, line) in lines {
@@ -487,9 +443,9 @@ impl TorqueOffsetMap {
             if line.starts_with('#') || (points.is_empty() && line == MAP_COLUMNS) {
                 continue;
             }
-            let parsed = line.split_once(',').and_then(|(a, b)| {
-                Some((a.trim().parse::<f64>().ok()?, b.trim().parse::<f64>().ok()?))
-            });
+            let parsed = line
+                .split_once(',')
+                .and_then(|(a, b)| Some((a.trim().parse::<f64>().ok()?, b.trim().parse::<f64>().ok()?)));
             let Some(pt) = parsed else {
                 return Err(format!(
                     "torque-offset map: line {}: expected '<theta_l_rad>,<offset_nm>', got {line:?}",
@@ -497,36 +453,26 @@ impl TorqueOffsetMap {
                 ));
             };
             if points.len() == n_points {
-                return Err(format!(
-                    "torque-offset map: more data lines than points={n_points} (line {})",
-                    i + 1
-                ));
+                return Err(format!("torque-offset map: more data lines than points={n_points} (line {})", i + 1));
             }
             points.push(pt);
         }
         if points.len() != n_points {
-            return Err(format!(
-                "torque-offset map: header says points={n_points}, found {} data lines",
-                points.len()
-            ));
+            return Err(format!("torque-offset map: header says points={n_points}, found {} data lines", points.len()));
         }
         Self::from_points(joint, points)
     }
 
     /// Reads and parses a map file (see [`parse`](Self::parse)).
     pub fn load_file(path: &std::path::Path, expected_joint: &str) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| format!("torque-offset map {}: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path).map_err(|e| format!("torque-offset map {}: {e}", path.display()))?;
         Self::parse(&text, expected_joint).map_err(|e| format!("{}: {e}", path.display()))
     }
 
     /// The text format; parses back to an identical map.
     pub fn to_text(&self) -> String {
-        let mut s = format!(
-            "{MAP_HEADER_PREFIX} {MAP_FORMAT_VERSION} joint={} points={}\n",
-            self.joint,
-            self.points.len()
-        );
+        let mut s =
+            format!("{MAP_HEADER_PREFIX} {MAP_FORMAT_VERSION} joint={} points={}\n", self.joint, self.points.len());
         for &(th, off) in &self.points {
             s.push_str(&fmt_f64(th));
             s.push(',');
@@ -576,9 +522,7 @@ impl TorqueOffsetMap {
     pub fn fit(joint: &str, samples: &[(f64, f64, f64)], bins: usize) -> Result<Self, String> {
         check_joint_id(joint)?;
         if samples.is_empty() {
-            return Err(format!(
-                "torque-offset map fit for joint '{joint}': no samples"
-            ));
+            return Err(format!("torque-offset map fit for joint '{joint}': no samples"));
         }
         if bins == 0 || bins > MAX_MAP_POINTS {
             return Err(format!(
@@ -600,11 +544,7 @@ impl TorqueOffsetMap {
         // (Σθ, Σoffset, n) per bin.
         let mut acc = vec![(0.0f64, 0.0f64, 0u64); bins];
         for &(th, meas, ideal) in samples {
-            let k = if width > 0.0 {
-                (((th - lo) / width) as usize).min(bins - 1)
-            } else {
-                0
-            };
+            let k = if width > 0.0 { (((th - lo) / width) as usize).min(bins - 1) } else { 0 };
             acc[k].0 += th;
             acc[k].1 += meas - ideal;
             acc[k].2 += 1;
@@ -645,30 +585,18 @@ mod tests {
 
     impl Rig {
         fn new(te: TorqueEncoderParams, fp: FusionParams, map: Option<TorqueOffsetMap>) -> Self {
-            Rig {
-                te: TorqueEncoder::new(te),
-                fusion: TorqueEncoderFusion::new(fp, map),
-                t: 0.0,
-            }
+            Rig { te: TorqueEncoder::new(te), fusion: TorqueEncoderFusion::new(fp, map), t: 0.0 }
         }
 
         fn with_seed(seed: u64) -> Self {
-            Self::new(
-                TorqueEncoderParams {
-                    seed,
-                    ..Default::default()
-                },
-                Default::default(),
-                None,
-            )
+            Self::new(TorqueEncoderParams { seed, ..Default::default() }, Default::default(), None)
         }
 
         /// Returns (fused torque, status).
         fn step(&mut self, tau: f64, theta: f64) -> (f64, FusionStatus) {
             let (inc, abs) = self.te.sample(tau, theta, self.t);
             self.t += DT;
-            self.fusion
-                .update(inc as f64 * Q_INC, abs as f64 * Q_ABS, theta, DT)
+            self.fusion.update(inc as f64 * Q_INC, abs as f64 * Q_ABS, theta, DT)
         }
 
         /// The zero the fusion should find, Nm.
@@ -687,10 +615,7 @@ mod tests {
                     assert_eq!(st.ready, k == 199, "ready at cycle {k}");
                 }
                 let err = rig.fusion.zero_nm() - rig.true_zero();
-                assert!(
-                    err.abs() < Q_ABS,
-                    "load {load} seed {seed}: zero error {err}"
-                );
+                assert!(err.abs() < Q_ABS, "load {load} seed {seed}: zero error {err}");
             }
         }
     }
@@ -698,10 +623,7 @@ mod tests {
     #[test]
     fn fused_output_has_incremental_resolution_and_true_zero_after_startup() {
         let mut rig = Rig::new(
-            TorqueEncoderParams {
-                random_incremental_zero: true,
-                ..TorqueEncoderParams::ideal()
-            },
+            TorqueEncoderParams { random_incremental_zero: true, ..TorqueEncoderParams::ideal() },
             FusionParams::default(),
             None,
         );
@@ -737,10 +659,7 @@ mod tests {
         assert!((drift - 4.0).abs() < 1e-6, "{drift}");
         assert!(corrected);
         // Uncorrected, the error would be 4 Nm; the correction keeps it near the deadband.
-        assert!(
-            max_err < 2.0 + err0.abs(),
-            "max error {max_err} with 4 Nm of drift"
-        );
+        assert!(max_err < 2.0 + err0.abs(), "max error {max_err} with 4 Nm of drift");
         rig.te.inject_incremental_drift_nm_per_s(0.0);
         let mut max_after = 0.0f64;
         for k in 0..40_000 {
@@ -779,26 +698,18 @@ mod tests {
             }
             if first_correction.is_some() && !st.correcting && done.is_none() {
                 done = Some(k);
-                assert!(
-                    (out - truth).abs() < 0.5,
-                    "after the correction: {}",
-                    out - truth
-                );
+                assert!((out - truth).abs() < 0.5, "after the correction: {}", out - truth);
             }
         }
         let (start, end) = (first_correction.unwrap(), done.unwrap());
         // 6.3 Nm at ≤ 0.5 Nm/s takes at least 12.6 s minus the deadband's share.
-        let min_cycles =
-            ((100.0 * Q_INC - fp.deadband_nm) / fp.max_correction_nm_per_s / DT) as usize;
+        let min_cycles = ((100.0 * Q_INC - fp.deadband_nm) / fp.max_correction_nm_per_s / DT) as usize;
         assert!(end - start >= min_cycles, "{start}..{end}");
         assert!(end < 2000 + 40_000, "{end}");
         let total = rig.fusion.correction_total_nm();
         assert!((total + 100.0 * Q_INC).abs() < 0.4, "{total}");
         let err_after = rig.step(0.0, 0.0).0 - truth;
-        assert!(
-            err_after.abs() < err_before.abs() + 0.3,
-            "{err_before} {err_after}"
-        );
+        assert!(err_after.abs() < err_before.abs() + 0.3, "{err_before} {err_after}");
     }
 
     #[test]
@@ -821,14 +732,10 @@ mod tests {
         let at = flagged_at.expect("never flagged");
         // The filtered residual needs T·ln 2 ≈ 0.7 s to pass 5 Nm of a 10 Nm step, then
         // disagreement_cycles more: stated bound 2·T + disagreement_cycles.
-        let bound =
-            (2.0 * fp.residual_time_constant_s / DT) as usize + fp.disagreement_cycles as usize;
+        let bound = (2.0 * fp.residual_time_constant_s / DT) as usize + fp.disagreement_cycles as usize;
         assert!(at > fp.disagreement_cycles as usize, "{at}");
         assert!(at <= bound, "flagged after {at} cycles, bound {bound}");
-        assert!(
-            flagged_cycles > 4000,
-            "flag held only {flagged_cycles} cycles"
-        );
+        assert!(flagged_cycles > 4000, "flag held only {flagged_cycles} cycles");
     }
 
     #[test]
@@ -855,11 +762,7 @@ mod tests {
                     };
                 let (out, st) = rig.step(tau, 0.0);
                 assert!(!st.disagree, "seed {seed} cycle {k}");
-                assert!(
-                    !st.correcting,
-                    "seed {seed} cycle {k}: r_f {}",
-                    rig.fusion.filtered_residual_nm()
-                );
+                assert!(!st.correcting, "seed {seed} cycle {k}: r_f {}", rig.fusion.filtered_residual_nm());
                 max_r = max_r.max(rig.fusion.filtered_residual_nm().abs());
                 max_err = max_err.max((out - tau - rig.te.angle_offset_nm(0.0)).abs());
             }
@@ -874,10 +777,7 @@ mod tests {
         let pts = vec![(-1.0, 0.5), (0.0, -0.25), (0.1, 1.0 / 3.0), (2.0, 1e-7)];
         let m = TorqueOffsetMap::from_points("A", pts.clone()).unwrap();
         let text = m.to_text();
-        assert!(
-            text.starts_with("# backdrive torque-offset map v1 joint=A points=4\n"),
-            "{text}"
-        );
+        assert!(text.starts_with("# backdrive torque-offset map v1 joint=A points=4\n"), "{text}");
         let back = TorqueOffsetMap::parse(&text, "A").unwrap();
         assert_eq!(back, m);
         assert_eq!(back.points(), &pts[..]);
@@ -909,10 +809,7 @@ mod tests {
             "# backdrive torque-offset map v1 joint=A points=0\n",
             "# backdrive torque-offset map v1 joint=A points=1 extra=1\n0,0\n",
         ] {
-            assert!(
-                TorqueOffsetMap::parse(bad, "A").is_err(),
-                "accepted {bad:?}"
-            );
+            assert!(TorqueOffsetMap::parse(bad, "A").is_err(), "accepted {bad:?}");
         }
         assert!(TorqueOffsetMap::from_points("a b", vec![(0.0, 0.0)]).is_err());
     }
@@ -1006,16 +903,7 @@ mod tests {
             assert_eq!(c.update(i, ab, 0.1, DT), d.update(i, ab, 0.1, DT));
         }
         // Garbage snapshots are accepted without panicking.
-        d.restore(&[
-            f64::NAN,
-            f64::INFINITY,
-            -1.0,
-            -5.0,
-            f64::NAN,
-            1e30,
-            1e30,
-            99.0,
-        ]);
+        d.restore(&[f64::NAN, f64::INFINITY, -1.0, -5.0, f64::NAN, 1e30, 1e30, 99.0]);
         let (out, _) = d.update(1.0, 1.0, 0.0, DT);
         assert!(out.is_finite());
     }

@@ -88,7 +88,11 @@ impl JointAEstimator {
             None
         };
         let observer = if e.friction_observer {
-            let p = FrictionObserverParams { l_per_s: e.observer_gain_per_s, j_m_kgm2: j.j_m_kgm2, gear_ratio: j.gear_ratio };
+            let p = FrictionObserverParams {
+                l_per_s: e.observer_gain_per_s,
+                j_m_kgm2: j.j_m_kgm2,
+                gear_ratio: j.gear_ratio,
+            };
             p.validate(cfg.period_ns() as f64 * 1e-9)?;
             Some(FrictionObserver::new(p))
         } else {

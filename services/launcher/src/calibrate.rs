@@ -26,7 +26,8 @@ pub fn sweep_config(base: &LaunchConfig, sweep_s: f64, amplitude_rad: f64) -> La
     c.controller.mode = ControllerMode::Position;
     c.controller.torque_feedback_gain = None;
     c.controller.inertia_ratio = None;
-    c.controller.reference = Reference::Triangle { amplitude_rad: amplitude_rad * c.joint.gear_ratio, period_s: sweep_s };
+    c.controller.reference =
+        Reference::Triangle { amplitude_rad: amplitude_rad * c.joint.gear_ratio, period_s: sweep_s };
     c
 }
 
@@ -52,7 +53,10 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     }
     eprintln!("backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)");
     let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
-    let r = run_pipeline(cfg.clone(), &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true });
+    let r = run_pipeline(
+        cfg.clone(),
+        &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true },
+    );
     let Some(dir) = r.run_dir.filter(|_| r.code == 0) else {
         eprintln!("backdrive: the calibration sweep failed (exit {})", r.code);
         return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };

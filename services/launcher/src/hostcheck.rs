@@ -116,9 +116,7 @@ impl HostReport {
 
     /// True if any check is `Fail` or `Warn`.
     pub fn untuned(&self) -> bool {
-        self.checks
-            .iter()
-            .any(|c| matches!(c.status, Status::Fail | Status::Warn))
+        self.checks.iter().any(|c| matches!(c.status, Status::Fail | Status::Warn))
     }
 
     /// The check with this id.
@@ -145,14 +143,7 @@ impl HostReport {
             self.max_priority
         );
         for c in &self.checks {
-            let _ = write!(
-                s,
-                "[{}] {:<3} {:<21} {}",
-                c.status.label(),
-                c.id,
-                c.name,
-                c.value
-            );
+            let _ = write!(s, "[{}] {:<3} {:<21} {}", c.status.label(), c.id, c.name, c.value);
             if !c.detail.is_empty() {
                 let _ = write!(s, "  ({})", c.detail);
             }
@@ -190,10 +181,7 @@ pub fn check_host(req: &HostCheckRequest) -> HostReport {
     let start = Instant::now();
     let fs = Fs::real();
     let uts = uname();
-    let version = uts
-        .as_ref()
-        .map(|u| u.version.clone())
-        .or_else(|| fs.read_trim("/proc/sys/kernel/version").ok());
+    let version = uts.as_ref().map(|u| u.version.clone()).or_else(|| fs.read_trim("/proc/sys/kernel/version").ok());
     let release = uts
         .as_ref()
         .map(|u| u.release.clone())
@@ -202,16 +190,9 @@ pub fn check_host(req: &HostCheckRequest) -> HostReport {
     let cmdline = fs.read_trim("/proc/cmdline").unwrap_or_default();
     let kcfg = load_kconfig(&fs, &release);
 
-    let online = fs
-        .read("/sys/devices/system/cpu/online")
-        .ok()
-        .map(|s| parse_cpu_list(&s));
+    let online = fs.read("/sys/devices/system/cpu/online").ok().map(|s| parse_cpu_list(&s));
     let rt_given = !req.rt_cpus.is_empty();
-    let rt = if rt_given {
-        sorted(req.rt_cpus.to_vec())
-    } else {
-        online.clone().unwrap_or_default()
-    };
+    let rt = if rt_given { sorted(req.rt_cpus.to_vec()) } else { online.clone().unwrap_or_default() };
     let prio = clamp_fifo_prio(req.max_priority);
     let probe = run_probe(prio, &rt);
 
@@ -232,11 +213,7 @@ pub fn check_host(req: &HostCheckRequest) -> HostReport {
     let (c1b, rt_sysfs) = check_1b(&fs);
     checks.push(c1b);
     checks.push(check_1c(&ctx));
-    let kcfg_rt = ctx
-        .kcfg
-        .as_ref()
-        .ok()
-        .map(|k| k.1.get("CONFIG_PREEMPT_RT").map(String::as_str) == Some("y"));
+    let kcfg_rt = ctx.kcfg.as_ref().ok().map(|k| k.1.get("CONFIG_PREEMPT_RT").map(String::as_str) == Some("y"));
     let preempt_rt = match rt_uname {
         None => rt_sysfs.filter(|&b| b).or(kcfg_rt),
         Some(b) => Some(b || rt_sysfs == Some(true) || kcfg_rt == Some(true)),
@@ -263,10 +240,7 @@ pub fn check_host(req: &HostCheckRequest) -> HostReport {
     checks.push(c17);
 
     let uname_a = match &uts {
-        Some(u) => format!(
-            "{} {} {} {} {}",
-            u.sysname, u.nodename, u.release, u.version, u.machine
-        ),
+        Some(u) => format!("{} {} {} {} {}", u.sysname, u.nodename, u.release, u.version, u.machine),
         None => format!("Linux ? {} {}", release, version.unwrap_or_default()),
     };
     HostReport {
@@ -311,10 +285,7 @@ pub fn parse_cpu_list(s: &str) -> Vec<usize> {
         }
         let (used, size) = match group {
             None => (1, 1),
-            Some(g) => match g
-                .split_once('/')
-                .map(|(u, s)| (u.parse::<usize>(), s.parse::<usize>()))
-            {
+            Some(g) => match g.split_once('/').map(|(u, s)| (u.parse::<usize>(), s.parse::<usize>())) {
                 Some((Ok(u), Ok(sz))) if u >= 1 && sz >= 1 && u <= sz => (u, sz),
                 _ => continue,
             },
@@ -338,11 +309,7 @@ pub fn format_cpu_list(cpus: &[usize]) -> String {
         while j + 1 < v.len() && v[j + 1] == v[j] + 1 {
             j += 1;
         }
-        parts.push(if i == j {
-            v[i].to_string()
-        } else {
-            format!("{}-{}", v[i], v[j])
-        });
+        parts.push(if i == j { v[i].to_string() } else { format!("{}-{}", v[i], v[j]) });
         i = j + 1;
     }
     parts.join(",")
@@ -409,10 +376,7 @@ pub fn isolcpus_from_cmdline(s: &str) -> Option<IsolCpus> {
             rest.push(tok);
         }
     }
-    Some(IsolCpus {
-        flags,
-        cpus: parse_cpu_list(&rest.join(",")),
-    })
+    Some(IsolCpus { flags, cpus: parse_cpu_list(&rest.join(",")) })
 }
 
 /// Value of a kernel boot parameter (last occurrence; `""` for a bare flag); stops at `--`.
@@ -468,10 +432,7 @@ fn parse_kconfig(s: &str) -> BTreeMap<String, String> {
     let mut m = BTreeMap::new();
     for line in s.lines() {
         let line = line.trim();
-        if let Some(name) = line
-            .strip_prefix("# ")
-            .and_then(|r| r.strip_suffix(" is not set"))
-        {
+        if let Some(name) = line.strip_prefix("# ").and_then(|r| r.strip_suffix(" is not set")) {
             m.insert(name.to_string(), "n".to_string());
         } else if line.starts_with("CONFIG_") {
             if let Some((k, v)) = line.split_once('=') {
@@ -513,10 +474,7 @@ fn parse_mountinfo(s: &str) -> Vec<Mount> {
         let mut out = Vec::with_capacity(b.len());
         let mut i = 0;
         while i < b.len() {
-            if b[i] == b'\\'
-                && i + 3 < b.len()
-                && b[i + 1..i + 4].iter().all(|c| (b'0'..=b'7').contains(c))
-            {
+            if b[i] == b'\\' && i + 3 < b.len() && b[i + 1..i + 4].iter().all(|c| (b'0'..=b'7').contains(c)) {
                 out.push((b[i + 1] - b'0') * 64 + (b[i + 2] - b'0') * 8 + (b[i + 3] - b'0'));
                 i += 4;
             } else {
@@ -546,28 +504,14 @@ fn parse_mountinfo(s: &str) -> Vec<Mount> {
 }
 
 /// Directory of this process's cgroup for a v1 controller (or v2 if `None`).
-fn cgroup_dir(
-    mountinfo: &str,
-    proc_cgroup: &str,
-    controller: Option<&str>,
-) -> Option<(String, String)> {
+fn cgroup_dir(mountinfo: &str, proc_cgroup: &str, controller: Option<&str>) -> Option<(String, String)> {
     let path = cgroup_path(proc_cgroup, controller)?;
-    let m = parse_mountinfo(mountinfo)
-        .into_iter()
-        .find(|m| match controller {
-            None => m.fstype == "cgroup2",
-            Some(c) => m.fstype == "cgroup" && m.superopts.split(',').any(|o| o == c),
-        })?;
-    let rel = if m.root != "/" && path.starts_with(&m.root) {
-        &path[m.root.len()..]
-    } else {
-        &path[..]
-    };
-    let dir = format!(
-        "{}/{}",
-        m.point.trim_end_matches('/'),
-        rel.trim_start_matches('/')
-    );
+    let m = parse_mountinfo(mountinfo).into_iter().find(|m| match controller {
+        None => m.fstype == "cgroup2",
+        Some(c) => m.fstype == "cgroup" && m.superopts.split(',').any(|o| o == c),
+    })?;
+    let rel = if m.root != "/" && path.starts_with(&m.root) { &path[m.root.len()..] } else { &path[..] };
+    let dir = format!("{}/{}", m.point.trim_end_matches('/'), rel.trim_start_matches('/'));
     Some((dir.trim_end_matches('/').to_string(), path))
 }
 
@@ -592,11 +536,7 @@ fn crc32(data: &[u8]) -> u32 {
     for (i, t) in table.iter_mut().enumerate() {
         let mut c = i as u32;
         for _ in 0..8 {
-            c = if c & 1 != 0 {
-                0xEDB8_8320 ^ (c >> 1)
-            } else {
-                c >> 1
-            };
+            c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
         }
         *t = c;
     }
@@ -627,10 +567,7 @@ fn gunzip(data: &[u8]) -> Result<Vec<u8>, String> {
     }
     for bit in [8u8, 16] {
         if flg & bit != 0 {
-            let z = data
-                .get(pos..)
-                .and_then(|r| r.iter().position(|&b| b == 0))
-                .ok_or("truncated gzip header")?;
+            let z = data.get(pos..).and_then(|r| r.iter().position(|&b| b == 0)).ok_or("truncated gzip header")?;
             pos += z + 1;
         }
     }
@@ -667,11 +604,7 @@ impl Bits<'_> {
         }
         self.buf = if need >= 32 { 0 } else { val >> need };
         self.cnt -= need;
-        Ok(if need == 0 {
-            0
-        } else {
-            val & (u32::MAX >> (32 - need))
-        })
+        Ok(if need == 0 { 0 } else { val & (u32::MAX >> (32 - need)) })
     }
 }
 
@@ -726,30 +659,19 @@ impl Huff {
 /// Raw DEFLATE; returns the output and the number of input bytes consumed.
 fn inflate(data: &[u8]) -> Result<(Vec<u8>, usize), String> {
     const LBASE: [u16; 29] = [
-        3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 15, 17, 19, 23, 27, 31, 35, 43, 51, 59, 67, 83, 99, 115,
-        131, 163, 195, 227, 258,
+        3, 4, 5, 6, 7, 8, 9, 10, 11, 13, 15, 17, 19, 23, 27, 31, 35, 43, 51, 59, 67, 83, 99, 115, 131, 163, 195, 227,
+        258,
     ];
-    const LEXT: [u8; 29] = [
-        0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 5, 5, 0,
-    ];
+    const LEXT: [u8; 29] = [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3, 4, 4, 4, 4, 5, 5, 5, 5, 0];
     const DBASE: [u16; 30] = [
-        1, 2, 3, 4, 5, 7, 9, 13, 17, 25, 33, 49, 65, 97, 129, 193, 257, 385, 513, 769, 1025, 1537,
-        2049, 3073, 4097, 6145, 8193, 12289, 16385, 24577,
+        1, 2, 3, 4, 5, 7, 9, 13, 17, 25, 33, 49, 65, 97, 129, 193, 257, 385, 513, 769, 1025, 1537, 2049, 3073, 4097,
+        6145, 8193, 12289, 16385, 24577,
     ];
-    const DEXT: [u8; 30] = [
-        0, 0, 0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 10, 10, 11, 11, 12, 12,
-        13, 13,
-    ];
-    const ORDER: [usize; 19] = [
-        16, 17, 18, 0, 8, 7, 9, 6, 10, 5, 11, 4, 12, 3, 13, 2, 14, 1, 15,
-    ];
+    const DEXT: [u8; 30] =
+        [0, 0, 0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 10, 10, 11, 11, 12, 12, 13, 13];
+    const ORDER: [usize; 19] = [16, 17, 18, 0, 8, 7, 9, 6, 10, 5, 11, 4, 12, 3, 13, 2, 14, 1, 15];
     const MAX_OUT: usize = 64 << 20;
-    let mut b = Bits {
-        data,
-        pos: 0,
-        buf: 0,
-        cnt: 0,
-    };
+    let mut b = Bits { data, pos: 0, buf: 0, cnt: 0 };
     let mut out: Vec<u8> = Vec::new();
     loop {
         let last = b.bits(1)?;
@@ -757,17 +679,13 @@ fn inflate(data: &[u8]) -> Result<(Vec<u8>, usize), String> {
             0 => {
                 b.buf = 0;
                 b.cnt = 0;
-                let h = data
-                    .get(b.pos..b.pos + 4)
-                    .ok_or("deflate: truncated stored block")?;
+                let h = data.get(b.pos..b.pos + 4).ok_or("deflate: truncated stored block")?;
                 let len = u16::from_le_bytes([h[0], h[1]]);
                 if len != !u16::from_le_bytes([h[2], h[3]]) {
                     return Err("deflate: bad stored length".into());
                 }
                 b.pos += 4;
-                let chunk = data
-                    .get(b.pos..b.pos + len as usize)
-                    .ok_or("deflate: truncated stored block")?;
+                let chunk = data.get(b.pos..b.pos + len as usize).ok_or("deflate: truncated stored block")?;
                 out.extend_from_slice(chunk);
                 b.pos += len as usize;
             }
@@ -815,10 +733,7 @@ fn inflate(data: &[u8]) -> Result<(Vec<u8>, usize), String> {
                     if lens[256] == 0 {
                         return Err("deflate: no end-of-block code".into());
                     }
-                    (
-                        Huff::new(&lens[..nlen])?,
-                        Huff::new(&lens[nlen..nlen + ndist])?,
-                    )
+                    (Huff::new(&lens[..nlen])?, Huff::new(&lens[nlen..nlen + ndist])?)
                 };
                 loop {
                     let sym = lc.decode(&mut b)? as usize;
@@ -871,9 +786,7 @@ struct Fs {
 
 impl Fs {
     fn real() -> Fs {
-        Fs {
-            root: PathBuf::from("/"),
-        }
+        Fs { root: PathBuf::from("/") }
     }
     fn path(&self, p: &str) -> PathBuf {
         self.root.join(p.trim_start_matches('/'))
@@ -895,22 +808,13 @@ impl Fs {
         let rd = std::fs::read_dir(self.path(p)).map_err(|e| io_reason(p, &e))?;
         let mut v: Vec<(String, bool)> = rd
             .filter_map(|e| e.ok())
-            .map(|e| {
-                (
-                    e.file_name().to_string_lossy().into_owned(),
-                    e.file_type().map(|t| t.is_dir()).unwrap_or(false),
-                )
-            })
+            .map(|e| (e.file_name().to_string_lossy().into_owned(), e.file_type().map(|t| t.is_dir()).unwrap_or(false)))
             .collect();
         v.sort();
         Ok(v)
     }
     fn open_write(&self, p: &str) -> Result<(), String> {
-        std::fs::OpenOptions::new()
-            .write(true)
-            .open(self.path(p))
-            .map(drop)
-            .map_err(|e| io_reason(p, &e))
+        std::fs::OpenOptions::new().write(true).open(self.path(p)).map(drop).map_err(|e| io_reason(p, &e))
     }
 }
 
@@ -966,11 +870,7 @@ fn uname() -> Option<Uts> {
         return None;
     }
     let f = |a: &[libc::c_char]| {
-        let bytes: Vec<u8> = a
-            .iter()
-            .take_while(|&&c| c != 0)
-            .map(|&c| c as u8)
-            .collect();
+        let bytes: Vec<u8> = a.iter().take_while(|&&c| c != 0).map(|&c| c as u8).collect();
         String::from_utf8_lossy(&bytes).into_owned()
     };
     Some(Uts {
@@ -985,10 +885,7 @@ fn uname() -> Option<Uts> {
 /// (soft, hard) with `u64::MAX` for unlimited.
 macro_rules! getrlimit {
     ($res:expr) => {{
-        let mut rl = libc::rlimit {
-            rlim_cur: 0,
-            rlim_max: 0,
-        };
+        let mut rl = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
         // SAFETY: rl is a valid out-pointer.
         if unsafe { libc::getrlimit($res, &mut rl) } == 0 {
             let conv = |v: libc::rlim_t| {
@@ -1019,12 +916,8 @@ fn fmt_limit(v: u64, unit: &str) -> String {
 
 fn clamp_fifo_prio(p: i32) -> i32 {
     // SAFETY: plain syscalls without pointers.
-    let (lo, hi) = unsafe {
-        (
-            libc::sched_get_priority_min(libc::SCHED_FIFO),
-            libc::sched_get_priority_max(libc::SCHED_FIFO),
-        )
-    };
+    let (lo, hi) =
+        unsafe { (libc::sched_get_priority_min(libc::SCHED_FIFO), libc::sched_get_priority_max(libc::SCHED_FIFO)) };
     let (lo, hi) = if lo < 0 || hi < lo { (1, 99) } else { (lo, hi) };
     p.clamp(lo, hi)
 }
@@ -1057,9 +950,7 @@ fn run_probe(prio: i32, rt: &[usize]) -> Probe {
         if libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC) != 0 {
             return thread_probe(prio, format!("pipe2 failed: {}", errno_text(errno())));
         }
-        let param = libc::sched_param {
-            sched_priority: prio,
-        };
+        let param = libc::sched_param { sched_priority: prio };
         let mut set: libc::cpu_set_t = std::mem::zeroed();
         #[allow(unused_unsafe)]
         unsafe {
@@ -1081,16 +972,10 @@ fn run_probe(prio: i32, rt: &[usize]) -> Probe {
             if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) != 0 {
                 r[1] = errno();
             }
-            if !rt.is_empty()
-                && libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0
-            {
+            if !rt.is_empty() && libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
                 r[2] = errno();
             }
-            libc::write(
-                fds[1],
-                r.as_ptr() as *const libc::c_void,
-                std::mem::size_of_val(&r),
-            );
+            libc::write(fds[1], r.as_ptr() as *const libc::c_void, std::mem::size_of_val(&r));
             libc::_exit(0);
         }
         libc::close(fds[1]);
@@ -1102,14 +987,8 @@ fn run_probe(prio: i32, rt: &[usize]) -> Probe {
         let mut buf = [0u8; 12];
         let mut got = 0usize;
         while got < buf.len() {
-            let left = deadline
-                .saturating_duration_since(Instant::now())
-                .as_millis() as i32;
-            let mut pfd = libc::pollfd {
-                fd: fds[0],
-                events: libc::POLLIN,
-                revents: 0,
-            };
+            let left = deadline.saturating_duration_since(Instant::now()).as_millis() as i32;
+            let mut pfd = libc::pollfd { fd: fds[0], events: libc::POLLIN, revents: 0 };
             let pr = libc::poll(&mut pfd, 1, left);
             if pr < 0 && errno() == libc::EINTR {
                 continue;
@@ -1117,11 +996,7 @@ fn run_probe(prio: i32, rt: &[usize]) -> Probe {
             if pr <= 0 {
                 break;
             }
-            let n = libc::read(
-                fds[0],
-                buf[got..].as_mut_ptr() as *mut libc::c_void,
-                buf.len() - got,
-            );
+            let n = libc::read(fds[0], buf[got..].as_mut_ptr() as *mut libc::c_void, buf.len() - got);
             if n < 0 && errno() == libc::EINTR {
                 continue;
             }
@@ -1150,15 +1025,9 @@ fn run_probe(prio: i32, rt: &[usize]) -> Probe {
             std::thread::sleep(Duration::from_millis(1));
         }
         if got < buf.len() {
-            return Probe {
-                how: "forked child".into(),
-                note,
-                ..Probe::default()
-            };
+            return Probe { how: "forked child".into(), note, ..Probe::default() };
         }
-        let v = |i: usize| {
-            i32::from_ne_bytes([buf[4 * i], buf[4 * i + 1], buf[4 * i + 2], buf[4 * i + 3]])
-        };
+        let v = |i: usize| i32::from_ne_bytes([buf[4 * i], buf[4 * i + 1], buf[4 * i + 2], buf[4 * i + 3]]);
         let res = |e: i32| if e == 0 { Ok(()) } else { Err(e) };
         Probe {
             how: "forked child".into(),
@@ -1174,9 +1043,7 @@ fn thread_probe(prio: i32, why: String) -> Probe {
     let sched = std::thread::Builder::new()
         .name("hostcheck-rt".into())
         .spawn(move || {
-            let p = libc::sched_param {
-                sched_priority: prio,
-            };
+            let p = libc::sched_param { sched_priority: prio };
             // SAFETY: pid 0 = this short-lived thread; it exits right after.
             if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
                 Ok(())
@@ -1186,12 +1053,7 @@ fn thread_probe(prio: i32, why: String) -> Probe {
         })
         .ok()
         .and_then(|h| h.join().ok());
-    Probe {
-        how: "short-lived thread".into(),
-        sched,
-        note: format!("{why}; mlockall not tried"),
-        ..Probe::default()
-    }
+    Probe { how: "short-lived thread".into(), sched, note: format!("{why}; mlockall not tried"), ..Probe::default() }
 }
 
 type KConfig = (String, BTreeMap<String, String>);
@@ -1199,12 +1061,7 @@ type KConfig = (String, BTreeMap<String, String>);
 fn load_kconfig(fs: &Fs, release: &str) -> Result<KConfig, String> {
     let gz = match fs.read_bytes("/proc/config.gz") {
         Ok(b) => match gunzip(&b) {
-            Ok(text) => {
-                return Ok((
-                    "/proc/config.gz".into(),
-                    parse_kconfig(&String::from_utf8_lossy(&text)),
-                ))
-            }
+            Ok(text) => return Ok(("/proc/config.gz".into(), parse_kconfig(&String::from_utf8_lossy(&text)))),
             Err(e) => format!("/proc/config.gz: {e}"),
         },
         Err(e) => e,
@@ -1218,14 +1075,7 @@ fn load_kconfig(fs: &Fs, release: &str) -> Result<KConfig, String> {
 
 fn cpu_model(fs: &Fs) -> String {
     if let Ok(ci) = fs.read("/proc/cpuinfo") {
-        for key in [
-            "model name",
-            "Model",
-            "Hardware",
-            "cpu model",
-            "uarch",
-            "Processor",
-        ] {
+        for key in ["model name", "Model", "Hardware", "cpu model", "uarch", "Processor"] {
             if let Some(v) = ci.lines().find_map(|l| {
                 let (k, v) = l.split_once(':')?;
                 (k.trim() == key && !v.trim().is_empty()).then(|| v.trim().to_string())
@@ -1269,24 +1119,9 @@ impl Ctx<'_> {
     }
 }
 
-fn ck(
-    id: &'static str,
-    status: Status,
-    value: impl Into<String>,
-    detail: impl Into<String>,
-) -> Check {
-    let name = CHECKS
-        .iter()
-        .find(|(i, _)| *i == id)
-        .map(|(_, n)| *n)
-        .unwrap_or("?");
-    Check {
-        id,
-        name,
-        status,
-        value: value.into(),
-        detail: detail.into(),
-    }
+fn ck(id: &'static str, status: Status, value: impl Into<String>, detail: impl Into<String>) -> Check {
+    let name = CHECKS.iter().find(|(i, _)| *i == id).map(|(_, n)| *n).unwrap_or("?");
+    Check { id, name, status, value: value.into(), detail: detail.into() }
 }
 
 fn sorted(mut v: Vec<usize>) -> Vec<usize> {
@@ -1314,15 +1149,7 @@ fn common(a: &[usize], b: &[usize]) -> Vec<usize> {
 
 fn check_1(version: Option<&str>) -> (Check, Option<bool>) {
     match version {
-        None => (
-            ck(
-                "1",
-                Status::Unknown,
-                "unknown",
-                "uname(2) and /proc/sys/kernel/version unavailable",
-            ),
-            None,
-        ),
+        None => (ck("1", Status::Unknown, "unknown", "uname(2) and /proc/sys/kernel/version unavailable"), None),
         Some(v) => {
             let rt = has_preempt_rt_token(v);
             let why = if rt { "" } else { "; no PREEMPT_RT token" };
@@ -1339,31 +1166,10 @@ fn check_1(version: Option<&str>) -> (Check, Option<bool>) {
 
 fn check_1b(fs: &Fs) -> (Check, Option<bool>) {
     match fs.read_trim("/sys/kernel/realtime") {
-        Ok(s) if s == "1" => (
-            ck(
-                "1b",
-                Status::Ok,
-                "1",
-                "/sys/kernel/realtime = 1 (-rt patch)",
-            ),
-            Some(true),
-        ),
-        Ok(s) => (
-            ck(
-                "1b",
-                Status::Info,
-                s.clone(),
-                format!("/sys/kernel/realtime = {s}, expected 1"),
-            ),
-            Some(false),
-        ),
+        Ok(s) if s == "1" => (ck("1b", Status::Ok, "1", "/sys/kernel/realtime = 1 (-rt patch)"), Some(true)),
+        Ok(s) => (ck("1b", Status::Info, s.clone(), format!("/sys/kernel/realtime = {s}, expected 1")), Some(false)),
         Err(e) => (
-            ck(
-                "1b",
-                Status::Unknown,
-                "absent",
-                format!("{e}; mainline PREEMPT_RT has no such file, not a failure"),
-            ),
+            ck("1b", Status::Unknown, "absent", format!("{e}; mainline PREEMPT_RT has no such file, not a failure")),
             None,
         ),
     }
@@ -1385,12 +1191,7 @@ fn check_1c(ctx: &Ctx) -> Check {
         "CONFIG_LOCKDEP",
         "CONFIG_KASAN",
     ];
-    let on: Vec<&str> = DEBUG
-        .iter()
-        .copied()
-        .filter(|k| y(k))
-        .map(|k| &k[7..])
-        .collect();
+    let on: Vec<&str> = DEBUG.iter().copied().filter(|k| y(k)).map(|k| &k[7..]).collect();
     let g = |k: &str| cfg.get(k).cloned().unwrap_or_else(|| "unset".into());
     let mut d = format!("{src}: PREEMPT_RT={}", g("CONFIG_PREEMPT_RT"));
     if !on.is_empty() {
@@ -1404,11 +1205,7 @@ fn check_1c(ctx: &Ctx) -> Check {
         g("CONFIG_NO_HZ_FULL"),
         g("CONFIG_RT_GROUP_SCHED")
     );
-    let status = if rt && on.is_empty() {
-        Status::Ok
-    } else {
-        Status::Warn
-    };
+    let status = if rt && on.is_empty() { Status::Ok } else { Status::Warn };
     let value = match (rt, on.is_empty()) {
         (true, true) => "PREEMPT_RT=y".to_string(),
         (true, false) => format!("PREEMPT_RT=y, {} debug opts", on.len()),
@@ -1436,14 +1233,8 @@ fn kconfig_preempt_choice(ctx: &Ctx) -> Option<&'static str> {
 }
 
 fn check_2(ctx: &Ctx, preempt_rt: Option<bool>) -> Check {
-    let toks: Vec<&str> = ctx
-        .version
-        .as_deref()
-        .unwrap_or("")
-        .split_whitespace()
-        .collect();
-    let dynamic =
-        toks.contains(&"PREEMPT_DYNAMIC") || ctx.kcfg("CONFIG_PREEMPT_DYNAMIC") == Some("y");
+    let toks: Vec<&str> = ctx.version.as_deref().unwrap_or("").split_whitespace().collect();
+    let dynamic = toks.contains(&"PREEMPT_DYNAMIC") || ctx.kcfg("CONFIG_PREEMPT_DYNAMIC") == Some("y");
     let dbg = ctx.fs.read("/sys/kernel/debug/sched/preempt");
     let mut notes = Vec::new();
     let found: Option<(String, String)> = match &dbg {
@@ -1464,27 +1255,17 @@ fn check_2(ctx: &Ctx, preempt_rt: Option<bool>) -> Check {
             let m = preempt_mode_from_cmdline(&ctx.cmdline).filter(|_| dynamic)?;
             Some((m.to_string(), "cmdline preempt=".into()))
         })
-        .or_else(|| {
-            (preempt_rt == Some(true))
-                .then(|| ("full".to_string(), "PREEMPT_RT kernel".to_string()))
-        })
+        .or_else(|| (preempt_rt == Some(true)).then(|| ("full".to_string(), "PREEMPT_RT kernel".to_string())))
         .or_else(|| {
             let choice = kconfig_preempt_choice(ctx);
             if dynamic {
                 choice.map(|c| {
-                    (
-                        c.to_string(),
-                        "Kconfig boot default, no preempt= (runtime switch not visible)"
-                            .to_string(),
-                    )
+                    (c.to_string(), "Kconfig boot default, no preempt= (runtime switch not visible)".to_string())
                 })
             } else if toks.contains(&"PREEMPT") {
                 Some(("full".into(), "static build, uname -v has PREEMPT".into()))
             } else if ctx.version.is_some() && (toks.contains(&"SMP") || choice.is_some()) {
-                Some((
-                    choice.unwrap_or("none/voluntary").to_string(),
-                    "static build".into(),
-                ))
+                Some((choice.unwrap_or("none/voluntary").to_string(), "static build".into()))
             } else {
                 None
             }
@@ -1516,40 +1297,24 @@ struct Partition {
 
 fn cpuset_partition(ctx: &Ctx) -> Partition {
     let fs = ctx.fs;
-    let (mi, cg) = match (
-        fs.read("/proc/self/mountinfo"),
-        fs.read("/proc/self/cgroup"),
-    ) {
+    let (mi, cg) = match (fs.read("/proc/self/mountinfo"), fs.read("/proc/self/cgroup")) {
         (Ok(a), Ok(b)) => (a, b),
-        (Err(e), _) | (_, Err(e)) => {
-            return Partition {
-                isolated: None,
-                desc: e,
-            }
-        }
+        (Err(e), _) | (_, Err(e)) => return Partition { isolated: None, desc: e },
     };
     let mut descs = Vec::new();
     let mut isolated: Option<Vec<usize>> = None;
     // cgroup v2: own partition, and the root's list of all isolated-partition CPUs.
     if let Some((dir, path)) = cgroup_dir(&mi, &cg, None) {
-        let root = parse_mountinfo(&mi)
-            .into_iter()
-            .find(|m| m.fstype == "cgroup2")
-            .map(|m| m.point)
-            .unwrap_or_default();
-        if let Ok(s) = fs.read_trim(&format!(
-            "{}/cpuset.cpus.isolated",
-            root.trim_end_matches('/')
-        )) {
+        let root =
+            parse_mountinfo(&mi).into_iter().find(|m| m.fstype == "cgroup2").map(|m| m.point).unwrap_or_default();
+        if let Ok(s) = fs.read_trim(&format!("{}/cpuset.cpus.isolated", root.trim_end_matches('/'))) {
             let v = parse_cpu_list(&s);
             descs.push(format!("v2 cpuset.cpus.isolated={}", or_none(&s)));
             isolated = Some(v);
         }
         match fs.read_trim(&format!("{dir}/cpuset.cpus.partition")) {
             Ok(p) => {
-                let eff = fs
-                    .read_trim(&format!("{dir}/cpuset.cpus.effective"))
-                    .unwrap_or_default();
+                let eff = fs.read_trim(&format!("{dir}/cpuset.cpus.effective")).unwrap_or_default();
                 descs.push(format!("v2 {path}: partition={p} cpus={eff}"));
                 if p.starts_with("isolated") && !p.contains("invalid") {
                     let mut v = isolated.take().unwrap_or_default();
@@ -1564,22 +1329,12 @@ fn cpuset_partition(ctx: &Ctx) -> Partition {
     // cgroup v1 cpuset: cpu_exclusive=1 and sched_load_balance=0.
     if let Some((dir, path)) = cgroup_dir(&mi, &cg, Some("cpuset")) {
         let r = |f: &str| fs.read_trim(&format!("{dir}/{f}")).ok();
-        if let (Some(ex), Some(lb), Some(cpus)) = (
-            r("cpuset.cpu_exclusive"),
-            r("cpuset.sched_load_balance"),
-            r("cpuset.cpus"),
-        ) {
-            descs.push(format!(
-                "v1 cpuset {path}: cpu_exclusive={ex} sched_load_balance={lb} cpus={cpus}"
-            ));
-            let v = if ex == "1" && lb == "0" {
-                parse_cpu_list(&cpus)
-            } else {
-                Vec::new()
-            };
-            isolated = Some(sorted(
-                isolated.unwrap_or_default().into_iter().chain(v).collect(),
-            ));
+        if let (Some(ex), Some(lb), Some(cpus)) =
+            (r("cpuset.cpu_exclusive"), r("cpuset.sched_load_balance"), r("cpuset.cpus"))
+        {
+            descs.push(format!("v1 cpuset {path}: cpu_exclusive={ex} sched_load_balance={lb} cpus={cpus}"));
+            let v = if ex == "1" && lb == "0" { parse_cpu_list(&cpus) } else { Vec::new() };
+            isolated = Some(sorted(isolated.unwrap_or_default().into_iter().chain(v).collect()));
         } else {
             descs.push(format!("v1 cpuset {path}: files unreadable"));
         }
@@ -1587,20 +1342,15 @@ fn cpuset_partition(ctx: &Ctx) -> Partition {
     if descs.is_empty() {
         descs.push("no cpuset controller found".into());
     }
-    Partition {
-        isolated,
-        desc: descs.join("; "),
-    }
+    Partition { isolated, desc: descs.join("; ") }
 }
 
 fn check_3(ctx: &Ctx, part: &Partition, probe: &Probe) -> Check {
     let fs = ctx.fs;
     let mut d = vec![ctx.rt_str()];
     // RT CPUs must exist, be online and be allowed for this process.
-    let allowed = fs
-        .read("/proc/self/status")
-        .ok()
-        .and_then(|s| status_field(&s, "Cpus_allowed_list").map(parse_cpu_list));
+    let allowed =
+        fs.read("/proc/self/status").ok().and_then(|s| status_field(&s, "Cpus_allowed_list").map(parse_cpu_list));
     let mut bad = Vec::new();
     if let Some(on) = &ctx.online {
         let m = missing(&ctx.rt, on);
@@ -1619,12 +1369,7 @@ fn check_3(ctx: &Ctx, part: &Partition, probe: &Probe) -> Check {
         }
     }
     if let Some(Err(e)) = probe.affinity {
-        bad.push(format!(
-            "sched_setaffinity({}) in a {}: {}",
-            format_cpu_list(&ctx.rt),
-            probe.how,
-            errno_text(e)
-        ));
+        bad.push(format!("sched_setaffinity({}) in a {}: {}", format_cpu_list(&ctx.rt), probe.how, errno_text(e)));
     }
     let iso = isolcpus_from_cmdline(&ctx.cmdline);
     let isolated = fs.read("/sys/devices/system/cpu/isolated");
@@ -1635,17 +1380,9 @@ fn check_3(ctx: &Ctx, part: &Partition, probe: &Probe) -> Check {
     match &iso {
         Some(i) => d.push(format!(
             "isolcpus={}{}{}",
-            if i.flags.is_empty() {
-                String::new()
-            } else {
-                format!("{},", i.flags.join(","))
-            },
+            if i.flags.is_empty() { String::new() } else { format!("{},", i.flags.join(",")) },
             format_cpu_list(&i.cpus),
-            if i.domain() {
-                ""
-            } else {
-                " (no domain flag: not isolated from the scheduler)"
-            }
+            if i.domain() { "" } else { " (no domain flag: not isolated from the scheduler)" }
         )),
         None => d.push("no isolcpus=".into()),
     }
@@ -1655,11 +1392,7 @@ fn check_3(ctx: &Ctx, part: &Partition, probe: &Probe) -> Check {
     }
     let have: Option<Vec<usize>> = match (&isolated, &iso) {
         (Ok(s), _) => Some(parse_cpu_list(s)),
-        (Err(_), Some(i)) => Some(if i.domain() {
-            i.cpus.clone()
-        } else {
-            Vec::new()
-        }),
+        (Err(_), Some(i)) => Some(if i.domain() { i.cpus.clone() } else { Vec::new() }),
         (Err(_), None) => None,
     };
     let Some(have) = have else {
@@ -1667,12 +1400,7 @@ fn check_3(ctx: &Ctx, part: &Partition, probe: &Probe) -> Check {
     };
     let miss = missing(&ctx.rt, &have);
     if miss.is_empty() && !ctx.rt.is_empty() {
-        return ck(
-            "3",
-            Status::Ok,
-            format!("{} isolated", format_cpu_list(&ctx.rt)),
-            d.join("; "),
-        );
+        return ck("3", Status::Ok, format!("{} isolated", format_cpu_list(&ctx.rt)), d.join("; "));
     }
     if let Some(p) = &part.isolated {
         if !miss.is_empty() && missing(&miss, p).is_empty() {
@@ -1680,16 +1408,8 @@ fn check_3(ctx: &Ctx, part: &Partition, probe: &Probe) -> Check {
             return ck("3", Status::Ok, "via cpuset", d.join("; "));
         }
     }
-    d.push(format!(
-        "not isolated: {}",
-        or_none(&format_cpu_list(&miss))
-    ));
-    ck(
-        "3",
-        Status::Warn,
-        format!("{} not isolated", or_none(&format_cpu_list(&miss))),
-        d.join("; "),
-    )
+    d.push(format!("not isolated: {}", or_none(&format_cpu_list(&miss))));
+    ck("3", Status::Warn, format!("{} not isolated", or_none(&format_cpu_list(&miss))), d.join("; "))
 }
 
 fn check_3b(ctx: &Ctx, part: &Partition, status3: Option<Status>) -> Check {
@@ -1699,17 +1419,8 @@ fn check_3b(ctx: &Ctx, part: &Partition, status3: Option<Status>) -> Check {
     if !ctx.rt.is_empty() && missing(&ctx.rt, iso).is_empty() {
         return ck("3b", Status::Ok, "isolated partition", part.desc.clone());
     }
-    let why = if status3 == Some(Status::Ok) {
-        "not needed: #3 ok"
-    } else {
-        "not used; the gap is reported by #3"
-    };
-    ck(
-        "3b",
-        Status::Info,
-        "not isolated",
-        format!("{}; {why}", part.desc),
-    )
+    let why = if status3 == Some(Status::Ok) { "not needed: #3 ok" } else { "not used; the gap is reported by #3" };
+    ck("3b", Status::Info, "not isolated", format!("{}; {why}", part.desc))
 }
 
 fn check_4(ctx: &Ctx) -> Check {
@@ -1723,22 +1434,15 @@ fn check_4(ctx: &Ctx) -> Check {
         }
         Err(_) => {
             d.push("nohz_full absent (no CONFIG_NO_HZ_FULL)".into());
-            cmdline_param(&ctx.cmdline, "nohz_full")
-                .map(parse_cpu_list)
-                .unwrap_or_default()
+            cmdline_param(&ctx.cmdline, "nohz_full").map(parse_cpu_list).unwrap_or_default()
         }
     };
-    if let Some(i) =
-        isolcpus_from_cmdline(&ctx.cmdline).filter(|i| i.flags.iter().any(|f| f == "nohz"))
-    {
+    if let Some(i) = isolcpus_from_cmdline(&ctx.cmdline).filter(|i| i.flags.iter().any(|f| f == "nohz")) {
         nohz = sorted(nohz.into_iter().chain(i.cpus).collect());
     }
     let nocbs = match cmdline_param(&ctx.cmdline, "rcu_nocbs") {
         Some(v) => {
-            d.push(format!(
-                "rcu_nocbs={}",
-                if v.is_empty() { "(none initially)" } else { v }
-            ));
+            d.push(format!("rcu_nocbs={}", if v.is_empty() { "(none initially)" } else { v }));
             parse_cpu_list(v)
         }
         None => {
@@ -1749,21 +1453,12 @@ fn check_4(ctx: &Ctx) -> Check {
     let covered = sorted(nocbs.iter().chain(nohz.iter()).copied().collect());
     let miss = missing(&ctx.rt, &covered);
     d.push("nohz_full optional: avoid NO_HZ modes for ~100 µs periodic loops".into());
-    let value = format!(
-        "rcu_nocbs {}, nohz_full {}",
-        or_none(&format_cpu_list(&nocbs)),
-        or_none(&format_cpu_list(&nohz))
-    );
+    let value =
+        format!("rcu_nocbs {}, nohz_full {}", or_none(&format_cpu_list(&nocbs)), or_none(&format_cpu_list(&nohz)));
     if miss.is_empty() && !ctx.rt.is_empty() {
         ck("4", Status::Ok, value, d.join("; "))
     } else {
-        d.insert(
-            0,
-            format!(
-                "RCU callbacks not offloaded from {}",
-                or_none(&format_cpu_list(&miss))
-            ),
-        );
+        d.insert(0, format!("RCU callbacks not offloaded from {}", or_none(&format_cpu_list(&miss))));
         ck("4", Status::Info, value, d.join("; "))
     }
 }
@@ -1774,9 +1469,7 @@ fn read_affinity(fs: &Fs, dir: &str) -> Option<Vec<usize>> {
             return Some(parse_cpu_list(&s));
         }
     }
-    fs.read(&format!("{dir}/smp_affinity"))
-        .ok()
-        .and_then(|s| try_parse_hex_mask(&s))
+    fs.read(&format!("{dir}/smp_affinity")).ok().and_then(|s| try_parse_hex_mask(&s))
 }
 
 fn check_5(ctx: &Ctx) -> Check {
@@ -1791,11 +1484,7 @@ fn check_5(ctx: &Ctx) -> Check {
             d.push(format!(
                 "default_smp_affinity {s} (CPUs {}){}",
                 or_none(&format_cpu_list(&cpus)),
-                if hit.is_empty() {
-                    String::new()
-                } else {
-                    format!(" includes RT CPU {}", format_cpu_list(&hit))
-                }
+                if hit.is_empty() { String::new() } else { format!(" includes RT CPU {}", format_cpu_list(&hit)) }
             ));
         }
         Err(e) => d.push(e),
@@ -1804,32 +1493,22 @@ fn check_5(ctx: &Ctx) -> Check {
         Ok(e) => e,
         Err(e) => return ck("5", Status::Unknown, "unknown", e),
     };
-    let mut irqs: Vec<(u32, String)> = entries
-        .into_iter()
-        .filter(|(_, dir)| *dir)
-        .filter_map(|(n, _)| n.parse().ok().map(|i| (i, n)))
-        .collect();
+    let mut irqs: Vec<(u32, String)> =
+        entries.into_iter().filter(|(_, dir)| *dir).filter_map(|(n, _)| n.parse().ok().map(|i| (i, n))).collect();
     irqs.sort();
     let mut hits = Vec::new();
     let mut unreadable = 0;
     for (_, n) in &irqs {
         let dir = format!("/proc/irq/{n}");
-        let actions: Vec<String> = fs
-            .list_dir(&dir)
-            .unwrap_or_default()
-            .into_iter()
-            .filter(|(_, is_dir)| *is_dir)
-            .map(|(a, _)| a)
-            .collect();
+        let actions: Vec<String> =
+            fs.list_dir(&dir).unwrap_or_default().into_iter().filter(|(_, is_dir)| *is_dir).map(|(a, _)| a).collect();
         if actions.is_empty() {
             continue;
         }
         match read_affinity(fs, &dir) {
-            Some(aff) if !common(&ctx.rt, &aff).is_empty() => hits.push(format!(
-                "{n} {}→{}",
-                actions.join(","),
-                format_cpu_list(&aff)
-            )),
+            Some(aff) if !common(&ctx.rt, &aff).is_empty() => {
+                hits.push(format!("{n} {}→{}", actions.join(","), format_cpu_list(&aff)))
+            }
             Some(_) => {}
             None => unreadable += 1,
         }
@@ -1839,11 +1518,8 @@ fn check_5(ctx: &Ctx) -> Check {
         d.push("no device IRQ has an RT CPU in its effective affinity".into());
     } else {
         let shown: Vec<&str> = hits.iter().take(16).map(String::as_str).collect();
-        let more = if hits.len() > shown.len() {
-            format!(" +{} more", hits.len() - shown.len())
-        } else {
-            String::new()
-        };
+        let more =
+            if hits.len() > shown.len() { format!(" +{} more", hits.len() - shown.len()) } else { String::new() };
         d.push(format!("IRQs on RT CPUs: {}{more}", shown.join(", ")));
     }
     if unreadable > 0 {
@@ -1882,35 +1558,18 @@ fn check_5(ctx: &Ctx) -> Check {
             continue;
         }
         threads += 1;
-        if (policy == libc::SCHED_FIFO as u32 || policy == libc::SCHED_RR as u32)
-            && prio as i32 >= ctx.prio
-        {
+        if (policy == libc::SCHED_FIFO as u32 || policy == libc::SCHED_RR as u32) && prio as i32 >= ctx.prio {
             strong.push(format!("{comm}@{prio}"));
         }
     }
-    d.push(format!(
-        "{threads} IRQ threads may run on RT CPUs, {} at prio >= {}",
-        strong.len(),
-        ctx.prio
-    ));
+    d.push(format!("{threads} IRQ threads may run on RT CPUs, {} at prio >= {}", strong.len(), ctx.prio));
     if !strong.is_empty() {
         warn = true;
-        d.push(format!(
-            "high-prio IRQ threads: {}",
-            strong.iter().take(8).cloned().collect::<Vec<_>>().join(" ")
-        ));
+        d.push(format!("high-prio IRQ threads: {}", strong.iter().take(8).cloned().collect::<Vec<_>>().join(" ")));
     }
-    let value = if hits.is_empty() {
-        "no IRQs on RT CPUs".to_string()
-    } else {
-        format!("{} IRQs on RT CPUs", hits.len())
-    };
-    ck(
-        "5",
-        if warn { Status::Warn } else { Status::Ok },
-        value,
-        format!("{}; {}", ctx.rt_str(), d.join("; ")),
-    )
+    let value =
+        if hits.is_empty() { "no IRQs on RT CPUs".to_string() } else { format!("{} IRQs on RT CPUs", hits.len()) };
+    ck("5", if warn { Status::Warn } else { Status::Ok }, value, format!("{}; {}", ctx.rt_str(), d.join("; ")))
 }
 
 fn check_6(ctx: &Ctx) -> Check {
@@ -1919,14 +1578,8 @@ fn check_6(ctx: &Ctx) -> Check {
     let mut d = Vec::new();
     let mut read_any = false;
     for (label, p) in [
-        (
-            "workqueue cpumask",
-            "/sys/devices/virtual/workqueue/cpumask",
-        ),
-        (
-            "writeback cpumask",
-            "/sys/bus/workqueue/devices/writeback/cpumask",
-        ),
+        ("workqueue cpumask", "/sys/devices/virtual/workqueue/cpumask"),
+        ("writeback cpumask", "/sys/bus/workqueue/devices/writeback/cpumask"),
     ] {
         match fs.read_trim(p) {
             Ok(s) => {
@@ -1960,10 +1613,7 @@ fn check_6(ctx: &Ctx) -> Check {
         None => d.push("vm.stat_interval unreadable".into()),
     }
     let nowd = cmdline_param(&ctx.cmdline, "nowatchdog").is_some();
-    for (label, p) in [
-        ("watchdog", "/proc/sys/kernel/watchdog"),
-        ("nmi_watchdog", "/proc/sys/kernel/nmi_watchdog"),
-    ] {
+    for (label, p) in [("watchdog", "/proc/sys/kernel/watchdog"), ("nmi_watchdog", "/proc/sys/kernel/nmi_watchdog")] {
         if let Some(v) = num(p) {
             read_any = true;
             d.push(format!("{label} {v}"));
@@ -1988,25 +1638,15 @@ fn check_6(ctx: &Ctx) -> Check {
 fn check_7(ctx: &Ctx) -> Check {
     let fs = ctx.fs;
     let rd = |p: &str| fs.read_trim(p).ok().and_then(|s| s.parse::<i64>().ok());
-    let (Some(rt), Some(per)) = (
-        rd("/proc/sys/kernel/sched_rt_runtime_us"),
-        rd("/proc/sys/kernel/sched_rt_period_us"),
-    ) else {
-        return ck(
-            "7",
-            Status::Unknown,
-            "unknown",
-            "/proc/sys/kernel/sched_rt_{runtime,period}_us unreadable",
-        );
+    let (Some(rt), Some(per)) = (rd("/proc/sys/kernel/sched_rt_runtime_us"), rd("/proc/sys/kernel/sched_rt_period_us"))
+    else {
+        return ck("7", Status::Unknown, "unknown", "/proc/sys/kernel/sched_rt_{runtime,period}_us unreadable");
     };
     let mut d = format!("sched_rt_runtime_us {rt}, sched_rt_period_us {per}");
     let mut fair = Vec::new();
     for c in &ctx.rt {
         let base = format!("/sys/kernel/debug/sched/fair_server/cpu{c}");
-        if let (Ok(r), Ok(p)) = (
-            fs.read_trim(&format!("{base}/runtime")),
-            fs.read_trim(&format!("{base}/period")),
-        ) {
+        if let (Ok(r), Ok(p)) = (fs.read_trim(&format!("{base}/runtime")), fs.read_trim(&format!("{base}/period"))) {
             fair.push(format!("cpu{c} {r}/{p} ns"));
         }
     }
@@ -2038,10 +1678,7 @@ fn check_8(ctx: &Ctx, probe: &Probe) -> Check {
     let mut d = vec![format!("RT_GROUP_SCHED={}", group.unwrap_or("unknown"))];
     let sched_ok = matches!(probe.sched, Some(Ok(())));
     let eperm = matches!(probe.sched, Some(Err(e)) if e == libc::EPERM);
-    let (mi, cg) = match (
-        fs.read("/proc/self/mountinfo"),
-        fs.read("/proc/self/cgroup"),
-    ) {
+    let (mi, cg) = match (fs.read("/proc/self/mountinfo"), fs.read("/proc/self/cgroup")) {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), _) | (_, Err(e)) => {
             d.push(e);
@@ -2052,27 +1689,16 @@ fn check_8(ctx: &Ctx, probe: &Probe) -> Check {
             };
         }
     };
-    if let Some((dir, path)) =
-        cgroup_dir(&mi, &cg, Some("cpu")).or_else(|| cgroup_dir(&mi, &cg, None))
-    {
+    if let Some((dir, path)) = cgroup_dir(&mi, &cg, Some("cpu")).or_else(|| cgroup_dir(&mi, &cg, None)) {
         let file = format!("{dir}/cpu.rt_runtime_us");
         match fs.read_trim(&file).map(|s| s.parse::<i64>()) {
             Ok(Ok(v)) => {
                 d.push(format!("cgroup {path}: cpu.rt_runtime_us {v}"));
                 if v == 0 && path != "/" {
                     d.push("sched_setscheduler(SCHED_FIFO) fails with EPERM in this cgroup".into());
-                    return ck(
-                        "8",
-                        Status::Fail,
-                        format!("{path}: rt_runtime 0"),
-                        d.join("; "),
-                    );
+                    return ck("8", Status::Fail, format!("{path}: rt_runtime 0"), d.join("; "));
                 }
-                let value = if path == "/" {
-                    "root cgroup".to_string()
-                } else {
-                    format!("{v} µs")
-                };
+                let value = if path == "/" { "root cgroup".to_string() } else { format!("{v} µs") };
                 return ck("8", Status::Ok, value, d.join("; "));
             }
             _ if path == "/" => {
@@ -2085,11 +1711,7 @@ fn check_8(ctx: &Ctx, probe: &Probe) -> Check {
         d.push("cpu cgroup not found".into());
     }
     if group == Some("n") || sched_ok {
-        let v = if sched_ok {
-            "SCHED_FIFO works"
-        } else {
-            "no RT group sched"
-        };
+        let v = if sched_ok { "SCHED_FIFO works" } else { "no RT group sched" };
         return ck("8", Status::Ok, v, d.join("; "));
     }
     if eperm && group == Some("y") {
@@ -2100,10 +1722,7 @@ fn check_8(ctx: &Ctx, probe: &Probe) -> Check {
 }
 
 fn caps(ctx: &Ctx) -> Option<u64> {
-    ctx.fs
-        .read("/proc/self/status")
-        .ok()
-        .and_then(|s| cap_eff_from_status(&s))
+    ctx.fs.read("/proc/self/status").ok().and_then(|s| cap_eff_from_status(&s))
 }
 
 fn check_9(ctx: &Ctx, probe: &Probe) -> Check {
@@ -2113,17 +1732,10 @@ fn check_9(ctx: &Ctx, probe: &Probe) -> Check {
     let mut d = Vec::new();
     let prio = ctx.prio;
     if prio != ctx.requested_prio {
-        d.push(format!(
-            "requested prio {} clamped to {prio}",
-            ctx.requested_prio
-        ));
+        d.push(format!("requested prio {} clamped to {prio}", ctx.requested_prio));
     }
     match rl {
-        Some((s, h)) => d.push(format!(
-            "RLIMIT_RTPRIO {}/{}",
-            fmt_limit(s, ""),
-            fmt_limit(h, "")
-        )),
+        Some((s, h)) => d.push(format!("RLIMIT_RTPRIO {}/{}", fmt_limit(s, ""), fmt_limit(h, ""))),
         None => d.push("RLIMIT_RTPRIO unreadable".into()),
     }
     d.push(format!(
@@ -2137,36 +1749,15 @@ fn check_9(ctx: &Ctx, probe: &Probe) -> Check {
     let predicted = cap == Some(true) || rl.is_some_and(|(s, _)| s >= prio as u64);
     match probe.sched {
         Some(Ok(())) => {
-            d.insert(
-                0,
-                format!(
-                    "sched_setscheduler(SCHED_FIFO, {prio}) in a {}: ok",
-                    probe.how
-                ),
-            );
+            d.insert(0, format!("sched_setscheduler(SCHED_FIFO, {prio}) in a {}: ok", probe.how));
             ck("9", Status::Ok, format!("yes (FIFO {prio})"), d.join("; "))
         }
         Some(Err(e)) => {
-            d.insert(
-                0,
-                format!(
-                    "sched_setscheduler(SCHED_FIFO, {prio}) in a {}: {}",
-                    probe.how,
-                    errno_text(e)
-                ),
-            );
+            d.insert(0, format!("sched_setscheduler(SCHED_FIFO, {prio}) in a {}: {}", probe.how, errno_text(e)));
             if e == libc::EPERM {
-                d.push(
-                    "needs RLIMIT_RTPRIO >= prio or CAP_SYS_NICE (and cgroup RT runtime > 0)"
-                        .into(),
-                );
+                d.push("needs RLIMIT_RTPRIO >= prio or CAP_SYS_NICE (and cgroup RT runtime > 0)".into());
             }
-            ck(
-                "9",
-                Status::Fail,
-                format!("no ({})", errno_name(e)),
-                d.join("; "),
-            )
+            ck("9", Status::Fail, format!("no ({})", errno_name(e)), d.join("; "))
         }
         None => {
             d.insert(0, format!("sched_setscheduler not tried: {}", probe.note));
@@ -2188,11 +1779,7 @@ fn check_10(ctx: &Ctx, probe: &Probe) -> Check {
     let unlimited = rl.is_some_and(|(s, _)| s == u64::MAX);
     let mut d = Vec::new();
     match rl {
-        Some((s, h)) => d.push(format!(
-            "RLIMIT_MEMLOCK {}/{}",
-            fmt_limit(s, "B"),
-            fmt_limit(h, "B")
-        )),
+        Some((s, h)) => d.push(format!("RLIMIT_MEMLOCK {}/{}", fmt_limit(s, "B"), fmt_limit(h, "B"))),
         None => d.push("RLIMIT_MEMLOCK unreadable".into()),
     }
     d.push(format!(
@@ -2206,35 +1793,18 @@ fn check_10(ctx: &Ctx, probe: &Probe) -> Check {
     let enough = unlimited || cap == Some(true);
     match probe.mlock {
         Some(Ok(())) => {
-            d.insert(
-                0,
-                format!("mlockall(MCL_CURRENT|MCL_FUTURE) in a {}: ok", probe.how),
-            );
+            d.insert(0, format!("mlockall(MCL_CURRENT|MCL_FUTURE) in a {}: ok", probe.how));
             if enough {
                 ck("10", Status::Ok, "yes", d.join("; "))
             } else {
-                d.push(
-                    "limit is finite: stages with larger working sets (incl. shm) may fail".into(),
-                );
+                d.push("limit is finite: stages with larger working sets (incl. shm) may fail".into());
                 ck("10", Status::Warn, "yes, limited", d.join("; "))
             }
         }
         Some(Err(e)) => {
-            d.insert(
-                0,
-                format!(
-                    "mlockall(MCL_CURRENT|MCL_FUTURE) in a {}: {}",
-                    probe.how,
-                    errno_text(e)
-                ),
-            );
+            d.insert(0, format!("mlockall(MCL_CURRENT|MCL_FUTURE) in a {}: {}", probe.how, errno_text(e)));
             d.push("raise RLIMIT_MEMLOCK (ulimit -l unlimited) or grant CAP_IPC_LOCK".into());
-            ck(
-                "10",
-                Status::Fail,
-                format!("no ({})", errno_name(e)),
-                d.join("; "),
-            )
+            ck("10", Status::Fail, format!("no ({})", errno_name(e)), d.join("; "))
         }
         None => {
             d.insert(0, format!("mlockall not tried: {}", probe.note));
@@ -2252,12 +1822,18 @@ fn check_10(ctx: &Ctx, probe: &Probe) -> Check {
 fn check_10b() -> Check {
     match getrlimit!(libc::RLIMIT_RTTIME) {
         None => ck("10b", Status::Unknown, "unknown", "getrlimit(RLIMIT_RTTIME) failed"),
-        Some((s, h)) if s == u64::MAX => ck("10b", Status::Ok, "unlimited", format!("RLIMIT_RTTIME unlimited/{}", fmt_limit(h, "µs"))),
+        Some((s, h)) if s == u64::MAX => {
+            ck("10b", Status::Ok, "unlimited", format!("RLIMIT_RTTIME unlimited/{}", fmt_limit(h, "µs")))
+        }
         Some((s, h)) => ck(
             "10b",
             Status::Info,
             fmt_limit(s, "µs"),
-            format!("RLIMIT_RTTIME {}/{}: SIGXCPU (then SIGKILL) after that much RT CPU time without blocking", fmt_limit(s, "µs"), fmt_limit(h, "µs")),
+            format!(
+                "RLIMIT_RTTIME {}/{}: SIGXCPU (then SIGKILL) after that much RT CPU time without blocking",
+                fmt_limit(s, "µs"),
+                fmt_limit(h, "µs")
+            ),
         ),
     }
 }
@@ -2274,15 +1850,9 @@ fn check_11(ctx: &Ctx) -> Check {
             absent.push(*c);
             continue;
         };
-        let r = |f: &str| {
-            fs.read_trim(&format!("{base}/{f}"))
-                .unwrap_or_else(|_| "?".into())
-        };
+        let r = |f: &str| fs.read_trim(&format!("{base}/{f}")).unwrap_or_else(|_| "?".into());
         let (lo, hi) = (r("scaling_min_freq"), r("scaling_max_freq"));
-        per.push(format!(
-            "cpu{c} {gov} {lo}-{hi} kHz (cur {})",
-            r("scaling_cur_freq")
-        ));
+        per.push(format!("cpu{c} {gov} {lo}-{hi} kHz (cur {})", r("scaling_cur_freq")));
         if gov != "performance" {
             not_perf.push(*c);
         } else if lo != hi {
@@ -2290,12 +1860,7 @@ fn check_11(ctx: &Ctx) -> Check {
         }
     }
     if per.is_empty() {
-        return ck(
-            "11",
-            Status::Unknown,
-            "unknown",
-            "no cpufreq on the RT CPUs (host/firmware controls frequency)",
-        );
+        return ck("11", Status::Unknown, "unknown", "no cpufreq on the RT CPUs (host/firmware controls frequency)");
     }
     let turbo = match (
         fs.read_trim("/sys/devices/system/cpu/intel_pstate/no_turbo"),
@@ -2316,12 +1881,7 @@ fn check_11(ctx: &Ctx) -> Check {
         d.push(t.clone());
     }
     if !not_perf.is_empty() {
-        return ck(
-            "11",
-            Status::Warn,
-            format!("not performance on {}", format_cpu_list(&not_perf)),
-            d.join("; "),
-        );
+        return ck("11", Status::Warn, format!("not performance on {}", format_cpu_list(&not_perf)), d.join("; "));
     }
     if !varying.is_empty() || turbo.as_ref().is_some_and(|(_, on)| *on) {
         d.push("frequency may still vary (min != max or turbo on)".into());
@@ -2333,9 +1893,7 @@ fn check_11(ctx: &Ctx) -> Check {
 fn check_12(ctx: &Ctx) -> Check {
     const DEEP_US: u64 = 10;
     let fs = ctx.fs;
-    let driver = fs
-        .read_trim("/sys/devices/system/cpu/cpuidle/current_driver")
-        .ok();
+    let driver = fs.read_trim("/sys/devices/system/cpu/cpuidle/current_driver").ok();
     let governor = fs
         .read_trim("/sys/devices/system/cpu/cpuidle/current_governor")
         .or_else(|_| fs.read_trim("/sys/devices/system/cpu/cpuidle/current_governor_ro"))
@@ -2350,9 +1908,7 @@ fn check_12(ctx: &Ctx) -> Check {
     let mut any_states = false;
     for c in &ctx.rt {
         let base = format!("/sys/devices/system/cpu/cpu{c}");
-        let qos = fs
-            .read_trim(&format!("{base}/power/pm_qos_resume_latency_us"))
-            .ok();
+        let qos = fs.read_trim(&format!("{base}/power/pm_qos_resume_latency_us")).ok();
         // "0" = no constraint; "n/a" = 0 µs allowed; N = states above N µs excluded.
         let limit: Option<u64> = match qos.as_deref() {
             Some("n/a") => Some(0),
@@ -2367,10 +1923,7 @@ fn check_12(ctx: &Ctx) -> Check {
             let name = r("name").unwrap_or_else(|| s.clone());
             let lat: u64 = r("latency").and_then(|v| v.parse().ok()).unwrap_or(0);
             let disabled = r("disable").as_deref() == Some("1");
-            states.push(format!(
-                "{name} {lat}µs{}",
-                if disabled { " (off)" } else { "" }
-            ));
+            states.push(format!("{name} {lat}µs{}", if disabled { " (off)" } else { "" }));
             if !disabled && limit.map_or(true, |l| lat <= l) {
                 worst = worst.max(lat);
             }
@@ -2380,9 +1933,7 @@ fn check_12(ctx: &Ctx) -> Check {
             d.push(format!(
                 "cpu{c}: {}{}",
                 states.join(", "),
-                qos.as_ref()
-                    .map(|q| format!(", pm_qos_resume_latency_us {q}"))
-                    .unwrap_or_default()
+                qos.as_ref().map(|q| format!(", pm_qos_resume_latency_us {q}")).unwrap_or_default()
             ));
         }
         if worst > DEEP_US {
@@ -2395,31 +1946,16 @@ fn check_12(ctx: &Ctx) -> Check {
     });
     if !any_states {
         return match driver.as_deref() {
-            Some(drv) => ck(
-                "12",
-                Status::Ok,
-                format!("no cpuidle states (driver {drv})"),
-                d.join("; "),
-            ),
+            Some(drv) => ck("12", Status::Ok, format!("no cpuidle states (driver {drv})"), d.join("; ")),
             None => ck("12", Status::Unknown, "unknown", d.join("; ")),
         };
     }
     if deep.is_empty() {
-        return ck(
-            "12",
-            Status::Ok,
-            format!("max exit latency ≤ {DEEP_US} µs"),
-            d.join("; "),
-        );
+        return ck("12", Status::Ok, format!("max exit latency ≤ {DEEP_US} µs"), d.join("; "));
     }
     d.insert(1, format!("deep states reachable: {}", deep.join(", ")));
     if dma.is_ok() {
-        ck(
-            "12",
-            Status::Info,
-            "deep states; cpu_dma_latency usable",
-            d.join("; "),
-        )
+        ck("12", Status::Info, "deep states; cpu_dma_latency usable", d.join("; "))
     } else {
         ck("12", Status::Warn, "deep states reachable", d.join("; "))
     }
@@ -2438,9 +1974,7 @@ fn check_13(ctx: &Ctx) -> Check {
     let mut rt_pairs = Vec::new();
     let mut read_any = false;
     for c in &ctx.rt {
-        let Ok(s) = fs.read_trim(&format!(
-            "/sys/devices/system/cpu/cpu{c}/topology/thread_siblings_list"
-        )) else {
+        let Ok(s) = fs.read_trim(&format!("/sys/devices/system/cpu/cpu{c}/topology/thread_siblings_list")) else {
             continue;
         };
         read_any = true;
@@ -2452,20 +1986,13 @@ fn check_13(ctx: &Ctx) -> Check {
             }
         }
     }
-    let off = matches!(
-        control.as_deref(),
-        Some("off" | "forceoff" | "notsupported" | "notimplemented")
-    ) || active.as_deref() == Some("0");
+    let off = matches!(control.as_deref(), Some("off" | "forceoff" | "notsupported" | "notimplemented"))
+        || active.as_deref() == Some("0");
     if control.is_none() && active.is_none() && !read_any {
         return ck("13", Status::Unknown, "unknown", d.join("; "));
     }
     if shared.is_empty() {
-        return ck(
-            "13",
-            Status::Ok,
-            control.clone().unwrap_or_else(|| "no siblings".into()),
-            d.join("; "),
-        );
+        return ck("13", Status::Ok, control.clone().unwrap_or_else(|| "no siblings".into()), d.join("; "));
     }
     d.push(format!("RT CPUs with siblings: {}", shared.join(", ")));
     if !rt_pairs.is_empty() {
@@ -2473,17 +2000,8 @@ fn check_13(ctx: &Ctx) -> Check {
     } else {
         d.push("keep the siblings idle/offline".into());
     }
-    let st = if off && rt_pairs.is_empty() {
-        Status::Info
-    } else {
-        Status::Warn
-    };
-    ck(
-        "13",
-        st,
-        control.unwrap_or_else(|| "siblings".into()),
-        d.join("; "),
-    )
+    let st = if off && rt_pairs.is_empty() { Status::Info } else { Status::Warn };
+    ck("13", st, control.unwrap_or_else(|| "siblings".into()), d.join("; "))
 }
 
 fn check_14(ctx: &Ctx) -> Check {
@@ -2492,10 +2010,7 @@ fn check_14(ctx: &Ctx) -> Check {
         Ok(c) => c,
         Err(e) => return ck("14", Status::Unknown, "unknown", e),
     };
-    let avail = ctx
-        .fs
-        .read_trim(&format!("{base}/available_clocksource"))
-        .unwrap_or_default();
+    let avail = ctx.fs.read_trim(&format!("{base}/available_clocksource")).unwrap_or_default();
     let d = format!("available: {}", or_none(&avail));
     let st = match cur.as_str() {
         "tsc" | "arch_sys_counter" => Status::Ok,
@@ -2524,10 +2039,7 @@ fn check_15(ctx: &Ctx) -> Check {
     match &thp {
         Some(t) => {
             read_any = true;
-            d.push(format!(
-                "THP {t} (defrag {})",
-                thp_of("defrag").unwrap_or_else(|| "?".into())
-            ));
+            d.push(format!("THP {t} (defrag {})", thp_of("defrag").unwrap_or_else(|| "?".into())));
             if t == "always" {
                 bad.push("THP always".to_string());
             }
@@ -2547,11 +2059,7 @@ fn check_15(ctx: &Ctx) -> Check {
     match fs.read("/proc/swaps") {
         Ok(s) => {
             read_any = true;
-            let dev: Vec<&str> = s
-                .lines()
-                .skip(1)
-                .filter_map(|l| l.split_whitespace().next())
-                .collect();
+            let dev: Vec<&str> = s.lines().skip(1).filter_map(|l| l.split_whitespace().next()).collect();
             if dev.is_empty() {
                 d.push("no swap".into());
             } else {
@@ -2572,16 +2080,7 @@ fn check_15(ctx: &Ctx) -> Check {
         (None, true) => "ok".into(),
         (_, false) => bad.join(", "),
     };
-    ck(
-        "15",
-        if bad.is_empty() {
-            Status::Ok
-        } else {
-            Status::Info
-        },
-        value,
-        d.join("; "),
-    )
+    ck("15", if bad.is_empty() { Status::Ok } else { Status::Info }, value, d.join("; "))
 }
 
 fn check_16(ctx: &Ctx) -> Check {
@@ -2595,40 +2094,17 @@ fn check_16(ctx: &Ctx) -> Check {
                 continue;
             }
         };
-        let tracer = fs
-            .read_trim(&format!("{dir}/current_tracer"))
-            .unwrap_or_else(|_| "?".into());
-        let events: Vec<String> = fs
-            .read(&format!("{dir}/set_event"))
-            .unwrap_or_default()
-            .lines()
-            .map(str::to_string)
-            .collect();
-        let mut d = format!(
-            "{dir}: tracing_on {on}, current_tracer {tracer}, {} events enabled",
-            events.len()
-        );
+        let tracer = fs.read_trim(&format!("{dir}/current_tracer")).unwrap_or_else(|_| "?".into());
+        let events: Vec<String> =
+            fs.read(&format!("{dir}/set_event")).unwrap_or_default().lines().map(str::to_string).collect();
+        let mut d = format!("{dir}: tracing_on {on}, current_tracer {tracer}, {} events enabled", events.len());
         if !events.is_empty() {
-            let _ = write!(
-                d,
-                " ({})",
-                events.iter().take(5).cloned().collect::<Vec<_>>().join(" ")
-            );
+            let _ = write!(d, " ({})", events.iter().take(5).cloned().collect::<Vec<_>>().join(" "));
         }
         let ok = tracer == "nop" && (on == "0" || events.is_empty());
-        return ck(
-            "16",
-            if ok { Status::Ok } else { Status::Info },
-            format!("{on}/{tracer}"),
-            d,
-        );
+        return ck("16", if ok { Status::Ok } else { Status::Info }, format!("{on}/{tracer}"), d);
     }
-    ck(
-        "16",
-        Status::Unknown,
-        "unknown",
-        format!("tracefs not mounted: {}", errs.join("; ")),
-    )
+    ck("16", Status::Unknown, "unknown", format!("tracefs not mounted: {}", errs.join("; ")))
 }
 
 #[cfg(any(target_arch = "x86_64", target_arch = "x86"))]
@@ -2645,9 +2121,7 @@ fn hypervisor_vendor() -> Option<String> {
     for w in [r.ebx, r.ecx, r.edx] {
         b.extend_from_slice(&w.to_le_bytes());
     }
-    let s: String = String::from_utf8_lossy(&b)
-        .trim_matches(|c: char| c == '\0' || c.is_whitespace())
-        .to_string();
+    let s: String = String::from_utf8_lossy(&b).trim_matches(|c: char| c == '\0' || c.is_whitespace()).to_string();
     let known = [
         ("KVMKVMKVM", "KVM"),
         ("Microsoft Hv", "Hyper-V"),
@@ -2658,13 +2132,8 @@ fn hypervisor_vendor() -> Option<String> {
         ("bhyve bhyve", "bhyve"),
         ("VBoxVBoxVBox", "VirtualBox"),
     ];
-    let name = known
-        .iter()
-        .find(|(sig, _)| s.starts_with(sig))
-        .map(|(_, n)| n.to_string());
-    name.or_else(|| {
-        (!s.is_empty() && s.chars().all(|c| c.is_ascii_graphic() || c == ' ')).then_some(s)
-    })
+    let name = known.iter().find(|(sig, _)| s.starts_with(sig)).map(|(_, n)| n.to_string());
+    name.or_else(|| (!s.is_empty() && s.chars().all(|c| c.is_ascii_graphic() || c == ' ')).then_some(s))
 }
 
 #[cfg(not(any(target_arch = "x86_64", target_arch = "x86")))]
@@ -2742,10 +2211,7 @@ fn check_17(ctx: &Ctx) -> (Check, Option<bool>) {
         return (ck("17", Status::Warn, "VM", all.join("; ")), Some(true));
     }
     if bare_metal_hint {
-        return (
-            ck("17", Status::Ok, "bare metal", d.join("; ")),
-            Some(false),
-        );
+        return (ck("17", Status::Ok, "bare metal", d.join("; ")), Some(false));
     }
     (ck("17", Status::Unknown, "unknown", d.join("; ")), None)
 }
@@ -2761,9 +2227,7 @@ mod tests {
 
     #[test]
     fn preempt_rt_token() {
-        assert!(has_preempt_rt_token(
-            "#1 SMP PREEMPT_RT Fri Jan 10 12:00:00 UTC 2025"
-        ));
+        assert!(has_preempt_rt_token("#1 SMP PREEMPT_RT Fri Jan 10 12:00:00 UTC 2025"));
         assert!(has_preempt_rt_token("#1 SMP PREEMPT_DYNAMIC PREEMPT_RT"));
         assert!(has_preempt_rt_token("#1 SMP PREEMPT RT Tue Mar 3 2015"));
         assert!(has_preempt_rt_token("PREEMPT_RT"));
@@ -2790,10 +2254,7 @@ mod tests {
         assert!(parse_cpu_list("0-99999999").is_empty());
         assert_eq!(format_cpu_list(&[5, 0, 1, 2, 3, 9, 10]), "0-3,5,9-10");
         assert_eq!(format_cpu_list(&[]), "");
-        assert_eq!(
-            parse_cpu_list(&format_cpu_list(&[0, 2, 3, 4, 8])),
-            vec![0, 2, 3, 4, 8]
-        );
+        assert_eq!(parse_cpu_list(&format_cpu_list(&[0, 2, 3, 4, 8])), vec![0, 2, 3, 4, 8]);
     }
 
     #[test]
@@ -2815,21 +2276,12 @@ mod tests {
 
     #[test]
     fn preempt_mode_parsing() {
-        assert_eq!(
-            preempt_mode_from_debugfs("none voluntary (full) lazy\n"),
-            Some("full")
-        );
-        assert_eq!(
-            preempt_mode_from_debugfs("(none) voluntary full"),
-            Some("none")
-        );
+        assert_eq!(preempt_mode_from_debugfs("none voluntary (full) lazy\n"), Some("full"));
+        assert_eq!(preempt_mode_from_debugfs("(none) voluntary full"), Some("none"));
         assert_eq!(preempt_mode_from_debugfs("none voluntary full lazy"), None);
         assert_eq!(preempt_mode_from_debugfs("()"), None);
         assert_eq!(preempt_mode_from_debugfs(""), None);
-        assert_eq!(
-            preempt_mode_from_cmdline("quiet preempt=full ro"),
-            Some("full")
-        );
+        assert_eq!(preempt_mode_from_cmdline("quiet preempt=full ro"), Some("full"));
         assert_eq!(preempt_mode_from_cmdline("quiet -- preempt=full"), None);
         assert_eq!(preempt_mode_from_cmdline("preempt="), None);
     }
@@ -2848,10 +2300,7 @@ mod tests {
         assert_eq!(i.cpus, vec![2]);
         let i = isolcpus_from_cmdline("isolcpus=nohz,domain,5").unwrap();
         assert_eq!(i.cpus, vec![5]);
-        assert_eq!(
-            isolcpus_from_cmdline("isolcpus=1 isolcpus=2").unwrap().cpus,
-            vec![2]
-        );
+        assert_eq!(isolcpus_from_cmdline("isolcpus=1 isolcpus=2").unwrap().cpus, vec![2]);
         assert!(isolcpus_from_cmdline("quiet nohz_full=2-3").is_none());
         assert!(isolcpus_from_cmdline("init=/x -- isolcpus=2").is_none());
         assert!(isolcpus_from_cmdline("").is_none());
@@ -2877,7 +2326,9 @@ mod tests {
         assert_eq!(cap_eff_from_status("CapEff: zz"), None);
         assert_eq!(cap_eff_from_status(""), None);
         assert_eq!(status_field(st, "Cpus_allowed_list"), Some("0-1"));
-        let k = parse_kconfig("CONFIG_PREEMPT_RT=y\n# CONFIG_PREEMPT_NONE is not set\nCONFIG_HZ=1000\nCONFIG_X=\"a b\"\njunk\n");
+        let k = parse_kconfig(
+            "CONFIG_PREEMPT_RT=y\n# CONFIG_PREEMPT_NONE is not set\nCONFIG_HZ=1000\nCONFIG_X=\"a b\"\njunk\n",
+        );
         assert_eq!(k.get("CONFIG_PREEMPT_RT").map(String::as_str), Some("y"));
         assert_eq!(k.get("CONFIG_PREEMPT_NONE").map(String::as_str), Some("n"));
         assert_eq!(k.get("CONFIG_HZ").map(String::as_str), Some("1000"));
@@ -2900,15 +2351,9 @@ mod tests {
     fn cgroup_parsing() {
         let cg = "12:cpu,cpuacct:/user.slice\n4:cpuset:/\n0::/user.slice/session-1.scope\n";
         assert_eq!(cgroup_path(cg, Some("cpu")).as_deref(), Some("/user.slice"));
-        assert_eq!(
-            cgroup_path(cg, Some("cpuacct")).as_deref(),
-            Some("/user.slice")
-        );
+        assert_eq!(cgroup_path(cg, Some("cpuacct")).as_deref(), Some("/user.slice"));
         assert_eq!(cgroup_path(cg, Some("cpuset")).as_deref(), Some("/"));
-        assert_eq!(
-            cgroup_path(cg, None).as_deref(),
-            Some("/user.slice/session-1.scope")
-        );
+        assert_eq!(cgroup_path(cg, None).as_deref(), Some("/user.slice/session-1.scope"));
         assert_eq!(cgroup_path("0::/a\n", Some("cpu")), None);
         let mi = "33 32 0:30 / /sys/fs/cgroup/cpu,cpuacct rw,relatime shared:9 - cgroup cgroup rw,cpu,cpuacct\n\
                   35 32 0:32 /docker/abc /sys/fs/cgroup/cpuset rw - cgroup cgroup rw,cpuset\n\
@@ -2918,54 +2363,39 @@ mod tests {
         assert_eq!(m[2].point, "/sys/fs/cgroup/my dir");
         assert_eq!(
             cgroup_dir(mi, cg, Some("cpu")),
-            Some((
-                "/sys/fs/cgroup/cpu,cpuacct/user.slice".to_string(),
-                "/user.slice".to_string()
-            ))
+            Some(("/sys/fs/cgroup/cpu,cpuacct/user.slice".to_string(), "/user.slice".to_string()))
         );
-        assert_eq!(
-            cgroup_dir(mi, "3:cpuset:/docker/abc/x\n", Some("cpuset"))
-                .unwrap()
-                .0,
-            "/sys/fs/cgroup/cpuset/x"
-        );
-        assert_eq!(
-            cgroup_dir(mi, cg, None).unwrap().0,
-            "/sys/fs/cgroup/my dir/user.slice/session-1.scope"
-        );
+        assert_eq!(cgroup_dir(mi, "3:cpuset:/docker/abc/x\n", Some("cpuset")).unwrap().0, "/sys/fs/cgroup/cpuset/x");
+        assert_eq!(cgroup_dir(mi, cg, None).unwrap().0, "/sys/fs/cgroup/my dir/user.slice/session-1.scope");
         assert_eq!(cgroup_dir(mi, cg, Some("memory")), None);
     }
 
     /// zlib Z_FIXED (BTYPE 01) of "CONFIG_PREEMPT_RT=y\nCONFIG_PREEMPT_RT=y\nhello hello hello\n".
     const GZ_FIXED: &[u8] = &[
-        0x1f, 0x8b, 0x08, 0x00, 0x00, 0x00, 0x00, 0x00, 0x02, 0x03, 0x73, 0xf6, 0xf7, 0x73, 0xf3,
-        0x74, 0x8f, 0x0f, 0x08, 0x72, 0x75, 0xf5, 0x0d, 0x08, 0x89, 0x0f, 0x0a, 0xb1, 0xad, 0xe4,
-        0x72, 0xc6, 0x22, 0x96, 0x91, 0x9a, 0x93, 0x93, 0xaf, 0x80, 0x44, 0x72, 0x01, 0x00, 0xab,
-        0x0f, 0x95, 0x62, 0x3a, 0x00, 0x00, 0x00,
+        0x1f, 0x8b, 0x08, 0x00, 0x00, 0x00, 0x00, 0x00, 0x02, 0x03, 0x73, 0xf6, 0xf7, 0x73, 0xf3, 0x74, 0x8f, 0x0f,
+        0x08, 0x72, 0x75, 0xf5, 0x0d, 0x08, 0x89, 0x0f, 0x0a, 0xb1, 0xad, 0xe4, 0x72, 0xc6, 0x22, 0x96, 0x91, 0x9a,
+        0x93, 0x93, 0xaf, 0x80, 0x44, 0x72, 0x01, 0x00, 0xab, 0x0f, 0x95, 0x62, 0x3a, 0x00, 0x00, 0x00,
     ];
     /// zlib default (BTYPE 10, dynamic Huffman) of [`dyn_text`].
     const GZ_DYNAMIC: &[u8] = &[
-        0x1f, 0x8b, 0x08, 0x00, 0x00, 0x00, 0x00, 0x00, 0x02, 0x03, 0x6d, 0x92, 0xbb, 0x0a, 0xc2,
-        0x40, 0x14, 0x44, 0xfb, 0x7c, 0xc5, 0x82, 0x3f, 0x90, 0xbd, 0x8f, 0x3c, 0x8a, 0x54, 0x21,
-        0x4a, 0x0a, 0x77, 0x83, 0xa4, 0x4f, 0x65, 0x61, 0xa1, 0x16, 0x49, 0x93, 0xbf, 0x17, 0xc1,
-        0x46, 0x8f, 0xed, 0x30, 0x03, 0x87, 0xc3, 0xf4, 0x39, 0x1d, 0xc7, 0xd3, 0x92, 0xa7, 0x79,
-        0xcc, 0x69, 0x29, 0xbb, 0x7b, 0xd1, 0x7f, 0x25, 0xb1, 0xdb, 0x7f, 0x12, 0x41, 0xa2, 0x58,
-        0x19, 0x3a, 0x8e, 0xa4, 0xc2, 0xaa, 0x46, 0xa7, 0x41, 0xd2, 0x92, 0xb0, 0x44, 0x29, 0x92,
-        0x3a, 0x0a, 0x87, 0xca, 0x16, 0xc1, 0xa3, 0x73, 0x58, 0xb1, 0x45, 0xf6, 0xd8, 0x70, 0xd8,
-        0xd2, 0x26, 0xe9, 0x25, 0x62, 0x28, 0x94, 0x2e, 0xa4, 0x17, 0xe3, 0x90, 0xde, 0x85, 0xf4,
-        0x52, 0x73, 0x48, 0xf5, 0x42, 0x7a, 0xe5, 0x61, 0x94, 0xee, 0xf5, 0xcf, 0x65, 0xf8, 0x19,
-        0xa5, 0x7b, 0x25, 0xbd, 0xf2, 0x36, 0x4a, 0xf7, 0x4a, 0x7a, 0xe5, 0x73, 0x8c, 0xee, 0x8d,
-        0xf4, 0xc6, 0xe7, 0x18, 0xdd, 0x1b, 0xe9, 0x8d, 0xcf, 0x31, 0xba, 0x37, 0xd2, 0x1b, 0x9f,
-        0x63, 0x74, 0xef, 0xa4, 0x77, 0x3e, 0xc7, 0xe9, 0xde, 0x49, 0xef, 0x7c, 0x8e, 0xd3, 0xbd,
-        0x93, 0xde, 0xf9, 0x1c, 0xa7, 0x7b, 0x7f, 0xd3, 0x1f, 0xc2, 0x27, 0x9c, 0x2e, 0xc3, 0x70,
-        0x9e, 0xe6, 0x25, 0xe5, 0x34, 0x84, 0xdb, 0x1a, 0x1e, 0xcf, 0x2d, 0xac, 0xd7, 0xad, 0x78,
-        0x01, 0x8d, 0x57, 0x29, 0x79, 0x8b, 0x04, 0x00, 0x00,
+        0x1f, 0x8b, 0x08, 0x00, 0x00, 0x00, 0x00, 0x00, 0x02, 0x03, 0x6d, 0x92, 0xbb, 0x0a, 0xc2, 0x40, 0x14, 0x44,
+        0xfb, 0x7c, 0xc5, 0x82, 0x3f, 0x90, 0xbd, 0x8f, 0x3c, 0x8a, 0x54, 0x21, 0x4a, 0x0a, 0x77, 0x83, 0xa4, 0x4f,
+        0x65, 0x61, 0xa1, 0x16, 0x49, 0x93, 0xbf, 0x17, 0xc1, 0x46, 0x8f, 0xed, 0x30, 0x03, 0x87, 0xc3, 0xf4, 0x39,
+        0x1d, 0xc7, 0xd3, 0x92, 0xa7, 0x79, 0xcc, 0x69, 0x29, 0xbb, 0x7b, 0xd1, 0x7f, 0x25, 0xb1, 0xdb, 0x7f, 0x12,
+        0x41, 0xa2, 0x58, 0x19, 0x3a, 0x8e, 0xa4, 0xc2, 0xaa, 0x46, 0xa7, 0x41, 0xd2, 0x92, 0xb0, 0x44, 0x29, 0x92,
+        0x3a, 0x0a, 0x87, 0xca, 0x16, 0xc1, 0xa3, 0x73, 0x58, 0xb1, 0x45, 0xf6, 0xd8, 0x70, 0xd8, 0xd2, 0x26, 0xe9,
+        0x25, 0x62, 0x28, 0x94, 0x2e, 0xa4, 0x17, 0xe3, 0x90, 0xde, 0x85, 0xf4, 0x52, 0x73, 0x48, 0xf5, 0x42, 0x7a,
+        0xe5, 0x61, 0x94, 0xee, 0xf5, 0xcf, 0x65, 0xf8, 0x19, 0xa5, 0x7b, 0x25, 0xbd, 0xf2, 0x36, 0x4a, 0xf7, 0x4a,
+        0x7a, 0xe5, 0x73, 0x8c, 0xee, 0x8d, 0xf4, 0xc6, 0xe7, 0x18, 0xdd, 0x1b, 0xe9, 0x8d, 0xcf, 0x31, 0xba, 0x37,
+        0xd2, 0x1b, 0x9f, 0x63, 0x74, 0xef, 0xa4, 0x77, 0x3e, 0xc7, 0xe9, 0xde, 0x49, 0xef, 0x7c, 0x8e, 0xd3, 0xbd,
+        0x93, 0xde, 0xf9, 0x1c, 0xa7, 0x7b, 0x7f, 0xd3, 0x1f, 0xc2, 0x27, 0x9c, 0x2e, 0xc3, 0x70, 0x9e, 0xe6, 0x25,
+        0xe5, 0x34, 0x84, 0xdb, 0x1a, 0x1e, 0xcf, 0x2d, 0xac, 0xd7, 0xad, 0x78, 0x01, 0x8d, 0x57, 0x29, 0x79, 0x8b,
+        0x04, 0x00, 0x00,
     ];
 
     fn dyn_text() -> String {
-        let mut s: String = (0..60)
-            .map(|i| format!("CONFIG_OPTION_{i}={}\n", if i % 3 != 0 { "y" } else { "m" }))
-            .collect();
+        let mut s: String =
+            (0..60).map(|i| format!("CONFIG_OPTION_{i}={}\n", if i % 3 != 0 { "y" } else { "m" })).collect();
         s.push_str("# CONFIG_PREEMPT_NONE is not set\n");
         s
     }
@@ -2994,10 +2424,7 @@ mod tests {
 
     #[test]
     fn gunzip_compressed() {
-        assert_eq!(
-            gunzip(GZ_FIXED).unwrap(),
-            b"CONFIG_PREEMPT_RT=y\nCONFIG_PREEMPT_RT=y\nhello hello hello\n"
-        );
+        assert_eq!(gunzip(GZ_FIXED).unwrap(), b"CONFIG_PREEMPT_RT=y\nCONFIG_PREEMPT_RT=y\nhello hello hello\n");
         let out = gunzip(GZ_DYNAMIC).unwrap();
         assert_eq!(String::from_utf8(out).unwrap(), dyn_text());
         let k = parse_kconfig(&dyn_text());
@@ -3018,10 +2445,7 @@ mod tests {
         let Ok(gz) = std::fs::read("/proc/config.gz") else {
             return;
         };
-        let Ok(out) = std::process::Command::new("zcat")
-            .arg("/proc/config.gz")
-            .output()
-        else {
+        let Ok(out) = std::process::Command::new("zcat").arg("/proc/config.gz").output() else {
             return;
         };
         if !out.status.success() {
@@ -3053,9 +2477,7 @@ mod tests {
             Tree(root)
         }
         fn fs(&self) -> Fs {
-            Fs {
-                root: self.0.clone(),
-            }
+            Fs { root: self.0.clone() }
         }
     }
     impl Drop for Tree {
@@ -3093,26 +2515,14 @@ mod tests {
         let fs = t.fs();
         let c = check_5(&ctx(&fs, &[2], ""));
         assert_eq!(c.status, Status::Warn, "{c:?}");
-        assert!(
-            c.detail.contains("10 eth0") && c.detail.contains("12 nvme0q1"),
-            "{}",
-            c.detail
-        );
-        assert!(
-            !c.detail.contains("ttyS0") && !c.detail.contains("13 "),
-            "{}",
-            c.detail
-        );
+        assert!(c.detail.contains("10 eth0") && c.detail.contains("12 nvme0q1"), "{}", c.detail);
+        assert!(!c.detail.contains("ttyS0") && !c.detail.contains("13 "), "{}", c.detail);
         assert_eq!(c.value, "2 IRQs on RT CPUs");
         let c = check_5(&ctx(&fs, &[3], ""));
         assert_eq!(c.status, Status::Ok, "{c:?}");
         // default_smp_affinity "1" is CPU 0 only.
         let c = check_5(&ctx(&fs, &[0], ""));
-        assert!(
-            c.detail.contains("includes RT CPU 0") && c.detail.contains("11 ttyS0"),
-            "{}",
-            c.detail
-        );
+        assert!(c.detail.contains("includes RT CPU 0") && c.detail.contains("11 ttyS0"), "{}", c.detail);
         let empty = Tree::new(&[]);
         assert_eq!(check_5(&ctx(&empty.fs(), &[1], "")).status, Status::Unknown);
     }
@@ -3124,133 +2534,59 @@ mod tests {
             ("/proc/self/status", "Cpus_allowed_list:\t0-3\n"),
         ]);
         let fs = t.fs();
-        let none = Partition {
-            isolated: None,
-            desc: String::new(),
-        };
-        assert_eq!(
-            check_3(&ctx(&fs, &[2, 3], ""), &none, &Probe::default()).status,
-            Status::Ok
-        );
+        let none = Partition { isolated: None, desc: String::new() };
+        assert_eq!(check_3(&ctx(&fs, &[2, 3], ""), &none, &Probe::default()).status, Status::Ok);
         let c = check_3(&ctx(&fs, &[1, 2], ""), &none, &Probe::default());
         assert_eq!(c.status, Status::Warn);
         assert_eq!(c.value, "1 not isolated");
-        let part = Partition {
-            isolated: Some(vec![1]),
-            desc: "test".into(),
-        };
-        assert_eq!(
-            check_3(&ctx(&fs, &[1, 2], ""), &part, &Probe::default()).status,
-            Status::Ok
-        );
-        assert_eq!(
-            check_3b(&ctx(&fs, &[1], ""), &part, None).status,
-            Status::Ok
-        );
-        assert_eq!(
-            check_3b(&ctx(&fs, &[2], ""), &part, None).status,
-            Status::Info
-        );
-        assert_eq!(
-            check_3b(&ctx(&fs, &[2], ""), &none, None).status,
-            Status::Unknown
-        );
+        let part = Partition { isolated: Some(vec![1]), desc: "test".into() };
+        assert_eq!(check_3(&ctx(&fs, &[1, 2], ""), &part, &Probe::default()).status, Status::Ok);
+        assert_eq!(check_3b(&ctx(&fs, &[1], ""), &part, None).status, Status::Ok);
+        assert_eq!(check_3b(&ctx(&fs, &[2], ""), &part, None).status, Status::Info);
+        assert_eq!(check_3b(&ctx(&fs, &[2], ""), &none, None).status, Status::Unknown);
         // RT CPU not online / not allowed: startup would fail.
-        assert_eq!(
-            check_3(&ctx(&fs, &[7], ""), &none, &Probe::default()).status,
-            Status::Fail
-        );
-        let einval = Probe {
-            how: "test".into(),
-            affinity: Some(Err(libc::EINVAL)),
-            ..Probe::default()
-        };
+        assert_eq!(check_3(&ctx(&fs, &[7], ""), &none, &Probe::default()).status, Status::Fail);
+        let einval = Probe { how: "test".into(), affinity: Some(Err(libc::EINVAL)), ..Probe::default() };
         let c = check_3(&ctx(&fs, &[2, 3], ""), &none, &einval);
         assert_eq!(c.status, Status::Fail);
         assert!(c.detail.contains("EINVAL"), "{}", c.detail);
         // isolated unreadable: fall back to the cmdline.
         let t2 = Tree::new(&[]);
         let fs2 = t2.fs();
+        assert_eq!(check_3(&ctx(&fs2, &[2], "isolcpus=domain,2-3"), &none, &Probe::default()).status, Status::Ok);
         assert_eq!(
-            check_3(
-                &ctx(&fs2, &[2], "isolcpus=domain,2-3"),
-                &none,
-                &Probe::default()
-            )
-            .status,
-            Status::Ok
-        );
-        assert_eq!(
-            check_3(
-                &ctx(&fs2, &[2], "isolcpus=managed_irq,2-3"),
-                &none,
-                &Probe::default()
-            )
-            .status,
+            check_3(&ctx(&fs2, &[2], "isolcpus=managed_irq,2-3"), &none, &Probe::default()).status,
             Status::Warn
         );
-        assert_eq!(
-            check_3(&ctx(&fs2, &[2], "quiet"), &none, &Probe::default()).status,
-            Status::Unknown
-        );
+        assert_eq!(check_3(&ctx(&fs2, &[2], "quiet"), &none, &Probe::default()).status, Status::Unknown);
         // rcu_nocbs / nohz_full
         let c = check_4(&ctx(&fs2, &[2], "rcu_nocbs=2-3"));
         assert_eq!(c.status, Status::Ok, "{c:?}");
-        assert_eq!(
-            check_4(&ctx(&fs2, &[1], "rcu_nocbs=2-3")).status,
-            Status::Info
-        );
+        assert_eq!(check_4(&ctx(&fs2, &[1], "rcu_nocbs=2-3")).status, Status::Info);
         assert_eq!(check_4(&ctx(&fs2, &[2], "nohz_full=2")).status, Status::Ok);
     }
 
     #[test]
     fn cpufreq_idle_smt_fake_tree() {
         let t = Tree::new(&[
-            (
-                "/sys/devices/system/cpu/cpu2/cpufreq/scaling_governor",
-                "performance\n",
-            ),
-            (
-                "/sys/devices/system/cpu/cpu2/cpufreq/scaling_min_freq",
-                "3000000\n",
-            ),
-            (
-                "/sys/devices/system/cpu/cpu2/cpufreq/scaling_max_freq",
-                "3000000\n",
-            ),
+            ("/sys/devices/system/cpu/cpu2/cpufreq/scaling_governor", "performance\n"),
+            ("/sys/devices/system/cpu/cpu2/cpufreq/scaling_min_freq", "3000000\n"),
+            ("/sys/devices/system/cpu/cpu2/cpufreq/scaling_max_freq", "3000000\n"),
             ("/sys/devices/system/cpu/intel_pstate/no_turbo", "1\n"),
-            (
-                "/sys/devices/system/cpu/cpu3/cpufreq/scaling_governor",
-                "powersave\n",
-            ),
-            (
-                "/sys/devices/system/cpu/cpuidle/current_driver",
-                "intel_idle\n",
-            ),
+            ("/sys/devices/system/cpu/cpu3/cpufreq/scaling_governor", "powersave\n"),
+            ("/sys/devices/system/cpu/cpuidle/current_driver", "intel_idle\n"),
             ("/sys/devices/system/cpu/cpu2/cpuidle/state0/name", "POLL\n"),
             ("/sys/devices/system/cpu/cpu2/cpuidle/state0/latency", "0\n"),
             ("/sys/devices/system/cpu/cpu2/cpuidle/state1/name", "C6\n"),
-            (
-                "/sys/devices/system/cpu/cpu2/cpuidle/state1/latency",
-                "133\n",
-            ),
+            ("/sys/devices/system/cpu/cpu2/cpuidle/state1/latency", "133\n"),
             ("/sys/devices/system/cpu/cpu2/cpuidle/state1/disable", "0\n"),
             ("/sys/devices/system/cpu/cpu3/cpuidle/state1/name", "C6\n"),
-            (
-                "/sys/devices/system/cpu/cpu3/cpuidle/state1/latency",
-                "133\n",
-            ),
+            ("/sys/devices/system/cpu/cpu3/cpuidle/state1/latency", "133\n"),
             ("/sys/devices/system/cpu/cpu3/cpuidle/state1/disable", "1\n"),
             ("/sys/devices/system/cpu/smt/control", "on\n"),
             ("/sys/devices/system/cpu/smt/active", "1\n"),
-            (
-                "/sys/devices/system/cpu/cpu2/topology/thread_siblings_list",
-                "2,6\n",
-            ),
-            (
-                "/sys/devices/system/cpu/cpu3/topology/thread_siblings_list",
-                "3\n",
-            ),
+            ("/sys/devices/system/cpu/cpu2/topology/thread_siblings_list", "2,6\n"),
+            ("/sys/devices/system/cpu/cpu3/topology/thread_siblings_list", "3\n"),
         ]);
         let fs = t.fs();
         assert_eq!(check_11(&ctx(&fs, &[2], "")).status, Status::Ok);
@@ -3266,18 +2602,9 @@ mod tests {
         assert_eq!(check_13(&ctx(&fs, &[2], "")).status, Status::Warn);
         assert_eq!(check_13(&ctx(&fs, &[3], "")).status, Status::Ok);
         let empty = Tree::new(&[]);
-        assert_eq!(
-            check_13(&ctx(&empty.fs(), &[3], "")).status,
-            Status::Unknown
-        );
-        assert_eq!(
-            check_14(&ctx(&empty.fs(), &[3], "")).status,
-            Status::Unknown
-        );
-        assert_eq!(
-            check_16(&ctx(&empty.fs(), &[3], "")).status,
-            Status::Unknown
-        );
+        assert_eq!(check_13(&ctx(&empty.fs(), &[3], "")).status, Status::Unknown);
+        assert_eq!(check_14(&ctx(&empty.fs(), &[3], "")).status, Status::Unknown);
+        assert_eq!(check_16(&ctx(&empty.fs(), &[3], "")).status, Status::Unknown);
     }
 
     #[test]
@@ -3289,11 +2616,7 @@ mod tests {
             ("/sys/fs/cgroup/cpu/rt/cpu.rt_runtime_us", "0\n"),
         ]);
         let fs = t.fs();
-        let denied = Probe {
-            how: "test".into(),
-            sched: Some(Err(libc::EPERM)),
-            ..Probe::default()
-        };
+        let denied = Probe { how: "test".into(), sched: Some(Err(libc::EPERM)), ..Probe::default() };
         let c = check_8(&ctx(&fs, &[1], ""), &denied);
         assert_eq!(c.status, Status::Fail, "{c:?}");
         let t2 = Tree::new(&[
@@ -3301,30 +2624,16 @@ mod tests {
             ("/proc/self/cgroup", "1:cpu:/\n"),
             ("/sys/fs/cgroup/cpu/cpu.rt_runtime_us", "950000\n"),
         ]);
-        assert_eq!(
-            check_8(&ctx(&t2.fs(), &[1], ""), &denied).status,
-            Status::Ok
-        );
+        assert_eq!(check_8(&ctx(&t2.fs(), &[1], ""), &denied).status, Status::Ok);
         let empty = Tree::new(&[]);
-        assert_eq!(
-            check_8(&ctx(&empty.fs(), &[1], ""), &Probe::default()).status,
-            Status::Unknown
-        );
+        assert_eq!(check_8(&ctx(&empty.fs(), &[1], ""), &Probe::default()).status, Status::Unknown);
         // check_9 reports the errno text.
         let c = check_9(&ctx(&empty.fs(), &[1], ""), &denied);
         assert_eq!(c.status, Status::Fail);
-        assert!(
-            c.detail.contains("EPERM (Operation not permitted)"),
-            "{}",
-            c.detail
-        );
+        assert!(c.detail.contains("EPERM (Operation not permitted)"), "{}", c.detail);
         let c = check_10(
             &ctx(&empty.fs(), &[1], ""),
-            &Probe {
-                how: "test".into(),
-                mlock: Some(Err(libc::ENOMEM)),
-                ..Probe::default()
-            },
+            &Probe { how: "test".into(), mlock: Some(Err(libc::ENOMEM)), ..Probe::default() },
         );
         assert_eq!(c.status, Status::Fail);
         assert!(c.detail.contains("ENOMEM"));
@@ -3332,10 +2641,7 @@ mod tests {
 
     #[test]
     fn preempt_mode_check() {
-        let t = Tree::new(&[(
-            "/sys/kernel/debug/sched/preempt",
-            "none voluntary (full) lazy\n",
-        )]);
+        let t = Tree::new(&[("/sys/kernel/debug/sched/preempt", "none voluntary (full) lazy\n")]);
         let fs = t.fs();
         assert_eq!(check_2(&ctx(&fs, &[1], ""), Some(false)).value, "full");
         let empty = Tree::new(&[]);
@@ -3346,10 +2652,7 @@ mod tests {
         assert_eq!(check_2(&c, Some(false)).status, Status::Warn);
         c.cmdline = String::new();
         assert_eq!(check_2(&c, Some(false)).status, Status::Unknown);
-        c.kcfg = Ok((
-            "test".into(),
-            parse_kconfig("CONFIG_PREEMPT_DYNAMIC=y\nCONFIG_PREEMPT_NONE=y\n"),
-        ));
+        c.kcfg = Ok(("test".into(), parse_kconfig("CONFIG_PREEMPT_DYNAMIC=y\nCONFIG_PREEMPT_NONE=y\n")));
         let r = check_2(&c, Some(false));
         assert_eq!((r.status, r.value.as_str()), (Status::Fail, "none"));
         c.version = Some("#1 SMP PREEMPT_RT".into());
@@ -3364,21 +2667,14 @@ mod tests {
 
     fn vm_locked_kb() -> Option<u64> {
         let s = std::fs::read_to_string("/proc/self/status").ok()?;
-        status_field(&s, "VmLck")?
-            .split_whitespace()
-            .next()?
-            .parse()
-            .ok()
+        status_field(&s, "VmLck")?.split_whitespace().next()?.parse().ok()
     }
 
     #[test]
     fn runs_on_this_host() {
         let before = policy();
         let rt = [1usize];
-        let r = check_host(&HostCheckRequest {
-            rt_cpus: &rt,
-            max_priority: 80,
-        });
+        let r = check_host(&HostCheckRequest { rt_cpus: &rt, max_priority: 80 });
         for (id, name) in CHECKS {
             let c = r.get(id).unwrap_or_else(|| panic!("check {id} missing"));
             assert_eq!(c.name, name);
@@ -3393,16 +2689,11 @@ mod tests {
         assert!(!r.uname.is_empty());
         // The probe really ran.
         let c9 = r.get("9").unwrap();
-        assert!(
-            c9.detail.contains("sched_setscheduler(SCHED_FIFO, 80)"),
-            "{}",
-            c9.detail
-        );
+        assert!(c9.detail.contains("sched_setscheduler(SCHED_FIFO, 80)"), "{}", c9.detail);
         let text = r.render();
         for (id, _) in CHECKS {
             assert!(
-                text.lines()
-                    .any(|l| l.get(7..).and_then(|r| r.split_whitespace().next()) == Some(id)),
+                text.lines().any(|l| l.get(7..).and_then(|r| r.split_whitespace().next()) == Some(id)),
                 "render lacks {id}:\n{text}"
             );
         }
@@ -3414,17 +2705,11 @@ mod tests {
 
     #[test]
     fn empty_request_and_odd_priority() {
-        let r = check_host(&HostCheckRequest {
-            rt_cpus: &[],
-            max_priority: 1000,
-        });
+        let r = check_host(&HostCheckRequest { rt_cpus: &[], max_priority: 1000 });
         assert_eq!(r.checks.len(), CHECKS.len());
         assert!(r.max_priority <= 99);
         assert!(r.get("3").unwrap().detail.contains("no RT CPUs given"));
-        let r = check_host(&HostCheckRequest {
-            rt_cpus: &[4095],
-            max_priority: -5,
-        });
+        let r = check_host(&HostCheckRequest { rt_cpus: &[4095], max_priority: -5 });
         assert_eq!(r.checks.len(), CHECKS.len());
         assert_eq!(r.max_priority, 1);
         assert_eq!(r.get("3").unwrap().status, Status::Fail);
@@ -3443,24 +2728,13 @@ mod tests {
             rt_cpus: vec![1],
             max_priority: 80,
             elapsed_us: 0,
-            checks: vec![
-                mk("1", Status::Fail),
-                mk("2", Status::Ok),
-                mk("3", Status::Unknown),
-            ],
+            checks: vec![mk("1", Status::Fail), mk("2", Status::Ok), mk("3", Status::Unknown)],
         };
         assert_eq!(r.failures().map(|c| c.id).collect::<Vec<_>>(), vec!["1"]);
         assert!(r.untuned());
         assert!(r.render().contains("[FAIL] 1   PREEMPT_RT kernel"));
         assert_eq!(r.to_json()["checks"][2]["status"], "unknown");
-        let ok = HostReport {
-            checks: vec![
-                mk("2", Status::Ok),
-                mk("3", Status::Unknown),
-                mk("4", Status::Info),
-            ],
-            ..r
-        };
+        let ok = HostReport { checks: vec![mk("2", Status::Ok), mk("3", Status::Unknown), mk("4", Status::Info)], ..r };
         assert!(!ok.untuned());
         assert_eq!(ok.failures().count(), 0);
     }

@@ -38,28 +38,17 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
         cfg.pipeline.duration_s = d;
     }
     if let Some(v) = cfg.validate().into_iter().next() {
-        return Err(format!(
-            "command line: {}: {}",
-            v.key.replace("pipeline.duration_s", "--duration"),
-            v.message
-        ));
+        return Err(format!("command line: {}: {}", v.key.replace("pipeline.duration_s", "--duration"), v.message));
     }
     Ok(cfg)
 }
 
 /// The CPUs and top priority the host check tests.
 pub fn rt_request(cfg: &LaunchConfig) -> (Vec<usize>, i32) {
-    let mut cpus: Vec<usize> = StageId::RT
-        .iter()
-        .filter_map(|id| cfg.stages.get(*id).core)
-        .collect();
+    let mut cpus: Vec<usize> = StageId::RT.iter().filter_map(|id| cfg.stages.get(*id).core).collect();
     cpus.sort_unstable();
     cpus.dedup();
-    let prio = StageId::RT
-        .iter()
-        .filter_map(|id| cfg.stages.get(*id).priority)
-        .max()
-        .unwrap_or(80);
+    let prio = StageId::RT.iter().filter_map(|id| cfg.stages.get(*id).priority).max().unwrap_or(80);
     (cpus, prio)
 }
 
@@ -71,15 +60,8 @@ pub fn launch(args: LaunchArgs) -> i32 {
             return exit::BAD_CONFIG;
         }
     };
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(&cfg.pipeline.out_dir));
-    let opts = RunOptions {
-        out,
-        config_label: args.config.display().to_string(),
-        quiet: false,
-    };
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(&cfg.pipeline.out_dir));
+    let opts = RunOptions { out, config_label: args.config.display().to_string(), quiet: false };
     run_pipeline(cfg, &opts).code
 }
 
@@ -101,24 +83,20 @@ pub struct RunResult {
 
 /// Runs the pipeline with a validated configuration and writes its run folder.
 pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
-    let fail = |code| RunResult {
-        code,
-        run_dir: None,
-        report: None,
-    };
+    let fail = |code| RunResult { code, run_dir: None, report: None };
     backdrive_rt::signals::install();
     let realtime = cfg.pipeline.clock == ClockMode::Realtime;
     let (cpus, prio) = rt_request(&cfg);
-    let host = check_host(&HostCheckRequest {
-        rt_cpus: &cpus,
-        max_priority: prio,
-    });
+    let host = check_host(&HostCheckRequest { rt_cpus: &cpus, max_priority: prio });
     if realtime && !opts.quiet {
         eprint!("{}", host.render());
     }
     if realtime && cfg.pipeline.rt_policy == RtPolicy::Strict {
         if host.preempt_rt != Some(true) {
-            eprintln!("backdrive: rt_policy = \"strict\": refusing to start on a kernel without PREEMPT_RT ({})", host.uname);
+            eprintln!(
+                "backdrive: rt_policy = \"strict\": refusing to start on a kernel without PREEMPT_RT ({})",
+                host.uname
+            );
             return fail(exit::REFUSED);
         }
         if let Some(f) = host.failures().next() {
@@ -136,18 +114,13 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     let run = match RunFolder::create(&cfg, out) {
         Ok(r) => r,
         Err(e) => {
-            eprintln!(
-                "backdrive: cannot create the run folder under {}: {e}",
-                out.display()
-            );
+            eprintln!("backdrive: cannot create the run folder under {}: {e}", out.display());
             return fail(exit::REFUSED);
         }
     };
     let _ = std::fs::write(run.dir.join("host.txt"), host.render());
-    let _ = std::fs::write(
-        run.dir.join("host.json"),
-        serde_json::to_string_pretty(&host.to_json()).unwrap_or_default(),
-    );
+    let _ =
+        std::fs::write(run.dir.join("host.json"), serde_json::to_string_pretty(&host.to_json()).unwrap_or_default());
     let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("backdrive"));
     let mut pipe = Pipeline::new();
     let mut failure = None;
@@ -159,30 +132,16 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     }
     let reason = if let Some(f) = &failure {
         eprintln!("backdrive: {f}; stopping");
-        StopReason::ChildDied {
-            stage: StageId::Recorder,
-            pid: 0,
-            how: f.clone(),
-        }
+        StopReason::ChildDied { stage: StageId::Recorder, pid: 0, how: f.clone() }
     } else {
         let period = cfg.period_ns();
         let t0 = backdrive_rt::clock::choose_epoch_ns(period, 50_000_000);
         pipe.start(t0);
-        let pids: serde_json::Map<String, serde_json::Value> = pipe
-            .procs
-            .iter()
-            .map(|p| (p.id.name().to_string(), p.pid.into()))
-            .collect();
-        let _ = std::fs::write(
-            run.dir.join("pids.json"),
-            serde_json::Value::Object(pids).to_string(),
-        );
+        let pids: serde_json::Map<String, serde_json::Value> =
+            pipe.procs.iter().map(|p| (p.id.name().to_string(), p.pid.into())).collect();
+        let _ = std::fs::write(run.dir.join("pids.json"), serde_json::Value::Object(pids).to_string());
         let start = Instant::now();
-        let mode = if realtime {
-            "real time"
-        } else {
-            "simulated clock"
-        };
+        let mode = if realtime { "real time" } else { "simulated clock" };
         if !opts.quiet {
             eprintln!(
                 "backdrive: {} stages running ({mode}, {} µs period, {} s); run folder {}",
@@ -193,9 +152,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
             );
         }
         let reason = if realtime {
-            let until = Instant::now()
-                + Duration::from_millis(50)
-                + Duration::from_secs_f64(cfg.pipeline.duration_s);
+            let until = Instant::now() + Duration::from_millis(50) + Duration::from_secs_f64(cfg.pipeline.duration_s);
             pipe.supervise(Some(until), &[])
         } else {
             pipe.supervise(None, &[StageId::Plant])
@@ -215,10 +172,9 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     let (failure, stop_reason) = match &reason {
         StopReason::Finished => (None, "finished".to_string()),
         StopReason::Signal(s) => (None, format!("signal {s}")),
-        StopReason::ChildDied { stage, pid, how } if *pid != 0 => (
-            Some(format!("{} (pid {pid}) died: {how}", stage.name())),
-            format!("{} died", stage.name()),
-        ),
+        StopReason::ChildDied { stage, pid, how } if *pid != 0 => {
+            (Some(format!("{} (pid {pid}) died: {how}", stage.name())), format!("{} died", stage.name()))
+        }
         StopReason::ChildDied { how, .. } => (Some(how.clone()), "start-up failed".to_string()),
     };
     let stats = report::load_stats(&run.dir);
@@ -233,10 +189,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         config_file: opts.config_label.clone(),
     };
     let rep = report::build(&info, &stats);
-    let _ = std::fs::write(
-        run.dir.join("report.json"),
-        serde_json::to_string_pretty(&rep).unwrap_or_default(),
-    );
+    let _ = std::fs::write(run.dir.join("report.json"), serde_json::to_string_pretty(&rep).unwrap_or_default());
     if opts.quiet {
         eprintln!("backdrive: {}", rep["verdict"].as_str().unwrap_or(""));
     } else {
@@ -255,9 +208,5 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         }
         _ => exit::OK,
     };
-    RunResult {
-        code,
-        run_dir: Some(run.dir.clone()),
-        report: Some(rep),
-    }
+    RunResult { code, run_dir: Some(run.dir.clone()), report: Some(rep) }
 }

@@ -8,11 +8,7 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(
-    name = "backdrive",
-    version,
-    about = "Real-time control pipeline for backdrivable robot joints"
-)]
+#[command(name = "backdrive", version, about = "Real-time control pipeline for backdrivable robot joints")]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -97,18 +93,12 @@ fn load_or_exit(config: &std::path::Path) -> backdrive_rt::config::LaunchConfig 
 fn main() {
     let cli = Cli::parse();
     let code = match cli.cmd {
-        Cmd::Launch {
-            config,
-            duration,
-            out,
-            sim,
-        } => launcher::launch::launch(launcher::launch::LaunchArgs {
-            config,
-            duration_s: duration,
-            out,
-            sim,
-        }),
-        Cmd::Scenario { name, config, out, ideal } => launcher::scenario::run(&name, &load_or_exit(&config), &out, ideal),
+        Cmd::Launch { config, duration, out, sim } => {
+            launcher::launch::launch(launcher::launch::LaunchArgs { config, duration_s: duration, out, sim })
+        }
+        Cmd::Scenario { name, config, out, ideal } => {
+            launcher::scenario::run(&name, &load_or_exit(&config), &out, ideal)
+        }
         Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad } } => {
             launcher::calibrate::torque_offset(&load_or_exit(&config), &out, sweep_s, amplitude_rad)
         }

@@ -80,12 +80,7 @@ pub struct PlotOutcome {
 
 impl Series {
     pub fn new(name: impl Into<String>, xs: Vec<f64>, ys: Vec<f64>, style: SeriesStyle) -> Self {
-        Series {
-            name: name.into(),
-            xs,
-            ys,
-            style,
-        }
+        Series { name: name.into(), xs, ys, style }
     }
     pub fn line(name: impl Into<String>, xs: Vec<f64>, ys: Vec<f64>) -> Self {
         Self::new(name, xs, ys, SeriesStyle::Line)
@@ -105,36 +100,22 @@ impl Panel {
         y_label: impl Into<String>,
         series: Vec<Series>,
     ) -> Self {
-        Panel {
-            title: title.into(),
-            x_label: x_label.into(),
-            y_label: y_label.into(),
-            series,
-        }
+        Panel { title: title.into(), x_label: x_label.into(), y_label: y_label.into(), series }
     }
 }
 
 impl Figure {
     /// A figure with one panel.
     pub fn single(panel: Panel, size_px: (u32, u32)) -> Self {
-        Figure {
-            title: String::new(),
-            panels: vec![panel],
-            grid: (1, 1),
-            size_px,
-        }
+        Figure { title: String::new(), panels: vec![panel], grid: (1, 1), size_px }
     }
 }
 
 /// Least-squares line `y = slope * x + intercept` through the finite points.
 /// `None` with fewer than two distinct x values.
 pub fn linear_fit(xs: &[f64], ys: &[f64]) -> Option<(f64, f64)> {
-    let pts: Vec<(f64, f64)> = xs
-        .iter()
-        .zip(ys)
-        .filter(|(x, y)| x.is_finite() && y.is_finite())
-        .map(|(&x, &y)| (x, y))
-        .collect();
+    let pts: Vec<(f64, f64)> =
+        xs.iter().zip(ys).filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(&x, &y)| (x, y)).collect();
     if pts.len() < 2 {
         return None;
     }
@@ -172,26 +153,19 @@ pub fn render_png_without_text(fig: &Figure, path: &Path) -> Result<PlotOutcome,
 fn render_png_opts(fig: &Figure, path: &Path, want_text: bool) -> Result<PlotOutcome, String> {
     let (w, h) = fig.size_px;
     if !(16..=16384).contains(&w) || !(16..=16384).contains(&h) {
-        return Err(format!(
-            "plot: size {w}x{h} px out of range (16..=16384 each)"
-        ));
+        return Err(format!("plot: size {w}x{h} px out of range (16..=16384 each)"));
     }
     let font = if want_text { plot_font() } else { None };
     let text = font.is_some();
     let mut buf = vec![255u8; w as usize * h as usize * 3];
     // Rendering bugs in a plotting library must not take the launcher down.
-    let drawn = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        draw_figure(fig, &mut buf, text)
-    }));
+    let drawn = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| draw_figure(fig, &mut buf, text)));
     match drawn {
         Ok(r) => r?,
         Err(_) => return Err("plot: renderer panicked".to_string()),
     }
     write_png(path, &buf, w, h)?;
-    Ok(PlotOutcome {
-        text_rendered: text,
-        font_path: font.map(Path::to_path_buf),
-    })
+    Ok(PlotOutcome { text_rendered: text, font_path: font.map(Path::to_path_buf) })
 }
 
 fn write_png(path: &Path, rgb: &[u8], w: u32, h: u32) -> Result<(), String> {
@@ -271,10 +245,7 @@ fn walk_fonts(dir: &Path, depth: usize, budget: &mut usize, out: &mut Vec<PathBu
                 walk_fonts(&p, depth - 1, budget, out);
             }
         } else {
-            let ext = p
-                .extension()
-                .and_then(|s| s.to_str())
-                .map(str::to_ascii_lowercase);
+            let ext = p.extension().and_then(|s| s.to_str()).map(str::to_ascii_lowercase);
             if matches!(ext.as_deref(), Some("ttf") | Some("otf")) {
                 out.push(p);
             }
@@ -285,9 +256,7 @@ fn walk_fonts(dir: &Path, depth: usize, budget: &mut usize, out: &mut Vec<PathBu
 /// Higher is better; `None` for faces unsuited to plot labels.
 fn font_score(p: &Path) -> Option<i32> {
     let name = p.file_name()?.to_str()?.to_ascii_lowercase();
-    const UNSUITED: &[&str] = &[
-        "emoji", "symbol", "math", "dingbat", "icon", "awesome", "wingding", "braille",
-    ];
+    const UNSUITED: &[&str] = &["emoji", "symbol", "math", "dingbat", "icon", "awesome", "wingding", "braille"];
     if UNSUITED.iter().any(|w| name.contains(w)) {
         return None;
     }
@@ -300,19 +269,7 @@ fn font_score(p: &Path) -> Option<i32> {
     if name.contains("regular") {
         s += 5;
     }
-    for w in [
-        "bold",
-        "italic",
-        "oblique",
-        "light",
-        "thin",
-        "black",
-        "heavy",
-        "medium",
-        "semi",
-        "condensed",
-        "narrow",
-    ] {
+    for w in ["bold", "italic", "oblique", "light", "thin", "black", "heavy", "medium", "semi", "condensed", "narrow"] {
         if name.contains(w) {
             s -= 10;
         }
@@ -334,10 +291,7 @@ fn try_register(p: &Path) -> bool {
         return false;
     };
     // TrueType / OpenType magic, checked before leaking anything.
-    let magic_ok = matches!(
-        bytes.get(..4),
-        Some([0, 1, 0, 0]) | Some(b"true") | Some(b"OTTO") | Some(b"typ1")
-    );
+    let magic_ok = matches!(bytes.get(..4), Some([0, 1, 0, 0]) | Some(b"true") | Some(b"OTTO") | Some(b"typ1"));
     if !magic_ok {
         return false;
     }
@@ -405,14 +359,9 @@ fn draw_figure(fig: &Figure, buf: &mut [u8], text: bool) -> Result<(), String> {
 
 /// Text centred in `area`. (plotters' ab_glyph path puts glyphs about a
 /// quarter of the font size above the requested anchor; compensate.)
-fn draw_centered<DB: DrawingBackend>(
-    area: &DrawingArea<DB, Shift>,
-    text: &str,
-    font_px: f64,
-) -> Result<(), String> {
+fn draw_centered<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, text: &str, font_px: f64) -> Result<(), String> {
     let (w, h) = area.dim_in_pixel();
-    let style = TextStyle::from((FONT_FAMILY, font_px).into_font())
-        .pos(Pos::new(HPos::Center, VPos::Center));
+    let style = TextStyle::from((FONT_FAMILY, font_px).into_font()).pos(Pos::new(HPos::Center, VPos::Center));
     let y = h as i32 / 2 + (font_px * 0.25).round() as i32;
     area.draw_text(text, &style, (w as i32 / 2, y)).map_err(de)
 }
@@ -461,12 +410,7 @@ fn padded_range(mut lo: f64, mut hi: f64) -> (f64, f64) {
 }
 
 fn panel_ranges(runs: &[Vec<Vec<(f64, f64)>>]) -> ((f64, f64), (f64, f64)) {
-    let (mut x0, mut x1, mut y0, mut y1) = (
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-    );
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
     for &(x, y) in runs.iter().flatten().flatten() {
         x0 = x0.min(x);
         x1 = x1.max(x);
@@ -479,13 +423,7 @@ fn panel_ranges(runs: &[Vec<Vec<(f64, f64)>>]) -> ((f64, f64), (f64, f64)) {
 /// Reduces a run to what can be seen at `width` pixel columns: for runs with
 /// non-decreasing x, first/min/max/last of each column (M4); otherwise drops
 /// consecutive points falling in the same pixel.
-fn decimate_line(
-    run: Vec<(f64, f64)>,
-    xr: (f64, f64),
-    yr: (f64, f64),
-    width: usize,
-    height: usize,
-) -> Vec<(f64, f64)> {
+fn decimate_line(run: Vec<(f64, f64)>, xr: (f64, f64), yr: (f64, f64), width: usize, height: usize) -> Vec<(f64, f64)> {
     if run.len() <= 4 * width.max(1) {
         return run;
     }
@@ -549,12 +487,7 @@ fn decimate_points(
     let sy = height.max(1) as f64 / (yr.1 - yr.0);
     let mut seen = std::collections::HashSet::with_capacity(pts.len().min(width * height));
     pts.into_iter()
-        .filter(|p| {
-            seen.insert((
-                ((p.0 - xr.0) * sx).floor() as i64,
-                ((p.1 - yr.0) * sy).floor() as i64,
-            ))
-        })
+        .filter(|p| seen.insert((((p.0 - xr.0) * sx).floor() as i64, ((p.1 - yr.0) * sy).floor() as i64)))
         .collect()
 }
 
@@ -573,13 +506,8 @@ fn draw_polyline<DB: DrawingBackend>(
         for dy in lo..=hi {
             let pts = pix.iter().map(|&(x, y)| (x + dx, y + dy));
             match dashes {
-                None => area.draw(&PathElement::new(
-                    pts.collect::<Vec<_>>(),
-                    color.stroke_width(1),
-                )),
-                Some((d, g)) => {
-                    area.draw(&DashedPathElement::new(pts, d, g, color.stroke_width(1)))
-                }
+                None => area.draw(&PathElement::new(pts.collect::<Vec<_>>(), color.stroke_width(1))),
+                Some((d, g)) => area.draw(&DashedPathElement::new(pts, d, g, color.stroke_width(1))),
             }
             .map_err(de)?;
         }
@@ -588,11 +516,7 @@ fn draw_polyline<DB: DrawingBackend>(
 }
 
 /// Picks the plot corner holding the fewest data points for the legend.
-fn legend_corner(
-    runs: &[Vec<Vec<(f64, f64)>>],
-    xr: (f64, f64),
-    yr: (f64, f64),
-) -> SeriesLabelPosition {
+fn legend_corner(runs: &[Vec<Vec<(f64, f64)>>], xr: (f64, f64), yr: (f64, f64)) -> SeriesLabelPosition {
     let mut counts = [0usize; 4]; // UR, UL, LR, LL
     let total: usize = runs.iter().flatten().map(Vec::len).sum();
     let stride = (total / 20_000).max(1);
@@ -638,27 +562,14 @@ struct TickFormat {
 impl TickFormat {
     fn new(ticks: &[f64], range: (f64, f64)) -> Self {
         let mag = range.0.abs().max(range.1.abs());
-        let exp = if mag >= 1e5 || (mag > 0.0 && mag < 1e-3) {
-            mag.log10().floor() as i32
-        } else {
-            0
-        };
+        let exp = if mag >= 1e5 || (mag > 0.0 && mag < 1e-3) { mag.log10().floor() as i32 } else { 0 };
         let scale = 10f64.powi(exp);
-        let step = ticks
-            .windows(2)
-            .map(|w| (w[1] - w[0]).abs())
-            .fold(f64::INFINITY, f64::min);
-        let step = if step.is_finite() && step > 0.0 {
-            step / scale
-        } else {
-            (range.1 - range.0).abs() / scale
-        };
+        let step = ticks.windows(2).map(|w| (w[1] - w[0]).abs()).fold(f64::INFINITY, f64::min);
+        let step = if step.is_finite() && step > 0.0 { step / scale } else { (range.1 - range.0).abs() / scale };
         let mut decimals = 0;
         while decimals < 9 {
             let f = 10f64.powi(decimals as i32);
-            let ok = ticks
-                .iter()
-                .all(|&t| ((t / scale * f).round() / f - t / scale).abs() <= step * 1e-3);
+            let ok = ticks.iter().all(|&t| ((t / scale * f).round() / f - t / scale).abs() <= step * 1e-3);
             if ok {
                 break;
             }
@@ -726,49 +637,24 @@ fn draw_panel<DB: DrawingBackend>(
         builder.margin_top(margin / 3);
     }
     if text {
-        let text_h = |f: &TextStyle| {
-            cell.estimate_text_size("0", f)
-                .map(|s| s.1)
-                .unwrap_or(font_px as u32)
-        };
+        let text_h = |f: &TextStyle| cell.estimate_text_size("0", f).map(|s| s.1).unwrap_or(font_px as u32);
         let tick_h = text_h(&tick_font);
         let desc_h = text_h(&label_font);
         let max_w = yticks
             .iter()
-            .map(|t| {
-                cell.estimate_text_size(&fmt_y(t), &tick_font)
-                    .map(|s| s.0)
-                    .unwrap_or(0)
-            })
+            .map(|t| cell.estimate_text_size(&fmt_y(t), &tick_font).map(|s| s.0).unwrap_or(0))
             .max()
             .unwrap_or(0);
         let tl = tick_len as u32;
         let gap = (font_px * 0.4) as u32;
-        let x_area = tl * 2
-            + tick_h
-            + if panel.x_label.is_empty() {
-                gap
-            } else {
-                gap * 2 + desc_h
-            };
-        let y_area = tl * 2
-            + max_w
-            + if panel.y_label.is_empty() {
-                gap
-            } else {
-                gap * 2 + desc_h
-            };
+        let x_area = tl * 2 + tick_h + if panel.x_label.is_empty() { gap } else { gap * 2 + desc_h };
+        let y_area = tl * 2 + max_w + if panel.y_label.is_empty() { gap } else { gap * 2 + desc_h };
         builder.x_label_area_size(x_area).y_label_area_size(y_area);
         // Room for half of the last x tick label right of the plot.
-        let last_w = xticks
-            .last()
-            .and_then(|t| cell.estimate_text_size(&fmt_x(t), &tick_font).ok())
-            .map_or(0, |s| s.0);
+        let last_w = xticks.last().and_then(|t| cell.estimate_text_size(&fmt_x(t), &tick_font).ok()).map_or(0, |s| s.0);
         builder.margin_right(margin.max(last_w / 2 + 4));
     }
-    let mut chart = builder
-        .build_cartesian_2d(xr.0..xr.1, yr.0..yr.1)
-        .map_err(de)?;
+    let mut chart = builder.build_cartesian_2d(xr.0..xr.1, yr.0..yr.1).map_err(de)?;
 
     let grid_style = RGBColor(0, 0, 0).mix(0.12);
     let mut mesh = chart.configure_mesh();
@@ -799,29 +685,23 @@ fn draw_panel<DB: DrawingBackend>(
         let xs = tick_font.pos(Pos::new(HPos::Center, VPos::Top));
         for t in &xticks {
             let label = fmt_x(t);
-            let tw = cell
-                .estimate_text_size(&label, &tick_font)
-                .map_or(0, |s| s.0 as i32);
+            let tw = cell.estimate_text_size(&label, &tick_font).map_or(0, |s| s.0 as i32);
             let (px, py) = chart.backend_coord(&(*t, yr.0));
             let x = (px - bx).clamp(tw / 2 + 1, (cwi - tw / 2 - 1).max(tw / 2 + 1));
-            cell.draw_text(&label, &xs, (x, py - by + dist))
-                .map_err(de)?;
+            cell.draw_text(&label, &xs, (x, py - by + dist)).map_err(de)?;
         }
         let ys = tick_font.pos(Pos::new(HPos::Right, VPos::Center));
         let half_h = (font_px * 0.5) as i32;
         for t in &yticks {
             let (px, py) = chart.backend_coord(&(xr.0, *t));
             let y = (py - by).clamp(half_h, (chi - half_h).max(half_h));
-            cell.draw_text(&fmt_y(t), &ys, (px - bx - dist, y))
-                .map_err(de)?;
+            cell.draw_text(&fmt_y(t), &ys, (px - bx - dist, y)).map_err(de)?;
         }
     }
 
     let (pw, ph) = chart.plotting_area().dim_in_pixel();
     let (pw, ph) = (pw as usize, ph as usize);
-    let lw = ((cw as f64 * ch as f64).sqrt() / 280.0)
-        .ceil()
-        .clamp(1.0, 3.0) as u32;
+    let lw = ((cw as f64 * ch as f64).sqrt() / 280.0).ceil().clamp(1.0, 3.0) as u32;
     let marker_r = (lw + 1).min(5) as i32;
     let dash = (lw * 5) as i32;
     let gap = (lw * 3) as i32;
@@ -838,11 +718,7 @@ fn draw_panel<DB: DrawingBackend>(
                 for run in runs {
                     if run.len() == 1 {
                         chart
-                            .draw_series(std::iter::once(Circle::new(
-                                run[0],
-                                marker_r,
-                                color.filled(),
-                            )))
+                            .draw_series(std::iter::once(Circle::new(run[0], marker_r, color.filled())))
                             .map_err(de)?;
                         continue;
                     }
@@ -861,19 +737,12 @@ fn draw_panel<DB: DrawingBackend>(
             SeriesStyle::Points => {
                 let pts: Vec<(f64, f64)> = runs.into_iter().flatten().collect();
                 let pts = decimate_points(pts, xr, yr, pw, ph);
-                chart
-                    .draw_series(
-                        pts.into_iter()
-                            .map(|p| Circle::new(p, marker_r, color.filled())),
-                    )
-                    .map_err(de)?;
+                chart.draw_series(pts.into_iter().map(|p| Circle::new(p, marker_r, color.filled()))).map_err(de)?;
             }
         }
         if text && !s.name.is_empty() {
             labelled = true;
-            let anno = chart
-                .draw_series(std::iter::empty::<Circle<(f64, f64), i32>>())
-                .map_err(de)?;
+            let anno = chart.draw_series(std::iter::empty::<Circle<(f64, f64), i32>>()).map_err(de)?;
             let len = (font_px * 1.8) as i32;
             anno.label(s.name.as_str());
             match s.style {
@@ -882,18 +751,11 @@ fn draw_panel<DB: DrawingBackend>(
                 }
                 SeriesStyle::Dashed => {
                     anno.legend(move |(x, y)| {
-                        DashedPathElement::new(
-                            vec![(x, y), (x + len, y)],
-                            dash.min(len / 3),
-                            gap.min(len / 4),
-                            stroke,
-                        )
+                        DashedPathElement::new(vec![(x, y), (x + len, y)], dash.min(len / 3), gap.min(len / 4), stroke)
                     });
                 }
                 SeriesStyle::Points => {
-                    anno.legend(move |(x, y)| {
-                        Circle::new((x + len / 2, y), marker_r, color.filled())
-                    });
+                    anno.legend(move |(x, y)| Circle::new((x + len / 2, y), marker_r, color.filled()));
                 }
             }
         }
@@ -902,13 +764,8 @@ fn draw_panel<DB: DrawingBackend>(
     // Close the box around the plotting area (with text, plotters has drawn
     // the left and bottom axis lines just outside it).
     let (r, b) = (pw as i32 - 1, ph as i32 - 1);
-    let edges = if text {
-        vec![(0, 0), (r, 0), (r, b)]
-    } else {
-        vec![(0, b), (0, 0), (r, 0), (r, b), (0, b)]
-    };
-    pa.draw(&PathElement::new(edges, BLACK.stroke_width(1)))
-        .map_err(de)?;
+    let edges = if text { vec![(0, 0), (r, 0), (r, b)] } else { vec![(0, b), (0, 0), (r, 0), (r, b), (0, b)] };
+    pa.draw(&PathElement::new(edges, BLACK.stroke_width(1))).map_err(de)?;
 
     if labelled {
         chart
@@ -967,11 +824,7 @@ mod tests {
         let fit_x = vec![-6.0, 6.0];
         let fit_y = fit_x.iter().map(|x| m * x + c).collect();
         let err: Vec<f64> = reference.iter().zip(&without).map(|(a, b)| a - b).collect();
-        let err2: Vec<f64> = reference
-            .iter()
-            .zip(&with_comp)
-            .map(|(a, b)| a - b)
-            .collect();
+        let err2: Vec<f64> = reference.iter().zip(&with_comp).map(|(a, b)| a - b).collect();
         Figure {
             title: "Friction compensation".into(),
             grid: (2, 2),
@@ -991,10 +844,7 @@ mod tests {
                     "Tracking error",
                     "time [s]",
                     "error [rad]",
-                    vec![
-                        Series::line("without", t.clone(), err),
-                        Series::line("with", t.clone(), err2),
-                    ],
+                    vec![Series::line("without", t.clone(), err), Series::line("with", t.clone(), err2)],
                 ),
                 Panel::new(
                     "Voltage vs. velocity",
@@ -1009,11 +859,7 @@ mod tests {
                     "Small values",
                     "time [s]",
                     "current [A]",
-                    vec![Series::line(
-                        "i",
-                        t.clone(),
-                        t.iter().map(|t| 2e-4 * (5.0 * t).cos()).collect(),
-                    )],
+                    vec![Series::line("i", t.clone(), t.iter().map(|t| 2e-4 * (5.0 * t).cos()).collect())],
                 ),
             ],
         }
@@ -1044,19 +890,9 @@ mod tests {
         let d = tmpdir("degenerate");
         let nan = f64::NAN;
         let panels = vec![
-            Panel::new(
-                "empty",
-                "x",
-                "y",
-                vec![Series::line("empty", vec![], vec![])],
-            ),
+            Panel::new("empty", "x", "y", vec![Series::line("empty", vec![], vec![])]),
             Panel::new("no series", "", "", vec![]),
-            Panel::new(
-                "single",
-                "x",
-                "y",
-                vec![Series::line("one", vec![1.0], vec![2.0])],
-            ),
+            Panel::new("single", "x", "y", vec![Series::line("one", vec![1.0], vec![2.0])]),
             Panel::new(
                 "constant",
                 "x",
@@ -1098,20 +934,11 @@ mod tests {
         };
         for (name, text) in [("t.png", true), ("n.png", false)] {
             let p = d.join(name);
-            let r = if text {
-                render_png(&fig, &p)
-            } else {
-                render_png_without_text(&fig, &p)
-            };
+            let r = if text { render_png(&fig, &p) } else { render_png_without_text(&fig, &p) };
             r.unwrap();
             assert_eq!(png_size(&p), (900, 900));
         }
-        let empty = Figure {
-            title: "nothing".into(),
-            panels: vec![],
-            grid: (0, 0),
-            size_px: (320, 240),
-        };
+        let empty = Figure { title: "nothing".into(), panels: vec![], grid: (0, 0), size_px: (320, 240) };
         let p = d.join("empty.png");
         render_png(&empty, &p).unwrap();
         assert_eq!(png_size(&p), (320, 240));
@@ -1122,28 +949,15 @@ mod tests {
         let d = tmpdir("huge");
         let n = 40_000;
         let t: Vec<f64> = (0..n).map(|i| i as f64 * 1e-3).collect();
-        let y: Vec<f64> = t
-            .iter()
-            .map(|t| t.sin() + 0.1 * (t * 300.0).sin())
-            .collect();
+        let y: Vec<f64> = t.iter().map(|t| t.sin() + 0.1 * (t * 300.0).sin()).collect();
         let y2: Vec<f64> = t.iter().map(|t| t.cos()).collect();
         let fig = Figure {
             title: "40k points".into(),
             grid: (1, 3),
             size_px: (1500, 500),
             panels: vec![
-                Panel::new(
-                    "line",
-                    "t",
-                    "y",
-                    vec![Series::line("y", t.clone(), y.clone())],
-                ),
-                Panel::new(
-                    "dashed",
-                    "t",
-                    "y",
-                    vec![Series::dashed("y2", t.clone(), y2.clone())],
-                ),
+                Panel::new("line", "t", "y", vec![Series::line("y", t.clone(), y.clone())]),
+                Panel::new("dashed", "t", "y", vec![Series::dashed("y2", t.clone(), y2.clone())]),
                 Panel::new("points", "y", "y2", vec![Series::points("phase", y, y2)]),
             ],
         };
@@ -1167,9 +981,7 @@ mod tests {
 
     #[test]
     fn decimation_keeps_extremes() {
-        let run: Vec<(f64, f64)> = (0..10_000)
-            .map(|i| (i as f64, if i == 5_003 { 9.0 } else { 0.0 }))
-            .collect();
+        let run: Vec<(f64, f64)> = (0..10_000).map(|i| (i as f64, if i == 5_003 { 9.0 } else { 0.0 })).collect();
         let out = decimate_line(run, (0.0, 10_000.0), (-1.0, 10.0), 100, 100);
         assert!(out.len() <= 400, "{}", out.len());
         assert!(out.iter().any(|p| p.1 == 9.0));
@@ -1192,10 +1004,7 @@ mod tests {
         assert_eq!(f.format(1e-4, 2e-4), "1e-4");
         let f = TickFormat::new(&[-1.0, 0.0, 1.0], (-1.0, 1.0));
         assert_eq!(f.format(1e-17, 2.0), "0");
-        assert_eq!(
-            linear_fit(&[0.0, 1.0, 2.0], &[1.0, 3.0, 5.0]),
-            Some((2.0, 1.0))
-        );
+        assert_eq!(linear_fit(&[0.0, 1.0, 2.0], &[1.0, 3.0, 5.0]), Some((2.0, 1.0)));
         assert_eq!(linear_fit(&[1.0, 1.0], &[1.0, 2.0]), None);
     }
 }

@@ -53,11 +53,7 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
             e2e = summary_json(e);
         }
         if s.stage == "plant" {
-            plant_misses = s
-                .extra
-                .get("plant_observed_misses")
-                .cloned()
-                .unwrap_or(Value::Null);
+            plant_misses = s.extra.get("plant_observed_misses").cloned().unwrap_or(Value::Null);
             cycles = s.extra.get("cycles").and_then(Value::as_u64).unwrap_or(0);
             extra_plant = s.extra.clone();
         }
@@ -101,11 +97,7 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
 }
 
 fn verdict(info: &RunInfo, cycles: u64, misses: Option<u64>, plant: &Value) -> String {
-    let tuned = if info.untuned {
-        " (untuned host: not a tuned PREEMPT_RT machine)"
-    } else {
-        ""
-    };
+    let tuned = if info.untuned { " (untuned host: not a tuned PREEMPT_RT machine)" } else { "" };
     if let Some(f) = &info.failure {
         return format!(
             "FAILED: {f}; motor command at stop {} Nm",
@@ -115,14 +107,8 @@ fn verdict(info: &RunInfo, cycles: u64, misses: Option<u64>, plant: &Value) -> S
     match misses {
         Some(0) => format!("OK: {cycles} cycles, no cycle missed by the plant{tuned}"),
         Some(m) => {
-            let ev = plant
-                .get("plant_observed_miss_events")
-                .and_then(Value::as_u64)
-                .unwrap_or(0);
-            let burst = plant
-                .get("plant_observed_longest_burst")
-                .and_then(Value::as_u64)
-                .unwrap_or(0);
+            let ev = plant.get("plant_observed_miss_events").and_then(Value::as_u64).unwrap_or(0);
+            let burst = plant.get("plant_observed_longest_burst").and_then(Value::as_u64).unwrap_or(0);
             format!(
                 "MISSES: {m} of {cycles} cycles ({:.3} %) missed at the plant in {ev} events, longest {burst} cycles{tuned}",
                 100.0 * m as f64 / cycles.max(1) as f64
@@ -200,12 +186,7 @@ pub fn render(report: &Value) -> String {
         );
     }
     if report["end_to_end_ns"].is_object() {
-        line(
-            &mut s,
-            "end-to-end",
-            "sensor→actuator",
-            &report["end_to_end_ns"],
-        );
+        line(&mut s, "end-to-end", "sensor→actuator", &report["end_to_end_ns"]);
     }
     let p = &report["plant"];
     let _ = writeln!(
@@ -227,10 +208,7 @@ mod tests {
 
     #[test]
     fn report_has_the_required_keys() {
-        let mut plant = StageStats {
-            stage: "plant".into(),
-            ..Default::default()
-        };
+        let mut plant = StageStats { stage: "plant".into(), ..Default::default() };
         plant.extra = json!({"plant_observed_misses": 3, "cycles": 100, "plant_observed_miss_events": 1, "plant_observed_longest_burst": 3});
         let info = RunInfo {
             period_ns: 500_000,
@@ -272,10 +250,7 @@ mod tests {
         for k in ["count", "min", "p50", "p90", "p99", "p999", "p9999", "max"] {
             assert!(st["wakeup_latency_ns"].get(k).is_some(), "{k}");
         }
-        assert!(r["verdict"]
-            .as_str()
-            .unwrap()
-            .starts_with("MISSES: 3 of 100"));
+        assert!(r["verdict"].as_str().unwrap().starts_with("MISSES: 3 of 100"));
         assert!(render(&r).contains("plant (oracle)"));
     }
 }

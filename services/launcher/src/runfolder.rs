@@ -17,10 +17,7 @@ pub struct RunFolder {
 
 /// `YYYYmmdd-HHMMSS` in UTC.
 pub fn utc_stamp() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     let (days, rem) = (secs / 86_400, secs % 86_400);
     // Civil-from-days (H. Hinnant), proleptic Gregorian.
     let z = days as i64 + 719_468;
@@ -32,20 +29,12 @@ pub fn utc_stamp() -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
-    format!(
-        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
-        rem / 3600,
-        rem % 3600 / 60,
-        rem % 60
-    )
+    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
 fn pid_alive(pid: i32) -> bool {
     // SAFETY: signal 0 only checks for existence.
-    unsafe {
-        libc::kill(pid, 0) == 0
-            || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
-    }
+    unsafe { libc::kill(pid, 0) == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM) }
 }
 
 /// Removes the iceoryx2 resources of earlier runs whose launcher is gone. Returns a line per
@@ -57,18 +46,12 @@ pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
     };
     for e in entries.flatten() {
         let dir = e.path();
-        let pid = std::fs::read_to_string(dir.join("launcher.pid"))
-            .ok()
-            .and_then(|s| s.trim().parse::<i32>().ok());
+        let pid = std::fs::read_to_string(dir.join("launcher.pid")).ok().and_then(|s| s.trim().parse::<i32>().ok());
         if pid.is_some_and(pid_alive) {
             continue;
         }
         let toml = dir.join("iceoryx2.toml");
-        let nodes = if toml.exists() {
-            backdrive_rt::ipc::cleanup_dead_nodes(&toml).unwrap_or(0)
-        } else {
-            0
-        };
+        let nodes = if toml.exists() { backdrive_rt::ipc::cleanup_dead_nodes(&toml).unwrap_or(0) } else { 0 };
         let prefix = std::fs::read_to_string(dir.join("prefix")).unwrap_or_default();
         let mut shm = 0;
         if !prefix.trim().is_empty() {
@@ -83,10 +66,7 @@ pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
             }
         }
         let _ = std::fs::remove_dir_all(&dir);
-        cleaned.push(format!(
-            "{} ({nodes} dead nodes, {shm} shm objects)",
-            dir.display()
-        ));
+        cleaned.push(format!("{} ({nodes} dead nodes, {shm} shm objects)", dir.display()));
     }
     cleaned
 }
@@ -110,12 +90,7 @@ impl RunFolder {
         std::fs::write(&iceoryx2_toml, &toml_text)?;
         std::fs::write(ipc_dir.join("iceoryx2.toml"), &toml_text)?;
         std::fs::write(dir.join("launch.toml"), cfg.to_toml())?;
-        Ok(RunFolder {
-            id,
-            dir,
-            ipc_dir,
-            iceoryx2_toml,
-        })
+        Ok(RunFolder { id, dir, ipc_dir, iceoryx2_toml })
     }
 
     /// Removes the run's iceoryx2 domain after a clean stop.

@@ -33,6 +33,14 @@ pub const A3_KT: [f64; 6] = [0.0, 0.01, 0.02, 0.03, 0.05, 0.09];
 pub const A3_PUSH: (f64, f64) = (0.5, 1.0);
 /// a4's puff window (s).
 pub const A4_PUFF: (f64, f64) = (1.0, 0.4);
+/// Actuation delay (µs) of the torque-feedback scenarios a3/a4: the paper's single-computer
+/// loop, where the command follows the sample almost at once. With the real-time pipeline's
+/// default 400 µs the sampled-data loop is stable only up to K_t ≈ 0.037 (ratio ≥ 0.214), so
+/// a3's K_t = 0.05 and 0.09 would be refused; 50 µs keeps all of a3's gains stable.
+pub const TORQUE_SCENARIO_DELAY_US: u64 = 50;
+/// Length of the torque-offset calibration sweep a scenario runs first when no map is
+/// configured (s).
+pub const CALIBRATION_SWEEP_S: f64 = 20.0;
 
 /// Turns off friction, noise, quantisation and sensor imperfections: the case where eq. (10)
 /// and (14) hold exactly.
@@ -91,6 +99,7 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
             for kt in A3_KT {
                 let cfg = with(b.clone(), &|c| {
                     c.pipeline.duration_s = A3_PUSH.0 + A3_PUSH.1 + 0.25;
+                    c.stages.plant.phase_us = Some(TORQUE_SCENARIO_DELAY_US);
                     c.controller.mode = ControllerMode::Torque;
                     c.controller.torque_feedback_gain = Some(kt);
                     c.controller.reference = Reference::Constant { value_rad: 0.0 };
@@ -105,6 +114,7 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
             for (vn, kt, comp) in [("kt0.03", 0.03, true), ("kt0", 0.0, true), ("nocomp", 0.03, false)] {
                 let cfg = with(b.clone(), &|c| {
                     c.pipeline.duration_s = 3.0;
+                    c.stages.plant.phase_us = Some(TORQUE_SCENARIO_DELAY_US);
                     c.controller.mode = ControllerMode::Torque;
                     c.controller.torque_feedback_gain = Some(kt);
                     c.controller.friction_compensation = comp;
@@ -187,10 +197,24 @@ pub fn apparent_motor_inertia(t: &Trace, n: f64, window: (f64, f64)) -> f64 {
     fit_inertia(&ts, &w, &f, window)
 }
 
-/// Apparent link-side inertia by eq. (14), `(J̃_m N² + J_L) θ̈_L = τ_ext`, over the puff.
-pub fn apparent_link_inertia(t: &Trace, window: (f64, f64)) -> f64 {
+/// Apparent link-side inertia by eq. (14), `(J̃_m N² + J_L) θ̈_L = τ_ext`, from the momentum
+/// balance over the puff: the impulse ∫τ_ext dt over the change of the link velocity, each
+/// velocity averaged over `avg_s` before the puff and after it, so the joint's own
+/// oscillation (spring and observer modes, excited by the puff's edges) averages out.
+pub fn apparent_link_inertia(t: &Trace, puff: (f64, f64), avg_s: f64) -> f64 {
     let (ts, w, e) = (t.col("t_s"), t.col("omega_l_rad_s"), t.col("tau_ext_nm"));
-    fit_inertia(&ts, &w, &e, window)
+    let mean = |from: f64, to: f64| {
+        let v: Vec<f64> = (0..ts.len()).filter(|&i| ts[i] >= from && ts[i] < to).map(|i| w[i]).collect();
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    };
+    let end = puff.0 + puff.1;
+    let dt = if ts.len() > 1 { ts[1] - ts[0] } else { 0.0 };
+    let impulse: f64 = (0..ts.len()).filter(|&i| ts[i] >= puff.0 - dt && ts[i] < end + dt).map(|i| e[i] * dt).sum();
+    // The velocity right before and right after: extrapolate the averages to the edges, the
+    // joint coasts (eq. 14 with τ_ext = 0) on both sides.
+    let before = mean(puff.0 - avg_s, puff.0);
+    let after = mean(end, end + avg_s);
+    impulse / (after - before)
 }
 
 fn series(name: &str, xs: &[f64], ys: &[f64], style: SeriesStyle) -> Series {
@@ -220,12 +244,11 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
                     json!({"rms_error_2_6s_rad": rms_error_rad(t, 2.0, 6.0)})
                 };
                 s.insert(v.name.clone(), fig);
-                if pos.is_empty() {
-                    pos.push(series("reference", &ts, &t.col("ref_rad"), SeriesStyle::Dashed));
-                }
                 pos.push(series(&v.name, &ts, &t.col("theta_m_rad"), SeriesStyle::Line));
                 err.push(series(&v.name, &ts, &e, SeriesStyle::Line));
             }
+            let t0 = &runs[0].1;
+            pos.push(series("reference", &t0.col("t_s"), &t0.col("ref_rad"), SeriesStyle::Dashed));
             let key = if name == "a1-step" { "final_error_rad" } else { "rms_error_2_6s_rad" };
             let c = s["comp"][key].as_f64().unwrap_or(f64::NAN);
             let nc = s["nocomp"][key].as_f64().unwrap_or(f64::NAN);
@@ -268,18 +291,25 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
                 let th = t.col("theta_l_rad");
                 let start = th.first().copied().unwrap_or(0.0);
                 let moved = th.iter().map(|x| (x - start).abs()).fold(0.0, f64::max);
-                let japp = apparent_link_inertia(t, (A4_PUFF.0 + 0.02, A4_PUFF.0 + A4_PUFF.1));
+                // A joint that did not move has no measurable inertia.
+                let japp = if moved > 0.01 { apparent_link_inertia(t, A4_PUFF, 0.1) } else { f64::NAN };
                 s.insert(
                     v.name.clone(),
                     json!({"kt": kt, "friction_compensation": v.cfg.controller.friction_compensation,
-                           "max_link_displacement_rad": moved, "apparent_inertia_kgm2": japp,
-                           "passive_joint_inertia_kgm2": expect_for(kt), "rel_error": (japp - expect_for(kt)) / expect_for(kt)}),
+                           "max_link_displacement_rad": moved, "moved": moved > 0.01,
+                           "apparent_inertia_kgm2": if japp.is_finite() { json!(japp) } else { Value::Null },
+                           "passive_joint_inertia_kgm2": expect_for(kt),
+                           "rel_error": if japp.is_finite() { json!((japp - expect_for(kt)) / expect_for(kt)) } else { Value::Null }}),
                 );
                 pos.push(series(&v.name, &t.col("t_s"), &th, SeriesStyle::Line));
             }
             let t0 = &runs[0].1;
             panels.push(panel("link angle (blown at 1.0 s)", "theta_L [rad]", pos));
-            panels.push(panel("external torque", "tau_ext [Nm]", vec![series("puff", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line)]));
+            panels.push(panel(
+                "external torque",
+                "tau_ext [Nm]",
+                vec![series("puff", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line)],
+            ));
         }
         _ => {}
     }
@@ -287,7 +317,12 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
     let summary = json!({"scenario": name, "ideal": ideal, "results": Value::Object(s)});
     let title = SCENARIOS.iter().find(|x| x.0 == name).map(|x| x.1).unwrap_or(name);
     let cols = panels.len().max(1);
-    let fig = Figure { title: format!("{name}{}: {title}", if ideal { " (ideal)" } else { "" }), panels, grid: (1, cols), size_px: (640 * cols as u32, 480) };
+    let fig = Figure {
+        title: format!("{name}{}: {title}", if ideal { " (ideal)" } else { "" }),
+        panels,
+        grid: (1, cols),
+        size_px: (640 * cols as u32, 480),
+    };
     (summary, fig)
 }
 
@@ -306,6 +341,21 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
         return crate::launch::exit::REFUSED;
     }
     let runs_dir: PathBuf = dir.join("runs");
+    // The Torque Encoder's angle-dependent offset (II.E) is compensated with a calibrated map
+    // (feed-forward, as in the paper): calibrate first unless a map is configured or the
+    // sensor is ideal.
+    let mut vs = vs;
+    if base.estimator.offset_map.is_none() && !ideal && base.plant.torque_encoder.angle_offset {
+        let map = dir.join("torque-offset.map");
+        eprintln!("backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)");
+        let code = crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2);
+        if code != 0 {
+            return code;
+        }
+        for v in &mut vs {
+            v.cfg.estimator.offset_map = Some(map.display().to_string());
+        }
+    }
     let mut runs = Vec::new();
     for v in vs {
         if let Some(viol) = v.cfg.validate().into_iter().next() {
@@ -313,7 +363,8 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
             return crate::launch::exit::BAD_CONFIG;
         }
         eprintln!("backdrive: scenario {name}: variant {} ({} s simulated)", v.name, v.cfg.pipeline.duration_s);
-        let opts = RunOptions { out: runs_dir.clone(), config_label: format!("scenario {name}/{}", v.name), quiet: true };
+        let opts =
+            RunOptions { out: runs_dir.clone(), config_label: format!("scenario {name}/{}", v.name), quiet: true };
         let r = run_pipeline(v.cfg.clone(), &opts);
         let Some(run_dir) = r.run_dir.filter(|_| r.code == 0) else {
             eprintln!("backdrive: scenario {name}: variant {} failed (exit {})", v.name, r.code);

@@ -66,11 +66,7 @@ pub enum StopReason {
     /// SIGINT/SIGTERM to the launcher.
     Signal(i32),
     /// A child exited on its own: its name, pid and how it ended.
-    ChildDied {
-        stage: StageId,
-        pid: u32,
-        how: String,
-    },
+    ChildDied { stage: StageId, pid: u32, how: String },
 }
 
 /// "exit status 3" / "killed by signal 9 (SIGKILL)".
@@ -94,12 +90,7 @@ pub fn describe_exit(s: &std::process::ExitStatus) -> String {
 impl Pipeline {
     pub fn new() -> Self {
         let (tx, rx) = mpsc::channel();
-        Pipeline {
-            procs: Vec::new(),
-            rx,
-            tx,
-            done: Vec::new(),
-        }
+        Pipeline { procs: Vec::new(), rx, tx, done: Vec::new() }
     }
 
     /// Starts `id` and waits for its readiness (or failure) up to `timeout`.
@@ -128,10 +119,7 @@ impl Pipeline {
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 let msg = if let Some(rest) = line.strip_prefix(READY) {
-                    Line::Ready(
-                        id,
-                        serde_json::from_str(rest.trim()).unwrap_or(serde_json::Value::Null),
-                    )
+                    Line::Ready(id, serde_json::from_str(rest.trim()).unwrap_or(serde_json::Value::Null))
                 } else if line.starts_with(DONE) {
                     Line::Done(id)
                 } else if let Some(rest) = line.strip_prefix(FAIL) {
@@ -146,14 +134,7 @@ impl Pipeline {
             }
         });
         let stdin = child.stdin.take();
-        self.procs.push(Proc {
-            id,
-            child,
-            pid,
-            stdin,
-            exit: None,
-            ready: None,
-        });
+        self.procs.push(Proc { id, child, pid, stdin, exit: None, ready: None });
         let deadline = Instant::now() + timeout;
         loop {
             match self.rx.recv_timeout(Duration::from_millis(10)) {
@@ -165,26 +146,15 @@ impl Pipeline {
                         return Ok(());
                     }
                 }
-                Ok(Line::Fail(who, why)) => {
-                    return Err(format!("{} failed to start: {why}", who.name()))
-                }
+                Ok(Line::Fail(who, why)) => return Err(format!("{} failed to start: {why}", who.name())),
                 Ok(Line::Done(who)) => self.done.push(who),
                 Err(_) => {}
             }
             if let Some(dead) = self.reap().into_iter().next() {
-                return Err(format!(
-                    "{} (pid {}) exited during start-up: {}",
-                    dead.0.name(),
-                    dead.1,
-                    dead.2
-                ));
+                return Err(format!("{} (pid {}) exited during start-up: {}", dead.0.name(), dead.1, dead.2));
             }
             if Instant::now() > deadline {
-                return Err(format!(
-                    "{} did not become ready within {:?}",
-                    id.name(),
-                    timeout
-                ));
+                return Err(format!("{} did not become ready within {:?}", id.name(), timeout));
             }
         }
     }

@@ -127,8 +127,7 @@ impl JointAParams {
     pub fn sensor_only() -> Self {
         let mut p = Self::default();
         p.k_nm_per_rad = K_SENSOR_NM_PER_RAD;
-        p.d_nms_per_rad =
-            Self::damping_from_zeta(p.k_nm_per_rad, p.j_m_kgm2, p.n, p.j_l_kgm2, ZETA_JOINT);
+        p.d_nms_per_rad = Self::damping_from_zeta(p.k_nm_per_rad, p.j_m_kgm2, p.n, p.j_l_kgm2, ZETA_JOINT);
         p
     }
 
@@ -185,10 +184,7 @@ pub struct JointA {
 impl JointA {
     /// Joint at rest, hanging down (θ_m = θ_L = 0, spring relaxed); stuck if friction is on.
     pub fn new(params: JointAParams) -> Self {
-        let state = JointAState {
-            stuck: params.friction,
-            ..JointAState::default()
-        };
+        let state = JointAState { stuck: params.friction, ..JointAState::default() };
         Self::with_state(params, state)
     }
 
@@ -196,16 +192,8 @@ impl JointA {
     /// pre-deflected so that τ_t = τ_g(θ_L0) (eq. 1 statics) and θ_m = N·(θ_L0 + τ_g/K).
     /// Holding τ_m = τ_g/N keeps it there (with or without friction).
     pub fn new_at_rest(params: JointAParams, theta_l0_rad: f64) -> Self {
-        let tau_g = if params.gravity {
-            gravity_torque_nm(params.mgl_nm, theta_l0_rad)
-        } else {
-            0.0
-        };
-        let deflection = if params.k_nm_per_rad != 0.0 {
-            tau_g / params.k_nm_per_rad
-        } else {
-            0.0
-        };
+        let tau_g = if params.gravity { gravity_torque_nm(params.mgl_nm, theta_l0_rad) } else { 0.0 };
+        let deflection = if params.k_nm_per_rad != 0.0 { tau_g / params.k_nm_per_rad } else { 0.0 };
         let state = JointAState {
             theta_m_rad: params.n * (theta_l0_rad + deflection),
             omega_m_rad_s: 0.0,
@@ -246,11 +234,7 @@ impl JointA {
     /// only updates the applied command. Never allocates.
     pub fn step(&mut self, dt_s: f64, tau_m_cmd_nm: f64, tau_ext_nm: f64) {
         let tau_m = self.saturate(tau_m_cmd_nm);
-        let tau_ext = if tau_ext_nm.is_finite() {
-            tau_ext_nm
-        } else {
-            0.0
-        };
+        let tau_ext = if tau_ext_nm.is_finite() { tau_ext_nm } else { 0.0 };
         if dt_s.is_finite() && dt_s > 0.0 {
             let n_sub = self.params.substeps.max(1);
             let h = dt_s / n_sub as f64;
@@ -308,11 +292,7 @@ impl JointA {
         let p = &self.params;
         let s = &self.state;
         let defl = s.theta_m_rad / p.n - s.theta_l_rad;
-        let grav = if p.gravity {
-            p.mgl_nm * (1.0 - s.theta_l_rad.cos())
-        } else {
-            0.0
-        };
+        let grav = if p.gravity { p.mgl_nm * (1.0 - s.theta_l_rad.cos()) } else { 0.0 };
         0.5 * p.j_m_kgm2 * s.omega_m_rad_s * s.omega_m_rad_s
             + 0.5 * p.j_l_kgm2 * s.omega_l_rad_s * s.omega_l_rad_s
             + 0.5 * p.k_nm_per_rad * defl * defl
@@ -464,11 +444,7 @@ mod tests {
     #[test]
     fn damping_default_reproduces_notes() {
         let p = JointAParams::default();
-        assert!(
-            (p.d_nms_per_rad - 1.556).abs() < 5e-4,
-            "D = {}",
-            p.d_nms_per_rad
-        );
+        assert!((p.d_nms_per_rad - 1.556).abs() < 5e-4, "D = {}", p.d_nms_per_rad);
         // Series stiffness of HD and sensor.
         let ks = 1.0 / (1.0 / K_SENSOR_NM_PER_RAD + 1.0 / K_HD_NM_PER_RAD);
         assert!((ks - p.k_nm_per_rad).abs() / ks < 1e-3);
@@ -542,11 +518,7 @@ mod tests {
         let mut p = JointAParams::default();
         p.gravity = false;
         let mut j = JointA::new(p);
-        j.set_state(JointAState {
-            omega_m_rad_s: 20.0,
-            omega_l_rad_s: 0.2,
-            ..JointAState::default()
-        });
+        j.set_state(JointAState { omega_m_rad_s: 20.0, omega_l_rad_s: 0.2, ..JointAState::default() });
         let (mut prev, mut changes) = (0.0, 0u32);
         let mut stick_events = 0u32;
         let mut was_stuck = false;
@@ -561,10 +533,7 @@ mod tests {
         }
         assert!(j.state().stuck);
         assert_eq!(j.state().omega_m_rad_s, 0.0);
-        assert!(
-            changes <= 2 && stick_events <= 3,
-            "changes {changes}, sticks {stick_events}"
-        );
+        assert!(changes <= 2 && stick_events <= 3, "changes {changes}, sticks {stick_events}");
     }
 
     #[test]
@@ -594,10 +563,7 @@ mod tests {
                 j.step(TS, cmd, 0.0);
                 assert!((j.state().theta_l_rad - 0.5).abs() < 1e-3);
             }
-            assert!(
-                (j.state().theta_l_rad - 0.5).abs() < 1e-6,
-                "friction {friction}"
-            );
+            assert!((j.state().theta_l_rad - 0.5).abs() < 1e-6, "friction {friction}");
         }
     }
 
@@ -617,10 +583,7 @@ mod tests {
         }
         let acc = (j.state().omega_l_rad_s - w1) / (400.0 * TS);
         let expected = tau / (p.j_m_kgm2 * p.n * p.n + p.j_l_kgm2);
-        assert!(
-            ((acc - expected) / expected).abs() < 0.01,
-            "acc {acc}, expected {expected}"
-        );
+        assert!(((acc - expected) / expected).abs() < 0.01, "acc {acc}, expected {expected}");
         // Motor follows the link (rigid-body mode): θ_m ≈ N·θ_L.
         let s = j.state();
         assert!((s.omega_m_rad_s / p.n - s.omega_l_rad_s).abs() < 1e-3 * s.omega_l_rad_s.abs());
@@ -666,8 +629,7 @@ mod tests {
         for (friction, zeta) in [(true, ZETA_JOINT), (false, ZETA_JOINT), (false, 0.0)] {
             let mut p = JointAParams::sensor_only();
             p.friction = friction;
-            p.d_nms_per_rad =
-                JointAParams::damping_from_zeta(p.k_nm_per_rad, p.j_m_kgm2, p.n, p.j_l_kgm2, zeta);
+            p.d_nms_per_rad = JointAParams::damping_from_zeta(p.k_nm_per_rad, p.j_m_kgm2, p.n, p.j_l_kgm2, zeta);
             assert_eq!(p.substeps, 20);
             let mut j = JointA::new(p);
             // Step command. Frictionless: the pendulum swings about sin θ = 0.6/0.765.
@@ -686,11 +648,7 @@ mod tests {
             // Bounded: the stored energy never exceeds the input work (passivity) by more
             // than a small integration error.
             assert!(e_max > 0.1 && e_max.is_finite(), "e_max {e_max}");
-            assert!(
-                h_max - h0 < 1e-3 * e_max,
-                "friction {friction} zeta {zeta}: {}",
-                h_max - h0
-            );
+            assert!(h_max - h0 < 1e-3 * e_max, "friction {friction} zeta {zeta}: {}", h_max - h0);
             // Big step, saturated: still finite and at the rigid-body acceleration.
             let mut j = JointA::new(p);
             for _ in 0..4000 {
@@ -701,11 +659,7 @@ mod tests {
             assert!(s.omega_l_rad_s.is_finite() && s.omega_l_rad_s > 0.0);
             assert!(s.omega_l_rad_s < 1.01 * w_bound, "{s:?}");
             // Quasi-static joint torque: at most N·τ_m,max plus gravity, no resonance build-up.
-            assert!(
-                j.tau_t_nm().abs() < p.n * p.tau_m_max_nm + 1.0,
-                "tau_t {}",
-                j.tau_t_nm()
-            );
+            assert!(j.tau_t_nm().abs() < p.n * p.tau_m_max_nm + 1.0, "tau_t {}", j.tau_t_nm());
         }
     }
 
@@ -728,50 +682,15 @@ mod tests {
         let r = set(0.0, 0.0);
         assert_eq!(r, JointARegisters::default());
         let r = set(2.5 * q, 0.1);
-        assert_eq!(
-            (
-                r.motor_encoder_counts,
-                r.te_incremental_counts,
-                r.te_absolute_counts
-            ),
-            (2, 2, 0)
-        );
+        assert_eq!((r.motor_encoder_counts, r.te_incremental_counts, r.te_absolute_counts), (2, 2, 0));
         let r = set(-0.001, -0.1);
-        assert_eq!(
-            (
-                r.motor_encoder_counts,
-                r.te_incremental_counts,
-                r.te_absolute_counts
-            ),
-            (-1, -2, 0)
-        );
+        assert_eq!((r.motor_encoder_counts, r.te_incremental_counts, r.te_absolute_counts), (-1, -2, 0));
         let r = set(-2.5 * q, -0.2);
-        assert_eq!(
-            (
-                r.motor_encoder_counts,
-                r.te_incremental_counts,
-                r.te_absolute_counts
-            ),
-            (-3, -3, -1)
-        );
+        assert_eq!((r.motor_encoder_counts, r.te_incremental_counts, r.te_absolute_counts), (-3, -3, -1));
         let r = set(-0.4 * q, 0.03); // 0.476 of a quantum rounds to 0
-        assert_eq!(
-            (
-                r.motor_encoder_counts,
-                r.te_incremental_counts,
-                r.te_absolute_counts
-            ),
-            (-1, 0, 0)
-        );
+        assert_eq!((r.motor_encoder_counts, r.te_incremental_counts, r.te_absolute_counts), (-1, 0, 0));
         let r = set(1000.5 * q, 5.0); // one turn + half a count; 79.37 / 15.6
-        assert_eq!(
-            (
-                r.motor_encoder_counts,
-                r.te_incremental_counts,
-                r.te_absolute_counts
-            ),
-            (1000, 79, 16)
-        );
+        assert_eq!((r.motor_encoder_counts, r.te_incremental_counts, r.te_absolute_counts), (1000, 79, 16));
         let r = set(0.0, -5.0);
         assert_eq!((r.te_incremental_counts, r.te_absolute_counts), (-79, -16));
     }
@@ -779,13 +698,7 @@ mod tests {
     #[test]
     fn registers_include_damper_torque() {
         let p = JointAParams::default();
-        let j = JointA::with_state(
-            p,
-            JointAState {
-                omega_l_rad_s: -0.1,
-                ..JointAState::default()
-            },
-        );
+        let j = JointA::with_state(p, JointAState { omega_l_rad_s: -0.1, ..JointAState::default() });
         assert!((j.tau_t_nm() - 0.1 * p.d_nms_per_rad).abs() < 1e-12);
         assert_eq!(j.registers().te_incremental_counts, 2); // 0.1556 / 0.063 = 2.47
     }
@@ -800,13 +713,7 @@ mod tests {
             p.d_nms_per_rad = 0.0;
             p.k_nm_per_rad = k;
             // Initial spring deflection of 5 Nm, both masses at rest.
-            let mut j = JointA::with_state(
-                p,
-                JointAState {
-                    theta_m_rad: p.n * 5.0 / k,
-                    ..JointAState::default()
-                },
-            );
+            let mut j = JointA::with_state(p, JointAState { theta_m_rad: p.n * 5.0 / k, ..JointAState::default() });
             let e0 = j.mechanical_energy_j();
             assert!((e0 - 0.5 * 25.0 / k).abs() < 1e-12);
             let mut dev: f64 = 0.0;
@@ -834,13 +741,7 @@ mod tests {
         j.step(-1.0, 0.5, 0.0);
         j.step(f64::NAN, 0.5, 1e300);
         let _ = j.registers();
-        let _ = JointA::new_at_rest(
-            JointAParams {
-                k_nm_per_rad: 0.0,
-                ..JointAParams::default()
-            },
-            1.0,
-        );
+        let _ = JointA::new_at_rest(JointAParams { k_nm_per_rad: 0.0, ..JointAParams::default() }, 1.0);
         let _ = JointAParams::damping_from_zeta(-1.0, 0.0, 0.0, 0.0, 0.05);
     }
 }

@@ -45,10 +45,15 @@ pub struct LoopbackPlant {
 impl LoopbackPlant {
     pub fn from_config(cfg: &LaunchConfig) -> Self {
         let p = &cfg.plant;
+        // The sensors' resolutions are the hardware's: the same values the sensor-reader
+        // converts with.
         let mut params = JointAParams {
             friction: p.friction,
             gravity: p.gravity,
             substeps: 1,
+            encoder_counts_per_rev: cfg.sensor.encoder_counts_per_rev,
+            te_inc_resolution_nm: cfg.sensor.te_incremental_resolution_nm,
+            te_abs_resolution_nm: cfg.sensor.te_absolute_resolution_nm,
             ..Default::default()
         };
         if let Some(k) = p.stiffness_nm_per_rad {
@@ -81,11 +86,7 @@ impl LoopbackPlant {
             ..Default::default()
         });
         let miscount = (te.miscount_counts != 0).then_some((te.miscount_at_s, te.miscount_counts));
-        let ext_until_s = if p.external_for_s > 0.0 {
-            p.external_from_s + p.external_for_s
-        } else {
-            f64::INFINITY
-        };
+        let ext_until_s = if p.external_for_s > 0.0 { p.external_from_s + p.external_for_s } else { f64::INFINITY };
         LoopbackPlant {
             joint,
             torque_encoder,
@@ -138,24 +139,12 @@ impl LoopbackPlant {
     }
 
     /// Truth of cycle k at t_k, with the command `u_nm` that takes effect in this cycle.
-    pub fn truth(
-        &self,
-        k: u64,
-        release_ns: u64,
-        u_nm: f64,
-        cmd: &Command,
-        cmd_flags: u32,
-    ) -> PlantTruth {
+    pub fn truth(&self, k: u64, release_ns: u64, u_nm: f64, cmd: &Command, cmd_flags: u32) -> PlantTruth {
         let s = self.joint.state();
         let t_s = k as f64 * self.period_s;
         let max = self.joint.params().tau_m_max_nm;
         PlantTruth {
-            header: CycleHeader {
-                cycle: k,
-                release_ns,
-                flags: flags::VALID | cmd_flags,
-                ..Default::default()
-            },
+            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
             t_s,
             theta_m_rad: s.theta_m_rad,
             omega_m_rad_s: s.omega_m_rad_s,
@@ -180,11 +169,7 @@ impl LoopbackPlant {
         let h = self.period_s / self.substeps as f64;
         let t0 = k as f64 * self.period_s;
         for i in 0..self.substeps {
-            let u = if i < self.delay_substeps {
-                self.u_prev_nm
-            } else {
-                u_nm
-            };
+            let u = if i < self.delay_substeps { self.u_prev_nm } else { u_nm };
             let t = t0 + i as f64 * h;
             self.joint.step(h, u, self.tau_ext_at(t));
         }
@@ -211,10 +196,7 @@ pub struct CommandSupervisor {
 
 impl CommandSupervisor {
     pub fn new(watchdog_cycles: u32) -> Self {
-        CommandSupervisor {
-            watchdog_cycles,
-            ..Default::default()
-        }
+        CommandSupervisor { watchdog_cycles, ..Default::default() }
     }
 
     /// The torque to apply in cycle k, given the newest command received (if any).
@@ -228,9 +210,7 @@ impl CommandSupervisor {
         if self.held.header.flags & flags::STOPPING != 0 {
             self.stop_seen = true;
         }
-        let on_time = self.held.header.cycle == k
-            && self.held.header.is_valid()
-            && self.held.tau_m_nm.is_finite();
+        let on_time = self.held.header.cycle == k && self.held.header.is_valid() && self.held.tau_m_nm.is_finite();
         let mut f = 0;
         if on_time {
             self.since_fresh = 0;
@@ -288,20 +268,12 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let cfg = ctx.config.clone();
     let sim = cfg.pipeline.clock == ClockMode::Sim;
     let ipc = Ipc::new("plant", &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut regs_pub: Pub<SensorRegisters> = ipc
-        .publisher(topic::REGISTERS, Qos::Control)
-        .unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut act_sub: Sub<Command> = ipc
-        .subscriber(topic::ACTUATOR, Qos::Control)
-        .unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut regs_pub: Pub<SensorRegisters> =
+        ipc.publisher(topic::REGISTERS, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut act_sub: Sub<Command> =
+        ipc.subscriber(topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut truth_pub: Pub<PlantTruth> = ipc
-        .publisher(
-            topic::TRUTH,
-            Qos::Trace {
-                depth: TRACE_DEPTH,
-                block_when_full: sim,
-            },
-        )
+        .publisher(topic::TRUTH, Qos::Trace { depth: TRACE_DEPTH, block_when_full: sim })
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut plant = LoopbackPlant::from_config(&cfg);
     let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
@@ -309,17 +281,11 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let mut timing = StageTiming::new(period_ns);
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
-    let Some(t0_ns) = ctx.await_start() else {
-        std::process::exit(0)
-    };
+    let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
     regs_pub.update_connections();
     truth_pub.update_connections();
     act_sub.update_connections();
-    let sched = Schedule {
-        t0_ns,
-        period_ns,
-        phase_ns: cfg.phase_us_of(StageId::Plant) * 1000,
-    };
+    let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(StageId::Plant) * 1000 };
     let n_cycles = (cfg.pipeline.duration_s / (period_ns as f64 * 1e-9)).round() as u64;
     let release_of = |k: u64| {
         if sim {
@@ -368,11 +334,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         r.header.stamp(StageId::Plant, now_ns());
         regs_pub.publish(&r);
         let done_ns = now_ns();
-        timing.on_done(
-            if sim { wake_ns } else { sched.release_ns(k) },
-            wake_ns,
-            done_ns,
-        );
+        timing.on_done(if sim { wake_ns } else { sched.release_ns(k) }, wake_ns, done_ns);
         meter.cycle_end();
         k += 1;
         // Overrun: time does not stop for the hardware. Integrate every skipped cycle with the
@@ -437,10 +399,7 @@ mod tests {
     use super::*;
 
     fn cmd(k: u64, tau: f64) -> Command {
-        let mut c = Command {
-            tau_m_nm: tau,
-            ..Default::default()
-        };
+        let mut c = Command { tau_m_nm: tau, ..Default::default() };
         c.header.cycle = k;
         c.header.flags = flags::VALID;
         c
@@ -506,10 +465,6 @@ mod tests {
         // Only the last 50 µs were driven: ω ≈ τ·t / (J_m + J_L/N²) for a rigid joint, with
         // J_m = 2.94e-5 dominating the short transient: well below the full-period value.
         let full = 0.5 * 5e-4 / 2.94e-5;
-        assert!(
-            s.omega_m_rad_s > 0.0 && s.omega_m_rad_s < 0.2 * full,
-            "{}",
-            s.omega_m_rad_s
-        );
+        assert!(s.omega_m_rad_s > 0.0 && s.omega_m_rad_s < 0.2 * full, "{}", s.omega_m_rad_s);
     }
 }

@@ -187,10 +187,7 @@ struct Gaussian {
 
 impl Gaussian {
     fn new(seed: u64) -> Self {
-        Gaussian {
-            rng: SplitMix64::new(seed),
-            spare: None,
-        }
+        Gaussian { rng: SplitMix64::new(seed), spare: None }
     }
 
     fn next(&mut self) -> f64 {
@@ -237,11 +234,7 @@ impl Play {
     /// `τ + k·(P_r(τ) − τ)` with `r = max(H, span/2)`, `k = H/r`: error within ±H.
     fn hysteretic(&mut self, u: f64, h: f64, span: f64) -> f64 {
         let h = if h.is_finite() { h.abs() } else { 0.0 };
-        let half_span = if span.is_finite() {
-            0.5 * span.abs()
-        } else {
-            0.0
-        };
+        let half_span = if span.is_finite() { 0.5 * span.abs() } else { 0.0 };
         let r = h.max(half_span);
         let y = self.apply(u, r);
         if r > 0.0 {
@@ -282,11 +275,7 @@ impl TorqueEncoder {
     pub fn new(p: TorqueEncoderParams) -> Self {
         let mut zero_rng = SplitMix64::new(stream_seed(p.seed, 1));
         let u = 2.0 * zero_rng.next_open01() - 1.0; // (−1, 1]
-        let range = if p.inc_zero_range_nm.is_finite() {
-            p.inc_zero_range_nm.abs()
-        } else {
-            0.0
-        };
+        let range = if p.inc_zero_range_nm.is_finite() { p.inc_zero_range_nm.abs() } else { 0.0 };
         let drawn_zero_counts = to_counts(u * range, p.inc_resolution_nm);
         TorqueEncoder {
             p,
@@ -329,10 +318,8 @@ impl TorqueEncoder {
 
         let (y_inc, y_abs) = if p.hysteresis {
             (
-                self.play_inc
-                    .hysteretic(tau, p.inc_hysteresis_nm, p.hysteresis_span_nm),
-                self.play_abs
-                    .hysteretic(tau, p.abs_hysteresis_nm, p.hysteresis_span_nm),
+                self.play_inc.hysteretic(tau, p.inc_hysteresis_nm, p.hysteresis_span_nm),
+                self.play_abs.hysteretic(tau, p.abs_hysteresis_nm, p.hysteresis_span_nm),
             )
         } else {
             (tau, tau)
@@ -344,18 +331,11 @@ impl TorqueEncoder {
             0.0
         };
         let (n_inc, n_abs) = if p.noise {
-            (
-                p.noise_std_nm * self.noise_inc.next(),
-                p.noise_std_nm * self.noise_abs.next(),
-            )
+            (p.noise_std_nm * self.noise_inc.next(), p.noise_std_nm * self.noise_abs.next())
         } else {
             (0.0, 0.0)
         };
-        let bias = if p.abs_bias_nm.is_finite() {
-            p.abs_bias_nm
-        } else {
-            0.0
-        };
+        let bias = if p.abs_bias_nm.is_finite() { p.abs_bias_nm } else { 0.0 };
 
         let x_inc = y_inc + wave + offset + n_inc + self.drift_acc_nm;
         let x_abs = y_abs + offset + n_abs + bias;
@@ -398,8 +378,7 @@ impl TorqueEncoder {
             return 0.0;
         }
         self.p.angle_offset_nm
-            * (OFFSET_W1 * theta_l_rad.sin()
-                + OFFSET_W2 * (2.0 * theta_l_rad + OFFSET_PHASE2_RAD).sin())
+            * (OFFSET_W1 * theta_l_rad.sin() + OFFSET_W2 * (2.0 * theta_l_rad + OFFSET_PHASE2_RAD).sin())
     }
 
     /// Drift of the incremental channel accumulated so far, Nm, for tests.
@@ -432,17 +411,11 @@ mod tests {
     const Q_ABS: f64 = 3.2e-1;
 
     fn only_hysteresis() -> TorqueEncoderParams {
-        TorqueEncoderParams {
-            hysteresis: true,
-            ..TorqueEncoderParams::ideal()
-        }
+        TorqueEncoderParams { hysteresis: true, ..TorqueEncoderParams::ideal() }
     }
 
     fn literal_play() -> TorqueEncoderParams {
-        TorqueEncoderParams {
-            hysteresis_span_nm: 0.0,
-            ..only_hysteresis()
-        }
+        TorqueEncoderParams { hysteresis_span_nm: 0.0, ..only_hysteresis() }
     }
 
     /// Triangle 0 → +a → −a → +a in steps of `step`.
@@ -471,11 +444,8 @@ mod tests {
     fn hysteresis_error_bounded_and_shows_the_loop() {
         for base in [only_hysteresis(), literal_play()] {
             let (h_inc, h_abs) = (2.0, 3.0);
-            let mut te = TorqueEncoder::new(TorqueEncoderParams {
-                inc_resolution_nm: 1e-6,
-                abs_resolution_nm: 1e-6,
-                ..base
-            });
+            let mut te =
+                TorqueEncoder::new(TorqueEncoderParams { inc_resolution_nm: 1e-6, abs_resolution_nm: 1e-6, ..base });
             let (mut rising0, mut falling0) = (None, None);
             let mut max_diff = 0.0f64;
             for (k, (tau, up)) in triangle(160.0, 0.05).enumerate() {
@@ -496,14 +466,8 @@ mod tests {
             let (ri, ra) = rising0.unwrap();
             let (fi, fa) = falling0.unwrap();
             // Long ramps saturate the loop: −H rising, +H falling.
-            assert!(
-                (ri + h_inc).abs() < 1e-5 && (fi - h_inc).abs() < 1e-5,
-                "{ri} {fi}"
-            );
-            assert!(
-                (ra + h_abs).abs() < 1e-5 && (fa - h_abs).abs() < 1e-5,
-                "{ra} {fa}"
-            );
+            assert!((ri + h_inc).abs() < 1e-5 && (fi - h_inc).abs() < 1e-5, "{ri} {fi}");
+            assert!((ra + h_abs).abs() < 1e-5 && (fa - h_abs).abs() < 1e-5, "{ra} {fa}");
             // Same-signed channels: hysteresis alone never makes them disagree by > 1 Nm.
             assert!(max_diff <= h_abs - h_inc + 1e-5, "{max_diff}");
         }
@@ -512,10 +476,7 @@ mod tests {
     #[test]
     fn hysteresis_depends_on_history_not_only_on_torque() {
         for (base, small_reversal_error) in [(literal_play(), -1.0), (only_hysteresis(), -1.95)] {
-            let mut te = TorqueEncoder::new(TorqueEncoderParams {
-                inc_resolution_nm: 1e-6,
-                ..base
-            });
+            let mut te = TorqueEncoder::new(TorqueEncoderParams { inc_resolution_nm: 1e-6, ..base });
             let mut t = 0.0;
             let mut at = |te: &mut TorqueEncoder, tau: f64| {
                 t += 5e-4;
@@ -543,10 +504,7 @@ mod tests {
                 at(&mut te, i as f64);
             }
             let e_after_dip = at(&mut te, 3.0);
-            assert!(
-                (e_after_dip - e_first_at_3).abs() > 0.5,
-                "{e_first_at_3} {e_after_dip}"
-            );
+            assert!((e_after_dip - e_first_at_3).abs() > 0.5, "{e_first_at_3} {e_after_dip}");
         }
     }
 
@@ -575,11 +533,7 @@ mod tests {
         let std_a = (s2_a / nf - (s_a / nf).powi(2)).sqrt();
         assert!((std_i / 5.5e-2 - 1.0).abs() < 0.1, "inc std {std_i}");
         assert!((std_a / 5.5e-2 - 1.0).abs() < 0.1, "abs std {std_a}");
-        assert!(
-            (s_i / nf).abs() < 3.0 * 5.5e-2 / nf.sqrt() * 1.5,
-            "inc mean {}",
-            s_i / nf
-        );
+        assert!((s_i / nf).abs() < 3.0 * 5.5e-2 / nf.sqrt() * 1.5, "inc mean {}", s_i / nf);
         let corr = (s_ia / nf - s_i * s_a / (nf * nf)) / (std_i * std_a);
         assert!(corr.abs() < 0.05, "channels correlated: {corr}");
     }
@@ -587,10 +541,7 @@ mod tests {
     #[test]
     fn noise_std_at_paper_resolution_is_near_the_paper_value() {
         // With the real 6.3e-2 Nm quantisation the reading's std is √(σ² + q²/12) ≈ 5.8e-2.
-        let p = TorqueEncoderParams {
-            noise: true,
-            ..TorqueEncoderParams::ideal()
-        };
+        let p = TorqueEncoderParams { noise: true, ..TorqueEncoderParams::ideal() };
         let mut te = TorqueEncoder::new(p);
         let (mut s, mut s2) = (0.0, 0.0);
         for k in 0..10_000 {
@@ -604,15 +555,8 @@ mod tests {
 
     #[test]
     fn random_zero_differs_between_seeds_and_is_reproducible() {
-        let mk = |seed| {
-            TorqueEncoder::new(TorqueEncoderParams {
-                seed,
-                ..TorqueEncoderParams::default()
-            })
-        };
-        let zeros: Vec<i64> = (0..16u64)
-            .map(|s| mk(s).incremental_zero_counts())
-            .collect();
+        let mk = |seed| TorqueEncoder::new(TorqueEncoderParams { seed, ..TorqueEncoderParams::default() });
+        let zeros: Vec<i64> = (0..16u64).map(|s| mk(s).incremental_zero_counts()).collect();
         let max = (20.0 / Q_INC).round() as i64;
         for &z in &zeros {
             assert!(z.abs() <= max, "{z}");
@@ -621,18 +565,12 @@ mod tests {
         distinct.sort();
         distinct.dedup();
         assert!(distinct.len() >= 14, "{zeros:?}");
-        assert_eq!(
-            mk(7).incremental_zero_counts(),
-            mk(7).incremental_zero_counts()
-        );
+        assert_eq!(mk(7).incremental_zero_counts(), mk(7).incremental_zero_counts());
         // The whole sample stream is reproducible for a seed.
         let (mut a, mut b) = (mk(42), mk(42));
         for k in 0..1000 {
             let tau = 30.0 * (k as f64 * 0.01).sin();
-            assert_eq!(
-                a.sample(tau, 0.1, k as f64 * 5e-4),
-                b.sample(tau, 0.1, k as f64 * 5e-4)
-            );
+            assert_eq!(a.sample(tau, 0.1, k as f64 * 5e-4), b.sample(tau, 0.1, k as f64 * 5e-4));
         }
         // The random zero shows in the counts and nowhere else.
         let mut te = TorqueEncoder::new(TorqueEncoderParams {
@@ -642,22 +580,13 @@ mod tests {
         });
         let z = te.incremental_zero_counts();
         assert_ne!(z, 0);
-        assert_eq!(
-            te.sample(12.6, 0.0, 0.0),
-            ((12.6 / Q_INC).round() as i64 + z, 39)
-        );
+        assert_eq!(te.sample(12.6, 0.0, 0.0), ((12.6 / Q_INC).round() as i64 + z, 39));
     }
 
     #[test]
     fn angle_offset_is_smooth_bounded_common_and_seed_independent() {
-        let a = TorqueEncoder::new(TorqueEncoderParams {
-            seed: 1,
-            ..Default::default()
-        });
-        let b = TorqueEncoder::new(TorqueEncoderParams {
-            seed: 2,
-            ..Default::default()
-        });
+        let a = TorqueEncoder::new(TorqueEncoderParams { seed: 1, ..Default::default() });
+        let b = TorqueEncoder::new(TorqueEncoderParams { seed: 2, ..Default::default() });
         let mut max = 0.0f64;
         for i in -3142..=3142 {
             let th = i as f64 * 1e-3;
@@ -677,10 +606,7 @@ mod tests {
         let o = te.angle_offset_nm(1.0);
         assert!((i as f64 * 1e-6 - 5.0 - o).abs() < 1e-5);
         assert!((ab as f64 * 1e-6 - 5.0 - o).abs() < 1e-5);
-        assert_eq!(
-            TorqueEncoder::new(TorqueEncoderParams::ideal()).angle_offset_nm(1.0),
-            0.0
-        );
+        assert_eq!(TorqueEncoder::new(TorqueEncoderParams::ideal()).angle_offset_nm(1.0), 0.0);
     }
 
     #[test]
@@ -702,10 +628,8 @@ mod tests {
 
     #[test]
     fn hooks_drift_miscount_and_bias() {
-        let mut te = TorqueEncoder::new(TorqueEncoderParams {
-            inc_drift_nm_per_s: 0.63,
-            ..TorqueEncoderParams::ideal()
-        });
+        let mut te =
+            TorqueEncoder::new(TorqueEncoderParams { inc_drift_nm_per_s: 0.63, ..TorqueEncoderParams::ideal() });
         assert_eq!(te.sample(0.0, 0.0, 0.0), (0, 0));
         assert_eq!(te.sample(0.0, 0.0, 1.0).0, 10);
         te.inject_incremental_drift_nm_per_s(0.0);
@@ -729,10 +653,7 @@ mod tests {
             let _ = te.sample(x, x, x);
         }
         let mut ideal = TorqueEncoder::new(TorqueEncoderParams::ideal());
-        assert_eq!(
-            ideal.sample(10.0, 0.0, 0.0),
-            ideal.sample(f64::NAN, f64::NAN, f64::NAN)
-        );
+        assert_eq!(ideal.sample(10.0, 0.0, 0.0), ideal.sample(f64::NAN, f64::NAN, f64::NAN));
         assert_eq!(ideal.sample(1e300, 0.0, 0.0), (i64::MAX, i64::MAX));
         let mut bad = TorqueEncoder::new(TorqueEncoderParams {
             inc_resolution_nm: 0.0,

@@ -41,17 +41,10 @@ pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let ipc = Ipc::new("recorder", &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut sub: Sub<PlantTruth> = ipc
-        .subscriber(
-            topic::TRUTH,
-            Qos::Trace {
-                depth: backdrive_rt::ipc::TRACE_DEPTH,
-                block_when_full: false,
-            },
-        )
+        .subscriber(topic::TRUTH, Qos::Trace { depth: backdrive_rt::ipc::TRACE_DEPTH, block_when_full: false })
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let path = ctx.run_dir.join("trace.csv");
-    let file = std::fs::File::create(&path)
-        .unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
+    let file = std::fs::File::create(&path).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
     let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
     let _ = writeln!(w, "{HEADER}");
     if let Some(c) = ctx.config.stages.recorder.core {
@@ -94,15 +87,7 @@ mod tests {
     #[test]
     fn row_has_every_column() {
         let mut buf = Vec::new();
-        row(
-            &PlantTruth {
-                t_s: 0.5,
-                theta_m_rad: 1.25,
-                ..Default::default()
-            },
-            &mut buf,
-        )
-        .unwrap();
+        row(&PlantTruth { t_s: 0.5, theta_m_rad: 1.25, ..Default::default() }, &mut buf).unwrap();
         let s = String::from_utf8(buf).unwrap();
         assert_eq!(s.trim().split(',').count(), HEADER.split(',').count());
         assert!(s.starts_with("0.5,0,1.25,"));

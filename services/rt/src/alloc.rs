@@ -102,11 +102,7 @@ pub fn prefault_pool() {
 }
 
 fn with_pool<R>(f: impl FnOnce(&mut Tlsf) -> R) -> R {
-    while POOL
-        .lock
-        .compare_exchange_weak(false, true, Ordering::Acquire, Ordering::Relaxed)
-        .is_err()
-    {
+    while POOL.lock.compare_exchange_weak(false, true, Ordering::Acquire, Ordering::Relaxed).is_err() {
         core::hint::spin_loop();
     }
     // SAFETY: exclusive access under the lock.

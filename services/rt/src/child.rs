@@ -29,12 +29,7 @@ impl RunContext {
     /// Reads the run folder written by the launcher.
     pub fn load(stage: StageId, run_dir: &Path) -> Result<RunContext, String> {
         let config = LaunchConfig::load(&run_dir.join("launch.toml")).map_err(|e| e.to_string())?;
-        Ok(RunContext {
-            stage,
-            run_dir: run_dir.to_path_buf(),
-            config,
-            iceoryx2_toml: run_dir.join("iceoryx2.toml"),
-        })
+        Ok(RunContext { stage, run_dir: run_dir.to_path_buf(), config, iceoryx2_toml: run_dir.join("iceoryx2.toml") })
     }
 
     /// Tells the launcher this process is set up.
@@ -103,21 +98,13 @@ impl RunContext {
 
 /// Process entry of a stage: installs the signal handlers, arranges to die with the launcher,
 /// loads the run folder, and runs `f`.
-pub fn start_stage(
-    stage: StageId,
-    run_dir: &Path,
-    f: impl FnOnce(RunContext) -> std::convert::Infallible,
-) -> ! {
+pub fn start_stage(stage: StageId, run_dir: &Path, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
     crate::signals::install();
     crate::signals::die_with_parent();
     let ctx = match RunContext::load(stage, run_dir) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!(
-                "{}: cannot load the run folder {}: {e}",
-                stage.name(),
-                run_dir.display()
-            );
+            eprintln!("{}: cannot load the run folder {}: {e}", stage.name(), run_dir.display());
             std::process::exit(2);
         }
     };
@@ -127,15 +114,9 @@ pub fn start_stage(
 /// `main` of a standalone stage binary: `<binary> --run-dir DIR`.
 pub fn main_of(stage: StageId, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
     let args: Vec<String> = std::env::args().collect();
-    let dir = args
-        .iter()
-        .position(|a| a == "--run-dir")
-        .and_then(|i| args.get(i + 1));
+    let dir = args.iter().position(|a| a == "--run-dir").and_then(|i| args.get(i + 1));
     let Some(dir) = dir else {
-        eprintln!(
-            "usage: {} --run-dir DIR   (normally started by `backdrive launch`)",
-            stage.name()
-        );
+        eprintln!("usage: {} --run-dir DIR   (normally started by `backdrive launch`)", stage.name());
         std::process::exit(2);
     };
     start_stage(stage, Path::new(dir), f)

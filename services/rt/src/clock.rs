@@ -7,10 +7,7 @@
 /// CLOCK_MONOTONIC now, in ns (vDSO, no syscall on x86 with a TSC clocksource).
 #[inline]
 pub fn now_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: valid pointer to a timespec.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -33,14 +30,7 @@ pub fn sleep_until_ns(t_ns: u64) -> Sleep {
         tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,
     };
     // SAFETY: valid timespec; remaining-time pointer may be null with TIMER_ABSTIME.
-    let rc = unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            core::ptr::null_mut(),
-        )
-    };
+    let rc = unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, core::ptr::null_mut()) };
     if rc == 0 {
         Sleep::Reached
     } else {
@@ -97,11 +87,7 @@ mod tests {
 
     #[test]
     fn releases_are_computed_from_k() {
-        let s = Schedule {
-            t0_ns: 1_000_000,
-            period_ns: 500_000,
-            phase_ns: 100_000,
-        };
+        let s = Schedule { t0_ns: 1_000_000, period_ns: 500_000, phase_ns: 100_000 };
         assert_eq!(s.release_ns(0), 1_100_000);
         assert_eq!(s.release_ns(3), 2_600_000);
         assert_eq!(s.cycle_start_ns(3), 2_500_000);
@@ -109,11 +95,7 @@ mod tests {
 
     #[test]
     fn overrun_skips_to_the_next_release() {
-        let s = Schedule {
-            t0_ns: 0,
-            period_ns: 500,
-            phase_ns: 100,
-        };
+        let s = Schedule { t0_ns: 0, period_ns: 500, phase_ns: 100 };
         assert_eq!(s.next_cycle_after(0), 0);
         assert_eq!(s.next_cycle_after(100), 1); // exactly at release 0: next is 1
         assert_eq!(s.next_cycle_after(650), 2); // release 1 (600) passed

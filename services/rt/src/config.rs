@@ -18,11 +18,7 @@ pub struct ConfigError {
 impl fmt::Display for ConfigError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self.line {
-            Some(l) => write!(
-                f,
-                "{}:{}: key `{}`: {}",
-                self.file, l, self.key, self.message
-            ),
+            Some(l) => write!(f, "{}:{}: key `{}`: {}", self.file, l, self.key, self.message),
             None => write!(f, "{}: key `{}`: {}", self.file, self.key, self.message),
         }
     }
@@ -458,11 +454,7 @@ pub enum Reference {
     /// Constant `value_rad`.
     Constant { value_rad: f64 },
     /// `initial_rad` until `at_s`, then `final_rad`.
-    Step {
-        initial_rad: f64,
-        final_rad: f64,
-        at_s: f64,
-    },
+    Step { initial_rad: f64, final_rad: f64, at_s: f64 },
     /// Triangle between ±`amplitude_rad` with `period_s`, starting at 0 rising.
     Triangle { amplitude_rad: f64, period_s: f64 },
 }
@@ -524,11 +516,7 @@ fn default_hold() -> u32 {
     3
 }
 fn default_reference() -> Reference {
-    Reference::Step {
-        initial_rad: 0.0,
-        final_rad: std::f64::consts::TAU,
-        at_s: 0.1,
-    }
+    Reference::Step { initial_rad: 0.0, final_rad: std::f64::consts::TAU, at_s: 0.1 }
 }
 
 impl Default for ControllerConfig {
@@ -561,10 +549,7 @@ pub struct ActuatorConfig {
 
 impl Default for ActuatorConfig {
     fn default() -> Self {
-        ActuatorConfig {
-            max_stale_cycles: default_hold(),
-            tau_m_max_nm: default_tau_max(),
-        }
+        ActuatorConfig { max_stale_cycles: default_hold(), tau_m_max_nm: default_tau_max() }
     }
 }
 
@@ -598,11 +583,7 @@ pub struct Violation {
 }
 
 fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())]
-        .bytes()
-        .filter(|&b| b == b'\n')
-        .count()
-        + 1
+    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
 }
 
 /// Finds the line of a dotted key path (`stages.plant.core`) in the document, or of its
@@ -639,12 +620,7 @@ impl LaunchConfig {
                 },
                 p => p.to_string(),
             };
-            ConfigError {
-                file: file.into(),
-                line,
-                key,
-                message,
-            }
+            ConfigError { file: file.into(), line, key, message }
         })?;
         if let Some(v) = cfg.validate().into_iter().next() {
             return Err(ConfigError {
@@ -703,24 +679,13 @@ impl LaunchConfig {
     pub fn validate(&self) -> Vec<Violation> {
         use backdrive_types::StageId;
         let mut v = Vec::new();
-        let mut bad = |key: &str, message: String| {
-            v.push(Violation {
-                key: key.into(),
-                message,
-            })
-        };
+        let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
         let p = &self.pipeline;
         if !(100..=100_000).contains(&p.period_us) {
-            bad(
-                "pipeline.period_us",
-                format!("{} is out of range (100..=100000 µs)", p.period_us),
-            );
+            bad("pipeline.period_us", format!("{} is out of range (100..=100000 µs)", p.period_us));
         }
         if !(p.duration_s.is_finite() && p.duration_s > 0.0 && p.duration_s <= 86_400.0) {
-            bad(
-                "pipeline.duration_s",
-                format!("{} is out of range (0 < duration ≤ 86400 s)", p.duration_s),
-            );
+            bad("pipeline.duration_s", format!("{} is out of range (0 < duration ≤ 86400 s)", p.duration_s));
         }
         let ncpu = core_affinity::get_core_ids().map(|c| c.len()).unwrap_or(1);
         for id in StageId::ALL {
@@ -730,34 +695,20 @@ impl LaunchConfig {
                 if c >= ncpu {
                     bad(
                         &format!("{base}.core"),
-                        format!(
-                            "core {c} does not exist (this host has {ncpu} CPUs: 0..={})",
-                            ncpu - 1
-                        ),
+                        format!("core {c} does not exist (this host has {ncpu} CPUs: 0..={})", ncpu - 1),
                     );
                 }
             }
             if let Some(pr) = s.priority {
                 if !(1..=99).contains(&pr) {
-                    bad(
-                        &format!("{base}.priority"),
-                        format!("{pr} is out of range (SCHED_FIFO 1..=99)"),
-                    );
+                    bad(&format!("{base}.priority"), format!("{pr} is out of range (SCHED_FIFO 1..=99)"));
                 }
             }
             let phase = self.phase_us_of(id);
             if phase >= p.period_us {
-                bad(
-                    &format!("{base}.phase_us"),
-                    format!("{phase} must be below the period ({} µs)", p.period_us),
-                );
+                bad(&format!("{base}.phase_us"), format!("{phase} must be below the period ({} µs)", p.period_us));
             }
-            if s.trigger.is_some()
-                && matches!(
-                    id,
-                    StageId::Plant | StageId::SensorReader | StageId::Recorder
-                )
-            {
+            if s.trigger.is_some() && matches!(id, StageId::Plant | StageId::SensorReader | StageId::Recorder) {
                 bad(
                     &format!("{base}.trigger"),
                     "only the estimator, controller and actuator-writer have a trigger".into(),
@@ -765,12 +716,7 @@ impl LaunchConfig {
             }
         }
         // Time-triggered stages must be phased in pipeline order, before the plant applies.
-        let order = [
-            StageId::SensorReader,
-            StageId::Estimator,
-            StageId::Controller,
-            StageId::ActuatorWriter,
-        ];
+        let order = [StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter];
         let mut prev = self.phase_us_of(StageId::SensorReader);
         if self.pipeline.clock == ClockMode::Realtime {
             for id in order[1..].iter().copied().chain([StageId::Plant]) {
@@ -788,57 +734,38 @@ impl LaunchConfig {
         }
         let pl = &self.plant;
         if !(1..=1000).contains(&pl.substeps) {
-            bad(
-                "plant.substeps",
-                format!("{} is out of range (1..=1000)", pl.substeps),
-            );
+            bad("plant.substeps", format!("{} is out of range (1..=1000)", pl.substeps));
         }
         if let Some(k) = pl.stiffness_nm_per_rad {
             if !(k.is_finite() && k > 0.0) {
-                bad(
-                    "plant.stiffness_nm_per_rad",
-                    format!("{k} must be positive"),
-                );
+                bad("plant.stiffness_nm_per_rad", format!("{k} must be positive"));
             }
         }
         if pl.watchdog_cycles == 0 {
             bad("plant.watchdog_cycles", "must be at least 1".into());
         }
         let c = &self.controller;
-        for (key, val) in [
-            ("controller.kp_nm_per_rad", c.kp_nm_per_rad),
-            ("controller.kd_nms_per_rad", c.kd_nms_per_rad),
-        ] {
+        for (key, val) in
+            [("controller.kp_nm_per_rad", c.kp_nm_per_rad), ("controller.kd_nms_per_rad", c.kd_nms_per_rad)]
+        {
             if !(val.is_finite() && val >= 0.0) {
                 bad(key, format!("{val} must be finite and non-negative"));
             }
         }
         if !(c.tau_m_max_nm.is_finite() && c.tau_m_max_nm > 0.0) {
-            bad(
-                "controller.tau_m_max_nm",
-                format!("{} must be positive", c.tau_m_max_nm),
-            );
+            bad("controller.tau_m_max_nm", format!("{} must be positive", c.tau_m_max_nm));
         }
         let j = &self.joint;
         if !(j.gear_ratio.is_finite() && j.gear_ratio >= 1.0) {
-            bad(
-                "joint.gear_ratio",
-                format!("{} must be at least 1", j.gear_ratio),
-            );
+            bad("joint.gear_ratio", format!("{} must be at least 1", j.gear_ratio));
         }
-        for (key, val) in [
-            ("joint.j_m_kgm2", j.j_m_kgm2),
-            ("joint.j_l_kgm2", j.j_l_kgm2),
-        ] {
+        for (key, val) in [("joint.j_m_kgm2", j.j_m_kgm2), ("joint.j_l_kgm2", j.j_l_kgm2)] {
             if !(val.is_finite() && val > 0.0) {
                 bad(key, format!("{val} must be positive"));
             }
         }
         if c.torque_feedback_gain.is_some() && c.inertia_ratio.is_some() {
-            bad(
-                "controller.inertia_ratio",
-                "set either torque_feedback_gain or inertia_ratio, not both".into(),
-            );
+            bad("controller.inertia_ratio", "set either torque_feedback_gain or inertia_ratio, not both".into());
         }
         if let Some(r) = c.inertia_ratio {
             if !(r.is_finite() && r > 0.0 && r <= 1.0) {
@@ -847,18 +774,12 @@ impl LaunchConfig {
         }
         if let Some(kt) = c.torque_feedback_gain {
             if !(kt.is_finite() && kt >= 0.0) {
-                bad(
-                    "controller.torque_feedback_gain",
-                    format!("{kt} must be finite and non-negative"),
-                );
+                bad("controller.torque_feedback_gain", format!("{kt} must be finite and non-negative"));
             }
         }
         let e = &self.estimator;
         let ts = p.period_us as f64 * 1e-6;
-        if !(e.observer_gain_per_s.is_finite()
-            && e.observer_gain_per_s > 0.0
-            && e.observer_gain_per_s * ts < 2.0)
-        {
+        if !(e.observer_gain_per_s.is_finite() && e.observer_gain_per_s > 0.0 && e.observer_gain_per_s * ts < 2.0) {
             bad(
                 "estimator.observer_gain_per_s",
                 format!(
@@ -870,17 +791,11 @@ impl LaunchConfig {
         }
         if let Reference::Triangle { period_s, .. } = c.reference {
             if !(period_s.is_finite() && period_s > 0.0) {
-                bad(
-                    "controller.reference.period_s",
-                    format!("{period_s} must be positive"),
-                );
+                bad("controller.reference.period_s", format!("{period_s} must be positive"));
             }
         }
         if !(self.actuator.tau_m_max_nm.is_finite() && self.actuator.tau_m_max_nm > 0.0) {
-            bad(
-                "actuator.tau_m_max_nm",
-                format!("{} must be positive", self.actuator.tau_m_max_nm),
-            );
+            bad("actuator.tau_m_max_nm", format!("{} must be positive", self.actuator.tau_m_max_nm));
         }
         v
     }

@@ -80,11 +80,7 @@ impl Histo {
             p999: q(0.999),
             p9999: q(0.9999),
             max: if self.h.is_empty() { 0 } else { self.h.max() },
-            mean: if self.h.is_empty() {
-                0.0
-            } else {
-                self.h.mean()
-            },
+            mean: if self.h.is_empty() { 0.0 } else { self.h.mean() },
             saturated: self.saturated,
         }
     }
@@ -92,19 +88,11 @@ impl Histo {
     /// HdrHistogram "percentile distribution" text (`.hgrm`), values in µs.
     pub fn to_hgrm(&self) -> String {
         let mut s = String::new();
-        let _ = writeln!(
-            s,
-            "{:>12} {:>14} {:>10} {:>14}\n",
-            "Value", "Percentile", "TotalCount", "1/(1-Percentile)"
-        );
+        let _ = writeln!(s, "{:>12} {:>14} {:>10} {:>14}\n", "Value", "Percentile", "TotalCount", "1/(1-Percentile)");
         if !self.h.is_empty() {
             for v in self.h.iter_quantiles(5) {
                 let p = v.quantile_iterated_to();
-                let inv = if p < 1.0 {
-                    format!("{:>14.2}", 1.0 / (1.0 - p))
-                } else {
-                    String::new()
-                };
+                let inv = if p < 1.0 { format!("{:>14.2}", 1.0 / (1.0 - p)) } else { String::new() };
                 let _ = writeln!(
                     s,
                     "{:>12.3} {:>14.12} {:>10} {}",
@@ -118,24 +106,11 @@ impl Histo {
         let (mean, sd, max) = if self.h.is_empty() {
             (0.0, 0.0, 0.0)
         } else {
-            (
-                self.h.mean() / 1000.0,
-                self.h.stdev() / 1000.0,
-                self.h.max() as f64 / 1000.0,
-            )
+            (self.h.mean() / 1000.0, self.h.stdev() / 1000.0, self.h.max() as f64 / 1000.0)
         };
         let _ = writeln!(s, "#[Mean    = {mean:>12.3}, StdDeviation   = {sd:>12.3}]");
-        let _ = writeln!(
-            s,
-            "#[Max     = {max:>12.3}, Total count    = {:>12}]",
-            self.h.len()
-        );
-        let _ = writeln!(
-            s,
-            "#[Buckets = {:>12}, SubBuckets     = {:>12}]",
-            self.h.buckets(),
-            self.h.distinct_values()
-        );
+        let _ = writeln!(s, "#[Max     = {max:>12.3}, Total count    = {:>12}]", self.h.len());
+        let _ = writeln!(s, "#[Buckets = {:>12}, SubBuckets     = {:>12}]", self.h.buckets(), self.h.distinct_values());
         s
     }
 }
@@ -316,11 +291,7 @@ mod tests {
         assert_eq!(s.count, 1001);
         assert_eq!(s.saturated, 1);
         // 501st of 1001 samples = 501 µs, to 3 significant digits
-        assert!(
-            (s.p50 as f64 - 501_000.0).abs() / 501_000.0 < 0.001,
-            "{}",
-            s.p50
-        );
+        assert!((s.p50 as f64 - 501_000.0).abs() / 501_000.0 < 0.001, "{}", s.p50);
         assert!(s.max >= MAX_NS - MAX_NS / 500);
     }
 
@@ -350,10 +321,7 @@ mod tests {
         c.miss(0);
         c.miss(20);
         c.miss(3);
-        assert_eq!(
-            (c.missed_releases, c.miss_events, c.longest_burst),
-            (23, 2, 20)
-        );
+        assert_eq!((c.missed_releases, c.miss_events, c.longest_burst), (23, 2, 20));
     }
 
     #[test]

@@ -47,10 +47,7 @@ impl fmt::Display for IpcError {
 impl std::error::Error for IpcError {}
 
 fn ipc_err(what: impl Into<String>, detail: impl fmt::Debug) -> IpcError {
-    IpcError {
-        what: what.into(),
-        detail: format!("{detail:?}"),
-    }
+    IpcError { what: what.into(), detail: format!("{detail:?}") }
 }
 
 /// Queueing behaviour of a topic.
@@ -74,10 +71,9 @@ impl Ipc {
     /// and creates the node. Signal handling is ours (`SignalHandlingMode::Disabled`).
     pub fn new(node_name: &str, iceoryx2_toml: &std::path::Path) -> Result<Ipc, IpcError> {
         let path = iceoryx2_toml.to_string_lossy().to_string();
-        let fp = FilePath::new(path.as_bytes())
-            .map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
-        let cfg = Config::setup_global_config_from_file(&fp)
-            .map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
+        let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
+        let cfg =
+            Config::setup_global_config_from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
         let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", e))?;
         let node = NodeBuilder::new()
             .name(&name)
@@ -96,10 +92,7 @@ impl Ipc {
         &self,
         topic: &str,
         qos: Qos,
-    ) -> Result<
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-        IpcError,
-    > {
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
         let name: ServiceName = topic.try_into().map_err(|e| ipc_err(topic, e))?;
         // open_or_create can race a concurrent creator or a cleanup; retry briefly (start-up only).
         let mut last = None;
@@ -146,10 +139,7 @@ impl Ipc {
                 }
             }
         }
-        Err(IpcError {
-            what: format!("topic {topic}"),
-            detail: last.unwrap_or_default(),
-        })
+        Err(IpcError { what: format!("topic {topic}"), detail: last.unwrap_or_default() })
     }
 
     fn event(
@@ -178,20 +168,14 @@ impl Ipc {
                 }
             }
         }
-        Err(IpcError {
-            what: format!("event {topic}"),
-            detail: last.unwrap_or_default(),
-        })
+        Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
     }
 
     /// A publisher (plus notifier) on `topic`.
     pub fn publisher<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Pub<T>, IpcError> {
         let ps = self.pubsub::<T>(topic, qos)?;
         let strategy = match qos {
-            Qos::Trace {
-                block_when_full: true,
-                ..
-            } => BackpressureStrategy::RetryUntilDelivered,
+            Qos::Trace { block_when_full: true, .. } => BackpressureStrategy::RetryUntilDelivered,
             _ => BackpressureStrategy::DiscardData,
         };
         let publisher = ps
@@ -206,11 +190,7 @@ impl Ipc {
             .default_event_id(EventId::new(EVENT_DATA))
             .create()
             .map_err(|e| ipc_err(format!("notifier {topic}"), e))?;
-        Ok(Pub {
-            publisher,
-            notifier,
-            dropped: 0,
-        })
+        Ok(Pub { publisher, notifier, dropped: 0 })
     }
 
     /// A subscriber (plus listener) on `topic`.
@@ -226,15 +206,8 @@ impl Ipc {
             .create()
             .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
         let ev = self.event(topic)?;
-        let listener = ev
-            .listener_builder()
-            .create()
-            .map_err(|e| ipc_err(format!("listener {topic}"), e))?;
-        Ok(Sub {
-            subscriber,
-            listener,
-            producer_events: 0,
-        })
+        let listener = ev.listener_builder().create().map_err(|e| ipc_err(format!("listener {topic}"), e))?;
+        Ok(Sub { subscriber, listener, producer_events: 0 })
     }
 }
 
@@ -404,7 +377,5 @@ pub fn cleanup_dead_nodes(iceoryx2_toml: &std::path::Path) -> Result<usize, IpcE
 /// The run's iceoryx2 configuration file: the project's template with this run's own prefix
 /// and root path, so two pipelines on one host never cross-talk.
 pub fn iceoryx2_toml(prefix: &str, root_path: &str) -> String {
-    include_str!("../iceoryx2.toml")
-        .replace("@PREFIX@", prefix)
-        .replace("@ROOT@", root_path)
+    include_str!("../iceoryx2.toml").replace("@PREFIX@", prefix).replace("@ROOT@", root_path)
 }

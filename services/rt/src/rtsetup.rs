@@ -49,10 +49,7 @@ impl RtOutcome {
     }
     /// Failures of the steps `rt_policy = "strict"` requires (affinity, SCHED_FIFO, mlockall).
     pub fn strict_failures(&self) -> Vec<String> {
-        self.failures()
-            .into_iter()
-            .filter(|f| !f.starts_with("cpu_dma_latency"))
-            .collect()
+        self.failures().into_iter().filter(|f| !f.starts_with("cpu_dma_latency")).collect()
     }
 }
 
@@ -85,9 +82,7 @@ pub fn prefault_stack(bytes: usize) {
 pub fn set_affinity(core: usize) -> Result<(), String> {
     let n = core_affinity::get_core_ids().map(|v| v.len()).unwrap_or(0);
     if core >= n {
-        return Err(format!(
-            "core {core} does not exist (this host has {n} CPUs)"
-        ));
+        return Err(format!("core {core} does not exist (this host has {n} CPUs)"));
     }
     if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
         Ok(())
@@ -98,9 +93,7 @@ pub fn set_affinity(core: usize) -> Result<(), String> {
 
 /// Sets SCHED_FIFO at `priority` for the calling thread.
 pub fn set_sched_fifo(priority: i32) -> Result<(), String> {
-    let p = libc::sched_param {
-        sched_priority: priority,
-    };
+    let p = libc::sched_param { sched_priority: priority };
     // SAFETY: valid sched_param; 0 = calling thread.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
         Ok(())
@@ -118,10 +111,7 @@ pub fn lock_memory() -> Result<(), String> {
     if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
         Ok(())
     } else {
-        Err(format!(
-            "mlockall: {} (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)",
-            errno_text()
-        ))
+        Err(format!("mlockall: {} (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)", errno_text()))
     }
 }
 
@@ -131,8 +121,7 @@ pub fn hold_dma_latency_zero() -> Result<File, String> {
         .write(true)
         .open("/dev/cpu_dma_latency")
         .map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
-    f.write_all(&0i32.to_ne_bytes())
-        .map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
+    f.write_all(&0i32.to_ne_bytes()).map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
     Ok(f)
 }
 

@@ -32,13 +32,7 @@ pub trait Stage {
     /// Computes cycle `k`. `input` is the newest input sample (None before the first one);
     /// `fresh` is false when it is not from cycle k. The loop fills in the header's cycle,
     /// release and stamps; the stage sets the flags.
-    fn cycle(
-        &mut self,
-        k: u64,
-        input: Option<&Self::In>,
-        fresh: bool,
-        counters: &mut Counters,
-    ) -> Self::Out;
+    fn cycle(&mut self, k: u64, input: Option<&Self::In>, fresh: bool, counters: &mut Counters) -> Self::Out;
 
     /// Whether the stage also reads the command applied to the motor (`topic::ACTUATOR`): the
     /// estimator's friction observer needs τ_m of the last period.
@@ -164,16 +158,9 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
     let fails = out.strict_failures();
     if !fails.is_empty() {
         if cfg.pipeline.rt_policy == RtPolicy::Strict {
-            ctx.fail(&format!(
-                "rt_policy = \"strict\" and real-time set-up failed: {}",
-                fails.join("; ")
-            ));
+            ctx.fail(&format!("rt_policy = \"strict\" and real-time set-up failed: {}", fails.join("; ")));
         }
-        eprintln!(
-            "{}: warning: real-time set-up incomplete (run is untuned): {}",
-            ctx.stage.name(),
-            fails.join("; ")
-        );
+        eprintln!("{}: warning: real-time set-up incomplete (run is untuned): {}", ctx.stage.name(), fails.join("; "));
     }
     (guard, out)
 }
@@ -182,15 +169,10 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
 pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();
     let ipc = Ipc::new(name, &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut sub: Sub<S::In> = ipc
-        .subscriber(S::IN_TOPIC, Qos::Control)
-        .unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut publ: Pub<S::Out> = ipc
-        .publisher(S::OUT_TOPIC, Qos::Control)
-        .unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut sub: Sub<S::In> = ipc.subscriber(S::IN_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let mut publ: Pub<S::Out> = ipc.publisher(S::OUT_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let applied: Option<Sub<backdrive_types::Command>> = S::READS_APPLIED_COMMAND.then(|| {
-        ipc.subscriber(backdrive_types::topic::ACTUATOR, Qos::Control)
-            .unwrap_or_else(|e| ctx.fail(&e.to_string()))
+        ipc.subscriber(backdrive_types::topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()))
     });
     let cfg = &ctx.config;
     let period_ns = cfg.period_ns();
@@ -199,9 +181,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let mut e2e = Histo::new();
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
-    let Some(t0_ns) = ctx.await_start() else {
-        std::process::exit(0)
-    };
+    let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
     // Every process is up now: connect to all peers before the first release, so the
     // loop sees no topology change (connection set-up maps memory and allocates).
     let connect = || {
@@ -217,11 +197,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         sleep_until_ns(t0_ns.saturating_sub(10_000_000));
         connect();
     }
-    let sched = Schedule {
-        t0_ns,
-        period_ns,
-        phase_ns: cfg.phase_us_of(S::ID) * 1000,
-    };
+    let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
 
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;

@@ -41,9 +41,7 @@ impl SensorReader {
             if r.theta_m_rad.abs() > self.cfg.max_abs_theta_m_rad {
                 f |= flags::FAULT_RANGE;
             }
-            if r.tau_t_inc_nm.abs() > self.cfg.max_abs_tau_t_nm
-                || r.tau_t_abs_nm.abs() > self.cfg.max_abs_tau_t_nm
-            {
+            if r.tau_t_inc_nm.abs() > self.cfg.max_abs_tau_t_nm || r.tau_t_abs_nm.abs() > self.cfg.max_abs_tau_t_nm {
                 f |= flags::FAULT_RANGE;
             }
         }
@@ -77,13 +75,7 @@ impl Stage for SensorReader {
     const IN_TOPIC: &'static str = topic::REGISTERS;
     const OUT_TOPIC: &'static str = topic::SENSOR;
 
-    fn cycle(
-        &mut self,
-        _k: u64,
-        input: Option<&SensorRegisters>,
-        fresh: bool,
-        c: &mut Counters,
-    ) -> SensorRegisters {
+    fn cycle(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> SensorRegisters {
         let s = self.read(input, fresh);
         if s.header.flags & flags::ANY_FAULT != 0 {
             c.faults += 1;
@@ -130,10 +122,7 @@ mod tests {
         r.convert(&mut s);
         s.tau_t_inc_nm = f64::NAN;
         assert_ne!(r.validate(&s) & flags::FAULT_NAN, 0);
-        let bad = SensorConfig {
-            te_incremental_resolution_nm: f64::INFINITY,
-            ..Default::default()
-        };
+        let bad = SensorConfig { te_incremental_resolution_nm: f64::INFINITY, ..Default::default() };
         let s = SensorReader::new(bad).read(Some(&regs(0, 1, 0)), true);
         assert_ne!(s.header.flags & flags::FAULT_NAN, 0);
         assert!(!s.header.is_valid());
