@@ -40,7 +40,17 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
     if let Some(v) = cfg.validate().into_iter().next() {
         return Err(format!("command line: {}: {}", v.key.replace("pipeline.duration_s", "--duration"), v.message));
     }
+    check_controller(&cfg, &args.config.display().to_string())?;
     Ok(cfg)
+}
+
+/// The controller's gains against the sampled-data loop of the configured plant (an unstable
+/// inertia ratio or K_t is a configuration error, with the stable bound in the message).
+pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), String> {
+    controller::params_from_config(cfg).map(|_| ()).map_err(|e| match e.split_once(": ") {
+        Some((key, msg)) => format!("{file}: key `{key}`: {msg}"),
+        None => format!("{file}: {e}"),
+    })
 }
 
 /// The CPUs and top priority the host check tests.

@@ -362,6 +362,10 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
             eprintln!("backdrive: scenario {name}/{}: {}: {}", v.name, viol.key, viol.message);
             return crate::launch::exit::BAD_CONFIG;
         }
+        if let Err(e) = crate::launch::check_controller(&v.cfg, &format!("scenario {name}/{}", v.name)) {
+            eprintln!("backdrive: {e}");
+            return crate::launch::exit::BAD_CONFIG;
+        }
         eprintln!("backdrive: scenario {name}: variant {} ({} s simulated)", v.name, v.cfg.pipeline.duration_s);
         let opts =
             RunOptions { out: runs_dir.clone(), config_label: format!("scenario {name}/{}", v.name), quiet: true };
