@@ -34,11 +34,23 @@ fn scenario(name: &str, cfg: &Path, ideal: bool) -> serde_json::Value {
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let dir = out.join(name);
     assert!(dir.join(format!("{name}.png")).exists(), "plot");
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
     // every variant's CSV has one row per cycle and the required columns
-    let first = std::fs::read_dir(&dir).unwrap().flatten().find(|e| e.path().extension().is_some_and(|x| x == "csv")).unwrap();
+    let first =
+        std::fs::read_dir(&dir).unwrap().flatten().find(|e| e.path().extension().is_some_and(|x| x == "csv")).unwrap();
     let (h, rows) = trace_file(&first.path());
-    for c in ["t_s", "ref_rad", "theta_m_rad", "theta_l_rad", "omega_m_rad_s", "tau_m_nm", "tau_t_nm", "tau_f_hat_nm", "tau_ext_nm"] {
+    for c in [
+        "t_s",
+        "ref_rad",
+        "theta_m_rad",
+        "theta_l_rad",
+        "omega_m_rad_s",
+        "tau_m_nm",
+        "tau_t_nm",
+        "tau_f_hat_nm",
+        "tau_ext_nm",
+    ] {
         col(&h, c);
     }
     assert!(!rows.is_empty());
@@ -96,10 +108,13 @@ fn a4_ideal_link_moves_like_a_passive_joint() {
     let r = scenario("a4-blow", &cfg, true);
     for v in ["kt0.03", "kt0"] {
         let x = &r[v];
-        let (got, want) = (x["apparent_inertia_kgm2"].as_f64().unwrap(), x["passive_joint_inertia_kgm2"].as_f64().unwrap());
+        let (got, want) =
+            (x["apparent_inertia_kgm2"].as_f64().unwrap(), x["passive_joint_inertia_kgm2"].as_f64().unwrap());
         assert!(((got - want) / want).abs() < 0.01, "{v}: apparent {got}, passive joint {want}");
     }
-    assert!((r["kt0.03"]["passive_joint_inertia_kgm2"].as_f64().unwrap() - (2.94e-5 / 4.0 * 1e4 + 2.08e-2)).abs() < 1e-9);
+    assert!(
+        (r["kt0.03"]["passive_joint_inertia_kgm2"].as_f64().unwrap() - (2.94e-5 / 4.0 * 1e4 + 2.08e-2)).abs() < 1e-9
+    );
 }
 
 /// A desired inertia ratio outside the stable range of the sampled-data loop is refused at
@@ -107,7 +122,7 @@ fn a4_ideal_link_moves_like_a_passive_joint() {
 #[test]
 fn an_unstable_inertia_ratio_is_refused_with_its_bound() {
     let dir = tmpdir("paper000-unstable");
-    let cfg = config(&dir, &[("kp_nm_per_rad = 0.12 ", "mode = \"torque\"\ninertia_ratio = 0.05\nkp_nm_per_rad = 0.12 ")], "");
+    let cfg = config(&dir, &[("mode = \"position\" ", "inertia_ratio = 0.05\nmode = \"torque\" ")], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1"]);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(2), "{t}");

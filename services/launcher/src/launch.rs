@@ -48,7 +48,13 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
 /// inertia ratio or K_t is a configuration error, with the stable bound in the message).
 pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), String> {
     controller::params_from_config(cfg).map(|_| ()).map_err(|e| match e.split_once(": ") {
-        Some((key, msg)) => format!("{file}: key `{key}`: {msg}"),
+        Some((key, msg)) => {
+            let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, key));
+            match line {
+                Some(l) => format!("{file}:{l}: key `{key}`: {msg}"),
+                None => format!("{file}: key `{key}`: {msg}"),
+            }
+        }
         None => format!("{file}: {e}"),
     })
 }

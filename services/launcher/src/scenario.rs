@@ -316,6 +316,7 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
     let _ = dir;
     let summary = json!({"scenario": name, "ideal": ideal, "results": Value::Object(s)});
     let title = SCENARIOS.iter().find(|x| x.0 == name).map(|x| x.1).unwrap_or(name);
+    let title = title.split(':').next().unwrap_or(title);
     let cols = panels.len().max(1);
     let fig = Figure {
         title: format!("{name}{}: {title}", if ideal { " (ideal)" } else { "" }),

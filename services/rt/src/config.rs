@@ -588,7 +588,7 @@ fn line_of(text: &str, offset: usize) -> usize {
 
 /// Finds the line of a dotted key path (`stages.plant.core`) in the document, or of its
 /// deepest existing parent.
-fn line_of_key(text: &str, key: &str) -> Option<usize> {
+pub fn line_of_key(text: &str, key: &str) -> Option<usize> {
     let doc = toml_edit::ImDocument::parse(text.to_string()).ok()?;
     let mut item: &toml_edit::Item = doc.as_item();
     let mut best: Option<usize> = None;
