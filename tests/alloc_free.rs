@@ -21,9 +21,9 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     let mut plant = plant::process::LoopbackPlant::from_config(&cfg);
     let mut sup = plant::process::CommandSupervisor::new(cfg.plant.watchdog_cycles);
     let mut sensor = sensor_reader::SensorReader::new(cfg.sensor.clone());
-    let mut est = estimator::EstimatorStage::new(estimator::DifferenceEstimator::new(100.0), period_s, 1);
+    let mut est = estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, 1);
     let mut ctl = controller::ControllerStage::new(
-        controller::PdGravity::from_config(&cfg.controller, &cfg.joint),
+        controller::PaperController::new(controller::params_from_config(&cfg).unwrap()),
         &cfg.controller,
         period_s,
     );

@@ -20,7 +20,8 @@ fn calibrated_config() -> &'static PathBuf {
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
         let text = std::fs::read_to_string(&map).unwrap();
         assert!(text.starts_with("# backdrive torque-offset map v1 joint=joint-a"), "{text}");
-        config(&dir, &[], &format!("\n[estimator]\noffset_map = \"{}\"\n", map.display()))
+        let line = format!("offset_map = \"{}\"", map.display());
+        config(&dir, &[("# offset_map = \"calibration/torque-offset.map\"", &line)], "")
     })
 }
 
