@@ -25,11 +25,12 @@ impl ActuatorWriter {
     /// The command to write this cycle.
     pub fn step(&mut self, input: Option<&Command>, fresh: bool, c: &mut Counters) -> Command {
         match input {
-            Some(cmd) if fresh && cmd.header.is_valid() && cmd.tau_m_nm.is_finite() => {
+            Some(cmd) if fresh && cmd.header.is_valid() && cmd.tau_m_nm.is_finite() && cmd.e_v.is_finite() => {
                 self.bad_cycles = 0;
                 let mut out = *cmd;
-                if out.tau_m_nm.abs() > self.cfg.tau_m_max_nm {
-                    out.tau_m_nm = out.tau_m_nm.signum() * self.cfg.tau_m_max_nm;
+                if out.tau_m_nm.abs() > self.cfg.tau_m_max_nm || out.e_v.abs() > self.cfg.e_max_v {
+                    out.tau_m_nm = out.tau_m_nm.clamp(-self.cfg.tau_m_max_nm, self.cfg.tau_m_max_nm);
+                    out.e_v = out.e_v.clamp(-self.cfg.e_max_v, self.cfg.e_max_v);
                     out.header.flags |= flags::SATURATED;
                     c.saturations += 1;
                 }
@@ -41,12 +42,13 @@ impl ActuatorWriter {
             }
             _ => {
                 self.bad_cycles = self.bad_cycles.saturating_add(1);
-                if input.is_some_and(|c| !c.header.is_valid() || !c.tau_m_nm.is_finite()) {
+                if input.is_some_and(|c| !c.header.is_valid() || !c.tau_m_nm.is_finite() || !c.e_v.is_finite()) {
                     c.faults += 1;
                 }
                 let mut out = self.last;
                 if self.bad_cycles > self.cfg.max_stale_cycles || !self.last.header.is_valid() {
                     out.tau_m_nm = 0.0;
+                    out.e_v = 0.0;
                     out.header.flags = flags::SAFE_OUTPUT | flags::VALID;
                     c.safe_outputs += 1;
                 } else {
@@ -73,6 +75,7 @@ impl Stage for ActuatorWriter {
     fn final_output(&mut self, _k: u64) -> Option<Command> {
         let mut out = self.last;
         out.tau_m_nm = 0.0;
+        out.e_v = 0.0;
         out.header.flags = flags::VALID | flags::SAFE_OUTPUT | flags::STOPPING;
         Some(out)
     }

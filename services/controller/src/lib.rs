@@ -11,6 +11,8 @@
 //! cycles, then the output drops to a safe zero (`SAFE_OUTPUT`). Until the Torque Encoder
 //! fusion has found its zero (`TORQUE_NOT_READY`), the torque feedback term is left out.
 
+pub mod joint_b;
+pub mod servo_2dof;
 pub mod torque_control;
 
 use backdrive_rt::config::{ControllerConfig, ControllerMode, LaunchConfig, Reference};
@@ -225,6 +227,11 @@ impl<C: JointController> Stage for ControllerStage<C> {
 
 /// The controller process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
+    if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
+        eprintln!("controller: paper 001 2-DOF servo, {}", joint_b::servo_params(&ctx.config).describe());
+        let stage = joint_b::ServoStage::new(&ctx.config);
+        return backdrive_rt::stage::run(ctx, stage);
+    }
     let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
     let c = &ctx.config.controller;
     let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);

@@ -10,6 +10,7 @@
 
 pub mod friction_observer;
 pub mod fusion;
+pub mod joint_b;
 
 use backdrive_rt::config::LaunchConfig;
 use backdrive_rt::histo::Counters;
@@ -23,8 +24,8 @@ pub trait JointEstimator {
     /// Updates from a valid, fresh sensor sample; `dt_s` is the time since the previous one.
     /// Returns extra flag bits for the estimate (e.g. `TORQUE_NOT_READY`).
     fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32;
-    /// The motor torque command applied by the actuator in cycle `cycle`.
-    fn on_applied_command(&mut self, _cycle: u64, _tau_m_nm: f64) {}
+    /// The command applied by the actuator in its cycle.
+    fn on_applied_command(&mut self, _cmd: &Command) {}
 }
 
 /// Velocity by encoder difference, joint torque from the incremental Torque Encoder channel.
@@ -149,7 +150,8 @@ impl JointEstimator for JointAEstimator {
         f
     }
 
-    fn on_applied_command(&mut self, cycle: u64, tau_m_nm: f64) {
+    fn on_applied_command(&mut self, cmd: &Command) {
+        let (cycle, tau_m_nm) = (cmd.header.cycle, cmd.tau_m_nm);
         if self.applied_cycle.is_some_and(|c| cycle <= c) {
             return;
         }
@@ -205,7 +207,7 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     const READS_APPLIED_COMMAND: bool = true;
 
     fn on_applied_command(&mut self, cmd: &Command) {
-        self.algo.on_applied_command(cmd.header.cycle, cmd.tau_m_nm);
+        self.algo.on_applied_command(cmd);
     }
 
     fn cycle(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
@@ -217,9 +219,95 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     }
 }
 
+/// The paper 001 estimator: encoder-difference velocity, the calibrated optical torque
+/// sensor (eq. 11), the feed-forward kinetic friction ê_f (Fig. 2, eq. 4) and the
+/// disturbance observer Δê_f (eq. 8). Outputs: `tau_t_nm` = τ̂_e, `diag` = [ê_f, Δê_f, τ̂_e, ω].
+pub struct JointBEstimator {
+    diff: DifferenceEstimator,
+    calibration: joint_b::TorqueSensorCalibration,
+    ff: joint_b::FrictionFeedForward,
+    dob: joint_b::DisturbanceObserver,
+    /// The controller adds ê_f (conditions b, d): then the DOB's plant input is e − ê_f.
+    ff_applied: bool,
+    applied_e_v: f64,
+    applied_cycle: Option<u64>,
+    last_ef_v: f64,
+}
+
+impl JointBEstimator {
+    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, String> {
+        use backdrive_rt::config::Condition;
+        let jb = &cfg.joint_b;
+        let id = &cfg.joint.id;
+        let ts = cfg.period_ns() as f64 * 1e-9;
+        let calibration = match &jb.torque_calibration {
+            Some(p) => joint_b::TorqueSensorCalibration::parse(
+                &std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?,
+                id,
+            )
+            .map_err(|e| format!("{p}: {e}"))?,
+            None => joint_b::TorqueSensorCalibration::paper_001(id)?,
+        };
+        let model = match &jb.friction_model {
+            Some(p) => joint_b::FrictionModel::parse(&std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?, id)
+                .map_err(|e| format!("{p}: {e}"))?,
+            None => joint_b::FrictionModel::joint_b(id)?,
+        };
+        let ff = joint_b::FrictionFeedForward::from_model(&model, ts, jb.e_max_v)?;
+        let dob = joint_b::DisturbanceObserver::new(joint_b::DobConfig {
+            ts_s: ts,
+            r_ohm: jb.r_ohm,
+            kt_nm_per_a: jb.kt_nm_per_a,
+            jn_kgm2: jb.jn_kgm2,
+            gamma: jb.gamma,
+            omega_l1: jb.omega_l_rad_s,
+            omega_l2: jb.omega_l_rad_s,
+            e_max_v: jb.e_max_v,
+            ..joint_b::DobConfig::joint_b()
+        })?;
+        Ok(JointBEstimator {
+            diff: DifferenceEstimator::new(jb.gamma),
+            calibration,
+            ff,
+            dob,
+            ff_applied: matches!(jb.condition, Condition::B | Condition::D),
+            applied_e_v: 0.0,
+            applied_cycle: None,
+            last_ef_v: 0.0,
+        })
+    }
+}
+
+impl JointEstimator for JointBEstimator {
+    fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32 {
+        self.diff.update(s, dt_s, out);
+        let tau_e = self.calibration.torque_nm(s.aux_si[0]);
+        let ef = self.ff.update(s.theta_m_rad);
+        let ef_prev = if self.ff_applied { self.last_ef_v } else { 0.0 };
+        let d_ef = self.dob.update(s.theta_m_rad, tau_e, self.applied_e_v, ef_prev);
+        self.last_ef_v = ef;
+        out.tau_t_nm = tau_e;
+        out.tau_f_hat_nm = 0.0;
+        out.diag = [ef, d_ef, tau_e, out.omega_m_rad_s];
+        0
+    }
+
+    fn on_applied_command(&mut self, cmd: &Command) {
+        if self.applied_cycle.is_some_and(|c| cmd.header.cycle <= c) {
+            return;
+        }
+        self.applied_e_v = if cmd.e_v.is_finite() { cmd.e_v } else { 0.0 };
+        self.applied_cycle = Some(cmd.header.cycle);
+    }
+}
+
 /// The estimator process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     let period_s = ctx.config.period_ns() as f64 * 1e-9;
+    if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
+        let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+        return backdrive_rt::stage::run(ctx, EstimatorStage::new(algo, period_s, 1));
+    }
     let algo = JointAEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
     let stage = EstimatorStage::new(algo, period_s, 1);
     backdrive_rt::stage::run(ctx, stage)
@@ -268,9 +356,14 @@ mod tests {
     fn applied_torque_is_the_period_mean_with_the_actuation_delay() {
         let cfg = LaunchConfig::default(); // plant phase 400 of 500 µs
         let mut e = JointAEstimator::from_config(&cfg).unwrap();
-        e.on_applied_command(0, 1.0);
-        e.on_applied_command(1, 0.5);
-        e.on_applied_command(1, 9.0); // repeated cycle: ignored
+        let cmd = |k: u64, tau: f64| {
+            let mut c = Command { tau_m_nm: tau, ..Default::default() };
+            c.header.cycle = k;
+            c
+        };
+        e.on_applied_command(&cmd(0, 1.0));
+        e.on_applied_command(&cmd(1, 0.5));
+        e.on_applied_command(&cmd(1, 9.0)); // repeated cycle: ignored
         assert!((e.applied_torque_nm() - (0.8 * 1.0 + 0.2 * 0.5)).abs() < 1e-12);
     }
 

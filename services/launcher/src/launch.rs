@@ -47,6 +47,9 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
 /// The controller's gains against the sampled-data loop of the configured plant (an unstable
 /// inertia ratio or K_t is a configuration error, with the stable bound in the message).
 pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), String> {
+    if cfg.plant.model == backdrive_rt::config::PlantModel::JointB {
+        return Ok(()); // the 2-DOF servo's gains come from eq. (15)
+    }
     controller::params_from_config(cfg).map(|_| ()).map_err(|e| match e.split_once(": ") {
         Some((key, msg)) => {
             let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, key));

@@ -92,6 +92,11 @@ fn load_or_exit(config: &std::path::Path) -> backdrive_rt::config::LaunchConfig 
 
 fn main() {
     let cli = Cli::parse();
+    if !matches!(cli.cmd, Cmd::Stage { .. }) {
+        // Only the stage processes need the locked O(1) pool; the launcher's own work
+        // (reports, traces, plots) uses the system allocator.
+        backdrive_rt::alloc::use_system_allocator();
+    }
     let code = match cli.cmd {
         Cmd::Launch { config, duration, out, sim } => {
             launcher::launch::launch(launcher::launch::LaunchArgs { config, duration_s: duration, out, sim })

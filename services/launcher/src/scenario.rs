@@ -12,12 +12,43 @@ use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
 /// The scenarios, with a one-line description each.
-pub const SCENARIOS: [(&str, &str); 4] = [
+pub const SCENARIOS: [(&str, &str); 5] = [
     ("a1-step", "paper 000 Exp. 1 (Fig. 10): eq. (12) step 0 → 20π rad, low gains, with/without friction compensation"),
     ("a2-triangle", "paper 000 Exp. 2 (Fig. 11): eq. (12) triangle ±20 rad, period 2 s, with/without friction compensation"),
     ("a3-inertia", "paper 000 Fig. 12: eq. (13) inertia scaling, K_t ∈ {0 … 0.09}, 0.2 Nm on the link for 1 s"),
     ("a4-blow", "paper 000 Fig. 13 / eq. (14): eq. (13) K_t = 0.03, a 0.3 Nm puff for 0.4 s; the link moves like a passive joint"),
+    ("b-conditions", "paper 001 Fig. 12: 2-DOF servo under conditions (a)-(d): 5° step, soft torque, removal, impulse"),
 ];
+
+/// Paper 001 Fig. 12 operations: (1) 5° arm step at 0.5 s; (2) a soft external torque ramped
+/// 0 → 0.3 Nm over 1 s from 6.5 s and held to 10.5 s; (3) removed over 0.05 s; (4) a 1 Nm
+/// half-sine impulse of 50 ms at 14.5 s; end at 18.5 s.
+pub fn b_conditions_profile() -> Vec<backdrive_rt::config::TorqueSegment> {
+    use backdrive_rt::config::TorqueSegment as S;
+    vec![
+        S { from_s: 6.5, to_s: 7.5, start_nm: 0.0, end_nm: Some(0.3), half_sine: false },
+        S { from_s: 7.5, to_s: 10.5, start_nm: 0.3, end_nm: None, half_sine: false },
+        S { from_s: 10.5, to_s: 10.55, start_nm: 0.3, end_nm: Some(0.0), half_sine: false },
+        S { from_s: 14.5, to_s: 14.55, start_nm: 1.0, end_nm: None, half_sine: true },
+    ]
+}
+
+/// The paper 001 configuration (configs/joint-b.toml's values) on top of any base.
+pub fn joint_b_base(base: &LaunchConfig) -> LaunchConfig {
+    let mut c = base.clone();
+    c.plant.model = backdrive_rt::config::PlantModel::JointB;
+    c.plant.initial_link_rad = 0.0;
+    c.plant.torque_encoder = TorqueEncoderConfig::ideal();
+    c.plant.external_torque_nm = 0.0;
+    c.sensor.encoder_counts_per_rev = 2048;
+    c.sensor.max_abs_tau_t_nm = 10.0;
+    c.joint.id = "joint-b".into();
+    c.joint.gear_ratio = 80.0;
+    c.controller.mode = ControllerMode::Position;
+    c.controller.torque_feedback_gain = None;
+    c.controller.inertia_ratio = None;
+    c
+}
 
 /// One run of a scenario.
 pub struct Variant {
@@ -127,12 +158,48 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
                 v.push(Variant { name: vn.into(), cfg, kt: Some(kt) });
             }
         }
+        "b-conditions" => {
+            use backdrive_rt::config::Condition;
+            for (vn, cond) in [("a", Condition::A), ("b", Condition::B), ("c", Condition::C), ("d", Condition::D)] {
+                let mut c = if base.plant.model == backdrive_rt::config::PlantModel::JointB { b.clone() } else { joint_b_base(&b) };
+                c.pipeline.duration_s = 18.5;
+                c.joint_b.condition = cond;
+                c.plant.external_profile = b_conditions_profile();
+                if ideal {
+                    c.plant.optical_sensor_imperfections = false;
+                    c.plant.friction = false;
+                    c.sensor.encoder_counts_per_rev = u32::MAX;
+                }
+                v.push(Variant { name: vn.into(), cfg: c, kt: None });
+            }
+        }
         other => {
             let names: Vec<&str> = SCENARIOS.iter().map(|s| s.0).collect();
             return Err(format!("unknown scenario `{other}`; known: {}", names.join(", ")));
         }
     }
     Ok(v)
+}
+
+/// Paper 001's columns from a trace: `t_s, ref_arm_rad, filtered_ref_motor_rad,
+/// theta_motor_rad, theta_arm_rad, e_u_v, e_f_hat_v, delta_e_f_hat_v, e_applied_v,
+/// tau_sensor_nm, tau_ext_nm`.
+pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), String> {
+    use std::fmt::Write as _;
+    let t = Trace::load(trace)?;
+    let cols = [
+        "t_s", "ref_rad", "cmd_diag0", "theta_m_rad", "theta_l_rad", "cmd_diag1", "cmd_diag2", "cmd_diag3", "e_v",
+        "tau_t_meas_nm", "tau_ext_nm",
+    ];
+    let data: Vec<Vec<f64>> = cols.iter().map(|c| t.col(c)).collect();
+    let mut s = String::from(
+        "t_s,ref_arm_rad,filtered_ref_motor_rad,theta_motor_rad,theta_arm_rad,e_u_v,e_f_hat_v,delta_e_f_hat_v,e_applied_v,tau_sensor_nm,tau_ext_nm\n",
+    );
+    for i in 0..t.rows.len() {
+        let row: Vec<String> = data.iter().map(|c| c[i].to_string()).collect();
+        let _ = writeln!(s, "{}", row.join(","));
+    }
+    std::fs::write(out, s).map_err(|e| format!("{}: {e}", out.display()))
 }
 
 /// A loaded `trace.csv`.
@@ -311,6 +378,46 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
                 vec![series("puff", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line)],
             ));
         }
+        "b-conditions" => {
+            let mut arm = Vec::new();
+            let mut volts = Vec::new();
+            for (v, t) in runs {
+                let ts = t.col("t_s");
+                let th = t.col("theta_l_rad");
+                let target = v.cfg.joint_b.step_deg.to_radians();
+                let at = |time: f64| -> f64 {
+                    let i = ts.iter().position(|&x| x >= time).unwrap_or(ts.len().saturating_sub(1));
+                    th.get(i).copied().unwrap_or(f64::NAN)
+                };
+                let t90 = ts.iter().zip(&th).find(|(x, y)| **x >= v.cfg.joint_b.step_at_s && **y >= 0.9 * target).map(|(x, _)| x - v.cfg.joint_b.step_at_s);
+                let before_soft = at(6.45);
+                let soft = ts.iter().zip(&th).filter(|(x, _)| **x >= 6.5 && **x <= 10.55).map(|(_, y)| (y - before_soft).abs()).fold(0.0, f64::max);
+                let base_impulse = at(14.45);
+                let impulse = ts.iter().zip(&th).filter(|(x, _)| **x >= 14.5 && **x <= 15.5).map(|(_, y)| (y - base_impulse).abs()).fold(0.0, f64::max);
+                let final_err = (at(18.45) - target).abs();
+                s.insert(
+                    v.name.clone(),
+                    json!({
+                        "condition": v.name,
+                        "step_error_at_6_4s_rad": (at(6.4) - target).abs(),
+                        "time_to_90pct_s": t90,
+                        "converged": (at(6.4) - target).abs() < 0.1 * target,
+                        "deflection_under_soft_torque_rad": soft,
+                        "impulse_deflection_rad": impulse,
+                        "final_error_rad": final_err,
+                        "returned": final_err < 0.1 * target,
+                    }),
+                );
+                arm.push(series(&format!("({})", v.name), &ts, &th, SeriesStyle::Line));
+                volts.push(series(&format!("({})", v.name), &ts, &t.col("e_v"), SeriesStyle::Line));
+            }
+            let t0 = &runs[0].1;
+            let target_line: Vec<f64> = t0.col("ref_rad");
+            arm.push(series("target", &t0.col("t_s"), &target_line, SeriesStyle::Dashed));
+            panels.push(panel("arm angle", "theta_arm [rad]", arm));
+            panels.push(panel("applied voltage", "e [V]", volts));
+            panels.push(panel("external torque", "tau_ext [Nm]", vec![series("tau_ext", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line), series("sensor", &t0.col("t_s"), &t0.col("tau_t_meas_nm"), SeriesStyle::Points)]));
+        }
         _ => {}
     }
     let _ = dir;
@@ -346,7 +453,8 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
     // (feed-forward, as in the paper): calibrate first unless a map is configured or the
     // sensor is ideal.
     let mut vs = vs;
-    if base.estimator.offset_map.is_none() && !ideal && base.plant.torque_encoder.angle_offset {
+    let joint_a = vs.iter().all(|v| v.cfg.plant.model == backdrive_rt::config::PlantModel::JointA);
+    if joint_a && base.estimator.offset_map.is_none() && !ideal && base.plant.torque_encoder.angle_offset {
         let map = dir.join("torque-offset.map");
         eprintln!("backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)");
         let code = crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2);
@@ -376,11 +484,17 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
             return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };
         };
         let csv = dir.join(format!("{}.csv", v.name));
-        if let Err(e) = std::fs::copy(run_dir.join("trace.csv"), &csv) {
+        let copied = if name == "b-conditions" {
+            write_b_csv(&run_dir.join("trace.csv"), &csv)
+        } else {
+            std::fs::copy(run_dir.join("trace.csv"), &csv).map(|_| ()).map_err(|e| e.to_string())
+        };
+        if let Err(e) = copied {
             eprintln!("backdrive: {}: {e}", csv.display());
             return crate::launch::exit::PIPELINE_FAILED;
         }
-        match Trace::load(&csv) {
+        let traced = if name == "b-conditions" { run_dir.join("trace.csv") } else { csv.clone() };
+        match Trace::load(&traced) {
             Ok(t) => runs.push((v, t)),
             Err(e) => {
                 eprintln!("backdrive: {e}");

@@ -1,5 +1,7 @@
 //! Loopback plant: simulated joint hardware for backdrive, and the pipeline's miss oracle.
 pub mod joint_a;
+pub mod joint_b;
+pub mod optical_sensor;
 pub mod process;
 pub mod torque_encoder;
 

@@ -14,10 +14,12 @@
 //!   and goes on: lock-step, deterministic, as fast as the processes allow.
 
 use crate::joint_a::{JointA, JointAParams};
+use crate::joint_b::{JointB, JointBParams};
+use crate::optical_sensor::{OpticalSensor, OpticalSensorParams};
 use crate::torque_encoder::{TorqueEncoder, TorqueEncoderParams};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
-use backdrive_rt::config::{ClockMode, ExternalShape, LaunchConfig};
+use backdrive_rt::config::{ClockMode, ExternalShape, LaunchConfig, PlantModel};
 use backdrive_rt::histo::{Counters, StageTiming};
 use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, TRACE_DEPTH};
 use backdrive_rt::signals;
@@ -28,6 +30,10 @@ use backdrive_types::{flags, topic, Command, CycleHeader, PlantTruth, SensorRegi
 /// The simulated joint plus the command timing of the module docs (no IPC).
 pub struct LoopbackPlant {
     pub joint: JointA,
+    /// Paper 001's joint and its optical torque sensor, when `plant.model = "joint-b"`
+    /// (then `joint` is unused).
+    pub joint_b: Option<(JointB, OpticalSensor)>,
+    profile: Vec<backdrive_rt::config::TorqueSegment>,
     /// The Torque Encoder (both channels with their imperfections).
     pub torque_encoder: TorqueEncoder,
     miscount: Option<(f64, i64)>,
@@ -87,8 +93,32 @@ impl LoopbackPlant {
         });
         let miscount = (te.miscount_counts != 0).then_some((te.miscount_at_s, te.miscount_counts));
         let ext_until_s = if p.external_for_s > 0.0 { p.external_from_s + p.external_for_s } else { f64::INFINITY };
+        let joint_b = (p.model == PlantModel::JointB).then(|| {
+            let jb = JointB::new(JointBParams {
+                friction: p.friction,
+                substeps: 1,
+                encoder_counts_per_rev: cfg.sensor.encoder_counts_per_rev,
+                e_max_v: cfg.joint_b.e_max_v,
+                ..Default::default()
+            });
+            let mut sp = if p.optical_sensor_imperfections {
+                OpticalSensorParams::default()
+            } else {
+                OpticalSensorParams::ideal()
+            };
+            if p.optical_sensor_noise {
+                let n = OpticalSensorParams::noisy();
+                sp.noise = true;
+                sp.noise_std_nm = n.noise_std_nm;
+                sp.mains_nm = n.mains_nm;
+            }
+            sp.seed = te.seed;
+            (jb, OpticalSensor::new(sp))
+        });
         LoopbackPlant {
             joint,
+            joint_b,
+            profile: p.external_profile.clone(),
             torque_encoder,
             miscount,
             period_s,
@@ -103,6 +133,11 @@ impl LoopbackPlant {
     }
 
     fn tau_ext_at(&self, t_s: f64) -> f64 {
+        let profile: f64 = self.profile.iter().filter_map(|s| s.at(t_s)).sum();
+        profile + self.tau_ext_window(t_s)
+    }
+
+    fn tau_ext_window(&self, t_s: f64) -> f64 {
         if t_s >= self.ext_from_s && t_s < self.ext_until_s {
             match self.ext_shape {
                 ExternalShape::Constant => self.ext_nm,
@@ -126,6 +161,16 @@ impl LoopbackPlant {
                 self.miscount = None;
             }
         }
+        if let Some((jb, sensor)) = &mut self.joint_b {
+            let adc = sensor.sample(jb.tau_sensor_nm(), t_s, self.period_s);
+            return SensorRegisters {
+                header: CycleHeader { cycle: k, release_ns, flags: flags::VALID, ..Default::default() },
+                sampled_ns: release_ns,
+                motor_encoder_counts: jb.encoder_counts(),
+                aux_counts: [adc, 0, 0, 0],
+                ..Default::default()
+            };
+        }
         let r = self.joint.registers();
         let (inc, abs) = self.torque_encoder.sample(self.joint.tau_t_nm(), self.joint.state().theta_l_rad, t_s);
         SensorRegisters {
@@ -138,10 +183,36 @@ impl LoopbackPlant {
         }
     }
 
-    /// Truth of cycle k at t_k, with the command `u_nm` that takes effect in this cycle.
+    /// Truth of cycle k at t_k, with the command `u` that takes effect in this cycle (motor
+    /// torque, Nm, for joint A; motor voltage, V, for joint B).
     pub fn truth(&self, k: u64, release_ns: u64, u_nm: f64, cmd: &Command, cmd_flags: u32) -> PlantTruth {
-        let s = self.joint.state();
         let t_s = k as f64 * self.period_s;
+        if let Some((jb, _)) = &self.joint_b {
+            let s = jb.state();
+            let e_max = jb.params().e_max_v;
+            return PlantTruth {
+                header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
+                t_s,
+                theta_m_rad: s.theta_m_rad,
+                omega_m_rad_s: s.omega_m_rad_s,
+                theta_l_rad: s.theta_a_rad,
+                omega_l_rad_s: s.omega_a_rad_s,
+                tau_m_nm: jb.tau_m_nm(),
+                tau_t_nm: jb.tau_sensor_nm(),
+                tau_f_nm: jb.tau_f_nm(),
+                tau_ext_nm: self.tau_ext_at(t_s),
+                tau_g_nm: 0.0,
+                ref_rad: cmd.ref_rad,
+                tau_f_hat_nm: cmd.tau_f_hat_nm,
+                tau_t_meas_nm: cmd.tau_t_meas_nm,
+                e_v: u_nm.clamp(-e_max, e_max),
+                cmd_diag: cmd.diag,
+                cmd_cycle: cmd.header.cycle,
+                cmd_flags: cmd.header.flags,
+                _pad: 0,
+            };
+        }
+        let s = self.joint.state();
         let max = self.joint.params().tau_m_max_nm;
         PlantTruth {
             header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
@@ -158,6 +229,8 @@ impl LoopbackPlant {
             ref_rad: cmd.ref_rad,
             tau_f_hat_nm: cmd.tau_f_hat_nm,
             tau_t_meas_nm: cmd.tau_t_meas_nm,
+            e_v: 0.0,
+            cmd_diag: cmd.diag,
             cmd_cycle: cmd.header.cycle,
             cmd_flags: cmd.header.flags,
             _pad: 0,
@@ -171,7 +244,11 @@ impl LoopbackPlant {
         for i in 0..self.substeps {
             let u = if i < self.delay_substeps { self.u_prev_nm } else { u_nm };
             let t = t0 + i as f64 * h;
-            self.joint.step(h, u, self.tau_ext_at(t));
+            let ext = self.tau_ext_at(t);
+            match &mut self.joint_b {
+                Some((jb, _)) => jb.step(h, u, ext),
+                None => self.joint.step(h, u, ext),
+            }
         }
         self.u_prev_nm = u_nm;
     }
@@ -181,6 +258,8 @@ impl LoopbackPlant {
 #[derive(Debug, Default)]
 pub struct CommandSupervisor {
     pub watchdog_cycles: u32,
+    /// Apply the command's motor voltage `e_v` (joint B) instead of its torque.
+    pub use_voltage: bool,
     held: Command,
     since_fresh: u32,
     /// Counters: `missed_releases` = cycles whose command had not arrived in time.
@@ -235,8 +314,9 @@ impl CommandSupervisor {
             0.0
         } else {
             self.tripped = false;
-            if self.held.tau_m_nm.is_finite() && self.held.header.is_valid() {
-                self.held.tau_m_nm
+            let u = if self.use_voltage { self.held.e_v } else { self.held.tau_m_nm };
+            if u.is_finite() && self.held.header.is_valid() {
+                u
             } else {
                 0.0
             }
@@ -277,6 +357,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut plant = LoopbackPlant::from_config(&cfg);
     let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
+    sup.use_voltage = plant.joint_b.is_some();
     let period_ns = cfg.period_ns();
     let mut timing = StageTiming::new(period_ns);
     let (_guard, rt) = setup_rt(&ctx);

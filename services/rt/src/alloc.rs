@@ -39,6 +39,24 @@ static POOL: Pool = Pool {
     lock: AtomicBool::new(false),
 };
 
+/// Serve new allocations from the pool (stage processes) or from the system allocator
+/// (the launcher's own work: reports, traces, plots). Frees always go back where the memory
+/// came from, by address.
+static USE_POOL: AtomicBool = AtomicBool::new(true);
+
+/// Switches this process to the system allocator for new allocations (non-real-time
+/// commands of the `backdrive` binary). Memory already taken from the pool is still freed
+/// into it.
+pub fn use_system_allocator() {
+    USE_POOL.store(false, Ordering::Relaxed);
+}
+
+fn in_pool(p: *mut u8) -> bool {
+    let base = POOL.memory.get() as usize;
+    let a = p as usize;
+    a >= base && a < base + POOL_BYTES
+}
+
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
 static FREES: AtomicU64 = AtomicU64::new(0);
 static IN_USE: AtomicU64 = AtomicU64::new(0);
@@ -132,6 +150,10 @@ pub struct RtAllocator;
 
 unsafe impl GlobalAlloc for RtAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if !USE_POOL.load(Ordering::Relaxed) {
+            // SAFETY: forwarding the caller's layout.
+            return unsafe { std::alloc::System.alloc(layout) };
+        }
         match with_pool(|t| t.allocate(layout)) {
             Some(p) => {
                 count_alloc(layout.size());
@@ -145,6 +167,10 @@ unsafe impl GlobalAlloc for RtAllocator {
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if !ptr.is_null() && !in_pool(ptr) {
+            // SAFETY: memory outside the pool came from the system allocator.
+            return unsafe { std::alloc::System.dealloc(ptr, layout) };
+        }
         if let Some(p) = NonNull::new(ptr) {
             // SAFETY: `p` came from this pool with this alignment.
             with_pool(|t| unsafe { t.deallocate(p, layout.align()) });
@@ -154,6 +180,25 @@ unsafe impl GlobalAlloc for RtAllocator {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if !ptr.is_null() && !in_pool(ptr) {
+            // SAFETY: memory outside the pool came from the system allocator.
+            return unsafe { std::alloc::System.realloc(ptr, layout, new_size) };
+        }
+        if !USE_POOL.load(Ordering::Relaxed) && !ptr.is_null() {
+            // Move a pool block to the system allocator.
+            let Ok(nl) = Layout::from_size_align(new_size, layout.align()) else {
+                return core::ptr::null_mut();
+            };
+            // SAFETY: a new block of the new size; copy the smaller size; free the old block.
+            unsafe {
+                let q = std::alloc::System.alloc(nl);
+                if !q.is_null() {
+                    core::ptr::copy_nonoverlapping(ptr, q, layout.size().min(new_size));
+                    self.dealloc(ptr, layout);
+                }
+                return q;
+            }
+        }
         let Some(p) = NonNull::new(ptr) else {
             return core::ptr::null_mut();
         };

@@ -160,10 +160,63 @@ impl Stages {
     }
 }
 
-/// The loopback plant (paper 000 joint; defaults from the reading notes).
+/// Which joint the loopback plant simulates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PlantModel {
+    /// Paper 000: torque-controlled motor, harmonic drive N = 100, Torque Encoder.
+    #[default]
+    JointA,
+    /// Paper 001: PWM-driven DC motor, harmonic drive γ = 80, optical torque sensor.
+    JointB,
+}
+
+/// One piece of an external-torque profile: from `from_s` to `to_s` the torque goes
+/// linearly from `start_nm` to `end_nm`, or (`half_sine`) is a half-sine of peak `start_nm`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TorqueSegment {
+    pub from_s: f64,
+    pub to_s: f64,
+    pub start_nm: f64,
+    #[serde(default)]
+    pub end_nm: Option<f64>,
+    #[serde(default)]
+    pub half_sine: bool,
+}
+
+impl TorqueSegment {
+    /// The segment's torque at `t_s` (None outside it).
+    pub fn at(&self, t_s: f64) -> Option<f64> {
+        if !(t_s >= self.from_s && t_s < self.to_s) {
+            return None;
+        }
+        let x = (t_s - self.from_s) / (self.to_s - self.from_s);
+        Some(if self.half_sine {
+            self.start_nm * (std::f64::consts::PI * x).sin()
+        } else {
+            let end = self.end_nm.unwrap_or(self.start_nm);
+            self.start_nm + (end - self.start_nm) * x
+        })
+    }
+}
+
+/// The loopback plant (defaults from the reading notes).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlantConfig {
+    #[serde(default)]
+    pub model: PlantModel,
+    /// External torque profile on the link/arm (added to `external_torque_nm`).
+    #[serde(default)]
+    pub external_profile: Vec<TorqueSegment>,
+    /// Joint B's optical torque sensor: imperfections on (false = the exact inverse of the
+    /// paper's calibration line, no noise, drift, hysteresis or bandwidth limit).
+    #[serde(default = "yes")]
+    pub optical_sensor_imperfections: bool,
+    /// Joint B: add the "PWM and mains" noise to the optical sensor.
+    #[serde(default)]
+    pub optical_sensor_noise: bool,
     /// Initial link angle (rad), at rest in static equilibrium.
     #[serde(default)]
     pub initial_link_rad: f64,
@@ -283,6 +336,10 @@ fn default_watchdog() -> u32 {
 impl Default for PlantConfig {
     fn default() -> Self {
         PlantConfig {
+            model: PlantModel::JointA,
+            external_profile: Vec::new(),
+            optical_sensor_imperfections: true,
+            optical_sensor_noise: false,
             initial_link_rad: 0.0,
             friction: true,
             gravity: true,
@@ -314,6 +371,13 @@ pub struct SensorConfig {
     /// |θ_m| above this is out of range (rad, motor side).
     #[serde(default = "default_max_theta")]
     pub max_abs_theta_m_rad: f64,
+    /// ADC scale of the auxiliary channels (V per count): 16 bit over ±5 V.
+    #[serde(default = "default_adc")]
+    pub adc_volts_per_count: f64,
+}
+
+fn default_adc() -> f64 {
+    10.0 / 65536.0
 }
 
 fn default_counts() -> u32 {
@@ -340,6 +404,7 @@ impl Default for SensorConfig {
             te_absolute_resolution_nm: default_te_abs(),
             max_abs_tau_t_nm: default_max_tau_t(),
             max_abs_theta_m_rad: default_max_theta(),
+            adc_volts_per_count: default_adc(),
         }
     }
 }
@@ -545,11 +610,18 @@ pub struct ActuatorConfig {
     /// Motor torque limit enforced at the actuator (Nm).
     #[serde(default = "default_tau_max")]
     pub tau_m_max_nm: f64,
+    /// Motor voltage limit enforced at the actuator (V), voltage-driven joints.
+    #[serde(default = "default_e_max")]
+    pub e_max_v: f64,
+}
+
+fn default_e_max() -> f64 {
+    12.0
 }
 
 impl Default for ActuatorConfig {
     fn default() -> Self {
-        ActuatorConfig { max_stale_cycles: default_hold(), tau_m_max_nm: default_tau_max() }
+        ActuatorConfig { max_stale_cycles: default_hold(), tau_m_max_nm: default_tau_max(), e_max_v: default_e_max() }
     }
 }
 
@@ -573,6 +645,121 @@ pub struct LaunchConfig {
     pub controller: ControllerConfig,
     #[serde(default)]
     pub actuator: ActuatorConfig,
+    #[serde(default)]
+    pub joint_b: JointBConfig,
+}
+
+/// Paper 001 compensation conditions (IV.C).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Condition {
+    /// (a) no compensation.
+    A,
+    /// (b) feed-forward kinetic friction.
+    B,
+    /// (c) disturbance observer with the external-torque estimator.
+    C,
+    /// (d) feed-forward + disturbance observer.
+    #[default]
+    D,
+}
+
+/// Paper 001 joint: the 2-DOF servo, the feed-forward friction model and the disturbance
+/// observer (values of IV.C).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointBConfig {
+    #[serde(default)]
+    pub condition: Condition,
+    #[serde(default = "jb_r")]
+    pub r_ohm: f64,
+    #[serde(default = "jb_kt")]
+    pub kt_nm_per_a: f64,
+    /// Nominal total inertia Jn (motor side).
+    #[serde(default = "jb_jn")]
+    pub jn_kgm2: f64,
+    #[serde(default = "jb_gamma")]
+    pub gamma: f64,
+    #[serde(default = "jb_omega_n")]
+    pub omega_n_rad_s: f64,
+    #[serde(default = "jb_omega_n_ref")]
+    pub omega_n_ref_rad_s: f64,
+    #[serde(default = "jb_zeta")]
+    pub zeta: f64,
+    #[serde(default = "jb_alpha")]
+    pub alpha: f64,
+    #[serde(default = "default_e_max")]
+    pub e_max_v: f64,
+    /// DOB low-pass ω_L1 = ω_L2 (rad/s).
+    #[serde(default = "jb_omega_l")]
+    pub omega_l_rad_s: f64,
+    /// Feed-forward model file (`backdrive identify friction`); absent = the plant's exact values.
+    #[serde(default)]
+    pub friction_model: Option<String>,
+    /// Torque-sensor calibration file (`backdrive calibrate torque-sensor`); absent = eq. (11).
+    #[serde(default)]
+    pub torque_calibration: Option<String>,
+    /// Arm step reference: `step_deg` at `step_at_s`.
+    #[serde(default = "jb_step")]
+    pub step_deg: f64,
+    #[serde(default = "jb_step_at")]
+    pub step_at_s: f64,
+}
+
+fn jb_r() -> f64 {
+    2.36
+}
+fn jb_kt() -> f64 {
+    2.58e-2
+}
+fn jb_jn() -> f64 {
+    1.27e-5
+}
+fn jb_gamma() -> f64 {
+    80.0
+}
+fn jb_omega_n() -> f64 {
+    4.5
+}
+fn jb_omega_n_ref() -> f64 {
+    50.0
+}
+fn jb_zeta() -> f64 {
+    1.2
+}
+fn jb_alpha() -> f64 {
+    0.6
+}
+fn jb_omega_l() -> f64 {
+    600.0
+}
+fn jb_step() -> f64 {
+    5.0
+}
+fn jb_step_at() -> f64 {
+    0.5
+}
+
+impl Default for JointBConfig {
+    fn default() -> Self {
+        JointBConfig {
+            condition: Condition::D,
+            r_ohm: jb_r(),
+            kt_nm_per_a: jb_kt(),
+            jn_kgm2: jb_jn(),
+            gamma: jb_gamma(),
+            omega_n_rad_s: jb_omega_n(),
+            omega_n_ref_rad_s: jb_omega_n_ref(),
+            zeta: jb_zeta(),
+            alpha: jb_alpha(),
+            e_max_v: default_e_max(),
+            omega_l_rad_s: jb_omega_l(),
+            friction_model: None,
+            torque_calibration: None,
+            step_deg: jb_step(),
+            step_at_s: jb_step_at(),
+        }
+    }
 }
 
 /// A range/consistency violation found by [`LaunchConfig::validate`], before line lookup.

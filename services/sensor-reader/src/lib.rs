@@ -27,6 +27,9 @@ impl SensorReader {
         r.theta_m_rad = r.motor_encoder_counts as f64 * self.rad_per_count;
         r.tau_t_inc_nm = r.te_incremental_counts as f64 * self.cfg.te_incremental_resolution_nm;
         r.tau_t_abs_nm = r.te_absolute_counts as f64 * self.cfg.te_absolute_resolution_nm;
+        for (si, counts) in r.aux_si.iter_mut().zip(r.aux_counts) {
+            *si = counts as f64 * self.cfg.adc_volts_per_count;
+        }
     }
 
     /// Fault bits for the SI values of `r` (0 = valid).

@@ -1,0 +1,166 @@
+//! The paper 001 controller stage: the 2-DOF servo (eq. 13–15) on the motor angle, plus the
+//! compensation of the chosen condition (IV.C): (a) none, (b) feed-forward kinetic friction
+//! ê_f, (c) disturbance observer Δê_f, (d) both. The applied voltage is
+//! `e = e_u + ê_f (b, d) + Δê_f (c, d)`, saturated at ±e_max; ê_f and Δê_f come from the
+//! estimator (`Estimate::diag[0]`, `diag[1]`).
+
+use crate::servo_2dof::{Servo2Dof, ServoParams};
+use backdrive_rt::config::{Condition, LaunchConfig};
+use backdrive_rt::histo::Counters;
+use backdrive_rt::stage::Stage;
+use backdrive_types::{flags, topic, Command, Estimate, StageId};
+
+/// Servo parameters from `[joint_b]`.
+pub fn servo_params(cfg: &LaunchConfig) -> ServoParams {
+    let j = &cfg.joint_b;
+    ServoParams {
+        omega_n: j.omega_n_rad_s,
+        omega_n_ref: j.omega_n_ref_rad_s,
+        zeta: j.zeta,
+        alpha: j.alpha,
+        kt_nm_per_a: j.kt_nm_per_a,
+        j_kgm2: j.jn_kgm2,
+        r_ohm: j.r_ohm,
+        gear_ratio: j.gamma,
+        period_s: cfg.period_ns() as f64 * 1e-9,
+        e_max_v: j.e_max_v,
+        ..ServoParams::default()
+    }
+}
+
+pub struct ServoStage {
+    servo: Servo2Dof,
+    condition: Condition,
+    gamma: f64,
+    step_rad: f64,
+    step_at_s: f64,
+    e_max_v: f64,
+    period_s: f64,
+    hold_cycles: u32,
+    bad_cycles: u32,
+    last: Command,
+}
+
+impl ServoStage {
+    pub fn new(cfg: &LaunchConfig) -> Self {
+        let j = &cfg.joint_b;
+        ServoStage {
+            servo: Servo2Dof::new(&servo_params(cfg)),
+            condition: j.condition,
+            gamma: j.gamma,
+            step_rad: j.step_deg.to_radians(),
+            step_at_s: j.step_at_s,
+            e_max_v: j.e_max_v,
+            period_s: cfg.period_ns() as f64 * 1e-9,
+            hold_cycles: cfg.controller.hold_cycles,
+            bad_cycles: 0,
+            last: Command::default(),
+        }
+    }
+
+    /// The arm reference (rad): the 5° step of IV.C op. (1).
+    pub fn reference_arm_rad(&self, t_s: f64) -> f64 {
+        if t_s >= self.step_at_s {
+            self.step_rad
+        } else {
+            0.0
+        }
+    }
+
+    pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
+        let ref_arm = self.reference_arm_rad(k as f64 * self.period_s);
+        match input {
+            Some(e) if fresh && e.header.is_valid() => {
+                self.bad_cycles = 0;
+                let o = self.servo.step(self.gamma * ref_arm, e.theta_m_rad);
+                let ff = if matches!(self.condition, Condition::B | Condition::D) { e.diag[0] } else { 0.0 };
+                let dob = if matches!(self.condition, Condition::C | Condition::D) { e.diag[1] } else { 0.0 };
+                let raw = o.e_u_v + ff + dob;
+                let mut cmd = Command {
+                    ref_rad: ref_arm,
+                    tau_t_meas_nm: e.tau_t_nm,
+                    diag: [o.r_filtered_rad, o.e_u_v, ff, dob],
+                    ..Default::default()
+                };
+                cmd.header.generation = e.header.generation;
+                cmd.header.flags = flags::VALID;
+                if !raw.is_finite() {
+                    cmd.header.flags = flags::VALID | flags::SAFE_OUTPUT;
+                    c.faults += 1;
+                } else if raw.abs() > self.e_max_v {
+                    cmd.e_v = raw.signum() * self.e_max_v;
+                    cmd.header.flags |= flags::SATURATED;
+                    c.saturations += 1;
+                } else {
+                    cmd.e_v = raw;
+                }
+                self.last = cmd;
+                cmd
+            }
+            _ => {
+                self.bad_cycles = self.bad_cycles.saturating_add(1);
+                let mut cmd = self.last;
+                cmd.ref_rad = ref_arm;
+                if self.bad_cycles > self.hold_cycles || !self.last.header.is_valid() {
+                    cmd.e_v = 0.0;
+                    cmd.header.flags = flags::SAFE_OUTPUT | flags::VALID;
+                    c.safe_outputs += 1;
+                } else {
+                    cmd.header.flags = flags::FALLBACK | flags::VALID;
+                }
+                cmd
+            }
+        }
+    }
+}
+
+impl Stage for ServoStage {
+    type In = Estimate;
+    type Out = Command;
+    const ID: StageId = StageId::Controller;
+    const UPSTREAM: StageId = StageId::Estimator;
+    const IN_TOPIC: &'static str = topic::ESTIMATE;
+    const OUT_TOPIC: &'static str = topic::COMMAND;
+
+    fn cycle(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
+        self.step(k, input, fresh, c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn est(theta: f64, ff: f64, dob: f64) -> Estimate {
+        let mut e = Estimate { theta_m_rad: theta, diag: [ff, dob, 0.0, 0.0], ..Default::default() };
+        e.header.flags = flags::VALID;
+        e
+    }
+
+    #[test]
+    fn conditions_add_the_right_compensation() {
+        for (cond, ff_on, dob_on) in
+            [(Condition::A, false, false), (Condition::B, true, false), (Condition::C, false, true), (Condition::D, true, true)]
+        {
+            let mut cfg = LaunchConfig::default();
+            cfg.joint_b.condition = cond;
+            let mut s = ServoStage::new(&cfg);
+            let cmd = s.step(0, Some(&est(0.0, 1.0, 0.5)), true, &mut Counters::default());
+            let expect = cmd.diag[1] + if ff_on { 1.0 } else { 0.0 } + if dob_on { 0.5 } else { 0.0 };
+            assert!((cmd.e_v - expect).abs() < 1e-12, "{cond:?}");
+        }
+    }
+
+    #[test]
+    fn output_saturates_and_bad_input_goes_safe() {
+        let cfg = LaunchConfig::default();
+        let mut s = ServoStage::new(&cfg);
+        let mut c = Counters::default();
+        let cmd = s.step(0, Some(&est(0.0, 50.0, 0.0)), true, &mut c);
+        assert_eq!(cmd.e_v, 12.0);
+        for k in 1..10 {
+            s.step(k, None, false, &mut c);
+        }
+        assert_eq!(s.step(10, None, false, &mut c).e_v, 0.0);
+    }
+}
