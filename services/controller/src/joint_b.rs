@@ -28,7 +28,68 @@ pub fn servo_params(cfg: &LaunchConfig) -> ServoParams {
     }
 }
 
+/// The open-loop duty sweep of paper 001 IV.A (friction identification).
+#[derive(Debug, Clone)]
+pub struct DutySweep {
+    cfg: backdrive_rt::config::IdentifyConfig,
+    dwell_cycles: u64,
+    /// Current duty (%), signed by the direction.
+    duty_pct: f64,
+    /// +1 / −1: the sweep's direction; `rising` while going up to the maximum.
+    direction: f64,
+    rising: bool,
+    cycles_in_step: u64,
+    pub finished: bool,
+}
+
+impl DutySweep {
+    pub fn new(cfg: backdrive_rt::config::IdentifyConfig, period_s: f64) -> Self {
+        DutySweep {
+            dwell_cycles: ((cfg.dwell_s / period_s).round() as u64).max(1),
+            cfg,
+            duty_pct: 0.0,
+            direction: 1.0,
+            rising: true,
+            cycles_in_step: 0,
+            finished: false,
+        }
+    }
+
+    /// The duty (%) for this cycle given the measured motor velocity; also returns the step
+    /// index parity and whether this cycle is in the last quarter of its dwell (settled).
+    pub fn step(&mut self, omega_rad_s: f64) -> (f64, bool) {
+        let settled = self.cycles_in_step >= self.dwell_cycles * 3 / 4;
+        self.cycles_in_step += 1;
+        if self.cycles_in_step >= self.dwell_cycles && !self.finished {
+            self.cycles_in_step = 0;
+            let moving = omega_rad_s.abs() > self.cfg.moving_rad_s;
+            let mag = self.duty_pct.abs();
+            let inc = if moving { self.cfg.move_step_pct } else { self.cfg.stall_step_pct };
+            let next = if self.rising {
+                let n = (mag + inc).min(self.cfg.max_duty_pct);
+                if n >= self.cfg.max_duty_pct {
+                    self.rising = false;
+                }
+                n
+            } else {
+                (mag - self.cfg.move_step_pct).max(0.0)
+            };
+            if !self.rising && next <= 0.0 {
+                if self.direction > 0.0 {
+                    self.direction = -1.0;
+                    self.rising = true;
+                } else {
+                    self.finished = true;
+                }
+            }
+            self.duty_pct = self.direction * next;
+        }
+        (if self.finished { 0.0 } else { self.duty_pct }, settled)
+    }
+}
+
 pub struct ServoStage {
+    sweep: Option<DutySweep>,
     servo: Servo2Dof,
     condition: Condition,
     gamma: f64,
@@ -45,6 +106,7 @@ impl ServoStage {
     pub fn new(cfg: &LaunchConfig) -> Self {
         let j = &cfg.joint_b;
         ServoStage {
+            sweep: j.identify.map(|i| DutySweep::new(i, cfg.period_ns() as f64 * 1e-9)),
             servo: Servo2Dof::new(&servo_params(cfg)),
             condition: j.condition,
             gamma: j.gamma,
@@ -70,6 +132,19 @@ impl ServoStage {
     pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         let ref_arm = self.reference_arm_rad(k as f64 * self.period_s);
         match input {
+            Some(e) if fresh && e.header.is_valid() && self.sweep.is_some() => {
+                let sweep = self.sweep.as_mut().expect("checked");
+                let (duty, settled) = sweep.step(e.diag[3]);
+                let mut cmd = Command {
+                    e_v: self.e_max_v * duty / 100.0,
+                    diag: [duty, e.diag[3], if settled { 1.0 } else { 0.0 }, if sweep.finished { 1.0 } else { 0.0 }],
+                    tau_t_meas_nm: e.tau_t_nm,
+                    ..Default::default()
+                };
+                cmd.header.flags = flags::VALID;
+                self.last = cmd;
+                cmd
+            }
             Some(e) if fresh && e.header.is_valid() => {
                 self.bad_cycles = 0;
                 let o = self.servo.step(self.gamma * ref_arm, e.theta_m_rad);
@@ -139,9 +214,12 @@ mod tests {
 
     #[test]
     fn conditions_add_the_right_compensation() {
-        for (cond, ff_on, dob_on) in
-            [(Condition::A, false, false), (Condition::B, true, false), (Condition::C, false, true), (Condition::D, true, true)]
-        {
+        for (cond, ff_on, dob_on) in [
+            (Condition::A, false, false),
+            (Condition::B, true, false),
+            (Condition::C, false, true),
+            (Condition::D, true, true),
+        ] {
             let mut cfg = LaunchConfig::default();
             cfg.joint_b.condition = cond;
             let mut s = ServoStage::new(&cfg);

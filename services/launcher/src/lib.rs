@@ -3,6 +3,7 @@
 //! safely, and reports loop timing from their HDR histograms.
 pub mod calibrate;
 pub mod hostcheck;
+pub mod identify;
 pub mod launch;
 pub mod plot;
 pub mod report;

@@ -50,6 +50,11 @@ enum Cmd {
         #[command(subcommand)]
         what: Calibration,
     },
+    /// Identification procedures run through the pipeline.
+    Identify {
+        #[command(subcommand)]
+        what: Identification,
+    },
     /// Print the PREEMPT_RT host checklist.
     CheckHost {
         #[arg(long, default_value = "launch.toml")]
@@ -66,6 +71,20 @@ enum Cmd {
 
 #[derive(Subcommand)]
 enum Calibration {
+    /// Paper 001 IV.B: known torques in both directions on the optical sensor; least-squares
+    /// τ = a·e + b (eq. 11), written for the estimator (`joint_b.torque_calibration`).
+    TorqueSensor {
+        #[arg(long, default_value = "configs/joint-b.toml")]
+        config: PathBuf,
+        #[arg(long, default_value = "calibration/torque-sensor-joint-b.cal")]
+        out: PathBuf,
+        /// Largest known torque (Nm).
+        #[arg(long, default_value_t = 2.0)]
+        max_nm: f64,
+        /// Time per torque level (s).
+        #[arg(long, default_value_t = 0.5)]
+        dwell_s: f64,
+    },
     /// Paper 000 II.E Exp. 2: a slow joint-angle sweep; writes the angle-dependent torque
     /// offset map the estimator loads (`estimator.offset_map`).
     TorqueOffset {
@@ -80,6 +99,23 @@ enum Calibration {
         /// Link amplitude of the sweep (rad).
         #[arg(long, default_value_t = 1.2)]
         amplitude_rad: f64,
+    },
+}
+
+#[derive(Subcommand)]
+enum Identification {
+    /// Paper 001 IV.A: the duty sweep on the joint-B plant; fits e_M = E_c sgn(ω) + E_v ω
+    /// (eq. 4) and writes the feed-forward model (`joint_b.friction_model`) and a plot.
+    Friction {
+        #[arg(long, default_value = "configs/joint-b.toml")]
+        config: PathBuf,
+        #[arg(long, default_value = "calibration/friction-joint-b.model")]
+        out: PathBuf,
+        /// Time per duty step (s); the paper recorded 2 s per step.
+        #[arg(long, default_value_t = 0.1)]
+        dwell_s: f64,
+        #[arg(long, default_value_t = 64.0)]
+        max_duty_pct: f64,
     },
 }
 
@@ -106,6 +142,13 @@ fn main() {
         }
         Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad } } => {
             launcher::calibrate::torque_offset(&load_or_exit(&config), &out, sweep_s, amplitude_rad)
+        }
+        Cmd::Calibrate { what: Calibration::TorqueSensor { config, out, max_nm, dwell_s } } => {
+            launcher::identify::torque_sensor(&load_or_exit(&config), &out, max_nm, dwell_s)
+        }
+        Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct } } => {
+            let ident = backdrive_rt::config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
+            launcher::identify::friction(&load_or_exit(&config), &out, ident)
         }
         Cmd::CheckHost { config } => {
             let (cpus, prio) = match backdrive_rt::config::LaunchConfig::load(&config) {

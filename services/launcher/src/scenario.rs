@@ -161,7 +161,11 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
         "b-conditions" => {
             use backdrive_rt::config::Condition;
             for (vn, cond) in [("a", Condition::A), ("b", Condition::B), ("c", Condition::C), ("d", Condition::D)] {
-                let mut c = if base.plant.model == backdrive_rt::config::PlantModel::JointB { b.clone() } else { joint_b_base(&b) };
+                let mut c = if base.plant.model == backdrive_rt::config::PlantModel::JointB {
+                    b.clone()
+                } else {
+                    joint_b_base(&b)
+                };
                 c.pipeline.duration_s = 18.5;
                 c.joint_b.condition = cond;
                 c.plant.external_profile = b_conditions_profile();
@@ -188,8 +192,17 @@ pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), String> {
     use std::fmt::Write as _;
     let t = Trace::load(trace)?;
     let cols = [
-        "t_s", "ref_rad", "cmd_diag0", "theta_m_rad", "theta_l_rad", "cmd_diag1", "cmd_diag2", "cmd_diag3", "e_v",
-        "tau_t_meas_nm", "tau_ext_nm",
+        "t_s",
+        "ref_rad",
+        "cmd_diag0",
+        "theta_m_rad",
+        "theta_l_rad",
+        "cmd_diag1",
+        "cmd_diag2",
+        "cmd_diag3",
+        "e_v",
+        "tau_t_meas_nm",
+        "tau_ext_nm",
     ];
     let data: Vec<Vec<f64>> = cols.iter().map(|c| t.col(c)).collect();
     let mut s = String::from(
@@ -389,11 +402,25 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
                     let i = ts.iter().position(|&x| x >= time).unwrap_or(ts.len().saturating_sub(1));
                     th.get(i).copied().unwrap_or(f64::NAN)
                 };
-                let t90 = ts.iter().zip(&th).find(|(x, y)| **x >= v.cfg.joint_b.step_at_s && **y >= 0.9 * target).map(|(x, _)| x - v.cfg.joint_b.step_at_s);
+                let t90 = ts
+                    .iter()
+                    .zip(&th)
+                    .find(|(x, y)| **x >= v.cfg.joint_b.step_at_s && **y >= 0.9 * target)
+                    .map(|(x, _)| x - v.cfg.joint_b.step_at_s);
                 let before_soft = at(6.45);
-                let soft = ts.iter().zip(&th).filter(|(x, _)| **x >= 6.5 && **x <= 10.55).map(|(_, y)| (y - before_soft).abs()).fold(0.0, f64::max);
+                let soft = ts
+                    .iter()
+                    .zip(&th)
+                    .filter(|(x, _)| **x >= 6.5 && **x <= 10.55)
+                    .map(|(_, y)| (y - before_soft).abs())
+                    .fold(0.0, f64::max);
                 let base_impulse = at(14.45);
-                let impulse = ts.iter().zip(&th).filter(|(x, _)| **x >= 14.5 && **x <= 15.5).map(|(_, y)| (y - base_impulse).abs()).fold(0.0, f64::max);
+                let impulse = ts
+                    .iter()
+                    .zip(&th)
+                    .filter(|(x, _)| **x >= 14.5 && **x <= 15.5)
+                    .map(|(_, y)| (y - base_impulse).abs())
+                    .fold(0.0, f64::max);
                 let final_err = (at(18.45) - target).abs();
                 s.insert(
                     v.name.clone(),
@@ -416,7 +443,14 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
             arm.push(series("target", &t0.col("t_s"), &target_line, SeriesStyle::Dashed));
             panels.push(panel("arm angle", "theta_arm [rad]", arm));
             panels.push(panel("applied voltage", "e [V]", volts));
-            panels.push(panel("external torque", "tau_ext [Nm]", vec![series("tau_ext", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line), series("sensor", &t0.col("t_s"), &t0.col("tau_t_meas_nm"), SeriesStyle::Points)]));
+            panels.push(panel(
+                "external torque",
+                "tau_ext [Nm]",
+                vec![
+                    series("tau_ext", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line),
+                    series("sensor", &t0.col("t_s"), &t0.col("tau_t_meas_nm"), SeriesStyle::Points),
+                ],
+            ));
         }
         _ => {}
     }

@@ -704,6 +704,59 @@ pub struct JointBConfig {
     pub step_deg: f64,
     #[serde(default = "jb_step_at")]
     pub step_at_s: f64,
+    /// Friction identification (paper 001 IV.A): the controller drives an open-loop duty
+    /// sweep instead of the servo.
+    #[serde(default)]
+    pub identify: Option<IdentifyConfig>,
+}
+
+/// The duty sweep of paper 001 IV.A: raised `stall_step_pct` per dwell while stalled and
+/// `move_step_pct` once moving, up to `max_duty_pct`, then down at the same rate, in both
+/// directions.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdentifyConfig {
+    /// Time per duty step (s). The paper recorded 1000 samples every 2 ms (2 s) per step;
+    /// the default 0.1 s (two mechanical time constants) keeps a full sweep near 2 min.
+    #[serde(default = "id_dwell")]
+    pub dwell_s: f64,
+    #[serde(default = "id_max")]
+    pub max_duty_pct: f64,
+    #[serde(default = "id_stall")]
+    pub stall_step_pct: f64,
+    #[serde(default = "id_move")]
+    pub move_step_pct: f64,
+    /// |ω| (motor rad/s) above which the motor counts as moving.
+    #[serde(default = "id_moving")]
+    pub moving_rad_s: f64,
+}
+
+fn id_dwell() -> f64 {
+    0.1
+}
+fn id_max() -> f64 {
+    64.0
+}
+fn id_stall() -> f64 {
+    1.0
+}
+fn id_move() -> f64 {
+    0.2
+}
+fn id_moving() -> f64 {
+    5.0
+}
+
+impl Default for IdentifyConfig {
+    fn default() -> Self {
+        IdentifyConfig {
+            dwell_s: id_dwell(),
+            max_duty_pct: id_max(),
+            stall_step_pct: id_stall(),
+            move_step_pct: id_move(),
+            moving_rad_s: id_moving(),
+        }
+    }
 }
 
 fn jb_r() -> f64 {
@@ -758,6 +811,7 @@ impl Default for JointBConfig {
             torque_calibration: None,
             step_deg: jb_step(),
             step_at_s: jb_step_at(),
+            identify: None,
         }
     }
 }

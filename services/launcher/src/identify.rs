@@ -1,0 +1,185 @@
+//! Paper 001 procedures through the pipeline (simulated clock): `backdrive identify friction`
+//! (IV.A, Fig. 7) and `backdrive calibrate torque-sensor` (IV.B, Fig. 8, eq. 11).
+
+use crate::launch::{run_pipeline, RunOptions};
+use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
+use crate::scenario::{joint_b_base, Trace};
+use backdrive_rt::config::{ClockMode, Condition, IdentifyConfig, LaunchConfig, PlantModel, TorqueSegment};
+use estimator::joint_b::{FrictionModel, TorqueSensorCalibration};
+use std::path::Path;
+
+fn base_b(base: &LaunchConfig) -> LaunchConfig {
+    let mut c = if base.plant.model == PlantModel::JointB { base.clone() } else { joint_b_base(base) };
+    c.pipeline.clock = ClockMode::Sim;
+    c
+}
+
+fn run_sim(cfg: LaunchConfig, out: &Path, label: &str) -> Result<Trace, i32> {
+    let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
+    let r = run_pipeline(cfg, &RunOptions { out: runs, config_label: label.into(), quiet: true });
+    match r.run_dir.filter(|_| r.code == 0) {
+        Some(d) => Trace::load(&d.join("trace.csv")).map_err(|e| {
+            eprintln!("backdrive: {e}");
+            crate::launch::exit::PIPELINE_FAILED
+        }),
+        None => {
+            eprintln!("backdrive: {label}: the pipeline run failed (exit {})", r.code);
+            Err(if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code })
+        }
+    }
+}
+
+/// Simulated length of the whole sweep (both directions), with a margin.
+pub fn sweep_duration_s(i: &IdentifyConfig, breakaway_pct: f64) -> f64 {
+    let stalled = (breakaway_pct / i.stall_step_pct).ceil();
+    let up = stalled + ((i.max_duty_pct - breakaway_pct).max(0.0) / i.move_step_pct).ceil();
+    let down = (i.max_duty_pct / i.move_step_pct).ceil();
+    2.0 * (up + down + 2.0) * i.dwell_s * 1.02
+}
+
+/// `backdrive identify friction`.
+pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
+    let mut cfg = base_b(base);
+    cfg.joint_b.identify = Some(ident);
+    cfg.joint_b.condition = Condition::A;
+    // The breakaway of the plant's default friction is ~20 % duty (2.38 V of 12 V).
+    cfg.pipeline.duration_s = sweep_duration_s(&ident, 25.0);
+    eprintln!(
+        "backdrive: friction identification: duty sweep to ±{} % ({} % steps stalled, {} % moving, {} s per step): {:.0} s simulated",
+        ident.max_duty_pct, ident.stall_step_pct, ident.move_step_pct, ident.dwell_s, cfg.pipeline.duration_s
+    );
+    let t = match run_sim(cfg.clone(), out, "identify friction") {
+        Ok(t) => t,
+        Err(c) => return c,
+    };
+    // Samples: (measured ω, applied e) in the settled last quarter of each step, until done.
+    let (w, e, settled, done) = (t.col("cmd_diag1"), t.col("e_v"), t.col("cmd_diag2"), t.col("cmd_diag3"));
+    let samples: Vec<(f64, f64)> =
+        (0..w.len()).filter(|&i| settled[i] > 0.5 && done[i] < 0.5).map(|i| (w[i], e[i])).collect();
+    let (model, stats) = match FrictionModel::fit(&cfg.joint.id, &samples, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("backdrive: friction fit: {e}");
+            return crate::launch::exit::PIPELINE_FAILED;
+        }
+    };
+    if let Some(p) = out.parent() {
+        let _ = std::fs::create_dir_all(p);
+    }
+    if let Err(e) = std::fs::write(out, model.to_text()) {
+        eprintln!("backdrive: {}: {e}", out.display());
+        return crate::launch::exit::PIPELINE_FAILED;
+    }
+    let fit_w: Vec<f64> = (-200..=200).map(|x| x as f64).collect();
+    let fit_e: Vec<f64> = fit_w.iter().map(|&x| model.voltage(x)).collect();
+    let (sw, se): (Vec<f64>, Vec<f64>) = samples.iter().copied().unzip();
+    let fig = Figure {
+        title: format!(
+            "friction identification (paper 001 Fig. 7): E_c = {:.4} V, E_v = {:.6} V s/rad",
+            model.e_c_v, model.e_v_vs_per_rad
+        ),
+        panels: vec![Panel {
+            title: "applied voltage against motor velocity".into(),
+            x_label: "omega_M [rad/s]".into(),
+            y_label: "e_M [V]".into(),
+            series: vec![
+                Series { name: "measured".into(), xs: sw, ys: se, style: SeriesStyle::Points },
+                Series { name: "e = E_c sgn(w) + E_v w".into(), xs: fit_w, ys: fit_e, style: SeriesStyle::Line },
+            ],
+        }],
+        grid: (1, 1),
+        size_px: (900, 600),
+    };
+    let png = out.with_extension("png");
+    let _ = render_png(&fig, &png);
+    println!(
+        "friction model for `{}`: E_c = {:.5} V, E_v = {:.6} V·s/rad from {} samples (residual RMS {:.4} V) → {} (plot {})",
+        model.joint, model.e_c_v, model.e_v_vs_per_rad, stats.n_used, stats.residual_rms, out.display(), png.display()
+    );
+    println!("use it with:  [joint_b] friction_model = \"{}\"", out.display());
+    crate::launch::exit::OK
+}
+
+/// Known torques of the calibration rig: a staircase up to ±`max_nm` and back, both
+/// directions, each level held `dwell_s`.
+pub fn rig_profile(max_nm: f64, levels: usize, dwell_s: f64) -> (Vec<TorqueSegment>, Vec<(f64, f64, f64, i8)>) {
+    let mut seq = Vec::new();
+    let n = levels as i64;
+    let lv = |i: i64| max_nm * i as f64 / n as f64;
+    for i in 0..=n {
+        seq.push((lv(i), 1i8));
+    }
+    for i in (-n..n).rev() {
+        seq.push((lv(i), -1));
+    }
+    for i in (-n + 1)..=0 {
+        seq.push((lv(i), 1));
+    }
+    let t0 = 0.5;
+    let mut segs = Vec::new();
+    let mut windows = Vec::new();
+    for (j, (tau, dir)) in seq.into_iter().enumerate() {
+        let from = t0 + j as f64 * dwell_s;
+        segs.push(TorqueSegment { from_s: from, to_s: from + dwell_s, start_nm: tau, end_nm: None, half_sine: false });
+        windows.push((from + 0.6 * dwell_s, from + dwell_s, tau, dir));
+    }
+    (segs, windows)
+}
+
+/// `backdrive calibrate torque-sensor`.
+pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64) -> i32 {
+    let mut cfg = base_b(base);
+    cfg.joint_b.condition = Condition::A;
+    cfg.joint_b.step_deg = 0.0;
+    cfg.joint_b.torque_calibration = None;
+    let (segs, windows) = rig_profile(max_nm, 8, dwell_s);
+    cfg.pipeline.duration_s = windows.last().map_or(1.0, |w| w.1) + 0.1;
+    cfg.plant.external_profile = segs;
+    eprintln!(
+        "backdrive: torque-sensor calibration rig: known torques up to ±{max_nm} Nm in both directions, {dwell_s} s per level ({:.1} s simulated)",
+        cfg.pipeline.duration_s
+    );
+    let t = match run_sim(cfg.clone(), out, "calibrate torque-sensor") {
+        Ok(t) => t,
+        Err(c) => return c,
+    };
+    // The pipeline's torque column is the estimator's reading through the nominal eq. (11)
+    // line; invert it to the sensor voltage e_meas.
+    let nominal = TorqueSensorCalibration::paper_001(&cfg.joint.id).expect("valid");
+    let (ts, tau) = (t.col("t_s"), t.col("tau_t_meas_nm"));
+    let mut samples = Vec::new();
+    for (from, to, known, dir) in &windows {
+        for i in 0..ts.len() {
+            if ts[i] >= *from && ts[i] < *to && tau[i].is_finite() {
+                samples.push(((tau[i] - nominal.b_nm) / nominal.a_nm_per_v, *known, *dir));
+            }
+        }
+    }
+    let (cal, stats) = match TorqueSensorCalibration::fit_with_direction(&cfg.joint.id, &samples) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("backdrive: calibration fit: {e}");
+            return crate::launch::exit::PIPELINE_FAILED;
+        }
+    };
+    if let Some(p) = out.parent() {
+        let _ = std::fs::create_dir_all(p);
+    }
+    if let Err(e) = std::fs::write(out, cal.to_text()) {
+        eprintln!("backdrive: {}: {e}", out.display());
+        return crate::launch::exit::PIPELINE_FAILED;
+    }
+    println!(
+        "torque-sensor calibration for `{}`: τ = {:.4}·e + {:.4} Nm (paper: 6.53·e + 0.20) from {} samples; residual RMS {:.2e} Nm, max {:.2e} Nm; hysteresis {} → {}",
+        cal.joint,
+        cal.a_nm_per_v,
+        cal.b_nm,
+        stats.n_used,
+        stats.residual_rms,
+        stats.max_abs_residual,
+        stats.max_hysteresis_nm.map_or("n/a".to_string(), |h| format!("{h:.2e} Nm")),
+        out.display()
+    );
+    println!("use it with:  [joint_b] torque_calibration = \"{}\"", out.display());
+    crate::launch::exit::OK
+}
