@@ -55,7 +55,7 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
     let r = run_pipeline(
         cfg.clone(),
-        &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true },
+        &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true, progress: false },
     );
     let Some(dir) = r.run_dir.filter(|_| r.code == 0) else {
         eprintln!("backdrive: the calibration sweep failed (exit {})", r.code);

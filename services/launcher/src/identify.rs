@@ -16,7 +16,8 @@ fn base_b(base: &LaunchConfig) -> LaunchConfig {
 
 fn run_sim(cfg: LaunchConfig, out: &Path, label: &str) -> Result<Trace, i32> {
     let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
-    let r = run_pipeline(cfg, &RunOptions { out: runs, config_label: label.into(), quiet: true });
+    let progress = std::io::IsTerminal::is_terminal(&std::io::stderr()) || label == "identify friction";
+    let r = run_pipeline(cfg, &RunOptions { out: runs, config_label: label.into(), quiet: true, progress });
     match r.run_dir.filter(|_| r.code == 0) {
         Some(d) => Trace::load(&d.join("trace.csv")).map_err(|e| {
             eprintln!("backdrive: {e}");

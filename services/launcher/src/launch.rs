@@ -80,12 +80,59 @@ pub fn launch(args: LaunchArgs) -> i32 {
         }
     };
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(&cfg.pipeline.out_dir));
-    let opts = RunOptions { out, config_label: args.config.display().to_string(), quiet: false };
+    let opts = RunOptions { out, config_label: args.config.display().to_string(), quiet: false, progress: false };
     run_pipeline(cfg, &opts).code
+}
+
+/// A progress bar of a simulated-clock run, from the recorder's `trace.csv` (one row per
+/// cycle), read incrementally by the launcher.
+struct Progress {
+    path: PathBuf,
+    total: u64,
+    offset: u64,
+    rows: u64,
+    last: Instant,
+}
+
+impl Progress {
+    fn new(path: PathBuf, total: u64) -> Self {
+        Progress { path, total: total.max(1), offset: 0, rows: 0, last: Instant::now() }
+    }
+
+    fn tick(&mut self, duration_s: f64) {
+        use std::io::{Read, Seek, SeekFrom};
+        if self.last.elapsed() < Duration::from_millis(250) {
+            return;
+        }
+        self.last = Instant::now();
+        let Ok(mut f) = std::fs::File::open(&self.path) else { return };
+        if f.seek(SeekFrom::Start(self.offset)).is_err() {
+            return;
+        }
+        let mut buf = Vec::new();
+        if f.read_to_end(&mut buf).is_ok() {
+            self.offset += buf.len() as u64;
+            self.rows += buf.iter().filter(|&&b| b == b'\n').count() as u64;
+        }
+        let done = self.rows.saturating_sub(1).min(self.total);
+        let frac = done as f64 / self.total as f64;
+        let width = 40;
+        let filled = (frac * width as f64) as usize;
+        eprint!(
+            "\r[{}{}] {:5.1} %  {:.1} / {:.1} s simulated",
+            "#".repeat(filled),
+            ".".repeat(width - filled),
+            100.0 * frac,
+            frac * duration_s,
+            duration_s
+        );
+    }
 }
 
 /// How [`run_pipeline`] reports.
 pub struct RunOptions {
+    /// Show a progress bar (simulated clock).
+    pub progress: bool,
     /// Parent of the run folder.
     pub out: PathBuf,
     /// The config's name in the report.
@@ -174,7 +221,20 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
             let until = Instant::now() + Duration::from_millis(50) + Duration::from_secs_f64(cfg.pipeline.duration_s);
             pipe.supervise(Some(until), &[])
         } else {
-            pipe.supervise(None, &[StageId::Plant])
+            let mut bar = Progress::new(
+                run.dir.join("trace.csv"),
+                (cfg.pipeline.duration_s * 1e9 / cfg.period_ns() as f64) as u64,
+            );
+            let mut tick = || {
+                if opts.progress {
+                    bar.tick(cfg.pipeline.duration_s)
+                }
+            };
+            let r = pipe.supervise_with(None, &[StageId::Plant], &mut tick);
+            if opts.progress {
+                eprintln!();
+            }
+            r
         };
         if !realtime && reason == StopReason::Finished && !opts.quiet {
             let wall = start.elapsed().as_secs_f64();

@@ -510,8 +510,12 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
             return crate::launch::exit::BAD_CONFIG;
         }
         eprintln!("backdrive: scenario {name}: variant {} ({} s simulated)", v.name, v.cfg.pipeline.duration_s);
-        let opts =
-            RunOptions { out: runs_dir.clone(), config_label: format!("scenario {name}/{}", v.name), quiet: true };
+        let opts = RunOptions {
+            out: runs_dir.clone(),
+            config_label: format!("scenario {name}/{}", v.name),
+            quiet: true,
+            progress: false,
+        };
         let r = run_pipeline(v.cfg.clone(), &opts);
         let Some(run_dir) = r.run_dir.filter(|_| r.code == 0) else {
             eprintln!("backdrive: scenario {name}: variant {} failed (exit {})", v.name, r.code);

@@ -186,7 +186,18 @@ impl Pipeline {
     /// Polls until the run ends: `until` passes (real time), every stage in `wait_done`
     /// reported DONE (sim), a signal, or a child died.
     pub fn supervise(&mut self, until: Option<Instant>, wait_done: &[StageId]) -> StopReason {
+        self.supervise_with(until, wait_done, &mut || {})
+    }
+
+    /// [`Pipeline::supervise`] calling `tick` every few milliseconds (progress display).
+    pub fn supervise_with(
+        &mut self,
+        until: Option<Instant>,
+        wait_done: &[StageId],
+        tick: &mut dyn FnMut(),
+    ) -> StopReason {
         loop {
+            tick();
             while let Ok(l) = self.rx.try_recv() {
                 if let Line::Done(who) = l {
                     self.done.push(who);

@@ -259,7 +259,10 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         }
         let done_ns = now_ns();
         h.stamps_ns[S::ID as usize] = done_ns;
-        if S::ID == StageId::ActuatorWriter && fresh {
+        // End-to-end of the same cycle: only when the sample really went through the
+        // sensor-reader (a stage that had no input yet publishes without stamps).
+        let sensor_stamp = h.stamps_ns[StageId::SensorReader as usize];
+        if S::ID == StageId::ActuatorWriter && fresh && sensor_stamp != 0 {
             e2e.record(done_ns.saturating_sub(h.stamps_ns[StageId::SensorReader as usize]));
         }
         publ.publish(&out);
