@@ -97,9 +97,7 @@ pub struct ServoStage {
     step_at_s: f64,
     e_max_v: f64,
     period_s: f64,
-    hold_cycles: u32,
-    bad_cycles: u32,
-    last: Command,
+    fallback: crate::HoldThenSafe,
 }
 
 impl ServoStage {
@@ -114,9 +112,7 @@ impl ServoStage {
             step_at_s: j.step_at_s,
             e_max_v: j.e_max_v,
             period_s: cfg.period_ns() as f64 * 1e-9,
-            hold_cycles: cfg.controller.hold_cycles,
-            bad_cycles: 0,
-            last: Command::default(),
+            fallback: crate::HoldThenSafe::new(cfg.controller.hold_cycles),
         }
     }
 
@@ -142,11 +138,9 @@ impl ServoStage {
                     ..Default::default()
                 };
                 cmd.header.flags = flags::VALID;
-                self.last = cmd;
-                cmd
+                self.fallback.accept(cmd)
             }
             Some(e) if fresh && e.header.is_valid() => {
-                self.bad_cycles = 0;
                 let o = self.servo.step(self.gamma * ref_arm, e.theta_m_rad);
                 let ff = if matches!(self.condition, Condition::B | Condition::D) { e.diag[0] } else { 0.0 };
                 let dob = if matches!(self.condition, Condition::C | Condition::D) { e.diag[1] } else { 0.0 };
@@ -169,22 +163,9 @@ impl ServoStage {
                 } else {
                     cmd.e_v = raw;
                 }
-                self.last = cmd;
-                cmd
+                self.fallback.accept(cmd)
             }
-            _ => {
-                self.bad_cycles = self.bad_cycles.saturating_add(1);
-                let mut cmd = self.last;
-                cmd.ref_rad = ref_arm;
-                if self.bad_cycles > self.hold_cycles || !self.last.header.is_valid() {
-                    cmd.e_v = 0.0;
-                    cmd.header.flags = flags::SAFE_OUTPUT | flags::VALID;
-                    c.safe_outputs += 1;
-                } else {
-                    cmd.header.flags = flags::FALLBACK | flags::VALID;
-                }
-                cmd
-            }
+            _ => self.fallback.fallback(ref_arm, c),
         }
     }
 }

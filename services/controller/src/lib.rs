@@ -112,6 +112,44 @@ pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, Str
     Ok(p)
 }
 
+/// The controller's fallback on a bad, stale or missing estimate: hold the last command for
+/// `hold_cycles` cycles (`FALLBACK`), then a safe zero (`SAFE_OUTPUT`, torque and voltage 0).
+#[derive(Debug, Clone, Default)]
+pub struct HoldThenSafe {
+    hold_cycles: u32,
+    bad_cycles: u32,
+    last: Command,
+}
+
+impl HoldThenSafe {
+    pub fn new(hold_cycles: u32) -> Self {
+        HoldThenSafe { hold_cycles, bad_cycles: 0, last: Command::default() }
+    }
+
+    /// A command computed from a good estimate: remembered and passed through.
+    pub fn accept(&mut self, cmd: Command) -> Command {
+        self.bad_cycles = 0;
+        self.last = cmd;
+        cmd
+    }
+
+    /// The command for a cycle without a good estimate.
+    pub fn fallback(&mut self, ref_rad: f64, c: &mut Counters) -> Command {
+        self.bad_cycles = self.bad_cycles.saturating_add(1);
+        let mut cmd = self.last;
+        cmd.ref_rad = ref_rad;
+        if self.bad_cycles > self.hold_cycles || !self.last.header.is_valid() {
+            cmd.tau_m_nm = 0.0;
+            cmd.e_v = 0.0;
+            cmd.header.flags = flags::SAFE_OUTPUT | flags::VALID;
+            c.safe_outputs += 1;
+        } else {
+            cmd.header.flags = flags::FALLBACK | flags::VALID;
+        }
+        cmd
+    }
+}
+
 /// [`TorqueController`] as the controller stage's law.
 pub struct PaperController {
     pub law: TorqueController,
@@ -144,9 +182,7 @@ pub struct ControllerStage<C: JointController> {
     reference: ReferenceGen,
     period_s: f64,
     tau_m_max_nm: f64,
-    hold_cycles: u32,
-    bad_cycles: u32,
-    last: Command,
+    fallback: HoldThenSafe,
 }
 
 impl<C: JointController> ControllerStage<C> {
@@ -156,9 +192,7 @@ impl<C: JointController> ControllerStage<C> {
             reference: ReferenceGen(cfg.reference),
             period_s,
             tau_m_max_nm: cfg.tau_m_max_nm,
-            hold_cycles: cfg.hold_cycles,
-            bad_cycles: 0,
-            last: Command::default(),
+            fallback: HoldThenSafe::new(cfg.hold_cycles),
         }
     }
 
@@ -167,7 +201,6 @@ impl<C: JointController> ControllerStage<C> {
         let ref_rad = self.reference.at(k as f64 * self.period_s);
         match input {
             Some(e) if fresh && e.header.is_valid() => {
-                self.bad_cycles = 0;
                 let (tau, u) = self.law.control(e, ref_rad);
                 let mut cmd = Command {
                     ref_rad,
@@ -189,24 +222,13 @@ impl<C: JointController> ControllerStage<C> {
                 } else {
                     cmd.tau_m_nm = tau;
                 }
-                self.last = cmd;
-                cmd
+                self.fallback.accept(cmd)
             }
             _ => {
-                self.bad_cycles = self.bad_cycles.saturating_add(1);
-                let mut cmd = self.last;
-                cmd.ref_rad = ref_rad;
-                if self.bad_cycles > self.hold_cycles || !self.last.header.is_valid() {
-                    cmd.tau_m_nm = 0.0;
-                    cmd.header.flags = flags::SAFE_OUTPUT | flags::VALID;
-                    c.safe_outputs += 1;
-                } else {
-                    cmd.header.flags = flags::FALLBACK | flags::VALID;
-                }
                 if input.is_some_and(|e| e.header.flags & flags::ANY_FAULT != 0) {
                     c.faults += 1;
                 }
-                cmd
+                self.fallback.fallback(ref_rad, c)
             }
         }
     }

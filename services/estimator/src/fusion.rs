@@ -563,14 +563,9 @@ impl TorqueOffsetMap {
 }
 
 #[cfg(test)]
-#[allow(dead_code)]
-#[path = "../../plant/src/torque_encoder.rs"]
-mod torque_encoder;
-
-#[cfg(test)]
 mod tests {
-    use super::torque_encoder::{TorqueEncoder, TorqueEncoderParams};
     use super::*;
+    use plant::torque_encoder::{TorqueEncoder, TorqueEncoderParams};
 
     const DT: f64 = 5e-4;
     const Q_INC: f64 = 6.3e-2;

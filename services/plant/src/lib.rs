@@ -3,6 +3,7 @@ pub mod joint_a;
 pub mod joint_b;
 pub mod optical_sensor;
 pub mod process;
+pub mod rng;
 pub mod torque_encoder;
 
 pub use process::run;

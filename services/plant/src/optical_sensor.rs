@@ -141,43 +141,6 @@ impl OpticalSensorParams {
     }
 }
 
-/// SplitMix64 generator with Box–Muller normals (no allocation).
-#[derive(Debug, Clone)]
-struct Rng {
-    state: u64,
-    spare: Option<f64>,
-}
-
-impl Rng {
-    fn new(seed: u64) -> Self {
-        Self { state: seed, spare: None }
-    }
-
-    fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in (0, 1].
-    fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) + 1) as f64 * (1.0 / (1u64 << 53) as f64)
-    }
-
-    /// Standard normal.
-    fn normal(&mut self) -> f64 {
-        if let Some(z) = self.spare.take() {
-            return z;
-        }
-        let r = (-2.0 * self.uniform().ln()).sqrt();
-        let phi = 2.0 * PI * self.uniform();
-        self.spare = Some(r * phi.sin());
-        r * phi.cos()
-    }
-}
-
 /// Simulated optical torque sensor with its electronics and ADC.
 #[derive(Debug, Clone)]
 pub struct OpticalSensor {
@@ -187,7 +150,7 @@ pub struct OpticalSensor {
     vpc: f64,
     count_min: i64,
     count_max: i64,
-    rng: Rng,
+    rng: crate::rng::Gaussian,
     initialised: bool,
     tau_h: f64,
     filt_v: f64,
@@ -209,7 +172,7 @@ impl OpticalSensor {
             vpc: p.adc_range_v / levels,
             count_min: -half,
             count_max: half - 1,
-            rng: Rng::new(p.seed),
+            rng: crate::rng::Gaussian::new(p.seed),
             initialised: false,
             tau_h: 0.0,
             filt_v: 0.0,
@@ -269,7 +232,7 @@ impl OpticalSensor {
         // 6. Noise.
         let mut e = self.filt_v;
         if p.noise {
-            let n = p.noise_std_nm * self.rng.normal() + p.mains_nm * (2.0 * PI * MAINS_HZ * t).sin();
+            let n = p.noise_std_nm * self.rng.next() + p.mains_nm * (2.0 * PI * MAINS_HZ * t).sin();
             e += n / p.gain_nm_per_v;
         }
         self.e_analog_v = e;
