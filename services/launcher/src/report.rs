@@ -191,7 +191,7 @@ pub fn render(report: &Value) -> String {
     let p = &report["plant"];
     let _ = writeln!(
         s,
-        "plant (oracle): {} cycles without their command in time ({} events, longest {}), watchdog trips {}, final motor command {} Nm",
+        "plant (oracle): {} cycles without their command in time ({} events, longest {}), watchdog trips {}, final motor command {} (Nm; V for a voltage-driven joint)",
         report["plant_observed_misses"],
         p["plant_observed_miss_events"],
         p["plant_observed_longest_burst"],

@@ -306,7 +306,7 @@ fn panel(title: &str, y: &str, series: Vec<Series>) -> Panel {
 }
 
 /// Summary and plot of a finished scenario.
-fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> (Value, Figure) {
+fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figure) {
     let j = &runs[0].0.cfg.joint;
     let n = j.gear_ratio;
     let mut s = serde_json::Map::new();
@@ -392,8 +392,6 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
             ));
         }
         "b-conditions" => {
-            let mut arm = Vec::new();
-            let mut volts = Vec::new();
             for (v, t) in runs {
                 let ts = t.col("t_s");
                 let th = t.col("theta_l_rad");
@@ -435,35 +433,40 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool, dir: &Path) -> 
                         "returned": final_err < 0.1 * target,
                     }),
                 );
-                arm.push(series(&format!("({})", v.name), &ts, &th, SeriesStyle::Line));
-                volts.push(series(&format!("({})", v.name), &ts, &t.col("e_v"), SeriesStyle::Line));
+                // One panel per condition, as in Fig. 12: arm angle, target, measured torque.
+                panels.push(Panel {
+                    title: format!(
+                        "({}) {}",
+                        v.name,
+                        match v.name.as_str() {
+                            "a" => "no compensation",
+                            "b" => "feed-forward",
+                            "c" => "disturbance observer",
+                            _ => "feed-forward + DOB",
+                        }
+                    ),
+                    x_label: "t [s]".into(),
+                    y_label: "rad / Nm".into(),
+                    series: vec![
+                        series("arm angle [rad]", &ts, &th, SeriesStyle::Line),
+                        series("target [rad]", &ts, &t.col("ref_rad"), SeriesStyle::Dashed),
+                        series("sensor torque [Nm]", &ts, &t.col("tau_t_meas_nm"), SeriesStyle::Line),
+                    ],
+                });
             }
-            let t0 = &runs[0].1;
-            let target_line: Vec<f64> = t0.col("ref_rad");
-            arm.push(series("target", &t0.col("t_s"), &target_line, SeriesStyle::Dashed));
-            panels.push(panel("arm angle", "theta_arm [rad]", arm));
-            panels.push(panel("applied voltage", "e [V]", volts));
-            panels.push(panel(
-                "external torque",
-                "tau_ext [Nm]",
-                vec![
-                    series("tau_ext", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line),
-                    series("sensor", &t0.col("t_s"), &t0.col("tau_t_meas_nm"), SeriesStyle::Points),
-                ],
-            ));
         }
         _ => {}
     }
-    let _ = dir;
     let summary = json!({"scenario": name, "ideal": ideal, "results": Value::Object(s)});
     let title = SCENARIOS.iter().find(|x| x.0 == name).map(|x| x.1).unwrap_or(name);
     let title = title.split(':').next().unwrap_or(title);
-    let cols = panels.len().max(1);
+    let cols = if name == "b-conditions" { 2 } else { panels.len().max(1) };
+    let rows = panels.len().div_ceil(cols).max(1);
     let fig = Figure {
         title: format!("{name}{}: {title}", if ideal { " (ideal)" } else { "" }),
         panels,
-        grid: (1, cols),
-        size_px: (640 * cols as u32, 480),
+        grid: (rows, cols),
+        size_px: (640 * cols as u32, 480 * rows as u32),
     };
     (summary, fig)
 }
@@ -540,7 +543,7 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
             }
         }
     }
-    let (summary, fig) = summarise(name, &runs, ideal, &dir);
+    let (summary, fig) = summarise(name, &runs, ideal);
     let _ = std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary).unwrap_or_default());
     let png = dir.join(format!("{name}.png"));
     match render_png(&fig, &png) {

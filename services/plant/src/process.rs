@@ -237,6 +237,16 @@ impl LoopbackPlant {
         }
     }
 
+    /// Link (joint A) or arm (joint B) angle (rad).
+    pub fn link_angle_rad(&self) -> f64 {
+        self.joint_b.as_ref().map_or(self.joint.state().theta_l_rad, |(j, _)| j.state().theta_a_rad)
+    }
+
+    /// Motor angle (rad).
+    pub fn motor_angle_rad(&self) -> f64 {
+        self.joint_b.as_ref().map_or(self.joint.state().theta_m_rad, |(j, _)| j.state().theta_m_rad)
+    }
+
     /// Integrates cycle k: `[t_k, t_k + φ)` with the previous command, the rest with `u_nm`.
     pub fn advance(&mut self, k: u64, u_nm: f64) {
         let h = self.period_s / self.substeps as f64;
@@ -467,8 +477,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             "final_command_flags": sup.held().header.flags,
             "final_applied_nm": sup.last_applied_nm,
             "truth_dropped": truth_pub.dropped,
-            "final_theta_l_rad": plant.joint.state().theta_l_rad,
-            "final_theta_m_rad": plant.joint.state().theta_m_rad,
+            "final_theta_l_rad": plant.link_angle_rad(),
+            "final_theta_m_rad": plant.motor_angle_rad(),
         }),
     };
     ctx.write_stats(&stats, &timing.histograms());
