@@ -60,11 +60,7 @@ macro_rules! primitive_layout {
 primitive_layout!(u8, u16, u32, u64, i8, i16, i32, i64, f32, f64);
 
 impl<T: Layout, const N: usize> Layout for [T; N] {
-    const LAYOUT_HASH: u64 = Fnv::new()
-        .str("array")
-        .u64(T::LAYOUT_HASH)
-        .u64(N as u64)
-        .finish();
+    const LAYOUT_HASH: u64 = Fnv::new().str("array").u64(T::LAYOUT_HASH).u64(N as u64).finish();
 }
 
 /// A fixed buffer holding a type name built at compile time.
@@ -89,11 +85,7 @@ impl NameBuf {
         let mut d = 0;
         while d < 16 {
             let nibble = ((hash >> (60 - 4 * d)) & 0xf) as u8;
-            bytes[i] = if nibble < 10 {
-                b'0' + nibble
-            } else {
-                b'a' + nibble - 10
-            };
+            bytes[i] = if nibble < 10 { b'0' + nibble } else { b'a' + nibble - 10 };
             i += 1;
             d += 1;
         }

@@ -51,13 +51,8 @@ impl StageId {
         StageId::Recorder,
     ];
     /// The five real-time stages, in pipeline (start-up) order.
-    pub const RT: [StageId; 5] = [
-        StageId::Plant,
-        StageId::SensorReader,
-        StageId::Estimator,
-        StageId::Controller,
-        StageId::ActuatorWriter,
-    ];
+    pub const RT: [StageId; 5] =
+        [StageId::Plant, StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter];
     pub const fn name(self) -> &'static str {
         match self {
             StageId::Plant => "plant",
@@ -125,11 +120,7 @@ sample_type! {
 
 impl CycleHeader {
     pub fn new(cycle: u64, release_ns: u64) -> Self {
-        CycleHeader {
-            cycle,
-            release_ns,
-            ..Default::default()
-        }
+        CycleHeader { cycle, release_ns, ..Default::default() }
     }
     pub fn is_valid(&self) -> bool {
         self.flags & flags::VALID != 0 && self.flags & flags::ANY_FAULT == 0
@@ -160,6 +151,8 @@ sample_type! {
         pub tau_t_inc_nm: f64,
         /// Joint torque from the absolute channel (Nm, link side).
         pub tau_t_abs_nm: f64,
+        /// SI values of `aux_counts` (e.g. the optical torque sensor's voltage, V).
+        pub aux_si: [f64; 4],
     }
 }
 
@@ -195,6 +188,11 @@ sample_type! {
         pub tau_f_hat_nm: f64,
         /// The measured joint torque the controller used (Nm, link side).
         pub tau_t_meas_nm: f64,
+        /// Motor voltage command (V) of a voltage-driven joint (paper 001); 0 otherwise.
+        pub e_v: f64,
+        /// Controller diagnostics for the trace (paper 001: filtered motor reference, e_u,
+        /// ê_f, Δê_f).
+        pub diag: [f64; 4],
         /// Controller mode (see the controller crate).
         pub mode: u32,
         pub _pad: u32,
@@ -225,6 +223,9 @@ sample_type! {
         pub ref_rad: f64,
         pub tau_f_hat_nm: f64,
         pub tau_t_meas_nm: f64,
+        /// Motor voltage applied during the cycle (V), voltage-driven joints.
+        pub e_v: f64,
+        pub cmd_diag: [f64; 4],
         pub cmd_cycle: u64,
         pub cmd_flags: u32,
         pub _pad: u32,
