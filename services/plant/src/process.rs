@@ -444,6 +444,11 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             regs_pub.publish(&r);
         }
     }
+    // A stop: take the actuator-writer's final (STOPPING, zero) command even if the host
+    // stalled between its stop and ours, so the motor ends undriven.
+    if let Some(c) = act_sub.latest() {
+        sup.apply(k, Some(c));
+    }
     sup.finish();
     let loop_alloc = meter.finish();
     if sim {
