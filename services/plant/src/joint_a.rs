@@ -22,6 +22,7 @@
 //! Parameter defaults and their provenance: `/work/shared/reference/papers-reading-notes.md`,
 //! section "Joint A". `step()` does not allocate and does not panic.
 
+use crate::friction::MotorFriction;
 use std::f64::consts::PI;
 
 /// Torsional stiffness of the Torque Encoder alone (Table I), Nm/rad.
@@ -347,24 +348,16 @@ impl JointA {
             + p.d_nms_per_rad * (s.omega_m_rad_s / p.n - s.omega_l_rad_s)
     }
 
-    /// Sliding friction (Stribeck + viscous) at motor velocity `v` ≠ 0.
+    /// The motor-side friction model.
     #[inline]
-    fn slip_friction(&self, v: f64) -> f64 {
+    fn friction(&self) -> MotorFriction {
         let p = &self.params;
-        let r = v / p.vs_rad_s;
-        v.signum() * (p.fc_nm + (p.fs_nm - p.fc_nm) * (-r * r).exp()) + p.b_nms_per_rad * v
-    }
-
-    /// Motor at v = 0 for time `h` under driving torque `tau_drive`: stick if |τ| ≤ Fs,
-    /// otherwise break away (friction Fs against the driving torque). Returns (ω, stuck).
-    #[inline]
-    fn kick_from_rest(&self, tau_drive: f64, h: f64) -> (f64, bool) {
-        let fs = self.params.fs_nm;
-        if tau_drive.abs() <= fs {
-            (0.0, true)
-        } else {
-            let net = tau_drive - tau_drive.signum() * fs;
-            (h * net / self.params.j_m_kgm2, false)
+        MotorFriction {
+            fc_nm: p.fc_nm,
+            fs_nm: p.fs_nm,
+            b_nms_per_rad: p.b_nms_per_rad,
+            vs_rad_s: p.vs_rad_s,
+            enabled: p.friction,
         }
     }
 
@@ -378,27 +371,7 @@ impl JointA {
         s.omega_l_rad_s += h * (tau_t + tau_ext - tau_g) / p.j_l_kgm2;
         // Eq. (2).
         let tau_drive = tau_m - tau_t / p.n;
-        let w = s.omega_m_rad_s;
-        if !p.friction {
-            s.omega_m_rad_s = w + h * tau_drive / p.j_m_kgm2;
-            s.stuck = false;
-            return;
-        }
-        let (w_new, stuck) = if w == 0.0 {
-            self.kick_from_rest(tau_drive, h)
-        } else {
-            let accel = (tau_drive - self.slip_friction(w)) / p.j_m_kgm2;
-            let w_try = w + h * accel;
-            if w_try == 0.0 || (w_try > 0.0) != (w > 0.0) {
-                // Zero crossing inside this kick: land on v = 0 at t0, then stick or break away
-                // for the remainder (no sign flip-flop of the friction torque).
-                let t0 = -w / accel;
-                let t0 = if t0 >= 0.0 && t0 <= h { t0 } else { h };
-                self.kick_from_rest(tau_drive, h - t0)
-            } else {
-                (w_try, false)
-            }
-        };
+        let (w_new, stuck) = self.friction().kick(s.omega_m_rad_s, tau_drive, p.j_m_kgm2, h);
         s.omega_m_rad_s = w_new;
         s.stuck = stuck;
     }
@@ -407,21 +380,8 @@ impl JointA {
         let p = self.params;
         let s = self.state;
         self.tau_t_nm = self.joint_torque(&s);
-        self.tau_f_nm = if !p.friction {
-            0.0
-        } else if s.omega_m_rad_s == 0.0 {
-            let tau_drive = self.tau_m_applied_nm - self.tau_t_nm / p.n;
-            let fs = p.fs_nm.abs();
-            if tau_drive > fs {
-                fs
-            } else if tau_drive < -fs {
-                -fs
-            } else {
-                tau_drive
-            }
-        } else {
-            self.slip_friction(s.omega_m_rad_s)
-        };
+        let tau_drive = self.tau_m_applied_nm - self.tau_t_nm / p.n;
+        self.tau_f_nm = self.friction().acting(s.omega_m_rad_s, tau_drive);
     }
 }
 

@@ -39,6 +39,7 @@
 //! Defaults and provenance: `/work/shared/reference/papers-reading-notes.md`, "Joint B (paper
 //! 001): given / assumed". `step()` is O(substeps), does not allocate and does not panic.
 
+use crate::friction::MotorFriction;
 use std::f64::consts::PI;
 
 /// Physical parameters of joint B plus simulation settings.
@@ -326,24 +327,16 @@ impl JointB {
             + self.d_b * (s.omega_a_rad_s - s.omega_m_rad_s / p.gamma)
     }
 
-    /// Sliding friction (Stribeck + viscous) at motor velocity `v` ≠ 0.
+    /// The motor-side friction model.
     #[inline]
-    fn slip_friction(&self, v: f64) -> f64 {
+    fn friction(&self) -> MotorFriction {
         let p = &self.params;
-        let r = v / p.vs_rad_s;
-        v.signum() * (p.fc_nm + (p.fs_nm - p.fc_nm) * (-r * r).exp()) + p.b_nms_per_rad * v
-    }
-
-    /// Motor at v = 0 for time `h` under driving torque `tau_drive`: stick if |τ| ≤ Fs,
-    /// otherwise break away (friction Fs against the driving torque). Returns (ω, stuck).
-    #[inline]
-    fn kick_from_rest(&self, tau_drive: f64, h: f64) -> (f64, bool) {
-        let fs = self.params.fs_nm.abs();
-        if tau_drive.abs() <= fs || tau_drive.is_nan() {
-            (0.0, true)
-        } else {
-            let net = tau_drive - tau_drive.signum() * fs;
-            (h * net / self.params.j_m_kgm2, false)
+        MotorFriction {
+            fc_nm: p.fc_nm,
+            fs_nm: p.fs_nm,
+            b_nms_per_rad: p.b_nms_per_rad,
+            vs_rad_s: p.vs_rad_s,
+            enabled: p.friction,
         }
     }
 
@@ -355,27 +348,7 @@ impl JointB {
         s.omega_a_rad_s += h * (tau_ext - tau_e) / p.j_a_kgm2;
         // Eq. (2).
         let tau_drive = tau_m + tau_e / p.gamma;
-        let w = s.omega_m_rad_s;
-        if !p.friction {
-            s.omega_m_rad_s = w + h * tau_drive / p.j_m_kgm2;
-            s.stuck = false;
-            return;
-        }
-        let (w_new, stuck) = if w == 0.0 {
-            self.kick_from_rest(tau_drive, h)
-        } else {
-            let accel = (tau_drive - self.slip_friction(w)) / p.j_m_kgm2;
-            let w_try = w + h * accel;
-            if w_try == 0.0 || (w_try > 0.0) != (w > 0.0) {
-                // Zero crossing inside this kick: land on v = 0 at t0, then stick or break away
-                // for the remainder.
-                let t0 = -w / accel;
-                let t0 = if (0.0..=h).contains(&t0) { t0 } else { h };
-                self.kick_from_rest(tau_drive, h - t0)
-            } else {
-                (w_try, false)
-            }
-        };
+        let (w_new, stuck) = self.friction().kick(s.omega_m_rad_s, tau_drive, p.j_m_kgm2, h);
         s.omega_m_rad_s = w_new;
         s.stuck = stuck;
     }
@@ -384,15 +357,8 @@ impl JointB {
         let p = self.params;
         let s = self.state;
         self.tau_e_nm = self.bar_torque(&s);
-        self.tau_f_nm = if !p.friction {
-            0.0
-        } else if s.omega_m_rad_s == 0.0 {
-            let tau_drive = p.kt_nm_per_a * s.current_a + self.tau_e_nm / p.gamma;
-            let fs = p.fs_nm.abs();
-            tau_drive.max(-fs).min(fs)
-        } else {
-            self.slip_friction(s.omega_m_rad_s)
-        };
+        let tau_drive = p.kt_nm_per_a * s.current_a + self.tau_e_nm / p.gamma;
+        self.tau_f_nm = self.friction().acting(s.omega_m_rad_s, tau_drive);
     }
 }
 

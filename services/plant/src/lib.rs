@@ -1,4 +1,5 @@
 //! Loopback plant: simulated joint hardware for backdrive, and the pipeline's miss oracle.
+pub mod friction;
 pub mod joint_a;
 pub mod joint_b;
 pub mod optical_sensor;
