@@ -379,3 +379,65 @@ pub fn cleanup_dead_nodes(iceoryx2_toml: &std::path::Path) -> Result<usize, IpcE
 pub fn iceoryx2_toml(prefix: &str, root_path: &str) -> String {
     include_str!("../iceoryx2.toml").replace("@PREFIX@", prefix).replace("@ROOT@", root_path)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    backdrive_types::sample_type! {
+        /// A sample as one build defines it.
+        pub struct LayoutA (abi 1) { pub header: CycleHeader, pub x: f64, pub y: u64 }
+    }
+    mod other_build {
+        use backdrive_types::CycleHeader;
+        backdrive_types::sample_type! {
+            /// The "same" sample in another build: same name and size, fields swapped.
+            pub struct LayoutA (abi 1) { pub header: CycleHeader, pub y: u64, pub x: f64 }
+        }
+    }
+
+    impl Sample for other_build::LayoutA {
+        const TYPE_NAME: &'static str = other_build::LayoutA::TYPE_NAME;
+        fn header(&self) -> &CycleHeader {
+            &self.header
+        }
+        fn header_mut(&mut self) -> &mut CycleHeader {
+            &mut self.header
+        }
+    }
+    impl Sample for LayoutA {
+        const TYPE_NAME: &'static str = LayoutA::TYPE_NAME;
+        fn header(&self) -> &CycleHeader {
+            &self.header
+        }
+        fn header_mut(&mut self) -> &mut CycleHeader {
+            &mut self.header
+        }
+    }
+
+    /// iceoryx2 alone would connect these silently (same type name, size and alignment); the
+    /// layout fingerprint in the type name makes the second build refuse, with a message.
+    #[test]
+    fn builds_with_different_layouts_refuse_to_connect() {
+        let dir = std::env::temp_dir().join(format!("bd-ipc-test-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("iox2")).unwrap();
+        let toml = dir.join("iceoryx2.toml");
+        std::fs::write(
+            &toml,
+            iceoryx2_toml(&format!("bdt{}_", std::process::id()), &format!("{}/", dir.join("iox2").display())),
+        )
+        .unwrap();
+        assert_eq!(core::mem::size_of::<LayoutA>(), core::mem::size_of::<other_build::LayoutA>());
+        let ipc = Ipc::new("layout-test", &toml).unwrap();
+        let _p: Pub<LayoutA> = ipc.publisher("backdrive/test/layout", Qos::Control).unwrap();
+        let err = match ipc.subscriber::<other_build::LayoutA>("backdrive/test/layout", Qos::Control) {
+            Err(e) => e,
+            Ok(_) => panic!("a different layout must not connect"),
+        };
+        assert!(err.detail.contains("different sample layout"), "{err}");
+        assert!(err.detail.contains("rebuild"), "{err}");
+        drop(_p);
+        drop(ipc);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
