@@ -610,33 +610,8 @@ pub fn toml_get_int(config: &str, section: &str, key: &str) -> Option<i64> {
     None
 }
 
-/// HDR summary of one histogram in `report.json` (ns).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
-pub struct HdrSummary {
-    pub count: u64,
-    pub min: u64,
-    pub p50: u64,
-    pub p90: u64,
-    pub p99: u64,
-    pub p999: u64,
-    pub p9999: u64,
-    pub max: u64,
-}
-
-impl HdrSummary {
-    /// The summary's value for one of [`PERCENTILES`] (ns).
-    pub fn at_ppm(&self, ppm: u32) -> Option<u64> {
-        Some(match ppm {
-            500_000 => self.p50,
-            900_000 => self.p90,
-            990_000 => self.p99,
-            999_000 => self.p999,
-            999_900 => self.p9999,
-            1_000_000 => self.max,
-            _ => return None,
-        })
-    }
-}
+/// HDR summary of one histogram in `report.json` (ns): the pipeline's own summary type.
+pub use backdrive_rt::histo::Summary as HdrSummary;
 
 /// The per-stage fields of `report.json` the benchmark uses.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -685,16 +660,7 @@ impl PipelineReport {
         for (name, s) in stages {
             let c = s.get("counters");
             let cu = |k: &str| c.and_then(|c| u(c, k)).unwrap_or(0);
-            let wakeup = s.get("wakeup_latency_ns").map(|w| HdrSummary {
-                count: u(w, "count").unwrap_or(0),
-                min: u(w, "min").unwrap_or(0),
-                p50: u(w, "p50").unwrap_or(0),
-                p90: u(w, "p90").unwrap_or(0),
-                p99: u(w, "p99").unwrap_or(0),
-                p999: u(w, "p999").unwrap_or(0),
-                p9999: u(w, "p9999").unwrap_or(0),
-                max: u(w, "max").unwrap_or(0),
-            });
+            let wakeup = s.get("wakeup_latency_ns").and_then(|w| serde_json::from_value::<HdrSummary>(w.clone()).ok());
             let rt_ok = s
                 .get("rt_setup")
                 .and_then(|r| r.as_object())

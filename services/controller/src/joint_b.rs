@@ -152,17 +152,9 @@ impl ServoStage {
                     ..Default::default()
                 };
                 cmd.header.generation = e.header.generation;
-                cmd.header.flags = flags::VALID;
-                if !raw.is_finite() {
-                    cmd.header.flags = flags::VALID | flags::SAFE_OUTPUT;
-                    c.faults += 1;
-                } else if raw.abs() > self.e_max_v {
-                    cmd.e_v = raw.signum() * self.e_max_v;
-                    cmd.header.flags |= flags::SATURATED;
-                    c.saturations += 1;
-                } else {
-                    cmd.e_v = raw;
-                }
+                let (e_v, f) = crate::limit_output(raw, self.e_max_v, c);
+                cmd.e_v = e_v;
+                cmd.header.flags = flags::VALID | f;
                 self.fallback.accept(cmd)
             }
             _ => self.fallback.fallback(ref_arm, c),

@@ -112,6 +112,21 @@ pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, Str
     Ok(p)
 }
 
+/// Limits a controller output to ±`max`: returns the value to send and the flags to add. A
+/// non-finite output becomes a safe zero (`FAULT_NAN | SAFE_OUTPUT`), a clipped one is
+/// `SATURATED`; both are counted.
+pub fn limit_output(raw: f64, max: f64, c: &mut Counters) -> (f64, u32) {
+    if !raw.is_finite() {
+        c.faults += 1;
+        (0.0, flags::FAULT_NAN | flags::SAFE_OUTPUT)
+    } else if raw.abs() > max {
+        c.saturations += 1;
+        (raw.signum() * max, flags::SATURATED)
+    } else {
+        (raw, 0)
+    }
+}
+
 /// The controller's fallback on a bad, stale or missing estimate: hold the last command for
 /// `hold_cycles` cycles (`FALLBACK`), then a safe zero (`SAFE_OUTPUT`, torque and voltage 0).
 #[derive(Debug, Clone, Default)]
@@ -210,18 +225,9 @@ impl<C: JointController> ControllerStage<C> {
                     ..Default::default()
                 };
                 cmd.header.generation = e.header.generation;
-                cmd.header.flags = flags::VALID;
-                if !tau.is_finite() {
-                    cmd.header.flags = flags::FAULT_NAN | flags::SAFE_OUTPUT;
-                    cmd.tau_m_nm = 0.0;
-                    c.faults += 1;
-                } else if tau.abs() > self.tau_m_max_nm {
-                    cmd.tau_m_nm = tau.signum() * self.tau_m_max_nm;
-                    cmd.header.flags |= flags::SATURATED;
-                    c.saturations += 1;
-                } else {
-                    cmd.tau_m_nm = tau;
-                }
+                let (tau_m, f) = limit_output(tau, self.tau_m_max_nm, c);
+                cmd.tau_m_nm = tau_m;
+                cmd.header.flags = flags::VALID | f;
                 self.fallback.accept(cmd)
             }
             _ => {

@@ -117,6 +117,7 @@ impl Histo {
 
 /// Percentiles of one histogram (ns).
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct Summary {
     pub count: u64,
     pub min: u64,
@@ -128,6 +129,22 @@ pub struct Summary {
     pub max: u64,
     pub mean: f64,
     pub saturated: u64,
+}
+
+impl Summary {
+    /// The value at a percentile given in parts per million (500 000 = p50, 1 000 000 = max)
+    /// for the percentiles a summary holds; None for others.
+    pub fn at_ppm(&self, ppm: u32) -> Option<u64> {
+        Some(match ppm {
+            500_000 => self.p50,
+            900_000 => self.p90,
+            990_000 => self.p99,
+            999_000 => self.p999,
+            999_900 => self.p9999,
+            1_000_000 => self.max,
+            _ => return None,
+        })
+    }
 }
 
 /// Miss and data counters of one stage.
