@@ -25,6 +25,14 @@ pub mod topic {
     pub const COMMAND: &str = "backdrive/joint/command";
     pub const ACTUATOR: &str = "backdrive/plant/actuator";
     pub const TRUTH: &str = "backdrive/plant/truth";
+    /// Estimator hot-swap: a new estimator asks the active one for its state.
+    pub const SNAPSHOT_REQUEST: &str = "backdrive/estimator/snapshot-request";
+    /// Estimator hot-swap: the active estimator's state, answering a request.
+    pub const SNAPSHOT: &str = "backdrive/estimator/snapshot";
+    /// Launcher → controller: which estimator generation is on trial or to adopt.
+    pub const SWAP_CONTROL: &str = "backdrive/swap/control";
+    /// Controller → launcher: the generation arbitration's state (a blackboard, key 0).
+    pub const SWAP_STATUS: &str = "backdrive/swap/status";
 }
 
 /// Index of each stage in [`CycleHeader::stamps_ns`] and in reports.
@@ -97,6 +105,11 @@ pub mod flags {
     /// The fusion is correcting a drift or miscount of the incremental channel.
     pub const TORQUE_CORRECTING: u32 = 1 << 12;
     /// Any fault bit.
+    /// Estimator output of a generation on trial that has not received the active one's
+    /// state yet (never valid).
+    pub const AWAITING_SNAPSHOT: u32 = 1 << 13;
+    /// Command computed from a freshly adopted estimator generation (switch cycle).
+    pub const SWITCHED: u32 = 1 << 14;
     pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE;
 }
 
@@ -229,6 +242,93 @@ sample_type! {
         pub cmd_cycle: u64,
         pub cmd_flags: u32,
         pub _pad: u32,
+    }
+}
+
+/// Number of state slots in an [`EstimatorSnapshot`].
+pub const SNAPSHOT_SLOTS: usize = 32;
+
+sample_type! {
+    /// A new estimator's request for the active one's state (estimator hot-swap).
+    pub struct SnapshotRequest (abi 1) {
+        /// `cycle`: the requester's newest sensor cycle; `generation`: the requester's.
+        pub header: CycleHeader,
+    }
+}
+
+sample_type! {
+    /// The complete state of an estimator after cycle `header.cycle`: observer states,
+    /// Torque Encoder zero and drift correction, filter memories, the last estimate. Versioned
+    /// by the layout fingerprint of the type name and by `kind`/`version` of the content.
+    pub struct EstimatorSnapshot (abi 1) {
+        /// `cycle`: the last sensor cycle folded into the state; `generation`: the producer's.
+        pub header: CycleHeader,
+        /// The generation whose request this answers.
+        pub for_generation: u32,
+        /// Which estimator's state (1 = paper 000 joint A, 2 = paper 001 joint B).
+        pub kind: u32,
+        /// Content version of `state` for that kind.
+        pub version: u32,
+        /// Used slots of `state`.
+        pub len: u32,
+        /// The last input cycle the stage processed.
+        pub last_input_cycle: u64,
+        /// The estimate published for `header.cycle`.
+        pub last: Estimate,
+        pub state: [f64; SNAPSHOT_SLOTS],
+    }
+}
+
+sample_type! {
+    /// Launcher → controller: the estimator generations the controller may take. Each
+    /// message carries the whole desired state (latest wins), so a lost one is harmless.
+    pub struct SwapControl (abi 1) {
+        /// `cycle`: the message's sequence number.
+        pub header: CycleHeader,
+        /// Generation on trial (shadow), 0 = none (a trial in progress is aborted).
+        pub candidate_generation: u32,
+        /// 1 if the candidate runs with changed parameters (switch once settled).
+        pub params_changed: u32,
+        /// Generation restarted after an unplanned loss: adopt its first valid estimate.
+        pub adopt_generation: u32,
+        pub _pad: u32,
+    }
+}
+
+sample_type! {
+    /// Controller → launcher: the state of generation arbitration, updated every cycle.
+    pub struct SwapStatus (abi 1) {
+        /// `cycle`: the controller's cycle; `generation`: the active estimator generation.
+        pub header: CycleHeader,
+        /// The generation on trial (0 = none) and its consecutive agreeing cycles.
+        pub candidate_generation: u32,
+        pub agree_cycles: u32,
+        /// Paired cycles (active and candidate estimate of the same cycle) seen in this trial.
+        pub shadow_cycles: u64,
+        /// Paired cycles of this trial beyond the tolerance, invalid or non-finite.
+        pub disagreeing_cycles: u64,
+        pub invalid_candidate_cycles: u64,
+        /// Largest |Δτ_m| between the command of the candidate and of the active estimate.
+        pub max_abs_diff_nm: f64,
+        /// Switches done, and the last one: cycle, generations, shadow cycles, |Δτ_m| step.
+        pub switches: u64,
+        pub switch_cycle: u64,
+        pub switch_from: u32,
+        pub switch_to: u32,
+        pub switch_shadow_cycles: u64,
+        pub switch_abs_dtau_nm: f64,
+        /// p99.9 of |Δτ_m| between consecutive commands in normal running (refreshed
+        /// periodically).
+        pub p999_abs_dtau_nm: f64,
+        /// Cycles whose command had no fresh estimate of the active generation (total).
+        pub cycles_without_fresh_estimate: u64,
+        /// Current run of such cycles, and the longest gap of the last unplanned loss.
+        pub current_gap_cycles: u64,
+        pub last_gap_cycles: u64,
+        /// Adoptions of a restarted generation after an unplanned loss.
+        pub adoptions: u64,
+        /// Highest `SwapControl` sequence number applied.
+        pub control_seq: u64,
     }
 }
 

@@ -205,6 +205,11 @@ impl FrictionObserver {
     /// (θ̂̇_m is re-based to `ω + τ̂_f/(L·J_m)` so that eq. (7) holds with the new L).
     /// A non-finite or negative value is ignored. Validate the new L with
     /// [`FrictionObserverParams::validate`] first; `update` never takes an unstable step anyway.
+    /// The observer gain L (1/s).
+    pub fn gain_per_s(&self) -> f64 {
+        self.p.l_per_s
+    }
+
     pub fn set_gain(&mut self, l_per_s: f64) {
         if l_per_s.is_finite() && l_per_s >= 0.0 {
             self.p.l_per_s = l_per_s;

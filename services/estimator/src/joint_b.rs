@@ -228,6 +228,20 @@ impl FrictionFeedForward {
         self.omega = 0.0;
     }
 
+    /// State `[θ_{k−1} (rad), primed (1/0), ω (rad/s)]` (estimator hot-swap).
+    pub fn snapshot(&self) -> [f64; 3] {
+        [self.theta_prev, if self.primed { 1.0 } else { 0.0 }, self.omega]
+    }
+
+    /// Restores a [`Self::snapshot`]; a non-finite entry unprimes (the next update seeds).
+    pub fn restore(&mut self, s: &[f64; 3]) {
+        if s.iter().all(|x| x.is_finite()) {
+            (self.theta_prev, self.primed, self.omega) = (s[0], s[1] != 0.0, s[2]);
+        } else {
+            self.reset();
+        }
+    }
+
     /// `(E_c, E_v)`.
     pub fn model(&self) -> (f64, f64) {
         (self.e_c_v, self.e_v_vs_per_rad)
@@ -486,6 +500,11 @@ impl DisturbanceObserver {
     /// Number of samples refused for non-finite inputs.
     pub fn rejected_samples(&self) -> u32 {
         self.rejected
+    }
+
+    /// Whether the filters carry a history (a snapshot of an unprimed observer is empty).
+    pub fn is_primed(&self) -> bool {
+        self.primed
     }
 
     /// Unprimes the observer: the next `update` re-seeds every filter; output 0.

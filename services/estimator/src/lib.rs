@@ -7,15 +7,23 @@
 //!   calibrated angle-dependent offset map (II.D–II.E);
 //! - friction estimate τ̂_f by [`friction_observer::FrictionObserver`], eq. (6)–(7), from the
 //!   torque applied to the motor over the last period.
+//!
+//! Hot-swap ([`swap`]): every estimator answers a newer generation's snapshot request with
+//! its complete state; a new one started with `--shadow` waits for that state, restores it and
+//! runs in shadow under its own generation until the controller switches to it.
 
 pub mod friction_observer;
 pub mod fusion;
 pub mod joint_b;
+pub mod swap;
 
+use backdrive_rt::config::InjectFault;
 use backdrive_rt::config::LaunchConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::Stage;
-use backdrive_types::{flags, topic, Command, Estimate, SensorRegisters, StageId};
+use backdrive_types::{
+    flags, topic, Command, Estimate, EstimatorSnapshot, SensorRegisters, SnapshotRequest, StageId, SNAPSHOT_SLOTS,
+};
 use friction_observer::{FrictionObserver, FrictionObserverParams};
 use fusion::{FusionParams, TorqueEncoderFusion, TorqueOffsetMap};
 
@@ -26,6 +34,29 @@ pub trait JointEstimator {
     fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32;
     /// The command applied by the actuator in its cycle.
     fn on_applied_command(&mut self, _cmd: &Command) {}
+
+    /// Which estimator this is in a snapshot (0 = cannot be hot-swapped with its state).
+    const SNAPSHOT_KIND: u32 = 0;
+    /// Content version of the snapshot for that kind.
+    const SNAPSHOT_VERSION: u32 = 1;
+    /// Writes the complete state into `state`; returns the slots used.
+    fn snapshot(&self, _state: &mut [f64; SNAPSHOT_SLOTS]) -> u32 {
+        0
+    }
+    /// Restores a [`JointEstimator::snapshot`] of the same kind and version; keeps this
+    /// estimator's own parameters (a swap may change them, e.g. the observer gain L).
+    fn restore(&mut self, _state: &[f64; SNAPSHOT_SLOTS], _len: u32) -> Result<(), &'static str> {
+        Err("this estimator cannot take over another's state")
+    }
+}
+
+/// `Option<u64>` in two snapshot slots (present flag, value).
+fn put_opt(s: &mut [f64], i: usize, v: Option<f64>) {
+    s[i] = if v.is_some() { 1.0 } else { 0.0 };
+    s[i + 1] = v.unwrap_or(0.0);
+}
+fn get_opt(s: &[f64], i: usize) -> Option<f64> {
+    (s[i] != 0.0 && s[i + 1].is_finite()).then_some(s[i + 1])
 }
 
 /// Velocity by encoder difference, joint torque from the incremental Torque Encoder channel.
@@ -117,6 +148,49 @@ impl JointAEstimator {
 }
 
 impl JointEstimator for JointAEstimator {
+    const SNAPSHOT_KIND: u32 = 1;
+
+    /// Slots: 0–1 θ_{k−1}; 2–9 fusion, 10 fusion present; 11–14 observer, 15 observer present,
+    /// 16 its gain L; 17–18 applied u(k−1), u(k−2); 19–20 their cycle.
+    fn snapshot(&self, s: &mut [f64; SNAPSHOT_SLOTS]) -> u32 {
+        put_opt(s, 0, self.diff.last_theta_m_rad);
+        if let Some(f) = &self.fusion {
+            s[2..10].copy_from_slice(&f.snapshot());
+            s[10] = 1.0;
+        }
+        if let Some(o) = &self.observer {
+            s[11..15].copy_from_slice(&o.snapshot());
+            s[15] = 1.0;
+            s[16] = o.gain_per_s();
+        }
+        (s[17], s[18]) = self.applied;
+        put_opt(s, 19, self.applied_cycle.map(|c| c as f64));
+        21
+    }
+
+    fn restore(&mut self, s: &[f64; SNAPSHOT_SLOTS], len: u32) -> Result<(), &'static str> {
+        if len < 21 {
+            return Err("snapshot too short");
+        }
+        self.diff.last_theta_m_rad = get_opt(s, 0);
+        if let (Some(f), true) = (&mut self.fusion, s[10] != 0.0) {
+            f.restore(&[s[2], s[3], s[4], s[5], s[6], s[7], s[8], s[9]]);
+        }
+        if let (Some(o), true) = (&mut self.observer, s[15] != 0.0) {
+            let own_l = o.gain_per_s();
+            if s[16].is_finite() && s[16] > 0.0 {
+                o.set_gain(s[16]);
+            }
+            o.restore(&[s[11], s[12], s[13], s[14]]);
+            if own_l != o.gain_per_s() {
+                o.set_gain(own_l); // a changed L: bumpless (τ̂_f continues)
+            }
+        }
+        self.applied = (finite_or_zero(s[17]), finite_or_zero(s[18]));
+        self.applied_cycle = get_opt(s, 19).map(|c| c as u64);
+        Ok(())
+    }
+
     fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32 {
         self.diff.update(s, dt_s, out);
         let mut f = 0;
@@ -161,18 +235,159 @@ impl JointEstimator for JointAEstimator {
     }
 }
 
-/// The estimator stage: validity handling around a [`JointEstimator`].
+/// The estimator stage: validity handling around a [`JointEstimator`], and its side of the
+/// hot-swap (see [`swap`]).
 pub struct EstimatorStage<E: JointEstimator> {
     pub algo: E,
     period_s: f64,
     last_cycle: Option<u64>,
     last: Estimate,
     generation: u32,
+    /// Started by a hot-swap and still without the active estimator's state.
+    awaiting_snapshot: bool,
+    pending_snapshot: Option<EstimatorSnapshot>,
+    ports: Option<swap::SwapPorts>,
+    fault: InjectFault,
+    fault_after_cycles: u64,
+    cycles_run: u64,
+    silent: bool,
+    pub swap_stats: swap::EstimatorSwapStats,
 }
 
 impl<E: JointEstimator> EstimatorStage<E> {
     pub fn new(algo: E, period_s: f64, generation: u32) -> Self {
-        EstimatorStage { algo, period_s, last_cycle: None, last: Estimate::default(), generation }
+        EstimatorStage {
+            algo,
+            period_s,
+            last_cycle: None,
+            last: Estimate::default(),
+            generation,
+            awaiting_snapshot: false,
+            pending_snapshot: None,
+            ports: None,
+            fault: InjectFault::None,
+            fault_after_cycles: 0,
+            cycles_run: 0,
+            silent: false,
+            swap_stats: swap::EstimatorSwapStats { generation, ..Default::default() },
+        }
+    }
+
+    /// A new generation started by a hot-swap: it waits for the active one's state.
+    pub fn shadow(mut self) -> Self {
+        self.awaiting_snapshot = true;
+        self.swap_stats.shadow = true;
+        self
+    }
+
+    /// Fault injection (tests of the swap's rollback).
+    pub fn inject(mut self, fault: InjectFault, after_cycles: u64) -> Self {
+        (self.fault, self.fault_after_cycles) = (fault, after_cycles);
+        self
+    }
+
+    /// The state after the last processed cycle, for generation `for_generation`.
+    pub fn snapshot(&self, cycle: u64, for_generation: u32) -> EstimatorSnapshot {
+        let mut s = EstimatorSnapshot {
+            for_generation,
+            kind: E::SNAPSHOT_KIND,
+            version: E::SNAPSHOT_VERSION,
+            last_input_cycle: self.last_cycle.unwrap_or(u64::MAX),
+            last: self.last,
+            ..Default::default()
+        };
+        s.len = self.algo.snapshot(&mut s.state);
+        s.header.cycle = cycle;
+        s.header.generation = self.generation;
+        s
+    }
+
+    /// Takes over a snapshot's state (keeping this estimator's parameters).
+    pub fn restore(&mut self, s: &EstimatorSnapshot) -> Result<(), &'static str> {
+        if s.kind != E::SNAPSHOT_KIND || E::SNAPSHOT_KIND == 0 {
+            return Err("the snapshot is of another estimator kind");
+        }
+        if s.version != E::SNAPSHOT_VERSION {
+            return Err("the snapshot's content version differs");
+        }
+        self.algo.restore(&s.state, s.len)?;
+        self.last_cycle = (s.last_input_cycle != u64::MAX).then_some(s.last_input_cycle);
+        self.last = s.last;
+        self.last.header.generation = self.generation;
+        Ok(())
+    }
+
+    /// While awaiting the snapshot: `Some(output)` for this cycle, or `None` when the state
+    /// was restored and the input is to be processed normally.
+    fn await_snapshot(&mut self, input: Option<&SensorRegisters>, fresh: bool) -> Option<Estimate> {
+        if let Some(p) = &self.ports {
+            if let Some(s) = p.snapshot_for(self.generation) {
+                self.pending_snapshot = Some(s);
+            }
+        }
+        let input_cycle = input.filter(|_| fresh).map(|s| s.header.cycle);
+        if let (Some(snap), Some(k)) = (self.pending_snapshot, input_cycle) {
+            let at = swap::restore_at(snap.header.cycle, k);
+            if matches!(at, swap::RestoreAt::SameCycle | swap::RestoreAt::NextCycle) {
+                self.pending_snapshot = None;
+                match self.restore(&snap) {
+                    Ok(()) => {
+                        self.awaiting_snapshot = false;
+                        self.swap_stats.restored_from = Some((snap.header.generation, snap.header.cycle));
+                        if at == swap::RestoreAt::SameCycle {
+                            let mut out = snap.last;
+                            out.header.generation = self.generation;
+                            return Some(out);
+                        }
+                        return None;
+                    }
+                    Err(e) => self.swap_stats.restore_error = Some(e),
+                }
+            } else if at == swap::RestoreAt::TooOld {
+                self.pending_snapshot = None;
+                self.swap_stats.snapshots_too_old += 1;
+            }
+        }
+        if self.pending_snapshot.is_none() {
+            if let Some(p) = &mut self.ports {
+                let mut r = SnapshotRequest::default();
+                r.header.cycle = input_cycle.unwrap_or(0);
+                r.header.generation = self.generation;
+                p.req_pub.publish(&r);
+                self.swap_stats.requests_sent += 1;
+            }
+        }
+        let mut out = Estimate::default();
+        out.header.generation = self.generation;
+        out.header.flags = flags::AWAITING_SNAPSHOT | flags::STALE_INPUT;
+        Some(out)
+    }
+
+    /// Answers a newer generation's snapshot request with the state after cycle `k`.
+    fn answer_requests(&mut self, k: u64) {
+        let own = self.generation;
+        let Some(g) = self.ports.as_ref().and_then(|p| p.pending_request(own)) else { return };
+        let snap = self.snapshot(k, g);
+        if let Some(p) = &mut self.ports {
+            p.snap_pub.publish(&snap);
+            self.swap_stats.snapshots_answered += 1;
+        }
+    }
+
+    fn apply_fault(&mut self, e: &mut Estimate) {
+        if self.fault == InjectFault::None || self.cycles_run < self.fault_after_cycles {
+            return;
+        }
+        match self.fault {
+            InjectFault::Abort => std::process::abort(),
+            InjectFault::Nan => {
+                e.theta_m_rad = f64::NAN;
+                e.tau_f_hat_nm = f64::NAN;
+            }
+            InjectFault::Silent => self.silent = true,
+            InjectFault::Offset => e.tau_f_hat_nm += 0.05,
+            InjectFault::None => {}
+        }
     }
 
     /// One cycle. An invalid input yields an invalid estimate carrying the fault bits; a stale
@@ -210,12 +425,39 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
         self.algo.on_applied_command(cmd);
     }
 
-    fn cycle(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
-        let e = self.step(input, fresh);
+    fn cycle(&mut self, k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
+        if self.awaiting_snapshot {
+            if let Some(out) = self.await_snapshot(input, fresh) {
+                return out;
+            }
+        }
+        let mut e = self.step(input, fresh);
+        self.cycles_run += 1;
+        self.apply_fault(&mut e);
         if e.header.flags & flags::ANY_FAULT != 0 {
             c.faults += 1;
         }
+        self.answer_requests(self.last_cycle.unwrap_or(k));
         e
+    }
+
+    fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
+        self.ports = Some(swap::SwapPorts::create(ipc).map_err(|e| e.to_string())?);
+        Ok(())
+    }
+
+    fn update_connections(&self) {
+        if let Some(p) = &self.ports {
+            p.update_connections();
+        }
+    }
+
+    fn publish_output(&self) -> bool {
+        !self.silent
+    }
+
+    fn extra_stats(&self) -> serde_json::Value {
+        serde_json::json!({ "swap": self.swap_stats })
     }
 }
 
@@ -278,7 +520,49 @@ impl JointBEstimator {
     }
 }
 
+fn finite_or_zero(x: f64) -> f64 {
+    if x.is_finite() {
+        x
+    } else {
+        0.0
+    }
+}
+
 impl JointEstimator for JointBEstimator {
+    const SNAPSHOT_KIND: u32 = 2;
+
+    /// Slots: 0–1 θ_{k−1}; 2–13 DOB filters, 14 DOB primed; 15–17 feed-forward; 18 ê_f(k−1);
+    /// 19 applied e; 20–21 its cycle.
+    fn snapshot(&self, s: &mut [f64; SNAPSHOT_SLOTS]) -> u32 {
+        put_opt(s, 0, self.diff.last_theta_m_rad);
+        s[2..14].copy_from_slice(&self.dob.snapshot());
+        s[14] = if self.dob.is_primed() { 1.0 } else { 0.0 };
+        s[15..18].copy_from_slice(&self.ff.snapshot());
+        s[18] = self.last_ef_v;
+        s[19] = self.applied_e_v;
+        put_opt(s, 20, self.applied_cycle.map(|c| c as f64));
+        22
+    }
+
+    fn restore(&mut self, s: &[f64; SNAPSHOT_SLOTS], len: u32) -> Result<(), &'static str> {
+        if len < 22 {
+            return Err("snapshot too short");
+        }
+        self.diff.last_theta_m_rad = get_opt(s, 0);
+        if s[14] != 0.0 {
+            let mut d = [0.0; 12];
+            d.copy_from_slice(&s[2..14]);
+            self.dob.restore(&d)?;
+        } else {
+            self.dob.reset();
+        }
+        self.ff.restore(&[s[15], s[16], s[17]]);
+        self.last_ef_v = finite_or_zero(s[18]);
+        self.applied_e_v = finite_or_zero(s[19]);
+        self.applied_cycle = get_opt(s, 20).map(|c| c as u64);
+        Ok(())
+    }
+
     fn update(&mut self, s: &SensorRegisters, dt_s: f64, out: &mut Estimate) -> u32 {
         self.diff.update(s, dt_s, out);
         let tau_e = self.calibration.torque_nm(s.aux_si[0]);
@@ -301,16 +585,26 @@ impl JointEstimator for JointBEstimator {
     }
 }
 
-/// The estimator process.
+/// The estimator process, generation `ctx.generation` (shadow when started by a hot-swap).
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
-    let period_s = ctx.config.period_ns() as f64 * 1e-9;
+    fn stage<E: JointEstimator>(ctx: &backdrive_rt::child::RunContext, algo: E) -> EstimatorStage<E> {
+        let e = &ctx.config.estimator;
+        let s = EstimatorStage::new(algo, ctx.config.period_ns() as f64 * 1e-9, ctx.generation)
+            .inject(e.inject_fault, e.inject_after_cycles);
+        if ctx.shadow {
+            s.shadow()
+        } else {
+            s
+        }
+    }
     if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
         let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
-        return backdrive_rt::stage::run(ctx, EstimatorStage::new(algo, period_s, 1));
+        let s = stage(&ctx, algo);
+        return backdrive_rt::stage::run(ctx, s);
     }
     let algo = JointAEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
-    let stage = EstimatorStage::new(algo, period_s, 1);
-    backdrive_rt::stage::run(ctx, stage)
+    let s = stage(&ctx, algo);
+    backdrive_rt::stage::run(ctx, s)
 }
 
 #[cfg(test)]
@@ -380,6 +674,92 @@ mod tests {
         }
         assert_eq!(last.header.flags & flags::TORQUE_NOT_READY, 0);
         assert!((last.tau_t_nm - 3.0).abs() < 0.32, "{}", last.tau_t_nm);
+    }
+
+    /// Sensor samples of a joint moving under friction: the observer and fusion have state.
+    fn moving(k: u64) -> SensorRegisters {
+        let t = k as f64 * 5e-4;
+        let mut s = sample(k, 20.0 * (3.0 * t).sin(), 1.0 + 0.5 * (2.0 * t).cos());
+        s.tau_t_abs_nm = s.tau_t_inc_nm + 0.3; // the incremental zero differs
+        s
+    }
+
+    fn applied(k: u64) -> Command {
+        let mut c = Command { tau_m_nm: 0.02 * (k as f64 * 0.01).sin(), ..Default::default() };
+        c.header.cycle = k;
+        c
+    }
+
+    fn joint_a(l: f64) -> EstimatorStage<JointAEstimator> {
+        let mut cfg = LaunchConfig::default();
+        cfg.estimator.observer_gain_per_s = l;
+        EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1)
+    }
+
+    /// The hot-swap's premise: a new estimator restored from the old one's snapshot produces
+    /// bit-identical estimates from the next cycle on.
+    #[test]
+    fn a_restored_estimator_continues_bit_identically() {
+        let mut old = joint_a(30.0);
+        let run = |st: &mut EstimatorStage<JointAEstimator>, k: u64| {
+            st.on_applied_command(&applied(k.saturating_sub(1)));
+            st.step(Some(&moving(k)), true)
+        };
+        for k in 0..600 {
+            run(&mut old, k);
+        }
+        let snap = old.snapshot(599, 2);
+        let mut new = EstimatorStage::new(JointAEstimator::from_config(&LaunchConfig::default()).unwrap(), 5e-4, 2);
+        new.restore(&snap).unwrap();
+        for k in 600..900 {
+            let a = run(&mut old, k);
+            let b = run(&mut new, k);
+            assert_eq!(b.header.generation, 2);
+            let (mut a2, mut b2) = (a, b);
+            a2.header.generation = 0;
+            b2.header.generation = 0;
+            assert_eq!(a2, b2, "cycle {k}");
+        }
+    }
+
+    /// A swap to L = 60: τ̂_f continues without a step at the hand-over.
+    #[test]
+    fn a_changed_observer_gain_takes_over_bumplessly() {
+        let mut old = joint_a(30.0);
+        let mut prev = 0.0;
+        let mut max_step: f64 = 0.0;
+        for k in 0..600u64 {
+            old.on_applied_command(&applied(k.saturating_sub(1)));
+            let e = old.step(Some(&moving(k)), true);
+            if k > 400 {
+                max_step = max_step.max((e.tau_f_hat_nm - prev).abs());
+            }
+            prev = e.tau_f_hat_nm;
+        }
+        let mut new = joint_a(60.0);
+        new.restore(&old.snapshot(599, 2)).unwrap();
+        new.on_applied_command(&applied(599));
+        old.on_applied_command(&applied(599));
+        let a = old.step(Some(&moving(600)), true);
+        let b = new.step(Some(&moving(600)), true);
+        assert!(
+            (b.tau_f_hat_nm - prev).abs() <= 2.0 * max_step + 1e-12,
+            "step {} vs {max_step}",
+            b.tau_f_hat_nm - prev
+        );
+        assert!((a.tau_f_hat_nm - b.tau_f_hat_nm).abs() < 1e-3);
+        assert_eq!(new.algo.observer.as_ref().unwrap().gain_per_s(), 60.0);
+    }
+
+    #[test]
+    fn a_snapshot_of_another_kind_is_refused() {
+        let mut st = joint_a(30.0);
+        let mut snap = st.snapshot(0, 2);
+        snap.kind = 2;
+        assert!(st.restore(&snap).is_err());
+        let mut snap = st.snapshot(0, 2);
+        snap.version = 99;
+        assert!(st.restore(&snap).is_err());
     }
 
     #[test]

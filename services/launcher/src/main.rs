@@ -66,6 +66,12 @@ enum Cmd {
         name: String,
         #[arg(long)]
         run_dir: PathBuf,
+        #[arg(long, default_value_t = backdrive_rt::child::FIRST_GENERATION)]
+        generation: u32,
+        #[arg(long)]
+        shadow: bool,
+        #[arg(long = "set")]
+        sets: Vec<String>,
     },
 }
 
@@ -165,7 +171,7 @@ fn main() {
             print!("{}", r.render());
             0
         }
-        Cmd::Stage { name, run_dir } => {
+        Cmd::Stage { name, run_dir, generation, shadow, sets } => {
             let Some(id) = StageId::from_name(&name) else {
                 eprintln!("backdrive: unknown stage {name}");
                 std::process::exit(2);
@@ -178,7 +184,8 @@ fn main() {
                 StageId::ActuatorWriter => actuator_writer::run,
                 StageId::Recorder => recorder::run,
             };
-            backdrive_rt::child::start_stage(id, &run_dir, run)
+            let args = backdrive_rt::child::StageArgs { run_dir, generation, shadow, sets };
+            backdrive_rt::child::start_stage(id, &args, run)
         }
     };
     std::process::exit(code);

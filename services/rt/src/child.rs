@@ -5,6 +5,11 @@
 //! on stdin and stdout. The stage creates its ports, does its RT set-up, prints
 //! `BACKDRIVE READY <json>` on stdout, and waits for `start <T0 ns>` on stdin; everything it
 //! logs goes to stderr. On exit it writes `stats/<name>.json` and its `.hgrm` files.
+//!
+//! Command line of a stage (the `backdrive` binary and a standalone stage binary alike, so a
+//! hot-swap may start either): `<bin> stage <name> --run-dir DIR [--generation G] [--shadow]
+//! [--set KEY=VALUE]…`. A stage with a generation other than the run's first writes its
+//! stats as `stats/<name>.g<G>.json`.
 
 use crate::config::LaunchConfig;
 use crate::rtsetup::RtOutcome;
@@ -17,19 +22,113 @@ pub const READY: &str = "BACKDRIVE READY";
 pub const DONE: &str = "BACKDRIVE DONE";
 pub const FAIL: &str = "BACKDRIVE FAIL";
 
+/// The first generation of a run's estimator (a hot-swap or restart starts the next one).
+pub const FIRST_GENERATION: u32 = 1;
+
+/// A stage process's command-line arguments.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StageArgs {
+    pub run_dir: PathBuf,
+    pub generation: u32,
+    /// Started by a hot-swap: take over the active estimator's state, run in shadow.
+    pub shadow: bool,
+    /// `key=value` overrides of the run's `launch.toml` (estimator keys only).
+    pub sets: Vec<String>,
+}
+
+impl StageArgs {
+    /// Parses `--run-dir DIR [--generation G] [--shadow] [--set K=V]…` (other words ignored).
+    pub fn parse(args: &[String]) -> Result<StageArgs, String> {
+        let mut a =
+            StageArgs { run_dir: PathBuf::new(), generation: FIRST_GENERATION, shadow: false, sets: Vec::new() };
+        let mut it = args.iter();
+        let mut have_dir = false;
+        while let Some(w) = it.next() {
+            match w.as_str() {
+                "--run-dir" => {
+                    a.run_dir = PathBuf::from(it.next().ok_or("--run-dir needs a folder")?);
+                    have_dir = true;
+                }
+                "--generation" => {
+                    a.generation = it
+                        .next()
+                        .and_then(|g| g.parse().ok())
+                        .filter(|g| *g >= 1)
+                        .ok_or("--generation needs a number ≥ 1")?
+                }
+                "--shadow" => a.shadow = true,
+                "--set" => a.sets.push(it.next().ok_or("--set needs key=value")?.clone()),
+                _ => {}
+            }
+        }
+        if !have_dir {
+            return Err("--run-dir DIR is required".into());
+        }
+        Ok(a)
+    }
+
+    /// The arguments as given to a stage binary (after `stage <name>`).
+    pub fn to_args(&self) -> Vec<String> {
+        let mut v = vec!["--run-dir".into(), self.run_dir.display().to_string()];
+        v.extend(["--generation".into(), self.generation.to_string()]);
+        if self.shadow {
+            v.push("--shadow".into());
+        }
+        for s in &self.sets {
+            v.extend(["--set".into(), s.clone()]);
+        }
+        v
+    }
+}
+
 /// Everything a stage process knows about its run.
 pub struct RunContext {
     pub stage: StageId,
     pub run_dir: PathBuf,
     pub config: LaunchConfig,
     pub iceoryx2_toml: PathBuf,
+    /// The estimator generation this process publishes (1 for every other stage).
+    pub generation: u32,
+    /// Started by a hot-swap (see [`StageArgs::shadow`]).
+    pub shadow: bool,
 }
 
 impl RunContext {
     /// Reads the run folder written by the launcher.
     pub fn load(stage: StageId, run_dir: &Path) -> Result<RunContext, String> {
-        let config = LaunchConfig::load(&run_dir.join("launch.toml")).map_err(|e| e.to_string())?;
-        Ok(RunContext { stage, run_dir: run_dir.to_path_buf(), config, iceoryx2_toml: run_dir.join("iceoryx2.toml") })
+        Self::load_args(
+            stage,
+            &StageArgs { run_dir: run_dir.to_path_buf(), generation: FIRST_GENERATION, shadow: false, sets: vec![] },
+        )
+    }
+
+    /// Reads the run folder with the overrides of `args`.
+    pub fn load_args(stage: StageId, args: &StageArgs) -> Result<RunContext, String> {
+        let run_dir = &args.run_dir;
+        let path = run_dir.join("launch.toml");
+        let config = if args.sets.is_empty() {
+            LaunchConfig::load(&path).map_err(|e| e.to_string())?
+        } else {
+            let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+            crate::config::with_overrides(&text, &args.sets, &path.display().to_string()).map_err(|e| e.to_string())?
+        };
+        Ok(RunContext {
+            stage,
+            run_dir: run_dir.to_path_buf(),
+            config,
+            iceoryx2_toml: run_dir.join("iceoryx2.toml"),
+            generation: args.generation,
+            shadow: args.shadow,
+        })
+    }
+
+    /// `estimator` or `estimator.g3`: the name of this process's stats files.
+    pub fn stats_name(&self) -> String {
+        if self.generation == FIRST_GENERATION {
+            self.stage.name().to_string()
+        } else {
+            format!("{}.g{}", self.stage.name(), self.generation)
+        }
     }
 
     /// Tells the launcher this process is set up.
@@ -84,7 +183,7 @@ impl RunContext {
     pub fn write_stats(&self, stats: &StageStats, hgrm: &[(&str, &crate::histo::Histo)]) {
         let dir = self.run_dir.join("stats");
         let _ = std::fs::create_dir_all(&dir);
-        let name = self.stage.name();
+        let name = self.stats_name();
         if let Ok(s) = serde_json::to_string_pretty(stats) {
             let _ = std::fs::write(dir.join(format!("{name}.json")), s);
         }
@@ -98,13 +197,16 @@ impl RunContext {
 
 /// Process entry of a stage: installs the signal handlers, arranges to die with the launcher,
 /// loads the run folder, and runs `f`.
-pub fn start_stage(stage: StageId, run_dir: &Path, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
+pub fn start_stage(stage: StageId, args: &StageArgs, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
     crate::signals::install();
     crate::signals::die_with_parent();
-    let ctx = match RunContext::load(stage, run_dir) {
+    let ctx = match RunContext::load_args(stage, args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("{}: cannot load the run folder {}: {e}", stage.name(), run_dir.display());
+            eprintln!("{}: cannot load the run folder {}: {e}", stage.name(), args.run_dir.display());
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "{FAIL} {e}");
+            let _ = out.flush();
             std::process::exit(2);
         }
     };
@@ -113,11 +215,18 @@ pub fn start_stage(stage: StageId, run_dir: &Path, f: impl FnOnce(RunContext) ->
 
 /// `main` of a standalone stage binary: `<binary> --run-dir DIR`.
 pub fn main_of(stage: StageId, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
-    let args: Vec<String> = std::env::args().collect();
-    let dir = args.iter().position(|a| a == "--run-dir").and_then(|i| args.get(i + 1));
-    let Some(dir) = dir else {
-        eprintln!("usage: {} --run-dir DIR   (normally started by `backdrive launch`)", stage.name());
-        std::process::exit(2);
-    };
-    start_stage(stage, Path::new(dir), f)
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    match StageArgs::parse(&args) {
+        Ok(a) => start_stage(stage, &a, f),
+        Err(e) => {
+            eprintln!(
+                "{}: {e}\nusage: {} [stage {}] --run-dir DIR [--generation G] [--shadow] [--set KEY=VALUE]…   \
+                 (normally started by `backdrive launch`)",
+                stage.name(),
+                stage.name(),
+                stage.name()
+            );
+            std::process::exit(2);
+        }
+    }
 }

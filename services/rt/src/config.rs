@@ -476,6 +476,28 @@ pub struct EstimatorConfig {
     /// Channel disagreement that raises the flag (Nm): the absolute channel's accuracy.
     #[serde(default = "default_disagree")]
     pub disagreement_nm: f64,
+    /// Fault injection for testing the hot-swap's rollback (never set on a robot).
+    #[serde(default)]
+    pub inject_fault: InjectFault,
+    /// Cycles after the start (or after the snapshot, for a new generation) before the fault.
+    #[serde(default)]
+    pub inject_after_cycles: u64,
+}
+
+/// A fault an estimator process injects into itself (tests of the hot-swap).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InjectFault {
+    #[default]
+    None,
+    /// `abort()` (a crash).
+    Abort,
+    /// Publish NaN estimates.
+    Nan,
+    /// Stop publishing (a hang).
+    Silent,
+    /// Add 0.05 Nm to τ̂_f (a wrong estimator).
+    Offset,
 }
 
 fn default_l() -> f64 {
@@ -497,6 +519,8 @@ impl Default for EstimatorConfig {
             offset_map: None,
             max_correction_nm_per_s: default_corr_rate(),
             disagreement_nm: default_disagree(),
+            inject_fault: InjectFault::None,
+            inject_after_cycles: 0,
         }
     }
 }
@@ -625,6 +649,121 @@ impl Default for ActuatorConfig {
     }
 }
 
+/// What the launcher does when the active estimator dies unplanned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    /// Restart it (up to `max_restarts` times); the controller bridges the gap.
+    OnFailure,
+    /// Stop the pipeline.
+    Never,
+}
+
+/// Estimator hot-swap: make-before-break with a shadow trial, and restart after a loss.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SwapConfig {
+    /// Consecutive agreeing shadow cycles before the controller switches.
+    #[serde(default = "default_shadow_cycles")]
+    pub shadow_cycles: u32,
+    /// Agreement: |τ_m(new estimate) − τ_m(old estimate)| ≤ this (Nm), every shadow cycle.
+    #[serde(default = "default_swap_tol")]
+    pub tolerance_nm: f64,
+    /// Changed parameters: the new estimate has settled when that difference varies by at
+    /// most `tolerance_nm` over the shadow window and stays within this bound (Nm).
+    #[serde(default = "default_settled_tol")]
+    pub settled_bound_nm: f64,
+    /// Whole swap (start, snapshot, shadow, switch) must finish within this (s), else rollback.
+    #[serde(default = "default_swap_timeout")]
+    pub timeout_s: f64,
+    /// Scheduled swaps, seconds after the start (simulated seconds on the simulated clock).
+    #[serde(default)]
+    pub swap_at_s: Vec<f64>,
+    /// `key = value` overrides for the scheduled swaps' new estimator (estimator keys only).
+    #[serde(default)]
+    pub set: Vec<String>,
+    /// Unplanned loss of the active estimator.
+    #[serde(default = "default_restart")]
+    pub restart: RestartPolicy,
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+}
+
+fn default_shadow_cycles() -> u32 {
+    200
+}
+fn default_swap_tol() -> f64 {
+    1e-3
+}
+fn default_settled_tol() -> f64 {
+    1e-2
+}
+fn default_swap_timeout() -> f64 {
+    5.0
+}
+fn default_restart() -> RestartPolicy {
+    RestartPolicy::OnFailure
+}
+fn default_max_restarts() -> u32 {
+    3
+}
+
+impl Default for SwapConfig {
+    fn default() -> Self {
+        SwapConfig {
+            shadow_cycles: default_shadow_cycles(),
+            tolerance_nm: default_swap_tol(),
+            settled_bound_nm: default_settled_tol(),
+            timeout_s: default_swap_timeout(),
+            swap_at_s: Vec::new(),
+            set: Vec::new(),
+            restart: default_restart(),
+            max_restarts: default_max_restarts(),
+        }
+    }
+}
+
+/// The keys a hot-swap may change (`--set`): the estimator's own.
+pub fn swappable_key(key: &str) -> bool {
+    key.starts_with("estimator.") || key.starts_with("stages.estimator.")
+}
+
+/// Applies `key = value` overrides to a `launch.toml` text and validates the result. A value
+/// that is not TOML is taken as a string. Only [`swappable_key`]s are accepted.
+pub fn with_overrides(text: &str, sets: &[String], file: &str) -> Result<LaunchConfig, ConfigError> {
+    let mut doc: toml_edit::DocumentMut = text.parse().map_err(|e: toml_edit::TomlError| ConfigError {
+        file: file.into(),
+        line: None,
+        key: "(document)".into(),
+        message: e.to_string(),
+    })?;
+    for set in sets {
+        let bad =
+            |key: &str, message: String| ConfigError { file: "--set".into(), line: None, key: key.into(), message };
+        let Some((key, value)) = set.split_once('=') else {
+            return Err(bad(set, "expected key=value".into()));
+        };
+        let (key, value) = (key.trim(), value.trim());
+        if !swappable_key(key) {
+            return Err(bad(key, "a swap may change only estimator.* and stages.estimator.* keys".into()));
+        }
+        let v: toml_edit::Value = value.parse().unwrap_or_else(|_| toml_edit::Value::from(value));
+        let parts: Vec<&str> = key.split('.').collect();
+        let mut table = doc.as_table_mut();
+        for p in &parts[..parts.len() - 1] {
+            let item = table.entry(p).or_insert_with(|| {
+                let mut t = toml_edit::Table::new();
+                t.set_implicit(true);
+                toml_edit::Item::Table(t)
+            });
+            table = item.as_table_mut().ok_or_else(|| bad(key, format!("`{p}` is not a table")))?;
+        }
+        table.insert(parts[parts.len() - 1], toml_edit::Item::Value(v));
+    }
+    let out = doc.to_string();
+    LaunchConfig::parse(&out, &format!("{file} with --set {}", sets.join(" ")))
+}
+
 /// The whole `launch.toml`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -647,6 +786,8 @@ pub struct LaunchConfig {
     pub actuator: ActuatorConfig,
     #[serde(default)]
     pub joint_b: JointBConfig,
+    #[serde(default)]
+    pub swap: SwapConfig,
 }
 
 /// Paper 001 compensation conditions (IV.C).
@@ -1038,6 +1179,39 @@ impl LaunchConfig {
         if !(self.actuator.tau_m_max_nm.is_finite() && self.actuator.tau_m_max_nm > 0.0) {
             bad("actuator.tau_m_max_nm", format!("{} must be positive", self.actuator.tau_m_max_nm));
         }
+        let sw = &self.swap;
+        if !(1..=1_000_000).contains(&sw.shadow_cycles) {
+            bad("swap.shadow_cycles", format!("{} is out of range (1..=1000000)", sw.shadow_cycles));
+        }
+        for (key, x) in [("swap.tolerance_nm", sw.tolerance_nm), ("swap.settled_bound_nm", sw.settled_bound_nm)] {
+            if !(x.is_finite() && x > 0.0) {
+                bad(key, format!("{x} must be positive"));
+            }
+        }
+        let shadow_s = sw.shadow_cycles as f64 * ts;
+        if !(sw.timeout_s.is_finite() && sw.timeout_s > shadow_s && sw.timeout_s <= 600.0) {
+            bad(
+                "swap.timeout_s",
+                format!("{} must exceed the shadow window ({shadow_s} s) and be ≤ 600 s", sw.timeout_s),
+            );
+        }
+        let mut prev = 0.0;
+        for t in &sw.swap_at_s {
+            if !(t.is_finite() && *t > prev && *t < p.duration_s) {
+                bad(
+                    "swap.swap_at_s",
+                    format!("{t} must be increasing, after 0 and before the end of the run ({} s)", p.duration_s),
+                );
+                break;
+            }
+            prev = *t;
+        }
+        for set in &sw.set {
+            match set.split_once('=') {
+                Some((k, _)) if swappable_key(k.trim()) => {}
+                _ => bad("swap.set", format!("`{set}`: expected `estimator.<key> = <value>`")),
+            }
+        }
         v
     }
 
@@ -1108,6 +1282,33 @@ mod tests {
     fn phases_must_follow_the_pipeline() {
         let e = err("[stages.estimator]\nphase_us = 100\n[stages.controller]\nphase_us = 50\n");
         assert_eq!(e.key, "stages.controller.phase_us", "{e}");
+        assert_eq!(e.line, Some(4));
+    }
+
+    #[test]
+    fn swap_overrides_change_estimator_keys_only() {
+        let c = with_overrides(
+            "[estimator]\nobserver_gain_per_s = 30.0\n",
+            &["estimator.observer_gain_per_s=60".into()],
+            "x",
+        )
+        .unwrap();
+        assert_eq!(c.estimator.observer_gain_per_s, 60.0);
+        let c = with_overrides("", &["estimator.inject_fault = abort".into()], "x").unwrap();
+        assert_eq!(c.estimator.inject_fault, InjectFault::Abort);
+        let e = with_overrides("", &["pipeline.period_us=250".into()], "x").unwrap_err();
+        assert_eq!(e.key, "pipeline.period_us");
+        assert!(e.message.contains("only estimator"), "{e}");
+        let e = with_overrides("", &["estimator.observer_gain_per_s=9000".into()], "x").unwrap_err();
+        assert_eq!(e.key, "estimator.observer_gain_per_s", "{e}");
+        let e = with_overrides("", &["estimator.bogus=1".into()], "x").unwrap_err();
+        assert_eq!(e.key, "estimator.bogus", "{e}");
+    }
+
+    #[test]
+    fn scheduled_swaps_must_fall_inside_the_run() {
+        let e = err("[pipeline]\nduration_s = 2.0\n[swap]\nswap_at_s = [1.0, 3.0]\n");
+        assert_eq!(e.key, "swap.swap_at_s");
         assert_eq!(e.line, Some(4));
     }
 

@@ -5,7 +5,10 @@
 //! `loan_uninit → write_payload → send` (one TLSF allocation inside iceoryx2) plus `notify()`,
 //! and a receive drains the queue keeping the newest sample (allocation-free).
 
-use backdrive_types::{Command, CycleHeader, Estimate, PlantTruth, SensorRegisters};
+use backdrive_types::{
+    Command, CycleHeader, Estimate, EstimatorSnapshot, PlantTruth, SensorRegisters, SnapshotRequest, SwapControl,
+    SwapStatus,
+};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -30,7 +33,16 @@ macro_rules! impl_sample {
         }
     )*};
 }
-impl_sample!(SensorRegisters, Estimate, Command, PlantTruth);
+impl_sample!(
+    SensorRegisters,
+    Estimate,
+    Command,
+    PlantTruth,
+    SnapshotRequest,
+    EstimatorSnapshot,
+    SwapControl,
+    SwapStatus
+);
 
 /// A failure to set up IPC, with the topic and a message for the operator.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -299,6 +311,15 @@ impl<T: Sample> Sub<T> {
         best
     }
 
+    /// Drains the queue, handing every sample to `f` in arrival order (allocation-free). For
+    /// consumers that arbitrate between publishers (generations) themselves.
+    #[inline]
+    pub fn drain_each(&self, mut f: impl FnMut(&T)) {
+        while let Ok(Some(s)) = self.subscriber.receive() {
+            f(s.payload());
+        }
+    }
+
     /// Takes the oldest queued sample (lossless consumers).
     #[inline]
     pub fn next(&self) -> Option<T> {
@@ -354,6 +375,69 @@ impl<T: Sample> Sub<T> {
     /// Whether a sample is waiting.
     pub fn has_samples(&self) -> bool {
         self.subscriber.has_samples().unwrap_or(false)
+    }
+}
+
+/// Writer side of a one-entry blackboard (key 0): a status others poll. `update` is
+/// allocation-free.
+pub struct StatusWriter<T: Sample> {
+    _factory: iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u32>,
+    _writer: iceoryx2::port::writer::Writer<ipc::Service, u32>,
+    entry: iceoryx2::port::writer::EntryHandleMut<ipc::Service, u32, T>,
+}
+
+impl<T: Sample> StatusWriter<T> {
+    #[inline]
+    pub fn update(&self, value: T) {
+        self.entry.update_with_copy(value);
+    }
+}
+
+/// Reader side of a [`StatusWriter`].
+pub struct StatusReader<T: Sample> {
+    _factory: iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u32>,
+    _reader: iceoryx2::port::reader::Reader<ipc::Service, u32>,
+    entry: iceoryx2::port::reader::EntryHandle<ipc::Service, u32, T>,
+}
+
+impl<T: Sample> StatusReader<T> {
+    pub fn get(&self) -> T {
+        *self.entry.get()
+    }
+}
+
+impl Ipc {
+    /// Creates the blackboard `name` with one entry (key 0) and its writer.
+    pub fn status_writer<T: Sample>(&self, name: &str, initial: T) -> Result<StatusWriter<T>, IpcError> {
+        let sn: ServiceName = name.try_into().map_err(|e| ipc_err(name, e))?;
+        let factory = self
+            .node
+            .service_builder(&sn)
+            .blackboard_creator::<u32>()
+            .max_readers(4)
+            .max_nodes(4)
+            .add::<T>(0, initial)
+            .create()
+            .map_err(|e| ipc_err(format!("blackboard {name}"), e))?;
+        let writer = factory.writer_builder().create().map_err(|e| ipc_err(format!("writer {name}"), e))?;
+        let entry = writer.entry::<T>(&0).map_err(|e| ipc_err(format!("entry {name}"), e))?;
+        Ok(StatusWriter { _factory: factory, _writer: writer, entry })
+    }
+
+    /// Opens the blackboard `name` created by a [`StatusWriter`].
+    pub fn status_reader<T: Sample>(&self, name: &str) -> Result<StatusReader<T>, IpcError> {
+        let sn: ServiceName = name.try_into().map_err(|e| ipc_err(name, e))?;
+        let factory = self
+            .node
+            .service_builder(&sn)
+            .blackboard_opener::<u32>()
+            .max_readers(4)
+            .max_nodes(4)
+            .open()
+            .map_err(|e| ipc_err(format!("blackboard {name}"), e))?;
+        let reader = factory.reader_builder().create().map_err(|e| ipc_err(format!("reader {name}"), e))?;
+        let entry = reader.entry::<T>(&0).map_err(|e| ipc_err(format!("entry {name}"), e))?;
+        Ok(StatusReader { _factory: factory, _reader: reader, entry })
     }
 }
 

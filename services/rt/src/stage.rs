@@ -51,6 +51,26 @@ pub trait Stage {
     fn extra_stats(&self) -> serde_json::Value {
         serde_json::Value::Null
     }
+
+    /// Creates the stage's own extra ports (hot-swap channels) before the readiness handshake.
+    fn attach(&mut self, _ipc: &Ipc, _ctx: &RunContext) -> Result<(), String> {
+        Ok(())
+    }
+
+    /// Connects the extra ports to peers that appeared (start-up only).
+    fn update_connections(&self) {}
+
+    /// The input for cycle `k` (time trigger) or the next input to process (event trigger,
+    /// `k = None`): by default the newest queued sample. A stage that arbitrates between
+    /// producers (the controller, between estimator generations) drains the queue itself.
+    fn take_input(&mut self, sub: &Sub<Self::In>, _k: Option<u64>) -> Option<Self::In> {
+        sub.latest()
+    }
+
+    /// Whether this cycle's output is published (false: a deliberately silent stage).
+    fn publish_output(&self) -> bool {
+        true
+    }
 }
 
 /// Allocation and heap accounting around the loop.
@@ -179,6 +199,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let trigger = cfg.trigger_of(S::ID);
     let mut timing = StageTiming::new(period_ns);
     let mut e2e = Histo::new();
+    stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e));
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
@@ -190,6 +211,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         if let Some(a) = &applied {
             a.update_connections();
         }
+        stage.update_connections();
     };
     connect();
     if trigger == Trigger::Time {
@@ -201,7 +223,8 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
 
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;
-    let mut k: u64 = 0;
+    // A process started into a running pipeline (hot-swap, restart) joins at the next release.
+    let mut k: u64 = if now_ns() > t0_ns { sched.next_cycle_after(now_ns()) } else { 0 };
     let mut last_k: Option<u64> = None;
     while !signals::stop_requested() {
         // Wait for the release (time) or the upstream sample (event).
@@ -211,10 +234,10 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
                 if sleep_until_ns(rel) == crate::clock::Sleep::Interrupted {
                     continue;
                 }
-                (rel, sub.latest())
+                (rel, stage.take_input(&sub, Some(k)))
             }
             Trigger::Event => {
-                let Some(s) = sub.latest() else {
+                let Some(s) = stage.take_input(&sub, None) else {
                     sub.wait(SUPERVISION_TIMEOUT);
                     continue;
                 };
@@ -265,7 +288,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         if S::ID == StageId::ActuatorWriter && fresh && sensor_stamp != 0 {
             e2e.record(done_ns.saturating_sub(h.stamps_ns[StageId::SensorReader as usize]));
         }
-        publ.publish(&out);
+        if stage.publish_output() {
+            publ.publish(&out);
+        }
         timing.on_done(release_ns, wake_ns, done_ns);
         meter.cycle_end();
         last_k = Some(k);
@@ -290,7 +315,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     }
     let sc = cfg.stages.get(S::ID);
     let stats = StageStats {
-        stage: name.to_string(),
+        stage: ctx.stats_name(),
         pid: std::process::id(),
         core: sc.core,
         priority: sc.priority,
