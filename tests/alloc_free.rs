@@ -22,11 +22,18 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     let mut sup = plant::process::CommandSupervisor::new(cfg.plant.watchdog_cycles);
     let mut sensor = sensor_reader::SensorReader::new(cfg.sensor.clone());
     let mut est = estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, 1);
-    let mut ctl = controller::ControllerStage::new(
-        controller::PaperController::new(controller::params_from_config(&cfg).unwrap()),
-        &cfg.controller,
-        period_s,
+    let mut ctl = controller::Arbitrated::new(
+        controller::ControllerStage::new(
+            controller::PaperController::new(controller::params_from_config(&cfg).unwrap()),
+            &cfg.controller,
+            period_s,
+        ),
+        controller::arbiter::ArbiterParams { shadow_cycles: 50, tolerance: 1e-3, settled_bound: 1e-2 },
     );
+    // A hot-swap candidate: a second estimator generation restored from the first's snapshot.
+    let mut est2 = estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, 2);
+    let mut next_gen = 2u32;
+    let mut seq = 0u64;
     let mut act = actuator_writer::ActuatorWriter::new(cfg.actuator.clone());
     let mut timing = StageTiming::new(cfg.period_ns());
     let mut c = Counters::default();
@@ -39,8 +46,35 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
             plant.advance(k, u);
             let regs = plant.registers(k + 1, (k + 1) * 500_000);
             let s = sensor.cycle(k + 1, Some(&regs), true, &mut c);
-            let e = est.cycle(k + 1, Some(&s), true, &mut c);
-            let mut k_cmd = ctl.cycle(k + 1, Some(&e), true, &mut c);
+            let mut e = est.cycle(k + 1, Some(&s), true, &mut c);
+            e.header.cycle = k + 1;
+            // Every 1000 cycles a swap: snapshot → restore → shadow → switch (50 cycles), all
+            // through the same code as the processes, minus the IPC.
+            if k % 1000 == 100 {
+                est2 = estimator::EstimatorStage::new(
+                    estimator::JointAEstimator::from_config(&cfg).unwrap_or_else(|_| unreachable!()),
+                    period_s,
+                    next_gen,
+                );
+                let _ = est2.restore(&est.snapshot(k + 1, next_gen));
+                seq += 1;
+                let mut m = backdrive_types::SwapControl { candidate_generation: next_gen, ..Default::default() };
+                m.header.cycle = seq;
+                ctl.arbiter.apply_control(&m);
+            }
+            ctl.arbiter.offer(&e);
+            if k % 1000 > 100 {
+                let mut e2 = est2.cycle(k + 1, Some(&s), true, &mut c);
+                e2.header.cycle = k + 1;
+                ctl.arbiter.offer(&e2);
+                est2.on_applied_command(&cmd);
+            }
+            let input = ctl.arbiter.select(Some(k + 1));
+            let mut k_cmd = ctl.cycle(k + 1, input.as_ref(), true, &mut c);
+            if k_cmd.header.flags & flags::SWITCHED != 0 {
+                std::mem::swap(&mut est, &mut est2);
+                next_gen += 1;
+            }
             k_cmd.header.cycle = k + 1;
             cmd = act.cycle(k + 1, Some(&k_cmd), true, &mut c);
             cmd.header.cycle = k + 1;
@@ -61,6 +95,7 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     run(100, 10_100);
     let after = thread_allocations();
     assert_eq!(after - before, 0, "allocations in 10 000 cycles of stage code");
+    assert!(ctl.arbiter.status().switches >= 9, "the swaps happened: {:?}", ctl.arbiter.status());
     // and the joint really moved: the loop was not optimised into nothing
     assert!(cmd.header.cycle == 10_100);
 }

@@ -7,8 +7,7 @@
 use crate::servo_2dof::{Servo2Dof, ServoParams};
 use backdrive_rt::config::{Condition, LaunchConfig};
 use backdrive_rt::histo::Counters;
-use backdrive_rt::stage::Stage;
-use backdrive_types::{flags, topic, Command, Estimate, StageId};
+use backdrive_types::{flags, Command, Estimate};
 
 /// Servo parameters from `[joint_b]`.
 pub fn servo_params(cfg: &LaunchConfig) -> ServoParams {
@@ -88,6 +87,7 @@ impl DutySweep {
     }
 }
 
+#[derive(Clone)]
 pub struct ServoStage {
     sweep: Option<DutySweep>,
     servo: Servo2Dof,
@@ -162,16 +162,9 @@ impl ServoStage {
     }
 }
 
-impl Stage for ServoStage {
-    type In = Estimate;
-    type Out = Command;
-    const ID: StageId = StageId::Controller;
-    const UPSTREAM: StageId = StageId::Estimator;
-    const IN_TOPIC: &'static str = topic::ESTIMATE;
-    const OUT_TOPIC: &'static str = topic::COMMAND;
-
-    fn cycle(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
-        self.step(k, input, fresh, c)
+impl crate::ControlStep for ServoStage {
+    fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
+        ServoStage::step(self, k, input, fresh, c)
     }
 }
 

@@ -11,6 +11,7 @@
 //! cycles, then the output drops to a safe zero (`SAFE_OUTPUT`). Until the Torque Encoder
 //! fusion has found its zero (`TORQUE_NOT_READY`), the torque feedback term is left out.
 
+pub mod arbiter;
 pub mod joint_b;
 pub mod servo_2dof;
 pub mod torque_control;
@@ -166,6 +167,7 @@ impl HoldThenSafe {
 }
 
 /// [`TorqueController`] as the controller stage's law.
+#[derive(Clone)]
 pub struct PaperController {
     pub law: TorqueController,
     /// The same law without torque feedback, while the Torque Encoder is not ready.
@@ -192,6 +194,7 @@ impl JointController for PaperController {
 
 /// The controller stage: reference, saturation and the hold-then-safe fallback around a
 /// [`JointController`].
+#[derive(Clone)]
 pub struct ControllerStage<C: JointController> {
     pub law: C,
     reference: ReferenceGen,
@@ -240,7 +243,84 @@ impl<C: JointController> ControllerStage<C> {
     }
 }
 
-impl<C: JointController> Stage for ControllerStage<C> {
+/// One cycle of a controller law with its fallback: what [`Arbitrated`] runs, once on the
+/// active estimate and, during a trial, once more on a copy for the candidate's.
+pub trait ControlStep: Clone {
+    fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command;
+}
+
+impl<C: JointController + Clone> ControlStep for ControllerStage<C> {
+    fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
+        ControllerStage::step(self, k, input, fresh, c)
+    }
+}
+
+/// The command's output quantity: τ_m (Nm) for a torque-driven joint, the voltage e (V) for a
+/// voltage-driven one (the other is 0).
+pub fn command_output(cmd: &Command) -> f64 {
+    cmd.tau_m_nm + cmd.e_v
+}
+
+/// Whether a command was computed from a good estimate (not a fallback, safe or NaN output).
+fn computed(cmd: &Command) -> bool {
+    cmd.header.flags & (flags::FALLBACK | flags::SAFE_OUTPUT | flags::ANY_FAULT) == 0 && cmd.header.is_valid()
+}
+
+/// The ports of the arbitration: control from the launcher, status to it.
+struct ArbiterPorts {
+    control: backdrive_rt::ipc::Sub<backdrive_types::SwapControl>,
+    status: backdrive_rt::ipc::StatusWriter<backdrive_types::SwapStatus>,
+}
+
+/// The controller stage: a [`ControlStep`] behind the estimator-generation arbitration of
+/// [`arbiter`] (hot-swap: shadow trial, switch at a cycle boundary, adoption after a loss).
+pub struct Arbitrated<S: ControlStep> {
+    pub inner: S,
+    pub arbiter: arbiter::GenerationArbiter,
+    ports: Option<ArbiterPorts>,
+}
+
+impl<S: ControlStep> Arbitrated<S> {
+    pub fn new(inner: S, p: arbiter::ArbiterParams) -> Self {
+        Arbitrated {
+            inner,
+            arbiter: arbiter::GenerationArbiter::new(p, backdrive_rt::child::FIRST_GENERATION),
+            ports: None,
+        }
+    }
+
+    /// Cycle k from the active generation's `input`, with the trial of a candidate.
+    pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
+        let active_ok = fresh && input.is_some_and(|e| e.header.is_valid());
+        let candidate = if active_ok { self.arbiter.candidate_for(k) } else { None };
+        let cmd = match candidate {
+            Some(ce) => {
+                let mut probe = self.inner.clone();
+                let cmd_c = probe.step(k, Some(&ce), true, &mut Counters::default());
+                let cmd_a = self.inner.step(k, input, fresh, c);
+                let finite =
+                    [ce.theta_m_rad, ce.omega_m_rad_s, ce.tau_t_nm, ce.tau_f_hat_nm].iter().all(|x| x.is_finite())
+                        && ce.diag.iter().all(|x| x.is_finite());
+                let u_c = (ce.header.is_valid() && finite && computed(&cmd_c)).then(|| command_output(&cmd_c));
+                match self.arbiter.judge(command_output(&cmd_a), u_c) {
+                    arbiter::Trial::Switch => {
+                        self.inner = probe;
+                        self.arbiter.switch(k, &ce);
+                        let mut cmd = cmd_c;
+                        cmd.header.flags |= flags::SWITCHED;
+                        cmd
+                    }
+                    _ => cmd_a,
+                }
+            }
+            None => self.inner.step(k, input, fresh, c),
+        };
+        self.arbiter.end_cycle(k, fresh, computed(&cmd).then(|| command_output(&cmd)));
+        cmd
+    }
+}
+
+impl<S: ControlStep> Stage for Arbitrated<S> {
     type In = Estimate;
     type Out = Command;
     const ID: StageId = StageId::Controller;
@@ -249,7 +329,53 @@ impl<C: JointController> Stage for ControllerStage<C> {
     const OUT_TOPIC: &'static str = topic::COMMAND;
 
     fn cycle(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
-        self.step(k, input, fresh, c)
+        let cmd = self.step(k, input, fresh, c);
+        if let Some(p) = &self.ports {
+            p.status.update(*self.arbiter.status());
+        }
+        cmd
+    }
+
+    fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<Estimate>, k: Option<u64>) -> Option<Estimate> {
+        if let Some(p) = &self.ports {
+            let mut newest: Option<backdrive_types::SwapControl> = None;
+            p.control.drain_each(|m| {
+                if newest.is_none_or(|n| m.header.cycle > n.header.cycle) {
+                    newest = Some(*m);
+                }
+            });
+            if let Some(m) = newest {
+                self.arbiter.apply_control(&m);
+            }
+        }
+        let arb = &mut self.arbiter;
+        sub.drain_each(|e| arb.offer(e));
+        arb.select(k)
+    }
+
+    fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
+        use backdrive_rt::ipc::Qos;
+        let control = ipc.subscriber(topic::SWAP_CONTROL, Qos::Control).map_err(|e| e.to_string())?;
+        let status = ipc.status_writer(topic::SWAP_STATUS, *self.arbiter.status()).map_err(|e| e.to_string())?;
+        self.ports = Some(ArbiterPorts { control, status });
+        Ok(())
+    }
+
+    fn update_connections(&self) {
+        if let Some(p) = &self.ports {
+            p.control.update_connections();
+        }
+    }
+
+    fn extra_stats(&self) -> serde_json::Value {
+        let s = self.arbiter.status();
+        serde_json::json!({
+            "active_generation": self.arbiter.active_generation(),
+            "switches": s.switches,
+            "adoptions": s.adoptions,
+            "cycles_without_fresh_estimate": s.cycles_without_fresh_estimate,
+            "p999_abs_dtau_nm": s.p999_abs_dtau_nm,
+        })
     }
 }
 
@@ -257,12 +383,14 @@ impl<C: JointController> Stage for ControllerStage<C> {
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
         eprintln!("controller: paper 001 2-DOF servo, {}", joint_b::servo_params(&ctx.config).describe());
-        let stage = joint_b::ServoStage::new(&ctx.config);
+        let stage =
+            Arbitrated::new(joint_b::ServoStage::new(&ctx.config), arbiter::ArbiterParams::from_config(&ctx.config));
         return backdrive_rt::stage::run(ctx, stage);
     }
     let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
     let c = &ctx.config.controller;
     let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);
+    let stage = Arbitrated::new(stage, arbiter::ArbiterParams::from_config(&ctx.config));
     backdrive_rt::stage::run(ctx, stage)
 }
 
