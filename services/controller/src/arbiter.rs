@@ -186,6 +186,16 @@ impl GenerationArbiter {
         out
     }
 
+    /// Whether a trial waits for the candidate's sample of cycle `k` (any, even one still
+    /// awaiting the snapshot): the simulated clock keeps a candidate in lock-step once it has
+    /// published its first sample (before that it needs the pipeline to go on: its first input
+    /// reaches it with the next sensor sample).
+    pub fn candidate_missing(&self, k: u64) -> bool {
+        self.candidate_gen != 0
+            && self.candidate.iter().any(|c| c.is_some())
+            && self.candidate[(k % CANDIDATE_SLOTS as u64) as usize].is_none_or(|c| c.header.cycle != k)
+    }
+
     /// The candidate's valid-or-not estimate of cycle `k`, once it has the active one's state.
     pub fn candidate_for(&self, k: u64) -> Option<Estimate> {
         if self.candidate_gen == 0 {

@@ -278,7 +278,13 @@ pub struct Arbitrated<S: ControlStep> {
     pub inner: S,
     pub arbiter: arbiter::GenerationArbiter,
     ports: Option<ArbiterPorts>,
+    /// Simulated clock: a candidate on trial is part of the lock-step (see `take_input`).
+    sim: bool,
 }
+
+/// Longest wait (wall clock) for a candidate's sample on the simulated clock before the cycle
+/// goes on without it (the launcher rolls a silent candidate back).
+const SIM_CANDIDATE_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 impl<S: ControlStep> Arbitrated<S> {
     pub fn new(inner: S, p: arbiter::ArbiterParams) -> Self {
@@ -286,6 +292,27 @@ impl<S: ControlStep> Arbitrated<S> {
             inner,
             arbiter: arbiter::GenerationArbiter::new(p, backdrive_rt::child::FIRST_GENERATION),
             ports: None,
+            sim: false,
+        }
+    }
+
+    /// On the simulated clock, wait for a candidate's sample of each cycle.
+    pub fn simulated_clock(mut self, sim: bool) -> Self {
+        self.sim = sim;
+        self
+    }
+
+    fn poll_control(&mut self) {
+        if let Some(p) = &self.ports {
+            let mut newest: Option<backdrive_types::SwapControl> = None;
+            p.control.drain_each(|m| {
+                if newest.is_none_or(|n| m.header.cycle > n.header.cycle) {
+                    newest = Some(*m);
+                }
+            });
+            if let Some(m) = newest {
+                self.arbiter.apply_control(&m);
+            }
         }
     }
 
@@ -337,20 +364,19 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
     }
 
     fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<Estimate>, k: Option<u64>) -> Option<Estimate> {
-        if let Some(p) = &self.ports {
-            let mut newest: Option<backdrive_types::SwapControl> = None;
-            p.control.drain_each(|m| {
-                if newest.is_none_or(|n| m.header.cycle > n.header.cycle) {
-                    newest = Some(*m);
-                }
-            });
-            if let Some(m) = newest {
-                self.arbiter.apply_control(&m);
+        self.poll_control();
+        sub.drain_each(|e| self.arbiter.offer(e));
+        let input = self.arbiter.select(k);
+        if let (true, None, Some(a)) = (self.sim, k, input) {
+            // Simulated clock only (never in real time): the cycle waits for the candidate.
+            let deadline = std::time::Instant::now() + SIM_CANDIDATE_WAIT;
+            while self.arbiter.candidate_missing(a.header.cycle) && std::time::Instant::now() < deadline {
+                std::thread::sleep(std::time::Duration::from_micros(20));
+                self.poll_control();
+                sub.drain_each(|e| self.arbiter.offer(e));
             }
         }
-        let arb = &mut self.arbiter;
-        sub.drain_each(|e| arb.offer(e));
-        arb.select(k)
+        input
     }
 
     fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
@@ -383,14 +409,17 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
         eprintln!("controller: paper 001 2-DOF servo, {}", joint_b::servo_params(&ctx.config).describe());
+        let sim = ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim;
         let stage =
-            Arbitrated::new(joint_b::ServoStage::new(&ctx.config), arbiter::ArbiterParams::from_config(&ctx.config));
+            Arbitrated::new(joint_b::ServoStage::new(&ctx.config), arbiter::ArbiterParams::from_config(&ctx.config))
+                .simulated_clock(sim);
         return backdrive_rt::stage::run(ctx, stage);
     }
     let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
     let c = &ctx.config.controller;
     let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);
-    let stage = Arbitrated::new(stage, arbiter::ArbiterParams::from_config(&ctx.config));
+    let sim = ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim;
+    let stage = Arbitrated::new(stage, arbiter::ArbiterParams::from_config(&ctx.config)).simulated_clock(sim);
     backdrive_rt::stage::run(ctx, stage)
 }
 

@@ -50,6 +50,62 @@ pub trait JointEstimator {
     }
 }
 
+/// The last commands applied by the actuator, by cycle: the estimator of input cycle k needs
+/// u(k−1) and u(k−2) whatever order and moment they arrived in (a lagging or shadow estimator
+/// must see the same ones as the active estimator did).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AppliedHistory {
+    entries: [(u64, f64); APPLIED_SLOTS],
+    len: usize,
+}
+
+const APPLIED_SLOTS: usize = 4;
+
+impl AppliedHistory {
+    /// Records the command applied in `cycle` (a non-finite value counts as 0, as the
+    /// actuator writes it). A cycle already held keeps its first value.
+    pub fn push(&mut self, cycle: u64, value: f64) {
+        let v = if value.is_finite() { value } else { 0.0 };
+        if self.entries[..self.len].iter().any(|e| e.0 == cycle) {
+            return;
+        }
+        if self.len < APPLIED_SLOTS {
+            self.entries[self.len] = (cycle, v);
+            self.len += 1;
+        } else {
+            // replace the oldest, if this one is newer
+            let (i, oldest) =
+                self.entries.iter().enumerate().min_by_key(|(_, e)| e.0).map(|(i, e)| (i, *e)).unwrap_or((0, (0, 0.0)));
+            if cycle > oldest.0 {
+                self.entries[i] = (cycle, v);
+            }
+        }
+    }
+
+    /// The command in effect for `cycle`: the newest recorded at or before it (ZOH), 0 if none.
+    pub fn at(&self, cycle: u64) -> f64 {
+        self.entries[..self.len].iter().filter(|e| e.0 <= cycle).max_by_key(|e| e.0).map_or(0.0, |e| e.1)
+    }
+
+    fn snapshot(&self, s: &mut [f64]) {
+        for i in 0..APPLIED_SLOTS {
+            let (c, v) = if i < self.len { self.entries[i] } else { (u64::MAX, 0.0) };
+            s[2 * i] = if c == u64::MAX { -1.0 } else { c as f64 };
+            s[2 * i + 1] = v;
+        }
+    }
+
+    /// Adds a snapshot's entries to the ones this estimator received itself (a command that
+    /// arrived after the snapshot was taken must not be lost).
+    fn merge_snapshot(&mut self, s: &[f64]) {
+        for i in 0..APPLIED_SLOTS {
+            if s[2 * i] >= 0.0 && s[2 * i].is_finite() {
+                self.push(s[2 * i] as u64, s[2 * i + 1]);
+            }
+        }
+    }
+}
+
 /// `Option<u64>` in two snapshot slots (present flag, value).
 fn put_opt(s: &mut [f64], i: usize, v: Option<f64>) {
     s[i] = if v.is_some() { 1.0 } else { 0.0 };
@@ -94,9 +150,8 @@ pub struct JointAEstimator {
     pub observer: Option<FrictionObserver>,
     /// Fraction of a period before a new command takes effect (the actuation phase / P).
     delay_fraction: f64,
-    /// Applied commands u(k−1) and u(k−2), with the cycle of u(k−1).
-    applied: (f64, f64),
-    applied_cycle: Option<u64>,
+    /// Applied commands by cycle.
+    applied: AppliedHistory,
 }
 
 impl JointAEstimator {
@@ -136,14 +191,18 @@ impl JointAEstimator {
             fusion,
             observer,
             delay_fraction,
-            applied: (0.0, 0.0),
-            applied_cycle: None,
+            applied: AppliedHistory::default(),
         })
     }
 
     /// Mean motor torque over the last period: u(k−2) until the actuation delay, then u(k−1).
-    pub fn applied_torque_nm(&self) -> f64 {
-        self.delay_fraction * self.applied.1 + (1.0 - self.delay_fraction) * self.applied.0
+    /// (for the input of cycle `k`: u(k−2) and u(k−1)).
+    pub fn applied_torque_nm(&self, k: u64) -> f64 {
+        let (u1, u2) = (self.applied.at(k.wrapping_sub(1)), self.applied.at(k.wrapping_sub(2)));
+        if k < 2 {
+            return if k == 1 { (1.0 - self.delay_fraction) * u1 } else { 0.0 };
+        }
+        self.delay_fraction * u2 + (1.0 - self.delay_fraction) * u1
     }
 }
 
@@ -151,7 +210,7 @@ impl JointEstimator for JointAEstimator {
     const SNAPSHOT_KIND: u32 = 1;
 
     /// Slots: 0–1 θ_{k−1}; 2–9 fusion, 10 fusion present; 11–14 observer, 15 observer present,
-    /// 16 its gain L; 17–18 applied u(k−1), u(k−2); 19–20 their cycle.
+    /// 16 its gain L; 17–24 applied commands by cycle.
     fn snapshot(&self, s: &mut [f64; SNAPSHOT_SLOTS]) -> u32 {
         put_opt(s, 0, self.diff.last_theta_m_rad);
         if let Some(f) = &self.fusion {
@@ -163,13 +222,12 @@ impl JointEstimator for JointAEstimator {
             s[15] = 1.0;
             s[16] = o.gain_per_s();
         }
-        (s[17], s[18]) = self.applied;
-        put_opt(s, 19, self.applied_cycle.map(|c| c as f64));
-        21
+        self.applied.snapshot(&mut s[17..25]);
+        25
     }
 
     fn restore(&mut self, s: &[f64; SNAPSHOT_SLOTS], len: u32) -> Result<(), &'static str> {
-        if len < 21 {
+        if len < 25 {
             return Err("snapshot too short");
         }
         self.diff.last_theta_m_rad = get_opt(s, 0);
@@ -186,8 +244,7 @@ impl JointEstimator for JointAEstimator {
                 o.set_gain(own_l); // a changed L: bumpless (τ̂_f continues)
             }
         }
-        self.applied = (finite_or_zero(s[17]), finite_or_zero(s[18]));
-        self.applied_cycle = get_opt(s, 19).map(|c| c as u64);
+        self.applied.merge_snapshot(&s[17..25]);
         Ok(())
     }
 
@@ -211,7 +268,7 @@ impl JointEstimator for JointAEstimator {
             out.diag[1] = fu.zero_nm();
             out.diag[2] = fu.correction_total_nm();
         }
-        let tau_m = self.applied_torque_nm();
+        let tau_m = self.applied_torque_nm(s.header.cycle);
         if let Some(ob) = &mut self.observer {
             if torque_ready {
                 out.tau_f_hat_nm = ob.update(tau_m, out.omega_m_rad_s, out.tau_t_nm, dt_s);
@@ -225,13 +282,7 @@ impl JointEstimator for JointAEstimator {
     }
 
     fn on_applied_command(&mut self, cmd: &Command) {
-        let (cycle, tau_m_nm) = (cmd.header.cycle, cmd.tau_m_nm);
-        if self.applied_cycle.is_some_and(|c| cycle <= c) {
-            return;
-        }
-        let tau = if tau_m_nm.is_finite() { tau_m_nm } else { 0.0 };
-        self.applied = (tau, self.applied.0);
-        self.applied_cycle = Some(cycle);
+        self.applied.push(cmd.header.cycle, cmd.tau_m_nm);
     }
 }
 
@@ -251,6 +302,10 @@ pub struct EstimatorStage<E: JointEstimator> {
     fault_after_cycles: u64,
     cycles_run: u64,
     silent: bool,
+    /// Event trigger on the simulated clock: process every queued input in order (a filter's
+    /// state depends on every sample), not just the newest.
+    in_order: bool,
+    last_input: Option<u64>,
     pub swap_stats: swap::EstimatorSwapStats,
 }
 
@@ -269,6 +324,8 @@ impl<E: JointEstimator> EstimatorStage<E> {
             fault_after_cycles: 0,
             cycles_run: 0,
             silent: false,
+            in_order: false,
+            last_input: None,
             swap_stats: swap::EstimatorSwapStats { generation, ..Default::default() },
         }
     }
@@ -277,6 +334,12 @@ impl<E: JointEstimator> EstimatorStage<E> {
     pub fn shadow(mut self) -> Self {
         self.awaiting_snapshot = true;
         self.swap_stats.shadow = true;
+        self
+    }
+
+    /// Process every input in order in event-triggered mode (the simulated clock).
+    pub fn in_order(mut self, yes: bool) -> Self {
+        self.in_order = yes;
         self
     }
 
@@ -456,6 +519,20 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
         !self.silent
     }
 
+    fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<SensorRegisters>, k: Option<u64>) -> Option<SensorRegisters> {
+        if k.is_some() || !self.in_order {
+            return sub.latest();
+        }
+        // the oldest input not processed yet
+        while let Some(s) = sub.next() {
+            if self.last_input.is_none_or(|l| s.header.cycle > l) {
+                self.last_input = Some(s.header.cycle);
+                return Some(s);
+            }
+        }
+        None
+    }
+
     fn extra_stats(&self) -> serde_json::Value {
         serde_json::json!({ "swap": self.swap_stats })
     }
@@ -471,8 +548,7 @@ pub struct JointBEstimator {
     dob: joint_b::DisturbanceObserver,
     /// The controller adds ê_f (conditions b, d): then the DOB's plant input is e − ê_f.
     ff_applied: bool,
-    applied_e_v: f64,
-    applied_cycle: Option<u64>,
+    applied: AppliedHistory,
     last_ef_v: f64,
 }
 
@@ -513,8 +589,7 @@ impl JointBEstimator {
             ff,
             dob,
             ff_applied: matches!(jb.condition, Condition::B | Condition::D),
-            applied_e_v: 0.0,
-            applied_cycle: None,
+            applied: AppliedHistory::default(),
             last_ef_v: 0.0,
         })
     }
@@ -532,20 +607,19 @@ impl JointEstimator for JointBEstimator {
     const SNAPSHOT_KIND: u32 = 2;
 
     /// Slots: 0–1 θ_{k−1}; 2–13 DOB filters, 14 DOB primed; 15–17 feed-forward; 18 ê_f(k−1);
-    /// 19 applied e; 20–21 its cycle.
+    /// 19–26 applied voltages by cycle.
     fn snapshot(&self, s: &mut [f64; SNAPSHOT_SLOTS]) -> u32 {
         put_opt(s, 0, self.diff.last_theta_m_rad);
         s[2..14].copy_from_slice(&self.dob.snapshot());
         s[14] = if self.dob.is_primed() { 1.0 } else { 0.0 };
         s[15..18].copy_from_slice(&self.ff.snapshot());
         s[18] = self.last_ef_v;
-        s[19] = self.applied_e_v;
-        put_opt(s, 20, self.applied_cycle.map(|c| c as f64));
-        22
+        self.applied.snapshot(&mut s[19..27]);
+        27
     }
 
     fn restore(&mut self, s: &[f64; SNAPSHOT_SLOTS], len: u32) -> Result<(), &'static str> {
-        if len < 22 {
+        if len < 27 {
             return Err("snapshot too short");
         }
         self.diff.last_theta_m_rad = get_opt(s, 0);
@@ -558,8 +632,7 @@ impl JointEstimator for JointBEstimator {
         }
         self.ff.restore(&[s[15], s[16], s[17]]);
         self.last_ef_v = finite_or_zero(s[18]);
-        self.applied_e_v = finite_or_zero(s[19]);
-        self.applied_cycle = get_opt(s, 20).map(|c| c as u64);
+        self.applied.merge_snapshot(&s[19..27]);
         Ok(())
     }
 
@@ -568,7 +641,8 @@ impl JointEstimator for JointBEstimator {
         let tau_e = self.calibration.torque_nm(s.aux_si[0]);
         let ef = self.ff.update(s.theta_m_rad);
         let ef_prev = if self.ff_applied { self.last_ef_v } else { 0.0 };
-        let d_ef = self.dob.update(s.theta_m_rad, tau_e, self.applied_e_v, ef_prev);
+        let e_prev = self.applied.at(s.header.cycle.wrapping_sub(1));
+        let d_ef = self.dob.update(s.theta_m_rad, tau_e, if s.header.cycle == 0 { 0.0 } else { e_prev }, ef_prev);
         self.last_ef_v = ef;
         out.tau_t_nm = tau_e;
         out.tau_f_hat_nm = 0.0;
@@ -577,11 +651,7 @@ impl JointEstimator for JointBEstimator {
     }
 
     fn on_applied_command(&mut self, cmd: &Command) {
-        if self.applied_cycle.is_some_and(|c| cmd.header.cycle <= c) {
-            return;
-        }
-        self.applied_e_v = if cmd.e_v.is_finite() { cmd.e_v } else { 0.0 };
-        self.applied_cycle = Some(cmd.header.cycle);
+        self.applied.push(cmd.header.cycle, cmd.e_v);
     }
 }
 
@@ -590,7 +660,8 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     fn stage<E: JointEstimator>(ctx: &backdrive_rt::child::RunContext, algo: E) -> EstimatorStage<E> {
         let e = &ctx.config.estimator;
         let s = EstimatorStage::new(algo, ctx.config.period_ns() as f64 * 1e-9, ctx.generation)
-            .inject(e.inject_fault, e.inject_after_cycles);
+            .inject(e.inject_fault, e.inject_after_cycles)
+            .in_order(ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim);
         if ctx.shadow {
             s.shadow()
         } else {
@@ -658,7 +729,10 @@ mod tests {
         e.on_applied_command(&cmd(0, 1.0));
         e.on_applied_command(&cmd(1, 0.5));
         e.on_applied_command(&cmd(1, 9.0)); // repeated cycle: ignored
-        assert!((e.applied_torque_nm() - (0.8 * 1.0 + 0.2 * 0.5)).abs() < 1e-12);
+        assert!((e.applied_torque_nm(2) - (0.8 * 1.0 + 0.2 * 0.5)).abs() < 1e-12);
+        // a later command does not change what the input of cycle 2 used
+        e.on_applied_command(&cmd(2, 7.0));
+        assert!((e.applied_torque_nm(2) - (0.8 * 1.0 + 0.2 * 0.5)).abs() < 1e-12);
     }
 
     #[test]

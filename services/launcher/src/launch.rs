@@ -1,9 +1,11 @@
 //! `backdrive launch`: the whole run, from `launch.toml` to the report.
 
+use crate::control::ControlServer;
 use crate::hostcheck::{check_host, HostCheckRequest};
+use crate::hotswap::{ExitVerdict, Swapper};
 use crate::report::{self, RunInfo};
 use crate::runfolder::{clean_stale_runs, RunFolder};
-use crate::supervisor::{Pipeline, StopReason, START_ORDER};
+use crate::supervisor::{describe_exit, Pipeline, StopReason, START_ORDER};
 use backdrive_rt::config::{ClockMode, LaunchConfig, RtPolicy};
 use backdrive_types::StageId;
 use std::path::PathBuf;
@@ -129,6 +131,53 @@ impl Progress {
     }
 }
 
+/// Supervision of a running pipeline: reaps children (an estimator's exit goes to the
+/// swapper: swap, rollback or restart), serves the control socket, drives swaps, and stops on
+/// a signal, the end of the run or a fatal exit.
+fn supervise_run(
+    pipe: &mut Pipeline,
+    swapper: &mut Option<Swapper>,
+    server: Option<&ControlServer>,
+    until: Option<Instant>,
+    wait_done: &[StageId],
+    tick: &mut dyn FnMut(),
+) -> StopReason {
+    loop {
+        tick();
+        pipe.pump();
+        for i in pipe.take_exits() {
+            let verdict = match swapper.as_mut() {
+                Some(sw) => sw.on_exit(pipe, i),
+                None if pipe.procs[i].retiring => ExitVerdict::Handled,
+                None => ExitVerdict::Fatal,
+            };
+            if let ExitVerdict::Fatal = verdict {
+                let p = &pipe.procs[i];
+                let how = p.exit.map(|s| describe_exit(&s)).unwrap_or_default();
+                return StopReason::ChildDied { stage: p.id, pid: p.pid, how };
+            }
+        }
+        if let Some(sw) = swapper.as_mut() {
+            if let Some(srv) = server {
+                for r in srv.poll() {
+                    sw.request(r);
+                }
+            }
+            sw.tick(pipe);
+        }
+        if backdrive_rt::signals::stop_requested() {
+            return StopReason::Signal(backdrive_rt::signals::last_signal());
+        }
+        if !wait_done.is_empty() && wait_done.iter().all(|s| pipe.done.contains(s)) {
+            return StopReason::Finished;
+        }
+        if until.is_some_and(|u| Instant::now() >= u) {
+            return StopReason::Finished;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
 /// How [`run_pipeline`] reports.
 pub struct RunOptions {
     /// Show a progress bar (simulated clock).
@@ -189,6 +238,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         std::fs::write(run.dir.join("host.json"), serde_json::to_string_pretty(&host.to_json()).unwrap_or_default());
     let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("backdrive"));
     let mut pipe = Pipeline::new();
+    let mut swapper: Option<Swapper> = None;
     let mut failure = None;
     for id in START_ORDER {
         if let Err(e) = pipe.spawn(id, &exe, &run.dir, Duration::from_secs(30)) {
@@ -203,6 +253,17 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         let period = cfg.period_ns();
         let t0 = backdrive_rt::clock::choose_epoch_ns(period, 50_000_000);
         pipe.start(t0);
+        match Swapper::new(&cfg, &exe, &run.dir, t0) {
+            Ok(s) => swapper = Some(s),
+            Err(e) => eprintln!("backdrive: warning: estimator hot-swap unavailable in this run: {e}"),
+        }
+        let server = match ControlServer::bind(&run.ipc_dir) {
+            Ok(s) => Some(s),
+            Err(e) => {
+                eprintln!("backdrive: warning: no control socket (`backdrive swap` will not reach this run): {e}");
+                None
+            }
+        };
         let pids: serde_json::Map<String, serde_json::Value> =
             pipe.procs.iter().map(|p| (p.id.name().to_string(), p.pid.into())).collect();
         let _ = std::fs::write(run.dir.join("pids.json"), serde_json::Value::Object(pids).to_string());
@@ -219,7 +280,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         }
         let reason = if realtime {
             let until = Instant::now() + Duration::from_millis(50) + Duration::from_secs_f64(cfg.pipeline.duration_s);
-            pipe.supervise(Some(until), &[])
+            supervise_run(&mut pipe, &mut swapper, server.as_ref(), Some(until), &[], &mut || {})
         } else {
             let mut bar = Progress::new(
                 run.dir.join("trace.csv"),
@@ -230,7 +291,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
                     bar.tick(cfg.pipeline.duration_s)
                 }
             };
-            let r = pipe.supervise_with(None, &[StageId::Plant], &mut tick);
+            let r = supervise_run(&mut pipe, &mut swapper, server.as_ref(), None, &[StageId::Plant], &mut tick);
             if opts.progress {
                 eprintln!();
             }
@@ -256,6 +317,15 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         }
         StopReason::ChildDied { how, .. } => (Some(how.clone()), "start-up failed".to_string()),
     };
+    let (mut swaps, restarts) = match swapper.as_mut() {
+        Some(sw) => {
+            sw.finish_all();
+            (std::mem::take(&mut sw.swaps), std::mem::take(&mut sw.restarts))
+        }
+        None => (Vec::new(), Vec::new()),
+    };
+    drop(swapper);
+    crate::hotswap::misses_from_trace(&run.dir, &mut swaps);
     let stats = report::load_stats(&run.dir);
     let info = RunInfo {
         period_ns: cfg.period_ns(),
@@ -267,7 +337,10 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         stop_reason,
         config_file: opts.config_label.clone(),
     };
-    let rep = report::build(&info, &stats);
+    let mut rep = report::build(&info, &stats);
+    rep["swaps"] = serde_json::to_value(&swaps).unwrap_or_default();
+    rep["restarts"] = serde_json::to_value(&restarts).unwrap_or_default();
+    rep["estimator_generations"] = report::estimator_generations(&run.dir);
     let _ = std::fs::write(run.dir.join("report.json"), serde_json::to_string_pretty(&rep).unwrap_or_default());
     if opts.quiet {
         eprintln!("backdrive: {}", rep["verdict"].as_str().unwrap_or(""));

@@ -2,7 +2,9 @@
 //! processes and the recorder with RT priority and affinity, supervises them, stops them
 //! safely, and reports loop timing from their HDR histograms.
 pub mod calibrate;
+pub mod control;
 pub mod hostcheck;
+pub mod hotswap;
 pub mod identify;
 pub mod launch;
 pub mod plot;

@@ -55,6 +55,25 @@ enum Cmd {
         #[command(subcommand)]
         what: Identification,
     },
+    /// Hot-swap a process of a running `backdrive launch` (make-before-break, bumpless);
+    /// prints the outcome; exits non-zero if it was rolled back.
+    Swap {
+        /// The stage to replace: `estimator`.
+        stage: String,
+        /// The new binary (a `backdrive` or a standalone `estimator` build); default: the
+        /// running launcher's own.
+        #[arg(long)]
+        bin: Option<PathBuf>,
+        /// A changed estimator parameter, e.g. `--set estimator.observer_gain_per_s=60`.
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// The launcher's control socket; default: the one running launcher under
+        /// `pipeline.ipc_root` of `--config`.
+        #[arg(long)]
+        socket: Option<PathBuf>,
+        #[arg(long, default_value = "launch.toml")]
+        config: PathBuf,
+    },
     /// Print the PREEMPT_RT host checklist.
     CheckHost {
         #[arg(long, default_value = "launch.toml")]
@@ -132,6 +151,67 @@ fn load_or_exit(config: &std::path::Path) -> backdrive_rt::config::LaunchConfig 
     })
 }
 
+/// `backdrive swap`: exit 0 swapped, 1 rolled back, 2 bad arguments, 3 no running launcher.
+fn swap(
+    stage: String,
+    bin: Option<PathBuf>,
+    sets: Vec<String>,
+    socket: Option<PathBuf>,
+    config: &std::path::Path,
+) -> i32 {
+    use launcher::control;
+    if stage != "estimator" {
+        eprintln!("backdrive swap: only the estimator can be hot-swapped (got `{stage}`)");
+        return 2;
+    }
+    let bin = match bin.map(|b| b.canonicalize().map_err(|e| format!("--bin {}: {e}", b.display()))).transpose() {
+        Ok(b) => b,
+        Err(e) => {
+            eprintln!("backdrive swap: {e}");
+            return 2;
+        }
+    };
+    let cfg = backdrive_rt::config::LaunchConfig::load(config).unwrap_or_default();
+    let socket = match socket {
+        Some(s) => s,
+        None => {
+            let root = std::path::Path::new(&cfg.pipeline.ipc_root);
+            let found = control::find_sockets(root);
+            match found.as_slice() {
+                [one] => one.clone(),
+                [] => {
+                    eprintln!("backdrive swap: no running `backdrive launch` found under {}", root.display());
+                    return 3;
+                }
+                many => {
+                    eprintln!("backdrive swap: several running launchers; pick one with --socket:");
+                    for m in many {
+                        eprintln!("  {}", m.display());
+                    }
+                    return 2;
+                }
+            }
+        }
+    };
+    let req = control::ControlRequest::Swap { stage, bin, set: sets };
+    let timeout = std::time::Duration::from_secs_f64(cfg.swap.timeout_s * 4.0 + 30.0);
+    match control::call(&socket, &req, timeout) {
+        Ok(v) => {
+            println!("{}", launcher::report::swap_line(&v));
+            println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+            if v["ok"] == true {
+                0
+            } else {
+                1
+            }
+        }
+        Err(e) => {
+            eprintln!("backdrive swap: {e}");
+            3
+        }
+    }
+}
+
 fn main() {
     let cli = Cli::parse();
     if !matches!(cli.cmd, Cmd::Stage { .. }) {
@@ -156,6 +236,7 @@ fn main() {
             let ident = backdrive_rt::config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
             launcher::identify::friction(&load_or_exit(&config), &out, ident)
         }
+        Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config),
         Cmd::CheckHost { config } => {
             let (cpus, prio) = match backdrive_rt::config::LaunchConfig::load(&config) {
                 Ok(c) => launcher::launch::rt_request(&c),

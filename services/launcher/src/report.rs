@@ -22,6 +22,33 @@ pub fn load_stats(run_dir: &Path) -> Vec<StageStats> {
     v
 }
 
+/// The estimator processes of later generations (hot-swaps, restarts): `stats/estimator.g<G>.json`.
+pub fn estimator_generations(run_dir: &Path) -> Value {
+    let mut v: Vec<(u64, Value)> = std::fs::read_dir(run_dir.join("stats"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().to_string();
+            let g: u64 = name.strip_prefix("estimator.g")?.strip_suffix(".json")?.parse().ok()?;
+            let st: StageStats = serde_json::from_str(&std::fs::read_to_string(e.path()).ok()?).ok()?;
+            Some((
+                g,
+                json!({
+                    "generation": g,
+                    "pid": st.pid,
+                    "cycles": st.alloc.cycles,
+                    "missed_releases": st.counters.missed_releases,
+                    "stale_inputs": st.counters.stale_inputs,
+                    "swap": st.extra.get("swap").cloned().unwrap_or(Value::Null),
+                }),
+            ))
+        })
+        .collect();
+    v.sort_by_key(|(g, _)| *g);
+    Value::Array(v.into_iter().map(|(_, x)| x).collect())
+}
+
 fn summary_json(s: &Summary) -> Value {
     json!({"count": s.count, "min": s.min, "p50": s.p50, "p90": s.p90, "p99": s.p99, "p999": s.p999,
            "p9999": s.p9999, "max": s.max, "mean": s.mean, "saturated": s.saturated})
@@ -198,8 +225,60 @@ pub fn render(report: &Value) -> String {
         p["watchdog_trips"],
         p["final_applied_nm"]
     );
+    if let Some(swaps) = report["swaps"].as_array().filter(|a| !a.is_empty()) {
+        let ok = swaps.iter().filter(|w| w["ok"] == true).count();
+        let _ = writeln!(s, "estimator hot-swaps: {ok} of {} ok", swaps.len());
+        for w in swaps {
+            let _ = writeln!(s, "  {}", swap_line(w));
+        }
+    }
+    if let Some(rs) = report["restarts"].as_array().filter(|a| !a.is_empty()) {
+        for r in rs {
+            let _ = writeln!(
+                s,
+                "estimator restart: generation {} (pid {}) {}; generation {} (pid {}) adopted after a gap of {} cycles ({:.0} ms){}",
+                r["dead_generation"],
+                r["dead_pid"],
+                r["how"].as_str().unwrap_or(""),
+                r["new_generation"],
+                r["new_pid"],
+                r["gap_cycles"],
+                r["restart_ms"].as_f64().unwrap_or(0.0),
+                r["reason"].as_str().map(|x| format!(" — {x}")).unwrap_or_default()
+            );
+        }
+    }
     let _ = writeln!(s, "{}", report["verdict"].as_str().unwrap_or(""));
     s
+}
+
+/// One swap record as a line (report and `backdrive swap`).
+pub fn swap_line(w: &Value) -> String {
+    if w["ok"] == true {
+        format!(
+            "ok: generation {} (pid {}) → {} (pid {}) at cycle {} after {} shadow cycles; {} cycles without a fresh estimate; \
+             |Δτ_m| at the switch {:.3e} Nm (normal p99.9 {:.3e}); {:.0} ms",
+            w["old_generation"],
+            w["old_pid"],
+            w["new_generation"],
+            w["new_pid"],
+            w["switch_cycle"],
+            w["shadow_cycles"],
+            w["cycles_without_fresh_estimate"],
+            w["max_abs_dtau_at_switch_nm"].as_f64().unwrap_or(0.0),
+            w["p999_abs_dtau_normal_nm"].as_f64().unwrap_or(0.0),
+            w["duration_ms"].as_f64().unwrap_or(0.0)
+        )
+    } else {
+        format!(
+            "rolled back: generation {} (pid {}) stays active; the new generation {} (pid {}) was stopped: {}",
+            w["old_generation"],
+            w["old_pid"],
+            w["new_generation"],
+            w["new_pid"],
+            w["reason"].as_str().unwrap_or("?")
+        )
+    }
 }
 
 #[cfg(test)]

@@ -35,6 +35,11 @@ pub const STOP_ORDER: [StageId; 6] = [
 
 pub struct Proc {
     pub id: StageId,
+    /// Estimator generation (1 for every other stage).
+    pub generation: u32,
+    /// Being stopped on purpose (an estimator replaced by a hot-swap, or rolled back): its
+    /// exit is expected.
+    pub retiring: bool,
     pub child: Child,
     pub pid: u32,
     stdin: Option<ChildStdin>,
@@ -56,6 +61,8 @@ pub struct Pipeline {
     tx: mpsc::Sender<Line>,
     /// Stages that reported `BACKDRIVE DONE`.
     pub done: Vec<StageId>,
+    /// Exits reaped and not yet taken by [`Pipeline::take_exits`]: (index into `procs`).
+    exited: Vec<usize>,
 }
 
 /// Why the pipeline stopped.
@@ -90,7 +97,7 @@ pub fn describe_exit(s: &std::process::ExitStatus) -> String {
 impl Pipeline {
     pub fn new() -> Self {
         let (tx, rx) = mpsc::channel();
-        Pipeline { procs: Vec::new(), rx, tx, done: Vec::new() }
+        Pipeline { procs: Vec::new(), rx, tx, done: Vec::new(), exited: Vec::new() }
     }
 
     /// Starts `id` and waits for its readiness (or failure) up to `timeout`.
@@ -101,10 +108,29 @@ impl Pipeline {
         run_dir: &std::path::Path,
         timeout: Duration,
     ) -> Result<(), String> {
+        let args = backdrive_rt::child::StageArgs {
+            run_dir: run_dir.to_path_buf(),
+            generation: backdrive_rt::child::FIRST_GENERATION,
+            shadow: false,
+            sets: Vec::new(),
+        };
+        self.spawn_args(id, exe, &args, timeout).map(|_| ())
+    }
+
+    /// Starts `exe stage <id> <args>` and waits for its readiness; returns its index in
+    /// `procs`. On failure the process is killed and reaped.
+    pub fn spawn_args(
+        &mut self,
+        id: StageId,
+        exe: &std::path::Path,
+        args: &backdrive_rt::child::StageArgs,
+        timeout: Duration,
+    ) -> Result<usize, String> {
         use std::os::unix::process::CommandExt;
+        let generation = args.generation;
         let mut child = Command::new(exe)
-            .args(["stage", id.name(), "--run-dir"])
-            .arg(run_dir)
+            .args(["stage", id.name()])
+            .args(args.to_args())
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -134,27 +160,80 @@ impl Pipeline {
             }
         });
         let stdin = child.stdin.take();
-        self.procs.push(Proc { id, child, pid, stdin, exit: None, ready: None });
+        self.procs.push(Proc { id, generation, retiring: false, child, pid, stdin, exit: None, ready: None });
+        let me = self.procs.len() - 1;
         let deadline = Instant::now() + timeout;
-        loop {
-            match self.rx.recv_timeout(Duration::from_millis(10)) {
+        let err = loop {
+            match self.rx.recv_timeout(Duration::from_millis(5)) {
                 Ok(Line::Ready(who, v)) => {
-                    if let Some(p) = self.procs.iter_mut().find(|p| p.id == who) {
+                    if let Some(p) = self.procs.iter_mut().rev().find(|p| p.id == who) {
                         p.ready = Some(v);
                     }
                     if who == id {
-                        return Ok(());
+                        return Ok(me);
                     }
                 }
-                Ok(Line::Fail(who, why)) => return Err(format!("{} failed to start: {why}", who.name())),
+                Ok(Line::Fail(who, why)) if who == id => break format!("{} failed to start: {why}", who.name()),
+                Ok(Line::Fail(..)) => {}
                 Ok(Line::Done(who)) => self.done.push(who),
                 Err(_) => {}
             }
-            if let Some(dead) = self.reap().into_iter().next() {
-                return Err(format!("{} (pid {}) exited during start-up: {}", dead.0.name(), dead.1, dead.2));
+            self.reap();
+            if let Some(st) = self.procs[me].exit {
+                break format!("{} (pid {pid}) exited during start-up: {}", id.name(), describe_exit(&st));
             }
             if Instant::now() > deadline {
-                return Err(format!("{} did not become ready within {:?}", id.name(), timeout));
+                break format!("{} did not become ready within {:?}", id.name(), timeout);
+            }
+        };
+        let p = &mut self.procs[me];
+        if p.exit.is_none() {
+            p.retiring = true;
+            let _ = p.child.kill();
+            p.exit = p.child.wait().ok();
+        }
+        self.exited.retain(|&i| i != me);
+        Err(err)
+    }
+
+    /// Sends one child the shared epoch (a process started into a running pipeline).
+    pub fn start_one(&mut self, index: usize, t0_ns: u64) {
+        if let Some(s) = self.procs[index].stdin.as_mut() {
+            let _ = writeln!(s, "start {t0_ns}");
+            let _ = s.flush();
+        }
+    }
+
+    /// Asks a child to stop (SIGTERM) and marks its exit as expected.
+    pub fn retire(&mut self, index: usize) {
+        let p = &mut self.procs[index];
+        p.retiring = true;
+        if p.exit.is_none() {
+            // SAFETY: signalling our own child.
+            unsafe { libc::kill(p.pid as i32, libc::SIGTERM) };
+        }
+    }
+
+    /// Kills a child that ignored [`Pipeline::retire`].
+    pub fn kill(&mut self, index: usize) {
+        let p = &mut self.procs[index];
+        p.retiring = true;
+        if p.exit.is_none() {
+            let _ = p.child.kill();
+        }
+    }
+
+    /// The exits reaped since the last call (indices into `procs`).
+    pub fn take_exits(&mut self) -> Vec<usize> {
+        self.reap();
+        std::mem::take(&mut self.exited)
+    }
+
+    /// Messages from the children (DONE lines) since the last call.
+    pub fn pump(&mut self) {
+        while let Ok(l) = self.rx.try_recv() {
+            if let Line::Done(who) = l {
+                self.done.push(who);
             }
         }
     }
@@ -169,14 +248,16 @@ impl Pipeline {
         }
     }
 
-    /// Reaps exited children; returns (stage, pid, how) for each newly exited one.
+    /// Reaps exited children; returns (stage, pid, how) for each newly exited one (they are
+    /// also queued for [`Pipeline::take_exits`]).
     pub fn reap(&mut self) -> Vec<(StageId, u32, String)> {
         let mut out = Vec::new();
-        for p in &mut self.procs {
+        for (i, p) in self.procs.iter_mut().enumerate() {
             if p.exit.is_none() {
                 if let Ok(Some(st)) = p.child.try_wait() {
                     p.exit = Some(st);
                     out.push((p.id, p.pid, describe_exit(&st)));
+                    self.exited.push(i);
                 }
             }
         }
@@ -223,10 +304,7 @@ impl Pipeline {
     /// After the actuator-writer the plant gets `settle` to apply the final zero.
     pub fn stop(&mut self, grace: Duration, settle: Duration) {
         for id in STOP_ORDER {
-            let Some(p) = self.procs.iter_mut().find(|p| p.id == id) else {
-                continue;
-            };
-            if p.exit.is_none() {
+            for p in self.procs.iter_mut().filter(|p| p.id == id && p.exit.is_none()) {
                 // SAFETY: signalling our own child.
                 unsafe { libc::kill(p.pid as i32, libc::SIGTERM) };
                 let deadline = Instant::now() + grace;

@@ -66,7 +66,8 @@ fn ipc_err(what: impl Into<String>, detail: impl fmt::Debug) -> IpcError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Qos {
     /// Control data: latest value wins, the producer never blocks (safe overflow), history 1
-    /// for late joiners, queue 2, two publishers for a make-before-break hand-over.
+    /// for late joiners, queue [`CONTROL_DEPTH`], two publishers for a make-before-break
+    /// hand-over.
     Control,
     /// Lossless trace to a non-RT consumer: a deep queue without overflow. The publisher
     /// discards when the queue is full in real time (counted), and waits in sim (lossless).
@@ -79,17 +80,18 @@ pub struct Ipc {
 }
 
 impl Ipc {
-    /// Loads the run's iceoryx2 config (its own prefix and root path) as the global config,
-    /// and creates the node. Signal handling is ours (`SignalHandlingMode::Disabled`).
+    /// Loads the run's iceoryx2 config (its own prefix and root path) and creates the node
+    /// with it. Signal handling is ours (`SignalHandlingMode::Disabled`).
     pub fn new(node_name: &str, iceoryx2_toml: &std::path::Path) -> Result<Ipc, IpcError> {
         let path = iceoryx2_toml.to_string_lossy().to_string();
         let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
-        let cfg =
-            Config::setup_global_config_from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
+        // Per node, not the process-global config: one launcher process runs several
+        // pipelines (scenario variants), each with its own prefix.
+        let cfg = Config::from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
         let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", e))?;
         let node = NodeBuilder::new()
             .name(&name)
-            .config(cfg)
+            .config(&cfg)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| ipc_err(format!("node {node_name}"), e))?;
@@ -113,7 +115,7 @@ impl Ipc {
             let b = match qos {
                 Qos::Control => b
                     .history_size(1)
-                    .subscriber_max_buffer_size(2)
+                    .subscriber_max_buffer_size(CONTROL_DEPTH)
                     .subscriber_max_borrowed_samples(1)
                     .enable_safe_overflow(true)
                     .max_publishers(2)
@@ -209,7 +211,7 @@ impl Ipc {
     pub fn subscriber<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Sub<T>, IpcError> {
         let ps = self.pubsub::<T>(topic, qos)?;
         let depth = match qos {
-            Qos::Control => 2,
+            Qos::Control => CONTROL_DEPTH,
             Qos::Trace { depth, .. } => depth,
         };
         let subscriber = ps
@@ -222,6 +224,11 @@ impl Ipc {
         Ok(Sub { subscriber, listener, producer_events: 0 })
     }
 }
+
+/// Queue depth of a control topic per subscriber. Consumers take the newest sample; the depth
+/// only lets a consumer that processes in order (an estimator on the simulated clock, a shadow
+/// estimator catching up) see every sample of a short backlog.
+pub const CONTROL_DEPTH: usize = 8;
 
 /// Depth of the lossless trace queue (plant → recorder): 2 s at 2 kHz.
 pub const TRACE_DEPTH: usize = 4096;

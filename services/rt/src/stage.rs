@@ -267,8 +267,8 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         if !fresh {
             timing.counters.stale_inputs += 1;
         }
-        if let Some(c) = applied.as_ref().and_then(|a| a.latest()) {
-            stage.on_applied_command(&c);
+        if let Some(a) = &applied {
+            a.drain_each(|c| stage.on_applied_command(c));
         }
         let mut out = stage.cycle(k, input.as_ref(), fresh, &mut timing.counters);
         let h = out.header_mut();

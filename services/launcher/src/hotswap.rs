@@ -1,0 +1,537 @@
+//! The launcher's side of the estimator hot-swap and of the restart after an unplanned loss.
+//!
+//! Make-before-break, driven from the supervision loop (never blocking it for longer than a
+//! process start):
+//!
+//! 1. **Start** the new estimator, generation g = newest + 1, with `--shadow` (and the swap's
+//!    `--set` overrides), pinned and prioritised per `[stages.estimator]`; it joins the
+//!    running schedule at its next release.
+//! 2. **Trial**: tell the controller (`SwapControl`) that g is on trial. The new estimator
+//!    fetches the active one's snapshot and runs in shadow; the controller compares and
+//!    switches at a cycle boundary after `swap.shadow_cycles` agreeing cycles (`SwapStatus`).
+//! 3. **Break**: once the controller runs on g, the old estimator gets SIGTERM and exits
+//!    cleanly (SIGKILL after a grace period).
+//!
+//! **Rollback** (the old one stays active, the new one is stopped, the reason is reported):
+//! the new process crashes or fails to start, produces invalid or NaN estimates, disagrees
+//! beyond the tolerance for as many cycles as the window needs agreeing ones, or the swap
+//! does not finish within `swap.timeout_s`.
+//!
+//! **Unplanned loss** of the active estimator: the controller notices in the same cycle (no
+//! fresh estimate), holds, then goes safe; the launcher cleans the dead node's resources,
+//! starts generation g + 1 (no snapshot to take over: it starts from scratch) and names it
+//! for adoption; the controller takes its first valid estimate. Per `swap.restart`.
+
+use crate::supervisor::Pipeline;
+use backdrive_rt::child::{StageArgs, FIRST_GENERATION};
+use backdrive_rt::config::{LaunchConfig, RestartPolicy};
+use backdrive_rt::ipc::{Ipc, Pub, Qos, StatusReader};
+use backdrive_types::{topic, StageId, SwapControl, SwapStatus};
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::io::Write;
+use std::os::unix::net::UnixStream;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// A requested swap: from `backdrive swap` (with the connection to answer on) or scheduled.
+pub struct SwapRequest {
+    pub bin: Option<PathBuf>,
+    pub sets: Vec<String>,
+    pub reply: Option<UnixStream>,
+    pub scheduled: bool,
+}
+
+/// One swap's outcome and measurements (`report.json` → `"swaps"`).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SwapRecord {
+    pub ok: bool,
+    /// Why it was rolled back (None when ok).
+    pub reason: Option<String>,
+    pub scheduled: bool,
+    pub bin: Option<String>,
+    pub set: Vec<String>,
+    pub old_pid: u32,
+    pub new_pid: u32,
+    pub old_generation: u32,
+    pub new_generation: u32,
+    /// Controller cycle when the swap began and ended.
+    pub start_cycle: u64,
+    pub end_cycle: u64,
+    pub switch_cycle: u64,
+    /// Paired (old, new) cycles the controller compared before the switch.
+    pub shadow_cycles: u64,
+    /// Controller cycles in the swap window without a fresh estimate of the active generation.
+    pub cycles_without_fresh_estimate: u64,
+    /// |Δτ_m| (|Δe| for a voltage-driven joint) of the switch cycle's command.
+    pub max_abs_dtau_at_switch_nm: f64,
+    /// p99.9 of |Δτ_m| between consecutive commands in normal running, at the switch.
+    pub p999_abs_dtau_normal_nm: f64,
+    /// Largest |Δτ_m| between the commands of the new and the old estimate during the trial.
+    pub max_abs_diff_in_shadow_nm: f64,
+    /// Start to switch, and start to the old process's exit (ms, wall clock).
+    pub switch_after_ms: f64,
+    pub duration_ms: f64,
+    /// Plant-observed missed releases in the swap window and in the same-length window
+    /// before it (filled from the trace after the run).
+    pub misses_in_window: Option<u64>,
+    pub misses_in_window_before: Option<u64>,
+}
+
+/// One restart after an unplanned loss (`report.json` → `"restarts"`).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RestartRecord {
+    pub ok: bool,
+    pub reason: Option<String>,
+    pub dead_pid: u32,
+    pub how: String,
+    pub dead_generation: u32,
+    pub new_pid: u32,
+    pub new_generation: u32,
+    /// Controller cycles without a fresh estimate from the loss to the adoption.
+    pub gap_cycles: u64,
+    /// The dead process's exit seen → the controller adopted the new generation (ms).
+    pub restart_ms: f64,
+    /// A candidate on trial was adopted instead of starting a new process.
+    pub adopted_candidate: bool,
+}
+
+/// Launcher → controller control messages and controller → launcher status.
+pub struct SwapLink {
+    _ipc: Ipc,
+    control: Pub<SwapControl>,
+    status: StatusReader<SwapStatus>,
+    msg: SwapControl,
+}
+
+impl SwapLink {
+    pub fn open(run_dir: &Path) -> Result<SwapLink, String> {
+        let ipc = Ipc::new("launcher", &run_dir.join("iceoryx2.toml")).map_err(|e| e.to_string())?;
+        let control = ipc.publisher(topic::SWAP_CONTROL, Qos::Control).map_err(|e| e.to_string())?;
+        let status = ipc.status_reader(topic::SWAP_STATUS).map_err(|e| e.to_string())?;
+        Ok(SwapLink { _ipc: ipc, control, status, msg: SwapControl::default() })
+    }
+
+    pub fn status(&self) -> SwapStatus {
+        self.status.get()
+    }
+
+    /// Sends the whole desired state (latest wins); returns its sequence number.
+    pub fn send(&mut self, candidate: u32, params_changed: bool, adopt: u32) -> u64 {
+        self.msg.header.cycle += 1;
+        self.msg.candidate_generation = candidate;
+        self.msg.params_changed = params_changed as u32;
+        self.msg.adopt_generation = adopt;
+        self.control.update_connections();
+        self.control.publish(&self.msg);
+        self.msg.header.cycle
+    }
+
+    /// Re-sends the last message (a late subscriber, or a lost sample).
+    pub fn resend(&mut self) {
+        self.control.publish(&self.msg);
+    }
+}
+
+enum Phase {
+    /// Trial running: waiting for the controller's switch.
+    Shadow,
+    /// Switched; the old process is stopping.
+    StoppingOld { since: Instant },
+    /// Rolling back; the new process is stopping.
+    RollingBack { since: Instant },
+}
+
+struct InFlight {
+    req: SwapRequest,
+    rec: SwapRecord,
+    new_index: usize,
+    old_index: usize,
+    seq: u64,
+    started: Instant,
+    start_status: SwapStatus,
+    phase: Phase,
+}
+
+struct PendingRestart {
+    rec: RestartRecord,
+    seen: Instant,
+    adoptions_before: u64,
+}
+
+/// What the supervision loop must do after [`Swapper::on_exit`].
+pub enum ExitVerdict {
+    /// Expected or handled (a retired estimator, a rolled-back one, a restart begun).
+    Handled,
+    /// Not the swapper's business: the pipeline stops.
+    Fatal,
+}
+
+pub struct Swapper {
+    link: SwapLink,
+    cfg: LaunchConfig,
+    exe: PathBuf,
+    run_dir: PathBuf,
+    t0_ns: u64,
+    period_s: f64,
+    active_generation: u32,
+    newest_generation: u32,
+    queue: VecDeque<SwapRequest>,
+    current: Option<InFlight>,
+    pending_restart: Option<PendingRestart>,
+    scheduled: VecDeque<f64>,
+    restarts_used: u32,
+    pub swaps: Vec<SwapRecord>,
+    pub restarts: Vec<RestartRecord>,
+}
+
+const GRACE: Duration = Duration::from_secs(3);
+
+fn ms(d: Duration) -> f64 {
+    d.as_secs_f64() * 1e3
+}
+
+impl Swapper {
+    pub fn new(cfg: &LaunchConfig, exe: &Path, run_dir: &Path, t0_ns: u64) -> Result<Swapper, String> {
+        Ok(Swapper {
+            link: SwapLink::open(run_dir)?,
+            cfg: cfg.clone(),
+            exe: exe.to_path_buf(),
+            run_dir: run_dir.to_path_buf(),
+            t0_ns,
+            period_s: cfg.period_ns() as f64 * 1e-9,
+            active_generation: FIRST_GENERATION,
+            newest_generation: FIRST_GENERATION,
+            queue: VecDeque::new(),
+            current: None,
+            pending_restart: None,
+            scheduled: cfg.swap.swap_at_s.iter().copied().collect(),
+            restarts_used: 0,
+            swaps: Vec::new(),
+            restarts: Vec::new(),
+        })
+    }
+
+    pub fn request(&mut self, req: SwapRequest) {
+        self.queue.push_back(req);
+    }
+
+    /// Whether a swap or restart is still in progress (a run should not end in the middle).
+    pub fn busy(&self) -> bool {
+        self.current.is_some() || self.pending_restart.is_some() || !self.queue.is_empty()
+    }
+
+    /// The controller's time (s since T0), from its status.
+    pub fn controller_time_s(&self) -> f64 {
+        self.link.status().header.cycle as f64 * self.period_s
+    }
+
+    fn estimator_index(&self, pipe: &Pipeline, generation: u32) -> Option<usize> {
+        pipe.procs.iter().position(|p| p.id == StageId::Estimator && p.generation == generation && p.exit.is_none())
+    }
+
+    /// One step of the swap machinery; called every few milliseconds by the supervision loop.
+    pub fn tick(&mut self, pipe: &mut Pipeline) {
+        if self.scheduled.front().is_some_and(|t| self.controller_time_s() >= *t) {
+            self.scheduled.pop_front();
+            let sets = self.cfg.swap.set.clone();
+            self.request(SwapRequest { bin: None, sets, reply: None, scheduled: true });
+        }
+        self.tick_restart();
+        if self.current.is_none() && self.pending_restart.is_none() {
+            if let Some(req) = self.queue.pop_front() {
+                self.begin(pipe, req);
+            }
+        }
+        self.tick_swap(pipe);
+    }
+
+    fn begin(&mut self, pipe: &mut Pipeline, req: SwapRequest) {
+        let start_status = self.link.status();
+        let mut rec = SwapRecord {
+            scheduled: req.scheduled,
+            bin: req.bin.as_ref().map(|b| b.display().to_string()),
+            set: req.sets.clone(),
+            old_generation: self.active_generation,
+            start_cycle: start_status.header.cycle,
+            ..Default::default()
+        };
+        let started = Instant::now();
+        let Some(old_index) = self.estimator_index(pipe, self.active_generation) else {
+            return self.finish_early(req, rec, "no active estimator process to replace".into());
+        };
+        rec.old_pid = pipe.procs[old_index].pid;
+        // The overrides are validated here too, so a bad one is reported without starting anything.
+        if !req.sets.is_empty() {
+            let text = std::fs::read_to_string(self.run_dir.join("launch.toml")).unwrap_or_default();
+            if let Err(e) = backdrive_rt::config::with_overrides(&text, &req.sets, "launch.toml") {
+                return self.finish_early(req, rec, format!("invalid --set: {e}"));
+            }
+        }
+        let exe = req.bin.clone().unwrap_or_else(|| self.exe.clone());
+        let generation = self.newest_generation + 1;
+        self.newest_generation = generation;
+        rec.new_generation = generation;
+        let args = StageArgs { run_dir: self.run_dir.clone(), generation, shadow: true, sets: req.sets.clone() };
+        let timeout = Duration::from_secs_f64(self.cfg.swap.timeout_s);
+        // Announced first: on the simulated clock the controller then holds the lock-step for
+        // the candidate from its first sample on (in real time nothing waits).
+        let seq = self.link.send(generation, !req.sets.is_empty(), 0);
+        let new_index = match pipe.spawn_args(StageId::Estimator, &exe, &args, timeout) {
+            Ok(i) => i,
+            Err(e) => {
+                self.link.send(0, false, 0);
+                let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
+                return self.finish_early(req, rec, format!("the new estimator did not start: {e}"));
+            }
+        };
+        rec.new_pid = pipe.procs[new_index].pid;
+        pipe.start_one(new_index, self.t0_ns);
+        self.current =
+            Some(InFlight { req, rec, new_index, old_index, seq, started, start_status, phase: Phase::Shadow });
+    }
+
+    fn finish_early(&mut self, req: SwapRequest, mut rec: SwapRecord, reason: String) {
+        rec.ok = false;
+        rec.reason = Some(reason);
+        rec.end_cycle = self.link.status().header.cycle;
+        self.finish(req, rec);
+    }
+
+    fn finish(&mut self, req: SwapRequest, rec: SwapRecord) {
+        if let Some(mut s) = req.reply {
+            let _ = writeln!(s, "{}", serde_json::to_string(&rec).unwrap_or_default());
+        }
+        self.swaps.push(rec);
+    }
+
+    fn tick_swap(&mut self, pipe: &mut Pipeline) {
+        let Some(cur) = &mut self.current else { return };
+        let st = self.link.status();
+        let elapsed = cur.started.elapsed();
+        match cur.phase {
+            Phase::Shadow => {
+                let acked = st.control_seq >= cur.seq;
+                if !acked {
+                    self.link.resend();
+                }
+                let g = cur.rec.new_generation;
+                let new_exit = pipe.procs[cur.new_index].exit;
+                if st.switches > cur.start_status.switches && st.switch_to == g {
+                    cur.rec.switch_cycle = st.switch_cycle;
+                    cur.rec.shadow_cycles = st.switch_shadow_cycles;
+                    cur.rec.max_abs_dtau_at_switch_nm = st.switch_abs_dtau_nm;
+                    cur.rec.p999_abs_dtau_normal_nm = st.p999_abs_dtau_nm;
+                    cur.rec.max_abs_diff_in_shadow_nm = st.max_abs_diff_nm;
+                    cur.rec.switch_after_ms = ms(elapsed);
+                    self.active_generation = g;
+                    self.link.send(0, false, 0);
+                    pipe.retire(cur.old_index);
+                    cur.phase = Phase::StoppingOld { since: Instant::now() };
+                    return;
+                }
+                let on_trial = acked && st.candidate_generation == g;
+                let reason = if let Some(how) = new_exit {
+                    Some(format!("the new estimator crashed: {}", crate::supervisor::describe_exit(&how)))
+                } else if on_trial && st.invalid_candidate_cycles >= 3 {
+                    Some(format!(
+                        "the new estimator produced invalid or NaN estimates ({} cycles)",
+                        st.invalid_candidate_cycles
+                    ))
+                } else if on_trial && st.disagreeing_cycles >= self.cfg.swap.shadow_cycles as u64 {
+                    Some(format!(
+                        "the new estimator disagreed beyond the tolerance in {} cycles (max |Δτ_m| {:.3e} Nm > {:.1e} Nm)",
+                        st.disagreeing_cycles, st.max_abs_diff_nm, self.cfg.swap.tolerance_nm
+                    ))
+                } else if elapsed.as_secs_f64() > self.cfg.swap.timeout_s {
+                    Some(if st.shadow_cycles == 0 || !on_trial {
+                        format!("timed out after {:.0} ms: the new estimator produced no estimate", ms(elapsed))
+                    } else {
+                        format!(
+                            "timed out after {:.0} ms: {} shadow cycles, longest agreeing run short of {} (max |Δτ_m| {:.3e} Nm)",
+                            ms(elapsed),
+                            st.shadow_cycles,
+                            self.cfg.swap.shadow_cycles,
+                            st.max_abs_diff_nm
+                        )
+                    })
+                } else {
+                    None
+                };
+                if let Some(r) = reason {
+                    cur.rec.shadow_cycles = if on_trial { st.shadow_cycles } else { 0 };
+                    cur.rec.max_abs_diff_in_shadow_nm = if on_trial { st.max_abs_diff_nm } else { 0.0 };
+                    cur.rec.reason = Some(r);
+                    self.link.send(0, false, 0);
+                    pipe.retire(cur.new_index);
+                    cur.phase = Phase::RollingBack { since: Instant::now() };
+                }
+            }
+            Phase::StoppingOld { since } | Phase::RollingBack { since } => {
+                let rolling_back = matches!(cur.phase, Phase::RollingBack { .. });
+                let idx = if rolling_back { cur.new_index } else { cur.old_index };
+                if pipe.procs[idx].exit.is_none() {
+                    if since.elapsed() > GRACE {
+                        pipe.kill(idx);
+                    }
+                    return;
+                }
+                if pipe.procs[idx].exit.is_some_and(|s| !s.success()) {
+                    // a crashed process leaves its ports behind
+                    let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
+                }
+                let cur = self.current.take().expect("checked");
+                let mut rec = cur.rec;
+                rec.ok = !rolling_back;
+                rec.end_cycle = st.header.cycle;
+                rec.cycles_without_fresh_estimate =
+                    st.cycles_without_fresh_estimate - cur.start_status.cycles_without_fresh_estimate;
+                rec.duration_ms = ms(cur.started.elapsed());
+                self.finish(cur.req, rec);
+            }
+        }
+    }
+
+    /// A child exited. Decides whether it was part of a swap, a loss to bridge, or fatal.
+    pub fn on_exit(&mut self, pipe: &mut Pipeline, index: usize) -> ExitVerdict {
+        let p = &pipe.procs[index];
+        if p.id != StageId::Estimator {
+            return ExitVerdict::Fatal;
+        }
+        if p.retiring {
+            return ExitVerdict::Handled;
+        }
+        let (gen, pid) = (p.generation, p.pid);
+        let how = p.exit.map(|s| crate::supervisor::describe_exit(&s)).unwrap_or_default();
+        if let Some(cur) = &self.current {
+            if cur.new_index == index {
+                return ExitVerdict::Handled; // the trial's rollback handles it
+            }
+        }
+        if gen != self.active_generation {
+            return ExitVerdict::Handled;
+        }
+        // The active estimator died.
+        let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
+        let mut rec = RestartRecord { dead_pid: pid, how: how.clone(), dead_generation: gen, ..Default::default() };
+        let adoptions_before = self.link.status().adoptions;
+        let seen = Instant::now();
+        // A candidate on trial takes over directly.
+        if let Some(cur) = self.current.take() {
+            if matches!(cur.phase, Phase::Shadow) && pipe.procs[cur.new_index].exit.is_none() {
+                let g = cur.rec.new_generation;
+                self.link.send(0, false, g);
+                self.active_generation = g;
+                rec.new_pid = cur.rec.new_pid;
+                rec.new_generation = g;
+                rec.adopted_candidate = true;
+                let mut srec = cur.rec;
+                srec.reason =
+                    Some(format!("the active estimator died during the trial ({how}); the candidate was adopted"));
+                self.finish(cur.req, srec);
+                self.pending_restart = Some(PendingRestart { rec, seen, adoptions_before });
+                return ExitVerdict::Handled;
+            }
+            self.current = Some(cur);
+        }
+        if self.cfg.swap.restart == RestartPolicy::Never || self.restarts_used >= self.cfg.swap.max_restarts {
+            rec.reason = Some(if self.cfg.swap.restart == RestartPolicy::Never {
+                "swap.restart = \"never\"".into()
+            } else {
+                format!("swap.max_restarts = {} used up", self.cfg.swap.max_restarts)
+            });
+            self.restarts.push(rec);
+            return ExitVerdict::Fatal;
+        }
+        self.restarts_used += 1;
+        let generation = self.newest_generation + 1;
+        self.newest_generation = generation;
+        let args = StageArgs { run_dir: self.run_dir.clone(), generation, shadow: false, sets: Vec::new() };
+        match pipe.spawn_args(StageId::Estimator, &self.exe.clone(), &args, Duration::from_secs(10)) {
+            Ok(i) => {
+                pipe.start_one(i, self.t0_ns);
+                self.link.send(0, false, generation);
+                self.active_generation = generation;
+                rec.new_pid = pipe.procs[i].pid;
+                rec.new_generation = generation;
+                self.pending_restart = Some(PendingRestart { rec, seen, adoptions_before });
+                ExitVerdict::Handled
+            }
+            Err(e) => {
+                rec.reason = Some(format!("restart failed: {e}"));
+                self.restarts.push(rec);
+                ExitVerdict::Fatal
+            }
+        }
+    }
+
+    fn tick_restart(&mut self) {
+        let Some(pr) = &mut self.pending_restart else { return };
+        let st = self.link.status();
+        if st.control_seq < self.link.msg.header.cycle {
+            self.link.resend();
+        }
+        if st.adoptions > pr.adoptions_before && st.current_gap_cycles == 0 {
+            let mut pr = self.pending_restart.take().expect("checked");
+            pr.rec.ok = true;
+            pr.rec.gap_cycles = st.last_gap_cycles;
+            pr.rec.restart_ms = ms(pr.seen.elapsed());
+            self.restarts.push(pr.rec);
+        } else if pr.seen.elapsed() > Duration::from_secs(10) {
+            let mut pr = self.pending_restart.take().expect("checked");
+            pr.rec.reason = Some("the restarted estimator was not adopted within 10 s".into());
+            self.restarts.push(pr.rec);
+        }
+    }
+
+    /// Ends the run: in-flight work is reported as unfinished.
+    pub fn finish_all(&mut self) {
+        if let Some(cur) = self.current.take() {
+            let mut rec = cur.rec;
+            if rec.reason.is_none() && !matches!(cur.phase, Phase::StoppingOld { .. }) {
+                rec.reason = Some("the run ended during the swap".into());
+            }
+            rec.ok = matches!(cur.phase, Phase::StoppingOld { .. });
+            rec.duration_ms = ms(cur.started.elapsed());
+            self.finish(cur.req, rec);
+        }
+        while let Some(req) = self.queue.pop_front() {
+            let rec = SwapRecord { reason: Some("the run ended before the swap began".into()), ..Default::default() };
+            self.finish(req, rec);
+        }
+        if let Some(pr) = self.pending_restart.take() {
+            let mut rec = pr.rec;
+            rec.reason = Some("the run ended before the restarted estimator was adopted".into());
+            self.restarts.push(rec);
+        }
+    }
+}
+
+/// Fills each swap's miss counts from the run's `trace.csv` (plant-observed `MISSED` flags).
+pub fn misses_from_trace(run_dir: &Path, swaps: &mut [SwapRecord]) {
+    let Ok(text) = std::fs::read_to_string(run_dir.join("trace.csv")) else { return };
+    let mut lines = text.lines();
+    let Some(header) = lines.next() else { return };
+    let cols: Vec<&str> = header.split(',').collect();
+    let (Some(ci), Some(fi)) = (cols.iter().position(|c| *c == "cycle"), cols.iter().position(|c| *c == "flags"))
+    else {
+        return;
+    };
+    let missed: Vec<u64> = lines
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let cycle = f.get(ci)?.parse::<f64>().ok()? as u64;
+            let flags = f.get(fi)?.parse::<f64>().ok()? as u32;
+            (flags & backdrive_types::flags::MISSED != 0).then_some(cycle)
+        })
+        .collect();
+    for s in swaps.iter_mut() {
+        if s.end_cycle <= s.start_cycle {
+            continue;
+        }
+        let len = s.end_cycle - s.start_cycle;
+        let count = |a: u64, b: u64| missed.iter().filter(|&&c| c >= a && c < b).count() as u64;
+        s.misses_in_window = Some(count(s.start_cycle, s.end_cycle));
+        s.misses_in_window_before = Some(count(s.start_cycle.saturating_sub(len), s.start_cycle));
+    }
+}
