@@ -68,11 +68,12 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `kill -9` of any child mid-run: the launcher stops the pipeline, names the child, exits
-/// non-zero, and the plant ends with the motor command at zero.
+/// `kill -9` of any child but the estimator mid-run: the launcher stops the pipeline, names
+/// the child, exits non-zero, and the plant ends with the motor command at zero. (The
+/// estimator is restarted instead: `tests/hotswap.rs`.)
 #[test]
 fn kill_9_of_any_child_stops_the_pipeline_safely() {
-    for victim in ["sensor-reader", "estimator", "controller", "actuator-writer", "recorder"] {
+    for victim in ["sensor-reader", "controller", "actuator-writer", "recorder"] {
         let dir = tmpdir(&format!("kill-{victim}"));
         let cfg = config(&dir, &[], "");
         let out = dir.join("out");

@@ -61,8 +61,11 @@ pub struct SwapRecord {
     pub switch_cycle: u64,
     /// Paired (old, new) cycles the controller compared before the switch.
     pub shadow_cycles: u64,
-    /// Controller cycles in the swap window without a fresh estimate of the active generation.
+    /// Controller cycles in the swap window without a fresh estimate of the active generation
+    /// (any cause, host stalls included) …
     pub cycles_without_fresh_estimate: u64,
+    /// … and those the hand-over caused (another generation had one): the guarantee is 0.
+    pub handover_gap_cycles: u64,
     /// |Δτ_m| (|Δe| for a voltage-driven joint) of the switch cycle's command.
     pub max_abs_dtau_at_switch_nm: f64,
     /// p99.9 of |Δτ_m| between consecutive commands in normal running, at the switch.
@@ -235,7 +238,8 @@ impl Swapper {
         if self.scheduled.front().is_some_and(|t| self.controller_time_s() >= *t) {
             self.scheduled.pop_front();
             let sets = self.cfg.swap.set.clone();
-            self.request(SwapRequest { bin: None, sets, reply: None, scheduled: true });
+            let bin = self.cfg.swap.bin.as_ref().map(PathBuf::from);
+            self.request(SwapRequest { bin, sets, reply: None, scheduled: true });
         }
         self.tick_restart();
         if self.current.is_none() && self.pending_restart.is_none() {
@@ -386,6 +390,7 @@ impl Swapper {
                 rec.end_cycle = st.header.cycle;
                 rec.cycles_without_fresh_estimate =
                     st.cycles_without_fresh_estimate - cur.start_status.cycles_without_fresh_estimate;
+                rec.handover_gap_cycles = st.handover_gap_cycles - cur.start_status.handover_gap_cycles;
                 rec.duration_ms = ms(cur.started.elapsed());
                 self.finish(cur.req, rec);
             }

@@ -256,8 +256,8 @@ pub fn render(report: &Value) -> String {
 pub fn swap_line(w: &Value) -> String {
     if w["ok"] == true {
         format!(
-            "ok: generation {} (pid {}) → {} (pid {}) at cycle {} after {} shadow cycles; {} cycles without a fresh estimate; \
-             |Δτ_m| at the switch {:.3e} Nm (normal p99.9 {:.3e}); {:.0} ms",
+            "ok: generation {} (pid {}) → {} (pid {}) at cycle {} after {} shadow cycles; {} cycles without a fresh estimate \
+             ({} from the hand-over); |Δτ_m| at the switch {:.3e} Nm (normal p99.9 {:.3e}); {:.0} ms",
             w["old_generation"],
             w["old_pid"],
             w["new_generation"],
@@ -265,9 +265,17 @@ pub fn swap_line(w: &Value) -> String {
             w["switch_cycle"],
             w["shadow_cycles"],
             w["cycles_without_fresh_estimate"],
+            w["handover_gap_cycles"],
             w["max_abs_dtau_at_switch_nm"].as_f64().unwrap_or(0.0),
             w["p999_abs_dtau_normal_nm"].as_f64().unwrap_or(0.0),
             w["duration_ms"].as_f64().unwrap_or(0.0)
+        )
+    } else if w["new_pid"] == 0 {
+        format!(
+            "refused: generation {} (pid {}) stays active: {}",
+            w["old_generation"],
+            w["old_pid"],
+            w["reason"].as_str().unwrap_or("?")
         )
     } else {
         format!(

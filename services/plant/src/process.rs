@@ -209,7 +209,7 @@ impl LoopbackPlant {
                 cmd_diag: cmd.diag,
                 cmd_cycle: cmd.header.cycle,
                 cmd_flags: cmd.header.flags,
-                _pad: 0,
+                cmd_generation: cmd.header.generation,
             };
         }
         let s = self.joint.state();
@@ -233,7 +233,7 @@ impl LoopbackPlant {
             cmd_diag: cmd.diag,
             cmd_cycle: cmd.header.cycle,
             cmd_flags: cmd.header.flags,
-            _pad: 0,
+            cmd_generation: cmd.header.generation,
         }
     }
 

@@ -11,13 +11,13 @@ use std::io::Write;
 
 /// Column header of `trace.csv`.
 pub const HEADER: &str =
-    "t_s,ref_rad,theta_m_rad,theta_l_rad,omega_m_rad_s,tau_m_nm,tau_t_nm,tau_f_hat_nm,tau_ext_nm,tau_g_nm,tau_f_nm,tau_t_meas_nm,omega_l_rad_s,e_v,cmd_diag0,cmd_diag1,cmd_diag2,cmd_diag3,cycle,cmd_cycle,flags";
+    "t_s,ref_rad,theta_m_rad,theta_l_rad,omega_m_rad_s,tau_m_nm,tau_t_nm,tau_f_hat_nm,tau_ext_nm,tau_g_nm,tau_f_nm,tau_t_meas_nm,omega_l_rad_s,e_v,cmd_diag0,cmd_diag1,cmd_diag2,cmd_diag3,cycle,cmd_cycle,flags,cmd_flags,cmd_generation";
 
 /// One CSV row (shortest round-trip float formatting: deterministic).
 pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
     writeln!(
         out,
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         t.t_s,
         t.ref_rad,
         t.theta_m_rad,
@@ -38,7 +38,9 @@ pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
         t.cmd_diag[3],
         t.header.cycle,
         t.cmd_cycle,
-        t.header.flags
+        t.header.flags,
+        t.cmd_flags,
+        t.cmd_generation
     )
 }
 

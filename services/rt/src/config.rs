@@ -682,6 +682,9 @@ pub struct SwapConfig {
     /// `key = value` overrides for the scheduled swaps' new estimator (estimator keys only).
     #[serde(default)]
     pub set: Vec<String>,
+    /// The binary the scheduled swaps start (default: the launcher's own `backdrive`).
+    #[serde(default)]
+    pub bin: Option<String>,
     /// Unplanned loss of the active estimator.
     #[serde(default = "default_restart")]
     pub restart: RestartPolicy,
@@ -717,6 +720,7 @@ impl Default for SwapConfig {
             timeout_s: default_swap_timeout(),
             swap_at_s: Vec::new(),
             set: Vec::new(),
+            bin: None,
             restart: default_restart(),
             max_restarts: default_max_restarts(),
         }
@@ -747,7 +751,16 @@ pub fn with_overrides(text: &str, sets: &[String], file: &str) -> Result<LaunchC
         if !swappable_key(key) {
             return Err(bad(key, "a swap may change only estimator.* and stages.estimator.* keys".into()));
         }
-        let v: toml_edit::Value = value.parse().unwrap_or_else(|_| toml_edit::Value::from(value));
+        // Numbers, booleans, quoted strings, arrays and tables are TOML; a bare word is a string
+        // (`inject_fault=nan` is the word, not the float).
+        let toml_like = value.starts_with(|c: char| c.is_ascii_digit() || "+-.\"'[{".contains(c))
+            || value == "true"
+            || value == "false";
+        let v: toml_edit::Value = if toml_like {
+            value.parse().map_err(|e| bad(key, format!("`{value}` is not a TOML value: {e}")))?
+        } else {
+            toml_edit::Value::from(value)
+        };
         let parts: Vec<&str> = key.split('.').collect();
         let mut table = doc.as_table_mut();
         for p in &parts[..parts.len() - 1] {
@@ -1296,6 +1309,8 @@ mod tests {
         assert_eq!(c.estimator.observer_gain_per_s, 60.0);
         let c = with_overrides("", &["estimator.inject_fault = abort".into()], "x").unwrap();
         assert_eq!(c.estimator.inject_fault, InjectFault::Abort);
+        let c = with_overrides("", &["estimator.inject_fault=nan".into()], "x").unwrap();
+        assert_eq!(c.estimator.inject_fault, InjectFault::Nan);
         let e = with_overrides("", &["pipeline.period_us=250".into()], "x").unwrap_err();
         assert_eq!(e.key, "pipeline.period_us");
         assert!(e.message.contains("only estimator"), "{e}");
