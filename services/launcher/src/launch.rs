@@ -43,6 +43,18 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
         return Err(format!("command line: {}: {}", v.key.replace("pipeline.duration_s", "--duration"), v.message));
     }
     check_controller(&cfg, &args.config.display().to_string())?;
+    if let Some(t) = cfg.swap.swap_at_s.iter().find(|t| **t >= cfg.pipeline.duration_s) {
+        let file = args.config.display().to_string();
+        let line = std::fs::read_to_string(&args.config)
+            .ok()
+            .and_then(|t| backdrive_rt::config::line_of_key(&t, "swap.swap_at_s"))
+            .map(|l| format!(":{l}"))
+            .unwrap_or_default();
+        return Err(format!(
+            "{file}{line}: key `swap.swap_at_s`: a swap at {t} s is after the end of the run ({} s)",
+            cfg.pipeline.duration_s
+        ));
+    }
     Ok(cfg)
 }
 

@@ -450,6 +450,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         sup.apply(k, Some(c));
     }
     sup.finish();
+    backdrive_rt::rtsetup::leave_realtime();
     let loop_alloc = meter.finish();
     if sim {
         ctx.done();

@@ -105,6 +105,15 @@ pub fn set_sched_fifo(priority: i32) -> Result<(), String> {
     }
 }
 
+/// Back to SCHED_OTHER: a stage's exit work (stats files, port teardown) must not hold up the
+/// real-time stages sharing its core (during a hot-swap the old estimator exits while its
+/// successor runs at the same priority on the same core).
+pub fn leave_realtime() {
+    let p = libc::sched_param { sched_priority: 0 };
+    // SAFETY: valid sched_param; 0 = calling thread. Failure leaves the policy as it was.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &p) };
+}
+
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
 pub fn lock_memory() -> Result<(), String> {
     // SAFETY: plain syscall.

@@ -313,6 +313,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         h.stamps_ns[S::ID as usize] = now_ns();
         publ.publish(&out);
     }
+    rtsetup::leave_realtime();
     let sc = cfg.stages.get(S::ID);
     let stats = StageStats {
         stage: ctx.stats_name(),
