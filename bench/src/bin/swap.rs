@@ -127,7 +127,7 @@ fn main() {
         let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&ct_json).ok()?).ok()?;
         v["thread"]["0"]["max"].as_u64()
     });
-    if !st.is_ok_and(|s| s.success()) {
+    if !st.as_ref().is_ok_and(|s| s.success()) {
         eprintln!("swap: the run failed ({st:?}); run folder under {}", out.display());
         std::process::exit(1);
     }
