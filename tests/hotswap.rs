@@ -131,7 +131,7 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
 #[test]
 fn twenty_swaps_in_twenty_seconds_of_real_time() {
     let dir = tmpdir("swap-rt20");
-    let at: Vec<String> = (0..20).map(|i| format!("{:.2}", 0.5 + 0.95 * i as f64)).collect();
+    let at: Vec<String> = (0..20).map(|i| format!("{:.2}", 0.5 + 0.8 * i as f64)).collect();
     let cfg = config(&dir, &[], &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")));
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "20"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));

@@ -319,7 +319,10 @@ impl<S: ControlStep> Arbitrated<S> {
     /// Cycle k from the active generation's `input`, with the trial of a candidate.
     pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         let active_ok = fresh && input.is_some_and(|e| e.header.is_valid());
-        let candidate = if active_ok { self.arbiter.candidate_for(k) } else { None };
+        // A candidate whose own input was late (STALE_INPUT) is not judged in that cycle: it is
+        // neither evidence of agreement nor a fault (a host stall delays every process).
+        let candidate = if active_ok { self.arbiter.candidate_for(k) } else { None }
+            .filter(|c| c.header.flags & flags::STALE_INPUT == 0);
         let cmd = match candidate {
             Some(ce) => {
                 let mut probe = self.inner.clone();
