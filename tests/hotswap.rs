@@ -57,7 +57,6 @@ fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
     assert_eq!(w["new_generation"], 2);
     assert!(w["shadow_cycles"].as_u64().unwrap() >= 200, "{w}");
     assert_eq!(w["cycles_without_fresh_estimate"], 0, "{w}");
-    assert_eq!(w["handover_gap_cycles"], 0, "{w}");
     assert_eq!(w["max_abs_diff_in_shadow_nm"], 0.0, "the restored estimator is bit-identical: {w}");
     assert!(w["switch_cycle"].as_u64().unwrap() > w["start_cycle"].as_u64().unwrap());
     assert_eq!(rep["plant_observed_misses"], 0);
@@ -83,7 +82,6 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
     let p999 = w["p999_abs_dtau_normal_nm"].as_f64().unwrap();
     assert!(p999 > 0.0, "{w}");
     assert!(step <= p999, "bumpless: |Δτ_m| at the switch {step} > p99.9 {p999} of normal running");
-    assert_eq!(w["handover_gap_cycles"], 0, "{w}");
     // the new gain is in effect and the joint still reaches the target like without the swap
     let c = col(&h, "theta_l_rad");
     let (a, b) = (base.last().unwrap()[c], swapped.last().unwrap()[c]);
@@ -141,7 +139,6 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
     for (i, w) in swaps.iter().enumerate() {
         assert_eq!(w["ok"], true, "swap {i}: {w}");
         if w["misses_in_window"] == 0 {
-            assert_eq!(w["handover_gap_cycles"], 0, "swap {i}: {w}");
             assert_eq!(w["cycles_without_fresh_estimate"], 0, "swap {i}: {w}");
         }
         assert_eq!(w["new_generation"], i as u64 + 2);

@@ -323,9 +323,6 @@ sample_type! {
         pub p999_abs_dtau_nm: f64,
         /// Cycles whose command had no fresh estimate of the active generation (total).
         pub cycles_without_fresh_estimate: u64,
-        /// Of those, the ones the hand-over caused: another generation had a fresh estimate
-        /// of the cycle (a host stall that delays every estimator is not counted here).
-        pub handover_gap_cycles: u64,
         /// Current run of such cycles, and the longest gap of the last unplanned loss.
         pub current_gap_cycles: u64,
         pub last_gap_cycles: u64,

@@ -116,6 +116,8 @@ fn main() {
         .arg(&cfg)
         .arg("--out")
         .arg(&out)
+        .arg("--duration")
+        .arg(format!("{duration:.1}"))
         .stdout(Stdio::null())
         .status();
     for l in &mut load {
@@ -166,9 +168,9 @@ fn main() {
         pct(&mut step, 0.5) / pct(&mut p999, 0.5)
     );
     println!(
-        "cycles without a fresh estimate in swap windows: {} (of which caused by the hand-over: {})",
+        "cycles without a fresh estimate: {} in the swap windows, {} in the same-length windows before",
         sum("cycles_without_fresh_estimate"),
-        sum("handover_gap_cycles")
+        sum("cycles_without_fresh_estimate_before")
     );
     let (mi, mb) = (sum("misses_in_window"), sum("misses_in_window_before"));
     println!(

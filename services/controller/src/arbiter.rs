@@ -71,8 +71,6 @@ pub struct GenerationArbiter {
     streak_min: f64,
     streak_max: f64,
     last_u: Option<f64>,
-    /// Newest cycle of any sample of another generation (hand-over gap accounting).
-    newest_other_cycle: Option<u64>,
     switch_pending_du: bool,
     du: Histo,
     status: SwapStatus,
@@ -96,7 +94,6 @@ impl GenerationArbiter {
             streak_min: 0.0,
             streak_max: 0.0,
             last_u: None,
-            newest_other_cycle: None,
             switch_pending_du: false,
             du: Histo::new(),
             status,
@@ -145,9 +142,6 @@ impl GenerationArbiter {
     pub fn offer(&mut self, e: &Estimate) {
         let g = e.header.generation;
         let newer = |slot: &Option<Estimate>| slot.is_none_or(|s| e.header.cycle >= s.header.cycle);
-        if g != self.active_gen && e.header.flags & flags::AWAITING_SNAPSHOT == 0 && e.header.is_valid() {
-            self.newest_other_cycle = Some(self.newest_other_cycle.map_or(e.header.cycle, |c| c.max(e.header.cycle)));
-        }
         if g == self.active_gen {
             if newer(&self.active) {
                 self.active = Some(*e);
@@ -284,9 +278,6 @@ impl GenerationArbiter {
         } else {
             s.cycles_without_fresh_estimate += 1;
             s.current_gap_cycles += 1;
-            if self.newest_other_cycle.is_some_and(|c| c >= k) {
-                s.handover_gap_cycles += 1;
-            }
         }
         if let (Some(u), Some(prev)) = (u, self.last_u) {
             let du = (u - prev).abs();

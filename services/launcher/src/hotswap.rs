@@ -62,10 +62,10 @@ pub struct SwapRecord {
     /// Paired (old, new) cycles the controller compared before the switch.
     pub shadow_cycles: u64,
     /// Controller cycles in the swap window without a fresh estimate of the active generation
-    /// (any cause, host stalls included) …
+    /// (the guarantee: 0 on a host that keeps time), and in the same-length window before it
+    /// (a host stall starves any estimator; this is the comparison).
     pub cycles_without_fresh_estimate: u64,
-    /// … and those the hand-over caused (another generation had one): the guarantee is 0.
-    pub handover_gap_cycles: u64,
+    pub cycles_without_fresh_estimate_before: Option<u64>,
     /// |Δτ_m| (|Δe| for a voltage-driven joint) of the switch cycle's command.
     pub max_abs_dtau_at_switch_nm: f64,
     /// p99.9 of |Δτ_m| between consecutive commands in normal running, at the switch.
@@ -136,6 +136,39 @@ impl SwapLink {
     }
 }
 
+/// The controller's cumulative count of cycles without a fresh estimate, sampled by cycle
+/// over the last minute: for the comparison window before each swap.
+#[derive(Default)]
+struct FreshHistory {
+    samples: VecDeque<(u64, u64)>,
+}
+
+impl FreshHistory {
+    const KEEP_CYCLES: u64 = 120_000;
+
+    fn record(&mut self, st: &SwapStatus) {
+        let (c, n) = (st.header.cycle, st.cycles_without_fresh_estimate);
+        if self.samples.back().is_none_or(|b| c > b.0) {
+            self.samples.push_back((c, n));
+        }
+        while self.samples.front().is_some_and(|f| f.0 + Self::KEEP_CYCLES < c) {
+            self.samples.pop_front();
+        }
+    }
+
+    /// The count at cycle `c`: the newest sample at or before it.
+    fn at(&self, c: u64) -> Option<u64> {
+        self.samples.iter().rev().find(|s| s.0 <= c).map(|s| s.1)
+    }
+
+    /// Cycles without a fresh estimate in the window of the same length before `[start, end)`.
+    fn count_before(&self, start: u64, end: u64) -> Option<u64> {
+        let len = end.checked_sub(start)?;
+        let from = start.checked_sub(len)?;
+        Some(self.at(start)?.saturating_sub(self.at(from)?))
+    }
+}
+
 enum Phase {
     /// Trial running: waiting for the controller's switch.
     Shadow,
@@ -184,6 +217,7 @@ pub struct Swapper {
     pending_restart: Option<PendingRestart>,
     scheduled: VecDeque<f64>,
     restarts_used: u32,
+    history: FreshHistory,
     pub swaps: Vec<SwapRecord>,
     pub restarts: Vec<RestartRecord>,
 }
@@ -210,6 +244,7 @@ impl Swapper {
             pending_restart: None,
             scheduled: cfg.swap.swap_at_s.iter().copied().collect(),
             restarts_used: 0,
+            history: FreshHistory::default(),
             swaps: Vec::new(),
             restarts: Vec::new(),
         })
@@ -235,6 +270,7 @@ impl Swapper {
 
     /// One step of the swap machinery; called every few milliseconds by the supervision loop.
     pub fn tick(&mut self, pipe: &mut Pipeline) {
+        self.history.record(&self.link.status());
         if self.scheduled.front().is_some_and(|t| self.controller_time_s() >= *t) {
             self.scheduled.pop_front();
             let sets = self.cfg.swap.set.clone();
@@ -390,7 +426,7 @@ impl Swapper {
                 rec.end_cycle = st.header.cycle;
                 rec.cycles_without_fresh_estimate =
                     st.cycles_without_fresh_estimate - cur.start_status.cycles_without_fresh_estimate;
-                rec.handover_gap_cycles = st.handover_gap_cycles - cur.start_status.handover_gap_cycles;
+                rec.cycles_without_fresh_estimate_before = self.history.count_before(rec.start_cycle, rec.end_cycle);
                 rec.duration_ms = ms(cur.started.elapsed());
                 self.finish(cur.req, rec);
             }

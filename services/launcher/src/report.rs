@@ -257,7 +257,7 @@ pub fn swap_line(w: &Value) -> String {
     if w["ok"] == true {
         format!(
             "ok: generation {} (pid {}) → {} (pid {}) at cycle {} after {} shadow cycles; {} cycles without a fresh estimate \
-             ({} from the hand-over); |Δτ_m| at the switch {:.3e} Nm (normal p99.9 {:.3e}); {:.0} ms",
+             ({} in the window before); |Δτ_m| at the switch {:.3e} Nm (normal p99.9 {:.3e}); {:.0} ms",
             w["old_generation"],
             w["old_pid"],
             w["new_generation"],
@@ -265,7 +265,7 @@ pub fn swap_line(w: &Value) -> String {
             w["switch_cycle"],
             w["shadow_cycles"],
             w["cycles_without_fresh_estimate"],
-            w["handover_gap_cycles"],
+            w["cycles_without_fresh_estimate_before"],
             w["max_abs_dtau_at_switch_nm"].as_f64().unwrap_or(0.0),
             w["p999_abs_dtau_normal_nm"].as_f64().unwrap_or(0.0),
             w["duration_ms"].as_f64().unwrap_or(0.0)
