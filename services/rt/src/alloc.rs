@@ -18,7 +18,7 @@ use core::ptr::NonNull;
 use core::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 /// Size of the pool backing every allocation of the process.
-pub const POOL_BYTES: usize = 48 << 20;
+pub const POOL_BYTES: usize = 16 << 20;
 
 type Tlsf = rlsf::Tlsf<'static, u32, u32, 24, 16>;
 
@@ -117,6 +117,25 @@ pub fn prefault_pool() {
         unsafe { core::ptr::read_volatile(base.add(off)) };
         off += 4096;
     }
+}
+
+/// Faults every page of the pool in as a private, writable page (a read would map the shared
+/// zero page): each page is read and the same byte written back, under the pool's lock, so
+/// live blocks are unchanged. With `MCL_ONFAULT` each page is locked as it is faulted.
+pub fn prefault_pool_writable() {
+    with_pool(|_| {
+        let base = POOL.memory.get() as *mut u8;
+        let mut off = 0;
+        while off < POOL_BYTES {
+            // SAFETY: in-bounds; the allocator lock is held, so no block changes meanwhile, and
+            // the byte written is the byte read.
+            unsafe {
+                let p = base.add(off);
+                core::ptr::write_volatile(p, core::ptr::read_volatile(p));
+            }
+            off += 4096;
+        }
+    });
 }
 
 fn with_pool<R>(f: impl FnOnce(&mut Tlsf) -> R) -> R {

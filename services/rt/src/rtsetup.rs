@@ -20,6 +20,13 @@ pub struct RtRequest {
     pub dma_latency_zero: bool,
     /// Bytes of stack to prefault.
     pub prefault_stack_bytes: usize,
+    /// Lock pages as they are faulted in (`MCL_ONFAULT`) and fault the pool in by touching it,
+    /// instead of populating every mapping in one `mlockall`: for a process started into a
+    /// running pipeline (hot-swap, restart). Measured on the development VM (non-preemptible
+    /// kernel): the one-shot `mlockall` of a starting estimator cost the running loop about
+    /// three plant-observed misses per swap; faulting page by page leaves the CPU to the
+    /// real-time stages between faults.
+    pub lock_on_fault: bool,
 }
 
 /// Outcome of each set-up step: `Ok(())`, `Err(reason)`, or not requested (`None`).
@@ -116,8 +123,13 @@ pub fn leave_realtime() {
 
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
 pub fn lock_memory() -> Result<(), String> {
+    lock_memory_with(0)
+}
+
+/// `mlockall(MCL_CURRENT | MCL_FUTURE | extra)`.
+fn lock_memory_with(extra: i32) -> Result<(), String> {
     // SAFETY: plain syscall.
-    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE | extra) } == 0 {
         Ok(())
     } else {
         Err(format!("mlockall: {} (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)", errno_text()))
@@ -137,10 +149,18 @@ pub fn hold_dma_latency_zero() -> Result<File, String> {
 /// Applies `req` to the calling thread, in the order: prefault, mlockall, affinity, SCHED_FIFO.
 pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
     let mut out = RtOutcome::default();
-    prefault_stack(req.prefault_stack_bytes);
-    crate::alloc::prefault_pool();
-    if req.lock_memory {
-        out.mlockall = Some(lock_memory());
+    if req.lock_on_fault {
+        if req.lock_memory {
+            out.mlockall = Some(lock_memory_with(libc::MCL_ONFAULT));
+        }
+        prefault_stack(req.prefault_stack_bytes);
+        crate::alloc::prefault_pool_writable();
+    } else {
+        prefault_stack(req.prefault_stack_bytes);
+        crate::alloc::prefault_pool();
+        if req.lock_memory {
+            out.mlockall = Some(lock_memory());
+        }
     }
     if let Some(c) = req.core {
         out.affinity = Some(set_affinity(c));

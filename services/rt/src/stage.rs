@@ -162,6 +162,7 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
                 lock_memory: false,
                 dma_latency_zero: false,
                 prefault_stack_bytes: 0,
+                lock_on_fault: false,
             })
             .0,
             RtOutcome::default(),
@@ -173,6 +174,7 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
         lock_memory: true,
         dma_latency_zero: sc.priority.is_some(),
         prefault_stack_bytes: 256 * 1024,
+        lock_on_fault: ctx.generation != crate::child::FIRST_GENERATION,
     };
     let (guard, out) = rtsetup::apply(&req);
     let fails = out.strict_failures();
