@@ -214,3 +214,75 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `backdrive swap estimator` against a running `backdrive launch`: found through the control
+/// socket under the run's `ipc_root`; prints the outcome; exit 0 when swapped, 1 when rolled
+/// back or refused (with the reason).
+#[test]
+fn the_swap_command_reports_the_outcome_and_its_exit_code() {
+    let dir = tmpdir("swap-cli");
+    // short: iceoryx2's event sockets live under it (pipeline.ipc_root ≤ 32 bytes)
+    let ipc_root = std::path::PathBuf::from(format!("/tmp/bdt{}", std::process::id()));
+    let cfg = config(
+        &dir,
+        &[("out_dir = \"runs\"", &format!("out_dir = \"runs\"\nipc_root = \"{}\"", ipc_root.display()))],
+        "",
+    );
+    let out = dir.join("out");
+    let child = std::process::Command::new(backdrive())
+        .current_dir(root())
+        .args(["launch", "--duration", "8", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut child = child;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while run_dir(&out).is_none_or(|r| !r.join("pids.json").exists()) {
+        if let Ok(Some(st)) = child.try_wait() {
+            let mut e = String::new();
+            use std::io::Read;
+            let _ = child.stderr.take().unwrap().read_to_string(&mut e);
+            panic!("launch exited early ({st}): {e}");
+        }
+        assert!(Instant::now() < deadline, "pipeline did not start");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let swap = |args: &[&str]| {
+        let o = std::process::Command::new(backdrive())
+            .current_dir(root())
+            .args(["swap", "estimator", "--config"])
+            .arg(&cfg)
+            .args(args)
+            .output()
+            .unwrap();
+        (o.status.code(), String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr))
+    };
+    let (code, t) = swap(&[]);
+    assert_eq!(code, Some(0), "{t}");
+    assert!(t.starts_with("ok: generation 1"), "{t}");
+    let (code, t) = swap(&["--set", "estimator.observer_gain_per_s=60"]);
+    assert_eq!(code, Some(0), "{t}");
+    assert!(t.contains("→ 3"), "{t}");
+    let (code, t) = swap(&["--set", "pipeline.period_us=250"]);
+    assert_eq!(code, Some(1), "{t}");
+    assert!(t.contains("refused") && t.contains("pipeline.period_us"), "{t}");
+    let (code, t) = swap(&["--set", "estimator.inject_fault=abort"]);
+    assert_eq!(code, Some(1), "{t}");
+    assert!(t.contains("rolled back: generation 3") && t.contains("crashed"), "{t}");
+    let (code, t) = swap(&["--bin", "/nonexistent/estimator"]);
+    assert_eq!(code, Some(2), "{t}");
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let rep = report(&run_dir(&out).unwrap());
+    assert_eq!(rep["swaps"].as_array().unwrap().len(), 4);
+    assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 3);
+    // no launcher left: the command says so
+    let (code, t) = swap(&[]);
+    assert_eq!(code, Some(3), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&ipc_root);
+}

@@ -727,6 +727,10 @@ impl Default for SwapConfig {
     }
 }
 
+/// Longest `pipeline.ipc_root`: under it go `<run-id>/iox2/<prefix><hash>.event` sockets (73
+/// bytes more), and a Unix socket path has 108 bytes.
+pub const MAX_IPC_ROOT_BYTES: usize = 32;
+
 /// The keys a hot-swap may change (`--set`): the estimator's own.
 pub fn swappable_key(key: &str) -> bool {
     key.starts_with("estimator.") || key.starts_with("stages.estimator.")
@@ -1191,6 +1195,17 @@ impl LaunchConfig {
         }
         if !(self.actuator.tau_m_max_nm.is_finite() && self.actuator.tau_m_max_nm > 0.0) {
             bad("actuator.tau_m_max_nm", format!("{} must be positive", self.actuator.tau_m_max_nm));
+        }
+        if p.ipc_root.len() > MAX_IPC_ROOT_BYTES {
+            bad(
+                "pipeline.ipc_root",
+                format!(
+                    "`{}` is {} bytes; iceoryx2's event sockets live under it and a Unix socket path must fit \
+                     108 bytes: use at most {MAX_IPC_ROOT_BYTES}",
+                    p.ipc_root,
+                    p.ipc_root.len()
+                ),
+            );
         }
         let sw = &self.swap;
         if !(1..=1_000_000).contains(&sw.shadow_cycles) {
