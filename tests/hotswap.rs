@@ -286,3 +286,36 @@ fn the_swap_command_reports_the_outcome_and_its_exit_code() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&ipc_root);
 }
+
+/// The paper 001 joint (voltage-driven, DOB + feed-forward estimator): a swap mid-step takes
+/// over the DOB's filter memories and leaves the trajectory bit-identical.
+#[test]
+fn a_swap_of_the_joint_b_estimator_leaves_the_trajectory_unchanged() {
+    let dir = tmpdir("swap-jb");
+    let base_cfg = std::fs::read_to_string(root().join("configs/joint-b.toml")).unwrap();
+    let mut traces = Vec::new();
+    for (name, extra) in [("base", ""), ("swap", "\n[swap]\nswap_at_s = [0.8]\n")] {
+        let d = dir.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        let cfg = d.join("launch.toml");
+        std::fs::write(&cfg, format!("{base_cfg}{extra}")).unwrap();
+        let (o, run) = launch(&cfg, &d.join("out"), &["--sim", "--duration", "2"]);
+        assert_eq!(o.status.code(), Some(0), "{name}: {}", text(&o));
+        let run = run.unwrap();
+        let rep = report(&run);
+        if name == "swap" {
+            let w = &rep["swaps"][0];
+            assert_eq!(w["ok"], true, "{w}");
+            assert_eq!(w["max_abs_diff_in_shadow_nm"], 0.0, "{w}");
+        }
+        traces.push(trace(&run));
+    }
+    let (h, a) = &traces[0];
+    let (_, b) = &traces[1];
+    assert_eq!(a.len(), b.len());
+    for s in ["theta_m_rad", "e_v", "tau_t_meas_nm", "cmd_diag3"] {
+        let c = col(h, s);
+        assert!(a.iter().zip(b).all(|(x, y)| x[c] == y[c]), "{s} differs with a swap");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
