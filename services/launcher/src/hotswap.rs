@@ -218,6 +218,7 @@ pub struct Swapper {
     scheduled: VecDeque<f64>,
     restarts_used: u32,
     history: FreshHistory,
+    pids_written_for: u32,
     pub swaps: Vec<SwapRecord>,
     pub restarts: Vec<RestartRecord>,
 }
@@ -245,6 +246,7 @@ impl Swapper {
             scheduled: cfg.swap.swap_at_s.iter().copied().collect(),
             restarts_used: 0,
             history: FreshHistory::default(),
+            pids_written_for: FIRST_GENERATION,
             swaps: Vec::new(),
             restarts: Vec::new(),
         })
@@ -271,6 +273,17 @@ impl Swapper {
     /// One step of the swap machinery; called every few milliseconds by the supervision loop.
     pub fn tick(&mut self, pipe: &mut Pipeline) {
         self.history.record(&self.link.status());
+        if self.pids_written_for != self.active_generation && self.current.is_none() {
+            // `pids.json` names the live processes (the active estimator after a swap or restart)
+            let pids: serde_json::Map<String, serde_json::Value> = pipe
+                .procs
+                .iter()
+                .filter(|p| p.exit.is_none() && !p.retiring)
+                .map(|p| (p.id.name().to_string(), p.pid.into()))
+                .collect();
+            let _ = std::fs::write(self.run_dir.join("pids.json"), serde_json::Value::Object(pids).to_string());
+            self.pids_written_for = self.active_generation;
+        }
         if self.scheduled.front().is_some_and(|t| self.controller_time_s() >= *t) {
             self.scheduled.pop_front();
             let sets = self.cfg.swap.set.clone();
