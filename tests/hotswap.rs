@@ -7,7 +7,7 @@
 //! restart path after `kill -9` of the active estimator.
 
 use backdrive_e2e::*;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Columns of the trace that describe the joint and the command (not the flags, which mark
 /// the switch cycle).
@@ -162,26 +162,7 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     let dir = tmpdir("swap-kill");
     let cfg = config(&dir, &[], "");
     let out = dir.join("out");
-    let child = std::process::Command::new(backdrive())
-        .current_dir(root())
-        .args(["launch", "--duration", "4", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&out)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let pids = loop {
-        if let Some(run) = run_dir(&out) {
-            if let Ok(s) = std::fs::read_to_string(run.join("pids.json")) {
-                break serde_json::from_str::<serde_json::Value>(&s).unwrap();
-            }
-        }
-        assert!(Instant::now() < deadline, "pipeline did not start");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let (child, pids) = launch_in_background(&cfg, &out, "4");
     std::thread::sleep(Duration::from_millis(1000));
     let pid = pids["estimator"].as_i64().unwrap() as i32;
     unsafe { libc_kill(pid, 9) };
@@ -229,28 +210,7 @@ fn the_swap_command_reports_the_outcome_and_its_exit_code() {
         "",
     );
     let out = dir.join("out");
-    let child = std::process::Command::new(backdrive())
-        .current_dir(root())
-        .args(["launch", "--duration", "8", "--config"])
-        .arg(&cfg)
-        .arg("--out")
-        .arg(&out)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut child = child;
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while run_dir(&out).is_none_or(|r| !r.join("pids.json").exists()) {
-        if let Ok(Some(st)) = child.try_wait() {
-            let mut e = String::new();
-            use std::io::Read;
-            let _ = child.stderr.take().unwrap().read_to_string(&mut e);
-            panic!("launch exited early ({st}): {e}");
-        }
-        assert!(Instant::now() < deadline, "pipeline did not start");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let (child, _) = launch_in_background(&cfg, &out, "8");
     let swap = |args: &[&str]| {
         let o = std::process::Command::new(backdrive())
             .current_dir(root())

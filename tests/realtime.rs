@@ -3,7 +3,7 @@
 
 use backdrive_e2e::*;
 use std::collections::HashSet;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const STAGES: [&str; 5] = ["plant", "sensor-reader", "estimator", "controller", "actuator-writer"];
 
@@ -77,26 +77,7 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
         let dir = tmpdir(&format!("kill-{victim}"));
         let cfg = config(&dir, &[], "");
         let out = dir.join("out");
-        let child = std::process::Command::new(backdrive())
-            .current_dir(root())
-            .args(["launch", "--duration", "60", "--config"])
-            .arg(&cfg)
-            .arg("--out")
-            .arg(&out)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        let deadline = Instant::now() + Duration::from_secs(60);
-        let pids = loop {
-            if let Some(run) = run_dir(&out) {
-                if let Ok(s) = std::fs::read_to_string(run.join("pids.json")) {
-                    break serde_json::from_str::<serde_json::Value>(&s).unwrap();
-                }
-            }
-            assert!(Instant::now() < deadline, "pipeline did not start");
-            std::thread::sleep(Duration::from_millis(20));
-        };
+        let (child, pids) = launch_in_background(&cfg, &out, "60");
         std::thread::sleep(Duration::from_millis(500)); // let it run
         let pid = pids[victim].as_i64().unwrap() as i32;
         unsafe { libc_kill(pid, 9) };

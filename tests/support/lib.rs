@@ -96,3 +96,35 @@ pub fn col(header: &[String], name: &str) -> usize {
 pub fn text(o: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
+
+/// Starts `backdrive launch` in the background (real time, `duration_s`) and waits until its
+/// processes run; returns the launcher and the run's `pids.json`. Panics with the launcher's
+/// stderr if it exits first.
+pub fn launch_in_background(cfg: &Path, out: &Path, duration_s: &str) -> (std::process::Child, serde_json::Value) {
+    let mut child = Command::new(backdrive())
+        .current_dir(root())
+        .args(["launch", "--duration", duration_s, "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("run backdrive");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        if let Some(run) = run_dir(out) {
+            if let Ok(s) = std::fs::read_to_string(run.join("pids.json")) {
+                return (child, serde_json::from_str(&s).expect("pids.json parses"));
+            }
+        }
+        if let Ok(Some(st)) = child.try_wait() {
+            let mut e = String::new();
+            use std::io::Read;
+            let _ = child.stderr.take().map(|mut s| s.read_to_string(&mut e));
+            panic!("launch exited before its processes ran ({st}): {e}");
+        }
+        assert!(std::time::Instant::now() < deadline, "pipeline did not start");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}

@@ -187,12 +187,10 @@ impl GenerationArbiter {
     }
 
     /// Whether a trial waits for the candidate's sample of cycle `k` (any, even one still
-    /// awaiting the snapshot): the simulated clock keeps a candidate in lock-step once it has
-    /// published its first sample (before that it needs the pipeline to go on: its first input
-    /// reaches it with the next sensor sample).
+    /// awaiting the snapshot): the simulated clock keeps a candidate in lock-step from the
+    /// announcement on (its first input is the sensor topic's history sample).
     pub fn candidate_missing(&self, k: u64) -> bool {
         self.candidate_gen != 0
-            && self.candidate.iter().any(|c| c.is_some())
             && self.candidate[(k % CANDIDATE_SLOTS as u64) as usize].is_none_or(|c| c.header.cycle != k)
     }
 

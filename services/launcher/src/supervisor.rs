@@ -264,42 +264,6 @@ impl Pipeline {
         out
     }
 
-    /// Polls until the run ends: `until` passes (real time), every stage in `wait_done`
-    /// reported DONE (sim), a signal, or a child died.
-    pub fn supervise(&mut self, until: Option<Instant>, wait_done: &[StageId]) -> StopReason {
-        self.supervise_with(until, wait_done, &mut || {})
-    }
-
-    /// [`Pipeline::supervise`] calling `tick` every few milliseconds (progress display).
-    pub fn supervise_with(
-        &mut self,
-        until: Option<Instant>,
-        wait_done: &[StageId],
-        tick: &mut dyn FnMut(),
-    ) -> StopReason {
-        loop {
-            tick();
-            while let Ok(l) = self.rx.try_recv() {
-                if let Line::Done(who) = l {
-                    self.done.push(who);
-                }
-            }
-            if let Some((stage, pid, how)) = self.reap().into_iter().next() {
-                return StopReason::ChildDied { stage, pid, how };
-            }
-            if backdrive_rt::signals::stop_requested() {
-                return StopReason::Signal(backdrive_rt::signals::last_signal());
-            }
-            if !wait_done.is_empty() && wait_done.iter().all(|s| self.done.contains(s)) {
-                return StopReason::Finished;
-            }
-            if until.is_some_and(|u| Instant::now() >= u) {
-                return StopReason::Finished;
-            }
-            std::thread::sleep(Duration::from_millis(2));
-        }
-    }
-
     /// Stops the children in [`STOP_ORDER`]: SIGTERM, then SIGKILL after `grace`.
     /// After the actuator-writer the plant gets `settle` to apply the final zero.
     pub fn stop(&mut self, grace: Duration, settle: Duration) {

@@ -240,7 +240,14 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
             }
             Trigger::Event => {
                 let Some(s) = stage.take_input(&sub, None) else {
-                    sub.wait(SUPERVISION_TIMEOUT);
+                    if sub.wait(SUPERVISION_TIMEOUT) == crate::ipc::Wake::Timeout {
+                        // Idle: connect to peers that appeared (a process started into the
+                        // running pipeline gets this topic's history sample now, not only at
+                        // the next publish).
+                        publ.update_connections();
+                        sub.update_connections();
+                        stage.update_connections();
+                    }
                     continue;
                 };
                 k = s.header().cycle;
