@@ -103,3 +103,38 @@ pub fn call(socket: &Path, req: &ControlRequest, timeout: Duration) -> Result<se
     BufReader::new(s).read_line(&mut line).map_err(|e| format!("no answer from the launcher: {e}"))?;
     serde_json::from_str(line.trim()).map_err(|e| format!("bad answer from the launcher ({e}): {line}"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_swap_request_travels_over_the_socket() {
+        let dir = std::env::temp_dir().join(format!("bd-ctl-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let server = ControlServer::bind(&dir).unwrap();
+        assert_eq!(find_sockets(&dir.parent().unwrap().join("no-such-root")), Vec::<PathBuf>::new());
+        let sock = dir.join(SOCKET_NAME);
+        let client = std::thread::spawn(move || {
+            let req = ControlRequest::Swap { stage: "estimator".into(), bin: None, set: vec!["estimator.x=1".into()] };
+            call(&sock, &req, Duration::from_secs(10))
+        });
+        let mut got = Vec::new();
+        for _ in 0..500 {
+            got = server.poll();
+            if !got.is_empty() {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].sets, vec!["estimator.x=1".to_string()]);
+        let mut reply = got.pop().unwrap().reply.unwrap();
+        writeln!(reply, "{}", serde_json::json!({"ok": true})).unwrap();
+        drop(reply);
+        assert_eq!(client.join().unwrap().unwrap()["ok"], true);
+        drop(server);
+        assert!(!dir.join(SOCKET_NAME).exists(), "the socket is removed with the server");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

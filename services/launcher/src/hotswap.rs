@@ -317,8 +317,15 @@ impl Swapper {
         // The overrides are validated here too, so a bad one is reported without starting anything.
         if !req.sets.is_empty() {
             let text = std::fs::read_to_string(self.run_dir.join("launch.toml")).unwrap_or_default();
-            if let Err(e) = backdrive_rt::config::with_overrides(&text, &req.sets, "launch.toml") {
-                return self.finish_early(req, rec, format!("invalid --set: {e}"));
+            match backdrive_rt::config::with_overrides(&text, &req.sets, "launch.toml") {
+                Err(e) => return self.finish_early(req, rec, format!("invalid --set: {e}")),
+                // The controller's stability check includes the estimator (the observer gain L
+                // is part of the sampled-data loop): a swap may not make the loop unstable.
+                Ok(c) => {
+                    if let Err(e) = crate::launch::check_controller(&c, "launch.toml with --set") {
+                        return self.finish_early(req, rec, format!("refused: {e}"));
+                    }
+                }
             }
         }
         let exe = req.bin.clone().unwrap_or_else(|| self.exe.clone());
@@ -587,5 +594,47 @@ pub fn misses_from_trace(run_dir: &Path, swaps: &mut [SwapRecord]) {
         let count = |a: u64, b: u64| missed.iter().filter(|&&c| c >= a && c < b).count() as u64;
         s.misses_in_window = Some(count(s.start_cycle, s.end_cycle));
         s.misses_in_window_before = Some(count(s.start_cycle.saturating_sub(len), s.start_cycle));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn st(cycle: u64, n: u64) -> SwapStatus {
+        let mut s = SwapStatus { cycles_without_fresh_estimate: n, ..Default::default() };
+        s.header.cycle = cycle;
+        s
+    }
+
+    #[test]
+    fn the_window_before_a_swap_is_counted_from_the_sampled_history() {
+        let mut h = FreshHistory::default();
+        for (c, n) in [(0, 0), (100, 2), (200, 2), (300, 5), (400, 5), (500, 9)] {
+            h.record(&st(c, n));
+        }
+        // swap window [400, 500): the window before is [300, 400): 5 − 5 = 0
+        assert_eq!(h.count_before(400, 500), Some(0));
+        // [300, 500) → before [100, 300): 5 − 2 = 3
+        assert_eq!(h.count_before(300, 500), Some(3));
+        // no history that far back
+        assert_eq!(h.count_before(100, 400), None);
+    }
+
+    #[test]
+    fn misses_are_counted_in_the_window_and_the_one_before() {
+        let dir = std::env::temp_dir().join(format!("bd-misses-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let missed = backdrive_types::flags::MISSED | backdrive_types::flags::VALID;
+        let mut t = String::from("cycle,flags\n");
+        for c in 0..40u64 {
+            let f = if [5, 12, 25, 26, 27].contains(&c) { missed } else { backdrive_types::flags::VALID };
+            t.push_str(&format!("{c},{f}\n"));
+        }
+        std::fs::write(dir.join("trace.csv"), t).unwrap();
+        let mut s = vec![SwapRecord { start_cycle: 20, end_cycle: 30, ..Default::default() }];
+        misses_from_trace(&dir, &mut s);
+        assert_eq!((s[0].misses_in_window, s[0].misses_in_window_before), (Some(3), Some(1)));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
