@@ -9,6 +9,14 @@
 use backdrive_e2e::*;
 use std::time::Duration;
 
+/// The real-time tests of this file run one at a time (three pipelines at once on two CPUs
+/// would measure each other).
+static REAL_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
+    REAL_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Columns of the trace that describe the joint and the command (not the flags, which mark
 /// the switch cycle).
 const SIGNALS: [&str; 8] =
@@ -128,6 +136,7 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
 /// this VM stalls for milliseconds at random, which starves any estimator, old or new.)
 #[test]
 fn twenty_swaps_in_twenty_seconds_of_real_time() {
+    let _slot = real_time_slot();
     let dir = tmpdir("swap-rt20");
     let at: Vec<String> = (0..20).map(|i| format!("{:.2}", 0.5 + 0.8 * i as f64)).collect();
     let cfg = config(&dir, &[], &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")));
@@ -159,6 +168,7 @@ extern "C" {
 /// generation, and the run goes on to its end with exit 0.
 #[test]
 fn kill_9_of_the_estimator_falls_back_and_restarts() {
+    let _slot = real_time_slot();
     let dir = tmpdir("swap-kill");
     let cfg = config(&dir, &[], "");
     let out = dir.join("out");
@@ -201,6 +211,7 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
 /// back or refused (with the reason).
 #[test]
 fn the_swap_command_reports_the_outcome_and_its_exit_code() {
+    let _slot = real_time_slot();
     let dir = tmpdir("swap-cli");
     // short: iceoryx2's event sockets live under it (pipeline.ipc_root ≤ 32 bytes)
     let ipc_root = std::path::PathBuf::from(format!("/tmp/bdt{}", std::process::id()));
