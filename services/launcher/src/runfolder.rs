@@ -46,9 +46,16 @@ pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
     };
     for e in entries.flatten() {
         let dir = e.path();
+        if e.file_name().to_string_lossy().starts_with('.') {
+            continue; // a run folder being created (see `RunFolder::create`)
+        }
         let pid = std::fs::read_to_string(dir.join("launcher.pid")).ok().and_then(|s| s.trim().parse::<i32>().ok());
         if pid.is_some_and(pid_alive) {
             continue;
+        }
+        let young = e.metadata().and_then(|m| m.modified()).ok().and_then(|t| t.elapsed().ok());
+        if pid.is_none() && young.is_some_and(|a| a < std::time::Duration::from_secs(60)) {
+            continue; // not ours to judge yet (written by something else, or just now)
         }
         let toml = dir.join("iceoryx2.toml");
         let nodes = if toml.exists() { backdrive_rt::ipc::cleanup_dead_nodes(&toml).unwrap_or(0) } else { 0 };
@@ -79,8 +86,12 @@ impl RunFolder {
         let dir = out.join(&id);
         std::fs::create_dir_all(dir.join("stats"))?;
         let ipc_dir = Path::new(&cfg.pipeline.ipc_root).join(&id);
-        std::fs::create_dir_all(&ipc_dir)?;
-        std::fs::write(ipc_dir.join("launcher.pid"), pid.to_string())?;
+        // Created under a hidden name with the pid file inside, then renamed: a concurrent
+        // launcher's `clean_stale_runs` never sees it without its owner's pid.
+        let staging = Path::new(&cfg.pipeline.ipc_root).join(format!(".{id}"));
+        std::fs::create_dir_all(&staging)?;
+        std::fs::write(staging.join("launcher.pid"), pid.to_string())?;
+        std::fs::rename(&staging, &ipc_dir)?;
         let prefix = format!("bd{pid}_");
         std::fs::write(ipc_dir.join("prefix"), &prefix)?;
         let root = format!("{}/", ipc_dir.join("iox2").display());
