@@ -49,8 +49,6 @@ const DU_SCALE: f64 = 1e9;
 /// The verdict of one shadow cycle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Trial {
-    /// No trial, or no candidate estimate of this cycle (yet).
-    Idle,
     /// Compared; not (yet) enough agreeing cycles.
     Continue,
     /// Switch to the candidate in this cycle.

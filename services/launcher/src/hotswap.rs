@@ -256,11 +256,6 @@ impl Swapper {
         self.queue.push_back(req);
     }
 
-    /// Whether a swap or restart is still in progress (a run should not end in the middle).
-    pub fn busy(&self) -> bool {
-        self.current.is_some() || self.pending_restart.is_some() || !self.queue.is_empty()
-    }
-
     /// The controller's time (s since T0), from its status.
     pub fn controller_time_s(&self) -> f64 {
         self.link.status().header.cycle as f64 * self.period_s

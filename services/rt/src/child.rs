@@ -16,7 +16,7 @@ use crate::rtsetup::RtOutcome;
 use crate::stats::StageStats;
 use backdrive_types::StageId;
 use std::io::{BufRead, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 pub const READY: &str = "BACKDRIVE READY";
 pub const DONE: &str = "BACKDRIVE DONE";
@@ -94,15 +94,7 @@ pub struct RunContext {
 }
 
 impl RunContext {
-    /// Reads the run folder written by the launcher.
-    pub fn load(stage: StageId, run_dir: &Path) -> Result<RunContext, String> {
-        Self::load_args(
-            stage,
-            &StageArgs { run_dir: run_dir.to_path_buf(), generation: FIRST_GENERATION, shadow: false, sets: vec![] },
-        )
-    }
-
-    /// Reads the run folder with the overrides of `args`.
+    /// Reads the run folder written by the launcher, with the overrides of `args`.
     pub fn load_args(stage: StageId, args: &StageArgs) -> Result<RunContext, String> {
         let run_dir = &args.run_dir;
         let path = run_dir.join("launch.toml");
