@@ -93,7 +93,8 @@ impl GenerationArbiter {
             streak_max: 0.0,
             last_u: None,
             switch_pending_du: false,
-            du: Histo::new(),
+            // queried every P999_REFRESH_CYCLES inside the cycle: coarse, so the walk is short
+            du: Histo::with_precision(2),
             status,
         }
     }

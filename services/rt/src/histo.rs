@@ -24,7 +24,14 @@ impl Default for Histo {
 
 impl Histo {
     pub fn new() -> Self {
-        let mut h = Histogram::<u64>::new_with_bounds(1, MAX_NS, 3).expect("valid bounds");
+        Self::with_precision(3)
+    }
+
+    /// A histogram with `sigfig` significant digits (1–5). Fewer digits mean fewer buckets: a
+    /// quantile query walks the buckets, so a histogram queried inside a real-time cycle wants
+    /// 2 (about 3 500 buckets instead of about 25 000).
+    pub fn with_precision(sigfig: u8) -> Self {
+        let mut h = Histogram::<u64>::new_with_bounds(1, MAX_NS, sigfig).expect("valid bounds");
         h.auto(false);
         // Touch the counts so their pages are resident before mlockall.
         h.reset();
