@@ -76,6 +76,21 @@ pub struct Pipeline {
     /// Root of the per-run iceoryx2 folders.
     #[serde(default = "default_ipc_root")]
     pub ipc_root: String,
+    /// How a process started into a running pipeline (hot-swap, restart) locks its memory.
+    #[serde(default)]
+    pub join_lock: JoinLock,
+}
+
+/// Memory locking of a process that joins a running pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JoinLock {
+    /// `mlockall(… | MCL_ONFAULT)` and the pool touched page by page: many short page faults
+    /// instead of one long populating system call while the loop runs.
+    #[default]
+    OnFault,
+    /// One populating `mlockall(MCL_CURRENT | MCL_FUTURE)`, as at the pipeline's start.
+    Populate,
 }
 
 fn default_period_us() -> u64 {
@@ -110,6 +125,7 @@ impl Default for Pipeline {
             trigger: default_trigger(),
             out_dir: default_out_dir(),
             ipc_root: default_ipc_root(),
+            join_lock: JoinLock::OnFault,
         }
     }
 }

@@ -22,10 +22,10 @@ pub struct RtRequest {
     pub prefault_stack_bytes: usize,
     /// Lock pages as they are faulted in (`MCL_ONFAULT`) and fault the pool in by touching it,
     /// instead of populating every mapping in one `mlockall`: for a process started into a
-    /// running pipeline (hot-swap, restart). Measured on the development VM (non-preemptible
-    /// kernel): the one-shot `mlockall` of a starting estimator cost the running loop about
-    /// three plant-observed misses per swap; faulting page by page leaves the CPU to the
-    /// real-time stages between faults.
+    /// running pipeline (hot-swap, restart; `pipeline.join_lock`). On the development VM
+    /// (non-preemptible kernel) the one populating `mlockall` of a starting estimator cost the
+    /// running loop plant-observed misses (README, Measured); faulting page by page leaves the
+    /// CPU to the real-time stages between faults.
     pub lock_on_fault: bool,
 }
 

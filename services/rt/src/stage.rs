@@ -174,7 +174,8 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
         lock_memory: true,
         dma_latency_zero: sc.priority.is_some(),
         prefault_stack_bytes: 256 * 1024,
-        lock_on_fault: ctx.generation != crate::child::FIRST_GENERATION,
+        lock_on_fault: ctx.generation != crate::child::FIRST_GENERATION
+            && cfg.pipeline.join_lock == crate::config::JoinLock::OnFault,
     };
     let (guard, out) = rtsetup::apply(&req);
     let fails = out.strict_failures();
