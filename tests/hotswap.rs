@@ -235,7 +235,9 @@ fn the_swap_command_reports_the_outcome_and_its_exit_code() {
     let (code, t) = swap(&[]);
     assert_eq!(code, Some(0), "{t}");
     assert!(t.starts_with("ok: generation 1"), "{t}");
-    let (code, t) = swap(&["--set", "estimator.observer_gain_per_s=60"]);
+    // --set through the command (a parameter that leaves the estimates equal: the L = 60 swap's
+    // settling is tested on the simulated clock; in real time on this VM's stalls it can time out)
+    let (code, t) = swap(&["--set", "estimator.disagreement_nm=4.0"]);
     assert_eq!(code, Some(0), "{t}");
     assert!(t.contains("→ 3"), "{t}");
     let (code, t) = swap(&["--set", "pipeline.period_us=250"]);
