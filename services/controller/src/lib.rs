@@ -72,7 +72,7 @@ pub fn loop_model(cfg: &LaunchConfig) -> LoopModel {
         d_nms_per_rad: LoopModel::damping_for_zeta(k, j.j_m_kgm2, j.gear_ratio, j.j_l_kgm2, 0.05),
         gear_ratio: j.gear_ratio,
         period_s,
-        delay_s: cfg.phase_us_of(StageId::Plant) as f64 * 1e-6,
+        delay_s: cfg.actuation_delay_s(),
         observer_l_per_s: cfg.estimator.friction_observer.then_some(cfg.estimator.observer_gain_per_s),
     }
 }
@@ -471,6 +471,28 @@ mod tests {
         cfg.controller.torque_feedback_gain = Some(5.0);
         let e = params_from_config(&cfg).unwrap_err();
         assert!(e.contains("controller.torque_feedback_gain"), "{e}");
+    }
+
+    /// Paper 000 Fig. 12 runs K_t = 0.01 … 0.09 (ratios down to 1/(1 + 100·0.09) = 0.1): at the
+    /// default actuation delay every one of them is accepted, the refused case
+    /// (ratio 0.1) included. The old time-triggered delay (400 µs) still refuses it, with the
+    /// bound and the delay in the message.
+    #[test]
+    fn every_gain_of_fig_12_is_accepted_at_the_default_actuation_delay() {
+        let mut cfg = LaunchConfig::default();
+        assert_eq!(cfg.pipeline.actuation_delay_us, 50);
+        cfg.controller.mode = ControllerMode::Torque;
+        for kt in [0.01, 0.02, 0.03, 0.05, 0.09] {
+            cfg.controller.torque_feedback_gain = Some(kt);
+            assert!(params_from_config(&cfg).is_ok(), "K_t = {kt} refused");
+        }
+        cfg.controller.torque_feedback_gain = None;
+        cfg.controller.inertia_ratio = Some(0.1);
+        let p = params_from_config(&cfg).unwrap();
+        assert!((p.kt - 0.09).abs() < 1e-12);
+        cfg.pipeline.actuation_delay_us = 400;
+        let e = params_from_config(&cfg).unwrap_err();
+        assert!(e.contains("stable range is ratio ≥ 0.21") && e.contains("actuation delay 400 µs"), "{e}");
     }
 
     #[test]

@@ -185,7 +185,7 @@ impl JointAEstimator {
         } else {
             None
         };
-        let delay_fraction = cfg.phase_us_of(StageId::Plant) as f64 / cfg.pipeline.period_us as f64;
+        let delay_fraction = cfg.pipeline.actuation_delay_us as f64 / cfg.pipeline.period_us as f64;
         Ok(JointAEstimator {
             diff: DifferenceEstimator::new(j.gear_ratio),
             fusion,
@@ -719,7 +719,19 @@ mod tests {
 
     #[test]
     fn applied_torque_is_the_period_mean_with_the_actuation_delay() {
-        let cfg = LaunchConfig::default(); // plant phase 400 of 500 µs
+        // Over the period [t_1, t_2) the motor saw u(0) for the actuation delay d and u(1) for
+        // the rest: the mean is (d/P)·u(0) + (1 − d/P)·u(1).
+        let mut cfg = LaunchConfig::default(); // d = 50 µs of 500 µs
+        let mut e = JointAEstimator::from_config(&cfg).unwrap();
+        let cmd = |k: u64, tau: f64| {
+            let mut c = Command { tau_m_nm: tau, ..Default::default() };
+            c.header.cycle = k;
+            c
+        };
+        e.on_applied_command(&cmd(0, 1.0));
+        e.on_applied_command(&cmd(1, 0.5));
+        assert!((e.applied_torque_nm(2) - (0.1 * 1.0 + 0.9 * 0.5)).abs() < 1e-12);
+        cfg.pipeline.actuation_delay_us = 400;
         let mut e = JointAEstimator::from_config(&cfg).unwrap();
         let cmd = |k: u64, tau: f64| {
             let mut c = Command { tau_m_nm: tau, ..Default::default() };

@@ -104,6 +104,7 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
         );
     }
     let verdict = verdict(info, cycles, plant_misses.as_u64(), &extra_plant);
+    let actuation = actuation_delay_json(&extra_plant);
     json!({
         "period_ns": info.period_ns,
         "clock": info.clock,
@@ -116,11 +117,47 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
         "end_to_end_ns": e2e,
         "plant_observed_misses": plant_misses,
         "plant": extra_plant,
+        "actuation_delay": actuation,
         "sequence_gaps": seq_gaps,
         "stop_reason": info.stop_reason,
         "failure": info.failure,
         "verdict": verdict,
     })
+}
+
+/// The measured actuation delay (sensor sample → command applied, real time) beside the
+/// delay the simulated clock and the stability check assume, and whether its p99 exceeds it.
+fn actuation_delay_json(plant: &Value) -> Value {
+    let assumed_us = plant.get("actuation_delay_assumed_us").and_then(Value::as_u64);
+    let measured = plant.get("actuation_delay_ns").filter(|v| v.is_object());
+    match (assumed_us, measured) {
+        (Some(a), Some(m)) => {
+            let p99 = m["p99"].as_u64().unwrap_or(0);
+            json!({
+                "assumed_us": a,
+                "drive_latency_us": plant.get("drive_latency_us"),
+                "measured_ns": m,
+                "p99_exceeds_assumption": p99 > a * 1000,
+            })
+        }
+        (Some(a), None) => json!({ "assumed_us": a, "measured_ns": Value::Null, "p99_exceeds_assumption": false }),
+        _ => Value::Null,
+    }
+}
+
+/// The warning printed when a real-time run's actuation delay is longer than the loop model's.
+pub fn actuation_delay_warning(report: &Value) -> Option<String> {
+    let a = &report["actuation_delay"];
+    if a["p99_exceeds_assumption"] != true {
+        return None;
+    }
+    Some(format!(
+        "warning: the measured actuation delay's p99 ({} µs) exceeds pipeline.actuation_delay_us = {} µs, which the \
+         stability check and the simulated clock assume: the torque loop's stability margin is smaller than checked \
+         (tune the host, or raise pipeline.actuation_delay_us to the measured p99 and re-check the gains)",
+        us(a["measured_ns"]["p99"].as_u64().unwrap_or(0)),
+        a["assumed_us"]
+    ))
 }
 
 fn verdict(info: &RunInfo, cycles: u64, misses: Option<u64>, plant: &Value) -> String {
@@ -199,11 +236,12 @@ pub fn render(report: &Value) -> String {
         let c = &st["counters"];
         let _ = writeln!(
             s,
-            "{:<16} missed releases {} in {} events (longest {}), stale inputs {}, sequence gaps {}, saturations {}, faults {}, safe outputs {}, allocations/cycle ≤ {}",
+            "{:<16} missed releases {} in {} events (longest {}), deadline wakes {}, stale inputs {}, sequence gaps {}, saturations {}, faults {}, safe outputs {}, allocations/cycle ≤ {}",
             "",
             c["missed_releases"],
             c["miss_events"],
             c["longest_burst"],
+            c["deadline_wakes"].as_u64().unwrap_or(0),
             c["stale_inputs"],
             c["sequence_gaps"],
             c["saturations"],
@@ -214,6 +252,19 @@ pub fn render(report: &Value) -> String {
     }
     if report["end_to_end_ns"].is_object() {
         line(&mut s, "end-to-end", "sensor→actuator", &report["end_to_end_ns"]);
+    }
+    let a = &report["actuation_delay"];
+    if a["measured_ns"].is_object() {
+        line(&mut s, "actuation delay", "sample→applied", &a["measured_ns"]);
+        let _ = writeln!(
+            s,
+            "{:<16} (sensor sample at T0 + k·P → command applied by the drive, incl. plant.drive_latency_us = {} µs; \
+             assumed by the loop model: pipeline.actuation_delay_us = {} µs)",
+            "", a["drive_latency_us"], a["assumed_us"]
+        );
+    }
+    if let Some(w) = actuation_delay_warning(report) {
+        let _ = writeln!(s, "{w}");
     }
     let p = &report["plant"];
     let _ = writeln!(
@@ -339,5 +390,38 @@ mod tests {
         }
         assert!(r["verdict"].as_str().unwrap().starts_with("MISSES: 3 of 100"));
         assert!(render(&r).contains("plant (oracle)"));
+    }
+
+    #[test]
+    fn a_measured_actuation_delay_beyond_the_assumption_warns() {
+        let info = RunInfo {
+            period_ns: 500_000,
+            clock: "realtime",
+            duration_s: 1.0,
+            host: json!({}),
+            untuned: true,
+            failure: None,
+            stop_reason: "finished".into(),
+            config_file: "launch.toml".into(),
+        };
+        let plant = |p99_ns: u64| {
+            let mut s = StageStats { stage: "plant".into(), ..Default::default() };
+            s.extra = json!({
+                "plant_observed_misses": 0, "cycles": 2000,
+                "actuation_delay_assumed_us": 50, "drive_latency_us": 20,
+                "actuation_delay_ns": {"count": 2000, "min": 30000, "p50": 40000, "p90": 45000, "p99": p99_ns,
+                                        "p999": p99_ns, "p9999": p99_ns, "max": p99_ns, "mean": 41000.0, "saturated": 0},
+            });
+            s
+        };
+        let ok = build(&info, &[plant(50_000)]);
+        assert_eq!(ok["actuation_delay"]["p99_exceeds_assumption"], false);
+        assert!(actuation_delay_warning(&ok).is_none());
+        assert!(render(&ok).contains("actuation delay"));
+        let late = build(&info, &[plant(50_001)]);
+        assert_eq!(late["actuation_delay"]["p99_exceeds_assumption"], true);
+        let w = actuation_delay_warning(&late).unwrap();
+        assert!(w.contains("pipeline.actuation_delay_us = 50 µs") && w.contains("(50.0 µs)"), "{w}");
+        assert!(render(&late).contains(&w));
     }
 }

@@ -64,11 +64,6 @@ pub const A3_KT: [f64; 6] = [0.0, 0.01, 0.02, 0.03, 0.05, 0.09];
 pub const A3_PUSH: (f64, f64) = (0.5, 1.0);
 /// a4's puff window (s).
 pub const A4_PUFF: (f64, f64) = (1.0, 0.4);
-/// Actuation delay (µs) of the torque-feedback scenarios a3/a4: the paper's single-computer
-/// loop, where the command follows the sample almost at once. With the real-time pipeline's
-/// default 400 µs the sampled-data loop is stable only up to K_t ≈ 0.037 (ratio ≥ 0.214), so
-/// a3's K_t = 0.05 and 0.09 would be refused; 50 µs keeps all of a3's gains stable.
-pub const TORQUE_SCENARIO_DELAY_US: u64 = 50;
 /// Length of the torque-offset calibration sweep a scenario runs first when no map is
 /// configured (s).
 pub const CALIBRATION_SWEEP_S: f64 = 20.0;
@@ -130,7 +125,6 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
             for kt in A3_KT {
                 let cfg = with(b.clone(), &|c| {
                     c.pipeline.duration_s = A3_PUSH.0 + A3_PUSH.1 + 0.25;
-                    c.stages.plant.phase_us = Some(TORQUE_SCENARIO_DELAY_US);
                     c.controller.mode = ControllerMode::Torque;
                     c.controller.torque_feedback_gain = Some(kt);
                     c.controller.reference = Reference::Constant { value_rad: 0.0 };
@@ -145,7 +139,6 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
             for (vn, kt, comp) in [("kt0.03", 0.03, true), ("kt0", 0.0, true), ("nocomp", 0.03, false)] {
                 let cfg = with(b.clone(), &|c| {
                     c.pipeline.duration_s = 3.0;
-                    c.stages.plant.phase_us = Some(TORQUE_SCENARIO_DELAY_US);
                     c.controller.mode = ControllerMode::Torque;
                     c.controller.torque_feedback_gain = Some(kt);
                     c.controller.friction_compensation = comp;

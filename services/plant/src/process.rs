@@ -1,17 +1,21 @@
-//! The loopback plant process: joint A behaving as hardware would, and the pipeline's
+//! The loopback plant process: joint A or B behaving as hardware would, and the pipeline's
 //! independent miss oracle.
 //!
-//! Timing model, identical on both clocks: cycle k's sensor registers describe the state at
-//! `t_k = k·P`; the command of cycle k takes effect at `t_k + φ` (φ = the plant's phase, the
-//! actuation deadline, default 400 µs) and is held (ZOH) until the next one takes effect.
-//! Before that the previous command acts. So the plant integrates `[t_k, t_k + φ)` with
-//! u(k−1) and `[t_k + φ, t_k+1)` with u(k), then publishes the registers of cycle k+1.
+//! Timing model: cycle k's sensor registers describe the state at `t_k = T0 + k·P`. A command
+//! takes effect when it is applied, as on a drive, and is held (ZOH) until the next one:
 //!
-//! * Real time: the plant wakes at `T0 + k·P + φ`. If the command of cycle k has not arrived
-//!   it counts a miss (the oracle) and holds the previous one; after `watchdog_cycles`
-//!   without a fresh command its amplifier watchdog zeroes the motor.
-//! * Sim: it publishes cycle k's registers, waits for the command of cycle k, integrates,
-//!   and goes on: lock-step, deterministic, as fast as the processes allow.
+//! * Real time: the command of cycle k is applied at its write time (the actuator-writer's
+//!   stamp on the common clock) plus `plant.drive_latency_us`, i.e. from the first substep of
+//!   the period that starts at or after that instant. The plant wakes at its deadline
+//!   `T0 + k·P + plant.deadline_us`, integrates `[t_k, t_k+1)` with the previous command up
+//!   to that substep and the new one after it, and publishes the registers of cycle k+1. If
+//!   the command of cycle k has not arrived by the deadline it counts a miss (the oracle) and
+//!   holds the previous one; after `watchdog_cycles` without a fresh command its amplifier
+//!   watchdog zeroes the motor. The delay sensor sample → command applied is recorded in an
+//!   HDR histogram (`actuation_delay`), the figure `pipeline.actuation_delay_us` assumes.
+//! * Sim: every command is applied exactly `pipeline.actuation_delay_us` after its sample
+//!   (the same loop the stability check models). The plant publishes cycle k's registers,
+//!   waits for the command of cycle k, integrates, and goes on: lock-step, deterministic.
 
 use crate::joint_a::{JointA, JointAParams};
 use crate::joint_b::{JointB, JointBParams};
@@ -20,7 +24,7 @@ use crate::torque_encoder::{TorqueEncoder, TorqueEncoderParams};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
 use backdrive_rt::config::{ClockMode, ExternalShape, LaunchConfig, PlantModel};
-use backdrive_rt::histo::{Counters, StageTiming};
+use backdrive_rt::histo::{Counters, Histo, StageTiming};
 use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, TRACE_DEPTH};
 use backdrive_rt::signals;
 use backdrive_rt::stage::{setup_rt, LoopMeter, SUPERVISION_TIMEOUT};
@@ -39,7 +43,8 @@ pub struct LoopbackPlant {
     miscount: Option<(f64, i64)>,
     period_s: f64,
     substeps: u32,
-    /// Substeps of each period before the new command takes effect (φ / substep).
+    /// Simulated clock: substeps of each period before the new command takes effect
+    /// (`pipeline.actuation_delay_us` / substep).
     delay_substeps: u32,
     u_prev_nm: f64,
     ext_nm: f64,
@@ -73,9 +78,8 @@ impl LoopbackPlant {
             );
         }
         let period_s = cfg.period_ns() as f64 * 1e-9;
-        let phase_s = cfg.phase_us_of(StageId::Plant) as f64 * 1e-6;
         let substeps = p.substeps;
-        let delay_substeps = ((phase_s / period_s) * substeps as f64).round() as u32;
+        let delay_substeps = ((cfg.actuation_delay_s() / period_s) * substeps as f64).round() as u32;
         let joint = JointA::new_at_rest(params, p.initial_link_rad);
         let te = &p.torque_encoder;
         let torque_encoder = TorqueEncoder::new(TorqueEncoderParams {
@@ -247,12 +251,25 @@ impl LoopbackPlant {
         self.joint_b.as_ref().map_or(self.joint.state().theta_m_rad, |(j, _)| j.state().theta_m_rad)
     }
 
-    /// Integrates cycle k: `[t_k, t_k + φ)` with the previous command, the rest with `u_nm`.
+    /// Integrates cycle k with the modelled actuation delay (simulated clock): the first
+    /// `pipeline.actuation_delay_us` with the previous command, the rest with `u_nm`.
     pub fn advance(&mut self, k: u64, u_nm: f64) {
+        self.advance_applied_from(k, u_nm, self.delay_substeps);
+    }
+
+    /// Substeps per period.
+    pub fn substeps(&self) -> u32 {
+        self.substeps
+    }
+
+    /// Integrates cycle k: substeps `[0, apply_substep)` with the previous command, the rest
+    /// with `u_nm` (see [`application_substep`]).
+    pub fn advance_applied_from(&mut self, k: u64, u_nm: f64, apply_substep: u32) {
         let h = self.period_s / self.substeps as f64;
         let t0 = k as f64 * self.period_s;
+        let apply_substep = apply_substep.min(self.substeps);
         for i in 0..self.substeps {
-            let u = if i < self.delay_substeps { self.u_prev_nm } else { u_nm };
+            let u = if i < apply_substep { self.u_prev_nm } else { u_nm };
             let t = t0 + i as f64 * h;
             let ext = self.tau_ext_at(t);
             match &mut self.joint_b {
@@ -262,6 +279,18 @@ impl LoopbackPlant {
         }
         self.u_prev_nm = u_nm;
     }
+}
+
+/// The first substep of the period starting at `cycle_start_ns` in which a command applied at
+/// `applied_ns` (its write time plus the drive's latency) acts: `⌈(applied − start) / h⌉` with
+/// `h = period / substeps`, 0 for a command applied before the period, `substeps` (not in this
+/// period) for one applied after it.
+pub fn application_substep(cycle_start_ns: u64, applied_ns: u64, period_ns: u64, substeps: u32) -> u32 {
+    if applied_ns <= cycle_start_ns {
+        return 0;
+    }
+    let dt = (applied_ns - cycle_start_ns) as u128 * substeps as u128;
+    dt.div_ceil(period_ns as u128).min(substeps as u128) as u32
 }
 
 /// The plant's view of the command stream: the miss oracle and the amplifier watchdog.
@@ -386,6 +415,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         }
     };
 
+    let drive_latency_ns = cfg.plant.drive_latency_us * 1000;
+    let mut actuation_delay = Histo::new();
     let mut meter = LoopMeter::start();
     let mut k: u64 = 0;
     let mut r = plant.registers(0, release_of(0));
@@ -420,7 +451,18 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         timing.on_wake(k, if sim { wake_ns } else { sched.release_ns(k) }, wake_ns);
         let (u, f) = sup.apply(k, newest);
         truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
-        plant.advance(k, u);
+        if sim {
+            plant.advance(k, u);
+        } else {
+            // The drive applies the command at its write time plus its own latency.
+            let start_ns = sched.cycle_start_ns(k);
+            let applied_ns = sup.held().header.stamps_ns[StageId::ActuatorWriter as usize] + drive_latency_ns;
+            let held = sup.held().header;
+            if f & flags::MISSED == 0 && held.cycle == k && held.flags & flags::STOPPING == 0 {
+                actuation_delay.record(applied_ns.saturating_sub(start_ns));
+            }
+            plant.advance_applied_from(k, u, application_substep(start_ns, applied_ns, period_ns, plant.substeps()));
+        }
         let mut r = plant.registers(k + 1, release_of(k + 1));
         r.header.stamp(StageId::Plant, now_ns());
         regs_pub.publish(&r);
@@ -485,9 +527,16 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             "truth_dropped": truth_pub.dropped,
             "final_theta_l_rad": plant.link_angle_rad(),
             "final_theta_m_rad": plant.motor_angle_rad(),
+            "actuation_delay_assumed_us": cfg.pipeline.actuation_delay_us,
+            "drive_latency_us": cfg.plant.drive_latency_us,
+            "actuation_delay_ns": (!sim).then(|| actuation_delay.summary()),
         }),
     };
-    ctx.write_stats(&stats, &timing.histograms());
+    let mut hgrm = timing.histograms().to_vec();
+    if !sim {
+        hgrm.push(("actuation_delay", &actuation_delay));
+    }
+    ctx.write_stats(&stats, &hgrm);
     std::process::exit(0);
 }
 
@@ -550,18 +599,58 @@ mod tests {
         assert_eq!(u, 0.0);
     }
 
+    /// The application substep follows the write timestamp: ⌈(write + drive latency − t_k)/h⌉
+    /// with h = 25 µs (500 µs, 20 substeps).
     #[test]
-    fn command_takes_effect_after_the_actuation_delay() {
+    fn a_command_acts_from_the_substep_of_its_write_timestamp() {
+        let t_k = 1_000_000_000;
+        let p = 500_000;
+        assert_eq!(application_substep(t_k, t_k - 5_000, p, 20), 0, "written before the period");
+        assert_eq!(application_substep(t_k, t_k, p, 20), 0);
+        assert_eq!(application_substep(t_k, t_k + 1, p, 20), 1);
+        assert_eq!(application_substep(t_k, t_k + 25_000, p, 20), 1);
+        assert_eq!(application_substep(t_k, t_k + 25_001, p, 20), 2);
+        assert_eq!(application_substep(t_k, t_k + 73_000, p, 20), 3);
+        assert_eq!(application_substep(t_k, t_k + 499_999, p, 20), 20);
+        assert_eq!(application_substep(t_k, t_k + 900_000, p, 20), 20, "not in this period");
+    }
+
+    /// With friction, gravity and external torque off, the motor torque is the only external
+    /// torque on the two-mass joint, so its momentum J_m·ω_m + J_L·ω_L/N grows by exactly
+    /// τ_m × (the time the command acted): (20 − s)·25 µs when applied from substep s.
+    #[test]
+    fn the_plant_applies_a_command_at_its_write_time() {
         let mut cfg = LaunchConfig::default();
         cfg.plant.friction = false;
         cfg.plant.gravity = false;
+        let (j_m, j_l, n) = (2.94e-5, 2.08e-2, 100.0);
+        let tau = 0.5;
+        let t_k = 7 * 500_000u64;
+        for (written_us, drive_us, expect_s) in [(0, 20, 1), (33, 20, 3), (180, 20, 8), (400, 20, 17), (480, 20, 20)] {
+            let mut p = LoopbackPlant::from_config(&cfg);
+            let s = application_substep(t_k, t_k + (written_us + drive_us) * 1000, 500_000, p.substeps());
+            assert_eq!(s, expect_s);
+            p.advance_applied_from(7, tau, s);
+            let st = p.joint.state();
+            let momentum = j_m * st.omega_m_rad_s + j_l * st.omega_l_rad_s / n;
+            let expected = tau * (20 - s) as f64 * 25e-6;
+            assert!((momentum - expected).abs() <= 1e-12 + 1e-9 * expected, "s={s}: {momentum} vs {expected}");
+        }
+    }
+
+    /// The simulated clock applies every command `pipeline.actuation_delay_us` after its sample.
+    #[test]
+    fn the_simulated_clock_applies_after_the_configured_delay() {
+        let mut cfg = LaunchConfig::default();
+        cfg.plant.friction = false;
+        cfg.plant.gravity = false;
+        assert_eq!(LoopbackPlant::from_config(&cfg).delay_substeps, 2); // 50 µs of 500 µs, 20 substeps
+        cfg.pipeline.actuation_delay_us = 400;
         let mut p = LoopbackPlant::from_config(&cfg);
-        assert_eq!(p.delay_substeps, 16); // 400 µs of 500 µs at 20 substeps
+        assert_eq!(p.delay_substeps, 16);
         p.advance(0, 0.5);
-        let s = p.joint.state();
-        // Only the last 50 µs were driven: ω ≈ τ·t / (J_m + J_L/N²) for a rigid joint, with
-        // J_m = 2.94e-5 dominating the short transient: well below the full-period value.
-        let full = 0.5 * 5e-4 / 2.94e-5;
-        assert!(s.omega_m_rad_s > 0.0 && s.omega_m_rad_s < 0.2 * full, "{}", s.omega_m_rad_s);
+        let st = p.joint.state();
+        let momentum = 2.94e-5 * st.omega_m_rad_s + 2.08e-2 * st.omega_l_rad_s / 100.0;
+        assert!((momentum - 0.5 * 100e-6).abs() < 1e-12, "{momentum}");
     }
 }

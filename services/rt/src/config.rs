@@ -50,8 +50,12 @@ pub enum RtPolicy {
 pub enum Trigger {
     /// The stage's own absolute schedule at its phase offset; reads the newest input.
     Time,
-    /// Woken by the upstream stage's iceoryx2 event.
+    /// Woken by the upstream stage's iceoryx2 event, or at the latest by its own timer at its
+    /// deadline (`phase_us`): then it counts the miss and publishes its safe output.
     Event,
+    /// A bounded busy-poll on the upstream sample until the stage's deadline (`phase_us`), for
+    /// a stage alone on an isolated core. Refused on a core shared with another process.
+    Spin,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -79,6 +83,13 @@ pub struct Pipeline {
     /// How a process started into a running pipeline (hot-swap, restart) locks its memory.
     #[serde(default)]
     pub join_lock: JoinLock,
+    /// The loop's actuation delay (µs): sensor sample → command applied to the motor. The
+    /// simulated clock applies every command exactly this long after its sample; the stability
+    /// check and the friction observer's applied-torque model assume it; a real-time run
+    /// measures the true delay and warns when its p99 exceeds this. Default 50 µs: the event
+    /// chain's sensor→actuator p99 on a tuned host (~30 µs) plus `plant.drive_latency_us`.
+    #[serde(default = "default_actuation_delay_us")]
+    pub actuation_delay_us: u64,
 }
 
 /// Memory locking of a process that joins a running pipeline.
@@ -106,7 +117,10 @@ fn default_rt_policy() -> RtPolicy {
     RtPolicy::Warn
 }
 fn default_trigger() -> Trigger {
-    Trigger::Time
+    Trigger::Event
+}
+fn default_actuation_delay_us() -> u64 {
+    50
 }
 fn default_out_dir() -> String {
     "runs".into()
@@ -126,6 +140,7 @@ impl Default for Pipeline {
             out_dir: default_out_dir(),
             ipc_root: default_ipc_root(),
             join_lock: JoinLock::OnFault,
+            actuation_delay_us: default_actuation_delay_us(),
         }
     }
 }
@@ -138,8 +153,11 @@ pub struct StageConfig {
     pub core: Option<usize>,
     /// SCHED_FIFO priority 1–99; absent = SCHED_OTHER.
     pub priority: Option<i32>,
-    /// Phase offset within the period (µs), for time-triggered stages and the plant.
-    /// Defaults: sensor-reader 0, estimator 100, controller 200, actuator-writer 300, plant 400.
+    /// Offset within the period (µs). Time trigger: the release phase (defaults 0/100/200/300
+    /// along the chain). Event and spin triggers: the deadline by which the upstream sample must
+    /// have come; past it the stage wakes on its own timer, counts the miss and publishes its
+    /// safe output (defaults: estimator 250, controller 300, actuator-writer 350). The plant has
+    /// no phase: its deadline is `plant.deadline_us`.
     pub phase_us: Option<u64>,
     /// Overrides `pipeline.trigger` (estimator, controller, actuator-writer only).
     pub trigger: Option<Trigger>,
@@ -248,6 +266,14 @@ pub struct PlantConfig {
     /// Cycles without a new command after which the plant's amplifier zeroes the motor.
     #[serde(default = "default_watchdog")]
     pub watchdog_cycles: u32,
+    /// Real time: the plant (the drive) applies a command this long after the actuator-writer
+    /// wrote it (µs): the drive's own delay, one sample of a 50 kHz current loop.
+    #[serde(default = "default_drive_latency_us")]
+    pub drive_latency_us: u64,
+    /// Real time: a cycle whose command has not reached the plant by `T0 + k·P + deadline_us`
+    /// is a plant-observed miss (the oracle); the plant then holds the previous command.
+    #[serde(default = "default_plant_deadline_us")]
+    pub deadline_us: u64,
     /// Constant external torque on the link (Nm), applied from `external_from_s`.
     #[serde(default)]
     pub external_torque_nm: f64,
@@ -348,6 +374,12 @@ fn default_substeps() -> u32 {
 fn default_watchdog() -> u32 {
     4
 }
+fn default_drive_latency_us() -> u64 {
+    20
+}
+fn default_plant_deadline_us() -> u64 {
+    400
+}
 
 impl Default for PlantConfig {
     fn default() -> Self {
@@ -362,6 +394,8 @@ impl Default for PlantConfig {
             substeps: default_substeps(),
             stiffness_nm_per_rad: None,
             watchdog_cycles: default_watchdog(),
+            drive_latency_us: default_drive_latency_us(),
+            deadline_us: default_plant_deadline_us(),
             external_torque_nm: 0.0,
             external_from_s: 0.0,
             external_for_s: 0.0,
@@ -1064,16 +1098,29 @@ impl LaunchConfig {
         self.pipeline.period_us * 1000
     }
 
-    /// A stage's phase offset (µs): the configured one or the stage's default.
+    /// A stage's phase offset (µs): the configured one or the stage's default. For a time-
+    /// triggered stage its release phase; for an event- or spin-triggered one its deadline; for
+    /// the plant `plant.deadline_us`.
     pub fn phase_us_of(&self, id: backdrive_types::StageId) -> u64 {
         use backdrive_types::StageId::*;
-        self.stages.get(id).phase_us.unwrap_or(match id {
-            SensorReader | Recorder => 0,
-            Estimator => 100,
-            Controller => 200,
-            ActuatorWriter => 300,
-            Plant => 400,
+        if id == Plant {
+            return self.plant.deadline_us;
+        }
+        let time = self.trigger_of(id) == Trigger::Time;
+        self.stages.get(id).phase_us.unwrap_or(match (id, time) {
+            (SensorReader | Recorder | Plant, _) => 0,
+            (Estimator, true) => 100,
+            (Controller, true) => 200,
+            (ActuatorWriter, true) => 300,
+            (Estimator, false) => 250,
+            (Controller, false) => 300,
+            (ActuatorWriter, false) => 350,
         })
+    }
+
+    /// The modelled actuation delay (s): `pipeline.actuation_delay_us`.
+    pub fn actuation_delay_s(&self) -> f64 {
+        self.pipeline.actuation_delay_us as f64 * 1e-6
     }
 
     /// The trigger a stage actually runs with (the plant and sensor-reader are always
@@ -1123,6 +1170,14 @@ impl LaunchConfig {
             if phase >= p.period_us {
                 bad(&format!("{base}.phase_us"), format!("{phase} must be below the period ({} µs)", p.period_us));
             }
+            if id == StageId::Plant && s.phase_us.is_some() {
+                bad(
+                    &format!("{base}.phase_us"),
+                    "the plant has no phase: it applies each command when it is written (plus \
+                     plant.drive_latency_us); its miss deadline is plant.deadline_us"
+                        .into(),
+                );
+            }
             if s.trigger.is_some() && matches!(id, StageId::Plant | StageId::SensorReader | StageId::Recorder) {
                 bad(
                     &format!("{base}.trigger"),
@@ -1130,24 +1185,73 @@ impl LaunchConfig {
                 );
             }
         }
-        // Time-triggered stages must be phased in pipeline order, before the plant applies.
+        // Phases (time trigger) and deadlines (event, spin) follow the pipeline, before the
+        // plant's deadline.
         let order = [StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter];
         let mut prev = self.phase_us_of(StageId::SensorReader);
         if self.pipeline.clock == ClockMode::Realtime {
             for id in order[1..].iter().copied().chain([StageId::Plant]) {
                 let phase = self.phase_us_of(id);
-                if id == StageId::Plant || self.trigger_of(id) == Trigger::Time {
-                    if phase <= prev {
-                        bad(
-                            &format!("stages.{}.phase_us", id.name()),
-                            format!("{phase} must be after the upstream stage's phase ({prev} µs)"),
-                        );
+                if phase <= prev {
+                    let key = if id == StageId::Plant {
+                        "plant.deadline_us".to_string()
+                    } else {
+                        format!("stages.{}.phase_us", id.name())
+                    };
+                    bad(&key, format!("{phase} must be after the upstream stage's phase or deadline ({prev} µs)"));
+                }
+                prev = phase;
+            }
+        }
+        // A spinning stage owns its core: it must be pinned, and alone there.
+        if self.pipeline.clock == ClockMode::Realtime {
+            for id in [StageId::Estimator, StageId::Controller, StageId::ActuatorWriter] {
+                if self.trigger_of(id) != Trigger::Spin {
+                    continue;
+                }
+                let key = if self.stages.get(id).trigger.is_some() {
+                    format!("stages.{}.trigger", id.name())
+                } else {
+                    "pipeline.trigger".to_string()
+                };
+                match self.stages.get(id).core {
+                    None => bad(
+                        &key,
+                        format!("\"spin\" needs stages.{}.core: a busy-polling stage must own a core", id.name()),
+                    ),
+                    Some(c) => {
+                        if let Some(other) =
+                            StageId::ALL.into_iter().find(|&o| o != id && self.stages.get(o).core == Some(c))
+                        {
+                            bad(
+                                &key,
+                                format!(
+                                    "\"spin\" busy-polls core {c}, which stages.{}.core shares: a spinning \
+                                     stage must be alone on an isolated core",
+                                    other.name()
+                                ),
+                            );
+                        }
                     }
-                    prev = phase;
                 }
             }
         }
         let pl = &self.plant;
+        if p.actuation_delay_us >= p.period_us {
+            bad(
+                "pipeline.actuation_delay_us",
+                format!("{} must be below the period ({} µs)", p.actuation_delay_us, p.period_us),
+            );
+        }
+        if pl.deadline_us == 0 || pl.deadline_us + pl.drive_latency_us > p.period_us {
+            bad(
+                "plant.deadline_us",
+                format!(
+                    "{}: the deadline plus plant.drive_latency_us ({} µs) must be within the period ({} µs)",
+                    pl.deadline_us, pl.drive_latency_us, p.period_us
+                ),
+            );
+        }
         if !(1..=1000).contains(&pl.substeps) {
             bad("plant.substeps", format!("{} is out of range (1..=1000)", pl.substeps));
         }
@@ -1265,6 +1369,7 @@ impl LaunchConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use backdrive_types::StageId;
 
     fn err(text: &str) -> ConfigError {
         LaunchConfig::parse(text, "launch.toml").unwrap_err()
@@ -1324,6 +1429,48 @@ mod tests {
         let e = err("[stages.estimator]\nphase_us = 100\n[stages.controller]\nphase_us = 50\n");
         assert_eq!(e.key, "stages.controller.phase_us", "{e}");
         assert_eq!(e.line, Some(4));
+    }
+
+    #[test]
+    fn the_plant_has_a_deadline_not_a_phase() {
+        let e = err("[stages.plant]\ncore = 0\nphase_us = 400\n");
+        assert_eq!(e.key, "stages.plant.phase_us", "{e}");
+        assert_eq!(e.line, Some(3));
+        assert!(e.message.contains("plant.deadline_us"), "{e}");
+        let e = err("[plant]\ndeadline_us = 490\ndrive_latency_us = 20\n");
+        assert_eq!(e.key, "plant.deadline_us", "{e}");
+        let e = err("[stages.actuator-writer]\nphase_us = 420\n");
+        assert_eq!(e.key, "plant.deadline_us", "{e}");
+        let e = err("[pipeline]\nactuation_delay_us = 500\n");
+        assert_eq!(e.key, "pipeline.actuation_delay_us", "{e}");
+    }
+
+    #[test]
+    fn the_default_chain_is_event_triggered_with_deadlines() {
+        let c = LaunchConfig::default();
+        for (id, deadline) in [(StageId::Estimator, 250), (StageId::Controller, 300), (StageId::ActuatorWriter, 350)] {
+            assert_eq!(c.trigger_of(id), Trigger::Event);
+            assert_eq!(c.phase_us_of(id), deadline);
+        }
+        assert_eq!(c.trigger_of(StageId::SensorReader), Trigger::Time);
+        assert_eq!(c.phase_us_of(StageId::Plant), 400);
+        let t = LaunchConfig::parse("[pipeline]\ntrigger = \"time\"\n", "x").unwrap();
+        assert_eq!(t.phase_us_of(StageId::Controller), 200);
+    }
+
+    #[test]
+    fn spin_is_refused_on_a_shared_core() {
+        let e = err(
+            "[stages.controller]\ncore = 0\ntrigger = \"spin\"\n[stages.plant]\ncore = 0\n",
+        );
+        assert_eq!(e.key, "stages.controller.trigger", "{e}");
+        assert_eq!(e.line, Some(3));
+        assert!(e.message.contains("stages.plant.core"), "{e}");
+        let e = err("[stages.controller]\ntrigger = \"spin\"\n");
+        assert_eq!(e.key, "stages.controller.trigger", "{e}");
+        assert!(e.message.contains("stages.controller.core"), "{e}");
+        // Alone on its core: accepted.
+        LaunchConfig::parse("[stages.controller]\ncore = 0\ntrigger = \"spin\"\n", "x").unwrap();
     }
 
     #[test]

@@ -360,6 +360,48 @@ impl<T: Sample> Sub<T> {
         }
     }
 
+    /// Waits for the topic's event until the absolute CLOCK_MONOTONIC time `deadline_ns` at
+    /// the latest: `ppoll` on the listener's socket with the remaining time (hrtimer-precise,
+    /// unlike iceoryx2's jiffy-granular `timed_wait`), then drains the events without
+    /// blocking. Returns at once when the deadline has passed. Allocation-free.
+    #[inline]
+    pub fn wait_until(&mut self, deadline_ns: u64) -> Wake {
+        let now = crate::clock::now_ns();
+        if now >= deadline_ns {
+            return Wake::Timeout;
+        }
+        let rem = deadline_ns - now;
+        let ts = libc::timespec {
+            tv_sec: (rem / 1_000_000_000) as libc::time_t,
+            tv_nsec: (rem % 1_000_000_000) as libc::c_long,
+        };
+        // SAFETY: the descriptor is only used for this poll, while the listener lives.
+        let fd = unsafe { self.listener.file_descriptor().native_handle() };
+        let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+        // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
+        let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
+        if r <= 0 {
+            return Wake::Timeout;
+        }
+        let mut data = false;
+        let mut life = 0u64;
+        let _ = self.listener.try_wait(|ev| {
+            if ev.id.as_value() == EVENT_DATA {
+                data = true;
+            } else {
+                life += 1;
+            }
+        });
+        self.producer_events += life;
+        if data {
+            Wake::Data
+        } else if life > 0 {
+            Wake::Lifecycle
+        } else {
+            Wake::Timeout
+        }
+    }
+
     /// Consumes pending events without blocking.
     #[inline]
     pub fn drain_events(&mut self) {

@@ -188,6 +188,43 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
     (guard, out)
 }
 
+/// What an event- or spin-triggered stage woke for.
+enum Awaited<T> {
+    /// An upstream sample of the expected cycle or a later one.
+    Input(T),
+    /// The stage's deadline passed first.
+    Deadline,
+    /// A stop was requested.
+    Stop,
+}
+
+/// Waits for the upstream sample of cycle `k` (or a later one), at the latest until
+/// `deadline_ns`: blocked on the topic's event with the deadline as an absolute bound
+/// (`ppoll` on the listener's descriptor), or busy-polling the queue (`spin`). Never waits
+/// past the deadline; allocation-free.
+#[inline]
+fn await_input<S: Stage>(stage: &mut S, sub: &mut Sub<S::In>, k: u64, deadline_ns: u64, spin: bool) -> Awaited<S::In> {
+    loop {
+        if signals::stop_requested() {
+            return Awaited::Stop;
+        }
+        if let Some(s) = stage.take_input(sub, None) {
+            if s.header().cycle >= k {
+                return Awaited::Input(s);
+            }
+            continue; // an older sample (late, or history on reconnect)
+        }
+        if now_ns() >= deadline_ns {
+            return Awaited::Deadline;
+        }
+        if spin {
+            core::hint::spin_loop();
+        } else {
+            sub.wait_until(deadline_ns);
+        }
+    }
+}
+
 /// Runs a stage process to completion and exits.
 pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();
@@ -200,6 +237,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let cfg = &ctx.config;
     let period_ns = cfg.period_ns();
     let trigger = cfg.trigger_of(S::ID);
+    let sim = cfg.pipeline.clock == ClockMode::Sim;
     let mut timing = StageTiming::new(period_ns);
     let mut e2e = Histo::new();
     stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e));
@@ -230,16 +268,17 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let mut k: u64 = if now_ns() > t0_ns { sched.next_cycle_after(now_ns()) } else { 0 };
     let mut last_k: Option<u64> = None;
     while !signals::stop_requested() {
-        // Wait for the release (time) or the upstream sample (event).
-        let (release_ns, input) = match trigger {
-            Trigger::Time => {
+        // Wait for the release (time), the upstream sample (sim: lock-step), or the upstream
+        // sample bounded by the stage's deadline (event, spin).
+        let (release_ns, input) = match (trigger, sim) {
+            (Trigger::Time, _) => {
                 let rel = sched.release_ns(k);
                 if sleep_until_ns(rel) == crate::clock::Sleep::Interrupted {
                     continue;
                 }
                 (rel, stage.take_input(&sub, Some(k)))
             }
-            Trigger::Event => {
+            (_, true) => {
                 let Some(s) = stage.take_input(&sub, None) else {
                     if sub.wait(SUPERVISION_TIMEOUT) == crate::ipc::Wake::Timeout {
                         // Idle: connect to peers that appeared (a process started into the
@@ -257,13 +296,36 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
                 }
                 (s.header().stamps_ns[S::UPSTREAM as usize], Some(s))
             }
+            (Trigger::Event | Trigger::Spin, false) => {
+                let deadline_ns = sched.release_ns(k);
+                match await_input(&mut stage, &mut sub, k, deadline_ns, trigger == Trigger::Spin) {
+                    Awaited::Input(s) => {
+                        k = s.header().cycle;
+                        (s.header().stamps_ns[S::UPSTREAM as usize], Some(s))
+                    }
+                    Awaited::Stop => continue,
+                    Awaited::Deadline => {
+                        // No upstream sample by the deadline: run this cycle on the timer
+                        // (safe output). After a stall, the latest cycle whose deadline has
+                        // passed; the ones in between are counted as missed.
+                        let latest = sched.next_cycle_after(now_ns()).saturating_sub(1).max(k);
+                        timing.counters.miss(latest - k);
+                        k = latest;
+                        timing.counters.deadline_wakes += 1;
+                        (sched.release_ns(k), None)
+                    }
+                }
+            }
         };
         let wake_ns = now_ns();
         meter.cycle_begin();
         timing.on_wake(k, release_ns, wake_ns);
-        if trigger == Trigger::Event {
+        if trigger != Trigger::Time {
             if let Some(p) = last_k {
                 timing.counters.miss(k - p - 1);
+            }
+            if input.is_none() {
+                timing.counters.miss(1); // the deadline wake: the upstream sample never came
             }
         }
         let fresh = input.is_some_and(|s| s.header().cycle == k);
@@ -284,7 +346,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         let h = out.header_mut();
         h.cycle = k;
         h.release_ns = match (&input, trigger) {
-            (Some(s), Trigger::Event) => s.header().release_ns,
+            (Some(s), Trigger::Event | Trigger::Spin) => s.header().release_ns,
             _ => sched.cycle_start_ns(k),
         };
         if let Some(s) = &input {
@@ -304,6 +366,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         timing.on_done(release_ns, wake_ns, done_ns);
         meter.cycle_end();
         last_k = Some(k);
+        if trigger != Trigger::Time && !sim {
+            k += 1; // the next cycle's sample, or its deadline
+        }
         // Overrun policy: skip to the next release, counting every skipped one.
         if trigger == Trigger::Time {
             let next = k + 1;
