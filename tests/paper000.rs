@@ -87,8 +87,15 @@ fn a2_friction_compensation_lowers_the_rms_error() {
 }
 
 /// Fig. 12 / eq. (10): without friction and sensor imperfections the identified inertia ratio
-/// equals 1/(1 + N·K_t). Tolerance 1 %: the remaining error is the 50 µs actuation delay and
-/// the transients of the spring mode, measured at < 0.1 %.
+/// equals 1/(1 + N·K_t), at the default actuation delay (`pipeline.actuation_delay_us` = 50 µs,
+/// the delay the real-time chain is assumed to deliver), K_t = 0.09 included.
+///
+/// Tolerance 1 %, from the physics: the ratio is identified from the acceleration under a
+/// constant push. At constant acceleration the spring torque τ_t is constant, so the delayed
+/// feedback K_t·τ_t(t − d) equals K_t·τ_t(t): a pure delay d does not change the steady-state
+/// ratio at all. It enters only through the decaying transient of the spring mode (the loop is
+/// stable at every K_t here: the launcher refuses unstable gains), a relative error of the order
+/// of d·|τ̇_t|/|τ_t| averaged over the fit window, well below 1 %.
 #[test]
 fn a3_ideal_inertia_ratio_matches_eq_10() {
     let cfg = config(&tmpdir("paper000-a3cfg"), &[], "");

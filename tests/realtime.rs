@@ -68,6 +68,51 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The estimator goes silent after 1000 cycles (its process lives on, it just stops
+/// publishing). The event-triggered controller must not wait for it: it wakes at its own
+/// deadline every cycle, counts the miss and publishes its safe output, so the motor is held
+/// for `hold_cycles`, then commanded to zero by the controller itself. Counts only: every
+/// release of the controller is a wake-up or a counted miss, its timer woke it, and the
+/// plant kept receiving the controller's safe commands after the silence.
+#[test]
+fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() {
+    let dir = tmpdir("rt-silent");
+    let cfg = config(
+        &dir,
+        &[("observer_gain_per_s = 30.0", "observer_gain_per_s = 30.0\ninject_fault = \"silent\"\ninject_after_cycles = 1000")],
+        "",
+    );
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "2"]);
+    let run = run.unwrap_or_else(|| panic!("no run folder: {}", text(&o)));
+    let rep = report(&run);
+    let ctl = &rep["stages"]["controller"];
+    let c = &ctl["counters"];
+    let expected = 2.0 / 500e-6;
+    let releases = ctl["wakeup_latency_ns"]["count"].as_u64().unwrap() + c["missed_releases"].as_u64().unwrap();
+    assert!(
+        (releases as f64) > 0.9 * expected,
+        "the controller ran only {releases} of {expected} releases: it waited for its silent upstream ({c})"
+    );
+    let deadline_wakes = c["deadline_wakes"].as_u64().unwrap();
+    assert!(deadline_wakes > 0, "{c}");
+    assert!(c["safe_outputs"].as_u64().unwrap() > 0, "{c}");
+    // The plant's view: after the silence (and the hold), commands of the controller's own
+    // safe zero arrive; nothing drives the motor.
+    let (h, rows) = trace(&run);
+    let (cyc, cmd_cyc, flags_col, tau) = (col(&h, "cycle"), col(&h, "cmd_cycle"), col(&h, "cmd_flags"), col(&h, "tau_m_nm"));
+    let safe = backdrive_types::flags::SAFE_OUTPUT as u64;
+    let fallback = backdrive_types::flags::FALLBACK as u64;
+    let after: Vec<_> = rows.iter().filter(|r| r[cyc] >= 1200.0).collect();
+    assert!(!after.is_empty());
+    let from_controller = after
+        .iter()
+        .filter(|r| r[cmd_cyc] == r[cyc] && (r[flags_col] as u64) & safe != 0 && (r[flags_col] as u64) & fallback == 0)
+        .count();
+    assert!(from_controller > 0, "no safe command of the controller reached the plant after the silence");
+    assert!(after.iter().all(|r| r[tau] == 0.0), "the motor was driven after the estimator went silent");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `kill -9` of any child but the estimator mid-run: the launcher stops the pipeline, names
 /// the child, exits non-zero, and the plant ends with the motor command at zero. (The
 /// estimator is restarted instead: `tests/hotswap.rs`.)

@@ -193,6 +193,15 @@ impl GenerationArbiter {
             && self.candidate[(k % CANDIDATE_SLOTS as u64) as usize].is_none_or(|c| c.header.cycle != k)
     }
 
+    /// Real time, event chain: whether the controller should wait (briefly) for the candidate's
+    /// sample of cycle `k`: a trial runs, the candidate delivered cycle k − 1 (it is alive and
+    /// in step, so its sample of k is due within its compute time) and has not delivered k.
+    pub fn candidate_due(&self, k: u64) -> bool {
+        k > 0
+            && self.candidate_missing(k)
+            && self.candidate[((k - 1) % CANDIDATE_SLOTS as u64) as usize].is_some_and(|c| c.header.cycle == k - 1)
+    }
+
     /// The candidate's valid-or-not estimate of cycle `k`, once it has the active one's state.
     pub fn candidate_for(&self, k: u64) -> Option<Estimate> {
         if self.candidate_gen == 0 {

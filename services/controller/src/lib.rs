@@ -382,6 +382,11 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
         input
     }
 
+    fn awaits_second_producer(&mut self, sub: &backdrive_rt::ipc::Sub<Estimate>, input: &Estimate) -> bool {
+        sub.drain_each(|e| self.arbiter.offer(e));
+        self.arbiter.candidate_due(input.header.cycle)
+    }
+
     fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
         use backdrive_rt::ipc::Qos;
         let control = ipc.subscriber(topic::SWAP_CONTROL, Qos::Control).map_err(|e| e.to_string())?;

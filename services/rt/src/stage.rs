@@ -20,6 +20,11 @@ use std::time::Duration;
 /// request. Not a clock.
 pub const SUPERVISION_TIMEOUT: Duration = Duration::from_millis(10);
 
+/// The longest an event- or spin-triggered stage waits for a second producer's sample of the
+/// cycle (see [`Stage::awaits_second_producer`]): a candidate estimator's compute time and
+/// one same-core hop, with margin.
+pub const SECOND_PRODUCER_WAIT_NS: u64 = 100_000;
+
 /// One pipeline stage: pure computation from input sample to output sample.
 pub trait Stage {
     type In: Sample;
@@ -65,6 +70,15 @@ pub trait Stage {
     /// producers (the controller, between estimator generations) drains the queue itself.
     fn take_input(&mut self, sub: &Sub<Self::In>, _k: Option<u64>) -> Option<Self::In> {
         sub.latest()
+    }
+
+    /// Real time, event and spin triggers: called with the input the stage woke for; true asks
+    /// the loop to wait (at most [`SECOND_PRODUCER_WAIT_NS`], never past the deadline) for a
+    /// second producer's sample of the same cycle, e.g. the controller for the estimator
+    /// generation on trial, which computes the cycle right after the active one. The stage
+    /// drains `sub` itself.
+    fn awaits_second_producer(&mut self, _sub: &Sub<Self::In>, _input: &Self::In) -> bool {
+        false
     }
 
     /// Whether this cycle's output is published (false: a deliberately silent stage).
@@ -200,16 +214,36 @@ enum Awaited<T> {
 
 /// Waits for the upstream sample of cycle `k` (or a later one), at the latest until
 /// `deadline_ns`: blocked on the topic's event with the deadline as an absolute bound
-/// (`ppoll` on the listener's descriptor), or busy-polling the queue (`spin`). Never waits
-/// past the deadline; allocation-free.
+/// (`ppoll` on the listener's descriptor), or busy-polling the queue (`spin`) from the cycle's
+/// start `cycle_start_ns` (no sample of cycle k can exist before it: the sensor reads at
+/// T0 + k·P), so a spinning stage leaves its core idle for the rest of the period. Never
+/// waits past the deadline; allocation-free.
 #[inline]
-fn await_input<S: Stage>(stage: &mut S, sub: &mut Sub<S::In>, k: u64, deadline_ns: u64, spin: bool) -> Awaited<S::In> {
+fn await_input<S: Stage>(
+    stage: &mut S,
+    sub: &mut Sub<S::In>,
+    k: u64,
+    cycle_start_ns: u64,
+    deadline_ns: u64,
+    spin: bool,
+) -> Awaited<S::In> {
+    if spin && now_ns() < cycle_start_ns && sleep_until_ns(cycle_start_ns) == crate::clock::Sleep::Interrupted {
+        return Awaited::Stop;
+    }
     loop {
         if signals::stop_requested() {
             return Awaited::Stop;
         }
         if let Some(s) = stage.take_input(sub, None) {
             if s.header().cycle >= k {
+                let until = deadline_ns.min(now_ns() + SECOND_PRODUCER_WAIT_NS);
+                while stage.awaits_second_producer(sub, &s) && now_ns() < until && !signals::stop_requested() {
+                    if spin {
+                        core::hint::spin_loop();
+                    } else {
+                        sub.wait_until(until);
+                    }
+                }
                 return Awaited::Input(s);
             }
             continue; // an older sample (late, or history on reconnect)
@@ -298,7 +332,8 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
             }
             (Trigger::Event | Trigger::Spin, false) => {
                 let deadline_ns = sched.release_ns(k);
-                match await_input(&mut stage, &mut sub, k, deadline_ns, trigger == Trigger::Spin) {
+                let spin = trigger == Trigger::Spin;
+                match await_input(&mut stage, &mut sub, k, sched.cycle_start_ns(k), deadline_ns, spin) {
                     Awaited::Input(s) => {
                         k = s.header().cycle;
                         (s.header().stamps_ns[S::UPSTREAM as usize], Some(s))
