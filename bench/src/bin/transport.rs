@@ -19,38 +19,7 @@ use iceoryx2::prelude::*;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-/// iceoryx2's IPC service with the event replaced by a semaphore in shared memory.
-#[derive(Debug, Clone)]
-pub struct SemService {}
-
-impl iceoryx2::service::Service for SemService {
-    type StaticStorage = iceoryx2_cal::static_storage::recommended::Ipc;
-    type ConfigSerializer = iceoryx2_cal::serialize::recommended::Recommended;
-    type PersistentDynamicStorage<T: std::fmt::Debug + Send + Sync + ZeroCopySend + 'static> =
-        iceoryx2_cal::dynamic_storage::recommended::PersistentIpc<T>;
-    type Bag = iceoryx2_cal::bag::recommended::Recommended;
-    type DynamicStorage<T: std::fmt::Debug + Send + Sync + ZeroCopySend + 'static> =
-        iceoryx2_cal::dynamic_storage::recommended::Ipc<T>;
-    type ServiceNameHasher = iceoryx2_cal::hash::recommended::Recommended;
-    type SharedMemory =
-        iceoryx2_cal::shared_memory::recommended::Ipc<iceoryx2_cal::shm_allocator::pool_allocator::PoolAllocator>;
-    type ResizableSharedMemory = iceoryx2_cal::resizable_shared_memory::recommended::Ipc<
-        iceoryx2_cal::shm_allocator::pool_allocator::PoolAllocator,
-    >;
-    type Connection = iceoryx2_cal::zero_copy_connection::recommended::Ipc;
-    type Event = iceoryx2_cal::event::SemaphoreShmCountingBitSet;
-    type Monitoring = iceoryx2_cal::monitoring::recommended::Ipc;
-    type Reactor = iceoryx2_cal::reactor::recommended::Ipc;
-    type ArcThreadSafetyPolicy<T: Send + std::fmt::Debug + iceoryx2_bb_elementary_traits::testing::abandonable::Abandonable> =
-        iceoryx2_cal::arc_sync_policy::single_threaded::SingleThreaded<T>;
-    type BlackboardMgmt<KeyType: Send + Sync + std::fmt::Debug + ZeroCopySend + 'static> =
-        iceoryx2_cal::dynamic_storage::recommended::Ipc<KeyType>;
-    type BlackboardPayload =
-        iceoryx2_cal::shared_memory::recommended::Ipc<iceoryx2_cal::shm_allocator::bump_allocator::BumpAllocator>;
-    type UniqueId = iceoryx2::unique_id_generator::unique_system_id::UniqueSystemId;
-}
-
-impl iceoryx2::service::internal::ServiceInternal<SemService> for SemService {}
+use backdrive_rt::sem_service::SemService;
 
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]

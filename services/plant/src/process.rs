@@ -386,7 +386,8 @@ impl CommandSupervisor {
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let cfg = ctx.config.clone();
     let sim = cfg.pipeline.clock == ClockMode::Sim;
-    let ipc = Ipc::new("plant", &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let ipc = Ipc::with_transport("plant", &ctx.iceoryx2_toml, cfg.event_transport())
+        .unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut regs_pub: Pub<SensorRegisters> =
         ipc.publisher(topic::REGISTERS, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut act_sub: Sub<Command> =

@@ -90,6 +90,23 @@ pub struct Pipeline {
     /// chain's sensor→actuator p99 on a tuned host (~30 µs) plus `plant.drive_latency_us`.
     #[serde(default = "default_actuation_delay_us")]
     pub actuation_delay_us: u64,
+    /// How the control topics' consumers are woken in real time (the simulated clock always
+    /// uses the socket).
+    #[serde(default)]
+    pub event_transport: EventTransport,
+}
+
+/// The wake-up mechanism of a control topic's event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EventTransport {
+    /// A process-shared semaphore (futex) in shared memory (`SemaphoreShmCountingBitSet`):
+    /// fewer system calls per hop (`bench/transport`). Its wait has no timeout, so each
+    /// waiting stage runs a deadline thread that notifies it at its deadline.
+    #[default]
+    Semaphore,
+    /// iceoryx2's default: a Unix datagram socket, waited on with `ppoll` and the deadline.
+    Socket,
 }
 
 /// Memory locking of a process that joins a running pipeline.
@@ -141,6 +158,7 @@ impl Default for Pipeline {
             ipc_root: default_ipc_root(),
             join_lock: JoinLock::OnFault,
             actuation_delay_us: default_actuation_delay_us(),
+            event_transport: EventTransport::default(),
         }
     }
 }
@@ -1116,6 +1134,15 @@ impl LaunchConfig {
             (Controller, false) => 300,
             (ActuatorWriter, false) => 350,
         })
+    }
+
+    /// The event transport the control topics use in this run (the socket on the simulated
+    /// clock: its lock-step waits need a timeout).
+    pub fn event_transport(&self) -> EventTransport {
+        match self.pipeline.clock {
+            ClockMode::Sim => EventTransport::Socket,
+            ClockMode::Realtime => self.pipeline.event_transport,
+        }
     }
 
     /// The modelled actuation delay (s): `pipeline.actuation_delay_us`.

@@ -9,6 +9,8 @@ use backdrive_types::{
     Command, CycleHeader, Estimate, EstimatorSnapshot, PlantTruth, SensorRegisters, SnapshotRequest, SwapControl,
     SwapStatus,
 };
+use crate::config::EventTransport;
+use crate::sem_service::SemService;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -74,15 +76,27 @@ pub enum Qos {
     Trace { depth: usize, block_when_full: bool },
 }
 
-/// The process's iceoryx2 node.
+/// The process's iceoryx2 nodes: the IPC node for all data and the socket events, and (with
+/// the semaphore transport) a node of [`SemService`] for the control topics' events.
 pub struct Ipc {
     node: Node<ipc::Service>,
+    sem: Option<Node<SemService>>,
 }
 
 impl Ipc {
     /// Loads the run's iceoryx2 config (its own prefix and root path) and creates the node
     /// with it. Signal handling is ours (`SignalHandlingMode::Disabled`).
     pub fn new(node_name: &str, iceoryx2_toml: &std::path::Path) -> Result<Ipc, IpcError> {
+        Self::with_transport(node_name, iceoryx2_toml, EventTransport::Socket)
+    }
+
+    /// As [`Ipc::new`], with the control topics' events on `transport` (every process of a run
+    /// must use the same one: the launcher's config says which).
+    pub fn with_transport(
+        node_name: &str,
+        iceoryx2_toml: &std::path::Path,
+        transport: EventTransport,
+    ) -> Result<Ipc, IpcError> {
         let path = iceoryx2_toml.to_string_lossy().to_string();
         let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
         // Per node, not the process-global config: one launcher process runs several
@@ -95,7 +109,18 @@ impl Ipc {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| ipc_err(format!("node {node_name}"), e))?;
-        Ok(Ipc { node })
+        let sem = match transport {
+            EventTransport::Socket => None,
+            EventTransport::Semaphore => Some(
+                NodeBuilder::new()
+                    .name(&name)
+                    .config(&cfg)
+                    .signal_handling_mode(SignalHandlingMode::Disabled)
+                    .create::<SemService>()
+                    .map_err(|e| ipc_err(format!("node {node_name} (semaphore events)"), e))?,
+            ),
+        };
+        Ok(Ipc { node, sem })
     }
 
     pub fn node(&self) -> &Node<ipc::Service> {
@@ -160,12 +185,91 @@ impl Ipc {
         &self,
         topic: &str,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
-        let name: ServiceName = topic.try_into().map_err(|e| ipc_err(topic, e))?;
-        let mut last = None;
-        for _ in 0..200 {
-            match self
-                .node
-                .service_builder(&name)
+        event_service(&self.node, topic)
+    }
+
+    /// The semaphore event of a control topic: its own service name (`<topic>/wake`), since a
+    /// service name belongs to one service type.
+    fn sem_event(
+        &self,
+        topic: &str,
+    ) -> Result<Option<iceoryx2::service::port_factory::event::PortFactory<SemService>>, IpcError> {
+        match &self.sem {
+            None => Ok(None),
+            Some(n) => event_service(n, &sem_event_name(topic)).map(Some),
+        }
+    }
+
+    /// A publisher (plus notifier) on `topic`.
+    pub fn publisher<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Pub<T>, IpcError> {
+        let ps = self.pubsub::<T>(topic, qos)?;
+        let strategy = match qos {
+            Qos::Trace { block_when_full: true, .. } => BackpressureStrategy::RetryUntilDelivered,
+            _ => BackpressureStrategy::DiscardData,
+        };
+        let publisher = ps
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .backpressure_strategy(strategy)
+            .create()
+            .map_err(|e| ipc_err(format!("publisher {topic}"), e))?;
+        let notifier = match (qos, self.sem_event(topic)?) {
+            (Qos::Control, Some(ev)) => NotifierPort::Semaphore(
+                ev.notifier_builder()
+                    .default_event_id(EventId::new(EVENT_DATA))
+                    .create()
+                    .map_err(|e| ipc_err(format!("notifier {topic} (semaphore)"), e))?,
+            ),
+            _ => NotifierPort::Socket(
+                self.event(topic)?
+                    .notifier_builder()
+                    .default_event_id(EventId::new(EVENT_DATA))
+                    .create()
+                    .map_err(|e| ipc_err(format!("notifier {topic}"), e))?,
+            ),
+        };
+        Ok(Pub { publisher, notifier, dropped: 0 })
+    }
+
+    /// A subscriber (plus listener) on `topic`.
+    pub fn subscriber<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Sub<T>, IpcError> {
+        let ps = self.pubsub::<T>(topic, qos)?;
+        let depth = match qos {
+            Qos::Control => CONTROL_DEPTH,
+            Qos::Trace { depth, .. } => depth,
+        };
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(depth)
+            .create()
+            .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
+        let listener = match (qos, self.sem_event(topic)?) {
+            (Qos::Control, Some(ev)) => ListenerPort::Semaphore(
+                ev.listener_builder().create().map_err(|e| ipc_err(format!("listener {topic} (semaphore)"), e))?,
+            ),
+            _ => ListenerPort::Socket(
+                self.event(topic)?.listener_builder().create().map_err(|e| ipc_err(format!("listener {topic}"), e))?,
+            ),
+        };
+        Ok(Sub { subscriber, listener, producer_events: 0 })
+    }
+}
+
+/// The name of a control topic's semaphore event service.
+pub fn sem_event_name(topic: &str) -> String {
+    format!("{topic}/wake")
+}
+
+/// Opens or creates the event service `topic` (retrying briefly: start-up only).
+pub(crate) fn event_service<S: iceoryx2::service::Service>(
+    node: &Node<S>,
+    topic: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<S>, IpcError> {
+    let name: ServiceName = topic.try_into().map_err(|e| ipc_err(topic, e))?;
+    let mut last = None;
+    for _ in 0..200 {
+        match node
+            .service_builder(&name)
                 .event()
                 .max_notifiers(4)
                 .max_listeners(4)
@@ -185,46 +289,6 @@ impl Ipc {
         Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
     }
 
-    /// A publisher (plus notifier) on `topic`.
-    pub fn publisher<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Pub<T>, IpcError> {
-        let ps = self.pubsub::<T>(topic, qos)?;
-        let strategy = match qos {
-            Qos::Trace { block_when_full: true, .. } => BackpressureStrategy::RetryUntilDelivered,
-            _ => BackpressureStrategy::DiscardData,
-        };
-        let publisher = ps
-            .publisher_builder()
-            .max_loaned_samples(1)
-            .backpressure_strategy(strategy)
-            .create()
-            .map_err(|e| ipc_err(format!("publisher {topic}"), e))?;
-        let ev = self.event(topic)?;
-        let notifier = ev
-            .notifier_builder()
-            .default_event_id(EventId::new(EVENT_DATA))
-            .create()
-            .map_err(|e| ipc_err(format!("notifier {topic}"), e))?;
-        Ok(Pub { publisher, notifier, dropped: 0 })
-    }
-
-    /// A subscriber (plus listener) on `topic`.
-    pub fn subscriber<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Sub<T>, IpcError> {
-        let ps = self.pubsub::<T>(topic, qos)?;
-        let depth = match qos {
-            Qos::Control => CONTROL_DEPTH,
-            Qos::Trace { depth, .. } => depth,
-        };
-        let subscriber = ps
-            .subscriber_builder()
-            .buffer_size(depth)
-            .create()
-            .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
-        let ev = self.event(topic)?;
-        let listener = ev.listener_builder().create().map_err(|e| ipc_err(format!("listener {topic}"), e))?;
-        Ok(Sub { subscriber, listener, producer_events: 0 })
-    }
-}
-
 /// Queue depth of a control topic per subscriber. Consumers take the newest sample; the depth
 /// only lets a consumer that processes in order (an estimator on the simulated clock, a shadow
 /// estimator catching up) see every sample of a short backlog.
@@ -238,11 +302,47 @@ pub const EVENT_DATA: usize = 0;
 pub const EVENT_NOTIFIER_CREATED: usize = 1;
 pub const EVENT_NOTIFIER_DROPPED: usize = 2;
 pub const EVENT_NOTIFIER_DEAD: usize = 3;
+/// Event id of a stage's own deadline thread (semaphore transport): "your deadline passed".
+pub const EVENT_DEADLINE: usize = 4;
+
+/// The notifying side of a topic's event, on either transport.
+pub enum NotifierPort {
+    Socket(Notifier<ipc::Service>),
+    Semaphore(Notifier<SemService>),
+}
+
+impl NotifierPort {
+    /// Notifies every listener (the data is already in shared memory; a failed notify only
+    /// delays the consumer to its deadline).
+    #[inline]
+    pub fn notify(&self) {
+        let _ = match self {
+            NotifierPort::Socket(n) => n.notify(),
+            NotifierPort::Semaphore(n) => n.notify(),
+        };
+    }
+}
+
+/// The listening side of a topic's event, on either transport.
+pub enum ListenerPort {
+    Socket(Listener<ipc::Service>),
+    Semaphore(Listener<SemService>),
+}
+
+/// Classifies event ids: (data seen, lifecycle events counted).
+#[inline]
+fn classify(id: usize, data: &mut bool, life: &mut u64) {
+    match id {
+        EVENT_DATA => *data = true,
+        EVENT_NOTIFIER_CREATED | EVENT_NOTIFIER_DROPPED | EVENT_NOTIFIER_DEAD => *life += 1,
+        _ => {}
+    }
+}
 
 /// Publishing side of a topic.
 pub struct Pub<T: Sample> {
     publisher: Publisher<ipc::Service, T, ()>,
-    notifier: Notifier<ipc::Service>,
+    notifier: NotifierPort,
     /// Samples that reached no queue (lossless trace topic full in real time).
     pub dropped: u64,
 }
@@ -258,7 +358,7 @@ impl<T: Sample> Pub<T> {
         let ok = sample.send().is_ok();
         // The event service has no deadline, so notify() only fails on a broken connection;
         // the data is already in shared memory either way.
-        let _ = self.notifier.notify();
+        self.notifier.notify();
         ok
     }
 
@@ -299,7 +399,7 @@ pub enum Wake {
 /// Subscribing side of a topic.
 pub struct Sub<T: Sample> {
     subscriber: Subscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
+    listener: ListenerPort,
     /// Producer lifecycle events seen (created, dropped, dead).
     pub producer_events: u64,
 }
@@ -342,56 +442,16 @@ impl<T: Sample> Sub<T> {
     pub fn wait(&mut self, timeout: Duration) -> Wake {
         let mut data = false;
         let mut life = 0u64;
-        let r = self.listener.timed_wait(
-            |ev| {
-                if ev.id.as_value() == EVENT_DATA {
-                    data = true;
-                } else {
-                    life += 1;
-                }
-            },
-            timeout,
-        );
-        self.producer_events += life;
-        match r {
-            _ if data => Wake::Data,
-            _ if life > 0 => Wake::Lifecycle,
-            _ => Wake::Timeout,
-        }
+        let cb = |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
+        let _ = match &self.listener {
+            ListenerPort::Socket(l) => l.timed_wait(cb, timeout),
+            ListenerPort::Semaphore(l) => l.timed_wait(cb, timeout),
+        };
+        self.wake(data, life)
     }
 
-    /// Waits for the topic's event until the absolute CLOCK_MONOTONIC time `deadline_ns` at
-    /// the latest: `ppoll` on the listener's socket with the remaining time (hrtimer-precise,
-    /// unlike iceoryx2's jiffy-granular `timed_wait`), then drains the events without
-    /// blocking. Returns at once when the deadline has passed. Allocation-free.
     #[inline]
-    pub fn wait_until(&mut self, deadline_ns: u64) -> Wake {
-        let now = crate::clock::now_ns();
-        if now >= deadline_ns {
-            return Wake::Timeout;
-        }
-        let rem = deadline_ns - now;
-        let ts = libc::timespec {
-            tv_sec: (rem / 1_000_000_000) as libc::time_t,
-            tv_nsec: (rem % 1_000_000_000) as libc::c_long,
-        };
-        // SAFETY: the descriptor is only used for this poll, while the listener lives.
-        let fd = unsafe { self.listener.file_descriptor().native_handle() };
-        let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
-        // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
-        let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
-        if r <= 0 {
-            return Wake::Timeout;
-        }
-        let mut data = false;
-        let mut life = 0u64;
-        let _ = self.listener.try_wait(|ev| {
-            if ev.id.as_value() == EVENT_DATA {
-                data = true;
-            } else {
-                life += 1;
-            }
-        });
+    fn wake(&mut self, data: bool, life: u64) -> Wake {
         self.producer_events += life;
         if data {
             Wake::Data
@@ -402,15 +462,58 @@ impl<T: Sample> Sub<T> {
         }
     }
 
+    /// Waits for the topic's event until the absolute CLOCK_MONOTONIC time `deadline_ns` at
+    /// the latest. Returns at once when the deadline has passed. Allocation-free.
+    ///
+    /// * Socket: `ppoll` on the listener's socket with the remaining time (hrtimer-precise,
+    ///   unlike iceoryx2's jiffy-granular `timed_wait`), then the events are drained without
+    ///   blocking.
+    /// * Semaphore: `blocking_wait`; the bound is the stage's deadline thread
+    ///   ([`crate::waker::DeadlineWaker`]), which notifies this topic at the deadline. A
+    ///   deadline earlier than the stage's own is not enforced here (the wait may last until
+    ///   the next notification or the stage's deadline).
+    #[inline]
+    pub fn wait_until(&mut self, deadline_ns: u64) -> Wake {
+        let now = crate::clock::now_ns();
+        if now >= deadline_ns {
+            return Wake::Timeout;
+        }
+        let mut data = false;
+        let mut life = 0u64;
+        match &self.listener {
+            ListenerPort::Socket(l) => {
+                let rem = deadline_ns - now;
+                let ts = libc::timespec {
+                    tv_sec: (rem / 1_000_000_000) as libc::time_t,
+                    tv_nsec: (rem % 1_000_000_000) as libc::c_long,
+                };
+                // SAFETY: the descriptor is only used for this poll, while the listener lives.
+                let fd = unsafe { l.file_descriptor().native_handle() };
+                let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+                // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
+                let r = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
+                if r <= 0 {
+                    return Wake::Timeout;
+                }
+                let _ = l.try_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life));
+            }
+            ListenerPort::Semaphore(l) => {
+                let _ = l.blocking_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life));
+            }
+        }
+        self.wake(data, life)
+    }
+
     /// Consumes pending events without blocking.
     #[inline]
     pub fn drain_events(&mut self) {
+        let mut data = false;
         let mut life = 0;
-        let _ = self.listener.try_wait(|ev| {
-            if ev.id.as_value() != EVENT_DATA {
-                life += 1;
-            }
-        });
+        let cb = |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
+        let _ = match &self.listener {
+            ListenerPort::Socket(l) => l.try_wait(cb),
+            ListenerPort::Semaphore(l) => l.try_wait(cb),
+        };
         self.producer_events += life;
     }
 
@@ -497,6 +600,14 @@ pub fn cleanup_dead_nodes(iceoryx2_toml: &std::path::Path) -> Result<usize, IpcE
     let cfg = Config::from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
     let mut n = 0;
     let _ = Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                n += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    let _ = Node::<SemService>::list(&cfg, |state| {
         if let NodeState::Dead(view) = state {
             if view.try_remove_stale_resources().is_ok() {
                 n += 1;

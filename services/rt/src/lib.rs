@@ -9,6 +9,8 @@ pub mod config;
 pub mod histo;
 pub mod ipc;
 pub mod rtsetup;
+pub mod sem_service;
 pub mod signals;
 pub mod stage;
 pub mod stats;
+pub mod waker;

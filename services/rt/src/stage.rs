@@ -7,7 +7,8 @@
 
 use crate::child::RunContext;
 use crate::clock::{now_ns, sleep_until_ns, Schedule};
-use crate::config::{ClockMode, RtPolicy, Trigger};
+use crate::config::{ClockMode, EventTransport, RtPolicy, Trigger};
+use crate::waker::DeadlineWaker;
 use crate::histo::{Counters, Histo, StageTiming};
 use crate::ipc::{Ipc, Pub, Qos, Sample, Sub};
 use crate::rtsetup::{self, RtGuard, RtOutcome, RtRequest};
@@ -262,7 +263,8 @@ fn await_input<S: Stage>(
 /// Runs a stage process to completion and exits.
 pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();
-    let ipc = Ipc::new(name, &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let transport = ctx.config.event_transport();
+    let ipc = Ipc::with_transport(name, &ctx.iceoryx2_toml, transport).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut sub: Sub<S::In> = ipc.subscriber(S::IN_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut publ: Pub<S::Out> = ipc.publisher(S::OUT_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let applied: Option<Sub<backdrive_types::Command>> = S::READS_APPLIED_COMMAND.then(|| {
@@ -295,6 +297,12 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         connect();
     }
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
+    // A semaphore wait has no timeout: the stage's own deadline thread bounds it.
+    let waker = (trigger == Trigger::Event && !sim && transport == EventTransport::Semaphore).then(|| {
+        let sc = cfg.stages.get(S::ID);
+        DeadlineWaker::spawn(&ctx.stats_name(), &ctx.iceoryx2_toml, S::IN_TOPIC, sched, sc.core, sc.priority)
+            .unwrap_or_else(|e| ctx.fail(&e.to_string()))
+    });
 
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;
@@ -398,6 +406,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         if stage.publish_output() {
             publ.publish(&out);
         }
+        if let Some(w) = &waker {
+            w.cycle_done(k);
+        }
         timing.on_done(release_ns, wake_ns, done_ns);
         meter.cycle_end();
         last_k = Some(k);
@@ -423,6 +434,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         h.stamps_ns[S::ID as usize] = now_ns();
         publ.publish(&out);
     }
+    drop(waker); // stops the deadline thread (within a period)
     rtsetup::leave_realtime();
     let sc = cfg.stages.get(S::ID);
     let stats = StageStats {

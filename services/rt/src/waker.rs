@@ -1,0 +1,143 @@
+//! The deadline thread of a stage that waits on a semaphore event.
+//!
+//! A semaphore's wait has no usable timeout (iceoryx2's `timed_wait` on it polls), so a stage
+//! blocked in `blocking_wait` could wait for a dead upstream forever. Its [`DeadlineWaker`]
+//! sleeps on the stage's own absolute schedule (`T0 + k·P + deadline`, `clock_nanosleep`) and,
+//! if the stage has not finished cycle k by then, notifies the stage's input event with
+//! [`EVENT_DEADLINE`]: the stage wakes, finds no sample and takes its deadline path (counts the
+//! miss, publishes its safe output). Race-free: a notification sent before the stage blocks
+//! stays pending in the semaphore. The same wake-up bounds a stop request (≤ one period).
+//!
+//! The thread is created, pinned to the stage's core at the stage's priority and connected
+//! before the stage's loop; in its loop it only sleeps, loads an atomic and notifies (no
+//! allocation, no lock).
+
+use crate::clock::{now_ns, sleep_until_ns, Schedule};
+use crate::ipc::{sem_event_name, IpcError, EVENT_DEADLINE};
+use crate::sem_service::SemService;
+use iceoryx2::prelude::*;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+/// Handle of a running deadline thread; stops it on drop.
+pub struct DeadlineWaker {
+    /// Last finished cycle + 1 (0: none yet).
+    done: Arc<AtomicU64>,
+    stop: Arc<AtomicBool>,
+    handle: Option<JoinHandle<()>>,
+    /// Deadline notifications sent (written by the thread, read at the end).
+    sent: Arc<AtomicU64>,
+}
+
+impl DeadlineWaker {
+    /// Starts the thread for a stage named `node_name` waiting on `topic`, on `sched` (the
+    /// stage's deadline phase), pinned to `core` at SCHED_FIFO `priority` when given. Returns
+    /// once its notifier exists.
+    pub fn spawn(
+        node_name: &str,
+        iceoryx2_toml: &std::path::Path,
+        topic: &str,
+        sched: Schedule,
+        core: Option<usize>,
+        priority: Option<i32>,
+    ) -> Result<DeadlineWaker, IpcError> {
+        let done = Arc::new(AtomicU64::new(0));
+        let stop = Arc::new(AtomicBool::new(false));
+        let sent = Arc::new(AtomicU64::new(0));
+        let (tx, rx) = std::sync::mpsc::channel::<Result<(), IpcError>>();
+        let (d, st, se) = (done.clone(), stop.clone(), sent.clone());
+        let toml = iceoryx2_toml.to_path_buf();
+        let name = format!("{node_name}-deadline");
+        let topic = sem_event_name(topic);
+        let handle = std::thread::Builder::new()
+            .name(name.clone())
+            .spawn(move || {
+                let notifier = match open_notifier(&name, &toml, &topic) {
+                    Ok(n) => n,
+                    Err(e) => {
+                        let _ = tx.send(Err(e));
+                        return;
+                    }
+                };
+                pin_and_prioritise(core, priority);
+                let _ = tx.send(Ok(()));
+                let mut k = sched.next_cycle_after(now_ns());
+                while !st.load(Ordering::Relaxed) {
+                    if sleep_until_ns(sched.release_ns(k)) == crate::clock::Sleep::Interrupted {
+                        continue;
+                    }
+                    if d.load(Ordering::Acquire) <= k {
+                        let _ = notifier.notify_with_custom_event_id(EventId::new(EVENT_DEADLINE));
+                        se.fetch_add(1, Ordering::Relaxed);
+                    }
+                    k = (k + 1).max(sched.next_cycle_after(now_ns()));
+                }
+            })
+            .map_err(|e| IpcError { what: "deadline thread".into(), detail: e.to_string() })?;
+        match rx.recv() {
+            Ok(Ok(())) => Ok(DeadlineWaker { done, stop, handle: Some(handle), sent }),
+            Ok(Err(e)) => Err(e),
+            Err(_) => Err(IpcError { what: "deadline thread".into(), detail: "exited during start-up".into() }),
+        }
+    }
+
+    /// The stage finished cycle `k` (its output is published): no deadline wake for it.
+    #[inline]
+    pub fn cycle_done(&self, k: u64) {
+        self.done.store(k + 1, Ordering::Release);
+    }
+
+    /// Deadline notifications sent so far.
+    pub fn sent(&self) -> u64 {
+        self.sent.load(Ordering::Relaxed)
+    }
+}
+
+impl Drop for DeadlineWaker {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+fn open_notifier(
+    name: &str,
+    toml: &std::path::Path,
+    topic: &str,
+) -> Result<iceoryx2::port::notifier::Notifier<SemService>, IpcError> {
+    let err = |what: &str, e: &dyn std::fmt::Debug| IpcError { what: what.into(), detail: format!("{e:?}") };
+    let path = toml.to_string_lossy().to_string();
+    let fp = FilePath::new(path.as_bytes()).map_err(|e| err("iceoryx2 config path", &e))?;
+    let cfg = Config::from_file(&fp).map_err(|e| err("iceoryx2 config", &e))?;
+    let node = NodeBuilder::new()
+        .name(&NodeName::new(name).map_err(|e| err("node name", &e))?)
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<SemService>()
+        .map_err(|e| err(name, &e))?;
+    let ev = crate::ipc::event_service(&node, topic)?;
+    let n = ev.notifier_builder().create().map_err(|e| err(&format!("notifier {topic}"), &e))?;
+    // The node must outlive the notifier: leak it into the thread's lifetime (one per stage).
+    std::mem::forget(node);
+    Ok(n)
+}
+
+/// Pins the calling thread to `core` and sets SCHED_FIFO `priority` (best effort: the stage's
+/// own set-up reports what the host refused).
+fn pin_and_prioritise(core: Option<usize>, priority: Option<i32>) {
+    // SAFETY: plain libc calls on the calling thread with valid arguments.
+    unsafe {
+        if let Some(c) = core {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(c, &mut set);
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        }
+        if let Some(p) = priority {
+            let sp = libc::sched_param { sched_priority: p };
+            libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &sp);
+        }
+    }
+}
