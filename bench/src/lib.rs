@@ -18,6 +18,8 @@
 //! * [`plan_windows`]: which trigger and which CPU each window gets.
 //! * [`PipelineReport::from_json`]: the fields of `report.json` the benchmark uses.
 
+pub mod chain;
+
 use serde::Serialize;
 
 /// The percentiles reported, as (label, parts per million). `max` is p = 1.

@@ -70,6 +70,23 @@ struct Args {
     /// Pause between windows, seconds.
     #[arg(long, default_value_t = 1.0)]
     pause: f64,
+    /// The chain report instead: per variant (trigger × event transport) every stage's wake-up
+    /// or hop latency, end-to-end and actuation delay, beside one cyclictest thread on every
+    /// CPU the pipeline uses (`-t N -a …`), and plant-observed misses against cyclictest's
+    /// skipped releases summed over those CPUs.
+    #[arg(long)]
+    chain: bool,
+    /// --chain: the variants, in window order.
+    #[arg(long, value_delimiter = ',', default_value = "time-socket,event-socket,event-semaphore")]
+    variants: Vec<String>,
+    /// --chain: an extra variant from a config file (`name=path`), e.g. the reduced chain with
+    /// a spinning stage: `spin=configs/spin-actuator.toml`.
+    #[arg(long)]
+    extra: Vec<String>,
+    /// --chain: cyclictest's SCHED_FIFO priority (above the pipeline's: it perturbs each stage
+    /// by its own wake-ups, about 1–2 µs, rt-measurement.md §4.6).
+    #[arg(long, default_value_t = 90)]
+    ct_prio: i64,
 }
 
 #[derive(Serialize, Clone)]
@@ -185,6 +202,13 @@ struct Output {
 
 fn main() {
     let args = Args::parse();
+    if args.chain {
+        if let Err(e) = run_chain(&args) {
+            eprintln!("jitter --chain: {e}");
+            std::process::exit(1);
+        }
+        return;
+    }
     if let Err(e) = run(&args) {
         eprintln!("jitter: {e}");
         std::process::exit(1);
@@ -841,4 +865,43 @@ fn verdict(sum: &[TriggerSummary], ws: &[Window]) -> (Option<String>, Option<(us
         e.plant_misses_per_ct_missed.ratio_median.map_or("-".into(), |x| format!("{x:.2}")),
     );
     (Some(v), Some(pairs))
+}
+
+fn run_chain(args: &Args) -> Result<(), String> {
+    use backdrive_bench::chain;
+    let base_config = args.config.clone().unwrap_or_else(|| workspace_root().join("launch.toml"));
+    let base = std::fs::read_to_string(&base_config).map_err(|e| format!("{}: {e}", base_config.display()))?;
+    let work = args.work_dir.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("backdrive-chain-{}-{}", unix_now(), std::process::id()))
+    });
+    std::fs::create_dir_all(&work).map_err(|e| format!("{}: {e}", work.display()))?;
+    let names: Vec<&str> = args.variants.iter().map(String::as_str).collect();
+    let mut variants = chain::write_variants(&base, &work, &names)?;
+    for x in &args.extra {
+        let (n, p) = x.split_once('=').ok_or_else(|| format!("--extra {x}: expected name=path"))?;
+        variants.push(chain::Variant { name: n.to_string(), config: PathBuf::from(p) });
+    }
+    let ca = chain::ChainArgs {
+        windows: args.windows,
+        duration_s: args.duration,
+        ct_prio: args.ct_prio,
+        ct_bins: args.ct_bins,
+        cyclictest: args.cyclictest.clone(),
+        backdrive: find_backdrive(args)?,
+        work: work.clone(),
+        pause_s: args.pause,
+    };
+    println!(
+        "jitter --chain: {} windows × {} s × {} variants; cyclictest -p {} with one thread per pipeline CPU; work dir {}",
+        args.windows,
+        args.duration,
+        variants.len(),
+        args.ct_prio,
+        work.display()
+    );
+    let all = chain::run(&ca, &variants)?;
+    let json = args.json.clone().unwrap_or_else(|| work.join("chain.json"));
+    chain::write_json(&json, &all, &variants)?;
+    println!("json: {}", json.display());
+    Ok(())
 }

@@ -139,3 +139,11 @@ mod tests {
         let _ = std::fs::remove_dir_all(&root);
     }
 }
+
+/// Writes `text` to `path` so that a reader sees the old file or the whole new one, never a
+/// torn one: a temporary file in the same folder, then `rename`.
+pub fn write_atomic(path: &std::path::Path, text: &str) -> std::io::Result<()> {
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
