@@ -44,6 +44,11 @@ enum Cmd {
         /// No friction, noise, quantisation or sensor imperfections.
         #[arg(long)]
         ideal: bool,
+        /// Also run the variants on the real-time pipeline (real processes, real clock, the
+        /// loopback plant) and print its figures beside the simulated run's; writes
+        /// OUT/<name>-realtime/summary.json.
+        #[arg(long)]
+        realtime: bool,
     },
     /// Calibration procedures run through the pipeline.
     Calibrate {
@@ -223,8 +228,8 @@ fn main() {
         Cmd::Launch { config, duration, out, sim } => {
             launcher::launch::launch(launcher::launch::LaunchArgs { config, duration_s: duration, out, sim })
         }
-        Cmd::Scenario { name, config, out, ideal } => {
-            launcher::scenario::run(&name, &load_or_exit(&config), &out, ideal)
+        Cmd::Scenario { name, config, out, ideal, realtime } => {
+            launcher::scenario::run(&name, &load_or_exit(&config), &out, ideal, realtime)
         }
         Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad } } => {
             launcher::calibrate::torque_offset(&load_or_exit(&config), &out, sweep_s, amplitude_rad)

@@ -464,8 +464,54 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
     (summary, fig)
 }
 
-/// Runs scenario `name`; returns the process exit code.
-pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
+/// Runs scenario `name` on the simulated clock; with `realtime`, also on the real-time
+/// pipeline, and prints both beside the paper's expectation. Returns the exit code.
+pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, realtime: bool) -> i32 {
+    let code = run_on(name, base, out, ideal, ClockMode::Sim);
+    if code != crate::launch::exit::OK || !realtime {
+        return code;
+    }
+    let code = run_on(name, base, out, ideal, ClockMode::Realtime);
+    if code == crate::launch::exit::OK {
+        print_comparison(name, &out.join(name), &out.join(format!("{name}-realtime")));
+    }
+    code
+}
+
+/// The simulated and the real-time figures side by side (a3: the identified ratios beside
+/// 1/(1 + N·K_t)).
+fn print_comparison(name: &str, sim_dir: &Path, rt_dir: &Path) {
+    let read = |d: &Path| -> Value {
+        std::fs::read_to_string(d.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default()
+    };
+    let (sim, rt) = (read(sim_dir), read(rt_dir));
+    match name {
+        "a3-inertia" => {
+            println!("a3-inertia, identified J~m/Jm: simulated clock vs real time (eq. 10: 1/(1 + N·K_t))");
+            println!("{:>6} {:>12} {:>12} {:>12} {:>10}", "K_t", "eq. (10)", "simulated", "real time", "rt/eq.10");
+            let list = |v: &Value| v["results"]["variants"].as_array().cloned().unwrap_or_default();
+            let (sv, rv) = (list(&sim), list(&rt));
+            for (a, b) in sv.iter().zip(rv.iter()) {
+                let d = a["desired_ratio"].as_f64().unwrap_or(f64::NAN);
+                let r = b["identified_ratio"].as_f64().unwrap_or(f64::NAN);
+                println!(
+                    "{:>6} {:>12.4} {:>12.4} {:>12.4} {:>10.3}",
+                    a["kt"],
+                    d,
+                    a["identified_ratio"].as_f64().unwrap_or(f64::NAN),
+                    r,
+                    r / d
+                );
+            }
+        }
+        _ => {
+            println!("{name}: simulated clock {}", serde_json::to_string(&sim).unwrap_or_default());
+            println!("{name}: real time       {}", serde_json::to_string(&rt).unwrap_or_default());
+        }
+    }
+}
+
+fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: ClockMode) -> i32 {
     let vs = match variants(name, base, ideal) {
         Ok(v) => v,
         Err(e) => {
@@ -473,7 +519,15 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
             return crate::launch::exit::BAD_CONFIG;
         }
     };
-    let dir = out.join(name);
+    let vs: Vec<Variant> = vs
+        .into_iter()
+        .map(|mut v| {
+            v.cfg.pipeline.clock = clock;
+            v
+        })
+        .collect();
+    let rt = clock == ClockMode::Realtime;
+    let dir = if rt { out.join(format!("{name}-realtime")) } else { out.join(name) };
     if let Err(e) = std::fs::create_dir_all(&dir) {
         eprintln!("backdrive: {}: {e}", dir.display());
         return crate::launch::exit::REFUSED;
@@ -481,15 +535,17 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
     let runs_dir: PathBuf = dir.join("runs");
     // The Torque Encoder's angle-dependent offset (II.E) is compensated with a calibrated map
     // (feed-forward, as in the paper): calibrate first unless a map is configured or the
-    // sensor is ideal.
+    // sensor is ideal (on the simulated clock; a real-time run reuses that map).
     let mut vs = vs;
     let joint_a = vs.iter().all(|v| v.cfg.plant.model == backdrive_rt::config::PlantModel::JointA);
     if joint_a && base.estimator.offset_map.is_none() && !ideal && base.plant.torque_encoder.angle_offset {
-        let map = dir.join("torque-offset.map");
-        eprintln!("backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)");
-        let code = crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2);
-        if code != 0 {
-            return code;
+        let map = out.join(name).join("torque-offset.map");
+        if !rt || !map.exists() {
+            eprintln!("backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)");
+            let code = crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2);
+            if code != 0 {
+                return code;
+            }
         }
         for v in &mut vs {
             v.cfg.estimator.offset_map = Some(map.display().to_string());
@@ -505,7 +561,8 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool) -> i32 {
             eprintln!("backdrive: {e}");
             return crate::launch::exit::BAD_CONFIG;
         }
-        eprintln!("backdrive: scenario {name}: variant {} ({} s simulated)", v.name, v.cfg.pipeline.duration_s);
+        let clock_label = if rt { "s, real time" } else { "s simulated" };
+        eprintln!("backdrive: scenario {name}: variant {} ({} {clock_label})", v.name, v.cfg.pipeline.duration_s);
         let opts = RunOptions {
             out: runs_dir.clone(),
             config_label: format!("scenario {name}/{}", v.name),
