@@ -90,8 +90,7 @@ pub struct Pipeline {
     /// chain's sensor→actuator p99 on a tuned host (~30 µs) plus `plant.drive_latency_us`.
     #[serde(default = "default_actuation_delay_us")]
     pub actuation_delay_us: u64,
-    /// How the control topics' consumers are woken in real time (the simulated clock always
-    /// uses the socket).
+    /// How the control topics' consumers are woken (both clocks).
     #[serde(default)]
     pub event_transport: EventTransport,
 }
@@ -1136,13 +1135,12 @@ impl LaunchConfig {
         })
     }
 
-    /// The event transport the control topics use in this run (the socket on the simulated
-    /// clock: its lock-step waits need a timeout).
+    /// The event transport the control topics use in this run. On the simulated clock the
+    /// lock-step waits are `timed_wait`s for supervision; on a semaphore iceoryx2 implements
+    /// that by yielding, then sleeping in 100 µs steps, which makes the lock-step hops about
+    /// five times faster than the socket's (a simulation is a batch job: it may use the CPUs).
     pub fn event_transport(&self) -> EventTransport {
-        match self.pipeline.clock {
-            ClockMode::Sim => EventTransport::Socket,
-            ClockMode::Realtime => self.pipeline.event_transport,
-        }
+        self.pipeline.event_transport
     }
 
     /// The modelled actuation delay (s): `pipeline.actuation_delay_us`.
