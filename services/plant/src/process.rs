@@ -293,6 +293,51 @@ pub fn application_substep(cycle_start_ns: u64, applied_ns: u64, period_ns: u64,
     dt.div_ceil(period_ns as u128).min(substeps as u128) as u32
 }
 
+/// The commands the real-time plant received, sorted by the cycle they are for. A plant process
+/// that wakes late (its CPU stalled) can find the next cycle's command already written beside
+/// this cycle's one; it must still act on (and judge) the command of its own cycle, and keep
+/// the later one for its cycle. Allocation-free.
+#[derive(Debug, Default)]
+pub struct CommandInbox {
+    pending: Option<Command>,
+    current: Option<Command>,
+}
+
+impl CommandInbox {
+    fn keep_newest(slot: &mut Option<Command>, c: Command) {
+        if slot.is_none_or(|p| c.header.cycle >= p.header.cycle) {
+            *slot = Some(c);
+        }
+    }
+
+    /// Starts cycle `k`: a kept command whose cycle has come becomes current.
+    pub fn begin(&mut self, k: u64) {
+        if let Some(p) = self.pending.filter(|p| p.header.cycle <= k) {
+            self.pending = None;
+            Self::keep_newest(&mut self.current, p);
+        }
+    }
+
+    /// A command received in cycle `k`. The final (STOPPING) command is acted on at once.
+    pub fn offer(&mut self, k: u64, c: Command) {
+        if c.header.cycle > k && c.header.flags & flags::STOPPING == 0 {
+            Self::keep_newest(&mut self.pending, c);
+        } else {
+            Self::keep_newest(&mut self.current, c);
+        }
+    }
+
+    /// The newest command for cycle `k` or earlier (None: nothing new).
+    pub fn take(&mut self) -> Option<Command> {
+        self.current.take()
+    }
+
+    /// Any command still kept (at stop).
+    pub fn take_any(&mut self) -> Option<Command> {
+        self.current.take().or(self.pending.take())
+    }
+}
+
 /// The plant's view of the command stream: the miss oracle and the amplifier watchdog.
 #[derive(Debug, Default)]
 pub struct CommandSupervisor {
@@ -320,6 +365,12 @@ impl CommandSupervisor {
     /// The torque to apply in cycle k, given the newest command received (if any).
     /// Returns (torque, flags for the truth row).
     pub fn apply(&mut self, k: u64, newest: Option<Command>) -> (f64, u32) {
+        self.apply_timed(k, newest, true)
+    }
+
+    /// As [`CommandSupervisor::apply`]; `in_time` = false: the command of cycle k came, but
+    /// after the plant's deadline (a miss).
+    pub fn apply_timed(&mut self, k: u64, newest: Option<Command>, in_time: bool) -> (f64, u32) {
         if let Some(c) = newest {
             if c.header.cycle >= self.held.header.cycle {
                 self.held = c;
@@ -328,7 +379,8 @@ impl CommandSupervisor {
         if self.held.header.flags & flags::STOPPING != 0 {
             self.stop_seen = true;
         }
-        let on_time = self.held.header.cycle == k && self.held.header.is_valid() && self.held.tau_m_nm.is_finite();
+        let on_time =
+            in_time && self.held.header.cycle == k && self.held.header.is_valid() && self.held.tau_m_nm.is_finite();
         let mut f = 0;
         if on_time {
             self.since_fresh = 0;
@@ -417,6 +469,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     };
 
     let drive_latency_ns = cfg.plant.drive_latency_us * 1000;
+    let deadline_ns = cfg.plant.deadline_us * 1000;
+    let mut inbox = CommandInbox::default();
     let mut actuation_delay = Histo::new();
     let mut meter = LoopMeter::start();
     let mut k: u64 = 0;
@@ -443,14 +497,23 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
                 continue;
             }
             wake_ns = now_ns();
-            act_sub.latest()
+            inbox.begin(k);
+            act_sub.drain_each(|c| inbox.offer(k, *c));
+            inbox.take()
         };
         if signals::stop_requested() {
             break;
         }
         meter.cycle_begin();
         timing.on_wake(k, if sim { wake_ns } else { sched.release_ns(k) }, wake_ns);
-        let (u, f) = sup.apply(k, newest);
+        // Real time: the command of cycle k is in time if the drive applied it by the deadline.
+        let in_time = sim
+            || newest.is_none_or(|c| {
+                c.header.cycle != k
+                    || c.header.stamps_ns[StageId::ActuatorWriter as usize] + drive_latency_ns
+                        <= sched.cycle_start_ns(k) + deadline_ns
+            });
+        let (u, f) = sup.apply_timed(k, newest, in_time);
         truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
         if sim {
             plant.advance(k, u);
@@ -489,7 +552,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     }
     // A stop: take the actuator-writer's final (STOPPING, zero) command even if the host
     // stalled between its stop and ours, so the motor ends undriven.
-    if let Some(c) = act_sub.latest() {
+    act_sub.drain_each(|c| inbox.offer(k, *c));
+    if let Some(c) = inbox.take_any() {
         sup.apply(k, Some(c));
     }
     sup.finish();
@@ -653,5 +717,36 @@ mod tests {
         let st = p.joint.state();
         let momentum = 2.94e-5 * st.omega_m_rad_s + 2.08e-2 * st.omega_l_rad_s / 100.0;
         assert!((momentum - 0.5 * 100e-6).abs() < 1e-12, "{momentum}");
+    }
+
+    /// The plant process woke late: cycle 7's command and cycle 8's are both there. Cycle 7 acts
+    /// on (and is judged by) its own command; cycle 8's waits for cycle 8.
+    #[test]
+    fn a_late_plant_wake_still_acts_on_its_own_cycles_command() {
+        let mut inbox = CommandInbox::default();
+        let mut s = CommandSupervisor::new(4);
+        inbox.begin(7);
+        inbox.offer(7, cmd(7, 0.1));
+        inbox.offer(7, cmd(8, 0.2));
+        let c = inbox.take();
+        assert_eq!(c.map(|c| c.header.cycle), Some(7));
+        let (u, f) = s.apply(7, c);
+        assert_eq!((u, f & flags::MISSED), (0.1, 0), "cycle 7's command was there: no miss");
+        inbox.begin(8);
+        let c = inbox.take();
+        assert_eq!(c.map(|c| c.header.cycle), Some(8), "kept for its own cycle");
+        assert_eq!(s.apply(8, c).0, 0.2);
+        assert_eq!(s.observed.missed_releases, 0);
+        // A command of cycle k that the drive applied after the deadline is a miss.
+        inbox.begin(9);
+        inbox.offer(9, cmd(9, 0.3));
+        let (_, f) = s.apply_timed(9, inbox.take(), false);
+        assert_ne!(f & flags::MISSED, 0);
+        // The final zero is acted on at once, whatever its cycle number.
+        let mut stop = cmd(12, 0.0);
+        stop.header.flags |= flags::STOPPING;
+        inbox.begin(10);
+        inbox.offer(10, stop);
+        assert_eq!(inbox.take().map(|c| c.header.cycle), Some(12));
     }
 }
