@@ -79,7 +79,10 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
     let dir = tmpdir("rt-silent");
     let cfg = config(
         &dir,
-        &[("observer_gain_per_s = 30.0", "observer_gain_per_s = 30.0\ninject_fault = \"silent\"\ninject_after_cycles = 1000")],
+        &[(
+            "observer_gain_per_s = 30.0",
+            "observer_gain_per_s = 30.0\ninject_fault = \"silent\"\ninject_after_cycles = 1000",
+        )],
         "",
     );
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "2"]);
@@ -99,7 +102,8 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
     // The plant's view: after the silence (and the hold), commands of the controller's own
     // safe zero arrive; nothing drives the motor.
     let (h, rows) = trace(&run);
-    let (cyc, cmd_cyc, flags_col, tau) = (col(&h, "cycle"), col(&h, "cmd_cycle"), col(&h, "cmd_flags"), col(&h, "tau_m_nm"));
+    let (cyc, cmd_cyc, flags_col, tau) =
+        (col(&h, "cycle"), col(&h, "cmd_cycle"), col(&h, "cmd_flags"), col(&h, "tau_m_nm"));
     let safe = backdrive_types::flags::SAFE_OUTPUT as u64;
     let fallback = backdrive_types::flags::FALLBACK as u64;
     let after: Vec<_> = rows.iter().filter(|r| r[cyc] >= 1200.0).collect();

@@ -217,10 +217,9 @@ fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, St
         .map(|e| e.path())
         .find(|p| p.join("report.json").exists())
         .ok_or_else(|| format!("no report.json under {}", out.display()))?;
-    let rep: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(run_dir.join("report.json")).map_err(|e| e.to_string())?,
-    )
-    .map_err(|e| e.to_string())?;
+    let rep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("report.json")).map_err(|e| e.to_string())?)
+            .map_err(|e| e.to_string())?;
     let mut stages = Vec::new();
     for name in ["sensor-reader", "estimator", "controller", "actuator-writer", "plant"] {
         let st = &rep["stages"][name];
@@ -271,7 +270,10 @@ fn print_window(w: &ChainWindow) {
         "\n[window {} · {}] (µs: p50 p99 p99.9; ratio = stage / cyclictest on the same CPU, same window)",
         w.window, w.variant
     );
-    println!("{:<16} {:<6} {:>3}  {:>23}  {:>23}  {:>17}", "stage", "trig", "cpu", "wake-up / hop", "cyclictest", "ratio");
+    println!(
+        "{:<16} {:<6} {:>3}  {:>23}  {:>23}  {:>17}",
+        "stage", "trig", "cpu", "wake-up / hop", "cyclictest", "ratio"
+    );
     for s in &w.stages {
         println!(
             "{:<16} {:<6} {:>3}  {}  {}  {}",
@@ -371,7 +373,8 @@ pub fn write_variants(base: &str, work: &Path, names: &[&str]) -> Result<Vec<Var
     .into_iter()
     .collect();
     for n in names {
-        let (t, tr) = table.get(n).ok_or_else(|| format!("unknown variant {n} (time-socket, event-socket, event-semaphore)"))?;
+        let (t, tr) =
+            table.get(n).ok_or_else(|| format!("unknown variant {n} (time-socket, event-socket, event-semaphore)"))?;
         let p = work.join(format!("launch-{n}.toml"));
         std::fs::write(&p, variant_text(base, t, tr)?).map_err(|e| format!("{}: {e}", p.display()))?;
         out.push(Variant { name: n.to_string(), config: p });

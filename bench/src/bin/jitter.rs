@@ -871,9 +871,10 @@ fn run_chain(args: &Args) -> Result<(), String> {
     use backdrive_bench::chain;
     let base_config = args.config.clone().unwrap_or_else(|| workspace_root().join("launch.toml"));
     let base = std::fs::read_to_string(&base_config).map_err(|e| format!("{}: {e}", base_config.display()))?;
-    let work = args.work_dir.clone().unwrap_or_else(|| {
-        std::env::temp_dir().join(format!("backdrive-chain-{}-{}", unix_now(), std::process::id()))
-    });
+    let work = args
+        .work_dir
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("backdrive-chain-{}-{}", unix_now(), std::process::id())));
     std::fs::create_dir_all(&work).map_err(|e| format!("{}: {e}", work.display()))?;
     let names: Vec<&str> = args.variants.iter().map(String::as_str).collect();
     let mut variants = chain::write_variants(&base, &work, &names)?;

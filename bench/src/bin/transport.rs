@@ -251,7 +251,10 @@ fn main() {
     let names = ["uds (iceoryx2 default)", "semaphore (shm)"];
     let mut ratios = Vec::new();
     let mut follower_rt = true;
-    println!("{:<28} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}   (µs)", "hop latency", "count", "p50", "p90", "p99", "p99.9", "max");
+    println!(
+        "{:<28} {:>8} {:>8} {:>8} {:>8} {:>8} {:>9}   (µs)",
+        "hop latency", "count", "p50", "p90", "p99", "p99.9", "max"
+    );
     for r in 0..args.rounds {
         let order = if r % 2 == 0 { [0, 1] } else { [1, 0] };
         let mut round = [histogram(), histogram()];

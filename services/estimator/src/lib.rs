@@ -721,23 +721,18 @@ mod tests {
     fn applied_torque_is_the_period_mean_with_the_actuation_delay() {
         // Over the period [t_1, t_2) the motor saw u(0) for the actuation delay d and u(1) for
         // the rest: the mean is (d/P)·u(0) + (1 − d/P)·u(1).
-        let mut cfg = LaunchConfig::default(); // d = 50 µs of 500 µs
-        let mut e = JointAEstimator::from_config(&cfg).unwrap();
         let cmd = |k: u64, tau: f64| {
             let mut c = Command { tau_m_nm: tau, ..Default::default() };
             c.header.cycle = k;
             c
         };
+        let mut cfg = LaunchConfig::default(); // d = 50 µs of 500 µs
+        let mut e = JointAEstimator::from_config(&cfg).unwrap();
         e.on_applied_command(&cmd(0, 1.0));
         e.on_applied_command(&cmd(1, 0.5));
         assert!((e.applied_torque_nm(2) - (0.1 * 1.0 + 0.9 * 0.5)).abs() < 1e-12);
         cfg.pipeline.actuation_delay_us = 400;
         let mut e = JointAEstimator::from_config(&cfg).unwrap();
-        let cmd = |k: u64, tau: f64| {
-            let mut c = Command { tau_m_nm: tau, ..Default::default() };
-            c.header.cycle = k;
-            c
-        };
         e.on_applied_command(&cmd(0, 1.0));
         e.on_applied_command(&cmd(1, 0.5));
         e.on_applied_command(&cmd(1, 9.0)); // repeated cycle: ignored

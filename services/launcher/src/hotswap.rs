@@ -276,7 +276,10 @@ impl Swapper {
                 .filter(|p| p.exit.is_none() && !p.retiring)
                 .map(|p| (p.id.name().to_string(), p.pid.into()))
                 .collect();
-            let _ = crate::runfolder::write_atomic(&self.run_dir.join("pids.json"), &serde_json::Value::Object(pids).to_string());
+            let _ = crate::runfolder::write_atomic(
+                &self.run_dir.join("pids.json"),
+                &serde_json::Value::Object(pids).to_string(),
+            );
             self.pids_written_for = self.active_generation;
         }
         if self.scheduled.front().is_some_and(|t| self.controller_time_s() >= *t) {

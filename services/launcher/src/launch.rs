@@ -278,7 +278,8 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         };
         let pids: serde_json::Map<String, serde_json::Value> =
             pipe.procs.iter().map(|p| (p.id.name().to_string(), p.pid.into())).collect();
-        let _ = crate::runfolder::write_atomic(&run.dir.join("pids.json"), &serde_json::Value::Object(pids).to_string());
+        let _ =
+            crate::runfolder::write_atomic(&run.dir.join("pids.json"), &serde_json::Value::Object(pids).to_string());
         let start = Instant::now();
         let mode = if realtime { "real time" } else { "simulated clock" };
         if !opts.quiet {

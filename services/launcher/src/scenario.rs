@@ -482,7 +482,10 @@ pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, realtime: b
 /// 1/(1 + N·K_t)).
 fn print_comparison(name: &str, sim_dir: &Path, rt_dir: &Path) {
     let read = |d: &Path| -> Value {
-        std::fs::read_to_string(d.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default()
+        std::fs::read_to_string(d.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default()
     };
     let (sim, rt) = (read(sim_dir), read(rt_dir));
     match name {
@@ -541,7 +544,9 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     if joint_a && base.estimator.offset_map.is_none() && !ideal && base.plant.torque_encoder.angle_offset {
         let map = out.join(name).join("torque-offset.map");
         if !rt || !map.exists() {
-            eprintln!("backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)");
+            eprintln!(
+                "backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)"
+            );
             let code = crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2);
             if code != 0 {
                 return code;

@@ -1485,9 +1485,7 @@ mod tests {
 
     #[test]
     fn spin_is_refused_on_a_shared_core() {
-        let e = err(
-            "[stages.controller]\ncore = 0\ntrigger = \"spin\"\n[stages.plant]\ncore = 0\n",
-        );
+        let e = err("[stages.controller]\ncore = 0\ntrigger = \"spin\"\n[stages.plant]\ncore = 0\n");
         assert_eq!(e.key, "stages.controller.trigger", "{e}");
         assert_eq!(e.line, Some(3));
         assert!(e.message.contains("stages.plant.core"), "{e}");

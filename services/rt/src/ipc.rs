@@ -5,12 +5,12 @@
 //! `loan_uninit → write_payload → send` (one TLSF allocation inside iceoryx2) plus `notify()`,
 //! and a receive drains the queue keeping the newest sample (allocation-free).
 
+use crate::config::EventTransport;
+use crate::sem_service::SemService;
 use backdrive_types::{
     Command, CycleHeader, Estimate, EstimatorSnapshot, PlantTruth, SensorRegisters, SnapshotRequest, SwapControl,
     SwapStatus,
 };
-use crate::config::EventTransport;
-use crate::sem_service::SemService;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -270,24 +270,24 @@ pub(crate) fn event_service<S: iceoryx2::service::Service>(
     for _ in 0..200 {
         match node
             .service_builder(&name)
-                .event()
-                .max_notifiers(4)
-                .max_listeners(4)
-                .max_nodes(10)
-                .notifier_created_event(EventId::new(EVENT_NOTIFIER_CREATED))
-                .notifier_dropped_event(EventId::new(EVENT_NOTIFIER_DROPPED))
-                .notifier_dead_event(EventId::new(EVENT_NOTIFIER_DEAD))
-                .open_or_create()
-            {
-                Ok(f) => return Ok(f),
-                Err(e) => {
-                    last = Some(format!("{e:?}"));
-                    std::thread::sleep(Duration::from_millis(5));
-                }
+            .event()
+            .max_notifiers(4)
+            .max_listeners(4)
+            .max_nodes(10)
+            .notifier_created_event(EventId::new(EVENT_NOTIFIER_CREATED))
+            .notifier_dropped_event(EventId::new(EVENT_NOTIFIER_DROPPED))
+            .notifier_dead_event(EventId::new(EVENT_NOTIFIER_DEAD))
+            .open_or_create()
+        {
+            Ok(f) => return Ok(f),
+            Err(e) => {
+                last = Some(format!("{e:?}"));
+                std::thread::sleep(Duration::from_millis(5));
             }
         }
-        Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
     }
+    Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
+}
 
 /// Queue depth of a control topic per subscriber. Consumers take the newest sample; the depth
 /// only lets a consumer that processes in order (an estimator on the simulated clock, a shadow
@@ -442,7 +442,8 @@ impl<T: Sample> Sub<T> {
     pub fn wait(&mut self, timeout: Duration) -> Wake {
         let mut data = false;
         let mut life = 0u64;
-        let cb = |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
+        let cb =
+            |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
         let _ = match &self.listener {
             ListenerPort::Socket(l) => l.timed_wait(cb, timeout),
             ListenerPort::Semaphore(l) => l.timed_wait(cb, timeout),
@@ -509,7 +510,8 @@ impl<T: Sample> Sub<T> {
     pub fn drain_events(&mut self) {
         let mut data = false;
         let mut life = 0;
-        let cb = |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
+        let cb =
+            |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
         let _ = match &self.listener {
             ListenerPort::Socket(l) => l.try_wait(cb),
             ListenerPort::Semaphore(l) => l.try_wait(cb),

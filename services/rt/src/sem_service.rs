@@ -35,8 +35,9 @@ impl iceoryx2::service::Service for SemService {
     type Event = iceoryx2_cal::event::SemaphoreShmCountingBitSet;
     type Monitoring = iceoryx2_cal::monitoring::recommended::Ipc;
     type Reactor = iceoryx2_cal::reactor::recommended::Ipc;
-    type ArcThreadSafetyPolicy<T: Send + std::fmt::Debug + iceoryx2_bb_elementary_traits::testing::abandonable::Abandonable> =
-        iceoryx2_cal::arc_sync_policy::single_threaded::SingleThreaded<T>;
+    type ArcThreadSafetyPolicy<
+        T: Send + std::fmt::Debug + iceoryx2_bb_elementary_traits::testing::abandonable::Abandonable,
+    > = iceoryx2_cal::arc_sync_policy::single_threaded::SingleThreaded<T>;
     type BlackboardMgmt<KeyType: Send + Sync + std::fmt::Debug + ZeroCopySend + 'static> =
         iceoryx2_cal::dynamic_storage::recommended::Ipc<KeyType>;
     type BlackboardPayload =
