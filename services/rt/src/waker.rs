@@ -53,7 +53,8 @@ impl DeadlineWaker {
         let handle = std::thread::Builder::new()
             .name(name.clone())
             .spawn(move || {
-                let notifier = match open_notifier(&name, &toml, &topic) {
+                // The node outlives the notifier (both dropped when the thread ends).
+                let (_node, notifier) = match open_notifier(&name, &toml, &topic) {
                     Ok(n) => n,
                     Err(e) => {
                         let _ = tx.send(Err(e));
@@ -73,6 +74,7 @@ impl DeadlineWaker {
                     }
                     k = (k + 1).max(sched.next_cycle_after(now_ns()));
                 }
+                drop(notifier);
             })
             .map_err(|e| IpcError { what: "deadline thread".into(), detail: e.to_string() })?;
         match rx.recv() {
@@ -107,7 +109,7 @@ fn open_notifier(
     name: &str,
     toml: &std::path::Path,
     topic: &str,
-) -> Result<iceoryx2::port::notifier::Notifier<SemService>, IpcError> {
+) -> Result<(Node<SemService>, iceoryx2::port::notifier::Notifier<SemService>), IpcError> {
     let err = |what: &str, e: &dyn std::fmt::Debug| IpcError { what: what.into(), detail: format!("{e:?}") };
     let path = toml.to_string_lossy().to_string();
     let fp = FilePath::new(path.as_bytes()).map_err(|e| err("iceoryx2 config path", &e))?;
@@ -120,9 +122,8 @@ fn open_notifier(
         .map_err(|e| err(name, &e))?;
     let ev = crate::ipc::event_service(&node, topic)?;
     let n = ev.notifier_builder().create().map_err(|e| err(&format!("notifier {topic}"), &e))?;
-    // The node must outlive the notifier: leak it into the thread's lifetime (one per stage).
-    std::mem::forget(node);
-    Ok(n)
+    drop(ev);
+    Ok((node, n))
 }
 
 /// Pins the calling thread to `core` and sets SCHED_FIFO `priority` (best effort: the stage's
