@@ -68,3 +68,16 @@ fn duration_out_of_range_on_the_command_line() {
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("--duration"), "{}", text(&o));
 }
+
+/// A spinning stage must own its core: on the default config's shared core 1 it is refused
+/// with exit 2, naming the trigger key and its line.
+#[test]
+fn spin_on_a_shared_core() {
+    refuse(
+        "spin-shared",
+        &[("phase_us = 300           # deadline", "phase_us = 300           # deadline\ntrigger = \"spin\"")],
+        "",
+        "stages.controller.trigger",
+        Some("launch.toml:37:"),
+    );
+}
