@@ -434,8 +434,8 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         h.stamps_ns[S::ID as usize] = now_ns();
         publ.publish(&out);
     }
-    drop(waker); // stops the deadline thread (within a period)
     rtsetup::leave_realtime();
+    drop(waker); // stops the deadline thread (within a period); it tears down as SCHED_OTHER
     let sc = cfg.stages.get(S::ID);
     let stats = StageStats {
         stage: ctx.stats_name(),

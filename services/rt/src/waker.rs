@@ -53,6 +53,10 @@ impl DeadlineWaker {
         let handle = std::thread::Builder::new()
             .name(name.clone())
             .spawn(move || {
+                // A thread inherits its creator's SCHED_FIFO priority and core: do the
+                // iceoryx2 set-up (files, shared memory: milliseconds) as SCHED_OTHER on any
+                // CPU, so it never holds up the running chain (a candidate joins a live loop).
+                demote();
                 // The node outlives the notifier (both dropped when the thread ends).
                 let (_node, notifier) = match open_notifier(&name, &toml, &topic) {
                     Ok(n) => n,
@@ -74,6 +78,7 @@ impl DeadlineWaker {
                     }
                     k = (k + 1).max(sched.next_cycle_after(now_ns()));
                 }
+                demote(); // the tear-down (removing the node's files) off the real-time path too
                 drop(notifier);
             })
             .map_err(|e| IpcError { what: "deadline thread".into(), detail: e.to_string() })?;
@@ -124,6 +129,20 @@ fn open_notifier(
     let n = ev.notifier_builder().create().map_err(|e| err(&format!("notifier {topic}"), &e))?;
     drop(ev);
     Ok((node, n))
+}
+
+/// The calling thread to SCHED_OTHER, allowed on every CPU.
+fn demote() {
+    // SAFETY: plain libc calls on the calling thread with valid arguments.
+    unsafe {
+        let sp = libc::sched_param { sched_priority: 0 };
+        libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &sp);
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for c in 0..(libc::CPU_SETSIZE as usize).min(1024) {
+            libc::CPU_SET(c, &mut set);
+        }
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+    }
 }
 
 /// Pins the calling thread to `core` and sets SCHED_FIFO `priority` (best effort: the stage's
