@@ -434,6 +434,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         h.stamps_ns[S::ID as usize] = now_ns();
         publ.publish(&out);
     }
+    // The loop's allocation figures end here: the deadline thread's tear-down (removing its
+    // iceoryx2 node) allocates, off the real-time path.
+    let loop_alloc = meter.finish();
     rtsetup::leave_realtime();
     drop(waker); // stops the deadline thread (within a period); it tears down as SCHED_OTHER
     let sc = cfg.stages.get(S::ID);
@@ -447,7 +450,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         rt,
         timing: timing.summaries(),
         counters: timing.counters,
-        alloc: meter.finish(),
+        alloc: loop_alloc,
         end_to_end_ns: (S::ID == StageId::ActuatorWriter).then(|| e2e.summary()),
         extra: stage.extra_stats(),
     };
