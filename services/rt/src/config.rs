@@ -135,6 +135,10 @@ fn default_rt_policy() -> RtPolicy {
 fn default_trigger() -> Trigger {
     Trigger::Event
 }
+/// The longest a held (controller) or stale (actuator-writer) command may drive the motor
+/// without a fresh input (µs).
+pub const MAX_HOLD_US: u64 = 100_000;
+
 fn default_actuation_delay_us() -> u64 {
     50
 }
@@ -1352,6 +1356,84 @@ impl LaunchConfig {
                 ),
             );
         }
+        // Values that would otherwise pass into the loop and break it there (a NaN limit
+        // switches a range check off, a negative clamp bound panics, a huge hold count holds a
+        // command forever).
+        let finite_pos = [
+            ("sensor.te_incremental_resolution_nm", self.sensor.te_incremental_resolution_nm),
+            ("sensor.te_absolute_resolution_nm", self.sensor.te_absolute_resolution_nm),
+            ("sensor.adc_volts_per_count", self.sensor.adc_volts_per_count),
+            ("sensor.max_abs_tau_t_nm", self.sensor.max_abs_tau_t_nm),
+            ("sensor.max_abs_theta_m_rad", self.sensor.max_abs_theta_m_rad),
+            ("actuator.e_max_v", self.actuator.e_max_v),
+            ("estimator.disagreement_nm", self.estimator.disagreement_nm),
+            ("joint_b.r_ohm", self.joint_b.r_ohm),
+            ("joint_b.kt_nm_per_a", self.joint_b.kt_nm_per_a),
+            ("joint_b.jn_kgm2", self.joint_b.jn_kgm2),
+            ("joint_b.gamma", self.joint_b.gamma),
+            ("joint_b.omega_n_rad_s", self.joint_b.omega_n_rad_s),
+            ("joint_b.omega_n_ref_rad_s", self.joint_b.omega_n_ref_rad_s),
+            ("joint_b.zeta", self.joint_b.zeta),
+            ("joint_b.alpha", self.joint_b.alpha),
+            ("joint_b.e_max_v", self.joint_b.e_max_v),
+            ("joint_b.omega_l_rad_s", self.joint_b.omega_l_rad_s),
+        ];
+        for (key, x) in finite_pos {
+            if !(x.is_finite() && x > 0.0) {
+                bad(key, format!("{x} must be finite and positive"));
+            }
+        }
+        let finite_nonneg = [
+            ("estimator.max_correction_nm_per_s", self.estimator.max_correction_nm_per_s),
+            ("joint.mgl_nm", self.joint.mgl_nm),
+            ("joint_b.step_at_s", self.joint_b.step_at_s),
+            ("plant.external_from_s", pl.external_from_s),
+            ("plant.external_for_s", pl.external_for_s),
+        ];
+        for (key, x) in finite_nonneg {
+            if !(x.is_finite() && x >= 0.0) {
+                bad(key, format!("{x} must be finite and non-negative"));
+            }
+        }
+        let finite = [
+            ("joint_b.step_deg", self.joint_b.step_deg),
+            ("plant.external_torque_nm", pl.external_torque_nm),
+            ("plant.initial_link_rad", pl.initial_link_rad),
+        ];
+        for (key, x) in finite {
+            if !x.is_finite() {
+                bad(key, format!("{x} must be finite"));
+            }
+        }
+        if self.sensor.encoder_counts_per_rev == 0 {
+            bad("sensor.encoder_counts_per_rev", "must be at least 1".into());
+        }
+        let reference_ok = match c.reference {
+            Reference::Constant { value_rad } => value_rad.is_finite(),
+            Reference::Step { initial_rad, final_rad, at_s } => {
+                initial_rad.is_finite() && final_rad.is_finite() && at_s.is_finite()
+            }
+            Reference::Triangle { amplitude_rad, .. } => amplitude_rad.is_finite(),
+        };
+        if !reference_ok {
+            bad("controller.reference", format!("{:?}: every value must be finite", c.reference));
+        }
+        // A held or stale command may drive the motor at most this long without a fresh input.
+        for (key, n) in
+            [("controller.hold_cycles", c.hold_cycles), ("actuator.max_stale_cycles", self.actuator.max_stale_cycles)]
+        {
+            if n as u64 * p.period_us > MAX_HOLD_US {
+                bad(
+                    key,
+                    format!(
+                        "{n} cycles of {} µs hold the last command for {} ms without a fresh input: at most {} ms",
+                        p.period_us,
+                        n as u64 * p.period_us / 1000,
+                        MAX_HOLD_US / 1000
+                    ),
+                );
+            }
+        }
         let sw = &self.swap;
         if !(1..=1_000_000).contains(&sw.shadow_cycles) {
             bad("swap.shadow_cycles", format!("{} is out of range (1..=1000000)", sw.shadow_cycles));
@@ -1494,6 +1576,30 @@ mod tests {
         assert!(e.message.contains("stages.controller.core"), "{e}");
         // Alone on its core: accepted.
         LaunchConfig::parse("[stages.controller]\ncore = 0\ntrigger = \"spin\"\n", "x").unwrap();
+    }
+
+    /// Values the loop cannot survive are refused at start, each naming its key and line.
+    #[test]
+    fn values_that_would_break_the_loop_are_refused() {
+        for (text, key) in [
+            ("[actuator]\ne_max_v = -1.0\n", "actuator.e_max_v"),
+            ("[actuator]\ne_max_v = nan\n", "actuator.e_max_v"),
+            ("[estimator]\nmax_correction_nm_per_s = -0.5\n", "estimator.max_correction_nm_per_s"),
+            ("[controller]\nhold_cycles = 4294967295\n", "controller.hold_cycles"),
+            ("[actuator]\nmax_stale_cycles = 4294967295\n", "actuator.max_stale_cycles"),
+            ("[sensor]\nencoder_counts_per_rev = 0\n", "sensor.encoder_counts_per_rev"),
+            ("[sensor]\nmax_abs_tau_t_nm = nan\n", "sensor.max_abs_tau_t_nm"),
+            ("[joint]\nmgl_nm = nan\n", "joint.mgl_nm"),
+            ("[joint_b]\nr_ohm = 0.0\n", "joint_b.r_ohm"),
+            ("[controller.reference]\nkind = \"constant\"\nvalue_rad = inf\n", "controller.reference"),
+        ] {
+            let e = err(text);
+            assert_eq!(e.key, key, "{text}: {e}");
+            assert!(e.line.is_some(), "{text}: {e}");
+        }
+        // 100 ms of hold is the limit: 200 cycles at 500 µs pass, 201 do not.
+        LaunchConfig::parse("[controller]\nhold_cycles = 200\n", "x").unwrap();
+        assert_eq!(err("[controller]\nhold_cycles = 201\n").key, "controller.hold_cycles");
     }
 
     #[test]
