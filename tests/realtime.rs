@@ -141,6 +141,24 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
     }
 }
 
+/// A dropped ssh session sends the launcher SIGHUP: it stops the pipeline in order (the motor
+/// ends at zero) and writes its report, as for SIGTERM.
+#[test]
+fn sighup_stops_the_pipeline_in_order_with_a_report() {
+    let dir = tmpdir("rt-sighup");
+    let cfg = config(&dir, &[], "");
+    let out = dir.join("out");
+    let (child, _) = launch_in_background(&cfg, &out, "60");
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe { libc_kill(child.id() as i32, 1) };
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.code().is_some(), "the launcher was killed by the signal: {}", text(&o));
+    let rep = report(&run_dir(&out).unwrap());
+    assert_eq!(rep["plant"]["final_applied_nm"], 0.0, "{}", rep["plant"]);
+    assert_eq!(rep["plant"]["stop_seen"], true);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 extern "C" {
     #[link_name = "kill"]
     fn libc_kill(pid: i32, sig: i32) -> i32;

@@ -354,7 +354,13 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     rep["swaps"] = serde_json::to_value(&swaps).unwrap_or_default();
     rep["restarts"] = serde_json::to_value(&restarts).unwrap_or_default();
     rep["estimator_generations"] = report::estimator_generations(&run.dir);
-    let _ = std::fs::write(run.dir.join("report.json"), serde_json::to_string_pretty(&rep).unwrap_or_default());
+    let report_written = backdrive_rt::fsio::write_atomic(
+        &run.dir.join("report.json"),
+        serde_json::to_string_pretty(&rep).unwrap_or_default().as_bytes(),
+    );
+    if let Err(e) = &report_written {
+        eprintln!("backdrive: cannot write {}: {e}", run.dir.join("report.json").display());
+    }
     if opts.quiet {
         eprintln!("backdrive: {}", rep["verdict"].as_str().unwrap_or(""));
     } else {
@@ -371,6 +377,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
                 exit::PIPELINE_FAILED
             }
         }
+        _ if report_written.is_err() => exit::PIPELINE_FAILED,
         _ => exit::OK,
     };
     RunResult { code, run_dir: Some(run.dir.clone()), report: Some(rep) }

@@ -141,9 +141,7 @@ mod tests {
 }
 
 /// Writes `text` to `path` so that a reader sees the old file or the whole new one, never a
-/// torn one: a temporary file in the same folder, then `rename`.
+/// torn one (temporary file, fsync, rename: [`backdrive_rt::fsio::write_atomic`]).
 pub fn write_atomic(path: &std::path::Path, text: &str) -> std::io::Result<()> {
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
+    backdrive_rt::fsio::write_atomic(path, text.as_bytes())
 }

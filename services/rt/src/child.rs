@@ -176,13 +176,19 @@ impl RunContext {
         let dir = self.run_dir.join("stats");
         let _ = std::fs::create_dir_all(&dir);
         let name = self.stats_name();
+        // A failed write is reported (the launcher then finds the stats missing and says so).
+        let write = |p: std::path::PathBuf, bytes: &[u8]| {
+            if let Err(e) = crate::fsio::write_atomic(&p, bytes) {
+                eprintln!("{}: cannot write {}: {e}", self.stage.name(), p.display());
+            }
+        };
         if let Ok(s) = serde_json::to_string_pretty(stats) {
-            let _ = std::fs::write(dir.join(format!("{name}.json")), s);
+            write(dir.join(format!("{name}.json")), s.as_bytes());
         }
         let hdir = self.run_dir.join("hgrm");
         let _ = std::fs::create_dir_all(&hdir);
         for (stem, h) in hgrm {
-            let _ = std::fs::write(hdir.join(format!("{name}.{stem}.hgrm")), h.to_hgrm());
+            write(hdir.join(format!("{name}.{stem}.hgrm")), h.to_hgrm().as_bytes());
         }
     }
 }

@@ -6,6 +6,7 @@ pub mod alloc;
 pub mod child;
 pub mod clock;
 pub mod config;
+pub mod fsio;
 pub mod histo;
 pub mod ipc;
 pub mod rtsetup;

@@ -1,4 +1,4 @@
-//! SIGTERM/SIGINT handling of our own (iceoryx2 runs with `SignalHandlingMode::Disabled`):
+//! SIGTERM/SIGINT/SIGHUP handling of our own (iceoryx2 runs with `SignalHandlingMode::Disabled`):
 //! the handler only sets a flag, which every loop polls once per cycle. Handlers are installed
 //! without `SA_RESTART`, so a blocking sleep or wait returns early with EINTR.
 
@@ -12,9 +12,11 @@ extern "C" fn on_signal(sig: libc::c_int) {
     STOP.store(true, Ordering::Release);
 }
 
-/// Installs the SIGTERM and SIGINT handlers.
+/// Installs the SIGTERM, SIGINT and SIGHUP handlers: each requests the ordered stop (a dropped
+/// ssh session sends SIGHUP; its default action would kill the launcher with no stop and no
+/// report).
 pub fn install() {
-    for sig in [libc::SIGTERM, libc::SIGINT] {
+    for sig in [libc::SIGTERM, libc::SIGINT, libc::SIGHUP] {
         // SAFETY: a zeroed sigaction with a plain handler that only touches atomics.
         unsafe {
             let mut sa: libc::sigaction = core::mem::zeroed();
