@@ -130,10 +130,9 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Real time, 20 swaps in a 20 s run: each ok, and the joint ends undriven. Where the host
-/// kept time through a swap's window (the plant saw no miss in it), the hand-over left no
-/// cycle without a fresh estimate. (Windows with host stalls are measured, not asserted:
-/// this VM stalls for milliseconds at random, which starves any estimator, old or new.)
+/// Real time, 20 swaps in a 20 s run: each ok, each window measured, the generations in order,
+/// and the joint ends undriven. (This VM stalls for milliseconds at random, which starves any
+/// estimator, old or new: cycles without a fresh estimate are counted, not asserted here.)
 #[test]
 fn twenty_swaps_in_twenty_seconds_of_real_time() {
     let _slot = real_time_slot();
@@ -147,9 +146,12 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
     assert_eq!(swaps.len(), 20, "{}", text(&o));
     for (i, w) in swaps.iter().enumerate() {
         assert_eq!(w["ok"], true, "swap {i}: {w}");
-        if w["misses_in_window"] == 0 {
-            assert_eq!(w["cycles_without_fresh_estimate"], 0, "swap {i}: {w}");
-        }
+        // Cycles without a fresh estimate are measured, not asserted, in real time: on the
+        // event chain a host stall that delays the estimator past the controller's deadline
+        // costs a held cycle without any plant-observed miss, so "no miss in the window" no
+        // longer implies "no stall in the window". The hand-over's "no cycle lost" is asserted
+        // on the simulated clock (`a_swap_mid_step_leaves_the_trajectory_unchanged`).
+        assert!(w["cycles_without_fresh_estimate"].is_u64(), "swap {i}: {w}");
         assert_eq!(w["new_generation"], i as u64 + 2);
         assert!(w["misses_in_window"].is_u64() && w["misses_in_window_before"].is_u64(), "swap {i}: {w}");
     }
