@@ -14,7 +14,7 @@
 //! Variants run in the same order in every window, so each sees the same machine phases.
 //! This is a benchmark: it prints figures and ratios and asserts nothing.
 
-use crate::{ct_expected_cycles, ct_missed, parse_cyclictest_json, CtThread, HdrSummary};
+use crate::{ct_expected_cycles, ct_missed, parse_cyclictest_json, CtThread, HdrSummary, PipelineReport};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -93,10 +93,6 @@ pub struct ChainWindow {
     pub ct_threads: usize,
     pub run_dir: PathBuf,
     pub warnings: Vec<String>,
-}
-
-fn summary(v: &serde_json::Value) -> Option<HdrSummary> {
-    serde_json::from_value(v.clone()).ok().filter(|s: &HdrSummary| s.count > 0)
 }
 
 /// The CPUs the pipeline's stages are pinned to, from a launch.toml.
@@ -217,36 +213,34 @@ fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, St
         .map(|e| e.path())
         .find(|p| p.join("report.json").exists())
         .ok_or_else(|| format!("no report.json under {}", out.display()))?;
-    let rep: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run_dir.join("report.json")).map_err(|e| e.to_string())?)
-            .map_err(|e| e.to_string())?;
+    let rep =
+        PipelineReport::from_json(&std::fs::read_to_string(run_dir.join("report.json")).map_err(|e| e.to_string())?)?;
     let mut stages = Vec::new();
     for name in ["sensor-reader", "estimator", "controller", "actuator-writer", "plant"] {
-        let st = &rep["stages"][name];
-        let Some(wk) = summary(&st["wakeup_latency_ns"]) else { continue };
-        let cpu = st["core"].as_i64();
-        let ct = cpu.and_then(|c| ct_threads.iter().find(|t| t.cpu == Some(c))).map(P3::of_ct);
+        let Some(st) = rep.stages.get(name) else { continue };
+        let Some(wk) = st.wakeup.filter(|w| w.count > 0) else { continue };
+        let ct = st.core.and_then(|c| ct_threads.iter().find(|t| t.cpu == Some(c))).map(P3::of_ct);
         let wakeup_us = P3::of_summary(&wk);
         stages.push(StageRow {
             stage: name.into(),
-            trigger: st["trigger"].as_str().unwrap_or("?").into(),
-            cpu,
+            trigger: st.trigger.clone().unwrap_or_else(|| "?".into()),
+            cpu: st.core,
             wakeup_us,
             ratio: ct.map(|c| wakeup_us.ratio(&c)),
             ct_us: ct,
-            missed_releases: st["counters"]["missed_releases"].as_u64().unwrap_or(0),
-            deadline_wakes: st["counters"]["deadline_wakes"].as_u64().unwrap_or(0),
+            missed_releases: st.missed_releases,
+            deadline_wakes: st.deadline_wakes,
         });
     }
     Ok(ChainWindow {
         window: w + 1,
         variant: v.name.clone(),
         stages,
-        end_to_end_us: summary(&rep["end_to_end_ns"]).map(|s| P3::of_summary(&s)),
-        actuation_delay_us: summary(&rep["actuation_delay"]["measured_ns"]).map(|s| P3::of_summary(&s)),
-        actuation_delay_assumed_us: rep["actuation_delay"]["assumed_us"].as_u64(),
-        plant_observed_misses: rep["plant_observed_misses"].as_u64().unwrap_or(0),
-        cycles: rep["cycles"].as_u64().unwrap_or(0),
+        end_to_end_us: rep.end_to_end.map(|s| P3::of_summary(&s)),
+        actuation_delay_us: rep.actuation_delay.map(|s| P3::of_summary(&s)),
+        actuation_delay_assumed_us: rep.actuation_delay_assumed_us,
+        plant_observed_misses: rep.plant_observed_misses,
+        cycles: rep.cycles,
         ct_skipped_releases_sum: ct_skipped,
         ct_threads: ct_threads.len(),
         run_dir,

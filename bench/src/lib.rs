@@ -627,6 +627,8 @@ pub struct StageReport {
     pub miss_events: u64,
     pub wakeups_over_100us: u64,
     pub wakeups_over_period: u64,
+    /// Event/spin stages: cycles run on the stage's own deadline timer.
+    pub deadline_wakes: u64,
     /// `true` if every `rt_setup` step reported `Ok`.
     pub rt_ok: bool,
 }
@@ -641,6 +643,18 @@ pub struct PipelineReport {
     pub plant_observed_miss_events: Option<u64>,
     pub plant_observed_longest_burst: Option<u64>,
     pub stages: std::collections::BTreeMap<String, StageReport>,
+    /// Sensor read → actuator write (None: empty or absent).
+    pub end_to_end: Option<HdrSummary>,
+    /// Real time: sensor sample → command applied by the drive (None: empty or absent).
+    pub actuation_delay: Option<HdrSummary>,
+    /// `pipeline.actuation_delay_us`, the loop model's assumption.
+    pub actuation_delay_assumed_us: Option<u64>,
+}
+
+/// The HDR summary at `path` in `v`, if present and not empty.
+fn summary_at(v: &serde_json::Value, path: &[&str]) -> Option<HdrSummary> {
+    let x = path.iter().try_fold(v, |x, k| x.get(k))?;
+    serde_json::from_value::<HdrSummary>(x.clone()).ok().filter(|s| s.count > 0)
 }
 
 impl PipelineReport {
@@ -657,6 +671,9 @@ impl PipelineReport {
             plant_observed_miss_events: v.get("plant").and_then(|p| u(p, "plant_observed_miss_events")),
             plant_observed_longest_burst: v.get("plant").and_then(|p| u(p, "plant_observed_longest_burst")),
             stages: Default::default(),
+            end_to_end: summary_at(&v, &["end_to_end_ns"]),
+            actuation_delay: summary_at(&v, &["actuation_delay", "measured_ns"]),
+            actuation_delay_assumed_us: v.pointer("/actuation_delay/assumed_us").and_then(|x| x.as_u64()),
         };
         let stages = v.get("stages").and_then(|s| s.as_object()).ok_or_else(|| jerr("report.json: no stages"))?;
         for (name, s) in stages {
@@ -682,6 +699,7 @@ impl PipelineReport {
                     miss_events: cu("miss_events"),
                     wakeups_over_100us: cu("wakeups_over_100us"),
                     wakeups_over_period: cu("wakeups_over_period"),
+                    deadline_wakes: cu("deadline_wakes"),
                     rt_ok,
                 },
             );

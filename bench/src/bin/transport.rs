@@ -156,7 +156,7 @@ fn lead<S: iceoryx2::service::Service>(
 }
 
 /// Follower: waits for each hop and writes its histogram (value:count pairs) to stdout.
-fn follow<S: iceoryx2::service::Service>(args: &Args, transport: &str, service: &str, cycles: u64)
+fn follow<S: iceoryx2::service::Service>(args: &Args, service: &str, cycles: u64)
 where
     iceoryx2::port::listener::Listener<S>: FdOrBlocking,
 {
@@ -177,7 +177,7 @@ where
             got = true;
         }
         if !got {
-            listener.wait_for_event(transport, now_ns() + 4 * p);
+            listener.wait_for_event(now_ns() + 4 * p);
         }
     }
     let pairs: Vec<String> =
@@ -188,11 +188,11 @@ where
 /// How a follower waits: the socket listener as the pipeline does (ppoll with a deadline,
 /// then try_wait); the semaphore one in `blocking_wait`.
 trait FdOrBlocking {
-    fn wait_for_event(&self, transport: &str, deadline_ns: u64);
+    fn wait_for_event(&self, deadline_ns: u64);
 }
 
 impl FdOrBlocking for iceoryx2::port::listener::Listener<ipc::Service> {
-    fn wait_for_event(&self, _t: &str, deadline_ns: u64) {
+    fn wait_for_event(&self, deadline_ns: u64) {
         let rem = deadline_ns.saturating_sub(now_ns());
         let ts = libc::timespec { tv_sec: (rem / 1_000_000_000) as _, tv_nsec: (rem % 1_000_000_000) as _ };
         // SAFETY: the descriptor is used only for this poll while the listener lives.
@@ -206,7 +206,7 @@ impl FdOrBlocking for iceoryx2::port::listener::Listener<ipc::Service> {
 }
 
 impl FdOrBlocking for iceoryx2::port::listener::Listener<SemService> {
-    fn wait_for_event(&self, _t: &str, _deadline_ns: u64) {
+    fn wait_for_event(&self, _deadline_ns: u64) {
         let _ = self.blocking_wait(|_| {});
     }
 }
@@ -228,8 +228,8 @@ fn main() {
     let args = Args::parse();
     if let (Some(t), Some(svc), Some(c)) = (&args.follow, &args.service, args.cycles) {
         match t.as_str() {
-            "uds" => follow::<ipc::Service>(&args, t, svc, c),
-            _ => follow::<SemService>(&args, t, svc, c),
+            "uds" => follow::<ipc::Service>(&args, svc, c),
+            _ => follow::<SemService>(&args, svc, c),
         }
         return;
     }

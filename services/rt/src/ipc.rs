@@ -97,28 +97,11 @@ impl Ipc {
         iceoryx2_toml: &std::path::Path,
         transport: EventTransport,
     ) -> Result<Ipc, IpcError> {
-        let path = iceoryx2_toml.to_string_lossy().to_string();
-        let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
-        // Per node, not the process-global config: one launcher process runs several
-        // pipelines (scenario variants), each with its own prefix.
-        let cfg = Config::from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
-        let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", e))?;
-        let node = NodeBuilder::new()
-            .name(&name)
-            .config(&cfg)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| ipc_err(format!("node {node_name}"), e))?;
+        let cfg = load_config(iceoryx2_toml)?;
+        let node = create_node::<ipc::Service>(node_name, &cfg)?;
         let sem = match transport {
             EventTransport::Socket => None,
-            EventTransport::Semaphore => Some(
-                NodeBuilder::new()
-                    .name(&name)
-                    .config(&cfg)
-                    .signal_handling_mode(SignalHandlingMode::Disabled)
-                    .create::<SemService>()
-                    .map_err(|e| ipc_err(format!("node {node_name} (semaphore events)"), e))?,
-            ),
+            EventTransport::Semaphore => Some(create_node::<SemService>(node_name, &cfg)?),
         };
         Ok(Ipc { node, sem })
     }
@@ -253,6 +236,27 @@ impl Ipc {
         };
         Ok(Sub { subscriber, listener, producer_events: 0 })
     }
+}
+
+/// The run's iceoryx2 configuration (its own prefix and root path). Per node, not the
+/// process-global config: one launcher process runs several pipelines (scenario variants),
+/// each with its own prefix.
+pub(crate) fn load_config(iceoryx2_toml: &std::path::Path) -> Result<Config, IpcError> {
+    let path = iceoryx2_toml.to_string_lossy().to_string();
+    let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err(format!("iceoryx2 config path {path}"), e))?;
+    Config::from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))
+}
+
+/// A node of service type `S` with the run's config; signal handling is ours
+/// (`SignalHandlingMode::Disabled`).
+pub(crate) fn create_node<S: iceoryx2::service::Service>(node_name: &str, cfg: &Config) -> Result<Node<S>, IpcError> {
+    let name = NodeName::new(node_name).map_err(|e| ipc_err("node name", e))?;
+    NodeBuilder::new()
+        .name(&name)
+        .config(cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<S>()
+        .map_err(|e| ipc_err(format!("node {node_name}"), e))
 }
 
 /// The name of a control topic's semaphore event service.
@@ -595,13 +599,16 @@ impl Ipc {
     }
 }
 
-/// Removes the resources of dead nodes of this run's iceoryx2 domain. Returns how many.
+/// Removes the resources of dead nodes of this run's iceoryx2 domain (both service types).
+/// Returns how many.
 pub fn cleanup_dead_nodes(iceoryx2_toml: &std::path::Path) -> Result<usize, IpcError> {
-    let path = iceoryx2_toml.to_string_lossy().to_string();
-    let fp = FilePath::new(path.as_bytes()).map_err(|e| ipc_err("iceoryx2 config path", e))?;
-    let cfg = Config::from_file(&fp).map_err(|e| ipc_err(format!("iceoryx2 config {path}"), e))?;
+    let cfg = load_config(iceoryx2_toml)?;
+    Ok(remove_dead_nodes::<ipc::Service>(&cfg) + remove_dead_nodes::<SemService>(&cfg))
+}
+
+fn remove_dead_nodes<S: iceoryx2::service::Service>(cfg: &Config) -> usize {
     let mut n = 0;
-    let _ = Node::<ipc::Service>::list(&cfg, |state| {
+    let _ = Node::<S>::list(cfg, |state| {
         if let NodeState::Dead(view) = state {
             if view.try_remove_stale_resources().is_ok() {
                 n += 1;
@@ -609,15 +616,7 @@ pub fn cleanup_dead_nodes(iceoryx2_toml: &std::path::Path) -> Result<usize, IpcE
         }
         CallbackProgression::Continue
     });
-    let _ = Node::<SemService>::list(&cfg, |state| {
-        if let NodeState::Dead(view) = state {
-            if view.try_remove_stale_resources().is_ok() {
-                n += 1;
-            }
-        }
-        CallbackProgression::Continue
-    });
-    Ok(n)
+    n
 }
 
 /// The run's iceoryx2 configuration file: the project's template with this run's own prefix

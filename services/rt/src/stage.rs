@@ -203,6 +203,13 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
     (guard, out)
 }
 
+/// Missed cycles of an event- or spin-triggered stage when it runs cycle `k` after `last_k`:
+/// every cycle it skipped, plus this one if its timer woke it (the upstream sample never came).
+#[inline]
+fn event_misses(last_k: Option<u64>, k: u64, deadline_wake: bool) -> u64 {
+    last_k.map_or(0, |p| k - p - 1) + deadline_wake as u64
+}
+
 /// What an event- or spin-triggered stage woke for.
 enum Awaited<T> {
     /// An upstream sample of the expected cycle or a later one.
@@ -350,10 +357,8 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
                     Awaited::Deadline => {
                         // No upstream sample by the deadline: run this cycle on the timer
                         // (safe output). After a stall, the latest cycle whose deadline has
-                        // passed; the ones in between are counted as missed.
-                        let latest = sched.next_cycle_after(now_ns()).saturating_sub(1).max(k);
-                        timing.counters.miss(latest - k);
-                        k = latest;
+                        // passed; the ones in between are counted below, as a gap.
+                        k = sched.next_cycle_after(now_ns()).saturating_sub(1).max(k);
                         timing.counters.deadline_wakes += 1;
                         (sched.release_ns(k), None)
                     }
@@ -364,12 +369,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         meter.cycle_begin();
         timing.on_wake(k, release_ns, wake_ns);
         if trigger != Trigger::Time {
-            if let Some(p) = last_k {
-                timing.counters.miss(k - p - 1);
-            }
-            if input.is_none() {
-                timing.counters.miss(1); // the deadline wake: the upstream sample never came
-            }
+            timing.counters.miss(event_misses(last_k, k, input.is_none()));
         }
         let fresh = input.is_some_and(|s| s.header().cycle == k);
         if let Some(s) = &input {
@@ -463,4 +463,20 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     drop(sub);
     drop(ipc);
     std::process::exit(0);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::event_misses;
+
+    /// A stall of 20 cycles ended by a deadline wake counts the 20 skipped cycles and the one
+    /// run on the timer: 21, once (not the skip twice).
+    #[test]
+    fn a_deadline_wake_after_a_stall_counts_each_cycle_once() {
+        assert_eq!(event_misses(Some(9), 10, false), 0, "the next cycle, on time");
+        assert_eq!(event_misses(Some(9), 10, true), 1, "the next cycle, on the timer");
+        assert_eq!(event_misses(Some(9), 30, true), 21);
+        assert_eq!(event_misses(Some(9), 13, false), 3, "an input three cycles ahead");
+        assert_eq!(event_misses(None, 500, true), 1, "a process joining at cycle 500");
+    }
 }

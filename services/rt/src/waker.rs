@@ -13,7 +13,7 @@
 //! allocation, no lock).
 
 use crate::clock::{now_ns, sleep_until_ns, Schedule};
-use crate::ipc::{sem_event_name, IpcError, EVENT_DEADLINE};
+use crate::ipc::{create_node, event_service, load_config, sem_event_name, IpcError, EVENT_DEADLINE};
 use crate::sem_service::SemService;
 use iceoryx2::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -26,8 +26,6 @@ pub struct DeadlineWaker {
     done: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     handle: Option<JoinHandle<()>>,
-    /// Deadline notifications sent (written by the thread, read at the end).
-    sent: Arc<AtomicU64>,
 }
 
 impl DeadlineWaker {
@@ -44,9 +42,8 @@ impl DeadlineWaker {
     ) -> Result<DeadlineWaker, IpcError> {
         let done = Arc::new(AtomicU64::new(0));
         let stop = Arc::new(AtomicBool::new(false));
-        let sent = Arc::new(AtomicU64::new(0));
         let (tx, rx) = std::sync::mpsc::channel::<Result<(), IpcError>>();
-        let (d, st, se) = (done.clone(), stop.clone(), sent.clone());
+        let (d, st) = (done.clone(), stop.clone());
         let toml = iceoryx2_toml.to_path_buf();
         let name = format!("{node_name}-deadline");
         let topic = sem_event_name(topic);
@@ -74,7 +71,6 @@ impl DeadlineWaker {
                     }
                     if d.load(Ordering::Acquire) <= k {
                         let _ = notifier.notify_with_custom_event_id(EventId::new(EVENT_DEADLINE));
-                        se.fetch_add(1, Ordering::Relaxed);
                     }
                     k = (k + 1).max(sched.next_cycle_after(now_ns()));
                 }
@@ -83,7 +79,7 @@ impl DeadlineWaker {
             })
             .map_err(|e| IpcError { what: "deadline thread".into(), detail: e.to_string() })?;
         match rx.recv() {
-            Ok(Ok(())) => Ok(DeadlineWaker { done, stop, handle: Some(handle), sent }),
+            Ok(Ok(())) => Ok(DeadlineWaker { done, stop, handle: Some(handle) }),
             Ok(Err(e)) => Err(e),
             Err(_) => Err(IpcError { what: "deadline thread".into(), detail: "exited during start-up".into() }),
         }
@@ -93,11 +89,6 @@ impl DeadlineWaker {
     #[inline]
     pub fn cycle_done(&self, k: u64) {
         self.done.store(k + 1, Ordering::Release);
-    }
-
-    /// Deadline notifications sent so far.
-    pub fn sent(&self) -> u64 {
-        self.sent.load(Ordering::Relaxed)
     }
 }
 
@@ -115,20 +106,12 @@ fn open_notifier(
     toml: &std::path::Path,
     topic: &str,
 ) -> Result<(Node<SemService>, iceoryx2::port::notifier::Notifier<SemService>), IpcError> {
-    let err = |what: &str, e: &dyn std::fmt::Debug| IpcError { what: what.into(), detail: format!("{e:?}") };
-    let path = toml.to_string_lossy().to_string();
-    let fp = FilePath::new(path.as_bytes()).map_err(|e| err("iceoryx2 config path", &e))?;
-    let cfg = Config::from_file(&fp).map_err(|e| err("iceoryx2 config", &e))?;
-    let node = NodeBuilder::new()
-        .name(&NodeName::new(name).map_err(|e| err("node name", &e))?)
-        .config(&cfg)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<SemService>()
-        .map_err(|e| err(name, &e))?;
-    let ev = crate::ipc::event_service(&node, topic)?;
-    let n = ev.notifier_builder().create().map_err(|e| err(&format!("notifier {topic}"), &e))?;
-    drop(ev);
-    Ok((node, n))
+    let node = create_node::<SemService>(name, &load_config(toml)?)?;
+    let notifier = event_service(&node, topic)?
+        .notifier_builder()
+        .create()
+        .map_err(|e| IpcError { what: format!("notifier {topic}"), detail: format!("{e:?}") })?;
+    Ok((node, notifier))
 }
 
 /// The calling thread to SCHED_OTHER, allowed on every CPU.
