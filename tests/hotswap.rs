@@ -167,7 +167,8 @@ extern "C" {
 
 /// `kill -9` of the active estimator in real time: the controller bridges the gap (hold, then
 /// a safe zero), the launcher restarts the estimator, the controller adopts the new
-/// generation, and the run goes on to its end with exit 0.
+/// generation, and the run goes on to its end. Its verdict is DEGRADED (exit 4): a process
+/// was lost, even if the loss was bridged.
 #[test]
 fn kill_9_of_the_estimator_falls_back_and_restarts() {
     let _slot = real_time_slot();
@@ -180,9 +181,11 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     unsafe { libc_kill(pid, 9) };
     let o = child.wait_with_output().unwrap();
     let t = text(&o);
-    assert_eq!(o.status.code(), Some(0), "{t}");
+    assert_eq!(o.status.code(), Some(4), "{t}");
     let run = run_dir(&out).unwrap();
     let rep = report(&run);
+    let v = rep["verdict"].as_str().unwrap();
+    assert!(v.starts_with("DEGRADED") && v.contains("the estimator was restarted once"), "{v}");
     let r = &rep["restarts"][0];
     assert_eq!(r["ok"], true, "{r}");
     assert_eq!(r["dead_pid"], pid as i64);

@@ -192,6 +192,12 @@ impl JointController for PaperController {
     }
 }
 
+/// Every field a control law reads is finite.
+#[inline]
+pub fn estimate_is_finite(e: &Estimate) -> bool {
+    [e.theta_m_rad, e.omega_m_rad_s, e.tau_t_nm, e.tau_f_hat_nm, e.theta_l_rad].iter().all(|v| v.is_finite())
+}
+
 /// The controller stage: reference, saturation and the hold-then-safe fallback around a
 /// [`JointController`].
 #[derive(Clone)]
@@ -218,7 +224,7 @@ impl<C: JointController> ControllerStage<C> {
     pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         let ref_rad = self.reference.at(k as f64 * self.period_s);
         match input {
-            Some(e) if fresh && e.header.is_valid() => {
+            Some(e) if fresh && e.header.is_valid() && estimate_is_finite(e) => {
                 let (tau, u) = self.law.control(e, ref_rad);
                 let mut cmd = Command {
                     ref_rad,
@@ -234,7 +240,9 @@ impl<C: JointController> ControllerStage<C> {
                 self.fallback.accept(cmd)
             }
             _ => {
-                if input.is_some_and(|e| e.header.flags & flags::ANY_FAULT != 0) {
+                // A faulted estimate, or one flagged valid that is not finite (a broken
+                // estimator): counted as a fault, never given to the control law.
+                if input.is_some_and(|e| e.header.flags & flags::ANY_FAULT != 0 || (fresh && !estimate_is_finite(e))) {
                     c.faults += 1;
                 }
                 self.fallback.fallback(ref_rad, c)
@@ -530,6 +538,29 @@ mod tests {
         assert_eq!(cmd.tau_m_nm, 0.0);
         assert_ne!(cmd.header.flags & flags::SAFE_OUTPUT, 0);
         assert!(cmd.tau_m_nm.is_finite());
+    }
+
+    /// A broken estimator publishes NaN flagged VALID: before, the control law turned it into
+    /// a "valid" command (0 Nm, no fault counted) and the run read OK. It is a fault: held,
+    /// then the safe zero, counted every cycle.
+    #[test]
+    fn a_nan_estimate_flagged_valid_is_a_fault_not_a_command() {
+        let mut s = stage();
+        let mut c = Counters::default();
+        let good = s.step(0, Some(&est(0.9, 0.0)), true, &mut c);
+        let mut bad = est(0.9, 0.0);
+        bad.tau_f_hat_nm = f64::NAN;
+        assert!(bad.header.is_valid());
+        let held = s.step(1, Some(&bad), true, &mut c);
+        assert_eq!(held.tau_m_nm, good.tau_m_nm);
+        assert_ne!(held.header.flags & flags::FALLBACK, 0);
+        for k in 2..=4 {
+            s.step(k, Some(&bad), true, &mut c);
+        }
+        let cmd = s.step(5, Some(&bad), true, &mut c);
+        assert_eq!(cmd.tau_m_nm, 0.0);
+        assert_ne!(cmd.header.flags & flags::SAFE_OUTPUT, 0);
+        assert_eq!(c.faults, 5);
     }
 
     #[test]

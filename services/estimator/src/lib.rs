@@ -519,6 +519,12 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
         !self.silent
     }
 
+    /// Valid, fault-free and finite: a NaN estimate flagged valid is unsound.
+    fn output_sound(&self, e: &Estimate) -> bool {
+        e.header.is_valid()
+            && [e.theta_m_rad, e.omega_m_rad_s, e.tau_t_nm, e.tau_f_hat_nm].iter().all(|v| v.is_finite())
+    }
+
     fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<SensorRegisters>, k: Option<u64>) -> Option<SensorRegisters> {
         if k.is_some() || !self.in_order {
             return sub.latest();

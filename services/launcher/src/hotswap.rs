@@ -256,6 +256,11 @@ impl Swapper {
         self.queue.push_back(req);
     }
 
+    /// The estimator generation whose estimates the controller uses.
+    pub fn active_generation(&self) -> u32 {
+        self.active_generation
+    }
+
     /// The controller's time (s since T0), from its status.
     pub fn controller_time_s(&self) -> f64 {
         self.link.status().header.cycle as f64 * self.period_s
@@ -461,7 +466,7 @@ impl Swapper {
             return ExitVerdict::Handled;
         }
         let (gen, pid) = (p.generation, p.pid);
-        let how = p.exit.map(|s| crate::supervisor::describe_exit(&s)).unwrap_or_default();
+        let how = p.describe();
         if let Some(cur) = &self.current {
             if cur.new_index == index {
                 return ExitVerdict::Handled; // the trial's rollback handles it

@@ -5,7 +5,7 @@ use crate::hostcheck::{check_host, HostCheckRequest};
 use crate::hotswap::{ExitVerdict, Swapper};
 use crate::report::{self, RunInfo};
 use crate::runfolder::{clean_stale_runs, RunFolder};
-use crate::supervisor::{describe_exit, Pipeline, StopReason, START_ORDER};
+use crate::supervisor::{Pipeline, StopReason, START_ORDER};
 use backdrive_rt::config::{ClockMode, LaunchConfig, RtPolicy};
 use backdrive_types::StageId;
 use std::path::PathBuf;
@@ -21,6 +21,10 @@ pub mod exit {
     /// Refused to start: `rt_policy = "strict"` and the host is not real-time capable, or a
     /// stage failed to start.
     pub const REFUSED: i32 = 3;
+    /// The run reached its end but degraded: invalid sensor data, estimates or commands (the
+    /// motor went to its safe zero), an estimator restarted after a death or hang, or an
+    /// incomplete trace. The report's verdict says which.
+    pub const DEGRADED: i32 = 4;
 }
 
 pub struct LaunchArgs {
@@ -89,7 +93,7 @@ pub fn launch(args: LaunchArgs) -> i32 {
     let cfg = match effective_config(&args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("backdrive: invalid configuration: {e}");
+            backdrive_rt::elogln!("backdrive: invalid configuration: {e}");
             return exit::BAD_CONFIG;
         }
     };
@@ -132,7 +136,7 @@ impl Progress {
         let frac = done as f64 / self.total as f64;
         let width = 40;
         let filled = (frac * width as f64) as usize;
-        eprint!(
+        backdrive_rt::elog!(
             "\r[{}{}] {:5.1} %  {:.1} / {:.1} s simulated",
             "#".repeat(filled),
             ".".repeat(width - filled),
@@ -143,15 +147,39 @@ impl Progress {
     }
 }
 
+/// The bounds of the heartbeat supervision (`[supervision]`).
+pub struct HangLimits {
+    /// Real time: the longest a process may go without a cycle (hang_cycles × period).
+    pub silent_ns: u64,
+    /// Cycles of valid input without a sound estimate before the active estimator is killed.
+    pub unsound_cycles: u64,
+    /// Simulated clock: the longest the whole pipeline may go without progress.
+    pub sim_progress_ns: Option<u64>,
+}
+
+impl HangLimits {
+    pub fn of(cfg: &LaunchConfig) -> Self {
+        let sv = &cfg.supervision;
+        let sim = cfg.pipeline.clock == ClockMode::Sim;
+        HangLimits {
+            silent_ns: if sim { u64::MAX } else { sv.hang_cycles as u64 * cfg.period_ns() },
+            unsound_cycles: sv.hang_cycles as u64,
+            sim_progress_ns: sim.then(|| (sv.sim_progress_timeout_s * 1e9) as u64),
+        }
+    }
+}
+
 /// Supervision of a running pipeline: reaps children (an estimator's exit goes to the
-/// swapper: swap, rollback or restart), serves the control socket, drives swaps, and stops on
-/// a signal, the end of the run or a fatal exit.
+/// swapper: swap, rollback or restart), watches their heartbeats (a hung or unsound process
+/// is killed, then handled as a dead one), serves the control socket, drives swaps, and stops
+/// on a signal, the end of the run or a fatal exit.
 fn supervise_run(
     pipe: &mut Pipeline,
     swapper: &mut Option<Swapper>,
     server: Option<&ControlServer>,
     until: Option<Instant>,
     wait_done: &[StageId],
+    limits: &HangLimits,
     tick: &mut dyn FnMut(),
 ) -> StopReason {
     loop {
@@ -165,9 +193,24 @@ fn supervise_run(
             };
             if let ExitVerdict::Fatal = verdict {
                 let p = &pipe.procs[i];
-                let how = p.exit.map(|s| describe_exit(&s)).unwrap_or_default();
-                return StopReason::ChildDied { stage: p.id, pid: p.pid, how };
+                let (stage, pid, how) = (p.id, p.pid, p.describe());
+                return if p.hung.is_some() {
+                    StopReason::ChildHung { stage, pid, how }
+                } else {
+                    StopReason::ChildDied { stage, pid, how }
+                };
             }
+        }
+        let now = backdrive_rt::clock::now_ns();
+        let active = swapper.as_ref().map(|s| s.active_generation());
+        let judged = limits
+            .sim_progress_ns
+            .and_then(|limit| pipe.check_progress(now, limit))
+            .or_else(|| pipe.check_heartbeats(now, limits.silent_ns, limits.unsound_cycles, active));
+        if let Some((i, why)) = judged {
+            let p = &pipe.procs[i];
+            backdrive_rt::elogln!("backdrive: {} (pid {}) {why}; killing it", p.stats_name(), p.pid);
+            pipe.kill_hung(i, why);
         }
         if let Some(sw) = swapper.as_mut() {
             if let Some(srv) = server {
@@ -216,18 +259,18 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     let (cpus, prio) = rt_request(&cfg);
     let host = check_host(&HostCheckRequest { rt_cpus: &cpus, max_priority: prio });
     if realtime && !opts.quiet {
-        eprint!("{}", host.render());
+        backdrive_rt::elog!("{}", host.render());
     }
     if realtime && cfg.pipeline.rt_policy == RtPolicy::Strict {
         if host.preempt_rt != Some(true) {
-            eprintln!(
+            backdrive_rt::elogln!(
                 "backdrive: rt_policy = \"strict\": refusing to start on a kernel without PREEMPT_RT ({})",
                 host.uname
             );
             return fail(exit::REFUSED);
         }
         if let Some(f) = host.failures().next() {
-            eprintln!(
+            backdrive_rt::elogln!(
                 "backdrive: rt_policy = \"strict\": refusing to start: [{}] {}: {} ({})",
                 f.id, f.name, f.value, f.detail
             );
@@ -235,13 +278,13 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         }
     }
     for c in clean_stale_runs(std::path::Path::new(&cfg.pipeline.ipc_root)) {
-        eprintln!("backdrive: removed stale iceoryx2 resources of an earlier run: {c}");
+        backdrive_rt::elogln!("backdrive: removed stale iceoryx2 resources of an earlier run: {c}");
     }
     let out = &opts.out;
     let run = match RunFolder::create(&cfg, out) {
         Ok(r) => r,
         Err(e) => {
-            eprintln!("backdrive: cannot create the run folder under {}: {e}", out.display());
+            backdrive_rt::elogln!("backdrive: cannot create the run folder under {}: {e}", out.display());
             return fail(exit::REFUSED);
         }
     };
@@ -249,7 +292,8 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     let _ =
         std::fs::write(run.dir.join("host.json"), serde_json::to_string_pretty(&host.to_json()).unwrap_or_default());
     let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("backdrive"));
-    let mut pipe = Pipeline::new();
+    let mut pipe = Pipeline::new().with_heartbeats(&format!("bd{}_", std::process::id()));
+    let limits = HangLimits::of(&cfg);
     let mut swapper: Option<Swapper> = None;
     let mut failure = None;
     for id in START_ORDER {
@@ -259,7 +303,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         }
     }
     let reason = if let Some(f) = &failure {
-        eprintln!("backdrive: {f}; stopping");
+        backdrive_rt::elogln!("backdrive: {f}; stopping");
         StopReason::ChildDied { stage: StageId::Recorder, pid: 0, how: f.clone() }
     } else {
         let period = cfg.period_ns();
@@ -267,12 +311,12 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         pipe.start(t0);
         match Swapper::new(&cfg, &exe, &run.dir, t0) {
             Ok(s) => swapper = Some(s),
-            Err(e) => eprintln!("backdrive: warning: estimator hot-swap unavailable in this run: {e}"),
+            Err(e) => backdrive_rt::elogln!("backdrive: warning: estimator hot-swap unavailable in this run: {e}"),
         }
         let server = match ControlServer::bind(&run.ipc_dir) {
             Ok(s) => Some(s),
             Err(e) => {
-                eprintln!("backdrive: warning: no control socket (`backdrive swap` will not reach this run): {e}");
+                backdrive_rt::elogln!("backdrive: warning: no control socket (`backdrive swap` will not reach this run): {e}");
                 None
             }
         };
@@ -283,7 +327,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         let start = Instant::now();
         let mode = if realtime { "real time" } else { "simulated clock" };
         if !opts.quiet {
-            eprintln!(
+            backdrive_rt::elogln!(
                 "backdrive: {} stages running ({mode}, {} µs period, {} s); run folder {}",
                 pipe.procs.len(),
                 cfg.pipeline.period_us,
@@ -293,7 +337,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         }
         let reason = if realtime {
             let until = Instant::now() + Duration::from_millis(50) + Duration::from_secs_f64(cfg.pipeline.duration_s);
-            supervise_run(&mut pipe, &mut swapper, server.as_ref(), Some(until), &[], &mut || {})
+            supervise_run(&mut pipe, &mut swapper, server.as_ref(), Some(until), &[], &limits, &mut || {})
         } else {
             let mut bar = Progress::new(
                 run.dir.join("trace.csv"),
@@ -304,15 +348,16 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
                     bar.tick(cfg.pipeline.duration_s)
                 }
             };
-            let r = supervise_run(&mut pipe, &mut swapper, server.as_ref(), None, &[StageId::Plant], &mut tick);
+            let r =
+                supervise_run(&mut pipe, &mut swapper, server.as_ref(), None, &[StageId::Plant], &limits, &mut tick);
             if opts.progress {
-                eprintln!();
+                backdrive_rt::elogln!();
             }
             r
         };
         if !realtime && reason == StopReason::Finished && !opts.quiet {
             let wall = start.elapsed().as_secs_f64();
-            eprintln!(
+            backdrive_rt::elogln!(
                 "backdrive: simulated {} s in {wall:.2} s wall time ({:.2} simulated seconds per second)",
                 cfg.pipeline.duration_s,
                 cfg.pipeline.duration_s / wall
@@ -329,6 +374,18 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
             (Some(format!("{} (pid {pid}) died: {how}", stage.name())), format!("{} died", stage.name()))
         }
         StopReason::ChildDied { how, .. } => (Some(how.clone()), "start-up failed".to_string()),
+        StopReason::ChildHung { stage, pid, how } => {
+            (Some(format!("{} (pid {pid}) {how}; killed", stage.name())), format!("{} hung", stage.name()))
+        }
+    };
+    // A stage that had to be SIGKILLed at the stop did not stop in order (the actuator-writer
+    // may not have written its final zero): the run is not OK.
+    let killed: Vec<String> =
+        pipe.killed_at_stop().map(|p| format!("{} (pid {}) ignored SIGTERM and was killed at the stop", p.stats_name(), p.pid)).collect();
+    let failure = match (failure, killed.is_empty()) {
+        (f, true) => f,
+        (None, false) => Some(killed.join("; ")),
+        (Some(f), false) => Some(format!("{f}; {}", killed.join("; "))),
     };
     let (mut swaps, restarts) = match swapper.as_mut() {
         Some(sw) => {
@@ -349,6 +406,10 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         failure: failure.clone(),
         stop_reason,
         config_file: opts.config_label.clone(),
+        restarts: restarts
+            .iter()
+            .map(|r| format!("generation {} (pid {}) {}", r.dead_generation, r.dead_pid, r.how))
+            .collect(),
     };
     let mut rep = report::build(&info, &stats);
     rep["swaps"] = serde_json::to_value(&swaps).unwrap_or_default();
@@ -359,18 +420,18 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         serde_json::to_string_pretty(&rep).unwrap_or_default().as_bytes(),
     );
     if let Err(e) = &report_written {
-        eprintln!("backdrive: cannot write {}: {e}", run.dir.join("report.json").display());
+        backdrive_rt::elogln!("backdrive: cannot write {}: {e}", run.dir.join("report.json").display());
     }
     if opts.quiet {
-        eprintln!("backdrive: {}", rep["verdict"].as_str().unwrap_or(""));
+        backdrive_rt::elogln!("backdrive: {}", rep["verdict"].as_str().unwrap_or(""));
     } else {
-        print!("{}", report::render(&rep));
-        println!("run folder: {}", run.dir.display());
+        backdrive_rt::out!("{}", report::render(&rep));
+        backdrive_rt::outln!("run folder: {}", run.dir.display());
     }
     run.remove_ipc();
     let code = match (&reason, failure) {
         (_, Some(f)) => {
-            eprintln!("backdrive: pipeline stopped: {f}");
+            backdrive_rt::elogln!("backdrive: pipeline stopped: {f}");
             if matches!(reason, StopReason::ChildDied { pid: 0, .. }) {
                 exit::REFUSED
             } else {
@@ -378,7 +439,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
             }
         }
         _ if report_written.is_err() => exit::PIPELINE_FAILED,
-        _ => exit::OK,
+        _ => report::exit_code(&rep),
     };
     RunResult { code, run_dir: Some(run.dir.clone()), report: Some(rep) }
 }

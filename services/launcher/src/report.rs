@@ -64,6 +64,70 @@ pub struct RunInfo<'a> {
     pub failure: Option<String>,
     pub stop_reason: String,
     pub config_file: String,
+    /// Estimator restarts of the run, one line each (a restart bridged a loss: degraded).
+    pub restarts: Vec<String>,
+}
+
+/// The class of a run's verdict, and the launcher's exit code for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VerdictClass {
+    /// Ran to the end, every cycle in time, nothing faulted (exit 0).
+    Ok,
+    /// Ran to the end without faults, but cycles missed at the plant (timing, exit 0: the
+    /// figure is the run's result; on an untuned host it is expected).
+    Misses,
+    /// Ran to the end but not cleanly: invalid sensor data, invalid estimates or commands
+    /// (each such cycle drove the motor to its safe zero), an estimator restarted after a
+    /// death or hang, or an incomplete trace (exit 4).
+    Degraded,
+    /// A stage died, hung or had to be killed at the stop, or the report could not be
+    /// written (exit 1).
+    Failed,
+    /// The plant wrote no stats (exit 1).
+    Incomplete,
+}
+
+impl VerdictClass {
+    pub fn exit_code(self) -> i32 {
+        match self {
+            VerdictClass::Ok | VerdictClass::Misses => crate::launch::exit::OK,
+            VerdictClass::Degraded => crate::launch::exit::DEGRADED,
+            VerdictClass::Failed | VerdictClass::Incomplete => crate::launch::exit::PIPELINE_FAILED,
+        }
+    }
+}
+
+/// The faults of a run that make it degraded, one phrase each (empty: none).
+fn degradations(info: &RunInfo, stats: &[StageStats]) -> Vec<String> {
+    let mut v = Vec::new();
+    for s in stats {
+        let f = s.counters.faults;
+        if f > 0 {
+            v.push(format!("{f} cycles with invalid data at the {}", s.stage));
+        }
+    }
+    if let Some(aw) = stats.iter().find(|s| s.stage == "actuator-writer") {
+        if !v.is_empty() && aw.counters.safe_outputs > 0 {
+            v.push(format!("{} safe-zero commands written by the actuator-writer", aw.counters.safe_outputs));
+        }
+    }
+    if !info.restarts.is_empty() {
+        let n = match info.restarts.len() {
+            1 => "once".to_string(),
+            n => format!("{n} times"),
+        };
+        v.push(format!("the estimator was restarted {n} ({})", info.restarts.join("; ")));
+    }
+    if let Some(e) = stats
+        .iter()
+        .find(|s| s.stage == "recorder")
+        .and_then(|s| s.extra.get("write_error"))
+        .and_then(Value::as_str)
+    {
+        v.push(format!("the trace is incomplete ({e})"));
+    }
+    v
 }
 
 /// Builds `report.json`.
@@ -103,7 +167,7 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
             }),
         );
     }
-    let verdict = verdict(info, cycles, plant_misses.as_u64(), &extra_plant);
+    let (class, verdict) = verdict(info, stats, cycles, plant_misses.as_u64(), &extra_plant);
     let actuation = actuation_delay_json(&extra_plant);
     json!({
         "period_ns": info.period_ns,
@@ -122,6 +186,7 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
         "stop_reason": info.stop_reason,
         "failure": info.failure,
         "verdict": verdict,
+        "verdict_class": class,
     })
 }
 
@@ -160,25 +225,51 @@ pub fn actuation_delay_warning(report: &Value) -> Option<String> {
     ))
 }
 
-fn verdict(info: &RunInfo, cycles: u64, misses: Option<u64>, plant: &Value) -> String {
+/// The verdict line and its class: the first of failed, incomplete, degraded, misses, ok.
+fn verdict(
+    info: &RunInfo,
+    stats: &[StageStats],
+    cycles: u64,
+    misses: Option<u64>,
+    plant: &Value,
+) -> (VerdictClass, String) {
     let tuned = if info.untuned { " (untuned host: not a tuned PREEMPT_RT machine)" } else { "" };
     if let Some(f) = &info.failure {
-        return format!(
-            "FAILED: {f}; motor command at stop {} Nm",
-            plant.get("final_applied_nm").unwrap_or(&Value::Null)
+        return (
+            VerdictClass::Failed,
+            format!("FAILED: {f}; motor command at stop {} Nm", plant.get("final_applied_nm").unwrap_or(&Value::Null)),
         );
     }
-    match misses {
-        Some(0) => format!("OK: {cycles} cycles, no cycle missed by the plant{tuned}"),
-        Some(m) => {
-            let ev = plant.get("plant_observed_miss_events").and_then(Value::as_u64).unwrap_or(0);
-            let burst = plant.get("plant_observed_longest_burst").and_then(Value::as_u64).unwrap_or(0);
-            format!(
-                "MISSES: {m} of {cycles} cycles ({:.3} %) missed at the plant in {ev} events, longest {burst} cycles{tuned}",
-                100.0 * m as f64 / cycles.max(1) as f64
-            )
-        }
-        None => "INCOMPLETE: the plant wrote no stats".into(),
+    let Some(m) = misses else {
+        return (VerdictClass::Incomplete, "INCOMPLETE: the plant wrote no stats".into());
+    };
+    let timing = if m == 0 {
+        "no cycle missed by the plant".to_string()
+    } else {
+        let ev = plant.get("plant_observed_miss_events").and_then(Value::as_u64).unwrap_or(0);
+        let burst = plant.get("plant_observed_longest_burst").and_then(Value::as_u64).unwrap_or(0);
+        format!(
+            "{m} of {cycles} cycles ({:.3} %) missed at the plant in {ev} events, longest {burst} cycles",
+            100.0 * m as f64 / cycles.max(1) as f64
+        )
+    };
+    let bad = degradations(info, stats);
+    if !bad.is_empty() {
+        return (VerdictClass::Degraded, format!("DEGRADED: {cycles} cycles: {}; {timing}{tuned}", bad.join("; ")));
+    }
+    if m == 0 {
+        (VerdictClass::Ok, format!("OK: {cycles} cycles, {timing}{tuned}"))
+    } else {
+        (VerdictClass::Misses, format!("MISSES: {timing}{tuned}"))
+    }
+}
+
+/// The exit code a report's verdict calls for.
+pub fn exit_code(report: &Value) -> i32 {
+    match report["verdict_class"].as_str() {
+        Some("ok") | Some("misses") => crate::launch::exit::OK,
+        Some("degraded") => crate::launch::exit::DEGRADED,
+        _ => crate::launch::exit::PIPELINE_FAILED,
     }
 }
 

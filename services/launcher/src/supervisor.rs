@@ -7,6 +7,7 @@
 //! upstream to downstream, the plant, and the recorder last so it drains the trace.
 
 use backdrive_rt::child::{DONE, FAIL, READY};
+use backdrive_rt::heartbeat::{Health, Heartbeat, Watch};
 use backdrive_types::StageId;
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Child, ChildStdin, Command, Stdio};
@@ -46,6 +47,34 @@ pub struct Proc {
     pub exit: Option<std::process::ExitStatus>,
     /// The JSON after `BACKDRIVE READY`.
     pub ready: Option<serde_json::Value>,
+    /// Its heartbeat (the launcher's read side), when the pipeline has a heartbeat prefix.
+    pub heartbeat: Option<Heartbeat>,
+    /// The judgement of the heartbeat, from the `start` sent to the process.
+    pub watch: Option<Watch>,
+    /// Why the launcher killed it (hung, unsound), when it did.
+    pub hung: Option<String>,
+    /// It ignored SIGTERM at the stop and was killed.
+    pub killed_at_stop: bool,
+}
+
+impl Proc {
+    /// How it ended: the launcher's reason for killing it, else its exit status.
+    pub fn describe(&self) -> String {
+        match (&self.hung, &self.exit) {
+            (Some(h), _) => h.clone(),
+            (None, Some(s)) => describe_exit(s),
+            (None, None) => "running".into(),
+        }
+    }
+
+    /// The name its stats and heartbeat carry (`estimator.g3`).
+    pub fn stats_name(&self) -> String {
+        if self.generation == backdrive_rt::child::FIRST_GENERATION {
+            self.id.name().to_string()
+        } else {
+            format!("{}.g{}", self.id.name(), self.generation)
+        }
+    }
 }
 
 /// A message from a child's stdout.
@@ -63,6 +92,9 @@ pub struct Pipeline {
     pub done: Vec<StageId>,
     /// Exits reaped and not yet taken by [`Pipeline::take_exits`]: (index into `procs`).
     exited: Vec<usize>,
+    /// `bd<launcher pid>_`: the run's shared-memory prefix, under which each process gets a
+    /// heartbeat object. None: no heartbeats (no hang supervision).
+    heartbeat_prefix: Option<String>,
 }
 
 /// Why the pipeline stopped.
@@ -74,6 +106,8 @@ pub enum StopReason {
     Signal(i32),
     /// A child exited on its own: its name, pid and how it ended.
     ChildDied { stage: StageId, pid: u32, how: String },
+    /// A child stopped cycling (or, the estimator, stayed unsound) and was killed.
+    ChildHung { stage: StageId, pid: u32, how: String },
 }
 
 /// "exit status 3" / "killed by signal 9 (SIGKILL)".
@@ -97,7 +131,13 @@ pub fn describe_exit(s: &std::process::ExitStatus) -> String {
 impl Pipeline {
     pub fn new() -> Self {
         let (tx, rx) = mpsc::channel();
-        Pipeline { procs: Vec::new(), rx, tx, done: Vec::new(), exited: Vec::new() }
+        Pipeline { procs: Vec::new(), rx, tx, done: Vec::new(), exited: Vec::new(), heartbeat_prefix: None }
+    }
+
+    /// Gives every process started from now on a heartbeat object under `prefix`.
+    pub fn with_heartbeats(mut self, prefix: &str) -> Self {
+        self.heartbeat_prefix = Some(prefix.to_string());
+        self
     }
 
     /// Starts `id` and waits for its readiness (or failure) up to `timeout`.
@@ -128,7 +168,25 @@ impl Pipeline {
     ) -> Result<usize, String> {
         use std::os::unix::process::CommandExt;
         let generation = args.generation;
-        let mut child = Command::new(exe)
+        let stats_name = if generation == backdrive_rt::child::FIRST_GENERATION {
+            id.name().to_string()
+        } else {
+            format!("{}.g{generation}", id.name())
+        };
+        let heartbeat = match &self.heartbeat_prefix {
+            Some(prefix) => {
+                let path = Heartbeat::path_for(prefix, &stats_name);
+                let _ = std::fs::remove_file(&path); // a restarted generation's leftover
+                Some(Heartbeat::create(&path).map_err(|e| format!("cannot create {}: {e}", path.display()))?)
+            }
+            None => None,
+        };
+        let mut cmd = Command::new(exe);
+        if let Some(h) = &heartbeat {
+            cmd.env(backdrive_rt::heartbeat::ENV_PATH, h.path());
+        }
+        let mut child = cmd
+            .env(backdrive_rt::heartbeat::ENV_PARENT_PID, std::process::id().to_string())
             .args(["stage", id.name()])
             .args(args.to_args())
             .stdin(Stdio::piped())
@@ -138,7 +196,12 @@ impl Pipeline {
             // stops the stages in the safe order.
             .process_group(0)
             .spawn()
-            .map_err(|e| format!("cannot start {} ({}): {e}", id.name(), exe.display()))?;
+            .map_err(|e| {
+                if let Some(h) = &heartbeat {
+                    h.unlink();
+                }
+                format!("cannot start {} ({}): {e}", id.name(), exe.display())
+            })?;
         let pid = child.id();
         let stdout = child.stdout.take().expect("piped");
         let tx = self.tx.clone();
@@ -151,7 +214,7 @@ impl Pipeline {
                 } else if let Some(rest) = line.strip_prefix(FAIL) {
                     Line::Fail(id, rest.trim().to_string())
                 } else {
-                    eprintln!("{}: {line}", id.name());
+                    backdrive_rt::elogln!("{}: {line}", id.name());
                     continue;
                 };
                 if tx.send(msg).is_err() {
@@ -160,7 +223,20 @@ impl Pipeline {
             }
         });
         let stdin = child.stdin.take();
-        self.procs.push(Proc { id, generation, retiring: false, child, pid, stdin, exit: None, ready: None });
+        self.procs.push(Proc {
+            id,
+            generation,
+            retiring: false,
+            child,
+            pid,
+            stdin,
+            exit: None,
+            ready: None,
+            heartbeat,
+            watch: None,
+            hung: None,
+            killed_at_stop: false,
+        });
         let me = self.procs.len() - 1;
         let deadline = Instant::now() + timeout;
         let err = loop {
@@ -198,10 +274,105 @@ impl Pipeline {
 
     /// Sends one child the shared epoch (a process started into a running pipeline).
     pub fn start_one(&mut self, index: usize, t0_ns: u64) {
-        if let Some(s) = self.procs[index].stdin.as_mut() {
+        let p = &mut self.procs[index];
+        p.watch = Some(Watch::new(backdrive_rt::clock::now_ns().max(t0_ns)));
+        if let Some(s) = p.stdin.as_mut() {
             let _ = writeln!(s, "start {t0_ns}");
             let _ = s.flush();
         }
+    }
+
+    /// Reads every live process's heartbeat at `now_ns` (CLOCK_MONOTONIC). The longest
+    /// silent process whose cycle counter stalled beyond `limit_ns` (real time: hang_cycles ×
+    /// period; `u64::MAX` on the simulated clock), or the active estimator generation
+    /// (`unsound_gen`) when it ran `limit_cycles` cycles of valid input without a sound
+    /// estimate. Returns its index and why.
+    pub fn check_heartbeats(
+        &mut self,
+        now_ns: u64,
+        limit_ns: u64,
+        limit_cycles: u64,
+        unsound_gen: Option<u32>,
+    ) -> Option<(usize, String)> {
+        let mut worst: Option<(usize, u64, String)> = None;
+        for (i, p) in self.procs.iter_mut().enumerate() {
+            let (Some(hb), Some(w)) = (&p.heartbeat, &mut p.watch) else { continue };
+            if p.exit.is_some() || p.retiring || p.hung.is_some() {
+                continue;
+            }
+            let why = match w.observe(hb.read(), now_ns, limit_ns, limit_cycles) {
+                Health::Alive => continue,
+                Health::Hung { for_ns, at } => (
+                    for_ns,
+                    match at {
+                        0 => format!("hung: no cycle in {} ms since its start", for_ns / 1_000_000),
+                        c => format!("hung: no cycle for {} ms after cycle {}", for_ns / 1_000_000, c - 1),
+                    },
+                ),
+                Health::Unsound { cycles } if p.id == StageId::Estimator && unsound_gen == Some(p.generation) => {
+                    (0, format!("unsound: no valid, finite estimate published in {cycles} cycles of valid input"))
+                }
+                Health::Unsound { .. } => continue,
+            };
+            if worst.as_ref().is_none_or(|(_, f, _)| why.0 > *f) {
+                worst = Some((i, why.0, why.1));
+            }
+        }
+        worst.map(|(i, _, why)| (i, why))
+    }
+
+    /// Simulated clock: when no process advanced for `limit_ns`, the one that stalls the
+    /// lock-step — stopped (SIGSTOP), else spinning (running, CPU time growing), else the
+    /// longest silent — with why.
+    pub fn check_progress(&mut self, now_ns: u64, limit_ns: u64) -> Option<(usize, String)> {
+        let mut newest = 0;
+        let mut any = false;
+        for p in self.procs.iter_mut() {
+            let (Some(hb), Some(w)) = (&p.heartbeat, &mut p.watch) else { continue };
+            if p.exit.is_some() || p.retiring {
+                continue;
+            }
+            w.observe(hb.read(), now_ns, u64::MAX, u64::MAX);
+            newest = newest.max(w.advanced_ns());
+            any = true;
+        }
+        if !any || now_ns.saturating_sub(newest) <= limit_ns {
+            return None;
+        }
+        let live: Vec<usize> = (0..self.procs.len())
+            .filter(|&i| self.procs[i].exit.is_none() && !self.procs[i].retiring && self.procs[i].watch.is_some())
+            .collect();
+        let state = |i: usize| proc_state(self.procs[i].pid);
+        let secs = now_ns.saturating_sub(newest) as f64 * 1e-9;
+        let pick = live
+            .iter()
+            .copied()
+            .find(|&i| matches!(state(i), Some(('T' | 't', _))))
+            .map(|i| (i, "stopped (SIGSTOP or a debugger)"))
+            .or_else(|| live.iter().copied().find(|&i| matches!(state(i), Some(('R', _)))).map(|i| (i, "spinning")))
+            .or_else(|| {
+                live.iter()
+                    .copied()
+                    .min_by_key(|&i| self.procs[i].watch.as_ref().map_or(0, |w| w.advanced_ns()))
+                    .map(|i| (i, "the longest silent"))
+            })?;
+        let at = self.procs[pick.0].watch.as_ref().map_or(0, |w| w.cycles());
+        Some((
+            pick.0,
+            format!(
+                "hung: no process advanced for {secs:.1} s of wall time (simulated clock); this one is {} at cycle {}",
+                pick.1,
+                at.saturating_sub(1)
+            ),
+        ))
+    }
+
+    /// Kills a process the supervision judged hung or unsound; its exit is then handled like
+    /// any other death (the estimator is restarted, any other stage stops the pipeline).
+    pub fn kill_hung(&mut self, index: usize, why: String) {
+        let p = &mut self.procs[index];
+        p.hung = Some(why);
+        let _ = p.child.kill();
     }
 
     /// Asks a child to stop (SIGTERM) and marks its exit as expected.
@@ -241,6 +412,7 @@ impl Pipeline {
     /// Sends every child the shared epoch.
     pub fn start(&mut self, t0_ns: u64) {
         for p in &mut self.procs {
+            p.watch = Some(Watch::new(backdrive_rt::clock::now_ns().max(t0_ns)));
             if let Some(s) = p.stdin.as_mut() {
                 let _ = writeln!(s, "start {t0_ns}");
                 let _ = s.flush();
@@ -256,7 +428,7 @@ impl Pipeline {
             if p.exit.is_none() {
                 if let Ok(Some(st)) = p.child.try_wait() {
                     p.exit = Some(st);
-                    out.push((p.id, p.pid, describe_exit(&st)));
+                    out.push((p.id, p.pid, p.describe()));
                     self.exited.push(i);
                 }
             }
@@ -278,13 +450,14 @@ impl Pipeline {
                         break;
                     }
                     if Instant::now() > deadline {
-                        eprintln!(
+                        backdrive_rt::elogln!(
                             "backdrive: {} (pid {}) ignored SIGTERM for {grace:?}; sending SIGKILL",
                             id.name(),
                             p.pid
                         );
                         let _ = p.child.kill();
                         p.exit = p.child.wait().ok();
+                        p.killed_at_stop = true;
                         break;
                     }
                     std::thread::sleep(Duration::from_millis(1));
@@ -292,6 +465,37 @@ impl Pipeline {
             }
             if id == StageId::ActuatorWriter {
                 std::thread::sleep(settle);
+            }
+        }
+        for p in &self.procs {
+            if let Some(h) = &p.heartbeat {
+                h.unlink();
+            }
+        }
+    }
+
+    /// The processes that ignored SIGTERM at the stop and were killed.
+    pub fn killed_at_stop(&self) -> impl Iterator<Item = &Proc> {
+        self.procs.iter().filter(|p| p.killed_at_stop)
+    }
+}
+
+/// State letter and CPU ticks (utime + stime) of a process, from `/proc/<pid>/stat`.
+fn proc_state(pid: u32) -> Option<(char, u64)> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name may hold spaces and parentheses: fields start after the last ')'.
+    let rest = &s[s.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let state = f.first()?.chars().next()?;
+    let ticks = f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?;
+    Some((state, ticks))
+}
+
+impl Drop for Pipeline {
+    fn drop(&mut self) {
+        for p in &self.procs {
+            if let Some(h) = &p.heartbeat {
+                h.unlink();
             }
         }
     }

@@ -452,6 +452,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     sup.use_voltage = plant.joint_b.is_some();
     let period_ns = cfg.period_ns();
     let mut timing = StageTiming::new(period_ns);
+    let heartbeat = backdrive_rt::heartbeat::Heartbeat::from_env();
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
@@ -532,6 +533,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         regs_pub.publish(&r);
         let done_ns = now_ns();
         timing.on_done(if sim { wake_ns } else { sched.release_ns(k) }, wake_ns, done_ns);
+        if let Some(hb) = &heartbeat {
+            hb.cycle_done(k, true);
+        }
         meter.cycle_end();
         k += 1;
         // Overrun: time does not stop for the hardware. Integrate every skipped cycle with the
@@ -555,6 +559,24 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     act_sub.drain_each(|c| inbox.offer(k, *c));
     if let Some(c) = inbox.take_any() {
         sup.apply(k, Some(c));
+    }
+    // Real time, stopped without the actuator-writer's final zero (it died, hung, or the
+    // launcher was killed): the drive goes on as hardware would, applying the held command
+    // until its amplifier watchdog zeroes the motor (`watchdog_cycles`), or the final zero
+    // arrives. The motor never stays driven because the plant process stopped.
+    let mut driven_after_stop = 0u64;
+    if !sim {
+        let limit = k + cfg.plant.watchdog_cycles as u64 + 2;
+        while !sup.stop_seen && sup.last_applied_nm != 0.0 && k < limit {
+            let _ = sleep_until_ns(sched.release_ns(k));
+            inbox.begin(k);
+            act_sub.drain_each(|c| inbox.offer(k, *c));
+            let (u, f) = sup.apply(k, inbox.take());
+            truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
+            plant.advance(k, u);
+            driven_after_stop += (u != 0.0) as u64;
+            k += 1;
+        }
     }
     sup.finish();
     backdrive_rt::rtsetup::leave_realtime();
@@ -589,6 +611,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             "final_command_nm": sup.held().tau_m_nm,
             "final_command_flags": sup.held().header.flags,
             "final_applied_nm": sup.last_applied_nm,
+            "driven_cycles_after_stop": driven_after_stop,
             "truth_dropped": truth_pub.dropped,
             "final_theta_l_rad": plant.link_angle_rad(),
             "final_theta_m_rad": plant.motor_angle_rad(),

@@ -59,28 +59,45 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     }
     ctx.ready(&Default::default());
     let _ = ctx.await_start();
+    let heartbeat = backdrive_rt::heartbeat::Heartbeat::from_env();
     let (mut rows, mut gaps, mut last): (u64, u64, Option<u64>) = (0, 0, None);
+    // The first write error (a full disk, a quota): the trace is incomplete from there on, and
+    // the report says so (the run is not OK).
+    let mut write_error: Option<String> = None;
     let mut drain = |sub: &Sub<PlantTruth>, w: &mut std::io::BufWriter<std::fs::File>| {
         while let Some(t) = sub.next() {
             if last.is_some_and(|l| t.header.cycle != l + 1) {
                 gaps += 1;
             }
             last = Some(t.header.cycle);
-            let _ = row(&t, w);
+            if let Err(e) = row(&t, w) {
+                write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
+            }
             rows += 1;
         }
+        last
     };
     while !signals::stop_requested() {
-        drain(&sub, &mut w);
+        let newest = drain(&sub, &mut w);
+        // Progress is rows written: on the simulated clock a stalled pipeline stalls the
+        // recorder too, and the launcher's progress check sees no one advance.
+        if let (Some(hb), Some(c)) = (&heartbeat, newest) {
+            hb.cycle_done(c, true);
+        }
         sub.wait(SUPERVISION_TIMEOUT);
     }
     drain(&sub, &mut w);
-    let _ = w.flush();
+    if let Err(e) = w.flush().and_then(|_| w.get_ref().sync_all()) {
+        write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
+    }
+    if let Some(e) = &write_error {
+        eprintln!("recorder: the trace is incomplete: cannot write {e}");
+    }
     let stats = backdrive_rt::stats::StageStats {
         stage: "recorder".into(),
         pid: std::process::id(),
         core: ctx.config.stages.recorder.core,
-        extra: serde_json::json!({"rows": rows, "gaps": gaps, "last_cycle": last}),
+        extra: serde_json::json!({"rows": rows, "gaps": gaps, "last_cycle": last, "write_error": write_error}),
         ..Default::default()
     };
     ctx.write_stats(&stats, &[]);

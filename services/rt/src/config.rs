@@ -876,6 +876,43 @@ pub struct LaunchConfig {
     pub joint_b: JointBConfig,
     #[serde(default)]
     pub swap: SwapConfig,
+    #[serde(default)]
+    pub supervision: SupervisionConfig,
+}
+
+/// The launcher's supervision of the stage processes (heartbeats, see
+/// `backdrive_rt::heartbeat`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisionConfig {
+    /// Real time: a process whose cycle counter does not advance for this many periods is
+    /// declared hung, named, killed and handled as a dead one (the estimator is restarted; any
+    /// other stage stops the pipeline with the motor at zero). The same bound applies to an
+    /// active estimator whose estimates are invalid while its input is valid. Default 200
+    /// (100 ms at 2 kHz): well above this VM's ~10 ms host stalls, and the plant's amplifier
+    /// watchdog (`plant.watchdog_cycles`) zeroes the motor long before.
+    #[serde(default = "default_hang_cycles")]
+    pub hang_cycles: u32,
+    /// Simulated clock: a run in which no process advances for this long (wall-clock seconds)
+    /// is stuck; the launcher names the stalled process, kills it and ends the run (exit 1).
+    #[serde(default = "default_sim_progress_timeout_s")]
+    pub sim_progress_timeout_s: f64,
+}
+
+fn default_hang_cycles() -> u32 {
+    200
+}
+fn default_sim_progress_timeout_s() -> f64 {
+    10.0
+}
+
+impl Default for SupervisionConfig {
+    fn default() -> Self {
+        SupervisionConfig {
+            hang_cycles: default_hang_cycles(),
+            sim_progress_timeout_s: default_sim_progress_timeout_s(),
+        }
+    }
 }
 
 /// Paper 001 compensation conditions (IV.C).
@@ -1177,6 +1214,16 @@ impl LaunchConfig {
         }
         if !(p.duration_s.is_finite() && p.duration_s > 0.0 && p.duration_s <= 86_400.0) {
             bad("pipeline.duration_s", format!("{} is out of range (0 < duration ≤ 86400 s)", p.duration_s));
+        }
+        let sv = &self.supervision;
+        if !(10..=20_000).contains(&sv.hang_cycles) {
+            bad("supervision.hang_cycles", format!("{} is out of range (10..=20000 periods)", sv.hang_cycles));
+        }
+        if !(sv.sim_progress_timeout_s.is_finite() && (0.5..=3600.0).contains(&sv.sim_progress_timeout_s)) {
+            bad(
+                "supervision.sim_progress_timeout_s",
+                format!("{} is out of range (0.5..=3600 s)", sv.sim_progress_timeout_s),
+            );
         }
         let ncpu = core_affinity::get_core_ids().map(|c| c.len()).unwrap_or(1);
         for id in StageId::ALL {

@@ -86,6 +86,14 @@ pub trait Stage {
     fn publish_output(&self) -> bool {
         true
     }
+
+    /// Whether an output is sound: valid, fault-free and finite where it matters. The loop
+    /// reports a cycle as unsound on the heartbeat only when the input was fresh and valid (a
+    /// stage is not blamed for its upstream), and the launcher restarts an active estimator
+    /// that stays unsound for `supervision.hang_cycles`.
+    fn output_sound(&self, out: &Self::Out) -> bool {
+        out.header().is_valid()
+    }
 }
 
 /// Allocation and heap accounting around the loop.
@@ -284,6 +292,8 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let mut timing = StageTiming::new(period_ns);
     let mut e2e = Histo::new();
     stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e));
+    // Mapped before mlockall, so the heartbeat page is locked with the rest.
+    let heartbeat = crate::heartbeat::Heartbeat::from_env();
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
@@ -403,8 +413,13 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         if S::ID == StageId::ActuatorWriter && fresh && sensor_stamp != 0 {
             e2e.record(done_ns.saturating_sub(h.stamps_ns[StageId::SensorReader as usize]));
         }
-        if stage.publish_output() {
+        let published = stage.publish_output();
+        if published {
             publ.publish(&out);
+        }
+        if let Some(hb) = &heartbeat {
+            let input_ok = fresh && input.as_ref().is_some_and(|s| s.header().is_valid());
+            hb.cycle_done(k, !input_ok || (published && stage.output_sound(&out)));
         }
         if let Some(w) = &waker {
             w.cycle_done(k);

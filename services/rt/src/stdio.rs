@@ -1,0 +1,52 @@
+//! Printing that never stops a process: `std`'s `print!`/`eprintln!` panic when the write
+//! fails (`backdrive launch | head -1` closes stdout; EPIPE), which would abort a launcher
+//! in the middle of a run. These macros write and ignore the error: a message that cannot be
+//! shown is lost, the run is not. Use them everywhere outside tests.
+
+/// `print!` that ignores a failed write.
+#[macro_export]
+macro_rules! out {
+    ($($t:tt)*) => {{
+        use ::std::io::Write as _;
+        let _ = ::std::write!(::std::io::stdout(), $($t)*);
+    }};
+}
+
+/// `println!` that ignores a failed write.
+#[macro_export]
+macro_rules! outln {
+    ($($t:tt)*) => {{
+        use ::std::io::Write as _;
+        let _ = ::std::writeln!(::std::io::stdout(), $($t)*);
+    }};
+}
+
+/// `eprint!` that ignores a failed write.
+#[macro_export]
+macro_rules! elog {
+    ($($t:tt)*) => {{
+        use ::std::io::Write as _;
+        let _ = ::std::write!(::std::io::stderr(), $($t)*);
+    }};
+}
+
+/// `eprintln!` that ignores a failed write.
+#[macro_export]
+macro_rules! elogln {
+    ($($t:tt)*) => {{
+        use ::std::io::Write as _;
+        let _ = ::std::writeln!(::std::io::stderr(), $($t)*);
+    }};
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_macros_format_like_std() {
+        crate::out!("{}", "");
+        crate::outln!("{} {:>3}", "a", 1);
+        crate::elog!("");
+        crate::elogln!();
+        crate::elogln!("x = {}", 2);
+    }
+}

@@ -1,0 +1,295 @@
+//! Faults the launcher must notice and report truthfully (issue 16): hung stages (SIGSTOP),
+//! an estimator whose estimates go bad, a stage that ignores the stop, invalid sensor data,
+//! a launcher killed by SIGKILL, a closed stdout and a full disk. The fast part of the fault
+//! campaign; `cargo run --release -p bench --bin faults` runs the long one.
+//!
+//! Nothing here asserts a latency. Real-time runs use `supervision.hang_cycles = 100` (50 ms)
+//! so a hang is seen quickly; the assertion is on what happened (named, killed, exit code,
+//! motor at zero), never on how fast.
+
+use backdrive_e2e::*;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const FAST_HANG: &str = "\n[supervision]\nhang_cycles = 100\n";
+
+/// The real-time tests of this file run one at a time (pipelines at once on two CPUs would
+/// starve each other and look hung).
+static REAL_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
+    REAL_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn stop_pid(pid: i32) {
+    unsafe { libc_kill(pid, 19) }; // SIGSTOP
+}
+
+/// Waits for the launcher, at most `limit`; kills it (and fails) when it takes longer.
+fn wait_bounded(mut child: std::process::Child, limit: Duration) -> std::process::Output {
+    let t = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t.elapsed() > limit {
+            let _ = child.kill();
+            let o = child.wait_with_output().unwrap();
+            panic!("the launcher did not end within {limit:?}: {}", text(&o));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().unwrap()
+}
+
+/// SIGSTOP of the controller or the actuator-writer in real time: before supervision the run
+/// went on to its end and exited 0. Now the stage is declared hung, named, killed, the
+/// pipeline stops with exit 1, and the motor ends at zero.
+#[test]
+fn a_stopped_stage_is_declared_hung_named_and_the_motor_ends_at_zero() {
+    let _slot = real_time_slot();
+    for victim in ["controller", "actuator-writer", "sensor-reader"] {
+        let dir = tmpdir(&format!("hang-{victim}"));
+        let cfg = config(&dir, &[], FAST_HANG);
+        let out = dir.join("out");
+        let (child, pids) = launch_in_background(&cfg, &out, "60");
+        std::thread::sleep(Duration::from_millis(400));
+        let pid = pids[victim].as_i64().unwrap() as i32;
+        stop_pid(pid);
+        let o = wait_bounded(child, Duration::from_secs(30));
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(1), "{victim}: {t}");
+        assert!(t.contains(&format!("{victim} (pid {pid}) hung: no cycle for")), "{victim}: {t}");
+        let rep = report(&run_dir(&out).unwrap());
+        assert_eq!(rep["verdict_class"], "failed", "{victim}: {}", rep["verdict"]);
+        assert_eq!(rep["stop_reason"], format!("{victim} hung"));
+        assert_eq!(rep["plant"]["final_applied_nm"], 0.0, "{victim}: the motor must end undriven: {}", rep["plant"]);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
+
+/// A hung estimator (SIGSTOP) is killed and restarted, as after a kill: the run goes on to its
+/// end, and its verdict is DEGRADED (exit 4), naming the restart and why.
+#[test]
+fn a_hung_estimator_is_killed_and_restarted_and_the_run_is_degraded() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("hang-estimator");
+    let cfg = config(&dir, &[], FAST_HANG);
+    let out = dir.join("out");
+    let (child, pids) = launch_in_background(&cfg, &out, "3");
+    std::thread::sleep(Duration::from_millis(400));
+    let pid = pids["estimator"].as_i64().unwrap() as i32;
+    stop_pid(pid);
+    let o = wait_bounded(child, Duration::from_secs(60));
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(4), "{t}");
+    let rep = report(&run_dir(&out).unwrap());
+    let r = &rep["restarts"][0];
+    assert_eq!(r["dead_pid"], pid, "{}", rep["restarts"]);
+    assert!(r["how"].as_str().unwrap().starts_with("hung: no cycle for"), "{r}");
+    assert_eq!(r["ok"], true, "{r}");
+    assert!(rep["verdict"].as_str().unwrap().starts_with("DEGRADED"), "{}", rep["verdict"]);
+    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// On the simulated clock a stopped stage used to hang the launcher (and CI) forever. Now the
+/// progress timeout names it, kills it and ends the run with exit 1.
+#[test]
+fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
+    let dir = tmpdir("hang-sim");
+    let cfg = config(&dir, &[], "\n[supervision]\nsim_progress_timeout_s = 1.0\n");
+    let out = dir.join("out");
+    let mut cmd = Command::new(backdrive());
+    cmd.current_dir(root()).args(["launch", "--sim", "--duration", "600", "--config"]).arg(&cfg).arg("--out").arg(&out);
+    let child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let t0 = Instant::now();
+    let pids = loop {
+        if let Some(s) = run_dir(&out).and_then(|r| std::fs::read_to_string(r.join("pids.json")).ok()) {
+            break serde_json::from_str::<serde_json::Value>(&s).unwrap();
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    let pid = pids["sensor-reader"].as_i64().unwrap() as i32;
+    stop_pid(pid);
+    let o = wait_bounded(child, Duration::from_secs(60));
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(t.contains(&format!("sensor-reader (pid {pid}) hung: no process advanced for")), "{t}");
+    assert!(t.contains("stopped (SIGSTOP"), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The active estimator starts publishing NaN estimates from a valid input: before, the
+/// controller held the motor at its safe zero for the rest of the run, which ended "OK".
+/// Now the heartbeat shows it unsound, it is killed and restarted, and the run is DEGRADED.
+#[test]
+fn an_active_estimator_that_publishes_nan_is_restarted() {
+    let dir = tmpdir("unsound");
+    let cfg = config(
+        &dir,
+        &[(
+            "observer_gain_per_s = 30.0",
+            "observer_gain_per_s = 30.0\ninject_fault = \"nan\"\ninject_after_cycles = 1000",
+        )],
+        "\n[supervision]\nhang_cycles = 100\n",
+    );
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.5"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(4), "{t}");
+    let rep = report(&run.unwrap());
+    let r = &rep["restarts"][0];
+    assert!(
+        r["how"].as_str().unwrap().starts_with("unsound: no valid, finite estimate published in"),
+        "{}",
+        rep["restarts"]
+    );
+    assert_eq!(rep["verdict_class"], "degraded");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Invalid sensor data for most of the run (a range limit the Torque Encoder exceeds): every
+/// such cycle the motor went to its safe zero. The run used to read "OK"; now DEGRADED, exit 4,
+/// with the counts.
+#[test]
+fn a_run_with_sensor_faults_is_degraded_not_ok() {
+    let dir = tmpdir("verdict-faults");
+    let cfg = config(&dir, &[], "\n[sensor]\nmax_abs_tau_t_nm = 0.001\n");
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "0.5"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(4), "{t}");
+    let rep = report(&run.unwrap());
+    let v = rep["verdict"].as_str().unwrap();
+    assert!(v.starts_with("DEGRADED"), "{v}");
+    assert!(v.contains("cycles with invalid data at the sensor-reader"), "{v}");
+    assert!(v.contains("safe-zero commands written by the actuator-writer"), "{v}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A stage that does not stop on SIGTERM (here stopped just before the end, with hang
+/// supervision set wider than the run) is SIGKILLed at the stop; that run is not OK.
+#[test]
+fn a_stage_killed_at_the_stop_makes_the_run_fail() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("killed-at-stop");
+    let cfg = config(&dir, &[], "\n[supervision]\nhang_cycles = 20000\n");
+    let out = dir.join("out");
+    let (child, pids) = launch_in_background(&cfg, &out, "1.5");
+    std::thread::sleep(Duration::from_millis(800));
+    let pid = pids["sensor-reader"].as_i64().unwrap() as i32;
+    stop_pid(pid);
+    let o = wait_bounded(child, Duration::from_secs(60));
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    let rep = report(&run_dir(&out).unwrap());
+    let v = rep["verdict"].as_str().unwrap();
+    assert!(v.contains(&format!("sensor-reader (pid {pid}) ignored SIGTERM and was killed at the stop")), "{v}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The launcher killed by SIGKILL (no handler runs): every stage exits (PR_SET_PDEATHSIG) and
+/// the plant ends with the motor at zero, by the actuator-writer's final zero or the drive's
+/// amplifier watchdog.
+#[test]
+fn sigkill_of_the_launcher_leaves_no_process_and_the_motor_at_zero() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("launcher-sigkill");
+    let cfg = config(&dir, &[], "");
+    let out = dir.join("out");
+    let (mut child, pids) = launch_in_background(&cfg, &out, "60");
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe { libc_kill(child.id() as i32, 9) };
+    let _ = child.wait();
+    let t = Instant::now();
+    for (name, pid) in pids.as_object().unwrap() {
+        let pid = pid.as_i64().unwrap() as i32;
+        while std::path::Path::new(&format!("/proc/{pid}")).exists()
+            && !std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default().contains(") Z")
+        {
+            assert!(t.elapsed() < Duration::from_secs(20), "{name} (pid {pid}) outlived its launcher");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    let run = run_dir(&out).unwrap();
+    let plant: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("stats/plant.json")).unwrap()).unwrap();
+    assert_eq!(plant["extra"]["final_applied_nm"], 0.0, "{}", plant["extra"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A stage started for a launcher that is already gone (its parent is not the launcher it was
+/// told of) exits at once instead of running unsupervised.
+#[test]
+fn a_stage_whose_launcher_is_gone_exits_at_once() {
+    let dir = tmpdir("orphan");
+    let o = Command::new(backdrive())
+        .args(["stage", "sensor-reader", "--run-dir"])
+        .arg(&dir)
+        .env("BACKDRIVE_LAUNCHER_PID", "1")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(text(&o).contains("the launcher (pid 1) is gone"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `backdrive launch … | head -1`: the reader of stdout goes away. The run must finish, write
+/// its report and exit with its verdict's code, not abort on the first print.
+#[test]
+fn a_closed_stdout_does_not_stop_the_run() {
+    let dir = tmpdir("closed-stdout");
+    let cfg = config(&dir, &[], "");
+    let out = dir.join("out");
+    let mut child = Command::new(backdrive())
+        .current_dir(root())
+        .args(["launch", "--sim", "--duration", "0.3", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // the reader is gone: every write to stdout fails with EPIPE
+    let o = wait_bounded(child, Duration::from_secs(60));
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let rep = report(&run_dir(&out).unwrap());
+    assert_eq!(rep["verdict_class"], "ok", "{}", rep["verdict"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A full disk for the trace (the recorder's RLIMIT_FSIZE set to 64 KiB while it runs; the
+/// 2 s trace is larger): the run used to end "OK" with a truncated trace. Now the recorder
+/// reports the write error and the run is DEGRADED (exit 4), naming the trace.
+#[test]
+fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("full-disk");
+    let cfg = config(&dir, &[], "");
+    let out = dir.join("out");
+    let (child, pids) = launch_in_background(&cfg, &out, "2");
+    let pid = pids["recorder"].as_i64().unwrap() as i32;
+    let lim = libc_rlimit { cur: 64 * 1024, max: 64 * 1024 };
+    assert_eq!(unsafe { libc_prlimit(pid, 1 /* RLIMIT_FSIZE */, &lim, std::ptr::null_mut()) }, 0);
+    let o = wait_bounded(child, Duration::from_secs(60));
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(4), "{t}");
+    assert!(t.contains("recorder: the trace is incomplete"), "{t}");
+    let rep = report(&run_dir(&out).unwrap());
+    let v = rep["verdict"].as_str().unwrap();
+    assert!(v.contains("the trace is incomplete"), "{v}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[repr(C)]
+#[allow(non_camel_case_types)]
+struct libc_rlimit {
+    cur: u64,
+    max: u64,
+}
+
+extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+    #[link_name = "prlimit"]
+    fn libc_prlimit(pid: i32, resource: i32, new: *const libc_rlimit, old: *mut libc_rlimit) -> i32;
+}
