@@ -448,6 +448,7 @@ mod tests {
             failure: None,
             stop_reason: "finished".into(),
             config_file: "launch.toml".into(),
+            restarts: Vec::new(),
         };
         let r = build(&info, &[plant]);
         for k in [
@@ -494,6 +495,7 @@ mod tests {
             failure: None,
             stop_reason: "finished".into(),
             config_file: "launch.toml".into(),
+            restarts: Vec::new(),
         };
         let plant = |p99_ns: u64| {
             let mut s = StageStats { stage: "plant".into(), ..Default::default() };

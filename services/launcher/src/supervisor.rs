@@ -14,6 +14,9 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+/// The hang bound of the recorder (non-real-time, not on the command path), wall time.
+pub const RECORDER_HANG_NS: u64 = 2_000_000_000;
+
 /// Start-up order.
 pub const START_ORDER: [StageId; 6] = [
     StageId::Recorder,
@@ -300,6 +303,9 @@ impl Pipeline {
             if p.exit.is_some() || p.retiring || p.hung.is_some() {
                 continue;
             }
+            // The recorder runs at SCHED_OTHER and drains in batches: a slow recorder loses
+            // no command, so it gets a looser bound than the real-time stages.
+            let limit_ns = if p.id == StageId::Recorder { limit_ns.max(RECORDER_HANG_NS) } else { limit_ns };
             let why = match w.observe(hb.read(), now_ns, limit_ns, limit_cycles) {
                 Health::Alive => continue,
                 Health::Hung { for_ns, at } => (

@@ -1511,6 +1511,12 @@ impl LaunchConfig {
                 _ => bad("swap.set", format!("`{set}`: expected `estimator.<key> = <value>`")),
             }
         }
+        // Last, the one table every numeric key is checked against (the specific messages
+        // above come first).
+        match toml::Value::try_from(self) {
+            Ok(doc) => v.extend(crate::ranges::check(&doc)),
+            Err(e) => v.push(Violation { key: "(document)".into(), message: format!("cannot be checked: {e}") }),
+        }
         v
     }
 
