@@ -104,13 +104,21 @@ pub mod flags {
     pub const TORQUE_DISAGREE: u32 = 1 << 11;
     /// The fusion is correcting a drift or miscount of the incremental channel.
     pub const TORQUE_CORRECTING: u32 = 1 << 12;
-    /// Any fault bit.
     /// Estimator output of a generation on trial that has not received the active one's
     /// state yet (never valid).
     pub const AWAITING_SNAPSHOT: u32 = 1 << 13;
     /// Command computed from a freshly adopted estimator generation (switch cycle).
     pub const SWITCHED: u32 = 1 << 14;
-    pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE;
+    /// A sensor value changed faster than physically plausible since the last accepted sample
+    /// (`sensor.max_motor_speed_rad_per_s`, `sensor.max_torque_rate_nm_per_s`), or such a
+    /// fault has latched (sensor-reader).
+    pub const FAULT_RATE: u32 = 1 << 15;
+    /// The Torque Encoder's channels disagreed (`TORQUE_DISAGREE`) for longer than
+    /// `estimator.disagree_cycles`: the joint torque cannot be trusted and the estimate is
+    /// invalid (latched until restart).
+    pub const TORQUE_UNTRUSTED: u32 = 1 << 16;
+    /// Any fault bit: a sample carrying one is never valid, whatever its `VALID` bit says.
+    pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE | FAULT_RATE | TORQUE_UNTRUSTED;
 }
 
 sample_type! {
@@ -208,7 +216,10 @@ sample_type! {
         pub diag: [f64; 4],
         /// Controller mode (see the controller crate).
         pub mode: u32,
-        pub _pad: u32,
+        /// Flags of the estimate this command was computed from, or of the estimate the
+        /// controller refused for a held or safe output (0 without one): diagnostics for the
+        /// trace (`est_flags`), never used for validity.
+        pub est_flags: u32,
     }
 }
 
@@ -243,6 +254,10 @@ sample_type! {
         pub cmd_flags: u32,
         /// Estimator generation the applied command was computed from.
         pub cmd_generation: u32,
+        /// `est_flags` of the applied command: the flags of the estimate behind it (with the
+        /// sensor-reader's fault bits of a refused sample).
+        pub est_flags: u32,
+        pub _pad: u32,
     }
 }
 

@@ -309,6 +309,15 @@ pub struct PlantConfig {
     /// The Torque Encoder's imperfections (paper 000 II.C–II.E).
     #[serde(default)]
     pub torque_encoder: TorqueEncoderConfig,
+    /// Test hook: from `encoder_jump_at_s` on, the motor encoder reads `encoder_jump_rad`
+    /// (rad, motor side, rounded to whole counts) more than the motor's true angle, as after a
+    /// lost or spurious burst of counts. 0 = off. (A Torque Encoder jump is
+    /// `torque_encoder.miscount_counts`: 1000 counts = 63 Nm.)
+    #[serde(default)]
+    pub encoder_jump_rad: f64,
+    /// When the motor-encoder jump happens (s after the start; simulated seconds in sim).
+    #[serde(default)]
+    pub encoder_jump_at_s: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -422,6 +431,8 @@ impl Default for PlantConfig {
             external_for_s: 0.0,
             external_shape: ExternalShape::Constant,
             torque_encoder: TorqueEncoderConfig::default(),
+            encoder_jump_rad: 0.0,
+            encoder_jump_at_s: 0.0,
         }
     }
 }
@@ -445,6 +456,38 @@ pub struct SensorConfig {
     /// ADC scale of the auxiliary channels (V per count): 16 bit over ±5 V.
     #[serde(default = "default_adc")]
     pub adc_volts_per_count: f64,
+    /// Plausibility of the motor encoder (rad/s, motor side): a sample whose angle differs from
+    /// the last accepted one by more than this × the time between samples is implausible
+    /// (`FAULT_RATE`, not valid). Default 2500 rad/s: 4× the highest reachable motor speed of
+    /// joint A, its 60 rpm no-load output speed × N = 100 = 628 rad/s (paper 000 Table II); joint
+    /// B's no-load speed is 12 V / Ke = 465 rad/s (paper 001 IV.C). 1.25 rad (199 counts of
+    /// 1000/rev) per 500 µs cycle.
+    #[serde(default = "default_max_motor_speed")]
+    pub max_motor_speed_rad_per_s: f64,
+    /// Plausibility of each Torque Encoder channel (Nm/s, link side), as for the motor encoder.
+    /// The fastest physical change of τ_t = K(θ_m/N − θ_L) (paper 000 eq. 3) is a rigid
+    /// collision at full speed: K·ω_m/N = 1.246e4 Nm/rad × 6.28 rad/s = 7.8e4 Nm/s (the
+    /// drive train's ringing would need > 100 Nm of amplitude at 800 rad/s to be faster).
+    /// Default 1e5 Nm/s = 50 Nm per 500 µs cycle, so a 63 Nm jump (1000 incremental counts) is
+    /// refused; a stiffer joint (`plant.stiffness_nm_per_rad`) needs a higher value.
+    #[serde(default = "default_max_torque_rate")]
+    pub max_torque_rate_nm_per_s: f64,
+    /// Consecutive implausible samples of one channel after which the rate fault latches: every
+    /// later sample is `FAULT_RATE` until the pipeline is restarted. Fewer are dropped singly
+    /// (a spike: the next plausible sample is valid again and is compared with the last
+    /// accepted one). Default 3 = 1.5 ms, the controller's `hold_cycles`.
+    #[serde(default = "default_rate_latch")]
+    pub rate_latch_samples: u32,
+}
+
+fn default_max_motor_speed() -> f64 {
+    2500.0
+}
+fn default_max_torque_rate() -> f64 {
+    1.0e5
+}
+fn default_rate_latch() -> u32 {
+    3
 }
 
 fn default_adc() -> f64 {
@@ -476,6 +519,9 @@ impl Default for SensorConfig {
             max_abs_tau_t_nm: default_max_tau_t(),
             max_abs_theta_m_rad: default_max_theta(),
             adc_volts_per_count: default_adc(),
+            max_motor_speed_rad_per_s: default_max_motor_speed(),
+            max_torque_rate_nm_per_s: default_max_torque_rate(),
+            rate_latch_samples: default_rate_latch(),
         }
     }
 }
@@ -547,6 +593,11 @@ pub struct EstimatorConfig {
     /// Channel disagreement that raises the flag (Nm): the absolute channel's accuracy.
     #[serde(default = "default_disagree")]
     pub disagreement_nm: f64,
+    /// Cycles `TORQUE_DISAGREE` may persist before the joint torque is untrusted: the estimate
+    /// is then invalid (`TORQUE_UNTRUSTED`, latched), so the controller's hold-then-safe path
+    /// runs. Default 20 = 10 ms at 2 kHz; at most 100 ms.
+    #[serde(default = "default_disagree_cycles")]
+    pub disagree_cycles: u32,
     /// Fault injection for testing the hot-swap's rollback (never set on a robot).
     #[serde(default)]
     pub inject_fault: InjectFault,
@@ -580,6 +631,9 @@ fn default_corr_rate() -> f64 {
 fn default_disagree() -> f64 {
     5.0
 }
+fn default_disagree_cycles() -> u32 {
+    20
+}
 
 impl Default for EstimatorConfig {
     fn default() -> Self {
@@ -590,6 +644,7 @@ impl Default for EstimatorConfig {
             offset_map: None,
             max_correction_nm_per_s: default_corr_rate(),
             disagreement_nm: default_disagree(),
+            disagree_cycles: default_disagree_cycles(),
             inject_fault: InjectFault::None,
             inject_after_cycles: 0,
         }
@@ -1045,6 +1100,20 @@ impl Default for JointBConfig {
     }
 }
 
+/// A check of the files a configuration names (the estimator's offset map, joint B's
+/// calibration and friction model), run by [`LaunchConfig::validate`] once the configuration
+/// itself is valid. Each violation names the key of the file; its message names the file, the
+/// line and the bound. Registered by the launcher ([`set_file_check`]): the loaders live in the
+/// stage crates, which depend on this one.
+pub type FileCheck = fn(&LaunchConfig) -> Vec<Violation>;
+
+static FILE_CHECK: std::sync::OnceLock<FileCheck> = std::sync::OnceLock::new();
+
+/// Registers the [`FileCheck`] (once per process; later calls are ignored).
+pub fn set_file_check(check: FileCheck) {
+    let _ = FILE_CHECK.set(check);
+}
+
 /// A range/consistency violation found by [`LaunchConfig::validate`], before line lookup.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Violation {
@@ -1365,6 +1434,8 @@ impl LaunchConfig {
             ("sensor.adc_volts_per_count", self.sensor.adc_volts_per_count),
             ("sensor.max_abs_tau_t_nm", self.sensor.max_abs_tau_t_nm),
             ("sensor.max_abs_theta_m_rad", self.sensor.max_abs_theta_m_rad),
+            ("sensor.max_motor_speed_rad_per_s", self.sensor.max_motor_speed_rad_per_s),
+            ("sensor.max_torque_rate_nm_per_s", self.sensor.max_torque_rate_nm_per_s),
             ("actuator.e_max_v", self.actuator.e_max_v),
             ("estimator.disagreement_nm", self.estimator.disagreement_nm),
             ("joint_b.r_ohm", self.joint_b.r_ohm),
@@ -1389,6 +1460,7 @@ impl LaunchConfig {
             ("joint_b.step_at_s", self.joint_b.step_at_s),
             ("plant.external_from_s", pl.external_from_s),
             ("plant.external_for_s", pl.external_for_s),
+            ("plant.encoder_jump_at_s", pl.encoder_jump_at_s),
         ];
         for (key, x) in finite_nonneg {
             if !(x.is_finite() && x >= 0.0) {
@@ -1399,6 +1471,7 @@ impl LaunchConfig {
             ("joint_b.step_deg", self.joint_b.step_deg),
             ("plant.external_torque_nm", pl.external_torque_nm),
             ("plant.initial_link_rad", pl.initial_link_rad),
+            ("plant.encoder_jump_rad", pl.encoder_jump_rad),
         ];
         for (key, x) in finite {
             if !x.is_finite() {
@@ -1418,10 +1491,17 @@ impl LaunchConfig {
         if !reference_ok {
             bad("controller.reference", format!("{:?}: every value must be finite", c.reference));
         }
-        // A held or stale command may drive the motor at most this long without a fresh input.
-        for (key, n) in
-            [("controller.hold_cycles", c.hold_cycles), ("actuator.max_stale_cycles", self.actuator.max_stale_cycles)]
-        {
+        if self.sensor.rate_latch_samples == 0 {
+            bad("sensor.rate_latch_samples", "must be at least 1".into());
+        }
+        // A held or stale command may drive the motor at most this long without a fresh input;
+        // an implausible sensor value or an untrusted torque may not be ridden out longer.
+        for (key, n) in [
+            ("controller.hold_cycles", c.hold_cycles),
+            ("actuator.max_stale_cycles", self.actuator.max_stale_cycles),
+            ("sensor.rate_latch_samples", self.sensor.rate_latch_samples),
+            ("estimator.disagree_cycles", self.estimator.disagree_cycles),
+        ] {
             if n as u64 * p.period_us > MAX_HOLD_US {
                 bad(
                     key,
@@ -1462,6 +1542,12 @@ impl LaunchConfig {
             match set.split_once('=') {
                 Some((k, _)) if swappable_key(k.trim()) => {}
                 _ => bad("swap.set", format!("`{set}`: expected `estimator.<key> = <value>`")),
+            }
+        }
+        // The files the configuration names (calibrations, models), if the program checks them.
+        if v.is_empty() {
+            if let Some(check) = FILE_CHECK.get() {
+                v.extend(check(self));
             }
         }
         v
@@ -1592,6 +1678,14 @@ mod tests {
             ("[joint]\nmgl_nm = nan\n", "joint.mgl_nm"),
             ("[joint_b]\nr_ohm = 0.0\n", "joint_b.r_ohm"),
             ("[controller.reference]\nkind = \"constant\"\nvalue_rad = inf\n", "controller.reference"),
+            ("[sensor]\nmax_motor_speed_rad_per_s = 0.0\n", "sensor.max_motor_speed_rad_per_s"),
+            ("[sensor]\nmax_torque_rate_nm_per_s = inf\n", "sensor.max_torque_rate_nm_per_s"),
+            ("[sensor]\nmax_torque_rate_nm_per_s = -1.0\n", "sensor.max_torque_rate_nm_per_s"),
+            ("[sensor]\nrate_latch_samples = 0\n", "sensor.rate_latch_samples"),
+            ("[sensor]\nrate_latch_samples = 201\n", "sensor.rate_latch_samples"),
+            ("[estimator]\ndisagree_cycles = 201\n", "estimator.disagree_cycles"),
+            ("[plant]\nencoder_jump_rad = nan\n", "plant.encoder_jump_rad"),
+            ("[plant]\nencoder_jump_at_s = -1.0\n", "plant.encoder_jump_at_s"),
         ] {
             let e = err(text);
             assert_eq!(e.key, key, "{text}: {e}");
