@@ -135,6 +135,7 @@ impl ServoStage {
                     e_v: self.e_max_v * duty / 100.0,
                     diag: [duty, e.diag[3], if settled { 1.0 } else { 0.0 }, if sweep.finished { 1.0 } else { 0.0 }],
                     tau_t_meas_nm: e.tau_t_nm,
+                    est_flags: e.header.flags,
                     ..Default::default()
                 };
                 cmd.header.flags = flags::VALID;
@@ -149,6 +150,7 @@ impl ServoStage {
                     ref_rad: ref_arm,
                     tau_t_meas_nm: e.tau_t_nm,
                     diag: [o.r_filtered_rad, o.e_u_v, ff, dob],
+                    est_flags: e.header.flags,
                     ..Default::default()
                 };
                 cmd.header.generation = e.header.generation;
@@ -157,7 +159,11 @@ impl ServoStage {
                 cmd.header.flags = flags::VALID | f;
                 self.fallback.accept(cmd)
             }
-            _ => self.fallback.fallback(ref_arm, c),
+            _ => {
+                let mut cmd = self.fallback.fallback(ref_arm, c);
+                cmd.est_flags = input.map_or(0, |e| e.header.flags);
+                cmd
+            }
         }
     }
 }

@@ -225,6 +225,7 @@ impl<C: JointController> ControllerStage<C> {
                     u_m_nm: u,
                     tau_f_hat_nm: e.tau_f_hat_nm,
                     tau_t_meas_nm: e.tau_t_nm,
+                    est_flags: e.header.flags,
                     ..Default::default()
                 };
                 cmd.header.generation = e.header.generation;
@@ -237,7 +238,9 @@ impl<C: JointController> ControllerStage<C> {
                 if input.is_some_and(|e| e.header.flags & flags::ANY_FAULT != 0) {
                     c.faults += 1;
                 }
-                self.fallback.fallback(ref_rad, c)
+                let mut cmd = self.fallback.fallback(ref_rad, c);
+                cmd.est_flags = input.map_or(0, |e| e.header.flags);
+                cmd
             }
         }
     }

@@ -31,6 +31,13 @@
 //!    Correction continues meanwhile (the absolute channel is the only origin the sensor has),
 //!    so a persistent fault of either channel is slowly absorbed at the bounded rate;
 //!    [`TorqueEncoderFusion::correction_total_nm`] shows how much.
+//! 5. **Untrusted torque**: when `disagree` has persisted for more than
+//!    `untrusted_after_cycles` (`estimator.disagree_cycles`), `untrusted` is raised and
+//!    **latched** (until restart): one of the two channels is wrong by more than the sensor's
+//!    accuracy, the fusion cannot tell which, and the slow correction would eventually hide
+//!    the fault by adopting either. The estimator then publishes invalid estimates
+//!    (`TORQUE_UNTRUSTED`), so no torque feedback, friction estimate or motor command is built
+//!    on that torque.
 //!
 //! The angle-dependent torque offset (II.E, Exp. 2) is common to both channels, so it cancels
 //! in the residual; it is removed from the output with a calibrated [`TorqueOffsetMap`].
@@ -48,6 +55,11 @@ pub const MAP_HEADER_PREFIX: &str = "# backdrive torque-offset map";
 pub const MAP_FORMAT_VERSION: &str = "v1";
 /// Optional column-name line of the map format.
 const MAP_COLUMNS: &str = "theta_l_rad,offset_nm";
+/// A loaded map's entries may reach at most this fraction of the Torque Encoder's range
+/// (`sensor.max_abs_tau_t_nm`): 10 % = 20 Nm of 200 Nm, ten times the ±2 Nm joint-angle offset
+/// the paper measured (paper 000 II.E, Exp. 2). A larger entry is a broken calibration, and
+/// subtracting it would saturate the motor through the torque loop.
+pub const MAX_MAP_OFFSET_FRACTION_OF_RANGE: f64 = 0.1;
 /// Torque inputs beyond this magnitude are treated as invalid, Nm.
 const INPUT_LIMIT_NM: f64 = 1e12;
 /// Largest `dt` honoured per update, s (a longer gap is treated as this).
@@ -72,6 +84,9 @@ pub struct FusionParams {
     pub disagreement_nm: f64,
     /// Consecutive cycles beyond `disagreement_nm` before `disagree` is raised.
     pub disagreement_cycles: u32,
+    /// Cycles `disagree` may persist before `untrusted` is raised and latched
+    /// (`estimator.disagree_cycles`).
+    pub untrusted_after_cycles: u32,
 }
 
 impl Default for FusionParams {
@@ -98,6 +113,10 @@ impl Default for FusionParams {
             // 0.5 s at 2 kHz: a fault, not a transient, while still flagged within ~1.2 s of a
             // 10 Nm step.
             disagreement_cycles: 1000,
+            // 10 ms at 2 kHz: the flag is already debounced by `disagreement_cycles`; a torque
+            // known to be wrong by more than the sensor's accuracy may drive the loop only as
+            // long as the controller would hold a lost input.
+            untrusted_after_cycles: 20,
         }
     }
 }
@@ -111,6 +130,9 @@ pub struct FusionStatus {
     pub correcting: bool,
     /// The channels have disagreed by more than `disagreement_nm` for too long.
     pub disagree: bool,
+    /// `disagree` has persisted for more than `untrusted_after_cycles`: the torque output
+    /// must not be used (latched).
+    pub untrusted: bool,
     /// This cycle's input was invalid; the last output is repeated, the state is unchanged.
     pub held: bool,
 }
@@ -144,6 +166,7 @@ pub struct TorqueEncoderFusion {
     max_rate_nm_per_s: f64,
     disagreement_nm: f64,
     disagreement_cycles: u32,
+    untrusted_after_cycles: u32,
     // State.
     cycles: u64,
     startup_sum_nm: f64,
@@ -173,6 +196,7 @@ impl TorqueEncoderFusion {
             max_rate_nm_per_s: nonneg(p.max_correction_nm_per_s),
             disagreement_nm,
             disagreement_cycles: p.disagreement_cycles,
+            untrusted_after_cycles: p.untrusted_after_cycles,
             cycles: 0,
             startup_sum_nm: 0.0,
             startup_n: 0,
@@ -238,6 +262,10 @@ impl TorqueEncoderFusion {
                 self.disagree_count = 0;
             }
             self.status.disagree = self.disagree_count > self.disagreement_cycles;
+            let persisted = u64::from(self.disagreement_cycles) + u64::from(self.untrusted_after_cycles);
+            if u64::from(self.disagree_count) > persisted {
+                self.status.untrusted = true;
+            }
         }
 
         let offset = match &self.map {
@@ -288,10 +316,13 @@ impl TorqueEncoderFusion {
 
     /// Fixed-size state for a hot-swap hand-over: `[zero_nm, filtered residual, correction
     /// total, cycles, start-up sum, start-up count, disagreement count, flags]`, flags =
-    /// ready·1 + correcting·2 + disagree·4. The map and parameters are not included.
+    /// ready·1 + correcting·2 + disagree·4 + untrusted·8. The map and parameters are not
+    /// included.
     pub fn snapshot(&self) -> [f64; 8] {
-        let flags =
-            u8::from(self.status.ready) | u8::from(self.status.correcting) << 1 | u8::from(self.status.disagree) << 2;
+        let flags = u8::from(self.status.ready)
+            | u8::from(self.status.correcting) << 1
+            | u8::from(self.status.disagree) << 2
+            | u8::from(self.status.untrusted) << 3;
         [
             self.zero_nm,
             self.residual_f_nm,
@@ -321,9 +352,14 @@ impl TorqueEncoderFusion {
         self.startup_sum_nm = finite_or(s[4], 0.0);
         self.startup_n = count(s[5]).min(f64::from(u32::MAX)) as u32;
         self.disagree_count = count(s[6]).min(f64::from(u32::MAX)) as u32;
-        let flags = count(s[7]).min(7.0) as u8;
-        self.status =
-            FusionStatus { ready: flags & 1 != 0, correcting: flags & 2 != 0, disagree: flags & 4 != 0, held: false };
+        let flags = count(s[7]).min(15.0) as u8;
+        self.status = FusionStatus {
+            ready: flags & 1 != 0,
+            correcting: flags & 2 != 0,
+            disagree: flags & 4 != 0,
+            untrusted: flags & 8 != 0,
+            held: false,
+        };
         if !self.status.ready && self.startup_n > 0 {
             self.zero_nm = self.startup_sum_nm / f64::from(self.startup_n);
         }
@@ -396,12 +432,18 @@ impl TorqueOffsetMap {
 
     /// Parses the text format; refuses a map made for another joint than `expected_joint`.
     pub fn parse(text: &str, expected_joint: &str) -> Result<Self, String> {
+        Self::parse_bounded(text, expected_joint, f64::INFINITY)
+    }
+
+    /// As [`parse`](Self::parse), and refuses an entry with |offset_nm| > `max_abs_offset_nm`,
+    /// naming its line, its value and the bound (no other file content is echoed).
+    pub fn parse_bounded(text: &str, expected_joint: &str, max_abs_offset_nm: f64) -> Result<Self, String> {
         let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
         let (_, header) = lines.next().ok_or("torque-offset map: empty text")?;
         let header = header.trim();
-        let rest = header.strip_prefix(MAP_HEADER_PREFIX).ok_or_else(|| {
-            format!("torque-offset map: first line must start with '{MAP_HEADER_PREFIX}', got {header:?}")
-        })?;
+        let rest = header
+            .strip_prefix(MAP_HEADER_PREFIX)
+            .ok_or_else(|| format!("torque-offset map: first line must start with '{MAP_HEADER_PREFIX}'"))?;
         let mut tokens = rest.split_whitespace();
         match tokens.next() {
             Some(MAP_FORMAT_VERSION) => {}
@@ -447,11 +489,15 @@ impl TorqueOffsetMap {
                 .split_once(',')
                 .and_then(|(a, b)| Some((a.trim().parse::<f64>().ok()?, b.trim().parse::<f64>().ok()?)));
             let Some(pt) = parsed else {
-                return Err(format!(
-                    "torque-offset map: line {}: expected '<theta_l_rad>,<offset_nm>', got {line:?}",
-                    i + 1
-                ));
+                return Err(format!("torque-offset map: line {}: expected '<theta_l_rad>,<offset_nm>'", i + 1));
             };
+            if pt.1.is_finite() && pt.1.abs() > max_abs_offset_nm {
+                return Err(format!(
+                    "torque-offset map: line {}: offset_nm {} is beyond the plausibility bound ±{max_abs_offset_nm} Nm",
+                    i + 1,
+                    pt.1
+                ));
+            }
             if points.len() == n_points {
                 return Err(format!("torque-offset map: more data lines than points={n_points} (line {})", i + 1));
             }
@@ -463,10 +509,17 @@ impl TorqueOffsetMap {
         Self::from_points(joint, points)
     }
 
-    /// Reads and parses a map file (see [`parse`](Self::parse)).
-    pub fn load_file(path: &std::path::Path, expected_joint: &str) -> Result<Self, String> {
+    /// Reads and parses a map file (see [`parse_bounded`](Self::parse_bounded)); errors start
+    /// with the file's path.
+    pub fn load_file(path: &std::path::Path, expected_joint: &str, max_abs_offset_nm: f64) -> Result<Self, String> {
         let text = std::fs::read_to_string(path).map_err(|e| format!("torque-offset map {}: {e}", path.display()))?;
-        Self::parse(&text, expected_joint).map_err(|e| format!("{}: {e}", path.display()))
+        Self::parse_bounded(&text, expected_joint, max_abs_offset_nm).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// The plausibility bound of a loaded map's entries for a Torque Encoder of range
+    /// `max_abs_tau_t_nm` (Nm): [`MAX_MAP_OFFSET_FRACTION_OF_RANGE`] of it.
+    pub fn plausible_bound_nm(max_abs_tau_t_nm: f64) -> f64 {
+        MAX_MAP_OFFSET_FRACTION_OF_RANGE * max_abs_tau_t_nm
     }
 
     /// The text format; parses back to an identical map.
@@ -733,6 +786,45 @@ mod tests {
         assert!(flagged_cycles > 4000, "flag held only {flagged_cycles} cycles");
     }
 
+    /// A 10 Nm bias of the absolute channel, twice the Torque Encoder's accuracy (2.5 % of its
+    /// 200 Nm range, paper 000 conclusion 2): once `disagree` has persisted for
+    /// `untrusted_after_cycles`, the torque is untrusted, and it stays so after the slow
+    /// correction has absorbed the bias and `disagree` has cleared.
+    #[test]
+    fn a_persistent_disagreement_untrusts_the_torque_and_latches() {
+        let fp = FusionParams { untrusted_after_cycles: 20, ..Default::default() };
+        let mut rig = Rig::new(TorqueEncoderParams { seed: 9, ..Default::default() }, fp, None);
+        for _ in 0..4000 {
+            let st = rig.step(0.0, 0.0).1;
+            assert!(!st.disagree && !st.untrusted);
+        }
+        rig.te.inject_absolute_bias_nm(10.0);
+        let (mut disagree_at, mut untrusted_at, mut cleared_at) = (None, None, None);
+        for k in 0..60_000usize {
+            let st = rig.step(0.0, 0.0).1;
+            if st.disagree {
+                disagree_at.get_or_insert(k);
+            }
+            if st.untrusted {
+                untrusted_at.get_or_insert(k);
+            } else {
+                assert!(untrusted_at.is_none(), "cycle {k}: untrusted must latch");
+            }
+            if disagree_at.is_some() && !st.disagree {
+                cleared_at.get_or_insert(k);
+            }
+        }
+        let d = disagree_at.expect("never disagreed");
+        let u = untrusted_at.expect("never untrusted");
+        assert_eq!(u, d + 20, "untrusted 20 cycles (10 ms) after TORQUE_DISAGREE was raised");
+        assert!(cleared_at.is_some(), "the correction absorbs the bias, the disagreement clears");
+        assert!(rig.fusion.status().untrusted);
+        // The latch survives a hot-swap hand-over.
+        let mut other = TorqueEncoderFusion::new(fp, None);
+        other.restore(&rig.fusion.snapshot());
+        assert!(other.status().untrusted);
+    }
+
     #[test]
     fn no_disagreement_or_correction_during_a_slow_hysteresis_triangle() {
         for seed in 0..4u64 {
@@ -756,7 +848,7 @@ mod tests {
                         4.0 * ph - 4.0
                     };
                 let (out, st) = rig.step(tau, 0.0);
-                assert!(!st.disagree, "seed {seed} cycle {k}");
+                assert!(!st.disagree && !st.untrusted, "seed {seed} cycle {k}");
                 assert!(!st.correcting, "seed {seed} cycle {k}: r_f {}", rig.fusion.filtered_residual_nm());
                 max_r = max_r.max(rig.fusion.filtered_residual_nm().abs());
                 max_err = max_err.max((out - tau - rig.te.angle_offset_nm(0.0)).abs());
@@ -857,6 +949,33 @@ mod tests {
         assert_eq!(one.points(), &[(0.5, 1.25)]);
     }
 
+    /// A map entry of 1e6 Nm (5000× the sensor's range) is refused with the line, the value
+    /// and the bound 10 % × 200 Nm = 20 Nm; no other content of the file is echoed. 2 Nm (the
+    /// paper's offset, II.E) is accepted.
+    #[test]
+    fn a_loaded_map_refuses_implausible_offsets_naming_line_and_bound() {
+        let bound = TorqueOffsetMap::plausible_bound_nm(200.0);
+        assert!((bound - 20.0).abs() < 1e-12, "{bound}");
+        let text = "# backdrive torque-offset map v1 joint=joint-a points=3\ntheta_l_rad,offset_nm\n\
+                    -1.0,2.0\n0.0,1000000\n1.0,-2.0\n";
+        let e = TorqueOffsetMap::parse_bounded(text, "joint-a", bound).unwrap_err();
+        assert!(e.contains("line 4"), "{e}");
+        assert!(e.contains("1000000") && e.contains("±20 Nm"), "{e}");
+        assert!(!e.contains("0.0,"), "echoes the line: {e}");
+        let neg = text.replace("0.0,1000000", "0.0,-20.5");
+        assert!(TorqueOffsetMap::parse_bounded(&neg, "joint-a", bound).unwrap_err().contains("-20.5"));
+        let ok = text.replace("0.0,1000000", "0.0,2.0");
+        assert_eq!(TorqueOffsetMap::parse_bounded(&ok, "joint-a", bound).unwrap().points().len(), 3);
+        // The file loader names the file.
+        let dir = std::env::temp_dir().join(format!("backdrive-map-bound-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("bad.map");
+        std::fs::write(&p, text).unwrap();
+        let e = TorqueOffsetMap::load_file(&p, "joint-a", bound).unwrap_err();
+        assert!(e.starts_with(&p.display().to_string()) && e.contains("line 4"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn map_offset_is_subtracted_from_the_output() {
         let map = TorqueOffsetMap::from_points("A", vec![(0.0, 1.0), (1.0, 2.0)]).unwrap();
@@ -933,6 +1052,7 @@ mod tests {
                 max_correction_nm_per_s: f64::INFINITY,
                 disagreement_nm: f64::NAN,
                 disagreement_cycles: u32::MAX,
+                untrusted_after_cycles: u32::MAX,
             },
             None,
         );

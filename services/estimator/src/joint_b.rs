@@ -577,22 +577,22 @@ fn parse_kv<const N: usize>(
     keys: [&str; N],
     expected_joint: &str,
 ) -> Result<[f64; N], String> {
-    let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty());
-    let header = lines.next().ok_or_else(|| format!("{what} file is empty"))?;
+    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty());
+    let (_, header) = lines.next().ok_or_else(|| format!("{what} file is empty"))?;
     let joint = header
         .strip_prefix(header_prefix)
-        .ok_or_else(|| format!("{what} file: bad header '{header}', expected '{header_prefix}<id>'"))?
+        .ok_or_else(|| format!("{what} file: bad header, expected '{header_prefix}<id>'"))?
         .trim();
     check_joint_id(joint)?;
     if joint != expected_joint {
         return Err(format!("{what} file is for joint '{joint}', expected joint '{expected_joint}'"));
     }
     let mut vals: [Option<f64>; N] = [None; N];
-    for line in lines {
+    for (n, line) in lines {
         if line.starts_with('#') {
             continue;
         }
-        let (k, v) = line.split_once('=').ok_or_else(|| format!("{what} file: expected key=value, got '{line}'"))?;
+        let (k, v) = line.split_once('=').ok_or_else(|| format!("{what} file: line {n}: expected key=value"))?;
         let (k, v) = (k.trim(), v.trim());
         let i = keys.iter().position(|&kk| kk == k).ok_or_else(|| format!("{what} file: unknown key '{k}'"))?;
         if vals[i].is_some() {
@@ -712,10 +712,49 @@ impl TorqueSensorCalibration {
 
     /// Parses [`to_text`](Self::to_text) output; refuses a file for another joint (both ids in the
     /// message), unknown/duplicate/missing keys and non-finite values.
+    /// Slopes a loaded calibration may have (Nm/V): positive, as eq. (11)'s 6.53 Nm/V (the
+    /// sensor reports the load torque on the gear output as a positive voltage, so a flipped
+    /// sign would turn the disturbance observer's compensation into positive feedback), and
+    /// within a factor of 2 of it (the paper's sensor and amplifier; another gain needs a new
+    /// bound). The ±5 V ADC then spans ±16…65 Nm, around joint B's 10.5 Nm peak
+    /// (Kt·e_max/R·γ).
+    pub const PLAUSIBLE_SLOPE_NM_PER_V: (f64, f64) = (6.53 / 2.0, 6.53 * 2.0);
+    /// Largest |offset| of a loaded calibration (Nm): 10× eq. (11)'s 0.20 Nm, about the arm's
+    /// 2.08 Nm backdrive torque.
+    pub const MAX_ABS_OFFSET_NM: f64 = 2.0;
+
+    /// Refuses a slope of the wrong sign or outside [`Self::PLAUSIBLE_SLOPE_NM_PER_V`], or an
+    /// offset beyond [`Self::MAX_ABS_OFFSET_NM`]; names the value and the bound.
+    pub fn check_plausible(&self) -> Result<(), String> {
+        let (lo, hi) = Self::PLAUSIBLE_SLOPE_NM_PER_V;
+        let a = self.a_nm_per_v;
+        if a <= 0.0 {
+            return Err(format!(
+                "a_nm_per_v = {a}: the slope must be positive (paper 001 eq. 11: τ = 6.53·e + 0.20), the sign is flipped"
+            ));
+        }
+        if !(lo..=hi).contains(&a) {
+            return Err(format!("a_nm_per_v = {a} is implausible: expected {lo}..={hi} Nm/V (eq. 11: 6.53 Nm/V)"));
+        }
+        if self.b_nm.abs() > Self::MAX_ABS_OFFSET_NM {
+            return Err(format!(
+                "b_nm = {} is implausible: |b| must be at most {} Nm (eq. 11: 0.20 Nm)",
+                self.b_nm,
+                Self::MAX_ABS_OFFSET_NM
+            ));
+        }
+        Ok(())
+    }
+
+    /// Parses [`to_text`](Self::to_text) output; refuses a file for another joint (both ids in the
+    /// message), unknown/duplicate/missing keys, non-finite values and an implausible
+    /// calibration ([`check_plausible`](Self::check_plausible)).
     pub fn parse(text: &str, expected_joint: &str) -> Result<Self, String> {
         let [a, b] =
             parse_kv(text, "torque-sensor calibration", Self::HEADER_PREFIX, ["a_nm_per_v", "b_nm"], expected_joint)?;
-        Self::new(expected_joint, a, b)
+        let cal = Self::new(expected_joint, a, b)?;
+        cal.check_plausible().map_err(|e| format!("torque-sensor calibration file: {e}"))?;
+        Ok(cal)
     }
 }
 
@@ -851,10 +890,67 @@ impl FrictionModel {
     }
 
     /// Parses [`to_text`](Self::to_text) output; refuses another joint (both ids in the message).
+    /// Refuses a negative Coulomb part or a negative viscous + back-EMF part: eq. (4)'s
+    /// feed-forward opposes friction, which dissipates, so both are ≥ 0 (E_v even includes the
+    /// back-EMF constant Ke > 0); a negative one would push the motor along its motion.
+    pub fn check_plausible(&self) -> Result<(), String> {
+        if self.e_c_v < 0.0 {
+            return Err(format!("e_c_v = {} V must not be negative (Coulomb friction dissipates)", self.e_c_v));
+        }
+        if self.e_v_vs_per_rad < 0.0 {
+            return Err(format!(
+                "e_v_vs_per_rad = {} V·s/rad must not be negative (viscous friction and back-EMF)",
+                self.e_v_vs_per_rad
+            ));
+        }
+        Ok(())
+    }
+
+    /// Parses [`to_text`](Self::to_text) output (values finite and
+    /// [plausible](Self::check_plausible)).
     pub fn parse(text: &str, expected_joint: &str) -> Result<Self, String> {
         let [c, v] =
             parse_kv(text, "friction model", Self::HEADER_PREFIX, ["e_c_v", "e_v_vs_per_rad"], expected_joint)?;
-        Self::new(expected_joint, c, v)
+        let m = Self::new(expected_joint, c, v)?;
+        m.check_plausible().map_err(|e| format!("friction model file: {e}"))?;
+        Ok(m)
+    }
+}
+
+#[cfg(test)]
+mod plausibility_tests {
+    use super::*;
+
+    fn cal(a: f64, b: f64) -> String {
+        TorqueSensorCalibration { a_nm_per_v: a, b_nm: b, joint: "B".into() }.to_text()
+    }
+
+    /// Paper 001 eq. (11): τ = 6.53·e + 0.20. A flipped slope, a slope off by 10× and an
+    /// offset of 5 Nm are refused, each naming the key, the value and the bound.
+    #[test]
+    fn a_calibration_with_a_flipped_or_implausible_slope_is_refused() {
+        assert!(TorqueSensorCalibration::parse(&cal(6.53, 0.20), "B").is_ok());
+        assert!(TorqueSensorCalibration::parse(&cal(6.0, -0.3), "B").is_ok());
+        let e = TorqueSensorCalibration::parse(&cal(-6.53, 0.20), "B").unwrap_err();
+        assert!(e.contains("a_nm_per_v = -6.53") && e.contains("positive"), "{e}");
+        let e = TorqueSensorCalibration::parse(&cal(65.3, 0.20), "B").unwrap_err();
+        assert!(e.contains("65.3") && e.contains("3.265..=13.06"), "{e}");
+        let e = TorqueSensorCalibration::parse(&cal(0.653, 0.20), "B").unwrap_err();
+        assert!(e.contains("0.653"), "{e}");
+        let e = TorqueSensorCalibration::parse(&cal(6.53, 5.0), "B").unwrap_err();
+        assert!(e.contains("b_nm = 5") && e.contains("2 Nm"), "{e}");
+    }
+
+    #[test]
+    fn a_friction_model_with_a_negative_part_is_refused() {
+        let text = |c: f64, v: f64| FrictionModel { e_c_v: c, e_v_vs_per_rad: v, joint: "B".into() }.to_text();
+        assert!(FrictionModel::parse(&text(E_C_V, E_V_VS_PER_RAD), "B").is_ok());
+        let e = FrictionModel::parse(&text(-1.83, E_V_VS_PER_RAD), "B").unwrap_err();
+        assert!(e.contains("e_c_v = -1.83"), "{e}");
+        let e = FrictionModel::parse(&text(E_C_V, -0.03), "B").unwrap_err();
+        assert!(e.contains("e_v_vs_per_rad = -0.03"), "{e}");
+        let bad = text(E_C_V, E_V_VS_PER_RAD).replace("e_c_v=1.8295", "e_c_v=inf");
+        assert!(FrictionModel::parse(&bad, "B").is_err());
     }
 }
 

@@ -160,7 +160,11 @@ impl JointAEstimator {
         let j = &cfg.joint;
         let fusion = if e.fusion {
             let map = match &e.offset_map {
-                Some(path) => Some(TorqueOffsetMap::load_file(std::path::Path::new(path), &j.id)?),
+                Some(path) => Some(TorqueOffsetMap::load_file(
+                    std::path::Path::new(path),
+                    &j.id,
+                    TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm),
+                )?),
                 None => None,
             };
             let p = FusionParams {
@@ -168,6 +172,7 @@ impl JointAEstimator {
                 abs_resolution_nm: cfg.sensor.te_absolute_resolution_nm,
                 max_correction_nm_per_s: e.max_correction_nm_per_s,
                 disagreement_nm: e.disagreement_nm,
+                untrusted_after_cycles: e.disagree_cycles,
                 ..Default::default()
             };
             Some(TorqueEncoderFusion::new(p, map))
@@ -261,6 +266,10 @@ impl JointEstimator for JointAEstimator {
             }
             if st.disagree {
                 f |= flags::TORQUE_DISAGREE;
+            }
+            if st.untrusted {
+                // In ANY_FAULT: the estimate is invalid, the controller holds, then stops.
+                f |= flags::TORQUE_UNTRUSTED;
             }
             if st.correcting {
                 f |= flags::TORQUE_CORRECTING;
@@ -656,6 +665,41 @@ impl JointEstimator for JointBEstimator {
 }
 
 /// The estimator process, generation `ctx.generation` (shadow when started by a hot-swap).
+/// The files the configuration names that the estimator would load, checked before a launch
+/// (the launcher registers this with [`backdrive_rt::config::set_file_check`], so a bad file is a
+/// bad configuration: exit 2, with the key and its line). The offset map's entries are bounded
+/// by [`TorqueOffsetMap::plausible_bound_nm`] of `sensor.max_abs_tau_t_nm`; joint B's
+/// calibration and friction model must be plausible (see their `check_plausible`).
+pub fn check_files(cfg: &LaunchConfig) -> Vec<backdrive_rt::config::Violation> {
+    use backdrive_rt::config::{PlantModel, Violation};
+    let mut v = Vec::new();
+    let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
+    let read = |p: &str| std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"));
+    if cfg.plant.model == PlantModel::JointB {
+        let jb = &cfg.joint_b;
+        if let Some(p) = &jb.torque_calibration {
+            if let Err(e) = read(p).and_then(|t| {
+                joint_b::TorqueSensorCalibration::parse(&t, &cfg.joint.id).map_err(|e| format!("{p}: {e}"))
+            }) {
+                bad("joint_b.torque_calibration", e);
+            }
+        }
+        if let Some(p) = &jb.friction_model {
+            if let Err(e) =
+                read(p).and_then(|t| joint_b::FrictionModel::parse(&t, &cfg.joint.id).map_err(|e| format!("{p}: {e}")))
+            {
+                bad("joint_b.friction_model", e);
+            }
+        }
+    } else if let (true, Some(p)) = (cfg.estimator.fusion, &cfg.estimator.offset_map) {
+        let bound = TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm);
+        if let Err(e) = TorqueOffsetMap::load_file(std::path::Path::new(p), &cfg.joint.id, bound) {
+            bad("estimator.offset_map", format!("{e} (10 % of sensor.max_abs_tau_t_nm)"));
+        }
+    }
+    v
+}
+
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     fn stage<E: JointEstimator>(ctx: &backdrive_rt::child::RunContext, algo: E) -> EstimatorStage<E> {
         let e = &ctx.config.estimator;
@@ -755,6 +799,36 @@ mod tests {
         }
         assert_eq!(last.header.flags & flags::TORQUE_NOT_READY, 0);
         assert!((last.tau_t_nm - 3.0).abs() < 0.32, "{}", last.tau_t_nm);
+    }
+
+    /// Channels 20 Nm apart (4× the Torque Encoder's 5 Nm accuracy) after start-up: the
+    /// estimate carries TORQUE_DISAGREE while still valid, then TORQUE_UNTRUSTED and is invalid
+    /// from `estimator.disagree_cycles` cycles later on.
+    #[test]
+    fn a_persistent_disagreement_invalidates_the_estimate() {
+        let mut cfg = LaunchConfig::default();
+        cfg.estimator.disagree_cycles = 20;
+        let mut st = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1);
+        for k in 0..400 {
+            assert!(st.step(Some(&sample(k, 0.0, 3.0)), true).header.is_valid());
+        }
+        let (mut disagree_at, mut invalid_at) = (None, None);
+        for k in 400..10_000u64 {
+            let mut s = sample(k, 0.0, 3.0);
+            s.tau_t_abs_nm = 23.0;
+            let e = st.step(Some(&s), true);
+            if e.header.flags & flags::TORQUE_DISAGREE != 0 {
+                disagree_at.get_or_insert(k);
+            }
+            if !e.header.is_valid() {
+                assert_ne!(e.header.flags & flags::TORQUE_UNTRUSTED, 0, "cycle {k}");
+                invalid_at.get_or_insert(k);
+            } else {
+                assert!(invalid_at.is_none(), "cycle {k}: valid again after the torque was untrusted");
+            }
+        }
+        let (d, i) = (disagree_at.expect("never disagreed"), invalid_at.expect("never invalid"));
+        assert_eq!(i, d + 20, "disagree at {d}, invalid at {i}");
     }
 
     /// Sensor samples of a joint moving under friction: the observer and fusion have state.

@@ -226,6 +226,8 @@ fn main() {
     }
     let code = match cli.cmd {
         Cmd::Launch { config, duration, out, sim } => {
+            // The offset map, calibration and friction model are part of the configuration.
+            backdrive_rt::config::set_file_check(estimator::check_files);
             launcher::launch::launch(launcher::launch::LaunchArgs { config, duration_s: duration, out, sim })
         }
         Cmd::Scenario { name, config, out, ideal, realtime } => {

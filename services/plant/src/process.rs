@@ -41,6 +41,10 @@ pub struct LoopbackPlant {
     /// The Torque Encoder (both channels with their imperfections).
     pub torque_encoder: TorqueEncoder,
     miscount: Option<(f64, i64)>,
+    /// Test hook `plant.encoder_jump_rad` at `plant.encoder_jump_at_s`: (time, counts).
+    encoder_jump: Option<(f64, i64)>,
+    /// Counts added to the motor encoder from the jump on.
+    encoder_offset_counts: i64,
     period_s: f64,
     substeps: u32,
     /// Simulated clock: substeps of each period before the new command takes effect
@@ -96,6 +100,9 @@ impl LoopbackPlant {
             ..Default::default()
         });
         let miscount = (te.miscount_counts != 0).then_some((te.miscount_at_s, te.miscount_counts));
+        let counts_per_rad = cfg.sensor.encoder_counts_per_rev as f64 / std::f64::consts::TAU;
+        let jump_counts = (p.encoder_jump_rad * counts_per_rad).round() as i64;
+        let encoder_jump = (jump_counts != 0).then_some((p.encoder_jump_at_s, jump_counts));
         let ext_until_s = if p.external_for_s > 0.0 { p.external_from_s + p.external_for_s } else { f64::INFINITY };
         let joint_b = (p.model == PlantModel::JointB).then(|| {
             let jb = JointB::new(JointBParams {
@@ -125,6 +132,8 @@ impl LoopbackPlant {
             profile: p.external_profile.clone(),
             torque_encoder,
             miscount,
+            encoder_jump,
+            encoder_offset_counts: 0,
             period_s,
             substeps,
             delay_substeps: delay_substeps.min(substeps),
@@ -165,12 +174,18 @@ impl LoopbackPlant {
                 self.miscount = None;
             }
         }
+        if let Some((at, counts)) = self.encoder_jump {
+            if t_s >= at {
+                self.encoder_offset_counts = counts;
+                self.encoder_jump = None;
+            }
+        }
         if let Some((jb, sensor)) = &mut self.joint_b {
             let adc = sensor.sample(jb.tau_sensor_nm(), t_s, self.period_s);
             return SensorRegisters {
                 header: CycleHeader { cycle: k, release_ns, flags: flags::VALID, ..Default::default() },
                 sampled_ns: release_ns,
-                motor_encoder_counts: jb.encoder_counts(),
+                motor_encoder_counts: jb.encoder_counts().saturating_add(self.encoder_offset_counts),
                 aux_counts: [adc, 0, 0, 0],
                 ..Default::default()
             };
@@ -180,7 +195,7 @@ impl LoopbackPlant {
         SensorRegisters {
             header: CycleHeader { cycle: k, release_ns, flags: flags::VALID, ..Default::default() },
             sampled_ns: release_ns,
-            motor_encoder_counts: r.motor_encoder_counts,
+            motor_encoder_counts: r.motor_encoder_counts.saturating_add(self.encoder_offset_counts),
             te_incremental_counts: inc,
             te_absolute_counts: abs,
             ..Default::default()
@@ -214,6 +229,8 @@ impl LoopbackPlant {
                 cmd_cycle: cmd.header.cycle,
                 cmd_flags: cmd.header.flags,
                 cmd_generation: cmd.header.generation,
+                est_flags: cmd.est_flags,
+                _pad: 0,
             };
         }
         let s = self.joint.state();
@@ -238,6 +255,8 @@ impl LoopbackPlant {
             cmd_cycle: cmd.header.cycle,
             cmd_flags: cmd.header.flags,
             cmd_generation: cmd.header.generation,
+            est_flags: cmd.est_flags,
+            _pad: 0,
         }
     }
 

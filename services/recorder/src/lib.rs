@@ -9,15 +9,19 @@ use backdrive_rt::stage::SUPERVISION_TIMEOUT;
 use backdrive_types::{topic, PlantTruth};
 use std::io::Write;
 
-/// Column header of `trace.csv`.
+/// Column header of `trace.csv`. `flags` are the plant's bits of the cycle (`MISSED`,
+/// `WATCHDOG`) with the applied command's, `cmd_flags` the applied command's own, `est_flags`
+/// those of the estimate behind the applied command: `TORQUE_DISAGREE`, `TORQUE_UNTRUSTED` and
+/// the sensor-reader's `FAULT_RATE` / `FAULT_RANGE` / `FAULT_NAN` of a refused sample (the
+/// controller keeps them on its held and safe outputs), see `backdrive_types::flags`.
 pub const HEADER: &str =
-    "t_s,ref_rad,theta_m_rad,theta_l_rad,omega_m_rad_s,tau_m_nm,tau_t_nm,tau_f_hat_nm,tau_ext_nm,tau_g_nm,tau_f_nm,tau_t_meas_nm,omega_l_rad_s,e_v,cmd_diag0,cmd_diag1,cmd_diag2,cmd_diag3,cycle,cmd_cycle,flags,cmd_flags,cmd_generation";
+    "t_s,ref_rad,theta_m_rad,theta_l_rad,omega_m_rad_s,tau_m_nm,tau_t_nm,tau_f_hat_nm,tau_ext_nm,tau_g_nm,tau_f_nm,tau_t_meas_nm,omega_l_rad_s,e_v,cmd_diag0,cmd_diag1,cmd_diag2,cmd_diag3,cycle,cmd_cycle,flags,cmd_flags,cmd_generation,est_flags";
 
 /// One CSV row (shortest round-trip float formatting: deterministic).
 pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
     writeln!(
         out,
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
         t.t_s,
         t.ref_rad,
         t.theta_m_rad,
@@ -40,7 +44,8 @@ pub fn row(t: &PlantTruth, out: &mut impl Write) -> std::io::Result<()> {
         t.cmd_cycle,
         t.header.flags,
         t.cmd_flags,
-        t.cmd_generation
+        t.cmd_generation,
+        t.est_flags
     )
 }
 

@@ -1,0 +1,100 @@
+//! Implausible but finite sensor input never reaches the motor (issue 16, class 8), through the
+//! real five-process pipeline on the simulated clock: a motor-encoder jump and a Torque Encoder
+//! jump injected at the plant, and a calibration file with an implausible entry at launch.
+
+use backdrive_e2e::*;
+
+/// `backdrive_types::flags`, as the trace writes them.
+const SAFE_OUTPUT: u32 = 1 << 4;
+const FALLBACK: u32 = 1 << 8;
+const FAULT_RATE: u32 = 1 << 15;
+const P_S: f64 = 5e-4;
+
+/// Runs the shipped configuration on the simulated clock for `duration` with `plant` lines
+/// added to `[plant]`; returns (header, rows).
+fn sim_run(name: &str, plant: &str, duration: &str) -> (Vec<String>, Vec<Vec<f64>>) {
+    let dir = tmpdir(name);
+    let cfg = config(&dir, &[("substeps = 20\n", &format!("substeps = 20\n{plant}\n"))], "");
+    let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", duration]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let t = trace(&run.expect("run folder"));
+    let _ = std::fs::remove_dir_all(&dir);
+    t
+}
+
+/// Checks the rows of a jump at cycle `kj`: no rate fault before; from the jump on every
+/// applied command carries FAULT_RATE in `est_flags`; for the controller's 3 hold cycles the
+/// applied torque is the last good command's (not computed from the bogus sample), from then
+/// on it is exactly 0 (a safe output), to the end of the run (the fault latches).
+fn assert_never_driven_by_the_jump(h: &[String], rows: &[Vec<f64>], kj: u64) {
+    let (cc, tau, ef, cf) = (col(h, "cmd_cycle"), col(h, "tau_m_nm"), col(h, "est_flags"), col(h, "cmd_flags"));
+    let hold = 3; // controller.hold_cycles of the shipped launch.toml
+    let before = rows.iter().rfind(|r| (r[cc] as u64) == kj - 1).expect("the command before the jump")[tau];
+    assert!(before.abs() < 1.0, "the loop was not saturated before the jump: {before}");
+    let mut after = 0;
+    for r in rows {
+        let (k, f, cmd_f) = (r[cc] as u64, r[ef] as u32, r[cf] as u32);
+        if k < kj {
+            assert_eq!(f & FAULT_RATE, 0, "cycle {k}: a rate fault before the jump");
+            continue;
+        }
+        after += 1;
+        assert_ne!(f & FAULT_RATE, 0, "cycle {k}: est_flags {f:#x} without FAULT_RATE");
+        if k < kj + hold {
+            assert_ne!(cmd_f & FALLBACK, 0, "cycle {k}: held");
+            assert_eq!(r[tau], before, "cycle {k}: the held command, not one from the bogus sample");
+        } else {
+            assert_ne!(cmd_f & SAFE_OUTPUT, 0, "cycle {k}: cmd_flags {cmd_f:#x}");
+            assert_eq!(r[tau], 0.0, "cycle {k}: the motor is driven after the jump");
+        }
+    }
+    assert!(after > 100, "only {after} rows after the jump");
+}
+
+/// A 10 rad jump of the motor encoder in one 500 µs cycle is 2e4 rad/s, 32× joint A's no-load
+/// motor speed (60 rpm × N = 100 = 628 rad/s, paper 000 Table II). Read as a position error
+/// it would command K_p·10 rad = 1.2 Nm, the motor's full torque.
+#[test]
+fn a_motor_encoder_jump_never_drives_the_motor() {
+    let at_s = 0.2;
+    let (h, rows) = sim_run("plaus-enc", &format!("encoder_jump_rad = 10.0\nencoder_jump_at_s = {at_s}"), "0.35");
+    assert_never_driven_by_the_jump(&h, &rows, (at_s / P_S).round() as u64);
+}
+
+/// A miscount of 1000 incremental counts is a 63 Nm Torque Encoder jump within the 200 Nm range
+/// (1.26e5 Nm/s, above a rigid collision's K·ω_m/N = 7.8e4 Nm/s).
+#[test]
+fn a_torque_encoder_jump_never_drives_the_motor() {
+    let at_s = 0.2;
+    let (h, rows) = sim_run(
+        "plaus-te",
+        &format!("[plant.torque_encoder]\nmiscount_counts = 1000\nmiscount_at_s = {at_s}"),
+        "0.35",
+    );
+    assert_never_driven_by_the_jump(&h, &rows, (at_s / P_S).round() as u64);
+}
+
+/// An offset map with a 1e6 Nm entry is a bad configuration: exit 2 before anything starts,
+/// naming the key, the map's file and line and the bound (10 % of the 200 Nm range), without
+/// echoing the file's other content.
+#[test]
+fn an_implausible_offset_map_is_refused_at_launch() {
+    let dir = tmpdir("plaus-map");
+    let map = dir.join("bad.map");
+    std::fs::write(
+        &map,
+        "# backdrive torque-offset map v1 joint=joint-a points=3\ntheta_l_rad,offset_nm\n-1.0,0.5\n0.25,1e6\n1.0,-0.5\n",
+    )
+    .unwrap();
+    let line = format!("offset_map = \"{}\"", map.display());
+    let cfg = config(&dir, &[("# offset_map = \"calibration/torque-offset.map\"", &line)], "");
+    let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", "0.1"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(run.is_none(), "nothing may start: {t}");
+    assert!(t.contains("key `estimator.offset_map`"), "{t}");
+    assert!(t.contains(&format!("{}: torque-offset map: line 4", map.display())), "{t}");
+    assert!(t.contains("1000000") && t.contains("±20 Nm"), "{t}");
+    assert!(!t.contains("0.25,"), "the file's content is echoed: {t}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
