@@ -68,7 +68,7 @@ fn a_torque_encoder_jump_never_drives_the_motor() {
     let at_s = 0.2;
     let (h, rows) = sim_run(
         "plaus-te",
-        &format!("[plant.torque_encoder]\nmiscount_counts = 1000\nmiscount_at_s = {at_s}"),
+        &format!("torque_encoder.miscount_counts = 1000\ntorque_encoder.miscount_at_s = {at_s}"),
         "0.35",
     );
     assert_never_driven_by_the_jump(&h, &rows, (at_s / P_S).round() as u64);
