@@ -7,7 +7,9 @@ use backdrive_e2e::*;
 /// `backdrive_types::flags`, as the trace writes them.
 const SAFE_OUTPUT: u32 = 1 << 4;
 const FALLBACK: u32 = 1 << 8;
+const TORQUE_DISAGREE: u32 = 1 << 11;
 const FAULT_RATE: u32 = 1 << 15;
+const TORQUE_UNTRUSTED: u32 = 1 << 16;
 const P_S: f64 = 5e-4;
 
 /// Runs the shipped configuration on the simulated clock for `duration` with `plant` lines
@@ -72,6 +74,28 @@ fn a_torque_encoder_jump_never_drives_the_motor() {
         "0.35",
     );
     assert_never_driven_by_the_jump(&h, &rows, (at_s / P_S).round() as u64);
+}
+
+/// The incremental channel drifting at 20 Nm/s, 40× the fusion's 0.5 Nm/s correction bound:
+/// the channels' residual passes the 5 Nm accuracy and TORQUE_DISAGREE shows in the trace;
+/// 20 cycles (`estimator.disagree_cycles`) later the estimate is TORQUE_UNTRUSTED, and after
+/// the controller's 3 hold cycles the motor gets exactly 0 to the end (latched).
+#[test]
+fn a_persistent_torque_disagreement_stops_the_motor() {
+    let (h, rows) = sim_run("plaus-dis", "torque_encoder.inc_drift_nm_per_s = 20.0", "1.5");
+    let (cc, tau, ef) = (col(&h, "cmd_cycle"), col(&h, "tau_m_nm"), col(&h, "est_flags"));
+    let first = |bit: u32| rows.iter().find(|r| r[ef] as u32 & bit != 0).map(|r| r[cc] as u64);
+    let d = first(TORQUE_DISAGREE).expect("TORQUE_DISAGREE never in the trace");
+    let u = first(TORQUE_UNTRUSTED).expect("TORQUE_UNTRUSTED never in the trace");
+    assert_eq!(u, d + 20, "disagree at cycle {d}, untrusted at {u}");
+    assert!(rows.iter().all(|r| r[ef] as u32 & FAULT_RATE == 0), "a 20 Nm/s drift is not a rate fault");
+    let mut stopped = 0;
+    for r in rows.iter().filter(|r| r[cc] as u64 >= u + 3) {
+        assert_eq!(r[tau], 0.0, "cycle {}: driven on an untrusted torque", r[cc]);
+        assert_ne!(r[ef] as u32 & TORQUE_UNTRUSTED, 0, "cycle {}: latched", r[cc]);
+        stopped += 1;
+    }
+    assert!(stopped > 100, "only {stopped} rows after the stop (disagree at {d})");
 }
 
 /// An offset map with a 1e6 Nm entry is a bad configuration: exit 2 before anything starts,
