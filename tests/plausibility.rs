@@ -122,3 +122,22 @@ fn an_implausible_offset_map_is_refused_at_launch() {
     assert!(!t.contains("0.25,"), "the file's content is echoed: {t}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Joint B's torque-sensor calibration with a flipped slope (paper 001 eq. 11: τ = 6.53·e +
+/// 0.20) would turn the disturbance observer's compensation into positive feedback: a bad
+/// configuration, exit 2, naming the key and the value.
+#[test]
+fn a_flipped_torque_sensor_calibration_is_refused_at_launch() {
+    let dir = tmpdir("plaus-cal");
+    let cal = dir.join("flipped.cal");
+    std::fs::write(&cal, "# backdrive torque-sensor calibration v1 joint=joint-a\na_nm_per_v=-6.53\nb_nm=0.2\n").unwrap();
+    let extra = format!("\n[joint_b]\ntorque_calibration = \"{}\"\n", cal.display());
+    let cfg = config(&dir, &[("substeps = 20\n", "substeps = 20\nmodel = \"joint-b\"\n")], &extra);
+    let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", "0.1"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(run.is_none(), "nothing may start: {t}");
+    assert!(t.contains("key `joint_b.torque_calibration`"), "{t}");
+    assert!(t.contains("a_nm_per_v = -6.53") && t.contains("positive"), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
