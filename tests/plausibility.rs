@@ -130,7 +130,8 @@ fn an_implausible_offset_map_is_refused_at_launch() {
 fn a_flipped_torque_sensor_calibration_is_refused_at_launch() {
     let dir = tmpdir("plaus-cal");
     let cal = dir.join("flipped.cal");
-    std::fs::write(&cal, "# backdrive torque-sensor calibration v1 joint=joint-a\na_nm_per_v=-6.53\nb_nm=0.2\n").unwrap();
+    std::fs::write(&cal, "# backdrive torque-sensor calibration v1 joint=joint-a\na_nm_per_v=-6.53\nb_nm=0.2\n")
+        .unwrap();
     let extra = format!("\n[joint_b]\ntorque_calibration = \"{}\"\n", cal.display());
     let cfg = config(&dir, &[("substeps = 20\n", "substeps = 20\nmodel = \"joint-b\"\n")], &extra);
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", "0.1"]);

@@ -97,13 +97,8 @@ impl SensorReader {
     /// A reader for `cfg` at the papers' period (500 µs); see [`SensorReader::with_period_s`].
     pub fn new(cfg: SensorConfig) -> Self {
         let rad_per_count = std::f64::consts::TAU / cfg.encoder_counts_per_rev as f64;
-        let mut r = SensorReader {
-            cfg,
-            rad_per_count,
-            max_dtheta_rad: 0.0,
-            max_dtau_nm: 0.0,
-            rate: [RateCheck::default(); 3],
-        };
+        let mut r =
+            SensorReader { cfg, rad_per_count, max_dtheta_rad: 0.0, max_dtau_nm: 0.0, rate: [RateCheck::default(); 3] };
         r.set_period(DEFAULT_PERIOD_S);
         r
     }
