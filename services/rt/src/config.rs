@@ -1496,17 +1496,17 @@ impl LaunchConfig {
         }
         // A held or stale command may drive the motor at most this long without a fresh input;
         // an implausible sensor value or an untrusted torque may not be ridden out longer.
-        for (key, n) in [
-            ("controller.hold_cycles", c.hold_cycles),
-            ("actuator.max_stale_cycles", self.actuator.max_stale_cycles),
-            ("sensor.rate_latch_samples", self.sensor.rate_latch_samples),
-            ("estimator.disagree_cycles", self.estimator.disagree_cycles),
+        for (key, n, what) in [
+            ("controller.hold_cycles", c.hold_cycles, "hold the last command"),
+            ("actuator.max_stale_cycles", self.actuator.max_stale_cycles, "hold the last command"),
+            ("sensor.rate_latch_samples", self.sensor.rate_latch_samples, "ride out implausible samples"),
+            ("estimator.disagree_cycles", self.estimator.disagree_cycles, "use a disagreeing joint torque"),
         ] {
             if n as u64 * p.period_us > MAX_HOLD_US {
                 bad(
                     key,
                     format!(
-                        "{n} cycles of {} µs hold the last command for {} ms without a fresh input: at most {} ms",
+                        "{n} cycles of {} µs {what} for {} ms without a fresh, valid input: at most {} ms",
                         p.period_us,
                         n as u64 * p.period_us / 1000,
                         MAX_HOLD_US / 1000
