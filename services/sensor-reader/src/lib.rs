@@ -202,6 +202,12 @@ impl Stage for SensorReader {
     }
 }
 
+/// The sensor-reader process.
+pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
+    let s = SensorReader::new(ctx.config.sensor.clone()).with_period_s(ctx.config.period_ns() as f64 * 1e-9);
+    backdrive_rt::stage::run(ctx, s)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -345,10 +351,4 @@ mod tests {
         assert_ne!(s.header.flags & flags::STALE_INPUT, 0);
         assert!(!r.read(None, false).header.is_valid());
     }
-}
-
-/// The sensor-reader process.
-pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
-    let s = SensorReader::new(ctx.config.sensor.clone()).with_period_s(ctx.config.period_ns() as f64 * 1e-9);
-    backdrive_rt::stage::run(ctx, s)
 }
