@@ -147,6 +147,32 @@ fn an_active_estimator_that_publishes_nan_is_restarted() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// After a successful swap the new estimator goes silent (its process lives on): before, the
+/// joint stayed limp for the rest of the run with no restart. Now the heartbeat shows the
+/// active generation unsound; it is killed and a fresh estimator restarted from the run's own
+/// configuration (without the swap's overrides), and the run is DEGRADED.
+#[test]
+fn a_swapped_in_estimator_that_goes_silent_is_restarted() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("silent-after-swap");
+    let cfg = config(
+        &dir,
+        &[],
+        "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 1500\"]\n",
+    );
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "3"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(4), "{t}");
+    let rep = report(&run.unwrap());
+    assert_eq!(rep["swaps"][0]["ok"], true, "{}", rep["swaps"]);
+    let r = &rep["restarts"][0];
+    assert_eq!(r["dead_generation"], 2, "{}", rep["restarts"]);
+    assert!(r["how"].as_str().unwrap().starts_with("unsound: no valid, finite estimate published in"), "{r}");
+    assert_eq!(r["ok"], true, "{r}");
+    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Invalid sensor data for most of the run (a range limit the Torque Encoder exceeds): every
 /// such cycle the motor went to its safe zero. The run used to read "OK"; now DEGRADED, exit 4,
 /// with the counts.

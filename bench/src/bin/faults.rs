@@ -212,11 +212,9 @@ fn main() {
                 }
             }
             let codes: Vec<String> = codes.iter().map(|(c, n)| format!("{c}×{n}")).collect();
-            let driven_s = match driven.iter().max() {
-                Some(m) => format!("{m} (median {})", {
-                    driven.sort_unstable();
-                    driven[driven.len() / 2]
-                }),
+            driven.sort_unstable();
+            let driven_s = match driven.last() {
+                Some(m) => format!("{m} (median {})", driven[driven.len() / 2]),
                 None => "n/a".into(),
             };
             println!(

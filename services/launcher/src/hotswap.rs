@@ -573,8 +573,13 @@ impl Swapper {
 
 /// Fills each swap's miss counts from the run's `trace.csv` (plant-observed `MISSED` flags).
 pub fn misses_from_trace(run_dir: &Path, swaps: &mut [SwapRecord]) {
-    let Ok(text) = std::fs::read_to_string(run_dir.join("trace.csv")) else { return };
-    let mut lines = text.lines();
+    use std::io::BufRead;
+    if swaps.is_empty() {
+        return;
+    }
+    // Streamed: a long run's trace is never held in memory whole.
+    let Ok(f) = std::fs::File::open(run_dir.join("trace.csv")) else { return };
+    let mut lines = std::io::BufReader::new(f).lines().map_while(Result::ok);
     let Some(header) = lines.next() else { return };
     let cols: Vec<&str> = header.split(',').collect();
     let (Some(ci), Some(fi)) = (cols.iter().position(|c| *c == "cycle"), cols.iter().position(|c| *c == "flags"))

@@ -296,6 +296,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     let limits = HangLimits::of(&cfg);
     let mut swapper: Option<Swapper> = None;
     let mut failure = None;
+    let mut t0_ns = 0u64;
     for id in START_ORDER {
         if let Err(e) = pipe.spawn(id, &exe, &run.dir, Duration::from_secs(30)) {
             failure = Some(e);
@@ -308,6 +309,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     } else {
         let period = cfg.period_ns();
         let t0 = backdrive_rt::clock::choose_epoch_ns(period, 50_000_000);
+        t0_ns = t0;
         pipe.start(t0);
         match Swapper::new(&cfg, &exe, &run.dir, t0) {
             Ok(s) => swapper = Some(s),
@@ -415,6 +417,9 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     rep["swaps"] = serde_json::to_value(&swaps).unwrap_or_default();
     rep["restarts"] = serde_json::to_value(&restarts).unwrap_or_default();
     rep["estimator_generations"] = report::estimator_generations(&run.dir);
+    // The run's epoch T0 (CLOCK_MONOTONIC ns; cycle k is released at T0 + k·P): a fault's
+    // instant maps to its cycle (bench faults).
+    rep["t0_ns"] = t0_ns.into();
     let report_written = backdrive_rt::fsio::write_atomic(
         &run.dir.join("report.json"),
         serde_json::to_string_pretty(&rep).unwrap_or_default().as_bytes(),

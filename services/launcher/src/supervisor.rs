@@ -357,6 +357,14 @@ impl Pipeline {
             .map(|i| (i, "stopped (SIGSTOP or a debugger)"))
             .or_else(|| live.iter().copied().find(|&i| matches!(state(i), Some(('R', _)))).map(|i| (i, "spinning")))
             .or_else(|| {
+                // It ran its last cycle but published nothing sound (a silent estimator): its
+                // downstream waits for it.
+                live.iter()
+                    .copied()
+                    .find(|&i| self.procs[i].heartbeat.as_ref().is_some_and(|h| h.read().0 > h.read().1))
+                    .map(|i| (i, "silent (its last cycle published nothing sound)"))
+            })
+            .or_else(|| {
                 live.iter()
                     .copied()
                     .min_by_key(|&i| self.procs[i].watch.as_ref().map_or(0, |w| w.advanced_ns()))
