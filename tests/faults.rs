@@ -121,7 +121,8 @@ fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
 
 /// The active estimator starts publishing NaN estimates from a valid input: before, the
 /// controller held the motor at its safe zero for the rest of the run, which ended "OK".
-/// Now the heartbeat shows it unsound, it is killed and restarted, and the run is DEGRADED.
+/// Now the heartbeat shows it unsound, it is killed and restarted (the restarted one has the
+/// same hook, so it happens again), and the run is DEGRADED.
 #[test]
 fn an_active_estimator_that_publishes_nan_is_restarted() {
     let dir = tmpdir("unsound");
@@ -133,7 +134,10 @@ fn an_active_estimator_that_publishes_nan_is_restarted() {
         )],
         "\n[supervision]\nhang_cycles = 100\n",
     );
-    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.5"]);
+    // Real time: a restart on the simulated clock can stall the lock-step (then the progress
+    // check ends the run; see the closing note of issue 16).
+    let _slot = real_time_slot();
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "1.5"]);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
     let rep = report(&run.unwrap());
