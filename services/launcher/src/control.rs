@@ -1,15 +1,37 @@
 //! The control channel of a running `backdrive launch`: a Unix socket in the run's IPC folder
 //! (`<pipeline.ipc_root>/<run-id>/control.sock`), one JSON request line and one JSON answer
 //! line per connection. `backdrive swap estimator` is its client.
+//!
+//! What it guarantees against other local users and misbehaving clients:
+//!
+//! - The socket is mode 0600 in a 0700 folder, and each connection's peer (`SO_PEERCRED`)
+//!   must have our effective uid; anyone else is answered `permission denied`.
+//! - Requests are read off the supervision loop, by an acceptor thread: at most
+//!   [`MAX_REQUEST_BYTES`] per request and [`REQUEST_TIMEOUT`] in total per request (a silent
+//!   or trickling client is cut off), at most [`MAX_PENDING`] requests being read, queued or
+//!   swapped at once (more are answered `busy`). [`ControlServer::poll`] never blocks.
 
 use crate::hotswap::SwapRequest;
 use serde::{Deserialize, Serialize};
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::os::fd::AsRawFd;
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 pub const SOCKET_NAME: &str = "control.sock";
+
+/// The largest request line accepted (bytes, without the newline).
+pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
+/// The whole request must arrive within this time of the connection's accept.
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(2);
+/// Requests being read, waiting for the swapper or being swapped, at most.
+pub const MAX_PENDING: usize = 4;
+/// An answer is written within this time or dropped (a client that does not read).
+const WRITE_TIMEOUT: Duration = Duration::from_millis(200);
 
 /// A request on the control socket.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -25,58 +47,211 @@ pub enum ControlRequest {
     },
 }
 
-/// The launcher's listening side (non-blocking; polled by the supervision loop).
+/// One of the [`MAX_PENDING`] places; given back on drop.
+struct Permit(Arc<AtomicUsize>);
+
+impl Permit {
+    fn take(count: &Arc<AtomicUsize>) -> Option<Permit> {
+        count
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| (n < MAX_PENDING).then_some(n + 1))
+            .ok()
+            .map(|_| Permit(count.clone()))
+    }
+}
+
+impl Drop for Permit {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// The connection a request's answer goes to; holds the request's place among the
+/// [`MAX_PENDING`] until it is dropped (answered).
+pub struct Reply {
+    stream: UnixStream,
+    _permit: Permit,
+}
+
+impl Write for Reply {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.stream.write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.stream.flush()
+    }
+}
+
+/// The launcher's listening side: an acceptor thread reads and checks the requests; the
+/// supervision loop collects the valid ones with [`poll`](Self::poll).
 pub struct ControlServer {
-    listener: UnixListener,
     path: PathBuf,
+    rx: Receiver<SwapRequest>,
+    stop: Arc<AtomicBool>,
+    acceptor: Option<std::thread::JoinHandle<()>>,
+}
+
+/// The uid of the process at the other end of a Unix socket (`SO_PEERCRED`).
+pub fn peer_uid(stream: &UnixStream) -> std::io::Result<u32> {
+    let mut cred = libc::ucred { pid: 0, uid: u32::MAX, gid: u32::MAX };
+    let mut len = std::mem::size_of::<libc::ucred>() as libc::socklen_t;
+    // SAFETY: `cred` and `len` are valid for writes of the sizes given; the fd is open.
+    let r = unsafe {
+        libc::getsockopt(
+            stream.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_PEERCRED,
+            (&mut cred as *mut libc::ucred).cast(),
+            &mut len,
+        )
+    };
+    if r != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    Ok(cred.uid)
+}
+
+fn euid() -> u32 {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
+}
+
+/// Writes `{"ok": false, "reason": …}` (best effort, bounded in time) and closes.
+fn refuse(mut stream: UnixStream, reason: &str) {
+    let _ = stream.set_write_timeout(Some(WRITE_TIMEOUT));
+    let _ = writeln!(stream, "{}", serde_json::json!({"ok": false, "reason": reason}));
+}
+
+/// Reads one request line: at most `max` bytes, all of it within `timeout` of the call.
+fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Result<String, String> {
+    let deadline = Instant::now() + timeout;
+    let mut buf = Vec::new();
+    let mut chunk = [0u8; 4096];
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(format!("no complete request line within {} ms", timeout.as_millis()));
+        }
+        stream.set_read_timeout(Some(left)).map_err(|e| format!("cannot read the request: {e}"))?;
+        let room = (max + 1 - buf.len()).min(chunk.len());
+        let n = match stream.read(&mut chunk[..room]) {
+            Ok(n) => n,
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(format!("cannot read the request: {e}")),
+        };
+        let got = &chunk[..n];
+        if let Some(end) = got.iter().position(|&b| b == b'\n') {
+            buf.extend_from_slice(&got[..end]);
+        } else {
+            buf.extend_from_slice(got);
+            if buf.len() <= max && n > 0 {
+                continue;
+            }
+        }
+        if buf.len() > max {
+            return Err(format!("request larger than {max} bytes: refused"));
+        }
+        return String::from_utf8(buf).map_err(|_| "bad request: not UTF-8".to_string());
+    }
+}
+
+/// Serves one accepted connection of ours (its own thread): reads, parses and hands a valid
+/// swap request to the supervision loop; answers anything else itself.
+fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>) {
+    let line = match read_request(&mut stream, MAX_REQUEST_BYTES, REQUEST_TIMEOUT) {
+        Ok(l) => l,
+        Err(reason) => return refuse(stream, &reason),
+    };
+    match serde_json::from_str::<ControlRequest>(line.trim()) {
+        Ok(ControlRequest::Swap { stage, bin, set }) if stage == "estimator" => {
+            let _ = stream.set_read_timeout(None);
+            let _ = stream.set_write_timeout(Some(WRITE_TIMEOUT));
+            let reply = Reply { stream, _permit: permit };
+            // A closed channel (the server is gone) drops the request and its connection.
+            let _ = tx.send(SwapRequest { bin, sets: set, reply: Some(reply), scheduled: false });
+        }
+        Ok(ControlRequest::Swap { stage, .. }) => {
+            refuse(stream, &format!("only the estimator can be hot-swapped, not `{stage}`"))
+        }
+        Err(e) => refuse(stream, &format!("bad request: {e}")),
+    }
+}
+
+/// Accepts until `stop`: checks the peer, takes a place, starts the connection's reader.
+fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<AtomicBool>) {
+    let pending = Arc::new(AtomicUsize::new(0));
+    let me = euid();
+    while !stop.load(Ordering::Acquire) {
+        let mut pfd = libc::pollfd { fd: listener.as_raw_fd(), events: libc::POLLIN, revents: 0 };
+        // SAFETY: one valid pollfd; a 50 ms timeout bounds the wait for `stop`.
+        unsafe { libc::poll(&mut pfd, 1, 50) };
+        loop {
+            let stream = match listener.accept() {
+                Ok((s, _)) => s,
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                Err(_) => {
+                    std::thread::sleep(Duration::from_millis(10)); // EMFILE and the like
+                    break;
+                }
+            };
+            if stream.set_nonblocking(false).is_err() {
+                continue;
+            }
+            match peer_uid(&stream) {
+                Ok(uid) if uid == me => {}
+                _ => {
+                    refuse(stream, "permission denied");
+                    continue;
+                }
+            }
+            let Some(permit) = Permit::take(&pending) else {
+                refuse(stream, &format!("busy: {MAX_PENDING} requests are already in flight; try again later"));
+                continue;
+            };
+            let tx = tx.clone();
+            let Ok(second) = stream.try_clone() else { continue };
+            let started = std::thread::Builder::new()
+                .name("control-request".into())
+                .spawn(move || serve(stream, permit, tx));
+            if started.is_err() {
+                refuse(second, "busy: cannot serve the request now; try again later");
+            }
+        }
+    }
 }
 
 impl ControlServer {
+    /// Binds `<ipc_dir>/control.sock` (mode 0600) and starts the acceptor thread.
     pub fn bind(ipc_dir: &Path) -> std::io::Result<ControlServer> {
+        use std::os::unix::fs::PermissionsExt;
         let path = ipc_dir.join(SOCKET_NAME);
         let _ = std::fs::remove_file(&path);
         let listener = UnixListener::bind(&path)?;
+        // Whatever the umask gave it: only we may connect (the folder is 0700 as well).
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
         listener.set_nonblocking(true)?;
-        Ok(ControlServer { listener, path })
+        let (tx, rx) = mpsc::channel();
+        let stop = Arc::new(AtomicBool::new(false));
+        let stop2 = stop.clone();
+        let acceptor = std::thread::Builder::new()
+            .name("control-socket".into())
+            .spawn(move || accept_loop(listener, tx, stop2))?;
+        Ok(ControlServer { path, rx, stop, acceptor: Some(acceptor) })
     }
 
-    /// Accepts pending connections; returns the swap requests (bad requests are answered
-    /// with an error right away).
+    /// The valid swap requests that arrived since the last call (bad ones were answered
+    /// already). Never blocks.
     pub fn poll(&self) -> Vec<SwapRequest> {
-        let mut out = Vec::new();
-        while let Ok((stream, _)) = self.listener.accept() {
-            let _ = stream.set_nonblocking(false);
-            let _ = stream.set_read_timeout(Some(Duration::from_secs(2)));
-            let mut line = String::new();
-            let mut reader = BufReader::new(match stream.try_clone() {
-                Ok(s) => s,
-                Err(_) => continue,
-            });
-            let _ = reader.read_line(&mut line);
-            let mut stream = stream;
-            match serde_json::from_str::<ControlRequest>(line.trim()) {
-                Ok(ControlRequest::Swap { stage, bin, set }) if stage == "estimator" => {
-                    out.push(SwapRequest { bin, sets: set, reply: Some(stream), scheduled: false });
-                }
-                Ok(ControlRequest::Swap { stage, .. }) => {
-                    let _ = writeln!(
-                        stream,
-                        "{}",
-                        serde_json::json!({"ok": false, "reason": format!("only the estimator can be hot-swapped, not `{stage}`")})
-                    );
-                }
-                Err(e) => {
-                    let _ =
-                        writeln!(stream, "{}", serde_json::json!({"ok": false, "reason": format!("bad request: {e}")}));
-                }
-            }
-        }
-        out
+        self.rx.try_iter().collect()
     }
 }
 
 impl Drop for ControlServer {
     fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.acceptor.take() {
+            let _ = t.join();
+        }
         let _ = std::fs::remove_file(&self.path);
     }
 }
@@ -97,6 +272,12 @@ pub fn find_sockets(ipc_root: &Path) -> Vec<PathBuf> {
 /// Sends one request and waits for the answer line.
 pub fn call(socket: &Path, req: &ControlRequest, timeout: Duration) -> Result<serde_json::Value, String> {
     let mut s = UnixStream::connect(socket).map_err(|e| format!("cannot connect to {}: {e}", socket.display()))?;
+    // Only a launcher of this user (or root's) gets the request.
+    match peer_uid(&s) {
+        Ok(uid) if uid == euid() || uid == 0 => {}
+        Ok(uid) => return Err(format!("{} is served by uid {uid}, not by this user: not sent", socket.display())),
+        Err(e) => return Err(format!("{}: cannot check who serves it: {e}", socket.display())),
+    }
     s.set_read_timeout(Some(timeout)).map_err(|e| e.to_string())?;
     writeln!(s, "{}", serde_json::to_string(req).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
     let mut line = String::new();
@@ -107,11 +288,40 @@ pub fn call(socket: &Path, req: &ControlRequest, timeout: Duration) -> Result<se
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    fn test_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("bd-ctl-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// Polls until `n` requests arrived (or 5 s).
+    fn poll_for(server: &ControlServer, n: usize) -> Vec<SwapRequest> {
+        let mut got = Vec::new();
+        for _ in 0..1000 {
+            got.extend(server.poll());
+            if got.len() >= n {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        got
+    }
+
+    fn answer(s: UnixStream) -> serde_json::Value {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        let mut line = String::new();
+        BufReader::new(s).read_line(&mut line).unwrap();
+        serde_json::from_str(line.trim()).unwrap_or_else(|e| panic!("{e}: {line:?}"))
+    }
+
+    const SWAP: &str = "{\"cmd\":\"swap\",\"stage\":\"estimator\"}\n";
 
     #[test]
     fn a_swap_request_travels_over_the_socket() {
-        let dir = std::env::temp_dir().join(format!("bd-ctl-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = test_dir("travel");
         let server = ControlServer::bind(&dir).unwrap();
         assert_eq!(find_sockets(&dir.parent().unwrap().join("no-such-root")), Vec::<PathBuf>::new());
         let sock = dir.join(SOCKET_NAME);
@@ -119,14 +329,7 @@ mod tests {
             let req = ControlRequest::Swap { stage: "estimator".into(), bin: None, set: vec!["estimator.x=1".into()] };
             call(&sock, &req, Duration::from_secs(10))
         });
-        let mut got = Vec::new();
-        for _ in 0..500 {
-            got = server.poll();
-            if !got.is_empty() {
-                break;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        let mut got = poll_for(&server, 1);
         assert_eq!(got.len(), 1);
         assert_eq!(got[0].sets, vec!["estimator.x=1".to_string()]);
         let mut reply = got.pop().unwrap().reply.unwrap();
@@ -135,6 +338,164 @@ mod tests {
         assert_eq!(client.join().unwrap().unwrap()["ok"], true);
         drop(server);
         assert!(!dir.join(SOCKET_NAME).exists(), "the socket is removed with the server");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Under umask 000 a bound socket would be 0777: the server makes it 0600.
+    #[test]
+    fn the_socket_is_mode_0600_whatever_the_umask() {
+        let dir = test_dir("mode");
+        // SAFETY: umask has no preconditions (process-wide: restored right after the bind).
+        let old = unsafe { libc::umask(0) };
+        let server = ControlServer::bind(&dir);
+        // SAFETY: as above.
+        unsafe { libc::umask(old) };
+        let server = server.unwrap();
+        let mode = std::fs::metadata(dir.join(SOCKET_NAME)).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600, "socket mode {mode:o}");
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A client that connects and sends nothing, or trickles a byte at a time, never holds up
+    /// `poll()` (the supervision loop), nor another client; the trickler is cut off after
+    /// REQUEST_TIMEOUT in total.
+    #[test]
+    fn silent_and_trickling_clients_do_not_block_poll() {
+        let dir = test_dir("silent");
+        let server = ControlServer::bind(&dir).unwrap();
+        let sock = dir.join(SOCKET_NAME);
+        let silent = UnixStream::connect(&sock).unwrap();
+        let trickler = UnixStream::connect(&sock).unwrap();
+        let mut w = trickler.try_clone().unwrap();
+        let t0 = Instant::now();
+        std::thread::spawn(move || {
+            for b in SWAP.bytes().take(SWAP.len() - 1) {
+                if w.write_all(&[b]).is_err() || t0.elapsed() > Duration::from_secs(8) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(150));
+            }
+        });
+        let reader = std::thread::spawn(move || (answer(trickler), t0.elapsed()));
+        std::thread::sleep(Duration::from_millis(50));
+        let mut worst = Duration::ZERO;
+        let mut valid = UnixStream::connect(&sock).unwrap();
+        valid.write_all(SWAP.as_bytes()).unwrap();
+        let mut got = Vec::new();
+        while t0.elapsed() < Duration::from_secs(3) && got.is_empty() {
+            let t = Instant::now();
+            got = server.poll();
+            worst = worst.max(t.elapsed());
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        assert!(worst < Duration::from_millis(20), "poll() took {worst:?} with a silent client connected");
+        assert_eq!(got.len(), 1, "a valid request passes while a silent client is connected");
+        let (v, after) = reader.join().unwrap();
+        assert_eq!(v["ok"], false, "{v}");
+        assert!(v["reason"].as_str().unwrap().contains("no complete request"), "{v}");
+        assert!(after < REQUEST_TIMEOUT + Duration::from_millis(800), "trickler cut off after {after:?}");
+        drop(silent);
+        drop(got);
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_oversized_request_is_refused() {
+        let dir = test_dir("big");
+        let server = ControlServer::bind(&dir).unwrap();
+        let s = UnixStream::connect(dir.join(SOCKET_NAME)).unwrap();
+        let mut w = s.try_clone().unwrap();
+        std::thread::spawn(move || {
+            // 1 MiB with no newline; the server stops reading at 64 KiB
+            let chunk = vec![b' '; 64 * 1024];
+            for _ in 0..16 {
+                if w.write_all(&chunk).is_err() {
+                    break;
+                }
+            }
+        });
+        let v = answer(s);
+        assert_eq!(v["ok"], false, "{v}");
+        assert!(v["reason"].as_str().unwrap().contains("larger than 65536 bytes"), "{v}");
+        assert!(server.poll().is_empty());
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// MAX_PENDING requests (read, queued, or being swapped while their answer is open) at
+    /// once; the next connection is answered "busy" right away; a place frees when a request
+    /// is answered.
+    #[test]
+    fn more_than_max_pending_requests_are_answered_busy() {
+        let dir = test_dir("busy");
+        let server = ControlServer::bind(&dir).unwrap();
+        let sock = dir.join(SOCKET_NAME);
+        let mut clients = Vec::new();
+        for _ in 0..MAX_PENDING {
+            let mut c = UnixStream::connect(&sock).unwrap();
+            c.write_all(SWAP.as_bytes()).unwrap();
+            clients.push(c);
+        }
+        let mut held = poll_for(&server, MAX_PENDING);
+        assert_eq!(held.len(), MAX_PENDING);
+        let t = Instant::now();
+        let extra = UnixStream::connect(&sock).unwrap();
+        let v = answer(extra);
+        assert!(v["reason"].as_str().unwrap().starts_with("busy"), "{v}");
+        assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
+        // one answered: a place is free again
+        drop(held.pop());
+        let mut again = UnixStream::connect(&sock).unwrap();
+        again.write_all(SWAP.as_bytes()).unwrap();
+        assert_eq!(poll_for(&server, 1).len(), 1);
+        drop(held);
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn the_peer_uid_is_ours() {
+        let dir = test_dir("cred");
+        let server = ControlServer::bind(&dir).unwrap();
+        let s = UnixStream::connect(dir.join(SOCKET_NAME)).unwrap();
+        assert_eq!(peer_uid(&s).unwrap(), euid(), "SO_PEERCRED names our uid");
+        drop(s);
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Another user who can reach the socket (a mode as loose as under umask 000) is answered
+    /// "permission denied". Needs root (to run a client as `nobody`); skipped otherwise.
+    #[test]
+    fn another_users_connection_is_denied() {
+        if euid() != 0 {
+            eprintln!("skipped: needs root to connect as another user");
+            return;
+        }
+        let dir = test_dir("other-user");
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let server = ControlServer::bind(&dir).unwrap();
+        let sock = dir.join(SOCKET_NAME);
+        std::fs::set_permissions(&sock, std::fs::Permissions::from_mode(0o777)).unwrap();
+        use std::os::unix::process::CommandExt;
+        let script = "import socket,sys\ns=socket.socket(socket.AF_UNIX)\ns.connect(sys.argv[1])\n\
+                      s.sendall(b'{\"cmd\":\"swap\",\"stage\":\"estimator\"}\\n')\ns.settimeout(10)\n\
+                      print(s.makefile().readline().strip())\n";
+        let o = std::process::Command::new("/usr/bin/python3")
+            .args(["-c", script])
+            .arg(&sock)
+            .uid(65534)
+            .gid(65534)
+            .output()
+            .unwrap();
+        let out = String::from_utf8_lossy(&o.stdout).to_string();
+        assert!(o.status.success(), "{out}{}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+        assert_eq!(v, serde_json::json!({"ok": false, "reason": "permission denied"}));
+        assert!(server.poll().is_empty(), "nothing reaches the swapper");
+        drop(server);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -30,7 +30,6 @@ use backdrive_types::{topic, StageId, SwapControl, SwapStatus};
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::io::Write;
-use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -38,8 +37,87 @@ use std::time::{Duration, Instant};
 pub struct SwapRequest {
     pub bin: Option<PathBuf>,
     pub sets: Vec<String>,
-    pub reply: Option<UnixStream>,
+    pub reply: Option<crate::control::Reply>,
+    /// From `launch.toml`'s `[swap]` (the owner's file): may use the test hooks and
+    /// `stages.estimator.*`; a client request (`false`) may not.
     pub scheduled: bool,
+}
+
+/// Checks a `--bin` (or `swap.bin`) before anything is started from it: an absolute path to
+/// a regular, executable file that only root or we can change (owned by root or our
+/// effective uid, not group- or world-writable, in a folder that is not group- or
+/// world-writable either). Returns the canonical path to start.
+pub fn check_bin(bin: &Path) -> Result<PathBuf, String> {
+    use std::os::unix::fs::MetadataExt;
+    let show = bin.display();
+    if !bin.is_absolute() {
+        return Err(format!("--bin {show}: must be an absolute path (a bare name is not looked up in PATH)"));
+    }
+    let real = bin.canonicalize().map_err(|e| format!("--bin {show}: {e}"))?;
+    let m = std::fs::metadata(&real).map_err(|e| format!("--bin {show}: {e}"))?;
+    if !m.is_file() {
+        return Err(format!("--bin {show}: not a regular file"));
+    }
+    if m.mode() & 0o111 == 0 {
+        return Err(format!("--bin {show}: not executable"));
+    }
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    let trusted = |uid: u32| uid == 0 || uid == me;
+    if !trusted(m.uid()) {
+        return Err(format!("--bin {show}: owned by uid {}, not by root or this user (uid {me})", m.uid()));
+    }
+    if m.mode() & 0o022 != 0 {
+        return Err(format!("--bin {show}: group- or world-writable (mode {:04o})", m.mode() & 0o7777));
+    }
+    if let Some(dir) = real.parent() {
+        let d = std::fs::metadata(dir).map_err(|e| format!("--bin {show}: its folder: {e}"))?;
+        if d.mode() & 0o022 != 0 || !trusted(d.uid()) {
+            return Err(format!(
+                "--bin {show}: its folder {} (uid {}, mode {:04o}) lets other users replace it",
+                dir.display(),
+                d.uid(),
+                d.mode() & 0o7777
+            ));
+        }
+    }
+    Ok(real)
+}
+
+/// Checks a client's `--set` keys: plain `estimator.*` parameters only
+/// ([`backdrive_rt::config::client_settable_key`]).
+pub fn check_client_sets(sets: &[String]) -> Result<(), String> {
+    for set in sets {
+        let key = set.split_once('=').map_or(set.as_str(), |(k, _)| k).trim();
+        if !backdrive_rt::config::client_settable_key(key) {
+            let why = if backdrive_rt::config::TEST_HOOK_KEYS.contains(&key) {
+                "the fault-injection hooks can be set in launch.toml only"
+            } else if key.starts_with("stages.") {
+                "the estimator's scheduling (priority, core) can be set in launch.toml only"
+            } else {
+                "a client may change only estimator.<parameter> keys"
+            };
+            return Err(format!("key `{key}`: {why}"));
+        }
+    }
+    Ok(())
+}
+
+/// Opens and parses a client's `estimator.offset_map` in the launcher, so that a failure is
+/// answered with the key and the kind of error, never with the file's text (a parse error
+/// of the estimator quotes the file's lines; it goes to the launcher's log only).
+fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), String> {
+    let Some(path) = &cfg.estimator.offset_map else { return Ok(()) };
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        format!("cannot read the offset map given in estimator.offset_map: {}", e.kind())
+    })?;
+    estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
+        eprintln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
+        format!(
+            "the file given in estimator.offset_map is not a torque-offset map for joint `{}` (details in the launcher's log)",
+            cfg.joint.id
+        )
+    })
 }
 
 /// One swap's outcome and measurements (`report.json` → `"swaps"`).
@@ -312,6 +390,16 @@ impl Swapper {
             return self.finish_early(req, rec, "no active estimator process to replace".into());
         };
         rec.old_pid = pipe.procs[old_index].pid;
+        // What a client may ask for; the owner's own `[swap]` in launch.toml is trusted more.
+        if !req.scheduled {
+            if let Err(e) = check_client_sets(&req.sets) {
+                return self.finish_early(req, rec, format!("refused: {e}"));
+            }
+        }
+        let bin = match req.bin.as_deref().map(check_bin).transpose() {
+            Ok(b) => b,
+            Err(e) => return self.finish_early(req, rec, format!("refused: {e}")),
+        };
         // The overrides are validated here too, so a bad one is reported without starting anything.
         if !req.sets.is_empty() {
             let text = std::fs::read_to_string(self.run_dir.join("launch.toml")).unwrap_or_default();
@@ -323,10 +411,15 @@ impl Swapper {
                     if let Err(e) = crate::launch::check_controller(&c, "launch.toml with --set") {
                         return self.finish_early(req, rec, format!("refused: {e}"));
                     }
+                    if !req.scheduled && req.sets.iter().any(|s| s.split_once('=').is_some_and(|(k, _)| k.trim() == "estimator.offset_map")) {
+                        if let Err(e) = check_client_offset_map(&c) {
+                            return self.finish_early(req, rec, format!("refused: {e}"));
+                        }
+                    }
                 }
             }
         }
-        let exe = req.bin.clone().unwrap_or_else(|| self.exe.clone());
+        let exe = bin.unwrap_or_else(|| self.exe.clone());
         let generation = self.newest_generation + 1;
         self.newest_generation = generation;
         rec.new_generation = generation;
@@ -340,7 +433,15 @@ impl Swapper {
             Err(e) => {
                 self.link.send(0, false, 0);
                 let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
-                return self.finish_early(req, rec, format!("the new estimator did not start: {e}"));
+                // The estimator's own start-up error may quote a file it read: a client gets
+                // the fact, the launcher's log the details.
+                let reason = if req.scheduled {
+                    format!("the new estimator did not start: {e}")
+                } else {
+                    eprintln!("backdrive: swap: the new estimator did not start: {e}");
+                    "the new estimator did not start (its error is in the launcher's log)".to_string()
+                };
+                return self.finish_early(req, rec, reason);
             }
         };
         rec.new_pid = pipe.procs[new_index].pid;
@@ -617,6 +718,87 @@ mod tests {
         assert_eq!(h.count_before(300, 500), Some(3));
         // no history that far back
         assert_eq!(h.count_before(100, 400), None);
+    }
+
+    #[test]
+    fn only_trusted_executables_pass_the_bin_check() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("bd-bincheck-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+        let file = |name: &str, mode: u32| {
+            let p = dir.join(name);
+            std::fs::write(&p, "#!/bin/sh\nexit 0\n").unwrap();
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+            p
+        };
+        let good = file("good", 0o755);
+        assert_eq!(check_bin(&good).unwrap(), good.canonicalize().unwrap());
+        let link = dir.join("link");
+        std::os::unix::fs::symlink(&good, &link).unwrap();
+        assert_eq!(check_bin(&link).unwrap(), good.canonicalize().unwrap(), "a symlink resolves to its target");
+        let refused = |p: &Path, why: &str| {
+            let e = check_bin(p).unwrap_err();
+            assert!(e.contains(why), "{}: {e}", p.display());
+            assert!(e.starts_with("--bin "), "{e}");
+        };
+        refused(Path::new("sh"), "absolute path");
+        refused(Path::new("./good"), "absolute path");
+        refused(&dir.join("missing"), "No such file");
+        refused(&dir, "not a regular file");
+        refused(&file("plain", 0o644), "not executable");
+        refused(&file("world", 0o757), "world-writable");
+        refused(&file("group", 0o775), "world-writable");
+        // SAFETY: no preconditions.
+        if unsafe { libc::geteuid() } == 0 {
+            let other = file("other-owner", 0o755);
+            std::os::unix::fs::chown(&other, Some(65534), Some(65534)).unwrap();
+            refused(&other, "owned by uid 65534");
+        }
+        // a folder anyone can write to: the file could be replaced under us
+        let open = dir.join("open");
+        std::fs::create_dir(&open).unwrap();
+        std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let inside = open.join("est");
+        std::fs::copy(&good, &inside).unwrap();
+        std::fs::set_permissions(&inside, std::fs::Permissions::from_mode(0o755)).unwrap();
+        refused(&inside, "lets other users replace it");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn clients_may_not_set_scheduling_or_the_fault_hooks() {
+        assert!(check_client_sets(&["estimator.observer_gain_per_s=60".into(), "estimator.fusion = true".into()]).is_ok());
+        for (set, why) in [
+            ("stages.estimator.priority = 99", "scheduling"),
+            ("estimator.inject_fault=abort", "fault-injection"),
+            ("estimator.inject_after_cycles=1", "fault-injection"),
+            ("pipeline.period_us=250", "only estimator.<parameter>"),
+            ("estimator", "only estimator.<parameter>"),
+        ] {
+            let e = check_client_sets(&[set.into()]).unwrap_err();
+            assert!(e.contains(why) && e.contains(set.split('=').next().unwrap().trim()), "{set}: {e}");
+        }
+    }
+
+    /// A failing `estimator.offset_map` is answered with the key and the kind of failure,
+    /// never with the file's text.
+    #[test]
+    fn a_bad_offset_map_is_reported_without_its_content() {
+        let dir = std::env::temp_dir().join(format!("bd-offmap-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let secret = dir.join("secret");
+        std::fs::write(&secret, "root:$6$topsecrethash:19000:0:99999:7:::\n").unwrap();
+        let mut cfg = LaunchConfig::default();
+        cfg.estimator.offset_map = Some(secret.display().to_string());
+        let e = check_client_offset_map(&cfg).unwrap_err();
+        assert!(e.contains("estimator.offset_map"), "{e}");
+        assert!(!e.contains("topsecret") && !e.contains("root:"), "the file's text leaked: {e}");
+        cfg.estimator.offset_map = Some(dir.join("missing").display().to_string());
+        let e = check_client_offset_map(&cfg).unwrap_err();
+        assert_eq!(e, "cannot read the offset map given in estimator.offset_map: entity not found");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

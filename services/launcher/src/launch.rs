@@ -234,6 +234,12 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
             return fail(exit::REFUSED);
         }
     }
+    // Everything the run creates is private to this user (stages and iceoryx2 inherit it).
+    let _umask = crate::runfolder::UmaskGuard::private();
+    if let Err(e) = crate::runfolder::prepare_ipc_root(std::path::Path::new(&cfg.pipeline.ipc_root)) {
+        eprintln!("backdrive: {e}");
+        return fail(exit::REFUSED);
+    }
     for c in clean_stale_runs(std::path::Path::new(&cfg.pipeline.ipc_root)) {
         eprintln!("backdrive: removed stale iceoryx2 resources of an earlier run: {c}");
     }
@@ -269,6 +275,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
             Ok(s) => swapper = Some(s),
             Err(e) => eprintln!("backdrive: warning: estimator hot-swap unavailable in this run: {e}"),
         }
+        run.restrict_shm_modes();
         let server = match ControlServer::bind(&run.ipc_dir) {
             Ok(s) => Some(s),
             Err(e) => {

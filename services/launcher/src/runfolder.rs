@@ -37,40 +37,142 @@ fn pid_alive(pid: i32) -> bool {
     unsafe { libc::kill(pid, 0) == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM) }
 }
 
+fn euid() -> u32 {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
+}
+
+/// The `/dev/shm` name prefix of the iceoryx2 domain of the launcher with process id `pid`.
+pub fn shm_prefix(pid: u32) -> String {
+    format!("bd{pid}_")
+}
+
+/// Creates `pipeline.ipc_root` (mode 0700) if it is missing and checks that only we can use
+/// it: a real directory (not a symlink), owned by our effective uid, with no group or world
+/// permission bits, in a parent that nobody else can rename it in (owned by root or us, and
+/// not group/world-writable unless sticky, as `/tmp`). Refuses with a message naming the path.
+pub fn prepare_ipc_root(root: &Path) -> Result<(), String> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+    let show = root.display();
+    if !root.is_absolute() {
+        return Err(format!("pipeline.ipc_root `{show}` must be an absolute path"));
+    }
+    match std::fs::symlink_metadata(root) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            std::fs::DirBuilder::new()
+                .recursive(true)
+                .mode(0o700)
+                .create(root)
+                .map_err(|e| format!("pipeline.ipc_root `{show}`: cannot create it: {e}"))?;
+        }
+        Err(e) => return Err(format!("pipeline.ipc_root `{show}`: {e}")),
+        Ok(_) => {}
+    }
+    let m = std::fs::symlink_metadata(root).map_err(|e| format!("pipeline.ipc_root `{show}`: {e}"))?;
+    if m.file_type().is_symlink() {
+        return Err(format!("pipeline.ipc_root `{show}` is a symbolic link: refusing to use it"));
+    }
+    if !m.is_dir() {
+        return Err(format!("pipeline.ipc_root `{show}` is not a directory"));
+    }
+    let me = euid();
+    if m.uid() != me {
+        return Err(format!(
+            "pipeline.ipc_root `{show}` is owned by uid {}, not by this user (uid {me}): refusing to use it",
+            m.uid()
+        ));
+    }
+    if m.mode() & 0o077 != 0 {
+        return Err(format!(
+            "pipeline.ipc_root `{show}` has mode {:04o}: other users can reach it; refusing to use it \
+             (`chmod 700 {show}`)",
+            m.mode() & 0o7777
+        ));
+    }
+    if let Some(parent) = root.parent() {
+        let pm = std::fs::metadata(parent).map_err(|e| format!("pipeline.ipc_root `{show}`: its parent: {e}"))?;
+        let shared_writable = pm.mode() & 0o022 != 0 && pm.mode() & 0o1000 == 0;
+        if (pm.uid() != 0 && pm.uid() != me) || shared_writable {
+            return Err(format!(
+                "pipeline.ipc_root `{show}`: its parent {} (uid {}, mode {:04o}) lets other users replace it",
+                parent.display(),
+                pm.uid(),
+                pm.mode() & 0o7777
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Removes the regular files in `/dev/shm` whose name starts with exactly `prefix` and that
+/// are owned by us (an object someone else owns is never touched). Returns how many.
+fn remove_shm_objects(prefix: &str) -> usize {
+    use std::os::unix::fs::MetadataExt;
+    let me = euid();
+    let mut n = 0;
+    let Ok(files) = std::fs::read_dir("/dev/shm") else { return 0 };
+    for f in files.flatten() {
+        if !f.file_name().to_string_lossy().starts_with(prefix) {
+            continue;
+        }
+        let ours = std::fs::symlink_metadata(f.path()).is_ok_and(|m| m.is_file() && m.uid() == me);
+        if ours && std::fs::remove_file(f.path()).is_ok() {
+            n += 1;
+        }
+    }
+    n
+}
+
 /// Removes the iceoryx2 resources of earlier runs whose launcher is gone. Returns a line per
 /// cleaned run.
+///
+/// Only a folder that is a real directory owned by us is considered. What is deleted in
+/// `/dev/shm` follows from the dead launcher's pid (`launcher.pid`): the objects named
+/// `bd<pid>_…` that we own. The folder's `prefix` file is not trusted: a folder whose
+/// `prefix` names anything else is left alone, and so is its iceoryx2 configuration (the dead
+/// nodes are cleaned with one rebuilt from the pid).
 pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
+    use std::os::unix::fs::MetadataExt;
     let mut cleaned = Vec::new();
     let Ok(entries) = std::fs::read_dir(ipc_root) else {
         return cleaned;
     };
+    let me = euid();
     for e in entries.flatten() {
         let dir = e.path();
         if e.file_name().to_string_lossy().starts_with('.') {
             continue; // a run folder being created (see `RunFolder::create`)
         }
-        let pid = std::fs::read_to_string(dir.join("launcher.pid")).ok().and_then(|s| s.trim().parse::<i32>().ok());
+        let Ok(meta) = std::fs::symlink_metadata(&dir) else { continue };
+        if !meta.is_dir() || meta.uid() != me {
+            continue; // not a run folder of ours
+        }
+        let pid = std::fs::read_to_string(dir.join("launcher.pid"))
+            .ok()
+            .and_then(|s| s.trim().parse::<i32>().ok())
+            .filter(|p| *p > 0);
         if pid.is_some_and(pid_alive) {
             continue;
         }
-        let young = e.metadata().and_then(|m| m.modified()).ok().and_then(|t| t.elapsed().ok());
+        let young = meta.modified().ok().and_then(|t| t.elapsed().ok());
         if pid.is_none() && young.is_some_and(|a| a < std::time::Duration::from_secs(60)) {
             continue; // not ours to judge yet (written by something else, or just now)
         }
-        let toml = dir.join("iceoryx2.toml");
-        let nodes = if toml.exists() { backdrive_rt::ipc::cleanup_dead_nodes(&toml).unwrap_or(0) } else { 0 };
-        let prefix = std::fs::read_to_string(dir.join("prefix")).unwrap_or_default();
-        let mut shm = 0;
-        if !prefix.trim().is_empty() {
-            if let Ok(files) = std::fs::read_dir("/dev/shm") {
-                for f in files.flatten() {
-                    if f.file_name().to_string_lossy().starts_with(prefix.trim())
-                        && std::fs::remove_file(f.path()).is_ok()
-                    {
-                        shm += 1;
-                    }
-                }
+        let (mut nodes, mut shm) = (0, 0);
+        if let Some(pid) = pid {
+            let prefix = shm_prefix(pid as u32);
+            match std::fs::read_to_string(dir.join("prefix")) {
+                Ok(p) if p.trim() != prefix => continue, // tampered with or not ours: leave it
+                _ => {}
             }
+            let toml = dir.join("iceoryx2.toml");
+            let root = format!("{}/", dir.join("iox2").display());
+            if dir.join("iox2").is_dir()
+                && std::fs::write(&toml, backdrive_rt::ipc::iceoryx2_toml(&prefix, &root)).is_ok()
+            {
+                nodes = backdrive_rt::ipc::cleanup_dead_nodes(&toml).unwrap_or(0);
+            }
+            shm = remove_shm_objects(&prefix);
         }
         let _ = std::fs::remove_dir_all(&dir);
         cleaned.push(format!("{} ({nodes} dead nodes, {shm} shm objects)", dir.display()));
@@ -78,35 +180,120 @@ pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
     cleaned
 }
 
+/// Sets the process's umask to also mask group and world bits, for the run (the launcher's
+/// files and folders, the stage processes it starts, iceoryx2's files); restores it on drop.
+pub struct UmaskGuard(libc::mode_t);
+
+impl UmaskGuard {
+    pub fn private() -> UmaskGuard {
+        // SAFETY: umask has no preconditions and cannot fail.
+        let old = unsafe { libc::umask(0o077) };
+        // SAFETY: as above.
+        unsafe { libc::umask(old | 0o077) };
+        UmaskGuard(old)
+    }
+}
+
+impl Drop for UmaskGuard {
+    fn drop(&mut self) {
+        // SAFETY: as above.
+        unsafe { libc::umask(self.0) };
+    }
+}
+
+/// Writes a new file with mode 0600 (whatever the umask).
+fn write_private(path: &Path, text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+    let mut f = std::fs::OpenOptions::new().write(true).create(true).truncate(true).mode(0o600).open(path)?;
+    f.set_permissions(std::fs::Permissions::from_mode(0o600))?;
+    f.write_all(text.as_bytes())
+}
+
+/// Creates a directory with mode 0700 (whatever the umask).
+fn mkdir_private(path: &Path) -> std::io::Result<()> {
+    use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
+    std::fs::DirBuilder::new().mode(0o700).create(path)?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o700))
+}
+
 impl RunFolder {
     /// Creates `<out>/<id>/` and the run's iceoryx2 domain, and writes the effective config.
+    /// The domain's folder `<ipc_root>/<id>/` and everything the launcher puts in it are
+    /// private (0700 folders, 0600 files); `ipc_root` must have passed [`prepare_ipc_root`].
+    /// Objects in `/dev/shm` that already carry this run's prefix are removed when they are
+    /// ours (an earlier run of this process, or of a dead one with the same pid) and refused
+    /// when they are not.
     pub fn create(cfg: &LaunchConfig, out: &Path) -> std::io::Result<RunFolder> {
+        use std::os::unix::fs::MetadataExt;
         let pid = std::process::id();
         let id = format!("{}-{pid}", utc_stamp());
         let dir = out.join(&id);
         std::fs::create_dir_all(dir.join("stats"))?;
+        let prefix = shm_prefix(pid);
+        remove_shm_objects(&prefix);
+        if let Some(f) = std::fs::read_dir("/dev/shm")
+            .into_iter()
+            .flatten()
+            .flatten()
+            .find(|f| f.file_name().to_string_lossy().starts_with(&prefix))
+        {
+            let owner = f.metadata().map(|m| m.uid()).unwrap_or(u32::MAX);
+            return Err(std::io::Error::other(format!(
+                "{} (uid {owner}) carries this run's iceoryx2 prefix `{prefix}` and is not ours: refusing to share it",
+                f.path().display()
+            )));
+        }
         let ipc_dir = Path::new(&cfg.pipeline.ipc_root).join(&id);
         // Created under a hidden name with the pid file inside, then renamed: a concurrent
         // launcher's `clean_stale_runs` never sees it without its owner's pid.
         let staging = Path::new(&cfg.pipeline.ipc_root).join(format!(".{id}"));
-        std::fs::create_dir_all(&staging)?;
-        std::fs::write(staging.join("launcher.pid"), pid.to_string())?;
+        mkdir_private(&staging)?;
+        write_private(&staging.join("launcher.pid"), &pid.to_string())?;
         std::fs::rename(&staging, &ipc_dir)?;
-        let prefix = format!("bd{pid}_");
-        std::fs::write(ipc_dir.join("prefix"), &prefix)?;
+        write_private(&ipc_dir.join("prefix"), &prefix)?;
         let root = format!("{}/", ipc_dir.join("iox2").display());
-        std::fs::create_dir_all(ipc_dir.join("iox2"))?;
+        mkdir_private(&ipc_dir.join("iox2"))?;
         let toml_text = backdrive_rt::ipc::iceoryx2_toml(&prefix, &root);
         let iceoryx2_toml = dir.join("iceoryx2.toml");
         std::fs::write(&iceoryx2_toml, &toml_text)?;
-        std::fs::write(ipc_dir.join("iceoryx2.toml"), &toml_text)?;
+        write_private(&ipc_dir.join("iceoryx2.toml"), &toml_text)?;
         std::fs::write(dir.join("launch.toml"), cfg.to_toml())?;
         Ok(RunFolder { id, dir, ipc_dir, iceoryx2_toml })
     }
 
-    /// Removes the run's iceoryx2 domain after a clean stop.
+    /// Takes the group and world bits off this run's `/dev/shm` objects: iceoryx2 creates its
+    /// global management segment (`…node.<version>.global_mgmt`) mode 0666 on purpose (nodes
+    /// of other users may join a domain), which a backdrive run never needs. Called once the
+    /// stages run; returns how many objects were changed.
+    pub fn restrict_shm_modes(&self) -> usize {
+        use std::os::unix::fs::{MetadataExt, PermissionsExt};
+        let prefix = shm_prefix(std::process::id());
+        let me = euid();
+        let mut n = 0;
+        for f in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+            if !f.file_name().to_string_lossy().starts_with(&prefix) {
+                continue;
+            }
+            let Ok(m) = std::fs::symlink_metadata(f.path()) else { continue };
+            if m.is_file()
+                && m.uid() == me
+                && m.mode() & 0o077 != 0
+                && std::fs::set_permissions(f.path(), std::fs::Permissions::from_mode(m.mode() & 0o700)).is_ok()
+            {
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Removes the run's iceoryx2 domain after a clean stop: the dead nodes' resources, every
+    /// `/dev/shm` object of ours with this run's exact prefix (iceoryx2's persistent global
+    /// management segment `bd<pid>_…node.<version>.global_mgmt` has no owner and would stay
+    /// behind), and the domain's folder.
     pub fn remove_ipc(&self) {
         let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.iceoryx2_toml);
+        remove_shm_objects(&shm_prefix(std::process::id()));
         let _ = std::fs::remove_dir_all(&self.ipc_dir);
     }
 }
@@ -137,6 +324,140 @@ mod tests {
         assert!(!dead.exists());
         assert!(live.exists());
         let _ = std::fs::remove_dir_all(&root);
+    }
+
+    fn shm_object(name: &str) -> PathBuf {
+        let p = Path::new("/dev/shm").join(name);
+        std::fs::write(&p, "x").unwrap();
+        p
+    }
+
+    /// What is deleted follows from the dead launcher's pid, not from the folder's `prefix`
+    /// file, and only objects we own go.
+    #[test]
+    fn stale_cleanup_deletes_only_the_dead_launchers_own_shm_objects() {
+        let me = std::process::id();
+        let root = std::env::temp_dir().join(format!("bd-clean-shm-{me}"));
+        let _ = std::fs::remove_dir_all(&root);
+        // pid 999999999 is above any pid_max: never alive
+        let prefix = shm_prefix(999_999_999);
+        let foreign = shm_object(&format!("bdforeign{me}_object"));
+        let lying = root.join("lying");
+        std::fs::create_dir_all(&lying).unwrap();
+        std::fs::write(lying.join("launcher.pid"), "999999999").unwrap();
+        std::fs::write(lying.join("prefix"), format!("bdforeign{me}_")).unwrap();
+        let cleaned = clean_stale_runs(&root);
+        assert!(foreign.exists(), "an object the prefix file named was deleted");
+        assert!(cleaned.is_empty() && lying.exists(), "a folder whose prefix file disagrees is left alone");
+        std::fs::remove_dir_all(&lying).unwrap();
+        // a folder without a prefix file: the objects `bd<pid>_…` we own go, others stay
+        let dead = root.join("dead");
+        std::fs::create_dir_all(&dead).unwrap();
+        std::fs::write(dead.join("launcher.pid"), "999999999").unwrap();
+        let ours = shm_object(&format!("{prefix}t{me}_ours"));
+        let similar = shm_object(&format!("bd9999999990_t{me}_other")); // pid 9999999990, not ours
+        // SAFETY: no preconditions.
+        let root_user = unsafe { libc::geteuid() } == 0;
+        let theirs = shm_object(&format!("{prefix}t{me}_theirs"));
+        if root_user {
+            std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
+        }
+        let cleaned = clean_stale_runs(&root);
+        assert_eq!(cleaned.len(), 1, "{cleaned:?}");
+        assert!(!ours.exists() && !dead.exists());
+        assert!(similar.exists(), "a longer pid with the same digits is another launcher");
+        if root_user {
+            assert!(theirs.exists(), "an object another user owns is never deleted");
+        }
+        for p in [&foreign, &similar, &theirs] {
+            let _ = std::fs::remove_file(p);
+        }
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    /// A run folder of another user under ipc_root is not ours to clean (needs root to make one).
+    #[test]
+    fn stale_cleanup_skips_folders_of_other_users() {
+        // SAFETY: no preconditions.
+        if unsafe { libc::geteuid() } != 0 {
+            return;
+        }
+        let root = std::env::temp_dir().join(format!("bd-clean-owner-{}", std::process::id()));
+        let dead = root.join("theirs");
+        std::fs::create_dir_all(&dead).unwrap();
+        std::fs::write(dead.join("launcher.pid"), "999999999").unwrap();
+        std::os::unix::fs::chown(&dead, Some(65534), Some(65534)).unwrap();
+        assert!(clean_stale_runs(&root).is_empty());
+        assert!(dead.exists());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn only_a_private_ipc_root_of_ours_is_used() {
+        use std::os::unix::fs::PermissionsExt;
+        let base = std::env::temp_dir().join(format!("bd-ipcroot-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        std::fs::create_dir_all(&base).unwrap();
+        std::fs::set_permissions(&base, std::fs::Permissions::from_mode(0o755)).unwrap();
+        // missing: created 0700
+        let fresh = base.join("fresh");
+        prepare_ipc_root(&fresh).unwrap();
+        assert_eq!(std::fs::metadata(&fresh).unwrap().permissions().mode() & 0o777, 0o700);
+        prepare_ipc_root(&fresh).unwrap();
+        for mode in [0o777, 0o755, 0o711, 0o1777] {
+            std::fs::set_permissions(&fresh, std::fs::Permissions::from_mode(mode)).unwrap();
+            let e = prepare_ipc_root(&fresh).unwrap_err();
+            assert!(e.contains("other users can reach it") && e.contains(&fresh.display().to_string()), "{e}");
+        }
+        std::fs::set_permissions(&fresh, std::fs::Permissions::from_mode(0o700)).unwrap();
+        let link = base.join("link");
+        std::os::unix::fs::symlink(&fresh, &link).unwrap();
+        assert!(prepare_ipc_root(&link).unwrap_err().contains("symbolic link"));
+        let file = base.join("file");
+        std::fs::write(&file, "").unwrap();
+        assert!(prepare_ipc_root(&file).unwrap_err().contains("not a directory"));
+        assert!(prepare_ipc_root(Path::new("relative/ipc")).unwrap_err().contains("absolute"));
+        // SAFETY: no preconditions.
+        if unsafe { libc::geteuid() } == 0 {
+            let theirs = base.join("theirs");
+            std::fs::create_dir(&theirs).unwrap();
+            std::fs::set_permissions(&theirs, std::fs::Permissions::from_mode(0o700)).unwrap();
+            std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
+            assert!(prepare_ipc_root(&theirs).unwrap_err().contains("owned by uid 65534"));
+        }
+        // a parent anyone may write to (and not sticky) lets them swap the folder
+        let open = base.join("open");
+        std::fs::create_dir(&open).unwrap();
+        std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o777)).unwrap();
+        assert!(prepare_ipc_root(&open.join("ipc")).unwrap_err().contains("lets other users replace it"));
+        let _ = std::fs::remove_dir_all(&base);
+    }
+
+    /// The run's domain folder and the launcher's files in it are private whatever the umask.
+    #[test]
+    fn the_run_domain_is_private() {
+        use std::os::unix::fs::PermissionsExt;
+        let base = std::env::temp_dir().join(format!("bd-private-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&base);
+        let ipc_root = base.join("ipc");
+        prepare_ipc_root(&ipc_root).unwrap();
+        let mut cfg = LaunchConfig::default();
+        cfg.pipeline.ipc_root = ipc_root.display().to_string();
+        // SAFETY: umask has no preconditions (process-wide: restored right after).
+        let old = unsafe { libc::umask(0) };
+        let run = RunFolder::create(&cfg, &base.join("out"));
+        // SAFETY: as above.
+        unsafe { libc::umask(old) };
+        let run = run.unwrap();
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&run.ipc_dir), 0o700);
+        assert_eq!(mode(&run.ipc_dir.join("iox2")), 0o700);
+        for f in ["launcher.pid", "prefix", "iceoryx2.toml"] {
+            assert_eq!(mode(&run.ipc_dir.join(f)), 0o600, "{f}");
+        }
+        run.remove_ipc();
+        assert!(!run.ipc_dir.exists());
+        let _ = std::fs::remove_dir_all(&base);
     }
 }
 

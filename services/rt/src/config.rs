@@ -145,8 +145,28 @@ fn default_actuation_delay_us() -> u64 {
 fn default_out_dir() -> String {
     "runs".into()
 }
-fn default_ipc_root() -> String {
-    "/tmp/backdrive".into()
+/// The default `pipeline.ipc_root`: a runtime directory of the user, never a fixed shared
+/// path. `$XDG_RUNTIME_DIR/backdrive` when `XDG_RUNTIME_DIR` names a directory owned by us
+/// (and the result fits [`MAX_IPC_ROOT_BYTES`]), else `/run/backdrive` for root, else
+/// `/tmp/backdrive-<uid>`. The launcher creates it 0700 and refuses it unless it is a real
+/// directory owned by us that no one else can enter (`runfolder::prepare_ipc_root`).
+pub fn default_ipc_root() -> String {
+    use std::os::unix::fs::MetadataExt;
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::geteuid() };
+    if let Some(xdg) = std::env::var_os("XDG_RUNTIME_DIR") {
+        let xdg = std::path::PathBuf::from(xdg);
+        let ours = std::fs::symlink_metadata(&xdg).is_ok_and(|m| m.is_dir() && m.uid() == uid);
+        let root = xdg.join("backdrive").display().to_string();
+        if ours && xdg.is_absolute() && root.len() <= MAX_IPC_ROOT_BYTES {
+            return root;
+        }
+    }
+    if uid == 0 {
+        "/run/backdrive".into()
+    } else {
+        format!("/tmp/backdrive-{uid}")
+    }
 }
 
 impl Default for Pipeline {
@@ -802,9 +822,26 @@ impl Default for SwapConfig {
 /// bytes more), and a Unix socket path has 108 bytes.
 pub const MAX_IPC_ROOT_BYTES: usize = 32;
 
-/// The keys a hot-swap may change (`--set`): the estimator's own.
+/// The keys a hot-swap may change (`--set`): the estimator's own. This is the bound for
+/// scheduled swaps (`[swap] set` in `launch.toml`, written by the owner); a request on the
+/// control socket is held to the narrower [`client_settable_key`].
 pub fn swappable_key(key: &str) -> bool {
     key.starts_with("estimator.") || key.starts_with("stages.estimator.")
+}
+
+/// The estimator's test hooks: settable in `launch.toml` (tests use them), never by a client.
+pub const TEST_HOOK_KEYS: [&str; 2] = ["estimator.inject_fault", "estimator.inject_after_cycles"];
+
+/// The keys a `backdrive swap --set` on the control socket may change: one plain
+/// `estimator.<name>` parameter (lower-case letters, digits, `_`), not its scheduling
+/// (`stages.estimator.*`: priority, core) and not the fault-injection [`TEST_HOOK_KEYS`].
+pub fn client_settable_key(key: &str) -> bool {
+    let Some(name) = key.strip_prefix("estimator.") else {
+        return false;
+    };
+    !name.is_empty()
+        && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_')
+        && !TEST_HOOK_KEYS.contains(&key)
 }
 
 /// Applies `key = value` overrides to a `launch.toml` text and validates the result. A value
@@ -1622,6 +1659,40 @@ mod tests {
         assert_eq!(e.key, "estimator.observer_gain_per_s", "{e}");
         let e = with_overrides("", &["estimator.bogus=1".into()], "x").unwrap_err();
         assert_eq!(e.key, "estimator.bogus", "{e}");
+    }
+
+    #[test]
+    fn clients_may_set_plain_estimator_parameters_only() {
+        assert!(client_settable_key("estimator.observer_gain_per_s"));
+        assert!(client_settable_key("estimator.offset_map"));
+        for k in [
+            "estimator.inject_fault",
+            "estimator.inject_after_cycles",
+            "stages.estimator.priority",
+            "stages.estimator.core",
+            "pipeline.period_us",
+            "estimator.",
+            "estimator",
+            "estimator.x.y",
+            "estimator.\"inject_fault\"",
+        ] {
+            assert!(!client_settable_key(k), "{k} must be refused for a client");
+        }
+        // the owner's launch.toml keeps the wider set (tests use the hooks)
+        assert!(swappable_key("estimator.inject_fault") && swappable_key("stages.estimator.priority"));
+    }
+
+    #[test]
+    fn the_default_ipc_root_is_per_user() {
+        let r = default_ipc_root();
+        assert!(r.len() <= MAX_IPC_ROOT_BYTES, "{r}");
+        assert_ne!(r, "/tmp/backdrive");
+        // SAFETY: no preconditions.
+        let uid = unsafe { libc::geteuid() };
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            let want = if uid == 0 { "/run/backdrive".to_string() } else { format!("/tmp/backdrive-{uid}") };
+            assert_eq!(r, want);
+        }
     }
 
     #[test]
