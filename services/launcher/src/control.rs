@@ -378,12 +378,18 @@ mod tests {
             }
         });
         let reader = std::thread::spawn(move || (answer(trickler), t0.elapsed()));
-        std::thread::sleep(Duration::from_millis(50));
         let mut worst = Duration::ZERO;
+        // nothing to collect yet: each poll() returns at once
+        while t0.elapsed() < Duration::from_millis(300) {
+            let t = Instant::now();
+            assert!(server.poll().is_empty());
+            worst = worst.max(t.elapsed());
+            std::thread::sleep(Duration::from_millis(1));
+        }
         let mut valid = UnixStream::connect(&sock).unwrap();
         valid.write_all(SWAP.as_bytes()).unwrap();
         let mut got = Vec::new();
-        while t0.elapsed() < Duration::from_secs(3) && got.is_empty() {
+        while t0.elapsed() < Duration::from_millis(1500) && got.is_empty() {
             let t = Instant::now();
             got = server.poll();
             worst = worst.max(t.elapsed());
