@@ -279,9 +279,14 @@ pub fn call(socket: &Path, req: &ControlRequest, timeout: Duration) -> Result<se
         Err(e) => return Err(format!("{}: cannot check who serves it: {e}", socket.display())),
     }
     s.set_read_timeout(Some(timeout)).map_err(|e| e.to_string())?;
-    writeln!(s, "{}", serde_json::to_string(req).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+    let sent = writeln!(s, "{}", serde_json::to_string(req).map_err(|e| e.to_string())?);
+    // A refusal (permission denied, busy) may come before the request was read: the answer
+    // is still there to read when the write failed.
     let mut line = String::new();
-    BufReader::new(s).read_line(&mut line).map_err(|e| format!("no answer from the launcher: {e}"))?;
+    BufReader::new(s).read_line(&mut line).map_err(|e| match &sent {
+        Err(w) => format!("cannot send the request: {w}"),
+        Ok(()) => format!("no answer from the launcher: {e}"),
+    })?;
     serde_json::from_str(line.trim()).map_err(|e| format!("bad answer from the launcher ({e}): {line}"))
 }
 
@@ -487,7 +492,7 @@ mod tests {
         std::fs::set_permissions(&sock, std::fs::Permissions::from_mode(0o777)).unwrap();
         use std::os::unix::process::CommandExt;
         let script = "import socket,sys\ns=socket.socket(socket.AF_UNIX)\ns.connect(sys.argv[1])\n\
-                      s.sendall(b'{\"cmd\":\"swap\",\"stage\":\"estimator\"}\\n')\ns.settimeout(10)\n\
+                      try: s.sendall(b'{\"cmd\":\"swap\",\"stage\":\"estimator\"}\\n')\nexcept OSError: pass\ns.settimeout(10)\n\
                       print(s.makefile().readline().strip())\n";
         let o = std::process::Command::new("/usr/bin/python3")
             .args(["-c", script])
