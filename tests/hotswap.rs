@@ -245,19 +245,97 @@ fn the_swap_command_reports_the_outcome_and_its_exit_code() {
     let (code, t) = swap(&["--set", "pipeline.period_us=250"]);
     assert_eq!(code, Some(1), "{t}");
     assert!(t.contains("refused") && t.contains("pipeline.period_us"), "{t}");
+    // a client may not reach the fault-injection hooks (launch.toml's [swap] set may: see
+    // failing_candidates_are_rolled_back_and_the_loop_never_misses) nor the scheduling
     let (code, t) = swap(&["--set", "estimator.inject_fault=abort"]);
     assert_eq!(code, Some(1), "{t}");
-    assert!(t.contains("rolled back: generation 3") && t.contains("crashed"), "{t}");
+    assert!(t.starts_with("refused") && t.contains("estimator.inject_fault"), "{t}");
+    let (code, t) = swap(&["--set", "stages.estimator.priority=99"]);
+    assert_eq!(code, Some(1), "{t}");
+    assert!(t.starts_with("refused") && t.contains("stages.estimator.priority"), "{t}");
     let (code, t) = swap(&["--bin", "/nonexistent/estimator"]);
     assert_eq!(code, Some(2), "{t}");
+    // the launcher checks --bin itself: a bare name is not looked up in PATH
+    let sock = control_socket(&ipc_root);
+    let v = raw_request(&sock, "{\"cmd\":\"swap\",\"stage\":\"estimator\",\"bin\":\"sh\"}\n");
+    assert_eq!(v["ok"], false, "{v}");
+    assert!(v["reason"].as_str().unwrap().contains("absolute path"), "{v}");
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let rep = report(&run_dir(&out).unwrap());
-    assert_eq!(rep["swaps"].as_array().unwrap().len(), 4);
+    assert_eq!(rep["swaps"].as_array().unwrap().len(), 6);
     assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 3);
     // no launcher left: the command says so
     let (code, t) = swap(&[]);
     assert_eq!(code, Some(3), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&ipc_root);
+}
+
+/// The control socket of the one run under `ipc_root`.
+fn control_socket(ipc_root: &std::path::Path) -> std::path::PathBuf {
+    let runs: Vec<_> = std::fs::read_dir(ipc_root).unwrap().flatten().map(|e| e.path().join("control.sock")).collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    runs[0].clone()
+}
+
+/// Sends `line` as it is and returns the answer.
+fn raw_request(sock: &std::path::Path, line: &str) -> serde_json::Value {
+    use std::io::{BufRead, Write};
+    let mut s = std::os::unix::net::UnixStream::connect(sock).unwrap();
+    s.write_all(line.as_bytes()).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let mut answer = String::new();
+    std::io::BufReader::new(s).read_line(&mut answer).unwrap();
+    serde_json::from_str(answer.trim()).unwrap()
+}
+
+/// The run directory: private modes while the run goes, nothing left in `/dev/shm` or under
+/// `ipc_root` after a clean run (iceoryx2's global management segment included), and an
+/// `ipc_root` other users can reach is refused (exit 3) before anything starts.
+#[test]
+fn control_socket_run_directory_is_private_and_left_clean() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tmpdir("run-dir");
+    let ipc_root = std::path::PathBuf::from(format!("/tmp/bdr{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&ipc_root);
+    let cfg = config(
+        &dir,
+        &[("out_dir = \"runs\"", &format!("out_dir = \"runs\"\nipc_root = \"{}\"", ipc_root.display()))],
+        "",
+    );
+    let out = dir.join("out");
+    let (o, run) = launch(&cfg, &out, &["--sim", "--duration", "0.2"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let run = run.unwrap();
+    let name = run.file_name().unwrap().to_string_lossy().to_string();
+    let pid = name.rsplit('-').next().unwrap();
+    let prefix = format!("bd{pid}_");
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with(&prefix))
+        .collect();
+    assert!(left.is_empty(), "left in /dev/shm after a clean run: {left:?}");
+    let meta = std::fs::metadata(&ipc_root).unwrap();
+    assert_eq!(meta.permissions().mode() & 0o777, 0o700, "ipc_root is created 0700");
+    assert_eq!(std::fs::read_dir(&ipc_root).unwrap().count(), 0, "the run's domain folder is removed");
+    let mut stack = vec![run.clone()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let m = std::fs::symlink_metadata(e.path()).unwrap();
+            assert_eq!(m.permissions().mode() & 0o077, 0, "{} is open to others", e.path().display());
+            if m.is_dir() {
+                stack.push(e.path());
+            }
+        }
+    }
+    // an ipc_root others can enter is refused
+    std::fs::set_permissions(&ipc_root, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let (o, _) = launch(&cfg, &dir.join("out2"), &["--sim", "--duration", "0.2"]);
+    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    assert!(text(&o).contains("other users can reach it") && text(&o).contains(&ipc_root.display().to_string()), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&ipc_root);
 }
