@@ -335,7 +335,11 @@ fn control_socket_run_directory_is_private_and_left_clean() {
     std::fs::set_permissions(&ipc_root, std::fs::Permissions::from_mode(0o777)).unwrap();
     let (o, _) = launch(&cfg, &dir.join("out2"), &["--sim", "--duration", "0.2"]);
     assert_eq!(o.status.code(), Some(3), "{}", text(&o));
-    assert!(text(&o).contains("other users can reach it") && text(&o).contains(&ipc_root.display().to_string()), "{}", text(&o));
+    assert!(
+        text(&o).contains("other users can reach it") && text(&o).contains(&ipc_root.display().to_string()),
+        "{}",
+        text(&o)
+    );
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&ipc_root);
 }

@@ -210,9 +210,8 @@ fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<Atomic
             };
             let tx = tx.clone();
             let Ok(second) = stream.try_clone() else { continue };
-            let started = std::thread::Builder::new()
-                .name("control-request".into())
-                .spawn(move || serve(stream, permit, tx));
+            let started =
+                std::thread::Builder::new().name("control-request".into()).spawn(move || serve(stream, permit, tx));
             if started.is_err() {
                 refuse(second, "busy: cannot serve the request now; try again later");
             }

@@ -108,9 +108,8 @@ pub fn check_client_sets(sets: &[String]) -> Result<(), String> {
 /// of the estimator quotes the file's lines; it goes to the launcher's log only).
 fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), String> {
     let Some(path) = &cfg.estimator.offset_map else { return Ok(()) };
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        format!("cannot read the offset map given in estimator.offset_map: {}", e.kind())
-    })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read the offset map given in estimator.offset_map: {}", e.kind()))?;
     estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
         eprintln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
         format!(
@@ -411,7 +410,12 @@ impl Swapper {
                     if let Err(e) = crate::launch::check_controller(&c, "launch.toml with --set") {
                         return self.finish_early(req, rec, format!("refused: {e}"));
                     }
-                    if !req.scheduled && req.sets.iter().any(|s| s.split_once('=').is_some_and(|(k, _)| k.trim() == "estimator.offset_map")) {
+                    if !req.scheduled
+                        && req
+                            .sets
+                            .iter()
+                            .any(|s| s.split_once('=').is_some_and(|(k, _)| k.trim() == "estimator.offset_map"))
+                    {
                         if let Err(e) = check_client_offset_map(&c) {
                             return self.finish_early(req, rec, format!("refused: {e}"));
                         }
@@ -769,7 +773,9 @@ mod tests {
 
     #[test]
     fn clients_may_not_set_scheduling_or_the_fault_hooks() {
-        assert!(check_client_sets(&["estimator.observer_gain_per_s=60".into(), "estimator.fusion = true".into()]).is_ok());
+        assert!(
+            check_client_sets(&["estimator.observer_gain_per_s=60".into(), "estimator.fusion = true".into()]).is_ok()
+        );
         for (set, why) in [
             ("stages.estimator.priority = 99", "scheduling"),
             ("estimator.inject_fault=abort", "fault-injection"),

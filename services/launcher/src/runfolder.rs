@@ -355,7 +355,8 @@ mod tests {
         std::fs::create_dir_all(&dead).unwrap();
         std::fs::write(dead.join("launcher.pid"), "999999999").unwrap();
         let ours = shm_object(&format!("{prefix}t{me}_ours"));
-        let similar = shm_object(&format!("bd9999999990_t{me}_other")); // pid 9999999990, not ours
+        // the objects of launcher pid 9999999990 start with the same digits: not the dead one's
+        let similar = shm_object(&format!("bd9999999990_t{me}_other"));
         // SAFETY: no preconditions.
         let root_user = unsafe { libc::geteuid() } == 0;
         let theirs = shm_object(&format!("{prefix}t{me}_theirs"));
