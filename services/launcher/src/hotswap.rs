@@ -103,17 +103,34 @@ pub fn check_client_sets(sets: &[String]) -> Result<(), String> {
     Ok(())
 }
 
+/// The largest offset map a client may name (bytes); real ones are a few KiB.
+const MAX_CLIENT_MAP_BYTES: u64 = 1 << 20;
+
 /// Opens and parses a client's `estimator.offset_map` in the launcher, so that a failure is
 /// answered with the key and the kind of error, never with the file's text (a parse error
-/// of the estimator quotes the file's lines; it goes to the launcher's log only).
+/// of the estimator quotes the file's lines; it goes to the launcher's log only). Only a
+/// regular file of at most [`MAX_CLIENT_MAP_BYTES`] is read: a FIFO or a device would block
+/// the supervision loop, which runs this.
 fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), String> {
+    use std::io::Read;
     let Some(path) = &cfg.estimator.offset_map else { return Ok(()) };
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read the offset map given in estimator.offset_map: {}", e.kind()))?;
+    let cannot = |why: String| format!("cannot read the offset map given in estimator.offset_map: {why}");
+    let meta = std::fs::metadata(path).map_err(|e| cannot(e.kind().to_string()))?;
+    if !meta.is_file() {
+        return Err(cannot("not a regular file".into()));
+    }
+    if meta.len() > MAX_CLIENT_MAP_BYTES {
+        return Err(cannot(format!("larger than {MAX_CLIENT_MAP_BYTES} bytes")));
+    }
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_CLIENT_MAP_BYTES).read_to_string(&mut text))
+        .map_err(|e| cannot(e.kind().to_string()))?;
     estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
         eprintln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
         format!(
-            "the file given in estimator.offset_map is not a torque-offset map for joint `{}` (details in the launcher's log)",
+            "the file given in estimator.offset_map is not a torque-offset map for joint `{}` (details in the \
+             launcher's log)",
             cfg.joint.id
         )
     })
@@ -793,6 +810,7 @@ mod tests {
     #[test]
     fn a_bad_offset_map_is_reported_without_its_content() {
         let dir = std::env::temp_dir().join(format!("bd-offmap-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         let secret = dir.join("secret");
         std::fs::write(&secret, "root:$6$topsecrethash:19000:0:99999:7:::\n").unwrap();
@@ -804,6 +822,14 @@ mod tests {
         cfg.estimator.offset_map = Some(dir.join("missing").display().to_string());
         let e = check_client_offset_map(&cfg).unwrap_err();
         assert_eq!(e, "cannot read the offset map given in estimator.offset_map: entity not found");
+        // a FIFO would block the supervision loop: refused without opening it
+        let fifo = dir.join("fifo");
+        let c = std::ffi::CString::new(fifo.display().to_string()).unwrap();
+        // SAFETY: a valid NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        cfg.estimator.offset_map = Some(fifo.display().to_string());
+        let e = check_client_offset_map(&cfg).unwrap_err();
+        assert!(e.ends_with("not a regular file"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
