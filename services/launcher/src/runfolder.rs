@@ -298,6 +298,12 @@ impl RunFolder {
     }
 }
 
+/// Writes `text` to `path` so that a reader sees the old file or the whole new one, never a
+/// torn one (temporary file, fsync, rename: [`backdrive_rt::fsio::write_atomic`]).
+pub fn write_atomic(path: &std::path::Path, text: &str) -> std::io::Result<()> {
+    backdrive_rt::fsio::write_atomic(path, text.as_bytes())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -460,10 +466,4 @@ mod tests {
         assert!(!run.ipc_dir.exists());
         let _ = std::fs::remove_dir_all(&base);
     }
-}
-
-/// Writes `text` to `path` so that a reader sees the old file or the whole new one, never a
-/// torn one (temporary file, fsync, rename: [`backdrive_rt::fsio::write_atomic`]).
-pub fn write_atomic(path: &std::path::Path, text: &str) -> std::io::Result<()> {
-    backdrive_rt::fsio::write_atomic(path, text.as_bytes())
 }
