@@ -66,10 +66,12 @@ enum Cmd {
         /// The stage to replace: `estimator`.
         stage: String,
         /// The new binary (a `backdrive` or a standalone `estimator` build); default: the
-        /// running launcher's own.
+        /// running launcher's own. The launcher starts only a regular executable file owned by
+        /// root or its own user, not group- or world-writable, in a folder that is not either.
         #[arg(long)]
         bin: Option<PathBuf>,
-        /// A changed estimator parameter, e.g. `--set estimator.observer_gain_per_s=60`.
+        /// A changed estimator parameter, e.g. `--set estimator.observer_gain_per_s=60`
+        /// (`estimator.*` only; not `stages.*` nor the fault-injection hooks).
         #[arg(long = "set")]
         sets: Vec<String>,
         /// The launcher's control socket; default: the one running launcher under
