@@ -262,10 +262,10 @@ fn a_stage_whose_launcher_is_gone_exits_at_once() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `backdrive launch … | head -1`: the reader of stdout goes away. The run must finish, write
+/// `backdrive launch … 2>&1 | head -1`: the reader of stdout and stderr goes away. The run must finish, write
 /// its report and exit with its verdict's code, not abort on the first print.
 #[test]
-fn a_closed_stdout_does_not_stop_the_run() {
+fn a_closed_stdout_or_stderr_does_not_stop_the_run() {
     let dir = tmpdir("closed-stdout");
     let cfg = config(&dir, &[], "");
     let out = dir.join("out");
@@ -279,7 +279,10 @@ fn a_closed_stdout_does_not_stop_the_run() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    drop(child.stdout.take()); // the reader is gone: every write to stdout fails with EPIPE
+    // The readers are gone: every write to stdout or stderr (of the launcher and of the stages,
+    // which share its stderr) fails with EPIPE.
+    drop(child.stdout.take());
+    drop(child.stderr.take());
     let o = wait_bounded(child, Duration::from_secs(60));
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let rep = report(&run_dir(&out).unwrap());

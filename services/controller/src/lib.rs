@@ -427,7 +427,7 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
 /// The controller process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
-        eprintln!("controller: paper 001 2-DOF servo, {}", joint_b::servo_params(&ctx.config).describe());
+        backdrive_rt::elogln!("controller: paper 001 2-DOF servo, {}", joint_b::servo_params(&ctx.config).describe());
         let sim = ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim;
         let stage =
             Arbitrated::new(joint_b::ServoStage::new(&ctx.config), arbiter::ArbiterParams::from_config(&ctx.config))

@@ -708,7 +708,7 @@ mod tests {
                 max_slope = max_slope.max((yref[k] - yref[k - 1]).abs() / p.period_s);
             }
         }
-        println!("max |θ − θ_ref| over 2 s, unit step: {max_err:.3e} (max |dθ_ref/dt| = {max_slope:.2} 1/s)");
+        backdrive_rt::outln!("max |θ − θ_ref| over 2 s, unit step: {max_err:.3e} (max |dθ_ref/dt| = {max_slope:.2} 1/s)");
         assert!(max_err < max_slope * p.period_s && max_err < 5e-3, "{max_err}");
         assert!((th[n] - 1.0).abs() < 1e-4);
         assert!(out.iter().all(|o| !o.saturated));
@@ -723,7 +723,7 @@ mod tests {
         let yref = g_ref_step(&p, n);
         let max_err = (0..=n).map(|k| (th[k] - r * yref[k]).abs()).fold(0.0, f64::max) / r;
         let u_max = out.iter().map(|o| o.e_u_v.abs()).fold(0.0, f64::max);
-        println!("5° arm step ({r:.3} motor rad): max rel error {max_err:.3e}, max |e_u| = {u_max:.3} V");
+        backdrive_rt::outln!("5° arm step ({r:.3} motor rad): max rel error {max_err:.3e}, max |e_u| = {u_max:.3} V");
         assert!(max_err < 5e-3);
         assert!(u_max < p.e_max_v && out.iter().all(|o| !o.saturated));
     }
@@ -748,7 +748,7 @@ mod tests {
             })
             .collect();
         let flips: Vec<usize> = (1..sg.len()).filter(|&k| sg[k] * sg[k - 1] < 0).collect();
-        println!("D-term sign changes at samples {flips:?}");
+        backdrive_rt::outln!("D-term sign changes at samples {flips:?}");
         assert!(flips.len() <= 4, "{flips:?}");
         assert!(flips.windows(2).all(|w| w[1] - w[0] > 10 || w[0] < 5), "{flips:?}");
         // Pid alone, error step: unfiltered D is a single kick then exactly 0; filtered D is
@@ -773,7 +773,7 @@ mod tests {
         let (th, _, _) = closed_loop(&pf, 1.0, n);
         let yref = g_ref_step(&pf, n);
         let e = (0..=n).map(|k| (th[k] - yref[k]).abs()).fold(0.0, f64::max);
-        println!("with D filter 2000 rad/s: max |θ − θ_ref| = {e:.3e}");
+        backdrive_rt::outln!("with D filter 2000 rad/s: max |θ − θ_ref| = {e:.3e}");
         assert!(e < 1e-2, "{e}");
     }
 
@@ -919,7 +919,7 @@ mod tests {
     fn describe_lists_parameters_and_gains() {
         let p = ServoParams::default();
         let d = p.describe();
-        println!("{d}");
+        backdrive_rt::outln!("{d}");
         for s in ["omega_n = 4.5", "omega'_n = 50", "alpha = 0.6", "zeta = 1.2", "Kt = 2.58e-2", "J = 1.27e-5"] {
             assert!(d.contains(s), "{s} missing in {d}");
         }

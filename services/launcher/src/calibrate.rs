@@ -48,23 +48,23 @@ pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, 
 pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_rad: f64) -> i32 {
     let cfg = sweep_config(base, sweep_s, amplitude_rad);
     if let Some(v) = cfg.validate().into_iter().next() {
-        eprintln!("backdrive: calibration sweep: {}: {}", v.key, v.message);
+        backdrive_rt::elogln!("backdrive: calibration sweep: {}: {}", v.key, v.message);
         return crate::launch::exit::BAD_CONFIG;
     }
-    eprintln!("backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)");
+    backdrive_rt::elogln!("backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)");
     let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
     let r = run_pipeline(
         cfg.clone(),
         &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true, progress: false },
     );
     let Some(dir) = r.run_dir.filter(|_| r.code == 0) else {
-        eprintln!("backdrive: the calibration sweep failed (exit {})", r.code);
+        backdrive_rt::elogln!("backdrive: the calibration sweep failed (exit {})", r.code);
         return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };
     };
     let map = match Trace::load(&dir.join("trace.csv")).and_then(|t| fit_from_trace(&t, &cfg)) {
         Ok(m) => m,
         Err(e) => {
-            eprintln!("backdrive: torque-offset fit: {e}");
+            backdrive_rt::elogln!("backdrive: torque-offset fit: {e}");
             return crate::launch::exit::PIPELINE_FAILED;
         }
     };
@@ -72,12 +72,12 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
         let _ = std::fs::create_dir_all(p);
     }
     if let Err(e) = std::fs::write(out, map.to_text()) {
-        eprintln!("backdrive: {}: {e}", out.display());
+        backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
         return crate::launch::exit::PIPELINE_FAILED;
     }
     let pts = map.points();
     let max = pts.iter().map(|p| p.1.abs()).fold(0.0, f64::max);
-    println!(
+    backdrive_rt::outln!(
         "torque-offset map for joint `{}`: {} points over θ_L ∈ [{:.3}, {:.3}] rad, |offset| ≤ {max:.3} Nm → {}",
         map.joint(),
         pts.len(),
@@ -85,6 +85,6 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
         pts.last().map_or(0.0, |p| p.0),
         out.display()
     );
-    println!("use it with:  [estimator] offset_map = \"{}\"", out.display());
+    backdrive_rt::outln!("use it with:  [estimator] offset_map = \"{}\"", out.display());
     crate::launch::exit::OK
 }

@@ -481,7 +481,7 @@ mod tests {
     #[test]
     fn another_users_connection_is_denied() {
         if euid() != 0 {
-            eprintln!("skipped: needs root to connect as another user");
+            backdrive_rt::elogln!("skipped: needs root to connect as another user");
             return;
         }
         let dir = test_dir("other-user");

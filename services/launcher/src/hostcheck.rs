@@ -2700,7 +2700,7 @@ mod tests {
         let j = r.to_json();
         assert_eq!(j["checks"].as_array().unwrap().len(), CHECKS.len());
         assert!(j["checks"][0]["status"].is_string());
-        println!("{text}");
+        backdrive_rt::outln!("{text}");
     }
 
     #[test]

@@ -127,7 +127,7 @@ fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), String> {
         .and_then(|f| f.take(MAX_CLIENT_MAP_BYTES).read_to_string(&mut text))
         .map_err(|e| cannot(e.kind().to_string()))?;
     estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
-        eprintln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
+        backdrive_rt::elogln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
         format!(
             "the file given in estimator.offset_map is not a torque-offset map for joint `{}` (details in the \
              launcher's log)",
@@ -464,7 +464,7 @@ impl Swapper {
                 let reason = if req.scheduled {
                     format!("the new estimator did not start: {e}")
                 } else {
-                    eprintln!("backdrive: swap: the new estimator did not start: {e}");
+                    backdrive_rt::elogln!("backdrive: swap: the new estimator did not start: {e}");
                     "the new estimator did not start (its error is in the launcher's log)".to_string()
                 };
                 return self.finish_early(req, rec, reason);

@@ -20,11 +20,11 @@ fn run_sim(cfg: LaunchConfig, out: &Path, label: &str) -> Result<Trace, i32> {
     let r = run_pipeline(cfg, &RunOptions { out: runs, config_label: label.into(), quiet: true, progress });
     match r.run_dir.filter(|_| r.code == 0) {
         Some(d) => Trace::load(&d.join("trace.csv")).map_err(|e| {
-            eprintln!("backdrive: {e}");
+            backdrive_rt::elogln!("backdrive: {e}");
             crate::launch::exit::PIPELINE_FAILED
         }),
         None => {
-            eprintln!("backdrive: {label}: the pipeline run failed (exit {})", r.code);
+            backdrive_rt::elogln!("backdrive: {label}: the pipeline run failed (exit {})", r.code);
             Err(if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code })
         }
     }
@@ -45,7 +45,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
     cfg.joint_b.condition = Condition::A;
     // The breakaway of the plant's default friction is ~20 % duty (2.38 V of 12 V).
     cfg.pipeline.duration_s = sweep_duration_s(&ident, 25.0);
-    eprintln!(
+    backdrive_rt::elogln!(
         "backdrive: friction identification: duty sweep to ±{} % ({} % steps stalled, {} % moving, {} s per step): {:.0} s simulated",
         ident.max_duty_pct, ident.stall_step_pct, ident.move_step_pct, ident.dwell_s, cfg.pipeline.duration_s
     );
@@ -60,7 +60,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
     let (model, stats) = match FrictionModel::fit(&cfg.joint.id, &samples, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S) {
         Ok(m) => m,
         Err(e) => {
-            eprintln!("backdrive: friction fit: {e}");
+            backdrive_rt::elogln!("backdrive: friction fit: {e}");
             return crate::launch::exit::PIPELINE_FAILED;
         }
     };
@@ -68,7 +68,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         let _ = std::fs::create_dir_all(p);
     }
     if let Err(e) = std::fs::write(out, model.to_text()) {
-        eprintln!("backdrive: {}: {e}", out.display());
+        backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
         return crate::launch::exit::PIPELINE_FAILED;
     }
     let fit_w: Vec<f64> = (-200..=200).map(|x| x as f64).collect();
@@ -93,11 +93,11 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
     };
     let png = out.with_extension("png");
     let _ = render_png(&fig, &png);
-    println!(
+    backdrive_rt::outln!(
         "friction model for `{}`: E_c = {:.5} V, E_v = {:.6} V·s/rad from {} samples (residual RMS {:.4} V) → {} (plot {})",
         model.joint, model.e_c_v, model.e_v_vs_per_rad, stats.n_used, stats.residual_rms, out.display(), png.display()
     );
-    println!("use it with:  [joint_b] friction_model = \"{}\"", out.display());
+    backdrive_rt::outln!("use it with:  [joint_b] friction_model = \"{}\"", out.display());
     crate::launch::exit::OK
 }
 
@@ -136,7 +136,7 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
     let (segs, windows) = rig_profile(max_nm, 8, dwell_s);
     cfg.pipeline.duration_s = windows.last().map_or(1.0, |w| w.1) + 0.1;
     cfg.plant.external_profile = segs;
-    eprintln!(
+    backdrive_rt::elogln!(
         "backdrive: torque-sensor calibration rig: known torques up to ±{max_nm} Nm in both directions, {dwell_s} s per level ({:.1} s simulated)",
         cfg.pipeline.duration_s
     );
@@ -159,7 +159,7 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
     let (cal, stats) = match TorqueSensorCalibration::fit_with_direction(&cfg.joint.id, &samples) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("backdrive: calibration fit: {e}");
+            backdrive_rt::elogln!("backdrive: calibration fit: {e}");
             return crate::launch::exit::PIPELINE_FAILED;
         }
     };
@@ -167,10 +167,10 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
         let _ = std::fs::create_dir_all(p);
     }
     if let Err(e) = std::fs::write(out, cal.to_text()) {
-        eprintln!("backdrive: {}: {e}", out.display());
+        backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
         return crate::launch::exit::PIPELINE_FAILED;
     }
-    println!(
+    backdrive_rt::outln!(
         "torque-sensor calibration for `{}`: τ = {:.4}·e + {:.4} Nm (paper: 6.53·e + 0.20) from {} samples; residual RMS {:.2e} Nm, max {:.2e} Nm; hysteresis {} → {}",
         cal.joint,
         cal.a_nm_per_v,
@@ -181,6 +181,6 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
         stats.max_hysteresis_nm.map_or("n/a".to_string(), |h| format!("{h:.2e} Nm")),
         out.display()
     );
-    println!("use it with:  [joint_b] torque_calibration = \"{}\"", out.display());
+    backdrive_rt::outln!("use it with:  [joint_b] torque_calibration = \"{}\"", out.display());
     crate::launch::exit::OK
 }

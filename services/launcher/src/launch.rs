@@ -280,7 +280,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     // Everything the run creates is private to this user (stages and iceoryx2 inherit it).
     let _umask = crate::runfolder::UmaskGuard::private();
     if let Err(e) = crate::runfolder::prepare_ipc_root(std::path::Path::new(&cfg.pipeline.ipc_root)) {
-        eprintln!("backdrive: {e}");
+        backdrive_rt::elogln!("backdrive: {e}");
         return fail(exit::REFUSED);
     }
     for c in clean_stale_runs(std::path::Path::new(&cfg.pipeline.ipc_root)) {

@@ -153,7 +153,7 @@ enum Identification {
 
 fn load_or_exit(config: &std::path::Path) -> backdrive_rt::config::LaunchConfig {
     backdrive_rt::config::LaunchConfig::load(config).unwrap_or_else(|e| {
-        eprintln!("backdrive: invalid configuration: {e}");
+        backdrive_rt::elogln!("backdrive: invalid configuration: {e}");
         std::process::exit(launcher::launch::exit::BAD_CONFIG)
     })
 }
@@ -168,13 +168,13 @@ fn swap(
 ) -> i32 {
     use launcher::control;
     if stage != "estimator" {
-        eprintln!("backdrive swap: only the estimator can be hot-swapped (got `{stage}`)");
+        backdrive_rt::elogln!("backdrive swap: only the estimator can be hot-swapped (got `{stage}`)");
         return 2;
     }
     let bin = match bin.map(|b| b.canonicalize().map_err(|e| format!("--bin {}: {e}", b.display()))).transpose() {
         Ok(b) => b,
         Err(e) => {
-            eprintln!("backdrive swap: {e}");
+            backdrive_rt::elogln!("backdrive swap: {e}");
             return 2;
         }
     };
@@ -187,13 +187,13 @@ fn swap(
             match found.as_slice() {
                 [one] => one.clone(),
                 [] => {
-                    eprintln!("backdrive swap: no running `backdrive launch` found under {}", root.display());
+                    backdrive_rt::elogln!("backdrive swap: no running `backdrive launch` found under {}", root.display());
                     return 3;
                 }
                 many => {
-                    eprintln!("backdrive swap: several running launchers; pick one with --socket:");
+                    backdrive_rt::elogln!("backdrive swap: several running launchers; pick one with --socket:");
                     for m in many {
-                        eprintln!("  {}", m.display());
+                        backdrive_rt::elogln!("  {}", m.display());
                     }
                     return 2;
                 }
@@ -204,8 +204,8 @@ fn swap(
     let timeout = std::time::Duration::from_secs_f64(cfg.swap.timeout_s * 4.0 + 30.0);
     match control::call(&socket, &req, timeout) {
         Ok(v) => {
-            println!("{}", launcher::report::swap_line(&v));
-            println!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+            backdrive_rt::outln!("{}", launcher::report::swap_line(&v));
+            backdrive_rt::outln!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
             if v["ok"] == true {
                 0
             } else {
@@ -213,7 +213,7 @@ fn swap(
             }
         }
         Err(e) => {
-            eprintln!("backdrive swap: {e}");
+            backdrive_rt::elogln!("backdrive swap: {e}");
             3
         }
     }
@@ -250,7 +250,7 @@ fn main() {
             let (cpus, prio) = match backdrive_rt::config::LaunchConfig::load(&config) {
                 Ok(c) => launcher::launch::rt_request(&c),
                 Err(e) => {
-                    eprintln!("backdrive: {e}; checking all CPUs at priority 80");
+                    backdrive_rt::elogln!("backdrive: {e}; checking all CPUs at priority 80");
                     (Vec::new(), 80)
                 }
             };
@@ -258,12 +258,12 @@ fn main() {
                 rt_cpus: &cpus,
                 max_priority: prio,
             });
-            print!("{}", r.render());
+            backdrive_rt::out!("{}", r.render());
             0
         }
         Cmd::Stage { name, run_dir, generation, shadow, sets } => {
             let Some(id) = StageId::from_name(&name) else {
-                eprintln!("backdrive: unknown stage {name}");
+                backdrive_rt::elogln!("backdrive: unknown stage {name}");
                 std::process::exit(2);
             };
             let run: fn(backdrive_rt::child::RunContext) -> std::convert::Infallible = match id {

@@ -490,14 +490,14 @@ fn print_comparison(name: &str, sim_dir: &Path, rt_dir: &Path) {
     let (sim, rt) = (read(sim_dir), read(rt_dir));
     match name {
         "a3-inertia" => {
-            println!("a3-inertia, identified J~m/Jm: simulated clock vs real time (eq. 10: 1/(1 + N·K_t))");
-            println!("{:>6} {:>12} {:>12} {:>12} {:>10}", "K_t", "eq. (10)", "simulated", "real time", "rt/eq.10");
+            backdrive_rt::outln!("a3-inertia, identified J~m/Jm: simulated clock vs real time (eq. 10: 1/(1 + N·K_t))");
+            backdrive_rt::outln!("{:>6} {:>12} {:>12} {:>12} {:>10}", "K_t", "eq. (10)", "simulated", "real time", "rt/eq.10");
             let list = |v: &Value| v["results"]["variants"].as_array().cloned().unwrap_or_default();
             let (sv, rv) = (list(&sim), list(&rt));
             for (a, b) in sv.iter().zip(rv.iter()) {
                 let d = a["desired_ratio"].as_f64().unwrap_or(f64::NAN);
                 let r = b["identified_ratio"].as_f64().unwrap_or(f64::NAN);
-                println!(
+                backdrive_rt::outln!(
                     "{:>6} {:>12.4} {:>12.4} {:>12.4} {:>10.3}",
                     a["kt"],
                     d,
@@ -508,8 +508,8 @@ fn print_comparison(name: &str, sim_dir: &Path, rt_dir: &Path) {
             }
         }
         _ => {
-            println!("{name}: simulated clock {}", serde_json::to_string(&sim).unwrap_or_default());
-            println!("{name}: real time       {}", serde_json::to_string(&rt).unwrap_or_default());
+            backdrive_rt::outln!("{name}: simulated clock {}", serde_json::to_string(&sim).unwrap_or_default());
+            backdrive_rt::outln!("{name}: real time       {}", serde_json::to_string(&rt).unwrap_or_default());
         }
     }
 }
@@ -518,7 +518,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     let vs = match variants(name, base, ideal) {
         Ok(v) => v,
         Err(e) => {
-            eprintln!("backdrive: {e}");
+            backdrive_rt::elogln!("backdrive: {e}");
             return crate::launch::exit::BAD_CONFIG;
         }
     };
@@ -532,7 +532,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     let rt = clock == ClockMode::Realtime;
     let dir = if rt { out.join(format!("{name}-realtime")) } else { out.join(name) };
     if let Err(e) = std::fs::create_dir_all(&dir) {
-        eprintln!("backdrive: {}: {e}", dir.display());
+        backdrive_rt::elogln!("backdrive: {}: {e}", dir.display());
         return crate::launch::exit::REFUSED;
     }
     let runs_dir: PathBuf = dir.join("runs");
@@ -544,7 +544,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     if joint_a && base.estimator.offset_map.is_none() && !ideal && base.plant.torque_encoder.angle_offset {
         let map = out.join(name).join("torque-offset.map");
         if !rt || !map.exists() {
-            eprintln!(
+            backdrive_rt::elogln!(
                 "backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)"
             );
             let code = crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2);
@@ -559,15 +559,15 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     let mut runs = Vec::new();
     for v in vs {
         if let Some(viol) = v.cfg.validate().into_iter().next() {
-            eprintln!("backdrive: scenario {name}/{}: {}: {}", v.name, viol.key, viol.message);
+            backdrive_rt::elogln!("backdrive: scenario {name}/{}: {}: {}", v.name, viol.key, viol.message);
             return crate::launch::exit::BAD_CONFIG;
         }
         if let Err(e) = crate::launch::check_controller(&v.cfg, &format!("scenario {name}/{}", v.name)) {
-            eprintln!("backdrive: {e}");
+            backdrive_rt::elogln!("backdrive: {e}");
             return crate::launch::exit::BAD_CONFIG;
         }
         let clock_label = if rt { "s, real time" } else { "s simulated" };
-        eprintln!("backdrive: scenario {name}: variant {} ({} {clock_label})", v.name, v.cfg.pipeline.duration_s);
+        backdrive_rt::elogln!("backdrive: scenario {name}: variant {} ({} {clock_label})", v.name, v.cfg.pipeline.duration_s);
         let opts = RunOptions {
             out: runs_dir.clone(),
             config_label: format!("scenario {name}/{}", v.name),
@@ -576,7 +576,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
         };
         let r = run_pipeline(v.cfg.clone(), &opts);
         let Some(run_dir) = r.run_dir.filter(|_| r.code == 0) else {
-            eprintln!("backdrive: scenario {name}: variant {} failed (exit {})", v.name, r.code);
+            backdrive_rt::elogln!("backdrive: scenario {name}: variant {} failed (exit {})", v.name, r.code);
             return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };
         };
         let csv = dir.join(format!("{}.csv", v.name));
@@ -586,14 +586,14 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
             std::fs::copy(run_dir.join("trace.csv"), &csv).map(|_| ()).map_err(|e| e.to_string())
         };
         if let Err(e) = copied {
-            eprintln!("backdrive: {}: {e}", csv.display());
+            backdrive_rt::elogln!("backdrive: {}: {e}", csv.display());
             return crate::launch::exit::PIPELINE_FAILED;
         }
         let traced = if name == "b-conditions" { run_dir.join("trace.csv") } else { csv.clone() };
         match Trace::load(&traced) {
             Ok(t) => runs.push((v, t)),
             Err(e) => {
-                eprintln!("backdrive: {e}");
+                backdrive_rt::elogln!("backdrive: {e}");
                 return crate::launch::exit::PIPELINE_FAILED;
             }
         }
@@ -602,11 +602,11 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     let _ = std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary).unwrap_or_default());
     let png = dir.join(format!("{name}.png"));
     match render_png(&fig, &png) {
-        Ok(o) if !o.text_rendered => eprintln!("backdrive: no font found: {} has no text", png.display()),
+        Ok(o) if !o.text_rendered => backdrive_rt::elogln!("backdrive: no font found: {} has no text", png.display()),
         Ok(_) => {}
-        Err(e) => eprintln!("backdrive: plot {}: {e}", png.display()),
+        Err(e) => backdrive_rt::elogln!("backdrive: plot {}: {e}", png.display()),
     }
-    println!("{}", serde_json::to_string_pretty(&summary).unwrap_or_default());
-    println!("scenario {name}: {} ({}), summary.json, {}", dir.display(), runs.len(), png.display());
+    backdrive_rt::outln!("{}", serde_json::to_string_pretty(&summary).unwrap_or_default());
+    backdrive_rt::outln!("scenario {name}: {} ({}), summary.json, {}", dir.display(), runs.len(), png.display());
     crate::launch::exit::OK
 }

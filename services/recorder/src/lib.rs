@@ -96,7 +96,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
     }
     if let Some(e) = &write_error {
-        eprintln!("recorder: the trace is incomplete: cannot write {e}");
+        backdrive_rt::elogln!("recorder: the trace is incomplete: cannot write {e}");
     }
     let stats = backdrive_rt::stats::StageStats {
         stage: "recorder".into(),

@@ -140,7 +140,7 @@ impl RunContext {
 
     /// Reports a start-up failure and exits with status 3.
     pub fn fail(&self, why: &str) -> ! {
-        eprintln!("{}: {why}", self.stage.name());
+        crate::elogln!("{}: {why}", self.stage.name());
         let mut out = std::io::stdout().lock();
         let _ = writeln!(out, "{FAIL} {why}");
         let _ = out.flush();
@@ -179,7 +179,7 @@ impl RunContext {
         // A failed write is reported (the launcher then finds the stats missing and says so).
         let write = |p: std::path::PathBuf, bytes: &[u8]| {
             if let Err(e) = crate::fsio::write_atomic(&p, bytes) {
-                eprintln!("{}: cannot write {}: {e}", self.stage.name(), p.display());
+                crate::elogln!("{}: cannot write {}: {e}", self.stage.name(), p.display());
             }
         };
         if let Ok(s) = serde_json::to_string_pretty(stats) {
@@ -201,7 +201,7 @@ pub fn start_stage(stage: StageId, args: &StageArgs, f: impl FnOnce(RunContext) 
     let ctx = match RunContext::load_args(stage, args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("{}: cannot load the run folder {}: {e}", stage.name(), args.run_dir.display());
+            crate::elogln!("{}: cannot load the run folder {}: {e}", stage.name(), args.run_dir.display());
             let mut out = std::io::stdout().lock();
             let _ = writeln!(out, "{FAIL} {e}");
             let _ = out.flush();
@@ -217,7 +217,7 @@ pub fn main_of(stage: StageId, f: impl FnOnce(RunContext) -> std::convert::Infal
     match StageArgs::parse(&args) {
         Ok(a) => start_stage(stage, &a, f),
         Err(e) => {
-            eprintln!(
+            crate::elogln!(
                 "{}: {e}\nusage: {} [stage {}] --run-dir DIR [--generation G] [--shadow] [--set KEY=VALUE]…   \
                  (normally started by `backdrive launch`)",
                 stage.name(),

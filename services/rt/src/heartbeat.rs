@@ -105,7 +105,7 @@ impl Heartbeat {
                 Some(h)
             }
             Err(e) => {
-                eprintln!("warning: heartbeat {} unavailable ({e}): the launcher cannot see a hang", p.to_string_lossy());
+                crate::elogln!("warning: heartbeat {} unavailable ({e}): the launcher cannot see a hang", p.to_string_lossy());
                 None
             }
         }

@@ -62,7 +62,7 @@ pub fn die_with_parent() {
     if let Some(p) = expected {
         // SAFETY: getppid has no preconditions.
         if unsafe { libc::getppid() } != p {
-            eprintln!("backdrive stage: the launcher (pid {p}) is gone; exiting");
+            crate::elogln!("backdrive stage: the launcher (pid {p}) is gone; exiting");
             std::process::exit(1);
         }
     }
