@@ -130,14 +130,15 @@ fn an_active_estimator_that_publishes_nan_is_restarted() {
         &dir,
         &[(
             "observer_gain_per_s = 30.0",
-            "observer_gain_per_s = 30.0\ninject_fault = \"nan\"\ninject_after_cycles = 1000",
+            "observer_gain_per_s = 30.0\ninject_fault = \"nan\"\ninject_after_cycles = 200",
         )],
-        "\n[supervision]\nhang_cycles = 100\n",
+        // Every restarted estimator has the same hook: restarts are not to run out in the run.
+        "\n[supervision]\nhang_cycles = 100\n[swap]\nmax_restarts = 1000\n",
     );
     // Real time: a restart on the simulated clock can stall the lock-step (then the progress
     // check ends the run; see the closing note of issue 16).
     let _slot = real_time_slot();
-    let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "1.5"]);
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "2"]);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
     let rep = report(&run.unwrap());
@@ -162,7 +163,7 @@ fn a_swapped_in_estimator_that_goes_silent_is_restarted() {
     let cfg = config(
         &dir,
         &[],
-        "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 1500\"]\n",
+        "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 600\"]\n",
     );
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "3"]);
     let t = text(&o);

@@ -18,8 +18,11 @@ fn sim_run(name: &str, plant: &str, duration: &str) -> (Vec<String>, Vec<Vec<f64
     let dir = tmpdir(name);
     let cfg = config(&dir, &[("substeps = 20\n", &format!("substeps = 20\n{plant}\n"))], "");
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", duration]);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let t = trace(&run.expect("run folder"));
+    // Invalid sensor data drove the motor to its safe zero: the run is DEGRADED (exit 4).
+    assert_eq!(o.status.code(), Some(4), "{}", text(&o));
+    let run = run.expect("run folder");
+    assert!(report(&run)["verdict"].as_str().unwrap().starts_with("DEGRADED"));
+    let t = trace(&run);
     let _ = std::fs::remove_dir_all(&dir);
     t
 }

@@ -83,7 +83,9 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
             "observer_gain_per_s = 30.0",
             "observer_gain_per_s = 30.0\ninject_fault = \"silent\"\ninject_after_cycles = 1000",
         )],
-        "",
+        // Supervision would restart the silent estimator (tests/faults.rs); here the silence
+        // must last, so its bound is set beyond the run.
+        "\n[supervision]\nhang_cycles = 20000\n",
     );
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "2"]);
     let run = run.unwrap_or_else(|| panic!("no run folder: {}", text(&o)));

@@ -528,10 +528,12 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
         !self.silent
     }
 
-    /// Valid, fault-free and finite: a NaN estimate flagged valid is unsound.
+    /// Finite, and valid or invalid for a stated reason (a fault bit the estimator raised on
+    /// purpose, e.g. `TORQUE_UNTRUSTED`: it is working, and reporting its sensor). A NaN
+    /// estimate, or an invalid one with no reason, is unsound: supervision restarts it.
     fn output_sound(&self, e: &Estimate) -> bool {
-        e.header.is_valid()
-            && [e.theta_m_rad, e.omega_m_rad_s, e.tau_t_nm, e.tau_f_hat_nm].iter().all(|v| v.is_finite())
+        [e.theta_m_rad, e.omega_m_rad_s, e.tau_t_nm, e.tau_f_hat_nm].iter().all(|v| v.is_finite())
+            && (e.header.is_valid() || e.header.flags & flags::ANY_FAULT != 0)
     }
 
     fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<SensorRegisters>, k: Option<u64>) -> Option<SensorRegisters> {

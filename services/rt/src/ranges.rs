@@ -55,7 +55,7 @@ pub const RULES: &[Rule] = &[
     r("plant.torque_encoder.abs_bias_nm", -100.0, 100.0, "Nm"),
     r("plant.torque_encoder.miscount_counts", -1e9, 1e9, "counts"),
     r("plant.torque_encoder.miscount_at_s", 0.0, DAY_S, "s"),
-    r("sensor.encoder_counts_per_rev", 1.0, 2_147_483_647.0, "counts/rev"),
+    r("sensor.encoder_counts_per_rev", 1.0, 4_294_967_295.0, "counts/rev"),
     r("sensor.te_incremental_resolution_nm", 1e-9, 1000.0, "Nm/count"),
     r("sensor.te_absolute_resolution_nm", 1e-9, 1000.0, "Nm/count"),
     r("sensor.max_abs_tau_t_nm", 1e-6, 1e5, "Nm"),
