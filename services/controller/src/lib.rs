@@ -442,6 +442,55 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     backdrive_rt::stage::run(ctx, stage)
 }
 
+/// Test-binary global allocator: `std::alloc::System`, counting the allocations (and
+/// reallocations) of each thread, so a test can prove a loop allocation-free while the other
+/// tests of the binary allocate in their own threads. (`backdrive_rt::alloc::RtAllocator`
+/// counts per thread too, but serves everything from a 16 MiB pool the whole test binary
+/// would share; the stage binaries install it in `main.rs`.)
+#[cfg(test)]
+pub(crate) mod test_alloc {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    thread_local! {
+        // `const` initialiser, no destructor: touching it from the allocator never allocates.
+        static ALLOCS: Cell<u64> = const { Cell::new(0) };
+    }
+
+    fn count() {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+    }
+
+    /// Allocations made by the calling thread so far.
+    pub(crate) fn thread_allocations() -> u64 {
+        ALLOCS.with(|c| c.get())
+    }
+
+    pub(crate) struct Counting;
+
+    // SAFETY: every call is forwarded unchanged to the system allocator.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            count();
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+            count();
+            unsafe { System.alloc_zeroed(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            unsafe { System.dealloc(ptr, layout) }
+        }
+        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+            count();
+            unsafe { System.realloc(ptr, layout, new_size) }
+        }
+    }
+
+    #[global_allocator]
+    static ALLOC: Counting = Counting;
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

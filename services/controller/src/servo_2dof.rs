@@ -708,7 +708,9 @@ mod tests {
                 max_slope = max_slope.max((yref[k] - yref[k - 1]).abs() / p.period_s);
             }
         }
-        backdrive_rt::outln!("max |θ − θ_ref| over 2 s, unit step: {max_err:.3e} (max |dθ_ref/dt| = {max_slope:.2} 1/s)");
+        backdrive_rt::outln!(
+            "max |θ − θ_ref| over 2 s, unit step: {max_err:.3e} (max |dθ_ref/dt| = {max_slope:.2} 1/s)"
+        );
         assert!(max_err < max_slope * p.period_s && max_err < 5e-3, "{max_err}");
         assert!((th[n] - 1.0).abs() < 1e-4);
         assert!(out.iter().all(|o| !o.saturated));
@@ -878,41 +880,33 @@ mod tests {
         assert_eq!(s.snapshot(), snap);
     }
 
-    /// 10k cycles stay finite and bounded; the per-cycle code (between the markers) uses no
-    /// heap type or allocating macro.
+    /// 10k cycles stay finite and bounded and allocate nothing: the test binary's counting
+    /// allocator (`crate::test_alloc`, per thread, so the other tests running in parallel do
+    /// not count) sees zero allocations on this thread across the 10 000 `step` calls.
     #[test]
     fn ten_thousand_steps_without_allocation() {
+        use crate::test_alloc::thread_allocations;
+        // The counter is live: one Box on this thread counts as exactly one allocation.
+        let before = thread_allocations();
+        drop(std::hint::black_box(Box::new(1u64)));
+        assert_eq!(thread_allocations() - before, 1, "counting allocator not installed");
+
+        // Set-up (allocations allowed) and one warm-up step.
         let p = ServoParams::default();
         let mut s = Servo2Dof::new(&p);
         let mut plant = Plant::new(&p);
+        plant.hold(s.step(1.0, plant.theta).e_u_v);
+
+        let before = thread_allocations();
         for k in 0..10_000 {
             let r = if (k / 2000) % 2 == 0 { 1.0 } else { -1.0 };
             let o = s.step(r, plant.theta);
             assert!(o.e_u_v.is_finite() && o.e_u_v.abs() <= 12.0);
             plant.hold(o.e_u_v);
         }
+        let allocs = thread_allocations() - before;
         assert!(plant.theta.is_finite());
-        let src = include_str!("servo_2dof.rs");
-        let body = |name: &str| -> &str {
-            let i = src.find(name).unwrap_or_else(|| panic!("{name} not found"));
-            let rest = &src[i..];
-            // The function ends at the first line that closes a 4-space-indented block.
-            let end = rest.find("\n    }\n").unwrap_or(rest.len());
-            &rest[..end]
-        };
-        let sigs = [
-            "pub fn step(&mut self, r: f64) -> f64",
-            "pub fn step(&mut self, e: f64) -> f64",
-            "pub fn step(&mut self, r_motor_rad: f64, theta_motor_rad: f64) -> ServoOutput",
-            "fn step(&mut self, x: f64) -> f64 {\n        let v = x - self.x_prev;\n        self.x_prev = x;\n        let w = self.d0 * v + self.s1;\n        self.s1 = self.d1",
-            "fn step(&mut self, x: f64) -> f64 {\n        let v = x - self.x_prev;\n        self.x_prev = x;\n        let w = self.d0 * v + self.s1;\n        self.s1 = -self.a1",
-        ];
-        for sig in sigs {
-            let b = body(sig);
-            for bad in ["Vec", "Box", "String", "vec!", "format!", "to_string", "to_owned", "collect", "Rc", "Arc"] {
-                assert!(!b.contains(bad), "`{bad}` in per-cycle fn:\n{b}");
-            }
-        }
+        assert_eq!(allocs, 0, "{allocs} allocations in 10 000 steps");
     }
 
     #[test]
