@@ -810,15 +810,42 @@ mod tests {
 
     #[test]
     fn exp1_gains_are_critically_damped() {
-        // Rigid-joint check of the notes: ζ = K_d/(2·sqrt(K_p·J)), J = J_m + J_L/N² → 1.009.
-        // The slow closed-loop pair of the full model should sit at ω_n ≈ 9.6 rad/s, ζ ≈ 1.
+        // Independent reference (paper 000, eq. 12 with gravity and friction compensated, rigid
+        // joint): J·θ̈_m = K_p(θ_ref − θ_m) − K_d·θ̇_m, characteristic polynomial
+        // J s² + K_d s + K_p, so ω_n = sqrt(K_p/J), ζ = K_d/(2·sqrt(K_p·J)).
+        // K_p = 2.9e-3, K_d = 6.1e-4 (IV.B, Exp. 1), J_L = 2.08e-2, N = 100 (IV.A, Table II),
+        // J_m = 2.94e-5 (reading notes: rotor 1.01e-5 + wave generator 1.93e-5).
+        let (kp, kd, j_m, j_l, n): (f64, f64, f64, f64, f64) = (2.9e-3, 6.1e-4, 1.01e-5 + 1.93e-5, 2.08e-2, 100.0);
+        let j = j_m + j_l / (n * n);
+        let zeta_ref = kd / (2.0 * (kp * j).sqrt()); // 1.0095
+        let wn_ref = (kp / j).sqrt(); // 9.598 rad/s
+                                      // Printed gains have 2 significant digits: ±0.05 in the last digit is ±0.8 % of K_d
+                                      // and ±1.7 % of K_p (±0.9 % of ζ), so a design for ζ = 1 lands within ±0.02.
+        assert!((zeta_ref - 1.0).abs() < 0.02, "reference ζ {zeta_ref}");
+
+        // The configured Exp. 1 gains and joint are the paper's.
+        let p = TorqueControlParams::joint_a(ControlMode::Position);
+        assert_eq!((p.kp_nm_per_rad, p.kd_nms_per_rad, p.gear_ratio), (kp, kd, n));
         let m = LoopModel { observer_l_per_s: None, delay_s: 0.0, ..LoopModel::joint_a_default() };
-        let (ev, _) = closed_loop_eigenvalues(&m, &exp_gains(2.9e-3, 6.1e-4)).unwrap();
+
+        // ζ and ω_n of the code's closed loop (flexible joint, sampled at 2 kHz): the slow pair
+        // s = ln(z)/Ts, polynomial s² + a1·s + a0 with a1 = −(s1+s2), a0 = s1·s2.
+        let (ev, _) = closed_loop_eigenvalues(&m, &p).unwrap();
         let slow: Vec<_> =
             ev.iter().map(|z| z.ln() / m.period_s).filter(|s| s.norm() < 50.0 && s.norm() > 1.0).collect();
         assert_eq!(slow.len(), 2, "{ev:?}");
-        let wn = (slow[0].norm() * slow[1].norm()).sqrt();
-        assert!((wn - 9.6).abs() < 0.3, "{slow:?}");
+        let a1 = -(slow[0] + slow[1]).re;
+        let a0 = (slow[0] * slow[1]).re;
+        let wn = a0.sqrt();
+        let zeta = a1 / (2.0 * wn);
+        backdrive_rt::outln!("ζ = {zeta:.5} (rigid {zeta_ref:.5}), ω_n = {wn:.4} (rigid {wn_ref:.4}) rad/s");
+        // The model departs from the rigid continuous loop only by the 2 kHz sampling
+        // (ω_n·Ts = 4.8e-3, a relative shift of that order) and the joint spring (torsion mode
+        // sqrt(K/J_red) ≈ 800 rad/s, (ω_n/ω_t)² ≈ 1.4e-4): measured 0.4 % / 0.5 %; 1 % is the bound.
+        assert!((zeta - zeta_ref).abs() < 0.01 * zeta_ref, "ζ {zeta} vs rigid {zeta_ref}: {slow:?}");
+        assert!((wn - wn_ref).abs() < 0.01 * wn_ref, "ω_n {wn} vs rigid {wn_ref}: {slow:?}");
+        // Critically damped, within the print rounding above.
+        assert!((zeta - 1.0).abs() < 0.02, "ζ {zeta}");
     }
 
     #[test]
