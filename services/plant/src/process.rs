@@ -725,39 +725,55 @@ mod tests {
     /// With friction, gravity and external torque off, the motor torque is the only external
     /// torque on the two-mass joint, so its momentum J_m·ω_m + J_L·ω_L/N grows by exactly
     /// τ_m × (the time the command acted): (20 − s)·25 µs when applied from substep s.
+    /// Real time: applied at write + drive latency (20 µs, `plant.drive_latency_us` default),
+    /// s = ⌈(write + 20 µs)/25 µs⌉ by hand: 20 → 1, 53 → 3, 200 → 8, 420 → 17, 500 → 20.
     #[test]
     fn the_plant_applies_a_command_at_its_write_time() {
         let mut cfg = LaunchConfig::default();
         cfg.plant.friction = false;
         cfg.plant.gravity = false;
+        assert_eq!(cfg.plant.drive_latency_us, 20);
+        // J_m, J_L, N of joint A (reading notes; paper 000 IV.A, Table II).
         let (j_m, j_l, n) = (2.94e-5, 2.08e-2, 100.0);
         let tau = 0.5;
         let t_k = 7 * 500_000u64;
-        for (written_us, drive_us, expect_s) in [(0, 20, 1), (33, 20, 3), (180, 20, 8), (400, 20, 17), (480, 20, 20)] {
+        for (written_us, expect_s) in [(0, 1), (33, 3), (180, 8), (400, 17), (480, 20)] {
             let mut p = LoopbackPlant::from_config(&cfg);
-            let s = application_substep(t_k, t_k + (written_us + drive_us) * 1000, 500_000, p.substeps());
-            assert_eq!(s, expect_s);
+            assert_eq!(p.substeps(), 20, "h = 25 µs");
+            let applied_ns = t_k + (written_us + cfg.plant.drive_latency_us) * 1000;
+            let s = application_substep(t_k, applied_ns, 500_000, p.substeps());
+            assert_eq!(s, expect_s, "written at +{written_us} µs");
             p.advance_applied_from(7, tau, s);
             let st = p.joint.state();
             let momentum = j_m * st.omega_m_rad_s + j_l * st.omega_l_rad_s / n;
-            let expected = tau * (20 - s) as f64 * 25e-6;
+            let expected = tau * (20 - expect_s) as f64 * 25e-6;
+            // The spring and damper are internal and cancel in the momentum: only f64 round-off
+            // of ≤ 20 substeps remains (~1e-16 relative); one substep off would be 1.25e-5.
             assert!((momentum - expected).abs() <= 1e-12 + 1e-9 * expected, "s={s}: {momentum} vs {expected}");
         }
     }
 
-    /// The simulated clock applies every command `pipeline.actuation_delay_us` after its sample.
+    /// The simulated clock applies every command `pipeline.actuation_delay_us` after its sample:
+    /// the default 50 µs is 50/25 = 2 substeps; 400 µs is 400/25 = 16 substeps, so a command
+    /// of 0.5 Nm acts for the last 500 − 400 = 100 µs of the period and the joint's momentum
+    /// (J_m·ω_m + J_L·ω_L/N from rest) is 0.5 Nm × 100 µs = 5.0e-5 N·m·s.
     #[test]
     fn the_simulated_clock_applies_after_the_configured_delay() {
         let mut cfg = LaunchConfig::default();
         cfg.plant.friction = false;
         cfg.plant.gravity = false;
-        assert_eq!(LoopbackPlant::from_config(&cfg).delay_substeps, 2); // 50 µs of 500 µs, 20 substeps
+        assert_eq!(cfg.pipeline.actuation_delay_us, 50);
+        let p = LoopbackPlant::from_config(&cfg);
+        assert_eq!(p.substeps(), 20, "h = 25 µs");
+        assert_eq!(p.delay_substeps, 2);
         cfg.pipeline.actuation_delay_us = 400;
         let mut p = LoopbackPlant::from_config(&cfg);
         assert_eq!(p.delay_substeps, 16);
         p.advance(0, 0.5);
         let st = p.joint.state();
         let momentum = 2.94e-5 * st.omega_m_rad_s + 2.08e-2 * st.omega_l_rad_s / 100.0;
+        // Internal spring/damper forces cancel in the momentum; only round-off remains
+        // (~1e-20 here), while one substep early or late changes it by 1.25e-5.
         assert!((momentum - 0.5 * 100e-6).abs() < 1e-12, "{momentum}");
     }
 
