@@ -944,8 +944,12 @@ mod tests {
         assert_eq!(png_size(&p), (320, 240));
     }
 
+    /// 40k-point series render (the PNG is written at its size) and what is drawn is reduced
+    /// to the pixel grid first: M4 keeps at most first/min/max/last of each pixel column
+    /// (≤ 4·width points) including the global extremes, and markers keep one per pixel.
+    /// (The rendering time itself is not asserted: it depends on the host's load.)
     #[test]
-    fn huge_series_render_quickly() {
+    fn huge_series_are_reduced_to_the_pixel_grid_and_render() {
         let d = tmpdir("huge");
         let n = 40_000;
         let t: Vec<f64> = (0..n).map(|i| i as f64 * 1e-3).collect();
@@ -958,15 +962,33 @@ mod tests {
             panels: vec![
                 Panel::new("line", "t", "y", vec![Series::line("y", t.clone(), y.clone())]),
                 Panel::new("dashed", "t", "y", vec![Series::dashed("y2", t.clone(), y2.clone())]),
-                Panel::new("points", "y", "y2", vec![Series::points("phase", y, y2)]),
+                Panel::new("points", "y", "y2", vec![Series::points("phase", y.clone(), y2.clone())]),
             ],
         };
         let p = d.join("huge.png");
-        let start = std::time::Instant::now();
         render_png(&fig, &p).unwrap();
-        let took = start.elapsed();
         assert_eq!(png_size(&p), (1500, 500));
-        assert!(took < std::time::Duration::from_secs(10), "took {took:?}");
+
+        // One panel's plotting area is at most 1500/3 × 500 px; take it as 500 × 400.
+        let (w, h) = (500usize, 400usize);
+        let xr = (0.0, (n - 1) as f64 * 1e-3);
+        let yr = (-1.2, 1.2); // |sin t + 0.1 sin 300t| ≤ 1.1
+        let run: Vec<(f64, f64)> = t.iter().copied().zip(y.iter().copied()).collect();
+        let out = decimate_line(run, xr, yr, w, h);
+        assert!(out.len() <= 4 * w, "{} points kept of {n}", out.len());
+        let (ymin, ymax) = y.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        assert!(out.iter().any(|p| p.1 == ymin) && out.iter().any(|p| p.1 == ymax), "extremes lost");
+        assert_eq!(out.first(), Some(&(t[0], y[0])));
+        assert_eq!(out.last(), Some(&(t[n - 1], y[n - 1])));
+
+        let pts: Vec<(f64, f64)> = y.iter().copied().zip(y2.iter().copied()).collect();
+        let kept = decimate_points(pts, yr, yr, w, h);
+        let px = |p: &(f64, f64)| {
+            (((p.0 - yr.0) * (w as f64 / 2.4)).floor() as i64, ((p.1 - yr.0) * (h as f64 / 2.4)).floor() as i64)
+        };
+        let distinct: std::collections::HashSet<_> = kept.iter().map(px).collect();
+        assert_eq!(distinct.len(), kept.len(), "two markers in one pixel");
+        assert!(kept.len() < n, "no marker dropped");
     }
 
     #[test]
