@@ -399,7 +399,9 @@ mod tests {
             worst = worst.max(t.elapsed());
             std::thread::sleep(Duration::from_millis(1));
         }
-        assert!(worst < Duration::from_millis(20), "poll() took {worst:?} with a silent client connected");
+        // A poll() that read inline would block for the 2 s request timeout; 500 ms is far
+        // above this VM's ~10 ms host stalls and far below that failure.
+        assert!(worst < Duration::from_millis(500), "poll() took {worst:?} with a silent client connected");
         assert_eq!(got.len(), 1, "a valid request passes while a silent client is connected");
         let (v, after) = reader.join().unwrap();
         assert_eq!(v["ok"], false, "{v}");
@@ -454,6 +456,7 @@ mod tests {
         let extra = UnixStream::connect(&sock).unwrap();
         let v = answer(extra);
         assert!(v["reason"].as_str().unwrap().starts_with("busy"), "{v}");
+        // Answered before reading: well under the 2 s a read of the request could take.
         assert!(t.elapsed() < Duration::from_secs(1), "{:?}", t.elapsed());
         // one answered: a place is free again
         drop(held.pop());
