@@ -1,7 +1,7 @@
 //! Faults the launcher must notice and report truthfully (issue 16): hung stages (SIGSTOP),
 //! an estimator whose estimates go bad, a stage that ignores the stop, invalid sensor data,
 //! a launcher killed by SIGKILL, a closed stdout and a full disk. The fast part of the fault
-//! campaign; `cargo run --release -p bench --bin faults` runs the long one.
+//! campaign; `cargo build --release -p launcher -p backdrive-bench && target/release/faults --trials 20` runs the long one.
 //!
 //! Nothing here asserts a latency. Real-time runs use `supervision.hang_cycles = 100` (50 ms)
 //! so a hang is seen quickly; the assertion is on what happened (named, killed, exit code,

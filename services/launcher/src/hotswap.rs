@@ -598,6 +598,7 @@ impl Swapper {
             return ExitVerdict::Handled;
         }
         // The active estimator died.
+        backdrive_rt::elogln!("backdrive: estimator (pid {pid}) of generation {gen}: {how}; bridging the loss");
         let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
         let mut rec = RestartRecord { dead_pid: pid, how: how.clone(), dead_generation: gen, ..Default::default() };
         let adoptions_before = self.link.status().adoptions;
