@@ -199,11 +199,14 @@ fn main() {
                 let o = trial(&exe, &cfg, &dir, victim, sig, at, a.duration_s);
                 *codes.entry(o.code.map_or("none".into(), |c| c.to_string())).or_default() += 1;
                 named += o.named as usize;
+                if o.code == Some(0) {
+                    odd.push(format!("exit 0: {}", o.verdict));
+                }
                 if let Some(z) = o.motor_zero_at_end {
                     zero_known += 1;
                     zero += z as usize;
                     if !z {
-                        odd.push(o.verdict.clone());
+                        odd.push(format!("motor not at zero: {}", o.verdict));
                     }
                 }
                 restarted += o.restarted as usize;
@@ -225,7 +228,7 @@ fn main() {
                 a.trials
             );
             for v in odd.iter().take(3) {
-                println!("|  | motor not at zero: {v} | | | | | | |");
+                println!("|  | {v} | | | | | | |");
             }
         }
     }
