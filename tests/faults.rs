@@ -303,7 +303,12 @@ fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
     let (child, pids) = launch_in_background(&cfg, &out, "2");
     let pid = pids["recorder"].as_i64().unwrap() as i32;
     let lim = libc_rlimit { cur: 64 * 1024, max: 64 * 1024 };
-    assert_eq!(unsafe { libc_prlimit(pid, 1 /* RLIMIT_FSIZE */, &lim, std::ptr::null_mut()) }, 0);
+    assert_eq!(
+        unsafe {
+            libc_prlimit(pid, 1 /* RLIMIT_FSIZE */, &lim, std::ptr::null_mut())
+        },
+        0
+    );
     let o = wait_bounded(child, Duration::from_secs(60));
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");

@@ -143,7 +143,8 @@ fn trial(exe: &Path, cfg: &Path, dir: &Path, victim: &str, sig: i32, at: Duratio
         .unwrap_or(Value::Null);
     let named = err.contains(&format!("{victim} (pid {pid})"));
     let final_nm = rep["plant"]["final_applied_nm"].as_f64();
-    let restarted = rep["restarts"].as_array().is_some_and(|a| a.iter().any(|r| r["dead_pid"] == pid && r["ok"] == true));
+    let restarted =
+        rep["restarts"].as_array().is_some_and(|a| a.iter().any(|r| r["dead_pid"] == pid && r["ok"] == true));
     let driven_after = (|| {
         let run = run.as_ref()?;
         let t0 = rep["t0_ns"].as_u64()?;
@@ -183,7 +184,8 @@ fn main() {
     std::fs::create_dir_all(&dir).expect("temp dir");
     let cfg = a.config.clone();
     let mut rng = Rng(a.seed.max(1));
-    let victims: Vec<&str> = VICTIMS.iter().copied().filter(|v| a.only.is_empty() || a.only.iter().any(|o| o == v)).collect();
+    let victims: Vec<&str> =
+        VICTIMS.iter().copied().filter(|v| a.only.is_empty() || a.only.iter().any(|o| o == v)).collect();
     println!(
         "| process | fault | trials | exit codes | named | motor 0 at end | periods driven after the fault (max) | restarted |"
     );

@@ -51,7 +51,9 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
         backdrive_rt::elogln!("backdrive: calibration sweep: {}: {}", v.key, v.message);
         return crate::launch::exit::BAD_CONFIG;
     }
-    backdrive_rt::elogln!("backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)");
+    backdrive_rt::elogln!(
+        "backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)"
+    );
     let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
     let r = run_pipeline(
         cfg.clone(),

@@ -272,7 +272,10 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         if let Some(f) = host.failures().next() {
             backdrive_rt::elogln!(
                 "backdrive: rt_policy = \"strict\": refusing to start: [{}] {}: {} ({})",
-                f.id, f.name, f.value, f.detail
+                f.id,
+                f.name,
+                f.value,
+                f.detail
             );
             return fail(exit::REFUSED);
         }
@@ -325,7 +328,9 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         let server = match ControlServer::bind(&run.ipc_dir) {
             Ok(s) => Some(s),
             Err(e) => {
-                backdrive_rt::elogln!("backdrive: warning: no control socket (`backdrive swap` will not reach this run): {e}");
+                backdrive_rt::elogln!(
+                    "backdrive: warning: no control socket (`backdrive swap` will not reach this run): {e}"
+                );
                 None
             }
         };
@@ -389,8 +394,10 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     };
     // A stage that had to be SIGKILLed at the stop did not stop in order (the actuator-writer
     // may not have written its final zero): the run is not OK.
-    let killed: Vec<String> =
-        pipe.killed_at_stop().map(|p| format!("{} (pid {}) ignored SIGTERM and was killed at the stop", p.stats_name(), p.pid)).collect();
+    let killed: Vec<String> = pipe
+        .killed_at_stop()
+        .map(|p| format!("{} (pid {}) ignored SIGTERM and was killed at the stop", p.stats_name(), p.pid))
+        .collect();
     let failure = match (failure, killed.is_empty()) {
         (f, true) => f,
         (None, false) => Some(killed.join("; ")),

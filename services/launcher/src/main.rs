@@ -187,7 +187,10 @@ fn swap(
             match found.as_slice() {
                 [one] => one.clone(),
                 [] => {
-                    backdrive_rt::elogln!("backdrive swap: no running `backdrive launch` found under {}", root.display());
+                    backdrive_rt::elogln!(
+                        "backdrive swap: no running `backdrive launch` found under {}",
+                        root.display()
+                    );
                     return 3;
                 }
                 many => {

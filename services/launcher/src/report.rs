@@ -119,11 +119,8 @@ fn degradations(info: &RunInfo, stats: &[StageStats]) -> Vec<String> {
         };
         v.push(format!("the estimator was restarted {n} ({})", info.restarts.join("; ")));
     }
-    if let Some(e) = stats
-        .iter()
-        .find(|s| s.stage == "recorder")
-        .and_then(|s| s.extra.get("write_error"))
-        .and_then(Value::as_str)
+    if let Some(e) =
+        stats.iter().find(|s| s.stage == "recorder").and_then(|s| s.extra.get("write_error")).and_then(Value::as_str)
     {
         v.push(format!("the trace is incomplete ({e})"));
     }

@@ -491,7 +491,14 @@ fn print_comparison(name: &str, sim_dir: &Path, rt_dir: &Path) {
     match name {
         "a3-inertia" => {
             backdrive_rt::outln!("a3-inertia, identified J~m/Jm: simulated clock vs real time (eq. 10: 1/(1 + N·K_t))");
-            backdrive_rt::outln!("{:>6} {:>12} {:>12} {:>12} {:>10}", "K_t", "eq. (10)", "simulated", "real time", "rt/eq.10");
+            backdrive_rt::outln!(
+                "{:>6} {:>12} {:>12} {:>12} {:>10}",
+                "K_t",
+                "eq. (10)",
+                "simulated",
+                "real time",
+                "rt/eq.10"
+            );
             let list = |v: &Value| v["results"]["variants"].as_array().cloned().unwrap_or_default();
             let (sv, rv) = (list(&sim), list(&rt));
             for (a, b) in sv.iter().zip(rv.iter()) {
@@ -567,7 +574,11 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
             return crate::launch::exit::BAD_CONFIG;
         }
         let clock_label = if rt { "s, real time" } else { "s simulated" };
-        backdrive_rt::elogln!("backdrive: scenario {name}: variant {} ({} {clock_label})", v.name, v.cfg.pipeline.duration_s);
+        backdrive_rt::elogln!(
+            "backdrive: scenario {name}: variant {} ({} {clock_label})",
+            v.name,
+            v.cfg.pipeline.duration_s
+        );
         let opts = RunOptions {
             out: runs_dir.clone(),
             config_label: format!("scenario {name}/{}", v.name),

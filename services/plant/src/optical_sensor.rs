@@ -405,7 +405,10 @@ mod tests {
             ts.push(tau);
         }
         let (m, q, rms, max) = fit(&es, &ts);
-        backdrive_rt::outln!("G = {:.4}, fit τ = {m:.5}·e + {q:.5}, residual rms {rms:.3e} Nm, max {max:.3e} Nm", s.amp_gain());
+        backdrive_rt::outln!(
+            "G = {:.4}, fit τ = {m:.5}·e + {q:.5}, residual rms {rms:.3e} Nm, max {max:.3e} Nm",
+            s.amp_gain()
+        );
         assert!((m - 6.53).abs() < 1e-9 && (q - 0.20).abs() < 1e-9);
         assert!(rms > 1e-3 && rms < 2e-2, "mildly nonlinear: rms {rms}");
         assert!(max < 5e-2);

@@ -64,14 +64,7 @@ fn map(path: &Path, create: bool) -> std::io::Result<Heartbeat> {
     use std::os::fd::AsRawFd;
     // SAFETY: a fresh shared mapping of a file we hold open; unmapped in Drop.
     let p = unsafe {
-        libc::mmap(
-            core::ptr::null_mut(),
-            LEN,
-            libc::PROT_READ | libc::PROT_WRITE,
-            libc::MAP_SHARED,
-            f.as_raw_fd(),
-            0,
-        )
+        libc::mmap(core::ptr::null_mut(), LEN, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_SHARED, f.as_raw_fd(), 0)
     };
     if p == libc::MAP_FAILED {
         return Err(std::io::Error::last_os_error());
@@ -105,7 +98,10 @@ impl Heartbeat {
                 Some(h)
             }
             Err(e) => {
-                crate::elogln!("warning: heartbeat {} unavailable ({e}): the launcher cannot see a hang", p.to_string_lossy());
+                crate::elogln!(
+                    "warning: heartbeat {} unavailable ({e}): the launcher cannot see a hang",
+                    p.to_string_lossy()
+                );
                 None
             }
         }
@@ -163,10 +159,15 @@ pub struct Watch {
 pub enum Health {
     Alive,
     /// No cycle for this long (ns) of wall time since cycle counter value `at` (1 + cycle).
-    Hung { for_ns: u64, at: u64 },
+    Hung {
+        for_ns: u64,
+        at: u64,
+    },
     /// This many cycles in a row ran without a sound output (counted in cycles, so the
     /// judgement is the same on the simulated clock).
-    Unsound { cycles: u64 },
+    Unsound {
+        cycles: u64,
+    },
 }
 
 impl Watch {

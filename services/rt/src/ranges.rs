@@ -175,9 +175,15 @@ pub fn check(doc: &toml::Value) -> Vec<Violation> {
         };
         let unit = if rule.unit.is_empty() { String::new() } else { format!(" {}", rule.unit) };
         if !x.is_finite() {
-            v.push(Violation { key, message: format!("{x} is not a finite number ({}..={}{unit})", fmt(rule.min), fmt(rule.max)) });
+            v.push(Violation {
+                key,
+                message: format!("{x} is not a finite number ({}..={}{unit})", fmt(rule.min), fmt(rule.max)),
+            });
         } else if x < rule.min || x > rule.max {
-            v.push(Violation { key, message: format!("{x} is out of range ({}..={}{unit})", fmt(rule.min), fmt(rule.max)) });
+            v.push(Violation {
+                key,
+                message: format!("{x} is out of range ({}..={}{unit})", fmt(rule.min), fmt(rule.max)),
+            });
         }
     }
     v
@@ -225,7 +231,9 @@ swap_at_s = [0.3]
         }
         let mut leaves = Vec::new();
         numeric_leaves(&toml::Value::try_from(everything()).unwrap(), "", &mut leaves);
-        for key in ["stages.plant.priority", "plant.external_profile[].end_nm", "swap.swap_at_s[]", "joint_b.identify.dwell_s"] {
+        for key in
+            ["stages.plant.priority", "plant.external_profile[].end_nm", "swap.swap_at_s[]", "joint_b.identify.dwell_s"]
+        {
             assert!(leaves.iter().any(|(k, _)| k == key), "{key} is not reached: {leaves:?}");
         }
     }

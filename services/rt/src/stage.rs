@@ -206,7 +206,11 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
         if cfg.pipeline.rt_policy == RtPolicy::Strict {
             ctx.fail(&format!("rt_policy = \"strict\" and real-time set-up failed: {}", fails.join("; ")));
         }
-        crate::elogln!("{}: warning: real-time set-up incomplete (run is untuned): {}", ctx.stage.name(), fails.join("; "));
+        crate::elogln!(
+            "{}: warning: real-time set-up incomplete (run is untuned): {}",
+            ctx.stage.name(),
+            fails.join("; ")
+        );
     }
     (guard, out)
 }
