@@ -28,15 +28,79 @@ fn step_reference_moves_the_link_to_the_target_and_runs_are_byte_identical() {
         let theta_l = last[col(&h, "theta_l_rad")];
         assert!((theta_l - target_l).abs() < 4e-3, "link at {theta_l}, target {target_l}");
         assert!(last[col(&h, "omega_m_rad_s")].abs() < 0.5, "settled");
-        // before the step at 0.1 s the joint holds still under gravity compensation
-        let before = &rows[150];
-        assert!(before[col(&h, "theta_l_rad")].abs() < 1e-3);
         let rep = report(&run);
         assert_eq!(rep["clock"], "sim");
         assert_eq!(rep["plant_observed_misses"], 0, "lock-step never misses");
         traces.push(std::fs::read(run.join("trace.csv")).unwrap());
     }
     assert!(traces[0] == traces[1], "two sim runs must give byte-identical trace.csv");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The link at θ_L = π/2 (horizontal), where gravity is largest: τ_g = m·g·l·sin θ_L = 0.765 Nm
+/// (joint A, reading notes), 7.65 mNm at the motor. The PD loop (K_p = 0.12 Nm/rad motor, i.e.
+/// K_p·N² = 1200 Nm/rad at the link) holds the reference only if the controller adds τ_g/N.
+///
+/// Plant and controller friction are off: with friction the stick band F_s/(K_p·N) = 3.3 mrad
+/// (link) would hide the 0.64 mrad gravity deflection; here gravity is the only load.
+/// The reference is the plant's at-rest motor angle N·(π/2 + τ_g/K), K = 1.246e4 Nm/rad, so
+/// with compensation the equilibrium is the start.
+///
+/// * with compensation: |θ_L − π/2| < 2 encoder counts at the link (2·2π/1000/N = 0.13 mrad):
+///   the motor settles within ±1 count of the reference (the loop acts on the quantised angle),
+///   one more count for the first cycle's free fall (zero command before the first sample)
+///   and sin θ_L's curvature (second order, < 1e-9 rad);
+/// * without: the closed-form static deflection K_p(θ_ref − θ_m) = τ_g/N, i.e. π/2 − θ_L =
+///   m·g·l/(K_p·N²) = 0.6375 mrad, within one count (0.063 mrad) of quantisation plus 5 %
+///   for the PD transient not fully decayed — the link must sag by that, not hold.
+#[test]
+fn the_link_holds_at_horizontal_only_under_gravity_compensation() {
+    use std::f64::consts::FRAC_PI_2;
+    let (n, mgl, k_joint, kp) = (100.0, 0.765, 1.246e4, 0.12);
+    let count_link = std::f64::consts::TAU / 1000.0 / n;
+    let ref_motor = n * (FRAC_PI_2 + mgl / k_joint);
+    let dir = tmpdir("sim-gravity");
+    let reference = "kind = \"step\"\ninitial_rad = 0.0\nfinal_rad = 6.283185307179586   # one motor turn = 0.0628 rad at the link\nat_s = 0.1";
+    let constant = format!("kind = \"constant\"\nvalue_rad = {ref_motor:?}");
+    let initial = format!("initial_link_rad = {FRAC_PI_2:?}");
+    let mut sag = Vec::new();
+    for comp in [true, false] {
+        let cfg = config(
+            &dir,
+            &[
+                ("initial_link_rad = 0.0", &initial),
+                ("\nfriction = true", "\nfriction = false"),
+                ("friction_compensation = true", "friction_compensation = false"),
+                (
+                    "gravity_compensation = true",
+                    if comp { "gravity_compensation = true" } else { "gravity_compensation = false" },
+                ),
+                (reference, &constant),
+            ],
+            "",
+        );
+        let (o, run) = launch(&cfg, &dir.join(format!("out-{comp}")), &["--sim", "--duration", "1"]);
+        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        let (h, rows) = trace(&run.unwrap());
+        assert_eq!(rows.len(), 2000, "one row per cycle");
+        let tl = col(&h, "theta_l_rad");
+        // gravity acts in the plant: τ_g at the start is m·g·l·sin(π/2)
+        assert!((rows[0][col(&h, "tau_g_nm")] - mgl).abs() < 1e-3, "τ_g {}", rows[0][col(&h, "tau_g_nm")]);
+        let worst = rows.iter().map(|r| (r[tl] - FRAC_PI_2).abs()).fold(0.0, f64::max);
+        let last = &rows[1000..];
+        let mean_sag = last.iter().map(|r| FRAC_PI_2 - r[tl]).sum::<f64>() / last.len() as f64;
+        eprintln!("comp {comp}: worst {worst:e}, mean sag over the last 0.5 s {mean_sag:e}");
+        if comp {
+            assert!(worst < 2.0 * count_link, "with compensation the link moved {worst} rad");
+        }
+        sag.push(mean_sag);
+    }
+    let want = mgl / (kp * n * n);
+    assert!(
+        (sag[1] - want).abs() < count_link + 0.05 * want,
+        "without compensation the link must sag m·g·l/(K_p·N²) = {want} rad, sagged {}",
+        sag[1]
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
