@@ -26,6 +26,11 @@ fn calibrated_config() -> &'static PathBuf {
 }
 
 fn scenario(name: &str, cfg: &Path, ideal: bool) -> serde_json::Value {
+    scenario_dir(name, cfg, ideal).0
+}
+
+/// As [`scenario`], plus the folder holding each variant's `<variant>.csv`.
+fn scenario_dir(name: &str, cfg: &Path, ideal: bool) -> (serde_json::Value, PathBuf) {
     let out = tmpdir(&format!("paper000-{name}-{ideal}"));
     let mut args = vec!["scenario", name, "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()];
     if ideal {
@@ -55,7 +60,7 @@ fn scenario(name: &str, cfg: &Path, ideal: bool) -> serde_json::Value {
         col(&h, c);
     }
     assert!(!rows.is_empty());
-    s["results"].clone()
+    (s["results"].clone(), dir)
 }
 
 fn trace_file(p: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
@@ -66,14 +71,51 @@ fn trace_file(p: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     (header, rows)
 }
 
-/// Exp. 1 (Fig. 10): with the low gains (K_p 2.9e-3) static friction leaves a large error
-/// (F_s/K_p ≈ 14 rad); the friction observer's compensation must cut it at least 10×.
+/// Exp. 1 (Fig. 10): step 0 → 20π rad (motor) with the paper's low gains K_p = 2.9e-3 Nm/rad,
+/// K_d = 6.1e-4 Nm·s/rad (ζ ≈ 1, ω_n = 9.6 rad/s, reading notes). Final error = mean
+/// |ref − θ_m| over the last 0.1 s, computed here from each variant's trace.
+///
+/// * Without compensation the motor sticks where the spring of the PD loop no longer beats
+///   friction: at rest |K_p·e| ≤ F_s, so e ≤ F_s/K_p = 13.8 rad (+1 encoder count); it
+///   approaches from below without overshoot (ζ ≥ 1, friction ≥ F_c while sliding), so it
+///   stops no nearer than F_c/K_p = 10.3 rad (−5 % for the lag of the estimated velocity in
+///   the K_d term, which can slightly underdamp the approach).
+/// * With compensation the friction observer acts as an integrator: at rest (ω = ω̇ = 0) the
+///   observer input is τ_m − τ_t/N = K_p·e + τ̂_f + δ, so τ̂_f drifts at L·(K_p·e + δ) (L = 30/s,
+///   δ the torque-channel error at the motor, ≤ half an incremental quantum, 0.063/2/N Nm).
+///   Resting for T seconds requires that drift to stay within the stick band 2·F_s, so
+///   |e| ≤ 2·F_s/(L·K_p·T) + δ/K_p, with T the time the motor has rested before the end of
+///   the run (read from the trace). This is a bound from the loop, not a measured value.
 #[test]
 fn a1_friction_compensation_cuts_the_final_error_tenfold() {
-    let r = scenario("a1-step", calibrated_config(), false);
-    let comp = r["comp"]["final_error_rad"].as_f64().unwrap();
-    let nocomp = r["nocomp"]["final_error_rad"].as_f64().unwrap();
-    assert!(nocomp > 1.0, "without compensation the joint sticks far from the target: {nocomp}");
+    let (kp, fc, fs, l, n) = (2.9e-3, 0.030, 0.040, 30.0, 100.0);
+    let count = std::f64::consts::TAU / 1000.0;
+    let delta = 6.3e-2 / 2.0 / n;
+    let (_, dir) = scenario_dir("a1-step", calibrated_config(), false);
+    let final_error_and_rest = |variant: &str| {
+        let (h, rows) = trace_file(&dir.join(format!("{variant}.csv")));
+        let (t, r, th) = (col(&h, "t_s"), col(&h, "ref_rad"), col(&h, "theta_m_rad"));
+        let end = rows.last().unwrap()[t];
+        assert!((end - 3.9995).abs() < 1e-9, "4 s at 2 kHz: {end}");
+        assert_eq!(rows.last().unwrap()[r], 20.0 * std::f64::consts::PI, "the step reference");
+        let last: Vec<&Vec<f64>> = rows.iter().filter(|x| x[t] >= end - 0.1).collect();
+        let e = last.iter().map(|x| (x[r] - x[th]).abs()).sum::<f64>() / last.len() as f64;
+        let th_end = rows.last().unwrap()[th];
+        let moved = rows.iter().rposition(|x| x[th] != th_end).unwrap();
+        (e, end - rows[moved][t])
+    };
+    let (nocomp, _) = final_error_and_rest("nocomp");
+    assert!(
+        nocomp > 0.95 * fc / kp && nocomp < fs / kp + count,
+        "without compensation the motor must stick in [F_c/K_p, F_s/K_p] = [{}, {}] rad: {nocomp}",
+        fc / kp,
+        fs / kp
+    );
+    let (comp, rested) = final_error_and_rest("comp");
+    assert!(rested > 1.5, "the compensated motor rests at the end (rested {rested} s)");
+    let bound = 2.0 * fs / (l * kp * rested) + delta / kp;
+    assert!(comp < bound, "with compensation |e| ≤ 2F_s/(L·K_p·T) + δ/K_p = {bound} rad (T = {rested} s): {comp}");
+    // with T > 1.5 s the two bounds alone give the claim: 0.95·F_c/K_p over the bound is ≥ 13
     assert!(nocomp >= 10.0 * comp, "comp {comp} rad, nocomp {nocomp} rad");
 }
 
