@@ -73,7 +73,7 @@ pub const CALIBRATION_SWEEP_S: f64 = 20.0;
 pub fn make_ideal(cfg: &mut LaunchConfig) {
     cfg.plant.friction = false;
     cfg.plant.torque_encoder = TorqueEncoderConfig::ideal();
-    cfg.sensor.encoder_counts_per_rev = u32::MAX;
+    cfg.sensor.encoder_counts_per_rev = i32::MAX as u32; // the largest `sensor.encoder_counts_per_rev` the ranges table accepts
     cfg.sensor.te_incremental_resolution_nm = 1e-9;
     cfg.sensor.te_absolute_resolution_nm = 1e-9;
 }
@@ -165,7 +165,7 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
                 if ideal {
                     c.plant.optical_sensor_imperfections = false;
                     c.plant.friction = false;
-                    c.sensor.encoder_counts_per_rev = u32::MAX;
+                    c.sensor.encoder_counts_per_rev = i32::MAX as u32; // the largest `sensor.encoder_counts_per_rev` the ranges table accepts
                 }
                 v.push(Variant { name: vn.into(), cfg: c, kt: None });
             }
