@@ -128,43 +128,77 @@ fn a2_friction_compensation_lowers_the_rms_error() {
     assert!(comp < nocomp, "comp {comp}, nocomp {nocomp}");
 }
 
-/// Fig. 12 / eq. (10): without friction and sensor imperfections the identified inertia ratio
-/// equals 1/(1 + N·K_t), at the default actuation delay (`pipeline.actuation_delay_us` = 50 µs,
-/// the delay the real-time chain is assumed to deliver), K_t = 0.09 included.
+/// Link-side angular acceleration by least squares of ω_L over `[from, to)` s, and the mean
+/// τ_ext over the same rows (the plant's own columns, not the scenario's identification).
+fn link_accel_and_push(h: &[String], rows: &[Vec<f64>], from: f64, to: f64) -> (f64, f64) {
+    let (t, w, e) = (col(h, "t_s"), col(h, "omega_l_rad_s"), col(h, "tau_ext_nm"));
+    let sel: Vec<&Vec<f64>> = rows.iter().filter(|r| r[t] >= from && r[t] < to).collect();
+    let n = sel.len() as f64;
+    let (mt, mw) = (sel.iter().map(|r| r[t]).sum::<f64>() / n, sel.iter().map(|r| r[w]).sum::<f64>() / n);
+    let sxy: f64 = sel.iter().map(|r| (r[t] - mt) * (r[w] - mw)).sum();
+    let sxx: f64 = sel.iter().map(|r| (r[t] - mt).powi(2)).sum();
+    (sxy / sxx, sel.iter().map(|r| r[e]).sum::<f64>() / n)
+}
+
+/// Fig. 12 / eq. (10): without friction and sensor imperfections the inertia ratio equals
+/// 1/(1 + N·K_t), for the K_t list of Fig. 12 (0 … 0.09), at the default actuation delay.
 ///
-/// Tolerance 1 %, from the physics: the ratio is identified from the acceleration under a
-/// constant push. At constant acceleration the spring torque τ_t is constant, so the delayed
-/// feedback K_t·τ_t(t − d) equals K_t·τ_t(t): a pure delay d does not change the steady-state
-/// ratio at all. It enters only through the decaying transient of the spring mode (the loop is
-/// stable at every K_t here: the launcher refuses unstable gains), a relative error of the order
-/// of d·|τ̇_t|/|τ_t| averaged over the fit window, well below 1 %.
+/// Computed here from each trace, independently of the scenario's fit of the motor side:
+/// under torque feedback only (eq. 13, gravity compensated) the joint obeys eq. (14),
+/// (J̃_m·N² + J_L)·θ̈_L = τ_ext, so J̃_m = (τ_ext/θ̈_L − J_L)/N² with θ̈_L the least-squares slope
+/// of ω_L over the push (0.55–1.5 s, skipping the first 50 ms of the spring mode's ring-in).
+///
+/// Tolerance 1 % on the ratio: at constant acceleration the spring torque is constant, so the
+/// delayed feedback K_t·τ_t(t − d) equals K_t·τ_t(t) and a pure delay leaves eq. (14) exact; the
+/// decaying spring-mode transient averages out of a 0.95 s regression (mode ≈ 1e3 rad/s), and
+/// subtracting J_L magnifies a relative error of J by at most J/(J̃_m·N²) = 1.7 (K_t = 0.09).
 #[test]
 fn a3_ideal_inertia_ratio_matches_eq_10() {
+    let (n, j_m, j_l) = (100.0, 2.94e-5, 2.08e-2);
+    let kts = [0.0, 0.01, 0.02, 0.03, 0.05, 0.09];
     let cfg = config(&tmpdir("paper000-a3cfg"), &[], "");
-    let r = scenario("a3-inertia", &cfg, true);
-    let vs = r["variants"].as_array().unwrap();
-    assert_eq!(vs.len(), 6);
-    for v in vs {
-        let (d, got) = (v["desired_ratio"].as_f64().unwrap(), v["identified_ratio"].as_f64().unwrap());
-        assert!(((got - d) / d).abs() < 0.01, "K_t {}: identified {got}, desired {d}", v["kt"]);
+    let (r, dir) = scenario_dir("a3-inertia", &cfg, true);
+    let listed: Vec<f64> = r["variants"].as_array().unwrap().iter().map(|v| v["kt"].as_f64().unwrap()).collect();
+    assert_eq!(listed, kts, "the K_t list of Fig. 12");
+    for kt in kts {
+        let (h, rows) = trace_file(&dir.join(format!("kt{kt}.csv")));
+        let (accel, push) = link_accel_and_push(&h, &rows, 0.55, 1.5);
+        assert!((push - 0.2).abs() < 1e-9, "K_t {kt}: the 0.2 Nm push over the window, got {push}");
+        let ratio = (push / accel - j_l) / (n * n) / j_m;
+        let want = 1.0 / (1.0 + n * kt);
+        assert!(((ratio - want) / want).abs() < 0.01, "K_t {kt}: ratio from θ̈_L {ratio}, eq. (10) {want}");
     }
 }
 
-/// Fig. 13 / eq. (14): under torque feedback with K_t = 0.03 the link moves like a passive
-/// joint of inertia J̃_m·N² + J_L (within 1 % without friction and sensor imperfections).
+/// Fig. 13 / eq. (14): under torque feedback with K_t = 0.03 (ratio 1/4, the paper's achieved
+/// shaping) the link moves like a passive joint of inertia J̃_m·N² + J_L = 2.94e-5/4·1e4 +
+/// 2.08e-2 = 0.0943 kg·m²; with K_t = 0 it is the plain J_m·N² + J_L = 0.3148 kg·m².
+///
+/// Computed here from each trace by the momentum balance over the 0.3 Nm puff (1.0–1.4 s):
+/// J = ∫τ_ext dt / (ω_L after − ω_L before), each velocity the mean over 0.1 s outside the
+/// puff (the joint coasts there, eq. 14 with τ_ext = 0, so the spring mode averages out).
+/// Tolerance 1 %: as in a3, a pure delay does not change eq. (14); what is left is the spring
+/// and observer modes' ring-down inside the 0.1 s averages.
 #[test]
 fn a4_ideal_link_moves_like_a_passive_joint() {
     let cfg = config(&tmpdir("paper000-a4cfg"), &[], "");
-    let r = scenario("a4-blow", &cfg, true);
-    for v in ["kt0.03", "kt0"] {
-        let x = &r[v];
-        let (got, want) =
-            (x["apparent_inertia_kgm2"].as_f64().unwrap(), x["passive_joint_inertia_kgm2"].as_f64().unwrap());
-        assert!(((got - want) / want).abs() < 0.01, "{v}: apparent {got}, passive joint {want}");
+    let (_, dir) = scenario_dir("a4-blow", &cfg, true);
+    for (v, want) in [("kt0.03", 2.94e-5 / 4.0 * 1e4 + 2.08e-2), ("kt0", 2.94e-5 * 1e4 + 2.08e-2)] {
+        let (h, rows) = trace_file(&dir.join(format!("{v}.csv")));
+        let (t, w, e) = (col(&h, "t_s"), col(&h, "omega_l_rad_s"), col(&h, "tau_ext_nm"));
+        let dt = rows[1][t] - rows[0][t];
+        let pushed: Vec<f64> = rows.iter().filter(|r| r[e] != 0.0).map(|r| r[t]).collect();
+        let (from, to) = (pushed[0], *pushed.last().unwrap() + dt);
+        assert!((from - 1.0).abs() < 1e-6 && (to - 1.4).abs() < 1e-6, "{v}: puff {from}..{to}");
+        let impulse: f64 = rows.iter().map(|r| r[e] * dt).sum();
+        assert!((impulse - 0.3 * 0.4).abs() < 1e-6, "{v}: impulse {impulse}");
+        let mean = |a: f64, b: f64| {
+            let s: Vec<f64> = rows.iter().filter(|r| r[t] >= a && r[t] < b).map(|r| r[w]).collect();
+            s.iter().sum::<f64>() / s.len() as f64
+        };
+        let got = impulse / (mean(to, to + 0.1) - mean(from - 0.1, from));
+        assert!(((got - want) / want).abs() < 0.01, "{v}: apparent {got} kg·m², passive joint {want}");
     }
-    assert!(
-        (r["kt0.03"]["passive_joint_inertia_kgm2"].as_f64().unwrap() - (2.94e-5 / 4.0 * 1e4 + 2.08e-2)).abs() < 1e-9
-    );
 }
 
 /// A desired inertia ratio outside the stable range of the sampled-data loop is refused at
