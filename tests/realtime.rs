@@ -32,6 +32,7 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     assert_eq!(rep["clock"], "realtime");
     assert!(rep["host"].get("preempt_rt").is_some());
     let expected = 3.0 / 500e-6;
+    let mut releases_of = Vec::new();
     let mut pids = HashSet::new();
     for s in STAGES {
         let st = &rep["stages"][s];
@@ -41,21 +42,42 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
                 assert!(st[fig].get(q).is_some(), "{s}.{fig}.{q}");
             }
         }
-        // Cycle numbers are continuous apart from counted misses: every release in the run
-        // is either a recorded wake-up or a counted missed release.
-        let n = st["wakeup_latency_ns"]["count"].as_u64().unwrap() + st["missed_releases"].as_u64().unwrap();
-        assert!((n as f64) > 0.9 * expected && (n as f64) < 1.1 * expected, "{s}: {n} releases for {expected}");
+        // Every release is either a recorded wake-up or a counted missed release. A
+        // time-triggered stage counts each skipped release; an event-triggered one counts the
+        // gaps in its cycle numbers plus each deadline wake (a cycle it did run, on its timer),
+        // so its releases are wake-ups + misses − deadline wakes. Exact where the report or the
+        // trace gives the stage's last cycle; all stages start at cycle 0 (t0 in the future).
+        let c = &st["counters"];
+        let wakes = st["wakeup_latency_ns"]["count"].as_u64().unwrap();
+        assert_eq!(wakes, c["cycles"].as_u64().unwrap(), "{s}: one recorded wake-up per cycle run");
+        assert_eq!(st["missed_releases"], c["missed_releases"], "{s}");
+        let releases = wakes + c["missed_releases"].as_u64().unwrap() - c["deadline_wakes"].as_u64().unwrap();
+        releases_of.push((s, releases));
         let a = &st["alloc"];
         assert_eq!(a["brk_growth_bytes"], 0, "{s}: {a}");
         assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{s}: {a}");
         assert!(run.join("hgrm").join(format!("{s}.wakeup_latency.hgrm")).exists());
+    }
+    let (h, rows) = trace(&run);
+    let plant_cycles = rep["cycles"].as_u64().unwrap();
+    // the plant is the time master of the run: its releases are exactly the run's cycles
+    assert_eq!(releases_of[0], ("plant", plant_cycles), "plant: wake-ups + missed releases = cycles");
+    // The actuator-writer's last cycle is in the trace: after its last cycle k it publishes its
+    // safe zero stamped k + 2 (k is advanced past the cycle, then final_output(k + 1)), which
+    // the plant applies; so its releases 0..=k number exactly max(cmd_cycle) − 1.
+    let last_cmd = rows.iter().map(|r| r[col(&h, "cmd_cycle")] as u64).max().unwrap();
+    assert_eq!(releases_of[4], ("actuator-writer", last_cmd - 1), "actuator-writer: releases 0..=last cycle");
+    // The sensor-reader, estimator and controller: the report has no last cycle, and the stop
+    // reaches the stages at different times (hundreds of cycles apart on this VM), so only:
+    // they ran from cycle 0 through at least 90 % of the 3 s, and not past the plant's cycles.
+    for &(s, n) in &releases_of[1..4] {
+        assert!((n as f64) > 0.9 * expected && n <= plant_cycles, "{s}: {n} releases, plant {plant_cycles}");
     }
     assert_eq!(pids.len(), 5, "five distinct processes");
     assert!(!pids.contains(&(std::process::id() as u64)));
     assert!(rep["end_to_end_ns"]["count"].as_u64().unwrap() > 0);
     assert!(run.join("hgrm").join("actuator-writer.end_to_end.hgrm").exists());
     // trace.csv: one row per plant cycle, written by the recorder.
-    let (h, rows) = trace(&run);
     assert_eq!(rows.len() as u64, rep["cycles"].as_u64().unwrap());
     let cyc = col(&h, "cycle");
     assert!(rows.windows(2).all(|w| w[1][cyc] == w[0][cyc] + 1.0), "trace rows are continuous");
