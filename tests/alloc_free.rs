@@ -39,13 +39,22 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     let mut c = Counters::default();
     let mut cmd = Command::default();
 
+    let mut seen = Seen::default();
     let mut run = |from: u64, to: u64| {
         for k in from..to {
-            let (u, f) = sup.apply(k, Some(cmd));
+            let phase = Phase::of(k);
+            // the plant's watchdog: no command delivered for 10 cycles (> watchdog_cycles = 4)
+            let delivered = (phase != Phase::NoCommand).then_some(cmd);
+            let (u, f) = sup.apply(k, delivered);
+            seen.plant(f);
             let truth = plant.truth(k, k * 500_000, u, sup.held(), f);
             plant.advance(k, u);
-            let regs = plant.registers(k + 1, (k + 1) * 500_000);
+            let mut regs = plant.registers(k + 1, (k + 1) * 500_000);
+            if phase == Phase::SensorRange {
+                regs.te_incremental_counts = i64::MAX / 2; // far beyond sensor.max_abs_tau_t_nm
+            }
             let s = sensor.cycle(k + 1, Some(&regs), true, &mut c);
+            seen.sensor(s.header.flags);
             let mut e = est.cycle(k + 1, Some(&s), true, &mut c);
             e.header.cycle = k + 1;
             // Every 1000 cycles a swap: snapshot → restore → shadow → switch (50 cycles), all
@@ -70,13 +79,16 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
                 est2.on_applied_command(&cmd);
             }
             let input = ctl.arbiter.select(Some(k + 1));
-            let mut k_cmd = ctl.cycle(k + 1, input.as_ref(), true, &mut c);
+            // stale estimates for 10 cycles (> hold_cycles = 3): hold, then the safe zero
+            let mut k_cmd = ctl.cycle(k + 1, input.as_ref(), phase != Phase::Stale, &mut c);
+            seen.controller(k_cmd.header.flags);
             if k_cmd.header.flags & flags::SWITCHED != 0 {
                 std::mem::swap(&mut est, &mut est2);
                 next_gen += 1;
             }
             k_cmd.header.cycle = k + 1;
-            cmd = act.cycle(k + 1, Some(&k_cmd), true, &mut c);
+            cmd = act.cycle(k + 1, Some(&k_cmd), phase != Phase::Stale, &mut c);
+            seen.actuator(cmd.header.flags);
             cmd.header.cycle = k + 1;
             est.on_applied_command(&cmd);
             // also the fault paths
@@ -96,8 +108,73 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     let after = thread_allocations();
     assert_eq!(after - before, 0, "allocations in 10 000 cycles of stage code");
     assert!(ctl.arbiter.status().switches >= 9, "the swaps happened: {:?}", ctl.arbiter.status());
-    // and the joint really moved: the loop was not optimised into nothing
-    assert!(cmd.header.cycle == 10_100);
+    seen.assert_all_paths(10);
+    // The loop really controlled the joint: the step of one motor turn at 0.1 s (the default
+    // reference) is reached. Tolerance as in sim_clock.rs: the PD loop's static friction
+    // band F_s/K_p = 0.33 rad motor (3.3 mrad link) plus one encoder count; the last fault
+    // window ends 490 cycles (0.25 s) before the end, twice the loop's settling time.
+    let target = std::f64::consts::TAU / 100.0;
+    let theta_l = plant.link_angle_rad();
+    assert!((theta_l - target).abs() < 4e-3, "link at {theta_l}, target {target}");
+}
+
+/// The fault windows, repeating every 1000 cycles of the measured run (10 cycles each).
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Phase {
+    Normal,
+    /// The sensor's incremental torque channel out of range: `FAULT_RANGE` at the
+    /// sensor-reader, an invalid estimate, the controller's hold-then-safe path.
+    SensorRange,
+    /// The controller and the actuator-writer see stale inputs.
+    Stale,
+    /// The plant receives no command: its watchdog trips.
+    NoCommand,
+}
+
+impl Phase {
+    fn of(k: u64) -> Phase {
+        match k % 1000 {
+            200..210 => Phase::SensorRange,
+            400..410 => Phase::Stale,
+            600..610 => Phase::NoCommand,
+            _ => Phase::Normal,
+        }
+    }
+}
+
+/// Counts of the paths the run took (from the flags of each stage's output), so the test
+/// proves its zero allocations cover them.
+#[derive(Default, Debug)]
+struct Seen {
+    sensor_range: u64,
+    fallback: u64,
+    safe: u64,
+    actuator_stale: u64,
+    watchdog: u64,
+}
+
+impl Seen {
+    fn sensor(&mut self, f: u32) {
+        self.sensor_range += (f & flags::FAULT_RANGE != 0) as u64;
+    }
+    fn controller(&mut self, f: u32) {
+        self.fallback += (f & flags::FALLBACK != 0) as u64;
+        self.safe += (f & flags::SAFE_OUTPUT != 0) as u64;
+    }
+    fn actuator(&mut self, f: u32) {
+        self.actuator_stale += (f & (flags::STALE_INPUT | flags::FALLBACK | flags::SAFE_OUTPUT) != 0) as u64;
+    }
+    fn plant(&mut self, f: u32) {
+        self.watchdog += (f & flags::WATCHDOG != 0) as u64;
+    }
+    /// Each path at least once in each of `windows` fault windows.
+    fn assert_all_paths(&self, windows: u64) {
+        assert!(self.sensor_range >= 10 * windows, "sensor range faults: {self:?}");
+        assert!(self.fallback >= windows && self.safe >= windows, "hold then safe: {self:?}");
+        assert!(self.actuator_stale >= windows, "actuator on stale input: {self:?}");
+        // 10 cycles without a command, the watchdog trips after 4: at least 5 per window
+        assert!(self.watchdog >= 5 * windows, "plant watchdog: {self:?}");
+    }
 }
 
 /// The counter the test above relies on does count this thread's allocations.
