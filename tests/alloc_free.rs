@@ -15,6 +15,10 @@ use backdrive_types::{flags, Command};
 
 #[test]
 fn the_cycle_code_of_every_stage_allocates_zero_times() {
+    // A failing assert must report, not hang: with RUST_BACKTRACE=1 the default hook's
+    // symbolisation runs out of the TLSF pool under the backtrace lock, and the OOM hook then
+    // waits for that lock forever. The message alone is enough here.
+    std::panic::set_hook(Box::new(|info| backdrive_rt::elogln!("{info}")));
     let cfg = LaunchConfig::default();
     let period_s = cfg.period_ns() as f64 * 1e-9;
     // Set-up: allocations allowed here.
