@@ -26,6 +26,11 @@ fn calibrated_config() -> &'static PathBuf {
 }
 
 fn scenario(name: &str, cfg: &Path, ideal: bool) -> serde_json::Value {
+    scenario_dir(name, cfg, ideal).0
+}
+
+/// As [`scenario`], plus the folder holding each variant's `<variant>.csv`.
+fn scenario_dir(name: &str, cfg: &Path, ideal: bool) -> (serde_json::Value, PathBuf) {
     let out = tmpdir(&format!("paper000-{name}-{ideal}"));
     let mut args = vec!["scenario", name, "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()];
     if ideal {
@@ -55,7 +60,7 @@ fn scenario(name: &str, cfg: &Path, ideal: bool) -> serde_json::Value {
         col(&h, c);
     }
     assert!(!rows.is_empty());
-    s["results"].clone()
+    (s["results"].clone(), dir)
 }
 
 fn trace_file(p: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
@@ -66,14 +71,51 @@ fn trace_file(p: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     (header, rows)
 }
 
-/// Exp. 1 (Fig. 10): with the low gains (K_p 2.9e-3) static friction leaves a large error
-/// (F_s/K_p ≈ 14 rad); the friction observer's compensation must cut it at least 10×.
+/// Exp. 1 (Fig. 10): step 0 → 20π rad (motor) with the paper's low gains K_p = 2.9e-3 Nm/rad,
+/// K_d = 6.1e-4 Nm·s/rad (ζ ≈ 1, ω_n = 9.6 rad/s, reading notes). Final error = mean
+/// |ref − θ_m| over the last 0.1 s, computed here from each variant's trace.
+///
+/// * Without compensation the motor sticks where the spring of the PD loop no longer beats
+///   friction: at rest |K_p·e| ≤ F_s, so e ≤ F_s/K_p = 13.8 rad (+1 encoder count); it
+///   approaches from below without overshoot (ζ ≥ 1, friction ≥ F_c while sliding), so it
+///   stops no nearer than F_c/K_p = 10.3 rad (−5 % for the lag of the estimated velocity in
+///   the K_d term, which can slightly underdamp the approach).
+/// * With compensation the friction observer acts as an integrator: at rest (ω = ω̇ = 0) the
+///   observer input is τ_m − τ_t/N = K_p·e + τ̂_f + δ, so τ̂_f drifts at L·(K_p·e + δ) (L = 30/s,
+///   δ the torque-channel error at the motor, ≤ half an incremental quantum, 0.063/2/N Nm).
+///   Resting for T seconds requires that drift to stay within the stick band 2·F_s, so
+///   |e| ≤ 2·F_s/(L·K_p·T) + δ/K_p, with T the time the motor has rested before the end of
+///   the run (read from the trace). This is a bound from the loop, not a measured value.
 #[test]
 fn a1_friction_compensation_cuts_the_final_error_tenfold() {
-    let r = scenario("a1-step", calibrated_config(), false);
-    let comp = r["comp"]["final_error_rad"].as_f64().unwrap();
-    let nocomp = r["nocomp"]["final_error_rad"].as_f64().unwrap();
-    assert!(nocomp > 1.0, "without compensation the joint sticks far from the target: {nocomp}");
+    let (kp, fc, fs, l, n) = (2.9e-3, 0.030, 0.040, 30.0, 100.0);
+    let count = std::f64::consts::TAU / 1000.0;
+    let delta = 6.3e-2 / 2.0 / n;
+    let (_, dir) = scenario_dir("a1-step", calibrated_config(), false);
+    let final_error_and_rest = |variant: &str| {
+        let (h, rows) = trace_file(&dir.join(format!("{variant}.csv")));
+        let (t, r, th) = (col(&h, "t_s"), col(&h, "ref_rad"), col(&h, "theta_m_rad"));
+        let end = rows.last().unwrap()[t];
+        assert!((end - 3.9995).abs() < 1e-9, "4 s at 2 kHz: {end}");
+        assert_eq!(rows.last().unwrap()[r], 20.0 * std::f64::consts::PI, "the step reference");
+        let last: Vec<&Vec<f64>> = rows.iter().filter(|x| x[t] >= end - 0.1).collect();
+        let e = last.iter().map(|x| (x[r] - x[th]).abs()).sum::<f64>() / last.len() as f64;
+        let th_end = rows.last().unwrap()[th];
+        let moved = rows.iter().rposition(|x| x[th] != th_end).unwrap();
+        (e, end - rows[moved][t])
+    };
+    let (nocomp, _) = final_error_and_rest("nocomp");
+    assert!(
+        nocomp > 0.95 * fc / kp && nocomp < fs / kp + count,
+        "without compensation the motor must stick in [F_c/K_p, F_s/K_p] = [{}, {}] rad: {nocomp}",
+        fc / kp,
+        fs / kp
+    );
+    let (comp, rested) = final_error_and_rest("comp");
+    assert!(rested > 1.5, "the compensated motor rests at the end (rested {rested} s)");
+    let bound = 2.0 * fs / (l * kp * rested) + delta / kp;
+    assert!(comp < bound, "with compensation |e| ≤ 2F_s/(L·K_p·T) + δ/K_p = {bound} rad (T = {rested} s): {comp}");
+    // with T > 1.5 s the two bounds alone give the claim: 0.95·F_c/K_p over the bound is ≥ 13
     assert!(nocomp >= 10.0 * comp, "comp {comp} rad, nocomp {nocomp} rad");
 }
 
@@ -86,43 +128,77 @@ fn a2_friction_compensation_lowers_the_rms_error() {
     assert!(comp < nocomp, "comp {comp}, nocomp {nocomp}");
 }
 
-/// Fig. 12 / eq. (10): without friction and sensor imperfections the identified inertia ratio
-/// equals 1/(1 + N·K_t), at the default actuation delay (`pipeline.actuation_delay_us` = 50 µs,
-/// the delay the real-time chain is assumed to deliver), K_t = 0.09 included.
+/// Link-side angular acceleration by least squares of ω_L over `[from, to)` s, and the mean
+/// τ_ext over the same rows (the plant's own columns, not the scenario's identification).
+fn link_accel_and_push(h: &[String], rows: &[Vec<f64>], from: f64, to: f64) -> (f64, f64) {
+    let (t, w, e) = (col(h, "t_s"), col(h, "omega_l_rad_s"), col(h, "tau_ext_nm"));
+    let sel: Vec<&Vec<f64>> = rows.iter().filter(|r| r[t] >= from && r[t] < to).collect();
+    let n = sel.len() as f64;
+    let (mt, mw) = (sel.iter().map(|r| r[t]).sum::<f64>() / n, sel.iter().map(|r| r[w]).sum::<f64>() / n);
+    let sxy: f64 = sel.iter().map(|r| (r[t] - mt) * (r[w] - mw)).sum();
+    let sxx: f64 = sel.iter().map(|r| (r[t] - mt).powi(2)).sum();
+    (sxy / sxx, sel.iter().map(|r| r[e]).sum::<f64>() / n)
+}
+
+/// Fig. 12 / eq. (10): without friction and sensor imperfections the inertia ratio equals
+/// 1/(1 + N·K_t), for the K_t list of Fig. 12 (0 … 0.09), at the default actuation delay.
 ///
-/// Tolerance 1 %, from the physics: the ratio is identified from the acceleration under a
-/// constant push. At constant acceleration the spring torque τ_t is constant, so the delayed
-/// feedback K_t·τ_t(t − d) equals K_t·τ_t(t): a pure delay d does not change the steady-state
-/// ratio at all. It enters only through the decaying transient of the spring mode (the loop is
-/// stable at every K_t here: the launcher refuses unstable gains), a relative error of the order
-/// of d·|τ̇_t|/|τ_t| averaged over the fit window, well below 1 %.
+/// Computed here from each trace, independently of the scenario's fit of the motor side:
+/// under torque feedback only (eq. 13, gravity compensated) the joint obeys eq. (14),
+/// (J̃_m·N² + J_L)·θ̈_L = τ_ext, so J̃_m = (τ_ext/θ̈_L − J_L)/N² with θ̈_L the least-squares slope
+/// of ω_L over the push (0.55–1.5 s, skipping the first 50 ms of the spring mode's ring-in).
+///
+/// Tolerance 1 % on the ratio: at constant acceleration the spring torque is constant, so the
+/// delayed feedback K_t·τ_t(t − d) equals K_t·τ_t(t) and a pure delay leaves eq. (14) exact; the
+/// decaying spring-mode transient averages out of a 0.95 s regression (mode ≈ 1e3 rad/s), and
+/// subtracting J_L magnifies a relative error of J by at most J/(J̃_m·N²) = 1.7 (K_t = 0.09).
 #[test]
 fn a3_ideal_inertia_ratio_matches_eq_10() {
+    let (n, j_m, j_l) = (100.0, 2.94e-5, 2.08e-2);
+    let kts = [0.0, 0.01, 0.02, 0.03, 0.05, 0.09];
     let cfg = config(&tmpdir("paper000-a3cfg"), &[], "");
-    let r = scenario("a3-inertia", &cfg, true);
-    let vs = r["variants"].as_array().unwrap();
-    assert_eq!(vs.len(), 6);
-    for v in vs {
-        let (d, got) = (v["desired_ratio"].as_f64().unwrap(), v["identified_ratio"].as_f64().unwrap());
-        assert!(((got - d) / d).abs() < 0.01, "K_t {}: identified {got}, desired {d}", v["kt"]);
+    let (r, dir) = scenario_dir("a3-inertia", &cfg, true);
+    let listed: Vec<f64> = r["variants"].as_array().unwrap().iter().map(|v| v["kt"].as_f64().unwrap()).collect();
+    assert_eq!(listed, kts, "the K_t list of Fig. 12");
+    for kt in kts {
+        let (h, rows) = trace_file(&dir.join(format!("kt{kt}.csv")));
+        let (accel, push) = link_accel_and_push(&h, &rows, 0.55, 1.5);
+        assert!((push - 0.2).abs() < 1e-9, "K_t {kt}: the 0.2 Nm push over the window, got {push}");
+        let ratio = (push / accel - j_l) / (n * n) / j_m;
+        let want = 1.0 / (1.0 + n * kt);
+        assert!(((ratio - want) / want).abs() < 0.01, "K_t {kt}: ratio from θ̈_L {ratio}, eq. (10) {want}");
     }
 }
 
-/// Fig. 13 / eq. (14): under torque feedback with K_t = 0.03 the link moves like a passive
-/// joint of inertia J̃_m·N² + J_L (within 1 % without friction and sensor imperfections).
+/// Fig. 13 / eq. (14): under torque feedback with K_t = 0.03 (ratio 1/4, the paper's achieved
+/// shaping) the link moves like a passive joint of inertia J̃_m·N² + J_L = 2.94e-5/4·1e4 +
+/// 2.08e-2 = 0.0943 kg·m²; with K_t = 0 it is the plain J_m·N² + J_L = 0.3148 kg·m².
+///
+/// Computed here from each trace by the momentum balance over the 0.3 Nm puff (1.0–1.4 s):
+/// J = ∫τ_ext dt / (ω_L after − ω_L before), each velocity the mean over 0.1 s outside the
+/// puff (the joint coasts there, eq. 14 with τ_ext = 0, so the spring mode averages out).
+/// Tolerance 1 %: as in a3, a pure delay does not change eq. (14); what is left is the spring
+/// and observer modes' ring-down inside the 0.1 s averages.
 #[test]
 fn a4_ideal_link_moves_like_a_passive_joint() {
     let cfg = config(&tmpdir("paper000-a4cfg"), &[], "");
-    let r = scenario("a4-blow", &cfg, true);
-    for v in ["kt0.03", "kt0"] {
-        let x = &r[v];
-        let (got, want) =
-            (x["apparent_inertia_kgm2"].as_f64().unwrap(), x["passive_joint_inertia_kgm2"].as_f64().unwrap());
-        assert!(((got - want) / want).abs() < 0.01, "{v}: apparent {got}, passive joint {want}");
+    let (_, dir) = scenario_dir("a4-blow", &cfg, true);
+    for (v, want) in [("kt0.03", 2.94e-5 / 4.0 * 1e4 + 2.08e-2), ("kt0", 2.94e-5 * 1e4 + 2.08e-2)] {
+        let (h, rows) = trace_file(&dir.join(format!("{v}.csv")));
+        let (t, w, e) = (col(&h, "t_s"), col(&h, "omega_l_rad_s"), col(&h, "tau_ext_nm"));
+        let dt = rows[1][t] - rows[0][t];
+        let pushed: Vec<f64> = rows.iter().filter(|r| r[e] != 0.0).map(|r| r[t]).collect();
+        let (from, to) = (pushed[0], *pushed.last().unwrap() + dt);
+        assert!((from - 1.0).abs() < 1e-6 && (to - 1.4).abs() < 1e-6, "{v}: puff {from}..{to}");
+        let impulse: f64 = rows.iter().map(|r| r[e] * dt).sum();
+        assert!((impulse - 0.3 * 0.4).abs() < 1e-6, "{v}: impulse {impulse}");
+        let mean = |a: f64, b: f64| {
+            let s: Vec<f64> = rows.iter().filter(|r| r[t] >= a && r[t] < b).map(|r| r[w]).collect();
+            s.iter().sum::<f64>() / s.len() as f64
+        };
+        let got = impulse / (mean(to, to + 0.1) - mean(from - 0.1, from));
+        assert!(((got - want) / want).abs() < 0.01, "{v}: apparent {got} kg·m², passive joint {want}");
     }
-    assert!(
-        (r["kt0.03"]["passive_joint_inertia_kgm2"].as_f64().unwrap() - (2.94e-5 / 4.0 * 1e4 + 2.08e-2)).abs() < 1e-9
-    );
 }
 
 /// A desired inertia ratio outside the stable range of the sampled-data loop is refused at
