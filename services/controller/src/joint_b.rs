@@ -100,6 +100,12 @@ pub struct ServoStage {
     fallback: crate::HoldThenSafe,
 }
 
+/// A non-finite estimate (θ, ω, τ̂_e or a diag term the servo adds: ê_f, Δê_f) is no
+/// estimate: the servo holds, then outputs its safe zero, as the joint-A controller does.
+fn finite(e: &Estimate) -> bool {
+    crate::estimate_is_finite(e) && e.diag.iter().all(|v| v.is_finite())
+}
+
 impl ServoStage {
     pub fn new(cfg: &LaunchConfig) -> Self {
         let j = &cfg.joint_b;
@@ -128,7 +134,7 @@ impl ServoStage {
     pub fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         let ref_arm = self.reference_arm_rad(k as f64 * self.period_s);
         match input {
-            Some(e) if fresh && e.header.is_valid() && self.sweep.is_some() => {
+            Some(e) if fresh && e.header.is_valid() && finite(e) && self.sweep.is_some() => {
                 let sweep = self.sweep.as_mut().expect("checked");
                 let (duty, settled) = sweep.step(e.diag[3]);
                 let mut cmd = Command {
@@ -141,7 +147,7 @@ impl ServoStage {
                 cmd.header.flags = flags::VALID;
                 self.fallback.accept(cmd)
             }
-            Some(e) if fresh && e.header.is_valid() => {
+            Some(e) if fresh && e.header.is_valid() && finite(e) => {
                 let o = self.servo.step(self.gamma * ref_arm, e.theta_m_rad);
                 let ff = if matches!(self.condition, Condition::B | Condition::D) { e.diag[0] } else { 0.0 };
                 let dob = if matches!(self.condition, Condition::C | Condition::D) { e.diag[1] } else { 0.0 };
