@@ -142,7 +142,11 @@ fn friction_identification_recovers_ec_and_ev() {
     let (cz, tz, bz) = e_v("b-zero", "b", Some(&zero));
     let (cf, tf, bf) = e_v("b-fit", "b", Some(&out));
     assert_eq!((ca, cz, cf), (Some(0), Some(0), Some(0)), "{ta}{tz}{tf}");
-    assert_eq!(a, bz, "(b) with E_c = E_v = 0 must drive the motor as (a)");
+    let first = a.iter().zip(&bz).position(|(x, y)| x != y);
+    assert!(
+        a.len() == bz.len() && first.is_none(),
+        "(b) with E_c = E_v = 0 must drive the motor as (a): differs at {first:?}"
+    );
     assert!(a.len() == bf.len() && a.iter().zip(&bf).any(|(x, y)| x != y), "the identified model changed nothing");
 
     let neg = dir.join("neg.model");
