@@ -25,6 +25,15 @@ fn joint_b_config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBuf 
     p
 }
 
+/// Removes the private `ipc_root` that [`joint_b_config`] wrote into `cfg` (the run leaves
+/// the empty folder behind).
+fn remove_ipc_root(cfg: &Path) {
+    let text = std::fs::read_to_string(cfg).unwrap();
+    if let Some(l) = text.lines().find(|l| l.starts_with("ipc_root = \"/tmp/bdjb")) {
+        let _ = std::fs::remove_dir_all(l.trim_start_matches("ipc_root = ").trim_matches('"'));
+    }
+}
+
 fn column(h: &[String], rows: &[Vec<f64>], name: &str) -> Vec<f64> {
     let i = col(h, name);
     rows.iter().map(|r| r[i]).collect()
@@ -39,6 +48,7 @@ fn joint_b_realtime_run_cycles_every_stage_without_allocating_and_stops_at_zero(
     let dir = tmpdir("jb-rt");
     let cfg = joint_b_config(&dir, &[], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "1.5"]);
+    remove_ipc_root(&cfg);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(0), "{t}");
     let r = report(&run.expect("run folder"));
@@ -78,6 +88,7 @@ fn joint_b_commands_beyond_e_max_are_clamped_to_12_v() {
         "",
     );
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.0"]);
+    remove_ipc_root(&cfg);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let (h, rows) = trace(&run.unwrap());
     let e = column(&h, &rows, "e_v");
@@ -104,6 +115,7 @@ fn joint_b_a_nan_estimate_never_reaches_the_motor() {
     let dir = tmpdir("jb-nan");
     let cfg = joint_b_config(&dir, &[], "\n[estimator]\ninject_fault = \"nan\"\ninject_after_cycles = 1000\n");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.0"]);
+    remove_ipc_root(&cfg);
     assert_eq!(o.status.code(), Some(4), "{}", text(&o));
     let (h, rows) = trace(&run.unwrap());
     let e = column(&h, &rows, "e_v");
@@ -152,4 +164,5 @@ fn two_simulated_pipelines_at_once_do_not_disturb_each_other() {
         let t = std::fs::read(run_dir(&dir.join(name)).unwrap().join("trace.csv")).unwrap();
         assert!(t == alone, "{name}: trace differs from the run alone ({} vs {} bytes)", t.len(), alone.len());
     }
+    remove_ipc_root(&cfg);
 }
