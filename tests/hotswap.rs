@@ -28,14 +28,67 @@ fn sim_run(
     extra: &str,
     duration: &str,
 ) -> (serde_json::Value, Vec<String>, Vec<Vec<f64>>) {
+    let (_, rep, h, rows) = sim_run_in(dir, name, &[], extra, duration, 0);
+    (rep, h, rows)
+}
+
+/// A simulated-clock run of the shipped `launch.toml` with `replace` and `extra`, expecting
+/// exit `code`; returns the run folder, its report and its trace.
+fn sim_run_in(
+    dir: &std::path::Path,
+    name: &str,
+    replace: &[(&str, &str)],
+    extra: &str,
+    duration: &str,
+    code: i32,
+) -> (std::path::PathBuf, serde_json::Value, Vec<String>, Vec<Vec<f64>>) {
     let cfg_dir = dir.join(name);
     std::fs::create_dir_all(&cfg_dir).unwrap();
-    let cfg = config(&cfg_dir, &[], extra);
+    let cfg = config(&cfg_dir, replace, extra);
     let (o, run) = launch(&cfg, &cfg_dir.join("out"), &["--sim", "--duration", duration]);
-    assert_eq!(o.status.code(), Some(0), "{name}: {}", text(&o));
+    assert_eq!(o.status.code(), Some(code), "{name}: {}", text(&o));
     let run = run.unwrap();
     let (h, rows) = trace(&run);
-    (report(&run), h, rows)
+    (run.clone(), report(&run), h, rows)
+}
+
+/// The row of controller cycle `k` (the simulated clock records every cycle, in order).
+fn row_of(h: &[String], rows: &[Vec<f64>], k: u64) -> usize {
+    let c = col(h, "cycle");
+    let i = k as usize;
+    assert_eq!(rows[i][c] as u64, k, "the trace has one row per cycle from 0");
+    i
+}
+
+/// Joint A's period and the paper 000 model constants of `launch.toml` (N, actuation delay).
+const TS_S: f64 = 500e-6;
+const GEAR_RATIO: f64 = 100.0;
+const ACTUATION_DELAY_S: f64 = 50e-6;
+
+/// The friction observer's gain L, fitted from the trace over the cycles `[from, to)` in which
+/// the motor stands still (plant ω_m = 0 in the cycle and the two before).
+///
+/// Paper 000 eq. (6)–(7), forward Euler (the form the README and the observer's notes give):
+/// τ̂_f(k) = τ̂_f(k−1) + L·Ts·(d_k − τ̂_f(k−1)), with the disturbance the observer sees
+/// d_k = τ_m,applied − τ_t(k)/N − J_m·(ω_k − ω_{k−1})/Ts. At standstill the inertia term is 0
+/// and d_k comes from logged signals only: the commands applied over the last period (u_{k−2}
+/// until the 50 µs actuation delay, then u_{k−1}) and the joint-torque sensor `tau_t_meas_nm`.
+/// Least squares of Δτ̂_f on (d − τ̂_f): returns (L, cycles used).
+fn standstill_observer_gain(h: &[String], rows: &[Vec<f64>], from: usize, to: usize) -> (f64, usize) {
+    let (tm, tt, tf, w) =
+        (col(h, "tau_m_nm"), col(h, "tau_t_meas_nm"), col(h, "tau_f_hat_nm"), col(h, "omega_m_rad_s"));
+    let (mut num, mut den, mut n) = (0.0, 0.0, 0);
+    for k in from.max(2)..to {
+        if rows[k][w] != 0.0 || rows[k - 1][w] != 0.0 || rows[k - 2][w] != 0.0 {
+            continue;
+        }
+        let u = (ACTUATION_DELAY_S * rows[k - 2][tm] + (TS_S - ACTUATION_DELAY_S) * rows[k - 1][tm]) / TS_S;
+        let e = u - rows[k][tt] / GEAR_RATIO - rows[k - 1][tf];
+        num += (rows[k][tf] - rows[k - 1][tf]) * e;
+        den += e * e;
+        n += 1;
+    }
+    (num / den / TS_S, n)
 }
 
 fn max_signal_diff(h: &[String], a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
@@ -51,12 +104,13 @@ fn max_signal_diff(h: &[String], a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
 }
 
 /// A swap in the middle of the step response (default `launch.toml`: one motor turn at
-/// 0.1 s), to the same parameters: the trajectory is bit-identical to the run without it.
+/// 0.1 s), to the same parameters: the trajectory is bit-identical to the run without it, and
+/// the old process answered the snapshot, stopped after the switch and wrote its own stats.
 #[test]
 fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
     let dir = tmpdir("swap-same");
     let (_, h, base) = sim_run(&dir, "base", "", "1.5");
-    let (rep, h2, swapped) = sim_run(&dir, "swap", "\n[swap]\nswap_at_s = [0.3]\n", "1.5");
+    let (run, rep, h2, swapped) = sim_run_in(&dir, "swap", &[], "\n[swap]\nswap_at_s = [0.3]\n", "1.5", 0);
     assert_eq!(h, h2);
     let swaps = rep["swaps"].as_array().unwrap();
     assert_eq!(swaps.len(), 1, "{swaps:?}");
@@ -66,18 +120,57 @@ fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
     assert!(w["shadow_cycles"].as_u64().unwrap() >= 200, "{w}");
     assert_eq!(w["cycles_without_fresh_estimate"], 0, "{w}");
     assert_eq!(w["max_abs_diff_in_shadow_nm"], 0.0, "the restored estimator is bit-identical: {w}");
-    assert!(w["switch_cycle"].as_u64().unwrap() > w["start_cycle"].as_u64().unwrap());
+    let (start, sw) = (w["start_cycle"].as_u64().unwrap(), w["switch_cycle"].as_u64().unwrap());
+    assert!(sw > start, "{w}");
     assert_eq!(rep["plant_observed_misses"], 0);
     assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 2);
-    // the old process exited cleanly after the switch and wrote its stats
-    assert_eq!(rep["estimator_generations"][0]["generation"], 2);
-    let d = max_signal_diff(&h, &base, &swapped);
-    assert_eq!(d, 0.0, "trajectory with a swap differs from the one without by {d}");
+    // The old process (generation 1) exited through its own shutdown path after the switch:
+    // its stats file is written on that path only (not after a SIGKILL), it is that process's
+    // (pid), it answered the snapshot request, and it stopped well before the run's end.
+    let old: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("stats/estimator.json")).unwrap()).unwrap();
+    assert_eq!(old["pid"], w["old_pid"], "stats/estimator.json is the old process's: {w}");
+    assert_eq!(old["extra"]["swap"]["generation"], 1, "{}", old["extra"]);
+    assert_eq!(old["extra"]["swap"]["snapshots_answered"], 1, "{}", old["extra"]);
+    assert_eq!(old["counters"]["faults"], 0);
+    let old_cycles = old["counters"]["cycles"].as_u64().unwrap();
+    // it ran up to the switch (cycles from 0) and was stopped long before the run's 3000 cycles
+    assert!(old_cycles >= sw && old_cycles < base.len() as u64 - 1000, "old cycles {old_cycles}, switch {sw}");
+    // Every trace column is bit-identical, except the two that must differ: `cmd_generation`
+    // (the command's estimator generation: 2 from the switch cycle on) and `cmd_flags` (the
+    // switch cycle's command carries SWITCHED).
+    let (gc, fc) = (col(&h, "cmd_generation"), col(&h, "cmd_flags"));
+    let switched = backdrive_types::flags::SWITCHED as f64;
+    assert_eq!(base.len(), swapped.len(), "same number of cycles");
+    let i_sw = row_of(&h, &swapped, sw);
+    for (i, (x, y)) in base.iter().zip(&swapped).enumerate() {
+        for (c, name) in h.iter().enumerate() {
+            if c == gc {
+                assert_eq!((x[c], y[c]), (1.0, if i >= i_sw { 2.0 } else { 1.0 }), "row {i}: {name}");
+            } else if c == fc && i == i_sw {
+                assert_eq!(y[c], x[c] + switched, "row {i}: the switch cycle's command is flagged SWITCHED");
+            } else {
+                assert_eq!(
+                    x[c].to_bits(),
+                    y[c].to_bits(),
+                    "row {i}: {name} differs with a swap ({} vs {})",
+                    x[c],
+                    y[c]
+                );
+            }
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A swap to a changed observer gain (L = 30 → 60) mid-step: switched once settled, with a
-/// command step at the switch no larger than the p99.9 step of normal running.
+/// A swap to a changed observer gain (L = 30 → 60) mid-step. (b) L = 60 took effect: the
+/// observer gain fitted from the trace (paper 000 eq. (6)–(7) at standstill, see
+/// [`standstill_observer_gain`]) is 30 before the switch and 60 after it (a swap that changed
+/// nothing would fit 30). (a) The switch-cycle command jump is the settled difference of the
+/// two observers' estimates and nothing more: predicted from eq. (8) by running the L = 60
+/// recursion from the snapshot on the disturbance the L = 30 observer saw (recovered from its
+/// logged τ̂_f). With friction compensation, u = PD + gravity + τ̂_f, and at standstill the PD
+/// and gravity terms are constant, so Δu = Δτ̂_f.
 #[test]
 fn a_swap_to_observer_gain_60_is_bumpless() {
     let dir = tmpdir("swap-l60");
@@ -86,13 +179,51 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
     let (rep, _, swapped) = sim_run(&dir, "swap", extra, "1.5");
     let w = &rep["swaps"][0];
     assert_eq!(w["ok"], true, "{w}");
-    let step = w["max_abs_dtau_at_switch_nm"].as_f64().unwrap();
-    let p999 = w["p999_abs_dtau_normal_nm"].as_f64().unwrap();
-    assert!(p999 > 0.0, "{w}");
-    assert!(step <= p999, "bumpless: |Δτ_m| at the switch {step} > p99.9 {p999} of normal running");
-    // the new gain is in effect and the joint still reaches the target like without the swap
+    let sw = row_of(&h, &swapped, w["switch_cycle"].as_u64().unwrap());
+    let restored = rep["estimator_generations"][0]["swap"]["restored_from"][1].as_u64().unwrap() as usize;
+    assert!(restored > 200 && sw > restored + 200, "snapshot {restored}, switch {sw}");
+    // (b) the gain in effect, fitted from the trace; 1 %: the fit uses the sensor's τ_t where
+    // the observer uses the fused Torque Encoder value (equal to well under 1 % at standstill);
+    // 30 and 60 are a factor 2 apart.
+    let (l_before, n_before) = standstill_observer_gain(&h, &swapped, 250, sw);
+    let (l_after, n_after) = standstill_observer_gain(&h, &swapped, sw + 1, swapped.len());
+    let (l_base, _) = standstill_observer_gain(&h, &base, sw + 1, base.len());
+    assert!(n_before >= 100 && n_after >= 100, "standstill cycles: {n_before} before, {n_after} after");
+    assert!((l_before - 30.0).abs() < 0.3, "L fitted before the swap: {l_before} (method check)");
+    assert!((l_base - 30.0).abs() < 0.3, "L fitted in the run without a swap: {l_base}");
+    assert!((l_after - 60.0).abs() < 0.6, "L fitted after the switch: {l_after}, not the swapped-in 60");
+    // (a) the jump at the switch cycle, from the trace
+    let (tm, tf) = (col(&h, "tau_m_nm"), col(&h, "tau_f_hat_nm"));
+    let jump = swapped[sw][tm] - swapped[sw - 1][tm];
+    let reported = w["max_abs_dtau_at_switch_nm"].as_f64().unwrap();
+    assert!((jump.abs() - reported).abs() < 1e-12, "trace jump {jump} vs reported {reported}");
+    // the disturbance the L = 30 observer saw, d_k = τ̂(k−1) + Δτ̂(k)/(L·Ts), drives an L = 60
+    // observer that starts from the snapshot's τ̂_f (the last cycle's d is repeated)
+    let (g30, g60) = (30.0 * TS_S, 60.0 * TS_S);
+    let d = |k: usize| swapped[k - 1][tf] + (swapped[k][tf] - swapped[k - 1][tf]) / g30;
+    let mut x = swapped[restored][tf];
+    for k in restored + 1..sw {
+        x += g60 * (d(k) - x);
+    }
+    x += g60 * (d(sw - 1) - x);
+    let predicted = x - swapped[sw - 1][tf];
+    let one_cycle = (swapped[sw - 1][tm] - swapped[sw - 2][tm]).abs();
+    eprintln!(
+        "switch jump {jump:.3e} Nm, predicted settled difference {predicted:.3e} Nm, the loop's one-cycle change \
+         there {one_cycle:.3e} Nm"
+    );
+    assert!(predicted.abs() > 1e-3, "the two observers differ by {predicted} at the switch: no test of the jump");
+    // 5 %: the recovered disturbance reproduces the candidate's estimate to about 1 % (the
+    // observer's fused τ_t is not in the trace); a hand-over bump would add to it.
+    assert!(
+        (jump - predicted).abs() <= 0.05 * predicted.abs() + one_cycle,
+        "switch jump {jump} Nm vs the observers' settled difference {predicted} Nm (+ one cycle {one_cycle})"
+    );
+    // the joint still reaches the target like without the swap
     let c = col(&h, "theta_l_rad");
     let (a, b) = (base.last().unwrap()[c], swapped.last().unwrap()[c]);
+    // 1 mrad at the link: 1.6 % of the 0.0628 rad step; the faster observer ends elsewhere
+    // in the friction's dead band by much less
     assert!((a - b).abs() < 1e-3, "final link angle {b} vs {a} without the swap");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -130,9 +261,17 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Real time, 20 swaps in a 20 s run: each ok, each window measured, the generations in order,
+/// Real time, 20 swaps in a 20 s run: each ok, the generations in order, each switch bumpless,
 /// and the joint ends undriven. (This VM stalls for milliseconds at random, which starves any
-/// estimator, old or new: cycles without a fresh estimate are counted, not asserted here.)
+/// estimator, old or new: cycles without a fresh estimate are counted, not asserted here; the
+/// zero-loss hand-over is asserted on the simulated clock,
+/// `five_swaps_on_the_simulated_clock_lose_no_cycle`.)
+///
+/// Bumpless, per swap, from the trace: same parameters, so the switch cycle's command (the
+/// candidate's) agrees with the one the old estimator gave for that cycle within
+/// `swap.tolerance_nm` (1 mNm, the agreement the switch required); its step is therefore at
+/// most the loop's own largest one-cycle step around it (±200 cycles, the shadow window's
+/// length) plus that tolerance.
 #[test]
 fn twenty_swaps_in_twenty_seconds_of_real_time() {
     let _slot = real_time_slot();
@@ -141,21 +280,159 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
     let cfg = config(&dir, &[], &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")));
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "20"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let rep = report(&run.unwrap());
+    let run = run.unwrap();
+    let rep = report(&run);
     let swaps = rep["swaps"].as_array().unwrap();
     assert_eq!(swaps.len(), 20, "{}", text(&o));
+    let (h, rows) = trace(&run);
+    let (cc, tm, fc) = (col(&h, "cycle"), col(&h, "tau_m_nm"), col(&h, "cmd_flags"));
+    let by_cycle: std::collections::HashMap<u64, usize> =
+        rows.iter().enumerate().map(|(i, r)| (r[cc] as u64, i)).collect();
+    let step =
+        |k: u64| -> Option<f64> { Some((rows[*by_cycle.get(&k)?][tm] - rows[*by_cycle.get(&(k - 1))?][tm]).abs()) };
+    let tolerance_nm = 1e-3; // swap.tolerance_nm (default)
+    let mut bumps = Vec::new();
+    let mut measured = 0;
     for (i, w) in swaps.iter().enumerate() {
         assert_eq!(w["ok"], true, "swap {i}: {w}");
-        // Cycles without a fresh estimate are measured, not asserted, in real time: on the
-        // event chain a host stall that delays the estimator past the controller's deadline
-        // costs a held cycle without any plant-observed miss, so "no miss in the window" no
-        // longer implies "no stall in the window". The hand-over's "no cycle lost" is asserted
-        // on the simulated clock (`a_swap_mid_step_leaves_the_trajectory_unchanged`).
         assert!(w["cycles_without_fresh_estimate"].is_u64(), "swap {i}: {w}");
         assert_eq!(w["new_generation"], i as u64 + 2);
         assert!(w["misses_in_window"].is_u64() && w["misses_in_window_before"].is_u64(), "swap {i}: {w}");
+        let sw = w["switch_cycle"].as_u64().unwrap();
+        // the recorder may drop rows under load: a swap whose cycles are not all recorded
+        // is not measured (counted below)
+        let Some(at_switch) = step(sw) else { continue };
+        assert!(rows[by_cycle[&sw]][fc] as u32 & backdrive_types::flags::SWITCHED != 0, "swap {i}: cycle {sw}");
+        let normal = (sw - 200..sw + 200).filter(|&k| k != sw).filter_map(step).fold(0.0_f64, f64::max);
+        measured += 1;
+        if at_switch > normal + tolerance_nm {
+            bumps.push(format!("swap {i}: |Δτ_m| {at_switch:.3e} Nm at the switch > {normal:.3e} + {tolerance_nm}"));
+        }
     }
+    assert!(measured >= 18, "only {measured} of 20 switches are in the trace");
+    assert!(bumps.is_empty(), "{bumps:#?}");
     assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 21);
+    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Five swaps on the simulated clock (a candidate on trial is part of the lock-step): every
+/// hand-over has a fresh estimate of the active generation in every cycle of its window, and
+/// the plant never misses a cycle. (Spaced 0.3 s and a 4 s run: the new process's start-up is
+/// not part of the lock-step, so how many cycles a swap takes depends on the host's load;
+/// under load one took ~700 cycles.)
+#[test]
+fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
+    let dir = tmpdir("swap-sim10");
+    let at: Vec<String> = (0..5).map(|i| format!("{:.2}", 0.3 + 0.3 * i as f64)).collect();
+    let (rep, _, _) = sim_run(&dir, "swaps", &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")), "4.0");
+    let swaps = rep["swaps"].as_array().unwrap();
+    assert_eq!(swaps.len(), 5, "{swaps:?}");
+    for (i, w) in swaps.iter().enumerate() {
+        assert_eq!(w["ok"], true, "swap {i}: {w}");
+        assert!(w["end_cycle"].as_u64().unwrap() > 0, "swap {i} finished before the run's end: {w}");
+        assert_eq!(w["new_generation"], i as u64 + 2, "swap {i}: {w}");
+        assert_eq!(w["cycles_without_fresh_estimate"], 0, "swap {i}: {w}");
+        assert_eq!(w["misses_in_window"], 0, "swap {i}: {w}");
+    }
+    let ctl = &rep["stages"]["controller"]["extra"];
+    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
+    assert_eq!(ctl["active_generation"], 6, "{ctl}");
+    assert_eq!(rep["plant_observed_misses"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A candidate that runs but never settles (L = 60 judged with a tolerance no changing
+/// difference can meet): no agreeing window within `swap.timeout_s`, so the swap is rolled
+/// back for the timeout, the old estimator stays active and the loop is untouched.
+#[test]
+fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
+    let dir = tmpdir("swap-timeout");
+    // timeout 1.5 s (wall clock; it also bounds the new process's start-up, ~0.5 s here under
+    // load). The simulated clock is not tied to the wall clock: with a candidate on trial it
+    // ran about 1.5 simulated seconds per wall second here, so the 9.7 s left after the swap
+    // begins outlast the timeout several times over.
+    let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 1.5\ntolerance_nm = 1e-15\nsettled_bound_nm = 1.0\n\
+                 set = [\"estimator.observer_gain_per_s = 60\"]\n";
+    let (rep, _, _) = sim_run(&dir, "swap", extra, "10.0");
+    let w = &rep["swaps"][0];
+    assert_eq!(w["ok"], false, "{w}");
+    let why = w["reason"].as_str().unwrap();
+    assert!(why.contains("timed out") && why.contains("shadow cycles"), "{w}");
+    assert!(w["shadow_cycles"].as_u64().unwrap() > 0, "the candidate was producing: {w}");
+    let ctl = &rep["stages"]["controller"]["extra"];
+    assert_eq!(ctl["active_generation"], 1, "{ctl}");
+    assert_eq!(ctl["switches"], 0, "{ctl}");
+    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
+    assert_eq!(rep["plant_observed_misses"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A candidate that stops publishing after 30 cycles (`estimator.inject_fault = silent` via
+/// `[swap] set`): it never completes a window, the swap is rolled back (timeout, the
+/// candidate's last shadow cycles counted), the old estimator stays active, the controller
+/// never lacks a fresh estimate and the trajectory is that of the run without the swap.
+#[test]
+fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
+    let dir = tmpdir("swap-silent");
+    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
+    // timeout 2 s: it also bounds the new process's start-up (~0.5 s here under load); the
+    // lock-step waits for the silent candidate, so the simulated run does not end first
+    let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 2.0\n\
+                 set = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 30\"]\n";
+    let (rep, _, rows) = sim_run(&dir, "swap", extra, "1.5");
+    let w = &rep["swaps"][0];
+    assert_eq!(w["ok"], false, "{w}");
+    assert!(w["reason"].as_str().unwrap().contains("timed out"), "{w}");
+    // it fell silent after 30 of its cycles: fewer shadow cycles than a window
+    assert!(w["shadow_cycles"].as_u64().unwrap() < 200, "{w}");
+    let ctl = &rep["stages"]["controller"]["extra"];
+    assert_eq!(ctl["active_generation"], 1, "{ctl}");
+    assert_eq!(ctl["switches"], 0, "{ctl}");
+    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
+    assert_eq!(rep["plant_observed_misses"], 0);
+    let d = max_signal_diff(&h, &base, &rows);
+    assert_eq!(d, 0.0, "a rolled-back swap must not touch the loop ({d})");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A swap to another binary (`[swap] bin`: the launcher's own `backdrive`, by absolute path):
+/// the new process is started from it, takes over and the trajectory is unchanged.
+#[test]
+fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
+    let dir = tmpdir("swap-bin");
+    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
+    let bin = backdrive().canonicalize().unwrap();
+    let (rep, _, rows) =
+        sim_run(&dir, "swap", &format!("\n[swap]\nswap_at_s = [0.3]\nbin = \"{}\"\n", bin.display()), "1.5");
+    let w = &rep["swaps"][0];
+    assert_eq!(w["ok"], true, "{w}");
+    assert_eq!(w["bin"], bin.display().to_string(), "{w}");
+    assert_eq!(w["cycles_without_fresh_estimate"], 0, "{w}");
+    let g2 = &rep["estimator_generations"][0];
+    assert_eq!((g2["generation"].as_u64(), g2["pid"].as_u64()), (Some(2), w["new_pid"].as_u64()), "{g2}");
+    assert_eq!(g2["swap"]["restored_from"][0], 1, "{g2}");
+    assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 2);
+    let d = max_signal_diff(&h, &base, &rows);
+    assert_eq!(d, 0.0, "same build, same parameters: trajectory unchanged ({d})");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `swap.max_restarts = 1` with the NaN hook in the run's own configuration: every estimator
+/// (the first and the restarted one) publishes NaN after 200 cycles and is killed as unsound;
+/// the first loss is bridged by one restart, the second stops the pipeline (exit 1) with the
+/// reason in the report's restarts.
+#[test]
+fn exhausting_max_restarts_stops_the_pipeline() {
+    let dir = tmpdir("swap-maxr");
+    let nan = "[estimator]\ninject_fault = \"nan\"\ninject_after_cycles = 200";
+    let (_, rep, _, _) = sim_run_in(&dir, "maxr", &[("[estimator]", nan)], "\n[swap]\nmax_restarts = 1\n", "1.5", 1);
+    let r = rep["restarts"].as_array().unwrap();
+    assert_eq!(r.len(), 2, "{r:?}");
+    assert_eq!((r[0]["ok"].as_bool(), r[0]["dead_generation"].as_u64()), (Some(true), Some(1)), "{}", r[0]);
+    assert_eq!(r[0]["new_generation"], 2, "{}", r[0]);
+    assert_eq!((r[1]["ok"].as_bool(), r[1]["dead_generation"].as_u64()), (Some(false), Some(2)), "{}", r[1]);
+    assert_eq!(r[1]["reason"], "swap.max_restarts = 1 used up", "{}", r[1]);
     assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -207,6 +484,32 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
         assert!(flags.iter().any(|f| f & safe != 0), "safe zeros after hold_cycles");
     }
     assert!(rows.iter().all(|r| r[tc].is_finite()));
+    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `swap.restart = "never"`: `kill -9` of the active estimator stops the pipeline (exit 1),
+/// nothing is restarted, the reason is in the report's restarts, and the joint ends undriven.
+#[test]
+fn kill_9_with_restart_never_stops_the_pipeline() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("swap-never");
+    let cfg = config(&dir, &[], "\n[swap]\nrestart = \"never\"\n");
+    let out = dir.join("out");
+    let (child, pids) = launch_in_background(&cfg, &out, "4");
+    std::thread::sleep(Duration::from_millis(1000));
+    let pid = pids["estimator"].as_i64().unwrap() as i32;
+    unsafe { libc_kill(pid, 9) };
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let rep = report(&run_dir(&out).unwrap());
+    let r = rep["restarts"].as_array().unwrap();
+    assert_eq!(r.len(), 1, "{r:?}");
+    assert_eq!(r[0]["ok"], false, "{}", r[0]);
+    assert_eq!(r[0]["dead_pid"], pid as i64);
+    assert_eq!(r[0]["reason"], "swap.restart = \"never\"", "{}", r[0]);
+    assert_eq!(r[0]["new_generation"], 0, "nothing restarted: {}", r[0]);
+    assert!(rep["estimator_generations"].as_array().unwrap().is_empty(), "{}", rep["estimator_generations"]);
     assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
