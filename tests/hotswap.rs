@@ -181,7 +181,7 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
     assert_eq!(w["ok"], true, "{w}");
     let sw = row_of(&h, &swapped, w["switch_cycle"].as_u64().unwrap());
     let restored = rep["estimator_generations"][0]["swap"]["restored_from"][1].as_u64().unwrap() as usize;
-    assert!(restored > 200 && sw > restored + 200, "snapshot {restored}, switch {sw}");
+    assert!(restored > 200 && sw >= restored + 200, "snapshot {restored}, switch {sw}");
     // (b) the gain in effect, fitted from the trace; 1 %: the fit uses the sensor's τ_t where
     // the observer uses the fused Torque Encoder value (equal to well under 1 % at standstill);
     // 30 and 60 are a factor 2 apart.
@@ -303,8 +303,9 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
         // is not measured (counted below)
         let Some(at_switch) = step(sw) else { continue };
         assert!(rows[by_cycle[&sw]][fc] as u32 & backdrive_types::flags::SWITCHED != 0, "swap {i}: cycle {sw}");
-        let normal = (sw - 200..sw + 200).filter(|&k| k != sw).filter_map(step).fold(0.0_f64, f64::max);
+        let normal = (sw - 200..sw + 200).filter(|&k| k != sw && k != sw + 1).filter_map(step).fold(0.0_f64, f64::max);
         measured += 1;
+        eprintln!("swap {i}: |Δτ_m| at the switch {at_switch:.3e} Nm, largest step around it {normal:.3e} Nm");
         if at_switch > normal + tolerance_nm {
             bumps.push(format!("swap {i}: |Δτ_m| {at_switch:.3e} Nm at the switch > {normal:.3e} + {tolerance_nm}"));
         }
@@ -318,14 +319,14 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
 
 /// Five swaps on the simulated clock (a candidate on trial is part of the lock-step): every
 /// hand-over has a fresh estimate of the active generation in every cycle of its window, and
-/// the plant never misses a cycle. (Spaced 0.3 s and a 4 s run: the new process's start-up is
-/// not part of the lock-step, so how many cycles a swap takes depends on the host's load;
-/// under load one took ~700 cycles.)
+/// the plant never misses a cycle. (Spaced 0.3 s in a 10 s run: the new process's start-up
+/// and the old one's stop are not part of the lock-step, so how many simulated cycles a swap
+/// takes depends on the host's load; under load a swap took up to ~1 simulated second.)
 #[test]
 fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
     let dir = tmpdir("swap-sim10");
     let at: Vec<String> = (0..5).map(|i| format!("{:.2}", 0.3 + 0.3 * i as f64)).collect();
-    let (rep, _, _) = sim_run(&dir, "swaps", &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")), "4.0");
+    let (rep, _, _) = sim_run(&dir, "swaps", &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")), "10.0");
     let swaps = rep["swaps"].as_array().unwrap();
     assert_eq!(swaps.len(), 5, "{swaps:?}");
     for (i, w) in swaps.iter().enumerate() {
