@@ -398,14 +398,16 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
 }
 
 /// A swap to another binary (`[swap] bin`: the launcher's own `backdrive`, by absolute path):
-/// the new process is started from it, takes over and the trajectory is unchanged.
+/// the new process is started from it, takes over and the trajectory is unchanged. (4 s: the
+/// new process's start-up is not part of the lock-step and takes a load-dependent part of
+/// the simulated run.)
 #[test]
 fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
     let dir = tmpdir("swap-bin");
-    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
+    let (_, h, base) = sim_run(&dir, "base", "", "4.0");
     let bin = backdrive().canonicalize().unwrap();
     let (rep, _, rows) =
-        sim_run(&dir, "swap", &format!("\n[swap]\nswap_at_s = [0.3]\nbin = \"{}\"\n", bin.display()), "1.5");
+        sim_run(&dir, "swap", &format!("\n[swap]\nswap_at_s = [0.3]\nbin = \"{}\"\n", bin.display()), "4.0");
     let w = &rep["swaps"][0];
     assert_eq!(w["ok"], true, "{w}");
     assert_eq!(w["bin"], bin.display().to_string(), "{w}");
