@@ -20,6 +20,32 @@
 
 pub mod chain;
 
+use std::path::{Path, PathBuf};
+
+/// The workspace root (the parent of `bench/`).
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."))
+}
+
+/// The `backdrive` binary a benchmark runs: `explicit` (`--backdrive`), else the one next to the
+/// benchmark's own binary, else `target/release/backdrive`.
+pub fn find_backdrive(explicit: Option<&Path>) -> Result<PathBuf, String> {
+    if let Some(p) = explicit {
+        return Ok(p.to_path_buf());
+    }
+    let mut cands = Vec::new();
+    if let Ok(exe) = std::env::current_exe() {
+        if let Some(d) = exe.parent() {
+            cands.push(d.join("backdrive"));
+        }
+    }
+    cands.push(workspace_root().join("target/release/backdrive"));
+    cands
+        .into_iter()
+        .find(|p| p.exists())
+        .ok_or_else(|| "backdrive binary not found: `cargo build --release -p launcher` or pass --backdrive".into())
+}
+
 use serde::Serialize;
 
 /// The percentiles reported, as (label, parts per million). `max` is p = 1.

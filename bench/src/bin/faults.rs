@@ -40,24 +40,8 @@ struct Args {
 
 const VICTIMS: [&str; 6] = ["plant", "sensor-reader", "estimator", "controller", "actuator-writer", "recorder"];
 
-fn workspace_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default()
-}
-
 fn find_backdrive(a: &Args) -> Result<PathBuf, String> {
-    if let Some(b) = &a.backdrive {
-        return Ok(b.clone());
-    }
-    let mut c = Vec::new();
-    if let Ok(exe) = std::env::current_exe() {
-        if let Some(d) = exe.parent() {
-            c.push(d.join("backdrive"));
-        }
-    }
-    c.push(workspace_root().join("target/release/backdrive"));
-    c.into_iter()
-        .find(|p| p.exists())
-        .ok_or_else(|| "backdrive binary not found: `cargo build --release -p launcher` or pass --backdrive".into())
+    backdrive_bench::find_backdrive(a.backdrive.as_deref())
 }
 
 /// xorshift64*: the instants, reproducible from the seed.

@@ -215,25 +215,8 @@ fn main() {
     }
 }
 
-fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."))
-}
-
 fn find_backdrive(args: &Args) -> Result<PathBuf, String> {
-    if let Some(p) = &args.backdrive {
-        return Ok(p.clone());
-    }
-    let mut cands = Vec::new();
-    if let Ok(exe) = std::env::current_exe() {
-        if let Some(d) = exe.parent() {
-            cands.push(d.join("backdrive"));
-        }
-    }
-    cands.push(workspace_root().join("target/release/backdrive"));
-    cands
-        .into_iter()
-        .find(|p| p.exists())
-        .ok_or_else(|| "backdrive binary not found: `cargo build --release -p launcher` or pass --backdrive".into())
+    backdrive_bench::find_backdrive(args.backdrive.as_deref())
 }
 
 fn unix_now() -> u64 {
@@ -295,7 +278,7 @@ fn run(args: &Args) -> Result<(), String> {
     if args.windows == 0 || args.duration == 0 {
         return Err("--windows and --duration must be > 0".into());
     }
-    let base_config = args.config.clone().unwrap_or_else(|| workspace_root().join("launch.toml"));
+    let base_config = args.config.clone().unwrap_or_else(|| backdrive_bench::workspace_root().join("launch.toml"));
     let base_text = std::fs::read_to_string(&base_config).map_err(|e| format!("{}: {e}", base_config.display()))?;
     let backdrive = find_backdrive(args)?;
     let ct_version = Command::new(&args.cyclictest)
@@ -869,7 +852,7 @@ fn verdict(sum: &[TriggerSummary], ws: &[Window]) -> (Option<String>, Option<(us
 
 fn run_chain(args: &Args) -> Result<(), String> {
     use backdrive_bench::chain;
-    let base_config = args.config.clone().unwrap_or_else(|| workspace_root().join("launch.toml"));
+    let base_config = args.config.clone().unwrap_or_else(|| backdrive_bench::workspace_root().join("launch.toml"));
     let base = std::fs::read_to_string(&base_config).map_err(|e| format!("{}: {e}", base_config.display()))?;
     let work = args
         .work_dir

@@ -5,7 +5,7 @@
 //! against the same-length windows before them. A benchmark: it reports, it asserts nothing.
 
 use clap::Parser;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -35,24 +35,8 @@ struct Args {
     backdrive: Option<PathBuf>,
 }
 
-fn workspace_root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_default()
-}
-
 fn find_backdrive(a: &Args) -> Result<PathBuf, String> {
-    if let Some(b) = &a.backdrive {
-        return Ok(b.clone());
-    }
-    let mut c = Vec::new();
-    if let Ok(exe) = std::env::current_exe() {
-        if let Some(d) = exe.parent() {
-            c.push(d.join("backdrive"));
-        }
-    }
-    c.push(workspace_root().join("target/release/backdrive"));
-    c.into_iter()
-        .find(|p| p.exists())
-        .ok_or_else(|| "backdrive binary not found: `cargo build --release -p launcher` or pass --backdrive".into())
+    backdrive_bench::find_backdrive(a.backdrive.as_deref())
 }
 
 fn pct(v: &mut [f64], q: f64) -> f64 {
@@ -110,7 +94,7 @@ fn main() {
     );
     let out = dir.join("out");
     let st = Command::new(&exe)
-        .current_dir(workspace_root())
+        .current_dir(backdrive_bench::workspace_root())
         .arg("launch")
         .arg("--config")
         .arg(&cfg)

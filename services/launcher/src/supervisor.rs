@@ -72,11 +72,7 @@ impl Proc {
 
     /// The name its stats and heartbeat carry (`estimator.g3`).
     pub fn stats_name(&self) -> String {
-        if self.generation == backdrive_rt::child::FIRST_GENERATION {
-            self.id.name().to_string()
-        } else {
-            format!("{}.g{}", self.id.name(), self.generation)
-        }
+        backdrive_rt::child::stats_name(self.id, self.generation)
     }
 }
 
@@ -171,11 +167,7 @@ impl Pipeline {
     ) -> Result<usize, String> {
         use std::os::unix::process::CommandExt;
         let generation = args.generation;
-        let stats_name = if generation == backdrive_rt::child::FIRST_GENERATION {
-            id.name().to_string()
-        } else {
-            format!("{}.g{generation}", id.name())
-        };
+        let stats_name = backdrive_rt::child::stats_name(id, generation);
         let heartbeat = match &self.heartbeat_prefix {
             Some(prefix) => {
                 let path = Heartbeat::path_for(prefix, &stats_name);
@@ -361,7 +353,7 @@ impl Pipeline {
                 // downstream waits for it.
                 live.iter()
                     .copied()
-                    .find(|&i| self.procs[i].heartbeat.as_ref().is_some_and(|h| h.read().0 > h.read().1))
+                    .find(|&i| self.procs[i].heartbeat.as_ref().is_some_and(|h| matches!(h.read(), (c, s) if c > s)))
                     .map(|i| (i, "silent (its last cycle published nothing sound)"))
             })
             .or_else(|| {

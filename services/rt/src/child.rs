@@ -25,6 +25,15 @@ pub const FAIL: &str = "BACKDRIVE FAIL";
 /// The first generation of a run's estimator (a hot-swap or restart starts the next one).
 pub const FIRST_GENERATION: u32 = 1;
 
+/// `estimator` or `estimator.g3`: the name of a process's stats and heartbeat files.
+pub fn stats_name(stage: StageId, generation: u32) -> String {
+    if generation == FIRST_GENERATION {
+        stage.name().to_string()
+    } else {
+        format!("{}.g{generation}", stage.name())
+    }
+}
+
 /// A stage process's command-line arguments.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StageArgs {
@@ -116,11 +125,7 @@ impl RunContext {
 
     /// `estimator` or `estimator.g3`: the name of this process's stats files.
     pub fn stats_name(&self) -> String {
-        if self.generation == FIRST_GENERATION {
-            self.stage.name().to_string()
-        } else {
-            format!("{}.g{}", self.stage.name(), self.generation)
-        }
+        stats_name(self.stage, self.generation)
     }
 
     /// Tells the launcher this process is set up.
