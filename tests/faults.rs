@@ -97,17 +97,7 @@ fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
     let dir = tmpdir("hang-sim");
     let cfg = config(&dir, &[], "\n[supervision]\nsim_progress_timeout_s = 1.0\n");
     let out = dir.join("out");
-    let mut cmd = Command::new(backdrive());
-    cmd.current_dir(root()).args(["launch", "--sim", "--duration", "600", "--config"]).arg(&cfg).arg("--out").arg(&out);
-    let child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    let t0 = Instant::now();
-    let pids = loop {
-        if let Some(s) = run_dir(&out).and_then(|r| std::fs::read_to_string(r.join("pids.json")).ok()) {
-            break serde_json::from_str::<serde_json::Value>(&s).unwrap();
-        }
-        assert!(t0.elapsed() < Duration::from_secs(60));
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let (child, pids) = launch_in_background_with(&cfg, &out, &["--sim", "--duration", "600"]);
     std::thread::sleep(Duration::from_millis(300));
     let pid = pids["sensor-reader"].as_i64().unwrap() as i32;
     stop_pid(pid);

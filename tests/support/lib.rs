@@ -101,9 +101,16 @@ pub fn text(o: &Output) -> String {
 /// processes run; returns the launcher and the run's `pids.json`. Panics with the launcher's
 /// stderr if it exits first.
 pub fn launch_in_background(cfg: &Path, out: &Path, duration_s: &str) -> (std::process::Child, serde_json::Value) {
+    launch_in_background_with(cfg, out, &["--duration", duration_s])
+}
+
+/// As [`launch_in_background`], with any `backdrive launch` arguments (e.g. `--sim`).
+pub fn launch_in_background_with(cfg: &Path, out: &Path, args: &[&str]) -> (std::process::Child, serde_json::Value) {
     let mut child = Command::new(backdrive())
         .current_dir(root())
-        .args(["launch", "--duration", duration_s, "--config"])
+        .arg("launch")
+        .args(args)
+        .arg("--config")
         .arg(cfg)
         .arg("--out")
         .arg(out)
