@@ -113,7 +113,14 @@ fn joint_b_commands_beyond_e_max_are_clamped_to_12_v() {
 #[test]
 fn joint_b_a_nan_estimate_never_reaches_the_motor() {
     let dir = tmpdir("jb-nan");
-    let cfg = joint_b_config(&dir, &[], "\n[estimator]\ninject_fault = \"nan\"\ninject_after_cycles = 1000\n");
+    // Supervision would restart the unsound estimator, and a restart on the simulated clock can
+    // stall the lock-step under load (issue 16 note; tests/faults.rs tests the restart in real
+    // time): here the NaN estimates must last, so the bound is set beyond the run.
+    let cfg = joint_b_config(
+        &dir,
+        &[],
+        "\n[estimator]\ninject_fault = \"nan\"\ninject_after_cycles = 1000\n[supervision]\nhang_cycles = 20000\n",
+    );
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.0"]);
     remove_ipc_root(&cfg);
     assert_eq!(o.status.code(), Some(4), "{}", text(&o));
@@ -121,7 +128,7 @@ fn joint_b_a_nan_estimate_never_reaches_the_motor() {
     let e = column(&h, &rows, "e_v");
     let cyc = column(&h, &rows, "cycle");
     assert!(e.iter().all(|v| v.is_finite()), "a non-finite voltage reached the motor");
-    // Until the launcher restarts the unsound estimator (a new generation takes over).
+    // One generation throughout (no restart within the run).
     let gen = column(&h, &rows, "cmd_generation");
     let after: Vec<usize> = (0..e.len()).filter(|&i| cyc[i] > 1000.0 + 3.0 + 4.0 && gen[i] == gen[0]).collect();
     assert!(after.len() > 100, "no cycles between the hold and the restart: {} rows", after.len());

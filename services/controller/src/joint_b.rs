@@ -166,6 +166,10 @@ impl ServoStage {
                 self.fallback.accept(cmd)
             }
             _ => {
+                // As joint A: a faulted estimate, or a fresh one that is not finite, is a fault.
+                if input.is_some_and(|e| e.header.flags & flags::ANY_FAULT != 0 || (fresh && !finite(e))) {
+                    c.faults += 1;
+                }
                 let mut cmd = self.fallback.fallback(ref_arm, c);
                 cmd.est_flags = input.map_or(0, |e| e.header.flags);
                 cmd
