@@ -55,20 +55,8 @@ fn joint_b_realtime_run_cycles_every_stage_without_allocating_and_stops_at_zero(
     // 1.5 s at 500 µs = 3000 cycles; a real-time stop may cut the last few.
     let cycles = r["cycles"].as_u64().unwrap();
     assert!(cycles >= 2_900, "cycles {cycles}");
-    // Publishes per cycle (as tests/sim_clock.rs): iceoryx2's `loan_uninit` allocates once
-    // per publish, so a zero per cycle is not attainable; the mean over the run must not
-    // exceed it (a late real-time cycle may catch up and publish twice, so not the max).
-    for (s, publishes) in
-        [("plant", 2.0), ("sensor-reader", 1.0), ("estimator", 1.0), ("controller", 1.0), ("actuator-writer", 1.0)]
-    {
-        let a = &r["stages"][s]["alloc"];
-        let n = a["cycles"].as_u64().unwrap_or(0);
-        assert!(n >= 2_900, "{s} cycled {n}: {a}");
-        let after = a["total"].as_f64().unwrap() - a["warmup_allocations"].as_f64().unwrap();
-        assert!(after / n as f64 <= publishes, "{s}: more than one allocation per publish: {a}");
-        assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{s}: {a}");
-        assert_eq!(a["brk_growth_bytes"], 0, "{s}: {a}");
-        assert_eq!(a["after_loop"]["failures"], 0, "{s}: {a}");
+    for (s, publishes) in [("plant", 2), ("sensor-reader", 1), ("estimator", 1), ("controller", 1), ("actuator-writer", 1)] {
+        assert_real_time_allocation_budget(&r, s, publishes, 2_900);
     }
     let p = &r["plant"];
     assert_eq!(p["final_command_nm"], 0.0, "{p}");

@@ -45,34 +45,32 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
         // Every release is either a recorded wake-up or a counted missed release. A
         // time-triggered stage counts each skipped release; an event-triggered one counts the
         // gaps in its cycle numbers plus each deadline wake (a cycle it did run, on its timer),
-        // so its releases are wake-ups + misses − deadline wakes. Exact where the report or the
-        // trace gives the stage's last cycle; all stages start at cycle 0 (t0 in the future).
+        // so its releases are wake-ups + misses − deadline wakes. Exact, against the cycles the
+        // stage reports it spanned: from cycle 0 (t0 is in the future at start) to the first
+        // cycle it did not reach.
         let c = &st["counters"];
         let wakes = st["wakeup_latency_ns"]["count"].as_u64().unwrap();
         assert_eq!(wakes, c["cycles"].as_u64().unwrap(), "{s}: one recorded wake-up per cycle run");
         assert_eq!(st["missed_releases"], c["missed_releases"], "{s}");
         let releases = wakes + c["missed_releases"].as_u64().unwrap() - c["deadline_wakes"].as_u64().unwrap();
+        assert_eq!(st["first_cycle"], 0, "{s}");
+        let spanned = st["next_cycle"].as_u64().unwrap();
+        assert_eq!(releases, spanned, "{s}: {wakes} wake-ups + misses {c} for cycles 0..{spanned}");
         releases_of.push((s, releases));
-        let a = &st["alloc"];
-        assert_eq!(a["brk_growth_bytes"], 0, "{s}: {a}");
-        assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{s}: {a}");
+        assert_real_time_allocation_budget(&rep, s, if s == "plant" { 2 } else { 1 }, (0.9 * expected) as u64);
         assert!(run.join("hgrm").join(format!("{s}.wakeup_latency.hgrm")).exists());
     }
     let (h, rows) = trace(&run);
     let plant_cycles = rep["cycles"].as_u64().unwrap();
     // the plant is the time master of the run: its releases are exactly the run's cycles
     assert_eq!(releases_of[0], ("plant", plant_cycles), "plant: wake-ups + missed releases = cycles");
-    // The actuator-writer's last cycle is in the trace: after its last cycle k it publishes its
-    // safe zero stamped k + 2 (k is advanced past the cycle, then final_output(k + 1)), which
-    // the plant applies; so its releases 0..=k number exactly max(cmd_cycle) − 1.
+    // The actuator-writer's last cycle is in the trace too: after its last cycle k it publishes
+    // its safe zero stamped next_cycle + 1 = k + 2, which the plant applies.
     let last_cmd = rows.iter().map(|r| r[col(&h, "cmd_cycle")] as u64).max().unwrap();
-    // ±1: once, under heavy load (two builds beside the suite), the count was one short at
-    // the stop (6121 for 6122); the cause is not traced yet (issue 15 note). Never more.
-    let aw = releases_of[4].1;
-    assert!(aw.abs_diff(last_cmd - 1) <= 1, "actuator-writer: {aw} releases for 0..={}", last_cmd - 2);
-    // The sensor-reader, estimator and controller: the report has no last cycle, and the stop
-    // reaches the stages at different times (hundreds of cycles apart on this VM), so only:
-    // they ran from cycle 0 through at least 90 % of the 3 s, and not past the plant's cycles.
+    let aw_next = rep["stages"]["actuator-writer"]["next_cycle"].as_u64().unwrap();
+    assert_eq!(last_cmd, aw_next + 1, "actuator-writer: its final zero is stamped after its last cycle");
+    // The others ran from cycle 0 through at least 90 % of the 3 s (the stop reaches them
+    // hundreds of cycles apart on this VM), and none past the plant's cycles.
     for &(s, n) in &releases_of[1..4] {
         assert!((n as f64) > 0.9 * expected && n <= plant_cycles, "{s}: {n} releases, plant {plant_cycles}");
     }
@@ -126,6 +124,12 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
     let deadline_wakes = c["deadline_wakes"].as_u64().unwrap();
     assert!(deadline_wakes > 0, "{c}");
     assert!(c["safe_outputs"].as_u64().unwrap() > 0, "{c}");
+    // The deadline path (a timer wake, no input, the hold and the safe zero) allocates as the
+    // normal one: once per publish.
+    // (cycles: a stage on its deadline path runs fewer, the rest are counted missed)
+    for s in ["sensor-reader", "estimator", "controller", "actuator-writer"] {
+        assert_real_time_allocation_budget(&rep, s, 1, 1000);
+    }
     // The plant's view: after the silence (and the hold), commands of the controller's own
     // safe zero arrive; nothing drives the motor.
     let (h, rows) = trace(&run);

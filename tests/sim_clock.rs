@@ -119,6 +119,8 @@ fn allocations_per_cycle_are_bounded_and_the_heap_never_grows() {
         let a = &rep["stages"][stage]["alloc"];
         assert!(a["cycles"].as_u64().unwrap() >= 1900, "{stage}: {a}");
         assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes, "{stage}: {a}");
+        // the lock-step ends before any peer leaves: not one allocation over the budget
+        assert_eq!(a["over_budget_cycles"], 0, "{stage}: {a}");
         assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
         assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
         assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");

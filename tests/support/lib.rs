@@ -135,3 +135,23 @@ pub fn launch_in_background_with(cfg: &Path, out: &Path, args: &[&str]) -> (std:
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
 }
+
+/// The real-time allocation budget of one stage in `report.json`: iceoryx2's `loan_uninit`
+/// allocates once per publish (`publishes` per cycle: the plant 2, the others 1), measured by
+/// the process's TLSF counters around every cycle after warm-up. Beyond it only a peer's
+/// departure at the stop: tearing its connection down costs one more allocation in one cycle
+/// (measured: exactly 1 for every stage with a downstream peer that stops first, 0 for the
+/// actuator-writer); 2 allow for the upstream peer leaving too. The pool never grows.
+pub fn assert_real_time_allocation_budget(rep: &serde_json::Value, stage: &str, publishes: u64, min_cycles: u64) {
+    let a = &rep["stages"][stage]["alloc"];
+    let n = a["cycles"].as_u64().unwrap_or(0);
+    assert!(n >= min_cycles, "{stage} cycled {n}: {a}");
+    let over = a["over_budget_allocations"].as_u64().unwrap();
+    assert!(over <= 2, "{stage}: {over} allocations beyond one per publish: {a}");
+    assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes + over, "{stage}: {a}");
+    let after = a["total"].as_u64().unwrap() - a["warmup_allocations"].as_u64().unwrap();
+    assert!(after <= publishes * (n - 100) + over, "{stage}: {after} allocations in {} cycles: {a}", n - 100);
+    assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
+    assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
+    assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");
+}

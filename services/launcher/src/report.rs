@@ -159,6 +159,8 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
                 "response_ns": summary_json(&t.response_ns),
                 "missed_releases": s.counters.missed_releases,
                 "counters": s.counters,
+                "first_cycle": s.first_cycle,
+                "next_cycle": s.next_cycle,
                 "alloc": s.alloc,
                 "extra": s.extra,
             }),

@@ -555,7 +555,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         if let Some(hb) = &heartbeat {
             hb.cycle_done(k, true);
         }
-        meter.cycle_end();
+        meter.cycle_end(2); // the truth row and the registers
         k += 1;
         // Overrun: time does not stop for the hardware. Integrate every skipped cycle with the
         // held command (each one a miss) and resume at the next release.
@@ -617,6 +617,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         rt,
         timing: timing.summaries(),
         counters: timing.counters,
+        // the time master: cycles 0..k were each run or counted missed
+        first_cycle: (k > 0).then_some(0),
+        next_cycle: (k > 0).then_some(k),
         alloc: loop_alloc,
         end_to_end_ns: None,
         extra: serde_json::json!({

@@ -102,6 +102,9 @@ pub struct LoopMeter {
     brk_before: usize,
     total: u64,
     max_per_cycle: u64,
+    max_at_cycle: u64,
+    over_budget_cycles: u64,
+    over_budget_allocations: u64,
     cycles: u64,
     peak_at_warmup: u64,
     warmup: u64,
@@ -126,6 +129,9 @@ impl LoopMeter {
             brk_before: brk_now(),
             total: 0,
             max_per_cycle: 0,
+            max_at_cycle: 0,
+            over_budget_cycles: 0,
+            over_budget_allocations: 0,
             cycles: 0,
             peak_at_warmup: 0,
             warmup: 0,
@@ -136,14 +142,22 @@ impl LoopMeter {
     pub fn cycle_begin(&mut self) {
         self.cycle_start_allocs = alloc::stats().allocations;
     }
+    /// Ends a cycle that published `publishes` samples (iceoryx2 allocates once per
+    /// `loan_uninit`: the cycle's budget).
     #[inline]
-    pub fn cycle_end(&mut self) {
+    pub fn cycle_end(&mut self, publishes: u64) {
         let s = alloc::stats();
         let d = s.allocations - self.cycle_start_allocs;
         self.total += d;
         self.cycles += 1;
+        if self.cycles > WARMUP_CYCLES && d > publishes {
+            self.over_budget_cycles += 1;
+            self.over_budget_allocations += d - publishes;
+        }
         if self.cycles > WARMUP_CYCLES {
-            self.max_per_cycle = self.max_per_cycle.max(d);
+            if d > self.max_per_cycle {
+                (self.max_per_cycle, self.max_at_cycle) = (d, self.cycles - 1);
+            }
         } else {
             self.warmup += d;
         }
@@ -158,6 +172,9 @@ impl LoopMeter {
             after_loop: after,
             total: self.total,
             max_per_cycle: self.max_per_cycle,
+            max_at_loop_cycle: self.max_at_cycle,
+            over_budget_cycles: self.over_budget_cycles,
+            over_budget_allocations: self.over_budget_allocations,
             warmup_allocations: self.warmup,
             cycles: self.cycles,
             peak_growth_after_warmup_bytes: if self.cycles >= WARMUP_CYCLES {
@@ -215,11 +232,13 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
     (guard, out)
 }
 
-/// Missed cycles of an event- or spin-triggered stage when it runs cycle `k` after `last_k`:
-/// every cycle it skipped, plus this one if its timer woke it (the upstream sample never came).
+/// Missed cycles of an event- or spin-triggered stage when it runs cycle `k` and the next
+/// cycle it owned was `expected` (the one after its last, or its first release): every cycle
+/// it skipped, plus this one if its timer woke it (the upstream sample never came). `None`:
+/// the lock-step's first cycle, which is where the stage starts.
 #[inline]
-fn event_misses(last_k: Option<u64>, k: u64, deadline_wake: bool) -> u64 {
-    last_k.map_or(0, |p| k - p - 1) + deadline_wake as u64
+fn event_misses(expected: Option<u64>, k: u64, deadline_wake: bool) -> u64 {
+    expected.map_or(0, |e| k.saturating_sub(e)) + deadline_wake as u64
 }
 
 /// The time trigger's overrun rule: after cycle `k` finished at `now_ns`, the next cycle to run
@@ -344,6 +363,10 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     // A process started into a running pipeline (hot-swap, restart) joins at the next release.
     let mut k: u64 = if now_ns() > t0_ns { sched.next_cycle_after(now_ns()) } else { 0 };
     let mut last_k: Option<u64> = None;
+    // The timed loops own every release from here on (skipped ones count as missed); the
+    // lock-step starts at the first sample it is given.
+    let mut first_k: Option<u64> = (!sim).then_some(k);
+    let mut expected_k = first_k;
     while !signals::stop_requested() {
         // Wait for the release (time), the upstream sample (sim: lock-step), or the upstream
         // sample bounded by the stage's deadline (event, spin).
@@ -397,7 +420,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         meter.cycle_begin();
         timing.on_wake(k, release_ns, wake_ns);
         if trigger != Trigger::Time {
-            timing.counters.miss(event_misses(last_k, k, input.is_none()));
+            timing.counters.miss(event_misses(expected_k, k, input.is_none()));
         }
         let fresh = input.is_some_and(|s| s.header().cycle == k);
         if let Some(s) = &input {
@@ -443,8 +466,10 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
             w.cycle_done(k);
         }
         timing.on_done(release_ns, wake_ns, done_ns);
-        meter.cycle_end();
+        meter.cycle_end(published as u64);
+        first_k = first_k.or(Some(k));
         last_k = Some(k);
+        expected_k = Some(k + 1);
         if trigger != Trigger::Time && !sim {
             k += 1; // the next cycle's sample, or its deadline
         }
@@ -455,6 +480,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
             k = next;
         }
     }
+    // The first cycle not reached: the lock-step leaves k at the last cycle run; the timed
+    // loops have advanced it past the last cycle and every counted skip.
+    let next_cycle = if sim { last_k.map(|l| l + 1) } else { last_k.map(|_| k) };
     if let Some(mut out) = stage.final_output(k + 1) {
         let h = out.header_mut();
         h.cycle = k + 1;
@@ -477,6 +505,8 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         rt,
         timing: timing.summaries(),
         counters: timing.counters,
+        first_cycle: first_k,
+        next_cycle,
         alloc: loop_alloc,
         end_to_end_ns: (S::ID == StageId::ActuatorWriter).then(|| e2e.summary()),
         extra: stage.extra_stats(),
@@ -513,10 +543,12 @@ mod tests {
     /// run on the timer: 21, once (not the skip twice).
     #[test]
     fn a_deadline_wake_after_a_stall_counts_each_cycle_once() {
-        assert_eq!(event_misses(Some(9), 10, false), 0, "the next cycle, on time");
-        assert_eq!(event_misses(Some(9), 10, true), 1, "the next cycle, on the timer");
-        assert_eq!(event_misses(Some(9), 30, true), 21);
-        assert_eq!(event_misses(Some(9), 13, false), 3, "an input three cycles ahead");
-        assert_eq!(event_misses(None, 500, true), 1, "a process joining at cycle 500");
+        assert_eq!(event_misses(Some(10), 10, false), 0, "the next cycle, on time");
+        assert_eq!(event_misses(Some(10), 10, true), 1, "the next cycle, on the timer");
+        assert_eq!(event_misses(Some(10), 30, true), 21);
+        assert_eq!(event_misses(Some(10), 13, false), 3, "an input three cycles ahead");
+        assert_eq!(event_misses(Some(0), 2, false), 2, "the first input is of cycle 2: 0 and 1 missed");
+        assert_eq!(event_misses(Some(500), 500, true), 1, "a process joining at cycle 500");
+        assert_eq!(event_misses(None, 7, false), 0, "the lock-step starts where it is given");
     }
 }

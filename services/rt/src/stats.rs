@@ -14,6 +14,14 @@ pub struct LoopAllocations {
     pub total: u64,
     /// Most allocations in any one cycle after the warm-up cycles.
     pub max_per_cycle: u64,
+    /// The first loop cycle (counted from 0 at the loop's start) with `max_per_cycle`.
+    pub max_at_loop_cycle: u64,
+    /// Cycles after warm-up that allocated more than once per publish: a peer's connection
+    /// set up (a hot-swap candidate joining: tens of pool allocations) or torn down (a peer
+    /// leaving, at the stop: one more).
+    pub over_budget_cycles: u64,
+    /// The allocations beyond one per publish in those cycles.
+    pub over_budget_allocations: u64,
     /// Allocations in the first `WARMUP_CYCLES` cycles.
     pub warmup_allocations: u64,
     pub cycles: u64,
@@ -36,6 +44,14 @@ pub struct StageStats {
     pub rt: RtOutcome,
     pub timing: TimingSummary,
     pub counters: Counters,
+    /// The first release the stage owned: in real time its first release after the start
+    /// (cycle 0 for a stage started with the pipeline, later for one joining it); on the
+    /// simulated clock the first cycle it ran.
+    pub first_cycle: Option<u64>,
+    /// The first cycle the loop did not reach: every release from `first_cycle` up to this
+    /// one was either run (a recorded wake-up) or counted as missed, so
+    /// `wakes + missed_releases − deadline_wakes == next_cycle − first_cycle`.
+    pub next_cycle: Option<u64>,
     pub alloc: LoopAllocations,
     /// End-to-end latency, sensor read → actuator write of the same cycle (actuator-writer).
     pub end_to_end_ns: Option<Summary>,
