@@ -2,7 +2,8 @@
 //! integration and supervision, and the histogram records run for thousands of cycles under
 //! the real-time TLSF allocator with zero allocations on this thread.
 //!
-//! (iceoryx2's own allocation per `loan_uninit` is measured per process in `sim_clock.rs`.)
+//! (iceoryx2's own allocation per `loan_uninit` is measured per process, in both clocks and
+//! both joints, by `sim_clock.rs`, `realtime.rs`, `joint_b.rs` and `faults.rs`.)
 
 #[global_allocator]
 static ALLOC: backdrive_rt::alloc::RtAllocator = backdrive_rt::alloc::RtAllocator;
@@ -13,36 +14,51 @@ use backdrive_rt::histo::{Counters, StageTiming};
 use backdrive_rt::stage::Stage;
 use backdrive_types::{flags, Command};
 
-#[test]
-fn the_cycle_code_of_every_stage_allocates_zero_times() {
-    // A failing assert must report, not hang: with RUST_BACKTRACE=1 the default hook's
-    // symbolisation runs out of the TLSF pool under the backtrace lock, and the OOM hook then
-    // waits for that lock forever. The message alone is enough here.
+/// A failing assert must report, not hang: with RUST_BACKTRACE=1 the default hook's
+/// symbolisation runs out of the TLSF pool under the backtrace lock, and the OOM hook then
+/// waits for that lock forever. The message alone is enough here.
+fn report_panics_without_backtrace() {
     std::panic::set_hook(Box::new(|info| backdrive_rt::elogln!("{info}")));
-    let cfg = LaunchConfig::default();
-    let period_s = cfg.period_ns() as f64 * 1e-9;
+}
+
+/// What a run of [`exercise`] leaves to assert on.
+struct Exercised {
+    /// Allocations on this thread in the 10 000 measured cycles.
+    allocations: u64,
+    switches: u64,
+    seen: Seen,
+    /// The link (joint A) or arm (joint B) angle at the end, rad.
+    final_angle_rad: f64,
+}
+
+/// Runs 100 warm-up and 10 000 measured cycles of every stage of one joint (plant, its
+/// supervisor, sensor-reader, estimator, controller behind the generation arbiter,
+/// actuator-writer), in the processes' order and through their code, minus the IPC, with a
+/// hot-swap every 1000 cycles and the fault windows of [`Phase`]; counts this thread's
+/// allocations over the measured cycles.
+fn exercise<E: estimator::JointEstimator, C: controller::ControlStep>(
+    cfg: &LaunchConfig,
+    new_estimator: &dyn Fn(u32) -> estimator::EstimatorStage<E>,
+    mut ctl: controller::Arbitrated<C>,
+) -> Exercised {
     // Set-up: allocations allowed here.
-    let mut plant = plant::process::LoopbackPlant::from_config(&cfg);
+    let mut plant = plant::process::LoopbackPlant::from_config(cfg);
     let mut sup = plant::process::CommandSupervisor::new(cfg.plant.watchdog_cycles);
-    let mut sensor = sensor_reader::SensorReader::new(cfg.sensor.clone());
-    let mut est = estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, 1);
-    let mut ctl = controller::Arbitrated::new(
-        controller::ControllerStage::new(
-            controller::PaperController::new(controller::params_from_config(&cfg).unwrap()),
-            &cfg.controller,
-            period_s,
-        ),
-        controller::arbiter::ArbiterParams { shadow_cycles: 50, tolerance: 1e-3, settled_bound: 1e-2 },
-    );
+    sup.use_voltage = plant.joint_b.is_some();
+    let period_s = cfg.period_ns() as f64 * 1e-9;
+    let mut sensor = sensor_reader::SensorReader::new(cfg.sensor.clone()).with_period_s(period_s);
+    let mut est = new_estimator(1);
     // A hot-swap candidate: a second estimator generation restored from the first's snapshot.
-    let mut est2 = estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, 2);
-    let mut next_gen = 2u32;
+    // The candidates are built beforehand (a real candidate is a new process: its start-up is
+    // not on the loop's path), one generation each.
+    let mut candidates: Vec<_> = (2..=13).rev().map(new_estimator).collect();
+    let mut est2 = new_estimator(2);
+    let mut next_gen = 1u32; // the generation of the latest candidate
     let mut seq = 0u64;
     let mut act = actuator_writer::ActuatorWriter::new(cfg.actuator.clone());
     let mut timing = StageTiming::new(cfg.period_ns());
     let mut c = Counters::default();
     let mut cmd = Command::default();
-
     let mut seen = Seen::default();
     let mut run = |from: u64, to: u64| {
         for k in from..to {
@@ -55,7 +71,7 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
             plant.advance(k, u);
             let mut regs = plant.registers(k + 1, (k + 1) * 500_000);
             if phase == Phase::SensorRange {
-                regs.te_incremental_counts = i64::MAX / 2; // far beyond sensor.max_abs_tau_t_nm
+                regs.motor_encoder_counts = i64::MAX / 2; // far beyond sensor.max_abs_theta_m_rad
             }
             let s = sensor.cycle(k + 1, Some(&regs), true, &mut c);
             seen.sensor(s.header.flags);
@@ -64,11 +80,8 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
             // Every 1000 cycles a swap: snapshot → restore → shadow → switch (50 cycles), all
             // through the same code as the processes, minus the IPC.
             if k % 1000 == 100 {
-                est2 = estimator::EstimatorStage::new(
-                    estimator::JointAEstimator::from_config(&cfg).unwrap_or_else(|_| unreachable!()),
-                    period_s,
-                    next_gen,
-                );
+                est2 = candidates.pop().unwrap_or_else(|| unreachable!());
+                next_gen += 1;
                 let _ = est2.restore(&est.snapshot(k + 1, next_gen));
                 seq += 1;
                 let mut m = backdrive_types::SwapControl { candidate_generation: next_gen, ..Default::default() };
@@ -80,7 +93,6 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
                 let mut e2 = est2.cycle(k + 1, Some(&s), true, &mut c);
                 e2.header.cycle = k + 1;
                 ctl.arbiter.offer(&e2);
-                est2.on_applied_command(&cmd);
             }
             let input = ctl.arbiter.select(Some(k + 1));
             // stale estimates for 10 cycles (> hold_cycles = 3): hold, then the safe zero
@@ -88,13 +100,15 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
             seen.controller(k_cmd.header.flags);
             if k_cmd.header.flags & flags::SWITCHED != 0 {
                 std::mem::swap(&mut est, &mut est2);
-                next_gen += 1;
             }
             k_cmd.header.cycle = k + 1;
             cmd = act.cycle(k + 1, Some(&k_cmd), phase != Phase::Stale, &mut c);
             seen.actuator(cmd.header.flags);
             cmd.header.cycle = k + 1;
             est.on_applied_command(&cmd);
+            if k % 1000 >= 100 {
+                est2.on_applied_command(&cmd); // the candidate sees the same applied commands
+            }
             // also the fault paths
             let mut bad = s;
             bad.header.flags = flags::FAULT_NAN;
@@ -109,17 +123,62 @@ fn the_cycle_code_of_every_stage_allocates_zero_times() {
     run(0, 100); // warm-up (first-use paths)
     let before = thread_allocations();
     run(100, 10_100);
-    let after = thread_allocations();
-    assert_eq!(after - before, 0, "allocations in 10 000 cycles of stage code");
-    assert!(ctl.arbiter.status().switches >= 9, "the swaps happened: {:?}", ctl.arbiter.status());
-    seen.assert_all_paths(10);
+    let allocations = thread_allocations() - before;
+    Exercised { allocations, switches: ctl.arbiter.status().switches, seen, final_angle_rad: plant.link_angle_rad() }
+}
+
+#[test]
+fn the_cycle_code_of_every_joint_a_stage_allocates_zero_times() {
+    report_panics_without_backtrace();
+    let cfg = LaunchConfig::default();
+    let period_s = cfg.period_ns() as f64 * 1e-9;
+    let new_estimator = |g: u32| {
+        estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, g)
+    };
+    let ctl = controller::Arbitrated::new(
+        controller::ControllerStage::new(
+            controller::PaperController::new(controller::params_from_config(&cfg).unwrap()),
+            &cfg.controller,
+            period_s,
+        ),
+        controller::arbiter::ArbiterParams { shadow_cycles: 50, tolerance: 1e-3, settled_bound: 1e-2 },
+    );
+    let x = exercise(&cfg, &new_estimator, ctl);
+    assert_eq!(x.allocations, 0, "allocations in 10 000 cycles of stage code");
+    assert!(x.switches >= 9, "the swaps happened: {}", x.switches);
+    x.seen.assert_all_paths(10);
     // The loop really controlled the joint: the step of one motor turn at 0.1 s (the default
     // reference) is reached. Tolerance as in sim_clock.rs: the PD loop's static friction
     // band F_s/K_p = 0.33 rad motor (3.3 mrad link) plus one encoder count; the last fault
     // window ends 490 cycles (0.25 s) before the end, twice the loop's settling time.
     let target = std::f64::consts::TAU / 100.0;
-    let theta_l = plant.link_angle_rad();
-    assert!((theta_l - target).abs() < 4e-3, "link at {theta_l}, target {target}");
+    assert!((x.final_angle_rad - target).abs() < 4e-3, "link at {}, target {target}", x.final_angle_rad);
+}
+
+/// The same for joint B (paper 001, `configs/joint-b.toml`): the voltage plant, the DOB and
+/// feed-forward estimator, the 2-DOF PID servo, the 12 V actuator path.
+#[test]
+fn the_cycle_code_of_every_joint_b_stage_allocates_zero_times() {
+    report_panics_without_backtrace();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/joint-b.toml");
+    let cfg = LaunchConfig::load(&path).unwrap();
+    let period_s = cfg.period_ns() as f64 * 1e-9;
+    let new_estimator = |g: u32| {
+        estimator::EstimatorStage::new(estimator::JointBEstimator::from_config(&cfg).unwrap(), period_s, g)
+    };
+    let ctl = controller::Arbitrated::new(
+        controller::joint_b::ServoStage::new(&cfg),
+        controller::arbiter::ArbiterParams { shadow_cycles: 50, tolerance: 1e-3, settled_bound: 1e-2 },
+    );
+    let x = exercise(&cfg, &new_estimator, ctl);
+    assert_eq!(x.allocations, 0, "allocations in 10 000 cycles of joint-B stage code");
+    assert!(x.switches >= 9, "the swaps happened: {}", x.switches);
+    x.seen.assert_all_paths(10);
+    // The 5° step at 0.5 s is held: the last fault window ends 0.245 s before the end, 1.6 ×
+    // the design t90 of 0.1495 s (tests/paper001.rs), and the PID's integral removes the
+    // static error; 5 % of the step covers the rest of the recovery.
+    let target = 5f64.to_radians();
+    assert!((x.final_angle_rad - target).abs() < 0.05 * target, "arm at {}, target {target}", x.final_angle_rad);
 }
 
 /// The fault windows, repeating every 1000 cycles of the measured run (10 cycles each).

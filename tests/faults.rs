@@ -185,12 +185,8 @@ fn a_run_with_sensor_faults_is_degraded_not_ok() {
     assert!(v.contains("safe-zero commands written by the actuator-writer"), "{v}");
     // The fault path allocates no more than the normal one: only iceoryx2's one allocation per
     // publish (README, "The real-time path"), measured by each process's allocator counters.
-    for (stage, publishes) in
-        [("plant", 2), ("sensor-reader", 1), ("estimator", 1), ("controller", 1), ("actuator-writer", 1)]
-    {
-        let a = &rep["stages"][stage]["alloc"];
-        assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes, "{stage}: {a}");
-        assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
+    for (stage, publishes) in PUBLISHES {
+        assert_simulated_allocation_budget(&rep, stage, publishes, 900);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

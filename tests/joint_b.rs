@@ -55,7 +55,7 @@ fn joint_b_realtime_run_cycles_every_stage_without_allocating_and_stops_at_zero(
     // 1.5 s at 500 µs = 3000 cycles; a real-time stop may cut the last few.
     let cycles = r["cycles"].as_u64().unwrap();
     assert!(cycles >= 2_900, "cycles {cycles}");
-    for (s, publishes) in [("plant", 2), ("sensor-reader", 1), ("estimator", 1), ("controller", 1), ("actuator-writer", 1)] {
+    for (s, publishes) in PUBLISHES {
         assert_real_time_allocation_budget(&r, s, publishes, 2_900);
     }
     let p = &r["plant"];
@@ -138,7 +138,13 @@ fn two_simulated_pipelines_at_once_do_not_disturb_each_other() {
     let args = ["--sim", "--duration", "1.0"];
     let (o, alone) = launch(&cfg, &dir.join("alone"), &args);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let alone = std::fs::read(alone.unwrap().join("trace.csv")).unwrap();
+    let alone = alone.unwrap();
+    // joint B on the simulated clock allocates as joint A does (tests/sim_clock.rs)
+    let rep = report(&alone);
+    for (stage, publishes) in PUBLISHES {
+        assert_simulated_allocation_budget(&rep, stage, publishes, 1900);
+    }
+    let alone = std::fs::read(alone.join("trace.csv")).unwrap();
     let spawn = |name: &str| {
         std::process::Command::new(backdrive())
             .current_dir(root())

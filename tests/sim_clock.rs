@@ -113,17 +113,8 @@ fn allocations_per_cycle_are_bounded_and_the_heap_never_grows() {
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let rep = report(&run.unwrap());
-    for (stage, publishes) in
-        [("plant", 2), ("sensor-reader", 1), ("estimator", 1), ("controller", 1), ("actuator-writer", 1)]
-    {
-        let a = &rep["stages"][stage]["alloc"];
-        assert!(a["cycles"].as_u64().unwrap() >= 1900, "{stage}: {a}");
-        assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes, "{stage}: {a}");
-        // the lock-step ends before any peer leaves: not one allocation over the budget
-        assert_eq!(a["over_budget_cycles"], 0, "{stage}: {a}");
-        assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
-        assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
-        assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");
+    for (stage, publishes) in PUBLISHES {
+        assert_simulated_allocation_budget(&rep, stage, publishes, 1900);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -155,3 +155,20 @@ pub fn assert_real_time_allocation_budget(rep: &serde_json::Value, stage: &str, 
     assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
     assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");
 }
+
+/// The simulated clock's allocation budget of one stage in `report.json`: at most one
+/// allocation per publish in every cycle after warm-up (the lock-step ends before any peer
+/// leaves, so not one over), the pool's high-water mark and the break unchanged.
+pub fn assert_simulated_allocation_budget(rep: &serde_json::Value, stage: &str, publishes: u64, min_cycles: u64) {
+    let a = &rep["stages"][stage]["alloc"];
+    assert!(a["cycles"].as_u64().unwrap() >= min_cycles, "{stage}: {a}");
+    assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes, "{stage}: {a}");
+    assert_eq!(a["over_budget_cycles"], 0, "{stage}: {a}");
+    assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
+    assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
+    assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");
+}
+
+/// Each stage of a five-stage pipeline and how many samples it publishes per cycle.
+pub const PUBLISHES: [(&str, u64); 5] =
+    [("plant", 2), ("sensor-reader", 1), ("estimator", 1), ("controller", 1), ("actuator-writer", 1)];
