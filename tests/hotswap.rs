@@ -401,15 +401,20 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A swap to another binary (`[swap] bin`: the launcher's own `backdrive`, by absolute path):
-/// the new process is started from it, takes over and the trajectory is unchanged. (4 s: the
-/// new process's start-up is not part of the lock-step and takes a load-dependent part of
+/// A swap to another binary (`[swap] bin`): a copy of `backdrive` at a path of its own, so
+/// that which program file ran is observable. The new process is started from the copy (its
+/// `/proc/self/exe`, recorded in its stats, is the copy; the first generation's is the
+/// original), takes over, and the trajectory is unchanged (same build, same parameters). (4 s:
+/// the new process's start-up is not part of the lock-step and takes a load-dependent part of
 /// the simulated run.)
 #[test]
 fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
     let dir = tmpdir("swap-bin");
     let (_, h, base) = sim_run(&dir, "base", "", "4.0");
-    let bin = backdrive().canonicalize().unwrap();
+    let own = backdrive().canonicalize().unwrap();
+    let copy = dir.join("backdrive-candidate");
+    std::fs::copy(&own, &copy).unwrap();
+    let bin = copy.canonicalize().unwrap();
     let (rep, _, rows) =
         sim_run(&dir, "swap", &format!("\n[swap]\nswap_at_s = [0.3]\nbin = \"{}\"\n", bin.display()), "4.0");
     let w = &rep["swaps"][0];
@@ -418,6 +423,8 @@ fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
     assert_eq!(w["cycles_without_fresh_estimate"], 0, "{w}");
     let g2 = &rep["estimator_generations"][0];
     assert_eq!((g2["generation"].as_u64(), g2["pid"].as_u64()), (Some(2), w["new_pid"].as_u64()), "{g2}");
+    assert_eq!(g2["exe"], bin.display().to_string(), "generation 2 ran from the copy: {g2}");
+    assert_eq!(rep["stages"]["estimator"]["exe"], own.display().to_string(), "generation 1 from the original");
     assert_eq!(g2["swap"]["restored_from"][0], 1, "{g2}");
     assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 2);
     let d = max_signal_diff(&h, &base, &rows);

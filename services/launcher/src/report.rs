@@ -37,6 +37,7 @@ pub fn estimator_generations(run_dir: &Path) -> Value {
                 json!({
                     "generation": g,
                     "pid": st.pid,
+                    "exe": st.exe,
                     "cycles": st.alloc.cycles,
                     "missed_releases": st.counters.missed_releases,
                     "stale_inputs": st.counters.stale_inputs,
@@ -149,7 +150,7 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Value {
         stages.insert(
             s.stage.clone(),
             json!({
-                "pid": s.pid, "core": s.core, "priority": s.priority, "trigger": s.trigger, "rt_setup": s.rt,
+                "pid": s.pid, "exe": s.exe, "core": s.core, "priority": s.priority, "trigger": s.trigger, "rt_setup": s.rt,
                 "wakeup_latency_ns": summary_json(&t.wakeup_latency_ns),
                 "wakeup_latency_corrected_ns": summary_json(&t.wakeup_latency_corrected_ns),
                 "period_jitter_ns": summary_json(&t.period_jitter_ns),

@@ -610,6 +610,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let stats = StageStats {
         stage: "plant".into(),
         pid: std::process::id(),
+        exe: backdrive_rt::stats::own_exe(),
         core: sc.core,
         priority: sc.priority,
         trigger: Some(cfg.trigger_of(StageId::Plant)),

@@ -498,6 +498,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let stats = StageStats {
         stage: ctx.stats_name(),
         pid: std::process::id(),
+        exe: crate::stats::own_exe(),
         core: sc.core,
         priority: sc.priority,
         trigger: Some(trigger),

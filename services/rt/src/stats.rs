@@ -37,6 +37,10 @@ pub struct LoopAllocations {
 pub struct StageStats {
     pub stage: String,
     pub pid: u32,
+    /// The program file this process ran (`/proc/self/exe`, resolved by the kernel): which
+    /// binary a `[swap] bin` candidate really was.
+    #[serde(default)]
+    pub exe: String,
     pub core: Option<usize>,
     pub priority: Option<i32>,
     pub trigger: Option<Trigger>,
@@ -57,4 +61,9 @@ pub struct StageStats {
     pub end_to_end_ns: Option<Summary>,
     /// Stage-specific figures.
     pub extra: serde_json::Value,
+}
+
+/// This process's program file as the kernel sees it (empty if unreadable).
+pub fn own_exe() -> String {
+    std::fs::read_link("/proc/self/exe").map(|p| p.display().to_string()).unwrap_or_default()
 }
