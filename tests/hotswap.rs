@@ -401,6 +401,34 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A candidate of an incompatible build (`estimator.inject_fault = foreign-snapshot`: it expects
+/// the next snapshot content version, as a `[swap] bin` of another layout would) refuses every
+/// snapshot and says so in its estimates (`SNAPSHOT_REFUSED`): it never restores and never
+/// shadows, the launcher rolls the swap back at once with that reason (not at its timeout),
+/// the refusal is in the candidate's own stats, the old estimator stays active and the loop
+/// is untouched.
+#[test]
+fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
+    let dir = tmpdir("swap-foreign");
+    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
+    let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 30.0\nset = [\"estimator.inject_fault = foreign-snapshot\"]\n";
+    let (rep, _, rows) = sim_run(&dir, "swap", extra, "1.5");
+    let w = &rep["swaps"][0];
+    assert_eq!(w["ok"], false, "{w}");
+    assert!(w["reason"].as_str().unwrap().contains("refused the active one's snapshot"), "{w}");
+    assert_eq!(w["shadow_cycles"], 0, "a candidate without state must never be compared: {w}");
+    let g2 = &rep["estimator_generations"][0];
+    assert_eq!(g2["generation"], 2, "{g2}");
+    assert_eq!(g2["swap"]["restore_error"], "the snapshot's content version differs", "{g2}");
+    assert_eq!(g2["swap"]["restored_from"], serde_json::Value::Null, "{g2}");
+    let ctl = &rep["stages"]["controller"]["extra"];
+    assert_eq!((ctl["active_generation"].as_u64(), ctl["switches"].as_u64()), (Some(1), Some(0)), "{ctl}");
+    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
+    let d = max_signal_diff(&h, &base, &rows);
+    assert_eq!(d, 0.0, "a rolled-back swap must not touch the loop ({d})");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A swap to another binary (`[swap] bin`): a copy of `backdrive` at a path of its own, so
 /// that which program file ran is observable. The new process is started from the copy (its
 /// `/proc/self/exe`, recorded in its stats, is the copy; the first generation's is the

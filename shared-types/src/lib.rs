@@ -117,6 +117,10 @@ pub mod flags {
     /// `estimator.disagree_cycles`: the joint torque cannot be trusted and the estimate is
     /// invalid (latched until restart).
     pub const TORQUE_UNTRUSTED: u32 = 1 << 16;
+    /// Estimator output of a generation on trial that refused the active one's snapshot (of
+    /// another estimator kind or content version: an incompatible build). It can never take
+    /// over; the launcher rolls the swap back at once. Set with `AWAITING_SNAPSHOT`.
+    pub const SNAPSHOT_REFUSED: u32 = 1 << 17;
     /// Any fault bit: a sample carrying one is never valid, whatever its `VALID` bit says.
     pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE | FAULT_RATE | TORQUE_UNTRUSTED;
 }
@@ -345,6 +349,9 @@ sample_type! {
         pub adoptions: u64,
         /// Highest `SwapControl` sequence number applied.
         pub control_seq: u64,
+        /// Samples of the generation on trial that said it refused the snapshot
+        /// (`flags::SNAPSHOT_REFUSED`).
+        pub refused_snapshot_samples: u64,
     }
 }
 

@@ -148,6 +148,7 @@ impl GenerationArbiter {
         } else if g != 0 && g == self.candidate_gen {
             // keep the newest few, by cycle
             let i = (e.header.cycle % CANDIDATE_SLOTS as u64) as usize;
+            self.status.refused_snapshot_samples += (e.header.flags & flags::SNAPSHOT_REFUSED != 0) as u64;
             if newer(&self.candidate[i]) {
                 self.candidate[i] = Some(*e);
             }
@@ -348,6 +349,28 @@ mod tests {
         assert_eq!((s.header.generation, s.header.cycle, s.theta_m_rad), (1, 8, 0.2));
         // no trial announced: the other generation is not even a candidate
         assert!(a.candidate_for(8).is_none());
+    }
+
+    /// A candidate that refused the snapshot is counted (the launcher rolls back on it), is
+    /// never offered for comparison and never becomes active.
+    #[test]
+    fn a_candidate_that_refused_the_snapshot_is_counted_and_never_compared() {
+        let mut a = GenerationArbiter::new(P, 1);
+        a.apply_control(&control(1, 2, false, 0));
+        for k in 0..10 {
+            a.offer(&est(1, k, 0.1));
+            let mut c = est(2, k, 0.1);
+            c.header.flags = flags::AWAITING_SNAPSHOT | flags::STALE_INPUT | flags::SNAPSHOT_REFUSED;
+            a.offer(&c);
+            assert!(a.candidate_for(k).is_none());
+            assert_eq!(a.select(Some(k)).unwrap().header.generation, 1);
+        }
+        assert_eq!(a.status().refused_snapshot_samples, 10);
+        // another generation's (or the active one's) flag is not the candidate's refusal
+        let mut other = est(3, 10, 0.1);
+        other.header.flags |= flags::SNAPSHOT_REFUSED;
+        a.offer(&other);
+        assert_eq!(a.status().refused_snapshot_samples, 10);
     }
 
     #[test]

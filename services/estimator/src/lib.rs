@@ -305,6 +305,8 @@ pub struct EstimatorStage<E: JointEstimator> {
     generation: u32,
     /// Started by a hot-swap and still without the active estimator's state.
     awaiting_snapshot: bool,
+    /// The snapshot offered was refused (another kind or layout): said in every output.
+    snapshot_refused: bool,
     pending_snapshot: Option<EstimatorSnapshot>,
     ports: Option<swap::SwapPorts>,
     fault: InjectFault,
@@ -327,6 +329,7 @@ impl<E: JointEstimator> EstimatorStage<E> {
             last: Estimate::default(),
             generation,
             awaiting_snapshot: false,
+            snapshot_refused: false,
             pending_snapshot: None,
             ports: None,
             fault: InjectFault::None,
@@ -379,7 +382,9 @@ impl<E: JointEstimator> EstimatorStage<E> {
         if s.kind != E::SNAPSHOT_KIND || E::SNAPSHOT_KIND == 0 {
             return Err("the snapshot is of another estimator kind");
         }
-        if s.version != E::SNAPSHOT_VERSION {
+        // (the fault hook stands for a build of another layout: it expects the next version)
+        let own_version = E::SNAPSHOT_VERSION + (self.fault == InjectFault::ForeignSnapshot) as u32;
+        if s.version != own_version {
             return Err("the snapshot's content version differs");
         }
         self.algo.restore(&s.state, s.len)?;
@@ -413,7 +418,10 @@ impl<E: JointEstimator> EstimatorStage<E> {
                         }
                         return None;
                     }
-                    Err(e) => self.swap_stats.restore_error = Some(e),
+                    Err(e) => {
+                        self.swap_stats.restore_error = Some(e);
+                        self.snapshot_refused = true;
+                    }
                 }
             } else if at == swap::RestoreAt::TooOld {
                 self.pending_snapshot = None;
@@ -432,6 +440,9 @@ impl<E: JointEstimator> EstimatorStage<E> {
         let mut out = Estimate::default();
         out.header.generation = self.generation;
         out.header.flags = flags::AWAITING_SNAPSHOT | flags::STALE_INPUT;
+        if self.snapshot_refused {
+            out.header.flags |= flags::SNAPSHOT_REFUSED;
+        }
         Some(out)
     }
 
@@ -458,7 +469,7 @@ impl<E: JointEstimator> EstimatorStage<E> {
             }
             InjectFault::Silent => self.silent = true,
             InjectFault::Offset => e.tau_f_hat_nm += 0.05,
-            InjectFault::None => {}
+            InjectFault::None | InjectFault::ForeignSnapshot => {}
         }
     }
 

@@ -518,6 +518,12 @@ impl Swapper {
                 let on_trial = acked && st.candidate_generation == g;
                 let reason = if let Some(how) = new_exit {
                     Some(format!("the new estimator crashed: {}", crate::supervisor::describe_exit(&how)))
+                } else if on_trial && st.refused_snapshot_samples > cur.start_status.refused_snapshot_samples {
+                    Some(
+                        "the new estimator refused the active one's snapshot: another estimator kind or \
+                         snapshot layout (its stats: swap.restore_error)"
+                            .to_string(),
+                    )
                 } else if on_trial && st.invalid_candidate_cycles >= 3 {
                     Some(format!(
                         "the new estimator produced invalid or NaN estimates ({} cycles)",

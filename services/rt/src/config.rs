@@ -640,6 +640,9 @@ pub enum InjectFault {
     Silent,
     /// Add 0.05 Nm to τ̂_f (a wrong estimator).
     Offset,
+    /// Act as a build with another snapshot layout: expect the next content version, so every
+    /// snapshot of this build is refused (a `[swap] bin` of an incompatible build).
+    ForeignSnapshot,
 }
 
 fn default_l() -> f64 {
