@@ -526,6 +526,15 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
         assert!(flags.iter().any(|f| f & safe != 0), "safe zeros after hold_cycles");
     }
     assert!(rows.iter().all(|r| r[tc].is_finite()));
+    // The restarted estimator has no snapshot (its predecessor is dead): its Torque Encoder
+    // fusion starts afresh, so its first estimates say TORQUE_NOT_READY (the controller leaves
+    // the torque feedback out), until the fusion has found the incremental channel's zero.
+    let (gc, ec) = (col(&h, "cmd_generation"), col(&h, "est_flags"));
+    let not_ready = backdrive_types::flags::TORQUE_NOT_READY;
+    let g2: Vec<u32> = rows.iter().filter(|r| r[gc] == 2.0).map(|r| r[ec] as u32).collect();
+    assert!(g2.len() > 1000, "generation 2 drove {} cycles", g2.len());
+    assert_ne!(g2[0] & not_ready, 0, "the restarted estimator's first estimate: flags {:#x}", g2[0]);
+    assert_eq!(g2[g2.len() - 1] & not_ready, 0, "its fusion never became ready");
     assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
