@@ -132,9 +132,8 @@ fn the_cycle_code_of_every_joint_a_stage_allocates_zero_times() {
     report_panics_without_backtrace();
     let cfg = LaunchConfig::default();
     let period_s = cfg.period_ns() as f64 * 1e-9;
-    let new_estimator = |g: u32| {
-        estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, g)
-    };
+    let new_estimator =
+        |g: u32| estimator::EstimatorStage::new(estimator::JointAEstimator::from_config(&cfg).unwrap(), period_s, g);
     let ctl = controller::Arbitrated::new(
         controller::ControllerStage::new(
             controller::PaperController::new(controller::params_from_config(&cfg).unwrap()),
@@ -163,9 +162,8 @@ fn the_cycle_code_of_every_joint_b_stage_allocates_zero_times() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/joint-b.toml");
     let cfg = LaunchConfig::load(&path).unwrap();
     let period_s = cfg.period_ns() as f64 * 1e-9;
-    let new_estimator = |g: u32| {
-        estimator::EstimatorStage::new(estimator::JointBEstimator::from_config(&cfg).unwrap(), period_s, g)
-    };
+    let new_estimator =
+        |g: u32| estimator::EstimatorStage::new(estimator::JointBEstimator::from_config(&cfg).unwrap(), period_s, g);
     let ctl = controller::Arbitrated::new(
         controller::joint_b::ServoStage::new(&cfg),
         controller::arbiter::ArbiterParams { shadow_cycles: 50, tolerance: 1e-3, settled_bound: 1e-2 },

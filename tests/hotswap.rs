@@ -411,7 +411,8 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
 fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
     let dir = tmpdir("swap-foreign");
     let (_, h, base) = sim_run(&dir, "base", "", "1.5");
-    let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 30.0\nset = [\"estimator.inject_fault = foreign-snapshot\"]\n";
+    let extra =
+        "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 30.0\nset = [\"estimator.inject_fault = foreign-snapshot\"]\n";
     let (rep, _, rows) = sim_run(&dir, "swap", extra, "1.5");
     let w = &rep["swaps"][0];
     assert_eq!(w["ok"], false, "{w}");

@@ -122,6 +122,42 @@ mod tests {
         assert_eq!(a.step(Some(&cmd(f64::NAN)), true, &mut c).tau_m_nm, 0.0);
     }
 
+    /// Joint B (paper 001) is voltage-driven: an invalid voltage command (NaN, infinite, or
+    /// a sample flagged invalid or faulted) never reaches the motor. The last good voltage is
+    /// held for `max_stale_cycles`, then 0 V is written; the next good command is taken again,
+    /// clamped to e_max = 12 V.
+    #[test]
+    fn joint_b_invalid_voltage_commands_never_reach_the_motor() {
+        let cfg = ActuatorConfig { max_stale_cycles: 3, e_max_v: 12.0, ..Default::default() };
+        let volts = |e_v: f64, f: u32| {
+            let mut c = Command { e_v, ..Default::default() };
+            c.header.flags = f;
+            c
+        };
+        let bad = [
+            volts(f64::NAN, flags::VALID),
+            volts(f64::INFINITY, flags::VALID),
+            volts(5.0, 0),                                 // not VALID
+            volts(5.0, flags::VALID | flags::FAULT_RANGE), // a fault bit
+        ];
+        for b in bad {
+            let mut a = ActuatorWriter::new(cfg.clone());
+            let mut c = Counters::default();
+            assert_eq!(a.step(Some(&volts(2.0, flags::VALID)), true, &mut c).e_v, 2.0);
+            for i in 1..=3 {
+                let out = a.step(Some(&b), true, &mut c);
+                assert_eq!(out.e_v, 2.0, "{b:?}: held for max_stale_cycles (cycle {i})");
+                assert_ne!(out.header.flags & flags::FALLBACK, 0);
+            }
+            let out = a.step(Some(&b), true, &mut c);
+            assert_eq!((out.e_v, out.tau_m_nm), (0.0, 0.0), "{b:?}: 0 V after max_stale_cycles");
+            assert_ne!(out.header.flags & flags::SAFE_OUTPUT, 0);
+            assert_eq!(c.faults, 4, "{b:?}: each invalid command counted");
+            let out = a.step(Some(&volts(40.0, flags::VALID)), true, &mut c);
+            assert_eq!(out.e_v, 12.0, "a good command again, clamped to e_max");
+        }
+    }
+
     #[test]
     fn lost_commands_hold_then_zero_and_stop_is_zero() {
         let mut a = ActuatorWriter::new(ActuatorConfig { max_stale_cycles: 2, ..Default::default() });
