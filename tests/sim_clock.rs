@@ -118,3 +118,58 @@ fn allocations_per_cycle_are_bounded_and_the_heap_never_grows() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `controller.mode = "full"` (paper 000 eq. 4–5: the PD position loop plus the torque
+/// feedback K_t(τ_g − τ_t)) against `"position"`, holding a 2 Nm external torque on the link
+/// at the reference θ_m = 0, on the ideal plant (no friction, no gravity, ideal Torque
+/// Encoder; friction and gravity compensation off), so that the statics are exact:
+/// at rest the motor carries the joint torque through the gear, τ_m = τ_t/N, and the law
+/// gives K_p(0 − θ_m) − K_t·τ_t = τ_t/N, so θ_m = −τ_t·(1/N + K_t)/K_p. With K_t = 0.03 the
+/// motor yields (1 + N·K_t) = 4 times as far as under position control: the torque feedback
+/// is in the loop and has its closed-form effect.
+///
+/// Tolerance: one motor-encoder count (2π/1000 rad = 6.3 mrad, against deflections of 167 and
+/// 667 mrad; the loop acts on the quantised angle) plus 1 % for the ringing of the joint mode,
+/// averaged over the last 0.5 s.
+#[test]
+fn full_mode_yields_to_an_external_torque_by_the_closed_form_of_its_torque_feedback() {
+    let (n, kp, kt) = (100.0, 0.12, 0.03);
+    let count = std::f64::consts::TAU / 1000.0;
+    let dir = tmpdir("sim-full");
+    let mut deflection = Vec::new();
+    for (mode, gain) in [("position", 0.0), ("full", kt)] {
+        let cfg = config(
+            &dir,
+            &[
+                ("mode = \"position\"", &format!("mode = \"{mode}\"\ntorque_feedback_gain = {gain}")),
+                ("friction_compensation = true", "friction_compensation = false"),
+                ("gravity_compensation = true", "gravity_compensation = false"),
+                ("friction = true", "friction = false"),
+                ("gravity = true", "gravity = false\nexternal_torque_nm = 2.0\nexternal_from_s = 0.5"),
+                ("final_rad = 6.283185307179586", "final_rad = 0.0"),
+            ],
+            "\n[plant.torque_encoder]\nrandom_incremental_zero = false\nhysteresis = false\nwave = false\n\
+             angle_offset = false\nnoise = false\n",
+        );
+        let (o, run) = launch(&cfg, &dir.join(mode), &["--sim", "--duration", "2.5"]);
+        assert_eq!(o.status.code(), Some(0), "{mode}: {}", text(&o));
+        let (h, rows) = trace(&run.unwrap());
+        // means over the last 0.5 s: the lightly damped joint mode still rings around rest
+        let tail = &rows[rows.len() - 1000..];
+        let mean = |c: &str| tail.iter().map(|r| r[col(&h, c)]).sum::<f64>() / tail.len() as f64;
+        let (theta_m, tau_t) = (mean("theta_m_rad"), mean("tau_t_nm"));
+        assert!((tau_t.abs() - 2.0).abs() < 0.02, "{mode}: the joint carries the 2 Nm push: τ_t = {tau_t}");
+        let want = -tau_t * (1.0 / n + gain) / kp;
+        assert!(
+            (theta_m - want).abs() < count + 0.01 * want.abs(),
+            "{mode}: θ_m = {theta_m} rad, closed form −τ_t(1/N + K_t)/K_p = {want}"
+        );
+        deflection.push(theta_m);
+    }
+    let ratio = deflection[1] / deflection[0];
+    assert!(
+        (ratio - (1.0 + n * kt)).abs() < 0.05 * (1.0 + n * kt),
+        "full/position deflection {ratio}, want 1 + N·K_t = 4"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
