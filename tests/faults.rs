@@ -242,6 +242,39 @@ fn sigkill_of_the_launcher_leaves_no_process_and_the_motor_at_zero() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `kill -9` of the plant (the hardware's stand-in): the launcher names it, stops the rest of
+/// the pipeline in order (every stage exits; the actuator-writer, whose last output is its
+/// final zero, writes its stats), and the
+/// run FAILED, exit 1 — a run that lost its hardware is never OK or degraded.
+#[test]
+fn kill_9_of_the_plant_stops_the_pipeline_and_fails_the_run() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("kill-plant");
+    let cfg = config(&dir, &[], "");
+    let out = dir.join("out");
+    let (child, pids) = launch_in_background(&cfg, &out, "60");
+    std::thread::sleep(Duration::from_millis(500));
+    let pid = pids["plant"].as_i64().unwrap() as i32;
+    unsafe { libc_kill(pid, 9) };
+    let o = wait_bounded(child, Duration::from_secs(30));
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(t.contains(&format!("plant (pid {pid}) died: killed by signal 9")), "{t}");
+    for (name, p) in pids.as_object().unwrap() {
+        let p = p.as_i64().unwrap() as i32;
+        let alive = std::path::Path::new(&format!("/proc/{p}")).exists()
+            && !std::fs::read_to_string(format!("/proc/{p}/stat")).unwrap_or_default().contains(") Z");
+        assert!(!alive, "{name} (pid {p}) outlived the run");
+    }
+    let run = run_dir(&out).unwrap();
+    let rep = report(&run);
+    assert_eq!(rep["verdict_class"], "failed", "{}", rep["verdict"]);
+    let aw: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("stats/actuator-writer.json")).unwrap()).unwrap();
+    assert!(aw["next_cycle"].as_u64().unwrap() > 0, "the actuator-writer ran and stopped in order: {aw}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// A stage started for a launcher that is already gone (its parent is not the launcher it was
 /// told of) exits at once instead of running unsupervised.
 #[test]
