@@ -230,11 +230,13 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
 
 /// Swaps to a candidate that crashes, one that produces NaN and one that disagrees: each is
 /// rolled back with its reason, the old estimator stays active, and the loop never misses a
-/// cycle (the trajectory is that of the run without any swap).
+/// cycle (the trajectory is that of the run without any swap). (6 s simulated, about 0.4 s of
+/// wall time: the launcher starts a swap when it sees the simulated 0.3 s pass, and once, under
+/// heavy load, a 2 s run had ended before it did.)
 #[test]
 fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
     let dir = tmpdir("swap-bad");
-    let (_, h, base) = sim_run(&dir, "base", "", "2.0");
+    let (_, h, base) = sim_run(&dir, "base", "", "6.0");
     // a binary that dies at start-up
     let bad_bin = dir.join("crash-at-start.sh");
     std::fs::write(&bad_bin, "#!/bin/sh\nexit 7\n").unwrap();
@@ -247,7 +249,7 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
         ("offset", "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.inject_fault = offset\"]\n".to_string(), "disagreed"),
     ];
     for (name, extra, why) in cases {
-        let (rep, _, rows) = sim_run(&dir, name, &extra, "2.0");
+        let (rep, _, rows) = sim_run(&dir, name, &extra, "6.0");
         let w = &rep["swaps"][0];
         assert_eq!(w["ok"], false, "{name}: {w}");
         assert!(w["reason"].as_str().unwrap().contains(why), "{name}: {w}");
