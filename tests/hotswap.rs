@@ -131,7 +131,11 @@ fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
         serde_json::from_str(&std::fs::read_to_string(run.join("stats/estimator.json")).unwrap()).unwrap();
     assert_eq!(old["pid"], w["old_pid"], "stats/estimator.json is the old process's: {w}");
     assert_eq!(old["extra"]["swap"]["generation"], 1, "{}", old["extra"]);
-    assert_eq!(old["extra"]["swap"]["snapshots_answered"], 1, "{}", old["extra"]);
+    // It answered the candidate's request (a request repeated before the answer arrived, as
+    // under load, is answered again: never more answers than requests).
+    let answered = old["extra"]["swap"]["snapshots_answered"].as_u64().unwrap();
+    let requested = rep["estimator_generations"][0]["swap"]["requests_sent"].as_u64().unwrap();
+    assert!(answered >= 1 && answered <= requested, "answered {answered} of {requested}: {}", old["extra"]);
     assert_eq!(old["counters"]["faults"], 0);
     let old_cycles = old["counters"]["cycles"].as_u64().unwrap();
     // it ran up to the switch (cycles from 0) and was stopped long before the run's 3000 cycles
