@@ -1,0 +1,468 @@
+//! `report.json`: the whole run's figures and verdict, and the stage-specific figures each
+//! stage writes into its `stats/<stage>.json` → `extra`.
+
+use crate::float::{nan_if_null, nullable};
+use backdrive_rt::config::{ClockMode, Trigger};
+use backdrive_rt::histo::{Counters, Summary, TimingSummary};
+use backdrive_rt::rtsetup::RtOutcome;
+use backdrive_rt::stats::{LoopAllocations, StageStats};
+use backdrive_types::StageId;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// `report.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    pub period_ns: u64,
+    pub clock: ClockMode,
+    /// Cycles the plant ran (0 without plant stats).
+    pub cycles: u64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub duration_s: f64,
+    /// The configuration file the run was started with (its label).
+    pub config: String,
+    pub host: Host,
+    /// Not a tuned PREEMPT_RT host, or a stage's RT set-up failed.
+    pub untuned: bool,
+    pub stages: Stages,
+    /// Sensor read → actuator write of the same cycle (the actuator-writer's; None without it).
+    pub end_to_end_ns: Option<Summary>,
+    /// Cycles whose command had not reached the plant by its deadline (None: no plant stats).
+    pub plant_observed_misses: Option<u64>,
+    /// The plant's figures (its stats' `extra`; None: no plant stats).
+    pub plant: Option<PlantExtra>,
+    /// Measured actuation delay beside the loop model's assumption (None: no plant stats).
+    pub actuation_delay: Option<ActuationDelay>,
+    /// Sum of every stage's input sequence gaps.
+    pub sequence_gaps: u64,
+    /// `finished`, `signal <n>`, `<stage> died`, `<stage> hung`, `start-up failed`.
+    pub stop_reason: String,
+    pub failure: Option<String>,
+    /// The one-line verdict (`OK: …`, `MISSES: …`, `DEGRADED: …`, `FAILED: …`, `INCOMPLETE: …`).
+    pub verdict: String,
+    pub verdict_class: VerdictClass,
+    /// Estimator hot-swaps, in order.
+    #[serde(default)]
+    pub swaps: Vec<SwapRecord>,
+    /// Estimator restarts after an unplanned loss, in order.
+    #[serde(default)]
+    pub restarts: Vec<RestartRecord>,
+    /// The estimator processes of later generations (hot-swaps, restarts), by generation.
+    #[serde(default)]
+    pub estimator_generations: Vec<EstimatorGeneration>,
+    /// The run's epoch T0 (CLOCK_MONOTONIC ns; cycle k is released at T0 + k·P): a fault's
+    /// instant maps to its cycle. 0 if the pipeline never started.
+    #[serde(default)]
+    pub t0_ns: u64,
+}
+
+impl Report {
+    /// Parses `report.json` text.
+    pub fn from_json(text: &str) -> Result<Report, String> {
+        serde_json::from_str(text).map_err(|e| format!("report.json: {e}"))
+    }
+
+    /// Reads `<run_dir>/report.json` (or the file `path` itself, if it is one).
+    pub fn load(path: &Path) -> Result<Report, String> {
+        let file = if path.is_dir() { path.join("report.json") } else { path.to_path_buf() };
+        let text = std::fs::read_to_string(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", file.display()))
+    }
+
+    /// The pretty-printed JSON the launcher writes.
+    pub fn to_json_pretty(&self) -> String {
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// The plant's figures; panics naming the run's verdict if the plant wrote no stats
+    /// (for tests and tools that require them).
+    pub fn plant(&self) -> &PlantExtra {
+        self.plant.as_ref().unwrap_or_else(|| panic!("report.json has no plant block: {}", self.verdict))
+    }
+
+    /// The ok swaps.
+    pub fn ok_swaps(&self) -> impl Iterator<Item = &SwapRecord> {
+        self.swaps.iter().filter(|s| s.ok)
+    }
+}
+
+/// The host check the launcher ran before the run (`backdrive check-host`, `host.json`).
+/// Its schema belongs to the host check; the run-header facts readers use are typed here, the
+/// rest (`cmdline`, `cpu_model`, the checklist, …) is kept as the host check wrote it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Host {
+    /// From `uname -v` (corroborated by `/sys/kernel/realtime` and the kernel config); the key
+    /// is always present, `null` when undecided.
+    #[serde(deserialize_with = "nullable")]
+    pub preempt_rt: Option<bool>,
+    /// Like `uname -a`.
+    #[serde(default)]
+    pub uname: String,
+    /// Every other key of the host check.
+    #[serde(flatten)]
+    pub other: serde_json::Map<String, serde_json::Value>,
+}
+
+/// The class of a run's verdict (`report.json` → `verdict_class`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VerdictClass {
+    /// Ran to the end, every cycle in time, nothing faulted (exit 0).
+    Ok,
+    /// Ran to the end without faults, but cycles missed at the plant (timing, exit 0: the
+    /// figure is the run's result; on an untuned host it is expected).
+    Misses,
+    /// Ran to the end but not cleanly: invalid sensor data, invalid estimates or commands
+    /// (each such cycle drove the motor to its safe zero), an estimator restarted after a
+    /// death or hang, or an incomplete trace (exit 4).
+    Degraded,
+    /// A stage died, hung or had to be killed at the stop, or the report could not be
+    /// written (exit 1).
+    Failed,
+    /// The plant wrote no stats (exit 1).
+    Incomplete,
+}
+
+/// The measured actuation delay (sensor sample → command applied, real time) beside the
+/// delay the simulated clock and the stability check assume (`report.json` → `actuation_delay`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActuationDelay {
+    /// `pipeline.actuation_delay_us`.
+    pub assumed_us: u64,
+    /// `plant.drive_latency_us` (only beside a measurement: real time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drive_latency_us: Option<u64>,
+    /// None on the simulated clock (the delay is the assumption there).
+    pub measured_ns: Option<Summary>,
+    pub p99_exceeds_assumption: bool,
+}
+
+/// The stages of `report.json` → `stages`, by name; a stage without stats is absent.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Stages {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plant: Option<StageReport<PlantExtra>>,
+    #[serde(rename = "sensor-reader", default, skip_serializing_if = "Option::is_none")]
+    pub sensor_reader: Option<StageReport<()>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<StageReport<EstimatorExtra>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller: Option<StageReport<ControllerExtra>>,
+    #[serde(rename = "actuator-writer", default, skip_serializing_if = "Option::is_none")]
+    pub actuator_writer: Option<StageReport<ActuatorWriterExtra>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recorder: Option<StageReport<RecorderExtra>>,
+}
+
+impl Stages {
+    /// The figures every stage has, of the stage `id`.
+    pub fn of(&self, id: StageId) -> Option<&StageCommon> {
+        match id {
+            StageId::Plant => self.plant.as_ref().map(|s| &s.common),
+            StageId::SensorReader => self.sensor_reader.as_ref().map(|s| &s.common),
+            StageId::Estimator => self.estimator.as_ref().map(|s| &s.common),
+            StageId::Controller => self.controller.as_ref().map(|s| &s.common),
+            StageId::ActuatorWriter => self.actuator_writer.as_ref().map(|s| &s.common),
+            StageId::Recorder => self.recorder.as_ref().map(|s| &s.common),
+        }
+    }
+
+    /// As [`Stages::of`], by the stage's name (`"sensor-reader"`, …).
+    pub fn get(&self, name: &str) -> Option<&StageCommon> {
+        StageId::ALL.into_iter().find(|id| id.name() == name).and_then(|id| self.of(id))
+    }
+
+    /// Every stage present, in `StageId::ALL` order.
+    pub fn iter(&self) -> impl Iterator<Item = (StageId, &StageCommon)> {
+        StageId::ALL.into_iter().filter_map(move |id| self.of(id).map(|s| (id, s)))
+    }
+
+    /// Adds a stage from its stats file; its `extra` is read as the stage's extra type.
+    /// Err: the stage is not one of the pipeline's, or its `extra` does not have the shape
+    /// of that type (the stage is added without it, its extra at the default).
+    pub fn insert(&mut self, st: &StageStats) -> Result<(), String> {
+        let Some(id) = StageId::ALL.into_iter().find(|id| id.name() == st.stage) else {
+            return Err(format!("unknown stage `{}`", st.stage));
+        };
+        let common = StageCommon::of(st);
+        let mut err = None;
+        fn typed<E: DeserializeOwned + Default>(st: &StageStats, err: &mut Option<String>) -> E {
+            extra_of(&st.extra).unwrap_or_else(|e| {
+                *err = Some(format!("stats/{}.json: extra: {e}", st.stage));
+                E::default()
+            })
+        }
+        let e = &mut err;
+        match id {
+            StageId::Plant => self.plant = Some(StageReport { common, extra: typed(st, e) }),
+            StageId::SensorReader => self.sensor_reader = Some(StageReport { common, extra: typed(st, e) }),
+            StageId::Estimator => self.estimator = Some(StageReport { common, extra: typed(st, e) }),
+            StageId::Controller => self.controller = Some(StageReport { common, extra: typed(st, e) }),
+            StageId::ActuatorWriter => self.actuator_writer = Some(StageReport { common, extra: typed(st, e) }),
+            StageId::Recorder => self.recorder = Some(StageReport { common, extra: typed(st, e) }),
+        }
+        err.map_or(Ok(()), Err)
+    }
+}
+
+/// A stage's `extra` as its type (`null` is the default: a stage that wrote none).
+pub fn extra_of<E: DeserializeOwned + Default>(v: &serde_json::Value) -> Result<E, String> {
+    if v.is_null() {
+        return Ok(E::default());
+    }
+    E::deserialize(v).map_err(|e| e.to_string())
+}
+
+/// A stage's `extra` as JSON, for its stats file (the writing side of [`extra_of`]).
+pub fn extra_json<E: Serialize>(extra: &E) -> serde_json::Value {
+    serde_json::to_value(extra).unwrap_or(serde_json::Value::Null)
+}
+
+/// One stage of `report.json` → `stages`: the figures every stage has (flattened into the
+/// same JSON object; reachable as fields through `Deref`) and the stage-specific `extra`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageReport<E> {
+    #[serde(flatten)]
+    pub common: StageCommon,
+    pub extra: E,
+}
+
+impl<E> std::ops::Deref for StageReport<E> {
+    type Target = StageCommon;
+    fn deref(&self) -> &StageCommon {
+        &self.common
+    }
+}
+
+/// The figures of one stage every stage has (from its [`StageStats`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageCommon {
+    pub pid: u32,
+    /// The program file this process ran.
+    #[serde(default)]
+    pub exe: String,
+    pub core: Option<usize>,
+    pub priority: Option<i32>,
+    pub trigger: Option<Trigger>,
+    /// Outcome of each real-time set-up step.
+    pub rt_setup: RtOutcome,
+    /// `wakeup_latency_ns`, `wakeup_latency_corrected_ns`, `period_jitter_ns`,
+    /// `period_jitter_signed_min_ns`, `period_jitter_signed_max_ns`, `compute_ns`, `response_ns`.
+    #[serde(flatten)]
+    pub timing: TimingSummary,
+    /// `counters.missed_releases`, repeated at the stage's top level.
+    pub missed_releases: u64,
+    pub counters: Counters,
+    pub first_cycle: Option<u64>,
+    pub next_cycle: Option<u64>,
+    pub alloc: LoopAllocations,
+}
+
+impl StageCommon {
+    pub fn of(s: &StageStats) -> StageCommon {
+        StageCommon {
+            pid: s.pid,
+            exe: s.exe.clone(),
+            core: s.core,
+            priority: s.priority,
+            trigger: s.trigger,
+            rt_setup: s.rt.clone(),
+            timing: s.timing,
+            missed_releases: s.counters.missed_releases,
+            counters: s.counters,
+            first_cycle: s.first_cycle,
+            next_cycle: s.next_cycle,
+            alloc: s.alloc,
+        }
+    }
+}
+
+/// The plant's figures (`stats/plant.json` → `extra`, `report.json` → `plant` and
+/// `stages.plant.extra`): the independent oracle.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct PlantExtra {
+    /// Cycles run (0..cycles were each run or counted missed).
+    pub cycles: u64,
+    /// Cycles whose command had not reached the plant by its deadline, in events, longest burst.
+    pub plant_observed_misses: u64,
+    pub plant_observed_miss_events: u64,
+    pub plant_observed_longest_burst: u64,
+    /// Amplifier watchdog trips, and cycles it held the motor at zero.
+    pub watchdog_trips: u64,
+    pub watchdog_cycles: u64,
+    /// The actuator-writer's final `STOPPING` command reached the plant.
+    pub stop_seen: bool,
+    /// The last command received (Nm; V for a voltage-driven joint) and its flags.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub final_command_nm: f64,
+    pub final_command_flags: u32,
+    /// The motor command applied last (after the watchdog).
+    #[serde(deserialize_with = "nan_if_null")]
+    pub final_applied_nm: f64,
+    /// Cycles after the stop request with a non-zero motor command applied.
+    pub driven_cycles_after_stop: u64,
+    /// Truth samples the recorder's queue could not take.
+    pub truth_dropped: u64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub final_theta_l_rad: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub final_theta_m_rad: f64,
+    /// `pipeline.actuation_delay_us` and `plant.drive_latency_us`.
+    pub actuation_delay_assumed_us: u64,
+    pub drive_latency_us: u64,
+    /// Real time only: sensor sample → command applied by the drive.
+    pub actuation_delay_ns: Option<Summary>,
+}
+
+/// The controller's figures (`stats/controller.json` → `extra`): its estimate arbiter.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ControllerExtra {
+    /// The estimator generation it used last.
+    pub active_generation: u32,
+    /// Switches to a hot-swap candidate, and adoptions of a restarted estimator.
+    pub switches: u64,
+    pub adoptions: u64,
+    /// Cycles without a fresh estimate of the active generation.
+    pub cycles_without_fresh_estimate: u64,
+    /// p99.9 of |Δτ_m| between consecutive commands.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub p999_abs_dtau_nm: f64,
+}
+
+/// An estimator's figures (`stats/estimator.json`, `stats/estimator.g<G>.json` → `extra`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EstimatorExtra {
+    pub swap: EstimatorSwap,
+}
+
+/// An estimator process's part in hot-swaps.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EstimatorSwap {
+    pub generation: u32,
+    /// It started as a candidate on trial (in shadow).
+    pub shadow: bool,
+    /// Snapshot requests it sent, snapshots it answered (as the active one), requests it
+    /// found too old to answer.
+    pub requests_sent: u64,
+    pub snapshots_answered: u64,
+    pub snapshots_too_old: u64,
+    /// (generation, cycle) of the state this process took over.
+    pub restored_from: Option<(u32, u64)>,
+    /// Why it refused the active one's snapshot.
+    pub restore_error: Option<String>,
+}
+
+/// The actuator-writer's figures (`stats/actuator-writer.json` → `extra`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ActuatorWriterExtra {
+    /// The last command it wrote.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub last_tau_m_nm: f64,
+}
+
+/// The recorder's figures (`stats/recorder.json` → `extra`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RecorderExtra {
+    /// `trace.csv` rows written, jumps in their cycle numbers, the last cycle.
+    pub rows: u64,
+    pub gaps: u64,
+    pub last_cycle: Option<u64>,
+    /// The first write error (the trace is incomplete from there on).
+    pub write_error: Option<String>,
+}
+
+/// One estimator process of a later generation (`report.json` → `estimator_generations`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EstimatorGeneration {
+    pub generation: u64,
+    pub pid: u32,
+    pub exe: String,
+    /// Loop cycles it ran.
+    pub cycles: u64,
+    pub missed_releases: u64,
+    pub stale_inputs: u64,
+    /// None: its stats had no swap figures.
+    pub swap: Option<EstimatorSwap>,
+}
+
+impl EstimatorGeneration {
+    /// From `stats/estimator.g<generation>.json`.
+    pub fn of(generation: u64, st: &StageStats) -> EstimatorGeneration {
+        EstimatorGeneration {
+            generation,
+            pid: st.pid,
+            exe: st.exe.clone(),
+            cycles: st.alloc.cycles,
+            missed_releases: st.counters.missed_releases,
+            stale_inputs: st.counters.stale_inputs,
+            swap: if st.extra.is_null() { None } else { extra_of::<EstimatorExtra>(&st.extra).ok().map(|x| x.swap) },
+        }
+    }
+}
+
+/// One swap's outcome and measurements (`report.json` → `swaps`, and the answer of
+/// `backdrive swap` on the control socket; a refused request there carries only `ok` and
+/// `reason`, the rest at its default).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct SwapRecord {
+    pub ok: bool,
+    /// Why it was rolled back (None when ok).
+    pub reason: Option<String>,
+    pub scheduled: bool,
+    pub bin: Option<String>,
+    pub set: Vec<String>,
+    pub old_pid: u32,
+    pub new_pid: u32,
+    pub old_generation: u32,
+    pub new_generation: u32,
+    /// Controller cycle when the swap began and ended.
+    pub start_cycle: u64,
+    pub end_cycle: u64,
+    pub switch_cycle: u64,
+    /// Paired (old, new) cycles the controller compared before the switch.
+    pub shadow_cycles: u64,
+    /// Controller cycles in the swap window without a fresh estimate of the active generation
+    /// (the guarantee: 0 on a host that keeps time), and in the same-length window before it
+    /// (a host stall starves any estimator; this is the comparison).
+    pub cycles_without_fresh_estimate: u64,
+    pub cycles_without_fresh_estimate_before: Option<u64>,
+    /// |Δτ_m| (|Δe| for a voltage-driven joint) of the switch cycle's command.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub max_abs_dtau_at_switch_nm: f64,
+    /// p99.9 of |Δτ_m| between consecutive commands in normal running, at the switch.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub p999_abs_dtau_normal_nm: f64,
+    /// Largest |Δτ_m| between the commands of the new and the old estimate during the trial.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub max_abs_diff_in_shadow_nm: f64,
+    /// Start to switch, and start to the old process's exit (ms, wall clock).
+    #[serde(deserialize_with = "nan_if_null")]
+    pub switch_after_ms: f64,
+    #[serde(deserialize_with = "nan_if_null")]
+    pub duration_ms: f64,
+    /// Plant-observed missed releases in the swap window and in the same-length window
+    /// before it (filled from the trace after the run).
+    pub misses_in_window: Option<u64>,
+    pub misses_in_window_before: Option<u64>,
+}
+
+/// One restart after an unplanned loss (`report.json` → `restarts`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RestartRecord {
+    pub ok: bool,
+    pub reason: Option<String>,
+    pub dead_pid: u32,
+    pub how: String,
+    pub dead_generation: u32,
+    pub new_pid: u32,
+    pub new_generation: u32,
+    /// Controller cycles without a fresh estimate from the loss to the adoption.
+    pub gap_cycles: u64,
+    /// The dead process's exit seen → the controller adopted the new generation (ms).
+    #[serde(deserialize_with = "nan_if_null")]
+    pub restart_ms: f64,
+    /// A candidate on trial was adopted instead of starting a new process.
+    pub adopted_candidate: bool,
+}
