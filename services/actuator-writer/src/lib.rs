@@ -81,7 +81,7 @@ impl Stage for ActuatorWriter {
     }
 
     fn extra_stats(&self) -> serde_json::Value {
-        serde_json::json!({ "last_tau_m_nm": self.last.tau_m_nm })
+        backdrive_report::extra_json(&backdrive_report::ActuatorWriterExtra { last_tau_m_nm: self.last.tau_m_nm })
     }
 }
 

@@ -414,12 +414,12 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
 
     fn extra_stats(&self) -> serde_json::Value {
         let s = self.arbiter.status();
-        serde_json::json!({
-            "active_generation": self.arbiter.active_generation(),
-            "switches": s.switches,
-            "adoptions": s.adoptions,
-            "cycles_without_fresh_estimate": s.cycles_without_fresh_estimate,
-            "p999_abs_dtau_nm": s.p999_abs_dtau_nm,
+        backdrive_report::extra_json(&backdrive_report::ControllerExtra {
+            active_generation: self.arbiter.active_generation(),
+            switches: s.switches,
+            adoptions: s.adoptions,
+            cycles_without_fresh_estimate: s.cycles_without_fresh_estimate,
+            p999_abs_dtau_nm: s.p999_abs_dtau_nm,
         })
     }
 }

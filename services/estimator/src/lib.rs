@@ -562,7 +562,7 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     }
 
     fn extra_stats(&self) -> serde_json::Value {
-        serde_json::json!({ "swap": self.swap_stats })
+        backdrive_report::extra_json(&backdrive_report::EstimatorExtra { swap: self.swap_stats.to_report() })
     }
 }
 
