@@ -34,7 +34,7 @@ pub fn sweep_config(base: &LaunchConfig, sweep_s: f64, amplitude_rad: f64) -> La
 /// Fits the map from a sweep's trace (skipping the fusion's start-up).
 pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, String> {
     let j = &cfg.joint;
-    let (ts, th, tau) = (t.col("t_s"), t.col("theta_m_rad"), t.col("tau_t_meas_nm"));
+    let (ts, th, tau) = (t.col(|r| r.t_s), t.col(|r| r.theta_m_rad), t.col(|r| r.tau_t_meas_nm));
     let samples: Vec<(f64, f64, f64)> = (0..ts.len())
         .filter(|&i| ts[i] > 0.5 && th[i].is_finite() && tau[i].is_finite())
         .map(|i| {

@@ -27,7 +27,6 @@ use backdrive_rt::child::{StageArgs, FIRST_GENERATION};
 use backdrive_rt::config::{LaunchConfig, RestartPolicy};
 use backdrive_rt::ipc::{Ipc, Pub, Qos, StatusReader};
 use backdrive_types::{topic, StageId, SwapControl, SwapStatus};
-use serde::Serialize;
 use std::collections::VecDeque;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -136,62 +135,7 @@ fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), String> {
     })
 }
 
-/// One swap's outcome and measurements (`report.json` → `"swaps"`).
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct SwapRecord {
-    pub ok: bool,
-    /// Why it was rolled back (None when ok).
-    pub reason: Option<String>,
-    pub scheduled: bool,
-    pub bin: Option<String>,
-    pub set: Vec<String>,
-    pub old_pid: u32,
-    pub new_pid: u32,
-    pub old_generation: u32,
-    pub new_generation: u32,
-    /// Controller cycle when the swap began and ended.
-    pub start_cycle: u64,
-    pub end_cycle: u64,
-    pub switch_cycle: u64,
-    /// Paired (old, new) cycles the controller compared before the switch.
-    pub shadow_cycles: u64,
-    /// Controller cycles in the swap window without a fresh estimate of the active generation
-    /// (the guarantee: 0 on a host that keeps time), and in the same-length window before it
-    /// (a host stall starves any estimator; this is the comparison).
-    pub cycles_without_fresh_estimate: u64,
-    pub cycles_without_fresh_estimate_before: Option<u64>,
-    /// |Δτ_m| (|Δe| for a voltage-driven joint) of the switch cycle's command.
-    pub max_abs_dtau_at_switch_nm: f64,
-    /// p99.9 of |Δτ_m| between consecutive commands in normal running, at the switch.
-    pub p999_abs_dtau_normal_nm: f64,
-    /// Largest |Δτ_m| between the commands of the new and the old estimate during the trial.
-    pub max_abs_diff_in_shadow_nm: f64,
-    /// Start to switch, and start to the old process's exit (ms, wall clock).
-    pub switch_after_ms: f64,
-    pub duration_ms: f64,
-    /// Plant-observed missed releases in the swap window and in the same-length window
-    /// before it (filled from the trace after the run).
-    pub misses_in_window: Option<u64>,
-    pub misses_in_window_before: Option<u64>,
-}
-
-/// One restart after an unplanned loss (`report.json` → `"restarts"`).
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct RestartRecord {
-    pub ok: bool,
-    pub reason: Option<String>,
-    pub dead_pid: u32,
-    pub how: String,
-    pub dead_generation: u32,
-    pub new_pid: u32,
-    pub new_generation: u32,
-    /// Controller cycles without a fresh estimate from the loss to the adoption.
-    pub gap_cycles: u64,
-    /// The dead process's exit seen → the controller adopted the new generation (ms).
-    pub restart_ms: f64,
-    /// A candidate on trial was adopted instead of starting a new process.
-    pub adopted_candidate: bool,
-}
+pub use backdrive_report::{RestartRecord, SwapRecord};
 
 /// Launcher → controller control messages and controller → launcher status.
 pub struct SwapLink {
@@ -702,26 +646,15 @@ impl Swapper {
 
 /// Fills each swap's miss counts from the run's `trace.csv` (plant-observed `MISSED` flags).
 pub fn misses_from_trace(run_dir: &Path, swaps: &mut [SwapRecord]) {
-    use std::io::BufRead;
     if swaps.is_empty() {
         return;
     }
     // Streamed: a long run's trace is never held in memory whole.
     let Ok(f) = std::fs::File::open(run_dir.join("trace.csv")) else { return };
-    let mut lines = std::io::BufReader::new(f).lines().map_while(Result::ok);
-    let Some(header) = lines.next() else { return };
-    let cols: Vec<&str> = header.split(',').collect();
-    let (Some(ci), Some(fi)) = (cols.iter().position(|c| *c == "cycle"), cols.iter().position(|c| *c == "flags"))
-    else {
-        return;
-    };
-    let missed: Vec<u64> = lines
-        .filter_map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            let cycle = f.get(ci)?.parse::<f64>().ok()? as u64;
-            let flags = f.get(fi)?.parse::<f64>().ok()? as u32;
-            (flags & backdrive_types::flags::MISSED != 0).then_some(cycle)
-        })
+    let missed: Vec<u64> = backdrive_report::trace_rows(std::io::BufReader::new(f))
+        .filter_map(Result::ok)
+        .filter(|r| r.flags & backdrive_types::flags::MISSED != 0)
+        .map(|r| r.cycle)
         .collect();
     for s in swaps.iter_mut() {
         if s.end_cycle <= s.start_cycle {
@@ -855,12 +788,13 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("bd-misses-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let missed = backdrive_types::flags::MISSED | backdrive_types::flags::VALID;
-        let mut t = String::from("cycle,flags\n");
+        let f = std::fs::File::create(dir.join("trace.csv")).unwrap();
+        let mut t = backdrive_report::TraceWriter::new(f).unwrap();
         for c in 0..40u64 {
-            let f = if [5, 12, 25, 26, 27].contains(&c) { missed } else { backdrive_types::flags::VALID };
-            t.push_str(&format!("{c},{f}\n"));
+            let flags = if [5, 12, 25, 26, 27].contains(&c) { missed } else { backdrive_types::flags::VALID };
+            t.write(&backdrive_report::TraceRow { cycle: c, flags, ..Default::default() }).unwrap();
         }
-        std::fs::write(dir.join("trace.csv"), t).unwrap();
+        t.flush().unwrap();
         let mut s = vec![SwapRecord { start_cycle: 20, end_cycle: 30, ..Default::default() }];
         misses_from_trace(&dir, &mut s);
         assert_eq!((s[0].misses_in_window, s[0].misses_in_window_before), (Some(3), Some(1)));

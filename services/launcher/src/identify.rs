@@ -54,7 +54,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         Err(c) => return c,
     };
     // Samples: (measured ω, applied e) in the settled last quarter of each step, until done.
-    let (w, e, settled, done) = (t.col("cmd_diag1"), t.col("e_v"), t.col("cmd_diag2"), t.col("cmd_diag3"));
+    let (w, e, settled, done) = (t.col(|r| r.cmd_diag1), t.col(|r| r.e_v), t.col(|r| r.cmd_diag2), t.col(|r| r.cmd_diag3));
     let samples: Vec<(f64, f64)> =
         (0..w.len()).filter(|&i| settled[i] > 0.5 && done[i] < 0.5).map(|i| (w[i], e[i])).collect();
     let (model, stats) = match FrictionModel::fit(&cfg.joint.id, &samples, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S) {
@@ -147,7 +147,7 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
     // The pipeline's torque column is the estimator's reading through the nominal eq. (11)
     // line; invert it to the sensor voltage e_meas.
     let nominal = TorqueSensorCalibration::paper_001(&cfg.joint.id).expect("valid");
-    let (ts, tau) = (t.col("t_s"), t.col("tau_t_meas_nm"));
+    let (ts, tau) = (t.col(|r| r.t_s), t.col(|r| r.tau_t_meas_nm));
     let mut samples = Vec::new();
     for (from, to, known, dir) in &windows {
         for i in 0..ts.len() {

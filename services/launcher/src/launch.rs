@@ -248,7 +248,7 @@ pub struct RunOptions {
 pub struct RunResult {
     pub code: i32,
     pub run_dir: Option<PathBuf>,
-    pub report: Option<serde_json::Value>,
+    pub report: Option<backdrive_report::Report>,
 }
 
 /// Runs the pipeline with a validated configuration and writes its run folder.
@@ -415,34 +415,31 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     let stats = report::load_stats(&run.dir);
     let info = RunInfo {
         period_ns: cfg.period_ns(),
-        clock: if realtime { "realtime" } else { "sim" },
+        clock: cfg.pipeline.clock,
         duration_s: cfg.pipeline.duration_s,
-        host: host.to_json(),
+        host: serde_json::from_value(host.to_json()).unwrap_or_default(),
         untuned: host.untuned() || stats.iter().any(|s| !s.rt.failures().is_empty()),
         failure: failure.clone(),
         stop_reason,
-        config_file: opts.config_label.clone(),
+        config_file: &opts.config_label,
         restarts: restarts
             .iter()
             .map(|r| format!("generation {} (pid {}) {}", r.dead_generation, r.dead_pid, r.how))
             .collect(),
     };
     let mut rep = report::build(&info, &stats);
-    rep["swaps"] = serde_json::to_value(&swaps).unwrap_or_default();
-    rep["restarts"] = serde_json::to_value(&restarts).unwrap_or_default();
-    rep["estimator_generations"] = report::estimator_generations(&run.dir);
+    rep.swaps = swaps;
+    rep.restarts = restarts;
+    rep.estimator_generations = report::estimator_generations(&run.dir);
     // The run's epoch T0 (CLOCK_MONOTONIC ns; cycle k is released at T0 + k·P): a fault's
     // instant maps to its cycle (bench faults).
-    rep["t0_ns"] = t0_ns.into();
-    let report_written = backdrive_rt::fsio::write_atomic(
-        &run.dir.join("report.json"),
-        serde_json::to_string_pretty(&rep).unwrap_or_default().as_bytes(),
-    );
+    rep.t0_ns = t0_ns;
+    let report_written = backdrive_rt::fsio::write_atomic(&run.dir.join("report.json"), rep.to_json_pretty().as_bytes());
     if let Err(e) = &report_written {
         backdrive_rt::elogln!("backdrive: cannot write {}: {e}", run.dir.join("report.json").display());
     }
     if opts.quiet {
-        backdrive_rt::elogln!("backdrive: {}", rep["verdict"].as_str().unwrap_or(""));
+        backdrive_rt::elogln!("backdrive: {}", rep.verdict);
     } else {
         backdrive_rt::out!("{}", report::render(&rep));
         backdrive_rt::outln!("run folder: {}", run.dir.display());

@@ -207,9 +207,14 @@ fn swap(
     let timeout = std::time::Duration::from_secs_f64(cfg.swap.timeout_s * 4.0 + 30.0);
     match control::call(&socket, &req, timeout) {
         Ok(v) => {
-            backdrive_rt::outln!("{}", launcher::report::swap_line(&v));
+            // The answer is a swap record (a request refused before any swap began carries
+            // only `ok` and `reason`).
+            let rec: launcher::hotswap::SwapRecord = serde_json::from_value(v.clone()).unwrap_or_else(|e| {
+                launcher::hotswap::SwapRecord { reason: Some(format!("bad answer from the launcher ({e})")), ..Default::default() }
+            });
+            backdrive_rt::outln!("{}", launcher::report::swap_line(&rec));
             backdrive_rt::outln!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
-            if v["ok"] == true {
+            if rec.ok {
                 0
             } else {
                 1

@@ -8,6 +8,7 @@
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
 use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
+use backdrive_report::TraceRow;
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
@@ -184,18 +185,18 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
 pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), String> {
     use std::fmt::Write as _;
     let t = Trace::load(trace)?;
-    let cols = [
-        "t_s",
-        "ref_rad",
-        "cmd_diag0",
-        "theta_m_rad",
-        "theta_l_rad",
-        "cmd_diag1",
-        "cmd_diag2",
-        "cmd_diag3",
-        "e_v",
-        "tau_t_meas_nm",
-        "tau_ext_nm",
+    let cols: [fn(&TraceRow) -> f64; 11] = [
+        |r| r.t_s,
+        |r| r.ref_rad,
+        |r| r.cmd_diag0,
+        |r| r.theta_m_rad,
+        |r| r.theta_l_rad,
+        |r| r.cmd_diag1,
+        |r| r.cmd_diag2,
+        |r| r.cmd_diag3,
+        |r| r.e_v,
+        |r| r.tau_t_meas_nm,
+        |r| r.tau_ext_nm,
     ];
     let data: Vec<Vec<f64>> = cols.iter().map(|c| t.col(c)).collect();
     let mut s = String::from(
@@ -210,27 +211,22 @@ pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), String> {
 
 /// A loaded `trace.csv`.
 pub struct Trace {
-    pub header: Vec<String>,
-    pub rows: Vec<Vec<f64>>,
+    pub rows: Vec<TraceRow>,
 }
 
 impl Trace {
     pub fn load(path: &Path) -> Result<Trace, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let mut lines = text.lines();
-        let header: Vec<String> = lines.next().unwrap_or("").split(',').map(String::from).collect();
-        let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap_or(f64::NAN)).collect()).collect();
-        Ok(Trace { header, rows })
+        Ok(Trace { rows: backdrive_report::read_trace(path)? })
     }
-    pub fn col(&self, name: &str) -> Vec<f64> {
-        let i = self.header.iter().position(|h| h == name).unwrap_or(usize::MAX);
-        self.rows.iter().map(|r| r.get(i).copied().unwrap_or(f64::NAN)).collect()
+    /// One column, e.g. `t.col(|r| r.t_s)`.
+    pub fn col(&self, f: impl Fn(&TraceRow) -> f64) -> Vec<f64> {
+        self.rows.iter().map(f).collect()
     }
 }
 
 /// Mean |ref − θ_m| over the last 0.1 s (motor rad).
 pub fn final_error_rad(t: &Trace) -> f64 {
-    let (r, th, ts) = (t.col("ref_rad"), t.col("theta_m_rad"), t.col("t_s"));
+    let (r, th, ts) = (t.col(|r| r.ref_rad), t.col(|r| r.theta_m_rad), t.col(|r| r.t_s));
     let end = ts.last().copied().unwrap_or(0.0);
     let e: Vec<f64> = (0..ts.len()).filter(|&i| ts[i] >= end - 0.1).map(|i| (r[i] - th[i]).abs()).collect();
     e.iter().sum::<f64>() / e.len().max(1) as f64
@@ -238,7 +234,7 @@ pub fn final_error_rad(t: &Trace) -> f64 {
 
 /// RMS of ref − θ_m over [from, to] s (motor rad).
 pub fn rms_error_rad(t: &Trace, from: f64, to: f64) -> f64 {
-    let (r, th, ts) = (t.col("ref_rad"), t.col("theta_m_rad"), t.col("t_s"));
+    let (r, th, ts) = (t.col(|r| r.ref_rad), t.col(|r| r.theta_m_rad), t.col(|r| r.t_s));
     let e: Vec<f64> = (0..ts.len()).filter(|&i| ts[i] >= from && ts[i] <= to).map(|i| r[i] - th[i]).collect();
     (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt()
 }
@@ -265,7 +261,7 @@ fn fit_inertia(ts: &[f64], w: &[f64], f: &[f64], window: (f64, f64)) -> f64 {
 /// Apparent motor inertia by eq. (9), `J̃_m θ̈_m = ũ_m − τ_t/N` with ũ_m = τ_g/N (eq. 11 with
 /// no PD): fitted over the push, skipping its first 50 ms transient.
 pub fn apparent_motor_inertia(t: &Trace, n: f64, window: (f64, f64)) -> f64 {
-    let (ts, w, tg, tt) = (t.col("t_s"), t.col("omega_m_rad_s"), t.col("tau_g_nm"), t.col("tau_t_meas_nm"));
+    let (ts, w, tg, tt) = (t.col(|r| r.t_s), t.col(|r| r.omega_m_rad_s), t.col(|r| r.tau_g_nm), t.col(|r| r.tau_t_meas_nm));
     let f: Vec<f64> = tg.iter().zip(&tt).map(|(g, t)| (g - t) / n).collect();
     fit_inertia(&ts, &w, &f, window)
 }
@@ -275,7 +271,7 @@ pub fn apparent_motor_inertia(t: &Trace, n: f64, window: (f64, f64)) -> f64 {
 /// velocity averaged over `avg_s` before the puff and after it, so the joint's own
 /// oscillation (spring and observer modes, excited by the puff's edges) averages out.
 pub fn apparent_link_inertia(t: &Trace, puff: (f64, f64), avg_s: f64) -> f64 {
-    let (ts, w, e) = (t.col("t_s"), t.col("omega_l_rad_s"), t.col("tau_ext_nm"));
+    let (ts, w, e) = (t.col(|r| r.t_s), t.col(|r| r.omega_l_rad_s), t.col(|r| r.tau_ext_nm));
     let mean = |from: f64, to: f64| {
         let v: Vec<f64> = (0..ts.len()).filter(|&i| ts[i] >= from && ts[i] < to).map(|i| w[i]).collect();
         v.iter().sum::<f64>() / v.len().max(1) as f64
@@ -309,19 +305,19 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
             let mut pos = Vec::new();
             let mut err = Vec::new();
             for (v, t) in runs {
-                let ts = t.col("t_s");
-                let e: Vec<f64> = t.col("ref_rad").iter().zip(t.col("theta_m_rad")).map(|(r, th)| r - th).collect();
+                let ts = t.col(|r| r.t_s);
+                let e: Vec<f64> = t.col(|r| r.ref_rad).iter().zip(t.col(|r| r.theta_m_rad)).map(|(r, th)| r - th).collect();
                 let fig = if name == "a1-step" {
                     json!({"final_error_rad": final_error_rad(t)})
                 } else {
                     json!({"rms_error_2_6s_rad": rms_error_rad(t, 2.0, 6.0)})
                 };
                 s.insert(v.name.clone(), fig);
-                pos.push(series(&v.name, &ts, &t.col("theta_m_rad"), SeriesStyle::Line));
+                pos.push(series(&v.name, &ts, &t.col(|r| r.theta_m_rad), SeriesStyle::Line));
                 err.push(series(&v.name, &ts, &e, SeriesStyle::Line));
             }
             let t0 = &runs[0].1;
-            pos.push(series("reference", &t0.col("t_s"), &t0.col("ref_rad"), SeriesStyle::Dashed));
+            pos.push(series("reference", &t0.col(|r| r.t_s), &t0.col(|r| r.ref_rad), SeriesStyle::Dashed));
             let key = if name == "a1-step" { "final_error_rad" } else { "rms_error_2_6s_rad" };
             let c = s["comp"][key].as_f64().unwrap_or(f64::NAN);
             let nc = s["nocomp"][key].as_f64().unwrap_or(f64::NAN);
@@ -342,7 +338,7 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
                                  "identified_j_m_kgm2": jt, "rel_error": (ratio - desired) / desired}));
                 des.push(desired);
                 act.push(ratio);
-                pos.push(series(&v.name, &t.col("t_s"), &t.col("theta_l_rad"), SeriesStyle::Line));
+                pos.push(series(&v.name, &t.col(|r| r.t_s), &t.col(|r| r.theta_l_rad), SeriesStyle::Line));
             }
             s.insert("variants".into(), Value::Array(rows));
             panels.push(Panel {
@@ -361,7 +357,7 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
             let expect_for = |kt: f64| j.j_m_kgm2 / (1.0 + n * kt) * n * n + j.j_l_kgm2;
             for (v, t) in runs {
                 let kt = v.kt.unwrap_or(0.0);
-                let th = t.col("theta_l_rad");
+                let th = t.col(|r| r.theta_l_rad);
                 let start = th.first().copied().unwrap_or(0.0);
                 let moved = th.iter().map(|x| (x - start).abs()).fold(0.0, f64::max);
                 // A joint that did not move has no measurable inertia.
@@ -374,20 +370,20 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
                            "passive_joint_inertia_kgm2": expect_for(kt),
                            "rel_error": if japp.is_finite() { json!((japp - expect_for(kt)) / expect_for(kt)) } else { Value::Null }}),
                 );
-                pos.push(series(&v.name, &t.col("t_s"), &th, SeriesStyle::Line));
+                pos.push(series(&v.name, &t.col(|r| r.t_s), &th, SeriesStyle::Line));
             }
             let t0 = &runs[0].1;
             panels.push(panel("link angle (blown at 1.0 s)", "theta_L [rad]", pos));
             panels.push(panel(
                 "external torque",
                 "tau_ext [Nm]",
-                vec![series("puff", &t0.col("t_s"), &t0.col("tau_ext_nm"), SeriesStyle::Line)],
+                vec![series("puff", &t0.col(|r| r.t_s), &t0.col(|r| r.tau_ext_nm), SeriesStyle::Line)],
             ));
         }
         "b-conditions" => {
             for (v, t) in runs {
-                let ts = t.col("t_s");
-                let th = t.col("theta_l_rad");
+                let ts = t.col(|r| r.t_s);
+                let th = t.col(|r| r.theta_l_rad);
                 let target = v.cfg.joint_b.step_deg.to_radians();
                 let at = |time: f64| -> f64 {
                     let i = ts.iter().position(|&x| x >= time).unwrap_or(ts.len().saturating_sub(1));
@@ -442,8 +438,8 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
                     y_label: "rad / Nm".into(),
                     series: vec![
                         series("arm angle [rad]", &ts, &th, SeriesStyle::Line),
-                        series("target [rad]", &ts, &t.col("ref_rad"), SeriesStyle::Dashed),
-                        series("sensor torque [Nm]", &ts, &t.col("tau_t_meas_nm"), SeriesStyle::Line),
+                        series("target [rad]", &ts, &t.col(|r| r.ref_rad), SeriesStyle::Dashed),
+                        series("sensor torque [Nm]", &ts, &t.col(|r| r.tau_t_meas_nm), SeriesStyle::Line),
                     ],
                 });
             }
