@@ -57,6 +57,35 @@ pub struct Report {
     pub t0_ns: u64,
 }
 
+/// An empty report: real time, no stages, incomplete (a start for tests and tools).
+impl Default for Report {
+    fn default() -> Report {
+        Report {
+            period_ns: 0,
+            clock: ClockMode::Realtime,
+            cycles: 0,
+            duration_s: 0.0,
+            config: String::new(),
+            host: Host::default(),
+            untuned: false,
+            stages: Stages::default(),
+            end_to_end_ns: None,
+            plant_observed_misses: None,
+            plant: None,
+            actuation_delay: None,
+            sequence_gaps: 0,
+            stop_reason: String::new(),
+            failure: None,
+            verdict: String::new(),
+            verdict_class: VerdictClass::Incomplete,
+            swaps: Vec::new(),
+            restarts: Vec::new(),
+            estimator_generations: Vec::new(),
+            t0_ns: 0,
+        }
+    }
+}
+
 impl Report {
     /// Parses `report.json` text.
     pub fn from_json(text: &str) -> Result<Report, String> {
@@ -465,4 +494,156 @@ pub struct RestartRecord {
     pub restart_ms: f64,
     /// A candidate on trial was adopted instead of starting a new process.
     pub adopted_candidate: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stats(stage: &str, extra: serde_json::Value) -> StageStats {
+        let mut s = StageStats { stage: stage.into(), pid: 42, exe: "/bin/x".into(), extra, ..Default::default() };
+        s.core = Some(1);
+        s.priority = Some(79);
+        s.trigger = Some(Trigger::Event);
+        s.rt.affinity = Some(Ok(()));
+        s.rt.sched_fifo = Some(Err("EPERM".into()));
+        s.timing.wakeup_latency_ns.p99 = 12_345;
+        s.timing.period_jitter_signed_min_ns = -7;
+        s.counters.missed_releases = 3;
+        s.counters.deadline_wakes = 2;
+        s.first_cycle = Some(0);
+        s.next_cycle = Some(2000);
+        s.alloc.max_per_cycle = 1;
+        s
+    }
+
+    fn full_report() -> Report {
+        let mut stages = Stages::default();
+        let plant = PlantExtra { cycles: 2000, plant_observed_misses: 4, actuation_delay_ns: None, ..Default::default() };
+        for st in [
+            stats("plant", extra_json(&plant)),
+            stats("sensor-reader", serde_json::Value::Null),
+            stats(
+                "estimator",
+                extra_json(&EstimatorExtra {
+                    swap: EstimatorSwap { generation: 1, restored_from: Some((1, 99)), ..Default::default() },
+                }),
+            ),
+            stats("controller", extra_json(&ControllerExtra { switches: 1, p999_abs_dtau_nm: 1e-4, ..Default::default() })),
+            stats("actuator-writer", extra_json(&ActuatorWriterExtra { last_tau_m_nm: -0.0 })),
+            stats("recorder", extra_json(&RecorderExtra { rows: 2000, last_cycle: Some(1999), ..Default::default() })),
+        ] {
+            stages.insert(&st).unwrap();
+        }
+        let mut other = serde_json::Map::new();
+        other.insert("checks".into(), serde_json::json!([{"id": "1", "ok": false}]));
+        Report {
+            period_ns: 500_000,
+            clock: ClockMode::Sim,
+            cycles: 2000,
+            duration_s: 1.0,
+            config: "launch.toml".into(),
+            host: Host { preempt_rt: None, uname: "Linux x".into(), other },
+            stages,
+            plant_observed_misses: Some(4),
+            plant: Some(plant),
+            actuation_delay: Some(ActuationDelay {
+                assumed_us: 50,
+                drive_latency_us: None,
+                measured_ns: None,
+                p99_exceeds_assumption: false,
+            }),
+            verdict: "MISSES: 4 of 2000".into(),
+            verdict_class: VerdictClass::Misses,
+            swaps: vec![SwapRecord { ok: true, new_generation: 2, switch_cycle: 1000, ..Default::default() }],
+            restarts: vec![RestartRecord { ok: true, dead_pid: 7, how: "killed by signal 9".into(), ..Default::default() }],
+            estimator_generations: vec![EstimatorGeneration { generation: 2, pid: 43, ..Default::default() }],
+            t0_ns: 123,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn a_report_reads_back_as_written() {
+        let r = full_report();
+        let back = Report::from_json(&r.to_json_pretty()).unwrap();
+        assert_eq!(back, r);
+        let st = back.stages.get("controller").unwrap();
+        assert_eq!((st.pid, st.timing.wakeup_latency_ns.p99, st.counters.deadline_wakes), (42, 12_345, 2));
+        assert_eq!(st.rt_setup.sched_fifo, Some(Err("EPERM".into())));
+        assert_eq!(back.stages.controller.as_ref().unwrap().extra.switches, 1);
+        assert_eq!(back.stages.iter().count(), 6);
+        assert_eq!(back.host.other["checks"][0]["id"], "1");
+    }
+
+    /// The JSON names and nesting `report.json` always had.
+    #[test]
+    fn the_json_has_the_names_and_nesting_of_report_json() {
+        let j = serde_json::to_value(full_report()).unwrap();
+        let st = &j["stages"]["sensor-reader"];
+        for k in [
+            "pid",
+            "exe",
+            "core",
+            "priority",
+            "trigger",
+            "rt_setup",
+            "wakeup_latency_ns",
+            "wakeup_latency_corrected_ns",
+            "period_jitter_ns",
+            "period_jitter_signed_min_ns",
+            "period_jitter_signed_max_ns",
+            "compute_ns",
+            "response_ns",
+            "missed_releases",
+            "counters",
+            "first_cycle",
+            "next_cycle",
+            "alloc",
+            "extra",
+        ] {
+            assert!(st.get(k).is_some(), "stages.sensor-reader.{k}");
+        }
+        assert_eq!(st.as_object().unwrap().len(), 19);
+        assert_eq!(st["trigger"], "event");
+        assert_eq!(st["rt_setup"]["affinity"], serde_json::json!({"Ok": null}));
+        assert_eq!(st["extra"], serde_json::Value::Null);
+        assert_eq!(j["stages"]["estimator"]["extra"]["swap"]["restored_from"], serde_json::json!([1, 99]));
+        assert_eq!(j["clock"], "sim");
+        assert_eq!(j["verdict_class"], "misses");
+        assert_eq!(j["host"]["preempt_rt"], serde_json::Value::Null);
+        assert_eq!(j["host"]["checks"][0]["id"], "1");
+        assert!(j["actuation_delay"].get("drive_latency_us").is_none(), "only beside a measurement");
+        assert_eq!(j["plant"]["cycles"], 2000);
+        for k in ["swaps", "restarts", "estimator_generations", "t0_ns", "end_to_end_ns", "failure"] {
+            assert!(j.get(k).is_some(), "{k}");
+        }
+    }
+
+    /// A non-finite figure is `null` in JSON (as it always was) and NaN when read back.
+    #[test]
+    fn a_non_finite_figure_is_null_and_reads_back_as_nan() {
+        let mut r = full_report();
+        r.swaps[0].max_abs_diff_in_shadow_nm = f64::NAN;
+        let text = r.to_json_pretty();
+        let j: serde_json::Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(j["swaps"][0]["max_abs_diff_in_shadow_nm"], serde_json::Value::Null);
+        assert!(Report::from_json(&text).unwrap().swaps[0].max_abs_diff_in_shadow_nm.is_nan());
+    }
+
+    #[test]
+    fn a_stage_extra_of_the_wrong_shape_is_named() {
+        let mut s = Stages::default();
+        let e = s.insert(&stats("controller", serde_json::json!({"switches": "two"}))).unwrap_err();
+        assert!(e.starts_with("stats/controller.json: extra:"), "{e}");
+        assert!(s.controller.is_some());
+        assert!(s.insert(&stats("observer", serde_json::Value::Null)).is_err());
+    }
+
+    /// The control socket's answer to a refused request carries only `ok` and `reason`.
+    #[test]
+    fn a_refusal_reads_as_a_swap_record() {
+        let r: SwapRecord = serde_json::from_str(r#"{"ok": false, "reason": "busy"}"#).unwrap();
+        assert_eq!((r.ok, r.reason.as_deref(), r.old_pid), (false, Some("busy"), 0));
+    }
 }
