@@ -20,6 +20,7 @@
 
 pub mod chain;
 
+use backdrive_report::Report;
 use std::path::{Path, PathBuf};
 
 /// The workspace root (the parent of `bench/`).
@@ -677,60 +678,63 @@ pub struct PipelineReport {
     pub actuation_delay_assumed_us: Option<u64>,
 }
 
-/// The HDR summary at `path` in `v`, if present and not empty.
-fn summary_at(v: &serde_json::Value, path: &[&str]) -> Option<HdrSummary> {
-    let x = path.iter().try_fold(v, |x, k| x.get(k))?;
-    serde_json::from_value::<HdrSummary>(x.clone()).ok().filter(|s| s.count > 0)
-}
-
 impl PipelineReport {
+    /// Parses `report.json` (the typed [`Report`]) and takes the benchmark's fields from it.
     pub fn from_json(text: &str) -> Result<Self, String> {
-        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| jerr(format!("report.json: {e}")))?;
-        let u = |x: &serde_json::Value, k: &str| x.get(k).and_then(|y| y.as_u64());
+        Self::of(&Report::from_json(text).map_err(jerr)?)
+    }
+
+    /// The benchmark's fields of a run's report (Err: the plant wrote no stats).
+    pub fn of(rep: &Report) -> Result<Self, String> {
+        let nonempty = |s: Option<HdrSummary>| s.filter(|s| s.count > 0);
+        let plant = rep.plant.as_ref();
         let mut r = PipelineReport {
-            cycles: u(&v, "cycles").unwrap_or(0),
-            duration_s: v.get("duration_s").and_then(|x| x.as_f64()).unwrap_or(0.0),
-            period_ns: u(&v, "period_ns").unwrap_or(500_000),
-            plant_observed_misses: u(&v, "plant_observed_misses")
-                .or_else(|| v.get("plant").and_then(|p| u(p, "plant_observed_misses")))
+            cycles: rep.cycles,
+            duration_s: rep.duration_s,
+            period_ns: rep.period_ns,
+            plant_observed_misses: rep
+                .plant_observed_misses
+                .or(plant.map(|p| p.plant_observed_misses))
                 .ok_or_else(|| jerr("report.json: no plant_observed_misses"))?,
-            plant_observed_miss_events: v.get("plant").and_then(|p| u(p, "plant_observed_miss_events")),
-            plant_observed_longest_burst: v.get("plant").and_then(|p| u(p, "plant_observed_longest_burst")),
+            plant_observed_miss_events: plant.map(|p| p.plant_observed_miss_events),
+            plant_observed_longest_burst: plant.map(|p| p.plant_observed_longest_burst),
             stages: Default::default(),
-            end_to_end: summary_at(&v, &["end_to_end_ns"]),
-            actuation_delay: summary_at(&v, &["actuation_delay", "measured_ns"]),
-            actuation_delay_assumed_us: v.pointer("/actuation_delay/assumed_us").and_then(|x| x.as_u64()),
+            end_to_end: nonempty(rep.end_to_end_ns),
+            actuation_delay: nonempty(rep.actuation_delay.as_ref().and_then(|a| a.measured_ns)),
+            actuation_delay_assumed_us: rep.actuation_delay.as_ref().map(|a| a.assumed_us),
         };
-        let stages = v.get("stages").and_then(|s| s.as_object()).ok_or_else(|| jerr("report.json: no stages"))?;
-        for (name, s) in stages {
-            let c = s.get("counters");
-            let cu = |k: &str| c.and_then(|c| u(c, k)).unwrap_or(0);
-            let wakeup = s.get("wakeup_latency_ns").and_then(|w| serde_json::from_value::<HdrSummary>(w.clone()).ok());
-            let rt_ok = s
-                .get("rt_setup")
-                .and_then(|r| r.as_object())
-                .is_some_and(|m| m.values().all(|x| x.get("Ok").is_some()));
+        for (id, s) in rep.stages.iter() {
+            let c = &s.counters;
+            let rt = &s.rt_setup;
+            let rt_ok = [&rt.affinity, &rt.sched_fifo, &rt.mlockall, &rt.dma_latency].iter().all(|x| matches!(x, Some(Ok(()))));
             r.stages.insert(
-                name.clone(),
+                id.name().to_string(),
                 StageReport {
-                    core: s.get("core").and_then(|x| x.as_i64()),
-                    priority: s.get("priority").and_then(|x| x.as_i64()),
-                    trigger: s.get("trigger").and_then(|x| x.as_str()).map(str::to_string),
-                    wakeup,
-                    cycles: cu("cycles"),
-                    missed_releases: c
-                        .and_then(|c| u(c, "missed_releases"))
-                        .or_else(|| u(s, "missed_releases"))
-                        .unwrap_or(0),
-                    miss_events: cu("miss_events"),
-                    wakeups_over_100us: cu("wakeups_over_100us"),
-                    wakeups_over_period: cu("wakeups_over_period"),
-                    deadline_wakes: cu("deadline_wakes"),
+                    core: s.core.map(|x| x as i64),
+                    priority: s.priority.map(i64::from),
+                    trigger: s.trigger.map(|t| trigger_name(t).to_string()),
+                    wakeup: Some(s.timing.wakeup_latency_ns),
+                    cycles: c.cycles,
+                    missed_releases: c.missed_releases,
+                    miss_events: c.miss_events,
+                    wakeups_over_100us: c.wakeups_over_100us,
+                    wakeups_over_period: c.wakeups_over_period,
+                    deadline_wakes: c.deadline_wakes,
                     rt_ok,
                 },
             );
         }
         Ok(r)
+    }
+}
+
+/// A trigger as `launch.toml` and `report.json` spell it.
+pub fn trigger_name(t: backdrive_report::Trigger) -> &'static str {
+    use backdrive_report::Trigger as T;
+    match t {
+        T::Time => "time",
+        T::Event => "event",
+        T::Spin => "spin",
     }
 }
 
@@ -970,16 +974,54 @@ mod tests {
 
     #[test]
     fn report_json_fields() {
-        let text = r#"{"cycles": 6146, "duration_s": 3.0, "period_ns": 500000, "plant_observed_misses": 2932,
-            "plant": {"plant_observed_miss_events": 1188, "plant_observed_longest_burst": 18},
-            "stages": {"plant": {"core": 0, "priority": 85, "trigger": "time",
-                "counters": {"cycles": 4950, "missed_releases": 1196, "miss_events": 999,
-                             "wakeups_over_100us": 3293, "wakeups_over_period": 977},
-                "rt_setup": {"affinity": {"Ok": null}, "mlockall": {"Ok": null}},
-                "wakeup_latency_ns": {"count": 4950, "min": 3308, "p50": 213119, "p90": 755199,
-                    "p99": 1449983, "p999": 2289663, "p9999": 2344959, "max": 2344959}},
-              "recorder": {"rt_setup": {"sched_fifo": {"Err": "x"}}}}}"#;
-        let r = PipelineReport::from_json(text).unwrap();
+        use backdrive_report::{Counters, PlantExtra, RtOutcome, StageCommon, StageReport as Stage, Summary};
+        let mut rep = Report {
+            cycles: 6146,
+            duration_s: 3.0,
+            period_ns: 500000,
+            plant_observed_misses: Some(2932),
+            plant: Some(PlantExtra {
+                plant_observed_miss_events: 1188,
+                plant_observed_longest_burst: 18,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let mut plant = StageCommon {
+            core: Some(0),
+            priority: Some(85),
+            trigger: Some(backdrive_report::Trigger::Time),
+            counters: Counters {
+                cycles: 4950,
+                missed_releases: 1196,
+                miss_events: 999,
+                wakeups_over_100us: 3293,
+                wakeups_over_period: 977,
+                ..Default::default()
+            },
+            rt_setup: RtOutcome { affinity: Some(Ok(())), sched_fifo: Some(Ok(())), mlockall: Some(Ok(())), dma_latency: Some(Ok(())) },
+            ..Default::default()
+        };
+        plant.timing.wakeup_latency_ns = Summary {
+            count: 4950,
+            min: 3308,
+            p50: 213119,
+            p90: 755199,
+            p99: 1449983,
+            p999: 2289663,
+            p9999: 2344959,
+            max: 2344959,
+            mean: 0.0,
+            saturated: 0,
+        };
+        rep.stages.plant = Some(Stage { common: plant, extra: Default::default() });
+        let recorder = StageCommon {
+            rt_setup: RtOutcome { sched_fifo: Some(Err("x".into())), ..Default::default() },
+            ..Default::default()
+        };
+        rep.stages.recorder = Some(Stage { common: recorder, extra: Default::default() });
+        let text = rep.to_json_pretty();
+        let r = PipelineReport::from_json(&text).unwrap();
         assert_eq!((r.cycles, r.plant_observed_misses, r.plant_observed_miss_events), (6146, 2932, Some(1188)));
         let p = &r.stages["plant"];
         assert_eq!((p.core, p.priority, p.trigger.as_deref()), (Some(0), Some(85), Some("time")));
@@ -988,5 +1030,7 @@ mod tests {
         assert!(!r.stages["recorder"].rt_ok);
         assert_eq!(p.wakeup.unwrap().at_ppm(990_000), Some(1_449_983));
         assert!(PipelineReport::from_json("{}").is_err());
+        // a report whose plant wrote no stats
+        assert!(PipelineReport::from_json(&Report::default().to_json_pretty()).is_err());
     }
 }

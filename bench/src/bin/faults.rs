@@ -9,6 +9,7 @@
 //! (about 25 minutes on the 2-vCPU VM). Not a test: it measures. The fast assertions are in
 //! `tests/faults.rs`.
 
+use backdrive_report::Report;
 use clap::Parser;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -120,30 +121,23 @@ fn trial(exe: &Path, cfg: &Path, dir: &Path, victim: &str, sig: i32, at: Duratio
     let o = child.wait_with_output().expect("wait");
     let err = String::from_utf8_lossy(&o.stderr).to_string();
     let run = run_dir(&out);
-    let rep: Value = run
-        .as_ref()
-        .and_then(|r| std::fs::read_to_string(r.join("report.json")).ok())
-        .and_then(|s| serde_json::from_str(&s).ok())
-        .unwrap_or(Value::Null);
+    let rep: Option<Report> = run.as_ref().and_then(|r| Report::load(r).ok());
     let named = err.contains(&format!("{victim} (pid {pid})"));
-    let final_nm = rep["plant"]["final_applied_nm"].as_f64();
+    // (a non-finite figure is `null` in report.json: not a number the motor ended at)
+    let final_nm = rep.as_ref().and_then(|r| r.plant.as_ref()).map(|p| p.final_applied_nm).filter(|x| x.is_finite());
     let restarted =
-        rep["restarts"].as_array().is_some_and(|a| a.iter().any(|r| r["dead_pid"] == pid && r["ok"] == true));
+        rep.as_ref().is_some_and(|r| r.restarts.iter().any(|r| i64::from(r.dead_pid) == i64::from(pid) && r.ok));
     let driven_after = (|| {
         let run = run.as_ref()?;
-        let t0 = rep["t0_ns"].as_u64()?;
-        let period = rep["period_ns"].as_u64()?;
+        let rep = rep.as_ref()?;
+        let t0 = Some(rep.t0_ns).filter(|&t| t > 0)?;
+        let period = rep.period_ns;
         let k_fault = fault_ns.saturating_sub(t0) / period;
-        let text = std::fs::read_to_string(run.join("trace.csv")).ok()?;
-        let mut lines = text.lines();
-        let h: Vec<&str> = lines.next()?.split(',').collect();
-        let (ci, ti) = (h.iter().position(|c| *c == "cycle")?, h.iter().position(|c| *c == "tau_m_nm")?);
+        let rows = backdrive_report::read_trace(run).ok()?;
         let mut last_driven = None;
-        for l in lines {
-            let f: Vec<&str> = l.split(',').collect();
-            let (k, tau): (u64, f64) = (f.get(ci)?.parse().ok()?, f.get(ti)?.parse().ok()?);
-            if k >= k_fault && tau != 0.0 {
-                last_driven = Some(k);
+        for r in rows {
+            if r.cycle >= k_fault && r.tau_m_nm != 0.0 {
+                last_driven = Some(r.cycle);
             }
         }
         Some(last_driven.map_or(0, |k| k - k_fault + 1))
@@ -154,7 +148,7 @@ fn trial(exe: &Path, cfg: &Path, dir: &Path, victim: &str, sig: i32, at: Duratio
         motor_zero_at_end: final_nm.map(|x| x == 0.0),
         driven_after: if victim == "plant" || victim == "estimator" { None } else { driven_after },
         restarted,
-        verdict: rep["verdict"].as_str().unwrap_or("").chars().take(100).collect(),
+        verdict: rep.as_ref().map_or("", |r| r.verdict.as_str()).chars().take(100).collect(),
     }
 }
 

@@ -4,6 +4,7 @@
 //! of normal running, the hand-over gaps, and plant-observed misses in the swap windows
 //! against the same-length windows before them. A benchmark: it reports, it asserts nothing.
 
+use backdrive_report::{Report, SwapRecord};
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -118,20 +119,18 @@ fn main() {
         std::process::exit(1);
     }
     let run = std::fs::read_dir(&out).ok().and_then(|d| d.flatten().map(|e| e.path()).max()).expect("run folder");
-    let rep: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).expect("report.json")).expect("json");
-    let swaps = rep["swaps"].as_array().cloned().unwrap_or_default();
-    let ok: Vec<&serde_json::Value> = swaps.iter().filter(|w| w["ok"] == true).collect();
-    let f = |w: &serde_json::Value, k: &str| w[k].as_f64().unwrap_or(f64::NAN);
-    let mut dur: Vec<f64> = ok.iter().map(|w| f(w, "duration_ms")).collect();
-    let mut sw: Vec<f64> = ok.iter().map(|w| f(w, "switch_after_ms")).collect();
-    let mut step: Vec<f64> = ok.iter().map(|w| f(w, "max_abs_dtau_at_switch_nm")).collect();
-    let mut p999: Vec<f64> = ok.iter().map(|w| f(w, "p999_abs_dtau_normal_nm")).collect();
-    let bumpless = ok.iter().filter(|w| f(w, "max_abs_dtau_at_switch_nm") <= f(w, "p999_abs_dtau_normal_nm")).count();
-    let sum = |k: &str| ok.iter().map(|w| w[k].as_u64().unwrap_or(0)).sum::<u64>();
+    let rep = Report::load(&run).expect("report.json");
+    let swaps = &rep.swaps;
+    let ok: Vec<&SwapRecord> = rep.ok_swaps().collect();
+    let mut dur: Vec<f64> = ok.iter().map(|w| w.duration_ms).collect();
+    let mut sw: Vec<f64> = ok.iter().map(|w| w.switch_after_ms).collect();
+    let mut step: Vec<f64> = ok.iter().map(|w| w.max_abs_dtau_at_switch_nm).collect();
+    let mut p999: Vec<f64> = ok.iter().map(|w| w.p999_abs_dtau_normal_nm).collect();
+    let bumpless = ok.iter().filter(|w| w.max_abs_dtau_at_switch_nm <= w.p999_abs_dtau_normal_nm).count();
+    let sum = |f: fn(&SwapRecord) -> Option<u64>| ok.iter().map(|w| f(w).unwrap_or(0)).sum::<u64>();
     println!("backdrive swap bench: {} of {} swaps ok (run folder {})", ok.len(), swaps.len(), run.display());
-    for w in swaps.iter().filter(|w| w["ok"] != true) {
-        println!("  rolled back: {}", w["reason"].as_str().unwrap_or("?"));
+    for w in swaps.iter().filter(|w| !w.ok) {
+        println!("  rolled back: {}", w.reason.as_deref().unwrap_or("?"));
     }
     let row = |name: &str, v: &mut Vec<f64>, unit: &str, scale: f64| {
         println!(
@@ -153,19 +152,19 @@ fn main() {
     );
     println!(
         "cycles without a fresh estimate: {} in the swap windows, {} in the same-length windows before",
-        sum("cycles_without_fresh_estimate"),
-        sum("cycles_without_fresh_estimate_before")
+        sum(|w| Some(w.cycles_without_fresh_estimate)),
+        sum(|w| w.cycles_without_fresh_estimate_before)
     );
-    let (mi, mb) = (sum("misses_in_window"), sum("misses_in_window_before"));
+    let (mi, mb) = (sum(|w| w.misses_in_window), sum(|w| w.misses_in_window_before));
     println!(
         "plant-observed misses: {mi} in the swap windows, {mb} in the same-length windows before (ratio {:.2}); whole run {} of {}",
         if mb > 0 { mi as f64 / mb as f64 } else { f64::NAN },
-        rep["plant_observed_misses"],
-        rep["cycles"]
+        rep.plant_observed_misses.map_or("null".to_string(), |m| m.to_string()),
+        rep.cycles
     );
     match ct_max {
         Some(m) => println!("cyclictest beside it (CPU {}, prio 80, 500 µs): max wake-up latency {m} µs", a.ct_cpu),
         None => println!("cyclictest: not run (install rt-tests for the host's noise reference)"),
     }
-    println!("host: {}", rep["host"]["uname"].as_str().unwrap_or("?"));
+    println!("host: {}", if rep.host.uname.is_empty() { "?" } else { &rep.host.uname });
 }
