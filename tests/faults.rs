@@ -58,9 +58,9 @@ fn a_stopped_stage_is_declared_hung_named_and_the_motor_ends_at_zero() {
         assert_eq!(o.status.code(), Some(1), "{victim}: {t}");
         assert!(t.contains(&format!("{victim} (pid {pid}) hung: no cycle for")), "{victim}: {t}");
         let rep = report(&run_dir(&out).unwrap());
-        assert_eq!(rep["verdict_class"], "failed", "{victim}: {}", rep["verdict"]);
-        assert_eq!(rep["stop_reason"], format!("{victim} hung"));
-        assert_eq!(rep["plant"]["final_applied_nm"], 0.0, "{victim}: the motor must end undriven: {}", rep["plant"]);
+        assert_eq!(rep.verdict_class, VerdictClass::Failed, "{victim}: {}", rep.verdict);
+        assert_eq!(rep.stop_reason, format!("{victim} hung"));
+        assert_eq!(rep.plant().final_applied_nm, 0.0, "{victim}: the motor must end undriven: {:?}", rep.plant);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
@@ -81,12 +81,12 @@ fn a_hung_estimator_is_killed_and_restarted_and_the_run_is_degraded() {
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
     let rep = report(&run_dir(&out).unwrap());
-    let r = &rep["restarts"][0];
-    assert_eq!(r["dead_pid"], pid, "{}", rep["restarts"]);
-    assert!(r["how"].as_str().unwrap().starts_with("hung: no cycle for"), "{r}");
-    assert_eq!(r["ok"], true, "{r}");
-    assert!(rep["verdict"].as_str().unwrap().starts_with("DEGRADED"), "{}", rep["verdict"]);
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    let r = &rep.restarts[0];
+    assert_eq!(i64::from(r.dead_pid), i64::from(pid), "{:?}", rep.restarts);
+    assert!(r.how.starts_with("hung: no cycle for"), "{r:?}");
+    assert!(r.ok, "{r:?}");
+    assert!(rep.verdict.starts_with("DEGRADED"), "{}", rep.verdict);
+    assert_eq!(rep.plant().final_applied_nm, 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -132,13 +132,9 @@ fn an_active_estimator_that_publishes_nan_is_restarted() {
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
     let rep = report(&run.unwrap());
-    let r = &rep["restarts"][0];
-    assert!(
-        r["how"].as_str().unwrap().starts_with("unsound: no valid, finite estimate published in"),
-        "{}",
-        rep["restarts"]
-    );
-    assert_eq!(rep["verdict_class"], "degraded");
+    let r = &rep.restarts[0];
+    assert!(r.how.starts_with("unsound: no valid, finite estimate published in"), "{:?}", rep.restarts);
+    assert_eq!(rep.verdict_class, VerdictClass::Degraded);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -159,12 +155,12 @@ fn a_swapped_in_estimator_that_goes_silent_is_restarted() {
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
     let rep = report(&run.unwrap());
-    assert_eq!(rep["swaps"][0]["ok"], true, "{}", rep["swaps"]);
-    let r = &rep["restarts"][0];
-    assert_eq!(r["dead_generation"], 2, "{}", rep["restarts"]);
-    assert!(r["how"].as_str().unwrap().starts_with("unsound: no valid, finite estimate published in"), "{r}");
-    assert_eq!(r["ok"], true, "{r}");
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    assert!(rep.swaps[0].ok, "{:?}", rep.swaps);
+    let r = &rep.restarts[0];
+    assert_eq!(r.dead_generation, 2, "{:?}", rep.restarts);
+    assert!(r.how.starts_with("unsound: no valid, finite estimate published in"), "{r:?}");
+    assert!(r.ok, "{r:?}");
+    assert_eq!(rep.plant().final_applied_nm, 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -179,7 +175,7 @@ fn a_run_with_sensor_faults_is_degraded_not_ok() {
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
     let rep = report(&run.unwrap());
-    let v = rep["verdict"].as_str().unwrap();
+    let v = &rep.verdict;
     assert!(v.starts_with("DEGRADED"), "{v}");
     assert!(v.contains("cycles with invalid data at the sensor-reader"), "{v}");
     assert!(v.contains("safe-zero commands written by the actuator-writer"), "{v}");
@@ -207,7 +203,7 @@ fn a_stage_killed_at_the_stop_makes_the_run_fail() {
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
     let rep = report(&run_dir(&out).unwrap());
-    let v = rep["verdict"].as_str().unwrap();
+    let v = &rep.verdict;
     assert!(v.contains(&format!("sensor-reader (pid {pid}) ignored SIGTERM and was killed at the stop")), "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -236,9 +232,8 @@ fn sigkill_of_the_launcher_leaves_no_process_and_the_motor_at_zero() {
         }
     }
     let run = run_dir(&out).unwrap();
-    let plant: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("stats/plant.json")).unwrap()).unwrap();
-    assert_eq!(plant["extra"]["final_applied_nm"], 0.0, "{}", plant["extra"]);
+    let plant: PlantExtra = extra_of(&stats(&run, "plant").extra).unwrap();
+    assert_eq!(plant.final_applied_nm, 0.0, "{plant:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -268,10 +263,9 @@ fn kill_9_of_the_plant_stops_the_pipeline_and_fails_the_run() {
     }
     let run = run_dir(&out).unwrap();
     let rep = report(&run);
-    assert_eq!(rep["verdict_class"], "failed", "{}", rep["verdict"]);
-    let aw: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("stats/actuator-writer.json")).unwrap()).unwrap();
-    assert!(aw["next_cycle"].as_u64().unwrap() > 0, "the actuator-writer ran and stopped in order: {aw}");
+    assert_eq!(rep.verdict_class, VerdictClass::Failed, "{}", rep.verdict);
+    let aw = stats(&run, "actuator-writer");
+    assert!(aw.next_cycle.unwrap() > 0, "the actuator-writer ran and stopped in order: {aw:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -315,7 +309,7 @@ fn a_closed_stdout_or_stderr_does_not_stop_the_run() {
     let o = wait_bounded(child, Duration::from_secs(60));
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let rep = report(&run_dir(&out).unwrap());
-    assert_eq!(rep["verdict_class"], "ok", "{}", rep["verdict"]);
+    assert_eq!(rep.verdict_class, VerdictClass::Ok, "{}", rep.verdict);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -342,7 +336,7 @@ fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
     assert_eq!(o.status.code(), Some(4), "{t}");
     assert!(t.contains("recorder: the trace is incomplete"), "{t}");
     let rep = report(&run_dir(&out).unwrap());
-    let v = rep["verdict"].as_str().unwrap();
+    let v = &rep.verdict;
     assert!(v.contains("the trace is incomplete"), "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }

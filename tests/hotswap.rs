@@ -19,17 +19,20 @@ fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
 
 /// Columns of the trace that describe the joint and the command (not the flags, which mark
 /// the switch cycle).
-const SIGNALS: [&str; 8] =
-    ["theta_m_rad", "theta_l_rad", "omega_m_rad_s", "tau_m_nm", "tau_t_nm", "tau_f_hat_nm", "tau_t_meas_nm", "ref_rad"];
+const SIGNALS: [(&str, fn(&TraceRow) -> f64); 8] = [
+    ("theta_m_rad", |r| r.theta_m_rad),
+    ("theta_l_rad", |r| r.theta_l_rad),
+    ("omega_m_rad_s", |r| r.omega_m_rad_s),
+    ("tau_m_nm", |r| r.tau_m_nm),
+    ("tau_t_nm", |r| r.tau_t_nm),
+    ("tau_f_hat_nm", |r| r.tau_f_hat_nm),
+    ("tau_t_meas_nm", |r| r.tau_t_meas_nm),
+    ("ref_rad", |r| r.ref_rad),
+];
 
-fn sim_run(
-    dir: &std::path::Path,
-    name: &str,
-    extra: &str,
-    duration: &str,
-) -> (serde_json::Value, Vec<String>, Vec<Vec<f64>>) {
-    let (_, rep, h, rows) = sim_run_in(dir, name, &[], extra, duration, 0);
-    (rep, h, rows)
+fn sim_run(dir: &std::path::Path, name: &str, extra: &str, duration: &str) -> (Report, Vec<TraceRow>) {
+    let (_, rep, rows) = sim_run_in(dir, name, &[], extra, duration, 0);
+    (rep, rows)
 }
 
 /// A simulated-clock run of the shipped `launch.toml` with `replace` and `extra`, expecting
@@ -41,22 +44,21 @@ fn sim_run_in(
     extra: &str,
     duration: &str,
     code: i32,
-) -> (std::path::PathBuf, serde_json::Value, Vec<String>, Vec<Vec<f64>>) {
+) -> (std::path::PathBuf, Report, Vec<TraceRow>) {
     let cfg_dir = dir.join(name);
     std::fs::create_dir_all(&cfg_dir).unwrap();
     let cfg = config(&cfg_dir, replace, extra);
     let (o, run) = launch(&cfg, &cfg_dir.join("out"), &["--sim", "--duration", duration]);
     assert_eq!(o.status.code(), Some(code), "{name}: {}", text(&o));
     let run = run.unwrap();
-    let (h, rows) = trace(&run);
-    (run.clone(), report(&run), h, rows)
+    let rows = trace(&run);
+    (run.clone(), report(&run), rows)
 }
 
 /// The row of controller cycle `k` (the simulated clock records every cycle, in order).
-fn row_of(h: &[String], rows: &[Vec<f64>], k: u64) -> usize {
-    let c = col(h, "cycle");
+fn row_of(rows: &[TraceRow], k: u64) -> usize {
     let i = k as usize;
-    assert_eq!(rows[i][c] as u64, k, "the trace has one row per cycle from 0");
+    assert_eq!(rows[i].cycle, k, "the trace has one row per cycle from 0");
     i
 }
 
@@ -74,30 +76,27 @@ const ACTUATION_DELAY_S: f64 = 50e-6;
 /// and d_k comes from logged signals only: the commands applied over the last period (u_{k−2}
 /// until the 50 µs actuation delay, then u_{k−1}) and the joint-torque sensor `tau_t_meas_nm`.
 /// Least squares of Δτ̂_f on (d − τ̂_f): returns (L, cycles used).
-fn standstill_observer_gain(h: &[String], rows: &[Vec<f64>], from: usize, to: usize) -> (f64, usize) {
-    let (tm, tt, tf, w) =
-        (col(h, "tau_m_nm"), col(h, "tau_t_meas_nm"), col(h, "tau_f_hat_nm"), col(h, "omega_m_rad_s"));
+fn standstill_observer_gain(rows: &[TraceRow], from: usize, to: usize) -> (f64, usize) {
     let (mut num, mut den, mut n) = (0.0, 0.0, 0);
     for k in from.max(2)..to {
-        if rows[k][w] != 0.0 || rows[k - 1][w] != 0.0 || rows[k - 2][w] != 0.0 {
+        if rows[k].omega_m_rad_s != 0.0 || rows[k - 1].omega_m_rad_s != 0.0 || rows[k - 2].omega_m_rad_s != 0.0 {
             continue;
         }
-        let u = (ACTUATION_DELAY_S * rows[k - 2][tm] + (TS_S - ACTUATION_DELAY_S) * rows[k - 1][tm]) / TS_S;
-        let e = u - rows[k][tt] / GEAR_RATIO - rows[k - 1][tf];
-        num += (rows[k][tf] - rows[k - 1][tf]) * e;
+        let u = (ACTUATION_DELAY_S * rows[k - 2].tau_m_nm + (TS_S - ACTUATION_DELAY_S) * rows[k - 1].tau_m_nm) / TS_S;
+        let e = u - rows[k].tau_t_meas_nm / GEAR_RATIO - rows[k - 1].tau_f_hat_nm;
+        num += (rows[k].tau_f_hat_nm - rows[k - 1].tau_f_hat_nm) * e;
         den += e * e;
         n += 1;
     }
     (num / den / TS_S, n)
 }
 
-fn max_signal_diff(h: &[String], a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
+fn max_signal_diff(a: &[TraceRow], b: &[TraceRow]) -> f64 {
     assert_eq!(a.len(), b.len(), "same number of cycles");
     let mut m: f64 = 0.0;
-    for s in SIGNALS {
-        let c = col(h, s);
+    for (_, c) in SIGNALS {
         for (x, y) in a.iter().zip(b) {
-            m = m.max((x[c] - y[c]).abs());
+            m = m.max((c(x) - c(y)).abs());
         }
     }
     m
@@ -109,58 +108,51 @@ fn max_signal_diff(h: &[String], a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
 #[test]
 fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
     let dir = tmpdir("swap-same");
-    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
-    let (run, rep, h2, swapped) = sim_run_in(&dir, "swap", &[], "\n[swap]\nswap_at_s = [0.3]\n", "1.5", 0);
-    assert_eq!(h, h2);
-    let swaps = rep["swaps"].as_array().unwrap();
+    let (_, base) = sim_run(&dir, "base", "", "1.5");
+    // (both traces have the same columns: each row is a TraceRow)
+    let (run, rep, swapped) = sim_run_in(&dir, "swap", &[], "\n[swap]\nswap_at_s = [0.3]\n", "1.5", 0);
+    let swaps = &rep.swaps;
     assert_eq!(swaps.len(), 1, "{swaps:?}");
     let w = &swaps[0];
-    assert_eq!(w["ok"], true, "{w}");
-    assert_eq!(w["new_generation"], 2);
-    assert!(w["shadow_cycles"].as_u64().unwrap() >= 200, "{w}");
-    assert_eq!(w["cycles_without_fresh_estimate"], 0, "{w}");
-    assert_eq!(w["max_abs_diff_in_shadow_nm"], 0.0, "the restored estimator is bit-identical: {w}");
-    let (start, sw) = (w["start_cycle"].as_u64().unwrap(), w["switch_cycle"].as_u64().unwrap());
-    assert!(sw > start, "{w}");
-    assert_eq!(rep["plant_observed_misses"], 0);
-    assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 2);
+    assert!(w.ok, "{w:?}");
+    assert_eq!(w.new_generation, 2);
+    assert!(w.shadow_cycles >= 200, "{w:?}");
+    assert_eq!(w.cycles_without_fresh_estimate, 0, "{w:?}");
+    assert_eq!(w.max_abs_diff_in_shadow_nm, 0.0, "the restored estimator is bit-identical: {w:?}");
+    let (start, sw) = (w.start_cycle, w.switch_cycle);
+    assert!(sw > start, "{w:?}");
+    assert_eq!(rep.plant_observed_misses, Some(0));
+    assert_eq!(controller(&rep).active_generation, 2);
     // The old process (generation 1) exited through its own shutdown path after the switch:
     // its stats file is written on that path only (not after a SIGKILL), it is that process's
     // (pid), it answered the snapshot request, and it stopped well before the run's end.
-    let old: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("stats/estimator.json")).unwrap()).unwrap();
-    assert_eq!(old["pid"], w["old_pid"], "stats/estimator.json is the old process's: {w}");
-    assert_eq!(old["extra"]["swap"]["generation"], 1, "{}", old["extra"]);
+    let old = stats(&run, "estimator");
+    let old_swap = extra_of::<EstimatorExtra>(&old.extra).unwrap().swap;
+    assert_eq!(old.pid, w.old_pid, "stats/estimator.json is the old process's: {w:?}");
+    assert_eq!(old_swap.generation, 1, "{old_swap:?}");
     // It answered the candidate's request (a request repeated before the answer arrived, as
     // under load, is answered again: never more answers than requests).
-    let answered = old["extra"]["swap"]["snapshots_answered"].as_u64().unwrap();
-    let requested = rep["estimator_generations"][0]["swap"]["requests_sent"].as_u64().unwrap();
-    assert!(answered >= 1 && answered <= requested, "answered {answered} of {requested}: {}", old["extra"]);
-    assert_eq!(old["counters"]["faults"], 0);
-    let old_cycles = old["counters"]["cycles"].as_u64().unwrap();
+    let answered = old_swap.snapshots_answered;
+    let requested = rep.estimator_generations[0].swap.as_ref().unwrap().requests_sent;
+    assert!(answered >= 1 && answered <= requested, "answered {answered} of {requested}: {old_swap:?}");
+    assert_eq!(old.counters.faults, 0);
+    let old_cycles = old.counters.cycles;
     // it ran up to the switch (cycles from 0) and was stopped long before the run's 3000 cycles
     assert!(old_cycles >= sw && old_cycles < base.len() as u64 - 1000, "old cycles {old_cycles}, switch {sw}");
     // Every trace column is bit-identical, except the two that must differ: `cmd_generation`
     // (the command's estimator generation: 2 from the switch cycle on) and `cmd_flags` (the
     // switch cycle's command carries SWITCHED).
-    let (gc, fc) = (col(&h, "cmd_generation"), col(&h, "cmd_flags"));
     let switched = backdrive_types::flags::SWITCHED as f64;
     assert_eq!(base.len(), swapped.len(), "same number of cycles");
-    let i_sw = row_of(&h, &swapped, sw);
+    let i_sw = row_of(&swapped, sw);
     for (i, (x, y)) in base.iter().zip(&swapped).enumerate() {
-        for (c, name) in h.iter().enumerate() {
-            if c == gc {
-                assert_eq!((x[c], y[c]), (1.0, if i >= i_sw { 2.0 } else { 1.0 }), "row {i}: {name}");
-            } else if c == fc && i == i_sw {
-                assert_eq!(y[c], x[c] + switched, "row {i}: the switch cycle's command is flagged SWITCHED");
+        for ((name, x), (_, y)) in columns(x).into_iter().zip(columns(y)) {
+            if name == "cmd_generation" {
+                assert_eq!((x, y), (1.0, if i >= i_sw { 2.0 } else { 1.0 }), "row {i}: {name}");
+            } else if name == "cmd_flags" && i == i_sw {
+                assert_eq!(y, x + switched, "row {i}: the switch cycle's command is flagged SWITCHED");
             } else {
-                assert_eq!(
-                    x[c].to_bits(),
-                    y[c].to_bits(),
-                    "row {i}: {name} differs with a swap ({} vs {})",
-                    x[c],
-                    y[c]
-                );
+                assert_eq!(x.to_bits(), y.to_bits(), "row {i}: {name} differs with a swap ({x} vs {y})");
             }
         }
     }
@@ -178,40 +170,40 @@ fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
 #[test]
 fn a_swap_to_observer_gain_60_is_bumpless() {
     let dir = tmpdir("swap-l60");
-    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
+    let (_, base) = sim_run(&dir, "base", "", "1.5");
     let extra = "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.observer_gain_per_s = 60\"]\n";
-    let (rep, _, swapped) = sim_run(&dir, "swap", extra, "1.5");
-    let w = &rep["swaps"][0];
-    assert_eq!(w["ok"], true, "{w}");
-    let sw = row_of(&h, &swapped, w["switch_cycle"].as_u64().unwrap());
-    let restored = rep["estimator_generations"][0]["swap"]["restored_from"][1].as_u64().unwrap() as usize;
+    let (rep, swapped) = sim_run(&dir, "swap", extra, "1.5");
+    let w = &rep.swaps[0];
+    assert!(w.ok, "{w:?}");
+    let sw = row_of(&swapped, w.switch_cycle);
+    let restored = rep.estimator_generations[0].swap.as_ref().unwrap().restored_from.unwrap().1 as usize;
     assert!(restored > 200 && sw >= restored + 200, "snapshot {restored}, switch {sw}");
     // (b) the gain in effect, fitted from the trace; 1 %: the fit uses the sensor's τ_t where
     // the observer uses the fused Torque Encoder value (equal to well under 1 % at standstill);
     // 30 and 60 are a factor 2 apart.
-    let (l_before, n_before) = standstill_observer_gain(&h, &swapped, 250, sw);
-    let (l_after, n_after) = standstill_observer_gain(&h, &swapped, sw + 1, swapped.len());
-    let (l_base, _) = standstill_observer_gain(&h, &base, sw + 1, base.len());
+    let (l_before, n_before) = standstill_observer_gain(&swapped, 250, sw);
+    let (l_after, n_after) = standstill_observer_gain(&swapped, sw + 1, swapped.len());
+    let (l_base, _) = standstill_observer_gain(&base, sw + 1, base.len());
     assert!(n_before >= 100 && n_after >= 100, "standstill cycles: {n_before} before, {n_after} after");
     assert!((l_before - 30.0).abs() < 0.3, "L fitted before the swap: {l_before} (method check)");
     assert!((l_base - 30.0).abs() < 0.3, "L fitted in the run without a swap: {l_base}");
     assert!((l_after - 60.0).abs() < 0.6, "L fitted after the switch: {l_after}, not the swapped-in 60");
     // (a) the jump at the switch cycle, from the trace
-    let (tm, tf) = (col(&h, "tau_m_nm"), col(&h, "tau_f_hat_nm"));
-    let jump = swapped[sw][tm] - swapped[sw - 1][tm];
-    let reported = w["max_abs_dtau_at_switch_nm"].as_f64().unwrap();
+    let (tm, tf) = (|r: &TraceRow| r.tau_m_nm, |r: &TraceRow| r.tau_f_hat_nm);
+    let jump = tm(&swapped[sw]) - tm(&swapped[sw - 1]);
+    let reported = w.max_abs_dtau_at_switch_nm;
     assert!((jump.abs() - reported).abs() < 1e-12, "trace jump {jump} vs reported {reported}");
     // the disturbance the L = 30 observer saw, d_k = τ̂(k−1) + Δτ̂(k)/(L·Ts), drives an L = 60
     // observer that starts from the snapshot's τ̂_f (the last cycle's d is repeated)
     let (g30, g60) = (30.0 * TS_S, 60.0 * TS_S);
-    let d = |k: usize| swapped[k - 1][tf] + (swapped[k][tf] - swapped[k - 1][tf]) / g30;
-    let mut x = swapped[restored][tf];
+    let d = |k: usize| tf(&swapped[k - 1]) + (tf(&swapped[k]) - tf(&swapped[k - 1])) / g30;
+    let mut x = tf(&swapped[restored]);
     for k in restored + 1..sw {
         x += g60 * (d(k) - x);
     }
     x += g60 * (d(sw - 1) - x);
-    let predicted = x - swapped[sw - 1][tf];
-    let one_cycle = (swapped[sw - 1][tm] - swapped[sw - 2][tm]).abs();
+    let predicted = x - tf(&swapped[sw - 1]);
+    let one_cycle = (tm(&swapped[sw - 1]) - tm(&swapped[sw - 2])).abs();
     eprintln!(
         "switch jump {jump:.3e} Nm, predicted settled difference {predicted:.3e} Nm, the loop's one-cycle change \
          there {one_cycle:.3e} Nm"
@@ -224,8 +216,7 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
         "switch jump {jump} Nm vs the observers' settled difference {predicted} Nm (+ one cycle {one_cycle})"
     );
     // the joint still reaches the target like without the swap
-    let c = col(&h, "theta_l_rad");
-    let (a, b) = (base.last().unwrap()[c], swapped.last().unwrap()[c]);
+    let (a, b) = (base.last().unwrap().theta_l_rad, swapped.last().unwrap().theta_l_rad);
     // 1 mrad at the link: 1.6 % of the 0.0628 rad step; the faster observer ends elsewhere
     // in the friction's dead band by much less
     assert!((a - b).abs() < 1e-3, "final link angle {b} vs {a} without the swap");
@@ -240,7 +231,7 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
 #[test]
 fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
     let dir = tmpdir("swap-bad");
-    let (_, h, base) = sim_run(&dir, "base", "", "6.0");
+    let (_, base) = sim_run(&dir, "base", "", "6.0");
     // a binary that dies at start-up
     let bad_bin = dir.join("crash-at-start.sh");
     std::fs::write(&bad_bin, "#!/bin/sh\nexit 7\n").unwrap();
@@ -253,15 +244,15 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
         ("offset", "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.inject_fault = offset\"]\n".to_string(), "disagreed"),
     ];
     for (name, extra, why) in cases {
-        let (rep, _, rows) = sim_run(&dir, name, &extra, "6.0");
-        let w = &rep["swaps"][0];
-        assert_eq!(w["ok"], false, "{name}: {w}");
-        assert!(w["reason"].as_str().unwrap().contains(why), "{name}: {w}");
-        assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 1, "{name}");
-        assert_eq!(rep["stages"]["controller"]["extra"]["switches"], 0, "{name}");
-        assert_eq!(rep["stages"]["controller"]["extra"]["cycles_without_fresh_estimate"], 0, "{name}");
-        assert_eq!(rep["plant_observed_misses"], 0, "{name}: the loop never misses");
-        let d = max_signal_diff(&h, &base, &rows);
+        let (rep, rows) = sim_run(&dir, name, &extra, "6.0");
+        let w = &rep.swaps[0];
+        assert!(!w.ok, "{name}: {w:?}");
+        assert!(w.reason.as_deref().unwrap().contains(why), "{name}: {w:?}");
+        assert_eq!(controller(&rep).active_generation, 1, "{name}");
+        assert_eq!(controller(&rep).switches, 0, "{name}");
+        assert_eq!(controller(&rep).cycles_without_fresh_estimate, 0, "{name}");
+        assert_eq!(rep.plant_observed_misses, Some(0), "{name}: the loop never misses");
+        let d = max_signal_diff(&base, &rows);
         assert_eq!(d, 0.0, "{name}: a rolled-back swap must not touch the loop ({d})");
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -288,29 +279,28 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let run = run.unwrap();
     let rep = report(&run);
-    let swaps = rep["swaps"].as_array().unwrap();
+    let swaps = &rep.swaps;
     assert_eq!(swaps.len(), 20, "{}", text(&o));
-    let (h, rows) = trace(&run);
-    let (cc, tm, fc) = (col(&h, "cycle"), col(&h, "tau_m_nm"), col(&h, "cmd_flags"));
-    let by_cycle: std::collections::HashMap<u64, usize> =
-        rows.iter().enumerate().map(|(i, r)| (r[cc] as u64, i)).collect();
-    let step =
-        |k: u64| -> Option<f64> { Some((rows[*by_cycle.get(&k)?][tm] - rows[*by_cycle.get(&(k - 1))?][tm]).abs()) };
+    let rows = trace(&run);
+    let by_cycle: std::collections::HashMap<u64, usize> = rows.iter().enumerate().map(|(i, r)| (r.cycle, i)).collect();
+    let step = |k: u64| -> Option<f64> {
+        Some((rows[*by_cycle.get(&k)?].tau_m_nm - rows[*by_cycle.get(&(k - 1))?].tau_m_nm).abs())
+    };
     let tolerance_nm = 1e-3; // swap.tolerance_nm (default)
     let mut bumps = Vec::new();
     let mut measured = 0;
     for (i, w) in swaps.iter().enumerate() {
-        assert_eq!(w["ok"], true, "swap {i}: {w}");
-        assert!(w["cycles_without_fresh_estimate"].is_u64(), "swap {i}: {w}");
-        assert_eq!(w["new_generation"], i as u64 + 2);
-        assert!(w["misses_in_window"].is_u64() && w["misses_in_window_before"].is_u64(), "swap {i}: {w}");
-        let sw = w["switch_cycle"].as_u64().unwrap();
+        assert!(w.ok, "swap {i}: {w:?}");
+        // (cycles_without_fresh_estimate: a required number of every swap record)
+        assert_eq!(w.new_generation as usize, i + 2);
+        assert!(w.misses_in_window.is_some() && w.misses_in_window_before.is_some(), "swap {i}: {w:?}");
+        let sw = w.switch_cycle;
         // the recorder may drop rows under load: a swap whose cycles are not all recorded
         // is not measured (counted below)
         let Some(at_switch) = step(sw) else { continue };
         // In real time the plant may have applied a held command in the switch cycle (a late
         // switch command): then that swap is not measured either (at least 18 must be).
-        if rows[by_cycle[&sw]][fc] as u32 & backdrive_types::flags::SWITCHED == 0 {
+        if rows[by_cycle[&sw]].cmd_flags & backdrive_types::flags::SWITCHED == 0 {
             continue;
         }
         let normal = (sw - 200..sw + 200).filter(|&k| k != sw && k != sw + 1).filter_map(step).fold(0.0_f64, f64::max);
@@ -322,8 +312,8 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
     }
     assert!(measured >= 18, "only {measured} of 20 switches are in the trace");
     assert!(bumps.is_empty(), "{bumps:#?}");
-    assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 21);
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    assert_eq!(controller(&rep).active_generation, 21);
+    assert_eq!(rep.plant().final_applied_nm, 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -336,20 +326,20 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
 fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
     let dir = tmpdir("swap-sim10");
     let at: Vec<String> = (0..5).map(|i| format!("{:.2}", 0.3 + 0.3 * i as f64)).collect();
-    let (rep, _, _) = sim_run(&dir, "swaps", &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")), "10.0");
-    let swaps = rep["swaps"].as_array().unwrap();
+    let (rep, _) = sim_run(&dir, "swaps", &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")), "10.0");
+    let swaps = &rep.swaps;
     assert_eq!(swaps.len(), 5, "{swaps:?}");
     for (i, w) in swaps.iter().enumerate() {
-        assert_eq!(w["ok"], true, "swap {i}: {w}");
-        assert!(w["end_cycle"].as_u64().unwrap() > 0, "swap {i} finished before the run's end: {w}");
-        assert_eq!(w["new_generation"], i as u64 + 2, "swap {i}: {w}");
-        assert_eq!(w["cycles_without_fresh_estimate"], 0, "swap {i}: {w}");
-        assert_eq!(w["misses_in_window"], 0, "swap {i}: {w}");
+        assert!(w.ok, "swap {i}: {w:?}");
+        assert!(w.end_cycle > 0, "swap {i} finished before the run's end: {w:?}");
+        assert_eq!(w.new_generation as usize, i + 2, "swap {i}: {w:?}");
+        assert_eq!(w.cycles_without_fresh_estimate, 0, "swap {i}: {w:?}");
+        assert_eq!(w.misses_in_window, Some(0), "swap {i}: {w:?}");
     }
-    let ctl = &rep["stages"]["controller"]["extra"];
-    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
-    assert_eq!(ctl["active_generation"], 6, "{ctl}");
-    assert_eq!(rep["plant_observed_misses"], 0);
+    let ctl = controller(&rep);
+    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{ctl:?}");
+    assert_eq!(ctl.active_generation, 6, "{ctl:?}");
+    assert_eq!(rep.plant_observed_misses, Some(0));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -365,17 +355,17 @@ fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
     // begins outlast the timeout several times over.
     let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 1.5\ntolerance_nm = 1e-15\nsettled_bound_nm = 1.0\n\
                  set = [\"estimator.observer_gain_per_s = 60\"]\n";
-    let (rep, _, _) = sim_run(&dir, "swap", extra, "10.0");
-    let w = &rep["swaps"][0];
-    assert_eq!(w["ok"], false, "{w}");
-    let why = w["reason"].as_str().unwrap();
-    assert!(why.contains("timed out") && why.contains("shadow cycles"), "{w}");
-    assert!(w["shadow_cycles"].as_u64().unwrap() > 0, "the candidate was producing: {w}");
-    let ctl = &rep["stages"]["controller"]["extra"];
-    assert_eq!(ctl["active_generation"], 1, "{ctl}");
-    assert_eq!(ctl["switches"], 0, "{ctl}");
-    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
-    assert_eq!(rep["plant_observed_misses"], 0);
+    let (rep, _) = sim_run(&dir, "swap", extra, "10.0");
+    let w = &rep.swaps[0];
+    assert!(!w.ok, "{w:?}");
+    let why = w.reason.as_deref().unwrap();
+    assert!(why.contains("timed out") && why.contains("shadow cycles"), "{w:?}");
+    assert!(w.shadow_cycles > 0, "the candidate was producing: {w:?}");
+    let ctl = controller(&rep);
+    assert_eq!(ctl.active_generation, 1, "{ctl:?}");
+    assert_eq!(ctl.switches, 0, "{ctl:?}");
+    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{ctl:?}");
+    assert_eq!(rep.plant_observed_misses, Some(0));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -386,23 +376,23 @@ fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
 #[test]
 fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     let dir = tmpdir("swap-silent");
-    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
+    let (_, base) = sim_run(&dir, "base", "", "1.5");
     // timeout 2 s: it also bounds the new process's start-up (~0.5 s here under load); the
     // lock-step waits for the silent candidate, so the simulated run does not end first
     let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 2.0\n\
                  set = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 30\"]\n";
-    let (rep, _, rows) = sim_run(&dir, "swap", extra, "1.5");
-    let w = &rep["swaps"][0];
-    assert_eq!(w["ok"], false, "{w}");
-    assert!(w["reason"].as_str().unwrap().contains("timed out"), "{w}");
+    let (rep, rows) = sim_run(&dir, "swap", extra, "1.5");
+    let w = &rep.swaps[0];
+    assert!(!w.ok, "{w:?}");
+    assert!(w.reason.as_deref().unwrap().contains("timed out"), "{w:?}");
     // it fell silent after 30 of its cycles: fewer shadow cycles than a window
-    assert!(w["shadow_cycles"].as_u64().unwrap() < 200, "{w}");
-    let ctl = &rep["stages"]["controller"]["extra"];
-    assert_eq!(ctl["active_generation"], 1, "{ctl}");
-    assert_eq!(ctl["switches"], 0, "{ctl}");
-    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
-    assert_eq!(rep["plant_observed_misses"], 0);
-    let d = max_signal_diff(&h, &base, &rows);
+    assert!(w.shadow_cycles < 200, "{w:?}");
+    let ctl = controller(&rep);
+    assert_eq!(ctl.active_generation, 1, "{ctl:?}");
+    assert_eq!(ctl.switches, 0, "{ctl:?}");
+    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{ctl:?}");
+    assert_eq!(rep.plant_observed_misses, Some(0));
+    let d = max_signal_diff(&base, &rows);
     assert_eq!(d, 0.0, "a rolled-back swap must not touch the loop ({d})");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -416,22 +406,23 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
 #[test]
 fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
     let dir = tmpdir("swap-foreign");
-    let (_, h, base) = sim_run(&dir, "base", "", "1.5");
+    let (_, base) = sim_run(&dir, "base", "", "1.5");
     let extra =
         "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 30.0\nset = [\"estimator.inject_fault = foreign-snapshot\"]\n";
-    let (rep, _, rows) = sim_run(&dir, "swap", extra, "1.5");
-    let w = &rep["swaps"][0];
-    assert_eq!(w["ok"], false, "{w}");
-    assert!(w["reason"].as_str().unwrap().contains("refused the active one's snapshot"), "{w}");
-    assert_eq!(w["shadow_cycles"], 0, "a candidate without state must never be compared: {w}");
-    let g2 = &rep["estimator_generations"][0];
-    assert_eq!(g2["generation"], 2, "{g2}");
-    assert_eq!(g2["swap"]["restore_error"], "the snapshot's content version differs", "{g2}");
-    assert_eq!(g2["swap"]["restored_from"], serde_json::Value::Null, "{g2}");
-    let ctl = &rep["stages"]["controller"]["extra"];
-    assert_eq!((ctl["active_generation"].as_u64(), ctl["switches"].as_u64()), (Some(1), Some(0)), "{ctl}");
-    assert_eq!(ctl["cycles_without_fresh_estimate"], 0, "{ctl}");
-    let d = max_signal_diff(&h, &base, &rows);
+    let (rep, rows) = sim_run(&dir, "swap", extra, "1.5");
+    let w = &rep.swaps[0];
+    assert!(!w.ok, "{w:?}");
+    assert!(w.reason.as_deref().unwrap().contains("refused the active one's snapshot"), "{w:?}");
+    assert_eq!(w.shadow_cycles, 0, "a candidate without state must never be compared: {w:?}");
+    let g2 = &rep.estimator_generations[0];
+    assert_eq!(g2.generation, 2, "{g2:?}");
+    let g2_swap = g2.swap.as_ref().unwrap_or_else(|| panic!("no swap figures: {g2:?}"));
+    assert_eq!(g2_swap.restore_error.as_deref(), Some("the snapshot's content version differs"), "{g2:?}");
+    assert_eq!(g2_swap.restored_from, None, "{g2:?}");
+    let ctl = controller(&rep);
+    assert_eq!((ctl.active_generation, ctl.switches), (1, 0), "{ctl:?}");
+    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{ctl:?}");
+    let d = max_signal_diff(&base, &rows);
     assert_eq!(d, 0.0, "a rolled-back swap must not touch the loop ({d})");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -445,24 +436,24 @@ fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
 #[test]
 fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
     let dir = tmpdir("swap-bin");
-    let (_, h, base) = sim_run(&dir, "base", "", "4.0");
+    let (_, base) = sim_run(&dir, "base", "", "4.0");
     let own = backdrive().canonicalize().unwrap();
     let copy = dir.join("backdrive-candidate");
     std::fs::copy(&own, &copy).unwrap();
     let bin = copy.canonicalize().unwrap();
-    let (rep, _, rows) =
+    let (rep, rows) =
         sim_run(&dir, "swap", &format!("\n[swap]\nswap_at_s = [0.3]\nbin = \"{}\"\n", bin.display()), "4.0");
-    let w = &rep["swaps"][0];
-    assert_eq!(w["ok"], true, "{w}");
-    assert_eq!(w["bin"], bin.display().to_string(), "{w}");
-    assert_eq!(w["cycles_without_fresh_estimate"], 0, "{w}");
-    let g2 = &rep["estimator_generations"][0];
-    assert_eq!((g2["generation"].as_u64(), g2["pid"].as_u64()), (Some(2), w["new_pid"].as_u64()), "{g2}");
-    assert_eq!(g2["exe"], bin.display().to_string(), "generation 2 ran from the copy: {g2}");
-    assert_eq!(rep["stages"]["estimator"]["exe"], own.display().to_string(), "generation 1 from the original");
-    assert_eq!(g2["swap"]["restored_from"][0], 1, "{g2}");
-    assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 2);
-    let d = max_signal_diff(&h, &base, &rows);
+    let w = &rep.swaps[0];
+    assert!(w.ok, "{w:?}");
+    assert_eq!(w.bin, Some(bin.display().to_string()), "{w:?}");
+    assert_eq!(w.cycles_without_fresh_estimate, 0, "{w:?}");
+    let g2 = &rep.estimator_generations[0];
+    assert_eq!((g2.generation, g2.pid), (2, w.new_pid), "{g2:?}");
+    assert_eq!(g2.exe, bin.display().to_string(), "generation 2 ran from the copy: {g2:?}");
+    assert_eq!(stage_of(&rep, "estimator").exe, own.display().to_string(), "generation 1 from the original");
+    assert_eq!(g2.swap.as_ref().and_then(|s| s.restored_from).map(|r| r.0), Some(1), "{g2:?}");
+    assert_eq!(controller(&rep).active_generation, 2);
+    let d = max_signal_diff(&base, &rows);
     assert_eq!(d, 0.0, "same build, same parameters: trajectory unchanged ({d})");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -475,14 +466,14 @@ fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
 fn exhausting_max_restarts_stops_the_pipeline() {
     let dir = tmpdir("swap-maxr");
     let nan = "[estimator]\ninject_fault = \"nan\"\ninject_after_cycles = 200";
-    let (_, rep, _, _) = sim_run_in(&dir, "maxr", &[("[estimator]", nan)], "\n[swap]\nmax_restarts = 1\n", "1.5", 1);
-    let r = rep["restarts"].as_array().unwrap();
+    let (_, rep, _) = sim_run_in(&dir, "maxr", &[("[estimator]", nan)], "\n[swap]\nmax_restarts = 1\n", "1.5", 1);
+    let r = &rep.restarts;
     assert_eq!(r.len(), 2, "{r:?}");
-    assert_eq!((r[0]["ok"].as_bool(), r[0]["dead_generation"].as_u64()), (Some(true), Some(1)), "{}", r[0]);
-    assert_eq!(r[0]["new_generation"], 2, "{}", r[0]);
-    assert_eq!((r[1]["ok"].as_bool(), r[1]["dead_generation"].as_u64()), (Some(false), Some(2)), "{}", r[1]);
-    assert_eq!(r[1]["reason"], "swap.max_restarts = 1 used up", "{}", r[1]);
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    assert_eq!((r[0].ok, r[0].dead_generation), (true, 1), "{:?}", r[0]);
+    assert_eq!(r[0].new_generation, 2, "{:?}", r[0]);
+    assert_eq!((r[1].ok, r[1].dead_generation), (false, 2), "{:?}", r[1]);
+    assert_eq!(r[1].reason.as_deref(), Some("swap.max_restarts = 1 used up"), "{:?}", r[1]);
+    assert_eq!(rep.plant().final_applied_nm, 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -510,39 +501,37 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     assert_eq!(o.status.code(), Some(4), "{t}");
     let run = run_dir(&out).unwrap();
     let rep = report(&run);
-    let v = rep["verdict"].as_str().unwrap();
+    let v = &rep.verdict;
     assert!(v.starts_with("DEGRADED") && v.contains("the estimator was restarted once"), "{v}");
-    let r = &rep["restarts"][0];
-    assert_eq!(r["ok"], true, "{r}");
-    assert_eq!(r["dead_pid"], pid as i64);
-    assert!(r["how"].as_str().unwrap().contains("signal 9"), "{r}");
-    assert_eq!(r["new_generation"], 2);
-    let gap = r["gap_cycles"].as_u64().unwrap();
-    assert!(gap > 0, "{r}");
-    let ctl = &rep["stages"]["controller"];
-    assert_eq!(ctl["extra"]["active_generation"], 2);
-    assert_eq!(ctl["extra"]["adoptions"], 1);
+    let r = &rep.restarts[0];
+    assert!(r.ok, "{r:?}");
+    assert_eq!(i64::from(r.dead_pid), pid as i64);
+    assert!(r.how.contains("signal 9"), "{r:?}");
+    assert_eq!(r.new_generation, 2);
+    let gap = r.gap_cycles;
+    assert!(gap > 0, "{r:?}");
+    let ctl = controller(&rep);
+    assert_eq!(ctl.active_generation, 2);
+    assert_eq!(ctl.adoptions, 1);
     // the gap was bridged by the fallback: held commands, then safe zeros, never a NaN
-    let (h, rows) = trace(&run);
-    let (fc, tc) = (col(&h, "cmd_flags"), col(&h, "tau_m_nm"));
-    let flags: Vec<u32> = rows.iter().map(|r| r[fc] as u32).collect();
+    let rows = trace(&run);
+    let flags: Vec<u32> = rows.iter().map(|r| r.cmd_flags).collect();
     let fallback = backdrive_types::flags::FALLBACK;
     let safe = backdrive_types::flags::SAFE_OUTPUT;
     assert!(flags.iter().any(|f| f & fallback != 0), "held commands in the gap");
     if gap > 3 {
         assert!(flags.iter().any(|f| f & safe != 0), "safe zeros after hold_cycles");
     }
-    assert!(rows.iter().all(|r| r[tc].is_finite()));
+    assert!(rows.iter().all(|r| r.tau_m_nm.is_finite()));
     // The restarted estimator has no snapshot (its predecessor is dead): its Torque Encoder
     // fusion starts afresh, so its first estimates say TORQUE_NOT_READY (the controller leaves
     // the torque feedback out), until the fusion has found the incremental channel's zero.
-    let (gc, ec) = (col(&h, "cmd_generation"), col(&h, "est_flags"));
     let not_ready = backdrive_types::flags::TORQUE_NOT_READY;
-    let g2: Vec<u32> = rows.iter().filter(|r| r[gc] == 2.0).map(|r| r[ec] as u32).collect();
+    let g2: Vec<u32> = rows.iter().filter(|r| r.cmd_generation == 2).map(|r| r.est_flags).collect();
     assert!(g2.len() > 1000, "generation 2 drove {} cycles", g2.len());
     assert_ne!(g2[0] & not_ready, 0, "the restarted estimator's first estimate: flags {:#x}", g2[0]);
     assert_eq!(g2[g2.len() - 1] & not_ready, 0, "its fusion never became ready");
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    assert_eq!(rep.plant().final_applied_nm, 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -561,14 +550,14 @@ fn kill_9_with_restart_never_stops_the_pipeline() {
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     let rep = report(&run_dir(&out).unwrap());
-    let r = rep["restarts"].as_array().unwrap();
+    let r = &rep.restarts;
     assert_eq!(r.len(), 1, "{r:?}");
-    assert_eq!(r[0]["ok"], false, "{}", r[0]);
-    assert_eq!(r[0]["dead_pid"], pid as i64);
-    assert_eq!(r[0]["reason"], "swap.restart = \"never\"", "{}", r[0]);
-    assert_eq!(r[0]["new_generation"], 0, "nothing restarted: {}", r[0]);
-    assert!(rep["estimator_generations"].as_array().unwrap().is_empty(), "{}", rep["estimator_generations"]);
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
+    assert!(!r[0].ok, "{:?}", r[0]);
+    assert_eq!(i64::from(r[0].dead_pid), pid as i64);
+    assert_eq!(r[0].reason.as_deref(), Some("swap.restart = \"never\""), "{:?}", r[0]);
+    assert_eq!(r[0].new_generation, 0, "nothing restarted: {:?}", r[0]);
+    assert!(rep.estimator_generations.is_empty(), "{:?}", rep.estimator_generations);
+    assert_eq!(rep.plant().final_applied_nm, 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -622,13 +611,13 @@ fn the_swap_command_reports_the_outcome_and_its_exit_code() {
     // the launcher checks --bin itself: a bare name is not looked up in PATH
     let sock = control_socket(&ipc_root);
     let v = raw_request(&sock, "{\"cmd\":\"swap\",\"stage\":\"estimator\",\"bin\":\"sh\"}\n");
-    assert_eq!(v["ok"], false, "{v}");
-    assert!(v["reason"].as_str().unwrap().contains("absolute path"), "{v}");
+    assert!(!v.ok, "{v:?}");
+    assert!(v.reason.as_deref().unwrap().contains("absolute path"), "{v:?}");
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let rep = report(&run_dir(&out).unwrap());
-    assert_eq!(rep["swaps"].as_array().unwrap().len(), 6);
-    assert_eq!(rep["stages"]["controller"]["extra"]["active_generation"], 3);
+    assert_eq!(rep.swaps.len(), 6);
+    assert_eq!(controller(&rep).active_generation, 3);
     // no launcher left: the command says so
     let (code, t) = swap(&[]);
     assert_eq!(code, Some(3), "{t}");
@@ -643,8 +632,15 @@ fn control_socket(ipc_root: &std::path::Path) -> std::path::PathBuf {
     runs[0].clone()
 }
 
+/// The launcher's answer on the control socket: a swap record, or a refusal (both have these).
+#[derive(Debug, serde::Deserialize)]
+struct Answer {
+    ok: bool,
+    reason: Option<String>,
+}
+
 /// Sends `line` as it is and returns the answer.
-fn raw_request(sock: &std::path::Path, line: &str) -> serde_json::Value {
+fn raw_request(sock: &std::path::Path, line: &str) -> Answer {
     use std::io::{BufRead, Write};
     let mut s = std::os::unix::net::UnixStream::connect(sock).unwrap();
     s.write_all(line.as_bytes()).unwrap();
@@ -725,18 +721,22 @@ fn a_swap_of_the_joint_b_estimator_leaves_the_trajectory_unchanged() {
         let run = run.unwrap();
         let rep = report(&run);
         if name == "swap" {
-            let w = &rep["swaps"][0];
-            assert_eq!(w["ok"], true, "{w}");
-            assert_eq!(w["max_abs_diff_in_shadow_nm"], 0.0, "{w}");
+            let w = &rep.swaps[0];
+            assert!(w.ok, "{w:?}");
+            assert_eq!(w.max_abs_diff_in_shadow_nm, 0.0, "{w:?}");
         }
         traces.push(trace(&run));
     }
-    let (h, a) = &traces[0];
-    let (_, b) = &traces[1];
+    let (a, b) = (&traces[0], &traces[1]);
     assert_eq!(a.len(), b.len());
-    for s in ["theta_m_rad", "e_v", "tau_t_meas_nm", "cmd_diag3"] {
-        let c = col(h, s);
-        assert!(a.iter().zip(b).all(|(x, y)| x[c] == y[c]), "{s} differs with a swap");
+    let signals: [(&str, fn(&TraceRow) -> f64); 4] = [
+        ("theta_m_rad", |r| r.theta_m_rad),
+        ("e_v", |r| r.e_v),
+        ("tau_t_meas_nm", |r| r.tau_t_meas_nm),
+        ("cmd_diag3", |r| r.cmd_diag3),
+    ];
+    for (s, c) in signals {
+        assert!(a.iter().zip(b).all(|(x, y)| c(x) == c(y)), "{s} differs with a swap");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

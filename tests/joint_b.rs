@@ -34,9 +34,8 @@ fn remove_ipc_root(cfg: &Path) {
     }
 }
 
-fn column(h: &[String], rows: &[Vec<f64>], name: &str) -> Vec<f64> {
-    let i = col(h, name);
-    rows.iter().map(|r| r[i]).collect()
+fn column(rows: &[TraceRow], c: impl Fn(&TraceRow) -> f64) -> Vec<f64> {
+    rows.iter().map(c).collect()
 }
 
 /// A 1.5 s real-time run of the shipped joint-B configuration: every stage cycled, no stage
@@ -53,14 +52,14 @@ fn joint_b_realtime_run_cycles_every_stage_without_allocating_and_stops_at_zero(
     assert_eq!(o.status.code(), Some(0), "{t}");
     let r = report(&run.expect("run folder"));
     // 1.5 s at 500 µs = 3000 cycles; a real-time stop may cut the last few.
-    let cycles = r["cycles"].as_u64().unwrap();
+    let cycles = r.cycles;
     assert!(cycles >= 2_900, "cycles {cycles}");
     for (s, publishes) in PUBLISHES {
         assert_real_time_allocation_budget(&r, s, publishes, 2_900);
     }
-    let p = &r["plant"];
-    assert_eq!(p["final_command_nm"], 0.0, "{p}");
-    assert!(p["final_command_flags"].as_u64().unwrap() as u32 & flags::STOPPING != 0, "{p}");
+    let p = r.plant();
+    assert_eq!(p.final_command_nm, 0.0, "{p:?}");
+    assert!(p.final_command_flags & flags::STOPPING != 0, "{p:?}");
 }
 
 /// A command beyond e_max is clamped to ±12 V (e_max, notes: "12 V class winding") at the
@@ -78,12 +77,10 @@ fn joint_b_commands_beyond_e_max_are_clamped_to_12_v() {
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.0"]);
     remove_ipc_root(&cfg);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let (h, rows) = trace(&run.unwrap());
-    let e = column(&h, &rows, "e_v");
-    let fl = column(&h, &rows, "cmd_flags");
-    let asked: Vec<f64> = (0..rows.len())
-        .map(|i| rows[i][col(&h, "cmd_diag1")] + rows[i][col(&h, "cmd_diag2")] + rows[i][col(&h, "cmd_diag3")])
-        .collect();
+    let rows = trace(&run.unwrap());
+    let e = column(&rows, |r| r.e_v);
+    let fl = column(&rows, |r| r.cmd_flags as f64);
+    let asked: Vec<f64> = (0..rows.len()).map(|i| rows[i].cmd_diag1 + rows[i].cmd_diag2 + rows[i].cmd_diag3).collect();
     assert!(e.iter().all(|v| v.is_finite() && v.abs() <= 12.0), "|e_v| > 12 V");
     let clamped: Vec<usize> = (0..e.len()).filter(|&i| fl[i] as u32 & flags::SATURATED != 0).collect();
     assert!(clamped.len() > 10, "no SATURATED command: the step did not exceed e_max");
@@ -112,12 +109,12 @@ fn joint_b_a_nan_estimate_never_reaches_the_motor() {
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.0"]);
     remove_ipc_root(&cfg);
     assert_eq!(o.status.code(), Some(4), "{}", text(&o));
-    let (h, rows) = trace(&run.unwrap());
-    let e = column(&h, &rows, "e_v");
-    let cyc = column(&h, &rows, "cycle");
+    let rows = trace(&run.unwrap());
+    let e = column(&rows, |r| r.e_v);
+    let cyc = column(&rows, |r| r.cycle as f64);
     assert!(e.iter().all(|v| v.is_finite()), "a non-finite voltage reached the motor");
     // One generation throughout (no restart within the run).
-    let gen = column(&h, &rows, "cmd_generation");
+    let gen = column(&rows, |r| r.cmd_generation as f64);
     let after: Vec<usize> = (0..e.len()).filter(|&i| cyc[i] > 1000.0 + 3.0 + 4.0 && gen[i] == gen[0]).collect();
     assert!(after.len() > 100, "no cycles between the hold and the restart: {} rows", after.len());
     for &i in &after {

@@ -42,33 +42,19 @@ fn scenario_dir(name: &str, cfg: &Path, ideal: bool) -> (serde_json::Value, Path
     assert!(dir.join(format!("{name}.png")).exists(), "plot");
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
-    // every variant's CSV has one row per cycle and the required columns
+    // every variant's CSV has one row per cycle and the required columns (t_s, ref_rad,
+    // theta_m_rad, theta_l_rad, omega_m_rad_s, tau_m_nm, tau_t_nm, tau_f_hat_nm, tau_ext_nm,
+    // …: it is a trace.csv, each row a TraceRow)
     let first =
         std::fs::read_dir(&dir).unwrap().flatten().find(|e| e.path().extension().is_some_and(|x| x == "csv")).unwrap();
-    let (h, rows) = trace_file(&first.path());
-    for c in [
-        "t_s",
-        "ref_rad",
-        "theta_m_rad",
-        "theta_l_rad",
-        "omega_m_rad_s",
-        "tau_m_nm",
-        "tau_t_nm",
-        "tau_f_hat_nm",
-        "tau_ext_nm",
-    ] {
-        col(&h, c);
-    }
+    let rows = trace_file(&first.path());
     assert!(!rows.is_empty());
     (s["results"].clone(), dir)
 }
 
-fn trace_file(p: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
-    let s = std::fs::read_to_string(p).unwrap();
-    let mut lines = s.lines();
-    let header = lines.next().unwrap().split(',').map(String::from).collect();
-    let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
-    (header, rows)
+/// A variant's `<variant>.csv` (a copy of its run's `trace.csv`).
+fn trace_file(p: &Path) -> Vec<TraceRow> {
+    backdrive_report::read_trace(p).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// Exp. 1 (Fig. 10): step 0 → 20π rad (motor) with the paper's low gains K_p = 2.9e-3 Nm/rad,
@@ -93,16 +79,15 @@ fn a1_friction_compensation_cuts_the_final_error_tenfold() {
     let delta = 6.3e-2 / 2.0 / n;
     let (_, dir) = scenario_dir("a1-step", calibrated_config(), false);
     let final_error_and_rest = |variant: &str| {
-        let (h, rows) = trace_file(&dir.join(format!("{variant}.csv")));
-        let (t, r, th) = (col(&h, "t_s"), col(&h, "ref_rad"), col(&h, "theta_m_rad"));
-        let end = rows.last().unwrap()[t];
+        let rows = trace_file(&dir.join(format!("{variant}.csv")));
+        let end = rows.last().unwrap().t_s;
         assert!((end - 3.9995).abs() < 1e-9, "4 s at 2 kHz: {end}");
-        assert_eq!(rows.last().unwrap()[r], 20.0 * std::f64::consts::PI, "the step reference");
-        let last: Vec<&Vec<f64>> = rows.iter().filter(|x| x[t] >= end - 0.1).collect();
-        let e = last.iter().map(|x| (x[r] - x[th]).abs()).sum::<f64>() / last.len() as f64;
-        let th_end = rows.last().unwrap()[th];
-        let moved = rows.iter().rposition(|x| x[th] != th_end).unwrap();
-        (e, end - rows[moved][t])
+        assert_eq!(rows.last().unwrap().ref_rad, 20.0 * std::f64::consts::PI, "the step reference");
+        let last: Vec<&TraceRow> = rows.iter().filter(|x| x.t_s >= end - 0.1).collect();
+        let e = last.iter().map(|x| (x.ref_rad - x.theta_m_rad).abs()).sum::<f64>() / last.len() as f64;
+        let th_end = rows.last().unwrap().theta_m_rad;
+        let moved = rows.iter().rposition(|x| x.theta_m_rad != th_end).unwrap();
+        (e, end - rows[moved].t_s)
     };
     let (nocomp, _) = final_error_and_rest("nocomp");
     assert!(
@@ -130,14 +115,13 @@ fn a2_friction_compensation_lowers_the_rms_error() {
 
 /// Link-side angular acceleration by least squares of ω_L over `[from, to)` s, and the mean
 /// τ_ext over the same rows (the plant's own columns, not the scenario's identification).
-fn link_accel_and_push(h: &[String], rows: &[Vec<f64>], from: f64, to: f64) -> (f64, f64) {
-    let (t, w, e) = (col(h, "t_s"), col(h, "omega_l_rad_s"), col(h, "tau_ext_nm"));
-    let sel: Vec<&Vec<f64>> = rows.iter().filter(|r| r[t] >= from && r[t] < to).collect();
+fn link_accel_and_push(rows: &[TraceRow], from: f64, to: f64) -> (f64, f64) {
+    let sel: Vec<&TraceRow> = rows.iter().filter(|r| r.t_s >= from && r.t_s < to).collect();
     let n = sel.len() as f64;
-    let (mt, mw) = (sel.iter().map(|r| r[t]).sum::<f64>() / n, sel.iter().map(|r| r[w]).sum::<f64>() / n);
-    let sxy: f64 = sel.iter().map(|r| (r[t] - mt) * (r[w] - mw)).sum();
-    let sxx: f64 = sel.iter().map(|r| (r[t] - mt).powi(2)).sum();
-    (sxy / sxx, sel.iter().map(|r| r[e]).sum::<f64>() / n)
+    let (mt, mw) = (sel.iter().map(|r| r.t_s).sum::<f64>() / n, sel.iter().map(|r| r.omega_l_rad_s).sum::<f64>() / n);
+    let sxy: f64 = sel.iter().map(|r| (r.t_s - mt) * (r.omega_l_rad_s - mw)).sum();
+    let sxx: f64 = sel.iter().map(|r| (r.t_s - mt).powi(2)).sum();
+    (sxy / sxx, sel.iter().map(|r| r.tau_ext_nm).sum::<f64>() / n)
 }
 
 /// Fig. 12 / eq. (10): without friction and sensor imperfections the inertia ratio equals
@@ -161,8 +145,8 @@ fn a3_ideal_inertia_ratio_matches_eq_10() {
     let listed: Vec<f64> = r["variants"].as_array().unwrap().iter().map(|v| v["kt"].as_f64().unwrap()).collect();
     assert_eq!(listed, kts, "the K_t list of Fig. 12");
     for kt in kts {
-        let (h, rows) = trace_file(&dir.join(format!("kt{kt}.csv")));
-        let (accel, push) = link_accel_and_push(&h, &rows, 0.55, 1.5);
+        let rows = trace_file(&dir.join(format!("kt{kt}.csv")));
+        let (accel, push) = link_accel_and_push(&rows, 0.55, 1.5);
         assert!((push - 0.2).abs() < 1e-9, "K_t {kt}: the 0.2 Nm push over the window, got {push}");
         let ratio = (push / accel - j_l) / (n * n) / j_m;
         let want = 1.0 / (1.0 + n * kt);
@@ -184,16 +168,15 @@ fn a4_ideal_link_moves_like_a_passive_joint() {
     let cfg = config(&tmpdir("paper000-a4cfg"), &[], "");
     let (_, dir) = scenario_dir("a4-blow", &cfg, true);
     for (v, want) in [("kt0.03", 2.94e-5 / 4.0 * 1e4 + 2.08e-2), ("kt0", 2.94e-5 * 1e4 + 2.08e-2)] {
-        let (h, rows) = trace_file(&dir.join(format!("{v}.csv")));
-        let (t, w, e) = (col(&h, "t_s"), col(&h, "omega_l_rad_s"), col(&h, "tau_ext_nm"));
-        let dt = rows[1][t] - rows[0][t];
-        let pushed: Vec<f64> = rows.iter().filter(|r| r[e] != 0.0).map(|r| r[t]).collect();
+        let rows = trace_file(&dir.join(format!("{v}.csv")));
+        let dt = rows[1].t_s - rows[0].t_s;
+        let pushed: Vec<f64> = rows.iter().filter(|r| r.tau_ext_nm != 0.0).map(|r| r.t_s).collect();
         let (from, to) = (pushed[0], *pushed.last().unwrap() + dt);
         assert!((from - 1.0).abs() < 1e-6 && (to - 1.4).abs() < 1e-6, "{v}: puff {from}..{to}");
-        let impulse: f64 = rows.iter().map(|r| r[e] * dt).sum();
+        let impulse: f64 = rows.iter().map(|r| r.tau_ext_nm * dt).sum();
         assert!((impulse - 0.3 * 0.4).abs() < 1e-6, "{v}: impulse {impulse}");
         let mean = |a: f64, b: f64| {
-            let s: Vec<f64> = rows.iter().filter(|r| r[t] >= a && r[t] < b).map(|r| r[w]).collect();
+            let s: Vec<f64> = rows.iter().filter(|r| r.t_s >= a && r.t_s < b).map(|r| r.omega_l_rad_s).collect();
             s.iter().sum::<f64>() / s.len() as f64
         };
         let got = impulse / (mean(to, to + 0.1) - mean(from - 0.1, from));

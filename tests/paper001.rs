@@ -44,10 +44,8 @@ fn set_value(text: &str, key: &str, value: &str) -> String {
 }
 
 /// One column of a run's trace.csv.
-fn trace_col(run: &std::path::Path, name: &str) -> Vec<f64> {
-    let (h, rows) = trace(run);
-    let i = col(&h, name);
-    rows.iter().map(|r| r[i]).collect()
+fn trace_col(run: &std::path::Path, c: fn(&TraceRow) -> f64) -> Vec<f64> {
+    trace(run).iter().map(c).collect()
 }
 
 /// IV.B: the calibration rig's least-squares line recovers the sensor's τ = 6.53·e + 0.20,
@@ -82,7 +80,7 @@ fn torque_sensor_calibration_recovers_gain_and_offset() {
             let cfg = joint_b_config(&d, &[("condition = \"d\"", "condition = \"a\""), ("step_at_s = 0.5", &line)]);
             let (o, r) = launch(&cfg, &d.join("out"), &["--sim", "--duration", "1.0"]);
             assert_eq!(o.status.code(), Some(0), "{}", backdrive_e2e::text(&o));
-            trace_col(&r.unwrap(), "tau_t_meas_nm")
+            trace_col(&r.unwrap(), |r| r.tau_t_meas_nm)
         })
         .collect();
     assert_eq!(runs[0].len(), runs[1].len());
@@ -135,7 +133,7 @@ fn friction_identification_recovers_ec_and_ev() {
         let c = format!("condition = \"{cond}\"");
         let cfg = joint_b_config(&d, &[("condition = \"d\"", &c), ("step_at_s = 0.5", &line)]);
         let (o, r) = launch(&cfg, &d.join("out"), &["--sim", "--duration", "1.0"]);
-        let v = if o.status.code() == Some(0) { trace_col(&r.unwrap(), "e_v") } else { Vec::new() };
+        let v = if o.status.code() == Some(0) { trace_col(&r.unwrap(), |r| r.e_v) } else { Vec::new() };
         (o.status.code(), backdrive_e2e::text(&o), v)
     };
     let (ca, ta, a) = e_v("a", "a", None);

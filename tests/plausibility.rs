@@ -13,15 +13,15 @@ const TORQUE_UNTRUSTED: u32 = 1 << 16;
 const P_S: f64 = 5e-4;
 
 /// Runs the shipped configuration on the simulated clock for `duration` with `plant` lines
-/// added to `[plant]`; returns (header, rows).
-fn sim_run(name: &str, plant: &str, duration: &str) -> (Vec<String>, Vec<Vec<f64>>) {
+/// added to `[plant]`; returns its trace.
+fn sim_run(name: &str, plant: &str, duration: &str) -> Vec<TraceRow> {
     let dir = tmpdir(name);
     let cfg = config(&dir, &[("substeps = 20\n", &format!("substeps = 20\n{plant}\n"))], "");
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", duration]);
     // Invalid sensor data drove the motor to its safe zero: the run is DEGRADED (exit 4).
     assert_eq!(o.status.code(), Some(4), "{}", text(&o));
     let run = run.expect("run folder");
-    assert!(report(&run)["verdict"].as_str().unwrap().starts_with("DEGRADED"));
+    assert!(report(&run).verdict.starts_with("DEGRADED"));
     let t = trace(&run);
     let _ = std::fs::remove_dir_all(&dir);
     t
@@ -31,14 +31,13 @@ fn sim_run(name: &str, plant: &str, duration: &str) -> (Vec<String>, Vec<Vec<f64
 /// applied command carries FAULT_RATE in `est_flags`; for the controller's 3 hold cycles the
 /// applied torque is the last good command's (not computed from the bogus sample), from then
 /// on it is exactly 0 (a safe output), to the end of the run (the fault latches).
-fn assert_never_driven_by_the_jump(h: &[String], rows: &[Vec<f64>], kj: u64) {
-    let (cc, tau, ef, cf) = (col(h, "cmd_cycle"), col(h, "tau_m_nm"), col(h, "est_flags"), col(h, "cmd_flags"));
+fn assert_never_driven_by_the_jump(rows: &[TraceRow], kj: u64) {
     let hold = 3; // controller.hold_cycles of the shipped launch.toml
-    let before = rows.iter().rfind(|r| (r[cc] as u64) == kj - 1).expect("the command before the jump")[tau];
+    let before = rows.iter().rfind(|r| r.cmd_cycle == kj - 1).expect("the command before the jump").tau_m_nm;
     assert!(before.abs() < 1.0, "the loop was not saturated before the jump: {before}");
     let mut after = 0;
     for r in rows {
-        let (k, f, cmd_f) = (r[cc] as u64, r[ef] as u32, r[cf] as u32);
+        let (k, f, cmd_f) = (r.cmd_cycle, r.est_flags, r.cmd_flags);
         if k < kj {
             assert_eq!(f & FAULT_RATE, 0, "cycle {k}: a rate fault before the jump");
             continue;
@@ -47,10 +46,10 @@ fn assert_never_driven_by_the_jump(h: &[String], rows: &[Vec<f64>], kj: u64) {
         assert_ne!(f & FAULT_RATE, 0, "cycle {k}: est_flags {f:#x} without FAULT_RATE");
         if k < kj + hold {
             assert_ne!(cmd_f & FALLBACK, 0, "cycle {k}: held");
-            assert_eq!(r[tau], before, "cycle {k}: the held command, not one from the bogus sample");
+            assert_eq!(r.tau_m_nm, before, "cycle {k}: the held command, not one from the bogus sample");
         } else {
             assert_ne!(cmd_f & SAFE_OUTPUT, 0, "cycle {k}: cmd_flags {cmd_f:#x}");
-            assert_eq!(r[tau], 0.0, "cycle {k}: the motor is driven after the jump");
+            assert_eq!(r.tau_m_nm, 0.0, "cycle {k}: the motor is driven after the jump");
         }
     }
     assert!(after > 100, "only {after} rows after the jump");
@@ -62,8 +61,8 @@ fn assert_never_driven_by_the_jump(h: &[String], rows: &[Vec<f64>], kj: u64) {
 #[test]
 fn a_motor_encoder_jump_never_drives_the_motor() {
     let at_s = 0.2;
-    let (h, rows) = sim_run("plaus-enc", &format!("encoder_jump_rad = 10.0\nencoder_jump_at_s = {at_s}"), "0.35");
-    assert_never_driven_by_the_jump(&h, &rows, (at_s / P_S).round() as u64);
+    let rows = sim_run("plaus-enc", &format!("encoder_jump_rad = 10.0\nencoder_jump_at_s = {at_s}"), "0.35");
+    assert_never_driven_by_the_jump(&rows, (at_s / P_S).round() as u64);
 }
 
 /// A miscount of 1000 incremental counts is a 63 Nm Torque Encoder jump within the 200 Nm range
@@ -71,12 +70,12 @@ fn a_motor_encoder_jump_never_drives_the_motor() {
 #[test]
 fn a_torque_encoder_jump_never_drives_the_motor() {
     let at_s = 0.2;
-    let (h, rows) = sim_run(
+    let rows = sim_run(
         "plaus-te",
         &format!("torque_encoder.miscount_counts = 1000\ntorque_encoder.miscount_at_s = {at_s}"),
         "0.35",
     );
-    assert_never_driven_by_the_jump(&h, &rows, (at_s / P_S).round() as u64);
+    assert_never_driven_by_the_jump(&rows, (at_s / P_S).round() as u64);
 }
 
 /// The incremental channel drifting at 20 Nm/s, 40× the fusion's 0.5 Nm/s correction bound:
@@ -85,17 +84,16 @@ fn a_torque_encoder_jump_never_drives_the_motor() {
 /// the controller's 3 hold cycles the motor gets exactly 0 to the end (latched).
 #[test]
 fn a_persistent_torque_disagreement_stops_the_motor() {
-    let (h, rows) = sim_run("plaus-dis", "torque_encoder.inc_drift_nm_per_s = 20.0", "1.5");
-    let (cc, tau, ef) = (col(&h, "cmd_cycle"), col(&h, "tau_m_nm"), col(&h, "est_flags"));
-    let first = |bit: u32| rows.iter().find(|r| r[ef] as u32 & bit != 0).map(|r| r[cc] as u64);
+    let rows = sim_run("plaus-dis", "torque_encoder.inc_drift_nm_per_s = 20.0", "1.5");
+    let first = |bit: u32| rows.iter().find(|r| r.est_flags & bit != 0).map(|r| r.cmd_cycle);
     let d = first(TORQUE_DISAGREE).expect("TORQUE_DISAGREE never in the trace");
     let u = first(TORQUE_UNTRUSTED).expect("TORQUE_UNTRUSTED never in the trace");
     assert_eq!(u, d + 20, "disagree at cycle {d}, untrusted at {u}");
-    assert!(rows.iter().all(|r| r[ef] as u32 & FAULT_RATE == 0), "a 20 Nm/s drift is not a rate fault");
+    assert!(rows.iter().all(|r| r.est_flags & FAULT_RATE == 0), "a 20 Nm/s drift is not a rate fault");
     let mut stopped = 0;
-    for r in rows.iter().filter(|r| r[cc] as u64 >= u + 3) {
-        assert_eq!(r[tau], 0.0, "cycle {}: driven on an untrusted torque", r[cc]);
-        assert_ne!(r[ef] as u32 & TORQUE_UNTRUSTED, 0, "cycle {}: latched", r[cc]);
+    for r in rows.iter().filter(|r| r.cmd_cycle >= u + 3) {
+        assert_eq!(r.tau_m_nm, 0.0, "cycle {}: driven on an untrusted torque", r.cmd_cycle);
+        assert_ne!(r.est_flags & TORQUE_UNTRUSTED, 0, "cycle {}: latched", r.cmd_cycle);
         stopped += 1;
     }
     assert!(stopped > 100, "only {stopped} rows after the stop (disagree at {d})");

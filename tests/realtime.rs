@@ -14,33 +14,29 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "3"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let run = run.unwrap();
+    // report() reads report.json as the typed Report, which requires every key of it
+    // (period_ns, clock, cycles, duration_s, host with preempt_rt, stages, end_to_end_ns,
+    // plant_observed_misses, sequence_gaps, …; null where a figure is missing)
     let rep = report(&run);
-    for k in [
-        "period_ns",
-        "clock",
-        "cycles",
-        "duration_s",
-        "host",
-        "stages",
-        "end_to_end_ns",
-        "plant_observed_misses",
-        "sequence_gaps",
-    ] {
-        assert!(rep.get(k).is_some(), "report.json lacks {k}");
-    }
-    assert_eq!(rep["period_ns"], 500_000);
-    assert_eq!(rep["clock"], "realtime");
-    assert!(rep["host"].get("preempt_rt").is_some());
+    assert!(rep.end_to_end_ns.is_some() && rep.plant_observed_misses.is_some(), "report.json lacks figures");
+    assert_eq!(rep.period_ns, 500_000);
+    assert_eq!(rep.clock, ClockMode::Realtime);
+    let _undecided_or_not: Option<bool> = rep.host.preempt_rt;
     let expected = 3.0 / 500e-6;
     let mut releases_of = Vec::new();
     let mut pids = HashSet::new();
     for s in STAGES {
-        let st = &rep["stages"][s];
-        pids.insert(st["pid"].as_u64().unwrap());
-        for fig in ["wakeup_latency_ns", "period_jitter_ns", "compute_ns", "response_ns"] {
-            for q in ["count", "min", "p50", "p90", "p99", "p999", "p9999", "max"] {
-                assert!(st[fig].get(q).is_some(), "{s}.{fig}.{q}");
-            }
+        let st = stage_of(&rep, s);
+        pids.insert(st.pid as u64);
+        // full histograms: count, min, p50, p90, p99, p999, p9999, max of each (the type's)
+        let t = &st.timing;
+        for (fig, h) in [
+            ("wakeup_latency_ns", &t.wakeup_latency_ns),
+            ("period_jitter_ns", &t.period_jitter_ns),
+            ("compute_ns", &t.compute_ns),
+            ("response_ns", &t.response_ns),
+        ] {
+            assert!(h.count > 0, "{s}.{fig}: empty: {h:?}");
         }
         // Every release is either a recorded wake-up or a counted missed release. A
         // time-triggered stage counts each skipped release; an event-triggered one counts the
@@ -48,26 +44,26 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
         // so its releases are wake-ups + misses − deadline wakes. Exact, against the cycles the
         // stage reports it spanned: from cycle 0 (t0 is in the future at start) to the first
         // cycle it did not reach.
-        let c = &st["counters"];
-        let wakes = st["wakeup_latency_ns"]["count"].as_u64().unwrap();
-        assert_eq!(wakes, c["cycles"].as_u64().unwrap(), "{s}: one recorded wake-up per cycle run");
-        assert_eq!(st["missed_releases"], c["missed_releases"], "{s}");
-        let releases = wakes + c["missed_releases"].as_u64().unwrap() - c["deadline_wakes"].as_u64().unwrap();
-        assert_eq!(st["first_cycle"], 0, "{s}");
-        let spanned = st["next_cycle"].as_u64().unwrap();
-        assert_eq!(releases, spanned, "{s}: {wakes} wake-ups + misses {c} for cycles 0..{spanned}");
+        let c = &st.counters;
+        let wakes = st.timing.wakeup_latency_ns.count;
+        assert_eq!(wakes, c.cycles, "{s}: one recorded wake-up per cycle run");
+        assert_eq!(st.missed_releases, c.missed_releases, "{s}");
+        let releases = wakes + c.missed_releases - c.deadline_wakes;
+        assert_eq!(st.first_cycle, Some(0), "{s}");
+        let spanned = st.next_cycle.unwrap();
+        assert_eq!(releases, spanned, "{s}: {wakes} wake-ups + misses {c:?} for cycles 0..{spanned}");
         releases_of.push((s, releases));
         assert_real_time_allocation_budget(&rep, s, if s == "plant" { 2 } else { 1 }, (0.9 * expected) as u64);
         assert!(run.join("hgrm").join(format!("{s}.wakeup_latency.hgrm")).exists());
     }
-    let (h, rows) = trace(&run);
-    let plant_cycles = rep["cycles"].as_u64().unwrap();
+    let rows = trace(&run);
+    let plant_cycles = rep.cycles;
     // the plant is the time master of the run: its releases are exactly the run's cycles
     assert_eq!(releases_of[0], ("plant", plant_cycles), "plant: wake-ups + missed releases = cycles");
     // The actuator-writer's last cycle is in the trace too: after its last cycle k it publishes
     // its safe zero stamped next_cycle + 1 = k + 2, which the plant applies.
-    let last_cmd = rows.iter().map(|r| r[col(&h, "cmd_cycle")] as u64).max().unwrap();
-    let aw_next = rep["stages"]["actuator-writer"]["next_cycle"].as_u64().unwrap();
+    let last_cmd = rows.iter().map(|r| r.cmd_cycle).max().unwrap();
+    let aw_next = stage_of(&rep, "actuator-writer").next_cycle.unwrap();
     assert_eq!(last_cmd, aw_next + 1, "actuator-writer: its final zero is stamped after its last cycle");
     // The others ran from cycle 0 through at least 90 % of the 3 s (the stop reaches them
     // hundreds of cycles apart on this VM), and none past the plant's cycles.
@@ -76,18 +72,17 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     }
     assert_eq!(pids.len(), 5, "five distinct processes");
     assert!(!pids.contains(&(std::process::id() as u64)));
-    assert!(rep["end_to_end_ns"]["count"].as_u64().unwrap() > 0);
+    assert!(rep.end_to_end_ns.unwrap().count > 0);
     assert!(run.join("hgrm").join("actuator-writer.end_to_end.hgrm").exists());
     // trace.csv: one row per plant cycle, written by the recorder.
-    assert_eq!(rows.len() as u64, rep["cycles"].as_u64().unwrap());
-    let cyc = col(&h, "cycle");
-    assert!(rows.windows(2).all(|w| w[1][cyc] == w[0][cyc] + 1.0), "trace rows are continuous");
+    assert_eq!(rows.len() as u64, rep.cycles);
+    assert!(rows.windows(2).all(|w| w[1].cycle == w[0].cycle + 1), "trace rows are continuous");
     for f in ["host.txt", "host.json", "launch.toml", "iceoryx2.toml"] {
         assert!(run.join(f).exists(), "{f}");
     }
     // the final command was the actuator-writer's safe zero
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0);
-    assert_eq!(rep["plant"]["stop_seen"], true);
+    assert_eq!(rep.plant().final_applied_nm, 0.0);
+    assert!(rep.plant().stop_seen);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -113,17 +108,17 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "2"]);
     let run = run.unwrap_or_else(|| panic!("no run folder: {}", text(&o)));
     let rep = report(&run);
-    let ctl = &rep["stages"]["controller"];
-    let c = &ctl["counters"];
+    let ctl = stage_of(&rep, "controller");
+    let c = &ctl.counters;
     let expected = 2.0 / 500e-6;
-    let releases = ctl["wakeup_latency_ns"]["count"].as_u64().unwrap() + c["missed_releases"].as_u64().unwrap();
+    let releases = ctl.timing.wakeup_latency_ns.count + c.missed_releases;
     assert!(
         (releases as f64) > 0.9 * expected,
-        "the controller ran only {releases} of {expected} releases: it waited for its silent upstream ({c})"
+        "the controller ran only {releases} of {expected} releases: it waited for its silent upstream ({c:?})"
     );
-    let deadline_wakes = c["deadline_wakes"].as_u64().unwrap();
-    assert!(deadline_wakes > 0, "{c}");
-    assert!(c["safe_outputs"].as_u64().unwrap() > 0, "{c}");
+    let deadline_wakes = c.deadline_wakes;
+    assert!(deadline_wakes > 0, "{c:?}");
+    assert!(c.safe_outputs > 0, "{c:?}");
     // The deadline path (a timer wake, no input, the hold and the safe zero) allocates as the
     // normal one: once per publish.
     // (cycles: a stage on its deadline path runs fewer, the rest are counted missed)
@@ -132,19 +127,15 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
     }
     // The plant's view: after the silence (and the hold), commands of the controller's own
     // safe zero arrive; nothing drives the motor.
-    let (h, rows) = trace(&run);
-    let (cyc, cmd_cyc, flags_col, tau) =
-        (col(&h, "cycle"), col(&h, "cmd_cycle"), col(&h, "cmd_flags"), col(&h, "tau_m_nm"));
-    let safe = backdrive_types::flags::SAFE_OUTPUT as u64;
-    let fallback = backdrive_types::flags::FALLBACK as u64;
-    let after: Vec<_> = rows.iter().filter(|r| r[cyc] >= 1200.0).collect();
+    let rows = trace(&run);
+    let safe = backdrive_types::flags::SAFE_OUTPUT;
+    let fallback = backdrive_types::flags::FALLBACK;
+    let after: Vec<_> = rows.iter().filter(|r| r.cycle >= 1200).collect();
     assert!(!after.is_empty());
-    let from_controller = after
-        .iter()
-        .filter(|r| r[cmd_cyc] == r[cyc] && (r[flags_col] as u64) & safe != 0 && (r[flags_col] as u64) & fallback == 0)
-        .count();
+    let from_controller =
+        after.iter().filter(|r| r.cmd_cycle == r.cycle && r.cmd_flags & safe != 0 && r.cmd_flags & fallback == 0).count();
     assert!(from_controller > 0, "no safe command of the controller reached the plant after the silence");
-    assert!(after.iter().all(|r| r[tau] == 0.0), "the motor was driven after the estimator went silent");
+    assert!(after.iter().all(|r| r.tau_m_nm == 0.0), "the motor was driven after the estimator went silent");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -166,8 +157,8 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
         assert_eq!(o.status.code(), Some(1), "{victim}: {t}");
         assert!(t.contains(&format!("{victim} (pid {pid}) died: killed by signal 9")), "{victim}: {t}");
         let rep = report(&run_dir(&out).unwrap());
-        assert_eq!(rep["plant"]["final_applied_nm"], 0.0, "{victim}: the motor must end undriven: {}", rep["plant"]);
-        assert!(rep["failure"].as_str().unwrap().contains(victim));
+        assert_eq!(rep.plant().final_applied_nm, 0.0, "{victim}: the motor must end undriven: {:?}", rep.plant);
+        assert!(rep.failure.as_deref().unwrap().contains(victim));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
@@ -185,8 +176,8 @@ fn sighup_stops_the_pipeline_in_order_with_a_report() {
     let o = child.wait_with_output().unwrap();
     assert!(o.status.code().is_some(), "the launcher was killed by the signal: {}", text(&o));
     let rep = report(&run_dir(&out).unwrap());
-    assert_eq!(rep["plant"]["final_applied_nm"], 0.0, "{}", rep["plant"]);
-    assert_eq!(rep["plant"]["stop_seen"], true);
+    assert_eq!(rep.plant().final_applied_nm, 0.0, "{:?}", rep.plant);
+    assert!(rep.plant().stop_seen);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -17,20 +17,19 @@ fn step_reference_moves_the_link_to_the_target_and_runs_are_byte_identical() {
         let (o, run) = launch(&cfg, &out, &["--sim", "--duration", "1.5"]);
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
         let run = run.unwrap();
-        let (h, rows) = trace(&run);
+        let rows = trace(&run);
         assert_eq!(rows.len(), 3000, "one row per cycle");
-        let cyc = col(&h, "cycle");
         for (i, r) in rows.iter().enumerate() {
-            assert_eq!(r[cyc] as usize, i, "continuous cycles");
+            assert_eq!(r.cycle as usize, i, "continuous cycles");
         }
         let last = rows.last().unwrap();
         let target_l = std::f64::consts::TAU / 100.0;
-        let theta_l = last[col(&h, "theta_l_rad")];
+        let theta_l = last.theta_l_rad;
         assert!((theta_l - target_l).abs() < 4e-3, "link at {theta_l}, target {target_l}");
-        assert!(last[col(&h, "omega_m_rad_s")].abs() < 0.5, "settled");
+        assert!(last.omega_m_rad_s.abs() < 0.5, "settled");
         let rep = report(&run);
-        assert_eq!(rep["clock"], "sim");
-        assert_eq!(rep["plant_observed_misses"], 0, "lock-step never misses");
+        assert_eq!(rep.clock, ClockMode::Sim);
+        assert_eq!(rep.plant_observed_misses, Some(0), "lock-step never misses");
         traces.push(std::fs::read(run.join("trace.csv")).unwrap());
     }
     assert!(traces[0] == traces[1], "two sim runs must give byte-identical trace.csv");
@@ -81,14 +80,13 @@ fn the_link_holds_at_horizontal_only_under_gravity_compensation() {
         );
         let (o, run) = launch(&cfg, &dir.join(format!("out-{comp}")), &["--sim", "--duration", "1"]);
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-        let (h, rows) = trace(&run.unwrap());
+        let rows = trace(&run.unwrap());
         assert_eq!(rows.len(), 2000, "one row per cycle");
-        let tl = col(&h, "theta_l_rad");
         // gravity acts in the plant: τ_g at the start is m·g·l·sin(π/2)
-        assert!((rows[0][col(&h, "tau_g_nm")] - mgl).abs() < 1e-3, "τ_g {}", rows[0][col(&h, "tau_g_nm")]);
-        let worst = rows.iter().map(|r| (r[tl] - FRAC_PI_2).abs()).fold(0.0, f64::max);
+        assert!((rows[0].tau_g_nm - mgl).abs() < 1e-3, "τ_g {}", rows[0].tau_g_nm);
+        let worst = rows.iter().map(|r| (r.theta_l_rad - FRAC_PI_2).abs()).fold(0.0, f64::max);
         let last = &rows[1000..];
-        let mean_sag = last.iter().map(|r| FRAC_PI_2 - r[tl]).sum::<f64>() / last.len() as f64;
+        let mean_sag = last.iter().map(|r| FRAC_PI_2 - r.theta_l_rad).sum::<f64>() / last.len() as f64;
         eprintln!("comp {comp}: worst {worst:e}, mean sag over the last 0.5 s {mean_sag:e}");
         if comp {
             assert!(worst < 2.0 * count_link, "with compensation the link moved {worst} rad");
@@ -153,11 +151,11 @@ fn full_mode_yields_to_an_external_torque_by_the_closed_form_of_its_torque_feedb
         );
         let (o, run) = launch(&cfg, &dir.join(mode), &["--sim", "--duration", "2.5"]);
         assert_eq!(o.status.code(), Some(0), "{mode}: {}", text(&o));
-        let (h, rows) = trace(&run.unwrap());
+        let rows = trace(&run.unwrap());
         // means over the last 0.5 s: the lightly damped joint mode still rings around rest
         let tail = &rows[rows.len() - 1000..];
-        let mean = |c: &str| tail.iter().map(|r| r[col(&h, c)]).sum::<f64>() / tail.len() as f64;
-        let (theta_m, tau_t) = (mean("theta_m_rad"), mean("tau_t_nm"));
+        let mean = |c: fn(&TraceRow) -> f64| tail.iter().map(c).sum::<f64>() / tail.len() as f64;
+        let (theta_m, tau_t) = (mean(|r| r.theta_m_rad), mean(|r| r.tau_t_nm));
         assert!((tau_t.abs() - 2.0).abs() < 0.02, "{mode}: the joint carries the 2 Nm push: τ_t = {tau_t}");
         let want = -tau_t * (1.0 / n + gain) / kp;
         assert!(

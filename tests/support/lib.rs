@@ -1,6 +1,11 @@
 //! Helpers shared by the end-to-end tests in `tests/`: build and locate the `backdrive`
-//! binary, write configs, run the pipeline, read its run folder.
+//! binary, write configs, run the pipeline, read its run folder (`report.json`, `trace.csv`
+//! and the stats files through their types in `backdrive-report`).
 
+pub use backdrive_report::{
+    extra_of, ClockMode, ControllerExtra, EstimatorExtra, PlantExtra, Report, StageCommon, StageStats, SwapRecord, TraceRow,
+    VerdictClass,
+};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
@@ -75,22 +80,63 @@ pub fn run_dir(out: &Path) -> Option<PathBuf> {
     dirs.pop()
 }
 
-pub fn report(run: &Path) -> serde_json::Value {
-    let s = std::fs::read_to_string(run.join("report.json")).expect("report.json");
-    serde_json::from_str(&s).expect("report.json parses")
+/// `report.json` of a run folder, typed.
+pub fn report(run: &Path) -> Report {
+    Report::load(run).unwrap_or_else(|e| panic!("report.json parses: {e}"))
 }
 
-/// `trace.csv` as (header, rows of numbers).
-pub fn trace(run: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
-    let s = std::fs::read_to_string(run.join("trace.csv")).expect("trace.csv");
-    let mut lines = s.lines();
-    let header = lines.next().unwrap().split(',').map(String::from).collect();
-    let rows = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
-    (header, rows)
+/// `trace.csv` of a run folder, one [`TraceRow`] per cycle.
+pub fn trace(run: &Path) -> Vec<TraceRow> {
+    backdrive_report::read_trace(run).unwrap_or_else(|e| panic!("trace.csv: {e}"))
 }
 
-pub fn col(header: &[String], name: &str) -> usize {
-    header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"))
+/// Every column of a trace row, by name, in `trace.csv`'s order, the integer columns as f64
+/// (exact: cycles below 2^53), for checks over the whole row. A test of this crate holds the
+/// names to the header the recorder writes.
+pub fn columns(r: &TraceRow) -> [(&'static str, f64); 24] {
+    [
+        ("t_s", r.t_s),
+        ("ref_rad", r.ref_rad),
+        ("theta_m_rad", r.theta_m_rad),
+        ("theta_l_rad", r.theta_l_rad),
+        ("omega_m_rad_s", r.omega_m_rad_s),
+        ("tau_m_nm", r.tau_m_nm),
+        ("tau_t_nm", r.tau_t_nm),
+        ("tau_f_hat_nm", r.tau_f_hat_nm),
+        ("tau_ext_nm", r.tau_ext_nm),
+        ("tau_g_nm", r.tau_g_nm),
+        ("tau_f_nm", r.tau_f_nm),
+        ("tau_t_meas_nm", r.tau_t_meas_nm),
+        ("omega_l_rad_s", r.omega_l_rad_s),
+        ("e_v", r.e_v),
+        ("cmd_diag0", r.cmd_diag0),
+        ("cmd_diag1", r.cmd_diag1),
+        ("cmd_diag2", r.cmd_diag2),
+        ("cmd_diag3", r.cmd_diag3),
+        ("cycle", r.cycle as f64),
+        ("cmd_cycle", r.cmd_cycle as f64),
+        ("flags", r.flags as f64),
+        ("cmd_flags", r.cmd_flags as f64),
+        ("cmd_generation", r.cmd_generation as f64),
+        ("est_flags", r.est_flags as f64),
+    ]
+}
+
+/// `stats/<file>.json` of a run folder (`file`: a stage name, or `estimator.g<G>`).
+pub fn stats(run: &Path, file: &str) -> StageStats {
+    let p = run.join("stats").join(format!("{file}.json"));
+    let s = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&s).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// The figures every stage has, of `stage` in `report.json`.
+pub fn stage_of<'a>(rep: &'a Report, stage: &str) -> &'a StageCommon {
+    rep.stages.get(stage).unwrap_or_else(|| panic!("report.json has no stage {stage}"))
+}
+
+/// The controller's figures in `report.json` (`stages.controller.extra`).
+pub fn controller(rep: &Report) -> &ControllerExtra {
+    &rep.stages.controller.as_ref().expect("report.json has no controller stage").extra
 }
 
 pub fn text(o: &Output) -> String {
@@ -142,33 +188,49 @@ pub fn launch_in_background_with(cfg: &Path, out: &Path, args: &[&str]) -> (std:
 /// departure at the stop: tearing its connection down costs one more allocation in one cycle
 /// (measured: exactly 1 for every stage with a downstream peer that stops first, 0 for the
 /// actuator-writer); 2 allow for the upstream peer leaving too. The pool never grows.
-pub fn assert_real_time_allocation_budget(rep: &serde_json::Value, stage: &str, publishes: u64, min_cycles: u64) {
-    let a = &rep["stages"][stage]["alloc"];
-    let n = a["cycles"].as_u64().unwrap_or(0);
-    assert!(n >= min_cycles, "{stage} cycled {n}: {a}");
-    let over = a["over_budget_allocations"].as_u64().unwrap();
-    assert!(over <= 2, "{stage}: {over} allocations beyond one per publish: {a}");
-    assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes + over, "{stage}: {a}");
-    let after = a["total"].as_u64().unwrap() - a["warmup_allocations"].as_u64().unwrap();
-    assert!(after <= publishes * (n - 100) + over, "{stage}: {after} allocations in {} cycles: {a}", n - 100);
-    assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
-    assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
-    assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");
+pub fn assert_real_time_allocation_budget(rep: &Report, stage: &str, publishes: u64, min_cycles: u64) {
+    let a = &stage_of(rep, stage).alloc;
+    let n = a.cycles;
+    assert!(n >= min_cycles, "{stage} cycled {n}: {a:?}");
+    let over = a.over_budget_allocations;
+    assert!(over <= 2, "{stage}: {over} allocations beyond one per publish: {a:?}");
+    assert!(a.max_per_cycle <= publishes + over, "{stage}: {a:?}");
+    let after = a.total - a.warmup_allocations;
+    assert!(after <= publishes * (n - 100) + over, "{stage}: {after} allocations in {} cycles: {a:?}", n - 100);
+    assert_eq!(a.peak_growth_after_warmup_bytes, 0, "{stage}: {a:?}");
+    assert_eq!(a.brk_growth_bytes, 0, "{stage}: {a:?}");
+    assert_eq!(a.after_loop.failures, 0, "{stage}: {a:?}");
 }
 
 /// The simulated clock's allocation budget of one stage in `report.json`: at most one
 /// allocation per publish in every cycle after warm-up (the lock-step ends before any peer
 /// leaves, so not one over), the pool's high-water mark and the break unchanged.
-pub fn assert_simulated_allocation_budget(rep: &serde_json::Value, stage: &str, publishes: u64, min_cycles: u64) {
-    let a = &rep["stages"][stage]["alloc"];
-    assert!(a["cycles"].as_u64().unwrap() >= min_cycles, "{stage}: {a}");
-    assert!(a["max_per_cycle"].as_u64().unwrap() <= publishes, "{stage}: {a}");
-    assert_eq!(a["over_budget_cycles"], 0, "{stage}: {a}");
-    assert_eq!(a["peak_growth_after_warmup_bytes"], 0, "{stage}: {a}");
-    assert_eq!(a["brk_growth_bytes"], 0, "{stage}: {a}");
-    assert_eq!(a["after_loop"]["failures"], 0, "{stage}: {a}");
+pub fn assert_simulated_allocation_budget(rep: &Report, stage: &str, publishes: u64, min_cycles: u64) {
+    let a = &stage_of(rep, stage).alloc;
+    assert!(a.cycles >= min_cycles, "{stage}: {a:?}");
+    assert!(a.max_per_cycle <= publishes, "{stage}: {a:?}");
+    assert_eq!(a.over_budget_cycles, 0, "{stage}: {a:?}");
+    assert_eq!(a.peak_growth_after_warmup_bytes, 0, "{stage}: {a:?}");
+    assert_eq!(a.brk_growth_bytes, 0, "{stage}: {a:?}");
+    assert_eq!(a.after_loop.failures, 0, "{stage}: {a:?}");
 }
 
 /// Each stage of a five-stage pipeline and how many samples it publishes per cycle.
 pub const PUBLISHES: [(&str, u64); 5] =
     [("plant", 2), ("sensor-reader", 1), ("estimator", 1), ("controller", 1), ("actuator-writer", 1)];
+
+#[cfg(test)]
+mod tests {
+    /// [`super::columns`] names every column of `trace.csv`, in order, each with its own value.
+    #[test]
+    fn columns_are_the_trace_header() {
+        let names: Vec<&str> = super::columns(&Default::default()).iter().map(|c| c.0).collect();
+        assert_eq!(names.join(","), backdrive_report::trace_header());
+        // each column reads its own field: a row with distinct values gives distinct columns
+        let mut csv = format!("{}\n", backdrive_report::trace_header());
+        csv.push_str(&(1..=24).map(|i| i.to_string()).collect::<Vec<_>>().join(","));
+        let row = backdrive_report::trace_rows(csv.as_bytes()).next().unwrap().unwrap();
+        let values: Vec<f64> = super::columns(&row).iter().map(|c| c.1).collect();
+        assert_eq!(values, (1..=24).map(f64::from).collect::<Vec<_>>());
+    }
+}

@@ -207,14 +207,23 @@ fn swap(
     let timeout = std::time::Duration::from_secs_f64(cfg.swap.timeout_s * 4.0 + 30.0);
     match control::call(&socket, &req, timeout) {
         Ok(v) => {
-            // The answer is a swap record (a request refused before any swap began carries
-            // only `ok` and `reason`).
-            let rec: launcher::hotswap::SwapRecord = serde_json::from_value(v.clone()).unwrap_or_else(|e| {
-                launcher::hotswap::SwapRecord { reason: Some(format!("bad answer from the launcher ({e})")), ..Default::default() }
-            });
-            backdrive_rt::outln!("{}", launcher::report::swap_line(&rec));
+            // The answer: the swap's record, or the control socket's refusal of the request
+            // before any swap began (`ok`, `reason`: busy, too large, permission denied).
+            #[derive(serde::Deserialize)]
+            struct Refusal {
+                ok: bool,
+                reason: Option<String>,
+            }
+            let (line, ok) = match serde_json::from_value::<launcher::hotswap::SwapRecord>(v.clone()) {
+                Ok(rec) => (launcher::report::swap_line(&rec), rec.ok),
+                Err(e) => match serde_json::from_value::<Refusal>(v.clone()) {
+                    Ok(r) => (format!("refused: {}", r.reason.as_deref().unwrap_or("?")), r.ok),
+                    Err(_) => (format!("bad answer from the launcher: {e}"), false),
+                },
+            };
+            backdrive_rt::outln!("{line}");
             backdrive_rt::outln!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
-            if rec.ok {
+            if ok {
                 0
             } else {
                 1

@@ -352,8 +352,7 @@ pub fn render(report: &Report) -> String {
     s
 }
 
-/// One swap record as a line (report and `backdrive swap`). A request the launcher refused
-/// before any swap began (busy, permission denied, a bad `--set`) has no old process.
+/// One swap record as a line (report and `backdrive swap`).
 pub fn swap_line(w: &SwapRecord) -> String {
     let reason = w.reason.as_deref().unwrap_or("?");
     if w.ok {
@@ -372,8 +371,6 @@ pub fn swap_line(w: &SwapRecord) -> String {
             finite_or_0(w.p999_abs_dtau_normal_nm),
             finite_or_0(w.duration_ms)
         )
-    } else if w.old_pid == 0 {
-        format!("refused: {reason}")
     } else if w.new_pid == 0 {
         format!("refused: generation {} (pid {}) stays active: {reason}", w.old_generation, w.old_pid)
     } else {

@@ -11,7 +11,8 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// `report.json`.
+/// `report.json`. Every key is always written (a missing figure is `null`); reading, every key
+/// but the later additions `swaps`, `restarts`, `estimator_generations` and `t0_ns` is required.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
     pub period_ns: u64,
@@ -27,17 +28,22 @@ pub struct Report {
     pub untuned: bool,
     pub stages: Stages,
     /// Sensor read → actuator write of the same cycle (the actuator-writer's; None without it).
+    #[serde(deserialize_with = "nullable")]
     pub end_to_end_ns: Option<Summary>,
     /// Cycles whose command had not reached the plant by its deadline (None: no plant stats).
+    #[serde(deserialize_with = "nullable")]
     pub plant_observed_misses: Option<u64>,
     /// The plant's figures (its stats' `extra`; None: no plant stats).
+    #[serde(deserialize_with = "nullable")]
     pub plant: Option<PlantExtra>,
     /// Measured actuation delay beside the loop model's assumption (None: no plant stats).
+    #[serde(deserialize_with = "nullable")]
     pub actuation_delay: Option<ActuationDelay>,
     /// Sum of every stage's input sequence gaps.
     pub sequence_gaps: u64,
     /// `finished`, `signal <n>`, `<stage> died`, `<stage> hung`, `start-up failed`.
     pub stop_reason: String,
+    #[serde(deserialize_with = "nullable")]
     pub failure: Option<String>,
     /// The one-line verdict (`OK: …`, `MISSES: …`, `DEGRADED: …`, `FAILED: …`, `INCOMPLETE: …`).
     pub verdict: String,
@@ -430,11 +436,9 @@ impl EstimatorGeneration {
     }
 }
 
-/// One swap's outcome and measurements (`report.json` → `swaps`, and the answer of
-/// `backdrive swap` on the control socket; a refused request there carries only `ok` and
-/// `reason`, the rest at its default).
+/// One swap's outcome and measurements (`report.json` → `swaps`, and the launcher's answer to
+/// `backdrive swap` on the control socket).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
 pub struct SwapRecord {
     pub ok: bool,
     /// Why it was rolled back (None when ok).
@@ -631,6 +635,15 @@ mod tests {
         assert!(Report::from_json(&text).unwrap().swaps[0].max_abs_diff_in_shadow_nm.is_nan());
     }
 
+    /// A key of `report.json` that is `null` must still be there.
+    #[test]
+    fn every_key_is_required() {
+        let mut j = serde_json::to_value(full_report()).unwrap();
+        j.as_object_mut().unwrap().remove("end_to_end_ns");
+        let e = serde_json::from_value::<Report>(j).unwrap_err().to_string();
+        assert!(e.contains("missing field `end_to_end_ns`"), "{e}");
+    }
+
     #[test]
     fn a_stage_extra_of_the_wrong_shape_is_named() {
         let mut s = Stages::default();
@@ -638,12 +651,5 @@ mod tests {
         assert!(e.starts_with("stats/controller.json: extra:"), "{e}");
         assert!(s.controller.is_some());
         assert!(s.insert(&stats("observer", serde_json::Value::Null)).is_err());
-    }
-
-    /// The control socket's answer to a refused request carries only `ok` and `reason`.
-    #[test]
-    fn a_refusal_reads_as_a_swap_record() {
-        let r: SwapRecord = serde_json::from_str(r#"{"ok": false, "reason": "busy"}"#).unwrap();
-        assert_eq!((r.ok, r.reason.as_deref(), r.old_pid), (false, Some("busy"), 0));
     }
 }
