@@ -52,6 +52,7 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
         let wakes = st["wakeup_latency_ns"]["count"].as_u64().unwrap();
         assert_eq!(wakes, c["cycles"].as_u64().unwrap(), "{s}: one recorded wake-up per cycle run");
         assert_eq!(st["missed_releases"], c["missed_releases"], "{s}");
+        assert_eq!(c["failed_publishes"], 0, "{s}: every output was sent");
         let releases = wakes + c["missed_releases"].as_u64().unwrap() - c["deadline_wakes"].as_u64().unwrap();
         assert_eq!(st["first_cycle"], 0, "{s}");
         let spanned = st["next_cycle"].as_u64().unwrap();

@@ -561,6 +561,10 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
         None
     }
 
+    fn failed_publishes(&self) -> u64 {
+        self.ports.as_ref().map_or(0, |p| p.req_pub.failed + p.snap_pub.failed)
+    }
+
     fn extra_stats(&self) -> serde_json::Value {
         serde_json::json!({ "swap": self.swap_stats })
     }

@@ -113,6 +113,9 @@ fn degradations(info: &RunInfo, stats: &[StageStats]) -> Vec<String> {
             v.push(format!("{} safe-zero commands written by the actuator-writer", aw.counters.safe_outputs));
         }
     }
+    for s in stats.iter().filter(|s| s.counters.failed_publishes > 0) {
+        v.push(format!("{} samples the {} could not publish", s.counters.failed_publishes, s.stage));
+    }
     if !info.restarts.is_empty() {
         let n = match info.restarts.len() {
             1 => "once".to_string(),
@@ -516,5 +519,26 @@ mod tests {
         let w = actuation_delay_warning(&late).unwrap();
         assert!(w.contains("pipeline.actuation_delay_us = 50 µs") && w.contains("(50.0 µs)"), "{w}");
         assert!(render(&late).contains(&w));
+    }
+
+    /// A stage that lost outputs (a publish that could not be sent) makes the run DEGRADED,
+    /// naming the stage and the count; a run without any is not.
+    #[test]
+    fn failed_publishes_degrade_the_run() {
+        let info = RunInfo {
+            period_ns: 500_000,
+            clock: "realtime",
+            duration_s: 1.0,
+            host: json!({}),
+            untuned: false,
+            failure: None,
+            stop_reason: "finished".into(),
+            config_file: "launch.toml".into(),
+            restarts: Vec::new(),
+        };
+        let mut ctl = StageStats { stage: "controller".into(), ..Default::default() };
+        assert!(degradations(&info, std::slice::from_ref(&ctl)).is_empty());
+        ctl.counters.failed_publishes = 7;
+        assert_eq!(degradations(&info, &[ctl]), vec!["7 samples the controller could not publish".to_string()]);
     }
 }

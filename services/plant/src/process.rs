@@ -606,6 +606,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             std::thread::sleep(std::time::Duration::from_millis(5));
         }
     }
+    timing.counters.failed_publishes += regs_pub.failed + truth_pub.failed;
     let sc = cfg.stages.get(StageId::Plant);
     let stats = StageStats {
         stage: "plant".into(),

@@ -184,6 +184,10 @@ pub struct Counters {
     /// the stage's deadline, so its own timer woke it and it published its safe output.
     #[serde(default)]
     pub deadline_wakes: u64,
+    /// Samples the stage could not publish (no sample to loan, or the send failed): outputs
+    /// lost before any subscriber could see them.
+    #[serde(default)]
+    pub failed_publishes: u64,
 }
 
 impl Counters {

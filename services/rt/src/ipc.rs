@@ -211,7 +211,7 @@ impl Ipc {
                     .map_err(|e| ipc_err(format!("notifier {topic}"), e))?,
             ),
         };
-        Ok(Pub { publisher, notifier, dropped: 0 })
+        Ok(Pub { publisher, notifier, dropped: 0, failed: 0 })
     }
 
     /// A subscriber (plus listener) on `topic`.
@@ -349,6 +349,8 @@ pub struct Pub<T: Sample> {
     notifier: NotifierPort,
     /// Samples that reached no queue (lossless trace topic full in real time).
     pub dropped: u64,
+    /// Samples that could not be sent at all (loan or send failed).
+    pub failed: u64,
 }
 
 impl<T: Sample> Pub<T> {
@@ -356,10 +358,12 @@ impl<T: Sample> Pub<T> {
     #[inline]
     pub fn publish(&mut self, value: &T) -> bool {
         let Ok(sample) = self.publisher.loan_uninit() else {
+            self.failed += 1;
             return false;
         };
         let sample = sample.write_payload(*value);
         let ok = sample.send().is_ok();
+        self.failed += !ok as u64;
         // The event service has no deadline, so notify() only fails on a broken connection;
         // the data is already in shared memory either way.
         self.notifier.notify();
@@ -370,6 +374,7 @@ impl<T: Sample> Pub<T> {
     #[inline]
     pub fn send(&mut self, value: &T) -> bool {
         let Ok(sample) = self.publisher.loan_uninit() else {
+            self.failed += 1;
             return false;
         };
         match sample.write_payload(*value).send() {
@@ -378,7 +383,10 @@ impl<T: Sample> Pub<T> {
                 true
             }
             Ok(_) => true,
-            Err(_) => false,
+            Err(_) => {
+                self.failed += 1;
+                false
+            }
         }
     }
 

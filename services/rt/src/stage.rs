@@ -53,6 +53,11 @@ pub trait Stage {
         None
     }
 
+    /// Publishes that failed on the stage's own extra ports (hot-swap channels).
+    fn failed_publishes(&self) -> u64 {
+        0
+    }
+
     /// Stage-specific figures for the report.
     fn extra_stats(&self) -> serde_json::Value {
         serde_json::Value::Null
@@ -494,6 +499,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let loop_alloc = meter.finish();
     rtsetup::leave_realtime();
     drop(waker); // stops the deadline thread (within a period); it tears down as SCHED_OTHER
+    timing.counters.failed_publishes += publ.failed + stage.failed_publishes();
     let sc = cfg.stages.get(S::ID);
     let stats = StageStats {
         stage: ctx.stats_name(),
