@@ -90,14 +90,8 @@ enum Cmd {
     #[command(hide = true)]
     Stage {
         name: String,
-        #[arg(long)]
-        run_dir: PathBuf,
-        #[arg(long, default_value_t = backdrive_rt::child::FIRST_GENERATION)]
-        generation: u32,
-        #[arg(long)]
-        shadow: bool,
-        #[arg(long = "set")]
-        sets: Vec<String>,
+        #[command(flatten)]
+        args: backdrive_rt::child::StageArgs,
     },
 }
 
@@ -264,7 +258,7 @@ fn main() {
             backdrive_rt::out!("{}", r.render());
             0
         }
-        Cmd::Stage { name, run_dir, generation, shadow, sets } => {
+        Cmd::Stage { name, args } => {
             let Some(id) = StageId::from_name(&name) else {
                 backdrive_rt::elogln!("backdrive: unknown stage {name}");
                 std::process::exit(2);
@@ -277,7 +271,6 @@ fn main() {
                 StageId::ActuatorWriter => actuator_writer::run,
                 StageId::Recorder => recorder::run,
             };
-            let args = backdrive_rt::child::StageArgs { run_dir, generation, shadow, sets };
             backdrive_rt::child::start_stage(id, &args, run)
         }
     };

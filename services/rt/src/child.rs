@@ -35,45 +35,37 @@ pub fn stats_name(stage: StageId, generation: u32) -> String {
 }
 
 /// A stage process's command-line arguments.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
 pub struct StageArgs {
+    /// The run folder the launcher prepared (launch.toml, iceoryx2.toml, stats/).
+    #[arg(long)]
     pub run_dir: PathBuf,
+    /// The estimator generation this process publishes (hot-swaps and restarts count up).
+    #[arg(long, default_value_t = FIRST_GENERATION, value_parser = clap::value_parser!(u32).range(1..))]
     pub generation: u32,
     /// Started by a hot-swap: take over the active estimator's state, run in shadow.
+    #[arg(long)]
     pub shadow: bool,
     /// `key=value` overrides of the run's `launch.toml` (estimator keys only).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
 }
 
+/// A standalone stage binary's command line: the stage arguments and nothing else (an
+/// unknown argument is an error, not ignored).
+#[derive(clap::Parser)]
+#[command(about = "one backdrive stage process (normally started by `backdrive launch`)")]
+struct StageCli {
+    #[command(flatten)]
+    args: StageArgs,
+}
+
 impl StageArgs {
-    /// Parses `--run-dir DIR [--generation G] [--shadow] [--set K=V]…` (other words ignored).
-    pub fn parse(args: &[String]) -> Result<StageArgs, String> {
-        let mut a =
-            StageArgs { run_dir: PathBuf::new(), generation: FIRST_GENERATION, shadow: false, sets: Vec::new() };
-        let mut it = args.iter();
-        let mut have_dir = false;
-        while let Some(w) = it.next() {
-            match w.as_str() {
-                "--run-dir" => {
-                    a.run_dir = PathBuf::from(it.next().ok_or("--run-dir needs a folder")?);
-                    have_dir = true;
-                }
-                "--generation" => {
-                    a.generation = it
-                        .next()
-                        .and_then(|g| g.parse().ok())
-                        .filter(|g| *g >= 1)
-                        .ok_or("--generation needs a number ≥ 1")?
-                }
-                "--shadow" => a.shadow = true,
-                "--set" => a.sets.push(it.next().ok_or("--set needs key=value")?.clone()),
-                _ => {}
-            }
-        }
-        if !have_dir {
-            return Err("--run-dir DIR is required".into());
-        }
-        Ok(a)
+    /// Parses a stage's arguments (`--run-dir DIR [--generation G] [--shadow] [--set K=V]…`,
+    /// after the program name); unknown arguments are errors.
+    pub fn parse_from(argv: impl IntoIterator<Item = String>) -> Result<StageArgs, clap::Error> {
+        use clap::Parser;
+        StageCli::try_parse_from(argv).map(|c| c.args)
     }
 
     /// The arguments as given to a stage binary (after `stage <name>`).
@@ -216,20 +208,79 @@ pub fn start_stage(stage: StageId, args: &StageArgs, f: impl FnOnce(RunContext) 
     match f(ctx) {}
 }
 
-/// `main` of a standalone stage binary: `<binary> --run-dir DIR`.
+/// A standalone stage binary's arguments after the program name: the launcher starts every
+/// stage binary as `<binary> stage <name> <stage args>` (the same words it gives its own
+/// `backdrive`), so a leading `stage <name>` naming this stage is taken off; one naming
+/// another stage is an error.
+pub fn standalone_args(stage: StageId, mut args: Vec<String>) -> Result<Vec<String>, String> {
+    if args.first().map(String::as_str) == Some("stage") {
+        match args.get(1) {
+            Some(n) if n == stage.name() => {
+                args.drain(..2);
+            }
+            other => {
+                return Err(format!(
+                    "this binary runs the {} stage, not {}",
+                    stage.name(),
+                    other.map_or("(none)", |s| s)
+                ))
+            }
+        }
+    }
+    Ok(args)
+}
+
+/// `main` of a standalone stage binary: `<binary> [stage <name>] --run-dir DIR …`.
 pub fn main_of(stage: StageId, f: impl FnOnce(RunContext) -> std::convert::Infallible) -> ! {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    match StageArgs::parse(&args) {
-        Ok(a) => start_stage(stage, &a, f),
+    let args = match standalone_args(stage, std::env::args().skip(1).collect()) {
+        Ok(a) => a,
         Err(e) => {
-            crate::elogln!(
-                "{}: {e}\nusage: {} [stage {}] --run-dir DIR [--generation G] [--shadow] [--set KEY=VALUE]…   \
-                 (normally started by `backdrive launch`)",
-                stage.name(),
-                stage.name(),
-                stage.name()
-            );
+            crate::elogln!("{}: {e}", stage.name());
             std::process::exit(2);
         }
+    };
+    let argv = std::iter::once(stage.name().to_string()).chain(args);
+    match StageArgs::parse_from(argv) {
+        Ok(a) => start_stage(stage, &a, f),
+        Err(e) => {
+            // clap's own message and usage (help and version exit 0, errors 2)
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            std::process::exit(code);
+        }
+    }
+}
+
+#[cfg(test)]
+mod args_tests {
+    use super::*;
+
+    fn words(s: &str) -> Vec<String> {
+        s.split_whitespace().map(String::from).collect()
+    }
+
+    #[test]
+    fn stage_arguments_round_trip_and_unknown_ones_are_errors() {
+        let a = StageArgs {
+            run_dir: "/tmp/run".into(),
+            generation: 3,
+            shadow: true,
+            sets: vec!["estimator.observer_gain_per_s=60".into()],
+        };
+        let argv = std::iter::once("estimator".to_string()).chain(a.to_args());
+        assert_eq!(StageArgs::parse_from(argv).unwrap(), a);
+        let defaults = StageArgs::parse_from(words("x --run-dir /r")).unwrap();
+        assert_eq!((defaults.generation, defaults.shadow, defaults.sets.len()), (FIRST_GENERATION, false, 0));
+        for bad in ["x", "x --run-dir /r --bogus", "x --run-dir /r stray", "x --run-dir /r --generation 0"] {
+            assert!(StageArgs::parse_from(words(bad)).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_standalone_binary_takes_its_own_stage_word_only() {
+        let est = StageId::Estimator;
+        assert_eq!(standalone_args(est, words("stage estimator --run-dir /r")).unwrap(), words("--run-dir /r"));
+        assert_eq!(standalone_args(est, words("--run-dir /r")).unwrap(), words("--run-dir /r"));
+        assert!(standalone_args(est, words("stage controller --run-dir /r")).is_err());
     }
 }
