@@ -16,6 +16,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::{PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError};
 use std::fmt;
 use std::time::Duration;
 
@@ -46,22 +47,65 @@ impl_sample!(
     SwapStatus
 );
 
-/// A failure to set up IPC, with the topic and a message for the operator.
+/// A failure to set up IPC (start-up only), by what failed; iceoryx2's own error is kept
+/// where the caller may act on it.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct IpcError {
-    pub what: String,
-    pub detail: String,
+pub enum IpcError {
+    /// The topic's service exists with another sample layout than this build's (`type_name`
+    /// carries the layout hash): the processes come from different builds.
+    IncompatibleLayout { topic: String, type_name: &'static str },
+    /// The topic's service exists with other QoS settings (buffer, history, publishers…).
+    QosMismatch { topic: String, cause: PublishSubscribeOpenError },
+    /// Opening or creating the topic's service kept failing (a racing creator or cleanup)
+    /// for the start-up retry window; the last error.
+    Unavailable { topic: String, last: Option<PublishSubscribeOpenOrCreateError> },
+    /// Any other set-up step (names, the iceoryx2 config, node, ports, events, blackboards),
+    /// with iceoryx2's error text.
+    Setup { what: String, detail: String },
 }
 
 impl fmt::Display for IpcError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}: {}", self.what, self.detail)
+        match self {
+            IpcError::IncompatibleLayout { topic, type_name } => write!(
+                f,
+                "topic {topic}: the service exists with a different sample layout than this build's `{type_name}`: \
+                 the processes come from different builds; rebuild all of them (cargo build --release) and restart \
+                 the pipeline"
+            ),
+            IpcError::QosMismatch { topic, cause } => write!(f, "topic {topic} (QoS mismatch): {cause:?}"),
+            IpcError::Unavailable { topic, last } => write!(f, "topic {topic}: {last:?}"),
+            IpcError::Setup { what, detail } => write!(f, "{what}: {detail}"),
+        }
     }
 }
 impl std::error::Error for IpcError {}
 
 fn ipc_err(what: impl Into<String>, detail: impl fmt::Debug) -> IpcError {
-    IpcError { what: what.into(), detail: format!("{detail:?}") }
+    IpcError::Setup { what: what.into(), detail: format!("{detail:?}") }
+}
+
+/// What a failed `open_or_create` of a topic's service means for the caller.
+fn classify_open_or_create(
+    topic: &str,
+    type_name: &'static str,
+    e: PublishSubscribeOpenOrCreateError,
+) -> Option<IpcError> {
+    use PublishSubscribeOpenError as O;
+    let PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(o) = e else { return None };
+    match o {
+        O::IncompatibleTypes => Some(IpcError::IncompatibleLayout { topic: topic.into(), type_name }),
+        O::IncompatibleMessagingPattern
+        | O::IncompatibleAttributes
+        | O::IncompatibleOverflowBehavior
+        | O::DoesNotSupportRequestedMinBufferSize
+        | O::DoesNotSupportRequestedMinHistorySize
+        | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples
+        | O::DoesNotSupportRequestedAmountOfPublishers
+        | O::DoesNotSupportRequestedAmountOfSubscribers
+        | O::DoesNotSupportRequestedAmountOfNodes => Some(IpcError::QosMismatch { topic: topic.into(), cause: o }),
+        _ => None, // transient (being created or cleaned up): retried
+    }
 }
 
 /// Queueing behaviour of a topic.
@@ -141,27 +185,15 @@ impl Ipc {
             match b.open_or_create() {
                 Ok(f) => return Ok(f),
                 Err(e) => {
-                    let s = format!("{e:?}");
-                    if s.contains("IncompatibleTypes") {
-                        return Err(IpcError {
-                            what: format!("topic {topic}"),
-                            detail: format!(
-                                "the service exists with a different sample layout than this build's `{}`: \
-                                 the processes come from different builds; rebuild all of them (cargo build --release) \
-                                 and restart the pipeline",
-                                T::TYPE_NAME
-                            ),
-                        });
+                    if let Some(fatal) = classify_open_or_create(topic, T::TYPE_NAME, e) {
+                        return Err(fatal);
                     }
-                    if s.contains("Incompatible") || s.contains("DoesNotSupport") {
-                        return Err(ipc_err(format!("topic {topic} (QoS mismatch)"), e));
-                    }
-                    last = Some(s);
+                    last = Some(e);
                     std::thread::sleep(Duration::from_millis(5));
                 }
             }
         }
-        Err(IpcError { what: format!("topic {topic}"), detail: last.unwrap_or_default() })
+        Err(IpcError::Unavailable { topic: topic.into(), last })
     }
 
     fn event(
@@ -290,7 +322,7 @@ pub(crate) fn event_service<S: iceoryx2::service::Service>(
             }
         }
     }
-    Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
+    Err(IpcError::Setup { what: format!("event {topic}"), detail: last.unwrap_or_default() })
 }
 
 /// Queue depth of a control topic per subscriber. Consumers take the newest sample; the depth
@@ -687,8 +719,11 @@ mod tests {
             Err(e) => e,
             Ok(_) => panic!("a different layout must not connect"),
         };
-        assert!(err.detail.contains("different sample layout"), "{err}");
-        assert!(err.detail.contains("rebuild"), "{err}");
+        assert!(
+            matches!(&err, IpcError::IncompatibleLayout { topic, .. } if topic == "backdrive/test/layout"),
+            "{err:?}"
+        );
+        assert!(err.to_string().contains("different sample layout") && err.to_string().contains("rebuild"), "{err}");
         drop(_p);
         drop(ipc);
         let _ = std::fs::remove_dir_all(&dir);

@@ -77,11 +77,11 @@ impl DeadlineWaker {
                 demote(); // the tear-down (removing the node's files) off the real-time path too
                 drop(notifier);
             })
-            .map_err(|e| IpcError { what: "deadline thread".into(), detail: e.to_string() })?;
+            .map_err(|e| IpcError::Setup { what: "deadline thread".into(), detail: e.to_string() })?;
         match rx.recv() {
             Ok(Ok(())) => Ok(DeadlineWaker { done, stop, handle: Some(handle) }),
             Ok(Err(e)) => Err(e),
-            Err(_) => Err(IpcError { what: "deadline thread".into(), detail: "exited during start-up".into() }),
+            Err(_) => Err(IpcError::Setup { what: "deadline thread".into(), detail: "exited during start-up".into() }),
         }
     }
 
@@ -110,7 +110,7 @@ fn open_notifier(
     let notifier = event_service(&node, topic)?
         .notifier_builder()
         .create()
-        .map_err(|e| IpcError { what: format!("notifier {topic}"), detail: format!("{e:?}") })?;
+        .map_err(|e| IpcError::Setup { what: format!("notifier {topic}"), detail: format!("{e:?}") })?;
     Ok((node, notifier))
 }
 
