@@ -77,9 +77,23 @@ pub fn loop_model(cfg: &LaunchConfig) -> LoopModel {
     }
 }
 
+/// A refused controller gain: the `launch.toml` key it came from and why (the stable bound).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GainError {
+    pub key: &'static str,
+    pub message: String,
+}
+
+impl std::fmt::Display for GainError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.key, self.message)
+    }
+}
+impl std::error::Error for GainError {}
+
 /// Paper 000 controller parameters from the configuration, with K_t from the inertia ratio
 /// (eq. 10) and the stability check of the sampled-data loop.
-pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, String> {
+pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, GainError> {
     let c = &cfg.controller;
     let j = &cfg.joint;
     let mode = match c.mode {
@@ -104,10 +118,9 @@ pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, Str
             None => InertiaScaling::ratio_for_kt(p.kt, j.gear_ratio),
         };
         let m = loop_model(cfg);
-        p.kt = torque_control::validate_ratio(ratio, &m, &p).map_err(|e| {
-            let key =
-                if c.inertia_ratio.is_some() { "controller.inertia_ratio" } else { "controller.torque_feedback_gain" };
-            format!("{key}: {e}")
+        p.kt = torque_control::validate_ratio(ratio, &m, &p).map_err(|message| GainError {
+            key: if c.inertia_ratio.is_some() { "controller.inertia_ratio" } else { "controller.torque_feedback_gain" },
+            message,
         })?;
     }
     Ok(p)
@@ -434,7 +447,7 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
                 .simulated_clock(sim);
         return backdrive_rt::stage::run(ctx, stage);
     }
-    let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+    let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let c = &ctx.config.controller;
     let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);
     let sim = ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim;
@@ -531,11 +544,11 @@ mod tests {
         assert!((p.kt - 0.03).abs() < 1e-12);
         cfg.controller.inertia_ratio = Some(0.005);
         let e = params_from_config(&cfg).unwrap_err();
-        assert!(e.contains("controller.inertia_ratio") && e.contains("stable range is ratio ≥"), "{e}");
+        assert!(e.key == "controller.inertia_ratio" && e.message.contains("stable range is ratio ≥"), "{e}");
         cfg.controller.inertia_ratio = None;
         cfg.controller.torque_feedback_gain = Some(5.0);
         let e = params_from_config(&cfg).unwrap_err();
-        assert!(e.contains("controller.torque_feedback_gain"), "{e}");
+        assert_eq!(e.key, "controller.torque_feedback_gain", "{e}");
     }
 
     /// Paper 000 Fig. 12 runs K_t = 0.01 … 0.09 (ratios down to 1/(1 + 100·0.09) = 0.1): at the
@@ -556,7 +569,7 @@ mod tests {
         let p = params_from_config(&cfg).unwrap();
         assert!((p.kt - 0.09).abs() < 1e-12);
         cfg.pipeline.actuation_delay_us = 400;
-        let e = params_from_config(&cfg).unwrap_err();
+        let e = params_from_config(&cfg).unwrap_err().message;
         assert!(e.contains("stable range is ratio ≥ 0.21") && e.contains("actuation delay 400 µs"), "{e}");
     }
 

@@ -68,15 +68,12 @@ pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), String> {
     if cfg.plant.model == backdrive_rt::config::PlantModel::JointB {
         return Ok(()); // the 2-DOF servo's gains come from eq. (15)
     }
-    controller::params_from_config(cfg).map(|_| ()).map_err(|e| match e.split_once(": ") {
-        Some((key, msg)) => {
-            let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, key));
-            match line {
-                Some(l) => format!("{file}:{l}: key `{key}`: {msg}"),
-                None => format!("{file}: key `{key}`: {msg}"),
-            }
+    controller::params_from_config(cfg).map(|_| ()).map_err(|e| {
+        let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, e.key));
+        match line {
+            Some(l) => format!("{file}:{l}: key `{}`: {}", e.key, e.message),
+            None => format!("{file}: key `{}`: {}", e.key, e.message),
         }
-        None => format!("{file}: {e}"),
     })
 }
 

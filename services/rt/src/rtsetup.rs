@@ -39,24 +39,33 @@ pub struct RtOutcome {
 }
 
 impl RtOutcome {
+    /// Each step by name, whether `rt_policy = "strict"` requires it, and its outcome.
+    fn steps(&self) -> [(&'static str, bool, &Option<Result<(), String>>); 4] {
+        [
+            ("affinity", true, &self.affinity),
+            ("SCHED_FIFO", true, &self.sched_fifo),
+            ("mlockall", true, &self.mlockall),
+            // a latency hint, not a guarantee the loop depends on: only warned about
+            ("cpu_dma_latency", false, &self.dma_latency),
+        ]
+    }
+    fn failures_where(&self, keep: impl Fn(bool) -> bool) -> Vec<String> {
+        self.steps()
+            .into_iter()
+            .filter(|(_, strict, _)| keep(*strict))
+            .filter_map(|(name, _, r)| match r {
+                Some(Err(e)) => Some(format!("{name}: {e}")),
+                _ => None,
+            })
+            .collect()
+    }
     /// The failures, as "step: reason".
     pub fn failures(&self) -> Vec<String> {
-        let mut v = Vec::new();
-        for (name, r) in [
-            ("affinity", &self.affinity),
-            ("SCHED_FIFO", &self.sched_fifo),
-            ("mlockall", &self.mlockall),
-            ("cpu_dma_latency", &self.dma_latency),
-        ] {
-            if let Some(Err(e)) = r {
-                v.push(format!("{name}: {e}"));
-            }
-        }
-        v
+        self.failures_where(|_| true)
     }
     /// Failures of the steps `rt_policy = "strict"` requires (affinity, SCHED_FIFO, mlockall).
     pub fn strict_failures(&self) -> Vec<String> {
-        self.failures().into_iter().filter(|f| !f.starts_with("cpu_dma_latency")).collect()
+        self.failures_where(|strict| strict)
     }
 }
 
