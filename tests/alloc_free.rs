@@ -246,3 +246,16 @@ fn the_allocation_counter_sees_an_allocation() {
     assert_eq!(thread_allocations() - before, 1);
     drop(v);
 }
+
+/// The debug-build cycle check (`OwnAllocations`, asserted around every cycle of the stage and
+/// plant loops) counts the project's own allocations and not those inside an iceoryx2 call
+/// (`in_ipc`).
+#[test]
+fn own_allocations_exclude_those_inside_ipc_calls() {
+    let own = backdrive_rt::alloc::OwnAllocations::begin();
+    let v: Vec<u64> = backdrive_rt::alloc::in_ipc(|| std::hint::black_box(Vec::with_capacity(4)));
+    assert_eq!(own.since(), 0, "an allocation inside in_ipc is iceoryx2's");
+    let w: Vec<u64> = std::hint::black_box(Vec::with_capacity(4));
+    assert_eq!(own.since(), 1, "one of our own");
+    drop((v, w));
+}

@@ -525,6 +525,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             break;
         }
         meter.cycle_begin();
+        let own = backdrive_rt::alloc::OwnAllocations::begin();
         timing.on_wake(k, if sim { wake_ns } else { sched.release_ns(k) }, wake_ns);
         // Real time: the command of cycle k is in time if the drive applied it by the deadline.
         let in_time = sim
@@ -555,6 +556,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         if let Some(hb) = &heartbeat {
             hb.cycle_done(k, true);
         }
+        debug_assert_eq!(own.since(), 0, "plant: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(2); // the truth row and the registers
         k += 1;
         // Overrun: time does not stop for the hardware. Integrate every skipped cycle with the

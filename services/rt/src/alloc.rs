@@ -105,6 +105,51 @@ pub fn thread_allocations() -> u64 {
     THREAD_ALLOCS.with(|c| c.get())
 }
 
+thread_local! {
+    // `const` initialiser, no destructor: allocation-free to touch.
+    static IPC_ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+/// Runs `f`, a call into iceoryx2, and books this thread's allocations inside it as IPC's
+/// (iceoryx2 0.10 allocates once per `loan_uninit`, and in bursts when a peer connects).
+/// Every iceoryx2 call of the loop goes through this (`ipc.rs`), so that
+/// [`OwnAllocations`] can tell the project's own code from iceoryx2's.
+#[inline]
+pub fn in_ipc<R>(f: impl FnOnce() -> R) -> R {
+    let before = thread_allocations();
+    let r = f();
+    let d = thread_allocations() - before;
+    if d > 0 {
+        let _ = IPC_ALLOCS.try_with(|c| c.set(c.get() + d));
+    }
+    r
+}
+
+/// This thread's allocations made inside [`in_ipc`].
+pub fn thread_ipc_allocations() -> u64 {
+    IPC_ALLOCS.with(|c| c.get())
+}
+
+/// The allocations this thread's own code (everything but [`in_ipc`] calls) made since
+/// [`OwnAllocations::begin`]: the real-time contract is that a cycle's is zero. The stage and
+/// plant loops assert it around every cycle in debug builds (all end-to-end tests run those).
+#[derive(Debug, Clone, Copy)]
+pub struct OwnAllocations {
+    total: u64,
+    ipc: u64,
+}
+
+impl OwnAllocations {
+    #[inline]
+    pub fn begin() -> Self {
+        OwnAllocations { total: thread_allocations(), ipc: thread_ipc_allocations() }
+    }
+    #[inline]
+    pub fn since(&self) -> u64 {
+        (thread_allocations() - self.total) - (thread_ipc_allocations() - self.ipc)
+    }
+}
+
 /// Touches every page of the pool so no allocation in the loop page-faults (call before
 /// `mlockall`, which then keeps it resident).
 pub fn prefault_pool() {

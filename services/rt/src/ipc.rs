@@ -389,33 +389,34 @@ impl<T: Sample> Pub<T> {
     /// Sends `value` and notifies listeners. Returns false if the sample could not be sent.
     #[inline]
     pub fn publish(&mut self, value: &T) -> bool {
-        let Ok(sample) = self.publisher.loan_uninit() else {
-            self.failed += 1;
-            return false;
-        };
-        let sample = sample.write_payload(*value);
-        let ok = sample.send().is_ok();
+        let ok = crate::alloc::in_ipc(|| {
+            let Ok(sample) = self.publisher.loan_uninit() else {
+                return false;
+            };
+            let ok = sample.write_payload(*value).send().is_ok();
+            // The event service has no deadline, so notify() only fails on a broken
+            // connection; the data is already in shared memory either way.
+            self.notifier.notify();
+            ok
+        });
         self.failed += !ok as u64;
-        // The event service has no deadline, so notify() only fails on a broken connection;
-        // the data is already in shared memory either way.
-        self.notifier.notify();
         ok
     }
 
     /// Sends without notifying (for topics nobody waits on).
     #[inline]
     pub fn send(&mut self, value: &T) -> bool {
-        let Ok(sample) = self.publisher.loan_uninit() else {
-            self.failed += 1;
-            return false;
-        };
-        match sample.write_payload(*value).send() {
-            Ok(0) => {
+        let sent = crate::alloc::in_ipc(|| match self.publisher.loan_uninit() {
+            Ok(sample) => sample.write_payload(*value).send().ok(),
+            Err(_) => None,
+        });
+        match sent {
+            Some(0) => {
                 self.dropped += 1;
                 true
             }
-            Ok(_) => true,
-            Err(_) => {
+            Some(_) => true,
+            None => {
                 self.failed += 1;
                 false
             }
@@ -425,7 +426,7 @@ impl<T: Sample> Pub<T> {
     /// Forces discovery of new subscribers (call during start-up).
     pub fn update_connections(&self) {
         use iceoryx2::port::update_connections::UpdateConnections;
-        let _ = self.publisher.update_connections();
+        let _ = crate::alloc::in_ipc(|| self.publisher.update_connections());
     }
 }
 
@@ -453,7 +454,7 @@ impl<T: Sample> Sub<T> {
     #[inline]
     pub fn latest(&self) -> Option<T> {
         let mut best: Option<T> = None;
-        while let Ok(Some(s)) = self.subscriber.receive() {
+        while let Ok(Some(s)) = crate::alloc::in_ipc(|| self.subscriber.receive()) {
             let v = *s.payload();
             if best.is_none_or(|b| v.header().cycle >= b.header().cycle) {
                 best = Some(v);
@@ -466,7 +467,7 @@ impl<T: Sample> Sub<T> {
     /// consumers that arbitrate between publishers (generations) themselves.
     #[inline]
     pub fn drain_each(&self, mut f: impl FnMut(&T)) {
-        while let Ok(Some(s)) = self.subscriber.receive() {
+        while let Ok(Some(s)) = crate::alloc::in_ipc(|| self.subscriber.receive()) {
             f(s.payload());
         }
     }
@@ -474,7 +475,7 @@ impl<T: Sample> Sub<T> {
     /// Takes the oldest queued sample (lossless consumers).
     #[inline]
     pub fn next(&self) -> Option<T> {
-        match self.subscriber.receive() {
+        match crate::alloc::in_ipc(|| self.subscriber.receive()) {
             Ok(Some(s)) => Some(*s.payload()),
             _ => None,
         }
@@ -488,10 +489,10 @@ impl<T: Sample> Sub<T> {
         let mut life = 0u64;
         let cb =
             |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
-        let _ = match &self.listener {
+        let _ = crate::alloc::in_ipc(|| match &self.listener {
             ListenerPort::Socket(l) => l.timed_wait(cb, timeout),
             ListenerPort::Semaphore(l) => l.timed_wait(cb, timeout),
-        };
+        });
         self.wake(data, life)
     }
 
@@ -540,10 +541,10 @@ impl<T: Sample> Sub<T> {
                 if r <= 0 {
                     return Wake::Timeout;
                 }
-                let _ = l.try_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life));
+                let _ = crate::alloc::in_ipc(|| l.try_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life)));
             }
             ListenerPort::Semaphore(l) => {
-                let _ = l.blocking_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life));
+                let _ = crate::alloc::in_ipc(|| l.blocking_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life)));
             }
         }
         self.wake(data, life)
@@ -556,10 +557,10 @@ impl<T: Sample> Sub<T> {
         let mut life = 0;
         let cb =
             |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
-        let _ = match &self.listener {
+        let _ = crate::alloc::in_ipc(|| match &self.listener {
             ListenerPort::Socket(l) => l.try_wait(cb),
             ListenerPort::Semaphore(l) => l.try_wait(cb),
-        };
+        });
         self.producer_events += life;
     }
 
@@ -567,12 +568,12 @@ impl<T: Sample> Sub<T> {
     /// first connection maps memory and allocates).
     pub fn update_connections(&self) {
         use iceoryx2::port::update_connections::UpdateConnections;
-        let _ = self.subscriber.update_connections();
+        let _ = crate::alloc::in_ipc(|| self.subscriber.update_connections());
     }
 
     /// Whether a sample is waiting.
     pub fn has_samples(&self) -> bool {
-        self.subscriber.has_samples().unwrap_or(false)
+        crate::alloc::in_ipc(|| self.subscriber.has_samples()).unwrap_or(false)
     }
 }
 
@@ -587,7 +588,7 @@ pub struct StatusWriter<T: Sample> {
 impl<T: Sample> StatusWriter<T> {
     #[inline]
     pub fn update(&self, value: T) {
-        self.entry.update_with_copy(value);
+        crate::alloc::in_ipc(|| self.entry.update_with_copy(value));
     }
 }
 
@@ -600,7 +601,7 @@ pub struct StatusReader<T: Sample> {
 
 impl<T: Sample> StatusReader<T> {
     pub fn get(&self) -> T {
-        *self.entry.get()
+        crate::alloc::in_ipc(|| *self.entry.get())
     }
 }
 

@@ -423,6 +423,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         };
         let wake_ns = now_ns();
         meter.cycle_begin();
+        let own = alloc::OwnAllocations::begin();
         timing.on_wake(k, release_ns, wake_ns);
         if trigger != Trigger::Time {
             timing.counters.miss(event_misses(expected_k, k, input.is_none()));
@@ -471,6 +472,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
             w.cycle_done(k);
         }
         timing.on_done(release_ns, wake_ns, done_ns);
+        // The real-time contract, checked in every cycle of a debug build (every end-to-end
+        // test): only iceoryx2's calls allocate on the loop's path, never the stage's code.
+        debug_assert_eq!(own.since(), 0, "{name}: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(published as u64);
         first_k = first_k.or(Some(k));
         last_k = Some(k);
