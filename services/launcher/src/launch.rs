@@ -1,11 +1,11 @@
 //! `backdrive launch`: the whole run, from `launch.toml` to the report.
 
 use crate::control::ControlServer;
-use crate::hostcheck::{check_host, HostCheckRequest};
 use crate::hotswap::{ExitVerdict, Swapper};
 use crate::report::{self, RunInfo};
 use crate::runfolder::{clean_stale_runs, RunFolder};
 use crate::supervisor::{Pipeline, StopReason, START_ORDER};
+use backdrive_hostcheck::{check_host, HostCheckRequest};
 use backdrive_rt::config::{ClockMode, LaunchConfig, RtPolicy};
 use backdrive_types::StageId;
 use std::path::PathBuf;

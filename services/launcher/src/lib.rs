@@ -3,7 +3,6 @@
 //! safely, and reports loop timing from their HDR histograms.
 pub mod calibrate;
 pub mod control;
-pub mod hostcheck;
 pub mod hotswap;
 pub mod identify;
 pub mod launch;

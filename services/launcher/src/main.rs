@@ -257,7 +257,7 @@ fn main() {
                     (Vec::new(), 80)
                 }
             };
-            let r = launcher::hostcheck::check_host(&launcher::hostcheck::HostCheckRequest {
+            let r = backdrive_hostcheck::check_host(&backdrive_hostcheck::HostCheckRequest {
                 rt_cpus: &cpus,
                 max_priority: prio,
             });
