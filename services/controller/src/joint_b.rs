@@ -28,7 +28,7 @@ pub fn servo_params(cfg: &LaunchConfig) -> ServoParams {
 }
 
 /// The open-loop duty sweep of paper 001 IV.A (friction identification).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Copy)]
 pub struct DutySweep {
     cfg: backdrive_rt::config::IdentifyConfig,
     dwell_cycles: u64,
@@ -87,7 +87,7 @@ impl DutySweep {
     }
 }
 
-#[derive(Clone)]
+#[derive(Clone, Copy)]
 pub struct ServoStage {
     sweep: Option<DutySweep>,
     servo: Servo2Dof,

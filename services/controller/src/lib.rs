@@ -143,7 +143,7 @@ pub fn limit_output(raw: f64, max: f64, c: &mut Counters) -> (f64, u32) {
 
 /// The controller's fallback on a bad, stale or missing estimate: hold the last command for
 /// `hold_cycles` cycles (`FALLBACK`), then a safe zero (`SAFE_OUTPUT`, torque and voltage 0).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Copy, Default)]
 pub struct HoldThenSafe {
     hold_cycles: u32,
     bad_cycles: u32,
@@ -180,7 +180,7 @@ impl HoldThenSafe {
 }
 
 /// [`TorqueController`] as the controller stage's law.
-#[derive(Clone)]
+#[derive(Clone, Copy)]
 pub struct PaperController {
     pub law: TorqueController,
     /// The same law without torque feedback, while the Torque Encoder is not ready.
@@ -213,7 +213,7 @@ pub fn estimate_is_finite(e: &Estimate) -> bool {
 
 /// The controller stage: reference, saturation and the hold-then-safe fallback around a
 /// [`JointController`].
-#[derive(Clone)]
+#[derive(Clone, Copy)]
 pub struct ControllerStage<C: JointController> {
     pub law: C,
     reference: ReferenceGen,
@@ -268,12 +268,14 @@ impl<C: JointController> ControllerStage<C> {
 }
 
 /// One cycle of a controller law with its fallback: what [`Arbitrated`] runs, once on the
-/// active estimate and, during a trial, once more on a copy for the candidate's.
-pub trait ControlStep: Clone {
+/// active estimate and, during a trial, once more on a copy for the candidate's. `Copy`, not
+/// `Clone`: the trial path copies the state every cycle, so it must hold no heap state (the
+/// compiler, not a comment, keeps that free of allocation).
+pub trait ControlStep: Copy {
     fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command;
 }
 
-impl<C: JointController + Clone> ControlStep for ControllerStage<C> {
+impl<C: JointController + Copy> ControlStep for ControllerStage<C> {
     fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         ControllerStage::step(self, k, input, fresh, c)
     }
@@ -349,7 +351,7 @@ impl<S: ControlStep> Arbitrated<S> {
             .filter(|c| c.header.flags & flags::STALE_INPUT == 0);
         let cmd = match candidate {
             Some(ce) => {
-                let mut probe = self.inner.clone();
+                let mut probe = self.inner; // a copy: the trial path never clones heap state
                 let cmd_c = probe.step(k, Some(&ce), true, &mut Counters::default());
                 let cmd_a = self.inner.step(k, input, fresh, c);
                 let finite =
