@@ -558,12 +558,13 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         }
         debug_assert_eq!(own.since(), 0, "plant: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(2); // the truth row and the registers
+                            // Overrun (the same rule as the stages', Schedule::after_overrun): time does not stop
+                            // for the hardware. Integrate every skipped cycle with the held command (each one a
+                            // miss) and resume at the next release.
+        let (n, skipped) = if sim { (k + 1, 0) } else { sched.after_overrun(k, now_ns()) };
         k += 1;
-        // Overrun: time does not stop for the hardware. Integrate every skipped cycle with the
-        // held command (each one a miss) and resume at the next release.
-        if !sim && sched.release_ns(k) <= now_ns() {
-            let n = sched.next_cycle_after(now_ns());
-            timing.counters.miss(n - k);
+        if skipped > 0 {
+            timing.counters.miss(skipped);
             while k < n {
                 let (u, f) = sup.apply(k, None);
                 truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));

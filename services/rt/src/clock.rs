@@ -73,6 +73,21 @@ impl Schedule {
             (now_ns - base) / self.period_ns + 1
         }
     }
+
+    /// The overrun rule of every timed loop (the stages' time trigger, the plant): after
+    /// cycle `k` finished at `now_ns`, the next cycle to run and how many releases were
+    /// skipped. A release already past is never run late: the loop skips to the first
+    /// release strictly after `now_ns` and counts each one it passed.
+    #[inline]
+    pub fn after_overrun(&self, k: u64, now_ns: u64) -> (u64, u64) {
+        let next = k + 1;
+        if self.release_ns(next) <= now_ns {
+            let n = self.next_cycle_after(now_ns);
+            (n, n - next)
+        } else {
+            (next, 0)
+        }
+    }
 }
 
 /// Chooses an epoch at least `lead_ns` in the future, aligned to a multiple of the period.

@@ -246,18 +246,6 @@ fn event_misses(expected: Option<u64>, k: u64, deadline_wake: bool) -> u64 {
     expected.map_or(0, |e| k.saturating_sub(e)) + deadline_wake as u64
 }
 
-/// The time trigger's overrun rule: after cycle `k` finished at `now_ns`, the next cycle to run
-/// and how many releases were skipped. A release already past is never run late: the stage
-/// skips to the first release strictly after `now_ns` and counts each one it passed.
-#[inline]
-fn after_overrun(sched: &Schedule, k: u64, now_ns: u64) -> (u64, u64) {
-    let next = k + 1;
-    if sched.release_ns(next) <= now_ns {
-        let n = sched.next_cycle_after(now_ns);
-        (n, n - next)
-    } else {
-        (next, 0)
-    }
 }
 
 /// What an event- or spin-triggered stage woke for.
@@ -484,7 +472,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         }
         // Overrun policy: skip to the next release, counting every skipped one.
         if trigger == Trigger::Time {
-            let (next, skipped) = after_overrun(&sched, k, now_ns());
+            let (next, skipped) = sched.after_overrun(k, now_ns());
             timing.counters.miss(skipped);
             k = next;
         }
@@ -535,7 +523,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
 
 #[cfg(test)]
 mod tests {
-    use super::{after_overrun, event_misses};
+    use super::event_misses;
     use crate::clock::Schedule;
 
     /// P = 500 µs, phase 100 µs: cycle k is released at T0 + k·500 + 100 µs.
@@ -543,11 +531,11 @@ mod tests {
     fn an_overrun_skips_to_the_next_release_and_counts_each_skipped_one() {
         let s = Schedule { t0_ns: 1_000_000, period_ns: 500_000, phase_ns: 100_000 };
         let us = |x: u64| 1_000_000 + x * 1000;
-        assert_eq!(after_overrun(&s, 3, us(3 * 500 + 300)), (4, 0), "done within its period");
-        assert_eq!(after_overrun(&s, 3, us(4 * 500 + 99)), (4, 0), "1 µs before the next release");
-        assert_eq!(after_overrun(&s, 3, us(4 * 500 + 100)), (5, 1), "exactly at the next release: it is past");
+        assert_eq!(s.after_overrun(3, us(3 * 500 + 300)), (4, 0), "done within its period");
+        assert_eq!(s.after_overrun(3, us(4 * 500 + 99)), (4, 0), "1 µs before the next release");
+        assert_eq!(s.after_overrun(3, us(4 * 500 + 100)), (5, 1), "exactly at the next release: it is past");
         // A 10 ms stall after cycle 3: releases 4..=23 passed (20), the next is 24.
-        assert_eq!(after_overrun(&s, 3, us(3 * 500 + 100 + 10_000)), (24, 20));
+        assert_eq!(s.after_overrun(3, us(3 * 500 + 100 + 10_000)), (24, 20));
     }
 
     /// A stall of 20 cycles ended by a deadline wake counts the 20 skipped cycles and the one
