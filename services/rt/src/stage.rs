@@ -246,8 +246,6 @@ fn event_misses(expected: Option<u64>, k: u64, deadline_wake: bool) -> u64 {
     expected.map_or(0, |e| k.saturating_sub(e)) + deadline_wake as u64
 }
 
-}
-
 /// What an event- or spin-triggered stage woke for.
 enum Awaited<T> {
     /// An upstream sample of the expected cycle or a later one.
