@@ -352,7 +352,10 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;
     // A process started into a running pipeline (hot-swap, restart) joins at the next release.
-    let mut k: u64 = if now_ns() > t0_ns { sched.next_cycle_after(now_ns()) } else { 0 };
+    // A stage started with the pipeline owns every release from cycle 0 (if it reaches its
+    // loop late, as under heavy load, the releases it passed are counted missed).
+    let joining = ctx.generation != crate::child::FIRST_GENERATION || ctx.shadow;
+    let mut k: u64 = if joining && now_ns() > t0_ns { sched.next_cycle_after(now_ns()) } else { 0 };
     let mut last_k: Option<u64> = None;
     // The timed loops own every release from here on (skipped ones count as missed); the
     // lock-step starts at the first sample it is given.
