@@ -48,6 +48,7 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
         let wakes = st.timing.wakeup_latency_ns.count;
         assert_eq!(wakes, c.cycles, "{s}: one recorded wake-up per cycle run");
         assert_eq!(st.missed_releases, c.missed_releases, "{s}");
+        assert_eq!(c.failed_publishes, 0, "{s}: every output was sent");
         let releases = wakes + c.missed_releases - c.deadline_wakes;
         assert_eq!(st.first_cycle, Some(0), "{s}");
         let spanned = st.next_cycle.unwrap();

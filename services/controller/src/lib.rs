@@ -77,9 +77,23 @@ pub fn loop_model(cfg: &LaunchConfig) -> LoopModel {
     }
 }
 
+/// A refused controller gain: the `launch.toml` key it came from and why (the stable bound).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct GainError {
+    pub key: &'static str,
+    pub message: String,
+}
+
+impl std::fmt::Display for GainError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.key, self.message)
+    }
+}
+impl std::error::Error for GainError {}
+
 /// Paper 000 controller parameters from the configuration, with K_t from the inertia ratio
 /// (eq. 10) and the stability check of the sampled-data loop.
-pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, String> {
+pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, GainError> {
     let c = &cfg.controller;
     let j = &cfg.joint;
     let mode = match c.mode {
@@ -104,10 +118,9 @@ pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, Str
             None => InertiaScaling::ratio_for_kt(p.kt, j.gear_ratio),
         };
         let m = loop_model(cfg);
-        p.kt = torque_control::validate_ratio(ratio, &m, &p).map_err(|e| {
-            let key =
-                if c.inertia_ratio.is_some() { "controller.inertia_ratio" } else { "controller.torque_feedback_gain" };
-            format!("{key}: {e}")
+        p.kt = torque_control::validate_ratio(ratio, &m, &p).map_err(|message| GainError {
+            key: if c.inertia_ratio.is_some() { "controller.inertia_ratio" } else { "controller.torque_feedback_gain" },
+            message,
         })?;
     }
     Ok(p)
@@ -130,7 +143,7 @@ pub fn limit_output(raw: f64, max: f64, c: &mut Counters) -> (f64, u32) {
 
 /// The controller's fallback on a bad, stale or missing estimate: hold the last command for
 /// `hold_cycles` cycles (`FALLBACK`), then a safe zero (`SAFE_OUTPUT`, torque and voltage 0).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Copy, Default)]
 pub struct HoldThenSafe {
     hold_cycles: u32,
     bad_cycles: u32,
@@ -167,7 +180,7 @@ impl HoldThenSafe {
 }
 
 /// [`TorqueController`] as the controller stage's law.
-#[derive(Clone)]
+#[derive(Clone, Copy)]
 pub struct PaperController {
     pub law: TorqueController,
     /// The same law without torque feedback, while the Torque Encoder is not ready.
@@ -200,7 +213,7 @@ pub fn estimate_is_finite(e: &Estimate) -> bool {
 
 /// The controller stage: reference, saturation and the hold-then-safe fallback around a
 /// [`JointController`].
-#[derive(Clone)]
+#[derive(Clone, Copy)]
 pub struct ControllerStage<C: JointController> {
     pub law: C,
     reference: ReferenceGen,
@@ -255,12 +268,14 @@ impl<C: JointController> ControllerStage<C> {
 }
 
 /// One cycle of a controller law with its fallback: what [`Arbitrated`] runs, once on the
-/// active estimate and, during a trial, once more on a copy for the candidate's.
-pub trait ControlStep: Clone {
+/// active estimate and, during a trial, once more on a copy for the candidate's. `Copy`, not
+/// `Clone`: the trial path copies the state every cycle, so it must hold no heap state (the
+/// compiler, not a comment, keeps that free of allocation).
+pub trait ControlStep: Copy {
     fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command;
 }
 
-impl<C: JointController + Clone> ControlStep for ControllerStage<C> {
+impl<C: JointController + Copy> ControlStep for ControllerStage<C> {
     fn step(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         ControllerStage::step(self, k, input, fresh, c)
     }
@@ -336,7 +351,7 @@ impl<S: ControlStep> Arbitrated<S> {
             .filter(|c| c.header.flags & flags::STALE_INPUT == 0);
         let cmd = match candidate {
             Some(ce) => {
-                let mut probe = self.inner.clone();
+                let mut probe = self.inner; // a copy: the trial path never clones heap state
                 let cmd_c = probe.step(k, Some(&ce), true, &mut Counters::default());
                 let cmd_a = self.inner.step(k, input, fresh, c);
                 let finite =
@@ -434,7 +449,7 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
                 .simulated_clock(sim);
         return backdrive_rt::stage::run(ctx, stage);
     }
-    let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+    let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let c = &ctx.config.controller;
     let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);
     let sim = ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim;
@@ -531,11 +546,11 @@ mod tests {
         assert!((p.kt - 0.03).abs() < 1e-12);
         cfg.controller.inertia_ratio = Some(0.005);
         let e = params_from_config(&cfg).unwrap_err();
-        assert!(e.contains("controller.inertia_ratio") && e.contains("stable range is ratio ≥"), "{e}");
+        assert!(e.key == "controller.inertia_ratio" && e.message.contains("stable range is ratio ≥"), "{e}");
         cfg.controller.inertia_ratio = None;
         cfg.controller.torque_feedback_gain = Some(5.0);
         let e = params_from_config(&cfg).unwrap_err();
-        assert!(e.contains("controller.torque_feedback_gain"), "{e}");
+        assert_eq!(e.key, "controller.torque_feedback_gain", "{e}");
     }
 
     /// Paper 000 Fig. 12 runs K_t = 0.01 … 0.09 (ratios down to 1/(1 + 100·0.09) = 0.1): at the
@@ -556,7 +571,7 @@ mod tests {
         let p = params_from_config(&cfg).unwrap();
         assert!((p.kt - 0.09).abs() < 1e-12);
         cfg.pipeline.actuation_delay_us = 400;
-        let e = params_from_config(&cfg).unwrap_err();
+        let e = params_from_config(&cfg).unwrap_err().message;
         assert!(e.contains("stable range is ratio ≥ 0.21") && e.contains("actuation delay 400 µs"), "{e}");
     }
 

@@ -1,11 +1,11 @@
 //! `backdrive launch`: the whole run, from `launch.toml` to the report.
 
 use crate::control::ControlServer;
-use crate::hostcheck::{check_host, HostCheckRequest};
 use crate::hotswap::{ExitVerdict, Swapper};
 use crate::report::{self, RunInfo};
 use crate::runfolder::{clean_stale_runs, RunFolder};
 use crate::supervisor::{Pipeline, StopReason, START_ORDER};
+use backdrive_hostcheck::{check_host, HostCheckRequest};
 use backdrive_rt::config::{ClockMode, LaunchConfig, RtPolicy};
 use backdrive_types::StageId;
 use std::path::PathBuf;
@@ -68,15 +68,12 @@ pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), String> {
     if cfg.plant.model == backdrive_rt::config::PlantModel::JointB {
         return Ok(()); // the 2-DOF servo's gains come from eq. (15)
     }
-    controller::params_from_config(cfg).map(|_| ()).map_err(|e| match e.split_once(": ") {
-        Some((key, msg)) => {
-            let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, key));
-            match line {
-                Some(l) => format!("{file}:{l}: key `{key}`: {msg}"),
-                None => format!("{file}: key `{key}`: {msg}"),
-            }
+    controller::params_from_config(cfg).map(|_| ()).map_err(|e| {
+        let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, e.key));
+        match line {
+            Some(l) => format!("{file}:{l}: key `{}`: {}", e.key, e.message),
+            None => format!("{file}: key `{}`: {}", e.key, e.message),
         }
-        None => format!("{file}: {e}"),
     })
 }
 

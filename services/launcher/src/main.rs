@@ -90,14 +90,8 @@ enum Cmd {
     #[command(hide = true)]
     Stage {
         name: String,
-        #[arg(long)]
-        run_dir: PathBuf,
-        #[arg(long, default_value_t = backdrive_rt::child::FIRST_GENERATION)]
-        generation: u32,
-        #[arg(long)]
-        shadow: bool,
-        #[arg(long = "set")]
-        sets: Vec<String>,
+        #[command(flatten)]
+        args: backdrive_rt::child::StageArgs,
     },
 }
 
@@ -271,14 +265,14 @@ fn main() {
                     (Vec::new(), 80)
                 }
             };
-            let r = launcher::hostcheck::check_host(&launcher::hostcheck::HostCheckRequest {
+            let r = backdrive_hostcheck::check_host(&backdrive_hostcheck::HostCheckRequest {
                 rt_cpus: &cpus,
                 max_priority: prio,
             });
             backdrive_rt::out!("{}", r.render());
             0
         }
-        Cmd::Stage { name, run_dir, generation, shadow, sets } => {
+        Cmd::Stage { name, args } => {
             let Some(id) = StageId::from_name(&name) else {
                 backdrive_rt::elogln!("backdrive: unknown stage {name}");
                 std::process::exit(2);
@@ -291,7 +285,6 @@ fn main() {
                 StageId::ActuatorWriter => actuator_writer::run,
                 StageId::Recorder => recorder::run,
             };
-            let args = backdrive_rt::child::StageArgs { run_dir, generation, shadow, sets };
             backdrive_rt::child::start_stage(id, &args, run)
         }
     };

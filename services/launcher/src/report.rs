@@ -77,6 +77,9 @@ fn degradations(info: &RunInfo, stats: &[StageStats], stages: &Stages) -> Vec<St
             v.push(format!("{} safe-zero commands written by the actuator-writer", aw.counters.safe_outputs));
         }
     }
+    for s in stats.iter().filter(|s| s.counters.failed_publishes > 0) {
+        v.push(format!("{} samples the {} could not publish", s.counters.failed_publishes, s.stage));
+    }
     if !info.restarts.is_empty() {
         let n = match info.restarts.len() {
             1 => "once".to_string(),
@@ -494,5 +497,17 @@ mod tests {
         let r = build(&info(1.0, Host::default()), &[plant]);
         assert_eq!(r.verdict_class, VerdictClass::Incomplete, "{}", r.verdict);
         assert!(r.plant.is_none() && r.plant_observed_misses.is_none());
+    }
+
+    /// A stage that lost outputs (a publish that could not be sent) makes the run DEGRADED,
+    /// naming the stage and the count; a run without any is not.
+    #[test]
+    fn failed_publishes_degrade_the_run() {
+        let info = RunInfo { untuned: false, ..info(1.0, Host::default()) };
+        let mut ctl = StageStats { stage: "controller".into(), ..Default::default() };
+        let none = Stages::default();
+        assert!(degradations(&info, std::slice::from_ref(&ctl), &none).is_empty());
+        ctl.counters.failed_publishes = 7;
+        assert_eq!(degradations(&info, &[ctl], &none), vec!["7 samples the controller could not publish".to_string()]);
     }
 }

@@ -525,6 +525,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             break;
         }
         meter.cycle_begin();
+        let own = backdrive_rt::alloc::OwnAllocations::begin();
         timing.on_wake(k, if sim { wake_ns } else { sched.release_ns(k) }, wake_ns);
         // Real time: the command of cycle k is in time if the drive applied it by the deadline.
         let in_time = sim
@@ -555,13 +556,15 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         if let Some(hb) = &heartbeat {
             hb.cycle_done(k, true);
         }
+        debug_assert_eq!(own.since(), 0, "plant: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(2); // the truth row and the registers
+                            // Overrun (the same rule as the stages', Schedule::after_overrun): time does not stop
+                            // for the hardware. Integrate every skipped cycle with the held command (each one a
+                            // miss) and resume at the next release.
+        let (n, skipped) = if sim { (k + 1, 0) } else { sched.after_overrun(k, now_ns()) };
         k += 1;
-        // Overrun: time does not stop for the hardware. Integrate every skipped cycle with the
-        // held command (each one a miss) and resume at the next release.
-        if !sim && sched.release_ns(k) <= now_ns() {
-            let n = sched.next_cycle_after(now_ns());
-            timing.counters.miss(n - k);
+        if skipped > 0 {
+            timing.counters.miss(skipped);
             while k < n {
                 let (u, f) = sup.apply(k, None);
                 truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
@@ -606,6 +609,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             std::thread::sleep(std::time::Duration::from_millis(5));
         }
     }
+    timing.counters.failed_publishes += regs_pub.failed + truth_pub.failed;
     let sc = cfg.stages.get(StageId::Plant);
     let stats = StageStats {
         stage: "plant".into(),

@@ -16,6 +16,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::publish_subscribe::{PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError};
 use std::fmt;
 use std::time::Duration;
 
@@ -46,22 +47,65 @@ impl_sample!(
     SwapStatus
 );
 
-/// A failure to set up IPC, with the topic and a message for the operator.
+/// A failure to set up IPC (start-up only), by what failed; iceoryx2's own error is kept
+/// where the caller may act on it.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct IpcError {
-    pub what: String,
-    pub detail: String,
+pub enum IpcError {
+    /// The topic's service exists with another sample layout than this build's (`type_name`
+    /// carries the layout hash): the processes come from different builds.
+    IncompatibleLayout { topic: String, type_name: &'static str },
+    /// The topic's service exists with other QoS settings (buffer, history, publishers…).
+    QosMismatch { topic: String, cause: PublishSubscribeOpenError },
+    /// Opening or creating the topic's service kept failing (a racing creator or cleanup)
+    /// for the start-up retry window; the last error.
+    Unavailable { topic: String, last: Option<PublishSubscribeOpenOrCreateError> },
+    /// Any other set-up step (names, the iceoryx2 config, node, ports, events, blackboards),
+    /// with iceoryx2's error text.
+    Setup { what: String, detail: String },
 }
 
 impl fmt::Display for IpcError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}: {}", self.what, self.detail)
+        match self {
+            IpcError::IncompatibleLayout { topic, type_name } => write!(
+                f,
+                "topic {topic}: the service exists with a different sample layout than this build's `{type_name}`: \
+                 the processes come from different builds; rebuild all of them (cargo build --release) and restart \
+                 the pipeline"
+            ),
+            IpcError::QosMismatch { topic, cause } => write!(f, "topic {topic} (QoS mismatch): {cause:?}"),
+            IpcError::Unavailable { topic, last } => write!(f, "topic {topic}: {last:?}"),
+            IpcError::Setup { what, detail } => write!(f, "{what}: {detail}"),
+        }
     }
 }
 impl std::error::Error for IpcError {}
 
 fn ipc_err(what: impl Into<String>, detail: impl fmt::Debug) -> IpcError {
-    IpcError { what: what.into(), detail: format!("{detail:?}") }
+    IpcError::Setup { what: what.into(), detail: format!("{detail:?}") }
+}
+
+/// What a failed `open_or_create` of a topic's service means for the caller.
+fn classify_open_or_create(
+    topic: &str,
+    type_name: &'static str,
+    e: PublishSubscribeOpenOrCreateError,
+) -> Option<IpcError> {
+    use PublishSubscribeOpenError as O;
+    let PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(o) = e else { return None };
+    match o {
+        O::IncompatibleTypes => Some(IpcError::IncompatibleLayout { topic: topic.into(), type_name }),
+        O::IncompatibleMessagingPattern
+        | O::IncompatibleAttributes
+        | O::IncompatibleOverflowBehavior
+        | O::DoesNotSupportRequestedMinBufferSize
+        | O::DoesNotSupportRequestedMinHistorySize
+        | O::DoesNotSupportRequestedMinSubscriberBorrowedSamples
+        | O::DoesNotSupportRequestedAmountOfPublishers
+        | O::DoesNotSupportRequestedAmountOfSubscribers
+        | O::DoesNotSupportRequestedAmountOfNodes => Some(IpcError::QosMismatch { topic: topic.into(), cause: o }),
+        _ => None, // transient (being created or cleaned up): retried
+    }
 }
 
 /// Queueing behaviour of a topic.
@@ -141,27 +185,15 @@ impl Ipc {
             match b.open_or_create() {
                 Ok(f) => return Ok(f),
                 Err(e) => {
-                    let s = format!("{e:?}");
-                    if s.contains("IncompatibleTypes") {
-                        return Err(IpcError {
-                            what: format!("topic {topic}"),
-                            detail: format!(
-                                "the service exists with a different sample layout than this build's `{}`: \
-                                 the processes come from different builds; rebuild all of them (cargo build --release) \
-                                 and restart the pipeline",
-                                T::TYPE_NAME
-                            ),
-                        });
+                    if let Some(fatal) = classify_open_or_create(topic, T::TYPE_NAME, e) {
+                        return Err(fatal);
                     }
-                    if s.contains("Incompatible") || s.contains("DoesNotSupport") {
-                        return Err(ipc_err(format!("topic {topic} (QoS mismatch)"), e));
-                    }
-                    last = Some(s);
+                    last = Some(e);
                     std::thread::sleep(Duration::from_millis(5));
                 }
             }
         }
-        Err(IpcError { what: format!("topic {topic}"), detail: last.unwrap_or_default() })
+        Err(IpcError::Unavailable { topic: topic.into(), last })
     }
 
     fn event(
@@ -211,7 +243,7 @@ impl Ipc {
                     .map_err(|e| ipc_err(format!("notifier {topic}"), e))?,
             ),
         };
-        Ok(Pub { publisher, notifier, dropped: 0 })
+        Ok(Pub { publisher, notifier, dropped: 0, failed: 0 })
     }
 
     /// A subscriber (plus listener) on `topic`.
@@ -290,7 +322,7 @@ pub(crate) fn event_service<S: iceoryx2::service::Service>(
             }
         }
     }
-    Err(IpcError { what: format!("event {topic}"), detail: last.unwrap_or_default() })
+    Err(IpcError::Setup { what: format!("event {topic}"), detail: last.unwrap_or_default() })
 }
 
 /// Queue depth of a control topic per subscriber. Consumers take the newest sample; the depth
@@ -349,43 +381,52 @@ pub struct Pub<T: Sample> {
     notifier: NotifierPort,
     /// Samples that reached no queue (lossless trace topic full in real time).
     pub dropped: u64,
+    /// Samples that could not be sent at all (loan or send failed).
+    pub failed: u64,
 }
 
 impl<T: Sample> Pub<T> {
     /// Sends `value` and notifies listeners. Returns false if the sample could not be sent.
     #[inline]
     pub fn publish(&mut self, value: &T) -> bool {
-        let Ok(sample) = self.publisher.loan_uninit() else {
-            return false;
-        };
-        let sample = sample.write_payload(*value);
-        let ok = sample.send().is_ok();
-        // The event service has no deadline, so notify() only fails on a broken connection;
-        // the data is already in shared memory either way.
-        self.notifier.notify();
+        let ok = crate::alloc::in_ipc(|| {
+            let Ok(sample) = self.publisher.loan_uninit() else {
+                return false;
+            };
+            let ok = sample.write_payload(*value).send().is_ok();
+            // The event service has no deadline, so notify() only fails on a broken
+            // connection; the data is already in shared memory either way.
+            self.notifier.notify();
+            ok
+        });
+        self.failed += !ok as u64;
         ok
     }
 
     /// Sends without notifying (for topics nobody waits on).
     #[inline]
     pub fn send(&mut self, value: &T) -> bool {
-        let Ok(sample) = self.publisher.loan_uninit() else {
-            return false;
-        };
-        match sample.write_payload(*value).send() {
-            Ok(0) => {
+        let sent = crate::alloc::in_ipc(|| match self.publisher.loan_uninit() {
+            Ok(sample) => sample.write_payload(*value).send().ok(),
+            Err(_) => None,
+        });
+        match sent {
+            Some(0) => {
                 self.dropped += 1;
                 true
             }
-            Ok(_) => true,
-            Err(_) => false,
+            Some(_) => true,
+            None => {
+                self.failed += 1;
+                false
+            }
         }
     }
 
     /// Forces discovery of new subscribers (call during start-up).
     pub fn update_connections(&self) {
         use iceoryx2::port::update_connections::UpdateConnections;
-        let _ = self.publisher.update_connections();
+        let _ = crate::alloc::in_ipc(|| self.publisher.update_connections());
     }
 }
 
@@ -413,7 +454,7 @@ impl<T: Sample> Sub<T> {
     #[inline]
     pub fn latest(&self) -> Option<T> {
         let mut best: Option<T> = None;
-        while let Ok(Some(s)) = self.subscriber.receive() {
+        while let Ok(Some(s)) = crate::alloc::in_ipc(|| self.subscriber.receive()) {
             let v = *s.payload();
             if best.is_none_or(|b| v.header().cycle >= b.header().cycle) {
                 best = Some(v);
@@ -426,7 +467,7 @@ impl<T: Sample> Sub<T> {
     /// consumers that arbitrate between publishers (generations) themselves.
     #[inline]
     pub fn drain_each(&self, mut f: impl FnMut(&T)) {
-        while let Ok(Some(s)) = self.subscriber.receive() {
+        while let Ok(Some(s)) = crate::alloc::in_ipc(|| self.subscriber.receive()) {
             f(s.payload());
         }
     }
@@ -434,7 +475,7 @@ impl<T: Sample> Sub<T> {
     /// Takes the oldest queued sample (lossless consumers).
     #[inline]
     pub fn next(&self) -> Option<T> {
-        match self.subscriber.receive() {
+        match crate::alloc::in_ipc(|| self.subscriber.receive()) {
             Ok(Some(s)) => Some(*s.payload()),
             _ => None,
         }
@@ -448,10 +489,10 @@ impl<T: Sample> Sub<T> {
         let mut life = 0u64;
         let cb =
             |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
-        let _ = match &self.listener {
+        let _ = crate::alloc::in_ipc(|| match &self.listener {
             ListenerPort::Socket(l) => l.timed_wait(cb, timeout),
             ListenerPort::Semaphore(l) => l.timed_wait(cb, timeout),
-        };
+        });
         self.wake(data, life)
     }
 
@@ -500,10 +541,10 @@ impl<T: Sample> Sub<T> {
                 if r <= 0 {
                     return Wake::Timeout;
                 }
-                let _ = l.try_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life));
+                let _ = crate::alloc::in_ipc(|| l.try_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life)));
             }
             ListenerPort::Semaphore(l) => {
-                let _ = l.blocking_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life));
+                let _ = crate::alloc::in_ipc(|| l.blocking_wait(|ev| classify(ev.id.as_value(), &mut data, &mut life)));
             }
         }
         self.wake(data, life)
@@ -516,10 +557,10 @@ impl<T: Sample> Sub<T> {
         let mut life = 0;
         let cb =
             |ev: iceoryx2_cal::event::event_state::EventActivation| classify(ev.id.as_value(), &mut data, &mut life);
-        let _ = match &self.listener {
+        let _ = crate::alloc::in_ipc(|| match &self.listener {
             ListenerPort::Socket(l) => l.try_wait(cb),
             ListenerPort::Semaphore(l) => l.try_wait(cb),
-        };
+        });
         self.producer_events += life;
     }
 
@@ -527,12 +568,12 @@ impl<T: Sample> Sub<T> {
     /// first connection maps memory and allocates).
     pub fn update_connections(&self) {
         use iceoryx2::port::update_connections::UpdateConnections;
-        let _ = self.subscriber.update_connections();
+        let _ = crate::alloc::in_ipc(|| self.subscriber.update_connections());
     }
 
     /// Whether a sample is waiting.
     pub fn has_samples(&self) -> bool {
-        self.subscriber.has_samples().unwrap_or(false)
+        crate::alloc::in_ipc(|| self.subscriber.has_samples()).unwrap_or(false)
     }
 }
 
@@ -547,7 +588,7 @@ pub struct StatusWriter<T: Sample> {
 impl<T: Sample> StatusWriter<T> {
     #[inline]
     pub fn update(&self, value: T) {
-        self.entry.update_with_copy(value);
+        crate::alloc::in_ipc(|| self.entry.update_with_copy(value));
     }
 }
 
@@ -560,7 +601,7 @@ pub struct StatusReader<T: Sample> {
 
 impl<T: Sample> StatusReader<T> {
     pub fn get(&self) -> T {
-        *self.entry.get()
+        crate::alloc::in_ipc(|| *self.entry.get())
     }
 }
 
@@ -679,8 +720,11 @@ mod tests {
             Err(e) => e,
             Ok(_) => panic!("a different layout must not connect"),
         };
-        assert!(err.detail.contains("different sample layout"), "{err}");
-        assert!(err.detail.contains("rebuild"), "{err}");
+        assert!(
+            matches!(&err, IpcError::IncompatibleLayout { topic, .. } if topic == "backdrive/test/layout"),
+            "{err:?}"
+        );
+        assert!(err.to_string().contains("different sample layout") && err.to_string().contains("rebuild"), "{err}");
         drop(_p);
         drop(ipc);
         let _ = std::fs::remove_dir_all(&dir);

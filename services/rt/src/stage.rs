@@ -53,6 +53,11 @@ pub trait Stage {
         None
     }
 
+    /// Publishes that failed on the stage's own extra ports (hot-swap channels).
+    fn failed_publishes(&self) -> u64 {
+        0
+    }
+
     /// Stage-specific figures for the report.
     fn extra_stats(&self) -> serde_json::Value {
         serde_json::Value::Null
@@ -241,20 +246,6 @@ fn event_misses(expected: Option<u64>, k: u64, deadline_wake: bool) -> u64 {
     expected.map_or(0, |e| k.saturating_sub(e)) + deadline_wake as u64
 }
 
-/// The time trigger's overrun rule: after cycle `k` finished at `now_ns`, the next cycle to run
-/// and how many releases were skipped. A release already past is never run late: the stage
-/// skips to the first release strictly after `now_ns` and counts each one it passed.
-#[inline]
-fn after_overrun(sched: &Schedule, k: u64, now_ns: u64) -> (u64, u64) {
-    let next = k + 1;
-    if sched.release_ns(next) <= now_ns {
-        let n = sched.next_cycle_after(now_ns);
-        (n, n - next)
-    } else {
-        (next, 0)
-    }
-}
-
 /// What an event- or spin-triggered stage woke for.
 enum Awaited<T> {
     /// An upstream sample of the expected cycle or a later one.
@@ -361,7 +352,10 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;
     // A process started into a running pipeline (hot-swap, restart) joins at the next release.
-    let mut k: u64 = if now_ns() > t0_ns { sched.next_cycle_after(now_ns()) } else { 0 };
+    // A stage started with the pipeline owns every release from cycle 0 (if it reaches its
+    // loop late, as under heavy load, the releases it passed are counted missed).
+    let joining = ctx.generation != crate::child::FIRST_GENERATION || ctx.shadow;
+    let mut k: u64 = if joining && now_ns() > t0_ns { sched.next_cycle_after(now_ns()) } else { 0 };
     let mut last_k: Option<u64> = None;
     // The timed loops own every release from here on (skipped ones count as missed); the
     // lock-step starts at the first sample it is given.
@@ -418,6 +412,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         };
         let wake_ns = now_ns();
         meter.cycle_begin();
+        let own = alloc::OwnAllocations::begin();
         timing.on_wake(k, release_ns, wake_ns);
         if trigger != Trigger::Time {
             timing.counters.miss(event_misses(expected_k, k, input.is_none()));
@@ -466,6 +461,9 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
             w.cycle_done(k);
         }
         timing.on_done(release_ns, wake_ns, done_ns);
+        // The real-time contract, checked in every cycle of a debug build (every end-to-end
+        // test): only iceoryx2's calls allocate on the loop's path, never the stage's code.
+        debug_assert_eq!(own.since(), 0, "{name}: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(published as u64);
         first_k = first_k.or(Some(k));
         last_k = Some(k);
@@ -475,7 +473,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
         }
         // Overrun policy: skip to the next release, counting every skipped one.
         if trigger == Trigger::Time {
-            let (next, skipped) = after_overrun(&sched, k, now_ns());
+            let (next, skipped) = sched.after_overrun(k, now_ns());
             timing.counters.miss(skipped);
             k = next;
         }
@@ -494,6 +492,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let loop_alloc = meter.finish();
     rtsetup::leave_realtime();
     drop(waker); // stops the deadline thread (within a period); it tears down as SCHED_OTHER
+    timing.counters.failed_publishes += publ.failed + stage.failed_publishes();
     let sc = cfg.stages.get(S::ID);
     let stats = StageStats {
         stage: ctx.stats_name(),
@@ -525,7 +524,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
 
 #[cfg(test)]
 mod tests {
-    use super::{after_overrun, event_misses};
+    use super::event_misses;
     use crate::clock::Schedule;
 
     /// P = 500 µs, phase 100 µs: cycle k is released at T0 + k·500 + 100 µs.
@@ -533,11 +532,11 @@ mod tests {
     fn an_overrun_skips_to_the_next_release_and_counts_each_skipped_one() {
         let s = Schedule { t0_ns: 1_000_000, period_ns: 500_000, phase_ns: 100_000 };
         let us = |x: u64| 1_000_000 + x * 1000;
-        assert_eq!(after_overrun(&s, 3, us(3 * 500 + 300)), (4, 0), "done within its period");
-        assert_eq!(after_overrun(&s, 3, us(4 * 500 + 99)), (4, 0), "1 µs before the next release");
-        assert_eq!(after_overrun(&s, 3, us(4 * 500 + 100)), (5, 1), "exactly at the next release: it is past");
+        assert_eq!(s.after_overrun(3, us(3 * 500 + 300)), (4, 0), "done within its period");
+        assert_eq!(s.after_overrun(3, us(4 * 500 + 99)), (4, 0), "1 µs before the next release");
+        assert_eq!(s.after_overrun(3, us(4 * 500 + 100)), (5, 1), "exactly at the next release: it is past");
         // A 10 ms stall after cycle 3: releases 4..=23 passed (20), the next is 24.
-        assert_eq!(after_overrun(&s, 3, us(3 * 500 + 100 + 10_000)), (24, 20));
+        assert_eq!(s.after_overrun(3, us(3 * 500 + 100 + 10_000)), (24, 20));
     }
 
     /// A stall of 20 cycles ended by a deadline wake counts the 20 skipped cycles and the one
