@@ -133,8 +133,10 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
     let fallback = backdrive_types::flags::FALLBACK;
     let after: Vec<_> = rows.iter().filter(|r| r.cycle >= 1200).collect();
     assert!(!after.is_empty());
-    let from_controller =
-        after.iter().filter(|r| r.cmd_cycle == r.cycle && r.cmd_flags & safe != 0 && r.cmd_flags & fallback == 0).count();
+    let from_controller = after
+        .iter()
+        .filter(|r| r.cmd_cycle == r.cycle && r.cmd_flags & safe != 0 && r.cmd_flags & fallback == 0)
+        .count();
     assert!(from_controller > 0, "no safe command of the controller reached the plant after the silence");
     assert!(after.iter().all(|r| r.tau_m_nm == 0.0), "the motor was driven after the estimator went silent");
     let _ = std::fs::remove_dir_all(&dir);

@@ -706,7 +706,8 @@ impl PipelineReport {
         for (id, s) in rep.stages.iter() {
             let c = &s.counters;
             let rt = &s.rt_setup;
-            let rt_ok = [&rt.affinity, &rt.sched_fifo, &rt.mlockall, &rt.dma_latency].iter().all(|x| matches!(x, Some(Ok(()))));
+            let rt_ok =
+                [&rt.affinity, &rt.sched_fifo, &rt.mlockall, &rt.dma_latency].iter().all(|x| matches!(x, Some(Ok(()))));
             r.stages.insert(
                 id.name().to_string(),
                 StageReport {
@@ -999,7 +1000,12 @@ mod tests {
                 wakeups_over_period: 977,
                 ..Default::default()
             },
-            rt_setup: RtOutcome { affinity: Some(Ok(())), sched_fifo: Some(Ok(())), mlockall: Some(Ok(())), dma_latency: Some(Ok(())) },
+            rt_setup: RtOutcome {
+                affinity: Some(Ok(())),
+                sched_fifo: Some(Ok(())),
+                mlockall: Some(Ok(())),
+                dma_latency: Some(Ok(())),
+            },
             ..Default::default()
         };
         plant.timing.wakeup_latency_ns = Summary {

@@ -3,8 +3,8 @@
 //! and the stats files through their types in `backdrive-report`).
 
 pub use backdrive_report::{
-    extra_of, ClockMode, ControllerExtra, EstimatorExtra, PlantExtra, Report, StageCommon, StageStats, SwapRecord, TraceRow,
-    VerdictClass,
+    extra_of, ClockMode, ControllerExtra, EstimatorExtra, PlantExtra, Report, StageCommon, StageStats, SwapRecord,
+    TraceRow, VerdictClass,
 };
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

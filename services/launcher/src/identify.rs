@@ -54,7 +54,8 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         Err(c) => return c,
     };
     // Samples: (measured ω, applied e) in the settled last quarter of each step, until done.
-    let (w, e, settled, done) = (t.col(|r| r.cmd_diag1), t.col(|r| r.e_v), t.col(|r| r.cmd_diag2), t.col(|r| r.cmd_diag3));
+    let (w, e, settled, done) =
+        (t.col(|r| r.cmd_diag1), t.col(|r| r.e_v), t.col(|r| r.cmd_diag2), t.col(|r| r.cmd_diag3));
     let samples: Vec<(f64, f64)> =
         (0..w.len()).filter(|&i| settled[i] > 0.5 && done[i] < 0.5).map(|i| (w[i], e[i])).collect();
     let (model, stats) = match FrictionModel::fit(&cfg.joint.id, &samples, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S) {

@@ -431,7 +431,8 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     // The run's epoch T0 (CLOCK_MONOTONIC ns; cycle k is released at T0 + k·P): a fault's
     // instant maps to its cycle (bench faults).
     rep.t0_ns = t0_ns;
-    let report_written = backdrive_rt::fsio::write_atomic(&run.dir.join("report.json"), rep.to_json_pretty().as_bytes());
+    let report_written =
+        backdrive_rt::fsio::write_atomic(&run.dir.join("report.json"), rep.to_json_pretty().as_bytes());
     if let Err(e) = &report_written {
         backdrive_rt::elogln!("backdrive: cannot write {}: {e}", run.dir.join("report.json").display());
     }

@@ -154,7 +154,9 @@ fn actuation_delay(plant: Option<&PlantExtra>) -> Option<ActuationDelay> {
             measured_ns: Some(m),
             p99_exceeds_assumption: m.p99 > a * 1000,
         },
-        None => ActuationDelay { assumed_us: a, drive_latency_us: None, measured_ns: None, p99_exceeds_assumption: false },
+        None => {
+            ActuationDelay { assumed_us: a, drive_latency_us: None, measured_ns: None, p99_exceeds_assumption: false }
+        }
     })
 }
 

@@ -7,8 +7,8 @@
 
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
-use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
 use backdrive_report::TraceRow;
+use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
@@ -261,7 +261,8 @@ fn fit_inertia(ts: &[f64], w: &[f64], f: &[f64], window: (f64, f64)) -> f64 {
 /// Apparent motor inertia by eq. (9), `J̃_m θ̈_m = ũ_m − τ_t/N` with ũ_m = τ_g/N (eq. 11 with
 /// no PD): fitted over the push, skipping its first 50 ms transient.
 pub fn apparent_motor_inertia(t: &Trace, n: f64, window: (f64, f64)) -> f64 {
-    let (ts, w, tg, tt) = (t.col(|r| r.t_s), t.col(|r| r.omega_m_rad_s), t.col(|r| r.tau_g_nm), t.col(|r| r.tau_t_meas_nm));
+    let (ts, w, tg, tt) =
+        (t.col(|r| r.t_s), t.col(|r| r.omega_m_rad_s), t.col(|r| r.tau_g_nm), t.col(|r| r.tau_t_meas_nm));
     let f: Vec<f64> = tg.iter().zip(&tt).map(|(g, t)| (g - t) / n).collect();
     fit_inertia(&ts, &w, &f, window)
 }
@@ -306,7 +307,8 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
             let mut err = Vec::new();
             for (v, t) in runs {
                 let ts = t.col(|r| r.t_s);
-                let e: Vec<f64> = t.col(|r| r.ref_rad).iter().zip(t.col(|r| r.theta_m_rad)).map(|(r, th)| r - th).collect();
+                let e: Vec<f64> =
+                    t.col(|r| r.ref_rad).iter().zip(t.col(|r| r.theta_m_rad)).map(|(r, th)| r - th).collect();
                 let fig = if name == "a1-step" {
                     json!({"final_error_rad": final_error_rad(t)})
                 } else {

@@ -2,12 +2,12 @@
 //! from the plant's truth topic. It runs at SCHED_OTHER and never touches an RT loop; the
 //! plant publishes into a deep lossless queue (and, on the simulated clock, waits for it).
 
+use backdrive_report::{extra_json, RecorderExtra, TraceRow, TraceWriter};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::ipc::{Ipc, Qos, Sub};
 use backdrive_rt::signals;
 use backdrive_rt::stage::SUPERVISION_TIMEOUT;
 use backdrive_types::{topic, PlantTruth};
-use backdrive_report::{extra_json, RecorderExtra, TraceRow, TraceWriter};
 
 /// The recorder process.
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
@@ -18,7 +18,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let path = ctx.run_dir.join("trace.csv");
     let file = std::fs::File::create(&path).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
     // One csv writer with one 1 MiB buffer for the whole run; the header goes out at once.
-    let mut w = TraceWriter::with_capacity(1 << 20, file).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
+    let mut w =
+        TraceWriter::with_capacity(1 << 20, file).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
     if let Some(c) = ctx.config.stages.recorder.core {
         let _ = backdrive_rt::rtsetup::set_affinity(c);
     }

@@ -56,7 +56,8 @@ mod tests {
 
     #[test]
     fn every_f64_fits_the_display_buffer() {
-        for x in [f64::MIN_POSITIVE, -f64::MIN_POSITIVE, 5e-324, -5e-324, f64::MAX, f64::MIN, -1.2345678901234567e-300] {
+        for x in [f64::MIN_POSITIVE, -f64::MIN_POSITIVE, 5e-324, -5e-324, f64::MAX, f64::MIN, -1.2345678901234567e-300]
+        {
             let s = format!("{x}");
             assert!(s.len() <= DISPLAY_MAX, "{} chars", s.len());
         }

@@ -523,7 +523,8 @@ mod tests {
 
     fn full_report() -> Report {
         let mut stages = Stages::default();
-        let plant = PlantExtra { cycles: 2000, plant_observed_misses: 4, actuation_delay_ns: None, ..Default::default() };
+        let plant =
+            PlantExtra { cycles: 2000, plant_observed_misses: 4, actuation_delay_ns: None, ..Default::default() };
         for st in [
             stats("plant", extra_json(&plant)),
             stats("sensor-reader", serde_json::Value::Null),
@@ -533,7 +534,10 @@ mod tests {
                     swap: EstimatorSwap { generation: 1, restored_from: Some((1, 99)), ..Default::default() },
                 }),
             ),
-            stats("controller", extra_json(&ControllerExtra { switches: 1, p999_abs_dtau_nm: 1e-4, ..Default::default() })),
+            stats(
+                "controller",
+                extra_json(&ControllerExtra { switches: 1, p999_abs_dtau_nm: 1e-4, ..Default::default() }),
+            ),
             stats("actuator-writer", extra_json(&ActuatorWriterExtra { last_tau_m_nm: -0.0 })),
             stats("recorder", extra_json(&RecorderExtra { rows: 2000, last_cycle: Some(1999), ..Default::default() })),
         ] {
@@ -560,7 +564,12 @@ mod tests {
             verdict: "MISSES: 4 of 2000".into(),
             verdict_class: VerdictClass::Misses,
             swaps: vec![SwapRecord { ok: true, new_generation: 2, switch_cycle: 1000, ..Default::default() }],
-            restarts: vec![RestartRecord { ok: true, dead_pid: 7, how: "killed by signal 9".into(), ..Default::default() }],
+            restarts: vec![RestartRecord {
+                ok: true,
+                dead_pid: 7,
+                how: "killed by signal 9".into(),
+                ..Default::default()
+            }],
             estimator_generations: vec![EstimatorGeneration { generation: 2, pid: 43, ..Default::default() }],
             t0_ns: 123,
             ..Default::default()

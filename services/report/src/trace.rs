@@ -172,7 +172,9 @@ pub fn trace_rows<R: std::io::Read>(r: R) -> impl Iterator<Item = Result<TraceRo
 pub fn read_trace(path: &Path) -> Result<Vec<TraceRow>, String> {
     let file = if path.is_dir() { path.join("trace.csv") } else { path.to_path_buf() };
     let f = std::fs::File::open(&file).map_err(|e| format!("{}: {e}", file.display()))?;
-    trace_rows(std::io::BufReader::new(f)).collect::<Result<Vec<_>, _>>().map_err(|e| format!("{}: {e}", file.display()))
+    trace_rows(std::io::BufReader::new(f))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| format!("{}: {e}", file.display()))
 }
 
 #[cfg(test)]
@@ -287,9 +289,24 @@ mod tests {
             // bit for bit (NaN too)
             let bits = |r: &TraceRow| {
                 [
-                    r.t_s, r.ref_rad, r.theta_m_rad, r.theta_l_rad, r.omega_m_rad_s, r.tau_m_nm, r.tau_t_nm,
-                    r.tau_f_hat_nm, r.tau_ext_nm, r.tau_g_nm, r.tau_f_nm, r.tau_t_meas_nm, r.omega_l_rad_s, r.e_v,
-                    r.cmd_diag0, r.cmd_diag1, r.cmd_diag2, r.cmd_diag3,
+                    r.t_s,
+                    r.ref_rad,
+                    r.theta_m_rad,
+                    r.theta_l_rad,
+                    r.omega_m_rad_s,
+                    r.tau_m_nm,
+                    r.tau_t_nm,
+                    r.tau_f_hat_nm,
+                    r.tau_ext_nm,
+                    r.tau_g_nm,
+                    r.tau_f_nm,
+                    r.tau_t_meas_nm,
+                    r.omega_l_rad_s,
+                    r.e_v,
+                    r.cmd_diag0,
+                    r.cmd_diag1,
+                    r.cmd_diag2,
+                    r.cmd_diag3,
                 ]
                 .map(|x| if x.is_nan() { u64::MAX } else { x.to_bits() })
             };
