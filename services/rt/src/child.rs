@@ -11,7 +11,7 @@
 //! [--set KEY=VALUE]…`. A stage with a generation other than the run's first writes its
 //! stats as `stats/<name>.g<G>.json`.
 
-use crate::config::LaunchConfig;
+use backdrive_config::LaunchConfig;
 use crate::rtsetup::RtOutcome;
 use crate::stats::StageStats;
 use backdrive_types::StageId;
@@ -103,7 +103,7 @@ impl RunContext {
             LaunchConfig::load(&path).map_err(|e| e.to_string())?
         } else {
             let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-            crate::config::with_overrides(&text, &args.sets, &path.display().to_string()).map_err(|e| e.to_string())?
+            backdrive_config::with_overrides(&text, &args.sets, &path.display().to_string()).map_err(|e| e.to_string())?
         };
         Ok(RunContext {
             stage,

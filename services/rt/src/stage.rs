@@ -7,7 +7,7 @@
 
 use crate::child::RunContext;
 use crate::clock::{now_ns, sleep_until_ns, Schedule};
-use crate::config::{ClockMode, EventTransport, RtPolicy, Trigger};
+use backdrive_config::{ClockMode, EventTransport, RtPolicy, Trigger};
 use crate::histo::{Counters, Histo, StageTiming};
 use crate::ipc::{Ipc, Pub, Qos, Sample, Sub};
 use crate::rtsetup::{self, RtGuard, RtOutcome, RtRequest};
@@ -220,7 +220,7 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
         dma_latency_zero: sc.priority.is_some(),
         prefault_stack_bytes: 256 * 1024,
         lock_on_fault: ctx.generation != crate::child::FIRST_GENERATION
-            && cfg.pipeline.join_lock == crate::config::JoinLock::OnFault,
+            && cfg.pipeline.join_lock == backdrive_config::JoinLock::OnFault,
     };
     let (guard, out) = rtsetup::apply(&req);
     let fails = out.strict_failures();

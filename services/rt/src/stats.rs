@@ -1,7 +1,7 @@
 //! What each stage writes when it exits, and the launcher reads into `report.json`.
 
 use crate::alloc::AllocStats;
-use crate::config::{ClockMode, Trigger};
+use backdrive_config::{ClockMode, Trigger};
 use crate::histo::{Counters, Summary, TimingSummary};
 use crate::rtsetup::RtOutcome;
 

@@ -1,6 +1,6 @@
 //! One table of the numeric keys of `launch.toml`: each gets a finiteness rule and a closed
 //! range, checked on every load (after the cross-key checks of
-//! [`crate::config::LaunchConfig::validate`]). A numeric key without a rule is itself a
+//! [`crate::LaunchConfig::validate`]). A numeric key without a rule is itself a
 //! violation, so a new key cannot slip past; the README's "Validated ranges" table is generated
 //! from this one ([`markdown`]) and a test keeps the two equal.
 //!
@@ -9,7 +9,7 @@
 //! limit is a typo), and bounds that keep the loop's arithmetic meaningful. Period-dependent
 //! bounds (hold times, deadlines within the period, the observer's 2/Ts) stay in `validate`.
 
-use crate::config::Violation;
+use crate::Violation;
 
 /// The rule of one key. `key` is a dotted path; `*` matches one table name
 /// (`stages.*.priority`), `[]` an array element.
@@ -170,7 +170,7 @@ pub fn check(doc: &toml::Value) -> Vec<Violation> {
         let key = path.replace("[]", "");
         let key = key.split('.').collect::<Vec<_>>().join(".");
         let Some(rule) = rule_of(&path) else {
-            v.push(Violation { key, message: "a numeric key without a validation rule (backdrive_rt::ranges)".into() });
+            v.push(Violation { key, message: "a numeric key without a validation rule (backdrive_config::ranges)".into() });
             continue;
         };
         let unit = if rule.unit.is_empty() { String::new() } else { format!(" {}", rule.unit) };
@@ -201,7 +201,7 @@ pub fn markdown() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::LaunchConfig;
+    use crate::LaunchConfig;
 
     /// A config with every optional numeric key set, so each one is serialised and checked.
     fn everything() -> LaunchConfig {

@@ -3,6 +3,8 @@
 //! Parsing rejects unknown keys and wrong types; [`LaunchConfig::validate`] checks ranges and
 //! cross-field rules. Every error names the key (`stages.plant.core`) and the line it is on.
 
+pub mod ranges;
+
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
