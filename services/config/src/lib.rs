@@ -61,39 +61,29 @@ pub enum Trigger {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct Pipeline {
     /// Control period (µs). 500 = 2 kHz (both papers).
-    #[serde(default = "default_period_us")]
     pub period_us: u64,
-    #[serde(default = "default_clock")]
     pub clock: ClockMode,
     /// Run length (s) when `--duration` is not given.
-    #[serde(default = "default_duration_s")]
     pub duration_s: f64,
-    #[serde(default = "default_rt_policy")]
     pub rt_policy: RtPolicy,
     /// Default trigger of the estimator, controller and actuator-writer.
-    #[serde(default = "default_trigger")]
     pub trigger: Trigger,
     /// Where run folders go when `--out` is not given.
-    #[serde(default = "default_out_dir")]
     pub out_dir: String,
     /// Root of the per-run iceoryx2 folders.
-    #[serde(default = "default_ipc_root")]
     pub ipc_root: String,
     /// How a process started into a running pipeline (hot-swap, restart) locks its memory.
-    #[serde(default)]
     pub join_lock: JoinLock,
     /// The loop's actuation delay (µs): sensor sample → command applied to the motor. The
     /// simulated clock applies every command exactly this long after its sample; the stability
     /// check and the friction observer's applied-torque model assume it; a real-time run
     /// measures the true delay and warns when its p99 exceeds this. Default 50 µs: the event
     /// chain's sensor→actuator p99 on a tuned host (~30 µs) plus `plant.drive_latency_us`.
-    #[serde(default = "default_actuation_delay_us")]
     pub actuation_delay_us: u64,
     /// How the control topics' consumers are woken (both clocks).
-    #[serde(default)]
     pub event_transport: EventTransport,
 }
 
@@ -122,31 +112,10 @@ pub enum JoinLock {
     Populate,
 }
 
-fn default_period_us() -> u64 {
-    500
-}
-fn default_clock() -> ClockMode {
-    ClockMode::Realtime
-}
-fn default_duration_s() -> f64 {
-    10.0
-}
-fn default_rt_policy() -> RtPolicy {
-    RtPolicy::Warn
-}
-fn default_trigger() -> Trigger {
-    Trigger::Event
-}
 /// The longest a held (controller) or stale (actuator-writer) command may drive the motor
 /// without a fresh input (µs).
 pub const MAX_HOLD_US: u64 = 100_000;
 
-fn default_actuation_delay_us() -> u64 {
-    50
-}
-fn default_out_dir() -> String {
-    "runs".into()
-}
 /// The default `pipeline.ipc_root`: a runtime directory of the user, never a fixed shared
 /// path. `$XDG_RUNTIME_DIR/backdrive` when `XDG_RUNTIME_DIR` names a directory owned by us
 /// (and the result fits [`MAX_IPC_ROOT_BYTES`]), else `/run/backdrive` for root, else
@@ -174,15 +143,15 @@ pub fn default_ipc_root() -> String {
 impl Default for Pipeline {
     fn default() -> Self {
         Pipeline {
-            period_us: default_period_us(),
-            clock: default_clock(),
-            duration_s: default_duration_s(),
-            rt_policy: default_rt_policy(),
-            trigger: default_trigger(),
-            out_dir: default_out_dir(),
+            period_us: 500,
+            clock: ClockMode::Realtime,
+            duration_s: 10.0,
+            rt_policy: RtPolicy::Warn,
+            trigger: Trigger::Event,
+            out_dir: "runs".into(),
             ipc_root: default_ipc_root(),
             join_lock: JoinLock::OnFault,
-            actuation_delay_us: default_actuation_delay_us(),
+            actuation_delay_us: 50,
             event_transport: EventTransport::default(),
         }
     }
@@ -190,7 +159,7 @@ impl Default for Pipeline {
 
 /// Scheduling of one process.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct StageConfig {
     /// CPU to pin to.
     pub core: Option<usize>,
@@ -207,19 +176,15 @@ pub struct StageConfig {
 }
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct Stages {
-    #[serde(default)]
     pub plant: StageConfig,
-    #[serde(default, rename = "sensor-reader")]
+    #[serde(rename = "sensor-reader")]
     pub sensor_reader: StageConfig,
-    #[serde(default)]
     pub estimator: StageConfig,
-    #[serde(default)]
     pub controller: StageConfig,
-    #[serde(default, rename = "actuator-writer")]
+    #[serde(rename = "actuator-writer")]
     pub actuator_writer: StageConfig,
-    #[serde(default)]
     pub recorder: StageConfig,
 }
 
@@ -280,65 +245,47 @@ impl TorqueSegment {
 
 /// The loopback plant (defaults from the reading notes).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct PlantConfig {
-    #[serde(default)]
     pub model: PlantModel,
     /// External torque profile on the link/arm (added to `external_torque_nm`).
-    #[serde(default)]
     pub external_profile: Vec<TorqueSegment>,
     /// Joint B's optical torque sensor: imperfections on (false = the exact inverse of the
     /// paper's calibration line, no noise, drift, hysteresis or bandwidth limit).
-    #[serde(default = "yes")]
     pub optical_sensor_imperfections: bool,
     /// Joint B: add the "PWM and mains" noise to the optical sensor.
-    #[serde(default)]
     pub optical_sensor_noise: bool,
     /// Initial link angle (rad), at rest in static equilibrium.
-    #[serde(default)]
     pub initial_link_rad: f64,
-    #[serde(default = "yes")]
     pub friction: bool,
-    #[serde(default = "yes")]
     pub gravity: bool,
     /// Integration substeps per period.
-    #[serde(default = "default_substeps")]
     pub substeps: u32,
     /// Joint stiffness K (Nm/rad); absent = series HD + sensor, 1.246e4.
     pub stiffness_nm_per_rad: Option<f64>,
     /// Cycles without a new command after which the plant's amplifier zeroes the motor.
-    #[serde(default = "default_watchdog")]
     pub watchdog_cycles: u32,
     /// Real time: the plant (the drive) applies a command this long after the actuator-writer
     /// wrote it (µs): the drive's own delay, one sample of a 50 kHz current loop.
-    #[serde(default = "default_drive_latency_us")]
     pub drive_latency_us: u64,
     /// Real time: a cycle whose command has not reached the plant by `T0 + k·P + deadline_us`
     /// is a plant-observed miss (the oracle); the plant then holds the previous command.
-    #[serde(default = "default_plant_deadline_us")]
     pub deadline_us: u64,
     /// Constant external torque on the link (Nm), applied from `external_from_s`.
-    #[serde(default)]
     pub external_torque_nm: f64,
-    #[serde(default)]
     pub external_from_s: f64,
     /// External torque duration (s); 0 = until the end.
-    #[serde(default)]
     pub external_for_s: f64,
     /// Shape of the external torque: "constant" over the window, or a "half-sine" puff.
-    #[serde(default)]
     pub external_shape: ExternalShape,
     /// The Torque Encoder's imperfections (paper 000 II.C–II.E).
-    #[serde(default)]
     pub torque_encoder: TorqueEncoderConfig,
     /// Test hook: from `encoder_jump_at_s` on, the motor encoder reads `encoder_jump_rad`
     /// (rad, motor side, rounded to whole counts) more than the motor's true angle, as after a
     /// lost or spurious burst of counts. 0 = off. (A Torque Encoder jump is
     /// `torque_encoder.miscount_counts`: 1000 counts = 63 Nm.)
-    #[serde(default)]
     pub encoder_jump_rad: f64,
     /// When the motor-encoder jump happens (s after the start; simulated seconds in sim).
-    #[serde(default)]
     pub encoder_jump_at_s: f64,
 }
 
@@ -352,44 +299,30 @@ pub enum ExternalShape {
 
 /// Imperfections of the simulated Torque Encoder, each switchable (all on by default).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TorqueEncoderConfig {
     /// Seed of the run's random incremental zero and noise.
-    #[serde(default = "default_seed")]
     pub seed: u64,
     /// The incremental channel powers up at an unknown zero.
-    #[serde(default = "yes")]
     pub random_incremental_zero: bool,
-    #[serde(default = "yes")]
     pub hysteresis: bool,
     /// The incremental channel's installation-direction "wave".
-    #[serde(default = "yes")]
     pub wave: bool,
     /// The reproducible joint-angle-dependent torque offset (II.E).
-    #[serde(default = "yes")]
     pub angle_offset: bool,
-    #[serde(default = "yes")]
     pub noise: bool,
     /// Test hooks: a slow drift of the incremental channel, a constant bias of the absolute
     /// channel, and a one-off miscount of the incremental channel at `miscount_at_s`.
-    #[serde(default)]
     pub inc_drift_nm_per_s: f64,
-    #[serde(default)]
     pub abs_bias_nm: f64,
-    #[serde(default)]
     pub miscount_counts: i64,
-    #[serde(default)]
     pub miscount_at_s: f64,
-}
-
-fn default_seed() -> u64 {
-    1
 }
 
 impl Default for TorqueEncoderConfig {
     fn default() -> Self {
         TorqueEncoderConfig {
-            seed: default_seed(),
+            seed: 1,
             random_incremental_zero: true,
             hysteresis: true,
             wave: true,
@@ -417,22 +350,6 @@ impl TorqueEncoderConfig {
     }
 }
 
-fn yes() -> bool {
-    true
-}
-fn default_substeps() -> u32 {
-    20
-}
-fn default_watchdog() -> u32 {
-    4
-}
-fn default_drive_latency_us() -> u64 {
-    20
-}
-fn default_plant_deadline_us() -> u64 {
-    400
-}
-
 impl Default for PlantConfig {
     fn default() -> Self {
         PlantConfig {
@@ -443,11 +360,11 @@ impl Default for PlantConfig {
             initial_link_rad: 0.0,
             friction: true,
             gravity: true,
-            substeps: default_substeps(),
+            substeps: 20,
             stiffness_nm_per_rad: None,
-            watchdog_cycles: default_watchdog(),
-            drive_latency_us: default_drive_latency_us(),
-            deadline_us: default_plant_deadline_us(),
+            watchdog_cycles: 4,
+            drive_latency_us: 20,
+            deadline_us: 400,
             external_torque_nm: 0.0,
             external_from_s: 0.0,
             external_for_s: 0.0,
@@ -461,22 +378,16 @@ impl Default for PlantConfig {
 
 /// Sensor-reader validation limits and conversion constants (paper 000 joint).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct SensorConfig {
-    #[serde(default = "default_counts")]
     pub encoder_counts_per_rev: u32,
-    #[serde(default = "default_te_inc")]
     pub te_incremental_resolution_nm: f64,
-    #[serde(default = "default_te_abs")]
     pub te_absolute_resolution_nm: f64,
     /// |τ_t| above this is out of range (the Torque Encoder's range is 200 Nm).
-    #[serde(default = "default_max_tau_t")]
     pub max_abs_tau_t_nm: f64,
     /// |θ_m| above this is out of range (rad, motor side).
-    #[serde(default = "default_max_theta")]
     pub max_abs_theta_m_rad: f64,
     /// ADC scale of the auxiliary channels (V per count): 16 bit over ±5 V.
-    #[serde(default = "default_adc")]
     pub adc_volts_per_count: f64,
     /// Plausibility of the motor encoder (rad/s, motor side): a sample whose angle differs from
     /// the last accepted one by more than this × the time between samples is implausible
@@ -484,7 +395,6 @@ pub struct SensorConfig {
     /// joint A, its 60 rpm no-load output speed × N = 100 = 628 rad/s (paper 000 Table II); joint
     /// B's no-load speed is 12 V / Ke = 465 rad/s (paper 001 IV.C). 1.25 rad (199 counts of
     /// 1000/rev) per 500 µs cycle.
-    #[serde(default = "default_max_motor_speed")]
     pub max_motor_speed_rad_per_s: f64,
     /// Plausibility of each Torque Encoder channel (Nm/s, link side), as for the motor encoder.
     /// The fastest physical change of τ_t = K(θ_m/N − θ_L) (paper 000 eq. 3) is a rigid
@@ -492,58 +402,26 @@ pub struct SensorConfig {
     /// drive train's ringing would need > 100 Nm of amplitude at 800 rad/s to be faster).
     /// Default 1e5 Nm/s = 50 Nm per 500 µs cycle, so a 63 Nm jump (1000 incremental counts) is
     /// refused; a stiffer joint (`plant.stiffness_nm_per_rad`) needs a higher value.
-    #[serde(default = "default_max_torque_rate")]
     pub max_torque_rate_nm_per_s: f64,
     /// Consecutive implausible samples of one channel after which the rate fault latches: every
     /// later sample is `FAULT_RATE` until the pipeline is restarted. Fewer are dropped singly
     /// (a spike: the next plausible sample is valid again and is compared with the last
     /// accepted one). Default 3 = 1.5 ms, the controller's `hold_cycles`.
-    #[serde(default = "default_rate_latch")]
     pub rate_latch_samples: u32,
-}
-
-fn default_max_motor_speed() -> f64 {
-    2500.0
-}
-fn default_max_torque_rate() -> f64 {
-    1.0e5
-}
-fn default_rate_latch() -> u32 {
-    3
-}
-
-fn default_adc() -> f64 {
-    10.0 / 65536.0
-}
-
-fn default_counts() -> u32 {
-    1000
-}
-fn default_te_inc() -> f64 {
-    6.3e-2
-}
-fn default_te_abs() -> f64 {
-    3.2e-1
-}
-fn default_max_tau_t() -> f64 {
-    200.0
-}
-fn default_max_theta() -> f64 {
-    1.0e4
 }
 
 impl Default for SensorConfig {
     fn default() -> Self {
         SensorConfig {
-            encoder_counts_per_rev: default_counts(),
-            te_incremental_resolution_nm: default_te_inc(),
-            te_absolute_resolution_nm: default_te_abs(),
-            max_abs_tau_t_nm: default_max_tau_t(),
-            max_abs_theta_m_rad: default_max_theta(),
-            adc_volts_per_count: default_adc(),
-            max_motor_speed_rad_per_s: default_max_motor_speed(),
-            max_torque_rate_nm_per_s: default_max_torque_rate(),
-            rate_latch_samples: default_rate_latch(),
+            encoder_counts_per_rev: 1000,
+            te_incremental_resolution_nm: 6.3e-2,
+            te_absolute_resolution_nm: 3.2e-1,
+            max_abs_tau_t_nm: 200.0,
+            max_abs_theta_m_rad: 1.0e4,
+            adc_volts_per_count: 10.0 / 65536.0,
+            max_motor_speed_rad_per_s: 2500.0,
+            max_torque_rate_nm_per_s: 1.0e5,
+            rate_latch_samples: 3,
         }
     }
 }
@@ -551,80 +429,50 @@ impl Default for SensorConfig {
 /// The nominal joint model the estimator and controller use (paper 000 joint A; the plant's
 /// true parameters are separate).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct JointConfig {
     /// Identifies the joint; calibration files made for another joint are refused.
-    #[serde(default = "default_joint_id")]
     pub id: String,
     /// Reduction ratio N.
-    #[serde(default = "default_n")]
     pub gear_ratio: f64,
     /// Motor-side inertia J_m (kg·m²).
-    #[serde(default = "default_j_m")]
     pub j_m_kgm2: f64,
     /// Link inertia J_L (kg·m²).
-    #[serde(default = "default_j_l")]
     pub j_l_kgm2: f64,
     /// m·g·l_c of the link (Nm) for τ_g = m·g·l_c·sin θ_L.
-    #[serde(default = "default_mgl")]
     pub mgl_nm: f64,
-}
-
-fn default_joint_id() -> String {
-    "joint-a".into()
-}
-fn default_j_m() -> f64 {
-    2.94e-5
-}
-fn default_j_l() -> f64 {
-    2.08e-2
 }
 
 impl Default for JointConfig {
     fn default() -> Self {
-        JointConfig {
-            id: default_joint_id(),
-            gear_ratio: default_n(),
-            j_m_kgm2: default_j_m(),
-            j_l_kgm2: default_j_l(),
-            mgl_nm: default_mgl(),
-        }
+        JointConfig { id: "joint-a".into(), gear_ratio: 100.0, j_m_kgm2: 2.94e-5, j_l_kgm2: 2.08e-2, mgl_nm: 0.765 }
     }
 }
 
 /// Estimator: velocity by encoder difference, Torque Encoder fusion, friction observer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct EstimatorConfig {
     /// Friction observer, paper 000 eq. (6)–(7).
-    #[serde(default = "yes")]
     pub friction_observer: bool,
     /// Observer gain L (1/s), paper 000 IV.B: 30.
-    #[serde(default = "default_l")]
     pub observer_gain_per_s: f64,
     /// Torque Encoder fusion (incremental zero from the absolute channel, drift correction).
     /// Off: the incremental channel alone.
-    #[serde(default = "yes")]
     pub fusion: bool,
     /// Calibrated angle-dependent torque offset map (`backdrive calibrate torque-offset`).
-    #[serde(default)]
     pub offset_map: Option<String>,
     /// Bounded drift-correction rate (Nm/s).
-    #[serde(default = "default_corr_rate")]
     pub max_correction_nm_per_s: f64,
     /// Channel disagreement that raises the flag (Nm): the absolute channel's accuracy.
-    #[serde(default = "default_disagree")]
     pub disagreement_nm: f64,
     /// Cycles `TORQUE_DISAGREE` may persist before the joint torque is untrusted: the estimate
     /// is then invalid (`TORQUE_UNTRUSTED`, latched), so the controller's hold-then-safe path
     /// runs. Default 20 = 10 ms at 2 kHz; at most 100 ms.
-    #[serde(default = "default_disagree_cycles")]
     pub disagree_cycles: u32,
     /// Fault injection for testing the hot-swap's rollback (never set on a robot).
-    #[serde(default)]
     pub inject_fault: InjectFault,
     /// Cycles after the start (or after the snapshot, for a new generation) before the fault.
-    #[serde(default)]
     pub inject_after_cycles: u64,
 }
 
@@ -647,29 +495,16 @@ pub enum InjectFault {
     ForeignSnapshot,
 }
 
-fn default_l() -> f64 {
-    30.0
-}
-fn default_corr_rate() -> f64 {
-    0.5
-}
-fn default_disagree() -> f64 {
-    5.0
-}
-fn default_disagree_cycles() -> u32 {
-    20
-}
-
 impl Default for EstimatorConfig {
     fn default() -> Self {
         EstimatorConfig {
             friction_observer: true,
-            observer_gain_per_s: default_l(),
+            observer_gain_per_s: 30.0,
             fusion: true,
             offset_map: None,
-            max_correction_nm_per_s: default_corr_rate(),
-            disagreement_nm: default_disagree(),
-            disagree_cycles: default_disagree_cycles(),
+            max_correction_nm_per_s: 0.5,
+            disagreement_nm: 5.0,
+            disagree_cycles: 20,
             inject_fault: InjectFault::None,
             inject_after_cycles: 0,
         }
@@ -702,24 +537,18 @@ pub enum Reference {
 /// Controller: paper 000 eq. (12) without friction compensation (PD on the motor angle plus
 /// gravity feed-forward) for this stage of the project.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ControllerConfig {
-    #[serde(default = "default_mode")]
     pub mode: ControllerMode,
     /// K_p (Nm/rad, motor side).
-    #[serde(default = "default_kp")]
     pub kp_nm_per_rad: f64,
     /// K_d (Nm·s/rad, motor side).
-    #[serde(default = "default_kd")]
     pub kd_nms_per_rad: f64,
     /// Motor torque limit (Nm).
-    #[serde(default = "default_tau_max")]
     pub tau_m_max_nm: f64,
     /// Gravity feed-forward τ_g/N.
-    #[serde(default = "yes")]
     pub gravity_compensation: bool,
     /// Friction compensation with the observer's τ̂_f (eq. 5).
-    #[serde(default = "yes")]
     pub friction_compensation: bool,
     /// Joint-torque feedback gain K_t (dimensionless, eq. 4); mutually exclusive with
     /// `inertia_ratio`.
@@ -728,75 +557,41 @@ pub struct ControllerConfig {
     pub inertia_ratio: Option<f64>,
     /// Cycles the controller holds its last output on a stale or invalid estimate before it
     /// drops to a safe zero output.
-    #[serde(default = "default_hold")]
     pub hold_cycles: u32,
-    #[serde(default = "default_reference")]
     pub reference: Reference,
-}
-
-fn default_mode() -> ControllerMode {
-    ControllerMode::Position
-}
-fn default_kp() -> f64 {
-    0.12
-}
-fn default_kd() -> f64 {
-    2.0e-3
-}
-fn default_tau_max() -> f64 {
-    1.0
-}
-fn default_mgl() -> f64 {
-    0.765
-}
-fn default_n() -> f64 {
-    100.0
-}
-fn default_hold() -> u32 {
-    3
-}
-fn default_reference() -> Reference {
-    Reference::Step { initial_rad: 0.0, final_rad: std::f64::consts::TAU, at_s: 0.1 }
 }
 
 impl Default for ControllerConfig {
     fn default() -> Self {
         ControllerConfig {
-            mode: default_mode(),
-            kp_nm_per_rad: default_kp(),
-            kd_nms_per_rad: default_kd(),
-            tau_m_max_nm: default_tau_max(),
+            mode: ControllerMode::Position,
+            kp_nm_per_rad: 0.12,
+            kd_nms_per_rad: 2.0e-3,
+            tau_m_max_nm: 1.0,
             gravity_compensation: true,
             friction_compensation: true,
             torque_feedback_gain: None,
             inertia_ratio: None,
-            hold_cycles: default_hold(),
-            reference: default_reference(),
+            hold_cycles: 3,
+            reference: Reference::Step { initial_rad: 0.0, final_rad: std::f64::consts::TAU, at_s: 0.1 },
         }
     }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ActuatorConfig {
     /// Consecutive stale or invalid commands after which the actuator writes zero.
-    #[serde(default = "default_hold")]
     pub max_stale_cycles: u32,
     /// Motor torque limit enforced at the actuator (Nm).
-    #[serde(default = "default_tau_max")]
     pub tau_m_max_nm: f64,
     /// Motor voltage limit enforced at the actuator (V), voltage-driven joints.
-    #[serde(default = "default_e_max")]
     pub e_max_v: f64,
-}
-
-fn default_e_max() -> f64 {
-    12.0
 }
 
 impl Default for ActuatorConfig {
     fn default() -> Self {
-        ActuatorConfig { max_stale_cycles: default_hold(), tau_m_max_nm: default_tau_max(), e_max_v: default_e_max() }
+        ActuatorConfig { max_stale_cycles: 3, tau_m_max_nm: 1.0, e_max_v: 12.0 }
     }
 }
 
@@ -812,68 +607,40 @@ pub enum RestartPolicy {
 
 /// Estimator hot-swap: make-before-break with a shadow trial, and restart after a loss.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct SwapConfig {
     /// Consecutive agreeing shadow cycles before the controller switches.
-    #[serde(default = "default_shadow_cycles")]
     pub shadow_cycles: u32,
     /// Agreement: |τ_m(new estimate) − τ_m(old estimate)| ≤ this (Nm), every shadow cycle.
-    #[serde(default = "default_swap_tol")]
     pub tolerance_nm: f64,
     /// Changed parameters: the new estimate has settled when that difference varies by at
     /// most `tolerance_nm` over the shadow window and stays within this bound (Nm).
-    #[serde(default = "default_settled_tol")]
     pub settled_bound_nm: f64,
     /// Whole swap (start, snapshot, shadow, switch) must finish within this (s), else rollback.
-    #[serde(default = "default_swap_timeout")]
     pub timeout_s: f64,
     /// Scheduled swaps, seconds after the start (simulated seconds on the simulated clock).
-    #[serde(default)]
     pub swap_at_s: Vec<f64>,
     /// `key = value` overrides for the scheduled swaps' new estimator (estimator keys only).
-    #[serde(default)]
     pub set: Vec<String>,
     /// The binary the scheduled swaps start (default: the launcher's own `backdrive`).
-    #[serde(default)]
     pub bin: Option<String>,
     /// Unplanned loss of the active estimator.
-    #[serde(default = "default_restart")]
     pub restart: RestartPolicy,
-    #[serde(default = "default_max_restarts")]
     pub max_restarts: u32,
-}
-
-fn default_shadow_cycles() -> u32 {
-    200
-}
-fn default_swap_tol() -> f64 {
-    1e-3
-}
-fn default_settled_tol() -> f64 {
-    1e-2
-}
-fn default_swap_timeout() -> f64 {
-    5.0
-}
-fn default_restart() -> RestartPolicy {
-    RestartPolicy::OnFailure
-}
-fn default_max_restarts() -> u32 {
-    3
 }
 
 impl Default for SwapConfig {
     fn default() -> Self {
         SwapConfig {
-            shadow_cycles: default_shadow_cycles(),
-            tolerance_nm: default_swap_tol(),
-            settled_bound_nm: default_settled_tol(),
-            timeout_s: default_swap_timeout(),
+            shadow_cycles: 200,
+            tolerance_nm: 1e-3,
+            settled_bound_nm: 1e-2,
+            timeout_s: 5.0,
             swap_at_s: Vec::new(),
             set: Vec::new(),
             bin: None,
-            restart: default_restart(),
-            max_restarts: default_max_restarts(),
+            restart: RestartPolicy::OnFailure,
+            max_restarts: 3,
         }
     }
 }
@@ -951,36 +718,25 @@ pub fn with_overrides(text: &str, sets: &[String], file: &str) -> Result<LaunchC
 
 /// The whole `launch.toml`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct LaunchConfig {
-    #[serde(default)]
     pub pipeline: Pipeline,
-    #[serde(default)]
     pub stages: Stages,
-    #[serde(default)]
     pub plant: PlantConfig,
-    #[serde(default)]
     pub sensor: SensorConfig,
-    #[serde(default)]
     pub joint: JointConfig,
-    #[serde(default)]
     pub estimator: EstimatorConfig,
-    #[serde(default)]
     pub controller: ControllerConfig,
-    #[serde(default)]
     pub actuator: ActuatorConfig,
-    #[serde(default)]
     pub joint_b: JointBConfig,
-    #[serde(default)]
     pub swap: SwapConfig,
-    #[serde(default)]
     pub supervision: SupervisionConfig,
 }
 
 /// The launcher's supervision of the stage processes (heartbeats, see
 /// `backdrive_rt::heartbeat`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct SupervisionConfig {
     /// Real time: a process whose cycle counter does not advance for this many periods is
     /// declared hung, named, killed and handled as a dead one (the estimator is restarted; any
@@ -988,27 +744,15 @@ pub struct SupervisionConfig {
     /// active estimator whose estimates are invalid while its input is valid. Default 200
     /// (100 ms at 2 kHz): well above this VM's ~10 ms host stalls, and the plant's amplifier
     /// watchdog (`plant.watchdog_cycles`) zeroes the motor long before.
-    #[serde(default = "default_hang_cycles")]
     pub hang_cycles: u32,
     /// Simulated clock: a run in which no process advances for this long (wall-clock seconds)
     /// is stuck; the launcher names the stalled process, kills it and ends the run (exit 1).
-    #[serde(default = "default_sim_progress_timeout_s")]
     pub sim_progress_timeout_s: f64,
-}
-
-fn default_hang_cycles() -> u32 {
-    200
-}
-fn default_sim_progress_timeout_s() -> f64 {
-    10.0
 }
 
 impl Default for SupervisionConfig {
     fn default() -> Self {
-        SupervisionConfig {
-            hang_cycles: default_hang_cycles(),
-            sim_progress_timeout_s: default_sim_progress_timeout_s(),
-        }
+        SupervisionConfig { hang_cycles: 200, sim_progress_timeout_s: 10.0 }
     }
 }
 
@@ -1030,46 +774,30 @@ pub enum Condition {
 /// Paper 001 joint: the 2-DOF servo, the feed-forward friction model and the disturbance
 /// observer (values of IV.C).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct JointBConfig {
-    #[serde(default)]
     pub condition: Condition,
-    #[serde(default = "jb_r")]
     pub r_ohm: f64,
-    #[serde(default = "jb_kt")]
     pub kt_nm_per_a: f64,
     /// Nominal total inertia Jn (motor side).
-    #[serde(default = "jb_jn")]
     pub jn_kgm2: f64,
-    #[serde(default = "jb_gamma")]
     pub gamma: f64,
-    #[serde(default = "jb_omega_n")]
     pub omega_n_rad_s: f64,
-    #[serde(default = "jb_omega_n_ref")]
     pub omega_n_ref_rad_s: f64,
-    #[serde(default = "jb_zeta")]
     pub zeta: f64,
-    #[serde(default = "jb_alpha")]
     pub alpha: f64,
-    #[serde(default = "default_e_max")]
     pub e_max_v: f64,
     /// DOB low-pass ω_L1 = ω_L2 (rad/s).
-    #[serde(default = "jb_omega_l")]
     pub omega_l_rad_s: f64,
     /// Feed-forward model file (`backdrive identify friction`); absent = the plant's exact values.
-    #[serde(default)]
     pub friction_model: Option<String>,
     /// Torque-sensor calibration file (`backdrive calibrate torque-sensor`); absent = eq. (11).
-    #[serde(default)]
     pub torque_calibration: Option<String>,
     /// Arm step reference: `step_deg` at `step_at_s`.
-    #[serde(default = "jb_step")]
     pub step_deg: f64,
-    #[serde(default = "jb_step_at")]
     pub step_at_s: f64,
     /// Friction identification (paper 001 IV.A): the controller drives an open-loop duty
     /// sweep instead of the servo.
-    #[serde(default)]
     pub identify: Option<IdentifyConfig>,
 }
 
@@ -1077,103 +805,42 @@ pub struct JointBConfig {
 /// `move_step_pct` once moving, up to `max_duty_pct`, then down at the same rate, in both
 /// directions.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct IdentifyConfig {
     /// Time per duty step (s). The paper recorded 1000 samples every 2 ms (2 s) per step;
     /// the default 0.1 s (two mechanical time constants) keeps a full sweep near 2 min.
-    #[serde(default = "id_dwell")]
     pub dwell_s: f64,
-    #[serde(default = "id_max")]
     pub max_duty_pct: f64,
-    #[serde(default = "id_stall")]
     pub stall_step_pct: f64,
-    #[serde(default = "id_move")]
     pub move_step_pct: f64,
     /// |ω| (motor rad/s) above which the motor counts as moving.
-    #[serde(default = "id_moving")]
     pub moving_rad_s: f64,
-}
-
-fn id_dwell() -> f64 {
-    0.1
-}
-fn id_max() -> f64 {
-    64.0
-}
-fn id_stall() -> f64 {
-    1.0
-}
-fn id_move() -> f64 {
-    0.2
-}
-fn id_moving() -> f64 {
-    5.0
 }
 
 impl Default for IdentifyConfig {
     fn default() -> Self {
-        IdentifyConfig {
-            dwell_s: id_dwell(),
-            max_duty_pct: id_max(),
-            stall_step_pct: id_stall(),
-            move_step_pct: id_move(),
-            moving_rad_s: id_moving(),
-        }
+        IdentifyConfig { dwell_s: 0.1, max_duty_pct: 64.0, stall_step_pct: 1.0, move_step_pct: 0.2, moving_rad_s: 5.0 }
     }
-}
-
-fn jb_r() -> f64 {
-    2.36
-}
-fn jb_kt() -> f64 {
-    2.58e-2
-}
-fn jb_jn() -> f64 {
-    1.27e-5
-}
-fn jb_gamma() -> f64 {
-    80.0
-}
-fn jb_omega_n() -> f64 {
-    4.5
-}
-fn jb_omega_n_ref() -> f64 {
-    50.0
-}
-fn jb_zeta() -> f64 {
-    1.2
-}
-fn jb_alpha() -> f64 {
-    0.6
-}
-fn jb_omega_l() -> f64 {
-    600.0
-}
-fn jb_step() -> f64 {
-    5.0
-}
-fn jb_step_at() -> f64 {
-    0.5
 }
 
 impl Default for JointBConfig {
     fn default() -> Self {
         JointBConfig {
             condition: Condition::D,
-            r_ohm: jb_r(),
-            kt_nm_per_a: jb_kt(),
-            jn_kgm2: jb_jn(),
-            gamma: jb_gamma(),
-            omega_n_rad_s: jb_omega_n(),
-            omega_n_ref_rad_s: jb_omega_n_ref(),
-            zeta: jb_zeta(),
-            alpha: jb_alpha(),
-            e_max_v: default_e_max(),
-            omega_l_rad_s: jb_omega_l(),
+            r_ohm: 2.36,
+            kt_nm_per_a: 2.58e-2,
+            jn_kgm2: 1.27e-5,
+            gamma: 80.0,
+            omega_n_rad_s: 4.5,
+            omega_n_ref_rad_s: 50.0,
+            zeta: 1.2,
+            alpha: 0.6,
+            e_max_v: 12.0,
+            omega_l_rad_s: 600.0,
             friction_model: None,
             torque_calibration: None,
-            step_deg: jb_step(),
-            step_at_s: jb_step_at(),
+            step_deg: 5.0,
+            step_at_s: 0.5,
             identify: None,
         }
     }
@@ -1668,6 +1335,26 @@ mod tests {
         let c = LaunchConfig::parse("", "launch.toml").unwrap();
         assert_eq!(c.period_ns(), 500_000);
         assert_eq!(c, LaunchConfig::default());
+    }
+
+    /// Every section present but empty: each omitted key still gets its `Default` value (the
+    /// struct-level `#[serde(default)]`).
+    #[test]
+    fn empty_sections_give_the_defaults() {
+        let text = "[pipeline]\n[stages.plant]\n[stages.sensor-reader]\n[stages.estimator]\n\
+                    [stages.controller]\n[stages.actuator-writer]\n[stages.recorder]\n[plant]\n\
+                    [plant.torque_encoder]\n[sensor]\n[joint]\n[estimator]\n[controller]\n[actuator]\n\
+                    [joint_b]\n[joint_b.identify]\n[swap]\n[supervision]\n";
+        let c = LaunchConfig::parse(text, "launch.toml").unwrap();
+        let want = LaunchConfig {
+            joint_b: JointBConfig { identify: Some(IdentifyConfig::default()), ..Default::default() },
+            ..Default::default()
+        };
+        assert_eq!(c, want);
+        let id = c.joint_b.identify.unwrap();
+        assert_eq!((id.dwell_s, id.max_duty_pct, id.moving_rad_s), (0.1, 64.0, 5.0));
+        assert_eq!((c.plant.substeps, c.plant.deadline_us, c.sensor.rate_latch_samples), (20, 400, 3));
+        assert!(c.plant.torque_encoder.noise && c.estimator.fusion && c.controller.gravity_compensation);
     }
 
     #[test]

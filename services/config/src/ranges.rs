@@ -170,7 +170,10 @@ pub fn check(doc: &toml::Value) -> Vec<Violation> {
         let key = path.replace("[]", "");
         let key = key.split('.').collect::<Vec<_>>().join(".");
         let Some(rule) = rule_of(&path) else {
-            v.push(Violation { key, message: "a numeric key without a validation rule (backdrive_config::ranges)".into() });
+            v.push(Violation {
+                key,
+                message: "a numeric key without a validation rule (backdrive_config::ranges)".into(),
+            });
             continue;
         };
         let unit = if rule.unit.is_empty() { String::new() } else { format!(" {}", rule.unit) };
