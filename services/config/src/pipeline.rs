@@ -1,0 +1,182 @@
+//! `[pipeline]` (period, clock, triggers, transports, run folders) and `[stages.*]` (the
+//! scheduling of each process).
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockMode {
+    /// CLOCK_MONOTONIC absolute deadlines.
+    Realtime,
+    /// The plant drives time: lock-step, deterministic, as fast as the processes allow.
+    Sim,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RtPolicy {
+    /// Run anyway when SCHED_FIFO, mlockall or affinity fail or the kernel is not RT; the
+    /// report is stamped "untuned".
+    Warn,
+    /// Refuse to start in those cases.
+    Strict,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Trigger {
+    /// The stage's own absolute schedule at its phase offset; reads the newest input.
+    Time,
+    /// Woken by the upstream stage's iceoryx2 event, or at the latest by its own timer at its
+    /// deadline (`phase_us`): then it counts the miss and publishes its safe output.
+    Event,
+    /// A bounded busy-poll on the upstream sample until the stage's deadline (`phase_us`), for
+    /// a stage alone on an isolated core. Refused on a core shared with another process.
+    Spin,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Pipeline {
+    /// Control period (µs). 500 = 2 kHz (both papers).
+    pub period_us: u64,
+    pub clock: ClockMode,
+    /// Run length (s) when `--duration` is not given.
+    pub duration_s: f64,
+    pub rt_policy: RtPolicy,
+    /// Default trigger of the estimator, controller and actuator-writer.
+    pub trigger: Trigger,
+    /// Where run folders go when `--out` is not given.
+    pub out_dir: String,
+    /// Root of the per-run iceoryx2 folders.
+    pub ipc_root: String,
+    /// How a process started into a running pipeline (hot-swap, restart) locks its memory.
+    pub join_lock: JoinLock,
+    /// The loop's actuation delay (µs): sensor sample → command applied to the motor. The
+    /// simulated clock applies every command exactly this long after its sample; the stability
+    /// check and the friction observer's applied-torque model assume it; a real-time run
+    /// measures the true delay and warns when its p99 exceeds this. Default 50 µs: the event
+    /// chain's sensor→actuator p99 on a tuned host (~30 µs) plus `plant.drive_latency_us`.
+    pub actuation_delay_us: u64,
+    /// How the control topics' consumers are woken (both clocks).
+    pub event_transport: EventTransport,
+}
+
+/// The wake-up mechanism of a control topic's event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EventTransport {
+    /// A process-shared semaphore (futex) in shared memory (`SemaphoreShmCountingBitSet`):
+    /// fewer system calls per hop (`bench/transport`). Its wait has no timeout, so each
+    /// waiting stage runs a deadline thread that notifies it at its deadline.
+    #[default]
+    Semaphore,
+    /// iceoryx2's default: a Unix datagram socket, waited on with `ppoll` and the deadline.
+    Socket,
+}
+
+/// Memory locking of a process that joins a running pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JoinLock {
+    /// `mlockall(… | MCL_ONFAULT)` and the pool touched page by page: many short page faults
+    /// instead of one long populating system call while the loop runs.
+    #[default]
+    OnFault,
+    /// One populating `mlockall(MCL_CURRENT | MCL_FUTURE)`, as at the pipeline's start.
+    Populate,
+}
+
+/// The longest a held (controller) or stale (actuator-writer) command may drive the motor
+/// without a fresh input (µs).
+pub const MAX_HOLD_US: u64 = 100_000;
+
+/// The default `pipeline.ipc_root`: a runtime directory of the user, never a fixed shared
+/// path. `$XDG_RUNTIME_DIR/backdrive` when `XDG_RUNTIME_DIR` names a directory owned by us
+/// (and the result fits [`MAX_IPC_ROOT_BYTES`]), else `/run/backdrive` for root, else
+/// `/tmp/backdrive-<uid>`. The launcher creates it 0700 and refuses it unless it is a real
+/// directory owned by us that no one else can enter (`runfolder::prepare_ipc_root`).
+pub fn default_ipc_root() -> String {
+    use std::os::unix::fs::MetadataExt;
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::geteuid() };
+    if let Some(xdg) = std::env::var_os("XDG_RUNTIME_DIR") {
+        let xdg = std::path::PathBuf::from(xdg);
+        let ours = std::fs::symlink_metadata(&xdg).is_ok_and(|m| m.is_dir() && m.uid() == uid);
+        let root = xdg.join("backdrive").display().to_string();
+        if ours && xdg.is_absolute() && root.len() <= MAX_IPC_ROOT_BYTES {
+            return root;
+        }
+    }
+    if uid == 0 {
+        "/run/backdrive".into()
+    } else {
+        format!("/tmp/backdrive-{uid}")
+    }
+}
+
+impl Default for Pipeline {
+    fn default() -> Self {
+        Pipeline {
+            period_us: 500,
+            clock: ClockMode::Realtime,
+            duration_s: 10.0,
+            rt_policy: RtPolicy::Warn,
+            trigger: Trigger::Event,
+            out_dir: "runs".into(),
+            ipc_root: default_ipc_root(),
+            join_lock: JoinLock::OnFault,
+            actuation_delay_us: 50,
+            event_transport: EventTransport::default(),
+        }
+    }
+}
+
+/// Scheduling of one process.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StageConfig {
+    /// CPU to pin to.
+    pub core: Option<usize>,
+    /// SCHED_FIFO priority 1–99; absent = SCHED_OTHER.
+    pub priority: Option<i32>,
+    /// Offset within the period (µs). Time trigger: the release phase (defaults 0/100/200/300
+    /// along the chain). Event and spin triggers: the deadline by which the upstream sample must
+    /// have come; past it the stage wakes on its own timer, counts the miss and publishes its
+    /// safe output (defaults: estimator 250, controller 300, actuator-writer 350). The plant has
+    /// no phase: its deadline is `plant.deadline_us`.
+    pub phase_us: Option<u64>,
+    /// Overrides `pipeline.trigger` (estimator, controller, actuator-writer only).
+    pub trigger: Option<Trigger>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Stages {
+    pub plant: StageConfig,
+    #[serde(rename = "sensor-reader")]
+    pub sensor_reader: StageConfig,
+    pub estimator: StageConfig,
+    pub controller: StageConfig,
+    #[serde(rename = "actuator-writer")]
+    pub actuator_writer: StageConfig,
+    pub recorder: StageConfig,
+}
+
+impl Stages {
+    pub fn get(&self, id: backdrive_types::StageId) -> &StageConfig {
+        use backdrive_types::StageId::*;
+        match id {
+            Plant => &self.plant,
+            SensorReader => &self.sensor_reader,
+            Estimator => &self.estimator,
+            Controller => &self.controller,
+            ActuatorWriter => &self.actuator_writer,
+            Recorder => &self.recorder,
+        }
+    }
+}
+
+/// Longest `pipeline.ipc_root`: under it go `<run-id>/iox2/<prefix><hash>.event` sockets (73
+/// bytes more), and a Unix socket path has 108 bytes.
+pub const MAX_IPC_ROOT_BYTES: usize = 32;

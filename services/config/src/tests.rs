@@ -1,0 +1,224 @@
+//! The configuration's unit tests: parsing, errors with key and line, validation, overrides.
+
+use super::*;
+use backdrive_types::StageId;
+
+fn err(text: &str) -> ConfigError {
+    LaunchConfig::parse(text, "launch.toml").unwrap_err()
+}
+
+#[test]
+fn empty_file_gives_the_defaults() {
+    let c = LaunchConfig::parse("", "launch.toml").unwrap();
+    assert_eq!(c.period_ns(), 500_000);
+    assert_eq!(c, LaunchConfig::default());
+}
+
+/// Every section present but empty: each omitted key still gets its `Default` value (the
+/// struct-level `#[serde(default)]`).
+#[test]
+fn empty_sections_give_the_defaults() {
+    let text = "[pipeline]\n[stages.plant]\n[stages.sensor-reader]\n[stages.estimator]\n\
+                [stages.controller]\n[stages.actuator-writer]\n[stages.recorder]\n[plant]\n\
+                [plant.torque_encoder]\n[sensor]\n[joint]\n[estimator]\n[controller]\n[actuator]\n\
+                [joint_b]\n[joint_b.identify]\n[swap]\n[supervision]\n";
+    let c = LaunchConfig::parse(text, "launch.toml").unwrap();
+    let want = LaunchConfig {
+        joint_b: JointBConfig { identify: Some(IdentifyConfig::default()), ..Default::default() },
+        ..Default::default()
+    };
+    assert_eq!(c, want);
+    let id = c.joint_b.identify.unwrap();
+    assert_eq!((id.dwell_s, id.max_duty_pct, id.moving_rad_s), (0.1, 64.0, 5.0));
+    assert_eq!((c.plant.substeps, c.plant.deadline_us, c.sensor.rate_latch_samples), (20, 400, 3));
+    assert!(c.plant.torque_encoder.noise && c.estimator.fusion && c.controller.gravity_compensation);
+}
+
+#[test]
+fn shipped_launch_toml_is_valid() {
+    let text = include_str!("../../../launch.toml");
+    LaunchConfig::parse(text, "launch.toml").unwrap();
+}
+
+#[test]
+fn unknown_key_is_named_with_its_line() {
+    let e = err("[pipeline]\nperiod_us = 500\n\n[stages.plant]\ncore = 0\nbogus = 3\n");
+    assert_eq!(e.key, "stages.plant.bogus", "{e}");
+    assert_eq!(e.line, Some(6), "{e}");
+}
+
+#[test]
+fn wrong_type_is_named_with_its_line() {
+    let e = err("[pipeline]\nperiod_us = \"fast\"\n");
+    assert_eq!(e.key, "pipeline.period_us", "{e}");
+    assert_eq!(e.line, Some(2), "{e}");
+}
+
+#[test]
+fn period_out_of_range() {
+    let e = err("[pipeline]\n\nperiod_us = 5\n");
+    assert_eq!(e.key, "pipeline.period_us");
+    assert_eq!(e.line, Some(3));
+    assert!(e.message.contains("out of range"));
+}
+
+#[test]
+fn core_that_does_not_exist() {
+    let e = err("[stages.estimator]\ncore = 4096\n");
+    assert_eq!(e.key, "stages.estimator.core");
+    assert_eq!(e.line, Some(2));
+    assert!(e.message.contains("does not exist"), "{e}");
+}
+
+#[test]
+fn unknown_stage_is_refused() {
+    let e = err("[stages.planner]\ncore = 0\n");
+    assert_eq!(e.key, "stages.planner", "{e}");
+}
+
+#[test]
+fn phases_must_follow_the_pipeline() {
+    let e = err("[stages.estimator]\nphase_us = 100\n[stages.controller]\nphase_us = 50\n");
+    assert_eq!(e.key, "stages.controller.phase_us", "{e}");
+    assert_eq!(e.line, Some(4));
+}
+
+#[test]
+fn the_plant_has_a_deadline_not_a_phase() {
+    let e = err("[stages.plant]\ncore = 0\nphase_us = 400\n");
+    assert_eq!(e.key, "stages.plant.phase_us", "{e}");
+    assert_eq!(e.line, Some(3));
+    assert!(e.message.contains("plant.deadline_us"), "{e}");
+    let e = err("[plant]\ndeadline_us = 490\ndrive_latency_us = 20\n");
+    assert_eq!(e.key, "plant.deadline_us", "{e}");
+    let e = err("[stages.actuator-writer]\nphase_us = 420\n");
+    assert_eq!(e.key, "plant.deadline_us", "{e}");
+    let e = err("[pipeline]\nactuation_delay_us = 500\n");
+    assert_eq!(e.key, "pipeline.actuation_delay_us", "{e}");
+}
+
+#[test]
+fn the_default_chain_is_event_triggered_with_deadlines() {
+    let c = LaunchConfig::default();
+    for (id, deadline) in [(StageId::Estimator, 250), (StageId::Controller, 300), (StageId::ActuatorWriter, 350)] {
+        assert_eq!(c.trigger_of(id), Trigger::Event);
+        assert_eq!(c.phase_us_of(id), deadline);
+    }
+    assert_eq!(c.trigger_of(StageId::SensorReader), Trigger::Time);
+    assert_eq!(c.phase_us_of(StageId::Plant), 400);
+    let t = LaunchConfig::parse("[pipeline]\ntrigger = \"time\"\n", "x").unwrap();
+    assert_eq!(t.phase_us_of(StageId::Controller), 200);
+}
+
+#[test]
+fn spin_is_refused_on_a_shared_core() {
+    let e = err("[stages.controller]\ncore = 0\ntrigger = \"spin\"\n[stages.plant]\ncore = 0\n");
+    assert_eq!(e.key, "stages.controller.trigger", "{e}");
+    assert_eq!(e.line, Some(3));
+    assert!(e.message.contains("stages.plant.core"), "{e}");
+    let e = err("[stages.controller]\ntrigger = \"spin\"\n");
+    assert_eq!(e.key, "stages.controller.trigger", "{e}");
+    assert!(e.message.contains("stages.controller.core"), "{e}");
+    // Alone on its core: accepted.
+    LaunchConfig::parse("[stages.controller]\ncore = 0\ntrigger = \"spin\"\n", "x").unwrap();
+}
+
+/// Values the loop cannot survive are refused at start, each naming its key and line.
+#[test]
+fn values_that_would_break_the_loop_are_refused() {
+    for (text, key) in [
+        ("[actuator]\ne_max_v = -1.0\n", "actuator.e_max_v"),
+        ("[actuator]\ne_max_v = nan\n", "actuator.e_max_v"),
+        ("[estimator]\nmax_correction_nm_per_s = -0.5\n", "estimator.max_correction_nm_per_s"),
+        ("[controller]\nhold_cycles = 4294967295\n", "controller.hold_cycles"),
+        ("[actuator]\nmax_stale_cycles = 4294967295\n", "actuator.max_stale_cycles"),
+        ("[sensor]\nencoder_counts_per_rev = 0\n", "sensor.encoder_counts_per_rev"),
+        ("[sensor]\nmax_abs_tau_t_nm = nan\n", "sensor.max_abs_tau_t_nm"),
+        ("[joint]\nmgl_nm = nan\n", "joint.mgl_nm"),
+        ("[joint_b]\nr_ohm = 0.0\n", "joint_b.r_ohm"),
+        ("[controller.reference]\nkind = \"constant\"\nvalue_rad = inf\n", "controller.reference"),
+        ("[sensor]\nmax_motor_speed_rad_per_s = 0.0\n", "sensor.max_motor_speed_rad_per_s"),
+        ("[sensor]\nmax_torque_rate_nm_per_s = inf\n", "sensor.max_torque_rate_nm_per_s"),
+        ("[sensor]\nmax_torque_rate_nm_per_s = -1.0\n", "sensor.max_torque_rate_nm_per_s"),
+        ("[sensor]\nrate_latch_samples = 0\n", "sensor.rate_latch_samples"),
+        ("[sensor]\nrate_latch_samples = 201\n", "sensor.rate_latch_samples"),
+        ("[estimator]\ndisagree_cycles = 201\n", "estimator.disagree_cycles"),
+        ("[plant]\nencoder_jump_rad = nan\n", "plant.encoder_jump_rad"),
+        ("[plant]\nencoder_jump_at_s = -1.0\n", "plant.encoder_jump_at_s"),
+    ] {
+        let e = err(text);
+        assert_eq!(e.key, key, "{text}: {e}");
+        assert!(e.line.is_some(), "{text}: {e}");
+    }
+    // 100 ms of hold is the limit: 200 cycles at 500 µs pass, 201 do not.
+    LaunchConfig::parse("[controller]\nhold_cycles = 200\n", "x").unwrap();
+    assert_eq!(err("[controller]\nhold_cycles = 201\n").key, "controller.hold_cycles");
+}
+
+#[test]
+fn swap_overrides_change_estimator_keys_only() {
+    let c =
+        with_overrides("[estimator]\nobserver_gain_per_s = 30.0\n", &["estimator.observer_gain_per_s=60".into()], "x")
+            .unwrap();
+    assert_eq!(c.estimator.observer_gain_per_s, 60.0);
+    let c = with_overrides("", &["estimator.inject_fault = abort".into()], "x").unwrap();
+    assert_eq!(c.estimator.inject_fault, InjectFault::Abort);
+    let c = with_overrides("", &["estimator.inject_fault=nan".into()], "x").unwrap();
+    assert_eq!(c.estimator.inject_fault, InjectFault::Nan);
+    let e = with_overrides("", &["pipeline.period_us=250".into()], "x").unwrap_err();
+    assert_eq!(e.key, "pipeline.period_us");
+    assert!(e.message.contains("only estimator"), "{e}");
+    let e = with_overrides("", &["estimator.observer_gain_per_s=9000".into()], "x").unwrap_err();
+    assert_eq!(e.key, "estimator.observer_gain_per_s", "{e}");
+    let e = with_overrides("", &["estimator.bogus=1".into()], "x").unwrap_err();
+    assert_eq!(e.key, "estimator.bogus", "{e}");
+}
+
+#[test]
+fn clients_may_set_plain_estimator_parameters_only() {
+    assert!(client_settable_key("estimator.observer_gain_per_s"));
+    assert!(client_settable_key("estimator.offset_map"));
+    for k in [
+        "estimator.inject_fault",
+        "estimator.inject_after_cycles",
+        "stages.estimator.priority",
+        "stages.estimator.core",
+        "pipeline.period_us",
+        "estimator.",
+        "estimator",
+        "estimator.x.y",
+        "estimator.\"inject_fault\"",
+    ] {
+        assert!(!client_settable_key(k), "{k} must be refused for a client");
+    }
+    // the owner's launch.toml keeps the wider set (tests use the hooks)
+    assert!(swappable_key("estimator.inject_fault") && swappable_key("stages.estimator.priority"));
+}
+
+#[test]
+fn the_default_ipc_root_is_per_user() {
+    let r = default_ipc_root();
+    assert!(r.len() <= MAX_IPC_ROOT_BYTES, "{r}");
+    assert_ne!(r, "/tmp/backdrive");
+    // SAFETY: no preconditions.
+    let uid = unsafe { libc::geteuid() };
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let want = if uid == 0 { "/run/backdrive".to_string() } else { format!("/tmp/backdrive-{uid}") };
+        assert_eq!(r, want);
+    }
+}
+
+#[test]
+fn scheduled_swaps_must_fall_inside_the_run() {
+    let e = err("[pipeline]\nduration_s = 2.0\n[swap]\nswap_at_s = [1.0, 0.5]\n");
+    assert_eq!(e.key, "swap.swap_at_s");
+    assert_eq!(e.line, Some(4));
+}
+
+#[test]
+fn effective_config_round_trips() {
+    let mut c = LaunchConfig::default();
+    c.pipeline.clock = ClockMode::Sim;
+    let back = LaunchConfig::parse(&c.to_toml(), "x").unwrap();
+    assert_eq!(back, c);
+}
