@@ -11,9 +11,9 @@
 //! [--set KEY=VALUE]…`. A stage with a generation other than the run's first writes its
 //! stats as `stats/<name>.g<G>.json`.
 
-use backdrive_config::LaunchConfig;
 use crate::rtsetup::RtOutcome;
 use crate::stats::StageStats;
+use backdrive_config::LaunchConfig;
 use backdrive_types::StageId;
 use std::io::{BufRead, Write};
 use std::path::PathBuf;
@@ -103,7 +103,8 @@ impl RunContext {
             LaunchConfig::load(&path).map_err(|e| e.to_string())?
         } else {
             let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-            backdrive_config::with_overrides(&text, &args.sets, &path.display().to_string()).map_err(|e| e.to_string())?
+            backdrive_config::with_overrides(&text, &args.sets, &path.display().to_string())
+                .map_err(|e| e.to_string())?
         };
         Ok(RunContext {
             stage,

@@ -5,8 +5,8 @@
 //! `loan_uninit → write_payload → send` (one TLSF allocation inside iceoryx2) plus `notify()`,
 //! and a receive drains the queue keeping the newest sample (allocation-free).
 
-use backdrive_config::EventTransport;
 use crate::sem_service::SemService;
+use backdrive_config::EventTransport;
 use backdrive_types::{
     Command, CycleHeader, Estimate, EstimatorSnapshot, PlantTruth, SensorRegisters, SnapshotRequest, SwapControl,
     SwapStatus,

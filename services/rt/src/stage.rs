@@ -7,13 +7,13 @@
 
 use crate::child::RunContext;
 use crate::clock::{now_ns, sleep_until_ns, Schedule};
-use backdrive_config::{ClockMode, EventTransport, RtPolicy, Trigger};
 use crate::histo::{Counters, Histo, StageTiming};
 use crate::ipc::{Ipc, Pub, Qos, Sample, Sub};
 use crate::rtsetup::{self, RtGuard, RtOutcome, RtRequest};
 use crate::stats::{LoopAllocations, StageStats};
 use crate::waker::DeadlineWaker;
 use crate::{alloc, signals};
+use backdrive_config::{ClockMode, EventTransport, RtPolicy, Trigger};
 use backdrive_types::StageId;
 use std::time::Duration;
 

@@ -1,9 +1,9 @@
 //! What each stage writes when it exits, and the launcher reads into `report.json`.
 
 use crate::alloc::AllocStats;
-use backdrive_config::{ClockMode, Trigger};
 use crate::histo::{Counters, Summary, TimingSummary};
 use crate::rtsetup::RtOutcome;
+use backdrive_config::{ClockMode, Trigger};
 
 /// Allocations during the real-time loop.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
