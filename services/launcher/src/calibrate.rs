@@ -8,7 +8,7 @@
 //! stamped with the joint id so another joint's estimator refuses it.
 
 use crate::launch::{run_pipeline, RunOptions};
-use crate::scenario::Trace;
+use crate::trace::Trace;
 use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference};
 use estimator::fusion::TorqueOffsetMap;
 use std::path::Path;
@@ -49,7 +49,7 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     let cfg = sweep_config(base, sweep_s, amplitude_rad);
     if let Some(v) = cfg.validate().into_iter().next() {
         backdrive_rt::elogln!("backdrive: calibration sweep: {}: {}", v.key, v.message);
-        return crate::launch::exit::BAD_CONFIG;
+        return crate::exit::BAD_CONFIG;
     }
     backdrive_rt::elogln!(
         "backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)"
@@ -61,13 +61,13 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     );
     let Some(dir) = r.run_dir.filter(|_| r.code == 0) else {
         backdrive_rt::elogln!("backdrive: the calibration sweep failed (exit {})", r.code);
-        return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };
+        return if r.code == 0 { crate::exit::PIPELINE_FAILED } else { r.code };
     };
     let map = match Trace::load(&dir.join("trace.csv")).and_then(|t| fit_from_trace(&t, &cfg)) {
         Ok(m) => m,
         Err(e) => {
             backdrive_rt::elogln!("backdrive: torque-offset fit: {e}");
-            return crate::launch::exit::PIPELINE_FAILED;
+            return crate::exit::PIPELINE_FAILED;
         }
     };
     if let Some(p) = out.parent() {
@@ -75,7 +75,7 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     }
     if let Err(e) = std::fs::write(out, map.to_text()) {
         backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
-        return crate::launch::exit::PIPELINE_FAILED;
+        return crate::exit::PIPELINE_FAILED;
     }
     let pts = map.points();
     let max = pts.iter().map(|p| p.1.abs()).fold(0.0, f64::max);
@@ -88,5 +88,5 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
         out.display()
     );
     backdrive_rt::outln!("use it with:  [estimator] offset_map = \"{}\"", out.display());
-    crate::launch::exit::OK
+    crate::exit::OK
 }

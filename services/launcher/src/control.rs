@@ -168,7 +168,7 @@ fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>) {
             let _ = stream.set_write_timeout(Some(WRITE_TIMEOUT));
             let reply = Reply { stream, _permit: permit };
             // A closed channel (the server is gone) drops the request and its connection.
-            let _ = tx.send(SwapRequest { bin, sets: set, reply: Some(reply), scheduled: false });
+            let _ = tx.send(SwapRequest { bin, sets: set, reply: Some(Box::new(reply)), scheduled: false });
         }
         Ok(ControlRequest::Swap { stage, .. }) => {
             refuse(stream, &format!("only the estimator can be hot-swapped, not `{stage}`"))

@@ -36,7 +36,9 @@ use std::time::{Duration, Instant};
 pub struct SwapRequest {
     pub bin: Option<PathBuf>,
     pub sets: Vec<String>,
-    pub reply: Option<crate::control::Reply>,
+    /// Where the outcome goes (one JSON line): the control socket's connection for a
+    /// `backdrive swap` request, none for a scheduled swap.
+    pub reply: Option<Box<dyn std::io::Write + Send>>,
     /// From `launch.toml`'s `[swap]` (the owner's file): may use the test hooks and
     /// `stages.estimator.*`; a client request (`false`) may not.
     pub scheduled: bool,
@@ -373,7 +375,7 @@ impl Swapper {
                 // The controller's stability check includes the estimator (the observer gain L
                 // is part of the sampled-data loop): a swap may not make the loop unstable.
                 Ok(c) => {
-                    if let Err(e) = crate::launch::check_controller(&c, "launch.toml with --set") {
+                    if let Err(e) = crate::config_check::check_controller(&c, "launch.toml with --set") {
                         return self.finish_early(req, rec, format!("refused: {e}"));
                     }
                     if !req.scheduled

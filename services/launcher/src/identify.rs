@@ -3,7 +3,8 @@
 
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
-use crate::scenario::{joint_b_base, Trace};
+use crate::scenario::joint_b_base;
+use crate::trace::Trace;
 use backdrive_rt::config::{ClockMode, Condition, IdentifyConfig, LaunchConfig, PlantModel, TorqueSegment};
 use estimator::joint_b::{FrictionModel, TorqueSensorCalibration};
 use std::path::Path;
@@ -21,11 +22,11 @@ fn run_sim(cfg: LaunchConfig, out: &Path, label: &str) -> Result<Trace, i32> {
     match r.run_dir.filter(|_| r.code == 0) {
         Some(d) => Trace::load(&d.join("trace.csv")).map_err(|e| {
             backdrive_rt::elogln!("backdrive: {e}");
-            crate::launch::exit::PIPELINE_FAILED
+            crate::exit::PIPELINE_FAILED
         }),
         None => {
             backdrive_rt::elogln!("backdrive: {label}: the pipeline run failed (exit {})", r.code);
-            Err(if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code })
+            Err(if r.code == 0 { crate::exit::PIPELINE_FAILED } else { r.code })
         }
     }
 }
@@ -62,7 +63,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         Ok(m) => m,
         Err(e) => {
             backdrive_rt::elogln!("backdrive: friction fit: {e}");
-            return crate::launch::exit::PIPELINE_FAILED;
+            return crate::exit::PIPELINE_FAILED;
         }
     };
     if let Some(p) = out.parent() {
@@ -70,7 +71,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
     }
     if let Err(e) = std::fs::write(out, model.to_text()) {
         backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
-        return crate::launch::exit::PIPELINE_FAILED;
+        return crate::exit::PIPELINE_FAILED;
     }
     let fit_w: Vec<f64> = (-200..=200).map(|x| x as f64).collect();
     let fit_e: Vec<f64> = fit_w.iter().map(|&x| model.voltage(x)).collect();
@@ -99,7 +100,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         model.joint, model.e_c_v, model.e_v_vs_per_rad, stats.n_used, stats.residual_rms, out.display(), png.display()
     );
     backdrive_rt::outln!("use it with:  [joint_b] friction_model = \"{}\"", out.display());
-    crate::launch::exit::OK
+    crate::exit::OK
 }
 
 /// Known torques of the calibration rig: a staircase up to ±`max_nm` and back, both
@@ -161,7 +162,7 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
         Ok(c) => c,
         Err(e) => {
             backdrive_rt::elogln!("backdrive: calibration fit: {e}");
-            return crate::launch::exit::PIPELINE_FAILED;
+            return crate::exit::PIPELINE_FAILED;
         }
     };
     if let Some(p) = out.parent() {
@@ -169,7 +170,7 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
     }
     if let Err(e) = std::fs::write(out, cal.to_text()) {
         backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
-        return crate::launch::exit::PIPELINE_FAILED;
+        return crate::exit::PIPELINE_FAILED;
     }
     backdrive_rt::outln!(
         "torque-sensor calibration for `{}`: τ = {:.4}·e + {:.4} Nm (paper: 6.53·e + 0.20) from {} samples; residual RMS {:.2e} Nm, max {:.2e} Nm; hysteresis {} → {}",
@@ -183,5 +184,5 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
         out.display()
     );
     backdrive_rt::outln!("use it with:  [joint_b] torque_calibration = \"{}\"", out.display());
-    crate::launch::exit::OK
+    crate::exit::OK
 }

@@ -1,6 +1,8 @@
 //! `backdrive launch`: the whole run, from `launch.toml` to the report.
 
+use crate::config_check::{effective_config, LaunchArgs};
 use crate::control::ControlServer;
+use crate::exit;
 use crate::hotswap::{ExitVerdict, Swapper};
 use crate::report::{self, RunInfo};
 use crate::runfolder::{clean_stale_runs, RunFolder};
@@ -10,72 +12,6 @@ use backdrive_rt::config::{ClockMode, LaunchConfig, RtPolicy};
 use backdrive_types::StageId;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
-
-/// Exit codes of `backdrive launch`.
-pub mod exit {
-    pub const OK: i32 = 0;
-    /// A stage died or failed during the run.
-    pub const PIPELINE_FAILED: i32 = 1;
-    /// `launch.toml` (or the command line) is invalid.
-    pub const BAD_CONFIG: i32 = 2;
-    /// Refused to start: `rt_policy = "strict"` and the host is not real-time capable, or a
-    /// stage failed to start.
-    pub const REFUSED: i32 = 3;
-    /// The run reached its end but degraded: invalid sensor data, estimates or commands (the
-    /// motor went to its safe zero), an estimator restarted after a death or hang, or an
-    /// incomplete trace. The report's verdict says which.
-    pub const DEGRADED: i32 = 4;
-}
-
-pub struct LaunchArgs {
-    pub config: PathBuf,
-    pub duration_s: Option<f64>,
-    pub out: Option<PathBuf>,
-    pub sim: bool,
-}
-
-/// Loads and validates the config with the command-line overrides.
-pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
-    let mut cfg = LaunchConfig::load(&args.config).map_err(|e| e.to_string())?;
-    if args.sim {
-        cfg.pipeline.clock = ClockMode::Sim;
-    }
-    if let Some(d) = args.duration_s {
-        cfg.pipeline.duration_s = d;
-    }
-    if let Some(v) = cfg.validate().into_iter().next() {
-        return Err(format!("command line: {}: {}", v.key.replace("pipeline.duration_s", "--duration"), v.message));
-    }
-    check_controller(&cfg, &args.config.display().to_string())?;
-    if let Some(t) = cfg.swap.swap_at_s.iter().find(|t| **t >= cfg.pipeline.duration_s) {
-        let file = args.config.display().to_string();
-        let line = std::fs::read_to_string(&args.config)
-            .ok()
-            .and_then(|t| backdrive_rt::config::line_of_key(&t, "swap.swap_at_s"))
-            .map(|l| format!(":{l}"))
-            .unwrap_or_default();
-        return Err(format!(
-            "{file}{line}: key `swap.swap_at_s`: a swap at {t} s is after the end of the run ({} s)",
-            cfg.pipeline.duration_s
-        ));
-    }
-    Ok(cfg)
-}
-
-/// The controller's gains against the sampled-data loop of the configured plant (an unstable
-/// inertia ratio or K_t is a configuration error, with the stable bound in the message).
-pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), String> {
-    if cfg.plant.model == backdrive_rt::config::PlantModel::JointB {
-        return Ok(()); // the 2-DOF servo's gains come from eq. (15)
-    }
-    controller::params_from_config(cfg).map(|_| ()).map_err(|e| {
-        let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, e.key));
-        match line {
-            Some(l) => format!("{file}:{l}: key `{}`: {}", e.key, e.message),
-            None => format!("{file}: key `{}`: {}", e.key, e.message),
-        }
-    })
-}
 
 /// The CPUs and top priority the host check tests.
 pub fn rt_request(cfg: &LaunchConfig) -> (Vec<usize>, i32) {

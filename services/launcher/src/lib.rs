@@ -2,7 +2,9 @@
 //! processes and the recorder with RT priority and affinity, supervises them, stops them
 //! safely, and reports loop timing from their HDR histograms.
 pub mod calibrate;
+pub mod config_check;
 pub mod control;
+pub mod exit;
 pub mod hotswap;
 pub mod identify;
 pub mod launch;
@@ -11,3 +13,4 @@ pub mod report;
 pub mod runfolder;
 pub mod scenario;
 pub mod supervisor;
+pub mod trace;

@@ -148,7 +148,7 @@ enum Identification {
 fn load_or_exit(config: &std::path::Path) -> backdrive_rt::config::LaunchConfig {
     backdrive_rt::config::LaunchConfig::load(config).unwrap_or_else(|e| {
         backdrive_rt::elogln!("backdrive: invalid configuration: {e}");
-        std::process::exit(launcher::launch::exit::BAD_CONFIG)
+        std::process::exit(launcher::exit::BAD_CONFIG)
     })
 }
 
@@ -241,7 +241,7 @@ fn main() {
         Cmd::Launch { config, duration, out, sim } => {
             // The offset map, calibration and friction model are part of the configuration.
             backdrive_rt::config::set_file_check(estimator::check_files);
-            launcher::launch::launch(launcher::launch::LaunchArgs { config, duration_s: duration, out, sim })
+            launcher::launch::launch(launcher::config_check::LaunchArgs { config, duration_s: duration, out, sim })
         }
         Cmd::Scenario { name, config, out, ideal, realtime } => {
             launcher::scenario::run(&name, &load_or_exit(&config), &out, ideal, realtime)

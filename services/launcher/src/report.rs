@@ -54,13 +54,9 @@ pub struct RunInfo<'a> {
     pub restarts: Vec<String>,
 }
 
-/// The launcher's exit code for a verdict class.
+/// The launcher's exit code for a verdict class ([`crate::exit::of_verdict`]).
 pub fn exit_code_of(class: VerdictClass) -> i32 {
-    match class {
-        VerdictClass::Ok | VerdictClass::Misses => crate::launch::exit::OK,
-        VerdictClass::Degraded => crate::launch::exit::DEGRADED,
-        VerdictClass::Failed | VerdictClass::Incomplete => crate::launch::exit::PIPELINE_FAILED,
-    }
+    crate::exit::of_verdict(class)
 }
 
 /// The faults of a run that make it degraded, one phrase each (empty: none).

@@ -7,6 +7,7 @@
 
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
+use crate::trace::Trace;
 use backdrive_report::TraceRow;
 use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
 use serde_json::{json, Value};
@@ -207,21 +208,6 @@ pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), String> {
         let _ = writeln!(s, "{}", row.join(","));
     }
     std::fs::write(out, s).map_err(|e| format!("{}: {e}", out.display()))
-}
-
-/// A loaded `trace.csv`.
-pub struct Trace {
-    pub rows: Vec<TraceRow>,
-}
-
-impl Trace {
-    pub fn load(path: &Path) -> Result<Trace, String> {
-        Ok(Trace { rows: backdrive_report::read_trace(path)? })
-    }
-    /// One column, e.g. `t.col(|r| r.t_s)`.
-    pub fn col(&self, f: impl Fn(&TraceRow) -> f64) -> Vec<f64> {
-        self.rows.iter().map(f).collect()
-    }
 }
 
 /// Mean |ref − θ_m| over the last 0.1 s (motor rad).
@@ -466,11 +452,11 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
 /// pipeline, and prints both beside the paper's expectation. Returns the exit code.
 pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, realtime: bool) -> i32 {
     let code = run_on(name, base, out, ideal, ClockMode::Sim);
-    if code != crate::launch::exit::OK || !realtime {
+    if code != crate::exit::OK || !realtime {
         return code;
     }
     let code = run_on(name, base, out, ideal, ClockMode::Realtime);
-    if code == crate::launch::exit::OK {
+    if code == crate::exit::OK {
         print_comparison(name, &out.join(name), &out.join(format!("{name}-realtime")));
     }
     code
@@ -524,7 +510,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
         Ok(v) => v,
         Err(e) => {
             backdrive_rt::elogln!("backdrive: {e}");
-            return crate::launch::exit::BAD_CONFIG;
+            return crate::exit::BAD_CONFIG;
         }
     };
     let vs: Vec<Variant> = vs
@@ -538,7 +524,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     let dir = if rt { out.join(format!("{name}-realtime")) } else { out.join(name) };
     if let Err(e) = std::fs::create_dir_all(&dir) {
         backdrive_rt::elogln!("backdrive: {}: {e}", dir.display());
-        return crate::launch::exit::REFUSED;
+        return crate::exit::REFUSED;
     }
     let runs_dir: PathBuf = dir.join("runs");
     // The Torque Encoder's angle-dependent offset (II.E) is compensated with a calibrated map
@@ -565,11 +551,11 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     for v in vs {
         if let Some(viol) = v.cfg.validate().into_iter().next() {
             backdrive_rt::elogln!("backdrive: scenario {name}/{}: {}: {}", v.name, viol.key, viol.message);
-            return crate::launch::exit::BAD_CONFIG;
+            return crate::exit::BAD_CONFIG;
         }
-        if let Err(e) = crate::launch::check_controller(&v.cfg, &format!("scenario {name}/{}", v.name)) {
+        if let Err(e) = crate::config_check::check_controller(&v.cfg, &format!("scenario {name}/{}", v.name)) {
             backdrive_rt::elogln!("backdrive: {e}");
-            return crate::launch::exit::BAD_CONFIG;
+            return crate::exit::BAD_CONFIG;
         }
         let clock_label = if rt { "s, real time" } else { "s simulated" };
         backdrive_rt::elogln!(
@@ -586,7 +572,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
         let r = run_pipeline(v.cfg.clone(), &opts);
         let Some(run_dir) = r.run_dir.filter(|_| r.code == 0) else {
             backdrive_rt::elogln!("backdrive: scenario {name}: variant {} failed (exit {})", v.name, r.code);
-            return if r.code == 0 { crate::launch::exit::PIPELINE_FAILED } else { r.code };
+            return if r.code == 0 { crate::exit::PIPELINE_FAILED } else { r.code };
         };
         let csv = dir.join(format!("{}.csv", v.name));
         let copied = if name == "b-conditions" {
@@ -596,14 +582,14 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
         };
         if let Err(e) = copied {
             backdrive_rt::elogln!("backdrive: {}: {e}", csv.display());
-            return crate::launch::exit::PIPELINE_FAILED;
+            return crate::exit::PIPELINE_FAILED;
         }
         let traced = if name == "b-conditions" { run_dir.join("trace.csv") } else { csv.clone() };
         match Trace::load(&traced) {
             Ok(t) => runs.push((v, t)),
             Err(e) => {
                 backdrive_rt::elogln!("backdrive: {e}");
-                return crate::launch::exit::PIPELINE_FAILED;
+                return crate::exit::PIPELINE_FAILED;
             }
         }
     }
@@ -617,5 +603,5 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     }
     backdrive_rt::outln!("{}", serde_json::to_string_pretty(&summary).unwrap_or_default());
     backdrive_rt::outln!("scenario {name}: {} ({}), summary.json, {}", dir.display(), runs.len(), png.display());
-    crate::launch::exit::OK
+    crate::exit::OK
 }
