@@ -1,10 +1,13 @@
 //! controller: the joint's motor torque command (paper 000).
 //!
-//! [`torque_control::TorqueController`] implements eq. (4)–(5) in full and the modes of
-//! eq. (12) (position control, no torque feedback) and eq. (13) (torque feedback only: the
-//! low-impedance joint): `τ_m = K_p(θ_m^ref − θ_m) − K_d θ̇_m + K_t(τ_g − τ_t) + τ_g/N + τ̂_f`,
+//! [`torque_control::TorqueController`] implements paper 000 eq. (4)–(5) in full and the modes
+//! of paper 000 eq. (12) (position control, no torque feedback) and eq. (13) (torque feedback
+//! only: the low-impedance joint), one function each ([`torque_control::full_control_law`],
+//! [`torque_control::position_control_law`], [`torque_control::torque_only_control_law`],
+//! [`torque_control::saturated_torque_command`]):
+//! `τ_m = K_p(θ_m^ref − θ_m) − K_d θ̇_m + K_t(τ_g − τ_t) + τ_g/N + τ̂_f`,
 //! τ_g = m·g·l_c·sin θ_L at θ_L = θ_m/N, saturated at τ_m max. Inertia scaling sets
-//! K_t = (1/ratio − 1)/N (eq. 10); a ratio (or K_t) outside the stable range of the
+//! K_t = (1/ratio − 1)/N (paper 000 eq. 10); a ratio (or K_t) outside the stable range of the
 //! sampled-data loop is refused at start-up with the bound in the message.
 //!
 //! Safety: on an invalid or stale estimate the last command is held for `hold_cycles`
@@ -92,7 +95,7 @@ impl std::fmt::Display for GainError {
 impl std::error::Error for GainError {}
 
 /// Paper 000 controller parameters from the configuration, with K_t from the inertia ratio
-/// (eq. 10) and the stability check of the sampled-data loop.
+/// (paper 000 eq. 10) and the stability check of the sampled-data loop.
 pub fn params_from_config(cfg: &LaunchConfig) -> Result<TorqueControlParams, GainError> {
     let c = &cfg.controller;
     let j = &cfg.joint;
