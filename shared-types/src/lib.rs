@@ -14,7 +14,11 @@
 //! Every sample starts with a [`CycleHeader`]: cycle number k, the cycle's scheduled release
 //! `T0 + k·P` (CLOCK_MONOTONIC ns), the producer's generation (estimator hot-swap), validity
 //! and fault [`flags`], and per-stage timestamps.
+//!
+//! [`kinetic_friction`] holds paper 001 eq. (4), shared by the plant, the estimator and the
+//! launcher (each may depend on this crate, none on another).
 
+pub mod kinetic_friction;
 pub mod layout;
 
 /// Service names.

@@ -93,17 +93,9 @@ pub const E_C_V: f64 = 1.8295;
 /// FF model of the notes: viscous + back-EMF part (V·s/rad).
 pub const E_V_VS_PER_RAD: f64 = 0.030374;
 
-/// Sign function with `sgn(0) = 0` (`f64::signum(0.0)` is 1, which is not wanted here).
-#[inline]
-pub fn sgn(x: f64) -> f64 {
-    if x > 0.0 {
-        1.0
-    } else if x < 0.0 {
-        -1.0
-    } else {
-        0.0
-    }
-}
+use backdrive_types::kinetic_friction::kinetic_friction_voltage;
+/// Sign function with `sgn(0) = 0`, from the shared paper 001 eq. (4).
+pub use backdrive_types::kinetic_friction::sgn;
 
 #[inline]
 fn clamp_sym(x: f64, lim: f64) -> f64 {
@@ -187,13 +179,14 @@ impl FrictionFeedForward {
         }
     }
 
-    /// The static relation `clamp(E_c·sgn(ω) + E_v·ω, ±e_max)`; non-finite `ω` gives 0.
+    /// The static relation of paper 001 eq. (4), `clamp(E_c·sgn(ω) + E_v·ω, ±e_max)`
+    /// ([`kinetic_friction_voltage`]); non-finite `ω` gives 0.
     #[inline]
     pub fn voltage(&self, omega_rad_s: f64) -> f64 {
         if !omega_rad_s.is_finite() {
             return 0.0;
         }
-        clamp_sym(self.e_c_v * sgn(omega_rad_s) + self.e_v_vs_per_rad * omega_rad_s, self.e_max_v)
+        clamp_sym(kinetic_friction_voltage(self.e_c_v, self.e_v_vs_per_rad, omega_rad_s), self.e_max_v)
     }
 
     /// One cycle: `ω = (θ_M[k] − θ_M[k−1])/Ts`, returns `ê_f[k]`. The first call after
@@ -874,10 +867,10 @@ impl FrictionModel {
         ))
     }
 
-    /// `E_c·sgn(ω) + E_v·ω` (V), unclamped.
+    /// Paper 001 eq. (4), `E_c·sgn(ω) + E_v·ω` (V), unclamped ([`kinetic_friction_voltage`]).
     #[inline]
     pub fn voltage(&self, omega_rad_s: f64) -> f64 {
-        self.e_c_v * sgn(omega_rad_s) + self.e_v_vs_per_rad * omega_rad_s
+        kinetic_friction_voltage(self.e_c_v, self.e_v_vs_per_rad, omega_rad_s)
     }
 
     /// The text file.
@@ -1005,15 +998,6 @@ mod tests {
 
     fn k_tau() -> f64 {
         R_OHM / (KT_NM_PER_A * GAMMA)
-    }
-
-    #[test]
-    fn sgn_of_zero_is_zero() {
-        assert_eq!(sgn(0.0), 0.0);
-        assert_eq!(sgn(-0.0), 0.0);
-        assert_eq!(sgn(1e-300), 1.0);
-        assert_eq!(sgn(-1e-300), -1.0);
-        assert_eq!(sgn(f64::NAN), 0.0);
     }
 
     #[test]

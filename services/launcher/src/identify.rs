@@ -72,7 +72,11 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         return crate::launch::exit::PIPELINE_FAILED;
     }
     let fit_w: Vec<f64> = (-200..=200).map(|x| x as f64).collect();
-    let fit_e: Vec<f64> = fit_w.iter().map(|&x| model.voltage(x)).collect();
+    // The fitted curve: paper 001 eq. (4), e = E_c·sgn(ω) + E_v·ω.
+    let fit_e: Vec<f64> = fit_w
+        .iter()
+        .map(|&x| backdrive_types::kinetic_friction::kinetic_friction_voltage(model.e_c_v, model.e_v_vs_per_rad, x))
+        .collect();
     let (sw, se): (Vec<f64>, Vec<f64>) = samples.iter().copied().unzip();
     let fig = Figure {
         title: format!(

@@ -40,6 +40,7 @@
 //! 001): given / assumed". `step()` is O(substeps), does not allocate and does not panic.
 
 use crate::friction::MotorFriction;
+use backdrive_types::kinetic_friction::kinetic_friction_coefficients;
 use std::f64::consts::PI;
 
 /// Physical parameters of joint B plus simulation settings.
@@ -284,11 +285,12 @@ impl JointB {
         (self.state.theta_m_rad / self.params.encoder_quantum_rad()).floor() as i64
     }
 
-    /// Feed-forward model of eq. (4) from the plant parameters: `(E_c, E_v)` with
-    /// `E_c = Fc·R/Kt` (V) and `E_v = R·b/Kt + Ke` (V·s/rad); 1.8295 V and 0.030374 V·s/rad.
+    /// Feed-forward model of paper 001 eq. (4) from the plant parameters: `(E_c, E_v)` with
+    /// `E_c = Fc·R/Kt` (V) and `E_v = R·b/Kt + Ke` (V·s/rad); 1.8295 V and 0.030374 V·s/rad
+    /// ([`kinetic_friction_coefficients`]).
     pub fn ff_model(&self) -> (f64, f64) {
         let p = &self.params;
-        (p.fc_nm * p.r_ohm / p.kt_nm_per_a, p.r_ohm * p.b_nms_per_rad / p.kt_nm_per_a + p.ke_vs_per_rad)
+        kinetic_friction_coefficients(p.fc_nm, p.b_nms_per_rad, p.r_ohm, p.kt_nm_per_a, p.ke_vs_per_rad)
     }
 
     /// Stored energy: kinetic + torsion bar + magnetic `½·L_w·i²`, J.
@@ -402,8 +404,10 @@ mod tests {
             run(&mut j, 1.0, e, 0.0);
             let w = j.state().omega_m_rad_s;
             let p = j.params();
-            let rhs = (p.r_ohm / p.kt_nm_per_a) * (p.fc_nm * w.signum() + p.b_nms_per_rad * w) + p.ke_vs_per_rad * w;
-            assert!(((rhs - e) / e).abs() < 5e-3, "e = {e}: eq.(4) gives {rhs} at ω = {w}");
+            let tau_f = p.fc_nm * w.signum() + p.b_nms_per_rad * w;
+            let rhs =
+                backdrive_types::kinetic_friction::no_load_voltage(p.r_ohm, p.kt_nm_per_a, p.ke_vs_per_rad, tau_f, w);
+            assert!(((rhs - e) / e).abs() < 5e-3, "e = {e}: paper 001 eq. (4) gives {rhs} at ω = {w}");
             let (ec, ev) = j.ff_model();
             let w_pred = (e - ec * e.signum()) / ev;
             assert!(((w - w_pred) / w_pred).abs() < 5e-3, "ω = {w}, predicted {w_pred}");
