@@ -12,7 +12,11 @@
 //! e_u     = sat_{±e_max}( C_FB( C_FF·r − θ ) )
 //! ```
 //!
-//! Eq. (14) is read as a **reference prefilter** (reading notes, paper 001 item 6): with
+//! One function per equation of paper 001: eq. (12) [`ServoParams::plant_gain`], eq. (13)
+//! [`pid_voltage`] (in [`Pid::step`]), eq. (14) [`prefilter_frequency_response`] (discretised by
+//! [`ReferencePrefilter`]), eq. (15) [`ServoParams::pid_gains`].
+//!
+//! Paper 001 eq. (14) is read as a **reference prefilter** (reading notes, paper 001 item 6): with
 //! eq. (15) the feedback loop is `T = P·C_FB/(1+P·C_FB) = N_T(s)/((s+αω_n)(s²+2ζω_n s+ω_n²))`
 //! and C_FF cancels T, so that θ/r = G_ref(s) = αω'_n³/((s+αω'_n)(s²+2ζω'_n s+ω'_n²)).
 //! r and θ are **motor** angles (γ·θ_arm, item 7), the gains are in V per motor rad
@@ -116,12 +120,13 @@ impl Default for ServoParams {
 }
 
 impl ServoParams {
-    /// Plant gain b = Kt/(J·R) of eq. (12), rad/s² per V.
+    /// Paper 001 eq. (12), `P(s) = Kt/(J·R·s²)`: the plant gain b = Kt/(J·R), rad/s² per V.
     pub fn plant_gain(&self) -> f64 {
         self.kt_nm_per_a / (self.j_kgm2 * self.r_ohm)
     }
 
-    /// (K_P, K_I, K_D) from eq. (15), in V/rad, V/(rad·s), V·s/rad (motor rad).
+    /// Paper 001 eq. (15) solved for the gains: (K_P, K_I, K_D) =
+    /// ((2αζ+1)ω_n², αω_n³, (2ζ+α)ω_n)·J·R/Kt, in V/rad, V/(rad·s), V·s/rad (motor rad).
     pub fn pid_gains(&self) -> (f64, f64, f64) {
         let (w, z, a) = (self.omega_n, self.zeta, self.alpha);
         let inv_b = self.j_kgm2 * self.r_ohm / self.kt_nm_per_a;
@@ -291,7 +296,32 @@ fn cdiv(a: (f64, f64), b: (f64, f64)) -> (f64, f64) {
     ((a.0 * b.0 + a.1 * b.1) / d, (a.1 * b.0 - a.0 * b.1) / d)
 }
 
-/// C_FF(s) of eq. (14), discretised (Tustin, pre-warped per section; module docs).
+/// Paper 001 eq. (14), the continuous reference prefilter `C_FF(jω)` (real, imaginary) of
+/// `p` at `omega_rad_s`: the design that [`ReferencePrefilter`] discretises (configuration
+/// and tests; not on the real-time path).
+pub fn prefilter_frequency_response(p: &ServoParams, omega_rad_s: f64) -> (f64, f64) {
+    let (w, wr, z, a) = (p.omega_n, p.omega_n_ref, p.zeta, p.alpha);
+    let om = omega_rad_s;
+    let poly2 = |c1: f64, c0: f64| (c0 - om * om, c1 * om);
+    let n = cmul(poly2(2.0 * z * w, w * w), (a * w, om));
+    let n = (n.0 * a * wr * wr * wr / ((2.0 * z + a) * w), n.1 * a * wr * wr * wr / ((2.0 * z + a) * w));
+    let d = cmul(
+        cmul(poly2((2.0 * a * z + 1.0) / (2.0 * z + a) * w, a / (2.0 * z + a) * w * w), (a * wr, om)),
+        poly2(2.0 * z * wr, wr * wr),
+    );
+    cdiv(n, d)
+}
+
+/// Paper 001 eq. (13) in the time domain, `C_FB(s) = K_P + K_I/s + K_D·s`: the unsaturated
+/// PID voltage `u = K_P·e + K_I·∫e + D` from the proportional term `K_P·e`, the integral
+/// `∫e` and the (possibly low-passed) derivative term `D` (module docs, "PID").
+#[inline]
+pub fn pid_voltage(p_term: f64, ki: f64, integral: f64, d_term: f64) -> f64 {
+    p_term + ki * integral + d_term
+}
+
+/// C_FF(s) of paper 001 eq. (14) ([`prefilter_frequency_response`]), discretised (Tustin,
+/// pre-warped per section; module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ReferencePrefilter {
     /// c·(s²+2ζω_n s+ω_n²)/(s²+p1 s+p0), c = p0/ω_n².
@@ -368,7 +398,7 @@ pub struct PidTerms {
     pub unsaturated: f64,
 }
 
-/// PID of eq. (13) on the motor angle error (V per motor rad).
+/// PID of paper 001 eq. (13) ([`pid_voltage`]) on the motor angle error (V per motor rad).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pid {
     pub kp: f64,
@@ -388,7 +418,7 @@ pub struct Pid {
 }
 
 impl Pid {
-    /// Gains from eq. (15), `anti_windup = false`.
+    /// Gains from paper 001 eq. (15) ([`ServoParams::pid_gains`]), `anti_windup = false`.
     pub fn new(p: &ServoParams) -> Self {
         let (kp, ki, kd) = p.pid_gains();
         let d_beta = match p.derivative_filter_rad_s {
@@ -430,10 +460,10 @@ impl Pid {
         let inc = 0.5 * self.ts * (e + self.e_prev);
         let p = self.kp * e;
         let mut integral = self.integral + inc;
-        let mut u = p + self.ki * integral + d;
+        let mut u = pid_voltage(p, self.ki, integral, d);
         if self.anti_windup && ((u > self.e_max && inc > 0.0) || (u < -self.e_max && inc < 0.0)) {
             integral = self.integral;
-            u = p + self.ki * integral + d;
+            u = pid_voltage(p, self.ki, integral, d);
         }
         self.integral = integral;
         self.e_prev = e;
@@ -669,17 +699,8 @@ mod tests {
     fn prefilter_matches_continuous_eq_14() {
         let p = ServoParams::default();
         let f = ReferencePrefilter::new(&p);
-        let (w, wr, z, a) = (p.omega_n, p.omega_n_ref, p.zeta, p.alpha);
         for om in [0.1, 1.0, 2.0, 4.5, 10.0, 30.0, 50.0, 100.0, 300.0] {
-            let s = (0.0, om);
-            let poly2 = |c1: f64, c0: f64| (c0 - om * om, c1 * om);
-            let n = cmul(poly2(2.0 * z * w, w * w), (a * w, om));
-            let n = (n.0 * a * wr * wr * wr / ((2.0 * z + a) * w), n.1 * a * wr * wr * wr / ((2.0 * z + a) * w));
-            let d = cmul(
-                cmul(poly2((2.0 * a * z + 1.0) / (2.0 * z + a) * w, a / (2.0 * z + a) * w * w), (a * wr + s.0, s.1)),
-                poly2(2.0 * z * wr, wr * wr),
-            );
-            let hc = cdiv(n, d);
+            let hc = prefilter_frequency_response(&p, om);
             let hd = f.frequency_response(om, p.period_s);
             let err = ((hd.0 - hc.0).powi(2) + (hd.1 - hc.1).powi(2)).sqrt() / (hc.0 * hc.0 + hc.1 * hc.1).sqrt();
             // Tustin error grows as (ω·Ts)²: at 300 rad/s, ω·Ts = 0.15.

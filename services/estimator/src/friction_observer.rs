@@ -114,7 +114,7 @@ impl FrictionObserverParams {
     }
 }
 
-/// Per-step filter gain actually used for gain `l_per_s` and step `dt_s`: `L·dt` while it is
+/// The step gain `g = L·dt` of the discretised paper 000 eq. (6)–(7). Per-step filter gain actually used for gain `l_per_s` and step `dt_s`: `L·dt` while it is
 /// forward-Euler stable (`< 2`), 1 (deadbeat) beyond, 0 for a non-positive or non-finite product.
 #[inline]
 pub fn step_gain(l_per_s: f64, dt_s: f64) -> f64 {
@@ -128,7 +128,41 @@ pub fn step_gain(l_per_s: f64, dt_s: f64) -> f64 {
     }
 }
 
-/// Friction observer, paper 000 eq. (6)–(7); see the module documentation.
+/// Paper 000 eq. (6), the observer's model `τ_m = J_m·θ̂̈_m + τ_t/N + τ̂_f` (reading notes
+/// item 1), over one period with the acceleration as the velocity difference: the friction
+/// torque "seen" over `[t_{k−1}, t_k)`,
+/// `d_k = τ_m − τ_t(k)/N − J_m·(ω_k − ω_{k−1})/dt` (Nm, motor side; τ_t link side).
+#[inline]
+pub fn friction_seen_over_period(
+    tau_m_nm: f64,
+    tau_t_nm: f64,
+    gear_ratio: f64,
+    j_m_kgm2: f64,
+    omega_m_rad_s: f64,
+    omega_prev_rad_s: f64,
+    dt_s: f64,
+) -> f64 {
+    tau_m_nm - tau_t_nm / gear_ratio - j_m_kgm2 * (omega_m_rad_s - omega_prev_rad_s) / dt_s
+}
+
+/// Paper 000 eq. (7), `τ̂_f = L·J_m·(θ̂̇_m − θ̇_m)` (with the notes' sign, item 2), with
+/// eq. (6) integrated by forward Euler, in its recursive form (module docs):
+/// `τ̂_f(k) = τ̂_f(k−1) + g·(d_k − τ̂_f(k−1))`, `g` = [`step_gain`], `d_k` =
+/// [`friction_seen_over_period`]. This is the forward-Euler image of eq. (8).
+#[inline]
+pub fn friction_estimate_step(tau_f_hat_prev_nm: f64, g: f64, d_nm: f64) -> f64 {
+    tau_f_hat_prev_nm + g * (d_nm - tau_f_hat_prev_nm)
+}
+
+/// Paper 000 eq. (7) solved for the observer velocity: `θ̂̇_m = θ̇_m + τ̂_f/(L·J_m)`, with
+/// `lj = L·J_m` (> 0).
+#[inline]
+pub fn observer_velocity(omega_m_rad_s: f64, tau_f_hat_nm: f64, lj: f64) -> f64 {
+    omega_m_rad_s + tau_f_hat_nm / lj
+}
+
+/// Friction observer, paper 000 eq. (6)–(7) ([`friction_seen_over_period`],
+/// [`friction_estimate_step`], [`observer_velocity`]); see the module documentation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrictionObserver {
     p: FrictionObserverParams,
@@ -161,10 +195,16 @@ impl FrictionObserver {
         let inputs_ok = tau_m_nm.is_finite() && tau_t_nm.is_finite() && dt_s.is_finite() && dt_s > 0.0;
         if self.seeded && inputs_ok && self.p.usable() {
             let g = step_gain(self.p.l_per_s, dt_s);
-            let d = tau_m_nm
-                - tau_t_nm / self.p.gear_ratio
-                - self.p.j_m_kgm2 * (omega_m_rad_s - self.omega_prev_rad_s) / dt_s;
-            let next = self.tau_f_hat_nm + g * (d - self.tau_f_hat_nm);
+            let d = friction_seen_over_period(
+                tau_m_nm,
+                tau_t_nm,
+                self.p.gear_ratio,
+                self.p.j_m_kgm2,
+                omega_m_rad_s,
+                self.omega_prev_rad_s,
+                dt_s,
+            );
+            let next = friction_estimate_step(self.tau_f_hat_nm, g, d);
             if next.is_finite() {
                 self.tau_f_hat_nm = next;
             }
@@ -235,7 +275,11 @@ impl FrictionObserver {
 
     fn omega_hat_from(&self, omega_m_rad_s: f64) -> f64 {
         let lj = self.p.l_per_s * self.p.j_m_kgm2;
-        let w = if lj > 0.0 && lj.is_finite() { omega_m_rad_s + self.tau_f_hat_nm / lj } else { omega_m_rad_s };
+        let w = if lj > 0.0 && lj.is_finite() {
+            observer_velocity(omega_m_rad_s, self.tau_f_hat_nm, lj)
+        } else {
+            omega_m_rad_s
+        };
         if w.is_finite() {
             w
         } else {
