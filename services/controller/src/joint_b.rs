@@ -27,6 +27,13 @@ pub fn servo_params(cfg: &LaunchConfig) -> ServoParams {
     }
 }
 
+/// Paper 001 eq. (10), `e_M = e_M^max·d`: the (PWM-averaged) motor voltage of the duty `d`,
+/// here in %.
+#[inline]
+pub fn pwm_voltage(e_max_v: f64, duty_pct: f64) -> f64 {
+    e_max_v * duty_pct / 100.0
+}
+
 /// The open-loop duty sweep of paper 001 IV.A (friction identification).
 #[derive(Debug, Clone)]
 pub struct DutySweep {
@@ -138,7 +145,7 @@ impl ServoStage {
                 let sweep = self.sweep.as_mut().expect("checked");
                 let (duty, settled) = sweep.step(e.diag[3]);
                 let mut cmd = Command {
-                    e_v: self.e_max_v * duty / 100.0,
+                    e_v: pwm_voltage(self.e_max_v, duty),
                     diag: [duty, e.diag[3], if settled { 1.0 } else { 0.0 }, if sweep.finished { 1.0 } else { 0.0 }],
                     tau_t_meas_nm: e.tau_t_nm,
                     est_flags: e.header.flags,

@@ -120,7 +120,8 @@ impl Default for ServoParams {
 }
 
 impl ServoParams {
-    /// Paper 001 eq. (12), `P(s) = Kt/(J·R·s²)`: the plant gain b = Kt/(J·R), rad/s² per V.
+    /// Paper 001 eq. (12), `P(s) = Kt/(J·R·s²)`, the transfer function of the ideal motor of
+    /// eq. (5) (friction compensated, τ_e = 0): the plant gain b = Kt/(J·R), rad/s² per V.
     pub fn plant_gain(&self) -> f64 {
         self.kt_nm_per_a / (self.j_kgm2 * self.r_ohm)
     }

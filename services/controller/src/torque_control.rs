@@ -234,7 +234,9 @@ fn saturate(cmd: f64, limit: f64) -> (f64, bool) {
     (out, out != cmd)
 }
 
-/// Inertia scaling, paper 000 eq. (10): K_t = (1/ratio − 1)/N for the desired ratio J̃_m/J_m.
+/// Inertia scaling, paper 000 eq. (9)–(11): with τ̂_f = τ_f, eq. (4) + (5) give the motor
+/// side of eq. (9), `J̃_m·θ̈_m = ũ_m − τ_t/N`, whose inertia is eq. (10), and `ũ_m` is eq. (11)'s
+/// PD scaled by `J̃_m/J_m`. K_t = (1/ratio − 1)/N for the desired ratio J̃_m/J_m.
 pub struct InertiaScaling;
 
 impl InertiaScaling {

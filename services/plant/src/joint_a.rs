@@ -36,7 +36,7 @@ pub const ZETA_JOINT: f64 = 0.05;
 /// Standard gravity, m/s².
 pub const G_M_S2: f64 = 9.81;
 
-/// Link-side gravity torque `τ_g = m·g·l_c·sin θ_L` of eq. (1), Nm (θ_L = 0 hanging down).
+/// Link-side gravity torque `τ_g = m·g·l_c·sin θ_L` of paper 000 eq. (1), Nm (θ_L = 0 hanging down).
 #[inline]
 pub fn gravity_torque_nm(mgl_nm: f64, theta_l_rad: f64) -> f64 {
     mgl_nm * theta_l_rad.sin()
@@ -132,7 +132,8 @@ impl JointAParams {
         p
     }
 
-    /// Total inertia seen at the link with a rigid joint, `J_m·N² + J_L` (eq. 14 with K_t = 0), kg·m².
+    /// Total inertia seen at the link with a rigid joint, `J_m·N² + J_L` (paper 000 eq. 14 with
+    /// K_t = 0), kg·m².
     pub fn rigid_link_inertia_kgm2(&self) -> f64 {
         self.j_m_kgm2 * self.n * self.n + self.j_l_kgm2
     }
@@ -340,7 +341,8 @@ impl JointA {
         }
     }
 
-    /// Eq. (3) plus damping.
+    /// Paper 000 eq. (3) plus the structural damping:
+    /// `τ_t = K·(θ_m/N − θ_L) + D·(θ̇_m/N − θ̇_L)` (link side, Nm).
     #[inline]
     fn joint_torque(&self, s: &JointAState) -> f64 {
         let p = &self.params;
@@ -361,15 +363,17 @@ impl JointA {
         }
     }
 
-    /// Velocity half-kick of both masses over `h` with forces evaluated at `s`.
+    /// Velocity half-kick of both masses over `h` with forces evaluated at `s`: paper 000
+    /// eq. (1), `J_L·θ̈_L = τ_t + τ_ext − τ_g(θ_L)`, and eq. (2),
+    /// `J_m·θ̈_m = τ_m − τ_t/N − τ_f` (the friction, with stick, in [`MotorFriction::kick`]).
     #[inline]
     fn kick(&self, s: &mut JointAState, tau_m: f64, tau_ext: f64, h: f64) {
         let p = &self.params;
         let tau_t = self.joint_torque(s);
         let tau_g = self.gravity_at(s.theta_l_rad);
-        // Eq. (1).
+        // Paper 000 eq. (1).
         s.omega_l_rad_s += h * (tau_t + tau_ext - tau_g) / p.j_l_kgm2;
-        // Eq. (2).
+        // Paper 000 eq. (2).
         let tau_drive = tau_m - tau_t / p.n;
         let (w_new, stuck) = self.friction().kick(s.omega_m_rad_s, tau_drive, p.j_m_kgm2, h);
         s.omega_m_rad_s = w_new;

@@ -54,7 +54,7 @@ pub struct JointBParams {
     pub ke_vs_per_rad: f64,
     /// Torque constant Kt (IV.C), Nm/A.
     pub kt_nm_per_a: f64,
-    /// Supply voltage e_max of eq. (10) (assumed), V.
+    /// Supply voltage e_max of paper 001 eq. (10) (assumed), V.
     pub e_max_v: f64,
     /// Motor-side inertia J_M = Jn − J_A/γ², kg·m².
     pub j_m_kgm2: f64,
@@ -204,7 +204,9 @@ impl JointB {
         self.update_outputs();
     }
 
-    /// Advance by `dt_s` with the voltage command held (ZOH, PWM averaged, eq. 10) and an
+    /// Paper 001 eq. (1) (`e_M = R·i + Ke·θ̇_M + L·di/dt`, solved exactly for the held voltage
+    /// over each substep), eq. (3) (`τ_M = Kt·i`) and eq. (2) (in `kick`), integrated.
+    /// Advance by `dt_s` with the voltage command held (ZOH, PWM averaged, paper 001 eq. 10) and an
     /// external arm torque `tau_ext_nm` (positive pushes the arm forward). The command is
     /// saturated at ±e_max (NaN is applied as 0); a non-finite τ_ext is taken as 0. A
     /// non-positive or non-finite `dt_s` only updates the applied voltage. Never allocates.
@@ -227,12 +229,12 @@ impl JointB {
                     let i_ss = v_drive / p.r_ohm;
                     s.current_a = i_ss + (s.current_a - i_ss) * decay;
                 } else if p.l_h > 0.0 {
-                    // Zero/negative resistance: forward Euler on eq. (1).
+                    // Zero/negative resistance: forward Euler on paper 001 eq. (1).
                     s.current_a += h * (v_drive - p.r_ohm * s.current_a) / p.l_h;
                 } else if p.r_ohm != 0.0 {
                     s.current_a = v_drive / p.r_ohm;
                 }
-                let tau_m = p.kt_nm_per_a * s.current_a;
+                let tau_m = p.kt_nm_per_a * s.current_a; // paper 001 eq. (3)
                 self.kick(&mut s, tau_m, tau_ext, half);
                 s.theta_m_rad += h * s.omega_m_rad_s;
                 s.theta_a_rad += h * s.omega_a_rad_s;
@@ -270,7 +272,7 @@ impl JointB {
         self.tau_f_nm
     }
 
-    /// Motor torque `Kt·i` at the current state, Nm.
+    /// Paper 001 eq. (3): the motor torque `τ_M = Kt·i` at the current state, Nm.
     pub fn tau_m_nm(&self) -> f64 {
         self.params.kt_nm_per_a * self.state.current_a
     }
@@ -342,13 +344,15 @@ impl JointB {
         }
     }
 
-    /// Velocity kick of both inertias over `h` with torques evaluated at `s`.
+    /// Velocity kick of both inertias over `h` with torques evaluated at `s`: the arm on the
+    /// torsion bar, and paper 001 eq. (2), `J·θ̈_M = τ_M − τ_f + τ_e/γ` (the friction, with
+    /// stick, in [`MotorFriction::kick`]).
     #[inline]
     fn kick(&self, s: &mut JointBState, tau_m: f64, tau_ext: f64, h: f64) {
         let p = &self.params;
         let tau_e = self.bar_torque(s);
         s.omega_a_rad_s += h * (tau_ext - tau_e) / p.j_a_kgm2;
-        // Eq. (2).
+        // Paper 001 eq. (2).
         let tau_drive = tau_m + tau_e / p.gamma;
         let (w_new, stuck) = self.friction().kick(s.omega_m_rad_s, tau_drive, p.j_m_kgm2, h);
         s.omega_m_rad_s = w_new;

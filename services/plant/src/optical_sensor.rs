@@ -121,7 +121,7 @@ impl Default for OpticalSensorParams {
 }
 
 impl OpticalSensorParams {
-    /// Exact linear inverse of eq. (11): `e = (τ − 0.20)/6.53`, no nonlinearity, drift,
+    /// Exact linear inverse of paper 001 eq. (11): `e = (τ − 0.20)/6.53`, no nonlinearity, drift,
     /// hysteresis, bandwidth limit or noise; 16-bit ±5 V ADC (set `quantise = false` to read the
     /// analog voltage through [`OpticalSensor::e_meas_v`]).
     pub fn ideal() -> Self {

@@ -84,7 +84,8 @@ impl TorqueSensorCalibration {
         Ok((cal, stats))
     }
 
-    /// `τ = a·e + b` (Nm). O(1), no allocation.
+    /// Paper 001 eq. (11), `τ_est = h⁻¹(e_meas) = a·e_meas + b` (Nm; the paper's a = 6.53,
+    /// b = 0.20). O(1), no allocation.
     #[inline]
     pub fn torque_nm(&self, e_meas_v: f64) -> f64 {
         self.a_nm_per_v * e_meas_v + self.b_nm

@@ -4,7 +4,9 @@
 
 use super::*;
 
-/// Paper 001 eq. (8), `Δê_f = e_u − (R/Kt)·(Jn·θ̈_M − τ̂_e/γ)` (reading notes items 2, 3, 5),
+/// Paper 001 eq. (8), `Δê_f = e_u − (R/Kt)·(Jn·θ̈_M − τ̂_e/γ)` (reading notes items 2, 3, 5):
+/// the estimate of the disturbance `Δe_f = e_f − ê_f` of eq. (6)–(7) against the ideal motor
+/// of eq. (5),
 /// each signal through `Q` (the sum is linear, so filtering the terms is filtering the sum):
 /// `Δê_f = Q·v − (R·J/Kt)·(Q·θ̈_M) + (R/(Kt·γ))·(Q·τ̂_e)`, with `k_acc = R·J/Kt` and
 /// `k_tau = R/(Kt·γ)` from [`dob_coefficients`] (V; unclamped).
