@@ -187,7 +187,7 @@ sample_type! {
 
 sample_type! {
     /// State estimate of the joint (paper 000: velocity by encoder difference, joint torque,
-    /// friction estimate of eq. 6–7).
+    /// friction estimate of paper 000 eq. 6–7).
     pub struct Estimate (abi 1) {
         pub header: CycleHeader,
         pub theta_m_rad: f64,

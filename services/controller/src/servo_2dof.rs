@@ -121,7 +121,7 @@ impl Default for ServoParams {
 
 impl ServoParams {
     /// Paper 001 eq. (12), `P(s) = Kt/(J·R·s²)`, the transfer function of the ideal motor of
-    /// eq. (5) (friction compensated, τ_e = 0): the plant gain b = Kt/(J·R), rad/s² per V.
+    /// paper 001 eq. (5) (friction compensated, τ_e = 0): the plant gain b = Kt/(J·R), rad/s² per V.
     pub fn plant_gain(&self) -> f64 {
         self.kt_nm_per_a / (self.j_kgm2 * self.r_ohm)
     }
@@ -142,7 +142,7 @@ impl ServoParams {
         self.gear_ratio * arm_rad
     }
 
-    /// One-line summary of the parameters and the eq. (15) gains, for the start-up log.
+    /// One-line summary of the parameters and the paper 001 eq. (15) gains, for the start-up log.
     pub fn describe(&self) -> String {
         let (kp, ki, kd) = self.pid_gains();
         let mut s = String::with_capacity(400);

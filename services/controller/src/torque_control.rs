@@ -32,14 +32,14 @@
 pub mod stability;
 pub use stability::*;
 
-/// Which terms of eq. (4) are active.
+/// Which terms of paper 000 eq. (4) are active.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ControlMode {
-    /// eq. (4)–(5): PD + K_t(τ_g − τ_t) + τ_g/N + τ̂_f
+    /// paper 000 eq. (4)–(5): PD + K_t(τ_g − τ_t) + τ_g/N + τ̂_f
     Full,
-    /// eq. (12): PD + τ_g/N + τ̂_f (no torque feedback)
+    /// paper 000 eq. (12): PD + τ_g/N + τ̂_f (no torque feedback)
     Position,
-    /// eq. (13): K_t(τ_g − τ_t) + τ_g/N + τ̂_f (the low-impedance joint)
+    /// paper 000 eq. (13): K_t(τ_g − τ_t) + τ_g/N + τ̂_f (the low-impedance joint)
     TorqueOnly,
 }
 
@@ -51,7 +51,7 @@ pub struct TorqueControlParams {
     pub kp_nm_per_rad: f64,
     /// K_d (Nm·s per motor rad).
     pub kd_nms_per_rad: f64,
-    /// K_t (motor Nm per link Nm), eq. (4), (10), (13).
+    /// K_t (motor Nm per link Nm), paper 000 eq. (4), (10), (13).
     pub kt: f64,
     /// Reduction ratio N.
     pub gear_ratio: f64,
@@ -107,8 +107,8 @@ impl TorqueController {
 
     /// One cycle of paper 000's control law: the gravity torque τ_g ([`gravity_torque`]), the
     /// mode's law, paper 000 eq. (4) ([`full_control_law`]), eq. (12)
-    /// ([`position_control_law`]) or eq. (13) ([`torque_only_control_law`]), then the friction
-    /// compensation and saturation of eq. (5) ([`saturated_torque_command`]).
+    /// ([`position_control_law`]) or paper 000 eq. (13) ([`torque_only_control_law`]), then the friction
+    /// compensation and saturation of paper 000 eq. (5) ([`saturated_torque_command`]).
     ///
     /// θ_m, ω_m motor side; τ_t link side (measured); τ̂_f motor side; reference θ_m^ref.
     /// τ_g(θ_L) = m g l_c sin θ_L at θ_L = θ_m/N (notes item 3).
@@ -235,12 +235,13 @@ fn saturate(cmd: f64, limit: f64) -> (f64, bool) {
 }
 
 /// Inertia scaling, paper 000 eq. (9)–(11): with τ̂_f = τ_f, eq. (4) + (5) give the motor
-/// side of eq. (9), `J̃_m·θ̈_m = ũ_m − τ_t/N`, whose inertia is eq. (10), and `ũ_m` is eq. (11)'s
+/// side of paper 000 eq. (9), `J̃_m·θ̈_m = ũ_m − τ_t/N`, whose inertia is eq. (10), and `ũ_m` is eq. (11)'s
 /// PD scaled by `J̃_m/J_m`. K_t = (1/ratio − 1)/N for the desired ratio J̃_m/J_m.
 pub struct InertiaScaling;
 
 impl InertiaScaling {
-    /// Paper 000 eq. (10) solved for K_t: the K_t for the ratio `J̃_m/J_m`. NaN for a non-positive or non-finite ratio or N.
+    /// Paper 000 eq. (10) solved for K_t: the K_t for the ratio `J̃_m/J_m`. NaN for a non-positive
+    /// or non-finite ratio or N.
     /// A ratio above 1 (more inertia) gives a negative K_t.
     pub fn kt_for_ratio(ratio: f64, gear_ratio: f64) -> f64 {
         if !(ratio.is_finite() && ratio > 0.0 && gear_ratio.is_finite() && gear_ratio > 0.0) {

@@ -114,8 +114,9 @@ impl FrictionObserverParams {
     }
 }
 
-/// The step gain `g = L·dt` of the discretised paper 000 eq. (6)–(7). Per-step filter gain actually used for gain `l_per_s` and step `dt_s`: `L·dt` while it is
-/// forward-Euler stable (`< 2`), 1 (deadbeat) beyond, 0 for a non-positive or non-finite product.
+/// The step gain `g = L·dt` of the discretised paper 000 eq. (6)–(7): the per-step filter gain
+/// actually used for gain `l_per_s` and step `dt_s`, `L·dt` while it is forward-Euler stable
+/// (`< 2`), 1 (deadbeat) beyond, 0 for a non-positive or non-finite product.
 #[inline]
 pub fn step_gain(l_per_s: f64, dt_s: f64) -> f64 {
     let g = l_per_s * dt_s;
@@ -146,9 +147,9 @@ pub fn friction_seen_over_period(
 }
 
 /// Paper 000 eq. (7), `τ̂_f = L·J_m·(θ̂̇_m − θ̇_m)` (with the notes' sign, item 2), with
-/// eq. (6) integrated by forward Euler, in its recursive form (module docs):
+/// paper 000 eq. (6) integrated by forward Euler, in its recursive form (module docs):
 /// `τ̂_f(k) = τ̂_f(k−1) + g·(d_k − τ̂_f(k−1))`, `g` = [`step_gain`], `d_k` =
-/// [`friction_seen_over_period`]. This is the forward-Euler image of eq. (8).
+/// [`friction_seen_over_period`]. This is the forward-Euler image of paper 000 eq. (8).
 #[inline]
 pub fn friction_estimate_step(tau_f_hat_prev_nm: f64, g: f64, d_nm: f64) -> f64 {
     tau_f_hat_prev_nm + g * (d_nm - tau_f_hat_prev_nm)
@@ -220,7 +221,7 @@ impl FrictionObserver {
         self.tau_f_hat_nm
     }
 
-    /// Observer velocity θ̂̇_m (rad/s) consistent with eq. (7): `ω_k + τ̂_f/(L·J_m)`
+    /// Observer velocity θ̂̇_m (rad/s) consistent with paper 000 eq. (7): `ω_k + τ̂_f/(L·J_m)`
     /// (equal to the measured velocity when L = 0).
     pub fn omega_hat_rad_s(&self) -> f64 {
         self.omega_hat_rad_s
@@ -242,7 +243,7 @@ impl FrictionObserver {
     }
 
     /// Hot-swap the gain L (1/s). Bumpless: τ̂_f is kept and only its future dynamics change
-    /// (θ̂̇_m is re-based to `ω + τ̂_f/(L·J_m)` so that eq. (7) holds with the new L).
+    /// (θ̂̇_m is re-based to `ω + τ̂_f/(L·J_m)` so that paper 000 eq. (7) holds with the new L).
     /// A non-finite or negative value is ignored. Validate the new L with
     /// [`FrictionObserverParams::validate`] first; `update` never takes an unstable step anyway.
     /// The observer gain L (1/s).

@@ -118,8 +118,8 @@ fn clamp_sym(x: f64, lim: f64) -> f64 {
 }
 
 /// The voltage to apply: `clamp(e_c + ê_f + Δê_f, ±e_max)`, the input of paper 001 Fig. 3
-/// whose loop gives eq. (9), `Jn·θ̈_M = (Kt/R)(e_u − Δe_f + Δê_f) + τ_e/γ`: the control voltage
-/// `e_c`, the feed-forward `ê_f` (eq. 4) and the DOB's `Δê_f` (eq. 8). A non-finite sum gives 0 V.
+/// whose loop gives paper 001 eq. (9), `Jn·θ̈_M = (Kt/R)(e_u − Δe_f + Δê_f) + τ_e/γ`: the control voltage
+/// `e_c`, the feed-forward `ê_f` (paper 001 eq. 4) and the DOB's `Δê_f` (eq. 8). A non-finite sum gives 0 V.
 /// Pass the result (and the `ê_f` it contains) to the DOB at the next cycle.
 #[inline]
 pub fn applied_voltage(e_c_v: f64, ef_hat_v: f64, d_ef_hat_v: f64, e_max_v: f64) -> f64 {

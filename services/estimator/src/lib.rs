@@ -571,7 +571,7 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
 }
 
 /// The paper 001 estimator: encoder-difference velocity, the calibrated optical torque
-/// sensor (eq. 11), the feed-forward kinetic friction ê_f (Fig. 2, eq. 4) and the
+/// sensor (paper 001 eq. 11), the feed-forward kinetic friction ê_f (Fig. 2, eq. 4) and the
 /// disturbance observer Δê_f (eq. 8). Outputs: `tau_t_nm` = τ̂_e, `diag` = [ê_f, Δê_f, τ̂_e, ω].
 pub struct JointBEstimator {
     diff: DifferenceEstimator,

@@ -51,7 +51,7 @@ pub struct JointAParams {
     pub j_m_kgm2: f64,
     /// Link-side inertia J_L, kg·m².
     pub j_l_kgm2: f64,
-    /// Joint stiffness K of eq. (3), link coordinates, Nm/rad.
+    /// Joint stiffness K of paper 000 eq. (3), link coordinates, Nm/rad.
     pub k_nm_per_rad: f64,
     /// Joint damping D (link coordinates), Nm·s/rad.
     pub d_nms_per_rad: f64,
@@ -172,7 +172,7 @@ pub struct JointARegisters {
     pub te_absolute_counts: i64,
 }
 
-/// Simulated joint A (eqs. 1–3 with friction, damping, saturation and quantised sensors).
+/// Simulated joint A (paper 000 eqs. 1–3 with friction, damping, saturation and quantised sensors).
 #[derive(Debug, Clone)]
 pub struct JointA {
     params: JointAParams,
@@ -191,7 +191,7 @@ impl JointA {
     }
 
     /// Start in static equilibrium at link angle `theta_l0_rad`, at rest: the spring is
-    /// pre-deflected so that τ_t = τ_g(θ_L0) (eq. 1 statics) and θ_m = N·(θ_L0 + τ_g/K).
+    /// pre-deflected so that τ_t = τ_g(θ_L0) (paper 000 eq. 1 statics) and θ_m = N·(θ_L0 + τ_g/K).
     /// Holding τ_m = τ_g/N keeps it there (with or without friction).
     pub fn new_at_rest(params: JointAParams, theta_l0_rad: f64) -> Self {
         let tau_g = if params.gravity { gravity_torque_nm(params.mgl_nm, theta_l0_rad) } else { 0.0 };
@@ -230,7 +230,7 @@ impl JointA {
     }
 
     /// Advance by `dt_s` with the motor torque command held (ZOH) and an external link torque
-    /// `tau_ext_nm` (eq. 1). The command is saturated at ±`tau_m_max_nm` first (a NaN command
+    /// `tau_ext_nm` (paper 000 eq. 1). The command is saturated at ±`tau_m_max_nm` first (a NaN command
     /// is applied as 0 and reported as saturated; a non-finite τ_ext is taken as 0).
     /// Uses `params.substeps` velocity-Verlet substeps. A non-positive or non-finite `dt_s`
     /// only updates the applied command. Never allocates.
@@ -273,18 +273,18 @@ impl JointA {
         self.saturated
     }
 
-    /// True joint torque (spring + damper, eq. 3), link side, Nm, at the current state.
+    /// True joint torque (spring + damper, paper 000 eq. 3), link side, Nm, at the current state.
     pub fn tau_t_nm(&self) -> f64 {
         self.tau_t_nm
     }
 
-    /// True friction torque acting on the motor (sign as in eq. 2: it opposes τ_m), Nm,
+    /// True friction torque acting on the motor (sign as in paper 000 eq. 2: it opposes τ_m), Nm,
     /// at the current state; while stuck it is the holding torque (|τ_f| ≤ Fs).
     pub fn tau_f_nm(&self) -> f64 {
         self.tau_f_nm
     }
 
-    /// Link-side gravity torque τ_g(θ_L) of eq. (1), Nm (0 if gravity is off).
+    /// Link-side gravity torque τ_g(θ_L) of paper 000 eq. (1), Nm (0 if gravity is off).
     pub fn tau_g_nm(&self) -> f64 {
         self.gravity_at(self.state.theta_l_rad)
     }
@@ -364,7 +364,7 @@ impl JointA {
     }
 
     /// Velocity half-kick of both masses over `h` with forces evaluated at `s`: paper 000
-    /// eq. (1), `J_L·θ̈_L = τ_t + τ_ext − τ_g(θ_L)`, and eq. (2),
+    /// paper 000 eq. (1), `J_L·θ̈_L = τ_t + τ_ext − τ_g(θ_L)`, and eq. (2),
     /// `J_m·θ̈_m = τ_m − τ_t/N − τ_f` (the friction, with stick, in [`MotorFriction::kick`]).
     #[inline]
     fn kick(&self, s: &mut JointAState, tau_m: f64, tau_ext: f64, h: f64) {

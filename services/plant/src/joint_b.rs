@@ -205,7 +205,7 @@ impl JointB {
     }
 
     /// Paper 001 eq. (1) (`e_M = R·i + Ke·θ̇_M + L·di/dt`, solved exactly for the held voltage
-    /// over each substep), eq. (3) (`τ_M = Kt·i`) and eq. (2) (in `kick`), integrated.
+    /// over each substep), paper 001 eq. (3) (`τ_M = Kt·i`) and eq. (2) (in `kick`), integrated.
     /// Advance by `dt_s` with the voltage command held (ZOH, PWM averaged, paper 001 eq. 10) and an
     /// external arm torque `tau_ext_nm` (positive pushes the arm forward). The command is
     /// saturated at ±e_max (NaN is applied as 0); a non-finite τ_ext is taken as 0. A
@@ -266,7 +266,7 @@ impl JointB {
         self.tau_e_nm
     }
 
-    /// True friction torque on the motor (opposes τ_M in eq. 2), Nm; while stuck it is the
+    /// True friction torque on the motor (opposes τ_M in paper 001 eq. 2), Nm; while stuck it is the
     /// holding torque (|τ_f| ≤ Fs).
     pub fn tau_f_nm(&self) -> f64 {
         self.tau_f_nm

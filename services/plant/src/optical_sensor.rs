@@ -65,12 +65,12 @@ pub const CAL_POINTS: u32 = 401;
 
 /// Sensor parameters. Defaults: the realistic sensor (nonlinear curve, drift, 300 rad/s, 16-bit
 /// ±5 V ADC, 1e-3 Nm hysteresis, noise off); [`OpticalSensorParams::ideal`]: exact inverse of
-/// eq. (11); [`OpticalSensorParams::noisy`]: the default plus the notes' noisy variant.
+/// paper 001 eq. (11); [`OpticalSensorParams::noisy`]: the default plus the notes' noisy variant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OpticalSensorParams {
-    /// Calibration slope of eq. (11), Nm/V.
+    /// Calibration slope of paper 001 eq. (11), Nm/V.
     pub gain_nm_per_v: f64,
-    /// Calibration offset of eq. (11), Nm.
+    /// Calibration offset of paper 001 eq. (11), Nm.
     pub offset_nm: f64,
     /// Photo-interrupter curves nonlinear (tanh); `false` uses the linearised curves.
     pub nonlinearity: bool,
@@ -252,7 +252,7 @@ impl OpticalSensor {
         counts as f64 * self.vpc
     }
 
-    /// Eq. (11) applied to a count value, `gain·e_meas + offset`, Nm.
+    /// Paper 001 eq. (11) applied to a count value, `gain·e_meas + offset`, Nm.
     pub fn counts_to_tau_nm(&self, counts: i64) -> f64 {
         self.params.gain_nm_per_v * self.counts_to_volts(counts) + self.params.offset_nm
     }

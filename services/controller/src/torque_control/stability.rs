@@ -396,7 +396,7 @@ fn is_stable(m: &LoopModel, p: &TorqueControlParams) -> bool {
 /// `kt_max` is the end of the stable interval that starts at K_t = 0. Returns
 /// `(NaN, NaN)` if K_t = 0 is already unstable (or the model is invalid),
 /// `(kt_upper, ratio at kt_upper)` if the whole search range is stable, and
-/// `(∞, 0)` for a stable `Position` mode (K_t does not enter eq. 12).
+/// `(∞, 0)` for a stable `Position` mode (K_t does not enter paper 000 eq. 12).
 pub fn stable_kt_range(m: &LoopModel, p: &TorqueControlParams) -> (f64, f64) {
     let n = m.gear_ratio;
     let with_kt = |kt: f64| TorqueControlParams { kt, ..*p };

@@ -4,7 +4,7 @@
 use super::*;
 use std::fmt::Write as _;
 
-/// Linear torque-sensor calibration `τ = a·e_meas + b` (eq. 11: a = 6.53 Nm/V, b = 0.20 Nm).
+/// Linear torque-sensor calibration `τ = a·e_meas + b` (paper 001 eq. 11: a = 6.53 Nm/V, b = 0.20 Nm).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TorqueSensorCalibration {
     /// Slope (Nm/V).
@@ -102,14 +102,14 @@ impl TorqueSensorCalibration {
 
     /// Parses [`to_text`](Self::to_text) output; refuses a file for another joint (both ids in the
     /// message), unknown/duplicate/missing keys and non-finite values.
-    /// Slopes a loaded calibration may have (Nm/V): positive, as eq. (11)'s 6.53 Nm/V (the
+    /// Slopes a loaded calibration may have (Nm/V): positive, as paper 001 eq. (11)'s 6.53 Nm/V (the
     /// sensor reports the load torque on the gear output as a positive voltage, so a flipped
     /// sign would turn the disturbance observer's compensation into positive feedback), and
     /// within a factor of 2 of it (the paper's sensor and amplifier; another gain needs a new
     /// bound). The ±5 V ADC then spans ±16…65 Nm, around joint B's 10.5 Nm peak
     /// (Kt·e_max/R·γ).
     pub const PLAUSIBLE_SLOPE_NM_PER_V: (f64, f64) = (6.53 / 2.0, 6.53 * 2.0);
-    /// Largest |offset| of a loaded calibration (Nm): 10× eq. (11)'s 0.20 Nm, about the arm's
+    /// Largest |offset| of a loaded calibration (Nm): 10× paper 001 eq. (11)'s 0.20 Nm, about the arm's
     /// 2.08 Nm backdrive torque.
     pub const MAX_ABS_OFFSET_NM: f64 = 2.0;
 

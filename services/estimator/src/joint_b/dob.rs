@@ -5,8 +5,8 @@
 use super::*;
 
 /// Paper 001 eq. (8), `Δê_f = e_u − (R/Kt)·(Jn·θ̈_M − τ̂_e/γ)` (reading notes items 2, 3, 5):
-/// the estimate of the disturbance `Δe_f = e_f − ê_f` of eq. (6)–(7) against the ideal motor
-/// of eq. (5),
+/// the estimate of the disturbance `Δe_f = e_f − ê_f` of paper 001 eq. (6)–(7) against the ideal motor
+/// of paper 001 eq. (5),
 /// each signal through `Q` (the sum is linear, so filtering the terms is filtering the sum):
 /// `Δê_f = Q·v − (R·J/Kt)·(Q·θ̈_M) + (R/(Kt·γ))·(Q·τ̂_e)`, with `k_acc = R·J/Kt` and
 /// `k_tau = R/(Kt·γ)` from [`dob_coefficients`] (V; unclamped).
@@ -31,7 +31,7 @@ pub struct DobConfig {
     pub r_ohm: f64,
     /// Motor torque constant (Nm/A).
     pub kt_nm_per_a: f64,
-    /// Nominal total inertia `Jn`, motor side (kg·m²), used as printed in eq. (8).
+    /// Nominal total inertia `Jn`, motor side (kg·m²), used as printed in paper 001 eq. (8).
     pub jn_kgm2: f64,
     /// Motor-side inertia without the arm `J_M` (kg·m²), used when `use_motor_side_inertia`.
     pub j_m_kgm2: f64,
@@ -45,7 +45,7 @@ pub struct DobConfig {
     pub e_max_v: f64,
     /// `τ̂_e = sensor_sign · τ_sensor`; exactly +1.0 or −1.0 (see the module docs).
     pub sensor_sign: f64,
-    /// Use `J_M` instead of `Jn` in eq. (8) (notes item 5: the sensor torque already contains the
+    /// Use `J_M` instead of `Jn` in paper 001 eq. (8) (notes item 5: the sensor torque already contains the
     /// arm's inertial torque, so `Jn` counts `J_A/γ²` twice).
     pub use_motor_side_inertia: bool,
 }
@@ -68,7 +68,7 @@ impl DobConfig {
         }
     }
 
-    /// The inertia used in eq. (8).
+    /// The inertia used in paper 001 eq. (8).
     pub fn inertia_kgm2(&self) -> f64 {
         if self.use_motor_side_inertia {
             self.j_m_kgm2
@@ -162,7 +162,8 @@ impl Biquad {
     }
 }
 
-/// Disturbance observer of paper 001 eq. (8) ([`residual_friction_voltage`]) with the calibrated torque sensor, through `Q(s)` (Tustin);
+/// Disturbance observer of paper 001 eq. (8) ([`residual_friction_voltage`]) with the calibrated
+/// torque sensor, through `Q(s)` (Tustin);
 /// output `Δê_f` (V), to be added as `e_c + ê_f + Δê_f` ([`applied_voltage`]). See the module docs
 /// for the equation, the discretisation and the signs.
 #[derive(Debug, Clone, PartialEq)]
@@ -319,7 +320,7 @@ impl DisturbanceObserver {
 mod tests {
     use super::*;
 
-    /// Ideal FF-compensated motor of eq. (6): `J·θ̈ = (Kt/R)(e_u − Δe_f) + τ_e/γ`, integrated exactly
+    /// Ideal FF-compensated motor of paper 001 eq. (6): `J·θ̈ = (Kt/R)(e_u − Δe_f) + τ_e/γ`, integrated exactly
     /// over each period with the input held (ZOH).
     struct Motor {
         j: f64,

@@ -11,7 +11,7 @@ use std::fmt::Write as _;
 // Feed-forward kinetic friction compensation (paper 001 Fig. 2, eq. 4)
 // ---------------------------------------------------------------------------------------------
 
-/// Feed-forward kinetic friction compensator, eq. (4) used as a static no-load relation
+/// Feed-forward kinetic friction compensator, paper 001 eq. (4) used as a static no-load relation
 /// (notes item 9): `ê_f = E_c·sgn(ω) + E_v·ω`, `sgn(0) = 0`, with `ω` the encoder-difference
 /// velocity `(θ_M[k] − θ_M[k−1])/Ts` (rad/s, motor side). The output is clamped to `±e_max`.
 #[derive(Debug, Clone, PartialEq)]
@@ -123,7 +123,7 @@ impl FrictionFeedForward {
 // Friction model (paper 001 eq. 4)
 // ---------------------------------------------------------------------------------------------
 
-/// Kinetic friction model `e_M = E_c·sgn(ω) + E_v·ω` (eq. 4; `E_v` includes the back EMF).
+/// Kinetic friction model `e_M = E_c·sgn(ω) + E_v·ω` (paper 001 eq. 4; `E_v` includes the back EMF).
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrictionModel {
     /// Coulomb part (V).
@@ -156,7 +156,7 @@ impl FrictionModel {
     }
 
     /// Least squares of `e_M = E_c·sgn(ω) + E_v·ω` over `(ω rad/s, e_M V)` samples with
-    /// `|ω| > min_abs_omega_rad_s` only (stalled samples carry static friction, not eq. 4).
+    /// `|ω| > min_abs_omega_rad_s` only (stalled samples carry static friction, not paper 001 eq. 4).
     /// Needs at least 2 moving samples and a non-singular regression (e.g. both directions, or one
     /// direction at several speeds). Residual statistics in V.
     pub fn fit(joint: &str, samples: &[(f64, f64)], min_abs_omega_rad_s: f64) -> Result<(Self, FitStats), String> {
@@ -217,7 +217,7 @@ impl FrictionModel {
     }
 
     /// Parses [`to_text`](Self::to_text) output; refuses another joint (both ids in the message).
-    /// Refuses a negative Coulomb part or a negative viscous + back-EMF part: eq. (4)'s
+    /// Refuses a negative Coulomb part or a negative viscous + back-EMF part: paper 001 eq. (4)'s
     /// feed-forward opposes friction, which dissipates, so both are ≥ 0 (E_v even includes the
     /// back-EMF constant Ke > 0); a negative one would push the motor along its motion.
     pub fn check_plausible(&self) -> Result<(), String> {
