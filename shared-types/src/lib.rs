@@ -16,10 +16,12 @@
 //! and fault [`flags`], and per-stage timestamps.
 //!
 //! [`kinetic_friction`] holds paper 001 eq. (4), shared by the plant, the estimator and the
-//! launcher (each may depend on this crate, none on another).
+//! launcher, and [`torque_sensor`] paper 001 eq. (11), shared by the plant and the estimator
+//! (each may depend on this crate, none on another).
 
 pub mod kinetic_friction;
 pub mod layout;
+pub mod torque_sensor;
 
 /// Service names.
 pub mod topic {

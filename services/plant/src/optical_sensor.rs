@@ -252,9 +252,14 @@ impl OpticalSensor {
         counts as f64 * self.vpc
     }
 
-    /// Paper 001 eq. (11) applied to a count value, `gain·e_meas + offset`, Nm.
+    /// Paper 001 eq. (11) applied to a count value, `gain·e_meas + offset`, Nm (the shared
+    /// [`backdrive_types::torque_sensor::calibrated_torque_nm`]).
     pub fn counts_to_tau_nm(&self, counts: i64) -> f64 {
-        self.params.gain_nm_per_v * self.counts_to_volts(counts) + self.params.offset_nm
+        backdrive_types::torque_sensor::calibrated_torque_nm(
+            self.params.gain_nm_per_v,
+            self.params.offset_nm,
+            self.counts_to_volts(counts),
+        )
     }
 
     /// Last measured voltage: the ADC value if `quantise`, else the analog voltage, V.

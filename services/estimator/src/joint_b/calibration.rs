@@ -85,10 +85,11 @@ impl TorqueSensorCalibration {
     }
 
     /// Paper 001 eq. (11), `τ_est = h⁻¹(e_meas) = a·e_meas + b` (Nm; the paper's a = 6.53,
-    /// b = 0.20). O(1), no allocation.
+    /// b = 0.20), the shared [`backdrive_types::torque_sensor::calibrated_torque_nm`]. O(1), no
+    /// allocation.
     #[inline]
     pub fn torque_nm(&self, e_meas_v: f64) -> f64 {
-        self.a_nm_per_v * e_meas_v + self.b_nm
+        backdrive_types::torque_sensor::calibrated_torque_nm(self.a_nm_per_v, self.b_nm, e_meas_v)
     }
 
     /// The text file (values printed with Rust's shortest round-trip formatting).
