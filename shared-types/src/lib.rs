@@ -17,10 +17,13 @@
 //!
 //! [`kinetic_friction`] holds paper 001 eq. (4), shared by the plant, the estimator and the
 //! launcher, and [`torque_sensor`] paper 001 eq. (11), shared by the plant and the estimator
-//! (each may depend on this crate, none on another).
+//! (each may depend on this crate, none on another); [`link_gravity`] and [`observer_gain`] do the
+//! same for paper 000 eq. (1)'s τ_g and the step gain of eq. (6)–(7) (plant, estimator, controller).
 
 pub mod kinetic_friction;
 pub mod layout;
+pub mod link_gravity;
+pub mod observer_gain;
 pub mod torque_sensor;
 
 /// Service names.

@@ -142,7 +142,7 @@ impl TorqueController {
 #[inline]
 pub fn gravity_torque(p: &TorqueControlParams, theta_m_rad: f64) -> f64 {
     if p.gravity_compensation {
-        p.mgl_nm * (theta_m_rad / p.gear_ratio).sin()
+        backdrive_types::link_gravity::gravity_torque_nm(p.mgl_nm, theta_m_rad / p.gear_ratio)
     } else {
         0.0
     }

@@ -52,8 +52,9 @@
 //! sample after [`FrictionObserver::new`] only seeds `ω_{k−1}` (use
 //! [`FrictionObserver::reset`] to seed explicitly). A result that would overflow is dropped.
 
-/// Forward-Euler stability limit on `L·Ts` (exclusive).
-pub const MAX_L_TIMES_PERIOD: f64 = 2.0;
+/// Forward-Euler stability limit on `L·Ts` (exclusive); the step gain of paper 000 eq. (6)–(7),
+/// shared with the controller's stability check.
+pub use backdrive_types::observer_gain::{step_gain, MAX_L_TIMES_PERIOD};
 
 /// Parameters of the friction observer.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -111,21 +112,6 @@ impl FrictionObserverParams {
             && self.j_m_kgm2 > 0.0
             && self.gear_ratio.is_finite()
             && self.gear_ratio > 0.0
-    }
-}
-
-/// The step gain `g = L·dt` of the discretised paper 000 eq. (6)–(7): the per-step filter gain
-/// actually used for gain `l_per_s` and step `dt_s`, `L·dt` while it is forward-Euler stable
-/// (`< 2`), 1 (deadbeat) beyond, 0 for a non-positive or non-finite product.
-#[inline]
-pub fn step_gain(l_per_s: f64, dt_s: f64) -> f64 {
-    let g = l_per_s * dt_s;
-    if g.is_nan() || g <= 0.0 {
-        0.0
-    } else if g < MAX_L_TIMES_PERIOD {
-        g
-    } else {
-        1.0
     }
 }
 

@@ -36,11 +36,9 @@ pub const ZETA_JOINT: f64 = 0.05;
 /// Standard gravity, m/s².
 pub const G_M_S2: f64 = 9.81;
 
-/// Link-side gravity torque `τ_g = m·g·l_c·sin θ_L` of paper 000 eq. (1), Nm (θ_L = 0 hanging down).
-#[inline]
-pub fn gravity_torque_nm(mgl_nm: f64, theta_l_rad: f64) -> f64 {
-    mgl_nm * theta_l_rad.sin()
-}
+/// Link-side gravity torque `τ_g = m·g·l_c·sin θ_L` of paper 000 eq. (1), Nm (θ_L = 0 hanging
+/// down), shared with the controller.
+pub use backdrive_types::link_gravity::gravity_torque_nm;
 
 /// Physical parameters of joint A plus simulation settings.
 #[derive(Debug, Clone, Copy, PartialEq)]

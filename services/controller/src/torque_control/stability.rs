@@ -61,6 +61,7 @@ use nalgebra::linalg::Schur;
 use nalgebra::{Complex, DMatrix, DVector, SMatrix, SVector};
 
 use super::{ControlMode, InertiaScaling, TorqueControlParams};
+use backdrive_types::observer_gain::step_gain;
 
 /// The plant and timing the stability check uses (linear: no friction, no quantisation, no
 /// saturation; gravity ignored, i.e. exactly compensated — see the module documentation).
@@ -263,18 +264,6 @@ pub fn closed_loop_matrix(m: &LoopModel, p: &TorqueControlParams) -> Option<DMat
         Some(mm)
     } else {
         None
-    }
-}
-
-/// Per-step observer gain, identical to `estimator::friction_observer::step_gain`.
-fn step_gain(l: f64, dt: f64) -> f64 {
-    let g = l * dt;
-    if g.is_nan() || g <= 0.0 {
-        0.0
-    } else if g < 2.0 {
-        g
-    } else {
-        1.0
     }
 }
 
