@@ -14,8 +14,17 @@
 //! Every sample starts with a [`CycleHeader`]: cycle number k, the cycle's scheduled release
 //! `T0 + k·P` (CLOCK_MONOTONIC ns), the producer's generation (estimator hot-swap), validity
 //! and fault [`flags`], and per-stage timestamps.
+//!
+//! [`kinetic_friction`] holds paper 001 eq. (4), shared by the plant, the estimator and the
+//! launcher, and [`torque_sensor`] paper 001 eq. (11), shared by the plant and the estimator
+//! (each may depend on this crate, none on another); [`link_gravity`] and [`observer_gain`] do the
+//! same for paper 000 eq. (1)'s τ_g and the step gain of eq. (6)–(7) (plant, estimator, controller).
 
+pub mod kinetic_friction;
 pub mod layout;
+pub mod link_gravity;
+pub mod observer_gain;
+pub mod torque_sensor;
 
 /// Service names.
 pub mod topic {
@@ -183,7 +192,7 @@ sample_type! {
 
 sample_type! {
     /// State estimate of the joint (paper 000: velocity by encoder difference, joint torque,
-    /// friction estimate of eq. 6–7).
+    /// friction estimate of paper 000 eq. 6–7).
     pub struct Estimate (abi 1) {
         pub header: CycleHeader,
         pub theta_m_rad: f64,

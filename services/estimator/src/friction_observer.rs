@@ -52,8 +52,9 @@
 //! sample after [`FrictionObserver::new`] only seeds `ω_{k−1}` (use
 //! [`FrictionObserver::reset`] to seed explicitly). A result that would overflow is dropped.
 
-/// Forward-Euler stability limit on `L·Ts` (exclusive).
-pub const MAX_L_TIMES_PERIOD: f64 = 2.0;
+/// Forward-Euler stability limit on `L·Ts` (exclusive); the step gain of paper 000 eq. (6)–(7),
+/// shared with the controller's stability check.
+pub use backdrive_types::observer_gain::{step_gain, MAX_L_TIMES_PERIOD};
 
 /// Parameters of the friction observer.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -114,21 +115,41 @@ impl FrictionObserverParams {
     }
 }
 
-/// Per-step filter gain actually used for gain `l_per_s` and step `dt_s`: `L·dt` while it is
-/// forward-Euler stable (`< 2`), 1 (deadbeat) beyond, 0 for a non-positive or non-finite product.
+/// Paper 000 eq. (6), the observer's model `τ_m = J_m·θ̂̈_m + τ_t/N + τ̂_f` (reading notes
+/// item 1), over one period with the acceleration as the velocity difference: the friction
+/// torque "seen" over `[t_{k−1}, t_k)`,
+/// `d_k = τ_m − τ_t(k)/N − J_m·(ω_k − ω_{k−1})/dt` (Nm, motor side; τ_t link side).
 #[inline]
-pub fn step_gain(l_per_s: f64, dt_s: f64) -> f64 {
-    let g = l_per_s * dt_s;
-    if g.is_nan() || g <= 0.0 {
-        0.0
-    } else if g < MAX_L_TIMES_PERIOD {
-        g
-    } else {
-        1.0
-    }
+pub fn friction_seen_over_period(
+    tau_m_nm: f64,
+    tau_t_nm: f64,
+    gear_ratio: f64,
+    j_m_kgm2: f64,
+    omega_m_rad_s: f64,
+    omega_prev_rad_s: f64,
+    dt_s: f64,
+) -> f64 {
+    tau_m_nm - tau_t_nm / gear_ratio - j_m_kgm2 * (omega_m_rad_s - omega_prev_rad_s) / dt_s
 }
 
-/// Friction observer, paper 000 eq. (6)–(7); see the module documentation.
+/// Paper 000 eq. (7), `τ̂_f = L·J_m·(θ̂̇_m − θ̇_m)` (with the notes' sign, item 2), with
+/// paper 000 eq. (6) integrated by forward Euler, in its recursive form (module docs):
+/// `τ̂_f(k) = τ̂_f(k−1) + g·(d_k − τ̂_f(k−1))`, `g` = [`step_gain`], `d_k` =
+/// [`friction_seen_over_period`]. This is the forward-Euler image of paper 000 eq. (8).
+#[inline]
+pub fn friction_estimate_step(tau_f_hat_prev_nm: f64, g: f64, d_nm: f64) -> f64 {
+    tau_f_hat_prev_nm + g * (d_nm - tau_f_hat_prev_nm)
+}
+
+/// Paper 000 eq. (7) solved for the observer velocity: `θ̂̇_m = θ̇_m + τ̂_f/(L·J_m)`, with
+/// `lj = L·J_m` (> 0).
+#[inline]
+pub fn observer_velocity(omega_m_rad_s: f64, tau_f_hat_nm: f64, lj: f64) -> f64 {
+    omega_m_rad_s + tau_f_hat_nm / lj
+}
+
+/// Friction observer, paper 000 eq. (6)–(7) ([`friction_seen_over_period`],
+/// [`friction_estimate_step`], [`observer_velocity`]); see the module documentation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrictionObserver {
     p: FrictionObserverParams,
@@ -161,10 +182,16 @@ impl FrictionObserver {
         let inputs_ok = tau_m_nm.is_finite() && tau_t_nm.is_finite() && dt_s.is_finite() && dt_s > 0.0;
         if self.seeded && inputs_ok && self.p.usable() {
             let g = step_gain(self.p.l_per_s, dt_s);
-            let d = tau_m_nm
-                - tau_t_nm / self.p.gear_ratio
-                - self.p.j_m_kgm2 * (omega_m_rad_s - self.omega_prev_rad_s) / dt_s;
-            let next = self.tau_f_hat_nm + g * (d - self.tau_f_hat_nm);
+            let d = friction_seen_over_period(
+                tau_m_nm,
+                tau_t_nm,
+                self.p.gear_ratio,
+                self.p.j_m_kgm2,
+                omega_m_rad_s,
+                self.omega_prev_rad_s,
+                dt_s,
+            );
+            let next = friction_estimate_step(self.tau_f_hat_nm, g, d);
             if next.is_finite() {
                 self.tau_f_hat_nm = next;
             }
@@ -180,7 +207,7 @@ impl FrictionObserver {
         self.tau_f_hat_nm
     }
 
-    /// Observer velocity θ̂̇_m (rad/s) consistent with eq. (7): `ω_k + τ̂_f/(L·J_m)`
+    /// Observer velocity θ̂̇_m (rad/s) consistent with paper 000 eq. (7): `ω_k + τ̂_f/(L·J_m)`
     /// (equal to the measured velocity when L = 0).
     pub fn omega_hat_rad_s(&self) -> f64 {
         self.omega_hat_rad_s
@@ -202,7 +229,7 @@ impl FrictionObserver {
     }
 
     /// Hot-swap the gain L (1/s). Bumpless: τ̂_f is kept and only its future dynamics change
-    /// (θ̂̇_m is re-based to `ω + τ̂_f/(L·J_m)` so that eq. (7) holds with the new L).
+    /// (θ̂̇_m is re-based to `ω + τ̂_f/(L·J_m)` so that paper 000 eq. (7) holds with the new L).
     /// A non-finite or negative value is ignored. Validate the new L with
     /// [`FrictionObserverParams::validate`] first; `update` never takes an unstable step anyway.
     /// The observer gain L (1/s).
@@ -235,7 +262,11 @@ impl FrictionObserver {
 
     fn omega_hat_from(&self, omega_m_rad_s: f64) -> f64 {
         let lj = self.p.l_per_s * self.p.j_m_kgm2;
-        let w = if lj > 0.0 && lj.is_finite() { omega_m_rad_s + self.tau_f_hat_nm / lj } else { omega_m_rad_s };
+        let w = if lj > 0.0 && lj.is_finite() {
+            observer_velocity(omega_m_rad_s, self.tau_f_hat_nm, lj)
+        } else {
+            omega_m_rad_s
+        };
         if w.is_finite() {
             w
         } else {

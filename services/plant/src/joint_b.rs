@@ -40,6 +40,7 @@
 //! 001): given / assumed". `step()` is O(substeps), does not allocate and does not panic.
 
 use crate::friction::MotorFriction;
+use backdrive_types::kinetic_friction::kinetic_friction_coefficients;
 use std::f64::consts::PI;
 
 /// Physical parameters of joint B plus simulation settings.
@@ -53,7 +54,7 @@ pub struct JointBParams {
     pub ke_vs_per_rad: f64,
     /// Torque constant Kt (IV.C), Nm/A.
     pub kt_nm_per_a: f64,
-    /// Supply voltage e_max of eq. (10) (assumed), V.
+    /// Supply voltage e_max of paper 001 eq. (10) (assumed), V.
     pub e_max_v: f64,
     /// Motor-side inertia J_M = Jn − J_A/γ², kg·m².
     pub j_m_kgm2: f64,
@@ -203,7 +204,9 @@ impl JointB {
         self.update_outputs();
     }
 
-    /// Advance by `dt_s` with the voltage command held (ZOH, PWM averaged, eq. 10) and an
+    /// Paper 001 eq. (1) (`e_M = R·i + Ke·θ̇_M + L·di/dt`, solved exactly for the held voltage
+    /// over each substep), paper 001 eq. (3) (`τ_M = Kt·i`) and eq. (2) (in `kick`), integrated.
+    /// Advance by `dt_s` with the voltage command held (ZOH, PWM averaged, paper 001 eq. 10) and an
     /// external arm torque `tau_ext_nm` (positive pushes the arm forward). The command is
     /// saturated at ±e_max (NaN is applied as 0); a non-finite τ_ext is taken as 0. A
     /// non-positive or non-finite `dt_s` only updates the applied voltage. Never allocates.
@@ -226,12 +229,12 @@ impl JointB {
                     let i_ss = v_drive / p.r_ohm;
                     s.current_a = i_ss + (s.current_a - i_ss) * decay;
                 } else if p.l_h > 0.0 {
-                    // Zero/negative resistance: forward Euler on eq. (1).
+                    // Zero/negative resistance: forward Euler on paper 001 eq. (1).
                     s.current_a += h * (v_drive - p.r_ohm * s.current_a) / p.l_h;
                 } else if p.r_ohm != 0.0 {
                     s.current_a = v_drive / p.r_ohm;
                 }
-                let tau_m = p.kt_nm_per_a * s.current_a;
+                let tau_m = p.kt_nm_per_a * s.current_a; // paper 001 eq. (3)
                 self.kick(&mut s, tau_m, tau_ext, half);
                 s.theta_m_rad += h * s.omega_m_rad_s;
                 s.theta_a_rad += h * s.omega_a_rad_s;
@@ -263,13 +266,13 @@ impl JointB {
         self.tau_e_nm
     }
 
-    /// True friction torque on the motor (opposes τ_M in eq. 2), Nm; while stuck it is the
+    /// True friction torque on the motor (opposes τ_M in paper 001 eq. 2), Nm; while stuck it is the
     /// holding torque (|τ_f| ≤ Fs).
     pub fn tau_f_nm(&self) -> f64 {
         self.tau_f_nm
     }
 
-    /// Motor torque `Kt·i` at the current state, Nm.
+    /// Paper 001 eq. (3): the motor torque `τ_M = Kt·i` at the current state, Nm.
     pub fn tau_m_nm(&self) -> f64 {
         self.params.kt_nm_per_a * self.state.current_a
     }
@@ -284,11 +287,12 @@ impl JointB {
         (self.state.theta_m_rad / self.params.encoder_quantum_rad()).floor() as i64
     }
 
-    /// Feed-forward model of eq. (4) from the plant parameters: `(E_c, E_v)` with
-    /// `E_c = Fc·R/Kt` (V) and `E_v = R·b/Kt + Ke` (V·s/rad); 1.8295 V and 0.030374 V·s/rad.
+    /// Feed-forward model of paper 001 eq. (4) from the plant parameters: `(E_c, E_v)` with
+    /// `E_c = Fc·R/Kt` (V) and `E_v = R·b/Kt + Ke` (V·s/rad); 1.8295 V and 0.030374 V·s/rad
+    /// ([`kinetic_friction_coefficients`]).
     pub fn ff_model(&self) -> (f64, f64) {
         let p = &self.params;
-        (p.fc_nm * p.r_ohm / p.kt_nm_per_a, p.r_ohm * p.b_nms_per_rad / p.kt_nm_per_a + p.ke_vs_per_rad)
+        kinetic_friction_coefficients(p.fc_nm, p.b_nms_per_rad, p.r_ohm, p.kt_nm_per_a, p.ke_vs_per_rad)
     }
 
     /// Stored energy: kinetic + torsion bar + magnetic `½·L_w·i²`, J.
@@ -340,13 +344,15 @@ impl JointB {
         }
     }
 
-    /// Velocity kick of both inertias over `h` with torques evaluated at `s`.
+    /// Velocity kick of both inertias over `h` with torques evaluated at `s`: the arm on the
+    /// torsion bar, and paper 001 eq. (2), `J·θ̈_M = τ_M − τ_f + τ_e/γ` (the friction, with
+    /// stick, in [`MotorFriction::kick`]).
     #[inline]
     fn kick(&self, s: &mut JointBState, tau_m: f64, tau_ext: f64, h: f64) {
         let p = &self.params;
         let tau_e = self.bar_torque(s);
         s.omega_a_rad_s += h * (tau_ext - tau_e) / p.j_a_kgm2;
-        // Eq. (2).
+        // Paper 001 eq. (2).
         let tau_drive = tau_m + tau_e / p.gamma;
         let (w_new, stuck) = self.friction().kick(s.omega_m_rad_s, tau_drive, p.j_m_kgm2, h);
         s.omega_m_rad_s = w_new;
@@ -402,8 +408,10 @@ mod tests {
             run(&mut j, 1.0, e, 0.0);
             let w = j.state().omega_m_rad_s;
             let p = j.params();
-            let rhs = (p.r_ohm / p.kt_nm_per_a) * (p.fc_nm * w.signum() + p.b_nms_per_rad * w) + p.ke_vs_per_rad * w;
-            assert!(((rhs - e) / e).abs() < 5e-3, "e = {e}: eq.(4) gives {rhs} at ω = {w}");
+            let tau_f = p.fc_nm * w.signum() + p.b_nms_per_rad * w;
+            let rhs =
+                backdrive_types::kinetic_friction::no_load_voltage(p.r_ohm, p.kt_nm_per_a, p.ke_vs_per_rad, tau_f, w);
+            assert!(((rhs - e) / e).abs() < 5e-3, "e = {e}: paper 001 eq. (4) gives {rhs} at ω = {w}");
             let (ec, ev) = j.ff_model();
             let w_pred = (e - ec * e.signum()) / ev;
             assert!(((w - w_pred) / w_pred).abs() < 5e-3, "ω = {w}, predicted {w_pred}");

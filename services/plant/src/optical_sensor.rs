@@ -65,12 +65,12 @@ pub const CAL_POINTS: u32 = 401;
 
 /// Sensor parameters. Defaults: the realistic sensor (nonlinear curve, drift, 300 rad/s, 16-bit
 /// ±5 V ADC, 1e-3 Nm hysteresis, noise off); [`OpticalSensorParams::ideal`]: exact inverse of
-/// eq. (11); [`OpticalSensorParams::noisy`]: the default plus the notes' noisy variant.
+/// paper 001 eq. (11); [`OpticalSensorParams::noisy`]: the default plus the notes' noisy variant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OpticalSensorParams {
-    /// Calibration slope of eq. (11), Nm/V.
+    /// Calibration slope of paper 001 eq. (11), Nm/V.
     pub gain_nm_per_v: f64,
-    /// Calibration offset of eq. (11), Nm.
+    /// Calibration offset of paper 001 eq. (11), Nm.
     pub offset_nm: f64,
     /// Photo-interrupter curves nonlinear (tanh); `false` uses the linearised curves.
     pub nonlinearity: bool,
@@ -121,7 +121,7 @@ impl Default for OpticalSensorParams {
 }
 
 impl OpticalSensorParams {
-    /// Exact linear inverse of eq. (11): `e = (τ − 0.20)/6.53`, no nonlinearity, drift,
+    /// Exact linear inverse of paper 001 eq. (11): `e = (τ − 0.20)/6.53`, no nonlinearity, drift,
     /// hysteresis, bandwidth limit or noise; 16-bit ±5 V ADC (set `quantise = false` to read the
     /// analog voltage through [`OpticalSensor::e_meas_v`]).
     pub fn ideal() -> Self {
@@ -252,9 +252,14 @@ impl OpticalSensor {
         counts as f64 * self.vpc
     }
 
-    /// Eq. (11) applied to a count value, `gain·e_meas + offset`, Nm.
+    /// Paper 001 eq. (11) applied to a count value, `gain·e_meas + offset`, Nm (the shared
+    /// [`backdrive_types::torque_sensor::calibrated_torque_nm`]).
     pub fn counts_to_tau_nm(&self, counts: i64) -> f64 {
-        self.params.gain_nm_per_v * self.counts_to_volts(counts) + self.params.offset_nm
+        backdrive_types::torque_sensor::calibrated_torque_nm(
+            self.params.gain_nm_per_v,
+            self.params.offset_nm,
+            self.counts_to_volts(counts),
+        )
     }
 
     /// Last measured voltage: the ADC value if `quantise`, else the analog voltage, V.
