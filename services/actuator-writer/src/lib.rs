@@ -8,7 +8,7 @@
 
 use backdrive_rt::config::ActuatorConfig;
 use backdrive_rt::histo::Counters;
-use backdrive_rt::stage::Stage;
+use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{flags, topic, Command, StageId};
 
 pub struct ActuatorWriter {
@@ -71,7 +71,9 @@ impl Stage for ActuatorWriter {
     fn cycle(&mut self, _k: u64, input: Option<&Command>, fresh: bool, c: &mut Counters) -> Command {
         self.step(input, fresh, c)
     }
+}
 
+impl StageLifecycle for ActuatorWriter {
     fn final_output(&mut self, _k: u64) -> Option<Command> {
         let mut out = self.last;
         out.tau_m_nm = 0.0;

@@ -21,7 +21,7 @@ pub mod torque_control;
 
 use backdrive_rt::config::{ControllerConfig, ControllerMode, LaunchConfig, Reference};
 use backdrive_rt::histo::Counters;
-use backdrive_rt::stage::Stage;
+use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{flags, topic, Command, Estimate, StageId};
 use torque_control::{ControlMode, InertiaScaling, LoopModel, TorqueControlParams, TorqueController};
 
@@ -415,7 +415,9 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
         sub.drain_each(|e| self.arbiter.offer(e));
         self.arbiter.candidate_due(input.header.cycle)
     }
+}
 
+impl<S: ControlStep> StageLifecycle for Arbitrated<S> {
     fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
         use backdrive_rt::ipc::Qos;
         let control = ipc.subscriber(topic::SWAP_CONTROL, Qos::Control).map_err(|e| e.to_string())?;

@@ -20,7 +20,7 @@ pub mod swap;
 use backdrive_rt::config::InjectFault;
 use backdrive_rt::config::LaunchConfig;
 use backdrive_rt::histo::Counters;
-use backdrive_rt::stage::Stage;
+use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{
     flags, topic, Command, Estimate, EstimatorSnapshot, SensorRegisters, SnapshotRequest, StageId, SNAPSHOT_SLOTS,
 };
@@ -524,17 +524,6 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
         e
     }
 
-    fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
-        self.ports = Some(swap::SwapPorts::create(ipc).map_err(|e| e.to_string())?);
-        Ok(())
-    }
-
-    fn update_connections(&self) {
-        if let Some(p) = &self.ports {
-            p.update_connections();
-        }
-    }
-
     fn publish_output(&self) -> bool {
         !self.silent
     }
@@ -559,6 +548,19 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
             }
         }
         None
+    }
+}
+
+impl<E: JointEstimator> StageLifecycle for EstimatorStage<E> {
+    fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
+        self.ports = Some(swap::SwapPorts::create(ipc).map_err(|e| e.to_string())?);
+        Ok(())
+    }
+
+    fn update_connections(&self) {
+        if let Some(p) = &self.ports {
+            p.update_connections();
+        }
     }
 
     fn failed_publishes(&self) -> u64 {

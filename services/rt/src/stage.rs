@@ -26,7 +26,9 @@ pub const SUPERVISION_TIMEOUT: Duration = Duration::from_millis(10);
 /// one same-core hop, with margin.
 pub const SECOND_PRODUCER_WAIT_NS: u64 = 100_000;
 
-/// One pipeline stage: pure computation from input sample to output sample.
+/// One pipeline stage's real-time cycle: pure computation from input sample to output sample
+/// (with the hooks the loop calls around it in the same cycle). Set-up and teardown are
+/// [`StageLifecycle`].
 pub trait Stage {
     type In: Sample;
     type Out: Sample;
@@ -47,29 +49,6 @@ pub trait Stage {
     /// Called before [`Stage::cycle`] with the newest applied command, when
     /// [`Stage::READS_APPLIED_COMMAND`] is set.
     fn on_applied_command(&mut self, _cmd: &backdrive_types::Command) {}
-
-    /// Published once when the stage stops (the actuator-writer's safe zero).
-    fn final_output(&mut self, _k: u64) -> Option<Self::Out> {
-        None
-    }
-
-    /// Publishes that failed on the stage's own extra ports (hot-swap channels).
-    fn failed_publishes(&self) -> u64 {
-        0
-    }
-
-    /// Stage-specific figures for the report.
-    fn extra_stats(&self) -> serde_json::Value {
-        serde_json::Value::Null
-    }
-
-    /// Creates the stage's own extra ports (hot-swap channels) before the readiness handshake.
-    fn attach(&mut self, _ipc: &Ipc, _ctx: &RunContext) -> Result<(), String> {
-        Ok(())
-    }
-
-    /// Connects the extra ports to peers that appeared (start-up only).
-    fn update_connections(&self) {}
 
     /// The input for cycle `k` (time trigger) or the next input to process (event trigger,
     /// `k = None`): by default the newest queued sample. A stage that arbitrates between
@@ -99,6 +78,35 @@ pub trait Stage {
     fn output_sound(&self, out: &Self::Out) -> bool {
         out.header().is_valid()
     }
+}
+
+/// The parts of a stage that run off the real-time path, as in copper-rs's task lifecycle:
+/// before the loop (`attach`, `update_connections`: ports and their connections, which map
+/// memory and allocate) and after it (`final_output`, `failed_publishes`, `extra_stats`).
+/// Only [`Stage`]'s methods run in the cycle.
+pub trait StageLifecycle: Stage {
+    /// Published once when the stage stops (the actuator-writer's safe zero).
+    fn final_output(&mut self, _k: u64) -> Option<Self::Out> {
+        None
+    }
+
+    /// Publishes that failed on the stage's own extra ports (hot-swap channels).
+    fn failed_publishes(&self) -> u64 {
+        0
+    }
+
+    /// Stage-specific figures for the report.
+    fn extra_stats(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+
+    /// Creates the stage's own extra ports (hot-swap channels) before the readiness handshake.
+    fn attach(&mut self, _ipc: &Ipc, _ctx: &RunContext) -> Result<(), String> {
+        Ok(())
+    }
+
+    /// Connects the extra ports to peers that appeared (start-up only).
+    fn update_connections(&self) {}
 }
 
 /// Allocation and heap accounting around the loop.
@@ -304,7 +312,7 @@ fn await_input<S: Stage>(
 }
 
 /// Runs a stage process to completion and exits.
-pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
+pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();
     let transport = ctx.config.event_transport();
     let ipc = Ipc::with_transport(name, &ctx.iceoryx2_toml, transport).unwrap_or_else(|e| ctx.fail(&e.to_string()));

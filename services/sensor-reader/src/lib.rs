@@ -27,7 +27,7 @@
 
 use backdrive_rt::config::SensorConfig;
 use backdrive_rt::histo::Counters;
-use backdrive_rt::stage::Stage;
+use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{flags, topic, SensorRegisters, StageId};
 
 /// Rate-of-change check of one channel against its last accepted sample.
@@ -201,6 +201,8 @@ impl Stage for SensorReader {
         s
     }
 }
+
+impl StageLifecycle for SensorReader {}
 
 /// The sensor-reader process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
