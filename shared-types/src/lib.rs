@@ -83,6 +83,40 @@ impl StageId {
     pub fn from_name(s: &str) -> Option<StageId> {
         StageId::ALL.into_iter().find(|id| id.name() == s)
     }
+
+    /// The topic this stage publishes its cycle's sample on (the chain's topology, defined
+    /// here once: plant → sensor-reader → estimator → controller → actuator-writer → plant;
+    /// the recorder publishes nothing and reads the plant's truth).
+    pub const fn output_topic(self) -> &'static str {
+        match self {
+            StageId::Plant => topic::REGISTERS,
+            StageId::SensorReader => topic::SENSOR,
+            StageId::Estimator => topic::ESTIMATE,
+            StageId::Controller => topic::COMMAND,
+            StageId::ActuatorWriter => topic::ACTUATOR,
+            StageId::Recorder => "",
+        }
+    }
+
+    /// The stage whose samples this stage's cycle takes as input.
+    pub const fn upstream(self) -> StageId {
+        match self {
+            StageId::Plant => StageId::ActuatorWriter,
+            StageId::SensorReader => StageId::Plant,
+            StageId::Estimator => StageId::SensorReader,
+            StageId::Controller => StageId::Estimator,
+            StageId::ActuatorWriter => StageId::Controller,
+            StageId::Recorder => StageId::Plant,
+        }
+    }
+
+    /// The topic this stage's cycle reads: its upstream's output (the recorder's is the truth).
+    pub const fn input_topic(self) -> &'static str {
+        match self {
+            StageId::Recorder => topic::TRUTH,
+            s => s.upstream().output_topic(),
+        }
+    }
 }
 
 /// Bits of [`CycleHeader::flags`].
@@ -367,6 +401,31 @@ sample_type! {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The chain closes: following `upstream` from any real-time stage visits all five and
+    /// returns, every stage reads what its upstream publishes, and no two stages publish on
+    /// the same topic.
+    #[test]
+    fn the_chain_topology_is_one_closed_loop() {
+        let mut s = StageId::SensorReader;
+        let mut seen = Vec::new();
+        for _ in 0..StageId::RT.len() {
+            assert_eq!(s.input_topic(), s.upstream().output_topic(), "{s:?}");
+            seen.push(s);
+            s = s.upstream();
+        }
+        assert_eq!(s, StageId::SensorReader, "back at the start after five hops");
+        seen.sort();
+        assert_eq!(seen, StageId::RT.to_vec());
+        let mut outs: Vec<&str> = StageId::RT.iter().map(|s| s.output_topic()).collect();
+        outs.sort();
+        outs.dedup();
+        assert_eq!(outs.len(), 5);
+        assert_eq!(
+            (StageId::Controller.input_topic(), StageId::Controller.output_topic()),
+            (topic::ESTIMATE, topic::COMMAND)
+        );
+    }
 
     #[test]
     fn type_names_carry_layout_hashes() {

@@ -9,7 +9,7 @@
 use backdrive_rt::config::ActuatorConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
-use backdrive_types::{flags, topic, Command, StageId};
+use backdrive_types::{flags, Command, StageId};
 
 pub struct ActuatorWriter {
     cfg: ActuatorConfig,
@@ -64,9 +64,6 @@ impl Stage for ActuatorWriter {
     type In = Command;
     type Out = Command;
     const ID: StageId = StageId::ActuatorWriter;
-    const UPSTREAM: StageId = StageId::Controller;
-    const IN_TOPIC: &'static str = topic::COMMAND;
-    const OUT_TOPIC: &'static str = topic::ACTUATOR;
 
     fn cycle(&mut self, _k: u64, input: Option<&Command>, fresh: bool, c: &mut Counters) -> Command {
         self.step(input, fresh, c)

@@ -383,9 +383,6 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
     type In = Estimate;
     type Out = Command;
     const ID: StageId = StageId::Controller;
-    const UPSTREAM: StageId = StageId::Estimator;
-    const IN_TOPIC: &'static str = topic::ESTIMATE;
-    const OUT_TOPIC: &'static str = topic::COMMAND;
 
     fn cycle(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
         let cmd = self.step(k, input, fresh, c);

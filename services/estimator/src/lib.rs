@@ -22,7 +22,7 @@ use backdrive_rt::config::LaunchConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{
-    flags, topic, Command, Estimate, EstimatorSnapshot, SensorRegisters, SnapshotRequest, StageId, SNAPSHOT_SLOTS,
+    flags, Command, Estimate, EstimatorSnapshot, SensorRegisters, SnapshotRequest, StageId, SNAPSHOT_SLOTS,
 };
 use friction_observer::{FrictionObserver, FrictionObserverParams};
 use fusion::{FusionParams, TorqueEncoderFusion, TorqueOffsetMap};
@@ -499,9 +499,6 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     type In = SensorRegisters;
     type Out = Estimate;
     const ID: StageId = StageId::Estimator;
-    const UPSTREAM: StageId = StageId::SensorReader;
-    const IN_TOPIC: &'static str = topic::SENSOR;
-    const OUT_TOPIC: &'static str = topic::ESTIMATE;
     const READS_APPLIED_COMMAND: bool = true;
 
     fn on_applied_command(&mut self, cmd: &Command) {

@@ -33,9 +33,10 @@ pub trait Stage {
     type In: Sample;
     type Out: Sample;
     const ID: StageId;
-    const UPSTREAM: StageId;
-    const IN_TOPIC: &'static str;
-    const OUT_TOPIC: &'static str;
+    /// The chain's topology, from [`StageId`]: the upstream stage and the two topics.
+    const UPSTREAM: StageId = Self::ID.upstream();
+    const IN_TOPIC: &'static str = Self::ID.input_topic();
+    const OUT_TOPIC: &'static str = Self::ID.output_topic();
 
     /// Computes cycle `k`. `input` is the newest input sample (None before the first one);
     /// `fresh` is false when it is not from cycle k. The loop fills in the header's cycle,

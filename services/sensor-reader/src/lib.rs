@@ -28,7 +28,7 @@
 use backdrive_rt::config::SensorConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
-use backdrive_types::{flags, topic, SensorRegisters, StageId};
+use backdrive_types::{flags, SensorRegisters, StageId};
 
 /// Rate-of-change check of one channel against its last accepted sample.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -189,9 +189,6 @@ impl Stage for SensorReader {
     type In = SensorRegisters;
     type Out = SensorRegisters;
     const ID: StageId = StageId::SensorReader;
-    const UPSTREAM: StageId = StageId::Plant;
-    const IN_TOPIC: &'static str = topic::REGISTERS;
-    const OUT_TOPIC: &'static str = topic::SENSOR;
 
     fn cycle(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> SensorRegisters {
         let s = self.read(input, fresh);
