@@ -75,6 +75,20 @@ const ACTUATION_DELAY_S: f64 = 50e-6;
 /// d_k = τ_m,applied − τ_t(k)/N − J_m·(ω_k − ω_{k−1})/Ts. At standstill the inertia term is 0
 /// and d_k comes from logged signals only: the commands applied over the last period (u_{k−2}
 /// until the 50 µs actuation delay, then u_{k−1}) and the joint-torque sensor `tau_t_meas_nm`.
+/// A swap that was rolled back left the loop as it was: the first generation still active, no
+/// switch, a fresh estimate in every cycle, no plant-observed miss, and (given the run without
+/// the swap, `base`) a bit-identical trajectory.
+fn assert_rolled_back_untouched(what: &str, rep: &Report, rows: Option<(&[TraceRow], &[TraceRow])>) {
+    let ctl = controller(rep);
+    assert_eq!((ctl.active_generation, ctl.switches), (1, 0), "{what}: {ctl:?}");
+    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{what}: {ctl:?}");
+    assert_eq!(rep.plant_observed_misses, Some(0), "{what}: the loop never misses");
+    if let Some((base, rows)) = rows {
+        let d = max_signal_diff(base, rows);
+        assert_eq!(d, 0.0, "{what}: a rolled-back swap must not touch the loop ({d})");
+    }
+}
+
 /// Least squares of Δτ̂_f on (d − τ̂_f): returns (L, cycles used).
 fn standstill_observer_gain(rows: &[TraceRow], from: usize, to: usize) -> (f64, usize) {
     let (mut num, mut den, mut n) = (0.0, 0.0, 0);
@@ -248,12 +262,7 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
         let w = &rep.swaps[0];
         assert!(!w.ok, "{name}: {w:?}");
         assert!(w.reason.as_deref().unwrap().contains(why), "{name}: {w:?}");
-        assert_eq!(controller(&rep).active_generation, 1, "{name}");
-        assert_eq!(controller(&rep).switches, 0, "{name}");
-        assert_eq!(controller(&rep).cycles_without_fresh_estimate, 0, "{name}");
-        assert_eq!(rep.plant_observed_misses, Some(0), "{name}: the loop never misses");
-        let d = max_signal_diff(&base, &rows);
-        assert_eq!(d, 0.0, "{name}: a rolled-back swap must not touch the loop ({d})");
+        assert_rolled_back_untouched(name, &rep, Some((&base, &rows)));
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -361,11 +370,7 @@ fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
     let why = w.reason.as_deref().unwrap();
     assert!(why.contains("timed out") && why.contains("shadow cycles"), "{w:?}");
     assert!(w.shadow_cycles > 0, "the candidate was producing: {w:?}");
-    let ctl = controller(&rep);
-    assert_eq!(ctl.active_generation, 1, "{ctl:?}");
-    assert_eq!(ctl.switches, 0, "{ctl:?}");
-    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{ctl:?}");
-    assert_eq!(rep.plant_observed_misses, Some(0));
+    assert_rolled_back_untouched("timeout", &rep, None);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -387,13 +392,7 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     assert!(w.reason.as_deref().unwrap().contains("timed out"), "{w:?}");
     // it fell silent after 30 of its cycles: fewer shadow cycles than a window
     assert!(w.shadow_cycles < 200, "{w:?}");
-    let ctl = controller(&rep);
-    assert_eq!(ctl.active_generation, 1, "{ctl:?}");
-    assert_eq!(ctl.switches, 0, "{ctl:?}");
-    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{ctl:?}");
-    assert_eq!(rep.plant_observed_misses, Some(0));
-    let d = max_signal_diff(&base, &rows);
-    assert_eq!(d, 0.0, "a rolled-back swap must not touch the loop ({d})");
+    assert_rolled_back_untouched("silent", &rep, Some((&base, &rows)));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -419,11 +418,7 @@ fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
     let g2_swap = g2.swap.as_ref().unwrap_or_else(|| panic!("no swap figures: {g2:?}"));
     assert_eq!(g2_swap.restore_error.as_deref(), Some("the snapshot's content version differs"), "{g2:?}");
     assert_eq!(g2_swap.restored_from, None, "{g2:?}");
-    let ctl = controller(&rep);
-    assert_eq!((ctl.active_generation, ctl.switches), (1, 0), "{ctl:?}");
-    assert_eq!(ctl.cycles_without_fresh_estimate, 0, "{ctl:?}");
-    let d = max_signal_diff(&base, &rows);
-    assert_eq!(d, 0.0, "a rolled-back swap must not touch the loop ({d})");
+    assert_rolled_back_untouched("foreign snapshot", &rep, Some((&base, &rows)));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
