@@ -728,5 +728,20 @@ mod tests {
         drop(_p);
         drop(ipc);
         let _ = std::fs::remove_dir_all(&dir);
+        // iceoryx2 keeps its global management segment in /dev/shm under the prefix: leave none
+        let prefix = format!("bdt{}_", std::process::id());
+        for e in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+            if e.file_name().to_string_lossy().starts_with(&prefix) {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+        assert!(
+            !std::fs::read_dir("/dev/shm")
+                .into_iter()
+                .flatten()
+                .flatten()
+                .any(|e| e.file_name().to_string_lossy().starts_with(&prefix)),
+            "left in /dev/shm"
+        );
     }
 }
