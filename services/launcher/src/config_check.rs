@@ -1,7 +1,7 @@
 //! The run's configuration: `launch.toml` with the command line's overrides, validated, and
 //! the controller's gains checked against the sampled-data loop.
 
-use backdrive_rt::config::{ClockMode, LaunchConfig};
+use backdrive_rt::config::{ClockMode, ConfigError, LaunchConfig, Violation};
 use std::path::PathBuf;
 
 pub struct LaunchArgs {
@@ -11,9 +11,43 @@ pub struct LaunchArgs {
     pub sim: bool,
 }
 
+/// Why a launch's configuration is refused ([`effective_config`]).
+#[derive(Debug)]
+pub enum EffectiveConfigError {
+    /// In the file: parsing, validation, the controller's stability or the swap schedule
+    /// (file, line, key, message).
+    Config(ConfigError),
+    /// A command-line override out of range (`--duration` for `pipeline.duration_s`).
+    CommandLine(Violation),
+}
+
+impl std::fmt::Display for EffectiveConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            EffectiveConfigError::Config(e) => write!(f, "{e}"),
+            EffectiveConfigError::CommandLine(v) => write!(f, "command line: {}: {}", v.key, v.message),
+        }
+    }
+}
+
+impl std::error::Error for EffectiveConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            EffectiveConfigError::Config(e) => Some(e),
+            EffectiveConfigError::CommandLine(_) => None,
+        }
+    }
+}
+
+impl From<ConfigError> for EffectiveConfigError {
+    fn from(e: ConfigError) -> Self {
+        EffectiveConfigError::Config(e)
+    }
+}
+
 /// Loads and validates the config with the command-line overrides.
-pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
-    let mut cfg = LaunchConfig::load(&args.config).map_err(|e| e.to_string())?;
+pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, EffectiveConfigError> {
+    let mut cfg = LaunchConfig::load(&args.config)?;
     if args.sim {
         cfg.pipeline.clock = ClockMode::Sim;
     }
@@ -21,35 +55,36 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, String> {
         cfg.pipeline.duration_s = d;
     }
     if let Some(v) = cfg.validate().into_iter().next() {
-        return Err(format!("command line: {}: {}", v.key.replace("pipeline.duration_s", "--duration"), v.message));
+        return Err(EffectiveConfigError::CommandLine(Violation {
+            key: v.key.replace("pipeline.duration_s", "--duration"),
+            message: v.message,
+        }));
     }
     check_controller(&cfg, &args.config.display().to_string())?;
     if let Some(t) = cfg.swap.swap_at_s.iter().find(|t| **t >= cfg.pipeline.duration_s) {
-        let file = args.config.display().to_string();
-        let line = std::fs::read_to_string(&args.config)
-            .ok()
-            .and_then(|t| backdrive_rt::config::line_of_key(&t, "swap.swap_at_s"))
-            .map(|l| format!(":{l}"))
-            .unwrap_or_default();
-        return Err(format!(
-            "{file}{line}: key `swap.swap_at_s`: a swap at {t} s is after the end of the run ({} s)",
-            cfg.pipeline.duration_s
-        ));
+        let key = "swap.swap_at_s";
+        let line = std::fs::read_to_string(&args.config).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, key));
+        return Err(EffectiveConfigError::Config(ConfigError {
+            file: args.config.display().to_string(),
+            line,
+            key: key.into(),
+            message: format!("a swap at {t} s is after the end of the run ({} s)", cfg.pipeline.duration_s),
+        }));
     }
     Ok(cfg)
 }
 
 /// The controller's gains against the sampled-data loop of the configured plant (an unstable
-/// inertia ratio or K_t is a configuration error, with the stable bound in the message).
-pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), String> {
+/// inertia ratio or K_t is a configuration error, with the stable bound in the message):
+/// `file` (a path or a label), the key's line in it if it is a file that has the key.
+pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), ConfigError> {
     if cfg.plant.model == backdrive_rt::config::PlantModel::JointB {
         return Ok(()); // the 2-DOF servo's gains come from eq. (15)
     }
-    controller::params_from_config(cfg).map(|_| ()).map_err(|e| {
-        let line = std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, e.key));
-        match line {
-            Some(l) => format!("{file}:{l}: key `{}`: {}", e.key, e.message),
-            None => format!("{file}: key `{}`: {}", e.key, e.message),
-        }
+    controller::params_from_config(cfg).map(|_| ()).map_err(|e| ConfigError {
+        file: file.into(),
+        line: std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, e.key)),
+        key: e.key.into(),
+        message: e.message,
     })
 }

@@ -121,23 +121,45 @@ fn refuse(mut stream: UnixStream, reason: &str) {
     let _ = writeln!(stream, "{}", serde_json::json!({"ok": false, "reason": reason}));
 }
 
+/// Why a request line was not read ([`read_request`]); the text is the refusal's reason.
+#[derive(Debug)]
+enum RequestError {
+    Timeout { timeout: Duration },
+    Io(std::io::Error),
+    TooLarge { max: usize },
+    NotUtf8,
+}
+
+impl std::fmt::Display for RequestError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RequestError::Timeout { timeout } => {
+                write!(f, "no complete request line within {} ms", timeout.as_millis())
+            }
+            RequestError::Io(e) => write!(f, "cannot read the request: {e}"),
+            RequestError::TooLarge { max } => write!(f, "request larger than {max} bytes: refused"),
+            RequestError::NotUtf8 => write!(f, "bad request: not UTF-8"),
+        }
+    }
+}
+
 /// Reads one request line: at most `max` bytes, all of it within `timeout` of the call.
-fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Result<String, String> {
+fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Result<String, RequestError> {
     let deadline = Instant::now() + timeout;
     let mut buf = Vec::new();
     let mut chunk = [0u8; 4096];
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
-            return Err(format!("no complete request line within {} ms", timeout.as_millis()));
+            return Err(RequestError::Timeout { timeout });
         }
-        stream.set_read_timeout(Some(left)).map_err(|e| format!("cannot read the request: {e}"))?;
+        stream.set_read_timeout(Some(left)).map_err(RequestError::Io)?;
         let room = (max + 1 - buf.len()).min(chunk.len());
         let n = match stream.read(&mut chunk[..room]) {
             Ok(n) => n,
             Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-            Err(e) => return Err(format!("cannot read the request: {e}")),
+            Err(e) => return Err(RequestError::Io(e)),
         };
         let got = &chunk[..n];
         if let Some(end) = got.iter().position(|&b| b == b'\n') {
@@ -149,9 +171,9 @@ fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Resul
             }
         }
         if buf.len() > max {
-            return Err(format!("request larger than {max} bytes: refused"));
+            return Err(RequestError::TooLarge { max });
         }
-        return String::from_utf8(buf).map_err(|_| "bad request: not UTF-8".to_string());
+        return String::from_utf8(buf).map_err(|_| RequestError::NotUtf8);
     }
 }
 
@@ -160,7 +182,7 @@ fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Resul
 fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>) {
     let line = match read_request(&mut stream, MAX_REQUEST_BYTES, REQUEST_TIMEOUT) {
         Ok(l) => l,
-        Err(reason) => return refuse(stream, &reason),
+        Err(reason) => return refuse(stream, &reason.to_string()),
     };
     match serde_json::from_str::<ControlRequest>(line.trim()) {
         Ok(ControlRequest::Swap { stage, bin, set }) if stage == "estimator" => {
@@ -268,25 +290,131 @@ pub fn find_sockets(ipc_root: &Path) -> Vec<PathBuf> {
     v
 }
 
+/// Why `backdrive swap` got no answer from a launcher ([`call`]).
+#[derive(Debug)]
+pub enum CallError {
+    Connect { socket: PathBuf, source: std::io::Error },
+    /// The socket is served by another user's process: the request was not sent.
+    OtherUser { socket: PathBuf, uid: u32 },
+    PeerCheck { socket: PathBuf, source: std::io::Error },
+    /// Setting the read timeout failed.
+    Socket(std::io::Error),
+    Encode(serde_json::Error),
+    Send(std::io::Error),
+    NoAnswer(std::io::Error),
+    BadAnswer { line: String, source: serde_json::Error },
+}
+
+impl std::fmt::Display for CallError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CallError::Connect { socket, source } => write!(f, "cannot connect to {}: {source}", socket.display()),
+            CallError::OtherUser { socket, uid } => {
+                write!(f, "{} is served by uid {uid}, not by this user: not sent", socket.display())
+            }
+            CallError::PeerCheck { socket, source } => {
+                write!(f, "{}: cannot check who serves it: {source}", socket.display())
+            }
+            CallError::Socket(e) => write!(f, "{e}"),
+            CallError::Encode(e) => write!(f, "{e}"),
+            CallError::Send(e) => write!(f, "cannot send the request: {e}"),
+            CallError::NoAnswer(e) => write!(f, "no answer from the launcher: {e}"),
+            CallError::BadAnswer { line, source } => write!(f, "bad answer from the launcher ({source}): {line}"),
+        }
+    }
+}
+
+impl std::error::Error for CallError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            CallError::Connect { source, .. } | CallError::PeerCheck { source, .. } => Some(source),
+            CallError::Socket(e) | CallError::Send(e) | CallError::NoAnswer(e) => Some(e),
+            CallError::Encode(e) | CallError::BadAnswer { source: e, .. } => Some(e),
+            CallError::OtherUser { .. } => None,
+        }
+    }
+}
+
+/// Why `backdrive swap` did not get its request answered; printed once by `main.rs` as
+/// `backdrive swap: <message>`, exit [`SwapError::exit_code`] (2 bad arguments, 3 no
+/// running launcher).
+#[derive(Debug)]
+pub enum SwapError {
+    /// Only the estimator can be hot-swapped.
+    NotSwappable { stage: String },
+    /// `--bin` does not resolve.
+    Bin { bin: PathBuf, source: std::io::Error },
+    /// No control socket under `root` accepts.
+    NoLauncher { root: PathBuf },
+    /// More than one does: `--socket` must pick one.
+    SeveralLaunchers { sockets: Vec<PathBuf> },
+    /// The request went unanswered.
+    Call(CallError),
+}
+
+impl SwapError {
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            SwapError::NotSwappable { .. } | SwapError::Bin { .. } | SwapError::SeveralLaunchers { .. } => {
+                crate::exit::BAD_CONFIG
+            }
+            SwapError::NoLauncher { .. } | SwapError::Call(_) => crate::exit::REFUSED,
+        }
+    }
+}
+
+impl std::fmt::Display for SwapError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SwapError::NotSwappable { stage } => write!(f, "only the estimator can be hot-swapped (got `{stage}`)"),
+            SwapError::Bin { bin, source } => write!(f, "--bin {}: {source}", bin.display()),
+            SwapError::NoLauncher { root } => {
+                write!(f, "no running `backdrive launch` found under {}", root.display())
+            }
+            SwapError::SeveralLaunchers { sockets } => {
+                write!(f, "several running launchers; pick one with --socket:")?;
+                for s in sockets {
+                    write!(f, "\n  {}", s.display())?;
+                }
+                Ok(())
+            }
+            SwapError::Call(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for SwapError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            SwapError::Bin { source, .. } => Some(source),
+            SwapError::Call(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
 /// Sends one request and waits for the answer line.
-pub fn call(socket: &Path, req: &ControlRequest, timeout: Duration) -> Result<serde_json::Value, String> {
-    let mut s = UnixStream::connect(socket).map_err(|e| format!("cannot connect to {}: {e}", socket.display()))?;
+pub fn call(socket: &Path, req: &ControlRequest, timeout: Duration) -> Result<serde_json::Value, CallError> {
+    let sock = || socket.to_path_buf();
+    let mut s = UnixStream::connect(socket).map_err(|source| CallError::Connect { socket: sock(), source })?;
     // Only a launcher of this user (or root's) gets the request.
     match peer_uid(&s) {
         Ok(uid) if uid == euid() || uid == 0 => {}
-        Ok(uid) => return Err(format!("{} is served by uid {uid}, not by this user: not sent", socket.display())),
-        Err(e) => return Err(format!("{}: cannot check who serves it: {e}", socket.display())),
+        Ok(uid) => return Err(CallError::OtherUser { socket: sock(), uid }),
+        Err(source) => return Err(CallError::PeerCheck { socket: sock(), source }),
     }
-    s.set_read_timeout(Some(timeout)).map_err(|e| e.to_string())?;
-    let sent = writeln!(s, "{}", serde_json::to_string(req).map_err(|e| e.to_string())?);
+    s.set_read_timeout(Some(timeout)).map_err(CallError::Socket)?;
+    let sent = writeln!(s, "{}", serde_json::to_string(req).map_err(CallError::Encode)?);
     // A refusal (permission denied, busy) may come before the request was read: the answer
     // is still there to read when the write failed.
     let mut line = String::new();
-    BufReader::new(s).read_line(&mut line).map_err(|e| match &sent {
-        Err(w) => format!("cannot send the request: {w}"),
-        Ok(()) => format!("no answer from the launcher: {e}"),
-    })?;
-    serde_json::from_str(line.trim()).map_err(|e| format!("bad answer from the launcher ({e}): {line}"))
+    if let Err(e) = BufReader::new(s).read_line(&mut line) {
+        return Err(match sent {
+            Err(w) => CallError::Send(w),
+            Ok(()) => CallError::NoAnswer(e),
+        });
+    }
+    serde_json::from_str(line.trim()).map_err(|source| CallError::BadAnswer { line, source })
 }
 
 #[cfg(test)]

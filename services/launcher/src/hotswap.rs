@@ -25,7 +25,7 @@
 use crate::supervisor::Pipeline;
 use backdrive_rt::child::{StageArgs, FIRST_GENERATION};
 use backdrive_rt::config::{LaunchConfig, RestartPolicy};
-use backdrive_rt::ipc::{Ipc, Pub, Qos, StatusReader};
+use backdrive_rt::ipc::{Ipc, IpcError, Pub, Qos, StatusReader};
 use backdrive_types::{topic, StageId, SwapControl, SwapStatus};
 use std::collections::VecDeque;
 use std::io::Write;
@@ -44,61 +44,135 @@ pub struct SwapRequest {
     pub scheduled: bool,
 }
 
+/// Why a `--bin` (or `swap.bin`) is refused ([`check_bin`]); the message starts with
+/// `--bin <path>: `.
+#[derive(Debug)]
+pub enum BinError {
+    NotAbsolute { bin: PathBuf },
+    /// Canonicalising or reading the file's metadata failed.
+    Io { bin: PathBuf, source: std::io::Error },
+    NotAFile { bin: PathBuf },
+    NotExecutable { bin: PathBuf },
+    UntrustedOwner { bin: PathBuf, uid: u32, me: u32 },
+    Writable { bin: PathBuf, mode: u32 },
+    /// Reading its folder's metadata failed.
+    FolderIo { bin: PathBuf, source: std::io::Error },
+    /// Its folder lets other users replace it.
+    UnsafeFolder { bin: PathBuf, dir: PathBuf, uid: u32, mode: u32 },
+}
+
+impl std::fmt::Display for BinError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use BinError as E;
+        let (E::NotAbsolute { bin }
+        | E::Io { bin, .. }
+        | E::NotAFile { bin }
+        | E::NotExecutable { bin }
+        | E::UntrustedOwner { bin, .. }
+        | E::Writable { bin, .. }
+        | E::FolderIo { bin, .. }
+        | E::UnsafeFolder { bin, .. }) = self;
+        write!(f, "--bin {}: ", bin.display())?;
+        match self {
+            E::NotAbsolute { .. } => write!(f, "must be an absolute path (a bare name is not looked up in PATH)"),
+            E::Io { source, .. } => write!(f, "{source}"),
+            E::NotAFile { .. } => write!(f, "not a regular file"),
+            E::NotExecutable { .. } => write!(f, "not executable"),
+            E::UntrustedOwner { uid, me, .. } => write!(f, "owned by uid {uid}, not by root or this user (uid {me})"),
+            E::Writable { mode, .. } => write!(f, "group- or world-writable (mode {mode:04o})"),
+            E::FolderIo { source, .. } => write!(f, "its folder: {source}"),
+            E::UnsafeFolder { dir, uid, mode, .. } => {
+                write!(f, "its folder {} (uid {uid}, mode {mode:04o}) lets other users replace it", dir.display())
+            }
+        }
+    }
+}
+
+impl std::error::Error for BinError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            BinError::Io { source, .. } | BinError::FolderIo { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
 /// Checks a `--bin` (or `swap.bin`) before anything is started from it: an absolute path to
 /// a regular, executable file that only root or we can change (owned by root or our
 /// effective uid, not group- or world-writable, in a folder that is not group- or
 /// world-writable either). Returns the canonical path to start.
-pub fn check_bin(bin: &Path) -> Result<PathBuf, String> {
+pub fn check_bin(bin: &Path) -> Result<PathBuf, BinError> {
     use std::os::unix::fs::MetadataExt;
-    let show = bin.display();
+    let b = || bin.to_path_buf();
     if !bin.is_absolute() {
-        return Err(format!("--bin {show}: must be an absolute path (a bare name is not looked up in PATH)"));
+        return Err(BinError::NotAbsolute { bin: b() });
     }
-    let real = bin.canonicalize().map_err(|e| format!("--bin {show}: {e}"))?;
-    let m = std::fs::metadata(&real).map_err(|e| format!("--bin {show}: {e}"))?;
+    let real = bin.canonicalize().map_err(|source| BinError::Io { bin: b(), source })?;
+    let m = std::fs::metadata(&real).map_err(|source| BinError::Io { bin: b(), source })?;
     if !m.is_file() {
-        return Err(format!("--bin {show}: not a regular file"));
+        return Err(BinError::NotAFile { bin: b() });
     }
     if m.mode() & 0o111 == 0 {
-        return Err(format!("--bin {show}: not executable"));
+        return Err(BinError::NotExecutable { bin: b() });
     }
     // SAFETY: geteuid has no preconditions and cannot fail.
     let me = unsafe { libc::geteuid() };
     let trusted = |uid: u32| uid == 0 || uid == me;
     if !trusted(m.uid()) {
-        return Err(format!("--bin {show}: owned by uid {}, not by root or this user (uid {me})", m.uid()));
+        return Err(BinError::UntrustedOwner { bin: b(), uid: m.uid(), me });
     }
     if m.mode() & 0o022 != 0 {
-        return Err(format!("--bin {show}: group- or world-writable (mode {:04o})", m.mode() & 0o7777));
+        return Err(BinError::Writable { bin: b(), mode: m.mode() & 0o7777 });
     }
     if let Some(dir) = real.parent() {
-        let d = std::fs::metadata(dir).map_err(|e| format!("--bin {show}: its folder: {e}"))?;
+        let d = std::fs::metadata(dir).map_err(|source| BinError::FolderIo { bin: b(), source })?;
         if d.mode() & 0o022 != 0 || !trusted(d.uid()) {
-            return Err(format!(
-                "--bin {show}: its folder {} (uid {}, mode {:04o}) lets other users replace it",
-                dir.display(),
-                d.uid(),
-                d.mode() & 0o7777
-            ));
+            return Err(BinError::UnsafeFolder { bin: b(), dir: dir.to_path_buf(), uid: d.uid(), mode: d.mode() & 0o7777 });
         }
     }
     Ok(real)
 }
 
+/// A client's `--set` key it may not set ([`check_client_sets`]).
+#[derive(Debug, PartialEq)]
+pub enum ClientSetError {
+    /// One of [`backdrive_rt::config::TEST_HOOK_KEYS`].
+    TestHook { key: String },
+    /// A `stages.*` key.
+    Scheduling { key: String },
+    /// Anything else that is not an `estimator.<parameter>`.
+    NotEstimator { key: String },
+}
+
+impl std::fmt::Display for ClientSetError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (key, why) = match self {
+            ClientSetError::TestHook { key } => (key, "the fault-injection hooks can be set in launch.toml only"),
+            ClientSetError::Scheduling { key } => {
+                (key, "the estimator's scheduling (priority, core) can be set in launch.toml only")
+            }
+            ClientSetError::NotEstimator { key } => (key, "a client may change only estimator.<parameter> keys"),
+        };
+        write!(f, "key `{key}`: {why}")
+    }
+}
+
+impl std::error::Error for ClientSetError {}
+
 /// Checks a client's `--set` keys: plain `estimator.*` parameters only
 /// ([`backdrive_rt::config::client_settable_key`]).
-pub fn check_client_sets(sets: &[String]) -> Result<(), String> {
+pub fn check_client_sets(sets: &[String]) -> Result<(), ClientSetError> {
     for set in sets {
         let key = set.split_once('=').map_or(set.as_str(), |(k, _)| k).trim();
         if !backdrive_rt::config::client_settable_key(key) {
-            let why = if backdrive_rt::config::TEST_HOOK_KEYS.contains(&key) {
-                "the fault-injection hooks can be set in launch.toml only"
+            let key = key.to_string();
+            return Err(if backdrive_rt::config::TEST_HOOK_KEYS.contains(&key.as_str()) {
+                ClientSetError::TestHook { key }
             } else if key.starts_with("stages.") {
-                "the estimator's scheduling (priority, core) can be set in launch.toml only"
+                ClientSetError::Scheduling { key }
             } else {
-                "a client may change only estimator.<parameter> keys"
-            };
-            return Err(format!("key `{key}`: {why}"));
+                ClientSetError::NotEstimator { key }
+            });
         }
     }
     Ok(())
@@ -107,33 +181,57 @@ pub fn check_client_sets(sets: &[String]) -> Result<(), String> {
 /// The largest offset map a client may name (bytes); real ones are a few KiB.
 const MAX_CLIENT_MAP_BYTES: u64 = 1 << 20;
 
+/// Why a client's `estimator.offset_map` is refused ([`check_client_offset_map`]): the kind
+/// of failure only, never the file's text.
+#[derive(Debug)]
+pub enum OffsetMapError {
+    /// Reading it failed (the io error's kind only).
+    Unreadable { kind: std::io::ErrorKind },
+    NotAFile,
+    TooLarge,
+    /// It does not parse as a map for `joint` (the parse error went to the launcher's log).
+    NotAMap { joint: String },
+}
+
+impl std::fmt::Display for OffsetMapError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        const CANNOT: &str = "cannot read the offset map given in estimator.offset_map";
+        match self {
+            OffsetMapError::Unreadable { kind } => write!(f, "{CANNOT}: {kind}"),
+            OffsetMapError::NotAFile => write!(f, "{CANNOT}: not a regular file"),
+            OffsetMapError::TooLarge => write!(f, "{CANNOT}: larger than {MAX_CLIENT_MAP_BYTES} bytes"),
+            OffsetMapError::NotAMap { joint } => write!(
+                f,
+                "the file given in estimator.offset_map is not a torque-offset map for joint `{joint}` (details in \
+                 the launcher's log)"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for OffsetMapError {}
+
 /// Opens and parses a client's `estimator.offset_map` in the launcher, so that a failure is
 /// answered with the key and the kind of error, never with the file's text (a parse error
 /// of the estimator quotes the file's lines; it goes to the launcher's log only). Only a
 /// regular file of at most [`MAX_CLIENT_MAP_BYTES`] is read: a FIFO or a device would block
 /// the supervision loop, which runs this.
-fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), String> {
+fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), OffsetMapError> {
     use std::io::Read;
     let Some(path) = &cfg.estimator.offset_map else { return Ok(()) };
-    let cannot = |why: String| format!("cannot read the offset map given in estimator.offset_map: {why}");
-    let meta = std::fs::metadata(path).map_err(|e| cannot(e.kind().to_string()))?;
+    let unreadable = |e: std::io::Error| OffsetMapError::Unreadable { kind: e.kind() };
+    let meta = std::fs::metadata(path).map_err(unreadable)?;
     if !meta.is_file() {
-        return Err(cannot("not a regular file".into()));
+        return Err(OffsetMapError::NotAFile);
     }
     if meta.len() > MAX_CLIENT_MAP_BYTES {
-        return Err(cannot(format!("larger than {MAX_CLIENT_MAP_BYTES} bytes")));
+        return Err(OffsetMapError::TooLarge);
     }
     let mut text = String::new();
-    std::fs::File::open(path)
-        .and_then(|f| f.take(MAX_CLIENT_MAP_BYTES).read_to_string(&mut text))
-        .map_err(|e| cannot(e.kind().to_string()))?;
+    std::fs::File::open(path).and_then(|f| f.take(MAX_CLIENT_MAP_BYTES).read_to_string(&mut text)).map_err(unreadable)?;
     estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
         backdrive_rt::elogln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
-        format!(
-            "the file given in estimator.offset_map is not a torque-offset map for joint `{}` (details in the \
-             launcher's log)",
-            cfg.joint.id
-        )
+        OffsetMapError::NotAMap { joint: cfg.joint.id.clone() }
     })
 }
 
@@ -148,10 +246,10 @@ pub struct SwapLink {
 }
 
 impl SwapLink {
-    pub fn open(run_dir: &Path) -> Result<SwapLink, String> {
-        let ipc = Ipc::new("launcher", &run_dir.join("iceoryx2.toml")).map_err(|e| e.to_string())?;
-        let control = ipc.publisher(topic::SWAP_CONTROL, Qos::Control).map_err(|e| e.to_string())?;
-        let status = ipc.status_reader(topic::SWAP_STATUS).map_err(|e| e.to_string())?;
+    pub fn open(run_dir: &Path) -> Result<SwapLink, IpcError> {
+        let ipc = Ipc::new("launcher", &run_dir.join("iceoryx2.toml"))?;
+        let control = ipc.publisher(topic::SWAP_CONTROL, Qos::Control)?;
+        let status = ipc.status_reader(topic::SWAP_STATUS)?;
         Ok(SwapLink { _ipc: ipc, control, status, msg: SwapControl::default() })
     }
 
@@ -270,7 +368,7 @@ fn ms(d: Duration) -> f64 {
 }
 
 impl Swapper {
-    pub fn new(cfg: &LaunchConfig, exe: &Path, run_dir: &Path, t0_ns: u64) -> Result<Swapper, String> {
+    pub fn new(cfg: &LaunchConfig, exe: &Path, run_dir: &Path, t0_ns: u64) -> Result<Swapper, IpcError> {
         Ok(Swapper {
             link: SwapLink::open(run_dir)?,
             cfg: cfg.clone(),
@@ -712,7 +810,7 @@ mod tests {
         std::os::unix::fs::symlink(&good, &link).unwrap();
         assert_eq!(check_bin(&link).unwrap(), good.canonicalize().unwrap(), "a symlink resolves to its target");
         let refused = |p: &Path, why: &str| {
-            let e = check_bin(p).unwrap_err();
+            let e = check_bin(p).unwrap_err().to_string();
             assert!(e.contains(why), "{}: {e}", p.display());
             assert!(e.starts_with("--bin "), "{e}");
         };
@@ -752,7 +850,7 @@ mod tests {
             ("pipeline.period_us=250", "only estimator.<parameter>"),
             ("estimator", "only estimator.<parameter>"),
         ] {
-            let e = check_client_sets(&[set.into()]).unwrap_err();
+            let e = check_client_sets(&[set.into()]).unwrap_err().to_string();
             assert!(e.contains(why) && e.contains(set.split('=').next().unwrap().trim()), "{set}: {e}");
         }
     }
@@ -768,11 +866,11 @@ mod tests {
         std::fs::write(&secret, "root:$6$topsecrethash:19000:0:99999:7:::\n").unwrap();
         let mut cfg = LaunchConfig::default();
         cfg.estimator.offset_map = Some(secret.display().to_string());
-        let e = check_client_offset_map(&cfg).unwrap_err();
+        let e = check_client_offset_map(&cfg).unwrap_err().to_string();
         assert!(e.contains("estimator.offset_map"), "{e}");
         assert!(!e.contains("topsecret") && !e.contains("root:"), "the file's text leaked: {e}");
         cfg.estimator.offset_map = Some(dir.join("missing").display().to_string());
-        let e = check_client_offset_map(&cfg).unwrap_err();
+        let e = check_client_offset_map(&cfg).unwrap_err().to_string();
         assert_eq!(e, "cannot read the offset map given in estimator.offset_map: entity not found");
         // a FIFO would block the supervision loop: refused without opening it
         let fifo = dir.join("fifo");
@@ -780,7 +878,7 @@ mod tests {
         // SAFETY: a valid NUL-terminated path.
         assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
         cfg.estimator.offset_map = Some(fifo.display().to_string());
-        let e = check_client_offset_map(&cfg).unwrap_err();
+        let e = check_client_offset_map(&cfg).unwrap_err().to_string();
         assert!(e.ends_with("not a regular file"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }

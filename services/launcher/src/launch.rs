@@ -247,7 +247,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     }
     let reason = if let Some(f) = &failure {
         backdrive_rt::elogln!("backdrive: {f}; stopping");
-        StopReason::ChildDied { stage: StageId::Recorder, pid: 0, how: f.clone() }
+        StopReason::ChildDied { stage: StageId::Recorder, pid: 0, how: f.to_string() }
     } else {
         let period = cfg.period_ns();
         let t0 = backdrive_rt::clock::choose_epoch_ns(period, 50_000_000);

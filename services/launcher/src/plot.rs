@@ -139,21 +139,57 @@ pub fn plot_font() -> Option<&'static Path> {
     FONT.get_or_init(find_and_register_font).as_deref()
 }
 
+/// Why a figure was not rendered ([`render_png`]).
+#[derive(Debug)]
+pub enum PlotError {
+    /// The figure's size is outside 16..=16384 px on a side.
+    Size { w: u32, h: u32 },
+    /// The plotting library panicked (caught).
+    Panicked,
+    /// The plotting library failed to draw; its errors are generic over the backend, so their
+    /// text is kept.
+    Draw(String),
+    Create { path: PathBuf, source: std::io::Error },
+    Encode { path: PathBuf, source: png::EncodingError },
+}
+
+impl std::fmt::Display for PlotError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PlotError::Size { w, h } => write!(f, "plot: size {w}x{h} px out of range (16..=16384 each)"),
+            PlotError::Panicked => write!(f, "plot: renderer panicked"),
+            PlotError::Draw(e) => write!(f, "plot: {e}"),
+            PlotError::Create { path, source } => write!(f, "plot: writing {}: {source}", path.display()),
+            PlotError::Encode { path, source } => write!(f, "plot: writing {}: {source}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for PlotError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            PlotError::Create { source, .. } => Some(source),
+            PlotError::Encode { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
 /// Draws `fig` and writes it to `path` as PNG (whatever the extension).
 /// Never fails for lack of a font: see [`PlotOutcome::text_rendered`].
-pub fn render_png(fig: &Figure, path: &Path) -> Result<PlotOutcome, String> {
+pub fn render_png(fig: &Figure, path: &Path) -> Result<PlotOutcome, PlotError> {
     render_png_opts(fig, path, true)
 }
 
 /// As [`render_png`] but never draws text, even when a font is available.
-pub fn render_png_without_text(fig: &Figure, path: &Path) -> Result<PlotOutcome, String> {
+pub fn render_png_without_text(fig: &Figure, path: &Path) -> Result<PlotOutcome, PlotError> {
     render_png_opts(fig, path, false)
 }
 
-fn render_png_opts(fig: &Figure, path: &Path, want_text: bool) -> Result<PlotOutcome, String> {
+fn render_png_opts(fig: &Figure, path: &Path, want_text: bool) -> Result<PlotOutcome, PlotError> {
     let (w, h) = fig.size_px;
     if !(16..=16384).contains(&w) || !(16..=16384).contains(&h) {
-        return Err(format!("plot: size {w}x{h} px out of range (16..=16384 each)"));
+        return Err(PlotError::Size { w, h });
     }
     let font = if want_text { plot_font() } else { None };
     let text = font.is_some();
@@ -162,21 +198,21 @@ fn render_png_opts(fig: &Figure, path: &Path, want_text: bool) -> Result<PlotOut
     let drawn = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| draw_figure(fig, &mut buf, text)));
     match drawn {
         Ok(r) => r?,
-        Err(_) => return Err("plot: renderer panicked".to_string()),
+        Err(_) => return Err(PlotError::Panicked),
     }
     write_png(path, &buf, w, h)?;
     Ok(PlotOutcome { text_rendered: text, font_path: font.map(Path::to_path_buf) })
 }
 
-fn write_png(path: &Path, rgb: &[u8], w: u32, h: u32) -> Result<(), String> {
-    let err = |e: &dyn std::fmt::Display| format!("plot: writing {}: {e}", path.display());
-    let file = std::fs::File::create(path).map_err(|e| err(&e))?;
+fn write_png(path: &Path, rgb: &[u8], w: u32, h: u32) -> Result<(), PlotError> {
+    let file = std::fs::File::create(path).map_err(|source| PlotError::Create { path: path.to_path_buf(), source })?;
+    let err = |source| PlotError::Encode { path: path.to_path_buf(), source };
     let mut enc = png::Encoder::new(BufWriter::new(file), w, h);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    let mut writer = enc.write_header().map_err(|e| err(&e))?;
-    writer.write_image_data(rgb).map_err(|e| err(&e))?;
-    writer.finish().map_err(|e| err(&e))?;
+    let mut writer = enc.write_header().map_err(err)?;
+    writer.write_image_data(rgb).map_err(err)?;
+    writer.finish().map_err(err)?;
     Ok(())
 }
 
@@ -317,8 +353,8 @@ const PALETTE: [RGBColor; 10] = [
     RGBColor(23, 190, 207),
 ];
 
-fn de<E: std::fmt::Display>(e: E) -> String {
-    format!("plot: {e}")
+fn de<E: std::fmt::Display>(e: E) -> PlotError {
+    PlotError::Draw(e.to_string())
 }
 
 fn grid_for(fig: &Figure) -> (usize, usize) {
@@ -334,7 +370,7 @@ fn grid_for(fig: &Figure) -> (usize, usize) {
     (rows, cols)
 }
 
-fn draw_figure(fig: &Figure, buf: &mut [u8], text: bool) -> Result<(), String> {
+fn draw_figure(fig: &Figure, buf: &mut [u8], text: bool) -> Result<(), PlotError> {
     let (w, h) = fig.size_px;
     let root = BitMapBackend::with_buffer(buf, (w, h)).into_drawing_area();
     root.fill(&WHITE).map_err(de)?;
@@ -359,7 +395,7 @@ fn draw_figure(fig: &Figure, buf: &mut [u8], text: bool) -> Result<(), String> {
 
 /// Text centred in `area`. (plotters' ab_glyph path puts glyphs about a
 /// quarter of the font size above the requested anchor; compensate.)
-fn draw_centered<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, text: &str, font_px: f64) -> Result<(), String> {
+fn draw_centered<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, text: &str, font_px: f64) -> Result<(), PlotError> {
     let (w, h) = area.dim_in_pixel();
     let style = TextStyle::from((FONT_FAMILY, font_px).into_font()).pos(Pos::new(HPos::Center, VPos::Center));
     let y = h as i32 / 2 + (font_px * 0.25).round() as i32;
@@ -499,7 +535,7 @@ fn draw_polyline<DB: DrawingBackend>(
     color: RGBColor,
     lw: u32,
     dashes: Option<(i32, i32)>,
-) -> Result<(), String> {
+) -> Result<(), PlotError> {
     let lo = -((lw as i32 - 1) / 2);
     let hi = lo + lw as i32 - 1;
     for dx in lo..=hi {
@@ -597,7 +633,7 @@ fn draw_panel<DB: DrawingBackend>(
     panel: &Panel,
     text: bool,
     font_px: f64,
-) -> Result<(), String> {
+) -> Result<(), PlotError> {
     let runs: Vec<Vec<Vec<(f64, f64)>>> = panel.series.iter().map(finite_runs).collect();
     let (xr, yr) = panel_ranges(&runs);
     let label_font = TextStyle::from((FONT_FAMILY, font_px).into_font());
@@ -997,7 +1033,7 @@ mod tests {
         fig.size_px = (0, 100);
         assert!(render_png(&fig, Path::new("/tmp/never.png")).is_err());
         fig.size_px = (200, 100);
-        let e = render_png(&fig, Path::new("/nonexistent-dir/x/fig.png")).unwrap_err();
+        let e = render_png(&fig, Path::new("/nonexistent-dir/x/fig.png")).unwrap_err().to_string();
         assert!(e.contains("fig.png"), "{e}");
     }
 

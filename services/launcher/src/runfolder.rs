@@ -47,15 +47,81 @@ pub fn shm_prefix(pid: u32) -> String {
     format!("bd{pid}_")
 }
 
+/// Why `pipeline.ipc_root` is refused ([`prepare_ipc_root`]); every message names the path.
+#[derive(Debug)]
+pub enum IpcRootError {
+    NotAbsolute { root: PathBuf },
+    Create { root: PathBuf, source: std::io::Error },
+    /// Reading its metadata failed.
+    Io { root: PathBuf, source: std::io::Error },
+    Symlink { root: PathBuf },
+    NotADirectory { root: PathBuf },
+    OtherOwner { root: PathBuf, uid: u32, me: u32 },
+    /// Group or world permission bits are set.
+    OpenMode { root: PathBuf, mode: u32 },
+    /// Reading its parent's metadata failed.
+    ParentIo { root: PathBuf, source: std::io::Error },
+    /// Its parent lets other users rename it.
+    UnsafeParent { root: PathBuf, parent: PathBuf, uid: u32, mode: u32 },
+}
+
+impl std::fmt::Display for IpcRootError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use IpcRootError as E;
+        match self {
+            E::NotAbsolute { root } => write!(f, "pipeline.ipc_root `{}` must be an absolute path", root.display()),
+            E::Create { root, source } => {
+                write!(f, "pipeline.ipc_root `{}`: cannot create it: {source}", root.display())
+            }
+            E::Io { root, source } => write!(f, "pipeline.ipc_root `{}`: {source}", root.display()),
+            E::Symlink { root } => {
+                write!(f, "pipeline.ipc_root `{}` is a symbolic link: refusing to use it", root.display())
+            }
+            E::NotADirectory { root } => write!(f, "pipeline.ipc_root `{}` is not a directory", root.display()),
+            E::OtherOwner { root, uid, me } => write!(
+                f,
+                "pipeline.ipc_root `{}` is owned by uid {uid}, not by this user (uid {me}): refusing to use it",
+                root.display()
+            ),
+            E::OpenMode { root, mode } => {
+                let show = root.display();
+                write!(
+                    f,
+                    "pipeline.ipc_root `{show}` has mode {mode:04o}: other users can reach it; refusing to use it \
+                     (`chmod 700 {show}`)"
+                )
+            }
+            E::ParentIo { root, source } => write!(f, "pipeline.ipc_root `{}`: its parent: {source}", root.display()),
+            E::UnsafeParent { root, parent, uid, mode } => write!(
+                f,
+                "pipeline.ipc_root `{}`: its parent {} (uid {uid}, mode {mode:04o}) lets other users replace it",
+                root.display(),
+                parent.display()
+            ),
+        }
+    }
+}
+
+impl std::error::Error for IpcRootError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            IpcRootError::Create { source, .. } | IpcRootError::Io { source, .. } | IpcRootError::ParentIo { source, .. } => {
+                Some(source)
+            }
+            _ => None,
+        }
+    }
+}
+
 /// Creates `pipeline.ipc_root` (mode 0700) if it is missing and checks that only we can use
 /// it: a real directory (not a symlink), owned by our effective uid, with no group or world
 /// permission bits, in a parent that nobody else can rename it in (owned by root or us, and
 /// not group/world-writable unless sticky, as `/tmp`). Refuses with a message naming the path.
-pub fn prepare_ipc_root(root: &Path) -> Result<(), String> {
+pub fn prepare_ipc_root(root: &Path) -> Result<(), IpcRootError> {
     use std::os::unix::fs::{DirBuilderExt, MetadataExt};
-    let show = root.display();
+    let r = || root.to_path_buf();
     if !root.is_absolute() {
-        return Err(format!("pipeline.ipc_root `{show}` must be an absolute path"));
+        return Err(IpcRootError::NotAbsolute { root: r() });
     }
     match std::fs::symlink_metadata(root) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -63,42 +129,35 @@ pub fn prepare_ipc_root(root: &Path) -> Result<(), String> {
                 .recursive(true)
                 .mode(0o700)
                 .create(root)
-                .map_err(|e| format!("pipeline.ipc_root `{show}`: cannot create it: {e}"))?;
+                .map_err(|source| IpcRootError::Create { root: r(), source })?;
         }
-        Err(e) => return Err(format!("pipeline.ipc_root `{show}`: {e}")),
+        Err(source) => return Err(IpcRootError::Io { root: r(), source }),
         Ok(_) => {}
     }
-    let m = std::fs::symlink_metadata(root).map_err(|e| format!("pipeline.ipc_root `{show}`: {e}"))?;
+    let m = std::fs::symlink_metadata(root).map_err(|source| IpcRootError::Io { root: r(), source })?;
     if m.file_type().is_symlink() {
-        return Err(format!("pipeline.ipc_root `{show}` is a symbolic link: refusing to use it"));
+        return Err(IpcRootError::Symlink { root: r() });
     }
     if !m.is_dir() {
-        return Err(format!("pipeline.ipc_root `{show}` is not a directory"));
+        return Err(IpcRootError::NotADirectory { root: r() });
     }
     let me = euid();
     if m.uid() != me {
-        return Err(format!(
-            "pipeline.ipc_root `{show}` is owned by uid {}, not by this user (uid {me}): refusing to use it",
-            m.uid()
-        ));
+        return Err(IpcRootError::OtherOwner { root: r(), uid: m.uid(), me });
     }
     if m.mode() & 0o077 != 0 {
-        return Err(format!(
-            "pipeline.ipc_root `{show}` has mode {:04o}: other users can reach it; refusing to use it \
-             (`chmod 700 {show}`)",
-            m.mode() & 0o7777
-        ));
+        return Err(IpcRootError::OpenMode { root: r(), mode: m.mode() & 0o7777 });
     }
     if let Some(parent) = root.parent() {
-        let pm = std::fs::metadata(parent).map_err(|e| format!("pipeline.ipc_root `{show}`: its parent: {e}"))?;
+        let pm = std::fs::metadata(parent).map_err(|source| IpcRootError::ParentIo { root: r(), source })?;
         let shared_writable = pm.mode() & 0o022 != 0 && pm.mode() & 0o1000 == 0;
         if (pm.uid() != 0 && pm.uid() != me) || shared_writable {
-            return Err(format!(
-                "pipeline.ipc_root `{show}`: its parent {} (uid {}, mode {:04o}) lets other users replace it",
-                parent.display(),
-                pm.uid(),
-                pm.mode() & 0o7777
-            ));
+            return Err(IpcRootError::UnsafeParent {
+                root: r(),
+                parent: parent.to_path_buf(),
+                uid: pm.uid(),
+                mode: pm.mode() & 0o7777,
+            });
         }
     }
     Ok(())
@@ -413,30 +472,30 @@ mod tests {
         prepare_ipc_root(&fresh).unwrap();
         for mode in [0o777, 0o755, 0o711, 0o1777] {
             std::fs::set_permissions(&fresh, std::fs::Permissions::from_mode(mode)).unwrap();
-            let e = prepare_ipc_root(&fresh).unwrap_err();
+            let e = prepare_ipc_root(&fresh).unwrap_err().to_string();
             assert!(e.contains("other users can reach it") && e.contains(&fresh.display().to_string()), "{e}");
         }
         std::fs::set_permissions(&fresh, std::fs::Permissions::from_mode(0o700)).unwrap();
         let link = base.join("link");
         std::os::unix::fs::symlink(&fresh, &link).unwrap();
-        assert!(prepare_ipc_root(&link).unwrap_err().contains("symbolic link"));
+        assert!(prepare_ipc_root(&link).unwrap_err().to_string().contains("symbolic link"));
         let file = base.join("file");
         std::fs::write(&file, "").unwrap();
-        assert!(prepare_ipc_root(&file).unwrap_err().contains("not a directory"));
-        assert!(prepare_ipc_root(Path::new("relative/ipc")).unwrap_err().contains("absolute"));
+        assert!(prepare_ipc_root(&file).unwrap_err().to_string().contains("not a directory"));
+        assert!(prepare_ipc_root(Path::new("relative/ipc")).unwrap_err().to_string().contains("absolute"));
         // SAFETY: no preconditions.
         if unsafe { libc::geteuid() } == 0 {
             let theirs = base.join("theirs");
             std::fs::create_dir(&theirs).unwrap();
             std::fs::set_permissions(&theirs, std::fs::Permissions::from_mode(0o700)).unwrap();
             std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
-            assert!(prepare_ipc_root(&theirs).unwrap_err().contains("owned by uid 65534"));
+            assert!(prepare_ipc_root(&theirs).unwrap_err().to_string().contains("owned by uid 65534"));
         }
         // a parent anyone may write to (and not sticky) lets them swap the folder
         let open = base.join("open");
         std::fs::create_dir(&open).unwrap();
         std::fs::set_permissions(&open, std::fs::Permissions::from_mode(0o777)).unwrap();
-        assert!(prepare_ipc_root(&open.join("ipc")).unwrap_err().contains("lets other users replace it"));
+        assert!(prepare_ipc_root(&open.join("ipc")).unwrap_err().to_string().contains("lets other users replace it"));
         let _ = std::fs::remove_dir_all(&base);
     }
 

@@ -14,6 +14,48 @@ use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+/// Why a stage process did not start ([`Pipeline::spawn`], [`Pipeline::spawn_args`]).
+#[derive(Debug)]
+pub enum SpawnError {
+    /// Its heartbeat's shared memory object could not be created.
+    Heartbeat { path: std::path::PathBuf, source: std::io::Error },
+    /// The process could not be started from `exe`.
+    Exec { stage: StageId, exe: std::path::PathBuf, source: std::io::Error },
+    /// It reported a start-up failure (`BACKDRIVE FAIL <why>`).
+    Failed { stage: StageId, why: String },
+    /// It exited before it reported ready.
+    Exited { stage: StageId, pid: u32, status: std::process::ExitStatus },
+    /// It did not report ready within `timeout` (then it was killed).
+    NotReady { stage: StageId, timeout: Duration },
+}
+
+impl std::fmt::Display for SpawnError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SpawnError::Heartbeat { path, source } => write!(f, "cannot create {}: {source}", path.display()),
+            SpawnError::Exec { stage, exe, source } => {
+                write!(f, "cannot start {} ({}): {source}", stage.name(), exe.display())
+            }
+            SpawnError::Failed { stage, why } => write!(f, "{} failed to start: {why}", stage.name()),
+            SpawnError::Exited { stage, pid, status } => {
+                write!(f, "{} (pid {pid}) exited during start-up: {}", stage.name(), describe_exit(status))
+            }
+            SpawnError::NotReady { stage, timeout } => {
+                write!(f, "{} did not become ready within {timeout:?}", stage.name())
+            }
+        }
+    }
+}
+
+impl std::error::Error for SpawnError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            SpawnError::Heartbeat { source, .. } | SpawnError::Exec { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
 /// The hang bound of the recorder (non-real-time, not on the command path), wall time.
 pub const RECORDER_HANG_NS: u64 = 2_000_000_000;
 
@@ -146,7 +188,7 @@ impl Pipeline {
         exe: &std::path::Path,
         run_dir: &std::path::Path,
         timeout: Duration,
-    ) -> Result<(), String> {
+    ) -> Result<(), SpawnError> {
         let args = backdrive_rt::child::StageArgs {
             run_dir: run_dir.to_path_buf(),
             generation: backdrive_rt::child::FIRST_GENERATION,
@@ -164,7 +206,7 @@ impl Pipeline {
         exe: &std::path::Path,
         args: &backdrive_rt::child::StageArgs,
         timeout: Duration,
-    ) -> Result<usize, String> {
+    ) -> Result<usize, SpawnError> {
         use std::os::unix::process::CommandExt;
         let generation = args.generation;
         let stats_name = backdrive_rt::child::stats_name(id, generation);
@@ -172,7 +214,7 @@ impl Pipeline {
             Some(prefix) => {
                 let path = Heartbeat::path_for(prefix, &stats_name);
                 let _ = std::fs::remove_file(&path); // a restarted generation's leftover
-                Some(Heartbeat::create(&path).map_err(|e| format!("cannot create {}: {e}", path.display()))?)
+                Some(Heartbeat::create(&path).map_err(|source| SpawnError::Heartbeat { path: path.clone(), source })?)
             }
             None => None,
         };
@@ -195,7 +237,7 @@ impl Pipeline {
                 if let Some(h) = &heartbeat {
                     h.unlink();
                 }
-                format!("cannot start {} ({}): {e}", id.name(), exe.display())
+                SpawnError::Exec { stage: id, exe: exe.to_path_buf(), source: e }
             })?;
         let pid = child.id();
         let stdout = child.stdout.take().expect("piped");
@@ -244,17 +286,17 @@ impl Pipeline {
                         return Ok(me);
                     }
                 }
-                Ok(Line::Fail(who, why)) if who == id => break format!("{} failed to start: {why}", who.name()),
+                Ok(Line::Fail(who, why)) if who == id => break SpawnError::Failed { stage: who, why },
                 Ok(Line::Fail(..)) => {}
                 Ok(Line::Done(who)) => self.done.push(who),
                 Err(_) => {}
             }
             self.reap();
             if let Some(st) = self.procs[me].exit {
-                break format!("{} (pid {pid}) exited during start-up: {}", id.name(), describe_exit(&st));
+                break SpawnError::Exited { stage: id, pid, status: st };
             }
             if Instant::now() > deadline {
-                break format!("{} did not become ready within {:?}", id.name(), timeout);
+                break SpawnError::NotReady { stage: id, timeout };
             }
         };
         let p = &mut self.procs[me];
