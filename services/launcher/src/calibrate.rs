@@ -8,10 +8,10 @@
 //! stamped with the joint id so another joint's estimator refuses it.
 
 use crate::launch::{run_pipeline, RunOptions};
-use crate::trace::Trace;
-use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference};
+use crate::trace::{Trace, TraceError};
+use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, Violation};
 use estimator::fusion::TorqueOffsetMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Angle bins of the map.
 pub const MAP_BINS: usize = 48;
@@ -31,8 +31,58 @@ pub fn sweep_config(base: &LaunchConfig, sweep_s: f64, amplitude_rad: f64) -> La
     c
 }
 
+/// Why `backdrive calibrate torque-offset` failed ([`torque_offset`]); printed once by
+/// `main.rs` as `backdrive: <message>`, exit [`CalibrateError::exit_code`].
+#[derive(Debug)]
+pub enum CalibrateError {
+    /// The sweep's configuration is out of range.
+    Sweep(Violation),
+    /// The sweep's pipeline run failed with exit `code` (0: no run folder).
+    Run { code: i32 },
+    /// The sweep's trace could not be read.
+    Trace(TraceError),
+    /// The map could not be fitted (the estimator reports why as text for now).
+    Fit(String),
+    /// The map could not be written.
+    Write { path: PathBuf, source: std::io::Error },
+}
+
+impl CalibrateError {
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            CalibrateError::Sweep(_) => crate::exit::BAD_CONFIG,
+            CalibrateError::Run { code } => crate::exit::of_failed_run(*code),
+            CalibrateError::Trace(_) | CalibrateError::Fit(_) | CalibrateError::Write { .. } => {
+                crate::exit::PIPELINE_FAILED
+            }
+        }
+    }
+}
+
+impl std::fmt::Display for CalibrateError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CalibrateError::Sweep(v) => write!(f, "calibration sweep: {}: {}", v.key, v.message),
+            CalibrateError::Run { code } => write!(f, "the calibration sweep failed (exit {code})"),
+            CalibrateError::Trace(e) => write!(f, "torque-offset fit: {e}"),
+            CalibrateError::Fit(e) => write!(f, "torque-offset fit: {e}"),
+            CalibrateError::Write { path, source } => write!(f, "{}: {source}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for CalibrateError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            CalibrateError::Trace(e) => Some(e),
+            CalibrateError::Write { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
 /// Fits the map from a sweep's trace (skipping the fusion's start-up).
-pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, String> {
+pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, CalibrateError> {
     let j = &cfg.joint;
     let (ts, th, tau) = (t.col(|r| r.t_s), t.col(|r| r.theta_m_rad), t.col(|r| r.tau_t_meas_nm));
     let samples: Vec<(f64, f64, f64)> = (0..ts.len())
@@ -42,14 +92,14 @@ pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, 
             (theta_l, tau[i], j.mgl_nm * theta_l.sin())
         })
         .collect();
-    TorqueOffsetMap::fit(&j.id, &samples, MAP_BINS)
+    TorqueOffsetMap::fit(&j.id, &samples, MAP_BINS).map_err(|e| CalibrateError::Fit(e.to_string()))
 }
 
-pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_rad: f64) -> i32 {
+/// `backdrive calibrate torque-offset`: sweeps, fits and writes the map to `out`.
+pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_rad: f64) -> Result<(), CalibrateError> {
     let cfg = sweep_config(base, sweep_s, amplitude_rad);
     if let Some(v) = cfg.validate().into_iter().next() {
-        backdrive_rt::elogln!("backdrive: calibration sweep: {}: {}", v.key, v.message);
-        return crate::exit::BAD_CONFIG;
+        return Err(CalibrateError::Sweep(v));
     }
     backdrive_rt::elogln!(
         "backdrive: torque-offset sweep: ±{amplitude_rad} rad at the link over {sweep_s} s (simulated clock)"
@@ -60,23 +110,14 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
         &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true, progress: false },
     );
     let Some(dir) = r.run_dir.filter(|_| r.code == 0) else {
-        backdrive_rt::elogln!("backdrive: the calibration sweep failed (exit {})", r.code);
-        return if r.code == 0 { crate::exit::PIPELINE_FAILED } else { r.code };
+        return Err(CalibrateError::Run { code: r.code });
     };
-    let map = match Trace::load(&dir.join("trace.csv")).and_then(|t| fit_from_trace(&t, &cfg)) {
-        Ok(m) => m,
-        Err(e) => {
-            backdrive_rt::elogln!("backdrive: torque-offset fit: {e}");
-            return crate::exit::PIPELINE_FAILED;
-        }
-    };
+    let t = Trace::load(&dir.join("trace.csv")).map_err(CalibrateError::Trace)?;
+    let map = fit_from_trace(&t, &cfg)?;
     if let Some(p) = out.parent() {
         let _ = std::fs::create_dir_all(p);
     }
-    if let Err(e) = std::fs::write(out, map.to_text()) {
-        backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
-        return crate::exit::PIPELINE_FAILED;
-    }
+    std::fs::write(out, map.to_text()).map_err(|source| CalibrateError::Write { path: out.to_path_buf(), source })?;
     let pts = map.points();
     let max = pts.iter().map(|p| p.1.abs()).fold(0.0, f64::max);
     backdrive_rt::outln!(
@@ -88,5 +129,5 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
         out.display()
     );
     backdrive_rt::outln!("use it with:  [estimator] offset_map = \"{}\"", out.display());
-    crate::exit::OK
+    Ok(())
 }

@@ -24,3 +24,13 @@ pub fn of_verdict(class: backdrive_report::VerdictClass) -> i32 {
         V::Failed | V::Incomplete => PIPELINE_FAILED,
     }
 }
+
+/// The exit code of a command whose pipeline run ended with exit `code` and no usable run
+/// folder: that code, or PIPELINE_FAILED if the run itself exited 0.
+pub fn of_failed_run(code: i32) -> i32 {
+    if code == OK {
+        PIPELINE_FAILED
+    } else {
+        code
+    }
+}

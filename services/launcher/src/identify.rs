@@ -4,10 +4,10 @@
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
 use crate::scenario::joint_b_base;
-use crate::trace::Trace;
+use crate::trace::{Trace, TraceError};
 use backdrive_rt::config::{ClockMode, Condition, IdentifyConfig, LaunchConfig, PlantModel, TorqueSegment};
 use estimator::joint_b::{FrictionModel, TorqueSensorCalibration};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 fn base_b(base: &LaunchConfig) -> LaunchConfig {
     let mut c = if base.plant.model == PlantModel::JointB { base.clone() } else { joint_b_base(base) };
@@ -15,20 +15,68 @@ fn base_b(base: &LaunchConfig) -> LaunchConfig {
     c
 }
 
-fn run_sim(cfg: LaunchConfig, out: &Path, label: &str) -> Result<Trace, i32> {
+/// Why `backdrive identify friction` or `backdrive calibrate torque-sensor` failed; printed
+/// once by `main.rs` as `backdrive: <message>`, exit [`IdentifyError::exit_code`].
+#[derive(Debug)]
+pub enum IdentifyError {
+    /// The procedure's pipeline run (`label`) failed with exit `code` (0: no run folder).
+    Run { label: String, code: i32 },
+    /// Its trace could not be read.
+    Trace(TraceError),
+    /// The friction model could not be fitted (the estimator reports why as text for now).
+    FrictionFit(String),
+    /// The sensor calibration could not be fitted (as text, as above).
+    CalibrationFit(String),
+    /// The result could not be written.
+    Write { path: PathBuf, source: std::io::Error },
+}
+
+impl IdentifyError {
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            IdentifyError::Run { code, .. } => crate::exit::of_failed_run(*code),
+            _ => crate::exit::PIPELINE_FAILED,
+        }
+    }
+}
+
+impl std::fmt::Display for IdentifyError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            IdentifyError::Run { label, code } => write!(f, "{label}: the pipeline run failed (exit {code})"),
+            IdentifyError::Trace(e) => write!(f, "{e}"),
+            IdentifyError::FrictionFit(e) => write!(f, "friction fit: {e}"),
+            IdentifyError::CalibrationFit(e) => write!(f, "calibration fit: {e}"),
+            IdentifyError::Write { path, source } => write!(f, "{}: {source}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for IdentifyError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            IdentifyError::Trace(e) => Some(e),
+            IdentifyError::Write { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
+fn run_sim(cfg: LaunchConfig, out: &Path, label: &str) -> Result<Trace, IdentifyError> {
     let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
     let progress = std::io::IsTerminal::is_terminal(&std::io::stderr()) || label == "identify friction";
     let r = run_pipeline(cfg, &RunOptions { out: runs, config_label: label.into(), quiet: true, progress });
     match r.run_dir.filter(|_| r.code == 0) {
-        Some(d) => Trace::load(&d.join("trace.csv")).map_err(|e| {
-            backdrive_rt::elogln!("backdrive: {e}");
-            crate::exit::PIPELINE_FAILED
-        }),
-        None => {
-            backdrive_rt::elogln!("backdrive: {label}: the pipeline run failed (exit {})", r.code);
-            Err(if r.code == 0 { crate::exit::PIPELINE_FAILED } else { r.code })
-        }
+        Some(d) => Trace::load(&d.join("trace.csv")).map_err(IdentifyError::Trace),
+        None => Err(IdentifyError::Run { label: label.into(), code: r.code }),
     }
+}
+
+fn write(out: &Path, text: String) -> Result<(), IdentifyError> {
+    if let Some(p) = out.parent() {
+        let _ = std::fs::create_dir_all(p);
+    }
+    std::fs::write(out, text).map_err(|source| IdentifyError::Write { path: out.to_path_buf(), source })
 }
 
 /// Simulated length of the whole sweep (both directions), with a margin.
@@ -40,7 +88,7 @@ pub fn sweep_duration_s(i: &IdentifyConfig, breakaway_pct: f64) -> f64 {
 }
 
 /// `backdrive identify friction`.
-pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
+pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> Result<(), IdentifyError> {
     let mut cfg = base_b(base);
     cfg.joint_b.identify = Some(ident);
     cfg.joint_b.condition = Condition::A;
@@ -50,29 +98,15 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         "backdrive: friction identification: duty sweep to ±{} % ({} % steps stalled, {} % moving, {} s per step): {:.0} s simulated",
         ident.max_duty_pct, ident.stall_step_pct, ident.move_step_pct, ident.dwell_s, cfg.pipeline.duration_s
     );
-    let t = match run_sim(cfg.clone(), out, "identify friction") {
-        Ok(t) => t,
-        Err(c) => return c,
-    };
+    let t = run_sim(cfg.clone(), out, "identify friction")?;
     // Samples: (measured ω, applied e) in the settled last quarter of each step, until done.
     let (w, e, settled, done) =
         (t.col(|r| r.cmd_diag1), t.col(|r| r.e_v), t.col(|r| r.cmd_diag2), t.col(|r| r.cmd_diag3));
     let samples: Vec<(f64, f64)> =
         (0..w.len()).filter(|&i| settled[i] > 0.5 && done[i] < 0.5).map(|i| (w[i], e[i])).collect();
-    let (model, stats) = match FrictionModel::fit(&cfg.joint.id, &samples, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S) {
-        Ok(m) => m,
-        Err(e) => {
-            backdrive_rt::elogln!("backdrive: friction fit: {e}");
-            return crate::exit::PIPELINE_FAILED;
-        }
-    };
-    if let Some(p) = out.parent() {
-        let _ = std::fs::create_dir_all(p);
-    }
-    if let Err(e) = std::fs::write(out, model.to_text()) {
-        backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
-        return crate::exit::PIPELINE_FAILED;
-    }
+    let (model, stats) = FrictionModel::fit(&cfg.joint.id, &samples, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S)
+        .map_err(|e| IdentifyError::FrictionFit(e.to_string()))?;
+    write(out, model.to_text())?;
     let fit_w: Vec<f64> = (-200..=200).map(|x| x as f64).collect();
     // The fitted curve: paper 001 eq. (4), e = E_c·sgn(ω) + E_v·ω.
     let fit_e: Vec<f64> = fit_w
@@ -104,7 +138,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> i32 {
         model.joint, model.e_c_v, model.e_v_vs_per_rad, stats.n_used, stats.residual_rms, out.display(), png.display()
     );
     backdrive_rt::outln!("use it with:  [joint_b] friction_model = \"{}\"", out.display());
-    crate::exit::OK
+    Ok(())
 }
 
 /// Known torques of the calibration rig: a staircase up to ±`max_nm` and back, both
@@ -134,7 +168,7 @@ pub fn rig_profile(max_nm: f64, levels: usize, dwell_s: f64) -> (Vec<TorqueSegme
 }
 
 /// `backdrive calibrate torque-sensor`.
-pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64) -> i32 {
+pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64) -> Result<(), IdentifyError> {
     let mut cfg = base_b(base);
     cfg.joint_b.condition = Condition::A;
     cfg.joint_b.step_deg = 0.0;
@@ -146,10 +180,7 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
         "backdrive: torque-sensor calibration rig: known torques up to ±{max_nm} Nm in both directions, {dwell_s} s per level ({:.1} s simulated)",
         cfg.pipeline.duration_s
     );
-    let t = match run_sim(cfg.clone(), out, "calibrate torque-sensor") {
-        Ok(t) => t,
-        Err(c) => return c,
-    };
+    let t = run_sim(cfg.clone(), out, "calibrate torque-sensor")?;
     // The pipeline's torque column is the estimator's reading through the nominal eq. (11)
     // line; invert it to the sensor voltage e_meas.
     let nominal = TorqueSensorCalibration::paper_001(&cfg.joint.id).expect("valid");
@@ -162,20 +193,9 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
             }
         }
     }
-    let (cal, stats) = match TorqueSensorCalibration::fit_with_direction(&cfg.joint.id, &samples) {
-        Ok(c) => c,
-        Err(e) => {
-            backdrive_rt::elogln!("backdrive: calibration fit: {e}");
-            return crate::exit::PIPELINE_FAILED;
-        }
-    };
-    if let Some(p) = out.parent() {
-        let _ = std::fs::create_dir_all(p);
-    }
-    if let Err(e) = std::fs::write(out, cal.to_text()) {
-        backdrive_rt::elogln!("backdrive: {}: {e}", out.display());
-        return crate::exit::PIPELINE_FAILED;
-    }
+    let (cal, stats) = TorqueSensorCalibration::fit_with_direction(&cfg.joint.id, &samples)
+        .map_err(|e| IdentifyError::CalibrationFit(e.to_string()))?;
+    write(out, cal.to_text())?;
     backdrive_rt::outln!(
         "torque-sensor calibration for `{}`: τ = {:.4}·e + {:.4} Nm (paper: 6.53·e + 0.20) from {} samples; residual RMS {:.2e} Nm, max {:.2e} Nm; hysteresis {} → {}",
         cal.joint,
@@ -188,5 +208,5 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
         out.display()
     );
     backdrive_rt::outln!("use it with:  [joint_b] torque_calibration = \"{}\"", out.display());
-    crate::exit::OK
+    Ok(())
 }

@@ -1,6 +1,6 @@
 //! `backdrive launch`: the whole run, from `launch.toml` to the report.
 
-use crate::config_check::{effective_config, LaunchArgs};
+use crate::config_check::{effective_config, EffectiveConfigError, LaunchArgs};
 use crate::control::ControlServer;
 use crate::exit;
 use crate::hotswap::{ExitVerdict, Swapper};
@@ -22,17 +22,13 @@ pub fn rt_request(cfg: &LaunchConfig) -> (Vec<usize>, i32) {
     (cpus, prio)
 }
 
-pub fn launch(args: LaunchArgs) -> i32 {
-    let cfg = match effective_config(&args) {
-        Ok(c) => c,
-        Err(e) => {
-            backdrive_rt::elogln!("backdrive: invalid configuration: {e}");
-            return exit::BAD_CONFIG;
-        }
-    };
+/// `backdrive launch`: the run's exit code (its verdict; the run reports itself), or the
+/// configuration's error before anything started.
+pub fn launch(args: LaunchArgs) -> Result<i32, EffectiveConfigError> {
+    let cfg = effective_config(&args)?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(&cfg.pipeline.out_dir));
     let opts = RunOptions { out, config_label: args.config.display().to_string(), quiet: false, progress: false };
-    run_pipeline(cfg, &opts).code
+    Ok(run_pipeline(cfg, &opts).code)
 }
 
 /// A progress bar of a simulated-clock run, from the recorder's `trace.csv` (one row per

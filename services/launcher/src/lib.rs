@@ -4,6 +4,7 @@
 pub mod calibrate;
 pub mod config_check;
 pub mod control;
+pub mod error;
 pub mod exit;
 pub mod hotswap;
 pub mod identify;

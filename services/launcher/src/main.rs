@@ -5,6 +5,8 @@ static ALLOC: backdrive_rt::alloc::RtAllocator = backdrive_rt::alloc::RtAllocato
 
 use backdrive_types::StageId;
 use clap::{Parser, Subcommand};
+use launcher::control::SwapError;
+use launcher::error::LaunchError;
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -145,119 +147,88 @@ enum Identification {
     },
 }
 
-fn load_or_exit(config: &std::path::Path) -> backdrive_rt::config::LaunchConfig {
-    backdrive_rt::config::LaunchConfig::load(config).unwrap_or_else(|e| {
-        backdrive_rt::elogln!("backdrive: invalid configuration: {e}");
-        std::process::exit(launcher::exit::BAD_CONFIG)
-    })
+fn load(config: &std::path::Path) -> Result<backdrive_rt::config::LaunchConfig, LaunchError> {
+    Ok(backdrive_rt::config::LaunchConfig::load(config)?)
 }
 
-/// `backdrive swap`: exit 0 swapped, 1 rolled back, 2 bad arguments, 3 no running launcher.
+/// `backdrive swap`: exit 0 swapped, 1 rolled back; errors: 2 bad arguments, 3 no running
+/// launcher.
 fn swap(
     stage: String,
     bin: Option<PathBuf>,
     sets: Vec<String>,
     socket: Option<PathBuf>,
     config: &std::path::Path,
-) -> i32 {
+) -> Result<i32, SwapError> {
     use launcher::control;
     if stage != "estimator" {
-        backdrive_rt::elogln!("backdrive swap: only the estimator can be hot-swapped (got `{stage}`)");
-        return 2;
+        return Err(SwapError::NotSwappable { stage });
     }
-    let bin = match bin.map(|b| b.canonicalize().map_err(|e| format!("--bin {}: {e}", b.display()))).transpose() {
-        Ok(b) => b,
-        Err(e) => {
-            backdrive_rt::elogln!("backdrive swap: {e}");
-            return 2;
-        }
-    };
+    let bin = bin.map(|b| b.canonicalize().map_err(|source| SwapError::Bin { bin: b, source })).transpose()?;
     let cfg = backdrive_rt::config::LaunchConfig::load(config).unwrap_or_default();
     let socket = match socket {
         Some(s) => s,
         None => {
             let root = std::path::Path::new(&cfg.pipeline.ipc_root);
-            let found = control::find_sockets(root);
-            match found.as_slice() {
-                [one] => one.clone(),
-                [] => {
-                    backdrive_rt::elogln!(
-                        "backdrive swap: no running `backdrive launch` found under {}",
-                        root.display()
-                    );
-                    return 3;
-                }
-                many => {
-                    backdrive_rt::elogln!("backdrive swap: several running launchers; pick one with --socket:");
-                    for m in many {
-                        backdrive_rt::elogln!("  {}", m.display());
-                    }
-                    return 2;
-                }
+            let mut found = control::find_sockets(root);
+            match found.len() {
+                1 => found.remove(0),
+                0 => return Err(SwapError::NoLauncher { root: root.to_path_buf() }),
+                _ => return Err(SwapError::SeveralLaunchers { sockets: found }),
             }
         }
     };
     let req = control::ControlRequest::Swap { stage, bin, set: sets };
     let timeout = std::time::Duration::from_secs_f64(cfg.swap.timeout_s * 4.0 + 30.0);
-    match control::call(&socket, &req, timeout) {
-        Ok(v) => {
-            // The answer: the swap's record, or the control socket's refusal of the request
-            // before any swap began (`ok`, `reason`: busy, too large, permission denied).
-            #[derive(serde::Deserialize)]
-            struct Refusal {
-                ok: bool,
-                reason: Option<String>,
-            }
-            let (line, ok) = match serde_json::from_value::<launcher::hotswap::SwapRecord>(v.clone()) {
-                Ok(rec) => (launcher::report::swap_line(&rec), rec.ok),
-                Err(e) => match serde_json::from_value::<Refusal>(v.clone()) {
-                    Ok(r) => (format!("refused: {}", r.reason.as_deref().unwrap_or("?")), r.ok),
-                    Err(_) => (format!("bad answer from the launcher: {e}"), false),
-                },
-            };
-            backdrive_rt::outln!("{line}");
-            backdrive_rt::outln!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
-            if ok {
-                0
-            } else {
-                1
-            }
-        }
-        Err(e) => {
-            backdrive_rt::elogln!("backdrive swap: {e}");
-            3
-        }
+    let v = control::call(&socket, &req, timeout).map_err(SwapError::Call)?;
+    // The answer: the swap's record, or the control socket's refusal of the request before
+    // any swap began (`ok`, `reason`: busy, too large, permission denied).
+    #[derive(serde::Deserialize)]
+    struct Refusal {
+        ok: bool,
+        reason: Option<String>,
     }
+    let (line, ok) = match serde_json::from_value::<launcher::hotswap::SwapRecord>(v.clone()) {
+        Ok(rec) => (launcher::report::swap_line(&rec), rec.ok),
+        Err(e) => match serde_json::from_value::<Refusal>(v.clone()) {
+            Ok(r) => (format!("refused: {}", r.reason.as_deref().unwrap_or("?")), r.ok),
+            Err(_) => (format!("bad answer from the launcher: {e}"), false),
+        },
+    };
+    backdrive_rt::outln!("{line}");
+    backdrive_rt::outln!("{}", serde_json::to_string_pretty(&v).unwrap_or_default());
+    Ok(if ok { launcher::exit::OK } else { launcher::exit::PIPELINE_FAILED })
 }
 
-fn main() {
-    let cli = Cli::parse();
-    if !matches!(cli.cmd, Cmd::Stage { .. }) {
-        // Only the stage processes need the locked O(1) pool; the launcher's own work
-        // (reports, traces, plots) uses the system allocator.
-        backdrive_rt::alloc::use_system_allocator();
-    }
-    let code = match cli.cmd {
+/// Runs the command: its exit code, or its error (printed and mapped to its code by `main`).
+fn run(cmd: Cmd) -> Result<i32, LaunchError> {
+    const OK: i32 = launcher::exit::OK;
+    Ok(match cmd {
         Cmd::Launch { config, duration, out, sim } => {
             // The offset map, calibration and friction model are part of the configuration.
             backdrive_rt::config::set_file_check(estimator::check_files);
-            launcher::launch::launch(launcher::config_check::LaunchArgs { config, duration_s: duration, out, sim })
+            launcher::launch::launch(launcher::config_check::LaunchArgs { config, duration_s: duration, out, sim })?
         }
         Cmd::Scenario { name, config, out, ideal, realtime } => {
-            launcher::scenario::run(&name, &load_or_exit(&config), &out, ideal, realtime)
+            launcher::scenario::run(&name, &load(&config)?, &out, ideal, realtime)?;
+            OK
         }
         Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad } } => {
-            launcher::calibrate::torque_offset(&load_or_exit(&config), &out, sweep_s, amplitude_rad)
+            launcher::calibrate::torque_offset(&load(&config)?, &out, sweep_s, amplitude_rad)?;
+            OK
         }
         Cmd::Calibrate { what: Calibration::TorqueSensor { config, out, max_nm, dwell_s } } => {
-            launcher::identify::torque_sensor(&load_or_exit(&config), &out, max_nm, dwell_s)
+            launcher::identify::torque_sensor(&load(&config)?, &out, max_nm, dwell_s)?;
+            OK
         }
         Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct } } => {
             let ident = backdrive_rt::config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
-            launcher::identify::friction(&load_or_exit(&config), &out, ident)
+            launcher::identify::friction(&load(&config)?, &out, ident)?;
+            OK
         }
-        Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config),
+        Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config)?,
         Cmd::CheckHost { config } => {
+            // A broken config still gets the checklist, for all CPUs (a warning, not an error).
             let (cpus, prio) = match backdrive_rt::config::LaunchConfig::load(&config) {
                 Ok(c) => launcher::launch::rt_request(&c),
                 Err(e) => {
@@ -270,12 +241,11 @@ fn main() {
                 max_priority: prio,
             });
             backdrive_rt::out!("{}", r.render());
-            0
+            OK
         }
         Cmd::Stage { name, args } => {
             let Some(id) = StageId::from_name(&name) else {
-                backdrive_rt::elogln!("backdrive: unknown stage {name}");
-                std::process::exit(2);
+                return Err(LaunchError::UnknownStage { name });
             };
             let run: fn(backdrive_rt::child::RunContext) -> std::convert::Infallible = match id {
                 StageId::Plant => plant::run,
@@ -287,6 +257,20 @@ fn main() {
             };
             backdrive_rt::child::start_stage(id, &args, run)
         }
-    };
+    })
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if !matches!(cli.cmd, Cmd::Stage { .. }) {
+        // Only the stage processes need the locked O(1) pool; the launcher's own work
+        // (reports, traces, plots) uses the system allocator.
+        backdrive_rt::alloc::use_system_allocator();
+    }
+    // The one place a command's error is printed and mapped to its exit code.
+    let code = run(cli.cmd).unwrap_or_else(|e| {
+        backdrive_rt::elogln!("{e}");
+        e.exit_code()
+    });
     std::process::exit(code);
 }

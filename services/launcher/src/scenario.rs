@@ -7,9 +7,12 @@
 
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
-use crate::trace::Trace;
+use crate::calibrate::CalibrateError;
+use crate::trace::{Trace, TraceError};
 use backdrive_report::TraceRow;
-use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
+use backdrive_rt::config::{
+    ClockMode, ConfigError, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig, Violation,
+};
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
@@ -80,8 +83,107 @@ pub fn make_ideal(cfg: &mut LaunchConfig) {
     cfg.sensor.te_absolute_resolution_nm = 1e-9;
 }
 
-/// The variants of scenario `name` on top of `base`.
-pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Variant>, String> {
+/// Why `backdrive scenario` failed ([`run`]); printed once by `main.rs` as
+/// `backdrive: <message>`, exit [`ScenarioError::exit_code`].
+#[derive(Debug)]
+pub enum ScenarioError {
+    /// No scenario of that name.
+    Unknown { name: String },
+    /// The scenario's output folder could not be created.
+    CreateDir { dir: PathBuf, source: std::io::Error },
+    /// The torque-offset calibration it runs first failed.
+    Calibration(CalibrateError),
+    /// A variant's configuration is out of range.
+    Invalid { scenario: String, variant: String, violation: Violation },
+    /// A variant's controller gains make the sampled-data loop unstable.
+    Controller(ConfigError),
+    /// A variant's pipeline run failed with exit `code` (0: no run folder).
+    Run { scenario: String, variant: String, code: i32 },
+    /// A variant's trace could not be copied to `csv`.
+    Copy { csv: PathBuf, source: std::io::Error },
+    /// A variant's paper 001 columns could not be written to `csv`.
+    BCsv { csv: PathBuf, source: BCsvError },
+    /// A variant's trace could not be read.
+    Trace(TraceError),
+}
+
+impl ScenarioError {
+    pub fn exit_code(&self) -> i32 {
+        use ScenarioError as E;
+        match self {
+            E::Unknown { .. } | E::Invalid { .. } | E::Controller(_) => crate::exit::BAD_CONFIG,
+            E::CreateDir { .. } => crate::exit::REFUSED,
+            E::Calibration(e) => e.exit_code(),
+            E::Run { code, .. } => crate::exit::of_failed_run(*code),
+            E::Copy { .. } | E::BCsv { .. } | E::Trace(_) => crate::exit::PIPELINE_FAILED,
+        }
+    }
+}
+
+impl std::fmt::Display for ScenarioError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use ScenarioError as E;
+        match self {
+            E::Unknown { name } => {
+                let names: Vec<&str> = SCENARIOS.iter().map(|s| s.0).collect();
+                write!(f, "unknown scenario `{name}`; known: {}", names.join(", "))
+            }
+            E::CreateDir { dir, source } => write!(f, "{}: {source}", dir.display()),
+            E::Calibration(e) => write!(f, "{e}"),
+            E::Invalid { scenario, variant, violation } => {
+                write!(f, "scenario {scenario}/{variant}: {}: {}", violation.key, violation.message)
+            }
+            E::Controller(e) => write!(f, "{e}"),
+            E::Run { scenario, variant, code } => write!(f, "scenario {scenario}: variant {variant} failed (exit {code})"),
+            E::Copy { csv, source } => write!(f, "{}: {source}", csv.display()),
+            E::BCsv { csv, source } => write!(f, "{}: {source}", csv.display()),
+            E::Trace(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for ScenarioError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        use ScenarioError as E;
+        match self {
+            E::CreateDir { source, .. } | E::Copy { source, .. } => Some(source),
+            E::Calibration(e) => Some(e),
+            E::Controller(e) => Some(e),
+            E::BCsv { source, .. } => Some(source),
+            E::Trace(e) => Some(e),
+            E::Unknown { .. } | E::Invalid { .. } | E::Run { .. } => None,
+        }
+    }
+}
+
+/// Why [`write_b_csv`] failed.
+#[derive(Debug)]
+pub enum BCsvError {
+    Trace(TraceError),
+    Write { path: PathBuf, source: std::io::Error },
+}
+
+impl std::fmt::Display for BCsvError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            BCsvError::Trace(e) => write!(f, "{e}"),
+            BCsvError::Write { path, source } => write!(f, "{}: {source}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for BCsvError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            BCsvError::Trace(e) => Some(e),
+            BCsvError::Write { source, .. } => Some(source),
+        }
+    }
+}
+
+/// The variants of scenario `name` on top of `base` ([`ScenarioError::Unknown`] for an
+/// unknown name).
+pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Variant>, ScenarioError> {
     let mut b = base.clone();
     b.pipeline.clock = ClockMode::Sim;
     b.estimator.observer_gain_per_s = 30.0;
@@ -172,10 +274,7 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
                 v.push(Variant { name: vn.into(), cfg: c, kt: None });
             }
         }
-        other => {
-            let names: Vec<&str> = SCENARIOS.iter().map(|s| s.0).collect();
-            return Err(format!("unknown scenario `{other}`; known: {}", names.join(", ")));
-        }
+        other => return Err(ScenarioError::Unknown { name: other.into() }),
     }
     Ok(v)
 }
@@ -183,9 +282,9 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
 /// Paper 001's columns from a trace: `t_s, ref_arm_rad, filtered_ref_motor_rad,
 /// theta_motor_rad, theta_arm_rad, e_u_v, e_f_hat_v, delta_e_f_hat_v, e_applied_v,
 /// tau_sensor_nm, tau_ext_nm`.
-pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), String> {
+pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), BCsvError> {
     use std::fmt::Write as _;
-    let t = Trace::load(trace)?;
+    let t = Trace::load(trace).map_err(BCsvError::Trace)?;
     let cols: [fn(&TraceRow) -> f64; 11] = [
         |r| r.t_s,
         |r| r.ref_rad,
@@ -207,7 +306,7 @@ pub fn write_b_csv(trace: &Path, out: &Path) -> Result<(), String> {
         let row: Vec<String> = data.iter().map(|c| c[i].to_string()).collect();
         let _ = writeln!(s, "{}", row.join(","));
     }
-    std::fs::write(out, s).map_err(|e| format!("{}: {e}", out.display()))
+    std::fs::write(out, s).map_err(|source| BCsvError::Write { path: out.to_path_buf(), source })
 }
 
 /// Mean |ref − θ_m| over the last 0.1 s (motor rad).
@@ -449,17 +548,14 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
 }
 
 /// Runs scenario `name` on the simulated clock; with `realtime`, also on the real-time
-/// pipeline, and prints both beside the paper's expectation. Returns the exit code.
-pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, realtime: bool) -> i32 {
-    let code = run_on(name, base, out, ideal, ClockMode::Sim);
-    if code != crate::exit::OK || !realtime {
-        return code;
-    }
-    let code = run_on(name, base, out, ideal, ClockMode::Realtime);
-    if code == crate::exit::OK {
+/// pipeline, and prints both beside the paper's expectation.
+pub fn run(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, realtime: bool) -> Result<(), ScenarioError> {
+    run_on(name, base, out, ideal, ClockMode::Sim)?;
+    if realtime {
+        run_on(name, base, out, ideal, ClockMode::Realtime)?;
         print_comparison(name, &out.join(name), &out.join(format!("{name}-realtime")));
     }
-    code
+    Ok(())
 }
 
 /// The simulated and the real-time figures side by side (a3: the identified ratios beside
@@ -505,14 +601,8 @@ fn print_comparison(name: &str, sim_dir: &Path, rt_dir: &Path) {
     }
 }
 
-fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: ClockMode) -> i32 {
-    let vs = match variants(name, base, ideal) {
-        Ok(v) => v,
-        Err(e) => {
-            backdrive_rt::elogln!("backdrive: {e}");
-            return crate::exit::BAD_CONFIG;
-        }
-    };
+fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: ClockMode) -> Result<(), ScenarioError> {
+    let vs = variants(name, base, ideal)?;
     let vs: Vec<Variant> = vs
         .into_iter()
         .map(|mut v| {
@@ -522,10 +612,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
         .collect();
     let rt = clock == ClockMode::Realtime;
     let dir = if rt { out.join(format!("{name}-realtime")) } else { out.join(name) };
-    if let Err(e) = std::fs::create_dir_all(&dir) {
-        backdrive_rt::elogln!("backdrive: {}: {e}", dir.display());
-        return crate::exit::REFUSED;
-    }
+    std::fs::create_dir_all(&dir).map_err(|source| ScenarioError::CreateDir { dir: dir.clone(), source })?;
     let runs_dir: PathBuf = dir.join("runs");
     // The Torque Encoder's angle-dependent offset (II.E) is compensated with a calibrated map
     // (feed-forward, as in the paper): calibrate first unless a map is configured or the
@@ -538,10 +625,8 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
             backdrive_rt::elogln!(
                 "backdrive: scenario {name}: calibrating the torque offset first ({CALIBRATION_SWEEP_S} s sweep)"
             );
-            let code = crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2);
-            if code != 0 {
-                return code;
-            }
+            crate::calibrate::torque_offset(base, &map, CALIBRATION_SWEEP_S, 1.2)
+                .map_err(ScenarioError::Calibration)?;
         }
         for v in &mut vs {
             v.cfg.estimator.offset_map = Some(map.display().to_string());
@@ -549,14 +634,11 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     }
     let mut runs = Vec::new();
     for v in vs {
-        if let Some(viol) = v.cfg.validate().into_iter().next() {
-            backdrive_rt::elogln!("backdrive: scenario {name}/{}: {}: {}", v.name, viol.key, viol.message);
-            return crate::exit::BAD_CONFIG;
+        if let Some(violation) = v.cfg.validate().into_iter().next() {
+            return Err(ScenarioError::Invalid { scenario: name.into(), variant: v.name, violation });
         }
-        if let Err(e) = crate::config_check::check_controller(&v.cfg, &format!("scenario {name}/{}", v.name)) {
-            backdrive_rt::elogln!("backdrive: {e}");
-            return crate::exit::BAD_CONFIG;
-        }
+        crate::config_check::check_controller(&v.cfg, &format!("scenario {name}/{}", v.name))
+            .map_err(ScenarioError::Controller)?;
         let clock_label = if rt { "s, real time" } else { "s simulated" };
         backdrive_rt::elogln!(
             "backdrive: scenario {name}: variant {} ({} {clock_label})",
@@ -571,27 +653,19 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
         };
         let r = run_pipeline(v.cfg.clone(), &opts);
         let Some(run_dir) = r.run_dir.filter(|_| r.code == 0) else {
-            backdrive_rt::elogln!("backdrive: scenario {name}: variant {} failed (exit {})", v.name, r.code);
-            return if r.code == 0 { crate::exit::PIPELINE_FAILED } else { r.code };
+            return Err(ScenarioError::Run { scenario: name.into(), variant: v.name, code: r.code });
         };
         let csv = dir.join(format!("{}.csv", v.name));
-        let copied = if name == "b-conditions" {
+        if name == "b-conditions" {
             write_b_csv(&run_dir.join("trace.csv"), &csv)
+                .map_err(|source| ScenarioError::BCsv { csv: csv.clone(), source })?;
         } else {
-            std::fs::copy(run_dir.join("trace.csv"), &csv).map(|_| ()).map_err(|e| e.to_string())
-        };
-        if let Err(e) = copied {
-            backdrive_rt::elogln!("backdrive: {}: {e}", csv.display());
-            return crate::exit::PIPELINE_FAILED;
+            std::fs::copy(run_dir.join("trace.csv"), &csv)
+                .map_err(|source| ScenarioError::Copy { csv: csv.clone(), source })?;
         }
         let traced = if name == "b-conditions" { run_dir.join("trace.csv") } else { csv.clone() };
-        match Trace::load(&traced) {
-            Ok(t) => runs.push((v, t)),
-            Err(e) => {
-                backdrive_rt::elogln!("backdrive: {e}");
-                return crate::exit::PIPELINE_FAILED;
-            }
-        }
+        let t = Trace::load(&traced).map_err(ScenarioError::Trace)?;
+        runs.push((v, t));
     }
     let (summary, fig) = summarise(name, &runs, ideal);
     let _ = std::fs::write(dir.join("summary.json"), serde_json::to_string_pretty(&summary).unwrap_or_default());
@@ -603,5 +677,5 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     }
     backdrive_rt::outln!("{}", serde_json::to_string_pretty(&summary).unwrap_or_default());
     backdrive_rt::outln!("scenario {name}: {} ({}), summary.json, {}", dir.display(), runs.len(), png.display());
-    crate::exit::OK
+    Ok(())
 }

@@ -1,0 +1,99 @@
+//! The launcher's command-level error: every command's failure, printed once and mapped to its
+//! exit code ([`crate::exit`]) in `main.rs`. A pipeline run reports itself (host check,
+//! progress, report table, `pipeline stopped: …`) and hands back its verdict's code; what is
+//! here is why a command failed around it.
+
+use crate::calibrate::CalibrateError;
+use crate::config_check::EffectiveConfigError;
+use crate::control::SwapError;
+use crate::identify::IdentifyError;
+use crate::scenario::ScenarioError;
+use backdrive_rt::config::ConfigError;
+
+/// Why a `backdrive` command failed.
+#[derive(Debug)]
+pub enum LaunchError {
+    /// `--config` (with the command line's overrides) is invalid.
+    Config(EffectiveConfigError),
+    Scenario(ScenarioError),
+    Calibrate(CalibrateError),
+    Identify(IdentifyError),
+    Swap(SwapError),
+    /// `backdrive stage <name>` with a name that is no stage.
+    UnknownStage { name: String },
+}
+
+impl LaunchError {
+    /// The process exit code for this failure (README "Exit codes").
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            LaunchError::Config(_) | LaunchError::UnknownStage { .. } => crate::exit::BAD_CONFIG,
+            LaunchError::Scenario(e) => e.exit_code(),
+            LaunchError::Calibrate(e) => e.exit_code(),
+            LaunchError::Identify(e) => e.exit_code(),
+            LaunchError::Swap(e) => e.exit_code(),
+        }
+    }
+}
+
+impl std::fmt::Display for LaunchError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LaunchError::Config(e) => write!(f, "backdrive: invalid configuration: {e}"),
+            LaunchError::Scenario(e) => write!(f, "backdrive: {e}"),
+            LaunchError::Calibrate(e) => write!(f, "backdrive: {e}"),
+            LaunchError::Identify(e) => write!(f, "backdrive: {e}"),
+            LaunchError::Swap(e) => write!(f, "backdrive swap: {e}"),
+            LaunchError::UnknownStage { name } => write!(f, "backdrive: unknown stage {name}"),
+        }
+    }
+}
+
+impl std::error::Error for LaunchError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            LaunchError::Config(e) => Some(e),
+            LaunchError::Scenario(e) => Some(e),
+            LaunchError::Calibrate(e) => Some(e),
+            LaunchError::Identify(e) => Some(e),
+            LaunchError::Swap(e) => Some(e),
+            LaunchError::UnknownStage { .. } => None,
+        }
+    }
+}
+
+impl From<EffectiveConfigError> for LaunchError {
+    fn from(e: EffectiveConfigError) -> Self {
+        LaunchError::Config(e)
+    }
+}
+
+impl From<ConfigError> for LaunchError {
+    fn from(e: ConfigError) -> Self {
+        LaunchError::Config(EffectiveConfigError::Config(e))
+    }
+}
+
+impl From<ScenarioError> for LaunchError {
+    fn from(e: ScenarioError) -> Self {
+        LaunchError::Scenario(e)
+    }
+}
+
+impl From<CalibrateError> for LaunchError {
+    fn from(e: CalibrateError) -> Self {
+        LaunchError::Calibrate(e)
+    }
+}
+
+impl From<IdentifyError> for LaunchError {
+    fn from(e: IdentifyError) -> Self {
+        LaunchError::Identify(e)
+    }
+}
+
+impl From<SwapError> for LaunchError {
+    fn from(e: SwapError) -> Self {
+        LaunchError::Swap(e)
+    }
+}
