@@ -14,12 +14,109 @@
 //! Variants run in the same order in every window, so each sees the same machine phases.
 //! This is a benchmark: it prints figures and ratios and asserts nothing.
 
-use crate::{ct_expected_cycles, ct_missed, parse_cyclictest_json, CtThread, HdrSummary, PipelineReport};
+use crate::{
+    ct_expected_cycles, ct_missed, parse_cyclictest_json, CtThread, CyclictestJsonError, HdrSummary, PipelineReport,
+    ReportError,
+};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+/// Why a variant's configuration text was not made ([`variant_text`]).
+#[derive(Debug)]
+pub enum VariantTextError {
+    Parse(toml::de::Error),
+    NotATable,
+    PipelineNotATable,
+    Serialize(toml::ser::Error),
+}
+
+impl std::fmt::Display for VariantTextError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            VariantTextError::Parse(e) => write!(f, "{e}"),
+            VariantTextError::NotATable => write!(f, "not a table"),
+            VariantTextError::PipelineNotATable => write!(f, "[pipeline] is not a table"),
+            VariantTextError::Serialize(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for VariantTextError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            VariantTextError::Parse(e) => Some(e),
+            VariantTextError::Serialize(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
+/// Why a chain measurement stopped ([`run`], [`write_json`], [`write_variants`]).
+#[derive(Debug)]
+pub enum ChainError {
+    /// A file or folder (read, created or written).
+    Io { path: PathBuf, source: std::io::Error },
+    /// A window's log file could not be created.
+    Log(std::io::Error),
+    /// cyclictest did not start.
+    Cyclictest { exe: PathBuf, source: std::io::Error },
+    /// `backdrive launch` did not run.
+    Backdrive { exe: PathBuf, source: std::io::Error },
+    /// cyclictest failed or did not finish (None: killed past its deadline).
+    CyclictestFailed { status: Option<std::process::ExitStatus> },
+    CyclictestJson(CyclictestJsonError),
+    /// The run's output folder could not be listed.
+    ReadDir(std::io::Error),
+    NoReport { out: PathBuf },
+    ReadReport(std::io::Error),
+    Report(ReportError),
+    Json(serde_json::Error),
+    UnknownVariant { name: String },
+    VariantText(VariantTextError),
+}
+
+impl std::fmt::Display for ChainError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use ChainError as E;
+        match self {
+            E::Io { path, source } => write!(f, "{}: {source}", path.display()),
+            E::Log(e) | E::ReadDir(e) | E::ReadReport(e) => write!(f, "{e}"),
+            E::Cyclictest { exe, source } => write!(f, "{}: {source} (apt-get install -y rt-tests)", exe.display()),
+            E::Backdrive { exe, source } => write!(f, "{}: {source}", exe.display()),
+            E::CyclictestFailed { status } => write!(f, "cyclictest failed: {status:?}"),
+            E::CyclictestJson(e) => write!(f, "{e}"),
+            E::NoReport { out } => write!(f, "no report.json under {}", out.display()),
+            E::Report(e) => write!(f, "{e}"),
+            E::Json(e) => write!(f, "{e}"),
+            E::UnknownVariant { name } => {
+                write!(f, "unknown variant {name} (time-socket, event-socket, event-semaphore)")
+            }
+            E::VariantText(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for ChainError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        use ChainError as E;
+        match self {
+            E::Io { source, .. } | E::Cyclictest { source, .. } | E::Backdrive { source, .. } => Some(source),
+            E::Log(e) | E::ReadDir(e) | E::ReadReport(e) => Some(e),
+            E::CyclictestJson(e) => Some(e),
+            E::Report(e) => Some(e),
+            E::Json(e) => Some(e),
+            E::VariantText(e) => Some(e),
+            E::CyclictestFailed { .. } | E::NoReport { .. } | E::UnknownVariant { .. } => None,
+        }
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> ChainError + '_ {
+    move |source| ChainError::Io { path: path.to_path_buf(), source }
+}
 
 /// One configuration variant of the chain.
 #[derive(Debug, Clone, Serialize)]
@@ -110,11 +207,11 @@ pub fn pipeline_cpus(config_text: &str) -> Vec<i64> {
 
 /// A variant of `base` with `pipeline.trigger` and `pipeline.event_transport` set (per-stage
 /// trigger overrides removed).
-pub fn variant_text(base: &str, trigger: &str, transport: &str) -> Result<String, String> {
-    let mut v: toml::Value = toml::from_str(base).map_err(|e| e.to_string())?;
-    let t = v.as_table_mut().ok_or("not a table")?;
+pub fn variant_text(base: &str, trigger: &str, transport: &str) -> Result<String, VariantTextError> {
+    let mut v: toml::Value = toml::from_str(base).map_err(VariantTextError::Parse)?;
+    let t = v.as_table_mut().ok_or(VariantTextError::NotATable)?;
     let p = t.entry("pipeline").or_insert(toml::Value::Table(Default::default()));
-    let p = p.as_table_mut().ok_or("[pipeline] is not a table")?;
+    let p = p.as_table_mut().ok_or(VariantTextError::PipelineNotATable)?;
     p.insert("trigger".into(), toml::Value::String(trigger.into()));
     p.insert("event_transport".into(), toml::Value::String(transport.into()));
     if let Some(st) = t.get_mut("stages").and_then(|s| s.as_table_mut()) {
@@ -127,11 +224,11 @@ pub fn variant_text(base: &str, trigger: &str, transport: &str) -> Result<String
             }
         }
     }
-    toml::to_string(&v).map_err(|e| e.to_string())
+    toml::to_string(&v).map_err(VariantTextError::Serialize)
 }
 
 /// Runs the measurement and prints it; returns every window.
-pub fn run(args: &ChainArgs, variants: &[Variant]) -> Result<Vec<ChainWindow>, String> {
+pub fn run(args: &ChainArgs, variants: &[Variant]) -> Result<Vec<ChainWindow>, ChainError> {
     let mut all = Vec::new();
     for w in 0..args.windows {
         for v in variants {
@@ -148,8 +245,8 @@ pub fn run(args: &ChainArgs, variants: &[Variant]) -> Result<Vec<ChainWindow>, S
     Ok(all)
 }
 
-fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, String> {
-    let text = std::fs::read_to_string(&v.config).map_err(|e| format!("{}: {e}", v.config.display()))?;
+fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, ChainError> {
+    let text = std::fs::read_to_string(&v.config).map_err(io(&v.config))?;
     let cpus = pipeline_cpus(&text);
     let period_us = toml::from_str::<toml::Value>(&text)
         .ok()
@@ -157,7 +254,7 @@ fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, St
         .unwrap_or(500) as u64;
     let dir = args.work.join(format!("w{:02}-{}", w + 1, v.name));
     let out = dir.join("run");
-    std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
+    std::fs::create_dir_all(&out).map_err(io(&out))?;
     let ct_json = dir.join("cyclictest.json");
     let cpu_list = cpus.iter().map(i64::to_string).collect::<Vec<_>>().join(",");
     let mut warnings = Vec::new();
@@ -170,7 +267,7 @@ fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, St
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
-        .map_err(|e| format!("{}: {e} (apt-get install -y rt-tests)", args.cyclictest.display()))?;
+        .map_err(|source| ChainError::Cyclictest { exe: args.cyclictest.clone(), source })?;
     let pipe = Command::new(&args.backdrive)
         .arg("launch")
         .arg("--config")
@@ -179,8 +276,8 @@ fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, St
         .arg("--out")
         .arg(&out)
         .stdin(Stdio::null())
-        .stdout(std::fs::File::create(dir.join("pipeline.out")).map_err(|e| e.to_string())?)
-        .stderr(std::fs::File::create(dir.join("pipeline.err")).map_err(|e| e.to_string())?)
+        .stdout(std::fs::File::create(dir.join("pipeline.out")).map_err(ChainError::Log)?)
+        .stderr(std::fs::File::create(dir.join("pipeline.err")).map_err(ChainError::Log)?)
         .status();
     let deadline = Instant::now() + Duration::from_secs(args.duration_s + 60);
     let ct_status = loop {
@@ -196,25 +293,28 @@ fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, St
     match pipe {
         Ok(s) if s.success() => {}
         Ok(s) => warnings.push(format!("pipeline exited with {s} (see {})", dir.join("pipeline.err").display())),
-        Err(e) => return Err(format!("{}: {e}", args.backdrive.display())),
+        Err(source) => return Err(ChainError::Backdrive { exe: args.backdrive.clone(), source }),
     }
     if ct_status.is_none_or(|s| !s.success()) {
-        return Err(format!("cyclictest failed: {ct_status:?}"));
+        return Err(ChainError::CyclictestFailed { status: ct_status });
     }
     let ct_threads = parse_cyclictest_json(
-        &std::fs::read_to_string(&ct_json).map_err(|e| format!("{}: {e}", ct_json.display()))?,
+        &std::fs::read_to_string(&ct_json).map_err(io(&ct_json))?,
         args.ct_bins,
-    )?;
+    )
+    .map_err(ChainError::CyclictestJson)?;
     let expected = ct_expected_cycles(args.duration_s, period_us);
     let ct_skipped: i64 = ct_threads.iter().map(|t| ct_missed(expected, t.cycles)).sum();
     let run_dir = std::fs::read_dir(&out)
-        .map_err(|e| e.to_string())?
+        .map_err(ChainError::ReadDir)?
         .flatten()
         .map(|e| e.path())
         .find(|p| p.join("report.json").exists())
-        .ok_or_else(|| format!("no report.json under {}", out.display()))?;
-    let rep =
-        PipelineReport::from_json(&std::fs::read_to_string(run_dir.join("report.json")).map_err(|e| e.to_string())?)?;
+        .ok_or_else(|| ChainError::NoReport { out: out.clone() })?;
+    let rep = PipelineReport::from_json(
+        &std::fs::read_to_string(run_dir.join("report.json")).map_err(ChainError::ReadReport)?,
+    )
+    .map_err(ChainError::Report)?;
     let mut stages = Vec::new();
     for name in ["sensor-reader", "estimator", "controller", "actuator-writer", "plant"] {
         let Some(st) = rep.stages.get(name) else { continue };
@@ -346,18 +446,18 @@ fn print_summary(all: &[ChainWindow], variants: &[Variant]) {
 }
 
 /// Writes every window as JSON.
-pub fn write_json(path: &Path, all: &[ChainWindow], variants: &[Variant]) -> Result<(), String> {
+pub fn write_json(path: &Path, all: &[ChainWindow], variants: &[Variant]) -> Result<(), ChainError> {
     #[derive(Serialize)]
     struct Out<'a> {
         variants: &'a [Variant],
         windows: &'a [ChainWindow],
     }
-    let text = serde_json::to_string_pretty(&Out { variants, windows: all }).map_err(|e| e.to_string())?;
-    std::fs::write(path, text + "\n").map_err(|e| format!("{}: {e}", path.display()))
+    let text = serde_json::to_string_pretty(&Out { variants, windows: all }).map_err(ChainError::Json)?;
+    std::fs::write(path, text + "\n").map_err(io(path))
 }
 
 /// Per-variant map name → config file written into `work` from `base`.
-pub fn write_variants(base: &str, work: &Path, names: &[&str]) -> Result<Vec<Variant>, String> {
+pub fn write_variants(base: &str, work: &Path, names: &[&str]) -> Result<Vec<Variant>, ChainError> {
     let mut out = Vec::new();
     let table: BTreeMap<&str, (&str, &str)> = [
         ("time-socket", ("time", "socket")),
@@ -367,10 +467,9 @@ pub fn write_variants(base: &str, work: &Path, names: &[&str]) -> Result<Vec<Var
     .into_iter()
     .collect();
     for n in names {
-        let (t, tr) =
-            table.get(n).ok_or_else(|| format!("unknown variant {n} (time-socket, event-socket, event-semaphore)"))?;
+        let (t, tr) = table.get(n).ok_or_else(|| ChainError::UnknownVariant { name: n.to_string() })?;
         let p = work.join(format!("launch-{n}.toml"));
-        std::fs::write(&p, variant_text(base, t, tr)?).map_err(|e| format!("{}: {e}", p.display()))?;
+        std::fs::write(&p, variant_text(base, t, tr).map_err(ChainError::VariantText)?).map_err(io(&p))?;
         out.push(Variant { name: n.to_string(), config: p });
     }
     Ok(out)

@@ -28,9 +28,24 @@ pub fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."))
 }
 
+/// No `backdrive` binary next to the benchmark nor in `target/release` ([`find_backdrive`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BackdriveNotFound {
+    /// Where it was looked for.
+    pub searched: Vec<PathBuf>,
+}
+
+impl std::fmt::Display for BackdriveNotFound {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "backdrive binary not found: `cargo build --release -p launcher` or pass --backdrive")
+    }
+}
+
+impl std::error::Error for BackdriveNotFound {}
+
 /// The `backdrive` binary a benchmark runs: `explicit` (`--backdrive`), else the one next to the
 /// benchmark's own binary, else `target/release/backdrive`.
-pub fn find_backdrive(explicit: Option<&Path>) -> Result<PathBuf, String> {
+pub fn find_backdrive(explicit: Option<&Path>) -> Result<PathBuf, BackdriveNotFound> {
     if let Some(p) = explicit {
         return Ok(p.to_path_buf());
     }
@@ -41,10 +56,10 @@ pub fn find_backdrive(explicit: Option<&Path>) -> Result<PathBuf, String> {
         }
     }
     cands.push(workspace_root().join("target/release/backdrive"));
-    cands
-        .into_iter()
-        .find(|p| p.exists())
-        .ok_or_else(|| "backdrive binary not found: `cargo build --release -p launcher` or pass --backdrive".into())
+    match cands.iter().find(|p| p.exists()) {
+        Some(p) => Ok(p.clone()),
+        None => Err(BackdriveNotFound { searched: cands }),
+    }
 }
 
 use serde::Serialize;
@@ -182,39 +197,81 @@ pub struct CtThread {
     pub hist: UsHist,
 }
 
-fn jerr(msg: impl Into<String>) -> String {
-    msg.into()
+/// Why cyclictest's `--json` output was not understood ([`parse_cyclictest_json`]).
+#[derive(Debug)]
+pub enum CyclictestJsonError {
+    Json(serde_json::Error),
+    NoThreads,
+    /// A `thread` key that is not a number.
+    ThreadKey { key: String },
+    NoCycles { thread: String },
+    /// A `histogram` key that is not a bin number.
+    BinKey { bin: String },
+    /// A bin's count that is not a number.
+    BinCount { bin: String },
+    /// A bin at or beyond the run's `-h`.
+    BinOutside { bin: usize, n_bins: usize },
+    /// More samples in the bins than cycles.
+    Overbinned { thread: String, in_range: u64, cycles: u64 },
+}
+
+impl std::fmt::Display for CyclictestJsonError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use CyclictestJsonError as E;
+        write!(f, "cyclictest json: ")?;
+        match self {
+            E::Json(e) => write!(f, "{e}"),
+            E::NoThreads => write!(f, "no \"thread\" object"),
+            E::ThreadKey { key } => write!(f, "thread key {key:?}"),
+            E::NoCycles { thread } => write!(f, "thread {thread}: no cycles"),
+            E::BinKey { bin } => write!(f, "bin {bin:?}"),
+            E::BinCount { bin } => write!(f, "bin {bin} count"),
+            E::BinOutside { bin, n_bins } => write!(f, "bin {bin} outside -h {n_bins}"),
+            E::Overbinned { thread, in_range, cycles } => {
+                write!(f, "thread {thread}: {in_range} binned > {cycles} cycles")
+            }
+        }
+    }
+}
+
+impl std::error::Error for CyclictestJsonError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            CyclictestJsonError::Json(e) => Some(e),
+            _ => None,
+        }
+    }
 }
 
 /// Parses cyclictest's `--json=FILE` output (rt-tests 2.x). Its `histogram` object lists the
 /// non-empty in-range bins only; `n_bins` is the `-h` value the run used. The overflow is
 /// `cycles − Σ bins`.
-pub fn parse_cyclictest_json(text: &str, n_bins: usize) -> Result<Vec<CtThread>, String> {
-    let v: serde_json::Value = serde_json::from_str(text).map_err(|e| jerr(format!("cyclictest json: {e}")))?;
+pub fn parse_cyclictest_json(text: &str, n_bins: usize) -> Result<Vec<CtThread>, CyclictestJsonError> {
+    let v: serde_json::Value = serde_json::from_str(text).map_err(CyclictestJsonError::Json)?;
     let threads =
-        v.get("thread").and_then(|t| t.as_object()).ok_or_else(|| jerr("cyclictest json: no \"thread\" object"))?;
+        v.get("thread").and_then(|t| t.as_object()).ok_or(CyclictestJsonError::NoThreads)?;
     let mut out = Vec::new();
     for (k, t) in threads {
-        let thread: u32 = k.parse().map_err(|_| jerr(format!("cyclictest json: thread key {k:?}")))?;
+        let thread: u32 = k.parse().map_err(|_| CyclictestJsonError::ThreadKey { key: k.clone() })?;
         let num = |name: &str| t.get(name).and_then(|x| x.as_f64());
         let cycles = t
             .get("cycles")
             .and_then(|x| x.as_u64())
-            .ok_or_else(|| jerr(format!("cyclictest json: thread {k}: no cycles")))?;
+            .ok_or_else(|| CyclictestJsonError::NoCycles { thread: k.clone() })?;
         let mut hist = UsHist::with_bins(n_bins);
         if let Some(h) = t.get("histogram").and_then(|h| h.as_object()) {
             for (bin, c) in h {
-                let b: usize = bin.parse().map_err(|_| jerr(format!("cyclictest json: bin {bin:?}")))?;
-                let c = c.as_u64().ok_or_else(|| jerr(format!("cyclictest json: bin {bin} count")))?;
+                let b: usize = bin.parse().map_err(|_| CyclictestJsonError::BinKey { bin: bin.clone() })?;
+                let c = c.as_u64().ok_or_else(|| CyclictestJsonError::BinCount { bin: bin.clone() })?;
                 if b >= n_bins {
-                    return Err(jerr(format!("cyclictest json: bin {b} outside -h {n_bins}")));
+                    return Err(CyclictestJsonError::BinOutside { bin: b, n_bins });
                 }
                 hist.bins[b] += c;
             }
         }
         let in_range: u64 = hist.bins.iter().sum();
         if in_range > cycles {
-            return Err(jerr(format!("cyclictest json: thread {k}: {in_range} binned > {cycles} cycles")));
+            return Err(CyclictestJsonError::Overbinned { thread: k.clone(), in_range, cycles });
         }
         hist.overflow = cycles - in_range;
         let min_us = num("min").unwrap_or(0.0) as u64;
@@ -237,11 +294,37 @@ pub fn parse_cyclictest_json(text: &str, n_bins: usize) -> Result<Vec<CtThread>,
     Ok(out)
 }
 
+/// Why cyclictest's `-h` histogram text was not understood ([`parse_cyclictest_histfile`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum HistfileError {
+    BadRow { line: String },
+    NoRows,
+    NoThreadColumns,
+    /// A row with another number of columns than the first.
+    RowWidth { bin: usize, columns: usize, expected: usize },
+}
+
+impl std::fmt::Display for HistfileError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "cyclictest histogram: ")?;
+        match self {
+            HistfileError::BadRow { line } => write!(f, "bad row {line:?}"),
+            HistfileError::NoRows => write!(f, "no rows"),
+            HistfileError::NoThreadColumns => write!(f, "no thread columns"),
+            HistfileError::RowWidth { bin, columns, expected } => {
+                write!(f, "row {bin} has {columns} columns, expected {expected}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for HistfileError {}
+
 /// Parses cyclictest's `-h` histogram text (stdout or `--histfile`): `NNNNNN c0 [c1 …]` rows
 /// and the `# Min/Max Latencies`, `# Histogram Overflows` footers. One [`UsHist`] per thread
 /// column. `-H` (histofall) adds a summary column, which is not a thread: pass
 /// `summary_column = true` to drop it.
-pub fn parse_cyclictest_histfile(text: &str, summary_column: bool) -> Result<Vec<UsHist>, String> {
+pub fn parse_cyclictest_histfile(text: &str, summary_column: bool) -> Result<Vec<UsHist>, HistfileError> {
     let mut rows: Vec<(usize, Vec<u64>)> = Vec::new();
     let footer = |line: &str, key: &str| -> Option<Vec<u64>> {
         let rest = line.strip_prefix(key)?;
@@ -268,24 +351,21 @@ pub fn parse_cyclictest_histfile(text: &str, summary_column: bool) -> Result<Vec
             continue;
         };
         let counts: Result<Vec<u64>, _> = it.map(|s| s.parse::<u64>()).collect();
-        let counts = counts.map_err(|_| jerr(format!("cyclictest histogram: bad row {line:?}")))?;
+        let counts = counts.map_err(|_| HistfileError::BadRow { line: line.to_string() })?;
         rows.push((bin, counts));
     }
     let Some(width) = rows.first().map(|r| r.1.len()) else {
-        return Err(jerr("cyclictest histogram: no rows"));
+        return Err(HistfileError::NoRows);
     };
     let threads = if summary_column { width.saturating_sub(1) } else { width };
     if threads == 0 {
-        return Err(jerr("cyclictest histogram: no thread columns"));
+        return Err(HistfileError::NoThreadColumns);
     }
     let n_bins = rows.iter().map(|r| r.0 + 1).max().unwrap_or(0);
     let mut out = vec![UsHist::with_bins(n_bins); threads];
     for (bin, counts) in &rows {
         if counts.len() != width {
-            return Err(jerr(format!(
-                "cyclictest histogram: row {bin} has {} columns, expected {width}",
-                counts.len()
-            )));
+            return Err(HistfileError::RowWidth { bin: *bin, columns: counts.len(), expected: width });
         }
         for (t, h) in out.iter_mut().enumerate() {
             h.bins[*bin] += counts[t];
@@ -330,10 +410,37 @@ fn us_text_to_ns(s: &str) -> Option<u64> {
     Some((v * 1000.0).round() as u64)
 }
 
+/// Why an `.hgrm` text was not understood ([`parse_hgrm`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum HgrmError {
+    /// A running-total third column that goes down.
+    TotalDecreases { line: String },
+    ValuesDecrease { line: String },
+    /// A footer with samples but no rows.
+    NoRows,
+    /// The rows' counts do not add up to the footer's total.
+    CountMismatch { rows_sum: u64, footer: u64 },
+}
+
+impl std::fmt::Display for HgrmError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            HgrmError::TotalDecreases { line } => write!(f, "hgrm: running total decreases at {line:?}"),
+            HgrmError::ValuesDecrease { line } => write!(f, "hgrm: values decrease at {line:?}"),
+            HgrmError::NoRows => write!(f, "hgrm: no rows"),
+            HgrmError::CountMismatch { rows_sum, footer } => {
+                write!(f, "hgrm: rows sum to {rows_sum}, footer says {footer}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for HgrmError {}
+
 /// Parses the pipeline's `.hgrm` text (values in µs with 3 decimals, i.e. exact ns). The
 /// third column is taken as the count since the previous row (what the pipeline writes);
 /// set `cumulative_column` for files whose third column is a running total (Java style).
-pub fn parse_hgrm(text: &str, cumulative_column: bool) -> Result<Hgrm, String> {
+pub fn parse_hgrm(text: &str, cumulative_column: bool) -> Result<Hgrm, HgrmError> {
     let mut rows = Vec::new();
     let mut cum = 0u64;
     let (mut total_count, mut max_ns) = (None, None);
@@ -366,24 +473,24 @@ pub fn parse_hgrm(text: &str, cumulative_column: bool) -> Result<Hgrm, String> {
             continue; // the header line
         };
         let step = if cumulative_column {
-            count.checked_sub(cum).ok_or_else(|| jerr(format!("hgrm: running total decreases at {line:?}")))?
+            count.checked_sub(cum).ok_or_else(|| HgrmError::TotalDecreases { line: line.to_string() })?
         } else {
             count
         };
         if let Some(prev) = rows.last().map(|r: &HgrmRow| r.value_ns) {
             if value_ns < prev {
-                return Err(jerr(format!("hgrm: values decrease at {line:?}")));
+                return Err(HgrmError::ValuesDecrease { line: line.to_string() });
             }
         }
         cum += step;
         rows.push(HgrmRow { value_ns, quantile, step, cum });
     }
     if rows.is_empty() && total_count.unwrap_or(0) > 0 {
-        return Err(jerr("hgrm: no rows"));
+        return Err(HgrmError::NoRows);
     }
     if let Some(t) = total_count {
         if t != cum {
-            return Err(jerr(format!("hgrm: rows sum to {cum}, footer says {t}")));
+            return Err(HgrmError::CountMismatch { rows_sum: cum, footer: t });
         }
     }
     Ok(Hgrm { rows, total_count, max_ns })
@@ -660,6 +767,26 @@ pub struct StageReport {
     pub rt_ok: bool,
 }
 
+/// Why `report.json` does not give the benchmark's fields ([`PipelineReport::from_json`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ReportError {
+    /// Not a report (`backdrive-report` says why as text for now).
+    Parse(String),
+    /// The plant wrote no stats.
+    NoPlantMisses,
+}
+
+impl std::fmt::Display for ReportError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ReportError::Parse(e) => write!(f, "{e}"),
+            ReportError::NoPlantMisses => write!(f, "report.json: no plant_observed_misses"),
+        }
+    }
+}
+
+impl std::error::Error for ReportError {}
+
 /// The fields of `report.json` the benchmark uses.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct PipelineReport {
@@ -680,12 +807,12 @@ pub struct PipelineReport {
 
 impl PipelineReport {
     /// Parses `report.json` (the typed [`Report`]) and takes the benchmark's fields from it.
-    pub fn from_json(text: &str) -> Result<Self, String> {
-        Self::of(&Report::from_json(text).map_err(jerr)?)
+    pub fn from_json(text: &str) -> Result<Self, ReportError> {
+        Self::of(&Report::from_json(text).map_err(|e| ReportError::Parse(e.to_string()))?)
     }
 
     /// The benchmark's fields of a run's report (Err: the plant wrote no stats).
-    pub fn of(rep: &Report) -> Result<Self, String> {
+    pub fn of(rep: &Report) -> Result<Self, ReportError> {
         let nonempty = |s: Option<HdrSummary>| s.filter(|s| s.count > 0);
         let plant = rep.plant.as_ref();
         let mut r = PipelineReport {
@@ -695,7 +822,7 @@ impl PipelineReport {
             plant_observed_misses: rep
                 .plant_observed_misses
                 .or(plant.map(|p| p.plant_observed_misses))
-                .ok_or_else(|| jerr("report.json: no plant_observed_misses"))?,
+                .ok_or(ReportError::NoPlantMisses)?,
             plant_observed_miss_events: plant.map(|p| p.plant_observed_miss_events),
             plant_observed_longest_burst: plant.map(|p| p.plant_observed_longest_burst),
             stages: Default::default(),

@@ -41,7 +41,7 @@ struct Args {
 
 const VICTIMS: [&str; 6] = ["plant", "sensor-reader", "estimator", "controller", "actuator-writer", "recorder"];
 
-fn find_backdrive(a: &Args) -> Result<PathBuf, String> {
+fn find_backdrive(a: &Args) -> Result<PathBuf, backdrive_bench::BackdriveNotFound> {
     backdrive_bench::find_backdrive(a.backdrive.as_deref())
 }
 

@@ -15,9 +15,11 @@
 
 use backdrive_bench::{
     ct_expected_cycles, ct_missed, excess, median, parse_cyclictest_json, parse_hgrm, plan_windows, range, ratio,
-    resolve_app_quantile, set_trigger, toml_get_int, AppSource, Compared, CtThread, HdrSummary, Hgrm, PipelineReport,
-    Quantile, StageReport, Trigger, PERCENTILES,
+    resolve_app_quantile, set_trigger, toml_get_int, AppSource, BackdriveNotFound, Compared, CtThread,
+    CyclictestJsonError, HdrSummary, Hgrm, HgrmError, PipelineReport, Quantile, ReportError, StageReport, Trigger,
+    PERCENTILES,
 };
+use backdrive_bench::chain::ChainError;
 use clap::{Parser, ValueEnum};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -215,7 +217,65 @@ fn main() {
     }
 }
 
-fn find_backdrive(args: &Args) -> Result<PathBuf, String> {
+/// Why a `jitter` run (or `jitter --chain`) stopped; printed by `main` as `jitter: <message>`.
+#[derive(Debug)]
+enum JitterError {
+    /// `--windows` or `--duration` is 0.
+    Usage,
+    /// A file or folder (read, created or written).
+    Io { path: PathBuf, source: std::io::Error },
+    Backdrive(BackdriveNotFound),
+    /// `cyclictest --help` did not run.
+    NoCyclictest { exe: PathBuf, source: std::io::Error },
+    /// cyclictest did not start.
+    CyclictestStart(std::io::Error),
+    /// `backdrive launch` did not start.
+    BackdriveStart { exe: PathBuf, source: std::io::Error },
+    /// cyclictest exited with `code` (None: killed or by a signal), its stderr.
+    CyclictestExit { code: Option<i32>, stderr: String },
+    CyclictestJson(CyclictestJsonError),
+    NoCtThread,
+    NoRunDir { out: PathBuf },
+    Report(ReportError),
+    NoStage { stage: &'static str },
+    Hgrm { path: PathBuf, source: HgrmError },
+    Json(serde_json::Error),
+    /// An `--extra` that is not `name=path`.
+    Extra { arg: String },
+    Chain(ChainError),
+}
+
+impl std::fmt::Display for JitterError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use JitterError as E;
+        match self {
+            E::Usage => write!(f, "--windows and --duration must be > 0"),
+            E::Io { path, source } => write!(f, "{}: {source}", path.display()),
+            E::Backdrive(e) => write!(f, "{e}"),
+            E::NoCyclictest { exe, source } => write!(f, "{}: {source} (apt-get install -y rt-tests)", exe.display()),
+            E::CyclictestStart(e) => write!(f, "cyclictest: {e}"),
+            E::BackdriveStart { exe, source } => write!(f, "{}: {source}", exe.display()),
+            E::CyclictestExit { code, stderr } => write!(f, "cyclictest exited with {code:?}: {}", stderr.trim()),
+            E::CyclictestJson(e) => write!(f, "{e}"),
+            E::NoCtThread => write!(f, "cyclictest json: no thread"),
+            E::NoRunDir { out } => write!(f, "no run folder with report.json under {}", out.display()),
+            E::Report(e) => write!(f, "{e}"),
+            E::NoStage { stage } => write!(f, "report.json: no stage {stage}"),
+            E::Hgrm { path, source } => write!(f, "{}: {source}", path.display()),
+            E::Json(e) => write!(f, "{e}"),
+            E::Extra { arg } => write!(f, "--extra {arg}: expected name=path"),
+            E::Chain(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for JitterError {}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> JitterError + '_ {
+    move |source| JitterError::Io { path: path.to_path_buf(), source }
+}
+
+fn find_backdrive(args: &Args) -> Result<PathBuf, BackdriveNotFound> {
     backdrive_bench::find_backdrive(args.backdrive.as_deref())
 }
 
@@ -249,14 +309,14 @@ fn wait_until(
     }
 }
 
-fn find_run_dir(out: &Path) -> Result<PathBuf, String> {
+fn find_run_dir(out: &Path) -> Result<PathBuf, JitterError> {
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(out)
-        .map_err(|e| format!("{}: {e}", out.display()))?
+        .map_err(io(out))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.join("report.json").exists())
         .collect();
     dirs.sort();
-    dirs.pop().ok_or_else(|| format!("no run folder with report.json under {}", out.display()))
+    dirs.pop().ok_or_else(|| JitterError::NoRunDir { out: out.to_path_buf() })
 }
 
 struct Plan {
@@ -274,17 +334,17 @@ fn stage_core_prio(cfg: &str, c: Compared) -> (i64, i64) {
     (toml_get_int(cfg, &sec, "core").unwrap_or(dc), toml_get_int(cfg, &sec, "priority").unwrap_or(dp))
 }
 
-fn run(args: &Args) -> Result<(), String> {
+fn run(args: &Args) -> Result<(), JitterError> {
     if args.windows == 0 || args.duration == 0 {
-        return Err("--windows and --duration must be > 0".into());
+        return Err(JitterError::Usage);
     }
     let base_config = args.config.clone().unwrap_or_else(|| backdrive_bench::workspace_root().join("launch.toml"));
-    let base_text = std::fs::read_to_string(&base_config).map_err(|e| format!("{}: {e}", base_config.display()))?;
-    let backdrive = find_backdrive(args)?;
+    let base_text = std::fs::read_to_string(&base_config).map_err(io(&base_config))?;
+    let backdrive = find_backdrive(args).map_err(JitterError::Backdrive)?;
     let ct_version = Command::new(&args.cyclictest)
         .arg("--help")
         .output()
-        .map_err(|e| format!("{}: {e} (apt-get install -y rt-tests)", args.cyclictest.display()))
+        .map_err(|source| JitterError::NoCyclictest { exe: args.cyclictest.clone(), source })
         .map(|o| {
             let t = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
             t.lines().find(|l| l.contains("cyclictest V")).map(|l| l.trim().to_string())
@@ -293,7 +353,7 @@ fn run(args: &Args) -> Result<(), String> {
     let work = args.work_dir.clone().unwrap_or_else(|| {
         std::env::temp_dir().join(format!("backdrive-jitter-{}-{}", unix_now(), std::process::id()))
     });
-    std::fs::create_dir_all(&work).map_err(|e| format!("{}: {e}", work.display()))?;
+    std::fs::create_dir_all(&work).map_err(io(&work))?;
 
     let triggers: Vec<Trigger> = match args.trigger {
         TriggerArg::Time => vec![Trigger::Time],
@@ -307,7 +367,7 @@ fn run(args: &Args) -> Result<(), String> {
     };
     for &t in &triggers {
         let p = work.join(format!("launch-{}.toml", t.as_str()));
-        std::fs::write(&p, set_trigger(&base_text, t)).map_err(|e| format!("{}: {e}", p.display()))?;
+        std::fs::write(&p, set_trigger(&base_text, t)).map_err(io(&p))?;
         plan.variants.insert(t, p);
     }
     let schedule = plan_windows(args.windows, &triggers);
@@ -376,8 +436,8 @@ fn run(args: &Args) -> Result<(), String> {
         fewer_plant_observed_misses: verdict,
         pairs_event_fewer_misses: pairs,
     };
-    let text = serde_json::to_string_pretty(&out).map_err(|e| e.to_string())?;
-    std::fs::write(&json_path, text + "\n").map_err(|e| format!("{}: {e}", json_path.display()))?;
+    let text = serde_json::to_string_pretty(&out).map_err(JitterError::Json)?;
+    std::fs::write(&json_path, text + "\n").map_err(io(&json_path))?;
     println!("json: {}", json_path.display());
     Ok(())
 }
@@ -393,14 +453,17 @@ fn run_window(
     compared: Compared,
     cpu: i64,
     stage_prio: i64,
-) -> Result<Window, String> {
+) -> Result<Window, JitterError> {
     let wdir = work.join(format!("w{:02}-{}-{}", index + 1, trigger.as_str(), compared.stage()));
     let out_dir = wdir.join("run");
-    std::fs::create_dir_all(&out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
+    std::fs::create_dir_all(&out_dir).map_err(io(&out_dir))?;
     let ct_json = wdir.join("cyclictest.json");
     let ct_prio = (stage_prio + args.ct_prio_offset).clamp(1, 99);
     let mut warnings = Vec::new();
-    let file = |name: &str| File::create(wdir.join(name)).map_err(|e| format!("{}: {e}", wdir.join(name).display()));
+    let file = |name: &str| {
+        let p = wdir.join(name);
+        File::create(&p).map_err(io(&p))
+    };
 
     let t0 = Instant::now();
     let unix_start_s = unix_now();
@@ -413,7 +476,7 @@ fn run_window(
         .stdout(file("cyclictest.out")?)
         .stderr(file("cyclictest.err")?)
         .spawn()
-        .map_err(|e| format!("cyclictest: {e}"))?;
+        .map_err(JitterError::CyclictestStart)?;
     let ct_start = t0.elapsed();
     let pipe = Command::new(backdrive)
         .arg("launch")
@@ -428,10 +491,10 @@ fn run_window(
         .spawn();
     let mut pipe = match pipe {
         Ok(p) => p,
-        Err(e) => {
+        Err(source) => {
             let _ = ct.kill();
             let _ = ct.wait();
-            return Err(format!("{}: {e}", backdrive.display()));
+            return Err(JitterError::BackdriveStart { exe: backdrive.to_path_buf(), source });
         }
     };
     let pipe_start = t0.elapsed();
@@ -448,16 +511,16 @@ fn run_window(
     let pipeline_exit = pipe_st.and_then(|s| s.code());
     if ct_exit != Some(0) {
         let err = std::fs::read_to_string(wdir.join("cyclictest.err")).unwrap_or_default();
-        return Err(format!("cyclictest exited with {ct_exit:?}: {}", err.trim()));
+        return Err(JitterError::CyclictestExit { code: ct_exit, stderr: err });
     }
     if pipeline_exit != Some(0) {
         warnings.push(format!("pipeline exited with {pipeline_exit:?} (see {})", wdir.join("pipeline.err").display()));
     }
 
     // cyclictest side
-    let ct_text = std::fs::read_to_string(&ct_json).map_err(|e| format!("{}: {e}", ct_json.display()))?;
-    let ct_threads = parse_cyclictest_json(&ct_text, args.ct_bins)?;
-    let ctt: CtThread = ct_threads.into_iter().next().ok_or("cyclictest json: no thread")?;
+    let ct_text = std::fs::read_to_string(&ct_json).map_err(io(&ct_json))?;
+    let ct_threads = parse_cyclictest_json(&ct_text, args.ct_bins).map_err(JitterError::CyclictestJson)?;
+    let ctt: CtThread = ct_threads.into_iter().next().ok_or(JitterError::NoCtThread)?;
     if ctt.cpu.is_some_and(|c| c != cpu) {
         warnings.push(format!("cyclictest thread ran on CPU {:?}, asked for {cpu}", ctt.cpu));
     }
@@ -466,15 +529,14 @@ fn run_window(
 
     // pipeline side
     let run_dir = find_run_dir(&out_dir)?;
-    let report_text = std::fs::read_to_string(run_dir.join("report.json"))
-        .map_err(|e| format!("{}/report.json: {e}", run_dir.display()))?;
-    let report = PipelineReport::from_json(&report_text)?;
+    let report_path = run_dir.join("report.json");
+    let report_text = std::fs::read_to_string(&report_path).map_err(io(&report_path))?;
+    let report = PipelineReport::from_json(&report_text).map_err(JitterError::Report)?;
     let stage = compared.stage();
-    let sr = report.stages.get(stage).cloned().ok_or_else(|| format!("report.json: no stage {stage}"))?;
+    let sr = report.stages.get(stage).cloned().ok_or(JitterError::NoStage { stage })?;
     let hgrm_path = run_dir.join("hgrm").join(format!("{stage}.wakeup_latency.hgrm"));
-    let hgrm: Hgrm =
-        parse_hgrm(&std::fs::read_to_string(&hgrm_path).map_err(|e| format!("{}: {e}", hgrm_path.display()))?, false)
-            .map_err(|e| format!("{}: {e}", hgrm_path.display()))?;
+    let hgrm: Hgrm = parse_hgrm(&std::fs::read_to_string(&hgrm_path).map_err(io(&hgrm_path))?, false)
+        .map_err(|source| JitterError::Hgrm { path: hgrm_path.clone(), source })?;
     if let Some(w) = &sr.wakeup {
         if w.count != hgrm.total() {
             warnings.push(format!("{stage}: report count {} != hgrm count {}", w.count, hgrm.total()));
@@ -850,19 +912,19 @@ fn verdict(sum: &[TriggerSummary], ws: &[Window]) -> (Option<String>, Option<(us
     (Some(v), Some(pairs))
 }
 
-fn run_chain(args: &Args) -> Result<(), String> {
+fn run_chain(args: &Args) -> Result<(), JitterError> {
     use backdrive_bench::chain;
     let base_config = args.config.clone().unwrap_or_else(|| backdrive_bench::workspace_root().join("launch.toml"));
-    let base = std::fs::read_to_string(&base_config).map_err(|e| format!("{}: {e}", base_config.display()))?;
+    let base = std::fs::read_to_string(&base_config).map_err(io(&base_config))?;
     let work = args
         .work_dir
         .clone()
         .unwrap_or_else(|| std::env::temp_dir().join(format!("backdrive-chain-{}-{}", unix_now(), std::process::id())));
-    std::fs::create_dir_all(&work).map_err(|e| format!("{}: {e}", work.display()))?;
+    std::fs::create_dir_all(&work).map_err(io(&work))?;
     let names: Vec<&str> = args.variants.iter().map(String::as_str).collect();
-    let mut variants = chain::write_variants(&base, &work, &names)?;
+    let mut variants = chain::write_variants(&base, &work, &names).map_err(JitterError::Chain)?;
     for x in &args.extra {
-        let (n, p) = x.split_once('=').ok_or_else(|| format!("--extra {x}: expected name=path"))?;
+        let (n, p) = x.split_once('=').ok_or_else(|| JitterError::Extra { arg: x.clone() })?;
         variants.push(chain::Variant { name: n.to_string(), config: PathBuf::from(p) });
     }
     let ca = chain::ChainArgs {
@@ -871,7 +933,7 @@ fn run_chain(args: &Args) -> Result<(), String> {
         ct_prio: args.ct_prio,
         ct_bins: args.ct_bins,
         cyclictest: args.cyclictest.clone(),
-        backdrive: find_backdrive(args)?,
+        backdrive: find_backdrive(args).map_err(JitterError::Backdrive)?,
         work: work.clone(),
         pause_s: args.pause,
     };
@@ -883,9 +945,9 @@ fn run_chain(args: &Args) -> Result<(), String> {
         args.ct_prio,
         work.display()
     );
-    let all = chain::run(&ca, &variants)?;
+    let all = chain::run(&ca, &variants).map_err(JitterError::Chain)?;
     let json = args.json.clone().unwrap_or_else(|| work.join("chain.json"));
-    chain::write_json(&json, &all, &variants)?;
+    chain::write_json(&json, &all, &variants).map_err(JitterError::Chain)?;
     println!("json: {}", json.display());
     Ok(())
 }

@@ -36,7 +36,7 @@ struct Args {
     backdrive: Option<PathBuf>,
 }
 
-fn find_backdrive(a: &Args) -> Result<PathBuf, String> {
+fn find_backdrive(a: &Args) -> Result<PathBuf, backdrive_bench::BackdriveNotFound> {
     backdrive_bench::find_backdrive(a.backdrive.as_deref())
 }
 
