@@ -58,23 +58,38 @@ impl std::error::Error for VariantTextError {
 #[derive(Debug)]
 pub enum ChainError {
     /// A file or folder (read, created or written).
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     /// A window's log file could not be created.
     Log(std::io::Error),
     /// cyclictest did not start.
-    Cyclictest { exe: PathBuf, source: std::io::Error },
+    Cyclictest {
+        exe: PathBuf,
+        source: std::io::Error,
+    },
     /// `backdrive launch` did not run.
-    Backdrive { exe: PathBuf, source: std::io::Error },
+    Backdrive {
+        exe: PathBuf,
+        source: std::io::Error,
+    },
     /// cyclictest failed or did not finish (None: killed past its deadline).
-    CyclictestFailed { status: Option<std::process::ExitStatus> },
+    CyclictestFailed {
+        status: Option<std::process::ExitStatus>,
+    },
     CyclictestJson(CyclictestJsonError),
     /// The run's output folder could not be listed.
     ReadDir(std::io::Error),
-    NoReport { out: PathBuf },
+    NoReport {
+        out: PathBuf,
+    },
     ReadReport(std::io::Error),
     Report(ReportError),
     Json(serde_json::Error),
-    UnknownVariant { name: String },
+    UnknownVariant {
+        name: String,
+    },
     VariantText(VariantTextError),
 }
 
@@ -298,11 +313,8 @@ fn run_window(args: &ChainArgs, w: usize, v: &Variant) -> Result<ChainWindow, Ch
     if ct_status.is_none_or(|s| !s.success()) {
         return Err(ChainError::CyclictestFailed { status: ct_status });
     }
-    let ct_threads = parse_cyclictest_json(
-        &std::fs::read_to_string(&ct_json).map_err(io(&ct_json))?,
-        args.ct_bins,
-    )
-    .map_err(ChainError::CyclictestJson)?;
+    let ct_threads = parse_cyclictest_json(&std::fs::read_to_string(&ct_json).map_err(io(&ct_json))?, args.ct_bins)
+        .map_err(ChainError::CyclictestJson)?;
     let expected = ct_expected_cycles(args.duration_s, period_us);
     let ct_skipped: i64 = ct_threads.iter().map(|t| ct_missed(expected, t.cycles)).sum();
     let run_dir = std::fs::read_dir(&out)

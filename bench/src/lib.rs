@@ -203,16 +203,31 @@ pub enum CyclictestJsonError {
     Json(serde_json::Error),
     NoThreads,
     /// A `thread` key that is not a number.
-    ThreadKey { key: String },
-    NoCycles { thread: String },
+    ThreadKey {
+        key: String,
+    },
+    NoCycles {
+        thread: String,
+    },
     /// A `histogram` key that is not a bin number.
-    BinKey { bin: String },
+    BinKey {
+        bin: String,
+    },
     /// A bin's count that is not a number.
-    BinCount { bin: String },
+    BinCount {
+        bin: String,
+    },
     /// A bin at or beyond the run's `-h`.
-    BinOutside { bin: usize, n_bins: usize },
+    BinOutside {
+        bin: usize,
+        n_bins: usize,
+    },
     /// More samples in the bins than cycles.
-    Overbinned { thread: String, in_range: u64, cycles: u64 },
+    Overbinned {
+        thread: String,
+        in_range: u64,
+        cycles: u64,
+    },
 }
 
 impl std::fmt::Display for CyclictestJsonError {
@@ -248,8 +263,7 @@ impl std::error::Error for CyclictestJsonError {
 /// `cycles − Σ bins`.
 pub fn parse_cyclictest_json(text: &str, n_bins: usize) -> Result<Vec<CtThread>, CyclictestJsonError> {
     let v: serde_json::Value = serde_json::from_str(text).map_err(CyclictestJsonError::Json)?;
-    let threads =
-        v.get("thread").and_then(|t| t.as_object()).ok_or(CyclictestJsonError::NoThreads)?;
+    let threads = v.get("thread").and_then(|t| t.as_object()).ok_or(CyclictestJsonError::NoThreads)?;
     let mut out = Vec::new();
     for (k, t) in threads {
         let thread: u32 = k.parse().map_err(|_| CyclictestJsonError::ThreadKey { key: k.clone() })?;
@@ -297,11 +311,17 @@ pub fn parse_cyclictest_json(text: &str, n_bins: usize) -> Result<Vec<CtThread>,
 /// Why cyclictest's `-h` histogram text was not understood ([`parse_cyclictest_histfile`]).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum HistfileError {
-    BadRow { line: String },
+    BadRow {
+        line: String,
+    },
     NoRows,
     NoThreadColumns,
     /// A row with another number of columns than the first.
-    RowWidth { bin: usize, columns: usize, expected: usize },
+    RowWidth {
+        bin: usize,
+        columns: usize,
+        expected: usize,
+    },
 }
 
 impl std::fmt::Display for HistfileError {
@@ -414,12 +434,19 @@ fn us_text_to_ns(s: &str) -> Option<u64> {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum HgrmError {
     /// A running-total third column that goes down.
-    TotalDecreases { line: String },
-    ValuesDecrease { line: String },
+    TotalDecreases {
+        line: String,
+    },
+    ValuesDecrease {
+        line: String,
+    },
     /// A footer with samples but no rows.
     NoRows,
     /// The rows' counts do not add up to the footer's total.
-    CountMismatch { rows_sum: u64, footer: u64 },
+    CountMismatch {
+        rows_sum: u64,
+        footer: u64,
+    },
 }
 
 impl std::fmt::Display for HgrmError {

@@ -13,13 +13,13 @@
 //! Ratios are only formed within a window. This is a benchmark: it reports, it asserts nothing
 //! about timing.
 
+use backdrive_bench::chain::ChainError;
 use backdrive_bench::{
     ct_expected_cycles, ct_missed, excess, median, parse_cyclictest_json, parse_hgrm, plan_windows, range, ratio,
     resolve_app_quantile, set_trigger, toml_get_int, AppSource, BackdriveNotFound, Compared, CtThread,
     CyclictestJsonError, HdrSummary, Hgrm, HgrmError, PipelineReport, Quantile, ReportError, StageReport, Trigger,
     PERCENTILES,
 };
-use backdrive_bench::chain::ChainError;
 use clap::{Parser, ValueEnum};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -223,25 +223,46 @@ enum JitterError {
     /// `--windows` or `--duration` is 0.
     Usage,
     /// A file or folder (read, created or written).
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     Backdrive(BackdriveNotFound),
     /// `cyclictest --help` did not run.
-    NoCyclictest { exe: PathBuf, source: std::io::Error },
+    NoCyclictest {
+        exe: PathBuf,
+        source: std::io::Error,
+    },
     /// cyclictest did not start.
     CyclictestStart(std::io::Error),
     /// `backdrive launch` did not start.
-    BackdriveStart { exe: PathBuf, source: std::io::Error },
+    BackdriveStart {
+        exe: PathBuf,
+        source: std::io::Error,
+    },
     /// cyclictest exited with `code` (None: killed or by a signal), its stderr.
-    CyclictestExit { code: Option<i32>, stderr: String },
+    CyclictestExit {
+        code: Option<i32>,
+        stderr: String,
+    },
     CyclictestJson(CyclictestJsonError),
     NoCtThread,
-    NoRunDir { out: PathBuf },
+    NoRunDir {
+        out: PathBuf,
+    },
     Report(ReportError),
-    NoStage { stage: &'static str },
-    Hgrm { path: PathBuf, source: HgrmError },
+    NoStage {
+        stage: &'static str,
+    },
+    Hgrm {
+        path: PathBuf,
+        source: HgrmError,
+    },
     Json(serde_json::Error),
     /// An `--extra` that is not `name=path`.
-    Extra { arg: String },
+    Extra {
+        arg: String,
+    },
     Chain(ChainError),
 }
 

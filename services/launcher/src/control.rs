@@ -293,16 +293,28 @@ pub fn find_sockets(ipc_root: &Path) -> Vec<PathBuf> {
 /// Why `backdrive swap` got no answer from a launcher ([`call`]).
 #[derive(Debug)]
 pub enum CallError {
-    Connect { socket: PathBuf, source: std::io::Error },
+    Connect {
+        socket: PathBuf,
+        source: std::io::Error,
+    },
     /// The socket is served by another user's process: the request was not sent.
-    OtherUser { socket: PathBuf, uid: u32 },
-    PeerCheck { socket: PathBuf, source: std::io::Error },
+    OtherUser {
+        socket: PathBuf,
+        uid: u32,
+    },
+    PeerCheck {
+        socket: PathBuf,
+        source: std::io::Error,
+    },
     /// Setting the read timeout failed.
     Socket(std::io::Error),
     Encode(serde_json::Error),
     Send(std::io::Error),
     NoAnswer(std::io::Error),
-    BadAnswer { line: String, source: serde_json::Error },
+    BadAnswer {
+        line: String,
+        source: serde_json::Error,
+    },
 }
 
 impl std::fmt::Display for CallError {

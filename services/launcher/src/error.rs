@@ -20,7 +20,9 @@ pub enum LaunchError {
     Identify(IdentifyError),
     Swap(SwapError),
     /// `backdrive stage <name>` with a name that is no stage.
-    UnknownStage { name: String },
+    UnknownStage {
+        name: String,
+    },
 }
 
 impl LaunchError {

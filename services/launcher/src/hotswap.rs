@@ -48,17 +48,41 @@ pub struct SwapRequest {
 /// `--bin <path>: `.
 #[derive(Debug)]
 pub enum BinError {
-    NotAbsolute { bin: PathBuf },
+    NotAbsolute {
+        bin: PathBuf,
+    },
     /// Canonicalising or reading the file's metadata failed.
-    Io { bin: PathBuf, source: std::io::Error },
-    NotAFile { bin: PathBuf },
-    NotExecutable { bin: PathBuf },
-    UntrustedOwner { bin: PathBuf, uid: u32, me: u32 },
-    Writable { bin: PathBuf, mode: u32 },
+    Io {
+        bin: PathBuf,
+        source: std::io::Error,
+    },
+    NotAFile {
+        bin: PathBuf,
+    },
+    NotExecutable {
+        bin: PathBuf,
+    },
+    UntrustedOwner {
+        bin: PathBuf,
+        uid: u32,
+        me: u32,
+    },
+    Writable {
+        bin: PathBuf,
+        mode: u32,
+    },
     /// Reading its folder's metadata failed.
-    FolderIo { bin: PathBuf, source: std::io::Error },
+    FolderIo {
+        bin: PathBuf,
+        source: std::io::Error,
+    },
     /// Its folder lets other users replace it.
-    UnsafeFolder { bin: PathBuf, dir: PathBuf, uid: u32, mode: u32 },
+    UnsafeFolder {
+        bin: PathBuf,
+        dir: PathBuf,
+        uid: u32,
+        mode: u32,
+    },
 }
 
 impl std::fmt::Display for BinError {
@@ -127,7 +151,12 @@ pub fn check_bin(bin: &Path) -> Result<PathBuf, BinError> {
     if let Some(dir) = real.parent() {
         let d = std::fs::metadata(dir).map_err(|source| BinError::FolderIo { bin: b(), source })?;
         if d.mode() & 0o022 != 0 || !trusted(d.uid()) {
-            return Err(BinError::UnsafeFolder { bin: b(), dir: dir.to_path_buf(), uid: d.uid(), mode: d.mode() & 0o7777 });
+            return Err(BinError::UnsafeFolder {
+                bin: b(),
+                dir: dir.to_path_buf(),
+                uid: d.uid(),
+                mode: d.mode() & 0o7777,
+            });
         }
     }
     Ok(real)
@@ -186,11 +215,15 @@ const MAX_CLIENT_MAP_BYTES: u64 = 1 << 20;
 #[derive(Debug)]
 pub enum OffsetMapError {
     /// Reading it failed (the io error's kind only).
-    Unreadable { kind: std::io::ErrorKind },
+    Unreadable {
+        kind: std::io::ErrorKind,
+    },
     NotAFile,
     TooLarge,
     /// It does not parse as a map for `joint` (the parse error went to the launcher's log).
-    NotAMap { joint: String },
+    NotAMap {
+        joint: String,
+    },
 }
 
 impl std::fmt::Display for OffsetMapError {
@@ -228,7 +261,9 @@ fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), OffsetMapError> {
         return Err(OffsetMapError::TooLarge);
     }
     let mut text = String::new();
-    std::fs::File::open(path).and_then(|f| f.take(MAX_CLIENT_MAP_BYTES).read_to_string(&mut text)).map_err(unreadable)?;
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_CLIENT_MAP_BYTES).read_to_string(&mut text))
+        .map_err(unreadable)?;
     estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
         backdrive_rt::elogln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
         OffsetMapError::NotAMap { joint: cfg.joint.id.clone() }

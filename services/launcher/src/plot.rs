@@ -143,14 +143,23 @@ pub fn plot_font() -> Option<&'static Path> {
 #[derive(Debug)]
 pub enum PlotError {
     /// The figure's size is outside 16..=16384 px on a side.
-    Size { w: u32, h: u32 },
+    Size {
+        w: u32,
+        h: u32,
+    },
     /// The plotting library panicked (caught).
     Panicked,
     /// The plotting library failed to draw; its errors are generic over the backend, so their
     /// text is kept.
     Draw(String),
-    Create { path: PathBuf, source: std::io::Error },
-    Encode { path: PathBuf, source: png::EncodingError },
+    Create {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    Encode {
+        path: PathBuf,
+        source: png::EncodingError,
+    },
 }
 
 impl std::fmt::Display for PlotError {

@@ -50,19 +50,46 @@ pub fn shm_prefix(pid: u32) -> String {
 /// Why `pipeline.ipc_root` is refused ([`prepare_ipc_root`]); every message names the path.
 #[derive(Debug)]
 pub enum IpcRootError {
-    NotAbsolute { root: PathBuf },
-    Create { root: PathBuf, source: std::io::Error },
+    NotAbsolute {
+        root: PathBuf,
+    },
+    Create {
+        root: PathBuf,
+        source: std::io::Error,
+    },
     /// Reading its metadata failed.
-    Io { root: PathBuf, source: std::io::Error },
-    Symlink { root: PathBuf },
-    NotADirectory { root: PathBuf },
-    OtherOwner { root: PathBuf, uid: u32, me: u32 },
+    Io {
+        root: PathBuf,
+        source: std::io::Error,
+    },
+    Symlink {
+        root: PathBuf,
+    },
+    NotADirectory {
+        root: PathBuf,
+    },
+    OtherOwner {
+        root: PathBuf,
+        uid: u32,
+        me: u32,
+    },
     /// Group or world permission bits are set.
-    OpenMode { root: PathBuf, mode: u32 },
+    OpenMode {
+        root: PathBuf,
+        mode: u32,
+    },
     /// Reading its parent's metadata failed.
-    ParentIo { root: PathBuf, source: std::io::Error },
+    ParentIo {
+        root: PathBuf,
+        source: std::io::Error,
+    },
     /// Its parent lets other users rename it.
-    UnsafeParent { root: PathBuf, parent: PathBuf, uid: u32, mode: u32 },
+    UnsafeParent {
+        root: PathBuf,
+        parent: PathBuf,
+        uid: u32,
+        mode: u32,
+    },
 }
 
 impl std::fmt::Display for IpcRootError {
@@ -105,9 +132,9 @@ impl std::fmt::Display for IpcRootError {
 impl std::error::Error for IpcRootError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
-            IpcRootError::Create { source, .. } | IpcRootError::Io { source, .. } | IpcRootError::ParentIo { source, .. } => {
-                Some(source)
-            }
+            IpcRootError::Create { source, .. }
+            | IpcRootError::Io { source, .. }
+            | IpcRootError::ParentIo { source, .. } => Some(source),
             _ => None,
         }
     }

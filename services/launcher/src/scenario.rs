@@ -5,9 +5,9 @@
 //! `t_s, ref_rad, theta_m_rad, theta_l_rad, omega_m_rad_s, tau_m_nm, tau_t_nm, tau_f_hat_nm,
 //! tau_ext_nm`), `DIR/<name>/summary.json` and `DIR/<name>/<name>.png`.
 
+use crate::calibrate::CalibrateError;
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
-use crate::calibrate::CalibrateError;
 use crate::trace::{Trace, TraceError};
 use backdrive_report::TraceRow;
 use backdrive_rt::config::{
@@ -134,7 +134,9 @@ impl std::fmt::Display for ScenarioError {
                 write!(f, "scenario {scenario}/{variant}: {}: {}", violation.key, violation.message)
             }
             E::Controller(e) => write!(f, "{e}"),
-            E::Run { scenario, variant, code } => write!(f, "scenario {scenario}: variant {variant} failed (exit {code})"),
+            E::Run { scenario, variant, code } => {
+                write!(f, "scenario {scenario}: variant {variant} failed (exit {code})")
+            }
             E::Copy { csv, source } => write!(f, "{}: {source}", csv.display()),
             E::BCsv { csv, source } => write!(f, "{}: {source}", csv.display()),
             E::Trace(e) => write!(f, "{e}"),
