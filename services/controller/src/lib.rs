@@ -416,10 +416,14 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
         self.arbiter.candidate_due(input.header.cycle)
     }
 
-    fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
+    fn attach(
+        &mut self,
+        ipc: &backdrive_rt::ipc::Ipc,
+        _ctx: &backdrive_rt::child::RunContext,
+    ) -> Result<(), backdrive_rt::ipc::IpcError> {
         use backdrive_rt::ipc::Qos;
-        let control = ipc.subscriber(topic::SWAP_CONTROL, Qos::Control).map_err(|e| e.to_string())?;
-        let status = ipc.status_writer(topic::SWAP_STATUS, *self.arbiter.status()).map_err(|e| e.to_string())?;
+        let control = ipc.subscriber(topic::SWAP_CONTROL, Qos::Control)?;
+        let status = ipc.status_writer(topic::SWAP_STATUS, *self.arbiter.status())?;
         self.ports = Some(ArbiterPorts { control, status });
         Ok(())
     }

@@ -524,8 +524,12 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
         e
     }
 
-    fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
-        self.ports = Some(swap::SwapPorts::create(ipc).map_err(|e| e.to_string())?);
+    fn attach(
+        &mut self,
+        ipc: &backdrive_rt::ipc::Ipc,
+        _ctx: &backdrive_rt::child::RunContext,
+    ) -> Result<(), backdrive_rt::ipc::IpcError> {
+        self.ports = Some(swap::SwapPorts::create(ipc)?);
         Ok(())
     }
 

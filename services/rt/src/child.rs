@@ -82,6 +82,57 @@ impl StageArgs {
     }
 }
 
+/// Why a stage cannot load its run folder ([`RunContext::load_args`]).
+#[derive(Debug)]
+pub enum LoadArgsError {
+    /// `launch.toml` of the run folder could not be read.
+    Read { path: PathBuf, error: std::io::Error },
+    /// `launch.toml`, with the `--set` overrides, is not a valid configuration.
+    Config(backdrive_config::ConfigError),
+}
+
+impl std::fmt::Display for LoadArgsError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LoadArgsError::Read { path, error } => write!(f, "{}: {error}", path.display()),
+            LoadArgsError::Config(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for LoadArgsError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            LoadArgsError::Read { error, .. } => Some(error),
+            LoadArgsError::Config(e) => Some(e),
+        }
+    }
+}
+
+impl From<backdrive_config::ConfigError> for LoadArgsError {
+    fn from(e: backdrive_config::ConfigError) -> Self {
+        LoadArgsError::Config(e)
+    }
+}
+
+/// A standalone stage binary was started as `stage <name>` for another stage
+/// ([`standalone_args`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WrongStageError {
+    /// The stage this binary runs.
+    pub this: StageId,
+    /// The stage named on the command line (`None`: `stage` with no name).
+    pub named: Option<String>,
+}
+
+impl std::fmt::Display for WrongStageError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "this binary runs the {} stage, not {}", self.this.name(), self.named.as_deref().unwrap_or("(none)"))
+    }
+}
+
+impl std::error::Error for WrongStageError {}
+
 /// Everything a stage process knows about its run.
 pub struct RunContext {
     pub stage: StageId,
@@ -96,15 +147,15 @@ pub struct RunContext {
 
 impl RunContext {
     /// Reads the run folder written by the launcher, with the overrides of `args`.
-    pub fn load_args(stage: StageId, args: &StageArgs) -> Result<RunContext, String> {
+    pub fn load_args(stage: StageId, args: &StageArgs) -> Result<RunContext, LoadArgsError> {
         let run_dir = &args.run_dir;
         let path = run_dir.join("launch.toml");
         let config = if args.sets.is_empty() {
-            LaunchConfig::load(&path).map_err(|e| e.to_string())?
+            LaunchConfig::load(&path)?
         } else {
-            let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-            backdrive_config::with_overrides(&text, &args.sets, &path.display().to_string())
-                .map_err(|e| e.to_string())?
+            let text =
+                std::fs::read_to_string(&path).map_err(|error| LoadArgsError::Read { path: path.clone(), error })?;
+            backdrive_config::with_overrides(&text, &args.sets, &path.display().to_string())?
         };
         Ok(RunContext {
             stage,
@@ -213,19 +264,13 @@ pub fn start_stage(stage: StageId, args: &StageArgs, f: impl FnOnce(RunContext) 
 /// stage binary as `<binary> stage <name> <stage args>` (the same words it gives its own
 /// `backdrive`), so a leading `stage <name>` naming this stage is taken off; one naming
 /// another stage is an error.
-pub fn standalone_args(stage: StageId, mut args: Vec<String>) -> Result<Vec<String>, String> {
+pub fn standalone_args(stage: StageId, mut args: Vec<String>) -> Result<Vec<String>, WrongStageError> {
     if args.first().map(String::as_str) == Some("stage") {
         match args.get(1) {
             Some(n) if n == stage.name() => {
                 args.drain(..2);
             }
-            other => {
-                return Err(format!(
-                    "this binary runs the {} stage, not {}",
-                    stage.name(),
-                    other.map_or("(none)", |s| s)
-                ))
-            }
+            other => return Err(WrongStageError { this: stage, named: other.cloned() }),
         }
     }
     Ok(args)
@@ -282,6 +327,8 @@ mod args_tests {
         let est = StageId::Estimator;
         assert_eq!(standalone_args(est, words("stage estimator --run-dir /r")).unwrap(), words("--run-dir /r"));
         assert_eq!(standalone_args(est, words("--run-dir /r")).unwrap(), words("--run-dir /r"));
-        assert!(standalone_args(est, words("stage controller --run-dir /r")).is_err());
+        let e = standalone_args(est, words("stage controller --run-dir /r")).unwrap_err();
+        assert_eq!(e, WrongStageError { this: est, named: Some("controller".into()) });
+        assert_eq!(e.to_string(), "this binary runs the estimator stage, not controller");
     }
 }

@@ -29,18 +29,72 @@ pub struct RtRequest {
     pub lock_on_fault: bool,
 }
 
+/// Why a real-time set-up step failed; the `Display` text is the reason recorded in
+/// [`RtOutcome`] (and so in the stats and the report).
+#[derive(Debug)]
+pub enum RtSetupError {
+    /// The requested CPU is not one of this host's `cpus`.
+    NoSuchCore { core: usize, cpus: usize },
+    /// `sched_setaffinity` refused.
+    Affinity { error: std::io::Error },
+    /// `sched_setscheduler(SCHED_FIFO, priority)` refused (typically EPERM).
+    SchedFifo { priority: i32, error: std::io::Error },
+    /// `mlockall` refused (typically EPERM or ENOMEM).
+    Mlockall { error: std::io::Error },
+    /// `/dev/cpu_dma_latency` could not be opened or written.
+    DmaLatency { error: std::io::Error },
+}
+
+impl std::fmt::Display for RtSetupError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RtSetupError::NoSuchCore { core, cpus } => write!(f, "core {core} does not exist (this host has {cpus} CPUs)"),
+            RtSetupError::Affinity { error } => write!(f, "sched_setaffinity: {error}"),
+            RtSetupError::SchedFifo { priority, error } => write!(
+                f,
+                "sched_setscheduler(SCHED_FIFO, {priority}): {error} (needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority})"
+            ),
+            RtSetupError::Mlockall { error } => {
+                write!(f, "mlockall: {error} (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)")
+            }
+            RtSetupError::DmaLatency { error } => write!(f, "/dev/cpu_dma_latency: {error}"),
+        }
+    }
+}
+
+impl std::error::Error for RtSetupError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            RtSetupError::NoSuchCore { .. } => None,
+            RtSetupError::Affinity { error }
+            | RtSetupError::SchedFifo { error, .. }
+            | RtSetupError::Mlockall { error }
+            | RtSetupError::DmaLatency { error } => Some(error),
+        }
+    }
+}
+
+/// One step's recorded outcome: `Ok(())`, `Err(reason)`, or not requested (`None`).
+// String: the stats-JSON shape (`{"Err": "reason"}`) that the report and bench read back.
+pub type StepOutcome = Option<Result<(), String>>;
+
 /// Outcome of each set-up step: `Ok(())`, `Err(reason)`, or not requested (`None`).
 #[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct RtOutcome {
-    pub affinity: Option<Result<(), String>>,
-    pub sched_fifo: Option<Result<(), String>>,
-    pub mlockall: Option<Result<(), String>>,
-    pub dma_latency: Option<Result<(), String>>,
+    pub affinity: StepOutcome,
+    pub sched_fifo: StepOutcome,
+    pub mlockall: StepOutcome,
+    pub dma_latency: StepOutcome,
+}
+
+/// The recorded form of a step's outcome.
+fn recorded(r: Result<(), RtSetupError>) -> StepOutcome {
+    Some(r.map_err(|e| e.to_string()))
 }
 
 impl RtOutcome {
     /// Each step by name, whether `rt_policy = "strict"` requires it, and its outcome.
-    fn steps(&self) -> [(&'static str, bool, &Option<Result<(), String>>); 4] {
+    fn steps(&self) -> [(&'static str, bool, &StepOutcome); 4] {
         [
             ("affinity", true, &self.affinity),
             ("SCHED_FIFO", true, &self.sched_fifo),
@@ -74,10 +128,6 @@ pub struct RtGuard {
     _dma: Option<File>,
 }
 
-fn errno_text() -> String {
-    std::io::Error::last_os_error().to_string()
-}
-
 /// Touches `bytes` of stack so the loop never faults on it (call before `mlockall`).
 #[inline(never)]
 pub fn prefault_stack(bytes: usize) {
@@ -95,29 +145,26 @@ pub fn prefault_stack(bytes: usize) {
 }
 
 /// Pins the calling thread to `core`.
-pub fn set_affinity(core: usize) -> Result<(), String> {
+pub fn set_affinity(core: usize) -> Result<(), RtSetupError> {
     let n = core_affinity::get_core_ids().map(|v| v.len()).unwrap_or(0);
     if core >= n {
-        return Err(format!("core {core} does not exist (this host has {n} CPUs)"));
+        return Err(RtSetupError::NoSuchCore { core, cpus: n });
     }
     if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
         Ok(())
     } else {
-        Err(format!("sched_setaffinity: {}", errno_text()))
+        Err(RtSetupError::Affinity { error: std::io::Error::last_os_error() })
     }
 }
 
 /// Sets SCHED_FIFO at `priority` for the calling thread.
-pub fn set_sched_fifo(priority: i32) -> Result<(), String> {
+pub fn set_sched_fifo(priority: i32) -> Result<(), RtSetupError> {
     let p = libc::sched_param { sched_priority: priority };
     // SAFETY: valid sched_param; 0 = calling thread.
     if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
         Ok(())
     } else {
-        Err(format!(
-            "sched_setscheduler(SCHED_FIFO, {priority}): {} (needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority})",
-            errno_text()
-        ))
+        Err(RtSetupError::SchedFifo { priority, error: std::io::Error::last_os_error() })
     }
 }
 
@@ -131,27 +178,25 @@ pub fn leave_realtime() {
 }
 
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
-pub fn lock_memory() -> Result<(), String> {
+pub fn lock_memory() -> Result<(), RtSetupError> {
     lock_memory_with(0)
 }
 
 /// `mlockall(MCL_CURRENT | MCL_FUTURE | extra)`.
-fn lock_memory_with(extra: i32) -> Result<(), String> {
+fn lock_memory_with(extra: i32) -> Result<(), RtSetupError> {
     // SAFETY: plain syscall.
     if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE | extra) } == 0 {
         Ok(())
     } else {
-        Err(format!("mlockall: {} (needs CAP_IPC_LOCK or a large RLIMIT_MEMLOCK)", errno_text()))
+        Err(RtSetupError::Mlockall { error: std::io::Error::last_os_error() })
     }
 }
 
 /// Opens `/dev/cpu_dma_latency` and writes a 32-bit 0 (what cyclictest does by default).
-pub fn hold_dma_latency_zero() -> Result<File, String> {
-    let mut f = std::fs::OpenOptions::new()
-        .write(true)
-        .open("/dev/cpu_dma_latency")
-        .map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
-    f.write_all(&0i32.to_ne_bytes()).map_err(|e| format!("/dev/cpu_dma_latency: {e}"))?;
+pub fn hold_dma_latency_zero() -> Result<File, RtSetupError> {
+    let dma = |error| RtSetupError::DmaLatency { error };
+    let mut f = std::fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency").map_err(dma)?;
+    f.write_all(&0i32.to_ne_bytes()).map_err(dma)?;
     Ok(f)
 }
 
@@ -160,7 +205,7 @@ pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
     let mut out = RtOutcome::default();
     if req.lock_on_fault {
         if req.lock_memory {
-            out.mlockall = Some(lock_memory_with(libc::MCL_ONFAULT));
+            out.mlockall = recorded(lock_memory_with(libc::MCL_ONFAULT));
         }
         prefault_stack(req.prefault_stack_bytes);
         crate::alloc::prefault_pool_writable();
@@ -168,14 +213,14 @@ pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
         prefault_stack(req.prefault_stack_bytes);
         crate::alloc::prefault_pool();
         if req.lock_memory {
-            out.mlockall = Some(lock_memory());
+            out.mlockall = recorded(lock_memory());
         }
     }
     if let Some(c) = req.core {
-        out.affinity = Some(set_affinity(c));
+        out.affinity = recorded(set_affinity(c));
     }
     if let Some(p) = req.priority {
-        out.sched_fifo = Some(set_sched_fifo(p));
+        out.sched_fifo = recorded(set_sched_fifo(p));
     }
     let mut dma = None;
     if req.dma_latency_zero {
@@ -184,7 +229,7 @@ pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
                 dma = Some(f);
                 out.dma_latency = Some(Ok(()));
             }
-            Err(e) => out.dma_latency = Some(Err(e)),
+            Err(e) => out.dma_latency = recorded(Err(e)),
         }
     }
     (RtGuard { _dma: dma }, out)
@@ -197,7 +242,8 @@ mod tests {
     #[test]
     fn a_core_that_does_not_exist_is_refused() {
         let e = set_affinity(100_000).unwrap_err();
-        assert!(e.contains("does not exist"), "{e}");
+        assert!(matches!(e, RtSetupError::NoSuchCore { core: 100_000, .. }), "{e:?}");
+        assert!(e.to_string().contains("does not exist"), "{e}");
     }
 
     #[test]

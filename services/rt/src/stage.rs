@@ -64,7 +64,7 @@ pub trait Stage {
     }
 
     /// Creates the stage's own extra ports (hot-swap channels) before the readiness handshake.
-    fn attach(&mut self, _ipc: &Ipc, _ctx: &RunContext) -> Result<(), String> {
+    fn attach(&mut self, _ipc: &Ipc, _ctx: &RunContext) -> Result<(), crate::ipc::IpcError> {
         Ok(())
     }
 
@@ -319,7 +319,7 @@ pub fn run<S: Stage>(ctx: RunContext, mut stage: S) -> std::convert::Infallible 
     let sim = cfg.pipeline.clock == ClockMode::Sim;
     let mut timing = StageTiming::new(period_ns);
     let mut e2e = Histo::new();
-    stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e));
+    stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     // Mapped before mlockall, so the heartbeat page is locked with the rest.
     let heartbeat = crate::heartbeat::Heartbeat::from_env();
     let (_guard, rt) = setup_rt(&ctx);
