@@ -81,10 +81,11 @@ pub fn loop_model(cfg: &LaunchConfig) -> LoopModel {
 }
 
 /// A refused controller gain: the `launch.toml` key it came from and why (the stable bound).
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct GainError {
     pub key: &'static str,
-    pub message: String,
+    /// Why (its `Display` is the message; the name is kept for the callers that print it).
+    pub message: torque_control::RatioError,
 }
 
 impl std::fmt::Display for GainError {
@@ -92,7 +93,11 @@ impl std::fmt::Display for GainError {
         write!(f, "{}: {}", self.key, self.message)
     }
 }
-impl std::error::Error for GainError {}
+impl std::error::Error for GainError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(&self.message)
+    }
+}
 
 /// Paper 000 controller parameters from the configuration, with K_t from the inertia ratio
 /// (paper 000 eq. 10) and the stability check of the sampled-data loop.
@@ -553,7 +558,7 @@ mod tests {
         assert!((p.kt - 0.03).abs() < 1e-12);
         cfg.controller.inertia_ratio = Some(0.005);
         let e = params_from_config(&cfg).unwrap_err();
-        assert!(e.key == "controller.inertia_ratio" && e.message.contains("stable range is ratio ≥"), "{e}");
+        assert!(e.key == "controller.inertia_ratio" && e.message.to_string().contains("stable range is ratio ≥"), "{e}");
         cfg.controller.inertia_ratio = None;
         cfg.controller.torque_feedback_gain = Some(5.0);
         let e = params_from_config(&cfg).unwrap_err();
@@ -578,7 +583,7 @@ mod tests {
         let p = params_from_config(&cfg).unwrap();
         assert!((p.kt - 0.09).abs() < 1e-12);
         cfg.pipeline.actuation_delay_us = 400;
-        let e = params_from_config(&cfg).unwrap_err().message;
+        let e = params_from_config(&cfg).unwrap_err().message.to_string();
         assert!(e.contains("stable range is ratio ≥ 0.21") && e.contains("actuation delay 400 µs"), "{e}");
     }
 

@@ -428,50 +428,82 @@ pub fn stable_kt_range(m: &LoopModel, p: &TorqueControlParams) -> (f64, f64) {
     (lo, InertiaScaling::ratio_for_kt(lo, n))
 }
 
+/// Why [`validate_ratio`] refused a desired inertia ratio J̃_m/J_m.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RatioError {
+    /// Not finite, or not > 0.
+    Invalid { ratio: f64 },
+    /// Position mode (eq. 12) has no torque feedback to scale the inertia with.
+    PositionMode { ratio: f64 },
+    /// The ratio gives a non-finite K_t, or the loop model is invalid.
+    InvalidModel { ratio: f64, model: LoopModel },
+    /// The closed loop with `kt` (spectral radius `rho` ≥ 1) is unstable. `bound` is the stable
+    /// range (`kt_max`, `ratio_min`); `None` when no K_t ≥ 0 is stable for these gains.
+    Unstable { ratio: f64, kt: f64, rho: f64, bound: Option<(f64, f64)>, model: LoopModel, params: TorqueControlParams },
+}
+
+impl std::fmt::Display for RatioError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            RatioError::Invalid { ratio } => write!(f, "inertia ratio {ratio} is invalid: it must be finite and > 0"),
+            RatioError::PositionMode { ratio } => write!(
+                f,
+                "inertia ratio {ratio} cannot be set in Position mode: eq. (12) has no torque \
+                 feedback (use Full or TorqueOnly)"
+            ),
+            RatioError::InvalidModel { ratio, model } => write!(f, "inertia ratio {ratio}: invalid loop model {model:?}"),
+            RatioError::Unstable { ratio, kt, rho, bound, model: m, params: p } => {
+                let head = format!("inertia ratio {ratio} is unstable for this plant at {:.0} µs", m.period_s * 1e6);
+                let gains = match p.mode {
+                    ControlMode::Full => format!("Full mode, K_p {:e}, K_d {:e}", p.kp_nm_per_rad, p.kd_nms_per_rad),
+                    _ => format!("{:?} mode", p.mode),
+                };
+                let observer = match (p.friction_compensation, m.observer_l_per_s) {
+                    (true, Some(l)) => format!("observer L = {l} 1/s"),
+                    _ => "no observer".to_string(),
+                };
+                let tail = format!(
+                    "(K_t = {kt:.4} gives spectral radius {rho:.4}; {gains}, actuation delay {:.0} µs, \
+                     K = {:e} Nm/rad, {observer})",
+                    m.delay_s * 1e6,
+                    m.k_nm_per_rad,
+                );
+                match bound {
+                    None => write!(f, "{head}: no K_t ≥ 0 is stable for these gains {tail}"),
+                    Some((kt_max, ratio_min)) => {
+                        write!(f, "{head}: the stable range is ratio ≥ {ratio_min:.4} (K_t ≤ {kt_max:.4}) {tail}")
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl std::error::Error for RatioError {}
+
 /// Validates a desired ratio J̃_m/J_m for the mode and gains in `p` (its `kt` is ignored):
-/// Ok(K_t) if the closed loop with that K_t is stable, or Err(message with the stable range,
-/// e.g. "inertia ratio 0.02 is unstable for this plant at 500 µs: the stable range is
-/// ratio ≥ 0.0623 (K_t ≤ 0.1505)").
-pub fn validate_ratio(ratio: f64, m: &LoopModel, p: &TorqueControlParams) -> Result<f64, String> {
+/// Ok(K_t) if the closed loop with that K_t is stable, or Err with the stable range, whose
+/// text reads e.g. "inertia ratio 0.02 is unstable for this plant at 500 µs: the stable range
+/// is ratio ≥ 0.0623 (K_t ≤ 0.1505)".
+pub fn validate_ratio(ratio: f64, m: &LoopModel, p: &TorqueControlParams) -> Result<f64, RatioError> {
     if !(ratio.is_finite() && ratio > 0.0) {
-        return Err(format!("inertia ratio {ratio} is invalid: it must be finite and > 0"));
+        return Err(RatioError::Invalid { ratio });
     }
     if p.mode == ControlMode::Position {
-        return Err(format!(
-            "inertia ratio {ratio} cannot be set in Position mode: eq. (12) has no torque \
-             feedback (use Full or TorqueOnly)"
-        ));
+        return Err(RatioError::PositionMode { ratio });
     }
     let n = m.gear_ratio;
     let kt = InertiaScaling::kt_for_ratio(ratio, n);
     if !kt.is_finite() || !m.is_valid() {
-        return Err(format!("inertia ratio {ratio}: invalid loop model {m:?}"));
+        return Err(RatioError::InvalidModel { ratio, model: *m });
     }
     let rho = spectral_radius(m, &TorqueControlParams { kt, ..*p });
     if rho < 1.0 {
         return Ok(kt);
     }
     let (kt_max, ratio_min) = stable_kt_range(m, p);
-    let head = format!("inertia ratio {ratio} is unstable for this plant at {:.0} µs", m.period_s * 1e6);
-    let gains = match p.mode {
-        ControlMode::Full => format!("Full mode, K_p {:e}, K_d {:e}", p.kp_nm_per_rad, p.kd_nms_per_rad),
-        _ => format!("{:?} mode", p.mode),
-    };
-    let observer = match (p.friction_compensation, m.observer_l_per_s) {
-        (true, Some(l)) => format!("observer L = {l} 1/s"),
-        _ => "no observer".to_string(),
-    };
-    let tail = format!(
-        "(K_t = {kt:.4} gives spectral radius {rho:.4}; {gains}, actuation delay {:.0} µs, \
-         K = {:e} Nm/rad, {observer})",
-        m.delay_s * 1e6,
-        m.k_nm_per_rad,
-    );
-    if kt_max.is_nan() {
-        Err(format!("{head}: no K_t ≥ 0 is stable for these gains {tail}"))
-    } else {
-        Err(format!("{head}: the stable range is ratio ≥ {ratio_min:.4} (K_t ≤ {kt_max:.4}) {tail}"))
-    }
+    let bound = (!kt_max.is_nan()).then_some((kt_max, ratio_min));
+    Err(RatioError::Unstable { ratio, kt, rho, bound, model: *m, params: *p })
 }
 
 #[cfg(test)]
@@ -598,8 +630,10 @@ mod tests {
         let m = LoopModel::joint_a_default();
         let p = TorqueControlParams::joint_a(ControlMode::TorqueOnly);
         let ratio = InertiaScaling::ratio_for_kt(1.0, N);
-        let e = validate_ratio(ratio, &m, &p).unwrap_err();
+        let err = validate_ratio(ratio, &m, &p).unwrap_err();
         let (kt_max, ratio_min) = stable_kt_range(&m, &p);
+        assert!(matches!(err, RatioError::Unstable { bound: Some((k, r)), .. } if k == kt_max && r == ratio_min));
+        let e = err.to_string();
         assert!(kt_max > 0.03 && kt_max < 1.0, "{kt_max}");
         assert!(e.contains("is unstable for this plant at 500 µs"), "{e}");
         assert!(e.contains(&format!("ratio ≥ {ratio_min:.4} (K_t ≤ {kt_max:.4})")), "{e}");
