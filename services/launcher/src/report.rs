@@ -106,7 +106,7 @@ pub fn build(info: &RunInfo, stats: &[StageStats]) -> Report {
         if let Err(e) = stages.insert(s) {
             backdrive_rt::elogln!("backdrive: warning: {e}");
             if s.stage == "plant" {
-                unreadable_plant = Some(e);
+                unreadable_plant = Some(e.to_string());
             }
         }
     }

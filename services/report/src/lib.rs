@@ -21,4 +21,4 @@ pub use backdrive_rt::histo::{Counters, Summary, TimingSummary};
 pub use backdrive_rt::rtsetup::RtOutcome;
 pub use backdrive_rt::stats::{LoopAllocations, StageStats};
 pub use report::*;
-pub use trace::{read_trace, trace_header, trace_rows, TraceRow, TraceWriter};
+pub use trace::{read_trace, trace_header, trace_rows, ReadTraceError, TraceRow, TraceWriter};

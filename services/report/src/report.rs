@@ -9,7 +9,7 @@ use backdrive_rt::stats::{LoopAllocations, StageStats};
 use backdrive_types::StageId;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// `report.json`. Every key is always written (a missing figure is `null`); reading, every key
 /// but the later additions `swaps`, `restarts`, `estimator_generations` and `t0_ns` is required.
@@ -92,17 +92,54 @@ impl Default for Report {
     }
 }
 
+/// Why a `report.json` could not be loaded ([`Report::from_json`], [`Report::load`]).
+#[derive(Debug)]
+pub enum LoadReportError {
+    /// The file could not be read.
+    Read { path: PathBuf, error: std::io::Error },
+    /// The text is not a report (`path` is `report.json` for text given by [`Report::from_json`]).
+    Parse { path: PathBuf, error: serde_json::Error },
+}
+
+impl std::fmt::Display for LoadReportError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LoadReportError::Read { path, error } => write!(f, "{}: {error}", path.display()),
+            LoadReportError::Parse { path, error } => write!(f, "{}: {error}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for LoadReportError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            LoadReportError::Read { error, .. } => Some(error),
+            LoadReportError::Parse { error, .. } => Some(error),
+        }
+    }
+}
+
+/// For the callers that still report errors as text (`?` into a `String`).
+impl From<LoadReportError> for String {
+    fn from(e: LoadReportError) -> String {
+        e.to_string()
+    }
+}
+
 impl Report {
     /// Parses `report.json` text.
-    pub fn from_json(text: &str) -> Result<Report, String> {
-        serde_json::from_str(text).map_err(|e| format!("report.json: {e}"))
+    pub fn from_json(text: &str) -> Result<Report, LoadReportError> {
+        serde_json::from_str(text).map_err(|error| LoadReportError::Parse { path: PathBuf::from("report.json"), error })
     }
 
     /// Reads `<run_dir>/report.json` (or the file `path` itself, if it is one).
-    pub fn load(path: &Path) -> Result<Report, String> {
+    pub fn load(path: &Path) -> Result<Report, LoadReportError> {
         let file = if path.is_dir() { path.join("report.json") } else { path.to_path_buf() };
-        let text = std::fs::read_to_string(&file).map_err(|e| format!("{}: {e}", file.display()))?;
-        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", file.display()))
+        let text = match std::fs::read_to_string(&file) {
+            Ok(t) => t,
+            Err(error) => return Err(LoadReportError::Read { path: file, error }),
+        };
+        serde_json::from_str(&text).map_err(|error| LoadReportError::Parse { path: file, error })
     }
 
     /// The pretty-printed JSON the launcher writes.
@@ -216,15 +253,15 @@ impl Stages {
     /// Adds a stage from its stats file; its `extra` is read as the stage's extra type.
     /// Err: the stage is not one of the pipeline's, or its `extra` does not have the shape
     /// of that type (the stage is added without it, its extra at the default).
-    pub fn insert(&mut self, st: &StageStats) -> Result<(), String> {
+    pub fn insert(&mut self, st: &StageStats) -> Result<(), InsertStageError> {
         let Some(id) = StageId::ALL.into_iter().find(|id| id.name() == st.stage) else {
-            return Err(format!("unknown stage `{}`", st.stage));
+            return Err(InsertStageError::UnknownStage { stage: st.stage.clone() });
         };
         let common = StageCommon::of(st);
         let mut err = None;
-        fn typed<E: DeserializeOwned + Default>(st: &StageStats, err: &mut Option<String>) -> E {
-            extra_of(&st.extra).unwrap_or_else(|e| {
-                *err = Some(format!("stats/{}.json: extra: {e}", st.stage));
+        fn typed<E: DeserializeOwned + Default>(st: &StageStats, err: &mut Option<InsertStageError>) -> E {
+            extra_of(&st.extra).unwrap_or_else(|error| {
+                *err = Some(InsertStageError::Extra { stage: st.stage.clone(), error });
                 E::default()
             })
         }
@@ -241,12 +278,40 @@ impl Stages {
     }
 }
 
+/// Why [`Stages::insert`] refused a stage's stats, or took it without its `extra`.
+#[derive(Debug)]
+pub enum InsertStageError {
+    /// The stats name a stage that is not one of the pipeline's.
+    UnknownStage { stage: String },
+    /// The stage's `extra` does not have the shape of its type (the stage was added, its extra
+    /// at the default).
+    Extra { stage: String, error: serde_json::Error },
+}
+
+impl std::fmt::Display for InsertStageError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            InsertStageError::UnknownStage { stage } => write!(f, "unknown stage `{stage}`"),
+            InsertStageError::Extra { stage, error } => write!(f, "stats/{stage}.json: extra: {error}"),
+        }
+    }
+}
+
+impl std::error::Error for InsertStageError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            InsertStageError::UnknownStage { .. } => None,
+            InsertStageError::Extra { error, .. } => Some(error),
+        }
+    }
+}
+
 /// A stage's `extra` as its type (`null` is the default: a stage that wrote none).
-pub fn extra_of<E: DeserializeOwned + Default>(v: &serde_json::Value) -> Result<E, String> {
+pub fn extra_of<E: DeserializeOwned + Default>(v: &serde_json::Value) -> Result<E, serde_json::Error> {
     if v.is_null() {
         return Ok(E::default());
     }
-    E::deserialize(v).map_err(|e| e.to_string())
+    E::deserialize(v)
 }
 
 /// A stage's `extra` as JSON, for its stats file (the writing side of [`extra_of`]).
@@ -657,8 +722,10 @@ mod tests {
     fn a_stage_extra_of_the_wrong_shape_is_named() {
         let mut s = Stages::default();
         let e = s.insert(&stats("controller", serde_json::json!({"switches": "two"}))).unwrap_err();
-        assert!(e.starts_with("stats/controller.json: extra:"), "{e}");
+        assert!(matches!(&e, InsertStageError::Extra { stage, .. } if stage == "controller"), "{e:?}");
+        assert!(e.to_string().starts_with("stats/controller.json: extra:"), "{e}");
         assert!(s.controller.is_some());
-        assert!(s.insert(&stats("observer", serde_json::Value::Null)).is_err());
+        let e = s.insert(&stats("observer", serde_json::Value::Null)).unwrap_err();
+        assert_eq!(e.to_string(), "unknown stage `observer`");
     }
 }

@@ -159,22 +159,65 @@ fn csv_io(e: csv::Error) -> std::io::Error {
     }
 }
 
-/// Streams the rows of a `trace.csv` (columns matched by name from its header).
-pub fn trace_rows<R: std::io::Read>(r: R) -> impl Iterator<Item = Result<TraceRow, String>> {
-    csv::ReaderBuilder::new()
-        .has_headers(true)
-        .from_reader(r)
-        .into_deserialize::<TraceRow>()
-        .map(|r| r.map_err(|e| e.to_string()))
+/// Streams the rows of a `trace.csv` (columns matched by name from its header); a row that
+/// does not parse is csv's error (its position says where).
+pub fn trace_rows<R: std::io::Read>(r: R) -> impl Iterator<Item = Result<TraceRow, csv::Error>> {
+    csv::ReaderBuilder::new().has_headers(true).from_reader(r).into_deserialize::<TraceRow>()
+}
+
+/// Why [`read_trace`] could not read a `trace.csv`.
+#[derive(Debug)]
+pub enum ReadTraceError {
+    /// The file could not be opened.
+    Open { path: std::path::PathBuf, error: std::io::Error },
+    /// A row could not be read or does not have the columns' types.
+    Row { path: std::path::PathBuf, error: csv::Error },
+}
+
+impl ReadTraceError {
+    /// The file that failed.
+    pub fn path(&self) -> &Path {
+        match self {
+            ReadTraceError::Open { path, .. } | ReadTraceError::Row { path, .. } => path,
+        }
+    }
+}
+
+impl std::fmt::Display for ReadTraceError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ReadTraceError::Open { path, error } => write!(f, "{}: {error}", path.display()),
+            ReadTraceError::Row { path, error } => write!(f, "{}: {error}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for ReadTraceError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            ReadTraceError::Open { error, .. } => Some(error),
+            ReadTraceError::Row { error, .. } => Some(error),
+        }
+    }
+}
+
+/// For the callers that still report errors as text (`?` into a `String`).
+impl From<ReadTraceError> for String {
+    fn from(e: ReadTraceError) -> String {
+        e.to_string()
+    }
 }
 
 /// Reads `<run_dir>/trace.csv` (or the file `path` itself, if it is one) whole.
-pub fn read_trace(path: &Path) -> Result<Vec<TraceRow>, String> {
+pub fn read_trace(path: &Path) -> Result<Vec<TraceRow>, ReadTraceError> {
     let file = if path.is_dir() { path.join("trace.csv") } else { path.to_path_buf() };
-    let f = std::fs::File::open(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+    let f = match std::fs::File::open(&file) {
+        Ok(f) => f,
+        Err(error) => return Err(ReadTraceError::Open { path: file, error }),
+    };
     trace_rows(std::io::BufReader::new(f))
         .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| format!("{}: {e}", file.display()))
+        .map_err(|error| ReadTraceError::Row { path: file, error })
 }
 
 #[cfg(test)]
