@@ -558,7 +558,10 @@ mod tests {
         assert!((p.kt - 0.03).abs() < 1e-12);
         cfg.controller.inertia_ratio = Some(0.005);
         let e = params_from_config(&cfg).unwrap_err();
-        assert!(e.key == "controller.inertia_ratio" && e.message.to_string().contains("stable range is ratio ≥"), "{e}");
+        assert!(
+            e.key == "controller.inertia_ratio" && e.message.to_string().contains("stable range is ratio ≥"),
+            "{e}"
+        );
         cfg.controller.inertia_ratio = None;
         cfg.controller.torque_feedback_gain = Some(5.0);
         let e = params_from_config(&cfg).unwrap_err();

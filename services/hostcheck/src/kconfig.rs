@@ -1,7 +1,7 @@
 //! The running kernel's build configuration: `/proc/config.gz` (CONFIG_IKCONFIG_PROC),
 //! decompressed with flate2, else `/boot/config-<release>`.
 
-use crate::sys::Fs;
+use crate::sys::{Fs, HostFileError};
 use flate2::read::GzDecoder;
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -28,34 +28,87 @@ pub(crate) fn parse_kconfig(s: &str) -> BTreeMap<String, String> {
     m
 }
 
+/// Why a gzip stream could not be decompressed.
+#[derive(Debug)]
+pub(crate) enum GunzipError {
+    /// Not gzip, truncated, or a bad CRC32/size trailer (flate2's error), or a read error.
+    Corrupt(std::io::Error),
+    /// The decompressed text is larger than `max` bytes.
+    TooLarge { max: u64 },
+}
+
+impl std::fmt::Display for GunzipError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            GunzipError::Corrupt(e) => write!(f, "{e}"),
+            GunzipError::TooLarge { max } => write!(f, "decompressed size larger than {max} bytes"),
+        }
+    }
+}
+
+impl std::error::Error for GunzipError {}
+
+/// Why `/proc/config.gz` gave no config.
+#[derive(Debug)]
+pub(crate) enum ProcConfigError {
+    /// It could not be opened (typically absent: no CONFIG_IKCONFIG_PROC).
+    Open(HostFileError),
+    /// It is not a valid gzip stream of a sane size.
+    Gunzip(GunzipError),
+}
+
+impl std::fmt::Display for ProcConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ProcConfigError::Open(e) => write!(f, "{e}"),
+            ProcConfigError::Gunzip(e) => write!(f, "/proc/config.gz: {e}"),
+        }
+    }
+}
+
+/// Why neither source of the kernel config could be read: both reasons.
+#[derive(Debug)]
+pub(crate) struct KConfigError {
+    pub(crate) proc_config: ProcConfigError,
+    pub(crate) boot_config: HostFileError,
+}
+
+impl std::fmt::Display for KConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}; {}", self.proc_config, self.boot_config)
+    }
+}
+
+impl std::error::Error for KConfigError {}
+
 /// Decompresses the first member of a gzip stream (flate2 checks the CRC32 and the size in the
 /// trailer), refusing more than `max` output bytes.
-fn gunzip_max(r: impl Read, max: u64) -> Result<Vec<u8>, String> {
+fn gunzip_max(r: impl Read, max: u64) -> Result<Vec<u8>, GunzipError> {
     let mut out = Vec::new();
-    GzDecoder::new(r).take(max + 1).read_to_end(&mut out).map_err(|e| e.to_string())?;
+    GzDecoder::new(r).take(max + 1).read_to_end(&mut out).map_err(GunzipError::Corrupt)?;
     if out.len() as u64 > max {
-        return Err(format!("decompressed size larger than {max} bytes"));
+        return Err(GunzipError::TooLarge { max });
     }
     Ok(out)
 }
 
-fn gunzip(r: impl Read) -> Result<Vec<u8>, String> {
+fn gunzip(r: impl Read) -> Result<Vec<u8>, GunzipError> {
     gunzip_max(r, MAX_CONFIG_BYTES)
 }
 
 /// The kernel config, or why neither source could be read (both reasons).
-pub(crate) fn load_kconfig(fs: &Fs, release: &str) -> Result<KConfig, String> {
-    let gz = match fs.open("/proc/config.gz") {
+pub(crate) fn load_kconfig(fs: &Fs, release: &str) -> Result<KConfig, KConfigError> {
+    let proc_config = match fs.open("/proc/config.gz") {
         Ok(f) => match gunzip(f) {
             Ok(text) => return Ok(("/proc/config.gz".into(), parse_kconfig(&String::from_utf8_lossy(&text)))),
-            Err(e) => format!("/proc/config.gz: {e}"),
+            Err(e) => ProcConfigError::Gunzip(e),
         },
-        Err(e) => e,
+        Err(e) => ProcConfigError::Open(e),
     };
     let boot = format!("/boot/config-{release}");
     match fs.read(&boot) {
         Ok(s) => Ok((boot, parse_kconfig(&s))),
-        Err(e) => Err(format!("{gz}; {e}")),
+        Err(boot_config) => Err(KConfigError { proc_config, boot_config }),
     }
 }
 
@@ -184,7 +237,7 @@ mod tests {
         for (what, bytes) in cases.iter().copied().chain([("corrupt body", &body[..])]) {
             let t = Tree::new(&[]);
             t.write("/proc/config.gz", bytes);
-            let e = load_kconfig(&t.fs(), RELEASE).expect_err(what);
+            let e = load_kconfig(&t.fs(), RELEASE).expect_err(what).to_string();
             assert!(e.starts_with("/proc/config.gz: "), "{what}: {e}");
             assert!(e.ends_with(&format!("; /boot/config-{RELEASE} absent")), "{what}: {e}");
             t.write(&format!("/boot/config-{RELEASE}"), b"CONFIG_PREEMPT_RT=y\nCONFIG_HZ=250\n");
@@ -198,7 +251,7 @@ mod tests {
     fn no_kernel_config_anywhere_names_both_sources() {
         let t = Tree::new(&[]);
         assert_eq!(
-            load_kconfig(&t.fs(), RELEASE).unwrap_err(),
+            load_kconfig(&t.fs(), RELEASE).unwrap_err().to_string(),
             format!("/proc/config.gz absent; /boot/config-{RELEASE} absent")
         );
     }
@@ -209,7 +262,8 @@ mod tests {
         let gz = gzip_with_flate2(&text);
         assert_eq!(gunzip_max(&gz[..], text.len() as u64).unwrap(), text.as_bytes());
         let e = gunzip_max(&gz[..], text.len() as u64 - 1).unwrap_err();
-        assert!(e.contains("larger than"), "{e}");
+        assert!(matches!(e, GunzipError::TooLarge { .. }), "{e:?}");
+        assert!(e.to_string().contains("larger than"), "{e}");
     }
 
     #[test]

@@ -4,6 +4,33 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
+/// A host file that could not be read, opened or listed: its path as asked for (under the
+/// root) and the error. The text is the check's reason: "<path> absent", or "<path>: <errno
+/// name and text>".
+#[derive(Debug)]
+pub(crate) struct HostFileError {
+    pub(crate) path: String,
+    pub(crate) error: std::io::Error,
+}
+
+impl HostFileError {
+    fn new(path: &str, error: std::io::Error) -> HostFileError {
+        HostFileError { path: path.to_string(), error }
+    }
+}
+
+impl std::fmt::Display for HostFileError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&io_reason(&self.path, &self.error))
+    }
+}
+
+impl std::error::Error for HostFileError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(&self.error)
+    }
+}
+
 /// File access relative to a root ("/" in production, a temp tree in tests).
 pub(crate) struct Fs {
     pub(crate) root: PathBuf,
@@ -16,21 +43,21 @@ impl Fs {
     fn path(&self, p: &str) -> PathBuf {
         self.root.join(p.trim_start_matches('/'))
     }
-    pub(crate) fn read(&self, p: &str) -> Result<String, String> {
-        std::fs::read_to_string(self.path(p)).map_err(|e| io_reason(p, &e))
+    pub(crate) fn read(&self, p: &str) -> Result<String, HostFileError> {
+        std::fs::read_to_string(self.path(p)).map_err(|e| HostFileError::new(p, e))
     }
-    pub(crate) fn read_trim(&self, p: &str) -> Result<String, String> {
+    pub(crate) fn read_trim(&self, p: &str) -> Result<String, HostFileError> {
         self.read(p).map(|s| s.trim().to_string())
     }
-    pub(crate) fn open(&self, p: &str) -> Result<std::fs::File, String> {
-        std::fs::File::open(self.path(p)).map_err(|e| io_reason(p, &e))
+    pub(crate) fn open(&self, p: &str) -> Result<std::fs::File, HostFileError> {
+        std::fs::File::open(self.path(p)).map_err(|e| HostFileError::new(p, e))
     }
     pub(crate) fn exists(&self, p: &str) -> bool {
         self.path(p).exists()
     }
     /// Entries as (name, is_dir), sorted by name.
-    pub(crate) fn list_dir(&self, p: &str) -> Result<Vec<(String, bool)>, String> {
-        let rd = std::fs::read_dir(self.path(p)).map_err(|e| io_reason(p, &e))?;
+    pub(crate) fn list_dir(&self, p: &str) -> Result<Vec<(String, bool)>, HostFileError> {
+        let rd = std::fs::read_dir(self.path(p)).map_err(|e| HostFileError::new(p, e))?;
         let mut v: Vec<(String, bool)> = rd
             .filter_map(|e| e.ok())
             .map(|e| (e.file_name().to_string_lossy().into_owned(), e.file_type().map(|t| t.is_dir()).unwrap_or(false)))
@@ -38,8 +65,8 @@ impl Fs {
         v.sort();
         Ok(v)
     }
-    pub(crate) fn open_write(&self, p: &str) -> Result<(), String> {
-        std::fs::OpenOptions::new().write(true).open(self.path(p)).map(drop).map_err(|e| io_reason(p, &e))
+    pub(crate) fn open_write(&self, p: &str) -> Result<(), HostFileError> {
+        std::fs::OpenOptions::new().write(true).open(self.path(p)).map(drop).map_err(|e| HostFileError::new(p, e))
     }
 }
 

@@ -47,6 +47,18 @@ impl Drop for Tree {
     }
 }
 
+/// A kernel config that could be read from neither source (both absent).
+pub(crate) fn no_kconfig() -> crate::kconfig::KConfigError {
+    let absent = |path: &str| crate::sys::HostFileError {
+        path: path.into(),
+        error: std::io::Error::from(std::io::ErrorKind::NotFound),
+    };
+    crate::kconfig::KConfigError {
+        proc_config: crate::kconfig::ProcConfigError::Open(absent("/proc/config.gz")),
+        boot_config: absent("/boot/config-test"),
+    }
+}
+
 /// A context on `fs` with these RT CPUs, online CPUs 0-3, no kernel config, priority 80.
 pub(crate) fn ctx<'a>(fs: &'a Fs, rt: &[usize], cmdline: &str) -> Ctx<'a> {
     Ctx {
@@ -56,7 +68,7 @@ pub(crate) fn ctx<'a>(fs: &'a Fs, rt: &[usize], cmdline: &str) -> Ctx<'a> {
         online: Some(vec![0, 1, 2, 3]),
         cmdline: cmdline.into(),
         version: Some("#1 SMP PREEMPT_DYNAMIC".into()),
-        kcfg: Err("none".into()),
+        kcfg: Err(no_kconfig()),
         prio: 80,
         requested_prio: 80,
     }

@@ -451,7 +451,9 @@ impl std::fmt::Display for RatioError {
                 "inertia ratio {ratio} cannot be set in Position mode: eq. (12) has no torque \
                  feedback (use Full or TorqueOnly)"
             ),
-            RatioError::InvalidModel { ratio, model } => write!(f, "inertia ratio {ratio}: invalid loop model {model:?}"),
+            RatioError::InvalidModel { ratio, model } => {
+                write!(f, "inertia ratio {ratio}: invalid loop model {model:?}")
+            }
             RatioError::Unstable { ratio, kt, rho, bound, model: m, params: p } => {
                 let head = format!("inertia ratio {ratio} is unstable for this plant at {:.0} µs", m.period_s * 1e6);
                 let gains = match p.mode {

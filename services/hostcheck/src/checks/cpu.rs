@@ -110,7 +110,7 @@ pub(crate) fn check_idle_states(ctx: &Ctx) -> Check {
     }
     d.push(match &dma {
         Ok(()) => "/dev/cpu_dma_latency writable (hold it open with 0 for the run)".to_string(),
-        Err(e) => e.clone(),
+        Err(e) => e.to_string(),
     });
     if !any_states {
         return match driver.as_deref() {
@@ -178,7 +178,7 @@ pub(crate) fn check_clocksource(ctx: &Ctx) -> Check {
     let base = "/sys/devices/system/clocksource/clocksource0";
     let cur = match ctx.fs.read_trim(&format!("{base}/current_clocksource")) {
         Ok(c) => c,
-        Err(e) => return ck("14", Status::Unknown, "unknown", e),
+        Err(e) => return ck("14", Status::Unknown, "unknown", e.to_string()),
     };
     let avail = ctx.fs.read_trim(&format!("{base}/available_clocksource")).unwrap_or_default();
     let d = format!("available: {}", or_none(&avail));

@@ -19,7 +19,7 @@ pub(crate) fn read_cpuset_partition(ctx: &Ctx) -> Partition {
     let fs = ctx.fs;
     let (mi, cg) = match (fs.read("/proc/self/mountinfo"), fs.read("/proc/self/cgroup")) {
         (Ok(a), Ok(b)) => (a, b),
-        (Err(e), _) | (_, Err(e)) => return Partition { isolated: None, desc: e },
+        (Err(e), _) | (_, Err(e)) => return Partition { isolated: None, desc: e.to_string() },
     };
     let mut descs = Vec::new();
     let mut isolated: Option<Vec<usize>> = None;
@@ -96,7 +96,7 @@ pub(crate) fn check_isolated_cpus(ctx: &Ctx, part: &Partition, probe: &Probe) ->
     let isolated = fs.read("/sys/devices/system/cpu/isolated");
     match &isolated {
         Ok(s) => d.push(format!("isolated={}", or_none(s.trim()))),
-        Err(e) => d.push(e.clone()),
+        Err(e) => d.push(e.to_string()),
     }
     match &iso {
         Some(i) => d.push(format!(
@@ -215,11 +215,11 @@ pub(crate) fn check_irq_affinity(ctx: &Ctx) -> Check {
                 if hit.is_empty() { String::new() } else { format!(" includes RT CPU {}", format_cpu_list(&hit)) }
             ));
         }
-        Err(e) => d.push(e),
+        Err(e) => d.push(e.to_string()),
     }
     let entries = match fs.list_dir("/proc/irq") {
         Ok(e) => e,
-        Err(e) => return ck("5", Status::Unknown, "unknown", e),
+        Err(e) => return ck("5", Status::Unknown, "unknown", e.to_string()),
     };
     let mut irqs: Vec<(u32, String)> =
         entries.into_iter().filter(|(_, dir)| *dir).filter_map(|(n, _)| n.parse().ok().map(|i| (i, n))).collect();
@@ -323,7 +323,7 @@ pub(crate) fn check_kernel_work_placement(ctx: &Ctx) -> Check {
                     ));
                 }
             }
-            Err(e) => d.push(e),
+            Err(e) => d.push(e.to_string()),
         }
     }
     let num = |p: &str| fs.read_trim(p).ok().and_then(|s| s.parse::<i64>().ok());

@@ -40,7 +40,7 @@ pub(crate) fn check_sys_kernel_realtime(fs: &Fs) -> (Check, Option<bool>) {
 pub(crate) fn check_kernel_config(ctx: &Ctx) -> Check {
     let (src, cfg) = match &ctx.kcfg {
         Ok(k) => k,
-        Err(e) => return ck("1c", Status::Unknown, "unreadable", e.clone()),
+        Err(e) => return ck("1c", Status::Unknown, "unreadable", e.to_string()),
     };
     let y = |k: &str| cfg.get(k).map(String::as_str) == Some("y");
     let rt = y("CONFIG_PREEMPT_RT");
@@ -109,7 +109,7 @@ pub(crate) fn check_preemption_mode(ctx: &Ctx, preempt_rt: Option<bool>) -> Chec
             }
         },
         Err(e) => {
-            notes.push(e.clone());
+            notes.push(e.to_string());
             None
         }
     };
@@ -175,7 +175,7 @@ mod tests {
         let r = check_preemption_mode(&c, Some(false));
         assert_eq!((r.status, r.value.as_str()), (Status::Fail, "none"));
         c.version = Some("#1 SMP PREEMPT_RT".into());
-        c.kcfg = Err("none".into());
+        c.kcfg = Err(crate::testing::no_kconfig());
         assert_eq!(check_preemption_mode(&c, Some(true)).status, Status::Ok);
     }
 }

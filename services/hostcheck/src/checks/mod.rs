@@ -23,7 +23,7 @@ pub(crate) struct Ctx<'a> {
     pub(crate) online: Option<Vec<usize>>,
     pub(crate) cmdline: String,
     pub(crate) version: Option<String>,
-    pub(crate) kcfg: Result<KConfig, String>,
+    pub(crate) kcfg: Result<KConfig, crate::kconfig::KConfigError>,
     pub(crate) prio: i32,
     pub(crate) requested_prio: i32,
 }

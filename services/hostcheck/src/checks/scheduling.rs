@@ -55,7 +55,7 @@ pub(crate) fn check_rt_group_scheduling(ctx: &Ctx, probe: &Probe) -> Check {
     let (mi, cg) = match (fs.read("/proc/self/mountinfo"), fs.read("/proc/self/cgroup")) {
         (Ok(a), Ok(b)) => (a, b),
         (Err(e), _) | (_, Err(e)) => {
-            d.push(e);
+            d.push(e.to_string());
             return if sched_ok {
                 ck("8", Status::Ok, "SCHED_FIFO works", d.join("; "))
             } else {

@@ -48,7 +48,7 @@ pub(crate) fn check_memory_management(ctx: &Ctx) -> Check {
                 bad.push("swap on (mlock everything)".into());
             }
         }
-        Err(e) => d.push(e),
+        Err(e) => d.push(e.to_string()),
     }
     if let Ok(v) = fs.read_trim("/proc/sys/vm/swappiness") {
         d.push(format!("swappiness {v}"));
@@ -72,7 +72,7 @@ pub(crate) fn check_tracing(ctx: &Ctx) -> Check {
         let on = match fs.read_trim(&format!("{dir}/tracing_on")) {
             Ok(v) => v,
             Err(e) => {
-                errs.push(e);
+                errs.push(e.to_string());
                 continue;
             }
         };
@@ -145,7 +145,7 @@ pub(crate) fn check_virtualisation(ctx: &Ctx) -> (Check, Option<bool>) {
                 }
             }
         }
-        Err(e) => d.push(e),
+        Err(e) => d.push(e.to_string()),
     }
     if let Ok(t) = fs.read_trim("/sys/hypervisor/type") {
         evidence.push(format!("/sys/hypervisor/type {t}"));
