@@ -67,6 +67,51 @@ pub struct FrictionObserverParams {
     pub gear_ratio: f64,
 }
 
+/// A refused friction-observer parameter ([`FrictionObserverParams::validate`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ObserverParamError {
+    /// The control period is not finite and > 0.
+    Period { period_s: f64 },
+    /// The gain L is not finite and > 0.
+    Gain { l_per_s: f64 },
+    /// The motor inertia J_m is not finite and > 0.
+    Inertia { j_m_kgm2: f64 },
+    /// The gear ratio N is not finite and > 0.
+    GearRatio { gear_ratio: f64 },
+    /// L·Ts ≥ 2: forward Euler is unstable; L must stay below 2/Ts.
+    Unstable { l_per_s: f64, period_s: f64 },
+}
+
+impl std::fmt::Display for ObserverParamError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match *self {
+            ObserverParamError::Period { period_s } => {
+                write!(f, "friction observer: period must be finite and > 0 s (got {period_s})")
+            }
+            ObserverParamError::Gain { l_per_s } => {
+                write!(f, "friction observer: gain L must be finite and > 0 1/s (got {l_per_s})")
+            }
+            ObserverParamError::Inertia { j_m_kgm2 } => {
+                write!(f, "friction observer: motor inertia J_m must be finite and > 0 kg·m² (got {j_m_kgm2})")
+            }
+            ObserverParamError::GearRatio { gear_ratio } => {
+                write!(f, "friction observer: gear ratio N must be finite and > 0 (got {gear_ratio})")
+            }
+            ObserverParamError::Unstable { l_per_s, period_s } => write!(
+                f,
+                "friction observer: L = {} 1/s is unstable at Ts = {} µs (forward Euler needs \
+                 L·Ts < 2, here L·Ts = {:.4}): use L < {:.1} 1/s",
+                l_per_s,
+                period_s * 1e6,
+                l_per_s * period_s,
+                MAX_L_TIMES_PERIOD / period_s
+            ),
+        }
+    }
+}
+
+impl std::error::Error for ObserverParamError {}
+
 impl FrictionObserverParams {
     /// Joint A of paper 000: L = 30 1/s, J_m = 2.94e-5 kg·m², N = 100.
     pub fn joint_a() -> Self {
@@ -75,32 +120,21 @@ impl FrictionObserverParams {
 
     /// Checks the parameters for a control period `period_s`: L, J_m, N finite and > 0, and
     /// the forward-Euler stability condition `L·Ts < 2`.
-    pub fn validate(&self, period_s: f64) -> Result<(), String> {
+    pub fn validate(&self, period_s: f64) -> Result<(), ObserverParamError> {
         if !(period_s.is_finite() && period_s > 0.0) {
-            return Err(format!("friction observer: period must be finite and > 0 s (got {period_s})"));
+            return Err(ObserverParamError::Period { period_s });
         }
         if !(self.l_per_s.is_finite() && self.l_per_s > 0.0) {
-            return Err(format!("friction observer: gain L must be finite and > 0 1/s (got {})", self.l_per_s));
+            return Err(ObserverParamError::Gain { l_per_s: self.l_per_s });
         }
         if !(self.j_m_kgm2.is_finite() && self.j_m_kgm2 > 0.0) {
-            return Err(format!(
-                "friction observer: motor inertia J_m must be finite and > 0 kg·m² (got {})",
-                self.j_m_kgm2
-            ));
+            return Err(ObserverParamError::Inertia { j_m_kgm2: self.j_m_kgm2 });
         }
         if !(self.gear_ratio.is_finite() && self.gear_ratio > 0.0) {
-            return Err(format!("friction observer: gear ratio N must be finite and > 0 (got {})", self.gear_ratio));
+            return Err(ObserverParamError::GearRatio { gear_ratio: self.gear_ratio });
         }
-        let lt = self.l_per_s * period_s;
-        if lt >= MAX_L_TIMES_PERIOD {
-            return Err(format!(
-                "friction observer: L = {} 1/s is unstable at Ts = {} µs (forward Euler needs \
-                 L·Ts < 2, here L·Ts = {:.4}): use L < {:.1} 1/s",
-                self.l_per_s,
-                period_s * 1e6,
-                lt,
-                MAX_L_TIMES_PERIOD / period_s
-            ));
+        if self.l_per_s * period_s >= MAX_L_TIMES_PERIOD {
+            return Err(ObserverParamError::Unstable { l_per_s: self.l_per_s, period_s });
         }
         Ok(())
     }
@@ -455,6 +489,8 @@ mod tests {
         assert!(ok.validate(TS).is_ok());
         let bad = FrictionObserverParams { l_per_s: 4000.0, ..p };
         let e = bad.validate(TS).unwrap_err();
+        assert_eq!(e, ObserverParamError::Unstable { l_per_s: 4000.0, period_s: TS });
+        let e = e.to_string();
         assert!(e.contains("L·Ts < 2") && e.contains("4000.0"), "{e}");
         for l in [0.0, -1.0, f64::NAN, f64::INFINITY] {
             assert!(FrictionObserverParams { l_per_s: l, ..p }.validate(TS).is_err());

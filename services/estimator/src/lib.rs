@@ -154,17 +154,47 @@ pub struct JointAEstimator {
     applied: AppliedHistory,
 }
 
+/// Why [`JointAEstimator::from_config`] cannot build the estimator.
+#[derive(Debug)]
+pub enum JointAConfigError {
+    /// `estimator.offset_map` could not be loaded.
+    OffsetMap(fusion::LoadMapError),
+    /// The friction observer's parameters are invalid or unstable at the period.
+    Observer(friction_observer::ObserverParamError),
+}
+
+impl std::fmt::Display for JointAConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            JointAConfigError::OffsetMap(e) => write!(f, "{e}"),
+            JointAConfigError::Observer(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for JointAConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            JointAConfigError::OffsetMap(e) => Some(e),
+            JointAConfigError::Observer(e) => Some(e),
+        }
+    }
+}
+
 impl JointAEstimator {
-    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, String> {
+    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, JointAConfigError> {
         let e = &cfg.estimator;
         let j = &cfg.joint;
         let fusion = if e.fusion {
             let map = match &e.offset_map {
-                Some(path) => Some(TorqueOffsetMap::load_file(
-                    std::path::Path::new(path),
-                    &j.id,
-                    TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm),
-                )?),
+                Some(path) => Some(
+                    TorqueOffsetMap::load_file(
+                        std::path::Path::new(path),
+                        &j.id,
+                        TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm),
+                    )
+                    .map_err(JointAConfigError::OffsetMap)?,
+                ),
                 None => None,
             };
             let p = FusionParams {
@@ -185,7 +215,7 @@ impl JointAEstimator {
                 j_m_kgm2: j.j_m_kgm2,
                 gear_ratio: j.gear_ratio,
             };
-            p.validate(cfg.period_ns() as f64 * 1e-9)?;
+            p.validate(cfg.period_ns() as f64 * 1e-9).map_err(JointAConfigError::Observer)?;
             Some(FrictionObserver::new(p))
         } else {
             None
@@ -744,7 +774,7 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
         let s = stage(&ctx, algo);
         return backdrive_rt::stage::run(ctx, s);
     }
-    let algo = JointAEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+    let algo = JointAEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let s = stage(&ctx, algo);
     backdrive_rt::stage::run(ctx, s)
 }
@@ -954,6 +984,17 @@ mod tests {
         let mut cfg = LaunchConfig::default();
         cfg.estimator.offset_map = Some(p.display().to_string());
         let e = JointAEstimator::from_config(&cfg).err().unwrap();
+        assert!(
+            matches!(
+                &e,
+                JointAConfigError::OffsetMap(fusion::LoadMapError::Map {
+                    error: fusion::OffsetMapError::WrongJoint { file_joint, expected_joint },
+                    ..
+                }) if file_joint == "joint-b" && expected_joint == "joint-a"
+            ),
+            "{e:?}"
+        );
+        let e = e.to_string();
         assert!(e.contains("joint-a") && e.contains("joint-b"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }

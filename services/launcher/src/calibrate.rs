@@ -42,7 +42,7 @@ pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, 
             (theta_l, tau[i], j.mgl_nm * theta_l.sin())
         })
         .collect();
-    TorqueOffsetMap::fit(&j.id, &samples, MAP_BINS)
+    TorqueOffsetMap::fit(&j.id, &samples, MAP_BINS).map_err(|e| e.to_string())
 }
 
 pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_rad: f64) -> i32 {

@@ -33,14 +33,147 @@ pub struct TorqueOffsetMap {
     points: Vec<(f64, f64)>,
 }
 
-fn check_joint_id(joint: &str) -> Result<(), String> {
+/// Why a torque-offset map was refused: built from points, parsed from its text, or fitted.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OffsetMapError {
+    /// The joint id is not 1–64 of `[A-Za-z0-9_.-]`.
+    InvalidJointId { joint: String },
+    /// Not 1..=[`MAX_MAP_POINTS`] points.
+    PointCount { joint: String, count: usize },
+    /// Point `index` is not finite.
+    PointNotFinite { joint: String, index: usize, theta_l_rad: f64, offset_nm: f64 },
+    /// θ_L of point `index` is not above the previous one's.
+    NotIncreasing { joint: String, index: usize, previous_rad: f64, theta_l_rad: f64 },
+    /// The text has no non-blank line.
+    Empty,
+    /// The first line does not start with [`MAP_HEADER_PREFIX`].
+    NoHeader,
+    /// The header's format version is not [`MAP_FORMAT_VERSION`] (`None`: missing).
+    Version { found: Option<String> },
+    /// The header's `points=` is not a number.
+    PointsField { value: String },
+    /// A header field other than one `joint=` and one `points=`.
+    HeaderField { field: String },
+    /// The header has no `joint=<id>`.
+    NoJoint,
+    /// The map was made for `file_joint`, not for this estimator's `expected_joint`.
+    WrongJoint { file_joint: String, expected_joint: String },
+    /// The header has no `points=<n>`.
+    NoPoints,
+    /// The header's `points=` is not 1..=[`MAX_MAP_POINTS`].
+    HeaderPoints { points: usize },
+    /// Data line `line` (1-based) is not `<theta_l_rad>,<offset_nm>`.
+    Line { line: usize },
+    /// Data line `line` has |offset_nm| above the plausibility bound.
+    OutOfBounds { line: usize, value: f64, bound: f64 },
+    /// More data lines than the header's `points=`; `line` is the first one too many.
+    TooManyLines { points: usize, line: usize },
+    /// Fewer data lines than the header's `points=`.
+    TooFewLines { points: usize, found: usize },
+    /// A fit was given no samples.
+    FitNoSamples { joint: String },
+    /// A fit was asked for a bin count outside 1..=[`MAX_MAP_POINTS`].
+    FitBins { joint: String, bins: usize },
+    /// Sample `index` of a fit is not finite.
+    FitNotFinite { joint: String, index: usize, theta_l_rad: f64, measured_nm: f64, ideal_nm: f64 },
+}
+
+impl std::fmt::Display for OffsetMapError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use OffsetMapError as E;
+        match self {
+            E::InvalidJointId { joint } => {
+                write!(f, "torque-offset map: invalid joint id {joint:?} (1-64 of [A-Za-z0-9_.-])")
+            }
+            E::PointCount { joint, count } => {
+                write!(f, "torque-offset map for joint '{joint}': {count} points, expected 1..={MAX_MAP_POINTS}")
+            }
+            E::PointNotFinite { joint, index, theta_l_rad, offset_nm } => write!(
+                f,
+                "torque-offset map for joint '{joint}': point {index} is not finite ({theta_l_rad}, {offset_nm})"
+            ),
+            E::NotIncreasing { joint, index, previous_rad, theta_l_rad } => write!(
+                f,
+                "torque-offset map for joint '{joint}': theta_l_rad not strictly increasing \
+                 at point {index} ({previous_rad} then {theta_l_rad})"
+            ),
+            E::Empty => write!(f, "torque-offset map: empty text"),
+            E::NoHeader => write!(f, "torque-offset map: first line must start with '{MAP_HEADER_PREFIX}'"),
+            E::Version { found } => {
+                write!(f, "torque-offset map: unsupported format version {found:?}, expected '{MAP_FORMAT_VERSION}'")
+            }
+            E::PointsField { value } => write!(f, "torque-offset map: invalid points count {value:?} in header"),
+            E::HeaderField { field } => write!(f, "torque-offset map: unexpected header field {field:?}"),
+            E::NoJoint => write!(f, "torque-offset map: header has no joint=<id>"),
+            E::WrongJoint { file_joint, expected_joint } => write!(
+                f,
+                "torque-offset map is for joint '{file_joint}', but this estimator is for joint '{expected_joint}'"
+            ),
+            E::NoPoints => write!(f, "torque-offset map: header has no points=<n>"),
+            E::HeaderPoints { points } => {
+                write!(f, "torque-offset map: points={points} in header, expected 1..={MAX_MAP_POINTS}")
+            }
+            E::Line { line } => write!(f, "torque-offset map: line {line}: expected '<theta_l_rad>,<offset_nm>'"),
+            E::OutOfBounds { line, value, bound } => write!(
+                f,
+                "torque-offset map: line {line}: offset_nm {value} is beyond the plausibility bound ±{bound} Nm"
+            ),
+            E::TooManyLines { points, line } => {
+                write!(f, "torque-offset map: more data lines than points={points} (line {line})")
+            }
+            E::TooFewLines { points, found } => {
+                write!(f, "torque-offset map: header says points={points}, found {found} data lines")
+            }
+            E::FitNoSamples { joint } => write!(f, "torque-offset map fit for joint '{joint}': no samples"),
+            E::FitBins { joint, bins } => {
+                write!(f, "torque-offset map fit for joint '{joint}': bins={bins}, expected 1..={MAX_MAP_POINTS}")
+            }
+            E::FitNotFinite { joint, index, theta_l_rad, measured_nm, ideal_nm } => write!(
+                f,
+                "torque-offset map fit for joint '{joint}': sample {index} is not finite \
+                 ({theta_l_rad}, {measured_nm}, {ideal_nm})"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for OffsetMapError {}
+
+/// Why [`TorqueOffsetMap::load_file`] refused a map file; the text starts with its path.
+#[derive(Debug)]
+pub enum LoadMapError {
+    /// The file could not be read.
+    Read { path: std::path::PathBuf, error: std::io::Error },
+    /// The file is not a valid, plausible map for the joint.
+    Map { path: std::path::PathBuf, error: OffsetMapError },
+}
+
+impl std::fmt::Display for LoadMapError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LoadMapError::Read { path, error } => write!(f, "torque-offset map {}: {error}", path.display()),
+            LoadMapError::Map { path, error } => write!(f, "{}: {error}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for LoadMapError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            LoadMapError::Read { error, .. } => Some(error),
+            LoadMapError::Map { error, .. } => Some(error),
+        }
+    }
+}
+
+fn check_joint_id(joint: &str) -> Result<(), OffsetMapError> {
     let ok = !joint.is_empty()
         && joint.len() <= 64
         && joint.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'));
     if ok {
         Ok(())
     } else {
-        Err(format!("torque-offset map: invalid joint id {joint:?} (1-64 of [A-Za-z0-9_.-])"))
+        Err(OffsetMapError::InvalidJointId { joint: joint.to_string() })
     }
 }
 
@@ -56,77 +189,71 @@ fn fmt_f64(x: f64) -> String {
 
 impl TorqueOffsetMap {
     /// A map from points (θ_L strictly increasing, all finite, 1..=MAX_MAP_POINTS).
-    pub fn from_points(joint: &str, points: Vec<(f64, f64)>) -> Result<Self, String> {
+    pub fn from_points(joint: &str, points: Vec<(f64, f64)>) -> Result<Self, OffsetMapError> {
         check_joint_id(joint)?;
         if points.is_empty() || points.len() > MAX_MAP_POINTS {
-            return Err(format!(
-                "torque-offset map for joint '{joint}': {} points, expected 1..={MAX_MAP_POINTS}",
-                points.len()
-            ));
+            return Err(OffsetMapError::PointCount { joint: joint.to_string(), count: points.len() });
         }
         for (i, &(th, off)) in points.iter().enumerate() {
             if !th.is_finite() || !off.is_finite() {
-                return Err(format!("torque-offset map for joint '{joint}': point {i} is not finite ({th}, {off})"));
+                return Err(OffsetMapError::PointNotFinite {
+                    joint: joint.to_string(),
+                    index: i,
+                    theta_l_rad: th,
+                    offset_nm: off,
+                });
             }
             if i > 0 && th <= points[i - 1].0 {
-                return Err(format!(
-                    "torque-offset map for joint '{joint}': theta_l_rad not strictly increasing \
-                     at point {i} ({} then {th})",
-                    points[i - 1].0
-                ));
+                return Err(OffsetMapError::NotIncreasing {
+                    joint: joint.to_string(),
+                    index: i,
+                    previous_rad: points[i - 1].0,
+                    theta_l_rad: th,
+                });
             }
         }
         Ok(TorqueOffsetMap { joint: joint.to_string(), points })
     }
 
     /// Parses the text format; refuses a map made for another joint than `expected_joint`.
-    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, String> {
+    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, OffsetMapError> {
         Self::parse_bounded(text, expected_joint, f64::INFINITY)
     }
 
     /// As [`parse`](Self::parse), and refuses an entry with |offset_nm| > `max_abs_offset_nm`,
     /// naming its line, its value and the bound (no other file content is echoed).
-    pub fn parse_bounded(text: &str, expected_joint: &str, max_abs_offset_nm: f64) -> Result<Self, String> {
+    pub fn parse_bounded(text: &str, expected_joint: &str, max_abs_offset_nm: f64) -> Result<Self, OffsetMapError> {
         let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-        let (_, header) = lines.next().ok_or("torque-offset map: empty text")?;
+        let (_, header) = lines.next().ok_or(OffsetMapError::Empty)?;
         let header = header.trim();
-        let rest = header
-            .strip_prefix(MAP_HEADER_PREFIX)
-            .ok_or_else(|| format!("torque-offset map: first line must start with '{MAP_HEADER_PREFIX}'"))?;
+        let rest = header.strip_prefix(MAP_HEADER_PREFIX).ok_or(OffsetMapError::NoHeader)?;
         let mut tokens = rest.split_whitespace();
         match tokens.next() {
             Some(MAP_FORMAT_VERSION) => {}
-            other => {
-                return Err(format!(
-                    "torque-offset map: unsupported format version {other:?}, expected \
-                     '{MAP_FORMAT_VERSION}'"
-                ))
-            }
+            other => return Err(OffsetMapError::Version { found: other.map(str::to_string) }),
         }
         let (mut joint, mut n_points) = (None, None);
         for tok in tokens {
             match tok.split_once('=') {
                 Some(("joint", v)) if joint.is_none() => joint = Some(v),
                 Some(("points", v)) if n_points.is_none() => {
-                    n_points = Some(
-                        v.parse::<usize>()
-                            .map_err(|_| format!("torque-offset map: invalid points count {v:?} in header"))?,
-                    )
+                    n_points =
+                        Some(v.parse::<usize>().map_err(|_| OffsetMapError::PointsField { value: v.to_string() })?)
                 }
-                _ => return Err(format!("torque-offset map: unexpected header field {tok:?}")),
+                _ => return Err(OffsetMapError::HeaderField { field: tok.to_string() }),
             }
         }
-        let joint = joint.ok_or("torque-offset map: header has no joint=<id>")?;
+        let joint = joint.ok_or(OffsetMapError::NoJoint)?;
         check_joint_id(joint)?;
         if joint != expected_joint {
-            return Err(format!(
-                "torque-offset map is for joint '{joint}', but this estimator is for joint \
-                 '{expected_joint}'"
-            ));
+            return Err(OffsetMapError::WrongJoint {
+                file_joint: joint.to_string(),
+                expected_joint: expected_joint.to_string(),
+            });
         }
-        let n_points = n_points.ok_or("torque-offset map: header has no points=<n>")?;
+        let n_points = n_points.ok_or(OffsetMapError::NoPoints)?;
         if n_points == 0 || n_points > MAX_MAP_POINTS {
-            return Err(format!("torque-offset map: points={n_points} in header, expected 1..={MAX_MAP_POINTS}"));
+            return Err(OffsetMapError::HeaderPoints { points: n_points });
         }
         let mut points = Vec::with_capacity(n_points);
         for (i, line) in lines {
@@ -138,31 +265,33 @@ impl TorqueOffsetMap {
                 .split_once(',')
                 .and_then(|(a, b)| Some((a.trim().parse::<f64>().ok()?, b.trim().parse::<f64>().ok()?)));
             let Some(pt) = parsed else {
-                return Err(format!("torque-offset map: line {}: expected '<theta_l_rad>,<offset_nm>'", i + 1));
+                return Err(OffsetMapError::Line { line: i + 1 });
             };
             if pt.1.is_finite() && pt.1.abs() > max_abs_offset_nm {
-                return Err(format!(
-                    "torque-offset map: line {}: offset_nm {} is beyond the plausibility bound ±{max_abs_offset_nm} Nm",
-                    i + 1,
-                    pt.1
-                ));
+                return Err(OffsetMapError::OutOfBounds { line: i + 1, value: pt.1, bound: max_abs_offset_nm });
             }
             if points.len() == n_points {
-                return Err(format!("torque-offset map: more data lines than points={n_points} (line {})", i + 1));
+                return Err(OffsetMapError::TooManyLines { points: n_points, line: i + 1 });
             }
             points.push(pt);
         }
         if points.len() != n_points {
-            return Err(format!("torque-offset map: header says points={n_points}, found {} data lines", points.len()));
+            return Err(OffsetMapError::TooFewLines { points: n_points, found: points.len() });
         }
         Self::from_points(joint, points)
     }
 
     /// Reads and parses a map file (see [`parse_bounded`](Self::parse_bounded)); errors start
     /// with the file's path.
-    pub fn load_file(path: &std::path::Path, expected_joint: &str, max_abs_offset_nm: f64) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("torque-offset map {}: {e}", path.display()))?;
-        Self::parse_bounded(&text, expected_joint, max_abs_offset_nm).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn load_file(
+        path: &std::path::Path,
+        expected_joint: &str,
+        max_abs_offset_nm: f64,
+    ) -> Result<Self, LoadMapError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|error| LoadMapError::Read { path: path.to_path_buf(), error })?;
+        Self::parse_bounded(&text, expected_joint, max_abs_offset_nm)
+            .map_err(|error| LoadMapError::Map { path: path.to_path_buf(), error })
     }
 
     /// The plausibility bound of a loaded map's entries for a Torque Encoder of range
@@ -221,23 +350,24 @@ impl TorqueOffsetMap {
     /// θ_L)`, offset = measured − ideal, averaged over `bins` equal-width bins of θ_L spanning
     /// the samples; each point sits at the mean θ_L of its bin's samples; empty bins are left
     /// out. Sweep slowly and equally in both directions so the hysteresis averages out.
-    pub fn fit(joint: &str, samples: &[(f64, f64, f64)], bins: usize) -> Result<Self, String> {
+    pub fn fit(joint: &str, samples: &[(f64, f64, f64)], bins: usize) -> Result<Self, OffsetMapError> {
         check_joint_id(joint)?;
         if samples.is_empty() {
-            return Err(format!("torque-offset map fit for joint '{joint}': no samples"));
+            return Err(OffsetMapError::FitNoSamples { joint: joint.to_string() });
         }
         if bins == 0 || bins > MAX_MAP_POINTS {
-            return Err(format!(
-                "torque-offset map fit for joint '{joint}': bins={bins}, expected 1..={MAX_MAP_POINTS}"
-            ));
+            return Err(OffsetMapError::FitBins { joint: joint.to_string(), bins });
         }
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for (i, &(th, meas, ideal)) in samples.iter().enumerate() {
             if !th.is_finite() || !meas.is_finite() || !ideal.is_finite() {
-                return Err(format!(
-                    "torque-offset map fit for joint '{joint}': sample {i} is not finite \
-                     ({th}, {meas}, {ideal})"
-                ));
+                return Err(OffsetMapError::FitNotFinite {
+                    joint: joint.to_string(),
+                    index: i,
+                    theta_l_rad: th,
+                    measured_nm: meas,
+                    ideal_nm: ideal,
+                });
             }
             lo = lo.min(th);
             hi = hi.max(th);
@@ -285,6 +415,8 @@ mod tests {
         assert!((m.offset_nm(0.0) + 0.25).abs() < 1e-12);
         assert!((m.offset_nm(0.05) - (-0.25 + 0.5 * (1.0 / 3.0 + 0.25))).abs() < 1e-12);
         let err = TorqueOffsetMap::parse(&text, "B").unwrap_err();
+        assert_eq!(err, OffsetMapError::WrongJoint { file_joint: "A".into(), expected_joint: "B".into() });
+        let err = err.to_string();
         assert!(err.contains("'A'") && err.contains("'B'"), "{err}");
         // Column line, comments, CRLF and blank lines are accepted.
         let t2 = "# backdrive torque-offset map v1 joint=J-1 points=2\r\ntheta_l_rad,offset_nm\r\n# c\n\n0,1\n1, 3\n";
@@ -320,11 +452,13 @@ mod tests {
         let text = "# backdrive torque-offset map v1 joint=joint-a points=3\ntheta_l_rad,offset_nm\n\
                     -1.0,2.0\n0.0,1000000\n1.0,-2.0\n";
         let e = TorqueOffsetMap::parse_bounded(text, "joint-a", bound).unwrap_err();
+        assert_eq!(e, OffsetMapError::OutOfBounds { line: 4, value: 1e6, bound });
+        let e = e.to_string();
         assert!(e.contains("line 4"), "{e}");
         assert!(e.contains("1000000") && e.contains("±20 Nm"), "{e}");
         assert!(!e.contains("0.0,"), "echoes the line: {e}");
         let neg = text.replace("0.0,1000000", "0.0,-20.5");
-        assert!(TorqueOffsetMap::parse_bounded(&neg, "joint-a", bound).unwrap_err().contains("-20.5"));
+        assert!(TorqueOffsetMap::parse_bounded(&neg, "joint-a", bound).unwrap_err().to_string().contains("-20.5"));
         let ok = text.replace("0.0,1000000", "0.0,2.0");
         assert_eq!(TorqueOffsetMap::parse_bounded(&ok, "joint-a", bound).unwrap().points().len(), 3);
         // The file loader names the file.
@@ -333,6 +467,8 @@ mod tests {
         let p = dir.join("bad.map");
         std::fs::write(&p, text).unwrap();
         let e = TorqueOffsetMap::load_file(&p, "joint-a", bound).unwrap_err();
+        assert!(matches!(&e, LoadMapError::Map { error: OffsetMapError::OutOfBounds { line: 4, .. }, .. }), "{e:?}");
+        let e = e.to_string();
         assert!(e.starts_with(&p.display().to_string()) && e.contains("line 4"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
