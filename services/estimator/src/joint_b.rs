@@ -130,11 +130,141 @@ pub fn applied_voltage(e_c_v: f64, ef_hat_v: f64, d_ef_hat_v: f64, e_max_v: f64)
     clamp_sym(e, e_max_v.abs())
 }
 
-fn check_pos(name: &str, x: f64) -> Result<(), String> {
+/// Why a paper 001 component refused its parameters, a fit its samples, or a text file
+/// (calibration, friction model) its content. `what` names the file kind
+/// ("torque-sensor calibration", "friction model").
+#[derive(Debug, Clone, PartialEq)]
+pub enum JointBError {
+    /// A parameter that must be finite and > 0.
+    NotPositive { name: &'static str, value: f64 },
+    /// A friction feed-forward coefficient that must be finite and ≥ 0 (`E_c`, `E_v`).
+    Negative { name: &'static str, value: f64 },
+    /// The DOB's sensor sign is not ±1.
+    SensorSign { value: f64 },
+    /// The joint id is empty or has whitespace.
+    InvalidJointId { joint: String },
+    /// The calibration slope is not finite and non-zero.
+    CalibrationSlope { value: f64 },
+    /// The calibration offset is not finite.
+    CalibrationOffset { value: f64 },
+    /// The friction model's values are not finite.
+    FrictionNotFinite { e_c_v: f64, e_v_vs_per_rad: f64 },
+    /// A calibration sample's direction is not −1, 0 or +1.
+    Direction { value: i8 },
+    /// A fit sample is not finite.
+    NonFiniteSample { x: f64, y: f64 },
+    /// A calibration fit with fewer than 2 samples.
+    TooFewSamples { got: usize },
+    /// The calibration samples' voltages do not vary.
+    DegenerateVoltages,
+    /// The friction fit's moving threshold is not finite and ≥ 0.
+    MovingThreshold { value: f64 },
+    /// Fewer than 2 friction samples above the moving threshold.
+    TooFewMoving { threshold: f64, got: usize },
+    /// E_c and E_v cannot be told apart from the friction samples.
+    DegenerateFriction,
+    /// Implausible calibration: the slope is not positive (flipped sign).
+    SlopeSign { a_nm_per_v: f64 },
+    /// Implausible calibration: the slope is outside `lo..=hi` Nm/V.
+    SlopeRange { a_nm_per_v: f64, lo: f64, hi: f64 },
+    /// Implausible calibration: |offset| above `max` Nm.
+    OffsetRange { b_nm: f64, max: f64 },
+    /// Implausible friction model: negative Coulomb part.
+    NegativeCoulomb { e_c_v: f64 },
+    /// Implausible friction model: negative viscous + back-EMF part.
+    NegativeViscous { e_v_vs_per_rad: f64 },
+    /// A file with no non-blank line.
+    FileEmpty { what: &'static str },
+    /// A file whose first line is not `header_prefix<id>`.
+    BadHeader { what: &'static str, header_prefix: &'static str },
+    /// A file made for `file_joint`, not this configuration's `expected_joint`.
+    WrongJoint { what: &'static str, file_joint: String, expected_joint: String },
+    /// A line (1-based) that is not `key=value`.
+    NotKeyValue { what: &'static str, line: usize },
+    /// A key the file kind does not have.
+    UnknownKey { what: &'static str, key: String },
+    /// A key given twice.
+    DuplicateKey { what: &'static str, key: String },
+    /// A value that is not a number.
+    BadValue { what: &'static str, key: String, value: String, error: std::num::ParseFloatError },
+    /// A value that is not finite.
+    NonFiniteValue { what: &'static str, key: &'static str },
+    /// A key the file kind needs is missing.
+    MissingKey { what: &'static str, key: &'static str },
+    /// A file whose values parse but are implausible (`error` says which and the bound).
+    ImplausibleFile { what: &'static str, error: Box<JointBError> },
+}
+
+impl std::fmt::Display for JointBError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        use JointBError as E;
+        match self {
+            E::NotPositive { name, value } => write!(f, "{name} must be finite and > 0, got {value}"),
+            E::Negative { name, value } => write!(f, "{name} must be finite and >= 0, got {value}"),
+            E::SensorSign { value } => write!(f, "sensor_sign must be +1 or -1, got {value}"),
+            E::InvalidJointId { joint } => {
+                write!(f, "invalid joint id '{joint}' (must be non-empty, without whitespace)")
+            }
+            E::CalibrationSlope { value } => write!(f, "calibration slope must be finite and non-zero, got {value}"),
+            E::CalibrationOffset { value } => write!(f, "calibration offset must be finite, got {value}"),
+            E::FrictionNotFinite { e_c_v, e_v_vs_per_rad } => {
+                write!(f, "friction model values must be finite, got E_c={e_c_v}, E_v={e_v_vs_per_rad}")
+            }
+            E::Direction { value } => write!(f, "direction must be -1, 0 or +1, got {value}"),
+            E::NonFiniteSample { x, y } => write!(f, "non-finite sample ({x}, {y})"),
+            E::TooFewSamples { got } => write!(f, "need at least 2 samples, got {got}"),
+            E::DegenerateVoltages => write!(f, "degenerate samples: the measured voltages do not vary"),
+            E::MovingThreshold { value } => write!(f, "moving threshold must be finite and >= 0, got {value}"),
+            E::TooFewMoving { threshold, got } => {
+                write!(f, "need at least 2 moving samples (|omega| > {threshold}), got {got}")
+            }
+            E::DegenerateFriction => {
+                write!(f, "degenerate friction samples: E_c and E_v are not separable (single speed?)")
+            }
+            E::SlopeSign { a_nm_per_v } => write!(
+                f,
+                "a_nm_per_v = {a_nm_per_v}: the slope must be positive (paper 001 eq. 11: τ = 6.53·e + 0.20), the sign is flipped"
+            ),
+            E::SlopeRange { a_nm_per_v, lo, hi } => {
+                write!(f, "a_nm_per_v = {a_nm_per_v} is implausible: expected {lo}..={hi} Nm/V (eq. 11: 6.53 Nm/V)")
+            }
+            E::OffsetRange { b_nm, max } => {
+                write!(f, "b_nm = {b_nm} is implausible: |b| must be at most {max} Nm (eq. 11: 0.20 Nm)")
+            }
+            E::NegativeCoulomb { e_c_v } => {
+                write!(f, "e_c_v = {e_c_v} V must not be negative (Coulomb friction dissipates)")
+            }
+            E::NegativeViscous { e_v_vs_per_rad } => write!(
+                f,
+                "e_v_vs_per_rad = {e_v_vs_per_rad} V·s/rad must not be negative (viscous friction and back-EMF)"
+            ),
+            E::FileEmpty { what } => write!(f, "{what} file is empty"),
+            E::BadHeader { what, header_prefix } => {
+                write!(f, "{what} file: bad header, expected '{header_prefix}<id>'")
+            }
+            E::WrongJoint { what, file_joint, expected_joint } => {
+                write!(f, "{what} file is for joint '{file_joint}', expected joint '{expected_joint}'")
+            }
+            E::NotKeyValue { what, line } => write!(f, "{what} file: line {line}: expected key=value"),
+            E::UnknownKey { what, key } => write!(f, "{what} file: unknown key '{key}'"),
+            E::DuplicateKey { what, key } => write!(f, "{what} file: duplicate key '{key}'"),
+            E::BadValue { what, key, value, error } => {
+                write!(f, "{what} file: bad value for '{key}': '{value}' ({error})")
+            }
+            E::NonFiniteValue { what, key } => write!(f, "{what} file: non-finite value for '{key}'"),
+            E::MissingKey { what, key } => write!(f, "{what} file: missing key '{key}'"),
+            E::ImplausibleFile { what, error } => write!(f, "{what} file: {error}"),
+        }
+    }
+}
+
+impl std::error::Error for JointBError {}
+
+fn check_pos(name: &'static str, x: f64) -> Result<(), JointBError> {
     if x.is_finite() && x > 0.0 {
         Ok(())
     } else {
-        Err(format!("{name} must be finite and > 0, got {x}"))
+        Err(JointBError::NotPositive { name, value: x })
     }
 }
 
@@ -155,9 +285,9 @@ pub struct FitStats {
     pub max_hysteresis_nm: Option<f64>,
 }
 
-fn check_joint_id(joint: &str) -> Result<(), String> {
+fn check_joint_id(joint: &str) -> Result<(), JointBError> {
     if joint.is_empty() || joint.chars().any(|c| c.is_whitespace() || c.is_control()) {
-        return Err(format!("invalid joint id '{joint}' (must be non-empty, without whitespace)"));
+        return Err(JointBError::InvalidJointId { joint: joint.to_string() });
     }
     Ok(())
 }
@@ -166,41 +296,40 @@ fn check_joint_id(joint: &str) -> Result<(), String> {
 /// allowed after the header); every key of `keys` exactly once, values finite.
 fn parse_kv<const N: usize>(
     text: &str,
-    what: &str,
-    header_prefix: &str,
-    keys: [&str; N],
+    what: &'static str,
+    header_prefix: &'static str,
+    keys: [&'static str; N],
     expected_joint: &str,
-) -> Result<[f64; N], String> {
+) -> Result<[f64; N], JointBError> {
+    use JointBError as E;
     let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty());
-    let (_, header) = lines.next().ok_or_else(|| format!("{what} file is empty"))?;
-    let joint = header
-        .strip_prefix(header_prefix)
-        .ok_or_else(|| format!("{what} file: bad header, expected '{header_prefix}<id>'"))?
-        .trim();
+    let (_, header) = lines.next().ok_or(E::FileEmpty { what })?;
+    let joint = header.strip_prefix(header_prefix).ok_or(E::BadHeader { what, header_prefix })?.trim();
     check_joint_id(joint)?;
     if joint != expected_joint {
-        return Err(format!("{what} file is for joint '{joint}', expected joint '{expected_joint}'"));
+        return Err(E::WrongJoint { what, file_joint: joint.to_string(), expected_joint: expected_joint.to_string() });
     }
     let mut vals: [Option<f64>; N] = [None; N];
     for (n, line) in lines {
         if line.starts_with('#') {
             continue;
         }
-        let (k, v) = line.split_once('=').ok_or_else(|| format!("{what} file: line {n}: expected key=value"))?;
+        let (k, v) = line.split_once('=').ok_or(E::NotKeyValue { what, line: n })?;
         let (k, v) = (k.trim(), v.trim());
-        let i = keys.iter().position(|&kk| kk == k).ok_or_else(|| format!("{what} file: unknown key '{k}'"))?;
+        let i = keys.iter().position(|&kk| kk == k).ok_or_else(|| E::UnknownKey { what, key: k.to_string() })?;
         if vals[i].is_some() {
-            return Err(format!("{what} file: duplicate key '{k}'"));
+            return Err(E::DuplicateKey { what, key: k.to_string() });
         }
-        let x: f64 = v.parse().map_err(|e| format!("{what} file: bad value for '{k}': '{v}' ({e})"))?;
+        let x: f64 =
+            v.parse().map_err(|error| E::BadValue { what, key: k.to_string(), value: v.to_string(), error })?;
         if !x.is_finite() {
-            return Err(format!("{what} file: non-finite value for '{k}'"));
+            return Err(E::NonFiniteValue { what, key: keys[i] });
         }
         vals[i] = Some(x);
     }
     let mut out = [0.0; N];
     for i in 0..N {
-        out[i] = vals[i].ok_or_else(|| format!("{what} file: missing key '{}'", keys[i]))?;
+        out[i] = vals[i].ok_or(E::MissingKey { what, key: keys[i] })?;
     }
     Ok(out)
 }

@@ -618,23 +618,61 @@ pub struct JointBEstimator {
     last_ef_v: f64,
 }
 
+/// Why [`JointBEstimator::from_config`] cannot build the estimator.
+#[derive(Debug)]
+pub enum JointBConfigError {
+    /// A file the configuration names (`joint_b.torque_calibration`, `joint_b.friction_model`)
+    /// could not be read.
+    Read { path: String, error: std::io::Error },
+    /// That file is not a valid, plausible calibration or friction model for the joint.
+    File { path: String, error: joint_b::JointBError },
+    /// A component refused its parameters (the built-in models, the feed-forward, the DOB).
+    Params(joint_b::JointBError),
+}
+
+impl std::fmt::Display for JointBConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            JointBConfigError::Read { path, error } => write!(f, "{path}: {error}"),
+            JointBConfigError::File { path, error } => write!(f, "{path}: {error}"),
+            JointBConfigError::Params(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for JointBConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            JointBConfigError::Read { error, .. } => Some(error),
+            JointBConfigError::File { error, .. } => Some(error),
+            JointBConfigError::Params(e) => Some(e),
+        }
+    }
+}
+
+impl From<joint_b::JointBError> for JointBConfigError {
+    fn from(e: joint_b::JointBError) -> Self {
+        JointBConfigError::Params(e)
+    }
+}
+
 impl JointBEstimator {
-    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, String> {
+    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, JointBConfigError> {
         use backdrive_rt::config::Condition;
         let jb = &cfg.joint_b;
         let id = &cfg.joint.id;
         let ts = cfg.period_ns() as f64 * 1e-9;
+        let read =
+            |p: &String| std::fs::read_to_string(p).map_err(|error| JointBConfigError::Read { path: p.clone(), error });
+        fn in_file(p: &str) -> impl FnOnce(joint_b::JointBError) -> JointBConfigError + '_ {
+            move |error| JointBConfigError::File { path: p.to_string(), error }
+        }
         let calibration = match &jb.torque_calibration {
-            Some(p) => joint_b::TorqueSensorCalibration::parse(
-                &std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?,
-                id,
-            )
-            .map_err(|e| format!("{p}: {e}"))?,
+            Some(p) => joint_b::TorqueSensorCalibration::parse(&read(p)?, id).map_err(in_file(p))?,
             None => joint_b::TorqueSensorCalibration::paper_001(id)?,
         };
         let model = match &jb.friction_model {
-            Some(p) => joint_b::FrictionModel::parse(&std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?, id)
-                .map_err(|e| format!("{p}: {e}"))?,
+            Some(p) => joint_b::FrictionModel::parse(&read(p)?, id).map_err(in_file(p))?,
             None => joint_b::FrictionModel::joint_b(id)?,
         };
         let ff = joint_b::FrictionFeedForward::from_model(&model, ts, jb.e_max_v)?;
@@ -770,7 +808,7 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
         }
     }
     if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
-        let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+        let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
         let s = stage(&ctx, algo);
         return backdrive_rt::stage::run(ctx, s);
     }

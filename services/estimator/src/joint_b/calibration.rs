@@ -20,25 +20,25 @@ impl TorqueSensorCalibration {
     pub const HEADER_PREFIX: &'static str = "# backdrive torque-sensor calibration v1 joint=";
 
     /// Builds a calibration, checking the values (`a` finite and non-zero, `b` finite, valid id).
-    pub fn new(joint: &str, a_nm_per_v: f64, b_nm: f64) -> Result<Self, String> {
+    pub fn new(joint: &str, a_nm_per_v: f64, b_nm: f64) -> Result<Self, JointBError> {
         check_joint_id(joint)?;
         if !(a_nm_per_v.is_finite() && a_nm_per_v != 0.0) {
-            return Err(format!("calibration slope must be finite and non-zero, got {a_nm_per_v}"));
+            return Err(JointBError::CalibrationSlope { value: a_nm_per_v });
         }
         if !b_nm.is_finite() {
-            return Err(format!("calibration offset must be finite, got {b_nm}"));
+            return Err(JointBError::CalibrationOffset { value: b_nm });
         }
         Ok(Self { a_nm_per_v, b_nm, joint: joint.to_string() })
     }
 
     /// Paper 001, eq. (11).
-    pub fn paper_001(joint: &str) -> Result<Self, String> {
+    pub fn paper_001(joint: &str) -> Result<Self, JointBError> {
         Self::new(joint, 6.53, 0.20)
     }
 
     /// Least squares `τ = a·e + b` over `(e_meas V, known torque Nm)`; at least 2 samples with
     /// distinct voltages. Returns the calibration and the residual statistics (no hysteresis).
-    pub fn fit(joint: &str, samples: &[(f64, f64)]) -> Result<(Self, FitStats), String> {
+    pub fn fit(joint: &str, samples: &[(f64, f64)]) -> Result<(Self, FitStats), JointBError> {
         let (a, b, rms, maxr) = line_fit(samples.iter().copied())?;
         Ok((
             Self::new(joint, a, b)?,
@@ -50,9 +50,9 @@ impl TorqueSensorCalibration {
     /// increasing, up branch), −1 (down branch) or 0 (unknown: used in the fit, not for hysteresis).
     /// `max_hysteresis_nm` is the largest `|a|·|mean e_up − mean e_down|` over the torque levels that
     /// occur on both branches (levels equal within `1e-9·max(1, max|τ|)` Nm); `None` if none does.
-    pub fn fit_with_direction(joint: &str, samples: &[(f64, f64, i8)]) -> Result<(Self, FitStats), String> {
+    pub fn fit_with_direction(joint: &str, samples: &[(f64, f64, i8)]) -> Result<(Self, FitStats), JointBError> {
         if let Some(&(_, _, d)) = samples.iter().find(|s| !matches!(s.2, -1..=1)) {
-            return Err(format!("direction must be -1, 0 or +1, got {d}"));
+            return Err(JointBError::Direction { value: d });
         }
         let (cal, mut stats) = Self::fit(joint, &samples.iter().map(|&(e, t, _)| (e, t)).collect::<Vec<_>>())?;
         let mut dirs: Vec<(f64, f64, i8)> = samples.iter().copied().filter(|s| s.2 != 0).collect();
@@ -116,23 +116,17 @@ impl TorqueSensorCalibration {
 
     /// Refuses a slope of the wrong sign or outside [`Self::PLAUSIBLE_SLOPE_NM_PER_V`], or an
     /// offset beyond [`Self::MAX_ABS_OFFSET_NM`]; names the value and the bound.
-    pub fn check_plausible(&self) -> Result<(), String> {
+    pub fn check_plausible(&self) -> Result<(), JointBError> {
         let (lo, hi) = Self::PLAUSIBLE_SLOPE_NM_PER_V;
         let a = self.a_nm_per_v;
         if a <= 0.0 {
-            return Err(format!(
-                "a_nm_per_v = {a}: the slope must be positive (paper 001 eq. 11: τ = 6.53·e + 0.20), the sign is flipped"
-            ));
+            return Err(JointBError::SlopeSign { a_nm_per_v: a });
         }
         if !(lo..=hi).contains(&a) {
-            return Err(format!("a_nm_per_v = {a} is implausible: expected {lo}..={hi} Nm/V (eq. 11: 6.53 Nm/V)"));
+            return Err(JointBError::SlopeRange { a_nm_per_v: a, lo, hi });
         }
         if self.b_nm.abs() > Self::MAX_ABS_OFFSET_NM {
-            return Err(format!(
-                "b_nm = {} is implausible: |b| must be at most {} Nm (eq. 11: 0.20 Nm)",
-                self.b_nm,
-                Self::MAX_ABS_OFFSET_NM
-            ));
+            return Err(JointBError::OffsetRange { b_nm: self.b_nm, max: Self::MAX_ABS_OFFSET_NM });
         }
         Ok(())
     }
@@ -140,28 +134,28 @@ impl TorqueSensorCalibration {
     /// Parses [`to_text`](Self::to_text) output; refuses a file for another joint (both ids in the
     /// message), unknown/duplicate/missing keys, non-finite values and an implausible
     /// calibration ([`check_plausible`](Self::check_plausible)).
-    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, String> {
-        let [a, b] =
-            parse_kv(text, "torque-sensor calibration", Self::HEADER_PREFIX, ["a_nm_per_v", "b_nm"], expected_joint)?;
+    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, JointBError> {
+        const WHAT: &str = "torque-sensor calibration";
+        let [a, b] = parse_kv(text, WHAT, Self::HEADER_PREFIX, ["a_nm_per_v", "b_nm"], expected_joint)?;
         let cal = Self::new(expected_joint, a, b)?;
-        cal.check_plausible().map_err(|e| format!("torque-sensor calibration file: {e}"))?;
+        cal.check_plausible().map_err(|e| JointBError::ImplausibleFile { what: WHAT, error: Box::new(e) })?;
         Ok(cal)
     }
 }
 
 /// Least squares `y = a·x + b` (centred sums), returns `(a, b, rms, max |residual|)`.
-fn line_fit(it: impl Iterator<Item = (f64, f64)> + Clone) -> Result<(f64, f64, f64, f64), String> {
+fn line_fit(it: impl Iterator<Item = (f64, f64)> + Clone) -> Result<(f64, f64, f64, f64), JointBError> {
     let (mut n, mut sx, mut sy) = (0usize, 0.0, 0.0);
     for (x, y) in it.clone() {
         if !(x.is_finite() && y.is_finite()) {
-            return Err(format!("non-finite sample ({x}, {y})"));
+            return Err(JointBError::NonFiniteSample { x, y });
         }
         n += 1;
         sx += x;
         sy += y;
     }
     if n < 2 {
-        return Err(format!("need at least 2 samples, got {n}"));
+        return Err(JointBError::TooFewSamples { got: n });
     }
     let (mx, my) = (sx / n as f64, sy / n as f64);
     let (mut sxx, mut sxy) = (0.0, 0.0);
@@ -170,7 +164,7 @@ fn line_fit(it: impl Iterator<Item = (f64, f64)> + Clone) -> Result<(f64, f64, f
         sxy += (x - mx) * (y - my);
     }
     if !sxx.is_finite() || sxx <= 1e-24 * (mx * mx + 1.0) * n as f64 {
-        return Err("degenerate samples: the measured voltages do not vary".to_string());
+        return Err(JointBError::DegenerateVoltages);
     }
     let a = sxy / sxx;
     let b = my - a * mx;
@@ -198,13 +192,20 @@ mod tests {
     fn a_calibration_with_a_flipped_or_implausible_slope_is_refused() {
         assert!(TorqueSensorCalibration::parse(&cal(6.53, 0.20), "B").is_ok());
         assert!(TorqueSensorCalibration::parse(&cal(6.0, -0.3), "B").is_ok());
-        let e = TorqueSensorCalibration::parse(&cal(-6.53, 0.20), "B").unwrap_err();
+        assert_eq!(
+            TorqueSensorCalibration::parse(&cal(-6.53, 0.20), "B").unwrap_err(),
+            JointBError::ImplausibleFile {
+                what: "torque-sensor calibration",
+                error: Box::new(JointBError::SlopeSign { a_nm_per_v: -6.53 })
+            }
+        );
+        let e = TorqueSensorCalibration::parse(&cal(-6.53, 0.20), "B").unwrap_err().to_string();
         assert!(e.contains("a_nm_per_v = -6.53") && e.contains("positive"), "{e}");
-        let e = TorqueSensorCalibration::parse(&cal(65.3, 0.20), "B").unwrap_err();
+        let e = TorqueSensorCalibration::parse(&cal(65.3, 0.20), "B").unwrap_err().to_string();
         assert!(e.contains("65.3") && e.contains("3.265..=13.06"), "{e}");
-        let e = TorqueSensorCalibration::parse(&cal(0.653, 0.20), "B").unwrap_err();
+        let e = TorqueSensorCalibration::parse(&cal(0.653, 0.20), "B").unwrap_err().to_string();
         assert!(e.contains("0.653"), "{e}");
-        let e = TorqueSensorCalibration::parse(&cal(6.53, 5.0), "B").unwrap_err();
+        let e = TorqueSensorCalibration::parse(&cal(6.53, 5.0), "B").unwrap_err().to_string();
         assert!(e.contains("b_nm = 5") && e.contains("2 Nm"), "{e}");
     }
 
@@ -270,7 +271,11 @@ mod tests {
         assert!(text.starts_with("# backdrive torque-sensor calibration v1 joint=B2\n"), "{text}");
         assert!(text.contains("\na_nm_per_v=") && text.contains("\nb_nm="));
         assert_eq!(TorqueSensorCalibration::parse(&text, "B2").unwrap(), cal);
-        let e = TorqueSensorCalibration::parse(&text, "A1").unwrap_err();
+        assert!(matches!(
+            TorqueSensorCalibration::parse(&text, "A1").unwrap_err(),
+            JointBError::WrongJoint { file_joint, expected_joint, .. } if file_joint == "B2" && expected_joint == "A1"
+        ));
+        let e = TorqueSensorCalibration::parse(&text, "A1").unwrap_err().to_string();
         assert!(e.contains("'B2'") && e.contains("'A1'"), "{e}");
         let crlf =
             "# backdrive torque-sensor calibration v1 joint=B\r\n\r\n# comment\r\nb_nm = 0.2\r\na_nm_per_v=6.53\r\n";

@@ -78,7 +78,7 @@ impl DobConfig {
     }
 
     /// Checks every field.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), JointBError> {
         check_pos("Ts", self.ts_s)?;
         check_pos("R", self.r_ohm)?;
         check_pos("Kt", self.kt_nm_per_a)?;
@@ -89,7 +89,7 @@ impl DobConfig {
         check_pos("omega_L2", self.omega_l2)?;
         check_pos("e_max", self.e_max_v)?;
         if self.sensor_sign != 1.0 && self.sensor_sign != -1.0 {
-            return Err(format!("sensor_sign must be +1 or -1, got {}", self.sensor_sign));
+            return Err(JointBError::SensorSign { value: self.sensor_sign });
         }
         Ok(())
     }
@@ -183,7 +183,7 @@ pub struct DisturbanceObserver {
 
 impl DisturbanceObserver {
     /// Builds the observer (states zero, unprimed).
-    pub fn new(cfg: DobConfig) -> Result<Self, String> {
+    pub fn new(cfg: DobConfig) -> Result<Self, JointBError> {
         cfg.validate()?;
         Ok(Self::build(cfg))
     }

@@ -27,12 +27,12 @@ pub struct FrictionFeedForward {
 
 impl FrictionFeedForward {
     /// `e_c_v ≥ 0`, `e_v_vs_per_rad ≥ 0` (finite), `ts_s > 0`, `e_max_v > 0`.
-    pub fn new(e_c_v: f64, e_v_vs_per_rad: f64, ts_s: f64, e_max_v: f64) -> Result<Self, String> {
+    pub fn new(e_c_v: f64, e_v_vs_per_rad: f64, ts_s: f64, e_max_v: f64) -> Result<Self, JointBError> {
         if !(e_c_v.is_finite() && e_c_v >= 0.0) {
-            return Err(format!("E_c must be finite and >= 0, got {e_c_v}"));
+            return Err(JointBError::Negative { name: "E_c", value: e_c_v });
         }
         if !(e_v_vs_per_rad.is_finite() && e_v_vs_per_rad >= 0.0) {
-            return Err(format!("E_v must be finite and >= 0, got {e_v_vs_per_rad}"));
+            return Err(JointBError::Negative { name: "E_v", value: e_v_vs_per_rad });
         }
         check_pos("Ts", ts_s)?;
         check_pos("e_max", e_max_v)?;
@@ -40,7 +40,7 @@ impl FrictionFeedForward {
     }
 
     /// From a fitted/parsed [`FrictionModel`].
-    pub fn from_model(model: &FrictionModel, ts_s: f64, e_max_v: f64) -> Result<Self, String> {
+    pub fn from_model(model: &FrictionModel, ts_s: f64, e_max_v: f64) -> Result<Self, JointBError> {
         Self::new(model.e_c_v, model.e_v_vs_per_rad, ts_s, e_max_v)
     }
 
@@ -142,16 +142,16 @@ impl FrictionModel {
     pub const DEFAULT_MIN_ABS_OMEGA_RAD_S: f64 = 10.0;
 
     /// Builds a model, checking the values (finite, valid id).
-    pub fn new(joint: &str, e_c_v: f64, e_v_vs_per_rad: f64) -> Result<Self, String> {
+    pub fn new(joint: &str, e_c_v: f64, e_v_vs_per_rad: f64) -> Result<Self, JointBError> {
         check_joint_id(joint)?;
         if !(e_c_v.is_finite() && e_v_vs_per_rad.is_finite()) {
-            return Err(format!("friction model values must be finite, got E_c={e_c_v}, E_v={e_v_vs_per_rad}"));
+            return Err(JointBError::FrictionNotFinite { e_c_v, e_v_vs_per_rad });
         }
         Ok(Self { e_c_v, e_v_vs_per_rad, joint: joint.to_string() })
     }
 
     /// Joint B model of the notes (E_c = 1.8295 V, E_v = 0.030374 V·s/rad).
-    pub fn joint_b(joint: &str) -> Result<Self, String> {
+    pub fn joint_b(joint: &str) -> Result<Self, JointBError> {
         Self::new(joint, E_C_V, E_V_VS_PER_RAD)
     }
 
@@ -159,18 +159,18 @@ impl FrictionModel {
     /// `|ω| > min_abs_omega_rad_s` only (stalled samples carry static friction, not paper 001 eq. 4).
     /// Needs at least 2 moving samples and a non-singular regression (e.g. both directions, or one
     /// direction at several speeds). Residual statistics in V.
-    pub fn fit(joint: &str, samples: &[(f64, f64)], min_abs_omega_rad_s: f64) -> Result<(Self, FitStats), String> {
+    pub fn fit(joint: &str, samples: &[(f64, f64)], min_abs_omega_rad_s: f64) -> Result<(Self, FitStats), JointBError> {
         if !(min_abs_omega_rad_s.is_finite() && min_abs_omega_rad_s >= 0.0) {
-            return Err(format!("moving threshold must be finite and >= 0, got {min_abs_omega_rad_s}"));
+            return Err(JointBError::MovingThreshold { value: min_abs_omega_rad_s });
         }
         if let Some(s) = samples.iter().find(|s| !(s.0.is_finite() && s.1.is_finite())) {
-            return Err(format!("non-finite sample ({}, {})", s.0, s.1));
+            return Err(JointBError::NonFiniteSample { x: s.0, y: s.1 });
         }
         let moving = || samples.iter().copied().filter(|s| s.0.abs() > min_abs_omega_rad_s);
         // Normal equations with regressors s = sgn(ω), w = ω (scaled by the RMS speed for conditioning).
         let n = moving().count();
         if n < 2 {
-            return Err(format!("need at least 2 moving samples (|omega| > {min_abs_omega_rad_s}), got {n}"));
+            return Err(JointBError::TooFewMoving { threshold: min_abs_omega_rad_s, got: n });
         }
         let scale = (moving().map(|s| s.0 * s.0).sum::<f64>() / n as f64).sqrt();
         let (mut sss, mut ssw, mut sww, mut sse, mut swe) = (0.0, 0.0, 0.0, 0.0, 0.0);
@@ -184,7 +184,7 @@ impl FrictionModel {
         }
         let det = sss * sww - ssw * ssw;
         if !det.is_finite() || det <= 1e-9 * sss * sww {
-            return Err("degenerate friction samples: E_c and E_v are not separable (single speed?)".to_string());
+            return Err(JointBError::DegenerateFriction);
         }
         let e_c = (sse * sww - ssw * swe) / det;
         let e_v = (sss * swe - ssw * sse) / det / scale;
@@ -220,26 +220,23 @@ impl FrictionModel {
     /// Refuses a negative Coulomb part or a negative viscous + back-EMF part: paper 001 eq. (4)'s
     /// feed-forward opposes friction, which dissipates, so both are ≥ 0 (E_v even includes the
     /// back-EMF constant Ke > 0); a negative one would push the motor along its motion.
-    pub fn check_plausible(&self) -> Result<(), String> {
+    pub fn check_plausible(&self) -> Result<(), JointBError> {
         if self.e_c_v < 0.0 {
-            return Err(format!("e_c_v = {} V must not be negative (Coulomb friction dissipates)", self.e_c_v));
+            return Err(JointBError::NegativeCoulomb { e_c_v: self.e_c_v });
         }
         if self.e_v_vs_per_rad < 0.0 {
-            return Err(format!(
-                "e_v_vs_per_rad = {} V·s/rad must not be negative (viscous friction and back-EMF)",
-                self.e_v_vs_per_rad
-            ));
+            return Err(JointBError::NegativeViscous { e_v_vs_per_rad: self.e_v_vs_per_rad });
         }
         Ok(())
     }
 
     /// Parses [`to_text`](Self::to_text) output (values finite and
     /// [plausible](Self::check_plausible)).
-    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, String> {
-        let [c, v] =
-            parse_kv(text, "friction model", Self::HEADER_PREFIX, ["e_c_v", "e_v_vs_per_rad"], expected_joint)?;
+    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, JointBError> {
+        const WHAT: &str = "friction model";
+        let [c, v] = parse_kv(text, WHAT, Self::HEADER_PREFIX, ["e_c_v", "e_v_vs_per_rad"], expected_joint)?;
         let m = Self::new(expected_joint, c, v)?;
-        m.check_plausible().map_err(|e| format!("friction model file: {e}"))?;
+        m.check_plausible().map_err(|e| JointBError::ImplausibleFile { what: WHAT, error: Box::new(e) })?;
         Ok(m)
     }
 }
@@ -345,7 +342,7 @@ mod tests {
         assert_eq!(FrictionModel::parse(&text, "B").unwrap(), m);
         let odd = FrictionModel::new("B", 1.0 / 3.0, 1e-300).unwrap();
         assert_eq!(FrictionModel::parse(&odd.to_text(), "B").unwrap(), odd);
-        let e = FrictionModel::parse(&text, "A").unwrap_err();
+        let e = FrictionModel::parse(&text, "A").unwrap_err().to_string();
         assert!(e.contains("'B'") && e.contains("'A'"), "{e}");
         assert!(FrictionModel::parse(&TorqueSensorCalibration::paper_001("B").unwrap().to_text(), "B").is_err());
         assert!(FrictionModel::parse("# backdrive friction model v1 joint=B\ne_c_v=1\n", "B").is_err());
@@ -358,9 +355,9 @@ mod tests {
     fn a_friction_model_with_a_negative_part_is_refused() {
         let text = |c: f64, v: f64| FrictionModel { e_c_v: c, e_v_vs_per_rad: v, joint: "B".into() }.to_text();
         assert!(FrictionModel::parse(&text(E_C_V, E_V_VS_PER_RAD), "B").is_ok());
-        let e = FrictionModel::parse(&text(-1.83, E_V_VS_PER_RAD), "B").unwrap_err();
+        let e = FrictionModel::parse(&text(-1.83, E_V_VS_PER_RAD), "B").unwrap_err().to_string();
         assert!(e.contains("e_c_v = -1.83"), "{e}");
-        let e = FrictionModel::parse(&text(E_C_V, -0.03), "B").unwrap_err();
+        let e = FrictionModel::parse(&text(E_C_V, -0.03), "B").unwrap_err().to_string();
         assert!(e.contains("e_v_vs_per_rad = -0.03"), "{e}");
         let bad = text(E_C_V, E_V_VS_PER_RAD).replace("e_c_v=1.8295", "e_c_v=inf");
         assert!(FrictionModel::parse(&bad, "B").is_err());
