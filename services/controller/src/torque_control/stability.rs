@@ -428,8 +428,21 @@ pub fn stable_kt_range(m: &LoopModel, p: &TorqueControlParams) -> (f64, f64) {
     (lo, InertiaScaling::ratio_for_kt(lo, n))
 }
 
-/// Why [`validate_ratio`] refused a desired inertia ratio J̃_m/J_m.
+/// An inertia ratio whose closed loop is unstable: K_t = `kt` gives spectral radius `rho` ≥ 1.
+/// `bound` is the stable range (`kt_max`, `ratio_min`); `None` when no K_t ≥ 0 is stable for
+/// these gains.
 #[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UnstableRatio {
+    pub ratio: f64,
+    pub kt: f64,
+    pub rho: f64,
+    pub bound: Option<(f64, f64)>,
+    pub model: LoopModel,
+    pub params: TorqueControlParams,
+}
+
+/// Why [`validate_ratio`] refused a desired inertia ratio J̃_m/J_m.
+#[derive(Debug, Clone, PartialEq)]
 pub enum RatioError {
     /// Not finite, or not > 0.
     Invalid { ratio: f64 },
@@ -437,14 +450,13 @@ pub enum RatioError {
     PositionMode { ratio: f64 },
     /// The ratio gives a non-finite K_t, or the loop model is invalid.
     InvalidModel { ratio: f64, model: LoopModel },
-    /// The closed loop with `kt` (spectral radius `rho` ≥ 1) is unstable. `bound` is the stable
-    /// range (`kt_max`, `ratio_min`); `None` when no K_t ≥ 0 is stable for these gains.
-    Unstable { ratio: f64, kt: f64, rho: f64, bound: Option<(f64, f64)>, model: LoopModel, params: TorqueControlParams },
+    /// The closed loop is unstable (boxed: the loop model and gains are large).
+    Unstable(Box<UnstableRatio>),
 }
 
 impl std::fmt::Display for RatioError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match *self {
+        match self {
             RatioError::Invalid { ratio } => write!(f, "inertia ratio {ratio} is invalid: it must be finite and > 0"),
             RatioError::PositionMode { ratio } => write!(
                 f,
@@ -454,7 +466,8 @@ impl std::fmt::Display for RatioError {
             RatioError::InvalidModel { ratio, model } => {
                 write!(f, "inertia ratio {ratio}: invalid loop model {model:?}")
             }
-            RatioError::Unstable { ratio, kt, rho, bound, model: m, params: p } => {
+            RatioError::Unstable(u) => {
+                let UnstableRatio { ratio, kt, rho, bound, model: m, params: p } = **u;
                 let head = format!("inertia ratio {ratio} is unstable for this plant at {:.0} µs", m.period_s * 1e6);
                 let gains = match p.mode {
                     ControlMode::Full => format!("Full mode, K_p {:e}, K_d {:e}", p.kp_nm_per_rad, p.kd_nms_per_rad),
@@ -505,7 +518,7 @@ pub fn validate_ratio(ratio: f64, m: &LoopModel, p: &TorqueControlParams) -> Res
     }
     let (kt_max, ratio_min) = stable_kt_range(m, p);
     let bound = (!kt_max.is_nan()).then_some((kt_max, ratio_min));
-    Err(RatioError::Unstable { ratio, kt, rho, bound, model: *m, params: *p })
+    Err(RatioError::Unstable(Box::new(UnstableRatio { ratio, kt, rho, bound, model: *m, params: *p })))
 }
 
 #[cfg(test)]
@@ -634,7 +647,7 @@ mod tests {
         let ratio = InertiaScaling::ratio_for_kt(1.0, N);
         let err = validate_ratio(ratio, &m, &p).unwrap_err();
         let (kt_max, ratio_min) = stable_kt_range(&m, &p);
-        assert!(matches!(err, RatioError::Unstable { bound: Some((k, r)), .. } if k == kt_max && r == ratio_min));
+        assert!(matches!(&err, RatioError::Unstable(u) if u.bound == Some((kt_max, ratio_min))));
         let e = err.to_string();
         assert!(kt_max > 0.03 && kt_max < 1.0, "{kt_max}");
         assert!(e.contains("is unstable for this plant at 500 µs"), "{e}");
