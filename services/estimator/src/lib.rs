@@ -154,17 +154,47 @@ pub struct JointAEstimator {
     applied: AppliedHistory,
 }
 
+/// Why [`JointAEstimator::from_config`] cannot build the estimator.
+#[derive(Debug)]
+pub enum JointAConfigError {
+    /// `estimator.offset_map` could not be loaded.
+    OffsetMap(fusion::LoadMapError),
+    /// The friction observer's parameters are invalid or unstable at the period.
+    Observer(friction_observer::ObserverParamError),
+}
+
+impl std::fmt::Display for JointAConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            JointAConfigError::OffsetMap(e) => write!(f, "{e}"),
+            JointAConfigError::Observer(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for JointAConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            JointAConfigError::OffsetMap(e) => Some(e),
+            JointAConfigError::Observer(e) => Some(e),
+        }
+    }
+}
+
 impl JointAEstimator {
-    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, String> {
+    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, JointAConfigError> {
         let e = &cfg.estimator;
         let j = &cfg.joint;
         let fusion = if e.fusion {
             let map = match &e.offset_map {
-                Some(path) => Some(TorqueOffsetMap::load_file(
-                    std::path::Path::new(path),
-                    &j.id,
-                    TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm),
-                )?),
+                Some(path) => Some(
+                    TorqueOffsetMap::load_file(
+                        std::path::Path::new(path),
+                        &j.id,
+                        TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm),
+                    )
+                    .map_err(JointAConfigError::OffsetMap)?,
+                ),
                 None => None,
             };
             let p = FusionParams {
@@ -185,7 +215,7 @@ impl JointAEstimator {
                 j_m_kgm2: j.j_m_kgm2,
                 gear_ratio: j.gear_ratio,
             };
-            p.validate(cfg.period_ns() as f64 * 1e-9)?;
+            p.validate(cfg.period_ns() as f64 * 1e-9).map_err(JointAConfigError::Observer)?;
             Some(FrictionObserver::new(p))
         } else {
             None
@@ -549,8 +579,12 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
 }
 
 impl<E: JointEstimator> StageLifecycle for EstimatorStage<E> {
-    fn attach(&mut self, ipc: &backdrive_rt::ipc::Ipc, _ctx: &backdrive_rt::child::RunContext) -> Result<(), String> {
-        self.ports = Some(swap::SwapPorts::create(ipc).map_err(|e| e.to_string())?);
+    fn attach(
+        &mut self,
+        ipc: &backdrive_rt::ipc::Ipc,
+        _ctx: &backdrive_rt::child::RunContext,
+    ) -> Result<(), backdrive_rt::ipc::IpcError> {
+        self.ports = Some(swap::SwapPorts::create(ipc)?);
         Ok(())
     }
 
@@ -583,23 +617,61 @@ pub struct JointBEstimator {
     last_ef_v: f64,
 }
 
+/// Why [`JointBEstimator::from_config`] cannot build the estimator.
+#[derive(Debug)]
+pub enum JointBConfigError {
+    /// A file the configuration names (`joint_b.torque_calibration`, `joint_b.friction_model`)
+    /// could not be read.
+    Read { path: String, error: std::io::Error },
+    /// That file is not a valid, plausible calibration or friction model for the joint.
+    File { path: String, error: joint_b::JointBError },
+    /// A component refused its parameters (the built-in models, the feed-forward, the DOB).
+    Params(joint_b::JointBError),
+}
+
+impl std::fmt::Display for JointBConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            JointBConfigError::Read { path, error } => write!(f, "{path}: {error}"),
+            JointBConfigError::File { path, error } => write!(f, "{path}: {error}"),
+            JointBConfigError::Params(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for JointBConfigError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            JointBConfigError::Read { error, .. } => Some(error),
+            JointBConfigError::File { error, .. } => Some(error),
+            JointBConfigError::Params(e) => Some(e),
+        }
+    }
+}
+
+impl From<joint_b::JointBError> for JointBConfigError {
+    fn from(e: joint_b::JointBError) -> Self {
+        JointBConfigError::Params(e)
+    }
+}
+
 impl JointBEstimator {
-    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, String> {
+    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, JointBConfigError> {
         use backdrive_rt::config::Condition;
         let jb = &cfg.joint_b;
         let id = &cfg.joint.id;
         let ts = cfg.period_ns() as f64 * 1e-9;
+        let read =
+            |p: &String| std::fs::read_to_string(p).map_err(|error| JointBConfigError::Read { path: p.clone(), error });
+        fn in_file(p: &str) -> impl FnOnce(joint_b::JointBError) -> JointBConfigError + '_ {
+            move |error| JointBConfigError::File { path: p.to_string(), error }
+        }
         let calibration = match &jb.torque_calibration {
-            Some(p) => joint_b::TorqueSensorCalibration::parse(
-                &std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?,
-                id,
-            )
-            .map_err(|e| format!("{p}: {e}"))?,
+            Some(p) => joint_b::TorqueSensorCalibration::parse(&read(p)?, id).map_err(in_file(p))?,
             None => joint_b::TorqueSensorCalibration::paper_001(id)?,
         };
         let model = match &jb.friction_model {
-            Some(p) => joint_b::FrictionModel::parse(&std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"))?, id)
-                .map_err(|e| format!("{p}: {e}"))?,
+            Some(p) => joint_b::FrictionModel::parse(&read(p)?, id).map_err(in_file(p))?,
             None => joint_b::FrictionModel::joint_b(id)?,
         };
         let ff = joint_b::FrictionFeedForward::from_model(&model, ts, jb.e_max_v)?;
@@ -735,11 +807,11 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
         }
     }
     if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
-        let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+        let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
         let s = stage(&ctx, algo);
         return backdrive_rt::stage::run(ctx, s);
     }
-    let algo = JointAEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e));
+    let algo = JointAEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let s = stage(&ctx, algo);
     backdrive_rt::stage::run(ctx, s)
 }
@@ -949,6 +1021,17 @@ mod tests {
         let mut cfg = LaunchConfig::default();
         cfg.estimator.offset_map = Some(p.display().to_string());
         let e = JointAEstimator::from_config(&cfg).err().unwrap();
+        assert!(
+            matches!(
+                &e,
+                JointAConfigError::OffsetMap(fusion::LoadMapError::Map {
+                    error: fusion::OffsetMapError::WrongJoint { file_joint, expected_joint },
+                    ..
+                }) if file_joint == "joint-b" && expected_joint == "joint-a"
+            ),
+            "{e:?}"
+        );
+        let e = e.to_string();
         assert!(e.contains("joint-a") && e.contains("joint-b"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -85,6 +85,6 @@ pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), ConfigErro
         file: file.into(),
         line: std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, e.key)),
         key: e.key.into(),
-        message: e.message,
+        message: e.message.to_string(),
     })
 }
