@@ -1,0 +1,213 @@
+use super::*;
+
+fn sample(cycle: u64, theta: f64, tau: f64) -> SensorRegisters {
+    let mut s = SensorRegisters { theta_m_rad: theta, tau_t_inc_nm: tau, tau_t_abs_nm: tau, ..Default::default() };
+    s.header.cycle = cycle;
+    s.header.flags = flags::VALID;
+    s
+}
+
+#[test]
+fn velocity_is_the_encoder_difference_over_the_period() {
+    let mut st = EstimatorStage::new(DifferenceEstimator::new(100.0), 5e-4, 1);
+    st.step(Some(&sample(0, 0.0, 0.0)), true);
+    let e = st.step(Some(&sample(1, 0.01, 1.5)), true);
+    assert!((e.omega_m_rad_s - 20.0).abs() < 1e-9);
+    assert_eq!(e.tau_t_nm, 1.5);
+    assert!((e.theta_l_rad - 1e-4).abs() < 1e-15);
+    assert!(e.header.is_valid());
+    // a skipped cycle divides by two periods
+    let e = st.step(Some(&sample(3, 0.03, 0.0)), true);
+    assert!((e.omega_m_rad_s - 20.0).abs() < 1e-9);
+}
+
+#[test]
+fn invalid_or_stale_input_gives_an_invalid_estimate() {
+    let mut st = EstimatorStage::new(DifferenceEstimator::new(100.0), 5e-4, 1);
+    st.step(Some(&sample(0, 0.0, 0.0)), true);
+    let mut bad = sample(1, f64::NAN, 0.0);
+    bad.header.flags = flags::FAULT_NAN;
+    let e = st.step(Some(&bad), true);
+    assert!(!e.header.is_valid());
+    assert_ne!(e.header.flags & flags::FAULT_NAN, 0);
+    let e = st.step(Some(&sample(1, 0.0, 0.0)), false);
+    assert!(!e.header.is_valid());
+    assert_ne!(e.header.flags & flags::STALE_INPUT, 0);
+}
+
+#[test]
+fn applied_torque_is_the_period_mean_with_the_actuation_delay() {
+    // Over the period [t_1, t_2) the motor saw u(0) for the actuation delay d and u(1) for
+    // the rest: the mean is (d/P)·u(0) + (1 − d/P)·u(1).
+    let cmd = |k: u64, tau: f64| {
+        let mut c = Command { tau_m_nm: tau, ..Default::default() };
+        c.header.cycle = k;
+        c
+    };
+    let mut cfg = LaunchConfig::default(); // d = 50 µs of 500 µs
+    let mut e = JointAEstimator::from_config(&cfg).unwrap();
+    e.on_applied_command(&cmd(0, 1.0));
+    e.on_applied_command(&cmd(1, 0.5));
+    assert!((e.applied_torque_nm(2) - (0.1 * 1.0 + 0.9 * 0.5)).abs() < 1e-12);
+    cfg.pipeline.actuation_delay_us = 400;
+    let mut e = JointAEstimator::from_config(&cfg).unwrap();
+    e.on_applied_command(&cmd(0, 1.0));
+    e.on_applied_command(&cmd(1, 0.5));
+    e.on_applied_command(&cmd(1, 9.0)); // repeated cycle: ignored
+    assert!((e.applied_torque_nm(2) - (0.8 * 1.0 + 0.2 * 0.5)).abs() < 1e-12);
+    // a later command does not change what the input of cycle 2 used
+    e.on_applied_command(&cmd(2, 7.0));
+    assert!((e.applied_torque_nm(2) - (0.8 * 1.0 + 0.2 * 0.5)).abs() < 1e-12);
+}
+
+#[test]
+fn torque_is_flagged_not_ready_until_the_fusion_found_the_zero() {
+    let cfg = LaunchConfig::default();
+    let mut st = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1);
+    let first = st.step(Some(&sample(0, 0.0, 3.0)), true);
+    assert_ne!(first.header.flags & flags::TORQUE_NOT_READY, 0);
+    assert!(first.header.is_valid(), "position and velocity are usable meanwhile");
+    let mut last = first;
+    for k in 1..400 {
+        last = st.step(Some(&sample(k, 0.0, 3.0)), true);
+    }
+    assert_eq!(last.header.flags & flags::TORQUE_NOT_READY, 0);
+    assert!((last.tau_t_nm - 3.0).abs() < 0.32, "{}", last.tau_t_nm);
+}
+
+/// Channels 20 Nm apart (4× the Torque Encoder's 5 Nm accuracy) after start-up: the
+/// estimate carries TORQUE_DISAGREE while still valid, then TORQUE_UNTRUSTED and is invalid
+/// from `estimator.disagree_cycles` cycles later on.
+#[test]
+fn a_persistent_disagreement_invalidates_the_estimate() {
+    let mut cfg = LaunchConfig::default();
+    cfg.estimator.disagree_cycles = 20;
+    let mut st = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1);
+    for k in 0..400 {
+        assert!(st.step(Some(&sample(k, 0.0, 3.0)), true).header.is_valid());
+    }
+    let (mut disagree_at, mut invalid_at) = (None, None);
+    for k in 400..10_000u64 {
+        let mut s = sample(k, 0.0, 3.0);
+        s.tau_t_abs_nm = 23.0;
+        let e = st.step(Some(&s), true);
+        if e.header.flags & flags::TORQUE_DISAGREE != 0 {
+            disagree_at.get_or_insert(k);
+        }
+        if !e.header.is_valid() {
+            assert_ne!(e.header.flags & flags::TORQUE_UNTRUSTED, 0, "cycle {k}");
+            invalid_at.get_or_insert(k);
+        } else {
+            assert!(invalid_at.is_none(), "cycle {k}: valid again after the torque was untrusted");
+        }
+    }
+    let (d, i) = (disagree_at.expect("never disagreed"), invalid_at.expect("never invalid"));
+    assert_eq!(i, d + 20, "disagree at {d}, invalid at {i}");
+}
+
+/// Sensor samples of a joint moving under friction: the observer and fusion have state.
+fn moving(k: u64) -> SensorRegisters {
+    let t = k as f64 * 5e-4;
+    let mut s = sample(k, 20.0 * (3.0 * t).sin(), 1.0 + 0.5 * (2.0 * t).cos());
+    s.tau_t_abs_nm = s.tau_t_inc_nm + 0.3; // the incremental zero differs
+    s
+}
+
+fn applied(k: u64) -> Command {
+    let mut c = Command { tau_m_nm: 0.02 * (k as f64 * 0.01).sin(), ..Default::default() };
+    c.header.cycle = k;
+    c
+}
+
+fn joint_a(l: f64) -> EstimatorStage<JointAEstimator> {
+    let mut cfg = LaunchConfig::default();
+    cfg.estimator.observer_gain_per_s = l;
+    EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1)
+}
+
+/// The hot-swap's premise: a new estimator restored from the old one's snapshot produces
+/// bit-identical estimates from the next cycle on.
+#[test]
+fn a_restored_estimator_continues_bit_identically() {
+    let mut old = joint_a(30.0);
+    let run = |st: &mut EstimatorStage<JointAEstimator>, k: u64| {
+        st.on_applied_command(&applied(k.saturating_sub(1)));
+        st.step(Some(&moving(k)), true)
+    };
+    for k in 0..600 {
+        run(&mut old, k);
+    }
+    let snap = old.snapshot(599, 2);
+    let mut new = EstimatorStage::new(JointAEstimator::from_config(&LaunchConfig::default()).unwrap(), 5e-4, 2);
+    new.restore(&snap).unwrap();
+    for k in 600..900 {
+        let a = run(&mut old, k);
+        let b = run(&mut new, k);
+        assert_eq!(b.header.generation, 2);
+        let (mut a2, mut b2) = (a, b);
+        a2.header.generation = 0;
+        b2.header.generation = 0;
+        assert_eq!(a2, b2, "cycle {k}");
+    }
+}
+
+/// A swap to L = 60: τ̂_f continues without a step at the hand-over.
+#[test]
+fn a_changed_observer_gain_takes_over_bumplessly() {
+    let mut old = joint_a(30.0);
+    let mut prev = 0.0;
+    let mut max_step: f64 = 0.0;
+    for k in 0..600u64 {
+        old.on_applied_command(&applied(k.saturating_sub(1)));
+        let e = old.step(Some(&moving(k)), true);
+        if k > 400 {
+            max_step = max_step.max((e.tau_f_hat_nm - prev).abs());
+        }
+        prev = e.tau_f_hat_nm;
+    }
+    let mut new = joint_a(60.0);
+    new.restore(&old.snapshot(599, 2)).unwrap();
+    new.on_applied_command(&applied(599));
+    old.on_applied_command(&applied(599));
+    let a = old.step(Some(&moving(600)), true);
+    let b = new.step(Some(&moving(600)), true);
+    assert!((b.tau_f_hat_nm - prev).abs() <= 2.0 * max_step + 1e-12, "step {} vs {max_step}", b.tau_f_hat_nm - prev);
+    assert!((a.tau_f_hat_nm - b.tau_f_hat_nm).abs() < 1e-3);
+    assert_eq!(new.algo.observer.as_ref().unwrap().gain_per_s(), 60.0);
+}
+
+#[test]
+fn a_snapshot_of_another_kind_is_refused() {
+    let mut st = joint_a(30.0);
+    let mut snap = st.snapshot(0, 2);
+    snap.kind = 2;
+    assert!(st.restore(&snap).is_err());
+    let mut snap = st.snapshot(0, 2);
+    snap.version = 99;
+    assert!(st.restore(&snap).is_err());
+}
+
+#[test]
+fn a_map_for_another_joint_is_refused() {
+    let dir = std::env::temp_dir().join(format!("bd-map-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let map = TorqueOffsetMap::fit("joint-b", &[(0.0, 1.0, 0.0), (1.0, 2.0, 0.0)], 2).unwrap();
+    let p = dir.join("map.txt");
+    std::fs::write(&p, map.to_text()).unwrap();
+    let mut cfg = LaunchConfig::default();
+    cfg.estimator.offset_map = Some(p.display().to_string());
+    let e = JointAEstimator::from_config(&cfg).err().unwrap();
+    assert!(
+        matches!(
+            &e,
+            JointAConfigError::OffsetMap(fusion::LoadMapError::Map {
+                error: fusion::OffsetMapError::WrongJoint { file_joint, expected_joint },
+                ..
+            }) if file_joint == "joint-b" && expected_joint == "joint-a"
+        ),
+        "{e:?}"
+    );
+    let e = e.to_string();
+    assert!(e.contains("joint-a") && e.contains("joint-b"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
