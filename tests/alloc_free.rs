@@ -8,8 +8,8 @@
 #[global_allocator]
 static ALLOC: backdrive_rt::alloc::RtAllocator = backdrive_rt::alloc::RtAllocator;
 
+use backdrive_config::LaunchConfig;
 use backdrive_rt::alloc::thread_allocations;
-use backdrive_rt::config::LaunchConfig;
 use backdrive_rt::histo::{Counters, StageTiming};
 use backdrive_rt::stage::Stage;
 use backdrive_types::{flags, Command};

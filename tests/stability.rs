@@ -5,7 +5,7 @@
 //! (substeps, the actuation delay, the estimator's differentiation and friction observer), in
 //! process and deterministically, and the joint's torsion mode is watched decay or grow.
 
-use backdrive_rt::config::{ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
+use backdrive_config::{ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig};
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::Stage;
 use backdrive_types::Command;

@@ -6,7 +6,7 @@
 //! writes a final zero flagged `STOPPING`, so a dead upstream process or a stop never leaves
 //! the motor driven.
 
-use backdrive_rt::config::ActuatorConfig;
+use backdrive_config::ActuatorConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{flags, Command, StageId};

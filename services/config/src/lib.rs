@@ -6,7 +6,7 @@
 //! One module per concern: pipeline and stages, plant, sensor and estimator, controller and
 //! actuator, joint B, swap and supervision; parsing and overrides, the typed errors, validation
 //! and the [`ranges`] table of the numeric keys. Every item is re-exported at the crate root
-//! (`backdrive_rt::config` re-exports this crate).
+//! (`backdrive_config` re-exports this crate).
 
 mod controller;
 mod error;

@@ -31,7 +31,7 @@ pub struct ArbiterParams {
 }
 
 impl ArbiterParams {
-    pub fn from_config(cfg: &backdrive_rt::config::LaunchConfig) -> Self {
+    pub fn from_config(cfg: &backdrive_config::LaunchConfig) -> Self {
         ArbiterParams {
             shadow_cycles: cfg.swap.shadow_cycles,
             tolerance: cfg.swap.tolerance_nm,
@@ -306,7 +306,7 @@ impl GenerationArbiter {
 mod tests {
     use super::*;
     use crate::{Arbitrated, ControllerStage, PaperController};
-    use backdrive_rt::config::{LaunchConfig, Reference};
+    use backdrive_config::{LaunchConfig, Reference};
     use backdrive_rt::histo::Counters;
 
     const P: ArbiterParams = ArbiterParams { shadow_cycles: 5, tolerance: 1e-3, settled_bound: 1e-2 };

@@ -5,7 +5,7 @@
 //! estimator (`Estimate::diag[0]`, `diag[1]`).
 
 use crate::servo_2dof::{Servo2Dof, ServoParams};
-use backdrive_rt::config::{Condition, LaunchConfig};
+use backdrive_config::{Condition, LaunchConfig};
 use backdrive_rt::histo::Counters;
 use backdrive_types::{flags, Command, Estimate};
 
@@ -37,7 +37,7 @@ pub fn pwm_voltage(e_max_v: f64, duty_pct: f64) -> f64 {
 /// The open-loop duty sweep of paper 001 IV.A (friction identification).
 #[derive(Debug, Clone, Copy)]
 pub struct DutySweep {
-    cfg: backdrive_rt::config::IdentifyConfig,
+    cfg: backdrive_config::IdentifyConfig,
     dwell_cycles: u64,
     /// Current duty (%), signed by the direction.
     duty_pct: f64,
@@ -49,7 +49,7 @@ pub struct DutySweep {
 }
 
 impl DutySweep {
-    pub fn new(cfg: backdrive_rt::config::IdentifyConfig, period_s: f64) -> Self {
+    pub fn new(cfg: backdrive_config::IdentifyConfig, period_s: f64) -> Self {
         DutySweep {
             dwell_cycles: ((cfg.dwell_s / period_s).round() as u64).max(1),
             cfg,

@@ -19,7 +19,7 @@ pub mod joint_b;
 pub mod servo_2dof;
 pub mod torque_control;
 
-use backdrive_rt::config::{ControllerConfig, ControllerMode, LaunchConfig, Reference};
+use backdrive_config::{ControllerConfig, ControllerMode, LaunchConfig, Reference};
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{flags, topic, Command, Estimate, StageId};
@@ -452,9 +452,9 @@ impl<S: ControlStep> StageLifecycle for Arbitrated<S> {
 
 /// The controller process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
-    if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
+    if ctx.config.plant.model == backdrive_config::PlantModel::JointB {
         backdrive_rt::elogln!("controller: paper 001 2-DOF servo, {}", joint_b::servo_params(&ctx.config).describe());
-        let sim = ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim;
+        let sim = ctx.config.pipeline.clock == backdrive_config::ClockMode::Sim;
         let stage =
             Arbitrated::new(joint_b::ServoStage::new(&ctx.config), arbiter::ArbiterParams::from_config(&ctx.config))
                 .simulated_clock(sim);
@@ -463,7 +463,7 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let c = &ctx.config.controller;
     let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);
-    let sim = ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim;
+    let sim = ctx.config.pipeline.clock == backdrive_config::ClockMode::Sim;
     let stage = Arbitrated::new(stage, arbiter::ArbiterParams::from_config(&ctx.config)).simulated_clock(sim);
     backdrive_rt::stage::run(ctx, stage)
 }

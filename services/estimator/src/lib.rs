@@ -17,8 +17,8 @@ pub mod fusion;
 pub mod joint_b;
 pub mod swap;
 
-use backdrive_rt::config::InjectFault;
-use backdrive_rt::config::LaunchConfig;
+use backdrive_config::InjectFault;
+use backdrive_config::LaunchConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{
@@ -657,7 +657,7 @@ impl From<joint_b::JointBError> for JointBConfigError {
 
 impl JointBEstimator {
     pub fn from_config(cfg: &LaunchConfig) -> Result<Self, JointBConfigError> {
-        use backdrive_rt::config::Condition;
+        use backdrive_config::Condition;
         let jb = &cfg.joint_b;
         let id = &cfg.joint.id;
         let ts = cfg.period_ns() as f64 * 1e-9;
@@ -760,12 +760,12 @@ impl JointEstimator for JointBEstimator {
 
 /// The estimator process, generation `ctx.generation` (shadow when started by a hot-swap).
 /// The files the configuration names that the estimator would load, checked before a launch
-/// (the launcher registers this with [`backdrive_rt::config::set_file_check`], so a bad file is a
+/// (the launcher registers this with [`backdrive_config::set_file_check`], so a bad file is a
 /// bad configuration: exit 2, with the key and its line). The offset map's entries are bounded
 /// by [`TorqueOffsetMap::plausible_bound_nm`] of `sensor.max_abs_tau_t_nm`; joint B's
 /// calibration and friction model must be plausible (see their `check_plausible`).
-pub fn check_files(cfg: &LaunchConfig) -> Vec<backdrive_rt::config::Violation> {
-    use backdrive_rt::config::{PlantModel, Violation};
+pub fn check_files(cfg: &LaunchConfig) -> Vec<backdrive_config::Violation> {
+    use backdrive_config::{PlantModel, Violation};
     let mut v = Vec::new();
     let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
     let read = |p: &str| std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"));
@@ -799,14 +799,14 @@ pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
         let e = &ctx.config.estimator;
         let s = EstimatorStage::new(algo, ctx.config.period_ns() as f64 * 1e-9, ctx.generation)
             .inject(e.inject_fault, e.inject_after_cycles)
-            .in_order(ctx.config.pipeline.clock == backdrive_rt::config::ClockMode::Sim);
+            .in_order(ctx.config.pipeline.clock == backdrive_config::ClockMode::Sim);
         if ctx.shadow {
             s.shadow()
         } else {
             s
         }
     }
-    if ctx.config.plant.model == backdrive_rt::config::PlantModel::JointB {
+    if ctx.config.plant.model == backdrive_config::PlantModel::JointB {
         let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
         let s = stage(&ctx, algo);
         return backdrive_rt::stage::run(ctx, s);

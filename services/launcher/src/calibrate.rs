@@ -9,7 +9,7 @@
 
 use crate::launch::{run_pipeline, RunOptions};
 use crate::trace::{Trace, TraceError};
-use backdrive_rt::config::{ClockMode, ControllerMode, LaunchConfig, Reference, Violation};
+use backdrive_config::{ClockMode, ControllerMode, LaunchConfig, Reference, Violation};
 use estimator::fusion::TorqueOffsetMap;
 use std::path::{Path, PathBuf};
 

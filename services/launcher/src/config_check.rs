@@ -1,7 +1,7 @@
 //! The run's configuration: `launch.toml` with the command line's overrides, validated, and
 //! the controller's gains checked against the sampled-data loop.
 
-use backdrive_rt::config::{ClockMode, ConfigError, LaunchConfig, Violation};
+use backdrive_config::{ClockMode, ConfigError, LaunchConfig, Violation};
 use std::path::PathBuf;
 
 pub struct LaunchArgs {
@@ -63,7 +63,7 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, EffectiveConf
     check_controller(&cfg, &args.config.display().to_string())?;
     if let Some(t) = cfg.swap.swap_at_s.iter().find(|t| **t >= cfg.pipeline.duration_s) {
         let key = "swap.swap_at_s";
-        let line = std::fs::read_to_string(&args.config).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, key));
+        let line = std::fs::read_to_string(&args.config).ok().and_then(|t| backdrive_config::line_of_key(&t, key));
         return Err(EffectiveConfigError::Config(ConfigError {
             file: args.config.display().to_string(),
             line,
@@ -78,12 +78,12 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, EffectiveConf
 /// inertia ratio or K_t is a configuration error, with the stable bound in the message):
 /// `file` (a path or a label), the key's line in it if it is a file that has the key.
 pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), ConfigError> {
-    if cfg.plant.model == backdrive_rt::config::PlantModel::JointB {
+    if cfg.plant.model == backdrive_config::PlantModel::JointB {
         return Ok(()); // the 2-DOF servo's gains come from eq. (15)
     }
     controller::params_from_config(cfg).map(|_| ()).map_err(|e| ConfigError {
         file: file.into(),
-        line: std::fs::read_to_string(file).ok().and_then(|t| backdrive_rt::config::line_of_key(&t, e.key)),
+        line: std::fs::read_to_string(file).ok().and_then(|t| backdrive_config::line_of_key(&t, e.key)),
         key: e.key.into(),
         message: e.message.to_string(),
     })

@@ -8,7 +8,7 @@ use crate::config_check::EffectiveConfigError;
 use crate::control::SwapError;
 use crate::identify::IdentifyError;
 use crate::scenario::ScenarioError;
-use backdrive_rt::config::ConfigError;
+use backdrive_config::ConfigError;
 
 /// Why a `backdrive` command failed.
 #[derive(Debug)]

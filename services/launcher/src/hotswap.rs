@@ -23,8 +23,8 @@
 //! for adoption; the controller takes its first valid estimate. Per `swap.restart`.
 
 use crate::supervisor::Pipeline;
+use backdrive_config::{LaunchConfig, RestartPolicy};
 use backdrive_rt::child::{StageArgs, FIRST_GENERATION};
-use backdrive_rt::config::{LaunchConfig, RestartPolicy};
 use backdrive_rt::ipc::{Ipc, IpcError, Pub, Qos, StatusReader};
 use backdrive_types::{topic, StageId, SwapControl, SwapStatus};
 use std::collections::VecDeque;
@@ -165,7 +165,7 @@ pub fn check_bin(bin: &Path) -> Result<PathBuf, BinError> {
 /// A client's `--set` key it may not set ([`check_client_sets`]).
 #[derive(Debug, PartialEq)]
 pub enum ClientSetError {
-    /// One of [`backdrive_rt::config::TEST_HOOK_KEYS`].
+    /// One of [`backdrive_config::TEST_HOOK_KEYS`].
     TestHook { key: String },
     /// A `stages.*` key.
     Scheduling { key: String },
@@ -189,13 +189,13 @@ impl std::fmt::Display for ClientSetError {
 impl std::error::Error for ClientSetError {}
 
 /// Checks a client's `--set` keys: plain `estimator.*` parameters only
-/// ([`backdrive_rt::config::client_settable_key`]).
+/// ([`backdrive_config::client_settable_key`]).
 pub fn check_client_sets(sets: &[String]) -> Result<(), ClientSetError> {
     for set in sets {
         let key = set.split_once('=').map_or(set.as_str(), |(k, _)| k).trim();
-        if !backdrive_rt::config::client_settable_key(key) {
+        if !backdrive_config::client_settable_key(key) {
             let key = key.to_string();
-            return Err(if backdrive_rt::config::TEST_HOOK_KEYS.contains(&key.as_str()) {
+            return Err(if backdrive_config::TEST_HOOK_KEYS.contains(&key.as_str()) {
                 ClientSetError::TestHook { key }
             } else if key.starts_with("stages.") {
                 ClientSetError::Scheduling { key }
@@ -503,7 +503,7 @@ impl Swapper {
         // The overrides are validated here too, so a bad one is reported without starting anything.
         if !req.sets.is_empty() {
             let text = std::fs::read_to_string(self.run_dir.join("launch.toml")).unwrap_or_default();
-            match backdrive_rt::config::with_overrides(&text, &req.sets, "launch.toml") {
+            match backdrive_config::with_overrides(&text, &req.sets, "launch.toml") {
                 Err(e) => return self.finish_early(req, rec, format!("invalid --set: {e}")),
                 // The controller's stability check includes the estimator (the observer gain L
                 // is part of the sampled-data loop): a swap may not make the loop unstable.

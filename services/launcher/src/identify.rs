@@ -5,7 +5,7 @@ use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
 use crate::scenario::joint_b_base;
 use crate::trace::{Trace, TraceError};
-use backdrive_rt::config::{ClockMode, Condition, IdentifyConfig, LaunchConfig, PlantModel, TorqueSegment};
+use backdrive_config::{ClockMode, Condition, IdentifyConfig, LaunchConfig, PlantModel, TorqueSegment};
 use estimator::joint_b::{FrictionModel, TorqueSensorCalibration};
 use std::path::{Path, PathBuf};
 

@@ -147,8 +147,8 @@ enum Identification {
     },
 }
 
-fn load(config: &std::path::Path) -> Result<backdrive_rt::config::LaunchConfig, LaunchError> {
-    Ok(backdrive_rt::config::LaunchConfig::load(config)?)
+fn load(config: &std::path::Path) -> Result<backdrive_config::LaunchConfig, LaunchError> {
+    Ok(backdrive_config::LaunchConfig::load(config)?)
 }
 
 /// `backdrive swap`: exit 0 swapped, 1 rolled back; errors: 2 bad arguments, 3 no running
@@ -165,7 +165,7 @@ fn swap(
         return Err(SwapError::NotSwappable { stage });
     }
     let bin = bin.map(|b| b.canonicalize().map_err(|source| SwapError::Bin { bin: b, source })).transpose()?;
-    let cfg = backdrive_rt::config::LaunchConfig::load(config).unwrap_or_default();
+    let cfg = backdrive_config::LaunchConfig::load(config).unwrap_or_default();
     let socket = match socket {
         Some(s) => s,
         None => {
@@ -206,7 +206,7 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
     Ok(match cmd {
         Cmd::Launch { config, duration, out, sim } => {
             // The offset map, calibration and friction model are part of the configuration.
-            backdrive_rt::config::set_file_check(estimator::check_files);
+            backdrive_config::set_file_check(estimator::check_files);
             launcher::launch::launch(launcher::config_check::LaunchArgs { config, duration_s: duration, out, sim })?
         }
         Cmd::Scenario { name, config, out, ideal, realtime } => {
@@ -222,14 +222,14 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             OK
         }
         Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct } } => {
-            let ident = backdrive_rt::config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
+            let ident = backdrive_config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
             launcher::identify::friction(&load(&config)?, &out, ident)?;
             OK
         }
         Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config)?,
         Cmd::CheckHost { config } => {
             // A broken config still gets the checklist, for all CPUs (a warning, not an error).
-            let (cpus, prio) = match backdrive_rt::config::LaunchConfig::load(&config) {
+            let (cpus, prio) = match backdrive_config::LaunchConfig::load(&config) {
                 Ok(c) => launcher::launch::rt_request(&c),
                 Err(e) => {
                     backdrive_rt::elogln!("backdrive: {e}; checking all CPUs at priority 80");

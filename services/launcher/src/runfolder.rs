@@ -4,7 +4,7 @@
 //! its own iceoryx2 prefix and root path `<ipc_root>/<run-id>/`, so two pipelines on one host
 //! never cross-talk. At start the launcher removes what crashed earlier runs left behind.
 
-use backdrive_rt::config::LaunchConfig;
+use backdrive_config::LaunchConfig;
 use std::path::{Path, PathBuf};
 
 /// A prepared run.

@@ -9,10 +9,10 @@ use crate::calibrate::CalibrateError;
 use crate::launch::{run_pipeline, RunOptions};
 use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
 use crate::trace::{Trace, TraceError};
-use backdrive_report::TraceRow;
-use backdrive_rt::config::{
+use backdrive_config::{
     ClockMode, ConfigError, ControllerMode, LaunchConfig, Reference, TorqueEncoderConfig, Violation,
 };
+use backdrive_report::TraceRow;
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 
@@ -28,8 +28,8 @@ pub const SCENARIOS: [(&str, &str); 5] = [
 /// Paper 001 Fig. 12 operations: (1) 5° arm step at 0.5 s; (2) a soft external torque ramped
 /// 0 → 0.3 Nm over 1 s from 6.5 s and held to 10.5 s; (3) removed over 0.05 s; (4) a 1 Nm
 /// half-sine impulse of 50 ms at 14.5 s; end at 18.5 s.
-pub fn b_conditions_profile() -> Vec<backdrive_rt::config::TorqueSegment> {
-    use backdrive_rt::config::TorqueSegment as S;
+pub fn b_conditions_profile() -> Vec<backdrive_config::TorqueSegment> {
+    use backdrive_config::TorqueSegment as S;
     vec![
         S { from_s: 6.5, to_s: 7.5, start_nm: 0.0, end_nm: Some(0.3), half_sine: false },
         S { from_s: 7.5, to_s: 10.5, start_nm: 0.3, end_nm: None, half_sine: false },
@@ -41,7 +41,7 @@ pub fn b_conditions_profile() -> Vec<backdrive_rt::config::TorqueSegment> {
 /// The paper 001 configuration (configs/joint-b.toml's values) on top of any base.
 pub fn joint_b_base(base: &LaunchConfig) -> LaunchConfig {
     let mut c = base.clone();
-    c.plant.model = backdrive_rt::config::PlantModel::JointB;
+    c.plant.model = backdrive_config::PlantModel::JointB;
     c.plant.initial_link_rad = 0.0;
     c.plant.torque_encoder = TorqueEncoderConfig::ideal();
     c.plant.external_torque_nm = 0.0;
@@ -258,13 +258,10 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
             }
         }
         "b-conditions" => {
-            use backdrive_rt::config::Condition;
+            use backdrive_config::Condition;
             for (vn, cond) in [("a", Condition::A), ("b", Condition::B), ("c", Condition::C), ("d", Condition::D)] {
-                let mut c = if base.plant.model == backdrive_rt::config::PlantModel::JointB {
-                    b.clone()
-                } else {
-                    joint_b_base(&b)
-                };
+                let mut c =
+                    if base.plant.model == backdrive_config::PlantModel::JointB { b.clone() } else { joint_b_base(&b) };
                 c.pipeline.duration_s = 18.5;
                 c.joint_b.condition = cond;
                 c.plant.external_profile = b_conditions_profile();
@@ -620,7 +617,7 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
     // (feed-forward, as in the paper): calibrate first unless a map is configured or the
     // sensor is ideal (on the simulated clock; a real-time run reuses that map).
     let mut vs = vs;
-    let joint_a = vs.iter().all(|v| v.cfg.plant.model == backdrive_rt::config::PlantModel::JointA);
+    let joint_a = vs.iter().all(|v| v.cfg.plant.model == backdrive_config::PlantModel::JointA);
     if joint_a && base.estimator.offset_map.is_none() && !ideal && base.plant.torque_encoder.angle_offset {
         let map = out.join(name).join("torque-offset.map");
         if !rt || !map.exists() {

@@ -21,9 +21,9 @@ use crate::joint_a::{JointA, JointAParams};
 use crate::joint_b::{JointB, JointBParams};
 use crate::optical_sensor::{OpticalSensor, OpticalSensorParams};
 use crate::torque_encoder::{TorqueEncoder, TorqueEncoderParams};
+use backdrive_config::{ClockMode, ExternalShape, LaunchConfig, PlantModel};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
-use backdrive_rt::config::{ClockMode, ExternalShape, LaunchConfig, PlantModel};
 use backdrive_rt::histo::{Counters, Histo, StageTiming};
 use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, TRACE_DEPTH};
 use backdrive_rt::signals;
@@ -37,7 +37,7 @@ pub struct LoopbackPlant {
     /// Paper 001's joint and its optical torque sensor, when `plant.model = "joint-b"`
     /// (then `joint` is unused).
     pub joint_b: Option<(JointB, OpticalSensor)>,
-    profile: Vec<backdrive_rt::config::TorqueSegment>,
+    profile: Vec<backdrive_config::TorqueSegment>,
     /// The Torque Encoder (both channels with their imperfections).
     pub torque_encoder: TorqueEncoder,
     miscount: Option<(f64, i64)>,

@@ -15,8 +15,8 @@ mod float;
 pub mod report;
 pub mod trace;
 
+pub use backdrive_config::{ClockMode, Trigger};
 pub use backdrive_rt::alloc::AllocStats;
-pub use backdrive_rt::config::{ClockMode, Trigger};
 pub use backdrive_rt::histo::{Counters, Summary, TimingSummary};
 pub use backdrive_rt::rtsetup::RtOutcome;
 pub use backdrive_rt::stats::{LoopAllocations, StageStats};

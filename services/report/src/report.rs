@@ -2,7 +2,7 @@
 //! stage writes into its `stats/<stage>.json` → `extra`.
 
 use crate::float::{nan_if_null, nullable};
-use backdrive_rt::config::{ClockMode, Trigger};
+use backdrive_config::{ClockMode, Trigger};
 use backdrive_rt::histo::{Counters, Summary, TimingSummary};
 use backdrive_rt::rtsetup::RtOutcome;
 use backdrive_rt::stats::{LoopAllocations, StageStats};

@@ -1,13 +1,7 @@
 //! Machinery every backdrive real-time process shares: the absolute clock, RT set-up, the TLSF
 //! allocator, HDR histograms, iceoryx2 wiring, signal handling, the launcher ↔ child protocol,
-//! and the generic stage loop. The launch configuration is the `backdrive-config` crate,
-//! re-exported here as [`config`].
-
-/// The launch configuration lives in `backdrive-config`; re-exported so that every
-/// `backdrive_rt::config::…` path keeps working.
-pub use backdrive_config as config;
-/// The rule table of the numeric keys (`backdrive_config::ranges`).
-pub use backdrive_config::ranges;
+//! and the generic stage loop. The launch configuration is its own crate, `backdrive-config`,
+//! which every crate that reads it depends on directly.
 
 pub mod alloc;
 pub mod child;

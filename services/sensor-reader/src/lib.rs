@@ -8,7 +8,7 @@
 //!
 //! A finite value within range can still be impossible: the motor angle cannot move faster than
 //! the motor turns, the joint torque cannot change faster than the drive train allows
-//! ([`backdrive_rt::config::SensorConfig`] has the limits and their physics). Each channel
+//! ([`backdrive_config::SensorConfig`] has the limits and their physics). Each channel
 //! (motor encoder, Torque Encoder incremental and absolute) is compared with its **last
 //! accepted** sample: implausible if |x − x_ref| > limit × P × (cycles since the previous
 //! sample). A rejected sample does not move the reference, so
@@ -25,7 +25,7 @@
 //! input) repeats the previous verdict. Samples with another fault (NaN, range, upstream) leave
 //! the rate state untouched. Everything is O(1) and allocation-free.
 
-use backdrive_rt::config::SensorConfig;
+use backdrive_config::SensorConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{flags, SensorRegisters, StageId};
