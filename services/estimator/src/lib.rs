@@ -335,8 +335,6 @@ pub struct EstimatorStage<E: JointEstimator> {
     generation: u32,
     /// Started by a hot-swap and still without the active estimator's state.
     awaiting_snapshot: bool,
-    /// The snapshot offered was refused (another kind or layout): said in every output.
-    snapshot_refused: bool,
     pending_snapshot: Option<EstimatorSnapshot>,
     ports: Option<swap::SwapPorts>,
     fault: InjectFault,
@@ -347,7 +345,8 @@ pub struct EstimatorStage<E: JointEstimator> {
     /// state depends on every sample), not just the newest.
     in_order: bool,
     last_input: Option<u64>,
-    pub swap_stats: swap::EstimatorSwapStats,
+    /// Its part in hot-swaps (the report's type: updated in the loop without allocating).
+    pub swap_stats: backdrive_report::EstimatorSwap,
 }
 
 impl<E: JointEstimator> EstimatorStage<E> {
@@ -359,7 +358,6 @@ impl<E: JointEstimator> EstimatorStage<E> {
             last: Estimate::default(),
             generation,
             awaiting_snapshot: false,
-            snapshot_refused: false,
             pending_snapshot: None,
             ports: None,
             fault: InjectFault::None,
@@ -368,7 +366,7 @@ impl<E: JointEstimator> EstimatorStage<E> {
             silent: false,
             in_order: false,
             last_input: None,
-            swap_stats: swap::EstimatorSwapStats { generation, ..Default::default() },
+            swap_stats: backdrive_report::EstimatorSwap { generation, ..Default::default() },
         }
     }
 
@@ -449,8 +447,7 @@ impl<E: JointEstimator> EstimatorStage<E> {
                         return None;
                     }
                     Err(e) => {
-                        self.swap_stats.restore_error = Some(e);
-                        self.snapshot_refused = true;
+                        self.swap_stats.restore_error = Some(e.into());
                     }
                 }
             } else if at == swap::RestoreAt::TooOld {
@@ -470,7 +467,7 @@ impl<E: JointEstimator> EstimatorStage<E> {
         let mut out = Estimate::default();
         out.header.generation = self.generation;
         out.header.flags = flags::AWAITING_SNAPSHOT | flags::STALE_INPUT;
-        if self.snapshot_refused {
+        if self.swap_stats.restore_error.is_some() {
             out.header.flags |= flags::SNAPSHOT_REFUSED;
         }
         Some(out)
@@ -599,7 +596,7 @@ impl<E: JointEstimator> StageLifecycle for EstimatorStage<E> {
     }
 
     fn extra_stats(&self) -> serde_json::Value {
-        backdrive_report::extra_json(&backdrive_report::EstimatorExtra { swap: self.swap_stats.to_report() })
+        backdrive_report::extra_json(&backdrive_report::EstimatorExtra { swap: self.swap_stats.clone() })
     }
 }
 

@@ -89,37 +89,6 @@ pub fn restore_at(snapshot_cycle: u64, input_cycle: u64) -> RestoreAt {
     }
 }
 
-/// Hot-swap figures of one estimator process, for its stats: kept allocation-free in the
-/// loop (`restore_error` a static string), written as the report's [`EstimatorSwap`].
-///
-/// [`EstimatorSwap`]: backdrive_report::EstimatorSwap
-#[derive(Debug, Clone, Default)]
-pub struct EstimatorSwapStats {
-    pub generation: u32,
-    pub shadow: bool,
-    pub requests_sent: u64,
-    pub snapshots_answered: u64,
-    pub snapshots_too_old: u64,
-    /// (generation, cycle) of the state this process took over.
-    pub restored_from: Option<(u32, u64)>,
-    pub restore_error: Option<&'static str>,
-}
-
-impl EstimatorSwapStats {
-    /// As the report's type (after the loop: `restore_error` becomes a `String`).
-    pub fn to_report(&self) -> backdrive_report::EstimatorSwap {
-        backdrive_report::EstimatorSwap {
-            generation: self.generation,
-            shadow: self.shadow,
-            requests_sent: self.requests_sent,
-            snapshots_answered: self.snapshots_answered,
-            snapshots_too_old: self.snapshots_too_old,
-            restored_from: self.restored_from,
-            restore_error: self.restore_error.map(str::to_string),
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

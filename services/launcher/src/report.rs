@@ -54,11 +54,6 @@ pub struct RunInfo<'a> {
     pub restarts: Vec<String>,
 }
 
-/// The launcher's exit code for a verdict class ([`crate::exit::of_verdict`]).
-pub fn exit_code_of(class: VerdictClass) -> i32 {
-    crate::exit::of_verdict(class)
-}
-
 /// The faults of a run that make it degraded, one phrase each (empty: none).
 fn degradations(info: &RunInfo, stats: &[StageStats], stages: &Stages) -> Vec<String> {
     let mut v = Vec::new();
@@ -227,7 +222,7 @@ fn verdict(
 
 /// The exit code a report's verdict calls for.
 pub fn exit_code(report: &Report) -> i32 {
-    exit_code_of(report.verdict_class)
+    crate::exit::of_verdict(report.verdict_class)
 }
 
 fn us(ns: u64) -> String {

@@ -449,8 +449,9 @@ pub struct EstimatorSwap {
     pub snapshots_too_old: u64,
     /// (generation, cycle) of the state this process took over.
     pub restored_from: Option<(u32, u64)>,
-    /// Why it refused the active one's snapshot.
-    pub restore_error: Option<String>,
+    /// Why it refused the active one's snapshot (a static text in the process that refused,
+    /// so setting it in the loop allocates nothing; owned when read back).
+    pub restore_error: Option<std::borrow::Cow<'static, str>>,
 }
 
 /// The actuator-writer's figures (`stats/actuator-writer.json` → `extra`).
