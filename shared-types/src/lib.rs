@@ -164,6 +164,11 @@ pub mod flags {
     /// another estimator kind or content version: an incompatible build). It can never take
     /// over; the launcher rolls the swap back at once. Set with `AWAITING_SNAPSHOT`.
     pub const SNAPSHOT_REFUSED: u32 = 1 << 17;
+    /// Estimator output whose last update spanned more than one period: an input cycle before
+    /// it was never processed (the sensor skipped it, or it was lost from this estimator's
+    /// queue). Two estimators' states are the same only where both processed the same inputs,
+    /// so a hot-swap trial judges neither agreement nor disagreement on such a cycle.
+    pub const INPUT_GAP: u32 = 1 << 18;
     /// Any fault bit: a sample carrying one is never valid, whatever its `VALID` bit says.
     pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE | FAULT_RATE | TORQUE_UNTRUSTED;
 }
@@ -395,6 +400,9 @@ sample_type! {
         /// Samples of the generation on trial that said it refused the snapshot
         /// (`flags::SNAPSHOT_REFUSED`).
         pub refused_snapshot_samples: u64,
+        /// Cycles of this trial not judged because the two estimates did not come from the
+        /// same inputs (either carried `flags::INPUT_GAP`): neither agreement nor disagreement.
+        pub unmatched_input_cycles: u64,
     }
 }
 

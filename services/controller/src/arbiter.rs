@@ -121,6 +121,7 @@ impl GenerationArbiter {
             self.status.shadow_cycles = 0;
             self.status.disagreeing_cycles = 0;
             self.status.invalid_candidate_cycles = 0;
+            self.status.unmatched_input_cycles = 0;
             self.status.max_abs_diff_nm = 0.0;
         }
         self.params_changed = c.params_changed != 0;
@@ -210,6 +211,17 @@ impl GenerationArbiter {
         }
         let c = self.candidate[(k % CANDIDATE_SLOTS as u64) as usize]?;
         (c.header.cycle == k && c.header.flags & flags::AWAITING_SNAPSHOT == 0).then_some(c)
+    }
+
+    /// Whether cycle k's pair of estimates may be judged: both came from the same inputs. When
+    /// either update spanned an input its estimator never processed (`flags::INPUT_GAP`: the
+    /// sensor skipped it, or a stall lost it from one queue), their difference says nothing
+    /// about the candidate; the cycle is neither agreement nor disagreement (as a candidate's
+    /// stale estimate), and is counted in `unmatched_input_cycles`.
+    pub fn same_inputs(&mut self, active: &Estimate, candidate: &Estimate) -> bool {
+        let unmatched = (active.header.flags | candidate.header.flags) & flags::INPUT_GAP != 0;
+        self.status.unmatched_input_cycles += unmatched as u64;
+        !unmatched
     }
 
     /// Judges cycle k's pair: the command output from the active estimate `u_active` and
@@ -430,6 +442,60 @@ mod tests {
                 assert!(s.max_abs_diff_nm > 1e-3);
             }
         }
+    }
+
+    /// One shadow trial of 40 cycles in which, on every other cycle, one of the two estimators
+    /// (alternately the active and the candidate) skipped an input: its estimate carries
+    /// `INPUT_GAP` and a value off by 0.3 rad. `candidate_theta` is the candidate's value
+    /// otherwise (the active's is 0.5). Returns the cycle of the switch, if any.
+    fn trial_with_skips(candidate_theta: f64, params_changed: bool) -> (Option<u64>, SwapStatus) {
+        let mut ctl = controller();
+        ctl.arbiter.apply_control(&control(1, 2, params_changed, 0));
+        let mut c = Counters::default();
+        for k in 0..40u64 {
+            let (mut a, mut b) = (est(1, k, 0.5), est(2, k, candidate_theta));
+            let skipped = match k % 4 {
+                1 => Some(&mut a),
+                3 => Some(&mut b),
+                _ => None,
+            };
+            if let Some(e) = skipped {
+                e.theta_m_rad += 0.3;
+                e.header.flags |= flags::INPUT_GAP;
+            }
+            ctl.arbiter.offer(&a);
+            ctl.arbiter.offer(&b);
+            let input = ctl.arbiter.select(Some(k));
+            let cmd = ctl.step(k, input.as_ref(), true, &mut c);
+            if cmd.header.flags & flags::SWITCHED != 0 {
+                return (Some(k), *ctl.arbiter.status());
+            }
+        }
+        (None, *ctl.arbiter.status())
+    }
+
+    /// Cycles where one estimator skipped inputs are neither agreement nor disagreement: an
+    /// agreeing candidate switches after `shadow_cycles` judged cycles (here 0, 2, 4, 6, 8),
+    /// with no disagreement counted; a candidate that truly disagrees is still counted on every
+    /// judged cycle, past the launcher's rollback threshold (`disagreeing_cycles ≥
+    /// shadow_cycles`), and never takes over.
+    #[test]
+    fn cycles_where_one_estimator_skipped_inputs_are_not_judged() {
+        let (switch, s) = trial_with_skips(0.5, false);
+        assert_eq!(switch, Some(8), "{s:?}");
+        assert_eq!((s.disagreeing_cycles, s.unmatched_input_cycles), (0, 4), "cycles 1, 3, 5, 7: {s:?}");
+        assert_eq!(s.switch_shadow_cycles, 5);
+
+        let (switch, s) = trial_with_skips(0.6, false);
+        assert_eq!(switch, None);
+        assert_eq!(s.shadow_cycles, 20, "the 20 cycles both estimators processed the same inputs");
+        assert_eq!(s.unmatched_input_cycles, 20);
+        assert_eq!(s.disagreeing_cycles, 20);
+        assert!(s.disagreeing_cycles >= P.shadow_cycles as u64, "the launcher rolls this one back");
+
+        // changed parameters: a settled difference (here constant) switches despite the jumps
+        let (switch, s) = trial_with_skips(0.5 + 2e-3, true);
+        assert_eq!(switch, Some(8), "{s:?}");
     }
 
     #[test]

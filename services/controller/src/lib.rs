@@ -355,8 +355,10 @@ impl<S: ControlStep> Arbitrated<S> {
         let active_ok = fresh && input.is_some_and(|e| e.header.is_valid());
         // A candidate whose own input was late (STALE_INPUT) is not judged in that cycle: it is
         // neither evidence of agreement nor a fault (a host stall delays every process).
+        // Likewise a pair whose estimates did not come from the same inputs (`same_inputs`).
         let candidate = if active_ok { self.arbiter.candidate_for(k) } else { None }
-            .filter(|c| c.header.flags & flags::STALE_INPUT == 0);
+            .filter(|c| c.header.flags & flags::STALE_INPUT == 0)
+            .filter(|c| input.is_some_and(|a| self.arbiter.same_inputs(a, c)));
         let cmd = match candidate {
             Some(ce) => {
                 let mut probe = self.inner; // a copy: the trial path never clones heap state

@@ -59,7 +59,10 @@ pub struct AppliedHistory {
     len: usize,
 }
 
-const APPLIED_SLOTS: usize = 4;
+/// Enough for an input folded in from a full [`Backlog`] (its u(k−1), u(k−2)).
+const APPLIED_SLOTS: usize = BACKLOG_SLOTS + 4;
+/// The newest entries a snapshot carries (what the next cycle's input needs).
+const APPLIED_SNAPSHOT_SLOTS: usize = 4;
 
 impl AppliedHistory {
     /// Records the command applied in `cycle` (a non-finite value counts as 0, as the
@@ -87,10 +90,16 @@ impl AppliedHistory {
         self.entries[..self.len].iter().filter(|e| e.0 <= cycle).max_by_key(|e| e.0).map_or(0.0, |e| e.1)
     }
 
+    /// The [`APPLIED_SNAPSHOT_SLOTS`] newest entries, newest first (−1: none).
     fn snapshot(&self, s: &mut [f64]) {
-        for i in 0..APPLIED_SLOTS {
-            let (c, v) = if i < self.len { self.entries[i] } else { (u64::MAX, 0.0) };
-            s[2 * i] = if c == u64::MAX { -1.0 } else { c as f64 };
+        let mut taken_below = u64::MAX;
+        for i in 0..APPLIED_SNAPSHOT_SLOTS {
+            let next = self.entries[..self.len].iter().filter(|e| e.0 < taken_below).max_by_key(|e| e.0).copied();
+            let (c, v) = next.map_or((-1.0, 0.0), |(c, v)| (c as f64, v));
+            if let Some((c, _)) = next {
+                taken_below = c;
+            }
+            s[2 * i] = c;
             s[2 * i + 1] = v;
         }
     }
@@ -98,7 +107,7 @@ impl AppliedHistory {
     /// Adds a snapshot's entries to the ones this estimator received itself (a command that
     /// arrived after the snapshot was taken must not be lost).
     fn merge_snapshot(&mut self, s: &[f64]) {
-        for i in 0..APPLIED_SLOTS {
+        for i in 0..APPLIED_SNAPSHOT_SLOTS {
             if s[2 * i] >= 0.0 && s[2 * i].is_finite() {
                 self.push(s[2 * i] as u64, s[2 * i + 1]);
             }
@@ -325,6 +334,63 @@ impl JointEstimator for JointAEstimator {
     }
 }
 
+/// Inputs of a real-time estimator taken from its queue but not processed yet, oldest first:
+/// after a stall of this estimator alone (its queue held several inputs, or its cycle's input
+/// came late, `STALE_INPUT`), they are folded into the state in order before the cycle's own
+/// input, as if it had run every cycle. Holds as many as the queue ([`CONTROL_DEPTH`]); a
+/// longer stall loses the oldest, and the update that spans them carries `flags::INPUT_GAP`.
+///
+/// [`CONTROL_DEPTH`]: backdrive_rt::ipc::CONTROL_DEPTH
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Backlog {
+    inputs: [SensorRegisters; BACKLOG_SLOTS],
+    len: usize,
+}
+
+const BACKLOG_SLOTS: usize = backdrive_rt::ipc::CONTROL_DEPTH;
+
+impl Backlog {
+    /// Adds an input (kept sorted by cycle; a cycle already held is ignored; when full, the
+    /// oldest is dropped).
+    pub fn insert(&mut self, s: SensorRegisters) {
+        let c = s.header.cycle;
+        if self.inputs[..self.len].iter().any(|b| b.header.cycle == c) {
+            return;
+        }
+        if self.len == BACKLOG_SLOTS {
+            if c < self.inputs[0].header.cycle {
+                return;
+            }
+            self.inputs.copy_within(1.., 0);
+            self.len -= 1;
+        }
+        let at = self.inputs[..self.len].iter().position(|b| b.header.cycle > c).unwrap_or(self.len);
+        self.inputs.copy_within(at..self.len, at + 1);
+        self.inputs[at] = s;
+        self.len += 1;
+    }
+
+    /// The held inputs of cycles before `cycle`, oldest first.
+    pub fn before(&self, cycle: u64) -> impl Iterator<Item = SensorRegisters> + '_ {
+        self.inputs[..self.len].iter().copied().filter(move |b| b.header.cycle < cycle)
+    }
+
+    /// Forgets every input up to and including `cycle`.
+    pub fn processed_up_to(&mut self, cycle: u64) {
+        let n = self.inputs[..self.len].iter().take_while(|b| b.header.cycle <= cycle).count();
+        self.inputs.copy_within(n..self.len, 0);
+        self.len -= n;
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
 /// The estimator stage: validity handling around a [`JointEstimator`], and its side of the
 /// hot-swap (see [`swap`]).
 pub struct EstimatorStage<E: JointEstimator> {
@@ -345,6 +411,9 @@ pub struct EstimatorStage<E: JointEstimator> {
     /// state depends on every sample), not just the newest.
     in_order: bool,
     last_input: Option<u64>,
+    /// Real time: inputs taken from the queue but not processed yet, oldest first (see
+    /// [`EstimatorStage::take_input`]).
+    backlog: Backlog,
     /// Its part in hot-swaps (the report's type: updated in the loop without allocating).
     pub swap_stats: backdrive_report::EstimatorSwap,
 }
@@ -366,6 +435,7 @@ impl<E: JointEstimator> EstimatorStage<E> {
             silent: false,
             in_order: false,
             last_input: None,
+            backlog: Backlog::default(),
             swap_stats: backdrive_report::EstimatorSwap { generation, ..Default::default() },
         }
     }
@@ -507,10 +577,24 @@ impl<E: JointEstimator> EstimatorStage<E> {
         out.header.generation = self.generation;
         match input {
             Some(s) if fresh && s.header.is_valid() => {
+                // Real time: the inputs this estimator was too late for, still queued, first
+                // (in order, each over its own period), so its state path does not depend on
+                // when it was scheduled; none on the simulated clock (every input in order).
+                let mut widest_gap = 1;
+                for b in self.backlog.before(s.header.cycle) {
+                    if b.header.is_valid() && self.last_cycle.is_none_or(|c| b.header.cycle > c) {
+                        let gap = self.last_cycle.map_or(1, |c| b.header.cycle - c);
+                        self.algo.update(&b, gap as f64 * self.period_s, &mut out);
+                        self.last_cycle = Some(b.header.cycle);
+                        widest_gap = widest_gap.max(gap);
+                    }
+                }
                 let gap = self.last_cycle.map_or(1, |c| s.header.cycle.saturating_sub(c).max(1));
                 let extra = self.algo.update(s, gap as f64 * self.period_s, &mut out);
                 self.last_cycle = Some(s.header.cycle);
-                out.header.flags = flags::VALID | extra;
+                self.backlog.processed_up_to(s.header.cycle);
+                let gap_flag = if gap.max(widest_gap) > 1 { flags::INPUT_GAP } else { 0 };
+                out.header.flags = flags::VALID | extra | gap_flag;
                 self.last = out;
             }
             Some(s) if fresh => {
@@ -561,7 +645,22 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     }
 
     fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<SensorRegisters>, k: Option<u64>) -> Option<SensorRegisters> {
-        if k.is_some() || !self.in_order {
+        if !self.in_order {
+            // Real time: the newest new input is the cycle's; the older ones it skips stay in
+            // the backlog and are folded in first (`step`).
+            let mut newest: Option<SensorRegisters> = None;
+            let last = self.last_cycle;
+            sub.drain_each(|s| {
+                if last.is_none_or(|c| s.header.cycle > c) {
+                    self.backlog.insert(*s);
+                }
+                if newest.is_none_or(|n| s.header.cycle >= n.header.cycle) {
+                    newest = Some(*s);
+                }
+            });
+            return newest;
+        }
+        if k.is_some() {
             return sub.latest();
         }
         // the oldest input not processed yet

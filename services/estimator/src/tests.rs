@@ -211,3 +211,101 @@ fn a_map_for_another_joint_is_refused() {
     assert!(e.contains("joint-a") && e.contains("joint-b"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A joint-A run's sensor sample and applied command of cycle `k`: a motor turning at a
+/// varying speed against a varying joint torque, so every input moves the observer's state.
+fn run_inputs(k: u64) -> (SensorRegisters, Command) {
+    let t = k as f64 * 5e-4;
+    let s = sample(k, 0.8 * (7.0 * t).sin() + 0.01 * (k % 3) as f64, 0.5 * (3.0 * t).cos());
+    let mut c = Command { tau_m_nm: 0.05 * (5.0 * t).sin(), ..Default::default() };
+    c.header.cycle = k;
+    (s, c)
+}
+
+/// Two estimators of the same parameters on the same sensor stream. One runs every cycle; the
+/// other stalls for `stall` cycles from cycle 500, after the fusion found its zero (each of those cycles a deadline wake, no
+/// input) and then finds the queued inputs (at most the queue's depth: the oldest are lost).
+/// Returns both estimates of every cycle from the stall's end on.
+fn stalled_pair(stall: u64) -> Vec<(Estimate, Estimate)> {
+    let cfg = LaunchConfig::default();
+    let mut on_time = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1);
+    let mut stalled = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1);
+    let mut out = Vec::new();
+    let mut queue: Vec<SensorRegisters> = Vec::new();
+    for k in 0..800u64 {
+        let (s, c) = run_inputs(k);
+        on_time.on_applied_command(&c);
+        let a = on_time.step(Some(&s), true);
+        // the stalled one receives the same applied commands (they queue as well)
+        stalled.on_applied_command(&c);
+        if (500..500 + stall).contains(&k) {
+            queue.push(s);
+            if queue.len() > backdrive_rt::ipc::CONTROL_DEPTH {
+                queue.remove(0); // the queue's safe overflow drops the oldest
+            }
+            stalled.step(None, false);
+            continue;
+        }
+        for q in queue.drain(..) {
+            stalled.backlog.insert(q);
+        }
+        stalled.backlog.insert(s);
+        let b = stalled.step(Some(&s), true);
+        if k >= 500 + stall {
+            out.push((a, b));
+        }
+    }
+    out
+}
+
+/// A stall of this estimator alone shorter than its queue: the queued inputs are folded in, in
+/// order, so its state path is the one of an estimator that ran every cycle (bit for bit) and
+/// no estimate claims an input gap. A hot-swap's two estimators therefore stay comparable.
+#[test]
+fn a_stalled_estimator_folds_the_queued_inputs_in_and_keeps_the_same_state() {
+    let pairs = stalled_pair(5);
+    assert_eq!(pairs.len(), 295);
+    for (a, b) in &pairs {
+        assert_eq!(a.header.flags & flags::TORQUE_NOT_READY, 0, "the observer runs");
+        assert_ne!(a.tau_f_hat_nm, 0.0);
+        assert_eq!(
+            (a.tau_f_hat_nm.to_bits(), a.omega_m_rad_s.to_bits(), a.tau_t_nm.to_bits()),
+            (b.tau_f_hat_nm.to_bits(), b.omega_m_rad_s.to_bits(), b.tau_t_nm.to_bits()),
+            "cycle {}",
+            a.header.cycle
+        );
+        assert_eq!(b.header.flags & flags::INPUT_GAP, 0);
+    }
+}
+
+/// A stall longer than the queue loses inputs: the first estimate after it says so
+/// (`INPUT_GAP`), and its state does differ from the on-time estimator's, which is why a
+/// hot-swap trial does not judge such a cycle.
+#[test]
+fn a_stall_longer_than_the_queue_is_flagged_as_an_input_gap() {
+    let pairs = stalled_pair(12);
+    let (a, b) = pairs[0];
+    assert_ne!(b.header.flags & flags::INPUT_GAP, 0, "{:#x}", b.header.flags);
+    assert!(b.header.is_valid(), "a gap is not a fault");
+    assert_eq!(a.header.flags & flags::INPUT_GAP, 0);
+    assert_ne!(a.tau_f_hat_nm.to_bits(), b.tau_f_hat_nm.to_bits());
+    // the cycles after it are contiguous again
+    assert!(pairs[1..].iter().all(|(_, b)| b.header.flags & flags::INPUT_GAP == 0));
+}
+
+#[test]
+fn the_backlog_keeps_the_newest_inputs_in_cycle_order() {
+    let mut b = Backlog::default();
+    for c in [5, 3, 4, 3, 9, 1, 2, 6, 7, 8, 10] {
+        b.insert(sample(c, 0.0, 0.0));
+    }
+    // 8 slots: the two oldest (1, 2) made way for 8 and 10; 3 came twice and counts once
+    let held: Vec<u64> = b.before(u64::MAX).map(|s| s.header.cycle).collect();
+    assert_eq!(held, vec![3, 4, 5, 6, 7, 8, 9, 10]);
+    // an input older than all of a full backlog is dropped
+    b.insert(sample(0, 0.0, 0.0));
+    assert_eq!(b.before(u64::MAX).next().map(|s| s.header.cycle), Some(3));
+    assert_eq!(b.before(6).count(), 3);
+    b.processed_up_to(7);
+    assert_eq!(b.before(u64::MAX).map(|s| s.header.cycle).collect::<Vec<_>>(), vec![8, 9, 10]);
+}
