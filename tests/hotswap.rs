@@ -322,6 +322,16 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
     assert!(measured >= 18, "only {measured} of 20 switches are in the trace");
     assert!(bumps.is_empty(), "{bumps:#?}");
     assert_eq!(controller(&rep).active_generation, 21);
+    // Every candidate did its start-up on the housekeeping CPU (the recorder's, core 0) and
+    // looped on its own core with the set-up of the first generation (`join_startup`).
+    let first = stats(&run, "estimator");
+    assert_eq!((first.startup_cpu, first.loop_cpu), (Some(1), Some(1)), "generation 1 is set up in place");
+    for g in 2..=21 {
+        let st = stats(&run, &format!("estimator.g{g}"));
+        assert_eq!(st.startup_cpu, Some(0), "generation {g}: {st:?}");
+        assert_eq!(st.loop_cpu, Some(1), "generation {g}");
+        assert_eq!((&st.rt.affinity, &st.rt.sched_fifo), (&first.rt.affinity, &first.rt.sched_fifo), "generation {g}");
+    }
     assert_eq!(rep.plant().final_applied_nm, 0.0);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -24,13 +24,13 @@ pub use error::{ConfigError, Violation};
 pub use joint_b::{Condition, IdentifyConfig, JointBConfig};
 pub use parse::{client_settable_key, line_of_key, swappable_key, with_overrides, TEST_HOOK_KEYS};
 pub use pipeline::{
-    default_ipc_root, ClockMode, EventTransport, JoinLock, Pipeline, RtPolicy, StageConfig, Stages, Trigger,
-    MAX_HOLD_US, MAX_IPC_ROOT_BYTES,
+    default_ipc_root, ClockMode, EventTransport, JoinLock, JoinStartup, Pipeline, RtPolicy, StageConfig, Stages,
+    Trigger, MAX_HOLD_US, MAX_IPC_ROOT_BYTES,
 };
 pub use plant::{ExternalShape, PlantConfig, PlantModel, TorqueEncoderConfig, TorqueSegment};
 pub use sensor::{EstimatorConfig, InjectFault, JointConfig, SensorConfig};
 pub use swap::{RestartPolicy, SupervisionConfig, SwapConfig};
-pub use validate::{set_file_check, FileCheck};
+pub use validate::{online_cpus, set_file_check, FileCheck};
 
 use serde::{Deserialize, Serialize};
 

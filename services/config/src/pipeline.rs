@@ -52,6 +52,8 @@ pub struct Pipeline {
     pub ipc_root: String,
     /// How a process started into a running pipeline (hot-swap, restart) locks its memory.
     pub join_lock: JoinLock,
+    /// Where a process started into a running pipeline does its start-up.
+    pub join_startup: JoinStartup,
     /// The loop's actuation delay (µs): sensor sample → command applied to the motor. The
     /// simulated clock applies every command exactly this long after its sample; the stability
     /// check and the friction observer's applied-torque model assume it; a real-time run
@@ -85,6 +87,22 @@ pub enum JoinLock {
     OnFault,
     /// One populating `mlockall(MCL_CURRENT | MCL_FUTURE)`, as at the pipeline's start.
     Populate,
+}
+
+/// Where a process started into a running pipeline (hot-swap candidate, restart) does its
+/// start-up: exec, loading, prefault, locking, creating and connecting its ports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JoinStartup {
+    /// On the housekeeping CPU (`stages.recorder.core`, the pipeline's SCHED_OTHER core; any
+    /// CPU if it has none) at SCHED_OTHER, from the exec on; it moves to its configured core
+    /// and priority at a cycle boundary, once its ports are connected, just before its first
+    /// cycle.
+    #[default]
+    Housekeeping,
+    /// On any CPU at SCHED_OTHER until its memory is locked, then on its configured core and
+    /// priority for the rest (connecting its ports there).
+    Direct,
 }
 
 /// The longest a held (controller) or stale (actuator-writer) command may drive the motor
@@ -126,6 +144,7 @@ impl Default for Pipeline {
             out_dir: "runs".into(),
             ipc_root: default_ipc_root(),
             join_lock: JoinLock::OnFault,
+            join_startup: JoinStartup::Housekeeping,
             actuation_delay_us: 50,
             event_transport: EventTransport::default(),
         }

@@ -40,7 +40,7 @@ impl LaunchConfig {
                 format!("{} is out of range (0.5..=3600 s)", sv.sim_progress_timeout_s),
             );
         }
-        let ncpu = core_affinity::get_core_ids().map(|c| c.len()).unwrap_or(1);
+        let ncpu = online_cpus();
         for id in StageId::ALL {
             let s = self.stages.get(id);
             let base = format!("stages.{}", id.name());
@@ -351,4 +351,13 @@ impl LaunchConfig {
         }
         v
     }
+}
+
+/// The host's online CPUs (`sysconf(_SC_NPROCESSORS_ONLN)`), not the ones this process may
+/// run on now: a process joining a running pipeline starts pinned to the housekeeping CPU and
+/// still names its own core.
+pub fn online_cpus() -> usize {
+    // SAFETY: sysconf has no preconditions; it returns -1 on failure.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    usize::try_from(n).ok().filter(|&n| n > 0).unwrap_or(1)
 }

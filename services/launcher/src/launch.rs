@@ -230,7 +230,11 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     let _ =
         std::fs::write(run.dir.join("host.json"), serde_json::to_string_pretty(&host.to_json()).unwrap_or_default());
     let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("backdrive"));
-    let mut pipe = Pipeline::new().with_heartbeats(&format!("bd{}_", std::process::id()));
+    let join_cpu = (cfg.pipeline.join_startup == backdrive_config::JoinStartup::Housekeeping
+        && cfg.pipeline.clock == backdrive_config::ClockMode::Realtime)
+        .then_some(cfg.stages.recorder.core)
+        .flatten();
+    let mut pipe = Pipeline::new().with_heartbeats(&format!("bd{}_", std::process::id())).with_join_cpu(join_cpu);
     let limits = HangLimits::of(&cfg);
     let mut swapper: Option<Swapper> = None;
     let mut failure = None;

@@ -136,6 +136,10 @@ pub struct Pipeline {
     /// `bd<launcher pid>_`: the run's shared-memory prefix, under which each process gets a
     /// heartbeat object. None: no heartbeats (no hang supervision).
     heartbeat_prefix: Option<String>,
+    /// Where a process started into the running pipeline (hot-swap, restart) runs from its
+    /// exec on, at SCHED_OTHER, until it moves to its own core (`pipeline.join_startup`).
+    /// None: wherever the launcher may run.
+    join_cpu: Option<usize>,
 }
 
 /// Why the pipeline stopped.
@@ -172,7 +176,21 @@ pub fn describe_exit(s: &std::process::ExitStatus) -> String {
 impl Pipeline {
     pub fn new() -> Self {
         let (tx, rx) = mpsc::channel();
-        Pipeline { procs: Vec::new(), rx, tx, done: Vec::new(), exited: Vec::new(), heartbeat_prefix: None }
+        Pipeline {
+            procs: Vec::new(),
+            rx,
+            tx,
+            done: Vec::new(),
+            exited: Vec::new(),
+            heartbeat_prefix: None,
+            join_cpu: None,
+        }
+    }
+
+    /// Starts every process that joins the running pipeline on `cpu` at SCHED_OTHER.
+    pub fn with_join_cpu(mut self, cpu: Option<usize>) -> Self {
+        self.join_cpu = cpu;
+        self
     }
 
     /// Gives every process started from now on a heartbeat object under `prefix`.
@@ -219,6 +237,21 @@ impl Pipeline {
             None => None,
         };
         let mut cmd = Command::new(exe);
+        let joining = args.generation != backdrive_rt::child::FIRST_GENERATION || args.shadow;
+        if let (true, Some(cpu)) = (joining, self.join_cpu) {
+            // SAFETY: between fork and exec only async-signal-safe calls (two system calls on
+            // the child itself, no allocation); their failure leaves the launcher's placement.
+            unsafe {
+                cmd.pre_exec(move || {
+                    let mut set: libc::cpu_set_t = std::mem::zeroed();
+                    libc::CPU_SET(cpu, &mut set);
+                    libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+                    let sp = libc::sched_param { sched_priority: 0 };
+                    libc::sched_setscheduler(0, libc::SCHED_OTHER, &sp);
+                    Ok(())
+                });
+            }
+        }
         if let Some(h) = &heartbeat {
             cmd.env(backdrive_rt::heartbeat::ENV_PATH, h.path());
         }

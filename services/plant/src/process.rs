@@ -617,6 +617,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         exe: backdrive_rt::stats::own_exe(),
         core: sc.core,
         priority: sc.priority,
+        startup_cpu: None,
+        loop_cpu: backdrive_rt::stats::current_cpu(),
         trigger: Some(cfg.trigger_of(StageId::Plant)),
         clock: Some(cfg.pipeline.clock),
         rt,

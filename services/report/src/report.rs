@@ -344,6 +344,11 @@ pub struct StageCommon {
     pub exe: String,
     pub core: Option<usize>,
     pub priority: Option<i32>,
+    /// The CPU at the end of its start-up and at the start of its loop (see `StageStats`).
+    #[serde(default)]
+    pub startup_cpu: Option<u32>,
+    #[serde(default)]
+    pub loop_cpu: Option<u32>,
     pub trigger: Option<Trigger>,
     /// Outcome of each real-time set-up step.
     pub rt_setup: RtOutcome,
@@ -366,6 +371,8 @@ impl StageCommon {
             exe: s.exe.clone(),
             core: s.core,
             priority: s.priority,
+            startup_cpu: s.startup_cpu,
+            loop_cpu: s.loop_cpu,
             trigger: s.trigger,
             rt_setup: s.rt.clone(),
             timing: s.timing,

@@ -146,7 +146,7 @@ pub fn prefault_stack(bytes: usize) {
 
 /// Pins the calling thread to `core`.
 pub fn set_affinity(core: usize) -> Result<(), RtSetupError> {
-    let n = core_affinity::get_core_ids().map(|v| v.len()).unwrap_or(0);
+    let n = backdrive_config::online_cpus();
     if core >= n {
         return Err(RtSetupError::NoSuchCore { core, cpus: n });
     }
@@ -233,6 +233,18 @@ pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
         }
     }
     (RtGuard { _dma: dma }, out)
+}
+
+/// Moves the calling thread to its real-time place, `core` and SCHED_FIFO `priority` (each when
+/// given), recording both steps in `out`: the last step of a process that did its start-up on
+/// the housekeeping CPU at SCHED_OTHER (`pipeline.join_startup = "housekeeping"`).
+pub fn promote(core: Option<usize>, priority: Option<i32>, out: &mut RtOutcome) {
+    if let Some(c) = core {
+        out.affinity = recorded(set_affinity(c));
+    }
+    if let Some(p) = priority {
+        out.sched_fifo = recorded(set_sched_fifo(p));
+    }
 }
 
 #[cfg(test)]

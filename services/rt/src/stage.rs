@@ -13,7 +13,7 @@ use crate::rtsetup::{self, RtGuard, RtOutcome, RtRequest};
 use crate::stats::{LoopAllocations, StageStats};
 use crate::waker::DeadlineWaker;
 use crate::{alloc, signals};
-use backdrive_config::{ClockMode, EventTransport, RtPolicy, Trigger};
+use backdrive_config::{ClockMode, EventTransport, JoinStartup, RtPolicy, Trigger};
 use backdrive_types::StageId;
 use std::time::Duration;
 
@@ -222,16 +222,24 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
             RtOutcome::default(),
         );
     }
+    let joining = ctx.generation != crate::child::FIRST_GENERATION;
+    // Off the real-time path: a joining process stays on the housekeeping CPU at SCHED_OTHER
+    // until `promote_at_boundary`.
+    let housekeeping = joining && cfg.pipeline.join_startup == JoinStartup::Housekeeping;
     let req = RtRequest {
-        core: sc.core,
-        priority: sc.priority,
+        core: if housekeeping { cfg.stages.recorder.core } else { sc.core },
+        priority: if housekeeping { None } else { sc.priority },
         lock_memory: true,
         dma_latency_zero: sc.priority.is_some(),
         prefault_stack_bytes: 256 * 1024,
-        lock_on_fault: ctx.generation != crate::child::FIRST_GENERATION
-            && cfg.pipeline.join_lock == backdrive_config::JoinLock::OnFault,
+        lock_on_fault: joining && cfg.pipeline.join_lock == backdrive_config::JoinLock::OnFault,
     };
-    let (guard, out) = rtsetup::apply(&req);
+    let (guard, mut out) = rtsetup::apply(&req);
+    if housekeeping {
+        // its place is recorded when it moves there; a bad core or a refused priority is
+        // known before it joins only by trying: try on this thread and step back
+        (out.affinity, out.sched_fifo) = (None, None);
+    }
     let fails = out.strict_failures();
     if !fails.is_empty() {
         if cfg.pipeline.rt_policy == RtPolicy::Strict {
@@ -244,6 +252,36 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
         );
     }
     (guard, out)
+}
+
+/// A process that did its start-up on the housekeeping CPU (`pipeline.join_startup =
+/// "housekeeping"`) moves to its configured core and priority at a cycle boundary: a tenth of
+/// a period before the release of the first cycle it will own (the chain of the cycle before
+/// is done by then), after its ports are connected. Refused steps are recorded in `rt` (and
+/// refuse the run under `rt_policy = "strict"`, as at start-up).
+fn promote_at_boundary(ctx: &RunContext, sched: &Schedule, rt: &mut RtOutcome) {
+    let cfg = &ctx.config;
+    let joining = ctx.generation != crate::child::FIRST_GENERATION;
+    if !joining || cfg.pipeline.clock == ClockMode::Sim || cfg.pipeline.join_startup != JoinStartup::Housekeeping {
+        return;
+    }
+    let sc = cfg.stages.get(ctx.stage);
+    let lead_ns = sched.period_ns / 10;
+    // the first cycle whose start is more than the lead away
+    let k = (now_ns() + lead_ns).saturating_sub(sched.t0_ns) / sched.period_ns + 1;
+    sleep_until_ns(sched.cycle_start_ns(k) - lead_ns);
+    rtsetup::promote(sc.core, sc.priority, rt);
+    let fails = rt.strict_failures();
+    if !fails.is_empty() {
+        if cfg.pipeline.rt_policy == RtPolicy::Strict {
+            ctx.fail(&format!("rt_policy = \"strict\" and real-time set-up failed: {}", fails.join("; ")));
+        }
+        crate::elogln!(
+            "{}: warning: real-time set-up incomplete (run is untuned): {}",
+            ctx.stage.name(),
+            fails.join("; ")
+        );
+    }
 }
 
 /// Missed cycles of an event- or spin-triggered stage when it runs cycle `k` and the next
@@ -331,7 +369,8 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     // Mapped before mlockall, so the heartbeat page is locked with the rest.
     let heartbeat = crate::heartbeat::Heartbeat::from_env();
-    let (_guard, rt) = setup_rt(&ctx);
+    let (_guard, mut rt) = setup_rt(&ctx);
+    let startup_cpu = crate::stats::current_cpu();
     ctx.ready(&rt);
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
     // Every process is up now: connect to all peers before the first release, so the
@@ -351,6 +390,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         connect();
     }
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
+    promote_at_boundary(&ctx, &sched, &mut rt);
     // A semaphore wait has no timeout: the stage's own deadline thread bounds it.
     let waker = (trigger == Trigger::Event && !sim && transport == EventTransport::Semaphore).then(|| {
         let sc = cfg.stages.get(S::ID);
@@ -358,6 +398,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
             .unwrap_or_else(|e| ctx.fail(&e.to_string()))
     });
 
+    let loop_cpu = crate::stats::current_cpu();
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;
     // A process started into a running pipeline (hot-swap, restart) joins at the next release.
@@ -509,6 +550,8 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         exe: crate::stats::own_exe(),
         core: sc.core,
         priority: sc.priority,
+        startup_cpu,
+        loop_cpu,
         trigger: Some(trigger),
         clock: Some(cfg.pipeline.clock),
         rt,

@@ -43,6 +43,13 @@ pub struct StageStats {
     pub exe: String,
     pub core: Option<usize>,
     pub priority: Option<i32>,
+    /// The CPU the process ran on when it reported ready (start-up done) and when its loop
+    /// began: a process joining a running pipeline with `pipeline.join_startup =
+    /// "housekeeping"` starts up on the housekeeping CPU and loops on `core`.
+    #[serde(default)]
+    pub startup_cpu: Option<u32>,
+    #[serde(default)]
+    pub loop_cpu: Option<u32>,
     pub trigger: Option<Trigger>,
     pub clock: Option<ClockMode>,
     pub rt: RtOutcome,
@@ -66,4 +73,11 @@ pub struct StageStats {
 /// This process's program file as the kernel sees it (empty if unreadable).
 pub fn own_exe() -> String {
     std::fs::read_link("/proc/self/exe").map(|p| p.display().to_string()).unwrap_or_default()
+}
+
+/// The CPU the calling thread runs on now (`sched_getcpu`), None if unknown.
+pub fn current_cpu() -> Option<u32> {
+    // SAFETY: no preconditions; returns -1 on failure.
+    let c = unsafe { libc::sched_getcpu() };
+    u32::try_from(c).ok()
 }
