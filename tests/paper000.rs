@@ -19,7 +19,10 @@ fn calibrated_config() -> &'static PathBuf {
         let o = backdrive_run(&["calibrate", "torque-offset", "--out", map.to_str().unwrap(), "--sweep-s", "20"]);
         assert_eq!(o.status.code(), Some(0), "{}", text(&o));
         let text = std::fs::read_to_string(&map).unwrap();
-        assert!(text.starts_with("# backdrive torque-offset map v1 joint=joint-a"), "{text}");
+        assert!(
+            text.starts_with("# backdrive torque-offset map") && text.contains("\njoint = \"joint-a\"\n"),
+            "{text}"
+        );
         let line = format!("offset_map = \"{}\"", map.display());
         config(&dir, &[("# offset_map = \"calibration/torque-offset.map\"", &line)], "")
     })

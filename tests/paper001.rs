@@ -33,7 +33,7 @@ fn joint_b_config(dir: &std::path::Path, replace: &[(&str, &str)]) -> std::path:
     p
 }
 
-/// `text` with the value of its `key=` line(s) replaced; panics if there is none.
+/// `text` with the value of its `key = ` line(s) replaced; panics if there is none.
 fn set_value(text: &str, key: &str, value: &str) -> String {
     assert!(text.lines().any(|l| l.trim_start().starts_with(key)), "no `{key}` line in {text}");
     let lines: Vec<String> = text
@@ -57,19 +57,19 @@ fn torque_sensor_calibration_recovers_gain_and_offset() {
     let out = dir.join("ts.cal");
     run(&["calibrate", "torque-sensor", "--config", "configs/joint-b.toml", "--out", out.to_str().unwrap()]);
     let text = std::fs::read_to_string(&out).unwrap();
-    let a = value_after(&text, "a_nm_per_v=");
-    let b = value_after(&text, "b_nm=");
+    let a = value_after(&text, "a_nm_per_v = ");
+    let b = value_after(&text, "b_nm = ");
     // The 16-bit ADC's 1.5e-4 V step over the ±0.3 V span of the 2 Nm range is 5e-4 of the
     // span per sample, averaged by the least squares over the sweep: 0.2 % on the gain
     // (achieved 0.03 %) and 5 ADC counts (5e-3 Nm) on the offset.
     assert!(a.is_finite() && (a - 6.53).abs() / 6.53 < 0.002, "gain {a}");
     assert!(b.is_finite() && (b - 0.20).abs() < 5e-3, "offset {b}");
-    assert!(text.contains("joint=joint-b"));
+    assert!(text.contains("\njoint = \"joint-b\"\n"), "{text}");
 
     // Condition (a) uses neither ê_f nor Δê_f, so τ̂_e (trace `tau_t_meas_nm`) does not feed
     // back and the two runs see the same sensor voltages: τ̂ = a·e + b shifts by exactly Δb.
     let shifted = dir.join("shifted.cal");
-    std::fs::write(&shifted, set_value(&text, "b_nm=", &format!("{}", b + 0.5))).unwrap();
+    std::fs::write(&shifted, set_value(&text, "b_nm = ", &format!("{}", b + 0.5))).unwrap();
     let runs: Vec<Vec<f64>> = [&out, &shifted]
         .iter()
         .enumerate()
@@ -92,7 +92,7 @@ fn torque_sensor_calibration_recovers_gain_and_offset() {
 
     // A corrupted file (the slope is not a number) is a bad configuration: exit 2, key named.
     let bad = dir.join("bad.cal");
-    std::fs::write(&bad, set_value(&text, "a_nm_per_v=", "six")).unwrap();
+    std::fs::write(&bad, set_value(&text, "a_nm_per_v = ", "six")).unwrap();
     let line = format!("step_at_s = 0.5\ntorque_calibration = \"{}\"", bad.display());
     let cfg = joint_b_config(&dir, &[("step_at_s = 0.5", &line)]);
     let (o, _) = launch(&cfg, &dir.join("bad-out"), &["--sim", "--duration", "0.1"]);
@@ -111,8 +111,8 @@ fn friction_identification_recovers_ec_and_ev() {
     let out = dir.join("f.model");
     run(&["identify", "friction", "--out", out.to_str().unwrap(), "--dwell-s", "0.05", "--max-duty-pct", "40"]);
     let text = std::fs::read_to_string(&out).unwrap();
-    let ec = value_after(&text, "e_c_v=");
-    let ev = value_after(&text, "e_v_vs_per_rad=");
+    let ec = value_after(&text, "e_c_v = ");
+    let ev = value_after(&text, "e_v_vs_per_rad = ");
     // A 0.05 s dwell resolves ω to one encoder count per dwell (3.07e-3 rad / 0.05 s =
     // 0.061 rad/s, ~0.1 % of the sweep's speeds) and the breakaway to one 0.1 % duty step
     // (12 mV, 0.7 % of E_c); 1 % on both (achieved 0.2–0.3 %).
@@ -121,7 +121,7 @@ fn friction_identification_recovers_ec_and_ev() {
     assert!(out.with_extension("png").exists());
 
     let zero = dir.join("zero.model");
-    let z = set_value(&set_value(&text, "e_c_v=", "0"), "e_v_vs_per_rad=", "0");
+    let z = set_value(&set_value(&text, "e_c_v = ", "0"), "e_v_vs_per_rad = ", "0");
     std::fs::write(&zero, z).unwrap();
     let e_v = |name: &str, cond: &str, model: Option<&std::path::Path>| -> (Option<i32>, String, Vec<f64>) {
         let d = dir.join(name);
@@ -148,7 +148,7 @@ fn friction_identification_recovers_ec_and_ev() {
     assert!(a.len() == bf.len() && a.iter().zip(&bf).any(|(x, y)| x != y), "the identified model changed nothing");
 
     let neg = dir.join("neg.model");
-    std::fs::write(&neg, set_value(&text, "e_c_v=", "-1.8")).unwrap();
+    std::fs::write(&neg, set_value(&text, "e_c_v = ", "-1.8")).unwrap();
     let (cn, tn, _) = e_v("b-neg", "b", Some(&neg));
     assert_eq!(cn, Some(2), "{tn}");
     assert!(tn.contains("joint_b.friction_model"), "{tn}");

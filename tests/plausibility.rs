@@ -108,7 +108,7 @@ fn an_implausible_offset_map_is_refused_at_launch() {
     let map = dir.join("bad.map");
     std::fs::write(
         &map,
-        "# backdrive torque-offset map v1 joint=joint-a points=3\ntheta_l_rad,offset_nm\n-1.0,0.5\n0.25,1e6\n1.0,-0.5\n",
+        "version = 1\njoint = \"joint-a\"\npoints = [\n    [-1.0, 0.5],\n    [0.25, 1e6],\n    [1.0, -0.5],\n]\n",
     )
     .unwrap();
     let line = format!("offset_map = \"{}\"", map.display());
@@ -118,9 +118,9 @@ fn an_implausible_offset_map_is_refused_at_launch() {
     assert_eq!(o.status.code(), Some(2), "{t}");
     assert!(run.is_none(), "nothing may start: {t}");
     assert!(t.contains("key `estimator.offset_map`"), "{t}");
-    assert!(t.contains(&format!("{}: torque-offset map: line 4", map.display())), "{t}");
+    assert!(t.contains(&format!("{}: torque-offset map: line 5: `points[1]`", map.display())), "{t}");
     assert!(t.contains("1000000") && t.contains("±20 Nm"), "{t}");
-    assert!(!t.contains("0.25,"), "the file's content is echoed: {t}");
+    assert!(!t.contains("0.25"), "the file's content is echoed: {t}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -131,8 +131,7 @@ fn an_implausible_offset_map_is_refused_at_launch() {
 fn a_flipped_torque_sensor_calibration_is_refused_at_launch() {
     let dir = tmpdir("plaus-cal");
     let cal = dir.join("flipped.cal");
-    std::fs::write(&cal, "# backdrive torque-sensor calibration v1 joint=joint-a\na_nm_per_v=-6.53\nb_nm=0.2\n")
-        .unwrap();
+    std::fs::write(&cal, "version = 1\njoint = \"joint-a\"\na_nm_per_v = -6.53\nb_nm = 0.2\n").unwrap();
     let extra = format!("\n[joint_b]\ntorque_calibration = \"{}\"\n", cal.display());
     let cfg = config(&dir, &[("substeps = 20\n", "substeps = 20\nmodel = \"joint-b\"\n")], &extra);
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", "0.1"]);

@@ -627,7 +627,8 @@ mod tests {
             assert!(st.ready && !st.disagree);
             samples.push((th, out, tau_g));
         }
-        let map = TorqueOffsetMap::fit("A", &samples, 30).unwrap();
+        let map =
+            TorqueOffsetMap::from_file(backdrive_ident::fit_torque_offset_map("A", &samples, 30).unwrap()).unwrap();
         assert_eq!(map.points().len(), 30);
         for i in -14..=14 {
             let th = i as f64 * 0.1;
@@ -640,12 +641,10 @@ mod tests {
         let (inc, abs) = rig.te.sample(mgl * 1.0f64.sin(), 1.0, rig.t);
         let (out, _) = fused.update(inc as f64 * Q_INC, abs as f64 * Q_ABS, 1.0, DT);
         assert!((out - mgl * 1.0f64.sin()).abs() < 0.4, "{out}");
-        // Text round trip of a fitted map is exact.
-        assert_eq!(TorqueOffsetMap::parse(&map.to_text(), "A").unwrap(), map);
-        assert!(TorqueOffsetMap::fit("A", &[], 4).is_err());
-        assert!(TorqueOffsetMap::fit("A", &samples, 0).is_err());
-        assert!(TorqueOffsetMap::fit("A", &[(f64::NAN, 0.0, 0.0)], 4).is_err());
-        let one = TorqueOffsetMap::fit("A", &[(0.5, 1.0, 0.25), (0.5, 2.0, 0.25)], 8).unwrap();
+        // The TOML round trip of a fitted map is exact.
+        assert_eq!(TorqueOffsetMap::parse(&map.to_toml(), "A").unwrap(), map);
+        let one = backdrive_ident::fit_torque_offset_map("A", &[(0.5, 1.0, 0.25), (0.5, 2.0, 0.25)], 8).unwrap();
+        let one = TorqueOffsetMap::from_file(one).unwrap();
         assert_eq!(one.points(), &[(0.5, 1.25)]);
     }
 

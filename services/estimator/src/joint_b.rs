@@ -1,11 +1,12 @@
 //! Joint B (paper 001): feed-forward kinetic-friction compensation (Fig. 2, eq. 4), the
 //! disturbance observer with an external-torque sensor (Fig. 3, eq. 6–9, read as in the reading
-//! notes, items 2–5, 8, 9), the torque-sensor calibration (eq. 11) and the friction-model fit (eq. 4).
+//! notes, items 2–5, 8, 9), the torque-sensor calibration (eq. 11) and the identified friction
+//! model (eq. 4). Their fits and TOML files are the offline `backdrive-ident`'s.
 //!
-//! Pure `std`. The per-cycle functions ([`FrictionFeedForward::update`],
+//! The per-cycle functions ([`FrictionFeedForward::update`],
 //! [`FrictionFeedForward::voltage`], [`DisturbanceObserver::update`], [`applied_voltage`],
 //! [`TorqueSensorCalibration::torque_nm`], snapshot/restore) are O(1), do not allocate and do not
-//! panic. Fitting and the text files allocate and are meant for configuration time.
+//! panic. Reading the files allocates and is done once at start-up.
 //!
 //! # Signal flow and the exact sum expected on the controller side
 //!
@@ -130,9 +131,8 @@ pub fn applied_voltage(e_c_v: f64, ef_hat_v: f64, d_ef_hat_v: f64, e_max_v: f64)
     clamp_sym(e, e_max_v.abs())
 }
 
-/// Why a paper 001 component refused its parameters, a fit its samples, or a text file
-/// (calibration, friction model) its content. `what` names the file kind
-/// ("torque-sensor calibration", "friction model").
+/// Why a paper 001 component refused its parameters, or a file (calibration, friction model)
+/// its content. `what` names the file kind ("torque-sensor calibration", "friction model").
 #[derive(Debug, Clone, PartialEq)]
 pub enum JointBError {
     /// A parameter that must be finite and > 0.
@@ -149,20 +149,6 @@ pub enum JointBError {
     CalibrationOffset { value: f64 },
     /// The friction model's values are not finite.
     FrictionNotFinite { e_c_v: f64, e_v_vs_per_rad: f64 },
-    /// A calibration sample's direction is not −1, 0 or +1.
-    Direction { value: i8 },
-    /// A fit sample is not finite.
-    NonFiniteSample { x: f64, y: f64 },
-    /// A calibration fit with fewer than 2 samples.
-    TooFewSamples { got: usize },
-    /// The calibration samples' voltages do not vary.
-    DegenerateVoltages,
-    /// The friction fit's moving threshold is not finite and ≥ 0.
-    MovingThreshold { value: f64 },
-    /// Fewer than 2 friction samples above the moving threshold.
-    TooFewMoving { threshold: f64, got: usize },
-    /// E_c and E_v cannot be told apart from the friction samples.
-    DegenerateFriction,
     /// Implausible calibration: the slope is not positive (flipped sign).
     SlopeSign { a_nm_per_v: f64 },
     /// Implausible calibration: the slope is outside `lo..=hi` Nm/V.
@@ -173,24 +159,9 @@ pub enum JointBError {
     NegativeCoulomb { e_c_v: f64 },
     /// Implausible friction model: negative viscous + back-EMF part.
     NegativeViscous { e_v_vs_per_rad: f64 },
-    /// A file with no non-blank line.
-    FileEmpty { what: &'static str },
-    /// A file whose first line is not `header_prefix<id>`.
-    BadHeader { what: &'static str, header_prefix: &'static str },
-    /// A file made for `file_joint`, not this configuration's `expected_joint`.
-    WrongJoint { what: &'static str, file_joint: String, expected_joint: String },
-    /// A line (1-based) that is not `key=value`.
-    NotKeyValue { what: &'static str, line: usize },
-    /// A key the file kind does not have.
-    UnknownKey { what: &'static str, key: String },
-    /// A key given twice.
-    DuplicateKey { what: &'static str, key: String },
-    /// A value that is not a number.
-    BadValue { what: &'static str, key: String, value: String, error: std::num::ParseFloatError },
-    /// A value that is not finite.
-    NonFiniteValue { what: &'static str, key: &'static str },
-    /// A key the file kind needs is missing.
-    MissingKey { what: &'static str, key: &'static str },
+    /// A file that is not a valid calibration or model for the joint (TOML, keys, version,
+    /// joint, finite values: the key and its line are named).
+    File(Box<backdrive_ident::FileError>),
     /// A file whose values parse but are implausible (`error` says which and the bound).
     ImplausibleFile { what: &'static str, error: Box<JointBError> },
 }
@@ -210,17 +181,6 @@ impl std::fmt::Display for JointBError {
             E::FrictionNotFinite { e_c_v, e_v_vs_per_rad } => {
                 write!(f, "friction model values must be finite, got E_c={e_c_v}, E_v={e_v_vs_per_rad}")
             }
-            E::Direction { value } => write!(f, "direction must be -1, 0 or +1, got {value}"),
-            E::NonFiniteSample { x, y } => write!(f, "non-finite sample ({x}, {y})"),
-            E::TooFewSamples { got } => write!(f, "need at least 2 samples, got {got}"),
-            E::DegenerateVoltages => write!(f, "degenerate samples: the measured voltages do not vary"),
-            E::MovingThreshold { value } => write!(f, "moving threshold must be finite and >= 0, got {value}"),
-            E::TooFewMoving { threshold, got } => {
-                write!(f, "need at least 2 moving samples (|omega| > {threshold}), got {got}")
-            }
-            E::DegenerateFriction => {
-                write!(f, "degenerate friction samples: E_c and E_v are not separable (single speed?)")
-            }
             E::SlopeSign { a_nm_per_v } => write!(
                 f,
                 "a_nm_per_v = {a_nm_per_v}: the slope must be positive (paper 001 eq. 11: τ = 6.53·e + 0.20), the sign is flipped"
@@ -238,21 +198,7 @@ impl std::fmt::Display for JointBError {
                 f,
                 "e_v_vs_per_rad = {e_v_vs_per_rad} V·s/rad must not be negative (viscous friction and back-EMF)"
             ),
-            E::FileEmpty { what } => write!(f, "{what} file is empty"),
-            E::BadHeader { what, header_prefix } => {
-                write!(f, "{what} file: bad header, expected '{header_prefix}<id>'")
-            }
-            E::WrongJoint { what, file_joint, expected_joint } => {
-                write!(f, "{what} file is for joint '{file_joint}', expected joint '{expected_joint}'")
-            }
-            E::NotKeyValue { what, line } => write!(f, "{what} file: line {line}: expected key=value"),
-            E::UnknownKey { what, key } => write!(f, "{what} file: unknown key '{key}'"),
-            E::DuplicateKey { what, key } => write!(f, "{what} file: duplicate key '{key}'"),
-            E::BadValue { what, key, value, error } => {
-                write!(f, "{what} file: bad value for '{key}': '{value}' ({error})")
-            }
-            E::NonFiniteValue { what, key } => write!(f, "{what} file: non-finite value for '{key}'"),
-            E::MissingKey { what, key } => write!(f, "{what} file: missing key '{key}'"),
+            E::File(e) => write!(f, "{e}"),
             E::ImplausibleFile { what, error } => write!(f, "{what} file: {error}"),
         }
     }
@@ -268,90 +214,11 @@ fn check_pos(name: &'static str, x: f64) -> Result<(), JointBError> {
     }
 }
 
-// ---------------------------------------------------------------------------------------------
-// Shared: fit statistics, text files
-// ---------------------------------------------------------------------------------------------
-
-/// Statistics of a least-squares fit.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FitStats {
-    /// Samples used in the fit.
-    pub n_used: usize,
-    /// RMS of the residuals (Nm for the calibration, V for the friction model).
-    pub residual_rms: f64,
-    /// Largest absolute residual (same unit).
-    pub max_abs_residual: f64,
-    /// Largest up/down difference at the same torque (Nm), calibration with direction only.
-    pub max_hysteresis_nm: Option<f64>,
-}
-
 fn check_joint_id(joint: &str) -> Result<(), JointBError> {
     if joint.is_empty() || joint.chars().any(|c| c.is_whitespace() || c.is_control()) {
         return Err(JointBError::InvalidJointId { joint: joint.to_string() });
     }
     Ok(())
-}
-
-/// Parses `header_prefix<joint>` followed by `key=value` lines (blank lines and `#` comments
-/// allowed after the header); every key of `keys` exactly once, values finite.
-fn parse_kv<const N: usize>(
-    text: &str,
-    what: &'static str,
-    header_prefix: &'static str,
-    keys: [&'static str; N],
-    expected_joint: &str,
-) -> Result<[f64; N], JointBError> {
-    use JointBError as E;
-    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty());
-    let (_, header) = lines.next().ok_or(E::FileEmpty { what })?;
-    let joint = header.strip_prefix(header_prefix).ok_or(E::BadHeader { what, header_prefix })?.trim();
-    check_joint_id(joint)?;
-    if joint != expected_joint {
-        return Err(E::WrongJoint { what, file_joint: joint.to_string(), expected_joint: expected_joint.to_string() });
-    }
-    let mut vals: [Option<f64>; N] = [None; N];
-    for (n, line) in lines {
-        if line.starts_with('#') {
-            continue;
-        }
-        let (k, v) = line.split_once('=').ok_or(E::NotKeyValue { what, line: n })?;
-        let (k, v) = (k.trim(), v.trim());
-        let i = keys.iter().position(|&kk| kk == k).ok_or_else(|| E::UnknownKey { what, key: k.to_string() })?;
-        if vals[i].is_some() {
-            return Err(E::DuplicateKey { what, key: k.to_string() });
-        }
-        let x: f64 =
-            v.parse().map_err(|error| E::BadValue { what, key: k.to_string(), value: v.to_string(), error })?;
-        if !x.is_finite() {
-            return Err(E::NonFiniteValue { what, key: keys[i] });
-        }
-        vals[i] = Some(x);
-    }
-    let mut out = [0.0; N];
-    for i in 0..N {
-        out[i] = vals[i].ok_or(E::MissingKey { what, key: keys[i] })?;
-    }
-    Ok(out)
-}
-
-/// Deterministic Gaussian noise for the fit tests (xorshift64* + Box–Muller).
-#[cfg(test)]
-mod test_noise {
-    pub(crate) struct Noise(pub(crate) u64);
-
-    impl Noise {
-        pub(crate) fn uniform(&mut self) -> f64 {
-            self.0 ^= self.0 >> 12;
-            self.0 ^= self.0 << 25;
-            self.0 ^= self.0 >> 27;
-            let x = self.0.wrapping_mul(0x2545_F491_4F6C_DD1D);
-            ((x >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-        pub(crate) fn gauss(&mut self, sigma: f64) -> f64 {
-            let (u1, u2) = (self.uniform(), self.uniform());
-            sigma * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-        }
-    }
 }
 
 #[cfg(test)]

@@ -191,19 +191,18 @@ fn a_snapshot_of_another_kind_is_refused() {
 fn a_map_for_another_joint_is_refused() {
     let dir = std::env::temp_dir().join(format!("bd-map-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let map = TorqueOffsetMap::fit("joint-b", &[(0.0, 1.0, 0.0), (1.0, 2.0, 0.0)], 2).unwrap();
-    let p = dir.join("map.txt");
-    std::fs::write(&p, map.to_text()).unwrap();
+    let map = TorqueOffsetMap::from_points("joint-b", vec![(0.0, 1.0), (1.0, 2.0)]).unwrap();
+    let p = dir.join("map.toml");
+    std::fs::write(&p, map.to_toml()).unwrap();
     let mut cfg = LaunchConfig::default();
     cfg.estimator.offset_map = Some(p.display().to_string());
     let e = JointAEstimator::from_config(&cfg).err().unwrap();
     assert!(
         matches!(
             &e,
-            JointAConfigError::OffsetMap(fusion::LoadMapError::Map {
-                error: fusion::OffsetMapError::WrongJoint { file_joint, expected_joint },
-                ..
-            }) if file_joint == "joint-b" && expected_joint == "joint-a"
+            JointAConfigError::OffsetMap(fusion::LoadMapError::Map { error: fusion::OffsetMapError::File(f), .. })
+                if matches!(&f.problem, backdrive_ident::Problem::WrongJoint { file_joint, expected_joint }
+                    if file_joint == "joint-b" && expected_joint == "joint-a")
         ),
         "{e:?}"
     );

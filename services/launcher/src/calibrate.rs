@@ -4,13 +4,14 @@
 //! period, so both directions and the Torque Encoder's hysteresis average out), on the
 //! simulated clock with the estimator's fusion on and no map. The measured joint torque minus
 //! the ideal gravity torque m·g·l_c·sin θ_L is the reproducible angle-dependent offset; it is
-//! binned against θ_L and written as the map the estimator loads (`estimator.offset_map`),
-//! stamped with the joint id so another joint's estimator refuses it.
+//! binned against θ_L ([`backdrive_ident::fit_torque_offset_map`]) and written as the TOML map
+//! the estimator loads (`estimator.offset_map`), stamped with the joint id so another joint's
+//! estimator refuses it.
 
 use crate::launch::{run_pipeline, RunOptions};
 use crate::trace::{Trace, TraceError};
 use backdrive_config::{ClockMode, ControllerMode, LaunchConfig, Reference, Violation};
-use estimator::fusion::TorqueOffsetMap;
+use backdrive_ident::{FitError, TorqueOffsetMapFile};
 use std::path::{Path, PathBuf};
 
 /// Angle bins of the map.
@@ -41,8 +42,8 @@ pub enum CalibrateError {
     Run { code: i32 },
     /// The sweep's trace could not be read.
     Trace(TraceError),
-    /// The map could not be fitted (the estimator reports why as text for now).
-    Fit(String),
+    /// The map could not be fitted.
+    Fit(FitError),
     /// The map could not be written.
     Write { path: PathBuf, source: std::io::Error },
 }
@@ -75,6 +76,7 @@ impl std::error::Error for CalibrateError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
             CalibrateError::Trace(e) => Some(e),
+            CalibrateError::Fit(e) => Some(e),
             CalibrateError::Write { source, .. } => Some(source),
             _ => None,
         }
@@ -82,7 +84,7 @@ impl std::error::Error for CalibrateError {
 }
 
 /// Fits the map from a sweep's trace (skipping the fusion's start-up).
-pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, CalibrateError> {
+pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMapFile, CalibrateError> {
     let j = &cfg.joint;
     let (ts, th, tau) = (t.col(|r| r.t_s), t.col(|r| r.theta_m_rad), t.col(|r| r.tau_t_meas_nm));
     let samples: Vec<(f64, f64, f64)> = (0..ts.len())
@@ -92,7 +94,7 @@ pub fn fit_from_trace(t: &Trace, cfg: &LaunchConfig) -> Result<TorqueOffsetMap, 
             (theta_l, tau[i], j.mgl_nm * theta_l.sin())
         })
         .collect();
-    TorqueOffsetMap::fit(&j.id, &samples, MAP_BINS).map_err(|e| CalibrateError::Fit(e.to_string()))
+    backdrive_ident::fit_torque_offset_map(&j.id, &samples, MAP_BINS).map_err(CalibrateError::Fit)
 }
 
 /// `backdrive calibrate torque-offset`: sweeps, fits and writes the map to `out`.
@@ -117,15 +119,15 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     if let Some(p) = out.parent() {
         let _ = std::fs::create_dir_all(p);
     }
-    std::fs::write(out, map.to_text()).map_err(|source| CalibrateError::Write { path: out.to_path_buf(), source })?;
-    let pts = map.points();
-    let max = pts.iter().map(|p| p.1.abs()).fold(0.0, f64::max);
+    std::fs::write(out, map.to_toml()).map_err(|source| CalibrateError::Write { path: out.to_path_buf(), source })?;
+    let pts = &map.points;
+    let max = pts.iter().map(|p| p[1].abs()).fold(0.0, f64::max);
     backdrive_rt::outln!(
         "torque-offset map for joint `{}`: {} points over θ_L ∈ [{:.3}, {:.3}] rad, |offset| ≤ {max:.3} Nm → {}",
-        map.joint(),
+        map.joint,
         pts.len(),
-        pts.first().map_or(0.0, |p| p.0),
-        pts.last().map_or(0.0, |p| p.0),
+        pts.first().map_or(0.0, |p| p[0]),
+        pts.last().map_or(0.0, |p| p[0]),
         out.display()
     );
     backdrive_rt::outln!("use it with:  [estimator] offset_map = \"{}\"", out.display());

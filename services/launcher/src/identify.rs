@@ -6,7 +6,8 @@ use crate::plot::{render_png, Figure, Panel, Series, SeriesStyle};
 use crate::scenario::joint_b_base;
 use crate::trace::{Trace, TraceError};
 use backdrive_config::{ClockMode, Condition, IdentifyConfig, LaunchConfig, PlantModel, TorqueSegment};
-use estimator::joint_b::{FrictionModel, TorqueSensorCalibration};
+use backdrive_ident::FitError;
+use estimator::joint_b::TorqueSensorCalibration;
 use std::path::{Path, PathBuf};
 
 fn base_b(base: &LaunchConfig) -> LaunchConfig {
@@ -23,10 +24,10 @@ pub enum IdentifyError {
     Run { label: String, code: i32 },
     /// Its trace could not be read.
     Trace(TraceError),
-    /// The friction model could not be fitted (the estimator reports why as text for now).
-    FrictionFit(String),
-    /// The sensor calibration could not be fitted (as text, as above).
-    CalibrationFit(String),
+    /// The friction model (paper 001 eq. 4) could not be fitted.
+    FrictionFit(FitError),
+    /// The sensor calibration (paper 001 eq. 11) could not be fitted.
+    CalibrationFit(FitError),
     /// The result could not be written.
     Write { path: PathBuf, source: std::io::Error },
 }
@@ -56,6 +57,7 @@ impl std::error::Error for IdentifyError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
             IdentifyError::Trace(e) => Some(e),
+            IdentifyError::FrictionFit(e) | IdentifyError::CalibrationFit(e) => Some(e),
             IdentifyError::Write { source, .. } => Some(source),
             _ => None,
         }
@@ -104,9 +106,10 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> Resul
         (t.col(|r| r.cmd_diag1), t.col(|r| r.e_v), t.col(|r| r.cmd_diag2), t.col(|r| r.cmd_diag3));
     let samples: Vec<(f64, f64)> =
         (0..w.len()).filter(|&i| settled[i] > 0.5 && done[i] < 0.5).map(|i| (w[i], e[i])).collect();
-    let (model, stats) = FrictionModel::fit(&cfg.joint.id, &samples, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S)
-        .map_err(|e| IdentifyError::FrictionFit(e.to_string()))?;
-    write(out, model.to_text())?;
+    let (model, stats) =
+        backdrive_ident::fit_friction(&cfg.joint.id, &samples, backdrive_ident::DEFAULT_MIN_ABS_OMEGA_RAD_S)
+            .map_err(IdentifyError::FrictionFit)?;
+    write(out, model.to_toml())?;
     let fit_w: Vec<f64> = (-200..=200).map(|x| x as f64).collect();
     // The fitted curve: paper 001 eq. (4), e = E_c·sgn(ω) + E_v·ω.
     let fit_e: Vec<f64> = fit_w
@@ -193,9 +196,10 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
             }
         }
     }
-    let (cal, stats) = TorqueSensorCalibration::fit_with_direction(&cfg.joint.id, &samples)
-        .map_err(|e| IdentifyError::CalibrationFit(e.to_string()))?;
-    write(out, cal.to_text())?;
+    let fit = backdrive_ident::fit_torque_sensor_with_direction(&cfg.joint.id, &samples)
+        .map_err(IdentifyError::CalibrationFit)?;
+    let (cal, stats) = (&fit.calibration, &fit.stats);
+    write(out, cal.to_toml())?;
     backdrive_rt::outln!(
         "torque-sensor calibration for `{}`: τ = {:.4}·e + {:.4} Nm (paper: 6.53·e + 0.20) from {} samples; residual RMS {:.2e} Nm, max {:.2e} Nm; hysteresis {} → {}",
         cal.joint,
@@ -204,7 +208,7 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
         stats.n_used,
         stats.residual_rms,
         stats.max_abs_residual,
-        stats.max_hysteresis_nm.map_or("n/a".to_string(), |h| format!("{h:.2e} Nm")),
+        fit.max_hysteresis_nm.map_or("n/a".to_string(), |h| format!("{h:.2e} Nm")),
         out.display()
     );
     backdrive_rt::outln!("use it with:  [joint_b] torque_calibration = \"{}\"", out.display());

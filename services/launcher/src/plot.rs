@@ -111,24 +111,13 @@ impl Figure {
     }
 }
 
-/// Least-squares line `y = slope * x + intercept` through the finite points.
-/// `None` with fewer than two distinct x values.
+/// Least-squares line `y = slope * x + intercept` through the finite points
+/// ([`backdrive_ident::least_squares`] with regressors `[x, 1]`). `None` with fewer than two
+/// distinct x values.
 pub fn linear_fit(xs: &[f64], ys: &[f64]) -> Option<(f64, f64)> {
-    let pts: Vec<(f64, f64)> =
-        xs.iter().zip(ys).filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(&x, &y)| (x, y)).collect();
-    if pts.len() < 2 {
-        return None;
-    }
-    let n = pts.len() as f64;
-    let mx = pts.iter().map(|p| p.0).sum::<f64>() / n;
-    let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
-    let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
-    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-    if sxx <= 0.0 || !sxx.is_finite() {
-        return None;
-    }
-    let slope = sxy / sxx;
-    let intercept = my - slope * mx;
+    let (rows, targets): (Vec<[f64; 2]>, Vec<f64>) =
+        xs.iter().zip(ys).filter(|(x, y)| x.is_finite() && y.is_finite()).map(|(&x, &y)| ([x, 1.0], y)).unzip();
+    let [slope, intercept] = backdrive_ident::least_squares(&rows, &targets).ok()?.coefs;
     (slope.is_finite() && intercept.is_finite()).then_some((slope, intercept))
 }
 

@@ -233,6 +233,8 @@ fn ranges_and_ticks() {
     assert_eq!(f.format(1e-4, 2e-4), "1e-4");
     let f = TickFormat::new(&[-1.0, 0.0, 1.0], (-1.0, 1.0));
     assert_eq!(f.format(1e-17, 2.0), "0");
-    assert_eq!(linear_fit(&[0.0, 1.0, 2.0], &[1.0, 3.0, 5.0]), Some((2.0, 1.0)));
+    // y = 2x + 1 through three points: exact up to the SVD's rounding.
+    let (m, c) = linear_fit(&[0.0, 1.0, 2.0], &[1.0, 3.0, 5.0]).unwrap();
+    assert!((m - 2.0).abs() < 1e-12 && (c - 1.0).abs() < 1e-12, "{m} {c}");
     assert_eq!(linear_fit(&[1.0, 1.0], &[1.0, 2.0]), None);
 }

@@ -323,23 +323,19 @@ pub fn rms_error_rad(t: &Trace, from: f64, to: f64) -> f64 {
     (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt()
 }
 
-/// Least-squares J in `J·a = f` over the rows where `window` holds, with `a` the central
-/// difference of `w` (the acceleration). Returns NaN without excitation.
+/// Least-squares J in `J·a = f` ([`backdrive_ident::least_squares`], one regressor) over the
+/// rows where `window` holds, with `a` the central difference of `w` (the acceleration).
+/// Returns NaN without excitation.
 fn fit_inertia(ts: &[f64], w: &[f64], f: &[f64], window: (f64, f64)) -> f64 {
-    let (mut num, mut den) = (0.0, 0.0);
+    let (mut rows, mut targets) = (Vec::new(), Vec::new());
     for i in 1..ts.len().saturating_sub(1) {
         if ts[i] < window.0 || ts[i] > window.1 {
             continue;
         }
-        let a = (w[i + 1] - w[i - 1]) / (ts[i + 1] - ts[i - 1]);
-        num += a * f[i];
-        den += a * a;
+        rows.push([(w[i + 1] - w[i - 1]) / (ts[i + 1] - ts[i - 1])]);
+        targets.push(f[i]);
     }
-    if den > 0.0 {
-        num / den
-    } else {
-        f64::NAN
-    }
+    backdrive_ident::least_squares(&rows, &targets).map_or(f64::NAN, |fit| fit.coefs[0])
 }
 
 /// Apparent motor inertia by eq. (9), `J̃_m θ̈_m = ũ_m − τ_t/N` with ũ_m = τ_g/N (eq. 11 with

@@ -1,11 +1,12 @@
 //! Paper 001 eq. (4) in joint B's estimator: the feed-forward kinetic friction compensator
-//! (Fig. 2) and the identified kinetic friction model with its fit and text file (IV.A, Fig. 7).
-//! The relation itself is [`backdrive_types::kinetic_friction`], shared with the plant and the
-//! launcher.
+//! (Fig. 2) and the identified kinetic friction model it uses (IV.A, Fig. 7). The relation
+//! itself is [`backdrive_types::kinetic_friction`], shared with the plant and the launcher; the
+//! model's fit and its TOML file are `backdrive-ident`'s ([`backdrive_ident::fit_friction`],
+//! [`FrictionModelFile`]).
 
 use super::*;
+use backdrive_ident::FrictionModelFile;
 use backdrive_types::kinetic_friction::kinetic_friction_voltage;
-use std::fmt::Write as _;
 
 // ---------------------------------------------------------------------------------------------
 // Feed-forward kinetic friction compensation (paper 001 Fig. 2, eq. 4)
@@ -135,12 +136,6 @@ pub struct FrictionModel {
 }
 
 impl FrictionModel {
-    /// Header prefix of the text format.
-    pub const HEADER_PREFIX: &'static str = "# backdrive friction model v1 joint=";
-    /// A moving threshold above the velocity quantum of one encoder count per 500 µs (6.14 rad/s at
-    /// 2048 counts/rev); pass another to [`fit`](Self::fit) if the velocity is measured otherwise.
-    pub const DEFAULT_MIN_ABS_OMEGA_RAD_S: f64 = 10.0;
-
     /// Builds a model, checking the values (finite, valid id).
     pub fn new(joint: &str, e_c_v: f64, e_v_vs_per_rad: f64) -> Result<Self, JointBError> {
         check_joint_id(joint)?;
@@ -155,68 +150,27 @@ impl FrictionModel {
         Self::new(joint, E_C_V, E_V_VS_PER_RAD)
     }
 
-    /// Least squares of `e_M = E_c·sgn(ω) + E_v·ω` over `(ω rad/s, e_M V)` samples with
-    /// `|ω| > min_abs_omega_rad_s` only (stalled samples carry static friction, not paper 001 eq. 4).
-    /// Needs at least 2 moving samples and a non-singular regression (e.g. both directions, or one
-    /// direction at several speeds). Residual statistics in V.
-    pub fn fit(joint: &str, samples: &[(f64, f64)], min_abs_omega_rad_s: f64) -> Result<(Self, FitStats), JointBError> {
-        if !(min_abs_omega_rad_s.is_finite() && min_abs_omega_rad_s >= 0.0) {
-            return Err(JointBError::MovingThreshold { value: min_abs_omega_rad_s });
-        }
-        if let Some(s) = samples.iter().find(|s| !(s.0.is_finite() && s.1.is_finite())) {
-            return Err(JointBError::NonFiniteSample { x: s.0, y: s.1 });
-        }
-        let moving = || samples.iter().copied().filter(|s| s.0.abs() > min_abs_omega_rad_s);
-        // Normal equations with regressors s = sgn(ω), w = ω (scaled by the RMS speed for conditioning).
-        let n = moving().count();
-        if n < 2 {
-            return Err(JointBError::TooFewMoving { threshold: min_abs_omega_rad_s, got: n });
-        }
-        let scale = (moving().map(|s| s.0 * s.0).sum::<f64>() / n as f64).sqrt();
-        let (mut sss, mut ssw, mut sww, mut sse, mut swe) = (0.0, 0.0, 0.0, 0.0, 0.0);
-        for (w, e) in moving() {
-            let (s, w) = (sgn(w), w / scale);
-            sss += s * s;
-            ssw += s * w;
-            sww += w * w;
-            sse += s * e;
-            swe += w * e;
-        }
-        let det = sss * sww - ssw * ssw;
-        if !det.is_finite() || det <= 1e-9 * sss * sww {
-            return Err(JointBError::DegenerateFriction);
-        }
-        let e_c = (sse * sww - ssw * swe) / det;
-        let e_v = (sss * swe - ssw * sse) / det / scale;
-        let model = Self::new(joint, e_c, e_v)?;
-        let (mut ss, mut mr) = (0.0_f64, 0.0_f64);
-        for (w, e) in moving() {
-            let r = e - model.voltage(w);
-            ss += r * r;
-            mr = mr.max(r.abs());
-        }
-        Ok((
-            model,
-            FitStats { n_used: n, residual_rms: (ss / n as f64).sqrt(), max_abs_residual: mr, max_hysteresis_nm: None },
-        ))
-    }
-
     /// Paper 001 eq. (4), `E_c·sgn(ω) + E_v·ω` (V), unclamped ([`kinetic_friction_voltage`]).
     #[inline]
     pub fn voltage(&self, omega_rad_s: f64) -> f64 {
         kinetic_friction_voltage(self.e_c_v, self.e_v_vs_per_rad, omega_rad_s)
     }
 
-    /// The text file.
-    pub fn to_text(&self) -> String {
-        let mut s = String::new();
-        let _ = writeln!(s, "{}{}", Self::HEADER_PREFIX, self.joint);
-        let _ = writeln!(s, "e_c_v={}", self.e_c_v);
-        let _ = writeln!(s, "e_v_vs_per_rad={}", self.e_v_vs_per_rad);
-        s
+    /// The model of a file (checked as [`new`](Self::new) does, not for plausibility).
+    pub fn from_file(file: &FrictionModelFile) -> Result<Self, JointBError> {
+        Self::new(&file.joint, file.e_c_v, file.e_v_vs_per_rad)
     }
 
-    /// Parses [`to_text`](Self::to_text) output; refuses another joint (both ids in the message).
+    /// The file of this model.
+    pub fn to_file(&self) -> FrictionModelFile {
+        FrictionModelFile::new(&self.joint, self.e_c_v, self.e_v_vs_per_rad)
+    }
+
+    /// The TOML file ([`FrictionModelFile::to_toml`]).
+    pub fn to_toml(&self) -> String {
+        self.to_file().to_toml()
+    }
+
     /// Refuses a negative Coulomb part or a negative viscous + back-EMF part: paper 001 eq. (4)'s
     /// feed-forward opposes friction, which dissipates, so both are ≥ 0 (E_v even includes the
     /// back-EMF constant Ke > 0); a negative one would push the motor along its motion.
@@ -230,13 +184,14 @@ impl FrictionModel {
         Ok(())
     }
 
-    /// Parses [`to_text`](Self::to_text) output (values finite and
-    /// [plausible](Self::check_plausible)).
+    /// Parses the TOML file ([`FrictionModelFile::from_toml`]: unknown, missing or mistyped
+    /// keys, another version or joint, non-finite values are refused naming the key and line);
+    /// the model must be [plausible](Self::check_plausible).
     pub fn parse(text: &str, expected_joint: &str) -> Result<Self, JointBError> {
-        const WHAT: &str = "friction model";
-        let [c, v] = parse_kv(text, WHAT, Self::HEADER_PREFIX, ["e_c_v", "e_v_vs_per_rad"], expected_joint)?;
-        let m = Self::new(expected_joint, c, v)?;
-        m.check_plausible().map_err(|e| JointBError::ImplausibleFile { what: WHAT, error: Box::new(e) })?;
+        let file = FrictionModelFile::from_toml(text, expected_joint).map_err(|e| JointBError::File(Box::new(e)))?;
+        let m = Self::from_file(&file)?;
+        m.check_plausible()
+            .map_err(|e| JointBError::ImplausibleFile { what: FrictionModelFile::WHAT, error: Box::new(e) })?;
         Ok(m)
     }
 }
@@ -244,7 +199,6 @@ impl FrictionModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::joint_b::test_noise::Noise;
 
     #[test]
     fn ff_sign_standstill_and_encoder_difference() {
@@ -278,88 +232,30 @@ mod tests {
     }
 
     #[test]
-    fn friction_fit_recovers_plant_model_with_noise() {
-        // Plant-like relation: e_M = (R/Kt)(Fc·sgn ω + b·ω) + Ke·ω with the notes' Fc = 0.020 Nm,
-        // b = 5e-5 Nm·s/rad, Ke = Kt → E_c = 1.8295 V, E_v = 0.030374 V·s/rad. Noise 50 mV on the
-        // voltage, ω from a 2048-count encoder over 2 ms (quantum 1.53 rad/s) plus 1 rad/s noise,
-        // and stalled samples (ω = 0, up to the 2.38 V breakaway) that the fit must ignore.
-        let (fc, b, ke) = (0.020, 5e-5, KT_NM_PER_A);
-        let mut nz = Noise(12345);
-        let q = 2.0 * std::f64::consts::PI / 2048.0 / 2e-3;
-        let mut s = Vec::new();
-        for i in 0..=120 {
-            let w_true = 3.0 * i as f64;
-            for dir in [1.0, -1.0] {
-                let w = dir * w_true;
-                let e = (R_OHM / KT_NM_PER_A) * (fc * sgn(w) + b * w) + ke * w + nz.gauss(0.05);
-                let w_meas = (w / q).round() * q + nz.gauss(1.0);
-                s.push((w_meas, e));
-            }
-        }
-        for i in 0..20 {
-            s.push((0.0, dir_stall(i)));
-        }
-        let (m, st) = FrictionModel::fit("B", &s, FrictionModel::DEFAULT_MIN_ABS_OMEGA_RAD_S).unwrap();
-        assert!((m.e_c_v / E_C_V - 1.0).abs() < 0.05, "E_c = {}", m.e_c_v);
-        assert!((m.e_v_vs_per_rad / E_V_VS_PER_RAD - 1.0).abs() < 0.05, "E_v = {}", m.e_v_vs_per_rad);
-        assert!(st.n_used < s.len() - 20 && st.residual_rms < 0.1, "{st:?}");
-        // Noiseless: exact.
-        let clean: Vec<_> = (1..50)
-            .flat_map(|i| [(5.0 * i as f64, 0.0), (-5.0 * i as f64, 0.0)])
-            .map(|(w, _)| (w, E_C_V * sgn(w) + E_V_VS_PER_RAD * w))
-            .collect();
-        let (m, st) = FrictionModel::fit("B", &clean, 1.0).unwrap();
-        assert!((m.e_c_v - E_C_V).abs() < 1e-9 && (m.e_v_vs_per_rad - E_V_VS_PER_RAD).abs() < 1e-12);
-        assert!(st.residual_rms < 1e-12);
-    }
-
-    fn dir_stall(i: usize) -> f64 {
-        let e = 2.38 * i as f64 / 20.0;
-        if i.is_multiple_of(2) {
-            e
-        } else {
-            -e
-        }
-    }
-
-    #[test]
-    fn friction_fit_refuses_degenerate_samples() {
-        assert!(FrictionModel::fit("B", &[(0.0, 1.0), (0.5, 2.0)], 1.0).is_err());
-        // One direction at a single speed: E_c and E_v not separable.
-        assert!(FrictionModel::fit("B", &[(50.0, 3.0), (50.0, 3.1)], 1.0).is_err());
-        assert!(FrictionModel::fit("B", &[(50.0, 3.0), (f64::NAN, 3.1)], 1.0).is_err());
-        assert!(FrictionModel::fit("B", &[(50.0, 3.0), (60.0, 3.3)], -1.0).is_err());
-        // One direction at several speeds is identifiable.
-        let (m, _) = FrictionModel::fit("B", &[(50.0, 3.0), (100.0, 4.0)], 1.0).unwrap();
-        assert!((m.e_c_v - 2.0).abs() < 1e-12 && (m.e_v_vs_per_rad - 0.02).abs() < 1e-14);
-    }
-
-    #[test]
     fn friction_file_round_trip_and_joint_refusal() {
         let m = FrictionModel::new("B", 1.8295, 0.030374).unwrap();
-        let text = m.to_text();
-        assert_eq!(text, "# backdrive friction model v1 joint=B\ne_c_v=1.8295\ne_v_vs_per_rad=0.030374\n");
+        let text = m.to_toml();
+        assert!(text.ends_with("\nversion = 1\njoint = \"B\"\ne_c_v = 1.8295\ne_v_vs_per_rad = 0.030374\n"), "{text}");
         assert_eq!(FrictionModel::parse(&text, "B").unwrap(), m);
         let odd = FrictionModel::new("B", 1.0 / 3.0, 1e-300).unwrap();
-        assert_eq!(FrictionModel::parse(&odd.to_text(), "B").unwrap(), odd);
+        assert_eq!(FrictionModel::parse(&odd.to_toml(), "B").unwrap(), odd);
         let e = FrictionModel::parse(&text, "A").unwrap_err().to_string();
-        assert!(e.contains("'B'") && e.contains("'A'"), "{e}");
-        assert!(FrictionModel::parse(&TorqueSensorCalibration::paper_001("B").unwrap().to_text(), "B").is_err());
-        assert!(FrictionModel::parse("# backdrive friction model v1 joint=B\ne_c_v=1\n", "B").is_err());
-        assert!(
-            FrictionModel::parse("# backdrive friction model v1 joint=\ne_c_v=1\ne_v_vs_per_rad=0.03\n", "").is_err()
-        );
+        assert!(e.contains("'B'") && e.contains("'A'") && e.contains("`joint`"), "{e}");
+        let e = FrictionModel::parse(&TorqueSensorCalibration::paper_001("B").unwrap().to_toml(), "B").unwrap_err();
+        assert!(e.to_string().contains("unknown field `a_nm_per_v`"), "{e}");
+        assert!(FrictionModel::parse("version = 1\njoint = \"B\"\ne_c_v = 1\n", "B").is_err());
+        assert!(FrictionModel::parse("version = 1\njoint = \"\"\ne_c_v = 1\ne_v_vs_per_rad = 0.03\n", "").is_err());
     }
 
     #[test]
     fn a_friction_model_with_a_negative_part_is_refused() {
-        let text = |c: f64, v: f64| FrictionModel { e_c_v: c, e_v_vs_per_rad: v, joint: "B".into() }.to_text();
+        let text = |c: f64, v: f64| FrictionModel { e_c_v: c, e_v_vs_per_rad: v, joint: "B".into() }.to_toml();
         assert!(FrictionModel::parse(&text(E_C_V, E_V_VS_PER_RAD), "B").is_ok());
         let e = FrictionModel::parse(&text(-1.83, E_V_VS_PER_RAD), "B").unwrap_err().to_string();
         assert!(e.contains("e_c_v = -1.83"), "{e}");
         let e = FrictionModel::parse(&text(E_C_V, -0.03), "B").unwrap_err().to_string();
         assert!(e.contains("e_v_vs_per_rad = -0.03"), "{e}");
-        let bad = text(E_C_V, E_V_VS_PER_RAD).replace("e_c_v=1.8295", "e_c_v=inf");
+        let bad = text(E_C_V, E_V_VS_PER_RAD).replace("e_c_v = 1.8295", "e_c_v = inf");
         assert!(FrictionModel::parse(&bad, "B").is_err());
     }
 }
