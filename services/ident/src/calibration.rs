@@ -252,7 +252,7 @@ mod tests {
 
         let missing = text.replace("b_nm = 0.2\n", "");
         let e = TorqueSensorCalibrationFile::from_toml(&missing, "B2").unwrap_err();
-        assert!(e.to_string().contains("missing field `b_nm`"), "{e}");
+        assert!(e.to_string().contains("missing field `b_nm`") && e.key.as_deref() == Some("b_nm"), "{e}");
         let v2 = text.replace("version = 1", "version = 2");
         let e = TorqueSensorCalibrationFile::from_toml(&v2, "B2").unwrap_err();
         assert_eq!((e.key.as_deref(), e.line, e.problem), (Some("version"), Some(2), Problem::Version { found: 2 }));

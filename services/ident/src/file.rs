@@ -149,7 +149,11 @@ pub(crate) fn from_toml<T: DeserializeOwned>(text: &str, what: &'static str) -> 
         let inner = e.into_inner();
         let message = inner.message().to_string();
         let key = match path.as_str() {
-            "." | "" => message.strip_prefix("unknown field `").and_then(|r| r.split('`').next()).map(str::to_string),
+            "." | "" => ["unknown field `", "missing field `"]
+                .iter()
+                .find_map(|p| message.strip_prefix(p))
+                .and_then(|r| r.split('`').next())
+                .map(str::to_string),
             p => Some(p.to_string()),
         };
         // toml's span of an error inside an array is the whole array's: locate the element.
