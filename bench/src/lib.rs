@@ -895,3 +895,26 @@ pub fn trigger_name(t: backdrive_report::Trigger) -> &'static str {
 
 #[cfg(test)]
 mod tests;
+
+/// A percentile bootstrap interval of the mean of `xs` (paired differences, one per swap):
+/// `resamples` resamplings with replacement, drawn from a fixed-seed xorshift generator (the
+/// same data give the same interval), and the `(1 − level)/2` and `(1 + level)/2` quantiles of
+/// their means. None for no data.
+pub fn bootstrap_mean_interval(xs: &[f64], resamples: usize, level: f64, seed: u64) -> Option<(f64, f64)> {
+    if xs.is_empty() || resamples == 0 {
+        return None;
+    }
+    let mut state = seed.max(1);
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let n = xs.len();
+    let mut means: Vec<f64> =
+        (0..resamples).map(|_| (0..n).map(|_| xs[(next() % n as u64) as usize]).sum::<f64>() / n as f64).collect();
+    means.sort_by(|a, b| a.total_cmp(b));
+    let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
+    Some((at((1.0 - level) / 2.0), at((1.0 + level) / 2.0)))
+}

@@ -296,3 +296,16 @@ fn report_json_fields() {
     // a report whose plant wrote no stats
     assert!(PipelineReport::from_json(&Report::default().to_json_pretty()).is_err());
 }
+
+#[test]
+fn the_bootstrap_interval_brackets_the_mean_and_is_exact_for_constant_data() {
+    assert_eq!(bootstrap_mean_interval(&[2.0; 10], 1000, 0.95, 7), Some((2.0, 2.0)));
+    assert_eq!(bootstrap_mean_interval(&[], 1000, 0.95, 7), None);
+    // 40 differences, half 0 and half 2: mean 1, standard error √(1/40) ≈ 0.158, so the
+    // 95 % interval is about 1 ± 0.31
+    let xs: Vec<f64> = (0..40).map(|i| if i % 2 == 0 { 0.0 } else { 2.0 }).collect();
+    let (lo, hi) = bootstrap_mean_interval(&xs, 4000, 0.95, 7).unwrap();
+    assert!((0.6..0.8).contains(&lo) && (1.2..1.4).contains(&hi), "({lo}, {hi})");
+    // the same seed gives the same interval
+    assert_eq!(bootstrap_mean_interval(&xs, 4000, 0.95, 7), Some((lo, hi)));
+}

@@ -1,10 +1,15 @@
-//! `swap`: a long series of estimator hot-swaps on the running pipeline (real time), under
-//! optional CPU load, with cyclictest beside it as the host's noise reference. Prints the
-//! distribution of swap durations, of the switch cycle's command step against the p99.9 step
-//! of normal running, the hand-over gaps, and plant-observed misses in the swap windows
-//! against the same-length windows before them. A benchmark: it reports, it asserts nothing.
+//! `swap`: long series of estimator hot-swaps on the running pipeline (real time), with
+//! cyclictest beside each as the host's noise reference. By default three series (issue 11's
+//! honest measurement): without load, with one busy-loop process, and to changed parameters
+//! (L = 30 → 60); `--series` picks others (`L45` for L = 30 → 45). For each it prints the swap
+//! durations and where their time goes, the switch step against the p99.9 step of normal
+//! running, the cycles without a fresh estimate and the plant-observed misses in the swap
+//! windows against the same-length windows before them (with a 95 % bootstrap interval of the
+//! mean per-swap difference), and each peer's compute p99.9 inside the swap windows against
+//! outside them. A benchmark: it reports, it asserts nothing.
 
 use backdrive_report::{Report, SwapRecord};
+use backdrive_types::StageId;
 use clap::Parser;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -16,17 +21,21 @@ struct Args {
     /// Base launch configuration.
     #[arg(long, default_value = "launch.toml")]
     config: PathBuf,
-    /// Number of swaps.
-    #[arg(long, default_value_t = 60)]
+    /// Swaps per series.
+    #[arg(long, default_value_t = 40)]
     swaps: usize,
     /// Seconds between swap starts.
-    #[arg(long, default_value_t = 0.8)]
+    #[arg(long, default_value_t = 0.5)]
     interval_s: f64,
-    /// `key=value` overrides every swap applies (e.g. estimator.observer_gain_per_s=60).
+    /// The series to run, in order: `idle` (no load), `load` (one busy-loop process), `L60` and
+    /// `L45` (changed parameters, no load), or `custom` (`--load` and `--set`).
+    #[arg(long, value_delimiter = ',', default_value = "idle,load,L60")]
+    series: Vec<String>,
+    /// `custom` series: `key=value` overrides every swap applies.
     #[arg(long = "set")]
     sets: Vec<String>,
-    /// Busy-loop processes (SCHED_OTHER) running during the series.
-    #[arg(long, default_value_t = 1)]
+    /// `custom` series: busy-loop processes (SCHED_OTHER) running during it.
+    #[arg(long, default_value_t = 0)]
     load: usize,
     /// Run cyclictest on this CPU beside the pipeline (skipped if not installed).
     #[arg(long, default_value_t = 1)]
@@ -48,15 +57,32 @@ fn pct(v: &mut [f64], q: f64) -> f64 {
     v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)]
 }
 
+/// One series: its name, busy-loop processes and the swaps' overrides.
+struct Series {
+    name: String,
+    load: usize,
+    sets: Vec<String>,
+}
+
+fn series_of(a: &Args, name: &str) -> Option<Series> {
+    let l = |v: &str| vec![format!("estimator.observer_gain_per_s={v}")];
+    let (load, sets) = match name {
+        "idle" => (0, vec![]),
+        "load" => (1, vec![]),
+        "L60" => (0, l("60")),
+        "L45" => (0, l("45")),
+        "custom" => (a.load, a.sets.clone()),
+        _ => return None,
+    };
+    Some(Series { name: name.to_string(), load, sets })
+}
+
 fn main() {
     let a = Args::parse();
     let exe = find_backdrive(&a).unwrap_or_else(|e| {
         eprintln!("swap: {e}");
         std::process::exit(2)
     });
-    let stamp = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let dir = std::env::temp_dir().join(format!("backdrive-bench-swap-{stamp}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
     let base = std::fs::read_to_string(&a.config).unwrap_or_else(|e| {
         eprintln!("swap: {}: {e}", a.config.display());
         std::process::exit(2)
@@ -65,14 +91,38 @@ fn main() {
         eprintln!("swap: {} already has a [swap] table; use one without", a.config.display());
         std::process::exit(2);
     }
+    let series: Vec<Series> = a
+        .series
+        .iter()
+        .map(|n| {
+            series_of(&a, n).unwrap_or_else(|| {
+                eprintln!("swap: unknown series {n:?} (idle, load, L60, L45, custom)");
+                std::process::exit(2)
+            })
+        })
+        .collect();
+    let mut failed = false;
+    for s in &series {
+        failed |= !run_series(&a, &exe, &base, s);
+    }
+    if failed {
+        std::process::exit(1);
+    }
+}
+
+/// Runs one series and prints its figures; false if the run failed.
+fn run_series(a: &Args, exe: &std::path::Path, base: &str, series: &Series) -> bool {
+    let stamp = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let dir = std::env::temp_dir().join(format!("backdrive-bench-swap-{stamp}-{}-{}", std::process::id(), series.name));
+    std::fs::create_dir_all(&dir).expect("temp dir");
     let at: Vec<String> = (0..a.swaps).map(|i| format!("{:.3}", 0.5 + a.interval_s * i as f64)).collect();
-    let sets: Vec<String> = a.sets.iter().map(|s| format!("{s:?}")).collect();
+    let sets: Vec<String> = series.sets.iter().map(|s| format!("{s:?}")).collect();
     let duration = 0.5 + a.interval_s * a.swaps as f64 + 1.0;
     let cfg = dir.join("launch.toml");
     std::fs::write(&cfg, format!("{base}\n[swap]\nswap_at_s = [{}]\nset = [{}]\n", at.join(", "), sets.join(", ")))
         .expect("write config");
 
-    let mut load: Vec<std::process::Child> = (0..a.load)
+    let mut load: Vec<std::process::Child> = (0..series.load)
         .filter_map(|_| Command::new("sh").args(["-c", "while :; do :; done"]).stdout(Stdio::null()).spawn().ok())
         .collect();
     let ct_json = dir.join("cyclictest.json");
@@ -86,15 +136,17 @@ fn main() {
         .stderr(Stdio::null())
         .spawn()
         .ok();
-    eprintln!(
-        "swap: {} swaps every {} s for {duration:.1} s, {} busy-loop processes, cyclictest {}",
+    println!(
+        "== series {}: {} swaps every {} s for {duration:.1} s, {} busy-loop processes, set [{}], cyclictest {}",
+        series.name,
         a.swaps,
         a.interval_s,
-        a.load,
+        series.load,
+        series.sets.join(", "),
         if ct.is_some() { "beside it" } else { "not installed" }
     );
     let out = dir.join("out");
-    let st = Command::new(&exe)
+    let st = Command::new(exe)
         .current_dir(backdrive_bench::workspace_root())
         .arg("launch")
         .arg("--config")
@@ -104,6 +156,7 @@ fn main() {
         .arg("--duration")
         .arg(format!("{duration:.1}"))
         .stdout(Stdio::null())
+        .stderr(Stdio::null())
         .status();
     for l in &mut load {
         let _ = l.kill();
@@ -115,26 +168,39 @@ fn main() {
         v["thread"]["0"]["max"].as_u64()
     });
     if !st.as_ref().is_ok_and(|s| s.success()) {
-        eprintln!("swap: the run failed ({st:?}); run folder under {}", out.display());
-        std::process::exit(1);
+        println!("swap: the run failed ({st:?}); run folder under {}", out.display());
+        return false;
     }
     let run = std::fs::read_dir(&out).ok().and_then(|d| d.flatten().map(|e| e.path()).max()).expect("run folder");
     let rep = Report::load(&run).expect("report.json");
+    report_series(&rep, &run, a, ct_max);
+    true
+}
+
+fn report_series(rep: &Report, run: &std::path::Path, a: &Args, ct_max: Option<u64>) {
     let swaps = &rep.swaps;
     let ok: Vec<&SwapRecord> = rep.ok_swaps().collect();
     let mut dur: Vec<f64> = ok.iter().map(|w| w.duration_ms).collect();
+    let mut ready: Vec<f64> = ok.iter().map(|w| w.ready_after_ms).collect();
+    let mut trial: Vec<f64> = ok.iter().map(|w| w.trial_after_ms).collect();
     let mut sw: Vec<f64> = ok.iter().map(|w| w.switch_after_ms).collect();
+    let mut stop: Vec<f64> = ok.iter().map(|w| w.duration_ms - w.switch_after_ms).collect();
     let mut step: Vec<f64> = ok.iter().map(|w| w.max_abs_dtau_at_switch_nm).collect();
     let mut p999: Vec<f64> = ok.iter().map(|w| w.p999_abs_dtau_normal_nm).collect();
     let bumpless = ok.iter().filter(|w| w.max_abs_dtau_at_switch_nm <= w.p999_abs_dtau_normal_nm).count();
-    let sum = |f: fn(&SwapRecord) -> Option<u64>| ok.iter().map(|w| f(w).unwrap_or(0)).sum::<u64>();
-    println!("backdrive swap bench: {} of {} swaps ok (run folder {})", ok.len(), swaps.len(), run.display());
+    println!(
+        "{} of {} swaps ok ({:.0} %), run folder {}",
+        ok.len(),
+        swaps.len(),
+        100.0 * ok.len() as f64 / swaps.len().max(1) as f64,
+        run.display()
+    );
     for w in swaps.iter().filter(|w| !w.ok) {
         println!("  rolled back: {}", w.reason.as_deref().unwrap_or("?"));
     }
     let row = |name: &str, v: &mut Vec<f64>, unit: &str, scale: f64| {
         println!(
-            "{name:<34} p50 {:>10.3}  p90 {:>10.3}  p99 {:>10.3}  max {:>10.3}  {unit}",
+            "{name:<38} p50 {:>10.3}  p90 {:>10.3}  p99 {:>10.3}  max {:>10.3}  {unit}",
             pct(v, 0.5) * scale,
             pct(v, 0.9) * scale,
             pct(v, 0.99) * scale,
@@ -142,7 +208,10 @@ fn main() {
         );
     };
     row("swap duration (start → old exited)", &mut dur, "ms", 1.0);
-    row("start → switch", &mut sw, "ms", 1.0);
+    row("  start → new process ready", &mut ready, "ms", 1.0);
+    row("  start → first judged trial cycle", &mut trial, "ms", 1.0);
+    row("  start → switch", &mut sw, "ms", 1.0);
+    row("  switch → old process exited", &mut stop, "ms", 1.0);
     row("|Δτ_m| at the switch cycle", &mut step, "mNm", 1e3);
     row("p99.9 |Δτ_m| of normal running", &mut p999, "mNm", 1e3);
     println!(
@@ -150,18 +219,48 @@ fn main() {
         ok.len(),
         pct(&mut step, 0.5) / pct(&mut p999, 0.5)
     );
-    println!(
-        "cycles without a fresh estimate: {} in the swap windows, {} in the same-length windows before",
-        sum(|w| Some(w.cycles_without_fresh_estimate)),
-        sum(|w| w.cycles_without_fresh_estimate_before)
+    let unmatched: u64 = ok.iter().map(|w| w.unmatched_input_cycles).sum();
+    println!("trial cycles not judged (the two estimates from different inputs): {unmatched}");
+    // paired per swap: in the window against the same-length window before it
+    let paired = |f: fn(&SwapRecord) -> Option<(u64, u64)>, what: &str| {
+        let pairs: Vec<(u64, u64)> = ok.iter().filter_map(|w| f(w)).collect();
+        let (i, b): (u64, u64) = pairs.iter().fold((0, 0), |(i, b), p| (i + p.0, b + p.1));
+        let diffs: Vec<f64> = pairs.iter().map(|p| p.0 as f64 - p.1 as f64).collect();
+        let ci = backdrive_bench::bootstrap_mean_interval(&diffs, 10_000, 0.95, 0x5eed);
+        println!(
+            "{what}: {i} in the swap windows, {b} in the windows before (ratio {}); per swap, mean difference {:+.2} (95 % bootstrap interval {})",
+            if b > 0 { format!("{:.2}", i as f64 / b as f64) } else { "n/a".into() },
+            diffs.iter().sum::<f64>() / diffs.len().max(1) as f64,
+            ci.map_or("n/a".into(), |(lo, hi)| format!("{lo:+.2} … {hi:+.2}"))
+        );
+    };
+    paired(
+        |w| w.cycles_without_fresh_estimate_before.map(|b| (w.cycles_without_fresh_estimate, b)),
+        "cycles without a fresh estimate",
     );
-    let (mi, mb) = (sum(|w| w.misses_in_window), sum(|w| w.misses_in_window_before));
+    paired(|w| Some((w.misses_in_window?, w.misses_in_window_before?)), "plant-observed misses");
     println!(
-        "plant-observed misses: {mi} in the swap windows, {mb} in the same-length windows before (ratio {:.2}); whole run {} of {}",
-        if mb > 0 { mi as f64 / mb as f64 } else { f64::NAN },
+        "whole run: {} plant-observed misses of {} cycles",
         rep.plant_observed_misses.map_or("null".to_string(), |m| m.to_string()),
         rep.cycles
     );
+    println!("compute p99.9 (µs), inside the swap windows / outside them:");
+    for id in [StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter] {
+        if let Some(s) = rep.stages.of(id) {
+            let q = |x: Option<backdrive_rt::histo::Summary>| x.map(|x| x.p999 as f64 / 1e3);
+            let (i, o) = (q(s.compute_in_swaps_ns), q(s.compute_outside_swaps_ns));
+            println!(
+                "  {:<16} {:>8} / {:>8}  (ratio {})",
+                id.name(),
+                i.map_or("n/a".into(), |v| format!("{v:.1}")),
+                o.map_or("n/a".into(), |v| format!("{v:.1}")),
+                match (i, o) {
+                    (Some(i), Some(o)) if o > 0.0 => format!("{:.2}", i / o),
+                    _ => "n/a".into(),
+                }
+            );
+        }
+    }
     match ct_max {
         Some(m) => println!("cyclictest beside it (CPU {}, prio 80, 500 µs): max wake-up latency {m} µs", a.ct_cpu),
         None => println!("cyclictest: not run (install rt-tests for the host's noise reference)"),

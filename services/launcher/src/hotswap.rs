@@ -533,9 +533,11 @@ impl Swapper {
         // Announced first: on the simulated clock the controller then holds the lock-step for
         // the candidate from its first sample on (in real time nothing waits).
         let seq = self.link.send(generation, !req.sets.is_empty(), 0);
+        pipe.mark_swap_window(true);
         let new_index = match pipe.spawn_args(StageId::Estimator, &exe, &args, timeout) {
             Ok(i) => i,
             Err(e) => {
+                pipe.mark_swap_window(false);
                 self.link.send(0, false, 0);
                 let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
                 // The estimator's own start-up error may quote a file it read: a client gets
@@ -550,6 +552,8 @@ impl Swapper {
             }
         };
         rec.new_pid = pipe.procs[new_index].pid;
+        rec.ready_after_ms = ms(started.elapsed());
+        pipe.mark_swap_window(true); // the new process's own heartbeat too
         pipe.start_one(new_index, self.t0_ns);
         self.current =
             Some(InFlight { req, rec, new_index, old_index, seq, started, start_status, phase: Phase::Shadow });
@@ -587,6 +591,7 @@ impl Swapper {
                     cur.rec.max_abs_dtau_at_switch_nm = st.switch_abs_dtau_nm;
                     cur.rec.p999_abs_dtau_normal_nm = st.p999_abs_dtau_nm;
                     cur.rec.max_abs_diff_in_shadow_nm = st.max_abs_diff_nm;
+                    cur.rec.unmatched_input_cycles = st.unmatched_input_cycles;
                     cur.rec.switch_after_ms = ms(elapsed);
                     self.active_generation = g;
                     self.link.send(0, false, 0);
@@ -595,6 +600,12 @@ impl Swapper {
                     return;
                 }
                 let on_trial = acked && st.candidate_generation == g;
+                if on_trial && st.shadow_cycles > 0 && cur.rec.trial_after_ms == 0.0 {
+                    cur.rec.trial_after_ms = ms(elapsed);
+                }
+                if on_trial {
+                    cur.rec.unmatched_input_cycles = st.unmatched_input_cycles;
+                }
                 let reason = if let Some(how) = new_exit {
                     Some(format!("the new estimator crashed: {}", crate::supervisor::describe_exit(&how)))
                 } else if on_trial && st.refused_snapshot_samples > cur.start_status.refused_snapshot_samples {
@@ -651,6 +662,7 @@ impl Swapper {
                     let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
                 }
                 let cur = self.current.take().expect("checked");
+                pipe.mark_swap_window(false);
                 let mut rec = cur.rec;
                 rec.ok = !rolling_back;
                 rec.end_cycle = st.header.cycle;
@@ -690,6 +702,7 @@ impl Swapper {
         let seen = Instant::now();
         // A candidate on trial takes over directly.
         if let Some(cur) = self.current.take() {
+            pipe.mark_swap_window(false);
             if matches!(cur.phase, Phase::Shadow) && pipe.procs[cur.new_index].exit.is_none() {
                 let g = cur.rec.new_generation;
                 self.link.send(0, false, g);

@@ -342,6 +342,16 @@ impl Pipeline {
         Err(err)
     }
 
+    /// Marks (or ends) a hot-swap window in every live process's heartbeat: each stage then
+    /// records the compute time of its cycles in the window apart from the others.
+    pub fn mark_swap_window(&self, on: bool) {
+        for p in self.procs.iter().filter(|p| p.exit.is_none()) {
+            if let Some(h) = &p.heartbeat {
+                h.set_swap_window(on);
+            }
+        }
+    }
+
     /// Sends one child the shared epoch (a process started into a running pipeline).
     pub fn start_one(&mut self, index: usize, t0_ns: u64) {
         let p = &mut self.procs[index];

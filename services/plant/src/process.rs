@@ -618,6 +618,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         core: sc.core,
         priority: sc.priority,
         startup_cpu: None,
+        // the plant is the hardware: no hot-swap ports to connect to
+        compute_in_swaps_ns: None,
+        compute_outside_swaps_ns: None,
         loop_cpu: backdrive_rt::stats::current_cpu(),
         trigger: Some(cfg.trigger_of(StageId::Plant)),
         clock: Some(cfg.pipeline.clock),

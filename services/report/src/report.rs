@@ -362,6 +362,11 @@ pub struct StageCommon {
     pub first_cycle: Option<u64>,
     pub next_cycle: Option<u64>,
     pub alloc: LoopAllocations,
+    /// Compute time of the cycles inside and outside hot-swap windows (see `StageStats`).
+    #[serde(default)]
+    pub compute_in_swaps_ns: Option<Summary>,
+    #[serde(default)]
+    pub compute_outside_swaps_ns: Option<Summary>,
 }
 
 impl StageCommon {
@@ -381,6 +386,8 @@ impl StageCommon {
             first_cycle: s.first_cycle,
             next_cycle: s.next_cycle,
             alloc: s.alloc,
+            compute_in_swaps_ns: s.compute_in_swaps_ns,
+            compute_outside_swaps_ns: s.compute_outside_swaps_ns,
         }
     }
 }
@@ -543,6 +550,17 @@ pub struct SwapRecord {
     /// Largest |Δτ_m| between the commands of the new and the old estimate during the trial.
     #[serde(deserialize_with = "nan_if_null")]
     pub max_abs_diff_in_shadow_nm: f64,
+    /// Where the time of a swap goes (ms from its start, wall clock): the new process
+    /// reported ready (exec, loading, locking, ports created), then the first cycle judged in
+    /// the trial (it had the active one's snapshot and its first estimate reached the
+    /// controller); 0 where not reached.
+    #[serde(default)]
+    pub ready_after_ms: f64,
+    #[serde(default)]
+    pub trial_after_ms: f64,
+    /// Trial cycles not judged because the two estimates did not come from the same inputs.
+    #[serde(default)]
+    pub unmatched_input_cycles: u64,
     /// Start to switch, and start to the old process's exit (ms, wall clock).
     #[serde(deserialize_with = "nan_if_null")]
     pub switch_after_ms: f64,

@@ -32,6 +32,10 @@ pub struct Beat {
     pub sound: AtomicU64,
     /// Pid of the writer.
     pub pid: AtomicU64,
+    /// Written by the launcher: non-zero while an estimator hot-swap is in flight (from the
+    /// candidate's start to the old process's exit), so each stage can tell its cycles in a
+    /// swap window from the others (`compute_in_swaps_ns`).
+    pub swap_window: AtomicU64,
 }
 
 const LEN: usize = 4096;
@@ -121,6 +125,17 @@ impl Heartbeat {
         if sound {
             b.sound.store(k + 1, Ordering::Release);
         }
+    }
+
+    /// Launcher side: marks (or ends) a swap window.
+    pub fn set_swap_window(&self, on: bool) {
+        self.beat().swap_window.store(on as u64, Ordering::Relaxed);
+    }
+
+    /// Stage side: whether a swap window is marked (one relaxed load: allocation-free).
+    #[inline]
+    pub fn in_swap_window(&self) -> bool {
+        self.beat().swap_window.load(Ordering::Relaxed) != 0
     }
 
     /// Reader side: (cycles, sound) as last stored.

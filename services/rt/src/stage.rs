@@ -366,6 +366,8 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     let sim = cfg.pipeline.clock == ClockMode::Sim;
     let mut timing = StageTiming::new(period_ns);
     let mut e2e = Histo::new();
+    // compute time of the cycles in and outside hot-swap windows (the heartbeat's mark)
+    let (mut compute_in_swaps, mut compute_outside_swaps) = (Histo::new(), Histo::new());
     stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     // Mapped before mlockall, so the heartbeat page is locked with the rest.
     let heartbeat = crate::heartbeat::Heartbeat::from_env();
@@ -511,6 +513,10 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
             w.cycle_done(k);
         }
         timing.on_done(release_ns, wake_ns, done_ns);
+        if let Some(hb) = &heartbeat {
+            let h = if hb.in_swap_window() { &mut compute_in_swaps } else { &mut compute_outside_swaps };
+            h.record(done_ns.saturating_sub(wake_ns));
+        }
         // The real-time contract, checked in every cycle of a debug build (every end-to-end
         // test): only iceoryx2's calls allocate on the loop's path, never the stage's code.
         debug_assert_eq!(own.since(), 0, "{name}: cycle {k} allocated outside iceoryx2");
@@ -561,6 +567,8 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         next_cycle,
         alloc: loop_alloc,
         end_to_end_ns: (S::ID == StageId::ActuatorWriter).then(|| e2e.summary()),
+        compute_in_swaps_ns: heartbeat.as_ref().map(|_| compute_in_swaps.summary()),
+        compute_outside_swaps_ns: heartbeat.as_ref().map(|_| compute_outside_swaps.summary()),
         extra: stage.extra_stats(),
     };
     let mut hgrm: Vec<(&str, &Histo)> = timing.histograms().to_vec();

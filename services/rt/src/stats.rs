@@ -66,6 +66,12 @@ pub struct StageStats {
     pub alloc: LoopAllocations,
     /// End-to-end latency, sensor read → actuator write of the same cycle (actuator-writer).
     pub end_to_end_ns: Option<Summary>,
+    /// Compute time (wake → publish) of the cycles inside and outside the launcher's hot-swap
+    /// windows: what a swap costs a stage's cycle (a peer's connection set-up lands here).
+    #[serde(default)]
+    pub compute_in_swaps_ns: Option<Summary>,
+    #[serde(default)]
+    pub compute_outside_swaps_ns: Option<Summary>,
     /// Stage-specific figures.
     pub extra: serde_json::Value,
 }
