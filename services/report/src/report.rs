@@ -690,6 +690,8 @@ mod tests {
             "exe",
             "core",
             "priority",
+            "startup_cpu",
+            "loop_cpu",
             "trigger",
             "rt_setup",
             "wakeup_latency_ns",
@@ -704,11 +706,13 @@ mod tests {
             "first_cycle",
             "next_cycle",
             "alloc",
+            "compute_in_swaps_ns",
+            "compute_outside_swaps_ns",
             "extra",
         ] {
             assert!(st.get(k).is_some(), "stages.sensor-reader.{k}");
         }
-        assert_eq!(st.as_object().unwrap().len(), 19);
+        assert_eq!(st.as_object().unwrap().len(), 23);
         assert_eq!(st["trigger"], "event");
         assert_eq!(st["rt_setup"]["affinity"], serde_json::json!({"Ok": null}));
         assert_eq!(st["extra"], serde_json::Value::Null);
