@@ -403,6 +403,12 @@ fn ms(d: Duration) -> f64 {
 }
 
 impl Swapper {
+    /// The epoch a process joining the real-time loop paces its port creation on (None on the
+    /// simulated clock, where nothing is timed).
+    fn join_epoch(&self) -> Option<u64> {
+        (self.cfg.pipeline.clock == backdrive_config::ClockMode::Realtime).then_some(self.t0_ns)
+    }
+
     pub fn new(cfg: &LaunchConfig, exe: &Path, run_dir: &Path, t0_ns: u64) -> Result<Swapper, IpcError> {
         Ok(Swapper {
             link: SwapLink::open(run_dir)?,
@@ -528,7 +534,13 @@ impl Swapper {
         let generation = self.newest_generation + 1;
         self.newest_generation = generation;
         rec.new_generation = generation;
-        let args = StageArgs { run_dir: self.run_dir.clone(), generation, shadow: true, sets: req.sets.clone() };
+        let args = StageArgs {
+            run_dir: self.run_dir.clone(),
+            generation,
+            shadow: true,
+            sets: req.sets.clone(),
+            join_epoch_ns: self.join_epoch(),
+        };
         let timeout = Duration::from_secs_f64(self.cfg.swap.timeout_s);
         // Announced first: on the simulated clock the controller then holds the lock-step for
         // the candidate from its first sample on (in real time nothing waits).
@@ -731,7 +743,15 @@ impl Swapper {
         self.restarts_used += 1;
         let generation = self.newest_generation + 1;
         self.newest_generation = generation;
-        let args = StageArgs { run_dir: self.run_dir.clone(), generation, shadow: false, sets: Vec::new() };
+        // A restart bridges a loss: it starts as fast as it can (no paced port creation; its
+        // peers connect to it in their cycles, while the controller holds or is safe).
+        let args = StageArgs {
+            run_dir: self.run_dir.clone(),
+            generation,
+            shadow: false,
+            sets: Vec::new(),
+            join_epoch_ns: None,
+        };
         match pipe.spawn_args(StageId::Estimator, &self.exe.clone(), &args, Duration::from_secs(10)) {
             Ok(i) => {
                 pipe.start_one(i, self.t0_ns);

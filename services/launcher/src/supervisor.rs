@@ -212,6 +212,7 @@ impl Pipeline {
             generation: backdrive_rt::child::FIRST_GENERATION,
             shadow: false,
             sets: Vec::new(),
+            join_epoch_ns: None,
         };
         self.spawn_args(id, exe, &args, timeout).map(|_| ())
     }

@@ -49,6 +49,10 @@ pub struct StageArgs {
     /// `key=value` overrides of the run's `launch.toml` (estimator keys only).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// Joining a running real-time pipeline of epoch T0 (CLOCK_MONOTONIC ns): create each
+    /// port in a cycle's connection slot (see `backdrive_rt::stage::JoinPace`).
+    #[arg(long, value_name = "T0_NS")]
+    pub join_epoch_ns: Option<u64>,
 }
 
 /// A standalone stage binary's command line: the stage arguments and nothing else (an
@@ -77,6 +81,9 @@ impl StageArgs {
         }
         for s in &self.sets {
             v.extend(["--set".into(), s.clone()]);
+        }
+        if let Some(t0) = self.join_epoch_ns {
+            v.extend(["--join-epoch-ns".into(), t0.to_string()]);
         }
         v
     }
@@ -143,6 +150,8 @@ pub struct RunContext {
     pub generation: u32,
     /// Started by a hot-swap (see [`StageArgs::shadow`]).
     pub shadow: bool,
+    /// The epoch of the running pipeline it joins (see [`StageArgs::join_epoch_ns`]).
+    pub join_epoch_ns: Option<u64>,
 }
 
 impl RunContext {
@@ -164,6 +173,7 @@ impl RunContext {
             iceoryx2_toml: run_dir.join("iceoryx2.toml"),
             generation: args.generation,
             shadow: args.shadow,
+            join_epoch_ns: args.join_epoch_ns,
         })
     }
 
@@ -312,6 +322,7 @@ mod args_tests {
             generation: 3,
             shadow: true,
             sets: vec!["estimator.observer_gain_per_s=60".into()],
+            join_epoch_ns: Some(123_456_789),
         };
         let argv = std::iter::once("estimator".to_string()).chain(a.to_args());
         assert_eq!(StageArgs::parse_from(argv).unwrap(), a);

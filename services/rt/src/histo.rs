@@ -180,6 +180,10 @@ pub struct Counters {
     pub wakeups_over_100us: u64,
     /// Wake-ups at least one period late.
     pub wakeups_over_period: u64,
+    /// Connection slots used during hot-swap windows (connecting to a joining process's ports
+    /// after the cycle, `stage::CONNECT_SLOT_FRACTION`).
+    #[serde(default)]
+    pub connect_slots: u64,
     /// Event- and spin-triggered stages: cycles in which the upstream sample had not come by
     /// the stage's deadline, so its own timer woke it and it published its safe output.
     #[serde(default)]

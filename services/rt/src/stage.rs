@@ -110,6 +110,41 @@ pub trait StageLifecycle: Stage {
     fn update_connections(&self) {}
 }
 
+/// Where in a period (ns from the cycle's start, per period of 500 µs: scaled by the
+/// period) the running stages connect to ports that appeared, during a hot-swap window: after
+/// every stage's deadline of the cycle and before the next release. Off the cycle's
+/// input-to-output path; at most one connection step per stage and cycle.
+pub const CONNECT_SLOT_FRACTION: f64 = 0.8;
+/// Where a process joining the running pipeline creates each of its ports: early in a cycle,
+/// after the chain (tens of µs), so that the port exists when the peers' connection slot of
+/// the same cycle comes and their next send or receive finds it connected.
+pub const CREATE_SLOT_FRACTION: f64 = 0.1;
+
+/// The pacing of a process joining the running real-time pipeline
+/// ([`crate::child::StageArgs::join_epoch_ns`]): one port (or one stage's group of extra
+/// ports) per cycle, each created at the cycle's create slot, so the peers pay the connection
+/// set-up in their connection slot ([`CONNECT_SLOT_FRACTION`]) instead of inside a cycle.
+pub struct JoinPace {
+    sched: Schedule,
+}
+
+impl JoinPace {
+    /// Some for a process joining a real-time pipeline whose epoch it was given.
+    pub fn of(ctx: &RunContext) -> Option<JoinPace> {
+        let t0_ns = ctx.join_epoch_ns?;
+        (ctx.config.pipeline.clock == ClockMode::Realtime)
+            .then(|| JoinPace { sched: Schedule { t0_ns, period_ns: ctx.config.period_ns(), phase_ns: 0 } })
+    }
+
+    /// Waits for the next cycle's create slot.
+    pub fn next_slot(&self) {
+        let at = (self.sched.period_ns as f64 * CREATE_SLOT_FRACTION) as u64;
+        let now = now_ns();
+        let k = now.saturating_sub(self.sched.t0_ns + at) / self.sched.period_ns + 1;
+        sleep_until_ns(self.sched.cycle_start_ns(k) + at);
+    }
+}
+
 /// Allocation and heap accounting around the loop.
 pub struct LoopMeter {
     before: alloc::AllocStats,
@@ -355,9 +390,19 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     let name = ctx.stage.name();
     let transport = ctx.config.event_transport();
     let ipc = Ipc::with_transport(name, &ctx.iceoryx2_toml, transport).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    // Joining a running pipeline: each port at a cycle's create slot (see `JoinPace`).
+    let pace = JoinPace::of(&ctx);
+    let slot = || {
+        if let Some(p) = &pace {
+            p.next_slot();
+        }
+    };
+    slot();
     let mut sub: Sub<S::In> = ipc.subscriber(S::IN_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    slot();
     let mut publ: Pub<S::Out> = ipc.publisher(S::OUT_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let applied: Option<Sub<backdrive_types::Command>> = S::READS_APPLIED_COMMAND.then(|| {
+        slot();
         ipc.subscriber(backdrive_types::topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()))
     });
     let cfg = &ctx.config;
@@ -368,6 +413,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     let mut e2e = Histo::new();
     // compute time of the cycles in and outside hot-swap windows (the heartbeat's mark)
     let (mut compute_in_swaps, mut compute_outside_swaps) = (Histo::new(), Histo::new());
+    slot();
     stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     // Mapped before mlockall, so the heartbeat page is locked with the rest.
     let heartbeat = crate::heartbeat::Heartbeat::from_env();
@@ -521,6 +567,21 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         // test): only iceoryx2's calls allocate on the loop's path, never the stage's code.
         debug_assert_eq!(own.since(), 0, "{name}: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(published as u64);
+        // During a hot-swap window: connect to the ports that appeared in this cycle's
+        // connection slot, after the cycle's output and before the next release (bounded:
+        // one step; skipped when the cycle ran late).
+        if !sim && heartbeat.as_ref().is_some_and(|h| h.in_swap_window()) {
+            let at = sched.cycle_start_ns(k) + (period_ns as f64 * CONNECT_SLOT_FRACTION) as u64;
+            if now_ns() < at && sleep_until_ns(at) == crate::clock::Sleep::Reached {
+                publ.update_connections();
+                sub.update_connections();
+                if let Some(a) = &applied {
+                    a.update_connections();
+                }
+                stage.update_connections();
+                timing.counters.connect_slots += 1;
+            }
+        }
         first_k = first_k.or(Some(k));
         last_k = Some(k);
         expected_k = Some(k + 1);
