@@ -184,6 +184,10 @@ pub struct Counters {
     /// after the cycle, `stage::CONNECT_SLOT_FRACTION`).
     #[serde(default)]
     pub connect_slots: u64,
+    /// A process that joined the running pipeline: ports it created after their cycle's
+    /// connection slot (its peers then connected to them inside a cycle).
+    #[serde(default)]
+    pub join_ports_late: u64,
     /// Event- and spin-triggered stages: cycles in which the upstream sample had not come by
     /// the stage's deadline, so its own timer woke it and it published its safe output.
     #[serde(default)]

@@ -126,14 +126,21 @@ pub const CREATE_SLOT_FRACTION: f64 = 0.1;
 /// set-up in their connection slot ([`CONNECT_SLOT_FRACTION`]) instead of inside a cycle.
 pub struct JoinPace {
     sched: Schedule,
+    /// The cycle of the last slot waited for, and the ports created after that cycle's
+    /// connection slot had passed (the peers then connected to them inside a cycle).
+    slot_cycle: std::cell::Cell<u64>,
+    late: std::cell::Cell<u64>,
 }
 
 impl JoinPace {
     /// Some for a process joining a real-time pipeline whose epoch it was given.
     pub fn of(ctx: &RunContext) -> Option<JoinPace> {
         let t0_ns = ctx.join_epoch_ns?;
-        (ctx.config.pipeline.clock == ClockMode::Realtime)
-            .then(|| JoinPace { sched: Schedule { t0_ns, period_ns: ctx.config.period_ns(), phase_ns: 0 } })
+        (ctx.config.pipeline.clock == ClockMode::Realtime).then(|| JoinPace {
+            sched: Schedule { t0_ns, period_ns: ctx.config.period_ns(), phase_ns: 0 },
+            slot_cycle: std::cell::Cell::new(0),
+            late: std::cell::Cell::new(0),
+        })
     }
 
     /// Waits for the next cycle's create slot.
@@ -142,6 +149,21 @@ impl JoinPace {
         let now = now_ns();
         let k = now.saturating_sub(self.sched.t0_ns + at) / self.sched.period_ns + 1;
         sleep_until_ns(self.sched.cycle_start_ns(k) + at);
+        self.slot_cycle.set(k);
+    }
+
+    /// After a port was created: counts it late if the cycle's connection slot had passed.
+    pub fn created(&self) {
+        let slot = self.sched.cycle_start_ns(self.slot_cycle.get())
+            + (self.sched.period_ns as f64 * CONNECT_SLOT_FRACTION) as u64;
+        if now_ns() > slot {
+            self.late.set(self.late.get() + 1);
+        }
+    }
+
+    /// Ports created after their cycle's connection slot.
+    pub fn late_ports(&self) -> u64 {
+        self.late.get()
     }
 }
 
@@ -397,13 +419,23 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
             p.next_slot();
         }
     };
+    let created = || {
+        if let Some(p) = &pace {
+            p.created();
+        }
+    };
     slot();
     let mut sub: Sub<S::In> = ipc.subscriber(S::IN_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    created();
     slot();
     let mut publ: Pub<S::Out> = ipc.publisher(S::OUT_TOPIC, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    created();
     let applied: Option<Sub<backdrive_types::Command>> = S::READS_APPLIED_COMMAND.then(|| {
         slot();
-        ipc.subscriber(backdrive_types::topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()))
+        let a =
+            ipc.subscriber(backdrive_types::topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+        created();
+        a
     });
     let cfg = &ctx.config;
     let period_ns = cfg.period_ns();
@@ -415,6 +447,8 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     let (mut compute_in_swaps, mut compute_outside_swaps) = (Histo::new(), Histo::new());
     slot();
     stage.attach(&ipc, &ctx).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    created();
+    timing.counters.join_ports_late = pace.as_ref().map_or(0, |p| p.late_ports());
     // Mapped before mlockall, so the heartbeat page is locked with the rest.
     let heartbeat = crate::heartbeat::Heartbeat::from_env();
     let (_guard, mut rt) = setup_rt(&ctx);
