@@ -19,6 +19,12 @@ pub struct MotorFriction {
 }
 
 impl MotorFriction {
+    /// Friction parameters from Fc, Fs, b, v_s (motor side) and the on switch.
+    #[inline]
+    pub fn new(fc_nm: f64, fs_nm: f64, b_nms_per_rad: f64, vs_rad_s: f64, enabled: bool) -> Self {
+        Self { fc_nm, fs_nm, b_nms_per_rad, vs_rad_s, enabled }
+    }
+
     /// Sliding friction at motor velocity `v` ≠ 0: `sgn(v)·(Fc + (Fs − Fc)·exp(−(v/v_s)²)) + b·v`.
     #[inline]
     pub fn slip(&self, v: f64) -> f64 {

@@ -23,6 +23,7 @@
 //! section "Joint A". `step()` does not allocate and does not panic.
 
 use crate::friction::MotorFriction;
+use crate::two_mass::{finite_or_zero, saturate_symmetric, Substeps, TwoMassState};
 use std::f64::consts::PI;
 
 /// Torsional stiffness of the Torque Encoder alone (Table I), Nm/rad.
@@ -159,6 +160,19 @@ pub struct JointAState {
     pub stuck: bool,
 }
 
+impl TwoMassState for JointAState {
+    #[inline]
+    fn drift(&mut self, h_s: f64) {
+        self.theta_m_rad += h_s * self.omega_m_rad_s;
+        self.theta_l_rad += h_s * self.omega_l_rad_s;
+    }
+
+    #[inline]
+    fn motor_mut(&mut self) -> (&mut f64, &mut bool) {
+        (&mut self.omega_m_rad_s, &mut self.stuck)
+    }
+}
+
 /// Raw hardware registers as a real interface card would expose them.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct JointARegisters {
@@ -221,9 +235,7 @@ impl JointA {
     /// Overwrite the mechanical state (e.g. for tests or re-initialisation). `stuck` is kept only
     /// if friction is on and the motor velocity is exactly zero. Derived torques are refreshed.
     pub fn set_state(&mut self, state: JointAState) {
-        let mut s = state;
-        s.stuck = s.stuck && self.params.friction && s.omega_m_rad_s == 0.0;
-        self.state = s;
+        self.state = state.with_stuck_only_at_rest(self.params.friction);
         self.update_outputs();
     }
 
@@ -234,19 +246,10 @@ impl JointA {
     /// only updates the applied command. Never allocates.
     pub fn step(&mut self, dt_s: f64, tau_m_cmd_nm: f64, tau_ext_nm: f64) {
         let tau_m = self.saturate(tau_m_cmd_nm);
-        let tau_ext = if tau_ext_nm.is_finite() { tau_ext_nm } else { 0.0 };
-        if dt_s.is_finite() && dt_s > 0.0 {
-            let n_sub = self.params.substeps.max(1);
-            let h = dt_s / n_sub as f64;
-            let half = 0.5 * h;
-            let mut s = self.state;
-            for _ in 0..n_sub {
-                self.kick(&mut s, tau_m, tau_ext, half);
-                s.theta_m_rad += h * s.omega_m_rad_s;
-                s.theta_l_rad += h * s.omega_l_rad_s;
-                self.kick(&mut s, tau_m, tau_ext, half);
-            }
-            self.state = s;
+        let tau_ext = finite_or_zero(tau_ext_nm);
+        if let Some(substeps) = Substeps::of(dt_s, self.params.substeps) {
+            let kick = |s: &mut JointAState, tau_m: f64, h: f64| self.kick(s, tau_m, tau_ext, h);
+            self.state = substeps.velocity_verlet(self.state, |_| tau_m, kick);
         }
         self.update_outputs();
     }
@@ -315,16 +318,7 @@ impl JointA {
     // ---- internals ----
 
     fn saturate(&mut self, cmd: f64) -> f64 {
-        let lim = self.params.tau_m_max_nm;
-        let (tau, sat) = if cmd.is_nan() {
-            (0.0, true)
-        } else if cmd > lim {
-            (lim, true)
-        } else if cmd < -lim {
-            (-lim, true)
-        } else {
-            (cmd, false)
-        };
+        let (tau, sat) = saturate_symmetric(cmd, self.params.tau_m_max_nm);
         self.tau_m_applied_nm = tau;
         self.saturated = sat;
         tau
@@ -352,13 +346,7 @@ impl JointA {
     #[inline]
     fn friction(&self) -> MotorFriction {
         let p = &self.params;
-        MotorFriction {
-            fc_nm: p.fc_nm,
-            fs_nm: p.fs_nm,
-            b_nms_per_rad: p.b_nms_per_rad,
-            vs_rad_s: p.vs_rad_s,
-            enabled: p.friction,
-        }
+        MotorFriction::new(p.fc_nm, p.fs_nm, p.b_nms_per_rad, p.vs_rad_s, p.friction)
     }
 
     /// Velocity half-kick of both masses over `h` with forces evaluated at `s`: paper 000
@@ -372,10 +360,7 @@ impl JointA {
         // Paper 000 eq. (1).
         s.omega_l_rad_s += h * (tau_t + tau_ext - tau_g) / p.j_l_kgm2;
         // Paper 000 eq. (2).
-        let tau_drive = tau_m - tau_t / p.n;
-        let (w_new, stuck) = self.friction().kick(s.omega_m_rad_s, tau_drive, p.j_m_kgm2, h);
-        s.omega_m_rad_s = w_new;
-        s.stuck = stuck;
+        s.kick_motor(&self.friction(), tau_m - tau_t / p.n, p.j_m_kgm2, h);
     }
 
     fn update_outputs(&mut self) {

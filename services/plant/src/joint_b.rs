@@ -40,6 +40,7 @@
 //! 001): given / assumed". `step()` is O(substeps), does not allocate and does not panic.
 
 use crate::friction::MotorFriction;
+use crate::two_mass::{finite_or_zero, saturate_symmetric, Substeps, TwoMassState};
 use backdrive_types::kinetic_friction::kinetic_friction_coefficients;
 use std::f64::consts::PI;
 
@@ -163,6 +164,19 @@ pub struct JointBState {
     pub stuck: bool,
 }
 
+impl TwoMassState for JointBState {
+    #[inline]
+    fn drift(&mut self, h_s: f64) {
+        self.theta_m_rad += h_s * self.omega_m_rad_s;
+        self.theta_a_rad += h_s * self.omega_a_rad_s;
+    }
+
+    #[inline]
+    fn motor_mut(&mut self) -> (&mut f64, &mut bool) {
+        (&mut self.omega_m_rad_s, &mut self.stuck)
+    }
+}
+
 /// Simulated joint B.
 #[derive(Debug, Clone)]
 pub struct JointB {
@@ -198,9 +212,7 @@ impl JointB {
     /// Overwrite the state. `stuck` is kept only if friction is on and the motor speed is exactly
     /// zero. Derived torques are refreshed.
     pub fn set_state(&mut self, state: JointBState) {
-        let mut s = state;
-        s.stuck = s.stuck && self.params.friction && s.omega_m_rad_s == 0.0;
-        self.state = s;
+        self.state = state.with_stuck_only_at_rest(self.params.friction);
         self.update_outputs();
     }
 
@@ -212,18 +224,15 @@ impl JointB {
     /// non-positive or non-finite `dt_s` only updates the applied voltage. Never allocates.
     pub fn step(&mut self, dt_s: f64, e_cmd_v: f64, tau_ext_nm: f64) {
         let e = self.saturate(e_cmd_v);
-        let tau_ext = if tau_ext_nm.is_finite() { tau_ext_nm } else { 0.0 };
-        if dt_s.is_finite() && dt_s > 0.0 {
+        let tau_ext = finite_or_zero(tau_ext_nm);
+        if let Some(substeps) = Substeps::of(dt_s, self.params.substeps) {
             let p = self.params;
-            let n_sub = p.substeps.max(1);
-            let h = dt_s / n_sub as f64;
-            let half = 0.5 * h;
+            let h = substeps.h_s;
             // Exact current update factor for the held voltage/speed; L_w ≤ 0 means quasi-static.
             let tau_el = p.l_h / p.r_ohm;
             let decay = if tau_el.is_finite() && tau_el > 0.0 { (-h / tau_el).exp() } else { 0.0 };
             let exact = p.r_ohm > 0.0 && p.l_h > 0.0;
-            let mut s = self.state;
-            for _ in 0..n_sub {
+            let motor_torque_nm = |s: &mut JointBState| {
                 let v_drive = e - p.ke_vs_per_rad * s.omega_m_rad_s;
                 if exact {
                     let i_ss = v_drive / p.r_ohm;
@@ -234,13 +243,10 @@ impl JointB {
                 } else if p.r_ohm != 0.0 {
                     s.current_a = v_drive / p.r_ohm;
                 }
-                let tau_m = p.kt_nm_per_a * s.current_a; // paper 001 eq. (3)
-                self.kick(&mut s, tau_m, tau_ext, half);
-                s.theta_m_rad += h * s.omega_m_rad_s;
-                s.theta_a_rad += h * s.omega_a_rad_s;
-                self.kick(&mut s, tau_m, tau_ext, half);
-            }
-            self.state = s;
+                p.kt_nm_per_a * s.current_a // paper 001 eq. (3)
+            };
+            let kick = |s: &mut JointBState, tau_m: f64, h: f64| self.kick(s, tau_m, tau_ext, h);
+            self.state = substeps.velocity_verlet(self.state, motor_torque_nm, kick);
         }
         self.update_outputs();
     }
@@ -309,16 +315,7 @@ impl JointB {
     // ---- internals ----
 
     fn saturate(&mut self, cmd: f64) -> f64 {
-        let lim = self.params.e_max_v.abs();
-        let e = if cmd.is_nan() {
-            0.0
-        } else if cmd > lim {
-            lim
-        } else if cmd < -lim {
-            -lim
-        } else {
-            cmd
-        };
+        let (e, _saturated) = saturate_symmetric(cmd, self.params.e_max_v.abs());
         self.e_applied_v = e;
         e
     }
@@ -335,13 +332,7 @@ impl JointB {
     #[inline]
     fn friction(&self) -> MotorFriction {
         let p = &self.params;
-        MotorFriction {
-            fc_nm: p.fc_nm,
-            fs_nm: p.fs_nm,
-            b_nms_per_rad: p.b_nms_per_rad,
-            vs_rad_s: p.vs_rad_s,
-            enabled: p.friction,
-        }
+        MotorFriction::new(p.fc_nm, p.fs_nm, p.b_nms_per_rad, p.vs_rad_s, p.friction)
     }
 
     /// Velocity kick of both inertias over `h` with torques evaluated at `s`: the arm on the
@@ -353,10 +344,7 @@ impl JointB {
         let tau_e = self.bar_torque(s);
         s.omega_a_rad_s += h * (tau_ext - tau_e) / p.j_a_kgm2;
         // Paper 001 eq. (2).
-        let tau_drive = tau_m + tau_e / p.gamma;
-        let (w_new, stuck) = self.friction().kick(s.omega_m_rad_s, tau_drive, p.j_m_kgm2, h);
-        s.omega_m_rad_s = w_new;
-        s.stuck = stuck;
+        s.kick_motor(&self.friction(), tau_m + tau_e / p.gamma, p.j_m_kgm2, h);
     }
 
     fn update_outputs(&mut self) {

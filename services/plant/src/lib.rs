@@ -6,5 +6,6 @@ pub mod optical_sensor;
 pub mod process;
 pub mod rng;
 pub mod torque_encoder;
+pub mod two_mass;
 
 pub use process::run;
