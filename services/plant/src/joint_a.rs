@@ -388,6 +388,11 @@ mod tests {
         }
     }
 
+    /// Joint A with the default parameters but gravity off, at rest (stuck).
+    fn joint_without_gravity() -> JointA {
+        JointA::new(JointAParams { gravity: false, ..JointAParams::default() })
+    }
+
     #[test]
     fn damping_default_reproduces_notes() {
         let p = JointAParams::default();
@@ -432,9 +437,7 @@ mod tests {
 
     #[test]
     fn below_static_friction_does_not_move() {
-        let mut p = JointAParams::default();
-        p.gravity = false;
-        let mut j = JointA::new(p);
+        let mut j = joint_without_gravity();
         for _ in 0..2000 {
             j.step(TS, 0.035, 0.0);
             assert!(j.state().stuck);
@@ -446,9 +449,7 @@ mod tests {
 
     #[test]
     fn above_static_friction_moves_without_chatter() {
-        let mut p = JointAParams::default();
-        p.gravity = false;
-        let mut j = JointA::new(p);
+        let mut j = joint_without_gravity();
         let (mut prev, mut changes) = (0.0, 0u32);
         for _ in 0..2000 {
             j.step(TS, 0.05, 0.0);
@@ -462,9 +463,7 @@ mod tests {
 
     #[test]
     fn coasting_motor_stops_and_sticks_without_chatter() {
-        let mut p = JointAParams::default();
-        p.gravity = false;
-        let mut j = JointA::new(p);
+        let mut j = joint_without_gravity();
         j.set_state(JointAState { omega_m_rad_s: 20.0, omega_l_rad_s: 0.2, ..JointAState::default() });
         let (mut prev, mut changes) = (0.0, 0u32);
         let mut stick_events = 0u32;
@@ -485,9 +484,7 @@ mod tests {
 
     #[test]
     fn sinusoidal_command_reversals_do_not_chatter() {
-        let mut p = JointAParams::default();
-        p.gravity = false;
-        let mut j = JointA::new(p);
+        let mut j = joint_without_gravity();
         let (mut prev, mut changes) = (0.0, 0u32);
         // 1 Hz, 0.06 Nm amplitude for 2 s: about 4 reversals expected.
         for k in 0..4000 {

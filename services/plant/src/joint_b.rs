@@ -585,18 +585,15 @@ mod tests {
                 }
             }
         }
-        let mut p = JointBParams::default();
-        p.substeps = 0;
-        p.l_h = 0.0;
-        p.vs_rad_s = 0.0;
-        let mut j = JointB::new(p);
+        let mut j = JointB::new(JointBParams { substeps: 0, l_h: 0.0, vs_rad_s: 0.0, ..JointBParams::default() });
         run(&mut j, 0.1, 6.0, 0.0);
         assert!(j.state().omega_m_rad_s.is_finite());
-        let mut p = JointBParams::default();
-        p.r_ohm = 0.0;
-        p.encoder_counts_per_rev = 0;
-        p.kt_nm_per_a = 0.0;
-        let mut j = JointB::new(p);
+        let mut j = JointB::new(JointBParams {
+            r_ohm: 0.0,
+            encoder_counts_per_rev: 0,
+            kt_nm_per_a: 0.0,
+            ..JointBParams::default()
+        });
         run(&mut j, 0.01, 6.0, 0.0);
         let _ = (j.encoder_counts(), j.ff_model(), j.tau_f_nm(), j.energy_j());
     }

@@ -451,13 +451,7 @@ mod tests {
         p.bandwidth_rad_s = None;
         p.quantise = false;
         let mut s = OpticalSensor::new(p);
-        // Approach 0.5 Nm from below and from above.
-        s.sample(0.0, 0.0, TS);
-        s.sample(0.5, 0.0, TS);
-        let from_below = s.e_meas_v();
-        s.sample(1.0, 0.0, TS);
-        s.sample(0.5, 0.0, TS);
-        let from_above = s.e_meas_v();
+        let (from_below, from_above) = readings_at_half_nm_from_below_and_above(&mut s);
         let width_nm = 6.53 * (from_above - from_below);
         assert!((width_nm - 1e-3).abs() < 0.15e-3, "loop width {width_nm} Nm");
         // Inside the dead band nothing changes.
@@ -466,12 +460,19 @@ mod tests {
         // Without hysteresis the two approaches agree.
         p.hysteresis_nm = 0.0;
         let mut s = OpticalSensor::new(p);
+        let (from_below, from_above) = readings_at_half_nm_from_below_and_above(&mut s);
+        assert!((from_above - from_below).abs() < 1e-15);
+    }
+
+    /// The sensor's voltage at 0.5 Nm approached from below (0 → 0.5 Nm), then from above
+    /// (1 → 0.5 Nm), at rest: `(from_below, from_above)`, V.
+    fn readings_at_half_nm_from_below_and_above(s: &mut OpticalSensor) -> (f64, f64) {
         s.sample(0.0, 0.0, TS);
         s.sample(0.5, 0.0, TS);
-        let a = s.e_meas_v();
+        let from_below = s.e_meas_v();
         s.sample(1.0, 0.0, TS);
         s.sample(0.5, 0.0, TS);
-        assert!((s.e_meas_v() - a).abs() < 1e-15);
+        (from_below, s.e_meas_v())
     }
 
     #[test]

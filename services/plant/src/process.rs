@@ -206,12 +206,25 @@ impl LoopbackPlant {
     /// torque, Nm, for joint A; motor voltage, V, for joint B).
     pub fn truth(&self, k: u64, release_ns: u64, u_nm: f64, cmd: &Command, cmd_flags: u32) -> PlantTruth {
         let t_s = k as f64 * self.period_s;
+        // What does not depend on the joint: the cycle, its time and load, the applied command.
+        let common = PlantTruth {
+            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
+            t_s,
+            tau_ext_nm: self.tau_ext_at(t_s),
+            ref_rad: cmd.ref_rad,
+            tau_f_hat_nm: cmd.tau_f_hat_nm,
+            tau_t_meas_nm: cmd.tau_t_meas_nm,
+            cmd_diag: cmd.diag,
+            cmd_cycle: cmd.header.cycle,
+            cmd_flags: cmd.header.flags,
+            cmd_generation: cmd.header.generation,
+            est_flags: cmd.est_flags,
+            ..Default::default()
+        };
         if let Some((jb, _)) = &self.joint_b {
             let s = jb.state();
             let e_max = jb.params().e_max_v;
             return PlantTruth {
-                header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
-                t_s,
                 theta_m_rad: s.theta_m_rad,
                 omega_m_rad_s: s.omega_m_rad_s,
                 theta_l_rad: s.theta_a_rad,
@@ -219,25 +232,13 @@ impl LoopbackPlant {
                 tau_m_nm: jb.tau_m_nm(),
                 tau_t_nm: jb.tau_sensor_nm(),
                 tau_f_nm: jb.tau_f_nm(),
-                tau_ext_nm: self.tau_ext_at(t_s),
-                tau_g_nm: 0.0,
-                ref_rad: cmd.ref_rad,
-                tau_f_hat_nm: cmd.tau_f_hat_nm,
-                tau_t_meas_nm: cmd.tau_t_meas_nm,
                 e_v: u_nm.clamp(-e_max, e_max),
-                cmd_diag: cmd.diag,
-                cmd_cycle: cmd.header.cycle,
-                cmd_flags: cmd.header.flags,
-                cmd_generation: cmd.header.generation,
-                est_flags: cmd.est_flags,
-                _pad: 0,
+                ..common
             };
         }
         let s = self.joint.state();
         let max = self.joint.params().tau_m_max_nm;
         PlantTruth {
-            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
-            t_s,
             theta_m_rad: s.theta_m_rad,
             omega_m_rad_s: s.omega_m_rad_s,
             theta_l_rad: s.theta_l_rad,
@@ -245,18 +246,8 @@ impl LoopbackPlant {
             tau_m_nm: u_nm.clamp(-max, max),
             tau_t_nm: self.joint.tau_t_nm(),
             tau_f_nm: self.joint.tau_f_nm(),
-            tau_ext_nm: self.tau_ext_at(t_s),
             tau_g_nm: self.joint.tau_g_nm(),
-            ref_rad: cmd.ref_rad,
-            tau_f_hat_nm: cmd.tau_f_hat_nm,
-            tau_t_meas_nm: cmd.tau_t_meas_nm,
-            e_v: 0.0,
-            cmd_diag: cmd.diag,
-            cmd_cycle: cmd.header.cycle,
-            cmd_flags: cmd.header.flags,
-            cmd_generation: cmd.header.generation,
-            est_flags: cmd.est_flags,
-            _pad: 0,
+            ..common
         }
     }
 
