@@ -13,18 +13,6 @@ use std::time::{Duration, Instant};
 
 const FAST_HANG: &str = "\n[supervision]\nhang_cycles = 100\n";
 
-/// The real-time tests of this file run one at a time (pipelines at once on two CPUs would
-/// starve each other and look hung).
-static REAL_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
-    REAL_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-fn stop_pid(pid: i32) {
-    unsafe { libc_kill(pid, 19) }; // SIGSTOP
-}
-
 /// Waits for the launcher, at most `limit`; kills it (and fails) when it takes longer.
 fn wait_bounded(mut child: std::process::Child, limit: Duration) -> std::process::Output {
     let t = Instant::now();
@@ -49,10 +37,7 @@ fn a_stopped_stage_is_declared_hung_named_and_the_motor_ends_at_zero() {
         let dir = tmpdir(&format!("hang-{victim}"));
         let cfg = config(&dir, &[], FAST_HANG);
         let out = dir.join("out");
-        let (child, pids) = launch_in_background(&cfg, &out, "60");
-        std::thread::sleep(Duration::from_millis(400));
-        let pid = pids[victim].as_i64().unwrap() as i32;
-        stop_pid(pid);
+        let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "60"], 400, victim, SIGSTOP);
         let o = wait_bounded(child, Duration::from_secs(30));
         let t = text(&o);
         assert_eq!(o.status.code(), Some(1), "{victim}: {t}");
@@ -73,10 +58,7 @@ fn a_hung_estimator_is_killed_and_restarted_and_the_run_is_degraded() {
     let dir = tmpdir("hang-estimator");
     let cfg = config(&dir, &[], FAST_HANG);
     let out = dir.join("out");
-    let (child, pids) = launch_in_background(&cfg, &out, "3");
-    std::thread::sleep(Duration::from_millis(400));
-    let pid = pids["estimator"].as_i64().unwrap() as i32;
-    stop_pid(pid);
+    let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "3"], 400, "estimator", SIGSTOP);
     let o = wait_bounded(child, Duration::from_secs(60));
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
@@ -97,10 +79,7 @@ fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
     let dir = tmpdir("hang-sim");
     let cfg = config(&dir, &[], "\n[supervision]\nsim_progress_timeout_s = 1.0\n");
     let out = dir.join("out");
-    let (child, pids) = launch_in_background_with(&cfg, &out, &["--sim", "--duration", "600"]);
-    std::thread::sleep(Duration::from_millis(300));
-    let pid = pids["sensor-reader"].as_i64().unwrap() as i32;
-    stop_pid(pid);
+    let (child, _, pid) = launch_and_signal(&cfg, &out, &["--sim", "--duration", "600"], 300, "sensor-reader", SIGSTOP);
     let o = wait_bounded(child, Duration::from_secs(60));
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
@@ -116,13 +95,11 @@ fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
 #[test]
 fn an_active_estimator_that_publishes_nan_is_restarted() {
     let dir = tmpdir("unsound");
-    let cfg = config(
+    // Every restarted estimator has the same hook: restarts are not to run out in the run.
+    let cfg = config_with_estimator_fault(
         &dir,
-        &[(
-            "observer_gain_per_s = 30.0",
-            "observer_gain_per_s = 30.0\ninject_fault = \"nan\"\ninject_after_cycles = 200",
-        )],
-        // Every restarted estimator has the same hook: restarts are not to run out in the run.
+        "nan",
+        200,
         "\n[supervision]\nhang_cycles = 100\n[swap]\nmax_restarts = 1000\n",
     );
     // Real time: a restart on the simulated clock can stall the lock-step (then the progress
@@ -195,10 +172,7 @@ fn a_stage_killed_at_the_stop_makes_the_run_fail() {
     let dir = tmpdir("killed-at-stop");
     let cfg = config(&dir, &[], "\n[supervision]\nhang_cycles = 20000\n");
     let out = dir.join("out");
-    let (child, pids) = launch_in_background(&cfg, &out, "1.5");
-    std::thread::sleep(Duration::from_millis(800));
-    let pid = pids["sensor-reader"].as_i64().unwrap() as i32;
-    stop_pid(pid);
+    let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "1.5"], 800, "sensor-reader", SIGSTOP);
     let o = wait_bounded(child, Duration::from_secs(60));
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
@@ -219,7 +193,7 @@ fn sigkill_of_the_launcher_leaves_no_process_and_the_motor_at_zero() {
     let out = dir.join("out");
     let (mut child, pids) = launch_in_background(&cfg, &out, "60");
     std::thread::sleep(Duration::from_millis(500));
-    unsafe { libc_kill(child.id() as i32, 9) };
+    send_signal(child.id() as i32, SIGKILL);
     let _ = child.wait();
     let t = Instant::now();
     for (name, pid) in pids.as_object().unwrap() {
@@ -247,10 +221,7 @@ fn kill_9_of_the_plant_stops_the_pipeline_and_fails_the_run() {
     let dir = tmpdir("kill-plant");
     let cfg = config(&dir, &[], "");
     let out = dir.join("out");
-    let (child, pids) = launch_in_background(&cfg, &out, "60");
-    std::thread::sleep(Duration::from_millis(500));
-    let pid = pids["plant"].as_i64().unwrap() as i32;
-    unsafe { libc_kill(pid, 9) };
+    let (child, pids, pid) = launch_and_signal(&cfg, &out, &["--duration", "60"], 500, "plant", SIGKILL);
     let o = wait_bounded(child, Duration::from_secs(30));
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
@@ -323,7 +294,7 @@ fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
     let cfg = config(&dir, &[], "");
     let out = dir.join("out");
     let (child, pids) = launch_in_background(&cfg, &out, "2");
-    let pid = pids["recorder"].as_i64().unwrap() as i32;
+    let pid = pid_of(&pids, "recorder");
     let lim = libc_rlimit { cur: 64 * 1024, max: 64 * 1024 };
     assert_eq!(
         unsafe {
@@ -349,8 +320,6 @@ struct libc_rlimit {
 }
 
 extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
     #[link_name = "prlimit"]
     fn libc_prlimit(pid: i32, resource: i32, new: *const libc_rlimit, old: *mut libc_rlimit) -> i32;
 }

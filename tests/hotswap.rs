@@ -9,14 +9,6 @@
 use backdrive_e2e::*;
 use std::time::Duration;
 
-/// The real-time tests of this file run one at a time (three pipelines at once on two CPUs
-/// would measure each other).
-static REAL_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
-    REAL_TIME.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 /// Columns of the trace that describe the joint and the command (not the flags, which mark
 /// the switch cycle).
 const SIGNALS: [(&str, fn(&TraceRow) -> f64); 8] = [
@@ -87,6 +79,14 @@ fn assert_rolled_back_untouched(what: &str, rep: &Report, rows: Option<(&[TraceR
         let d = max_signal_diff(base, rows);
         assert_eq!(d, 0.0, "{what}: a rolled-back swap must not touch the loop ({d})");
     }
+}
+
+/// The run's first swap, which must have been rolled back, for a reason that contains `why`.
+fn first_swap_rolled_back<'a>(what: &str, rep: &'a Report, why: &str) -> &'a SwapRecord {
+    let w = &rep.swaps[0];
+    assert!(!w.ok, "{what}: {w:?}");
+    assert!(w.reason.as_deref().unwrap().contains(why), "{what}: {w:?}");
+    w
 }
 
 /// Least squares of Δτ̂_f on (d − τ̂_f): returns (L, cycles used).
@@ -259,9 +259,7 @@ fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
     ];
     for (name, extra, why) in cases {
         let (rep, rows) = sim_run(&dir, name, &extra, "6.0");
-        let w = &rep.swaps[0];
-        assert!(!w.ok, "{name}: {w:?}");
-        assert!(w.reason.as_deref().unwrap().contains(why), "{name}: {w:?}");
+        first_swap_rolled_back(name, &rep, why);
         assert_rolled_back_untouched(name, &rep, Some((&base, &rows)));
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -365,10 +363,8 @@ fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
     let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 1.5\ntolerance_nm = 1e-15\nsettled_bound_nm = 1.0\n\
                  set = [\"estimator.observer_gain_per_s = 60\"]\n";
     let (rep, _) = sim_run(&dir, "swap", extra, "10.0");
-    let w = &rep.swaps[0];
-    assert!(!w.ok, "{w:?}");
-    let why = w.reason.as_deref().unwrap();
-    assert!(why.contains("timed out") && why.contains("shadow cycles"), "{w:?}");
+    let w = first_swap_rolled_back("timeout", &rep, "timed out");
+    assert!(w.reason.as_deref().unwrap().contains("shadow cycles"), "{w:?}");
     assert!(w.shadow_cycles > 0, "the candidate was producing: {w:?}");
     assert_rolled_back_untouched("timeout", &rep, None);
     let _ = std::fs::remove_dir_all(&dir);
@@ -387,9 +383,7 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 2.0\n\
                  set = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 30\"]\n";
     let (rep, rows) = sim_run(&dir, "swap", extra, "1.5");
-    let w = &rep.swaps[0];
-    assert!(!w.ok, "{w:?}");
-    assert!(w.reason.as_deref().unwrap().contains("timed out"), "{w:?}");
+    let w = first_swap_rolled_back("silent", &rep, "timed out");
     // it fell silent after 30 of its cycles: fewer shadow cycles than a window
     assert!(w.shadow_cycles < 200, "{w:?}");
     assert_rolled_back_untouched("silent", &rep, Some((&base, &rows)));
@@ -409,9 +403,7 @@ fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
     let extra =
         "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 30.0\nset = [\"estimator.inject_fault = foreign-snapshot\"]\n";
     let (rep, rows) = sim_run(&dir, "swap", extra, "1.5");
-    let w = &rep.swaps[0];
-    assert!(!w.ok, "{w:?}");
-    assert!(w.reason.as_deref().unwrap().contains("refused the active one's snapshot"), "{w:?}");
+    let w = first_swap_rolled_back("foreign snapshot", &rep, "refused the active one's snapshot");
     assert_eq!(w.shadow_cycles, 0, "a candidate without state must never be compared: {w:?}");
     let g2 = &rep.estimator_generations[0];
     assert_eq!(g2.generation, 2, "{g2:?}");
@@ -472,11 +464,6 @@ fn exhausting_max_restarts_stops_the_pipeline() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
-}
-
 /// `kill -9` of the active estimator in real time: the controller bridges the gap (hold, then
 /// a safe zero), the launcher restarts the estimator, the controller adopts the new
 /// generation, and the run goes on to its end. Its verdict is DEGRADED (exit 4): a process
@@ -487,10 +474,7 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     let dir = tmpdir("swap-kill");
     let cfg = config(&dir, &[], "");
     let out = dir.join("out");
-    let (child, pids) = launch_in_background(&cfg, &out, "4");
-    std::thread::sleep(Duration::from_millis(1000));
-    let pid = pids["estimator"].as_i64().unwrap() as i32;
-    unsafe { libc_kill(pid, 9) };
+    let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "4"], 1000, "estimator", SIGKILL);
     let o = child.wait_with_output().unwrap();
     let t = text(&o);
     assert_eq!(o.status.code(), Some(4), "{t}");
@@ -538,10 +522,7 @@ fn kill_9_with_restart_never_stops_the_pipeline() {
     let dir = tmpdir("swap-never");
     let cfg = config(&dir, &[], "\n[swap]\nrestart = \"never\"\n");
     let out = dir.join("out");
-    let (child, pids) = launch_in_background(&cfg, &out, "4");
-    std::thread::sleep(Duration::from_millis(1000));
-    let pid = pids["estimator"].as_i64().unwrap() as i32;
-    unsafe { libc_kill(pid, 9) };
+    let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "4"], 1000, "estimator", SIGKILL);
     let o = child.wait_with_output().unwrap();
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     let rep = report(&run_dir(&out).unwrap());

@@ -301,29 +301,17 @@ fn b_conditions_reproduce_the_papers_claims() {
         // Rise time of the eq. (14) target response; ×2 covers the lag of the 600 rad/s DOB
         // and 300 rad/s sensor against residual friction (achieved 1.1× (d), 1.4× (c)), while
         // a friction-bound response is > 10× slower.
-        assert!(
-            x.t90.is_finite() && x.t90 < 2.0 * t90_design && x.t90 > 0.5 * t90_design,
-            "({n}) t90 {} vs {t90_design}",
-            x.t90
-        );
+        assert_within_factors(x.t90, t90_design, (0.5, 2.0), &format!("({n}) t90"));
         // Yields to the soft torque as the ω_n = 4.5 rad/s loop does, ±50 % (residual friction
         // and the DOB's unmodelled J_A coupling; achieved 0.80–0.88×).
-        assert!(
-            x.soft.is_finite() && x.soft > 0.5 * soft_design && x.soft < 1.5 * soft_design,
-            "({n}) yields: {} vs {soft_design}",
-            x.soft
-        );
+        assert_within_factors(x.soft, soft_design, (0.5, 1.5), &format!("({n}) yields:"));
         assert!(
             x.err_before_impulse.is_finite() && x.err_before_impulse < conv,
             "({n}) returns: {}",
             x.err_before_impulse
         );
         // Operation (4), same band and reason (achieved 0.9–1.04×).
-        assert!(
-            x.impulse.is_finite() && x.impulse > 0.5 * impulse_design && x.impulse < 1.5 * impulse_design,
-            "({n}) impulse: {} vs {impulse_design}",
-            x.impulse
-        );
+        assert_within_factors(x.impulse, impulse_design, (0.5, 1.5), &format!("({n}) impulse:"));
         assert!(x.err_end.is_finite() && x.err_end < conv, "({n}) returns after the impulse: {}", x.err_end);
         assert!(x.stalled_s < 0.5, "({n}) does not stall: {} s", x.stalled_s);
     }
@@ -345,4 +333,10 @@ fn b_conditions_reproduce_the_papers_claims() {
         "t_s,ref_arm_rad,filtered_ref_motor_rad,theta_motor_rad,theta_arm_rad,e_u_v,e_f_hat_v,delta_e_f_hat_v,e_applied_v,tau_sensor_nm,tau_ext_nm"
     );
     assert!(dir.join("b-conditions.png").exists());
+}
+
+/// Asserts that the achieved figure `x` is finite and strictly between `lo·design` and
+/// `hi·design`; the message is `what`, `x` and the design figure.
+fn assert_within_factors(x: f64, design: f64, (lo, hi): (f64, f64), what: &str) {
+    assert!(x.is_finite() && x > lo * design && x < hi * design, "{what} {x} vs {design}");
 }

@@ -96,16 +96,9 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
 #[test]
 fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() {
     let dir = tmpdir("rt-silent");
-    let cfg = config(
-        &dir,
-        &[(
-            "observer_gain_per_s = 30.0",
-            "observer_gain_per_s = 30.0\ninject_fault = \"silent\"\ninject_after_cycles = 1000",
-        )],
-        // Supervision would restart the silent estimator (tests/faults.rs); here the silence
-        // must last, so its bound is set beyond the run.
-        "\n[supervision]\nhang_cycles = 20000\n",
-    );
+    // Supervision would restart the silent estimator (tests/faults.rs); here the silence
+    // must last, so its bound is set beyond the run.
+    let cfg = config_with_estimator_fault(&dir, "silent", 1000, "\n[supervision]\nhang_cycles = 20000\n");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "2"]);
     let run = run.unwrap_or_else(|| panic!("no run folder: {}", text(&o)));
     let rep = report(&run);
@@ -151,10 +144,7 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
         let dir = tmpdir(&format!("kill-{victim}"));
         let cfg = config(&dir, &[], "");
         let out = dir.join("out");
-        let (child, pids) = launch_in_background(&cfg, &out, "60");
-        std::thread::sleep(Duration::from_millis(500)); // let it run
-        let pid = pids[victim].as_i64().unwrap() as i32;
-        unsafe { libc_kill(pid, 9) };
+        let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "60"], 500, victim, SIGKILL);
         let o = child.wait_with_output().unwrap();
         let t = text(&o);
         assert_eq!(o.status.code(), Some(1), "{victim}: {t}");
@@ -175,16 +165,11 @@ fn sighup_stops_the_pipeline_in_order_with_a_report() {
     let out = dir.join("out");
     let (child, _) = launch_in_background(&cfg, &out, "60");
     std::thread::sleep(Duration::from_millis(500));
-    unsafe { libc_kill(child.id() as i32, 1) };
+    send_signal(child.id() as i32, SIGHUP);
     let o = child.wait_with_output().unwrap();
     assert!(o.status.code().is_some(), "the launcher was killed by the signal: {}", text(&o));
     let rep = report(&run_dir(&out).unwrap());
     assert_eq!(rep.plant().final_applied_nm, 0.0, "{:?}", rep.plant);
     assert!(rep.plant().stop_seen);
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
 }

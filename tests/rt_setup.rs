@@ -51,7 +51,7 @@ fn every_stage_runs_with_the_scheduling_affinity_and_locked_memory_it_was_given(
         return;
     }
     for (stage, core, prio) in SHIPPED {
-        let pid = pids[stage].as_i64().unwrap() as i32;
+        let pid = pid_of(&pids, stage);
         // SAFETY: read-only queries of another process into locals.
         let (policy, mut param, mut mask) =
             (unsafe { sched_getscheduler(pid) }, SchedParam { priority: -1 }, [0u64; 16]);

@@ -143,6 +143,59 @@ pub fn text(o: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
 
+/// The real-time tests of one test file run one at a time (pipelines at once on two CPUs
+/// would measure, or starve, each other): each holds this slot while it runs. (Each test file
+/// is its own binary, so the slot is per file.)
+pub fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
+    static REAL_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    REAL_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// `SIGHUP`, `SIGKILL` and `SIGSTOP` (Linux numbers), for [`send_signal`].
+pub const SIGHUP: i32 = 1;
+pub const SIGKILL: i32 = 9;
+pub const SIGSTOP: i32 = 19;
+
+/// Sends `signal` to process `pid` (`kill(2)`; its result is not checked: a process that is
+/// already gone is what some tests expect).
+pub fn send_signal(pid: i32, signal: i32) {
+    extern "C" {
+        fn kill(pid: i32, sig: i32) -> i32;
+    }
+    // SAFETY: kill(2) takes two integers and touches no memory of this process.
+    unsafe { kill(pid, signal) };
+}
+
+/// The pid of `stage` in a run's `pids.json`.
+pub fn pid_of(pids: &serde_json::Value, stage: &str) -> i32 {
+    pids[stage].as_i64().unwrap() as i32
+}
+
+/// Starts `backdrive launch` in the background with `args` (as [`launch_in_background_with`]),
+/// lets it run for `run_ms`, then sends `signal` to `stage`'s process; returns the launcher,
+/// the run's `pids.json` and that stage's pid.
+pub fn launch_and_signal(
+    cfg: &Path,
+    out: &Path,
+    args: &[&str],
+    run_ms: u64,
+    stage: &str,
+    signal: i32,
+) -> (std::process::Child, serde_json::Value, i32) {
+    let (child, pids) = launch_in_background_with(cfg, out, args);
+    std::thread::sleep(std::time::Duration::from_millis(run_ms));
+    let pid = pid_of(&pids, stage);
+    send_signal(pid, signal);
+    (child, pids, pid)
+}
+
+/// The shipped `launch.toml` with the estimator's fault hook set (`estimator.inject_fault =
+/// fault` after `after_cycles` cycles) and `extra` appended.
+pub fn config_with_estimator_fault(dir: &Path, fault: &str, after_cycles: u64, extra: &str) -> PathBuf {
+    let hook = format!("observer_gain_per_s = 30.0\ninject_fault = \"{fault}\"\ninject_after_cycles = {after_cycles}");
+    config(dir, &[("observer_gain_per_s = 30.0", &hook)], extra)
+}
+
 /// Starts `backdrive launch` in the background (real time, `duration_s`) and waits until its
 /// processes run; returns the launcher and the run's `pids.json`. Panics with the launcher's
 /// stderr if it exits first.
