@@ -333,6 +333,14 @@ mod tests {
         tau_t / N + 0.03 + 0.05 * (2.0 * PI * 3.0 * k as f64 * TS).sin()
     }
 
+    /// Period k of the test motor under [`command`] with the joint torque `tau_t` held and a
+    /// constant friction of 0.03 Nm: advances `omega` and returns the command applied.
+    fn period_under_constant_friction(k: usize, tau_t: f64, omega: &mut f64) -> f64 {
+        let tau_m = command(k, tau_t);
+        *omega = motor_step(*omega, tau_m, tau_t, 0.03 * TS);
+        tau_m
+    }
+
     #[test]
     fn step_follows_first_order_response_l30_l60() {
         let tau_t = 30.0; // joint torque, link side (held constant: its sample is exact)
@@ -514,8 +522,7 @@ mod tests {
         o.reset(0.0);
         let mut omega = 0.0;
         for k in 0..100 {
-            let tau_m = command(k, 0.0);
-            omega = motor_step(omega, tau_m, 0.0, 0.03 * TS);
+            let tau_m = period_under_constant_friction(k, 0.0, &mut omega);
             let f = o.update(tau_m, omega, 0.0, TS);
             assert!((f - 0.03).abs() < 1e-9);
         }
@@ -527,8 +534,7 @@ mod tests {
         o.reset(1.0);
         let mut omega = 1.0;
         for k in 0..3000 {
-            let tau_m = command(k, 0.0);
-            omega = motor_step(omega, tau_m, 0.0, 0.03 * TS);
+            let tau_m = period_under_constant_friction(k, 0.0, &mut omega);
             o.update(tau_m, omega, 0.0, TS);
         }
         let held = o.tau_f_hat_nm();
@@ -567,8 +573,7 @@ mod tests {
         let mut run = |o: &mut FrictionObserver, steps: usize, omega: &mut f64| {
             let mut last = 0.0;
             for _ in 0..steps {
-                let tau_m = command(k, 0.0);
-                *omega = motor_step(*omega, tau_m, 0.0, 0.03 * TS);
+                let tau_m = period_under_constant_friction(k, 0.0, omega);
                 last = o.update(tau_m, *omega, 0.0, TS);
                 k += 1;
             }
@@ -594,8 +599,7 @@ mod tests {
         let mut omega = 3.0;
         a.reset(omega);
         for k in 0..500 {
-            let tau_m = command(k, 5.0);
-            omega = motor_step(omega, tau_m, 5.0, 0.03 * TS);
+            let tau_m = period_under_constant_friction(k, 5.0, &mut omega);
             a.update(tau_m, omega, 5.0, TS);
         }
         let s = a.snapshot();
@@ -603,8 +607,7 @@ mod tests {
         b.restore(&s);
         assert_eq!(a.snapshot(), b.snapshot());
         for k in 500..1000 {
-            let tau_m = command(k, 5.0);
-            omega = motor_step(omega, tau_m, 5.0, 0.03 * TS);
+            let tau_m = period_under_constant_friction(k, 5.0, &mut omega);
             assert_eq!(a.update(tau_m, omega, 5.0, TS), b.update(tau_m, omega, 5.0, TS));
         }
         b.restore(&[f64::NAN, f64::INFINITY, f64::NAN, 1.0]);
