@@ -461,6 +461,12 @@ mod tests {
         serde_json::from_str(line.trim()).unwrap_or_else(|e| panic!("{e}: {line:?}"))
     }
 
+    /// Asserts that the server's answer `v` refuses the request for a reason containing `why`.
+    fn assert_refused(v: &serde_json::Value, why: &str) {
+        assert_eq!(v["ok"], false, "{v}");
+        assert!(v["reason"].as_str().unwrap().contains(why), "{v}");
+    }
+
     const SWAP: &str = "{\"cmd\":\"swap\",\"stage\":\"estimator\"}\n";
 
     #[test]
@@ -544,8 +550,7 @@ mod tests {
         assert!(worst < Duration::from_millis(500), "poll() took {worst:?} with a silent client connected");
         assert_eq!(got.len(), 1, "a valid request passes while a silent client is connected");
         let (v, after) = reader.join().unwrap();
-        assert_eq!(v["ok"], false, "{v}");
-        assert!(v["reason"].as_str().unwrap().contains("no complete request"), "{v}");
+        assert_refused(&v, "no complete request");
         assert!(after < REQUEST_TIMEOUT + Duration::from_millis(800), "trickler cut off after {after:?}");
         drop(silent);
         drop(got);
@@ -568,9 +573,7 @@ mod tests {
                 }
             }
         });
-        let v = answer(s);
-        assert_eq!(v["ok"], false, "{v}");
-        assert!(v["reason"].as_str().unwrap().contains("larger than 65536 bytes"), "{v}");
+        assert_refused(&answer(s), "larger than 65536 bytes");
         assert!(server.poll().is_empty());
         drop(server);
         let _ = std::fs::remove_dir_all(&dir);

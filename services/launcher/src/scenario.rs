@@ -201,31 +201,12 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
     };
     match name {
         "a1-step" => {
-            for (vn, comp) in [("comp", true), ("nocomp", false)] {
-                let cfg = with(b.clone(), &|c| {
-                    c.pipeline.duration_s = 4.0;
-                    c.controller.mode = ControllerMode::Position;
-                    c.controller.kp_nm_per_rad = 2.9e-3;
-                    c.controller.kd_nms_per_rad = 6.1e-4;
-                    c.controller.friction_compensation = comp;
-                    c.controller.reference =
-                        Reference::Step { initial_rad: 0.0, final_rad: 20.0 * std::f64::consts::PI, at_s: 0.1 };
-                });
-                v.push(Variant { name: vn.into(), cfg, kt: None });
-            }
+            let step = Reference::Step { initial_rad: 0.0, final_rad: 20.0 * std::f64::consts::PI, at_s: 0.1 };
+            v = position_variants_with_and_without_compensation(&b, 4.0, 2.9e-3, 6.1e-4, step);
         }
         "a2-triangle" => {
-            for (vn, comp) in [("comp", true), ("nocomp", false)] {
-                let cfg = with(b.clone(), &|c| {
-                    c.pipeline.duration_s = 6.0;
-                    c.controller.mode = ControllerMode::Position;
-                    c.controller.kp_nm_per_rad = 1.2e-1;
-                    c.controller.kd_nms_per_rad = 1.5e-4;
-                    c.controller.friction_compensation = comp;
-                    c.controller.reference = Reference::Triangle { amplitude_rad: 20.0, period_s: 2.0 };
-                });
-                v.push(Variant { name: vn.into(), cfg, kt: None });
-            }
+            let triangle = Reference::Triangle { amplitude_rad: 20.0, period_s: 2.0 };
+            v = position_variants_with_and_without_compensation(&b, 6.0, 1.2e-1, 1.5e-4, triangle);
         }
         "a3-inertia" => {
             for kt in A3_KT {
@@ -276,6 +257,31 @@ pub fn variants(name: &str, base: &LaunchConfig, ideal: bool) -> Result<Vec<Vari
         other => return Err(ScenarioError::Unknown { name: other.into() }),
     }
     Ok(v)
+}
+
+/// The two variants of a position-loop scenario of paper 000 on top of `b`, friction
+/// compensation on (`comp`) and off (`nocomp`): a run of `duration_s` with PD gains
+/// `kp_nm_per_rad`, `kd_nms_per_rad` following `reference`.
+fn position_variants_with_and_without_compensation(
+    b: &LaunchConfig,
+    duration_s: f64,
+    kp_nm_per_rad: f64,
+    kd_nms_per_rad: f64,
+    reference: Reference,
+) -> Vec<Variant> {
+    [("comp", true), ("nocomp", false)]
+        .into_iter()
+        .map(|(vn, comp)| {
+            let mut c = b.clone();
+            c.pipeline.duration_s = duration_s;
+            c.controller.mode = ControllerMode::Position;
+            c.controller.kp_nm_per_rad = kp_nm_per_rad;
+            c.controller.kd_nms_per_rad = kd_nms_per_rad;
+            c.controller.friction_compensation = comp;
+            c.controller.reference = reference;
+            Variant { name: vn.into(), cfg: c, kt: None }
+        })
+        .collect()
 }
 
 /// Paper 001's columns from a trace: `t_s, ref_arm_rad, filtered_ref_motor_rad,
