@@ -99,6 +99,25 @@ fn caps(ctx: &Ctx) -> Option<u64> {
     ctx.fs.read("/proc/self/status").ok().and_then(|s| cap_eff_from_status(&s))
 }
 
+/// A resource limit for a check's detail: `"<name> <soft>/<hard>"` (in `unit`, see
+/// [`fmt_limit`]), or `"<name> unreadable"`.
+fn limit_detail(name: &str, soft_hard: Option<(u64, u64)>, unit: &str) -> String {
+    match soft_hard {
+        Some((s, h)) => format!("{name} {}/{}", fmt_limit(s, unit), fmt_limit(h, unit)),
+        None => format!("{name} unreadable"),
+    }
+}
+
+/// Whether the process has a capability, for a check's detail: `"<name> yes|no|unknown"`.
+fn capability_detail(name: &str, has: Option<bool>) -> String {
+    let answer = match has {
+        Some(true) => "yes",
+        Some(false) => "no",
+        None => "unknown",
+    };
+    format!("{name} {answer}")
+}
+
 /// #9 RT priority allowed: SCHED_FIFO at the requested priority, tried for real.
 pub(crate) fn check_rt_priority_allowed(ctx: &Ctx, probe: &Probe) -> Check {
     const CAP_SYS_NICE: u32 = 23;
@@ -109,18 +128,8 @@ pub(crate) fn check_rt_priority_allowed(ctx: &Ctx, probe: &Probe) -> Check {
     if prio != ctx.requested_prio {
         d.push(format!("requested prio {} clamped to {prio}", ctx.requested_prio));
     }
-    match rl {
-        Some((s, h)) => d.push(format!("RLIMIT_RTPRIO {}/{}", fmt_limit(s, ""), fmt_limit(h, ""))),
-        None => d.push("RLIMIT_RTPRIO unreadable".into()),
-    }
-    d.push(format!(
-        "CAP_SYS_NICE {}",
-        match cap {
-            Some(true) => "yes",
-            Some(false) => "no",
-            None => "unknown",
-        }
-    ));
+    d.push(limit_detail("RLIMIT_RTPRIO", rl, ""));
+    d.push(capability_detail("CAP_SYS_NICE", cap));
     let predicted = cap == Some(true) || rl.is_some_and(|(s, _)| s >= prio as u64);
     match probe.sched {
         Some(Ok(())) => {
@@ -154,18 +163,8 @@ pub(crate) fn check_memory_locking(ctx: &Ctx, probe: &Probe) -> Check {
     let cap = caps(ctx).map(|c| c & (1 << CAP_IPC_LOCK) != 0);
     let unlimited = rl.is_some_and(|(s, _)| s == u64::MAX);
     let mut d = Vec::new();
-    match rl {
-        Some((s, h)) => d.push(format!("RLIMIT_MEMLOCK {}/{}", fmt_limit(s, "B"), fmt_limit(h, "B"))),
-        None => d.push("RLIMIT_MEMLOCK unreadable".into()),
-    }
-    d.push(format!(
-        "CAP_IPC_LOCK {}",
-        match cap {
-            Some(true) => "yes",
-            Some(false) => "no",
-            None => "unknown",
-        }
-    ));
+    d.push(limit_detail("RLIMIT_MEMLOCK", rl, "B"));
+    d.push(capability_detail("CAP_IPC_LOCK", cap));
     let enough = unlimited || cap == Some(true);
     match probe.mlock {
         Some(Ok(())) => {
