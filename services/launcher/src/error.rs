@@ -64,38 +64,27 @@ impl std::error::Error for LaunchError {
     }
 }
 
-impl From<EffectiveConfigError> for LaunchError {
-    fn from(e: EffectiveConfigError) -> Self {
-        LaunchError::Config(e)
-    }
-}
-
 impl From<ConfigError> for LaunchError {
     fn from(e: ConfigError) -> Self {
         LaunchError::Config(EffectiveConfigError::Config(e))
     }
 }
 
-impl From<ScenarioError> for LaunchError {
-    fn from(e: ScenarioError) -> Self {
-        LaunchError::Scenario(e)
-    }
+/// `From<E> for LaunchError` for each error `E` that is a variant's payload as it is.
+macro_rules! launch_error_from {
+    ($($error:ty => $variant:ident),* $(,)?) => {$(
+        impl From<$error> for LaunchError {
+            fn from(e: $error) -> Self {
+                LaunchError::$variant(e)
+            }
+        }
+    )*};
 }
 
-impl From<CalibrateError> for LaunchError {
-    fn from(e: CalibrateError) -> Self {
-        LaunchError::Calibrate(e)
-    }
-}
-
-impl From<IdentifyError> for LaunchError {
-    fn from(e: IdentifyError) -> Self {
-        LaunchError::Identify(e)
-    }
-}
-
-impl From<SwapError> for LaunchError {
-    fn from(e: SwapError) -> Self {
-        LaunchError::Swap(e)
-    }
-}
+launch_error_from!(
+    EffectiveConfigError => Config,
+    ScenarioError => Scenario,
+    CalibrateError => Calibrate,
+    IdentifyError => Identify,
+    SwapError => Swap,
+);
