@@ -396,16 +396,20 @@ mod tests {
         }
     }
 
+    /// The plant's stats with `extra` as its stage-specific figures.
+    fn plant_stats(extra: serde_json::Value) -> StageStats {
+        StageStats { stage: "plant".into(), extra, ..Default::default() }
+    }
+
     #[test]
     fn report_has_the_required_keys() {
-        let mut plant = StageStats { stage: "plant".into(), ..Default::default() };
-        plant.extra = extra_json(&PlantExtra {
+        let plant = plant_stats(extra_json(&PlantExtra {
             plant_observed_misses: 3,
             cycles: 100,
             plant_observed_miss_events: 1,
             plant_observed_longest_burst: 3,
             ..Default::default()
-        });
+        }));
         let r = build(&info(0.05, Host { preempt_rt: Some(false), ..Default::default() }), &[plant]);
         // the JSON written to report.json, by its keys
         let j = serde_json::to_value(&r).unwrap();
@@ -448,8 +452,7 @@ mod tests {
     #[test]
     fn a_measured_actuation_delay_beyond_the_assumption_warns() {
         let plant = |p99_ns: u64| {
-            let mut s = StageStats { stage: "plant".into(), ..Default::default() };
-            s.extra = extra_json(&PlantExtra {
+            plant_stats(extra_json(&PlantExtra {
                 plant_observed_misses: 0,
                 cycles: 2000,
                 actuation_delay_assumed_us: 50,
@@ -467,8 +470,7 @@ mod tests {
                     saturated: 0,
                 }),
                 ..Default::default()
-            });
-            s
+            }))
         };
         let info = info(1.0, Host::default());
         let ok = build(&info, &[plant(50_000)]);
@@ -485,8 +487,7 @@ mod tests {
     /// A plant whose stats do not have the plant's shape: the run is incomplete, not OK.
     #[test]
     fn an_unreadable_plant_block_makes_the_run_incomplete() {
-        let mut plant = StageStats { stage: "plant".into(), ..Default::default() };
-        plant.extra = serde_json::json!({"cycles": "many"});
+        let plant = plant_stats(serde_json::json!({"cycles": "many"}));
         let r = build(&info(1.0, Host::default()), &[plant]);
         assert_eq!(r.verdict_class, VerdictClass::Incomplete, "{}", r.verdict);
         assert!(r.plant.is_none() && r.plant_observed_misses.is_none());
