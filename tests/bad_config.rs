@@ -65,7 +65,7 @@ fn duration_out_of_range_on_the_command_line() {
     let dir = tmpdir("bad-duration");
     let cfg = config(&dir, &[], "");
     let (o, _) = launch(&cfg, &dir.join("out"), &["--duration=-1"]);
-    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    exited_with(&o, 2);
     assert!(text(&o).contains("--duration"), "{}", text(&o));
 }
 

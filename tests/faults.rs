@@ -34,9 +34,7 @@ fn wait_bounded(mut child: std::process::Child, limit: Duration) -> std::process
 fn a_stopped_stage_is_declared_hung_named_and_the_motor_ends_at_zero() {
     let _slot = real_time_slot();
     for victim in ["controller", "actuator-writer", "sensor-reader"] {
-        let dir = tmpdir(&format!("hang-{victim}"));
-        let cfg = config(&dir, &[], FAST_HANG);
-        let out = dir.join("out");
+        let (dir, cfg, out) = fresh_run(&format!("hang-{victim}"), FAST_HANG);
         let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "60"], 400, victim, SIGSTOP);
         let o = wait_bounded(child, Duration::from_secs(30));
         let t = text(&o);
@@ -55,13 +53,10 @@ fn a_stopped_stage_is_declared_hung_named_and_the_motor_ends_at_zero() {
 #[test]
 fn a_hung_estimator_is_killed_and_restarted_and_the_run_is_degraded() {
     let _slot = real_time_slot();
-    let dir = tmpdir("hang-estimator");
-    let cfg = config(&dir, &[], FAST_HANG);
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("hang-estimator", FAST_HANG);
     let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "3"], 400, "estimator", SIGSTOP);
     let o = wait_bounded(child, Duration::from_secs(60));
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(4), "{t}");
+    exited_with(&o, 4);
     let rep = report(&run_dir(&out).unwrap());
     let r = &rep.restarts[0];
     assert_eq!(i64::from(r.dead_pid), i64::from(pid), "{:?}", rep.restarts);
@@ -76,13 +71,10 @@ fn a_hung_estimator_is_killed_and_restarted_and_the_run_is_degraded() {
 /// progress timeout names it, kills it and ends the run with exit 1.
 #[test]
 fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
-    let dir = tmpdir("hang-sim");
-    let cfg = config(&dir, &[], "\n[supervision]\nsim_progress_timeout_s = 1.0\n");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("hang-sim", "\n[supervision]\nsim_progress_timeout_s = 1.0\n");
     let (child, _, pid) = launch_and_signal(&cfg, &out, &["--sim", "--duration", "600"], 300, "sensor-reader", SIGSTOP);
     let o = wait_bounded(child, Duration::from_secs(60));
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(1), "{t}");
+    let t = exited_with(&o, 1);
     assert!(t.contains(&format!("sensor-reader (pid {pid}) hung: no process advanced for")), "{t}");
     assert!(t.contains("stopped (SIGSTOP"), "{t}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -106,8 +98,7 @@ fn an_active_estimator_that_publishes_nan_is_restarted() {
     // check ends the run; see the closing note of issue 16).
     let _slot = real_time_slot();
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "2"]);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(4), "{t}");
+    exited_with(&o, 4);
     let rep = report(&run.unwrap());
     let r = &rep.restarts[0];
     assert!(r.how.starts_with("unsound: no valid, finite estimate published in"), "{:?}", rep.restarts);
@@ -129,8 +120,7 @@ fn a_swapped_in_estimator_that_goes_silent_is_restarted() {
         "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 600\"]\n",
     );
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "3"]);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(4), "{t}");
+    exited_with(&o, 4);
     let rep = report(&run.unwrap());
     assert!(rep.swaps[0].ok, "{:?}", rep.swaps);
     let r = &rep.restarts[0];
@@ -149,8 +139,7 @@ fn a_run_with_sensor_faults_is_degraded_not_ok() {
     let dir = tmpdir("verdict-faults");
     let cfg = config(&dir, &[], "\n[sensor]\nmax_abs_tau_t_nm = 0.001\n");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "0.5"]);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(4), "{t}");
+    exited_with(&o, 4);
     let rep = report(&run.unwrap());
     let v = &rep.verdict;
     assert!(v.starts_with("DEGRADED"), "{v}");
@@ -169,13 +158,10 @@ fn a_run_with_sensor_faults_is_degraded_not_ok() {
 #[test]
 fn a_stage_killed_at_the_stop_makes_the_run_fail() {
     let _slot = real_time_slot();
-    let dir = tmpdir("killed-at-stop");
-    let cfg = config(&dir, &[], "\n[supervision]\nhang_cycles = 20000\n");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("killed-at-stop", "\n[supervision]\nhang_cycles = 20000\n");
     let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "1.5"], 800, "sensor-reader", SIGSTOP);
     let o = wait_bounded(child, Duration::from_secs(60));
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(1), "{t}");
+    exited_with(&o, 1);
     let rep = report(&run_dir(&out).unwrap());
     let v = &rep.verdict;
     assert!(v.contains(&format!("sensor-reader (pid {pid}) ignored SIGTERM and was killed at the stop")), "{v}");
@@ -188,9 +174,7 @@ fn a_stage_killed_at_the_stop_makes_the_run_fail() {
 #[test]
 fn sigkill_of_the_launcher_leaves_no_process_and_the_motor_at_zero() {
     let _slot = real_time_slot();
-    let dir = tmpdir("launcher-sigkill");
-    let cfg = config(&dir, &[], "");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("launcher-sigkill", "");
     let (mut child, pids) = launch_in_background(&cfg, &out, "60");
     std::thread::sleep(Duration::from_millis(500));
     send_signal(child.id() as i32, SIGKILL);
@@ -218,13 +202,10 @@ fn sigkill_of_the_launcher_leaves_no_process_and_the_motor_at_zero() {
 #[test]
 fn kill_9_of_the_plant_stops_the_pipeline_and_fails_the_run() {
     let _slot = real_time_slot();
-    let dir = tmpdir("kill-plant");
-    let cfg = config(&dir, &[], "");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("kill-plant", "");
     let (child, pids, pid) = launch_and_signal(&cfg, &out, &["--duration", "60"], 500, "plant", SIGKILL);
     let o = wait_bounded(child, Duration::from_secs(30));
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(1), "{t}");
+    let t = exited_with(&o, 1);
     assert!(t.contains(&format!("plant (pid {pid}) died: killed by signal 9")), "{t}");
     for (name, p) in pids.as_object().unwrap() {
         let p = p.as_i64().unwrap() as i32;
@@ -251,7 +232,7 @@ fn a_stage_whose_launcher_is_gone_exits_at_once() {
         .env("BACKDRIVE_LAUNCHER_PID", "1")
         .output()
         .unwrap();
-    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    exited_with(&o, 1);
     assert!(text(&o).contains("the launcher (pid 1) is gone"), "{}", text(&o));
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -260,9 +241,7 @@ fn a_stage_whose_launcher_is_gone_exits_at_once() {
 /// its report and exit with its verdict's code, not abort on the first print.
 #[test]
 fn a_closed_stdout_or_stderr_does_not_stop_the_run() {
-    let dir = tmpdir("closed-stdout");
-    let cfg = config(&dir, &[], "");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("closed-stdout", "");
     let mut child = Command::new(backdrive())
         .current_dir(root())
         .args(["launch", "--sim", "--duration", "0.3", "--config"])
@@ -278,7 +257,7 @@ fn a_closed_stdout_or_stderr_does_not_stop_the_run() {
     drop(child.stdout.take());
     drop(child.stderr.take());
     let o = wait_bounded(child, Duration::from_secs(60));
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let rep = report(&run_dir(&out).unwrap());
     assert_eq!(rep.verdict_class, VerdictClass::Ok, "{}", rep.verdict);
     let _ = std::fs::remove_dir_all(&dir);
@@ -290,9 +269,7 @@ fn a_closed_stdout_or_stderr_does_not_stop_the_run() {
 #[test]
 fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
     let _slot = real_time_slot();
-    let dir = tmpdir("full-disk");
-    let cfg = config(&dir, &[], "");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("full-disk", "");
     let (child, pids) = launch_in_background(&cfg, &out, "2");
     let pid = pid_of(&pids, "recorder");
     let lim = libc_rlimit { cur: 64 * 1024, max: 64 * 1024 };
@@ -303,8 +280,7 @@ fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
         0
     );
     let o = wait_bounded(child, Duration::from_secs(60));
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(4), "{t}");
+    let t = exited_with(&o, 4);
     assert!(t.contains("recorder: the trace is incomplete"), "{t}");
     let rep = report(&run_dir(&out).unwrap());
     let v = &rep.verdict;

@@ -283,7 +283,7 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
     let at: Vec<String> = (0..20).map(|i| format!("{:.2}", 0.5 + 0.8 * i as f64)).collect();
     let cfg = config(&dir, &[], &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")));
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "20"]);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let run = run.unwrap();
     let rep = report(&run);
     let swaps = &rep.swaps;
@@ -471,13 +471,10 @@ fn exhausting_max_restarts_stops_the_pipeline() {
 #[test]
 fn kill_9_of_the_estimator_falls_back_and_restarts() {
     let _slot = real_time_slot();
-    let dir = tmpdir("swap-kill");
-    let cfg = config(&dir, &[], "");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("swap-kill", "");
     let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "4"], 1000, "estimator", SIGKILL);
     let o = child.wait_with_output().unwrap();
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(4), "{t}");
+    exited_with(&o, 4);
     let run = run_dir(&out).unwrap();
     let rep = report(&run);
     let v = &rep.verdict;
@@ -519,12 +516,10 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
 #[test]
 fn kill_9_with_restart_never_stops_the_pipeline() {
     let _slot = real_time_slot();
-    let dir = tmpdir("swap-never");
-    let cfg = config(&dir, &[], "\n[swap]\nrestart = \"never\"\n");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("swap-never", "\n[swap]\nrestart = \"never\"\n");
     let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "4"], 1000, "estimator", SIGKILL);
     let o = child.wait_with_output().unwrap();
-    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    exited_with(&o, 1);
     let rep = report(&run_dir(&out).unwrap());
     let r = &rep.restarts;
     assert_eq!(r.len(), 1, "{r:?}");
@@ -590,7 +585,7 @@ fn the_swap_command_reports_the_outcome_and_its_exit_code() {
     assert!(!v.ok, "{v:?}");
     assert!(v.reason.as_deref().unwrap().contains("absolute path"), "{v:?}");
     let o = child.wait_with_output().unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let rep = report(&run_dir(&out).unwrap());
     assert_eq!(rep.swaps.len(), 6);
     assert_eq!(controller(&rep).active_generation, 3);
@@ -642,7 +637,7 @@ fn control_socket_run_directory_is_private_and_left_clean() {
     );
     let out = dir.join("out");
     let (o, run) = launch(&cfg, &out, &["--sim", "--duration", "0.2"]);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let run = run.unwrap();
     let name = run.file_name().unwrap().to_string_lossy().to_string();
     let pid = name.rsplit('-').next().unwrap();
@@ -670,7 +665,7 @@ fn control_socket_run_directory_is_private_and_left_clean() {
     // an ipc_root others can enter is refused
     std::fs::set_permissions(&ipc_root, std::fs::Permissions::from_mode(0o777)).unwrap();
     let (o, _) = launch(&cfg, &dir.join("out2"), &["--sim", "--duration", "0.2"]);
-    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    exited_with(&o, 3);
     assert!(
         text(&o).contains("other users can reach it") && text(&o).contains(&ipc_root.display().to_string()),
         "{}",

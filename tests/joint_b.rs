@@ -12,16 +12,11 @@ use std::path::{Path, PathBuf};
 fn joint_b_config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBuf {
     static N: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
     let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let mut text = std::fs::read_to_string(root().join("configs/joint-b.toml")).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/joint-b.toml")).unwrap();
     let ipc = format!("[pipeline]\nipc_root = \"/tmp/bdjb{}-{n}\"\n", std::process::id());
-    text = text.replacen("[pipeline]\n", &ipc, 1);
-    for (a, b) in replace {
-        assert!(text.contains(a), "joint-b.toml has no `{a}`");
-        text = text.replace(a, b);
-    }
-    text.push_str(extra);
+    let text = text.replacen("[pipeline]\n", &ipc, 1);
     let p = dir.join("joint-b.toml");
-    std::fs::write(&p, text).unwrap();
+    std::fs::write(&p, edited_config(text, "joint-b.toml", replace, extra)).unwrap();
     p
 }
 
@@ -32,6 +27,15 @@ fn remove_ipc_root(cfg: &Path) {
     if let Some(l) = text.lines().find(|l| l.starts_with("ipc_root = \"/tmp/bdjb")) {
         let _ = std::fs::remove_dir_all(l.trim_start_matches("ipc_root = ").trim_matches('"'));
     }
+}
+
+/// A simulated run of `cfg` (from [`joint_b_config`]) for `duration_s`, out under `dir`,
+/// expecting exit `code`: its trace (the run's private `ipc_root` removed).
+fn sim_trace(dir: &Path, cfg: &Path, duration_s: &str, code: i32) -> Vec<TraceRow> {
+    let (o, run) = launch(cfg, &dir.join("out"), &["--sim", "--duration", duration_s]);
+    remove_ipc_root(cfg);
+    exited_with(&o, code);
+    trace(&run.unwrap())
 }
 
 fn column(rows: &[TraceRow], c: impl Fn(&TraceRow) -> f64) -> Vec<f64> {
@@ -48,8 +52,7 @@ fn joint_b_realtime_run_cycles_every_stage_without_allocating_and_stops_at_zero(
     let cfg = joint_b_config(&dir, &[], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "1.5"]);
     remove_ipc_root(&cfg);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(0), "{t}");
+    exited_with(&o, 0);
     let r = report(&run.expect("run folder"));
     // 1.5 s at 500 µs = 3000 cycles; a real-time stop may cut the last few.
     let cycles = r.cycles;
@@ -74,10 +77,7 @@ fn joint_b_commands_beyond_e_max_are_clamped_to_12_v() {
         &[("step_deg = 5.0", "step_deg = 90.0"), ("e_max_v = 12.0\nomega_l", "e_max_v = 100.0\nomega_l")],
         "",
     );
-    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.0"]);
-    remove_ipc_root(&cfg);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
-    let rows = trace(&run.unwrap());
+    let rows = sim_trace(&dir, &cfg, "1.0", 0);
     let e = column(&rows, |r| r.e_v);
     let fl = column(&rows, |r| r.cmd_flags as f64);
     let asked: Vec<f64> = (0..rows.len()).map(|i| rows[i].cmd_diag1 + rows[i].cmd_diag2 + rows[i].cmd_diag3).collect();
@@ -106,10 +106,7 @@ fn joint_b_a_nan_estimate_never_reaches_the_motor() {
         &[],
         "\n[estimator]\ninject_fault = \"nan\"\ninject_after_cycles = 1000\n[supervision]\nhang_cycles = 20000\n",
     );
-    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.0"]);
-    remove_ipc_root(&cfg);
-    assert_eq!(o.status.code(), Some(4), "{}", text(&o));
-    let rows = trace(&run.unwrap());
+    let rows = sim_trace(&dir, &cfg, "1.0", 4);
     let e = column(&rows, |r| r.e_v);
     let cyc = column(&rows, |r| r.cycle as f64);
     assert!(e.iter().all(|v| v.is_finite()), "a non-finite voltage reached the motor");
@@ -134,7 +131,7 @@ fn two_simulated_pipelines_at_once_do_not_disturb_each_other() {
     let cfg = joint_b_config(&dir, &[], "");
     let args = ["--sim", "--duration", "1.0"];
     let (o, alone) = launch(&cfg, &dir.join("alone"), &args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let alone = alone.unwrap();
     // joint B on the simulated clock allocates as joint A does (tests/sim_clock.rs)
     let rep = report(&alone);

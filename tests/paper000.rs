@@ -17,7 +17,7 @@ fn calibrated_config() -> &'static PathBuf {
         let dir = tmpdir("paper000-cal");
         let map = dir.join("torque-offset.map");
         let o = backdrive_run(&["calibrate", "torque-offset", "--out", map.to_str().unwrap(), "--sweep-s", "20"]);
-        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        exited_with(&o, 0);
         let text = std::fs::read_to_string(&map).unwrap();
         assert!(text.starts_with("# backdrive torque-offset map v1 joint=joint-a"), "{text}");
         let line = format!("offset_map = \"{}\"", map.display());
@@ -37,7 +37,7 @@ fn scenario_dir(name: &str, cfg: &Path, ideal: bool) -> (serde_json::Value, Path
         args.push("--ideal");
     }
     let o = backdrive_run(&args);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let dir = out.join(name);
     assert!(dir.join(format!("{name}.png")).exists(), "plot");
     let s: serde_json::Value =
@@ -191,8 +191,7 @@ fn an_unstable_inertia_ratio_is_refused_with_its_bound() {
     let dir = tmpdir("paper000-unstable");
     let cfg = config(&dir, &[("mode = \"position\" ", "inertia_ratio = 0.05\nmode = \"torque\" ")], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1"]);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(2), "{t}");
+    let t = exited_with(&o, 2);
     assert!(t.contains("controller.inertia_ratio") && t.contains("stable range is ratio ≥"), "{t}");
     assert!(run.is_none());
 }

@@ -6,8 +6,7 @@ use std::process::Command;
 
 fn run(args: &[&str]) -> String {
     let o = Command::new(backdrive()).current_dir(root()).args(args).output().expect("run backdrive");
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(0), "{t}");
+    let t = exited_with(&o, 0);
     t
 }
 

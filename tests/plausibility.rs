@@ -19,7 +19,7 @@ fn sim_run(name: &str, plant: &str, duration: &str) -> Vec<TraceRow> {
     let cfg = config(&dir, &[("substeps = 20\n", &format!("substeps = 20\n{plant}\n"))], "");
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", duration]);
     // Invalid sensor data drove the motor to its safe zero: the run is DEGRADED (exit 4).
-    assert_eq!(o.status.code(), Some(4), "{}", text(&o));
+    exited_with(&o, 4);
     let run = run.expect("run folder");
     assert!(report(&run).verdict.starts_with("DEGRADED"));
     let t = trace(&run);
@@ -114,8 +114,7 @@ fn an_implausible_offset_map_is_refused_at_launch() {
     let line = format!("offset_map = \"{}\"", map.display());
     let cfg = config(&dir, &[("# offset_map = \"calibration/torque-offset.map\"", &line)], "");
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", "0.1"]);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(2), "{t}");
+    let t = exited_with(&o, 2);
     assert!(run.is_none(), "nothing may start: {t}");
     assert!(t.contains("key `estimator.offset_map`"), "{t}");
     assert!(t.contains(&format!("{}: torque-offset map: line 4", map.display())), "{t}");
@@ -136,8 +135,7 @@ fn a_flipped_torque_sensor_calibration_is_refused_at_launch() {
     let extra = format!("\n[joint_b]\ntorque_calibration = \"{}\"\n", cal.display());
     let cfg = config(&dir, &[("substeps = 20\n", "substeps = 20\nmodel = \"joint-b\"\n")], &extra);
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", "0.1"]);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(2), "{t}");
+    let t = exited_with(&o, 2);
     assert!(run.is_none(), "nothing may start: {t}");
     assert!(t.contains("key `joint_b.torque_calibration`"), "{t}");
     assert!(t.contains("a_nm_per_v = -6.53") && t.contains("positive"), "{t}");

@@ -12,7 +12,7 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     let dir = tmpdir("rt-smoke");
     let cfg = config(&dir, &[], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "3"]);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let run = run.unwrap();
     // report() reads report.json as the typed Report, which requires every key of it
     // (period_ns, clock, cycles, duration_s, host with preempt_rt, stages, end_to_end_ns,
@@ -141,9 +141,7 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
 #[test]
 fn kill_9_of_any_child_stops_the_pipeline_safely() {
     for victim in ["sensor-reader", "controller", "actuator-writer", "recorder"] {
-        let dir = tmpdir(&format!("kill-{victim}"));
-        let cfg = config(&dir, &[], "");
-        let out = dir.join("out");
+        let (dir, cfg, out) = fresh_run(&format!("kill-{victim}"), "");
         let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "60"], 500, victim, SIGKILL);
         let o = child.wait_with_output().unwrap();
         let t = text(&o);
@@ -160,9 +158,7 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
 /// ends at zero) and writes its report, as for SIGTERM.
 #[test]
 fn sighup_stops_the_pipeline_in_order_with_a_report() {
-    let dir = tmpdir("rt-sighup");
-    let cfg = config(&dir, &[], "");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("rt-sighup", "");
     let (child, _) = launch_in_background(&cfg, &out, "60");
     std::thread::sleep(Duration::from_millis(500));
     send_signal(child.id() as i32, SIGHUP);

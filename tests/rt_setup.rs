@@ -39,9 +39,7 @@ fn fifo_allowed(run: &std::path::Path) -> bool {
 
 #[test]
 fn every_stage_runs_with_the_scheduling_affinity_and_locked_memory_it_was_given() {
-    let dir = tmpdir("rt-setup");
-    let cfg = config(&dir, &[], "");
-    let out = dir.join("out");
+    let (dir, cfg, out) = fresh_run("rt-setup", "");
     let (child, pids) = launch_in_background(&cfg, &out, "3");
     std::thread::sleep(Duration::from_millis(500));
     let run = run_dir(&out).unwrap();
@@ -95,7 +93,7 @@ fn strict_policy_refuses_a_kernel_without_preempt_rt() {
     let cfg = config(&dir, &[("rt_policy = \"warn\"", "rt_policy = \"strict\"")], "");
     let out = dir.join("out");
     let (o, run) = launch(&cfg, &out, &["--duration", "1"]);
-    assert_eq!(o.status.code(), Some(3), "{}", text(&o));
+    exited_with(&o, 3);
     assert!(text(&o).contains("refusing to start on a kernel without PREEMPT_RT"), "{}", text(&o));
     assert!(run.is_none(), "no run folder for a refused start");
     let _ = std::fs::remove_dir_all(&dir);

@@ -15,7 +15,7 @@ fn step_reference_moves_the_link_to_the_target_and_runs_are_byte_identical() {
     for i in 0..2 {
         let out = dir.join(format!("out{i}"));
         let (o, run) = launch(&cfg, &out, &["--sim", "--duration", "1.5"]);
-        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        exited_with(&o, 0);
         let run = run.unwrap();
         let rows = trace(&run);
         assert_eq!(rows.len(), 3000, "one row per cycle");
@@ -79,7 +79,7 @@ fn the_link_holds_at_horizontal_only_under_gravity_compensation() {
             "",
         );
         let (o, run) = launch(&cfg, &dir.join(format!("out-{comp}")), &["--sim", "--duration", "1"]);
-        assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+        exited_with(&o, 0);
         let rows = trace(&run.unwrap());
         assert_eq!(rows.len(), 2000, "one row per cycle");
         // gravity acts in the plant: τ_g at the start is m·g·l·sin(π/2)
@@ -109,7 +109,7 @@ fn allocations_per_cycle_are_bounded_and_the_heap_never_grows() {
     let dir = tmpdir("sim-alloc");
     let cfg = config(&dir, &[], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1"]);
-    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    exited_with(&o, 0);
     let rep = report(&run.unwrap());
     for (stage, publishes) in PUBLISHES {
         assert_simulated_allocation_budget(&rep, stage, publishes, 1900);

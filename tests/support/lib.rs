@@ -46,15 +46,38 @@ pub fn tmpdir(name: &str) -> PathBuf {
 /// The shipped `launch.toml` with `extra` appended (later keys in new tables only) or
 /// `replace` pairs substituted.
 pub fn config(dir: &Path, replace: &[(&str, &str)], extra: &str) -> PathBuf {
-    let mut text = std::fs::read_to_string(root().join("launch.toml")).unwrap();
+    let text = std::fs::read_to_string(root().join("launch.toml")).unwrap();
+    let p = dir.join("launch.toml");
+    std::fs::write(&p, edited_config(text, "launch.toml", replace, extra)).unwrap();
+    p
+}
+
+/// The text of the configuration file `name` with `replace` pairs substituted (each must
+/// occur) and `extra` appended.
+pub fn edited_config(mut text: String, name: &str, replace: &[(&str, &str)], extra: &str) -> String {
     for (a, b) in replace {
-        assert!(text.contains(a), "launch.toml has no `{a}`");
+        assert!(text.contains(a), "{name} has no `{a}`");
         text = text.replace(a, b);
     }
     text.push_str(extra);
-    let p = dir.join("launch.toml");
-    std::fs::write(&p, text).unwrap();
-    p
+    text
+}
+
+/// A fresh temporary folder `name` (as [`tmpdir`]) with the shipped `launch.toml` and `extra`
+/// appended (as [`config`]) in it: returns the folder, the config and the folder for `--out`.
+pub fn fresh_run(name: &str, extra: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let dir = tmpdir(name);
+    let cfg = config(&dir, &[], extra);
+    let out = dir.join("out");
+    (dir, cfg, out)
+}
+
+/// Asserts that the launcher exited with `code` (the message is its output) and returns its
+/// output, stdout then stderr, as text.
+pub fn exited_with(o: &Output, code: i32) -> String {
+    let t = text(o);
+    assert_eq!(o.status.code(), Some(code), "{t}");
+    t
 }
 
 /// Runs `backdrive launch` and returns its output and the run folder.
