@@ -7,6 +7,13 @@ fn err(text: &str) -> ConfigError {
     LaunchConfig::parse(text, "launch.toml").unwrap_err()
 }
 
+/// The error of `text`, which must name `key`.
+fn err_at(text: &str, key: &str) -> ConfigError {
+    let e = err(text);
+    assert_eq!(e.key, key, "{e}");
+    e
+}
+
 #[test]
 fn empty_file_gives_the_defaults() {
     let c = LaunchConfig::parse("", "launch.toml").unwrap();
@@ -42,15 +49,13 @@ fn shipped_launch_toml_is_valid() {
 
 #[test]
 fn unknown_key_is_named_with_its_line() {
-    let e = err("[pipeline]\nperiod_us = 500\n\n[stages.plant]\ncore = 0\nbogus = 3\n");
-    assert_eq!(e.key, "stages.plant.bogus", "{e}");
+    let e = err_at("[pipeline]\nperiod_us = 500\n\n[stages.plant]\ncore = 0\nbogus = 3\n", "stages.plant.bogus");
     assert_eq!(e.line, Some(6), "{e}");
 }
 
 #[test]
 fn wrong_type_is_named_with_its_line() {
-    let e = err("[pipeline]\nperiod_us = \"fast\"\n");
-    assert_eq!(e.key, "pipeline.period_us", "{e}");
+    let e = err_at("[pipeline]\nperiod_us = \"fast\"\n", "pipeline.period_us");
     assert_eq!(e.line, Some(2), "{e}");
 }
 
@@ -72,29 +77,26 @@ fn core_that_does_not_exist() {
 
 #[test]
 fn unknown_stage_is_refused() {
-    let e = err("[stages.planner]\ncore = 0\n");
-    assert_eq!(e.key, "stages.planner", "{e}");
+    err_at("[stages.planner]\ncore = 0\n", "stages.planner");
 }
 
 #[test]
 fn phases_must_follow_the_pipeline() {
-    let e = err("[stages.estimator]\nphase_us = 100\n[stages.controller]\nphase_us = 50\n");
-    assert_eq!(e.key, "stages.controller.phase_us", "{e}");
+    let e = err_at(
+        "[stages.estimator]\nphase_us = 100\n[stages.controller]\nphase_us = 50\n",
+        "stages.controller.phase_us",
+    );
     assert_eq!(e.line, Some(4));
 }
 
 #[test]
 fn the_plant_has_a_deadline_not_a_phase() {
-    let e = err("[stages.plant]\ncore = 0\nphase_us = 400\n");
-    assert_eq!(e.key, "stages.plant.phase_us", "{e}");
+    let e = err_at("[stages.plant]\ncore = 0\nphase_us = 400\n", "stages.plant.phase_us");
     assert_eq!(e.line, Some(3));
     assert!(e.message.contains("plant.deadline_us"), "{e}");
-    let e = err("[plant]\ndeadline_us = 490\ndrive_latency_us = 20\n");
-    assert_eq!(e.key, "plant.deadline_us", "{e}");
-    let e = err("[stages.actuator-writer]\nphase_us = 420\n");
-    assert_eq!(e.key, "plant.deadline_us", "{e}");
-    let e = err("[pipeline]\nactuation_delay_us = 500\n");
-    assert_eq!(e.key, "pipeline.actuation_delay_us", "{e}");
+    err_at("[plant]\ndeadline_us = 490\ndrive_latency_us = 20\n", "plant.deadline_us");
+    err_at("[stages.actuator-writer]\nphase_us = 420\n", "plant.deadline_us");
+    err_at("[pipeline]\nactuation_delay_us = 500\n", "pipeline.actuation_delay_us");
 }
 
 #[test]
@@ -112,12 +114,13 @@ fn the_default_chain_is_event_triggered_with_deadlines() {
 
 #[test]
 fn spin_is_refused_on_a_shared_core() {
-    let e = err("[stages.controller]\ncore = 0\ntrigger = \"spin\"\n[stages.plant]\ncore = 0\n");
-    assert_eq!(e.key, "stages.controller.trigger", "{e}");
+    let e = err_at(
+        "[stages.controller]\ncore = 0\ntrigger = \"spin\"\n[stages.plant]\ncore = 0\n",
+        "stages.controller.trigger",
+    );
     assert_eq!(e.line, Some(3));
     assert!(e.message.contains("stages.plant.core"), "{e}");
-    let e = err("[stages.controller]\ntrigger = \"spin\"\n");
-    assert_eq!(e.key, "stages.controller.trigger", "{e}");
+    let e = err_at("[stages.controller]\ntrigger = \"spin\"\n", "stages.controller.trigger");
     assert!(e.message.contains("stages.controller.core"), "{e}");
     // Alone on its core: accepted.
     LaunchConfig::parse("[stages.controller]\ncore = 0\ntrigger = \"spin\"\n", "x").unwrap();

@@ -486,20 +486,16 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
                     .zip(&th)
                     .find(|(x, y)| **x >= v.cfg.joint_b.step_at_s && **y >= 0.9 * target)
                     .map(|(x, _)| x - v.cfg.joint_b.step_at_s);
-                let before_soft = at(6.45);
-                let soft = ts
-                    .iter()
-                    .zip(&th)
-                    .filter(|(x, _)| **x >= 6.5 && **x <= 10.55)
-                    .map(|(_, y)| (y - before_soft).abs())
-                    .fold(0.0, f64::max);
-                let base_impulse = at(14.45);
-                let impulse = ts
-                    .iter()
-                    .zip(&th)
-                    .filter(|(x, _)| **x >= 14.5 && **x <= 15.5)
-                    .map(|(_, y)| (y - base_impulse).abs())
-                    .fold(0.0, f64::max);
+                // The largest |θ_A − base| over [from_s, to_s] (0 if no sample is in it).
+                let deflection = |from_s: f64, to_s: f64, base: f64| {
+                    ts.iter()
+                        .zip(&th)
+                        .filter(|(x, _)| **x >= from_s && **x <= to_s)
+                        .map(|(_, y)| (y - base).abs())
+                        .fold(0.0, f64::max)
+                };
+                let soft = deflection(6.5, 10.55, at(6.45));
+                let impulse = deflection(14.5, 15.5, at(14.45));
                 let final_err = (at(18.45) - target).abs();
                 s.insert(
                     v.name.clone(),
