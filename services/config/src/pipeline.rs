@@ -54,6 +54,8 @@ pub struct Pipeline {
     pub join_lock: JoinLock,
     /// Where a process started into a running pipeline does its start-up.
     pub join_startup: JoinStartup,
+    /// When the running stages connect to the ports of a hot-swap candidate.
+    pub join_connect: JoinConnect,
     /// The loop's actuation delay (µs): sensor sample → command applied to the motor. The
     /// simulated clock applies every command exactly this long after its sample; the stability
     /// check and the friction observer's applied-torque model assume it; a real-time run
@@ -105,6 +107,21 @@ pub enum JoinStartup {
     Direct,
 }
 
+/// When the running stages connect to the ports a hot-swap candidate creates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum JoinConnect {
+    /// In the first send or receive that meets the new port (iceoryx2's own discovery):
+    /// inside a peer's cycle, once per port.
+    #[default]
+    InCycle,
+    /// In a connection slot after each cycle's output (0.8 P into the period, an extra timed
+    /// wake of every stage in every cycle of the swap window), with the candidate creating one
+    /// port per cycle early in it: the set-up leaves the cycle, at the cost of the extra wakes
+    /// (on the development VM they cost the loop more than they saved: README, Measured).
+    Slot,
+}
+
 /// The longest a held (controller) or stale (actuator-writer) command may drive the motor
 /// without a fresh input (µs).
 pub const MAX_HOLD_US: u64 = 100_000;
@@ -145,6 +162,7 @@ impl Default for Pipeline {
             ipc_root: default_ipc_root(),
             join_lock: JoinLock::OnFault,
             join_startup: JoinStartup::Housekeeping,
+            join_connect: JoinConnect::InCycle,
             actuation_delay_us: 50,
             event_transport: EventTransport::default(),
         }

@@ -13,7 +13,7 @@ use crate::rtsetup::{self, RtGuard, RtOutcome, RtRequest};
 use crate::stats::{LoopAllocations, StageStats};
 use crate::waker::DeadlineWaker;
 use crate::{alloc, signals};
-use backdrive_config::{ClockMode, EventTransport, JoinStartup, RtPolicy, Trigger};
+use backdrive_config::{ClockMode, EventTransport, JoinConnect, JoinStartup, RtPolicy, Trigger};
 use backdrive_types::StageId;
 use std::time::Duration;
 
@@ -133,14 +133,16 @@ pub struct JoinPace {
 }
 
 impl JoinPace {
-    /// Some for a process joining a real-time pipeline whose epoch it was given.
+    /// Some for a process joining a real-time pipeline whose epoch it was given, with
+    /// `pipeline.join_connect = "slot"` (paced creation has no use when peers connect in-cycle).
     pub fn of(ctx: &RunContext) -> Option<JoinPace> {
         let t0_ns = ctx.join_epoch_ns?;
-        (ctx.config.pipeline.clock == ClockMode::Realtime).then(|| JoinPace {
-            sched: Schedule { t0_ns, period_ns: ctx.config.period_ns(), phase_ns: 0 },
-            slot_cycle: std::cell::Cell::new(0),
-            late: std::cell::Cell::new(0),
-        })
+        (ctx.config.pipeline.clock == ClockMode::Realtime && ctx.config.pipeline.join_connect == JoinConnect::Slot)
+            .then(|| JoinPace {
+                sched: Schedule { t0_ns, period_ns: ctx.config.period_ns(), phase_ns: 0 },
+                slot_cycle: std::cell::Cell::new(0),
+                late: std::cell::Cell::new(0),
+            })
     }
 
     /// Waits for the next cycle's create slot.
@@ -481,6 +483,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     });
 
     let loop_cpu = crate::stats::current_cpu();
+    let connect_in_slot = !sim && cfg.pipeline.join_connect == JoinConnect::Slot;
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;
     // A process started into a running pipeline (hot-swap, restart) joins at the next release.
@@ -604,7 +607,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         // During a hot-swap window: connect to the ports that appeared in this cycle's
         // connection slot, after the cycle's output and before the next release (bounded:
         // one step; skipped when the cycle ran late).
-        if !sim && heartbeat.as_ref().is_some_and(|h| h.in_swap_window()) {
+        if connect_in_slot && heartbeat.as_ref().is_some_and(|h| h.in_swap_window()) {
             let at = sched.cycle_start_ns(k) + (period_ns as f64 * CONNECT_SLOT_FRACTION) as u64;
             if now_ns() < at && sleep_until_ns(at) == crate::clock::Sleep::Reached {
                 publ.update_connections();
