@@ -102,8 +102,9 @@ pub enum JoinStartup {
     /// cycle.
     #[default]
     Housekeeping,
-    /// On any CPU at SCHED_OTHER until its memory is locked, then on its configured core and
-    /// priority for the rest (connecting its ports there).
+    /// Where the launcher runs (in real time the launcher pins itself to the housekeeping CPU
+    /// once the pipeline runs) at SCHED_OTHER until its memory is locked, then on its
+    /// configured core and priority for the rest (connecting its ports there).
     Direct,
 }
 

@@ -253,6 +253,11 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         let t0 = backdrive_rt::clock::choose_epoch_ns(period, 50_000_000);
         t0_ns = t0;
         pipe.start(t0);
+        if let (true, Some(core)) = (realtime, cfg.stages.recorder.core) {
+            // The launcher's own work from here on (supervision, reports, and the forks of a
+            // hot-swap or restart) stays on the housekeeping CPU, off the real-time core.
+            pin_every_thread_to(core);
+        }
         match Swapper::new(&cfg, &exe, &run.dir, t0) {
             Ok(s) => swapper = Some(s),
             Err(e) => backdrive_rt::elogln!("backdrive: warning: estimator hot-swap unavailable in this run: {e}"),
@@ -392,4 +397,20 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         _ => report::exit_code(&rep),
     };
     RunResult { code, run_dir: Some(run.dir.clone()), report: Some(rep) }
+}
+
+/// Pins every thread of the launcher process to `core` (threads it creates later inherit it).
+/// Best effort: a refused call leaves that thread where it was.
+fn pin_every_thread_to(core: usize) {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else { return };
+    for t in tasks.flatten() {
+        let Some(tid) = t.file_name().to_str().and_then(|s| s.parse::<libc::pid_t>().ok()) else { continue };
+        // SAFETY: a zeroed cpu_set_t with one CPU set, passed with its size, for a thread of
+        // this process.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(core, &mut set);
+            libc::sched_setaffinity(tid, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        }
+    }
 }

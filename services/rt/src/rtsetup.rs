@@ -177,6 +177,18 @@ pub fn leave_realtime() {
     unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &p) };
 }
 
+/// Leaves the real-time path for the exit work: SCHED_OTHER ([`leave_realtime`]) and, when a
+/// housekeeping CPU is named, onto it, so that the tear-down's kernel work (unmapping a locked
+/// pool and shared memory: long non-preemptible stretches on a kernel without full
+/// preemption) runs beside the real-time core, not on it (a hot-swap's old estimator exits
+/// while its successor runs on the same core).
+pub fn retire_to(housekeeping_core: Option<usize>) {
+    leave_realtime();
+    if let Some(c) = housekeeping_core {
+        let _ = set_affinity(c);
+    }
+}
+
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
 pub fn lock_memory() -> Result<(), RtSetupError> {
     lock_memory_with(0)

@@ -644,7 +644,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     // The loop's allocation figures end here: the deadline thread's tear-down (removing its
     // iceoryx2 node) allocates, off the real-time path.
     let loop_alloc = meter.finish();
-    rtsetup::leave_realtime();
+    rtsetup::retire_to(if sim { None } else { cfg.stages.recorder.core });
     drop(waker); // stops the deadline thread (within a period); it tears down as SCHED_OTHER
     timing.counters.failed_publishes += publ.failed + stage.failed_publishes();
     let sc = cfg.stages.get(S::ID);
