@@ -299,18 +299,21 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
         // known before it joins only by trying: try on this thread and step back
         (out.affinity, out.sched_fifo) = (None, None);
     }
-    let fails = out.strict_failures();
-    if !fails.is_empty() {
-        if cfg.pipeline.rt_policy == RtPolicy::Strict {
-            ctx.fail(&format!("rt_policy = \"strict\" and real-time set-up failed: {}", fails.join("; ")));
-        }
-        crate::elogln!(
-            "{}: warning: real-time set-up incomplete (run is untuned): {}",
-            ctx.stage.name(),
-            fails.join("; ")
-        );
-    }
+    refuse_or_warn(ctx, &out);
     (guard, out)
+}
+
+/// A set-up step the host refused: under `rt_policy = "strict"` the process fails (the run is
+/// refused); otherwise a warning, and the run is untuned.
+fn refuse_or_warn(ctx: &RunContext, out: &RtOutcome) {
+    let fails = out.strict_failures();
+    if fails.is_empty() {
+        return;
+    }
+    if ctx.config.pipeline.rt_policy == RtPolicy::Strict {
+        ctx.fail(&format!("rt_policy = \"strict\" and real-time set-up failed: {}", fails.join("; ")));
+    }
+    crate::elogln!("{}: warning: real-time set-up incomplete (run is untuned): {}", ctx.stage.name(), fails.join("; "));
 }
 
 /// A process that did its start-up on the housekeeping CPU (`pipeline.join_startup =
@@ -330,17 +333,7 @@ fn promote_at_boundary(ctx: &RunContext, sched: &Schedule, rt: &mut RtOutcome) {
     let k = (now_ns() + lead_ns).saturating_sub(sched.t0_ns) / sched.period_ns + 1;
     sleep_until_ns(sched.cycle_start_ns(k) - lead_ns);
     rtsetup::promote(sc.core, sc.priority, rt);
-    let fails = rt.strict_failures();
-    if !fails.is_empty() {
-        if cfg.pipeline.rt_policy == RtPolicy::Strict {
-            ctx.fail(&format!("rt_policy = \"strict\" and real-time set-up failed: {}", fails.join("; ")));
-        }
-        crate::elogln!(
-            "{}: warning: real-time set-up incomplete (run is untuned): {}",
-            ctx.stage.name(),
-            fails.join("; ")
-        );
-    }
+    refuse_or_warn(ctx, rt);
 }
 
 /// Missed cycles of an event- or spin-triggered stage when it runs cycle `k` and the next
