@@ -39,6 +39,8 @@ pub struct TorqueOffsetMapFile {
 struct Pair([f64; 2]);
 
 impl TryFrom<Vec<f64>> for Pair {
+    // String: serde turns a `try_from` error into the deserializer's own message (with the
+    // key and line that `FileError` adds), so a typed error would only be formatted anyway.
     type Error = String;
     fn try_from(v: Vec<f64>) -> Result<Self, String> {
         match v[..] {
