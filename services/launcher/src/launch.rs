@@ -351,6 +351,15 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     drop(swapper);
     crate::hotswap::misses_from_trace(&run.dir, &mut swaps);
     let stats = report::load_stats(&run.dir);
+    // The recorder writes its stats after the trace's last row: without them the trace may
+    // end early (or mid-row), and the run is not OK.
+    let recorder_started = pipe.procs.iter().any(|p| p.id == StageId::Recorder);
+    let failure = if recorder_started && !stats.iter().any(|s| s.stage == StageId::Recorder.name()) {
+        let lost = "the recorder wrote no stats (it did not finish): trace.csv may be incomplete".to_string();
+        Some(failure.map_or(lost.clone(), |f| format!("{f}; {lost}")))
+    } else {
+        failure
+    };
     let info = RunInfo {
         period_ns: cfg.period_ns(),
         clock: cfg.pipeline.clock,
