@@ -402,6 +402,23 @@ fn await_input<S: Stage>(
     }
 }
 
+/// Connects every port of a stage to the peers that appeared: its input, its output, the
+/// applied-command topic (when it reads it) and its own extra ports. Maps memory and
+/// allocates: before the loop, when the lock-step is idle, or in a connection slot.
+fn connect_ports<S: StageLifecycle>(
+    publ: &Pub<S::Out>,
+    sub: &Sub<S::In>,
+    applied: Option<&Sub<backdrive_types::Command>>,
+    stage: &S,
+) {
+    publ.update_connections();
+    sub.update_connections();
+    if let Some(a) = applied {
+        a.update_connections();
+    }
+    stage.update_connections();
+}
+
 /// Runs a stage process to completion and exits.
 pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();
@@ -452,19 +469,11 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
     // Every process is up now: connect to all peers before the first release, so the
     // loop sees no topology change (connection set-up maps memory and allocates).
-    let connect = || {
-        publ.update_connections();
-        sub.update_connections();
-        if let Some(a) = &applied {
-            a.update_connections();
-        }
-        stage.update_connections();
-    };
-    connect();
+    connect_ports(&publ, &sub, applied.as_ref(), &stage);
     if trigger == Trigger::Time {
         // Once more shortly before T0, after every peer has done the same.
         sleep_until_ns(t0_ns.saturating_sub(10_000_000));
-        connect();
+        connect_ports(&publ, &sub, applied.as_ref(), &stage);
     }
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
     promote_at_boundary(&ctx, &sched, &mut rt);
@@ -506,9 +515,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
                         // Idle: connect to peers that appeared (a process started into the
                         // running pipeline gets this topic's history sample now, not only at
                         // the next publish).
-                        publ.update_connections();
-                        sub.update_connections();
-                        stage.update_connections();
+                        connect_ports(&publ, &sub, None, &stage);
                     }
                     continue;
                 };
@@ -603,12 +610,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         if connect_in_slot && heartbeat.as_ref().is_some_and(|h| h.in_swap_window()) {
             let at = sched.cycle_start_ns(k) + (period_ns as f64 * CONNECT_SLOT_FRACTION) as u64;
             if now_ns() < at && sleep_until_ns(at) == crate::clock::Sleep::Reached {
-                publ.update_connections();
-                sub.update_connections();
-                if let Some(a) = &applied {
-                    a.update_connections();
-                }
-                stage.update_connections();
+                connect_ports(&publ, &sub, applied.as_ref(), &stage);
                 timing.counters.connect_slots += 1;
             }
         }
