@@ -283,3 +283,78 @@ impl McapOut {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(cycle: u64, generation: u32) -> CycleHeader {
+        let mut h = CycleHeader::new(cycle, cycle * 500_000);
+        h.generation = generation;
+        h.stamps_ns[StageId::Estimator as usize] = 1_000 + cycle;
+        h
+    }
+
+    fn read(path: &std::path::Path) -> Vec<(String, u64, u64)> {
+        let bytes = std::fs::read(path).unwrap();
+        mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .map(|m| {
+                let m = m.unwrap();
+                (m.channel.topic.clone(), m.log_time, m.publish_time)
+            })
+            .collect()
+    }
+
+    /// Gaps in the cycle numbers are drops, per generation; log_time is the producer's stamp.
+    #[test]
+    fn counts_gaps_per_generation_and_stamps_log_time() {
+        let dir = std::env::temp_dir().join(format!("mcap-out-rt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("run.mcap");
+        let mut m = McapOut::create(&path, false);
+        for (c, g) in [(0, 1), (1, 1), (1, 2), (4, 1), (2, 2)] {
+            m.record(Channel::Estimate, &header(c, g), json!({"header": {"cycle": c}}));
+        }
+        m.finish();
+        assert_eq!(m.error, None);
+        assert_eq!(m.messages[Channel::Estimate as usize], 5);
+        assert_eq!(m.drops[Channel::Estimate as usize], 2, "cycles 2 and 3 of generation 1");
+        let msgs = read(&path);
+        assert_eq!(msgs.len(), 5);
+        assert_eq!(msgs[3], (TOPICS[1].to_string(), 1_004, 2_000_000));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Simulated clock: written in (cycle, channel) order, both times release_ns.
+    #[test]
+    fn sim_writes_in_cycle_order() {
+        let dir = std::env::temp_dir().join(format!("mcap-out-sim-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("run.mcap");
+        let mut m = McapOut::create(&path, true);
+        m.record(Channel::Truth, &header(0, 1), json!({"header": {}}));
+        m.record(Channel::Truth, &header(1, 1), json!({"header": {}}));
+        m.record(Channel::Sensor, &header(1, 1), json!({"header": {}}));
+        m.record(Channel::Sensor, &header(0, 1), json!({"header": {}}));
+        m.release_through(0);
+        m.finish();
+        let msgs = read(&path);
+        let order: Vec<_> = msgs.iter().map(|(t, l, p)| (t.as_str(), *l, *p)).collect();
+        assert_eq!(
+            order,
+            [(TOPICS[0], 0, 0), (TOPICS[4], 0, 0), (TOPICS[0], 500_000, 500_000), (TOPICS[4], 500_000, 500_000)]
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// An unwritable path is an error kept for the report, not a panic.
+    #[test]
+    fn an_unwritable_path_is_recorded() {
+        let mut m = McapOut::create(std::path::Path::new("/nonexistent-dir/run.mcap"), false);
+        m.record(Channel::Sensor, &header(0, 1), json!({}));
+        m.finish();
+        assert!(m.error.as_deref().is_some_and(|e| e.contains("run.mcap")));
+        assert_eq!(m.messages[0], 0);
+    }
+}
