@@ -25,6 +25,9 @@ const POLL_SIM: std::time::Duration = std::time::Duration::from_micros(50);
 /// finds 2).
 const TRUTH_CATCH_UP: usize = 64;
 
+/// Simulated clock: how long the truth must be quiet after a stop before the recorder ends.
+const SIM_STOP_QUIET: std::time::Duration = std::time::Duration::from_millis(50);
+
 /// The recorder process.
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let ipc = Ipc::new("recorder", &ctx.iceoryx2_toml).unwrap_or_else(|e| ctx.fail(&e.to_string()));
@@ -106,7 +109,21 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         // (its shallow truth queue), so a short poll keeps the simulation fast.
         std::thread::sleep(if sim { POLL_SIM } else { POLL_REALTIME });
     }
-    drain(&sub, &mut w, &mut mcap);
+    let mut newest = drain(&sub, &mut w, &mut mcap);
+    if sim {
+        // The plant waits for the recorder here (a 2-deep truth queue): a stop that comes
+        // while it still sends its last cycles must not cut them off. Drain until the truth
+        // has been quiet for SIM_STOP_QUIET.
+        let mut quiet_since = std::time::Instant::now();
+        while quiet_since.elapsed() < SIM_STOP_QUIET {
+            std::thread::sleep(POLL_SIM);
+            let n = drain(&sub, &mut w, &mut mcap);
+            if n != newest {
+                newest = n;
+                quiet_since = std::time::Instant::now();
+            }
+        }
+    }
     mcap.finish();
     if let Some(e) = &mcap.error {
         backdrive_rt::elogln!("recorder: the recording is incomplete: cannot write {e}");
