@@ -381,14 +381,6 @@ impl Backlog {
         self.inputs.copy_within(n..self.len, 0);
         self.len -= n;
     }
-
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
 }
 
 /// The estimator stage: validity handling around a [`JointEstimator`], and its side of the

@@ -228,12 +228,7 @@ pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
             out.mlockall = recorded(lock_memory());
         }
     }
-    if let Some(c) = req.core {
-        out.affinity = recorded(set_affinity(c));
-    }
-    if let Some(p) = req.priority {
-        out.sched_fifo = recorded(set_sched_fifo(p));
-    }
+    promote(req.core, req.priority, &mut out);
     let mut dma = None;
     if req.dma_latency_zero {
         match hold_dma_latency_zero() {

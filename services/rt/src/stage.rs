@@ -295,8 +295,8 @@ pub fn setup_rt(ctx: &RunContext) -> (RtGuard, RtOutcome) {
     };
     let (guard, mut out) = rtsetup::apply(&req);
     if housekeeping {
-        // its place is recorded when it moves there; a bad core or a refused priority is
-        // known before it joins only by trying: try on this thread and step back
+        // the outcomes recorded are those of its own core and priority, set when it moves
+        // there (`promote_at_boundary`), not of the housekeeping pin
         (out.affinity, out.sched_fifo) = (None, None);
     }
     refuse_or_warn(ctx, &out);
