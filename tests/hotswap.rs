@@ -130,7 +130,7 @@ fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
     let w = &swaps[0];
     assert!(w.ok, "{w:?}");
     assert_eq!(w.new_generation, 2);
-    assert!(w.shadow_cycles >= 200, "{w:?}");
+    assert!(w.shadow_cycles >= backdrive_config::SwapConfig::default().shadow_cycles, "{w:?}");
     assert_eq!(w.cycles_without_fresh_estimate, 0, "{w:?}");
     assert_eq!(w.max_abs_diff_in_shadow_nm, 0.0, "the restored estimator is bit-identical: {w:?}");
     let (start, sw) = (w.start_cycle, w.switch_cycle);
@@ -395,7 +395,7 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     let (rep, rows) = sim_run(&dir, "swap", extra, "1.5");
     let w = first_swap_rolled_back("silent", &rep, "timed out");
     // it fell silent after 30 of its cycles: fewer shadow cycles than a window
-    assert!(w.shadow_cycles < 200, "{w:?}");
+    assert!(w.shadow_cycles < backdrive_config::SwapConfig::default().shadow_cycles, "{w:?}");
     assert_rolled_back_untouched("silent", &rep, Some((&base, &rows)));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -16,7 +16,12 @@ pub enum RestartPolicy {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SwapConfig {
-    /// Consecutive agreeing shadow cycles before the controller switches.
+    /// Consecutive agreeing shadow cycles before the controller switches. Default 100 (50 ms at
+    /// 2 kHz): with the same parameters the restored estimator agrees from its first cycle (the
+    /// difference is 0 to the bit on the simulated clock), and with changed ones the settled
+    /// rule (a difference varying by at most `tolerance_nm` over the window) is judged over 50 ms,
+    /// three time constants of the fastest observer shipped (L = 60 /s). Until issue 11 it was
+    /// 200; half of a swap's duration was this window.
     pub shadow_cycles: u32,
     /// Agreement: |τ_m(new estimate) − τ_m(old estimate)| ≤ this (Nm), every shadow cycle.
     pub tolerance_nm: f64,
@@ -39,7 +44,7 @@ pub struct SwapConfig {
 impl Default for SwapConfig {
     fn default() -> Self {
         SwapConfig {
-            shadow_cycles: 200,
+            shadow_cycles: 100,
             tolerance_nm: 1e-3,
             settled_bound_nm: 1e-2,
             timeout_s: 5.0,

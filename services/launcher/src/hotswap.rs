@@ -669,10 +669,6 @@ impl Swapper {
                     }
                     return;
                 }
-                if pipe.procs[idx].exit.is_some_and(|s| !s.success()) {
-                    // a crashed process leaves its ports behind
-                    let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
-                }
                 let cur = self.current.take().expect("checked");
                 pipe.mark_swap_window(false);
                 let mut rec = cur.rec;
@@ -682,6 +678,11 @@ impl Swapper {
                     st.cycles_without_fresh_estimate - cur.start_status.cycles_without_fresh_estimate;
                 rec.cycles_without_fresh_estimate_before = self.history.count_before(rec.start_cycle, rec.end_cycle);
                 rec.duration_ms = ms(cur.started.elapsed());
+                // A stage leaves by `exit`, without dropping its ports, and the stages do not
+                // scan for dead nodes themselves (`services/rt/iceoryx2.toml`: that scan cost a
+                // joining estimator tens of ms): the launcher removes the leaver's ports here,
+                // off every real-time path, before the next swap may start.
+                let _ = backdrive_rt::ipc::cleanup_dead_nodes(&self.run_dir.join("iceoryx2.toml"));
                 self.finish(cur.req, rec);
             }
         }
