@@ -265,7 +265,8 @@ fn a_closed_stdout_or_stderr_does_not_stop_the_run() {
 
 /// A full disk for the trace (the recorder's RLIMIT_FSIZE set to 64 KiB while it runs; the
 /// 2 s trace is larger): the run used to end "OK" with a truncated trace. Now the recorder
-/// reports the write error and the run is DEGRADED (exit 4), naming the trace.
+/// reports the write error and the run is DEGRADED (exit 4), naming the trace (and the
+/// recording, `run.mcap`, which meets the same limit).
 #[test]
 fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
     let _slot = real_time_slot();
@@ -285,6 +286,10 @@ fn a_trace_that_cannot_be_written_makes_the_run_degraded() {
     let rep = report(&run_dir(&out).unwrap());
     let v = &rep.verdict;
     assert!(v.contains("the trace is incomplete"), "{v}");
+    // run.mcap hits the same limit: its error is kept and named too, the trace written apart.
+    let rec = &rep.stages.recorder.as_ref().expect("recorder stats").extra;
+    assert!(rec.mcap_error.as_deref().is_some_and(|e| e.contains("run.mcap")), "{rec:?}");
+    assert!(v.contains("the recording run.mcap is incomplete"), "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

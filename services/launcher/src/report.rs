@@ -81,6 +81,9 @@ fn degradations(info: &RunInfo, stats: &[StageStats], stages: &Stages) -> Vec<St
     if let Some(e) = stages.recorder.as_ref().and_then(|r| r.extra.write_error.as_ref()) {
         v.push(format!("the trace is incomplete ({e})"));
     }
+    if let Some(e) = stages.recorder.as_ref().and_then(|r| r.extra.mcap_error.as_ref()) {
+        v.push(format!("the recording run.mcap is incomplete ({e})"));
+    }
     v
 }
 

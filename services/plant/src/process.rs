@@ -25,7 +25,7 @@ use backdrive_config::{ClockMode, ExternalShape, LaunchConfig, PlantModel};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
 use backdrive_rt::histo::{Counters, Histo, StageTiming};
-use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, TRACE_DEPTH};
+use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, SIM_TRACE_DEPTH, TRACE_DEPTH};
 use backdrive_rt::signals;
 use backdrive_rt::stage::{setup_rt, LoopMeter, SUPERVISION_TIMEOUT};
 use backdrive_rt::stats::StageStats;
@@ -455,7 +455,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let mut act_sub: Sub<Command> =
         ipc.subscriber(topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut truth_pub: Pub<PlantTruth> = ipc
-        .publisher(topic::TRUTH, Qos::Trace { depth: TRACE_DEPTH, block_when_full: sim })
+        .publisher(
+            topic::TRUTH,
+            Qos::Trace { depth: if sim { SIM_TRACE_DEPTH } else { TRACE_DEPTH }, block_when_full: sim },
+        )
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut plant = LoopbackPlant::from_config(&cfg);
     let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);

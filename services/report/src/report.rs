@@ -485,6 +485,17 @@ pub struct RecorderExtra {
     pub last_cycle: Option<u64>,
     /// The first write error (the trace is incomplete from there on).
     pub write_error: Option<String>,
+    /// `run.mcap`: messages written per MCAP topic (`/backdrive/joint/sensor`, ...).
+    #[serde(default)]
+    pub mcap_messages: std::collections::BTreeMap<String, u64>,
+    /// `run.mcap`: samples lost per MCAP topic (gaps in `header.cycle` per producer
+    /// generation: the recorder fell behind a latest-wins control queue, and drops rather
+    /// than back-pressure the loop).
+    #[serde(default)]
+    pub mcap_drops: std::collections::BTreeMap<String, u64>,
+    /// The first error writing `run.mcap` (the recording is incomplete from there on).
+    #[serde(default)]
+    pub mcap_error: Option<String>,
 }
 
 /// One estimator process of a later generation (`report.json` → `estimator_generations`).

@@ -246,6 +246,21 @@ impl Ipc {
         Ok(Pub { publisher, notifier, dropped: 0, failed: 0 })
     }
 
+    /// A [`Tap`] on `topic` (no listener), with the queue depth of `qos`.
+    pub fn tap<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Tap<T>, IpcError> {
+        let ps = self.pubsub::<T>(topic, qos)?;
+        let depth = match qos {
+            Qos::Control => CONTROL_DEPTH,
+            Qos::Trace { depth, .. } => depth,
+        };
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(depth)
+            .create()
+            .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
+        Ok(Tap { subscriber })
+    }
+
     /// A subscriber (plus listener) on `topic`.
     pub fn subscriber<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Sub<T>, IpcError> {
         let ps = self.pubsub::<T>(topic, qos)?;
@@ -333,6 +348,12 @@ pub const CONTROL_DEPTH: usize = 8;
 /// Depth of the lossless trace queue (plant → recorder): 2 s at 2 kHz.
 pub const TRACE_DEPTH: usize = 4096;
 
+/// Depth of the trace queue on the simulated clock: shallower than [`CONTROL_DEPTH`], so the
+/// plant (which waits when it is full) never runs more than a few cycles ahead of the recorder
+/// and the recorder's latest-wins control subscriptions lose nothing: `run.mcap` is the same
+/// in every sim run.
+pub const SIM_TRACE_DEPTH: usize = 2;
+
 /// Event id of a data notification.
 pub const EVENT_DATA: usize = 0;
 pub const EVENT_NOTIFIER_CREATED: usize = 1;
@@ -340,6 +361,22 @@ pub const EVENT_NOTIFIER_DROPPED: usize = 2;
 pub const EVENT_NOTIFIER_DEAD: usize = 3;
 /// Event id of a stage's own deadline thread (semaphore transport): "your deadline passed".
 pub const EVENT_DEADLINE: usize = 4;
+
+/// A subscriber without a listener, for a non-RT consumer that polls (the recorder on the
+/// control topics): it adds no notification target to the producers' cycles.
+pub struct Tap<T: Sample> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+}
+
+impl<T: Sample> Tap<T> {
+    /// Takes the oldest queued sample.
+    pub fn next(&self) -> Option<T> {
+        match crate::alloc::in_ipc(|| self.subscriber.receive()) {
+            Ok(Some(s)) => Some(*s.payload()),
+            _ => None,
+        }
+    }
+}
 
 /// The notifying side of a topic's event, on either transport.
 pub enum NotifierPort {

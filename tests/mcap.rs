@@ -1,0 +1,135 @@
+//! `run.mcap`: the recorder's MCAP file, read back with the mcap crate.
+
+use backdrive_e2e::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// The channels the recorder writes, and the MCAP topic of each.
+const TOPICS: [&str; 5] = [
+    "/backdrive/joint/sensor",
+    "/backdrive/joint/estimate",
+    "/backdrive/joint/command",
+    "/backdrive/plant/actuator",
+    "/backdrive/plant/truth",
+];
+
+/// The stage producing each of [`TOPICS`].
+const PRODUCERS: [&str; 5] = ["sensor-reader", "estimator", "controller", "actuator-writer", "plant"];
+
+/// The first cycle `stage` did not reach (its stats' `next_cycle`).
+fn next_cycle(rep: &Report, stage: &str) -> u64 {
+    stage_of(rep, stage).next_cycle.unwrap_or_else(|| panic!("{stage}: next_cycle"))
+}
+
+/// One message of the file: topic, log_time, publish_time, data.
+type Msg = (String, u64, u64, Vec<u8>);
+
+/// Every message of `run/run.mcap` in file order, checking each channel's schema on the way.
+fn read_mcap(run: &Path) -> Vec<Msg> {
+    let bytes = std::fs::read(run.join("run.mcap")).expect("run.mcap exists");
+    let mut out = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).expect("run.mcap is an MCAP file") {
+        let m = m.expect("every message decodes");
+        let schema = m.channel.schema.as_ref().expect("every channel has a schema");
+        assert_eq!(schema.encoding, "jsonschema", "{}", m.channel.topic);
+        assert_eq!(m.channel.message_encoding, "json", "{}", m.channel.topic);
+        let _: serde_json::Value = serde_json::from_slice(&schema.data).expect("the schema is JSON");
+        out.push((m.channel.topic.clone(), m.log_time, m.publish_time, m.data.into_owned()));
+    }
+    out
+}
+
+/// A 1.5 s real-time run: the five channels with their JSON Schemas, one message per cycle on
+/// the control channels apart from the counted drops, and non-decreasing log times.
+///
+/// Bound, per channel against its producer's own cycle count (`next_cycle` in its stats: the
+/// stages stop one after the other, downstream ones up to ~100 cycles before the plant, so the
+/// report's `cycles`, the plant's, is no bound for them): messages + drops ≥ next_cycle − 20.
+/// Drops are counted from gaps between recorded cycles, so only cycles before the first and
+/// after the last recorded sample can go uncounted: the recorder subscribes before it reports
+/// ready (the stages start after that, at a future t0), and it drains its queues once more
+/// after the stages stopped; 20 cycles (10 ms) leave room for a sample still in flight at the
+/// stop on a loaded machine. A stage that outlives the recorder at the stop (the launcher
+/// stops them in turn; on a loaded machine one may run on for a while) is bounded by the last
+/// cycle the recorder saw, its trace's `last_cycle`. At most next_cycle + 2 messages: one per cycle, plus a
+/// stage's last safe output at its stop.
+#[test]
+fn real_time_run_writes_every_channel_with_json_schemas_and_counts_its_drops() {
+    let _rt = real_time_slot();
+    let dir = tmpdir("mcap-rt");
+    let cfg = config(&dir, &[], "");
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "1.5"]);
+    exited_with(&o, 0);
+    let run = run.unwrap();
+    let rep = report(&run);
+    let rec = &rep.stages.recorder.as_ref().expect("recorder stats").extra;
+    assert_eq!(rec.mcap_error, None);
+    let msgs = read_mcap(&run);
+    let mut per: BTreeMap<&str, Vec<(u64, u64)>> = BTreeMap::new();
+    for (t, log, publ, data) in &msgs {
+        let topic = TOPICS.iter().find(|x| **x == t.as_str()).unwrap_or_else(|| panic!("unexpected topic {t}"));
+        let v: serde_json::Value = serde_json::from_slice(data).expect("JSON message");
+        assert!(v["header"]["cycle"].is_u64(), "{t}: a header with its cycle");
+        per.entry(topic).or_default().push((*log, *publ));
+    }
+    assert!(rep.cycles > 2000, "a 1.5 s run at 2 kHz: {} cycles", rep.cycles);
+    for t in TOPICS {
+        let times = per.get(t).unwrap_or_else(|| panic!("no message on {t}"));
+        let n = times.len() as u64;
+        assert_eq!(rec.mcap_messages.get(t), Some(&n), "{t}: the report counts what the file holds");
+        let drops = rec.mcap_drops.get(t).copied().unwrap_or_else(|| panic!("{t}: drops reported"));
+        let stage = PRODUCERS[TOPICS.iter().position(|x| *x == t).unwrap()];
+        let cycles = next_cycle(&rep, stage);
+        let recorded_until = rec.last_cycle.expect("trace rows") + 1;
+        assert!(
+            n + drops + 20 >= cycles.min(recorded_until),
+            "{t}: {n} messages + {drops} drops for {stage}'s {cycles} cycles"
+        );
+        assert!(n <= cycles + 2, "{t}: at most one message per cycle ({n} for {stage}'s {cycles})");
+        for w in times.windows(2) {
+            assert!(w[1].0 >= w[0].0, "{t}: log times non-decreasing: {:?}", w);
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The simulated clock: two runs of the same config write the same MCAP messages (topic,
+/// log_time, publish_time and data of every message, in order), with log_time = release_ns =
+/// k·P, and no drops (the plant waits for the recorder there: `SIM_TRACE_DEPTH`).
+#[test]
+fn simulated_clock_runs_write_identical_mcap_messages() {
+    let dir = tmpdir("mcap-sim");
+    let cfg = config(&dir, &[], "");
+    let mut runs = Vec::new();
+    for i in 0..2 {
+        let (o, run) = launch(&cfg, &dir.join(format!("out{i}")), &["--sim", "--duration", "0.5"]);
+        exited_with(&o, 0);
+        let run = run.unwrap();
+        let rep = report(&run);
+        let rec = &rep.stages.recorder.as_ref().expect("recorder stats").extra;
+        assert_eq!(rec.mcap_error, None);
+        let msgs = read_mcap(&run);
+        for (t, stage) in TOPICS.iter().zip(PRODUCERS) {
+            assert_eq!(rec.mcap_drops.get(*t), Some(&0), "{t}: no drops on the simulated clock");
+            let n = msgs.iter().filter(|m| m.0 == *t).count() as u64;
+            let cycles = next_cycle(&rep, stage);
+            assert!(n >= cycles && n <= cycles + 1, "{t}: one message per cycle of {stage} ({n} for {cycles})");
+        }
+        for (t, log, publ, data) in &msgs {
+            let v: serde_json::Value = serde_json::from_slice(data).unwrap();
+            let k = v["header"]["cycle"].as_u64().unwrap();
+            assert_eq!(Some(*log), v["header"]["release_ns"].as_u64(), "{t}: log_time = release_ns");
+            if k < rep.cycles {
+                // (A stage's last safe output at its stop may come after the plant's last cycle.)
+                assert_eq!(*log, k * rep.period_ns, "{t}: log_time = k·P");
+            }
+            assert_eq!(log, publ, "{t}");
+        }
+        runs.push(msgs);
+    }
+    assert_eq!(runs[0].len(), runs[1].len(), "same number of messages");
+    for (i, (a, b)) in runs[0].iter().zip(&runs[1]).enumerate() {
+        assert!(a == b, "message {i} differs: {:?} vs {:?}", (&a.0, a.1, a.2), (&b.0, b.1, b.2));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
