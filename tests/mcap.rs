@@ -4,7 +4,7 @@ use backdrive_e2e::*;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The channels the recorder writes, and the MCAP topic of each.
+/// The per-cycle channels the recorder writes, and the MCAP topic of each.
 const TOPICS: [&str; 5] = [
     "/backdrive/joint/sensor",
     "/backdrive/joint/estimate",
@@ -12,6 +12,9 @@ const TOPICS: [&str; 5] = [
     "/backdrive/plant/actuator",
     "/backdrive/plant/truth",
 ];
+
+/// The controller's arbitration status: sampled from its blackboard, on change.
+const SWAP_STATUS: &str = "/backdrive/swap/status";
 
 /// The stage producing each of [`TOPICS`].
 const PRODUCERS: [&str; 5] = ["sensor-reader", "estimator", "controller", "actuator-writer", "plant"];
@@ -66,11 +69,26 @@ fn real_time_run_writes_every_channel_with_json_schemas_and_counts_its_drops() {
     assert_eq!(rec.mcap_error, None);
     let msgs = read_mcap(&run);
     let mut per: BTreeMap<&str, Vec<(u64, u64)>> = BTreeMap::new();
+    let mut status = Vec::new();
     for (t, log, publ, data) in &msgs {
-        let topic = TOPICS.iter().find(|x| **x == t.as_str()).unwrap_or_else(|| panic!("unexpected topic {t}"));
         let v: serde_json::Value = serde_json::from_slice(data).expect("JSON message");
         assert!(v["header"]["cycle"].is_u64(), "{t}: a header with its cycle");
+        if t == SWAP_STATUS {
+            status.push((*log, v));
+            continue;
+        }
+        let topic = TOPICS.iter().find(|x| **x == t.as_str()).unwrap_or_else(|| panic!("unexpected topic {t}"));
         per.entry(topic).or_default().push((*log, *publ));
+    }
+    // The arbitration status: at least its first state, the active generation 1 and no trial
+    // (no swap in this run), stamped at its cycle's release T0 + k·P.
+    assert!(!status.is_empty(), "no message on {SWAP_STATUS}");
+    assert_eq!(rec.mcap_messages.get(SWAP_STATUS), Some(&(status.len() as u64)));
+    for (log, v) in &status {
+        assert_eq!(v["active_generation"], 1, "{v}");
+        assert_eq!(v["state"], "idle", "{v}");
+        let k = v["header"]["cycle"].as_u64().unwrap();
+        assert_eq!(*log, rep.t0_ns + k * rep.period_ns, "{v}");
     }
     assert!(rep.cycles > 2000, "a 1.5 s run at 2 kHz: {} cycles", rep.cycles);
     for t in TOPICS {
@@ -101,6 +119,7 @@ fn simulated_clock_runs_write_identical_mcap_messages() {
     let dir = tmpdir("mcap-sim");
     let cfg = config(&dir, &[], "");
     let mut runs = Vec::new();
+    let mut files = Vec::new();
     for i in 0..2 {
         let (o, run) = launch(&cfg, &dir.join(format!("out{i}")), &["--sim", "--duration", "0.5"]);
         exited_with(&o, 0);
@@ -109,6 +128,11 @@ fn simulated_clock_runs_write_identical_mcap_messages() {
         let rec = &rep.stages.recorder.as_ref().expect("recorder stats").extra;
         assert_eq!(rec.mcap_error, None);
         let msgs = read_mcap(&run);
+        // The simulated clock writes the arbitration status once, its final state.
+        let status: Vec<_> = msgs.iter().filter(|m| m.0 == SWAP_STATUS).collect();
+        assert_eq!(status.len(), 1, "{SWAP_STATUS}: the final state only");
+        let v: serde_json::Value = serde_json::from_slice(&status[0].3).unwrap();
+        assert_eq!((v["active_generation"].as_u64(), v["switches"].as_u64()), (Some(1), Some(0)), "{v}");
         for (t, stage) in TOPICS.iter().zip(PRODUCERS) {
             assert_eq!(rec.mcap_drops.get(*t), Some(&0), "{t}: no drops on the simulated clock");
             let n = msgs.iter().filter(|m| m.0 == *t).count() as u64;
@@ -126,10 +150,66 @@ fn simulated_clock_runs_write_identical_mcap_messages() {
             assert_eq!(log, publ, "{t}");
         }
         runs.push(msgs);
+        files.push(std::fs::read(run.join("run.mcap")).unwrap());
     }
+    // Byte-identical up to the summary section (header, schemas, channels, every chunk and
+    // message index, DataEnd): the summary repeats the schemas and channels in the mcap
+    // crate's hash-map order, which differs from run to run (README).
+    let data_section = |f: &[u8]| {
+        // The footer (opcode 0x02, 20 bytes: summary_start, summary_offset_start, crc) ends
+        // right before the closing magic.
+        let footer = &f[f.len() - 8 - 20..f.len() - 8];
+        assert_eq!(f[f.len() - 8 - 29], 0x02, "a footer record");
+        let start = u64::from_le_bytes(footer[..8].try_into().unwrap()) as usize;
+        assert!(start > 0 && start < f.len(), "a summary section");
+        f[..start].to_vec()
+    };
+    assert!(data_section(&files[0]) == data_section(&files[1]), "the data sections are byte-identical");
     assert_eq!(runs[0].len(), runs[1].len(), "same number of messages");
     for (i, (a, b)) in runs[0].iter().zip(&runs[1]).enumerate() {
         assert!(a == b, "message {i} differs: {:?} vs {:?}", (&a.0, a.1, a.2), (&b.0, b.1, b.2));
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `backdrive plot latency RUN` on a real run folder: a PNG of the figure's size that decodes,
+/// and a missing run folder or one without histograms is a clear error (exit 2), no PNG.
+#[test]
+fn plot_latency_draws_a_run_folders_histograms_and_refuses_a_bad_run() {
+    let dir = tmpdir("plot-latency");
+    let cfg = config(&dir, &[], "");
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "0.2"]);
+    exited_with(&o, 0);
+    let run = run.unwrap();
+    assert!(run.join("hgrm").join("controller.wakeup_latency.hgrm").is_file());
+    let png = dir.join("latency.png");
+    let plot = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(backdrive())
+            .current_dir(root())
+            .args(["plot", "latency"])
+            .args(args)
+            .output()
+            .expect("run backdrive plot latency")
+    };
+    let o = plot(&[run.as_os_str(), "--out".as_ref(), png.as_os_str()]);
+    exited_with(&o, 0);
+    let decoder = png::Decoder::new(std::fs::File::open(&png).expect("latency.png written"));
+    let mut reader = decoder.read_info().expect("a PNG");
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).expect("the image decodes");
+    assert_eq!((info.width, info.height), (1400, 1500));
+    // Not a blank image: the curves and axes leave dark pixels.
+    assert!(buf.iter().filter(|&&b| b < 128).count() > 1000, "something is drawn");
+
+    let missing = dir.join("no-such-run");
+    let o = plot(&[missing.as_os_str()]);
+    exited_with(&o, 2);
+    assert!(text(&o).contains("no such run folder"), "{}", text(&o));
+    let empty = dir.join("empty-run");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = plot(&[empty.as_os_str()]);
+    exited_with(&o, 2);
+    assert!(text(&o).contains("no latency histograms"), "{}", text(&o));
+    assert!(!empty.join("latency.png").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -56,6 +56,12 @@ impl LaunchConfig {
         self.pipeline.period_us * 1000
     }
 
+    /// Simulated clock: the cycles the plant runs, `pipeline.duration_s / period` rounded
+    /// (cycles 0 .. sim_cycles − 1). The recorder knows from it when the trace is complete.
+    pub fn sim_cycles(&self) -> u64 {
+        (self.pipeline.duration_s / (self.period_ns() as f64 * 1e-9)).round() as u64
+    }
+
     /// A stage's phase offset (µs): the configured one or the stage's default. For a time-
     /// triggered stage its release phase; for an event- or spin-triggered one its deadline; for
     /// the plant `plant.deadline_us`.

@@ -28,7 +28,16 @@ pub fn launch(args: LaunchArgs) -> Result<i32, EffectiveConfigError> {
     let cfg = effective_config(&args)?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(&cfg.pipeline.out_dir));
     let opts = RunOptions { out, config_label: args.config.display().to_string(), quiet: false, progress: false };
-    Ok(run_pipeline(cfg, &opts).code)
+    let r = run_pipeline(cfg, &opts);
+    if let (true, Some(dir)) = (args.plot, &r.run_dir) {
+        // A figure that cannot be drawn does not change the run's verdict: it is said, and the
+        // exit code stays the run's.
+        match crate::latency_plot::plot_latency(dir, None, None) {
+            Ok(p) => backdrive_rt::outln!("latency plot: {}", p.png.display()),
+            Err(e) => backdrive_rt::elogln!("backdrive: no latency plot: {e}"),
+        }
+    }
+    Ok(r.code)
 }
 
 /// A progress bar of a simulated-clock run, from the recorder's `trace.csv` (one row per
@@ -300,8 +309,11 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
                     bar.tick(cfg.pipeline.duration_s)
                 }
             };
-            let r =
-                supervise_run(&mut pipe, &mut swapper, server.as_ref(), None, &[StageId::Plant], &limits, &mut tick);
+            // Finished when the plant ran its cycles and the recorder wrote the last of them
+            // (it says DONE then): the stop never cuts the trace short, however slowly a
+            // loaded machine drains the truth queue.
+            let wait_done = [StageId::Plant, StageId::Recorder];
+            let r = supervise_run(&mut pipe, &mut swapper, server.as_ref(), None, &wait_done, &limits, &mut tick);
             if opts.progress {
                 backdrive_rt::elogln!();
             }

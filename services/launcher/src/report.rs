@@ -84,6 +84,17 @@ fn degradations(info: &RunInfo, stats: &[StageStats], stages: &Stages) -> Vec<St
     if let Some(e) = stages.recorder.as_ref().and_then(|r| r.extra.mcap_error.as_ref()) {
         v.push(format!("the recording run.mcap is incomplete ({e})"));
     }
+    // The simulated clock is lossless: a trace without every cycle the plant ran (a row lost
+    // on the way) is no reproducible result.
+    if let (ClockMode::Sim, Some(p), Some(r)) = (info.clock, &stages.plant, &stages.recorder) {
+        let (cycles, rec) = (p.extra.cycles, &r.extra);
+        if rec.rows != cycles || rec.gaps != 0 || (cycles > 0 && rec.first_cycle != Some(0)) {
+            v.push(format!(
+                "the trace is incomplete ({} of the plant's {cycles} cycles, first {:?}, {} gaps)",
+                rec.rows, rec.first_cycle, rec.gaps
+            ));
+        }
+    }
     v
 }
 
@@ -506,5 +517,34 @@ mod tests {
         assert!(degradations(&info, std::slice::from_ref(&ctl), &none).is_empty());
         ctl.counters.failed_publishes = 7;
         assert_eq!(degradations(&info, &[ctl], &none), vec!["7 samples the controller could not publish".to_string()]);
+    }
+
+    /// The simulated clock is lossless: a trace short of the plant's cycles (or starting late,
+    /// or with a gap) makes the run DEGRADED; a complete one does not, nor a short real-time one.
+    #[test]
+    fn a_short_simulated_trace_degrades_the_run() {
+        use backdrive_report::RecorderExtra;
+        let plant = plant_stats(extra_json(&PlantExtra { cycles: 2000, ..Default::default() }));
+        let rec = |rows: u64, first: u64| StageStats {
+            stage: "recorder".into(),
+            extra: extra_json(&RecorderExtra {
+                rows,
+                first_cycle: Some(first),
+                last_cycle: Some(first + rows - 1),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let sim = RunInfo { clock: ClockMode::Sim, untuned: false, ..info(1.0, Host::default()) };
+        let ok = build(&sim, &[plant.clone(), rec(2000, 0)]);
+        assert_eq!(ok.verdict_class, VerdictClass::Ok, "{}", ok.verdict);
+        for (rows, first) in [(1997, 0), (1997, 3)] {
+            let r = build(&sim, &[plant.clone(), rec(rows, first)]);
+            assert_eq!(r.verdict_class, VerdictClass::Degraded, "{}", r.verdict);
+            assert!(r.verdict.contains(&format!("the trace is incomplete ({rows} of the plant's 2000 cycles")), "{}", r.verdict);
+        }
+        let rt = RunInfo { untuned: false, ..info(1.0, Host::default()) };
+        let r = build(&rt, &[plant, rec(1997, 0)]);
+        assert_ne!(r.verdict_class, VerdictClass::Degraded, "{}", r.verdict);
     }
 }

@@ -444,6 +444,30 @@ impl CommandSupervisor {
     }
 }
 
+/// Simulated clock: sends the truth to the recorder losslessly. The queue waits when it is
+/// full (`block_when_full`); a sample that reached no queue at all (the recorder's connection
+/// not yet established, or being re-established) is sent again until it does, or the run is
+/// stopped (counted as dropped then). The launcher's progress check bounds the wait.
+fn send_lossless(truth_pub: &mut Pub<PlantTruth>, truth: &PlantTruth) {
+    loop {
+        match truth_pub.send_to_queues(truth) {
+            Some(0) if !signals::stop_requested() => {
+                truth_pub.update_connections();
+                std::thread::sleep(std::time::Duration::from_micros(50));
+            }
+            Some(0) => {
+                truth_pub.dropped += 1;
+                return;
+            }
+            Some(_) => return,
+            None => {
+                truth_pub.failed += 1;
+                return;
+            }
+        }
+    }
+}
+
 /// The plant process.
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let cfg = ctx.config.clone();
@@ -473,7 +497,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     truth_pub.update_connections();
     act_sub.update_connections();
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(StageId::Plant) * 1000 };
-    let n_cycles = (cfg.pipeline.duration_s / (period_ns as f64 * 1e-9)).round() as u64;
+    let n_cycles = cfg.sim_cycles();
     let release_of = |k: u64| {
         if sim {
             k * period_ns
@@ -529,7 +553,12 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
                         <= sched.cycle_start_ns(k) + deadline_ns
             });
         let (u, f) = sup.apply_timed(k, newest, in_time);
-        truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
+        let truth = plant.truth(k, release_of(k), u, sup.held(), f);
+        if sim {
+            send_lossless(&mut truth_pub, &truth);
+        } else {
+            truth_pub.send(&truth);
+        }
         if sim {
             plant.advance(k, u);
         } else {

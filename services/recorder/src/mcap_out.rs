@@ -1,6 +1,8 @@
 //! `run.mcap`: the pipeline's topics as an MCAP file that Foxglove Studio and PlotJuggler open.
 //!
-//! One channel per pipeline topic (sensor, estimate, command, actuator, plant truth), each with
+//! One channel per pipeline topic (sensor, estimate, command, actuator, plant truth) and the
+//! controller's arbitration status (`SwapStatus`: the active estimator generation, the one on
+//! trial and the state of a swap), each with
 //! a JSON Schema and JSON messages: Foxglove decodes them without generated code, and
 //! serde_json is already here. Messages are written in chunks compressed with zstd (the mcap
 //! crate's default). Timestamps are the sample's own, on the common clock: `log_time` is the
@@ -17,7 +19,7 @@
 //! generations publish estimates, both are recorded). The first write error stops the MCAP
 //! output and is kept for the report; `trace.csv` goes on regardless.
 
-use backdrive_types::{Command, CycleHeader, Estimate, PlantTruth, SensorRegisters, StageId};
+use backdrive_types::{Command, CycleHeader, Estimate, PlantTruth, SensorRegisters, StageId, SwapStatus};
 use serde_json::{json, Value};
 use std::io::BufWriter;
 
@@ -29,10 +31,12 @@ pub enum Channel {
     Command = 2,
     Actuator = 3,
     Truth = 4,
+    /// The controller's arbitration status, sampled from its blackboard (on change).
+    SwapStatus = 5,
 }
 
 /// Number of recorded channels.
-pub const CHANNELS: usize = 5;
+pub const CHANNELS: usize = 6;
 
 /// MCAP topic of each [`Channel`]: the iceoryx2 service name with a leading slash.
 pub const TOPICS: [&str; CHANNELS] = [
@@ -41,11 +45,18 @@ pub const TOPICS: [&str; CHANNELS] = [
     "/backdrive/joint/command",
     "/backdrive/plant/actuator",
     "/backdrive/plant/truth",
+    "/backdrive/swap/status",
 ];
 
 /// The stage whose stamp is each channel's `log_time`.
-const PRODUCER: [StageId; CHANNELS] =
-    [StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter, StageId::Plant];
+const PRODUCER: [StageId; CHANNELS] = [
+    StageId::SensorReader,
+    StageId::Estimator,
+    StageId::Controller,
+    StageId::ActuatorWriter,
+    StageId::Plant,
+    StageId::Controller,
+];
 
 /// JSON Schema of [`CycleHeader`] (embedded in every schema below as `header`).
 macro_rules! header_schema {
@@ -82,6 +93,13 @@ pub const TRUTH_SCHEMA: &str = concat!(
     r#","t_s":{"type":"number"},"theta_m_rad":{"type":"number"},"omega_m_rad_s":{"type":"number"},"theta_l_rad":{"type":"number"},"omega_l_rad_s":{"type":"number"},"tau_m_nm":{"type":"number"},"tau_t_nm":{"type":"number"},"tau_f_nm":{"type":"number"},"tau_ext_nm":{"type":"number"},"tau_g_nm":{"type":"number"},"ref_rad":{"type":"number"},"tau_f_hat_nm":{"type":"number"},"tau_t_meas_nm":{"type":"number"},"e_v":{"type":"number"},"cmd_diag":{"type":"array","items":{"type":"number"}},"cmd_cycle":{"type":"integer"},"cmd_flags":{"type":"integer"},"cmd_generation":{"type":"integer"},"est_flags":{"type":"integer"}}}"#
 );
 
+/// JSON Schema of a `SwapStatus` message (the controller's generation arbitration).
+pub const SWAP_STATUS_SCHEMA: &str = concat!(
+    r#"{"title":"backdrive.SwapStatus","type":"object","properties":{"#,
+    header_schema!(),
+    r#","active_generation":{"type":"integer"},"candidate_generation":{"type":"integer"},"state":{"type":"string","enum":["idle","trial"]},"agree_cycles":{"type":"integer"},"shadow_cycles":{"type":"integer"},"disagreeing_cycles":{"type":"integer"},"invalid_candidate_cycles":{"type":"integer"},"unmatched_input_cycles":{"type":"integer"},"refused_snapshot_samples":{"type":"integer"},"max_abs_diff_nm":{"type":"number"},"switches":{"type":"integer"},"switch_cycle":{"type":"integer"},"switch_from":{"type":"integer"},"switch_to":{"type":"integer"},"switch_shadow_cycles":{"type":"integer"},"switch_abs_dtau_nm":{"type":"number"},"p999_abs_dtau_nm":{"type":"number"},"cycles_without_fresh_estimate":{"type":"integer"},"current_gap_cycles":{"type":"integer"},"last_gap_cycles":{"type":"integer"},"adoptions":{"type":"integer"},"control_seq":{"type":"integer"}}}"#
+);
+
 fn header_json(h: &CycleHeader) -> Value {
     json!({"cycle": h.cycle, "release_ns": h.release_ns, "generation": h.generation, "flags": h.flags, "stamps_ns": h.stamps_ns})
 }
@@ -115,6 +133,32 @@ pub fn truth_json(t: &PlantTruth) -> Value {
         "tau_g_nm": t.tau_g_nm, "ref_rad": t.ref_rad, "tau_f_hat_nm": t.tau_f_hat_nm,
         "tau_t_meas_nm": t.tau_t_meas_nm, "e_v": t.e_v, "cmd_diag": t.cmd_diag, "cmd_cycle": t.cmd_cycle,
         "cmd_flags": t.cmd_flags, "cmd_generation": t.cmd_generation, "est_flags": t.est_flags})
+}
+
+/// JSON of the controller's arbitration status. `active_generation` repeats
+/// `header.generation`; `state` is "trial" while a candidate generation runs in the shadow.
+pub fn swap_status_json(s: &SwapStatus) -> Value {
+    json!({"header": header_json(&s.header), "active_generation": s.header.generation,
+        "candidate_generation": s.candidate_generation,
+        "state": if s.candidate_generation != 0 { "trial" } else { "idle" },
+        "agree_cycles": s.agree_cycles, "shadow_cycles": s.shadow_cycles,
+        "disagreeing_cycles": s.disagreeing_cycles, "invalid_candidate_cycles": s.invalid_candidate_cycles,
+        "unmatched_input_cycles": s.unmatched_input_cycles, "refused_snapshot_samples": s.refused_snapshot_samples,
+        "max_abs_diff_nm": s.max_abs_diff_nm, "switches": s.switches, "switch_cycle": s.switch_cycle,
+        "switch_from": s.switch_from, "switch_to": s.switch_to, "switch_shadow_cycles": s.switch_shadow_cycles,
+        "switch_abs_dtau_nm": s.switch_abs_dtau_nm, "p999_abs_dtau_nm": s.p999_abs_dtau_nm,
+        "cycles_without_fresh_estimate": s.cycles_without_fresh_estimate,
+        "current_gap_cycles": s.current_gap_cycles, "last_gap_cycles": s.last_gap_cycles,
+        "adoptions": s.adoptions, "control_seq": s.control_seq})
+}
+
+/// Whether two arbitration statuses differ in anything but the controller's cycle counter
+/// (the blackboard is rewritten every cycle; a message is recorded when the state changed).
+pub fn swap_status_changed(a: &SwapStatus, b: &SwapStatus) -> bool {
+    let mut a = *a;
+    a.header.cycle = b.header.cycle;
+    // (A NaN field never equals itself: then every poll records, one message too many.)
+    a != *b
 }
 
 /// The MCAP output of one run.
@@ -165,6 +209,7 @@ impl McapOut {
                 ("backdrive.Command", COMMAND_SCHEMA),
                 ("backdrive.Command", COMMAND_SCHEMA),
                 ("backdrive.PlantTruth", TRUTH_SCHEMA),
+                ("backdrive.SwapStatus", SWAP_STATUS_SCHEMA),
             ];
             let mut ids = [0u16; CHANNELS];
             for (i, (name, schema)) in schemas.iter().enumerate() {
@@ -188,14 +233,17 @@ impl McapOut {
     pub fn record(&mut self, ch: Channel, h: &CycleHeader, mut data: Value) {
         let i = ch as usize;
         let last = &mut self.last_cycle[i];
-        match last.iter_mut().find(|(g, _)| *g == h.generation) {
-            Some((_, l)) => {
-                if h.cycle > *l + 1 {
-                    self.drops[i] += h.cycle - *l - 1;
+        // The arbitration status is sampled (on change), not one message per cycle: no drops.
+        if ch != Channel::SwapStatus {
+            match last.iter_mut().find(|(g, _)| *g == h.generation) {
+                Some((_, l)) => {
+                    if h.cycle > *l + 1 {
+                        self.drops[i] += h.cycle - *l - 1;
+                    }
+                    *l = (*l).max(h.cycle);
                 }
-                *l = (*l).max(h.cycle);
+                None => last.push((h.generation, h.cycle)),
             }
-            None => last.push((h.generation, h.cycle)),
         }
         if self.writer.is_none() {
             return;
@@ -221,6 +269,14 @@ impl McapOut {
             let log_time_ns = if stamp_ns == 0 { h.release_ns } else { stamp_ns };
             self.write(i, log_time_ns, h.release_ns, &bytes);
         }
+    }
+
+    /// Records the controller's arbitration status `s`, read from its blackboard, at its cycle's
+    /// release `release_ns` (T0 + k·P; the status carries no stamps of its own).
+    pub fn record_swap_status(&mut self, s: &SwapStatus, release_ns: u64) {
+        let mut s = *s;
+        s.header.release_ns = release_ns;
+        self.record(Channel::SwapStatus, &s.header, swap_status_json(&s));
     }
 
     /// Counts a sample of `ch` as dropped without writing it (the recorder is behind on the

@@ -496,6 +496,18 @@ pub struct RecorderExtra {
     /// The first error writing `run.mcap` (the recording is incomplete from there on).
     #[serde(default)]
     pub mcap_error: Option<String>,
+    /// The first cycle of the trace (0 unless the recorder missed the run's first rows).
+    #[serde(default)]
+    pub first_cycle: Option<u64>,
+    /// CPU time the recorder spent (thread CPU clock, ns): formatting and writing
+    /// `trace.csv` rows, encoding and writing `run.mcap` messages (with the zstd chunks and
+    /// the summary), and the whole process from start to its stats.
+    #[serde(default)]
+    pub csv_cpu_ns: u64,
+    #[serde(default)]
+    pub mcap_cpu_ns: u64,
+    #[serde(default)]
+    pub cpu_ns: u64,
 }
 
 /// One estimator process of a later generation (`report.json` → `estimator_generations`).

@@ -443,11 +443,7 @@ impl<T: Sample> Pub<T> {
     /// Sends without notifying (for topics nobody waits on).
     #[inline]
     pub fn send(&mut self, value: &T) -> bool {
-        let sent = crate::alloc::in_ipc(|| match self.publisher.loan_uninit() {
-            Ok(sample) => sample.write_payload(*value).send().ok(),
-            Err(_) => None,
-        });
-        match sent {
+        match self.send_to_queues(value) {
             Some(0) => {
                 self.dropped += 1;
                 true
@@ -458,6 +454,16 @@ impl<T: Sample> Pub<T> {
                 false
             }
         }
+    }
+
+    /// Sends without notifying and without counting: the number of subscriber queues the
+    /// sample reached (0: none connected), `None` if it could not be sent.
+    #[inline]
+    pub fn send_to_queues(&mut self, value: &T) -> Option<usize> {
+        crate::alloc::in_ipc(|| match self.publisher.loan_uninit() {
+            Ok(sample) => sample.write_payload(*value).send().ok(),
+            Err(_) => None,
+        })
     }
 
     /// Forces discovery of new subscribers (call during start-up).
