@@ -9,6 +9,8 @@ pub struct LaunchArgs {
     pub duration_s: Option<f64>,
     pub out: Option<PathBuf>,
     pub sim: bool,
+    /// Draw `latency.png` (`backdrive plot latency`) into the run folder at the end.
+    pub plot: bool,
 }
 
 /// Why a launch's configuration is refused ([`effective_config`]).

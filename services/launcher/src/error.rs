@@ -7,6 +7,7 @@ use crate::calibrate::CalibrateError;
 use crate::config_check::EffectiveConfigError;
 use crate::control::SwapError;
 use crate::identify::IdentifyError;
+use crate::latency_plot::LatencyPlotError;
 use crate::scenario::ScenarioError;
 use backdrive_config::ConfigError;
 
@@ -19,6 +20,8 @@ pub enum LaunchError {
     Calibrate(CalibrateError),
     Identify(IdentifyError),
     Swap(SwapError),
+    /// `backdrive plot latency RUN` (or `launch --plot`) drew nothing.
+    Plot(LatencyPlotError),
     /// `backdrive stage <name>` with a name that is no stage.
     UnknownStage {
         name: String,
@@ -34,6 +37,8 @@ impl LaunchError {
             LaunchError::Calibrate(e) => e.exit_code(),
             LaunchError::Identify(e) => e.exit_code(),
             LaunchError::Swap(e) => e.exit_code(),
+            LaunchError::Plot(LatencyPlotError::Plot(_)) => crate::exit::PIPELINE_FAILED,
+            LaunchError::Plot(_) => crate::exit::BAD_CONFIG,
         }
     }
 }
@@ -46,6 +51,7 @@ impl std::fmt::Display for LaunchError {
             LaunchError::Calibrate(e) => write!(f, "backdrive: {e}"),
             LaunchError::Identify(e) => write!(f, "backdrive: {e}"),
             LaunchError::Swap(e) => write!(f, "backdrive swap: {e}"),
+            LaunchError::Plot(e) => write!(f, "backdrive plot latency: {e}"),
             LaunchError::UnknownStage { name } => write!(f, "backdrive: unknown stage {name}"),
         }
     }
@@ -59,6 +65,7 @@ impl std::error::Error for LaunchError {
             LaunchError::Calibrate(e) => Some(e),
             LaunchError::Identify(e) => Some(e),
             LaunchError::Swap(e) => Some(e),
+            LaunchError::Plot(e) => Some(e),
             LaunchError::UnknownStage { .. } => None,
         }
     }
@@ -87,4 +94,5 @@ launch_error_from!(
     CalibrateError => Calibrate,
     IdentifyError => Identify,
     SwapError => Swap,
+    LatencyPlotError => Plot,
 );

@@ -123,6 +123,7 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> Resul
             model.e_c_v, model.e_v_vs_per_rad
         ),
         panels: vec![Panel {
+            x_ticks: Vec::new(),
             title: "applied voltage against motor velocity".into(),
             x_label: "omega_M [rad/s]".into(),
             y_label: "e_M [V]".into(),

@@ -32,6 +32,15 @@ enum Cmd {
         /// Simulated clock: the plant drives time; deterministic.
         #[arg(long)]
         sim: bool,
+        /// At the end, draw the run's latency percentiles to RUN/latency.png (as `backdrive
+        /// plot latency RUN`).
+        #[arg(long)]
+        plot: bool,
+    },
+    /// Figures of a finished run.
+    Plot {
+        #[command(subcommand)]
+        what: PlotWhat,
     },
     /// Run one of the papers' experiments through the pipeline on the simulated clock.
     Scenario {
@@ -94,6 +103,23 @@ enum Cmd {
         name: String,
         #[command(flatten)]
         args: backdrive_rt::child::StageArgs,
+    },
+}
+
+#[derive(Subcommand)]
+enum PlotWhat {
+    /// Every stage's wake-up latency, response time and the end-to-end latency as percentile
+    /// plots (x: percentile on a log(1/(1-p)) axis, y: µs), from RUN/hgrm/*.hgrm; cyclictest's
+    /// distribution on the wake-up axes when its JSON is there (bench/jitter) or given.
+    Latency {
+        /// The run folder (runs/<id>).
+        run: PathBuf,
+        /// The PNG to write (default: RUN/latency.png).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// cyclictest's `--json` output (default: cyclictest.json in RUN or its two parents).
+        #[arg(long)]
+        cyclictest: Option<PathBuf>,
     },
 }
 
@@ -204,10 +230,21 @@ fn swap(
 fn run(cmd: Cmd) -> Result<i32, LaunchError> {
     const OK: i32 = launcher::exit::OK;
     Ok(match cmd {
-        Cmd::Launch { config, duration, out, sim } => {
+        Cmd::Launch { config, duration, out, sim, plot } => {
             // The offset map, calibration and friction model are part of the configuration.
             backdrive_config::set_file_check(estimator::check_files);
-            launcher::launch::launch(launcher::config_check::LaunchArgs { config, duration_s: duration, out, sim })?
+            launcher::launch::launch(launcher::config_check::LaunchArgs {
+                config,
+                duration_s: duration,
+                out,
+                sim,
+                plot,
+            })?
+        }
+        Cmd::Plot { what: PlotWhat::Latency { run, out, cyclictest } } => {
+            let p = launcher::latency_plot::plot_latency(&run, out.as_deref(), cyclictest.as_deref())?;
+            backdrive_rt::outln!("{}", p.png.display());
+            OK
         }
         Cmd::Scenario { name, config, out, ideal, realtime } => {
             launcher::scenario::run(&name, &load(&config)?, &out, ideal, realtime)?;

@@ -47,12 +47,15 @@ pub enum SeriesStyle {
 }
 
 /// One set of axes. An empty `title`, `x_label` or `y_label` is not drawn.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct Panel {
     pub title: String,
     pub x_label: String,
     pub y_label: String,
     pub series: Vec<Series>,
+    /// Custom x ticks (position, label), e.g. the percentiles of a log(1/(1−p)) axis; empty:
+    /// evenly spaced numeric ticks.
+    pub x_ticks: Vec<(f64, String)>,
 }
 
 /// A whole image: panels laid out row by row on a grid.
@@ -100,7 +103,7 @@ impl Panel {
         y_label: impl Into<String>,
         series: Vec<Series>,
     ) -> Self {
-        Panel { title: title.into(), x_label: x_label.into(), y_label: y_label.into(), series }
+        Panel { title: title.into(), x_label: x_label.into(), y_label: y_label.into(), series, x_ticks: Vec::new() }
     }
 }
 
@@ -655,13 +658,21 @@ fn draw_panel<DB: DrawingBackend>(
     let est_plot_h = (ch as f64 * 0.7).max(20.0);
     let n_x = ((est_plot_w / (font_px * 6.0)) as usize).clamp(2, 10);
     let n_y = ((est_plot_h / (font_px * 3.0)) as usize).clamp(2, 10);
-    let xticks = RangedCoordf64::from(xr.0..xr.1).key_points(n_x);
+    let custom_x = !panel.x_ticks.is_empty();
+    let xticks: Vec<f64> = if custom_x {
+        panel.x_ticks.iter().map(|t| t.0).filter(|x| *x >= xr.0 && *x <= xr.1).collect()
+    } else {
+        RangedCoordf64::from(xr.0..xr.1).key_points(n_x)
+    };
     let yticks = RangedCoordf64::from(yr.0..yr.1).key_points(n_y);
     let xfmt = TickFormat::new(&xticks, xr);
     let yfmt = TickFormat::new(&yticks, yr);
     let xstep = (xr.1 - xr.0).abs();
     let ystep = (yr.1 - yr.0).abs();
-    let fmt_x = |v: &f64| xfmt.format(*v, xstep);
+    let fmt_x = |v: &f64| match panel.x_ticks.iter().find(|t| t.0 == *v) {
+        Some(t) => t.1.clone(),
+        None => xfmt.format(*v, xstep),
+    };
     let fmt_y = |v: &f64| yfmt.format(*v, ystep);
 
     let tick_len = (font_px * 0.35).round().max(3.0) as i32;
@@ -710,7 +721,16 @@ fn draw_panel<DB: DrawingBackend>(
     if !panel.y_label.is_empty() {
         mesh.y_desc(panel.y_label.as_str());
     }
+    if custom_x {
+        mesh.disable_x_mesh();
+    }
     mesh.draw().map_err(de)?;
+    if custom_x {
+        // The grid lines at the custom ticks (plotters' mesh would put them elsewhere).
+        for t in &xticks {
+            chart.draw_series(std::iter::once(PathElement::new(vec![(*t, yr.0), (*t, yr.1)], grid_style))).map_err(de)?;
+        }
+    }
 
     if text {
         let (bx, by) = cell.get_base_pixel();

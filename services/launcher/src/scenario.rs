@@ -378,7 +378,7 @@ fn series(name: &str, xs: &[f64], ys: &[f64], style: SeriesStyle) -> Series {
 }
 
 fn panel(title: &str, y: &str, series: Vec<Series>) -> Panel {
-    Panel { title: title.into(), x_label: "t [s]".into(), y_label: y.into(), series }
+    Panel { title: title.into(), x_label: "t [s]".into(), y_label: y.into(), series, x_ticks: Vec::new() }
 }
 
 /// Summary and plot of a finished scenario.
@@ -430,6 +430,7 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
             }
             s.insert("variants".into(), Value::Array(rows));
             panels.push(Panel {
+                x_ticks: Vec::new(),
                 title: "inertia scaling (eq. 9/10)".into(),
                 x_label: "desired J~m/Jm".into(),
                 y_label: "identified J~m/Jm".into(),
@@ -508,6 +509,7 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
                 );
                 // One panel per condition, as in Fig. 12: arm angle, target, measured torque.
                 panels.push(Panel {
+                x_ticks: Vec::new(),
                     title: format!(
                         "({}) {}",
                         v.name,
