@@ -485,6 +485,29 @@ pub struct RecorderExtra {
     pub last_cycle: Option<u64>,
     /// The first write error (the trace is incomplete from there on).
     pub write_error: Option<String>,
+    /// `run.mcap`: messages written per MCAP topic (`/backdrive/joint/sensor`, ...).
+    #[serde(default)]
+    pub mcap_messages: std::collections::BTreeMap<String, u64>,
+    /// `run.mcap`: samples lost per MCAP topic (gaps in `header.cycle` per producer
+    /// generation: the recorder fell behind a latest-wins control queue, and drops rather
+    /// than back-pressure the loop).
+    #[serde(default)]
+    pub mcap_drops: std::collections::BTreeMap<String, u64>,
+    /// The first error writing `run.mcap` (the recording is incomplete from there on).
+    #[serde(default)]
+    pub mcap_error: Option<String>,
+    /// The first cycle of the trace (0 unless the recorder missed the run's first rows).
+    #[serde(default)]
+    pub first_cycle: Option<u64>,
+    /// CPU time the recorder spent (thread CPU clock, ns): formatting and writing
+    /// `trace.csv` rows, encoding and writing `run.mcap` messages (with the zstd chunks and
+    /// the summary), and the whole process from start to its stats.
+    #[serde(default)]
+    pub csv_cpu_ns: u64,
+    #[serde(default)]
+    pub mcap_cpu_ns: u64,
+    #[serde(default)]
+    pub cpu_ns: u64,
 }
 
 /// One estimator process of a later generation (`report.json` → `estimator_generations`).
