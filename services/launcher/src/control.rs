@@ -1,6 +1,8 @@
 //! The control channel of a running `backdrive launch`: a Unix socket in the run's IPC folder
 //! (`<pipeline.ipc_root>/<run-id>/control.sock`), one JSON request line and one JSON answer
-//! line per connection. `backdrive swap estimator` is its client.
+//! line per connection. `backdrive swap estimator` and `backdrive monitor` (read-only:
+//! `{"cmd":"status"}`, answered with the live [`Snapshot`](backdrive_monitor::Snapshot))
+//! are its clients.
 //!
 //! What it guarantees against other local users and misbehaving clients:
 //!
@@ -45,6 +47,9 @@ pub enum ControlRequest {
         #[serde(default)]
         set: Vec<String>,
     },
+    /// The live view of the running pipeline (`backdrive monitor`); read-only, answered by the
+    /// request's own thread from the supervision loop's latest snapshot.
+    Status,
 }
 
 /// One of the [`MAX_PENDING`] places; given back on drop.
@@ -85,6 +90,7 @@ impl Write for Reply {
 /// supervision loop collects the valid ones with [`poll`](Self::poll).
 pub struct ControlServer {
     path: PathBuf,
+    status: crate::status::SharedSnapshot,
     rx: Receiver<SwapRequest>,
     stop: Arc<AtomicBool>,
     acceptor: Option<std::thread::JoinHandle<()>>,
@@ -179,7 +185,7 @@ fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Resul
 
 /// Serves one accepted connection of ours (its own thread): reads, parses and hands a valid
 /// swap request to the supervision loop; answers anything else itself.
-fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>) {
+fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>, status: crate::status::SharedSnapshot) {
     let line = match read_request(&mut stream, MAX_REQUEST_BYTES, REQUEST_TIMEOUT) {
         Ok(l) => l,
         Err(reason) => return refuse(stream, &reason.to_string()),
@@ -195,12 +201,24 @@ fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>) {
         Ok(ControlRequest::Swap { stage, .. }) => {
             refuse(stream, &format!("only the estimator can be hot-swapped, not `{stage}`"))
         }
+        Ok(ControlRequest::Status) => {
+            let snap = status.lock().ok().and_then(|g| g.clone());
+            let Some(snap) = snap else { return refuse(stream, "no status yet; try again") };
+            let _ = stream.set_write_timeout(Some(WRITE_TIMEOUT));
+            let _ = writeln!(stream, "{}", serde_json::json!({"ok": true, "status": snap}));
+            drop(permit);
+        }
         Err(e) => refuse(stream, &format!("bad request: {e}")),
     }
 }
 
 /// Accepts until `stop`: checks the peer, takes a place, starts the connection's reader.
-fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<AtomicBool>) {
+fn accept_loop(
+    listener: UnixListener,
+    tx: Sender<SwapRequest>,
+    stop: Arc<AtomicBool>,
+    status: crate::status::SharedSnapshot,
+) {
     let pending = Arc::new(AtomicUsize::new(0));
     let me = euid();
     while !stop.load(Ordering::Acquire) {
@@ -230,10 +248,11 @@ fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<Atomic
                 refuse(stream, &format!("busy: {MAX_PENDING} requests are already in flight; try again later"));
                 continue;
             };
-            let tx = tx.clone();
+            let (tx, status) = (tx.clone(), status.clone());
             let Ok(second) = stream.try_clone() else { continue };
-            let started =
-                std::thread::Builder::new().name("control-request".into()).spawn(move || serve(stream, permit, tx));
+            let started = std::thread::Builder::new()
+                .name("control-request".into())
+                .spawn(move || serve(stream, permit, tx, status));
             if started.is_err() {
                 refuse(second, "busy: cannot serve the request now; try again later");
             }
@@ -254,10 +273,17 @@ impl ControlServer {
         let (tx, rx) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));
         let stop2 = stop.clone();
+        let status = crate::status::SharedSnapshot::default();
+        let status2 = status.clone();
         let acceptor = std::thread::Builder::new()
             .name("control-socket".into())
-            .spawn(move || accept_loop(listener, tx, stop2))?;
-        Ok(ControlServer { path, rx, stop, acceptor: Some(acceptor) })
+            .spawn(move || accept_loop(listener, tx, stop2, status2))?;
+        Ok(ControlServer { path, status, rx, stop, acceptor: Some(acceptor) })
+    }
+
+    /// Where the supervision loop puts the latest live snapshot (`status` requests read it).
+    pub fn status(&self) -> crate::status::SharedSnapshot {
+        self.status.clone()
     }
 
     /// The valid swap requests that arrived since the last call (bad ones were answered

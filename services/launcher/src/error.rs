@@ -7,6 +7,7 @@ use crate::calibrate::CalibrateError;
 use crate::config_check::EffectiveConfigError;
 use crate::control::SwapError;
 use crate::identify::IdentifyError;
+use crate::monitor::MonitorError;
 use crate::scenario::ScenarioError;
 use backdrive_config::ConfigError;
 
@@ -19,6 +20,7 @@ pub enum LaunchError {
     Calibrate(CalibrateError),
     Identify(IdentifyError),
     Swap(SwapError),
+    Monitor(MonitorError),
     /// `backdrive stage <name>` with a name that is no stage.
     UnknownStage {
         name: String,
@@ -34,6 +36,7 @@ impl LaunchError {
             LaunchError::Calibrate(e) => e.exit_code(),
             LaunchError::Identify(e) => e.exit_code(),
             LaunchError::Swap(e) => e.exit_code(),
+            LaunchError::Monitor(e) => e.exit_code(),
         }
     }
 }
@@ -46,6 +49,7 @@ impl std::fmt::Display for LaunchError {
             LaunchError::Calibrate(e) => write!(f, "backdrive: {e}"),
             LaunchError::Identify(e) => write!(f, "backdrive: {e}"),
             LaunchError::Swap(e) => write!(f, "backdrive swap: {e}"),
+            LaunchError::Monitor(e) => write!(f, "backdrive monitor: {e}"),
             LaunchError::UnknownStage { name } => write!(f, "backdrive: unknown stage {name}"),
         }
     }
@@ -59,6 +63,7 @@ impl std::error::Error for LaunchError {
             LaunchError::Calibrate(e) => Some(e),
             LaunchError::Identify(e) => Some(e),
             LaunchError::Swap(e) => Some(e),
+            LaunchError::Monitor(e) => Some(e),
             LaunchError::UnknownStage { .. } => None,
         }
     }
@@ -87,4 +92,5 @@ launch_error_from!(
     CalibrateError => Calibrate,
     IdentifyError => Identify,
     SwapError => Swap,
+    MonitorError => Monitor,
 );

@@ -440,6 +440,36 @@ impl Swapper {
         self.active_generation
     }
 
+    /// What `backdrive monitor` shows of the swap machinery: the active generation, one line
+    /// on the swap in progress (or "idle"), and the swaps and restarts done.
+    pub fn monitor_view(&self) -> backdrive_monitor::SwapView {
+        let st = self.link.status();
+        let state = match (&self.current, &self.pending_restart) {
+            (Some(cur), _) => {
+                let (from, to) = (cur.rec.old_generation, cur.rec.new_generation);
+                match cur.phase {
+                    Phase::Shadow if st.candidate_generation == to => format!(
+                        "g{from} -> g{to}: trial, {} agreeing cycles, {} paired, {} disagreeing",
+                        st.agree_cycles, st.shadow_cycles, st.disagreeing_cycles
+                    ),
+                    Phase::Shadow => format!("g{from} -> g{to}: starting the candidate"),
+                    Phase::StoppingOld { .. } => format!("g{from} -> g{to}: switched, g{from} stopping"),
+                    Phase::RollingBack { .. } => format!("g{from} -> g{to}: rolling back, g{to} stopping"),
+                }
+            }
+            (None, Some(r)) => format!("restarting after the loss of g{}", r.rec.dead_generation),
+            (None, None) if !self.queue.is_empty() => format!("{} swap request(s) queued", self.queue.len()),
+            (None, None) => "idle".to_string(),
+        };
+        backdrive_monitor::SwapView {
+            active_generation: self.active_generation,
+            state,
+            swaps_ok: self.swaps.iter().filter(|s| s.ok).count() as u64,
+            swaps_rolled_back: self.swaps.iter().filter(|s| !s.ok).count() as u64,
+            restarts: self.restarts.len() as u64,
+        }
+    }
+
     /// The controller's time (s since T0), from its status.
     pub fn controller_time_s(&self) -> f64 {
         self.link.status().header.cycle as f64 * self.period_s

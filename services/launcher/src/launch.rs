@@ -100,12 +100,15 @@ impl HangLimits {
 
 /// Supervision of a running pipeline: reaps children (an estimator's exit goes to the
 /// swapper: swap, rollback or restart), watches their heartbeats (a hung or unsound process
-/// is killed, then handled as a dead one), serves the control socket, drives swaps, and stops
-/// on a signal, the end of the run or a fatal exit.
+/// is killed, then handled as a dead one), serves the control socket, samples the live view
+/// for `backdrive monitor`, drives swaps, and stops on a signal, the end of the run or a fatal
+/// exit.
+#[allow(clippy::too_many_arguments)]
 fn supervise_run(
     pipe: &mut Pipeline,
     swapper: &mut Option<Swapper>,
     server: Option<&ControlServer>,
+    board: &mut Option<crate::status::LiveBoard>,
     until: Option<Instant>,
     wait_done: &[StageId],
     limits: &HangLimits,
@@ -148,6 +151,9 @@ fn supervise_run(
                 }
             }
             sw.tick(pipe);
+        }
+        if let Some(b) = board.as_mut() {
+            b.tick(pipe, swapper.as_ref());
         }
         if backdrive_rt::signals::stop_requested() {
             return StopReason::Signal(backdrive_rt::signals::last_signal());
@@ -272,6 +278,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
                 None
             }
         };
+        let mut board = server.as_ref().map(|s| crate::status::LiveBoard::new(&cfg, &run.dir, s.status()));
         let pids: serde_json::Map<String, serde_json::Value> =
             pipe.procs.iter().map(|p| (p.id.name().to_string(), p.pid.into())).collect();
         let _ =
@@ -289,7 +296,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         }
         let reason = if realtime {
             let until = Instant::now() + Duration::from_millis(50) + Duration::from_secs_f64(cfg.pipeline.duration_s);
-            supervise_run(&mut pipe, &mut swapper, server.as_ref(), Some(until), &[], &limits, &mut || {})
+            supervise_run(&mut pipe, &mut swapper, server.as_ref(), &mut board, Some(until), &[], &limits, &mut || {})
         } else {
             let mut bar = Progress::new(
                 run.dir.join("trace.csv"),
@@ -301,7 +308,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
                 }
             };
             let r =
-                supervise_run(&mut pipe, &mut swapper, server.as_ref(), None, &[StageId::Plant], &limits, &mut tick);
+                supervise_run(&mut pipe, &mut swapper, server.as_ref(), &mut board, None, &[StageId::Plant], &limits, &mut tick);
             if opts.progress {
                 backdrive_rt::elogln!();
             }

@@ -83,6 +83,30 @@ enum Cmd {
         #[arg(long, default_value = "launch.toml")]
         config: PathBuf,
     },
+    /// Watch a running `backdrive launch` (read-only terminal UI; `q` quits): per stage its
+    /// pid, core, priority, cycles, wake-up p50/p99/max over the last second and since start,
+    /// misses and stale inputs; the plant's observed misses and watchdog trips; the estimator
+    /// generation and any swap in progress; trends of joint angle and motor torque.
+    Monitor {
+        /// The launcher's control socket; default: the one running launcher under
+        /// `pipeline.ipc_root` of `--config`.
+        #[arg(long)]
+        socket: Option<PathBuf>,
+        #[arg(long, default_value = "launch.toml")]
+        config: PathBuf,
+        /// Headless: print this many frames as text (one per interval) and exit, without a
+        /// terminal UI.
+        #[arg(long)]
+        frames: Option<u32>,
+        /// Poll (and redraw) interval, ms.
+        #[arg(long, default_value_t = 250, value_parser = clap::value_parser!(u64).range(20..=60_000))]
+        interval_ms: u64,
+        /// Size of a headless frame (columns x rows).
+        #[arg(long, default_value_t = 150)]
+        width: u16,
+        #[arg(long, default_value_t = 32)]
+        height: u16,
+    },
     /// Print the PREEMPT_RT host checklist.
     CheckHost {
         #[arg(long, default_value = "launch.toml")]
@@ -227,6 +251,13 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             OK
         }
         Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config)?,
+        Cmd::Monitor { socket, config, frames, interval_ms, width, height } => {
+            let cfg = backdrive_config::LaunchConfig::load(&config).unwrap_or_default();
+            let socket = launcher::monitor::pick_socket(socket, std::path::Path::new(&cfg.pipeline.ipc_root))?;
+            let interval = std::time::Duration::from_millis(interval_ms);
+            launcher::monitor::run(&launcher::monitor::MonitorArgs { socket, frames, interval, size: (width, height) })?;
+            OK
+        }
         Cmd::CheckHost { config } => {
             // A broken config still gets the checklist, for all CPUs (a warning, not an error).
             let (cpus, prio) = match backdrive_config::LaunchConfig::load(&config) {

@@ -483,6 +483,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let deadline_ns = cfg.plant.deadline_us * 1000;
     let mut inbox = CommandInbox::default();
     let mut actuation_delay = Histo::new();
+    if let Some(hb) = &heartbeat {
+        let cpu = backdrive_rt::stats::current_cpu().map(|c| c as usize);
+        hb.live().placed(cpu, backdrive_rt::stats::current_priority());
+    }
     let mut meter = LoopMeter::start();
     let mut k: u64 = 0;
     let mut r = plant.registers(0, release_of(0));
@@ -517,7 +521,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         }
         meter.cycle_begin();
         let own = backdrive_rt::alloc::OwnAllocations::begin();
-        timing.on_wake(k, if sim { wake_ns } else { sched.release_ns(k) }, wake_ns);
+        let release_of_wake = if sim { wake_ns } else { sched.release_ns(k) };
+        timing.on_wake(k, release_of_wake, wake_ns);
         // Real time: the command of cycle k is in time if the drive applied it by the deadline.
         let in_time = sim
             || newest.is_none_or(|c| {
@@ -546,6 +551,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         timing.on_done(if sim { wake_ns } else { sched.release_ns(k) }, wake_ns, done_ns);
         if let Some(hb) = &heartbeat {
             hb.cycle_done(k, true);
+            // the monitor's live view: a bucket increment and seven stores
+            let (c, live) = (&timing.counters, hb.live());
+            live.cycle(wake_ns.saturating_sub(release_of_wake), c.missed_releases, c.stale_inputs);
+            live.plant(sup.observed.missed_releases, sup.watchdog_trips, plant.link_angle_rad(), sup.last_applied_nm);
         }
         debug_assert_eq!(own.since(), 0, "plant: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(2); // the truth row and the registers

@@ -36,9 +36,12 @@ pub struct Beat {
     /// candidate's start to the old process's exit), so each stage can tell its cycles in a
     /// swap window from the others (`compute_in_swaps_ns`).
     pub swap_window: AtomicU64,
+    /// The live view `backdrive monitor` shows (a few stores per cycle, [`crate::live`]).
+    pub live: crate::live::Live,
 }
 
 const LEN: usize = 4096;
+const _: () = assert!(core::mem::size_of::<Beat>() <= LEN, "the heartbeat page holds the live view");
 
 /// The longest a started process may take to its first cycle (wall time).
 pub const STARTUP_GRACE_NS: u64 = 2_000_000_000;
@@ -125,6 +128,23 @@ impl Heartbeat {
         if sound {
             b.sound.store(k + 1, Ordering::Release);
         }
+    }
+
+    /// The live view's words (the stage writes them, the launcher reads them).
+    #[inline]
+    pub fn live(&self) -> &crate::live::Live {
+        &self.beat().live
+    }
+
+    /// Reader side: a copy of the live view, stamped `at_ns`.
+    pub fn read_live(&self, at_ns: u64) -> crate::live::LiveReading {
+        let b = self.beat();
+        b.live.read(b.cycles.load(Ordering::Acquire), at_ns)
+    }
+
+    /// Reader side: the writer's pid (0 before it mapped the object).
+    pub fn pid(&self) -> u64 {
+        self.beat().pid.load(Ordering::Relaxed)
     }
 
     /// Launcher side: marks (or ends) a swap window.

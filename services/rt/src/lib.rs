@@ -10,6 +10,7 @@ pub mod fsio;
 pub mod heartbeat;
 pub mod histo;
 pub mod ipc;
+pub mod live;
 pub mod rtsetup;
 pub mod sem_service;
 pub mod signals;

@@ -485,6 +485,9 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     });
 
     let loop_cpu = crate::stats::current_cpu();
+    if let Some(hb) = &heartbeat {
+        hb.live().placed(loop_cpu.map(|c| c as usize), crate::stats::current_priority());
+    }
     let connect_in_slot = !sim && cfg.pipeline.join_connect == JoinConnect::Slot;
     let mut meter = LoopMeter::start();
     let mut last_in: Option<u64> = None;
@@ -599,6 +602,9 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         if let Some(hb) = &heartbeat {
             let h = if hb.in_swap_window() { &mut compute_in_swaps } else { &mut compute_outside_swaps };
             h.record(done_ns.saturating_sub(wake_ns));
+            // the monitor's live view: a bucket increment and three stores
+            let c = &timing.counters;
+            hb.live().cycle(wake_ns.saturating_sub(release_ns), c.missed_releases, c.stale_inputs);
         }
         // The real-time contract, checked in every cycle of a debug build (every end-to-end
         // test): only iceoryx2's calls allocate on the loop's path, never the stage's code.

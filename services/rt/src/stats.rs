@@ -81,6 +81,15 @@ pub fn own_exe() -> String {
     std::fs::read_link("/proc/self/exe").map(|p| p.display().to_string()).unwrap_or_default()
 }
 
+/// The calling thread's real-time priority (`sched_getparam`; 0 under SCHED_OTHER), None if
+/// unknown.
+pub fn current_priority() -> Option<i32> {
+    let mut p = libc::sched_param { sched_priority: 0 };
+    // SAFETY: `p` is valid for writes; pid 0 is the calling thread.
+    let r = unsafe { libc::sched_getparam(0, &mut p) };
+    (r == 0).then_some(p.sched_priority)
+}
+
 /// The CPU the calling thread runs on now (`sched_getcpu`), None if unknown.
 pub fn current_cpu() -> Option<u32> {
     // SAFETY: no preconditions; returns -1 on failure.

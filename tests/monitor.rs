@@ -1,0 +1,121 @@
+//! `backdrive monitor` against a real running `backdrive launch` (real time): a `status`
+//! snapshot taken from its control socket while it runs, one frame of it rendered into a
+//! buffer (ratatui's test backend) with every stage's name and figures; the command's
+//! headless frames; and a clear message, not a panic, once the launch has ended.
+
+use backdrive_e2e::*;
+use backdrive_monitor::{render_to_string, App, Snapshot};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// The control socket of the one run under `ipc_root`.
+fn control_socket(ipc_root: &Path) -> PathBuf {
+    let runs: Vec<_> = std::fs::read_dir(ipc_root).unwrap().flatten().map(|e| e.path().join("control.sock")).collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    runs[0].clone()
+}
+
+/// One `status` request as the monitor sends it; the answer's snapshot.
+fn status(sock: &Path) -> Result<Snapshot, String> {
+    use std::io::{BufRead, Write};
+    let mut s = std::os::unix::net::UnixStream::connect(sock).map_err(|e| e.to_string())?;
+    s.write_all(b"{\"cmd\":\"status\"}\n").map_err(|e| e.to_string())?;
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(s).read_line(&mut line).map_err(|e| e.to_string())?;
+    let v: serde_json::Value = serde_json::from_str(line.trim()).map_err(|e| format!("{e}: {line}"))?;
+    if v["ok"] != true {
+        return Err(line);
+    }
+    serde_json::from_value(v["status"].clone()).map_err(|e| format!("{e}: {line}"))
+}
+
+fn monitor(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(backdrive()).current_dir(root()).arg("monitor").args(args).output().unwrap()
+}
+
+#[test]
+fn the_monitor_shows_every_stage_of_a_running_launch() {
+    let _slot = real_time_slot();
+    let dir = tmpdir("monitor");
+    // short: iceoryx2's event sockets live under it (pipeline.ipc_root ≤ 32 bytes)
+    let ipc_root = PathBuf::from(format!("/tmp/bdm{}", std::process::id()));
+    let cfg = config(
+        &dir,
+        &[("out_dir = \"runs\"", &format!("out_dir = \"runs\"\nipc_root = \"{}\"", ipc_root.display()))],
+        "",
+    );
+    let out = dir.join("out");
+    let (child, pids) = launch_in_background(&cfg, &out, "4");
+    let sock = control_socket(&ipc_root);
+    // Until every stage has cycled for more than a second (its last-second window is full).
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let snap = loop {
+        match status(&sock) {
+            Ok(s) if s.uptime_s > 1.5 && s.stages.len() == 6 && s.stages.iter().all(|st| st.cycles > 0) => break s,
+            Ok(_) => {}
+            Err(e) if e.contains("no status yet") => {}
+            Err(e) => panic!("status: {e}"),
+        }
+        assert!(Instant::now() < deadline, "no full snapshot in time");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    // The figures are the running processes' own.
+    assert_eq!(snap.clock, "realtime");
+    assert_eq!(snap.period_us, 500);
+    for stage in ["plant", "sensor-reader", "estimator", "controller", "actuator-writer", "recorder"] {
+        let st = snap.stages.iter().find(|s| s.name == stage).unwrap_or_else(|| panic!("{stage} missing: {snap:?}"));
+        assert_eq!(st.pid as i32, pid_of(&pids, stage), "{stage}");
+        assert!(st.cycles > 1000, "{stage}: {} cycles after {} s", st.cycles, snap.uptime_s);
+        assert_eq!(st.state, "running");
+        if stage != "recorder" {
+            // the control stages and the plant run real-time loops: wake-ups recorded
+            let all = st.wakeup_since_start.unwrap_or_else(|| panic!("{stage}: no wake-ups"));
+            let last = st.wakeup_last_s.unwrap_or_else(|| panic!("{stage}: no wake-ups in the last second"));
+            assert!(all.count >= last.count && last.count > 0, "{stage}: {all:?} {last:?}");
+            assert!(all.p50_ns <= all.p99_ns && all.p99_ns <= all.max_ns, "{stage}: {all:?}");
+            assert!(st.loop_cpu.is_some(), "{stage}");
+        }
+    }
+    let plant = snap.plant.expect("the plant's view");
+    assert_eq!(plant.watchdog_trips, 0, "a healthy run: {plant:?}");
+    let swap = snap.swap.as_ref().expect("hot-swap is available");
+    assert_eq!((swap.active_generation, swap.state.as_str()), (1, "idle"));
+    assert!(snap.angle_rad.len() > 20 && snap.torque_nm.len() == snap.angle_rad.len(), "trends: {}", snap.angle_rad.len());
+    // One frame of it, rendered into a buffer.
+    let app = App { snapshot: Some(snap.clone()), error: None };
+    let text = render_to_string(&app, 160, 32);
+    for st in &snap.stages {
+        for want in [st.name.clone(), st.pid.to_string(), st.cycles.to_string()] {
+            assert!(text.contains(&want), "`{want}` ({}) missing from the frame:\n{text}", st.name);
+        }
+    }
+    for want in ["watchdog trips", "generation g1 active; swap: idle", "joint angle", "motor torque"] {
+        assert!(text.contains(want), "`{want}` missing from the frame:\n{text}");
+    }
+    // The command itself, headless: two frames.
+    let s = sock.to_str().unwrap();
+    let o = monitor(&["--socket", s, "--frames", "2", "--interval-ms", "100"]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert_eq!(t.matches("backdrive monitor").count(), 2, "{t}");
+    for stage in ["plant", "sensor-reader", "estimator", "controller", "actuator-writer", "recorder"] {
+        assert!(t.contains(stage), "{stage} missing:\n{t}");
+    }
+    let o = child.wait_with_output().unwrap();
+    exited_with(&o, 0);
+    // The launch has ended: a clear message and exit 3, not a panic.
+    let o = monitor(&["--socket", s, "--frames", "1"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(3), "{t}");
+    assert!(t.contains("backdrive monitor: the launch is not running any more"), "{t}");
+    assert!(!t.contains("panicked"), "{t}");
+    // and with no socket given, none found
+    let o = monitor(&["--config", cfg.to_str().unwrap(), "--frames", "1"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(3), "{t}");
+    assert!(t.contains("no running `backdrive launch` found under"), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&ipc_root);
+}
+
