@@ -2,6 +2,11 @@
 //! integration and supervision, and the histogram records run for thousands of cycles under
 //! the real-time TLSF allocator with zero allocations on this thread.
 //!
+//! The cycles also do what the stage and plant loops do for `backdrive monitor`: the heartbeat
+//! and its live view (a bucket increment and a few stores per cycle), with a reader on another
+//! thread copying the live view all the while, as the launcher's sampler does while a monitor
+//! is attached.
+//!
 //! (iceoryx2's own allocation per `loan_uninit` is measured per process, in both clocks and
 //! both joints, by `sim_clock.rs`, `realtime.rs`, `joint_b.rs` and `faults.rs`.)
 
@@ -29,6 +34,47 @@ struct Exercised {
     seen: Seen,
     /// The link (joint A) or arm (joint B) angle at the end, rad.
     final_angle_rad: f64,
+    /// Copies of the live view the reader thread took while the cycles ran, and the wake-ups
+    /// the live view counted in the end.
+    live_reads: u64,
+    live_wakeups: u64,
+}
+
+/// A heartbeat page as the launcher creates it and a stage maps it, and a reader thread that
+/// copies its live view (and computes its percentiles) until `stop`, as the launcher's sampler
+/// does for an attached monitor. Set-up: allocates.
+fn live_view(
+    name: &str,
+) -> (
+    backdrive_rt::heartbeat::Heartbeat,
+    std::sync::Arc<std::sync::atomic::AtomicBool>,
+    std::thread::JoinHandle<(u64, u64)>,
+) {
+    use std::sync::atomic::Ordering;
+    let path = std::env::temp_dir().join(format!("bd-alloc-live-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_file(&path);
+    let reader = backdrive_rt::heartbeat::Heartbeat::create(&path).unwrap();
+    let writer = backdrive_rt::heartbeat::Heartbeat::open(&path).unwrap();
+    reader.unlink();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let t = std::thread::spawn(move || {
+        let mut reads = 0u64;
+        let mut last = None;
+        while !stop2.load(Ordering::Acquire) {
+            let r = reader.read_live(reads);
+            if let Some(l) = &last {
+                std::hint::black_box(r.since(l));
+            }
+            std::hint::black_box(r.since_start());
+            last = Some(r);
+            reads += 1;
+            std::thread::sleep(std::time::Duration::from_micros(200));
+        }
+        let end = reader.read_live(reads);
+        (reads, end.since_start().map_or(0, |p| p.count))
+    });
+    (writer, stop, t)
 }
 
 /// Runs 100 warm-up and 10 000 measured cycles of every stage of one joint (plant, its
@@ -60,6 +106,9 @@ fn exercise<E: estimator::JointEstimator, C: controller::ControlStep>(
     let mut c = Counters::default();
     let mut cmd = Command::default();
     let mut seen = Seen::default();
+    static PAGES: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let page = PAGES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let (hb, stop_reader, reader) = live_view(&page.to_string());
     let mut run = |from: u64, to: u64| {
         for k in from..to {
             let phase = Phase::of(k);
@@ -117,6 +166,10 @@ fn exercise<E: estimator::JointEstimator, C: controller::ControlStep>(
             timing.on_wake(k, k * 500_000, k * 500_000 + 20_000 + (k % 7) * 1000);
             timing.wakeup_corrected.record_correct(2_000_000, 500_000);
             timing.on_done(k * 500_000, k * 500_000 + 20_000, k * 500_000 + 30_000);
+            // the loops' heartbeat and live view (`stage::run`, `plant::process::run`)
+            hb.cycle_done(k, true);
+            hb.live().cycle(20_000 + (k % 7) * 1000, timing.counters.missed_releases, c.stale_inputs);
+            hb.live().plant(sup.observed.missed_releases, sup.watchdog_trips, plant.link_angle_rad(), sup.last_applied_nm);
             std::hint::black_box(&truth);
         }
     };
@@ -124,7 +177,16 @@ fn exercise<E: estimator::JointEstimator, C: controller::ControlStep>(
     let before = thread_allocations();
     run(100, 10_100);
     let allocations = thread_allocations() - before;
-    Exercised { allocations, switches: ctl.arbiter.status().switches, seen, final_angle_rad: plant.link_angle_rad() }
+    stop_reader.store(true, std::sync::atomic::Ordering::Release);
+    let (live_reads, live_wakeups) = reader.join().unwrap();
+    Exercised {
+        allocations,
+        switches: ctl.arbiter.status().switches,
+        seen,
+        final_angle_rad: plant.link_angle_rad(),
+        live_reads,
+        live_wakeups,
+    }
 }
 
 #[test]
@@ -144,6 +206,8 @@ fn the_cycle_code_of_every_joint_a_stage_allocates_zero_times() {
     );
     let x = exercise(&cfg, &new_estimator, ctl);
     assert_eq!(x.allocations, 0, "allocations in 10 000 cycles of stage code");
+    assert_eq!(x.live_wakeups, 10_100, "the live view counted every cycle");
+    assert!(x.live_reads > 0, "the reader ran alongside");
     assert!(x.switches >= 9, "the swaps happened: {}", x.switches);
     x.seen.assert_all_paths(10);
     // The loop really controlled the joint: the step of one motor turn at 0.1 s (the default
@@ -170,6 +234,8 @@ fn the_cycle_code_of_every_joint_b_stage_allocates_zero_times() {
     );
     let x = exercise(&cfg, &new_estimator, ctl);
     assert_eq!(x.allocations, 0, "allocations in 10 000 cycles of joint-B stage code");
+    assert_eq!(x.live_wakeups, 10_100, "the live view counted every cycle");
+    assert!(x.live_reads > 0, "the reader ran alongside");
     assert!(x.switches >= 9, "the swaps happened: {}", x.switches);
     x.seen.assert_all_paths(10);
     // The 5° step at 0.5 s is held: the last fault window ends 0.245 s before the end, 1.6 ×

@@ -26,6 +26,10 @@ use std::time::{Duration, Instant};
 
 pub const SOCKET_NAME: &str = "control.sock";
 
+/// The latest live snapshot, written by the supervision loop (`status::LiveBoard`), read by
+/// the request threads that answer `status`.
+pub type SharedSnapshot = Arc<std::sync::Mutex<Option<backdrive_monitor::Snapshot>>>;
+
 /// The largest request line accepted (bytes, without the newline).
 pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
 /// The whole request must arrive within this time of the connection's accept.
@@ -90,7 +94,7 @@ impl Write for Reply {
 /// supervision loop collects the valid ones with [`poll`](Self::poll).
 pub struct ControlServer {
     path: PathBuf,
-    status: crate::status::SharedSnapshot,
+    status: SharedSnapshot,
     rx: Receiver<SwapRequest>,
     stop: Arc<AtomicBool>,
     acceptor: Option<std::thread::JoinHandle<()>>,
@@ -185,7 +189,7 @@ fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Resul
 
 /// Serves one accepted connection of ours (its own thread): reads, parses and hands a valid
 /// swap request to the supervision loop; answers anything else itself.
-fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>, status: crate::status::SharedSnapshot) {
+fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>, status: SharedSnapshot) {
     let line = match read_request(&mut stream, MAX_REQUEST_BYTES, REQUEST_TIMEOUT) {
         Ok(l) => l,
         Err(reason) => return refuse(stream, &reason.to_string()),
@@ -217,7 +221,7 @@ fn accept_loop(
     listener: UnixListener,
     tx: Sender<SwapRequest>,
     stop: Arc<AtomicBool>,
-    status: crate::status::SharedSnapshot,
+    status: SharedSnapshot,
 ) {
     let pending = Arc::new(AtomicUsize::new(0));
     let me = euid();
@@ -273,7 +277,7 @@ impl ControlServer {
         let (tx, rx) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));
         let stop2 = stop.clone();
-        let status = crate::status::SharedSnapshot::default();
+        let status = SharedSnapshot::default();
         let status2 = status.clone();
         let acceptor = std::thread::Builder::new()
             .name("control-socket".into())
@@ -282,7 +286,7 @@ impl ControlServer {
     }
 
     /// Where the supervision loop puts the latest live snapshot (`status` requests read it).
-    pub fn status(&self) -> crate::status::SharedSnapshot {
+    pub fn status(&self) -> SharedSnapshot {
         self.status.clone()
     }
 

@@ -14,7 +14,6 @@ use backdrive_monitor::{Percentiles, PlantView, Snapshot, StageView};
 use backdrive_rt::live::{LivePercentiles, LiveReading};
 use backdrive_types::StageId;
 use std::collections::{HashMap, VecDeque};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// How often each process's live block is copied (and the snapshot rebuilt).
@@ -26,8 +25,7 @@ pub const TREND_LEN: usize = 500;
 /// The window of the "last second" figures.
 const WINDOW: Duration = Duration::from_secs(1);
 
-/// The snapshot shared with the control socket's request threads.
-pub type SharedSnapshot = Arc<Mutex<Option<Snapshot>>>;
+pub use crate::control::SharedSnapshot;
 
 /// The sampler; owned by the supervision loop.
 pub struct LiveBoard {

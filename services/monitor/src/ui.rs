@@ -28,12 +28,15 @@ fn opt(v: Option<usize>) -> String {
 /// Draws the whole monitor: header, stage table, plant and swap lines, the two trends, the
 /// footer (keys, and the error of the last poll if any).
 pub fn render(f: &mut Frame, app: &App) {
+    // the table as tall as its rows (a border, the header, one row per process); the trends
+    // share the rest
+    let rows = app.snapshot.as_ref().map_or(1, |s| s.stages.len()) as u16;
     let [header, table, lines, angle, torque, footer] = Layout::vertical([
         Constraint::Length(1),
-        Constraint::Min(4),
+        Constraint::Length(rows + 3),
         Constraint::Length(2),
-        Constraint::Length(5),
-        Constraint::Length(5),
+        Constraint::Min(3),
+        Constraint::Min(3),
         Constraint::Length(1),
     ])
     .areas(f.area());
