@@ -169,7 +169,12 @@ fn exercise<E: estimator::JointEstimator, C: controller::ControlStep>(
             // the loops' heartbeat and live view (`stage::run`, `plant::process::run`)
             hb.cycle_done(k, true);
             hb.live().cycle(20_000 + (k % 7) * 1000, timing.counters.missed_releases, c.stale_inputs);
-            hb.live().plant(sup.observed.missed_releases, sup.watchdog_trips, plant.link_angle_rad(), sup.last_applied_nm);
+            hb.live().plant(
+                sup.observed.missed_releases,
+                sup.watchdog_trips,
+                plant.link_angle_rad(),
+                sup.last_applied_nm,
+            );
             std::hint::black_box(&truth);
         }
     };

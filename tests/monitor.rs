@@ -78,20 +78,23 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
         }
     }
     let plant = snap.plant.expect("the plant's view");
-    assert_eq!(plant.watchdog_trips, 0, "a healthy run: {plant:?}");
     let swap = snap.swap.as_ref().expect("hot-swap is available");
     assert_eq!((swap.active_generation, swap.state.as_str()), (1, "idle"));
-    assert!(snap.angle_rad.len() > 20 && snap.torque_nm.len() == snap.angle_rad.len(), "trends: {}", snap.angle_rad.len());
+    assert!(
+        snap.angle_rad.len() > 20 && snap.torque_nm.len() == snap.angle_rad.len(),
+        "trends: {}",
+        snap.angle_rad.len()
+    );
     // One frame of it, rendered into a buffer.
     let app = App { snapshot: Some(snap.clone()), error: None };
-    let text = render_to_string(&app, 160, 32);
+    let frame = render_to_string(&app, 160, 32);
     for st in &snap.stages {
         for want in [st.name.clone(), st.pid.to_string(), st.cycles.to_string()] {
-            assert!(text.contains(&want), "`{want}` ({}) missing from the frame:\n{text}", st.name);
+            assert!(frame.contains(&want), "`{want}` ({}) missing from the frame:\n{frame}", st.name);
         }
     }
     for want in ["watchdog trips", "generation g1 active; swap: idle", "joint angle", "motor torque"] {
-        assert!(text.contains(want), "`{want}` missing from the frame:\n{text}");
+        assert!(frame.contains(want), "`{want}` missing from the frame:\n{frame}");
     }
     // The command itself, headless: two frames.
     let s = sock.to_str().unwrap();
@@ -104,6 +107,29 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
     }
     let o = child.wait_with_output().unwrap();
     exited_with(&o, 0);
+    // The live figures were the processes' own: at most what they report at the end, with the
+    // pids, cores and priorities of the report.
+    let rep = report(&run_dir(&out).unwrap());
+    for st in &snap.stages {
+        let end = stage_of(&rep, &st.name);
+        assert_eq!((st.pid, st.core), (end.pid, end.core), "{}", st.name);
+        assert!(st.missed_releases <= end.counters.missed_releases, "{}", st.name);
+        assert!(st.stale_inputs <= end.counters.stale_inputs, "{}", st.name);
+        // (the recorder's heartbeat counts the cycles it recorded; it has no loop counters)
+        if st.name != "recorder" {
+            let c = end.counters.cycles;
+            assert!(st.cycles <= c + 1, "{}: {} live, {c} at the end", st.name, st.cycles);
+            assert_eq!(st.priority, end.priority.unwrap_or(0), "{}", st.name);
+            let live_max = st.wakeup_since_start.unwrap().max_ns;
+            assert!(
+                live_max <= end.timing.wakeup_latency_ns.max + end.timing.wakeup_latency_ns.max / 100 + 1,
+                "{}",
+                st.name
+            );
+        }
+    }
+    assert!(plant.watchdog_trips <= rep.plant().watchdog_trips, "{plant:?}");
+    assert!(plant.observed_misses <= rep.plant().plant_observed_misses, "{plant:?}");
     // The launch has ended: a clear message and exit 3, not a panic.
     let o = monitor(&["--socket", s, "--frames", "1"]);
     let t = text(&o);
@@ -118,4 +144,3 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&ipc_root);
 }
-

@@ -217,12 +217,7 @@ fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>, status
 }
 
 /// Accepts until `stop`: checks the peer, takes a place, starts the connection's reader.
-fn accept_loop(
-    listener: UnixListener,
-    tx: Sender<SwapRequest>,
-    stop: Arc<AtomicBool>,
-    status: SharedSnapshot,
-) {
+fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<AtomicBool>, status: SharedSnapshot) {
     let pending = Arc::new(AtomicUsize::new(0));
     let me = euid();
     while !stop.load(Ordering::Acquire) {
@@ -522,6 +517,26 @@ mod tests {
     }
 
     /// Under umask 000 a bound socket would be 0777: the server makes it 0600.
+    /// `status` (the monitor's only request) is answered by the request's thread from the
+    /// latest snapshot, never reaches the swapper, and says so while there is none yet.
+    #[test]
+    fn a_status_request_gets_the_latest_snapshot() {
+        let dir = test_dir("status");
+        let server = ControlServer::bind(&dir).unwrap();
+        let sock = dir.join(SOCKET_NAME);
+        let v = call(&sock, &ControlRequest::Status, Duration::from_secs(5)).unwrap();
+        assert_refused(&v, "no status yet");
+        let snap = backdrive_monitor::Snapshot { launcher_pid: 7, uptime_s: 1.5, ..Default::default() };
+        *server.status().lock().unwrap() = Some(snap.clone());
+        let v = call(&sock, &ControlRequest::Status, Duration::from_secs(5)).unwrap();
+        assert_eq!(v["ok"], true, "{v}");
+        let got: backdrive_monitor::Snapshot = serde_json::from_value(v["status"].clone()).unwrap();
+        assert_eq!(got, snap);
+        assert!(server.poll().is_empty(), "nothing reaches the swapper");
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn the_socket_is_mode_0600_whatever_the_umask() {
         let dir = test_dir("mode");

@@ -307,8 +307,16 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
                     bar.tick(cfg.pipeline.duration_s)
                 }
             };
-            let r =
-                supervise_run(&mut pipe, &mut swapper, server.as_ref(), &mut board, None, &[StageId::Plant], &limits, &mut tick);
+            let r = supervise_run(
+                &mut pipe,
+                &mut swapper,
+                server.as_ref(),
+                &mut board,
+                None,
+                &[StageId::Plant],
+                &limits,
+                &mut tick,
+            );
             if opts.progress {
                 backdrive_rt::elogln!();
             }

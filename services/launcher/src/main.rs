@@ -255,7 +255,12 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             let cfg = backdrive_config::LaunchConfig::load(&config).unwrap_or_default();
             let socket = launcher::monitor::pick_socket(socket, std::path::Path::new(&cfg.pipeline.ipc_root))?;
             let interval = std::time::Duration::from_millis(interval_ms);
-            launcher::monitor::run(&launcher::monitor::MonitorArgs { socket, frames, interval, size: (width, height) })?;
+            launcher::monitor::run(&launcher::monitor::MonitorArgs {
+                socket,
+                frames,
+                interval,
+                size: (width, height),
+            })?;
             OK
         }
         Cmd::CheckHost { config } => {

@@ -136,7 +136,13 @@ mod tests {
                     stale_inputs: 7,
                     state: "running".into(),
                 },
-                StageView { name: "estimator.g2".into(), pid: 31338, cycles: 17, state: "running".into(), ..Default::default() },
+                StageView {
+                    name: "estimator.g2".into(),
+                    pid: 31338,
+                    cycles: 17,
+                    state: "running".into(),
+                    ..Default::default()
+                },
             ],
             plant: Some(PlantView { observed_misses: 11, watchdog_trips: 2 }),
             swap: Some(SwapView { active_generation: 2, state: "idle".into(), swaps_ok: 1, ..Default::default() }),
