@@ -99,14 +99,34 @@ pub struct MonitorArgs {
     pub size: (u16, u16),
 }
 
+/// Moves the calling process onto the CPUs the launcher `pid` may run on (the housekeeping
+/// CPU of a real-time run: the launcher pins itself there), so the monitor's own work never
+/// lands on a real-time stage's core. Best effort: false when it could not.
+pub fn follow_launcher_affinity(pid: u32) -> bool {
+    // SAFETY: a zeroed cpu_set_t filled by the kernel and passed back with its size.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        let size = std::mem::size_of::<libc::cpu_set_t>();
+        libc::sched_getaffinity(pid as libc::pid_t, size, &mut set) == 0 && libc::sched_setaffinity(0, size, &set) == 0
+    }
+}
+
 /// Runs the monitor until `q` (interactive) or the last frame (headless).
 pub fn run(args: &MonitorArgs) -> Result<(), MonitorError> {
     let socket = args.socket.clone();
+    let mut placed = false;
+    let mut poll = || {
+        let s = fetch(&socket)?;
+        if !placed {
+            placed = follow_launcher_affinity(s.launcher_pid);
+        }
+        Ok(s)
+    };
     match args.frames {
-        None => backdrive_monitor::run_tui(|| fetch(&socket), args.interval).map_err(MonitorError::Terminal),
+        None => backdrive_monitor::run_tui(poll, args.interval).map_err(MonitorError::Terminal),
         Some(n) => {
             let mut out = std::io::stdout().lock();
-            backdrive_monitor::run_frames(|| fetch(&socket), n, args.interval, args.size, &mut out)
+            backdrive_monitor::run_frames(poll, n, args.interval, args.size, &mut out)
                 .map_err(|why| MonitorError::Lost { why })
         }
     }
