@@ -115,7 +115,7 @@ pub fn follow_launcher_affinity(pid: u32) -> bool {
 pub fn run(args: &MonitorArgs) -> Result<(), MonitorError> {
     let socket = args.socket.clone();
     let mut placed = false;
-    let mut poll = || {
+    let poll = || {
         let s = fetch(&socket)?;
         if !placed {
             placed = follow_launcher_affinity(s.launcher_pid);
