@@ -46,7 +46,7 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
         "",
     );
     let out = dir.join("out");
-    let (child, pids) = launch_in_background(&cfg, &out, "4");
+    let (child, pids) = launch_in_background(&cfg, &out, "8");
     let sock = control_socket(&ipc_root);
     // Until every stage has cycled for more than a second (its last-second window is full).
     let deadline = Instant::now() + Duration::from_secs(20);
@@ -105,12 +105,36 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
     for stage in ["plant", "sensor-reader", "estimator", "controller", "actuator-writer", "recorder"] {
         assert!(t.contains(stage), "{stage} missing:\n{t}");
     }
+    // A hot-swap (`backdrive swap` waits for its outcome): the monitor then shows the new
+    // generation active, its process, and the swap done.
+    let o = std::process::Command::new(backdrive())
+        .current_dir(root())
+        .args(["swap", "estimator", "--socket", s])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let after = loop {
+        let a = status(&sock).unwrap();
+        if a.swap.as_ref().is_some_and(|w| w.swaps_ok == 1 && w.state == "idle") {
+            break a;
+        }
+        assert!(Instant::now() < deadline, "the swap never showed: {:?}", a.swap);
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert_eq!(after.swap.as_ref().unwrap().active_generation, 2, "{:?}", after.swap);
+    let g2 = after.stages.iter().find(|st| st.name == "estimator.g2").expect("the new generation's row");
+    assert!(g2.cycles > 0 && g2.pid != snap.stages.iter().find(|st| st.name == "estimator").unwrap().pid);
+    let frame = render_to_string(&App { snapshot: Some(after.clone()), error: None }, 160, 32);
+    assert!(frame.contains("generation g2 active; swap: idle (1 swapped"), "{frame}");
+    assert!(frame.contains("estimator.g2"), "{frame}");
     let o = child.wait_with_output().unwrap();
     exited_with(&o, 0);
     // The live figures were the processes' own: at most what they report at the end, with the
     // pids, cores and priorities of the report.
     let rep = report(&run_dir(&out).unwrap());
-    for st in &snap.stages {
+    // (the estimator's entry in the report is the generation active at the end: g2)
+    for st in snap.stages.iter().filter(|st| st.name != "estimator") {
         let end = stage_of(&rep, &st.name);
         assert_eq!((st.pid, st.core), (end.pid, end.core), "{}", st.name);
         assert!(st.missed_releases <= end.counters.missed_releases, "{}", st.name);
