@@ -1,6 +1,8 @@
 //! The control channel of a running `backdrive launch`: a Unix socket in the run's IPC folder
 //! (`<pipeline.ipc_root>/<run-id>/control.sock`), one JSON request line and one JSON answer
-//! line per connection. `backdrive swap estimator` is its client.
+//! line per connection. `backdrive swap estimator` and `backdrive monitor` (read-only:
+//! `{"cmd":"status"}`, answered with the live [`Snapshot`](backdrive_monitor::Snapshot))
+//! are its clients.
 //!
 //! What it guarantees against other local users and misbehaving clients:
 //!
@@ -24,6 +26,10 @@ use std::time::{Duration, Instant};
 
 pub const SOCKET_NAME: &str = "control.sock";
 
+/// The latest live snapshot, written by the supervision loop (`status::LiveBoard`), read by
+/// the request threads that answer `status`.
+pub type SharedSnapshot = Arc<std::sync::Mutex<Option<backdrive_monitor::Snapshot>>>;
+
 /// The largest request line accepted (bytes, without the newline).
 pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
 /// The whole request must arrive within this time of the connection's accept.
@@ -45,6 +51,9 @@ pub enum ControlRequest {
         #[serde(default)]
         set: Vec<String>,
     },
+    /// The live view of the running pipeline (`backdrive monitor`); read-only, answered by the
+    /// request's own thread from the supervision loop's latest snapshot.
+    Status,
 }
 
 /// One of the [`MAX_PENDING`] places; given back on drop.
@@ -85,6 +94,7 @@ impl Write for Reply {
 /// supervision loop collects the valid ones with [`poll`](Self::poll).
 pub struct ControlServer {
     path: PathBuf,
+    status: SharedSnapshot,
     rx: Receiver<SwapRequest>,
     stop: Arc<AtomicBool>,
     acceptor: Option<std::thread::JoinHandle<()>>,
@@ -179,7 +189,7 @@ fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Resul
 
 /// Serves one accepted connection of ours (its own thread): reads, parses and hands a valid
 /// swap request to the supervision loop; answers anything else itself.
-fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>) {
+fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>, status: SharedSnapshot) {
     let line = match read_request(&mut stream, MAX_REQUEST_BYTES, REQUEST_TIMEOUT) {
         Ok(l) => l,
         Err(reason) => return refuse(stream, &reason.to_string()),
@@ -195,12 +205,19 @@ fn serve(mut stream: UnixStream, permit: Permit, tx: Sender<SwapRequest>) {
         Ok(ControlRequest::Swap { stage, .. }) => {
             refuse(stream, &format!("only the estimator can be hot-swapped, not `{stage}`"))
         }
+        Ok(ControlRequest::Status) => {
+            let snap = status.lock().ok().and_then(|g| g.clone());
+            let Some(snap) = snap else { return refuse(stream, "no status yet; try again") };
+            let _ = stream.set_write_timeout(Some(WRITE_TIMEOUT));
+            let _ = writeln!(stream, "{}", serde_json::json!({"ok": true, "status": snap}));
+            drop(permit);
+        }
         Err(e) => refuse(stream, &format!("bad request: {e}")),
     }
 }
 
 /// Accepts until `stop`: checks the peer, takes a place, starts the connection's reader.
-fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<AtomicBool>) {
+fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<AtomicBool>, status: SharedSnapshot) {
     let pending = Arc::new(AtomicUsize::new(0));
     let me = euid();
     while !stop.load(Ordering::Acquire) {
@@ -230,10 +247,11 @@ fn accept_loop(listener: UnixListener, tx: Sender<SwapRequest>, stop: Arc<Atomic
                 refuse(stream, &format!("busy: {MAX_PENDING} requests are already in flight; try again later"));
                 continue;
             };
-            let tx = tx.clone();
+            let (tx, status) = (tx.clone(), status.clone());
             let Ok(second) = stream.try_clone() else { continue };
-            let started =
-                std::thread::Builder::new().name("control-request".into()).spawn(move || serve(stream, permit, tx));
+            let started = std::thread::Builder::new()
+                .name("control-request".into())
+                .spawn(move || serve(stream, permit, tx, status));
             if started.is_err() {
                 refuse(second, "busy: cannot serve the request now; try again later");
             }
@@ -254,10 +272,17 @@ impl ControlServer {
         let (tx, rx) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));
         let stop2 = stop.clone();
+        let status = SharedSnapshot::default();
+        let status2 = status.clone();
         let acceptor = std::thread::Builder::new()
             .name("control-socket".into())
-            .spawn(move || accept_loop(listener, tx, stop2))?;
-        Ok(ControlServer { path, rx, stop, acceptor: Some(acceptor) })
+            .spawn(move || accept_loop(listener, tx, stop2, status2))?;
+        Ok(ControlServer { path, status, rx, stop, acceptor: Some(acceptor) })
+    }
+
+    /// Where the supervision loop puts the latest live snapshot (`status` requests read it).
+    pub fn status(&self) -> SharedSnapshot {
+        self.status.clone()
     }
 
     /// The valid swap requests that arrived since the last call (bad ones were answered
@@ -492,6 +517,26 @@ mod tests {
     }
 
     /// Under umask 000 a bound socket would be 0777: the server makes it 0600.
+    /// `status` (the monitor's only request) is answered by the request's thread from the
+    /// latest snapshot, never reaches the swapper, and says so while there is none yet.
+    #[test]
+    fn a_status_request_gets_the_latest_snapshot() {
+        let dir = test_dir("status");
+        let server = ControlServer::bind(&dir).unwrap();
+        let sock = dir.join(SOCKET_NAME);
+        let v = call(&sock, &ControlRequest::Status, Duration::from_secs(5)).unwrap();
+        assert_refused(&v, "no status yet");
+        let snap = backdrive_monitor::Snapshot { launcher_pid: 7, uptime_s: 1.5, ..Default::default() };
+        *server.status().lock().unwrap() = Some(snap.clone());
+        let v = call(&sock, &ControlRequest::Status, Duration::from_secs(5)).unwrap();
+        assert_eq!(v["ok"], true, "{v}");
+        let got: backdrive_monitor::Snapshot = serde_json::from_value(v["status"].clone()).unwrap();
+        assert_eq!(got, snap);
+        assert!(server.poll().is_empty(), "nothing reaches the swapper");
+        drop(server);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn the_socket_is_mode_0600_whatever_the_umask() {
         let dir = test_dir("mode");

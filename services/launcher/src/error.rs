@@ -8,6 +8,7 @@ use crate::config_check::EffectiveConfigError;
 use crate::control::SwapError;
 use crate::identify::IdentifyError;
 use crate::latency_plot::LatencyPlotError;
+use crate::monitor::MonitorError;
 use crate::scenario::ScenarioError;
 use backdrive_config::ConfigError;
 
@@ -22,6 +23,7 @@ pub enum LaunchError {
     Swap(SwapError),
     /// `backdrive plot latency RUN` (or `launch --plot`) drew nothing.
     Plot(LatencyPlotError),
+    Monitor(MonitorError),
     /// `backdrive stage <name>` with a name that is no stage.
     UnknownStage {
         name: String,
@@ -39,6 +41,7 @@ impl LaunchError {
             LaunchError::Swap(e) => e.exit_code(),
             LaunchError::Plot(LatencyPlotError::Plot(_)) => crate::exit::PIPELINE_FAILED,
             LaunchError::Plot(_) => crate::exit::BAD_CONFIG,
+            LaunchError::Monitor(e) => e.exit_code(),
         }
     }
 }
@@ -52,6 +55,7 @@ impl std::fmt::Display for LaunchError {
             LaunchError::Identify(e) => write!(f, "backdrive: {e}"),
             LaunchError::Swap(e) => write!(f, "backdrive swap: {e}"),
             LaunchError::Plot(e) => write!(f, "backdrive plot latency: {e}"),
+            LaunchError::Monitor(e) => write!(f, "backdrive monitor: {e}"),
             LaunchError::UnknownStage { name } => write!(f, "backdrive: unknown stage {name}"),
         }
     }
@@ -66,6 +70,7 @@ impl std::error::Error for LaunchError {
             LaunchError::Identify(e) => Some(e),
             LaunchError::Swap(e) => Some(e),
             LaunchError::Plot(e) => Some(e),
+            LaunchError::Monitor(e) => Some(e),
             LaunchError::UnknownStage { .. } => None,
         }
     }
@@ -95,4 +100,5 @@ launch_error_from!(
     IdentifyError => Identify,
     SwapError => Swap,
     LatencyPlotError => Plot,
+    MonitorError => Monitor,
 );
