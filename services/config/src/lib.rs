@@ -25,7 +25,7 @@ pub use joint_b::{Condition, IdentifyConfig, JointBConfig};
 pub use parse::{client_settable_key, line_of_key, swappable_key, with_overrides, TEST_HOOK_KEYS};
 pub use pipeline::{
     default_ipc_root, ClockMode, EventTransport, JoinConnect, JoinLock, JoinStartup, Pipeline, RtPolicy, StageConfig,
-    Stages, Trigger, MAX_HOLD_US, MAX_IPC_ROOT_BYTES,
+    Stages, Trigger, MAX_HOLD_US, MAX_IPC_ROOT_BYTES, Runner,
 };
 pub use plant::{ExternalShape, PlantConfig, PlantModel, TorqueEncoderConfig, TorqueSegment};
 pub use sensor::{EstimatorConfig, InjectFault, JointConfig, SensorConfig};

@@ -64,6 +64,23 @@ pub struct Pipeline {
     pub actuation_delay_us: u64,
     /// How the control topics' consumers are woken (both clocks).
     pub event_transport: EventTransport,
+    /// How a simulated-clock run is executed: the real processes in lock-step (the reference
+    /// the end-to-end tests use) or the same stages in one process (`backdrive launch --sim
+    /// --in-process`; scenarios, calibration and identification use it unless `--processes`).
+    pub runner: Runner,
+}
+
+/// How a simulated-clock run is executed (`pipeline.runner`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Runner {
+    /// The six processes over iceoryx2, in lock-step with the plant.
+    #[default]
+    Processes,
+    /// The same stage types, `cycle` code and plant in one process and one thread, in the same
+    /// order, with no IPC: the same `trace.csv`, at hundreds of simulated seconds per second.
+    /// Simulated clock only; no hot-swaps and no process-ending fault injection.
+    InProcess,
 }
 
 /// The wake-up mechanism of a control topic's event.
@@ -166,6 +183,7 @@ impl Default for Pipeline {
             join_connect: JoinConnect::InCycle,
             actuation_delay_us: 50,
             event_transport: EventTransport::default(),
+            runner: Runner::default(),
         }
     }
 }

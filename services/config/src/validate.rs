@@ -30,6 +30,28 @@ impl LaunchConfig {
         if !(p.duration_s.is_finite() && p.duration_s > 0.0 && p.duration_s <= 86_400.0) {
             bad("pipeline.duration_s", format!("{} is out of range (0 < duration ≤ 86400 s)", p.duration_s));
         }
+        if p.runner == crate::Runner::InProcess {
+            if p.clock == ClockMode::Realtime {
+                bad(
+                    "pipeline.runner",
+                    "\"in-process\" runs the simulated clock only (pipeline.clock = \"sim\", or --sim)".into(),
+                );
+            }
+            if !self.swap.swap_at_s.is_empty() {
+                bad(
+                    "pipeline.runner",
+                    "\"in-process\" has no processes to hot-swap: swap.swap_at_s needs \"processes\"".into(),
+                );
+            }
+            if self.estimator.inject_fault != crate::InjectFault::None {
+                bad(
+                    "pipeline.runner",
+                    "\"in-process\" does not run estimator.inject_fault (it would end the runner, not a \
+                     stage): use \"processes\""
+                        .into(),
+                );
+            }
+        }
         let sv = &self.supervision;
         if !(10..=20_000).contains(&sv.hang_cycles) {
             bad("supervision.hang_cycles", format!("{} is out of range (10..=20000 periods)", sv.hang_cycles));

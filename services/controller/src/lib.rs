@@ -399,7 +399,7 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
         cmd
     }
 
-    fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<Estimate>, k: Option<u64>) -> Option<Estimate> {
+    fn take_input<Q: backdrive_rt::inbox::Inbox<Estimate>>(&mut self, sub: &Q, k: Option<u64>) -> Option<Estimate> {
         self.poll_control();
         sub.drain_each(|e| self.arbiter.offer(e));
         let input = self.arbiter.select(k);
@@ -452,21 +452,30 @@ impl<S: ControlStep> StageLifecycle for Arbitrated<S> {
     }
 }
 
+/// The joint-B controller stage as a process of `cfg` runs it (paper 001's 2-DOF servo
+/// behind the generation arbitration); the in-process runner builds the same.
+pub fn joint_b_stage(cfg: &LaunchConfig) -> Arbitrated<joint_b::ServoStage> {
+    let sim = cfg.pipeline.clock == backdrive_config::ClockMode::Sim;
+    Arbitrated::new(joint_b::ServoStage::new(cfg), arbiter::ArbiterParams::from_config(cfg)).simulated_clock(sim)
+}
+
+/// The joint-A controller stage as a process of `cfg` runs it (paper 000's torque control
+/// behind the generation arbitration); the in-process runner builds the same.
+pub fn joint_a_stage(cfg: &LaunchConfig) -> Result<Arbitrated<ControllerStage<PaperController>>, GainError> {
+    let p = params_from_config(cfg)?;
+    let stage = ControllerStage::new(PaperController::new(p), &cfg.controller, cfg.period_ns() as f64 * 1e-9);
+    let sim = cfg.pipeline.clock == backdrive_config::ClockMode::Sim;
+    Ok(Arbitrated::new(stage, arbiter::ArbiterParams::from_config(cfg)).simulated_clock(sim))
+}
+
 /// The controller process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     if ctx.config.plant.model == backdrive_config::PlantModel::JointB {
         backdrive_rt::elogln!("controller: paper 001 2-DOF servo, {}", joint_b::servo_params(&ctx.config).describe());
-        let sim = ctx.config.pipeline.clock == backdrive_config::ClockMode::Sim;
-        let stage =
-            Arbitrated::new(joint_b::ServoStage::new(&ctx.config), arbiter::ArbiterParams::from_config(&ctx.config))
-                .simulated_clock(sim);
+        let stage = joint_b_stage(&ctx.config);
         return backdrive_rt::stage::run(ctx, stage);
     }
-    let p = params_from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let c = &ctx.config.controller;
-    let stage = ControllerStage::new(PaperController::new(p), c, ctx.config.period_ns() as f64 * 1e-9);
-    let sim = ctx.config.pipeline.clock == backdrive_config::ClockMode::Sim;
-    let stage = Arbitrated::new(stage, arbiter::ArbiterParams::from_config(&ctx.config)).simulated_clock(sim);
+    let stage = joint_a_stage(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     backdrive_rt::stage::run(ctx, stage)
 }
 

@@ -636,7 +636,11 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
             && (e.header.is_valid() || e.header.flags & flags::ANY_FAULT != 0)
     }
 
-    fn take_input(&mut self, sub: &backdrive_rt::ipc::Sub<SensorRegisters>, k: Option<u64>) -> Option<SensorRegisters> {
+    fn take_input<Q: backdrive_rt::inbox::Inbox<SensorRegisters>>(
+        &mut self,
+        sub: &Q,
+        k: Option<u64>,
+    ) -> Option<SensorRegisters> {
         if !self.in_order {
             // Real time: the newest new input is the cycle's; the older ones it skips stay in
             // the backlog and are folded in first (`step`).
@@ -882,17 +886,24 @@ pub fn check_files(cfg: &LaunchConfig) -> Vec<backdrive_config::Violation> {
     v
 }
 
+/// The estimator stage around `algo` as a process of `cfg` runs it (generation
+/// `generation`, a shadow when started by a hot-swap); the in-process runner and the replay
+/// build the same.
+pub fn stage_of<E: JointEstimator>(cfg: &LaunchConfig, algo: E, generation: u32, shadow: bool) -> EstimatorStage<E> {
+    let e = &cfg.estimator;
+    let s = EstimatorStage::new(algo, cfg.period_ns() as f64 * 1e-9, generation)
+        .inject(e.inject_fault, e.inject_after_cycles)
+        .in_order(cfg.pipeline.clock == backdrive_config::ClockMode::Sim);
+    if shadow {
+        s.shadow()
+    } else {
+        s
+    }
+}
+
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
     fn stage<E: JointEstimator>(ctx: &backdrive_rt::child::RunContext, algo: E) -> EstimatorStage<E> {
-        let e = &ctx.config.estimator;
-        let s = EstimatorStage::new(algo, ctx.config.period_ns() as f64 * 1e-9, ctx.generation)
-            .inject(e.inject_fault, e.inject_after_cycles)
-            .in_order(ctx.config.pipeline.clock == backdrive_config::ClockMode::Sim);
-        if ctx.shadow {
-            s.shadow()
-        } else {
-            s
-        }
+        stage_of(&ctx.config, algo, ctx.generation, ctx.shadow)
     }
     if ctx.config.plant.model == backdrive_config::PlantModel::JointB {
         let algo = JointBEstimator::from_config(&ctx.config).unwrap_or_else(|e| ctx.fail(&e.to_string()));

@@ -9,6 +9,8 @@ pub struct LaunchArgs {
     pub duration_s: Option<f64>,
     pub out: Option<PathBuf>,
     pub sim: bool,
+    /// `--in-process`: the simulated clock's in-process runner (`pipeline.runner`).
+    pub in_process: bool,
 }
 
 /// Why a launch's configuration is refused ([`effective_config`]).
@@ -50,6 +52,9 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, EffectiveConf
     let mut cfg = LaunchConfig::load(&args.config)?;
     if args.sim {
         cfg.pipeline.clock = ClockMode::Sim;
+    }
+    if args.in_process {
+        cfg.pipeline.runner = backdrive_config::Runner::InProcess;
     }
     if let Some(d) = args.duration_s {
         cfg.pipeline.duration_s = d;

@@ -182,6 +182,9 @@ pub struct RunResult {
 
 /// Runs the pipeline with a validated configuration and writes its run folder.
 pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
+    if cfg.pipeline.clock == ClockMode::Sim && cfg.pipeline.runner == backdrive_config::Runner::InProcess {
+        return crate::inproc::run_in_process(cfg, opts);
+    }
     let fail = |code| RunResult { code, run_dir: None, report: None };
     backdrive_rt::signals::install();
     let realtime = cfg.pipeline.clock == ClockMode::Realtime;

@@ -8,6 +8,7 @@ pub mod error;
 pub mod exit;
 pub mod hotswap;
 pub mod identify;
+pub mod inproc;
 pub mod launch;
 pub mod plot;
 pub mod report;

@@ -32,6 +32,11 @@ enum Cmd {
         /// Simulated clock: the plant drives time; deterministic.
         #[arg(long)]
         sim: bool,
+        /// With the simulated clock: run the same stages and plant in this one process, in
+        /// the same lock-step, without IPC (`pipeline.runner = "in-process"`): the same
+        /// trace.csv, much faster.
+        #[arg(long)]
+        in_process: bool,
     },
     /// Run one of the papers' experiments through the pipeline on the simulated clock.
     Scenario {
@@ -51,6 +56,10 @@ enum Cmd {
         /// OUT/<name>-realtime/summary.json.
         #[arg(long)]
         realtime: bool,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
     /// Calibration procedures run through the pipeline.
     Calibrate {
@@ -112,6 +121,10 @@ enum Calibration {
         /// Time per torque level (s).
         #[arg(long, default_value_t = 0.5)]
         dwell_s: f64,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
     /// Paper 000 II.E Exp. 2: a slow joint-angle sweep; writes the angle-dependent torque
     /// offset map the estimator loads (`estimator.offset_map`).
@@ -127,6 +140,10 @@ enum Calibration {
         /// Link amplitude of the sweep (rad).
         #[arg(long, default_value_t = 1.2)]
         amplitude_rad: f64,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
 }
 
@@ -144,11 +161,24 @@ enum Identification {
         dwell_s: f64,
         #[arg(long, default_value_t = 64.0)]
         max_duty_pct: f64,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
 }
 
 fn load(config: &std::path::Path) -> Result<backdrive_config::LaunchConfig, LaunchError> {
     Ok(backdrive_config::LaunchConfig::load(config)?)
+}
+
+/// The config of a scenario, calibration or identification: the in-process runner unless
+/// `--processes`.
+fn load_sim(config: &std::path::Path, processes: bool) -> Result<backdrive_config::LaunchConfig, LaunchError> {
+    let mut cfg = load(config)?;
+    cfg.pipeline.runner =
+        if processes { backdrive_config::Runner::Processes } else { backdrive_config::Runner::InProcess };
+    Ok(cfg)
 }
 
 /// `backdrive swap`: exit 0 swapped, 1 rolled back; errors: 2 bad arguments, 3 no running
@@ -204,26 +234,32 @@ fn swap(
 fn run(cmd: Cmd) -> Result<i32, LaunchError> {
     const OK: i32 = launcher::exit::OK;
     Ok(match cmd {
-        Cmd::Launch { config, duration, out, sim } => {
+        Cmd::Launch { config, duration, out, sim, in_process } => {
             // The offset map, calibration and friction model are part of the configuration.
             backdrive_config::set_file_check(estimator::check_files);
-            launcher::launch::launch(launcher::config_check::LaunchArgs { config, duration_s: duration, out, sim })?
+            launcher::launch::launch(launcher::config_check::LaunchArgs {
+                config,
+                duration_s: duration,
+                out,
+                sim,
+                in_process,
+            })?
         }
-        Cmd::Scenario { name, config, out, ideal, realtime } => {
-            launcher::scenario::run(&name, &load(&config)?, &out, ideal, realtime)?;
+        Cmd::Scenario { name, config, out, ideal, realtime, processes } => {
+            launcher::scenario::run(&name, &load_sim(&config, processes)?, &out, ideal, realtime)?;
             OK
         }
-        Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad } } => {
-            launcher::calibrate::torque_offset(&load(&config)?, &out, sweep_s, amplitude_rad)?;
+        Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad, processes } } => {
+            launcher::calibrate::torque_offset(&load_sim(&config, processes)?, &out, sweep_s, amplitude_rad)?;
             OK
         }
-        Cmd::Calibrate { what: Calibration::TorqueSensor { config, out, max_nm, dwell_s } } => {
-            launcher::identify::torque_sensor(&load(&config)?, &out, max_nm, dwell_s)?;
+        Cmd::Calibrate { what: Calibration::TorqueSensor { config, out, max_nm, dwell_s, processes } } => {
+            launcher::identify::torque_sensor(&load_sim(&config, processes)?, &out, max_nm, dwell_s)?;
             OK
         }
-        Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct } } => {
+        Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct, processes } } => {
             let ident = backdrive_config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
-            launcher::identify::friction(&load(&config)?, &out, ident)?;
+            launcher::identify::friction(&load_sim(&config, processes)?, &out, ident)?;
             OK
         }
         Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config)?,

@@ -604,6 +604,9 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
         .into_iter()
         .map(|mut v| {
             v.cfg.pipeline.clock = clock;
+            if clock == ClockMode::Realtime {
+                v.cfg.pipeline.runner = backdrive_config::Runner::Processes;
+            }
             v
         })
         .collect();

@@ -444,6 +444,42 @@ impl CommandSupervisor {
     }
 }
 
+/// The simulated clock's plant: the joint and the miss oracle of `cfg`, as the plant process
+/// and the in-process runner both build them.
+pub fn sim_plant(cfg: &LaunchConfig) -> (LoopbackPlant, CommandSupervisor) {
+    let plant = LoopbackPlant::from_config(cfg);
+    let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
+    sup.use_voltage = plant.joint_b.is_some();
+    (plant, sup)
+}
+
+/// Cycles a simulated-clock run has: `pipeline.duration_s` / P, rounded.
+pub fn sim_cycles(cfg: &LaunchConfig) -> u64 {
+    (cfg.pipeline.duration_s / (cfg.period_ns() as f64 * 1e-9)).round() as u64
+}
+
+/// The release of cycle `k` on the simulated clock: k·P (simulated time from 0).
+pub fn sim_release_ns(k: u64, period_ns: u64) -> u64 {
+    k * period_ns
+}
+
+/// One cycle of the simulated clock's plant, given the newest command of cycle k or later:
+/// the truth row of cycle k (the recorder's), then the joint integrated over the period with
+/// the modelled actuation delay, and the registers of cycle k + 1 (unstamped). The plant
+/// process and the in-process runner both run exactly this.
+pub fn sim_cycle(
+    plant: &mut LoopbackPlant,
+    sup: &mut CommandSupervisor,
+    k: u64,
+    period_ns: u64,
+    newest: Option<Command>,
+) -> (PlantTruth, SensorRegisters) {
+    let (u, f) = sup.apply_timed(k, newest, true);
+    let truth = plant.truth(k, sim_release_ns(k, period_ns), u, sup.held(), f);
+    plant.advance(k, u);
+    (truth, plant.registers(k + 1, sim_release_ns(k + 1, period_ns)))
+}
+
 /// The plant process.
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let cfg = ctx.config.clone();
@@ -457,9 +493,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let mut truth_pub: Pub<PlantTruth> = ipc
         .publisher(topic::TRUTH, Qos::Trace { depth: TRACE_DEPTH, block_when_full: sim })
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut plant = LoopbackPlant::from_config(&cfg);
-    let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
-    sup.use_voltage = plant.joint_b.is_some();
+    let (mut plant, mut sup) = sim_plant(&cfg);
     let period_ns = cfg.period_ns();
     let mut timing = StageTiming::new(period_ns);
     let heartbeat = backdrive_rt::heartbeat::Heartbeat::from_env();
@@ -470,10 +504,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     truth_pub.update_connections();
     act_sub.update_connections();
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(StageId::Plant) * 1000 };
-    let n_cycles = (cfg.pipeline.duration_s / (period_ns as f64 * 1e-9)).round() as u64;
+    let n_cycles = sim_cycles(&cfg);
     let release_of = |k: u64| {
         if sim {
-            k * period_ns
+            sim_release_ns(k, period_ns)
         } else {
             sched.cycle_start_ns(k)
         }
@@ -525,11 +559,13 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
                     || c.header.stamps_ns[StageId::ActuatorWriter as usize] + drive_latency_ns
                         <= sched.cycle_start_ns(k) + deadline_ns
             });
-        let (u, f) = sup.apply_timed(k, newest, in_time);
-        truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
-        if sim {
-            plant.advance(k, u);
+        let mut r = if sim {
+            let (truth, r) = sim_cycle(&mut plant, &mut sup, k, period_ns, newest);
+            truth_pub.send(&truth);
+            r
         } else {
+            let (u, f) = sup.apply_timed(k, newest, in_time);
+            truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
             // The drive applies the command at its write time plus its own latency.
             let start_ns = sched.cycle_start_ns(k);
             let applied_ns = sup.held().header.stamps_ns[StageId::ActuatorWriter as usize] + drive_latency_ns;
@@ -538,8 +574,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
                 actuation_delay.record(applied_ns.saturating_sub(start_ns));
             }
             plant.advance_applied_from(k, u, application_substep(start_ns, applied_ns, period_ns, plant.substeps()));
-        }
-        let mut r = plant.registers(k + 1, release_of(k + 1));
+            plant.registers(k + 1, release_of(k + 1))
+        };
         r.header.stamp(StageId::Plant, now_ns());
         regs_pub.publish(&r);
         let done_ns = now_ns();

@@ -9,6 +9,7 @@ pub mod clock;
 pub mod fsio;
 pub mod heartbeat;
 pub mod histo;
+pub mod inbox;
 pub mod ipc;
 pub mod rtsetup;
 pub mod sem_service;

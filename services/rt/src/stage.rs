@@ -8,6 +8,7 @@
 use crate::child::RunContext;
 use crate::clock::{now_ns, sleep_until_ns, Schedule};
 use crate::histo::{Counters, Histo, StageTiming};
+use crate::inbox::{Inbox, LocalInbox};
 use crate::ipc::{Ipc, Pub, Qos, Sample, Sub};
 use crate::rtsetup::{self, RtGuard, RtOutcome, RtRequest};
 use crate::stats::{LoopAllocations, StageStats};
@@ -54,7 +55,9 @@ pub trait Stage {
     /// The input for cycle `k` (time trigger) or the next input to process (event trigger,
     /// `k = None`): by default the newest queued sample. A stage that arbitrates between
     /// producers (the controller, between estimator generations) drains the queue itself.
-    fn take_input(&mut self, sub: &Sub<Self::In>, _k: Option<u64>) -> Option<Self::In> {
+    /// `sub` is the stage's subscriber in a process, or the in-process runner's
+    /// [`crate::inbox::LocalInbox`]: the same code reads either.
+    fn take_input<Q: Inbox<Self::In>>(&mut self, sub: &Q, _k: Option<u64>) -> Option<Self::In> {
         sub.latest()
     }
 
@@ -419,6 +422,98 @@ fn connect_ports<S: StageLifecycle>(
     stage.update_connections();
 }
 
+/// The loop's part of an output's header: the cycle, its release (an event-triggered stage
+/// passes on its input's, the time trigger its own cycle start; on the simulated clock the
+/// plant's k·P), the upstream stamps and the stage's own (`done_ns`).
+#[inline]
+pub fn stamp_output<S: Stage>(
+    out: &mut S::Out,
+    k: u64,
+    input: Option<&S::In>,
+    trigger: Trigger,
+    cycle_start_ns: u64,
+    done_ns: u64,
+) {
+    let h = out.header_mut();
+    h.cycle = k;
+    h.release_ns = match (input, trigger) {
+        (Some(s), Trigger::Event | Trigger::Spin) => s.header().release_ns,
+        _ => cycle_start_ns,
+    };
+    if let Some(s) = input {
+        h.stamps_ns = s.header().stamps_ns;
+    }
+    h.stamps_ns[S::ID as usize] = done_ns;
+}
+
+/// One stage of the simulated clock's lock-step without a process around it (the in-process
+/// runner): the stage with its input and applied-command inboxes, and what [`run`]'s loop
+/// does on the simulated clock for each upstream sample, in the same order: take the input
+/// (the stage's own `take_input`), skip an older cycle, count misses and gaps, hand over the
+/// applied commands, run the cycle, stamp the header. No IPC, no waits.
+pub struct LockStep<S: Stage> {
+    pub stage: S,
+    /// The upstream stage's outputs, as its publish would queue them.
+    pub input: LocalInbox<S::In>,
+    /// The actuator-writer's commands ([`Stage::READS_APPLIED_COMMAND`] stages).
+    pub applied: LocalInbox<backdrive_types::Command>,
+    pub counters: Counters,
+    /// Cycles run, the first and the last.
+    pub cycles: u64,
+    pub first_cycle: Option<u64>,
+    pub last_cycle: Option<u64>,
+    last_in: Option<u64>,
+    expected_k: Option<u64>,
+}
+
+impl<S: Stage> LockStep<S> {
+    pub fn new(stage: S) -> Self {
+        LockStep {
+            stage,
+            input: LocalInbox::default(),
+            applied: LocalInbox::default(),
+            counters: Counters::default(),
+            cycles: 0,
+            first_cycle: None,
+            last_cycle: None,
+            last_in: None,
+            expected_k: None,
+        }
+    }
+
+    /// Runs the stage on its queued input, if it has one for a new cycle: its output, when
+    /// it publishes one. `done_ns` stamps the header (the loop's clock reading).
+    pub fn step(&mut self, done_ns: u64) -> Option<S::Out> {
+        let s = self.stage.take_input(&self.input, None)?;
+        let k = s.header().cycle;
+        if self.last_cycle.is_some_and(|p| k <= p) {
+            return None; // an older sample
+        }
+        self.counters.miss(event_misses(self.expected_k, k, false));
+        let fresh = s.header().cycle == k;
+        let c = s.header().cycle;
+        if self.last_in.is_some_and(|p| c > p + 1) {
+            self.counters.sequence_gaps += 1;
+        }
+        self.last_in = Some(c);
+        if !fresh {
+            self.counters.stale_inputs += 1;
+        }
+        if S::READS_APPLIED_COMMAND {
+            let stage = &mut self.stage;
+            self.applied.drain_each(|c| stage.on_applied_command(c));
+        }
+        let mut out = self.stage.cycle(k, Some(&s), fresh, &mut self.counters);
+        stamp_output::<S>(&mut out, k, Some(&s), Trigger::Event, 0, done_ns);
+        self.counters.cycles += 1;
+        self.cycles += 1;
+        self.first_cycle = self.first_cycle.or(Some(k));
+        self.last_cycle = Some(k);
+        self.expected_k = Some(k + 1);
+        self.stage.publish_output().then_some(out)
+    }
+}
+
 /// Runs a stage process to completion and exits.
 pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();
@@ -567,17 +662,9 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
             a.drain_each(|c| stage.on_applied_command(c));
         }
         let mut out = stage.cycle(k, input.as_ref(), fresh, &mut timing.counters);
-        let h = out.header_mut();
-        h.cycle = k;
-        h.release_ns = match (&input, trigger) {
-            (Some(s), Trigger::Event | Trigger::Spin) => s.header().release_ns,
-            _ => sched.cycle_start_ns(k),
-        };
-        if let Some(s) = &input {
-            h.stamps_ns = s.header().stamps_ns;
-        }
         let done_ns = now_ns();
-        h.stamps_ns[S::ID as usize] = done_ns;
+        stamp_output::<S>(&mut out, k, input.as_ref(), trigger, sched.cycle_start_ns(k), done_ns);
+        let h = out.header();
         // End-to-end of the same cycle: only when the sample really went through the
         // sensor-reader (a stage that had no input yet publishes without stamps).
         let sensor_stamp = h.stamps_ns[StageId::SensorReader as usize];

@@ -1,0 +1,218 @@
+//! The in-process runner of the simulated clock (`launch --sim --in-process`,
+//! `pipeline.runner = "in-process"`): the plant, the four stages and the recorder's row
+//! writer in one process and one thread, in the lock-step order of the multi-process
+//! simulated clock, with no iceoryx2 in between.
+//!
+//! Each cycle k, as the processes do it on the simulated clock:
+//!
+//! 1. the plant's registers of cycle k go to the sensor-reader, whose output goes to the
+//!    estimator, then the controller, then the actuator-writer, each through its own
+//!    `take_input` and `cycle` ([`backdrive_rt::stage::LockStep`], the same steps as the
+//!    stage loop's simulated-clock path);
+//! 2. the actuator-writer's command of cycle k goes to the plant and to the estimator's
+//!    applied-command inbox (which the estimator drains before its cycle k + 1, as its
+//!    subscriber does, since the plant can publish cycle k + 1 only after it took command k);
+//! 3. the plant runs [`plant::process::sim_cycle`] (the plant process's code): the truth row of
+//!    cycle k, written with the recorder's own [`TraceRow`] / [`TraceWriter`], and the
+//!    registers of cycle k + 1.
+//!
+//! The stages are built by the same constructors their processes use, from the same
+//! configuration, so `trace.csv` is byte-identical to the multi-process run's. What differs:
+//! no hot-swap (the launcher refuses `swap.swap_at_s` with this runner), and fault injection
+//! that would end a process (`estimator.inject_fault`) is refused too.
+
+use backdrive_config::{LaunchConfig, PlantModel};
+use backdrive_report::{TraceRow, TraceWriter};
+use backdrive_rt::clock::now_ns;
+use backdrive_rt::stage::{LockStep, Stage, StageLifecycle};
+use backdrive_rt::stats::StageStats;
+use backdrive_types::{Command, Estimate, SensorRegisters, StageId};
+use std::path::{Path, PathBuf};
+
+/// Why an in-process run could not run or complete.
+#[derive(Debug, thiserror::Error)]
+pub enum RunnerError {
+    /// The estimator could not be built from the configuration (a file it names, its
+    /// parameters).
+    #[error("estimator: {0}")]
+    Estimator(String),
+    /// The controller's gains are refused.
+    #[error("controller: {0}")]
+    Controller(String),
+    /// `trace.csv` could not be created or written.
+    #[error("{path}: {source}")]
+    Trace { path: PathBuf, source: std::io::Error },
+    /// A stage produced no output for a cycle (the multi-process lock-step would stall there).
+    #[error("the lock-step stalled at cycle {cycle}: the {stage} published no output")]
+    Stalled { cycle: u64, stage: &'static str },
+}
+
+/// The figures of a completed in-process run.
+#[derive(Debug, Clone)]
+pub struct InProcessRun {
+    /// Cycles simulated (trace rows written).
+    pub cycles: u64,
+    /// Wall time of the loop (s) and simulated seconds per wall second.
+    pub wall_s: f64,
+    pub sim_s_per_s: f64,
+    /// Each stage's stats, as its process would write them (`stats/<stage>.json`).
+    pub stats: Vec<StageStats>,
+}
+
+/// What the runner observes of each cycle besides the trace (replay records the estimator's
+/// inputs and outputs through this).
+pub trait Observer {
+    /// The estimator consumed `input` (its cycle) after the applied commands `applied`
+    /// (oldest first), and produced `estimate`.
+    fn estimator_cycle(&mut self, _input: &SensorRegisters, _applied: &[Command], _estimate: &Estimate) {}
+    /// The controller's command of the cycle, from `estimate`.
+    fn command(&mut self, _estimate: &Estimate, _command: &Command) {}
+}
+
+/// Observes nothing.
+pub struct NoObserver;
+impl Observer for NoObserver {}
+
+/// Runs `cfg` (its `pipeline.duration_s`) in process, writing `run_dir/trace.csv`.
+pub fn run(cfg: &LaunchConfig, run_dir: &Path) -> Result<InProcessRun, RunnerError> {
+    run_observed(cfg, run_dir, &mut NoObserver)
+}
+
+/// [`run`], with an [`Observer`] of every cycle.
+pub fn run_observed(cfg: &LaunchConfig, run_dir: &Path, obs: &mut dyn Observer) -> Result<InProcessRun, RunnerError> {
+    let first = backdrive_rt::child::FIRST_GENERATION;
+    if cfg.plant.model == PlantModel::JointB {
+        let algo =
+            estimator::JointBEstimator::from_config(cfg).map_err(|e| RunnerError::Estimator(e.to_string()))?;
+        let est = estimator::stage_of(cfg, algo, first, false);
+        let ctl = controller::joint_b_stage(cfg);
+        return run_chain(cfg, run_dir, est, ctl, obs);
+    }
+    let algo = estimator::JointAEstimator::from_config(cfg).map_err(|e| RunnerError::Estimator(e.to_string()))?;
+    let est = estimator::stage_of(cfg, algo, first, false);
+    let ctl = controller::joint_a_stage(cfg).map_err(|e| RunnerError::Controller(e.to_string()))?;
+    run_chain(cfg, run_dir, est, ctl, obs)
+}
+
+fn run_chain<E, C>(
+    cfg: &LaunchConfig,
+    run_dir: &Path,
+    est: E,
+    ctl: C,
+    obs: &mut dyn Observer,
+) -> Result<InProcessRun, RunnerError>
+where
+    E: StageLifecycle + Stage<In = SensorRegisters, Out = Estimate>,
+    C: StageLifecycle + Stage<In = Estimate, Out = Command>,
+{
+    let period_ns = cfg.period_ns();
+    let period_s = period_ns as f64 * 1e-9;
+    let sr = sensor_reader::SensorReader::new(cfg.sensor.clone()).with_period_s(period_s);
+    let mut sr = LockStep::new(sr);
+    let mut est = LockStep::new(est);
+    let mut ctl = LockStep::new(ctl);
+    let mut act = LockStep::new(actuator_writer::ActuatorWriter::new(cfg.actuator.clone()));
+    let (mut plant, mut sup) = plant::process::sim_plant(cfg);
+    let n_cycles = plant::process::sim_cycles(cfg);
+
+    let path = run_dir.join("trace.csv");
+    let trace_err = |source| RunnerError::Trace { path: path.clone(), source };
+    let file = std::fs::File::create(&path).map_err(trace_err)?;
+    let mut w = TraceWriter::with_capacity(1 << 20, file).map_err(trace_err)?;
+
+    let started = std::time::Instant::now();
+    let mut regs = plant.registers(0, plant::process::sim_release_ns(0, period_ns));
+    regs.header.stamp(StageId::Plant, now_ns());
+    let mut applied: [Command; 1] = [Command::default()];
+    let mut n_applied = 0usize;
+    let mut k = 0u64;
+    while k < n_cycles {
+        let stalled = |stage: StageId| RunnerError::Stalled { cycle: k, stage: stage.name() };
+        sr.input.push(regs);
+        let s = sr.step(now_ns()).ok_or_else(|| stalled(StageId::SensorReader))?;
+        est.input.push(s);
+        let e = est.step(now_ns()).ok_or_else(|| stalled(StageId::Estimator))?;
+        obs.estimator_cycle(&s, &applied[..n_applied], &e);
+        ctl.input.push(e);
+        let c = ctl.step(now_ns()).ok_or_else(|| stalled(StageId::Controller))?;
+        obs.command(&e, &c);
+        act.input.push(c);
+        let cmd = act.step(now_ns()).ok_or_else(|| stalled(StageId::ActuatorWriter))?;
+        est.applied.push(cmd);
+        (applied[0], n_applied) = (cmd, 1);
+        let (truth, r) = plant::process::sim_cycle(&mut plant, &mut sup, k, period_ns, Some(cmd));
+        w.write(&TraceRow::from(&truth)).map_err(trace_err)?;
+        regs = r;
+        regs.header.stamp(StageId::Plant, now_ns());
+        k += 1;
+    }
+    w.flush().map_err(trace_err)?;
+    let wall_s = started.elapsed().as_secs_f64();
+    sup.finish();
+
+    let common = |name: &str, id: StageId| StageStats {
+        stage: name.into(),
+        pid: std::process::id(),
+        exe: backdrive_rt::stats::own_exe(),
+        core: cfg.stages.get(id).core,
+        priority: None,
+        trigger: Some(cfg.trigger_of(id)),
+        clock: Some(cfg.pipeline.clock),
+        ..Default::default()
+    };
+    fn of_stage<S: StageLifecycle>(mut s: StageStats, l: &LockStep<S>) -> StageStats {
+        s.counters = l.counters;
+        s.first_cycle = l.first_cycle;
+        s.next_cycle = l.last_cycle.map(|c| c + 1);
+        s.extra = l.stage.extra_stats();
+        s
+    }
+    let plant_stats = StageStats {
+        counters: sup.observed,
+        first_cycle: (k > 0).then_some(0),
+        next_cycle: (k > 0).then_some(k),
+        extra: backdrive_report::extra_json(&backdrive_report::PlantExtra {
+            cycles: k,
+            plant_observed_misses: sup.observed.missed_releases,
+            plant_observed_miss_events: sup.observed.miss_events,
+            plant_observed_longest_burst: sup.observed.longest_burst,
+            watchdog_trips: sup.watchdog_trips,
+            watchdog_cycles: sup.watchdog_cycles_total,
+            stop_seen: sup.stop_seen,
+            final_command_nm: sup.held().tau_m_nm,
+            final_command_flags: sup.held().header.flags,
+            final_applied_nm: sup.last_applied_nm,
+            driven_cycles_after_stop: 0,
+            truth_dropped: 0,
+            final_theta_l_rad: plant.link_angle_rad(),
+            final_theta_m_rad: plant.motor_angle_rad(),
+            actuation_delay_assumed_us: cfg.pipeline.actuation_delay_us,
+            drive_latency_us: cfg.plant.drive_latency_us,
+            actuation_delay_ns: None,
+        }),
+        ..common("plant", StageId::Plant)
+    };
+    let recorder = StageStats {
+        extra: backdrive_report::extra_json(&backdrive_report::RecorderExtra {
+            rows: k,
+            gaps: 0,
+            last_cycle: k.checked_sub(1),
+            write_error: None,
+        }),
+        ..common("recorder", StageId::Recorder)
+    };
+    let stats = vec![
+        plant_stats,
+        of_stage(common("sensor-reader", StageId::SensorReader), &sr),
+        of_stage(common("estimator", StageId::Estimator), &est),
+        of_stage(common("controller", StageId::Controller), &ctl),
+        of_stage(common("actuator-writer", StageId::ActuatorWriter), &act),
+        recorder,
+    ];
+    Ok(InProcessRun {
+        cycles: k,
+        wall_s,
+        sim_s_per_s: if wall_s > 0.0 { k as f64 * period_s / wall_s } else { f64::INFINITY },
+        stats,
+    })
+}

@@ -1,0 +1,82 @@
+//! The in-process runner against the multi-process simulated clock (the reference): the same
+//! `trace.csv`, byte for byte, for every shipped configuration and every scenario variant.
+
+use backdrive_config::{ClockMode, LaunchConfig};
+use backdrive_e2e::*;
+use std::path::Path;
+
+/// Short runs (0.4 s simulated, 800 cycles) keep the multi-process side fast; every stage,
+/// the plant and the recorder's rows are exercised from cycle 0 on.
+const DURATION_S: f64 = 0.4;
+
+/// The first line where two traces differ, for the failure message.
+fn first_difference(a: &[u8], b: &[u8]) -> String {
+    let (a, b) = (String::from_utf8_lossy(a), String::from_utf8_lossy(b));
+    for (i, (x, y)) in a.lines().zip(b.lines()).enumerate() {
+        if x != y {
+            return format!("line {}:\n  processes:  {x}\n  in process: {y}", i + 1);
+        }
+    }
+    format!("lengths {} vs {} lines", a.lines().count(), b.lines().count())
+}
+
+fn both_runners(dir: &Path, label: &str, mut cfg: LaunchConfig) {
+    cfg.pipeline.clock = ClockMode::Sim;
+    cfg.pipeline.duration_s = DURATION_S;
+    let stem = label.replace(['/', '.'], "_");
+    let path = dir.join(format!("{stem}.toml"));
+    std::fs::write(&path, cfg.to_toml()).unwrap();
+    let (o, run) = launch(&path, &dir.join(format!("{stem}-processes")), &["--sim"]);
+    let code = o.status.code();
+    let run = run.unwrap_or_else(|| panic!("{label}: no run folder: {}", text(&o)));
+    let (o2, run2) = launch(&path, &dir.join(format!("{stem}-inproc")), &["--sim", "--in-process"]);
+    assert_eq!(o2.status.code(), code, "{label}: the same verdict's exit code\n{}\n{}", text(&o), text(&o2));
+    let run2 = run2.unwrap_or_else(|| panic!("{label}: no in-process run folder: {}", text(&o2)));
+    assert!(text(&o2).contains("simulated seconds per second, in process"), "{label}: {}", text(&o2));
+    let (a, b) = (std::fs::read(run.join("trace.csv")).unwrap(), std::fs::read(run2.join("trace.csv")).unwrap());
+    let rows = a.iter().filter(|&&c| c == b'\n').count();
+    assert_eq!(rows, 1 + (DURATION_S / 5e-4).round() as usize, "{label}: header and one row per cycle");
+    assert!(a == b, "{label}: the traces differ at {}", first_difference(&a, &b));
+    let (r1, r2) = (report(&run), report(&run2));
+    assert_eq!(r1.cycles, r2.cycles, "{label}");
+    assert_eq!(r1.plant_observed_misses, r2.plant_observed_misses, "{label}");
+}
+
+#[test]
+fn both_runners_write_byte_identical_traces_for_the_shipped_configs() {
+    let dir = tmpdir("inproc-configs");
+    for file in ["launch.toml", "configs/joint-b.toml"] {
+        let cfg = LaunchConfig::load(&root().join(file)).unwrap();
+        both_runners(&dir, file, cfg);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn both_runners_write_byte_identical_traces_for_every_scenario_variant() {
+    let dir = tmpdir("inproc-scenarios");
+    let base = LaunchConfig::load(&root().join("launch.toml")).unwrap();
+    let mut n = 0;
+    for (name, _) in launcher::scenario::SCENARIOS {
+        for ideal in [false, true] {
+            for v in launcher::scenario::variants(name, &base, ideal).unwrap() {
+                let label = format!("{name}/{}{}", v.name, if ideal { " (ideal)" } else { "" });
+                both_runners(&dir, &label, v.cfg);
+                n += 1;
+            }
+        }
+    }
+    assert!(n >= 10, "{n} variants");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `pipeline.runner = "in-process"` is the simulated clock's: a real-time launch with it is a
+/// configuration error naming the key.
+#[test]
+fn the_in_process_runner_refuses_the_real_time_clock() {
+    let (dir, cfg, out) = fresh_run("inproc-realtime", "");
+    let (o, _) = launch(&cfg, &out, &["--in-process", "--duration", "0.1"]);
+    let t = exited_with(&o, 2);
+    assert!(t.contains("pipeline.runner"), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
