@@ -310,6 +310,16 @@ sample_type! {
         /// sensor-reader's fault bits of a refused sample).
         pub est_flags: u32,
         pub _pad: u32,
+        /// The estimator's inputs of this cycle, for replay (`inputs.csv`): the raw registers
+        /// of cycle k the plant published (motor encoder, Torque Encoder incremental and
+        /// absolute, the first auxiliary ADC channel), and the applied command as the
+        /// actuator-writer wrote it (τ_m in Nm, e in V; before the plant's watchdog).
+        pub reg_motor_encoder_counts: i64,
+        pub reg_te_incremental_counts: i64,
+        pub reg_te_absolute_counts: i64,
+        pub reg_aux0_counts: i64,
+        pub cmd_tau_m_nm: f64,
+        pub cmd_e_v: f64,
     }
 }
 

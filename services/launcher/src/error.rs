@@ -19,6 +19,11 @@ pub enum LaunchError {
     Calibrate(CalibrateError),
     Identify(IdentifyError),
     Swap(SwapError),
+    /// `backdrive replay` could not run (bad arguments or recording).
+    Replay(crate::replay::ReplayError),
+    /// `backdrive swap --preflight RUN`: the replay of RUN through the candidate left the
+    /// tolerance; the swap was not requested.
+    PreflightRefused { run: std::path::PathBuf, max_abs_command: f64, tolerance: f64 },
     /// `backdrive stage <name>` with a name that is no stage.
     UnknownStage {
         name: String,
@@ -34,6 +39,8 @@ impl LaunchError {
             LaunchError::Calibrate(e) => e.exit_code(),
             LaunchError::Identify(e) => e.exit_code(),
             LaunchError::Swap(e) => e.exit_code(),
+            LaunchError::Replay(_) => crate::exit::BAD_CONFIG,
+            LaunchError::PreflightRefused { .. } => crate::exit::PIPELINE_FAILED,
         }
     }
 }
@@ -46,6 +53,13 @@ impl std::fmt::Display for LaunchError {
             LaunchError::Calibrate(e) => write!(f, "backdrive: {e}"),
             LaunchError::Identify(e) => write!(f, "backdrive: {e}"),
             LaunchError::Swap(e) => write!(f, "backdrive swap: {e}"),
+            LaunchError::Replay(e) => write!(f, "backdrive replay: {e}"),
+            LaunchError::PreflightRefused { run, max_abs_command, tolerance } => write!(
+                f,
+                "backdrive swap: refused by the preflight: the replay of {} through the candidate \
+                 differs by {max_abs_command} in the command (tolerance {tolerance})",
+                run.display()
+            ),
             LaunchError::UnknownStage { name } => write!(f, "backdrive: unknown stage {name}"),
         }
     }
@@ -59,7 +73,8 @@ impl std::error::Error for LaunchError {
             LaunchError::Calibrate(e) => Some(e),
             LaunchError::Identify(e) => Some(e),
             LaunchError::Swap(e) => Some(e),
-            LaunchError::UnknownStage { .. } => None,
+            LaunchError::Replay(e) => Some(e),
+            LaunchError::PreflightRefused { .. } | LaunchError::UnknownStage { .. } => None,
         }
     }
 }

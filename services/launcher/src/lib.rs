@@ -11,6 +11,7 @@ pub mod identify;
 pub mod inproc;
 pub mod launch;
 pub mod plot;
+pub mod replay;
 pub mod report;
 pub mod runfolder;
 pub mod scenario;

@@ -91,6 +91,26 @@ enum Cmd {
         socket: Option<PathBuf>,
         #[arg(long, default_value = "launch.toml")]
         config: PathBuf,
+        /// Replay this run folder through the candidate (its `--set`) first and refuse the
+        /// swap when the commands leave the replay's tolerance.
+        #[arg(long)]
+        preflight: Option<PathBuf>,
+        /// The preflight replay's tolerance (default: `backdrive replay`'s).
+        #[arg(long)]
+        tolerance: Option<f64>,
+    },
+    /// Replay a recorded run's estimator inputs through this build's estimator (in process),
+    /// then the controller on the replayed estimates; writes RUN/replay/<UTC time>.json and a
+    /// PNG. Exit 0 completed, 1 the commands differ by more than --tolerance, 2 bad arguments.
+    Replay {
+        /// The run folder.
+        run: PathBuf,
+        /// A changed estimator parameter, e.g. `--set estimator.observer_gain_per_s=60`.
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// The largest command difference (Nm, or V for joint B) accepted (default 1e-3).
+        #[arg(long)]
+        tolerance: Option<f64>,
     },
     /// Print the PREEMPT_RT host checklist.
     CheckHost {
@@ -262,7 +282,26 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             launcher::identify::friction(&load_sim(&config, processes)?, &out, ident)?;
             OK
         }
-        Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config)?,
+        Cmd::Swap { stage, bin, sets, socket, config, preflight, tolerance } => {
+            if let Some(run) = preflight {
+                if bin.is_some() {
+                    backdrive_rt::elogln!(
+                        "backdrive swap: warning: the preflight replays this build's estimator with the --set \
+                         changes, not --bin's"
+                    );
+                }
+                let (r, code) = launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?;
+                if code != OK {
+                    return Err(LaunchError::PreflightRefused {
+                        run,
+                        max_abs_command: r.max_abs_command,
+                        tolerance: r.tolerance,
+                    });
+                }
+            }
+            swap(stage, bin, sets, socket, &config)?
+        }
+        Cmd::Replay { run, sets, tolerance } => launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?.1,
         Cmd::CheckHost { config } => {
             // A broken config still gets the checklist, for all CPUs (a warning, not an error).
             let (cpus, prio) = match backdrive_config::LaunchConfig::load(&config) {

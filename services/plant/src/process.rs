@@ -55,6 +55,8 @@ pub struct LoopbackPlant {
     ext_from_s: f64,
     ext_until_s: f64,
     ext_shape: ExternalShape,
+    /// The registers last published (cycle k's, when the truth of cycle k is taken).
+    last_registers: SensorRegisters,
 }
 
 impl LoopbackPlant {
@@ -142,6 +144,7 @@ impl LoopbackPlant {
             ext_from_s: p.external_from_s,
             ext_until_s,
             ext_shape: p.external_shape,
+            last_registers: SensorRegisters::default(),
         }
     }
 
@@ -180,6 +183,12 @@ impl LoopbackPlant {
                 self.encoder_jump = None;
             }
         }
+        let r = self.sample_registers(k, release_ns, t_s);
+        self.last_registers = r;
+        r
+    }
+
+    fn sample_registers(&mut self, k: u64, release_ns: u64, t_s: f64) -> SensorRegisters {
         if let Some((jb, sensor)) = &mut self.joint_b {
             let adc = sensor.sample(jb.tau_sensor_nm(), t_s, self.period_s);
             return SensorRegisters {
@@ -219,6 +228,12 @@ impl LoopbackPlant {
             cmd_flags: cmd.header.flags,
             cmd_generation: cmd.header.generation,
             est_flags: cmd.est_flags,
+            reg_motor_encoder_counts: self.last_registers.motor_encoder_counts,
+            reg_te_incremental_counts: self.last_registers.te_incremental_counts,
+            reg_te_absolute_counts: self.last_registers.te_absolute_counts,
+            reg_aux0_counts: self.last_registers.aux_counts[0],
+            cmd_tau_m_nm: cmd.tau_m_nm,
+            cmd_e_v: cmd.e_v,
             ..Default::default()
         };
         if let Some((jb, _)) = &self.joint_b {

@@ -1,8 +1,9 @@
 //! recorder: the non-real-time process that writes `trace.csv`, one row per control cycle,
-//! from the plant's truth topic. It runs at SCHED_OTHER and never touches an RT loop; the
+//! from the plant's truth topic, and beside it `inputs.csv` (the estimator's inputs of each
+//! cycle, for `backdrive replay`). It runs at SCHED_OTHER and never touches an RT loop; the
 //! plant publishes into a deep lossless queue (and, on the simulated clock, waits for it).
 
-use backdrive_report::{extra_json, RecorderExtra, TraceRow, TraceWriter};
+use backdrive_report::{extra_json, InputRow, InputWriter, RecorderExtra, TraceRow, TraceWriter};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::ipc::{Ipc, Qos, Sub};
 use backdrive_rt::signals;
@@ -20,6 +21,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     // One csv writer with one 1 MiB buffer for the whole run; the header goes out at once.
     let mut w =
         TraceWriter::with_capacity(1 << 20, file).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
+    let inputs_path = ctx.run_dir.join("inputs.csv");
+    let inputs = std::fs::File::create(&inputs_path)
+        .unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", inputs_path.display())));
+    let mut iw = InputWriter::with_capacity(1 << 18, inputs);
     if let Some(c) = ctx.config.stages.recorder.core {
         let _ = backdrive_rt::rtsetup::set_affinity(c);
     }
@@ -39,6 +44,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             if let Err(e) = w.write(&TraceRow::from(&t)) {
                 write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
             }
+            if let Err(e) = iw.write(&InputRow::from(&t)) {
+                write_error.get_or_insert_with(|| format!("{}: {e}", inputs_path.display()));
+            }
             rows += 1;
         }
         last
@@ -55,6 +63,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     drain(&sub, &mut w);
     if let Err(e) = w.flush().and_then(|_| w.get_ref().sync_all()) {
         write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
+    }
+    if let Err(e) = iw.flush().and_then(|_| iw.get_ref().sync_all()) {
+        write_error.get_or_insert_with(|| format!("{}: {e}", inputs_path.display()));
     }
     if let Some(e) = &write_error {
         backdrive_rt::elogln!("recorder: the trace is incomplete: cannot write {e}");

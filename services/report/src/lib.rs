@@ -12,6 +12,7 @@
 //! [`Counters`], [`TimingSummary`], [`LoopAllocations`], [`RtOutcome`]), reused, not copied.
 
 mod float;
+pub mod inputs;
 pub mod report;
 pub mod trace;
 
@@ -21,4 +22,5 @@ pub use backdrive_rt::histo::{Counters, Summary, TimingSummary};
 pub use backdrive_rt::rtsetup::RtOutcome;
 pub use backdrive_rt::stats::{LoopAllocations, StageStats};
 pub use report::*;
+pub use inputs::{read_inputs, InputRow, InputWriter};
 pub use trace::{read_trace, trace_header, trace_rows, ReadTraceError, TraceRow, TraceWriter};

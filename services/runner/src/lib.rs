@@ -13,8 +13,8 @@
 //!    applied-command inbox (which the estimator drains before its cycle k + 1, as its
 //!    subscriber does, since the plant can publish cycle k + 1 only after it took command k);
 //! 3. the plant runs [`plant::process::sim_cycle`] (the plant process's code): the truth row of
-//!    cycle k, written with the recorder's own [`TraceRow`] / [`TraceWriter`], and the
-//!    registers of cycle k + 1.
+//!    cycle k, written with the recorder's own [`TraceRow`] / [`TraceWriter`] (and its
+//!    [`InputRow`] to `inputs.csv`), and the registers of cycle k + 1.
 //!
 //! The stages are built by the same constructors their processes use, from the same
 //! configuration, so `trace.csv` is byte-identical to the multi-process run's. What differs:
@@ -22,12 +22,14 @@
 //! that would end a process (`estimator.inject_fault`) is refused too.
 
 use backdrive_config::{LaunchConfig, PlantModel};
-use backdrive_report::{TraceRow, TraceWriter};
+use backdrive_report::{InputRow, InputWriter, TraceRow, TraceWriter};
 use backdrive_rt::clock::now_ns;
 use backdrive_rt::stage::{LockStep, Stage, StageLifecycle};
 use backdrive_rt::stats::StageStats;
 use backdrive_types::{Command, Estimate, SensorRegisters, StageId};
 use std::path::{Path, PathBuf};
+
+pub mod replay;
 
 /// Why an in-process run could not run or complete.
 #[derive(Debug, thiserror::Error)]
@@ -59,39 +61,20 @@ pub struct InProcessRun {
     pub stats: Vec<StageStats>,
 }
 
-/// What the runner observes of each cycle besides the trace (replay records the estimator's
-/// inputs and outputs through this).
-pub trait Observer {
-    /// The estimator consumed `input` (its cycle) after the applied commands `applied`
-    /// (oldest first), and produced `estimate`.
-    fn estimator_cycle(&mut self, _input: &SensorRegisters, _applied: &[Command], _estimate: &Estimate) {}
-    /// The controller's command of the cycle, from `estimate`.
-    fn command(&mut self, _estimate: &Estimate, _command: &Command) {}
-}
-
-/// Observes nothing.
-pub struct NoObserver;
-impl Observer for NoObserver {}
-
 /// Runs `cfg` (its `pipeline.duration_s`) in process, writing `run_dir/trace.csv`.
 pub fn run(cfg: &LaunchConfig, run_dir: &Path) -> Result<InProcessRun, RunnerError> {
-    run_observed(cfg, run_dir, &mut NoObserver)
-}
-
-/// [`run`], with an [`Observer`] of every cycle.
-pub fn run_observed(cfg: &LaunchConfig, run_dir: &Path, obs: &mut dyn Observer) -> Result<InProcessRun, RunnerError> {
     let first = backdrive_rt::child::FIRST_GENERATION;
     if cfg.plant.model == PlantModel::JointB {
         let algo =
             estimator::JointBEstimator::from_config(cfg).map_err(|e| RunnerError::Estimator(e.to_string()))?;
         let est = estimator::stage_of(cfg, algo, first, false);
         let ctl = controller::joint_b_stage(cfg);
-        return run_chain(cfg, run_dir, est, ctl, obs);
+        return run_chain(cfg, run_dir, est, ctl);
     }
     let algo = estimator::JointAEstimator::from_config(cfg).map_err(|e| RunnerError::Estimator(e.to_string()))?;
     let est = estimator::stage_of(cfg, algo, first, false);
     let ctl = controller::joint_a_stage(cfg).map_err(|e| RunnerError::Controller(e.to_string()))?;
-    run_chain(cfg, run_dir, est, ctl, obs)
+    run_chain(cfg, run_dir, est, ctl)
 }
 
 fn run_chain<E, C>(
@@ -99,7 +82,6 @@ fn run_chain<E, C>(
     run_dir: &Path,
     est: E,
     ctl: C,
-    obs: &mut dyn Observer,
 ) -> Result<InProcessRun, RunnerError>
 where
     E: StageLifecycle + Stage<In = SensorRegisters, Out = Estimate>,
@@ -119,12 +101,13 @@ where
     let trace_err = |source| RunnerError::Trace { path: path.clone(), source };
     let file = std::fs::File::create(&path).map_err(trace_err)?;
     let mut w = TraceWriter::with_capacity(1 << 20, file).map_err(trace_err)?;
+    let ipath = run_dir.join("inputs.csv");
+    let inputs_err = |source| RunnerError::Trace { path: ipath.clone(), source };
+    let mut iw = InputWriter::with_capacity(1 << 18, std::fs::File::create(&ipath).map_err(inputs_err)?);
 
     let started = std::time::Instant::now();
     let mut regs = plant.registers(0, plant::process::sim_release_ns(0, period_ns));
     regs.header.stamp(StageId::Plant, now_ns());
-    let mut applied: [Command; 1] = [Command::default()];
-    let mut n_applied = 0usize;
     let mut k = 0u64;
     while k < n_cycles {
         let stalled = |stage: StageId| RunnerError::Stalled { cycle: k, stage: stage.name() };
@@ -132,21 +115,20 @@ where
         let s = sr.step(now_ns()).ok_or_else(|| stalled(StageId::SensorReader))?;
         est.input.push(s);
         let e = est.step(now_ns()).ok_or_else(|| stalled(StageId::Estimator))?;
-        obs.estimator_cycle(&s, &applied[..n_applied], &e);
         ctl.input.push(e);
         let c = ctl.step(now_ns()).ok_or_else(|| stalled(StageId::Controller))?;
-        obs.command(&e, &c);
         act.input.push(c);
         let cmd = act.step(now_ns()).ok_or_else(|| stalled(StageId::ActuatorWriter))?;
         est.applied.push(cmd);
-        (applied[0], n_applied) = (cmd, 1);
         let (truth, r) = plant::process::sim_cycle(&mut plant, &mut sup, k, period_ns, Some(cmd));
         w.write(&TraceRow::from(&truth)).map_err(trace_err)?;
+        iw.write(&InputRow::from(&truth)).map_err(inputs_err)?;
         regs = r;
         regs.header.stamp(StageId::Plant, now_ns());
         k += 1;
     }
     w.flush().map_err(trace_err)?;
+    iw.flush().map_err(inputs_err)?;
     let wall_s = started.elapsed().as_secs_f64();
     sup.finish();
 

@@ -1,0 +1,132 @@
+//! `backdrive replay RUN [--set key=value …] [--tolerance X]`: a recorded run's estimator
+//! inputs through the current build's estimator (in process), then the controller on the
+//! replayed estimates; compares τ̂_f, the fused joint torque and the command with the
+//! recording and writes `RUN/replay/<UTC time>.json` and a PNG of recorded against replayed
+//! command. Exit 0: completed (within the tolerance); 1: the commands leave `--tolerance`;
+//! 2: bad arguments (no run folder, a bad `--set`, an unreadable recording).
+
+use backdrive_runner::replay::{self, CsvRecording, QUANTITIES};
+use std::path::{Path, PathBuf};
+
+/// The command difference (Nm or V) `backdrive replay` accepts when no `--tolerance` is given.
+pub const DEFAULT_TOLERANCE: f64 = 1e-3;
+
+/// Why a replay could not run (exit 2).
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("{run}: not a run folder (no launch.toml): {source}")]
+    NoRun { run: PathBuf, source: std::io::Error },
+    #[error("{0}")]
+    Config(#[from] backdrive_config::ConfigError),
+    #[error("--tolerance {0}: must be a finite number ≥ 0")]
+    Tolerance(f64),
+    #[error("replay of {run}: {source}")]
+    Replay { run: PathBuf, source: replay::ReplayError },
+    #[error("{path}: {source}")]
+    Write { path: PathBuf, source: std::io::Error },
+}
+
+/// The outcome written to `RUN/replay/<UTC time>.json`.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct ReplayReport {
+    pub run: String,
+    pub set: Vec<String>,
+    /// Every compared value is bit-for-bit the recorded one.
+    pub identical: bool,
+    /// Cycles fed through the estimator, and those compared (the plant applied their own
+    /// command).
+    pub cycles: u64,
+    pub compared_cycles: u64,
+    pub max_abs_tau_f_hat_nm: f64,
+    pub rms_tau_f_hat_nm: f64,
+    pub max_abs_tau_t_nm: f64,
+    pub rms_tau_t_nm: f64,
+    /// The command: τ_m (Nm), or e (V) for a voltage-driven joint.
+    pub max_abs_command: f64,
+    pub rms_command: f64,
+    pub tolerance: f64,
+    pub within_tolerance: bool,
+    /// The first compared cycle that differs (None: identical).
+    pub first_difference_cycle: Option<u64>,
+    pub png: String,
+}
+
+/// Runs the replay; returns the report and the exit code (0 or 1).
+pub fn run(run: &Path, sets: &[String], tolerance: Option<f64>) -> Result<(ReplayReport, i32), ReplayError> {
+    let tolerance = tolerance.unwrap_or(DEFAULT_TOLERANCE);
+    if !(tolerance.is_finite() && tolerance >= 0.0) {
+        return Err(ReplayError::Tolerance(tolerance));
+    }
+    let cfg_path = run.join("launch.toml");
+    let text =
+        std::fs::read_to_string(&cfg_path).map_err(|source| ReplayError::NoRun { run: run.to_path_buf(), source })?;
+    let cfg = backdrive_config::with_overrides(&text, sets, &cfg_path.display().to_string())?;
+    let rep = replay::replay(&cfg, &CsvRecording::of_run(run))
+        .map_err(|source| ReplayError::Replay { run: run.to_path_buf(), source })?;
+    let d = rep.differences();
+    let dir = run.join("replay");
+    std::fs::create_dir_all(&dir).map_err(|source| ReplayError::Write { path: dir.clone(), source })?;
+    let stamp = crate::runfolder::utc_stamp();
+    let png = dir.join(format!("{stamp}.png"));
+    let xs: Vec<f64> = rep.compared.iter().map(|c| c.cycle as f64 * cfg.period_ns() as f64 * 1e-9).collect();
+    let fig = crate::plot::Figure::single(
+        crate::plot::Panel::new(
+            format!("replay of {}: command", run.display()),
+            "t (s)",
+            if cfg.plant.model == backdrive_config::PlantModel::JointB { "e (V)" } else { "τ_m (Nm)" },
+            vec![
+                crate::plot::Series::line("recorded", xs.clone(), rep.compared.iter().map(|c| c.recorded[2]).collect()),
+                crate::plot::Series::dashed("replayed", xs, rep.compared.iter().map(|c| c.replayed[2]).collect()),
+            ],
+        ),
+        (1000, 500),
+    );
+    if let Err(e) = crate::plot::render_png(&fig, &png) {
+        backdrive_rt::elogln!("backdrive: plot {}: {e}", png.display());
+    }
+    let within = d.max_abs[2] <= tolerance;
+    let report = ReplayReport {
+        run: run.display().to_string(),
+        set: sets.to_vec(),
+        identical: d.identical,
+        cycles: rep.fed,
+        compared_cycles: rep.compared.len() as u64,
+        max_abs_tau_f_hat_nm: d.max_abs[0],
+        rms_tau_f_hat_nm: d.rms[0],
+        max_abs_tau_t_nm: d.max_abs[1],
+        rms_tau_t_nm: d.rms[1],
+        max_abs_command: d.max_abs[2],
+        rms_command: d.rms[2],
+        tolerance,
+        within_tolerance: within,
+        first_difference_cycle: rep
+            .compared
+            .iter()
+            .find(|c| (0..3).any(|i| c.recorded[i].to_bits() != c.replayed[i].to_bits()))
+            .map(|c| c.cycle),
+        png: png.display().to_string(),
+    };
+    debug_assert_eq!(QUANTITIES.len(), 3);
+    // Per cycle, for finding where a replay departs from the recording.
+    let csv = dir.join(format!("{stamp}.csv"));
+    let mut rows = String::from("cycle,recorded_tau_f_hat_nm,replayed_tau_f_hat_nm,recorded_tau_t_nm,replayed_tau_t_nm,recorded_command,replayed_command\n");
+    for c in &rep.compared {
+        use std::fmt::Write as _;
+        let (a, b) = (c.recorded, c.replayed);
+        let _ = writeln!(rows, "{},{},{},{},{},{},{}", c.cycle, a[0], b[0], a[1], b[1], a[2], b[2]);
+    }
+    std::fs::write(&csv, rows).map_err(|source| ReplayError::Write { path: csv.clone(), source })?;
+    let json = dir.join(format!("{stamp}.json"));
+    let text = serde_json::to_string_pretty(&report).unwrap_or_default();
+    std::fs::write(&json, &text).map_err(|source| ReplayError::Write { path: json.clone(), source })?;
+    backdrive_rt::outln!("{text}");
+    backdrive_rt::outln!(
+        "replay: {} ({} cycles, {} compared), max |Δ command| {} (tolerance {tolerance}); {}",
+        if d.identical { "identical" } else { "different" },
+        report.cycles,
+        report.compared_cycles,
+        d.max_abs[2],
+        json.display()
+    );
+    Ok((report, if within { crate::exit::OK } else { crate::exit::PIPELINE_FAILED }))
+}
