@@ -5,9 +5,9 @@ use backdrive_config::{ClockMode, LaunchConfig};
 use backdrive_e2e::*;
 use std::path::Path;
 
-/// Short runs (0.4 s simulated, 800 cycles) keep the multi-process side fast; every stage,
+/// Short runs (0.3 s simulated, 600 cycles) keep the multi-process side fast; every stage,
 /// the plant and the recorder's rows are exercised from cycle 0 on.
-const DURATION_S: f64 = 0.4;
+const DURATION_S: f64 = 0.3;
 
 /// The first line where two traces differ, for the failure message.
 fn first_difference(a: &[u8], b: &[u8]) -> String {
@@ -33,6 +33,8 @@ fn both_runners(dir: &Path, label: &str, mut cfg: LaunchConfig) {
     assert_eq!(o2.status.code(), code, "{label}: the same verdict's exit code\n{}\n{}", text(&o), text(&o2));
     let run2 = run2.unwrap_or_else(|| panic!("{label}: no in-process run folder: {}", text(&o2)));
     assert!(text(&o2).contains("simulated seconds per second, in process"), "{label}: {}", text(&o2));
+    let (i1, i2) = (std::fs::read(run.join("inputs.csv")).unwrap(), std::fs::read(run2.join("inputs.csv")).unwrap());
+    assert!(i1 == i2, "{label}: inputs.csv differs at {}", first_difference(&i1, &i2));
     let (a, b) = (std::fs::read(run.join("trace.csv")).unwrap(), std::fs::read(run2.join("trace.csv")).unwrap());
     let rows = a.iter().filter(|&&c| c == b'\n').count();
     assert_eq!(rows, 1 + (DURATION_S / 5e-4).round() as usize, "{label}: header and one row per cycle");
@@ -57,8 +59,9 @@ fn both_runners_write_byte_identical_traces_for_every_scenario_variant() {
     let dir = tmpdir("inproc-scenarios");
     let base = LaunchConfig::load(&root().join("launch.toml")).unwrap();
     let mut n = 0;
-    for (name, _) in launcher::scenario::SCENARIOS {
-        for ideal in [false, true] {
+    for (i, (name, _)) in launcher::scenario::SCENARIOS.iter().enumerate() {
+        // `--ideal` changes parameters, not code paths: once is enough.
+        for ideal in if i == 0 { vec![false, true] } else { vec![false] } {
             for v in launcher::scenario::variants(name, &base, ideal).unwrap() {
                 let label = format!("{name}/{}{}", v.name, if ideal { " (ideal)" } else { "" });
                 both_runners(&dir, &label, v.cfg);

@@ -1,0 +1,107 @@
+//! `backdrive replay`: a recorded run's estimator inputs through this build's estimator and
+//! the controller on the replayed estimates; `swap --preflight` refuses on a bad replay.
+
+use backdrive_e2e::*;
+use std::path::Path;
+use std::process::Command;
+
+fn replay(run: &Path, args: &[&str]) -> (std::process::Output, Option<serde_json::Value>) {
+    let o = Command::new(backdrive()).current_dir(root()).arg("replay").arg(run).args(args).output().unwrap();
+    let json = std::fs::read_dir(run.join("replay"))
+        .ok()
+        .and_then(|d| {
+            let mut v: Vec<_> = d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "json")).collect();
+            v.sort();
+            v.pop()
+        })
+        .map(|p| serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap());
+    (o, json)
+}
+
+fn f(j: &serde_json::Value, key: &str) -> f64 {
+    j[key].as_f64().unwrap_or_else(|| panic!("{key} in {j}"))
+}
+
+/// A simulated run (the multi-process reference, and the in-process runner) replays bit for
+/// bit: every τ̂_f, fused torque and command is the recorded one. With a changed observer gain
+/// L the replay differs (τ̂_f first, then the command), and the exit code follows --tolerance.
+#[test]
+fn a_simulated_run_replays_identically_and_a_changed_gain_differs() {
+    let (dir, cfg, _) = fresh_run("replay-sim", "");
+    for (i, args) in [&["--sim"][..], &["--sim", "--in-process"][..]].iter().enumerate() {
+        let out = dir.join(format!("out{i}"));
+        let mut a = args.to_vec();
+        a.extend(["--duration", "0.5"]);
+        let (o, run) = launch(&cfg, &out, &a);
+        exited_with(&o, 0);
+        let run = run.unwrap();
+        let (o, j) = replay(&run, &[]);
+        exited_with(&o, 0);
+        let j = j.expect("replay json");
+        assert_eq!(j["identical"], true, "{j}");
+        assert_eq!(j["cycles"], 1000, "{j}");
+        assert_eq!(j["compared_cycles"], 1000, "{j}");
+        for k in ["max_abs_tau_f_hat_nm", "max_abs_tau_t_nm", "max_abs_command", "rms_command"] {
+            assert_eq!(f(&j, k), 0.0, "{k}: {j}");
+        }
+        assert!(Path::new(j["png"].as_str().unwrap()).exists(), "{j}");
+        let (o, j) = replay(&run, &["--set", "estimator.observer_gain_per_s=60", "--tolerance", "10"]);
+        exited_with(&o, 0);
+        let j = j.unwrap();
+        assert_eq!(j["identical"], false, "{j}");
+        assert!(f(&j, "max_abs_tau_f_hat_nm") > 0.0 && f(&j, "rms_tau_f_hat_nm") > 0.0, "{j}");
+        assert!(f(&j, "max_abs_command") > 0.0, "{j}");
+        assert_eq!(f(&j, "max_abs_tau_t_nm"), 0.0, "L does not touch the fused torque: {j}");
+        let (o, _) = replay(&run, &["--set", "estimator.observer_gain_per_s=60", "--tolerance", "0"]);
+        exited_with(&o, 1);
+        // swap --preflight refuses before looking for a launcher (none runs here: it would be 3).
+        let o = Command::new(backdrive())
+            .current_dir(root())
+            .args(["swap", "estimator", "--set", "estimator.observer_gain_per_s=60", "--tolerance", "0", "--preflight"])
+            .arg(&run)
+            .output()
+            .unwrap();
+        let t = exited_with(&o, 1);
+        assert!(t.contains("refused by the preflight"), "{t}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Bad arguments are exit 2: no run folder, a key a swap may not change, a negative tolerance.
+#[test]
+fn bad_replay_arguments_exit_2() {
+    let dir = tmpdir("replay-bad");
+    let (o, _) = replay(&dir.join("nope"), &[]);
+    assert!(exited_with(&o, 2).contains("not a run folder"));
+    let (dir2, cfg, out) = fresh_run("replay-bad-run", "");
+    let (o, run) = launch(&cfg, &out, &["--sim", "--in-process", "--duration", "0.05"]);
+    exited_with(&o, 0);
+    let run = run.unwrap();
+    let (o, _) = replay(&run, &["--set", "controller.kp_nm_per_rad=1"]);
+    assert!(exited_with(&o, 2).contains("controller.kp_nm_per_rad"));
+    let (o, _) = replay(&run, &["--tolerance=-1"]);
+    assert!(exited_with(&o, 2).contains("--tolerance"));
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&dir2);
+}
+
+/// A short real-time run replays exactly when its recording is complete: every cycle applied
+/// its own command (no misses, no start-up stall). On a loaded host the run misses, and the
+/// plant-side recording does not say which inputs the stalled estimator consumed (README,
+/// Replay): then the test only checks that the replay ran.
+#[test]
+fn a_short_real_time_run_replays_identically_when_nothing_missed() {
+    let _slot = real_time_slot();
+    let (dir, cfg, out) = fresh_run("replay-rt", "");
+    let (o, run) = launch(&cfg, &out, &["--duration", "0.3"]);
+    let run = run.unwrap_or_else(|| panic!("{}", text(&o)));
+    let rep = report(&run);
+    let (o, j) = replay(&run, &["--tolerance", "1000"]);
+    exited_with(&o, 0);
+    let j = j.unwrap();
+    if rep.plant_observed_misses == Some(0) {
+        assert_eq!(j["identical"], true, "{j}");
+        assert_eq!(j["compared_cycles"], j["cycles"], "{j}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
