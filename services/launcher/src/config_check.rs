@@ -11,6 +11,8 @@ pub struct LaunchArgs {
     pub sim: bool,
     /// `--in-process`: the simulated clock's in-process runner (`pipeline.runner`).
     pub in_process: bool,
+    /// Draw `latency.png` (`backdrive plot latency`) into the run folder at the end.
+    pub plot: bool,
 }
 
 /// Why a launch's configuration is refused ([`effective_config`]).

@@ -7,6 +7,7 @@ use crate::calibrate::CalibrateError;
 use crate::config_check::EffectiveConfigError;
 use crate::control::SwapError;
 use crate::identify::IdentifyError;
+use crate::latency_plot::LatencyPlotError;
 use crate::scenario::ScenarioError;
 use backdrive_config::ConfigError;
 
@@ -24,6 +25,8 @@ pub enum LaunchError {
     /// `backdrive swap --preflight RUN`: the replay of RUN through the candidate left the
     /// tolerance; the swap was not requested.
     PreflightRefused { run: std::path::PathBuf, max_abs_command: f64, tolerance: f64 },
+    /// `backdrive plot latency RUN` (or `launch --plot`) drew nothing.
+    Plot(LatencyPlotError),
     /// `backdrive stage <name>` with a name that is no stage.
     UnknownStage {
         name: String,
@@ -41,6 +44,8 @@ impl LaunchError {
             LaunchError::Swap(e) => e.exit_code(),
             LaunchError::Replay(_) => crate::exit::BAD_CONFIG,
             LaunchError::PreflightRefused { .. } => crate::exit::PIPELINE_FAILED,
+            LaunchError::Plot(LatencyPlotError::Plot(_)) => crate::exit::PIPELINE_FAILED,
+            LaunchError::Plot(_) => crate::exit::BAD_CONFIG,
         }
     }
 }
@@ -60,6 +65,7 @@ impl std::fmt::Display for LaunchError {
                  differs by {max_abs_command} in the command (tolerance {tolerance})",
                 run.display()
             ),
+            LaunchError::Plot(e) => write!(f, "backdrive plot latency: {e}"),
             LaunchError::UnknownStage { name } => write!(f, "backdrive: unknown stage {name}"),
         }
     }
@@ -75,6 +81,7 @@ impl std::error::Error for LaunchError {
             LaunchError::Swap(e) => Some(e),
             LaunchError::Replay(e) => Some(e),
             LaunchError::PreflightRefused { .. } | LaunchError::UnknownStage { .. } => None,
+            LaunchError::Plot(e) => Some(e),
         }
     }
 }
@@ -102,4 +109,5 @@ launch_error_from!(
     CalibrateError => Calibrate,
     IdentifyError => Identify,
     SwapError => Swap,
+    LatencyPlotError => Plot,
 );

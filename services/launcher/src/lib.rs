@@ -9,6 +9,7 @@ pub mod exit;
 pub mod hotswap;
 pub mod identify;
 pub mod inproc;
+pub mod latency_plot;
 pub mod launch;
 pub mod plot;
 pub mod replay;

@@ -25,7 +25,7 @@ use backdrive_config::{ClockMode, ExternalShape, LaunchConfig, PlantModel};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
 use backdrive_rt::histo::{Counters, Histo, StageTiming};
-use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, TRACE_DEPTH};
+use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub, SIM_TRACE_DEPTH, TRACE_DEPTH};
 use backdrive_rt::signals;
 use backdrive_rt::stage::{setup_rt, LoopMeter, SUPERVISION_TIMEOUT};
 use backdrive_rt::stats::StageStats;
@@ -470,7 +470,7 @@ pub fn sim_plant(cfg: &LaunchConfig) -> (LoopbackPlant, CommandSupervisor) {
 
 /// Cycles a simulated-clock run has: `pipeline.duration_s` / P, rounded.
 pub fn sim_cycles(cfg: &LaunchConfig) -> u64 {
-    (cfg.pipeline.duration_s / (cfg.period_ns() as f64 * 1e-9)).round() as u64
+    cfg.sim_cycles()
 }
 
 /// The release of cycle `k` on the simulated clock: k·P (simulated time from 0).
@@ -495,6 +495,30 @@ pub fn sim_cycle(
     (truth, plant.registers(k + 1, sim_release_ns(k + 1, period_ns)))
 }
 
+/// Simulated clock: sends the truth to the recorder losslessly. The queue waits when it is
+/// full (`block_when_full`); a sample that reached no queue at all (the recorder's connection
+/// not yet established, or being re-established) is sent again until it does, or the run is
+/// stopped (counted as dropped then). The launcher's progress check bounds the wait.
+fn send_lossless(truth_pub: &mut Pub<PlantTruth>, truth: &PlantTruth) {
+    loop {
+        match truth_pub.send_to_queues(truth) {
+            Some(0) if !signals::stop_requested() => {
+                truth_pub.update_connections();
+                std::thread::sleep(std::time::Duration::from_micros(50));
+            }
+            Some(0) => {
+                truth_pub.dropped += 1;
+                return;
+            }
+            Some(_) => return,
+            None => {
+                truth_pub.failed += 1;
+                return;
+            }
+        }
+    }
+}
+
 /// The plant process.
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let cfg = ctx.config.clone();
@@ -506,7 +530,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let mut act_sub: Sub<Command> =
         ipc.subscriber(topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let mut truth_pub: Pub<PlantTruth> = ipc
-        .publisher(topic::TRUTH, Qos::Trace { depth: TRACE_DEPTH, block_when_full: sim })
+        .publisher(
+            topic::TRUTH,
+            Qos::Trace { depth: if sim { SIM_TRACE_DEPTH } else { TRACE_DEPTH }, block_when_full: sim },
+        )
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let (mut plant, mut sup) = sim_plant(&cfg);
     let period_ns = cfg.period_ns();
@@ -576,7 +603,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             });
         let mut r = if sim {
             let (truth, r) = sim_cycle(&mut plant, &mut sup, k, period_ns, newest);
-            truth_pub.send(&truth);
+            send_lossless(&mut truth_pub, &truth);
             r
         } else {
             let (u, f) = sup.apply_timed(k, newest, in_time);

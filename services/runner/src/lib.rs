@@ -19,14 +19,16 @@
 //! The stages are built by the same constructors their processes use, from the same
 //! configuration, so `trace.csv` is byte-identical to the multi-process run's. What differs:
 //! no hot-swap (the launcher refuses `swap.swap_at_s` with this runner), and fault injection
-//! that would end a process (`estimator.inject_fault`) is refused too.
+//! that would end a process (`estimator.inject_fault`) is refused too. Not yet: `run.mcap`
+//! (a first attempt through the recorder's `McapOut` wrote a file that differed from the
+//! processes' and cost ten times the loop's time; it is left out until it matches).
 
 use backdrive_config::{LaunchConfig, PlantModel};
 use backdrive_report::{InputRow, InputWriter, TraceRow, TraceWriter};
 use backdrive_rt::clock::now_ns;
 use backdrive_rt::stage::{LockStep, Stage, StageLifecycle};
 use backdrive_rt::stats::StageStats;
-use backdrive_types::{Command, Estimate, SensorRegisters, StageId};
+use backdrive_types::{Estimate, SensorRegisters, StageId};
 use std::path::{Path, PathBuf};
 
 pub mod replay;
@@ -81,11 +83,11 @@ fn run_chain<E, C>(
     cfg: &LaunchConfig,
     run_dir: &Path,
     est: E,
-    ctl: C,
+    ctl: controller::Arbitrated<C>,
 ) -> Result<InProcessRun, RunnerError>
 where
     E: StageLifecycle + Stage<In = SensorRegisters, Out = Estimate>,
-    C: StageLifecycle + Stage<In = Estimate, Out = Command>,
+    C: controller::ControlStep,
 {
     let period_ns = cfg.period_ns();
     let period_s = period_ns as f64 * 1e-9;
@@ -180,6 +182,9 @@ where
             gaps: 0,
             last_cycle: k.checked_sub(1),
             write_error: None,
+            // run.mcap is not written in process yet (see the module docs)
+            first_cycle: (k > 0).then_some(0),
+            ..Default::default()
         }),
         ..common("recorder", StageId::Recorder)
     };
