@@ -21,6 +21,11 @@ pub enum LaunchError {
     Calibrate(CalibrateError),
     Identify(IdentifyError),
     Swap(SwapError),
+    /// `backdrive replay` could not run (bad arguments or recording).
+    Replay(crate::replay::ReplayError),
+    /// `backdrive swap --preflight RUN`: the replay of RUN through the candidate left the
+    /// tolerance; the swap was not requested.
+    PreflightRefused { run: std::path::PathBuf, max_abs_command: f64, tolerance: f64 },
     /// `backdrive plot latency RUN` (or `launch --plot`) drew nothing.
     Plot(LatencyPlotError),
     Monitor(MonitorError),
@@ -39,6 +44,8 @@ impl LaunchError {
             LaunchError::Calibrate(e) => e.exit_code(),
             LaunchError::Identify(e) => e.exit_code(),
             LaunchError::Swap(e) => e.exit_code(),
+            LaunchError::Replay(_) => crate::exit::BAD_CONFIG,
+            LaunchError::PreflightRefused { .. } => crate::exit::PIPELINE_FAILED,
             LaunchError::Plot(LatencyPlotError::Plot(_)) => crate::exit::PIPELINE_FAILED,
             LaunchError::Plot(_) => crate::exit::BAD_CONFIG,
             LaunchError::Monitor(e) => e.exit_code(),
@@ -54,6 +61,13 @@ impl std::fmt::Display for LaunchError {
             LaunchError::Calibrate(e) => write!(f, "backdrive: {e}"),
             LaunchError::Identify(e) => write!(f, "backdrive: {e}"),
             LaunchError::Swap(e) => write!(f, "backdrive swap: {e}"),
+            LaunchError::Replay(e) => write!(f, "backdrive replay: {e}"),
+            LaunchError::PreflightRefused { run, max_abs_command, tolerance } => write!(
+                f,
+                "backdrive swap: refused by the preflight: the replay of {} through the candidate \
+                 differs by {max_abs_command} in the command (tolerance {tolerance})",
+                run.display()
+            ),
             LaunchError::Plot(e) => write!(f, "backdrive plot latency: {e}"),
             LaunchError::Monitor(e) => write!(f, "backdrive monitor: {e}"),
             LaunchError::UnknownStage { name } => write!(f, "backdrive: unknown stage {name}"),
@@ -69,9 +83,10 @@ impl std::error::Error for LaunchError {
             LaunchError::Calibrate(e) => Some(e),
             LaunchError::Identify(e) => Some(e),
             LaunchError::Swap(e) => Some(e),
+            LaunchError::Replay(e) => Some(e),
+            LaunchError::PreflightRefused { .. } | LaunchError::UnknownStage { .. } => None,
             LaunchError::Plot(e) => Some(e),
             LaunchError::Monitor(e) => Some(e),
-            LaunchError::UnknownStage { .. } => None,
         }
     }
 }

@@ -32,6 +32,11 @@ enum Cmd {
         /// Simulated clock: the plant drives time; deterministic.
         #[arg(long)]
         sim: bool,
+        /// With the simulated clock: run the same stages and plant in this one process, in
+        /// the same lock-step, without IPC (`pipeline.runner = "in-process"`): the same
+        /// trace.csv, much faster.
+        #[arg(long)]
+        in_process: bool,
         /// At the end, draw the run's latency percentiles to RUN/latency.png (as `backdrive
         /// plot latency RUN`).
         #[arg(long)]
@@ -60,6 +65,10 @@ enum Cmd {
         /// OUT/<name>-realtime/summary.json.
         #[arg(long)]
         realtime: bool,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
     /// Calibration procedures run through the pipeline.
     Calibrate {
@@ -91,6 +100,26 @@ enum Cmd {
         socket: Option<PathBuf>,
         #[arg(long, default_value = "launch.toml")]
         config: PathBuf,
+        /// Replay this run folder through the candidate (its `--set`) first and refuse the
+        /// swap when the commands leave the replay's tolerance.
+        #[arg(long)]
+        preflight: Option<PathBuf>,
+        /// The preflight replay's tolerance (default: `backdrive replay`'s).
+        #[arg(long)]
+        tolerance: Option<f64>,
+    },
+    /// Replay a recorded run's estimator inputs through this build's estimator (in process),
+    /// then the controller on the replayed estimates; writes RUN/replay/<UTC time>.json and a
+    /// PNG. Exit 0 completed, 1 the commands differ by more than --tolerance, 2 bad arguments.
+    Replay {
+        /// The run folder.
+        run: PathBuf,
+        /// A changed estimator parameter, e.g. `--set estimator.observer_gain_per_s=60`.
+        #[arg(long = "set")]
+        sets: Vec<String>,
+        /// The largest command difference (Nm, or V for joint B) accepted (default 1e-3).
+        #[arg(long)]
+        tolerance: Option<f64>,
     },
     /// Watch a running `backdrive launch` (read-only terminal UI; `q` quits): per stage its
     /// pid, core, priority, cycles, wake-up p50/p99/max over the last second and since start,
@@ -162,6 +191,10 @@ enum Calibration {
         /// Time per torque level (s).
         #[arg(long, default_value_t = 0.5)]
         dwell_s: f64,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
     /// Paper 000 II.E Exp. 2: a slow joint-angle sweep; writes the angle-dependent torque
     /// offset map the estimator loads (`estimator.offset_map`).
@@ -177,6 +210,10 @@ enum Calibration {
         /// Link amplitude of the sweep (rad).
         #[arg(long, default_value_t = 1.2)]
         amplitude_rad: f64,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
 }
 
@@ -194,11 +231,24 @@ enum Identification {
         dwell_s: f64,
         #[arg(long, default_value_t = 64.0)]
         max_duty_pct: f64,
+        /// Run through the real processes on the simulated clock instead of the in-process
+        /// runner (`pipeline.runner = "processes"`).
+        #[arg(long)]
+        processes: bool,
     },
 }
 
 fn load(config: &std::path::Path) -> Result<backdrive_config::LaunchConfig, LaunchError> {
     Ok(backdrive_config::LaunchConfig::load(config)?)
+}
+
+/// The config of a scenario, calibration or identification: the in-process runner unless
+/// `--processes`.
+fn load_sim(config: &std::path::Path, processes: bool) -> Result<backdrive_config::LaunchConfig, LaunchError> {
+    let mut cfg = load(config)?;
+    cfg.pipeline.runner =
+        if processes { backdrive_config::Runner::Processes } else { backdrive_config::Runner::InProcess };
+    Ok(cfg)
 }
 
 /// `backdrive swap`: exit 0 swapped, 1 rolled back; errors: 2 bad arguments, 3 no running
@@ -254,7 +304,7 @@ fn swap(
 fn run(cmd: Cmd) -> Result<i32, LaunchError> {
     const OK: i32 = launcher::exit::OK;
     Ok(match cmd {
-        Cmd::Launch { config, duration, out, sim, plot } => {
+        Cmd::Launch { config, duration, out, sim, in_process, plot } => {
             // The offset map, calibration and friction model are part of the configuration.
             backdrive_config::set_file_check(estimator::check_files);
             launcher::launch::launch(launcher::config_check::LaunchArgs {
@@ -262,6 +312,7 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
                 duration_s: duration,
                 out,
                 sim,
+                in_process,
                 plot,
             })?
         }
@@ -270,24 +321,43 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             backdrive_rt::outln!("{}", p.png.display());
             OK
         }
-        Cmd::Scenario { name, config, out, ideal, realtime } => {
-            launcher::scenario::run(&name, &load(&config)?, &out, ideal, realtime)?;
+        Cmd::Scenario { name, config, out, ideal, realtime, processes } => {
+            launcher::scenario::run(&name, &load_sim(&config, processes)?, &out, ideal, realtime)?;
             OK
         }
-        Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad } } => {
-            launcher::calibrate::torque_offset(&load(&config)?, &out, sweep_s, amplitude_rad)?;
+        Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad, processes } } => {
+            launcher::calibrate::torque_offset(&load_sim(&config, processes)?, &out, sweep_s, amplitude_rad)?;
             OK
         }
-        Cmd::Calibrate { what: Calibration::TorqueSensor { config, out, max_nm, dwell_s } } => {
-            launcher::identify::torque_sensor(&load(&config)?, &out, max_nm, dwell_s)?;
+        Cmd::Calibrate { what: Calibration::TorqueSensor { config, out, max_nm, dwell_s, processes } } => {
+            launcher::identify::torque_sensor(&load_sim(&config, processes)?, &out, max_nm, dwell_s)?;
             OK
         }
-        Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct } } => {
+        Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct, processes } } => {
             let ident = backdrive_config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
-            launcher::identify::friction(&load(&config)?, &out, ident)?;
+            launcher::identify::friction(&load_sim(&config, processes)?, &out, ident)?;
             OK
         }
-        Cmd::Swap { stage, bin, sets, socket, config } => swap(stage, bin, sets, socket, &config)?,
+        Cmd::Swap { stage, bin, sets, socket, config, preflight, tolerance } => {
+            if let Some(run) = preflight {
+                if bin.is_some() {
+                    backdrive_rt::elogln!(
+                        "backdrive swap: warning: the preflight replays this build's estimator with the --set \
+                         changes, not --bin's"
+                    );
+                }
+                let (r, code) = launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?;
+                if code != OK {
+                    return Err(LaunchError::PreflightRefused {
+                        run,
+                        max_abs_command: r.max_abs_command,
+                        tolerance: r.tolerance,
+                    });
+                }
+            }
+            swap(stage, bin, sets, socket, &config)?
+        }
+        Cmd::Replay { run, sets, tolerance } => launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?.1,
         Cmd::Monitor { socket, config, frames, interval_ms, width, height } => {
             let cfg = backdrive_config::LaunchConfig::load(&config).unwrap_or_default();
             let socket = launcher::monitor::pick_socket(socket, std::path::Path::new(&cfg.pipeline.ipc_root))?;

@@ -55,6 +55,8 @@ pub struct LoopbackPlant {
     ext_from_s: f64,
     ext_until_s: f64,
     ext_shape: ExternalShape,
+    /// The registers last published (cycle k's, when the truth of cycle k is taken).
+    last_registers: SensorRegisters,
 }
 
 impl LoopbackPlant {
@@ -142,6 +144,7 @@ impl LoopbackPlant {
             ext_from_s: p.external_from_s,
             ext_until_s,
             ext_shape: p.external_shape,
+            last_registers: SensorRegisters::default(),
         }
     }
 
@@ -180,6 +183,12 @@ impl LoopbackPlant {
                 self.encoder_jump = None;
             }
         }
+        let r = self.sample_registers(k, release_ns, t_s);
+        self.last_registers = r;
+        r
+    }
+
+    fn sample_registers(&mut self, k: u64, release_ns: u64, t_s: f64) -> SensorRegisters {
         if let Some((jb, sensor)) = &mut self.joint_b {
             let adc = sensor.sample(jb.tau_sensor_nm(), t_s, self.period_s);
             return SensorRegisters {
@@ -219,6 +228,12 @@ impl LoopbackPlant {
             cmd_flags: cmd.header.flags,
             cmd_generation: cmd.header.generation,
             est_flags: cmd.est_flags,
+            reg_motor_encoder_counts: self.last_registers.motor_encoder_counts,
+            reg_te_incremental_counts: self.last_registers.te_incremental_counts,
+            reg_te_absolute_counts: self.last_registers.te_absolute_counts,
+            reg_aux0_counts: self.last_registers.aux_counts[0],
+            cmd_tau_m_nm: cmd.tau_m_nm,
+            cmd_e_v: cmd.e_v,
             ..Default::default()
         };
         if let Some((jb, _)) = &self.joint_b {
@@ -444,6 +459,42 @@ impl CommandSupervisor {
     }
 }
 
+/// The simulated clock's plant: the joint and the miss oracle of `cfg`, as the plant process
+/// and the in-process runner both build them.
+pub fn sim_plant(cfg: &LaunchConfig) -> (LoopbackPlant, CommandSupervisor) {
+    let plant = LoopbackPlant::from_config(cfg);
+    let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
+    sup.use_voltage = plant.joint_b.is_some();
+    (plant, sup)
+}
+
+/// Cycles a simulated-clock run has: `pipeline.duration_s` / P, rounded.
+pub fn sim_cycles(cfg: &LaunchConfig) -> u64 {
+    cfg.sim_cycles()
+}
+
+/// The release of cycle `k` on the simulated clock: k·P (simulated time from 0).
+pub fn sim_release_ns(k: u64, period_ns: u64) -> u64 {
+    k * period_ns
+}
+
+/// One cycle of the simulated clock's plant, given the newest command of cycle k or later:
+/// the truth row of cycle k (the recorder's), then the joint integrated over the period with
+/// the modelled actuation delay, and the registers of cycle k + 1 (unstamped). The plant
+/// process and the in-process runner both run exactly this.
+pub fn sim_cycle(
+    plant: &mut LoopbackPlant,
+    sup: &mut CommandSupervisor,
+    k: u64,
+    period_ns: u64,
+    newest: Option<Command>,
+) -> (PlantTruth, SensorRegisters) {
+    let (u, f) = sup.apply_timed(k, newest, true);
+    let truth = plant.truth(k, sim_release_ns(k, period_ns), u, sup.held(), f);
+    plant.advance(k, u);
+    (truth, plant.registers(k + 1, sim_release_ns(k + 1, period_ns)))
+}
+
 /// Simulated clock: sends the truth to the recorder losslessly. The queue waits when it is
 /// full (`block_when_full`); a sample that reached no queue at all (the recorder's connection
 /// not yet established, or being re-established) is sent again until it does, or the run is
@@ -484,9 +535,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             Qos::Trace { depth: if sim { SIM_TRACE_DEPTH } else { TRACE_DEPTH }, block_when_full: sim },
         )
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut plant = LoopbackPlant::from_config(&cfg);
-    let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
-    sup.use_voltage = plant.joint_b.is_some();
+    let (mut plant, mut sup) = sim_plant(&cfg);
     let period_ns = cfg.period_ns();
     let mut timing = StageTiming::new(period_ns);
     let heartbeat = backdrive_rt::heartbeat::Heartbeat::from_env();
@@ -497,10 +546,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     truth_pub.update_connections();
     act_sub.update_connections();
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(StageId::Plant) * 1000 };
-    let n_cycles = cfg.sim_cycles();
+    let n_cycles = sim_cycles(&cfg);
     let release_of = |k: u64| {
         if sim {
-            k * period_ns
+            sim_release_ns(k, period_ns)
         } else {
             sched.cycle_start_ns(k)
         }
@@ -557,16 +606,13 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
                     || c.header.stamps_ns[StageId::ActuatorWriter as usize] + drive_latency_ns
                         <= sched.cycle_start_ns(k) + deadline_ns
             });
-        let (u, f) = sup.apply_timed(k, newest, in_time);
-        let truth = plant.truth(k, release_of(k), u, sup.held(), f);
-        if sim {
+        let mut r = if sim {
+            let (truth, r) = sim_cycle(&mut plant, &mut sup, k, period_ns, newest);
             send_lossless(&mut truth_pub, &truth);
+            r
         } else {
-            truth_pub.send(&truth);
-        }
-        if sim {
-            plant.advance(k, u);
-        } else {
+            let (u, f) = sup.apply_timed(k, newest, in_time);
+            truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
             // The drive applies the command at its write time plus its own latency.
             let start_ns = sched.cycle_start_ns(k);
             let applied_ns = sup.held().header.stamps_ns[StageId::ActuatorWriter as usize] + drive_latency_ns;
@@ -575,8 +621,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
                 actuation_delay.record(applied_ns.saturating_sub(start_ns));
             }
             plant.advance_applied_from(k, u, application_substep(start_ns, applied_ns, period_ns, plant.substeps()));
-        }
-        let mut r = plant.registers(k + 1, release_of(k + 1));
+            plant.registers(k + 1, release_of(k + 1))
+        };
         r.header.stamp(StageId::Plant, now_ns());
         regs_pub.publish(&r);
         let done_ns = now_ns();

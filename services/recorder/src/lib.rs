@@ -1,5 +1,6 @@
 //! recorder: the non-real-time process that writes `trace.csv`, one row per control cycle,
-//! from the plant's truth topic. It runs at SCHED_OTHER and never touches an RT loop; the
+//! from the plant's truth topic, and beside it `inputs.csv` (the estimator's inputs of each
+//! cycle, for `backdrive replay`). It runs at SCHED_OTHER and never touches an RT loop; the
 //! plant publishes into a deep lossless queue (and, on the simulated clock, waits for it).
 //!
 //! It also writes `run.mcap` (see [`mcap_out`]): the truth and the four control topics, the
@@ -14,7 +15,7 @@
 
 pub mod mcap_out;
 
-use backdrive_report::{extra_json, RecorderExtra, TraceRow, TraceWriter};
+use backdrive_report::{extra_json, InputRow, InputWriter, RecorderExtra, TraceRow, TraceWriter};
 use backdrive_rt::child::RunContext;
 use backdrive_rt::ipc::{Ipc, Qos, StatusReader, Sub, Tap};
 use backdrive_rt::signals;
@@ -50,6 +51,10 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     // One csv writer with one 1 MiB buffer for the whole run; the header goes out at once.
     let mut w =
         TraceWriter::with_capacity(1 << 20, file).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
+    let inputs_path = ctx.run_dir.join("inputs.csv");
+    let inputs = std::fs::File::create(&inputs_path)
+        .unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", inputs_path.display())));
+    let mut iw = InputWriter::with_capacity(1 << 18, inputs);
     if let Some(c) = ctx.config.stages.recorder.core {
         let _ = backdrive_rt::rtsetup::set_affinity(c);
     }
@@ -131,6 +136,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             if let Err(e) = w.write(&TraceRow::from(&t)) {
                 write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
             }
+            if let Err(e) = iw.write(&InputRow::from(&t)) {
+                write_error.get_or_insert_with(|| format!("{}: {e}", inputs_path.display()));
+            }
             rows += 1;
             let t_end = backdrive_rt::clock::thread_cpu_ns();
             *mcap_cpu_ns += t_csv.saturating_sub(t_truth);
@@ -179,6 +187,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let t_flush = backdrive_rt::clock::thread_cpu_ns();
     if let Err(e) = w.flush().and_then(|_| w.get_ref().sync_all()) {
         write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
+    }
+    if let Err(e) = iw.flush().and_then(|_| iw.get_ref().sync_all()) {
+        write_error.get_or_insert_with(|| format!("{}: {e}", inputs_path.display()));
     }
     csv_cpu_ns += backdrive_rt::clock::thread_cpu_ns().saturating_sub(t_flush);
     if let Some(e) = &write_error {
