@@ -169,8 +169,15 @@ pub mod flags {
     /// queue). Two estimators' states are the same only where both processed the same inputs,
     /// so a hot-swap trial judges neither agreement nor disagreement on such a cycle.
     pub const INPUT_GAP: u32 = 1 << 18;
+    /// The hardware bus lost the cycle's data: a lost or late frame, or a wrong working counter
+    /// (EtherCAT back-end). The registers are not this cycle's; the drive is sent zero torque
+    /// and quick stop.
+    pub const FAULT_BUS: u32 = 1 << 19;
+    /// The drive reports a fault (CiA 402 statusword: fault or fault reaction active), is not
+    /// in operation enabled, or shows another mode of operation than the one commanded.
+    pub const FAULT_DRIVE: u32 = 1 << 20;
     /// Any fault bit: a sample carrying one is never valid, whatever its `VALID` bit says.
-    pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE | FAULT_RATE | TORQUE_UNTRUSTED;
+    pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE | FAULT_RATE | TORQUE_UNTRUSTED | FAULT_BUS | FAULT_DRIVE;
 }
 
 sample_type! {

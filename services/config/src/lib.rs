@@ -10,6 +10,7 @@
 
 mod controller;
 mod error;
+mod hardware;
 mod joint_b;
 mod parse;
 mod pipeline;
@@ -21,6 +22,7 @@ mod validate;
 
 pub use controller::{ActuatorConfig, ControllerConfig, ControllerMode, Reference};
 pub use error::{ConfigError, Violation};
+pub use hardware::{Backend, EthercatConfig, HardwareConfig, JointTorqueChannel, DEFAULT_PRODUCT_CODE, DEFAULT_VENDOR_ID};
 pub use joint_b::{Condition, IdentifyConfig, JointBConfig};
 pub use parse::{client_settable_key, line_of_key, swappable_key, with_overrides, TEST_HOOK_KEYS};
 pub use pipeline::{
@@ -49,6 +51,7 @@ pub struct LaunchConfig {
     pub joint_b: JointBConfig,
     pub swap: SwapConfig,
     pub supervision: SupervisionConfig,
+    pub hardware: HardwareConfig,
 }
 
 impl LaunchConfig {
@@ -100,6 +103,15 @@ impl LaunchConfig {
             Plant | SensorReader => Trigger::Time,
             Recorder => Trigger::Event,
             _ => self.stages.get(id).trigger.unwrap_or(self.pipeline.trigger),
+        }
+    }
+
+    /// Motor angle per count of the sensor registers' `motor_encoder_counts` (rad): the drive's
+    /// 0x6064 scaling with the EtherCAT back-end, `sensor.encoder_counts_per_rev` otherwise.
+    pub fn motor_rad_per_count(&self) -> f64 {
+        match (&self.hardware.backend, &self.hardware.ethercat) {
+            (Backend::Ethercat, Some(e)) => e.motor_rad_per_count(),
+            _ => std::f64::consts::TAU / self.sensor.encoder_counts_per_rev as f64,
         }
     }
 

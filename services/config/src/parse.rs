@@ -81,8 +81,9 @@ pub fn line_of_key(text: &str, key: &str) -> Option<usize> {
     let mut item: &toml_edit::Item = doc.as_item();
     let mut best: Option<usize> = None;
     for part in key.split('.') {
-        let table = item.as_table_like()?;
-        let (k, v) = table.get_key_value(part)?;
+        let Some((k, v)) = item.as_table_like().and_then(|t| t.get_key_value(part)) else {
+            break; // a missing key: its deepest existing parent's line
+        };
         if let Some(span) = k.span().or_else(|| v.span()) {
             best = Some(line_of(text, span.start));
         }

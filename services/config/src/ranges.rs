@@ -113,6 +113,14 @@ pub const RULES: &[Rule] = &[
     r("swap.max_restarts", 0.0, 1000.0, ""),
     r("supervision.hang_cycles", 10.0, 20_000.0, "periods"),
     r("supervision.sim_progress_timeout_s", 0.5, 3600.0, "s"),
+    r("hardware.ethercat.vendor_id", 0.0, 4_294_967_295.0, ""),
+    r("hardware.ethercat.product_code", 0.0, 4_294_967_295.0, ""),
+    r("hardware.ethercat.encoder_counts_per_rev", 1.0, 4_294_967_295.0, "counts/rev"),
+    r("hardware.ethercat.gear_ratio", 1e-3, 10_000.0, ""),
+    r("hardware.ethercat.rated_torque_nm", 1e-3, 10_000.0, "Nm"),
+    r("hardware.ethercat.joint_torque.index", 8192.0, 24_575.0, "object"),
+    r("hardware.ethercat.joint_torque.subindex", 0.0, 255.0, ""),
+    r("hardware.ethercat.joint_torque.nm_per_count", 1e-9, 1000.0, "Nm/count"),
 ];
 
 fn matches(pattern: &str, key: &str) -> bool {
@@ -222,6 +230,11 @@ torque_feedback_gain = 0.03
 [swap]
 swap_at_s = [0.3]
 [joint_b.identify]
+[hardware]
+backend = "ethercat"
+[hardware.ethercat]
+interface = "eth0"
+joint_torque = { index = 0x2001, nm_per_count = 0.01 }
 "#;
         LaunchConfig::parse(text, "test").unwrap()
     }
@@ -235,7 +248,13 @@ swap_at_s = [0.3]
         let mut leaves = Vec::new();
         numeric_leaves(&toml::Value::try_from(everything()).unwrap(), "", &mut leaves);
         for key in
-            ["stages.plant.priority", "plant.external_profile[].end_nm", "swap.swap_at_s[]", "joint_b.identify.dwell_s"]
+            [
+            "stages.plant.priority",
+            "plant.external_profile[].end_nm",
+            "swap.swap_at_s[]",
+            "joint_b.identify.dwell_s",
+            "hardware.ethercat.joint_torque.nm_per_count",
+        ]
         {
             assert!(leaves.iter().any(|(k, _)| k == key), "{key} is not reached: {leaves:?}");
         }

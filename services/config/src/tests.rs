@@ -225,3 +225,68 @@ fn effective_config_round_trips() {
     let back = LaunchConfig::parse(&c.to_toml(), "x").unwrap();
     assert_eq!(back, c);
 }
+
+/// `[hardware]`: loopback by default; the EtherCAT table exactly with its back-end, each
+/// mistake named with its key and line.
+#[test]
+fn hardware_backend_is_loopback_by_default_and_ethercat_needs_its_table() {
+    let c = LaunchConfig::parse("", "launch.toml").unwrap();
+    assert_eq!(c.hardware.backend, Backend::Loopback);
+    assert!((c.motor_rad_per_count() - std::f64::consts::TAU / 1000.0).abs() < 1e-15);
+
+    let e = err_at("[pipeline]\nperiod_us = 500\n[hardware]\nbackend = \"ethercat\"\n", "hardware.backend");
+    assert_eq!(e.line, Some(4), "{e}");
+    assert!(e.message.contains("[hardware.ethercat]"), "{e}");
+
+    let e = err_at("[hardware]\n\n[hardware.ethercat]\ninterface = \"eth0\"\n", "hardware.ethercat");
+    assert_eq!(e.line, Some(3), "{e}");
+    assert!(e.message.contains("loopback"), "{e}");
+
+    let e = err_at("[hardware]\nbackend = \"can\"\n", "hardware.backend");
+    assert_eq!(e.line, Some(2), "{e}");
+
+    let e = err_at("[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\nvendor_id = 2\n", "hardware.ethercat.interface");
+    assert_eq!(e.line, Some(3), "{e}: the table's line when the key is missing");
+
+    let e = err_at(
+        "[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"a/b\"\n",
+        "hardware.ethercat.interface",
+    );
+    assert_eq!(e.line, Some(4), "{e}");
+
+    let e = err_at(
+        "[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"eth0\"\ngear_ratio = 0.0\n",
+        "hardware.ethercat.gear_ratio",
+    );
+    assert_eq!(e.line, Some(5), "{e}");
+
+    let e = err_at(
+        "[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"eth0\"\n\
+         joint_torque = { index = 0x6077, nm_per_count = 0.01 }\n",
+        "hardware.ethercat.joint_torque.index",
+    );
+    assert_eq!(e.line, Some(5), "{e}");
+    assert!(e.message.contains("out of range"), "{e}");
+
+    let e = err_at(
+        "[plant]\nmodel = \"joint-b\"\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"eth0\"\n",
+        "plant.model",
+    );
+    assert_eq!(e.line, Some(2), "{e}");
+
+    let e = err_at("[hardware.ethercat]\nbogus = 1\n", "hardware.ethercat.bogus");
+    assert_eq!(e.line, Some(2), "{e}");
+}
+
+#[test]
+fn the_ethercat_scaling_sets_the_motor_angle_per_count() {
+    let text = "[pipeline]\nclock = \"sim\"\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\n\
+                vendor_id = 0x9a\nproduct_code = 0x30924\nencoder_counts_per_rev = 4096\ngear_ratio = 100.0\n\
+                rated_torque_nm = 0.5\n";
+    let c = LaunchConfig::parse(text, "launch.toml").unwrap();
+    let e = c.hardware.ethercat.as_ref().unwrap();
+    assert_eq!((e.vendor_id, e.product_code, e.interface.as_str()), (0x9a, 0x30924, ""));
+    assert!((c.motor_rad_per_count() - std::f64::consts::TAU * 100.0 / 4096.0).abs() < 1e-15);
+    // The effective config round-trips through what the children read.
+    assert_eq!(LaunchConfig::parse(&c.to_toml(), "effective").unwrap(), c);
+}

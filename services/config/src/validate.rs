@@ -337,6 +337,7 @@ impl LaunchConfig {
                 _ => bad("swap.set", format!("`{set}`: expected `estimator.<key> = <value>`")),
             }
         }
+        self.validate_hardware(&mut bad);
         // Then the one table every numeric key is checked against (the specific messages
         // above come first).
         match toml::Value::try_from(self) {
@@ -350,6 +351,49 @@ impl LaunchConfig {
             }
         }
         v
+    }
+}
+
+impl LaunchConfig {
+    /// `[hardware]`: the back-end's table is there exactly when it is chosen, and an EtherCAT
+    /// drive in CST drives joint A (a torque), with an interface name Linux accepts.
+    fn validate_hardware(&self, bad: &mut impl FnMut(&str, String)) {
+        use crate::{Backend, PlantModel};
+        let h = &self.hardware;
+        match (h.backend, &h.ethercat) {
+            (Backend::Loopback, Some(_)) => bad(
+                "hardware.ethercat",
+                "is set but hardware.backend is \"loopback\": set backend = \"ethercat\" or remove the table".into(),
+            ),
+            (Backend::Ethercat, None) => bad(
+                "hardware.backend",
+                "\"ethercat\" needs a [hardware.ethercat] table (interface, vendor_id, product_code, scaling)".into(),
+            ),
+            (Backend::Ethercat, Some(e)) => {
+                if self.plant.model == PlantModel::JointB {
+                    bad(
+                        "plant.model",
+                        "joint-b is voltage-driven; the EtherCAT back-end drives a CiA 402 drive in cyclic \
+                         synchronous torque mode (joint-a)"
+                            .into(),
+                    );
+                }
+                let name = &e.interface;
+                if self.pipeline.clock == ClockMode::Realtime && name.is_empty() {
+                    bad(
+                        "hardware.ethercat.interface",
+                        "the network interface of the EtherCAT segment is required on the real-time clock".into(),
+                    );
+                }
+                if name.len() > 15 || name.bytes().any(|b| b == b'/' || b.is_ascii_whitespace() || b == 0) {
+                    bad(
+                        "hardware.ethercat.interface",
+                        format!("`{name}` is no Linux interface name (at most 15 bytes, no '/' or whitespace)"),
+                    );
+                }
+            }
+            (Backend::Loopback, None) => {}
+        }
     }
 }
 

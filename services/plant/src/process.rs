@@ -22,6 +22,7 @@ use crate::joint_b::{JointB, JointBParams};
 use crate::optical_sensor::{OpticalSensor, OpticalSensorParams};
 use crate::torque_encoder::{TorqueEncoder, TorqueEncoderParams};
 use backdrive_config::{ClockMode, ExternalShape, LaunchConfig, PlantModel};
+use backdrive_hardware::JointBackend;
 use backdrive_rt::child::RunContext;
 use backdrive_rt::clock::{now_ns, sleep_until_ns, Schedule, Sleep};
 use backdrive_rt::histo::{Counters, Histo, StageTiming};
@@ -444,8 +445,49 @@ impl CommandSupervisor {
     }
 }
 
-/// The plant process.
+/// The loopback plant is the default hardware back-end (`[hardware] backend = "loopback"`).
+impl backdrive_hardware::JointBackend for LoopbackPlant {
+    fn registers(&mut self, k: u64, release_ns: u64) -> SensorRegisters {
+        LoopbackPlant::registers(self, k, release_ns)
+    }
+
+    fn apply(&mut self, k: u64, u: f64, apply_substep: Option<u32>) {
+        match apply_substep {
+            None => self.advance(k, u),
+            Some(i) => self.advance_applied_from(k, u, i),
+        }
+    }
+
+    fn truth(&self, k: u64, release_ns: u64, u: f64, cmd: &Command, cmd_flags: u32) -> PlantTruth {
+        LoopbackPlant::truth(self, k, release_ns, u, cmd, cmd_flags)
+    }
+
+    fn substeps(&self) -> u32 {
+        self.substeps
+    }
+
+    fn uses_voltage(&self) -> bool {
+        self.joint_b.is_some()
+    }
+
+    fn link_angle_rad(&self) -> f64 {
+        LoopbackPlant::link_angle_rad(self)
+    }
+
+    fn motor_angle_rad(&self) -> f64 {
+        LoopbackPlant::motor_angle_rad(self)
+    }
+}
+
+/// The plant process: the hardware process with the loopback back-end.
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
+    let plant = LoopbackPlant::from_config(&ctx.config);
+    run_backend(ctx, plant)
+}
+
+/// The hardware process of the pipeline with any [`JointBackend`] behind the register and
+/// actuator topics (the module docs' timing model, the miss oracle and the amplifier watchdog).
+pub fn run_backend<B: JointBackend>(ctx: RunContext, mut plant: B) -> std::convert::Infallible {
     let cfg = ctx.config.clone();
     let sim = cfg.pipeline.clock == ClockMode::Sim;
     let ipc = Ipc::with_transport("plant", &ctx.iceoryx2_toml, cfg.event_transport())
@@ -457,9 +499,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let mut truth_pub: Pub<PlantTruth> = ipc
         .publisher(topic::TRUTH, Qos::Trace { depth: TRACE_DEPTH, block_when_full: sim })
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut plant = LoopbackPlant::from_config(&cfg);
     let mut sup = CommandSupervisor::new(cfg.plant.watchdog_cycles);
-    sup.use_voltage = plant.joint_b.is_some();
+    sup.use_voltage = plant.uses_voltage();
     let period_ns = cfg.period_ns();
     let mut timing = StageTiming::new(period_ns);
     let heartbeat = backdrive_rt::heartbeat::Heartbeat::from_env();
@@ -528,7 +569,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         let (u, f) = sup.apply_timed(k, newest, in_time);
         truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
         if sim {
-            plant.advance(k, u);
+            plant.apply(k, u, None);
         } else {
             // The drive applies the command at its write time plus its own latency.
             let start_ns = sched.cycle_start_ns(k);
@@ -537,7 +578,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             if f & flags::MISSED == 0 && held.cycle == k && held.flags & flags::STOPPING == 0 {
                 actuation_delay.record(applied_ns.saturating_sub(start_ns));
             }
-            plant.advance_applied_from(k, u, application_substep(start_ns, applied_ns, period_ns, plant.substeps()));
+            plant.apply(k, u, Some(application_substep(start_ns, applied_ns, period_ns, plant.substeps())));
         }
         let mut r = plant.registers(k + 1, release_of(k + 1));
         r.header.stamp(StageId::Plant, now_ns());
@@ -559,7 +600,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             while k < n {
                 let (u, f) = sup.apply(k, None);
                 truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
-                plant.advance(k, u);
+                plant.apply(k, u, None);
                 k += 1;
             }
             let mut r = plant.registers(k, release_of(k));
@@ -586,13 +627,14 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             act_sub.drain_each(|c| inbox.offer(k, *c));
             let (u, f) = sup.apply(k, inbox.take());
             truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
-            plant.advance(k, u);
+            plant.apply(k, u, None);
             driven_after_stop += (u != 0.0) as u64;
             k += 1;
         }
     }
     sup.finish();
     backdrive_rt::rtsetup::leave_realtime();
+    plant.shutdown();
     let loop_alloc = meter.finish();
     if sim {
         ctx.done();

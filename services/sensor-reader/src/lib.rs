@@ -103,6 +103,14 @@ impl SensorReader {
         r
     }
 
+    /// The motor encoder's angle per count (rad): the hardware back-end's scaling
+    /// ([`backdrive_config::LaunchConfig::motor_rad_per_count`]; the EtherCAT drive's 0x6064
+    /// counts, not `sensor.encoder_counts_per_rev`).
+    pub fn with_rad_per_count(mut self, rad_per_count: f64) -> Self {
+        self.rad_per_count = rad_per_count;
+        self
+    }
+
     /// The control period (s) the rate limits are scaled with (per-cycle allowance = limit × P).
     pub fn with_period_s(mut self, period_s: f64) -> Self {
         self.set_period(period_s);
@@ -203,7 +211,9 @@ impl StageLifecycle for SensorReader {}
 
 /// The sensor-reader process.
 pub fn run(ctx: backdrive_rt::child::RunContext) -> std::convert::Infallible {
-    let s = SensorReader::new(ctx.config.sensor.clone()).with_period_s(ctx.config.period_ns() as f64 * 1e-9);
+    let s = SensorReader::new(ctx.config.sensor.clone())
+        .with_period_s(ctx.config.period_ns() as f64 * 1e-9)
+        .with_rad_per_count(ctx.config.motor_rad_per_count());
     backdrive_rt::stage::run(ctx, s)
 }
 
@@ -229,6 +239,15 @@ mod tests {
         assert!((s.tau_t_inc_nm - 0.63).abs() < 1e-12);
         assert!((s.tau_t_abs_nm + 0.64).abs() < 1e-12);
         assert!(s.header.is_valid());
+    }
+
+    #[test]
+    fn the_back_ends_encoder_scaling_is_used() {
+        // A 4096-count encoder on the link of a 1:100 joint (EtherCAT 0x6064): one count is
+        // 2π·100/4096 rad at the motor.
+        let q = std::f64::consts::TAU * 100.0 / 4096.0;
+        let s = SensorReader::new(SensorConfig::default()).with_rad_per_count(q).read(Some(&regs(3, 0, 0)), true);
+        assert!((s.theta_m_rad - 3.0 * q).abs() < 1e-12, "{}", s.theta_m_rad);
     }
 
     #[test]
