@@ -452,7 +452,7 @@ impl Esc {
     }
 
     /// LRD/LWR/LRW through the FMMUs: +1 if a read FMMU matched, +2 (LRW) or +1 (LWR) if a
-    /// write FMMU did. Outside SAFE-OP/OP the process-data FMMUs do not respond (as an ESC
+    /// write FMMU did (outputs only in OP). Outside SAFE-OP/OP the process-data FMMUs do not respond (as an ESC
     /// whose SyncManagers 2/3 are disabled by the application).
     fn logical(&mut self, command: u8, start: u32, data: &mut [u8], wkc: &mut u16, ev: &mut Events) {
         let (mut read, mut wrote) = (false, false);
@@ -484,11 +484,10 @@ impl Esc {
                     let n = frame.len().min(256);
                     chunk[..n].copy_from_slice(&data[frame.start..frame.start + n]);
                     self.write(p0, &chunk[..n], ev);
-                } else {
-                    // SAFE-OP: outputs are not taken, but the datagram still counts.
-                    ev.outputs_written = false;
+                    wrote = true;
                 }
-                wrote = true;
+                // SAFE-OP: the application keeps the outputs SyncManager deactivated (0x0807
+                // bit 0): the outputs are neither taken nor counted.
             }
         }
         *wkc += read as u16 + if wrote { if command == cmd::LRW { 2 } else { 1 } } else { 0 };

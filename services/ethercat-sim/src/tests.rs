@@ -256,7 +256,7 @@ fn cyclic_lrw_wkc_enable_and_watchdog() {
         let (r, wkc, _) = dg(e, cmd::LRW, 0, 0, &d);
         (u16::from_le_bytes([r[5], r[6]]), wkc)
     };
-    assert_eq!(lrw(&mut e, 0x06, 0).1, 3, "SAFE-OP: inputs read, outputs counted");
+    assert_eq!(lrw(&mut e, 0x06, 0).1, 1, "SAFE-OP: inputs read, outputs neither taken nor counted");
     assert_eq!(e.drive.state(), backdrive_cia402::State::SwitchOnDisabled, "outputs not taken in SAFE-OP");
     assert_eq!(al_request(&mut e, al::OP).0, al::OP);
     let mut t = 0;
