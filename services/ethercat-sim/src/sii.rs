@@ -87,10 +87,11 @@ pub fn image(id: Identity, rx_len: u16, tx_len: u16) -> Vec<u8> {
         s.extend_from_slice(t.as_bytes());
     }
     category(&mut v, cat::STRINGS, &s);
-    // General: name string 1; CoE details: SDO (bit 0), PDO assign (bit 2), PDO config (bit 3);
+    // General: order and name string 1; CoE details: SDO (bit 0), PDO assign (bit 2), PDO config (bit 3);
     // no complete access.
     let mut g = [0u8; 32];
-    g[3] = 1; // name index
+    g[2] = 1; // order string index (what ethercrab shows as the device's name)
+    g[3] = 1; // name string index
     g[5] = 0b0000_1101;
     g[9] = 1; // DS402 channels
     category(&mut v, cat::GENERAL, &g);
