@@ -125,9 +125,35 @@ fn init_to_op_pdo_mapping_and_cyclic_cst_with_bus_faults() {
     assert!(applied[26..].iter().all(|&t| t == 0.0), "{:?}", &applied[20..]);
     assert_eq!(master.state(), State::SwitchOnDisabled, "quick stop completed");
 
+    // The operator's reset re-enables; then a lost frame (no reply: ethercrab's PDU timeout)
+    // is flagged and zeroes the motor within 2 periods as well.
+    master.reset();
+    let (mut flags_at, mut applied) = (Vec::new(), Vec::new());
+    for k in 40..70u64 {
+        pack_outputs(&out, &mut sd.outputs_raw_mut());
+        if k == 55 {
+            emu.lock().unwrap().inject.drop_frames = 1;
+        }
+        let input = match block_on(group.tx_rx(&md)) {
+            Ok(r) if r.working_counter == EXPECTED_WKC => CycleInput::Ok(unpack_inputs(&sd.inputs_raw())),
+            Ok(r) => CycleInput::BadWkc { got: r.working_counter, expected: EXPECTED_WKC },
+            Err(_) => CycleInput::Lost,
+        };
+        flags_at.push(master.receive(k, 0, input).header.flags);
+        out = master.output(0.3);
+        let mut e = emu.lock().unwrap();
+        e.step(k, (k + 1) * 500_000);
+        applied.push(e.applied_torque_nm());
+    }
+    assert_eq!(flags_at[14], flags::VALID, "re-enabled after the reset: {flags_at:x?}");
+    assert!((applied[14] - 0.3).abs() < 1e-12);
+    assert_ne!(flags_at[15] & flags::FAULT_BUS, 0, "the lost frame: {flags_at:x?}");
+    assert!(applied[16..].iter().all(|&t| t == 0.0), "{applied:?}");
+    assert_eq!(emu.lock().unwrap().stats.dropped, 1);
+
     // The frames stop: the SM watchdog drops the drive to SAFE-OP; the next exchange shows it
     // (working counter 1: inputs only).
-    emu.lock().unwrap().step(100, 40 * 500_000 + 200_000_000);
+    emu.lock().unwrap().step(100, 70 * 500_000 + 200_000_000);
     let r = block_on(group.tx_rx(&md)).expect("tx_rx");
     assert_eq!(r.working_counter, 1);
     assert_eq!(emu.lock().unwrap().esc.al_code(), ethercat_sim::esc::al_code::SM_WATCHDOG);
