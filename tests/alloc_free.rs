@@ -259,3 +259,76 @@ fn own_allocations_exclude_those_inside_ipc_calls() {
     assert_eq!(own.since(), 1, "one of our own");
     drop((v, w));
 }
+
+/// The EtherCAT back-end's cycle code allocates nothing either: the CiA 402 master (inputs to
+/// registers, outputs for the next frame), the process-image packing, and on the simulated
+/// clock the drive emulator answering the cyclic LRW frame with the loopback plant's joint A
+/// behind it, for 10 000 cycles, with a wrong working counter, a lost frame, a late frame and a
+/// drive fault (each followed by the operator's reset) on the way.
+#[test]
+fn the_ethercat_cycle_code_allocates_zero_times() {
+    use backdrive_cia402::{CycleInput, Master, Scaling, TxPdo};
+    report_panics_without_backtrace();
+    let cfg = LaunchConfig::default();
+    let scaling = Scaling::new(1000, 1.0, 1.0);
+    let id = ethercat_sim::sii::Identity { vendor_id: 0xB4D, product_code: 0x10402, revision: 1, serial: 1 };
+    let mut emu = ethercat_sim::Emulator::new(id, scaling, plant::process::LoopbackPlant::from_config(&cfg));
+    ethercat_sim::testing::to_op(&mut emu);
+    let frame = ethercat_sim::testing::lrw_frame();
+    let d0 = ethercat_sim::testing::LRW_DATA;
+    let (mut tx, mut rx) = (frame.clone(), vec![0u8; frame.len()]);
+    let mut master = Master::new(scaling);
+    let mut out = master.output(0.0);
+    let (mut valid, mut faulted, mut max_tau) = (0u64, 0u64, 0.0f64);
+    let mut run = |from: u64, to: u64| {
+        for k in from..to {
+            match k % 2000 {
+                500 => emu.inject.wrong_wkc_frames = 1,
+                1000 => emu.inject.drop_frames = 1,
+                1500 => emu.inject.late_frames = 1,
+                1900 => emu.inject.drive_fault = Some(0x2310),
+                0 | 520 | 1020 | 1520 | 1920 => master.reset(),
+                _ => {}
+            }
+            tx[d0..d0 + 2].copy_from_slice(&out.controlword.to_le_bytes());
+            tx[d0 + 2] = out.mode as u8;
+            tx[d0 + 3..d0 + 5].copy_from_slice(&out.target_torque.to_le_bytes());
+            let n = emu.process(&tx, &mut rx);
+            let late = emu.take_late(&mut rx[..]);
+            let input = if n == 0 || late > 0 {
+                CycleInput::Lost
+            } else {
+                let wkc = u16::from_le_bytes([rx[d0 + 18], rx[d0 + 19]]);
+                let i = &rx[d0 + 5..d0 + 18];
+                let pdo = TxPdo {
+                    statusword: u16::from_le_bytes([i[0], i[1]]),
+                    mode_display: i[2] as i8,
+                    position: i32::from_le_bytes([i[3], i[4], i[5], i[6]]),
+                    velocity: i32::from_le_bytes([i[7], i[8], i[9], i[10]]),
+                    torque_actual: i16::from_le_bytes([i[11], i[12]]),
+                    joint_torque: 0,
+                };
+                if wkc == 3 { CycleInput::Ok(pdo) } else { CycleInput::BadWkc { got: wkc, expected: 3 } }
+            };
+            let r = master.receive(k, k * 500_000, input);
+            if r.header.is_valid() {
+                valid += 1;
+            } else if r.header.flags & flags::ANY_FAULT != 0 {
+                faulted += 1;
+            }
+            // A small oscillating torque command, as a controller would send.
+            out = master.output(0.2 * ((k as f64) * 0.01).sin());
+            emu.step(k, (k + 1) * 500_000);
+            max_tau = max_tau.max(emu.applied_torque_nm().abs());
+        }
+    };
+    run(0, 100);
+    let before = thread_allocations();
+    run(100, 10_100);
+    let allocations = thread_allocations() - before;
+    assert_eq!(allocations, 0, "allocations in 10 000 EtherCAT cycles");
+    assert!(valid > 9000, "the drive was enabled most of the time: {valid} valid");
+    assert!(faulted >= 20, "the fault paths ran: {faulted}");
+    assert!(max_tau > 0.15, "torque reached the joint: {max_tau}");
+    assert!(emu.stats.dropped >= 5 && emu.stats.late >= 5 && emu.stats.wrong_wkc >= 5, "{:?}", emu.stats);
+}

@@ -15,6 +15,7 @@
 pub mod coe;
 pub mod esc;
 pub mod sii;
+pub mod testing;
 
 use backdrive_cia402::{obj, DriveStateMachine, Scaling};
 use esc::{al, Esc};
@@ -34,6 +35,22 @@ pub trait DrivePhysics {
     fn motor_speed_rad_s(&self) -> f64;
     /// Joint torque (Nm, link side), for the optional joint-torque channel.
     fn joint_torque_nm(&self) -> f64;
+}
+
+/// The loopback plant's joint (A) behind the drive: the same physics as the loopback back-end.
+impl DrivePhysics for plant::process::LoopbackPlant {
+    fn step(&mut self, k: u64, tau_m_nm: f64) {
+        self.advance(k, tau_m_nm);
+    }
+    fn motor_angle_rad(&self) -> f64 {
+        plant::process::LoopbackPlant::motor_angle_rad(self)
+    }
+    fn motor_speed_rad_s(&self) -> f64 {
+        self.joint.state().omega_m_rad_s
+    }
+    fn joint_torque_nm(&self) -> f64 {
+        self.joint.tau_t_nm()
+    }
 }
 
 /// A still joint (for protocol tests).
