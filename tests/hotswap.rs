@@ -191,7 +191,8 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
     assert!(w.ok, "{w:?}");
     let sw = row_of(&swapped, w.switch_cycle);
     let restored = rep.estimator_generations[0].swap.as_ref().unwrap().restored_from.unwrap().1 as usize;
-    assert!(restored > 200 && sw >= restored + 200, "snapshot {restored}, switch {sw}");
+    let window = backdrive_config::SwapConfig::default().shadow_cycles as usize;
+    assert!(restored > 200 && sw >= restored + window, "snapshot {restored}, switch {sw}");
     // (b) the gain in effect, fitted from the trace; 1 %: the fit uses the sensor's τ_t where
     // the observer uses the fused Torque Encoder value (equal to well under 1 % at standstill);
     // 30 and 60 are a factor 2 apart.
