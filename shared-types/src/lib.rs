@@ -472,7 +472,9 @@ mod tests {
     fn samples_are_small_and_fixed_size() {
         assert_eq!(core::mem::size_of::<CycleHeader>(), 8 + 8 + 4 + 4 + 6 * 8);
         assert!(core::mem::size_of::<SensorRegisters>() <= 256);
-        assert!(core::mem::size_of::<PlantTruth>() <= 256);
+        // the truth also carries cycle k's raw registers and the written command (replay's
+        // inputs, issue 13): a trace sample, off the control path, still one cache-friendly page
+        assert!(core::mem::size_of::<PlantTruth>() <= 512, "{}", core::mem::size_of::<PlantTruth>());
     }
 
     #[test]
