@@ -24,7 +24,7 @@ out = sys.argv[1]
 rep = {k: json.load(open(glob.glob(f"{out}/{k}/*/report.json")[0])) for k in ("without", "with")}
 print(f"{'stage':16} {'compute p50/p99 µs, without':>28} {'with a monitor':>18}")
 for st in ("plant", "sensor-reader", "estimator", "controller", "actuator-writer"):
-    f = lambda k: rep[k]["stages"][st]["timing"]["compute_ns"]
+    f = lambda k: rep[k]["stages"][st]["compute_ns"]
     a, b = f("without"), f("with")
     print(f"{st:16} {a['p50']/1e3:>13.1f} / {a['p99']/1e3:<12.1f} {b['p50']/1e3:>8.1f} / {b['p99']/1e3:<8.1f}")
 PY
