@@ -81,3 +81,16 @@ fn spin_on_a_shared_core() {
         Some("launch.toml:37:"),
     );
 }
+
+/// `[hardware] backend = "ethercat"` validates, but no pipeline process runs that back-end yet:
+/// a launch is refused rather than silently closing the loop through the loopback plant.
+#[test]
+fn ethercat_backend_is_refused_until_it_runs() {
+    refuse(
+        "ethercat-not-runnable",
+        &[],
+        "\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"eth0\"\n",
+        "hardware.backend",
+        None,
+    );
+}
