@@ -379,7 +379,11 @@ fn the_ethercat_cycle_code_allocates_zero_times() {
                     torque_actual: i16::from_le_bytes([i[11], i[12]]),
                     joint_torque: 0,
                 };
-                if wkc == 3 { CycleInput::Ok(pdo) } else { CycleInput::BadWkc { got: wkc, expected: 3 } }
+                if wkc == 3 {
+                    CycleInput::Ok(pdo)
+                } else {
+                    CycleInput::BadWkc { got: wkc, expected: 3 }
+                }
             };
             let r = master.receive(k, k * 500_000, input);
             if r.header.is_valid() {

@@ -10,7 +10,8 @@ fn replay(run: &Path, args: &[&str]) -> (std::process::Output, Option<serde_json
     let json = std::fs::read_dir(run.join("replay"))
         .ok()
         .and_then(|d| {
-            let mut v: Vec<_> = d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "json")).collect();
+            let mut v: Vec<_> =
+                d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|x| x == "json")).collect();
             v.sort();
             v.pop()
         })

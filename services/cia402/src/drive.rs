@@ -128,8 +128,8 @@ impl DriveStateMachine {
         let enable_ok = self.mode_display == mode::CST;
         let cmd = ControlCommand::decode(c);
         self.state = match (self.state, cmd) {
-            (SwitchOnDisabled, Shutdown) => ReadyToSwitchOn, // 2
-            (ReadyToSwitchOn, SwitchOn) => SwitchedOn,       // 3
+            (SwitchOnDisabled, Shutdown) => ReadyToSwitchOn,                     // 2
+            (ReadyToSwitchOn, SwitchOn) => SwitchedOn,                           // 3
             (ReadyToSwitchOn, EnableOperation) if enable_ok => OperationEnabled, // 3 + 4
             (ReadyToSwitchOn, EnableOperation) => {
                 self.refused_enable += 1;
@@ -140,14 +140,14 @@ impl DriveStateMachine {
                 self.refused_enable += 1;
                 SwitchedOn
             }
-            (OperationEnabled, SwitchOn) => SwitchedOn,              // 5
-            (SwitchedOn, Shutdown) => ReadyToSwitchOn,               // 6
+            (OperationEnabled, SwitchOn) => SwitchedOn, // 5
+            (SwitchedOn, Shutdown) => ReadyToSwitchOn,  // 6
             (ReadyToSwitchOn, QuickStop | DisableVoltage) => SwitchOnDisabled, // 7
-            (OperationEnabled, Shutdown) => ReadyToSwitchOn,         // 8
-            (OperationEnabled, DisableVoltage) => SwitchOnDisabled,  // 9
+            (OperationEnabled, Shutdown) => ReadyToSwitchOn, // 8
+            (OperationEnabled, DisableVoltage) => SwitchOnDisabled, // 9
             (SwitchedOn, QuickStop | DisableVoltage) => SwitchOnDisabled, // 10
-            (OperationEnabled, QuickStop) => QuickStopActive,        // 11
-            (QuickStopActive, DisableVoltage) => SwitchOnDisabled,   // 12
+            (OperationEnabled, QuickStop) => QuickStopActive, // 11
+            (QuickStopActive, DisableVoltage) => SwitchOnDisabled, // 12
             (s, _) => s,
         };
         if self.state == OperationEnabled && !enable_ok {

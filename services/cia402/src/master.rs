@@ -15,8 +15,8 @@
 //!   stays until [`Master::reset`] (off the real-time path, by the operator), like the
 //!   sensor-reader's latched rate faults.
 
-use crate::{cw, mode, ControlCommand, Scaling, State};
 use crate::PositionUnwrap;
+use crate::{cw, mode, ControlCommand, Scaling, State};
 use backdrive_types::{flags, CycleHeader, SensorRegisters};
 
 /// The drive's inputs of one cycle (the TxPDO, 0x1A00).
@@ -160,11 +160,8 @@ impl Master {
 
     /// The cycle's inputs: the registers of cycle `k` for the pipeline.
     pub fn receive(&mut self, k: u64, release_ns: u64, input: CycleInput) -> SensorRegisters {
-        let mut r = SensorRegisters {
-            header: CycleHeader::new(k, release_ns),
-            sampled_ns: release_ns,
-            ..Default::default()
-        };
+        let mut r =
+            SensorRegisters { header: CycleHeader::new(k, release_ns), sampled_ns: release_ns, ..Default::default() };
         let pdo = match input {
             CycleInput::Ok(p) => p,
             CycleInput::Lost | CycleInput::BadWkc { .. } => {

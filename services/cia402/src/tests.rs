@@ -64,20 +64,20 @@ fn every_controlword_transition() {
     use ControlCommand::*;
     use State::*;
     let cases: &[(State, ControlCommand, State)] = &[
-        (SwitchOnDisabled, Shutdown, ReadyToSwitchOn),          // 2
-        (ReadyToSwitchOn, SwitchOn, SwitchedOn),                // 3
-        (SwitchedOn, EnableOperation, OperationEnabled),        // 4
-        (OperationEnabled, DisableOperation, SwitchedOn),       // 5
-        (SwitchedOn, Shutdown, ReadyToSwitchOn),                // 6
-        (ReadyToSwitchOn, DisableVoltage, SwitchOnDisabled),    // 7
-        (ReadyToSwitchOn, QuickStop, SwitchOnDisabled),         // 7
-        (OperationEnabled, Shutdown, ReadyToSwitchOn),          // 8
-        (OperationEnabled, DisableVoltage, SwitchOnDisabled),   // 9
-        (SwitchedOn, DisableVoltage, SwitchOnDisabled),         // 10
-        (SwitchedOn, QuickStop, SwitchOnDisabled),              // 10
-        (OperationEnabled, QuickStop, QuickStopActive),         // 11
-        (QuickStopActive, DisableVoltage, SwitchOnDisabled),    // 12
-        (ReadyToSwitchOn, EnableOperation, OperationEnabled),   // 3 + 4
+        (SwitchOnDisabled, Shutdown, ReadyToSwitchOn),        // 2
+        (ReadyToSwitchOn, SwitchOn, SwitchedOn),              // 3
+        (SwitchedOn, EnableOperation, OperationEnabled),      // 4
+        (OperationEnabled, DisableOperation, SwitchedOn),     // 5
+        (SwitchedOn, Shutdown, ReadyToSwitchOn),              // 6
+        (ReadyToSwitchOn, DisableVoltage, SwitchOnDisabled),  // 7
+        (ReadyToSwitchOn, QuickStop, SwitchOnDisabled),       // 7
+        (OperationEnabled, Shutdown, ReadyToSwitchOn),        // 8
+        (OperationEnabled, DisableVoltage, SwitchOnDisabled), // 9
+        (SwitchedOn, DisableVoltage, SwitchOnDisabled),       // 10
+        (SwitchedOn, QuickStop, SwitchOnDisabled),            // 10
+        (OperationEnabled, QuickStop, QuickStopActive),       // 11
+        (QuickStopActive, DisableVoltage, SwitchOnDisabled),  // 12
+        (ReadyToSwitchOn, EnableOperation, OperationEnabled), // 3 + 4
         // No transition: a command that does not apply in the state.
         (SwitchOnDisabled, SwitchOn, SwitchOnDisabled),
         (SwitchOnDisabled, EnableOperation, SwitchOnDisabled),
@@ -192,7 +192,13 @@ struct Loop {
 
 impl Loop {
     fn new() -> Self {
-        Loop { m: Master::new(Scaling::new(1000, 1.0, 1.0)), d: DriveStateMachine::new(), position: 0, applied: 0, k: 0 }
+        Loop {
+            m: Master::new(Scaling::new(1000, 1.0, 1.0)),
+            d: DriveStateMachine::new(),
+            position: 0,
+            applied: 0,
+            k: 0,
+        }
     }
 
     fn tx(&self) -> TxPdo {
@@ -320,7 +326,13 @@ fn a_drive_that_leaves_operation_is_a_fault() {
 #[test]
 fn registers_carry_the_unwrapped_position_and_the_joint_torque_channel() {
     let mut m = Master::new(Scaling::new(1000, 1.0, 1.0)).with_joint_torque(0.01, 0.063, 0.32);
-    let tx = TxPdo { statusword: 0x0237, mode_display: mode::CST, position: i32::MAX, joint_torque: 630, ..Default::default() };
+    let tx = TxPdo {
+        statusword: 0x0237,
+        mode_display: mode::CST,
+        position: i32::MAX,
+        joint_torque: 630,
+        ..Default::default()
+    };
     let r = m.receive(0, 0, CycleInput::Ok(tx));
     assert_eq!(r.motor_encoder_counts, i32::MAX as i64);
     assert_eq!(r.te_incremental_counts, 100, "6.3 Nm in 0.063 Nm counts");

@@ -22,12 +22,14 @@ mod validate;
 
 pub use controller::{ActuatorConfig, ControllerConfig, ControllerMode, Reference};
 pub use error::{ConfigError, Violation};
-pub use hardware::{Backend, EthercatConfig, HardwareConfig, JointTorqueChannel, DEFAULT_PRODUCT_CODE, DEFAULT_VENDOR_ID};
+pub use hardware::{
+    Backend, EthercatConfig, HardwareConfig, JointTorqueChannel, DEFAULT_PRODUCT_CODE, DEFAULT_VENDOR_ID,
+};
 pub use joint_b::{Condition, IdentifyConfig, JointBConfig};
 pub use parse::{client_settable_key, line_of_key, swappable_key, with_overrides, TEST_HOOK_KEYS};
 pub use pipeline::{
-    default_ipc_root, ClockMode, EventTransport, JoinConnect, JoinLock, JoinStartup, Pipeline, RtPolicy, StageConfig,
-    Stages, Trigger, MAX_HOLD_US, MAX_IPC_ROOT_BYTES, Runner,
+    default_ipc_root, ClockMode, EventTransport, JoinConnect, JoinLock, JoinStartup, Pipeline, RtPolicy, Runner,
+    StageConfig, Stages, Trigger, MAX_HOLD_US, MAX_IPC_ROOT_BYTES,
 };
 pub use plant::{ExternalShape, PlantConfig, PlantModel, TorqueEncoderConfig, TorqueSegment};
 pub use sensor::{EstimatorConfig, InjectFault, JointConfig, SensorConfig};

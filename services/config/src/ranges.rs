@@ -247,15 +247,13 @@ joint_torque = { index = 0x2001, nm_per_count = 0.01 }
         }
         let mut leaves = Vec::new();
         numeric_leaves(&toml::Value::try_from(everything()).unwrap(), "", &mut leaves);
-        for key in
-            [
+        for key in [
             "stages.plant.priority",
             "plant.external_profile[].end_nm",
             "swap.swap_at_s[]",
             "joint_b.identify.dwell_s",
             "hardware.ethercat.joint_torque.nm_per_count",
-        ]
-        {
+        ] {
             assert!(leaves.iter().any(|(k, _)| k == key), "{key} is not reached: {leaves:?}");
         }
     }

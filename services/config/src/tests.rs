@@ -245,7 +245,10 @@ fn hardware_backend_is_loopback_by_default_and_ethercat_needs_its_table() {
     let e = err_at("[hardware]\nbackend = \"can\"\n", "hardware.backend");
     assert_eq!(e.line, Some(2), "{e}");
 
-    let e = err_at("[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\nvendor_id = 2\n", "hardware.ethercat.interface");
+    let e = err_at(
+        "[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\nvendor_id = 2\n",
+        "hardware.ethercat.interface",
+    );
     assert_eq!(e.line, Some(3), "{e}: the table's line when the key is missing");
 
     let e = err_at(

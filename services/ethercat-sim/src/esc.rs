@@ -133,12 +133,12 @@ impl Esc {
         mem[reg::RAM_SIZE as usize] = (MEMORY / 1024) as u8;
         mem[reg::PORTS as usize] = 0x0F; // port 0 MII, ports 1–3 not implemented
         put16(&mut mem, reg::FEATURES, 0x0000); // no DC, no 64-bit DC
-        // DL status: PDI operational (bit 0), port 0 link (bit 4), loop port 0 open with
-        // communication (bit 9 communication on port 0), ports 1–3 closed (loop).
+                                                // DL status: PDI operational (bit 0), port 0 link (bit 4), loop port 0 open with
+                                                // communication (bit 9 communication on port 0), ports 1–3 closed (loop).
         put16(&mut mem, reg::DL_STATUS, 0x0001 | 0x0010 | 0x0200 | 0x0400 | 0x1000 | 0x4000);
         put16(&mut mem, reg::WATCHDOG_DIVIDER, 2498); // 100 µs units
         put16(&mut mem, reg::WATCHDOG_SM_TIME, 1000); // 100 ms
-        // SII: read 8 bytes per access (bit 6), EEPROM emulated by the PDI (bit 0 of 0x0500 = 0).
+                                                      // SII: read 8 bytes per access (bit 6), EEPROM emulated by the PDI (bit 0 of 0x0500 = 0).
         put16(&mut mem, reg::SII_CONTROL, 0x0040);
         let mut esc = Esc {
             mem,
@@ -258,7 +258,10 @@ impl Esc {
     fn process_data_config(&self) -> Result<(), u16> {
         let (o, i) = (self.sm(2), self.sm(3));
         if self.expected_outputs > 0
-            && !(o.enabled && o.start == sii::OUTPUTS_START && o.len == self.expected_outputs && o.control & 0x0F == 0x04)
+            && !(o.enabled
+                && o.start == sii::OUTPUTS_START
+                && o.len == self.expected_outputs
+                && o.control & 0x0F == 0x04)
         {
             return Err(al_code::INVALID_OUTPUT_CONFIG);
         }
@@ -333,7 +336,11 @@ impl Esc {
             }
         }
         let inputs = self.sm(3);
-        if inputs.enabled && inputs.len > 0 && (ado as usize) < (inputs.start + inputs.len) as usize && end > inputs.start as usize {
+        if inputs.enabled
+            && inputs.len > 0
+            && (ado as usize) < (inputs.start + inputs.len) as usize
+            && end > inputs.start as usize
+        {
             ev.inputs_read = true;
         }
     }
@@ -490,6 +497,15 @@ impl Esc {
                 // bit 0): the outputs are neither taken nor counted.
             }
         }
-        *wkc += read as u16 + if wrote { if command == cmd::LRW { 2 } else { 1 } } else { 0 };
+        *wkc += read as u16
+            + if wrote {
+                if command == cmd::LRW {
+                    2
+                } else {
+                    1
+                }
+            } else {
+                0
+            };
     }
 }

@@ -154,7 +154,8 @@ impl<P: DrivePhysics> Emulator<P> {
             self.drive.fault(0x8130);
         }
         self.drive.tick();
-        self.applied_permille = if self.drive.torque_enabled() { self.od.get(obj::TARGET_TORQUE, 0) as u16 as i16 } else { 0 };
+        self.applied_permille =
+            if self.drive.torque_enabled() { self.od.get(obj::TARGET_TORQUE, 0) as u16 as i16 } else { 0 };
         let tau = self.applied_torque_nm();
         self.physics.step(k, tau);
         self.refresh_inputs();
@@ -198,7 +199,8 @@ impl<P: DrivePhysics> Emulator<P> {
         self.drive.set_mode(self.od.get(obj::MODES_OF_OPERATION, 0) as u8 as i8);
         self.drive.controlword(self.od.get(obj::CONTROLWORD, 0) as u16);
         // Enable operation takes effect in this cycle's output stage.
-        self.applied_permille = if self.drive.torque_enabled() { self.od.get(obj::TARGET_TORQUE, 0) as u16 as i16 } else { 0 };
+        self.applied_permille =
+            if self.drive.torque_enabled() { self.od.get(obj::TARGET_TORQUE, 0) as u16 as i16 } else { 0 };
     }
 
     fn serve_mailbox(&mut self) {

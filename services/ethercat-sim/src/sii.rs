@@ -80,7 +80,7 @@ pub fn image(id: Identity, rx_len: u16, tx_len: u16) -> Vec<u8> {
     w(&mut v, 0x1C, 0x0004);
     w(&mut v, 0x3E, 0x0001); // 2 KiB − 1 in KiB units
     w(&mut v, 0x3F, 0x0001); // version 1
-    // Strings: 1 = the device name, 2 = "Outputs", 3 = "Inputs".
+                             // Strings: 1 = the device name, 2 = "Outputs", 3 = "Inputs".
     let mut s = vec![3u8];
     for t in [DEVICE_NAME, "Outputs", "Inputs"] {
         s.push(t.len() as u8);

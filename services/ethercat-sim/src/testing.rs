@@ -54,7 +54,8 @@ pub fn to_op<P: DrivePhysics>(e: &mut Emulator<P>) {
     send(e, cmd::FPRD, 0x1000, sii::MBX_IN_START, &[0; sii::MBX_SIZE as usize]);
     sm(e, 2, sii::OUTPUTS_START, 5, 0x64);
     sm(e, 3, sii::INPUTS_START, 13, 0x20);
-    for (n, logical, len, phys, kind) in [(0u16, 0u32, 5u16, sii::OUTPUTS_START, 2u8), (1, 5, 13, sii::INPUTS_START, 1)] {
+    for (n, logical, len, phys, kind) in [(0u16, 0u32, 5u16, sii::OUTPUTS_START, 2u8), (1, 5, 13, sii::INPUTS_START, 1)]
+    {
         let mut b = [0u8; 16];
         b[0..4].copy_from_slice(&logical.to_le_bytes());
         b[4..6].copy_from_slice(&len.to_le_bytes());

@@ -42,7 +42,9 @@ pub enum StartError {
     RatedTorque { drive_mnm: u32, config_nm: f64 },
     #[error("EtherCAT: the mode display 0x6061 is {display} after selecting CST (10)")]
     ModeNotTaken { display: i8 },
-    #[error("EtherCAT: the process image is {inputs} B in / {outputs} B out, the mapping needs {want_in} / {want_out}")]
+    #[error(
+        "EtherCAT: the process image is {inputs} B in / {outputs} B out, the mapping needs {want_in} / {want_out}"
+    )]
     ImageSize { inputs: usize, outputs: usize, want_in: usize, want_out: usize },
 }
 

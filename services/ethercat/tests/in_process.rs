@@ -32,7 +32,12 @@ fn emulator(vendor_id: u32, product_code: u32) -> Emu {
 }
 
 /// The bus: ethercrab's frames to the emulator and back, until `stop`.
-fn spawn_bus(mut tx: PduTx<'static>, mut rx: PduRx<'static>, emu: Emu, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<()> {
+fn spawn_bus(
+    mut tx: PduTx<'static>,
+    mut rx: PduRx<'static>,
+    emu: Emu,
+    stop: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         let (mut buf, mut reply) = ([0u8; 1514], [0u8; 1514]);
         while !stop.load(Ordering::Relaxed) {

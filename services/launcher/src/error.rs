@@ -25,7 +25,11 @@ pub enum LaunchError {
     Replay(crate::replay::ReplayError),
     /// `backdrive swap --preflight RUN`: the replay of RUN through the candidate left the
     /// tolerance; the swap was not requested.
-    PreflightRefused { run: std::path::PathBuf, max_abs_command: f64, tolerance: f64 },
+    PreflightRefused {
+        run: std::path::PathBuf,
+        max_abs_command: f64,
+        tolerance: f64,
+    },
     /// `backdrive plot latency RUN` (or `launch --plot`) drew nothing.
     Plot(LatencyPlotError),
     Monitor(MonitorError),

@@ -26,14 +26,25 @@ const MAX_DECADE: u32 = 6;
 #[derive(Debug)]
 pub enum LatencyPlotError {
     /// RUN is not a folder.
-    NoRun { path: PathBuf },
+    NoRun {
+        path: PathBuf,
+    },
     /// RUN has no `hgrm/*.hgrm` files of the figures drawn (not a run folder, or its stages
     /// did not finish).
-    NoHistograms { path: PathBuf },
+    NoHistograms {
+        path: PathBuf,
+    },
     /// An `.hgrm` file could not be read or has a malformed row (1-based line).
-    Hgrm { path: PathBuf, line: usize, why: String },
+    Hgrm {
+        path: PathBuf,
+        line: usize,
+        why: String,
+    },
     /// The cyclictest JSON file could not be read or understood.
-    Cyclictest { path: PathBuf, why: String },
+    Cyclictest {
+        path: PathBuf,
+        why: String,
+    },
     Plot(PlotError),
 }
 
@@ -182,13 +193,8 @@ fn find_cyclictest(run: &Path, explicit: Option<&Path>) -> Option<PathBuf> {
 /// The stages' distributions of one figure (`.hgrm` stem), in pipeline order.
 fn stage_distributions(run: &Path, stem: &str) -> Result<Vec<(String, Distribution)>, LatencyPlotError> {
     use backdrive_types::StageId;
-    let order = [
-        StageId::Plant,
-        StageId::SensorReader,
-        StageId::Estimator,
-        StageId::Controller,
-        StageId::ActuatorWriter,
-    ];
+    let order =
+        [StageId::Plant, StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter];
     let mut out = Vec::new();
     for id in order {
         let path = run.join("hgrm").join(format!("{}.{stem}.hgrm", id.name()));

@@ -357,7 +357,9 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             }
             swap(stage, bin, sets, socket, &config)?
         }
-        Cmd::Replay { run, sets, tolerance } => launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?.1,
+        Cmd::Replay { run, sets, tolerance } => {
+            launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?.1
+        }
         Cmd::Monitor { socket, config, frames, interval_ms, width, height } => {
             let cfg = backdrive_config::LaunchConfig::load(&config).unwrap_or_default();
             let socket = launcher::monitor::pick_socket(socket, std::path::Path::new(&cfg.pipeline.ipc_root))?;

@@ -728,7 +728,9 @@ fn draw_panel<DB: DrawingBackend>(
     if custom_x {
         // The grid lines at the custom ticks (plotters' mesh would put them elsewhere).
         for t in &xticks {
-            chart.draw_series(std::iter::once(PathElement::new(vec![(*t, yr.0), (*t, yr.1)], grid_style))).map_err(de)?;
+            chart
+                .draw_series(std::iter::once(PathElement::new(vec![(*t, yr.0), (*t, yr.1)], grid_style)))
+                .map_err(de)?;
         }
     }
 

@@ -541,7 +541,11 @@ mod tests {
         for (rows, first) in [(1997, 0), (1997, 3)] {
             let r = build(&sim, &[plant.clone(), rec(rows, first)]);
             assert_eq!(r.verdict_class, VerdictClass::Degraded, "{}", r.verdict);
-            assert!(r.verdict.contains(&format!("the trace is incomplete ({rows} of the plant's 2000 cycles")), "{}", r.verdict);
+            assert!(
+                r.verdict.contains(&format!("the trace is incomplete ({rows} of the plant's 2000 cycles")),
+                "{}",
+                r.verdict
+            );
         }
         let rt = RunInfo { untuned: false, ..info(1.0, Host::default()) };
         let r = build(&rt, &[plant, rec(1997, 0)]);

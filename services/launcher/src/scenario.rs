@@ -509,7 +509,7 @@ fn summarise(name: &str, runs: &[(Variant, Trace)], ideal: bool) -> (Value, Figu
                 );
                 // One panel per condition, as in Fig. 12: arm angle, target, measured torque.
                 panels.push(Panel {
-                x_ticks: Vec::new(),
+                    x_ticks: Vec::new(),
                     title: format!(
                         "({}) {}",
                         v.name,

@@ -52,8 +52,8 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let mut w =
         TraceWriter::with_capacity(1 << 20, file).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
     let inputs_path = ctx.run_dir.join("inputs.csv");
-    let inputs = std::fs::File::create(&inputs_path)
-        .unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", inputs_path.display())));
+    let inputs =
+        std::fs::File::create(&inputs_path).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", inputs_path.display())));
     let mut iw = InputWriter::with_capacity(1 << 18, inputs);
     if let Some(c) = ctx.config.stages.recorder.core {
         let _ = backdrive_rt::rtsetup::set_affinity(c);

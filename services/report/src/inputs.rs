@@ -99,7 +99,12 @@ mod tests {
 
     #[test]
     fn rows_read_back_bit_for_bit() {
-        let mut t = PlantTruth { reg_motor_encoder_counts: -7, cmd_tau_m_nm: 0.1 + 0.2, tau_f_hat_nm: -1e-9, ..Default::default() };
+        let mut t = PlantTruth {
+            reg_motor_encoder_counts: -7,
+            cmd_tau_m_nm: 0.1 + 0.2,
+            tau_f_hat_nm: -1e-9,
+            ..Default::default()
+        };
         t.header.cycle = 3;
         let mut w = InputWriter::with_capacity(256, Vec::new());
         w.write(&InputRow::from(&t)).unwrap();

@@ -21,6 +21,6 @@ pub use backdrive_rt::alloc::AllocStats;
 pub use backdrive_rt::histo::{Counters, Summary, TimingSummary};
 pub use backdrive_rt::rtsetup::RtOutcome;
 pub use backdrive_rt::stats::{LoopAllocations, StageStats};
-pub use report::*;
 pub use inputs::{read_inputs, InputRow, InputWriter};
+pub use report::*;
 pub use trace::{read_trace, trace_header, trace_rows, ReadTraceError, TraceRow, TraceWriter};

@@ -67,8 +67,7 @@ pub struct InProcessRun {
 pub fn run(cfg: &LaunchConfig, run_dir: &Path) -> Result<InProcessRun, RunnerError> {
     let first = backdrive_rt::child::FIRST_GENERATION;
     if cfg.plant.model == PlantModel::JointB {
-        let algo =
-            estimator::JointBEstimator::from_config(cfg).map_err(|e| RunnerError::Estimator(e.to_string()))?;
+        let algo = estimator::JointBEstimator::from_config(cfg).map_err(|e| RunnerError::Estimator(e.to_string()))?;
         let est = estimator::stage_of(cfg, algo, first, false);
         let ctl = controller::joint_b_stage(cfg);
         return run_chain(cfg, run_dir, est, ctl);

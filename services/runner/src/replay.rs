@@ -85,8 +85,8 @@ pub fn replay(cfg: &LaunchConfig, rec: &dyn Recording) -> Result<Replayed, Repla
     let first = backdrive_rt::child::FIRST_GENERATION;
     let cfg = &cfg;
     if cfg.plant.model == PlantModel::JointB {
-        let algo = estimator::JointBEstimator::from_config(cfg)
-            .map_err(|e| crate::RunnerError::Estimator(e.to_string()))?;
+        let algo =
+            estimator::JointBEstimator::from_config(cfg).map_err(|e| crate::RunnerError::Estimator(e.to_string()))?;
         let est = estimator::stage_of(cfg, algo, first, false);
         return Ok(replay_chain(cfg, &rows, est, controller::joint_b_stage(cfg), true));
     }
@@ -114,7 +114,12 @@ fn registers(r: &InputRow, period_ns: u64) -> SensorRegisters {
 /// The command the plant held in a recorded cycle, as the actuator-writer wrote it.
 fn applied(r: &InputRow) -> Command {
     Command {
-        header: CycleHeader { cycle: r.cmd_cycle, flags: r.cmd_flags, generation: r.cmd_generation, ..Default::default() },
+        header: CycleHeader {
+            cycle: r.cmd_cycle,
+            flags: r.cmd_flags,
+            generation: r.cmd_generation,
+            ..Default::default()
+        },
         tau_m_nm: r.cmd_tau_m_nm,
         e_v: r.cmd_e_v,
         tau_f_hat_nm: r.tau_f_hat_nm,
