@@ -754,25 +754,15 @@ pub fn run_backend<B: JointBackend>(ctx: RunContext, mut plant: B) -> std::conve
         next_cycle: (k > 0).then_some(k),
         alloc: loop_alloc,
         end_to_end_ns: None,
-        extra: backdrive_report::extra_json(&backdrive_report::PlantExtra {
-            cycles: k,
-            plant_observed_misses: sup.observed.missed_releases,
-            plant_observed_miss_events: sup.observed.miss_events,
-            plant_observed_longest_burst: sup.observed.longest_burst,
-            watchdog_trips: sup.watchdog_trips,
-            watchdog_cycles: sup.watchdog_cycles_total,
-            stop_seen: sup.stop_seen,
-            final_command_nm: sup.held().tau_m_nm,
-            final_command_flags: sup.held().header.flags,
-            final_applied_nm: sup.last_applied_nm,
-            driven_cycles_after_stop: driven_after_stop,
-            truth_dropped: truth_pub.dropped,
-            final_theta_l_rad: plant.link_angle_rad(),
-            final_theta_m_rad: plant.motor_angle_rad(),
-            actuation_delay_assumed_us: cfg.pipeline.actuation_delay_us,
-            drive_latency_us: cfg.plant.drive_latency_us,
-            actuation_delay_ns: (!sim).then(|| actuation_delay.summary()),
-        }),
+        extra: plant_extra(
+            &sup,
+            &plant,
+            &cfg,
+            k,
+            driven_after_stop,
+            truth_pub.dropped,
+            (!sim).then(|| actuation_delay.summary()),
+        ),
     };
     let mut hgrm = timing.histograms().to_vec();
     if !sim {
@@ -780,6 +770,38 @@ pub fn run_backend<B: JointBackend>(ctx: RunContext, mut plant: B) -> std::conve
     }
     ctx.write_stats(&stats, &hgrm);
     std::process::exit(0);
+}
+
+/// The plant's `extra` stats after `k` cycles: the miss oracle's and the watchdog's counts, the
+/// final command and joint angles (the plant process and the in-process runner both report it).
+pub fn plant_extra<B: JointBackend>(
+    sup: &CommandSupervisor,
+    plant: &B,
+    cfg: &LaunchConfig,
+    k: u64,
+    driven_cycles_after_stop: u64,
+    truth_dropped: u64,
+    actuation_delay_ns: Option<backdrive_report::Summary>,
+) -> serde_json::Value {
+    backdrive_report::extra_json(&backdrive_report::PlantExtra {
+        cycles: k,
+        plant_observed_misses: sup.observed.missed_releases,
+        plant_observed_miss_events: sup.observed.miss_events,
+        plant_observed_longest_burst: sup.observed.longest_burst,
+        watchdog_trips: sup.watchdog_trips,
+        watchdog_cycles: sup.watchdog_cycles_total,
+        stop_seen: sup.stop_seen,
+        final_command_nm: sup.held().tau_m_nm,
+        final_command_flags: sup.held().header.flags,
+        final_applied_nm: sup.last_applied_nm,
+        driven_cycles_after_stop,
+        truth_dropped,
+        final_theta_l_rad: plant.link_angle_rad(),
+        final_theta_m_rad: plant.motor_angle_rad(),
+        actuation_delay_assumed_us: cfg.pipeline.actuation_delay_us,
+        drive_latency_us: cfg.plant.drive_latency_us,
+        actuation_delay_ns,
+    })
 }
 
 #[cfg(test)]

@@ -263,16 +263,7 @@ impl Ipc {
 
     /// A subscriber (plus listener) on `topic`.
     pub fn subscriber<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Sub<T>, IpcError> {
-        let ps = self.pubsub::<T>(topic, qos)?;
-        let depth = match qos {
-            Qos::Control => CONTROL_DEPTH,
-            Qos::Trace { depth, .. } => depth,
-        };
-        let subscriber = ps
-            .subscriber_builder()
-            .buffer_size(depth)
-            .create()
-            .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
+        let Tap { subscriber } = self.tap::<T>(topic, qos)?;
         let listener = match (qos, self.sem_event(topic)?) {
             (Qos::Control, Some(ev)) => ListenerPort::Semaphore(
                 ev.listener_builder().create().map_err(|e| ipc_err(format!("listener {topic} (semaphore)"), e))?,

@@ -154,25 +154,7 @@ where
         counters: sup.observed,
         first_cycle: (k > 0).then_some(0),
         next_cycle: (k > 0).then_some(k),
-        extra: backdrive_report::extra_json(&backdrive_report::PlantExtra {
-            cycles: k,
-            plant_observed_misses: sup.observed.missed_releases,
-            plant_observed_miss_events: sup.observed.miss_events,
-            plant_observed_longest_burst: sup.observed.longest_burst,
-            watchdog_trips: sup.watchdog_trips,
-            watchdog_cycles: sup.watchdog_cycles_total,
-            stop_seen: sup.stop_seen,
-            final_command_nm: sup.held().tau_m_nm,
-            final_command_flags: sup.held().header.flags,
-            final_applied_nm: sup.last_applied_nm,
-            driven_cycles_after_stop: 0,
-            truth_dropped: 0,
-            final_theta_l_rad: plant.link_angle_rad(),
-            final_theta_m_rad: plant.motor_angle_rad(),
-            actuation_delay_assumed_us: cfg.pipeline.actuation_delay_us,
-            drive_latency_us: cfg.plant.drive_latency_us,
-            actuation_delay_ns: None,
-        }),
+        extra: plant::process::plant_extra(&sup, &plant, cfg, k, 0, 0, None),
         ..common("plant", StageId::Plant)
     };
     let recorder = StageStats {
