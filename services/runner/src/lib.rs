@@ -32,6 +32,7 @@ use backdrive_types::{Estimate, SensorRegisters, StageId};
 use std::path::{Path, PathBuf};
 
 pub mod replay;
+mod rows;
 
 /// Why an in-process run could not run or complete.
 #[derive(Debug, thiserror::Error)]
@@ -101,10 +102,11 @@ where
     let path = run_dir.join("trace.csv");
     let trace_err = |source| RunnerError::Trace { path: path.clone(), source };
     let file = std::fs::File::create(&path).map_err(trace_err)?;
-    let mut w = TraceWriter::with_capacity(1 << 20, file).map_err(trace_err)?;
+    let w = TraceWriter::with_capacity(1 << 20, file).map_err(trace_err)?;
     let ipath = run_dir.join("inputs.csv");
     let inputs_err = |source| RunnerError::Trace { path: ipath.clone(), source };
-    let mut iw = InputWriter::with_capacity(1 << 18, std::fs::File::create(&ipath).map_err(inputs_err)?);
+    let iw = InputWriter::with_capacity(1 << 18, std::fs::File::create(&ipath).map_err(inputs_err)?);
+    let mut rows = rows::RowThread::spawn(w, iw).map_err(trace_err)?;
 
     let started = std::time::Instant::now();
     let mut regs = plant.registers(0, plant::process::sim_release_ns(0, period_ns));
@@ -122,14 +124,18 @@ where
         let cmd = act.step(now_ns()).ok_or_else(|| stalled(StageId::ActuatorWriter))?;
         est.applied.push(cmd);
         let (truth, r) = plant::process::sim_cycle(&mut plant, &mut sup, k, period_ns, Some(cmd));
-        w.write(&TraceRow::from(&truth)).map_err(trace_err)?;
-        iw.write(&InputRow::from(&truth)).map_err(inputs_err)?;
+        if rows.push(TraceRow::from(&truth), InputRow::from(&truth)).is_err() {
+            break; // the writer failed: its error comes from finish()
+        }
         regs = r;
         regs.header.stamp(StageId::Plant, now_ns());
         k += 1;
     }
-    w.flush().map_err(trace_err)?;
-    iw.flush().map_err(inputs_err)?;
+    match rows.finish() {
+        Ok(()) => {}
+        Err(rows::RowError::Trace(e)) => return Err(trace_err(e)),
+        Err(rows::RowError::Inputs(e)) => return Err(inputs_err(e)),
+    }
     let wall_s = started.elapsed().as_secs_f64();
     sup.finish();
 
