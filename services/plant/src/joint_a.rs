@@ -248,7 +248,20 @@ impl JointA {
         let tau_m = self.saturate(tau_m_cmd_nm);
         let tau_ext = finite_or_zero(tau_ext_nm);
         if let Some(substeps) = Substeps::of(dt_s, self.params.substeps) {
-            let kick = |s: &mut JointAState, tau_m: f64, h: f64| self.kick(s, tau_m, tau_ext, h);
+            // A kick changes only velocities, so the second kick of a substep and the first of
+            // the next see the same θ_L: its gravity torque (a sine) is computed once for both.
+            let gravity = std::cell::Cell::new((f64::NAN, 0.0));
+            let kick = |s: &mut JointAState, tau_m: f64, h: f64| {
+                let (theta, g) = gravity.get();
+                let tau_g = if theta.to_bits() == s.theta_l_rad.to_bits() {
+                    g
+                } else {
+                    let g = self.gravity_at(s.theta_l_rad);
+                    gravity.set((s.theta_l_rad, g));
+                    g
+                };
+                self.kick(s, tau_m, tau_ext, tau_g, h)
+            };
             self.state = substeps.velocity_verlet(self.state, |_| tau_m, kick);
         }
         self.update_outputs();
@@ -352,11 +365,11 @@ impl JointA {
     /// Velocity half-kick of both masses over `h` with forces evaluated at `s`: paper 000
     /// paper 000 eq. (1), `J_L·θ̈_L = τ_t + τ_ext − τ_g(θ_L)`, and eq. (2),
     /// `J_m·θ̈_m = τ_m − τ_t/N − τ_f` (the friction, with stick, in [`MotorFriction::kick`]).
+    /// `tau_g`: the gravity torque at `s.theta_l_rad`.
     #[inline]
-    fn kick(&self, s: &mut JointAState, tau_m: f64, tau_ext: f64, h: f64) {
+    fn kick(&self, s: &mut JointAState, tau_m: f64, tau_ext: f64, tau_g: f64, h: f64) {
         let p = &self.params;
         let tau_t = self.joint_torque(s);
-        let tau_g = self.gravity_at(s.theta_l_rad);
         // Paper 000 eq. (1).
         s.omega_l_rad_s += h * (tau_t + tau_ext - tau_g) / p.j_l_kgm2;
         // Paper 000 eq. (2).

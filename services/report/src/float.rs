@@ -20,7 +20,8 @@ pub const DISPLAY_MAX: usize = 352;
 
 /// Writes `x` into `out` exactly as Rust's `{}` Display writes it (the shortest digits that
 /// round-trip, never in exponent notation: `0`, `-0`, `0.5`, `-1.25`, `0.000001`,
-/// `100000000000000000000`, `NaN`, `inf`), and returns the length.
+/// `100000000000000000000`, `NaN`, `inf`), and returns the length; None if `out` is too
+/// short ([`DISPLAY_MAX`] bytes hold every `f64`).
 ///
 /// About three times faster than `write!(…, "{x}")`: the shortest digits come from `ryu`
 /// (the shortest round-trip digits, as Display's Grisu/Dragon find them), and only the
@@ -30,7 +31,7 @@ pub const DISPLAY_MAX: usize = 352;
 /// exact binary value of at most ~18 significant decimal digits, which [`may_tie`] detects
 /// from the bits; those values go through Display itself. The trace and the
 /// inputs of every run go through it, so a faster trace is a faster in-process runner.
-pub fn write_display(x: f64, out: &mut [u8; DISPLAY_MAX]) -> usize {
+pub fn write_display(x: f64, out: &mut [u8]) -> Option<usize> {
     if !x.is_finite() {
         let s: &[u8] = if x.is_nan() {
             b"NaN"
@@ -39,8 +40,8 @@ pub fn write_display(x: f64, out: &mut [u8; DISPLAY_MAX]) -> usize {
         } else {
             b"-inf"
         };
-        out[..s.len()].copy_from_slice(s);
-        return s.len();
+        out.get_mut(..s.len())?.copy_from_slice(s);
+        return Some(s.len());
     }
     if may_tie(x) {
         return write_std(x, out);
@@ -75,8 +76,19 @@ pub fn write_display(x: f64, out: &mut [u8; DISPLAY_MAX]) -> usize {
     let (digits, point) = (&digits[lead..n], point - lead as i32);
     let trail = digits.iter().rev().take_while(|&&c| c == b'0').count();
     let digits = &digits[..digits.len() - trail];
+    let n = digits.len();
+    let need = neg as usize
+        + match point {
+            _ if n == 0 => 1,
+            p if p <= 0 => 2 + (-p) as usize + n,
+            p if p as usize >= n => p as usize,
+            _ => n + 1,
+        };
+    if need > out.len() {
+        return None;
+    }
     let mut len = 0;
-    let mut put = |out: &mut [u8; DISPLAY_MAX], b: &[u8]| {
+    let mut put = |out: &mut [u8], b: &[u8]| {
         out[len..len + b.len()].copy_from_slice(b);
         len += b.len();
     };
@@ -101,7 +113,7 @@ pub fn write_display(x: f64, out: &mut [u8; DISPLAY_MAX]) -> usize {
         put(out, b".");
         put(out, &digits[point as usize..]);
     }
-    len
+    Some(len)
 }
 
 /// Whether `x` (finite) could be a tie or sit on a short-decimal rounding boundary: its exact
@@ -130,9 +142,9 @@ fn may_tie(x: f64) -> bool {
 }
 
 /// Display through `core::fmt`, into the buffer.
-fn write_std(x: f64, out: &mut [u8; DISPLAY_MAX]) -> usize {
+fn write_std(x: f64, out: &mut [u8]) -> Option<usize> {
     struct Buf<'a> {
-        out: &'a mut [u8; DISPLAY_MAX],
+        out: &'a mut [u8],
         len: usize,
     }
     impl std::fmt::Write for Buf<'_> {
@@ -147,8 +159,8 @@ fn write_std(x: f64, out: &mut [u8; DISPLAY_MAX]) -> usize {
         }
     }
     let mut b = Buf { out, len: 0 };
-    let _ = std::fmt::Write::write_fmt(&mut b, format_args!("{x}"));
-    b.len
+    std::fmt::Write::write_fmt(&mut b, format_args!("{x}")).ok()?;
+    Some(b.len)
 }
 
 fn parse_exp(e: &[u8]) -> i32 {
@@ -168,9 +180,14 @@ fn parse_exp(e: &[u8]) -> i32 {
 /// it. (The csv crate's own float format is `ryu`'s: `0.0`, `1e-6`.) Formatted on the stack:
 /// a row costs no allocation.
 pub fn display<S: Serializer>(x: &f64, s: S) -> Result<S::Ok, S::Error> {
+    // Nearly every value fits 40 bytes; the rest (|x| < 1e-20 or so) take the long buffer.
+    let mut short = [0u8; 40];
+    if let Some(n) = write_display(*x, &mut short) {
+        // Only ASCII digits, signs, points and the NaN/inf words were written.
+        return s.serialize_str(std::str::from_utf8(&short[..n]).unwrap_or_default());
+    }
     let mut b = [0u8; DISPLAY_MAX];
-    let n = write_display(*x, &mut b);
-    // Only ASCII digits, signs, points and the NaN/inf words were written.
+    let n = write_display(*x, &mut b).unwrap_or(0); // DISPLAY_MAX holds every f64
     s.serialize_str(std::str::from_utf8(&b[..n]).unwrap_or_default())
 }
 
@@ -179,8 +196,12 @@ mod tests {
     use super::*;
 
     fn shown(x: f64) -> String {
+        let mut short = [0u8; 40];
         let mut b = [0u8; DISPLAY_MAX];
-        let n = write_display(x, &mut b);
+        let n = write_display(x, &mut b).expect("DISPLAY_MAX holds every f64");
+        if let Some(m) = write_display(x, &mut short) {
+            assert_eq!(&short[..m], &b[..n], "the short buffer wrote the same");
+        }
         String::from_utf8(b[..n].to_vec()).unwrap()
     }
 
