@@ -48,6 +48,13 @@ pub fn write_display(x: f64, out: &mut [u8]) -> Option<usize> {
     }
     let mut rb = ryu::Buffer::new();
     let r = rb.format_finite(x).as_bytes();
+    // Between 1e-5 and 1e16 ryu writes plain decimals, Display's notation except for the ".0"
+    // of an integer.
+    if !r.contains(&b'e') {
+        let r = r.strip_suffix(b".0").unwrap_or(r);
+        out.get_mut(..r.len())?.copy_from_slice(r);
+        return Some(r.len());
+    }
     // ryu: [-]I[.F][e[-]E]; the digits I F with the point after |I| + E of them.
     let (neg, r) = match r.split_first() {
         Some((b'-', rest)) => (true, rest),
