@@ -58,19 +58,22 @@ impl From<&PlantTruth> for InputRow {
 
 /// Writes `inputs.csv` (header first), one [`InputRow`] per [`InputWriter::write`].
 pub struct InputWriter<W: Write> {
-    w: csv::Writer<W>,
+    w: crate::rowfmt::RowWriter<W>,
+    header: bool,
 }
 
 impl<W: Write> InputWriter<W> {
     pub fn with_capacity(capacity: usize, inner: W) -> Self {
-        InputWriter { w: csv::WriterBuilder::new().has_headers(true).buffer_capacity(capacity).from_writer(inner) }
+        InputWriter { w: crate::rowfmt::RowWriter::with_capacity(capacity, inner), header: false }
     }
 
+    /// Appends one row (the header first).
     pub fn write(&mut self, row: &InputRow) -> std::io::Result<()> {
-        self.w.serialize(row).map_err(|e| match e.into_kind() {
-            csv::ErrorKind::Io(e) => e,
-            k => std::io::Error::other(format!("{k:?}")),
-        })
+        if !self.header {
+            self.w.write_header(row)?;
+            self.header = true;
+        }
+        self.w.write_row(row)
     }
 
     pub fn flush(&mut self) -> std::io::Result<()> {

@@ -14,6 +14,7 @@
 mod float;
 pub mod inputs;
 pub mod report;
+pub mod rowfmt;
 pub mod trace;
 
 pub use backdrive_config::{ClockMode, Trigger};

@@ -117,15 +117,14 @@ pub fn trace_header() -> String {
 /// [`TraceWriter::write`], through one reused csv writer and its buffer: a row costs no
 /// allocation.
 pub struct TraceWriter<W: Write> {
-    w: csv::Writer<W>,
+    w: crate::rowfmt::RowWriter<W>,
 }
 
 impl<W: Write> TraceWriter<W> {
     /// A writer over `inner` with a `capacity`-byte buffer; writes the header line.
     pub fn with_capacity(capacity: usize, mut inner: W) -> std::io::Result<Self> {
         writeln!(inner, "{}", trace_header())?;
-        let w = csv::WriterBuilder::new().has_headers(false).buffer_capacity(capacity).from_writer(inner);
-        Ok(TraceWriter { w })
+        Ok(TraceWriter { w: crate::rowfmt::RowWriter::with_capacity(capacity, inner) })
     }
 
     pub fn new(inner: W) -> std::io::Result<Self> {
@@ -134,7 +133,7 @@ impl<W: Write> TraceWriter<W> {
 
     /// Appends one row (buffered).
     pub fn write(&mut self, row: &TraceRow) -> std::io::Result<()> {
-        self.w.serialize(row).map_err(csv_io)
+        self.w.write_row(row)
     }
 
     /// Writes the buffer out and flushes `inner`.
@@ -148,14 +147,7 @@ impl<W: Write> TraceWriter<W> {
 
     /// Flushes and returns `inner`.
     pub fn into_inner(self) -> std::io::Result<W> {
-        self.w.into_inner().map_err(|e| e.into_error())
-    }
-}
-
-fn csv_io(e: csv::Error) -> std::io::Error {
-    match e.into_kind() {
-        csv::ErrorKind::Io(e) => e,
-        k => std::io::Error::other(format!("{k:?}")),
+        self.w.into_inner()
     }
 }
 
