@@ -177,6 +177,60 @@ fn run_series(a: &Args, exe: &std::path::Path, base: &str, series: &Series) -> b
     true
 }
 
+/// Where in the swaps the plant-observed misses and the commands from a stale estimate
+/// (`cmd_cycle` ≠ `cycle` in `trace.csv`) fall: per phase of the swap (start → ready → first
+/// judged trial cycle → switch → old exited), summed over the ok swaps, with each phase's
+/// rate per 1000 cycles against the same-length windows before the swaps.
+fn misses_by_phase(rep: &Report, run: &std::path::Path, ok: &[&SwapRecord]) {
+    let Ok(f) = std::fs::File::open(run.join("trace.csv")) else { return };
+    let (mut missed, mut stale) = (Vec::new(), Vec::new());
+    for r in backdrive_report::trace_rows(std::io::BufReader::new(f)).flatten() {
+        if r.flags & backdrive_types::flags::MISSED != 0 {
+            missed.push(r.cycle);
+        }
+        if r.cmd_cycle != r.cycle {
+            stale.push(r.cycle);
+        }
+    }
+    let per_ms = 1e6 / rep.period_ns.max(1) as f64;
+    const PHASES: [&str; 5] =
+        ["before (same length)", "start → ready", "ready → trial", "trial → switch", "switch → exited"];
+    let mut cycles = [0u64; 5];
+    let (mut m, mut s) = ([0u64; 5], [0u64; 5]);
+    for w in ok {
+        let at = |ms: f64| w.start_cycle + (ms * per_ms).round() as u64;
+        let len = w.end_cycle.saturating_sub(w.start_cycle);
+        let b = [
+            w.start_cycle.saturating_sub(len),
+            w.start_cycle,
+            at(w.ready_after_ms).min(w.switch_cycle),
+            at(w.trial_after_ms).min(w.switch_cycle),
+            w.switch_cycle,
+            w.end_cycle.max(w.switch_cycle),
+        ];
+        for p in 0..5 {
+            let (lo, hi) = (b[p], b[p + 1].max(b[p]));
+            cycles[p] += hi - lo;
+            m[p] += missed.iter().filter(|&&c| c >= lo && c < hi).count() as u64;
+            s[p] += stale.iter().filter(|&&c| c >= lo && c < hi).count() as u64;
+        }
+    }
+    println!("where they fall (summed over the ok swaps; per 1000 cycles of the phase):");
+    for p in 0..5 {
+        let rate =
+            |n: u64| if cycles[p] > 0 { format!("{:.2}", 1000.0 * n as f64 / cycles[p] as f64) } else { "n/a".into() };
+        println!(
+            "  {:<22} {:>7} cycles   plant misses {:>4} ({:>6})   stale-estimate commands {:>4} ({:>6})",
+            PHASES[p],
+            cycles[p],
+            m[p],
+            rate(m[p]),
+            s[p],
+            rate(s[p])
+        );
+    }
+}
+
 fn report_series(rep: &Report, run: &std::path::Path, a: &Args, ct_max: Option<u64>) {
     let swaps = &rep.swaps;
     let ok: Vec<&SwapRecord> = rep.ok_swaps().collect();
@@ -239,6 +293,7 @@ fn report_series(rep: &Report, run: &std::path::Path, a: &Args, ct_max: Option<u
         "cycles without a fresh estimate",
     );
     paired(|w| Some((w.misses_in_window?, w.misses_in_window_before?)), "plant-observed misses");
+    misses_by_phase(rep, run, &ok);
     println!(
         "whole run: {} plant-observed misses of {} cycles",
         rep.plant_observed_misses.map_or("null".to_string(), |m| m.to_string()),
