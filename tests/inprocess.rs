@@ -1,5 +1,6 @@
 //! The in-process runner against the multi-process simulated clock (the reference): the same
-//! `trace.csv`, byte for byte, for every shipped configuration and every scenario variant.
+//! `trace.csv`, `inputs.csv` and `run.mcap`, byte for byte, for every shipped configuration
+//! and every scenario variant.
 
 use backdrive_config::{ClockMode, LaunchConfig};
 use backdrive_e2e::*;
@@ -39,9 +40,20 @@ fn both_runners(dir: &Path, label: &str, mut cfg: LaunchConfig) {
     let rows = a.iter().filter(|&&c| c == b'\n').count();
     assert_eq!(rows, 1 + (DURATION_S / 5e-4).round() as usize, "{label}: header and one row per cycle");
     assert!(a == b, "{label}: the traces differ at {}", first_difference(&a, &b));
+    // run.mcap: the same bytes, the summary included (the recorder's writer, fed by the
+    // recorder's taps in one case and by the runner in the other; see recorder::mcap_out)
+    let (m1, m2) = (std::fs::read(run.join("run.mcap")).unwrap(), std::fs::read(run2.join("run.mcap")).unwrap());
+    assert!(m1.len() > 1000, "{label}: a run.mcap with messages");
+    if m1 != m2 {
+        let at = m1.iter().zip(&m2).position(|(x, y)| x != y).unwrap_or(m1.len().min(m2.len()));
+        panic!("{label}: run.mcap differs at byte {at} (lengths {} and {})", m1.len(), m2.len());
+    }
     let (r1, r2) = (report(&run), report(&run2));
     assert_eq!(r1.cycles, r2.cycles, "{label}");
     assert_eq!(r1.plant_observed_misses, r2.plant_observed_misses, "{label}");
+    let (x1, x2) = (&r1.stages.recorder.as_ref().unwrap().extra, &r2.stages.recorder.as_ref().unwrap().extra);
+    assert_eq!(x1.mcap_messages, x2.mcap_messages, "{label}: the report counts the same messages");
+    assert_eq!((x1.mcap_error.as_ref(), x2.mcap_error.as_ref()), (None, None), "{label}");
 }
 
 #[test]

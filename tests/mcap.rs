@@ -153,8 +153,7 @@ fn simulated_clock_runs_write_identical_mcap_messages() {
         files.push(std::fs::read(run.join("run.mcap")).unwrap());
     }
     // Byte-identical up to the summary section (header, schemas, channels, every chunk and
-    // message index, DataEnd): the summary repeats the schemas and channels in the mcap
-    // crate's hash-map order, which differs from run to run (README).
+    // message index, DataEnd), and then as a whole.
     let data_section = |f: &[u8]| {
         // The footer (opcode 0x02, 20 bytes: summary_start, summary_offset_start, crc) ends
         // right before the closing magic.
@@ -165,6 +164,9 @@ fn simulated_clock_runs_write_identical_mcap_messages() {
         f[..start].to_vec()
     };
     assert!(data_section(&files[0]) == data_section(&files[1]), "the data sections are byte-identical");
+    // and the whole files: the recorder puts the summary's repeated schema and channel records
+    // in id order (the mcap crate writes them in hash-map order)
+    assert!(files[0] == files[1], "the files are byte-identical, summary and footer CRC included");
     assert_eq!(runs[0].len(), runs[1].len(), "same number of messages");
     for (i, (a, b)) in runs[0].iter().zip(&runs[1]).enumerate() {
         assert!(a == b, "message {i} differs: {:?} vs {:?}", (&a.0, a.1, a.2), (&b.0, b.1, b.2));

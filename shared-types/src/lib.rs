@@ -251,7 +251,50 @@ sample_type! {
         pub theta_l_rad: f64,
         /// Observer-specific diagnostics (e.g. θ̂̇_m), for the trace.
         pub diag: [f64; 4],
+        /// What this estimate consumed, for an exact replay (`backdrive replay`): the cycle of
+        /// the input the cycle ran with ([`NO_CYCLE`]: none), the inputs taken from the queue
+        /// in this cycle (the newest one's cycle, and bit i of the mask: the input of cycle
+        /// `taken_cycle − i` was taken), and the applied commands drained before it (the
+        /// same, by command cycle).
+        pub input_cycle: u64,
+        pub taken_cycle: u64,
+        pub taken_mask: u64,
+        pub applied_cycle: u64,
+        pub applied_mask: u64,
     }
+}
+
+/// "No cycle" in the replay fields of [`Estimate`] and [`Command`].
+pub const NO_CYCLE: u64 = u64::MAX;
+
+/// Records cycle `c` in a (newest cycle, mask) pair of [`Estimate`]'s replay fields: bit i of
+/// the mask is cycle `newest − i`; a cycle more than 63 before the newest is not representable
+/// (false).
+#[inline]
+pub fn mark_cycle(newest: &mut u64, mask: &mut u64, c: u64) -> bool {
+    if *newest == NO_CYCLE || *mask == 0 {
+        (*newest, *mask) = (c, 1);
+        return true;
+    }
+    if c > *newest {
+        let shift = c - *newest;
+        *mask = if shift >= 64 { 0 } else { *mask << shift };
+        *newest = c;
+    }
+    let back = *newest - c;
+    if back >= 64 {
+        return false;
+    }
+    *mask |= 1 << back;
+    true
+}
+
+/// The cycles of a (newest cycle, mask) pair, oldest first.
+pub fn marked_cycles(newest: u64, mask: u64) -> impl Iterator<Item = u64> {
+    (0..64u64)
+        .rev()
+        .filter(move |i| newest != NO_CYCLE && mask & (1 << i) != 0 && *i <= newest)
+        .map(move |i| newest - i)
 }
 
 sample_type! {
@@ -279,6 +322,9 @@ sample_type! {
         /// controller refused for a held or safe output (0 without one): diagnostics for the
         /// trace (`est_flags`), never used for validity.
         pub est_flags: u32,
+        /// The cycle of the estimate the controller ran this cycle with ([`NO_CYCLE`]: none),
+        /// for an exact replay.
+        pub input_cycle: u64,
     }
 }
 
@@ -482,6 +528,21 @@ mod tests {
         for id in StageId::ALL {
             assert_eq!(StageId::from_name(id.name()), Some(id));
         }
+    }
+
+    #[test]
+    fn marked_cycles_round_trip() {
+        let (mut n, mut m) = (NO_CYCLE, 0);
+        for c in [10, 12, 11, 20, 5] {
+            assert!(mark_cycle(&mut n, &mut m, c));
+        }
+        assert_eq!(marked_cycles(n, m).collect::<Vec<_>>(), vec![5, 10, 11, 12, 20]);
+        assert!(mark_cycle(&mut n, &mut m, 100));
+        assert_eq!(marked_cycles(n, m).collect::<Vec<_>>(), vec![100], "the older ones shifted out");
+        assert!(mark_cycle(&mut n, &mut m, 37), "63 back");
+        assert!(!mark_cycle(&mut n, &mut m, 36), "64 back is not representable");
+        assert_eq!(marked_cycles(n, m).collect::<Vec<_>>(), vec![37, 100]);
+        assert_eq!(marked_cycles(NO_CYCLE, 0).count(), 0);
     }
 
     #[test]

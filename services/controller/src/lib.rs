@@ -392,7 +392,9 @@ impl<S: ControlStep> Stage for Arbitrated<S> {
     const ID: StageId = StageId::Controller;
 
     fn cycle(&mut self, k: u64, input: Option<&Estimate>, fresh: bool, c: &mut Counters) -> Command {
-        let cmd = self.step(k, input, fresh, c);
+        let mut cmd = self.step(k, input, fresh, c);
+        // for an exact replay: the estimate this cycle ran with
+        cmd.input_cycle = input.map_or(backdrive_types::NO_CYCLE, |e| e.header.cycle);
         if let Some(p) = &self.ports {
             p.status.update(*self.arbiter.status());
         }

@@ -22,7 +22,8 @@ use backdrive_config::LaunchConfig;
 use backdrive_rt::histo::Counters;
 use backdrive_rt::stage::{Stage, StageLifecycle};
 use backdrive_types::{
-    flags, Command, Estimate, EstimatorSnapshot, SensorRegisters, SnapshotRequest, StageId, SNAPSHOT_SLOTS,
+    flags, mark_cycle, Command, Estimate, EstimatorSnapshot, SensorRegisters, SnapshotRequest, StageId, NO_CYCLE,
+    SNAPSHOT_SLOTS,
 };
 use friction_observer::{FrictionObserver, FrictionObserverParams};
 use fusion::{FusionParams, TorqueEncoderFusion, TorqueOffsetMap};
@@ -408,6 +409,11 @@ pub struct EstimatorStage<E: JointEstimator> {
     backlog: Backlog,
     /// Its part in hot-swaps (the report's type: updated in the loop without allocating).
     pub swap_stats: backdrive_report::EstimatorSwap,
+    /// The inputs taken from the queue and the applied commands drained since the last
+    /// cycle (newest cycle, mask: see [`backdrive_types::mark_cycle`]), written into the
+    /// cycle's estimate for replay.
+    taken: (u64, u64),
+    applied_seen: (u64, u64),
 }
 
 impl<E: JointEstimator> EstimatorStage<E> {
@@ -429,7 +435,22 @@ impl<E: JointEstimator> EstimatorStage<E> {
             last_input: None,
             backlog: Backlog::default(),
             swap_stats: backdrive_report::EstimatorSwap { generation, ..Default::default() },
+            taken: (NO_CYCLE, 0),
+            applied_seen: (NO_CYCLE, 0),
         }
+    }
+
+    fn mark_taken(&mut self, s: &SensorRegisters) {
+        let (n, m) = &mut self.taken;
+        mark_cycle(n, m, s.header.cycle);
+    }
+
+    /// Writes what cycle's estimate `e` consumed (its input, the inputs taken and the applied
+    /// commands drained since the last cycle) and starts the next cycle's record.
+    fn mark_consumed(&mut self, e: &mut Estimate, input: Option<&SensorRegisters>) {
+        e.input_cycle = input.map_or(NO_CYCLE, |s| s.header.cycle);
+        (e.taken_cycle, e.taken_mask) = std::mem::replace(&mut self.taken, (NO_CYCLE, 0));
+        (e.applied_cycle, e.applied_mask) = std::mem::replace(&mut self.applied_seen, (NO_CYCLE, 0));
     }
 
     /// A new generation started by a hot-swap: it waits for the active one's state.
@@ -546,6 +567,23 @@ impl<E: JointEstimator> EstimatorStage<E> {
         }
     }
 
+    /// The cycle without its replay record (see [`Stage::cycle`]).
+    fn cycle_inner(&mut self, k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
+        if self.awaiting_snapshot {
+            if let Some(out) = self.await_snapshot(input, fresh) {
+                return out;
+            }
+        }
+        let mut e = self.step(input, fresh);
+        self.cycles_run += 1;
+        self.apply_fault(&mut e);
+        if e.header.flags & flags::ANY_FAULT != 0 {
+            c.faults += 1;
+        }
+        self.answer_requests(self.last_cycle.unwrap_or(k));
+        e
+    }
+
     fn apply_fault(&mut self, e: &mut Estimate) {
         if self.fault == InjectFault::None || self.cycles_run < self.fault_after_cycles {
             return;
@@ -605,22 +643,14 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
     const READS_APPLIED_COMMAND: bool = true;
 
     fn on_applied_command(&mut self, cmd: &Command) {
+        let (n, m) = &mut self.applied_seen;
+        mark_cycle(n, m, cmd.header.cycle);
         self.algo.on_applied_command(cmd);
     }
 
     fn cycle(&mut self, k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
-        if self.awaiting_snapshot {
-            if let Some(out) = self.await_snapshot(input, fresh) {
-                return out;
-            }
-        }
-        let mut e = self.step(input, fresh);
-        self.cycles_run += 1;
-        self.apply_fault(&mut e);
-        if e.header.flags & flags::ANY_FAULT != 0 {
-            c.faults += 1;
-        }
-        self.answer_requests(self.last_cycle.unwrap_or(k));
+        let mut e = self.cycle_inner(k, input, fresh, c);
+        self.mark_consumed(&mut e, input);
         e
     }
 
@@ -647,6 +677,8 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
             let mut newest: Option<SensorRegisters> = None;
             let last = self.last_cycle;
             sub.drain_each(|s| {
+                let (n, m) = &mut self.taken;
+                mark_cycle(n, m, s.header.cycle);
                 if last.is_none_or(|c| s.header.cycle > c) {
                     self.backlog.insert(*s);
                 }
@@ -657,10 +689,15 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
             return newest;
         }
         if k.is_some() {
-            return sub.latest();
+            let s = sub.latest();
+            if let Some(s) = &s {
+                self.mark_taken(s);
+            }
+            return s;
         }
         // the oldest input not processed yet
         while let Some(s) = sub.next() {
+            self.mark_taken(&s);
             if self.last_input.is_none_or(|l| s.header.cycle > l) {
                 self.last_input = Some(s.header.cycle);
                 return Some(s);

@@ -4,7 +4,7 @@
 //! plant publishes into a deep lossless queue (and, on the simulated clock, waits for it).
 //!
 //! It also writes `run.mcap` (see [`mcap_out`]): the truth and the four control topics, the
-//! latter from latest-wins subscriptions (depth 8): the recorder drops and counts, it never
+//! latter from latest-wins subscriptions (depth 64): the recorder drops and counts, it never
 //! back-pressures the loop; and the controller's arbitration status, polled from its
 //! blackboard.
 //!
@@ -20,7 +20,7 @@ use backdrive_rt::child::RunContext;
 use backdrive_rt::ipc::{Ipc, Qos, StatusReader, Sub, Tap};
 use backdrive_rt::signals;
 use backdrive_types::{topic, Command, Estimate, PlantTruth, SensorRegisters, SwapStatus};
-use mcap_out::{Channel, McapOut};
+use mcap_out::{Channel, McapOut, Row};
 
 /// Poll period in real time: a quarter of the control queues' depth at 2 kHz.
 const POLL_REALTIME: std::time::Duration = std::time::Duration::from_millis(1);
@@ -40,12 +40,11 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let sub: Sub<PlantTruth> = ipc
         .subscriber(topic::TRUTH, Qos::Trace { depth, block_when_full: false })
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let sensor: Tap<SensorRegisters> =
-        ipc.tap(topic::SENSOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let estimate: Tap<Estimate> = ipc.tap(topic::ESTIMATE, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let command: Tap<Command> = ipc.tap(topic::COMMAND, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let actuator: Tap<Command> = ipc.tap(topic::ACTUATOR, Qos::Control).unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    let mut mcap = McapOut::create(&ctx.run_dir.join("run.mcap"), sim);
+    // (deeper than the stages' own queues: replay needs every sample; see RECORDER_TAP_DEPTH)
+    let sensor: Tap<SensorRegisters> = ipc.recorder_tap(topic::SENSOR).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let estimate: Tap<Estimate> = ipc.recorder_tap(topic::ESTIMATE).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let command: Tap<Command> = ipc.recorder_tap(topic::COMMAND).unwrap_or_else(|e| ctx.fail(&e.to_string()));
+    let actuator: Tap<Command> = ipc.recorder_tap(topic::ACTUATOR).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let path = ctx.run_dir.join("trace.csv");
     let file = std::fs::File::create(&path).unwrap_or_else(|e| ctx.fail(&format!("{}: {e}", path.display())));
     // One csv writer with one 1 MiB buffer for the whole run; the header goes out at once.
@@ -58,6 +57,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     if let Some(c) = ctx.config.stages.recorder.core {
         let _ = backdrive_rt::rtsetup::set_affinity(c);
     }
+    // After the recorder's own placement: its writer thread inherits it (never a real-time
+    // stage's core).
+    let mut mcap = McapOut::create(&ctx.run_dir.join("run.mcap"), sim);
     ctx.ready(&Default::default());
     let t0_ns = ctx.await_start().unwrap_or(0);
     let period_ns = ctx.config.period_ns();
@@ -89,16 +91,16 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
         let t_mcap = backdrive_rt::clock::thread_cpu_ns();
         // The control topics first: their queues are shallow (latest wins).
         while let Some(s) = sensor.next() {
-            mcap.record(Channel::Sensor, &s.header, mcap_out::sensor_json(&s));
+            mcap.record(Row::Sensor(s));
         }
         while let Some(e) = estimate.next() {
-            mcap.record(Channel::Estimate, &e.header, mcap_out::estimate_json(&e));
+            mcap.record(Row::Estimate(e));
         }
         while let Some(c) = command.next() {
-            mcap.record(Channel::Command, &c.header, mcap_out::command_json(&c));
+            mcap.record(Row::Command(c));
         }
         while let Some(c) = actuator.next() {
-            mcap.record(Channel::Actuator, &c.header, mcap_out::command_json(&c));
+            mcap.record(Row::Actuator(c));
         }
         // The arbitration status, when it changed (real time; on the simulated clock only
         // its final state, at the stop: a poll would catch the controller at a cycle that
@@ -123,7 +125,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             // channel drops (counted) until the recorder has caught up.
             backlog += 1;
             if sim || backlog <= TRUTH_CATCH_UP {
-                mcap.record(Channel::Truth, &t.header, mcap_out::truth_json(&t));
+                mcap.record(Row::Truth(t));
             } else {
                 mcap.drop_sample(Channel::Truth, &t.header);
             }
@@ -166,7 +168,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             }
         }
         // Polled, not woken: the plant sends the truth without a notification, and the
-        // control topics' queues (depth 8, 4 ms at 2 kHz) must be drained well within their
+        // control topics' queues (depth 64, 32 ms at 2 kHz) must be drained well within their
         // depth. 1 ms in real time; on the simulated clock the plant waits for the recorder
         // (its shallow truth queue), so a short poll keeps the simulation fast.
         std::thread::sleep(if sim { POLL_SIM } else { POLL_REALTIME });
@@ -177,7 +179,9 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     drain(&sub, &mut w, &mut mcap, &mut csv_cpu_ns, &mut mcap_cpu_ns, true);
     let t_finish = backdrive_rt::clock::thread_cpu_ns();
     mcap.finish();
-    mcap_cpu_ns += backdrive_rt::clock::thread_cpu_ns().saturating_sub(t_finish);
+    // the recorder thread's part (queueing the rows) and the writer thread's (encoding,
+    // compression, the file)
+    mcap_cpu_ns += backdrive_rt::clock::thread_cpu_ns().saturating_sub(t_finish) + mcap.writer_cpu_ns;
     if let Some(e) = &mcap.error {
         backdrive_rt::elogln!("recorder: the recording is incomplete: cannot write {e}");
     }

@@ -167,7 +167,7 @@ impl Ipc {
             let b = match qos {
                 Qos::Control => b
                     .history_size(1)
-                    .subscriber_max_buffer_size(CONTROL_DEPTH)
+                    .subscriber_max_buffer_size(RECORDER_TAP_DEPTH)
                     .subscriber_max_borrowed_samples(1)
                     .enable_safe_overflow(true)
                     .max_publishers(2)
@@ -261,6 +261,17 @@ impl Ipc {
         Ok(Tap { subscriber })
     }
 
+    /// The recorder's [`Tap`] on a control topic: [`RECORDER_TAP_DEPTH`] deep.
+    pub fn recorder_tap<T: Sample>(&self, topic: &str) -> Result<Tap<T>, IpcError> {
+        let ps = self.pubsub::<T>(topic, Qos::Control)?;
+        let subscriber = ps
+            .subscriber_builder()
+            .buffer_size(RECORDER_TAP_DEPTH)
+            .create()
+            .map_err(|e| ipc_err(format!("subscriber {topic}"), e))?;
+        Ok(Tap { subscriber })
+    }
+
     /// A subscriber (plus listener) on `topic`.
     pub fn subscriber<T: Sample>(&self, topic: &str, qos: Qos) -> Result<Sub<T>, IpcError> {
         let Tap { subscriber } = self.tap::<T>(topic, qos)?;
@@ -335,6 +346,13 @@ pub(crate) fn event_service<S: iceoryx2::service::Service>(
 /// only lets a consumer that processes in order (an estimator on the simulated clock, a shadow
 /// estimator catching up) see every sample of a short backlog.
 pub const CONTROL_DEPTH: usize = 8;
+
+/// Queue depth of the recorder's taps on the control topics ([`Ipc::recorder_tap`]): 32 ms at
+/// 2 kHz, so a recorder starved of CPU for a few ms (a loaded housekeeping CPU) still records
+/// every sample `backdrive replay` needs. Latest wins as on every control queue: the producers
+/// never wait for the recorder. (The control services allow it as their largest subscriber
+/// buffer; the stages' own subscribers keep [`CONTROL_DEPTH`].)
+pub const RECORDER_TAP_DEPTH: usize = 64;
 
 /// Depth of the lossless trace queue (plant → recorder): 2 s at 2 kHz.
 pub const TRACE_DEPTH: usize = 4096;

@@ -514,6 +514,19 @@ impl<S: Stage> LockStep<S> {
     }
 }
 
+impl<S: StageLifecycle> LockStep<S> {
+    /// The output the stage publishes when it stops (the actuator-writer's safe zero), as
+    /// [`run`] stamps it after its loop: the cycle after the last one run.
+    pub fn final_output(&mut self, done_ns: u64) -> Option<S::Out> {
+        let k = self.last_cycle.unwrap_or(0);
+        let mut out = self.stage.final_output(k + 1)?;
+        let h = out.header_mut();
+        h.cycle = k + 1;
+        h.stamps_ns[S::ID as usize] = done_ns;
+        Some(out)
+    }
+}
+
 /// Runs a stage process to completion and exits.
 pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::Infallible {
     let name = ctx.stage.name();

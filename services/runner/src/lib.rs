@@ -19,9 +19,15 @@
 //! The stages are built by the same constructors their processes use, from the same
 //! configuration, so `trace.csv` is byte-identical to the multi-process run's. What differs:
 //! no hot-swap (the launcher refuses `swap.swap_at_s` with this runner), and fault injection
-//! that would end a process (`estimator.inject_fault`) is refused too. Not yet: `run.mcap`
-//! (a first attempt through the recorder's `McapOut` wrote a file that differed from the
-//! processes' and cost ten times the loop's time; it is left out until it matches).
+//! that would end a process (`estimator.inject_fault`) is refused too.
+//!
+//! `run.mcap` goes through the recorder's own [`recorder::mcap_out::McapOut`] (its writer
+//! thread, encoder and cycle order), fed what the recorder's taps would have seen: each
+//! cycle's four stage outputs and the truth; after the last cycle, what the processes do
+//! before they are stopped: the stages run on the plant's registers of cycle n (the plant
+//! publishes them and stops; it never runs cycle n), the actuator-writer's final safe output
+//! (cycle n + 1), and the controller's arbitration status in its final state. The file is
+//! byte-identical to the processes' (`tests/inprocess.rs`).
 
 use backdrive_config::{LaunchConfig, PlantModel};
 use backdrive_report::{InputRow, InputWriter, TraceRow, TraceWriter};
@@ -29,6 +35,7 @@ use backdrive_rt::clock::now_ns;
 use backdrive_rt::stage::{LockStep, Stage, StageLifecycle};
 use backdrive_rt::stats::StageStats;
 use backdrive_types::{Estimate, SensorRegisters, StageId};
+use recorder::mcap_out::{self, McapOut, Row};
 use std::path::{Path, PathBuf};
 
 pub mod replay;
@@ -105,6 +112,7 @@ where
     let ipath = run_dir.join("inputs.csv");
     let inputs_err = |source| RunnerError::Trace { path: ipath.clone(), source };
     let mut iw = InputWriter::with_capacity(1 << 18, std::fs::File::create(&ipath).map_err(inputs_err)?);
+    let mut mcap = McapOut::create(&run_dir.join("run.mcap"), true);
 
     let started = std::time::Instant::now();
     let mut regs = plant.registers(0, plant::process::sim_release_ns(0, period_ns));
@@ -124,12 +132,41 @@ where
         let (truth, r) = plant::process::sim_cycle(&mut plant, &mut sup, k, period_ns, Some(cmd));
         w.write(&TraceRow::from(&truth)).map_err(trace_err)?;
         iw.write(&InputRow::from(&truth)).map_err(inputs_err)?;
+        for row in [Row::Sensor(s), Row::Estimate(e), Row::Command(c), Row::Actuator(cmd), Row::Truth(truth)] {
+            mcap.record(row);
+        }
+        mcap.release_through(k);
         regs = r;
         regs.header.stamp(StageId::Plant, now_ns());
         k += 1;
     }
+    // What the processes do after the plant's last cycle, before the launcher stops them (the
+    // recorder's taps see it): the stages run on the registers of cycle n the plant published;
+    // the actuator-writer stops with its safe zero; the controller's status is final.
+    sr.input.push(regs);
+    if let Some(s) = sr.step(now_ns()) {
+        mcap.record(Row::Sensor(s));
+        est.input.push(s);
+        if let Some(e) = est.step(now_ns()) {
+            mcap.record(Row::Estimate(e));
+            ctl.input.push(e);
+            if let Some(c) = ctl.step(now_ns()) {
+                mcap.record(Row::Command(c));
+                act.input.push(c);
+                if let Some(cmd) = act.step(now_ns()) {
+                    mcap.record(Row::Actuator(cmd));
+                }
+            }
+        }
+    }
+    if let Some(f) = act.final_output(now_ns()) {
+        mcap.record(Row::Actuator(f));
+    }
+    let status = *ctl.stage.arbiter.status();
+    mcap.record_swap_status(&status, status.header.cycle * period_ns);
     w.flush().map_err(trace_err)?;
     iw.flush().map_err(inputs_err)?;
+    mcap.finish();
     let wall_s = started.elapsed().as_secs_f64();
     sup.finish();
 
@@ -157,13 +194,19 @@ where
         extra: plant::process::plant_extra(&sup, &plant, cfg, k, 0, 0, None),
         ..common("plant", StageId::Plant)
     };
+    let per_topic = |v: &[u64; mcap_out::CHANNELS]| {
+        mcap_out::TOPICS.iter().zip(v).map(|(t, n)| (t.to_string(), *n)).collect::<std::collections::BTreeMap<_, _>>()
+    };
     let recorder = StageStats {
         extra: backdrive_report::extra_json(&backdrive_report::RecorderExtra {
             rows: k,
             gaps: 0,
             last_cycle: k.checked_sub(1),
             write_error: None,
-            // run.mcap is not written in process yet (see the module docs)
+            mcap_messages: per_topic(&mcap.messages),
+            mcap_drops: per_topic(&mcap.drops),
+            mcap_error: mcap.error.clone(),
+            mcap_cpu_ns: mcap.writer_cpu_ns,
             first_cycle: (k > 0).then_some(0),
             ..Default::default()
         }),
