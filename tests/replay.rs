@@ -40,8 +40,12 @@ fn a_simulated_run_replays_identically_and_a_changed_gain_differs() {
         exited_with(&o, 0);
         let j = j.expect("replay json");
         assert_eq!(j["identical"], true, "{j}");
-        assert_eq!(j["cycles"], 1000, "{j}");
-        assert_eq!(j["compared_cycles"], 1000, "{j}");
+        assert!(j["recording"].as_str().unwrap().ends_with("run.mcap"), "run.mcap is the default: {j}");
+        // every estimate of the plant's 1000 cycles, and the one the stages computed from the
+        // registers of cycle 1000 the plant published before it stopped
+        assert_eq!(j["cycles"], 1001, "{j}");
+        assert_eq!(j["compared_cycles"], 1001, "{j}");
+        assert_eq!((j["estimates_differing"].as_u64(), j["missing_inputs"].as_u64()), (Some(0), Some(0)), "{j}");
         for k in ["max_abs_tau_f_hat_nm", "max_abs_tau_t_nm", "max_abs_command", "rms_command"] {
             assert_eq!(f(&j, k), 0.0, "{k}: {j}");
         }
@@ -64,6 +68,17 @@ fn a_simulated_run_replays_identically_and_a_changed_gain_differs() {
             .unwrap();
         let t = exited_with(&o, 1);
         assert!(t.contains("refused by the preflight"), "{t}");
+        // without run.mcap: the plant's side, inputs.csv, replays identically too
+        std::fs::remove_file(run.join("run.mcap")).unwrap();
+        let (o, j) = replay(&run, &[]);
+        exited_with(&o, 0);
+        let j = j.unwrap();
+        assert!(j["recording"].as_str().unwrap().ends_with("inputs.csv"), "the fallback: {j}");
+        assert_eq!(
+            (&j["identical"], &j["cycles"], &j["compared_cycles"]),
+            (&true.into(), &1000.into(), &1000.into()),
+            "{j}"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -86,23 +101,36 @@ fn bad_replay_arguments_exit_2() {
     let _ = std::fs::remove_dir_all(&dir2);
 }
 
-/// A short real-time run replays exactly when its recording is complete: every cycle applied
-/// its own command (no misses, no start-up stall). On a loaded host the run misses, and the
-/// plant-side recording does not say which inputs the stalled estimator consumed (README,
-/// Replay): then the test only checks that the replay ran.
+/// A short real-time run replays exactly, misses or not: run.mcap says which inputs and applied
+/// commands every estimate consumed (a stalled estimator folds in a backlog, a late one runs on
+/// a stale input) and which estimate every command was computed from, and the replay feeds
+/// exactly that sequence. With a changed observer gain the replay differs. No wall-clock
+/// assert: the run may miss (on this VM it usually does: 100–150 plant-observed misses in a
+/// 1 s run beside builds), which is the point.
 #[test]
-fn a_short_real_time_run_replays_identically_when_nothing_missed() {
+fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     let _slot = real_time_slot();
     let (dir, cfg, out) = fresh_run("replay-rt", "");
-    let (o, run) = launch(&cfg, &out, &["--duration", "0.3"]);
+    let (o, run) = launch(&cfg, &out, &["--duration", "1"]);
     let run = run.unwrap_or_else(|| panic!("{}", text(&o)));
     let rep = report(&run);
     let (o, j) = replay(&run, &["--tolerance", "1000"]);
     exited_with(&o, 0);
     let j = j.unwrap();
-    if rep.plant_observed_misses == Some(0) {
-        assert_eq!(j["identical"], true, "{j}");
-        assert_eq!(j["compared_cycles"], j["cycles"], "{j}");
-    }
+    eprintln!(
+        "real-time run: {:?} plant-observed misses; replay identical: {}",
+        rep.plant_observed_misses, j["identical"]
+    );
+    assert!(j["recording"].as_str().unwrap().ends_with("run.mcap"), "{j}");
+    assert!(j["cycles"].as_u64().unwrap() > 1000 && j["compared_cycles"].as_u64().unwrap() > 1000, "{j}");
+    // (missing_inputs > 0 would mean the recorder lost a sample the estimator consumed: it
+    // was starved of CPU for more than its taps' 32 ms)
+    assert_eq!((j["estimates_differing"].as_u64(), j["missing_inputs"].as_u64()), (Some(0), Some(0)), "{j}");
+    assert_eq!(j["identical"], true, "{j}");
+    let (o, j) = replay(&run, &["--set", "estimator.observer_gain_per_s=60", "--tolerance", "1000"]);
+    exited_with(&o, 0);
+    let j = j.unwrap();
+    assert_eq!(j["identical"], false, "{j}");
+    assert!(f(&j, "max_abs_tau_f_hat_nm") > 0.0 && f(&j, "max_abs_command") > 0.0, "{j}");
     let _ = std::fs::remove_dir_all(&dir);
 }

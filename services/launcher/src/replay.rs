@@ -5,7 +5,7 @@
 //! command. Exit 0: completed (within the tolerance); 1: the commands leave `--tolerance`;
 //! 2: bad arguments (no run folder, a bad `--set`, an unreadable recording).
 
-use backdrive_runner::replay::{self, CsvRecording, QUANTITIES};
+use backdrive_runner::replay::{self, QUANTITIES};
 use std::path::{Path, PathBuf};
 
 /// The command difference (Nm or V) `backdrive replay` accepts when no `--tolerance` is given.
@@ -31,6 +31,13 @@ pub enum ReplayError {
 pub struct ReplayReport {
     pub run: String,
     pub set: Vec<String>,
+    /// The recording replayed: `RUN/run.mcap` (the estimator's side, the default) or
+    /// `RUN/inputs.csv` (the plant's side, the fallback).
+    pub recording: String,
+    /// run.mcap: replayed estimates differing from the recorded ones in any value or flag, and
+    /// inputs the recording lacks (a replay over them cannot be exact).
+    pub estimates_differing: u64,
+    pub missing_inputs: u64,
     /// Every compared value is bit-for-bit the recorded one.
     pub identical: bool,
     /// Cycles fed through the estimator, and those compared (the plant applied their own
@@ -61,7 +68,8 @@ pub fn run(run: &Path, sets: &[String], tolerance: Option<f64>) -> Result<(Repla
     let text =
         std::fs::read_to_string(&cfg_path).map_err(|source| ReplayError::NoRun { run: run.to_path_buf(), source })?;
     let cfg = backdrive_config::with_overrides(&text, sets, &cfg_path.display().to_string())?;
-    let rep = replay::replay(&cfg, &CsvRecording::of_run(run))
+    let recording = replay::recording_of_run(run);
+    let rep = replay::replay(&cfg, recording.as_ref())
         .map_err(|source| ReplayError::Replay { run: run.to_path_buf(), source })?;
     let d = rep.differences();
     let dir = run.join("replay");
@@ -88,6 +96,9 @@ pub fn run(run: &Path, sets: &[String], tolerance: Option<f64>) -> Result<(Repla
     let report = ReplayReport {
         run: run.display().to_string(),
         set: sets.to_vec(),
+        recording: recording.source(),
+        estimates_differing: rep.estimates_differing,
+        missing_inputs: rep.missing,
         identical: d.identical,
         cycles: rep.fed,
         compared_cycles: rep.compared.len() as u64,

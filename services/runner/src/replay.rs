@@ -1,23 +1,201 @@
-//! Replay: a recorded run's estimator inputs through the current build's sensor-reader,
-//! estimator, controller and actuator-writer (the same constructors and `cycle` code as the
-//! processes, through [`LockStep`]), in the order the recorded estimator consumed them: cycle
-//! k's registers, after the command applied in cycle k − 1 (the estimator drains it before its
-//! cycle k). The controller makes its own references from the configuration and k, as it did
-//! in the run.
+//! Replay: a recorded run's estimator inputs through the current build's estimator and
+//! controller (the same constructors and `take_input`/`cycle` code as the processes).
 //!
-//! The recording is read through [`Recording`], so its source can change (`inputs.csv` now;
-//! `run.mcap` once it carries the same channels) without touching the replay.
+//! Two recordings ([`Recording`]):
+//! - **`run.mcap`** ([`McapRecording`], the default when it exists): the estimator's side.
+//!   Every estimate says what it consumed (`Estimate::input_cycle`, the inputs taken from the
+//!   queue, the applied commands drained: `taken_*`, `applied_*`), every command which
+//!   estimate the controller ran with (`Command::input_cycle`). The replay feeds exactly that
+//!   sequence, estimate by estimate, from the recorded sensor-reader outputs and actuator
+//!   writes: a real-time run whose estimator stalled, missed or folded in a backlog replays
+//!   exactly (the estimator is a pure function of what it consumed), as a simulated one does.
+//! - **`inputs.csv`** ([`CsvRecording`], the fallback): the plant's side, one row per cycle
+//!   (the raw registers, the applied command). The sensor-reader, estimator, controller and
+//!   actuator-writer run in lock-step over it ([`LockStep`]): cycle k's registers after the
+//!   command applied in cycle k − 1. Exact for runs without misses only (a stalled estimator
+//!   consumed other inputs than the plant published).
+//!
+//! The controller makes its own references from the configuration and k, as it did in the run.
 
 use backdrive_config::{ClockMode, LaunchConfig, PlantModel};
 use backdrive_report::InputRow;
-use backdrive_rt::stage::{LockStep, Stage, StageLifecycle};
-use backdrive_types::{flags, Command, CycleHeader, Estimate, SensorRegisters};
+use backdrive_rt::histo::Counters;
+use backdrive_rt::inbox::{Inbox, LocalInbox};
+use backdrive_rt::stage::{stamp_output, LockStep, Stage, StageLifecycle};
+use backdrive_types::{flags, marked_cycles, Command, CycleHeader, Estimate, SensorRegisters, NO_CYCLE};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-/// A run's recorded estimator inputs and the commands that came out of them, cycle by cycle.
+/// What a recording holds.
+#[derive(Debug, Clone)]
+pub enum Recorded {
+    /// The plant's side (`inputs.csv`): every cycle's raw registers and applied command.
+    PlantSide(Vec<InputRow>),
+    /// The estimator's side (`run.mcap`): its inputs and what each estimate consumed.
+    EstimatorSide(EstimatorSide),
+}
+
+/// A run's recorded estimator inputs and the commands that came out of them.
 pub trait Recording {
-    /// Every recorded cycle, in the order the estimator consumed them.
-    fn cycles(&self) -> Result<Vec<InputRow>, String>;
+    /// The file it reads (for the report).
+    fn source(&self) -> String;
+    /// Reads it.
+    fn read(&self) -> Result<Recorded, String>;
+}
+
+/// The estimator's side of a recorded run.
+#[derive(Debug, Clone, Default)]
+pub struct EstimatorSide {
+    /// The sensor-reader's outputs (the estimator's inputs), by cycle.
+    pub sensor: BTreeMap<u64, SensorRegisters>,
+    /// The actuator-writer's outputs (the applied commands the estimator drains), by cycle.
+    pub applied: BTreeMap<u64, Command>,
+    /// The estimates of the first estimator generation, in the order it produced them.
+    pub estimates: Vec<Estimate>,
+    /// The controller's commands, in order.
+    pub commands: Vec<Command>,
+}
+
+/// The recording in a run folder's `run.mcap` (the recorder's, or the in-process runner's).
+pub struct McapRecording {
+    pub path: PathBuf,
+}
+
+impl McapRecording {
+    pub fn of_run(run_dir: &Path) -> Self {
+        McapRecording { path: run_dir.join("run.mcap") }
+    }
+}
+
+/// The field `k` of a JSON message: a number (null, the encoding of NaN and ±inf, as NaN).
+fn num(v: &serde_json::Value, k: &str) -> f64 {
+    v[k].as_f64().unwrap_or(f64::NAN)
+}
+fn int(v: &serde_json::Value, k: &str) -> u64 {
+    v[k].as_u64().unwrap_or(0)
+}
+fn sint(v: &serde_json::Value, k: &str) -> i64 {
+    v[k].as_i64().unwrap_or(0)
+}
+fn nums(v: &serde_json::Value, k: &str) -> [f64; 4] {
+    let mut a = [0.0; 4];
+    for (i, x) in a.iter_mut().enumerate() {
+        *x = v[k][i].as_f64().unwrap_or(f64::NAN);
+    }
+    a
+}
+fn ints(v: &serde_json::Value, k: &str) -> [i64; 4] {
+    let mut a = [0; 4];
+    for (i, x) in a.iter_mut().enumerate() {
+        *x = v[k][i].as_i64().unwrap_or(0);
+    }
+    a
+}
+fn header_of(v: &serde_json::Value) -> CycleHeader {
+    let h = &v["header"];
+    let mut out = CycleHeader {
+        cycle: int(h, "cycle"),
+        release_ns: int(h, "release_ns"),
+        generation: int(h, "generation") as u32,
+        flags: int(h, "flags") as u32,
+        ..Default::default()
+    };
+    for (i, x) in out.stamps_ns.iter_mut().enumerate() {
+        *x = h["stamps_ns"][i].as_u64().unwrap_or(0);
+    }
+    out
+}
+
+/// A sensor sample from its `run.mcap` message (`recorder::mcap_out`'s encoding).
+pub fn sensor_of(v: &serde_json::Value) -> SensorRegisters {
+    SensorRegisters {
+        header: header_of(v),
+        sampled_ns: int(v, "sampled_ns"),
+        motor_encoder_counts: sint(v, "motor_encoder_counts"),
+        te_incremental_counts: sint(v, "te_incremental_counts"),
+        te_absolute_counts: sint(v, "te_absolute_counts"),
+        aux_counts: ints(v, "aux_counts"),
+        theta_m_rad: num(v, "theta_m_rad"),
+        tau_t_inc_nm: num(v, "tau_t_inc_nm"),
+        tau_t_abs_nm: num(v, "tau_t_abs_nm"),
+        aux_si: nums(v, "aux_si"),
+    }
+}
+
+/// An estimate from its `run.mcap` message; None without the replay fields (a recording of
+/// an older build).
+pub fn estimate_of(v: &serde_json::Value) -> Option<Estimate> {
+    Some(Estimate {
+        header: header_of(v),
+        theta_m_rad: num(v, "theta_m_rad"),
+        omega_m_rad_s: num(v, "omega_m_rad_s"),
+        tau_t_nm: num(v, "tau_t_nm"),
+        tau_f_hat_nm: num(v, "tau_f_hat_nm"),
+        theta_l_rad: num(v, "theta_l_rad"),
+        diag: nums(v, "diag"),
+        input_cycle: v["input_cycle"].as_u64()?,
+        taken_cycle: v["taken_cycle"].as_u64()?,
+        taken_mask: v["taken_mask"].as_u64()?,
+        applied_cycle: v["applied_cycle"].as_u64()?,
+        applied_mask: v["applied_mask"].as_u64()?,
+    })
+}
+
+/// A command from its `run.mcap` message (`input_cycle` none in an older build's).
+pub fn command_of(v: &serde_json::Value) -> Command {
+    Command {
+        header: header_of(v),
+        tau_m_nm: num(v, "tau_m_nm"),
+        ref_rad: num(v, "ref_rad"),
+        u_m_nm: num(v, "u_m_nm"),
+        tau_f_hat_nm: num(v, "tau_f_hat_nm"),
+        tau_t_meas_nm: num(v, "tau_t_meas_nm"),
+        e_v: num(v, "e_v"),
+        diag: nums(v, "diag"),
+        mode: int(v, "mode") as u32,
+        est_flags: int(v, "est_flags") as u32,
+        input_cycle: v["input_cycle"].as_u64().unwrap_or(NO_CYCLE),
+    }
+}
+
+impl Recording for McapRecording {
+    fn source(&self) -> String {
+        self.path.display().to_string()
+    }
+
+    fn read(&self) -> Result<Recorded, String> {
+        let at = |e: &dyn std::fmt::Display| format!("{}: {e}", self.path.display());
+        let bytes = std::fs::read(&self.path).map_err(|e| at(&e))?;
+        let mut side = EstimatorSide::default();
+        let first = backdrive_rt::child::FIRST_GENERATION;
+        for m in mcap::MessageStream::new(&bytes).map_err(|e| at(&e))? {
+            let m = m.map_err(|e| at(&e))?;
+            let topic = m.channel.topic.as_str();
+            let v: serde_json::Value = serde_json::from_slice(&m.data).map_err(|e| at(&format!("{topic}: {e}")))?;
+            match topic {
+                "/backdrive/joint/sensor" => {
+                    let s = sensor_of(&v);
+                    side.sensor.insert(s.header.cycle, s);
+                }
+                "/backdrive/plant/actuator" => {
+                    let c = command_of(&v);
+                    side.applied.entry(c.header.cycle).or_insert(c);
+                }
+                "/backdrive/joint/estimate" => {
+                    let e = estimate_of(&v).ok_or_else(|| {
+                        at(&"the estimates carry no replay fields (input_cycle, taken_cycle, …): a recording of an \
+                             older build")
+                    })?;
+                    if e.header.generation == first {
+                        side.estimates.push(e);
+                    }
+                }
+                "/backdrive/joint/command" => side.commands.push(command_of(&v)),
+                _ => {}
+            }
+        }
+        Ok(Recorded::EstimatorSide(side))
+    }
 }
 
 /// The recording in a run folder's `inputs.csv` (written by the recorder and the in-process
@@ -33,9 +211,23 @@ impl CsvRecording {
 }
 
 impl Recording for CsvRecording {
-    fn cycles(&self) -> Result<Vec<InputRow>, String> {
-        backdrive_report::read_inputs(&self.path)
+    fn source(&self) -> String {
+        self.path.display().to_string()
     }
+
+    fn read(&self) -> Result<Recorded, String> {
+        backdrive_report::read_inputs(&self.path).map(Recorded::PlantSide)
+    }
+}
+
+/// The recording `backdrive replay` reads in a run folder: `run.mcap` when it is there and
+/// carries the replay fields, else `inputs.csv`.
+pub fn recording_of_run(run_dir: &Path) -> Box<dyn Recording> {
+    let m = McapRecording::of_run(run_dir);
+    if m.path.exists() {
+        return Box::new(m);
+    }
+    Box::new(CsvRecording::of_run(run_dir))
 }
 
 /// The compared quantities of one cycle: τ̂_f (Nm), the fused joint torque (Nm) and the
@@ -55,9 +247,17 @@ pub struct ComparedCycle {
 pub struct Replayed {
     /// Cycles fed through the estimator.
     pub fed: u64,
-    /// Cycles whose own command the plant applied (the others held an older one, a miss):
-    /// the ones compared.
+    /// The compared cycles: from `inputs.csv`, those whose own command the plant applied (the
+    /// others held an older one, a miss); from `run.mcap`, every controller cycle whose
+    /// estimate was replayed.
     pub compared: Vec<ComparedCycle>,
+    /// `run.mcap`: replayed estimates that differ from the recorded ones in any value or flag
+    /// (the compared quantities aside: also θ, ω, θ_l and the diagnostics).
+    pub estimates_differing: u64,
+    /// `run.mcap`: inputs or applied commands an estimate consumed that the recording lacks
+    /// (the recorder dropped them), and commands whose estimate was not replayed (another
+    /// generation's): where the replay cannot be exact.
+    pub missing: u64,
 }
 
 /// Why a replay could not run.
@@ -74,7 +274,10 @@ pub enum ReplayError {
 /// Replays `rec` through the stages of `cfg` (the run's configuration, with any changed
 /// parameters).
 pub fn replay(cfg: &LaunchConfig, rec: &dyn Recording) -> Result<Replayed, ReplayError> {
-    let rows = rec.cycles().map_err(ReplayError::Recording)?;
+    let rows = match rec.read().map_err(ReplayError::Recording)? {
+        Recorded::PlantSide(rows) => rows,
+        Recorded::EstimatorSide(side) => return replay_estimator_side(cfg, &side),
+    };
     if rows.is_empty() {
         return Err(ReplayError::Empty);
     }
@@ -173,6 +376,111 @@ where
     out
 }
 
+/// Replays the estimator's side of a recording: the estimator built as the run built it (its
+/// clock's input order), then the controller on the replayed estimates.
+fn replay_estimator_side(cfg: &LaunchConfig, side: &EstimatorSide) -> Result<Replayed, ReplayError> {
+    if side.estimates.is_empty() {
+        return Err(ReplayError::Empty);
+    }
+    let first = backdrive_rt::child::FIRST_GENERATION;
+    if cfg.plant.model == PlantModel::JointB {
+        let algo =
+            estimator::JointBEstimator::from_config(cfg).map_err(|e| crate::RunnerError::Estimator(e.to_string()))?;
+        let est = estimator::stage_of(cfg, algo, first, false);
+        return Ok(replay_side_chain(side, est, controller::joint_b_stage(cfg), true));
+    }
+    let algo =
+        estimator::JointAEstimator::from_config(cfg).map_err(|e| crate::RunnerError::Estimator(e.to_string()))?;
+    let est = estimator::stage_of(cfg, algo, first, false);
+    let ctl = controller::joint_a_stage(cfg).map_err(|e| crate::RunnerError::Controller(e.to_string()))?;
+    Ok(replay_side_chain(side, est, ctl, false))
+}
+
+/// Whether two estimates hold the same values and flags, bit for bit.
+fn same_estimate(a: &Estimate, b: &Estimate) -> bool {
+    let bits = |e: &Estimate| {
+        [
+            e.theta_m_rad,
+            e.omega_m_rad_s,
+            e.tau_t_nm,
+            e.tau_f_hat_nm,
+            e.theta_l_rad,
+            e.diag[0],
+            e.diag[1],
+            e.diag[2],
+            e.diag[3],
+        ]
+        .map(f64::to_bits)
+    };
+    // (NaN and ±inf are all null in run.mcap: read back as NaN, so compare them as such)
+    let norm = |e: &Estimate| bits(e).map(|x| if f64::from_bits(x).is_finite() { x } else { f64::NAN.to_bits() });
+    norm(a) == norm(b) && a.header.flags == b.header.flags
+}
+
+fn replay_side_chain<E, C>(side: &EstimatorSide, mut est: E, mut ctl: C, voltage: bool) -> Replayed
+where
+    E: StageLifecycle + Stage<In = SensorRegisters, Out = Estimate>,
+    C: StageLifecycle + Stage<In = Estimate, Out = Command>,
+{
+    let mut out = Replayed::default();
+    let inbox = LocalInbox::<SensorRegisters>::default();
+    let mut counters = Counters::default();
+    let mut replayed: BTreeMap<u64, (Estimate, Estimate)> = BTreeMap::new();
+    for r in &side.estimates {
+        // what the recorded estimator drained before this cycle, then what it took from its
+        // queue, in cycle (= arrival) order
+        for c in marked_cycles(r.applied_cycle, r.applied_mask) {
+            match side.applied.get(&c) {
+                Some(cmd) => est.on_applied_command(cmd),
+                None => out.missing += 1,
+            }
+        }
+        for c in marked_cycles(r.taken_cycle, r.taken_mask) {
+            match side.sensor.get(&c) {
+                Some(s) => inbox.push(*s),
+                None => out.missing += 1,
+            }
+        }
+        let got = est.take_input(&inbox, None);
+        inbox.drain_each(|_| {});
+        let input = if r.input_cycle == NO_CYCLE { None } else { got };
+        if input.map_or(NO_CYCLE, |s| s.header.cycle) != r.input_cycle {
+            out.missing += 1;
+        }
+        let k = r.header.cycle;
+        let fresh = input.is_some_and(|s| s.header.cycle == k);
+        let mut e = est.cycle(k, input.as_ref(), fresh, &mut counters);
+        stamp_output::<E>(&mut e, k, input.as_ref(), backdrive_config::Trigger::Event, 0, 0);
+        out.fed += 1;
+        if !same_estimate(&e, r) {
+            out.estimates_differing += 1;
+        }
+        replayed.insert(k, (*r, e));
+    }
+    for c in &side.commands {
+        let k = c.header.cycle;
+        let pair = if c.input_cycle == NO_CYCLE { None } else { replayed.get(&c.input_cycle) };
+        if c.input_cycle != NO_CYCLE && pair.is_none() {
+            // an estimate the replay does not have (another generation's): from here on the
+            // controller's state is not the recorded one's
+            out.missing += 1;
+            break;
+        }
+        let input = pair.map(|p| p.1);
+        let fresh = input.is_some_and(|e| e.header.cycle == k);
+        let cmd = ctl.cycle(k, input.as_ref(), fresh, &mut counters);
+        let (rec_u, rep_u) = if voltage { (c.e_v, cmd.e_v) } else { (c.tau_m_nm, cmd.tau_m_nm) };
+        if let Some((rec_e, rep_e)) = pair {
+            out.compared.push(ComparedCycle {
+                cycle: k,
+                recorded: [rec_e.tau_f_hat_nm, rec_e.tau_t_nm, rec_u],
+                replayed: [rep_e.tau_f_hat_nm, rep_e.tau_t_nm, rep_u],
+            });
+        }
+    }
+    out
+}
+
 /// The differences of a replay per quantity: largest absolute and RMS, and whether every
 /// compared value is the same bits.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -184,7 +492,8 @@ pub struct Differences {
 
 impl Replayed {
     pub fn differences(&self) -> Differences {
-        let mut d = Differences { identical: true, ..Default::default() };
+        // (run.mcap: every estimate, not only the compared quantities, and nothing missing)
+        let mut d = Differences { identical: self.estimates_differing == 0 && self.missing == 0, ..Default::default() };
         let mut sq = [0.0; 3];
         for c in &self.compared {
             for i in 0..3 {
