@@ -407,3 +407,68 @@ fn the_ethercat_cycle_code_allocates_zero_times() {
     assert!(max_tau > 0.15, "torque reached the joint: {max_tau}");
     assert!(emu.stats.dropped >= 5 && emu.stats.late >= 5 && emu.stats.wrong_wkc >= 5, "{:?}", emu.stats);
 }
+
+/// The whole [`backdrive_ethercat::EthercatBackend`] cycle on the simulated transport allocates
+/// nothing on this thread: the hardware loop's `truth`, `apply` (the CiA 402 master's outputs,
+/// the process image, ethercrab's `group.tx_rx` polled with a no-op waker, the emulator answering
+/// its LRW, the joint-A physics stepping) and `registers` (the input frame, its working counter,
+/// `Master::receive`), for 10 000 cycles, with a lost frame, a wrong working counter, a late reply
+/// and a drive fault (each followed by the operator's reset) on the way. ethercrab arms an
+/// async-io timer per frame (its PDU timeout): that goes to async-io's reactor thread through a
+/// bounded queue and is not counted here (other thread); see `services/ethercat/src/backend.rs`.
+#[test]
+fn the_ethercat_backend_cycle_allocates_zero_times() {
+    use backdrive_hardware::JointBackend;
+    report_panics_without_backtrace();
+    let mut cfg = LaunchConfig::default();
+    cfg.pipeline.clock = backdrive_config::ClockMode::Sim;
+    cfg.hardware.backend = backdrive_config::Backend::Ethercat;
+    cfg.hardware.ethercat = Some(backdrive_config::EthercatConfig {
+        rated_torque_nm: 0.5,
+        joint_torque: Some(backdrive_config::JointTorqueChannel {
+            index: 0x2001,
+            subindex: 0,
+            nm_per_count: cfg.sensor.te_incremental_resolution_nm,
+        }),
+        ..Default::default()
+    });
+    let mut b = backdrive_ethercat::EthercatBackend::from_config(&cfg).expect("start-up");
+    let p = cfg.period_ns();
+    let cmd = Command::default();
+    let (mut valid, mut faulted, mut max_tau) = (0u64, 0u64, 0.0f64);
+    let mut run = |b: &mut backdrive_ethercat::EthercatBackend, from: u64, to: u64| {
+        for k in from..to {
+            let inj = &mut b.emulator_mut().unwrap().inject;
+            match k % 2000 {
+                500 => inj.wrong_wkc_frames = 1,
+                1000 => inj.drop_frames = 1,
+                1500 => inj.late_frames = 1,
+                1900 => inj.drive_fault = Some(0x2310),
+                0 | 520 | 1020 | 1520 | 1920 => b.master.reset(),
+                _ => {}
+            }
+            let u = 0.2 * ((k as f64) * 0.01).sin();
+            std::hint::black_box(b.truth(k, k * p, u, &cmd, 0));
+            b.apply(k, u, None);
+            let r = b.registers(k + 1, (k + 1) * p);
+            if r.header.is_valid() {
+                valid += 1;
+            } else if r.header.flags & flags::ANY_FAULT != 0 {
+                faulted += 1;
+            }
+            max_tau = max_tau.max(b.emulator().unwrap().applied_torque_nm().abs());
+        }
+    };
+    b.registers(0, 0);
+    run(&mut b, 0, 100);
+    let before = thread_allocations();
+    run(&mut b, 100, 10_100);
+    let allocations = thread_allocations() - before;
+    assert_eq!(allocations, 0, "allocations in 10 000 EtherCAT back-end cycles");
+    assert!(valid > 9000, "the drive was enabled most of the time: {valid} valid");
+    assert!(faulted >= 20, "the fault paths ran: {faulted}");
+    assert!(max_tau > 0.15, "torque reached the joint: {max_tau}");
+    let s = b.emulator().unwrap().stats;
+    assert!(s.dropped >= 5 && s.late >= 5 && s.wrong_wkc >= 5, "{s:?}");
+    assert!(b.counters.lost >= 10 && b.counters.bad_wkc >= 5, "{:?}", b.counters);
+}

@@ -68,6 +68,47 @@ pub struct EthercatConfig {
     /// registers stay zero and flagged channels must not be relied on.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub joint_torque: Option<JointTorqueChannel>,
+    /// Test hook, simulated clock only: a fault the drive emulator injects mid-run.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sim_fault: Option<SimFault>,
+}
+
+/// What the drive emulator injects ([`SimFault::kind`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SimFaultKind {
+    /// The drive faults (0x603F = [`SimFault::error_code`]): fault reaction, then fault.
+    Drive,
+    /// The cyclic frames' replies are lost (no reply).
+    LostFrame,
+    /// The cyclic frames come back with a wrong working counter.
+    WrongWkc,
+    /// The replies come after the cycle's deadline.
+    LateFrame,
+}
+
+/// `[hardware.ethercat.sim_fault]`: a fault injected by the emulator on the simulated clock,
+/// from cycle ⌈`at_s` / period⌉ on, for `frames` frames (a drive fault happens once).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimFault {
+    pub kind: SimFaultKind,
+    /// Simulated time of the fault (s).
+    pub at_s: f64,
+    /// Frames affected (lost, wrong working counter, late); ignored for a drive fault.
+    #[serde(default = "one")]
+    pub frames: u32,
+    /// The drive fault's error code 0x603F (e.g. 0x2310, over-current).
+    #[serde(default = "overcurrent")]
+    pub error_code: u32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+fn overcurrent() -> u32 {
+    0x2310
 }
 
 impl Default for EthercatConfig {
@@ -81,6 +122,7 @@ impl Default for EthercatConfig {
             gear_ratio: 1.0,
             rated_torque_nm: 1.0,
             joint_torque: None,
+            sim_fault: None,
         }
     }
 }

@@ -23,7 +23,8 @@ mod validate;
 pub use controller::{ActuatorConfig, ControllerConfig, ControllerMode, Reference};
 pub use error::{ConfigError, Violation};
 pub use hardware::{
-    Backend, EthercatConfig, HardwareConfig, JointTorqueChannel, DEFAULT_PRODUCT_CODE, DEFAULT_VENDOR_ID,
+    Backend, EthercatConfig, HardwareConfig, JointTorqueChannel, SimFault, SimFaultKind, DEFAULT_PRODUCT_CODE,
+    DEFAULT_VENDOR_ID,
 };
 pub use joint_b::{Condition, IdentifyConfig, JointBConfig};
 pub use parse::{client_settable_key, line_of_key, swappable_key, with_overrides, TEST_HOOK_KEYS};

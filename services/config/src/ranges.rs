@@ -121,6 +121,9 @@ pub const RULES: &[Rule] = &[
     r("hardware.ethercat.joint_torque.index", 8192.0, 24_575.0, "object"),
     r("hardware.ethercat.joint_torque.subindex", 0.0, 255.0, ""),
     r("hardware.ethercat.joint_torque.nm_per_count", 1e-9, 1000.0, "Nm/count"),
+    r("hardware.ethercat.sim_fault.at_s", 0.0, DAY_S, "s"),
+    r("hardware.ethercat.sim_fault.frames", 1.0, 1_000_000.0, "frames"),
+    r("hardware.ethercat.sim_fault.error_code", 0.0, 65_535.0, ""),
 ];
 
 fn matches(pattern: &str, key: &str) -> bool {
@@ -235,6 +238,7 @@ backend = "ethercat"
 [hardware.ethercat]
 interface = "eth0"
 joint_torque = { index = 0x2001, nm_per_count = 0.01 }
+sim_fault = { kind = "lost-frame", at_s = 1.0, frames = 2 }
 "#;
         LaunchConfig::parse(text, "test").unwrap()
     }
@@ -253,6 +257,7 @@ joint_torque = { index = 0x2001, nm_per_count = 0.01 }
             "swap.swap_at_s[]",
             "joint_b.identify.dwell_s",
             "hardware.ethercat.joint_torque.nm_per_count",
+            "hardware.ethercat.sim_fault.frames",
         ] {
             assert!(leaves.iter().any(|(k, _)| k == key), "{key} is not reached: {leaves:?}");
         }

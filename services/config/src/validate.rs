@@ -400,6 +400,12 @@ impl LaunchConfig {
                             .into(),
                     );
                 }
+                if self.pipeline.clock == ClockMode::Realtime && e.sim_fault.is_some() {
+                    bad(
+                        "hardware.ethercat.sim_fault",
+                        "is a test hook of the drive emulator: simulated clock only (pipeline.clock = \"sim\")".into(),
+                    );
+                }
                 let name = &e.interface;
                 if self.pipeline.clock == ClockMode::Realtime && name.is_empty() {
                     bad(

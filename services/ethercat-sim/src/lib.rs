@@ -227,8 +227,10 @@ impl<P: DrivePhysics> Emulator<P> {
         }
         self.stats.frames += 1;
         if let Some(code) = self.inject.drive_fault.take() {
+            // Raised just before this frame: its inputs already show it.
             self.drive.fault(code);
             self.applied_permille = 0;
+            self.refresh_inputs();
         }
         let n = frame.len();
         reply[..n].copy_from_slice(frame);

@@ -7,6 +7,11 @@
 //! `tx_rx_task` allocates per poll and must not run on the real-time path: on a real segment the
 //! frames go through `tx_rx_task_io_uring` on its own pinned thread.
 
+pub mod backend;
+pub mod process;
+
+pub use backend::{BackendError, EthercatBackend};
+
 use backdrive_cia402::{mode, obj, RxPdo, TxPdo};
 use backdrive_config::EthercatConfig;
 use ethercrab::{subdevice_group::PreOp, MainDevice, SubDeviceGroup};

@@ -57,6 +57,13 @@ pub trait JointBackend {
     /// Motor angle (rad) at the end, for the report.
     fn motor_angle_rad(&self) -> f64;
 
+    /// Called once right before the first cycle (after the pipeline's start): a real drive is
+    /// taken to OP and enabled here, so that no gap without frames follows. An error stops the
+    /// hardware process before any cycle.
+    fn start(&mut self) -> Result<(), String> {
+        Ok(())
+    }
+
     /// Called once after the loop (off the real-time path): the drive is brought to a safe
     /// state (a real one: quick stop, then disabled, the bus to PRE-OP).
     fn shutdown(&mut self) {}

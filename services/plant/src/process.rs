@@ -554,8 +554,16 @@ impl backdrive_hardware::JointBackend for LoopbackPlant {
     }
 }
 
-/// The plant process: the hardware process with the loopback back-end.
+/// The plant process: the hardware process with the loopback back-end. A configuration with
+/// another back-end is refused here (the launcher's `backdrive stage plant` runs
+/// `backdrive_ethercat::process::run`, which chooses).
 pub fn run(ctx: RunContext) -> std::convert::Infallible {
+    if ctx.config.hardware.backend != backdrive_config::Backend::Loopback {
+        ctx.fail(
+            "hardware.backend is not \"loopback\": this plant binary runs only the loopback plant; \
+             the launcher's hardware process (`backdrive stage plant`) runs the EtherCAT back-end",
+        );
+    }
     let plant = LoopbackPlant::from_config(&ctx.config);
     run_backend(ctx, plant)
 }
@@ -585,6 +593,9 @@ pub fn run_backend<B: JointBackend>(ctx: RunContext, mut plant: B) -> std::conve
     let (_guard, rt) = setup_rt(&ctx);
     ctx.ready(&rt);
     let Some(t0_ns) = ctx.await_start() else { std::process::exit(0) };
+    if let Err(e) = plant.start() {
+        ctx.fail(&e);
+    }
     regs_pub.update_connections();
     truth_pub.update_connections();
     act_sub.update_connections();

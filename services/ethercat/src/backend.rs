@@ -1,0 +1,615 @@
+//! [`EthercatBackend`]: the hardware process's [`JointBackend`] for one CiA 402 drive in CST
+//! through ethercrab.
+//!
+//! Per cycle k the hardware loop calls `truth(k)`, `apply(k, u)`, `registers(k + 1)`:
+//!
+//! * `apply`: [`Master::output`] for the supervised torque, packed into the process image, one
+//!   `group.tx_rx` (an LRW), its working counter checked.
+//! * `registers`: [`Master::receive`] of the cycle's inputs into [`SensorRegisters`]: a lost
+//!   frame or a wrong working counter flags `FAULT_BUS`, a drive fault `FAULT_DRIVE`, `VALID`
+//!   cleared; either latches and the next frame carries zero torque and quick stop, so the motor
+//!   is at zero within 2 periods.
+//!
+//! Two transports ([`Bus`]):
+//!
+//! * **Simulated clock** ([`SimBus`]): the drive emulator (`ethercat-sim`) in this process, with
+//!   the loopback plant's joint A behind it (`plant::process::LoopbackPlant`, the same code as
+//!   the loopback back-end). ethercrab's futures are polled with a no-op waker on the calling
+//!   thread; each frame ethercrab queues is handed to the emulator and its reply to `PduRx`,
+//!   then the future is polled again: no bus thread, no sleep, no wall-clock wait. A frame the
+//!   emulator does not answer (an injected loss, a late reply) is a lost frame at once
+//!   ([`CycleInput::Lost`]), not after ethercrab's PDU timeout, which therefore never fires.
+//!   The emulator's drive is sampled *after* its physics has advanced the period: `apply(k)`'s
+//!   frame carries u_k (acting from `pipeline.actuation_delay_us` into the period, as on the
+//!   loopback plant), then `emulator.step` integrates [t_k, t_k+1), then `registers(k + 1)`
+//!   exchanges a second frame (the held outputs again) whose inputs are the state at t_k+1.
+//!   Two frames per period: an input frame at the release and an output frame at the
+//!   actuation time, the usual split for a master that samples early and writes late.
+//! * **Real time** ([`RtBus`]): ethercrab's blocking `tx_rx_task_io_uring` on its own thread
+//!   (pinned to `stages.plant.core` with SCHED_FIFO `stages.plant.priority` + 1 where the host
+//!   allows; a warning otherwise), on `hardware.ethercat.interface`. The cycle polls `tx_rx`
+//!   with a waker that unparks it and parks with a deadline ([`RT_REPLY_BUDGET_NS`] after the
+//!   frame is queued): a reply not back by then is [`CycleInput::Lost`]. One frame per period,
+//!   at the hardware process's deadline (`plant.deadline_us`): its outputs are u_k and its
+//!   inputs become the registers of cycle k + 1 (sampled then, not at t_k+1: no distributed
+//!   clocks yet). Start-up to PRE-OP (identity, PDO mapping, CST) happens before the process
+//!   reports ready; PRE-OP → OP and enabling the drive in [`JointBackend::start`], right before
+//!   the first cycle, so the SyncManager watchdog does not see the gap between the two.
+//!
+//! The cycle allocates nothing on the calling thread: ethercrab's `tx_rx` takes a frame of the
+//! static PDU storage and a spin lock on the process image (uncontended: one thread), and
+//! arms an `async_io` timer for its PDU timeout, which is queued to async-io's reactor thread
+//! (a bounded lock-free queue of 1000 operations; only if that thread fell 500 frames behind
+//! would the caller drain it itself, with a lock and a B-tree insert). `tests/alloc_free.rs`
+//! counts it on the simulated transport.
+
+use crate::{check_image, configure, pack_outputs, unpack_inputs, StartError, EXPECTED_WKC};
+use backdrive_cia402::{CycleInput, Master, RxPdo, Scaling};
+use backdrive_config::{ClockMode, EthercatConfig, LaunchConfig, SimFault, SimFaultKind};
+use backdrive_hardware::JointBackend;
+use backdrive_types::{flags, Command, CycleHeader, PlantTruth, SensorRegisters};
+use ethercat_sim::{sii::Identity, Emulator, MAX_FRAME};
+use ethercrab::subdevice_group::{Op, PreOp};
+use ethercrab::{DefaultLock, MainDevice, MainDeviceConfig, PduRx, PduStorage, PduTx, SubDeviceGroup, Timeouts};
+use plant::process::LoopbackPlant;
+use std::future::Future;
+use std::pin::pin;
+use std::sync::Arc;
+use std::task::{Context, Poll, Wake, Waker};
+use std::time::Duration;
+
+/// Frames in flight at most (ethercrab's PDU storage).
+pub const MAX_FRAMES: usize = 16;
+/// Bytes per frame of the PDU storage.
+pub const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
+/// SubDevices the group holds: one drive (two, so that a second one is seen and refused).
+pub const MAX_SUBDEVICES: usize = 2;
+/// Process image bytes of the group.
+pub const MAX_PDI: usize = 32;
+/// Real time: how long after queueing the cycle's frame its reply may take (ns). A round trip
+/// on a short segment is some 10–50 µs; past this the cycle is lost.
+pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
+/// Exchanges start-up may take to bring the drive to operation enabled.
+pub const ENABLE_EXCHANGES: u32 = 32;
+
+type Storage = PduStorage<MAX_FRAMES, MAX_PDU_DATA>;
+type Group<S> = SubDeviceGroup<MAX_SUBDEVICES, MAX_PDI, DefaultLock, S>;
+
+/// Why the back-end could not be started.
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error("{0}")]
+    Start(#[from] StartError),
+    #[error("EtherCAT: hardware.backend is \"ethercat\" but there is no [hardware.ethercat] table")]
+    NoTable,
+    #[error("EtherCAT: the emulator did not answer ethercrab's start-up ({0})")]
+    Stalled(&'static str),
+    #[error("EtherCAT: the drive did not reach operation enabled in CST within {ENABLE_EXCHANGES} exchanges ({0})")]
+    NotEnabled(String),
+    #[error("EtherCAT: cannot run the io_uring task on `{interface}`: {source}")]
+    Io { interface: String, source: std::io::Error },
+    #[error("EtherCAT: no SubDevice group to start (start-up failed earlier)")]
+    NoGroup,
+}
+
+/// The joint behind the simulated drive.
+pub type SimEmulator = Emulator<LoopbackPlant>;
+
+/// The simulated clock's bus: ethercrab's PDU loop wired to the drive emulator in this thread.
+pub struct SimBus {
+    tx: PduTx<'static>,
+    rx: PduRx<'static>,
+    pub emu: SimEmulator,
+    frame: [u8; MAX_FRAME],
+    reply: [u8; MAX_FRAME],
+}
+
+impl SimBus {
+    /// Hands every queued frame to the emulator and its reply back; (frames sent, replies).
+    fn pump(&mut self) -> (u32, u32) {
+        let (mut sent, mut replies) = (0, 0);
+        while let Some(f) = self.tx.next_sendable_frame() {
+            let mut n = 0;
+            let buf = &mut self.frame;
+            let ok = f
+                .send_blocking(|b| {
+                    buf[..b.len()].copy_from_slice(b);
+                    n = b.len();
+                    Ok(b.len())
+                })
+                .is_ok();
+            if !ok {
+                continue;
+            }
+            sent += 1;
+            let m = self.emu.process(&self.frame[..n], &mut self.reply);
+            if m > 0 && self.rx.receive_frame(&self.reply[..m]).is_ok() {
+                replies += 1;
+            }
+        }
+        (sent, replies)
+    }
+
+    /// A late reply held back by the emulator arrives now: after its cycle, ignored by
+    /// ethercrab (its frame was given up).
+    fn deliver_late(&mut self) {
+        let l = self.emu.take_late(&mut self.reply);
+        if l > 0 {
+            let _ = self.rx.receive_frame(&self.reply[..l]);
+        }
+    }
+
+    /// Polls `fut` to completion with a no-op waker, answering its frames. `cyclic`: a poll
+    /// round with nothing to send and no reply means the frame was lost (None). Start-up
+    /// (`cyclic` = false) also waits out ethercrab's own state-machine ticks (zero-length).
+    fn run<F: Future>(&mut self, fut: F, cyclic: bool) -> Option<F::Output> {
+        let mut fut = pin!(fut);
+        let mut cx = Context::from_waker(Waker::noop());
+        let mut idle_rounds = 0u64;
+        loop {
+            if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
+                return Some(v);
+            }
+            let (sent, replies) = self.pump();
+            if sent == 0 && replies == 0 {
+                if cyclic {
+                    return None;
+                }
+                idle_rounds += 1;
+                if idle_rounds > 50_000_000 {
+                    return None;
+                }
+                std::hint::spin_loop();
+            }
+        }
+    }
+}
+
+/// Unparks the cycle thread when ethercrab's receiver completes its frame.
+struct Unpark(std::thread::Thread);
+
+impl Wake for Unpark {
+    fn wake(self: Arc<Self>) {
+        self.0.unpark();
+    }
+    fn wake_by_ref(self: &Arc<Self>) {
+        self.0.unpark();
+    }
+}
+
+/// The real-time bus: `tx_rx_task_io_uring` on its own thread.
+pub struct RtBus {
+    waker: Waker,
+    io: Option<std::thread::JoinHandle<Result<(), std::io::Error>>>,
+    interface: String,
+}
+
+impl RtBus {
+    /// Polls `fut` until it is ready or `deadline_ns` (CLOCK_MONOTONIC) passes (None).
+    fn run<F: Future>(&mut self, fut: F, deadline_ns: u64) -> Option<F::Output> {
+        let mut fut = pin!(fut);
+        let mut cx = Context::from_waker(&self.waker);
+        loop {
+            if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
+                return Some(v);
+            }
+            let now = backdrive_rt::clock::now_ns();
+            if now >= deadline_ns {
+                return None;
+            }
+            std::thread::park_timeout(Duration::from_nanos(deadline_ns - now));
+        }
+    }
+
+    /// Start-up: until ready, failing if the io_uring thread ended (e.g. no CAP_NET_RAW).
+    fn run_startup<F: Future>(&mut self, fut: F) -> Result<F::Output, BackendError> {
+        let mut fut = pin!(fut);
+        let mut cx = Context::from_waker(&self.waker);
+        loop {
+            if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
+                return Ok(v);
+            }
+            if self.io.as_ref().is_some_and(|t| t.is_finished()) {
+                let r = self.io.take().map(|t| t.join());
+                let source = match r {
+                    Some(Ok(Err(e))) => e,
+                    _ => std::io::Error::other("the io_uring thread ended"),
+                };
+                return Err(BackendError::Io { interface: self.interface.clone(), source });
+            }
+            std::thread::park_timeout(Duration::from_millis(1));
+        }
+    }
+}
+
+/// How the frames reach the drive.
+pub enum Bus {
+    Sim(Box<SimBus>),
+    RealTime(RtBus),
+}
+
+enum GroupState {
+    PreOp(Group<PreOp>),
+    Op(Group<Op>),
+    None,
+}
+
+/// What the back-end counted (reported by the hardware process at the end).
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct BusCounters {
+    pub exchanges: u64,
+    pub lost: u64,
+    pub bad_wkc: u64,
+}
+
+/// The EtherCAT back-end: one CiA 402 drive in CST (see the module docs).
+pub struct EthercatBackend {
+    md: &'static MainDevice<'static>,
+    group: GroupState,
+    pub bus: Bus,
+    pub master: Master,
+    cfg: EthercatConfig,
+    period_ns: u64,
+    /// The outputs of the last frame (re-sent by the simulated clock's input frame).
+    last_out: RxPdo,
+    /// Simulated clock: a bad result of `apply`'s frame, reported with the next registers.
+    /// Real time: the inputs of `apply`'s frame, the next registers.
+    pending: Option<CycleInput>,
+    last_regs: SensorRegisters,
+    /// The fault to inject (simulated clock) and the cycle it starts at.
+    sim_fault: Option<(u64, SimFault)>,
+    pub counters: BusCounters,
+}
+
+fn timeouts(sim: bool) -> Timeouts {
+    if sim {
+        // Nothing waits on the wall clock in the simulated transport: a frame is answered within
+        // the poll or is lost at once. The timeouts are generous so that a slow (debug, shared)
+        // host never turns a start-up step into a timeout; the state-machine ticks are zero.
+        Timeouts {
+            pdu: Duration::from_secs(10),
+            state_transition: Duration::from_secs(20),
+            eeprom: Duration::from_secs(10),
+            wait_loop_delay: Duration::ZERO,
+            mailbox_echo: Duration::from_secs(10),
+            mailbox_response: Duration::from_secs(10),
+        }
+    } else {
+        Timeouts { pdu: Duration::from_millis(2), wait_loop_delay: Duration::from_micros(200), ..Default::default() }
+    }
+}
+
+/// A PDU storage and MainDevice of their own (set-up, leaked: one per back-end, 18 KB).
+fn split(sim: bool) -> (PduTx<'static>, PduRx<'static>, &'static MainDevice<'static>) {
+    let storage: &'static Storage = Box::leak(Box::new(PduStorage::new()));
+    let (tx, rx, pdu_loop) = storage.try_split().expect("a fresh PDU storage splits");
+    let md = Box::leak(Box::new(MainDevice::new(pdu_loop, timeouts(sim), MainDeviceConfig::default())));
+    (tx, rx, md)
+}
+
+impl EthercatBackend {
+    /// The back-end of `cfg` (`[hardware.ethercat]`): on the simulated clock the emulator with
+    /// joint A, brought through ethercrab's whole start-up to operation enabled; in real time
+    /// the segment on `interface` to PRE-OP ([`JointBackend::start`] does the rest).
+    pub fn from_config(cfg: &LaunchConfig) -> Result<Self, BackendError> {
+        let e = cfg.hardware.ethercat.clone().ok_or(BackendError::NoTable)?;
+        let scaling = Scaling::new(e.encoder_counts_per_rev, e.gear_ratio, e.rated_torque_nm);
+        let mut master = Master::new(scaling);
+        if let Some(j) = e.joint_torque {
+            master = master.with_joint_torque(
+                j.nm_per_count,
+                cfg.sensor.te_incremental_resolution_nm,
+                cfg.sensor.te_absolute_resolution_nm,
+            );
+        }
+        let sim = cfg.pipeline.clock == ClockMode::Sim;
+        let (tx, rx, md) = split(sim);
+        let period_ns = cfg.period_ns();
+        let sim_fault = e.sim_fault.filter(|_| sim).map(|f| ((f.at_s * 1e9 / period_ns as f64).ceil() as u64, f));
+        let bus = if sim {
+            let id = Identity { vendor_id: e.vendor_id, product_code: e.product_code, revision: 1, serial: 1 };
+            let mut emu = Emulator::new(id, scaling, LoopbackPlant::from_config(cfg));
+            if let Some(j) = e.joint_torque {
+                emu.joint_torque_nm_per_count = j.nm_per_count;
+            }
+            Bus::Sim(Box::new(SimBus { tx, rx, emu, frame: [0; MAX_FRAME], reply: [0; MAX_FRAME] }))
+        } else {
+            Bus::RealTime(spawn_io(cfg, &e.interface, tx, rx)?)
+        };
+        let mut b = EthercatBackend {
+            md,
+            group: GroupState::None,
+            bus,
+            master,
+            cfg: e,
+            period_ns,
+            last_out: RxPdo::default(),
+            pending: None,
+            last_regs: SensorRegisters::default(),
+            sim_fault,
+            counters: BusCounters::default(),
+        };
+        b.to_preop()?;
+        if sim {
+            b.to_op_enabled()?;
+        }
+        Ok(b)
+    }
+
+    /// init_single_group and [`configure`] (identity, PDO mapping, CST, rated torque).
+    fn to_preop(&mut self) -> Result<(), BackendError> {
+        let md = self.md;
+        let init = md.init_single_group::<MAX_SUBDEVICES, MAX_PDI>(ethercrab::std::ethercat_now);
+        let group = match &mut self.bus {
+            Bus::Sim(b) => b.run(init, false).ok_or(BackendError::Stalled("init"))?,
+            Bus::RealTime(b) => b.run_startup(init)?,
+        }
+        .map_err(StartError::from)?;
+        let conf = configure(md, &group, &self.cfg);
+        match &mut self.bus {
+            Bus::Sim(b) => b.run(conf, false).ok_or(BackendError::Stalled("configure"))?,
+            Bus::RealTime(b) => b.run_startup(conf)?,
+        }?;
+        self.group = GroupState::PreOp(group);
+        Ok(())
+    }
+
+    /// PRE-OP → OP, the image checked, then the CiA 402 sequence to operation enabled.
+    fn to_op_enabled(&mut self) -> Result<(), BackendError> {
+        let GroupState::PreOp(group) = std::mem::replace(&mut self.group, GroupState::None) else {
+            return Err(BackendError::NoGroup);
+        };
+        let md = self.md;
+        let op = group.into_op(md);
+        let group = match &mut self.bus {
+            Bus::Sim(b) => b.run(op, false).ok_or(BackendError::Stalled("into_op"))?,
+            Bus::RealTime(b) => b.run_startup(op)?,
+        }
+        .map_err(StartError::from)?;
+        {
+            let sd = group.subdevice(md, 0).map_err(StartError::from)?;
+            let io = sd.io_raw();
+            check_image(io.inputs().len(), io.outputs().len(), &self.cfg)?;
+        }
+        self.group = GroupState::Op(group);
+        let mut last = None;
+        for _ in 0..ENABLE_EXCHANGES {
+            let out = self.master.output(0.0);
+            let input = self.exchange(out, RT_REPLY_BUDGET_NS);
+            self.master.receive(0, 0, input);
+            last = Some(input);
+            if self.master.operational() {
+                return Ok(());
+            }
+        }
+        Err(BackendError::NotEnabled(format!(
+            "state {:?}, latched {:?}, last inputs {last:?}",
+            self.master.state(),
+            self.master.fault()
+        )))
+    }
+
+    /// One LRW with `out`: the cycle's inputs (bounded by `budget_ns` in real time).
+    fn exchange(&mut self, out: RxPdo, budget_ns: u64) -> CycleInput {
+        self.last_out = out;
+        self.counters.exchanges += 1;
+        let GroupState::Op(group) = &self.group else {
+            self.counters.lost += 1;
+            return CycleInput::Lost;
+        };
+        let md = self.md;
+        let Ok(sd) = group.subdevice(md, 0) else {
+            return CycleInput::Lost;
+        };
+        pack_outputs(&out, &mut sd.outputs_raw_mut());
+        let fut = group.tx_rx(md);
+        let r = match &mut self.bus {
+            Bus::Sim(b) => {
+                b.deliver_late();
+                b.run(fut, true)
+            }
+            Bus::RealTime(b) => b.run(fut, backdrive_rt::clock::now_ns() + budget_ns),
+        };
+        match r {
+            Some(Ok(resp)) if resp.working_counter == EXPECTED_WKC => CycleInput::Ok(unpack_inputs(&sd.inputs_raw())),
+            Some(Ok(resp)) => {
+                self.counters.bad_wkc += 1;
+                CycleInput::BadWkc { got: resp.working_counter, expected: EXPECTED_WKC }
+            }
+            Some(Err(_)) | None => {
+                self.counters.lost += 1;
+                CycleInput::Lost
+            }
+        }
+    }
+
+    /// The simulated fault of cycle `k`, armed in the emulator before the frame that brings the
+    /// registers of cycle `k`.
+    fn arm_sim_fault(&mut self, k: u64) {
+        let (Some((at, f)), Bus::Sim(b)) = (self.sim_fault, &mut self.bus) else {
+            return;
+        };
+        if k != at {
+            return;
+        }
+        let inj = &mut b.emu.inject;
+        match f.kind {
+            SimFaultKind::Drive => inj.drive_fault = Some(f.error_code as u16),
+            SimFaultKind::LostFrame => inj.drop_frames = f.frames,
+            SimFaultKind::WrongWkc => inj.wrong_wkc_frames = f.frames,
+            SimFaultKind::LateFrame => inj.late_frames = f.frames,
+        }
+        self.sim_fault = None;
+    }
+
+    /// The torque the drive applies for the supervised command `u`: its per-mille quantum
+    /// while the master passes torque, else zero.
+    pub fn applied_torque_nm(&self, u: f64) -> f64 {
+        if self.master.operational() {
+            let s = self.master.scaling();
+            s.permille_to_torque_nm(s.torque_to_permille(u))
+        } else {
+            0.0
+        }
+    }
+
+    /// The emulator (simulated clock).
+    pub fn emulator(&self) -> Option<&SimEmulator> {
+        match &self.bus {
+            Bus::Sim(b) => Some(&b.emu),
+            Bus::RealTime(_) => None,
+        }
+    }
+
+    /// The emulator, mutably (fault injection in tests).
+    pub fn emulator_mut(&mut self) -> Option<&mut SimEmulator> {
+        match &mut self.bus {
+            Bus::Sim(b) => Some(&mut b.emu),
+            Bus::RealTime(_) => None,
+        }
+    }
+}
+
+/// Spawns `tx_rx_task_io_uring` on `interface`, pinned and SCHED_FIFO where allowed.
+fn spawn_io(
+    cfg: &LaunchConfig,
+    interface: &str,
+    tx: PduTx<'static>,
+    rx: PduRx<'static>,
+) -> Result<RtBus, BackendError> {
+    let sc = &cfg.stages.plant;
+    let (core, priority) = (sc.core, sc.priority.map(|p| (p + 1).min(99)));
+    let name = interface.to_string();
+    let io = std::thread::Builder::new()
+        .name("ethercat-io".into())
+        .spawn(move || {
+            if let Some(c) = core {
+                if let Err(e) = backdrive_rt::rtsetup::set_affinity(c) {
+                    backdrive_rt::elogln!("ethercat-io: not pinned to core {c}: {e}");
+                }
+            }
+            if let Some(p) = priority {
+                if let Err(e) = backdrive_rt::rtsetup::set_sched_fifo(p) {
+                    backdrive_rt::elogln!("ethercat-io: SCHED_FIFO {p} refused, running SCHED_OTHER: {e}");
+                }
+            }
+            ethercrab::std::tx_rx_task_io_uring(&name, tx, rx).map(|_| ())
+        })
+        .map_err(|source| BackendError::Io { interface: interface.into(), source })?;
+    let waker = Waker::from(Arc::new(Unpark(std::thread::current())));
+    Ok(RtBus { waker, io: Some(io), interface: interface.into() })
+}
+
+impl JointBackend for EthercatBackend {
+    fn registers(&mut self, k: u64, release_ns: u64) -> SensorRegisters {
+        let input = match self.bus {
+            Bus::Sim(_) => {
+                self.arm_sim_fault(k);
+                let fresh = self.exchange(self.last_out, RT_REPLY_BUDGET_NS);
+                // A bad output frame of this period counts as the period's bus fault.
+                match self.pending.take() {
+                    Some(bad) if matches!(fresh, CycleInput::Ok(_)) => bad,
+                    _ => fresh,
+                }
+            }
+            Bus::RealTime(_) => match self.pending.take() {
+                Some(i) => i,
+                None => self.exchange(self.last_out, RT_REPLY_BUDGET_NS),
+            },
+        };
+        let r = self.master.receive(k, release_ns, input);
+        self.last_regs = r;
+        r
+    }
+
+    fn apply(&mut self, k: u64, u: f64, _apply_substep: Option<u32>) {
+        let out = self.master.output(u);
+        let input = self.exchange(out, RT_REPLY_BUDGET_NS);
+        match &mut self.bus {
+            Bus::Sim(b) => {
+                self.pending = (!matches!(input, CycleInput::Ok(_))).then_some(input);
+                b.emu.step(k, (k + 1) * self.period_ns);
+            }
+            Bus::RealTime(_) => self.pending = Some(input),
+        }
+    }
+
+    fn truth(&self, k: u64, release_ns: u64, u: f64, cmd: &Command, cmd_flags: u32) -> PlantTruth {
+        let applied = self.applied_torque_nm(u);
+        let mut t = match &self.bus {
+            Bus::Sim(b) => b.emu.physics.truth(k, release_ns, applied, cmd, cmd_flags),
+            Bus::RealTime(_) => {
+                // What the drive measured: no link encoder, no true friction or load.
+                let s = self.master.scaling();
+                let aux = self.last_regs.aux_counts;
+                PlantTruth {
+                    header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
+                    t_s: k as f64 * self.period_ns as f64 * 1e-9,
+                    theta_m_rad: s.counts_to_rad(self.last_regs.motor_encoder_counts),
+                    omega_m_rad_s: s.velocity_to_rad_s(aux[1] as i32),
+                    tau_m_nm: applied,
+                    ref_rad: cmd.ref_rad,
+                    tau_f_hat_nm: cmd.tau_f_hat_nm,
+                    tau_t_meas_nm: cmd.tau_t_meas_nm,
+                    cmd_diag: cmd.diag,
+                    cmd_cycle: cmd.header.cycle,
+                    cmd_flags: cmd.header.flags,
+                    cmd_generation: cmd.header.generation,
+                    est_flags: cmd.est_flags,
+                    cmd_tau_m_nm: cmd.tau_m_nm,
+                    ..Default::default()
+                }
+            }
+        };
+        // The registers the pipeline got are the master's, not the emulator joint's own.
+        t.reg_motor_encoder_counts = self.last_regs.motor_encoder_counts;
+        t.reg_te_incremental_counts = self.last_regs.te_incremental_counts;
+        t.reg_te_absolute_counts = self.last_regs.te_absolute_counts;
+        t.reg_aux0_counts = self.last_regs.aux_counts[0];
+        t
+    }
+
+    fn start(&mut self) -> Result<(), String> {
+        if matches!(self.group, GroupState::PreOp(_)) {
+            self.to_op_enabled().map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+
+    fn link_angle_rad(&self) -> f64 {
+        match &self.bus {
+            Bus::Sim(b) => b.emu.physics.link_angle_rad(),
+            Bus::RealTime(_) => f64::NAN,
+        }
+    }
+
+    fn motor_angle_rad(&self) -> f64 {
+        match &self.bus {
+            Bus::Sim(b) => b.emu.physics.motor_angle_rad(),
+            Bus::RealTime(_) => self.master.scaling().counts_to_rad(self.last_regs.motor_encoder_counts),
+        }
+    }
+
+    /// Quick stop, then disable voltage (a few exchanges), off the real-time path.
+    fn shutdown(&mut self) {
+        if !matches!(self.group, GroupState::Op(_)) {
+            return;
+        }
+        let qs = RxPdo {
+            controlword: backdrive_cia402::ControlCommand::QuickStop.controlword(),
+            mode: backdrive_cia402::mode::CST,
+            target_torque: 0,
+        };
+        let off = RxPdo { controlword: backdrive_cia402::ControlCommand::DisableVoltage.controlword(), ..qs };
+        for out in [qs, qs, off, off] {
+            let _ = self.exchange(out, 1_000_000);
+        }
+        backdrive_rt::elogln!(
+            "ethercat: {} exchanges, {} lost, {} with a wrong working counter; master fault {:?}",
+            self.counters.exchanges,
+            self.counters.lost,
+            self.counters.bad_wkc,
+            self.master.fault()
+        );
+    }
+}
