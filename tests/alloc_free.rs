@@ -413,9 +413,9 @@ fn the_ethercat_cycle_code_allocates_zero_times() {
 /// the process image, ethercrab's `group.tx_rx` polled with a no-op waker, the emulator answering
 /// its LRW, the joint-A physics stepping) and `registers` (the input frame, its working counter,
 /// `Master::receive`), for 10 000 cycles, with a lost frame, a wrong working counter, a late reply
-/// and a drive fault (each followed by the operator's reset) on the way. ethercrab arms an
-/// async-io timer per frame (its PDU timeout): that goes to async-io's reactor thread through a
-/// bounded queue and is not counted here (other thread); see `services/ethercat/src/backend.rs`.
+/// and a drive fault (each followed by the operator's reset) on the way. (ethercrab's per-frame
+/// PDU timer is `async_io::Timer::never()` on this transport: no reactor thread is involved,
+/// `services/ethercat/src/backend.rs`.)
 #[test]
 fn the_ethercat_backend_cycle_allocates_zero_times() {
     use backdrive_hardware::JointBackend;

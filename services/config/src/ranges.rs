@@ -220,6 +220,8 @@ mod tests {
     /// A config with every optional numeric key set, so each one is serialised and checked.
     fn everything() -> LaunchConfig {
         let text = r#"
+[pipeline]
+clock = "sim"
 [stages.plant]
 core = 0
 priority = 80

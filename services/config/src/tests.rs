@@ -293,3 +293,24 @@ fn the_ethercat_scaling_sets_the_motor_angle_per_count() {
     // The effective config round-trips through what the children read.
     assert_eq!(LaunchConfig::parse(&c.to_toml(), "effective").unwrap(), c);
 }
+
+/// The emulator's fault hook is for the simulated clock only, and its kind is one of four.
+#[test]
+fn the_ethercat_sim_fault_hook_is_simulated_clock_only() {
+    let e = err_at(
+        "[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"eth0\"\n\
+         sim_fault = { kind = \"drive\", at_s = 1.0 }\n",
+        "hardware.ethercat.sim_fault",
+    );
+    assert!(e.message.contains("simulated clock"), "{e}");
+    let text = "[pipeline]\nclock = \"sim\"\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\n\
+                sim_fault = { kind = \"lost-frame\", at_s = 1.5, frames = 3 }\n";
+    let c = LaunchConfig::parse(text, "t").unwrap();
+    let f = c.hardware.ethercat.unwrap().sim_fault.unwrap();
+    assert_eq!((f.kind, f.at_s, f.frames, f.error_code), (crate::SimFaultKind::LostFrame, 1.5, 3, 0x2310));
+    err_at(
+        "[pipeline]\nclock = \"sim\"\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\n\
+         sim_fault = { kind = \"smoke\", at_s = 1.0 }\n",
+        "hardware.ethercat.sim_fault.kind",
+    );
+}

@@ -36,12 +36,15 @@
 //!   reports ready; PRE-OP → OP and enabling the drive in [`JointBackend::start`], right before
 //!   the first cycle, so the SyncManager watchdog does not see the gap between the two.
 //!
-//! The cycle allocates nothing on the calling thread: ethercrab's `tx_rx` takes a frame of the
-//! static PDU storage and a spin lock on the process image (uncontended: one thread), and
-//! arms an `async_io` timer for its PDU timeout, which is queued to async-io's reactor thread
-//! (a bounded lock-free queue of 1000 operations; only if that thread fell 500 frames behind
-//! would the caller drain it itself, with a lock and a B-tree insert). `tests/alloc_free.rs`
-//! counts it on the simulated transport.
+//! The cycle allocates nothing: ethercrab's `tx_rx` takes a frame of the static PDU storage and
+//! a spin lock on the process image (uncontended: one thread), and arms an `async_io` timer
+//! for its PDU timeout. On the simulated transport every timeout is `Duration::MAX`, i.e.
+//! `Timer::never()`, which touches nothing; `tests/alloc_free.rs` counts the whole cycle there.
+//! In real time the PDU timer is a real one: polling it queues an insert (and its drop a
+//! removal) to async-io's reactor thread through a bounded lock-free queue, with an eventfd
+//! write to wake it; that thread does the B-tree insert (it allocates, in this process's pool,
+//! off the cycle thread). Only if it fell 500 frames behind would the cycle thread drain the
+//! queue itself (a lock and the allocation). Not measured here: it needs the wire.
 
 use crate::{check_image, configure, pack_outputs, unpack_inputs, StartError, EXPECTED_WKC};
 use backdrive_cia402::{CycleInput, Master, RxPdo, Scaling};
@@ -264,15 +267,18 @@ pub struct EthercatBackend {
 fn timeouts(sim: bool) -> Timeouts {
     if sim {
         // Nothing waits on the wall clock in the simulated transport: a frame is answered within
-        // the poll or is lost at once. The timeouts are generous so that a slow (debug, shared)
-        // host never turns a start-up step into a timeout; the state-machine ticks are zero.
+        // the poll or is lost at once. Duration::MAX makes every ethercrab timeout an
+        // `async_io::Timer::never()`, which registers nothing with async-io's reactor (no
+        // reactor thread, no timer queue, no clock); the state-machine ticks are zero-length
+        // (ready at once). A start-up the emulator does not answer ends in
+        // [`BackendError::Stalled`] after a bounded number of idle polls.
         Timeouts {
-            pdu: Duration::from_secs(10),
-            state_transition: Duration::from_secs(20),
-            eeprom: Duration::from_secs(10),
+            pdu: Duration::MAX,
+            state_transition: Duration::MAX,
+            eeprom: Duration::MAX,
             wait_loop_delay: Duration::ZERO,
-            mailbox_echo: Duration::from_secs(10),
-            mailbox_response: Duration::from_secs(10),
+            mailbox_echo: Duration::MAX,
+            mailbox_response: Duration::MAX,
         }
     } else {
         Timeouts { pdu: Duration::from_millis(2), wait_loop_delay: Duration::from_micros(200), ..Default::default() }

@@ -393,7 +393,7 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
                 return Err(LaunchError::UnknownStage { name });
             };
             let run: fn(backdrive_rt::child::RunContext) -> std::convert::Infallible = match id {
-                StageId::Plant => plant::run,
+                StageId::Plant => backdrive_ethercat::process::run,
                 StageId::SensorReader => sensor_reader::run,
                 StageId::Estimator => estimator::run,
                 StageId::Controller => controller::run,
