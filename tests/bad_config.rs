@@ -82,24 +82,6 @@ fn spin_on_a_shared_core() {
     );
 }
 
-/// `[hardware] backend = "ethercat"` runs in the hardware process, but the in-process runner has
-/// only the loopback plant: refused (naming the back-end key and its line) rather than closing the
-/// loop through the loopback plant behind the user's back.
-#[test]
-fn ethercat_backend_on_the_in_process_runner_is_refused() {
-    let extra = "\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"\"\n";
-    let dir = tmpdir("ethercat-in-process");
-    let cfg = config(&dir, &[("clock = \"realtime\"", "clock = \"sim\"\nrunner = \"in-process\"")], extra);
-    let n = std::fs::read_to_string(&cfg).unwrap().lines().position(|l| l.starts_with("backend =")).unwrap() + 1;
-    let (o, run) = launch(&cfg, &dir.join("out"), &[]);
-    let t = text(&o);
-    assert_eq!(o.status.code(), Some(2), "{t}");
-    assert!(t.contains("key `hardware.backend`") && t.contains(&format!("launch.toml:{n}:")), "{t}");
-    assert!(t.contains("in-process"), "{t}");
-    assert!(run.is_none(), "nothing may start: {t}");
-    let _ = std::fs::remove_dir_all(&dir);
-}
-
 /// On the real-time clock the EtherCAT back-end needs the segment's interface: refused at
 /// validation, before any raw socket is opened.
 #[test]

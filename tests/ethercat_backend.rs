@@ -23,6 +23,9 @@
 //! it can; its residual is not bounded by this arithmetic, which is why the measured figure is
 //! printed beside the bound.)
 //!
+//! The in-process runner (`--in-process`) gives the processes' trace byte for byte with the
+//! EtherCAT back-end too.
+//!
 //! Also: a lost frame and a drive fault injected into the emulator mid-run
 //! (`hardware.ethercat.sim_fault`) give zero torque in the trace within 2 periods and a
 //! DEGRADED verdict.
@@ -45,10 +48,14 @@ fn loopback_text() -> String {
 }
 
 fn run(name: &str, text: &str, expect_exit: i32) -> std::path::PathBuf {
+    run_with(name, text, expect_exit, &["--sim"])
+}
+
+fn run_with(name: &str, text: &str, expect_exit: i32, args: &[&str]) -> std::path::PathBuf {
     let dir = tmpdir(name);
     let cfg = dir.join("launch.toml");
     std::fs::write(&cfg, text).unwrap();
-    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim"]);
+    let (o, run) = launch(&cfg, &dir.join("out"), args);
     exited_with(&o, expect_exit);
     run.expect("a run folder")
 }
@@ -105,6 +112,21 @@ fn a1_step_through_both_back_ends_agrees_within_the_cia402_quantisation() {
     // The experiment happened in both: the step of 20π rad was followed.
     let target = 20.0 * std::f64::consts::PI;
     assert!((fe - target).abs() < 0.1 && (fl - target).abs() < 0.1, "final θ_m {fe}, {fl}");
+    // The in-process runner runs the same back-end code (`plant::process::sim_cycle` with the
+    // EtherCAT back-end): the same trace, byte for byte.
+    let ip = run_with("ecat-a1-inprocess", &ethercat_text(), 0, &["--sim", "--in-process"]);
+    let read = |r: &std::path::Path| std::fs::read(r.join("trace.csv")).unwrap();
+    assert!(read(&ip) == read(&ec), "the in-process EtherCAT trace differs from the processes' one");
+    for r in [ec, lb, ip] {
+        remove_test_dir(&r);
+    }
+}
+
+/// Removes the test folder a run folder (`<dir>/out/<run>`) is in.
+fn remove_test_dir(run: &std::path::Path) {
+    if let Some(dir) = run.parent().and_then(|o| o.parent()) {
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }
 
 /// A fault injected by the emulator at 1.5 s (cycle 3000): the registers of that cycle are
@@ -129,5 +151,6 @@ fn a_lost_frame_or_a_drive_fault_mid_run_zeroes_the_motor_within_two_periods() {
         println!("{kind} at cycle {k}: applied torque zero from cycle {first_zero}");
         assert!(first_zero <= k + 1, "{kind}: zero at cycle {first_zero}, more than 2 periods after {k}");
         assert!(t[k + 1..].iter().all(|r| r.tau_m_nm == 0.0), "{kind}: the fault latches (zero to the end)");
+        remove_test_dir(&r);
     }
 }

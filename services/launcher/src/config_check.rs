@@ -78,25 +78,9 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, EffectiveConf
             message: format!("a swap at {t} s is after the end of the run ({} s)", cfg.pipeline.duration_s),
         }));
     }
-    // The EtherCAT back-end runs in the hardware process (`backdrive stage plant`): on the simulated
-    // clock against the drive emulator, in real time on `hardware.ethercat.interface` (validation
-    // requires it there). The in-process runner has only the loopback plant: refuse rather than
-    // close the loop through it behind the user's back.
-    if cfg.hardware.backend == backdrive_config::Backend::Ethercat
-        && cfg.pipeline.clock == ClockMode::Sim
-        && cfg.pipeline.runner == backdrive_config::Runner::InProcess
-    {
-        let key = if args.in_process { "pipeline.runner" } else { "hardware.backend" };
-        let line = std::fs::read_to_string(&args.config).ok().and_then(|t| backdrive_config::line_of_key(&t, key));
-        return Err(EffectiveConfigError::Config(ConfigError {
-            file: args.config.display().to_string(),
-            line,
-            key: key.into(),
-            message: "the in-process runner (pipeline.runner = \"in-process\", --in-process) runs only the \
-                      loopback plant; the EtherCAT back-end runs with the processes runner (drop --in-process)"
-                .into(),
-        }));
-    }
+    // The EtherCAT back-end runs in the hardware process (`backdrive stage plant`) or the
+    // in-process runner: on the simulated clock against the drive emulator, in real time on
+    // `hardware.ethercat.interface` (validation requires it there).
     Ok(cfg)
 }
 

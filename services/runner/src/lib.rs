@@ -23,7 +23,8 @@
 //! (a first attempt through the recorder's `McapOut` wrote a file that differed from the
 //! processes' and cost ten times the loop's time; it is left out until it matches).
 
-use backdrive_config::{LaunchConfig, PlantModel};
+use backdrive_config::{Backend, LaunchConfig, PlantModel};
+use backdrive_hardware::JointBackend;
 use backdrive_report::{InputRow, InputWriter, TraceRow, TraceWriter};
 use backdrive_rt::clock::now_ns;
 use backdrive_rt::stage::{LockStep, Stage, StageLifecycle};
@@ -46,6 +47,9 @@ pub enum RunnerError {
     /// `trace.csv` could not be created or written.
     #[error("{path}: {source}")]
     Trace { path: PathBuf, source: std::io::Error },
+    /// The hardware back-end could not be started (the EtherCAT start-up against the emulator).
+    #[error("hardware: {0}")]
+    Hardware(String),
     /// A stage produced no output for a cycle (the multi-process lock-step would stall there).
     #[error("the lock-step stalled at cycle {cycle}: the {stage} published no output")]
     Stalled { cycle: u64, stage: &'static str },
@@ -78,6 +82,9 @@ pub fn run(cfg: &LaunchConfig, run_dir: &Path) -> Result<InProcessRun, RunnerErr
     run_chain(cfg, run_dir, est, ctl)
 }
 
+/// The chain with the hardware back-end of `[hardware] backend`: the loopback plant, or the
+/// EtherCAT back-end on its simulated transport (ethercrab and the drive emulator, pumped on this
+/// thread), both through `plant::process::sim_cycle`.
 fn run_chain<E, C>(
     cfg: &LaunchConfig,
     run_dir: &Path,
@@ -88,14 +95,43 @@ where
     E: StageLifecycle + Stage<In = SensorRegisters, Out = Estimate>,
     C: controller::ControlStep,
 {
+    match cfg.hardware.backend {
+        Backend::Loopback => {
+            let (plant, sup) = plant::process::sim_plant(cfg);
+            run_loop(cfg, run_dir, est, ctl, plant, sup)
+        }
+        Backend::Ethercat => {
+            let mut b = backdrive_ethercat::EthercatBackend::from_config(cfg)
+                .map_err(|e| RunnerError::Hardware(e.to_string()))?;
+            b.start().map_err(RunnerError::Hardware)?;
+            let sup = plant::process::CommandSupervisor::new(cfg.plant.watchdog_cycles);
+            run_loop(cfg, run_dir, est, ctl, b, sup)
+        }
+    }
+}
+
+fn run_loop<E, C, B>(
+    cfg: &LaunchConfig,
+    run_dir: &Path,
+    est: E,
+    ctl: controller::Arbitrated<C>,
+    mut plant: B,
+    mut sup: plant::process::CommandSupervisor,
+) -> Result<InProcessRun, RunnerError>
+where
+    E: StageLifecycle + Stage<In = SensorRegisters, Out = Estimate>,
+    C: controller::ControlStep,
+    B: JointBackend,
+{
     let period_ns = cfg.period_ns();
     let period_s = period_ns as f64 * 1e-9;
-    let sr = sensor_reader::SensorReader::new(cfg.sensor.clone()).with_period_s(period_s);
+    let sr = sensor_reader::SensorReader::new(cfg.sensor.clone())
+        .with_period_s(period_s)
+        .with_rad_per_count(cfg.motor_rad_per_count());
     let mut sr = LockStep::new(sr);
     let mut est = LockStep::new(est);
     let mut ctl = LockStep::new(ctl);
     let mut act = LockStep::new(actuator_writer::ActuatorWriter::new(cfg.actuator.clone()));
-    let (mut plant, mut sup) = plant::process::sim_plant(cfg);
     let n_cycles = plant::process::sim_cycles(cfg);
 
     let path = run_dir.join("trace.csv");
@@ -132,6 +168,7 @@ where
     iw.flush().map_err(inputs_err)?;
     let wall_s = started.elapsed().as_secs_f64();
     sup.finish();
+    plant.shutdown();
 
     let common = |name: &str, id: StageId| StageStats {
         stage: name.into(),
