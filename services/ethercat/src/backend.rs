@@ -37,14 +37,14 @@
 //!   the first cycle, so the SyncManager watchdog does not see the gap between the two.
 //!
 //! The cycle allocates nothing: ethercrab's `tx_rx` takes a frame of the static PDU storage and
-//! a spin lock on the process image (uncontended: one thread), and arms an `async_io` timer
-//! for its PDU timeout. On the simulated transport every timeout is `Duration::MAX`, i.e.
-//! `Timer::never()`, which touches nothing; `tests/alloc_free.rs` counts the whole cycle there.
-//! In real time the PDU timer is a real one: polling it queues an insert (and its drop a
-//! removal) to async-io's reactor thread through a bounded lock-free queue, with an eventfd
-//! write to wake it; that thread does the B-tree insert (it allocates, in this process's pool,
-//! off the cycle thread). Only if it fell 500 frames behind would the cycle thread drain the
-//! queue itself (a lock and the allocation). Not measured here: it needs the wire.
+//! a spin lock on the process image (uncontended: one thread), and creates an `async_io` timer
+//! for its PDU timeout. Every ethercrab timeout is `Duration::MAX` here ([`timeouts`]), i.e.
+//! `Timer::never()`, which touches nothing (with a real timeout, each frame would queue an
+//! insert and a removal to async-io's reactor thread, which allocates for them in this
+//! process's pool: measured on the simulated clock, the hardware process's loop meter showed up
+//! to 8 allocations in a cycle with real timeouts, and at most 2 (iceoryx2's loans, as with the
+//! loopback plant) with these). `tests/alloc_free.rs` counts the whole cycle on the
+//! simulated transport.
 
 use crate::{check_image, configure, pack_outputs, unpack_inputs, StartError, EXPECTED_WKC};
 use backdrive_cia402::{CycleInput, Master, RxPdo, Scaling};
@@ -74,6 +74,8 @@ pub const MAX_PDI: usize = 32;
 pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
 /// Exchanges start-up may take to bring the drive to operation enabled.
 pub const ENABLE_EXCHANGES: u32 = 32;
+/// Real time: the longest one start-up step (init, configure, PRE-OP → OP) may take (s).
+pub const STARTUP_STEP_S: u64 = 10;
 
 type Storage = PduStorage<MAX_FRAMES, MAX_PDU_DATA>;
 type Group<S> = SubDeviceGroup<MAX_SUBDEVICES, MAX_PDI, DefaultLock, S>;
@@ -85,7 +87,7 @@ pub enum BackendError {
     Start(#[from] StartError),
     #[error("EtherCAT: hardware.backend is \"ethercat\" but there is no [hardware.ethercat] table")]
     NoTable,
-    #[error("EtherCAT: the emulator did not answer ethercrab's start-up ({0})")]
+    #[error("EtherCAT: start-up step `{0}` did not complete (no answer from the segment or the emulator)")]
     Stalled(&'static str),
     #[error("EtherCAT: the drive did not reach operation enabled in CST within {ENABLE_EXCHANGES} exchanges ({0})")]
     NotEnabled(String),
@@ -204,10 +206,12 @@ impl RtBus {
         }
     }
 
-    /// Start-up: until ready, failing if the io_uring thread ended (e.g. no CAP_NET_RAW).
-    fn run_startup<F: Future>(&mut self, fut: F) -> Result<F::Output, BackendError> {
+    /// Start-up step `step`: until ready, at most [`STARTUP_STEP_S`], failing at once if the
+    /// io_uring thread ended (e.g. no CAP_NET_RAW for the raw socket).
+    fn run_startup<F: Future>(&mut self, fut: F, step: &'static str) -> Result<F::Output, BackendError> {
         let mut fut = pin!(fut);
         let mut cx = Context::from_waker(&self.waker);
+        let deadline = std::time::Instant::now() + Duration::from_secs(STARTUP_STEP_S);
         loop {
             if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
                 return Ok(v);
@@ -219,6 +223,9 @@ impl RtBus {
                     _ => std::io::Error::other("the io_uring thread ended"),
                 };
                 return Err(BackendError::Io { interface: self.interface.clone(), source });
+            }
+            if std::time::Instant::now() >= deadline {
+                return Err(BackendError::Stalled(step));
             }
             std::thread::park_timeout(Duration::from_millis(1));
         }
@@ -261,35 +268,35 @@ pub struct EthercatBackend {
     last_regs: SensorRegisters,
     /// The fault to inject (simulated clock) and the cycle it starts at.
     sim_fault: Option<(u64, SimFault)>,
+    /// The joint's gear ratio N (`joint.gear_ratio`): real time, the link angle is the motor's
+    /// through the gear (no link encoder on the drive).
+    gear_ratio: f64,
     pub counters: BusCounters,
 }
 
-fn timeouts(sim: bool) -> Timeouts {
-    if sim {
-        // Nothing waits on the wall clock in the simulated transport: a frame is answered within
-        // the poll or is lost at once. Duration::MAX makes every ethercrab timeout an
-        // `async_io::Timer::never()`, which registers nothing with async-io's reactor (no
-        // reactor thread, no timer queue, no clock); the state-machine ticks are zero-length
-        // (ready at once). A start-up the emulator does not answer ends in
-        // [`BackendError::Stalled`] after a bounded number of idle polls.
-        Timeouts {
-            pdu: Duration::MAX,
-            state_transition: Duration::MAX,
-            eeprom: Duration::MAX,
-            wait_loop_delay: Duration::ZERO,
-            mailbox_echo: Duration::MAX,
-            mailbox_response: Duration::MAX,
-        }
-    } else {
-        Timeouts { pdu: Duration::from_millis(2), wait_loop_delay: Duration::from_micros(200), ..Default::default() }
+/// ethercrab's timeouts: none. `Duration::MAX` makes every one an `async_io::Timer::never()`,
+/// which registers nothing with async-io's reactor (no reactor thread, no timer queue, no
+/// allocation, no clock). The bounds are this back-end's own: on the simulated transport a frame
+/// is answered within the poll or lost at once; in real time the cycle's reply has
+/// [`RT_REPLY_BUDGET_NS`], each start-up step [`STARTUP_STEP_S`]. (ethercrab retries nothing by
+/// default, so its PDU timeout would only have ended the wait.) The state-machine ticks are
+/// zero-length, as ethercrab's default.
+fn timeouts() -> Timeouts {
+    Timeouts {
+        pdu: Duration::MAX,
+        state_transition: Duration::MAX,
+        eeprom: Duration::MAX,
+        wait_loop_delay: Duration::ZERO,
+        mailbox_echo: Duration::MAX,
+        mailbox_response: Duration::MAX,
     }
 }
 
 /// A PDU storage and MainDevice of their own (set-up, leaked: one per back-end, 18 KB).
-fn split(sim: bool) -> (PduTx<'static>, PduRx<'static>, &'static MainDevice<'static>) {
+fn split() -> (PduTx<'static>, PduRx<'static>, &'static MainDevice<'static>) {
     let storage: &'static Storage = Box::leak(Box::new(PduStorage::new()));
     let (tx, rx, pdu_loop) = storage.try_split().expect("a fresh PDU storage splits");
-    let md = Box::leak(Box::new(MainDevice::new(pdu_loop, timeouts(sim), MainDeviceConfig::default())));
+    let md = Box::leak(Box::new(MainDevice::new(pdu_loop, timeouts(), MainDeviceConfig::default())));
     (tx, rx, md)
 }
 
@@ -309,7 +316,7 @@ impl EthercatBackend {
             );
         }
         let sim = cfg.pipeline.clock == ClockMode::Sim;
-        let (tx, rx, md) = split(sim);
+        let (tx, rx, md) = split();
         let period_ns = cfg.period_ns();
         let sim_fault = e.sim_fault.filter(|_| sim).map(|f| ((f.at_s * 1e9 / period_ns as f64).ceil() as u64, f));
         let bus = if sim {
@@ -333,6 +340,7 @@ impl EthercatBackend {
             pending: None,
             last_regs: SensorRegisters::default(),
             sim_fault,
+            gear_ratio: cfg.joint.gear_ratio,
             counters: BusCounters::default(),
         };
         b.to_preop()?;
@@ -348,13 +356,13 @@ impl EthercatBackend {
         let init = md.init_single_group::<MAX_SUBDEVICES, MAX_PDI>(ethercrab::std::ethercat_now);
         let group = match &mut self.bus {
             Bus::Sim(b) => b.run(init, false).ok_or(BackendError::Stalled("init"))?,
-            Bus::RealTime(b) => b.run_startup(init)?,
+            Bus::RealTime(b) => b.run_startup(init, "init")?,
         }
         .map_err(StartError::from)?;
         let conf = configure(md, &group, &self.cfg);
         match &mut self.bus {
             Bus::Sim(b) => b.run(conf, false).ok_or(BackendError::Stalled("configure"))?,
-            Bus::RealTime(b) => b.run_startup(conf)?,
+            Bus::RealTime(b) => b.run_startup(conf, "configure")?,
         }?;
         self.group = GroupState::PreOp(group);
         Ok(())
@@ -369,7 +377,7 @@ impl EthercatBackend {
         let op = group.into_op(md);
         let group = match &mut self.bus {
             Bus::Sim(b) => b.run(op, false).ok_or(BackendError::Stalled("into_op"))?,
-            Bus::RealTime(b) => b.run_startup(op)?,
+            Bus::RealTime(b) => b.run_startup(op, "into_op")?,
         }
         .map_err(StartError::from)?;
         {
@@ -552,6 +560,7 @@ impl JointBackend for EthercatBackend {
                     header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
                     t_s: k as f64 * self.period_ns as f64 * 1e-9,
                     theta_m_rad: s.counts_to_rad(self.last_regs.motor_encoder_counts),
+                    theta_l_rad: s.counts_to_rad(self.last_regs.motor_encoder_counts) / self.gear_ratio,
                     omega_m_rad_s: s.velocity_to_rad_s(aux[1] as i32),
                     tau_m_nm: applied,
                     ref_rad: cmd.ref_rad,
@@ -585,7 +594,7 @@ impl JointBackend for EthercatBackend {
     fn link_angle_rad(&self) -> f64 {
         match &self.bus {
             Bus::Sim(b) => b.emu.physics.link_angle_rad(),
-            Bus::RealTime(_) => f64::NAN,
+            Bus::RealTime(_) => self.motor_angle_rad() / self.gear_ratio,
         }
     }
 

@@ -100,3 +100,19 @@ fn bus_and_drive_faults_flag_the_registers_and_zero_the_motor_within_two_periods
         assert_eq!(ec.applied_torque_nm(0.2), 0.0, "{name}");
     }
 }
+
+/// The real-time transport on an interface that cannot be opened (no such device, or no
+/// CAP_NET_RAW): start-up fails at once with the interface and the OS error, instead of waiting
+/// for replies that cannot come.
+#[test]
+fn real_time_start_up_on_an_unusable_interface_is_a_clear_error() {
+    let mut c = cfg();
+    c.pipeline.clock = ClockMode::Realtime;
+    c.hardware.ethercat.as_mut().unwrap().interface = "bd-absent0".into();
+    let t = std::time::Instant::now();
+    let e = EthercatBackend::from_config(&c).err().expect("no such interface");
+    let msg = e.to_string();
+    println!("{msg}");
+    assert!(msg.contains("bd-absent0") && msg.contains("io_uring"), "{msg}");
+    assert!(t.elapsed() < std::time::Duration::from_secs(5), "failed at once, not by a timeout");
+}
