@@ -343,15 +343,15 @@ impl EthercatBackend {
             gear_ratio: cfg.joint.gear_ratio,
             counters: BusCounters::default(),
         };
-        b.to_preop()?;
+        b.start_preop()?;
         if sim {
-            b.to_op_enabled()?;
+            b.start_op_enabled()?;
         }
         Ok(b)
     }
 
     /// init_single_group and [`configure`] (identity, PDO mapping, CST, rated torque).
-    fn to_preop(&mut self) -> Result<(), BackendError> {
+    fn start_preop(&mut self) -> Result<(), BackendError> {
         let md = self.md;
         let init = md.init_single_group::<MAX_SUBDEVICES, MAX_PDI>(ethercrab::std::ethercat_now);
         let group = match &mut self.bus {
@@ -369,7 +369,7 @@ impl EthercatBackend {
     }
 
     /// PRE-OP → OP, the image checked, then the CiA 402 sequence to operation enabled.
-    fn to_op_enabled(&mut self) -> Result<(), BackendError> {
+    fn start_op_enabled(&mut self) -> Result<(), BackendError> {
         let GroupState::PreOp(group) = std::mem::replace(&mut self.group, GroupState::None) else {
             return Err(BackendError::NoGroup);
         };
@@ -586,7 +586,7 @@ impl JointBackend for EthercatBackend {
 
     fn start(&mut self) -> Result<(), String> {
         if matches!(self.group, GroupState::PreOp(_)) {
-            self.to_op_enabled().map_err(|e| e.to_string())?;
+            self.start_op_enabled().map_err(|e| e.to_string())?;
         }
         Ok(())
     }
