@@ -82,6 +82,11 @@ fn a1_step_through_both_back_ends_agrees_within_the_cia402_quantisation() {
     for r in [&ec, &lb] {
         assert_eq!(report(r).verdict_class, VerdictClass::Ok, "{}", report(r).verdict);
     }
+    let bus = report(&ec).plant().ethercat.clone().expect("bus figures");
+    // Start-up's enabling exchanges, then two frames per cycle, then the shutdown's four.
+    assert!(bus.exchanges >= 16_000 && bus.lost == 0 && bus.wrong_wkc == 0, "{bus:?}");
+    assert_eq!(bus.master_fault, None);
+    assert!(report(&lb).plant().ethercat.is_none());
     let (te, tl) = (trace(&ec), trace(&lb));
     assert_eq!(te.len(), 8000);
     assert_eq!(te.len(), tl.len());
@@ -143,6 +148,12 @@ fn a_lost_frame_or_a_drive_fault_mid_run_zeroes_the_motor_within_two_periods() {
         let r = run(&format!("ecat-fault-{kind}"), &text, 4);
         let rep = report(&r);
         assert_eq!(rep.verdict_class, VerdictClass::Degraded, "{kind}: {}", rep.verdict);
+        let bus = rep.plant().ethercat.clone().expect("the plant's stats carry the bus figures");
+        let fault = bus.master_fault.clone().unwrap_or_default();
+        match kind {
+            "lost-frame" => assert!(bus.lost == 1 && fault.starts_with("Bus { cycle: 3000"), "{bus:?}"),
+            _ => assert!(bus.lost == 0 && fault.starts_with("Drive { cycle: 3000"), "{bus:?}"),
+        }
         let t = trace(&r);
         let k = 3000usize;
         assert_eq!(t[k].cycle, k as u64);

@@ -591,6 +591,15 @@ impl JointBackend for EthercatBackend {
         Ok(())
     }
 
+    fn bus_report(&self) -> Option<backdrive_hardware::BusReport> {
+        Some(backdrive_hardware::BusReport {
+            exchanges: self.counters.exchanges,
+            lost: self.counters.lost,
+            wrong_wkc: self.counters.bad_wkc,
+            master_fault: self.master.fault().map(|f| format!("{f:?}")),
+        })
+    }
+
     fn link_angle_rad(&self) -> f64 {
         match &self.bus {
             Bus::Sim(b) => b.emu.physics.link_angle_rad(),

@@ -64,7 +64,24 @@ pub trait JointBackend {
         Ok(())
     }
 
+    /// The bus figures of a fieldbus back-end for the hardware process's stats (after the loop,
+    /// off the real-time path); None for the loopback plant.
+    fn bus_report(&self) -> Option<BusReport> {
+        None
+    }
+
     /// Called once after the loop (off the real-time path): the drive is brought to a safe
     /// state (a real one: quick stop, then disabled, the bus to PRE-OP).
     fn shutdown(&mut self) {}
+}
+
+/// A fieldbus back-end's figures at the end of a run ([`JointBackend::bus_report`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BusReport {
+    /// Process-data exchanges, those without a reply in time, those with a wrong working counter.
+    pub exchanges: u64,
+    pub lost: u64,
+    pub wrong_wkc: u64,
+    /// The master's latched fault at the end, if any.
+    pub master_fault: Option<String>,
 }

@@ -812,6 +812,12 @@ pub fn plant_extra<B: JointBackend>(
         actuation_delay_assumed_us: cfg.pipeline.actuation_delay_us,
         drive_latency_us: cfg.plant.drive_latency_us,
         actuation_delay_ns,
+        ethercat: plant.bus_report().map(|b| backdrive_report::EthercatExtra {
+            exchanges: b.exchanges,
+            lost: b.lost,
+            wrong_wkc: b.wrong_wkc,
+            master_fault: b.master_fault,
+        }),
     })
 }
 

@@ -427,6 +427,21 @@ pub struct PlantExtra {
     pub drive_latency_us: u64,
     /// Real time only: sensor sample → command applied by the drive.
     pub actuation_delay_ns: Option<Summary>,
+    /// The EtherCAT back-end's bus figures (`[hardware] backend = "ethercat"` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ethercat: Option<EthercatExtra>,
+}
+
+/// The EtherCAT back-end's figures (`stats/plant.json` → `extra.ethercat`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EthercatExtra {
+    /// Process-data exchanges (LRW frames), those without a reply in time, and those with a
+    /// wrong working counter.
+    pub exchanges: u64,
+    pub lost: u64,
+    pub wrong_wkc: u64,
+    /// The CiA 402 master's latched fault at the end (none: the drive was enabled throughout).
+    pub master_fault: Option<String>,
 }
 
 /// The controller's figures (`stats/controller.json` → `extra`): its estimate arbiter.
