@@ -82,15 +82,15 @@ fn spin_on_a_shared_core() {
     );
 }
 
-/// `[hardware] backend = "ethercat"` validates, but no pipeline process runs that back-end yet:
-/// a launch is refused rather than silently closing the loop through the loopback plant.
+/// On the real-time clock the EtherCAT back-end needs the segment's interface: refused at
+/// validation, before any raw socket is opened.
 #[test]
-fn ethercat_backend_is_refused_until_it_runs() {
+fn ethercat_backend_in_real_time_needs_an_interface() {
     refuse(
-        "ethercat-not-runnable",
+        "ethercat-no-interface",
         &[],
-        "\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"eth0\"\n",
-        "hardware.backend",
+        "\n[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\nvendor_id = 2\n",
+        "hardware.ethercat.interface",
         None,
     );
 }
