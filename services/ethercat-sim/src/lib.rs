@@ -14,8 +14,10 @@
 
 pub mod coe;
 pub mod esc;
+pub mod netns;
 pub mod sii;
 pub mod testing;
+pub mod wire;
 
 use backdrive_cia402::{obj, DriveStateMachine, Scaling};
 use esc::{al, Esc};
