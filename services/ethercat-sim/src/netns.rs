@@ -32,9 +32,7 @@ fn effective_caps() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .find_map(|l| l.strip_prefix("CapEff:"))
-                .and_then(|v| u64::from_str_radix(v.trim(), 16).ok())
+            s.lines().find_map(|l| l.strip_prefix("CapEff:")).and_then(|v| u64::from_str_radix(v.trim(), 16).ok())
         })
         .unwrap_or(0)
 }
@@ -83,7 +81,8 @@ impl VethPair {
         let n = N.fetch_add(1, Ordering::Relaxed);
         // Interface names are at most 15 bytes: "bdm" + pid + "x" + n fits for pids < 10^9.
         let tag = format!("{}x{n}", std::process::id() % 1_000_000_000);
-        let pair = VethPair { netns: format!("bd-ecat-{tag}"), master: format!("bdm{tag}"), subdevice: format!("bds{tag}") };
+        let pair =
+            VethPair { netns: format!("bd-ecat-{tag}"), master: format!("bdm{tag}"), subdevice: format!("bds{tag}") };
         ip(&["netns", "add", &pair.netns])?;
         // From here on, drop cleans up whatever was made.
         ip(&["link", "add", &pair.master, "type", "veth", "peer", "name", &pair.subdevice, "netns", &pair.netns])?;

@@ -1,0 +1,238 @@
+//! Layer 2: the real I/O path. The test makes a network namespace and a veth pair, runs the
+//! `ethercat-sim` binary inside the namespace on one end (an `AF_PACKET` raw socket), and drives
+//! it from the other end with ethercrab's `tx_rx_task_io_uring` on its own thread: init to OP
+//! with the identity check, `configure` (the PDO mapping through CoE SDO), cyclic CST with the
+//! CiA 402 [`Master`] (drive enabled, torque applied, positions coming back), then a wrong
+//! working counter and a lost frame injected into the emulator by signal: each flagged, and
+//! the drive reports zero torque within 2 periods.
+//!
+//! Found here: after a lost frame, ethercrab 0.7.1's `tx_rx_task_io_uring` stays blocked in
+//! `submit_and_wait` for the missing reply, so every later frame times out and the drive keeps
+//! the last torque until its SM watchdog trips. The test (and a back-end on a real segment)
+//! recovers by sending one empty EtherCAT frame after the PDU timeout ([`KICK`]): the
+//! SubDevice echoes it, its arrival completes the blocked read, ethercrab ignores it.
+//!
+//! Needs root (or CAP_NET_ADMIN + CAP_NET_RAW + CAP_SYS_ADMIN) and `ip`; without them it prints
+//! one `SKIP` line and passes. CI runs as root, so there it runs. Timing is never asserted: the
+//! cycle count to each event is searched for, with generous PDU timeouts.
+
+use backdrive_cia402::{CycleInput, Master, Scaling, State};
+use backdrive_config::EthercatConfig;
+use backdrive_ethercat::{check_image, configure, pack_outputs, unpack_inputs, EXPECTED_WKC};
+use backdrive_types::flags;
+use ethercat_sim::netns::{self, ChildGuard, VethPair};
+use ethercrab::{
+    std::{ethercat_now, tx_rx_task_io_uring},
+    MainDevice, MainDeviceConfig, PduStorage, Timeouts,
+};
+use futures_lite::future::block_on;
+use std::io::{BufRead, BufReader};
+use std::process::Stdio;
+use std::sync::mpsc;
+use std::time::Duration;
+
+const MAX_FRAMES: usize = 16;
+const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
+/// The cycle's pacing (not asserted; the emulator steps its physics per frame).
+const PERIOD_NS: u64 = 1_000_000;
+
+/// What one cycle saw.
+#[derive(Debug, Clone, Copy)]
+struct Cycle {
+    flags: u32,
+    /// Position actual (counts, unwrapped) the drive reported.
+    position_counts: i64,
+    /// Torque actual 0x6077 (‰) the drive reported.
+    torque_actual_permille: i64,
+    /// Target torque 0x6071 (‰) sent in the next frame.
+    target_next_permille: i16,
+}
+
+/// An EtherCAT frame without datagrams from the master's MAC: the SubDevice echoes it (source
+/// MAC with the locally-administered bit), ethercrab ignores it (no payload).
+const KICK: [u8; 60] = {
+    let mut f = [0u8; 60];
+    let mut i = 0;
+    while i < 6 {
+        f[i] = 0xFF;
+        f[6 + i] = 0x10;
+        i += 1;
+    }
+    f[12] = 0x88;
+    f[13] = 0xA4;
+    f[15] = 0x10; // EtherCAT header: type 1, length 0
+    f
+};
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(unsafe { libc::kill(pid as i32, sig) }, 0, "signal {sig} to the emulator");
+}
+
+#[test]
+fn ethercrab_io_uring_drives_the_emulator_over_veth() {
+    if let Err(why) = netns::available() {
+        println!("SKIP veth layer-2 test (ethercrab io_uring ↔ ethercat-sim over a veth pair): {why}");
+        return;
+    }
+    let pair = VethPair::create().expect("veth pair and namespace");
+    let mut emulator = ChildGuard(Some(
+        pair.command(std::path::Path::new(env!("CARGO_BIN_EXE_ethercat-sim")))
+            .args(["--interface", &pair.subdevice, "--watchdog-ms", "2000"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn ethercat-sim"),
+    ));
+    let pid = emulator.0.as_ref().unwrap().id();
+    let (line_tx, lines) = mpsc::channel::<String>();
+    let stdout = emulator.0.as_mut().unwrap().stdout.take().unwrap();
+    std::thread::spawn(move || {
+        for l in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = line_tx.send(l);
+        }
+    });
+    let ready = lines.recv_timeout(Duration::from_secs(10)).expect("the emulator's ready line");
+    assert!(ready.starts_with("ethercat-sim: ready on"), "{ready}");
+
+    static STORAGE: PduStorage<MAX_FRAMES, MAX_PDU_DATA> = PduStorage::new();
+    let (tx, rx, pdu_loop) = STORAGE.try_split().expect("split once");
+    let iface = pair.master.clone();
+    let bus = std::thread::Builder::new()
+        .name("ecat-io-uring".into())
+        .spawn(move || tx_rx_task_io_uring(&iface, tx, rx).map(|_| ()))
+        .unwrap();
+
+    let timeouts = Timeouts {
+        pdu: Duration::from_millis(100),
+        state_transition: Duration::from_secs(10),
+        mailbox_response: Duration::from_secs(2),
+        eeprom: Duration::from_millis(500),
+        ..Default::default()
+    };
+    let md = MainDevice::new(pdu_loop, timeouts, MainDeviceConfig::default());
+    let c = EthercatConfig { interface: pair.master.clone(), ..Default::default() };
+    let group = block_on(md.init_single_group::<2, 32>(ethercat_now)).expect("init over veth");
+    assert_eq!(group.len(), 1, "one SubDevice behind the veth");
+    block_on(configure(&md, &group, &c)).expect("identity check, PDO mapping through SDO, CST");
+    let group = block_on(group.into_op(&md)).expect("PRE-OP → SAFE-OP → OP");
+    {
+        let sd = group.subdevice(&md, 0).unwrap();
+        assert_eq!(sd.name(), ethercat_sim::sii::DEVICE_NAME);
+        let io = sd.io_raw();
+        check_image(io.inputs().len(), io.outputs().len(), &c).expect("process image of the mapping");
+    }
+
+    let sd = group.subdevice(&md, 0).unwrap();
+    let mut master = Master::new(Scaling::new(c.encoder_counts_per_rev, c.gear_ratio, c.rated_torque_nm));
+    let mut out = master.output(0.0);
+    let t0 = backdrive_rt::clock::now_ns();
+    let mut k = 0u64;
+    let mut errors: Vec<String> = Vec::new();
+    let kick = ethercat_sim::wire::RawSocket::open(&pair.master).expect("raw socket for the wake-up frame");
+    // Runs `n` cycles at `tau_nm` and returns what each saw; `hook(i)` runs before cycle i.
+    let mut run = |n: u64, tau_nm: f64, master: &mut Master, hook: &mut dyn FnMut(u64)| -> Vec<Cycle> {
+        let mut seen = Vec::with_capacity(n as usize);
+        for i in 0..n {
+            hook(i);
+            pack_outputs(&out, &mut sd.outputs_raw_mut());
+            let input = match block_on(group.tx_rx(&md)) {
+                Ok(r) if r.working_counter == EXPECTED_WKC => CycleInput::Ok(unpack_inputs(&sd.inputs_raw())),
+                Ok(r) => CycleInput::BadWkc { got: r.working_counter, expected: EXPECTED_WKC },
+                Err(e) => {
+                    if errors.len() < 5 {
+                        errors.push(format!("cycle {k}: {e:?} (io_uring thread finished: {})", bus.is_finished()));
+                    }
+                    // ethercrab 0.7.1's io_uring task is blocked in `submit_and_wait` for the
+                    // lost frame's reply: an empty frame, echoed by the SubDevice and ignored by
+                    // ethercrab, completes that read so the next frames go out.
+                    kick.send(&KICK).expect("send the wake-up frame");
+                    CycleInput::Lost
+                }
+            };
+            let regs = master.receive(k, 0, input);
+            out = master.output(tau_nm);
+            seen.push(Cycle {
+                flags: regs.header.flags,
+                position_counts: regs.motor_encoder_counts,
+                torque_actual_permille: regs.aux_counts[0],
+                target_next_permille: out.target_torque,
+            });
+            k += 1;
+            backdrive_rt::clock::sleep_until_ns(t0 + k * PERIOD_NS);
+        }
+        seen
+    };
+
+    // 1. Enable and apply 0.2 Nm (200 ‰ of the 1 Nm rated torque): the joint turns.
+    let a = run(300, 0.2, &mut master, &mut |_| {});
+    let first_valid = a.iter().position(|x| x.flags == flags::VALID).expect("the drive was enabled");
+    assert!(first_valid < 20, "enabled after {first_valid} cycles: {:x?}", &a[..30]);
+    assert!(a[first_valid..].iter().all(|x| x.flags == flags::VALID), "no fault in normal running");
+    let settled = &a[first_valid + 3..];
+    assert!(settled.iter().all(|x| x.torque_actual_permille == 200), "the drive applies the target torque");
+    let (p0, p1) = (settled[0].position_counts, a.last().unwrap().position_counts);
+    assert!(p1 - p0 > 10, "positions come back and move with the positive torque: {p0} → {p1}");
+
+    // 2. A wrong working counter (SIGUSR2: the next cyclic frame): flagged, zero torque
+    //    sent at once and reported by the drive within 2 periods.
+    let b = run(200, 0.2, &mut master, &mut |i| {
+        if i == 0 {
+            signal(pid, libc::SIGUSR2)
+        }
+    });
+    let f = b.iter().position(|x| x.flags & flags::FAULT_BUS != 0).expect("the wrong working counter was flagged");
+    assert!(b[..f].iter().all(|x| x.flags == flags::VALID), "{:x?}", &b[..f]);
+    assert_eq!(b[f].target_next_permille, 0, "zero torque in the very next frame");
+    assert!(f + 3 < b.len(), "the fault came too late in the window to check: cycle {f}");
+    assert!(b[f + 2..].iter().all(|x| x.torque_actual_permille == 0), "{:?}", &b[f..(f + 6).min(b.len())]);
+    assert_eq!(master.state(), State::SwitchOnDisabled, "quick stop completed");
+
+    // 3. The operator's reset re-enables; then a lost frame (SIGUSR1: no reply, ethercrab's PDU
+    //    timeout): flagged, zero torque within 2 periods as well.
+    master.reset();
+    let c3 = run(60, 0.2, &mut master, &mut |_| {});
+    assert!(c3.iter().rev().take(20).all(|x| x.flags == flags::VALID && x.torque_actual_permille == 200));
+    let d = run(200, 0.2, &mut master, &mut |i| {
+        if i == 0 {
+            signal(pid, libc::SIGUSR1)
+        }
+    });
+    drop(sd);
+    drop(group);
+    // SAFETY: no group is used after this; every frame has returned or timed out.
+    let _ = unsafe { md.release_all() };
+    let t_join = std::time::Instant::now();
+    while !bus.is_finished() {
+        // A TX/RX task still blocked on a frame that never came back fails here, not hangs.
+        assert!(t_join.elapsed() < Duration::from_secs(5), "the io_uring task did not exit: {errors:?}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    bus.join().expect("io_uring thread").expect("io_uring TX/RX ended cleanly");
+
+    let out = emulator.stop().expect("the emulator's exit");
+    assert!(out.status.success(), "ethercat-sim exited with {:?}", out.status);
+    let stats = lines.recv_timeout(Duration::from_secs(2)).expect("the emulator's stats line");
+    println!("emulator: {stats}");
+    let f = d.iter().position(|x| x.flags & flags::FAULT_BUS != 0).expect("the lost frame was flagged");
+    assert!(d[..f].iter().all(|x| x.flags == flags::VALID));
+    assert_eq!(d[f].target_next_permille, 0);
+    assert!(f + 3 < d.len(), "the fault came too late in the window to check: cycle {f}");
+    assert!(
+        d[f + 2..].iter().all(|x| x.torque_actual_permille == 0),
+        "{:?}; errors {errors:?}",
+        &d[f..(f + 6).min(d.len())]
+    );
+
+    let field = |name: &str| -> u64 {
+        let mut it = stats.split_whitespace();
+        it.by_ref().find(|w| *w == name);
+        it.next().and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{name} in {stats}"))
+    };
+    assert_eq!(field("dropped"), 1, "{stats}");
+    assert_eq!(field("wrong_wkc"), 1, "{stats}");
+    assert!(field("sdo_requests") >= 20, "the mapping went through SDO: {stats}");
+    assert!(field("cyclic") >= 760, "{stats}");
+    assert_eq!(field("watchdog_trips"), 0, "{stats}");
+    println!("veth layer-2 test: {} cycles over {} ↔ {} ({}); {stats}", k, pair.master, pair.subdevice, pair.netns);
+}
