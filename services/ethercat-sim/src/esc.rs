@@ -8,6 +8,21 @@ use crate::sii;
 /// Size of the emulated register space + process RAM (bytes).
 pub const MEMORY: usize = 0x2000;
 
+/// FMMUs and SyncManagers implemented (an ET1100's 8 each); the registers of further ones
+/// (0x0680–0x06FF, 0x0840–0x08FF) and of the distributed clocks (0x0910–0x09FF, not
+/// implemented; the port receive times 0x0900–0x090F are) are not there: an access entirely inside them is not counted in the working
+/// counter, as the ESCs of ethercrab's captures do (`tests/captures.rs`).
+pub const FMMUS: usize = 8;
+pub const SYNC_MANAGERS: usize = 8;
+
+/// Whether `len` bytes at `ado` lie entirely in register space this ESC does not implement.
+pub fn unimplemented(ado: u16, len: usize) -> bool {
+    let (a, b) = (ado as usize, ado as usize + len);
+    let inside = |lo: usize, hi: usize| a >= lo && b <= hi;
+    len > 0
+        && (inside(0x0600 + 16 * FMMUS, 0x0700) || inside(0x0800 + 8 * SYNC_MANAGERS, 0x0900) || inside(0x0910, 0x0A00))
+}
+
 /// Registers used here.
 pub mod reg {
     pub const TYPE: u16 = 0x0000;
@@ -128,8 +143,8 @@ impl Esc {
         let mut mem = vec![0u8; MEMORY];
         mem[reg::TYPE as usize] = 0x04; // ESC type (an ET1100-like ESC)
         mem[reg::TYPE as usize + 1] = 0x01;
-        mem[reg::FMMU_COUNT as usize] = 3;
-        mem[reg::SM_COUNT as usize] = 4;
+        mem[reg::FMMU_COUNT as usize] = FMMUS as u8;
+        mem[reg::SM_COUNT as usize] = SYNC_MANAGERS as u8;
         mem[reg::RAM_SIZE as usize] = (MEMORY / 1024) as u8;
         mem[reg::PORTS as usize] = 0x0F; // port 0 MII, ports 1–3 not implemented
         put16(&mut mem, reg::FEATURES, 0x0000); // no DC, no 64-bit DC
@@ -390,8 +405,8 @@ impl Esc {
 
     /// The FMMUs: (logical start, length, physical start, type: 1 read, 2 write) of each
     /// active one.
-    fn fmmus(&self) -> [(u32, u16, u16, u8, bool); 3] {
-        let mut out = [(0, 0, 0, 0, false); 3];
+    fn fmmus(&self) -> [(u32, u16, u16, u8, bool); FMMUS] {
+        let mut out = [(0, 0, 0, 0, false); FMMUS];
         for (n, o) in out.iter_mut().enumerate() {
             let a = reg::FMMU0 as usize + 16 * n;
             let m = &self.mem;
@@ -436,6 +451,9 @@ impl Esc {
     }
 
     fn rw(&mut self, command: u8, ado: u16, data: &mut [u8], wkc: &mut u16, broadcast: bool, ev: &mut Events) {
+        if unimplemented(ado, data.len()) {
+            return; // no such registers: not read, not written, not counted
+        }
         match command {
             cmd::APRD | cmd::FPRD | cmd::BRD | cmd::ARMW | cmd::FRMW => {
                 // The addressed device of a read-multiple-write reads (the others would write).

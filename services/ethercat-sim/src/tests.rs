@@ -309,3 +309,20 @@ fn fault_injection_drops_delays_and_miscounts() {
     dg(&mut e, cmd::BRD, 0, 0, &[0]);
     assert_eq!(e.drive.state(), backdrive_cia402::State::FaultReactionActive);
 }
+
+#[test]
+fn registers_of_absent_fmmus_syncmanagers_and_dc_are_not_counted() {
+    let mut e = emu();
+    dg(&mut e, cmd::APWR, 0, reg::STATION_ADDRESS, &0x1000u16.to_le_bytes());
+    let (d, _, _) = dg(&mut e, cmd::FPRD, 0x1000, reg::FMMU_COUNT, &[0, 0]);
+    assert_eq!(d, [8, 8], "8 FMMUs, 8 SyncManagers");
+    assert_eq!(dg(&mut e, cmd::FPWR, 0x1000, 0x0670, &[0; 16]).1, 1, "FMMU 7 exists");
+    assert_eq!(dg(&mut e, cmd::BWR, 0, 0x0680, &[0; 16]).1, 0, "FMMU 8 does not");
+    assert_eq!(dg(&mut e, cmd::BWR, 0, 0x0840, &[0; 8]).1, 0, "SM 8 does not");
+    assert_eq!(dg(&mut e, cmd::FPRD, 0x1000, 0x0918, &[0; 8]).1, 0, "no DC registers");
+    assert_eq!(
+        dg(&mut e, cmd::FPRD, 0x1000, 0x08F8, &[0; 16]).1,
+        1,
+        "a read that reaches implemented registers counts"
+    );
+}
