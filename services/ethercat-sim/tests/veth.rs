@@ -6,6 +6,11 @@
 //! working counter and a lost frame injected into the emulator by signal: each flagged, and
 //! the drive reports zero torque within 2 periods.
 //!
+//! A second test pins down the other limitation found here: a reply that comes back after its
+//! PDU timed out (the emulator's late-frame injection) ends the io_uring task with an error, so
+//! a back-end must treat the TX/RX thread's exit as a bus fault and restart it. If a newer
+//! ethercrab survives it, that test fails and the README's warning is to be revised.
+//!
 //! Found here: after a lost frame, ethercrab 0.7.1's `tx_rx_task_io_uring` stays blocked in
 //! `submit_and_wait` for the missing reply, so every later frame times out and the drive keeps
 //! the last torque until its SM watchdog trips. The test (and a back-end on a real segment)
@@ -23,7 +28,8 @@ use backdrive_types::flags;
 use ethercat_sim::netns::{self, ChildGuard, VethPair};
 use ethercrab::{
     std::{ethercat_now, tx_rx_task_io_uring},
-    MainDevice, MainDeviceConfig, PduStorage, Timeouts,
+    subdevice_group::Op,
+    MainDevice, MainDeviceConfig, PduStorage, SubDeviceGroup, Timeouts,
 };
 use futures_lite::future::block_on;
 use std::io::{BufRead, BufReader};
@@ -69,103 +75,172 @@ fn signal(pid: u32, sig: i32) {
     assert_eq!(unsafe { libc::kill(pid as i32, sig) }, 0, "signal {sig} to the emulator");
 }
 
-#[test]
-fn ethercrab_io_uring_drives_the_emulator_over_veth() {
-    if let Err(why) = netns::available() {
-        println!("SKIP veth layer-2 test (ethercrab io_uring ↔ ethercat-sim over a veth pair): {why}");
-        return;
-    }
-    let pair = VethPair::create().expect("veth pair and namespace");
-    let mut emulator = ChildGuard(Some(
-        pair.command(std::path::Path::new(env!("CARGO_BIN_EXE_ethercat-sim")))
-            .args(["--interface", &pair.subdevice, "--watchdog-ms", "2000"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn ethercat-sim"),
-    ));
-    let pid = emulator.0.as_ref().unwrap().id();
-    let (line_tx, lines) = mpsc::channel::<String>();
-    let stdout = emulator.0.as_mut().unwrap().stdout.take().unwrap();
-    std::thread::spawn(move || {
-        for l in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = line_tx.send(l);
+/// The test set-up: namespace, veth pair, the emulator inside, ethercrab's io_uring task on the
+/// master end, the drive in OP. Dropped in field order: the emulator is stopped before the pair
+/// is deleted.
+struct Rig {
+    emulator: ChildGuard,
+    pid: u32,
+    lines: mpsc::Receiver<String>,
+    bus: Option<std::thread::JoinHandle<std::io::Result<()>>>,
+    md: Option<MainDevice<'static>>,
+    group: Option<SubDeviceGroup<2, 32, ethercrab::DefaultLock, Op>>,
+    master: Master,
+    out: backdrive_cia402::RxPdo,
+    t0_ns: u64,
+    k: u64,
+    errors: Vec<String>,
+    kick: ethercat_sim::wire::RawSocket,
+    pair: VethPair,
+}
+
+impl Rig {
+    /// None (after one SKIP line) where a namespace and raw sockets are not allowed.
+    fn up(storage: &'static PduStorage<MAX_FRAMES, MAX_PDU_DATA>, what: &str) -> Option<Rig> {
+        if let Err(why) = netns::available() {
+            println!("SKIP veth layer-2 test `{what}` (ethercrab io_uring ↔ ethercat-sim over a veth pair): {why}");
+            return None;
         }
-    });
-    let ready = lines.recv_timeout(Duration::from_secs(10)).expect("the emulator's ready line");
-    assert!(ready.starts_with("ethercat-sim: ready on"), "{ready}");
+        let pair = VethPair::create().expect("veth pair and namespace");
+        let mut emulator = ChildGuard(Some(
+            pair.command(std::path::Path::new(env!("CARGO_BIN_EXE_ethercat-sim")))
+                .args(["--interface", &pair.subdevice, "--watchdog-ms", "2000"])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::inherit())
+                .spawn()
+                .expect("spawn ethercat-sim"),
+        ));
+        let pid = emulator.0.as_ref().unwrap().id();
+        let (line_tx, lines) = mpsc::channel::<String>();
+        let stdout = emulator.0.as_mut().unwrap().stdout.take().unwrap();
+        std::thread::spawn(move || {
+            for l in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = line_tx.send(l);
+            }
+        });
+        let ready = lines.recv_timeout(Duration::from_secs(10)).expect("the emulator's ready line");
+        assert!(ready.starts_with("ethercat-sim: ready on"), "{ready}");
 
-    static STORAGE: PduStorage<MAX_FRAMES, MAX_PDU_DATA> = PduStorage::new();
-    let (tx, rx, pdu_loop) = STORAGE.try_split().expect("split once");
-    let iface = pair.master.clone();
-    let bus = std::thread::Builder::new()
-        .name("ecat-io-uring".into())
-        .spawn(move || tx_rx_task_io_uring(&iface, tx, rx).map(|_| ()))
-        .unwrap();
-
-    let timeouts = Timeouts {
-        pdu: Duration::from_millis(100),
-        state_transition: Duration::from_secs(10),
-        mailbox_response: Duration::from_secs(2),
-        eeprom: Duration::from_millis(500),
-        ..Default::default()
-    };
-    let md = MainDevice::new(pdu_loop, timeouts, MainDeviceConfig::default());
-    let c = EthercatConfig { interface: pair.master.clone(), ..Default::default() };
-    let group = block_on(md.init_single_group::<2, 32>(ethercat_now)).expect("init over veth");
-    assert_eq!(group.len(), 1, "one SubDevice behind the veth");
-    block_on(configure(&md, &group, &c)).expect("identity check, PDO mapping through SDO, CST");
-    let group = block_on(group.into_op(&md)).expect("PRE-OP → SAFE-OP → OP");
-    {
-        let sd = group.subdevice(&md, 0).unwrap();
-        assert_eq!(sd.name(), ethercat_sim::sii::DEVICE_NAME);
-        let io = sd.io_raw();
-        check_image(io.inputs().len(), io.outputs().len(), &c).expect("process image of the mapping");
+        let (tx, rx, pdu_loop) = storage.try_split().expect("split once");
+        let iface = pair.master.clone();
+        let bus = std::thread::Builder::new()
+            .name("ecat-io-uring".into())
+            .spawn(move || tx_rx_task_io_uring(&iface, tx, rx).map(|_| ()))
+            .unwrap();
+        let timeouts = Timeouts {
+            pdu: Duration::from_millis(100),
+            state_transition: Duration::from_secs(10),
+            mailbox_response: Duration::from_secs(2),
+            eeprom: Duration::from_millis(500),
+            ..Default::default()
+        };
+        let md = MainDevice::new(pdu_loop, timeouts, MainDeviceConfig::default());
+        let cfg = EthercatConfig { interface: pair.master.clone(), ..Default::default() };
+        let group = block_on(md.init_single_group::<2, 32>(ethercat_now)).expect("init over veth");
+        assert_eq!(group.len(), 1, "one SubDevice behind the veth");
+        block_on(configure(&md, &group, &cfg)).expect("identity check, PDO mapping through SDO, CST");
+        let group = block_on(group.into_op(&md)).expect("PRE-OP → SAFE-OP → OP");
+        {
+            let sd = group.subdevice(&md, 0).unwrap();
+            assert_eq!(sd.name(), ethercat_sim::sii::DEVICE_NAME);
+            let io = sd.io_raw();
+            check_image(io.inputs().len(), io.outputs().len(), &cfg).expect("process image of the mapping");
+        }
+        let mut master = Master::new(Scaling::new(cfg.encoder_counts_per_rev, cfg.gear_ratio, cfg.rated_torque_nm));
+        let out = master.output(0.0);
+        let kick = ethercat_sim::wire::RawSocket::open(&pair.master).expect("raw socket for the wake-up frame");
+        Some(Rig {
+            emulator,
+            pid,
+            lines,
+            bus: Some(bus),
+            md: Some(md),
+            group: Some(group),
+            master,
+            out,
+            t0_ns: backdrive_rt::clock::now_ns(),
+            k: 0,
+            errors: Vec::new(),
+            kick,
+            pair,
+        })
     }
 
-    let sd = group.subdevice(&md, 0).unwrap();
-    let mut master = Master::new(Scaling::new(c.encoder_counts_per_rev, c.gear_ratio, c.rated_torque_nm));
-    let mut out = master.output(0.0);
-    let t0 = backdrive_rt::clock::now_ns();
-    let mut k = 0u64;
-    let mut errors: Vec<String> = Vec::new();
-    let kick = ethercat_sim::wire::RawSocket::open(&pair.master).expect("raw socket for the wake-up frame");
-    // Runs `n` cycles at `tau_nm` and returns what each saw; `hook(i)` runs before cycle i.
-    let mut run = |n: u64, tau_nm: f64, master: &mut Master, hook: &mut dyn FnMut(u64)| -> Vec<Cycle> {
+    /// Runs `n` cycles at `tau_nm` and returns what each saw; `hook(i, pid)` runs before cycle i.
+    fn run(&mut self, n: u64, tau_nm: f64, hook: &mut dyn FnMut(u64, u32)) -> Vec<Cycle> {
+        let (md, group) = (self.md.as_ref().unwrap(), self.group.as_ref().unwrap());
+        let sd = group.subdevice(md, 0).unwrap();
         let mut seen = Vec::with_capacity(n as usize);
         for i in 0..n {
-            hook(i);
-            pack_outputs(&out, &mut sd.outputs_raw_mut());
-            let input = match block_on(group.tx_rx(&md)) {
+            hook(i, self.pid);
+            pack_outputs(&self.out, &mut sd.outputs_raw_mut());
+            let input = match block_on(group.tx_rx(md)) {
                 Ok(r) if r.working_counter == EXPECTED_WKC => CycleInput::Ok(unpack_inputs(&sd.inputs_raw())),
                 Ok(r) => CycleInput::BadWkc { got: r.working_counter, expected: EXPECTED_WKC },
                 Err(e) => {
-                    if errors.len() < 5 {
-                        errors.push(format!("cycle {k}: {e:?} (io_uring thread finished: {})", bus.is_finished()));
+                    let finished = self.bus.as_ref().is_none_or(|b| b.is_finished());
+                    if self.errors.len() < 5 {
+                        self.errors.push(format!("cycle {}: {e:?} (io_uring thread finished: {finished})", self.k));
                     }
                     // ethercrab 0.7.1's io_uring task is blocked in `submit_and_wait` for the
                     // lost frame's reply: an empty frame, echoed by the SubDevice and ignored by
                     // ethercrab, completes that read so the next frames go out.
-                    kick.send(&KICK).expect("send the wake-up frame");
+                    self.kick.send(&KICK).expect("send the wake-up frame");
                     CycleInput::Lost
                 }
             };
-            let regs = master.receive(k, 0, input);
-            out = master.output(tau_nm);
+            let regs = self.master.receive(self.k, 0, input);
+            self.out = self.master.output(tau_nm);
             seen.push(Cycle {
                 flags: regs.header.flags,
                 position_counts: regs.motor_encoder_counts,
                 torque_actual_permille: regs.aux_counts[0],
-                target_next_permille: out.target_torque,
+                target_next_permille: self.out.target_torque,
             });
-            k += 1;
-            backdrive_rt::clock::sleep_until_ns(t0 + k * PERIOD_NS);
+            self.k += 1;
+            backdrive_rt::clock::sleep_until_ns(self.t0_ns + self.k * PERIOD_NS);
         }
         seen
-    };
+    }
+
+    /// Releases ethercrab and waits (at most 5 s) for the io_uring thread; its result.
+    fn release_bus(&mut self) -> std::io::Result<()> {
+        self.group = None;
+        let md = self.md.take().unwrap();
+        // SAFETY: the group is gone; every frame has returned or timed out.
+        let _ = unsafe { md.release_all() };
+        let bus = self.bus.take().unwrap();
+        let t = std::time::Instant::now();
+        while !bus.is_finished() {
+            // A TX/RX task still blocked on a frame that never came back fails here, not hangs.
+            assert!(t.elapsed() < Duration::from_secs(5), "the io_uring task did not exit: {:?}", self.errors);
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        bus.join().expect("io_uring thread")
+    }
+
+    /// Stops the emulator (SIGTERM): its stats line.
+    fn stop_emulator(&mut self) -> String {
+        let out = self.emulator.stop().expect("the emulator's exit");
+        assert!(out.status.success(), "ethercat-sim exited with {:?}", out.status);
+        self.lines.recv_timeout(Duration::from_secs(2)).expect("the emulator's stats line")
+    }
+}
+
+/// A field of the emulator's stats line.
+fn field(stats: &str, name: &str) -> u64 {
+    let mut it = stats.split_whitespace();
+    it.by_ref().find(|w| *w == name);
+    it.next().and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{name} in {stats}"))
+}
+
+#[test]
+fn ethercrab_io_uring_drives_the_emulator_over_veth() {
+    static STORAGE: PduStorage<MAX_FRAMES, MAX_PDU_DATA> = PduStorage::new();
+    let Some(mut rig) = Rig::up(&STORAGE, "drive") else { return };
 
     // 1. Enable and apply 0.2 Nm (200 ‰ of the 1 Nm rated torque): the joint turns.
-    let a = run(300, 0.2, &mut master, &mut |_| {});
+    let a = rig.run(300, 0.2, &mut |_, _| {});
     let first_valid = a.iter().position(|x| x.flags == flags::VALID).expect("the drive was enabled");
     assert!(first_valid < 20, "enabled after {first_valid} cycles: {:x?}", &a[..30]);
     assert!(a[first_valid..].iter().all(|x| x.flags == flags::VALID), "no fault in normal running");
@@ -176,7 +251,7 @@ fn ethercrab_io_uring_drives_the_emulator_over_veth() {
 
     // 2. A wrong working counter (SIGUSR2: the next cyclic frame): flagged, zero torque
     //    sent at once and reported by the drive within 2 periods.
-    let b = run(200, 0.2, &mut master, &mut |i| {
+    let b = rig.run(200, 0.2, &mut |i, pid| {
         if i == 0 {
             signal(pid, libc::SIGUSR2)
         }
@@ -186,33 +261,20 @@ fn ethercrab_io_uring_drives_the_emulator_over_veth() {
     assert_eq!(b[f].target_next_permille, 0, "zero torque in the very next frame");
     assert!(f + 3 < b.len(), "the fault came too late in the window to check: cycle {f}");
     assert!(b[f + 2..].iter().all(|x| x.torque_actual_permille == 0), "{:?}", &b[f..(f + 6).min(b.len())]);
-    assert_eq!(master.state(), State::SwitchOnDisabled, "quick stop completed");
+    assert_eq!(rig.master.state(), State::SwitchOnDisabled, "quick stop completed");
 
     // 3. The operator's reset re-enables; then a lost frame (SIGUSR1: no reply, ethercrab's PDU
     //    timeout): flagged, zero torque within 2 periods as well.
-    master.reset();
-    let c3 = run(60, 0.2, &mut master, &mut |_| {});
+    rig.master.reset();
+    let c3 = rig.run(60, 0.2, &mut |_, _| {});
     assert!(c3.iter().rev().take(20).all(|x| x.flags == flags::VALID && x.torque_actual_permille == 200));
-    let d = run(200, 0.2, &mut master, &mut |i| {
+    let d = rig.run(200, 0.2, &mut |i, pid| {
         if i == 0 {
             signal(pid, libc::SIGUSR1)
         }
     });
-    drop(sd);
-    drop(group);
-    // SAFETY: no group is used after this; every frame has returned or timed out.
-    let _ = unsafe { md.release_all() };
-    let t_join = std::time::Instant::now();
-    while !bus.is_finished() {
-        // A TX/RX task still blocked on a frame that never came back fails here, not hangs.
-        assert!(t_join.elapsed() < Duration::from_secs(5), "the io_uring task did not exit: {errors:?}");
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    bus.join().expect("io_uring thread").expect("io_uring TX/RX ended cleanly");
-
-    let out = emulator.stop().expect("the emulator's exit");
-    assert!(out.status.success(), "ethercat-sim exited with {:?}", out.status);
-    let stats = lines.recv_timeout(Duration::from_secs(2)).expect("the emulator's stats line");
+    rig.release_bus().expect("io_uring TX/RX ended cleanly");
+    let stats = rig.stop_emulator();
     println!("emulator: {stats}");
     let f = d.iter().position(|x| x.flags & flags::FAULT_BUS != 0).expect("the lost frame was flagged");
     assert!(d[..f].iter().all(|x| x.flags == flags::VALID));
@@ -220,19 +282,43 @@ fn ethercrab_io_uring_drives_the_emulator_over_veth() {
     assert!(f + 3 < d.len(), "the fault came too late in the window to check: cycle {f}");
     assert!(
         d[f + 2..].iter().all(|x| x.torque_actual_permille == 0),
-        "{:?}; errors {errors:?}",
-        &d[f..(f + 6).min(d.len())]
+        "{:?}; errors {:?}",
+        &d[f..(f + 6).min(d.len())],
+        rig.errors
     );
 
-    let field = |name: &str| -> u64 {
-        let mut it = stats.split_whitespace();
-        it.by_ref().find(|w| *w == name);
-        it.next().and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("{name} in {stats}"))
-    };
-    assert_eq!(field("dropped"), 1, "{stats}");
-    assert_eq!(field("wrong_wkc"), 1, "{stats}");
-    assert!(field("sdo_requests") >= 20, "the mapping went through SDO: {stats}");
-    assert!(field("cyclic") >= 760, "{stats}");
-    assert_eq!(field("watchdog_trips"), 0, "{stats}");
-    println!("veth layer-2 test: {} cycles over {} ↔ {} ({}); {stats}", k, pair.master, pair.subdevice, pair.netns);
+    assert_eq!(field(&stats, "dropped"), 1, "{stats}");
+    assert_eq!(field(&stats, "wrong_wkc"), 1, "{stats}");
+    assert!(field(&stats, "sdo_requests") >= 20, "the mapping went through SDO: {stats}");
+    assert!(field(&stats, "cyclic") >= 760, "{stats}");
+    assert_eq!(field(&stats, "watchdog_trips"), 0, "{stats}");
+    println!(
+        "veth layer-2 test: {} cycles over {} ↔ {} ({}); {stats}",
+        rig.k, rig.pair.master, rig.pair.subdevice, rig.pair.netns
+    );
+}
+
+/// ethercrab 0.7.1's limitation pinned down: a reply arriving after its PDU timed out (the
+/// emulator holds it back until the next frame; the next frame is the wake-up frame) makes
+/// `receive_frame` fail, and that ends `tx_rx_task_io_uring` with the error: every later
+/// exchange is lost. The flags show it at once, the master's output is zero torque.
+#[test]
+fn a_late_reply_ends_ethercrabs_io_uring_task() {
+    static STORAGE: PduStorage<MAX_FRAMES, MAX_PDU_DATA> = PduStorage::new();
+    let Some(mut rig) = Rig::up(&STORAGE, "late reply") else { return };
+    let a = rig.run(100, 0.0, &mut |_, _| {});
+    assert!(a.iter().rev().take(50).all(|x| x.flags == flags::VALID), "{:x?}", a);
+    let d = rig.run(20, 0.0, &mut |i, pid| {
+        if i == 0 {
+            signal(pid, libc::SIGRTMIN())
+        }
+    });
+    assert!(d.iter().all(|x| x.flags & flags::FAULT_BUS != 0), "every exchange from the late one on is lost: {d:x?}");
+    assert!(d.iter().all(|x| x.target_next_permille == 0));
+    let bus = rig.release_bus();
+    let stats = rig.stop_emulator();
+    assert_eq!(field(&stats, "late"), 1, "{stats}");
+    let e = bus.expect_err("the io_uring task ended with the late reply's error");
+    assert!(format!("{e:?}").contains("InvalidIndex"), "{e:?}; {:?}", rig.errors);
+    println!("late reply: io_uring task ended with {e:?}; errors {:?}", rig.errors);
 }

@@ -13,7 +13,7 @@
 //! (`--drive-fault-code`).
 //!
 //! Prints `ethercat-sim: ready on IF` when the socket is open, and one stats line on exit.
-//! SIGTERM/SIGINT stop it cleanly (exit 0). The loop allocates nothing: two fixed frame
+//! SIGTERM/SIGINT stop it cleanly (exit 0). The loop allocates nothing: three fixed frame
 //! buffers; every wait is a `poll` with a 5 ms timeout.
 
 use backdrive_cia402::Scaling;
@@ -143,7 +143,7 @@ fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
     use std::io::Write;
     let _ = std::io::stdout().flush();
 
-    let (mut frame, mut reply) = ([0u8; MAX_FRAME], [0u8; MAX_FRAME]);
+    let (mut frame, mut reply, mut held) = ([0u8; MAX_FRAME], [0u8; MAX_FRAME], [0u8; MAX_FRAME]);
     let mut cyclic: u64 = 0;
     let mut err = 0;
     let every = |n: u64, k: u64| n > 0 && k % n == 0;
@@ -178,11 +178,12 @@ fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
                 emu.inject.drive_fault = Some(a.drive_fault_code);
             }
         }
+        // A reply held back from the previous frame goes out after this frame's reply.
+        let late = emu.take_late(&mut held);
         let m = emu.process(f, &mut reply);
         let mut sent = if m > 0 { sock.send(&reply[..m]) } else { Ok(()) };
-        let late = emu.take_late(&mut reply);
         if late > 0 && sent.is_ok() {
-            sent = sock.send(&reply[..late]);
+            sent = sock.send(&held[..late]);
         }
         if let Err(e) = sent {
             eprintln!("ethercat-sim: send: {e}");
