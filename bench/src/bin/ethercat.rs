@@ -43,8 +43,8 @@ struct Args {
     /// Run cyclictest on this CPU beside the exchange (skipped if not installed).
     #[arg(long, default_value_t = 1)]
     ct_cpu: usize,
-    /// SCHED_FIFO priority of the cycle thread and the io_uring thread (0: leave them
-    /// SCHED_OTHER). cyclictest runs at 80.
+    /// SCHED_FIFO priority of the cycle thread, the io_uring thread and the emulator (0: leave
+    /// them SCHED_OTHER). cyclictest runs at 80.
     #[arg(long, default_value_t = 80)]
     fifo_priority: i32,
     /// The emulator binary (default: `ethercat-sim` next to this binary).
@@ -53,6 +53,21 @@ struct Args {
 }
 
 const MAX_FRAMES: usize = 16;
+
+/// An empty EtherCAT frame from ethercrab's MAC (see `services/ethercat-sim/tests/veth.rs`).
+const KICK: [u8; 60] = {
+    let mut f = [0u8; 60];
+    let mut i = 0;
+    while i < 6 {
+        f[i] = 0xFF;
+        f[6 + i] = 0x10;
+        i += 1;
+    }
+    f[12] = 0x88;
+    f[13] = 0xA4;
+    f[15] = 0x10;
+    f
+};
 const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
 
 fn set_fifo(prio: i32) -> bool {
@@ -100,7 +115,9 @@ fn main() {
     });
     let mut emulator = ChildGuard(Some(
         pair.command(&emulator_path)
-            .args(["--interface", &pair.subdevice, "--watchdog-ms", "1000"])
+            .args(["--interface", &pair.subdevice, "--watchdog-ms", "1000", "--physics", "joint-a"])
+            .arg("--fifo-priority")
+            .arg(a.fifo_priority.to_string())
             .stdout(Stdio::piped())
             .spawn()
             .expect("spawn ethercat-sim"),
@@ -150,7 +167,7 @@ fn main() {
         .ok();
     let fifo = set_fifo(a.fifo_priority);
     println!(
-        "== ethercat over veth ({} ↔ {} in {}): {cycles} cycles at {} µs ({:.1} s), cycle + io_uring threads {}, cyclictest {}",
+        "== ethercat over veth ({} ↔ {} in {}): {cycles} cycles at {} µs ({:.1} s), cycle + io_uring threads + emulator {}, cyclictest {}",
         pair.master,
         pair.subdevice,
         pair.netns,
@@ -165,6 +182,7 @@ fn main() {
     let (mut lost, mut bad_wkc, mut overruns) = (0u64, 0u64, 0u64);
     let mut master = Master::new(Scaling::new(c.encoder_counts_per_rev, c.gear_ratio, c.rated_torque_nm));
     let mut out = master.output(0.0);
+    let kick = ethercat_sim::wire::RawSocket::open(&pair.master).expect("raw socket for the wake-up frame");
     let t0 = now_ns() + 1_000_000;
     for k in 0..cycles {
         let release = t0 + k * period_ns;
@@ -190,9 +208,16 @@ fn main() {
             }
             Err(_) => {
                 lost += 1;
+                // ethercrab 0.7.1's io_uring task stays blocked on a lost frame's reply: an
+                // empty frame, echoed by the SubDevice and ignored by ethercrab, frees it.
+                let _ = kick.send(&KICK);
                 CycleInput::Lost
             }
         };
+        if bus.is_finished() {
+            println!("ethercat: the io_uring task ended at cycle {k} (a reply after its PDU timeout?): stopping");
+            break;
+        }
         master.receive(k, release, input);
         out = master.output(0.0);
     }

@@ -60,6 +60,10 @@ struct Args {
     /// Raise a drive fault at this cyclic frame (counted from 1).
     #[arg(long)]
     drive_fault_at: Option<u64>,
+    /// SCHED_FIFO priority of the emulator (0: SCHED_OTHER), with its memory locked; for the
+    /// bench, so that the round trip measures the path, not the emulator's scheduling.
+    #[arg(long, default_value_t = 0)]
+    fifo_priority: i32,
     /// The drive fault's error code (0x603F), e.g. 0x2310 (continuous over-current).
     #[arg(long, default_value = "0x2310", value_parser = parse_u16)]
     drive_fault_code: u16,
@@ -139,6 +143,21 @@ fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
     };
     backdrive_rt::signals::install();
     install_inject_handlers();
+    if a.fifo_priority > 0 {
+        // SAFETY: plain sched_setscheduler/mlockall on this process.
+        let ok = unsafe {
+            let p = libc::sched_param { sched_priority: a.fifo_priority };
+            libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) == 0
+                && libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0
+        };
+        if !ok {
+            eprintln!(
+                "ethercat-sim: SCHED_FIFO {} / mlockall refused ({}); running SCHED_OTHER",
+                a.fifo_priority,
+                std::io::Error::last_os_error()
+            );
+        }
+    }
     println!("ethercat-sim: ready on {}", a.interface);
     use std::io::Write;
     let _ = std::io::stdout().flush();
