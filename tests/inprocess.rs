@@ -95,3 +95,26 @@ fn the_in_process_runner_refuses_the_real_time_clock() {
     assert!(t.contains("pipeline.runner"), "{t}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `--no-mcap` (`pipeline.mcap = false`), both runners: no `run.mcap`, and the same
+/// `trace.csv` and `inputs.csv` bytes as with it.
+#[test]
+fn no_mcap_writes_no_recording_and_the_same_trace() {
+    let dir = tmpdir("inprocess-no-mcap");
+    let cfg = root().join("launch.toml");
+    for (label, runner) in [("processes", &["--sim"][..]), ("in-process", &["--sim", "--in-process"][..])] {
+        let with: Vec<&str> = runner.iter().copied().chain(["--duration", "0.5"]).collect();
+        let without: Vec<&str> = with.iter().copied().chain(["--no-mcap"]).collect();
+        let (o1, a) = launch(&cfg, &dir.join(format!("{label}-mcap")), &with);
+        let (o2, b) = launch(&cfg, &dir.join(format!("{label}-no-mcap")), &without);
+        let a = a.unwrap_or_else(|| panic!("{label}: {}", text(&o1)));
+        let b = b.unwrap_or_else(|| panic!("{label}: {}", text(&o2)));
+        assert!(o1.status.success() && o2.status.success(), "{label}: {}\n{}", text(&o1), text(&o2));
+        assert!(a.join("run.mcap").exists(), "{label}: run.mcap by default");
+        assert!(!b.join("run.mcap").exists(), "{label}: --no-mcap wrote run.mcap");
+        for f in ["trace.csv", "inputs.csv"] {
+            let (x, y) = (std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap());
+            assert!(x == y, "{label}: {f} differs without run.mcap: {}", first_difference(&x, &y));
+        }
+    }
+}

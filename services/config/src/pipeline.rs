@@ -68,6 +68,10 @@ pub struct Pipeline {
     /// the end-to-end tests use) or the same stages in one process (`backdrive launch --sim
     /// --in-process`; scenarios, calibration and identification use it unless `--processes`).
     pub runner: Runner,
+    /// Whether the run writes `run.mcap` beside `trace.csv` (the recorder, the in-process
+    /// runner). Off for sweeps: on the in-process runner the MCAP writer (JSON, zstd) costs
+    /// more than the loop and both CSV files together.
+    pub mcap: bool,
 }
 
 /// How a simulated-clock run is executed (`pipeline.runner`).
@@ -184,6 +188,7 @@ impl Default for Pipeline {
             actuation_delay_us: 50,
             event_transport: EventTransport::default(),
             runner: Runner::default(),
+            mcap: true,
         }
     }
 }

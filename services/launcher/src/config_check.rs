@@ -11,6 +11,8 @@ pub struct LaunchArgs {
     pub sim: bool,
     /// `--in-process`: the simulated clock's in-process runner (`pipeline.runner`).
     pub in_process: bool,
+    /// `--no-mcap`: no `run.mcap` (`pipeline.mcap = false`).
+    pub no_mcap: bool,
     /// Draw `latency.png` (`backdrive plot latency`) into the run folder at the end.
     pub plot: bool,
 }
@@ -57,6 +59,9 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, EffectiveConf
     }
     if args.in_process {
         cfg.pipeline.runner = backdrive_config::Runner::InProcess;
+    }
+    if args.no_mcap {
+        cfg.pipeline.mcap = false;
     }
     if let Some(d) = args.duration_s {
         cfg.pipeline.duration_s = d;

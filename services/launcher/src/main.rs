@@ -37,6 +37,10 @@ enum Cmd {
         /// trace.csv, much faster.
         #[arg(long)]
         in_process: bool,
+        /// No run.mcap (`pipeline.mcap = false`): for sweeps; trace.csv and inputs.csv are
+        /// still written.
+        #[arg(long)]
+        no_mcap: bool,
         /// At the end, draw the run's latency percentiles to RUN/latency.png (as `backdrive
         /// plot latency RUN`).
         #[arg(long)]
@@ -251,6 +255,15 @@ fn load_sim(config: &std::path::Path, processes: bool) -> Result<backdrive_confi
     Ok(cfg)
 }
 
+/// A calibration's or identification's config: as [`load_sim`], without `run.mcap` (their
+/// product is a model file fitted from `trace.csv`; the MCAP writer would cost more than the
+/// loop).
+fn load_fit(config: &std::path::Path, processes: bool) -> Result<backdrive_config::LaunchConfig, LaunchError> {
+    let mut cfg = load_sim(config, processes)?;
+    cfg.pipeline.mcap = false;
+    Ok(cfg)
+}
+
 /// `backdrive swap`: exit 0 swapped, 1 rolled back; errors: 2 bad arguments, 3 no running
 /// launcher.
 fn swap(
@@ -304,7 +317,7 @@ fn swap(
 fn run(cmd: Cmd) -> Result<i32, LaunchError> {
     const OK: i32 = launcher::exit::OK;
     Ok(match cmd {
-        Cmd::Launch { config, duration, out, sim, in_process, plot } => {
+        Cmd::Launch { config, duration, out, sim, in_process, no_mcap, plot } => {
             // The offset map, calibration and friction model are part of the configuration.
             backdrive_config::set_file_check(estimator::check_files);
             launcher::launch::launch(launcher::config_check::LaunchArgs {
@@ -313,6 +326,7 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
                 out,
                 sim,
                 in_process,
+                no_mcap,
                 plot,
             })?
         }
@@ -326,16 +340,16 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             OK
         }
         Cmd::Calibrate { what: Calibration::TorqueOffset { config, out, sweep_s, amplitude_rad, processes } } => {
-            launcher::calibrate::torque_offset(&load_sim(&config, processes)?, &out, sweep_s, amplitude_rad)?;
+            launcher::calibrate::torque_offset(&load_fit(&config, processes)?, &out, sweep_s, amplitude_rad)?;
             OK
         }
         Cmd::Calibrate { what: Calibration::TorqueSensor { config, out, max_nm, dwell_s, processes } } => {
-            launcher::identify::torque_sensor(&load_sim(&config, processes)?, &out, max_nm, dwell_s)?;
+            launcher::identify::torque_sensor(&load_fit(&config, processes)?, &out, max_nm, dwell_s)?;
             OK
         }
         Cmd::Identify { what: Identification::Friction { config, out, dwell_s, max_duty_pct, processes } } => {
             let ident = backdrive_config::IdentifyConfig { dwell_s, max_duty_pct, ..Default::default() };
-            launcher::identify::friction(&load_sim(&config, processes)?, &out, ident)?;
+            launcher::identify::friction(&load_fit(&config, processes)?, &out, ident)?;
             OK
         }
         Cmd::Swap { stage, bin, sets, socket, config, preflight, tolerance } => {

@@ -652,7 +652,8 @@ impl Sink {
 
 /// The MCAP output of one run (the recorder process's and the in-process runner's).
 pub struct McapOut {
-    sink: Sink,
+    /// None: no run.mcap (`pipeline.mcap = false`).
+    sink: Option<Sink>,
     /// Simulated clock: rows are held back until [`McapOut::release_through`] writes them in
     /// (cycle, channel, generation, arrival) order.
     sim: bool,
@@ -671,8 +672,13 @@ impl McapOut {
     /// Creates `path` with its schemas and channels, and the writer thread. An error is kept
     /// (see [`McapOut::error`]), never fatal: the trace is the recorder's first duty.
     pub fn create(path: &std::path::Path, sim: bool) -> McapOut {
+        McapOut { sink: Some(Sink::spawn(McapFile::create(path, sim))), ..McapOut::off(sim) }
+    }
+
+    /// No `run.mcap` (`pipeline.mcap = false`): every call is a no-op.
+    pub fn off(sim: bool) -> McapOut {
         McapOut {
-            sink: Sink::spawn(McapFile::create(path, sim)),
+            sink: None,
             sim,
             pending: Vec::with_capacity(64),
             arrivals: 0,
@@ -688,12 +694,13 @@ impl McapOut {
     /// as drops by the writer).
     #[inline]
     pub fn record(&mut self, row: Row) {
+        let Some(sink) = &mut self.sink else { return };
         if self.sim {
             let h = row.header();
             self.arrivals += 1;
             self.pending.push(((h.cycle, row.channel() as usize, h.generation, self.arrivals), row));
         } else {
-            self.sink.push(row);
+            sink.push(row);
         }
     }
 
@@ -725,8 +732,10 @@ impl McapOut {
             self.pending.sort_unstable_by_key(|p| p.0);
         }
         let n = self.pending.partition_point(|p| p.0 .0 <= cycle);
-        for (_, row) in &self.pending[..n] {
-            self.sink.push(*row);
+        if let Some(sink) = &mut self.sink {
+            for (_, row) in &self.pending[..n] {
+                sink.push(*row);
+            }
         }
         self.pending.drain(..n);
     }
@@ -739,7 +748,8 @@ impl McapOut {
         }
         self.finished = true;
         self.release_through(u64::MAX);
-        let t = self.sink.finish();
+        let Some(sink) = &mut self.sink else { return };
+        let t = sink.finish();
         self.messages = t.messages;
         self.drops = t.drops;
         self.error = t.error;

@@ -150,7 +150,8 @@ where
     let inputs_err = |source| RunnerError::Trace { path: ipath.clone(), source };
     let iw = InputWriter::with_capacity(1 << 18, std::fs::File::create(&ipath).map_err(inputs_err)?);
     let mut rows = rows::RowThread::spawn(w, iw).map_err(trace_err)?;
-    let mut mcap = McapOut::create(&run_dir.join("run.mcap"), true);
+    let mut mcap =
+        if cfg.pipeline.mcap { McapOut::create(&run_dir.join("run.mcap"), true) } else { McapOut::off(true) };
 
     let started = std::time::Instant::now();
     let mut regs = plant.registers(0, plant::process::sim_release_ns(0, period_ns));
