@@ -134,3 +134,57 @@ fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     assert!(f(&j, "max_abs_tau_f_hat_nm") > 0.0 && f(&j, "max_abs_command") > 0.0, "{j}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The example stand-in for another build of another sample layout, built on first use.
+fn foreign_layout_estimator() -> std::path::PathBuf {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let st = Command::new(cargo)
+        .current_dir(root())
+        .args(["build", "-q", "--example", "foreign_layout_estimator"])
+        .status()
+        .expect("run cargo build");
+    assert!(st.success(), "building the example failed");
+    let p = backdrive().parent().unwrap().join("examples").join("foreign_layout_estimator");
+    assert!(p.is_file(), "{}", p.display());
+    p
+}
+
+/// `replay --bin`: another build's estimator as a process on the simulated clock, fed the
+/// recording through iceoryx2. This build's own binary replays a simulated run bit for bit
+/// (the same build, the same parameters), and differs with a changed L; a build whose samples
+/// have another layout is refused with the rebuild message (exit 2), and so is a relative path.
+#[test]
+fn replay_bin_runs_another_build_as_a_process_and_refuses_another_layout() {
+    let (dir, cfg, out) = fresh_run("replay-bin", "");
+    let (o, run) = launch(&cfg, &out, &["--sim", "--in-process", "--duration", "0.3"]);
+    exited_with(&o, 0);
+    let run = run.unwrap();
+    let own = backdrive().canonicalize().unwrap();
+    let own = own.to_str().unwrap();
+    let (o, j) = replay(&run, &["--bin", own]);
+    exited_with(&o, 0);
+    let j = j.unwrap();
+    assert_eq!(j["identical"], true, "{j}");
+    assert_eq!((j["cycles"].as_u64(), j["compared_cycles"].as_u64()), (Some(601), Some(601)), "{j}");
+    let (o, j) = replay(&run, &["--bin", own, "--set", "estimator.observer_gain_per_s=60", "--tolerance", "10"]);
+    exited_with(&o, 0);
+    let j = j.unwrap();
+    assert_eq!(j["identical"], false, "{j}");
+    assert!(f(&j, "max_abs_tau_f_hat_nm") > 0.0 && j["estimates_differing"].as_u64().unwrap() > 0, "{j}");
+    let foreign = foreign_layout_estimator();
+    let before = std::fs::read_dir(run.join("replay")).unwrap().count();
+    let (o, _) = replay(&run, &["--bin", foreign.to_str().unwrap()]);
+    let t = exited_with(&o, 2);
+    assert!(t.contains("different sample layout") && t.contains("rebuild"), "{t}");
+    assert!(t.contains("SensorRegisters"), "{t}");
+    // no replay report written for a refused candidate (its scratch run folder only)
+    let jsons = std::fs::read_dir(run.join("replay"))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
+        .count();
+    assert_eq!(jsons, 2, "{before} entries before");
+    let (o, _) = replay(&run, &["--bin", "target/debug/backdrive"]);
+    assert!(exited_with(&o, 2).contains("--bin"));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -120,6 +120,11 @@ enum Cmd {
         /// The largest command difference (Nm, or V for joint B) accepted (default 1e-3).
         #[arg(long)]
         tolerance: Option<f64>,
+        /// Another build's `backdrive` (or estimator) binary, run as the estimator process on
+        /// the simulated clock and fed the recording (needs run.mcap); a build of another
+        /// sample layout is refused (exit 2).
+        #[arg(long)]
+        bin: Option<PathBuf>,
     },
     /// Watch a running `backdrive launch` (read-only terminal UI; `q` quits): per stage its
     /// pid, core, priority, cycles, wake-up p50/p99/max over the last second and since start,
@@ -346,7 +351,7 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
                          changes, not --bin's"
                     );
                 }
-                let (r, code) = launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?;
+                let (r, code) = launcher::replay::run(&run, &sets, tolerance, None).map_err(LaunchError::Replay)?;
                 if code != OK {
                     return Err(LaunchError::PreflightRefused {
                         run,
@@ -357,8 +362,8 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             }
             swap(stage, bin, sets, socket, &config)?
         }
-        Cmd::Replay { run, sets, tolerance } => {
-            launcher::replay::run(&run, &sets, tolerance).map_err(LaunchError::Replay)?.1
+        Cmd::Replay { run, sets, tolerance, bin } => {
+            launcher::replay::run(&run, &sets, tolerance, bin.as_deref()).map_err(LaunchError::Replay)?.1
         }
         Cmd::Monitor { socket, config, frames, interval_ms, width, height } => {
             let cfg = backdrive_config::LaunchConfig::load(&config).unwrap_or_default();

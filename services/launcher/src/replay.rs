@@ -1,6 +1,8 @@
-//! `backdrive replay RUN [--set key=value …] [--tolerance X]`: a recorded run's estimator
-//! inputs through the current build's estimator (in process), then the controller on the
-//! replayed estimates; compares τ̂_f, the fused joint torque and the command with the
+//! `backdrive replay RUN [--set key=value …] [--tolerance X] [--bin PATH]`: a recorded run's
+//! estimator inputs through the current build's estimator (in process), or with `--bin`
+//! another build's estimator as a process on the simulated clock (fed the recording through
+//! iceoryx2; a build of another sample layout is refused with the rebuild message), then this
+//! build's controller on the replayed estimates; compares τ̂_f, the fused joint torque and the command with the
 //! recording and writes `RUN/replay/<UTC time>.json` and a PNG of recorded against replayed
 //! command. Exit 0: completed (within the tolerance); 1: the commands leave `--tolerance`;
 //! 2: bad arguments (no run folder, a bad `--set`, an unreadable recording).
@@ -24,6 +26,10 @@ pub enum ReplayError {
     Replay { run: PathBuf, source: replay::ReplayError },
     #[error("{path}: {source}")]
     Write { path: PathBuf, source: std::io::Error },
+    /// `--bin`: the binary is refused, it refused to start (another sample layout: the
+    /// rebuild message), or it stopped answering.
+    #[error("{0}")]
+    Bin(String),
 }
 
 /// The outcome written to `RUN/replay/<UTC time>.json`.
@@ -59,7 +65,12 @@ pub struct ReplayReport {
 }
 
 /// Runs the replay; returns the report and the exit code (0 or 1).
-pub fn run(run: &Path, sets: &[String], tolerance: Option<f64>) -> Result<(ReplayReport, i32), ReplayError> {
+pub fn run(
+    run: &Path,
+    sets: &[String],
+    tolerance: Option<f64>,
+    bin: Option<&Path>,
+) -> Result<(ReplayReport, i32), ReplayError> {
     let tolerance = tolerance.unwrap_or(DEFAULT_TOLERANCE);
     if !(tolerance.is_finite() && tolerance >= 0.0) {
         return Err(ReplayError::Tolerance(tolerance));
@@ -69,8 +80,29 @@ pub fn run(run: &Path, sets: &[String], tolerance: Option<f64>) -> Result<(Repla
         std::fs::read_to_string(&cfg_path).map_err(|source| ReplayError::NoRun { run: run.to_path_buf(), source })?;
     let cfg = backdrive_config::with_overrides(&text, sets, &cfg_path.display().to_string())?;
     let recording = replay::recording_of_run(run);
-    let rep = replay::replay(&cfg, recording.as_ref())
-        .map_err(|source| ReplayError::Replay { run: run.to_path_buf(), source })?;
+    let rep = match bin {
+        None => replay::replay(&cfg, recording.as_ref()),
+        Some(bin) => {
+            let side = match recording.read() {
+                Ok(replay::Recorded::EstimatorSide(side)) => side,
+                Ok(replay::Recorded::PlantSide(_)) => {
+                    return Err(ReplayError::Bin(format!(
+                        "--bin {}: needs the run's run.mcap (the estimator's side of the recording)",
+                        bin.display()
+                    )))
+                }
+                Err(e) => {
+                    return Err(ReplayError::Replay {
+                        run: run.to_path_buf(),
+                        source: replay::ReplayError::Recording(e),
+                    })
+                }
+            };
+            let estimates = candidate_estimates(run, &cfg, &side, bin)?;
+            replay::replay_candidate(&cfg, &side, &estimates)
+        }
+    }
+    .map_err(|source| ReplayError::Replay { run: run.to_path_buf(), source })?;
     let d = rep.differences();
     let dir = run.join("replay");
     std::fs::create_dir_all(&dir).map_err(|source| ReplayError::Write { path: dir.clone(), source })?;
@@ -140,4 +172,149 @@ pub fn run(run: &Path, sets: &[String], tolerance: Option<f64>) -> Result<(Repla
         json.display()
     );
     Ok((report, if within { crate::exit::OK } else { crate::exit::PIPELINE_FAILED }))
+}
+
+/// `--bin`: runs `bin` (another build's `backdrive` or estimator binary) as the estimator
+/// process of a simulated-clock pipeline of its own (a run folder under `RUN/replay/`, its own
+/// iceoryx2 domain), in which this process plays the sensor-reader and the actuator-writer: for
+/// every recorded estimate it publishes the applied commands and the inputs that estimate
+/// consumed, and takes the candidate's estimates. The topics are created here first, with this
+/// build's sample types: a binary whose sample layout differs cannot open them and exits with
+/// the rebuild message, which is the refusal.
+fn candidate_estimates(
+    run: &Path,
+    cfg: &backdrive_config::LaunchConfig,
+    side: &replay::EstimatorSide,
+    bin: &Path,
+) -> Result<std::collections::BTreeMap<u64, backdrive_types::Estimate>, ReplayError> {
+    use backdrive_rt::ipc::{Ipc, Pub, Qos, Sub};
+    use backdrive_types::{marked_cycles, topic, Command, Estimate, SensorRegisters};
+    use std::io::{BufRead, Write};
+    use std::process::Stdio;
+    let exe = crate::hotswap::check_bin(bin).map_err(|e| ReplayError::Bin(e.to_string()))?;
+    let mut sim = cfg.clone();
+    sim.pipeline.clock = backdrive_config::ClockMode::Sim;
+    let root = Path::new(&sim.pipeline.ipc_root);
+    crate::runfolder::prepare_ipc_root(root).map_err(|e| ReplayError::Bin(e.to_string()))?;
+    let out = run.join("replay");
+    let folder = crate::runfolder::RunFolder::create(&sim, &out)
+        .map_err(|source| ReplayError::Write { path: out.clone(), source })?;
+    let bin_err = |what: &str| ReplayError::Bin(format!("--bin {}: {what}", bin.display()));
+    let result = (|| {
+        let ipc = Ipc::with_transport("replay", &folder.iceoryx2_toml, sim.event_transport())
+            .map_err(|e| bin_err(&e.to_string()))?;
+        let mut sensor: Pub<SensorRegisters> =
+            ipc.publisher(topic::SENSOR, Qos::Control).map_err(|e| bin_err(&e.to_string()))?;
+        let mut applied: Pub<Command> =
+            ipc.publisher(topic::ACTUATOR, Qos::Control).map_err(|e| bin_err(&e.to_string()))?;
+        let mut estimates: Sub<Estimate> =
+            ipc.subscriber(topic::ESTIMATE, Qos::Control).map_err(|e| bin_err(&e.to_string()))?;
+        let mut child = std::process::Command::new(&exe)
+            .args(["stage", "estimator", "--run-dir"])
+            .arg(&folder.dir)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| bin_err(&format!("cannot start it: {e}")))?;
+        let stderr = child.stderr.take().map(|e| {
+            std::thread::spawn(move || {
+                let mut t = String::new();
+                let _ = std::io::Read::read_to_string(&mut { e }, &mut t);
+                t
+            })
+        });
+        let (tx, rx) = std::sync::mpsc::channel::<String>();
+        if let Some(o) = child.stdout.take() {
+            std::thread::spawn(move || {
+                for line in std::io::BufReader::new(o).lines().map_while(Result::ok) {
+                    if tx.send(line).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        let stop = |child: &mut std::process::Child| {
+            // SAFETY: a signal to our own child, by its pid
+            unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+            let until = std::time::Instant::now() + std::time::Duration::from_secs(3);
+            while std::time::Instant::now() < until {
+                if let Ok(Some(_)) = child.try_wait() {
+                    return;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+            let _ = child.kill();
+            let _ = child.wait();
+        };
+        // READY, or FAIL with its reason (another layout: the rebuild message), or an exit
+        let ready = loop {
+            match rx.recv_timeout(std::time::Duration::from_secs(30)) {
+                Ok(l) if l.starts_with(backdrive_rt::child::READY) => break Ok(()),
+                Ok(l) if l.starts_with(backdrive_rt::child::FAIL) => {
+                    break Err(l[backdrive_rt::child::FAIL.len()..].trim().to_string());
+                }
+                Ok(_) => continue,
+                Err(_) => {
+                    let _ = child.wait();
+                    let why = stderr.map(|t| t.join().unwrap_or_default()).unwrap_or_default();
+                    break Err(format!("exited before it was ready: {}", why.trim()));
+                }
+            }
+        };
+        if let Err(why) = ready {
+            stop(&mut child);
+            return Err(bin_err(&format!("refused: {why}")));
+        }
+        sensor.update_connections();
+        applied.update_connections();
+        estimates.update_connections();
+        if let Some(i) = child.stdin.as_mut() {
+            let _ = writeln!(i, "start 0");
+            let _ = i.flush();
+        }
+        let mut got = std::collections::BTreeMap::new();
+        let mut failure = None;
+        for r in &side.estimates {
+            for c in marked_cycles(r.applied_cycle, r.applied_mask) {
+                if let Some(cmd) = side.applied.get(&c) {
+                    applied.publish(cmd);
+                }
+            }
+            // on the simulated clock the candidate computes one cycle per new input, in order
+            let mut expect = 0;
+            for c in marked_cycles(r.taken_cycle, r.taken_mask) {
+                if let Some(s) = side.sensor.get(&c) {
+                    sensor.publish(s);
+                    expect += 1;
+                }
+            }
+            let until = std::time::Instant::now() + std::time::Duration::from_secs(5);
+            let mut n = 0;
+            while n < expect {
+                while let Some(e) = estimates.next() {
+                    got.insert(e.header.cycle, e);
+                    n += 1;
+                }
+                if n >= expect {
+                    break;
+                }
+                if std::time::Instant::now() > until {
+                    failure = Some(format!("no estimate of cycle {} within 5 s", r.header.cycle));
+                    break;
+                }
+                estimates.wait(std::time::Duration::from_millis(10));
+            }
+            if failure.is_some() {
+                break;
+            }
+        }
+        stop(&mut child);
+        match failure {
+            Some(f) => Err(bin_err(&f)),
+            None => Ok(got),
+        }
+    })();
+    folder.remove_ipc();
+    result
 }

@@ -417,7 +417,7 @@ fn same_estimate(a: &Estimate, b: &Estimate) -> bool {
     norm(a) == norm(b) && a.header.flags == b.header.flags
 }
 
-fn replay_side_chain<E, C>(side: &EstimatorSide, mut est: E, mut ctl: C, voltage: bool) -> Replayed
+fn replay_side_chain<E, C>(side: &EstimatorSide, mut est: E, ctl: C, voltage: bool) -> Replayed
 where
     E: StageLifecycle + Stage<In = SensorRegisters, Out = Estimate>,
     C: StageLifecycle + Stage<In = Estimate, Out = Command>,
@@ -457,12 +457,29 @@ where
         }
         replayed.insert(k, (*r, e));
     }
+    controller_pass(side, &replayed, ctl, voltage, &mut out);
+    out
+}
+
+/// The controller on the replayed estimates (recorded, replayed by cycle), cycle by cycle as
+/// the recorded controller ran: each command's recorded `input_cycle` names its estimate.
+fn controller_pass<C>(
+    side: &EstimatorSide,
+    replayed: &BTreeMap<u64, (Estimate, Estimate)>,
+    mut ctl: C,
+    voltage: bool,
+    out: &mut Replayed,
+) where
+    C: StageLifecycle + Stage<In = Estimate, Out = Command>,
+{
+    let mut counters = Counters::default();
     for c in &side.commands {
         let k = c.header.cycle;
         let pair = if c.input_cycle == NO_CYCLE { None } else { replayed.get(&c.input_cycle) };
         if c.input_cycle != NO_CYCLE && pair.is_none() {
-            // an estimate the replay does not have (another generation's): from here on the
-            // controller's state is not the recorded one's
+            // an estimate the replay does not have (another generation's, or one the
+            // candidate did not produce): from here on the controller's state is not the
+            // recorded one's
             out.missing += 1;
             break;
         }
@@ -478,7 +495,37 @@ where
             });
         }
     }
-    out
+}
+
+/// `replay --bin`: the estimates another build's estimator produced from the recording (by
+/// cycle; see the launcher), compared with the recorded ones and run through this build's
+/// controller.
+pub fn replay_candidate(
+    cfg: &LaunchConfig,
+    side: &EstimatorSide,
+    candidate: &BTreeMap<u64, Estimate>,
+) -> Result<Replayed, ReplayError> {
+    let mut out = Replayed::default();
+    let mut replayed = BTreeMap::new();
+    for r in &side.estimates {
+        match candidate.get(&r.header.cycle) {
+            Some(e) => {
+                out.fed += 1;
+                if !same_estimate(e, r) {
+                    out.estimates_differing += 1;
+                }
+                replayed.insert(r.header.cycle, (*r, *e));
+            }
+            None => out.missing += 1,
+        }
+    }
+    if cfg.plant.model == PlantModel::JointB {
+        controller_pass(side, &replayed, controller::joint_b_stage(cfg), true, &mut out);
+    } else {
+        let ctl = controller::joint_a_stage(cfg).map_err(|e| crate::RunnerError::Controller(e.to_string()))?;
+        controller_pass(side, &replayed, ctl, false, &mut out);
+    }
+    Ok(out)
 }
 
 /// The differences of a replay per quantity: largest absolute and RMS, and whether every
