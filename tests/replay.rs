@@ -188,3 +188,27 @@ fn replay_bin_runs_another_build_as_a_process_and_refuses_another_layout() {
     assert!(exited_with(&o, 2).contains("--bin"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `pipeline.mcap = false`: neither runner writes run.mcap (nor counts its messages), and the
+/// replay reads inputs.csv instead, bit for bit.
+#[test]
+fn without_run_mcap_the_replay_reads_inputs_csv() {
+    let dir = tmpdir("replay-no-mcap");
+    let cfg = config(&dir, &[("[pipeline]", "[pipeline]\nmcap = false")], "");
+    for (i, args) in [&["--sim"][..], &["--sim", "--in-process"][..]].iter().enumerate() {
+        let mut a = args.to_vec();
+        a.extend(["--duration", "0.2"]);
+        let (o, run) = launch(&cfg, &dir.join(format!("out{i}")), &a);
+        exited_with(&o, 0);
+        let run = run.unwrap();
+        assert!(!run.join("run.mcap").exists(), "{args:?}");
+        let rec = report(&run).stages.recorder.unwrap().extra;
+        assert!(rec.mcap_messages.values().all(|n| *n == 0) && rec.mcap_error.is_none(), "{args:?}");
+        let (o, j) = replay(&run, &[]);
+        exited_with(&o, 0);
+        let j = j.unwrap();
+        assert!(j["recording"].as_str().unwrap().ends_with("inputs.csv"), "{j}");
+        assert_eq!((&j["identical"], &j["cycles"]), (&true.into(), &400.into()), "{j}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

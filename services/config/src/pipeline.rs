@@ -68,6 +68,10 @@ pub struct Pipeline {
     /// the end-to-end tests use) or the same stages in one process (`backdrive launch --sim
     /// --in-process`; scenarios, calibration and identification use it unless `--processes`).
     pub runner: Runner,
+    /// Write `run.mcap` (the recorder and the in-process runner). Its writer thread costs
+    /// about 6 µs of CPU per cycle (release build): more than the in-process runner's loop, so
+    /// a sweep may turn it off; `backdrive replay` then reads `inputs.csv`.
+    pub mcap: bool,
 }
 
 /// How a simulated-clock run is executed (`pipeline.runner`).
@@ -184,6 +188,7 @@ impl Default for Pipeline {
             actuation_delay_us: 50,
             event_transport: EventTransport::default(),
             runner: Runner::default(),
+            mcap: true,
         }
     }
 }

@@ -59,7 +59,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     }
     // After the recorder's own placement: its writer thread inherits it (never a real-time
     // stage's core).
-    let mut mcap = McapOut::create(&ctx.run_dir.join("run.mcap"), sim);
+    let mut mcap = McapOut::create_if(ctx.config.pipeline.mcap, &ctx.run_dir.join("run.mcap"), sim);
     ctx.ready(&Default::default());
     let t0_ns = ctx.await_start().unwrap_or(0);
     let period_ns = ctx.config.period_ns();

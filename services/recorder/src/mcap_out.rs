@@ -383,7 +383,24 @@ struct McapFile {
 }
 
 impl McapFile {
+    /// No file (`pipeline.mcap = false`).
+    fn none(sim: bool) -> McapFile {
+        McapFile {
+            writer: None,
+            path: Default::default(),
+            channel_ids: [0; CHANNELS],
+            last_cycle: Default::default(),
+            sim,
+            buf: Vec::new(),
+            totals: McapTotals::default(),
+        }
+    }
+
     fn create(path: &std::path::Path, sim: bool) -> McapFile {
+        Self::create_with(path, sim, Some(mcap::Compression::Zstd), ZSTD_LEVEL)
+    }
+
+    fn create_with(path: &std::path::Path, sim: bool, compression: Option<mcap::Compression>, level: u32) -> McapFile {
         let mut out = McapFile {
             writer: None,
             path: path.to_path_buf(),
@@ -403,8 +420,8 @@ impl McapFile {
                 .open(path)
                 .map_err(|e| e.to_string())?;
             let mut w = mcap::WriteOptions::new()
-                .compression(Some(mcap::Compression::Zstd))
-                .compression_level(ZSTD_LEVEL)
+                .compression(compression)
+                .compression_level(level)
                 .compression_threads(0)
                 .profile("")
                 .create(BufWriter::with_capacity(1 << 20, file))
@@ -585,6 +602,15 @@ struct Sink {
 }
 
 impl Sink {
+    /// A sink that drops everything, without a thread (no `run.mcap`).
+    fn spawn_if(enabled: bool, file: McapFile) -> Sink {
+        if enabled {
+            return Sink::spawn(file);
+        }
+        let (_, empty) = std::sync::mpsc::sync_channel(0);
+        Sink { batch: Vec::new(), full: None, empty, allocated: 0, thread: None }
+    }
+
     fn spawn(mut file: McapFile) -> Sink {
         let (full_tx, full_rx) = std::sync::mpsc::sync_channel::<Vec<Row>>(BATCHES);
         let (empty_tx, empty_rx) = std::sync::mpsc::sync_channel::<Vec<Row>>(BATCHES + 1);
@@ -665,14 +691,24 @@ pub struct McapOut {
     pub error: Option<String>,
     pub writer_cpu_ns: u64,
     finished: bool,
+    /// False: no file, every row ignored (`pipeline.mcap = false`).
+    enabled: bool,
 }
 
 impl McapOut {
     /// Creates `path` with its schemas and channels, and the writer thread. An error is kept
     /// (see [`McapOut::error`]), never fatal: the trace is the recorder's first duty.
     pub fn create(path: &std::path::Path, sim: bool) -> McapOut {
+        Self::create_if(true, path, sim)
+    }
+
+    /// As [`McapOut::create`] when `enabled`; otherwise no file and no thread, and every row
+    /// is ignored (`pipeline.mcap = false`).
+    pub fn create_if(enabled: bool, path: &std::path::Path, sim: bool) -> McapOut {
+        let file = if enabled { McapFile::create(path, sim) } else { McapFile::none(sim) };
         McapOut {
-            sink: Sink::spawn(McapFile::create(path, sim)),
+            enabled,
+            sink: Sink::spawn_if(enabled, file),
             sim,
             pending: Vec::with_capacity(64),
             arrivals: 0,
@@ -688,6 +724,9 @@ impl McapOut {
     /// as drops by the writer).
     #[inline]
     pub fn record(&mut self, row: Row) {
+        if !self.enabled {
+            return;
+        }
         if self.sim {
             let h = row.header();
             self.arrivals += 1;
@@ -738,6 +777,9 @@ impl McapOut {
             return;
         }
         self.finished = true;
+        if !self.enabled {
+            return;
+        }
         self.release_through(u64::MAX);
         let t = self.sink.finish();
         self.messages = t.messages;
@@ -835,6 +877,22 @@ mod tests {
         m.finish();
         assert!(m.error.as_deref().is_some_and(|e| e.contains("run.mcap")));
         assert_eq!(m.messages[0], 0);
+    }
+
+    /// `pipeline.mcap = false`: no file, nothing counted, no error.
+    #[test]
+    fn a_disabled_output_writes_nothing() {
+        let dir = tmp("off");
+        let path = dir.join("run.mcap");
+        for sim in [true, false] {
+            let mut m = McapOut::create_if(false, &path, sim);
+            m.record(sensor(0));
+            m.release_through(0);
+            m.finish();
+            assert_eq!((m.error.as_ref(), m.messages), (None, [0; CHANNELS]));
+            assert!(!path.exists());
+        }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// A few awkward values per field type: the encoder must write what serde_json writes.
@@ -992,6 +1050,152 @@ mod tests {
         let mut sorted = ids.clone();
         sorted.sort();
         assert_eq!(ids, sorted, "channel records in id order");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The writer's CPU per cycle (five messages: sensor, estimate, command, actuator, truth),
+    /// before and after: the old path (a serde_json `Value` per message, `to_vec`, zstd at the
+    /// mcap crate's default level with its default worker threads) against [`McapFile`]'s
+    /// (the fixed-schema encoder, zstd level 1, no workers), same rows, one thread's CPU time
+    /// (the zstd workers' excluded: the old figure is a lower bound). A measurement, not a
+    /// check: `cargo test --release -p recorder -- --ignored --nocapture measure`.
+    #[test]
+    #[ignore]
+    fn measure_the_writers_cpu_per_cycle() {
+        let dir = tmp("measure");
+        let n = 20_000u64;
+        let rows = |k: u64| {
+            let x = k as f64 * 1e-3;
+            let mut h = header(k, 1);
+            h.flags = 1;
+            let f = |i: f64| (x * (1.0 + i)).sin() * (1.0 + i) + 1e-3 * i;
+            let s = SensorRegisters {
+                header: h,
+                motor_encoder_counts: (f(1.0) * 1e5) as i64,
+                theta_m_rad: f(1.0),
+                tau_t_inc_nm: f(2.0),
+                tau_t_abs_nm: f(3.0),
+                ..Default::default()
+            };
+            let e = Estimate {
+                header: h,
+                theta_m_rad: f(1.0),
+                omega_m_rad_s: f(4.0),
+                tau_t_nm: f(2.0),
+                tau_f_hat_nm: f(5.0),
+                theta_l_rad: f(6.0),
+                diag: [f(7.0), f(8.0), f(9.0), 0.0],
+                input_cycle: k,
+                taken_cycle: k,
+                taken_mask: 1,
+                applied_cycle: k.saturating_sub(1),
+                applied_mask: 1,
+            };
+            let c = Command {
+                header: h,
+                tau_m_nm: f(10.0),
+                ref_rad: f(11.0),
+                u_m_nm: f(12.0),
+                tau_f_hat_nm: f(5.0),
+                tau_t_meas_nm: f(2.0),
+                diag: [f(13.0), 0.0, 0.0, 0.0],
+                mode: 1,
+                est_flags: 1,
+                input_cycle: k,
+                ..Default::default()
+            };
+            let t = PlantTruth {
+                header: h,
+                t_s: x,
+                theta_m_rad: f(1.0),
+                omega_m_rad_s: f(4.0),
+                theta_l_rad: f(6.0),
+                omega_l_rad_s: f(14.0),
+                tau_m_nm: f(10.0),
+                tau_t_nm: f(2.0),
+                tau_f_nm: f(15.0),
+                ref_rad: f(11.0),
+                tau_f_hat_nm: f(5.0),
+                tau_t_meas_nm: f(2.0),
+                cmd_cycle: k,
+                cmd_flags: 1,
+                cmd_generation: 1,
+                ..Default::default()
+            };
+            [Row::Sensor(s), Row::Estimate(e), Row::Command(c), Row::Actuator(c), Row::Truth(t)]
+        };
+        // before
+        let t0 = backdrive_rt::clock::thread_cpu_ns();
+        {
+            let file = std::fs::File::create(dir.join("old.mcap")).unwrap();
+            let mut w = mcap::WriteOptions::new()
+                .compression(Some(mcap::Compression::Zstd))
+                .profile("")
+                .create(BufWriter::with_capacity(1 << 20, file))
+                .unwrap();
+            let sid = w.add_schema("s", "jsonschema", b"{}").unwrap();
+            let ids: Vec<u16> =
+                (0..5).map(|i| w.add_channel(sid, TOPICS[i], "json", &Default::default()).unwrap()).collect();
+            for k in 0..n {
+                for (i, r) in rows(k).iter().enumerate() {
+                    let mut v = match r {
+                        Row::Sensor(s) => sensor_json(s),
+                        Row::Estimate(e) => estimate_json(e),
+                        Row::Command(c) | Row::Actuator(c) => command_json(c),
+                        Row::Truth(t) => truth_json(t),
+                        _ => unreachable!(),
+                    };
+                    v["header"].as_object_mut().unwrap().remove("stamps_ns");
+                    let bytes = serde_json::to_vec(&v).unwrap();
+                    let h = mcap::records::MessageHeader {
+                        channel_id: ids[i],
+                        sequence: k as u32,
+                        log_time: k,
+                        publish_time: k,
+                    };
+                    w.write_to_known_channel(&h, &bytes).unwrap();
+                }
+            }
+            w.finish().unwrap();
+        }
+        let old_ns = backdrive_rt::clock::thread_cpu_ns() - t0;
+        let size = |p: &str| std::fs::metadata(dir.join(p)).unwrap().len();
+        let mut variant = |name: &str, c: Option<mcap::Compression>, level: u32| {
+            let t0 = backdrive_rt::clock::thread_cpu_ns();
+            let mut f = McapFile::create_with(&dir.join(name), true, c, level);
+            for k in 0..n {
+                for r in &rows(k) {
+                    f.write_row(r);
+                }
+            }
+            f.finish();
+            let ns = backdrive_rt::clock::thread_cpu_ns() - t0;
+            eprintln!("  {name}: {:.2} µs per cycle, {} B per cycle", ns as f64 / n as f64 / 1e3, size(name) / n);
+            ns
+        };
+        variant("none.mcap", None, 0);
+        variant("zstd3.mcap", Some(mcap::Compression::Zstd), 0);
+        variant("lz4.mcap", Some(mcap::Compression::Lz4), 0);
+        let new_ns = variant("new.mcap", Some(mcap::Compression::Zstd), ZSTD_LEVEL);
+        let t0 = backdrive_rt::clock::thread_cpu_ns();
+        let mut b = Vec::new();
+        for k in 0..n {
+            for r in &rows(k) {
+                b.clear();
+                encode(r, false, &mut b);
+            }
+        }
+        eprintln!(
+            "  the encoder alone: {:.2} µs per cycle",
+            (backdrive_rt::clock::thread_cpu_ns() - t0) as f64 / n as f64 / 1e3
+        );
+        eprintln!(
+            "writer CPU per cycle (5 messages): before {:.2} µs ({} B/cycle), after {:.2} µs ({} B/cycle)",
+            old_ns as f64 / n as f64 / 1e3,
+            size("old.mcap") / n,
+            new_ns as f64 / n as f64 / 1e3,
+            size("new.mcap") / n
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

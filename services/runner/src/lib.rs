@@ -112,7 +112,7 @@ where
     let ipath = run_dir.join("inputs.csv");
     let inputs_err = |source| RunnerError::Trace { path: ipath.clone(), source };
     let mut iw = InputWriter::with_capacity(1 << 18, std::fs::File::create(&ipath).map_err(inputs_err)?);
-    let mut mcap = McapOut::create(&run_dir.join("run.mcap"), true);
+    let mut mcap = McapOut::create_if(cfg.pipeline.mcap, &run_dir.join("run.mcap"), true);
 
     let started = std::time::Instant::now();
     let mut regs = plant.registers(0, plant::process::sim_release_ns(0, period_ns));
