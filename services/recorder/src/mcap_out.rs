@@ -1160,7 +1160,7 @@ mod tests {
         }
         let old_ns = backdrive_rt::clock::thread_cpu_ns() - t0;
         let size = |p: &str| std::fs::metadata(dir.join(p)).unwrap().len();
-        let mut variant = |name: &str, c: Option<mcap::Compression>, level: u32| {
+        let variant = |name: &str, c: Option<mcap::Compression>, level: u32| {
             let t0 = backdrive_rt::clock::thread_cpu_ns();
             let mut f = McapFile::create_with(&dir.join(name), true, c, level);
             for k in 0..n {
