@@ -172,18 +172,22 @@ fn replay_bin_runs_another_build_as_a_process_and_refuses_another_layout() {
     assert_eq!(j["identical"], false, "{j}");
     assert!(f(&j, "max_abs_tau_f_hat_nm") > 0.0 && j["estimates_differing"].as_u64().unwrap() > 0, "{j}");
     let foreign = foreign_layout_estimator();
-    let before = std::fs::read_dir(run.join("replay")).unwrap().count();
+    // (report names are UTC seconds: two replays within a second share one)
+    let jsons = || {
+        std::fs::read_dir(run.join("replay"))
+            .unwrap()
+            .flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
+            .map(|e| (e.path(), std::fs::read(e.path()).unwrap()))
+            .collect::<Vec<_>>()
+    };
+    let before = jsons();
     let (o, _) = replay(&run, &["--bin", foreign.to_str().unwrap()]);
     let t = exited_with(&o, 2);
     assert!(t.contains("different sample layout") && t.contains("rebuild"), "{t}");
     assert!(t.contains("SensorRegisters"), "{t}");
     // no replay report written for a refused candidate (its scratch run folder only)
-    let jsons = std::fs::read_dir(run.join("replay"))
-        .unwrap()
-        .flatten()
-        .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
-        .count();
-    assert_eq!(jsons, 2, "{before} entries before");
+    assert!(jsons() == before, "a refused candidate writes no replay report");
     let (o, _) = replay(&run, &["--bin", "target/debug/backdrive"]);
     assert!(exited_with(&o, 2).contains("--bin"));
     let _ = std::fs::remove_dir_all(&dir);
