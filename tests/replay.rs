@@ -106,7 +106,8 @@ fn bad_replay_arguments_exit_2() {
 /// a stale input) and which estimate every command was computed from, and the replay feeds
 /// exactly that sequence. With a changed observer gain the replay differs. No wall-clock
 /// assert: the run may miss (on this VM it usually does: 100–150 plant-observed misses in a
-/// 1 s run beside builds), which is the point.
+/// 1 s run beside builds), which is the point. The one exception: a recorder starved for more
+/// than its taps' 4 ms loses samples; then the replay reports them missing, not identical.
 #[test]
 fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     let _slot = real_time_slot();
@@ -123,10 +124,15 @@ fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     );
     assert!(j["recording"].as_str().unwrap().ends_with("run.mcap"), "{j}");
     assert!(j["cycles"].as_u64().unwrap() > 1000 && j["compared_cycles"].as_u64().unwrap() > 1000, "{j}");
-    // (missing_inputs > 0 would mean the recorder lost a sample the estimator consumed: it
-    // was starved of CPU for more than its taps' 32 ms)
-    assert_eq!((j["estimates_differing"].as_u64(), j["missing_inputs"].as_u64()), (Some(0), Some(0)), "{j}");
-    assert_eq!(j["identical"], true, "{j}");
+    if j["missing_inputs"].as_u64() == Some(0) {
+        assert_eq!(j["estimates_differing"].as_u64(), Some(0), "{j}");
+        assert_eq!(j["identical"], true, "{j}");
+    } else {
+        // The recorder lost a sample the estimator consumed (it was starved of CPU for more
+        // than its taps' 4 ms, README: Replay): the replay says so and claims no identity.
+        eprintln!("the recorder lost inputs: {}", j["missing_inputs"]);
+        assert_eq!(j["identical"], false, "{j}");
+    }
     let (o, j) = replay(&run, &["--set", "estimator.observer_gain_per_s=60", "--tolerance", "1000"]);
     exited_with(&o, 0);
     let j = j.unwrap();

@@ -4,7 +4,7 @@
 //! plant publishes into a deep lossless queue (and, on the simulated clock, waits for it).
 //!
 //! It also writes `run.mcap` (see [`mcap_out`]): the truth and the four control topics, the
-//! latter from latest-wins subscriptions (depth 64): the recorder drops and counts, it never
+//! latter from latest-wins subscriptions (depth 8): the recorder drops and counts, it never
 //! back-pressures the loop; and the controller's arbitration status, polled from its
 //! blackboard.
 //!
@@ -40,7 +40,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     let sub: Sub<PlantTruth> = ipc
         .subscriber(topic::TRUTH, Qos::Trace { depth, block_when_full: false })
         .unwrap_or_else(|e| ctx.fail(&e.to_string()));
-    // (deeper than the stages' own queues: replay needs every sample; see RECORDER_TAP_DEPTH)
+    // (see RECORDER_TAP_DEPTH: as deep as the stages' own queues)
     let sensor: Tap<SensorRegisters> = ipc.recorder_tap(topic::SENSOR).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let estimate: Tap<Estimate> = ipc.recorder_tap(topic::ESTIMATE).unwrap_or_else(|e| ctx.fail(&e.to_string()));
     let command: Tap<Command> = ipc.recorder_tap(topic::COMMAND).unwrap_or_else(|e| ctx.fail(&e.to_string()));
@@ -168,7 +168,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
             }
         }
         // Polled, not woken: the plant sends the truth without a notification, and the
-        // control topics' queues (depth 64, 32 ms at 2 kHz) must be drained well within their
+        // control topics' queues (depth 8, 4 ms at 2 kHz) must be drained well within their
         // depth. 1 ms in real time; on the simulated clock the plant waits for the recorder
         // (its shallow truth queue), so a short poll keeps the simulation fast.
         std::thread::sleep(if sim { POLL_SIM } else { POLL_REALTIME });

@@ -167,7 +167,7 @@ impl Ipc {
             let b = match qos {
                 Qos::Control => b
                     .history_size(1)
-                    .subscriber_max_buffer_size(RECORDER_TAP_DEPTH)
+                    .subscriber_max_buffer_size(CONTROL_DEPTH.max(RECORDER_TAP_DEPTH))
                     .subscriber_max_borrowed_samples(1)
                     .enable_safe_overflow(true)
                     .max_publishers(2)
@@ -347,12 +347,13 @@ pub(crate) fn event_service<S: iceoryx2::service::Service>(
 /// estimator catching up) see every sample of a short backlog.
 pub const CONTROL_DEPTH: usize = 8;
 
-/// Queue depth of the recorder's taps on the control topics ([`Ipc::recorder_tap`]): 32 ms at
-/// 2 kHz, so a recorder starved of CPU for a few ms (a loaded housekeeping CPU) still records
-/// every sample `backdrive replay` needs. Latest wins as on every control queue: the producers
-/// never wait for the recorder. (The control services allow it as their largest subscriber
-/// buffer; the stages' own subscribers keep [`CONTROL_DEPTH`].)
-pub const RECORDER_TAP_DEPTH: usize = 64;
+/// Queue depth of the recorder's taps on the control topics ([`Ipc::recorder_tap`]): the
+/// control queues' own, 4 ms at 2 kHz. Latest wins as on every control queue: the producers
+/// never wait for the recorder. (A deeper tap, 64, so that a recorder starved for a few ms
+/// still records every sample `backdrive replay` needs, made the control services' largest
+/// subscriber buffer 64, and then stages of simulated-clock runs in `tests/hotswap.rs` hung at
+/// the stop, ignoring SIGTERM, 3 of 4 runs; cause not found, so the taps stay this deep.)
+pub const RECORDER_TAP_DEPTH: usize = CONTROL_DEPTH;
 
 /// Depth of the lossless trace queue (plant → recorder): 2 s at 2 kHz.
 pub const TRACE_DEPTH: usize = 4096;
