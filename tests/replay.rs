@@ -107,7 +107,8 @@ fn bad_replay_arguments_exit_2() {
 /// exactly that sequence. With a changed observer gain the replay differs. No wall-clock
 /// assert: the run may miss (on this VM it usually does: 100–150 plant-observed misses in a
 /// 1 s run beside builds), which is the point. The one exception: a recorder starved for more
-/// than its taps' 4 ms loses samples; then the replay reports them missing, not identical.
+/// than its taps' 4 ms loses samples; then the replay is not identical (it reports inputs it
+/// lacks, and replays a lost estimate from a stand-in, uncompared).
 #[test]
 fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     let _slot = real_time_slot();
@@ -124,14 +125,22 @@ fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     );
     assert!(j["recording"].as_str().unwrap().ends_with("run.mcap"), "{j}");
     assert!(j["cycles"].as_u64().unwrap() > 1000 && j["compared_cycles"].as_u64().unwrap() > 1000, "{j}");
-    if j["missing_inputs"].as_u64() == Some(0) {
+    // A recorder starved of CPU (its truth channel dropped: more than 64 samples behind) may
+    // have lost control samples an estimate consumed (its taps are 4 ms deep); the replay then
+    // reports them (missing_inputs) or cannot tell, and never claims identity it has not shown.
+    let rec = rep.stages.recorder.as_ref().expect("recorder stats").extra.clone();
+    let starved = rec.mcap_drops.get("/backdrive/plant/truth").copied().unwrap_or(0) > 0;
+    if j["missing_inputs"].as_u64() == Some(0) && !starved {
         assert_eq!(j["estimates_differing"].as_u64(), Some(0), "{j}");
         assert_eq!(j["identical"], true, "{j}");
     } else {
-        // The recorder lost a sample the estimator consumed (it was starved of CPU for more
-        // than its taps' 4 ms, README: Replay): the replay says so and claims no identity.
-        eprintln!("the recorder lost inputs: {}", j["missing_inputs"]);
-        assert_eq!(j["identical"], false, "{j}");
+        eprintln!(
+            "the recorder was starved or lost inputs ({} missing): identical {}",
+            j["missing_inputs"], j["identical"]
+        );
+        if j["identical"] == true {
+            assert_eq!((j["estimates_differing"].as_u64(), j["missing_inputs"].as_u64()), (Some(0), Some(0)), "{j}");
+        }
     }
     let (o, j) = replay(&run, &["--set", "estimator.observer_gain_per_s=60", "--tolerance", "1000"]);
     exited_with(&o, 0);

@@ -44,6 +44,9 @@ pub struct ReplayReport {
     /// inputs the recording lacks (a replay over them cannot be exact).
     pub estimates_differing: u64,
     pub missing_inputs: u64,
+    /// run.mcap: estimates the recorder lost (a starved real-time recorder), replayed as an
+    /// ordinary cycle from the recorded input and applied command, and not compared.
+    pub lost_estimates: u64,
     /// Every compared value is bit-for-bit the recorded one.
     pub identical: bool,
     /// Cycles fed through the estimator, and those compared (the plant applied their own
@@ -131,6 +134,7 @@ pub fn run(
         recording: recording.source(),
         estimates_differing: rep.estimates_differing,
         missing_inputs: rep.missing,
+        lost_estimates: rep.lost_estimates,
         identical: d.identical,
         cycles: rep.fed,
         compared_cycles: rep.compared.len() as u64,

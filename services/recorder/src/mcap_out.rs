@@ -98,7 +98,7 @@ pub const COMMAND_SCHEMA: &str = concat!(
 pub const TRUTH_SCHEMA: &str = concat!(
     r#"{"title":"backdrive.PlantTruth","type":"object","properties":{"#,
     header_schema!(),
-    r#","t_s":{"type":"number"},"theta_m_rad":{"type":"number"},"omega_m_rad_s":{"type":"number"},"theta_l_rad":{"type":"number"},"omega_l_rad_s":{"type":"number"},"tau_m_nm":{"type":"number"},"tau_t_nm":{"type":"number"},"tau_f_nm":{"type":"number"},"tau_ext_nm":{"type":"number"},"tau_g_nm":{"type":"number"},"ref_rad":{"type":"number"},"tau_f_hat_nm":{"type":"number"},"tau_t_meas_nm":{"type":"number"},"e_v":{"type":"number"},"cmd_diag":{"type":"array","items":{"type":"number"}},"cmd_cycle":{"type":"integer"},"cmd_flags":{"type":"integer"},"cmd_generation":{"type":"integer"},"est_flags":{"type":"integer"}}}"#
+    r#","t_s":{"type":"number"},"theta_m_rad":{"type":"number"},"omega_m_rad_s":{"type":"number"},"theta_l_rad":{"type":"number"},"omega_l_rad_s":{"type":"number"},"tau_m_nm":{"type":"number"},"tau_t_nm":{"type":"number"},"tau_f_nm":{"type":"number"},"tau_ext_nm":{"type":"number"},"tau_g_nm":{"type":"number"},"ref_rad":{"type":"number"},"tau_f_hat_nm":{"type":"number"},"tau_t_meas_nm":{"type":"number"},"e_v":{"type":"number"},"cmd_diag":{"type":"array","items":{"type":"number"}},"cmd_cycle":{"type":"integer"},"cmd_flags":{"type":"integer"},"cmd_generation":{"type":"integer"},"est_flags":{"type":"integer"},"cmd_tau_m_nm":{"type":"number"},"cmd_e_v":{"type":"number"}}}"#
 );
 
 /// JSON Schema of a `SwapStatus` message (the controller's generation arbitration).
@@ -142,7 +142,8 @@ pub fn truth_json(t: &PlantTruth) -> Value {
         "tau_m_nm": t.tau_m_nm, "tau_t_nm": t.tau_t_nm, "tau_f_nm": t.tau_f_nm, "tau_ext_nm": t.tau_ext_nm,
         "tau_g_nm": t.tau_g_nm, "ref_rad": t.ref_rad, "tau_f_hat_nm": t.tau_f_hat_nm,
         "tau_t_meas_nm": t.tau_t_meas_nm, "e_v": t.e_v, "cmd_diag": t.cmd_diag, "cmd_cycle": t.cmd_cycle,
-        "cmd_flags": t.cmd_flags, "cmd_generation": t.cmd_generation, "est_flags": t.est_flags})
+        "cmd_flags": t.cmd_flags, "cmd_generation": t.cmd_generation, "est_flags": t.est_flags,
+        "cmd_tau_m_nm": t.cmd_tau_m_nm, "cmd_e_v": t.cmd_e_v})
 }
 
 /// JSON of the controller's arbitration status (the reference encoding). `active_generation`
@@ -321,8 +322,9 @@ pub fn encode(row: &Row, with_stamps: bool, b: &mut Vec<u8>) {
             "input_cycle" => c.input_cycle, "mode" => c.mode, "ref_rad" => c.ref_rad, "tau_f_hat_nm" => c.tau_f_hat_nm, "tau_m_nm" => c.tau_m_nm,
             "tau_t_meas_nm" => c.tau_t_meas_nm, "u_m_nm" => c.u_m_nm),
         Row::Truth(t) => obj!(b;
-            "cmd_cycle" => t.cmd_cycle, "cmd_diag" => t.cmd_diag, "cmd_flags" => t.cmd_flags,
-            "cmd_generation" => t.cmd_generation, "e_v" => t.e_v, "est_flags" => t.est_flags,
+            "cmd_cycle" => t.cmd_cycle, "cmd_diag" => t.cmd_diag, "cmd_e_v" => t.cmd_e_v,
+            "cmd_flags" => t.cmd_flags, "cmd_generation" => t.cmd_generation, "cmd_tau_m_nm" => t.cmd_tau_m_nm,
+            "e_v" => t.e_v, "est_flags" => t.est_flags,
             "header" => Hdr(&t.header, with_stamps), "omega_l_rad_s" => t.omega_l_rad_s,
             "omega_m_rad_s" => t.omega_m_rad_s, "ref_rad" => t.ref_rad, "t_s" => t.t_s,
             "tau_ext_nm" => t.tau_ext_nm, "tau_f_hat_nm" => t.tau_f_hat_nm, "tau_f_nm" => t.tau_f_nm,
@@ -970,6 +972,8 @@ mod tests {
                 cmd_flags: 5,
                 cmd_generation: 2,
                 est_flags: 6,
+                cmd_tau_m_nm: f(18),
+                cmd_e_v: f(19),
                 ..Default::default()
             };
             let st = SwapStatus {

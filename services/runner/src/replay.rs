@@ -158,6 +158,46 @@ pub fn command_of(v: &serde_json::Value) -> Command {
     }
 }
 
+/// The recorded estimates, with a stand-in for each one the recorder lost (a real-time
+/// recorder starved for longer than its taps' depth): a recorded sensor input that no recorded
+/// estimate consumed, between two recorded estimates, was consumed by an estimate of its own
+/// cycle that is missing; it is taken to have been an ordinary cycle (its own input, the
+/// previous cycle's applied command not drained by a later one). Stand-ins carry
+/// [`LOST_ESTIMATE`] in their flags: they are replayed, never compared.
+fn with_lost_estimates(estimates: Vec<Estimate>, side: &EstimatorSide) -> Vec<Estimate> {
+    let mut consumed = std::collections::BTreeSet::new();
+    let mut drained = std::collections::BTreeSet::new();
+    for e in &estimates {
+        consumed.extend(marked_cycles(e.taken_cycle, e.taken_mask));
+        drained.extend(marked_cycles(e.applied_cycle, e.applied_mask));
+    }
+    let mut out = Vec::with_capacity(estimates.len());
+    let mut prev: Option<u64> = None;
+    for e in estimates {
+        if let Some(p) = prev {
+            for c in p + 1..e.header.cycle {
+                if side.sensor.contains_key(&c) && !consumed.contains(&c) {
+                    let mut lost = Estimate { input_cycle: c, taken_cycle: c, taken_mask: 1, ..Default::default() };
+                    lost.header.cycle = c;
+                    lost.header.flags = LOST_ESTIMATE;
+                    (lost.applied_cycle, lost.applied_mask) = (NO_CYCLE, 0);
+                    let a = c.wrapping_sub(1);
+                    if c > 0 && side.applied.contains_key(&a) && drained.insert(a) {
+                        (lost.applied_cycle, lost.applied_mask) = (a, 1);
+                    }
+                    out.push(lost);
+                }
+            }
+        }
+        prev = Some(e.header.cycle);
+        out.push(e);
+    }
+    out
+}
+
+/// The flags of a stand-in for an estimate the recorder lost (no flag an estimator sets).
+pub const LOST_ESTIMATE: u32 = 1 << 31;
+
 impl Recording for McapRecording {
     fn source(&self) -> String {
         self.path.display().to_string()
@@ -167,6 +207,7 @@ impl Recording for McapRecording {
         let at = |e: &dyn std::fmt::Display| format!("{}: {e}", self.path.display());
         let bytes = std::fs::read(&self.path).map_err(|e| at(&e))?;
         let mut side = EstimatorSide::default();
+        let mut truths = Vec::new();
         let first = backdrive_rt::child::FIRST_GENERATION;
         for m in mcap::MessageStream::new(&bytes).map_err(|e| at(&e))? {
             let m = m.map_err(|e| at(&e))?;
@@ -191,9 +232,29 @@ impl Recording for McapRecording {
                     }
                 }
                 "/backdrive/joint/command" => side.commands.push(command_of(&v)),
+                "/backdrive/plant/truth" => truths.push(v),
                 _ => {}
             }
         }
+        // An actuator write the recorder lost: the plant's truth of the cycle that applied it
+        // carries it too (as the actuator-writer wrote it: its cycle, τ_m, e, flags).
+        for t in &truths {
+            let cycle = int(t, "cmd_cycle");
+            if t["cmd_flags"].as_u64().unwrap_or(0) & flags::VALID as u64 != 0 {
+                side.applied.entry(cycle).or_insert_with(|| Command {
+                    header: CycleHeader {
+                        cycle,
+                        flags: int(t, "cmd_flags") as u32,
+                        generation: int(t, "cmd_generation") as u32,
+                        ..Default::default()
+                    },
+                    tau_m_nm: num(t, "cmd_tau_m_nm"),
+                    e_v: num(t, "cmd_e_v"),
+                    ..Default::default()
+                });
+            }
+        }
+        side.estimates = with_lost_estimates(std::mem::take(&mut side.estimates), &side);
         Ok(Recorded::EstimatorSide(side))
     }
 }
@@ -254,6 +315,9 @@ pub struct Replayed {
     /// `run.mcap`: replayed estimates that differ from the recorded ones in any value or flag
     /// (the compared quantities aside: also θ, ω, θ_l and the diagnostics).
     pub estimates_differing: u64,
+    /// `run.mcap`: estimates the recorder lost, replayed from a stand-in (an ordinary cycle:
+    /// its own input, the previous cycle's applied command) and not compared.
+    pub lost_estimates: u64,
     /// `run.mcap`: inputs or applied commands an estimate consumed that the recording lacks
     /// (the recorder dropped them), and commands whose estimate was not replayed (another
     /// generation's): where the replay cannot be exact.
@@ -452,7 +516,10 @@ where
         let mut e = est.cycle(k, input.as_ref(), fresh, &mut counters);
         stamp_output::<E>(&mut e, k, input.as_ref(), backdrive_config::Trigger::Event, 0, 0);
         out.fed += 1;
-        if !same_estimate(&e, r) {
+        if r.header.flags == LOST_ESTIMATE {
+            // a stand-in (see `with_lost_estimates`): nothing recorded to compare with
+            out.lost_estimates += 1;
+        } else if !same_estimate(&e, r) {
             out.estimates_differing += 1;
         }
         replayed.insert(k, (*r, e));
@@ -511,7 +578,9 @@ pub fn replay_candidate(
         match candidate.get(&r.header.cycle) {
             Some(e) => {
                 out.fed += 1;
-                if !same_estimate(e, r) {
+                if r.header.flags == LOST_ESTIMATE {
+                    out.lost_estimates += 1;
+                } else if !same_estimate(e, r) {
                     out.estimates_differing += 1;
                 }
                 replayed.insert(r.header.cycle, (*r, *e));
