@@ -349,10 +349,11 @@ pub const CONTROL_DEPTH: usize = 8;
 
 /// Queue depth of the recorder's taps on the control topics ([`Ipc::recorder_tap`]): the
 /// control queues' own, 4 ms at 2 kHz. Latest wins as on every control queue: the producers
-/// never wait for the recorder. (A deeper tap, 64, so that a recorder starved for a few ms
-/// still records every sample `backdrive replay` needs, made the control services' largest
-/// subscriber buffer 64, and then stages of simulated-clock runs in `tests/hotswap.rs` hung at
-/// the stop, ignoring SIGTERM, 3 of 4 runs; cause not found, so the taps stay this deep.)
+/// never wait for the recorder. (A deeper tap, 64, lets a recorder starved for a few ms still
+/// record every sample `backdrive replay` needs; it makes the control services' largest
+/// subscriber buffer 64. With it, stages of simulated-clock runs in `tests/hotswap.rs` ignored
+/// SIGTERM at the stop in 3 of 4 runs, twice; the same failure was later seen once with 8
+/// too, under load, so the cause is open. Until it is found the taps stay this deep.)
 pub const RECORDER_TAP_DEPTH: usize = CONTROL_DEPTH;
 
 /// Depth of the lossless trace queue (plant → recorder): 2 s at 2 kHz.
