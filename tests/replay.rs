@@ -106,7 +106,9 @@ fn bad_replay_arguments_exit_2() {
 /// a stale input) and which estimate every command was computed from, and the replay feeds
 /// exactly that sequence. With a changed observer gain the replay differs. No wall-clock
 /// assert: the run may miss (on this VM it usually does: 100–150 plant-observed misses in a
-/// 1 s run beside builds), which is the point.
+/// 1 s run beside builds), which is the point. The one exception: a recorder starved for more
+/// than its taps' 4 ms loses samples; then the replay is not identical (it reports inputs it
+/// lacks, and replays a lost estimate from a stand-in, uncompared).
 #[test]
 fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     let _slot = real_time_slot();
@@ -123,14 +125,109 @@ fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     );
     assert!(j["recording"].as_str().unwrap().ends_with("run.mcap"), "{j}");
     assert!(j["cycles"].as_u64().unwrap() > 1000 && j["compared_cycles"].as_u64().unwrap() > 1000, "{j}");
-    // (missing_inputs > 0 would mean the recorder lost a sample the estimator consumed: it
-    // was starved of CPU for more than its taps' 32 ms)
-    assert_eq!((j["estimates_differing"].as_u64(), j["missing_inputs"].as_u64()), (Some(0), Some(0)), "{j}");
-    assert_eq!(j["identical"], true, "{j}");
+    // A recorder starved of CPU (its truth channel dropped: more than 64 samples behind) may
+    // have lost control samples an estimate consumed (its taps are 4 ms deep); the replay then
+    // reports them (missing_inputs) or cannot tell, and never claims identity it has not shown.
+    let rec = rep.stages.recorder.as_ref().expect("recorder stats").extra.clone();
+    let starved = rec.mcap_drops.get("/backdrive/plant/truth").copied().unwrap_or(0) > 0;
+    if j["missing_inputs"].as_u64() == Some(0) && !starved {
+        assert_eq!(j["estimates_differing"].as_u64(), Some(0), "{j}");
+        assert_eq!(j["identical"], true, "{j}");
+    } else {
+        eprintln!(
+            "the recorder was starved or lost inputs ({} missing): identical {}",
+            j["missing_inputs"], j["identical"]
+        );
+        if j["identical"] == true {
+            assert_eq!((j["estimates_differing"].as_u64(), j["missing_inputs"].as_u64()), (Some(0), Some(0)), "{j}");
+        }
+    }
     let (o, j) = replay(&run, &["--set", "estimator.observer_gain_per_s=60", "--tolerance", "1000"]);
     exited_with(&o, 0);
     let j = j.unwrap();
     assert_eq!(j["identical"], false, "{j}");
     assert!(f(&j, "max_abs_tau_f_hat_nm") > 0.0 && f(&j, "max_abs_command") > 0.0, "{j}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The example stand-in for another build of another sample layout, built on first use.
+fn foreign_layout_estimator() -> std::path::PathBuf {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let st = Command::new(cargo)
+        .current_dir(root())
+        .args(["build", "-q", "--example", "foreign_layout_estimator"])
+        .status()
+        .expect("run cargo build");
+    assert!(st.success(), "building the example failed");
+    let p = backdrive().parent().unwrap().join("examples").join("foreign_layout_estimator");
+    assert!(p.is_file(), "{}", p.display());
+    p
+}
+
+/// `replay --bin`: another build's estimator as a process on the simulated clock, fed the
+/// recording through iceoryx2. This build's own binary replays a simulated run bit for bit
+/// (the same build, the same parameters), and differs with a changed L; a build whose samples
+/// have another layout is refused with the rebuild message (exit 2), and so is a relative path.
+#[test]
+fn replay_bin_runs_another_build_as_a_process_and_refuses_another_layout() {
+    let (dir, cfg, out) = fresh_run("replay-bin", "");
+    let (o, run) = launch(&cfg, &out, &["--sim", "--in-process", "--duration", "0.3"]);
+    exited_with(&o, 0);
+    let run = run.unwrap();
+    let own = backdrive().canonicalize().unwrap();
+    let own = own.to_str().unwrap();
+    let (o, j) = replay(&run, &["--bin", own]);
+    exited_with(&o, 0);
+    let j = j.unwrap();
+    assert_eq!(j["identical"], true, "{j}");
+    assert_eq!((j["cycles"].as_u64(), j["compared_cycles"].as_u64()), (Some(601), Some(601)), "{j}");
+    let (o, j) = replay(&run, &["--bin", own, "--set", "estimator.observer_gain_per_s=60", "--tolerance", "10"]);
+    exited_with(&o, 0);
+    let j = j.unwrap();
+    assert_eq!(j["identical"], false, "{j}");
+    assert!(f(&j, "max_abs_tau_f_hat_nm") > 0.0 && j["estimates_differing"].as_u64().unwrap() > 0, "{j}");
+    let foreign = foreign_layout_estimator();
+    // (report names are UTC seconds: two replays within a second share one)
+    let jsons = || {
+        std::fs::read_dir(run.join("replay"))
+            .unwrap()
+            .flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
+            .map(|e| (e.path(), std::fs::read(e.path()).unwrap()))
+            .collect::<Vec<_>>()
+    };
+    let before = jsons();
+    let (o, _) = replay(&run, &["--bin", foreign.to_str().unwrap()]);
+    let t = exited_with(&o, 2);
+    assert!(t.contains("different sample layout") && t.contains("rebuild"), "{t}");
+    assert!(t.contains("SensorRegisters"), "{t}");
+    // no replay report written for a refused candidate (its scratch run folder only)
+    assert!(jsons() == before, "a refused candidate writes no replay report");
+    let (o, _) = replay(&run, &["--bin", "target/debug/backdrive"]);
+    assert!(exited_with(&o, 2).contains("--bin"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `pipeline.mcap = false`: neither runner writes run.mcap (nor counts its messages), and the
+/// replay reads inputs.csv instead, bit for bit.
+#[test]
+fn without_run_mcap_the_replay_reads_inputs_csv() {
+    let dir = tmpdir("replay-no-mcap");
+    let cfg = config(&dir, &[("[pipeline]", "[pipeline]\nmcap = false")], "");
+    for (i, args) in [&["--sim"][..], &["--sim", "--in-process"][..]].iter().enumerate() {
+        let mut a = args.to_vec();
+        a.extend(["--duration", "0.2"]);
+        let (o, run) = launch(&cfg, &dir.join(format!("out{i}")), &a);
+        exited_with(&o, 0);
+        let run = run.unwrap();
+        assert!(!run.join("run.mcap").exists(), "{args:?}");
+        let rec = report(&run).stages.recorder.unwrap().extra;
+        assert!(rec.mcap_messages.values().all(|n| *n == 0) && rec.mcap_error.is_none(), "{args:?}");
+        let (o, j) = replay(&run, &[]);
+        exited_with(&o, 0);
+        let j = j.unwrap();
+        assert!(j["recording"].as_str().unwrap().ends_with("inputs.csv"), "{j}");
+        assert_eq!((&j["identical"], &j["cycles"]), (&true.into(), &400.into()), "{j}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -68,9 +68,9 @@ pub struct Pipeline {
     /// the end-to-end tests use) or the same stages in one process (`backdrive launch --sim
     /// --in-process`; scenarios, calibration and identification use it unless `--processes`).
     pub runner: Runner,
-    /// Whether the run writes `run.mcap` beside `trace.csv` (the recorder, the in-process
-    /// runner). Off for sweeps: on the in-process runner the MCAP writer (JSON, zstd) costs
-    /// more than the loop and both CSV files together.
+    /// Write `run.mcap` (the recorder and the in-process runner). Its writer thread costs
+    /// about 6 µs of CPU per cycle (release build): more than the in-process runner's loop, so
+    /// a sweep may turn it off; `backdrive replay` then reads `inputs.csv`.
     pub mcap: bool,
 }
 

@@ -98,7 +98,7 @@ pub const COMMAND_SCHEMA: &str = concat!(
 pub const TRUTH_SCHEMA: &str = concat!(
     r#"{"title":"backdrive.PlantTruth","type":"object","properties":{"#,
     header_schema!(),
-    r#","t_s":{"type":"number"},"theta_m_rad":{"type":"number"},"omega_m_rad_s":{"type":"number"},"theta_l_rad":{"type":"number"},"omega_l_rad_s":{"type":"number"},"tau_m_nm":{"type":"number"},"tau_t_nm":{"type":"number"},"tau_f_nm":{"type":"number"},"tau_ext_nm":{"type":"number"},"tau_g_nm":{"type":"number"},"ref_rad":{"type":"number"},"tau_f_hat_nm":{"type":"number"},"tau_t_meas_nm":{"type":"number"},"e_v":{"type":"number"},"cmd_diag":{"type":"array","items":{"type":"number"}},"cmd_cycle":{"type":"integer"},"cmd_flags":{"type":"integer"},"cmd_generation":{"type":"integer"},"est_flags":{"type":"integer"}}}"#
+    r#","t_s":{"type":"number"},"theta_m_rad":{"type":"number"},"omega_m_rad_s":{"type":"number"},"theta_l_rad":{"type":"number"},"omega_l_rad_s":{"type":"number"},"tau_m_nm":{"type":"number"},"tau_t_nm":{"type":"number"},"tau_f_nm":{"type":"number"},"tau_ext_nm":{"type":"number"},"tau_g_nm":{"type":"number"},"ref_rad":{"type":"number"},"tau_f_hat_nm":{"type":"number"},"tau_t_meas_nm":{"type":"number"},"e_v":{"type":"number"},"cmd_diag":{"type":"array","items":{"type":"number"}},"cmd_cycle":{"type":"integer"},"cmd_flags":{"type":"integer"},"cmd_generation":{"type":"integer"},"est_flags":{"type":"integer"},"cmd_tau_m_nm":{"type":"number"},"cmd_e_v":{"type":"number"}}}"#
 );
 
 /// JSON Schema of a `SwapStatus` message (the controller's generation arbitration).
@@ -142,7 +142,8 @@ pub fn truth_json(t: &PlantTruth) -> Value {
         "tau_m_nm": t.tau_m_nm, "tau_t_nm": t.tau_t_nm, "tau_f_nm": t.tau_f_nm, "tau_ext_nm": t.tau_ext_nm,
         "tau_g_nm": t.tau_g_nm, "ref_rad": t.ref_rad, "tau_f_hat_nm": t.tau_f_hat_nm,
         "tau_t_meas_nm": t.tau_t_meas_nm, "e_v": t.e_v, "cmd_diag": t.cmd_diag, "cmd_cycle": t.cmd_cycle,
-        "cmd_flags": t.cmd_flags, "cmd_generation": t.cmd_generation, "est_flags": t.est_flags})
+        "cmd_flags": t.cmd_flags, "cmd_generation": t.cmd_generation, "est_flags": t.est_flags,
+        "cmd_tau_m_nm": t.cmd_tau_m_nm, "cmd_e_v": t.cmd_e_v})
 }
 
 /// JSON of the controller's arbitration status (the reference encoding). `active_generation`
@@ -321,8 +322,9 @@ pub fn encode(row: &Row, with_stamps: bool, b: &mut Vec<u8>) {
             "input_cycle" => c.input_cycle, "mode" => c.mode, "ref_rad" => c.ref_rad, "tau_f_hat_nm" => c.tau_f_hat_nm, "tau_m_nm" => c.tau_m_nm,
             "tau_t_meas_nm" => c.tau_t_meas_nm, "u_m_nm" => c.u_m_nm),
         Row::Truth(t) => obj!(b;
-            "cmd_cycle" => t.cmd_cycle, "cmd_diag" => t.cmd_diag, "cmd_flags" => t.cmd_flags,
-            "cmd_generation" => t.cmd_generation, "e_v" => t.e_v, "est_flags" => t.est_flags,
+            "cmd_cycle" => t.cmd_cycle, "cmd_diag" => t.cmd_diag, "cmd_e_v" => t.cmd_e_v,
+            "cmd_flags" => t.cmd_flags, "cmd_generation" => t.cmd_generation, "cmd_tau_m_nm" => t.cmd_tau_m_nm,
+            "e_v" => t.e_v, "est_flags" => t.est_flags,
             "header" => Hdr(&t.header, with_stamps), "omega_l_rad_s" => t.omega_l_rad_s,
             "omega_m_rad_s" => t.omega_m_rad_s, "ref_rad" => t.ref_rad, "t_s" => t.t_s,
             "tau_ext_nm" => t.tau_ext_nm, "tau_f_hat_nm" => t.tau_f_hat_nm, "tau_f_nm" => t.tau_f_nm,
@@ -383,7 +385,24 @@ struct McapFile {
 }
 
 impl McapFile {
+    /// No file (`pipeline.mcap = false`).
+    fn none(sim: bool) -> McapFile {
+        McapFile {
+            writer: None,
+            path: Default::default(),
+            channel_ids: [0; CHANNELS],
+            last_cycle: Default::default(),
+            sim,
+            buf: Vec::new(),
+            totals: McapTotals::default(),
+        }
+    }
+
     fn create(path: &std::path::Path, sim: bool) -> McapFile {
+        Self::create_with(path, sim, Some(mcap::Compression::Zstd), ZSTD_LEVEL)
+    }
+
+    fn create_with(path: &std::path::Path, sim: bool, compression: Option<mcap::Compression>, level: u32) -> McapFile {
         let mut out = McapFile {
             writer: None,
             path: path.to_path_buf(),
@@ -403,8 +422,8 @@ impl McapFile {
                 .open(path)
                 .map_err(|e| e.to_string())?;
             let mut w = mcap::WriteOptions::new()
-                .compression(Some(mcap::Compression::Zstd))
-                .compression_level(ZSTD_LEVEL)
+                .compression(compression)
+                .compression_level(level)
                 .compression_threads(0)
                 .profile("")
                 .create(BufWriter::with_capacity(1 << 20, file))
@@ -585,6 +604,15 @@ struct Sink {
 }
 
 impl Sink {
+    /// A sink that drops everything, without a thread (no `run.mcap`).
+    fn spawn_if(enabled: bool, file: McapFile) -> Sink {
+        if enabled {
+            return Sink::spawn(file);
+        }
+        let (_, empty) = std::sync::mpsc::sync_channel(0);
+        Sink { batch: Vec::new(), full: None, empty, allocated: 0, thread: None }
+    }
+
     fn spawn(mut file: McapFile) -> Sink {
         let (full_tx, full_rx) = std::sync::mpsc::sync_channel::<Vec<Row>>(BATCHES);
         let (empty_tx, empty_rx) = std::sync::mpsc::sync_channel::<Vec<Row>>(BATCHES + 1);
@@ -652,8 +680,7 @@ impl Sink {
 
 /// The MCAP output of one run (the recorder process's and the in-process runner's).
 pub struct McapOut {
-    /// None: no run.mcap (`pipeline.mcap = false`).
-    sink: Option<Sink>,
+    sink: Sink,
     /// Simulated clock: rows are held back until [`McapOut::release_through`] writes them in
     /// (cycle, channel, generation, arrival) order.
     sim: bool,
@@ -666,19 +693,24 @@ pub struct McapOut {
     pub error: Option<String>,
     pub writer_cpu_ns: u64,
     finished: bool,
+    /// False: no file, every row ignored (`pipeline.mcap = false`).
+    enabled: bool,
 }
 
 impl McapOut {
     /// Creates `path` with its schemas and channels, and the writer thread. An error is kept
     /// (see [`McapOut::error`]), never fatal: the trace is the recorder's first duty.
     pub fn create(path: &std::path::Path, sim: bool) -> McapOut {
-        McapOut { sink: Some(Sink::spawn(McapFile::create(path, sim))), ..McapOut::off(sim) }
+        Self::create_if(true, path, sim)
     }
 
-    /// No `run.mcap` (`pipeline.mcap = false`): every call is a no-op.
-    pub fn off(sim: bool) -> McapOut {
+    /// As [`McapOut::create`] when `enabled`; otherwise no file and no thread, and every row
+    /// is ignored (`pipeline.mcap = false`).
+    pub fn create_if(enabled: bool, path: &std::path::Path, sim: bool) -> McapOut {
+        let file = if enabled { McapFile::create(path, sim) } else { McapFile::none(sim) };
         McapOut {
-            sink: None,
+            enabled,
+            sink: Sink::spawn_if(enabled, file),
             sim,
             pending: Vec::with_capacity(64),
             arrivals: 0,
@@ -694,13 +726,15 @@ impl McapOut {
     /// as drops by the writer).
     #[inline]
     pub fn record(&mut self, row: Row) {
-        let Some(sink) = &mut self.sink else { return };
+        if !self.enabled {
+            return;
+        }
         if self.sim {
             let h = row.header();
             self.arrivals += 1;
             self.pending.push(((h.cycle, row.channel() as usize, h.generation, self.arrivals), row));
         } else {
-            sink.push(row);
+            self.sink.push(row);
         }
     }
 
@@ -732,10 +766,8 @@ impl McapOut {
             self.pending.sort_unstable_by_key(|p| p.0);
         }
         let n = self.pending.partition_point(|p| p.0 .0 <= cycle);
-        if let Some(sink) = &mut self.sink {
-            for (_, row) in &self.pending[..n] {
-                sink.push(*row);
-            }
+        for (_, row) in &self.pending[..n] {
+            self.sink.push(*row);
         }
         self.pending.drain(..n);
     }
@@ -747,9 +779,11 @@ impl McapOut {
             return;
         }
         self.finished = true;
+        if !self.enabled {
+            return;
+        }
         self.release_through(u64::MAX);
-        let Some(sink) = &mut self.sink else { return };
-        let t = sink.finish();
+        let t = self.sink.finish();
         self.messages = t.messages;
         self.drops = t.drops;
         self.error = t.error;
@@ -847,6 +881,22 @@ mod tests {
         assert_eq!(m.messages[0], 0);
     }
 
+    /// `pipeline.mcap = false`: no file, nothing counted, no error.
+    #[test]
+    fn a_disabled_output_writes_nothing() {
+        let dir = tmp("off");
+        let path = dir.join("run.mcap");
+        for sim in [true, false] {
+            let mut m = McapOut::create_if(false, &path, sim);
+            m.record(sensor(0));
+            m.release_through(0);
+            m.finish();
+            assert_eq!((m.error.as_ref(), m.messages), (None, [0; CHANNELS]));
+            assert!(!path.exists());
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     /// A few awkward values per field type: the encoder must write what serde_json writes.
     fn odd(i: usize) -> f64 {
         [0.0, -0.0, 1.0, -1.5e-300, 1e300, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 0.1 + 0.2, 123456.789][i % 10]
@@ -922,6 +972,8 @@ mod tests {
                 cmd_flags: 5,
                 cmd_generation: 2,
                 est_flags: 6,
+                cmd_tau_m_nm: f(18),
+                cmd_e_v: f(19),
                 ..Default::default()
             };
             let st = SwapStatus {
@@ -1002,6 +1054,152 @@ mod tests {
         let mut sorted = ids.clone();
         sorted.sort();
         assert_eq!(ids, sorted, "channel records in id order");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// The writer's CPU per cycle (five messages: sensor, estimate, command, actuator, truth),
+    /// before and after: the old path (a serde_json `Value` per message, `to_vec`, zstd at the
+    /// mcap crate's default level with its default worker threads) against [`McapFile`]'s
+    /// (the fixed-schema encoder, zstd level 1, no workers), same rows, one thread's CPU time
+    /// (the zstd workers' excluded: the old figure is a lower bound). A measurement, not a
+    /// check: `cargo test --release -p recorder -- --ignored --nocapture measure`.
+    #[test]
+    #[ignore]
+    fn measure_the_writers_cpu_per_cycle() {
+        let dir = tmp("measure");
+        let n = 20_000u64;
+        let rows = |k: u64| {
+            let x = k as f64 * 1e-3;
+            let mut h = header(k, 1);
+            h.flags = 1;
+            let f = |i: f64| (x * (1.0 + i)).sin() * (1.0 + i) + 1e-3 * i;
+            let s = SensorRegisters {
+                header: h,
+                motor_encoder_counts: (f(1.0) * 1e5) as i64,
+                theta_m_rad: f(1.0),
+                tau_t_inc_nm: f(2.0),
+                tau_t_abs_nm: f(3.0),
+                ..Default::default()
+            };
+            let e = Estimate {
+                header: h,
+                theta_m_rad: f(1.0),
+                omega_m_rad_s: f(4.0),
+                tau_t_nm: f(2.0),
+                tau_f_hat_nm: f(5.0),
+                theta_l_rad: f(6.0),
+                diag: [f(7.0), f(8.0), f(9.0), 0.0],
+                input_cycle: k,
+                taken_cycle: k,
+                taken_mask: 1,
+                applied_cycle: k.saturating_sub(1),
+                applied_mask: 1,
+            };
+            let c = Command {
+                header: h,
+                tau_m_nm: f(10.0),
+                ref_rad: f(11.0),
+                u_m_nm: f(12.0),
+                tau_f_hat_nm: f(5.0),
+                tau_t_meas_nm: f(2.0),
+                diag: [f(13.0), 0.0, 0.0, 0.0],
+                mode: 1,
+                est_flags: 1,
+                input_cycle: k,
+                ..Default::default()
+            };
+            let t = PlantTruth {
+                header: h,
+                t_s: x,
+                theta_m_rad: f(1.0),
+                omega_m_rad_s: f(4.0),
+                theta_l_rad: f(6.0),
+                omega_l_rad_s: f(14.0),
+                tau_m_nm: f(10.0),
+                tau_t_nm: f(2.0),
+                tau_f_nm: f(15.0),
+                ref_rad: f(11.0),
+                tau_f_hat_nm: f(5.0),
+                tau_t_meas_nm: f(2.0),
+                cmd_cycle: k,
+                cmd_flags: 1,
+                cmd_generation: 1,
+                ..Default::default()
+            };
+            [Row::Sensor(s), Row::Estimate(e), Row::Command(c), Row::Actuator(c), Row::Truth(t)]
+        };
+        // before
+        let t0 = backdrive_rt::clock::thread_cpu_ns();
+        {
+            let file = std::fs::File::create(dir.join("old.mcap")).unwrap();
+            let mut w = mcap::WriteOptions::new()
+                .compression(Some(mcap::Compression::Zstd))
+                .profile("")
+                .create(BufWriter::with_capacity(1 << 20, file))
+                .unwrap();
+            let sid = w.add_schema("s", "jsonschema", b"{}").unwrap();
+            let ids: Vec<u16> =
+                (0..5).map(|i| w.add_channel(sid, TOPICS[i], "json", &Default::default()).unwrap()).collect();
+            for k in 0..n {
+                for (i, r) in rows(k).iter().enumerate() {
+                    let mut v = match r {
+                        Row::Sensor(s) => sensor_json(s),
+                        Row::Estimate(e) => estimate_json(e),
+                        Row::Command(c) | Row::Actuator(c) => command_json(c),
+                        Row::Truth(t) => truth_json(t),
+                        _ => unreachable!(),
+                    };
+                    v["header"].as_object_mut().unwrap().remove("stamps_ns");
+                    let bytes = serde_json::to_vec(&v).unwrap();
+                    let h = mcap::records::MessageHeader {
+                        channel_id: ids[i],
+                        sequence: k as u32,
+                        log_time: k,
+                        publish_time: k,
+                    };
+                    w.write_to_known_channel(&h, &bytes).unwrap();
+                }
+            }
+            w.finish().unwrap();
+        }
+        let old_ns = backdrive_rt::clock::thread_cpu_ns() - t0;
+        let size = |p: &str| std::fs::metadata(dir.join(p)).unwrap().len();
+        let variant = |name: &str, c: Option<mcap::Compression>, level: u32| {
+            let t0 = backdrive_rt::clock::thread_cpu_ns();
+            let mut f = McapFile::create_with(&dir.join(name), true, c, level);
+            for k in 0..n {
+                for r in &rows(k) {
+                    f.write_row(r);
+                }
+            }
+            f.finish();
+            let ns = backdrive_rt::clock::thread_cpu_ns() - t0;
+            eprintln!("  {name}: {:.2} µs per cycle, {} B per cycle", ns as f64 / n as f64 / 1e3, size(name) / n);
+            ns
+        };
+        variant("none.mcap", None, 0);
+        variant("zstd3.mcap", Some(mcap::Compression::Zstd), 0);
+        variant("lz4.mcap", Some(mcap::Compression::Lz4), 0);
+        let new_ns = variant("new.mcap", Some(mcap::Compression::Zstd), ZSTD_LEVEL);
+        let t0 = backdrive_rt::clock::thread_cpu_ns();
+        let mut b = Vec::new();
+        for k in 0..n {
+            for r in &rows(k) {
+                b.clear();
+                encode(r, false, &mut b);
+            }
+        }
+        eprintln!(
+            "  the encoder alone: {:.2} µs per cycle",
+            (backdrive_rt::clock::thread_cpu_ns() - t0) as f64 / n as f64 / 1e3
+        );
+        eprintln!(
+            "writer CPU per cycle (5 messages): before {:.2} µs ({} B/cycle), after {:.2} µs ({} B/cycle)",
+            old_ns as f64 / n as f64 / 1e3,
+            size("old.mcap") / n,
+            new_ns as f64 / n as f64 / 1e3,
+            size("new.mcap") / n
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
