@@ -182,11 +182,55 @@ impl Wake for Unpark {
     }
 }
 
+/// An EtherCAT frame without datagrams from the master's MAC (ethercrab's 10:10:10:10:10:10),
+/// the wake-up frame: the SubDevice echoes it (source MAC with the locally-administered bit),
+/// ethercrab ignores the echo (no payload), and its arrival completes the read that
+/// `tx_rx_task_io_uring` is blocked in after a lost frame (ethercrab 0.7.1 waits in
+/// `submit_and_wait` for every frame's read; until some frame arrives it sends nothing more).
+pub const WAKE_UP_FRAME: [u8; 60] = {
+    let mut f = [0u8; 60];
+    let mut i = 0;
+    while i < 6 {
+        f[i] = 0xFF;
+        f[6 + i] = 0x10;
+        i += 1;
+    }
+    f[12] = 0x88;
+    f[13] = 0xA4;
+    f[15] = 0x10; // EtherCAT header: type 1 (PDUs), length 0
+    f
+};
+
+/// A PDU loop kept in reserve: a MainDevice on a PDU storage of its own and a parked thread
+/// that runs `tx_rx_task_io_uring` on it once told to. ethercrab's `PduTx`/`PduRx` are moved
+/// into the io_uring task and dropped with it when it ends with an error, and a storage splits
+/// only once, so a restart needs a second storage; the group's `tx_rx` takes the MainDevice as
+/// an argument, so the cycle switches to the spare without re-initialising the segment (the
+/// SubDevice keeps its addresses, mapping and state).
+struct Spare {
+    md: &'static MainDevice<'static>,
+    go: Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<Result<(), std::io::Error>>,
+}
+
 /// The real-time bus: `tx_rx_task_io_uring` on its own thread.
 pub struct RtBus {
     waker: Waker,
     io: Option<std::thread::JoinHandle<Result<(), std::io::Error>>>,
     interface: String,
+    /// The second raw socket on the interface, for [`WAKE_UP_FRAME`] (opened at start-up).
+    wake: ethercat_sim::wire::RawSocket,
+    /// The TX/RX threads that ended, kept (not dropped in the cycle: a join handle's drop frees).
+    ended: [Option<std::thread::JoinHandle<Result<(), std::io::Error>>>; 2],
+    spare: Option<Spare>,
+    /// The round trip of each exchange answered in time (queued → reply processed, ns).
+    reply_ns: backdrive_rt::histo::Histo,
+    /// Wake-up frames sent, TX/RX threads ended, spares started.
+    pub wake_ups: u64,
+    pub io_ended: u32,
+    pub io_restarts: u32,
+    /// A wake-up frame could not be sent (the socket's error; counted, not printed in the cycle).
+    pub wake_errors: u64,
 }
 
 impl RtBus {
@@ -204,6 +248,49 @@ impl RtBus {
             }
             std::thread::park_timeout(Duration::from_nanos(deadline_ns - now));
         }
+    }
+
+    /// Whether the TX/RX thread is running. If it ended, the bus is faulted for this cycle: the
+    /// spare (if any is left) is started for the next ones, off the cycle (its thread opens the
+    /// socket and the ring), and `md` switches to its MainDevice. Allocation-free: a flag,
+    /// an unpark, handles moved, not dropped.
+    fn alive(&mut self, md: &mut &'static MainDevice<'static>) -> bool {
+        match &self.io {
+            Some(t) if !t.is_finished() => return true,
+            Some(_) => {
+                self.io_ended += 1;
+                let dead = self.io.take();
+                if let Some(slot) = self.ended.iter_mut().find(|s| s.is_none()) {
+                    *slot = dead;
+                } else {
+                    // More deaths than slots cannot happen (one spare); keep it anyway.
+                    std::mem::forget(dead);
+                }
+            }
+            None => {}
+        }
+        if let Some(sp) = self.spare.take() {
+            sp.go.store(true, std::sync::atomic::Ordering::Release);
+            sp.thread.thread().unpark();
+            *md = sp.md;
+            self.io = Some(sp.thread);
+            self.io_restarts += 1;
+        }
+        false
+    }
+
+    /// After a reply missed its deadline: the wake-up frame, so that ethercrab's task, blocked
+    /// on the lost frame's read, sends the next cycle's frame.
+    fn wake_up(&mut self) {
+        self.wake_ups += 1;
+        if self.wake.send(&WAKE_UP_FRAME).is_err() {
+            self.wake_errors += 1;
+        }
+    }
+
+    /// The frame round trip of the answered exchanges.
+    pub fn reply_summary(&self) -> backdrive_rt::histo::Summary {
+        self.reply_ns.summary()
     }
 
     /// Start-up step `step`: until ready, at most [`STARTUP_STEP_S`], failing at once if the
@@ -250,6 +337,8 @@ pub struct BusCounters {
     pub exchanges: u64,
     pub lost: u64,
     pub bad_wkc: u64,
+    /// Exchanges after which the master saw the drive operation enabled.
+    pub enabled: u64,
 }
 
 /// The EtherCAT back-end: one CiA 402 drive in CST (see the module docs).
@@ -416,13 +505,29 @@ impl EthercatBackend {
             return CycleInput::Lost;
         };
         pack_outputs(&out, &mut sd.outputs_raw_mut());
-        let fut = group.tx_rx(md);
         let r = match &mut self.bus {
             Bus::Sim(b) => {
                 b.deliver_late();
-                b.run(fut, true)
+                b.run(group.tx_rx(md), true)
             }
-            Bus::RealTime(b) => b.run(fut, backdrive_rt::clock::now_ns() + budget_ns),
+            Bus::RealTime(b) => {
+                // A TX/RX thread that ended answers nothing: the cycle is lost at once (the
+                // spare, if one is left, serves the next cycle).
+                if !b.alive(&mut self.md) {
+                    self.counters.lost += 1;
+                    return CycleInput::Lost;
+                }
+                let sent_ns = backdrive_rt::clock::now_ns();
+                let r = b.run(group.tx_rx(md), sent_ns + budget_ns);
+                match r {
+                    Some(Ok(_)) => b.reply_ns.record(backdrive_rt::clock::now_ns() - sent_ns),
+                    // No reply by the deadline (the frame's slot is released with the future):
+                    // wake the io_uring task, which waits for the lost frame's read.
+                    None => b.wake_up(),
+                    Some(Err(_)) => {}
+                }
+                r
+            }
         };
         match r {
             Some(Ok(resp)) if resp.working_counter == EXPECTED_WKC => CycleInput::Ok(unpack_inputs(&sd.inputs_raw())),
@@ -484,7 +589,23 @@ impl EthercatBackend {
     }
 }
 
-/// Spawns `tx_rx_task_io_uring` on `interface`, pinned and SCHED_FIFO where allowed.
+/// Pins the calling thread to `core` and makes it SCHED_FIFO `priority` where allowed (a
+/// warning otherwise).
+fn place_io_thread(core: Option<usize>, priority: Option<i32>) {
+    if let Some(c) = core {
+        if let Err(e) = backdrive_rt::rtsetup::set_affinity(c) {
+            backdrive_rt::elogln!("ethercat-io: not pinned to core {c}: {e}");
+        }
+    }
+    if let Some(p) = priority {
+        if let Err(e) = backdrive_rt::rtsetup::set_sched_fifo(p) {
+            backdrive_rt::elogln!("ethercat-io: SCHED_FIFO {p} refused, running SCHED_OTHER: {e}");
+        }
+    }
+}
+
+/// Spawns `tx_rx_task_io_uring` on `interface`, pinned and SCHED_FIFO where allowed; opens the
+/// wake-up frame's raw socket and parks a [`Spare`] TX/RX thread on a PDU loop of its own.
 fn spawn_io(
     cfg: &LaunchConfig,
     interface: &str,
@@ -493,25 +614,44 @@ fn spawn_io(
 ) -> Result<RtBus, BackendError> {
     let sc = &cfg.stages.plant;
     let (core, priority) = (sc.core, sc.priority.map(|p| (p + 1).min(99)));
+    let io_err = |source| BackendError::Io { interface: interface.into(), source };
     let name = interface.to_string();
     let io = std::thread::Builder::new()
         .name("ethercat-io".into())
         .spawn(move || {
-            if let Some(c) = core {
-                if let Err(e) = backdrive_rt::rtsetup::set_affinity(c) {
-                    backdrive_rt::elogln!("ethercat-io: not pinned to core {c}: {e}");
-                }
-            }
-            if let Some(p) = priority {
-                if let Err(e) = backdrive_rt::rtsetup::set_sched_fifo(p) {
-                    backdrive_rt::elogln!("ethercat-io: SCHED_FIFO {p} refused, running SCHED_OTHER: {e}");
-                }
-            }
+            place_io_thread(core, priority);
             ethercrab::std::tx_rx_task_io_uring(&name, tx, rx).map(|_| ())
         })
-        .map_err(|source| BackendError::Io { interface: interface.into(), source })?;
+        .map_err(io_err)?;
+    let wake = ethercat_sim::wire::RawSocket::open(interface)
+        .map_err(|e| io_err(std::io::Error::other(format!("the wake-up frame's raw socket: {e}"))))?;
+    let (stx, srx, smd) = split();
+    let go = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (go2, name) = (go.clone(), interface.to_string());
+    let thread = std::thread::Builder::new()
+        .name("ethercat-io-spare".into())
+        .spawn(move || {
+            while !go2.load(std::sync::atomic::Ordering::Acquire) {
+                std::thread::park();
+            }
+            place_io_thread(core, priority);
+            ethercrab::std::tx_rx_task_io_uring(&name, stx, srx).map(|_| ())
+        })
+        .map_err(io_err)?;
     let waker = Waker::from(Arc::new(Unpark(std::thread::current())));
-    Ok(RtBus { waker, io: Some(io), interface: interface.into() })
+    Ok(RtBus {
+        waker,
+        io: Some(io),
+        interface: interface.into(),
+        wake,
+        ended: [None, None],
+        spare: Some(Spare { md: smd, go, thread }),
+        reply_ns: backdrive_rt::histo::Histo::new(),
+        wake_ups: 0,
+        io_ended: 0,
+        io_restarts: 0,
+        wake_errors: 0,
+    })
 }
 
 impl JointBackend for EthercatBackend {
@@ -532,6 +672,7 @@ impl JointBackend for EthercatBackend {
             },
         };
         let r = self.master.receive(k, release_ns, input);
+        self.counters.enabled += self.master.operational() as u64;
         self.last_regs = r;
         r
     }
@@ -597,6 +738,19 @@ impl JointBackend for EthercatBackend {
             lost: self.counters.lost,
             wrong_wkc: self.counters.bad_wkc,
             master_fault: self.master.fault().map(|f| format!("{f:?}")),
+            enabled_exchanges: self.counters.enabled,
+            reply_ns: match &self.bus {
+                Bus::RealTime(b) => Some(b.reply_summary()),
+                Bus::Sim(_) => None,
+            },
+            io_ended: match &self.bus {
+                Bus::RealTime(b) => b.io_ended,
+                Bus::Sim(_) => 0,
+            },
+            io_restarts: match &self.bus {
+                Bus::RealTime(b) => b.io_restarts,
+                Bus::Sim(_) => 0,
+            },
         })
     }
 
@@ -635,5 +789,14 @@ impl JointBackend for EthercatBackend {
             self.counters.bad_wkc,
             self.master.fault()
         );
+        if let Bus::RealTime(b) = &self.bus {
+            backdrive_rt::elogln!(
+                "ethercat: {} wake-up frames ({} not sent), TX/RX thread ended {} times, restarted {} times",
+                b.wake_ups,
+                b.wake_errors,
+                b.io_ended,
+                b.io_restarts
+            );
+        }
     }
 }

@@ -76,7 +76,7 @@ pub trait JointBackend {
 }
 
 /// A fieldbus back-end's figures at the end of a run ([`JointBackend::bus_report`]).
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct BusReport {
     /// Process-data exchanges, those without a reply in time, those with a wrong working counter.
     pub exchanges: u64,
@@ -84,4 +84,13 @@ pub struct BusReport {
     pub wrong_wkc: u64,
     /// The master's latched fault at the end, if any.
     pub master_fault: Option<String>,
+    /// Exchanges in which the drive was operation enabled (its statusword, after the exchange).
+    pub enabled_exchanges: u64,
+    /// Real time: the frame's round trip as the cycle saw it (queued → reply processed, ns) of
+    /// every exchange answered in time; None on the simulated clock.
+    pub reply_ns: Option<backdrive_rt::histo::Summary>,
+    /// Real time: how often the TX/RX thread ended (e.g. a late reply ended ethercrab's
+    /// io_uring task) and how often a spare one took over.
+    pub io_ended: u32,
+    pub io_restarts: u32,
 }

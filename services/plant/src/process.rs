@@ -817,6 +817,10 @@ pub fn plant_extra<B: JointBackend>(
             lost: b.lost,
             wrong_wkc: b.wrong_wkc,
             master_fault: b.master_fault,
+            enabled_exchanges: b.enabled_exchanges,
+            reply_ns: b.reply_ns,
+            io_ended: b.io_ended,
+            io_restarts: b.io_restarts,
         }),
     })
 }

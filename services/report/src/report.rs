@@ -442,6 +442,18 @@ pub struct EthercatExtra {
     pub wrong_wkc: u64,
     /// The CiA 402 master's latched fault at the end (none: the drive was enabled throughout).
     pub master_fault: Option<String>,
+    /// Exchanges after which the drive was operation enabled.
+    #[serde(default)]
+    pub enabled_exchanges: u64,
+    /// Real time: the process-data frame's round trip inside the back-end (queued → reply
+    /// processed, ns) of the exchanges answered in time; null on the simulated clock.
+    #[serde(default)]
+    pub reply_ns: Option<Summary>,
+    /// Real time: how often the TX/RX (io_uring) thread ended, and how often a spare took over.
+    #[serde(default)]
+    pub io_ended: u32,
+    #[serde(default)]
+    pub io_restarts: u32,
 }
 
 /// The controller's figures (`stats/controller.json` → `extra`): its estimate arbiter.
