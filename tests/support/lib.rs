@@ -35,6 +35,25 @@ pub fn backdrive() -> &'static Path {
     })
 }
 
+/// Builds the drive emulator's binary `ethercat-sim` (same profile as the tests) once and
+/// returns its path (`CARGO_BIN_EXE_*` only names binaries of the test's own package).
+pub fn ethercat_sim() -> &'static Path {
+    static BIN: OnceLock<PathBuf> = OnceLock::new();
+    BIN.get_or_init(|| {
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let st = Command::new(cargo)
+            .current_dir(root())
+            .args(["build", "-q", "-p", "ethercat-sim", "--bin", "ethercat-sim"])
+            .status()
+            .expect("run cargo build");
+        assert!(st.success(), "building ethercat-sim failed");
+        let exe = std::env::current_exe().unwrap();
+        let bin = exe.parent().unwrap().parent().unwrap().join("ethercat-sim");
+        assert!(bin.exists(), "{} missing", bin.display());
+        bin
+    })
+}
+
 /// A fresh temporary folder for one test.
 pub fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("backdrive-test-{name}-{}", std::process::id()));

@@ -69,9 +69,18 @@ pub const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
 pub const MAX_SUBDEVICES: usize = 2;
 /// Process image bytes of the group.
 pub const MAX_PDI: usize = 32;
-/// Real time: how long after queueing the cycle's frame its reply may take (ns). A round trip
-/// on a short segment is some 10–50 µs; past this the cycle is lost.
+/// Real time: how long after queueing the cycle's frame its reply is in time (ns). A round trip
+/// on a short segment is some 10–50 µs; a reply after this is counted late (`late_replies`).
 pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
+/// Real time: how long the cycle waits for its frame's reply before the frame is lost (ns).
+/// Longer than [`RT_REPLY_BUDGET_NS`] because giving a frame up is what ethercrab 0.7.1's
+/// io_uring task does not survive when its reply does come: dropping the `tx_rx` future
+/// releases the frame's slot, and a reply to a released slot ends the task
+/// (`Pdu(InvalidIndex)`). A host that stalls the TX/RX thread or the segment for a few ms (a
+/// VM) would otherwise kill the bus at its first stall; waiting it out costs missed cycles,
+/// which the plant's overrun accounting counts (a truthful MISSES), instead of a bus fault. A
+/// frame with no reply by then is lost: the wake-up frame, `FAULT_BUS`, zero torque.
+pub const RT_REPLY_GIVE_UP_NS: u64 = 10_000_000;
 /// Exchanges start-up may take to bring the drive to operation enabled.
 pub const ENABLE_EXCHANGES: u32 = 32;
 /// Real time: the longest one start-up step (init, configure, PRE-OP → OP) may take (s).
@@ -225,7 +234,9 @@ pub struct RtBus {
     spare: Option<Spare>,
     /// The round trip of each exchange answered in time (queued → reply processed, ns).
     reply_ns: backdrive_rt::histo::Histo,
-    /// Wake-up frames sent, TX/RX threads ended, spares started.
+    /// Replies after [`RT_REPLY_BUDGET_NS`] (taken: their cycle overran), wake-up frames sent,
+    /// TX/RX threads ended, spares started.
+    pub late_replies: u64,
     pub wake_ups: u64,
     pub io_ended: u32,
     pub io_restarts: u32,
@@ -337,7 +348,7 @@ pub struct BusCounters {
     pub exchanges: u64,
     pub lost: u64,
     pub bad_wkc: u64,
-    /// Exchanges after which the master saw the drive operation enabled.
+    /// Exchanges whose reply had the drive operation enabled (its statusword).
     pub enabled: u64,
 }
 
@@ -518,9 +529,13 @@ impl EthercatBackend {
                     return CycleInput::Lost;
                 }
                 let sent_ns = backdrive_rt::clock::now_ns();
-                let r = b.run(group.tx_rx(md), sent_ns + budget_ns);
+                let r = b.run(group.tx_rx(md), sent_ns + budget_ns.max(RT_REPLY_GIVE_UP_NS));
                 match r {
-                    Some(Ok(_)) => b.reply_ns.record(backdrive_rt::clock::now_ns() - sent_ns),
+                    Some(Ok(_)) => {
+                        let rtt_ns = backdrive_rt::clock::now_ns() - sent_ns;
+                        b.reply_ns.record(rtt_ns);
+                        b.late_replies += (rtt_ns > budget_ns) as u64;
+                    }
                     // No reply by the deadline (the frame's slot is released with the future):
                     // wake the io_uring task, which waits for the lost frame's read.
                     None => b.wake_up(),
@@ -530,7 +545,12 @@ impl EthercatBackend {
             }
         };
         match r {
-            Some(Ok(resp)) if resp.working_counter == EXPECTED_WKC => CycleInput::Ok(unpack_inputs(&sd.inputs_raw())),
+            Some(Ok(resp)) if resp.working_counter == EXPECTED_WKC => {
+                let inputs = unpack_inputs(&sd.inputs_raw());
+                let enabled = backdrive_cia402::State::from_statusword(inputs.statusword);
+                self.counters.enabled += (enabled == backdrive_cia402::State::OperationEnabled) as u64;
+                CycleInput::Ok(inputs)
+            }
             Some(Ok(resp)) => {
                 self.counters.bad_wkc += 1;
                 CycleInput::BadWkc { got: resp.working_counter, expected: EXPECTED_WKC }
@@ -647,6 +667,7 @@ fn spawn_io(
         ended: [None, None],
         spare: Some(Spare { md: smd, go, thread }),
         reply_ns: backdrive_rt::histo::Histo::new(),
+        late_replies: 0,
         wake_ups: 0,
         io_ended: 0,
         io_restarts: 0,
@@ -672,7 +693,6 @@ impl JointBackend for EthercatBackend {
             },
         };
         let r = self.master.receive(k, release_ns, input);
-        self.counters.enabled += self.master.operational() as u64;
         self.last_regs = r;
         r
     }
@@ -743,6 +763,10 @@ impl JointBackend for EthercatBackend {
                 Bus::RealTime(b) => Some(b.reply_summary()),
                 Bus::Sim(_) => None,
             },
+            late_replies: match &self.bus {
+                Bus::RealTime(b) => b.late_replies,
+                Bus::Sim(_) => 0,
+            },
             io_ended: match &self.bus {
                 Bus::RealTime(b) => b.io_ended,
                 Bus::Sim(_) => 0,
@@ -791,7 +815,8 @@ impl JointBackend for EthercatBackend {
         );
         if let Bus::RealTime(b) = &self.bus {
             backdrive_rt::elogln!(
-                "ethercat: {} wake-up frames ({} not sent), TX/RX thread ended {} times, restarted {} times",
+                "ethercat: {} late replies, {} wake-up frames ({} not sent), TX/RX thread ended {} times, restarted {} times",
+                b.late_replies,
                 b.wake_ups,
                 b.wake_errors,
                 b.io_ended,

@@ -89,6 +89,8 @@ pub struct BusReport {
     /// Real time: the frame's round trip as the cycle saw it (queued → reply processed, ns) of
     /// every exchange answered in time; None on the simulated clock.
     pub reply_ns: Option<backdrive_rt::histo::Summary>,
+    /// Real time: replies taken although after the back-end's reply budget (their cycle overran).
+    pub late_replies: u64,
     /// Real time: how often the TX/RX thread ended (e.g. a late reply ended ethercrab's
     /// io_uring task) and how often a spare one took over.
     pub io_ended: u32,

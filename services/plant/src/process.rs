@@ -819,6 +819,7 @@ pub fn plant_extra<B: JointBackend>(
             master_fault: b.master_fault,
             enabled_exchanges: b.enabled_exchanges,
             reply_ns: b.reply_ns,
+            late_replies: b.late_replies,
             io_ended: b.io_ended,
             io_restarts: b.io_restarts,
         }),

@@ -449,6 +449,9 @@ pub struct EthercatExtra {
     /// processed, ns) of the exchanges answered in time; null on the simulated clock.
     #[serde(default)]
     pub reply_ns: Option<Summary>,
+    /// Real time: replies after the back-end's reply budget, taken (their cycle overran).
+    #[serde(default)]
+    pub late_replies: u64,
     /// Real time: how often the TX/RX (io_uring) thread ended, and how often a spare took over.
     #[serde(default)]
     pub io_ended: u32,

@@ -1,0 +1,201 @@
+//! Layer 2 of the EtherCAT back-end, in the pipeline: the real I/O path in real time. The test
+//! makes a network namespace and a veth pair (`ethercat_sim::netns`), runs the `ethercat-sim`
+//! binary inside the namespace on one end, and runs `backdrive launch` **in real time** (no
+//! `--sim`) on `configs/joint-a-ethercat.toml` with `interface` = the other end: the hardware
+//! process's `RtBus` drives ethercrab's `tx_rx_task_io_uring` on its own thread, one LRW per
+//! period, against the emulator's raw socket.
+//!
+//! Behaviour, never timing, is asserted:
+//! 1. A clean 2 s run: a truthful verdict (OK or MISSES on a noisy host, never a bus fault),
+//!    `extra.ethercat` with exchanges ≈ cycles, none lost, the drive enabled throughout, the
+//!    frame round trip recorded; the trace's motor angle goes toward the a1-step's 20π rad.
+//! 2. A lost frame (SIGUSR1 to the emulator: it drops the next cyclic frame) mid-run: the master
+//!    latches `Bus { cycle: N }`, the trace's applied torque is zero from cycle N + 1 at the latest
+//!    (within 2 periods) to the end, the verdict DEGRADED; the wake-up frame got ethercrab's
+//!    io_uring task going again (the frames after the lost one came back).
+//! 3. A late reply (SIGRTMIN: the next cyclic frame is answered after the next frame's reply),
+//!    which ends ethercrab 0.7.1's io_uring task with `InvalidIndex`: a bus fault the same way,
+//!    DEGRADED, and the spare TX/RX thread took over (`io_ended` = `io_restarts` = 1; the frames
+//!    after it came back).
+//! 4. A drive fault (SIGRTMIN+1): `Drive { cycle: N }`, zero torque within 2 periods, DEGRADED.
+//!
+//! Needs root (or CAP_NET_ADMIN + CAP_NET_RAW + CAP_SYS_ADMIN) and `ip`; without them it prints
+//! one `SKIP` line and passes.
+
+use backdrive_e2e::*;
+use ethercat_sim::netns::{self, ChildGuard, VethPair};
+use std::io::{BufRead, BufReader};
+use std::process::Stdio;
+use std::time::Duration;
+
+const ETHERCAT: &str = "configs/joint-a-ethercat.toml";
+
+/// The emulator in the namespace and the pair (dropped in that order).
+struct Segment {
+    _emulator: ChildGuard,
+    pid: i32,
+    _pair: VethPair,
+}
+
+fn segment(pair: VethPair, cfg: &std::path::Path) -> Segment {
+    let mut child = pair
+        .command(ethercat_sim())
+        .arg("--interface")
+        .arg(&pair.subdevice)
+        .arg("--config")
+        .arg(cfg)
+        // The emulator at SCHED_FIFO (memory locked) below the hardware process, so that its
+        // replies come back within the back-end's reply budget on a busy host; the watchdog
+        // is long enough for the gap between start-up and the first cycle.
+        .args(["--fifo-priority", "80", "--watchdog-ms", "1000"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("spawn ethercat-sim");
+    let pid = child.id() as i32;
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let line = lines.next().expect("the emulator's ready line").unwrap();
+    assert!(line.starts_with("ethercat-sim: ready on"), "{line}");
+    // Its stats line at the exit, printed (the pipe stays open).
+    std::thread::spawn(move || lines.map_while(Result::ok).for_each(|l| println!("{l}")));
+    Segment { _emulator: ChildGuard(Some(child)), pid, _pair: pair }
+}
+
+/// The shipped EtherCAT config in real time on `interface`, `duration_s` long.
+fn realtime_config(dir: &std::path::Path, interface: &str) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(root().join(ETHERCAT)).unwrap();
+    let text = edited_config(
+        text,
+        ETHERCAT,
+        &[
+            ("clock = \"sim\"", "clock = \"realtime\""),
+            ("duration_s = 4.0", "duration_s = 2.0"),
+            ("interface = \"\"", &format!("interface = \"{interface}\"")),
+        ],
+        "",
+    );
+    let p = dir.join("launch.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+/// The cycle in a latched fault's text (`Bus { cycle: 1234, .. }`).
+fn fault_cycle(fault: &str) -> usize {
+    let at = fault.find("cycle: ").unwrap_or_else(|| panic!("no cycle in {fault}")) + 7;
+    fault[at..].split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+}
+
+/// One real-time run; `inject`: the signal sent to the emulator 1 s into it.
+fn run(name: &str, inject: Option<i32>) -> (Report, Vec<TraceRow>, std::path::PathBuf) {
+    let dir = tmpdir(name);
+    let pair = VethPair::create().expect("veth pair and namespace");
+    let cfg = realtime_config(&dir, &pair.master);
+    let seg = segment(pair, &cfg);
+    let out = dir.join("out");
+    let (mut child, _pids) = launch_in_background_with(&cfg, &out, &[]);
+    if let Some(sig) = inject {
+        std::thread::sleep(Duration::from_millis(1000));
+        send_signal(seg.pid, sig);
+    }
+    let t0 = std::time::Instant::now();
+    let st = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "the run did not end");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let o = child.wait_with_output().unwrap();
+    let log = format!("{st}\n{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    drop(seg);
+    let run = run_dir(&out).unwrap_or_else(|| panic!("no run folder: {log}"));
+    let rep = report(&run);
+    println!("{name}: {}\n{log}", rep.verdict);
+    (rep, trace(&run), dir)
+}
+
+/// The trace's applied torque is zero from at most one cycle after the fault's to the end, and
+/// was not before it.
+fn zero_within_two_periods(t: &[TraceRow], k: usize, what: &str) {
+    let i = t.iter().position(|r| r.cycle as usize == k).unwrap_or_else(|| panic!("{what}: cycle {k} in the trace"));
+    assert!(i >= 50, "{what}: the fault came too early ({k})");
+    let driven = t[i - 50..i].iter().filter(|r| r.tau_m_nm != 0.0).count();
+    assert!(driven >= 40, "{what}: the motor was driven before the fault ({driven} of 50 cycles)");
+    let first_zero = t[i - 50..].iter().position(|r| r.tau_m_nm == 0.0 && r.cycle as usize >= k).unwrap() + i - 50;
+    println!("{what}: fault at cycle {k}, applied torque zero from cycle {}", t[first_zero].cycle);
+    assert!(t[first_zero].cycle as usize <= k + 1, "{what}: zero at cycle {}, more than 2 periods after {k}", t[first_zero].cycle);
+    assert!(t[first_zero..].iter().all(|r| r.tau_m_nm == 0.0), "{what}: the fault latches (zero to the end)");
+}
+
+#[test]
+fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
+    if let Err(why) = netns::available() {
+        println!("SKIP the pipeline over veth in real time (backdrive launch ↔ ethercat-sim): {why}");
+        return;
+    }
+    let _slot = real_time_slot();
+    let mut dirs = Vec::new();
+
+    // 1. Clean.
+    let (rep, t, dir) = run("ecat-veth-clean", None);
+    dirs.push(dir);
+    assert!(matches!(rep.verdict_class, VerdictClass::Ok | VerdictClass::Misses), "{}", rep.verdict);
+    let p = rep.plant();
+    let bus = p.ethercat.clone().expect("the bus figures");
+    println!("clean: {} cycles, {bus:?}", p.cycles);
+    assert!(p.cycles >= 1000, "{}", p.cycles);
+    // Start-up's enabling exchanges, one per cycle, the shutdown's four.
+    assert!(bus.exchanges >= p.cycles && bus.exchanges <= p.cycles + 40, "{bus:?}");
+    assert_eq!((bus.lost, bus.wrong_wkc, bus.io_ended), (0, 0, 0), "{bus:?}");
+    assert_eq!(bus.master_fault, None);
+    // Every exchange after start-up's enabling ones and before the shutdown's quick stop.
+    assert!(bus.enabled_exchanges + 40 >= bus.exchanges, "the drive was enabled throughout: {bus:?}");
+    let reply = bus.reply_ns.expect("the frame round trip in real time");
+    assert_eq!(reply.count, bus.exchanges, "every exchange's round trip: {reply:?}");
+    let target = 20.0 * std::f64::consts::PI;
+    let after_step: Vec<_> = t.iter().filter(|r| r.ref_rad == target).collect();
+    assert!(after_step.len() > 1000, "the step was commanded");
+    let (a, b) = (after_step[0].theta_m_rad, t.last().unwrap().theta_m_rad);
+    assert!((target - b).abs() < 0.5 * (target - a).abs(), "θ_m went toward 20π rad: {a} → {b}");
+
+    // 2.–4. Faults by signal 1 s in.
+    for (what, sig, cause) in [
+        ("lost frame", libc::SIGUSR1, "Bus"),
+        ("late reply", libc::SIGRTMIN(), "Bus"),
+        ("drive fault", libc::SIGRTMIN() + 1, "Drive"),
+    ] {
+        let name = format!("ecat-veth-{}", what.replace(' ', "-"));
+        let (mut rep, mut t, dir) = run(&name, Some(sig));
+        dirs.push(dir);
+        // A frame the host lost before the injection (a stall of the TX/RX thread or the
+        // emulator longer than the back-end's give-up time) latches first: the injected fault
+        // cannot be checked in that run; one more run, said so.
+        let first = |r: &Report| r.plant().ethercat.as_ref().and_then(|b| b.master_fault.as_deref().map(fault_cycle));
+        if first(&rep).is_some_and(|k| k < 1000) {
+            println!("{what}: the host lost a frame at cycle {:?}, before the injection: run again", first(&rep));
+            let (r2, t2, d2) = run(&format!("{name}-again"), Some(sig));
+            (rep, t) = (r2, t2);
+            dirs.push(d2);
+        }
+        assert_eq!(rep.verdict_class, VerdictClass::Degraded, "{what}: {}", rep.verdict);
+        let p = rep.plant();
+        let bus = p.ethercat.clone().expect("the bus figures");
+        println!("{what}: {} cycles, {bus:?}", p.cycles);
+        let fault = bus.master_fault.clone().unwrap_or_default();
+        assert!(fault.starts_with(cause), "{what}: {fault}");
+        zero_within_two_periods(&t, fault_cycle(&fault), what);
+        match what {
+            // The wake-up frame: only the dropped frame was lost.
+            "lost frame" => assert!(bus.lost >= 1 && bus.lost <= 3 && bus.io_ended == 0, "{what}: {bus:?}"),
+            // The TX/RX thread ended once and the spare took over: frames came back after it.
+            "late reply" => {
+                assert_eq!((bus.io_ended, bus.io_restarts), (1, 1), "{what}: {bus:?}");
+                assert!(bus.lost <= 10, "{what}: the spare answered the cycles after it: {bus:?}");
+            }
+            _ => assert_eq!(bus.lost, 0, "{what}: {bus:?}"),
+        }
+    }
+    for d in dirs {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
