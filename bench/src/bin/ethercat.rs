@@ -10,9 +10,17 @@
 //! cycle thread's wake-up latency, and beside them cyclictest's wake-up latency over the same
 //! window (if installed). A benchmark: it reports, it asserts nothing.
 //!
-//! Needs root (network namespace, raw sockets). Build both binaries first:
-//! `cargo build --release -p ethercat-sim -p backdrive-bench`, then
-//! `target/release/ethercat --duration-s 60`.
+//! `--pipeline`: instead of this binary's own cycle loop, the whole pipeline: `backdrive launch`
+//! in real time on `--config` (default `configs/joint-a-ethercat.toml`) with `clock =
+//! "realtime"` and `interface` = the veth end, the emulator with that config's joint-A physics,
+//! cyclictest beside it. It prints the run's verdict, the pipeline's end-to-end latency
+//! (sensor → actuator, from `report.json`) and the frame round trip measured inside the
+//! back-end's `RtBus` (queued → reply processed, `extra.ethercat.reply_ns` of the plant's
+//! stats), with the bus counters.
+//!
+//! Needs root (network namespace, raw sockets). Build the binaries first:
+//! `cargo build --release -p ethercat-sim -p backdrive-bench -p launcher`, then
+//! `target/release/ethercat --duration-s 60` or `target/release/ethercat --pipeline --duration-s 60`.
 
 use backdrive_cia402::{CycleInput, Master, Scaling};
 use backdrive_config::EthercatConfig;
@@ -50,6 +58,176 @@ struct Args {
     /// The emulator binary (default: `ethercat-sim` next to this binary).
     #[arg(long)]
     emulator: Option<PathBuf>,
+    /// Run the pipeline (`backdrive launch`, real time) over the veth instead of this binary's
+    /// own cycle loop.
+    #[arg(long)]
+    pipeline: bool,
+    /// `--pipeline`: the launcher binary (default: `backdrive` next to this binary).
+    #[arg(long)]
+    backdrive: Option<PathBuf>,
+    /// `--pipeline`: the launch.toml to run (its `[hardware.ethercat]` interface and the clock
+    /// are replaced).
+    #[arg(long, default_value = "configs/joint-a-ethercat.toml")]
+    config: PathBuf,
+}
+
+/// `text` with `key = …` lines of the config set to `key = value` (the first such line).
+fn set_key(text: &str, key: &str, value: &str) -> String {
+    let mut done = false;
+    text.lines()
+        .map(|l| {
+            let t = l.trim_start();
+            if !done && t.starts_with(key) && t[key.len()..].trim_start().starts_with('=') {
+                done = true;
+                format!("{key} = {value}")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn summary_row(name: &str, s: &backdrive_report::Summary) {
+    let us = |v: u64| v as f64 / 1e3;
+    println!(
+        "{name:<34} p50 {:>8.1}  p99 {:>8.1}  p99.9 {:>8.1}  max {:>8.1}  µs  (n = {})",
+        us(s.p50),
+        us(s.p99),
+        us(s.p999),
+        us(s.max),
+        s.count
+    );
+}
+
+/// `--pipeline`: `backdrive launch` in real time over the veth pair, cyclictest beside it.
+fn pipeline(a: &Args, pair: &VethPair, emulator_path: &std::path::Path) {
+    let bin_dir = std::env::current_exe().ok().and_then(|e| e.parent().map(|d| d.to_path_buf())).unwrap_or_default();
+    let backdrive = a.backdrive.clone().unwrap_or_else(|| bin_dir.join("backdrive"));
+    if !backdrive.exists() {
+        eprintln!("ethercat: {} not found: `cargo build --release -p launcher` or pass --backdrive", backdrive.display());
+        std::process::exit(2);
+    }
+    let text = std::fs::read_to_string(&a.config).unwrap_or_else(|e| {
+        eprintln!("ethercat: {}: {e}", a.config.display());
+        std::process::exit(2)
+    });
+    let text = set_key(&text, "clock", "\"realtime\"");
+    let text = set_key(&text, "interface", &format!("\"{}\"", pair.master));
+    let text = set_key(&text, "period_us", &a.period_us.to_string());
+    let dir = std::env::temp_dir().join(format!("backdrive-bench-ethercat-pipeline-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("a temporary folder");
+    let cfg = dir.join("launch.toml");
+    std::fs::write(&cfg, text).expect("write the config");
+    let mut emulator = ChildGuard(Some(
+        pair.command(emulator_path)
+            .args(["--interface", &pair.subdevice, "--watchdog-ms", "1000", "--config"])
+            .arg(&cfg)
+            .arg("--fifo-priority")
+            .arg(a.fifo_priority.to_string())
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("spawn ethercat-sim"),
+    ));
+    let mut emu_out = BufReader::new(emulator.0.as_mut().unwrap().stdout.take().unwrap());
+    let mut ready = String::new();
+    emu_out.read_line(&mut ready).expect("the emulator's ready line");
+    if !ready.starts_with("ethercat-sim: ready") {
+        eprintln!("ethercat: the emulator did not start: {ready:?}");
+        std::process::exit(1);
+    }
+    let ct_json = dir.join("cyclictest.json");
+    let ct = Command::new("cyclictest")
+        .args(["-m", "-p", "80", "-i"])
+        .arg(a.period_us.to_string())
+        .args(["-q", "-h", "20000", "-a"])
+        .arg(a.ct_cpu.to_string())
+        .arg("-D")
+        .arg(format!("{}", a.duration_s.ceil() as u64 + 1))
+        .arg(format!("--json={}", ct_json.display()))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .ok();
+    println!(
+        "== the pipeline over veth ({} ↔ {} in {}): backdrive launch in real time, {} µs period, {:.1} s, config {}; cyclictest {}",
+        pair.master,
+        pair.subdevice,
+        pair.netns,
+        a.period_us,
+        a.duration_s,
+        a.config.display(),
+        if ct.is_some() { format!("beside it on CPU {}", a.ct_cpu) } else { "not installed".into() }
+    );
+    let out = dir.join("out");
+    let o = Command::new(&backdrive)
+        .arg("launch")
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&out)
+        .arg("--duration")
+        .arg(a.duration_s.to_string())
+        .output()
+        .expect("run backdrive");
+    let ct_thread = ct.and_then(|mut c| {
+        let _ = c.wait();
+        let text = std::fs::read_to_string(&ct_json).ok()?;
+        backdrive_bench::parse_cyclictest_json(&text, 20000).ok()?.into_iter().next()
+    });
+    let _ = emulator.stop();
+    let run = std::fs::read_dir(&out).ok().and_then(|d| d.flatten().map(|e| e.path()).find(|p| p.is_dir()));
+    let Some(rep) = run.as_ref().and_then(|r| backdrive_report::Report::load(r).ok()) else {
+        eprintln!("ethercat: the run wrote no report ({}):\n{}", o.status, String::from_utf8_lossy(&o.stderr));
+        std::process::exit(1);
+    };
+    println!("verdict: {}", rep.verdict);
+    match &rep.end_to_end_ns {
+        Some(e) => summary_row("pipeline e2e (sensor → actuator)", e),
+        None => println!("pipeline e2e: not in the report"),
+    }
+    let bus = rep.stages.plant.as_ref().and_then(|p| p.extra.ethercat.clone());
+    match &bus {
+        Some(b) => {
+            match &b.reply_ns {
+                Some(r) => summary_row("frame round trip (inside RtBus)", r),
+                None => println!("frame round trip: not in the plant's stats"),
+            }
+            println!(
+                "exchanges {}, lost {}, wrong working counters {}, late replies (> 150 µs) {}, TX/RX thread ended {} \
+                 / restarted {}, drive enabled in {} exchanges, master fault {:?}",
+                b.exchanges,
+                b.lost,
+                b.wrong_wkc,
+                b.late_replies,
+                b.io_ended,
+                b.io_restarts,
+                b.enabled_exchanges,
+                b.master_fault
+            );
+        }
+        None => println!("the plant's stats have no extra.ethercat"),
+    }
+    match ct_thread {
+        Some(t) => {
+            let q = |ppm: u32| t.hist.percentile(ppm).map_or("n/a".into(), |v| v.to_string());
+            println!(
+                "{:<34} p50 {:>8}  p99 {:>8}  p99.9 {:>8}  max {:>8}  µs  (n = {}, 1 µs bins)",
+                format!("cyclictest (CPU {}, prio 80)", a.ct_cpu),
+                q(500_000),
+                q(990_000),
+                q(999_000),
+                t.max_us,
+                t.cycles
+            );
+        }
+        None => println!("cyclictest: not run (install rt-tests for the host's noise reference)"),
+    }
+    if let Some(l) = emu_out.lines().map_while(Result::ok).last() {
+        println!("{l}");
+    }
+    println!("run folder: {}", run.map(|r| r.display().to_string()).unwrap_or_default());
 }
 
 const MAX_FRAMES: usize = 16;
@@ -113,6 +291,10 @@ fn main() {
         eprintln!("ethercat: {e}");
         std::process::exit(2)
     });
+    if a.pipeline {
+        pipeline(&a, &pair, &emulator_path);
+        return;
+    }
     let mut emulator = ChildGuard(Some(
         pair.command(&emulator_path)
             .args(["--interface", &pair.subdevice, "--watchdog-ms", "1000", "--physics", "joint-a"])
