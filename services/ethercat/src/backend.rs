@@ -28,8 +28,12 @@
 //! * **Real time** ([`RtBus`]): ethercrab's blocking `tx_rx_task_io_uring` on its own thread
 //!   (pinned to `stages.plant.core` with SCHED_FIFO `stages.plant.priority` + 1 where the host
 //!   allows; a warning otherwise), on `hardware.ethercat.interface`. The cycle polls `tx_rx`
-//!   with a waker that unparks it and parks with a deadline ([`RT_REPLY_BUDGET_NS`] after the
-//!   frame is queued): a reply not back by then is [`CycleInput::Lost`]. One frame per period,
+//!   with a waker that unparks it and parks with a deadline: a reply after
+//!   [`RT_REPLY_BUDGET_NS`] is taken but counted late, one not back by [`RT_REPLY_GIVE_UP_NS`]
+//!   is [`CycleInput::Lost`] and the [`WAKE_UP_FRAME`] goes out (ethercrab 0.7.1's task is
+//!   blocked on the lost frame's read until some frame arrives). A TX/RX thread that ended
+//!   (a reply to a frame given up ends it with `Pdu(InvalidIndex)`) makes every cycle lost at
+//!   once, and its first end starts the [`Spare`] PDU loop off the cycle. One frame per period,
 //!   at the hardware process's deadline (`plant.deadline_us`): its outputs are u_k and its
 //!   inputs become the registers of cycle k + 1 (sampled then, not at t_k+1: no distributed
 //!   clocks yet). Start-up to PRE-OP (identity, PDO mapping, CST) happens before the process
