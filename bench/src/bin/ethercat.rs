@@ -105,7 +105,10 @@ fn pipeline(a: &Args, pair: &VethPair, emulator_path: &std::path::Path) {
     let bin_dir = std::env::current_exe().ok().and_then(|e| e.parent().map(|d| d.to_path_buf())).unwrap_or_default();
     let backdrive = a.backdrive.clone().unwrap_or_else(|| bin_dir.join("backdrive"));
     if !backdrive.exists() {
-        eprintln!("ethercat: {} not found: `cargo build --release -p launcher` or pass --backdrive", backdrive.display());
+        eprintln!(
+            "ethercat: {} not found: `cargo build --release -p launcher` or pass --backdrive",
+            backdrive.display()
+        );
         std::process::exit(2);
     }
     let text = std::fs::read_to_string(&a.config).unwrap_or_else(|e| {

@@ -33,7 +33,7 @@
 //!   is [`CycleInput::Lost`] and the [`WAKE_UP_FRAME`] goes out (ethercrab 0.7.1's task is
 //!   blocked on the lost frame's read until some frame arrives). A TX/RX thread that ended
 //!   (a reply to a frame given up ends it with `Pdu(InvalidIndex)`) makes every cycle lost at
-//!   once, and its first end starts the [`Spare`] PDU loop off the cycle. One frame per period,
+//!   once, and its first end starts the spare PDU loop (`Spare`) off the cycle. One frame per period,
 //!   at the hardware process's deadline (`plant.deadline_us`): its outputs are u_k and its
 //!   inputs become the registers of cycle k + 1 (sampled then, not at t_k+1: no distributed
 //!   clocks yet). Start-up to PRE-OP (identity, PDO mapping, CST) happens before the process
