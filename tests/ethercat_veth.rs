@@ -72,6 +72,11 @@ fn realtime_config(dir: &std::path::Path, interface: &str) -> std::path::PathBuf
             ("clock = \"sim\"", "clock = \"realtime\""),
             ("duration_s = 4.0", "duration_s = 2.0"),
             ("interface = \"\"", &format!("interface = \"{interface}\"")),
+            // This VM delays a reply by up to some 40 ms now and then (the TX/RX path starved
+            // by the other load); a frame given up whose reply still comes ends ethercrab's
+            // io_uring task, so the test waits longer than the 10 ms default (and less than the
+            // launcher's hang limit, 200 cycles = 100 ms).
+            ("joint_torque = {", "reply_give_up_us = 50000\njoint_torque = {"),
         ],
         "",
     );

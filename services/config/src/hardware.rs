@@ -71,6 +71,16 @@ pub struct EthercatConfig {
     /// Test hook, simulated clock only: a fault the drive emulator injects mid-run.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim_fault: Option<SimFault>,
+    /// Real time: a process-data reply later than this after its frame was queued is counted
+    /// late (`extra.ethercat.late_replies`; taken, its cycle overruns) (µs).
+    pub reply_budget_us: u64,
+    /// Real time: how long the cycle waits for its frame's reply before the frame is lost
+    /// (`FAULT_BUS`, zero torque, quick stop) (µs). Giving up a frame whose reply still comes
+    /// ends ethercrab 0.7.1's io_uring task (a bus fault; a spare thread takes over once), so
+    /// this is longer than any delay the host adds to a reply; a lost frame costs this long a
+    /// stall of the hardware process (its cycles counted missed); keep it below the
+    /// launcher's hang limit (`swap.hang_cycles` periods), which kills a stalled plant.
+    pub reply_give_up_us: u64,
 }
 
 /// What the drive emulator injects ([`SimFault::kind`]).
@@ -123,6 +133,8 @@ impl Default for EthercatConfig {
             rated_torque_nm: 1.0,
             joint_torque: None,
             sim_fault: None,
+            reply_budget_us: 150,
+            reply_give_up_us: 10_000,
         }
     }
 }

@@ -124,6 +124,8 @@ pub const RULES: &[Rule] = &[
     r("hardware.ethercat.sim_fault.at_s", 0.0, DAY_S, "s"),
     r("hardware.ethercat.sim_fault.frames", 1.0, 1_000_000.0, "frames"),
     r("hardware.ethercat.sim_fault.error_code", 0.0, 65_535.0, ""),
+    r("hardware.ethercat.reply_budget_us", 1.0, 1_000_000.0, "µs"),
+    r("hardware.ethercat.reply_give_up_us", 1.0, 1_000_000.0, "µs"),
 ];
 
 fn matches(pattern: &str, key: &str) -> bool {

@@ -29,7 +29,8 @@
 //!   (pinned to `stages.plant.core` with SCHED_FIFO `stages.plant.priority` + 1 where the host
 //!   allows; a warning otherwise), on `hardware.ethercat.interface`. The cycle polls `tx_rx`
 //!   with a waker that unparks it and parks with a deadline: a reply after
-//!   [`RT_REPLY_BUDGET_NS`] is taken but counted late, one not back by [`RT_REPLY_GIVE_UP_NS`]
+//!   `hardware.ethercat.reply_budget_us` is taken but counted late, one not back by
+//!   `reply_give_up_us` (default [`RT_REPLY_GIVE_UP_NS`])
 //!   is [`CycleInput::Lost`] and the [`WAKE_UP_FRAME`] goes out (ethercrab 0.7.1's task is
 //!   blocked on the lost frame's read until some frame arrives). A TX/RX thread that ended
 //!   (a reply to a frame given up ends it with `Pdu(InvalidIndex)`) makes every cycle lost at
@@ -73,8 +74,10 @@ pub const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
 pub const MAX_SUBDEVICES: usize = 2;
 /// Process image bytes of the group.
 pub const MAX_PDI: usize = 32;
-/// Real time: how long after queueing the cycle's frame its reply is in time (ns). A round trip
-/// on a short segment is some 10–50 µs; a reply after this is counted late (`late_replies`).
+/// Start-up's enabling exchanges: how long after queueing a frame its reply may take (ns). A
+/// round trip on a short segment is some 10–50 µs. In the cycle, `hardware.ethercat.
+/// reply_budget_us` (default 150 µs) and `reply_give_up_us` (default 10 ms, as
+/// [`RT_REPLY_GIVE_UP_NS`]) apply.
 pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
 /// Real time: how long the cycle waits for its frame's reply before the frame is lost (ns).
 /// Longer than [`RT_REPLY_BUDGET_NS`] because giving a frame up is what ethercrab 0.7.1's
@@ -85,6 +88,13 @@ pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
 /// which the plant's overrun accounting counts (a truthful MISSES), instead of a bus fault. A
 /// frame with no reply by then is lost: the wake-up frame, `FAULT_BUS`, zero torque.
 pub const RT_REPLY_GIVE_UP_NS: u64 = 10_000_000;
+
+impl EthercatBackend {
+    /// The cycle's reply budget (ns, `hardware.ethercat.reply_budget_us`).
+    fn reply_budget_ns(&self) -> u64 {
+        self.cfg.reply_budget_us * 1000
+    }
+}
 /// Exchanges start-up may take to bring the drive to operation enabled.
 pub const ENABLE_EXCHANGES: u32 = 32;
 /// Real time: the longest one start-up step (init, configure, PRE-OP → OP) may take (s).
@@ -238,7 +248,7 @@ pub struct RtBus {
     spare: Option<Spare>,
     /// The round trip of each exchange answered in time (queued → reply processed, ns).
     reply_ns: backdrive_rt::histo::Histo,
-    /// Replies after [`RT_REPLY_BUDGET_NS`] (taken: their cycle overran), wake-up frames sent,
+    /// Replies after `reply_budget_us` (taken: their cycle overran), wake-up frames sent,
     /// TX/RX threads ended, spares started.
     pub late_replies: u64,
     pub wake_ups: u64,
@@ -509,6 +519,7 @@ impl EthercatBackend {
 
     /// One LRW with `out`: the cycle's inputs (bounded by `budget_ns` in real time).
     fn exchange(&mut self, out: RxPdo, budget_ns: u64) -> CycleInput {
+        let give_up_ns = self.cfg.reply_give_up_us * 1000;
         self.last_out = out;
         self.counters.exchanges += 1;
         let GroupState::Op(group) = &self.group else {
@@ -533,7 +544,7 @@ impl EthercatBackend {
                     return CycleInput::Lost;
                 }
                 let sent_ns = backdrive_rt::clock::now_ns();
-                let r = b.run(group.tx_rx(md), sent_ns + budget_ns.max(RT_REPLY_GIVE_UP_NS));
+                let r = b.run(group.tx_rx(md), sent_ns + budget_ns.max(give_up_ns));
                 match r {
                     Some(Ok(_)) => {
                         let rtt_ns = backdrive_rt::clock::now_ns() - sent_ns;
@@ -684,7 +695,7 @@ impl JointBackend for EthercatBackend {
         let input = match self.bus {
             Bus::Sim(_) => {
                 self.arm_sim_fault(k);
-                let fresh = self.exchange(self.last_out, RT_REPLY_BUDGET_NS);
+                let fresh = self.exchange(self.last_out, self.reply_budget_ns());
                 // A bad output frame of this period counts as the period's bus fault.
                 match self.pending.take() {
                     Some(bad) if matches!(fresh, CycleInput::Ok(_)) => bad,
@@ -693,7 +704,7 @@ impl JointBackend for EthercatBackend {
             }
             Bus::RealTime(_) => match self.pending.take() {
                 Some(i) => i,
-                None => self.exchange(self.last_out, RT_REPLY_BUDGET_NS),
+                None => self.exchange(self.last_out, self.reply_budget_ns()),
             },
         };
         let r = self.master.receive(k, release_ns, input);
@@ -703,7 +714,7 @@ impl JointBackend for EthercatBackend {
 
     fn apply(&mut self, k: u64, u: f64, _apply_substep: Option<u32>) {
         let out = self.master.output(u);
-        let input = self.exchange(out, RT_REPLY_BUDGET_NS);
+        let input = self.exchange(out, self.reply_budget_ns());
         match &mut self.bus {
             Bus::Sim(b) => {
                 self.pending = (!matches!(input, CycleInput::Ok(_))).then_some(input);
@@ -817,7 +828,18 @@ impl JointBackend for EthercatBackend {
             self.counters.bad_wkc,
             self.master.fault()
         );
-        if let Bus::RealTime(b) = &self.bus {
+        if let Bus::RealTime(b) = &mut self.bus {
+            // Why each TX/RX thread that ended did (off the real-time path: joined here).
+            for (i, h) in b.ended.iter_mut().enumerate() {
+                if let Some(h) = h.take() {
+                    let why = match h.join() {
+                        Ok(Ok(())) => "it was asked to exit".to_string(),
+                        Ok(Err(e)) => format!("{e} ({e:?})"),
+                        Err(_) => "it panicked".to_string(),
+                    };
+                    backdrive_rt::elogln!("ethercat: TX/RX thread {} ended: {why}", i + 1);
+                }
+            }
             backdrive_rt::elogln!(
                 "ethercat: {} late replies, {} wake-up frames ({} not sent), TX/RX thread ended {} times, restarted {} times",
                 b.late_replies,
