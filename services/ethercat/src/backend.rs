@@ -28,8 +28,13 @@
 //! * **Real time** ([`RtBus`]): ethercrab's blocking `tx_rx_task_io_uring` on its own thread
 //!   (pinned to `stages.plant.core` with SCHED_FIFO `stages.plant.priority` + 1 where the host
 //!   allows; a warning otherwise), on `hardware.ethercat.interface`. The cycle polls `tx_rx`
-//!   with a waker that unparks it and parks with a deadline ([`RT_REPLY_BUDGET_NS`] after the
-//!   frame is queued): a reply not back by then is [`CycleInput::Lost`]. One frame per period,
+//!   with a waker that unparks it and parks with a deadline: a reply after
+//!   `hardware.ethercat.reply_budget_us` is taken but counted late, one not back by
+//!   `reply_give_up_us` (default [`RT_REPLY_GIVE_UP_NS`])
+//!   is [`CycleInput::Lost`] and the [`WAKE_UP_FRAME`] goes out (ethercrab 0.7.1's task is
+//!   blocked on the lost frame's read until some frame arrives). A TX/RX thread that ended
+//!   (a reply to a frame given up ends it with `Pdu(InvalidIndex)`) makes every cycle lost at
+//!   once, and its first end starts the spare PDU loop (`Spare`) off the cycle. One frame per period,
 //!   at the hardware process's deadline (`plant.deadline_us`): its outputs are u_k and its
 //!   inputs become the registers of cycle k + 1 (sampled then, not at t_k+1: no distributed
 //!   clocks yet). Start-up to PRE-OP (identity, PDO mapping, CST) happens before the process
@@ -69,9 +74,27 @@ pub const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
 pub const MAX_SUBDEVICES: usize = 2;
 /// Process image bytes of the group.
 pub const MAX_PDI: usize = 32;
-/// Real time: how long after queueing the cycle's frame its reply may take (ns). A round trip
-/// on a short segment is some 10–50 µs; past this the cycle is lost.
+/// Start-up's enabling exchanges: how long after queueing a frame its reply may take (ns). A
+/// round trip on a short segment is some 10–50 µs. In the cycle, `hardware.ethercat.
+/// reply_budget_us` (default 150 µs) and `reply_give_up_us` (default 10 ms, as
+/// [`RT_REPLY_GIVE_UP_NS`]) apply.
 pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
+/// Real time: how long the cycle waits for its frame's reply before the frame is lost (ns).
+/// Longer than [`RT_REPLY_BUDGET_NS`] because giving a frame up is what ethercrab 0.7.1's
+/// io_uring task does not survive when its reply does come: dropping the `tx_rx` future
+/// releases the frame's slot, and a reply to a released slot ends the task
+/// (`Pdu(InvalidIndex)`). A host that stalls the TX/RX thread or the segment for a few ms (a
+/// VM) would otherwise kill the bus at its first stall; waiting it out costs missed cycles,
+/// which the plant's overrun accounting counts (a truthful MISSES), instead of a bus fault. A
+/// frame with no reply by then is lost: the wake-up frame, `FAULT_BUS`, zero torque.
+pub const RT_REPLY_GIVE_UP_NS: u64 = 10_000_000;
+
+impl EthercatBackend {
+    /// The cycle's reply budget (ns, `hardware.ethercat.reply_budget_us`).
+    fn reply_budget_ns(&self) -> u64 {
+        self.cfg.reply_budget_us * 1000
+    }
+}
 /// Exchanges start-up may take to bring the drive to operation enabled.
 pub const ENABLE_EXCHANGES: u32 = 32;
 /// Real time: the longest one start-up step (init, configure, PRE-OP → OP) may take (s).
@@ -182,11 +205,57 @@ impl Wake for Unpark {
     }
 }
 
+/// An EtherCAT frame without datagrams from the master's MAC (ethercrab's 10:10:10:10:10:10),
+/// the wake-up frame: the SubDevice echoes it (source MAC with the locally-administered bit),
+/// ethercrab ignores the echo (no payload), and its arrival completes the read that
+/// `tx_rx_task_io_uring` is blocked in after a lost frame (ethercrab 0.7.1 waits in
+/// `submit_and_wait` for every frame's read; until some frame arrives it sends nothing more).
+pub const WAKE_UP_FRAME: [u8; 60] = {
+    let mut f = [0u8; 60];
+    let mut i = 0;
+    while i < 6 {
+        f[i] = 0xFF;
+        f[6 + i] = 0x10;
+        i += 1;
+    }
+    f[12] = 0x88;
+    f[13] = 0xA4;
+    f[15] = 0x10; // EtherCAT header: type 1 (PDUs), length 0
+    f
+};
+
+/// A PDU loop kept in reserve: a MainDevice on a PDU storage of its own and a parked thread
+/// that runs `tx_rx_task_io_uring` on it once told to. ethercrab's `PduTx`/`PduRx` are moved
+/// into the io_uring task and dropped with it when it ends with an error, and a storage splits
+/// only once, so a restart needs a second storage; the group's `tx_rx` takes the MainDevice as
+/// an argument, so the cycle switches to the spare without re-initialising the segment (the
+/// SubDevice keeps its addresses, mapping and state).
+struct Spare {
+    md: &'static MainDevice<'static>,
+    go: Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<Result<(), std::io::Error>>,
+}
+
 /// The real-time bus: `tx_rx_task_io_uring` on its own thread.
 pub struct RtBus {
     waker: Waker,
     io: Option<std::thread::JoinHandle<Result<(), std::io::Error>>>,
     interface: String,
+    /// The second raw socket on the interface, for [`WAKE_UP_FRAME`] (opened at start-up).
+    wake: ethercat_sim::wire::RawSocket,
+    /// The TX/RX threads that ended, kept (not dropped in the cycle: a join handle's drop frees).
+    ended: [Option<std::thread::JoinHandle<Result<(), std::io::Error>>>; 2],
+    spare: Option<Spare>,
+    /// The round trip of each exchange answered in time (queued → reply processed, ns).
+    reply_ns: backdrive_rt::histo::Histo,
+    /// Replies after `reply_budget_us` (taken: their cycle overran), wake-up frames sent,
+    /// TX/RX threads ended, spares started.
+    pub late_replies: u64,
+    pub wake_ups: u64,
+    pub io_ended: u32,
+    pub io_restarts: u32,
+    /// A wake-up frame could not be sent (the socket's error; counted, not printed in the cycle).
+    pub wake_errors: u64,
 }
 
 impl RtBus {
@@ -204,6 +273,49 @@ impl RtBus {
             }
             std::thread::park_timeout(Duration::from_nanos(deadline_ns - now));
         }
+    }
+
+    /// Whether the TX/RX thread is running. If it ended, the bus is faulted for this cycle: the
+    /// spare (if any is left) is started for the next ones, off the cycle (its thread opens the
+    /// socket and the ring), and `md` switches to its MainDevice. Allocation-free: a flag,
+    /// an unpark, handles moved, not dropped.
+    fn alive(&mut self, md: &mut &'static MainDevice<'static>) -> bool {
+        match &self.io {
+            Some(t) if !t.is_finished() => return true,
+            Some(_) => {
+                self.io_ended += 1;
+                let dead = self.io.take();
+                if let Some(slot) = self.ended.iter_mut().find(|s| s.is_none()) {
+                    *slot = dead;
+                } else {
+                    // More deaths than slots cannot happen (one spare); keep it anyway.
+                    std::mem::forget(dead);
+                }
+            }
+            None => {}
+        }
+        if let Some(sp) = self.spare.take() {
+            sp.go.store(true, std::sync::atomic::Ordering::Release);
+            sp.thread.thread().unpark();
+            *md = sp.md;
+            self.io = Some(sp.thread);
+            self.io_restarts += 1;
+        }
+        false
+    }
+
+    /// After a reply missed its deadline: the wake-up frame, so that ethercrab's task, blocked
+    /// on the lost frame's read, sends the next cycle's frame.
+    fn wake_up(&mut self) {
+        self.wake_ups += 1;
+        if self.wake.send(&WAKE_UP_FRAME).is_err() {
+            self.wake_errors += 1;
+        }
+    }
+
+    /// The frame round trip of the answered exchanges.
+    pub fn reply_summary(&self) -> backdrive_rt::histo::Summary {
+        self.reply_ns.summary()
     }
 
     /// Start-up step `step`: until ready, at most [`STARTUP_STEP_S`], failing at once if the
@@ -250,6 +362,8 @@ pub struct BusCounters {
     pub exchanges: u64,
     pub lost: u64,
     pub bad_wkc: u64,
+    /// Exchanges whose reply had the drive operation enabled (its statusword).
+    pub enabled: u64,
 }
 
 /// The EtherCAT back-end: one CiA 402 drive in CST (see the module docs).
@@ -405,6 +519,7 @@ impl EthercatBackend {
 
     /// One LRW with `out`: the cycle's inputs (bounded by `budget_ns` in real time).
     fn exchange(&mut self, out: RxPdo, budget_ns: u64) -> CycleInput {
+        let give_up_ns = self.cfg.reply_give_up_us * 1000;
         self.last_out = out;
         self.counters.exchanges += 1;
         let GroupState::Op(group) = &self.group else {
@@ -416,16 +531,41 @@ impl EthercatBackend {
             return CycleInput::Lost;
         };
         pack_outputs(&out, &mut sd.outputs_raw_mut());
-        let fut = group.tx_rx(md);
         let r = match &mut self.bus {
             Bus::Sim(b) => {
                 b.deliver_late();
-                b.run(fut, true)
+                b.run(group.tx_rx(md), true)
             }
-            Bus::RealTime(b) => b.run(fut, backdrive_rt::clock::now_ns() + budget_ns),
+            Bus::RealTime(b) => {
+                // A TX/RX thread that ended answers nothing: the cycle is lost at once (the
+                // spare, if one is left, serves the next cycle).
+                if !b.alive(&mut self.md) {
+                    self.counters.lost += 1;
+                    return CycleInput::Lost;
+                }
+                let sent_ns = backdrive_rt::clock::now_ns();
+                let r = b.run(group.tx_rx(md), sent_ns + budget_ns.max(give_up_ns));
+                match r {
+                    Some(Ok(_)) => {
+                        let rtt_ns = backdrive_rt::clock::now_ns() - sent_ns;
+                        b.reply_ns.record(rtt_ns);
+                        b.late_replies += (rtt_ns > budget_ns) as u64;
+                    }
+                    // No reply by the deadline (the frame's slot is released with the future):
+                    // wake the io_uring task, which waits for the lost frame's read.
+                    None => b.wake_up(),
+                    Some(Err(_)) => {}
+                }
+                r
+            }
         };
         match r {
-            Some(Ok(resp)) if resp.working_counter == EXPECTED_WKC => CycleInput::Ok(unpack_inputs(&sd.inputs_raw())),
+            Some(Ok(resp)) if resp.working_counter == EXPECTED_WKC => {
+                let inputs = unpack_inputs(&sd.inputs_raw());
+                let enabled = backdrive_cia402::State::from_statusword(inputs.statusword);
+                self.counters.enabled += (enabled == backdrive_cia402::State::OperationEnabled) as u64;
+                CycleInput::Ok(inputs)
+            }
             Some(Ok(resp)) => {
                 self.counters.bad_wkc += 1;
                 CycleInput::BadWkc { got: resp.working_counter, expected: EXPECTED_WKC }
@@ -484,7 +624,23 @@ impl EthercatBackend {
     }
 }
 
-/// Spawns `tx_rx_task_io_uring` on `interface`, pinned and SCHED_FIFO where allowed.
+/// Pins the calling thread to `core` and makes it SCHED_FIFO `priority` where allowed (a
+/// warning otherwise).
+fn place_io_thread(core: Option<usize>, priority: Option<i32>) {
+    if let Some(c) = core {
+        if let Err(e) = backdrive_rt::rtsetup::set_affinity(c) {
+            backdrive_rt::elogln!("ethercat-io: not pinned to core {c}: {e}");
+        }
+    }
+    if let Some(p) = priority {
+        if let Err(e) = backdrive_rt::rtsetup::set_sched_fifo(p) {
+            backdrive_rt::elogln!("ethercat-io: SCHED_FIFO {p} refused, running SCHED_OTHER: {e}");
+        }
+    }
+}
+
+/// Spawns `tx_rx_task_io_uring` on `interface`, pinned and SCHED_FIFO where allowed; opens the
+/// wake-up frame's raw socket and parks a [`Spare`] TX/RX thread on a PDU loop of its own.
 fn spawn_io(
     cfg: &LaunchConfig,
     interface: &str,
@@ -493,25 +649,45 @@ fn spawn_io(
 ) -> Result<RtBus, BackendError> {
     let sc = &cfg.stages.plant;
     let (core, priority) = (sc.core, sc.priority.map(|p| (p + 1).min(99)));
+    let io_err = |source| BackendError::Io { interface: interface.into(), source };
     let name = interface.to_string();
     let io = std::thread::Builder::new()
         .name("ethercat-io".into())
         .spawn(move || {
-            if let Some(c) = core {
-                if let Err(e) = backdrive_rt::rtsetup::set_affinity(c) {
-                    backdrive_rt::elogln!("ethercat-io: not pinned to core {c}: {e}");
-                }
-            }
-            if let Some(p) = priority {
-                if let Err(e) = backdrive_rt::rtsetup::set_sched_fifo(p) {
-                    backdrive_rt::elogln!("ethercat-io: SCHED_FIFO {p} refused, running SCHED_OTHER: {e}");
-                }
-            }
+            place_io_thread(core, priority);
             ethercrab::std::tx_rx_task_io_uring(&name, tx, rx).map(|_| ())
         })
-        .map_err(|source| BackendError::Io { interface: interface.into(), source })?;
+        .map_err(io_err)?;
+    let wake = ethercat_sim::wire::RawSocket::open(interface)
+        .map_err(|e| io_err(std::io::Error::other(format!("the wake-up frame's raw socket: {e}"))))?;
+    let (stx, srx, smd) = split();
+    let go = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (go2, name) = (go.clone(), interface.to_string());
+    let thread = std::thread::Builder::new()
+        .name("ethercat-io-spare".into())
+        .spawn(move || {
+            while !go2.load(std::sync::atomic::Ordering::Acquire) {
+                std::thread::park();
+            }
+            place_io_thread(core, priority);
+            ethercrab::std::tx_rx_task_io_uring(&name, stx, srx).map(|_| ())
+        })
+        .map_err(io_err)?;
     let waker = Waker::from(Arc::new(Unpark(std::thread::current())));
-    Ok(RtBus { waker, io: Some(io), interface: interface.into() })
+    Ok(RtBus {
+        waker,
+        io: Some(io),
+        interface: interface.into(),
+        wake,
+        ended: [None, None],
+        spare: Some(Spare { md: smd, go, thread }),
+        reply_ns: backdrive_rt::histo::Histo::new(),
+        late_replies: 0,
+        wake_ups: 0,
+        io_ended: 0,
+        io_restarts: 0,
+        wake_errors: 0,
+    })
 }
 
 impl JointBackend for EthercatBackend {
@@ -519,7 +695,7 @@ impl JointBackend for EthercatBackend {
         let input = match self.bus {
             Bus::Sim(_) => {
                 self.arm_sim_fault(k);
-                let fresh = self.exchange(self.last_out, RT_REPLY_BUDGET_NS);
+                let fresh = self.exchange(self.last_out, self.reply_budget_ns());
                 // A bad output frame of this period counts as the period's bus fault.
                 match self.pending.take() {
                     Some(bad) if matches!(fresh, CycleInput::Ok(_)) => bad,
@@ -528,7 +704,7 @@ impl JointBackend for EthercatBackend {
             }
             Bus::RealTime(_) => match self.pending.take() {
                 Some(i) => i,
-                None => self.exchange(self.last_out, RT_REPLY_BUDGET_NS),
+                None => self.exchange(self.last_out, self.reply_budget_ns()),
             },
         };
         let r = self.master.receive(k, release_ns, input);
@@ -538,7 +714,7 @@ impl JointBackend for EthercatBackend {
 
     fn apply(&mut self, k: u64, u: f64, _apply_substep: Option<u32>) {
         let out = self.master.output(u);
-        let input = self.exchange(out, RT_REPLY_BUDGET_NS);
+        let input = self.exchange(out, self.reply_budget_ns());
         match &mut self.bus {
             Bus::Sim(b) => {
                 self.pending = (!matches!(input, CycleInput::Ok(_))).then_some(input);
@@ -597,6 +773,23 @@ impl JointBackend for EthercatBackend {
             lost: self.counters.lost,
             wrong_wkc: self.counters.bad_wkc,
             master_fault: self.master.fault().map(|f| format!("{f:?}")),
+            enabled_exchanges: self.counters.enabled,
+            reply_ns: match &self.bus {
+                Bus::RealTime(b) => Some(b.reply_summary()),
+                Bus::Sim(_) => None,
+            },
+            late_replies: match &self.bus {
+                Bus::RealTime(b) => b.late_replies,
+                Bus::Sim(_) => 0,
+            },
+            io_ended: match &self.bus {
+                Bus::RealTime(b) => b.io_ended,
+                Bus::Sim(_) => 0,
+            },
+            io_restarts: match &self.bus {
+                Bus::RealTime(b) => b.io_restarts,
+                Bus::Sim(_) => 0,
+            },
         })
     }
 
@@ -635,5 +828,26 @@ impl JointBackend for EthercatBackend {
             self.counters.bad_wkc,
             self.master.fault()
         );
+        if let Bus::RealTime(b) = &mut self.bus {
+            // Why each TX/RX thread that ended did (off the real-time path: joined here).
+            for (i, h) in b.ended.iter_mut().enumerate() {
+                if let Some(h) = h.take() {
+                    let why = match h.join() {
+                        Ok(Ok(())) => "it was asked to exit".to_string(),
+                        Ok(Err(e)) => format!("{e} ({e:?})"),
+                        Err(_) => "it panicked".to_string(),
+                    };
+                    backdrive_rt::elogln!("ethercat: TX/RX thread {} ended: {why}", i + 1);
+                }
+            }
+            backdrive_rt::elogln!(
+                "ethercat: {} late replies, {} wake-up frames ({} not sent), TX/RX thread ended {} times, restarted {} times",
+                b.late_replies,
+                b.wake_ups,
+                b.wake_errors,
+                b.io_ended,
+                b.io_restarts
+            );
+        }
     }
 }
