@@ -235,20 +235,8 @@ fn pipeline(a: &Args, pair: &VethPair, emulator_path: &std::path::Path) {
 
 const MAX_FRAMES: usize = 16;
 
-/// An empty EtherCAT frame from ethercrab's MAC (see `services/ethercat-sim/tests/veth.rs`).
-const KICK: [u8; 60] = {
-    let mut f = [0u8; 60];
-    let mut i = 0;
-    while i < 6 {
-        f[i] = 0xFF;
-        f[6 + i] = 0x10;
-        i += 1;
-    }
-    f[12] = 0x88;
-    f[13] = 0xA4;
-    f[15] = 0x10;
-    f
-};
+/// The wake-up frame after a lost frame: the back-end's own.
+use backdrive_ethercat::backend::WAKE_UP_FRAME as KICK;
 const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
 
 fn set_fifo(prio: i32) -> bool {

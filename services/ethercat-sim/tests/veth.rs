@@ -54,21 +54,8 @@ struct Cycle {
     target_next_permille: i16,
 }
 
-/// An EtherCAT frame without datagrams from the master's MAC: the SubDevice echoes it (source
-/// MAC with the locally-administered bit), ethercrab ignores it (no payload).
-const KICK: [u8; 60] = {
-    let mut f = [0u8; 60];
-    let mut i = 0;
-    while i < 6 {
-        f[i] = 0xFF;
-        f[6 + i] = 0x10;
-        i += 1;
-    }
-    f[12] = 0x88;
-    f[13] = 0xA4;
-    f[15] = 0x10; // EtherCAT header: type 1, length 0
-    f
-};
+/// The wake-up frame after a lost frame: the back-end's own.
+use backdrive_ethercat::backend::WAKE_UP_FRAME as KICK;
 
 fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) on our own child.
