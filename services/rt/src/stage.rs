@@ -588,7 +588,8 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     // A semaphore wait has no timeout: the stage's own deadline thread bounds it.
     let waker = (trigger == Trigger::Event && !sim && transport == EventTransport::Semaphore).then(|| {
         let sc = cfg.stages.get(S::ID);
-        DeadlineWaker::spawn(&ctx.stats_name(), &ctx.iceoryx2_toml, S::IN_TOPIC, sched, sc.core, sc.priority)
+        let housekeeping = cfg.stages.recorder.core;
+        DeadlineWaker::spawn(&ctx.stats_name(), &ctx.iceoryx2_toml, S::IN_TOPIC, sched, (sc.core, sc.priority), housekeeping)
             .unwrap_or_else(|e| ctx.fail(&e.to_string()))
     });
 

@@ -30,15 +30,16 @@ pub struct DeadlineWaker {
 
 impl DeadlineWaker {
     /// Starts the thread for a stage named `node_name` waiting on `topic`, on `sched` (the
-    /// stage's deadline phase), pinned to `core` at SCHED_FIFO `priority` when given. Returns
-    /// once its notifier exists.
+    /// stage's deadline phase), pinned to `core` at SCHED_FIFO `priority` when given. Its
+    /// set-up and tear-down run at SCHED_OTHER on `housekeeping_core` (every CPU when `None`).
+    /// Returns once its notifier exists.
     pub fn spawn(
         node_name: &str,
         iceoryx2_toml: &std::path::Path,
         topic: &str,
         sched: Schedule,
-        core: Option<usize>,
-        priority: Option<i32>,
+        (core, priority): (Option<usize>, Option<i32>),
+        housekeeping_core: Option<usize>,
     ) -> Result<DeadlineWaker, IpcError> {
         let done = Arc::new(AtomicU64::new(0));
         let stop = Arc::new(AtomicBool::new(false));
@@ -51,9 +52,13 @@ impl DeadlineWaker {
             .name(name.clone())
             .spawn(move || {
                 // A thread inherits its creator's SCHED_FIFO priority and core: do the
-                // iceoryx2 set-up (files, shared memory: milliseconds) as SCHED_OTHER on any
-                // CPU, so it never holds up the running chain (a candidate joins a live loop).
-                demote();
+                // iceoryx2 set-up (files, shared memory: milliseconds) as SCHED_OTHER on the
+                // housekeeping CPU, so it never holds up the running chain (a candidate joins a
+                // live loop). Not "any CPU": on a kernel without full preemption, a SCHED_OTHER
+                // thread in a system call on the real-time core holds the chain off it (a
+                // joining estimator's set-up did so for 490 µs, in ftrace, and the plant
+                // missed).
+                demote(housekeeping_core);
                 // The node outlives the notifier (both dropped when the thread ends).
                 let (_node, notifier) = match open_notifier(&name, &toml, &topic) {
                     Ok(n) => n,
@@ -74,7 +79,7 @@ impl DeadlineWaker {
                     }
                     k = (k + 1).max(sched.next_cycle_after(now_ns()));
                 }
-                demote(); // the tear-down (removing the node's files) off the real-time path too
+                demote(housekeeping_core); // the tear-down (removing the node's files) off the real-time path too
                 drop(notifier);
             })
             .map_err(|e| IpcError::Setup { what: "deadline thread".into(), detail: e.to_string() })?;
@@ -114,15 +119,21 @@ fn open_notifier(
     Ok((node, notifier))
 }
 
-/// The calling thread to SCHED_OTHER, allowed on every CPU.
-fn demote() {
+/// The calling thread to SCHED_OTHER, pinned to `housekeeping_core` (allowed on every CPU
+/// when `None`).
+fn demote(housekeeping_core: Option<usize>) {
     // SAFETY: plain libc calls on the calling thread with valid arguments.
     unsafe {
         let sp = libc::sched_param { sched_priority: 0 };
         libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &sp);
         let mut set: libc::cpu_set_t = std::mem::zeroed();
-        for c in 0..(libc::CPU_SETSIZE as usize).min(1024) {
-            libc::CPU_SET(c, &mut set);
+        match housekeeping_core {
+            Some(c) => libc::CPU_SET(c, &mut set),
+            None => {
+                for c in 0..(libc::CPU_SETSIZE as usize).min(1024) {
+                    libc::CPU_SET(c, &mut set);
+                }
+            }
         }
         libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
     }
