@@ -329,6 +329,9 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
         let st = stats(&run, &format!("estimator.g{g}"));
         assert_eq!(st.startup_cpu, Some(0), "generation {g}: {st:?}");
         assert_eq!(st.loop_cpu, Some(1), "generation {g}");
+        // and so did its deadline thread (on the loop's core, its SCHED_OTHER set-up in a
+        // system call held the real-time chain off for hundreds of µs)
+        assert_eq!(st.deadline_thread_setup_cpu, Some(0), "generation {g}: the deadline thread's set-up");
         assert_eq!((&st.rt.affinity, &st.rt.sched_fifo), (&first.rt.affinity, &first.rt.sched_fifo), "generation {g}");
     }
     assert_eq!(rep.plant().final_applied_nm, 0.0);

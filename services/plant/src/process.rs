@@ -755,6 +755,7 @@ pub fn run_backend<B: JointBackend>(ctx: RunContext, mut plant: B) -> std::conve
         compute_in_swaps_ns: None,
         compute_outside_swaps_ns: None,
         loop_cpu: backdrive_rt::stats::current_cpu(),
+        deadline_thread_setup_cpu: None, // the time master has no deadline thread
         trigger: Some(cfg.trigger_of(StageId::Plant)),
         clock: Some(cfg.pipeline.clock),
         rt,

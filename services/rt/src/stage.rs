@@ -747,6 +747,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     // iceoryx2 node) allocates, off the real-time path.
     let loop_alloc = meter.finish();
     rtsetup::retire_to(if sim { None } else { cfg.stages.recorder.core });
+    let deadline_thread_setup_cpu = waker.as_ref().and_then(|w| w.setup_cpu);
     drop(waker); // stops the deadline thread (within a period); it tears down as SCHED_OTHER
     timing.counters.failed_publishes += publ.failed + stage.failed_publishes();
     let sc = cfg.stages.get(S::ID);
@@ -758,6 +759,7 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         priority: sc.priority,
         startup_cpu,
         loop_cpu,
+        deadline_thread_setup_cpu,
         trigger: Some(trigger),
         clock: Some(cfg.pipeline.clock),
         rt,

@@ -50,6 +50,10 @@ pub struct StageStats {
     pub startup_cpu: Option<u32>,
     #[serde(default)]
     pub loop_cpu: Option<u32>,
+    /// The CPU the stage's deadline thread did its iceoryx2 set-up on (event trigger on a
+    /// semaphore): the housekeeping CPU, never the real-time core.
+    #[serde(default)]
+    pub deadline_thread_setup_cpu: Option<u32>,
     pub trigger: Option<Trigger>,
     pub clock: Option<ClockMode>,
     pub rt: RtOutcome,

@@ -26,6 +26,8 @@ pub struct DeadlineWaker {
     done: Arc<AtomicU64>,
     stop: Arc<AtomicBool>,
     handle: Option<JoinHandle<()>>,
+    /// The CPU the thread's iceoryx2 set-up ran on (the housekeeping CPU when one is named).
+    pub setup_cpu: Option<u32>,
 }
 
 impl DeadlineWaker {
@@ -43,7 +45,7 @@ impl DeadlineWaker {
     ) -> Result<DeadlineWaker, IpcError> {
         let done = Arc::new(AtomicU64::new(0));
         let stop = Arc::new(AtomicBool::new(false));
-        let (tx, rx) = std::sync::mpsc::channel::<Result<(), IpcError>>();
+        let (tx, rx) = std::sync::mpsc::channel::<Result<Option<u32>, IpcError>>();
         let (d, st) = (done.clone(), stop.clone());
         let toml = iceoryx2_toml.to_path_buf();
         let name = format!("{node_name}-deadline");
@@ -67,8 +69,9 @@ impl DeadlineWaker {
                         return;
                     }
                 };
+                let setup_cpu = crate::stats::current_cpu();
                 pin_and_prioritise(core, priority);
-                let _ = tx.send(Ok(()));
+                let _ = tx.send(Ok(setup_cpu));
                 let mut k = sched.next_cycle_after(now_ns());
                 while !st.load(Ordering::Relaxed) {
                     if sleep_until_ns(sched.release_ns(k)) == crate::clock::Sleep::Interrupted {
@@ -84,7 +87,7 @@ impl DeadlineWaker {
             })
             .map_err(|e| IpcError::Setup { what: "deadline thread".into(), detail: e.to_string() })?;
         match rx.recv() {
-            Ok(Ok(())) => Ok(DeadlineWaker { done, stop, handle: Some(handle) }),
+            Ok(Ok(setup_cpu)) => Ok(DeadlineWaker { done, stop, handle: Some(handle), setup_cpu }),
             Ok(Err(e)) => Err(e),
             Err(_) => Err(IpcError::Setup { what: "deadline thread".into(), detail: "exited during start-up".into() }),
         }
