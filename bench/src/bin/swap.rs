@@ -27,6 +27,16 @@ struct Args {
     /// Seconds between swap starts.
     #[arg(long, default_value_t = 0.5)]
     interval_s: f64,
+    /// Each swap starts a pseudo-random 0 … this many seconds after its slot (default
+    /// `interval_s` − 0.3 s, at least 0), so that the swap windows and the windows before them
+    /// sample every phase of periodic host activity alike. On the development VM the host
+    /// stalls a vCPU for ~6 ms at a fixed phase of a 100 ms grid (ftrace); swaps every exact
+    /// 0.5 s would put that phase at the same point of every swap.
+    #[arg(long)]
+    dither_s: Option<f64>,
+    /// Seed of the dither (the same seed gives the same schedule).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
     /// The series to run, in order: `idle` (no load), `load` (one busy-loop process), `L60` and
     /// `L45` (changed parameters, no load), or `custom` (`--load` and `--set`).
     #[arg(long, value_delimiter = ',', default_value = "idle,load,L60")]
@@ -115,7 +125,17 @@ fn run_series(a: &Args, exe: &std::path::Path, base: &str, series: &Series) -> b
     let stamp = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     let dir = std::env::temp_dir().join(format!("backdrive-bench-swap-{stamp}-{}-{}", std::process::id(), series.name));
     std::fs::create_dir_all(&dir).expect("temp dir");
-    let at: Vec<String> = (0..a.swaps).map(|i| format!("{:.3}", 0.5 + a.interval_s * i as f64)).collect();
+    let dither_s = a.dither_s.unwrap_or((a.interval_s - 0.3).max(0.0));
+    let mut rng = a.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut uniform = move || {
+        // xorshift64*: a fixed, seedable schedule without another dependency
+        rng ^= rng >> 12;
+        rng ^= rng << 25;
+        rng ^= rng >> 27;
+        (rng.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let at: Vec<String> =
+        (0..a.swaps).map(|i| format!("{:.4}", 0.5 + a.interval_s * i as f64 + dither_s * uniform())).collect();
     let sets: Vec<String> = series.sets.iter().map(|s| format!("{s:?}")).collect();
     let duration = 0.5 + a.interval_s * a.swaps as f64 + 1.0;
     let cfg = dir.join("launch.toml");
@@ -137,10 +157,11 @@ fn run_series(a: &Args, exe: &std::path::Path, base: &str, series: &Series) -> b
         .spawn()
         .ok();
     println!(
-        "== series {}: {} swaps every {} s for {duration:.1} s, {} busy-loop processes, set [{}], cyclictest {}",
+        "== series {}: {} swaps every {} s (each dithered 0 … {dither_s:.2} s, seed {}) for {duration:.1} s, {} busy-loop processes, set [{}], cyclictest {}",
         series.name,
         a.swaps,
         a.interval_s,
+        a.seed,
         series.load,
         series.sets.join(", "),
         if ct.is_some() { "beside it" } else { "not installed" }
@@ -183,20 +204,25 @@ fn run_series(a: &Args, exe: &std::path::Path, base: &str, series: &Series) -> b
 /// rate per 1000 cycles against the same-length windows before the swaps.
 fn misses_by_phase(rep: &Report, run: &std::path::Path, ok: &[&SwapRecord]) {
     let Ok(f) = std::fs::File::open(run.join("trace.csv")) else { return };
-    let (mut missed, mut stale) = (Vec::new(), Vec::new());
+    let (mut missed, mut stale, mut held) = (Vec::new(), Vec::new(), Vec::new());
+    use backdrive_types::flags;
     for r in backdrive_report::trace_rows(std::io::BufReader::new(f)).flatten() {
-        if r.flags & backdrive_types::flags::MISSED != 0 {
+        if r.flags & flags::MISSED != 0 {
             missed.push(r.cycle);
         }
         if r.cmd_cycle != r.cycle {
             stale.push(r.cycle);
+        } else if r.cmd_flags & (flags::FALLBACK | flags::SAFE_OUTPUT) != 0 {
+            // on time, but held or safe: no valid estimate of this cycle (typically an invalid
+            // sensor sample, the plant's registers late)
+            held.push(r.cycle);
         }
     }
     let per_ms = 1e6 / rep.period_ns.max(1) as f64;
     const PHASES: [&str; 5] =
         ["before (same length)", "start → ready", "ready → trial", "trial → switch", "switch → exited"];
     let mut cycles = [0u64; 5];
-    let (mut m, mut s) = ([0u64; 5], [0u64; 5]);
+    let (mut m, mut s, mut h) = ([0u64; 5], [0u64; 5], [0u64; 5]);
     for w in ok {
         let at = |ms: f64| w.start_cycle + (ms * per_ms).round() as u64;
         let len = w.end_cycle.saturating_sub(w.start_cycle);
@@ -213,6 +239,7 @@ fn misses_by_phase(rep: &Report, run: &std::path::Path, ok: &[&SwapRecord]) {
             cycles[p] += hi - lo;
             m[p] += missed.iter().filter(|&&c| c >= lo && c < hi).count() as u64;
             s[p] += stale.iter().filter(|&&c| c >= lo && c < hi).count() as u64;
+            h[p] += held.iter().filter(|&&c| c >= lo && c < hi).count() as u64;
         }
     }
     println!("where they fall (summed over the ok swaps; per 1000 cycles of the phase):");
@@ -220,13 +247,15 @@ fn misses_by_phase(rep: &Report, run: &std::path::Path, ok: &[&SwapRecord]) {
         let rate =
             |n: u64| if cycles[p] > 0 { format!("{:.2}", 1000.0 * n as f64 / cycles[p] as f64) } else { "n/a".into() };
         println!(
-            "  {:<22} {:>7} cycles   plant misses {:>4} ({:>6})   stale-estimate commands {:>4} ({:>6})",
+            "  {:<22} {:>7} cycles   plant misses {:>4} ({:>6})   stale-estimate commands {:>4} ({:>6})   held on time {:>4} ({:>6})",
             PHASES[p],
             cycles[p],
             m[p],
             rate(m[p]),
             s[p],
-            rate(s[p])
+            rate(s[p]),
+            h[p],
+            rate(h[p])
         );
     }
 }

@@ -149,27 +149,56 @@ pub enum JoinConnect {
 pub const MAX_HOLD_US: u64 = 100_000;
 
 /// The default `pipeline.ipc_root`: a runtime directory of the user, never a fixed shared
-/// path. `$XDG_RUNTIME_DIR/backdrive` when `XDG_RUNTIME_DIR` names a directory owned by us
-/// (and the result fits [`MAX_IPC_ROOT_BYTES`]), else `/run/backdrive` for root, else
-/// `/tmp/backdrive-<uid>`. The launcher creates it 0700 and refuses it unless it is a real
-/// directory owned by us that no one else can enter (`runfolder::prepare_ipc_root`).
+/// path, on a RAM file system where there is one. The candidates, in order:
+/// `$XDG_RUNTIME_DIR/backdrive` when `XDG_RUNTIME_DIR` names a directory owned by us (and the
+/// result fits [`MAX_IPC_ROOT_BYTES`]), `/run/backdrive` for root, `/dev/shm/backdrive-<uid>`,
+/// `/tmp/backdrive-<uid>`. The first whose parent is a tmpfs or ramfs is taken; when none is,
+/// the first candidate (as before: `/dev/shm` is skipped).
+///
+/// Why RAM: iceoryx2 creates, fsyncs and removes a few files under the root for every node and
+/// port, and a hot-swap's candidate creates dozens. On a disk (the development VM's `/run` is
+/// ext4) that is journal commits and block I/O inside the swap: a joining estimator took
+/// 37–38 ms to be ready with the root on ext4 and 24–28 ms on tmpfs (`bench/swap`, idle), and
+/// the fsyncs and writes held the plant's CPU off for up to 250 µs (ftrace).
+///
+/// The launcher creates it 0700 and refuses it unless it is a real directory owned by us that
+/// no one else can enter (`runfolder::prepare_ipc_root`).
 pub fn default_ipc_root() -> String {
     use std::os::unix::fs::MetadataExt;
     // SAFETY: geteuid has no preconditions and cannot fail.
     let uid = unsafe { libc::geteuid() };
+    let mut candidates: Vec<(String, bool)> = Vec::new(); // (root, used when no parent is RAM)
     if let Some(xdg) = std::env::var_os("XDG_RUNTIME_DIR") {
         let xdg = std::path::PathBuf::from(xdg);
         let ours = std::fs::symlink_metadata(&xdg).is_ok_and(|m| m.is_dir() && m.uid() == uid);
         let root = xdg.join("backdrive").display().to_string();
         if ours && xdg.is_absolute() && root.len() <= MAX_IPC_ROOT_BYTES {
-            return root;
+            candidates.push((root, true));
         }
     }
     if uid == 0 {
-        "/run/backdrive".into()
-    } else {
-        format!("/tmp/backdrive-{uid}")
+        candidates.push(("/run/backdrive".into(), true));
     }
+    candidates.push((format!("/dev/shm/backdrive-{uid}"), false));
+    candidates.push((format!("/tmp/backdrive-{uid}"), true));
+    let on_ram = |root: &str| std::path::Path::new(root).parent().is_some_and(is_ram_fs);
+    if let Some((r, _)) = candidates.iter().find(|(r, _)| on_ram(r)) {
+        return r.clone();
+    }
+    candidates.into_iter().find(|(_, fallback)| *fallback).map(|(r, _)| r).unwrap_or_default()
+}
+
+/// Whether `dir` is on a RAM file system (tmpfs or ramfs): `statfs`'s file system type.
+pub fn is_ram_fs(dir: &std::path::Path) -> bool {
+    const TMPFS_MAGIC: i64 = 0x0102_1994;
+    const RAMFS_MAGIC: i64 = 0x8584_58f6;
+    let Ok(c) = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes()) else { return false };
+    // SAFETY: a NUL-terminated path and a zeroed statfs the call fills in.
+    let mut st: libc::statfs = unsafe { std::mem::zeroed() };
+    if unsafe { libc::statfs(c.as_ptr(), &mut st) } != 0 {
+        return false;
+    }
+    matches!(st.f_type as i64, TMPFS_MAGIC | RAMFS_MAGIC)
 }
 
 impl Default for Pipeline {

@@ -206,9 +206,27 @@ fn the_default_ipc_root_is_per_user() {
     // SAFETY: no preconditions.
     let uid = unsafe { libc::geteuid() };
     if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let want = if uid == 0 { "/run/backdrive".to_string() } else { format!("/tmp/backdrive-{uid}") };
+        let ram = |d: &str| crate::pipeline::is_ram_fs(std::path::Path::new(d));
+        let want = if uid == 0 && ram("/run") {
+            "/run/backdrive".to_string()
+        } else if ram("/dev/shm") {
+            format!("/dev/shm/backdrive-{uid}")
+        } else if ram("/tmp") || uid != 0 {
+            format!("/tmp/backdrive-{uid}")
+        } else {
+            "/run/backdrive".to_string()
+        };
         assert_eq!(r, want);
     }
+}
+
+/// `statfs` tells a RAM file system from a disk: /dev/shm is tmpfs on every Linux host this
+/// runs on, `/proc` is neither.
+#[test]
+fn a_ram_file_system_is_recognised() {
+    assert!(crate::pipeline::is_ram_fs(std::path::Path::new("/dev/shm")));
+    assert!(!crate::pipeline::is_ram_fs(std::path::Path::new("/proc")));
+    assert!(!crate::pipeline::is_ram_fs(std::path::Path::new("/no/such/dir")));
 }
 
 #[test]
