@@ -240,18 +240,13 @@ impl Pipeline {
         let mut cmd = Command::new(exe);
         let joining = args.generation != backdrive_rt::child::FIRST_GENERATION || args.shadow;
         if let (true, Some(cpu)) = (joining, self.join_cpu) {
-            // SAFETY: between fork and exec only async-signal-safe calls (two system calls on
-            // the child itself, no allocation); their failure leaves the launcher's placement.
-            unsafe {
-                cmd.pre_exec(move || {
-                    let mut set: libc::cpu_set_t = std::mem::zeroed();
-                    libc::CPU_SET(cpu, &mut set);
-                    libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
-                    let sp = libc::sched_param { sched_priority: 0 };
-                    libc::sched_setscheduler(0, libc::SCHED_OTHER, &sp);
-                    Ok(())
-                });
-            }
+            // The child inherits the spawning thread's CPU affinity and policy: place this
+            // thread (the launcher's, already on the housekeeping CPU once the pipeline runs),
+            // not the child. No `pre_exec` closure, so std spawns with `posix_spawn`
+            // (clone(CLONE_VM | CLONE_VFORK)) instead of `fork`: a fork copies the launcher's
+            // page tables and its exec tears the copy down again, long non-preemptible kernel
+            // work on the housekeeping CPU that held the plant off for 450 µs (ftrace).
+            place_calling_thread(cpu);
         }
         if let Some(h) = &heartbeat {
             cmd.env(backdrive_rt::heartbeat::ENV_PATH, h.path());
@@ -596,5 +591,20 @@ impl Drop for Pipeline {
 impl Default for Pipeline {
     fn default() -> Self {
         Self::new()
+    }
+}
+
+/// Pins the calling thread to `cpu` at SCHED_OTHER (what a process started from it inherits).
+/// Best effort: a failure leaves the thread where it was, and the child's stats tell where it
+/// did its start-up (`startup_cpu`).
+fn place_calling_thread(cpu: usize) {
+    // SAFETY: a zeroed cpu_set_t with one CPU set, passed with its size, and a valid
+    // sched_param, for the calling thread (0).
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        let sp = libc::sched_param { sched_priority: 0 };
+        libc::sched_setscheduler(0, libc::SCHED_OTHER, &sp);
     }
 }
