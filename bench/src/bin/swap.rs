@@ -328,23 +328,47 @@ fn report_series(rep: &Report, run: &std::path::Path, a: &Args, ct_max: Option<u
         rep.plant_observed_misses.map_or("null".to_string(), |m| m.to_string()),
         rep.cycles
     );
-    println!("compute p99.9 (µs), inside the swap windows / outside them:");
+    println!(
+        "compute p99.9 (µs), inside the swap windows / outside them (max inside / outside); connection slots taken, longest step:"
+    );
     for id in [StageId::SensorReader, StageId::Estimator, StageId::Controller, StageId::ActuatorWriter] {
         if let Some(s) = rep.stages.of(id) {
-            let q = |x: Option<backdrive_rt::histo::Summary>| x.map(|x| x.p999 as f64 / 1e3);
-            let (i, o) = (q(s.compute_in_swaps_ns), q(s.compute_outside_swaps_ns));
+            let q = |x: Option<backdrive_rt::histo::Summary>, f: fn(&backdrive_rt::histo::Summary) -> u64| {
+                x.as_ref().map(|x| f(x) as f64 / 1e3)
+            };
+            let (i, o) = (q(s.compute_in_swaps_ns, |x| x.p999), q(s.compute_outside_swaps_ns, |x| x.p999));
+            let (mi, mo) = (q(s.compute_in_swaps_ns, |x| x.max), q(s.compute_outside_swaps_ns, |x| x.max));
+            let f = |v: Option<f64>| v.map_or("n/a".into(), |v| format!("{v:.1}"));
             println!(
-                "  {:<16} {:>8} / {:>8}  (ratio {})",
+                "  {:<16} {:>8} / {:>8}  (ratio {})   max {:>7} / {:>7}   slots {:>4}, longest {:.1} µs",
                 id.name(),
-                i.map_or("n/a".into(), |v| format!("{v:.1}")),
-                o.map_or("n/a".into(), |v| format!("{v:.1}")),
+                f(i),
+                f(o),
                 match (i, o) {
                     (Some(i), Some(o)) if o > 0.0 => format!("{:.2}", i / o),
                     _ => "n/a".into(),
-                }
+                },
+                f(mi),
+                f(mo),
+                s.counters.connect_slots,
+                s.counters.connect_slot_max_ns as f64 / 1e3
             );
         }
     }
+    // the candidates' ports created after their cycle's connection slot (the peers then met
+    // them in a send or receive, inside a cycle)
+    let (mut late, mut cands) = (0u64, 0u64);
+    for g in &rep.estimator_generations {
+        let path = run.join("stats").join(format!("estimator.g{}.json", g.generation));
+        if let Some(st) = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<backdrive_rt::stats::StageStats>(&t).ok())
+        {
+            late += st.counters.join_ports_late;
+            cands += 1;
+        }
+    }
+    println!("candidates' ports created too late for their connection slot: {late} over {cands} candidates");
     match ct_max {
         Some(m) => println!("cyclictest beside it (CPU {}, prio 80, 500 µs): max wake-up latency {m} µs", a.ct_cpu),
         None => println!("cyclictest: not run (install rt-tests for the host's noise reference)"),

@@ -135,12 +135,11 @@ pub enum JoinStartup {
 pub enum JoinConnect {
     /// In the first send or receive that meets the new port (iceoryx2's own discovery):
     /// inside a peer's cycle, once per port.
-    #[default]
     InCycle,
-    /// In a connection slot after each cycle's output (0.8 P into the period, an extra timed
-    /// wake of every stage in every cycle of the swap window), with the candidate creating one
-    /// port per cycle early in it: the set-up leaves the cycle, at the cost of the extra wakes
-    /// (on the development VM they cost the loop more than they saved: README, Measured).
+    /// In a connection slot after each cycle's output (0.5 P into the period: an extra timed
+    /// wake of every stage in the cycles while the joining process creates its ports), with
+    /// the candidate creating one port per cycle early in it: the set-up leaves the cycle.
+    #[default]
     Slot,
 }
 
@@ -213,7 +212,7 @@ impl Default for Pipeline {
             ipc_root: default_ipc_root(),
             join_lock: JoinLock::OnFault,
             join_startup: JoinStartup::Housekeeping,
-            join_connect: JoinConnect::InCycle,
+            join_connect: JoinConnect::Slot,
             actuation_delay_us: 50,
             event_transport: EventTransport::default(),
             runner: Runner::default(),

@@ -576,7 +576,12 @@ impl Swapper {
         // the candidate from its first sample on (in real time nothing waits).
         let seq = self.link.send(generation, !req.sets.is_empty(), 0);
         pipe.mark_swap_window(true);
-        let new_index = match pipe.spawn_args(StageId::Estimator, &exe, &args, timeout) {
+        pipe.mark_ports_joining(true);
+        let spawned = pipe.spawn_args(StageId::Estimator, &exe, &args, timeout);
+        // Ready: every port of the new process exists (the peers have connected in their
+        // slots, or will in their next send or receive).
+        pipe.mark_ports_joining(false);
+        let new_index = match spawned {
             Ok(i) => i,
             Err(e) => {
                 pipe.mark_swap_window(false);

@@ -348,6 +348,16 @@ impl Pipeline {
         }
     }
 
+    /// Tells every live stage that a joining process is creating its ports (from its start
+    /// until it is ready), or that it is done: the window of their connection slots.
+    pub fn mark_ports_joining(&self, on: bool) {
+        for p in self.procs.iter().filter(|p| p.exit.is_none()) {
+            if let Some(h) = &p.heartbeat {
+                h.set_ports_joining(on);
+            }
+        }
+    }
+
     /// Sends one child the shared epoch (a process started into a running pipeline).
     pub fn start_one(&mut self, index: usize, t0_ns: u64) {
         let p = &mut self.procs[index];

@@ -32,13 +32,20 @@ pub struct Beat {
     pub sound: AtomicU64,
     /// Pid of the writer.
     pub pid: AtomicU64,
-    /// Written by the launcher: non-zero while an estimator hot-swap is in flight (from the
-    /// candidate's start to the old process's exit), so each stage can tell its cycles in a
-    /// swap window from the others (`compute_in_swaps_ns`).
+    /// Written by the launcher, bits [`SWAP_WINDOW`] and [`PORTS_JOINING`]: a hot-swap is in
+    /// flight (from the candidate's start to the old process's exit), so each stage can tell
+    /// its cycles in a swap window from the others (`compute_in_swaps_ns`); and a joining
+    /// process is creating its ports (its start until it is ready), so the running stages
+    /// connect to them in their connection slot (`pipeline.join_connect = "slot"`).
     pub swap_window: AtomicU64,
     /// The live view `backdrive monitor` shows (a few stores per cycle, [`crate::live`]).
     pub live: crate::live::Live,
 }
+
+/// [`Beat::swap_window`] bit: a hot-swap is in flight.
+pub const SWAP_WINDOW: u64 = 1;
+/// [`Beat::swap_window`] bit: a joining process is creating its ports.
+pub const PORTS_JOINING: u64 = 2;
 
 const LEN: usize = 4096;
 const _: () = assert!(core::mem::size_of::<Beat>() <= LEN, "the heartbeat page holds the live view");
@@ -149,13 +156,33 @@ impl Heartbeat {
 
     /// Launcher side: marks (or ends) a swap window.
     pub fn set_swap_window(&self, on: bool) {
-        self.beat().swap_window.store(on as u64, Ordering::Relaxed);
+        self.set_bit(SWAP_WINDOW, on);
+    }
+
+    /// Launcher side: marks (or ends) the start-up of a joining process (its ports appear).
+    pub fn set_ports_joining(&self, on: bool) {
+        self.set_bit(PORTS_JOINING, on);
+    }
+
+    fn set_bit(&self, bit: u64, on: bool) {
+        let w = &self.beat().swap_window;
+        if on {
+            w.fetch_or(bit, Ordering::Relaxed);
+        } else {
+            w.fetch_and(!bit, Ordering::Relaxed);
+        }
     }
 
     /// Stage side: whether a swap window is marked (one relaxed load: allocation-free).
     #[inline]
     pub fn in_swap_window(&self) -> bool {
-        self.beat().swap_window.load(Ordering::Relaxed) != 0
+        self.beat().swap_window.load(Ordering::Relaxed) & SWAP_WINDOW != 0
+    }
+
+    /// Stage side: whether a joining process is creating its ports (one relaxed load).
+    #[inline]
+    pub fn ports_joining(&self) -> bool {
+        self.beat().swap_window.load(Ordering::Relaxed) & PORTS_JOINING != 0
     }
 
     /// Reader side: (cycles, sound) as last stored.

@@ -180,10 +180,13 @@ pub struct Counters {
     pub wakeups_over_100us: u64,
     /// Wake-ups at least one period late.
     pub wakeups_over_period: u64,
-    /// Connection slots used during hot-swap windows (connecting to a joining process's ports
+    /// Connection slots used while a joining process created its ports (connecting to them
     /// after the cycle, `stage::CONNECT_SLOT_FRACTION`).
     #[serde(default)]
     pub connect_slots: u64,
+    /// The longest connection step in a slot (ns): what the set-up would have added to a cycle.
+    #[serde(default)]
+    pub connect_slot_max_ns: u64,
     /// A process that joined the running pipeline: ports it created after their cycle's
     /// connection slot (its peers then connected to them inside a cycle).
     #[serde(default)]

@@ -182,11 +182,13 @@ pub fn leave_realtime() {
 /// pool and shared memory: long non-preemptible stretches on a kernel without full
 /// preemption) runs beside the real-time core, not on it (a hot-swap's old estimator exits
 /// while its successor runs on the same core).
+/// The CPU first, then the policy: a thread that turned SCHED_OTHER while still on the
+/// real-time core could hold the chain off there in its next system call.
 pub fn retire_to(housekeeping_core: Option<usize>) {
-    leave_realtime();
     if let Some(c) = housekeeping_core {
         let _ = set_affinity(c);
     }
+    leave_realtime();
 }
 
 /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.

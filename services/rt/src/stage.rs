@@ -113,11 +113,13 @@ pub trait StageLifecycle: Stage {
     fn update_connections(&self) {}
 }
 
-/// Where in a period (ns from the cycle's start, per period of 500 µs: scaled by the
-/// period) the running stages connect to ports that appeared, during a hot-swap window: after
-/// every stage's deadline of the cycle and before the next release. Off the cycle's
-/// input-to-output path; at most one connection step per stage and cycle.
-pub const CONNECT_SLOT_FRACTION: f64 = 0.8;
+/// Where in a period (a fraction of it from the cycle's start) the running stages connect to
+/// ports that appeared, while a joining process creates them: after the chain (tens of µs)
+/// and in the middle of the period, so a connection step (50 µs to a few hundred on the
+/// development VM) ends before the next release. Off the cycle's input-to-output path; at
+/// most one connection step per stage and cycle. (At 0.8 P a slow step ran into the next
+/// cycle.)
+pub const CONNECT_SLOT_FRACTION: f64 = 0.5;
 /// Where a process joining the running pipeline creates each of its ports: early in a cycle,
 /// after the chain (tens of µs), so that the port exists when the peers' connection slot of
 /// the same cycle comes and their next send or receive finds it connected.
@@ -584,14 +586,16 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         connect_ports(&publ, &sub, applied.as_ref(), &stage);
     }
     let sched = Schedule { t0_ns, period_ns, phase_ns: cfg.phase_us_of(S::ID) * 1000 };
-    promote_at_boundary(&ctx, &sched, &mut rt);
-    // A semaphore wait has no timeout: the stage's own deadline thread bounds it.
+    // A semaphore wait has no timeout: the stage's own deadline thread bounds it. Created
+    // before a joining process moves to its real-time place, so the thread starts where the
+    // process did its start-up (the housekeeping CPU, SCHED_OTHER), not on the loop's core.
     let waker = (trigger == Trigger::Event && !sim && transport == EventTransport::Semaphore).then(|| {
         let sc = cfg.stages.get(S::ID);
         let housekeeping = cfg.stages.recorder.core;
         DeadlineWaker::spawn(&ctx.stats_name(), &ctx.iceoryx2_toml, S::IN_TOPIC, sched, (sc.core, sc.priority), housekeeping)
             .unwrap_or_else(|e| ctx.fail(&e.to_string()))
     });
+    promote_at_boundary(&ctx, &sched, &mut rt);
 
     let loop_cpu = crate::stats::current_cpu();
     if let Some(hb) = &heartbeat {
@@ -711,14 +715,16 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         // test): only iceoryx2's calls allocate on the loop's path, never the stage's code.
         debug_assert_eq!(own.since(), 0, "{name}: cycle {k} allocated outside iceoryx2");
         meter.cycle_end(published as u64);
-        // During a hot-swap window: connect to the ports that appeared in this cycle's
-        // connection slot, after the cycle's output and before the next release (bounded:
-        // one step; skipped when the cycle ran late).
-        if connect_in_slot && heartbeat.as_ref().is_some_and(|h| h.in_swap_window()) {
+        // While a joining process creates its ports: connect to the ones that appeared in this
+        // cycle's connection slot, after the cycle's output and before the next release
+        // (bounded: one step; skipped when the cycle ran late).
+        if connect_in_slot && heartbeat.as_ref().is_some_and(|h| h.ports_joining()) {
             let at = sched.cycle_start_ns(k) + (period_ns as f64 * CONNECT_SLOT_FRACTION) as u64;
             if now_ns() < at && sleep_until_ns(at) == crate::clock::Sleep::Reached {
                 connect_ports(&publ, &sub, applied.as_ref(), &stage);
-                timing.counters.connect_slots += 1;
+                let c = &mut timing.counters;
+                c.connect_slots += 1;
+                c.connect_slot_max_ns = c.connect_slot_max_ns.max(now_ns().saturating_sub(at));
             }
         }
         first_k = first_k.or(Some(k));

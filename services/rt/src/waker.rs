@@ -123,12 +123,11 @@ fn open_notifier(
 }
 
 /// The calling thread to SCHED_OTHER, pinned to `housekeeping_core` (allowed on every CPU
-/// when `None`).
+/// when `None`). The CPU first, while the thread may still be SCHED_FIFO: a SCHED_OTHER thread
+/// left on the real-time core even for one system call can hold the chain off there.
 fn demote(housekeeping_core: Option<usize>) {
     // SAFETY: plain libc calls on the calling thread with valid arguments.
     unsafe {
-        let sp = libc::sched_param { sched_priority: 0 };
-        libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &sp);
         let mut set: libc::cpu_set_t = std::mem::zeroed();
         match housekeeping_core {
             Some(c) => libc::CPU_SET(c, &mut set),
@@ -139,6 +138,8 @@ fn demote(housekeeping_core: Option<usize>) {
             }
         }
         libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        let sp = libc::sched_param { sched_priority: 0 };
+        libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &sp);
     }
 }
 
