@@ -568,7 +568,7 @@ impl<E: JointEstimator> EstimatorStage<E> {
     }
 
     /// The cycle without its replay record (see [`Stage::cycle`]).
-    fn cycle_inner(&mut self, k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
+    fn cycle_inner(&mut self, _k: u64, input: Option<&SensorRegisters>, fresh: bool, c: &mut Counters) -> Estimate {
         if self.awaiting_snapshot {
             if let Some(out) = self.await_snapshot(input, fresh) {
                 return out;
@@ -580,7 +580,6 @@ impl<E: JointEstimator> EstimatorStage<E> {
         if e.header.flags & flags::ANY_FAULT != 0 {
             c.faults += 1;
         }
-        self.answer_requests(self.last_cycle.unwrap_or(k));
         e
     }
 
@@ -656,6 +655,14 @@ impl<E: JointEstimator> Stage for EstimatorStage<E> {
 
     fn publish_output(&self) -> bool {
         !self.silent
+    }
+
+    /// A newer generation's snapshot request is answered after this cycle's estimate is out:
+    /// the state after the last input processed, as before, off the estimate's path.
+    fn after_output(&mut self, k: u64) {
+        if !self.awaiting_snapshot {
+            self.answer_requests(self.last_cycle.unwrap_or(k));
+        }
     }
 
     /// Finite, and valid or invalid for a stated reason (a fault bit the estimator raised on

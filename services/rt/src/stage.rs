@@ -75,6 +75,12 @@ pub trait Stage {
         true
     }
 
+    /// After cycle `k`'s output is published: work that belongs to the cycle but not to its
+    /// input-to-output path (the estimator answers a hot-swap candidate's snapshot request
+    /// here, so the snapshot and the connection to the candidate's ports never delay the
+    /// estimate). Real-time code like [`Stage::cycle`]: allocation-free, bounded.
+    fn after_output(&mut self, _k: u64) {}
+
     /// Whether an output is sound: valid, fault-free and finite where it matters. The loop
     /// reports a cycle as unsound on the heartbeat only when the input was fresh and valid (a
     /// stage is not blamed for its upstream), and the launcher restarts an active estimator
@@ -507,6 +513,7 @@ impl<S: Stage> LockStep<S> {
         }
         let mut out = self.stage.cycle(k, Some(&s), fresh, &mut self.counters);
         stamp_output::<S>(&mut out, k, Some(&s), Trigger::Event, 0, done_ns);
+        self.stage.after_output(k);
         self.counters.cycles += 1;
         self.cycles += 1;
         self.first_cycle = self.first_cycle.or(Some(k));
@@ -704,6 +711,9 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
             w.cycle_done(k);
         }
         timing.on_done(release_ns, wake_ns, done_ns);
+        stage.after_output(k);
+        let after_ns = now_ns().saturating_sub(done_ns);
+        timing.counters.after_output_max_ns = timing.counters.after_output_max_ns.max(after_ns);
         if let Some(hb) = &heartbeat {
             let h = if hb.in_swap_window() { &mut compute_in_swaps } else { &mut compute_outside_swaps };
             h.record(done_ns.saturating_sub(wake_ns));
