@@ -206,6 +206,51 @@ fn lock_memory_with(extra: i32) -> Result<(), RtSetupError> {
     }
 }
 
+/// Bytes locked per system call by [`lock_on_fault_in_steps`].
+const LOCK_STEP_BYTES: usize = 128 << 10;
+
+/// What `mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)` does, in short steps: future
+/// mappings locked on fault (`mlockall(MCL_FUTURE | MCL_ONFAULT)`), then each current mapping
+/// of `/proc/self/maps` by `mlock2(MLOCK_ONFAULT)`, 128 KiB per call (1 MiB steps still held the plant off for up to 288 µs). For a process started
+/// into a running pipeline: the one `mlockall` walks every mapping in one system call (546 µs
+/// for a joining estimator on the development VM, in ftrace) and, on a kernel without full
+/// preemption, holds the housekeeping CPU's real-time task (the plant there) off for as long;
+/// between two short calls it is preempted.
+fn lock_on_fault_in_steps() -> Result<(), RtSetupError> {
+    let err = || RtSetupError::Mlockall { error: std::io::Error::last_os_error() };
+    // SAFETY: plain syscall.
+    if unsafe { libc::mlockall(libc::MCL_FUTURE | libc::MCL_ONFAULT) } != 0 {
+        return Err(err());
+    }
+    let maps = std::fs::read_to_string("/proc/self/maps")
+        .map_err(|error| RtSetupError::Mlockall { error })?;
+    for line in maps.lines() {
+        // "start-end perms offset dev inode [path]"; the kernel's special mappings ([vvar],
+        // [vsyscall]...) are not lockable and mlockall skips them too
+        let mut f = line.split_whitespace();
+        let (Some(range), path) = (f.next(), f.nth(4)) else { continue };
+        if path.is_some_and(|p| p.starts_with('[') && p != "[heap]" && p != "[stack]") {
+            continue;
+        }
+        let Some((a, b)) = range.split_once('-') else { continue };
+        let (Ok(a), Ok(b)) = (usize::from_str_radix(a, 16), usize::from_str_radix(b, 16)) else { continue };
+        let mut at = a;
+        while at < b {
+            let len = (b - at).min(LOCK_STEP_BYTES);
+            // SAFETY: a range of this process's own mapping, locked in place (no access).
+            if unsafe { libc::mlock2(at as *const libc::c_void, len, libc::MLOCK_ONFAULT) } != 0 {
+                let e = std::io::Error::last_os_error();
+                // a mapping that went away meanwhile (ENOMEM) is not an error
+                if e.raw_os_error() != Some(libc::ENOMEM) {
+                    return Err(RtSetupError::Mlockall { error: e });
+                }
+            }
+            at += len;
+        }
+    }
+    Ok(())
+}
+
 /// Opens `/dev/cpu_dma_latency` and writes a 32-bit 0 (what cyclictest does by default).
 pub fn hold_dma_latency_zero() -> Result<File, RtSetupError> {
     let dma = |error| RtSetupError::DmaLatency { error };
@@ -219,7 +264,7 @@ pub fn apply(req: &RtRequest) -> (RtGuard, RtOutcome) {
     let mut out = RtOutcome::default();
     if req.lock_on_fault {
         if req.lock_memory {
-            out.mlockall = recorded(lock_memory_with(libc::MCL_ONFAULT));
+            out.mlockall = recorded(lock_on_fault_in_steps());
         }
         prefault_stack(req.prefault_stack_bytes);
         crate::alloc::prefault_pool_writable();
@@ -276,6 +321,29 @@ mod tests {
         };
         assert_eq!(o.failures().len(), 2);
         assert_eq!(o.strict_failures(), vec!["SCHED_FIFO: EPERM".to_string()]);
+    }
+
+    /// The stepwise lock locks what is resident now (the test's own pages) and what is
+    /// faulted in later, like `mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)`.
+    #[test]
+    fn locking_in_steps_locks_current_and_future_pages() {
+        let vm_lck_kb = || -> u64 {
+            let s = std::fs::read_to_string("/proc/self/status").unwrap();
+            let l = s.lines().find(|l| l.starts_with("VmLck:")).unwrap();
+            l.split_whitespace().nth(1).unwrap().parse().unwrap()
+        };
+        if lock_on_fault_in_steps().is_err() {
+            eprintln!("skipped: this host refuses mlock (no CAP_IPC_LOCK, small RLIMIT_MEMLOCK)");
+            return;
+        }
+        let now = vm_lck_kb();
+        assert!(now > 0, "resident pages are locked");
+        let v = vec![1u8; 8 << 20]; // a new mapping, faulted in by the writes
+        let later = vm_lck_kb();
+        assert!(later >= now + 8 * 1024 - 64, "new pages are locked as they are faulted: {now} → {later} kB");
+        drop(v);
+        // SAFETY: plain syscall; the test process needs no locked memory afterwards.
+        unsafe { libc::munlockall() };
     }
 
     #[test]
