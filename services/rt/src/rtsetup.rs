@@ -222,8 +222,7 @@ fn lock_on_fault_in_steps() -> Result<(), RtSetupError> {
     if unsafe { libc::mlockall(libc::MCL_FUTURE | libc::MCL_ONFAULT) } != 0 {
         return Err(err());
     }
-    let maps = std::fs::read_to_string("/proc/self/maps")
-        .map_err(|error| RtSetupError::Mlockall { error })?;
+    let maps = std::fs::read_to_string("/proc/self/maps").map_err(|error| RtSetupError::Mlockall { error })?;
     for line in maps.lines() {
         // "start-end perms offset dev inode [path]"; the kernel's special mappings ([vvar],
         // [vsyscall]...) are not lockable and mlockall skips them too

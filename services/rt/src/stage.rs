@@ -599,8 +599,15 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
     let waker = (trigger == Trigger::Event && !sim && transport == EventTransport::Semaphore).then(|| {
         let sc = cfg.stages.get(S::ID);
         let housekeeping = cfg.stages.recorder.core;
-        DeadlineWaker::spawn(&ctx.stats_name(), &ctx.iceoryx2_toml, S::IN_TOPIC, sched, (sc.core, sc.priority), housekeeping)
-            .unwrap_or_else(|e| ctx.fail(&e.to_string()))
+        DeadlineWaker::spawn(
+            &ctx.stats_name(),
+            &ctx.iceoryx2_toml,
+            S::IN_TOPIC,
+            sched,
+            (sc.core, sc.priority),
+            housekeeping,
+        )
+        .unwrap_or_else(|e| ctx.fail(&e.to_string()))
     });
     promote_at_boundary(&ctx, &sched, &mut rt);
 
