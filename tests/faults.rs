@@ -3,15 +3,16 @@
 //! a launcher killed by SIGKILL, a closed stdout and a full disk. The fast part of the fault
 //! campaign; `cargo build --release -p launcher -p backdrive-bench && target/release/faults --trials 20` runs the long one.
 //!
-//! Nothing here asserts a latency. Real-time runs use `supervision.hang_cycles = 100` (50 ms)
-//! so a hang is seen quickly; the assertion is on what happened (named, killed, exit code,
-//! motor at zero), never on how fast.
+//! Nothing here asserts a latency. The hang tests use `supervision.hang_cycles = 300` (150 ms)
+//! so a hang is seen quickly, yet well above this VM's host stalls (one of 40 ms, while the
+//! suite ran, made a sensor-reader miss a 50 ms limit: a true verdict, a failed test); the
+//! assertion is on what happened (named, killed, exit code, motor at zero), never on how fast.
 
 use backdrive_e2e::*;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const FAST_HANG: &str = "\n[supervision]\nhang_cycles = 100\n";
+const FAST_HANG: &str = "\n[supervision]\nhang_cycles = 300\n";
 
 /// Waits for the launcher, at most `limit`; kills it (and fails) when it takes longer.
 fn wait_bounded(mut child: std::process::Child, limit: Duration) -> std::process::Output {
