@@ -237,7 +237,8 @@ impl RunContext {
         let name = self.stats_name();
         // A failed write is reported (the launcher then finds the stats missing and says so).
         let write = |p: std::path::PathBuf, bytes: &[u8]| {
-            if let Err(e) = crate::fsio::write_atomic(&p, bytes) {
+            // no fsync: the stop's grace period must not wait for the disk (`write_replacing`)
+            if let Err(e) = crate::fsio::write_replacing(&p, bytes) {
                 crate::elogln!("{}: cannot write {}: {e}", self.stage.name(), p.display());
             }
         };
