@@ -376,6 +376,29 @@ sample_type! {
     }
 }
 
+impl PlantTruth {
+    /// The part of cycle k's truth that does not depend on the joint or its back-end: the
+    /// header (`VALID` plus the plant's own `flags`, e.g. `MISSED`), the time and the command
+    /// the plant applied. The loopback plant and the EtherCAT back-end fill in the rest.
+    pub fn of_command(k: u64, release_ns: u64, t_s: f64, cmd: &Command, flags: u32) -> PlantTruth {
+        PlantTruth {
+            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | flags, ..Default::default() },
+            t_s,
+            ref_rad: cmd.ref_rad,
+            tau_f_hat_nm: cmd.tau_f_hat_nm,
+            tau_t_meas_nm: cmd.tau_t_meas_nm,
+            cmd_diag: cmd.diag,
+            cmd_cycle: cmd.header.cycle,
+            cmd_flags: cmd.header.flags,
+            cmd_generation: cmd.header.generation,
+            est_flags: cmd.est_flags,
+            cmd_tau_m_nm: cmd.tau_m_nm,
+            cmd_e_v: cmd.e_v,
+            ..Default::default()
+        }
+    }
+}
+
 /// Number of state slots in an [`EstimatorSnapshot`].
 pub const SNAPSHOT_SLOTS: usize = 32;
 

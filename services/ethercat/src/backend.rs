@@ -55,7 +55,7 @@ use crate::{check_image, configure, pack_outputs, unpack_inputs, StartError, EXP
 use backdrive_cia402::{CycleInput, Master, RxPdo, Scaling};
 use backdrive_config::{ClockMode, EthercatConfig, LaunchConfig, SimFault, SimFaultKind};
 use backdrive_hardware::JointBackend;
-use backdrive_types::{flags, Command, CycleHeader, PlantTruth, SensorRegisters};
+use backdrive_types::{Command, PlantTruth, SensorRegisters};
 use ethercat_sim::{sii::Identity, Emulator, MAX_FRAME};
 use ethercrab::subdevice_group::{Op, PreOp};
 use ethercrab::{DefaultLock, MainDevice, MainDeviceConfig, PduRx, PduStorage, PduTx, SubDeviceGroup, Timeouts};
@@ -733,22 +733,11 @@ impl JointBackend for EthercatBackend {
                 let s = self.master.scaling();
                 let aux = self.last_regs.aux_counts;
                 PlantTruth {
-                    header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
-                    t_s: k as f64 * self.period_ns as f64 * 1e-9,
                     theta_m_rad: s.counts_to_rad(self.last_regs.motor_encoder_counts),
                     theta_l_rad: s.counts_to_rad(self.last_regs.motor_encoder_counts) / self.gear_ratio,
                     omega_m_rad_s: s.velocity_to_rad_s(aux[1] as i32),
                     tau_m_nm: applied,
-                    ref_rad: cmd.ref_rad,
-                    tau_f_hat_nm: cmd.tau_f_hat_nm,
-                    tau_t_meas_nm: cmd.tau_t_meas_nm,
-                    cmd_diag: cmd.diag,
-                    cmd_cycle: cmd.header.cycle,
-                    cmd_flags: cmd.header.flags,
-                    cmd_generation: cmd.header.generation,
-                    est_flags: cmd.est_flags,
-                    cmd_tau_m_nm: cmd.tau_m_nm,
-                    ..Default::default()
+                    ..PlantTruth::of_command(k, release_ns, k as f64 * self.period_ns as f64 * 1e-9, cmd, cmd_flags)
                 }
             }
         };

@@ -218,24 +218,12 @@ impl LoopbackPlant {
         let t_s = k as f64 * self.period_s;
         // What does not depend on the joint: the cycle, its time and load, the applied command.
         let common = PlantTruth {
-            header: CycleHeader { cycle: k, release_ns, flags: flags::VALID | cmd_flags, ..Default::default() },
-            t_s,
             tau_ext_nm: self.tau_ext_at(t_s),
-            ref_rad: cmd.ref_rad,
-            tau_f_hat_nm: cmd.tau_f_hat_nm,
-            tau_t_meas_nm: cmd.tau_t_meas_nm,
-            cmd_diag: cmd.diag,
-            cmd_cycle: cmd.header.cycle,
-            cmd_flags: cmd.header.flags,
-            cmd_generation: cmd.header.generation,
-            est_flags: cmd.est_flags,
             reg_motor_encoder_counts: self.last_registers.motor_encoder_counts,
             reg_te_incremental_counts: self.last_registers.te_incremental_counts,
             reg_te_absolute_counts: self.last_registers.te_absolute_counts,
             reg_aux0_counts: self.last_registers.aux_counts[0],
-            cmd_tau_m_nm: cmd.tau_m_nm,
-            cmd_e_v: cmd.e_v,
-            ..Default::default()
+            ..PlantTruth::of_command(k, release_ns, t_s, cmd, cmd_flags)
         };
         if let Some((jb, _)) = &self.joint_b {
             let s = jb.state();
