@@ -187,10 +187,6 @@ pub struct Counters {
     /// The longest connection step in a slot (ns): what the set-up would have added to a cycle.
     #[serde(default)]
     pub connect_slot_max_ns: u64,
-    /// The longest [`crate::stage::Stage::after_output`] (ns): the cycle's work after its
-    /// output (the estimator's snapshot answers).
-    #[serde(default)]
-    pub after_output_max_ns: u64,
     /// A process that joined the running pipeline: ports it created after their cycle's
     /// connection slot (its peers then connected to them inside a cycle).
     #[serde(default)]

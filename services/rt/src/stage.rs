@@ -719,8 +719,6 @@ pub fn run<S: StageLifecycle>(ctx: RunContext, mut stage: S) -> std::convert::In
         }
         timing.on_done(release_ns, wake_ns, done_ns);
         stage.after_output(k);
-        let after_ns = now_ns().saturating_sub(done_ns);
-        timing.counters.after_output_max_ns = timing.counters.after_output_max_ns.max(after_ns);
         if let Some(hb) = &heartbeat {
             let h = if hb.in_swap_window() { &mut compute_in_swaps } else { &mut compute_outside_swaps };
             h.record(done_ns.saturating_sub(wake_ns));
