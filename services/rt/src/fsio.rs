@@ -51,36 +51,28 @@ fn write_renamed(path: &Path, bytes: &[u8], durable: bool) -> std::io::Result<()
 mod tests {
     use super::*;
 
+    /// Both writers, with and without the fsyncs.
     #[test]
     fn replaces_the_whole_file_and_leaves_no_temporary() {
-        let dir = std::env::temp_dir().join(format!("bd-fsio-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("report.json");
-        write_atomic(&p, b"{\"old\": true, \"padding\": \"xxxxxxxxxxxxxxxxxxxxxxxx\"}").unwrap();
-        write_atomic(&p, b"{}").unwrap();
-        assert_eq!(std::fs::read(&p).unwrap(), b"{}");
-        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name()).collect();
-        assert_eq!(left.len(), 1, "{left:?}");
-        let _ = std::fs::remove_dir_all(&dir);
-    }
-
-    #[test]
-    fn replacing_without_fsync_also_leaves_the_whole_file_and_no_temporary() {
-        let dir = std::env::temp_dir().join(format!("bd-fsio-r-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("stage.json");
-        write_replacing(&p, b"{\"old\": true, \"padding\": \"xxxxxxxxxxxxxxxxxxxxxxxx\"}").unwrap();
-        write_replacing(&p, b"{}").unwrap();
-        assert_eq!(std::fs::read(&p).unwrap(), b"{}");
-        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name()).collect();
-        assert_eq!(left.len(), 1, "{left:?}");
-        assert!(write_replacing(Path::new("/proc/backdrive-cannot-write-here/x.json"), b"{}").is_err());
-        let _ = std::fs::remove_dir_all(&dir);
+        for (i, write) in
+            [write_atomic as fn(&Path, &[u8]) -> std::io::Result<()>, write_replacing].into_iter().enumerate()
+        {
+            let dir = std::env::temp_dir().join(format!("bd-fsio-{}-{i}", std::process::id()));
+            std::fs::create_dir_all(&dir).unwrap();
+            let p = dir.join("report.json");
+            write(&p, b"{\"old\": true, \"padding\": \"xxxxxxxxxxxxxxxxxxxxxxxx\"}").unwrap();
+            write(&p, b"{}").unwrap();
+            assert_eq!(std::fs::read(&p).unwrap(), b"{}", "writer {i}");
+            let left: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.file_name()).collect();
+            assert_eq!(left.len(), 1, "writer {i}: {left:?}");
+            let _ = std::fs::remove_dir_all(&dir);
+        }
     }
 
     #[test]
     fn an_unwritable_target_is_an_error_and_leaves_nothing() {
         let p = Path::new("/proc/backdrive-cannot-write-here/report.json");
         assert!(write_atomic(p, b"{}").is_err());
+        assert!(write_replacing(p, b"{}").is_err());
     }
 }
