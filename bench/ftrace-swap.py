@@ -62,7 +62,7 @@ def trace(bench_args):
 def windows(run):
     r = json.load(open(os.path.join(run, "report.json")))
     t0, p = r["t0_ns"] / 1e9, r["period_ns"] / 1e9
-    return [(t0 + s["start_cycle"] * p, t0 + s["end_cycle"] * p) for s in r["swaps"]], (t0, p)
+    return [(t0 + s["start_cycle"] * p, t0 + s["end_cycle"] * p) for s in r["swaps"]]
 
 
 def attribute(text, wins, threshold_us):
@@ -109,7 +109,7 @@ def main():
     if a.keep:
         with open(a.keep, "w") as f:
             f.write(text)
-    wins, _ = windows(run)
+    wins = windows(run)
     inside_s = sum(b - a for a, b in wins)
     found = attribute(text, wins, a.threshold_us)
     print(f"\nreal-time wake-ups delayed > {a.threshold_us:.0f} µs behind a non-real-time task "
