@@ -37,14 +37,14 @@ pub struct Beat {
     /// its cycles in a swap window from the others (`compute_in_swaps_ns`); and a joining
     /// process is creating its ports (its start until it is ready), so the running stages
     /// connect to them in their connection slot (`pipeline.join_connect = "slot"`).
-    pub swap_window: AtomicU64,
+    pub marks: AtomicU64,
     /// The live view `backdrive monitor` shows (a few stores per cycle, [`crate::live`]).
     pub live: crate::live::Live,
 }
 
-/// [`Beat::swap_window`] bit: a hot-swap is in flight.
+/// [`Beat::marks`] bit: a hot-swap is in flight.
 pub const SWAP_WINDOW: u64 = 1;
-/// [`Beat::swap_window`] bit: a joining process is creating its ports.
+/// [`Beat::marks`] bit: a joining process is creating its ports.
 pub const PORTS_JOINING: u64 = 2;
 
 const LEN: usize = 4096;
@@ -165,7 +165,7 @@ impl Heartbeat {
     }
 
     fn set_bit(&self, bit: u64, on: bool) {
-        let w = &self.beat().swap_window;
+        let w = &self.beat().marks;
         if on {
             w.fetch_or(bit, Ordering::Relaxed);
         } else {
@@ -176,13 +176,13 @@ impl Heartbeat {
     /// Stage side: whether a swap window is marked (one relaxed load: allocation-free).
     #[inline]
     pub fn in_swap_window(&self) -> bool {
-        self.beat().swap_window.load(Ordering::Relaxed) & SWAP_WINDOW != 0
+        self.beat().marks.load(Ordering::Relaxed) & SWAP_WINDOW != 0
     }
 
     /// Stage side: whether a joining process is creating its ports (one relaxed load).
     #[inline]
     pub fn ports_joining(&self) -> bool {
-        self.beat().swap_window.load(Ordering::Relaxed) & PORTS_JOINING != 0
+        self.beat().marks.load(Ordering::Relaxed) & PORTS_JOINING != 0
     }
 
     /// Reader side: (cycles, sound) as last stored.
