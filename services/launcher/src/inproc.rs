@@ -1,6 +1,10 @@
 //! A simulated-clock run through the in-process runner (`pipeline.runner = "in-process"`,
 //! `backdrive launch --sim --in-process`): the run folder, `trace.csv` (the runner), the
 //! stages' stats and the report, as a multi-process run writes them.
+//!
+//! SIGTERM, SIGINT and SIGHUP stop it in order, as they stop the multi-process launcher
+//! ([`backdrive_rt::signals`]; the runner polls the flag every cycle): the report's stop reason
+//! is `signal <n>`, its verdict and exit code those of the cycles run, as the launcher's.
 
 use crate::launch::{RunOptions, RunResult};
 use crate::report::{self, RunInfo};
@@ -30,6 +34,7 @@ fn create_run_dir(cfg: &LaunchConfig, out: &Path) -> std::io::Result<PathBuf> {
 
 /// Runs `cfg` in process and writes its run folder; prints the simulated seconds per second.
 pub fn run_in_process(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
+    backdrive_rt::signals::install();
     let dir = match create_run_dir(&cfg, &opts.out) {
         Ok(d) => d,
         Err(e) => {
@@ -47,17 +52,23 @@ pub fn run_in_process(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
             dir.display()
         );
     }
-    let (stats, failure) = match backdrive_runner::run(&cfg, &dir) {
+    let (stats, failure, stop_signal) = match backdrive_runner::run(&cfg, &dir) {
         Ok(r) => {
+            let simulated_s = r.cycles as f64 * cfg.period_ns() as f64 * 1e-9;
+            if let Some(sig) = r.stop_signal {
+                backdrive_rt::elogln!(
+                    "backdrive: signal {sig}: stopped after {} cycles ({simulated_s:.3} s simulated)",
+                    r.cycles
+                );
+            }
             backdrive_rt::elogln!(
-                "backdrive: simulated {} s in {:.3} s wall time ({:.0} simulated seconds per second, in process)",
-                cfg.pipeline.duration_s,
+                "backdrive: simulated {simulated_s:.3} s in {:.3} s wall time ({:.0} simulated seconds per second, in process)",
                 r.wall_s,
                 r.sim_s_per_s
             );
-            (r.stats, None)
+            (r.stats, None, r.stop_signal)
         }
-        Err(e) => (Vec::new(), Some(e.to_string())),
+        Err(e) => (Vec::new(), Some(e.to_string()), None),
     };
     for s in &stats {
         if let Ok(text) = serde_json::to_string_pretty(s) {
@@ -74,7 +85,12 @@ pub fn run_in_process(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         host: serde_json::from_value(host.to_json()).unwrap_or_default(),
         untuned: host.untuned(),
         failure: failure.clone(),
-        stop_reason: if failure.is_some() { "in-process run failed".into() } else { "finished".into() },
+        // as the multi-process launcher words it (`StopReason::Signal`)
+        stop_reason: match (&failure, stop_signal) {
+            (Some(_), _) => "in-process run failed".into(),
+            (None, Some(sig)) => format!("signal {sig}"),
+            (None, None) => "finished".into(),
+        },
         config_file: &opts.config_label,
         restarts: Vec::new(),
     };

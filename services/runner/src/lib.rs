@@ -28,6 +28,12 @@
 //! publishes them and stops; it never runs cycle n), the actuator-writer's final safe output
 //! (cycle n + 1), and the controller's arbitration status in its final state. The file is
 //! byte-identical to the processes' (`tests/inprocess.rs`).
+//!
+//! A stop request ([`backdrive_rt::signals`]: SIGTERM, SIGINT or SIGHUP, once the caller
+//! installed the handlers) is polled at the start of every cycle (one atomic load) and ends the
+//! run in order, as the launcher stops the processes: the cycles run so far are complete in
+//! `trace.csv`, the actuator-writer's final (STOPPING) zero reaches the plant, and `run.mcap`
+//! gets its summary and footer. [`InProcessRun::stop_signal`] says which signal stopped it.
 
 use backdrive_config::{Backend, LaunchConfig, PlantModel};
 use backdrive_hardware::JointBackend;
@@ -73,6 +79,9 @@ pub struct InProcessRun {
     pub sim_s_per_s: f64,
     /// Each stage's stats, as its process would write them (`stats/<stage>.json`).
     pub stats: Vec<StageStats>,
+    /// The run was stopped before its last cycle by a stop request: the signal's number
+    /// ([`backdrive_rt::signals::last_signal`], 0 for a request from inside the process).
+    pub stop_signal: Option<i32>,
 }
 
 /// Runs `cfg` (its `pipeline.duration_s`) in process, writing `run_dir/trace.csv`.
@@ -156,7 +165,12 @@ where
     let mut regs = plant.registers(0, plant::process::sim_release_ns(0, period_ns));
     regs.header.stamp(StageId::Plant, now_ns());
     let mut k = 0u64;
+    let mut stop_signal = None;
     while k < n_cycles {
+        if backdrive_rt::signals::stop_requested() {
+            stop_signal = Some(backdrive_rt::signals::last_signal());
+            break;
+        }
         let stalled = |stage: StageId| RunnerError::Stalled { cycle: k, stage: stage.name() };
         sr.input.push(regs);
         let s = sr.step(now_ns()).ok_or_else(|| stalled(StageId::SensorReader))?;
@@ -200,6 +214,11 @@ where
     }
     if let Some(f) = act.final_output(now_ns()) {
         mcap.record(Row::Actuator(f));
+        if stop_signal.is_some() {
+            // Stopped: the plant takes the actuator-writer's final zero (STOPPING), as the
+            // plant process does at a stop, so the motor ends undriven.
+            sup.apply(k, Some(f));
+        }
     }
     let status = *ctl.stage.arbiter.status();
     mcap.record_swap_status(&status, status.header.cycle * period_ns);
@@ -268,5 +287,6 @@ where
         wall_s,
         sim_s_per_s: if wall_s > 0.0 { k as f64 * period_s / wall_s } else { f64::INFINITY },
         stats,
+        stop_signal,
     })
 }
