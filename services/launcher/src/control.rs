@@ -12,10 +12,15 @@
 //!   [`MAX_REQUEST_BYTES`] per request and [`REQUEST_TIMEOUT`] in total per request (a silent
 //!   or trickling client is cut off), at most [`MAX_PENDING`] requests being read, queued or
 //!   swapped at once (more are answered `busy`). [`ControlServer::poll`] never blocks.
+//!
+//! And its clients against a misbehaving server (or a socket that is not a launcher's): an
+//! answer is read by the same bounded reader ([`crate::bounded_line`]), at most
+//! [`MAX_ANSWER_BYTES`]; a longer one is refused unread ([`CallError::AnswerTooLong`]).
 
+use crate::bounded_line::{read_line_bounded, LineError};
 use crate::hotswap::SwapRequest;
 use serde::{Deserialize, Serialize};
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufReader, Read, Write};
 use std::os::fd::AsRawFd;
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
@@ -32,6 +37,15 @@ pub type SharedSnapshot = Arc<std::sync::Mutex<Option<backdrive_monitor::Snapsho
 
 /// The largest request line accepted (bytes, without the newline).
 pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
+/// The largest answer line a client reads (bytes, without the newline): 1 MiB, about 8 times
+/// the largest answer a launcher sends. That is a swap's record (`hotswap::SwapRecord`),
+/// which echoes the request's `bin` and `set` (together at most [`MAX_REQUEST_BYTES`]: JSON
+/// re-encoding never lengthens a string) and may quote them once more in its `reason`, plus
+/// under 4 KiB of fixed fields: at most ~132 KiB. A `status` answer (the monitor's
+/// [`Snapshot`](backdrive_monitor::Snapshot)) is smaller: two trends of `status::TREND_LEN` =
+/// 500 numbers of at most 25 bytes, one row of about 400 bytes per running process and the run
+/// folder's path, ~30 KiB. (`tests::the_largest_answers_fit_the_client_bound` builds both.)
+pub const MAX_ANSWER_BYTES: usize = 1 << 20;
 /// The whole request must arrive within this time of the connection's accept.
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(2);
 /// Requests being read, waiting for the swapper or being swapped, at most.
@@ -138,6 +152,7 @@ enum RequestError {
     Io(std::io::Error),
     TooLarge { max: usize },
     NotUtf8,
+    Closed,
 }
 
 impl std::fmt::Display for RequestError {
@@ -149,42 +164,45 @@ impl std::fmt::Display for RequestError {
             RequestError::Io(e) => write!(f, "cannot read the request: {e}"),
             RequestError::TooLarge { max } => write!(f, "request larger than {max} bytes: refused"),
             RequestError::NotUtf8 => write!(f, "bad request: not UTF-8"),
+            RequestError::Closed => write!(f, "closed before a request was sent"),
+        }
+    }
+}
+
+/// A socket whose reads all end by `deadline`: each waits at most the time left, and none
+/// starts after it (`TimedOut`).
+struct ByDeadline<'a> {
+    stream: &'a UnixStream,
+    deadline: Instant,
+}
+
+impl Read for ByDeadline<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        use std::io::ErrorKind::{Interrupted, TimedOut, WouldBlock};
+        loop {
+            let left = self.deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(TimedOut.into());
+            }
+            self.stream.set_read_timeout(Some(left))?;
+            match (&mut &*self.stream).read(buf) {
+                Err(e) if matches!(e.kind(), WouldBlock | TimedOut | Interrupted) => continue,
+                r => return r,
+            }
         }
     }
 }
 
 /// Reads one request line: at most `max` bytes, all of it within `timeout` of the call.
 fn read_request(stream: &mut UnixStream, max: usize, timeout: Duration) -> Result<String, RequestError> {
-    let deadline = Instant::now() + timeout;
-    let mut buf = Vec::new();
-    let mut chunk = [0u8; 4096];
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            return Err(RequestError::Timeout { timeout });
-        }
-        stream.set_read_timeout(Some(left)).map_err(RequestError::Io)?;
-        let room = (max + 1 - buf.len()).min(chunk.len());
-        let n = match stream.read(&mut chunk[..room]) {
-            Ok(n) => n,
-            Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => continue,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-            Err(e) => return Err(RequestError::Io(e)),
-        };
-        let got = &chunk[..n];
-        if let Some(end) = got.iter().position(|&b| b == b'\n') {
-            buf.extend_from_slice(&got[..end]);
-        } else {
-            buf.extend_from_slice(got);
-            if buf.len() <= max && n > 0 {
-                continue;
-            }
-        }
-        if buf.len() > max {
-            return Err(RequestError::TooLarge { max });
-        }
-        return String::from_utf8(buf).map_err(|_| RequestError::NotUtf8);
-    }
+    let mut r = BufReader::with_capacity(4096, ByDeadline { stream, deadline: Instant::now() + timeout });
+    read_line_bounded(&mut r, max).map_err(|e| match e {
+        LineError::TooLong { .. } => RequestError::TooLarge { max },
+        LineError::NotUtf8 => RequestError::NotUtf8,
+        LineError::Closed => RequestError::Closed,
+        LineError::Io(e) if e.kind() == std::io::ErrorKind::TimedOut => RequestError::Timeout { timeout },
+        LineError::Io(e) => RequestError::Io(e),
+    })
 }
 
 /// Serves one accepted connection of ours (its own thread): reads, parses and hands a valid
@@ -335,7 +353,12 @@ pub enum CallError {
     Socket(std::io::Error),
     Encode(serde_json::Error),
     Send(std::io::Error),
-    NoAnswer(std::io::Error),
+    NoAnswer(LineError),
+    /// The answer is longer than any a launcher sends: not read.
+    AnswerTooLong {
+        socket: PathBuf,
+        max_bytes: usize,
+    },
     BadAnswer {
         line: String,
         source: serde_json::Error,
@@ -356,6 +379,12 @@ impl std::fmt::Display for CallError {
             CallError::Encode(e) => write!(f, "{e}"),
             CallError::Send(e) => write!(f, "cannot send the request: {e}"),
             CallError::NoAnswer(e) => write!(f, "no answer from the launcher: {e}"),
+            CallError::AnswerTooLong { socket, max_bytes } => write!(
+                f,
+                "the answer on {} is longer than {max_bytes} bytes, more than any launcher sends: not read \
+                 (is it a `backdrive launch` control socket?)",
+                socket.display()
+            ),
             CallError::BadAnswer { line, source } => write!(f, "bad answer from the launcher ({source}): {line}"),
         }
     }
@@ -365,9 +394,10 @@ impl std::error::Error for CallError {
     fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
         match self {
             CallError::Connect { source, .. } | CallError::PeerCheck { source, .. } => Some(source),
-            CallError::Socket(e) | CallError::Send(e) | CallError::NoAnswer(e) => Some(e),
+            CallError::Socket(e) | CallError::Send(e) => Some(e),
+            CallError::NoAnswer(e) => Some(e),
             CallError::Encode(e) | CallError::BadAnswer { source: e, .. } => Some(e),
-            CallError::OtherUser { .. } => None,
+            CallError::OtherUser { .. } | CallError::AnswerTooLong { .. } => None,
         }
     }
 }
@@ -444,13 +474,16 @@ pub fn call(socket: &Path, req: &ControlRequest, timeout: Duration) -> Result<se
     let sent = writeln!(s, "{}", serde_json::to_string(req).map_err(CallError::Encode)?);
     // A refusal (permission denied, busy) may come before the request was read: the answer
     // is still there to read when the write failed.
-    let mut line = String::new();
-    if let Err(e) = BufReader::new(s).read_line(&mut line) {
-        return Err(match sent {
-            Err(w) => CallError::Send(w),
-            Ok(()) => CallError::NoAnswer(e),
-        });
-    }
+    let line = match read_line_bounded(&mut BufReader::new(s), MAX_ANSWER_BYTES) {
+        Ok(line) => line,
+        Err(LineError::TooLong { max_bytes }) => return Err(CallError::AnswerTooLong { socket: sock(), max_bytes }),
+        Err(e) => {
+            return Err(match sent {
+                Err(w) => CallError::Send(w),
+                Ok(()) => CallError::NoAnswer(e),
+            })
+        }
+    };
     serde_json::from_str(line.trim()).map_err(|source| CallError::BadAnswer { line, source })
 }
 
@@ -481,9 +514,55 @@ mod tests {
 
     fn answer(s: UnixStream) -> serde_json::Value {
         s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-        let mut line = String::new();
-        BufReader::new(s).read_line(&mut line).unwrap();
+        let line = read_line_bounded(&mut BufReader::new(s), MAX_ANSWER_BYTES).unwrap();
         serde_json::from_str(line.trim()).unwrap_or_else(|e| panic!("{e}: {line:?}"))
+    }
+
+    /// The largest answers a launcher sends fit [`MAX_ANSWER_BYTES`] with the margin its doc
+    /// states: a swap record echoing a request of [`MAX_REQUEST_BYTES`] (all of it `set`) and
+    /// quoting it again in its reason; a status snapshot with full trends of the longest
+    /// numbers, sixteen processes and a 4096-byte run folder path.
+    #[test]
+    fn the_largest_answers_fit_the_client_bound() {
+        let set = vec!["estimator.observer_gain_per_s=".to_string() + &"9".repeat(MAX_REQUEST_BYTES - 64)];
+        let rec = crate::hotswap::SwapRecord {
+            reason: Some(format!("refused: {}", set[0])),
+            bin: Some("/".repeat(4096)),
+            set,
+            old_pid: u32::MAX,
+            new_pid: u32::MAX,
+            start_cycle: u64::MAX,
+            end_cycle: u64::MAX,
+            switch_cycle: u64::MAX,
+            max_abs_dtau_at_switch_nm: -1.2345678901234567e-300,
+            ..Default::default()
+        };
+        let swap = serde_json::to_string(&rec).unwrap();
+        let longest = -1.2345678901234567e-300_f64;
+        let view = backdrive_monitor::StageView {
+            name: "estimator.g4294967295".into(),
+            pid: u32::MAX,
+            core: Some(usize::MAX),
+            loop_cpu: Some(usize::MAX),
+            priority: i32::MIN,
+            cycles: u64::MAX,
+            wakeup_last_s: Some(backdrive_monitor::Percentiles { count: u64::MAX, ..Default::default() }),
+            wakeup_since_start: Some(backdrive_monitor::Percentiles { count: u64::MAX, ..Default::default() }),
+            missed_releases: u64::MAX,
+            stale_inputs: u64::MAX,
+            state: "retiring".into(),
+        };
+        let snap = backdrive_monitor::Snapshot {
+            run_dir: "/".repeat(4096),
+            stages: vec![view; 16],
+            angle_rad: vec![longest; crate::status::TREND_LEN],
+            torque_nm: vec![longest; crate::status::TREND_LEN],
+            ..Default::default()
+        };
+        let status = serde_json::json!({"ok": true, "status": snap}).to_string();
+        assert!(swap.len() < 140 * 1024, "the swap answer: {} bytes", swap.len());
+        assert!(status.len() < 40 * 1024, "the status answer: {} bytes", status.len());
+        assert!(swap.len().max(status.len()) < MAX_ANSWER_BYTES / 7, "the bound's margin of about 8");
     }
 
     /// Asserts that the server's answer `v` refuses the request for a reason containing `why`.

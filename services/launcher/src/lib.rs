@@ -1,6 +1,7 @@
 //! The `backdrive` launcher: reads `launch.toml`, checks the host, starts the five real-time
 //! processes and the recorder with RT priority and affinity, supervises them, stops them
 //! safely, and reports loop timing from their HDR histograms.
+pub mod bounded_line;
 pub mod calibrate;
 pub mod config_check;
 pub mod control;
