@@ -580,28 +580,32 @@ fn the_swap_command_reports_the_outcome_and_its_exit_code() {
     let (code, t) = swap(&["--set", "estimator.disagreement_nm=4.0"]);
     assert_eq!(code, Some(0), "{t}");
     assert!(t.contains("→ 3"), "{t}");
-    let (code, t) = swap(&["--set", "pipeline.period_us=250"]);
-    assert_eq!(code, Some(1), "{t}");
-    assert!(t.contains("refused") && t.contains("pipeline.period_us"), "{t}");
-    // a client may not reach the fault-injection hooks (launch.toml's [swap] set may: see
-    // failing_candidates_are_rolled_back_and_the_loop_never_misses) nor the scheduling
-    let (code, t) = swap(&["--set", "estimator.inject_fault=abort"]);
-    assert_eq!(code, Some(1), "{t}");
-    assert!(t.starts_with("refused") && t.contains("estimator.inject_fault"), "{t}");
-    let (code, t) = swap(&["--set", "stages.estimator.priority=99"]);
-    assert_eq!(code, Some(1), "{t}");
-    assert!(t.starts_with("refused") && t.contains("stages.estimator.priority"), "{t}");
+    // a user's --set may not reach another table, the fault-injection hooks (launch.toml's
+    // [swap] set may: see failing_candidates_are_rolled_back_and_the_loop_never_misses) nor the
+    // scheduling: the command refuses it as a bad argument (exit 2), and the launcher refuses
+    // it on the control socket too
+    for key in ["pipeline.period_us", "estimator.inject_fault", "stages.estimator.priority"] {
+        let (code, t) = swap(&["--set", &format!("{key}=1")]);
+        assert_eq!(code, Some(2), "{t}");
+        assert!(t.contains(&format!("key `{key}`")), "{t}");
+    }
+    let sock = control_socket(&ipc_root);
+    let v =
+        raw_request(&sock, "{\"cmd\":\"swap\",\"stage\":\"estimator\",\"set\":[\"estimator.inject_fault=abort\"]}\n");
+    assert!(!v.ok, "{v:?}");
+    let reason = v.reason.as_deref().unwrap_or_default();
+    assert!(reason.starts_with("refused") && reason.contains("estimator.inject_fault"), "{v:?}");
     let (code, t) = swap(&["--bin", "/nonexistent/estimator"]);
     assert_eq!(code, Some(2), "{t}");
     // the launcher checks --bin itself: a bare name is not looked up in PATH
-    let sock = control_socket(&ipc_root);
     let v = raw_request(&sock, "{\"cmd\":\"swap\",\"stage\":\"estimator\",\"bin\":\"sh\"}\n");
     assert!(!v.ok, "{v:?}");
     assert!(v.reason.as_deref().unwrap().contains("absolute path"), "{v:?}");
     let o = child.wait_with_output().unwrap();
     exited_with(&o, 0);
     let rep = report(&run_dir(&out).unwrap());
-    assert_eq!(rep.swaps.len(), 6);
+    // two swaps and the two the launcher refused (the command's refusals never reached it)
+    assert_eq!(rep.swaps.len(), 4);
     assert_eq!(controller(&rep).active_generation, 3);
     // no launcher left: the command says so
     let (code, t) = swap(&[]);

@@ -12,6 +12,7 @@ mod controller;
 mod error;
 mod hardware;
 mod joint_b;
+pub mod keys;
 mod parse;
 mod pipeline;
 mod plant;
@@ -27,7 +28,11 @@ pub use hardware::{
     DEFAULT_VENDOR_ID,
 };
 pub use joint_b::{Condition, IdentifyConfig, JointBConfig};
-pub use parse::{client_settable_key, line_of_key, swappable_key, with_overrides, TEST_HOOK_KEYS};
+pub use keys::{
+    check_set_key, check_sets, client_settable_key, is_test_hook, key_of_set, swappable_key, KeyRefusal, SetOrigin,
+    TEST_HOOK_KEYS,
+};
+pub use parse::{line_of_key, with_overrides};
 pub use pipeline::{
     default_ipc_root, ClockMode, EventTransport, JoinConnect, JoinLock, JoinStartup, Pipeline, RtPolicy, Runner,
     StageConfig, Stages, Trigger, MAX_HOLD_US, MAX_IPC_ROOT_BYTES,

@@ -1,33 +1,12 @@
-//! Reading a `launch.toml`: parsing with the offending key and its line, the `--set` overrides
-//! of a hot-swap and the keys they may change.
+//! Reading a `launch.toml`: parsing with the offending key and its line, and the `--set`
+//! overrides (the keys they may change are [`crate::keys`]'s).
 
-use crate::{ConfigError, LaunchConfig};
+use crate::{check_set_key, ConfigError, LaunchConfig, SetOrigin};
 
-/// The keys a hot-swap may change (`--set`): the estimator's own. This is the bound for
-/// scheduled swaps (`[swap] set` in `launch.toml`, written by the owner); a request on the
-/// control socket is held to the narrower [`client_settable_key`].
-pub fn swappable_key(key: &str) -> bool {
-    key.starts_with("estimator.") || key.starts_with("stages.estimator.")
-}
-
-/// The estimator's test hooks: settable in `launch.toml` (tests use them), never by a client.
-pub const TEST_HOOK_KEYS: [&str; 2] = ["estimator.inject_fault", "estimator.inject_after_cycles"];
-
-/// The keys a `backdrive swap --set` on the control socket may change: one plain
-/// `estimator.<name>` parameter (lower-case letters, digits, `_`), not its scheduling
-/// (`stages.estimator.*`: priority, core) and not the fault-injection [`TEST_HOOK_KEYS`].
-pub fn client_settable_key(key: &str) -> bool {
-    let Some(name) = key.strip_prefix("estimator.") else {
-        return false;
-    };
-    !name.is_empty()
-        && name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_')
-        && !TEST_HOOK_KEYS.contains(&key)
-}
-
-/// Applies `key = value` overrides to a `launch.toml` text and validates the result. A value
-/// that is not TOML is taken as a string. Only [`swappable_key`]s are accepted.
-pub fn with_overrides(text: &str, sets: &[String], file: &str) -> Result<LaunchConfig, ConfigError> {
+/// Applies `key = value` overrides of `origin` to a `launch.toml` text and validates the result.
+/// A value that is not TOML is taken as a string. Only the keys [`check_set_key`] allows for
+/// `origin` are accepted.
+pub fn with_overrides(text: &str, sets: &[String], file: &str, origin: SetOrigin) -> Result<LaunchConfig, ConfigError> {
     let mut doc: toml_edit::DocumentMut = text.parse().map_err(|e: toml_edit::TomlError| ConfigError {
         file: file.into(),
         line: None,
@@ -41,8 +20,8 @@ pub fn with_overrides(text: &str, sets: &[String], file: &str) -> Result<LaunchC
             return Err(bad(set, "expected key=value".into()));
         };
         let (key, value) = (key.trim(), value.trim());
-        if !swappable_key(key) {
-            return Err(bad(key, "a swap may change only estimator.* and stages.estimator.* keys".into()));
+        if let Err(e) = check_set_key(key, origin) {
+            return Err(bad(key, e.reason().into()));
         }
         // Numbers, booleans, quoted strings, arrays and tables are TOML; a bare word is a string
         // (`inject_fault=nan` is the word, not the float).

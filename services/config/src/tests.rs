@@ -160,40 +160,42 @@ fn values_that_would_break_the_loop_are_refused() {
 
 #[test]
 fn swap_overrides_change_estimator_keys_only() {
-    let c =
-        with_overrides("[estimator]\nobserver_gain_per_s = 30.0\n", &["estimator.observer_gain_per_s=60".into()], "x")
-            .unwrap();
+    let owner = SetOrigin::LaunchToml;
+    let c = with_overrides(
+        "[estimator]\nobserver_gain_per_s = 30.0\n",
+        &["estimator.observer_gain_per_s=60".into()],
+        "x",
+        owner,
+    )
+    .unwrap();
     assert_eq!(c.estimator.observer_gain_per_s, 60.0);
-    let c = with_overrides("", &["estimator.inject_fault = abort".into()], "x").unwrap();
+    let c = with_overrides("", &["estimator.inject_fault = abort".into()], "x", owner).unwrap();
     assert_eq!(c.estimator.inject_fault, InjectFault::Abort);
-    let c = with_overrides("", &["estimator.inject_fault=nan".into()], "x").unwrap();
+    let c = with_overrides("", &["estimator.inject_fault=nan".into()], "x", owner).unwrap();
     assert_eq!(c.estimator.inject_fault, InjectFault::Nan);
-    let e = with_overrides("", &["pipeline.period_us=250".into()], "x").unwrap_err();
+    let e = with_overrides("", &["pipeline.period_us=250".into()], "x", owner).unwrap_err();
     assert_eq!(e.key, "pipeline.period_us");
     assert!(e.message.contains("only estimator"), "{e}");
-    let e = with_overrides("", &["estimator.observer_gain_per_s=9000".into()], "x").unwrap_err();
+    let e = with_overrides("", &["estimator.observer_gain_per_s=9000".into()], "x", owner).unwrap_err();
     assert_eq!(e.key, "estimator.observer_gain_per_s", "{e}");
-    let e = with_overrides("", &["estimator.bogus=1".into()], "x").unwrap_err();
+    let e = with_overrides("", &["estimator.bogus=1".into()], "x", owner).unwrap_err();
     assert_eq!(e.key, "estimator.bogus", "{e}");
 }
 
+/// A user's `--set` (replay, swap) never reaches a test hook: issue #25 item 7 (`backdrive
+/// replay RUN --set estimator.inject_fault=abort` aborted the replay).
 #[test]
-fn clients_may_set_plain_estimator_parameters_only() {
-    assert!(client_settable_key("estimator.observer_gain_per_s"));
-    assert!(client_settable_key("estimator.offset_map"));
-    for k in [
-        "estimator.inject_fault",
-        "estimator.inject_after_cycles",
-        "stages.estimator.priority",
-        "stages.estimator.core",
-        "pipeline.period_us",
-        "estimator.",
-        "estimator",
-        "estimator.x.y",
-        "estimator.\"inject_fault\"",
-    ] {
-        assert!(!client_settable_key(k), "{k} must be refused for a client");
+fn a_users_overrides_never_reach_a_test_hook() {
+    let user = SetOrigin::User;
+    let c = with_overrides("", &["estimator.observer_gain_per_s=60".into()], "x", user).unwrap();
+    assert_eq!(c.estimator.observer_gain_per_s, 60.0);
+    for set in ["estimator.inject_fault=abort", "estimator.inject_after_cycles = 3", "stages.estimator.core=1"] {
+        let e = with_overrides("", &[set.into()], "x", user).unwrap_err();
+        assert_eq!((e.file.as_str(), e.key.as_str()), ("--set", key_of_set(set)), "{set}: {e}");
+        assert!(e.message.contains("launch.toml only"), "{set}: {e}");
     }
+    assert!(client_settable_key("estimator.observer_gain_per_s"));
+    assert!(!client_settable_key("estimator.inject_fault"));
     // the owner's launch.toml keeps the wider set (tests use the hooks)
     assert!(swappable_key("estimator.inject_fault") && swappable_key("stages.estimator.priority"));
 }

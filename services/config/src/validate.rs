@@ -1,7 +1,7 @@
 //! [`LaunchConfig::validate`]: the cross-key checks, then the [`crate::ranges`] table, then the
 //! files the configuration names ([`FileCheck`]).
 
-use crate::{swappable_key, ClockMode, LaunchConfig, Reference, Trigger, Violation, MAX_HOLD_US, MAX_IPC_ROOT_BYTES};
+use crate::{check_set_key, ClockMode, LaunchConfig, Reference, Trigger, Violation, MAX_HOLD_US, MAX_IPC_ROOT_BYTES};
 
 /// A check of the files a configuration names (the estimator's offset map, joint B's
 /// calibration and friction model), run by [`LaunchConfig::validate`] once the configuration
@@ -355,7 +355,7 @@ impl LaunchConfig {
         }
         for set in &sw.set {
             match set.split_once('=') {
-                Some((k, _)) if swappable_key(k.trim()) => {}
+                Some((k, _)) if check_set_key(k, crate::SetOrigin::LaunchToml).is_ok() => {}
                 _ => bad("swap.set", format!("`{set}`: expected `estimator.<key> = <value>`")),
             }
         }

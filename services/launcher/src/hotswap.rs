@@ -23,7 +23,7 @@
 //! for adoption; the controller takes its first valid estimate. Per `swap.restart`.
 
 use crate::supervisor::Pipeline;
-use backdrive_config::{LaunchConfig, RestartPolicy};
+use backdrive_config::{LaunchConfig, RestartPolicy, SetOrigin};
 use backdrive_rt::child::{StageArgs, FIRST_GENERATION};
 use backdrive_rt::ipc::{Ipc, IpcError, Pub, Qos, StatusReader};
 use backdrive_types::{topic, StageId, SwapControl, SwapStatus};
@@ -163,48 +163,12 @@ pub fn check_bin(bin: &Path) -> Result<PathBuf, BinError> {
 }
 
 /// A client's `--set` key it may not set ([`check_client_sets`]).
-#[derive(Debug, PartialEq)]
-pub enum ClientSetError {
-    /// One of [`backdrive_config::TEST_HOOK_KEYS`].
-    TestHook { key: String },
-    /// A `stages.*` key.
-    Scheduling { key: String },
-    /// Anything else that is not an `estimator.<parameter>`.
-    NotEstimator { key: String },
-}
+pub type ClientSetError = backdrive_config::KeyRefusal;
 
-impl std::fmt::Display for ClientSetError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let (key, why) = match self {
-            ClientSetError::TestHook { key } => (key, "the fault-injection hooks can be set in launch.toml only"),
-            ClientSetError::Scheduling { key } => {
-                (key, "the estimator's scheduling (priority, core) can be set in launch.toml only")
-            }
-            ClientSetError::NotEstimator { key } => (key, "a client may change only estimator.<parameter> keys"),
-        };
-        write!(f, "key `{key}`: {why}")
-    }
-}
-
-impl std::error::Error for ClientSetError {}
-
-/// Checks a client's `--set` keys: plain `estimator.*` parameters only
-/// ([`backdrive_config::client_settable_key`]).
+/// Checks a client's `--set` keys as a user's ([`backdrive_config::check_set_key`]): plain
+/// `estimator.*` parameters only, never a test hook.
 pub fn check_client_sets(sets: &[String]) -> Result<(), ClientSetError> {
-    for set in sets {
-        let key = set.split_once('=').map_or(set.as_str(), |(k, _)| k).trim();
-        if !backdrive_config::client_settable_key(key) {
-            let key = key.to_string();
-            return Err(if backdrive_config::TEST_HOOK_KEYS.contains(&key.as_str()) {
-                ClientSetError::TestHook { key }
-            } else if key.starts_with("stages.") {
-                ClientSetError::Scheduling { key }
-            } else {
-                ClientSetError::NotEstimator { key }
-            });
-        }
-    }
-    Ok(())
+    backdrive_config::check_sets(sets, SetOrigin::User)
 }
 
 /// The largest offset map a client may name (bytes); real ones are a few KiB.
@@ -539,7 +503,8 @@ impl Swapper {
         // The overrides are validated here too, so a bad one is reported without starting anything.
         if !req.sets.is_empty() {
             let text = std::fs::read_to_string(self.run_dir.join("launch.toml")).unwrap_or_default();
-            match backdrive_config::with_overrides(&text, &req.sets, "launch.toml") {
+            let origin = if req.scheduled { SetOrigin::LaunchToml } else { SetOrigin::User };
+            match backdrive_config::with_overrides(&text, &req.sets, "launch.toml", origin) {
                 Err(e) => return self.finish_early(req, rec, format!("invalid --set: {e}")),
                 // The controller's stability check includes the estimator (the observer gain L
                 // is part of the sampled-data loop): a swap may not make the loop unstable.

@@ -358,6 +358,15 @@ fn run(cmd: Cmd) -> Result<i32, LaunchError> {
             OK
         }
         Cmd::Swap { stage, bin, sets, socket, config, preflight, tolerance } => {
+            // A user's --set: refused here (exit 2) before a preflight or the launcher sees it.
+            backdrive_config::check_sets(&sets, backdrive_config::SetOrigin::User).map_err(|e| {
+                backdrive_config::ConfigError {
+                    file: "--set".into(),
+                    line: None,
+                    key: e.key().into(),
+                    message: e.reason().into(),
+                }
+            })?;
             if let Some(run) = preflight {
                 if bin.is_some() {
                     backdrive_rt::elogln!(

@@ -26,6 +26,13 @@ pub enum ReplayError {
     Replay { run: PathBuf, source: replay::ReplayError },
     #[error("{path}: {source}")]
     Write { path: PathBuf, source: std::io::Error },
+    /// The recorded run's own `launch.toml` sets a test hook the replay would run (a user's
+    /// `--set` never reaches one: that is a [`ReplayError::Config`]).
+    #[error(
+        "{run}: its launch.toml sets the test hook estimator.inject_fault = {fault:?}, which a replay does not \
+         run (it would end the replay, not a stage)"
+    )]
+    TestHook { run: PathBuf, fault: backdrive_config::InjectFault },
     /// `--bin`: the binary is refused, it refused to start (another sample layout: the
     /// rebuild message), or it stopped answering.
     #[error("{0}")]
@@ -81,7 +88,16 @@ pub fn run(
     let cfg_path = run.join("launch.toml");
     let text =
         std::fs::read_to_string(&cfg_path).map_err(|source| ReplayError::NoRun { run: run.to_path_buf(), source })?;
-    let cfg = backdrive_config::with_overrides(&text, sets, &cfg_path.display().to_string())?;
+    // A user's --set: never a test hook (backdrive_config::keys).
+    let cfg = backdrive_config::with_overrides(
+        &text,
+        sets,
+        &cfg_path.display().to_string(),
+        backdrive_config::SetOrigin::User,
+    )?;
+    if cfg.estimator.inject_fault != backdrive_config::InjectFault::None {
+        return Err(ReplayError::TestHook { run: run.to_path_buf(), fault: cfg.estimator.inject_fault });
+    }
     let recording = replay::recording_of_run(run);
     let rep = match bin {
         None => replay::replay(&cfg, recording.as_ref()),

@@ -164,7 +164,13 @@ impl RunContext {
         } else {
             let text =
                 std::fs::read_to_string(&path).map_err(|error| LoadArgsError::Read { path: path.clone(), error })?;
-            backdrive_config::with_overrides(&text, &args.sets, &path.display().to_string())?
+            // the launcher's: `[swap] set` or a client's, checked as a user's before the start
+            backdrive_config::with_overrides(
+                &text,
+                &args.sets,
+                &path.display().to_string(),
+                backdrive_config::SetOrigin::LaunchToml,
+            )?
         };
         Ok(RunContext {
             stage,

@@ -1,0 +1,93 @@
+//! Bad input at the boundary (issue #25 items 4, 6, 7): a user's `--set` never reaches a test
+//! hook, a file that is not a regular file is refused without blocking, and an implausible
+//! model or calibration file is refused; each with exit 2 and a message naming the key.
+
+use backdrive_e2e::*;
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// Runs `backdrive args…` from the repository root; `None` if it had not ended after `limit`
+/// (then it is killed: a hang is a failure, never a stuck test).
+fn backdrive_within(args: &[&std::ffi::OsStr], limit: Duration) -> Option<Output> {
+    let mut child = Command::new(backdrive())
+        .current_dir(root())
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("run backdrive");
+    let end = Instant::now() + limit;
+    while child.try_wait().expect("wait").is_none() {
+        if Instant::now() > end {
+            let _ = child.kill();
+            let _ = child.wait();
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Some(child.wait_with_output().expect("output"))
+}
+
+fn os<'a>(args: &[&'a str]) -> Vec<&'a std::ffi::OsStr> {
+    args.iter().map(|a| std::ffi::OsStr::new(*a)).collect()
+}
+
+/// Exit 2 within `limit`, the message naming `` key `KEY` `` (and `also`); returns the message.
+fn refused_with_2(args: &[&std::ffi::OsStr], limit: Duration, key: &str, also: &str) -> String {
+    let o =
+        backdrive_within(args, limit).unwrap_or_else(|| panic!("backdrive {args:?} hangs (killed after {limit:?})"));
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "backdrive {args:?}: {t}");
+    assert!(t.contains(&format!("key `{key}`")), "backdrive {args:?}: the message must name `{key}`: {t}");
+    assert!(t.contains(also), "backdrive {args:?}: the message must say `{also}`: {t}");
+    t
+}
+
+/// Item 7: `backdrive replay RUN --set estimator.inject_fault=abort` aborted the replay (rc
+/// 134, no message). Every test hook is refused wherever a user's `--set` reaches: the replay,
+/// the preflight replay of `swap --preflight`, and `swap` itself (before it looks for a
+/// launcher: none runs here, that would be exit 3). The recorded run's own `launch.toml` with
+/// a hook is refused by the replay too. The replay with a plain parameter still runs.
+#[test]
+fn a_users_set_never_reaches_a_test_hook() {
+    let (dir, cfg, out) = fresh_run("hook-set", "");
+    // the processes runner: the in-process runner refuses estimator.inject_fault by itself
+    let (o, run) = launch(&cfg, &out, &["--sim", "--duration", "0.05"]);
+    exited_with(&o, 0);
+    let run = run.unwrap();
+    let limit = Duration::from_secs(60);
+    for (set, key) in [
+        ("estimator.inject_fault=abort", "estimator.inject_fault"),
+        ("estimator.inject_after_cycles = 1", "estimator.inject_after_cycles"),
+        ("plant.encoder_jump_rad=1", "plant.encoder_jump_rad"),
+        ("hardware.ethercat.sim_fault.at_s=1", "hardware.ethercat.sim_fault.at_s"),
+    ] {
+        let r = run.as_os_str();
+        let mut replay = os(&["replay"]);
+        replay.push(r);
+        replay.extend(os(&["--set", set]));
+        refused_with_2(&replay, limit, key, "launch.toml only");
+        let mut preflight = os(&["swap", "estimator", "--set", set, "--preflight"]);
+        preflight.push(r);
+        refused_with_2(&preflight, limit, key, "launch.toml only");
+        let swap = os(&["swap", "estimator", "--socket", "/nonexistent/control.sock", "--set", set]);
+        refused_with_2(&swap, limit, key, "launch.toml only");
+    }
+    let mut ok = os(&["replay"]);
+    ok.push(run.as_os_str());
+    ok.extend(os(&["--set", "estimator.observer_gain_per_s=60", "--tolerance", "1000"]));
+    let o = backdrive_within(&ok, limit).expect("replay ends");
+    exited_with(&o, 0);
+    // the run's own launch.toml with the hook (a run made with it): the replay would abort
+    let toml = run.join("launch.toml");
+    let text = std::fs::read_to_string(&toml).unwrap();
+    assert!(text.contains("inject_fault = \"none\""), "{text}");
+    std::fs::write(&toml, text.replace("inject_fault = \"none\"", "inject_fault = \"abort\"")).unwrap();
+    let mut replay = os(&["replay"]);
+    replay.push(run.as_os_str());
+    let o = backdrive_within(&replay, limit).expect("replay ends");
+    let t = exited_with(&o, 2);
+    assert!(t.contains("estimator.inject_fault"), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
