@@ -91,17 +91,34 @@ fn fault_cycle(fault: &str) -> usize {
     fault[at..].split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
 }
 
-/// One real-time run; `inject`: the signal sent to the emulator 1 s into it.
-fn run(name: &str, inject: Option<i32>) -> (Report, Vec<TraceRow>, std::path::PathBuf) {
+/// What the test does to the emulator 1 s into a run.
+#[derive(Debug, Clone, Copy)]
+enum Inject {
+    /// Sends it this signal (its fault injections, SIGKILL, SIGSTOP).
+    Signal(i32),
+    /// Stops it (SIGSTOP) for this long, then lets it go on (SIGCONT): a stalled drive.
+    Stall(Duration),
+}
+
+/// One real-time run; `inject`: what is done to the emulator 1 s into it. Also gives the
+/// launcher's exit code.
+fn run(name: &str, inject: Option<Inject>) -> (Report, Vec<TraceRow>, std::path::PathBuf, Option<i32>) {
     let dir = tmpdir(name);
     let pair = VethPair::create().expect("veth pair and namespace");
     let cfg = realtime_config(&dir, &pair.master);
     let seg = segment(pair, &cfg);
     let out = dir.join("out");
     let (mut child, _pids) = launch_in_background_with(&cfg, &out, &[]);
-    if let Some(sig) = inject {
+    if let Some(inject) = inject {
         std::thread::sleep(Duration::from_millis(1000));
-        send_signal(seg.pid, sig);
+        match inject {
+            Inject::Signal(sig) => send_signal(seg.pid, sig),
+            Inject::Stall(d) => {
+                send_signal(seg.pid, SIGSTOP);
+                std::thread::sleep(d);
+                send_signal(seg.pid, libc::SIGCONT);
+            }
+        }
     }
     let t0 = std::time::Instant::now();
     let st = loop {
@@ -117,15 +134,22 @@ fn run(name: &str, inject: Option<i32>) -> (Report, Vec<TraceRow>, std::path::Pa
     let run = run_dir(&out).unwrap_or_else(|| panic!("no run folder: {log}"));
     let rep = report(&run);
     println!("{name}: {}\n{log}", rep.verdict);
-    (rep, trace(&run), dir)
+    (rep, trace(&run), dir, st.code())
 }
 
-/// The trace's applied torque is zero from at most one cycle after the fault's to the end, and
-/// was not before it.
-fn zero_within_two_periods(t: &[TraceRow], k: usize, what: &str) {
+/// The run's give-up time in cycles (`reply_give_up_us` = 50 ms of [`realtime_config`] at 2 kHz):
+/// a frame not back by then latches the bus fault.
+const GIVE_UP_CYCLES: usize = 100;
+
+/// The trace's applied torque is zero from at most one cycle after the fault's (cycle `k`) to
+/// the end, and was not before it. `silent`: the cycles before `k` in which the drive may have
+/// been silent already (a frame not back latches only at its give-up time; meanwhile the
+/// samples are not valid and the pipeline holds, then zeroes its command): the motor was
+/// driven in the 50 cycles before those.
+fn zero_within_two_periods(t: &[TraceRow], k: usize, what: &str, silent: usize) {
     let i = t.iter().position(|r| r.cycle as usize == k).unwrap_or_else(|| panic!("{what}: cycle {k} in the trace"));
-    assert!(i >= 50, "{what}: the fault came too early ({k})");
-    let driven = t[i - 50..i].iter().filter(|r| r.tau_m_nm != 0.0).count();
+    assert!(i >= 50 + silent, "{what}: the fault came too early ({k})");
+    let driven = t[i - 50 - silent..i - silent].iter().filter(|r| r.tau_m_nm != 0.0).count();
     assert!(driven >= 40, "{what}: the motor was driven before the fault ({driven} of 50 cycles)");
     let first_zero = t[i - 50..].iter().position(|r| r.tau_m_nm == 0.0 && r.cycle as usize >= k).unwrap() + i - 50;
     println!("{what}: fault at cycle {k}, applied torque zero from cycle {}", t[first_zero].cycle);
@@ -140,14 +164,14 @@ fn zero_within_two_periods(t: &[TraceRow], k: usize, what: &str) {
 #[test]
 fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
     if let Err(why) = netns::available() {
-        println!("SKIP the pipeline over veth in real time (backdrive launch ↔ ethercat-sim): {why}");
+        require(false, &format!("the pipeline over veth in real time (backdrive launch ↔ ethercat-sim): {why}"));
         return;
     }
     let _slot = real_time_slot();
     let mut dirs = Vec::new();
 
     // 1. Clean.
-    let (rep, t, dir) = run("ecat-veth-clean", None);
+    let (rep, t, dir, _) = run("ecat-veth-clean", None);
     dirs.push(dir);
     assert!(matches!(rep.verdict_class, VerdictClass::Ok | VerdictClass::Misses), "{}", rep.verdict);
     let p = rep.plant();
@@ -155,13 +179,17 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
     println!("clean: {} cycles, {bus:?}", p.cycles);
     assert!(p.cycles >= 1000, "{}", p.cycles);
     // Start-up's enabling exchanges, one per cycle, the shutdown's four.
-    assert!(bus.exchanges >= p.cycles && bus.exchanges <= p.cycles + 40, "{bus:?}");
+    // A cycle whose frame was still out (late) or that the loop skipped sent none.
+    assert!(bus.exchanges + bus.late_cycles + bus.skipped_cycles >= p.cycles, "{bus:?}");
+    assert!(bus.exchanges <= p.cycles + 40, "{bus:?}");
     assert_eq!((bus.lost, bus.wrong_wkc, bus.io_ended), (0, 0, 0), "{bus:?}");
     assert_eq!(bus.master_fault, None);
     // Every exchange after start-up's enabling ones and before the shutdown's quick stop.
     assert!(bus.enabled_exchanges + 40 >= bus.exchanges, "the drive was enabled throughout: {bus:?}");
     let reply = bus.reply_ns.expect("the frame round trip in real time");
-    assert_eq!(reply.count, bus.exchanges, "every exchange's round trip: {reply:?}");
+    // Every frame answered in its cycle's budget has its round trip; the others came back in a
+    // later cycle (late replies), but for one that may be out at the end.
+    assert!(reply.count <= bus.exchanges && reply.count + bus.late_replies + 1 >= bus.exchanges, "{reply:?} {bus:?}");
     let target = 20.0 * std::f64::consts::PI;
     let after_step: Vec<_> = t.iter().filter(|r| r.ref_rad == target).collect();
     assert!(after_step.len() > 1000, "the step was commanded");
@@ -175,7 +203,7 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
         ("drive fault", libc::SIGRTMIN() + 1, "Drive"),
     ] {
         let name = format!("ecat-veth-{}", what.replace(' ', "-"));
-        let (mut rep, mut t, dir) = run(&name, Some(sig));
+        let (mut rep, mut t, dir, _) = run(&name, Some(Inject::Signal(sig)));
         dirs.push(dir);
         // A frame the host lost before the injection (a stall of the TX/RX thread or the
         // emulator longer than the back-end's give-up time) latches first: the injected fault
@@ -183,7 +211,7 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
         let first = |r: &Report| r.plant().ethercat.as_ref().and_then(|b| b.master_fault.as_deref().map(fault_cycle));
         if first(&rep).is_some_and(|k| k < 1000) {
             println!("{what}: the host lost a frame at cycle {:?}, before the injection: run again", first(&rep));
-            let (r2, t2, d2) = run(&format!("{name}-again"), Some(sig));
+            let (r2, t2, d2, _) = run(&format!("{name}-again"), Some(Inject::Signal(sig)));
             (rep, t) = (r2, t2);
             dirs.push(d2);
         }
@@ -193,7 +221,9 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
         println!("{what}: {} cycles, {bus:?}", p.cycles);
         let fault = bus.master_fault.clone().unwrap_or_default();
         assert!(fault.starts_with(cause), "{what}: {fault}");
-        zero_within_two_periods(&t, fault_cycle(&fault), what);
+        // A lost or late frame latches at its give-up time; a drive fault at once.
+        let silent = if cause == "Bus" { GIVE_UP_CYCLES } else { 0 };
+        zero_within_two_periods(&t, fault_cycle(&fault), what, silent);
         match what {
             // The wake-up frame: only the dropped frame was lost.
             "lost frame" => assert!(bus.lost >= 1 && bus.lost <= 3 && bus.io_ended == 0, "{what}: {bus:?}"),
@@ -212,6 +242,57 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
             }
             _ => assert_eq!(bus.lost, 0, "{what}: {bus:?}"),
         }
+    }
+    for d in dirs {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+/// A drive that stops answering, or answers garbage, faults the bus; the hardware process does
+/// not hang. For each of the emulator killed (SIGKILL), stopped for good (SIGSTOP), stalled for
+/// 200 ms (SIGSTOP, then SIGCONT), answering plausible garbage (SIGRTMIN+2: headers kept, data
+/// and working counters pseudo-random) and answering random bytes (SIGRTMIN+3), 1 s into a 2 s
+/// real-time run:
+/// - the master latches a bus fault (`Bus { cycle: N }`), the verdict is DEGRADED and the
+///   launcher exits 4 (not FAILED by a hung plant, exit 1);
+/// - the applied torque is zero from cycle N + 1 at the latest to the end;
+/// - the plant's stats are written and its cycles went on to the run's end: the trace's last
+///   cycle is within 10 % of the 4000 cycles of 2 s at 2 kHz (each cycle's wait for its frame
+///   is bounded by the reply budget, 150 µs, not by the give-up time or the launcher's hang
+///   limit).
+#[test]
+fn a_silent_or_garbling_drive_faults_the_bus_and_the_loop_goes_on() {
+    if let Err(why) = netns::available() {
+        require(false, &format!("the pipeline over veth (silent drive): {why}"));
+        return;
+    }
+    let _slot = real_time_slot();
+    let mut dirs = Vec::new();
+    for (what, inject) in [
+        ("killed", Inject::Signal(SIGKILL)),
+        ("stopped", Inject::Signal(SIGSTOP)),
+        ("stalled 200 ms", Inject::Stall(Duration::from_millis(200))),
+        ("plausible garbage", Inject::Signal(libc::SIGRTMIN() + 2)),
+        ("random bytes", Inject::Signal(libc::SIGRTMIN() + 3)),
+    ] {
+        let name = format!("ecat-veth-{}", what.replace(' ', "-"));
+        let (rep, t, dir, code) = run(&name, Some(inject));
+        dirs.push(dir);
+        assert_eq!(rep.verdict_class, VerdictClass::Degraded, "{what}: {}", rep.verdict);
+        assert_eq!(code, Some(4), "{what}: DEGRADED exits 4: {}", rep.verdict);
+        let p = rep.plant();
+        let bus = p.ethercat.clone().expect("the bus figures");
+        println!("{what}: {} cycles, {bus:?}", p.cycles);
+        let fault = bus.master_fault.clone().unwrap_or_default();
+        assert!(fault.starts_with("Bus"), "{what}: a bus fault latched: {fault}");
+        let k = fault_cycle(&fault);
+        assert!(k >= 1000, "{what}: the bus faulted at cycle {k}, before the injection at 1 s");
+        zero_within_two_periods(&t, k, what, GIVE_UP_CYCLES);
+        let after = t.iter().filter(|r| r.cycle as usize > k).count();
+        assert!(after > 1000, "{what}: {after} traced cycles after the latch");
+        let last = t.last().map_or(0, |r| r.cycle);
+        assert!(last >= 3600, "{what}: the loop went on to the end: last traced cycle {last} of ~4000");
+        assert!(p.cycles >= 3600, "{what}: the plant's cycles {}", p.cycles);
     }
     for d in dirs {
         let _ = std::fs::remove_dir_all(d);

@@ -193,6 +193,22 @@ pub fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
     REAL_TIME.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// A test's precondition (`ok`; `what`: the test and why it cannot run). In CI (`CI` set, as
+/// `.ci/run` and every CI service do) a missing precondition fails the test with the reason: a
+/// test never passes there without running. Elsewhere (a developer without root, say) it
+/// returns false and says `SKIP` on the real stderr, past libtest's capture, so that the skip
+/// shows in cargo's output.
+pub fn require(ok: bool, what: &str) -> bool {
+    if ok {
+        return true;
+    }
+    let in_ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
+    assert!(!in_ci, "cannot run in CI: {what}");
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIP {what}");
+    false
+}
+
 /// `SIGHUP`, `SIGKILL` and `SIGSTOP` (Linux numbers), for [`send_signal`].
 pub const SIGHUP: i32 = 1;
 pub const SIGKILL: i32 = 9;

@@ -54,6 +54,12 @@ pub enum CycleInput {
     Ok(TxPdo),
     /// No reply within the cycle (lost or late frame).
     Lost,
+    /// No reply yet within the cycle's reply budget, but the frame is still within its give-up
+    /// time (a stalled segment or host): the cycle has no fresh inputs, which is not yet a bus
+    /// fault. The registers repeat the last good data with `VALID` cleared (a consumer holds,
+    /// as for any invalid sample); the frame's later fate, a reply or its loss, is a later
+    /// cycle's input.
+    Late,
     /// The reply's working counter was not the expected one: the data is not trusted.
     BadWkc { got: u16, expected: u16 },
 }
@@ -101,6 +107,9 @@ pub struct Master {
     mode_refusals: u64,
     /// Cycles with a bus fault (each one counted, latched or not).
     pub bus_faults: u64,
+    /// Cycles without fresh inputs whose frame was still within its give-up time
+    /// ([`CycleInput::Late`]).
+    pub late_cycles: u64,
 }
 
 impl Master {
@@ -116,6 +125,7 @@ impl Master {
             reset_phase: 0,
             mode_refusals: 0,
             bus_faults: 0,
+            late_cycles: 0,
         }
     }
 
@@ -164,6 +174,12 @@ impl Master {
             SensorRegisters { header: CycleHeader::new(k, release_ns), sampled_ns: release_ns, ..Default::default() };
         let pdo = match input {
             CycleInput::Ok(p) => p,
+            CycleInput::Late => {
+                self.late_cycles += 1;
+                self.fill(&mut r, self.last, false);
+                r.header.flags = self.latched.map_or(0, |f| f.flag());
+                return r;
+            }
             CycleInput::Lost | CycleInput::BadWkc { .. } => {
                 self.bus_faults += 1;
                 let wkc = match input {

@@ -290,6 +290,25 @@ fn a_bad_working_counter_or_a_lost_frame_zeroes_the_motor_within_two_periods() {
     }
 }
 
+/// A cycle whose frame is still out (no reply within the cycle's budget, not yet given up):
+/// its registers are not valid and repeat the last good position, but nothing latches, and the
+/// next answered cycle is valid again with the torque passed.
+#[test]
+fn a_late_cycle_is_not_valid_and_not_a_fault() {
+    let mut l = Loop::new();
+    l.enable();
+    l.cycle(None, 0.4);
+    let before = l.m.receive(100, 0, CycleInput::Ok(l.tx()));
+    let r = l.m.receive(101, 0, CycleInput::Late);
+    assert_eq!(r.header.flags & (flags::VALID | flags::ANY_FAULT), 0, "neither valid nor a fault");
+    assert_eq!(r.motor_encoder_counts, before.motor_encoder_counts, "the last good position");
+    assert_eq!((l.m.fault(), l.m.late_cycles, l.m.bus_faults), (None, 1, 0));
+    assert!(l.m.operational());
+    let f = l.cycle(None, 0.3);
+    assert_ne!(f & flags::VALID, 0);
+    assert_eq!(l.applied, 300, "the torque is passed again");
+}
+
 #[test]
 fn a_drive_fault_is_flagged_zeroes_the_torque_and_a_reset_recovers() {
     let mut l = Loop::new();

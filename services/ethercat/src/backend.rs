@@ -27,14 +27,25 @@
 //!   actuation time, the usual split for a master that samples early and writes late.
 //! * **Real time** ([`RtBus`]): ethercrab's blocking `tx_rx_task_io_uring` on its own thread
 //!   (pinned to `stages.plant.core` with SCHED_FIFO `stages.plant.priority` + 1 where the host
-//!   allows; a warning otherwise), on `hardware.ethercat.interface`. The cycle polls `tx_rx`
-//!   with a waker that unparks it and parks with a deadline: a reply after
-//!   `hardware.ethercat.reply_budget_us` is taken but counted late, one not back by
-//!   `reply_give_up_us` (default [`RT_REPLY_GIVE_UP_NS`])
-//!   is [`CycleInput::Lost`] and the [`WAKE_UP_FRAME`] goes out (ethercrab 0.7.1's task is
-//!   blocked on the lost frame's read until some frame arrives). A TX/RX thread that ended
-//!   (a reply to a frame given up ends it with `Pdu(InvalidIndex)`) makes every cycle lost at
-//!   once, and its first end starts the spare PDU loop (`Spare`) off the cycle. One frame per period,
+//!   allows; a warning otherwise), on `hardware.ethercat.interface`. The cycle polls its frame
+//!   with a waker that unparks it and parks with a deadline, **never longer than
+//!   `hardware.ethercat.reply_budget_us`** (default 150 µs, less than a period):
+//!   - a reply in the budget is the cycle's inputs;
+//!   - a frame not back by then stays in flight ([`crate::in_flight`]): the cycle's input is
+//!     [`CycleInput::Late`] (the registers not valid, nothing latched), and the next cycles
+//!     poll it again, within their own budgets, without sending (its reply, when it comes, is
+//!     counted in `late_replies` and not used: it is an earlier cycle's sample);
+//!   - a frame not back by `reply_give_up_us` (default [`RT_REPLY_GIVE_UP_NS`], counted from
+//!     its send, across cycles) is lost: [`CycleInput::Lost`], `FAULT_BUS` latched, zero
+//!     torque and quick stop from the next frame, and the [`WAKE_UP_FRAME`] goes out (ethercrab
+//!     0.7.1's task is blocked on the lost frame's read until some frame arrives);
+//!   - a TX/RX thread that ended (a reply to a frame given up, or a frame it cannot parse, ends
+//!     it) makes every cycle lost at once, and its first end starts the spare PDU loop
+//!     (`Spare`) off the cycle.
+//!
+//!   So a drive that goes silent, stalls or answers garbage faults the bus within the give-up
+//!   time, and the hardware process cycles on at its period to the end of the run. Cycles the
+//!   loop skipped after an overrun send no frame ([`JointBackend::skip`]). One frame per period,
 //!   at the hardware process's deadline (`plant.deadline_us`): its outputs are u_k and its
 //!   inputs become the registers of cycle k + 1 (sampled then, not at t_k+1: no distributed
 //!   clocks yet). Start-up to PRE-OP (identity, PDO mapping, CST) happens before the process
@@ -79,14 +90,14 @@ pub const MAX_PDI: usize = 32;
 /// reply_budget_us` (default 150 µs) and `reply_give_up_us` (default 10 ms, as
 /// [`RT_REPLY_GIVE_UP_NS`]) apply.
 pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
-/// Real time: how long the cycle waits for its frame's reply before the frame is lost (ns).
-/// Longer than [`RT_REPLY_BUDGET_NS`] because giving a frame up is what ethercrab 0.7.1's
-/// io_uring task does not survive when its reply does come: dropping the `tx_rx` future
-/// releases the frame's slot, and a reply to a released slot ends the task
-/// (`Pdu(InvalidIndex)`). A host that stalls the TX/RX thread or the segment for a few ms (a
-/// VM) would otherwise kill the bus at its first stall; waiting it out costs missed cycles,
-/// which the plant's overrun accounting counts (a truthful MISSES), instead of a bus fault. A
-/// frame with no reply by then is lost: the wake-up frame, `FAULT_BUS`, zero torque.
+/// Real time: how long after its send a frame's reply may still come before the frame is lost
+/// (ns), counted across cycles: no cycle waits for it longer than its reply budget (the frame
+/// stays in flight meanwhile, [`crate::in_flight`]). Longer than a period because giving a
+/// frame up is what ethercrab 0.7.1's io_uring task does not survive when its reply does come:
+/// dropping the `tx_rx` future releases the frame's slot, and a reply to a released slot ends
+/// the task (`Pdu(InvalidIndex)`). A host that stalls the TX/RX thread or the segment for a few
+/// ms (a VM) costs cycles without fresh inputs (not valid: the controller holds), not a bus
+/// fault. A frame with no reply by then is lost: the wake-up frame, `FAULT_BUS`, zero torque.
 pub const RT_REPLY_GIVE_UP_NS: u64 = 10_000_000;
 
 impl EthercatBackend {
@@ -239,6 +250,8 @@ struct Spare {
 /// The real-time bus: `tx_rx_task_io_uring` on its own thread.
 pub struct RtBus {
     waker: Waker,
+    /// The cycle's frame, kept in flight across cycles (made when the group reaches OP).
+    frame: Option<Box<dyn crate::in_flight::FrameSlot>>,
     io: Option<std::thread::JoinHandle<Result<(), std::io::Error>>>,
     interface: String,
     /// The second raw socket on the interface, for [`WAKE_UP_FRAME`] (opened at start-up).
@@ -248,7 +261,7 @@ pub struct RtBus {
     spare: Option<Spare>,
     /// The round trip of each exchange answered in time (queued → reply processed, ns).
     reply_ns: backdrive_rt::histo::Histo,
-    /// Replies after `reply_budget_us` (taken: their cycle overran), wake-up frames sent,
+    /// Replies after `reply_budget_us` (come in a later cycle, not used), wake-up frames sent,
     /// TX/RX threads ended, spares started.
     pub late_replies: u64,
     pub wake_ups: u64,
@@ -258,21 +271,45 @@ pub struct RtBus {
     pub wake_errors: u64,
 }
 
+/// How a wait for the frame in flight ended ([`RtBus::wait`]).
+enum Waited {
+    /// Its reply (or ethercrab's error).
+    Reply(crate::in_flight::Lrw),
+    /// Not back by the cycle's budget: still in flight.
+    Pending,
+    /// Not back by its give-up time: dropped (lost).
+    GaveUp,
+}
+
 impl RtBus {
-    /// Polls `fut` until it is ready or `deadline_ns` (CLOCK_MONOTONIC) passes (None).
-    fn run<F: Future>(&mut self, fut: F, deadline_ns: u64) -> Option<F::Output> {
-        let mut fut = pin!(fut);
+    /// Polls the frame in flight until its reply, `until_ns` (the cycle's budget) or its
+    /// give-up time (`give_up_ns` after its send, when it is dropped), whichever is first; the
+    /// thread parks in between (woken by ethercrab's receiver). Without a frame in flight:
+    /// `Reply(Err(Internal))`.
+    fn wait(&mut self, until_ns: u64, give_up_ns: u64) -> Waited {
+        let Some(slot) = self.frame.as_mut() else {
+            return Waited::Reply(Err(ethercrab::error::Error::Internal));
+        };
         let mut cx = Context::from_waker(&self.waker);
+        let give_up_at = slot.sent_ns().saturating_add(give_up_ns);
         loop {
-            if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
-                return Some(v);
+            if let Poll::Ready(r) = slot.poll(&mut cx) {
+                return Waited::Reply(r);
             }
             let now = backdrive_rt::clock::now_ns();
-            if now >= deadline_ns {
-                return None;
+            if now >= give_up_at {
+                slot.abandon();
+                return Waited::GaveUp;
             }
-            std::thread::park_timeout(Duration::from_nanos(deadline_ns - now));
+            if now >= until_ns {
+                return Waited::Pending;
+            }
+            std::thread::park_timeout(Duration::from_nanos(until_ns.min(give_up_at) - now));
         }
+    }
+
+    fn in_flight(&self) -> bool {
+        self.frame.as_ref().is_some_and(|f| f.in_flight())
     }
 
     /// Whether the TX/RX thread is running. If it ended, the bus is faulted for this cycle: the
@@ -284,6 +321,10 @@ impl RtBus {
             Some(t) if !t.is_finished() => return true,
             Some(_) => {
                 self.io_ended += 1;
+                // Its frame will never be answered (its slot is in the dead loop's storage).
+                if let Some(f) = self.frame.as_mut() {
+                    f.abandon();
+                }
                 let dead = self.io.take();
                 if let Some(slot) = self.ended.iter_mut().find(|s| s.is_none()) {
                     *slot = dead;
@@ -352,8 +393,21 @@ pub enum Bus {
 
 enum GroupState {
     PreOp(Group<PreOp>),
-    Op(Group<Op>),
+    /// Leaked at OP (one per back-end): the frame in flight borrows it across cycles.
+    Op(&'static Group<Op>),
     None,
+}
+
+/// `out` into the group's process image (its only SubDevice's outputs).
+fn pack(group: &Group<Op>, md: &MainDevice<'_>, out: &RxPdo) {
+    if let Ok(sd) = group.subdevice(md, 0) {
+        pack_outputs(out, &mut sd.outputs_raw_mut());
+    }
+}
+
+/// One LRW of the group on `md`: its working counter (the frame a [`crate::in_flight`] slot keeps).
+async fn lrw(group: &'static Group<Op>, md: &'static MainDevice<'static>) -> crate::in_flight::Lrw {
+    group.tx_rx(md).await.map(|r| r.working_counter)
 }
 
 /// What the back-end counted (reported by the hardware process at the end).
@@ -364,6 +418,8 @@ pub struct BusCounters {
     pub bad_wkc: u64,
     /// Exchanges whose reply had the drive operation enabled (its statusword).
     pub enabled: u64,
+    /// Real time: cycles the loop skipped after an overrun (no frame sent, [`JointBackend::skip`]).
+    pub skipped: u64,
 }
 
 /// The EtherCAT back-end: one CiA 402 drive in CST (see the module docs).
@@ -499,6 +555,10 @@ impl EthercatBackend {
             let io = sd.io_raw();
             check_image(io.inputs().len(), io.outputs().len(), &self.cfg)?;
         }
+        let group: &'static Group<Op> = Box::leak(Box::new(group));
+        if let Bus::RealTime(b) = &mut self.bus {
+            b.frame = Some(crate::in_flight::InFlight::boxed(move |md| lrw(group, md)));
+        }
         self.group = GroupState::Op(group);
         let mut last = None;
         for _ in 0..ENABLE_EXCHANGES {
@@ -517,58 +577,85 @@ impl EthercatBackend {
         )))
     }
 
-    /// One LRW with `out`: the cycle's inputs (bounded by `budget_ns` in real time).
+    /// One LRW with `out`: the cycle's inputs. Real time: the cycle waits at most `budget_ns`
+    /// in all, for a frame of an earlier cycle still in flight and then for its own (see the
+    /// module docs); a frame still out is [`CycleInput::Late`].
     fn exchange(&mut self, out: RxPdo, budget_ns: u64) -> CycleInput {
-        let give_up_ns = self.cfg.reply_give_up_us * 1000;
         self.last_out = out;
-        self.counters.exchanges += 1;
-        let GroupState::Op(group) = &self.group else {
+        let GroupState::Op(group) = self.group else {
+            self.counters.exchanges += 1;
             self.counters.lost += 1;
             return CycleInput::Lost;
         };
-        let md = self.md;
-        let Ok(sd) = group.subdevice(md, 0) else {
-            return CycleInput::Lost;
-        };
-        pack_outputs(&out, &mut sd.outputs_raw_mut());
         let r = match &mut self.bus {
             Bus::Sim(b) => {
+                self.counters.exchanges += 1;
+                pack(group, self.md, &out);
                 b.deliver_late();
-                b.run(group.tx_rx(md), true)
+                b.run(group.tx_rx(self.md), true).map(|r| r.map(|r| r.working_counter))
             }
             Bus::RealTime(b) => {
+                let give_up_ns = self.cfg.reply_give_up_us * 1000;
                 // A TX/RX thread that ended answers nothing: the cycle is lost at once (the
                 // spare, if one is left, serves the next cycle).
                 if !b.alive(&mut self.md) {
                     self.counters.lost += 1;
                     return CycleInput::Lost;
                 }
-                let sent_ns = backdrive_rt::clock::now_ns();
-                let r = b.run(group.tx_rx(md), sent_ns + budget_ns.max(give_up_ns));
-                match r {
-                    Some(Ok(_)) => {
-                        let rtt_ns = backdrive_rt::clock::now_ns() - sent_ns;
-                        b.reply_ns.record(rtt_ns);
-                        b.late_replies += (rtt_ns > budget_ns) as u64;
+                let until_ns = backdrive_rt::clock::now_ns() + budget_ns;
+                if b.in_flight() {
+                    // An earlier cycle's frame: it holds the image's lock, so it is waited for
+                    // (within this cycle's budget) before a new frame can go out.
+                    match b.wait(until_ns, give_up_ns) {
+                        Waited::Pending => return CycleInput::Late,
+                        Waited::GaveUp => {
+                            b.wake_up();
+                            self.counters.lost += 1;
+                            return CycleInput::Lost;
+                        }
+                        Waited::Reply(Err(_)) => {
+                            self.counters.lost += 1;
+                            return CycleInput::Lost;
+                        }
+                        // An earlier cycle's sample: counted, not used.
+                        Waited::Reply(Ok(_)) => b.late_replies += 1,
                     }
+                }
+                self.counters.exchanges += 1;
+                pack(group, self.md, &out);
+                let sent_ns = backdrive_rt::clock::now_ns();
+                if let Some(f) = b.frame.as_mut() {
+                    f.start(self.md, sent_ns);
+                }
+                match b.wait(until_ns, give_up_ns) {
+                    Waited::Reply(r) => {
+                        b.reply_ns.record(backdrive_rt::clock::now_ns() - sent_ns);
+                        Some(r)
+                    }
+                    Waited::Pending => return CycleInput::Late,
                     // No reply by the deadline (the frame's slot is released with the future):
                     // wake the io_uring task, which waits for the lost frame's read.
-                    None => b.wake_up(),
-                    Some(Err(_)) => {}
+                    Waited::GaveUp => {
+                        b.wake_up();
+                        None
+                    }
                 }
-                r
             }
         };
         match r {
-            Some(Ok(resp)) if resp.working_counter == EXPECTED_WKC => {
+            Some(Ok(wkc)) if wkc == EXPECTED_WKC => {
+                let Ok(sd) = group.subdevice(self.md, 0) else {
+                    self.counters.lost += 1;
+                    return CycleInput::Lost;
+                };
                 let inputs = unpack_inputs(&sd.inputs_raw());
                 let enabled = backdrive_cia402::State::from_statusword(inputs.statusword);
                 self.counters.enabled += (enabled == backdrive_cia402::State::OperationEnabled) as u64;
                 CycleInput::Ok(inputs)
             }
-            Some(Ok(resp)) => {
+            Some(Ok(wkc)) => {
                 self.counters.bad_wkc += 1;
-                CycleInput::BadWkc { got: resp.working_counter, expected: EXPECTED_WKC }
+                CycleInput::BadWkc { got: wkc, expected: EXPECTED_WKC }
             }
             Some(Err(_)) | None => {
                 self.counters.lost += 1;
@@ -676,6 +763,7 @@ fn spawn_io(
     let waker = Waker::from(Arc::new(Unpark(std::thread::current())));
     Ok(RtBus {
         waker,
+        frame: None,
         io: Some(io),
         interface: interface.into(),
         wake,
@@ -721,6 +809,19 @@ impl JointBackend for EthercatBackend {
                 b.emu.step(k, (k + 1) * self.period_ns);
             }
             Bus::RealTime(_) => self.pending = Some(input),
+        }
+    }
+
+    /// Real time: a cycle the loop skipped sends no frame (the drive holds its last outputs,
+    /// under its SM watchdog); the next registers come from a fresh frame, not from the inputs
+    /// of the frame before the overrun. Simulated clock: as `apply` (the emulator's joint runs on).
+    fn skip(&mut self, k: u64, u: f64) {
+        match self.bus {
+            Bus::Sim(_) => self.apply(k, u, None),
+            Bus::RealTime(_) => {
+                self.counters.skipped += 1;
+                self.pending = None;
+            }
         }
     }
 
@@ -779,6 +880,8 @@ impl JointBackend for EthercatBackend {
                 Bus::RealTime(b) => b.io_restarts,
                 Bus::Sim(_) => 0,
             },
+            late_cycles: self.master.late_cycles,
+            skipped_cycles: self.counters.skipped,
         })
     }
 

@@ -8,6 +8,7 @@
 //! frames go through `tx_rx_task_io_uring` on its own pinned thread.
 
 pub mod backend;
+pub mod in_flight;
 pub mod process;
 
 pub use backend::{BackendError, EthercatBackend};

@@ -36,6 +36,14 @@ pub trait JointBackend {
     /// actuation delay applies.
     fn apply(&mut self, k: u64, u: f64, apply_substep: Option<u32>);
 
+    /// Cycle `k` was skipped (the loop overran its release; real time only): a simulated joint
+    /// integrates it with the held command `u` (time does not stop for the physics), a real
+    /// drive is sent nothing (waiting for a frame per skipped cycle would only fall further
+    /// behind). Bounded and allocation-free, as `apply`.
+    fn skip(&mut self, k: u64, u: f64) {
+        self.apply(k, u, None);
+    }
+
     /// The truth row of cycle `k` for the recorder: the simulated state, or what a real drive
     /// measured; `u` the command applied, `cmd` the command it came from, `cmd_flags` the
     /// supervision's flags (MISSED, WATCHDOG).
@@ -89,8 +97,14 @@ pub struct BusReport {
     /// Real time: the frame's round trip as the cycle saw it (queued → reply processed, ns) of
     /// every exchange answered in time; None on the simulated clock.
     pub reply_ns: Option<backdrive_rt::histo::Summary>,
-    /// Real time: replies taken although after the back-end's reply budget (their cycle overran).
+    /// Real time: replies that came after their cycle's reply budget, in a later cycle (counted,
+    /// not used: an earlier cycle's sample).
     pub late_replies: u64,
+    /// Real time: cycles without fresh inputs because their frame was not back by the reply
+    /// budget but not yet given up (the registers not valid, no fault).
+    pub late_cycles: u64,
+    /// Real time: cycles the loop skipped after an overrun, with no frame sent.
+    pub skipped_cycles: u64,
     /// Real time: how often the TX/RX thread ended (e.g. a late reply ended ethercrab's
     /// io_uring task) and how often a spare one took over.
     pub io_ended: u32,

@@ -688,7 +688,7 @@ pub fn run_backend<B: JointBackend>(ctx: RunContext, mut plant: B) -> std::conve
             while k < n {
                 let (u, f) = sup.apply(k, None);
                 truth_pub.send(&plant.truth(k, release_of(k), u, sup.held(), f));
-                plant.apply(k, u, None);
+                plant.skip(k, u);
                 k += 1;
             }
             let mut r = plant.registers(k, release_of(k));
@@ -809,6 +809,8 @@ pub fn plant_extra<B: JointBackend>(
             enabled_exchanges: b.enabled_exchanges,
             reply_ns: b.reply_ns,
             late_replies: b.late_replies,
+            late_cycles: b.late_cycles,
+            skipped_cycles: b.skipped_cycles,
             io_ended: b.io_ended,
             io_restarts: b.io_restarts,
         }),

@@ -449,9 +449,16 @@ pub struct EthercatExtra {
     /// processed, ns) of the exchanges answered in time; null on the simulated clock.
     #[serde(default)]
     pub reply_ns: Option<Summary>,
-    /// Real time: replies after the back-end's reply budget, taken (their cycle overran).
+    /// Real time: replies that came after their cycle's reply budget, in a later cycle
+    /// (counted, not used).
     #[serde(default)]
     pub late_replies: u64,
+    /// Real time: cycles without fresh inputs, their frame not back by the reply budget but not
+    /// yet given up (not valid, no fault), and cycles skipped after an overrun (no frame sent).
+    #[serde(default)]
+    pub late_cycles: u64,
+    #[serde(default)]
+    pub skipped_cycles: u64,
     /// Real time: how often the TX/RX (io_uring) thread ended, and how often a spare took over.
     #[serde(default)]
     pub io_ended: u32,

@@ -10,7 +10,12 @@
 //! `--wrong-wkc-every`, `--late-every`, `--drive-fault-at`), or at run time by signal for the
 //! next cyclic frame: SIGUSR1 drops it, SIGUSR2 gives it a wrong working counter, SIGRTMIN
 //! answers it late (after the next frame's reply), SIGRTMIN+1 raises a drive fault
-//! (`--drive-fault-code`).
+//! (`--drive-fault-code`). Two more turn the drive into a faulty one for good, from the next
+//! cyclic frame to the end: SIGRTMIN+2 answers every frame with **plausible garbage** (the
+//! reply's Ethernet and EtherCAT headers and each datagram's header kept, its data and working
+//! counter replaced by pseudo-random bytes), SIGRTMIN+3 with **random bytes** (the Ethernet
+//! header kept, so that the master's socket takes the frame; the rest, of a random length,
+//! pseudo-random). The master's side of these is `tests/ethercat_faults.rs`.
 //!
 //! Prints `ethercat-sim: ready on IF` when the socket is open, and one stats line on exit.
 //! SIGTERM/SIGINT stop it cleanly (exit 0). The loop allocates nothing: three fixed frame
@@ -77,8 +82,61 @@ fn parse_u16(s: &str) -> Result<u16, String> {
     r.map_err(|e| format!("`{s}`: {e}"))
 }
 
-/// Injections requested by signal for the next cyclic frame: [drop, wrong wkc, late, fault].
-static REQUESTS: [AtomicU32; 4] = [AtomicU32::new(0), AtomicU32::new(0), AtomicU32::new(0), AtomicU32::new(0)];
+/// Injections requested by signal for the next cyclic frame: [drop, wrong wkc, late, fault,
+/// plausible garbage from then on, random bytes from then on].
+static REQUESTS: [AtomicU32; 6] =
+    [AtomicU32::new(0), AtomicU32::new(0), AtomicU32::new(0), AtomicU32::new(0), AtomicU32::new(0), AtomicU32::new(0)];
+
+/// How the emulator answers once told to be a faulty drive (SIGRTMIN+2, SIGRTMIN+3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Garbage {
+    /// Headers kept, every datagram's data and working counter pseudo-random.
+    Plausible,
+    /// Only the Ethernet header kept; the rest pseudo-random, of a pseudo-random length.
+    Random,
+}
+
+/// xorshift64*: the garbage's bytes (a fixed seed: the same garbage every run).
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    fn fill(&mut self, b: &mut [u8]) {
+        b.iter_mut().for_each(|x| *x = self.next() as u8);
+    }
+}
+
+/// Turns the `m`-byte reply in `reply` into garbage of kind `g`; the new length.
+fn garble(g: Garbage, reply: &mut [u8], m: usize, rng: &mut Rng) -> usize {
+    const ETH: usize = 14; // destination, source, EtherType
+    const ECAT: usize = 2; // EtherCAT header (length, type)
+    const PDU_HEADER: usize = 10; // cmd, idx, address (4), length (2), IRQ (2)
+    match g {
+        Garbage::Plausible => {
+            let mut at = ETH + ECAT;
+            while at + PDU_HEADER + 2 <= m {
+                let len_field = u16::from_le_bytes([reply[at + 6], reply[at + 7]]);
+                let len = (len_field & 0x07FF) as usize;
+                let end = (at + PDU_HEADER + len + 2).min(m);
+                rng.fill(&mut reply[at + PDU_HEADER..end]);
+                if len_field & 0x8000 == 0 {
+                    break; // the last datagram
+                }
+                at = end;
+            }
+            m
+        }
+        Garbage::Random => {
+            let n = ETH + (rng.next() as usize % (reply.len() - ETH));
+            rng.fill(&mut reply[ETH..n]);
+            n.max(ETH + 1)
+        }
+    }
+}
 
 extern "C" fn on_inject(sig: libc::c_int) {
     let i = if sig == libc::SIGUSR1 {
@@ -87,14 +145,25 @@ extern "C" fn on_inject(sig: libc::c_int) {
         1
     } else if sig == libc::SIGRTMIN() {
         2
-    } else {
+    } else if sig == libc::SIGRTMIN() + 1 {
         3
+    } else if sig == libc::SIGRTMIN() + 2 {
+        4
+    } else {
+        5
     };
     REQUESTS[i].fetch_add(1, Ordering::Relaxed);
 }
 
 fn install_inject_handlers() {
-    for sig in [libc::SIGUSR1, libc::SIGUSR2, libc::SIGRTMIN(), libc::SIGRTMIN() + 1] {
+    for sig in [
+        libc::SIGUSR1,
+        libc::SIGUSR2,
+        libc::SIGRTMIN(),
+        libc::SIGRTMIN() + 1,
+        libc::SIGRTMIN() + 2,
+        libc::SIGRTMIN() + 3,
+    ] {
         // SAFETY: a zeroed sigaction with a handler that only touches atomics.
         unsafe {
             let mut sa: libc::sigaction = std::mem::zeroed();
@@ -165,6 +234,7 @@ fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
     let (mut frame, mut reply, mut held) = ([0u8; MAX_FRAME], [0u8; MAX_FRAME], [0u8; MAX_FRAME]);
     let mut cyclic: u64 = 0;
     let mut err = 0;
+    let (mut garbage, mut rng) = (None, Rng(0x9E37_79B9_7F4A_7C15));
     let every = |n: u64, k: u64| n > 0 && k % n == 0;
     while !backdrive_rt::signals::stop_requested() {
         let n = match sock.recv(&mut frame, 5) {
@@ -196,10 +266,19 @@ fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
             if take(3) > 0 || a.drive_fault_at == Some(cyclic) {
                 emu.inject.drive_fault = Some(a.drive_fault_code);
             }
+            if take(4) > 0 {
+                garbage = Some(Garbage::Plausible);
+            }
+            if take(5) > 0 {
+                garbage = Some(Garbage::Random);
+            }
         }
         // A reply held back from the previous frame goes out after this frame's reply.
         let late = emu.take_late(&mut held);
-        let m = emu.process(f, &mut reply);
+        let mut m = emu.process(f, &mut reply);
+        if let (Some(g), true) = (garbage, m > 0) {
+            m = garble(g, &mut reply, m, &mut rng);
+        }
         let mut sent = if m > 0 { sock.send(&reply[..m]) } else { Ok(()) };
         if late > 0 && sent.is_ok() {
             sent = sock.send(&held[..late]);
