@@ -258,7 +258,7 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
 /// - the applied torque is zero from cycle N + 1 at the latest to the end;
 /// - the plant's stats are written and its cycles went on to the run's end: the trace's last
 ///   cycle is within 10 % of the 4000 cycles of 2 s at 2 kHz (each cycle's wait for its frame
-///   is bounded by the reply budget, 150 µs, not by the give-up time or the launcher's hang
+///   is bounded by the reply budget, 100 µs, not by the give-up time or the launcher's hang
 ///   limit).
 #[test]
 fn a_silent_or_garbling_drive_faults_the_bus_and_the_loop_goes_on() {

@@ -198,7 +198,7 @@ fn pipeline(a: &Args, pair: &VethPair, emulator_path: &std::path::Path) {
                 None => println!("frame round trip: not in the plant's stats"),
             }
             println!(
-                "exchanges {}, lost {}, wrong working counters {}, late replies (> 150 µs) {}, TX/RX thread ended {} \
+                "exchanges {}, lost {}, wrong working counters {}, late replies (after the reply budget) {}, TX/RX thread ended {} \
                  / restarted {}, drive enabled in {} exchanges, master fault {:?}",
                 b.exchanges,
                 b.lost,

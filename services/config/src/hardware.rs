@@ -71,15 +71,18 @@ pub struct EthercatConfig {
     /// Test hook, simulated clock only: a fault the drive emulator injects mid-run.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sim_fault: Option<SimFault>,
-    /// Real time: a process-data reply later than this after its frame was queued is counted
-    /// late (`extra.ethercat.late_replies`; taken, its cycle overruns) (µs).
+    /// Real time: the longest the cycle waits for its process-data reply (µs). The frame goes out
+    /// at `plant.deadline_us` into the period, so `plant.deadline_us + reply_budget_us` must be
+    /// within the period: the wait ends by the next cycle's release. A reply not back by then
+    /// leaves the cycle without fresh inputs (`extra.ethercat.late_cycles`: not valid, not a
+    /// fault) and the frame in flight for the next cycles.
     pub reply_budget_us: u64,
-    /// Real time: how long the cycle waits for its frame's reply before the frame is lost
-    /// (`FAULT_BUS`, zero torque, quick stop) (µs). Giving up a frame whose reply still comes
-    /// ends ethercrab 0.7.1's io_uring task (a bus fault; a spare thread takes over once), so
-    /// this is longer than any delay the host adds to a reply; a lost frame costs this long a
-    /// stall of the hardware process (its cycles counted missed); keep it below the
-    /// launcher's hang limit (`swap.hang_cycles` periods), which kills a stalled plant.
+    /// Real time: how long after its send a frame's reply may still come, across cycles, before
+    /// the frame is lost (`FAULT_BUS`, zero torque, quick stop) (µs). No cycle waits this long:
+    /// each waits its budget. Giving up a frame whose reply still comes ends ethercrab 0.7.1's
+    /// io_uring task (a bus fault; a spare thread takes over once), so this is longer than the
+    /// delays the host adds to a reply; it is also the bus's fault reaction time to a drive
+    /// that goes silent.
     pub reply_give_up_us: u64,
 }
 
@@ -133,7 +136,7 @@ impl Default for EthercatConfig {
             rated_torque_nm: 1.0,
             joint_torque: None,
             sim_fault: None,
-            reply_budget_us: 150,
+            reply_budget_us: 100,
             reply_give_up_us: 10_000,
         }
     }

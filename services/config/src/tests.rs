@@ -334,3 +334,17 @@ fn the_ethercat_sim_fault_hook_is_simulated_clock_only() {
         "hardware.ethercat.sim_fault.kind",
     );
 }
+
+/// The cycle's wait for its EtherCAT reply ends by the next release: the frame goes out at
+/// `plant.deadline_us` (400 µs of 500), so 100 µs is the largest budget, 101 is refused, and a
+/// give-up time below the budget is refused.
+#[test]
+fn the_ethercat_reply_budget_ends_by_the_next_release() {
+    let ec = "[hardware]\nbackend = \"ethercat\"\n[hardware.ethercat]\ninterface = \"eth0\"\n";
+    let c = LaunchConfig::parse(&format!("{ec}reply_budget_us = 100\n"), "x").unwrap();
+    assert_eq!(c.hardware.ethercat.unwrap().reply_budget_us, 100);
+    let e = err_at(&format!("{ec}reply_budget_us = 101\n"), "hardware.ethercat.reply_budget_us");
+    assert!(e.message.contains("next cycle's release"), "{e}");
+    LaunchConfig::parse(&format!("[plant]\ndeadline_us = 360\n{ec}reply_budget_us = 140\n"), "x").unwrap();
+    err_at(&format!("{ec}reply_budget_us = 50\nreply_give_up_us = 49\n"), "hardware.ethercat.reply_give_up_us");
+}

@@ -406,6 +406,22 @@ impl LaunchConfig {
                         "is a test hook of the drive emulator: simulated clock only (pipeline.clock = \"sim\")".into(),
                     );
                 }
+                if self.plant.deadline_us + e.reply_budget_us > self.pipeline.period_us {
+                    bad(
+                        "hardware.ethercat.reply_budget_us",
+                        format!(
+                            "{} µs: the frame goes out at plant.deadline_us ({} µs) into the period, and its \
+                             wait must end by the next cycle's release ({} µs period)",
+                            e.reply_budget_us, self.plant.deadline_us, self.pipeline.period_us
+                        ),
+                    );
+                }
+                if e.reply_give_up_us < e.reply_budget_us {
+                    bad(
+                        "hardware.ethercat.reply_give_up_us",
+                        format!("{} µs is below reply_budget_us ({} µs)", e.reply_give_up_us, e.reply_budget_us),
+                    );
+                }
                 let name = &e.interface;
                 if self.pipeline.clock == ClockMode::Realtime && name.is_empty() {
                     bad(

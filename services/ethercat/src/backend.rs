@@ -29,7 +29,7 @@
 //!   (pinned to `stages.plant.core` with SCHED_FIFO `stages.plant.priority` + 1 where the host
 //!   allows; a warning otherwise), on `hardware.ethercat.interface`. The cycle polls its frame
 //!   with a waker that unparks it and parks with a deadline, **never longer than
-//!   `hardware.ethercat.reply_budget_us`** (default 150 µs, less than a period):
+//!   `hardware.ethercat.reply_budget_us`** (default 100 µs: the frame goes out at `plant.deadline_us`, 400 µs, and its wait ends by the next release):
 //!   - a reply in the budget is the cycle's inputs;
 //!   - a frame not back by then stays in flight ([`crate::in_flight`]): the cycle's input is
 //!     [`CycleInput::Late`] (the registers not valid, nothing latched), and the next cycles
@@ -87,7 +87,7 @@ pub const MAX_SUBDEVICES: usize = 2;
 pub const MAX_PDI: usize = 32;
 /// Start-up's enabling exchanges: how long after queueing a frame its reply may take (ns). A
 /// round trip on a short segment is some 10–50 µs. In the cycle, `hardware.ethercat.
-/// reply_budget_us` (default 150 µs) and `reply_give_up_us` (default 10 ms, as
+/// reply_budget_us` (default 100 µs) and `reply_give_up_us` (default 10 ms, as
 /// [`RT_REPLY_GIVE_UP_NS`]) apply.
 pub const RT_REPLY_BUDGET_NS: u64 = 150_000;
 /// Real time: how long after its send a frame's reply may still come before the frame is lost
