@@ -3,6 +3,7 @@
 //! model or calibration file is refused; each with exit 2 and a message naming the key.
 
 use backdrive_e2e::*;
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
@@ -89,5 +90,52 @@ fn a_users_set_never_reaches_a_test_hook() {
     let o = backdrive_within(&replay, limit).expect("replay ends");
     let t = exited_with(&o, 2);
     assert!(t.contains("estimator.inject_fault"), "{t}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn mkfifo(p: &std::path::Path) {
+    let c = std::ffi::CString::new(p.to_str().unwrap()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0, "mkfifo {}", p.display());
+}
+
+/// Item 6: a FIFO as `estimator.offset_map` hung the launch (the open blocks without a
+/// writer). Any path that is not a regular file is refused with exit 2 naming the key, at
+/// once: the offset map (a FIFO, /dev/zero, a folder), `--config` itself, and a run folder's
+/// `launch.toml` for the replay. Each run is killed after 60 s, so a hang fails the test.
+#[test]
+fn a_file_that_is_not_a_regular_file_is_refused_without_blocking() {
+    let dir = tmpdir("not-regular");
+    let fifo = dir.join("map.fifo");
+    mkfifo(&fifo);
+    let limit = Duration::from_secs(60);
+    let map_line = "# offset_map = \"calibration/torque-offset.map\"";
+    for (name, path) in [("fifo", fifo.as_path()), ("zero", Path::new("/dev/zero")), ("dir", dir.as_path())] {
+        let cfg = dir.join(format!("{name}.toml"));
+        let text = std::fs::read_to_string(root().join("launch.toml")).unwrap();
+        let text = edited_config(text, "launch.toml", &[(map_line, &format!("offset_map = {:?}", path))], "");
+        std::fs::write(&cfg, text).unwrap();
+        let mut args = os(&["launch", "--sim", "--duration", "0.05", "--config"]);
+        args.push(cfg.as_os_str());
+        args.extend(os(&["--out"]));
+        let out = dir.join(format!("out-{name}"));
+        args.push(out.as_os_str());
+        let t = refused_with_2(&args, limit, "estimator.offset_map", "not a regular file");
+        assert!(t.contains(&path.display().to_string()), "{name}: the message names the file: {t}");
+        assert!(run_dir(&out).is_none(), "{name}: nothing may start");
+    }
+    // --config itself
+    let mut args = os(&["launch", "--sim", "--config"]);
+    args.push(fifo.as_os_str());
+    refused_with_2(&args, limit, "(file)", "not a regular file (a FIFO)");
+    // a run folder whose launch.toml is a FIFO
+    let run = dir.join("run");
+    std::fs::create_dir_all(&run).unwrap();
+    mkfifo(&run.join("launch.toml"));
+    let mut args = os(&["replay"]);
+    args.push(run.as_os_str());
+    let o = backdrive_within(&args, limit).expect("replay of a FIFO launch.toml hangs");
+    let t = exited_with(&o, 2);
+    assert!(t.contains("not a regular file (a FIFO)"), "{t}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -11,6 +11,7 @@
 mod controller;
 mod error;
 mod hardware;
+mod input_file;
 mod joint_b;
 pub mod keys;
 mod parse;
@@ -27,6 +28,7 @@ pub use hardware::{
     Backend, EthercatConfig, HardwareConfig, JointTorqueChannel, SimFault, SimFaultKind, DEFAULT_PRODUCT_CODE,
     DEFAULT_VENDOR_ID,
 };
+pub use input_file::{open_regular, read_regular, read_regular_at_most, InputFileError, MAX_INPUT_FILE_BYTES};
 pub use joint_b::{Condition, IdentifyConfig, JointBConfig};
 pub use keys::{
     check_set_key, check_sets, client_settable_key, is_test_hook, key_of_set, swappable_key, KeyRefusal, SetOrigin,

@@ -101,10 +101,10 @@ impl LaunchConfig {
         Ok(cfg)
     }
 
-    /// Reads and validates a file.
+    /// Reads (a regular file only: [`crate::read_regular`]) and validates a file.
     pub fn load(path: &std::path::Path) -> Result<LaunchConfig, ConfigError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+        let text = crate::read_regular(path).map_err(|e| ConfigError {
             file: file.clone(),
             line: None,
             key: "(file)".into(),

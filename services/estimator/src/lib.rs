@@ -797,8 +797,9 @@ impl JointBEstimator {
         let jb = &cfg.joint_b;
         let id = &cfg.joint.id;
         let ts = cfg.period_ns() as f64 * 1e-9;
-        let read =
-            |p: &String| std::fs::read_to_string(p).map_err(|error| JointBConfigError::Read { path: p.clone(), error });
+        let read = |p: &String| {
+            backdrive_config::read_regular(p).map_err(|error| JointBConfigError::Read { path: p.clone(), error })
+        };
         fn in_file(p: &str) -> impl FnOnce(joint_b::JointBError) -> JointBConfigError + '_ {
             move |error| JointBConfigError::File { path: p.to_string(), error }
         }
@@ -904,7 +905,7 @@ pub fn check_files(cfg: &LaunchConfig) -> Vec<backdrive_config::Violation> {
     use backdrive_config::{PlantModel, Violation};
     let mut v = Vec::new();
     let mut bad = |key: &str, message: String| v.push(Violation { key: key.into(), message });
-    let read = |p: &str| std::fs::read_to_string(p).map_err(|e| format!("{p}: {e}"));
+    let read = |p: &str| backdrive_config::read_regular(p).map_err(|e| format!("{p}: {e}"));
     if cfg.plant.model == PlantModel::JointB {
         let jb = &cfg.joint_b;
         if let Some(p) = &jb.torque_calibration {

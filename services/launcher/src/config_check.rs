@@ -75,7 +75,8 @@ pub fn effective_config(args: &LaunchArgs) -> Result<LaunchConfig, EffectiveConf
     check_controller(&cfg, &args.config.display().to_string())?;
     if let Some(t) = cfg.swap.swap_at_s.iter().find(|t| **t >= cfg.pipeline.duration_s) {
         let key = "swap.swap_at_s";
-        let line = std::fs::read_to_string(&args.config).ok().and_then(|t| backdrive_config::line_of_key(&t, key));
+        let line =
+            backdrive_config::read_regular(&args.config).ok().and_then(|t| backdrive_config::line_of_key(&t, key));
         return Err(EffectiveConfigError::Config(ConfigError {
             file: args.config.display().to_string(),
             line,
@@ -98,7 +99,7 @@ pub fn check_controller(cfg: &LaunchConfig, file: &str) -> Result<(), ConfigErro
     }
     controller::params_from_config(cfg).map(|_| ()).map_err(|e| ConfigError {
         file: file.into(),
-        line: std::fs::read_to_string(file).ok().and_then(|t| backdrive_config::line_of_key(&t, e.key)),
+        line: backdrive_config::read_regular(file).ok().and_then(|t| backdrive_config::line_of_key(&t, e.key)),
         key: e.key.into(),
         message: e.message.to_string(),
     })

@@ -214,20 +214,17 @@ impl std::error::Error for OffsetMapError {}
 /// regular file of at most [`MAX_CLIENT_MAP_BYTES`] is read: a FIFO or a device would block
 /// the supervision loop, which runs this.
 fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), OffsetMapError> {
-    use std::io::Read;
+    use backdrive_config::InputFileError;
     let Some(path) = &cfg.estimator.offset_map else { return Ok(()) };
-    let unreadable = |e: std::io::Error| OffsetMapError::Unreadable { kind: e.kind() };
-    let meta = std::fs::metadata(path).map_err(unreadable)?;
-    if !meta.is_file() {
-        return Err(OffsetMapError::NotAFile);
-    }
-    if meta.len() > MAX_CLIENT_MAP_BYTES {
-        return Err(OffsetMapError::TooLarge);
-    }
-    let mut text = String::new();
-    std::fs::File::open(path)
-        .and_then(|f| f.take(MAX_CLIENT_MAP_BYTES).read_to_string(&mut text))
-        .map_err(unreadable)?;
+    // The one opener of user-named files: never blocks in the open (a FIFO), fstat's the
+    // descriptor it reads.
+    let text = backdrive_config::read_regular_at_most(Path::new(path), MAX_CLIENT_MAP_BYTES).map_err(|e| {
+        match InputFileError::of(&e) {
+            Some(InputFileError::NotRegular { .. }) => OffsetMapError::NotAFile,
+            Some(InputFileError::TooLarge { .. }) => OffsetMapError::TooLarge,
+            None => OffsetMapError::Unreadable { kind: e.kind() },
+        }
+    })?;
     estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
         backdrive_rt::elogln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
         OffsetMapError::NotAMap { joint: cfg.joint.id.clone() }

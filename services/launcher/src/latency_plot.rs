@@ -232,7 +232,7 @@ pub fn plot_latency(
     let ct_path = find_cyclictest(run, cyclictest);
     let ct = match &ct_path {
         Some(p) => {
-            let text = std::fs::read_to_string(p)
+            let text = backdrive_config::read_regular(p)
                 .map_err(|e| LatencyPlotError::Cyclictest { path: p.clone(), why: e.to_string() })?;
             parse_cyclictest(&text).map_err(|why| LatencyPlotError::Cyclictest { path: p.clone(), why })?
         }

@@ -236,6 +236,9 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     for c in clean_stale_runs(std::path::Path::new(&cfg.pipeline.ipc_root)) {
         backdrive_rt::elogln!("backdrive: removed stale iceoryx2 resources of an earlier run: {c}");
     }
+    for c in crate::runfolder::sweep_orphaned_shm(std::path::Path::new("/dev/shm")) {
+        backdrive_rt::elogln!("backdrive: removed orphaned shared memory of an earlier run: {c}");
+    }
     let out = &opts.out;
     let run = match RunFolder::create(&cfg, out) {
         Ok(r) => r,

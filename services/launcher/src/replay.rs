@@ -86,8 +86,8 @@ pub fn run(
         return Err(ReplayError::Tolerance(tolerance));
     }
     let cfg_path = run.join("launch.toml");
-    let text =
-        std::fs::read_to_string(&cfg_path).map_err(|source| ReplayError::NoRun { run: run.to_path_buf(), source })?;
+    let text = backdrive_config::read_regular(&cfg_path)
+        .map_err(|source| ReplayError::NoRun { run: run.to_path_buf(), source })?;
     // A user's --set: never a test hook (backdrive_config::keys).
     let cfg = backdrive_config::with_overrides(
         &text,

@@ -47,6 +47,69 @@ pub fn shm_prefix(pid: u32) -> String {
     format!("bd{pid}_")
 }
 
+/// The largest process id Linux hands out (`PID_MAX_LIMIT` on 64-bit: 2^22): a name with a
+/// larger one was not made by a launcher.
+const PID_MAX_LIMIT: u32 = 1 << 22;
+
+/// The launcher pid of a `/dev/shm` name of the form [`shm_prefix`] makes, `bd<pid>_…`
+/// (decimal without a leading zero, 1 ≤ pid ≤ [`PID_MAX_LIMIT`]); None for any other name.
+pub fn shm_name_pid(name: &str) -> Option<u32> {
+    let rest = name.strip_prefix("bd")?;
+    let end = rest.find(|c: char| !c.is_ascii_digit())?;
+    if end == 0 || end > 7 || rest.starts_with('0') || rest.as_bytes()[end] != b'_' {
+        return None;
+    }
+    let pid: u32 = rest[..end].parse().ok()?;
+    (pid <= PID_MAX_LIMIT).then_some(pid)
+}
+
+/// Whether process `pid` certainly does not exist: `kill(pid, 0)` fails with ESRCH. Success
+/// or EPERM (a process of another user) is a live process, and so is any other answer.
+fn pid_gone(pid: u32) -> bool {
+    let Ok(p) = libc::pid_t::try_from(pid) else { return false };
+    // SAFETY: signal 0 only checks for existence.
+    p > 0 && unsafe { libc::kill(p, 0) } == -1 && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH)
+}
+
+/// Removes the orphaned objects in `shm_dir` (`/dev/shm`): those a launcher left behind when it
+/// died with no run folder to clean after it (a folder removed by hand, a crash during its
+/// start). An entry goes only when all of these hold, so no live pipeline's object and no
+/// other user's is ever touched:
+///
+/// - its name is the project's, `bd<pid>_…` ([`shm_name_pid`]);
+/// - it is a regular file (`lstat`: a symbolic link is neither followed nor removed) owned by
+///   our effective uid (as root: by root only);
+/// - `<pid>` is dead ([`pid_gone`]: ESRCH); a live pid keeps it, whoever runs it, so a reused
+///   pid errs on the safe side (the object stays until that process is gone too).
+///
+/// (In a sticky `/dev/shm` nobody else can replace our file between the check and the
+/// unlink.) Returns one line per dead launcher whose objects were removed.
+pub fn sweep_orphaned_shm(shm_dir: &Path) -> Vec<String> {
+    use std::os::unix::fs::MetadataExt;
+    let me = euid();
+    let mut removed = std::collections::BTreeMap::<u32, usize>::new();
+    for f in std::fs::read_dir(shm_dir).into_iter().flatten().flatten() {
+        let Some(pid) = f.file_name().to_str().and_then(shm_name_pid) else { continue };
+        let Ok(m) = std::fs::symlink_metadata(f.path()) else { continue };
+        if !m.file_type().is_file() || m.uid() != me || !pid_gone(pid) {
+            continue;
+        }
+        if std::fs::remove_file(f.path()).is_ok() {
+            *removed.entry(pid).or_default() += 1;
+        }
+    }
+    removed
+        .into_iter()
+        .map(|(pid, n)| {
+            format!(
+                "{n} objects {}/{}* (launcher pid {pid} is gone, no run folder)",
+                shm_dir.display(),
+                shm_prefix(pid)
+            )
+        })
+        .collect()
+}
+
 /// Why `pipeline.ipc_root` is refused ([`prepare_ipc_root`]); every message names the path.
 #[derive(Debug)]
 pub enum IpcRootError {
@@ -216,7 +279,8 @@ fn remove_shm_objects(prefix: &str) -> usize {
 /// `/dev/shm` follows from the dead launcher's pid (`launcher.pid`): the objects named
 /// `bd<pid>_…` that we own. The folder's `prefix` file is not trusted: a folder whose
 /// `prefix` names anything else is left alone, and so is its iceoryx2 configuration (the dead
-/// nodes are cleaned with one rebuilt from the pid).
+/// nodes are cleaned with one rebuilt from the pid). The launcher then sweeps what no run
+/// folder names ([`sweep_orphaned_shm`]).
 pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
     use std::os::unix::fs::MetadataExt;
     let mut cleaned = Vec::new();
@@ -226,9 +290,9 @@ pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
     let me = euid();
     for e in entries.flatten() {
         let dir = e.path();
-        if e.file_name().to_string_lossy().starts_with('.') {
-            continue; // a run folder being created (see `RunFolder::create`)
-        }
+        // A run folder being created (see `RunFolder::create`): its launcher's pid file is
+        // written first; one whose launcher died before the rename is cleaned like the others.
+        let staging = e.file_name().to_string_lossy().starts_with('.');
         let Ok(meta) = std::fs::symlink_metadata(&dir) else { continue };
         if !meta.is_dir() || meta.uid() != me {
             continue; // not a run folder of ours
@@ -237,7 +301,7 @@ pub fn clean_stale_runs(ipc_root: &Path) -> Vec<String> {
             .ok()
             .and_then(|s| s.trim().parse::<i32>().ok())
             .filter(|p| *p > 0);
-        if pid.is_some_and(pid_alive) {
+        if pid.is_some_and(pid_alive) || (staging && pid.is_none()) {
             continue;
         }
         let young = meta.modified().ok().and_then(|t| t.elapsed().ok());
@@ -465,6 +529,89 @@ mod tests {
         for p in [&foreign, &similar, &theirs] {
             let _ = std::fs::remove_file(p);
         }
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    /// A pid that certainly does not exist: a child of ours, spawned and reaped.
+    fn dead_pid() -> u32 {
+        let mut c = std::process::Command::new("true").spawn().unwrap();
+        let pid = c.id();
+        c.wait().unwrap();
+        pid
+    }
+
+    /// An orphaned `/dev/shm/bd<pid>_…` object (no run folder names it) goes at start-up when
+    /// its pid is dead and we own it, and only then: a live pid's (a child of ours; pid 1's,
+    /// alive whoever owns it), another user's, a symbolic link or a folder with a dead pid's
+    /// name, and names not of the form `bd<pid>_` stay. (Not this process's own pid: tests in
+    /// this binary create run folders, which clear that prefix.)
+    #[test]
+    fn orphaned_shm_objects_of_dead_launchers_are_swept_safely() {
+        use std::os::unix::fs::MetadataExt;
+        let me = std::process::id();
+        let root = std::env::temp_dir().join(format!("bd-sweep-{me}"));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let dead = dead_pid();
+        let orphan = shm_object(&format!("bd{dead}_t{me}_orphan"));
+        let orphan_hb = shm_object(&format!("bd{dead}_hb_t{me}"));
+        let mut alive = std::process::Command::new("sleep").arg("60").spawn().unwrap();
+        let live = shm_object(&format!("bd{}_t{me}_live", alive.id()));
+        let init = shm_object(&format!("bd1_t{me}_init"));
+        let zero = shm_object(&format!("bd0{dead}_t{me}_leading_zero"));
+        let no_sep = shm_object(&format!("bd{dead}t{me}_no_separator"));
+        let huge = shm_object(&format!("bd99999999_t{me}_not_a_pid"));
+        let target = root.join("target");
+        std::fs::write(&target, "x").unwrap();
+        let link = Path::new("/dev/shm").join(format!("bd{dead}_t{me}_link"));
+        let _ = std::fs::remove_file(&link);
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        let folder = Path::new("/dev/shm").join(format!("bd{dead}_t{me}_folder"));
+        let _ = std::fs::remove_dir_all(&folder);
+        std::fs::create_dir(&folder).unwrap();
+        // SAFETY: no preconditions.
+        let root_user = unsafe { libc::geteuid() } == 0;
+        let theirs = shm_object(&format!("bd{dead}_t{me}_theirs"));
+        if root_user {
+            std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
+        }
+        // a run folder whose launcher died while creating it (before its rename), and one
+        // being created (its pid file not written yet)
+        let dead_creating = dead_pid();
+        let staging_dead = root.join(format!(".20250101-000000-{dead_creating}"));
+        std::fs::create_dir_all(&staging_dead).unwrap();
+        std::fs::write(staging_dead.join("launcher.pid"), dead_creating.to_string()).unwrap();
+        let staging_new = root.join(".20250101-000000-1");
+        std::fs::create_dir_all(&staging_new).unwrap();
+        // what `backdrive launch` does at start-up
+        let cleaned = clean_stale_runs(&root);
+        assert!(!staging_dead.exists(), "{cleaned:?}");
+        assert!(staging_new.exists(), "a folder being created is left to its launcher");
+        let cleaned = sweep_orphaned_shm(Path::new("/dev/shm"));
+        let _ = alive.kill();
+        let _ = alive.wait();
+        assert!(!orphan.exists() && !orphan_hb.exists(), "a dead launcher's objects go: {cleaned:?}");
+        assert!(cleaned.iter().any(|c| c.contains(&format!("launcher pid {dead} "))), "{cleaned:?}");
+        for (p, why) in [
+            (&live, "a live launcher's"),
+            (&init, "pid 1's"),
+            (&zero, "a name with a leading zero"),
+            (&no_sep, "a name without `_` after the pid"),
+            (&huge, "a pid above PID_MAX_LIMIT"),
+            (&folder, "a folder"),
+        ] {
+            assert!(p.exists(), "{why} object was removed: {}", p.display());
+        }
+        assert!(std::fs::symlink_metadata(&link).is_ok_and(|m| m.file_type().is_symlink()), "the link stays");
+        assert!(target.exists(), "a link is never followed");
+        if root_user {
+            assert!(theirs.exists(), "another user's object is never removed");
+            assert_eq!(std::fs::metadata(&theirs).unwrap().uid(), 65534);
+        }
+        for p in [&live, &init, &zero, &no_sep, &huge, &link, &theirs] {
+            let _ = std::fs::remove_file(p);
+        }
+        let _ = std::fs::remove_dir(&folder);
         let _ = std::fs::remove_dir_all(&root);
     }
 

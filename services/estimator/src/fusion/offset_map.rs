@@ -151,15 +151,15 @@ impl TorqueOffsetMap {
         Self::from_file(file)
     }
 
-    /// Reads and parses a map file (see [`parse_bounded`](Self::parse_bounded)); errors start
-    /// with the file's path.
+    /// Reads (a regular file only: [`backdrive_config::read_regular`]) and parses a map file
+    /// (see [`parse_bounded`](Self::parse_bounded)); errors start with the file's path.
     pub fn load_file(
         path: &std::path::Path,
         expected_joint: &str,
         max_abs_offset_nm: f64,
     ) -> Result<Self, LoadMapError> {
-        let text =
-            std::fs::read_to_string(path).map_err(|error| LoadMapError::Read { path: path.to_path_buf(), error })?;
+        let text = backdrive_config::read_regular(path)
+            .map_err(|error| LoadMapError::Read { path: path.to_path_buf(), error })?;
         Self::parse_bounded(&text, expected_joint, max_abs_offset_nm)
             .map_err(|error| LoadMapError::Map { path: path.to_path_buf(), error })
     }
