@@ -156,9 +156,10 @@ pub mod flags {
     /// (`sensor.max_motor_speed_rad_per_s`, `sensor.max_torque_rate_nm_per_s`), or such a
     /// fault has latched (sensor-reader).
     pub const FAULT_RATE: u32 = 1 << 15;
-    /// The Torque Encoder's channels disagreed (`TORQUE_DISAGREE`) for longer than
-    /// `estimator.disagree_cycles`: the joint torque cannot be trusted and the estimate is
-    /// invalid (latched until restart).
+    /// The joint torque cannot be trusted and the estimate is invalid (latched until restart):
+    /// the Torque Encoder's channels disagreed (`TORQUE_DISAGREE`) for longer than
+    /// `estimator.disagree_cycles`, or the motor side contradicted it (`TORQUE_INCONSISTENT`)
+    /// for `estimator.motor_check_persist_s`.
     pub const TORQUE_UNTRUSTED: u32 = 1 << 16;
     /// Estimator output of a generation on trial that refused the active one's snapshot (of
     /// another estimator kind or content version: an incompatible build). It can never take
@@ -176,6 +177,12 @@ pub mod flags {
     /// The drive reports a fault (CiA 402 statusword: fault or fault reaction active), is not
     /// in operation enabled, or shows another mode of operation than the one commanded.
     pub const FAULT_DRIVE: u32 = 1 << 20;
+    /// The measured joint torque is not the one the motor side implies (paper 000 eq. 2: the
+    /// drive's torque, the motor's acceleration and the friction envelope) beyond the
+    /// estimator's derived bound this cycle: a fault common to both Torque Encoder channels,
+    /// which their comparison cannot see. Not a fault bit by itself; persisting, it makes the
+    /// torque `TORQUE_UNTRUSTED`.
+    pub const TORQUE_INCONSISTENT: u32 = 1 << 21;
     /// Any fault bit: a sample carrying one is never valid, whatever its `VALID` bit says.
     pub const ANY_FAULT: u32 = FAULT_NAN | FAULT_RANGE | FAULT_RATE | TORQUE_UNTRUSTED | FAULT_BUS | FAULT_DRIVE;
 }

@@ -97,6 +97,32 @@ pub struct EstimatorConfig {
     /// is then invalid (`TORQUE_UNTRUSTED`, latched), so the controller's hold-then-safe path
     /// runs. Default 20 = 10 ms at 2 kHz; at most 100 ms.
     pub disagree_cycles: u32,
+    /// The motor-side check of the joint torque (paper 000 eq. 2; `estimator::motor_side_check`):
+    /// the measured torque against the one the drive's torque and the motor's acceleration
+    /// imply, within a bound derived from the terms below, the nominal `[joint]` model and the
+    /// `[sensor]` resolutions. Beyond it for `motor_check_persist_s` the torque is untrusted
+    /// (`TORQUE_UNTRUSTED`, latched), as after a channel disagreement. It catches what the
+    /// channel comparison cannot: a fault common to both channels (a biased zero).
+    pub motor_check: bool,
+    /// The largest friction at rest, F_s (breakaway), motor side (Nm). Reading notes: 0.04.
+    pub motor_check_static_friction_nm: f64,
+    /// The viscous friction b, motor side (Nm·s/rad). Reading notes: 2e-4.
+    pub motor_check_viscous_friction_nms_per_rad: f64,
+    /// The relative uncertainty of `joint.j_m_kgm2`. Default 0.1: the rotor is a datasheet value
+    /// (1.01e-5), the wave generator a catalogue value (1.93e-5); Exp. 1's critically damped
+    /// gains imply a J within 2 % of J_m + J_L/N².
+    pub motor_check_inertia_uncertainty: f64,
+    /// The accuracy of the drive's torque, motor side (Nm). 0: an ideal torque source (the
+    /// reading notes, item 7); a real drive's, e.g. its current loop's error × the torque
+    /// constant.
+    pub motor_check_drive_torque_accuracy_nm: f64,
+    /// The accuracy of the measured joint torque, link side (Nm): the Torque Encoder's 2.5 % of
+    /// its 200 Nm range (paper 000 V.2), covering its ±2 Nm hysteresis and offset (II.E).
+    pub motor_check_torque_accuracy_nm: f64,
+    /// How long the residual must stay beyond the bound before the torque is untrusted (s).
+    /// Default 50 ms = 1.5 observer time constants (1/L): a transient the model does not
+    /// cover (commands the drive did not apply) decays at that rate.
+    pub motor_check_persist_s: f64,
     /// Fault injection for testing the hot-swap's rollback (never set on a robot).
     pub inject_fault: InjectFault,
     /// Cycles after the start (or after the snapshot, for a new generation) before the fault.
@@ -132,6 +158,13 @@ impl Default for EstimatorConfig {
             max_correction_nm_per_s: 0.5,
             disagreement_nm: 5.0,
             disagree_cycles: 20,
+            motor_check: true,
+            motor_check_static_friction_nm: 0.04,
+            motor_check_viscous_friction_nms_per_rad: 2.0e-4,
+            motor_check_inertia_uncertainty: 0.1,
+            motor_check_drive_torque_accuracy_nm: 0.0,
+            motor_check_torque_accuracy_nm: 5.0,
+            motor_check_persist_s: 0.05,
             inject_fault: InjectFault::None,
             inject_after_cycles: 0,
         }

@@ -6,7 +6,11 @@
 //!   resolution, corrects drift at a bounded rate, flags disagreement, and subtracts the
 //!   calibrated angle-dependent offset map (II.D–II.E);
 //! - friction estimate τ̂_f by [`friction_observer::FrictionObserver`], eq. (6)–(7), from the
-//!   torque applied to the motor over the last period.
+//!   torque applied to the motor over the last period;
+//! - the motor-side check of the joint torque ([`motor_side_check::MotorSideCheck`], eq. 2):
+//!   a measured torque the drive and the motor do not imply beyond a derived bound for
+//!   `estimator.motor_check_persist_s` is untrusted (`TORQUE_UNTRUSTED`, latched), as a
+//!   channel disagreement is; `TORQUE_INCONSISTENT` while beyond.
 //!
 //! Hot-swap ([`swap`]): every estimator answers a newer generation's snapshot request with
 //! its complete state; a new one started with `--shadow` waits for that state, restores it and
@@ -15,6 +19,7 @@
 pub mod friction_observer;
 pub mod fusion;
 pub mod joint_b;
+pub mod motor_side_check;
 pub mod swap;
 
 use backdrive_config::InjectFault;
@@ -27,6 +32,7 @@ use backdrive_types::{
 };
 use friction_observer::{FrictionObserver, FrictionObserverParams};
 use fusion::{FusionParams, TorqueEncoderFusion, TorqueOffsetMap};
+use motor_side_check::{MotorSideCheck, MotorSideInputs, MotorSideParams};
 
 /// Estimation algorithm of the estimator process (no IPC; one call per cycle).
 pub trait JointEstimator {
@@ -158,6 +164,8 @@ pub struct JointAEstimator {
     diff: DifferenceEstimator,
     pub fusion: Option<TorqueEncoderFusion>,
     pub observer: Option<FrictionObserver>,
+    /// The motor-side check of the joint torque (`estimator.motor_check`).
+    pub check: Option<MotorSideCheck>,
     /// Fraction of a period before a new command takes effect (the actuation phase / P).
     delay_fraction: f64,
     /// Applied commands by cycle.
@@ -188,6 +196,25 @@ impl std::error::Error for JointAConfigError {
             JointAConfigError::OffsetMap(e) => Some(e),
             JointAConfigError::Observer(e) => Some(e),
         }
+    }
+}
+
+/// The motor-side check's parameters from the estimator's nominal model (`[joint]`), the sensor
+/// data sheet (`[sensor]`) and its `estimator.motor_check_*` keys; never from `[plant]`.
+pub fn motor_side_params(cfg: &LaunchConfig) -> MotorSideParams {
+    let e = &cfg.estimator;
+    MotorSideParams {
+        gear_ratio: cfg.joint.gear_ratio,
+        j_m_kgm2: cfg.joint.j_m_kgm2,
+        inertia_uncertainty: e.motor_check_inertia_uncertainty,
+        static_friction_nm: e.motor_check_static_friction_nm,
+        viscous_friction_nms_per_rad: e.motor_check_viscous_friction_nms_per_rad,
+        drive_torque_accuracy_nm: e.motor_check_drive_torque_accuracy_nm,
+        torque_accuracy_nm: e.motor_check_torque_accuracy_nm,
+        torque_resolution_nm: cfg.sensor.te_incremental_resolution_nm,
+        encoder_resolution_rad: std::f64::consts::TAU / f64::from(cfg.sensor.encoder_counts_per_rev.max(1)),
+        period_s: cfg.period_ns() as f64 * 1e-9,
+        persist_s: e.motor_check_persist_s,
     }
 }
 
@@ -231,10 +258,15 @@ impl JointAEstimator {
             None
         };
         let delay_fraction = cfg.pipeline.actuation_delay_us as f64 / cfg.pipeline.period_us as f64;
+        let check = e.motor_check.then(|| {
+            let own_l = (!e.friction_observer).then_some(e.observer_gain_per_s);
+            MotorSideCheck::new(motor_side_params(cfg), own_l)
+        });
         Ok(JointAEstimator {
             diff: DifferenceEstimator::new(j.gear_ratio),
             fusion,
             observer,
+            check,
             delay_fraction,
             applied: AppliedHistory::default(),
         })
@@ -255,7 +287,8 @@ impl JointEstimator for JointAEstimator {
     const SNAPSHOT_KIND: u32 = 1;
 
     /// Slots: 0–1 θ_{k−1}; 2–9 fusion, 10 fusion present; 11–14 observer, 15 observer present,
-    /// 16 its gain L; 17–24 applied commands by cycle.
+    /// 16 its gain L; 17–24 applied commands by cycle; 25–31 the motor-side check (its latch
+    /// included; a snapshot of 25 slots, from a build without it, restarts the check clean).
     fn snapshot(&self, s: &mut [f64; SNAPSHOT_SLOTS]) -> u32 {
         put_opt(s, 0, self.diff.last_theta_m_rad);
         if let Some(f) = &self.fusion {
@@ -268,7 +301,10 @@ impl JointEstimator for JointAEstimator {
             s[16] = o.gain_per_s();
         }
         self.applied.snapshot(&mut s[17..25]);
-        25
+        if let Some(c) = &self.check {
+            s[25..32].copy_from_slice(&c.snapshot());
+        }
+        32
     }
 
     fn restore(&mut self, s: &[f64; SNAPSHOT_SLOTS], len: u32) -> Result<(), &'static str> {
@@ -290,6 +326,9 @@ impl JointEstimator for JointAEstimator {
             }
         }
         self.applied.merge_snapshot(&s[17..25]);
+        if let (Some(c), true) = (&mut self.check, len >= 32) {
+            c.restore(&[s[25], s[26], s[27], s[28], s[29], s[30], s[31]]);
+        }
         Ok(())
     }
 
@@ -326,6 +365,23 @@ impl JointEstimator for JointAEstimator {
                 out.tau_f_hat_nm = 0.0;
             }
             out.diag[0] = ob.omega_hat_rad_s();
+        }
+        if let Some(c) = &mut self.check {
+            if torque_ready {
+                let x =
+                    MotorSideInputs { tau_m_nm: tau_m, omega_m_rad_s: out.omega_m_rad_s, tau_t_nm: out.tau_t_nm, dt_s };
+                let st = c.update(&x, self.observer.as_ref());
+                out.diag[3] = st.residual_nm;
+                if st.beyond {
+                    f |= flags::TORQUE_INCONSISTENT;
+                }
+            } else {
+                c.reset(out.omega_m_rad_s);
+            }
+            if c.untrusted() {
+                // The channel disagreement's reaction: an invalid estimate, hold, then stop.
+                f |= flags::TORQUE_UNTRUSTED;
+            }
         }
         f
     }
