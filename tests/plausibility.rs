@@ -15,8 +15,20 @@ const P_S: f64 = 5e-4;
 /// Runs the shipped configuration on the simulated clock for `duration` with `plant` lines
 /// added to `[plant]`; returns its trace.
 fn sim_run(name: &str, plant: &str, duration: &str) -> Vec<TraceRow> {
+    sim_run_with(name, plant, "", duration)
+}
+
+/// As [`sim_run`], with `estimator` lines added to `[estimator]`.
+fn sim_run_with(name: &str, plant: &str, estimator: &str, duration: &str) -> Vec<TraceRow> {
     let dir = tmpdir(name);
-    let cfg = config(&dir, &[("substeps = 20\n", &format!("substeps = 20\n{plant}\n"))], "");
+    let cfg = config(
+        &dir,
+        &[
+            ("substeps = 20\n", &format!("substeps = 20\n{plant}\n")),
+            ("[estimator]\n", &format!("[estimator]\n{estimator}\n")),
+        ],
+        "",
+    );
     let (o, run) = launch(&cfg, &dir.join("runs"), &["--sim", "--duration", duration]);
     // Invalid sensor data drove the motor to its safe zero: the run is DEGRADED (exit 4).
     exited_with(&o, 4);
@@ -81,10 +93,12 @@ fn a_torque_encoder_jump_never_drives_the_motor() {
 /// The incremental channel drifting at 20 Nm/s, 40× the fusion's 0.5 Nm/s correction bound:
 /// the channels' residual passes the 5 Nm accuracy and TORQUE_DISAGREE shows in the trace;
 /// 20 cycles (`estimator.disagree_cycles`) later the estimate is TORQUE_UNTRUSTED, and after
-/// the controller's 3 hold cycles the motor gets exactly 0 to the end (latched).
+/// the controller's 3 hold cycles the motor gets exactly 0 to the end (latched). The
+/// motor-side check is off here: it sees the drifting torque first (tests/motor_side_check.rs),
+/// and this is the channel comparison's path.
 #[test]
 fn a_persistent_torque_disagreement_stops_the_motor() {
-    let rows = sim_run("plaus-dis", "torque_encoder.inc_drift_nm_per_s = 20.0", "1.5");
+    let rows = sim_run_with("plaus-dis", "torque_encoder.inc_drift_nm_per_s = 20.0", "motor_check = false", "1.5");
     let first = |bit: u32| rows.iter().find(|r| r.est_flags & bit != 0).map(|r| r.cmd_cycle);
     let d = first(TORQUE_DISAGREE).expect("TORQUE_DISAGREE never in the trace");
     let u = first(TORQUE_UNTRUSTED).expect("TORQUE_UNTRUSTED never in the trace");
