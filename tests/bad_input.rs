@@ -139,3 +139,64 @@ fn a_file_that_is_not_a_regular_file_is_refused_without_blocking() {
     assert!(t.contains("not a regular file (a FIFO)"), "{t}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Item 4: a joint-B friction model with E_c = 11.5 V (near the 12 V supply), E_c = 1e300 V or
+/// E_v = 1e6 V·s/rad was accepted (86 cycles at full voltage, verdict OK). Every coefficient of
+/// every model and calibration file has its plausible range (`backdrive_config::plausible`):
+/// each is refused at launch with exit 2, the message naming the key, the file, the
+/// coefficient, the value and the bound. The notes' model (E_c = 1.8295 V, E_v = 0.030374
+/// V·s/rad) still launches.
+#[test]
+fn an_implausible_model_file_is_refused_at_launch() {
+    let dir = tmpdir("implausible-model");
+    let base = std::fs::read_to_string(root().join("configs/joint-b.toml")).unwrap();
+    let limit = Duration::from_secs(120);
+    let launch_with = |name: &str, key: &str, file_text: &str| -> (Option<Output>, std::path::PathBuf) {
+        let file = dir.join(format!("{name}.toml-file"));
+        std::fs::write(&file, file_text).unwrap();
+        let line = format!("step_at_s = 0.5\n{} = \"{}\"", key.trim_start_matches("joint_b."), file.display());
+        let cfg = dir.join(format!("{name}.toml"));
+        std::fs::write(&cfg, edited_config(base.clone(), "joint-b.toml", &[("step_at_s = 0.5", &line)], "")).unwrap();
+        let out = dir.join(format!("out-{name}"));
+        let mut args = os(&["launch", "--sim", "--duration", "0.05", "--config"]);
+        args.push(cfg.as_os_str());
+        args.push(std::ffi::OsStr::new("--out"));
+        args.push(out.as_os_str());
+        (backdrive_within(&args, limit), file)
+    };
+    let model =
+        |e_c: &str, e_v: &str| format!("version = 1\njoint = \"joint-b\"\ne_c_v = {e_c}\ne_v_vs_per_rad = {e_v}\n");
+    let (o, _) = launch_with("nominal", "joint_b.friction_model", &model("1.8295", "0.030374"));
+    exited_with(&o.expect("the nominal run ends"), 0);
+    for (name, key, file_text, want) in [
+        (
+            "ec-near-supply",
+            "joint_b.friction_model",
+            model("11.5", "0.030374"),
+            "`e_c_v`: e_c_v = 11.5 V is implausible: allowed 0 ..= 6 V",
+        ),
+        ("ec-huge", "joint_b.friction_model", model("1e300", "0.030374"), "`e_c_v`: e_c_v = 1e300 V is implausible"),
+        (
+            "ev-huge",
+            "joint_b.friction_model",
+            model("1.8295", "1e6"),
+            "`e_v_vs_per_rad`: e_v_vs_per_rad = 1000000 V·s/rad is implausible",
+        ),
+        (
+            "cal-offset",
+            "joint_b.torque_calibration",
+            "version = 1\njoint = \"joint-b\"\na_nm_per_v = 6.53\nb_nm = 50.0\n".to_string(),
+            "`b_nm`: b_nm = 50 Nm is implausible: allowed ±2 Nm",
+        ),
+    ] {
+        let (o, file) = launch_with(name, key, &file_text);
+        let o = o.unwrap_or_else(|| panic!("{name}: the launch hangs"));
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{name}: {t}");
+        assert!(t.contains(&format!("key `{key}`")), "{name}: names the key: {t}");
+        assert!(t.contains(&file.display().to_string()) && t.contains("line "), "{name}: names the file and line: {t}");
+        assert!(t.contains(want), "{name}: names the value and the bound ({want}): {t}");
+        assert!(run_dir(&dir.join(format!("out-{name}"))).is_none(), "{name}: nothing may start");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -16,6 +16,7 @@ mod joint_b;
 pub mod keys;
 mod parse;
 mod pipeline;
+pub mod plausible;
 mod plant;
 pub mod ranges;
 mod sensor;

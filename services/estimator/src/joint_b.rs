@@ -149,21 +149,10 @@ pub enum JointBError {
     CalibrationOffset { value: f64 },
     /// The friction model's values are not finite.
     FrictionNotFinite { e_c_v: f64, e_v_vs_per_rad: f64 },
-    /// Implausible calibration: the slope is not positive (flipped sign).
-    SlopeSign { a_nm_per_v: f64 },
-    /// Implausible calibration: the slope is outside `lo..=hi` Nm/V.
-    SlopeRange { a_nm_per_v: f64, lo: f64, hi: f64 },
-    /// Implausible calibration: |offset| above `max` Nm.
-    OffsetRange { b_nm: f64, max: f64 },
-    /// Implausible friction model: negative Coulomb part.
-    NegativeCoulomb { e_c_v: f64 },
-    /// Implausible friction model: negative viscous + back-EMF part.
-    NegativeViscous { e_v_vs_per_rad: f64 },
-    /// A file that is not a valid calibration or model for the joint (TOML, keys, version,
-    /// joint, finite values: the key and its line are named).
+    /// A file that is not a valid, plausible calibration or model for the joint (TOML, keys,
+    /// version, joint, finite values, the plausible ranges of `backdrive_config::plausible`:
+    /// the key, its line, the value and the bound are named).
     File(Box<backdrive_ident::FileError>),
-    /// A file whose values parse but are implausible (`error` says which and the bound).
-    ImplausibleFile { what: &'static str, error: Box<JointBError> },
 }
 
 impl std::fmt::Display for JointBError {
@@ -181,25 +170,7 @@ impl std::fmt::Display for JointBError {
             E::FrictionNotFinite { e_c_v, e_v_vs_per_rad } => {
                 write!(f, "friction model values must be finite, got E_c={e_c_v}, E_v={e_v_vs_per_rad}")
             }
-            E::SlopeSign { a_nm_per_v } => write!(
-                f,
-                "a_nm_per_v = {a_nm_per_v}: the slope must be positive (paper 001 eq. 11: τ = 6.53·e + 0.20), the sign is flipped"
-            ),
-            E::SlopeRange { a_nm_per_v, lo, hi } => {
-                write!(f, "a_nm_per_v = {a_nm_per_v} is implausible: expected {lo}..={hi} Nm/V (eq. 11: 6.53 Nm/V)")
-            }
-            E::OffsetRange { b_nm, max } => {
-                write!(f, "b_nm = {b_nm} is implausible: |b| must be at most {max} Nm (eq. 11: 0.20 Nm)")
-            }
-            E::NegativeCoulomb { e_c_v } => {
-                write!(f, "e_c_v = {e_c_v} V must not be negative (Coulomb friction dissipates)")
-            }
-            E::NegativeViscous { e_v_vs_per_rad } => write!(
-                f,
-                "e_v_vs_per_rad = {e_v_vs_per_rad} V·s/rad must not be negative (viscous friction and back-EMF)"
-            ),
             E::File(e) => write!(f, "{e}"),
-            E::ImplausibleFile { what, error } => write!(f, "{what} file: {error}"),
         }
     }
 }

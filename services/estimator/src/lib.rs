@@ -225,12 +225,8 @@ impl JointAEstimator {
         let fusion = if e.fusion {
             let map = match &e.offset_map {
                 Some(path) => Some(
-                    TorqueOffsetMap::load_file(
-                        std::path::Path::new(path),
-                        &j.id,
-                        TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm),
-                    )
-                    .map_err(JointAConfigError::OffsetMap)?,
+                    TorqueOffsetMap::load_file(std::path::Path::new(path), cfg)
+                        .map_err(JointAConfigError::OffsetMap)?,
                 ),
                 None => None,
             };
@@ -860,11 +856,11 @@ impl JointBEstimator {
             move |error| JointBConfigError::File { path: p.to_string(), error }
         }
         let calibration = match &jb.torque_calibration {
-            Some(p) => joint_b::TorqueSensorCalibration::parse(&read(p)?, id).map_err(in_file(p))?,
+            Some(p) => joint_b::TorqueSensorCalibration::parse(&read(p)?, cfg).map_err(in_file(p))?,
             None => joint_b::TorqueSensorCalibration::paper_001(id)?,
         };
         let model = match &jb.friction_model {
-            Some(p) => joint_b::FrictionModel::parse(&read(p)?, id).map_err(in_file(p))?,
+            Some(p) => joint_b::FrictionModel::parse(&read(p)?, cfg).map_err(in_file(p))?,
             None => joint_b::FrictionModel::joint_b(id)?,
         };
         let ff = joint_b::FrictionFeedForward::from_model(&model, ts, jb.e_max_v)?;
@@ -954,9 +950,9 @@ impl JointEstimator for JointBEstimator {
 /// The estimator process, generation `ctx.generation` (shadow when started by a hot-swap).
 /// The files the configuration names that the estimator would load, checked before a launch
 /// (the launcher registers this with [`backdrive_config::set_file_check`], so a bad file is a
-/// bad configuration: exit 2, with the key and its line). The offset map's entries are bounded
-/// by [`TorqueOffsetMap::plausible_bound_nm`] of `sensor.max_abs_tau_t_nm`; joint B's
-/// calibration and friction model must be plausible (see their `check_plausible`).
+/// bad configuration: exit 2, with the key and its line). Every coefficient of every file
+/// must be within its plausible range for `cfg` (the one table, `backdrive_config::plausible`);
+/// the message names the file, the coefficient, its line, the value and the bound.
 pub fn check_files(cfg: &LaunchConfig) -> Vec<backdrive_config::Violation> {
     use backdrive_config::{PlantModel, Violation};
     let mut v = Vec::new();
@@ -965,23 +961,22 @@ pub fn check_files(cfg: &LaunchConfig) -> Vec<backdrive_config::Violation> {
     if cfg.plant.model == PlantModel::JointB {
         let jb = &cfg.joint_b;
         if let Some(p) = &jb.torque_calibration {
-            if let Err(e) = read(p).and_then(|t| {
-                joint_b::TorqueSensorCalibration::parse(&t, &cfg.joint.id).map_err(|e| format!("{p}: {e}"))
-            }) {
+            if let Err(e) =
+                read(p).and_then(|t| joint_b::TorqueSensorCalibration::parse(&t, cfg).map_err(|e| format!("{p}: {e}")))
+            {
                 bad("joint_b.torque_calibration", e);
             }
         }
         if let Some(p) = &jb.friction_model {
             if let Err(e) =
-                read(p).and_then(|t| joint_b::FrictionModel::parse(&t, &cfg.joint.id).map_err(|e| format!("{p}: {e}")))
+                read(p).and_then(|t| joint_b::FrictionModel::parse(&t, cfg).map_err(|e| format!("{p}: {e}")))
             {
                 bad("joint_b.friction_model", e);
             }
         }
     } else if let (true, Some(p)) = (cfg.estimator.fusion, &cfg.estimator.offset_map) {
-        let bound = TorqueOffsetMap::plausible_bound_nm(cfg.sensor.max_abs_tau_t_nm);
-        if let Err(e) = TorqueOffsetMap::load_file(std::path::Path::new(p), &cfg.joint.id, bound) {
-            bad("estimator.offset_map", format!("{e} (10 % of sensor.max_abs_tau_t_nm)"));
+        if let Err(e) = TorqueOffsetMap::load_file(std::path::Path::new(p), cfg) {
+            bad("estimator.offset_map", e.to_string());
         }
     }
     v

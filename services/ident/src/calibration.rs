@@ -44,15 +44,30 @@ impl TorqueSensorCalibrationFile {
         file::to_toml(Self::COMMENT, self)
     }
 
+    /// The `launch.toml` key that names this file (its rules in [`backdrive_config::plausible`]).
+    pub const CONFIG_KEY: &'static str = "joint_b.torque_calibration";
+
     /// Parses [`to_toml`](Self::to_toml) output: refuses unknown, missing or mistyped keys,
     /// another `version`, a file for another joint than `expected_joint` and non-finite
-    /// values, naming the key and its line. Plausibility is the loader's (the estimator's).
+    /// values, naming the key and its line. Plausibility is
+    /// [`from_toml_plausible`](Self::from_toml_plausible)'s.
     pub fn from_toml(text: &str, expected_joint: &str) -> Result<Self, FileError> {
         let f: Self = file::from_toml(text, Self::WHAT)?;
         let at = Locator { text, what: Self::WHAT };
         at.check_header(f.version, &f.joint, expected_joint)?;
         at.check_finite("a_nm_per_v", f.a_nm_per_v)?;
         at.check_finite("b_nm", f.b_nm)?;
+        Ok(f)
+    }
+
+    /// As [`from_toml`](Self::from_toml) for `cfg`'s joint, and every coefficient within its
+    /// plausible range for `cfg` ([`backdrive_config::plausible`]): what a loader calls.
+    pub fn from_toml_plausible(text: &str, cfg: &backdrive_config::LaunchConfig) -> Result<Self, FileError> {
+        let f = Self::from_toml(text, &cfg.joint.id)?;
+        let at = Locator { text, what: Self::WHAT };
+        for (key, value) in [("a_nm_per_v", f.a_nm_per_v), ("b_nm", f.b_nm)] {
+            at.check_plausible(cfg, Self::CONFIG_KEY, key, (key, None), value)?;
+        }
         Ok(f)
     }
 }

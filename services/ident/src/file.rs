@@ -38,8 +38,9 @@ pub enum Problem {
     PointCount { count: usize, max: usize },
     /// A map point's θ_L is not above the previous point's.
     NotIncreasing { previous_rad: f64, theta_l_rad: f64 },
-    /// A map point's |offset_nm| is above the plausibility bound.
-    OutOfBounds { value: f64, bound: f64 },
+    /// A coefficient outside its plausible range ([`backdrive_config::plausible`]: the value
+    /// and the bound).
+    Implausible(backdrive_config::plausible::Implausible),
 }
 
 impl std::fmt::Display for FileError {
@@ -65,9 +66,7 @@ impl std::fmt::Display for FileError {
             Problem::NotIncreasing { previous_rad, theta_l_rad } => {
                 write!(f, ": theta_l_rad not strictly increasing ({previous_rad} then {theta_l_rad})")
             }
-            Problem::OutOfBounds { value, bound } => {
-                write!(f, ": offset_nm {value} is beyond the plausibility bound ±{bound} Nm")
-            }
+            Problem::Implausible(e) => write!(f, ": {e}"),
         }
     }
 }
@@ -129,6 +128,21 @@ impl Locator<'_> {
             ));
         }
         Ok(())
+    }
+
+    /// `value` of coefficient `rule_key` (`points[].offset_nm`), reported at `key` (array
+    /// `index`), is within its plausible range for `cfg` ([`backdrive_config::plausible`]).
+    pub(crate) fn check_plausible(
+        &self,
+        cfg: &backdrive_config::LaunchConfig,
+        file_key: &str,
+        rule_key: &str,
+        (key, index): (&str, Option<usize>),
+        value: f64,
+    ) -> Result<(), FileError> {
+        let bound = backdrive_config::plausible::bound(cfg, file_key, rule_key)
+            .unwrap_or_else(|| panic!("{file_key} `{rule_key}` has no rule in backdrive_config::plausible"));
+        bound.check(value).map_err(|e| self.error(key, index, Problem::Implausible(e)))
     }
 
     pub(crate) fn check_finite(&self, key: &str, value: f64) -> Result<(), FileError> {

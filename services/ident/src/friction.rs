@@ -48,6 +48,9 @@ impl FrictionModelFile {
         file::to_toml(Self::COMMENT, self)
     }
 
+    /// The `launch.toml` key that names this file (its rules in [`backdrive_config::plausible`]).
+    pub const CONFIG_KEY: &'static str = "joint_b.friction_model";
+
     /// Parses [`to_toml`](Self::to_toml) output (as
     /// [`TorqueSensorCalibrationFile::from_toml`](crate::TorqueSensorCalibrationFile::from_toml)).
     pub fn from_toml(text: &str, expected_joint: &str) -> Result<Self, FileError> {
@@ -56,6 +59,18 @@ impl FrictionModelFile {
         at.check_header(f.version, &f.joint, expected_joint)?;
         at.check_finite("e_c_v", f.e_c_v)?;
         at.check_finite("e_v_vs_per_rad", f.e_v_vs_per_rad)?;
+        Ok(f)
+    }
+
+    /// As [`from_toml`](Self::from_toml) for `cfg`'s joint, and both parts within their
+    /// plausible ranges for `cfg` ([`backdrive_config::plausible`]: E_c at most half the
+    /// supply, E_v at one encoder count per period likewise): what a loader calls.
+    pub fn from_toml_plausible(text: &str, cfg: &backdrive_config::LaunchConfig) -> Result<Self, FileError> {
+        let f = Self::from_toml(text, &cfg.joint.id)?;
+        let at = Locator { text, what: Self::WHAT };
+        for (key, value) in [("e_c_v", f.e_c_v), ("e_v_vs_per_rad", f.e_v_vs_per_rad)] {
+            at.check_plausible(cfg, Self::CONFIG_KEY, key, (key, None), value)?;
+        }
         Ok(f)
     }
 }

@@ -21,6 +21,58 @@ pub use friction::{fit_friction, FrictionModelFile, DEFAULT_MIN_ABS_OMEGA_RAD_S}
 pub use lsq::{least_squares, FitError, FitStats, LeastSquares, RCOND_MIN};
 pub use offset_map::{fit_torque_offset_map, TorqueOffsetMapFile, MAX_MAP_POINTS};
 
+/// Every coefficient of every file kind has its rule in `backdrive_config::plausible` (a
+/// missing one panics in `from_toml_plausible`), and the nominal files of the papers pass.
+#[cfg(test)]
+mod plausible_tests {
+    use super::*;
+
+    #[test]
+    fn every_coefficient_has_a_rule_and_the_papers_values_pass() {
+        let mut cfg = backdrive_config::LaunchConfig::default();
+        cfg.joint.id = "B".into();
+        cfg.sensor.encoder_counts_per_rev = 2048;
+        let cal = TorqueSensorCalibrationFile::new("B", 6.53, 0.20);
+        assert_eq!(TorqueSensorCalibrationFile::from_toml_plausible(&cal.to_toml(), &cfg).unwrap(), cal);
+        let fr = FrictionModelFile::new("B", 1.8295, 0.030374);
+        assert_eq!(FrictionModelFile::from_toml_plausible(&fr.to_toml(), &cfg).unwrap(), fr);
+        let map = TorqueOffsetMapFile::new("B", vec![[-1.2, 2.0], [1.2, -2.0]]);
+        assert_eq!(TorqueOffsetMapFile::from_toml_plausible(&map.to_toml(), &cfg).unwrap(), map);
+        for r in backdrive_config::plausible::FILE_RULES {
+            assert!(
+                [
+                    TorqueSensorCalibrationFile::CONFIG_KEY,
+                    FrictionModelFile::CONFIG_KEY,
+                    TorqueOffsetMapFile::CONFIG_KEY
+                ]
+                .contains(&r.file_key),
+                "{r:?} names no file kind"
+            );
+        }
+    }
+
+    /// Issue #25 item 4: a joint-B friction model with E_c = 11.5 V (near the 12 V supply),
+    /// E_c = 1e300 V or E_v = 1e6 V·s/rad was accepted; each is refused naming the key, its
+    /// line, the value and the bound.
+    #[test]
+    fn an_implausible_friction_model_is_refused_naming_key_line_value_and_bound() {
+        let mut cfg = backdrive_config::LaunchConfig::default();
+        cfg.joint.id = "B".into();
+        cfg.sensor.encoder_counts_per_rev = 2048;
+        for (e_c, e_v, key, line, value) in [
+            (11.5, 0.030374, "e_c_v", 4, "e_c_v = 11.5 V"),
+            (1e300, 0.030374, "e_c_v", 4, "e_c_v = 1e300 V"),
+            (1.8295, 1e6, "e_v_vs_per_rad", 5, "e_v_vs_per_rad = 1000000 V·s/rad"),
+        ] {
+            let text = FrictionModelFile::new("B", e_c, e_v).to_toml();
+            let e = FrictionModelFile::from_toml_plausible(&text, &cfg).unwrap_err();
+            assert_eq!((e.key.as_deref(), e.line), (Some(key), Some(line)), "{e}");
+            let s = e.to_string();
+            assert!(s.contains(value) && s.contains("is implausible: allowed 0 ..= "), "{s}");
+        }
+    }
+}
+
 /// Deterministic Gaussian noise for the fit tests (xorshift64* + Box–Muller).
 #[cfg(test)]
 mod test_noise {

@@ -70,16 +70,14 @@ impl TorqueOffsetMapFile {
         file::to_toml(Self::COMMENT, self)
     }
 
+    /// The `launch.toml` key that names this file (its rules in [`backdrive_config::plausible`]).
+    pub const CONFIG_KEY: &'static str = "estimator.offset_map";
+
     /// Parses [`to_toml`](Self::to_toml) output; refuses unknown, missing or mistyped keys,
     /// another `version` or joint, and points that are not finite, not strictly increasing in
     /// θ_L or not 1..=[`MAX_MAP_POINTS`], naming the key (`points[i]`) and its line.
+    /// Plausibility is [`from_toml_plausible`](Self::from_toml_plausible)'s.
     pub fn from_toml(text: &str, expected_joint: &str) -> Result<Self, FileError> {
-        Self::from_toml_bounded(text, expected_joint, f64::INFINITY)
-    }
-
-    /// As [`from_toml`](Self::from_toml), and refuses a point with |offset_nm| >
-    /// `max_abs_offset_nm`, naming its line, its value and the bound (nothing else of the file).
-    pub fn from_toml_bounded(text: &str, expected_joint: &str, max_abs_offset_nm: f64) -> Result<Self, FileError> {
         let f: Self = file::from_toml(text, Self::WHAT)?;
         let at = Locator { text, what: Self::WHAT };
         at.check_header(f.version, &f.joint, expected_joint)?;
@@ -93,13 +91,23 @@ impl TorqueOffsetMapFile {
             if !off.is_finite() {
                 return Err(at.error("points", Some(i), Problem::NotFinite { value: off }));
             }
-            if off.abs() > max_abs_offset_nm {
-                return Err(at.error("points", Some(i), Problem::OutOfBounds { value: off, bound: max_abs_offset_nm }));
-            }
             if i > 0 && th <= f.points[i - 1][0] {
                 let previous_rad = f.points[i - 1][0];
                 return Err(at.error("points", Some(i), Problem::NotIncreasing { previous_rad, theta_l_rad: th }));
             }
+        }
+        Ok(f)
+    }
+
+    /// As [`from_toml`](Self::from_toml) for `cfg`'s joint, and every point's θ_L and offset
+    /// within their plausible ranges for `cfg` ([`backdrive_config::plausible`]), naming the
+    /// point's line, its value and the bound (nothing else of the file): what a loader calls.
+    pub fn from_toml_plausible(text: &str, cfg: &backdrive_config::LaunchConfig) -> Result<Self, FileError> {
+        let f = Self::from_toml(text, &cfg.joint.id)?;
+        let at = Locator { text, what: Self::WHAT };
+        for (i, &[th, off]) in f.points.iter().enumerate() {
+            at.check_plausible(cfg, Self::CONFIG_KEY, "points[].theta_l_rad", ("points", Some(i)), th)?;
+            at.check_plausible(cfg, Self::CONFIG_KEY, "points[].offset_nm", ("points", Some(i)), off)?;
         }
         Ok(f)
     }
@@ -175,14 +183,26 @@ mod tests {
     #[test]
     fn bad_maps_name_the_point_and_its_line() {
         let text = "version = 1\njoint = \"joint-a\"\npoints = [\n  [-1.0, 2.0],\n  [0.0, 1e6],\n  [1.0, -2.0],\n]\n";
-        let e = TorqueOffsetMapFile::from_toml_bounded(text, "joint-a", 20.0).unwrap_err();
+        // the default configuration: 10 % of the 200 Nm range
+        let mut cfg = backdrive_config::LaunchConfig::default();
+        cfg.joint.id = "joint-a".into();
+        let e = TorqueOffsetMapFile::from_toml_plausible(text, &cfg).unwrap_err();
         assert_eq!((e.key.as_deref(), e.line), (Some("points[1]"), Some(5)), "{e}");
-        assert_eq!(e.problem, Problem::OutOfBounds { value: 1e6, bound: 20.0 });
+        assert!(matches!(&e.problem, Problem::Implausible(i) if i.name == "offset_nm" && i.value == 1e6), "{e}");
         let s = e.to_string();
-        assert_eq!(
-            s,
-            "torque-offset map: line 5: `points[1]`: offset_nm 1000000 is beyond the plausibility bound ±20 Nm"
+        assert!(
+            s.starts_with(
+                "torque-offset map: line 5: `points[1]`: offset_nm = 1000000 Nm is implausible: allowed ±20 Nm = \
+                 -0.1 × sensor.max_abs_tau_t_nm ..= 0.1 × sensor.max_abs_tau_t_nm"
+            ),
+            "{s}"
         );
+        // a joint angle beyond the link angle the sensor-reader accepts (1e4 rad / 100)
+        let far = text.replace("[1.0, -2.0]", "[1000.0, -2.0]").replace("1e6", "2.0");
+        let e = TorqueOffsetMapFile::from_toml_plausible(&far, &cfg).unwrap_err();
+        assert_eq!((e.key.as_deref(), e.line), (Some("points[2]"), Some(6)), "{e}");
+        assert!(e.to_string().contains("theta_l_rad = 1000 rad"), "{e}");
+        assert!(TorqueOffsetMapFile::from_toml_plausible(&text.replace("1e6", "2.0"), &cfg).is_ok());
         assert!(TorqueOffsetMapFile::from_toml(text, "joint-a").is_ok());
         let e = TorqueOffsetMapFile::from_toml(text, "joint-b").unwrap_err();
         assert_eq!((e.key.as_deref(), e.line), (Some("joint"), Some(2)), "{e}");

@@ -225,7 +225,7 @@ fn check_client_offset_map(cfg: &LaunchConfig) -> Result<(), OffsetMapError> {
             None => OffsetMapError::Unreadable { kind: e.kind() },
         }
     })?;
-    estimator::fusion::TorqueOffsetMap::parse(&text, &cfg.joint.id).map(|_| ()).map_err(|e| {
+    estimator::fusion::TorqueOffsetMap::parse_plausible(&text, cfg).map(|_| ()).map_err(|e| {
         backdrive_rt::elogln!("backdrive: swap refused: estimator.offset_map {path}: {e}");
         OffsetMapError::NotAMap { joint: cfg.joint.id.clone() }
     })

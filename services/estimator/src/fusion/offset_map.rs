@@ -7,11 +7,6 @@
 use backdrive_ident::{FileError, TorqueOffsetMapFile};
 
 pub use backdrive_ident::MAX_MAP_POINTS;
-/// A loaded map's entries may reach at most this fraction of the Torque Encoder's range
-/// (`sensor.max_abs_tau_t_nm`): 10 % = 20 Nm of 200 Nm, ten times the ±2 Nm joint-angle offset
-/// the paper measured (paper 000 II.E, Exp. 2). A larger entry is a broken calibration, and
-/// subtracting it would saturate the motor through the torque loop.
-pub const MAX_MAP_OFFSET_FRACTION_OF_RANGE: f64 = 0.1;
 
 /// A calibrated joint-angle-dependent torque offset (paper 000 II.E, Exp. 2, Fig. 7): points
 /// `(θ_L rad, offset Nm)`, θ_L strictly increasing, 1..=[`MAX_MAP_POINTS`] of them, for one
@@ -138,36 +133,30 @@ impl TorqueOffsetMap {
     }
 
     /// Parses the TOML file ([`TorqueOffsetMapFile::from_toml`]); refuses a map made for another
-    /// joint than `expected_joint`.
+    /// joint than `expected_joint`. No plausibility: a loader calls
+    /// [`parse_plausible`](Self::parse_plausible).
     pub fn parse(text: &str, expected_joint: &str) -> Result<Self, OffsetMapError> {
-        Self::parse_bounded(text, expected_joint, f64::INFINITY)
-    }
-
-    /// As [`parse`](Self::parse), and refuses an entry with |offset_nm| > `max_abs_offset_nm`,
-    /// naming its key (`points[i]`), line, value and the bound (no other file content is echoed).
-    pub fn parse_bounded(text: &str, expected_joint: &str, max_abs_offset_nm: f64) -> Result<Self, OffsetMapError> {
-        let file = TorqueOffsetMapFile::from_toml_bounded(text, expected_joint, max_abs_offset_nm)
-            .map_err(|e| OffsetMapError::File(Box::new(e)))?;
+        let file =
+            TorqueOffsetMapFile::from_toml(text, expected_joint).map_err(|e| OffsetMapError::File(Box::new(e)))?;
         Self::from_file(file)
     }
 
-    /// Reads (a regular file only: [`backdrive_config::read_regular`]) and parses a map file
-    /// (see [`parse_bounded`](Self::parse_bounded)); errors start with the file's path.
-    pub fn load_file(
-        path: &std::path::Path,
-        expected_joint: &str,
-        max_abs_offset_nm: f64,
-    ) -> Result<Self, LoadMapError> {
-        let text = backdrive_config::read_regular(path)
-            .map_err(|error| LoadMapError::Read { path: path.to_path_buf(), error })?;
-        Self::parse_bounded(&text, expected_joint, max_abs_offset_nm)
-            .map_err(|error| LoadMapError::Map { path: path.to_path_buf(), error })
+    /// As [`parse`](Self::parse) for `cfg`'s joint, and refuses a point outside the plausible
+    /// ranges of `backdrive_config::plausible` (an offset beyond 10 % of
+    /// `sensor.max_abs_tau_t_nm`, a θ_L beyond the link angle the sensor-reader accepts), naming
+    /// its key (`points[i]`), line, value and the bound (no other file content is echoed).
+    pub fn parse_plausible(text: &str, cfg: &backdrive_config::LaunchConfig) -> Result<Self, OffsetMapError> {
+        let file =
+            TorqueOffsetMapFile::from_toml_plausible(text, cfg).map_err(|e| OffsetMapError::File(Box::new(e)))?;
+        Self::from_file(file)
     }
 
-    /// The plausibility bound of a loaded map's entries for a Torque Encoder of range
-    /// `max_abs_tau_t_nm` (Nm): [`MAX_MAP_OFFSET_FRACTION_OF_RANGE`] of it.
-    pub fn plausible_bound_nm(max_abs_tau_t_nm: f64) -> f64 {
-        MAX_MAP_OFFSET_FRACTION_OF_RANGE * max_abs_tau_t_nm
+    /// Reads (a regular file only: [`backdrive_config::read_regular`]) and parses a map file for
+    /// `cfg` (see [`parse_plausible`](Self::parse_plausible)); errors start with the file's path.
+    pub fn load_file(path: &std::path::Path, cfg: &backdrive_config::LaunchConfig) -> Result<Self, LoadMapError> {
+        let text = backdrive_config::read_regular(path)
+            .map_err(|error| LoadMapError::Read { path: path.to_path_buf(), error })?;
+        Self::parse_plausible(&text, cfg).map_err(|error| LoadMapError::Map { path: path.to_path_buf(), error })
     }
 
     /// The TOML file; parses back to an identical map.
@@ -265,28 +254,29 @@ mod tests {
     /// paper's offset, II.E) is accepted.
     #[test]
     fn a_loaded_map_refuses_implausible_offsets_naming_line_and_bound() {
-        let bound = TorqueOffsetMap::plausible_bound_nm(200.0);
-        assert!((bound - 20.0).abs() < 1e-12, "{bound}");
+        let mut cfg = backdrive_config::LaunchConfig::default();
+        cfg.joint.id = "joint-a".into();
+        assert_eq!(cfg.sensor.max_abs_tau_t_nm, 200.0);
         let text = "version = 1\njoint = \"joint-a\"\npoints = [\n    [-1.0, 2.0],\n    [0.0, 1000000],\n    \
                     [1.0, -2.0],\n]\n";
-        let e = TorqueOffsetMap::parse_bounded(text, "joint-a", bound).unwrap_err();
+        let e = TorqueOffsetMap::parse_plausible(text, &cfg).unwrap_err();
         let OffsetMapError::File(fe) = &e else { panic!("{e:?}") };
         assert_eq!((fe.key.as_deref(), fe.line), (Some("points[1]"), Some(5)), "{e}");
-        assert_eq!(fe.problem, Problem::OutOfBounds { value: 1e6, bound });
+        assert!(matches!(&fe.problem, Problem::Implausible(i) if i.value == 1e6), "{e}");
         let e = e.to_string();
         assert!(e.contains("line 5") && e.contains("`points[1]`"), "{e}");
         assert!(e.contains("1000000") && e.contains("±20 Nm"), "{e}");
         assert!(!e.contains("[0.0,"), "echoes the line: {e}");
         let neg = text.replace("[0.0, 1000000]", "[0.0, -20.5]");
-        assert!(TorqueOffsetMap::parse_bounded(&neg, "joint-a", bound).unwrap_err().to_string().contains("-20.5"));
+        assert!(TorqueOffsetMap::parse_plausible(&neg, &cfg).unwrap_err().to_string().contains("-20.5"));
         let ok = text.replace("[0.0, 1000000]", "[0.0, 2.0]");
-        assert_eq!(TorqueOffsetMap::parse_bounded(&ok, "joint-a", bound).unwrap().points().len(), 3);
+        assert_eq!(TorqueOffsetMap::parse_plausible(&ok, &cfg).unwrap().points().len(), 3);
         // The file loader names the file.
         let dir = std::env::temp_dir().join(format!("backdrive-map-bound-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("bad.map");
         std::fs::write(&p, text).unwrap();
-        let e = TorqueOffsetMap::load_file(&p, "joint-a", bound).unwrap_err();
+        let e = TorqueOffsetMap::load_file(&p, &cfg).unwrap_err();
         assert!(matches!(&e, LoadMapError::Map { error: OffsetMapError::File(f), .. } if f.line == Some(5)), "{e:?}");
         let e = e.to_string();
         assert!(e.starts_with(&format!("{}: torque-offset map: line 5", p.display())), "{e}");

@@ -1,5 +1,5 @@
 //! Paper 001 eq. (11): the linear torque-sensor calibration `τ = a·e_meas + b` the estimator
-//! applies, with its plausibility bounds. Its fit (IV.B, Fig. 8) and its TOML file are
+//! applies; its plausible ranges are the one table of `backdrive_config::plausible`. Its fit (IV.B, Fig. 8) and its TOML file are
 //! `backdrive-ident`'s ([`backdrive_ident::fit_torque_sensor_with_direction`],
 //! [`TorqueSensorCalibrationFile`]).
 
@@ -58,46 +58,16 @@ impl TorqueSensorCalibration {
         self.to_file().to_toml()
     }
 
-    /// Slopes a loaded calibration may have (Nm/V): positive, as paper 001 eq. (11)'s 6.53 Nm/V (the
-    /// sensor reports the load torque on the gear output as a positive voltage, so a flipped
-    /// sign would turn the disturbance observer's compensation into positive feedback), and
-    /// within a factor of 2 of it (the paper's sensor and amplifier; another gain needs a new
-    /// bound). The ±5 V ADC then spans ±16…65 Nm, around joint B's 10.5 Nm peak
-    /// (Kt·e_max/R·γ).
-    pub const PLAUSIBLE_SLOPE_NM_PER_V: (f64, f64) = (6.53 / 2.0, 6.53 * 2.0);
-    /// Largest |offset| of a loaded calibration (Nm): 10× paper 001 eq. (11)'s 0.20 Nm, about the arm's
-    /// 2.08 Nm backdrive torque.
-    pub const MAX_ABS_OFFSET_NM: f64 = 2.0;
-
-    /// Refuses a slope of the wrong sign or outside [`Self::PLAUSIBLE_SLOPE_NM_PER_V`], or an
-    /// offset beyond [`Self::MAX_ABS_OFFSET_NM`]; names the value and the bound.
-    pub fn check_plausible(&self) -> Result<(), JointBError> {
-        let (lo, hi) = Self::PLAUSIBLE_SLOPE_NM_PER_V;
-        let a = self.a_nm_per_v;
-        if a <= 0.0 {
-            return Err(JointBError::SlopeSign { a_nm_per_v: a });
-        }
-        if !(lo..=hi).contains(&a) {
-            return Err(JointBError::SlopeRange { a_nm_per_v: a, lo, hi });
-        }
-        if self.b_nm.abs() > Self::MAX_ABS_OFFSET_NM {
-            return Err(JointBError::OffsetRange { b_nm: self.b_nm, max: Self::MAX_ABS_OFFSET_NM });
-        }
-        Ok(())
-    }
-
-    /// Parses the TOML file ([`TorqueSensorCalibrationFile::from_toml`]: unknown, missing or
-    /// mistyped keys, another version or joint, non-finite values are refused naming the key and
-    /// line) and refuses an implausible calibration ([`check_plausible`](Self::check_plausible)).
-    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, JointBError> {
+    /// Parses the TOML file for `cfg`'s joint
+    /// ([`TorqueSensorCalibrationFile::from_toml_plausible`]: unknown, missing or mistyped
+    /// keys, another version or joint, non-finite values and a coefficient outside its
+    /// plausible range of `backdrive_config::plausible` (a flipped slope, one off by more than
+    /// 2× eq. (11)'s, a larger offset) are refused naming the key, its line, the value and the
+    /// bound).
+    pub fn parse(text: &str, cfg: &backdrive_config::LaunchConfig) -> Result<Self, JointBError> {
         let file =
-            TorqueSensorCalibrationFile::from_toml(text, expected_joint).map_err(|e| JointBError::File(Box::new(e)))?;
-        let cal = Self::from_file(&file)?;
-        cal.check_plausible().map_err(|e| JointBError::ImplausibleFile {
-            what: TorqueSensorCalibrationFile::WHAT,
-            error: Box::new(e),
-        })?;
-        Ok(cal)
+            TorqueSensorCalibrationFile::from_toml_plausible(text, cfg).map_err(|e| JointBError::File(Box::new(e)))?;
+        Self::from_file(&file)
     }
 }
 
@@ -110,27 +80,34 @@ mod tests {
         TorqueSensorCalibration { a_nm_per_v: a, b_nm: b, joint: "B".into() }.to_toml()
     }
 
+    /// The configuration of a joint `joint` (the plausible ranges are the defaults').
+    fn cfg(joint: &str) -> backdrive_config::LaunchConfig {
+        let mut c = backdrive_config::LaunchConfig::default();
+        c.joint.id = joint.into();
+        c
+    }
+
     /// Paper 001 eq. (11): τ = 6.53·e + 0.20. A flipped slope, a slope off by 10× and an
     /// offset of 5 Nm are refused, each naming the key, the value and the bound.
     #[test]
     fn a_calibration_with_a_flipped_or_implausible_slope_is_refused() {
-        assert!(TorqueSensorCalibration::parse(&cal(6.53, 0.20), "B").is_ok());
-        assert!(TorqueSensorCalibration::parse(&cal(6.0, -0.3), "B").is_ok());
-        assert_eq!(
-            TorqueSensorCalibration::parse(&cal(-6.53, 0.20), "B").unwrap_err(),
-            JointBError::ImplausibleFile {
-                what: "torque-sensor calibration",
-                error: Box::new(JointBError::SlopeSign { a_nm_per_v: -6.53 })
-            }
+        let b = cfg("B");
+        assert!(TorqueSensorCalibration::parse(&cal(6.53, 0.20), &b).is_ok());
+        assert!(TorqueSensorCalibration::parse(&cal(6.0, -0.3), &b).is_ok());
+        let e = TorqueSensorCalibration::parse(&cal(-6.53, 0.20), &b).unwrap_err();
+        assert!(
+            matches!(&e, JointBError::File(f) if f.key.as_deref() == Some("a_nm_per_v") && f.line == Some(4)
+                && matches!(&f.problem, Problem::Implausible(i) if i.value == -6.53)),
+            "{e:?}"
         );
-        let e = TorqueSensorCalibration::parse(&cal(-6.53, 0.20), "B").unwrap_err().to_string();
+        let e = e.to_string();
         assert!(e.contains("a_nm_per_v = -6.53") && e.contains("positive"), "{e}");
-        let e = TorqueSensorCalibration::parse(&cal(65.3, 0.20), "B").unwrap_err().to_string();
-        assert!(e.contains("65.3") && e.contains("3.265..=13.06"), "{e}");
-        let e = TorqueSensorCalibration::parse(&cal(0.653, 0.20), "B").unwrap_err().to_string();
+        let e = TorqueSensorCalibration::parse(&cal(65.3, 0.20), &b).unwrap_err().to_string();
+        assert!(e.contains("65.3") && e.contains("3.265 ..= 13.06"), "{e}");
+        let e = TorqueSensorCalibration::parse(&cal(0.653, 0.20), &b).unwrap_err().to_string();
         assert!(e.contains("0.653"), "{e}");
-        let e = TorqueSensorCalibration::parse(&cal(6.53, 5.0), "B").unwrap_err().to_string();
-        assert!(e.contains("b_nm = 5") && e.contains("2 Nm"), "{e}");
+        let e = TorqueSensorCalibration::parse(&cal(6.53, 5.0), &b).unwrap_err().to_string();
+        assert!(e.contains("b_nm = 5") && e.contains("±2 Nm"), "{e}");
     }
 
     #[test]
@@ -147,8 +124,8 @@ mod tests {
         let c = TorqueSensorCalibration::new("B2", 6.53 + 1e-9, 0.2 - 1.0 / 3.0 * 1e-3).unwrap();
         let text = c.to_toml();
         assert!(text.contains("\nversion = 1\njoint = \"B2\"\na_nm_per_v = "), "{text}");
-        assert_eq!(TorqueSensorCalibration::parse(&text, "B2").unwrap(), c);
-        let e = TorqueSensorCalibration::parse(&text, "A1").unwrap_err();
+        assert_eq!(TorqueSensorCalibration::parse(&text, &cfg("B2")).unwrap(), c);
+        let e = TorqueSensorCalibration::parse(&text, &cfg("A1")).unwrap_err();
         assert!(
             matches!(&e, JointBError::File(f) if f.line == Some(3) && matches!(&f.problem,
                 Problem::WrongJoint { file_joint, expected_joint } if file_joint == "B2" && expected_joint == "A1")),
@@ -157,12 +134,12 @@ mod tests {
         let e = e.to_string();
         assert!(e.contains("'B2'") && e.contains("'A1'") && e.contains("line 3"), "{e}");
         let crlf = "# comment\r\nversion = 1\r\njoint = \"B\"\r\n\r\nb_nm = 0.2\r\na_nm_per_v = 6.53\r\n";
-        let p = TorqueSensorCalibration::parse(crlf, "B").unwrap();
+        let p = TorqueSensorCalibration::parse(crlf, &cfg("B")).unwrap();
         assert_eq!((p.a_nm_per_v, p.b_nm), (6.53, 0.2));
         let h = "version = 1\njoint = \"B\"\n";
         let friction = "version = 1\njoint = \"B\"\ne_c_v = 1\ne_v_vs_per_rad = 0.03\n";
         for bad in ["", "a_nm_per_v = 6.53\nb_nm = 0.2\n", friction] {
-            assert!(TorqueSensorCalibration::parse(bad, "B").is_err(), "{bad}");
+            assert!(TorqueSensorCalibration::parse(bad, &cfg("B")).is_err(), "{bad}");
         }
         for body in [
             "a_nm_per_v = 6.53\n",
@@ -173,10 +150,11 @@ mod tests {
             "a_nm_per_v = 6.53\nb_nm = 0.2\nc = 1\n",
             "a_nm_per_v 6.53\n",
         ] {
-            assert!(TorqueSensorCalibration::parse(&format!("{h}{body}"), "B").is_err(), "{body}");
+            assert!(TorqueSensorCalibration::parse(&format!("{h}{body}"), &cfg("B")).is_err(), "{body}");
         }
         // An unknown key is named with its line.
-        let e = TorqueSensorCalibration::parse(&format!("{h}a_nm_per_v = 6.53\nb_nm = 0.2\nc = 1\n"), "B").unwrap_err();
+        let e = TorqueSensorCalibration::parse(&format!("{h}a_nm_per_v = 6.53\nb_nm = 0.2\nc = 1\n"), &cfg("B"))
+            .unwrap_err();
         let e = e.to_string();
         assert!(e.contains("line 5") && e.contains("`c`"), "{e}");
     }

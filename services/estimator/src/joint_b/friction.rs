@@ -171,28 +171,16 @@ impl FrictionModel {
         self.to_file().to_toml()
     }
 
-    /// Refuses a negative Coulomb part or a negative viscous + back-EMF part: paper 001 eq. (4)'s
-    /// feed-forward opposes friction, which dissipates, so both are ≥ 0 (E_v even includes the
-    /// back-EMF constant Ke > 0); a negative one would push the motor along its motion.
-    pub fn check_plausible(&self) -> Result<(), JointBError> {
-        if self.e_c_v < 0.0 {
-            return Err(JointBError::NegativeCoulomb { e_c_v: self.e_c_v });
-        }
-        if self.e_v_vs_per_rad < 0.0 {
-            return Err(JointBError::NegativeViscous { e_v_vs_per_rad: self.e_v_vs_per_rad });
-        }
-        Ok(())
-    }
-
-    /// Parses the TOML file ([`FrictionModelFile::from_toml`]: unknown, missing or mistyped
-    /// keys, another version or joint, non-finite values are refused naming the key and line);
-    /// the model must be [plausible](Self::check_plausible).
-    pub fn parse(text: &str, expected_joint: &str) -> Result<Self, JointBError> {
-        let file = FrictionModelFile::from_toml(text, expected_joint).map_err(|e| JointBError::File(Box::new(e)))?;
-        let m = Self::from_file(&file)?;
-        m.check_plausible()
-            .map_err(|e| JointBError::ImplausibleFile { what: FrictionModelFile::WHAT, error: Box::new(e) })?;
-        Ok(m)
+    /// Parses the TOML file for `cfg`'s joint ([`FrictionModelFile::from_toml_plausible`]:
+    /// unknown, missing or mistyped keys, another version or joint, non-finite values and a part
+    /// outside its plausible range of `backdrive_config::plausible` are refused naming the key,
+    /// its line, the value and the bound). Paper 001 eq. (4)'s feed-forward opposes friction,
+    /// which dissipates, so both parts are ≥ 0; E_c is at most half the supply
+    /// (`joint_b.e_max_v`: a feed-forward that alone saturates the amplifier is no friction),
+    /// and E_v at one encoder count per period likewise.
+    pub fn parse(text: &str, cfg: &backdrive_config::LaunchConfig) -> Result<Self, JointBError> {
+        let file = FrictionModelFile::from_toml_plausible(text, cfg).map_err(|e| JointBError::File(Box::new(e)))?;
+        Self::from_file(&file)
     }
 }
 
@@ -236,26 +224,51 @@ mod tests {
         let m = FrictionModel::new("B", 1.8295, 0.030374).unwrap();
         let text = m.to_toml();
         assert!(text.ends_with("\nversion = 1\njoint = \"B\"\ne_c_v = 1.8295\ne_v_vs_per_rad = 0.030374\n"), "{text}");
-        assert_eq!(FrictionModel::parse(&text, "B").unwrap(), m);
+        assert_eq!(FrictionModel::parse(&text, &cfg("B")).unwrap(), m);
         let odd = FrictionModel::new("B", 1.0 / 3.0, 1e-300).unwrap();
-        assert_eq!(FrictionModel::parse(&odd.to_toml(), "B").unwrap(), odd);
-        let e = FrictionModel::parse(&text, "A").unwrap_err().to_string();
+        assert_eq!(FrictionModel::parse(&odd.to_toml(), &cfg("B")).unwrap(), odd);
+        let e = FrictionModel::parse(&text, &cfg("A")).unwrap_err().to_string();
         assert!(e.contains("'B'") && e.contains("'A'") && e.contains("`joint`"), "{e}");
-        let e = FrictionModel::parse(&TorqueSensorCalibration::paper_001("B").unwrap().to_toml(), "B").unwrap_err();
+        let e =
+            FrictionModel::parse(&TorqueSensorCalibration::paper_001("B").unwrap().to_toml(), &cfg("B")).unwrap_err();
         assert!(e.to_string().contains("unknown field `a_nm_per_v`"), "{e}");
-        assert!(FrictionModel::parse("version = 1\njoint = \"B\"\ne_c_v = 1\n", "B").is_err());
-        assert!(FrictionModel::parse("version = 1\njoint = \"\"\ne_c_v = 1\ne_v_vs_per_rad = 0.03\n", "").is_err());
+        assert!(FrictionModel::parse("version = 1\njoint = \"B\"\ne_c_v = 1\n", &cfg("B")).is_err());
+        assert!(
+            FrictionModel::parse("version = 1\njoint = \"\"\ne_c_v = 1\ne_v_vs_per_rad = 0.03\n", &cfg("")).is_err()
+        );
     }
 
+    /// The configuration of joint B (the notes: 2048 counts/rev, 500 µs, 12 V).
+    fn cfg(joint: &str) -> backdrive_config::LaunchConfig {
+        let mut c = backdrive_config::LaunchConfig::default();
+        c.joint.id = joint.into();
+        c.sensor.encoder_counts_per_rev = 2048;
+        c
+    }
+
+    /// Both parts dissipate (≥ 0); issue #25 item 4: E_c = 11.5 V (near the 12 V supply),
+    /// E_c = 1e300 V and E_v = 1e6 V·s/rad were accepted and are refused, naming the key, the
+    /// value and the bound (E_c ≤ 6 V, E_v ≤ 6 V / 6.136 rad/s).
     #[test]
-    fn a_friction_model_with_a_negative_part_is_refused() {
+    fn a_friction_model_with_a_negative_or_implausible_part_is_refused() {
+        let b = cfg("B");
         let text = |c: f64, v: f64| FrictionModel { e_c_v: c, e_v_vs_per_rad: v, joint: "B".into() }.to_toml();
-        assert!(FrictionModel::parse(&text(E_C_V, E_V_VS_PER_RAD), "B").is_ok());
-        let e = FrictionModel::parse(&text(-1.83, E_V_VS_PER_RAD), "B").unwrap_err().to_string();
+        assert!(FrictionModel::parse(&text(E_C_V, E_V_VS_PER_RAD), &b).is_ok());
+        assert!(FrictionModel::parse(&text(0.0, 0.0), &b).is_ok(), "no model: no feed-forward");
+        let e = FrictionModel::parse(&text(-1.83, E_V_VS_PER_RAD), &b).unwrap_err().to_string();
         assert!(e.contains("e_c_v = -1.83"), "{e}");
-        let e = FrictionModel::parse(&text(E_C_V, -0.03), "B").unwrap_err().to_string();
+        let e = FrictionModel::parse(&text(E_C_V, -0.03), &b).unwrap_err().to_string();
         assert!(e.contains("e_v_vs_per_rad = -0.03"), "{e}");
         let bad = text(E_C_V, E_V_VS_PER_RAD).replace("e_c_v = 1.8295", "e_c_v = inf");
-        assert!(FrictionModel::parse(&bad, "B").is_err());
+        assert!(FrictionModel::parse(&bad, &b).is_err());
+        for (c, v, want) in [
+            (11.5, E_V_VS_PER_RAD, "e_c_v = 11.5 V is implausible: allowed 0 ..= 6 V"),
+            (1e300, E_V_VS_PER_RAD, "e_c_v = 1e300 V is implausible"),
+            (E_C_V, 1e6, "e_v_vs_per_rad = 1000000 V·s/rad is implausible: allowed 0 ..= 0.977"),
+        ] {
+            let e = FrictionModel::parse(&text(c, v), &b).unwrap_err();
+            assert!(matches!(&e, JointBError::File(f) if f.line.is_some()), "{e:?}");
+            assert!(e.to_string().contains(want), "{e}");
+        }
     }
 }
