@@ -389,7 +389,12 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     // end early (or mid-row), and the run is not OK.
     let recorder_started = pipe.procs.iter().any(|p| p.id == StageId::Recorder);
     let failure = if recorder_started && !stats.iter().any(|s| s.stage == StageId::Recorder.name()) {
-        let lost = "the recorder wrote no stats (it did not finish): trace.csv may be incomplete".to_string();
+        // (recorder::cadence: its rows reach the kernel every FLUSH_EVERY_NS of run time)
+        let lost = format!(
+            "the recorder wrote no stats (it did not finish): trace.csv, inputs.csv and run.mcap may end early, by \
+             up to {} ms of run time before the last cycle it took, and without what was still queued for it",
+            recorder::cadence::FLUSH_EVERY_NS / 1_000_000
+        );
         Some(failure.map_or(lost.clone(), |f| format!("{f}; {lost}")))
     } else {
         failure

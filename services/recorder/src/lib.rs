@@ -8,11 +8,16 @@
 //! back-pressures the loop; and the controller's arbitration status, polled from its
 //! blackboard.
 //!
+//! A crash (`kill -9`) loses a bounded part of the recording ([`cadence`]): the rows are
+//! handed to the kernel every [`cadence::FLUSH_EVERY_NS`] (100 ms) of run time, and
+//! `run.mcap` is cut into chunks on the same cadence.
+//!
 //! The end of a simulated run: the recorder knows the plant's cycle count from the config
 //! (`LaunchConfig::sim_cycles`) and reports DONE once the last cycle's row is written; the
 //! launcher stops the pipeline only after the plant and the recorder are both done. Nothing
 //! at the stop waits for a queue to be "quiet" (a wall-clock guess a loaded machine breaks).
 
+pub mod cadence;
 pub mod mcap_out;
 
 use backdrive_report::{extra_json, InputRow, InputWriter, RecorderExtra, TraceRow, TraceWriter};
@@ -82,6 +87,7 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
     // The first write error (a full disk, a quota): the trace is incomplete from there on, and
     // the report says so (the run is not OK).
     let mut write_error: Option<String> = None;
+    let mut cadence = cadence::FlushCadence::default();
     let mut drain = |sub: &Sub<PlantTruth>,
                      w: &mut TraceWriter<std::fs::File>,
                      mcap: &mut McapOut,
@@ -142,6 +148,17 @@ pub fn run(ctx: RunContext) -> std::convert::Infallible {
                 write_error.get_or_insert_with(|| format!("{}: {e}", inputs_path.display()));
             }
             rows += 1;
+            // Every 100 ms of run time the rows go to the kernel (what a crash can lose), and
+            // the MCAP rows to its writer thread, which cuts a chunk at the same truth row.
+            if cadence.due(t.header.release_ns) {
+                if let Err(e) = w.flush() {
+                    write_error.get_or_insert_with(|| format!("{}: {e}", path.display()));
+                }
+                if let Err(e) = iw.flush() {
+                    write_error.get_or_insert_with(|| format!("{}: {e}", inputs_path.display()));
+                }
+                mcap.hand_over();
+            }
             let t_end = backdrive_rt::clock::thread_cpu_ns();
             *mcap_cpu_ns += t_csv.saturating_sub(t_truth);
             *csv_cpu_ns += t_end.saturating_sub(t_csv);

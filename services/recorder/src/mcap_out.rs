@@ -16,8 +16,10 @@
 //! ([`McapOut`]'s sink, fed in batches of rows over a bounded channel: order preserved, no
 //! allocation per message) encodes them with [`encode`] (a JSON encoder for the fixed schemas,
 //! the same bytes `serde_json` writes for the reference `*_json` values) and writes the file:
-//! chunks of 768 KiB compressed with zstd level 1 on that one thread (no zstd workers: the
-//! bytes do not depend on the host's core count), and a summary whose repeated schema and
+//! chunks of at most 768 KiB compressed with zstd level 1 on that one thread (no zstd workers:
+//! the bytes do not depend on the host's core count), each chunk also ended and handed to the
+//! kernel after the truth row that completes 100 ms of run time ([`crate::cadence`]: a crash
+//! loses at most that, and the file reads as a stream to its last chunk), and a summary whose repeated schema and
 //! channel records are put in id order ([`canonical_summary`]; the mcap crate writes them in
 //! hash-map order), so two files of the same messages are byte-identical.
 //!
@@ -382,6 +384,8 @@ struct McapFile {
     sim: bool,
     buf: Vec<u8>,
     totals: McapTotals,
+    /// When the current chunk is ended and the file handed to the kernel (truth rows).
+    cadence: crate::cadence::FlushCadence,
 }
 
 impl McapFile {
@@ -395,6 +399,7 @@ impl McapFile {
             sim,
             buf: Vec::new(),
             totals: McapTotals::default(),
+            cadence: Default::default(),
         }
     }
 
@@ -411,6 +416,7 @@ impl McapFile {
             sim,
             buf: Vec::with_capacity(4096),
             totals: McapTotals::default(),
+            cadence: Default::default(),
         };
         let res = (|| -> Result<_, String> {
             // read and write: the summary is put in order after the mcap crate wrote it
@@ -495,8 +501,12 @@ impl McapFile {
             log_time,
             publish_time: h.release_ns,
         };
-        match w.write_to_known_channel(&header, &self.buf) {
-            Ok(()) => self.totals.messages[i] += 1,
+        // After the truth row that completes 100 ms of run time: the chunk ends and the file
+        // goes to the kernel (the mcap crate's flush).
+        let cut = ch == Channel::Truth && self.cadence.due(h.release_ns);
+        let written = w.write_to_known_channel(&header, &self.buf).map(|()| self.totals.messages[i] += 1);
+        match written.and_then(|()| if cut { w.flush() } else { Ok(()) }) {
+            Ok(()) => {}
             Err(e) => {
                 self.totals.error.get_or_insert_with(|| format!("run.mcap: {e}"));
                 self.writer = None;
@@ -643,6 +653,13 @@ impl Sink {
         }
     }
 
+    /// Sends the rows batched so far now (not only when a batch is full).
+    fn send_partial(&mut self) {
+        if !self.batch.is_empty() {
+            self.send();
+        }
+    }
+
     fn send(&mut self) {
         let Some(tx) = &self.full else {
             self.batch.clear();
@@ -770,6 +787,15 @@ impl McapOut {
             self.sink.push(*row);
         }
         self.pending.drain(..n);
+    }
+
+    /// Hands the rows recorded so far (released, on the simulated clock) to the writer thread
+    /// now, not when a batch of them is full: the recorder calls it on its flush cadence, so a
+    /// crash loses no more of `run.mcap` than of `trace.csv` (plus the writer's backlog).
+    pub fn hand_over(&mut self) {
+        if self.enabled {
+            self.sink.send_partial();
+        }
     }
 
     /// Writes everything held back, the summary, and flushes the file to disk; the totals
