@@ -119,7 +119,9 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     if let Some(p) = out.parent() {
         let _ = std::fs::create_dir_all(p);
     }
-    std::fs::write(out, map.to_toml()).map_err(|source| CalibrateError::Write { path: out.to_path_buf(), source })?;
+    let text = map.to_toml();
+    crate::identify::warn_if_implausible(out, backdrive_ident::TorqueOffsetMapFile::from_toml_plausible(&text, &cfg));
+    std::fs::write(out, text).map_err(|source| CalibrateError::Write { path: out.to_path_buf(), source })?;
     let pts = &map.points;
     let max = pts.iter().map(|p| p[1].abs()).fold(0.0, f64::max);
     backdrive_rt::outln!(

@@ -81,6 +81,14 @@ fn write(out: &Path, text: String) -> Result<(), IdentifyError> {
     std::fs::write(out, text).map_err(|source| IdentifyError::Write { path: out.to_path_buf(), source })
 }
 
+/// A fitted file the launch would refuse (`backdrive_config::plausible`): written anyway, for
+/// inspection, with the reason on stderr.
+pub(crate) fn warn_if_implausible<T>(out: &Path, checked: Result<T, backdrive_ident::FileError>) {
+    if let Err(e) = checked {
+        backdrive_rt::elogln!("backdrive: warning: {}: {e}; a launch naming this file is refused", out.display());
+    }
+}
+
 /// Simulated length of the whole sweep (both directions), with a margin.
 pub fn sweep_duration_s(i: &IdentifyConfig, breakaway_pct: f64) -> f64 {
     let stalled = (breakaway_pct / i.stall_step_pct).ceil();
@@ -109,7 +117,9 @@ pub fn friction(base: &LaunchConfig, out: &Path, ident: IdentifyConfig) -> Resul
     let (model, stats) =
         backdrive_ident::fit_friction(&cfg.joint.id, &samples, backdrive_ident::DEFAULT_MIN_ABS_OMEGA_RAD_S)
             .map_err(IdentifyError::FrictionFit)?;
-    write(out, model.to_toml())?;
+    let text = model.to_toml();
+    warn_if_implausible(out, backdrive_ident::FrictionModelFile::from_toml_plausible(&text, &cfg));
+    write(out, text)?;
     let fit_w: Vec<f64> = (-200..=200).map(|x| x as f64).collect();
     // The fitted curve: paper 001 eq. (4), e = E_c·sgn(ω) + E_v·ω.
     let fit_e: Vec<f64> = fit_w
@@ -200,7 +210,9 @@ pub fn torque_sensor(base: &LaunchConfig, out: &Path, max_nm: f64, dwell_s: f64)
     let fit = backdrive_ident::fit_torque_sensor_with_direction(&cfg.joint.id, &samples)
         .map_err(IdentifyError::CalibrationFit)?;
     let (cal, stats) = (&fit.calibration, &fit.stats);
-    write(out, cal.to_toml())?;
+    let text = cal.to_toml();
+    warn_if_implausible(out, backdrive_ident::TorqueSensorCalibrationFile::from_toml_plausible(&text, &cfg));
+    write(out, text)?;
     backdrive_rt::outln!(
         "torque-sensor calibration for `{}`: τ = {:.4}·e + {:.4} Nm (paper: 6.53·e + 0.20) from {} samples; residual RMS {:.2e} Nm, max {:.2e} Nm; hysteresis {} → {}",
         cal.joint,
