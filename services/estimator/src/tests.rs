@@ -1,4 +1,5 @@
 use super::*;
+use backdrive_types::CycleHeader;
 
 fn sample(cycle: u64, theta: f64, tau: f64) -> SensorRegisters {
     let mut s = SensorRegisters { theta_m_rad: theta, tau_t_inc_nm: tau, tau_t_abs_nm: tau, ..Default::default() };
@@ -307,4 +308,50 @@ fn the_backlog_keeps_the_newest_inputs_in_cycle_order() {
     assert_eq!(b.before(6).count(), 3);
     b.processed_up_to(7);
     assert_eq!(b.before(u64::MAX).map(|s| s.header.cycle).collect::<Vec<_>>(), vec![8, 9, 10]);
+}
+
+/// Issue #25 item 5 through the estimator: both channels 30 Nm above the truth (a common-mode
+/// bias: the fusion adopts it as the zero and never disagrees) at rest with no motor torque.
+/// The motor side implies 0 Nm, so eq. (6) sees −b/N and the motor-side check raises
+/// `TORQUE_INCONSISTENT` once 30·(1 − (1 − L·T_s)^k) passes the 10.6 Nm rest bound (29 cycles),
+/// then `TORQUE_UNTRUSTED` (invalid) 100 cycles (50 ms) later, latched; the latch survives a
+/// hot-swap snapshot, and a snapshot of 25 slots (a build without the check) restarts it clean.
+#[test]
+fn a_common_mode_bias_is_untrusted_by_the_motor_side_and_the_latch_survives_a_swap() {
+    let cfg = LaunchConfig::default();
+    let mut st = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 1);
+    let (mut beyond_at, mut untrusted_at) = (None, None);
+    for k in 0..1000u64 {
+        st.on_applied_command(&Command { header: CycleHeader::new(k, 0), ..Default::default() });
+        let e = st.step(Some(&sample(k, 0.0, 30.0)), true);
+        assert_eq!(e.header.flags & flags::TORQUE_DISAGREE, 0, "cycle {k}: the channels agree");
+        if e.header.flags & flags::TORQUE_INCONSISTENT != 0 {
+            beyond_at.get_or_insert(k);
+        }
+        if !e.header.is_valid() {
+            assert_ne!(e.header.flags & flags::TORQUE_UNTRUSTED, 0, "cycle {k}");
+            untrusted_at.get_or_insert(k);
+        } else {
+            assert!(untrusted_at.is_none(), "cycle {k}: valid again");
+        }
+    }
+    // ready at cycle 199 (200 start-up cycles), the observer's first step at 200
+    let g: f64 = 30.0 * 5e-4;
+    let bound = motor_side_check::MotorSideParams::joint_a().rest_bound_nm(30.0);
+    let steps = ((1.0 - bound / 30.0).ln() / (1.0 - g).ln()).ceil() as u64;
+    let (b, u) = (beyond_at.expect("never inconsistent"), untrusted_at.expect("never untrusted"));
+    assert!(b.abs_diff(199 + steps) <= 1, "beyond at {b}, derived {}", 199 + steps);
+    assert_eq!(u, b + 99, "the 100th cycle beyond");
+
+    let snap = st.snapshot(999, 2);
+    let mut new = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 2);
+    new.restore(&snap).unwrap();
+    let e = new.step(Some(&sample(1000, 0.0, 0.0)), true);
+    assert_ne!(e.header.flags & flags::TORQUE_UNTRUSTED, 0, "latched across the swap");
+    let mut old_build = snap;
+    old_build.len = 25;
+    let mut clean = EstimatorStage::new(JointAEstimator::from_config(&cfg).unwrap(), 5e-4, 2);
+    clean.restore(&old_build).unwrap();
+    let e = clean.step(Some(&sample(1000, 0.0, 30.0)), true);
+    assert_eq!(e.header.flags & flags::TORQUE_UNTRUSTED, 0, "a 25-slot snapshot restarts the check");
 }
