@@ -102,7 +102,9 @@ pub struct EstimatorConfig {
     /// imply, within a bound derived from the terms below, the nominal `[joint]` model and the
     /// `[sensor]` resolutions. Beyond it for `motor_check_persist_s` the torque is untrusted
     /// (`TORQUE_UNTRUSTED`, latched), as after a channel disagreement. It catches what the
-    /// channel comparison cannot: a fault common to both channels (a biased zero).
+    /// channel comparison cannot: a fault common to both channels (a biased zero); with
+    /// `fusion = false` the incremental channel's unknown power-up zero is such a fault. Joint A
+    /// (paper 000); joint B's estimator has no friction observer to build it on.
     pub motor_check: bool,
     /// The largest friction at rest, F_s (breakaway), motor side (Nm). Reading notes: 0.04.
     pub motor_check_static_friction_nm: f64,
