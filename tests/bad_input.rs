@@ -137,6 +137,16 @@ fn a_file_that_is_not_a_regular_file_is_refused_without_blocking() {
     let o = backdrive_within(&args, limit).expect("replay of a FIFO launch.toml hangs");
     let t = exited_with(&o, 2);
     assert!(t.contains("not a regular file (a FIFO)"), "{t}");
+    // a run folder whose recording is a FIFO: run.mcap, then the fallback inputs.csv
+    std::fs::remove_file(run.join("launch.toml")).unwrap();
+    std::fs::copy(root().join("launch.toml"), run.join("launch.toml")).unwrap();
+    for recording in ["run.mcap", "inputs.csv"] {
+        let _ = std::fs::remove_file(run.join("run.mcap"));
+        mkfifo(&run.join(recording));
+        let o = backdrive_within(&args, limit).unwrap_or_else(|| panic!("replay of a FIFO {recording} hangs"));
+        let t = exited_with(&o, 2);
+        assert!(t.contains(recording) && t.contains("not a regular file (a FIFO)"), "{t}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

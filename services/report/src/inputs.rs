@@ -87,7 +87,8 @@ impl<W: Write> InputWriter<W> {
 
 /// Reads every row of an `inputs.csv`.
 pub fn read_inputs(path: &std::path::Path) -> Result<Vec<InputRow>, String> {
-    let f = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    // A regular file only (a FIFO would block the reader).
+    let f = backdrive_config::open_regular(path).map_err(|e| format!("{}: {e}", path.display()))?;
     csv::ReaderBuilder::new()
         .has_headers(true)
         .from_reader(std::io::BufReader::new(f))

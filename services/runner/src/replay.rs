@@ -205,7 +205,13 @@ impl Recording for McapRecording {
 
     fn read(&self) -> Result<Recorded, String> {
         let at = |e: &dyn std::fmt::Display| format!("{}: {e}", self.path.display());
-        let bytes = std::fs::read(&self.path).map_err(|e| at(&e))?;
+        // A regular file only (a FIFO as RUN/run.mcap would block the replay).
+        let bytes = backdrive_config::open_regular(&self.path)
+            .and_then(|mut f| {
+                let mut b = Vec::new();
+                std::io::Read::read_to_end(&mut f, &mut b).map(|_| b)
+            })
+            .map_err(|e| at(&e))?;
         let mut side = EstimatorSide::default();
         let mut truths = Vec::new();
         let first = backdrive_rt::child::FIRST_GENERATION;
