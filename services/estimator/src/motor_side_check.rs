@@ -17,7 +17,7 @@
 //! so a bias b makes it converge to `τ_f − b/N` (eq. 8 of a biased input) and `N·(τ_m − J_m·θ̈_m
 //! − τ̂_f)` follows the measurement, bias and all. Instead the observer's own disturbance
 //! estimate is used as the filtered residual: its input over a period is
-//! `d_k = τ_m − τ_t,meas/N − J_m·(ω_k − ω_{k−1})/T_s` ([`friction_seen_over_period`]), i.e.
+//! `d_k = τ_m − τ_t,meas/N − J_m·(ω_k − ω_{k−1})/T_s` ([`friction_seen_over_period`](crate::friction_observer::friction_seen_over_period)), i.e.
 //! `r = −N·d` with τ_f,model = 0, and eq. (6)–(7) filter it by `H = L/(s + L)` (forward Euler,
 //! `H(z) = g/(1 − (1 − g)z⁻¹)`, `g = L·T_s`). So, with no re-derived θ̈_m and no extra noise,
 //!
@@ -25,7 +25,7 @@
 //! r_f = H[r] = −N·τ̂_f            (a bias b: r_f → b − N·H[τ_f])
 //! ```
 //!
-//! With the friction observer off ([`MotorSideCheck::new`] with `own_observer`) the check runs
+//! With the friction observer off ([`MotorSideCheck::new`] with `own_observer_gain_per_s`) the check runs
 //! its own [`FrictionObserver`] of the same L, whose τ̂_f is never published.
 //!
 //! # The bound (derived, not tuned)
@@ -57,7 +57,7 @@
 //! `persist_s` the torque is **untrusted**, latched until restart (`TORQUE_UNTRUSTED`, the
 //! channel-disagreement fault's flag and reaction). The sum is cleared only when |r_f| falls
 //! below `B − h`, `h` the residual's quantisation ripple (the encoder and torque quantisation
-//! terms): a fault whose residual jitters about B keeps counting. Why 50 ms: the bound holds
+//! terms): a fault whose residual jitters about B keeps its count (it only pauses). Why 50 ms: the bound holds
 //! for everything modelled; an unmodelled transient (a run of commands the drive did not apply)
 //! decays from its peak with the observer's time constant 1/L, so it stays above B for
 //! `ln(r_peak/B)/L`: 50 ms = 1.5/L rides out peaks up to e^1.5 = 4.5·B. A bias b is flagged
