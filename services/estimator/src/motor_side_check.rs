@@ -234,7 +234,7 @@ impl MotorSideCheck {
             (None, None) => return self.last,
         };
         let finite = [x.tau_m_nm, x.omega_m_rad_s, x.tau_t_nm, tau_f_hat, l].iter().all(|v| v.is_finite());
-        if !finite || !(x.dt_s.is_finite() && x.dt_s > 0.0) {
+        if !(finite && x.dt_s.is_finite() && x.dt_s > 0.0) {
             return self.last;
         }
         let p = self.p;
