@@ -169,3 +169,32 @@ fn in_process_runner_stops_in_order_on_sigint() {
 fn in_process_runner_stops_in_order_on_sighup() {
     in_process_stops_in_order(SIGHUP);
 }
+
+/// A command made of runs (here `calibrate torque-offset`, one long in-process sweep) stopped
+/// by a signal fits nothing from the part of the sweep that ran: it writes no map and exits
+/// 128 + 15 (the run itself stopped in order), not 0 with a map of a partial sweep.
+#[test]
+fn a_calibration_stopped_by_sigterm_writes_no_map() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let (dir, cfg, _) = fresh_run("stop-calibrate", "");
+    let map = dir.join("cal").join("torque-offset.map");
+    let log = |name: &str| Stdio::from(std::fs::File::create(dir.join(name)).unwrap());
+    let mut child = Command::new(backdrive())
+        .current_dir(root())
+        .args(["calibrate", "torque-offset", "--sweep-s", "3600", "--config"])
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&map)
+        .stdout(log("stdout.txt"))
+        .stderr(log("stderr.txt"))
+        .spawn()
+        .expect("run backdrive");
+    wait_running(&mut child, &dir, &dir.join("cal").join("runs"), "trace.csv");
+    send_signal(child.id() as i32, SIGTERM);
+    let st = wait_exit(&mut child, &dir);
+    let log = logs(&dir);
+    assert_eq!(st.code(), Some(128 + SIGTERM), "{log}");
+    assert!(log.contains(&format!("signal {SIGTERM}: stopped after")), "the run stopped in order: {log}");
+    assert!(!map.exists(), "a map fitted from a partial sweep was written: {log}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -111,8 +111,8 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
         cfg.clone(),
         &RunOptions { out: runs, config_label: "calibrate torque-offset".into(), quiet: true, progress: false },
     );
-    let Some(dir) = r.run_dir.filter(|_| r.code == 0) else {
-        return Err(CalibrateError::Run { code: r.code });
+    let Some(dir) = r.completed_dir().map(|d| d.to_path_buf()) else {
+        return Err(CalibrateError::Run { code: r.failed_code() });
     };
     let t = Trace::load(&dir.join("trace.csv")).map_err(CalibrateError::Trace)?;
     let map = fit_from_trace(&t, &cfg)?;

@@ -68,9 +68,9 @@ fn run_sim(cfg: LaunchConfig, out: &Path, label: &str) -> Result<Trace, Identify
     let runs = out.parent().map(|p| p.join("runs")).unwrap_or_else(|| "runs".into());
     let progress = std::io::IsTerminal::is_terminal(&std::io::stderr()) || label == "identify friction";
     let r = run_pipeline(cfg, &RunOptions { out: runs, config_label: label.into(), quiet: true, progress });
-    match r.run_dir.filter(|_| r.code == 0) {
+    match r.completed_dir() {
         Some(d) => Trace::load(&d.join("trace.csv")).map_err(IdentifyError::Trace),
-        None => Err(IdentifyError::Run { label: label.into(), code: r.code }),
+        None => Err(IdentifyError::Run { label: label.into(), code: r.failed_code() }),
     }
 }
 

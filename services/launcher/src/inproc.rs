@@ -39,7 +39,7 @@ pub fn run_in_process(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         Ok(d) => d,
         Err(e) => {
             backdrive_rt::elogln!("backdrive: cannot create the run folder under {}: {e}", opts.out.display());
-            return RunResult { code: crate::exit::REFUSED, run_dir: None, report: None };
+            return RunResult { code: crate::exit::REFUSED, run_dir: None, report: None, stop_signal: None };
         }
     };
     let (cpus, prio) = crate::launch::rt_request(&cfg);
@@ -113,5 +113,5 @@ pub fn run_in_process(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         None if written.is_err() => crate::exit::PIPELINE_FAILED,
         None => report::exit_code(&rep),
     };
-    RunResult { code, run_dir: Some(dir), report: Some(rep) }
+    RunResult { code, run_dir: Some(dir), report: Some(rep), stop_signal }
 }

@@ -193,6 +193,26 @@ pub struct RunResult {
     pub code: i32,
     pub run_dir: Option<PathBuf>,
     pub report: Option<backdrive_report::Report>,
+    /// The signal (SIGTERM, SIGINT, SIGHUP) that stopped the run before its end, if one did:
+    /// the run stopped in order and reported, but it is not the whole run.
+    pub stop_signal: Option<i32>,
+}
+
+impl RunResult {
+    /// The run folder of a run that completed: exit 0 and not stopped by a signal. What a
+    /// command made of runs (a scenario, a calibration, an identification) may build on.
+    pub fn completed_dir(&self) -> Option<&std::path::Path> {
+        self.run_dir.as_deref().filter(|_| self.code == exit::OK && self.stop_signal.is_none())
+    }
+
+    /// The exit code of a command whose run did not complete: the run's, or 128 + the signal
+    /// for a run stopped by one (the shell's convention), or PIPELINE_FAILED.
+    pub fn failed_code(&self) -> i32 {
+        match (self.code, self.stop_signal) {
+            (exit::OK, Some(sig)) => 128 + sig,
+            (code, _) => exit::of_failed_run(code),
+        }
+    }
 }
 
 /// Runs the pipeline with a validated configuration and writes its run folder.
@@ -200,7 +220,7 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
     if cfg.pipeline.clock == ClockMode::Sim && cfg.pipeline.runner == backdrive_config::Runner::InProcess {
         return crate::inproc::run_in_process(cfg, opts);
     }
-    let fail = |code| RunResult { code, run_dir: None, report: None };
+    let fail = |code| RunResult { code, run_dir: None, report: None, stop_signal: None };
     backdrive_rt::signals::install();
     let realtime = cfg.pipeline.clock == ClockMode::Realtime;
     let (cpus, prio) = rt_request(&cfg);
@@ -444,7 +464,11 @@ pub fn run_pipeline(cfg: LaunchConfig, opts: &RunOptions) -> RunResult {
         _ if report_written.is_err() => exit::PIPELINE_FAILED,
         _ => report::exit_code(&rep),
     };
-    RunResult { code, run_dir: Some(run.dir.clone()), report: Some(rep) }
+    let stop_signal = match reason {
+        StopReason::Signal(s) => Some(s),
+        _ => None,
+    };
+    RunResult { code, run_dir: Some(run.dir.clone()), report: Some(rep), stop_signal }
 }
 
 /// Pins every thread of the launcher process to `core` (threads it creates later inherit it).

@@ -654,8 +654,8 @@ fn run_on(name: &str, base: &LaunchConfig, out: &Path, ideal: bool, clock: Clock
             progress: false,
         };
         let r = run_pipeline(v.cfg.clone(), &opts);
-        let Some(run_dir) = r.run_dir.filter(|_| r.code == 0) else {
-            return Err(ScenarioError::Run { scenario: name.into(), variant: v.name, code: r.code });
+        let Some(run_dir) = r.completed_dir().map(|d| d.to_path_buf()) else {
+            return Err(ScenarioError::Run { scenario: name.into(), variant: v.name, code: r.failed_code() });
         };
         let csv = dir.join(format!("{}.csv", v.name));
         if name == "b-conditions" {
