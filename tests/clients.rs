@@ -43,6 +43,7 @@ fn serve_one_huge_line(sock: &Path) {
 /// Runs `backdrive args…` to its end (killed after 120 s: a hang fails the test) and returns
 /// its exit code, the start of its stderr and its length and its peak resident set (KiB, from
 /// `wait4`'s rusage of that one child).
+#[allow(clippy::zombie_processes)] // reaped by wait4 below, which gives its rusage
 fn run_client(args: &[&str]) -> (Option<i32>, (String, usize), i64) {
     let mut child = Command::new(backdrive())
         .current_dir(root())
