@@ -1,7 +1,7 @@
 //! Layer 3: the emulator against real hardware. ethercrab ships Wireshark captures of its own
 //! start-up against real Beckhoff devices (`tests/*.pcapng` in the crate). This test reads two
-//! of them at test time from the crate's source in the cargo registry (`$CARGO_HOME`, else
-//! `~/.cargo`; skipped with one clear line if absent), takes every frame the master sent, and
+//! of them, pinned in this repository (`tests/captures/`, copied from ethercrab 0.7.1, MIT OR
+//! Apache-2.0: see its README; a missing one fails the test), takes every frame the master sent, and
 //! feeds it to the emulator placed where the EL3004 analogue-input terminal sat (the second
 //! SubDevice, station 0x1001, behind an EK1914 coupler): datagrams addressed by position see
 //! the ADP the coupler would have incremented. The emulator's replies are then compared with
@@ -54,21 +54,11 @@ const MASTER_MAC: [u8; 6] = [0x10; 6];
 const STATION: u16 = 0x1001;
 const POSITION: u16 = 1;
 
-/// The ethercrab crate's source in the cargo registry (`ethercrab-0.7.*`, newest).
-fn ethercrab_source() -> Option<PathBuf> {
-    let home = std::env::var_os("CARGO_HOME")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cargo")))?;
-    let mut found: Vec<PathBuf> = std::fs::read_dir(home.join("registry/src"))
-        .ok()?
-        .flatten()
-        .flat_map(|idx| std::fs::read_dir(idx.path()).into_iter().flatten().flatten())
-        .map(|e| e.path())
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("ethercrab-0.7.")))
-        .filter(|p| p.join("tests").is_dir())
-        .collect();
-    found.sort();
-    found.pop()
+/// The two captures of ethercrab 0.7.1 this test compares with, pinned in `tests/captures/`.
+const CAPTURES: [&str; 2] = ["replay-ek1914-el3004-mailbox.pcapng", "replay-ek1914-el3004-configure.pcapng"];
+
+fn capture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/captures").join(name)
 }
 
 /// The Enhanced Packet Blocks' frames of a little-endian pcapng file.
@@ -395,16 +385,9 @@ fn compare(path: &std::path::Path) -> Vec<String> {
 
 #[test]
 fn the_emulator_answers_ethercrabs_captured_start_up_like_the_el3004() {
-    let Some(src) = ethercrab_source() else {
-        println!("SKIP layer-3 capture test: no ethercrab-0.7.* source under $CARGO_HOME/registry/src");
-        return;
-    };
-    for name in ["replay-ek1914-el3004-mailbox.pcapng", "replay-ek1914-el3004-configure.pcapng"] {
-        let p = src.join("tests").join(name);
-        if !p.exists() {
-            println!("SKIP {name}: not in {}", src.display());
-            continue;
-        }
+    for name in CAPTURES {
+        let p = capture(name);
+        assert!(p.is_file(), "the pinned capture {} is missing (tests/captures/README.md)", p.display());
         for l in compare(&p) {
             println!("{l}");
         }

@@ -17,9 +17,10 @@
 //! recovers by sending one empty EtherCAT frame after the PDU timeout ([`KICK`]): the
 //! SubDevice echoes it, its arrival completes the blocked read, ethercrab ignores it.
 //!
-//! Needs root (or CAP_NET_ADMIN + CAP_NET_RAW + CAP_SYS_ADMIN) and `ip`; without them it prints
-//! one `SKIP` line and passes. CI runs as root, so there it runs. Timing is never asserted: the
-//! cycle count to each event is searched for, with generous PDU timeouts.
+//! Needs root (or CAP_NET_ADMIN + CAP_NET_RAW + CAP_SYS_ADMIN) and `ip`: in CI (`CI` set, as
+//! `.ci/run` does, as root) their absence fails the test with the reason ([`require`]);
+//! elsewhere it prints one `SKIP` line on the real stderr and passes. Timing is never asserted:
+//! the cycle count to each event is searched for, with generous PDU timeouts.
 
 use backdrive_cia402::{CycleInput, Master, Scaling, State};
 use backdrive_config::EthercatConfig;
@@ -57,6 +58,21 @@ struct Cycle {
 /// The wake-up frame after a lost frame: the back-end's own.
 use backdrive_ethercat::backend::WAKE_UP_FRAME as KICK;
 
+/// A test's precondition (`ok`; `what`: the test and why it cannot run), with the rule of the
+/// workspace's `tests/support` (`require`, which this crate cannot depend on): in CI (`CI` set
+/// and not `0`/`false`) a missing precondition fails the test with the reason; elsewhere it
+/// returns false and says `SKIP` on the real stderr, past libtest's capture.
+fn require(ok: bool, what: &str) -> bool {
+    if ok {
+        return true;
+    }
+    let in_ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
+    assert!(!in_ci, "cannot run in CI: {what}");
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIP {what}");
+    false
+}
+
 fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) on our own child.
     assert_eq!(unsafe { libc::kill(pid as i32, sig) }, 0, "signal {sig} to the emulator");
@@ -82,10 +98,14 @@ struct Rig {
 }
 
 impl Rig {
-    /// None (after one SKIP line) where a namespace and raw sockets are not allowed.
+    /// None (after one SKIP line, outside CI: [`require`]) where a namespace and raw sockets
+    /// are not allowed.
     fn up(storage: &'static PduStorage<MAX_FRAMES, MAX_PDU_DATA>, what: &str) -> Option<Rig> {
         if let Err(why) = netns::available() {
-            println!("SKIP veth layer-2 test `{what}` (ethercrab io_uring ↔ ethercat-sim over a veth pair): {why}");
+            require(
+                false,
+                &format!("veth layer-2 test `{what}` (ethercrab io_uring ↔ ethercat-sim over a veth pair): {why}"),
+            );
             return None;
         }
         let pair = VethPair::create().expect("veth pair and namespace");
