@@ -242,7 +242,8 @@ impl FrictionObserver {
     }
 
     /// Observer velocity θ̂̇_m (rad/s) consistent with paper 000 eq. (7): `ω_k + τ̂_f/(L·J_m)`
-    /// (equal to the measured velocity when L = 0).
+    /// (equal to the measured velocity when L·J_m is not finite and > 0: L = 0, or unusable
+    /// parameters).
     pub fn omega_hat_rad_s(&self) -> f64 {
         self.omega_hat_rad_s
     }
@@ -614,5 +615,90 @@ mod tests {
         assert_eq!(b.tau_f_hat_nm(), 0.0);
         assert!(b.omega_hat_rad_s().is_finite());
         assert_eq!(b.snapshot()[3], 0.0);
+    }
+
+    /// Every parameter outside "finite and > 0" is refused with its own error, the smallest
+    /// positive value is accepted, and the stability bound L·Ts < 2 is exclusive (module docs).
+    #[test]
+    fn validate_accepts_exactly_the_documented_domain() {
+        let p = FrictionObserverParams::joint_a();
+        let tiny = f64::MIN_POSITIVE;
+        let outside = [0.0, -0.0, -1.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY];
+        for v in outside {
+            let e = p.validate(v).unwrap_err();
+            assert!(matches!(e, ObserverParamError::Period { .. }), "Ts = {v}: {e:?}");
+            let e = FrictionObserverParams { l_per_s: v, ..p }.validate(TS).unwrap_err();
+            assert!(matches!(e, ObserverParamError::Gain { .. }), "L = {v}: {e:?}");
+            let e = FrictionObserverParams { j_m_kgm2: v, ..p }.validate(TS).unwrap_err();
+            assert!(matches!(e, ObserverParamError::Inertia { .. }), "J_m = {v}: {e:?}");
+            let e = FrictionObserverParams { gear_ratio: v, ..p }.validate(TS).unwrap_err();
+            assert!(matches!(e, ObserverParamError::GearRatio { .. }), "N = {v}: {e:?}");
+        }
+        assert_eq!(p.validate(tiny), Ok(()));
+        assert_eq!(FrictionObserverParams { l_per_s: tiny, ..p }.validate(TS), Ok(()));
+        assert_eq!(FrictionObserverParams { j_m_kgm2: tiny, ..p }.validate(TS), Ok(()));
+        assert_eq!(FrictionObserverParams { gear_ratio: tiny, ..p }.validate(TS), Ok(()));
+        // Ts = 0.5 s and L = 4 1/s: L·Ts = 2 exactly (both are exact binary fractions).
+        let at = FrictionObserverParams { l_per_s: 4.0, ..p };
+        assert_eq!(at.validate(0.5), Err(ObserverParamError::Unstable { l_per_s: 4.0, period_s: 0.5 }));
+        let below = FrictionObserverParams { l_per_s: 4.0 - 4.0 * f64::EPSILON / 2.0, ..p };
+        assert!(below.l_per_s * 0.5 < 2.0);
+        assert_eq!(below.validate(0.5), Ok(()));
+    }
+
+    /// One step from τ̂_f = 0 after `reset(1.0)`: τ_m = 0.05 Nm, τ_t = 2 Nm, ω 1 → 1.2 rad/s.
+    fn one_step(p: FrictionObserverParams) -> FrictionObserver {
+        let mut o = FrictionObserver::new(p);
+        o.reset(1.0);
+        o.update(0.05, 1.2, 2.0, TS);
+        o
+    }
+
+    /// A usable parameter set moves the estimate by the forward-Euler step of eq. (6)–(7);
+    /// an unusable one (non-finite, L < 0, J_m ≤ 0, N ≤ 0: `FrictionObserver::new`'s doc)
+    /// holds τ̂_f and gives the measured velocity as θ̂̇_m.
+    #[test]
+    fn usable_parameters_move_the_estimate_unusable_ones_hold_it() {
+        let p = FrictionObserverParams::joint_a();
+        let o = one_step(p);
+        let d = 0.05 - 2.0 / N - J_M * (1.2 - 1.0) / TS; // eq. (6) over the period
+        let expected = 30.0 * TS * d; // eq. (7) after one Euler step from 0
+        assert!((o.tau_f_hat_nm() - expected).abs() < 1e-15, "{} vs {expected}", o.tau_f_hat_nm());
+        assert!((o.omega_hat_rad_s() - (1.2 + expected / (30.0 * J_M))).abs() < 1e-12);
+        // L = 0 is usable (no correction: τ̂_f stays 0, θ̂̇_m is the measured velocity).
+        let z = one_step(FrictionObserverParams { l_per_s: 0.0, ..p });
+        assert_eq!((z.tau_f_hat_nm(), z.omega_hat_rad_s()), (0.0, 1.2));
+        let bad = [f64::NAN, f64::INFINITY, f64::NEG_INFINITY, -1.0];
+        let mut sets = Vec::new();
+        for v in bad {
+            sets.push(FrictionObserverParams { l_per_s: v, ..p });
+            sets.push(FrictionObserverParams { j_m_kgm2: v, ..p });
+            sets.push(FrictionObserverParams { gear_ratio: v, ..p });
+        }
+        sets.push(FrictionObserverParams { j_m_kgm2: 0.0, ..p });
+        sets.push(FrictionObserverParams { gear_ratio: 0.0, ..p });
+        for q in sets {
+            let o = one_step(q);
+            assert_eq!(o.tau_f_hat_nm(), 0.0, "{q:?}");
+            assert_eq!(o.omega_hat_rad_s(), 1.2, "{q:?}");
+        }
+    }
+
+    /// With L·J_m ≤ 0 (unusable) a restored non-zero τ̂_f is held and θ̂̇_m is the measured
+    /// velocity, not `ω + τ̂_f/(L·J_m)` with a negative L·J_m.
+    #[test]
+    fn unusable_parameters_give_the_measured_velocity_with_a_held_estimate() {
+        let p = FrictionObserverParams::joint_a();
+        for q in [FrictionObserverParams { l_per_s: -30.0, ..p }, FrictionObserverParams { j_m_kgm2: -J_M, ..p }] {
+            let mut o = FrictionObserver::new(q);
+            o.restore(&[f64::NAN, 0.5, 2.0, 1.0]);
+            assert_eq!((o.tau_f_hat_nm(), o.omega_hat_rad_s()), (0.5, 2.0), "{q:?}");
+            assert_eq!(o.update(0.05, 2.5, 2.0, TS), 0.5, "{q:?}");
+            assert_eq!(o.omega_hat_rad_s(), 2.5, "{q:?}");
+        }
+        // The same restore with usable parameters: eq. (7), ω + τ̂_f/(L·J_m).
+        let mut o = FrictionObserver::new(p);
+        o.restore(&[f64::NAN, 0.5, 2.0, 1.0]);
+        assert!((o.omega_hat_rad_s() - (2.0 + 0.5 / (30.0 * J_M))).abs() < 1e-9);
     }
 }

@@ -26,10 +26,14 @@
 
 use super::ServoParams;
 
-/// Tustin constant K in s = K·(1 − z⁻¹)/(1 + z⁻¹), pre-warped at `w0` (rad/s).
+/// Tustin constant K in s = K·(1 − z⁻¹)/(1 + z⁻¹), pre-warped at `w0` (rad/s):
+/// `K = w0/tan(w0·Ts/2)`, so that z = e^{j·w0·Ts} maps to s = j·w0 exactly (the discrete
+/// response at w0 equals the continuous one). Pre-warped only for a finite `w0` with
+/// `0 < w0·Ts/2 < 1.5` rad (bounds exclusive; near π/2, i.e. Nyquist, `tan` steepens and K
+/// tends to 0); otherwise the plain bilinear `K = 2/Ts`, which is also the limit w0 → 0.
 fn tustin_k(w0: f64, ts: f64) -> f64 {
     let half = 0.5 * w0 * ts;
-    if w0.is_finite() && half > 1e-12 && half < 1.5 {
+    if w0.is_finite() && half > 0.0 && half < 1.5 {
         w0 / half.tan()
     } else {
         2.0 / ts
@@ -277,5 +281,85 @@ mod tests {
             let tol = if om > 100.0 { 1e-2 } else { 1e-3 };
             assert!(err < tol, "ω = {om}: |ΔH|/|H| = {err}");
         }
+    }
+
+    /// Continuous `(n2 s² + n1 s + n0)/(m2 s² + m1 s + m0)` at s = j·ω.
+    fn continuous(n: [f64; 3], m: [f64; 3], om: f64) -> (f64, f64) {
+        cdiv((n[2] - n[0] * om * om, n[1] * om), (m[2] - m[0] * om * om, m[1] * om))
+    }
+
+    fn rel_err(a: (f64, f64), b: (f64, f64)) -> f64 {
+        ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt() / (b.0 * b.0 + b.1 * b.1).sqrt()
+    }
+
+    /// z⁻¹ = e^{−jωTs}.
+    fn q_at(om: f64, ts: f64) -> (f64, f64) {
+        ((om * ts).cos(), -(om * ts).sin())
+    }
+
+    /// The three factors of paper 001 eq. (14), written from the equation (section docs of
+    /// [`ReferencePrefilter`]), as (numerator, denominator, pre-warp frequency).
+    fn sections(p: &ServoParams) -> [([f64; 3], [f64; 3], f64); 3] {
+        let (w, wr, z, al) = (p.omega_n, p.omega_n_ref, p.zeta, p.alpha);
+        let p1 = (2.0 * al * z + 1.0) / (2.0 * z + al) * w;
+        let p0 = al / (2.0 * z + al) * w * w;
+        let c = p0 / (w * w);
+        [
+            ([c, c * 2.0 * z * w, c * w * w], [1.0, p1, p0], p0.sqrt()),
+            ([0.0, wr / w, wr / w * al * w], [0.0, 1.0, al * wr], al * wr),
+            ([0.0, 0.0, wr * wr], [1.0, 2.0 * z * wr, wr * wr], wr),
+        ]
+    }
+
+    /// Pre-warped Tustin: each section's discrete response at its pre-warp frequency w0 is the
+    /// continuous factor's value at j·w0 (closed form: z = e^{j·w0·Ts} ↦ s = j·w0), and at any
+    /// ω it is the continuous factor at j·K·tan(ωTs/2). Without the pre-warp (K = 2/Ts) the
+    /// gap at w0 is far above the tolerance: the pre-warp is measurable there.
+    #[test]
+    fn each_section_matches_eq_14_exactly_at_its_prewarp_frequency() {
+        let other = ServoParams { omega_n: 7.0, zeta: 0.8, alpha: 1.3, omega_n_ref: 120.0, ..Default::default() };
+        for p in [ServoParams::default(), other] {
+            let ts = p.period_s;
+            let f = ReferencePrefilter::new(&p);
+            let s = sections(&p);
+            let discrete = |i: usize, q: (f64, f64)| match i {
+                0 => f.a.response(q),
+                1 => f.b.response(q),
+                _ => f.c.response(q),
+            };
+            for (i, &(n, m, w0)) in s.iter().enumerate() {
+                let hc = continuous(n, m, w0);
+                let hd = discrete(i, q_at(w0, ts));
+                let e = rel_err(hd, hc);
+                assert!(e < 1e-9, "section {i} at w0 = {w0}: |ΔH|/|H| = {e}");
+                // Without pre-warping the same point maps to s = j·(2/Ts)·tan(w0·Ts/2).
+                let unwarped = continuous(n, m, 2.0 / ts * (0.5 * w0 * ts).tan());
+                assert!(rel_err(unwarped, hc) > 1e-8, "section {i}: the pre-warp is not measurable");
+                let k = w0 / (0.5 * w0 * ts).tan();
+                for om in [0.3, 3.0, 30.0, 300.0, 3000.0] {
+                    let hd = discrete(i, q_at(om, ts));
+                    let hc = continuous(n, m, k * (0.5 * om * ts).tan());
+                    let e = rel_err(hd, hc);
+                    assert!(e < 1e-9, "section {i} at {om} rad/s: {e}");
+                }
+            }
+        }
+    }
+
+    /// tustin_k's documented domain: pre-warped for finite w0 with 0 < w0·Ts/2 < 1.5
+    /// (exclusive), 2/Ts otherwise.
+    #[test]
+    fn tustin_k_prewarps_only_inside_its_domain() {
+        let ts = 0.5; // binary fractions: w0·Ts/2 is exact below
+        let plain = 2.0 / ts;
+        for w0 in [0.0, -0.0, -1.0, -4.0, f64::NAN, f64::INFINITY, f64::NEG_INFINITY, 6.0, 8.0, 12.0] {
+            assert_eq!(tustin_k(w0, ts), plain, "w0 = {w0}");
+        }
+        for w0 in [1e-300, 0.01, 1.0, 4.0, 6.0 - 6.0 * f64::EPSILON] {
+            let k = tustin_k(w0, ts);
+            assert!((k * (0.5 * w0 * ts).tan() - w0).abs() <= 1e-15 * w0, "w0 = {w0}: K = {k}");
+        }
+        // Just inside 1.5 rad the pre-warped K is well away from 2/Ts.
+        assert!(tustin_k(6.0 - 6.0 * f64::EPSILON, ts) < 0.3 * plain);
     }
 }
