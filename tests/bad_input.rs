@@ -127,7 +127,12 @@ fn a_file_that_is_not_a_regular_file_is_refused_without_blocking() {
     // --config itself
     let mut args = os(&["launch", "--sim", "--config"]);
     args.push(fifo.as_os_str());
-    refused_with_2(&args, limit, "(file)", "not a regular file (a FIFO)");
+    let o =
+        backdrive_within(&args, limit).unwrap_or_else(|| panic!("backdrive {args:?} hangs (killed after {limit:?})"));
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "--config FIFO: {t}");
+    assert!(t.contains("cannot read the configuration") && t.contains("not a regular file (a FIFO)"), "{t}");
+    assert!(t.contains(&fifo.display().to_string()), "the message names the file: {t}");
     // a run folder whose launch.toml is a FIFO
     let run = dir.join("run");
     std::fs::create_dir_all(&run).unwrap();

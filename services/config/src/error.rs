@@ -4,7 +4,8 @@
 
 use std::fmt;
 
-/// A configuration error: which key, on which line, and why.
+/// A configuration error: which key, on which line, and why (`key` empty: the file as a whole,
+/// e.g. it cannot be read).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ConfigError {
     pub file: String,
@@ -15,9 +16,11 @@ pub struct ConfigError {
 
 impl fmt::Display for ConfigError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self.line {
-            Some(l) => write!(f, "{}:{}: key `{}`: {}", self.file, l, self.key, self.message),
-            None => write!(f, "{}: key `{}`: {}", self.file, self.key, self.message),
+        match (self.line, self.key.is_empty()) {
+            // The file as a whole (it cannot be read): no key to name.
+            (_, true) => write!(f, "{}: {}", self.file, self.message),
+            (Some(l), false) => write!(f, "{}:{}: key `{}`: {}", self.file, l, self.key, self.message),
+            (None, false) => write!(f, "{}: key `{}`: {}", self.file, self.key, self.message),
         }
     }
 }

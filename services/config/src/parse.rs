@@ -107,8 +107,8 @@ impl LaunchConfig {
         let text = crate::read_regular(path).map_err(|e| ConfigError {
             file: file.clone(),
             line: None,
-            key: "(file)".into(),
-            message: e.to_string(),
+            key: String::new(),
+            message: format!("cannot read the configuration: {e} (give another with --config)"),
         })?;
         Self::parse(&text, &file)
     }
