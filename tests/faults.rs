@@ -3,16 +3,14 @@
 //! a launcher killed by SIGKILL, a closed stdout and a full disk. The fast part of the fault
 //! campaign; `cargo build --release -p launcher -p backdrive-bench && target/release/faults --trials 20` runs the long one.
 //!
-//! Nothing here asserts a latency. The hang tests use `supervision.hang_cycles = 300` (150 ms)
-//! so a hang is seen quickly, yet well above this VM's host stalls (one of 40 ms, while the
-//! suite ran, made a sensor-reader miss a 50 ms limit: a true verdict, a failed test); the
-//! assertion is on what happened (named, killed, exit code, motor at zero), never on how fast.
+//! Nothing here asserts a latency. The hang tests use the suite's one short hang limit,
+//! `supervision.hang_cycles = FAST_HANG_CYCLES` (tests/support: 150 ms, so a hang is seen
+//! quickly, yet well above this VM's host stalls); the assertion is on what happened (named,
+//! killed, exit code, motor at zero), never on how fast.
 
 use backdrive_e2e::*;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-const FAST_HANG: &str = "\n[supervision]\nhang_cycles = 300\n";
 
 /// Waits for the launcher, at most `limit`; kills it (and fails) when it takes longer.
 fn wait_bounded(mut child: std::process::Child, limit: Duration) -> std::process::Output {
@@ -72,6 +70,7 @@ fn a_hung_estimator_is_killed_and_restarted_and_the_run_is_degraded() {
 /// progress timeout names it, kills it and ends the run with exit 1.
 #[test]
 fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
+    let _slot = sim_slot();
     let (dir, cfg, out) = fresh_run("hang-sim", "\n[supervision]\nsim_progress_timeout_s = 1.0\n");
     let (child, _, pid) = launch_and_signal(&cfg, &out, &["--sim", "--duration", "600"], 300, "sensor-reader", SIGSTOP);
     let o = wait_bounded(child, Duration::from_secs(60));
@@ -89,12 +88,7 @@ fn on_the_simulated_clock_a_stopped_stage_ends_the_run_with_its_name() {
 fn an_active_estimator_that_publishes_nan_is_restarted() {
     let dir = tmpdir("unsound");
     // Every restarted estimator has the same hook: restarts are not to run out in the run.
-    let cfg = config_with_estimator_fault(
-        &dir,
-        "nan",
-        200,
-        "\n[supervision]\nhang_cycles = 100\n[swap]\nmax_restarts = 1000\n",
-    );
+    let cfg = config_with_estimator_fault(&dir, "nan", 200, &format!("{FAST_HANG}[swap]\nmax_restarts = 1000\n"));
     // Real time: a restart on the simulated clock can stall the lock-step (then the progress
     // check ends the run; see the closing note of issue 16).
     let _slot = real_time_slot();
@@ -137,6 +131,7 @@ fn a_swapped_in_estimator_that_goes_silent_is_restarted() {
 /// with the counts.
 #[test]
 fn a_run_with_sensor_faults_is_degraded_not_ok() {
+    let _slot = sim_slot();
     let dir = tmpdir("verdict-faults");
     let cfg = config(&dir, &[], "\n[sensor]\nmax_abs_tau_t_nm = 0.001\n");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "0.5"]);
@@ -226,6 +221,7 @@ fn kill_9_of_the_plant_stops_the_pipeline_and_fails_the_run() {
 /// told of) exits at once instead of running unsupervised.
 #[test]
 fn a_stage_whose_launcher_is_gone_exits_at_once() {
+    let _slot = sim_slot();
     let dir = tmpdir("orphan");
     let o = Command::new(backdrive())
         .args(["stage", "sensor-reader", "--run-dir"])
@@ -242,6 +238,7 @@ fn a_stage_whose_launcher_is_gone_exits_at_once() {
 /// its report and exit with its verdict's code, not abort on the first print.
 #[test]
 fn a_closed_stdout_or_stderr_does_not_stop_the_run() {
+    let _slot = sim_slot();
     let (dir, cfg, out) = fresh_run("closed-stdout", "");
     let mut child = Command::new(backdrive())
         .current_dir(root())

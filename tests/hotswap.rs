@@ -121,6 +121,7 @@ fn max_signal_diff(a: &[TraceRow], b: &[TraceRow]) -> f64 {
 /// the old process answered the snapshot, stopped after the switch and wrote its own stats.
 #[test]
 fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-same");
     let (_, base) = sim_run(&dir, "base", "", "1.5");
     // (both traces have the same columns: each row is a TraceRow)
@@ -183,6 +184,7 @@ fn a_swap_mid_step_leaves_the_trajectory_unchanged() {
 /// and gravity terms are constant, so Δu = Δτ̂_f.
 #[test]
 fn a_swap_to_observer_gain_60_is_bumpless() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-l60");
     let (_, base) = sim_run(&dir, "base", "", "1.5");
     let extra = "\n[swap]\nswap_at_s = [0.3]\nset = [\"estimator.observer_gain_per_s = 60\"]\n";
@@ -245,6 +247,7 @@ fn a_swap_to_observer_gain_60_is_bumpless() {
 /// heavy load, a 2 s run had ended before it did.)
 #[test]
 fn failing_candidates_are_rolled_back_and_the_loop_never_misses() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-bad");
     let (_, base) = sim_run(&dir, "base", "", "6.0");
     // a binary that dies at start-up
@@ -345,6 +348,7 @@ fn twenty_swaps_in_twenty_seconds_of_real_time() {
 /// takes depends on the host's load; under load a swap took up to ~1 simulated second.)
 #[test]
 fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-sim10");
     let at: Vec<String> = (0..5).map(|i| format!("{:.2}", 0.3 + 0.3 * i as f64)).collect();
     let (rep, _) = sim_run(&dir, "swaps", &format!("\n[swap]\nswap_at_s = [{}]\n", at.join(", ")), "10.0");
@@ -369,6 +373,7 @@ fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
 /// back for the timeout, the old estimator stays active and the loop is untouched.
 #[test]
 fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-timeout");
     // timeout 1.5 s (wall clock; it also bounds the new process's start-up, ~0.5 s here under
     // load). The simulated clock is not tied to the wall clock: with a candidate on trial it
@@ -390,6 +395,7 @@ fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
 /// never lacks a fresh estimate and the trajectory is that of the run without the swap.
 #[test]
 fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-silent");
     let (_, base) = sim_run(&dir, "base", "", "1.5");
     // timeout 2 s: it also bounds the new process's start-up (~0.5 s here under load); the
@@ -412,6 +418,7 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
 /// is untouched.
 #[test]
 fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-foreign");
     let (_, base) = sim_run(&dir, "base", "", "1.5");
     let extra =
@@ -436,6 +443,7 @@ fn a_candidate_that_refuses_the_snapshot_layout_is_rolled_back() {
 /// the simulated run.)
 #[test]
 fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-bin");
     let (_, base) = sim_run(&dir, "base", "", "4.0");
     let own = backdrive().canonicalize().unwrap();
@@ -465,6 +473,7 @@ fn a_swap_with_bin_starts_the_named_binary_and_takes_over() {
 /// reason in the report's restarts.
 #[test]
 fn exhausting_max_restarts_stops_the_pipeline() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-maxr");
     let nan = "[estimator]\ninject_fault = \"nan\"\ninject_after_cycles = 200";
     let (_, rep, _) = sim_run_in(&dir, "maxr", &[("[estimator]", nan)], "\n[swap]\nmax_restarts = 1\n", "1.5", 1);
@@ -644,6 +653,7 @@ fn raw_request(sock: &std::path::Path, line: &str) -> Answer {
 /// `ipc_root` other users can reach is refused (exit 3) before anything starts.
 #[test]
 fn control_socket_run_directory_is_private_and_left_clean() {
+    let _slot = sim_slot();
     use std::os::unix::fs::PermissionsExt;
     let dir = tmpdir("run-dir");
     let ipc_root = std::path::PathBuf::from(format!("/tmp/bdr{}", std::process::id()));
@@ -697,6 +707,7 @@ fn control_socket_run_directory_is_private_and_left_clean() {
 /// over the DOB's filter memories and leaves the trajectory bit-identical.
 #[test]
 fn a_swap_of_the_joint_b_estimator_leaves_the_trajectory_unchanged() {
+    let _slot = sim_slot();
     let dir = tmpdir("swap-jb");
     let base_cfg = std::fs::read_to_string(root().join("configs/joint-b.toml")).unwrap();
     let mut traces = Vec::new();

@@ -48,6 +48,7 @@ fn column(rows: &[TraceRow], c: impl Fn(&TraceRow) -> f64) -> Vec<f64> {
 /// Counts only, no timing.
 #[test]
 fn joint_b_realtime_run_cycles_every_stage_without_allocating_and_stops_at_zero() {
+    let _slot = real_time_slot();
     let dir = tmpdir("jb-rt");
     let cfg = joint_b_config(&dir, &[], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "1.5"]);
@@ -71,6 +72,7 @@ fn joint_b_realtime_run_cycles_every_stage_without_allocating_and_stops_at_zero(
 /// a 90° arm step makes the PID ask for more (its sum e_u + ê_f + Δê_f is in the trace).
 #[test]
 fn joint_b_commands_beyond_e_max_are_clamped_to_12_v() {
+    let _slot = sim_slot();
     let dir = tmpdir("jb-clamp");
     let cfg = joint_b_config(
         &dir,
@@ -97,6 +99,7 @@ fn joint_b_commands_beyond_e_max_are_clamped_to_12_v() {
 /// is 0. The run ends DEGRADED (exit 4).
 #[test]
 fn joint_b_a_nan_estimate_never_reaches_the_motor() {
+    let _slot = sim_slot();
     let dir = tmpdir("jb-nan");
     // Supervision would restart the unsound estimator, and a restart on the simulated clock can
     // stall the lock-step under load (issue 16 note; tests/faults.rs tests the restart in real
@@ -126,6 +129,7 @@ fn joint_b_a_nan_estimate_never_reaches_the_motor() {
 /// is deterministic, so any cross-talk between the two shows as a difference).
 #[test]
 fn two_simulated_pipelines_at_once_do_not_disturb_each_other() {
+    let _slot = sim_slot();
     let dir = tmpdir("jb-two");
     // the three runs share one ipc_root: the two at once meet there
     let cfg = joint_b_config(&dir, &[], "");

@@ -116,6 +116,7 @@ fn real_time_run_writes_every_channel_with_json_schemas_and_counts_its_drops() {
 /// k·P, and no drops (the plant waits for the recorder there: `SIM_TRACE_DEPTH`).
 #[test]
 fn simulated_clock_runs_write_identical_mcap_messages() {
+    let _slot = sim_slot();
     let dir = tmpdir("mcap-sim");
     let cfg = config(&dir, &[], "");
     let mut runs = Vec::new();
@@ -178,6 +179,7 @@ fn simulated_clock_runs_write_identical_mcap_messages() {
 /// and a missing run folder or one without histograms is a clear error (exit 2), no PNG.
 #[test]
 fn plot_latency_draws_a_run_folders_histograms_and_refuses_a_bad_run() {
+    let _slot = sim_slot();
     let dir = tmpdir("plot-latency");
     let cfg = config(&dir, &[], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "0.2"]);

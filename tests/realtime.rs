@@ -9,6 +9,7 @@ const STAGES: [&str; 5] = ["plant", "sensor-reader", "estimator", "controller", 
 
 #[test]
 fn smoke_five_processes_full_histograms_and_a_complete_report() {
+    let _slot = real_time_slot();
     let dir = tmpdir("rt-smoke");
     let cfg = config(&dir, &[], "");
     let (o, run) = launch(&cfg, &dir.join("out"), &["--duration", "3"]);
@@ -95,6 +96,7 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
 /// plant kept receiving the controller's safe commands after the silence.
 #[test]
 fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() {
+    let _slot = real_time_slot();
     let dir = tmpdir("rt-silent");
     // Supervision would restart the silent estimator (tests/faults.rs); here the silence
     // must last, so its bound is set beyond the run.
@@ -140,6 +142,7 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
 /// estimator is restarted instead: `tests/hotswap.rs`.)
 #[test]
 fn kill_9_of_any_child_stops_the_pipeline_safely() {
+    let _slot = real_time_slot();
     for victim in ["sensor-reader", "controller", "actuator-writer", "recorder"] {
         let (dir, cfg, out) = fresh_run(&format!("kill-{victim}"), "");
         let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "60"], 500, victim, SIGKILL);
@@ -158,6 +161,7 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
 /// ends at zero) and writes its report, as for SIGTERM.
 #[test]
 fn sighup_stops_the_pipeline_in_order_with_a_report() {
+    let _slot = real_time_slot();
     let (dir, cfg, out) = fresh_run("rt-sighup", "");
     let (child, _) = launch_in_background(&cfg, &out, "60");
     std::thread::sleep(Duration::from_millis(500));

@@ -28,6 +28,7 @@ fn f(j: &serde_json::Value, key: &str) -> f64 {
 /// L the replay differs (τ̂_f first, then the command), and the exit code follows --tolerance.
 #[test]
 fn a_simulated_run_replays_identically_and_a_changed_gain_differs() {
+    let _slot = sim_slot();
     let (dir, cfg, _) = fresh_run("replay-sim", "");
     for (i, args) in [&["--sim"][..], &["--sim", "--in-process"][..]].iter().enumerate() {
         let out = dir.join(format!("out{i}"));
@@ -86,6 +87,7 @@ fn a_simulated_run_replays_identically_and_a_changed_gain_differs() {
 /// Bad arguments are exit 2: no run folder, a key a swap may not change, a negative tolerance.
 #[test]
 fn bad_replay_arguments_exit_2() {
+    let _slot = sim_slot();
     let dir = tmpdir("replay-bad");
     let (o, _) = replay(&dir.join("nope"), &[]);
     assert!(exited_with(&o, 2).contains("not a run folder"));
@@ -170,6 +172,7 @@ fn foreign_layout_estimator() -> std::path::PathBuf {
 /// have another layout is refused with the rebuild message (exit 2), and so is a relative path.
 #[test]
 fn replay_bin_runs_another_build_as_a_process_and_refuses_another_layout() {
+    let _slot = sim_slot();
     let (dir, cfg, out) = fresh_run("replay-bin", "");
     let (o, run) = launch(&cfg, &out, &["--sim", "--in-process", "--duration", "0.3"]);
     exited_with(&o, 0);
@@ -212,6 +215,7 @@ fn replay_bin_runs_another_build_as_a_process_and_refuses_another_layout() {
 /// replay reads inputs.csv instead, bit for bit.
 #[test]
 fn without_run_mcap_the_replay_reads_inputs_csv() {
+    let _slot = sim_slot();
     let dir = tmpdir("replay-no-mcap");
     let cfg = config(&dir, &[("[pipeline]", "[pipeline]\nmcap = false")], "");
     for (i, args) in [&["--sim"][..], &["--sim", "--in-process"][..]].iter().enumerate() {

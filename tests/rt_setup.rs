@@ -27,27 +27,41 @@ extern "C" {
     fn sched_getscheduler(pid: i32) -> i32;
     fn sched_getparam(pid: i32, param: *mut SchedParam) -> i32;
     fn sched_getaffinity(pid: i32, size: usize, mask: *mut u64) -> i32;
+    fn sched_setscheduler(pid: i32, policy: i32, param: *const SchedParam) -> i32;
 }
 
-/// Whether this host lets a process use SCHED_FIFO (root or CAP_SYS_NICE or RLIMIT_RTPRIO):
-/// the launcher's own host check says so in `host.json`.
-fn fifo_allowed(run: &std::path::Path) -> bool {
-    let h: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("host.json")).unwrap_or_default()).unwrap_or_default();
-    h.to_string().contains("sched_setscheduler(SCHED_FIFO") && h.to_string().contains("in a forked child: ok")
+/// Whether this host lets a thread use SCHED_FIFO at `priority` (root, CAP_SYS_NICE or
+/// RLIMIT_RTPRIO, and RT runtime in this cgroup): tried for real on a thread of this test
+/// process (`sched_setscheduler(0, …)` sets the calling thread only), which then ends. The
+/// stages are started from this process's cgroup and limits, so what it may, they may.
+fn fifo_allowed(priority: i32) -> bool {
+    std::thread::spawn(move || {
+        // SAFETY: sets the policy of the calling thread from a local; nothing else is touched.
+        unsafe { sched_setscheduler(0, SCHED_FIFO, &SchedParam { priority }) == 0 }
+    })
+    .join()
+    .unwrap()
+}
+
+/// Whether this kernel is PREEMPT_RT, from the kernel's own records as the launcher's host
+/// check reads them: the `PREEMPT_RT` token of its version (`uname -v`) or the -rt patch's
+/// `/sys/kernel/realtime` = 1.
+fn kernel_is_preempt_rt() -> bool {
+    let v = std::fs::read_to_string("/proc/sys/kernel/version").unwrap_or_default();
+    let sysfs = std::fs::read_to_string("/sys/kernel/realtime").is_ok_and(|s| s.trim() == "1");
+    sysfs || v.split_whitespace().any(|w| w == "PREEMPT_RT")
 }
 
 #[test]
 fn every_stage_runs_with_the_scheduling_affinity_and_locked_memory_it_was_given() {
+    let top = SHIPPED.iter().map(|s| s.2).max().unwrap();
+    if !require(fifo_allowed(top), &format!("rt_setup: this host does not allow SCHED_FIFO at priority {top}")) {
+        return;
+    }
+    let _slot = real_time_slot();
     let (dir, cfg, out) = fresh_run("rt-setup", "");
     let (child, pids) = launch_in_background(&cfg, &out, "3");
     std::thread::sleep(Duration::from_millis(500));
-    let run = run_dir(&out).unwrap();
-    if !fifo_allowed(&run) {
-        eprintln!("skipped: this host does not allow SCHED_FIFO (see {}/host.txt)", run.display());
-        let _ = child.wait_with_output();
-        return;
-    }
     for (stage, core, prio) in SHIPPED {
         let pid = pid_of(&pids, stage);
         // SAFETY: read-only queries of another process into locals.
@@ -81,20 +95,24 @@ fn every_stage_runs_with_the_scheduling_affinity_and_locked_memory_it_was_given(
 }
 
 /// `rt_policy = "strict"` on this kernel, which is not PREEMPT_RT: refused, exit 3, nothing
-/// started. (On a PREEMPT_RT host the refusal cannot be provoked this way: skipped.)
+/// started. On a PREEMPT_RT host that refusal cannot be provoked: there the test checks the
+/// other side, that strict does not refuse for the kernel (it may still refuse for another
+/// failed host check, exit 3 naming it).
 #[test]
 fn strict_policy_refuses_a_kernel_without_preempt_rt() {
-    let uname = std::process::Command::new("uname").arg("-v").output().map(|o| o.stdout).unwrap_or_default();
-    if String::from_utf8_lossy(&uname).contains("PREEMPT_RT") {
-        eprintln!("skipped: this kernel is PREEMPT_RT");
-        return;
-    }
+    let _slot = real_time_slot();
+    let rt_kernel = kernel_is_preempt_rt();
     let dir = tmpdir("rt-strict");
     let cfg = config(&dir, &[("rt_policy = \"warn\"", "rt_policy = \"strict\"")], "");
     let out = dir.join("out");
     let (o, run) = launch(&cfg, &out, &["--duration", "1"]);
-    exited_with(&o, 3);
-    assert!(text(&o).contains("refusing to start on a kernel without PREEMPT_RT"), "{}", text(&o));
-    assert!(run.is_none(), "no run folder for a refused start");
+    let refused_for_the_kernel = text(&o).contains("refusing to start on a kernel without PREEMPT_RT");
+    if rt_kernel {
+        assert!(!refused_for_the_kernel, "a PREEMPT_RT kernel refused as one without: {}", text(&o));
+    } else {
+        exited_with(&o, 3);
+        assert!(refused_for_the_kernel, "{}", text(&o));
+        assert!(run.is_none(), "no run folder for a refused start");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -185,13 +185,33 @@ pub fn text(o: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
 
-/// The real-time tests of one test file run one at a time (pipelines at once on two CPUs
-/// would measure, or starve, each other): each holds this slot while it runs. (Each test file
-/// is its own binary, so the slot is per file.)
-pub fn real_time_slot() -> std::sync::MutexGuard<'static, ()> {
-    static REAL_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    REAL_TIME.lock().unwrap_or_else(|e| e.into_inner())
+/// The pipelines of one test file, one real-time pipeline at a time: a real-time pipeline
+/// beside any other (real-time or on the simulated clock, which keeps both CPUs busy) would
+/// measure, or starve, the other. Each test that starts a real-time pipeline holds
+/// [`real_time_slot`] (exclusive) while it runs; each test on the simulated clock in a file
+/// that also has real-time tests holds [`sim_slot`] (shared: simulated runs still run beside
+/// each other, never beside a real-time one). (Each test file is its own binary, and cargo
+/// runs the binaries one after another, so the slot is per file.)
+static PIPELINES: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+/// The exclusive slot of a test that starts a real-time pipeline (see [`PIPELINES`]).
+pub fn real_time_slot() -> std::sync::RwLockWriteGuard<'static, ()> {
+    PIPELINES.write().unwrap_or_else(|e| e.into_inner())
 }
+
+/// The shared slot of a simulated-clock test beside real-time ones (see [`PIPELINES`]).
+pub fn sim_slot() -> std::sync::RwLockReadGuard<'static, ()> {
+    PIPELINES.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The hang limit of the tests that want a hang seen quickly (`supervision.hang_cycles`, at the
+/// shipped 2 kHz: 150 ms): well above this VM's host stalls (one of 40 ms, while the suite
+/// ran, made a sensor-reader miss a 50 ms limit — a true verdict, a failed test), well below a
+/// test's run. Every test that sets a short hang limit sets this one ([`FAST_HANG`]).
+pub const FAST_HANG_CYCLES: u64 = 300;
+
+/// `[supervision] hang_cycles = FAST_HANG_CYCLES`, to append to a config.
+pub const FAST_HANG: &str = "\n[supervision]\nhang_cycles = 300\n";
 
 /// A test's precondition (`ok`; `what`: the test and why it cannot run). In CI (`CI` set, as
 /// `.ci/run` and every CI service do) a missing precondition fails the test with the reason: a
@@ -332,6 +352,12 @@ pub const PUBLISHES: [(&str, u64); 5] =
 
 #[cfg(test)]
 mod tests {
+    /// [`super::FAST_HANG`] sets [`super::FAST_HANG_CYCLES`].
+    #[test]
+    fn fast_hang_sets_the_one_hang_limit() {
+        assert_eq!(super::FAST_HANG, format!("\n[supervision]\nhang_cycles = {}\n", super::FAST_HANG_CYCLES));
+    }
+
     /// [`super::columns`] names every column of `trace.csv`, in order, each with its own value.
     #[test]
     fn columns_are_the_trace_header() {
