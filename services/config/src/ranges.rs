@@ -179,6 +179,15 @@ fn fmt(x: f64) -> String {
     }
 }
 
+/// A value as the user wrote it, unless that would be dozens of digits (1e308 stays short).
+fn fmt_value(x: f64) -> String {
+    if x != 0.0 && (x.abs() >= 1e12 || x.abs() < 1e-9) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
 /// Checks every numeric value of a serialised config against [`RULES`]. The violation names
 /// the key (the array for an element, so its line can be found).
 pub fn check(doc: &toml::Value) -> Vec<Violation> {
@@ -204,7 +213,7 @@ pub fn check(doc: &toml::Value) -> Vec<Violation> {
         } else if x < rule.min || x > rule.max {
             v.push(Violation {
                 key,
-                message: format!("{x} is out of range ({}..={}{unit})", fmt(rule.min), fmt(rule.max)),
+                message: format!("{} is out of range ({}..={}{unit})", fmt_value(x), fmt(rule.min), fmt(rule.max)),
             });
         }
     }
