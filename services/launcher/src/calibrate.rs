@@ -121,7 +121,8 @@ pub fn torque_offset(base: &LaunchConfig, out: &Path, sweep_s: f64, amplitude_ra
     }
     let text = map.to_toml();
     crate::identify::warn_if_implausible(out, backdrive_ident::TorqueOffsetMapFile::from_toml_plausible(&text, &cfg));
-    std::fs::write(out, text).map_err(|source| CalibrateError::Write { path: out.to_path_buf(), source })?;
+    backdrive_rt::fsio::write_atomic(out, text.as_bytes())
+        .map_err(|source| CalibrateError::Write { path: out.to_path_buf(), source })?;
     let pts = &map.points;
     let max = pts.iter().map(|p| p[1].abs()).fold(0.0, f64::max);
     backdrive_rt::outln!(

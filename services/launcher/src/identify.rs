@@ -78,7 +78,8 @@ fn write(out: &Path, text: String) -> Result<(), IdentifyError> {
     if let Some(p) = out.parent() {
         let _ = std::fs::create_dir_all(p);
     }
-    std::fs::write(out, text).map_err(|source| IdentifyError::Write { path: out.to_path_buf(), source })
+    backdrive_rt::fsio::write_atomic(out, text.as_bytes())
+        .map_err(|source| IdentifyError::Write { path: out.to_path_buf(), source })
 }
 
 /// A fitted file the launch would refuse (`backdrive_config::plausible`): written anyway, for

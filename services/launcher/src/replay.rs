@@ -178,10 +178,14 @@ pub fn run(
         let (a, b) = (c.recorded, c.replayed);
         let _ = writeln!(rows, "{},{},{},{},{},{},{}", c.cycle, a[0], b[0], a[1], b[1], a[2], b[2]);
     }
-    std::fs::write(&csv, rows).map_err(|source| ReplayError::Write { path: csv.clone(), source })?;
+    // Atomic (a temporary file, then a rename): a replay stopped by a signal, or a full disk,
+    // leaves no half-written result that reads as a complete one.
+    backdrive_rt::fsio::write_atomic(&csv, rows.as_bytes())
+        .map_err(|source| ReplayError::Write { path: csv.clone(), source })?;
     let json = dir.join(format!("{stamp}.json"));
     let text = serde_json::to_string_pretty(&report).unwrap_or_default();
-    std::fs::write(&json, &text).map_err(|source| ReplayError::Write { path: json.clone(), source })?;
+    backdrive_rt::fsio::write_atomic(&json, text.as_bytes())
+        .map_err(|source| ReplayError::Write { path: json.clone(), source })?;
     backdrive_rt::outln!("{text}");
     backdrive_rt::outln!(
         "replay: {} ({} cycles, {} compared), max |Δ command| {} (tolerance {tolerance}); {}",
