@@ -166,10 +166,23 @@ pub fn default_ipc_root() -> String {
     use std::os::unix::fs::MetadataExt;
     // SAFETY: geteuid has no preconditions and cannot fail.
     let uid = unsafe { libc::geteuid() };
+    let xdg = std::env::var_os("XDG_RUNTIME_DIR").map(std::path::PathBuf::from);
+    let dir_owner = |d: &std::path::Path| std::fs::symlink_metadata(d).ok().filter(|m| m.is_dir()).map(|m| m.uid());
+    select_ipc_root(uid, xdg.as_deref(), dir_owner, is_ram_fs)
+}
+
+/// The selection of [`default_ipc_root`] as a function of its inputs: the effective uid, the
+/// value of `XDG_RUNTIME_DIR`, the owner of a path when it is a directory (not following a
+/// symbolic link), and whether a folder is on a RAM file system.
+pub(crate) fn select_ipc_root(
+    uid: u32,
+    xdg_runtime_dir: Option<&std::path::Path>,
+    dir_owner: impl Fn(&std::path::Path) -> Option<u32>,
+    is_ram: impl Fn(&std::path::Path) -> bool,
+) -> String {
     let mut candidates: Vec<(String, bool)> = Vec::new(); // (root, used when no parent is RAM)
-    if let Some(xdg) = std::env::var_os("XDG_RUNTIME_DIR") {
-        let xdg = std::path::PathBuf::from(xdg);
-        let ours = std::fs::symlink_metadata(&xdg).is_ok_and(|m| m.is_dir() && m.uid() == uid);
+    if let Some(xdg) = xdg_runtime_dir {
+        let ours = dir_owner(xdg) == Some(uid);
         let root = xdg.join("backdrive").display().to_string();
         if ours && xdg.is_absolute() && root.len() <= MAX_IPC_ROOT_BYTES {
             candidates.push((root, true));
@@ -180,7 +193,7 @@ pub fn default_ipc_root() -> String {
     }
     candidates.push((format!("/dev/shm/backdrive-{uid}"), false));
     candidates.push((format!("/tmp/backdrive-{uid}"), true));
-    let on_ram = |root: &str| std::path::Path::new(root).parent().is_some_and(is_ram_fs);
+    let on_ram = |root: &str| std::path::Path::new(root).parent().is_some_and(&is_ram);
     if let Some((r, _)) = candidates.iter().find(|(r, _)| on_ram(r)) {
         return r.clone();
     }

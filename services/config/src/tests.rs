@@ -207,18 +207,97 @@ fn the_default_ipc_root_is_per_user() {
     assert_ne!(r, "/tmp/backdrive");
     // SAFETY: no preconditions.
     let uid = unsafe { libc::geteuid() };
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let ram = |d: &str| crate::pipeline::is_ram_fs(std::path::Path::new(d));
-        let want = if uid == 0 && ram("/run") {
-            "/run/backdrive".to_string()
-        } else if ram("/dev/shm") {
-            format!("/dev/shm/backdrive-{uid}")
-        } else if ram("/tmp") || uid != 0 {
-            format!("/tmp/backdrive-{uid}")
+    let xdg = std::env::var("XDG_RUNTIME_DIR").ok();
+    let per_user = r.ends_with(&format!("backdrive-{uid}"))
+        || (uid == 0 && r == "/run/backdrive")
+        || xdg.is_some_and(|x| r == format!("{x}/backdrive"));
+    assert!(per_user, "{r}");
+}
+
+/// `select_ipc_root`'s branches with controlled inputs (pipeline.rs's doc of
+/// `default_ipc_root`): `$XDG_RUNTIME_DIR/backdrive` only for an absolute directory of ours
+/// whose result fits, `/run/backdrive` only for root, the first candidate on a RAM file system,
+/// else the first that is not `/dev/shm`.
+#[test]
+fn the_ipc_root_selection_takes_each_documented_branch() {
+    use crate::pipeline::select_ipc_root;
+    use std::path::Path;
+    let owned_by = |uid: u32| move |_: &Path| Some(uid);
+    let ram_in = |dirs: &'static [&'static str]| move |d: &Path| dirs.iter().any(|x| Path::new(x) == d);
+    const ALL: &[&str] = &["/run/user/1000", "/run/user/0", "/run", "/dev/shm", "/tmp"];
+    let xdg = Some(Path::new("/run/user/1000"));
+    // XDG_RUNTIME_DIR of ours on a RAM file system: taken first.
+    assert_eq!(select_ipc_root(1000, xdg, owned_by(1000), ram_in(ALL)), "/run/user/1000/backdrive");
+    // ... and also as the fallback when nothing is on RAM.
+    assert_eq!(select_ipc_root(1000, xdg, owned_by(1000), ram_in(&[])), "/run/user/1000/backdrive");
+    // Someone else's, not a directory, relative or too long: skipped.
+    let shm = "/dev/shm/backdrive-1000";
+    assert_eq!(select_ipc_root(1000, xdg, owned_by(1001), ram_in(ALL)), shm);
+    assert_eq!(select_ipc_root(1000, xdg, |_: &Path| None, ram_in(ALL)), shm);
+    assert_eq!(select_ipc_root(1000, Some(Path::new("run/user/1000")), owned_by(1000), |_: &Path| true), shm);
+    let long = format!("/{}", "x".repeat(MAX_IPC_ROOT_BYTES - "/backdrive".len()));
+    let fits = format!("/{}", "x".repeat(MAX_IPC_ROOT_BYTES - "/backdrive".len() - 1));
+    assert_eq!(select_ipc_root(1000, Some(Path::new(&long)), owned_by(1000), |_: &Path| true), shm);
+    let r = select_ipc_root(1000, Some(Path::new(&fits)), owned_by(1000), |_: &Path| true);
+    assert_eq!((r.len(), r), (MAX_IPC_ROOT_BYTES, format!("{fits}/backdrive")));
+    // XDG_RUNTIME_DIR on a disk: a later candidate on RAM wins.
+    assert_eq!(select_ipc_root(1000, xdg, owned_by(1000), ram_in(&["/dev/shm", "/tmp"])), shm);
+    // Without XDG_RUNTIME_DIR.
+    assert_eq!(select_ipc_root(1000, None, owned_by(1000), ram_in(ALL)), shm);
+    assert_eq!(select_ipc_root(1000, None, owned_by(1000), ram_in(&["/tmp"])), "/tmp/backdrive-1000");
+    assert_eq!(select_ipc_root(1000, None, owned_by(1000), ram_in(&[])), "/tmp/backdrive-1000");
+    // /run/backdrive for root only: on RAM, or as the fallback (before /tmp).
+    assert_eq!(select_ipc_root(1000, None, owned_by(1000), ram_in(&["/run"])), "/tmp/backdrive-1000");
+    assert_eq!(select_ipc_root(0, None, owned_by(0), ram_in(ALL)), "/run/backdrive");
+    assert_eq!(select_ipc_root(0, None, owned_by(0), ram_in(&[])), "/run/backdrive");
+    assert_eq!(select_ipc_root(0, None, owned_by(0), ram_in(&["/dev/shm"])), "/dev/shm/backdrive-0");
+    let root_xdg = Some(Path::new("/run/user/0"));
+    assert_eq!(select_ipc_root(0, root_xdg, owned_by(0), ram_in(ALL)), "/run/user/0/backdrive");
+}
+
+/// Every row of the validated-ranges table (`ranges::RULES`, the README's table) is inclusive
+/// at both ends: through the table's own check, the bound is accepted and the next value
+/// beyond it refused, for every key.
+#[test]
+fn each_validated_range_is_inclusive_at_both_ends() {
+    use crate::ranges::{check, RULES};
+    fn table(k: &str, v: toml::Value) -> toml::Value {
+        toml::Value::Table([(k.to_string(), v)].into_iter().collect())
+    }
+    fn doc(key: &str, x: f64) -> toml::Value {
+        // `*` is a table name, `[]` an array element (of tables when more keys follow).
+        let mut parts: Vec<&str> = key.split('.').collect();
+        let leaf = parts.pop().unwrap();
+        let mut v = if let Some(name) = leaf.strip_suffix("[]") {
+            table(name, toml::Value::Array(vec![toml::Value::Float(x)]))
         } else {
-            "/run/backdrive".to_string()
+            table(leaf, toml::Value::Float(x))
         };
-        assert_eq!(r, want);
+        for p in parts.into_iter().rev() {
+            let p = if p == "*" { "plant" } else { p };
+            v = match p.strip_suffix("[]") {
+                Some(name) => table(name, toml::Value::Array(vec![v])),
+                None => table(p, v),
+            };
+        }
+        v
+    }
+    let refused = |key: &str, x: f64| {
+        let v = check(&doc(key, x));
+        assert!(v.len() <= 1, "{key} = {x}: {v:?}");
+        v.first().map(|e| e.message.clone())
+    };
+    assert!(RULES.len() > 100);
+    for r in RULES {
+        assert!(r.min < r.max, "{}", r.key);
+        for bound in [r.min, r.max] {
+            assert_eq!(refused(r.key, bound), None, "{} = {bound}", r.key);
+        }
+        let (above, below) = (r.max.next_up(), r.min.next_down());
+        let m = refused(r.key, above).unwrap_or_else(|| panic!("{} = {above:e} (max + ε) accepted", r.key));
+        assert!(m.contains("out of range"), "{}: {m}", r.key);
+        let m = refused(r.key, below).unwrap_or_else(|| panic!("{} = {below:e} (min − ε) accepted", r.key));
+        assert!(m.contains("out of range"), "{}: {m}", r.key);
     }
 }
 
