@@ -10,6 +10,8 @@
 pub mod backend;
 pub mod in_flight;
 pub mod process;
+mod rt_bus;
+mod sim_bus;
 
 pub use backend::{BackendError, EthercatBackend};
 
