@@ -560,7 +560,9 @@ fn controller_pass<C>(
         let fresh = input.is_some_and(|e| e.header.cycle == k);
         let cmd = ctl.cycle(k, input.as_ref(), fresh, &mut counters);
         let (rec_u, rep_u) = if voltage { (c.e_v, cmd.e_v) } else { (c.tau_m_nm, cmd.tau_m_nm) };
-        if let Some((rec_e, rep_e)) = pair {
+        // (a command computed from a stand-in for a lost estimate: no recorded estimate to
+        // compare with, see `with_lost_estimates`)
+        if let Some((rec_e, rep_e)) = pair.filter(|(rec_e, _)| rec_e.header.flags != LOST_ESTIMATE) {
             out.compared.push(ComparedCycle {
                 cycle: k,
                 recorded: [rec_e.tau_f_hat_nm, rec_e.tau_t_nm, rec_u],
@@ -635,3 +637,7 @@ impl Replayed {
         d
     }
 }
+
+#[cfg(test)]
+#[path = "replay_tests.rs"]
+mod tests;
