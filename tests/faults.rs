@@ -28,7 +28,8 @@ fn wait_bounded(mut child: std::process::Child, limit: Duration) -> std::process
 
 /// SIGSTOP of the controller or the actuator-writer in real time: before supervision the run
 /// went on to its end and exited 0. Now the stage is declared hung, named, killed, the
-/// pipeline stops with exit 1, and the motor ends at zero.
+/// pipeline stops with exit 1, and the motor is undriven from the stage's last cycle plus the
+/// hold bound (at most 5 periods, README) to the end.
 #[test]
 fn a_stopped_stage_is_declared_hung_named_and_the_motor_ends_at_zero() {
     let _slot = real_time_slot();
@@ -42,6 +43,11 @@ fn a_stopped_stage_is_declared_hung_named_and_the_motor_ends_at_zero() {
         let rep = report(&run_dir(&out).unwrap());
         assert_eq!(rep.verdict_class, VerdictClass::Failed, "{victim}: {}", rep.verdict);
         assert_eq!(rep.stop_reason, format!("{victim} hung"));
+        // The motor is undriven from the hung stage's last cycle (the supervision's, from its
+        // heartbeat) plus the hold bound to the end: the trace, not the final zero.
+        let at = t.find("after cycle ").unwrap_or_else(|| panic!("{victim}: no last cycle in {t}")) + 12;
+        let last: u64 = t[at..].split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap();
+        assert_undriven_after(&trace(&run_dir(&out).unwrap()), last, victim);
         assert_eq!(rep.plant().final_applied_nm, 0.0, "{victim}: the motor must end undriven: {:?}", rep.plant);
         let _ = std::fs::remove_dir_all(&dir);
     }

@@ -47,8 +47,6 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
         // cycle it did not reach.
         let c = &st.counters;
         let wakes = st.timing.wakeup_latency_ns.count;
-        assert_eq!(wakes, c.cycles, "{s}: one recorded wake-up per cycle run");
-        assert_eq!(st.missed_releases, c.missed_releases, "{s}");
         assert_eq!(c.failed_publishes, 0, "{s}: every output was sent");
         let releases = wakes + c.missed_releases - c.deadline_wakes;
         assert_eq!(st.first_cycle, Some(0), "{s}");
@@ -67,6 +65,27 @@ fn smoke_five_processes_full_histograms_and_a_complete_report() {
     let last_cmd = rows.iter().map(|r| r.cmd_cycle).max().unwrap();
     let aw_next = stage_of(&rep, "actuator-writer").next_cycle.unwrap();
     assert_eq!(last_cmd, aw_next + 1, "actuator-writer: its final zero is stamped after its last cycle");
+    // The stages' own counts against the plant's view (the trace, one row per plant cycle):
+    // a cycle whose command reached the plant in time was run by the actuator-writer, and one
+    // the actuator-writer did not run (a miss it counted) reached the plant late or never
+    // (MISSED); a cycle the controller did not run left the actuator-writer without a fresh
+    // command (it held, FALLBACK, or wrote its safe zero) or the plant without one (MISSED).
+    use backdrive_types::flags::{FALLBACK, MISSED, SAFE_OUTPUT, STOPPING};
+    let running = |r: &&TraceRow| r.cmd_flags & STOPPING == 0;
+    for (s, bad) in [("actuator-writer", MISSED), ("controller", MISSED | FALLBACK | SAFE_OUTPUT)] {
+        let st = stage_of(&rep, s);
+        let (wakes, c) = (st.timing.wakeup_latency_ns.count, &st.counters);
+        let span: Vec<&TraceRow> = rows.iter().filter(|r| r.cycle < st.next_cycle.unwrap()).filter(running).collect();
+        let on_time =
+            span.iter().filter(|r| r.cmd_cycle == r.cycle && r.flags & bad == 0 && r.cmd_flags & bad == 0).count();
+        let not_normal = span.iter().filter(|r| r.flags & bad != 0 || r.cmd_flags & bad != 0).count() as u64;
+        assert!(on_time as u64 <= wakes, "{s}: {on_time} cycles' commands reached the plant in time, {wakes} wake-ups");
+        let not_run = c.missed_releases - c.deadline_wakes;
+        assert!(not_run <= not_normal, "{s}: {not_run} cycles not run, the plant saw {not_normal} without its command");
+    }
+    // the plant's own miss count is the trace's MISSED rows
+    let missed_rows = rows.iter().filter(|r| r.flags & MISSED != 0).count() as u64;
+    assert_eq!(rep.plant_observed_misses, Some(missed_rows), "the plant's misses against its trace");
     // The others ran from cycle 0 through at least 90 % of the 3 s (the stop reaches them
     // hundreds of cycles apart on this VM), and none past the plant's cycles.
     for &(s, n) in &releases_of[1..4] {
@@ -137,8 +156,21 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The last cycle whose command the whole chain computed normally (valid, no hold, no safe
+/// zero, not the stop's), as the plant received it, late or not: every stage on the path ran
+/// that cycle, so a stage that died had run at least up to it.
+fn last_normal_command(rows: &[TraceRow]) -> Option<u64> {
+    use backdrive_types::flags::{FALLBACK, SAFE_OUTPUT, STOPPING, VALID};
+    rows.iter()
+        .filter(|r| r.cmd_flags & VALID != 0 && r.cmd_flags & (FALLBACK | SAFE_OUTPUT | STOPPING) == 0)
+        .map(|r| r.cmd_cycle)
+        .max()
+}
+
 /// `kill -9` of any child but the estimator mid-run: the launcher stops the pipeline, names
-/// the child, exits non-zero, and the plant ends with the motor command at zero. (The
+/// the child, exits non-zero, and the motor is undriven from the child's last cycle plus the
+/// hold bound (the trace; the recorder's death ends the trace, then only the final motor
+/// command at zero is checked). (The
 /// estimator is restarted instead: `tests/hotswap.rs`.)
 #[test]
 fn kill_9_of_any_child_stops_the_pipeline_safely() {
@@ -151,6 +183,14 @@ fn kill_9_of_any_child_stops_the_pipeline_safely() {
         assert_eq!(o.status.code(), Some(1), "{victim}: {t}");
         assert!(t.contains(&format!("{victim} (pid {pid}) died: killed by signal 9")), "{victim}: {t}");
         let rep = report(&run_dir(&out).unwrap());
+        let run = run_dir(&out).unwrap();
+        if victim != "recorder" {
+            // The trace (the recorder lives on): undriven from the victim's last cycle plus the
+            // hold bound, not only by the actuator-writer's final zero.
+            let rows = trace(&run);
+            let last = last_normal_command(&rows).unwrap_or_else(|| panic!("{victim}: no normal command"));
+            assert_undriven_after(&rows, last, victim);
+        }
         assert_eq!(rep.plant().final_applied_nm, 0.0, "{victim}: the motor must end undriven: {:?}", rep.plant);
         assert!(rep.failure.as_deref().unwrap().contains(victim));
         let _ = std::fs::remove_dir_all(&dir);

@@ -213,6 +213,35 @@ pub const FAST_HANG_CYCLES: u64 = 300;
 /// `[supervision] hang_cycles = FAST_HANG_CYCLES`, to append to a config.
 pub const FAST_HANG: &str = "\n[supervision]\nhang_cycles = 300\n";
 
+/// How many cycles after a stage's last cycle the motor may still be driven (README, "How
+/// long the motor stays driven"): the fallback chain of the shipped `launch.toml`,
+/// `controller.hold_cycles` 3, `actuator.max_stale_cycles` 3, `plant.watchdog_cycles` 4,
+/// leaves it driven for at most 5 periods after a sensor-reader, controller or
+/// actuator-writer stops.
+pub const HOLD_BOUND_CYCLES: u64 = 5;
+
+/// `backdrive_types::flags::STOPPING` (this library does not depend on the types; a test of
+/// it holds the two equal): the pipeline's final zero command.
+const STOPPING: u32 = 1 << 7;
+
+/// The trace's applied torque is zero in every row from cycle `last + 1 + HOLD_BOUND_CYCLES`
+/// (`last`: the last cycle a stopped or dead stage ran) to the end, and rows exist there
+/// before the pipeline's stop (the first `STOPPING` command), so that the check is not the
+/// actuator-writer's final zero. Returns how many such rows were checked.
+pub fn assert_undriven_after(rows: &[TraceRow], last: u64, what: &str) -> usize {
+    let from = last + 1 + HOLD_BOUND_CYCLES;
+    let stop = rows.iter().find(|r| r.cmd_flags & STOPPING != 0).map_or(u64::MAX, |r| r.cycle);
+    let driven: Vec<(u64, f64)> =
+        rows.iter().filter(|r| r.cycle >= from && r.tau_m_nm != 0.0).map(|r| (r.cycle, r.tau_m_nm)).take(5).collect();
+    assert!(
+        driven.is_empty(),
+        "{what}: the motor driven after cycle {last} + {HOLD_BOUND_CYCLES}: (cycle, τ) {driven:?}"
+    );
+    let checked = rows.iter().filter(|r| r.cycle >= from && r.cycle < stop).count();
+    assert!(checked > 0, "{what}: no traced cycle between {from} and the stop at {stop}: nothing checked");
+    checked
+}
+
 /// A test's precondition (`ok`; `what`: the test and why it cannot run). In CI (`CI` set, as
 /// `.ci/run` and every CI service do) a missing precondition fails the test with the reason: a
 /// test never passes there without running. Elsewhere (a developer without root, say) it
@@ -352,6 +381,11 @@ pub const PUBLISHES: [(&str, u64); 5] =
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn stopping_is_the_types_flag() {
+        assert_eq!(super::STOPPING, backdrive_types::flags::STOPPING);
+    }
+
     /// [`super::FAST_HANG`] sets [`super::FAST_HANG_CYCLES`].
     #[test]
     fn fast_hang_sets_the_one_hang_limit() {

@@ -747,11 +747,11 @@ mod tests {
     }
 
     /// Another user who can reach the socket (a mode as loose as under umask 000) is answered
-    /// "permission denied". Needs root (to run a client as `nobody`); skipped otherwise.
+    /// "permission denied". Needs root (to run a client as `nobody`): fails in CI without it,
+    /// skipped (saying so) elsewhere.
     #[test]
     fn another_users_connection_is_denied() {
-        if euid() != 0 {
-            backdrive_rt::elogln!("skipped: needs root to connect as another user");
+        if !crate::runfolder::tests::require_root("another_users_connection_is_denied") {
             return;
         }
         let dir = test_dir("other-user");

@@ -498,6 +498,17 @@ mod tests {
         assert!(render(&late).contains(&w));
     }
 
+    /// No plant stats at all (the plant wrote no stats file): INCOMPLETE, as the README's
+    /// verdict table says, even with every other stage's stats there.
+    #[test]
+    fn a_run_without_plant_stats_is_incomplete() {
+        let ctl = StageStats { stage: "controller".into(), ..Default::default() };
+        let r = build(&info(1.0, Host::default()), &[ctl]);
+        assert_eq!(r.verdict_class, VerdictClass::Incomplete, "{}", r.verdict);
+        assert_eq!(r.verdict, "INCOMPLETE: the plant wrote no stats");
+        assert_eq!(crate::exit::of_verdict(r.verdict_class), 1);
+    }
+
     /// A plant whose stats do not have the plant's shape: the run is incomplete, not OK.
     #[test]
     fn an_unreadable_plant_block_makes_the_run_incomplete() {

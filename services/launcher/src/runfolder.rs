@@ -455,8 +455,31 @@ pub fn write_atomic(path: &std::path::Path, text: &str) -> std::io::Result<()> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+
+    /// A test's precondition (`ok`; `what`: the test and why it cannot run), with the rule of
+    /// the workspace's `tests/support` (`require`, which a unit test cannot use): in CI (`CI`
+    /// set and not `0`/`false`, as `.ci/run` does, as root) a missing precondition fails the
+    /// test with the reason; elsewhere it returns false and says `SKIP` on the real stderr,
+    /// past libtest's capture. For the launcher's unit tests (`control`, `runfolder`).
+    pub(crate) fn require(ok: bool, what: &str) -> bool {
+        if ok {
+            return true;
+        }
+        let in_ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
+        assert!(!in_ci, "cannot run in CI: {what}");
+        use std::io::Write;
+        let _ = writeln!(std::io::stderr(), "SKIP {what}");
+        false
+    }
+
+    /// Whether this process runs as root, the precondition of the tests that make another
+    /// user's object (through [`require`]: `what` names the part that needs it).
+    pub(crate) fn require_root(what: &str) -> bool {
+        // SAFETY: geteuid has no preconditions and cannot fail.
+        require(unsafe { libc::geteuid() } == 0, &format!("{what}: needs root to act as another user"))
+    }
 
     #[test]
     fn stamp_shape() {
@@ -513,8 +536,7 @@ mod tests {
         let ours = shm_object(&format!("{prefix}t{me}_ours"));
         // the objects of launcher pid 9999999990 start with the same digits: not the dead one's
         let similar = shm_object(&format!("bd9999999990_t{me}_other"));
-        // SAFETY: no preconditions.
-        let root_user = unsafe { libc::geteuid() } == 0;
+        let root_user = require_root("runs_of_dead_launchers_are_cleaned_and_live_ones_kept, another user's object");
         let theirs = shm_object(&format!("{prefix}t{me}_theirs"));
         if root_user {
             std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
@@ -569,8 +591,7 @@ mod tests {
         let folder = Path::new("/dev/shm").join(format!("bd{dead}_t{me}_folder"));
         let _ = std::fs::remove_dir_all(&folder);
         std::fs::create_dir(&folder).unwrap();
-        // SAFETY: no preconditions.
-        let root_user = unsafe { libc::geteuid() } == 0;
+        let root_user = require_root("orphaned_shm_objects_of_dead_launchers_are_swept_safely, another user's object");
         let theirs = shm_object(&format!("bd{dead}_t{me}_theirs"));
         if root_user {
             std::os::unix::fs::chown(&theirs, Some(65534), Some(65534)).unwrap();
@@ -618,8 +639,7 @@ mod tests {
     /// A run folder of another user under ipc_root is not ours to clean (needs root to make one).
     #[test]
     fn stale_cleanup_skips_folders_of_other_users() {
-        // SAFETY: no preconditions.
-        if unsafe { libc::geteuid() } != 0 {
+        if !require_root("stale_cleanup_skips_folders_of_other_users") {
             return;
         }
         let root = std::env::temp_dir().join(format!("bd-clean-owner-{}", std::process::id()));
