@@ -1229,3 +1229,7 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
     }
 }
+
+#[cfg(test)]
+#[path = "mcap_out_schema_tests.rs"]
+mod schema_tests;
