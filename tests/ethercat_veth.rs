@@ -293,6 +293,12 @@ fn a_silent_or_garbling_drive_faults_the_bus_and_the_loop_goes_on() {
         let last = t.last().map_or(0, |r| r.cycle);
         assert!(last >= 3600, "{what}: the loop went on to the end: last traced cycle {last} of ~4000");
         assert!(p.cycles >= 3600, "{what}: the plant's cycles {}", p.cycles);
+        // The real-time cycle's wait, its frame kept in flight, the give-up and the wake-up
+        // frame allocate nothing on the cycle's thread: the hardware loop asserts it every cycle
+        // (`OwnAllocations`, a debug assertion: this test's build has them), and a cycle that
+        // allocated would have aborted the process (FAILED, not DEGRADED). The process-wide
+        // meter does see the TX/RX thread's own allocations as it ends on a bad frame.
+        assert!(cfg!(debug_assertions), "the per-cycle allocation assertion needs a debug build");
     }
     for d in dirs {
         let _ = std::fs::remove_dir_all(d);
