@@ -120,6 +120,22 @@ fn a1_step_through_both_back_ends_agrees_within_the_cia402_quantisation() {
     // The in-process runner runs the same back-end code (`plant::process::sim_cycle` with the
     // EtherCAT back-end): the same trace, byte for byte.
     let ip = run_with("ecat-a1-inprocess", &ethercat_text(), 0, &["--sim", "--in-process"]);
+    // ... and it ran in process: no stage process was spawned (the launcher writes pids.json
+    // of the processes it started; the processes' run has one, with six distinct pids), and
+    // every stage's stats carry one pid, the launcher's.
+    assert!(!ip.join("pids.json").exists(), "the in-process run spawned stage processes");
+    let pids: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ec.join("pids.json")).unwrap()).unwrap();
+    let spawned: std::collections::HashSet<i64> =
+        pids.as_object().unwrap().values().filter_map(|v| v.as_i64()).collect();
+    assert_eq!(spawned.len(), 6, "the processes' run: six processes {pids}");
+    let rep_ip = report(&ip);
+    let one: std::collections::HashSet<u32> = ["plant", "sensor-reader", "estimator", "controller", "actuator-writer"]
+        .iter()
+        .map(|s| stage_of(&rep_ip, s).pid)
+        .collect();
+    assert_eq!(one.len(), 1, "the in-process run's stages in one process: {one:?}");
+    assert!(!spawned.iter().any(|p| one.contains(&(*p as u32))));
     let read = |r: &std::path::Path| std::fs::read(r.join("trace.csv")).unwrap();
     assert!(read(&ip) == read(&ec), "the in-process EtherCAT trace differs from the processes' one");
     for r in [ec, lb, ip] {
@@ -134,13 +150,15 @@ fn remove_test_dir(run: &std::path::Path) {
     }
 }
 
-/// A fault injected by the emulator at 1.5 s (cycle 3000): the registers of that cycle are
-/// flagged, the master latches it and sends quick stop with zero torque, and the trace's applied
-/// torque is zero from the next cycle at the latest (within 2 periods); the run ends DEGRADED
-/// (exit 4), not OK.
+/// A fault injected by the emulator at 1.5 s (cycle 3000), each of the four `sim_fault` kinds
+/// set through the config: the registers of that cycle are flagged, the master latches it and
+/// sends quick stop with zero torque, and the trace's applied torque is zero from the next cycle
+/// at the latest (within 2 periods); the run ends DEGRADED (exit 4), not OK. On the simulated
+/// clock a frame the emulator does not answer in its exchange (lost, or answered late) is lost
+/// at once; a wrong working counter is a bus fault with the frame answered.
 #[test]
 fn a_lost_frame_or_a_drive_fault_mid_run_zeroes_the_motor_within_two_periods() {
-    for kind in ["lost-frame", "drive"] {
+    for kind in ["lost-frame", "drive", "wrong-wkc", "late-frame"] {
         let text = ethercat_text().replace("duration_s = 4.0", "duration_s = 2.0").replace(
             "joint_torque = {",
             &format!("sim_fault = {{ kind = \"{kind}\", at_s = 1.5 }}\njoint_torque = {{"),
@@ -151,8 +169,19 @@ fn a_lost_frame_or_a_drive_fault_mid_run_zeroes_the_motor_within_two_periods() {
         let bus = rep.plant().ethercat.clone().expect("the plant's stats carry the bus figures");
         let fault = bus.master_fault.clone().unwrap_or_default();
         match kind {
-            "lost-frame" => assert!(bus.lost == 1 && fault.starts_with("Bus { cycle: 3000"), "{bus:?}"),
-            _ => assert!(bus.lost == 0 && fault.starts_with("Drive { cycle: 3000"), "{bus:?}"),
+            "lost-frame" | "late-frame" => {
+                assert!(
+                    bus.lost == 1 && bus.wrong_wkc == 0 && fault.starts_with("Bus { cycle: 3000"),
+                    "{kind}: {bus:?}"
+                )
+            }
+            "wrong-wkc" => {
+                assert!(
+                    bus.lost == 0 && bus.wrong_wkc == 1 && fault.starts_with("Bus { cycle: 3000"),
+                    "{kind}: {bus:?}"
+                )
+            }
+            _ => assert!(bus.lost == 0 && bus.wrong_wkc == 0 && fault.starts_with("Drive { cycle: 3000"), "{bus:?}"),
         }
         let t = trace(&r);
         let k = 3000usize;
