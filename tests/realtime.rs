@@ -152,6 +152,25 @@ fn a_stage_whose_upstream_is_silent_publishes_its_safe_output_at_its_deadline() 
         .filter(|r| r.cmd_cycle == r.cycle && r.cmd_flags & safe != 0 && r.cmd_flags & fallback == 0)
         .count();
     assert!(from_controller > 0, "no safe command of the controller reached the plant after the silence");
+    // Every cycle after the silence and the hold: the plant got the controller's safe zero of
+    // that cycle (a deadline wake of the controller's), or the actuator-writer's own fallback
+    // (itself woken by its deadline), or nothing in time (MISSED); never anything else.
+    let (missed, stopping) = (backdrive_types::flags::MISSED, backdrive_types::flags::STOPPING);
+    let aw = &stage_of(&rep, "actuator-writer").counters;
+    let running: Vec<_> = after.iter().filter(|r| r.cmd_flags & stopping == 0).collect();
+    let (mut ctl_safe, mut aw_own, mut late, mut other) = (0u64, 0u64, 0, Vec::new());
+    for r in &running {
+        match (r.flags & missed != 0, r.cmd_cycle == r.cycle, r.cmd_flags & safe != 0, r.cmd_flags & fallback != 0) {
+            (true, ..) => late += 1,
+            (false, true, true, false) => ctl_safe += 1,
+            (false, true, _, true) => aw_own += 1,
+            _ => other.push((r.cycle, r.cmd_cycle, r.cmd_flags, r.tau_m_nm)),
+        }
+    }
+    assert!(other.is_empty(), "cycles after the silence with another command (cycle, cmd_cycle, flags, τ): {other:?}");
+    assert!(ctl_safe > 0 && ctl_safe <= deadline_wakes, "{ctl_safe} safe commands, {deadline_wakes} deadline wakes");
+    println!("after the silence: {ctl_safe} controller safe zeros, {aw_own} actuator-writer fallbacks, {late} late");
+    assert!(aw_own <= aw.deadline_wakes, "{aw_own} fallbacks of the actuator-writer: {aw:?}");
     assert!(after.iter().all(|r| r.tau_m_nm == 0.0), "the motor was driven after the estimator went silent");
     let _ = std::fs::remove_dir_all(&dir);
 }
