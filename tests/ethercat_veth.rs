@@ -100,17 +100,38 @@ enum Inject {
     Stall(Duration),
 }
 
-/// One real-time run; `inject`: what is done to the emulator 1 s into it. Also gives the
-/// launcher's exit code.
-fn run(name: &str, inject: Option<Inject>) -> (Report, Vec<TraceRow>, std::path::PathBuf, Option<i32>) {
+/// One real-time run's outcome.
+struct Run {
+    rep: Report,
+    trace: Vec<TraceRow>,
+    dir: std::path::PathBuf,
+    /// The launcher's exit code.
+    code: Option<i32>,
+    /// The cycle in which the injection was made (its CLOCK_MONOTONIC instant against the run's
+    /// T0): the fault it causes latches at or after it.
+    injected_at: Option<usize>,
+}
+
+/// CLOCK_MONOTONIC (ns), the pipeline's clock.
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// One real-time run; `inject`: what is done to the emulator 1 s into it.
+fn run(name: &str, inject: Option<Inject>) -> Run {
     let dir = tmpdir(name);
     let pair = VethPair::create().expect("veth pair and namespace");
     let cfg = realtime_config(&dir, &pair.master);
     let seg = segment(pair, &cfg);
     let out = dir.join("out");
     let (mut child, _pids) = launch_in_background_with(&cfg, &out, &[]);
+    let mut injected_ns = None;
     if let Some(inject) = inject {
         std::thread::sleep(Duration::from_millis(1000));
+        injected_ns = Some(monotonic_ns());
         match inject {
             Inject::Signal(sig) => send_signal(seg.pid, sig),
             Inject::Stall(d) => {
@@ -134,7 +155,15 @@ fn run(name: &str, inject: Option<Inject>) -> (Report, Vec<TraceRow>, std::path:
     let run = run_dir(&out).unwrap_or_else(|| panic!("no run folder: {log}"));
     let rep = report(&run);
     println!("{name}: {}\n{log}", rep.verdict);
-    (rep, trace(&run), dir, st.code())
+    let injected_at = injected_ns.map(|t| (t.saturating_sub(rep.t0_ns) / rep.period_ns.max(1)) as usize);
+    Run { trace: trace(&run), rep, dir, code: st.code(), injected_at }
+}
+
+/// The latched fault of `what` came from the injection: at or after its cycle (the signal is
+/// taken with the next cyclic frame), and within `within` cycles of it.
+fn caused_by_the_injection(k: usize, r: &Run, within: usize, what: &str) {
+    let at = r.injected_at.expect("an injection");
+    assert!(k + 2 >= at && k <= at + within, "{what}: the fault at cycle {k}, the injection at cycle {at} (+{within})");
 }
 
 /// The run's give-up time in cycles (`reply_give_up_us` = 50 ms of [`realtime_config`] at 2 kHz):
@@ -171,7 +200,7 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
     let mut dirs = Vec::new();
 
     // 1. Clean.
-    let (rep, t, dir, _) = run("ecat-veth-clean", None);
+    let Run { rep, trace: t, dir, .. } = run("ecat-veth-clean", None);
     dirs.push(dir);
     assert!(matches!(rep.verdict_class, VerdictClass::Ok | VerdictClass::Misses), "{}", rep.verdict);
     let p = rep.plant();
@@ -203,18 +232,18 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
         ("drive fault", libc::SIGRTMIN() + 1, "Drive"),
     ] {
         let name = format!("ecat-veth-{}", what.replace(' ', "-"));
-        let (mut rep, mut t, dir, _) = run(&name, Some(Inject::Signal(sig)));
-        dirs.push(dir);
+        let mut r = run(&name, Some(Inject::Signal(sig)));
         // A frame the host lost before the injection (a stall of the TX/RX thread or the
         // emulator longer than the back-end's give-up time) latches first: the injected fault
         // cannot be checked in that run; one more run, said so.
-        let first = |r: &Report| r.plant().ethercat.as_ref().and_then(|b| b.master_fault.as_deref().map(fault_cycle));
-        if first(&rep).is_some_and(|k| k < 1000) {
-            println!("{what}: the host lost a frame at cycle {:?}, before the injection: run again", first(&rep));
-            let (r2, t2, d2, _) = run(&format!("{name}-again"), Some(Inject::Signal(sig)));
-            (rep, t) = (r2, t2);
-            dirs.push(d2);
+        let first = |r: &Run| r.rep.plant().ethercat.as_ref().and_then(|b| b.master_fault.as_deref().map(fault_cycle));
+        if first(&r).is_some_and(|k| k + 2 < r.injected_at.unwrap()) {
+            println!("{what}: the host lost a frame at cycle {:?}, before the injection: run again", first(&r));
+            dirs.push(r.dir);
+            r = run(&format!("{name}-again"), Some(Inject::Signal(sig)));
         }
+        let (rep, t) = (&r.rep, &r.trace);
+        dirs.push(r.dir.clone());
         assert_eq!(rep.verdict_class, VerdictClass::Degraded, "{what}: {}", rep.verdict);
         let p = rep.plant();
         let bus = p.ethercat.clone().expect("the bus figures");
@@ -223,7 +252,8 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
         assert!(fault.starts_with(cause), "{what}: {fault}");
         // A lost or late frame latches at its give-up time; a drive fault at once.
         let silent = if cause == "Bus" { GIVE_UP_CYCLES } else { 0 };
-        zero_within_two_periods(&t, fault_cycle(&fault), what, silent);
+        caused_by_the_injection(fault_cycle(&fault), &r, silent + 20, what);
+        zero_within_two_periods(t, fault_cycle(&fault), what, silent);
         match what {
             // The wake-up frame: only the dropped frame was lost.
             "lost frame" => assert!(bus.lost >= 1 && bus.lost <= 3 && bus.io_ended == 0, "{what}: {bus:?}"),
@@ -232,13 +262,14 @@ fn the_pipeline_drives_the_emulated_drive_over_veth_in_real_time() {
             // the spare's task ends too (io_ended 2; cause not found yet), after which every
             // cycle is lost; the motor is at zero either way. When the spare survives, frames
             // come back after it.
+            // The TX/RX thread ended on the late reply and the spare took over once, after the
+            // give-up time (so that no late reply of the first thread's frames reaches it), and
+            // survived: the frames of the run's second half were answered.
             "late reply" => {
-                assert!(bus.io_ended >= 1 && bus.io_restarts == 1, "{what}: {bus:?}");
-                if bus.io_ended == 1 {
-                    assert!(bus.lost <= 10, "{what}: the spare answered the cycles after it: {bus:?}");
-                } else {
-                    println!("{what}: the spare TX/RX thread ended too (known open): {bus:?}");
-                }
+                assert_eq!((bus.io_ended, bus.io_restarts), (1, 1), "{what}: {bus:?}");
+                let k = fault_cycle(&fault) as u64;
+                let answered = bus.reply_ns.map_or(0, |h| h.count) + bus.late_replies;
+                assert!(answered >= k + 1000, "{what}: frames came back after the spare started: {bus:?}");
             }
             _ => assert_eq!(bus.lost, 0, "{what}: {bus:?}"),
         }
@@ -276,8 +307,9 @@ fn a_silent_or_garbling_drive_faults_the_bus_and_the_loop_goes_on() {
         ("random bytes", Inject::Signal(libc::SIGRTMIN() + 3)),
     ] {
         let name = format!("ecat-veth-{}", what.replace(' ', "-"));
-        let (rep, t, dir, code) = run(&name, Some(inject));
-        dirs.push(dir);
+        let r = run(&name, Some(inject));
+        let (rep, t, code) = (&r.rep, &r.trace, r.code);
+        dirs.push(r.dir.clone());
         assert_eq!(rep.verdict_class, VerdictClass::Degraded, "{what}: {}", rep.verdict);
         assert_eq!(code, Some(4), "{what}: DEGRADED exits 4: {}", rep.verdict);
         let p = rep.plant();
@@ -286,8 +318,8 @@ fn a_silent_or_garbling_drive_faults_the_bus_and_the_loop_goes_on() {
         let fault = bus.master_fault.clone().unwrap_or_default();
         assert!(fault.starts_with("Bus"), "{what}: a bus fault latched: {fault}");
         let k = fault_cycle(&fault);
-        assert!(k >= 1000, "{what}: the bus faulted at cycle {k}, before the injection at 1 s");
-        zero_within_two_periods(&t, k, what, GIVE_UP_CYCLES);
+        caused_by_the_injection(k, &r, GIVE_UP_CYCLES + 20, what);
+        zero_within_two_periods(t, k, what, GIVE_UP_CYCLES);
         let after = t.iter().filter(|r| r.cycle as usize > k).count();
         assert!(after > 1000, "{what}: {after} traced cycles after the latch");
         let last = t.last().map_or(0, |r| r.cycle);
@@ -303,4 +335,34 @@ fn a_silent_or_garbling_drive_faults_the_bus_and_the_loop_goes_on() {
     for d in dirs {
         let _ = std::fs::remove_dir_all(d);
     }
+}
+
+/// A drive that stalls for less than the give-up time (20 ms of 50) is late, not faulted: the
+/// cycles without its replies have no fresh inputs (`late_cycles`, at least the 40 periods of
+/// the stall less the budget's share), the replies that came after their cycle are counted
+/// (`late_replies`) and not used, no fault latches, the drive stays enabled, the verdict is not
+/// DEGRADED, and the frames go on being answered in time after it.
+#[test]
+fn a_drive_stalled_shorter_than_the_give_up_time_is_late_not_faulted() {
+    if !require(netns::available().is_ok(), "the pipeline over veth (short stall): no netns/veth here") {
+        return;
+    }
+    let _slot = real_time_slot();
+    let r = run("ecat-veth-short-stall", Some(Inject::Stall(Duration::from_millis(20))));
+    let bus = r.rep.plant().ethercat.clone().expect("the bus figures");
+    println!("short stall: {bus:?}");
+    assert!(matches!(r.rep.verdict_class, VerdictClass::Ok | VerdictClass::Misses), "{}", r.rep.verdict);
+    assert_eq!((bus.master_fault.as_deref(), bus.lost), (None, 0), "{bus:?}");
+    assert!(bus.late_replies >= 1, "the reply after the stall came in a later cycle: {bus:?}");
+    assert!(bus.late_cycles >= 30, "the stall's cycles had no fresh inputs: {bus:?}");
+    // Every answered frame but start-up's (up to 40) had the drive enabled; a late one's reply
+    // is not used, so it is not counted either way.
+    assert!(bus.enabled_exchanges + bus.late_replies + 40 >= bus.exchanges, "the drive stayed enabled: {bus:?}");
+    let late_rows = r
+        .trace
+        .iter()
+        .filter(|row| r.injected_at.is_some_and(|a| (a..a + 200).contains(&(row.cycle as usize))))
+        .count();
+    assert!(late_rows >= 150, "the stall's cycles are in the trace: {late_rows}");
+    let _ = std::fs::remove_dir_all(&r.dir);
 }

@@ -346,7 +346,7 @@ impl EthercatBackend {
                 let give_up_ns = self.cfg.reply_give_up_us * 1000;
                 // A TX/RX thread that ended answers nothing: the cycle is lost at once (the
                 // spare, if one is left, serves the next cycle).
-                if !b.alive(&mut self.md) {
+                if !b.alive(&mut self.md, give_up_ns) {
                     self.counters.lost += 1;
                     return CycleInput::Lost;
                 }
@@ -372,9 +372,7 @@ impl EthercatBackend {
                 self.counters.exchanges += 1;
                 pack(group, self.md, &out);
                 let sent_ns = backdrive_rt::clock::now_ns();
-                if let Some(f) = b.frame.as_mut() {
-                    f.start(self.md, sent_ns);
-                }
+                b.send(self.md, sent_ns);
                 match b.wait(until_ns, give_up_ns) {
                     Waited::Reply(r) => {
                         b.reply_ns.record(backdrive_rt::clock::now_ns() - sent_ns);

@@ -60,6 +60,9 @@ pub struct RtBus {
     pub(crate) waker: Waker,
     /// The cycle's frame, kept in flight across cycles (made when the group reaches OP).
     pub(crate) frame: Option<Box<dyn crate::in_flight::FrameSlot>>,
+    /// When the last frame was queued (CLOCK_MONOTONIC ns): the spare's start waits for its
+    /// give-up time ([`RtBus::alive`]).
+    last_sent_ns: u64,
     pub(crate) io: Option<std::thread::JoinHandle<Result<(), std::io::Error>>>,
     pub(crate) interface: String,
     /// The second raw socket on the interface, for [`WAKE_UP_FRAME`] (opened at start-up).
@@ -122,9 +125,13 @@ impl RtBus {
 
     /// Whether the TX/RX thread is running. If it ended, the bus is faulted for this cycle: the
     /// spare (if any is left) is started for the next ones, off the cycle (its thread opens the
-    /// socket and the ring), and `md` switches to its MainDevice. Allocation-free: a flag,
-    /// an unpark, handles moved, not dropped.
-    pub(crate) fn alive(&mut self, md: &mut &'static MainDevice<'static>) -> bool {
+    /// socket and the ring), and `md` switches to its MainDevice. The spare starts only once
+    /// `give_up_ns` have passed since the last frame sent on the thread that ended: every raw
+    /// socket on the interface sees every reply, and a late reply to one of those frames,
+    /// taken by the spare's PDU loop, whose slots are indexed alike, would end the spare's task
+    /// too (`InvalidIndex`); by then each such reply has come or counts as lost. Allocation-free:
+    /// a flag, an unpark, handles moved, not dropped.
+    pub(crate) fn alive(&mut self, md: &mut &'static MainDevice<'static>, give_up_ns: u64) -> bool {
         match &self.io {
             Some(t) if !t.is_finished() => return true,
             Some(_) => {
@@ -143,14 +150,24 @@ impl RtBus {
             }
             None => {}
         }
-        if let Some(sp) = self.spare.take() {
-            sp.go.store(true, std::sync::atomic::Ordering::Release);
-            sp.thread.thread().unpark();
-            *md = sp.md;
-            self.io = Some(sp.thread);
-            self.io_restarts += 1;
+        if self.spare.is_some() && backdrive_rt::clock::now_ns() >= self.last_sent_ns.saturating_add(give_up_ns) {
+            if let Some(sp) = self.spare.take() {
+                sp.go.store(true, std::sync::atomic::Ordering::Release);
+                sp.thread.thread().unpark();
+                *md = sp.md;
+                self.io = Some(sp.thread);
+                self.io_restarts += 1;
+            }
         }
         false
+    }
+
+    /// Queues the cycle's frame on `md` (the group's outputs as packed) at `sent_ns`.
+    pub(crate) fn send(&mut self, md: &'static MainDevice<'static>, sent_ns: u64) {
+        if let Some(f) = self.frame.as_mut() {
+            f.start(md, sent_ns);
+            self.last_sent_ns = sent_ns;
+        }
     }
 
     /// After a reply missed its deadline: the wake-up frame, so that ethercrab's task, blocked
@@ -246,6 +263,7 @@ pub(crate) fn spawn_io(
     Ok(RtBus {
         waker,
         frame: None,
+        last_sent_ns: 0,
         io: Some(io),
         interface: interface.into(),
         wake,
