@@ -118,3 +118,26 @@ fn no_mcap_writes_no_recording_and_the_same_trace() {
         }
     }
 }
+
+/// The in-process runner has no processes: it refuses a scheduled hot-swap (`swap.swap_at_s`)
+/// and the estimator's fault hook (`estimator.inject_fault`, which would end the runner, not a
+/// stage), each a bad configuration (exit 2) naming the key, before any run folder is made.
+#[test]
+fn the_in_process_runner_refuses_a_scheduled_swap_and_a_fault_hook() {
+    let _slot = sim_slot();
+    let dir = tmpdir("inprocess-refusals");
+    let swap = config(&dir, &[], "\n[swap]\nswap_at_s = [0.1]\n");
+    let swap_cfg = dir.join("swap.toml");
+    std::fs::rename(&swap, &swap_cfg).unwrap();
+    let fault = config_with_estimator_fault(&dir, "offset", 10, "");
+    for (cfg, key, out) in [(&swap_cfg, "swap.swap_at_s", "out-swap"), (&fault, "estimator.inject_fault", "out-fault")]
+    {
+        let out = dir.join(out);
+        let (o, run) = launch(cfg, &out, &["--sim", "--in-process", "--duration", "0.2"]);
+        let t = exited_with(&o, 2);
+        assert!(t.contains(key) && t.contains("in-process"), "{key}: {t}");
+        assert!(t.contains("pipeline.runner") && t.contains("\"processes\""), "{key}: the way out: {t}");
+        assert!(run.is_none(), "{key}: no run folder for a refused configuration");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
