@@ -28,11 +28,7 @@ fn calibrated_config() -> &'static PathBuf {
     })
 }
 
-fn scenario(name: &str, cfg: &Path, ideal: bool) -> serde_json::Value {
-    scenario_dir(name, cfg, ideal).0
-}
-
-/// As [`scenario`], plus the folder holding each variant's `<variant>.csv`.
+/// A scenario's summary (`results`) and the folder holding each variant's `<variant>.csv`.
 fn scenario_dir(name: &str, cfg: &Path, ideal: bool) -> (serde_json::Value, PathBuf) {
     let out = tmpdir(&format!("paper000-{name}-{ideal}"));
     let mut args = vec!["scenario", name, "--config", cfg.to_str().unwrap(), "--out", out.to_str().unwrap()];
@@ -108,12 +104,36 @@ fn a1_friction_compensation_cuts_the_final_error_tenfold() {
 }
 
 /// Exp. 2 (Fig. 11): the triangle is tracked with a lower RMS error with compensation.
+///
+/// The RMS error of `ref − θ_m` over 2–6 s (the README's figure) is computed here from each
+/// variant's CSV (README: one row per cycle, columns `t_s, ref_rad, theta_m_rad, …`), after
+/// checking that the reference is the triangle of the README (±20 rad, period 2 s); the
+/// scenario's own `summary.json` must report the same figure.
 #[test]
 fn a2_friction_compensation_lowers_the_rms_error() {
-    let r = scenario("a2-triangle", calibrated_config(), false);
-    let comp = r["comp"]["rms_error_2_6s_rad"].as_f64().unwrap();
-    let nocomp = r["nocomp"]["rms_error_2_6s_rad"].as_f64().unwrap();
-    assert!(comp < nocomp, "comp {comp}, nocomp {nocomp}");
+    let (r, dir) = scenario_dir("a2-triangle", calibrated_config(), false);
+    let rms = |variant: &str| {
+        let rows = trace_file(&dir.join(format!("{variant}.csv")));
+        assert!(rows.last().unwrap().t_s >= 6.0 - 0.001, "{variant}: the trace covers 2–6 s");
+        let w: Vec<&TraceRow> = rows.iter().filter(|x| x.t_s >= 2.0 && x.t_s <= 6.0).collect();
+        assert!(w.len() >= 7999, "{variant}: {} rows in 2–6 s at 2 kHz", w.len());
+        // ±20 rad at 40 rad/s (80 rad per half period of 1 s): 0.02 rad per 0.5 ms sample.
+        let (lo, hi) = w.iter().fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x.ref_rad), b.max(x.ref_rad)));
+        assert!((hi - 20.0).abs() <= 0.021 && (lo + 20.0).abs() <= 0.021, "{variant}: reference {lo}..{hi}");
+        let at = |t: f64| w.iter().min_by(|a, b| (a.t_s - t).abs().total_cmp(&(b.t_s - t).abs())).unwrap().ref_rad;
+        for t in [2.1, 2.6, 3.3, 3.9] {
+            // Period 2 s, and a zero-mean symmetric triangle: ref(t + 1 s) = −ref(t).
+            assert!((at(t) - at(t + 2.0)).abs() < 1e-6, "{variant}: not periodic in 2 s at {t} s");
+            assert!((at(t) + at(t + 1.0)).abs() < 1e-6, "{variant}: not antisymmetric at {t} s");
+        }
+        let e2 = w.iter().map(|x| (x.ref_rad - x.theta_m_rad).powi(2)).sum::<f64>() / w.len() as f64;
+        let e = e2.sqrt();
+        let reported = r[variant]["rms_error_2_6s_rad"].as_f64().unwrap();
+        assert!((reported - e).abs() <= 1e-9 * e, "{variant}: summary {reported}, from the CSV {e}");
+        e
+    };
+    let (comp, nocomp) = (rms("comp"), rms("nocomp"));
+    assert!(comp > 0.0 && comp < nocomp, "RMS error 2–6 s: comp {comp} rad, nocomp {nocomp} rad");
 }
 
 /// Link-side angular acceleration by least squares of ω_L over `[from, to)` s, and the mean
@@ -187,14 +207,51 @@ fn a4_ideal_link_moves_like_a_passive_joint() {
     }
 }
 
+/// The stable range of the ratio, as the refusal states it: `(ratio_min, kt_max)` from
+/// "the stable range is ratio ≥ X (K_t ≤ Y)".
+fn stated_bound(t: &str) -> (f64, f64) {
+    let after = |key: &str| -> f64 {
+        let i = t.find(key).unwrap_or_else(|| panic!("no {key:?} in {t}")) + key.len();
+        let num: String = t[i..].chars().take_while(|c| c.is_ascii_digit() || *c == '.').collect();
+        num.parse().unwrap_or_else(|_| panic!("{key:?} {num:?} in {t}"))
+    };
+    (after("stable range is ratio ≥ "), after("(K_t ≤ "))
+}
+
+fn launch_ratio(name: &str, ratio: f64) -> (std::process::Output, Option<PathBuf>) {
+    let dir = tmpdir(name);
+    let set = format!("inertia_ratio = {ratio}\nmode = \"torque\" ");
+    let cfg = config(&dir, &[("mode = \"position\" ", &set)], "");
+    launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1"])
+}
+
 /// A desired inertia ratio outside the stable range of the sampled-data loop is refused at
-/// start-up, with the key and the bound in the message.
+/// start-up, with the key and the bound in the message; a ratio just inside the bound runs,
+/// one just outside it is refused with the same bound.
+///
+/// The bound's value, from the README (paper 000 modelling choices, series spring, 50 µs
+/// actuation delay): every gain of Fig. 12 is stable (K_t = 0.09 is, so K_t_max > 0.09), and
+/// the zero-delay bound K_t ≤ 0.148 caps it (the series bound falls with the delay), so
+/// ratio_min = 1/(1 + N·K_t_max) (eq. 10, N = 100) lies in (1/15.8, 1/10).
 #[test]
 fn an_unstable_inertia_ratio_is_refused_with_its_bound() {
-    let dir = tmpdir("paper000-unstable");
-    let cfg = config(&dir, &[("mode = \"position\" ", "inertia_ratio = 0.05\nmode = \"torque\" ")], "");
-    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1"]);
+    let n = 100.0;
+    let (o, run) = launch_ratio("paper000-unstable", 0.05);
     let t = exited_with(&o, 2);
     assert!(t.contains("controller.inertia_ratio") && t.contains("stable range is ratio ≥"), "{t}");
     assert!(run.is_none());
+    // eq. (10): the refused ratio 0.05 is K_t = (1/0.05 − 1)/N = 0.19.
+    assert!(t.contains("K_t = 0.1900 gives spectral radius"), "{t}");
+    let (ratio_min, kt_max) = stated_bound(&t);
+    assert!(kt_max > 0.09 && kt_max < 0.148, "K_t ≤ {kt_max}: outside (0.09, 0.148)");
+    assert!(ratio_min > 1.0 / (1.0 + n * 0.148) && ratio_min < 1.0 / (1.0 + n * 0.09), "{ratio_min}");
+    assert!((ratio_min - 1.0 / (1.0 + n * kt_max)).abs() < 2e-4, "eq. (10): {ratio_min} vs K_t {kt_max}");
+    // Both sides of the bound (it is printed to 4 decimals: ±0.001 is outside the rounding).
+    let (o, run) = launch_ratio("paper000-inside", ratio_min + 0.001);
+    exited_with(&o, 0);
+    assert!(run.is_some_and(|r| r.join("report.json").exists()), "the run just inside the bound");
+    let (o, run) = launch_ratio("paper000-outside", ratio_min - 0.001);
+    let t = exited_with(&o, 2);
+    assert!(run.is_none(), "{t}");
+    assert_eq!(stated_bound(&t), (ratio_min, kt_max), "the same bound: {t}");
 }
