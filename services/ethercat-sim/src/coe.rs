@@ -1,4 +1,6 @@
-//! The object dictionary and the CoE SDO server (expedited and normal transfers, abort codes).
+//! The object dictionary (CiA 301 communication objects, ETG.1000.6 0x1C00–0x1C33, CiA 402
+//! drive objects) and the CoE constants; the SDO server is [`crate::sdo`], the SDO information
+//! service [`crate::sdo_info`].
 
 use backdrive_cia402::obj;
 
@@ -6,6 +8,9 @@ use backdrive_cia402::obj;
 pub mod abort {
     pub const TOGGLE: u32 = 0x0503_0000;
     pub const COMMAND: u32 = 0x0504_0001;
+    /// Unsupported access to an object (complete access, which the SII's general category
+    /// does not announce).
+    pub const UNSUPPORTED_ACCESS: u32 = 0x0601_0000;
     pub const READ_ONLY: u32 = 0x0601_0002;
     pub const NO_OBJECT: u32 = 0x0602_0000;
     pub const NOT_MAPPABLE: u32 = 0x0604_0041;
@@ -25,15 +30,29 @@ pub enum Access {
     ReadWritePreOp,
 }
 
-/// One sub-index: its size in bits (8, 16, 32), access, mappability, value.
+/// CoE data types (ETG.1000.6 Table 63).
+pub mod dtype {
+    pub const INTEGER8: u16 = 0x0002;
+    pub const INTEGER16: u16 = 0x0003;
+    pub const INTEGER32: u16 = 0x0004;
+    pub const UNSIGNED8: u16 = 0x0005;
+    pub const UNSIGNED16: u16 = 0x0006;
+    pub const UNSIGNED32: u16 = 0x0007;
+    pub const VISIBLE_STRING: u16 = 0x0009;
+}
+
+/// One sub-index: its size in bits (8, 16, 32, or 8 × a string's length), data type, access,
+/// mappability, value (a string's bytes in `text`).
 #[derive(Debug, Clone, Copy)]
 pub struct Entry {
     pub index: u16,
     pub sub: u8,
-    pub bits: u8,
+    pub bits: u16,
+    pub dtype: u16,
     pub access: Access,
     pub mappable: bool,
     pub value: u32,
+    pub text: Option<&'static str>,
 }
 
 /// The object dictionary: a fixed table.
@@ -42,9 +61,43 @@ pub struct Dictionary {
     pub entries: Vec<Entry>,
 }
 
-const fn e(index: u16, sub: u8, bits: u8, access: Access, mappable: bool, value: u32) -> Entry {
-    Entry { index, sub, bits, access, mappable, value }
+const fn e(index: u16, sub: u8, bits: u16, access: Access, mappable: bool, value: u32) -> Entry {
+    let dtype = match bits {
+        8 => dtype::UNSIGNED8,
+        16 => dtype::UNSIGNED16,
+        _ => dtype::UNSIGNED32,
+    };
+    Entry { index, sub, bits, dtype, access, mappable, value, text: None }
 }
+
+const fn text(index: u16, t: &'static str) -> Entry {
+    Entry {
+        index,
+        sub: 0,
+        bits: 8 * t.len() as u16,
+        dtype: dtype::VISIBLE_STRING,
+        access: Access::ReadOnly,
+        mappable: false,
+        value: 0,
+        text: Some(t),
+    }
+}
+
+/// The objects of a signed type (the others are unsigned or strings).
+const SIGNED: [u16; 7] = [0x6060, 0x6061, 0x6064, 0x606C, 0x6071, 0x6077, JOINT_TORQUE];
+
+/// The communication objects added for a standard master (issue #30): error register, device
+/// name, versions, error settings, SM communication types.
+pub const ERROR_REGISTER: u16 = 0x1001;
+pub const DEVICE_NAME: u16 = 0x1008;
+pub const HW_VERSION: u16 = 0x1009;
+pub const SW_VERSION: u16 = 0x100A;
+pub const ERROR_SETTINGS: u16 = 0x10F1;
+pub const SM_COMM_TYPE: u16 = 0x1C00;
+/// 0x6072 max torque (‰ of 0x6076): the drive limits the target torque to it.
+pub const MAX_TORQUE: u16 = 0x6072;
+/// 0x6080 max motor speed (rpm): kept for the master, not a limit in CST here.
+pub const MAX_MOTOR_SPEED: u16 = 0x6080;
 
 /// The default RxPDO 0x1600 entries (controlword, mode, target torque): 5 bytes.
 pub const RXPDO: [u32; 3] = [0x6040_0010, 0x6060_0008, 0x6071_0010];
@@ -60,6 +113,20 @@ impl Dictionary {
         use Access::*;
         let mut v = vec![
             e(obj::DEVICE_TYPE, 0, 32, ReadOnly, false, backdrive_cia402::DEVICE_TYPE_SERVO),
+            e(ERROR_REGISTER, 0, 8, ReadOnly, true, 0),
+            text(DEVICE_NAME, crate::sii::DEVICE_NAME),
+            text(HW_VERSION, "1"),
+            text(SW_VERSION, env!("CARGO_PKG_VERSION")),
+            // Error settings (ETG.1020): local error reaction, sync error counter limit.
+            e(ERROR_SETTINGS, 0, 8, ReadOnly, false, 2),
+            e(ERROR_SETTINGS, 1, 32, ReadWrite, false, 0),
+            e(ERROR_SETTINGS, 2, 16, ReadWrite, false, 4),
+            // SM communication types: mailbox out, mailbox in, outputs, inputs.
+            e(SM_COMM_TYPE, 0, 8, ReadOnly, false, 4),
+            e(SM_COMM_TYPE, 1, 8, ReadOnly, false, 1),
+            e(SM_COMM_TYPE, 2, 8, ReadOnly, false, 2),
+            e(SM_COMM_TYPE, 3, 8, ReadOnly, false, 3),
+            e(SM_COMM_TYPE, 4, 8, ReadOnly, false, 4),
             e(obj::IDENTITY, 0, 8, ReadOnly, false, 4),
             e(obj::IDENTITY, 1, 32, ReadOnly, false, vendor_id),
             e(obj::IDENTITY, 2, 32, ReadOnly, false, product_code),
@@ -106,11 +173,40 @@ impl Dictionary {
             e(obj::POSITION_ACTUAL, 0, 32, ReadOnly, true, 0),
             e(obj::VELOCITY_ACTUAL, 0, 32, ReadOnly, true, 0),
             e(obj::TARGET_TORQUE, 0, 16, ReadWrite, true, 0),
+            e(MAX_TORQUE, 0, 16, ReadWrite, true, i16::MAX as u32),
+            e(MAX_MOTOR_SPEED, 0, 32, ReadWrite, false, 6000),
             e(obj::MOTOR_RATED_TORQUE, 0, 32, ReadOnly, false, rated_torque_mnm),
             e(obj::TORQUE_ACTUAL, 0, 16, ReadOnly, true, 0),
             e(obj::SUPPORTED_MODES, 0, 32, ReadOnly, false, backdrive_cia402::mode::CST_SUPPORTED_BIT),
         ]);
+        for x in v.iter_mut().filter(|x| SIGNED.contains(&x.index)) {
+            x.dtype = match x.bits {
+                8 => dtype::INTEGER8,
+                16 => dtype::INTEGER16,
+                _ => dtype::INTEGER32,
+            };
+        }
+        v.sort_by_key(|x| (x.index, x.sub));
         Dictionary { entries: v }
+    }
+
+    /// The entry `index`:`sub`.
+    pub fn entry(&self, index: u16, sub: u8) -> Result<&Entry, u32> {
+        self.find(index, sub).map(|i| &self.entries[i])
+    }
+
+    /// The object indices in ascending order.
+    pub fn indices(&self) -> impl Iterator<Item = u16> + '_ {
+        self.entries
+            .iter()
+            .enumerate()
+            .filter(|(i, x)| *i == 0 || self.entries[i - 1].index != x.index)
+            .map(|(_, x)| x.index)
+    }
+
+    /// The entries of object `index`.
+    pub fn object(&self, index: u16) -> impl Iterator<Item = &Entry> + '_ {
+        self.entries.iter().filter(move |x| x.index == index)
     }
 
     fn find(&self, index: u16, sub: u8) -> Result<usize, u32> {
@@ -133,10 +229,17 @@ impl Dictionary {
         }
     }
 
-    /// An SDO upload: the value's bytes.
-    pub fn upload(&self, index: u16, sub: u8) -> Result<(u32, usize), u32> {
-        let i = self.find(index, sub)?;
-        Ok((self.entries[i].value, self.entries[i].bits as usize / 8))
+    /// An SDO upload: the value's bytes into `out` (a string's, at most `out.len()`); their
+    /// number.
+    pub fn upload(&self, index: u16, sub: u8, out: &mut [u8]) -> Result<usize, u32> {
+        let x = &self.entries[self.find(index, sub)?];
+        let bytes: &[u8] = match x.text {
+            Some(t) => t.as_bytes(),
+            None => &x.value.to_le_bytes()[..x.bits as usize / 8],
+        };
+        let n = bytes.len().min(out.len());
+        out[..n].copy_from_slice(&bytes[..n]);
+        Ok(n)
     }
 
     /// An SDO download in AL state `preop` (true in PRE-OP).
@@ -164,12 +267,16 @@ impl Dictionary {
                 let (oi, os, bits) = ((value >> 16) as u16, (value >> 8) as u8, value as u8);
                 let j = self.find(oi, os).map_err(|_| abort::NOT_MAPPABLE)?;
                 let t = self.entries[j];
-                if !t.mappable || t.bits != bits {
+                if !t.mappable || t.bits != bits as u16 {
                     return Err(abort::NOT_MAPPABLE);
                 }
             }
         }
         if (x.index == obj::SM2_ASSIGN || x.index == obj::SM3_ASSIGN) && sub == 0 && value > 1 {
+            return Err(abort::VALUE_RANGE);
+        }
+        // 0x6060: the modes 0x6502 announces (CST), or none (0); CSP, CSV, … are refused.
+        if x.index == obj::MODES_OF_OPERATION && ![0, backdrive_cia402::mode::CST as u8 as u32].contains(&value) {
             return Err(abort::VALUE_RANGE);
         }
         self.entries[i].value = value;
@@ -198,93 +305,10 @@ impl Dictionary {
     }
 }
 
-/// CoE mailbox framing.
+/// CoE mailbox framing (the constants; the service is [`crate::mailbox`]).
 pub mod mbx {
-    pub const HEADER: usize = 6;
-    pub const TYPE_COE: u8 = 3;
-    pub const COE_SDO_REQUEST: u16 = 2;
-    pub const COE_SDO_RESPONSE: u16 = 3;
-}
-
-/// Answers one mailbox write (`req`, the whole SM0 buffer) into `resp` (the SM1 buffer).
-/// Returns false if the request is no CoE SDO request (no answer).
-pub fn serve(dict: &mut Dictionary, preop: bool, counter: &mut u8, req: &[u8], resp: &mut [u8]) -> bool {
-    if req.len() < mbx::HEADER + 2 + 8 {
-        return false;
-    }
-    let len = u16::from_le_bytes([req[0], req[1]]) as usize;
-    let kind = req[5] & 0x0F;
-    if kind != mbx::TYPE_COE || len < 10 {
-        return false;
-    }
-    let coe = u16::from_le_bytes([req[6], req[7]]);
-    if coe >> 12 != mbx::COE_SDO_REQUEST {
-        return false;
-    }
-    let sdo = &req[8..];
-    let cmd = sdo[0];
-    let index = u16::from_le_bytes([sdo[1], sdo[2]]);
-    let sub = sdo[3];
-    resp.fill(0);
-    *counter = if *counter >= 7 { 1 } else { *counter + 1 };
-    let mut reply = |resp: &mut [u8], body: &[u8], service: u16| {
-        let n = 2 + body.len();
-        resp[0..2].copy_from_slice(&(n as u16).to_le_bytes());
-        resp[2..4].copy_from_slice(&[0, 0]);
-        resp[4] = 0;
-        resp[5] = mbx::TYPE_COE | (*counter << 4);
-        resp[6..8].copy_from_slice(&(service << 12).to_le_bytes());
-        resp[8..8 + body.len()].copy_from_slice(body);
-    };
-    let abort_with = |resp: &mut [u8], code: u32, reply: &mut dyn FnMut(&mut [u8], &[u8], u16)| {
-        let mut b = [0u8; 8];
-        b[0] = 0x80;
-        b[1..3].copy_from_slice(&index.to_le_bytes());
-        b[3] = sub;
-        b[4..8].copy_from_slice(&code.to_le_bytes());
-        reply(resp, &b, mbx::COE_SDO_REQUEST);
-    };
-    let ccs = cmd >> 5;
-    match ccs {
-        // Upload (read) request: expedited for ≤ 4 bytes (all our entries).
-        2 => match dict.upload(index, sub) {
-            Ok((value, size)) => {
-                let mut b = [0u8; 8];
-                b[0] = 0x40 | 0x02 | 0x01 | (((4 - size) as u8) << 2);
-                b[1..3].copy_from_slice(&index.to_le_bytes());
-                b[3] = sub;
-                b[4..8].copy_from_slice(&value.to_le_bytes());
-                reply(resp, &b, mbx::COE_SDO_RESPONSE);
-            }
-            Err(code) => abort_with(resp, code, &mut reply),
-        },
-        // Download (write) request: expedited (e = 1) or normal (size in bytes 4..8, data after).
-        1 => {
-            let expedited = cmd & 0x02 != 0;
-            let data: &[u8] = if expedited {
-                let n = if cmd & 0x01 != 0 { 4 - ((cmd >> 2) & 0x03) as usize } else { 4 };
-                &sdo[4..4 + n]
-            } else {
-                let n = u32::from_le_bytes([sdo[4], sdo[5], sdo[6], sdo[7]]) as usize;
-                if cmd & 0x10 != 0 || 8 + n > len.saturating_sub(2) || 8 + n > sdo.len() {
-                    // Complete access or segmented: not supported.
-                    abort_with(resp, abort::COMMAND, &mut reply);
-                    return true;
-                }
-                &sdo[8..8 + n]
-            };
-            match dict.download(index, sub, data, preop) {
-                Ok(()) => {
-                    let mut b = [0u8; 8];
-                    b[0] = 0x60;
-                    b[1..3].copy_from_slice(&index.to_le_bytes());
-                    b[3] = sub;
-                    reply(resp, &b, mbx::COE_SDO_RESPONSE);
-                }
-                Err(code) => abort_with(resp, code, &mut reply),
-            }
-        }
-        _ => abort_with(resp, abort::COMMAND, &mut reply),
-    }
-    true
+    pub const HEADER: usize = crate::mailbox::HEADER;
+    pub const TYPE_COE: u8 = crate::mailbox::kind::COE;
+    pub const COE_SDO_REQUEST: u16 = crate::mailbox::coe_service::SDO_REQUEST;
+    pub const COE_SDO_RESPONSE: u16 = crate::mailbox::coe_service::SDO_RESPONSE;
 }

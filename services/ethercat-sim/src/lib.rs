@@ -6,15 +6,20 @@
 //! driving a joint model ([`DrivePhysics`]; the loopback plant's joint A in the back-end).
 //!
 //! Replies carry the master's source MAC with the locally-administered bit set, as a real first
-//! SubDevice does (ethercrab ignores frames from its own address). Distributed clocks are not
-//! supported: 0x0008 reports no DC and 0x1C32:04 no DC sync mode.
+//! SubDevice does (ethercrab ignores frames from its own address); a frame is answered whatever
+//! its source MAC. Distributed clocks are not supported: 0x0008 reports no DC and 0x1C32:04 no
+//! DC sync mode. No frame and no configuration makes it panic ([`esc`]'s bounds and refusals,
+//! `tests/fuzz.rs`).
 //!
 //! Fault injection ([`Inject`]): dropped frames, late frames (answered one frame later),
 //! a wrong working counter, and a drive fault.
 
 pub mod coe;
 pub mod esc;
+pub mod mailbox;
 pub mod netns;
+pub mod sdo;
+pub mod sdo_info;
 pub mod sii;
 pub mod testing;
 pub mod wire;
@@ -94,7 +99,14 @@ pub struct SimStats {
     pub late: u64,
     pub wrong_wkc: u64,
     pub sdo_requests: u64,
+    /// Drive periods not integrated because the frames stopped for longer than
+    /// [`MAX_CATCH_UP_PERIODS`] ([`Emulator::step_to`]).
+    pub periods_skipped: u64,
 }
+
+/// The most periods [`Emulator::step_to`] integrates at one cyclic frame (100 ms at 0.5 ms, the
+/// default SM watchdog time): after a longer silence the joint resumes from where it was.
+pub const MAX_CATCH_UP_PERIODS: u64 = 200;
 
 /// The drive emulator.
 pub struct Emulator<P: DrivePhysics> {
@@ -107,12 +119,17 @@ pub struct Emulator<P: DrivePhysics> {
     pub joint_torque_nm_per_count: f64,
     pub inject: Inject,
     pub stats: SimStats,
-    mbx_counter: u8,
+    mailbox: mailbox::Mailbox,
     late: Option<([u8; MAX_FRAME], usize)>,
     /// The torque the drive applies now (‰).
     applied_permille: i16,
     /// Unwrapped position counts (0x6064 is their low 32 bits).
     position_offset_counts: i64,
+    /// The drive's period (ns): the physics integrates whole periods of it ([`Emulator::step_to`]).
+    pub period_ns: u64,
+    /// The ESC time up to which the joint has been integrated, and the periods integrated.
+    integrated_to_ns: Option<u64>,
+    periods: u64,
 }
 
 impl<P: DrivePhysics> Emulator<P> {
@@ -120,7 +137,13 @@ impl<P: DrivePhysics> Emulator<P> {
         let od = coe::Dictionary::new(identity.vendor_id, identity.product_code, scaling.rated_torque_mnm());
         let rx = od.pdo_bytes(obj::SM2_ASSIGN) as u16;
         let tx = od.pdo_bytes(obj::SM3_ASSIGN) as u16;
-        let mut esc = Esc::new(sii::image(identity, rx, tx));
+        let typed = |m: &[u32]| -> Vec<(u32, u16)> {
+            m.iter().map(|&m| (m, od.entry((m >> 16) as u16, (m >> 8) as u8).map_or(0, |e| e.dtype))).collect()
+        };
+        let (rx_map, tx_map) = (typed(&coe::RXPDO), typed(&coe::TXPDO));
+        let rx_pdo = sii::Pdo { index: obj::RXPDO_MAP, sm: 2, entries: &rx_map };
+        let tx_pdo = sii::Pdo { index: obj::TXPDO_MAP, sm: 3, entries: &tx_map };
+        let mut esc = Esc::new(sii::image(identity, rx_pdo, tx_pdo));
         esc.expected_outputs = rx;
         esc.expected_inputs = tx;
         let mut e = Emulator {
@@ -132,10 +155,13 @@ impl<P: DrivePhysics> Emulator<P> {
             joint_torque_nm_per_count: 0.01,
             inject: Inject::default(),
             stats: SimStats::default(),
-            mbx_counter: 0,
+            mailbox: mailbox::Mailbox::default(),
             late: None,
             applied_permille: 0,
             position_offset_counts: 0,
+            period_ns: 500_000,
+            integrated_to_ns: None,
+            periods: 0,
         };
         e.refresh_inputs();
         e
@@ -146,8 +172,31 @@ impl<P: DrivePhysics> Emulator<P> {
         self.scaling.permille_to_torque_nm(self.applied_permille)
     }
 
+    /// The drive and its joint up to the ESC time `now_ns` (a cyclic frame's arrival): the
+    /// joint integrates as many whole periods ([`Emulator::period_ns`]) as the time since the
+    /// last call covers (the remainder carries over; at most [`MAX_CATCH_UP_PERIODS`]), so it
+    /// moves by the real time between frames, not by one period per frame. The first call only
+    /// sets the start. Returns the periods integrated.
+    pub fn step_to(&mut self, now_ns: u64) -> u64 {
+        let from = *self.integrated_to_ns.get_or_insert(now_ns);
+        let p = self.period_ns.max(1);
+        let due = now_ns.saturating_sub(from) / p;
+        let n = due.min(MAX_CATCH_UP_PERIODS);
+        self.stats.periods_skipped += due - n;
+        self.integrated_to_ns = Some(if n < due { now_ns } else { from + n * p });
+        if n == 0 {
+            self.esc.set_time_ns(now_ns);
+        }
+        for _ in 0..n {
+            self.periods += 1;
+            self.step(self.periods, now_ns);
+        }
+        n
+    }
+
     /// One period of the drive and its joint: the emulator's clock moves to `now_ns` (the SM
-    /// watchdog), the joint integrates cycle `k` with the applied torque.
+    /// watchdog), the joint integrates cycle `k` with the applied torque (the simulated clock,
+    /// where a frame is one period by construction; on a real network [`Emulator::step_to`]).
     pub fn step(&mut self, k: u64, now_ns: u64) {
         self.esc.set_time_ns(now_ns);
         if self.esc.al_state() != al::OP && self.drive.torque_enabled() {
@@ -156,8 +205,7 @@ impl<P: DrivePhysics> Emulator<P> {
             self.drive.fault(0x8130);
         }
         self.drive.tick();
-        self.applied_permille =
-            if self.drive.torque_enabled() { self.od.get(obj::TARGET_TORQUE, 0) as u16 as i16 } else { 0 };
+        self.applied_permille = self.target_permille();
         let tau = self.applied_torque_nm();
         self.physics.step(k, tau);
         self.refresh_inputs();
@@ -174,6 +222,8 @@ impl<P: DrivePhysics> Emulator<P> {
         self.od.set(obj::VELOCITY_ACTUAL, 0, vel as u32);
         self.od.set(obj::TORQUE_ACTUAL, 0, self.applied_permille as u16 as u32);
         self.od.set(obj::ERROR_CODE, 0, self.drive.error_code() as u32);
+        // 0x1001 bit 0: generic error, while the drive reports an error code.
+        self.od.set(coe::ERROR_REGISTER, 0, (self.drive.error_code() != 0) as u32);
         self.od.set(coe::JOINT_TORQUE, 0, jt as u32);
         let mut map = [0u32; coe::MAP_SLOTS as usize];
         let n = self.od.mapping(obj::SM3_ASSIGN, &mut map);
@@ -201,22 +251,49 @@ impl<P: DrivePhysics> Emulator<P> {
         self.drive.set_mode(self.od.get(obj::MODES_OF_OPERATION, 0) as u8 as i8);
         self.drive.controlword(self.od.get(obj::CONTROLWORD, 0) as u16);
         // Enable operation takes effect in this cycle's output stage.
-        self.applied_permille =
-            if self.drive.torque_enabled() { self.od.get(obj::TARGET_TORQUE, 0) as u16 as i16 } else { 0 };
+        self.applied_permille = self.target_permille();
     }
 
+    /// The torque to apply (‰): the target 0x6071 limited to ± 0x6072 while operation is
+    /// enabled, else 0.
+    fn target_permille(&self) -> i16 {
+        if !self.drive.torque_enabled() {
+            return 0;
+        }
+        let max = self.od.get(coe::MAX_TORQUE, 0).min(i16::MAX as u32) as i16;
+        (self.od.get(obj::TARGET_TORQUE, 0) as u16 as i16).clamp(-max, max)
+    }
+
+    /// The mailbox's application: once SM1 is free, the request waiting in SM0 is answered (a
+    /// new request drops the fragments still owed), else the next fragment owed goes out. A
+    /// request that arrives while the master has not read the last reply waits in SM0 (which
+    /// refuses further writes meanwhile, as an ESC's full mailbox does).
     fn serve_mailbox(&mut self) {
-        let mut req = [0u8; sii::MBX_SIZE as usize];
-        req.copy_from_slice(self.esc.mailbox_request());
-        let mut resp = [0u8; sii::MBX_SIZE as usize];
-        let preop = self.esc.al_state() == al::PREOP;
-        if coe::serve(&mut self.od, preop, &mut self.mbx_counter, &req, &mut resp) {
+        self.mailbox.sync_epoch(self.esc.mailbox_epoch());
+        if !self.esc.mailbox_in_free() {
+            return;
+        }
+        const MAX: usize = esc::MBX_MAX_SIZE as usize;
+        let cap = self.esc.mailbox_in_len().min(MAX);
+        let mut resp = [0u8; MAX];
+        let n = if self.esc.mailbox_request_pending() {
+            let mut req = [0u8; MAX];
+            let Some(len) = self.esc.take_mailbox_request(&mut req) else { return };
+            let preop = self.esc.al_state() == al::PREOP;
             self.stats.sdo_requests += 1;
-            self.esc.put_mailbox_reply(&resp);
+            let n = self.mailbox.serve(&mut self.od, preop, &req[..len], &mut resp[..cap]);
             // The PDO mapping may have changed: the SyncManagers must match it.
             self.esc.expected_outputs = self.od.pdo_bytes(obj::SM2_ASSIGN) as u16;
             self.esc.expected_inputs = self.od.pdo_bytes(obj::SM3_ASSIGN) as u16;
             self.drive.set_mode(self.od.get(obj::MODES_OF_OPERATION, 0) as u8 as i8);
+            n
+        } else if self.mailbox.owes() {
+            self.mailbox.next_fragment(&self.od, &mut resp[..cap])
+        } else {
+            0
+        };
+        if n > 0 {
+            self.esc.put_mailbox_reply(&resp[..n]);
         }
     }
 
@@ -224,7 +301,11 @@ impl<P: DrivePhysics> Emulator<P> {
     /// no reply (not EtherCAT, or dropped). A late frame's reply comes after the next frame's
     /// ([`Emulator::take_late`]).
     pub fn process(&mut self, frame: &[u8], reply: &mut [u8]) -> usize {
-        if frame.len() < 16 || u16::from_be_bytes([frame[12], frame[13]]) != ETHERTYPE || frame.len() > reply.len() {
+        if frame.len() < 16
+            || u16::from_be_bytes([frame[12], frame[13]]) != ETHERTYPE
+            || frame.len() > reply.len()
+            || frame.len() > MAX_FRAME
+        {
             return 0;
         }
         self.stats.frames += 1;
@@ -270,7 +351,7 @@ impl<P: DrivePhysics> Emulator<P> {
             if ev.outputs_written && self.esc.al_state() == al::OP {
                 self.take_outputs();
             }
-            if ev.mailbox_written {
+            if ev.mailbox_written || ev.mailbox_read {
                 self.serve_mailbox();
             }
             // Reads of later datagrams in the frame see the drive's new state.

@@ -1,5 +1,5 @@
 //! The SII EEPROM image (ETG.2010): the fixed words (identity, mailbox) and the categories
-//! (strings, general, FMMU, SyncManager, TxPDO, RxPDO), word-addressed.
+//! (strings, general, FMMU, SyncManager, TxPDO, RxPDO: the default mapping), word-addressed.
 
 /// Where the mailboxes and process data buffers are in the ESC's RAM, and their sizes.
 pub const MBX_OUT_START: u16 = 0x1000;
@@ -57,9 +57,42 @@ pub mod cat {
 /// The device name in the strings category (string 1).
 pub const DEVICE_NAME: &str = "backdrive CiA402 emu";
 
-/// Builds the EEPROM image (bytes, little-endian words) for `id` with the default PDOs of
-/// `rx_len`/`tx_len` bytes.
-pub fn image(id: Identity, rx_len: u16, tx_len: u16) -> Vec<u8> {
+/// A PDO for the TxPDO/RxPDO categories: its index, the SyncManager it is assigned to, and its
+/// entries (`index << 16 | sub << 8 | bits`, as in 0x1600/0x1A00) with their CoE data types.
+#[derive(Debug, Clone, Copy)]
+pub struct Pdo<'a> {
+    pub index: u16,
+    pub sm: u8,
+    pub entries: &'a [(u32, u16)],
+}
+
+impl Pdo<'_> {
+    /// The process data bytes.
+    pub fn bytes(&self) -> u16 {
+        self.entries.iter().map(|(m, _)| (*m & 0xFF) as u16).sum::<u16>() / 8
+    }
+
+    /// The category's data (ETG.2010 Table 12/13): the PDO header (index, entries, SM, DC
+    /// sync, name, flags), then 8 bytes per entry (index, sub-index, name, data type, bit
+    /// length, flags).
+    fn category(&self) -> Vec<u8> {
+        let mut d = Vec::new();
+        push_u16(&mut d, self.index);
+        d.extend_from_slice(&[self.entries.len() as u8, self.sm, 0, 0]);
+        push_u16(&mut d, 0);
+        for (m, dtype) in self.entries {
+            push_u16(&mut d, (m >> 16) as u16);
+            d.extend_from_slice(&[(m >> 8) as u8, 0, *dtype as u8, *m as u8]);
+            push_u16(&mut d, 0);
+        }
+        d
+    }
+}
+
+/// Builds the EEPROM image (bytes, little-endian words) for `id` with the default PDOs `rx`
+/// (outputs, SM2) and `tx` (inputs, SM3), also described in the TxPDO/RxPDO categories.
+pub fn image(id: Identity, rx: Pdo, tx: Pdo) -> Vec<u8> {
+    let (rx_len, tx_len) = (rx.bytes(), tx.bytes());
     let mut v = vec![0u8; 0x80]; // words 0x00..0x3F
     let w = |v: &mut Vec<u8>, word: usize, x: u16| v[word * 2..word * 2 + 2].copy_from_slice(&x.to_le_bytes());
     w(&mut v, 0x00, 0x0C08); // PDI control: SPI (typical of an ESC with a µC)
@@ -110,6 +143,10 @@ pub fn image(id: Identity, rx_len: u16, tx_len: u16) -> Vec<u8> {
         sm.extend_from_slice(&[ctrl, 0, 1, kind]);
     }
     category(&mut v, cat::SYNC_MANAGER, &sm);
+    // The default mapping, for a master that maps from the SII (SOEM without CoE PDO
+    // assignment reads these).
+    category(&mut v, cat::TXPDO, &tx.category());
+    category(&mut v, cat::RXPDO, &rx.category());
     category(&mut v, cat::END, &[]);
     v.resize(2048, 0xFF);
     v

@@ -1,5 +1,5 @@
-//! Building frames and bringing the emulator to OP through them, for tests and the allocation
-//! proof (set-up code: it allocates).
+//! Building frames and bringing the emulator to OP through them, for tests, the fuzz test and
+//! the allocation proof (set-up code: it allocates).
 
 use crate::{esc, sii, DrivePhysics, Emulator, ETHERTYPE};
 
@@ -23,37 +23,42 @@ pub fn frame(command: u8, adp: u16, ado: u16, data: &[u8]) -> Vec<u8> {
     f
 }
 
-fn send<P: DrivePhysics>(e: &mut Emulator<P>, command: u8, adp: u16, ado: u16, data: &[u8]) {
-    let f = frame(command, adp, ado, data);
-    let mut r = vec![0u8; f.len()];
-    e.process(&f, &mut r);
+/// The 8 bytes of a SyncManager's registers (enabled).
+pub fn sm_bytes(start: u16, len: u16, control: u8) -> [u8; 8] {
+    let mut b = [0u8; 8];
+    b[0..2].copy_from_slice(&start.to_le_bytes());
+    b[2..4].copy_from_slice(&len.to_le_bytes());
+    b[4] = control;
+    b[6] = 1;
+    b
 }
 
-/// Station 0x1000, mailboxes, CST through SDO, SM2/SM3 and FMMUs (outputs at logical 0, 5 B;
-/// inputs at 5, 13 B), then SAFE-OP and OP: what the master's start-up does.
-pub fn to_op<P: DrivePhysics>(e: &mut Emulator<P>) {
-    use esc::{cmd, reg};
-    send(e, cmd::APWR, 0, reg::STATION_ADDRESS, &0x1000u16.to_le_bytes());
-    let sm = |e: &mut Emulator<P>, n: u16, start: u16, len: u16, control: u8| {
-        let mut b = [0u8; 8];
-        b[0..2].copy_from_slice(&start.to_le_bytes());
-        b[2..4].copy_from_slice(&len.to_le_bytes());
-        b[4] = control;
-        b[6] = 1;
-        send(e, cmd::FPWR, 0x1000, reg::SM0 + 8 * n, &b);
-    };
-    sm(e, 0, sii::MBX_OUT_START, sii::MBX_SIZE, 0x26);
-    sm(e, 1, sii::MBX_IN_START, sii::MBX_SIZE, 0x22);
-    send(e, cmd::FPWR, 0x1000, reg::AL_CONTROL, &[esc::al::PREOP, 0]);
-    let mut m = [0u8; sii::MBX_SIZE as usize];
+/// A CoE SDO request of 8 bytes (`body`) in a mailbox buffer of `size` bytes.
+pub fn sdo_mailbox(body: [u8; 8], size: usize) -> Vec<u8> {
+    let mut m = vec![0u8; size];
     m[0..2].copy_from_slice(&10u16.to_le_bytes());
     m[5] = crate::coe::mbx::TYPE_COE | 0x10;
     m[6..8].copy_from_slice(&(2u16 << 12).to_le_bytes());
-    m[8..16].copy_from_slice(&[0x2F, 0x60, 0x60, 0, 10, 0, 0, 0]);
-    send(e, cmd::FPWR, 0x1000, sii::MBX_OUT_START, &m);
-    send(e, cmd::FPRD, 0x1000, sii::MBX_IN_START, &[0; sii::MBX_SIZE as usize]);
-    sm(e, 2, sii::OUTPUTS_START, 5, 0x64);
-    sm(e, 3, sii::INPUTS_START, 13, 0x20);
+    m[8..16].copy_from_slice(&body);
+    m
+}
+
+/// The frames of a master's start-up to OP: station 0x1000, mailboxes, CST through SDO, SM2/SM3
+/// and FMMUs (outputs at logical 0, 5 B; inputs at 5, 13 B), then SAFE-OP and OP.
+pub fn startup_frames() -> Vec<Vec<u8>> {
+    use esc::{cmd, reg};
+    let mut v = vec![frame(cmd::APWR, 0, reg::STATION_ADDRESS, &0x1000u16.to_le_bytes())];
+    let sm = |n: u16, start: u16, len: u16, control: u8| {
+        frame(cmd::FPWR, 0x1000, reg::SM0 + 8 * n, &sm_bytes(start, len, control))
+    };
+    v.push(sm(0, sii::MBX_OUT_START, sii::MBX_SIZE, 0x26));
+    v.push(sm(1, sii::MBX_IN_START, sii::MBX_SIZE, 0x22));
+    v.push(frame(cmd::FPWR, 0x1000, reg::AL_CONTROL, &[esc::al::PREOP, 0]));
+    let m = sdo_mailbox([0x2F, 0x60, 0x60, 0, 10, 0, 0, 0], sii::MBX_SIZE as usize);
+    v.push(frame(cmd::FPWR, 0x1000, sii::MBX_OUT_START, &m));
+    v.push(frame(cmd::FPRD, 0x1000, sii::MBX_IN_START, &[0; sii::MBX_SIZE as usize]));
+    v.push(sm(2, sii::OUTPUTS_START, 5, 0x64));
+    v.push(sm(3, sii::INPUTS_START, 13, 0x20));
     for (n, logical, len, phys, kind) in [(0u16, 0u32, 5u16, sii::OUTPUTS_START, 2u8), (1, 5, 13, sii::INPUTS_START, 1)]
     {
         let mut b = [0u8; 16];
@@ -63,10 +68,19 @@ pub fn to_op<P: DrivePhysics>(e: &mut Emulator<P>) {
         b[8..10].copy_from_slice(&phys.to_le_bytes());
         b[11] = kind;
         b[12] = 1;
-        send(e, cmd::FPWR, 0x1000, reg::FMMU0 + 16 * n, &b);
+        v.push(frame(cmd::FPWR, 0x1000, reg::FMMU0 + 16 * n, &b));
     }
-    send(e, cmd::FPWR, 0x1000, reg::AL_CONTROL, &[esc::al::SAFEOP, 0]);
-    send(e, cmd::FPWR, 0x1000, reg::AL_CONTROL, &[esc::al::OP, 0]);
+    v.push(frame(cmd::FPWR, 0x1000, reg::AL_CONTROL, &[esc::al::SAFEOP, 0]));
+    v.push(frame(cmd::FPWR, 0x1000, reg::AL_CONTROL, &[esc::al::OP, 0]));
+    v
+}
+
+/// Brings the emulator to OP through [`startup_frames`].
+pub fn to_op<P: DrivePhysics>(e: &mut Emulator<P>) {
+    for f in startup_frames() {
+        let mut r = vec![0u8; f.len()];
+        e.process(&f, &mut r);
+    }
     assert_eq!(e.esc.al_state(), esc::al::OP, "AL status code {:#06x}", e.esc.al_code());
 }
 
@@ -77,3 +91,30 @@ pub fn lrw_frame() -> Vec<u8> {
 
 /// Offset of the process data in [`lrw_frame`].
 pub const LRW_DATA: usize = 26;
+
+/// The Enhanced Packet Blocks' frames of a little-endian pcapng file (ethercrab's captures).
+pub fn pcapng_frames(bytes: &[u8]) -> Result<Vec<Vec<u8>>, String> {
+    let u32at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
+    if bytes.len() < 12 || u32at(0) != 0x0A0D_0D0A {
+        return Err("no pcapng section header".into());
+    }
+    if u32at(8) != 0x1A2B_3C4D {
+        return Err("not a little-endian pcapng".into());
+    }
+    let (mut o, mut out) = (0, Vec::new());
+    while o + 12 <= bytes.len() {
+        let (kind, len) = (u32at(o), u32at(o + 4) as usize);
+        if len < 12 || o + len > bytes.len() {
+            return Err(format!("block at {o}: length {len}"));
+        }
+        if kind == 6 {
+            let caplen = u32at(o + 20) as usize;
+            if o + 28 + caplen > o + len {
+                return Err(format!("block at {o}: captured length {caplen}"));
+            }
+            out.push(bytes[o + 28..o + 28 + caplen].to_vec());
+        }
+        o += len;
+    }
+    Ok(out)
+}

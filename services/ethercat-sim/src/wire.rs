@@ -65,7 +65,10 @@ impl RawSocket {
     }
 
     /// Waits at most `timeout_ms` for a frame and reads it into `buf`: `Ok(Some(len))`, or
-    /// `Ok(None)` on the timeout or a signal (EINTR: the caller checks its stop flag).
+    /// `Ok(None)` on the timeout or a signal (EINTR: the caller checks its stop flag), and for a
+    /// frame this host sent out of the interface (`PACKET_OUTGOING`: another socket's, e.g. a
+    /// second emulator's reply): only frames that came in from the wire are returned, whatever
+    /// their source MAC.
     pub fn recv(&self, buf: &mut [u8], timeout_ms: i32) -> io::Result<Option<usize>> {
         let mut p = libc::pollfd { fd: self.fd, events: libc::POLLIN, revents: 0 };
         // SAFETY: one valid pollfd.
@@ -77,14 +80,29 @@ impl RawSocket {
         if rc == 0 {
             return Ok(None);
         }
-        // SAFETY: `buf` is valid for `buf.len()` bytes.
-        let n = unsafe { libc::recv(self.fd, buf.as_mut_ptr().cast(), buf.len(), libc::MSG_DONTWAIT) };
+        // SAFETY: `buf` is valid for `buf.len()` bytes; `from` is a zeroed sockaddr_ll of the
+        // size passed.
+        let mut from: libc::sockaddr_ll = unsafe { std::mem::zeroed() };
+        let mut from_len = std::mem::size_of::<libc::sockaddr_ll>() as libc::socklen_t;
+        let n = unsafe {
+            libc::recvfrom(
+                self.fd,
+                buf.as_mut_ptr().cast(),
+                buf.len(),
+                libc::MSG_DONTWAIT,
+                &mut from as *mut libc::sockaddr_ll as *mut libc::sockaddr,
+                &mut from_len,
+            )
+        };
         if n < 0 {
             let e = io::Error::last_os_error();
             return match e.kind() {
                 io::ErrorKind::Interrupted | io::ErrorKind::WouldBlock => Ok(None),
                 _ => Err(e),
             };
+        }
+        if from.sll_pkttype == libc::PACKET_OUTGOING as u8 {
+            return Ok(None);
         }
         Ok(Some(n as usize))
     }
@@ -130,11 +148,4 @@ pub fn is_cyclic(frame: &[u8]) -> bool {
         }
     }
     false
-}
-
-/// Whether a frame was sent by an emulator (its source MAC has the locally-administered bit,
-/// bit 1 of byte 6): never answered, so that two emulators or a looped-back reply cannot
-/// ping-pong.
-pub fn from_subdevice(frame: &[u8]) -> bool {
-    frame.len() >= 12 && frame[6] & 0x02 != 0
 }

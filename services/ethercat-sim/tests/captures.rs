@@ -364,7 +364,13 @@ fn compare(path: &std::path::Path) -> Vec<String> {
     assert!(real_sii.words.len() >= 40, "{who}: {} SII words of the EL3004 read", real_sii.words.len());
     let real_types = check_sii(&format!("{who}: EL3004"), &real_sii.words, false);
     let emu_types = check_sii(&format!("{who}: emulator"), &full.words, true);
-    assert_eq!(real_types, emu_types, "{who}: the same categories in the same order");
+    // As far as ethercrab walked the EL3004's chain, the emulator's has the same categories in
+    // the same order (the emulator's goes on with TxPDO/RxPDO; ethercrab stopped reading the EL3004's before).
+    assert_eq!(
+        real_types,
+        emu_types[..real_types.len().min(emu_types.len())],
+        "{who}: the same categories in the same order"
+    );
     assert_eq!(
         emu_sii.words.keys().collect::<Vec<_>>(),
         real_sii.words.keys().collect::<Vec<_>>(),

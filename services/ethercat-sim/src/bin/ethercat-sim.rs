@@ -1,10 +1,12 @@
 //! `ethercat-sim`: the CiA 402 drive emulator on a network interface. It opens an `AF_PACKET`
 //! raw socket (EtherType 0x88A4) on `--interface` and answers every EtherCAT frame through
-//! [`Emulator::process`] (source MAC: the master's with the locally-administered bit). Each
-//! cyclic frame (one with a logical datagram) is one period of the drive and of the joint-A
-//! physics behind it (the loopback plant's model, from `--config`'s `[plant]`); between frames
-//! the ESC's clock still runs, so the SM watchdog drops the drive to SAFE-OP when the frames
-//! stop.
+//! [`Emulator::process`] (source MAC: the master's with the locally-administered bit), whatever
+//! the frame's source MAC (only frames this host sent itself, `PACKET_OUTGOING`, are not
+//! input). At each cyclic frame (one with a logical datagram) the drive and the joint-A physics
+//! behind it (the loopback plant's model, from `--config`'s `[plant]`) advance by the time since
+//! the previous cyclic frame on the ESC's clock, in whole periods of `--config`'s
+//! `pipeline` period ([`Emulator::step_to`]); between frames the ESC's clock still runs, so the
+//! SM watchdog drops the drive to SAFE-OP when the frames stop.
 //!
 //! Fault injection, counted in cyclic frames from the command line (`--drop-every`,
 //! `--wrong-wkc-every`, `--late-every`, `--drive-fault-at`), or at run time by signal for the
@@ -190,16 +192,17 @@ fn main() {
     }
     let ec = cfg.hardware.ethercat.clone().unwrap_or_default();
     let code = match a.physics {
-        Physics::JointA => run(&a, &ec, plant::process::LoopbackPlant::from_config(&cfg)),
-        Physics::None => run(&a, &ec, NoPhysics),
+        Physics::JointA => run(&a, &ec, cfg.period_ns(), plant::process::LoopbackPlant::from_config(&cfg)),
+        Physics::None => run(&a, &ec, cfg.period_ns(), NoPhysics),
     };
     std::process::exit(code);
 }
 
-fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
+fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, period_ns: u64, physics: P) -> i32 {
     let id = Identity { vendor_id: ec.vendor_id, product_code: ec.product_code, revision: 1, serial: 1 };
     let scaling = Scaling::new(ec.encoder_counts_per_rev, ec.gear_ratio, ec.rated_torque_nm);
     let mut emu = Emulator::new(id, scaling, physics);
+    emu.period_ns = period_ns;
     let wd_units = (a.watchdog_ms * 10.0).round() as u16; // 100 µs units (divider 2498)
     emu.esc.mem[esc::reg::WATCHDOG_SM_TIME as usize..esc::reg::WATCHDOG_SM_TIME as usize + 2]
         .copy_from_slice(&wd_units.to_le_bytes());
@@ -251,9 +254,6 @@ fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
             }
         };
         let f = &frame[..n.min(MAX_FRAME)];
-        if wire::from_subdevice(f) {
-            continue;
-        }
         let now = backdrive_rt::clock::now_ns();
         emu.esc.set_time_ns(now);
         let is_cyclic = wire::is_cyclic(f);
@@ -289,7 +289,8 @@ fn run<P: DrivePhysics>(a: &Args, ec: &EthercatConfig, physics: P) -> i32 {
             break;
         }
         if is_cyclic {
-            emu.step(cyclic, now);
+            // The joint moves by the time since the previous cyclic frame (ESC clock).
+            emu.step_to(now);
         }
     }
     let s = emu.stats;
