@@ -19,6 +19,13 @@ const SWAP_STATUS: &str = "/backdrive/swap/status";
 /// The stage producing each of [`TOPICS`].
 const PRODUCERS: [&str; 5] = ["sensor-reader", "estimator", "controller", "actuator-writer", "plant"];
 
+/// The stage whose stamp is each of [`TOPICS`]' `log_time` (the README: the sensor-reader's
+/// register read, the actuator-writer's write, the others' publish).
+const PRODUCER_STAMP: [backdrive_types::StageId; 5] = {
+    use backdrive_types::StageId::*;
+    [SensorReader, Estimator, Controller, ActuatorWriter, Plant]
+};
+
 /// The first cycle `stage` did not reach (its stats' `next_cycle`).
 fn next_cycle(rep: &Report, stage: &str) -> u64 {
     stage_of(rep, stage).next_cycle.unwrap_or_else(|| panic!("{stage}: next_cycle"))
@@ -69,6 +76,8 @@ fn real_time_run_writes_every_channel_with_json_schemas_and_counts_its_drops() {
     assert_eq!(rec.mcap_error, None);
     let msgs = read_mcap(&run);
     let mut per: BTreeMap<&str, Vec<(u64, u64)>> = BTreeMap::new();
+    // per channel: the (generation, cycle) of every message, for the drop count
+    let mut cycles_of: BTreeMap<&str, Vec<(u64, u64)>> = BTreeMap::new();
     let mut status = Vec::new();
     for (t, log, publ, data) in &msgs {
         let v: serde_json::Value = serde_json::from_slice(data).expect("JSON message");
@@ -77,8 +86,18 @@ fn real_time_run_writes_every_channel_with_json_schemas_and_counts_its_drops() {
             status.push((*log, v));
             continue;
         }
-        let topic = TOPICS.iter().find(|x| **x == t.as_str()).unwrap_or_else(|| panic!("unexpected topic {t}"));
+        let i = TOPICS.iter().position(|x| *x == t.as_str()).unwrap_or_else(|| panic!("unexpected topic {t}"));
+        let topic = TOPICS[i];
         per.entry(topic).or_default().push((*log, *publ));
+        // The README's timestamps: log_time the producing stage's stamp in the message's own
+        // header (its release when the stage did not stamp it), publish_time its release.
+        let h = &v["header"];
+        let release = h["release_ns"].as_u64().unwrap();
+        let stamp = h["stamps_ns"][PRODUCER_STAMP[i] as usize].as_u64().expect("real time: the stamps");
+        assert_eq!(*publ, release, "{t}: publish_time = header.release_ns: {v}");
+        assert_eq!(*log, if stamp == 0 { release } else { stamp }, "{t}: log_time = the producer's stamp: {v}");
+        let g = h["generation"].as_u64().unwrap();
+        cycles_of.entry(topic).or_default().push((g, h["cycle"].as_u64().unwrap()));
     }
     // The arbitration status: at least its first state, the active generation 1 and no trial
     // (no swap in this run), stamped at its cycle's release T0 + k·P.
@@ -104,6 +123,23 @@ fn real_time_run_writes_every_channel_with_json_schemas_and_counts_its_drops() {
             "{t}: {n} messages + {drops} drops for {stage}'s {cycles} cycles"
         );
         assert!(n <= cycles + 2, "{t}: at most one message per cycle ({n} for {stage}'s {cycles})");
+        // Drops, bounded from both sides by the messages present: at least every cycle missing
+        // between two messages of one generation (the gaps in the file), at most those plus
+        // the cycles of the producer outside the recorded span (a sample counted dropped
+        // before the first message or after the last leaves no gap).
+        let mut by_gen: BTreeMap<u64, Vec<u64>> = BTreeMap::new();
+        for (g, c) in &cycles_of[t] {
+            by_gen.entry(*g).or_default().push(*c);
+        }
+        let (mut gaps, mut outside) = (0u64, 0u64);
+        for cs in by_gen.values_mut() {
+            cs.sort();
+            cs.dedup();
+            gaps += cs.windows(2).map(|w| w[1] - w[0] - 1).sum::<u64>();
+            outside += cs[0] + (cycles + 1).saturating_sub(cs[cs.len() - 1] + 1);
+        }
+        assert!(drops >= gaps, "{t}: {drops} drops counted, {gaps} cycles missing between messages");
+        assert!(drops <= gaps + outside, "{t}: {drops} drops counted, {gaps} gaps + {outside} outside the messages");
         for w in times.windows(2) {
             assert!(w[1].0 >= w[0].0, "{t}: log times non-decreasing: {:?}", w);
         }
@@ -215,5 +251,93 @@ fn plot_latency_draws_a_run_folders_histograms_and_refuses_a_bad_run() {
     exited_with(&o, 2);
     assert!(text(&o).contains("no latency histograms"), "{}", text(&o));
     assert!(!empty.join("latency.png").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// SIGCONT (Linux), to let a stopped process go on.
+const SIGCONT: i32 = 18;
+
+/// A recorder far behind (more than 64 truth samples in one poll: here it is stopped for 60 ms,
+/// SIGSTOP then SIGCONT, so about 120 are queued) drops the MCAP truth rather than delay
+/// trace.csv: trace.csv has every row, and run.mcap's truth lacks exactly the samples counted
+/// dropped (messages + drops = trace rows, the missing cycles as many as the drops), at least
+/// the backlog beyond 64.
+#[test]
+fn a_recorder_far_behind_drops_the_mcap_truth_not_the_trace() {
+    let _rt = real_time_slot();
+    let dir = tmpdir("mcap-behind");
+    let cfg = config(&dir, &[], "");
+    let out = dir.join("out");
+    let (child, _, pid) = launch_and_signal(&cfg, &out, &["--duration", "1.5"], 500, "recorder", SIGSTOP);
+    std::thread::sleep(std::time::Duration::from_millis(60));
+    send_signal(pid, SIGCONT);
+    let o = child.wait_with_output().unwrap();
+    let run = run_dir(&out).unwrap_or_else(|| panic!("{}", text(&o)));
+    let rep = report(&run);
+    let rec = &rep.stages.recorder.as_ref().expect("recorder stats").extra;
+    let rows = trace(&run);
+    assert_eq!(rec.gaps, 0, "trace.csv: every cycle");
+    assert_eq!(rows.len() as u64, rec.rows);
+    for w in rows.windows(2) {
+        assert_eq!(w[1].cycle, w[0].cycle + 1, "trace.csv: contiguous");
+    }
+    let truth: std::collections::BTreeSet<u64> = read_mcap(&run)
+        .iter()
+        .filter(|m| m.0 == "/backdrive/plant/truth")
+        .map(|m| serde_json::from_slice::<serde_json::Value>(&m.3).unwrap()["header"]["cycle"].as_u64().unwrap())
+        .collect();
+    let drops = rec.mcap_drops["/backdrive/plant/truth"];
+    assert_eq!(rec.mcap_messages["/backdrive/plant/truth"], truth.len() as u64);
+    assert_eq!(truth.len() as u64 + drops, rows.len() as u64, "every truth row written or counted dropped");
+    let missing = rows.iter().filter(|r| !truth.contains(&r.cycle)).count() as u64;
+    assert_eq!(missing, drops, "the dropped ones are the cycles missing from run.mcap");
+    // 60 ms = 120 cycles queued at 2 kHz: at least those beyond 64 (less a margin for the
+    // cycles the recorder drained before it stopped)
+    assert!(drops >= 120 - 64 - 20, "{drops} truth samples dropped after a 60 ms stop");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A hot-swap's two generations are both in run.mcap (the README): the estimates of the
+/// candidate (generation 2) beside the active one's (1) during the trial, told apart by
+/// `header.generation`, no drops counted across the two, and the final arbitration status
+/// names the new generation with one switch.
+#[test]
+fn a_swaps_two_generations_are_both_recorded() {
+    let _slot = sim_slot();
+    let dir = tmpdir("mcap-swap");
+    let cfg = config(&dir, &[], "\n[swap]\nswap_at_s = [0.3]\n");
+    let (o, run) = launch(&cfg, &dir.join("out"), &["--sim", "--duration", "1.5"]);
+    exited_with(&o, 0);
+    let run = run.unwrap();
+    let rep = report(&run);
+    assert_eq!(rep.swaps.len(), 1, "{:?}", rep.swaps);
+    let w = &rep.swaps[0];
+    assert!(w.ok && w.new_generation == 2, "{w:?}");
+    let msgs = read_mcap(&run);
+    let mut by_gen: BTreeMap<u64, std::collections::BTreeSet<u64>> = BTreeMap::new();
+    for (t, _, _, data) in &msgs {
+        if t == "/backdrive/joint/estimate" {
+            let v: serde_json::Value = serde_json::from_slice(data).unwrap();
+            let h = &v["header"];
+            by_gen.entry(h["generation"].as_u64().unwrap()).or_default().insert(h["cycle"].as_u64().unwrap());
+        }
+    }
+    assert_eq!(by_gen.keys().copied().collect::<Vec<_>>(), [1, 2], "both generations' estimates");
+    let both: Vec<u64> = by_gen[&1].intersection(&by_gen[&2]).copied().collect();
+    assert!(!both.is_empty(), "cycles with both generations' estimates (the trial)");
+    assert!(both[0] >= w.start_cycle && *both.last().unwrap() >= w.switch_cycle, "{both:?} vs {w:?}");
+    // generation 1 from cycle 0, generation 2 from its start: neither has a gap
+    for (g, cs) in &by_gen {
+        let (first, last) = (*cs.iter().next().unwrap(), *cs.iter().last().unwrap());
+        assert_eq!(cs.len() as u64, last - first + 1, "generation {g}: every cycle from {first} to {last}");
+    }
+    assert_eq!(*by_gen[&1].iter().next().unwrap(), 0);
+    let rec = &rep.stages.recorder.as_ref().unwrap().extra;
+    assert_eq!(rec.mcap_drops["/backdrive/joint/estimate"], 0);
+    let status: Vec<serde_json::Value> =
+        msgs.iter().filter(|m| m.0 == SWAP_STATUS).map(|m| serde_json::from_slice(&m.3).unwrap()).collect();
+    let last = status.last().expect("the final status");
+    assert_eq!((last["active_generation"].as_u64(), last["switches"].as_u64()), (Some(2), Some(1)), "{last}");
+    assert_eq!(last["switch_cycle"].as_u64(), Some(w.switch_cycle), "{last}");
     let _ = std::fs::remove_dir_all(&dir);
 }

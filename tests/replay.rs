@@ -103,20 +103,105 @@ fn bad_replay_arguments_exit_2() {
     let _ = std::fs::remove_dir_all(&dir2);
 }
 
+/// SIGCONT (Linux), to let a stopped stage go on.
+const SIGCONT: i32 = 18;
+
+/// What a run's `run.mcap` says the replay must find, from the recorded data alone (the first
+/// estimator generation): the estimates that folded in a backlog (took more than one input from
+/// their queue); the inputs and applied commands recorded estimates consumed that the recording
+/// lacks (an applied command is also in the plant's truth of the cycle that applied it), and
+/// those whose own input is absent (`missing_inputs` counts those); the lost estimates a
+/// stand-in is made for (no recorded estimate of the cycle, between two recorded ones, its input
+/// recorded and consumed by no recorded estimate); and the holes (such a cycle whose input was
+/// not recorded either: the replay cannot be exact over it).
+#[derive(Debug, Default)]
+struct Expected {
+    backlog: u64,
+    estimates: u64,
+    missing: u64,
+    lost_estimates: u64,
+    holes: u64,
+}
+
+fn expected_of(run: &Path) -> Expected {
+    use std::collections::BTreeSet;
+    let bytes = std::fs::read(run.join("run.mcap")).unwrap();
+    let (mut sensors, mut applied) = (BTreeSet::new(), BTreeSet::new());
+    let mut estimates: Vec<(u64, u64, Vec<u64>, Vec<u64>)> = Vec::new();
+    let marked = |v: &serde_json::Value, newest: &str, mask: &str| -> Vec<u64> {
+        let (n, m) = (v[newest].as_u64().unwrap(), v[mask].as_u64().unwrap());
+        (0..64u64).filter(|i| n != u64::MAX && m & (1 << i) != 0 && *i <= n).map(|i| n - i).collect()
+    };
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        let cycle = v["header"]["cycle"].as_u64().unwrap();
+        match m.channel.topic.as_str() {
+            "/backdrive/joint/sensor" => {
+                sensors.insert(cycle);
+            }
+            "/backdrive/plant/actuator" => {
+                applied.insert(cycle);
+            }
+            "/backdrive/plant/truth" if v["cmd_flags"].as_u64().unwrap() & 1 != 0 => {
+                applied.insert(v["cmd_cycle"].as_u64().unwrap());
+            }
+            "/backdrive/joint/estimate"
+                if v["header"]["generation"].as_u64() == Some(backdrive_rt::child::FIRST_GENERATION as u64) =>
+            {
+                let taken = marked(&v, "taken_cycle", "taken_mask");
+                estimates.push((
+                    cycle,
+                    v["input_cycle"].as_u64().unwrap(),
+                    taken,
+                    marked(&v, "applied_cycle", "applied_mask"),
+                ));
+            }
+            _ => {}
+        }
+    }
+    let mut x = Expected { estimates: estimates.len() as u64, ..Default::default() };
+    let consumed: BTreeSet<u64> = estimates.iter().flat_map(|e| e.2.iter().copied()).collect();
+    for (_, input, taken, drained) in &estimates {
+        x.backlog += (taken.len() >= 2) as u64;
+        x.missing += taken.iter().filter(|c| !sensors.contains(c)).count() as u64;
+        x.missing += drained.iter().filter(|c| !applied.contains(c)).count() as u64;
+        x.missing += (*input != u64::MAX && !sensors.contains(input)) as u64;
+    }
+    for w in estimates.windows(2) {
+        for c in w[0].0 + 1..w[1].0 {
+            if !consumed.contains(&c) {
+                if sensors.contains(&c) {
+                    x.lost_estimates += 1;
+                } else {
+                    x.holes += 1;
+                }
+            }
+        }
+    }
+    x
+}
+
 /// A short real-time run replays exactly, misses or not: run.mcap says which inputs and applied
 /// commands every estimate consumed (a stalled estimator folds in a backlog, a late one runs on
 /// a stale input) and which estimate every command was computed from, and the replay feeds
-/// exactly that sequence. With a changed observer gain the replay differs. No wall-clock
-/// assert: the run may miss (on this VM it usually does: 100–150 plant-observed misses in a
-/// 1 s run beside builds), which is the point. The one exception: a recorder starved for more
-/// than its taps' 4 ms loses samples; then the replay is not identical (it reports inputs it
-/// lacks, and replays a lost estimate from a stand-in, uncompared).
+/// exactly that sequence. The estimator is stopped for 3 ms (SIGSTOP, SIGCONT) half-way, so the
+/// run has a backlog whatever the host's load (the estimate after the stop took the 6 inputs
+/// queued meanwhile: `taken_mask`), which the replay must fold in as the estimator did. With a
+/// changed observer gain the replay differs. No wall-clock assert. The one exception to
+/// identity: a recorder starved for more than its taps' 4 ms loses samples; then the replay
+/// reports exactly the inputs the recording lacks that an estimate consumed (`missing_inputs`,
+/// counted here from run.mcap: a spurious one fails), replays each lost estimate from a
+/// stand-in (`lost_estimates`, likewise counted), and may differ only then.
 #[test]
 fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     let _slot = real_time_slot();
     let (dir, cfg, out) = fresh_run("replay-rt", "");
-    let (o, run) = launch(&cfg, &out, &["--duration", "1"]);
-    let run = run.unwrap_or_else(|| panic!("{}", text(&o)));
+    let (child, pids, _) = launch_and_signal(&cfg, &out, &["--duration", "1"], 500, "estimator", SIGSTOP);
+    std::thread::sleep(std::time::Duration::from_millis(3));
+    send_signal(pid_of(&pids, "estimator"), SIGCONT);
+    let o = child.wait_with_output().unwrap();
+    let run = run_dir(&out).unwrap_or_else(|| panic!("{}", text(&o)));
     let rep = report(&run);
     let (o, j) = replay(&run, &["--tolerance", "1000"]);
     exited_with(&o, 0);
@@ -127,21 +212,24 @@ fn a_short_real_time_run_replays_identically_and_a_changed_gain_differs() {
     );
     assert!(j["recording"].as_str().unwrap().ends_with("run.mcap"), "{j}");
     assert!(j["cycles"].as_u64().unwrap() > 1000 && j["compared_cycles"].as_u64().unwrap() > 1000, "{j}");
-    // A recorder starved of CPU (its truth channel dropped: more than 64 samples behind) may
-    // have lost control samples an estimate consumed (its taps are 4 ms deep); the replay then
-    // reports them (missing_inputs) or cannot tell, and never claims identity it has not shown.
-    let rec = rep.stages.recorder.as_ref().expect("recorder stats").extra.clone();
-    let starved = rec.mcap_drops.get("/backdrive/plant/truth").copied().unwrap_or(0) > 0;
-    if j["missing_inputs"].as_u64() == Some(0) && !starved {
-        assert_eq!(j["estimates_differing"].as_u64(), Some(0), "{j}");
+    // the run had a backlog (the stop), so the replay's `taken_mask` path ran
+    let x = expected_of(&run);
+    eprintln!("from run.mcap: {x:?}; replay: {j}");
+    assert!(x.backlog >= 1, "no estimate folded in a backlog: {x:?}");
+    assert_eq!(j["cycles"].as_u64(), Some(x.estimates + x.lost_estimates), "every estimate and stand-in fed: {x:?}");
+    // the losses the replay reports are the recording's, exactly (the command pass may add
+    // one: a command whose estimate is not in the recording ends the comparison)
+    let missing = j["missing_inputs"].as_u64().unwrap();
+    assert!(missing == x.missing || missing == x.missing + 1, "missing_inputs {missing}, the recording lacks {x:?}");
+    assert_eq!(j["lost_estimates"].as_u64(), Some(x.lost_estimates), "{x:?}");
+    if x.missing + x.lost_estimates + x.holes == 0 {
+        // nothing lost that an estimate consumed: bit for bit
+        assert_eq!((j["estimates_differing"].as_u64(), missing), (Some(0), 0), "{x:?}: {j}");
         assert_eq!(j["identical"], true, "{j}");
     } else {
-        eprintln!(
-            "the recorder was starved or lost inputs ({} missing): identical {}",
-            j["missing_inputs"], j["identical"]
-        );
+        eprintln!("the recorder lost samples the replay needs ({x:?}): identical {}", j["identical"]);
         if j["identical"] == true {
-            assert_eq!((j["estimates_differing"].as_u64(), j["missing_inputs"].as_u64()), (Some(0), Some(0)), "{j}");
+            assert_eq!((j["estimates_differing"].as_u64(), missing), (Some(0), 0), "{j}");
         }
     }
     let (o, j) = replay(&run, &["--set", "estimator.observer_gain_per_s=60", "--tolerance", "1000"]);
