@@ -46,6 +46,11 @@ struct Script {
     lose_estimate: Vec<u64>,
     /// Cycles whose actuator write the recorder loses.
     lose_actuator: Vec<u64>,
+    /// Cycles whose plant truth the recorder loses.
+    lose_truth: Vec<u64>,
+    /// Cycles whose sensor sample reaches the estimator only after its cycle ran (late: that
+    /// cycle runs on no new input, the next one takes it with its own).
+    late: Vec<u64>,
 }
 
 /// What the harness produced: every sample the stages published (recorded or not).
@@ -98,7 +103,9 @@ where
         if !script.lose_sensor.contains(&k) {
             mcap.record(Row::Sensor(s));
         }
-        est_inbox.push(s);
+        if !script.late.contains(&k) {
+            est_inbox.push(s);
+        }
         if !script.stalls.contains(&k) {
             // the stage loop on the time trigger: take the input, drain the applied commands,
             // run the cycle, stamp the output
@@ -119,6 +126,9 @@ where
                 mcap.record(Row::Estimate(e));
             }
             newest_estimate = Some(e);
+        }
+        if script.late.contains(&k) {
+            est_inbox.push(s);
         }
         let input = newest_estimate;
         let fresh = input.is_some_and(|e| e.header.cycle == k);
@@ -142,7 +152,9 @@ where
         est_applied.push(a);
         let (truth, r) = plant::process::sim_cycle(&mut plant, &mut sup, k, period_ns, Some(a));
         out.truth.push(truth);
-        mcap.record(Row::Truth(truth));
+        if !script.lose_truth.contains(&k) {
+            mcap.record(Row::Truth(truth));
+        }
         regs = r;
         regs.header.stamp(StageId::Plant, stamp(k + 1, StageId::Plant));
     }
@@ -675,4 +687,83 @@ fn joint_b_compares_the_voltage() {
     }
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&sim);
+}
+
+/// A stand-in is made only for a cycle whose input no recorded estimate consumed, from that
+/// cycle on: an estimate that ran on no input (its input came late) and the lost estimate after
+/// it (which took both) give one stand-in, of the lost cycle, taking its own input only. A
+/// stand-in drains the previous cycle's applied command only when the recording has it: with
+/// that actuator write and its truth both lost, it drains none (nothing reported missing).
+#[test]
+fn stand_ins_are_made_for_unconsumed_inputs_only_and_drain_what_was_recorded() {
+    let dir = tmp("stand-ins");
+    let cfg = config(None, ClockMode::Realtime);
+    let script = Script {
+        late: vec![250],
+        lose_estimate: vec![251, 271],
+        lose_actuator: vec![270],
+        lose_truth: vec![270],
+        ..Default::default()
+    };
+    let p = record(&cfg, N, &script, &dir);
+    let by_cycle = |k: u64| p.estimates.iter().find(|e| e.header.cycle == k).unwrap();
+    assert_eq!((by_cycle(250).input_cycle, taken(by_cycle(250))), (NO_CYCLE, vec![]), "250 ran on no input");
+    assert_eq!(taken(by_cycle(251)), [250, 251], "251 took both");
+    let side = side_of(&dir);
+    let stand_ins: Vec<u64> =
+        side.estimates.iter().filter(|e| e.header.flags == LOST_ESTIMATE).map(|e| e.header.cycle).collect();
+    assert_eq!(stand_ins, [251, 271]);
+    let s251 = side.estimates.iter().find(|e| e.header.cycle == 251).unwrap();
+    assert_eq!(taken(s251), [251], "an ordinary cycle: its own input");
+    let s271 = side.estimates.iter().find(|e| e.header.cycle == 271).unwrap();
+    assert_eq!((s271.applied_cycle, s271.applied_mask), (NO_CYCLE, 0), "270's write is not in the recording");
+    assert!(!side.applied.contains_key(&270));
+    let r = replay_of(&cfg, &dir);
+    assert_eq!((r.lost_estimates, r.missing), (2, 0), "{r:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// An actuator write the recorder lost is taken from the truth only when the truth says the
+/// plant held a valid command (`cmd_flags` VALID): a truth without it gives none, and the
+/// estimate that drained that write reports it missing.
+#[test]
+fn a_truth_without_a_valid_command_stands_in_for_no_write() {
+    let dir = tmp("invalid-truth");
+    let cfg = config(None, ClockMode::Realtime);
+    let p = record(&cfg, N, &Script { lose_actuator: vec![260], ..Default::default() }, &dir);
+    // the same recording, the truth of cycle 260 saying no valid command
+    let path = dir.join("run.mcap");
+    let mut m = McapOut::create(&path, false);
+    for k in 0..N as usize {
+        m.record(Row::Sensor(p.sensor[k]));
+        m.record(Row::Estimate(p.estimates[k]));
+        m.record(Row::Command(p.commands[k]));
+        if k != 260 {
+            m.record(Row::Actuator(p.actuator[k]));
+        }
+        let mut t = p.truth[k];
+        if k == 260 {
+            assert_eq!(t.cmd_cycle, 260);
+            t.cmd_flags &= !flags::VALID;
+        }
+        m.record(Row::Truth(t));
+    }
+    m.finish();
+    let side = side_of(&dir);
+    assert!(!side.applied.contains_key(&260));
+    let r = replay_of(&cfg, &dir);
+    assert_eq!(r.missing, 1, "estimate 261 drained 260's write: {r:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The stand-ins' flag is no flag an estimator sets, so a recorded estimate is never taken for
+/// one.
+#[test]
+fn the_stand_in_flag_is_no_estimators_flag() {
+    assert_ne!(LOST_ESTIMATE, 0);
+    let all = (0..31).map(|i| 1u32 << i).fold(0, |a, b| a | b);
+    assert_eq!(LOST_ESTIMATE & all, 0, "bit 31 only");
+    for f in [flags::VALID, flags::STALE_INPUT, flags::INPUT_GAP, flags::ANY_FAULT, flags::AWAITING_SNAPSHOT] {
+        assert_eq!(LOST_ESTIMATE & f, 0);
+    }
 }
