@@ -19,7 +19,8 @@
 //!   8 KiB from 0x1000, so from 0x3000 on), for a logical access that no active FMMU covers, and
 //!   for a read of the mailbox-in buffer (SM1) while it is empty (0x080D bit 3 clear).
 //!
-//! The count is `BD_FUZZ_FRAMES` (default 1 000 000, about 2 s), the seed `BD_FUZZ_SEED`.
+//! The count is `BD_FUZZ_FRAMES` (default 1 000 000, about 2 s), the seed `BD_FUZZ_SEED`;
+//! `BD_FUZZ_SECONDS` runs for that long instead (the long run: frames counted and printed).
 
 use backdrive_cia402::Scaling;
 use ethercat_sim::esc::{cmd, reg};
@@ -341,8 +342,11 @@ thread_local! {
 
 #[test]
 fn no_frame_crashes_the_emulator_and_working_counters_are_an_escs() {
-    let frames: u64 = std::env::var("BD_FUZZ_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(1_000_000);
-    let seed: u64 = std::env::var("BD_FUZZ_SEED").ok().and_then(|v| v.parse().ok()).unwrap_or(0x00BD_F022);
+    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<u64>().ok());
+    let seconds = env("BD_FUZZ_SECONDS");
+    let frames = if seconds.is_some() { u64::MAX } else { env("BD_FUZZ_FRAMES").unwrap_or(1_000_000) };
+    let deadline = seconds.map(|s| std::time::Instant::now() + std::time::Duration::from_secs(s));
+    let seed: u64 = env("BD_FUZZ_SEED").unwrap_or(0x00BD_F022);
     let default_hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(move |info| {
         CURRENT.with(|c| {
@@ -360,7 +364,12 @@ fn no_frame_crashes_the_emulator_and_working_counters_are_an_escs() {
     let mut reply = vec![0u8; MAX_FRAME + 64];
     let mut late = vec![0u8; MAX_FRAME + 64];
     let (mut answered, mut zero_checked, mut sessions) = (0u64, 0u64, 0u64);
+    let mut tried = 0u64;
     for n in 0..frames {
+        if n % 1000 == 0 && deadline.is_some_and(|d| std::time::Instant::now() >= d) {
+            break;
+        }
+        tried += 1;
         if n % 1000 == 0 {
             // A new session: a fresh emulator in INIT, or through a normal start-up to OP (with
             // the mailboxes moved and resized, as SOEM's `amend_mbx` does, now and then).
@@ -453,8 +462,8 @@ fn no_frame_crashes_the_emulator_and_working_counters_are_an_escs() {
         assert!([1, 2, 4, 8].contains(&al), "frame {n}: AL status {al:#x}");
     }
     println!(
-        "fuzz: {frames} frames (seed {seed}), {sessions} sessions, {answered} answered, \
+        "fuzz: {tried} frames (seed {seed}), {sessions} sessions, {answered} answered, \
          {zero_checked} first datagrams a real ESC leaves at working counter 0"
     );
-    assert!(answered > frames / 3, "most frames are EtherCAT frames that get a reply ({answered})");
+    assert!(answered > tried / 3, "most frames are EtherCAT frames that get a reply ({answered})");
 }
