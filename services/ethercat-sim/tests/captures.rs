@@ -324,6 +324,13 @@ fn compare(path: &std::path::Path) -> Vec<String> {
                         );
                         assert_eq!(m[5] & 0x0F, 3, "{who} frame {k}: {src}'s mailbox type CoE");
                         assert!((1..=7).contains(&(m[5] >> 4)), "{who} frame {k}: {src}'s counter {}", m[5] >> 4);
+                        // The same requests in the same order: the emulator's counter is the
+                        // EL3004's (a SubDevice counts its replies 1..=7, wrapping past 0).
+                        assert_eq!(
+                            m[5] >> 4,
+                            rd[5] >> 4,
+                            "{who} frame {k}: {src}'s mailbox counter against the EL3004's"
+                        );
                         let service = u16::from_le_bytes([m[6], m[7]]) >> 12;
                         let scs = m[8] >> 5;
                         assert!(
