@@ -371,20 +371,28 @@ fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
 /// A candidate that runs but never settles (L = 60 judged with a tolerance no changing
 /// difference can meet): no agreeing window within `swap.timeout_s`, so the swap is rolled
 /// back for the timeout, the old estimator stays active and the loop is untouched.
+///
+/// On the simulated clock the timeout counts simulated time from the swap's start cycle (the
+/// candidate is in lock-step from the announcement), so the rollback comes 1.5 simulated s
+/// after the swap began on any host: the 2.5 s run cannot end first, however fast the
+/// simulation runs against the wall clock, and the reason says so. (With the timeout on the
+/// wall clock, the run needed 1.5 s of wall time after the swap began: at ≈ 1.5 simulated s
+/// per wall s with a candidate on trial, as on an idle development VM, that is ≈ 2.6 simulated
+/// s, past a 2.5 s run's end.) The trial lasts no longer than the timeout: at most
+/// 1.5 s / 500 µs shadow cycles.
 #[test]
 fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
     let _slot = sim_slot();
     let dir = tmpdir("swap-timeout");
-    // timeout 1.5 s (wall clock; it also bounds the new process's start-up, ~0.5 s here under
-    // load). The simulated clock is not tied to the wall clock: with a candidate on trial it
-    // ran about 1.5 simulated seconds per wall second here, so the 9.7 s left after the swap
-    // begins outlast the timeout several times over.
     let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 1.5\ntolerance_nm = 1e-15\nsettled_bound_nm = 1.0\n\
                  set = [\"estimator.observer_gain_per_s = 60\"]\n";
-    let (rep, _) = sim_run(&dir, "swap", extra, "10.0");
+    let (rep, _) = sim_run(&dir, "swap", extra, "2.5");
     let w = first_swap_rolled_back("timeout", &rep, "timed out");
-    assert!(w.reason.as_deref().unwrap().contains("shadow cycles"), "{w:?}");
+    let reason = w.reason.as_deref().unwrap();
+    assert!(reason.contains("simulated s: ") && reason.contains("shadow cycles"), "{w:?}");
     assert!(w.shadow_cycles > 0, "the candidate was producing: {w:?}");
+    assert!(w.shadow_cycles <= (1.5 / TS_S) as u64, "a trial longer than the timeout: {w:?}");
+    assert!(w.start_cycle >= (0.3 / TS_S) as u64, "the swap began at 0.3 s: {w:?}");
     assert_rolled_back_untouched("timeout", &rep, None);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -399,7 +407,9 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     let dir = tmpdir("swap-silent");
     let (_, base) = sim_run(&dir, "base", "", "1.5");
     // timeout 2 s: it also bounds the new process's start-up (~0.5 s here under load); the
-    // lock-step waits for the silent candidate, so the simulated run does not end first
+    // lock-step waits for the silent candidate, so the simulated run does not end first (on
+    // the simulated clock a candidate holding the lock-step is timed out after
+    // max(swap.timeout_s, supervision.sim_progress_timeout_s) = 10 s of wall time)
     let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 2.0\n\
                  set = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 30\"]\n";
     let (rep, rows) = sim_run(&dir, "swap", extra, "1.5");
@@ -512,16 +522,51 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     let ctl = controller(&rep);
     assert_eq!(ctl.active_generation, 2);
     assert_eq!(ctl.adoptions, 1);
-    // the gap was bridged by the fallback: held commands, then safe zeros, never a NaN
+    // The gap was bridged by the fallback, read from the commands of the trace (by their
+    // cycle: the recorder may drop a row under load, the plant may apply a late command
+    // twice). In the gap, the commands before the first of generation 2, the first
+    // `controller.hold_cycles` (3) hold the last command (FALLBACK), the rest are safe zeros.
+    // Before the loss no command is a fallback, except one per cycle the controller itself
+    // counted without a fresh estimate outside the gap (a host stall; 0 on a quiet host).
+    // After the adoption generation 2 drives (a late estimate there still gives a held
+    // command now and then on a loaded host: not bounded here).
     let rows = trace(&run);
-    let flags: Vec<u32> = rows.iter().map(|r| r.cmd_flags).collect();
-    let fallback = backdrive_types::flags::FALLBACK;
-    let safe = backdrive_types::flags::SAFE_OUTPUT;
-    assert!(flags.iter().any(|f| f & fallback != 0), "held commands in the gap");
-    if gap > 3 {
-        assert!(flags.iter().any(|f| f & safe != 0), "safe zeros after hold_cycles");
-    }
     assert!(rows.iter().all(|r| r.tau_m_nm.is_finite()));
+    let (fallback, safe) = (backdrive_types::flags::FALLBACK, backdrive_types::flags::SAFE_OUTPUT);
+    let hold_cycles = 3;
+    let mut by_cmd = std::collections::BTreeMap::new();
+    for r in &rows {
+        by_cmd.entry(r.cmd_cycle).or_insert(r);
+    }
+    let adopted = rows.iter().filter(|r| r.cmd_generation == 2).map(|r| r.cmd_cycle).min().unwrap();
+    // The loss: the start of the run of fallback commands that ends at the adoption (the
+    // report's `gap_cycles` is the controller's last gap when the launcher looked: at least
+    // this run, unless a later short gap overwrote it first).
+    let is_fallback = |r: &TraceRow| r.cmd_flags & (fallback | safe) != 0;
+    let lost = by_cmd.range(..adopted).rev().take_while(|(_, r)| is_fallback(r)).last().map(|(c, _)| *c).unwrap();
+    // A restart takes a process start (README: ready in tens of ms): 10 ms = 20 cycles at least.
+    assert!(adopted - lost >= 20, "gap [{lost}, {adopted}) too short for a restart: {r:?}");
+    assert!(by_cmd.contains_key(&(lost - 1)), "the command before the loss is in the trace");
+    let held = by_cmd.range(..lost).next_back().map(|(_, r)| r.tau_m_nm);
+    let mut recorded = 0;
+    for (&c, r) in by_cmd.range(lost..adopted) {
+        recorded += 1;
+        let f = r.cmd_flags;
+        assert_ne!(r.cmd_generation, 2, "cycle {c} of the gap [{lost}, {adopted}): {r:?}");
+        if c - lost < hold_cycles {
+            assert!(f & fallback != 0 && f & safe == 0, "cycle {c}, hold {} of the gap: flags {f:#x}", c - lost);
+            assert_eq!(Some(r.tau_m_nm), held, "cycle {c}: the held command");
+        } else {
+            assert!(f & safe != 0 && r.tau_m_nm == 0.0, "cycle {c} after the hold: flags {f:#x}, τ {}", r.tau_m_nm);
+        }
+    }
+    let gap = adopted - lost;
+    assert!(recorded * 10 >= gap * 9, "only {recorded} of the gap's {gap} commands are in the trace");
+    let others = ctl.cycles_without_fresh_estimate.checked_sub(gap).unwrap_or_else(|| panic!("{ctl:?}"));
+    let before: Vec<u64> =
+        by_cmd.range(..lost).filter(|(_, r)| r.cmd_flags & (fallback | safe) != 0).map(|(c, _)| *c).collect();
+    assert!(before.len() as u64 <= others, "fallback before the loss at {lost}: {before:?} ({others} counted)");
+    assert!(rows.iter().all(|r| r.cmd_cycle < adopted || r.cmd_generation == 2), "generation 1 after the adoption");
     // The restarted estimator has no snapshot (its predecessor is dead): its Torque Encoder
     // fusion starts afresh, so its first estimates say TORQUE_NOT_READY (the controller leaves
     // the torque feedback out), until the fusion has found the incremental channel's zero.

@@ -633,13 +633,12 @@ impl Swapper {
                         "the new estimator disagreed beyond the tolerance in {} cycles (max |Δτ_m| {:.3e} Nm > {:.1e} Nm)",
                         st.disagreeing_cycles, st.max_abs_diff_nm, self.cfg.swap.tolerance_nm
                     ))
-                } else if elapsed.as_secs_f64() > self.cfg.swap.timeout_s {
+                } else if let Some(after) = timed_out(&self.cfg, self.period_s, elapsed, cur.rec.start_cycle, &st) {
                     Some(if st.shadow_cycles == 0 || !on_trial {
-                        format!("timed out after {:.0} ms: the new estimator produced no estimate", ms(elapsed))
+                        format!("timed out after {after}: the new estimator produced no estimate")
                     } else {
                         format!(
-                            "timed out after {:.0} ms: {} shadow cycles, longest agreeing run short of {} (max |Δτ_m| {:.3e} Nm)",
-                            ms(elapsed),
+                            "timed out after {after}: {} shadow cycles, longest agreeing run short of {} (max |Δτ_m| {:.3e} Nm)",
                             st.shadow_cycles,
                             self.cfg.swap.shadow_cycles,
                             st.max_abs_diff_nm
@@ -807,6 +806,37 @@ impl Swapper {
             rec.reason = Some("the run ended before the restarted estimator was adopted".into());
             self.restarts.push(rec);
         }
+    }
+}
+
+/// Whether the swap in flight has exceeded `swap.timeout_s`, as the text "<elapsed>". In real
+/// time: wall time since it began. On the simulated clock: simulated time since its start
+/// cycle, so a trial ends at the same cycle on any host however fast the simulation runs
+/// against the wall clock (the candidate is in lock-step from the announcement); a candidate
+/// that holds the lock-step (silent, or not started) is bounded by wall time instead, the
+/// larger of `swap.timeout_s` and `supervision.sim_progress_timeout_s`.
+fn timed_out(
+    cfg: &LaunchConfig,
+    period_s: f64,
+    elapsed: Duration,
+    start_cycle: u64,
+    st: &SwapStatus,
+) -> Option<String> {
+    let timeout_s = cfg.swap.timeout_s;
+    let wall_s = elapsed.as_secs_f64();
+    if cfg.pipeline.clock == backdrive_config::ClockMode::Sim {
+        let sim_s = st.header.cycle.saturating_sub(start_cycle) as f64 * period_s;
+        if sim_s > timeout_s {
+            Some(format!("{sim_s:.3} simulated s"))
+        } else if wall_s > timeout_s.max(cfg.supervision.sim_progress_timeout_s) {
+            Some(format!("{:.0} ms of wall time ({sim_s:.3} simulated s)", ms(elapsed)))
+        } else {
+            None
+        }
+    } else if wall_s > timeout_s {
+        Some(format!("{:.0} ms", ms(elapsed)))
+    } else {
+        None
     }
 }
 
