@@ -362,4 +362,52 @@ mod tests {
         // Just inside 1.5 rad the pre-warped K is well away from 2/Ts.
         assert!(tustin_k(6.0 - 6.0 * f64::EPSILON, ts) < 0.3 * plain);
     }
+
+    /// The poles are the Tustin images z = (K + s)/(K − s) of the continuous poles of eq. (14)'s
+    /// factors (complex for section A, real for section C at the paper's ζ = 1.2, complex at
+    /// ζ = 0.8), each with the K of its section's pre-warp.
+    #[test]
+    fn poles_are_the_tustin_images_of_the_continuous_poles() {
+        let other = ServoParams { omega_n: 7.0, zeta: 0.8, alpha: 1.3, omega_n_ref: 120.0, ..Default::default() };
+        for p in [ServoParams::default(), other] {
+            let ts = p.period_s;
+            let s = sections(&p);
+            let mut want = Vec::new();
+            for &(_, m, w0) in &s {
+                let k = w0 / (0.5 * w0 * ts).tan();
+                let roots: Vec<(f64, f64)> = if m[0] == 0.0 {
+                    vec![(-m[2] / m[1], 0.0)]
+                } else {
+                    let disc = m[1] * m[1] - 4.0 * m[0] * m[2];
+                    let (re, r) = (-m[1] / (2.0 * m[0]), disc.abs().sqrt() / (2.0 * m[0]));
+                    if disc >= 0.0 {
+                        vec![(re + r, 0.0), (re - r, 0.0)]
+                    } else {
+                        vec![(re, r), (re, -r)]
+                    }
+                };
+                want.extend(roots.into_iter().map(|sp| cdiv((k + sp.0, sp.1), (k - sp.0, -sp.1))));
+            }
+            let got = ReferencePrefilter::new(&p).poles();
+            // layout of poles(): A's two, B's, C's two; a pair with +im (or the larger) first
+            for (i, z) in got.into_iter().enumerate() {
+                let w = want[i];
+                assert!((z.0 - w.0).abs() < 1e-12 && (z.1 - w.1).abs() < 1e-12, "pole {i}: {z:?} vs {w:?}");
+            }
+        }
+    }
+
+    /// A second-order section written with another scale of numerator and denominator (m2 ≠ 1)
+    /// is the same filter: its discrete response is the continuous one at j·K·tan(ωTs/2).
+    #[test]
+    fn a_section_with_a_scaled_denominator_is_the_same_filter() {
+        let ts = 5e-4;
+        let (n, m, w0) = ([0.5, 3.0, 10.0], [2.0, 8.0, 10.0], 3.0);
+        let f = UnitDcBiquad::tustin(n[0], n[1], m[0], m[1], m[2], w0, ts);
+        let k = w0 / (0.5 * w0 * ts).tan();
+        for om in [0.0, 1.0, 3.0, 30.0, 300.0] {
+            let e = rel_err(f.response(q_at(om, ts)), continuous(n, m, k * (0.5 * om * ts).tan()));
+            assert!(e < 1e-9, "{om} rad/s: {e}");
+        }
+    }
 }
