@@ -537,6 +537,10 @@ fn differences_are_max_abs_and_rms_per_quantity() {
     // NaN against NaN: no difference, and the same bits (the recording's null)
     let same = Replayed { compared: vec![cc(5, [f64::NAN, 1.0, -0.0], [f64::NAN, 1.0, -0.0])], ..Default::default() };
     assert_eq!(same.differences(), Differences { identical: true, ..Default::default() });
+    // NaN against a number: a difference of unknown size (not identical, RMS NaN)
+    let unknown = Replayed { compared: vec![cc(5, [f64::NAN, 1.0, 2.0], [0.5, 1.0, 2.0])], ..Default::default() };
+    let d = unknown.differences();
+    assert!(!d.identical && d.rms[0].is_nan() && d.rms[1] == 0.0, "{d:?}");
     // -0.0 against 0.0: no difference in value, not the same bits
     let signed = Replayed { compared: vec![cc(5, [0.0, 1.0, 2.0], [-0.0, 1.0, 2.0])], ..Default::default() };
     assert_eq!(signed.differences(), Differences { identical: false, ..Default::default() });
