@@ -186,8 +186,8 @@ fn expected_of(run: &Path) -> Expected {
 /// commands every estimate consumed (a stalled estimator folds in a backlog, a late one runs on
 /// a stale input) and which estimate every command was computed from, and the replay feeds
 /// exactly that sequence. The estimator is stopped for 3 ms (SIGSTOP, SIGCONT) half-way, so the
-/// run has a backlog whatever the host's load (the estimate after the stop took the 6 inputs
-/// queued meanwhile: `taken_mask`), which the replay must fold in as the estimator did. With a
+/// run has a backlog whatever the host's load (the estimate after the stop took the inputs
+/// queued meanwhile, about 6: `taken_mask`), which the replay must fold in as the estimator did. With a
 /// changed observer gain the replay differs. No wall-clock assert. The one exception to
 /// identity: a recorder starved for more than its taps' 4 ms loses samples; then the replay
 /// reports exactly the inputs the recording lacks that an estimate consumed (`missing_inputs`,
