@@ -5,6 +5,7 @@
 
 use backdrive_e2e::*;
 use backdrive_monitor::{render_to_string, App, Snapshot};
+use backdrive_rt::live::{bucket_of, bucket_upper_ns};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -72,11 +73,43 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
             // the control stages and the plant run real-time loops: wake-ups recorded
             let all = st.wakeup_since_start.unwrap_or_else(|| panic!("{stage}: no wake-ups"));
             let last = st.wakeup_last_s.unwrap_or_else(|| panic!("{stage}: no wake-ups in the last second"));
-            assert!(all.count >= last.count && last.count > 0, "{stage}: {all:?} {last:?}");
-            assert!(all.p50_ns <= all.p99_ns && all.p99_ns <= all.max_ns, "{stage}: {all:?}");
+            // The last second at 2 kHz: 2000 wake-ups (−25 % for misses on a loaded host, +10 %
+            // for the 100 ms copies the window is built from); since start, one per cycle.
+            assert!(last.count >= 1500 && last.count <= 2200, "{stage}: {} wake-ups in the last second", last.count);
+            // (a cycle run after a missed release, or one just begun, has no wake-up yet)
+            let (c, m) = (st.cycles, st.missed_releases);
+            assert!(all.count + m + 2 >= c && all.count <= c + 2, "{stage}: {all:?}, {c} cycles, {m} missed");
+            // README: a percentile is its log bucket's upper bound (8 per power of two).
+            for v in [all.p50_ns, all.p99_ns, last.p50_ns, last.p99_ns] {
+                assert_eq!(bucket_upper_ns(bucket_of(v)), v, "{stage}: {v} ns is not a bucket's bound");
+            }
             assert!(st.loop_cpu.is_some(), "{stage}");
         }
     }
+    // The live figures move at the loop's rate: a second snapshot 2 s of uptime later has
+    // 2000 more cycles per second of uptime per stage (within 10 %: the snapshot is rebuilt
+    // every 100 ms, and a missed release is a cycle not run).
+    let later = loop {
+        let s2 = status(&sock).unwrap();
+        if s2.uptime_s >= snap.uptime_s + 2.0 {
+            break s2;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let du = later.uptime_s - snap.uptime_s;
+    for st in snap.stages.iter().filter(|st| st.name != "recorder") {
+        let st2 = later.stages.iter().find(|s| s.name == st.name).unwrap();
+        let rate = (st2.cycles - st.cycles) as f64 / (du / 500e-6);
+        assert!(rate > 0.9 && rate < 1.1, "{}: {} → {} cycles in {du} s", st.name, st.cycles, st2.cycles);
+        let (a, b) = (st.wakeup_since_start.unwrap(), st2.wakeup_since_start.unwrap());
+        assert!(b.count > a.count && b.max_ns >= a.max_ns, "{}: {a:?} → {b:?}", st.name);
+    }
+    // "The max since start is exact" (README), not its bucket's upper bound like the
+    // percentiles: an exact value of tens of µs falls on one of its bucket's ≥ 2000 ns with
+    // probability ≤ 1/2000, so one of the five real-time stages' maxes at least is off the bounds.
+    let exact = later.stages.iter().filter_map(|st| st.wakeup_since_start).map(|p| p.max_ns);
+    let exact: Vec<u64> = exact.filter(|&m| bucket_upper_ns(bucket_of(m)) != m).collect();
+    assert!(!exact.is_empty(), "every max is a bucket's bound: {:?}", later.stages);
     let plant = snap.plant.expect("the plant's view");
     let swap = snap.swap.as_ref().expect("hot-swap is available");
     assert_eq!((swap.active_generation, swap.state.as_str()), (1, "idle"));
@@ -131,7 +164,8 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
     let o = child.wait_with_output().unwrap();
     exited_with(&o, 0);
     // The live figures were the processes' own: at most what they report at the end, with the
-    // pids, cores and priorities of the report.
+    // pids, cores and priorities of the report; the cycles at the end are those of the live
+    // rate carried on to the run's end (8 s at 2 kHz, within 5 %).
     let rep = report(&run_dir(&out).unwrap());
     // (the estimator's entry in the report is the generation active at the end: g2)
     for st in snap.stages.iter().filter(|st| st.name != "estimator") {
@@ -143,13 +177,15 @@ fn the_monitor_shows_every_stage_of_a_running_launch() {
         if st.name != "recorder" {
             let c = end.counters.cycles;
             assert!(st.cycles <= c + 1, "{}: {} live, {c} at the end", st.name, st.cycles);
+            assert!((c as f64 - 16_000.0).abs() < 800.0, "{}: {c} cycles in 8 s", st.name);
             assert_eq!(st.priority, end.priority.unwrap_or(0), "{}", st.name);
-            let live_max = st.wakeup_since_start.unwrap().max_ns;
-            assert!(
-                live_max <= end.timing.wakeup_latency_ns.max + end.timing.wakeup_latency_ns.max / 100 + 1,
-                "{}",
-                st.name
-            );
+            // "The max since start is exact": never above the end's HDR max (3 significant
+            // digits, rounded up), which a bucket's bound (up to 12.5 % high) would exceed
+            // unless a larger wake-up came later.
+            let live = later.stages.iter().find(|s| s.name == st.name).unwrap();
+            let live_max = live.wakeup_since_start.unwrap().max_ns;
+            let end_max = end.timing.wakeup_latency_ns.max;
+            assert!(live_max <= end_max, "{}: live max {live_max} ns > {end_max} ns at the end", st.name);
         }
     }
     assert!(plant.watchdog_trips <= rep.plant().watchdog_trips, "{plant:?}");
