@@ -102,8 +102,13 @@ def run(master, emulator_pid, out, step):
     out["expected_wkc"] = master.expected_wkc
     out["safeop"] = master.state_check(pysoem.SAFEOP_STATE, 2_000_000)
     wkcs = []
+    clock = {"next": time.monotonic()}
 
     def cycle(controlword, torque=0):
+        # One frame per period, as a master cycles (the drive's time is the ESC's clock: its
+        # state machine and joint advance per period, not per frame).
+        clock["next"] = max(clock["next"] + PERIOD_S, time.monotonic())  # no burst after a pause
+        time.sleep(max(0.0, clock["next"] - time.monotonic()))
         s.output = struct.pack("<Hbh", controlword, CST, torque)
         master.send_processdata()
         wkcs.append(master.receive_processdata(20_000))  # µs: a generous wait, not a timing check
@@ -134,10 +139,7 @@ def run(master, emulator_pid, out, step):
     # 2000 cycles with a constant torque: the joint moves.
     wkcs.clear()
     first = cycle(0x0F, TORQUE_PERMILLE)
-    t_next = time.monotonic()
     for _ in range(CYCLES - 1):
-        t_next += PERIOD_S
-        time.sleep(max(0.0, t_next - time.monotonic()))
         last = cycle(0x0F, TORQUE_PERMILLE)
     out["cycles"] = len(wkcs)
     out["wkc_min"], out["wkc_max"] = min(wkcs), max(wkcs)
@@ -153,7 +155,6 @@ def run(master, emulator_pid, out, step):
         if sw & 0x0008:
             fault = (sw, tq)
             break
-        time.sleep(PERIOD_S)
     out["fault_statusword"], out["fault_torque"] = fault if fault else (None, None)
     out["error_code"] = step("0x603F", lambda: u(s.sdo_read(0x603F, 0), "<H"))
     out["error_register"] = step("0x1001", lambda: s.sdo_read(0x1001, 0)[0])
