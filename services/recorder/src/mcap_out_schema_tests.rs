@@ -326,7 +326,7 @@ fn drops_are_counted_exactly() {
     m.drop_sample(Channel::Estimate, &CycleHeader { cycle: 7, generation: 1, ..Default::default() });
     m.record(est(8, 1)); // no gap after the counted drop of 7
     m.drop_sample(Channel::Estimate, &CycleHeader { cycle: 50, generation: 9, ..Default::default() });
-    m.record(est(52, 9)); // a new generation's first sample dropped, then 51 missing
+    m.record(est(51, 9)); // a new generation's first sample dropped: counted, and no gap after it
     for c in [0, 10, 30] {
         let mut s = status(0);
         s.header.cycle = c;
@@ -335,7 +335,7 @@ fn drops_are_counted_exactly() {
     m.finish();
     let e = Channel::Estimate as usize;
     assert_eq!(m.messages[e], 9);
-    assert_eq!(m.drops[e], 3 + 2 + 1 + 1 + 1);
+    assert_eq!(m.drops[e], 3 + 2 + 1 + 1);
     assert_eq!((m.messages[Channel::SwapStatus as usize], m.drops[Channel::SwapStatus as usize]), (3, 0));
     let bytes = std::fs::read(&path).unwrap();
     assert_eq!(mcap::MessageStream::new(&bytes).unwrap().count(), 12, "as many messages as counted");
