@@ -379,7 +379,9 @@ fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
 /// wall clock, the run needed 1.5 s of wall time after the swap began: at ≈ 1.5 simulated s
 /// per wall s with a candidate on trial, as on an idle development VM, that is ≈ 2.6 simulated
 /// s, past a 2.5 s run's end.) The trial lasts no longer than the timeout: at most
-/// 1.5 s / 500 µs shadow cycles.
+/// 1.5 s / 500 µs shadow cycles. (On a very slow host, 0.03 simulated s per wall s under a
+/// parallel suite and mutation runs, a wall-clock bound had fired first: the launcher's wall
+/// bound on the simulated clock is only for a candidate that produces nothing.)
 #[test]
 fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
     let _slot = sim_slot();
@@ -408,8 +410,8 @@ fn a_silent_candidate_is_rolled_back_and_the_old_one_stays_active() {
     let (_, base) = sim_run(&dir, "base", "", "1.5");
     // timeout 2 s: it also bounds the new process's start-up (~0.5 s here under load); the
     // lock-step waits for the silent candidate, so the simulated run does not end first (on
-    // the simulated clock a candidate holding the lock-step is timed out after
-    // max(swap.timeout_s, supervision.sim_progress_timeout_s) = 10 s of wall time)
+    // the simulated clock a candidate that produces no shadow cycle is timed out after
+    // max(swap.timeout_s, supervision.sim_progress_timeout_s) = 10 s of wall time without one)
     let extra = "\n[swap]\nswap_at_s = [0.3]\ntimeout_s = 2.0\n\
                  set = [\"estimator.inject_fault = silent\", \"estimator.inject_after_cycles = 30\"]\n";
     let (rep, rows) = sim_run(&dir, "swap", extra, "1.5");

@@ -321,6 +321,8 @@ struct InFlight {
     started: Instant,
     start_status: SwapStatus,
     phase: Phase,
+    /// The trial's shadow cycles when they last grew, and when (the candidate's progress).
+    produced: (u64, Instant),
 }
 
 struct PendingRestart {
@@ -564,8 +566,17 @@ impl Swapper {
         rec.ready_after_ms = ms(started.elapsed());
         pipe.mark_swap_window(true); // the new process's own heartbeat too
         pipe.start_one(new_index, self.t0_ns);
-        self.current =
-            Some(InFlight { req, rec, new_index, old_index, seq, started, start_status, phase: Phase::Shadow });
+        self.current = Some(InFlight {
+            req,
+            rec,
+            new_index,
+            old_index,
+            seq,
+            started,
+            start_status,
+            phase: Phase::Shadow,
+            produced: (0, started),
+        });
     }
 
     fn finish_early(&mut self, req: SwapRequest, mut rec: SwapRecord, reason: String) {
@@ -609,6 +620,9 @@ impl Swapper {
                     return;
                 }
                 let on_trial = acked && st.candidate_generation == g;
+                if on_trial && st.shadow_cycles != cur.produced.0 {
+                    cur.produced = (st.shadow_cycles, Instant::now());
+                }
                 if on_trial && st.shadow_cycles > 0 && cur.rec.trial_after_ms == 0.0 {
                     cur.rec.trial_after_ms = ms(elapsed);
                 }
@@ -633,7 +647,9 @@ impl Swapper {
                         "the new estimator disagreed beyond the tolerance in {} cycles (max |Δτ_m| {:.3e} Nm > {:.1e} Nm)",
                         st.disagreeing_cycles, st.max_abs_diff_nm, self.cfg.swap.tolerance_nm
                     ))
-                } else if let Some(after) = timed_out(&self.cfg, self.period_s, elapsed, cur.rec.start_cycle, &st) {
+                } else if let Some(after) =
+                    timed_out(&self.cfg, self.period_s, elapsed, cur.produced.1.elapsed(), cur.rec.start_cycle, &st)
+                {
                     Some(if st.shadow_cycles == 0 || !on_trial {
                         format!("timed out after {after}: the new estimator produced no estimate")
                     } else {
@@ -811,29 +827,30 @@ impl Swapper {
 
 /// Whether the swap in flight has exceeded `swap.timeout_s`, as the text "<elapsed>". In real
 /// time: wall time since it began. On the simulated clock: simulated time since its start
-/// cycle, so a trial ends at the same cycle on any host however fast the simulation runs
-/// against the wall clock (the candidate is in lock-step from the announcement); a candidate
-/// that holds the lock-step (silent, or not started) is bounded by wall time instead, the
-/// larger of `swap.timeout_s` and `supervision.sim_progress_timeout_s`.
+/// cycle, so a trial ends at the same cycle on any host however fast or slow the simulation
+/// runs against the wall clock (the candidate is in lock-step from the announcement); a
+/// candidate that produces no shadow cycle (silent, or not started: it holds the lock-step)
+/// for the larger of `swap.timeout_s` and `supervision.sim_progress_timeout_s` of wall time
+/// (`quiet`) is timed out too.
 fn timed_out(
     cfg: &LaunchConfig,
     period_s: f64,
     elapsed: Duration,
+    quiet: Duration,
     start_cycle: u64,
     st: &SwapStatus,
 ) -> Option<String> {
     let timeout_s = cfg.swap.timeout_s;
-    let wall_s = elapsed.as_secs_f64();
     if cfg.pipeline.clock == backdrive_config::ClockMode::Sim {
         let sim_s = st.header.cycle.saturating_sub(start_cycle) as f64 * period_s;
         if sim_s > timeout_s {
             Some(format!("{sim_s:.3} simulated s"))
-        } else if wall_s > timeout_s.max(cfg.supervision.sim_progress_timeout_s) {
-            Some(format!("{:.0} ms of wall time ({sim_s:.3} simulated s)", ms(elapsed)))
+        } else if quiet.as_secs_f64() > timeout_s.max(cfg.supervision.sim_progress_timeout_s) {
+            Some(format!("{sim_s:.3} simulated s, {:.0} ms of wall time without a shadow cycle", ms(quiet)))
         } else {
             None
         }
-    } else if wall_s > timeout_s {
+    } else if elapsed.as_secs_f64() > timeout_s {
         Some(format!("{:.0} ms", ms(elapsed)))
     } else {
         None
