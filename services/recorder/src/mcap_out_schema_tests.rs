@@ -536,3 +536,68 @@ fn canonical_summary_refuses_what_is_not_a_finished_file() {
     canonical_summary(&mut Cursor::new(footer(1, &body))).unwrap();
     canonical_summary(&mut Cursor::new(footer(1, &[0, 0x05, 0, 0, 0, 0, 0, 0, 0, 0]))).unwrap();
 }
+
+/// `hand_over` gives the rows recorded so far to the writer at once (not when a batch is full):
+/// a truth row completing 100 ms of run time then cuts a chunk and the file reaches the kernel
+/// before `finish` (what a recorder killed with SIGKILL leaves). A hang limit, not a timing.
+#[test]
+fn hand_over_sends_a_partial_batch_to_the_writer() {
+    let dir = tmp("hand-over");
+    let path = dir.join("run.mcap");
+    let mut m = McapOut::create(&path, false);
+    for k in [0u64, 200] {
+        m.record(Row::Truth(PlantTruth { header: CycleHeader::new(k, k * 500_000), ..Default::default() }));
+    }
+    // (the rows are still in the producer's batch: the writer has not seen them)
+    std::thread::sleep(std::time::Duration::from_millis(50));
+    let before = std::fs::metadata(&path).unwrap().len();
+    m.hand_over();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while std::fs::metadata(&path).unwrap().len() == before {
+        assert!(std::time::Instant::now() < deadline, "the handed-over rows never reached the file");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    m.finish();
+    assert_eq!(m.messages[Channel::Truth as usize], 2);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The writer's batches are recycled: however far the producer runs ahead, no more than
+/// `BATCHES + 1` are ever allocated (the producer waits for the writer instead).
+#[test]
+fn the_batches_are_recycled() {
+    let dir = tmp("batches");
+    let mut m = McapOut::create(&dir.join("run.mcap"), false);
+    for k in 0..100_000u64 {
+        m.record(Row::Sensor(SensorRegisters { header: CycleHeader::new(k, k), ..sensor() }));
+        assert!(m.sink.allocated <= BATCHES + 1, "{} batches allocated at row {k}", m.sink.allocated);
+    }
+    m.finish();
+    assert_eq!((m.messages[0], m.drops[0], m.error.as_ref()), (100_000, 0, None));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The simulated clock keeps the arrival order of samples of one (cycle, channel,
+/// generation), however many (here 300 statuses of one cycle, after a later cycle's sample).
+#[test]
+fn many_samples_of_one_key_keep_their_arrival_order() {
+    let dir = tmp("arrival");
+    let path = dir.join("run.mcap");
+    let mut m = McapOut::create(&path, true);
+    m.record(Row::Sensor(SensorRegisters { header: CycleHeader::new(9, 9), ..sensor() }));
+    for i in 0..300u64 {
+        let mut s = status(0);
+        s.header.cycle = 1;
+        s.agree_cycles = ((i * 7919) % 300 + 1000 * i) as u32;
+        m.record(Row::SwapStatus(s));
+    }
+    m.finish();
+    let bytes = std::fs::read(&path).unwrap();
+    let agree: Vec<u64> = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| serde_json::from_slice::<Value>(&m.unwrap().data).unwrap())
+        .filter_map(|v| v["agree_cycles"].as_u64())
+        .collect();
+    assert_eq!(agree, (0..300u64).map(|i| (i * 7919) % 300 + 1000 * i).collect::<Vec<_>>());
+    let _ = std::fs::remove_dir_all(&dir);
+}
