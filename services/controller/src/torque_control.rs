@@ -418,6 +418,10 @@ mod tests {
         assert!(InertiaScaling::kt_for_ratio(0.0, 100.0).is_nan());
         assert!(InertiaScaling::kt_for_ratio(-0.5, 100.0).is_nan());
         assert!(InertiaScaling::kt_for_ratio(f64::NAN, 100.0).is_nan());
+        // the doc: NaN for a non-positive or non-finite N (N = 0 would give ±∞)
+        for n in [0.0, -0.0, -100.0, f64::NAN, f64::INFINITY] {
+            assert!(InertiaScaling::kt_for_ratio(0.5, n).is_nan(), "N = {n}");
+        }
         assert!(InertiaScaling::ratio_for_kt(-0.01, 100.0).is_nan());
         assert!(InertiaScaling::ratio_for_kt(0.03, 0.0).is_nan());
     }
