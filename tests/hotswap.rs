@@ -529,7 +529,8 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     // twice). In the gap, the commands before the first of generation 2, the first
     // `controller.hold_cycles` (3) hold the last command (FALLBACK), the rest are safe zeros.
     // Before the loss no command is a fallback, except one per cycle the controller itself
-    // counted without a fresh estimate outside the gap (a host stall; 0 on a quiet host).
+    // counted without a fresh estimate outside the gap, or the actuator-writer woke at its
+    // deadline without a command (host stalls; 0 on a quiet host).
     // After the adoption generation 2 drives (a late estimate there still gives a held
     // command now and then on a loaded host: not bounded here).
     let rows = trace(&run);
@@ -550,7 +551,7 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     assert!(adopted - lost >= 20, "gap [{lost}, {adopted}) too short for a restart: {r:?}");
     assert!(by_cmd.contains_key(&(lost - 1)), "the command before the loss is in the trace");
     let held = by_cmd.range(..lost).next_back().map(|(_, r)| r.tau_m_nm);
-    let mut recorded = 0;
+    let (mut recorded, mut aw_held) = (0, 0u64);
     for (&c, r) in by_cmd.range(lost..adopted) {
         recorded += 1;
         let f = r.cmd_flags;
@@ -558,8 +559,17 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
         if c - lost < hold_cycles {
             assert!(f & fallback != 0 && f & safe == 0, "cycle {c}, hold {} of the gap: flags {f:#x}", c - lost);
             assert_eq!(Some(r.tau_m_nm), held, "cycle {c}: the held command");
+        } else if f & safe == 0 {
+            // The actuator-writer's own fallback after a host stall: it holds the last command
+            // it had (the controller's held one), counted against its deadline wakes below.
+            assert!(
+                f & fallback != 0 && Some(r.tau_m_nm) == held,
+                "cycle {c} after the hold: flags {f:#x}, τ {}",
+                r.tau_m_nm
+            );
+            aw_held += 1;
         } else {
-            assert!(f & safe != 0 && r.tau_m_nm == 0.0, "cycle {c} after the hold: flags {f:#x}, τ {}", r.tau_m_nm);
+            assert_eq!(r.tau_m_nm, 0.0, "cycle {c} after the hold: the safe zero");
         }
     }
     let gap = adopted - lost;
@@ -567,7 +577,14 @@ fn kill_9_of_the_estimator_falls_back_and_restarts() {
     let others = ctl.cycles_without_fresh_estimate.checked_sub(gap).unwrap_or_else(|| panic!("{ctl:?}"));
     let before: Vec<u64> =
         by_cmd.range(..lost).filter(|(_, r)| r.cmd_flags & (fallback | safe) != 0).map(|(c, _)| *c).collect();
-    assert!(before.len() as u64 <= others, "fallback before the loss at {lost}: {before:?} ({others} counted)");
+    // Beside the controller's own, the actuator-writer's fallback: a cycle it woke at its
+    // deadline without the controller's command (a host stall), at most its deadline wakes.
+    let aw_own = rep.stages.actuator_writer.as_ref().map_or(0, |a| a.counters.deadline_wakes);
+    assert!(aw_held <= aw_own, "{aw_held} held commands after the hold, {aw_own} actuator-writer deadline wakes");
+    assert!(
+        before.len() as u64 <= others + aw_own,
+        "fallback before the loss at {lost}: {before:?} ({others} counted by the controller, {aw_own} actuator-writer deadline wakes)"
+    );
     assert!(rows.iter().all(|r| r.cmd_cycle < adopted || r.cmd_generation == 2), "generation 1 after the adoption");
     // The restarted estimator has no snapshot (its predecessor is dead): its Torque Encoder
     // fusion starts afresh, so its first estimates say TORQUE_NOT_READY (the controller leaves
