@@ -483,7 +483,8 @@ sample_type! {
         pub p999_abs_dtau_nm: f64,
         /// Cycles whose command had no fresh estimate of the active generation (total).
         pub cycles_without_fresh_estimate: u64,
-        /// Current run of such cycles, and the longest gap of the last unplanned loss.
+        /// Current run of such cycles, and the gap of the last unplanned loss (the run that
+        /// ended with the restarted generation's adoption; later short gaps leave it).
         pub current_gap_cycles: u64,
         pub last_gap_cycles: u64,
         /// Adoptions of a restarted generation after an unplanned loss.

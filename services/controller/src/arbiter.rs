@@ -65,6 +65,9 @@ pub struct GenerationArbiter {
     candidate: [Option<Estimate>; CANDIDATE_SLOTS],
     adopt_gen: u32,
     adopt: Option<Estimate>,
+    /// A restarted generation was adopted in this cycle: the gap it ends is the loss's
+    /// (`SwapStatus::last_gap_cycles`).
+    adopted_now: bool,
     streak: u32,
     streak_min: f64,
     streak_max: f64,
@@ -88,6 +91,7 @@ impl GenerationArbiter {
             candidate: [None; CANDIDATE_SLOTS],
             adopt_gen: 0,
             adopt: None,
+            adopted_now: false,
             streak: 0,
             streak_min: 0.0,
             streak_max: 0.0,
@@ -174,6 +178,7 @@ impl GenerationArbiter {
                 self.adopt_gen = 0;
                 self.adopt = None;
                 self.status.adoptions += 1;
+                self.adopted_now = true;
                 self.status.header.generation = self.active_gen;
             }
         }
@@ -290,10 +295,12 @@ impl GenerationArbiter {
         let s = &mut self.status;
         s.header.cycle = k;
         if fresh {
-            if s.current_gap_cycles > 0 {
+            // Only the gap an adoption ends is the loss's: a later short gap (a host stall)
+            // must not overwrite it before the launcher reads it for the restart's record.
+            if std::mem::take(&mut self.adopted_now) {
                 s.last_gap_cycles = s.current_gap_cycles;
-                s.current_gap_cycles = 0;
             }
+            s.current_gap_cycles = 0;
         } else {
             s.cycles_without_fresh_estimate += 1;
             s.current_gap_cycles += 1;
@@ -568,5 +575,17 @@ mod tests {
         assert_eq!(s.adoptions, 1);
         assert_eq!(s.last_gap_cycles, 15);
         assert_eq!(s.cycles_without_fresh_estimate, 15);
+        // A later 2-cycle gap of the adopted generation (a host stall) is counted but does
+        // not overwrite the loss's gap before the launcher reads it.
+        for k in 40..50u64 {
+            if !(44..46).contains(&k) {
+                ctl.arbiter.offer(&est(3, k, 0.5));
+            }
+            let input = ctl.arbiter.select(Some(k));
+            let fresh = input.is_some_and(|e| e.header.cycle == k);
+            ctl.step(k, input.as_ref(), fresh, &mut c);
+        }
+        let s = ctl.arbiter.status();
+        assert_eq!((s.last_gap_cycles, s.current_gap_cycles, s.cycles_without_fresh_estimate), (15, 0, 17));
     }
 }
