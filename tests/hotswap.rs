@@ -378,8 +378,8 @@ fn five_swaps_on_the_simulated_clock_lose_no_cycle() {
 /// simulation runs against the wall clock, and the reason says so. (With the timeout on the
 /// wall clock, the run needed 1.5 s of wall time after the swap began: at ≈ 1.5 simulated s
 /// per wall s with a candidate on trial, as on an idle development VM, that is ≈ 2.6 simulated
-/// s, past a 2.5 s run's end.) The trial lasts no longer than the timeout: at most
-/// 1.5 s / 500 µs shadow cycles. (On a very slow host, 0.03 simulated s per wall s under a
+/// s, past a 2.5 s run's end.) The trial lasts no longer than the timeout plus the launcher's
+/// look: at most 1.1 × 1.5 s / 500 µs shadow cycles. (On a very slow host, 0.03 simulated s per wall s under a
 /// parallel suite and mutation runs, a wall-clock bound had fired first: the launcher's wall
 /// bound on the simulated clock is only for a candidate that produces nothing.)
 #[test]
@@ -393,7 +393,10 @@ fn a_candidate_that_never_agrees_is_rolled_back_on_timeout() {
     let reason = w.reason.as_deref().unwrap();
     assert!(reason.contains("simulated s: ") && reason.contains("shadow cycles"), "{w:?}");
     assert!(w.shadow_cycles > 0, "the candidate was producing: {w:?}");
-    assert!(w.shadow_cycles <= (1.5 / TS_S) as u64, "a trial longer than the timeout: {w:?}");
+    // The launcher looks at the trial every few ms of wall time, and the simulated clock runs on
+    // meanwhile: the rollback comes at the timeout plus at most one look (10 %: a fast host
+    // runs some 5 simulated s per wall s; seen: 1.506 s, 3011 shadow cycles).
+    assert!(w.shadow_cycles <= (1.1 * 1.5 / TS_S) as u64, "a trial much longer than the timeout: {w:?}");
     assert!(w.start_cycle >= (0.3 / TS_S) as u64, "the swap began at 0.3 s: {w:?}");
     assert_rolled_back_untouched("timeout", &rep, None);
     let _ = std::fs::remove_dir_all(&dir);
