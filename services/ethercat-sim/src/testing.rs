@@ -92,29 +92,71 @@ pub fn lrw_frame() -> Vec<u8> {
 /// Offset of the process data in [`lrw_frame`].
 pub const LRW_DATA: usize = 26;
 
+/// Why a capture is not one [`pcapng_frames`] reads.
+#[derive(Debug, thiserror::Error)]
+pub enum PcapngError {
+    #[error("no pcapng section header")]
+    NoSectionHeader,
+    #[error("not a little-endian pcapng")]
+    NotLittleEndian,
+    #[error("block at {at}: length {len}")]
+    BlockLength { at: usize, len: usize },
+    #[error("block at {at}: captured length {caplen}")]
+    CapturedLength { at: usize, caplen: usize },
+}
+
 /// The Enhanced Packet Blocks' frames of a little-endian pcapng file (ethercrab's captures).
-pub fn pcapng_frames(bytes: &[u8]) -> Result<Vec<Vec<u8>>, String> {
+pub fn pcapng_frames(bytes: &[u8]) -> Result<Vec<Vec<u8>>, PcapngError> {
     let u32at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
     if bytes.len() < 12 || u32at(0) != 0x0A0D_0D0A {
-        return Err("no pcapng section header".into());
+        return Err(PcapngError::NoSectionHeader);
     }
     if u32at(8) != 0x1A2B_3C4D {
-        return Err("not a little-endian pcapng".into());
+        return Err(PcapngError::NotLittleEndian);
     }
     let (mut o, mut out) = (0, Vec::new());
     while o + 12 <= bytes.len() {
         let (kind, len) = (u32at(o), u32at(o + 4) as usize);
         if len < 12 || o + len > bytes.len() {
-            return Err(format!("block at {o}: length {len}"));
+            return Err(PcapngError::BlockLength { at: o, len });
         }
         if kind == 6 {
             let caplen = u32at(o + 20) as usize;
             if o + 28 + caplen > o + len {
-                return Err(format!("block at {o}: captured length {caplen}"));
+                return Err(PcapngError::CapturedLength { at: o, caplen });
             }
             out.push(bytes[o + 28..o + 28 + caplen].to_vec());
         }
         o += len;
     }
     Ok(out)
+}
+
+/// One datagram of a frame as an ESC walks them: (offset of its header, command, adp, ado,
+/// data length, working counter).
+pub type Datagram = (usize, u8, u16, u16, usize, u16);
+
+/// The datagrams of an EtherCAT frame, up to the first that does not fit (none if it is not
+/// one).
+pub fn datagrams(f: &[u8]) -> Vec<Datagram> {
+    let mut v = Vec::new();
+    if f.len() < 16 || f[12..14] != [0x88, 0xA4] {
+        return v;
+    }
+    let end = (16 + (u16::from_le_bytes([f[14], f[15]]) & 0x07FF) as usize).min(f.len());
+    let mut o = 16;
+    while o + 12 <= end {
+        let le = |a: usize| u16::from_le_bytes([f[a], f[a + 1]]);
+        let lenf = le(o + 6);
+        let n = (lenf & 0x07FF) as usize;
+        if o + 12 + n > end {
+            break;
+        }
+        v.push((o, f[o], le(o + 2), le(o + 4), n, le(o + 10 + n)));
+        o += 12 + n;
+        if lenf & 0x8000 == 0 {
+            break;
+        }
+    }
+    v
 }

@@ -45,6 +45,7 @@
 
 use backdrive_cia402::Scaling;
 use ethercat_sim::esc::cmd;
+use ethercat_sim::testing::datagrams;
 use ethercat_sim::{sii, Emulator, NoPhysics, MAX_FRAME};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -59,54 +60,6 @@ const CAPTURES: [&str; 2] = ["replay-ek1914-el3004-mailbox.pcapng", "replay-ek19
 
 fn capture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/captures").join(name)
-}
-
-/// The Enhanced Packet Blocks' frames of a little-endian pcapng file.
-fn pcapng_frames(bytes: &[u8]) -> Result<Vec<Vec<u8>>, String> {
-    let u32at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap());
-    if bytes.len() < 12 || u32at(0) != 0x0A0D_0D0A {
-        return Err("no pcapng section header".into());
-    }
-    if u32at(8) != 0x1A2B_3C4D {
-        return Err("not a little-endian pcapng".into());
-    }
-    let (mut o, mut out) = (0, Vec::new());
-    while o + 12 <= bytes.len() {
-        let (kind, len) = (u32at(o), u32at(o + 4) as usize);
-        if len < 12 || o + len > bytes.len() {
-            return Err(format!("block at {o}: length {len}"));
-        }
-        if kind == 6 {
-            let caplen = u32at(o + 20) as usize;
-            out.push(bytes[o + 28..o + 28 + caplen].to_vec());
-        }
-        o += len;
-    }
-    Ok(out)
-}
-
-/// One datagram of a frame: (offset of its header, command, adp, ado, data length, wkc).
-fn datagrams(f: &[u8]) -> Vec<(usize, u8, u16, u16, usize, u16)> {
-    let mut v = Vec::new();
-    if f.len() < 16 || f[12..14] != [0x88, 0xA4] {
-        return v;
-    }
-    let end = (16 + (u16::from_le_bytes([f[14], f[15]]) & 0x07FF) as usize).min(f.len());
-    let mut o = 16;
-    while o + 12 <= end {
-        let le = |a: usize| u16::from_le_bytes([f[a], f[a + 1]]);
-        let lenf = le(o + 6);
-        let n = (lenf & 0x07FF) as usize;
-        if o + 12 + n > end {
-            break;
-        }
-        v.push((o, f[o], le(o + 2), le(o + 4), n, le(o + 10 + n)));
-        o += 12 + n;
-        if lenf & 0x8000 == 0 {
-            break;
-        }
-    }
-    v
 }
 
 /// The master's frames and the real replies, paired by the first datagram's index.
@@ -255,7 +208,8 @@ fn check_sii(who: &str, w: &Words, complete: bool) -> Vec<u16> {
 /// One capture through the emulator; returns the comparison lines for the log.
 fn compare(path: &std::path::Path) -> Vec<String> {
     let who = path.file_name().unwrap().to_string_lossy().to_string();
-    let frames = pcapng_frames(&std::fs::read(path).expect("read capture")).expect("parse pcapng");
+    let frames =
+        ethercat_sim::testing::pcapng_frames(&std::fs::read(path).expect("read capture")).expect("parse pcapng");
     let pairs = pairs(&frames);
     assert!(pairs.len() > 300, "{who}: {} request/reply pairs", pairs.len());
     // Devices on the segment: the first BRD's working counter.

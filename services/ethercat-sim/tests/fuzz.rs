@@ -24,6 +24,7 @@
 
 use backdrive_cia402::Scaling;
 use ethercat_sim::esc::{cmd, reg};
+use ethercat_sim::testing::datagrams;
 use ethercat_sim::{sii, testing, Emulator, NoPhysics, ETHERTYPE, MAX_FRAME};
 use std::cell::RefCell;
 
@@ -56,30 +57,6 @@ const ADDRESSES: [u16; 26] = [
 /// The end of the process RAM register 0x0006 declares (8 KiB from 0x1000).
 const RAM_END: usize = 0x1000 + 8 * 1024;
 const INTERESTING: [u8; 9] = [0x00, 0x01, 0x02, 0x7F, 0x80, 0xFE, 0xFF, 0x10, 0x40];
-
-/// The datagrams of a frame as the ESC walks them: (header offset, command, adp, ado, length).
-fn datagrams(f: &[u8]) -> Vec<(usize, u8, u16, u16, usize)> {
-    let mut v = Vec::new();
-    if f.len() < 16 || u16::from_be_bytes([f[12], f[13]]) != ETHERTYPE {
-        return v;
-    }
-    let end = (16 + (u16::from_le_bytes([f[14], f[15]]) & 0x07FF) as usize).min(f.len());
-    let mut o = 16;
-    while o + 12 <= end {
-        let le = |a: usize| u16::from_le_bytes([f[a], f[a + 1]]);
-        let lenf = le(o + 6);
-        let n = (lenf & 0x07FF) as usize;
-        if o + 12 + n > end {
-            break;
-        }
-        v.push((o, f[o], le(o + 2), le(o + 4), n));
-        o += 12 + n;
-        if lenf & 0x8000 == 0 {
-            break;
-        }
-    }
-    v
-}
 
 /// The seed corpus: the master's frames of ethercrab's two captures, a normal start-up, the
 /// cyclic frame, SDO requests and mailbox writes of every mailbox type.
@@ -270,7 +247,7 @@ fn mutate(rng: &mut Rng, f: &mut Vec<u8>) {
             }
             6 => {
                 // The working counter fields: a real ESC adds to whatever comes in.
-                for (o, _, _, _, len) in datagrams(f) {
+                for (o, _, _, _, len, _) in datagrams(f) {
                     let w = o + 10 + len;
                     f[w..w + 2].copy_from_slice(&rng.pick(&[0xFFFFu16, 0xFFFE, 1]).to_le_bytes());
                 }
@@ -439,7 +416,7 @@ fn no_frame_crashes_the_emulator_and_working_counters_are_an_escs() {
         assert!(m <= MAX_FRAME, "frame {n}: reply of {m} bytes");
         let (q, r) = (datagrams(&f), datagrams(&reply[..m]));
         assert_eq!(q.len(), r.len(), "frame {n}: the reply's datagrams");
-        for (i, (&(o, c, adp, ado, len), &(ro, rc, _, rado, rlen))) in q.iter().zip(&r).enumerate() {
+        for (i, (&(o, c, adp, ado, len, _), &(ro, rc, _, rado, rlen, _))) in q.iter().zip(&r).enumerate() {
             assert_eq!((o, c, ado, len), (ro, rc, rado, rlen), "frame {n} datagram {i}: header echoed");
             let w = |x: &[u8]| u16::from_le_bytes([x[o + 10 + len], x[o + 11 + len]]);
             let added = w(&reply[..m]).wrapping_sub(w(&f));
