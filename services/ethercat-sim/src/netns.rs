@@ -98,6 +98,36 @@ impl VethPair {
         c.args(["netns", "exec", &self.netns]).arg(program);
         c
     }
+
+    /// Runs the `ethercat-sim` binary `program` in the namespace on the SubDevice end with this
+    /// SM watchdog, and waits (10 s at most) for its ready line: the guard, its pid, and its
+    /// further stdout lines.
+    pub fn spawn_emulator(
+        &self,
+        program: &std::path::Path,
+        watchdog_ms: u32,
+    ) -> (ChildGuard, u32, std::sync::mpsc::Receiver<String>) {
+        use std::io::BufRead;
+        let mut child = ChildGuard(Some(
+            self.command(program)
+                .args(["--interface", &self.subdevice, "--watchdog-ms", &watchdog_ms.to_string()])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::inherit())
+                .spawn()
+                .expect("spawn ethercat-sim"),
+        ));
+        let pid = child.0.as_ref().unwrap().id();
+        let (tx, lines) = std::sync::mpsc::channel::<String>();
+        let stdout = child.0.as_mut().unwrap().stdout.take().unwrap();
+        std::thread::spawn(move || {
+            for l in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(l);
+            }
+        });
+        let ready = lines.recv_timeout(std::time::Duration::from_secs(10)).expect("the emulator's ready line");
+        assert!(ready.starts_with("ethercat-sim: ready on"), "{ready}");
+        (child, pid, lines)
+    }
 }
 
 impl Drop for VethPair {

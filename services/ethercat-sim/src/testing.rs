@@ -160,3 +160,18 @@ pub fn datagrams(f: &[u8]) -> Vec<Datagram> {
     }
     v
 }
+
+/// A test's precondition (`ok`; `what`: the test and why it cannot run). In CI (`CI` set, as
+/// `.ci/run` does) a missing one fails the test with the reason; elsewhere it returns false and
+/// says `SKIP` on the real stderr, past libtest's capture (the root package's
+/// `tests/support` has the same rule).
+pub fn require(ok: bool, what: &str) -> bool {
+    if ok {
+        return true;
+    }
+    let in_ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
+    assert!(!in_ci, "cannot run in CI: {what}");
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "SKIP {what}");
+    false
+}

@@ -23,26 +23,12 @@
 //! elsewhere it prints one `SKIP` line on the real stderr and passes ([`require`]).
 
 use ethercat_sim::netns::{self, ChildGuard, VethPair};
+use ethercat_sim::testing::require;
 use ethercat_sim::{sii, wire::RawSocket, ETHERTYPE};
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-
-/// A test's precondition (`ok`; `what`: the test and why it cannot run), with the rule of the
-/// workspace's `tests/support` (`require`, which this crate cannot depend on): in CI (`CI` set
-/// and not `0`/`false`) a missing precondition fails the test with the reason; elsewhere it
-/// returns false and says `SKIP` on the real stderr, past libtest's capture.
-fn require(ok: bool, what: &str) -> bool {
-    if ok {
-        return true;
-    }
-    let in_ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
-    assert!(!in_ci, "cannot run in CI: {what}");
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "SKIP {what}");
-    false
-}
 
 /// Why pysoem cannot be used here, if it cannot.
 fn pysoem_missing() -> Option<String> {
@@ -67,24 +53,7 @@ fn emulator(what: &str, need_pysoem: bool) -> Option<(VethPair, ChildGuard, u32,
         return None;
     }
     let pair = VethPair::create().expect("veth pair and namespace");
-    let mut child = ChildGuard(Some(
-        pair.command(std::path::Path::new(env!("CARGO_BIN_EXE_ethercat-sim")))
-            .args(["--interface", &pair.subdevice, "--watchdog-ms", "1000"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn ethercat-sim"),
-    ));
-    let pid = child.0.as_ref().unwrap().id();
-    let (tx, lines) = mpsc::channel::<String>();
-    let stdout = child.0.as_mut().unwrap().stdout.take().unwrap();
-    std::thread::spawn(move || {
-        for l in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(l);
-        }
-    });
-    let ready = lines.recv_timeout(Duration::from_secs(10)).expect("the emulator's ready line");
-    assert!(ready.starts_with("ethercat-sim: ready on"), "{ready}");
+    let (child, pid, lines) = pair.spawn_emulator(std::path::Path::new(env!("CARGO_BIN_EXE_ethercat-sim")), 1000);
     Some((pair, child, pid, lines))
 }
 

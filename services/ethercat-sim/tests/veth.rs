@@ -27,14 +27,14 @@ use backdrive_config::EthercatConfig;
 use backdrive_ethercat::{check_image, configure, pack_outputs, unpack_inputs, EXPECTED_WKC};
 use backdrive_types::flags;
 use ethercat_sim::netns::{self, ChildGuard, VethPair};
+use ethercat_sim::testing::require;
 use ethercrab::{
     std::{ethercat_now, tx_rx_task_io_uring},
     subdevice_group::Op,
     MainDevice, MainDeviceConfig, PduStorage, SubDeviceGroup, Timeouts,
 };
 use futures_lite::future::block_on;
-use std::io::{BufRead, BufReader};
-use std::process::Stdio;
+
 use std::sync::mpsc;
 use std::time::Duration;
 
@@ -57,21 +57,6 @@ struct Cycle {
 
 /// The wake-up frame after a lost frame: the back-end's own.
 use backdrive_ethercat::backend::WAKE_UP_FRAME as KICK;
-
-/// A test's precondition (`ok`; `what`: the test and why it cannot run), with the rule of the
-/// workspace's `tests/support` (`require`, which this crate cannot depend on): in CI (`CI` set
-/// and not `0`/`false`) a missing precondition fails the test with the reason; elsewhere it
-/// returns false and says `SKIP` on the real stderr, past libtest's capture.
-fn require(ok: bool, what: &str) -> bool {
-    if ok {
-        return true;
-    }
-    let in_ci = std::env::var("CI").is_ok_and(|v| !v.is_empty() && v != "0" && v != "false");
-    assert!(!in_ci, "cannot run in CI: {what}");
-    use std::io::Write;
-    let _ = writeln!(std::io::stderr(), "SKIP {what}");
-    false
-}
 
 fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) on our own child.
@@ -109,24 +94,8 @@ impl Rig {
             return None;
         }
         let pair = VethPair::create().expect("veth pair and namespace");
-        let mut emulator = ChildGuard(Some(
-            pair.command(std::path::Path::new(env!("CARGO_BIN_EXE_ethercat-sim")))
-                .args(["--interface", &pair.subdevice, "--watchdog-ms", "2000"])
-                .stdout(Stdio::piped())
-                .stderr(Stdio::inherit())
-                .spawn()
-                .expect("spawn ethercat-sim"),
-        ));
-        let pid = emulator.0.as_ref().unwrap().id();
-        let (line_tx, lines) = mpsc::channel::<String>();
-        let stdout = emulator.0.as_mut().unwrap().stdout.take().unwrap();
-        std::thread::spawn(move || {
-            for l in BufReader::new(stdout).lines().map_while(Result::ok) {
-                let _ = line_tx.send(l);
-            }
-        });
-        let ready = lines.recv_timeout(Duration::from_secs(10)).expect("the emulator's ready line");
-        assert!(ready.starts_with("ethercat-sim: ready on"), "{ready}");
+        let (emulator, pid, lines) =
+            pair.spawn_emulator(std::path::Path::new(env!("CARGO_BIN_EXE_ethercat-sim")), 2000);
 
         let (tx, rx, pdu_loop) = storage.try_split().expect("split once");
         let iface = pair.master.clone();
